@@ -1,0 +1,3 @@
+//! `ratebench`: the command line of the rate-table software.
+
+fn main() {}

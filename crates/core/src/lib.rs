@@ -1,0 +1,1 @@
+//! Shared types of ratebench: channels, the samples CSV format and the bench configuration.

@@ -1,0 +1,1 @@
+//! Rate estimation for rotary test tables: error laws, per-channel maximum likelihood, fusion, Kalman filter, calibration.

@@ -1,0 +1,1 @@
+//! The ratebench service: links, estimator, control loop, drive commands, metrics, safety.

@@ -1,0 +1,1 @@
+//! Physical simulation of a rate table and its sensors.

@@ -1,0 +1,1 @@
+//! candump log files: read and write.

@@ -1,0 +1,1 @@
+//! slcan (Lawicel) ASCII CAN protocol, adapter and host side.
