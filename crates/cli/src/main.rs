@@ -1,3 +1,62 @@
-//! `ratebench`: the command line of the rate-table software.
+//! `ratebench`: the command line of the rate-table software. It parses flags and calls the crates;
+//! each subcommand lives in its own module under `commands/`.
 
-fn main() {}
+mod commands;
+
+use clap::{Parser, Subcommand};
+
+/// Precision rate-table software: estimate, calibrate, simulate and control.
+#[derive(Parser, Debug)]
+#[command(name = "ratebench", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Estimate the rate over windows of a samples CSV.
+    Estimate(commands::estimate::Args),
+    /// Run every estimation method on the same input and compare them.
+    Compare(commands::compare::Args),
+    /// Compute a calibration file from still and timed-turn recordings.
+    Calibrate(commands::calibrate::Args),
+    /// Overlapping Allan deviation of one channel.
+    Allan(commands::allan::Args),
+    /// Simulate the bench and write a samples CSV.
+    Simulate(commands::simulate::Args),
+    /// Start the virtual bench (devices on ptys and a CAN bus) in real time.
+    VirtualBench(commands::virtual_bench::Args),
+    /// Run the service: links, estimator, control loop, metrics.
+    Run(commands::run::Args),
+    /// Re-run the estimator on a recording.
+    Replay(commands::replay::Args),
+}
+
+fn main() -> std::process::ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Estimate(a) => commands::estimate::run(a),
+        Command::Compare(a) => commands::compare::run(a),
+        Command::Calibrate(a) => commands::calibrate::run(a),
+        Command::Allan(a) => commands::allan::run(a),
+        Command::Simulate(a) => commands::simulate::run(a),
+        Command::VirtualBench(a) => commands::virtual_bench::run(a),
+        Command::Run(a) => commands::run::run(a),
+        Command::Replay(a) => commands::replay::run(a),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

@@ -1,1 +1,12 @@
-//! Rate estimation for rotary test tables: error laws, per-channel maximum likelihood, fusion, Kalman filter, calibration.
+//! Rate estimation for rotary test tables: samples in, rate estimates with honest uncertainty out.
+//!
+//! This crate knows no wire format, does no IO beyond the project's own files, and has no clock:
+//! time comes in with the samples. The method follows `shared/design/method.md` (the 2019 paper's
+//! maximum-likelihood fusion, corrected where the paper is wrong), beside the baselines the paper
+//! compares against and a Kalman filter.
+
+pub mod error;
+pub mod estimate;
+
+pub use error::EstimatorError;
+pub use estimate::{ChannelResult, ChannelStatus, Fused, RateEstimator, WindowEstimate};
