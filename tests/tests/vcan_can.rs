@@ -165,13 +165,13 @@ async fn expect_frames(socket: &CanSocket, expected: &[CanFrame], source: &str) 
                 want.dlc(),
                 want.data()
             ),
-            "frame {i} from {source}: got {}, sent {}",
+            "frame {i} from {source}: got {}, expected {}",
             spell(&got),
             spell(want)
         );
         assert_eq!(
             got, *want,
-            "frame {i} from {source}: got {got:?}, sent {want:?}"
+            "frame {i} from {source}: got {got:?}, expected {want:?}"
         );
     }
     if let Ok(extra) = timeout(QUIET_WINDOW, socket.read_frame()).await {
