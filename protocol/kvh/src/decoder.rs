@@ -206,6 +206,23 @@ impl Decoder {
 
     /// Decodes from the front of `buf`. See [`Decoded`] for what to do with the answer.
     pub fn decode(&mut self, buf: &[u8]) -> Decoded {
+        // Fast path, the steady state: a whole frame at the front of the buffer.
+        if let Some(head) = buf.first_chunk::<4>()
+            && let Some(format) = Format::from_header(u32::from_be_bytes(*head))
+            && self.formats.accepts(format)
+            && let Some(Ok(frame)) = parse_checked(format, buf)
+        {
+            self.accept(&frame, format);
+            let consumed = format.frame_len();
+            self.stats.bytes_consumed += consumed as u64;
+            return Decoded::Frame { frame, consumed };
+        }
+        self.decode_slow(buf)
+    }
+
+    /// [`Decoder::decode`] after the fast path failed: searches, counts, rejects.
+    #[inline(never)]
+    fn decode_slow(&mut self, buf: &[u8]) -> Decoded {
         let mut pos = 0;
         loop {
             let skip = self.find_candidate(&buf[pos..]);

@@ -278,16 +278,17 @@ impl Frame {
     }
 
     /// Whether any value whose status bit is set is NaN or infinite.
+    #[inline]
     pub fn has_non_finite_valid_value(&self) -> bool {
-        Field::ALL.iter().any(|&f| {
-            let axis = f.axis().index();
-            let v = if f.is_gyro() {
-                self.gyro[axis]
-            } else {
-                self.accel[axis]
-            };
-            self.status.field_valid(f) && !v.is_finite()
-        })
+        // Branch-free: bit i of `bad` is set if value i has an all-ones exponent, laid out
+        // like the status byte (gyro in bits 0-2, accel in bits 4-6).
+        const EXP: u32 = 0x7F80_0000;
+        let mut bad = 0u8;
+        for i in 0..3 {
+            bad |= u8::from(self.gyro[i].to_bits() & EXP == EXP) << i;
+            bad |= u8::from(self.accel[i].to_bits() & EXP == EXP) << (4 + i);
+        }
+        bad & self.status.bits() != 0
     }
 
     /// The frame's bytes, CRC included, in a fixed array; the first [`Frame::encoded_len`]
