@@ -54,7 +54,7 @@
 //!
 //! # Crate features
 //!
-//! - `codec` (off by default): [`KvhCodec`], a `tokio_util::codec::{Decoder, Encoder}` over
+//! - `codec` (off by default): `KvhCodec`, a `tokio_util::codec::{Decoder, Encoder}` over
 //!   [`Decoder`], so a `tokio_serial::SerialStream` (or any `AsyncRead`) becomes a stream of
 //!   frames with `FramedRead` / `SerialFramed`. Pulls in `tokio-util` and `bytes`.
 

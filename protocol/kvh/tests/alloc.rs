@@ -82,14 +82,9 @@ fn decoding_does_not_allocate() {
     let mut d = Decoder::new();
     let n = allocations_during(|| {
         let mut buf = &stream[..];
-        loop {
-            match d.decode(buf) {
-                Decoded::Frame { consumed, .. } => {
-                    frames += 1;
-                    buf = &buf[consumed..];
-                }
-                Decoded::Incomplete { .. } => break,
-            }
+        while let Decoded::Frame { consumed, .. } = d.decode(buf) {
+            frames += 1;
+            buf = &buf[consumed..];
         }
     });
     assert_eq!(n, 0, "Decoder::decode allocated");
