@@ -1,0 +1,314 @@
+//! CAN links: one API over SocketCAN, slcan and the memory bus.
+
+use std::sync::Arc;
+
+use serde::Deserialize;
+use socketcan::CanFrame;
+use tokio::sync::broadcast;
+use tokio::time::Instant;
+
+use crate::LinkError;
+use crate::memory::BusFrame;
+use crate::slcan::{SlcanRx, SlcanTx};
+
+/// How to reach a CAN bus, as written in a config file (`transport = "socketcan"` or `"slcan"`).
+/// The memory bus has no config form: it is made in code ([`crate::MemoryBus`]).
+#[derive(Debug, Clone, PartialEq, Eq, Deserialize)]
+#[serde(tag = "transport", rename_all = "lowercase", deny_unknown_fields)]
+pub enum CanLinkConfig {
+    /// A SocketCAN interface (`vcan0`, `can0`).
+    Socketcan {
+        /// Interface name.
+        interface: String,
+    },
+    /// An slcan adapter (CANable, USBtin, CANUSB) on a serial port, or a virtual one on a pty.
+    Slcan {
+        /// Serial device path.
+        path: String,
+        /// CAN bit rate, bit/s: one of 10000, 20000, 50000, 100000, 125000, 250000, 500000,
+        /// 800000, 1000000.
+        #[serde(default = "default_bitrate")]
+        bitrate: u32,
+        /// Serial baud rate of the adapter's port (USB adapters ignore it).
+        #[serde(default = "default_baud")]
+        baud: u32,
+    },
+}
+
+fn default_bitrate() -> u32 {
+    500_000
+}
+
+fn default_baud() -> u32 {
+    115_200
+}
+
+impl CanLinkConfig {
+    /// A short description for logs (`socketcan vcan0`, `slcan /dev/ttyACM0 @ 500000 bit/s`).
+    pub fn describe(&self) -> String {
+        match self {
+            CanLinkConfig::Socketcan { interface } => format!("socketcan {interface}"),
+            CanLinkConfig::Slcan {
+                path,
+                bitrate,
+                baud,
+            } => {
+                format!("slcan {path} @ {bitrate} bit/s (serial {baud} baud)")
+            }
+        }
+    }
+}
+
+/// What a CAN receiver yields.
+#[derive(Debug, Clone, PartialEq)]
+pub enum CanEvent {
+    /// A data or remote frame, with the host's monotonic time of receipt.
+    Frame {
+        /// The frame.
+        frame: CanFrame,
+        /// Receipt time.
+        at: Instant,
+    },
+    /// A bus error: a SocketCAN error frame, or an slcan adapter's error or state report.
+    BusError {
+        /// The error frame, where the transport gives one.
+        frame: Option<CanFrame>,
+        /// What the transport said.
+        description: String,
+        /// Receipt time.
+        at: Instant,
+    },
+    /// Input that is not the protocol (an slcan line that does not parse): the caller counts
+    /// and logs it; the link goes on.
+    Rejected(String),
+    /// Frames lost because this receiver fell behind (memory bus).
+    Lost(u64),
+}
+
+#[derive(Debug, Clone)]
+enum TxInner {
+    Socket(Arc<socketcan::tokio::CanSocket>, Arc<str>),
+    Slcan(SlcanTx),
+    Memory {
+        id: u64,
+        tx: broadcast::Sender<BusFrame>,
+        name: Arc<str>,
+    },
+}
+
+/// The sending half of a CAN link; clone it to send from several tasks.
+#[derive(Debug, Clone)]
+pub struct CanTx(TxInner);
+
+impl CanTx {
+    pub(crate) fn memory(id: u64, tx: broadcast::Sender<BusFrame>, name: String) -> Self {
+        CanTx(TxInner::Memory {
+            id,
+            tx,
+            name: name.into(),
+        })
+    }
+
+    /// The link's name for logs.
+    pub fn name(&self) -> &str {
+        match &self.0 {
+            TxInner::Socket(_, n) => n,
+            TxInner::Slcan(s) => s.name(),
+            TxInner::Memory { name, .. } => name,
+        }
+    }
+
+    /// Sends one frame.
+    pub async fn send(&self, frame: CanFrame) -> Result<(), LinkError> {
+        match &self.0 {
+            TxInner::Socket(s, name) => {
+                s.write_frame(frame).await.map_err(|source| LinkError::Io {
+                    what: name.to_string(),
+                    source,
+                })
+            }
+            TxInner::Slcan(s) => s.send(frame).await,
+            TxInner::Memory { id, tx, .. } => {
+                // With no receiver attached the frame is simply not heard, as on a wire.
+                let _ = tx.send(BusFrame { from: *id, frame });
+                Ok(())
+            }
+        }
+    }
+}
+
+enum RxInner {
+    Socket(Arc<socketcan::tokio::CanSocket>, Arc<str>),
+    Slcan(SlcanRx),
+    Memory {
+        id: u64,
+        rx: broadcast::Receiver<BusFrame>,
+        name: Arc<str>,
+    },
+}
+
+/// The receiving half of a CAN link.
+pub struct CanRx(RxInner);
+
+impl std::fmt::Debug for CanRx {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_tuple("CanRx").field(&self.name()).finish()
+    }
+}
+
+impl CanRx {
+    pub(crate) fn memory(id: u64, rx: broadcast::Receiver<BusFrame>, name: String) -> Self {
+        CanRx(RxInner::Memory {
+            id,
+            rx,
+            name: name.into(),
+        })
+    }
+
+    /// The link's name for logs.
+    pub fn name(&self) -> &str {
+        match &self.0 {
+            RxInner::Socket(_, n) => n,
+            RxInner::Slcan(s) => s.name(),
+            RxInner::Memory { name, .. } => name,
+        }
+    }
+
+    /// Waits for the next event. An error means the link is gone: reopen it.
+    pub async fn recv(&mut self) -> Result<CanEvent, LinkError> {
+        match &mut self.0 {
+            RxInner::Socket(s, name) => {
+                let frame = s.read_frame().await.map_err(|source| LinkError::Io {
+                    what: name.to_string(),
+                    source,
+                })?;
+                let at = Instant::now();
+                Ok(match frame {
+                    CanFrame::Error(e) => CanEvent::BusError {
+                        frame: Some(frame),
+                        description: format!("error frame, class bits {:#010x}", e.error_bits()),
+                        at,
+                    },
+                    _ => CanEvent::Frame { frame, at },
+                })
+            }
+            RxInner::Slcan(s) => s.recv().await,
+            RxInner::Memory { id, rx, name } => loop {
+                match rx.recv().await {
+                    Ok(f) if f.from == *id => continue,
+                    Ok(f) => {
+                        return Ok(CanEvent::Frame {
+                            frame: f.frame,
+                            at: Instant::now(),
+                        });
+                    }
+                    Err(broadcast::error::RecvError::Lagged(n)) => return Ok(CanEvent::Lost(n)),
+                    Err(broadcast::error::RecvError::Closed) => {
+                        return Err(LinkError::Closed(name.to_string()));
+                    }
+                }
+            },
+        }
+    }
+}
+
+/// Opens a CAN link from its config.
+pub async fn open_can(config: &CanLinkConfig) -> Result<(CanTx, CanRx), LinkError> {
+    match config {
+        CanLinkConfig::Socketcan { interface } => {
+            use socketcan::SocketOptions;
+            let s =
+                socketcan::tokio::CanSocket::open(interface).map_err(|source| LinkError::Open {
+                    what: format!("socketcan {interface}"),
+                    source,
+                })?;
+            s.set_error_filter_accept_all()
+                .map_err(|source| LinkError::Open {
+                    what: format!("socketcan {interface} (error filter)"),
+                    source,
+                })?;
+            let s = Arc::new(s);
+            let name: Arc<str> = format!("socketcan:{interface}").into();
+            Ok((
+                CanTx(TxInner::Socket(s.clone(), name.clone())),
+                CanRx(RxInner::Socket(s, name)),
+            ))
+        }
+        CanLinkConfig::Slcan {
+            path,
+            bitrate,
+            baud,
+        } => {
+            let (tx, rx) = crate::slcan::open(path, *bitrate, *baud).await?;
+            Ok((CanTx(TxInner::Slcan(tx)), CanRx(RxInner::Slcan(rx))))
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::MemoryBus;
+    use embedded_can::{Frame as _, StandardId};
+
+    fn frame(id: u16, data: &[u8]) -> CanFrame {
+        CanFrame::new(StandardId::new(id).unwrap(), data).unwrap()
+    }
+
+    #[test]
+    fn config_parses_and_refuses_unknown_keys() {
+        let c: CanLinkConfig =
+            toml::from_str("transport = \"slcan\"\npath = \"/dev/ttyACM0\"").unwrap();
+        assert_eq!(
+            c,
+            CanLinkConfig::Slcan {
+                path: "/dev/ttyACM0".into(),
+                bitrate: 500_000,
+                baud: 115_200
+            }
+        );
+        assert!(
+            toml::from_str::<CanLinkConfig>(
+                "transport = \"socketcan\"\ninterface = \"vcan0\"\nbaud = 1"
+            )
+            .is_err()
+        );
+        assert!(toml::from_str::<CanLinkConfig>("transport = \"usb\"").is_err());
+    }
+
+    #[tokio::test]
+    async fn memory_bus_delivers_to_others_not_to_self() {
+        let bus = MemoryBus::new("test", 16);
+        let (a_tx, mut a_rx) = bus.open();
+        let (_b_tx, mut b_rx) = bus.open();
+        let mut mon = bus.monitor();
+        a_tx.send(frame(0x181, &[1, 2, 3])).await.unwrap();
+        for rx in [&mut b_rx, &mut mon] {
+            match rx.recv().await.unwrap() {
+                CanEvent::Frame { frame: f, .. } => assert_eq!(f, frame(0x181, &[1, 2, 3])),
+                other => panic!("{other:?}"),
+            }
+        }
+        // `a` does not hear itself: the next thing it gets is b's frame.
+        _b_tx.send(frame(0x701, &[5])).await.unwrap();
+        match a_rx.recv().await.unwrap() {
+            CanEvent::Frame { frame: f, .. } => assert_eq!(f.id(), frame(0x701, &[5]).id()),
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[tokio::test]
+    async fn a_receiver_that_falls_behind_is_told_how_much_it_lost() {
+        let bus = MemoryBus::new("test", 4);
+        let (tx, _) = bus.open();
+        let mut rx = bus.monitor();
+        for i in 0..10u8 {
+            tx.send(frame(0x100, &[i])).await.unwrap();
+        }
+        assert_eq!(rx.recv().await.unwrap(), CanEvent::Lost(6));
+        match rx.recv().await.unwrap() {
+            CanEvent::Frame { frame: f, .. } => assert_eq!(f.data(), &[6]),
+            other => panic!("{other:?}"),
+        }
+    }
+}

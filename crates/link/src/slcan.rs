@@ -1,0 +1,239 @@
+//! slcan (Lawicel) on a serial port or pty: the host side of the protocol over tokio-serial.
+
+use std::sync::Arc;
+
+use ratebench_slcan::{Bitrate, Command, Decoded, HostDecoder, Message};
+use socketcan::CanFrame;
+use tokio::io::{AsyncReadExt, AsyncWriteExt, ReadHalf, WriteHalf};
+use tokio::sync::Mutex;
+use tokio::time::Instant;
+use tokio_serial::SerialStream;
+
+use crate::{CanEvent, LinkError};
+
+/// Sending half: encodes frames as slcan transmit commands.
+#[derive(Debug, Clone)]
+pub(crate) struct SlcanTx {
+    port: Arc<Mutex<WriteHalf<SerialStream>>>,
+    name: Arc<str>,
+}
+
+/// Receiving half: decodes the adapter's lines.
+pub(crate) struct SlcanRx {
+    port: ReadHalf<SerialStream>,
+    decoder: HostDecoder<CanFrame>,
+    buf: Box<[u8; 4096]>,
+    start: usize,
+    end: usize,
+    name: Arc<str>,
+}
+
+pub(crate) async fn open(
+    path: &str,
+    bitrate: u32,
+    baud: u32,
+) -> Result<(SlcanTx, SlcanRx), LinkError> {
+    let rate = Bitrate::from_bits_per_second(bitrate).ok_or_else(|| {
+        LinkError::Config(format!(
+            "slcan {path}: bit rate {bitrate} bit/s is not an slcan rate: expected one of 10000, 20000, 50000, 100000, 125000, 250000, 500000, 800000, 1000000"
+        ))
+    })?;
+    let stream = crate::open_serial(path, baud)?;
+    let (r, mut w) = tokio::io::split(stream);
+    let name: Arc<str> = format!("slcan:{path}").into();
+    // Close (in case it was left open), set the bit rate, open. The replies (CR or BEL) reach
+    // the receiver, which passes over acknowledgements.
+    let mut init = Vec::new();
+    for c in [
+        Command::<CanFrame>::Close,
+        Command::SetBitrate(rate),
+        Command::Open,
+    ] {
+        c.encode(&mut init)
+            .map_err(|e| LinkError::Config(format!("{name}: {e}")))?;
+    }
+    w.write_all(&init).await.map_err(|source| LinkError::Io {
+        what: name.to_string(),
+        source,
+    })?;
+    Ok((
+        SlcanTx {
+            port: Arc::new(Mutex::new(w)),
+            name: name.clone(),
+        },
+        SlcanRx {
+            port: r,
+            decoder: HostDecoder::new(),
+            buf: Box::new([0; 4096]),
+            start: 0,
+            end: 0,
+            name,
+        },
+    ))
+}
+
+impl SlcanTx {
+    pub(crate) fn name(&self) -> &str {
+        &self.name
+    }
+
+    pub(crate) async fn send(&self, frame: CanFrame) -> Result<(), LinkError> {
+        let mut line = Vec::with_capacity(32);
+        Command::Transmit(frame)
+            .encode(&mut line)
+            .map_err(|e| LinkError::Protocol {
+                what: self.name.to_string(),
+                message: e.to_string(),
+            })?;
+        let mut port = self.port.lock().await;
+        port.write_all(&line).await.map_err(|source| LinkError::Io {
+            what: self.name.to_string(),
+            source,
+        })
+    }
+}
+
+impl SlcanRx {
+    pub(crate) fn name(&self) -> &str {
+        &self.name
+    }
+
+    pub(crate) async fn recv(&mut self) -> Result<CanEvent, LinkError> {
+        loop {
+            while self.start < self.end {
+                let (used, out) = self.decoder.decode(&self.buf[self.start..self.end]);
+                self.start += used;
+                let at = Instant::now();
+                match out {
+                    Decoded::NeedMore => break,
+                    Decoded::Error(e) => {
+                        return Ok(CanEvent::Rejected(format!("{}: {e}", self.name)));
+                    }
+                    Decoded::Item(m) => match m {
+                        Message::Frame { frame, .. } => return Ok(CanEvent::Frame { frame, at }),
+                        Message::Nack => {
+                            return Ok(CanEvent::BusError {
+                                frame: None,
+                                description: "adapter refused a command (BEL)".into(),
+                                at,
+                            });
+                        }
+                        Message::State {
+                            state,
+                            rx_errors,
+                            tx_errors,
+                        } => {
+                            return Ok(CanEvent::BusError {
+                                frame: None,
+                                description: format!(
+                                    "bus state {state:?}, rx errors {rx_errors}, tx errors {tx_errors}"
+                                ),
+                                at,
+                            });
+                        }
+                        Message::BusErrors(kinds) => {
+                            return Ok(CanEvent::BusError {
+                                frame: None,
+                                description: format!("bus errors {kinds:?}"),
+                                at,
+                            });
+                        }
+                        // Acknowledgements and replies to queries carry no bus traffic.
+                        _ => {}
+                    },
+                }
+            }
+            self.start = 0;
+            self.end = 0;
+            let n = self
+                .port
+                .read(&mut self.buf[..])
+                .await
+                .map_err(|source| LinkError::Io {
+                    what: self.name.to_string(),
+                    source,
+                })?;
+            if n == 0 {
+                return Err(LinkError::Closed(self.name.to_string()));
+            }
+            self.end = n;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::io::{Read, Write};
+    use std::time::Duration;
+
+    use embedded_can::{Frame as _, StandardId};
+    use serialport::SerialPort;
+
+    use crate::{CanEvent, CanLinkConfig, open_can};
+
+    /// Reads from the pty's master side until `want` bytes have come or a second has passed.
+    fn read_exact_for(port: &mut serialport::TTYPort, want: usize) -> Vec<u8> {
+        port.set_timeout(Duration::from_millis(50)).unwrap();
+        let mut got = Vec::new();
+        let mut buf = [0u8; 256];
+        let deadline = std::time::Instant::now() + Duration::from_secs(1);
+        while got.len() < want && std::time::Instant::now() < deadline {
+            if let Ok(n) = port.read(&mut buf) {
+                got.extend_from_slice(&buf[..n]);
+            }
+        }
+        got
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn slcan_over_a_pty_initialises_sends_and_receives() {
+        let (mut adapter, host_end) = serialport::TTYPort::pair().unwrap();
+        let path = host_end.name().unwrap();
+        let config = CanLinkConfig::Slcan {
+            path: path.clone(),
+            bitrate: 500_000,
+            baud: 115_200,
+        };
+        let (tx, mut rx) = open_can(&config).await.unwrap();
+        let init = tokio::task::spawn_blocking({
+            let mut a = adapter.try_clone_native().unwrap();
+            move || read_exact_for(&mut a, 6)
+        })
+        .await
+        .unwrap();
+        assert_eq!(init, b"C\rS6\rO\r");
+
+        // The adapter acknowledges, then sends a garbled line and a frame with a time stamp.
+        adapter.write_all(b"\r\r\rxyz\rt18131122331234\r").unwrap();
+        match rx.recv().await.unwrap() {
+            CanEvent::Rejected(why) => assert!(why.contains("slcan:"), "{why}"),
+            other => panic!("expected the garbled line rejected, got {other:?}"),
+        }
+        match rx.recv().await.unwrap() {
+            CanEvent::Frame { frame, .. } => {
+                assert_eq!(frame.id(), StandardId::new(0x181).unwrap().into());
+                assert_eq!(frame.data(), &[0x11, 0x22, 0x33]);
+            }
+            other => panic!("{other:?}"),
+        }
+
+        let f = socketcan::CanFrame::new(StandardId::new(0x201).unwrap(), &[0xAB, 0x01]).unwrap();
+        tx.send(f).await.unwrap();
+        let line = tokio::task::spawn_blocking(move || read_exact_for(&mut adapter, 10))
+            .await
+            .unwrap();
+        assert_eq!(line, b"t2012AB01\r");
+        drop(host_end);
+    }
+
+    #[tokio::test]
+    async fn a_bit_rate_slcan_cannot_set_is_refused() {
+        let config = CanLinkConfig::Slcan {
+            path: "/dev/null".into(),
+            bitrate: 333_000,
+            baud: 115_200,
+        };
+        let err = open_can(&config).await.unwrap_err().to_string();
+        assert!(err.contains("333000"), "{err}");
+    }
+}
