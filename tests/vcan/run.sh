@@ -240,11 +240,14 @@ boot() {
     [ "$accel" != tcg ] || accel="tcg,thread=multi"
     say "booting $(basename "$kernel") under qemu-system-x86_64 -accel $accel (timeout ${VM_TIMEOUT}s)"
     set +e
-    timeout --foreground -k 5 "$VM_TIMEOUT" qemu-system-x86_64 \
+    # The log keeps the raw console; the copy shown drops SeaBIOS's terminal escapes (which
+    # would clear the screen) and the serial line's carriage returns.
+    timeout -k 5 "$VM_TIMEOUT" qemu-system-x86_64 \
         -accel "$accel" -cpu max -m 512M -smp 2 \
         -nographic -no-reboot -nodefaults -serial stdio -net none \
         -kernel "$kernel" -initrd "$initrd" \
-        -append "console=ttyS0 panic=-1 quiet" </dev/null 2>&1 | tee "$log"
+        -append "console=ttyS0 panic=-1 quiet" </dev/null 2>&1 \
+        | tee "$log" | sed -u -e 's/\x1b\[[0-9;?]*[A-Za-z]//g' -e 's/\x1bc//g' -e 's/\r$//'
     local rc="${PIPESTATUS[0]}"
     set -e
     return "$rc"
