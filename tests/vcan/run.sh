@@ -38,6 +38,11 @@ root="$(cd "$here/../.." && pwd)"
 cd "$root"
 work="$here/work"
 mkdir -p "$work"
+# One run at a time per work tree: the cache and the initramfs are shared.
+if command -v flock >/dev/null; then
+    exec 9>"$work/.lock"
+    flock 9
+fi
 
 say() { printf 'vcan-vm: %s\n' "$*" >&2; }
 die() {
@@ -109,8 +114,15 @@ shopt -s nullglob
 debs=("$work/${kpkg}_"*.deb)
 if [ "${#debs[@]}" -eq 0 ]; then
     say "downloading $kpkg (about 70 MB; cached in $work)"
-    (cd "$work" && apt-get download -o APT::Sandbox::User=root "$kpkg" >&2) \
-        || die "apt-get download $kpkg failed"
+    download() { (cd "$work" && apt-get download -o APT::Sandbox::User=root "$kpkg" >&2); }
+    if ! download; then
+        # An old package list may name a version the mirror no longer has.
+        [ "$(id -u)" -eq 0 ] && [ "$apt_updated" -eq 0 ] || die "apt-get download $kpkg failed"
+        say "apt-get download failed: apt-get update, then once more"
+        apt-get update -qq >&2 || die "apt-get update failed"
+        apt_updated=1
+        download || die "apt-get download $kpkg failed"
+    fi
     debs=("$work/${kpkg}_"*.deb)
     [ "${#debs[@]}" -gt 0 ] || die "apt-get download $kpkg left no .deb in $work"
     # Older kernels' packages and files are of no further use.
