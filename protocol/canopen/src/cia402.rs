@@ -214,12 +214,17 @@ impl Drive {
     }
 
     /// Applies a controlword; returns the new state. Commands that have no transition from the
-    /// current state leave it unchanged. Enable operation from ready to switch on does
+    /// current state leave it unchanged. A rising edge of bit 7 resets a fault in the fault
+    /// state; in any other state bits 0–3 command as if bit 7 were low. Enable operation from ready to switch on does
     /// transitions 3 and 4 at once.
     pub fn apply_controlword(&mut self, cw: u16) -> DriveState {
         use Command as C;
         use DriveState as S;
-        let cmd = Command::decode(cw, self.previous_cw);
+        let mut cmd = Command::decode(cw, self.previous_cw);
+        if cmd == C::FaultReset && self.state != S::Fault {
+            // outside fault the edge means nothing; the other bits still command
+            cmd = Command::decode(cw & !0x80, 0);
+        }
         self.previous_cw = cw;
         self.state = match (self.state, cmd) {
             (S::Fault, C::FaultReset) if !self.fault_present => S::SwitchOnDisabled,
@@ -316,7 +321,8 @@ impl Drive {
 pub enum Goal {
     /// Operation enabled (torque or velocity applied).
     OperationEnabled,
-    /// Stopped by quick stop: quick stop active, or switch on disabled once the drive left it.
+    /// Stopped: quick stop active, or switch on disabled once the drive left it, or fault (the
+    /// power stage is off; the master does not reset a fault for this goal).
     QuickStop,
     /// Switch on disabled (power stage off).
     Disabled,
@@ -353,7 +359,7 @@ impl Master {
             Goal::OperationEnabled => state == DriveState::OperationEnabled,
             Goal::QuickStop => matches!(
                 state,
-                DriveState::QuickStopActive | DriveState::SwitchOnDisabled
+                DriveState::QuickStopActive | DriveState::SwitchOnDisabled | DriveState::Fault
             ),
             Goal::Disabled => state == DriveState::SwitchOnDisabled,
         }

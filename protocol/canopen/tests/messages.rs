@@ -4,7 +4,9 @@
 use embedded_can::{ExtendedId, Frame, StandardId};
 use proptest::prelude::*;
 use ratebench_canopen::emcy::{Emcy, describe_error_code};
-use ratebench_canopen::heartbeat::{Heartbeat, HeartbeatConsumer, HeartbeatEvent, HeartbeatProducer};
+use ratebench_canopen::heartbeat::{
+    Heartbeat, HeartbeatConsumer, HeartbeatEvent, HeartbeatProducer,
+};
 use ratebench_canopen::nmt::{NmtCommand, NmtMessage, NmtNode, NmtOutcome, NmtState, NmtTarget};
 use ratebench_canopen::sync::Sync;
 use ratebench_canopen::{Error, NodeId};
@@ -53,7 +55,13 @@ fn config() -> ProptestConfig {
 
 /// COB-IDs near the ones the decoders accept, plus any.
 fn arb_id() -> impl Strategy<Value = u16> {
-    prop_oneof![Just(0x000u16), Just(0x080), 0x07Fu16..=0x100, 0x6FFu16..=0x780, 0u16..0x800]
+    prop_oneof![
+        Just(0x000u16),
+        Just(0x080),
+        0x07Fu16..=0x100,
+        0x6FFu16..=0x780,
+        0u16..0x800
+    ]
 }
 
 proptest! {
@@ -103,25 +111,61 @@ proptest! {
 #[test]
 fn nmt_known_frame_and_rejections() {
     let m = NmtMessage::decode(&frame(0x000, &[0x01, 0x05])).unwrap();
-    assert_eq!(m, NmtMessage { command: NmtCommand::Start, target: NmtTarget::Node(node(5)) });
+    assert_eq!(
+        m,
+        NmtMessage {
+            command: NmtCommand::Start,
+            target: NmtTarget::Node(node(5))
+        }
+    );
     let all = NmtMessage::decode(&frame(0x000, &[0x82, 0x00])).unwrap();
     assert_eq!(all.target, NmtTarget::All);
-    assert_eq!(NmtMessage::decode(&frame(0x000, &[0x03, 0x05])), Err(Error::NmtCommand(0x03)));
-    assert_eq!(NmtMessage::decode(&frame(0x000, &[0x01, 0x80])), Err(Error::NodeId(0x80)));
-    assert!(matches!(NmtMessage::decode(&frame(0x000, &[0x01])), Err(Error::Length { len: 1, .. })));
-    assert!(matches!(NmtMessage::decode(&frame(0x001, &[0x01, 1])), Err(Error::WrongId { id: 1, .. })));
+    assert_eq!(
+        NmtMessage::decode(&frame(0x000, &[0x03, 0x05])),
+        Err(Error::NmtCommand(0x03))
+    );
+    assert_eq!(
+        NmtMessage::decode(&frame(0x000, &[0x01, 0x80])),
+        Err(Error::NodeId(0x80))
+    );
+    assert!(matches!(
+        NmtMessage::decode(&frame(0x000, &[0x01])),
+        Err(Error::Length { len: 1, .. })
+    ));
+    assert!(matches!(
+        NmtMessage::decode(&frame(0x001, &[0x01, 1])),
+        Err(Error::WrongId { id: 1, .. })
+    ));
     let ext = CanFrame::new(ExtendedId::new(0).unwrap(), &[1, 1]).unwrap();
-    assert!(matches!(NmtMessage::decode(&ext), Err(Error::ExtendedId { .. })));
+    assert!(matches!(
+        NmtMessage::decode(&ext),
+        Err(Error::ExtendedId { .. })
+    ));
     let rtr = CanFrame::new_remote(StandardId::new(0).unwrap(), 2).unwrap();
-    assert!(matches!(NmtMessage::decode(&rtr), Err(Error::RemoteFrame { .. })));
+    assert!(matches!(
+        NmtMessage::decode(&rtr),
+        Err(Error::RemoteFrame { .. })
+    ));
 }
 
 #[test]
 fn sync_rejects_bad_counter_and_length() {
-    assert_eq!(Sync::decode(&frame(0x080, &[0])), Err(Error::SyncCounter(0)));
-    assert_eq!(Sync::decode(&frame(0x080, &[241])), Err(Error::SyncCounter(241)));
-    assert!(matches!(Sync::decode(&frame(0x080, &[1, 2])), Err(Error::Length { len: 2, .. })));
-    assert_eq!(Sync { counter: Some(0) }.encode::<CanFrame>(), Err(Error::SyncCounter(0)));
+    assert_eq!(
+        Sync::decode(&frame(0x080, &[0])),
+        Err(Error::SyncCounter(0))
+    );
+    assert_eq!(
+        Sync::decode(&frame(0x080, &[241])),
+        Err(Error::SyncCounter(241))
+    );
+    assert!(matches!(
+        Sync::decode(&frame(0x080, &[1, 2])),
+        Err(Error::Length { len: 2, .. })
+    ));
+    assert_eq!(
+        Sync { counter: Some(0) }.encode::<CanFrame>(),
+        Err(Error::SyncCounter(0))
+    );
 }
 
 #[test]
@@ -130,36 +174,81 @@ fn nmt_node_state_machine() {
     let mut nmt = NmtNode::new(n);
     assert_eq!(nmt.state(), NmtState::BootUp);
     // commands are ignored while initialising
-    let start = NmtMessage { command: NmtCommand::Start, target: NmtTarget::All };
+    let start = NmtMessage {
+        command: NmtCommand::Start,
+        target: NmtTarget::All,
+    };
     assert_eq!(nmt.apply(&start), NmtOutcome::NotAddressed);
-    assert_eq!(nmt.boot(), Heartbeat { node: n, state: NmtState::BootUp });
+    assert_eq!(
+        nmt.boot(),
+        Heartbeat {
+            node: n,
+            state: NmtState::BootUp
+        }
+    );
     assert_eq!(nmt.state(), NmtState::PreOperational);
     assert!(nmt.sdo_allowed() && !nmt.pdo_allowed());
-    let other = NmtMessage { command: NmtCommand::Start, target: NmtTarget::Node(node(8)) };
+    let other = NmtMessage {
+        command: NmtCommand::Start,
+        target: NmtTarget::Node(node(8)),
+    };
     assert_eq!(nmt.apply(&other), NmtOutcome::NotAddressed);
     assert_eq!(nmt.apply(&start), NmtOutcome::State(NmtState::Operational));
     assert!(nmt.pdo_allowed());
-    let stop = NmtMessage { command: NmtCommand::Stop, target: NmtTarget::Node(n) };
+    let stop = NmtMessage {
+        command: NmtCommand::Stop,
+        target: NmtTarget::Node(n),
+    };
     assert_eq!(nmt.apply(&stop), NmtOutcome::State(NmtState::Stopped));
     assert!(!nmt.sdo_allowed() && !nmt.pdo_allowed());
-    let preop = NmtMessage { command: NmtCommand::EnterPreOperational, target: NmtTarget::All };
-    assert_eq!(nmt.apply(&preop), NmtOutcome::State(NmtState::PreOperational));
-    let reset = NmtMessage { command: NmtCommand::ResetNode, target: NmtTarget::Node(n) };
+    let preop = NmtMessage {
+        command: NmtCommand::EnterPreOperational,
+        target: NmtTarget::All,
+    };
+    assert_eq!(
+        nmt.apply(&preop),
+        NmtOutcome::State(NmtState::PreOperational)
+    );
+    let reset = NmtMessage {
+        command: NmtCommand::ResetNode,
+        target: NmtTarget::Node(n),
+    };
     assert_eq!(nmt.apply(&reset), NmtOutcome::Reset { application: true });
     assert_eq!(nmt.state(), NmtState::BootUp);
     nmt.boot();
-    let resetc = NmtMessage { command: NmtCommand::ResetCommunication, target: NmtTarget::All };
+    let resetc = NmtMessage {
+        command: NmtCommand::ResetCommunication,
+        target: NmtTarget::All,
+    };
     assert_eq!(nmt.apply(&resetc), NmtOutcome::Reset { application: false });
 }
 
 #[test]
 fn heartbeat_known_frame_and_rejections() {
     let hb = Heartbeat::decode(&frame(0x705, &[0x05])).unwrap();
-    assert_eq!(hb, Heartbeat { node: node(5), state: NmtState::Operational });
-    assert_eq!(Heartbeat::decode(&frame(0x705, &[0x7F])).unwrap().state, NmtState::PreOperational);
-    assert_eq!(Heartbeat::decode(&frame(0x705, &[0x06])), Err(Error::HeartbeatState { node: 5, state: 6 }));
-    assert!(matches!(Heartbeat::decode(&frame(0x700, &[0x05])), Err(Error::WrongId { id: 0x700, .. })));
-    assert!(matches!(Heartbeat::decode(&frame(0x705, &[])), Err(Error::Length { len: 0, .. })));
+    assert_eq!(
+        hb,
+        Heartbeat {
+            node: node(5),
+            state: NmtState::Operational
+        }
+    );
+    assert_eq!(
+        Heartbeat::decode(&frame(0x705, &[0x7F])).unwrap().state,
+        NmtState::PreOperational
+    );
+    assert_eq!(
+        Heartbeat::decode(&frame(0x705, &[0x06])),
+        Err(Error::HeartbeatState { node: 5, state: 6 })
+    );
+    assert!(matches!(
+        Heartbeat::decode(&frame(0x700, &[0x05])),
+        Err(Error::WrongId { id: 0x700, .. })
+    ));
+    assert!(matches!(
+        Heartbeat::decode(&frame(0x705, &[])),
+        Err(Error::Length { len: 0, .. })
+    ));
 }
 
 #[test]
@@ -168,22 +257,47 @@ fn heartbeat_consumer_reports_timeout_once_and_recovery() {
     let mut c = HeartbeatConsumer::new();
     c.watch(node(3), ms(150), ms(0));
     c.watch(node(4), ms(150), ms(0));
-    let ev = c.on_heartbeat(&Heartbeat { node: node(3), state: NmtState::BootUp }, ms(10));
+    let ev = c.on_heartbeat(
+        &Heartbeat {
+            node: node(3),
+            state: NmtState::BootUp,
+        },
+        ms(10),
+    );
     assert_eq!(
         ev,
         vec![
             HeartbeatEvent::BootUp(node(3)),
-            HeartbeatEvent::StateChanged { node: node(3), from: None, to: NmtState::BootUp }
+            HeartbeatEvent::StateChanged {
+                node: node(3),
+                from: None,
+                to: NmtState::BootUp
+            }
         ]
     );
-    let hb3 = Heartbeat { node: node(3), state: NmtState::Operational };
+    let hb3 = Heartbeat {
+        node: node(3),
+        state: NmtState::Operational,
+    };
     c.on_heartbeat(&hb3, ms(100));
     // at 150 ms nothing is late (node 4 was watched at 0 ms and the timeout is strict)
     assert_eq!(c.poll(ms(150)), vec![]);
     // node 4 never sent: late at 151 ms; node 3 sent at 100 ms: not late
-    assert_eq!(c.poll(ms(151)), vec![HeartbeatEvent::Timeout { node: node(4), silent_for: ms(151) }]);
+    assert_eq!(
+        c.poll(ms(151)),
+        vec![HeartbeatEvent::Timeout {
+            node: node(4),
+            silent_for: ms(151)
+        }]
+    );
     assert_eq!(c.poll(ms(200)), vec![], "a timeout is reported once");
-    assert_eq!(c.poll(ms(251)), vec![HeartbeatEvent::Timeout { node: node(3), silent_for: ms(151) }]);
+    assert_eq!(
+        c.poll(ms(251)),
+        vec![HeartbeatEvent::Timeout {
+            node: node(3),
+            silent_for: ms(151)
+        }]
+    );
     assert!(c.status(node(3)).unwrap().timed_out);
     let ev = c.on_heartbeat(&hb3, ms(300));
     assert_eq!(ev, vec![HeartbeatEvent::Recovered(node(3))]);
@@ -217,10 +331,19 @@ fn emcy_decodes_known_frame() {
     assert_eq!(e.error_register, 0x11);
     assert_eq!(e.vendor, [0xDE, 0xAD, 0xBE, 0xEF, 0x01]);
     assert_eq!(e.description(), "life guard or heartbeat error");
-    assert_eq!(e.error_register_flags(), vec!["generic error", "communication error"]);
-    assert!(matches!(Emcy::decode(&frame(0x092, &[0x30, 0x81])), Err(Error::Length { len: 2, .. })));
+    assert_eq!(
+        e.error_register_flags(),
+        vec!["generic error", "communication error"]
+    );
+    assert!(matches!(
+        Emcy::decode(&frame(0x092, &[0x30, 0x81])),
+        Err(Error::Length { len: 2, .. })
+    ));
     // 0x080 is SYNC, not an EMCY
-    assert!(matches!(Emcy::decode(&frame(0x080, &[0; 8])), Err(Error::WrongId { id: 0x080, .. })));
+    assert!(matches!(
+        Emcy::decode(&frame(0x080, &[0; 8])),
+        Err(Error::WrongId { id: 0x080, .. })
+    ));
 }
 
 #[test]

@@ -3,9 +3,12 @@
 
 use embedded_can::{Frame, StandardId};
 use proptest::prelude::*;
-use ratebench_canopen::pdo::{MappingEntry, PdoId, PdoKind, PdoMapping, TransmissionType, sign_extend, signed_raw};
+use ratebench_canopen::pdo::{
+    MappingEntry, PdoId, PdoKind, PdoMapping, TransmissionType, sign_extend, signed_raw,
+};
 use ratebench_canopen::sdo::{
-    Access, AbortCode, ExpeditedData, ObjectDictionary, SdoOutcome, SdoRequest, SdoResponse, SdoTransaction, Value,
+    AbortCode, Access, ExpeditedData, ObjectDictionary, SdoOutcome, SdoRequest, SdoResponse,
+    SdoTransaction, Value,
 };
 use ratebench_canopen::{Error, NodeId};
 use socketcan::CanFrame;
@@ -21,7 +24,7 @@ fn node(n: u8) -> NodeId {
 
 fn config() -> ProptestConfig {
     ProptestConfig {
-        rng_seed: proptest::test_runner::RngSeed::Fixed(0x0301_5D0),
+        rng_seed: proptest::test_runner::RngSeed::Fixed(0x0030_15D0),
         failure_persistence: None,
         ..ProptestConfig::default()
     }
@@ -30,14 +33,19 @@ fn config() -> ProptestConfig {
 /// A mapping of 1..=8 entries whose bit lengths add up to at most 64, with values that fit.
 fn arb_mapping_and_values() -> impl Strategy<Value = (PdoMapping, Vec<u64>)> {
     proptest::collection::vec((any::<u16>(), any::<u8>(), 1u8..=32), 1..=8)
-        .prop_filter("fits in 64 bits", |v| v.iter().map(|e| u32::from(e.2)).sum::<u32>() <= 64)
+        .prop_filter("fits in 64 bits", |v| {
+            v.iter().map(|e| u32::from(e.2)).sum::<u32>() <= 64
+        })
         .prop_flat_map(|entries| {
             let values: Vec<_> = entries
                 .iter()
                 .map(|&(_, _, bits)| 0u64..=((1u64 << bits) - 1))
                 .collect();
             let mapping = PdoMapping::new(
-                entries.iter().map(|&(i, s, b)| MappingEntry::new(i, s, b).unwrap()).collect(),
+                entries
+                    .iter()
+                    .map(|&(i, s, b)| MappingEntry::new(i, s, b).unwrap())
+                    .collect(),
             )
             .unwrap();
             (Just(mapping), values)
@@ -54,21 +62,43 @@ fn arb_abort() -> impl Strategy<Value = AbortCode> {
 
 fn arb_request() -> impl Strategy<Value = SdoRequest> {
     prop_oneof![
-        (any::<u16>(), any::<u8>()).prop_map(|(index, subindex)| SdoRequest::Upload { index, subindex }),
-        (any::<u16>(), any::<u8>(), arb_data())
-            .prop_map(|(index, subindex, data)| SdoRequest::Download { index, subindex, data }),
-        (any::<u16>(), any::<u8>(), arb_abort())
-            .prop_map(|(index, subindex, code)| SdoRequest::Abort { index, subindex, code }),
+        (any::<u16>(), any::<u8>())
+            .prop_map(|(index, subindex)| SdoRequest::Upload { index, subindex }),
+        (any::<u16>(), any::<u8>(), arb_data()).prop_map(|(index, subindex, data)| {
+            SdoRequest::Download {
+                index,
+                subindex,
+                data,
+            }
+        }),
+        (any::<u16>(), any::<u8>(), arb_abort()).prop_map(|(index, subindex, code)| {
+            SdoRequest::Abort {
+                index,
+                subindex,
+                code,
+            }
+        }),
     ]
 }
 
 fn arb_response() -> impl Strategy<Value = SdoResponse> {
     prop_oneof![
-        (any::<u16>(), any::<u8>(), arb_data())
-            .prop_map(|(index, subindex, data)| SdoResponse::Upload { index, subindex, data }),
-        (any::<u16>(), any::<u8>()).prop_map(|(index, subindex)| SdoResponse::Download { index, subindex }),
-        (any::<u16>(), any::<u8>(), arb_abort())
-            .prop_map(|(index, subindex, code)| SdoResponse::Abort { index, subindex, code }),
+        (any::<u16>(), any::<u8>(), arb_data()).prop_map(|(index, subindex, data)| {
+            SdoResponse::Upload {
+                index,
+                subindex,
+                data,
+            }
+        }),
+        (any::<u16>(), any::<u8>())
+            .prop_map(|(index, subindex)| SdoResponse::Download { index, subindex }),
+        (any::<u16>(), any::<u8>(), arb_abort()).prop_map(|(index, subindex, code)| {
+            SdoResponse::Abort {
+                index,
+                subindex,
+                code,
+            }
+        }),
     ]
 }
 
@@ -142,9 +172,13 @@ proptest! {
 #[test]
 fn pdo_default_cob_ids() {
     let n = node(0x10);
-    let ids: Vec<u16> = (1..=4).map(|k| PdoId::tpdo(k, n).unwrap().cob_id()).collect();
+    let ids: Vec<u16> = (1..=4)
+        .map(|k| PdoId::tpdo(k, n).unwrap().cob_id())
+        .collect();
     assert_eq!(ids, vec![0x190, 0x290, 0x390, 0x490]);
-    let ids: Vec<u16> = (1..=4).map(|k| PdoId::rpdo(k, n).unwrap().cob_id()).collect();
+    let ids: Vec<u16> = (1..=4)
+        .map(|k| PdoId::rpdo(k, n).unwrap().cob_id())
+        .collect();
     assert_eq!(ids, vec![0x210, 0x310, 0x410, 0x510]);
     assert_eq!(PdoId::tpdo(5, n), Err(Error::PdoNumber(5)));
     assert_eq!(PdoId::from_cob_id(0x580), None);
@@ -170,29 +204,68 @@ fn pdo_known_layout_little_endian() {
 fn pdo_mapping_errors() {
     assert_eq!(
         MappingEntry::from_raw(0x6004_0000),
-        Err(Error::MappingBits { index: 0x6004, subindex: 0, bits: 0 })
+        Err(Error::MappingBits {
+            index: 0x6004,
+            subindex: 0,
+            bits: 0
+        })
     );
-    assert_eq!(MappingEntry::from_raw(0x6004_0041).unwrap_err(), Error::MappingBits { index: 0x6004, subindex: 0, bits: 65 });
+    assert_eq!(
+        MappingEntry::from_raw(0x6004_0041).unwrap_err(),
+        Error::MappingBits {
+            index: 0x6004,
+            subindex: 0,
+            bits: 65
+        }
+    );
     assert_eq!(
         PdoMapping::from_raw(&[0x6064_0020, 0x606C_0020, 0x6041_0010]),
         Err(Error::MappingTooLong { bits: 80 })
     );
     let m = PdoMapping::from_raw(&[0x6064_0020, 0x6041_0010]).unwrap();
-    assert_eq!(m.pack(&[1]), Err(Error::PdoValueCount { expected: 2, found: 1 }));
+    assert_eq!(
+        m.pack(&[1]),
+        Err(Error::PdoValueCount {
+            expected: 2,
+            found: 1
+        })
+    );
     assert_eq!(
         m.pack(&[0, 0x1_0000]),
-        Err(Error::PdoValueOverflow { index: 0x6041, subindex: 0, value: 0x1_0000, bits: 16 })
+        Err(Error::PdoValueOverflow {
+            index: 0x6041,
+            subindex: 0,
+            value: 0x1_0000,
+            bits: 16
+        })
     );
     assert_eq!(
         m.unpack(&frame(0x181, &[1, 2, 3, 4, 5])),
-        Err(Error::PdoTooShort { id: 0x181, len: 5, needed: 6 })
+        Err(Error::PdoTooShort {
+            id: 0x181,
+            len: 5,
+            needed: 6
+        })
     );
     // a longer frame is accepted, the extra byte ignored
-    assert_eq!(m.unpack(&frame(0x181, &[1, 0, 0, 0, 2, 0, 9])).unwrap()[1].raw, 2);
+    assert_eq!(
+        m.unpack(&frame(0x181, &[1, 0, 0, 0, 2, 0, 9])).unwrap()[1].raw,
+        2
+    );
     let mut small = [0u64; 1];
-    assert!(matches!(m.unpack_into(0x181, &[0; 6], &mut small), Err(Error::PdoValueCount { .. })));
-    assert_eq!(signed_raw(MappingEntry::from_raw(0x6071_0010).unwrap(), 40_000).unwrap_err(),
-        Error::PdoValueOverflow { index: 0x6071, subindex: 0, value: 40_000, bits: 16 });
+    assert!(matches!(
+        m.unpack_into(0x181, &[0; 6], &mut small),
+        Err(Error::PdoValueCount { .. })
+    ));
+    assert_eq!(
+        signed_raw(MappingEntry::from_raw(0x6071_0010).unwrap(), 40_000).unwrap_err(),
+        Error::PdoValueOverflow {
+            index: 0x6071,
+            subindex: 0,
+            value: 40_000,
+            bits: 16
+        }
+    );
 }
 
 #[derive(Debug, serde::Deserialize)]
@@ -207,21 +280,34 @@ fn pdo_mapping_from_config_file() {
         "transmission = 1\ntpdo1 = [0x60040020, { index = 0x6030, subindex = 1, bits = 16 }]\n",
     )
     .unwrap();
-    assert_eq!(f.tpdo1, PdoMapping::from_raw(&[0x6004_0020, 0x6030_0110]).unwrap());
+    assert_eq!(
+        f.tpdo1,
+        PdoMapping::from_raw(&[0x6004_0020, 0x6030_0110]).unwrap()
+    );
     assert_eq!(f.transmission, TransmissionType::SyncCyclic(1));
-    let err = toml::from_str::<PdoFile>("transmission = 1\ntpdo1 = [0x60040020, 0x60640020, 0x606C0020]\n")
-        .unwrap_err()
-        .to_string();
+    let err = toml::from_str::<PdoFile>(
+        "transmission = 1\ntpdo1 = [0x60040020, 0x60640020, 0x606C0020]\n",
+    )
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("96 bits"), "{err}");
-    let err = toml::from_str::<PdoFile>("transmission = 1\ntpdo1 = [0x60040000]\n").unwrap_err().to_string();
-    assert!(err.contains("bit length 0"), "{err}");
-    let err = toml::from_str::<PdoFile>("transmission = 1\ntpdo1 = [{ index = 1, bits = 8, size = 3 }]\n")
+    let err = toml::from_str::<PdoFile>("transmission = 1\ntpdo1 = [0x60040000]\n")
         .unwrap_err()
         .to_string();
+    assert!(err.contains("bit length 0"), "{err}");
+    let err = toml::from_str::<PdoFile>(
+        "transmission = 1\ntpdo1 = [{ index = 1, bits = 8, size = 3 }]\n",
+    )
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("size"), "{err}");
-    let err = toml::from_str::<PdoFile>("transmission = 245\ntpdo1 = []\n").unwrap_err().to_string();
+    let err = toml::from_str::<PdoFile>("transmission = 245\ntpdo1 = []\n")
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("245 is reserved"), "{err}");
-    let err = toml::from_str::<PdoFile>("transmission = 1\ntpdo1 = [\"x\"]\n").unwrap_err().to_string();
+    let err = toml::from_str::<PdoFile>("transmission = 1\ntpdo1 = [\"x\"]\n")
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("0x60040020"), "{err}");
 }
 
@@ -231,33 +317,69 @@ fn transmission_type_codes() {
         assert_eq!(TransmissionType::try_from(v).unwrap().code(), v);
     }
     for v in 241u8..=251 {
-        assert_eq!(TransmissionType::try_from(v), Err(Error::TransmissionType(v)));
+        assert_eq!(
+            TransmissionType::try_from(v),
+            Err(Error::TransmissionType(v))
+        );
     }
 }
 
 #[test]
 fn sdo_known_frames() {
     // download 0x6060:00 = 10 (1 byte): command 0x2F
-    let req = SdoRequest::Download { index: 0x6060, subindex: 0, data: ExpeditedData::new(&[10]).unwrap() };
+    let req = SdoRequest::Download {
+        index: 0x6060,
+        subindex: 0,
+        data: ExpeditedData::new(&[10]).unwrap(),
+    };
     let f: CanFrame = req.encode(node(1)).unwrap();
     assert_eq!(f.data(), &[0x2F, 0x60, 0x60, 0x00, 0x0A, 0, 0, 0]);
     // upload response 0x6041 = 0x0237, 2 bytes: command 0x4B
-    let (_, resp) = SdoResponse::decode(&frame(0x581, &[0x4B, 0x41, 0x60, 0, 0x37, 0x02, 0, 0])).unwrap();
-    assert_eq!(resp, SdoResponse::Upload { index: 0x6041, subindex: 0, data: ExpeditedData::new(&[0x37, 0x02]).unwrap() });
+    let (_, resp) =
+        SdoResponse::decode(&frame(0x581, &[0x4B, 0x41, 0x60, 0, 0x37, 0x02, 0, 0])).unwrap();
+    assert_eq!(
+        resp,
+        SdoResponse::Upload {
+            index: 0x6041,
+            subindex: 0,
+            data: ExpeditedData::new(&[0x37, 0x02]).unwrap()
+        }
+    );
     // abort 0x06020000
-    let (_, resp) = SdoResponse::decode(&frame(0x581, &[0x80, 0x00, 0x20, 0x01, 0x00, 0x00, 0x02, 0x06])).unwrap();
-    assert_eq!(resp, SdoResponse::Abort { index: 0x2000, subindex: 1, code: AbortCode::ObjectDoesNotExist });
+    let (_, resp) = SdoResponse::decode(&frame(
+        0x581,
+        &[0x80, 0x00, 0x20, 0x01, 0x00, 0x00, 0x02, 0x06],
+    ))
+    .unwrap();
+    assert_eq!(
+        resp,
+        SdoResponse::Abort {
+            index: 0x2000,
+            subindex: 1,
+            code: AbortCode::ObjectDoesNotExist
+        }
+    );
     // size not indicated: 4 bytes, flag kept
     let (_, resp) = SdoResponse::decode(&frame(0x581, &[0x42, 0x04, 0x60, 0, 1, 2, 3, 4])).unwrap();
-    let SdoResponse::Upload { data, .. } = resp else { panic!("expected upload, got {resp:?}") };
+    let SdoResponse::Upload { data, .. } = resp else {
+        panic!("expected upload, got {resp:?}")
+    };
     assert!(!data.size_indicated());
     assert_eq!(data.to_u32(), 0x0403_0201);
     // segmented upload response is refused with a clear error
     assert_eq!(
         SdoResponse::decode(&frame(0x581, &[0x41, 0x08, 0x10, 0, 20, 0, 0, 0])),
-        Err(Error::SdoCommand { direction: "response", command: 0x41, index: 0x1008, subindex: 0 })
+        Err(Error::SdoCommand {
+            direction: "response",
+            command: 0x41,
+            index: 0x1008,
+            subindex: 0
+        })
     );
-    assert!(matches!(SdoRequest::decode(&frame(0x601, &[0x40, 0, 0])), Err(Error::Length { len: 3, .. })));
+    assert!(matches!(
+        SdoRequest::decode(&frame(0x601, &[0x40, 0, 0])),
+        Err(Error::Length { len: 3, .. })
+    ));
     assert_eq!(ExpeditedData::new(&[0; 5]), Err(Error::SdoDataLength(5)));
     assert_eq!(ExpeditedData::new(&[]), Err(Error::SdoDataLength(0)));
 }
@@ -280,8 +402,14 @@ fn abort_code_table() {
         assert_eq!(c.code(), v);
         assert_eq!(AbortCode::from_code(v), c);
     }
-    assert_eq!(AbortCode::from_code(0x1234_5678), AbortCode::Other(0x1234_5678));
-    assert_eq!(AbortCode::WriteReadOnly.to_string(), "0x06010002 (attempt to write a read only object)");
+    assert_eq!(
+        AbortCode::from_code(0x1234_5678),
+        AbortCode::Other(0x1234_5678)
+    );
+    assert_eq!(
+        AbortCode::WriteReadOnly.to_string(),
+        "0x06010002 (attempt to write a read only object)"
+    );
 }
 
 fn sample_od() -> ObjectDictionary {
@@ -299,9 +427,15 @@ fn sample_od() -> ObjectDictionary {
 }
 
 /// Runs one client transaction against the server and returns the client's outcome.
-fn transact(od: &mut ObjectDictionary, t: &SdoTransaction) -> ratebench_canopen::Result<SdoOutcome> {
+fn transact(
+    od: &mut ObjectDictionary,
+    t: &SdoTransaction,
+) -> ratebench_canopen::Result<SdoOutcome> {
     let req: CanFrame = t.request_frame().unwrap();
-    let action = od.serve(node(5), &req).expect("addressed to node 5").unwrap();
+    let action = od
+        .serve(node(5), &req)
+        .expect("addressed to node 5")
+        .unwrap();
     t.on_frame(&action.reply).expect("reply from node 5")
 }
 
@@ -310,22 +444,36 @@ fn sdo_client_against_server() {
     let ms = Duration::from_millis;
     let mut od = sample_od();
     let up = |i, s| SdoTransaction::upload(node(5), i, s, ms(0), ms(100));
-    let down = |i, s, v: Value| SdoTransaction::download(node(5), i, s, v.to_expedited(), ms(0), ms(100));
+    let down =
+        |i, s, v: Value| SdoTransaction::download(node(5), i, s, v.to_expedited(), ms(0), ms(100));
     // read
-    let SdoOutcome::Uploaded(d) = transact(&mut od, &up(0x6041, 0)).unwrap() else { panic!("not an upload") };
+    let SdoOutcome::Uploaded(d) = transact(&mut od, &up(0x6041, 0)).unwrap() else {
+        panic!("not an upload")
+    };
     assert_eq!(d.as_bytes(), &[0x50, 0x02]);
-    let SdoOutcome::Uploaded(d) = transact(&mut od, &up(0x6030, 1)).unwrap() else { panic!("not an upload") };
-    assert_eq!(Value::I16(0).same_type_from(d.as_bytes()), Some(Value::I16(-5)));
+    let SdoOutcome::Uploaded(d) = transact(&mut od, &up(0x6030, 1)).unwrap() else {
+        panic!("not an upload")
+    };
+    assert_eq!(
+        Value::I16(0).same_type_from(d.as_bytes()),
+        Some(Value::I16(-5))
+    );
     // write, and the server reports what was written
     let t = down(0x6060, 0, Value::I8(10));
     let req: CanFrame = t.request_frame().unwrap();
     let action = od.serve(node(5), &req).unwrap().unwrap();
     assert_eq!(action.written, Some((0x6060, 0)));
-    assert_eq!(t.on_frame(&action.reply).unwrap(), Ok(SdoOutcome::Downloaded));
+    assert_eq!(
+        t.on_frame(&action.reply).unwrap(),
+        Ok(SdoOutcome::Downloaded)
+    );
     assert_eq!(od.get(0x6060, 0), Some(Value::I8(10)));
     // a request to another node is not served, a reply from another node is not matched
     assert!(od.serve(node(6), &req).is_none());
-    assert!(t.on_frame(&frame(0x586, &[0x60, 0x60, 0x60, 0, 0, 0, 0, 0])).is_none());
+    assert!(
+        t.on_frame(&frame(0x586, &[0x60, 0x60, 0x60, 0, 0, 0, 0, 0]))
+            .is_none()
+    );
 }
 
 #[test]
@@ -337,17 +485,59 @@ fn sdo_abort_paths() {
         other => panic!("expected an abort, got {other:?}"),
     };
     let up = |i, s| SdoTransaction::upload(node(5), i, s, ms(0), ms(100));
-    let down = |i, s, d: &[u8]| SdoTransaction::download(node(5), i, s, ExpeditedData::new(d).unwrap(), ms(0), ms(100));
-    assert_eq!(abort(transact(&mut od, &up(0x2222, 0))), AbortCode::ObjectDoesNotExist);
-    assert_eq!(abort(transact(&mut od, &up(0x6041, 1))), AbortCode::SubindexDoesNotExist);
-    assert_eq!(abort(transact(&mut od, &up(0x2001, 0))), AbortCode::ReadWriteOnly);
-    assert_eq!(abort(transact(&mut od, &down(0x6041, 0, &[0, 0]))), AbortCode::WriteReadOnly);
-    assert_eq!(abort(transact(&mut od, &down(0x1000, 0, &[0; 4]))), AbortCode::WriteReadOnly);
-    assert_eq!(abort(transact(&mut od, &down(0x6040, 0, &[0; 4]))), AbortCode::LengthTooHigh);
-    assert_eq!(abort(transact(&mut od, &down(0x6040, 0, &[0]))), AbortCode::LengthTooLow);
-    assert_eq!(abort(transact(&mut od, &down(0x6060, 0, &[3]))), AbortCode::ValueRangeExceeded);
-    assert_eq!(abort(transact(&mut od, &down(0x6071, 0, &1001i16.to_le_bytes()))), AbortCode::ValueTooHigh);
-    assert_eq!(abort(transact(&mut od, &down(0x6071, 0, &(-1001i16).to_le_bytes()))), AbortCode::ValueTooLow);
+    let down = |i, s, d: &[u8]| {
+        SdoTransaction::download(
+            node(5),
+            i,
+            s,
+            ExpeditedData::new(d).unwrap(),
+            ms(0),
+            ms(100),
+        )
+    };
+    assert_eq!(
+        abort(transact(&mut od, &up(0x2222, 0))),
+        AbortCode::ObjectDoesNotExist
+    );
+    assert_eq!(
+        abort(transact(&mut od, &up(0x6041, 1))),
+        AbortCode::SubindexDoesNotExist
+    );
+    assert_eq!(
+        abort(transact(&mut od, &up(0x2001, 0))),
+        AbortCode::ReadWriteOnly
+    );
+    assert_eq!(
+        abort(transact(&mut od, &down(0x6041, 0, &[0, 0]))),
+        AbortCode::WriteReadOnly
+    );
+    assert_eq!(
+        abort(transact(&mut od, &down(0x1000, 0, &[0; 4]))),
+        AbortCode::WriteReadOnly
+    );
+    assert_eq!(
+        abort(transact(&mut od, &down(0x6040, 0, &[0; 4]))),
+        AbortCode::LengthTooHigh
+    );
+    assert_eq!(
+        abort(transact(&mut od, &down(0x6040, 0, &[0]))),
+        AbortCode::LengthTooLow
+    );
+    assert_eq!(
+        abort(transact(&mut od, &down(0x6060, 0, &[3]))),
+        AbortCode::ValueRangeExceeded
+    );
+    assert_eq!(
+        abort(transact(&mut od, &down(0x6071, 0, &1001i16.to_le_bytes()))),
+        AbortCode::ValueTooHigh
+    );
+    assert_eq!(
+        abort(transact(
+            &mut od,
+            &down(0x6071, 0, &(-1001i16).to_le_bytes())
+        )),
+        AbortCode::ValueTooLow
+    );
     // failed writes changed nothing
     assert_eq!(od.get(0x6071, 0), Some(Value::I16(0)));
     assert_eq!(od.get(0x6060, 0), Some(Value::I8(0)));
@@ -356,13 +546,34 @@ fn sdo_abort_paths() {
     let reply = od.serve(node(5), &seg).unwrap().unwrap().reply;
     assert_eq!(
         SdoResponse::decode(&reply).unwrap().1,
-        SdoResponse::Abort { index: 0x6040, subindex: 0, code: AbortCode::InvalidCommand }
+        SdoResponse::Abort {
+            index: 0x6040,
+            subindex: 0,
+            code: AbortCode::InvalidCommand
+        }
     );
     // a short request is answered with "general error"
-    let reply = od.serve(node(5), &frame(0x605, &[0x40])).unwrap().unwrap().reply;
-    assert_eq!(SdoResponse::decode(&reply).unwrap().1, SdoResponse::Abort { index: 0, subindex: 0, code: AbortCode::GeneralError });
+    let reply = od
+        .serve(node(5), &frame(0x605, &[0x40]))
+        .unwrap()
+        .unwrap()
+        .reply;
+    assert_eq!(
+        SdoResponse::decode(&reply).unwrap().1,
+        SdoResponse::Abort {
+            index: 0,
+            subindex: 0,
+            code: AbortCode::GeneralError
+        }
+    );
     // a client abort gets no reply
-    let a: CanFrame = SdoRequest::Abort { index: 0x6040, subindex: 0, code: AbortCode::Timeout }.encode(node(5)).unwrap();
+    let a: CanFrame = SdoRequest::Abort {
+        index: 0x6040,
+        subindex: 0,
+        code: AbortCode::Timeout,
+    }
+    .encode(node(5))
+    .unwrap();
     assert!(od.serve(node(5), &a).is_none());
 }
 
@@ -370,18 +581,59 @@ fn sdo_abort_paths() {
 fn sdo_client_rejects_mismatched_reply_and_times_out() {
     let ms = Duration::from_millis;
     let t = SdoTransaction::upload(node(5), 0x6041, 0, ms(1000), ms(100));
-    let wrong_obj: CanFrame = SdoResponse::Upload { index: 0x6064, subindex: 0, data: ExpeditedData::new(&[1]).unwrap() }
-        .encode(node(5))
-        .unwrap();
-    assert!(matches!(t.on_frame(&wrong_obj), Some(Err(Error::SdoMismatch { found_index: 0x6064, .. }))));
-    let wrong_kind: CanFrame = SdoResponse::Download { index: 0x6041, subindex: 0 }.encode(node(5)).unwrap();
-    assert!(matches!(t.on_frame(&wrong_kind), Some(Err(Error::SdoMismatch { found_kind: "download", .. }))));
-    assert!(matches!(t.on_frame(&frame(0x585, &[0x4F])), Some(Err(Error::Length { .. }))));
+    let wrong_obj: CanFrame = SdoResponse::Upload {
+        index: 0x6064,
+        subindex: 0,
+        data: ExpeditedData::new(&[1]).unwrap(),
+    }
+    .encode(node(5))
+    .unwrap();
+    assert!(matches!(
+        t.on_frame(&wrong_obj),
+        Some(Err(Error::SdoMismatch {
+            found_index: 0x6064,
+            ..
+        }))
+    ));
+    let wrong_kind: CanFrame = SdoResponse::Download {
+        index: 0x6041,
+        subindex: 0,
+    }
+    .encode(node(5))
+    .unwrap();
+    assert!(matches!(
+        t.on_frame(&wrong_kind),
+        Some(Err(Error::SdoMismatch {
+            found_kind: "download",
+            ..
+        }))
+    ));
+    assert!(matches!(
+        t.on_frame(&frame(0x585, &[0x4F])),
+        Some(Err(Error::Length { .. }))
+    ));
     assert!(t.poll_timeout::<CanFrame>(ms(1100)).is_none());
     let (err, abort) = t.poll_timeout::<CanFrame>(ms(1101)).unwrap();
-    assert_eq!(err, Error::SdoTimeout { index: 0x6041, subindex: 0, waited_ms: 101 });
+    assert_eq!(
+        err,
+        Error::SdoTimeout {
+            index: 0x6041,
+            subindex: 0,
+            waited_ms: 101
+        }
+    );
     let (n, req) = SdoRequest::decode(&abort.unwrap()).unwrap();
-    assert_eq!((n, req), (node(5), SdoRequest::Abort { index: 0x6041, subindex: 0, code: AbortCode::Timeout }));
+    assert_eq!(
+        (n, req),
+        (
+            node(5),
+            SdoRequest::Abort {
+                index: 0x6041,
+                subindex: 0,
+                code: AbortCode::Timeout
+            }
+        )
+    );
 }
 
 #[test]
@@ -391,8 +643,25 @@ fn object_dictionary_local_access() {
     assert_eq!(od.get(0x6041, 0), Some(Value::U16(0x0237)));
     assert_eq!(
         od.set(0x6041, 0, Value::U32(1)),
-        Err(Error::ValueType { index: 0x6041, subindex: 0, expected: "UNSIGNED16", found: "UNSIGNED32" })
+        Err(Error::ValueType {
+            index: 0x6041,
+            subindex: 0,
+            expected: "UNSIGNED16",
+            found: "UNSIGNED32"
+        })
     );
-    assert_eq!(od.set(0x7000, 0, Value::U8(1)), Err(Error::NoObject { index: 0x7000, subindex: 0 }));
-    assert_eq!(od.set_range(0x7000, 0, 0, 1), Err(Error::NoObject { index: 0x7000, subindex: 0 }));
+    assert_eq!(
+        od.set(0x7000, 0, Value::U8(1)),
+        Err(Error::NoObject {
+            index: 0x7000,
+            subindex: 0
+        })
+    );
+    assert_eq!(
+        od.set_range(0x7000, 0, 0, 1),
+        Err(Error::NoObject {
+            index: 0x7000,
+            subindex: 0
+        })
+    );
 }
