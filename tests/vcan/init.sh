@@ -1,4 +1,5 @@
 #!/bin/busybox sh
+# shellcheck shell=dash
 # /init of the vcan test VM (copied into the initramfs by tests/vcan/run.sh; not run on the host).
 #
 # Mounts what the tests need, loads the CAN modules, creates vcan0, runs each test binary listed
@@ -19,6 +20,7 @@ exec </dev/console >/dev/console 2>&1
 export PATH=/bin:/usr/bin HOME=/tmp TMPDIR=/tmp
 
 # MODULES (in load order), KERNEL_RELEASE, IFACE and TESTS (binary names under /tests).
+# shellcheck source=/dev/null
 . /vcan.conf
 
 finish() {

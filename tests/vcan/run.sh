@@ -117,7 +117,9 @@ if [ "${#debs[@]}" -eq 0 ]; then
     download() { (cd "$work" && apt-get download -o APT::Sandbox::User=root "$kpkg" >&2); }
     if ! download; then
         # An old package list may name a version the mirror no longer has.
-        [ "$(id -u)" -eq 0 ] && [ "$apt_updated" -eq 0 ] || die "apt-get download $kpkg failed"
+        if [ "$(id -u)" -ne 0 ] || [ "$apt_updated" -ne 0 ]; then
+            die "apt-get download $kpkg failed"
+        fi
         say "apt-get download failed: apt-get update, then once more"
         apt-get update -qq >&2 || die "apt-get update failed"
         apt_updated=1
@@ -202,7 +204,7 @@ done < <(grep '"reason":"compiler-artifact"' "$work/cargo-build.json" \
     | grep '"kind":\["test"\]' \
     | sed -n 's/.*"target":{[^}]*"name":"\([^"]*\)".*"executable":"\([^"]*\)".*/\1\t\2/p')
 for t in "${VCAN_TEST_TARGETS[@]}"; do
-    [ -n "${exe[$t]:-}" ] && [ -x "${exe[$t]}" ] \
+    [ -x "${exe[$t]:-/nonexistent}" ] \
         || die "cargo built no test executable for target $t (see $work/cargo-build.json)"
 done
 
