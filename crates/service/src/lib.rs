@@ -1,1 +1,20 @@
 //! The ratebench service: links, estimator, control loop, drive commands, metrics, safety.
+//!
+//! Data flows one way: link bytes → frames → timestamped samples → windows → the estimator →
+//! the fused rate → the controller and the safety supervisor → the drive's RPDO.
+//!
+//! - [`config`]: the `[service]` section of the bench configuration, checked at start.
+//! - [`controller`]: the rate loop (pure).
+//! - [`safety`]: the quick-stop supervisor and the channel timeouts (pure).
+//!
+//! # Crate features
+//! None.
+
+#![deny(missing_docs)]
+
+pub mod config;
+pub mod controller;
+mod error;
+pub mod safety;
+
+pub use error::ServiceError;

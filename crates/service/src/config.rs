@@ -1,0 +1,842 @@
+//! The `[service]` section of the bench configuration.
+//!
+//! Every key, its unit and its default (the README repeats this table):
+//!
+//! ```toml
+//! [service]
+//! listen = "127.0.0.1:9187"     # address of /metrics and the HTTP API (host:port)
+//! token = "s3cret"              # bearer token; required when `listen` is not a loopback address
+//! heartbeat_timeout_s = 0.5     # s, > 0: drive heartbeat silent this long => quick stop
+//! profile = "profile.toml"      # rate profile run at start (relative to the config); default: hold
+//! record_queue = 65536          # entries the recorder may hold before it drops (and counts)
+//!
+//! [service.estimator]
+//! method = "ml"                 # ml, ml-paper, mean, switching, ivw or kalman
+//! rate_hz = 100.0               # estimates per second, Hz, 1..=10000
+//!
+//! [service.channel_timeout_s]   # s, > 0, per channel: no sample this long => stale (default 0.05)
+//! gyro = 0.05
+//! tangential = 0.05
+//! centripetal = 0.05
+//! encoder = 0.05
+//!
+//! [service.control]
+//! rate_hz = 1000.0              # control loop rate, Hz, 1000..=10000
+//! timing = "thread"             # "thread" (dedicated thread, any rate) or "tokio" (<= 1000 Hz)
+//! kp_nm_per_rad_s = 0.5         # proportional gain, N·m per rad/s, >= 0
+//! ki_nm_per_rad = 5.0           # integral gain, N·m per rad (of accumulated rate error), >= 0
+//! inertia_kg_m2 = 0.05          # acceleration feedforward τ = J·a_ref, kg·m², >= 0
+//! viscous_ff_nm_s = 0.0         # viscous friction feedforward τ = b·ω_ref, N·m·s, >= 0
+//! coulomb_ff_nm = 0.0           # Coulomb friction feedforward τ = c·sign(ω_ref), N·m, >= 0
+//! max_rate_rad_s = 10.0         # limit on the commanded rate, rad/s, > 0
+//! max_accel_rad_s2 = 5.0        # limit on the commanded acceleration, rad/s², > 0
+//! max_torque_nm = 2.0           # limit on the commanded torque, N·m, > 0
+//! trip_rate_rad_s = 12.0        # fused |rate| above this => quick stop, rad/s, > max_rate_rad_s
+//! max_uncertainty_rad_s = 0.01  # fused uncertainty above this => quick stop, rad/s, > 0
+//! estimate_timeout_s = 0.05     # newest fused estimate older than this => quick stop, s, > 0
+//! stopped_rate_rad_s = 0.002    # |rate| below this counts as stopped at shutdown, rad/s, > 0
+//! stop_timeout_s = 10.0         # longest controlled stop before the drive is disabled anyway, s
+//! csv_ki_per_s = 1.0            # CSV mode: integral correction of the velocity target, 1/s, >= 0
+//!
+//! [service.drive]
+//! node = 1                      # CANopen node-ID of the CiA 402 drive, 1..=127
+//! mode = "cst"                  # "cst" (cyclic synchronous torque) or "csv" (velocity)
+//! rated_torque_nm = 2.0         # rated torque 0x6076, N·m (target torque is in ‰ of it), > 0
+//! velocity_units_per_rad_s = 1000.0 # drive velocity units (0x60FF/0x606C) per rad/s, > 0
+//! rpdo1 = [0x60400010, 0x60710010, 0x60600008]   # RPDO1 mapping (CiA 301 entries)
+//! rpdo2 = [0x60400010, 0x60FF0020]               # RPDO2 mapping (sent in CSV mode)
+//! tpdo1 = [0x60410010, 0x60770010, 0x60610008]   # TPDO1 mapping
+//! tpdo2 = [0x60640020, 0x606C0020]               # TPDO2 mapping
+//!
+//! [[service.serial]]            # one table per KVH IMU on a serial port
+//! name = "kvh"                  # link label in metrics and logs
+//! path = "/dev/ttyUSB0"         # serial device or pty
+//! baud = 921600                 # baud rate, bit/s
+//! format = "any"                # "a" (36 B), "b" (40 B, device time stamp) or "any"
+//! gyro_output = "rate"          # "rate" or "delta-angle" (per sample period), as the IMU is set
+//! gyro_angle_unit = "rad"       # "rad" or "deg": the angle unit of the gyro fields
+//! sample_rate_hz = 1000.0       # the IMU's data rate, Hz (for delta-angle), > 0
+//! channels = { gyro = "gyro_z", tangential = "accel_x", centripetal = "accel_y" }
+//!
+//! [service.can]                 # the CAN bus of the encoder, accelerometer and drive nodes
+//! name = "can0"                 # link label in metrics and logs
+//! link = { transport = "socketcan", interface = "can0" }
+//! # or: link = { transport = "slcan", path = "/dev/ttyACM0", bitrate = 500000, baud = 115200 }
+//! sync_rate_hz = 1000.0         # SYNC (and RPDO) rate, Hz, 1..=control rate
+//! encoder = { node = 5, units_per_revolution = 131072 }          # CiA 406 encoder (optional)
+//! accelerometer = { node = 32, tangential = { byte_offset = 0, type = "f32", scale = 1.0 },
+//!                   centripetal = { byte_offset = 4, type = "f32", scale = 1.0 } } # (optional)
+//! ```
+//!
+//! Values are checked at start; a bad one is refused with its key, the value and what is
+//! allowed ([`ConfigError::Invalid`]).
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use ratebench_canopen::NodeId;
+use ratebench_canopen::accel::AccelConfig;
+use ratebench_canopen::cia406::EncoderConfig;
+use ratebench_canopen::pdo::PdoMapping;
+use ratebench_core::config::{Checker, ConfigError, parse_section};
+use ratebench_core::{BenchConfig, Channel};
+use serde::Deserialize;
+
+/// The default listen address of `/metrics` and the HTTP API.
+pub const DEFAULT_LISTEN: &str = "127.0.0.1:9187";
+
+/// The estimation methods the estimator crate offers, by name.
+pub const METHODS: [&str; 6] = ["ml", "ml-paper", "mean", "switching", "ivw", "kalman"];
+
+/// The `[service]` section.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServiceConfig {
+    /// Listen address (`host:port`) of `/metrics` and the HTTP API.
+    pub listen: String,
+    /// Bearer token of the HTTP API; required off loopback.
+    pub token: Option<String>,
+    /// Drive heartbeat timeout, s.
+    pub heartbeat_timeout_s: f64,
+    /// Profile file run at start, relative to the config's folder (default: hold).
+    pub profile: Option<PathBuf>,
+    /// Entries the recorder queue holds before it drops (and counts) new ones.
+    pub record_queue: usize,
+    /// The estimator.
+    pub estimator: EstimatorSettings,
+    /// Per-channel timeouts.
+    pub channel_timeout_s: ChannelTimeouts,
+    /// The control loop.
+    pub control: ControlConfig,
+    /// The drive.
+    pub drive: DriveConfig,
+    /// KVH IMUs on serial ports.
+    pub serial: Vec<SerialConfig>,
+    /// The CAN bus, if any.
+    pub can: Option<CanConfig>,
+}
+
+impl Default for ServiceConfig {
+    fn default() -> Self {
+        ServiceConfig {
+            listen: DEFAULT_LISTEN.to_string(),
+            token: None,
+            heartbeat_timeout_s: 0.5,
+            profile: None,
+            record_queue: 65_536,
+            estimator: EstimatorSettings::default(),
+            channel_timeout_s: ChannelTimeouts::default(),
+            control: ControlConfig::default(),
+            drive: DriveConfig::default(),
+            serial: Vec::new(),
+            can: None,
+        }
+    }
+}
+
+/// `[service.estimator]`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EstimatorSettings {
+    /// Method name, one of [`METHODS`].
+    pub method: String,
+    /// Estimates per second, Hz.
+    pub rate_hz: f64,
+}
+
+impl Default for EstimatorSettings {
+    fn default() -> Self {
+        EstimatorSettings {
+            method: "ml".to_string(),
+            rate_hz: 100.0,
+        }
+    }
+}
+
+/// `[service.channel_timeout_s]`: per channel, s.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ChannelTimeouts {
+    /// Gyro, s.
+    pub gyro: f64,
+    /// Tangential accelerometer, s.
+    pub tangential: f64,
+    /// Centripetal accelerometer, s.
+    pub centripetal: f64,
+    /// Encoder, s.
+    pub encoder: f64,
+}
+
+impl Default for ChannelTimeouts {
+    fn default() -> Self {
+        ChannelTimeouts {
+            gyro: 0.05,
+            tangential: 0.05,
+            centripetal: 0.05,
+            encoder: 0.05,
+        }
+    }
+}
+
+impl ChannelTimeouts {
+    /// The timeout of `channel`, s.
+    pub fn get(&self, channel: Channel) -> f64 {
+        match channel {
+            Channel::Gyro => self.gyro,
+            Channel::Tangential => self.tangential,
+            Channel::Centripetal => self.centripetal,
+            Channel::Encoder => self.encoder,
+        }
+    }
+}
+
+/// How the control loop keeps its period.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Timing {
+    /// A dedicated OS thread sleeping to absolute deadlines (any rate up to 10 kHz).
+    Thread,
+    /// A tokio task on `tokio::time::interval` with `MissedTickBehavior::Skip`; tokio's timer has
+    /// a 1 ms resolution, so this allows at most 1000 Hz. Tests use it on the paused clock.
+    Tokio,
+}
+
+/// `[service.control]`.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControlConfig {
+    /// Loop rate, Hz.
+    pub rate_hz: f64,
+    /// How the loop keeps its period.
+    pub timing: Timing,
+    /// Proportional gain, N·m per rad/s.
+    pub kp_nm_per_rad_s: f64,
+    /// Integral gain, N·m per rad.
+    pub ki_nm_per_rad: f64,
+    /// Acceleration feedforward (inertia), kg·m².
+    pub inertia_kg_m2: f64,
+    /// Viscous friction feedforward, N·m·s.
+    pub viscous_ff_nm_s: f64,
+    /// Coulomb friction feedforward, N·m.
+    pub coulomb_ff_nm: f64,
+    /// Rate limit, rad/s.
+    pub max_rate_rad_s: f64,
+    /// Acceleration limit, rad/s².
+    pub max_accel_rad_s2: f64,
+    /// Torque limit, N·m.
+    pub max_torque_nm: f64,
+    /// Trip rate, rad/s.
+    pub trip_rate_rad_s: f64,
+    /// Uncertainty bound, rad/s.
+    pub max_uncertainty_rad_s: f64,
+    /// Oldest usable fused estimate, s.
+    pub estimate_timeout_s: f64,
+    /// Rate below which the table counts as stopped, rad/s.
+    pub stopped_rate_rad_s: f64,
+    /// Longest controlled stop, s.
+    pub stop_timeout_s: f64,
+    /// CSV mode: gain of the integral correction added to the velocity target, 1/s.
+    pub csv_ki_per_s: f64,
+}
+
+impl Default for ControlConfig {
+    fn default() -> Self {
+        ControlConfig {
+            rate_hz: 1000.0,
+            timing: Timing::Thread,
+            kp_nm_per_rad_s: 0.5,
+            ki_nm_per_rad: 5.0,
+            inertia_kg_m2: 0.05,
+            viscous_ff_nm_s: 0.0,
+            coulomb_ff_nm: 0.0,
+            max_rate_rad_s: 10.0,
+            max_accel_rad_s2: 5.0,
+            max_torque_nm: 2.0,
+            trip_rate_rad_s: 12.0,
+            max_uncertainty_rad_s: 0.01,
+            estimate_timeout_s: 0.05,
+            stopped_rate_rad_s: 0.002,
+            stop_timeout_s: 10.0,
+            csv_ki_per_s: 1.0,
+        }
+    }
+}
+
+impl ControlConfig {
+    /// The loop period, s.
+    pub fn period_s(&self) -> f64 {
+        1.0 / self.rate_hz
+    }
+}
+
+/// CiA 402 mode the drive runs in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DriveMode {
+    /// Cyclic synchronous torque (10): the controller closes the rate loop.
+    Cst,
+    /// Cyclic synchronous velocity (9): the drive closes its own velocity loop on the target.
+    Csv,
+}
+
+/// `[service.drive]`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DriveConfig {
+    /// Node-ID, 1..=127.
+    pub node: u8,
+    /// Mode of operation.
+    pub mode: DriveMode,
+    /// Rated torque, N·m.
+    pub rated_torque_nm: f64,
+    /// Drive velocity units per rad/s.
+    pub velocity_units_per_rad_s: f64,
+    /// RPDO1 mapping.
+    pub rpdo1: Vec<u32>,
+    /// RPDO2 mapping.
+    pub rpdo2: Vec<u32>,
+    /// TPDO1 mapping.
+    pub tpdo1: Vec<u32>,
+    /// TPDO2 mapping.
+    pub tpdo2: Vec<u32>,
+}
+
+impl Default for DriveConfig {
+    fn default() -> Self {
+        use ratebench_canopen::cia402 as d;
+        DriveConfig {
+            node: 1,
+            mode: DriveMode::Cst,
+            rated_torque_nm: 2.0,
+            velocity_units_per_rad_s: 1000.0,
+            rpdo1: d::DEFAULT_RPDO1.to_vec(),
+            rpdo2: d::DEFAULT_RPDO2.to_vec(),
+            tpdo1: d::DEFAULT_TPDO1.to_vec(),
+            tpdo2: d::DEFAULT_TPDO2.to_vec(),
+        }
+    }
+}
+
+/// What a KVH's gyro fields carry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum GyroOutput {
+    /// Angular rate (angle unit per s).
+    Rate,
+    /// Angle increment over one sample period.
+    DeltaAngle,
+}
+
+/// Angle unit of a KVH's gyro fields.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AngleUnit {
+    /// Radians.
+    Rad,
+    /// Degrees.
+    Deg,
+}
+
+/// Which KVH frame formats a link accepts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum KvhFormat {
+    /// Format A only (36 bytes).
+    A,
+    /// Format B only (40 bytes, with the device's µs time stamp).
+    B,
+    /// Either.
+    Any,
+}
+
+/// `[[service.serial]]`: a KVH IMU on a serial port.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SerialConfig {
+    /// Link label.
+    #[serde(default = "default_serial_name")]
+    pub name: String,
+    /// Device path.
+    pub path: String,
+    /// Baud rate, bit/s.
+    #[serde(default = "default_baud")]
+    pub baud: u32,
+    /// Accepted formats.
+    #[serde(default = "default_format")]
+    pub format: KvhFormat,
+    /// What the gyro fields carry.
+    #[serde(default = "default_gyro_output")]
+    pub gyro_output: GyroOutput,
+    /// Angle unit of the gyro fields.
+    #[serde(default = "default_angle_unit")]
+    pub gyro_angle_unit: AngleUnit,
+    /// The IMU's data rate, Hz.
+    #[serde(default = "default_kvh_rate")]
+    pub sample_rate_hz: f64,
+    /// Field-to-channel map.
+    #[serde(default)]
+    pub channels: ratebench_kvh::ChannelMap,
+}
+
+fn default_serial_name() -> String {
+    "kvh".to_string()
+}
+fn default_baud() -> u32 {
+    921_600
+}
+fn default_format() -> KvhFormat {
+    KvhFormat::Any
+}
+fn default_gyro_output() -> GyroOutput {
+    GyroOutput::Rate
+}
+fn default_angle_unit() -> AngleUnit {
+    AngleUnit::Rad
+}
+fn default_kvh_rate() -> f64 {
+    1000.0
+}
+
+/// `[service.can]`: the CAN bus.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CanConfig {
+    /// Link label.
+    #[serde(default = "default_can_name")]
+    pub name: String,
+    /// How to reach the bus (absent: the bus is given in code, e.g. the in-process virtual bench).
+    #[serde(default)]
+    pub link: Option<ratebench_link::CanLinkConfig>,
+    /// SYNC (and RPDO) rate, Hz.
+    #[serde(default = "default_sync_rate")]
+    pub sync_rate_hz: f64,
+    /// The CiA 406 encoder node.
+    #[serde(default)]
+    pub encoder: Option<EncoderConfig>,
+    /// The accelerometer node.
+    #[serde(default)]
+    pub accelerometer: Option<AccelConfig>,
+}
+
+fn default_can_name() -> String {
+    "can0".to_string()
+}
+fn default_sync_rate() -> f64 {
+    1000.0
+}
+
+/// The service's configuration, checked, with the bench's.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    /// The whole bench configuration (channels, window, ...).
+    pub bench: BenchConfig,
+    /// The `[service]` section.
+    pub service: ServiceConfig,
+    /// The listen address, parsed.
+    pub listen: SocketAddr,
+    /// The drive's node-ID.
+    pub drive_node: NodeId,
+    /// Parsed PDO mappings of the drive: RPDO1, RPDO2, TPDO1, TPDO2.
+    pub drive_pdos: [PdoMapping; 4],
+    /// Rated torque, mN·m (object 0x6076).
+    pub rated_torque_mnm: u32,
+    /// The profile to run at start.
+    pub profile: ratebench_core::profile::Profile,
+}
+
+impl Settings {
+    /// Parses and checks the `[service]` section of `bench`; every bad value is refused with
+    /// its key, the value and what is allowed.
+    pub fn from_bench(bench: BenchConfig) -> Result<Settings, ConfigError> {
+        let file = bench.file.clone();
+        let service: ServiceConfig = parse_section(&file, "service", bench.service.as_ref())?;
+        Self::new(bench, service)
+    }
+
+    /// Checks `service` against `bench`.
+    pub fn new(bench: BenchConfig, service: ServiceConfig) -> Result<Settings, ConfigError> {
+        let file = bench.file.clone();
+        let f = file.as_str();
+        let c = Checker::new(f, "service");
+        let listen: SocketAddr = match service.listen.parse() {
+            Ok(a) => a,
+            Err(_) => {
+                return Err(ConfigError::Invalid {
+                    file: file.clone(),
+                    key: "service.listen".into(),
+                    value: format!("{:?}", service.listen),
+                    allowed: "an IP address and port, e.g. \"127.0.0.1:9187\"".into(),
+                });
+            }
+        };
+        if let Some(t) = &service.token {
+            c.check(
+                t.len() >= 8 && t.chars().all(|ch| ch.is_ascii_graphic()),
+                "token",
+                "(hidden)",
+                "at least 8 printable ASCII characters without spaces",
+            )?;
+        }
+        c.check(
+            listen.ip().is_loopback() || service.token.is_some(),
+            "token",
+            "(absent)",
+            "a token when `service.listen` is not a loopback address",
+        )?;
+        c.positive("heartbeat_timeout_s", service.heartbeat_timeout_s)?;
+        c.check(
+            service.record_queue >= 16,
+            "record_queue",
+            service.record_queue,
+            "at least 16 entries",
+        )?;
+        let e = Checker::new(f, "service.estimator");
+        e.check(
+            METHODS.contains(&service.estimator.method.as_str()),
+            "method",
+            format!("{:?}", service.estimator.method),
+            "one of ml, ml-paper, mean, switching, ivw, kalman",
+        )?;
+        let r = service.estimator.rate_hz;
+        e.check(
+            r.is_finite() && (1.0..=10_000.0).contains(&r),
+            "rate_hz",
+            r,
+            "1 to 10000 Hz",
+        )?;
+        let t = Checker::new(f, "service.channel_timeout_s");
+        for ch in Channel::ALL {
+            t.positive(ch.name(), service.channel_timeout_s.get(ch))?;
+        }
+        validate_control(&Checker::new(f, "service.control"), &service.control)?;
+        let d = Checker::new(f, "service.drive");
+        let dr = &service.drive;
+        let drive_node = NodeId::new(dr.node).map_err(|_| ConfigError::Invalid {
+            file: file.clone(),
+            key: "service.drive.node".into(),
+            value: dr.node.to_string(),
+            allowed: "a node-ID 1..=127".into(),
+        })?;
+        d.positive("rated_torque_nm", dr.rated_torque_nm)?;
+        let mnm = (dr.rated_torque_nm * 1000.0).round();
+        d.check(
+            (1.0..=f64::from(u32::MAX)).contains(&mnm),
+            "rated_torque_nm",
+            dr.rated_torque_nm,
+            "0.001 N·m to 4.29e6 N·m",
+        )?;
+        d.positive("velocity_units_per_rad_s", dr.velocity_units_per_rad_s)?;
+        d.check(
+            service.control.max_torque_nm <= dr.rated_torque_nm * 32.767,
+            "rated_torque_nm",
+            dr.rated_torque_nm,
+            "at least max_torque_nm / 32.767 (target torque is an i16 in per mille)",
+        )?;
+        let mapping = |key: &str, raw: &[u32]| {
+            PdoMapping::from_raw(raw).map_err(|err| ConfigError::Invalid {
+                file: file.clone(),
+                key: format!("service.drive.{key}"),
+                value: format!("{raw:#010x?}"),
+                allowed: format!("a valid PDO mapping of at most 64 bits ({err})"),
+            })
+        };
+        let drive_pdos = [
+            mapping("rpdo1", &dr.rpdo1)?,
+            mapping("rpdo2", &dr.rpdo2)?,
+            mapping("tpdo1", &dr.tpdo1)?,
+            mapping("tpdo2", &dr.tpdo2)?,
+        ];
+        for (i, s) in service.serial.iter().enumerate() {
+            let sc = Checker::new(f, &format!("service.serial[{i}]"));
+            sc.check(!s.path.is_empty(), "path", "\"\"", "a device path")?;
+            sc.check(s.baud >= 300, "baud", s.baud, "at least 300 bit/s")?;
+            sc.positive("sample_rate_hz", s.sample_rate_hz)?;
+            sc.check(
+                is_label(&s.name),
+                "name",
+                format!("{:?}", s.name),
+                "a label of letters, digits, '_' or '-'",
+            )?;
+            for (ch, mapped) in [
+                (Channel::Gyro, true),
+                (Channel::Tangential, s.channels.tangential.is_some()),
+                (Channel::Centripetal, s.channels.centripetal.is_some()),
+            ] {
+                if mapped {
+                    sc.check(
+                        bench.channels.has(ch),
+                        &format!("channels.{}", ch.name()),
+                        "(mapped)",
+                        &format!("a channel that [channels.{}] configures", ch.name()),
+                    )?;
+                }
+            }
+        }
+        if let Some(can) = &service.can {
+            let cc = Checker::new(f, "service.can");
+            let s = can.sync_rate_hz;
+            cc.check(
+                s.is_finite() && s >= 1.0 && s <= service.control.rate_hz,
+                "sync_rate_hz",
+                s,
+                "1 Hz to the control rate",
+            )?;
+            cc.check(
+                is_label(&can.name),
+                "name",
+                format!("{:?}", can.name),
+                "a label of letters, digits, '_' or '-'",
+            )?;
+            if let Some(enc) = &can.encoder {
+                enc.validate().map_err(|err| ConfigError::Invalid {
+                    file: file.clone(),
+                    key: "service.can.encoder".into(),
+                    value: format!("node {}", enc.node),
+                    allowed: err.to_string(),
+                })?;
+                cc.check(
+                    bench.channels.has(Channel::Encoder),
+                    "encoder",
+                    "(set)",
+                    "an encoder that [channels.encoder] configures",
+                )?;
+            }
+            if can.accelerometer.is_some() {
+                cc.check(
+                    bench.channels.has(Channel::Tangential)
+                        || bench.channels.has(Channel::Centripetal),
+                    "accelerometer",
+                    "(set)",
+                    "an accelerometer whose channels [channels] configures",
+                )?;
+            }
+            let mut nodes = vec![(dr.node, "drive.node")];
+            if let Some(e) = &can.encoder {
+                nodes.push((e.node.get(), "can.encoder.node"));
+            }
+            if let Some(a) = &can.accelerometer {
+                nodes.push((a.node().get(), "can.accelerometer.node"));
+            }
+            for i in 0..nodes.len() {
+                for j in 0..i {
+                    c.check(
+                        nodes[i].0 != nodes[j].0,
+                        nodes[i].1,
+                        nodes[i].0,
+                        &format!("a node-ID different from {}", nodes[j].1),
+                    )?;
+                }
+            }
+        }
+        let base = Path::new(&file)
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_default();
+        let profile = match &service.profile {
+            Some(p) => ratebench_core::profile::Profile::load(&base.join(p))?,
+            None => ratebench_core::profile::Profile::hold(),
+        };
+        Ok(Settings {
+            bench,
+            listen,
+            drive_node,
+            drive_pdos,
+            rated_torque_mnm: mnm as u32,
+            profile,
+            service,
+        })
+    }
+}
+
+fn is_label(s: &str) -> bool {
+    !s.is_empty()
+        && s.chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+}
+
+fn validate_control(c: &Checker<'_>, k: &ControlConfig) -> Result<(), ConfigError> {
+    c.check(
+        k.rate_hz.is_finite() && (1000.0..=10_000.0).contains(&k.rate_hz),
+        "rate_hz",
+        k.rate_hz,
+        "1000 to 10000 Hz",
+    )?;
+    if k.timing == Timing::Tokio {
+        c.check(
+            k.rate_hz <= 1000.0,
+            "rate_hz",
+            k.rate_hz,
+            "at most 1000 Hz with timing = \"tokio\" (tokio's timer has 1 ms resolution)",
+        )?;
+    }
+    c.non_negative("kp_nm_per_rad_s", k.kp_nm_per_rad_s)?;
+    c.non_negative("ki_nm_per_rad", k.ki_nm_per_rad)?;
+    c.non_negative("inertia_kg_m2", k.inertia_kg_m2)?;
+    c.non_negative("viscous_ff_nm_s", k.viscous_ff_nm_s)?;
+    c.non_negative("coulomb_ff_nm", k.coulomb_ff_nm)?;
+    c.positive("max_rate_rad_s", k.max_rate_rad_s)?;
+    c.positive("max_accel_rad_s2", k.max_accel_rad_s2)?;
+    c.positive("max_torque_nm", k.max_torque_nm)?;
+    c.positive("trip_rate_rad_s", k.trip_rate_rad_s)?;
+    c.check(
+        k.trip_rate_rad_s > k.max_rate_rad_s,
+        "trip_rate_rad_s",
+        k.trip_rate_rad_s,
+        "more than max_rate_rad_s",
+    )?;
+    c.positive("max_uncertainty_rad_s", k.max_uncertainty_rad_s)?;
+    c.positive("estimate_timeout_s", k.estimate_timeout_s)?;
+    c.positive("stopped_rate_rad_s", k.stopped_rate_rad_s)?;
+    c.positive("stop_timeout_s", k.stop_timeout_s)?;
+    c.non_negative("csv_ki_per_s", k.csv_ki_per_s)?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) const BENCH: &str = r#"
+[bench]
+radius_m = 0.15
+sample_rate_hz = 1000
+window_s = 0.01
+
+[channels.gyro]
+unit = "rad/s"
+sigma = 1e-4
+
+[channels.encoder]
+sigma = 1e-5
+"#;
+
+    fn settings(service: &str) -> Result<Settings, ConfigError> {
+        let text = format!("{BENCH}\n[service]\n{service}");
+        let bench = BenchConfig::from_toml(&text, "bench.toml", Path::new("/cfg"))?;
+        Settings::from_bench(bench)
+    }
+
+    fn bad_key(service: &str) -> (String, String) {
+        match settings(service) {
+            Err(ConfigError::Invalid { key, allowed, .. }) => (key, allowed),
+            other => panic!("expected an invalid value for {service:?}, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn defaults_are_valid_and_loopback() {
+        let s = settings("").unwrap();
+        assert_eq!(s.listen.to_string(), DEFAULT_LISTEN);
+        assert_eq!(s.rated_torque_mnm, 2000);
+        assert_eq!(s.service.control.rate_hz, 1000.0);
+    }
+
+    #[test]
+    fn bad_values_name_their_key() {
+        let cases = [
+            (
+                "[service.control]\nrate_hz = 500",
+                "service.control.rate_hz",
+            ),
+            (
+                "[service.control]\nrate_hz = 20000",
+                "service.control.rate_hz",
+            ),
+            (
+                "[service.control]\ntiming = \"tokio\"\nrate_hz = 2000",
+                "service.control.rate_hz",
+            ),
+            (
+                "[service.control]\nmax_torque_nm = -1",
+                "service.control.max_torque_nm",
+            ),
+            (
+                "[service.control]\ntrip_rate_rad_s = 5",
+                "service.control.trip_rate_rad_s",
+            ),
+            (
+                "[service.estimator]\nmethod = \"best\"",
+                "service.estimator.method",
+            ),
+            (
+                "[service.estimator]\nrate_hz = 0",
+                "service.estimator.rate_hz",
+            ),
+            ("[service.drive]\nnode = 0", "service.drive.node"),
+            ("[service.drive]\nnode = 200", "service.drive.node"),
+            (
+                "[service.drive]\nrpdo1 = [0x60400011, 0x60710070]",
+                "service.drive.rpdo1",
+            ),
+            ("listen = \"localhost\"", "service.listen"),
+            ("listen = \"0.0.0.0:9187\"", "service.token"),
+            ("token = \"short\"", "service.token"),
+            (
+                "[service.channel_timeout_s]\ngyro = 0",
+                "service.channel_timeout_s.gyro",
+            ),
+            (
+                "[[service.serial]]\npath = \"/dev/x\"\nchannels = { gyro = \"gyro_z\", tangential = \"accel_x\" }",
+                "service.serial[0].channels.tangential",
+            ),
+            (
+                "[service.can]\nsync_rate_hz = 5000",
+                "service.can.sync_rate_hz",
+            ),
+            (
+                "[service.can]\nencoder = { node = 1 }",
+                "service.can.encoder.node",
+            ),
+        ];
+        for (text, key) in cases {
+            assert_eq!(bad_key(text).0, key, "{text}");
+        }
+    }
+
+    #[test]
+    fn unknown_keys_and_types_are_refused() {
+        for text in [
+            "lisen = \"127.0.0.1:1\"",
+            "[service.control]\nkp = 1.0",
+            "[service.drive]\nmode = \"csp\"",
+        ] {
+            match settings(text) {
+                Err(ConfigError::Parse { message, .. }) => {
+                    assert!(message.contains("[service]"), "{message}")
+                }
+                other => panic!("{text}: expected a parse error, got {other:?}"),
+            }
+        }
+    }
+
+    #[test]
+    fn off_loopback_with_a_token_is_accepted() {
+        let s = settings("listen = \"0.0.0.0:0\"\ntoken = \"abcdefgh12\"").unwrap();
+        assert!(!s.listen.ip().is_loopback());
+    }
+
+    #[test]
+    fn links_parse() {
+        let s = settings(
+            r#"
+[[service.serial]]
+path = "/dev/ttyUSB0"
+format = "b"
+gyro_output = "delta-angle"
+gyro_angle_unit = "deg"
+
+[service.can]
+link = { transport = "slcan", path = "/dev/ttyACM0", bitrate = 500000 }
+encoder = { node = 5 }
+"#,
+        )
+        .unwrap();
+        assert_eq!(s.service.serial[0].format, KvhFormat::B);
+        let can = s.service.can.unwrap();
+        assert_eq!(can.encoder.unwrap().node.get(), 5);
+        assert!(matches!(
+            can.link,
+            Some(ratebench_link::CanLinkConfig::Slcan { .. })
+        ));
+    }
+}

@@ -1,0 +1,411 @@
+//! The rate controller: pure, no clock of its own (time comes in with every step).
+//!
+//! Each step:
+//! 1. the profile's setpoint (from [`ProfileRunner`]) is clamped to the rate limit and the
+//!    *reference* rate moves towards it no faster than the acceleration limit allows over the
+//!    elapsed time, so the reference never exceeds either limit;
+//! 2. the acceleration feedforward is the profile's own acceleration where the reference follows
+//!    the profile, and the reference's slope where the limit holds it back;
+//! 3. torque mode (CST): `τ = J·a_ff + b·ω_ref + c·sign(ω_ref) + kp·e + ki·∫e`, with
+//!    `e = ω_ref − ω̂` on the fused rate; anti-windup by conditional integration (the integral
+//!    is not advanced while the output is saturated in the direction the error would push it);
+//!    the torque is clamped to the torque limit, and cut to 0 when it would push a table that
+//!    is already beyond the rate limit further out;
+//! 4. velocity mode (CSV): `v = ω_ref + k_i·∫e`, clamped to the rate limit and slewed at the
+//!    acceleration limit against the previous command.
+//!
+//! Every command obeys the limits; the property test `limits_are_never_exceeded` checks it over
+//! random profiles, measurements and time steps.
+//!
+//! For shutdown, [`Controller::begin_stop`] replaces the profile by rate 0: the reference comes
+//! down at the acceleration limit, and [`Controller::stop_complete`] tells when it is done.
+
+use ratebench_core::profile::{Profile, ProfileRunner, Setpoint};
+
+use crate::config::{ControlConfig, DriveMode};
+
+/// One step's output.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Command {
+    /// The profile's setpoint, before limits.
+    pub setpoint: Setpoint,
+    /// The limited reference rate, rad/s.
+    pub reference_rate: f64,
+    /// The acceleration feedforward, rad/s².
+    pub reference_accel: f64,
+    /// Rate error `ω_ref − ω̂`, rad/s, when there is a fused rate.
+    pub error: Option<f64>,
+    /// Torque command, N·m (CST; 0 in CSV).
+    pub torque_nm: f64,
+    /// Velocity command, rad/s (CSV; the reference in CST, for information).
+    pub velocity_rad_s: f64,
+}
+
+/// The rate controller.
+#[derive(Debug, Clone)]
+pub struct Controller {
+    cfg: ControlConfig,
+    mode: DriveMode,
+    runner: ProfileRunner,
+    reference: f64,
+    integral: f64,
+    velocity: f64,
+    angle: f64,
+    last_t: Option<f64>,
+    stopping: bool,
+}
+
+impl Controller {
+    /// A controller running `profile` from time `t0` (s), with the table at `rate` (rad/s).
+    pub fn new(cfg: ControlConfig, mode: DriveMode, profile: Profile, t0: f64, rate: f64) -> Self {
+        let reference = rate.clamp(-cfg.max_rate_rad_s, cfg.max_rate_rad_s);
+        Controller {
+            cfg,
+            mode,
+            runner: ProfileRunner::new(profile, t0, reference, 0.0),
+            reference,
+            integral: 0.0,
+            velocity: reference,
+            angle: 0.0,
+            last_t: None,
+            stopping: false,
+        }
+    }
+
+    /// Starts `profile` at time `t`, from the current reference rate and angle.
+    pub fn set_profile(&mut self, profile: Profile, t: f64) {
+        self.runner = ProfileRunner::new(profile, t, self.reference, self.angle);
+        self.stopping = false;
+    }
+
+    /// The profile being run.
+    pub fn runner(&self) -> &ProfileRunner {
+        &self.runner
+    }
+
+    /// Starts the controlled stop: rate 0 at the acceleration limit.
+    pub fn begin_stop(&mut self) {
+        self.stopping = true;
+    }
+
+    /// Whether a controlled stop is under way.
+    pub fn is_stopping(&self) -> bool {
+        self.stopping
+    }
+
+    /// Whether the controlled stop is done: reference at 0 and `rate` below the stopped rate.
+    pub fn stop_complete(&self, rate: Option<f64>) -> bool {
+        self.stopping
+            && self.reference == 0.0
+            && rate.is_some_and(|r| r.abs() < self.cfg.stopped_rate_rad_s)
+    }
+
+    /// After a quick stop or while the drive is not enabled: forget the integral, and take the
+    /// table's rate (or 0) as the reference, so that a restart begins from where the table is.
+    pub fn reset(&mut self, rate: Option<f64>) {
+        self.integral = 0.0;
+        self.reference = rate
+            .unwrap_or(0.0)
+            .clamp(-self.cfg.max_rate_rad_s, self.cfg.max_rate_rad_s);
+        self.velocity = self.reference;
+    }
+
+    /// The reference rate, rad/s.
+    pub fn reference(&self) -> f64 {
+        self.reference
+    }
+
+    /// One step at time `t` (s, non-decreasing) with the fused rate `measured` (rad/s).
+    pub fn step(&mut self, t: f64, measured: Option<f64>) -> Command {
+        let c = self.cfg;
+        let dt = match self.last_t {
+            Some(last) => (t - last).clamp(0.0, 10.0 * c.period_s()),
+            None => 0.0,
+        };
+        self.last_t = Some(self.last_t.map_or(t, |last| last.max(t)));
+        let setpoint = if self.stopping {
+            Setpoint::STILL
+        } else {
+            self.runner.setpoint(t)
+        };
+        let target = if setpoint.rate.is_finite() {
+            setpoint.rate.clamp(-c.max_rate_rad_s, c.max_rate_rad_s)
+        } else {
+            0.0
+        };
+        let max_step = c.max_accel_rad_s2 * dt;
+        let wanted = target - self.reference;
+        let step = wanted.clamp(-max_step, max_step);
+        let previous = self.reference;
+        self.reference = (previous + step).clamp(-c.max_rate_rad_s, c.max_rate_rad_s);
+        let limited = wanted.abs() > max_step;
+        let accel = if limited {
+            if dt > 0.0 {
+                ((self.reference - previous) / dt).clamp(-c.max_accel_rad_s2, c.max_accel_rad_s2)
+            } else {
+                0.0
+            }
+        } else if setpoint.accel.is_finite() {
+            setpoint
+                .accel
+                .clamp(-c.max_accel_rad_s2, c.max_accel_rad_s2)
+        } else {
+            0.0
+        };
+        // The reference can sit at the rate limit while the profile still accelerates.
+        let accel = if self.reference.abs() >= c.max_rate_rad_s && accel * self.reference > 0.0 {
+            0.0
+        } else {
+            accel
+        };
+        if let Some(w) = measured {
+            self.angle += w * dt;
+        }
+        let error = measured.map(|w| self.reference - w);
+        let mut cmd = Command {
+            setpoint,
+            reference_rate: self.reference,
+            reference_accel: accel,
+            error,
+            torque_nm: 0.0,
+            velocity_rad_s: self.reference,
+        };
+        match self.mode {
+            DriveMode::Cst => cmd.torque_nm = self.torque(dt, measured, error, accel),
+            DriveMode::Csv => cmd.velocity_rad_s = self.velocity(dt, error),
+        }
+        cmd
+    }
+
+    fn torque(&mut self, dt: f64, measured: Option<f64>, error: Option<f64>, accel: f64) -> f64 {
+        let c = self.cfg;
+        let (Some(w), Some(e)) = (measured, error) else {
+            // No rate, no loop: the supervisor stops the drive; hold the integral.
+            return 0.0;
+        };
+        let sign = if self.reference.abs() > 1e-12 {
+            self.reference.signum()
+        } else {
+            0.0
+        };
+        let ff =
+            c.inertia_kg_m2 * accel + c.viscous_ff_nm_s * self.reference + c.coulomb_ff_nm * sign;
+        let candidate = self.integral + e * dt;
+        let u_candidate = ff + c.kp_nm_per_rad_s * e + c.ki_nm_per_rad * candidate;
+        if u_candidate.abs() <= c.max_torque_nm || e * u_candidate < 0.0 {
+            self.integral = candidate;
+        }
+        let u = ff + c.kp_nm_per_rad_s * e + c.ki_nm_per_rad * self.integral;
+        let mut torque = if u.is_finite() {
+            u.clamp(-c.max_torque_nm, c.max_torque_nm)
+        } else {
+            0.0
+        };
+        if w.abs() > c.max_rate_rad_s && torque * w > 0.0 {
+            torque = 0.0;
+        }
+        torque
+    }
+
+    fn velocity(&mut self, dt: f64, error: Option<f64>) -> f64 {
+        let c = self.cfg;
+        if let Some(e) = error {
+            let candidate = self.integral + e * dt;
+            let v = self.reference + c.csv_ki_per_s * candidate;
+            if v.abs() <= c.max_rate_rad_s || e * v < 0.0 {
+                self.integral = candidate;
+            }
+        }
+        let v = self.reference + c.csv_ki_per_s * self.integral;
+        let v = if v.is_finite() { v } else { self.reference };
+        let max_step = c.max_accel_rad_s2 * dt;
+        let v = (self.velocity + (v - self.velocity).clamp(-max_step, max_step))
+            .clamp(-c.max_rate_rad_s, c.max_rate_rad_s);
+        self.velocity = v;
+        v
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+    use ratebench_core::profile::Segment;
+
+    fn cfg() -> ControlConfig {
+        ControlConfig {
+            kp_nm_per_rad_s: 2.0,
+            ki_nm_per_rad: 20.0,
+            inertia_kg_m2: 0.1,
+            max_rate_rad_s: 1.0,
+            max_accel_rad_s2: 0.5,
+            max_torque_nm: 1.0,
+            trip_rate_rad_s: 1.2,
+            ..ControlConfig::default()
+        }
+    }
+
+    /// A rigid platform `J·dω/dt = τ − b·ω`.
+    struct Plant {
+        j: f64,
+        b: f64,
+        w: f64,
+    }
+
+    impl Plant {
+        fn step(&mut self, torque: f64, dt: f64) {
+            self.w += (torque - self.b * self.w) / self.j * dt;
+        }
+    }
+
+    #[test]
+    fn tracks_a_constant_rate_and_ramps_under_the_accel_limit() {
+        let c = cfg();
+        let mut ctl = Controller::new(c, DriveMode::Cst, Profile::constant(0.8), 0.0, 0.0);
+        let mut plant = Plant {
+            j: 0.1,
+            b: 0.05,
+            w: 0.0,
+        };
+        let dt = c.period_s();
+        let mut last_ref = 0.0;
+        for k in 0..10_000 {
+            let t = k as f64 * dt;
+            let cmd = ctl.step(t, Some(plant.w));
+            assert!((cmd.reference_rate - last_ref).abs() <= c.max_accel_rad_s2 * dt + 1e-12);
+            last_ref = cmd.reference_rate;
+            if t < 1.0 {
+                // Ramping at 0.5 rad/s² the first 1.6 s.
+                assert!((cmd.reference_rate - 0.5 * t).abs() < 1e-9, "{t} {cmd:?}");
+            }
+            plant.step(cmd.torque_nm, dt);
+        }
+        assert!((plant.w - 0.8).abs() < 1e-4, "{}", plant.w);
+    }
+
+    #[test]
+    fn integral_does_not_wind_up_while_saturated() {
+        let c = cfg();
+        let mut ctl = Controller::new(c, DriveMode::Cst, Profile::constant(1.0), 0.0, 0.0);
+        // A stuck table: the torque saturates for 20 s.
+        for k in 0..20_000 {
+            let cmd = ctl.step(k as f64 * c.period_s(), Some(0.0));
+            if k > 3000 {
+                assert_eq!(cmd.torque_nm, c.max_torque_nm);
+            }
+        }
+        // Without anti-windup ki·∫e would be ~20·18 N·m: then overshoot for many seconds.
+        assert!(ctl.integral * c.ki_nm_per_rad <= c.max_torque_nm + 1e-9);
+        // The table frees itself at the reference: the torque leaves saturation at once.
+        let cmd = ctl.step(20.001, Some(1.0));
+        assert!(cmd.torque_nm < c.max_torque_nm, "{cmd:?}");
+    }
+
+    #[test]
+    fn controlled_stop_decelerates_at_the_limit_and_completes() {
+        let c = cfg();
+        let mut ctl = Controller::new(c, DriveMode::Cst, Profile::constant(1.0), 0.0, 0.0);
+        let mut plant = Plant {
+            j: 0.1,
+            b: 0.05,
+            w: 0.0,
+        };
+        let dt = c.period_s();
+        let mut t = 0.0;
+        for _ in 0..5000 {
+            let cmd = ctl.step(t, Some(plant.w));
+            plant.step(cmd.torque_nm, dt);
+            t += dt;
+        }
+        assert!((plant.w - 1.0).abs() < 0.01);
+        ctl.begin_stop();
+        let start = t;
+        let mut last_ref = ctl.reference();
+        while !ctl.stop_complete(Some(plant.w)) {
+            let cmd = ctl.step(t, Some(plant.w));
+            assert!(last_ref - cmd.reference_rate <= c.max_accel_rad_s2 * dt + 1e-12);
+            assert!(cmd.reference_rate <= last_ref);
+            last_ref = cmd.reference_rate;
+            plant.step(cmd.torque_nm, dt);
+            t += dt;
+            assert!(t - start < 5.0, "stop did not complete");
+        }
+        // 1 rad/s at 0.5 rad/s² takes 2 s.
+        assert!(t - start >= 2.0 - 2.0 * dt, "{}", t - start);
+    }
+
+    #[test]
+    fn csv_velocity_follows_the_reference() {
+        let c = cfg();
+        let mut ctl = Controller::new(c, DriveMode::Csv, Profile::constant(0.5), 0.0, 0.0);
+        let mut w = 0.0;
+        let dt = c.period_s();
+        for k in 0..5000 {
+            let cmd = ctl.step(k as f64 * dt, Some(w));
+            assert_eq!(cmd.torque_nm, 0.0);
+            // A drive with a good velocity loop, 1 % low.
+            w = 0.99 * cmd.velocity_rad_s;
+        }
+        assert!((w - 0.5).abs() < 2e-3, "{w}");
+    }
+
+    fn segment() -> impl Strategy<Value = Segment> {
+        prop_oneof![
+            (-5.0..5.0f64).prop_map(|rate| Segment::Constant {
+                rate,
+                duration: Some(0.3)
+            }),
+            (-5.0..5.0f64, 0.1..50.0f64).prop_map(|(rate, accel)| Segment::Ramp {
+                rate,
+                accel,
+                duration: Some(0.3)
+            }),
+            (0.0..5.0f64, 0.1..20.0f64).prop_map(|(amplitude, frequency_hz)| {
+                Segment::Sinusoid {
+                    amplitude,
+                    frequency_hz,
+                    phase: 0.0,
+                    offset: 0.0,
+                    duration: Some(0.3),
+                }
+            }),
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+        #[test]
+        fn limits_are_never_exceeded(
+            segments in proptest::collection::vec(segment(), 1..4),
+            measured in proptest::collection::vec(proptest::option::weighted(0.9, -3.0..3.0f64), 200),
+            dts in proptest::collection::vec(0.0..0.003f64, 200),
+            csv in any::<bool>(),
+            stop_at in 0usize..400,
+        ) {
+            let c = cfg();
+            let profile = Profile { unit: Default::default(), repeat: true, segments };
+            let mode = if csv { DriveMode::Csv } else { DriveMode::Cst };
+            let mut ctl = Controller::new(c, mode, profile, 0.0, 0.0);
+            let mut t = 0.0;
+            let mut last_ref = 0.0;
+            let mut last_v = 0.0;
+            for k in 0..400 {
+                if k == stop_at { ctl.begin_stop(); }
+                let dt = dts[k % dts.len()];
+                t += dt;
+                let cmd = ctl.step(t, measured[k % measured.len()]);
+                let allowed = c.max_accel_rad_s2 * dt.min(10.0 * c.period_s()) + 1e-12;
+                prop_assert!(cmd.torque_nm.abs() <= c.max_torque_nm);
+                prop_assert!(cmd.reference_rate.abs() <= c.max_rate_rad_s);
+                prop_assert!(cmd.velocity_rad_s.abs() <= c.max_rate_rad_s);
+                prop_assert!(cmd.reference_accel.abs() <= c.max_accel_rad_s2);
+                prop_assert!((cmd.reference_rate - last_ref).abs() <= allowed);
+                if csv {
+                    prop_assert!((cmd.velocity_rad_s - last_v).abs() <= allowed);
+                }
+                last_ref = cmd.reference_rate;
+                last_v = cmd.velocity_rad_s;
+            }
+        }
+    }
+}
