@@ -1,0 +1,748 @@
+//! The `kalman` method: a state-space filter over angle, rate, angular acceleration and the
+//! sensors' biases.
+//!
+//! # State
+//! `x = [α, ω, ε, b_g, b_τ, b_c]`: the unwrapped shaft angle (rad), the rate (rad/s), the angular
+//! acceleration (rad/s²), and the per-run biases of the gyro (its unit), the tangential and the
+//! centripetal accelerometer (g), on top of each channel's nominal `bias`.
+//!
+//! # Time
+//! Row times are the device clock. Rates computed with the nominal clock are `M_osc` times the true
+//! rate, so one step of the filter lasts `Δt = (t_n − t_{n−1})·M_osc` of real time
+//! (`bench.oscillator_scale`); every kinematic quantity in the state is in real time.
+//!
+//! # Process model
+//! Constant acceleration driven by white jerk of power spectral density `jerk_psd` (rad²/s⁵): the
+//! usual discrete `Q = q·[Δt⁵/20, Δt⁴/8, Δt³/6; Δt⁴/8, Δt³/3, Δt²/2; Δt³/6, Δt²/2, Δt]`. The biases
+//! are constant within a run (their random walk, `*_bias_walk` in unit/√s, defaults to 0).
+//!
+//! # Measurements (one scalar update per channel sample, in the order gyro, tangential,
+//! centripetal, encoder)
+//! - gyro: `y = (M_g/u)·ω + b0 + b_g + n`, `u` the unit in rad/s;
+//! - tangential: `â = M_τ·K_τ·r/g·ε + b0 + b_τ + n`;
+//! - centripetal: `â = M_c·K_c·r/g·ω² + b0 + b_c + n`, through a second-order EKF linearisation
+//!   (the prediction adds `k·P_ωω`, the innovation variance `2k²P_ωω²`). The update is skipped
+//!   (not gated, not counted as a rejection) while `k·P_ωω > 0.1·σ_c`, i.e. while the neglected
+//!   curvature would be more than a tenth of the noise: at the start, before the rate is known. At
+//!   low rate its gain `2kω` vanishes by itself, so the channel then carries almost no weight.
+//! - encoder: the reading with the systematic table removed (`α ≈ α̂ − Δα0(α̂ − Δα0(α̂))`) and the
+//!   mixture's mean subtracted, compared with the predicted angle modulo 2π (the innovation is
+//!   wrapped to `(−π, π]`, which unwraps the angle). Its variance is the mixture's (or `σ²`) plus
+//!   the quantisation `q²/12`. The first encoder sample sets the angle (the prior is diffuse).
+//!
+//! # Bias, honestly
+//! With `bias_model = "per-run"` each bias state starts at 0 with variance `d_res²/3` (the
+//! variance of the uniform law on `[−d_res, d_res]`; `d_res` = `residual_bias_range`, which is `d`
+//! when no calibration narrowed it). With `per-sample` the bias is folded into the noise
+//! (`R += d_res²/3`) and the bias state is fixed at 0.
+//!
+//! # Gating
+//! A sample whose normalised innovation squared `ν²/S` exceeds `gate_chi2` (chi-square with one
+//! degree of freedom; the default 25 is a 5 σ gate, a false rejection rate of 5.7e-7) is rejected
+//! and counted. A channel whose samples in a window were mostly (more than half) gated out is
+//! reported as [`ChannelStatus::Rejected`] with the counts.
+//!
+//! # What a window reports
+//! - the fused rate is the filter's `ω` after the window's last row (the rate at that instant, not
+//!   the window mean) and `u = sqrt(P_ωω)`;
+//! - weights are information shares: each scalar update raises the rate information `1/P_ωω` by
+//!   `1/P⁺_ωω − 1/P⁻_ωω ≥ 0`; a channel's weight is the sum of its raises in the window over the
+//!   sum for the used channels (so they sum to 1);
+//! - each channel's own estimate, read through the filter's current bias estimate: gyro
+//!   `(ȳ − b0 − b̂_g)/(M_g/u)`; tangential: the previous window's fused rate plus the integral of
+//!   `(â − b0 − b̂_τ)/k_τ` over the window; centripetal `sign(ω̂)·sqrt((ā − b0 − b̂_c)/k_c)` (0 with
+//!   `u = sqrt(σ_ā/k_c)` when the argument is not positive); encoder: the chord rate between its
+//!   last sample before the window (or its first in it) and its last in the window. Their
+//!   uncertainties combine the channel's noise over the window with the variance of the bias
+//!   state (correlations with the fused rate are ignored: they are for display, not fusion).
+
+use std::f64::consts::{PI, TAU};
+
+use ratebench_core::config::{
+    BiasModel, Checker, EncoderModel, SensorModel, Sigma, SystematicTable,
+};
+use ratebench_core::{BenchConfig, Channel, ConfigError, SampleRow};
+use serde::Deserialize;
+
+use crate::{ChannelResult, ChannelStatus, EstimatorError, Fused, RateEstimator, WindowEstimate};
+
+const N: usize = 6;
+const A: usize = 0;
+const W: usize = 1;
+const E: usize = 2;
+const BG: usize = 3;
+const BT: usize = 4;
+const BC: usize = 5;
+
+type Mat = [[f64; N]; N];
+
+/// The `[estimator.kalman]` table of the bench config; every key has a default.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct KalmanSettings {
+    /// Gate on the normalised innovation squared (chi-square, 1 degree of freedom); default 25.
+    pub gate_chi2: f64,
+    /// Power spectral density of the white jerk driving the motion model, rad²/s⁵; default 1e-4.
+    pub jerk_psd: f64,
+    /// Prior standard deviation of the rate, rad/s (the prior mean is 0); default 10.
+    pub initial_rate_sigma: f64,
+    /// Prior standard deviation of the angular acceleration, rad/s²; default 1.
+    pub initial_accel_sigma: f64,
+    /// Random walk of the gyro bias, gyro unit/√s; default 0.
+    pub gyro_bias_walk: f64,
+    /// Random walk of the tangential accelerometer's bias, g/√s; default 0.
+    pub tangential_bias_walk: f64,
+    /// Random walk of the centripetal accelerometer's bias, g/√s; default 0.
+    pub centripetal_bias_walk: f64,
+    /// Whether to use the centripetal accelerometer at all; default true.
+    pub use_centripetal: bool,
+}
+
+impl Default for KalmanSettings {
+    fn default() -> Self {
+        KalmanSettings {
+            gate_chi2: 25.0,
+            jerk_psd: 1e-4,
+            initial_rate_sigma: 10.0,
+            initial_accel_sigma: 1.0,
+            gyro_bias_walk: 0.0,
+            tangential_bias_walk: 0.0,
+            centripetal_bias_walk: 0.0,
+            use_centripetal: true,
+        }
+    }
+}
+
+impl KalmanSettings {
+    /// Reads `[estimator.kalman]` from `config` (defaults when absent) and checks its values.
+    pub fn from_config(config: &BenchConfig) -> Result<Self, EstimatorError> {
+        let table = config.estimator.as_ref().and_then(|t| t.get("kalman"));
+        let settings = match table {
+            None => KalmanSettings::default(),
+            Some(v) => KalmanSettings::deserialize(v.clone()).map_err(|e| ConfigError::Parse {
+                file: config.file.clone(),
+                message: format!("in [estimator.kalman]: {}", e.to_string().trim_end()),
+            })?,
+        };
+        settings.validate(&config.file)?;
+        Ok(settings)
+    }
+
+    fn validate(&self, file: &str) -> Result<(), ConfigError> {
+        let c = Checker::new(file, "estimator.kalman");
+        c.positive("gate_chi2", self.gate_chi2)?;
+        c.non_negative("jerk_psd", self.jerk_psd)?;
+        c.positive("initial_rate_sigma", self.initial_rate_sigma)?;
+        c.positive("initial_accel_sigma", self.initial_accel_sigma)?;
+        c.non_negative("gyro_bias_walk", self.gyro_bias_walk)?;
+        c.non_negative("tangential_bias_walk", self.tangential_bias_walk)?;
+        c.non_negative("centripetal_bias_walk", self.centripetal_bias_walk)?;
+        Ok(())
+    }
+}
+
+/// Builds the `kalman` method from a bench config (the entry point `methods.rs` uses).
+pub fn build(config: &BenchConfig) -> Result<Box<dyn RateEstimator>, EstimatorError> {
+    Ok(Box::new(KalmanEstimator::new(config)?))
+}
+
+/// One sensor channel's constants, as the filter uses them.
+#[derive(Debug, Clone, Copy)]
+struct SensorConst {
+    /// Output per unit of the state variable it sees (ω for the gyro, ε for tangential, ω² for
+    /// centripetal).
+    gain: f64,
+    /// Nominal bias b0.
+    bias0: f64,
+    /// Measurement noise variance (plus `d_res²/3` for a per-sample bias).
+    r: f64,
+    /// Noise sigma, for the centripetal linearisation test.
+    sigma: f64,
+    /// Prior variance of the bias state.
+    bias_var: f64,
+    /// Random-walk variance rate of the bias state, per s.
+    bias_walk: f64,
+}
+
+#[derive(Debug, Clone)]
+struct EncoderConst {
+    mean: f64,
+    r: f64,
+    table: Option<SystematicTable>,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct WindowStats {
+    seen: usize,
+    used: usize,
+    gated: usize,
+    skipped: usize,
+    info: f64,
+    /// Gyro: Σ y; centripetal: Σ â; tangential: Σ â·Δt (over used samples).
+    sum: f64,
+    /// Tangential: Σ Δt² (for the noise of the integral).
+    sum_dt2: f64,
+    /// Tangential: the integration span, s.
+    span: f64,
+}
+
+/// The Kalman filter estimator. See the module docs for the model.
+#[derive(Debug, Clone)]
+pub struct KalmanEstimator {
+    settings: KalmanSettings,
+    osc: f64,
+    sensors: [Option<SensorConst>; 3],
+    encoder: Option<EncoderConst>,
+    x: [f64; N],
+    p: Mat,
+    t_prev: Option<f64>,
+    encoder_started: bool,
+    /// The last corrected, unwrapped encoder reading and its time (for the chord rate).
+    encoder_last: Option<(f64, f64)>,
+    /// The first encoder reading and its time.
+    encoder_first: Option<(f64, f64)>,
+    /// Fused rate and its variance at the end of the previous window (tangential anchor).
+    anchor: Option<(f64, f64)>,
+    rejected: [u64; 4],
+}
+
+fn fixed_sigma(config: &BenchConfig, name: &str, sigma: Option<Sigma>) -> Result<f64, ConfigError> {
+    match sigma {
+        Some(Sigma::Fixed(s)) => Ok(s),
+        other => Err(ConfigError::Invalid {
+            file: config.file.clone(),
+            key: format!("channels.{name}.sigma"),
+            value: match other {
+                Some(Sigma::Estimate) => "\"estimate\"".into(),
+                _ => "(absent)".into(),
+            },
+            allowed: "a fixed sigma > 0: the kalman method needs the noise level".into(),
+        }),
+    }
+}
+
+fn sensor_const(
+    config: &BenchConfig,
+    channel: Channel,
+    m: &SensorModel,
+    walk: f64,
+) -> Result<SensorConst, ConfigError> {
+    let sigma = fixed_sigma(config, channel.name(), m.sigma)?;
+    let gain = match channel {
+        Channel::Gyro => m.scale / m.unit().to_rad_per_s(),
+        _ => m.scale * m.mount_factor() * config.radius_m / config.g_m_s2,
+    };
+    let d = m.residual_bias_range();
+    let (r, bias_var) = match m.bias_model {
+        BiasModel::PerRun => (sigma * sigma, d * d / 3.0),
+        BiasModel::PerSample => (sigma * sigma + d * d / 3.0, 0.0),
+    };
+    Ok(SensorConst {
+        gain,
+        bias0: m.bias,
+        r,
+        sigma: r.sqrt(),
+        bias_var,
+        bias_walk: walk * walk,
+    })
+}
+
+fn encoder_const(config: &BenchConfig, e: &EncoderModel) -> Result<EncoderConst, ConfigError> {
+    let (mean, var) = if e.mixture.is_empty() {
+        let s = fixed_sigma(config, "encoder", e.sigma)?;
+        (0.0, s * s)
+    } else {
+        let mean: f64 = e.mixture.iter().map(|c| c.weight * c.mean).sum();
+        let second: f64 = e
+            .mixture
+            .iter()
+            .map(|c| c.weight * (c.sigma * c.sigma + c.mean * c.mean))
+            .sum();
+        (mean, (second - mean * mean).max(0.0))
+    };
+    let quant = e
+        .counts_per_turn
+        .map(|n| {
+            let q = TAU / n as f64;
+            q * q / 12.0
+        })
+        .unwrap_or(0.0);
+    let r = var + quant;
+    if r <= 0.0 || !r.is_finite() {
+        return Err(ConfigError::Invalid {
+            file: config.file.clone(),
+            key: "channels.encoder.mixture".into(),
+            value: format!("a variance of {r}"),
+            allowed: "a random error with a variance > 0".into(),
+        });
+    }
+    Ok(EncoderConst {
+        mean,
+        r,
+        table: config.encoder_systematic.clone(),
+    })
+}
+
+/// `x` wrapped to `(−π, π]`.
+fn wrap_pi(x: f64) -> f64 {
+    let y = x - TAU * (x / TAU).round();
+    if y <= -PI { y + TAU } else { y }
+}
+
+impl EncoderConst {
+    /// The reading with the systematic error and the mixture mean removed.
+    fn correct(&self, raw: f64) -> f64 {
+        let a = match &self.table {
+            None => raw,
+            Some(t) => raw - t.error_at(raw - t.error_at(raw)),
+        };
+        a - self.mean
+    }
+}
+
+impl KalmanEstimator {
+    /// Builds the filter from a bench config: its channel models and `[estimator.kalman]`.
+    pub fn new(config: &BenchConfig) -> Result<Self, EstimatorError> {
+        let settings = KalmanSettings::from_config(config)?;
+        let ch = &config.channels;
+        let gyro = ch
+            .gyro
+            .as_ref()
+            .map(|m| sensor_const(config, Channel::Gyro, m, settings.gyro_bias_walk))
+            .transpose()?;
+        let tangential = ch
+            .tangential
+            .as_ref()
+            .map(|m| {
+                sensor_const(
+                    config,
+                    Channel::Tangential,
+                    m,
+                    settings.tangential_bias_walk,
+                )
+            })
+            .transpose()?;
+        let centripetal = if settings.use_centripetal {
+            ch.centripetal
+                .as_ref()
+                .map(|m| {
+                    sensor_const(
+                        config,
+                        Channel::Centripetal,
+                        m,
+                        settings.centripetal_bias_walk,
+                    )
+                })
+                .transpose()?
+        } else {
+            None
+        };
+        let encoder = ch
+            .encoder
+            .as_ref()
+            .map(|e| encoder_const(config, e))
+            .transpose()?;
+        let sensors = [gyro, tangential, centripetal];
+        let mut p = [[0.0; N]; N];
+        p[A][A] = 1.0;
+        p[W][W] = settings.initial_rate_sigma.powi(2);
+        p[E][E] = settings.initial_accel_sigma.powi(2);
+        for (i, s) in sensors.iter().enumerate() {
+            if let Some(s) = s {
+                p[BG + i][BG + i] = s.bias_var;
+            }
+        }
+        Ok(KalmanEstimator {
+            settings,
+            osc: config.oscillator_scale,
+            sensors,
+            encoder,
+            x: [0.0; N],
+            p,
+            t_prev: None,
+            encoder_started: false,
+            encoder_last: None,
+            encoder_first: None,
+            anchor: None,
+            rejected: [0; 4],
+        })
+    }
+
+    /// Samples gated out so far, per channel (indexed by [`Channel::index`]).
+    pub fn rejected(&self) -> [u64; 4] {
+        self.rejected
+    }
+
+    /// The current state `[α, ω, ε, b_g, b_τ, b_c]` (units in the module docs).
+    pub fn state(&self) -> [f64; 6] {
+        self.x
+    }
+
+    /// The current rate and its standard uncertainty, rad/s.
+    pub fn rate(&self) -> Fused {
+        Fused {
+            omega: self.x[W],
+            u: self.p[W][W].max(0.0).sqrt(),
+        }
+    }
+
+    fn predict(&mut self, dt: f64) {
+        let x = &mut self.x;
+        x[A] += x[W] * dt + 0.5 * x[E] * dt * dt;
+        x[W] += x[E] * dt;
+        // P ← F P Fᵀ with F the constant-acceleration block on (α, ω, ε).
+        let f = [[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]];
+        let p = &mut self.p;
+        // Rows: FP.
+        let mut fp = *p;
+        for i in 0..3 {
+            for j in 0..N {
+                fp[i][j] = (0..3).map(|k| f[i][k] * p[k][j]).sum();
+            }
+        }
+        // Columns: (FP)Fᵀ.
+        let mut out = fp;
+        for i in 0..N {
+            for j in 0..3 {
+                out[i][j] = (0..3).map(|k| fp[i][k] * f[j][k]).sum();
+            }
+        }
+        let q = self.settings.jerk_psd;
+        let (d2, d3, d4, d5) = (dt * dt, dt.powi(3), dt.powi(4), dt.powi(5));
+        let qk = [
+            [d5 / 20.0, d4 / 8.0, d3 / 6.0],
+            [d4 / 8.0, d3 / 3.0, d2 / 2.0],
+            [d3 / 6.0, d2 / 2.0, dt],
+        ];
+        for i in 0..3 {
+            for j in 0..3 {
+                out[i][j] += q * qk[i][j];
+            }
+        }
+        for (i, s) in self.sensors.iter().enumerate() {
+            if let Some(s) = s {
+                out[BG + i][BG + i] += s.bias_walk * dt;
+            }
+        }
+        *p = out;
+    }
+
+    /// One scalar update. Returns the rate information gain, or `None` when gated out.
+    fn update(&mut self, h: &[f64; N], innovation: f64, r: f64) -> Option<f64> {
+        let p = &self.p;
+        let mut ph = [0.0; N];
+        for i in 0..N {
+            ph[i] = (0..N).map(|j| p[i][j] * h[j]).sum();
+        }
+        let s: f64 = (0..N).map(|i| h[i] * ph[i]).sum::<f64>() + r;
+        if s.is_nan() || s <= 0.0 || s.is_infinite() {
+            return None;
+        }
+        if innovation * innovation / s > self.settings.gate_chi2 {
+            return None;
+        }
+        let prior_ww = p[W][W];
+        let k: [f64; N] = std::array::from_fn(|i| ph[i] / s);
+        for (xi, ki) in self.x.iter_mut().zip(k) {
+            *xi += ki * innovation;
+        }
+        // Joseph form: P ← (I − k hᵀ) P (I − k hᵀ)ᵀ + k r kᵀ.
+        let mut ikh = [[0.0; N]; N];
+        for i in 0..N {
+            for j in 0..N {
+                ikh[i][j] = if i == j { 1.0 } else { 0.0 } - k[i] * h[j];
+            }
+        }
+        let mut t = [[0.0; N]; N];
+        for i in 0..N {
+            for j in 0..N {
+                t[i][j] = (0..N).map(|m| ikh[i][m] * p[m][j]).sum();
+            }
+        }
+        let mut out = [[0.0; N]; N];
+        for i in 0..N {
+            for j in i..N {
+                let v: f64 = (0..N).map(|m| t[i][m] * ikh[j][m]).sum::<f64>() + k[i] * r * k[j];
+                out[i][j] = v;
+                out[j][i] = v;
+            }
+        }
+        self.p = out;
+        let post_ww = self.p[W][W];
+        let gain = if post_ww > 0.0 && prior_ww > 0.0 {
+            (1.0 / post_ww - 1.0 / prior_ww).max(0.0)
+        } else {
+            0.0
+        };
+        Some(gain)
+    }
+
+    fn step(&mut self, row: &SampleRow, stats: &mut [WindowStats; 4]) {
+        let dt = match self.t_prev {
+            Some(t0) => (row.t - t0) * self.osc,
+            None => 0.0,
+        };
+        if dt > 0.0 {
+            self.predict(dt);
+        }
+        self.t_prev = Some(row.t);
+        let gate_count = |st: &mut WindowStats, rej: &mut u64, res: Option<f64>| match res {
+            Some(g) => {
+                st.used += 1;
+                st.info += g;
+                true
+            }
+            None => {
+                st.gated += 1;
+                *rej += 1;
+                false
+            }
+        };
+        // Gyro.
+        if let (Some(y), Some(s)) = (row.gyro, self.sensors[0]) {
+            let st = &mut stats[Channel::Gyro.index()];
+            st.seen += 1;
+            let mut h = [0.0; N];
+            h[W] = s.gain;
+            h[BG] = 1.0;
+            let nu = y - (s.gain * self.x[W] + s.bias0 + self.x[BG]);
+            let res = self.update(&h, nu, s.r);
+            let st = &mut stats[Channel::Gyro.index()];
+            if gate_count(st, &mut self.rejected[0], res) {
+                st.sum += y;
+            }
+        }
+        // Tangential.
+        if let (Some(a), Some(s)) = (row.accel_tangential, self.sensors[1]) {
+            stats[1].seen += 1;
+            let mut h = [0.0; N];
+            h[E] = s.gain;
+            h[BT] = 1.0;
+            let nu = a - (s.gain * self.x[E] + s.bias0 + self.x[BT]);
+            let res = self.update(&h, nu, s.r);
+            let st = &mut stats[1];
+            if gate_count(st, &mut self.rejected[1], res) {
+                st.sum += a * dt;
+                st.sum_dt2 += dt * dt;
+                st.span += dt;
+            }
+        }
+        // Centripetal (EKF).
+        if let (Some(a), Some(s)) = (row.accel_centripetal, self.sensors[2]) {
+            stats[2].seen += 1;
+            let pww = self.p[W][W];
+            if s.gain.abs() * pww > 0.1 * s.sigma {
+                stats[2].skipped += 1;
+            } else {
+                let w = self.x[W];
+                let mut h = [0.0; N];
+                h[W] = 2.0 * s.gain * w;
+                h[BC] = 1.0;
+                let nu = a - (s.gain * (w * w + pww) + s.bias0 + self.x[BC]);
+                let r = s.r + 2.0 * s.gain * s.gain * pww * pww;
+                let res = self.update(&h, nu, r);
+                let st = &mut stats[2];
+                if gate_count(st, &mut self.rejected[2], res) {
+                    st.sum += a;
+                }
+            }
+        }
+        // Encoder.
+        if let (Some(raw), Some(enc)) = (row.encoder, self.encoder.as_ref()) {
+            stats[3].seen += 1;
+            let z = enc.correct(raw);
+            let r = enc.r;
+            if !self.encoder_started {
+                // Diffuse angle prior: the first reading sets the angle.
+                self.x[A] = z;
+                for i in 0..N {
+                    self.p[A][i] = 0.0;
+                    self.p[i][A] = 0.0;
+                }
+                self.p[A][A] = r;
+                self.encoder_started = true;
+                self.encoder_last = Some((row.t, z));
+                self.encoder_first = Some((row.t, z));
+                stats[3].used += 1;
+            } else {
+                let mut h = [0.0; N];
+                h[A] = 1.0;
+                let nu = wrap_pi(z - self.x[A]);
+                let res = self.update(&h, nu, r);
+                if gate_count(&mut stats[3], &mut self.rejected[3], res) {
+                    // Unwrap against the previous accepted reading.
+                    let unwrapped = match self.encoder_last {
+                        Some((_, prev)) => prev + wrap_pi(z - prev),
+                        None => z,
+                    };
+                    self.encoder_last = Some((row.t, unwrapped));
+                }
+            }
+        }
+    }
+}
+
+impl RateEstimator for KalmanEstimator {
+    fn name(&self) -> &'static str {
+        "kalman"
+    }
+
+    fn estimate(&mut self, t_start: f64, t_end: f64, rows: &[SampleRow]) -> WindowEstimate {
+        let mut stats = [WindowStats::default(); 4];
+        let enc_before = self.encoder_last;
+        let started_before = self.encoder_started;
+        let anchor = self.anchor.unwrap_or((self.x[W], self.p[W][W]));
+        for row in rows {
+            self.step(row, &mut stats);
+        }
+        let configured = [
+            self.sensors[0].is_some(),
+            self.sensors[1].is_some(),
+            self.sensors[2].is_some(),
+            self.encoder.is_some(),
+        ];
+        let status_of = |st: &WindowStats| -> ChannelStatus {
+            if st.seen == 0 {
+                ChannelStatus::Missing
+            } else if st.used == 0 && st.skipped > 0 && st.gated == 0 {
+                ChannelStatus::Rejected(format!(
+                    "{} samples skipped: rate not yet known well enough for the centripetal \
+                     linearisation",
+                    st.skipped
+                ))
+            } else if 2 * st.gated > st.seen {
+                ChannelStatus::Rejected(format!(
+                    "{} of {} samples gated out (innovation chi-square > {})",
+                    st.gated, st.seen, self.settings.gate_chi2
+                ))
+            } else {
+                ChannelStatus::Used
+            }
+        };
+        let mut statuses: [Option<ChannelStatus>; 4] = Default::default();
+        for c in Channel::ALL {
+            let i = c.index();
+            statuses[i] = configured[i].then(|| status_of(&stats[i]));
+        }
+        let total_info: f64 = (0..4)
+            .filter(|&i| statuses[i] == Some(ChannelStatus::Used))
+            .map(|i| stats[i].info)
+            .sum();
+        let n_used = statuses
+            .iter()
+            .filter(|s| **s == Some(ChannelStatus::Used))
+            .count();
+        let weight_of = |i: usize| -> f64 {
+            if statuses[i] != Some(ChannelStatus::Used) {
+                0.0
+            } else if total_info > 0.0 {
+                stats[i].info / total_info
+            } else {
+                1.0 / n_used as f64
+            }
+        };
+        let w_hat = self.x[W];
+        let mut channels: [Option<ChannelResult>; 4] = Default::default();
+        for c in Channel::ALL {
+            let i = c.index();
+            let Some(status) = statuses[i].clone() else {
+                continue;
+            };
+            let st = &stats[i];
+            let (omega, u) = if st.used == 0 {
+                (0.0, 0.0)
+            } else {
+                match c {
+                    Channel::Gyro => {
+                        let s = self.sensors[0].as_ref().copied();
+                        s.map(|s| {
+                            let mean = st.sum / st.used as f64;
+                            let om = (mean - s.bias0 - self.x[BG]) / s.gain;
+                            let var = s.r / st.used as f64 + self.p[BG][BG];
+                            (om, var.sqrt() / s.gain.abs())
+                        })
+                        .unwrap_or((0.0, 0.0))
+                    }
+                    Channel::Tangential => {
+                        let s = self.sensors[1].as_ref().copied();
+                        s.map(|s| {
+                            let integral = st.sum - (s.bias0 + self.x[BT]) * st.span;
+                            let om = anchor.0 + integral / s.gain;
+                            let var = anchor.1
+                                + (s.r * st.sum_dt2 + self.p[BT][BT] * st.span * st.span)
+                                    / (s.gain * s.gain);
+                            (om, var.max(0.0).sqrt())
+                        })
+                        .unwrap_or((0.0, 0.0))
+                    }
+                    Channel::Centripetal => {
+                        let s = self.sensors[2].as_ref().copied();
+                        s.map(|s| {
+                            let m = st.sum / st.used as f64 - s.bias0 - self.x[BC];
+                            let sd = (s.r / st.used as f64 + self.p[BC][BC]).sqrt();
+                            if m > 0.0 && s.gain > 0.0 {
+                                let om = (m / s.gain).sqrt();
+                                (om.copysign(w_hat), sd / (2.0 * s.gain * om))
+                            } else {
+                                (0.0, (sd / s.gain.abs()).sqrt())
+                            }
+                        })
+                        .unwrap_or((0.0, 0.0))
+                    }
+                    Channel::Encoder => {
+                        let r = self.encoder.as_ref().map(|e| e.r).unwrap_or(0.0);
+                        let from = if started_before {
+                            enc_before
+                        } else {
+                            self.encoder_first
+                        };
+                        match (from, self.encoder_last) {
+                            (Some((t0, a0)), Some((t1, a1))) if t1 > t0 => {
+                                let dt = (t1 - t0) * self.osc;
+                                ((a1 - a0) / dt, (2.0 * r).sqrt() / dt)
+                            }
+                            _ => (w_hat, self.p[W][W].max(0.0).sqrt()),
+                        }
+                    }
+                }
+            };
+            let (omega, u) = if omega.is_finite() && u.is_finite() {
+                (omega, u)
+            } else {
+                (0.0, 0.0)
+            };
+            channels[i] = Some(ChannelResult {
+                channel: c,
+                omega,
+                u,
+                weight: weight_of(i),
+                n: st.used,
+                iterations: 0,
+                converged: true,
+                status,
+            });
+        }
+        let fused = (n_used > 0).then(|| self.rate());
+        self.anchor = Some((self.x[W], self.p[W][W]));
+        WindowEstimate {
+            t_start,
+            t_end,
+            fused,
+            channels,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wrap_pi_is_in_range() {
+        for x in [-10.0, -PI, -3.0, 0.0, 3.0, PI, 7.0, 100.0] {
+            let y = wrap_pi(x);
+            assert!(y > -PI && y <= PI, "{x} -> {y}");
+            assert!(((x - y) / TAU - ((x - y) / TAU).round()).abs() < 1e-9);
+        }
+    }
+}
