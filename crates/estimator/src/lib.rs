@@ -7,6 +7,7 @@
 
 pub mod error;
 pub mod estimate;
+pub mod kalman;
 
 pub use error::EstimatorError;
 pub use estimate::{ChannelResult, ChannelStatus, Fused, RateEstimator, WindowEstimate};
