@@ -10,6 +10,7 @@ pub use crate::frame::RejectReason;
 
 const HEADER_A_BYTES: [u8; 4] = HEADER_A.to_be_bytes();
 const HEADER_B_BYTES: [u8; 4] = HEADER_B.to_be_bytes();
+const HEADER_LEN: usize = 4;
 
 /// Which formats a decoder accepts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -30,14 +31,6 @@ impl Formats {
             (Formats::Both, _) | (Formats::OnlyA, Format::A) | (Formats::OnlyB, Format::B)
         )
     }
-
-    /// The shortest frame accepted.
-    const fn min_len(self) -> usize {
-        match self {
-            Formats::OnlyB => MAX_FRAME_LEN,
-            Formats::Both | Formats::OnlyA => MIN_FRAME_LEN,
-        }
-    }
 }
 
 /// What one [`Decoder::decode`] call found.
@@ -54,12 +47,14 @@ pub enum Decoded {
     /// No whole frame yet: the caller drops `consumed` bytes (skipped garbage or rejected
     /// frames, already counted) and calls again when the rest of its buffer holds at least
     /// `needed` bytes. What is left is a possible frame start (a header or a prefix of one),
-    /// shorter than `needed`, or nothing.
+    /// shorter than `needed`, or nothing: a [`StreamDecoder`] that holds it counts it as
+    /// truncated at [`StreamDecoder::finish`].
     Incomplete {
         /// Bytes to drop from the front of the buffer.
         consumed: usize,
-        /// Bytes the rest of the buffer must hold before another call can make progress:
-        /// 36 or 40 once the header is known, else the shortest accepted frame.
+        /// Length the rest of the buffer should reach before the next call: 4 while the
+        /// header is incomplete (then the decoder can tell a header from garbage), 36 or 40
+        /// once it is whole.
         needed: usize,
     },
 }
@@ -232,7 +227,7 @@ impl Decoder {
             }
             let rest = &buf[pos..];
             let Some(head) = rest.first_chunk::<4>() else {
-                return self.incomplete(pos, self.formats.min_len());
+                return self.incomplete(pos, HEADER_LEN);
             };
             let format = match Format::from_header(u32::from_be_bytes(*head)) {
                 Some(f) if self.formats.accepts(f) => f,
@@ -391,10 +386,16 @@ impl StreamDecoder {
         while self.carry_len > 0 {
             if self.carry_len < self.needed {
                 let take = (self.needed - self.carry_len).min(chunk.len());
+                if take == 0 {
+                    return frames;
+                }
                 self.carry[self.carry_len..self.carry_len + take].copy_from_slice(&chunk[..take]);
                 self.carry_len += take;
                 chunk = &chunk[take..];
-                if self.carry_len < self.needed {
+                // Still short (the chunk is used up): wait, unless the header itself is still
+                // incomplete, as the new bytes may have shown the prefix to be garbage, and
+                // the carry must hold only a possible frame start.
+                if self.carry_len < self.needed && self.carry_len >= HEADER_LEN {
                     return frames;
                 }
             }

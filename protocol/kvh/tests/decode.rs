@@ -517,14 +517,14 @@ fn incomplete_reports_what_it_needs() {
         d.decode(&[]),
         Decoded::Incomplete {
             consumed: 0,
-            needed: 36
+            needed: 4
         }
     );
     assert_eq!(
         d.decode(&[1, 2, 0xFE, 0x81]),
         Decoded::Incomplete {
             consumed: 2,
-            needed: 36
+            needed: 4
         }
     );
     assert_eq!(
@@ -539,14 +539,58 @@ fn incomplete_reports_what_it_needs() {
         b.decode(&[0xFE]),
         Decoded::Incomplete {
             consumed: 0,
-            needed: 40
+            needed: 4
         }
     );
     assert_eq!(
         b.decode(&[0xFE, 0x81, 0xFF, 0x55]),
         Decoded::Incomplete {
             consumed: 4,
-            needed: 40
+            needed: 4
         }
     );
+}
+
+/// Regression (found by the fuzzer): a header prefix held across chunks that the next chunk
+/// turns into garbage is garbage, not a truncated frame, and the counters match the slice
+/// decoder's.
+#[test]
+fn broken_header_prefix_across_chunks_is_garbage() {
+    let fs = frames(1, 0, false, 5);
+    let mut stream = bytes_of(&fs);
+    stream.extend_from_slice(&[0xC0, 0xFF, 0xFE, 0x81, 0x02, 0xF2, 0xD5]);
+    let mut reference = Decoder::new();
+    assert_eq!(decode_stream(&stream, &mut reference), fs);
+    assert_eq!(reference.stats().truncated, 0);
+    for chunk in 1..stream.len() {
+        let chunks: Vec<&[u8]> = stream.chunks(chunk).collect();
+        let (got, sd) = feed_chunks(&chunks);
+        assert_eq!(got, fs, "chunk {chunk}");
+        assert_eq!(sd.stats(), reference.stats(), "chunk {chunk}");
+    }
+}
+
+/// Regression (found by the fuzzer): the same when the bytes that break the prefix come in a
+/// chunk too short to complete the header.
+#[test]
+fn broken_header_prefix_in_a_short_chunk_is_garbage() {
+    let stream = [0xFE, 0x81, 0x94, 0x00];
+    for a in [1, 2] {
+        let (got, sd) = feed_chunks(&[&stream[..a], &stream[a..3], &stream[3..]]);
+        assert!(got.is_empty());
+        assert_eq!(
+            (sd.stats().truncated, sd.stats().bytes_skipped),
+            (0, 4),
+            "split {a}"
+        );
+        let (_, sd) = feed_chunks(&[&stream[..a], &stream[a..3]]);
+        assert_eq!(
+            (sd.stats().truncated, sd.stats().bytes_skipped),
+            (0, 3),
+            "split {a}"
+        );
+    }
+    // A prefix that is still possible when the stream ends is a truncated frame.
+    let (_, sd) = feed_chunks(&[&stream[..1], &stream[1..2]]);
+    assert_eq!((sd.stats().truncated, sd.stats().bytes_skipped), (1, 2));
 }
