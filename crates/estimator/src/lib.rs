@@ -5,9 +5,22 @@
 //! maximum-likelihood fusion, corrected where the paper is wrong), beside the baselines the paper
 //! compares against and a Kalman filter.
 
+pub mod allan;
+pub mod channels;
 pub mod error;
 pub mod estimate;
 pub mod kalman;
+pub mod laws;
+pub mod methods;
+pub mod ml;
+pub mod output;
+pub mod settings;
+pub mod window;
 
 pub use error::EstimatorError;
 pub use estimate::{ChannelResult, ChannelStatus, Fused, RateEstimator, WindowEstimate};
+pub use laws::ErrorLaw;
+pub use methods::{Method, build};
+pub use output::EstimatesWriter;
+pub use settings::EstimatorSettings;
+pub use window::run_windows;

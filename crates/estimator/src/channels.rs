@@ -1,0 +1,249 @@
+//! Channel models: how each sensor's raw output maps to a rate, with the variance of that rate
+//! and its sensitivity to each per-run bias (method.md, "What each channel gives").
+//!
+//! - Gyro: `y = M_g·ω/u + b0 + b + n` ⇒ `ω = u·(ŷ − b0)/M_g`, `ŷ` the window's location fit.
+//! - Tangential accelerometer: `ω̄_n = ω̃_{n−1} + g/(M_τ·K_τ·r) · ∫ (â − b0) dt / M_osc`, the
+//!   integral taken from the previous window's midpoint to this one's (so that it is the change
+//!   of the window-average rate, exact for a constant angular acceleration) as `D·â`, with `â`
+//!   the location fit of the samples in that span and `D` the midpoint spacing. Re-anchored each
+//!   window to the previous fused rate `ω̃_{n−1}`, whose uncertainty and bias sensitivities it
+//!   inherits; without a previous fused rate it is not used.
+//! - Centripetal accelerometer: `ω = sign(ω̃)·√(g·(â − b0)/(M_c·K_c·r))`, delta-method variance
+//!   `(g/(2·M_c·K_c·r·|ω|))²·var(â)`. `â − b0 ≤ 0`, or `ω²` not significantly above zero
+//!   (fewer than `centripetal_min_snr` standard uncertainties, bias included), rejects the channel:
+//!   there the square root is strongly non-linear, the delta method fails and the estimate is
+//!   biased upwards, while the channel's information about `ω` (`∝ ω²`) vanishes anyway. The sign
+//!   comes from the other channels of the same window, else from the previous fused rate.
+//! - Encoder: the systematic error `Δα0` is removed by interpolating the table at the read angle
+//!   (the error is far below the table's angle step, so reading it at the read rather than the true
+//!   angle changes nothing), the angles are unwrapped across 2π, and the rate is the slope of an
+//!   ML straight-line fit of angle against time with the random error's law (the mixture, each
+//!   component widened by the quantisation variance `q²/12`, `q = 2π/counts_per_turn`). Angle
+//!   errors are i.i.d., so fitting the angles (rather than differencing them, which makes the
+//!   differences MA(1)-correlated) is efficient: Gaussian errors give `var = σ²/Σ(t−t̄)² ≈
+//!   12σ²/(N·W²)`, against `2σ²/W²` for the end-to-end difference `(α_N − α_1)/W`. The slope of a
+//!   least-squares line through a quadratic angle is the rate at the window's centre, which is the
+//!   window-average rate for a constant acceleration. The slope is divided by `M_osc`.
+//!
+//! Clock: the `t` column is the device clock, nominal period `T0`; a rate computed from it is
+//! `M_osc` times the true rate (the bench's contract with the simulator), so the rates that use time
+//! (tangential, encoder) are divided by `M_osc`. The gyro and the centripetal accelerometer do not
+//! use time.
+
+use std::f64::consts::{PI, TAU};
+
+use ratebench_core::config::{BiasModel, EncoderModel, SensorModel, Sigma, SystematicTable};
+
+use crate::laws::ErrorLaw;
+use crate::ml::{LocationFit, MlSettings, fit_line, fit_location};
+
+/// Which flavour of per-channel estimate a method uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Flavour {
+    /// Maximum likelihood with the law the bias model implies; per-run bias added as `d_res²/3`.
+    Ml,
+    /// Gaussian least squares (sample mean / LS line) with the plain variance; per-run bias added.
+    LeastSquares,
+    /// The paper read literally: erf-law ML with the bias drawn per sample, the uncertainty the
+    /// noise's `σ̂/√N`, no bias term.
+    Paper,
+}
+
+/// Index of each per-run bias source in a sensitivity vector.
+pub const BIAS_GYRO: usize = 0;
+/// The tangential accelerometer's bias.
+pub const BIAS_TANGENTIAL: usize = 1;
+/// The centripetal accelerometer's bias.
+pub const BIAS_CENTRIPETAL: usize = 2;
+
+/// A channel's rate over a window, before fusion.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RateEst {
+    /// Rate, rad/s.
+    pub omega: f64,
+    /// Variance from the window's random errors, (rad/s)².
+    pub v_noise: f64,
+    /// Rate error per unit of each per-run bias (channel unit), see [`BIAS_GYRO`].
+    pub sens: [f64; 3],
+    /// Samples used.
+    pub n: usize,
+    /// Solver iterations.
+    pub iterations: u32,
+    /// Whether the solver converged.
+    pub converged: bool,
+}
+
+impl RateEst {
+    /// Total variance with per-run bias variances `bias_var` (channel unit²).
+    pub fn total_variance(&self, bias_var: &[f64; 3]) -> f64 {
+        self.v_noise
+            + self
+                .sens
+                .iter()
+                .zip(bias_var)
+                .map(|(s, v)| s * s * v)
+                .sum::<f64>()
+    }
+}
+
+/// A gyro or accelerometer's error model, ready to fit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SensorChannel {
+    /// Scale factor `M`.
+    pub scale: f64,
+    /// Nominal bias `b0`.
+    pub bias: f64,
+    /// `d_res`.
+    pub d_res: f64,
+    /// Bias model.
+    pub bias_model: BiasModel,
+    /// Sigma, or `None` to estimate it.
+    pub sigma: Option<f64>,
+}
+
+impl SensorChannel {
+    /// From the config's model.
+    pub fn from_model(m: &SensorModel) -> Self {
+        SensorChannel {
+            scale: m.scale,
+            bias: m.bias,
+            d_res: m.residual_bias_range(),
+            bias_model: m.bias_model,
+            sigma: match m.sigma {
+                Some(Sigma::Fixed(s)) => Some(s),
+                _ => None,
+            },
+        }
+    }
+
+    /// The variance of the per-run bias the flavour adds (channel unit²).
+    pub fn bias_variance(&self, flavour: Flavour) -> f64 {
+        match (flavour, self.bias_model) {
+            (Flavour::Paper, _) | (_, BiasModel::PerSample) => 0.0,
+            (_, BiasModel::PerRun) => self.d_res * self.d_res / 3.0,
+        }
+    }
+
+    /// Fits the location of `y` minus the nominal bias (channel unit).
+    pub fn fit(&self, y: &[f64], flavour: Flavour, ml: &MlSettings) -> LocationFit {
+        let est = self.sigma.is_none();
+        let n = y.len() as f64;
+        // With sigma estimated, the start law's sigma is a placeholder the solver replaces.
+        let s = self.sigma.unwrap_or(1.0);
+        let per_sample = self.bias_model == BiasModel::PerSample;
+        let gaussian = ErrorLaw::gaussian(s);
+        let erf = ErrorLaw::erf(self.d_res, s);
+        let mut fit = match flavour {
+            Flavour::Ml if per_sample => {
+                fit_location(&erf.or(gaussian).unwrap_or(PLACEHOLDER), y, est, ml)
+            }
+            Flavour::Ml => fit_location(&gaussian.unwrap_or(PLACEHOLDER), y, est, ml),
+            Flavour::LeastSquares => {
+                let mut f = fit_location(&gaussian.unwrap_or(PLACEHOLDER), y, est, ml);
+                if per_sample && !est {
+                    // The plain variance of the erf law: σ² + d²/3 per sample.
+                    f.variance = (s * s + self.d_res * self.d_res / 3.0) / n;
+                }
+                f
+            }
+            Flavour::Paper => {
+                let mut f = fit_location(&erf.or(gaussian).unwrap_or(PLACEHOLDER), y, est, ml);
+                f.variance = f.sigma * f.sigma / n;
+                f
+            }
+        };
+        fit.location -= self.bias;
+        fit
+    }
+}
+
+const PLACEHOLDER: ErrorLaw = ErrorLaw::Gaussian(crate::laws::Gaussian { sigma: 1.0 });
+
+/// The encoder's error model, ready to fit.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EncoderChannel {
+    law: ErrorLaw,
+    estimate_sigma: bool,
+    table: Option<SystematicTable>,
+}
+
+impl EncoderChannel {
+    /// From the config's model and systematic table.
+    pub fn from_model(m: &EncoderModel, table: Option<&SystematicTable>) -> Option<Self> {
+        let q2 = m
+            .counts_per_turn
+            .map(|c| {
+                let q = TAU / c as f64;
+                q * q / 12.0
+            })
+            .unwrap_or(0.0);
+        let (law, estimate_sigma) = if !m.mixture.is_empty() {
+            let comps: Vec<_> = m
+                .mixture
+                .iter()
+                .map(|c| (c.weight, c.mean, (c.sigma * c.sigma + q2).sqrt()))
+                .collect();
+            (ErrorLaw::mixture(&comps)?, false)
+        } else {
+            match m.sigma? {
+                Sigma::Fixed(s) => (ErrorLaw::gaussian((s * s + q2).sqrt())?, false),
+                Sigma::Estimate => (PLACEHOLDER, true),
+            }
+        };
+        Some(EncoderChannel {
+            law,
+            estimate_sigma,
+            table: table.cloned(),
+        })
+    }
+
+    /// The random error's law (quantisation included).
+    pub fn law(&self) -> &ErrorLaw {
+        &self.law
+    }
+
+    /// Removes the systematic error and unwraps `angles` (rad, as read) in place.
+    pub fn correct(&self, angles: &mut [f64]) {
+        let mut prev: Option<(f64, f64)> = None; // (raw, unwrapped)
+        for a in angles.iter_mut() {
+            let raw = *a;
+            let unwrapped = match prev {
+                Some((pr, pu)) => pu + ((raw - pr) + PI).rem_euclid(TAU) - PI,
+                None => raw,
+            };
+            prev = Some((raw, unwrapped));
+            let sys = self.table.as_ref().map_or(0.0, |t| t.error_at(raw));
+            *a = unwrapped - sys;
+        }
+    }
+
+    /// The rate from corrected, unwrapped angles `alpha` at device times `t`.
+    pub fn rate(
+        &self,
+        t: &[f64],
+        alpha: &[f64],
+        flavour: Flavour,
+        ml: &MlSettings,
+        osc: f64,
+    ) -> RateEst {
+        let f = match flavour {
+            Flavour::LeastSquares => {
+                let g = if self.estimate_sigma {
+                    PLACEHOLDER
+                } else {
+                    ErrorLaw::gaussian(self.law.variance().sqrt()).unwrap_or(PLACEHOLDER)
+                };
+                fit_line(&g, t, alpha, self.estimate_sigma, ml)
+            }
+            _ => fit_line(&self.law, t, alpha, self.estimate_sigma, ml),
+        };
+        RateEst {
+            omega: f.slope / osc,
+            v_noise: f.slope_variance / (osc * osc),
+            sens: [0.0; 3],
+            n: t.len(),
+            iterations: f.iterations,
+            converged: f.converged,
+        }
+    }
+}

@@ -1,0 +1,604 @@
+//! The estimation methods, selectable by name, and the fusion estimator behind all but `kalman`.
+//!
+//! | method      | per-channel estimate                       | channel variance                 | fusion |
+//! |-------------|--------------------------------------------|----------------------------------|--------|
+//! | `ml`        | ML with the law the bias model implies     | `1/I_obs` + `d_res²/3` (per-run) | inverse variance (eq. 42) |
+//! | `ml-paper`  | erf-law ML, bias drawn per sample (eq. 29) | `σ̂²/N` (the noise's)            | inverse variance |
+//! | `mean`      | Gaussian least squares                     | plain + `d_res²/3` (per-run)     | arithmetic mean (Fig. 7) |
+//! | `switching` | Gaussian least squares                     | plain + `d_res²/3` (per-run)     | one channel by rate range (Fig. 8) |
+//! | `ivw`       | Gaussian least squares                     | plain + `d_res²/3` (per-run)     | inverse variance |
+//! | `kalman`    | state-space filter (its own module)        | its covariance                   | — |
+//!
+//! Bias models (per channel): with `per-run` (one bias for the whole run, the default) the
+//! window's samples share one bias, so the within-window law is the noise's (Gaussian) and the
+//! residual bias adds `d_res²/3` to the channel's variance; with `per-sample` (the paper's
+//! reading) the bias is i.i.d. per sample, the within-window law is the erf law with `d = d_res`
+//! and nothing is added.
+//!
+//! The fused uncertainty is that of the linear combination actually formed: the weighted noise
+//! variances plus, for each per-run bias, the square of the fused rate's total sensitivity to it
+//! times its variance. The sensitivities are tracked through the tangential channel's re-anchoring
+//! (its estimate carries the previous fused rate's bias errors), so the correlation this creates
+//! with the gyro's and the accelerometers' persistent biases is counted, not assumed away. (The
+//! weak negative correlation between consecutive windows' encoder rates, through the shared angle
+//! noise, is not modelled.) `ml-paper` reports the paper's `(Σ p_k)^(-1/2)`.
+
+use std::fmt;
+use std::str::FromStr;
+
+use ratebench_core::{BenchConfig, Channel, SampleRow};
+
+use crate::channels::{
+    BIAS_CENTRIPETAL, BIAS_GYRO, BIAS_TANGENTIAL, EncoderChannel, Flavour, RateEst, SensorChannel,
+};
+use crate::settings::EstimatorSettings;
+use crate::{ChannelResult, ChannelStatus, EstimatorError, Fused, RateEstimator, WindowEstimate};
+
+/// An estimation method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Method {
+    /// Per-channel ML, inverse-variance fusion, honest channel variances.
+    Ml,
+    /// The paper read literally (over-confident with a per-run bias).
+    MlPaper,
+    /// Arithmetic mean of the channel estimates.
+    Mean,
+    /// One channel chosen by rate range.
+    Switching,
+    /// Gaussian inverse-variance least squares.
+    Ivw,
+    /// The Kalman filter.
+    Kalman,
+}
+
+impl Method {
+    /// Every method, in the order `compare` reports them.
+    pub const ALL: [Method; 6] = [
+        Method::Ml,
+        Method::MlPaper,
+        Method::Mean,
+        Method::Switching,
+        Method::Ivw,
+        Method::Kalman,
+    ];
+
+    /// The method's name on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Ml => "ml",
+            Method::MlPaper => "ml-paper",
+            Method::Mean => "mean",
+            Method::Switching => "switching",
+            Method::Ivw => "ivw",
+            Method::Kalman => "kalman",
+        }
+    }
+}
+
+impl fmt::Display for Method {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// An unknown method name.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown method `{0}`: expected one of ml, ml-paper, mean, switching, ivw, kalman")]
+pub struct UnknownMethod(pub String);
+
+impl FromStr for Method {
+    type Err = UnknownMethod;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Method::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| UnknownMethod(s.to_string()))
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for Method {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+/// Builds `method` for the bench `config` (its `[estimator]` section included).
+pub fn build(
+    method: Method,
+    config: &BenchConfig,
+) -> Result<Box<dyn RateEstimator>, EstimatorError> {
+    match method {
+        Method::Kalman => crate::kalman::build(config),
+        m => Ok(Box::new(FusionEstimator::new(m, config)?)),
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Anchor {
+    t_end: f64,
+    mid: f64,
+    omega: f64,
+    v_noise: f64,
+    beta: [f64; 3],
+}
+
+/// The estimator behind `ml`, `ml-paper`, `mean`, `switching` and `ivw`.
+#[derive(Debug, Clone)]
+pub struct FusionEstimator {
+    method: Method,
+    flavour: Flavour,
+    settings: EstimatorSettings,
+    /// (model, rad/s per channel unit)
+    gyro: Option<(SensorChannel, f64)>,
+    /// (model, rad/s per (g·s): g/(M·K·r)/M_osc)
+    tangential: Option<(SensorChannel, f64)>,
+    /// (model, rad²/s² per g: g/(M·K·r))
+    centripetal: Option<(SensorChannel, f64)>,
+    encoder: Option<EncoderChannel>,
+    osc: f64,
+    bias_var: [f64; 3],
+    anchor: Option<Anchor>,
+    carry: Vec<f64>,
+    next_carry: Vec<f64>,
+    buf_t: Vec<f64>,
+    buf_y: Vec<f64>,
+}
+
+impl FusionEstimator {
+    /// The estimator for `method` (any but `kalman`) on `config`.
+    pub fn new(method: Method, config: &BenchConfig) -> Result<Self, EstimatorError> {
+        let flavour = match method {
+            Method::Ml => Flavour::Ml,
+            Method::MlPaper => Flavour::Paper,
+            Method::Mean | Method::Switching | Method::Ivw => Flavour::LeastSquares,
+            Method::Kalman => {
+                return Err(EstimatorError::Input(
+                    "the fusion estimator does not implement `kalman`".into(),
+                ));
+            }
+        };
+        let settings = EstimatorSettings::from_config(config)?;
+        let ch = &config.channels;
+        let gr = config.g_m_s2 / config.radius_m;
+        let osc = config.oscillator_scale;
+        let gyro = ch.gyro.as_ref().map(|m| {
+            let c = SensorChannel::from_model(m);
+            let k = m.unit().to_rad_per_s() / c.scale;
+            (c, k)
+        });
+        let tangential = ch.tangential.as_ref().map(|m| {
+            let c = SensorChannel::from_model(m);
+            let k = gr / (c.scale * m.mount_factor()) / osc;
+            (c, k)
+        });
+        let centripetal = ch.centripetal.as_ref().map(|m| {
+            let c = SensorChannel::from_model(m);
+            let k = gr / (c.scale * m.mount_factor());
+            (c, k)
+        });
+        let encoder = match ch.encoder.as_ref() {
+            None => None,
+            Some(m) => Some(
+                EncoderChannel::from_model(m, config.encoder_systematic.as_ref()).ok_or_else(
+                    || {
+                        EstimatorError::Input(format!(
+                            "{}: `channels.encoder` has neither a valid mixture nor a sigma",
+                            config.file
+                        ))
+                    },
+                )?,
+            ),
+        };
+        let bv = |c: &Option<(SensorChannel, f64)>| {
+            c.as_ref().map_or(0.0, |(c, _)| c.bias_variance(flavour))
+        };
+        let bias_var = [bv(&gyro), bv(&tangential), bv(&centripetal)];
+        Ok(FusionEstimator {
+            method,
+            flavour,
+            settings,
+            gyro,
+            tangential,
+            centripetal,
+            encoder,
+            osc,
+            bias_var,
+            anchor: None,
+            carry: Vec::new(),
+            next_carry: Vec::new(),
+            buf_t: Vec::new(),
+            buf_y: Vec::new(),
+        })
+    }
+
+    /// The per-run bias variances in force, channel unit² (gyro, tangential, centripetal).
+    pub fn bias_variances(&self) -> [f64; 3] {
+        self.bias_var
+    }
+
+    fn configured(&self, c: Channel) -> bool {
+        match c {
+            Channel::Gyro => self.gyro.is_some(),
+            Channel::Tangential => self.tangential.is_some(),
+            Channel::Centripetal => self.centripetal.is_some(),
+            Channel::Encoder => self.encoder.is_some(),
+        }
+    }
+
+    fn min_n(&self, at_least: usize) -> usize {
+        self.settings.min_samples.max(at_least)
+    }
+
+    fn collect(&mut self, rows: &[SampleRow], c: Channel) {
+        self.buf_t.clear();
+        self.buf_y.clear();
+        for r in rows {
+            if let Some(v) = r.get(c) {
+                self.buf_t.push(r.t);
+                self.buf_y.push(v);
+            }
+        }
+    }
+}
+
+fn result(channel: Channel, status: ChannelStatus) -> ChannelResult {
+    ChannelResult {
+        channel,
+        omega: 0.0,
+        u: f64::INFINITY,
+        weight: 0.0,
+        n: 0,
+        iterations: 0,
+        converged: true,
+        status,
+    }
+}
+
+fn not_converged(e: &RateEst) -> ChannelStatus {
+    ChannelStatus::Rejected(format!(
+        "the ML fit did not converge ({} iterations)",
+        e.iterations
+    ))
+}
+
+impl RateEstimator for FusionEstimator {
+    fn name(&self) -> &'static str {
+        self.method.name()
+    }
+
+    fn estimate(&mut self, t_start: f64, t_end: f64, rows: &[SampleRow]) -> WindowEstimate {
+        let mid = 0.5 * (t_start + t_end);
+        let ml = self.settings.ml;
+        let flavour = self.flavour;
+        let width = (t_end - t_start).abs().max(f64::MIN_POSITIVE);
+        let anchor = self
+            .anchor
+            .filter(|a| (t_start - a.t_end).abs() <= 1e-6 * width && mid > a.mid);
+        let mut out: [Option<ChannelResult>; 4] = Default::default();
+        let mut ests: [Option<RateEst>; 4] = [None; 4];
+        for c in Channel::ALL {
+            if self.configured(c) {
+                out[c.index()] = Some(result(c, ChannelStatus::Missing));
+            }
+        }
+        let set = |out: &mut [Option<ChannelResult>; 4],
+                   ests: &mut [Option<RateEst>; 4],
+                   c: Channel,
+                   e: RateEst,
+                   status: ChannelStatus,
+                   bias_var: &[f64; 3]| {
+            let r = ChannelResult {
+                channel: c,
+                omega: if e.omega.is_finite() { e.omega } else { 0.0 },
+                u: e.total_variance(bias_var).sqrt(),
+                weight: 0.0,
+                n: e.n,
+                iterations: e.iterations,
+                converged: e.converged,
+                status: status.clone(),
+            };
+            if status == ChannelStatus::Used {
+                ests[c.index()] = Some(e);
+            }
+            out[c.index()] = Some(r);
+        };
+        let bias_var = self.bias_var;
+
+        // Gyro.
+        if let Some((ch, k)) = self.gyro {
+            self.collect(rows, Channel::Gyro);
+            let need = self.min_n(if ch.sigma.is_none() { 2 } else { 1 });
+            if self.buf_y.len() >= need {
+                let f = ch.fit(&self.buf_y, flavour, &ml);
+                let mut sens = [0.0; 3];
+                sens[BIAS_GYRO] = k;
+                let e = RateEst {
+                    omega: f.location * k,
+                    v_noise: f.variance * k * k,
+                    sens,
+                    n: self.buf_y.len(),
+                    iterations: f.iterations,
+                    converged: f.converged,
+                };
+                let st = if f.converged {
+                    ChannelStatus::Used
+                } else {
+                    not_converged(&e)
+                };
+                set(&mut out, &mut ests, Channel::Gyro, e, st, &bias_var);
+            } else if let Some(r) = out[Channel::Gyro.index()].as_mut() {
+                r.n = self.buf_y.len();
+            }
+        }
+
+        // Encoder.
+        if let Some(enc) = self.encoder.take() {
+            self.collect(rows, Channel::Encoder);
+            let need = self.min_n(3);
+            if self.buf_y.len() >= need {
+                enc.correct(&mut self.buf_y);
+                let e = enc.rate(&self.buf_t, &self.buf_y, flavour, &ml, self.osc);
+                let st = if e.converged {
+                    ChannelStatus::Used
+                } else {
+                    not_converged(&e)
+                };
+                set(&mut out, &mut ests, Channel::Encoder, e, st, &bias_var);
+            } else if let Some(r) = out[Channel::Encoder.index()].as_mut() {
+                r.n = self.buf_y.len();
+            }
+            self.encoder = Some(enc);
+        }
+
+        // Tangential: samples from the previous window's midpoint to this one's.
+        if let Some((ch, k)) = self.tangential {
+            self.collect(rows, Channel::Tangential);
+            let mut span = std::mem::take(&mut self.carry);
+            if anchor.is_none() {
+                span.clear();
+            }
+            self.next_carry.clear();
+            for (t, y) in self.buf_t.iter().zip(&self.buf_y) {
+                if *t < mid {
+                    span.push(*y);
+                } else {
+                    self.next_carry.push(*y);
+                }
+            }
+            let need = self.min_n(if ch.sigma.is_none() { 2 } else { 1 });
+            match anchor {
+                _ if span.len() < need => {
+                    if let Some(r) = out[Channel::Tangential.index()].as_mut() {
+                        r.n = span.len();
+                    }
+                }
+                None => {
+                    if let Some(r) = out[Channel::Tangential.index()].as_mut() {
+                        r.n = span.len();
+                        r.status = ChannelStatus::Rejected(
+                            "no previous fused rate to re-anchor the integral to".into(),
+                        );
+                    }
+                }
+                Some(a) => {
+                    let f = ch.fit(&span, flavour, &ml);
+                    let cd = k * (mid - a.mid);
+                    let mut sens = a.beta;
+                    sens[BIAS_TANGENTIAL] += cd;
+                    let e = RateEst {
+                        omega: a.omega + f.location * cd,
+                        v_noise: a.v_noise + f.variance * cd * cd,
+                        sens,
+                        n: span.len(),
+                        iterations: f.iterations,
+                        converged: f.converged,
+                    };
+                    let st = if f.converged {
+                        ChannelStatus::Used
+                    } else {
+                        not_converged(&e)
+                    };
+                    set(&mut out, &mut ests, Channel::Tangential, e, st, &bias_var);
+                }
+            }
+            span.clear();
+            self.carry = span;
+            std::mem::swap(&mut self.carry, &mut self.next_carry);
+        }
+
+        // Centripetal: |ω| from ω², the sign from the others.
+        if let Some((ch, k)) = self.centripetal {
+            self.collect(rows, Channel::Centripetal);
+            let need = self.min_n(if ch.sigma.is_none() { 2 } else { 1 });
+            if self.buf_y.len() >= need {
+                let f = ch.fit(&self.buf_y, flavour, &ml);
+                let n = self.buf_y.len();
+                let x = f.location * k;
+                let sd = (f.variance + bias_var[BIAS_CENTRIPETAL]).sqrt() * k;
+                let sign = {
+                    let (mut sp, mut spw) = (0.0, 0.0);
+                    for e in ests.iter().flatten() {
+                        let p = 1.0 / e.total_variance(&bias_var);
+                        if p.is_finite() {
+                            sp += p;
+                            spw += p * e.omega;
+                        }
+                    }
+                    if sp > 0.0 {
+                        Some(if spw < 0.0 { -1.0 } else { 1.0 })
+                    } else {
+                        anchor.map(|a| if a.omega < 0.0 { -1.0 } else { 1.0 })
+                    }
+                };
+                let snr = self.settings.centripetal_min_snr;
+                let reject = |why: String| ChannelResult {
+                    n,
+                    iterations: f.iterations,
+                    converged: f.converged,
+                    ..result(Channel::Centripetal, ChannelStatus::Rejected(why))
+                };
+                if !f.converged {
+                    out[Channel::Centripetal.index()] = Some(reject(format!(
+                        "the ML fit did not converge ({} iterations)",
+                        f.iterations
+                    )));
+                } else if !(x > snr * sd) {
+                    out[Channel::Centripetal.index()] = Some(reject(format!(
+                        "ω² = {x:.3e} ± {sd:.3e} rad²/s² is not {snr} standard uncertainties above 0: the rate is too low for the centripetal accelerometer"
+                    )));
+                } else if let Some(sign) = sign {
+                    let w = x.sqrt();
+                    let dw = sign * k / (2.0 * w);
+                    let mut sens = [0.0; 3];
+                    sens[BIAS_CENTRIPETAL] = dw;
+                    let e = RateEst {
+                        omega: sign * w,
+                        v_noise: f.variance * dw * dw,
+                        sens,
+                        n,
+                        iterations: f.iterations,
+                        converged: true,
+                    };
+                    set(
+                        &mut out,
+                        &mut ests,
+                        Channel::Centripetal,
+                        e,
+                        ChannelStatus::Used,
+                        &bias_var,
+                    );
+                } else {
+                    out[Channel::Centripetal.index()] = Some(reject(
+                        "no sign: the centripetal accelerometer gives |ω| only and no other channel or previous window gives the sign".into(),
+                    ));
+                }
+            } else if let Some(r) = out[Channel::Centripetal.index()].as_mut() {
+                r.n = self.buf_y.len();
+            }
+        }
+
+        // A used channel must have a finite, positive variance.
+        for c in Channel::ALL {
+            if let Some(e) = ests[c.index()] {
+                let v = e.total_variance(&bias_var);
+                if !(v.is_finite() && v > 0.0) {
+                    ests[c.index()] = None;
+                    if let Some(r) = out[c.index()].as_mut() {
+                        r.status = ChannelStatus::Rejected(format!("variance {v} is not usable"));
+                    }
+                }
+            }
+        }
+
+        // Weights.
+        let mut w = [0.0; 4];
+        match self.method {
+            Method::Mean => {
+                let k = ests.iter().flatten().count() as f64;
+                for c in Channel::ALL {
+                    if ests[c.index()].is_some() {
+                        w[c.index()] = 1.0 / k;
+                    }
+                }
+            }
+            Method::Switching => {
+                let rate = anchor.map(|a| a.omega.abs()).or_else(|| {
+                    let (mut sp, mut spw) = (0.0, 0.0);
+                    for e in ests.iter().flatten() {
+                        let p = 1.0 / e.total_variance(&bias_var);
+                        sp += p;
+                        spw += p * e.omega;
+                    }
+                    (sp > 0.0).then(|| (spw / sp).abs())
+                });
+                if let Some(rate) = rate {
+                    let ranges = &self.settings.switching.ranges;
+                    let i = ranges
+                        .iter()
+                        .position(|r| r.below_rad_s.is_none_or(|b| rate < b))
+                        .unwrap_or(ranges.len().saturating_sub(1));
+                    let mut order: Vec<usize> = (0..ranges.len()).collect();
+                    order.sort_by_key(|&j| (j.abs_diff(i), j));
+                    if let Some(c) = order
+                        .into_iter()
+                        .map(|j| ranges[j].channel)
+                        .find(|c| ests[c.index()].is_some())
+                    {
+                        w[c.index()] = 1.0;
+                    }
+                }
+                for c in Channel::ALL {
+                    if ests[c.index()].is_some() && w[c.index()] == 0.0 {
+                        ests[c.index()] = None;
+                        if let Some(r) = out[c.index()].as_mut() {
+                            r.status = ChannelStatus::Rejected(
+                                "not the channel the switching method selects at this rate".into(),
+                            );
+                        }
+                    }
+                }
+            }
+            _ => {
+                let mut sp = 0.0;
+                for c in Channel::ALL {
+                    if let Some(e) = ests[c.index()] {
+                        let p = 1.0 / e.total_variance(&bias_var);
+                        w[c.index()] = p;
+                        sp += p;
+                    }
+                }
+                for x in w.iter_mut() {
+                    *x /= sp;
+                }
+            }
+        }
+
+        // Fusion.
+        let mut fused = None;
+        if ests.iter().any(Option::is_some) {
+            let (mut omega, mut v, mut beta) = (0.0, 0.0, [0.0; 3]);
+            for c in Channel::ALL {
+                if let Some(e) = ests[c.index()] {
+                    let wc = w[c.index()];
+                    omega += wc * e.omega;
+                    v += wc * wc * e.v_noise;
+                    for (b, s) in beta.iter_mut().zip(e.sens) {
+                        *b += wc * s;
+                    }
+                    if let Some(r) = out[c.index()].as_mut() {
+                        r.weight = wc;
+                    }
+                }
+            }
+            let u2 = v + beta
+                .iter()
+                .zip(bias_var)
+                .map(|(b, bv)| b * b * bv)
+                .sum::<f64>();
+            if omega.is_finite() && u2.is_finite() {
+                fused = Some(Fused {
+                    omega,
+                    u: u2.sqrt(),
+                });
+                self.anchor = Some(Anchor {
+                    t_end,
+                    mid,
+                    omega,
+                    v_noise: v,
+                    beta,
+                });
+            }
+        }
+        if fused.is_none() {
+            self.anchor = None;
+        }
+        WindowEstimate {
+            t_start,
+            t_end,
+            fused,
+            channels: out,
+        }
+    }
+}

@@ -1,0 +1,405 @@
+//! Maximum-likelihood fits over one window (eq. 29–37): a location with the noise sigma fixed or
+//! estimated jointly, and a straight line (the encoder's angle against time).
+//!
+//! Solvers:
+//! - Gaussian: closed form (mean, or least squares).
+//! - Location, sigma fixed: safeguarded Newton on the score. The score of a log-concave law
+//!   (Gaussian, erf law) decreases, so the root is kept in a bracket and a Newton step that
+//!   leaves it, or a non-negative curvature, falls back to bisection; a mixture is not
+//!   log-concave, and the same scheme converges to a local maximum next to the start.
+//! - Location and sigma (erf law): the profile likelihood in `ln σ` by golden-section search
+//!   from eq. 32's start, the location re-solved (warm) at each `σ`; a maximum on the search's
+//!   bound is reported as not converged.
+//! - Line (mixture errors): Newton on `(intercept, slope)` with backtracking, falling back to
+//!   Fisher scoring where the observed information is not positive definite.
+//!
+//! The variance of each estimate is the inverse of the observed information at the maximum
+//! (for the joint fit, the location's element of the inverse 2×2 information).
+
+use crate::laws::ErrorLaw;
+
+/// Solver settings (`[estimator.ml]`).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MlSettings {
+    /// Newton / search iteration limit (>= 1).
+    pub max_iterations: u32,
+    /// Convergence tolerance, relative to the law's standard deviation (0 < tol < 0.1).
+    pub tolerance: f64,
+}
+
+impl Default for MlSettings {
+    fn default() -> Self {
+        MlSettings {
+            max_iterations: 60,
+            tolerance: 1e-9,
+        }
+    }
+}
+
+/// A fitted location.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LocationFit {
+    /// The location estimate (channel unit).
+    pub location: f64,
+    /// Variance of the estimate from the observed information (channel unit²).
+    pub variance: f64,
+    /// The noise sigma used (fixed) or estimated.
+    pub sigma: f64,
+    /// Iterations (0 for a closed form).
+    pub iterations: u32,
+    /// Whether the solver converged.
+    pub converged: bool,
+}
+
+/// A fitted line `y = a + b·(t − t̄)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LineFit {
+    /// The slope `b`.
+    pub slope: f64,
+    /// Variance of the slope from the observed information.
+    pub slope_variance: f64,
+    /// The value at `t̄`.
+    pub intercept: f64,
+    /// The noise sigma used or estimated (a mixture's standard deviation).
+    pub sigma: f64,
+    /// Iterations (0 for a closed form).
+    pub iterations: u32,
+    /// Whether the solver converged.
+    pub converged: bool,
+}
+
+fn mean_var(y: &[f64]) -> (f64, f64) {
+    let n = y.len() as f64;
+    let m = y.iter().sum::<f64>() / n;
+    let v = y.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / n;
+    (m, v)
+}
+
+/// `(L, dL/dθ, d²L/dθ²)` of `Σ ln p(y_i − θ)`.
+fn location_terms(law: &ErrorLaw, y: &[f64], theta: f64) -> (f64, f64, f64) {
+    let (mut l, mut g, mut h) = (0.0, 0.0, 0.0);
+    for &v in y {
+        let (lp, s, c) = law.eval(v - theta);
+        l += lp;
+        g -= s;
+        h += c;
+    }
+    (l, g, h)
+}
+
+/// Fits the location of `law` to `y` (at least one sample). With `estimate_sigma`, the noise
+/// sigma is estimated jointly (Gaussian: closed form; erf law: profile search; a mixture keeps
+/// its components). The Gaussian's variance with sigma estimated uses the unbiased `n − 1`.
+pub fn fit_location(
+    law: &ErrorLaw,
+    y: &[f64],
+    estimate_sigma: bool,
+    settings: &MlSettings,
+) -> LocationFit {
+    let n = y.len();
+    if n == 0 {
+        return LocationFit {
+            location: 0.0,
+            variance: f64::INFINITY,
+            sigma: law.sigma(),
+            iterations: 0,
+            converged: false,
+        };
+    }
+    let (m, v) = mean_var(y);
+    match law {
+        ErrorLaw::Gaussian(g) => {
+            let s2 = if estimate_sigma {
+                if n < 2 {
+                    f64::INFINITY
+                } else {
+                    v * n as f64 / (n as f64 - 1.0)
+                }
+            } else {
+                g.sigma * g.sigma
+            };
+            LocationFit {
+                location: m,
+                variance: s2 / n as f64,
+                sigma: s2.sqrt(),
+                iterations: 0,
+                converged: s2.is_finite(),
+            }
+        }
+        ErrorLaw::Erf(l) if estimate_sigma => fit_erf_joint(law, l.d(), y, m, v, settings),
+        _ => fit_location_fixed(law, y, m - law.mean(), settings),
+    }
+}
+
+fn fit_location_fixed(law: &ErrorLaw, y: &[f64], start: f64, settings: &MlSettings) -> LocationFit {
+    let scale = law.variance().sqrt();
+    let tol = settings.tolerance * scale;
+    let (ymin, ymax) = y
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| {
+            (a.min(x), b.max(x))
+        });
+    let mean = law.mean();
+    let spread = law.support_half_width();
+    let mut lo = ymin - mean - spread;
+    let mut hi = ymax - mean + spread;
+    let mut theta = start.clamp(lo, hi);
+    let mut iterations = 0;
+    let mut converged = false;
+    let (mut _l, mut g, mut h) = location_terms(law, y, theta);
+    while iterations < settings.max_iterations {
+        iterations += 1;
+        if g > 0.0 {
+            lo = theta;
+        } else {
+            hi = theta;
+        }
+        let newton = if h < 0.0 { theta - g / h } else { f64::NAN };
+        let next = if newton.is_finite() && newton > lo && newton < hi {
+            newton
+        } else {
+            0.5 * (lo + hi)
+        };
+        let step = next - theta;
+        theta = next;
+        (_l, g, h) = location_terms(law, y, theta);
+        if step.abs() <= tol || hi - lo <= tol || g == 0.0 {
+            converged = true;
+            break;
+        }
+    }
+    let info = -h;
+    let ok = info.is_finite() && info > 0.0;
+    LocationFit {
+        location: theta,
+        variance: if ok { 1.0 / info } else { f64::INFINITY },
+        sigma: law.sigma(),
+        iterations,
+        converged: converged && ok,
+    }
+}
+
+fn fit_erf_joint(
+    law: &ErrorLaw,
+    d: f64,
+    y: &[f64],
+    mean: f64,
+    var: f64,
+    settings: &MlSettings,
+) -> LocationFit {
+    let sd = var.sqrt();
+    let not_converged = |loc: f64, sigma: f64, iterations| LocationFit {
+        location: loc,
+        variance: f64::INFINITY,
+        sigma,
+        iterations,
+        converged: false,
+    };
+    if y.len() < 2 || !(sd > 0.0) {
+        return not_converged(mean, law.sigma(), 0);
+    }
+    // Eq. 32: start from the sample variance, less the bias part d²/3 of the erf law.
+    let s0 = (var - d * d / 3.0).max(0.01 * var).sqrt();
+    let (mut a, mut b) = ((s0 / 30.0).ln(), (3.0 * sd).ln());
+    let mut theta = mean;
+    let mut iterations = 0u32;
+    let profile = |ln_s: f64, theta: &mut f64, it: &mut u32| -> f64 {
+        let Some(l) = law.with_sigma(ln_s.exp()) else {
+            return f64::NEG_INFINITY;
+        };
+        let f = fit_location_fixed(&l, y, *theta, settings);
+        *it += f.iterations;
+        *theta = f.location;
+        location_terms(&l, y, f.location).0
+    };
+    const INV_PHI: f64 = 0.618_033_988_749_894_9;
+    let (lo0, hi0) = (a, b);
+    let mut c = b - INV_PHI * (b - a);
+    let mut e = a + INV_PHI * (b - a);
+    let mut fc = profile(c, &mut theta, &mut iterations);
+    let mut fe = profile(e, &mut theta, &mut iterations);
+    let mut outer = 0;
+    let tol = 1e-7;
+    while b - a > tol && outer < 4 * settings.max_iterations {
+        outer += 1;
+        if fc > fe {
+            b = e;
+            e = c;
+            fe = fc;
+            c = b - INV_PHI * (b - a);
+            fc = profile(c, &mut theta, &mut iterations);
+        } else {
+            a = c;
+            c = e;
+            fc = fe;
+            e = a + INV_PHI * (b - a);
+            fe = profile(e, &mut theta, &mut iterations);
+        }
+    }
+    let ln_s = 0.5 * (a + b);
+    let sigma = ln_s.exp();
+    let Some(l) = law.with_sigma(sigma) else {
+        return not_converged(theta, sigma, iterations);
+    };
+    let fit = fit_location_fixed(&l, y, theta, settings);
+    iterations += fit.iterations;
+    let at_bound = ln_s - lo0 < 1e-3 || hi0 - ln_s < 1e-3;
+    if at_bound || !fit.converged || b - a > tol {
+        return not_converged(fit.location, sigma, iterations);
+    }
+    // The location's element of the inverse observed information in (θ, σ), with the
+    // cross terms by central differences of the analytic θ-derivative and of L.
+    let hs = 1e-4 * sigma;
+    let term = |s: f64, th: f64| {
+        law.with_sigma(s)
+            .map(|l| location_terms(&l, y, th))
+            .unwrap_or((f64::NAN, f64::NAN, f64::NAN))
+    };
+    let (l0, _, h_tt) = term(sigma, fit.location);
+    let (lp, gp, _) = term(sigma + hs, fit.location);
+    let (lm, gm, _) = term(sigma - hs, fit.location);
+    let h_ts = (gp - gm) / (2.0 * hs);
+    let h_ss = (lp - 2.0 * l0 + lm) / (hs * hs);
+    let a_ = -h_tt;
+    let c_ = -h_ss;
+    let info = if c_ > 0.0 { a_ - h_ts * h_ts / c_ } else { a_ };
+    let ok = info.is_finite() && info > 0.0;
+    LocationFit {
+        location: fit.location,
+        variance: if ok { 1.0 / info } else { f64::INFINITY },
+        sigma,
+        iterations,
+        converged: ok,
+    }
+}
+
+/// Fits `y_i = a + b·(t_i − t̄) + e_i`, `e_i ~ law`, to at least two points with distinct `t`.
+/// With `estimate_sigma` and a Gaussian law, sigma is the residual RMS with `n − 2` degrees of
+/// freedom (at least three points are needed).
+pub fn fit_line(
+    law: &ErrorLaw,
+    t: &[f64],
+    y: &[f64],
+    estimate_sigma: bool,
+    settings: &MlSettings,
+) -> LineFit {
+    let n = t.len().min(y.len());
+    let bad = LineFit {
+        slope: 0.0,
+        slope_variance: f64::INFINITY,
+        intercept: 0.0,
+        sigma: law.sigma(),
+        iterations: 0,
+        converged: false,
+    };
+    if n < 2 {
+        return bad;
+    }
+    let nf = n as f64;
+    let tbar = t[..n].iter().sum::<f64>() / nf;
+    let ybar = y[..n].iter().sum::<f64>() / nf;
+    let (mut stt, mut sty) = (0.0, 0.0);
+    for i in 0..n {
+        let tau = t[i] - tbar;
+        stt += tau * tau;
+        sty += tau * (y[i] - ybar);
+    }
+    if !(stt > 0.0) {
+        return bad;
+    }
+    let b_ls = sty / stt;
+    if let ErrorLaw::Gaussian(g) = law {
+        let s2 = if estimate_sigma {
+            if n < 3 {
+                return bad;
+            }
+            let rss: f64 = (0..n)
+                .map(|i| {
+                    let r = y[i] - ybar - b_ls * (t[i] - tbar);
+                    r * r
+                })
+                .sum();
+            rss / (nf - 2.0)
+        } else {
+            g.sigma * g.sigma
+        };
+        return LineFit {
+            slope: b_ls,
+            slope_variance: s2 / stt,
+            intercept: ybar,
+            sigma: s2.sqrt(),
+            iterations: 0,
+            converged: s2.is_finite(),
+        };
+    }
+    // (L, gradient, −Hessian) at (a, b).
+    let terms = |a: f64, b: f64| {
+        let (mut l, mut ga, mut gb, mut haa, mut hab, mut hbb) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        for i in 0..n {
+            let tau = t[i] - tbar;
+            let (lp, s, c) = law.eval(y[i] - a - b * tau);
+            l += lp;
+            ga -= s;
+            gb -= s * tau;
+            haa -= c;
+            hab -= c * tau;
+            hbb -= c * tau * tau;
+        }
+        (l, [ga, gb], [haa, hab, hbb])
+    };
+    let scale = law.variance().sqrt();
+    let tmax = (0..n).map(|i| (t[i] - tbar).abs()).fold(0.0, f64::max);
+    let fisher = 1.0 / law.variance();
+    let (mut a, mut b) = (ybar - law.mean(), b_ls);
+    let (mut l, mut g, mut info) = terms(a, b);
+    let mut iterations = 0;
+    let mut converged = false;
+    while iterations < settings.max_iterations {
+        iterations += 1;
+        let [haa, hab, hbb] = info;
+        let det = haa * hbb - hab * hab;
+        let (da, db) = if haa > 0.0 && det > 0.0 {
+            (
+                (hbb * g[0] - hab * g[1]) / det,
+                (haa * g[1] - hab * g[0]) / det,
+            )
+        } else {
+            // Fisher scoring: expected information J·[[n, 0], [0, Σττ]] (τ is centred).
+            (g[0] / (fisher * nf), g[1] / (fisher * stt))
+        };
+        let mut k = 1.0;
+        let mut accepted = false;
+        for _ in 0..40 {
+            let (na, nb) = (a + k * da, b + k * db);
+            let (nl, ng, ni) = terms(na, nb);
+            if nl >= l {
+                let small = (k * da).abs() <= settings.tolerance * scale
+                    && (k * db).abs() * tmax <= settings.tolerance * scale;
+                (a, b, l, g, info) = (na, nb, nl, ng, ni);
+                accepted = true;
+                converged = small;
+                break;
+            }
+            k *= 0.5;
+        }
+        if !accepted {
+            // No ascent along the step: at the maximum to rounding.
+            converged = true;
+        }
+        if converged {
+            break;
+        }
+    }
+    let [haa, hab, hbb] = info;
+    let det = haa * hbb - hab * hab;
+    let ok = haa > 0.0 && det > 0.0 && det.is_finite();
+    LineFit {
+        slope: b,
+        slope_variance: if ok { haa / det } else { f64::INFINITY },
+        intercept: a,
+        sigma: scale,
+        iterations,
+        converged: converged && ok,
+    }
+}

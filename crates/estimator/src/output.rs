@@ -1,0 +1,74 @@
+//! The estimates CSV.
+//!
+//! Columns: `t_start,t_end,omega,u_omega`, then for every channel in use, in the order gyro,
+//! tangential, centripetal, encoder, `omega_<ch>,u_<ch>,weight_<ch>`. Rates in rad/s, `u` one
+//! standard uncertainty, the used channels' weights sum to 1. A window without an estimate has
+//! empty `omega,u_omega`; a channel left out of a window (missing, rejected, or not selected)
+//! has empty fields. Numbers use Rust's shortest round-trip formatting.
+
+use std::io::Write;
+
+use ratebench_core::Channel;
+
+use crate::{ChannelStatus, WindowEstimate};
+
+/// Writes estimates CSV rows for the channels `channels` (those in use).
+pub struct EstimatesWriter<W: Write> {
+    out: W,
+    channels: Vec<Channel>,
+    line: String,
+}
+
+impl<W: Write> EstimatesWriter<W> {
+    /// Writes the header. `channels` are put in the fixed order whatever order they come in.
+    pub fn new(mut out: W, channels: &[Channel]) -> std::io::Result<Self> {
+        let channels: Vec<Channel> = Channel::ALL
+            .into_iter()
+            .filter(|c| channels.contains(c))
+            .collect();
+        let mut header = String::from("t_start,t_end,omega,u_omega");
+        for c in &channels {
+            let n = c.name();
+            header.push_str(&format!(",omega_{n},u_{n},weight_{n}"));
+        }
+        writeln!(out, "{header}")?;
+        Ok(EstimatesWriter {
+            out,
+            channels,
+            line: String::new(),
+        })
+    }
+
+    /// The channels in the header, in order.
+    pub fn channels(&self) -> &[Channel] {
+        &self.channels
+    }
+
+    /// Writes one window.
+    pub fn write(&mut self, e: &WindowEstimate) -> std::io::Result<()> {
+        use std::fmt::Write as _;
+        self.line.clear();
+        let _ = write!(self.line, "{:?},{:?},", e.t_start, e.t_end);
+        if let Some(f) = e.fused {
+            let _ = write!(self.line, "{:?},{:?}", f.omega, f.u);
+        } else {
+            self.line.push(',');
+        }
+        for c in &self.channels {
+            match e.channel(*c) {
+                Some(r) if r.status == ChannelStatus::Used => {
+                    let _ = write!(self.line, ",{:?},{:?},{:?}", r.omega, r.u, r.weight);
+                }
+                _ => self.line.push_str(",,,"),
+            }
+        }
+        self.line.push('\n');
+        self.out.write_all(self.line.as_bytes())
+    }
+
+    /// Flushes and returns the writer.
+    pub fn finish(mut self) -> std::io::Result<W> {
+        self.out.flush()?;
+        Ok(self.out)
+    }
+}

@@ -1,0 +1,153 @@
+//! The `[estimator]` section of the bench config.
+//!
+//! ```toml
+//! [estimator]
+//! method = "ml"               # ml, ml-paper, mean, switching, ivw, kalman (default ml)
+//! min_samples = 2             # a channel with fewer samples in a window is left out (>= 1)
+//! centripetal_min_snr = 3.0   # the centripetal channel is used only where its ω² estimate
+//!                             # exceeds this many standard uncertainties (> 0)
+//!
+//! [estimator.ml]
+//! max_iterations = 60         # solver iteration limit (>= 1)
+//! tolerance = 1e-9            # convergence, relative to the law's standard deviation
+//!
+//! [estimator.switching]       # Kalikhman's switching method: the first range whose bound
+//! ranges = [                  # exceeds |ω| (previous window's) gives the channel
+//!   { channel = "gyro", below_rad_s = 0.1 },
+//!   { channel = "encoder" },  # the last range has no bound
+//! ]
+//!
+//! [estimator.kalman]          # parsed by the Kalman filter (see its module)
+//! ```
+
+use ratebench_core::config::{Checker, parse_section};
+use ratebench_core::{BenchConfig, Channel};
+use serde::Deserialize;
+
+use crate::EstimatorError;
+use crate::methods::Method;
+use crate::ml::MlSettings;
+
+/// One rate range of the switching method.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SwitchRange {
+    /// The channel used in this range.
+    pub channel: Channel,
+    /// Upper bound of `|ω|`, rad/s (exclusive); absent on the last range.
+    #[serde(default)]
+    pub below_rad_s: Option<f64>,
+}
+
+/// `[estimator.switching]`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SwitchingSettings {
+    /// The ranges, by increasing bound.
+    pub ranges: Vec<SwitchRange>,
+}
+
+impl Default for SwitchingSettings {
+    fn default() -> Self {
+        SwitchingSettings {
+            ranges: vec![
+                SwitchRange {
+                    channel: Channel::Gyro,
+                    below_rad_s: Some(0.1),
+                },
+                SwitchRange {
+                    channel: Channel::Encoder,
+                    below_rad_s: None,
+                },
+            ],
+        }
+    }
+}
+
+/// The parsed, validated `[estimator]` section.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EstimatorSettings {
+    /// The default method.
+    pub method: Method,
+    /// Fewest samples of a channel in a window for it to be used.
+    pub min_samples: usize,
+    /// The centripetal channel's significance threshold on `ω²`.
+    pub centripetal_min_snr: f64,
+    /// ML solver settings.
+    pub ml: MlSettings,
+    /// Switching method settings.
+    pub switching: SwitchingSettings,
+    /// The raw `[estimator.kalman]` table, parsed by the Kalman filter.
+    pub kalman: Option<toml::Table>,
+}
+
+impl Default for EstimatorSettings {
+    fn default() -> Self {
+        EstimatorSettings {
+            method: Method::Ml,
+            min_samples: 2,
+            centripetal_min_snr: 3.0,
+            ml: MlSettings::default(),
+            switching: SwitchingSettings::default(),
+            kalman: None,
+        }
+    }
+}
+
+impl EstimatorSettings {
+    /// Parses and validates the `[estimator]` section of `config` (defaults when absent).
+    pub fn from_config(config: &BenchConfig) -> Result<Self, EstimatorError> {
+        let s: EstimatorSettings =
+            parse_section(&config.file, "estimator", config.estimator.as_ref())?;
+        let c = Checker::new(&config.file, "estimator");
+        c.check(
+            s.min_samples >= 1,
+            "min_samples",
+            s.min_samples,
+            "at least 1",
+        )?;
+        c.positive("centripetal_min_snr", s.centripetal_min_snr)?;
+        c.check(
+            s.ml.max_iterations >= 1,
+            "ml.max_iterations",
+            s.ml.max_iterations,
+            "at least 1",
+        )?;
+        c.check(
+            s.ml.tolerance.is_finite() && s.ml.tolerance > 0.0 && s.ml.tolerance < 0.1,
+            "ml.tolerance",
+            s.ml.tolerance,
+            "a number in (0, 0.1)",
+        )?;
+        let r = &s.switching.ranges;
+        c.check(
+            !r.is_empty(),
+            "switching.ranges",
+            "[]",
+            "at least one range",
+        )?;
+        let mut last = 0.0;
+        for (i, range) in r.iter().enumerate() {
+            let key = format!("switching.ranges[{i}].below_rad_s");
+            match range.below_rad_s {
+                Some(b) => {
+                    c.check(
+                        b.is_finite() && b > last,
+                        &key,
+                        b,
+                        "a finite bound > 0 and above the previous range's",
+                    )?;
+                    last = b;
+                }
+                None => c.check(
+                    i + 1 == r.len(),
+                    &key,
+                    "(absent)",
+                    "a bound on every range but the last",
+                )?,
+            }
+        }
+        Ok(s)
+    }
+}
