@@ -1,0 +1,255 @@
+//! Overlapping Allan deviation (IEEE Std 952-1997, annex C) of one channel, with the angle random
+//! walk and the bias instability read off the curve.
+//!
+//! For rate data `y[0..M)` sampled every `τ0`, the phase (angle) is `x[0] = 0`,
+//! `x[i+1] = x[i] + y[i]·τ0` (`N = M + 1` points). For `τ = m·τ0`,
+//!
+//! `σ²(τ) = Σ_{i=0}^{N−2m−1} (x[i+2m] − 2x[i+m] + x[i])² / (2·τ²·(N − 2m))`.
+//!
+//! Octave spacing: `m = 1, 2, 4, …` while `N − 2m ≥ 1`. This is the estimator `allantools.oadev`
+//! computes (its `data_type = "freq"` makes the same phase).
+//!
+//! Read-offs (state which, since conventions differ):
+//! - **angle random walk** `N`: the value at `τ = 1 s` of the line of slope −1/2 fitted (in log-log,
+//!   slope fixed) to the points before the minimum whose local slope to the next point lies in
+//!   `[−0.75, −0.25]`; `N = exp(mean(ln σ_i + ½ ln τ_i))`, in the channel's unit·√s (for a gyro in
+//!   °/h, divide by 60 for °/√h). With no such point, the first point is used.
+//! - **bias instability** `B = min σ / 0.664`, the flicker floor's factor `sqrt(2 ln 2 / π)`.
+//!
+//! For the encoder the angle itself is the phase: [`overlapping_adev_phase`] on the unwrapped
+//! angle gives the Allan deviation of the rate it implies.
+
+use std::f64::consts::TAU;
+
+use ratebench_core::{BenchConfig, Channel, SampleRow};
+
+use crate::EstimatorError;
+
+/// The flicker floor's factor: bias instability = min ADEV / 0.664.
+pub const BIAS_INSTABILITY_FACTOR: f64 = 0.664;
+
+/// One point of an Allan deviation curve.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdevPoint {
+    /// Averaging factor `m`.
+    pub m: usize,
+    /// `τ = m·τ0`, s.
+    pub tau: f64,
+    /// Overlapping Allan deviation, channel unit.
+    pub adev: f64,
+    /// Number of terms in the sum, `N − 2m`.
+    pub terms: usize,
+}
+
+/// An Allan deviation curve and what is read off it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AllanResult {
+    /// Sample period, s.
+    pub tau0: f64,
+    /// The points, by increasing `τ`.
+    pub points: Vec<AdevPoint>,
+    /// Angle random walk `N`: the −1/2 line's value at `τ = 1 s`, channel unit·√s.
+    pub angle_random_walk: f64,
+    /// Bias instability, `min σ / 0.664`, channel unit.
+    pub bias_instability: f64,
+    /// `τ` at the minimum, s.
+    pub tau_at_min: f64,
+}
+
+/// Octave-spaced averaging factors for `n_phase` phase points: `1, 2, 4, …` while `2m < n_phase`.
+pub fn octave_factors(n_phase: usize) -> Vec<usize> {
+    let mut out = Vec::new();
+    let mut m = 1usize;
+    while n_phase > 2 * m {
+        out.push(m);
+        m *= 2;
+    }
+    out
+}
+
+/// Overlapping Allan deviation from phase data `x` (angle) sampled every `tau0`, at the factors
+/// `ms` (factors with no term are left out).
+pub fn overlapping_adev_phase(x: &[f64], tau0: f64, ms: &[usize]) -> Vec<AdevPoint> {
+    let n = x.len();
+    let mut out = Vec::with_capacity(ms.len());
+    for &m in ms {
+        if m == 0 || n <= 2 * m {
+            continue;
+        }
+        let terms = n - 2 * m;
+        let mut sum = 0.0;
+        for i in 0..terms {
+            let d = x[i + 2 * m] - 2.0 * x[i + m] + x[i];
+            sum += d * d;
+        }
+        let tau = m as f64 * tau0;
+        out.push(AdevPoint {
+            m,
+            tau,
+            adev: (sum / (2.0 * tau * tau * terms as f64)).sqrt(),
+            terms,
+        });
+    }
+    out
+}
+
+/// Overlapping Allan deviation from rate data `y` sampled every `tau0` (integrated to phase).
+pub fn overlapping_adev_rate(y: &[f64], tau0: f64, ms: &[usize]) -> Vec<AdevPoint> {
+    overlapping_adev_phase(&rate_to_phase(y, tau0), tau0, ms)
+}
+
+fn rate_to_phase(y: &[f64], tau0: f64) -> Vec<f64> {
+    let mut x = Vec::with_capacity(y.len() + 1);
+    let mut acc = 0.0;
+    x.push(0.0);
+    for v in y {
+        acc += v * tau0;
+        x.push(acc);
+    }
+    x
+}
+
+/// Reads the angle random walk and the bias instability off a curve (see the module docs).
+pub fn read_off(tau0: f64, points: Vec<AdevPoint>) -> Result<AllanResult, EstimatorError> {
+    let usable: Vec<&AdevPoint> = points
+        .iter()
+        .filter(|p| p.adev > 0.0 && p.adev.is_finite())
+        .collect();
+    let Some(min) = usable
+        .iter()
+        .min_by(|a, b| a.adev.total_cmp(&b.adev))
+        .copied()
+    else {
+        return Err(EstimatorError::Input(
+            "Allan deviation: no point with a positive deviation (constant data or too few samples)"
+                .into(),
+        ));
+    };
+    let mut logs = Vec::new();
+    for w in usable.windows(2) {
+        let (a, b) = (w[0], w[1]);
+        if a.tau >= min.tau {
+            break;
+        }
+        let slope = (b.adev.ln() - a.adev.ln()) / (b.tau.ln() - a.tau.ln());
+        if (-0.75..=-0.25).contains(&slope) {
+            logs.push(a.adev.ln() + 0.5 * a.tau.ln());
+        }
+    }
+    if logs.is_empty() {
+        let a = usable[0];
+        logs.push(a.adev.ln() + 0.5 * a.tau.ln());
+    }
+    let arw = (logs.iter().sum::<f64>() / logs.len() as f64).exp();
+    Ok(AllanResult {
+        tau0,
+        angle_random_walk: arw,
+        bias_instability: min.adev / BIAS_INSTABILITY_FACTOR,
+        tau_at_min: min.tau,
+        points,
+    })
+}
+
+/// The Allan deviation of `channel` in a samples recording, over octave-spaced `τ`.
+///
+/// The channel's samples must be evenly spaced: every step within 1 % of the median step (a
+/// missing sample or a gap is an error naming the row's time). `τ0` is the median step, times
+/// `bench.oscillator_scale` when a config is given. Gyro and accelerometers are rate data in the
+/// channel's unit; the encoder's angle (unwrapped, systematic table removed when a config gives
+/// one) is phase data in rad, so its deviation is in rad/s.
+pub fn channel_adev(
+    rows: &[SampleRow],
+    channel: Channel,
+    config: Option<&BenchConfig>,
+) -> Result<AllanResult, EstimatorError> {
+    let samples: Vec<(f64, f64)> = rows
+        .iter()
+        .filter_map(|r| r.get(channel).map(|v| (r.t, v)))
+        .collect();
+    if samples.len() < 3 {
+        return Err(EstimatorError::Input(format!(
+            "Allan deviation of {channel}: {} samples, need at least 3",
+            samples.len()
+        )));
+    }
+    let mut steps: Vec<f64> = samples.windows(2).map(|w| w[1].0 - w[0].0).collect();
+    let mut sorted = steps.clone();
+    sorted.sort_by(f64::total_cmp);
+    let median = sorted[sorted.len() / 2];
+    for (i, s) in steps.iter_mut().enumerate() {
+        if (*s - median).abs() > 0.01 * median {
+            return Err(EstimatorError::Input(format!(
+                "Allan deviation of {channel}: the step from t = {} s to t = {} s is {} s, the \
+                 median step is {median} s: the samples must be evenly spaced (no gaps, no \
+                 missing samples)",
+                samples[i].0,
+                samples[i + 1].0,
+                *s
+            )));
+        }
+    }
+    let tau0 = median * config.map(|c| c.oscillator_scale).unwrap_or(1.0);
+    let values: Vec<f64> = samples.iter().map(|s| s.1).collect();
+    let points = if channel == Channel::Encoder {
+        let table = config.and_then(|c| c.encoder_systematic.as_ref());
+        let mut x = Vec::with_capacity(values.len());
+        let mut prev: Option<f64> = None;
+        for v in values {
+            let a = match table {
+                Some(t) => v - t.error_at(v - t.error_at(v)),
+                None => v,
+            };
+            let u = match prev {
+                Some(p) => {
+                    let d = a - p;
+                    p + d - TAU * (d / TAU).round()
+                }
+                None => a,
+            };
+            x.push(u);
+            prev = Some(u);
+        }
+        overlapping_adev_phase(&x, tau0, &octave_factors(x.len()))
+    } else {
+        overlapping_adev_rate(&values, tau0, &octave_factors(values.len() + 1))
+    };
+    read_off(tau0, points)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn white_noise_has_slope_minus_half() {
+        // Deterministic pseudo-noise: a linear congruential sequence mapped to ±1.
+        let mut s: u64 = 12345;
+        let y: Vec<f64> = (0..1 << 14)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                if (s >> 33) & 1 == 1 { 1.0 } else { -1.0 }
+            })
+            .collect();
+        let pts = overlapping_adev_rate(&y, 0.01, &octave_factors(y.len() + 1));
+        // σ(τ0) of unit white noise is 1; σ(τ) ∝ τ^{−1/2}.
+        assert!((pts[0].adev - 1.0).abs() < 0.05, "{}", pts[0].adev);
+        let r = pts[6].adev / pts[0].adev;
+        assert!((r - 0.125).abs() < 0.02, "{r}");
+        let res = read_off(0.01, pts).unwrap();
+        // N = σ(τ0)·sqrt(τ0) = 0.1.
+        assert!(
+            (res.angle_random_walk - 0.1).abs() < 0.01,
+            "{}",
+            res.angle_random_walk
+        );
+    }
+
+    #[test]
+    fn constant_data_is_an_error() {
+        let pts = overlapping_adev_rate(&[1.0; 100], 1.0, &octave_factors(101));
+        assert!(pts.iter().all(|p| p.adev.abs() < 1e-12));
+        assert!(read_off(1.0, pts).is_err());
+    }
+}
