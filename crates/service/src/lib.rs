@@ -14,7 +14,10 @@
 
 pub mod config;
 pub mod controller;
+pub mod drive;
 mod error;
+pub mod metrics;
 pub mod safety;
+pub mod samples;
 
 pub use error::ServiceError;
