@@ -5,6 +5,7 @@
 //! bench uses, and per-mille torque conversions.
 
 use crate::pdo::{MappedValue, PdoMapping, sign_extend};
+use crate::sdo::{Access, ObjectDictionary, Value};
 use crate::{Error, Result};
 
 /// Controlword (UNSIGNED16).
@@ -402,6 +403,50 @@ impl Master {
     }
 }
 
+/// An object dictionary with the drive objects the bench uses, for a virtual drive's SDO
+/// server: controlword, target torque and velocity, modes of operation (only `modes`
+/// accepted), quick stop option (the code of `quick_stop`: 2 or 6) read-write; statusword,
+/// mode display, actual values and the rated torque (mN·m) read-only.
+pub fn object_dictionary(
+    rated_torque_mnm: u32,
+    modes: &[Mode],
+    quick_stop: QuickStopOption,
+) -> ObjectDictionary {
+    let mut od = ObjectDictionary::new();
+    let qs = match quick_stop {
+        QuickStopOption::StopThenDisable => 2,
+        QuickStopOption::StopAndStay => 6,
+    };
+    od.insert(CONTROLWORD, 0, Value::U16(0), Access::ReadWrite)
+        .insert(STATUSWORD, 0, Value::U16(0), Access::ReadOnly)
+        .insert(QUICK_STOP_OPTION, 0, Value::I16(qs), Access::ReadWrite)
+        .insert(MODES_OF_OPERATION, 0, Value::I8(0), Access::ReadWrite)
+        .insert(
+            MODES_OF_OPERATION_DISPLAY,
+            0,
+            Value::I8(0),
+            Access::ReadOnly,
+        )
+        .insert(POSITION_ACTUAL, 0, Value::I32(0), Access::ReadOnly)
+        .insert(VELOCITY_ACTUAL, 0, Value::I32(0), Access::ReadOnly)
+        .insert(TARGET_TORQUE, 0, Value::I16(0), Access::ReadWrite)
+        .insert(
+            RATED_TORQUE,
+            0,
+            Value::U32(rated_torque_mnm),
+            Access::ReadOnly,
+        )
+        .insert(TORQUE_ACTUAL, 0, Value::I16(0), Access::ReadOnly)
+        .insert(TARGET_VELOCITY, 0, Value::I32(0), Access::ReadWrite);
+    let mut allowed: Vec<i64> = modes.iter().map(|m| i64::from(m.code())).collect();
+    // 0 = no mode selected, the power-on value
+    allowed.push(0);
+    // the objects were just inserted, so these cannot fail
+    let _ = od.set_allowed(MODES_OF_OPERATION, 0, &allowed);
+    let _ = od.set_allowed(QUICK_STOP_OPTION, 0, &[2, 6]);
+    od
+}
+
 /// A torque in N·m from per mille of the rated torque (0x6076, mN·m).
 pub fn torque_from_permille(permille: i16, rated_torque_mnm: u32) -> f64 {
     f64::from(permille) / 1000.0 * f64::from(rated_torque_mnm) / 1000.0
@@ -435,12 +480,16 @@ pub fn torque_to_permille(torque_nm: f64, rated_torque_mnm: u32) -> Result<i16> 
 pub enum Mode {
     /// 1: profile position.
     ProfilePosition,
+    /// 2: velocity.
+    Velocity,
     /// 3: profile velocity.
     ProfileVelocity,
     /// 4: profile torque.
     ProfileTorque,
     /// 6: homing.
     Homing,
+    /// 7: interpolated position.
+    InterpolatedPosition,
     /// 8: cyclic synchronous position.
     CyclicSyncPosition,
     /// 9: cyclic synchronous velocity.
@@ -454,9 +503,11 @@ impl Mode {
     pub fn code(self) -> i8 {
         match self {
             Self::ProfilePosition => 1,
+            Self::Velocity => 2,
             Self::ProfileVelocity => 3,
             Self::ProfileTorque => 4,
             Self::Homing => 6,
+            Self::InterpolatedPosition => 7,
             Self::CyclicSyncPosition => 8,
             Self::CyclicSyncVelocity => 9,
             Self::CyclicSyncTorque => 10,
@@ -469,9 +520,11 @@ impl TryFrom<i8> for Mode {
     fn try_from(v: i8) -> Result<Self> {
         Ok(match v {
             1 => Self::ProfilePosition,
+            2 => Self::Velocity,
             3 => Self::ProfileVelocity,
             4 => Self::ProfileTorque,
             6 => Self::Homing,
+            7 => Self::InterpolatedPosition,
             8 => Self::CyclicSyncPosition,
             9 => Self::CyclicSyncVelocity,
             10 => Self::CyclicSyncTorque,

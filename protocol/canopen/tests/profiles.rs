@@ -731,10 +731,56 @@ fn master_rejects_unknown_statusword() {
 }
 
 #[test]
+fn drive_object_dictionary() {
+    use ratebench_canopen::sdo::{AbortCode, ExpeditedData, Value};
+    let mut od = cia402::object_dictionary(
+        2500,
+        &[Mode::CyclicSyncTorque, Mode::CyclicSyncVelocity],
+        QuickStopOption::StopAndStay,
+    );
+    assert_eq!(od.read(cia402::RATED_TORQUE, 0), Ok(Value::U32(2500)));
+    assert_eq!(od.read(cia402::QUICK_STOP_OPTION, 0), Ok(Value::I16(6)));
+    assert_eq!(
+        od.write(
+            cia402::MODES_OF_OPERATION,
+            0,
+            &ExpeditedData::new(&[10]).unwrap()
+        ),
+        Ok(Value::I8(10))
+    );
+    assert_eq!(
+        od.write(
+            cia402::MODES_OF_OPERATION,
+            0,
+            &ExpeditedData::new(&[8]).unwrap()
+        ),
+        Err(AbortCode::ValueRangeExceeded)
+    );
+    assert_eq!(
+        od.write(cia402::STATUSWORD, 0, &ExpeditedData::new(&[0, 0]).unwrap()),
+        Err(AbortCode::WriteReadOnly)
+    );
+    assert_eq!(
+        od.write(
+            cia402::QUICK_STOP_OPTION,
+            0,
+            &ExpeditedData::new(&[3, 0]).unwrap()
+        ),
+        Err(AbortCode::ValueRangeExceeded)
+    );
+}
+
+#[test]
 fn modes_and_torque() {
     assert_eq!(Mode::try_from(10).unwrap(), Mode::CyclicSyncTorque);
     assert_eq!(Mode::try_from(9).unwrap().code(), 9);
     assert_eq!(Mode::try_from(-3), Err(Error::Mode(-3)));
+    for code in 1i8..=10 {
+        match Mode::try_from(code) {
+            Ok(m) => assert_eq!(m.code(), code),
+            Err(e) => assert!(code == 5, "mode {code}: {e}"),
+        }
+    }
     // rated 2.5 N·m: 400 ‰ = 1 N·m
     assert!((cia402::torque_from_permille(400, 2500) - 1.0).abs() < 1e-12);
     assert_eq!(cia402::torque_to_permille(-1.0, 2500).unwrap(), -400);

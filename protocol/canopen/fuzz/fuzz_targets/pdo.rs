@@ -4,14 +4,16 @@
 
 use embedded_can::Frame;
 use libfuzzer_sys::fuzz_target;
+use ratebench_canopen::NodeId;
 use ratebench_canopen::accel::{AccelConfig, ByteOrder, FieldLayout, FieldType};
 use ratebench_canopen::cia406::{Encoder, EncoderConfig, PositionType};
 use ratebench_canopen::pdo::{MappingEntry, PdoMapping};
-use ratebench_canopen::NodeId;
 use ratebench_canopen_fuzz::frames;
 
 fuzz_target!(|data: &[u8]| {
-    let Some((&n_entries, rest)) = data.split_first() else { return };
+    let Some((&n_entries, rest)) = data.split_first() else {
+        return;
+    };
     let n = usize::from(n_entries % 9);
     if rest.len() < n {
         return;
@@ -25,9 +27,19 @@ fuzz_target!(|data: &[u8]| {
     let Ok(node) = NodeId::new(1) else { return };
     let mut ec = EncoderConfig::new(node);
     ec.speed = n_entries & 0x10 != 0;
-    ec.position_type = if n_entries & 0x20 != 0 { PositionType::I32 } else { PositionType::U32 };
+    ec.position_type = if n_entries & 0x20 != 0 {
+        PositionType::I32
+    } else {
+        PositionType::U32
+    };
     let enc = Encoder::new(ec).ok();
-    let field = |off, kind, order| FieldLayout { byte_offset: off, kind, byte_order: order, scale: 1e-3, offset: 0.0 };
+    let field = |off, kind, order| FieldLayout {
+        byte_offset: off,
+        kind,
+        byte_order: order,
+        scale: 1e-3,
+        offset: 0.0,
+    };
     let accel = AccelConfig::new(
         node,
         1,

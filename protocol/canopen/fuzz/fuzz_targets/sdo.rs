@@ -5,7 +5,9 @@
 
 use libfuzzer_sys::fuzz_target;
 use ratebench_canopen::NodeId;
-use ratebench_canopen::sdo::{Access, ObjectDictionary, SdoRequest, SdoResponse, SdoTransaction, Value};
+use ratebench_canopen::sdo::{
+    Access, ObjectDictionary, SdoRequest, SdoResponse, SdoTransaction, Value,
+};
 use ratebench_canopen_fuzz::{FuzzFrame, frames};
 use std::time::Duration;
 

@@ -26,14 +26,24 @@ fuzz_target!(|data: &[u8]| {
             2 => d.fault_reaction_done(),
             3 => d.quick_stop_done(),
             4 => d.initialised(),
-            5 => m.set_goal([Goal::OperationEnabled, Goal::QuickStop, Goal::Disabled][usize::from(chunk[2] / 8 % 3)]),
+            5 => m.set_goal(
+                [Goal::OperationEnabled, Goal::QuickStop, Goal::Disabled]
+                    [usize::from(chunk[2] / 8 % 3)],
+            ),
             _ => {
                 d.apply_controlword(word);
             }
         }
         d.extra_status = word;
         let sw = d.statusword();
-        assert_eq!(DriveState::from_statusword(sw).ok(), Some(d.state()), "statusword {sw:#06x}");
-        assert_eq!(d.torque_allowed(), d.state() == DriveState::OperationEnabled);
+        assert_eq!(
+            DriveState::from_statusword(sw).ok(),
+            Some(d.state()),
+            "statusword {sw:#06x}"
+        );
+        assert_eq!(
+            d.torque_allowed(),
+            d.state() == DriveState::OperationEnabled
+        );
     }
 });

@@ -19,13 +19,23 @@ impl Frame for FuzzFrame {
         }
         let mut d = [0; 8];
         d[..data.len()].copy_from_slice(data);
-        Some(Self { id: id.into(), remote: false, data: d, len: data.len() })
+        Some(Self {
+            id: id.into(),
+            remote: false,
+            data: d,
+            len: data.len(),
+        })
     }
     fn new_remote(id: impl Into<Id>, dlc: usize) -> Option<Self> {
         if dlc > 8 {
             return None;
         }
-        Some(Self { id: id.into(), remote: true, data: [0; 8], len: dlc })
+        Some(Self {
+            id: id.into(),
+            remote: true,
+            data: [0; 8],
+            len: dlc,
+        })
     }
     fn is_extended(&self) -> bool {
         matches!(self.id, Id::Extended(_))
@@ -40,7 +50,11 @@ impl Frame for FuzzFrame {
         self.len
     }
     fn data(&self) -> &[u8] {
-        if self.remote { &[] } else { &self.data[..self.len] }
+        if self.remote {
+            &[]
+        } else {
+            &self.data[..self.len]
+        }
     }
 }
 
