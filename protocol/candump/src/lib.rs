@@ -224,6 +224,15 @@ pub fn parse_line<F: Frame>(line: &str, line_no: u64) -> Result<Entry<F>, Error>
             });
         }
     };
+    // socketcan splits fields on ' ' only, so a tab or a control byte can end up in the
+    // name; such a name is garbage (and could not be written back).
+    if !valid_interface(&rec.device) {
+        return Err(Error::Syntax {
+            line: line_no,
+            text: shorten(text),
+            reason: "bad interface name: it has a control or whitespace character",
+        });
+    }
     let direction = rec.direction.map(|d| match d {
         dump::Direction::Received => Direction::Rx,
         dump::Direction::Transmitted => Direction::Tx,
@@ -236,10 +245,14 @@ pub fn parse_line<F: Frame>(line: &str, line_no: u64) -> Result<Entry<F>, Error>
     })
 }
 
+fn valid_interface(name: &str) -> bool {
+    !name.is_empty() && !name.chars().any(|c| c.is_whitespace() || c.is_control())
+}
+
 /// Appends one line for `entry` to `out`, newline included.
 pub fn format_line<F: Frame>(entry: &Entry<F>, out: &mut String) -> Result<(), Error> {
     let iface = &entry.interface;
-    if iface.is_empty() || iface.chars().any(|c| c.is_whitespace() || c.is_control()) {
+    if !valid_interface(iface) {
         return Err(Error::Unencodable {
             what: format!("interface name {iface:?}"),
             reason: "an interface name is non-empty, without whitespace or control characters",

@@ -193,6 +193,21 @@ fn bad_lines_are_errors_with_line_numbers_and_reading_goes_on() {
     assert!(msg.contains("7FF"), "{msg}");
 }
 
+/// Found by the fuzzer: socketcan splits fields on ' ' only, so an interface name with a
+/// control character was read, and then could not be written back.
+#[test]
+fn interface_names_with_control_characters_are_rejected() {
+    for line in ["(1.000000) can\u{17}1 123#01", "(1.000000) can\t1 123#01"] {
+        assert!(
+            matches!(
+                parse_line::<CanFrame>(line, 4),
+                Err(Error::Syntax { line: 4, .. })
+            ),
+            "{line:?}"
+        );
+    }
+}
+
 #[test]
 fn overlong_and_non_text_lines_are_skipped_with_an_error() {
     let mut log = b"(1.000000) can0 123#01\n".to_vec();
