@@ -72,14 +72,13 @@ impl fmt::Display for Field {
 }
 
 impl FromStr for Field {
-    type Err = String;
-    /// Parses a config-file name; the error names the input and the allowed names.
-    fn from_str(s: &str) -> Result<Self, String> {
-        Field::ALL.into_iter().find(|f| f.name() == s).ok_or_else(|| {
-            format!(
-                "unknown KVH field \"{s}\"; allowed: gyro_x, gyro_y, gyro_z, accel_x, accel_y, accel_z"
-            )
-        })
+    type Err = Error;
+    /// Parses a config-file name such as `"gyro_z"`.
+    fn from_str(s: &str) -> Result<Self, Error> {
+        Field::ALL
+            .into_iter()
+            .find(|f| f.name() == s)
+            .ok_or_else(|| Error::UnknownField { name: s.to_owned() })
     }
 }
 

@@ -2,9 +2,7 @@
 
 use std::fmt;
 
-use crate::frame::{
-    Format, Frame, HEADER_A, HEADER_B, MAX_FRAME_LEN, MIN_FRAME_LEN, Sequence, parse_checked,
-};
+use crate::frame::{Format, Frame, HEADER_A, HEADER_B, MAX_FRAME_LEN, Sequence, parse_checked};
 
 pub use crate::frame::RejectReason;
 

@@ -80,6 +80,15 @@ pub enum Error {
         allowed: &'static str,
     },
 
+    /// A field name that is none of the six.
+    #[error(
+        "unknown KVH field \"{name}\"; allowed: gyro_x, gyro_y, gyro_z, accel_x, accel_y, accel_z"
+    )]
+    UnknownField {
+        /// The name given.
+        name: String,
+    },
+
     /// `tangential` and `centripetal` are mapped to the same field.
     #[error(
         "KVH channel map: `tangential` and `centripetal` are both \"{0}\"; they must be different accelerometer axes"

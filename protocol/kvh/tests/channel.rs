@@ -16,7 +16,7 @@ fn field_names_are_snake_case_in_config() {
         assert_eq!(f.name().parse::<Field>().unwrap(), f);
         assert_eq!(f.to_string(), f.name());
     }
-    let e = "GyroZ".parse::<Field>().unwrap_err();
+    let e = "GyroZ".parse::<Field>().unwrap_err().to_string();
     assert!(e.contains("\"GyroZ\"") && e.contains("gyro_z"), "{e}");
     assert!(toml::from_str::<W>(r#"f = ["gyro_w"]"#).is_err());
 }

@@ -28,7 +28,9 @@ fn repair(stream: &mut [u8]) {
 }
 
 fuzz_target!(|data: &[u8]| {
-    let Some((&control, rest)) = data.split_first() else { return };
+    let Some((&control, rest)) = data.split_first() else {
+        return;
+    };
     let chunk = usize::from(control & 0x3F) + 1;
     let mut stream = rest.to_vec();
     if control & 0x80 != 0 {
@@ -70,7 +72,10 @@ fuzz_target!(|data: &[u8]| {
     assert_eq!(s.bytes_consumed, stream.len() as u64);
     assert_eq!(s.frames, s.frames_a + s.frames_b);
     assert_eq!(s.frames, frames.len() as u64);
-    assert_eq!(36 * s.frames_a + 40 * s.frames_b + s.bytes_skipped, s.bytes_consumed);
+    assert_eq!(
+        36 * s.frames_a + 40 * s.frames_b + s.bytes_skipped,
+        s.bytes_consumed
+    );
 
     // The stream decoder in chunks sees the same frames and counts the same.
     let mut sd = StreamDecoder::default();
