@@ -24,7 +24,7 @@
 //! `0x20000000` flag) and the eight data bytes of a SocketCAN error frame.
 //!
 //! # Crate features
-//! - `codec`: [`codec::CandumpCodec`], a `tokio_util::codec` decoder and encoder of lines.
+//! - `codec`: `codec::CandumpCodec`, a `tokio_util::codec` decoder and encoder of lines.
 //!   Off by default.
 #![deny(missing_docs)]
 

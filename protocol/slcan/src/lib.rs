@@ -42,7 +42,7 @@
 //! hex digits can only be a time stamp. The host decoder accepts frames with and without them.
 //!
 //! # Crate features
-//! - `codec`: [`codec::HostCodec`] and [`codec::AdapterCodec`], `tokio_util::codec`
+//! - `codec`: `codec::HostCodec` and `codec::AdapterCodec`, `tokio_util::codec`
 //!   decoders/encoders over the pure decoder and encoders, for `Framed` on a serial port or
 //!   pty. Off by default.
 #![deny(missing_docs)]
