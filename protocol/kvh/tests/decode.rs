@@ -594,3 +594,45 @@ fn broken_header_prefix_in_a_short_chunk_is_garbage() {
     let (_, sd) = feed_chunks(&[&stream[..1], &stream[1..2]]);
     assert_eq!((sd.stats().truncated, sd.stats().bytes_skipped), (1, 2));
 }
+
+proptest! {
+    /// The fuzz target's invariants, in the test suite: frames of both formats with random
+    /// damage (flipped bytes, cuts, insertions), fed in random chunks. The stream decoder
+    /// finds exactly what the slice decoder finds; each frame passed on is a frame that was
+    /// sent; the counters account for every byte.
+    #[test]
+    fn damaged_stream_in_random_chunks(
+        frames in prop::collection::vec(arb_frame(), 1..12),
+        damage in prop::collection::vec((any::<prop::sample::Index>(), 0u8..3, any::<u8>()), 0..6),
+        chunk in 1usize..50,
+    ) {
+        let mut stream = bytes_of(&frames);
+        for (at, kind, byte) in &damage {
+            let i = at.index(stream.len());
+            match kind {
+                0 => stream[i] ^= byte | 1,
+                1 => { stream.remove(i); }
+                _ => stream.insert(i, *byte),
+            }
+        }
+        let mut d = Decoder::new();
+        let got = decode_stream(&stream, &mut d);
+        let sent: Vec<Vec<u8>> = frames.iter().map(|f| bytes_of(&[*f])).collect();
+        let mut next = 0;
+        for f in &got {
+            // In order: each frame passed on is one of the frames sent, after the previous.
+            let b = bytes_of(&[*f]);
+            let k = sent[next..].iter().position(|s| *s == b);
+            prop_assert!(k.is_some(), "frame not sent (or out of order): {:?}", f);
+            next += k.unwrap_or(0) + 1;
+        }
+        prop_assert!(got.len() + damage.len() >= frames.len(), "each damage costs at most one frame");
+        let s = d.stats();
+        prop_assert_eq!(s.bytes_consumed, stream.len() as u64);
+        prop_assert_eq!(36 * s.frames_a + 40 * s.frames_b + s.bytes_skipped, s.bytes_consumed);
+        let chunks: Vec<&[u8]> = stream.chunks(chunk).collect();
+        let (got2, sd) = feed_chunks(&chunks);
+        prop_assert_eq!(bytes_of(&got2), bytes_of(&got));
+        prop_assert_eq!(sd.stats(), s);
+    }
+}
