@@ -370,3 +370,41 @@ async fn codec_reads_a_log_with_bad_lines() {
     assert!(matches!(items[1], Err(Error::Syntax { line: 3, .. })));
     assert_eq!(items[2].as_ref().expect("good").timestamp_us, 2_000_000);
 }
+
+#[cfg(feature = "codec")]
+mod codec_round_trip {
+    use super::*;
+    use bytes::BytesMut;
+    use ratebench_candump::codec::CandumpCodec;
+    use tokio_util::codec::{Decoder, Encoder};
+
+    proptest! {
+        /// Encoder -> decoder over a buffer fed in two pieces, the last line with or without
+        /// its newline.
+        #[test]
+        fn codec_round_trip(
+            entries in proptest::collection::vec(arb_entry(), 0..20),
+            cut in any::<prop::sample::Index>(),
+            drop_last_newline in any::<bool>(),
+        ) {
+            let mut codec = CandumpCodec::<CanFrame>::new();
+            let mut wire = BytesMut::new();
+            for e in &entries {
+                codec.encode(e.clone(), &mut wire).expect("encodable");
+            }
+            if drop_last_newline && !wire.is_empty() {
+                wire.truncate(wire.len() - 1);
+            }
+            let rest = wire.split_off(cut.index(wire.len() + 1));
+            let mut got = Vec::new();
+            while let Some(item) = codec.decode(&mut wire).expect("no IO error") {
+                got.push(item.expect("valid"));
+            }
+            wire.unsplit(rest);
+            while let Some(item) = codec.decode_eof(&mut wire).expect("no IO error") {
+                got.push(item.expect("valid"));
+            }
+            prop_assert_eq!(got, entries);
+        }
+    }
+}

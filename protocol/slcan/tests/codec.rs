@@ -85,3 +85,50 @@ async fn host_codec_reports_bad_and_cut_off_lines_and_goes_on() {
         })
     ));
 }
+
+mod round_trip {
+    use super::common::*;
+    use bytes::BytesMut;
+    use proptest::prelude::*;
+    use ratebench_slcan::codec::{AdapterCodec, HostCodec};
+    use socketcan::CanFrame;
+    use tokio_util::codec::{Decoder, Encoder};
+
+    proptest! {
+        /// Host encoder -> adapter decoder, and adapter encoder -> host decoder, over one
+        /// buffer fed in two pieces.
+        #[test]
+        fn codecs_round_trip(
+            cmds in proptest::collection::vec(arb_command(), 0..10),
+            msgs in proptest::collection::vec(arb_message(), 0..10),
+            cut in any::<prop::sample::Index>(),
+        ) {
+            let mut host = HostCodec::<CanFrame>::new();
+            let mut dev = AdapterCodec::<CanFrame>::new();
+
+            let mut wire = BytesMut::new();
+            for c in &cmds {
+                host.encode(c.clone(), &mut wire).expect("encodable");
+            }
+            let mut rest = wire.split_off(cut.index(wire.len() + 1));
+            let mut got = Vec::new();
+            while let Some(item) = dev.decode(&mut wire).expect("no IO error") {
+                got.push(item.expect("valid"));
+            }
+            while let Some(item) = dev.decode_eof(&mut rest).expect("no IO error") {
+                got.push(item.expect("valid"));
+            }
+            prop_assert_eq!(got, cmds);
+
+            let mut wire = BytesMut::new();
+            for m in &msgs {
+                dev.encode(m.clone(), &mut wire).expect("encodable");
+            }
+            let mut got = Vec::new();
+            while let Some(item) = host.decode_eof(&mut wire).expect("no IO error") {
+                got.push(item.expect("valid"));
+            }
+            prop_assert_eq!(got, msgs);
+        }
+    }
+}
