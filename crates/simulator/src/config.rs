@@ -388,7 +388,10 @@ mod tests {
     fn bad_values_are_refused_with_their_key() {
         let cases = [
             ("substeps = 0", "simulation.substeps"),
-            ("[plant]\ninertia_kg_m2 = 0", "simulation.plant.inertia_kg_m2"),
+            (
+                "[plant]\ninertia_kg_m2 = 0",
+                "simulation.plant.inertia_kg_m2",
+            ),
             (
                 "[plant]\ninertia_kg_m2 = nan",
                 "simulation.plant.inertia_kg_m2",
@@ -413,7 +416,10 @@ mod tests {
                 "[motor]\ntorque_limit_nm = 0",
                 "simulation.motor.torque_limit_nm",
             ),
-            ("[motor]\nbandwidth_hz = -5", "simulation.motor.bandwidth_hz"),
+            (
+                "[motor]\nbandwidth_hz = -5",
+                "simulation.motor.bandwidth_hz",
+            ),
             (
                 "[gyro]\nbias_random_walk = -1e-3",
                 "simulation.gyro.bias_random_walk",
@@ -434,7 +440,9 @@ mod tests {
         for (text, key) in cases {
             assert_eq!(bad_key(text), key, "{text}");
         }
-        let msg = section("[plant]\ninertia_kg_m2 = -2").unwrap_err().to_string();
+        let msg = section("[plant]\ninertia_kg_m2 = -2")
+            .unwrap_err()
+            .to_string();
         assert_eq!(
             msg,
             "bench.toml: `simulation.plant.inertia_kg_m2` = -2 is not allowed: expected a finite number > 0"
@@ -447,7 +455,10 @@ mod tests {
             ("substep = 3", "substep"),
             ("[plant]\ninertia = 0.5", "inertia"),
             ("[motor]\nlimit_nm = 3", "limit_nm"),
-            ("[plant]\nripple = [{ amplitude = 0.1, harmonic = 2 }]", "amplitude"),
+            (
+                "[plant]\nripple = [{ amplitude = 0.1, harmonic = 2 }]",
+                "amplitude",
+            ),
         ] {
             match section(text) {
                 Err(ConfigError::Parse { message, .. }) => {

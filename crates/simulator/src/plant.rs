@@ -448,7 +448,11 @@ mod tests {
             if k >= 10 {
                 assert!(rel(p.theta(), theta) < 1e-9, "{k}: {} {theta}", p.theta());
             } else {
-                assert!((p.theta() - theta).abs() < 1e-14, "{k}: {} {theta}", p.theta());
+                assert!(
+                    (p.theta() - theta).abs() < 1e-14,
+                    "{k}: {} {theta}",
+                    p.theta()
+                );
             }
         }
         // One time constant after a step, the torque is at 1 − 1/e of the command.

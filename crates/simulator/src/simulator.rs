@@ -35,10 +35,17 @@ fn normal(rng: &mut ChaCha8Rng) -> f64 {
     rng.sample(StandardNormal)
 }
 
-/// Rounds `x` to the nearest multiple of `lsb` (no rounding when `lsb` is 0).
+/// Rounds `x` to the nearest multiple of `lsb` (no rounding when `lsb` is 0). Where `1/lsb` is a
+/// whole number (a decimal LSB such as 1e-7), the count is divided by it, which gives the
+/// correctly rounded decimal (`33494/1e7` is `0.0033494`, `33494·1e-7` is not).
 fn quantise(x: f64, lsb: f64) -> f64 {
     if lsb > 0.0 {
-        (x / lsb).round() * lsb
+        let inverse = 1.0 / lsb;
+        if inverse.fract() == 0.0 {
+            (x * inverse).round() / inverse
+        } else {
+            (x / lsb).round() * lsb
+        }
     } else {
         x
     }
@@ -118,7 +125,10 @@ impl Sensor {
             self.walk += self.walk_sigma * dt.sqrt() * normal(&mut self.rng);
         }
         let n = self.sigma * normal(&mut self.rng);
-        quantise(self.gain * x + self.b0 + self.bias + n + self.walk, self.lsb)
+        quantise(
+            self.gain * x + self.b0 + self.bias + n + self.walk,
+            self.lsb,
+        )
     }
 }
 
