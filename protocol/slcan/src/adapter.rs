@@ -69,6 +69,14 @@ impl Adapter {
         }
     }
 
+    /// The same adapter with a bit rate already selected, as an adapter that remembers its
+    /// last setting is (so a host that only sends `O`, like `slcand -o` without `-s`, can
+    /// open it).
+    pub fn with_bitrate(mut self, bitrate: Bitrate) -> Adapter {
+        self.bitrate = Some(bitrate);
+        self
+    }
+
     /// How the channel is open, or `None` when closed.
     pub fn open_mode(&self) -> Option<OpenMode> {
         self.open

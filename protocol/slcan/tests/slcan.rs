@@ -576,6 +576,14 @@ fn adapter_state_machine_follows_lawicel() {
 }
 
 #[test]
+fn an_adapter_with_a_preset_bit_rate_opens_on_o_alone() {
+    let mut a = Adapter::new("1013", "RB01").with_bitrate(Bitrate::K125);
+    assert_eq!(a.bitrate(), Some(Bitrate::K125));
+    assert_eq!(a.handle(Cmd::Open).reply, Message::Ack);
+    assert_eq!(a.open_mode(), Some(OpenMode::Normal));
+}
+
+#[test]
 fn timestamps_roll_over_at_60000() {
     assert_eq!(Timestamp::new(60_000), None);
     assert_eq!(Timestamp::from_millis(60_000).millis(), 0);
