@@ -6,6 +6,7 @@
 //! compares against and a Kalman filter.
 
 pub mod allan;
+pub mod calibration;
 pub mod channels;
 pub mod error;
 pub mod estimate;

@@ -1,0 +1,829 @@
+//! Stage-1 calibration (method.md; the paper's eq. 38–41): biases from a still recording, scale
+//! factors from timed constant-rate turns, refined iteratively, written to a calibration TOML that
+//! [`Calibration::apply`] folds into a [`BenchConfig`].
+//!
+//! # Inputs
+//! - the **still** recording: a samples CSV with the platform held still. Each configured sensor
+//!   channel's mean is its static bias (`ξ_k0`: the gyro's mean output, `a_τ0`, `a_c0`), with
+//!   the standard error `s/√n` (white noise assumed; the gyro's includes the Earth-rate component
+//!   along the axis, which is a bias for this bench in this place);
+//! - the **turns** recording (`--turns`): a samples CSV of one run holding a sequence of
+//!   constant rates, with the encoder. The turns are found from the encoder alone, by this rule:
+//!   1. the encoder angle is corrected (systematic table removed) and unwrapped; time is
+//!      `(t − t_0)·M_osc`;
+//!   2. it is cut into blocks of `block_s` (default: the config's `window_s`); a block's rate is
+//!      its angle change over its duration;
+//!   3. consecutive blocks with `|rate| ≥ min_rate_rad_s` whose rates agree with the running mean
+//!      of the group within `max(rate_tolerance·|rate|, 5·σ_block)` (`σ_block` = the encoder's
+//!      noise on a block rate) form a group; a group of at least 3 blocks, less its first and last
+//!      block (the transitions), is a constant-rate segment;
+//!   4. in a segment the turn runs from its first encoder sample `a` to the sample `b` whose
+//!      angle is nearest to `α_a ± 2π·k`, `k` the largest whole number of revolutions that fits:
+//!      over whole revolutions the encoder's systematic error is the same at both ends and cancels
+//!      (whatever is left of the table's own error). A segment of less than one revolution is
+//!      skipped (and counted in [`Calibration::skipped_segments`]);
+//!   5. the turn's angle is `α_i = α_b − α_a` (measured, not `2πk`), its duration `T_i`, its rate
+//!      `ω_i = α_i/T_i` with variance `2·R_enc/T_i²`.
+//!
+//! # Estimation
+//! Per turn, the gyro's and the centripetal accelerometer's mean outputs (`ȳ`, with variance
+//! `s²/n` from the turn itself); for the tangential accelerometer, whose output at a constant rate
+//! is its bias alone, the integral `∫(â)dt` from the middle of each turn to the middle of the next
+//! (`= M_τK_τr/g·(ω_{i+1} − ω_i) + a_τ0·Δt`, rectangle rule over the rows' forward steps; a span
+//! with a missing tangential sample is skipped) and its mean in each turn. The models, in output
+//! units:
+//! - gyro `ȳ = M_g·ω/u + b`, centripetal `ā = M_c·K_c·r/g·ω² + b`, tangential as above.
+//!
+//! Start (stage 1, step 3): `b_k` = the still means, `ω_i` = the encoder's, and each `M_k` by
+//! weighted least squares, `M_k = Σ w_i x_i (ȳ_ki − ξ_k0) / Σ w_i x_i²` (the paper's formula in
+//! output units, `x_i` the true input of the channel: `ω_i/u`, `K r ω_i²/g`, `K r Δω/g`; with
+//! `w_i = 1/var(ȳ_ki)`, which is the paper's when the variances are equal).
+//!
+//! Refinement (eq. 38–41): with the current `ω0_i`, `M_k`, write `y = M·x(ω0) + M·x'(ω0)·Δω +
+//! ΔM·x(ω0) + Δb + ξ`, drop the second-order terms, and solve for all `(Δω_i, ΔM_k, Δb_k)` jointly
+//! by Gaussian ML (weighted least squares over the encoder's turn rates, every channel's turn data
+//! and the still means); update and repeat until every `|ΔM_k/M_k|` and `|Δω_i/ω_i|` is below
+//! `tolerance`. Standard errors are the square roots of the diagonal of the inverse normal matrix
+//! at the solution. The residual bias range is `d_res = √3·SE(b)` (the uniform law with the same
+//! variance as the estimate's error).
+
+use std::f64::consts::TAU;
+use std::path::Path;
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use nalgebra::{DMatrix, DVector};
+use ratebench_core::config::Checker;
+use ratebench_core::{BenchConfig, Channel, ConfigError, SampleRow};
+use serde::{Deserialize, Serialize};
+
+use crate::EstimatorError;
+
+/// How turns are found and when the refinement stops.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CalibrationSettings {
+    /// Stop when every relative change of a scale factor and a turn rate is below this.
+    pub tolerance: f64,
+    /// Give up after this many refinement iterations.
+    pub max_iterations: u32,
+    /// A block slower than this (rad/s) is "not turning".
+    pub min_rate_rad_s: f64,
+    /// Block length for turn detection, s (default: the config's `window_s`).
+    pub block_s: Option<f64>,
+    /// Relative agreement of block rates within one turn.
+    pub rate_tolerance: f64,
+}
+
+impl Default for CalibrationSettings {
+    fn default() -> Self {
+        CalibrationSettings {
+            tolerance: 1e-10,
+            max_iterations: 50,
+            min_rate_rad_s: 1e-3,
+            block_s: None,
+            rate_tolerance: 1e-3,
+        }
+    }
+}
+
+/// One sensor channel's calibration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ChannelCalibration {
+    /// Scale factor `M` (gyro: output unit per unit of rate; accelerometers: dimensionless).
+    pub scale: f64,
+    /// Standard error of `scale`.
+    pub scale_se: f64,
+    /// Bias, channel unit (the total: nominal plus this run's).
+    pub bias: f64,
+    /// Standard error of `bias`, channel unit.
+    pub bias_se: f64,
+    /// `d_res = √3·bias_se`, channel unit.
+    pub residual_bias_range: f64,
+    /// Noise standard deviation seen in the still recording, channel unit.
+    pub still_sigma: f64,
+}
+
+/// The calibrated channels.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CalibratedChannels {
+    /// The gyro.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gyro: Option<ChannelCalibration>,
+    /// The tangential accelerometer.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tangential: Option<ChannelCalibration>,
+    /// The centripetal accelerometer.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub centripetal: Option<ChannelCalibration>,
+}
+
+impl CalibratedChannels {
+    /// The calibration of `channel`, if it has one.
+    pub fn get(&self, channel: Channel) -> Option<&ChannelCalibration> {
+        match channel {
+            Channel::Gyro => self.gyro.as_ref(),
+            Channel::Tangential => self.tangential.as_ref(),
+            Channel::Centripetal => self.centripetal.as_ref(),
+            Channel::Encoder => None,
+        }
+    }
+
+    fn slot(&mut self, channel: Channel) -> Option<&mut Option<ChannelCalibration>> {
+        match channel {
+            Channel::Gyro => Some(&mut self.gyro),
+            Channel::Tangential => Some(&mut self.tangential),
+            Channel::Centripetal => Some(&mut self.centripetal),
+            Channel::Encoder => None,
+        }
+    }
+}
+
+/// The still recording used.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StillRecord {
+    /// First row's time, s.
+    pub t_start: f64,
+    /// Last row's time, s.
+    pub t_end: f64,
+    /// Rows.
+    pub rows: usize,
+}
+
+/// One timed turn, as detected and as used.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TurnRecord {
+    /// Start (device clock), s.
+    pub t_start: f64,
+    /// End (device clock), s.
+    pub t_end: f64,
+    /// Whole revolutions.
+    pub revolutions: u32,
+    /// Measured angle `α_i`, rad (signed).
+    pub angle_rad: f64,
+    /// Duration `T_i` in real time, s.
+    pub duration_s: f64,
+    /// `ω_i = α_i/T_i` from the encoder, rad/s.
+    pub rate_rad_s: f64,
+    /// The turn rate after refinement, rad/s.
+    pub refined_rate_rad_s: f64,
+    /// Standard error of the refined rate, rad/s.
+    pub refined_rate_se: f64,
+}
+
+/// A calibration file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Calibration {
+    /// When it was computed, UTC (`YYYY-MM-DDTHH:MM:SSZ`).
+    pub computed_at: String,
+    /// The bench config it was computed with.
+    pub config: String,
+    /// The still recording.
+    pub still_file: String,
+    /// The turns recording.
+    pub turns_file: String,
+    /// Refinement tolerance.
+    pub tolerance: f64,
+    /// Refinement iterations done.
+    pub iterations: u32,
+    /// Weighted residual sum of squares over its degrees of freedom (≈ 1 when the model fits).
+    pub chi2_per_dof: f64,
+    /// Constant-rate segments skipped for holding less than one revolution.
+    pub skipped_segments: u32,
+    /// The still recording.
+    pub still: StillRecord,
+    /// Per channel scale, bias and their standard errors.
+    pub channels: CalibratedChannels,
+    /// The turns.
+    pub turns: Vec<TurnRecord>,
+}
+
+fn input(msg: String) -> EstimatorError {
+    EstimatorError::Input(msg)
+}
+
+/// Formats seconds since the Unix epoch as `YYYY-MM-DDTHH:MM:SSZ` (proleptic Gregorian, UTC).
+pub fn format_utc(secs: u64) -> String {
+    let days = (secs / 86_400) as i64;
+    let rem = secs % 86_400;
+    // Days to civil date (H. Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!(
+        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
+}
+
+fn mean_var(v: &[f64]) -> (f64, f64) {
+    let n = v.len() as f64;
+    let mean = v.iter().sum::<f64>() / n;
+    let var = if v.len() > 1 {
+        v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)
+    } else {
+        0.0
+    };
+    (mean, var)
+}
+
+/// The encoder's random-error variance per reading (mixture or sigma, plus quantisation), rad².
+fn encoder_variance(config: &BenchConfig) -> Result<f64, EstimatorError> {
+    let e = config.channels.encoder.as_ref().ok_or_else(|| {
+        input(format!(
+            "{}: calibration needs the encoder ([channels.encoder]) to time the turns",
+            config.file
+        ))
+    })?;
+    let var = if e.mixture.is_empty() {
+        match e.sigma {
+            Some(ratebench_core::config::Sigma::Fixed(s)) => s * s,
+            _ => {
+                return Err(ConfigError::Invalid {
+                    file: config.file.clone(),
+                    key: "channels.encoder.sigma".into(),
+                    value: "\"estimate\"".into(),
+                    allowed: "a fixed sigma or a mixture for calibration".into(),
+                }
+                .into());
+            }
+        }
+    } else {
+        let mean: f64 = e.mixture.iter().map(|c| c.weight * c.mean).sum();
+        e.mixture
+            .iter()
+            .map(|c| c.weight * (c.sigma * c.sigma + c.mean * c.mean))
+            .sum::<f64>()
+            - mean * mean
+    };
+    let q = e.counts_per_turn.map(|n| TAU / n as f64).unwrap_or(0.0);
+    Ok(var + q * q / 12.0)
+}
+
+struct DetectedTurn {
+    row_a: usize,
+    row_b: usize,
+    revolutions: u32,
+    angle: f64,
+    duration: f64,
+}
+
+fn detect_turns(
+    config: &BenchConfig,
+    rows: &[SampleRow],
+    settings: &CalibrationSettings,
+    enc_var: f64,
+    file: &str,
+) -> Result<(Vec<DetectedTurn>, u32), EstimatorError> {
+    let osc = config.oscillator_scale;
+    let table = config.encoder_systematic.as_ref();
+    // (row index, t, unwrapped corrected angle)
+    let mut enc: Vec<(usize, f64, f64)> = Vec::new();
+    for (i, r) in rows.iter().enumerate() {
+        if let Some(raw) = r.encoder {
+            let a = match table {
+                Some(t) => raw - t.error_at(raw - t.error_at(raw)),
+                None => raw,
+            };
+            let u = match enc.last() {
+                Some(&(_, _, p)) => {
+                    let d = a - p;
+                    p + d - TAU * (d / TAU).round()
+                }
+                None => a,
+            };
+            enc.push((i, r.t, u));
+        }
+    }
+    if enc.len() < 10 {
+        return Err(input(format!(
+            "{file}: {} encoder samples: the turns recording needs the encoder to find the turns",
+            enc.len()
+        )));
+    }
+    let block_s = settings.block_s.unwrap_or(config.window_s);
+    let span = enc[enc.len() - 1].1 - enc[0].1;
+    let per_block = ((block_s / span * (enc.len() - 1) as f64).round() as usize).max(2);
+    // Blocks: [start, end] indices into enc (sharing the boundary sample).
+    let mut blocks = Vec::new();
+    let mut s = 0;
+    while s + per_block < enc.len() {
+        let e = s + per_block;
+        let dt = (enc[e].1 - enc[s].1) * osc;
+        let rate = (enc[e].2 - enc[s].2) / dt;
+        let noise = (2.0 * enc_var).sqrt() / dt;
+        blocks.push((s, e, rate, noise));
+        s = e;
+    }
+    let mut groups: Vec<Vec<(usize, usize, f64, f64)>> = Vec::new();
+    let mut current: Vec<(usize, usize, f64, f64)> = Vec::new();
+    for b in blocks {
+        let moving = b.2.abs() >= settings.min_rate_rad_s;
+        let fits = !current.is_empty() && {
+            let mean = current.iter().map(|c| c.2).sum::<f64>() / current.len() as f64;
+            (b.2 - mean).abs() <= (settings.rate_tolerance * mean.abs()).max(5.0 * b.3)
+        };
+        if moving && (current.is_empty() || fits) {
+            current.push(b);
+        } else {
+            if current.len() >= 3 {
+                groups.push(std::mem::take(&mut current));
+            }
+            current.clear();
+            if moving {
+                current.push(b);
+            }
+        }
+    }
+    if current.len() >= 3 {
+        groups.push(current);
+    }
+    let mut turns = Vec::new();
+    let mut skipped = 0;
+    for g in groups {
+        let a = g[1].0;
+        let end = g[g.len() - 2].1;
+        let total = enc[end].2 - enc[a].2;
+        let k = (total.abs() / TAU).floor();
+        if k < 1.0 {
+            skipped += 1;
+            continue;
+        }
+        let target = enc[a].2 + total.signum() * TAU * k;
+        let b = (a..=end)
+            .min_by(|&x, &y| {
+                (enc[x].2 - target)
+                    .abs()
+                    .total_cmp(&(enc[y].2 - target).abs())
+            })
+            .unwrap_or(end);
+        let duration = (enc[b].1 - enc[a].1) * osc;
+        turns.push(DetectedTurn {
+            row_a: enc[a].0,
+            row_b: enc[b].0,
+            revolutions: k as u32,
+            angle: enc[b].2 - enc[a].2,
+            duration,
+        });
+    }
+    Ok((turns, skipped))
+}
+
+/// One observation of the joint least-squares problem.
+#[derive(Debug, Clone, Copy)]
+enum Obs {
+    /// Encoder rate of turn `i`.
+    EncoderRate { turn: usize },
+    /// Still mean of channel slot `k` (its bias).
+    Still { k: usize },
+    /// Mean output of channel slot `k` during turn `i` (gyro, centripetal, tangential).
+    TurnMean { k: usize, turn: usize },
+    /// Tangential integral from the middle of turn `i` to the middle of `i + 1`, over `span` s.
+    Integral { k: usize, turn: usize, span: f64 },
+}
+
+/// A sensor channel being calibrated: its slot in the parameter vector and its input's gain.
+#[derive(Debug, Clone, Copy)]
+struct Sensor {
+    channel: Channel,
+    /// Gyro: 1/u; accelerometers: K·r/g.
+    gain: f64,
+}
+
+impl Sensor {
+    /// The channel's true input at rate `w` (before the scale factor), and its derivative.
+    fn input(&self, w: f64) -> (f64, f64) {
+        match self.channel {
+            Channel::Gyro => (self.gain * w, self.gain),
+            Channel::Centripetal => (self.gain * w * w, 2.0 * self.gain * w),
+            _ => (0.0, 0.0),
+        }
+    }
+}
+
+/// Computes a calibration from a still and a turns recording (module docs for the method).
+/// `files` names `(config, still, turns)` in the result and in error messages.
+pub fn calibrate(
+    config: &BenchConfig,
+    still: &[SampleRow],
+    turns_rows: &[SampleRow],
+    settings: &CalibrationSettings,
+    files: (&str, &str, &str),
+) -> Result<Calibration, EstimatorError> {
+    let (config_file, still_file, turns_file) = files;
+    let c = Checker::new(config_file, "calibration");
+    c.positive("tolerance", settings.tolerance)?;
+    c.positive("min_rate_rad_s", settings.min_rate_rad_s)?;
+    c.positive("rate_tolerance", settings.rate_tolerance)?;
+    if let Some(b) = settings.block_s {
+        c.positive("block_s", b)?;
+    }
+    let mut sensors = Vec::new();
+    for ch in [Channel::Gyro, Channel::Tangential, Channel::Centripetal] {
+        if let Some(m) = config.channels.sensor(ch) {
+            let gain = match ch {
+                Channel::Gyro => 1.0 / m.unit().to_rad_per_s(),
+                _ => m.mount_factor() * config.radius_m / config.g_m_s2,
+            };
+            sensors.push(Sensor { channel: ch, gain });
+        }
+    }
+    if sensors.is_empty() {
+        return Err(input(format!(
+            "{config_file}: no gyro or accelerometer configured: nothing to calibrate"
+        )));
+    }
+    if still.len() < 2 {
+        return Err(input(format!(
+            "{still_file}: {} rows: the still recording needs at least 2",
+            still.len()
+        )));
+    }
+    // Stage 1, step 1: still means.
+    let mut still_stats = Vec::new();
+    for s in &sensors {
+        let v: Vec<f64> = still.iter().filter_map(|r| r.get(s.channel)).collect();
+        if v.len() < 2 {
+            return Err(input(format!(
+                "{still_file}: {} samples of `{}`: the still recording needs at least 2 of every \
+                 configured sensor",
+                v.len(),
+                s.channel.sample_column()
+            )));
+        }
+        let (mean, var) = mean_var(&v);
+        still_stats.push((mean, var, v.len()));
+    }
+    // Step 2: the turns.
+    let enc_var = encoder_variance(config)?;
+    let (turns, skipped) = detect_turns(config, turns_rows, settings, enc_var, turns_file)?;
+    if turns.is_empty() {
+        return Err(input(format!(
+            "{turns_file}: no turn of at least one whole revolution at a constant rate found \
+             ({skipped} constant-rate segments were shorter than a revolution)"
+        )));
+    }
+    let m = turns.len();
+    let enc_rates: Vec<f64> = turns.iter().map(|t| t.angle / t.duration).collect();
+    let enc_rate_var: Vec<f64> = turns
+        .iter()
+        .map(|t| 2.0 * enc_var / (t.duration * t.duration))
+        .collect();
+    // Observations and their values and variances.
+    let mut obs: Vec<(Obs, f64, f64)> = Vec::new();
+    for i in 0..m {
+        obs.push((Obs::EncoderRate { turn: i }, enc_rates[i], enc_rate_var[i]));
+    }
+    for (k, s) in sensors.iter().enumerate() {
+        let (mean, var, n) = still_stats[k];
+        obs.push((
+            Obs::Still { k },
+            mean,
+            (var / n as f64).max(f64::MIN_POSITIVE),
+        ));
+        for (i, t) in turns.iter().enumerate() {
+            let v: Vec<f64> = turns_rows[t.row_a..=t.row_b]
+                .iter()
+                .filter_map(|r| r.get(s.channel))
+                .collect();
+            if v.len() >= 2 {
+                let (mean, var) = mean_var(&v);
+                obs.push((
+                    Obs::TurnMean { k, turn: i },
+                    mean,
+                    (var / v.len() as f64).max(f64::MIN_POSITIVE),
+                ));
+            }
+        }
+        if s.channel == Channel::Tangential {
+            for i in 0..m.saturating_sub(1) {
+                let a = (turns[i].row_a + turns[i].row_b) / 2;
+                let b = (turns[i + 1].row_a + turns[i + 1].row_b) / 2;
+                let mut sum = 0.0;
+                let mut sum_dt2 = 0.0;
+                let mut complete = true;
+                for j in a..b {
+                    let dt = (turns_rows[j + 1].t - turns_rows[j].t) * config.oscillator_scale;
+                    match turns_rows[j].accel_tangential {
+                        Some(v) => {
+                            sum += v * dt;
+                            sum_dt2 += dt * dt;
+                        }
+                        None => complete = false,
+                    }
+                }
+                if complete && b > a {
+                    let span = (turns_rows[b].t - turns_rows[a].t) * config.oscillator_scale;
+                    let var = (still_stats[k].1 * sum_dt2).max(f64::MIN_POSITIVE);
+                    obs.push((Obs::Integral { k, turn: i, span }, sum, var));
+                }
+            }
+        }
+    }
+    // Parameters: ω_0..ω_{m-1}, then (M_k, b_k) per sensor.
+    let np = m + 2 * sensors.len();
+    let mi = |k: usize| m + 2 * k;
+    let bi = |k: usize| m + 2 * k + 1;
+    let mut theta = DVector::<f64>::zeros(np);
+    for i in 0..m {
+        theta[i] = enc_rates[i];
+    }
+    // Step 3: the paper's weighted least squares for each scale, from the still bias.
+    for (k, s) in sensors.iter().enumerate() {
+        let b0 = still_stats[k].0;
+        theta[bi(k)] = b0;
+        let (mut num, mut den) = (0.0, 0.0);
+        for &(o, y, var) in &obs {
+            let (x, yy) = match o {
+                Obs::TurnMean { k: kk, turn } if kk == k && s.channel != Channel::Tangential => {
+                    (s.input(enc_rates[turn]).0, y - b0)
+                }
+                Obs::Integral { k: kk, turn, span } if kk == k => (
+                    s.gain * (enc_rates[turn + 1] - enc_rates[turn]),
+                    y - b0 * span,
+                ),
+                _ => continue,
+            };
+            num += x * yy / var;
+            den += x * x / var;
+        }
+        if !(den > 0.0 && num.is_finite()) {
+            return Err(input(format!(
+                "{turns_file}: cannot calibrate the {} scale factor: {}",
+                s.channel,
+                if s.channel == Channel::Tangential {
+                    "no change of rate between two detected turns"
+                } else {
+                    "no turn at a non-zero rate"
+                }
+            )));
+        }
+        theta[mi(k)] = num / den;
+    }
+    // Refinement (eq. 38–41): Gauss-Newton on the joint weighted least squares.
+    let predict = |theta: &DVector<f64>, o: Obs| -> (f64, Vec<(usize, f64)>) {
+        match o {
+            Obs::EncoderRate { turn } => (theta[turn], vec![(turn, 1.0)]),
+            Obs::Still { k } => (theta[bi(k)], vec![(bi(k), 1.0)]),
+            Obs::TurnMean { k, turn } => {
+                let s = sensors[k];
+                let (x, dx) = s.input(theta[turn]);
+                let mk = theta[mi(k)];
+                (
+                    mk * x + theta[bi(k)],
+                    vec![(turn, mk * dx), (mi(k), x), (bi(k), 1.0)],
+                )
+            }
+            Obs::Integral { k, turn, span } => {
+                let s = sensors[k];
+                let dw = theta[turn + 1] - theta[turn];
+                let mk = theta[mi(k)];
+                (
+                    mk * s.gain * dw + theta[bi(k)] * span,
+                    vec![
+                        (turn + 1, mk * s.gain),
+                        (turn, -mk * s.gain),
+                        (mi(k), s.gain * dw),
+                        (bi(k), span),
+                    ],
+                )
+            }
+        }
+    };
+    let mut iterations = 0;
+    let mut cov;
+    let mut chi2;
+    loop {
+        let mut nmat = DMatrix::<f64>::zeros(np, np);
+        let mut rhs = DVector::<f64>::zeros(np);
+        chi2 = 0.0;
+        for &(o, y, var) in &obs {
+            let (f, jac) = predict(&theta, o);
+            let r = y - f;
+            chi2 += r * r / var;
+            for &(a, ja) in &jac {
+                rhs[a] += ja * r / var;
+                for &(b, jb) in &jac {
+                    nmat[(a, b)] += ja * jb / var;
+                }
+            }
+        }
+        // Scale the normal equations to unit diagonal before factoring: the parameters differ
+        // by many orders of magnitude.
+        let d: Vec<f64> = (0..np)
+            .map(|i| {
+                let v = nmat[(i, i)];
+                if v > 0.0 { 1.0 / v.sqrt() } else { 1.0 }
+            })
+            .collect();
+        let scaled = DMatrix::from_fn(np, np, |i, j| nmat[(i, j)] * d[i] * d[j]);
+        let chol = scaled.cholesky().ok_or_else(|| {
+            input(format!(
+                "{turns_file}: the calibration problem is singular: the turns do not determine \
+                 every scale factor and bias"
+            ))
+        })?;
+        let inv = chol.inverse();
+        cov = DMatrix::from_fn(np, np, |i, j| inv[(i, j)] * d[i] * d[j]);
+        let step = &cov * &rhs;
+        if iterations >= settings.max_iterations {
+            return Err(input(format!(
+                "{turns_file}: the refinement did not converge to {} in {} iterations",
+                settings.tolerance, settings.max_iterations
+            )));
+        }
+        iterations += 1;
+        theta += &step;
+        let mut worst: f64 = 0.0;
+        for i in 0..m {
+            worst = worst.max((step[i] / theta[i]).abs());
+        }
+        for k in 0..sensors.len() {
+            worst = worst.max((step[mi(k)] / theta[mi(k)]).abs());
+        }
+        if worst.is_nan() {
+            return Err(input(format!(
+                "{turns_file}: the refinement diverged (not a number)"
+            )));
+        }
+        if worst < settings.tolerance {
+            break;
+        }
+    }
+    let dof = obs.len().saturating_sub(np).max(1);
+    let mut channels = CalibratedChannels::default();
+    for (k, s) in sensors.iter().enumerate() {
+        let bias_se = cov[(bi(k), bi(k))].max(0.0).sqrt();
+        let cal = ChannelCalibration {
+            scale: theta[mi(k)],
+            scale_se: cov[(mi(k), mi(k))].max(0.0).sqrt(),
+            bias: theta[bi(k)],
+            bias_se,
+            residual_bias_range: 3f64.sqrt() * bias_se,
+            still_sigma: still_stats[k].1.sqrt(),
+        };
+        if let Some(slot) = channels.slot(s.channel) {
+            *slot = Some(cal);
+        }
+    }
+    let turns_out = turns
+        .iter()
+        .enumerate()
+        .map(|(i, t)| TurnRecord {
+            t_start: turns_rows[t.row_a].t,
+            t_end: turns_rows[t.row_b].t,
+            revolutions: t.revolutions,
+            angle_rad: t.angle,
+            duration_s: t.duration,
+            rate_rad_s: enc_rates[i],
+            refined_rate_rad_s: theta[i],
+            refined_rate_se: cov[(i, i)].max(0.0).sqrt(),
+        })
+        .collect();
+    let secs = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    Ok(Calibration {
+        computed_at: format_utc(secs),
+        config: config_file.into(),
+        still_file: still_file.into(),
+        turns_file: turns_file.into(),
+        tolerance: settings.tolerance,
+        iterations,
+        chi2_per_dof: chi2 / dof as f64,
+        skipped_segments: skipped,
+        still: StillRecord {
+            t_start: still[0].t,
+            t_end: still[still.len() - 1].t,
+            rows: still.len(),
+        },
+        channels,
+        turns: turns_out,
+    })
+}
+
+impl Calibration {
+    /// The calibration as TOML text.
+    pub fn to_toml(&self) -> Result<String, EstimatorError> {
+        toml::to_string(self).map_err(|e| input(format!("cannot write the calibration: {e}")))
+    }
+
+    /// Parses calibration TOML; `file` names it in errors. Values are checked: scales finite and
+    /// non-zero, biases finite, standard errors and ranges finite and ≥ 0.
+    pub fn from_toml(text: &str, file: &str) -> Result<Self, EstimatorError> {
+        let cal: Calibration = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            file: file.into(),
+            message: e.to_string(),
+        })?;
+        for ch in [Channel::Gyro, Channel::Tangential, Channel::Centripetal] {
+            if let Some(c) = cal.channels.get(ch) {
+                let k = Checker::new(file, &format!("channels.{}", ch.name()));
+                k.check(
+                    c.scale.is_finite() && c.scale != 0.0,
+                    "scale",
+                    c.scale,
+                    "a finite, non-zero scale factor",
+                )?;
+                k.finite("bias", c.bias)?;
+                k.non_negative("scale_se", c.scale_se)?;
+                k.non_negative("bias_se", c.bias_se)?;
+                k.non_negative("residual_bias_range", c.residual_bias_range)?;
+                k.non_negative("still_sigma", c.still_sigma)?;
+            }
+        }
+        Ok(cal)
+    }
+
+    /// Reads a calibration file.
+    pub fn load(path: &Path) -> Result<Self, EstimatorError> {
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| EstimatorError::Io {
+            file: file.clone(),
+            message: e.to_string(),
+        })?;
+        Self::from_toml(&text, &file)
+    }
+
+    /// Writes the calibration file.
+    pub fn save(&self, path: &Path) -> Result<(), EstimatorError> {
+        std::fs::write(path, self.to_toml()?).map_err(|e| EstimatorError::Io {
+            file: path.display().to_string(),
+            message: e.to_string(),
+        })
+    }
+
+    /// Sets `scale`, `bias` and `residual_bias_range` of every configured channel this
+    /// calibration covers (channels it does not cover, or that the config lacks, are left alone).
+    pub fn apply(&self, config: &mut BenchConfig) {
+        for ch in [Channel::Gyro, Channel::Tangential, Channel::Centripetal] {
+            let model = match ch {
+                Channel::Gyro => config.channels.gyro.as_mut(),
+                Channel::Tangential => config.channels.tangential.as_mut(),
+                _ => config.channels.centripetal.as_mut(),
+            };
+            if let (Some(m), Some(c)) = (model, self.channels.get(ch)) {
+                m.scale = c.scale;
+                m.bias = c.bias;
+                m.residual_bias_range = Some(c.residual_bias_range);
+            }
+        }
+    }
+
+    /// Applies the calibration files the config names (`channels.<ch>.calibration`): each file
+    /// must cover its channel.
+    pub fn apply_configured(config: &mut BenchConfig) -> Result<(), EstimatorError> {
+        for ch in [Channel::Gyro, Channel::Tangential, Channel::Centripetal] {
+            let Some(path) = config
+                .channels
+                .sensor(ch)
+                .and_then(|m| m.calibration.clone())
+            else {
+                continue;
+            };
+            let cal = Calibration::load(&path)?;
+            let Some(c) = cal.channels.get(ch).cloned() else {
+                return Err(input(format!(
+                    "{}: `channels.{}.calibration` names {}, which has no [channels.{}]",
+                    config.file,
+                    ch.name(),
+                    path.display(),
+                    ch.name()
+                )));
+            };
+            let only = Calibration {
+                channels: CalibratedChannels::default(),
+                ..cal
+            };
+            let mut one = only;
+            if let Some(slot) = one.channels.slot(ch) {
+                *slot = Some(c);
+            }
+            one.apply(config);
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn utc_formatting() {
+        assert_eq!(format_utc(0), "1970-01-01T00:00:00Z");
+        assert_eq!(format_utc(951_782_400), "2000-02-29T00:00:00Z");
+        assert_eq!(format_utc(1_796_950_861), "2026-12-11T01:01:01Z");
+    }
+}
