@@ -23,19 +23,21 @@
 //!   differences MA(1)-correlated) is efficient: Gaussian errors give `var = σ²/Σ(t−t̄)² ≈
 //!   12σ²/(N·W²)`, against `2σ²/W²` for the end-to-end difference `(α_N − α_1)/W`. The slope of a
 //!   least-squares line through a quadratic angle is the rate at the window's centre, which is the
-//!   window-average rate for a constant acceleration. The slope is divided by `M_osc`.
+//!   window-average rate for a constant acceleration. The slope is multiplied by `M_osc`.
 //!
-//! Clock: the `t` column is the device clock, nominal period `T0`; a rate computed from it is
-//! `M_osc` times the true rate (the bench's contract with the simulator), so the rates that use time
-//! (tangential, encoder) are divided by `M_osc`. The gyro and the centripetal accelerometer do not
-//! use time.
+//! Clock: the `t` column is the device clock, `t = n·T0`, while the true sample period is
+//! `T = T0/M_osc` (eq. 10–11), so true time is `t/M_osc`. A rate obtained by *integrating* over
+//! device time (tangential, eq. 12) comes out `M_osc` times the true one and is divided by
+//! `M_osc`; a rate obtained by *differentiating* against device time (the encoder's slope) comes
+//! out `1/M_osc` times the true one and is multiplied by `M_osc`. The gyro and the centripetal
+//! accelerometer do not use time.
 
 use std::f64::consts::{PI, TAU};
 
 use ratebench_core::config::{BiasModel, EncoderModel, SensorModel, Sigma, SystematicTable};
 
 use crate::laws::ErrorLaw;
-use crate::ml::{LocationFit, MlSettings, fit_line, fit_location};
+use crate::ml::{LocationFit, MlSettings, fit_line, fit_location, ls_trend};
 
 /// Which flavour of per-channel estimate a method uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -124,10 +126,26 @@ impl SensorChannel {
         }
     }
 
-    /// Fits the location of `y` minus the nominal bias (channel unit).
-    pub fn fit(&self, y: &[f64], flavour: Flavour, ml: &MlSettings) -> LocationFit {
+    /// Fits the value at the centre time `t̄` of `y` against `t`, less the nominal bias (channel
+    /// unit). The samples are first detrended by their least-squares slope, so that a rate or
+    /// acceleration that changes within the window does not distort the law's fit (for a
+    /// symmetric sample layout the slope is orthogonal to the centre value, so this costs no
+    /// efficiency); the centre value is the window average for a linear trend. `scratch` is
+    /// reused between calls.
+    pub fn fit(
+        &self,
+        t: &[f64],
+        y: &[f64],
+        flavour: Flavour,
+        ml: &MlSettings,
+        scratch: &mut Vec<f64>,
+    ) -> TrendFit {
         let est = self.sigma.is_none();
         let n = y.len() as f64;
+        let (tbar, m2, slope, _) = ls_trend(t, y, false);
+        scratch.clear();
+        scratch.extend(t.iter().zip(y).map(|(t, y)| y - slope * (t - tbar)));
+        let y = &scratch[..];
         // With sigma estimated, the start law's sigma is a placeholder the solver replaces.
         let s = self.sigma.unwrap_or(1.0);
         let per_sample = self.bias_model == BiasModel::PerSample;
@@ -152,9 +170,28 @@ impl SensorChannel {
                 f
             }
         };
+        if est && n > 2.0 {
+            // One more degree of freedom went into the slope.
+            fit.variance *= (n - 1.0) / (n - 2.0);
+        }
         fit.location -= self.bias;
-        fit
+        TrendFit {
+            fit,
+            slope,
+            mean_tau2: m2,
+        }
     }
+}
+
+/// A sensor channel's window fit: the centre value and the trend removed before it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrendFit {
+    /// The law's fit of the detrended samples; `location` is the centre value less `b0`.
+    pub fit: LocationFit,
+    /// The least-squares slope removed, channel unit per s.
+    pub slope: f64,
+    /// Mean of `(t − t̄)²` over the samples, s².
+    pub mean_tau2: f64,
 }
 
 const PLACEHOLDER: ErrorLaw = ErrorLaw::Gaussian(crate::laws::Gaussian { sigma: 1.0 });
@@ -217,15 +254,23 @@ impl EncoderChannel {
         }
     }
 
-    /// The rate from corrected, unwrapped angles `alpha` at device times `t`.
+    /// The rate from corrected, unwrapped angles `alpha` at device times `t`: the angles' least-
+    /// squares curvature is removed first (a constant acceleration), then the line is fitted with
+    /// the error law; the slope at `t̄` is orthogonal to the curvature for a symmetric sample
+    /// layout. `alpha` is modified.
     pub fn rate(
         &self,
         t: &[f64],
-        alpha: &[f64],
+        alpha: &mut [f64],
         flavour: Flavour,
         ml: &MlSettings,
         osc: f64,
     ) -> RateEst {
+        let (tbar, m2, _, curv) = ls_trend(t, alpha, true);
+        for (a, t) in alpha.iter_mut().zip(t) {
+            let tau = t - tbar;
+            *a -= curv * (tau * tau - m2);
+        }
         let f = match flavour {
             Flavour::LeastSquares => {
                 let g = if self.estimate_sigma {
@@ -237,9 +282,15 @@ impl EncoderChannel {
             }
             _ => fit_line(&self.law, t, alpha, self.estimate_sigma, ml),
         };
+        let n = t.len() as f64;
+        let dof = if self.estimate_sigma && n > 3.0 {
+            (n - 2.0) / (n - 3.0)
+        } else {
+            1.0
+        };
         RateEst {
-            omega: f.slope / osc,
-            v_noise: f.slope_variance / (osc * osc),
+            omega: f.slope * osc,
+            v_noise: f.slope_variance * dof * osc * osc,
             sens: [0.0; 3],
             n: t.len(),
             iterations: f.iterations,

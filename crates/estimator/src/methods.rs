@@ -140,8 +140,11 @@ pub struct FusionEstimator {
     osc: f64,
     bias_var: [f64; 3],
     anchor: Option<Anchor>,
-    carry: Vec<f64>,
-    next_carry: Vec<f64>,
+    /// Tangential samples `(t, a)` of the previous window from its midpoint on.
+    carry: Vec<(f64, f64)>,
+    span_t: Vec<f64>,
+    span_y: Vec<f64>,
+    scratch: Vec<f64>,
     buf_t: Vec<f64>,
     buf_y: Vec<f64>,
 }
@@ -207,7 +210,9 @@ impl FusionEstimator {
             bias_var,
             anchor: None,
             carry: Vec::new(),
-            next_carry: Vec::new(),
+            span_t: Vec::new(),
+            span_y: Vec::new(),
+            scratch: Vec::new(),
             buf_t: Vec::new(),
             buf_y: Vec::new(),
         })
@@ -311,7 +316,9 @@ impl RateEstimator for FusionEstimator {
             self.collect(rows, Channel::Gyro);
             let need = self.min_n(if ch.sigma.is_none() { 2 } else { 1 });
             if self.buf_y.len() >= need {
-                let f = ch.fit(&self.buf_y, flavour, &ml);
+                let f = ch
+                    .fit(&self.buf_t, &self.buf_y, flavour, &ml, &mut self.scratch)
+                    .fit;
                 let mut sens = [0.0; 3];
                 sens[BIAS_GYRO] = k;
                 let e = RateEst {
@@ -339,7 +346,7 @@ impl RateEstimator for FusionEstimator {
             let need = self.min_n(3);
             if self.buf_y.len() >= need {
                 enc.correct(&mut self.buf_y);
-                let e = enc.rate(&self.buf_t, &self.buf_y, flavour, &ml, self.osc);
+                let e = enc.rate(&self.buf_t, &mut self.buf_y, flavour, &ml, self.osc);
                 let st = if e.converged {
                     ChannelStatus::Used
                 } else {
@@ -355,35 +362,43 @@ impl RateEstimator for FusionEstimator {
         // Tangential: samples from the previous window's midpoint to this one's.
         if let Some((ch, k)) = self.tangential {
             self.collect(rows, Channel::Tangential);
-            let mut span = std::mem::take(&mut self.carry);
-            if anchor.is_none() {
-                span.clear();
-            }
-            self.next_carry.clear();
-            for (t, y) in self.buf_t.iter().zip(&self.buf_y) {
-                if *t < mid {
-                    span.push(*y);
-                } else {
-                    self.next_carry.push(*y);
+            self.span_t.clear();
+            self.span_y.clear();
+            if anchor.is_some() {
+                for &(t, y) in &self.carry {
+                    self.span_t.push(t);
+                    self.span_y.push(y);
                 }
             }
+            self.carry.clear();
+            for (t, y) in self.buf_t.iter().zip(&self.buf_y) {
+                if *t < mid {
+                    self.span_t.push(*t);
+                    self.span_y.push(*y);
+                } else {
+                    self.carry.push((*t, *y));
+                }
+            }
+            let span_n = self.span_y.len();
             let need = self.min_n(if ch.sigma.is_none() { 2 } else { 1 });
             match anchor {
-                _ if span.len() < need => {
+                _ if span_n < need => {
                     if let Some(r) = out[Channel::Tangential.index()].as_mut() {
-                        r.n = span.len();
+                        r.n = span_n;
                     }
                 }
                 None => {
                     if let Some(r) = out[Channel::Tangential.index()].as_mut() {
-                        r.n = span.len();
+                        r.n = span_n;
                         r.status = ChannelStatus::Rejected(
                             "no previous fused rate to re-anchor the integral to".into(),
                         );
                     }
                 }
                 Some(a) => {
-                    let f = ch.fit(&span, flavour, &ml);
+                    let f = ch
+                        .fit(&self.span_t, &self.span_y, flavour, &ml, &mut self.scratch)
+                        .fit;
                     let cd = k * (mid - a.mid);
                     let mut sens = a.beta;
                     sens[BIAS_TANGENTIAL] += cd;
@@ -391,7 +406,7 @@ impl RateEstimator for FusionEstimator {
                         omega: a.omega + f.location * cd,
                         v_noise: a.v_noise + f.variance * cd * cd,
                         sens,
-                        n: span.len(),
+                        n: span_n,
                         iterations: f.iterations,
                         converged: f.converged,
                     };
@@ -403,9 +418,6 @@ impl RateEstimator for FusionEstimator {
                     set(&mut out, &mut ests, Channel::Tangential, e, st, &bias_var);
                 }
             }
-            span.clear();
-            self.carry = span;
-            std::mem::swap(&mut self.carry, &mut self.next_carry);
         }
 
         // Centripetal: |ω| from ω², the sign from the others.
@@ -413,9 +425,18 @@ impl RateEstimator for FusionEstimator {
             self.collect(rows, Channel::Centripetal);
             let need = self.min_n(if ch.sigma.is_none() { 2 } else { 1 });
             if self.buf_y.len() >= need {
-                let f = ch.fit(&self.buf_y, flavour, &ml);
+                let tf = ch.fit(&self.buf_t, &self.buf_y, flavour, &ml, &mut self.scratch);
+                let f = tf.fit;
                 let n = self.buf_y.len();
-                let x = f.location * k;
+                // The mean of ω² over the window exceeds the centre value by ε²·mean(τ²) under
+                // a constant acceleration ε; the slope of ω², 2·ω·ε, gives ε² back.
+                let xm = f.location * k;
+                let sx = tf.slope * k;
+                let x = if xm > 0.0 {
+                    xm - sx * sx * tf.mean_tau2 / (4.0 * xm)
+                } else {
+                    xm
+                };
                 let sd = (f.variance + bias_var[BIAS_CENTRIPETAL]).sqrt() * k;
                 let sign = {
                     let (mut sp, mut spw) = (0.0, 0.0);
@@ -444,7 +465,7 @@ impl RateEstimator for FusionEstimator {
                         "the ML fit did not converge ({} iterations)",
                         f.iterations
                     )));
-                } else if !(x > snr * sd) {
+                } else if x.partial_cmp(&(snr * sd)) != Some(std::cmp::Ordering::Greater) {
                     out[Channel::Centripetal.index()] = Some(reject(format!(
                         "ω² = {x:.3e} ± {sd:.3e} rad²/s² is not {snr} standard uncertainties above 0: the rate is too low for the centripetal accelerometer"
                     )));

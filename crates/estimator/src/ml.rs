@@ -196,7 +196,7 @@ fn fit_erf_joint(
         iterations,
         converged: false,
     };
-    if y.len() < 2 || !(sd > 0.0) {
+    if y.len() < 2 || sd.is_nan() || sd <= 0.0 {
         return not_converged(mean, law.sigma(), 0);
     }
     // Eq. 32: start from the sample variance, less the bias part d²/3 of the erf law.
@@ -305,7 +305,7 @@ pub fn fit_line(
         stt += tau * tau;
         sty += tau * (y[i] - ybar);
     }
-    if !(stt > 0.0) {
+    if stt.is_nan() || stt <= 0.0 {
         return bad;
     }
     let b_ls = sty / stt;
@@ -402,4 +402,46 @@ pub fn fit_line(
         iterations,
         converged: converged && ok,
     }
+}
+
+/// Least-squares polynomial trend of `y` against `t` about `t̄` (centred time `τ = t − t̄`):
+/// returns `(t̄, mean τ², slope, curvature)` of `y ≈ a + slope·τ + curvature·(τ² − mean τ²)`,
+/// `curvature` only when `quadratic` (else 0). Fewer points than parameters give zeros.
+pub fn ls_trend(t: &[f64], y: &[f64], quadratic: bool) -> (f64, f64, f64, f64) {
+    let n = t.len().min(y.len());
+    if n == 0 {
+        return (0.0, 0.0, 0.0, 0.0);
+    }
+    let nf = n as f64;
+    let tbar = t[..n].iter().sum::<f64>() / nf;
+    let ybar = y[..n].iter().sum::<f64>() / nf;
+    let (mut s2, mut s3, mut s4, mut sy1, mut sy2) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for i in 0..n {
+        let tau = t[i] - tbar;
+        let t2 = tau * tau;
+        let dy = y[i] - ybar;
+        s2 += t2;
+        s3 += t2 * tau;
+        s4 += t2 * t2;
+        sy1 += dy * tau;
+        sy2 += dy * t2;
+    }
+    let m2 = s2 / nf;
+    if n < 2 || s2.is_nan() || s2 <= 0.0 {
+        return (tbar, m2, 0.0, 0.0);
+    }
+    if !quadratic || n < 3 {
+        return (tbar, m2, sy1 / s2, 0.0);
+    }
+    // Normal equations in (slope, curvature) with the regressor τ² centred: u = τ² − m2.
+    let suu = s4 - nf * m2 * m2;
+    let stu = s3;
+    let syu = sy2; // Σ dy·(τ² − m2) = Σ dy·τ² since Σ dy = 0
+    let det = s2 * suu - stu * stu;
+    if det.is_nan() || det <= 0.0 {
+        return (tbar, m2, sy1 / s2, 0.0);
+    }
+    let slope = (suu * sy1 - stu * syu) / det;
+    let curv = (s2 * syu - stu * sy1) / det;
+    (tbar, m2, slope, curv)
 }
