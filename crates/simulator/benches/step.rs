@@ -2,6 +2,8 @@
 //! sensors), and of the closed-loop profile run per sample: the real-time margin of a virtual
 //! bench at 1 kHz.
 
+#![allow(missing_docs)] // `criterion_group!` generates an undocumented function
+
 use std::hint::black_box;
 use std::path::Path;
 
