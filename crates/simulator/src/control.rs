@@ -86,6 +86,18 @@ pub struct RunSummary {
     pub saturated: u64,
 }
 
+/// The number of samples in `duration_s` (device-clock s) at the bench's sample rate; refuses a
+/// duration that is not finite or shorter than one sample period (key `duration`).
+pub fn sample_count(bench: &BenchConfig, duration_s: f64) -> Result<u64, SimError> {
+    Checker::new("command line", "").check(
+        duration_s.is_finite() && duration_s * bench.sample_rate_hz >= 1.0,
+        "duration",
+        duration_s,
+        "a finite duration of at least one sample period",
+    )?;
+    Ok((duration_s * bench.sample_rate_hz).round() as u64)
+}
+
 /// Follows `profile` for `duration_s` (device-clock s) with the built-in [`RateController`],
 /// writing the samples CSV (every configured channel and `omega_true`) to `out`; `target` names
 /// `out` in errors. The same inputs and seed give the same bytes.
@@ -98,13 +110,7 @@ pub fn run_profile<W: Write>(
     out: W,
     target: &str,
 ) -> Result<RunSummary, SimError> {
-    let c = Checker::new("command line", "");
-    c.check(
-        duration_s.is_finite() && duration_s * bench.sample_rate_hz >= 1.0,
-        "duration",
-        duration_s,
-        "a finite duration of at least one sample period",
-    )?;
+    let n = sample_count(bench, duration_s)?;
     let mut s = Simulator::new(bench, sim, seed)?;
     let io = |e: std::io::Error| SimError::Io {
         target: target.to_string(),
@@ -124,7 +130,6 @@ pub fn run_profile<W: Write>(
         sim.motor.torque_limit_nm,
         s.theta(),
     );
-    let n = (duration_s * bench.sample_rate_hz).round() as u64;
     let (mut sum_sq, mut max_torque, mut saturated) = (0.0, 0.0f64, 0);
     for k in 0..n {
         let sp = runner.setpoint(k as f64 / bench.sample_rate_hz);
