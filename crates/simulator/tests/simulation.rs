@@ -144,6 +144,7 @@ fn gyro_and_accelerometer_errors_follow_their_laws_around_the_drawn_bias() {
     ] {
         assert_moments(what, e, sigma);
         let fit = ks(e.clone(), |x| phi(x / sigma));
+        eprintln!("{what}: √n·D = {fit:.3} against N(0, σ²), n = {}", e.len());
         assert!(fit < KS_1PCT, "{what}: KS {fit}");
         // The statistic has power: a 20 % wrong sigma is rejected.
         let wrong = ks(e.clone(), |x| phi(x / (1.2 * sigma)));
@@ -174,6 +175,7 @@ fn per_run_biases_are_uniform_on_their_ranges_across_seeds() {
         assert!(xs.iter().all(|x| x.abs() <= range), "{what}");
         let cdf = |x: f64| ((x + range) / (2.0 * range)).clamp(0.0, 1.0);
         let fit = ks(xs.clone(), cdf);
+        eprintln!("{what} bias: √n·D = {fit:.3} against U[-d, d], n = {n}");
         assert!(fit < KS_1PCT, "{what}: KS {fit}");
         // Not a Gaussian of the same variance (d²/3).
         let sd = range / 3f64.sqrt();
@@ -211,8 +213,9 @@ fn encoder_error_follows_the_mixture_not_a_gaussian_of_the_same_variance() {
     let total = (0.85 * 1.2e-6f64.powi(2) + 0.15 * 2.6e-6f64.powi(2)).sqrt();
     assert_moments("encoder", &e, total);
     let fit = ks(e.clone(), mixture_cdf);
-    assert!(fit < KS_1PCT, "KS {fit}");
     let gauss = ks(e, |x| phi(x / total));
+    eprintln!("encoder: √n·D = {fit:.3} against the mixture, {gauss:.3} against N(0, σ_total²)");
+    assert!(fit < KS_1PCT, "KS {fit}");
     assert!(gauss > 2.0 * KS_1PCT, "KS against a Gaussian {gauss}");
 }
 
@@ -243,6 +246,7 @@ fn encoder_sigma_follows_the_angle() {
     }
     assert!(s.theta() > 10.0 * TAU, "{}", s.theta());
     let fit = ks(scaled, mixture_cdf);
+    eprintln!("encoder / f(α): √n·D = {fit:.3} against the mixture");
     assert!(fit < KS_1PCT, "scaled by f(α): KS {fit}");
     // Where f > 1 the error is wider than where f < 1, each by its mean f².
     let var = |b: (f64, f64, f64)| b.0 / b.2;
@@ -513,4 +517,78 @@ fn refused_configurations_name_their_key() {
     )
     .unwrap_err();
     assert_eq!(invalid_key(e), "duration");
+}
+
+#[test]
+fn the_truth_converges_far_below_the_sensors_noise() {
+    // The example bench and profile (ramp to 10 °/s, then down to 0.01 °/s under stiction and
+    // cogging), with the default 10 sub-steps and with 40: the truth must agree far below the
+    // sensors' noise (gyro 0.5 °/h = 2.4e-6 rad/s, encoder 1.5e-6 rad).
+    let examples = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples");
+    let b = BenchConfig::load(&examples.join("bench.toml")).unwrap();
+    let sim = SimConfig::from_section(&b.file, b.simulation.as_ref()).unwrap();
+    let profile = Profile::load(&examples.join("profile.toml")).unwrap();
+    let run = |substeps: u32| {
+        let sim = SimConfig {
+            substeps,
+            ..sim.clone()
+        };
+        let mut s = Simulator::new(&b, &sim, 3).unwrap();
+        let mut runner =
+            ratebench_core::profile::ProfileRunner::new(profile.clone(), 0.0, 0.0, 0.0);
+        let mut ctl = ratebench_sim::RateController::new(
+            sim.controller.clone(),
+            sim.plant.inertia_kg_m2,
+            sim.motor.torque_limit_nm,
+            0.0,
+        );
+        let mut out = Vec::new();
+        for k in 0..16_000 {
+            let sp = runner.setpoint(f64::from(k) / 1000.0);
+            let cmd = ctl.command(&sp, s.true_period(), s.theta(), s.omega());
+            s.step(cmd);
+            out.push((s.theta(), s.omega()));
+        }
+        out
+    };
+    let (coarse, fine) = (run(10), run(40));
+    let (mut d_theta, mut d_omega): (f64, f64) = (0.0, 0.0);
+    for ((t1, w1), (t2, w2)) in coarse.iter().zip(&fine) {
+        d_theta = d_theta.max((t1 - t2).abs());
+        d_omega = d_omega.max((w1 - w2).abs());
+    }
+    eprintln!("max |Δθ| = {d_theta:e} rad, max |Δω| = {d_omega:e} rad/s");
+    assert!(d_theta < 1e-9, "{d_theta}");
+    assert!(d_omega < 1e-9, "{d_omega}");
+}
+
+/// CDF of the erf law (bias uniform on [-d, d] plus N(0, σ²)):
+/// `F(e) = σ/(2d)·[G((e+d)/σ) − G((e−d)/σ)]`, `G(x) = x·Φ(x) + φ(x)`.
+fn erf_law_cdf(e: f64, d: f64, sigma: f64) -> f64 {
+    let g = |x: f64| x * phi(x) + (-0.5 * x * x).exp() / (2.0 * PI).sqrt();
+    sigma / (2.0 * d) * (g((e + d) / sigma) - g((e - d) / sigma))
+}
+
+#[test]
+fn across_runs_the_gyro_error_follows_the_erf_law() {
+    // One sample from each of many runs: bias and noise together are the paper's eq. 3 law.
+    // d/σ = 5, where the law is far from a Gaussian of the same variance.
+    let b = bench(&BENCH.replace("bias_range = 0.05", "bias_range = 2.5"));
+    let sim = fast();
+    let u = RateUnit::DegPerHour.to_rad_per_s();
+    let n = 6000;
+    let mut e = Vec::new();
+    for seed in 0..n {
+        let mut s = Simulator::new(&b, &sim, 1000 + seed).unwrap();
+        let row = s.step(0.2);
+        e.push(row.gyro.unwrap() - (1.00003 * row.omega_true.unwrap() / u + 0.2));
+    }
+    let fit = ks(e.clone(), |x| erf_law_cdf(x, 2.5, 0.5));
+    let sd = (0.25f64 + 2.5 * 2.5 / 3.0).sqrt();
+    let gauss = ks(e, |x| phi(x / sd));
+    eprintln!(
+        "gyro across runs: √n·D = {fit:.3} against the erf law, {gauss:.3} against N(0, σ² + d²/3)"
+    );
+    assert!(fit < KS_1PCT, "KS {fit}");
+    assert!(gauss > KS_1PCT, "KS against a Gaussian {gauss}");
 }
