@@ -153,7 +153,7 @@ pub fn read_off(tau0: f64, points: Vec<AdevPoint>) -> Result<AllanResult, Estima
 /// The Allan deviation of `channel` in a samples recording, over octave-spaced `τ`.
 ///
 /// The channel's samples must be evenly spaced: every step within 1 % of the median step (a
-/// missing sample or a gap is an error naming the row's time). `τ0` is the mean step, times
+/// missing sample or a gap is an error naming the row's time). `τ0` is the mean step, divided by
 /// `bench.oscillator_scale` when a config is given. Gyro and accelerometers are rate data in the
 /// channel's unit; the encoder's angle (unwrapped, systematic table removed when a config gives
 /// one) is phase data in rad, so its deviation is in rad/s.
@@ -191,7 +191,7 @@ pub fn channel_adev(
     // τ0 from the whole span: the median of differences of decimal time stamps is off in the
     // last digits.
     let mean_step = (samples[samples.len() - 1].0 - samples[0].0) / (samples.len() - 1) as f64;
-    let tau0 = mean_step * config.map(|c| c.oscillator_scale).unwrap_or(1.0);
+    let tau0 = mean_step / config.map(|c| c.oscillator_scale).unwrap_or(1.0);
     let values: Vec<f64> = samples.iter().map(|s| s.1).collect();
     let points = if channel == Channel::Encoder {
         let table = config.and_then(|c| c.encoder_systematic.as_ref());

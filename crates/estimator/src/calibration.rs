@@ -10,7 +10,7 @@
 //! - the **turns** recording (`--turns`): a samples CSV of one run holding a sequence of
 //!   constant rates, with the encoder. The turns are found from the encoder alone, by this rule:
 //!   1. the encoder angle is corrected (systematic table removed) and unwrapped; time is
-//!      `(t − t_0)·M_osc`;
+//!      `(t − t_0)/M_osc` (the device clock's real period is `T0/M_osc`, eq. 10–11);
 //!   2. it is cut into blocks of `block_s` (default: the config's `window_s`); a block's rate is
 //!      its angle change over its duration;
 //!   3. consecutive blocks with `|rate| ≥ min_rate_rad_s` whose rates agree with the running mean
@@ -320,7 +320,7 @@ fn detect_turns(
     let mut s = 0;
     while s + per_block < enc.len() {
         let e = s + per_block;
-        let dt = (enc[e].1 - enc[s].1) * osc;
+        let dt = (enc[e].1 - enc[s].1) / osc;
         let rate = (enc[e].2 - enc[s].2) / dt;
         let noise = (2.0 * enc_var).sqrt() / dt;
         blocks.push((s, e, rate, noise));
@@ -368,7 +368,7 @@ fn detect_turns(
                     .total_cmp(&(enc[y].2 - target).abs())
             })
             .unwrap_or(end);
-        let duration = (enc[b].1 - enc[a].1) * osc;
+        let duration = (enc[b].1 - enc[a].1) / osc;
         turns.push(DetectedTurn {
             row_a: enc[a].0,
             row_b: enc[b].0,
@@ -514,7 +514,7 @@ pub fn calibrate(
                 let mut sum_dt2 = 0.0;
                 let mut complete = true;
                 for j in a..b {
-                    let dt = (turns_rows[j + 1].t - turns_rows[j].t) * config.oscillator_scale;
+                    let dt = (turns_rows[j + 1].t - turns_rows[j].t) / config.oscillator_scale;
                     match turns_rows[j].accel_tangential {
                         Some(v) => {
                             sum += v * dt;
@@ -524,7 +524,7 @@ pub fn calibrate(
                     }
                 }
                 if complete && b > a {
-                    let span = (turns_rows[b].t - turns_rows[a].t) * config.oscillator_scale;
+                    let span = (turns_rows[b].t - turns_rows[a].t) / config.oscillator_scale;
                     let var = (still_stats[k].1 * sum_dt2).max(f64::MIN_POSITIVE);
                     obs.push((Obs::Integral { k, turn: i, span }, sum, var));
                 }

@@ -7,9 +7,11 @@
 //! centripetal accelerometer (g), on top of each channel's nominal `bias`.
 //!
 //! # Time
-//! Row times are the device clock. Rates computed with the nominal clock are `M_osc` times the true
-//! rate, so one step of the filter lasts `Δt = (t_n − t_{n−1})·M_osc` of real time
-//! (`bench.oscillator_scale`); every kinematic quantity in the state is in real time.
+//! Row times are the device clock, whose real period is `T0/M_osc` (the paper's eq. 10–11,
+//! `bench.oscillator_scale`): one step of the filter lasts `Δt = (t_n − t_{n−1})/M_osc` of real
+//! time, and every kinematic quantity in the state is in real time. (A rate integrated over
+//! device time, as eq. 12 does for the tangential channel, would come out `M_osc` times the true
+//! one; one differenced against device time, `1/M_osc` times.)
 //!
 //! # Process model
 //! Constant acceleration driven by white jerk of power spectral density `jerk_psd` (rad²/s⁵): the
@@ -479,7 +481,7 @@ impl KalmanEstimator {
 
     fn step(&mut self, row: &SampleRow, stats: &mut [WindowStats; 4]) {
         let dt = match self.t_prev {
-            Some(t0) => (row.t - t0) * self.osc,
+            Some(t0) => (row.t - t0) / self.osc,
             None => 0.0,
         };
         if dt > 0.0 {
@@ -698,7 +700,7 @@ impl RateEstimator for KalmanEstimator {
                         };
                         match (from, self.encoder_last) {
                             (Some((t0, a0)), Some((t1, a1))) if t1 > t0 => {
-                                let dt = (t1 - t0) * self.osc;
+                                let dt = (t1 - t0) / self.osc;
                                 ((a1 - a0) / dt, (2.0 * r).sqrt() / dt)
                             }
                             _ => (w_hat, self.p[W][W].max(0.0).sqrt()),

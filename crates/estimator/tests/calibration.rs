@@ -15,7 +15,8 @@ use ratebench_estimator::calibration::{Calibration, CalibrationSettings, calibra
 const RATE_HZ: f64 = 200.0;
 const RADIUS: f64 = 0.15;
 const G: f64 = 9.80665;
-const OSC: f64 = 1.0 + 3e-6;
+/// Far from 1 so that a wrong clock convention shows in the scale factors.
+const OSC: f64 = 1.0 + 1e-4;
 const DEG_S: f64 = std::f64::consts::PI / 180.0;
 
 /// (scale, nominal bias, bias range, sigma) of gyro (deg/s), tangential and centripetal (g).
@@ -59,7 +60,8 @@ struct Truth {
 /// an acceleration of at most 1 rad/s², piecewise constant over each sample period.
 fn record(profile: &[(f64, f64)], truth: &Truth, rng: &mut ChaCha8Rng) -> Vec<SampleRow> {
     let t0 = 1.0 / RATE_HZ;
-    let dt = t0 * OSC;
+    // The device clock's real period is T0/M_osc (eq. 10–11).
+    let dt = t0 / OSC;
     let unit = Normal::new(0.0, 1.0).unwrap();
     let table = table();
     let q = TAU / COUNTS as f64;

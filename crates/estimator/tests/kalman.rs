@@ -47,8 +47,8 @@ fn systematic() -> SystematicTable {
 fn generate(run: &Run, rng: &mut ChaCha8Rng) -> Vec<SampleRow> {
     let n = (run.seconds * run.rate_hz) as usize;
     let t0 = 1.0 / run.rate_hz;
-    // Real period: rates from the nominal clock are M_osc × true.
-    let dt = t0 * run.osc;
+    // The device clock's real period is T0/M_osc (eq. 10–11).
+    let dt = t0 / run.osc;
     let unit = Normal::new(0.0, 1.0).unwrap();
     let per_run = |rng: &mut ChaCha8Rng, d: f64| {
         if d > 0.0 {
@@ -176,7 +176,8 @@ fn four_channels() -> Run {
     Run {
         rate_hz: 100.0,
         seconds: 8.0,
-        osc: 1.0 + 2e-5,
+        // Far from 1 so that a wrong clock convention shows.
+        osc: 1.0 + 1e-4,
         radius: 0.15,
         g: 9.80665,
         gyro: Some((DEG_H, 1.0002, 3.0, 40.0, 2000.0)),
