@@ -1,1 +1,80 @@
-//! Virtual devices of a rate-table bench (KVH IMU on a pty, CANopen nodes) and device profiles.
+//! Virtual devices of a rate-table bench: the simulated table ([`ratebench_sim`]) behind the same
+//! links and frames a real bench uses.
+//!
+//! - **The runner**: the simulator stepped in real time on a dedicated thread (absolute
+//!   deadlines at the bench's sample rate), the drive's torque applied to it in closed loop, the
+//!   latest [`TrueState`] shared with the devices.
+//! - **A KVH 1775 IMU** on a pty ([`config::ImuConfig`]): format A or B, 1–5000 Hz, paced by its
+//!   own clock on its own thread, sequence numbers and status bits; gyro Z from the simulated
+//!   gyro in rad/s or °/s, as a rate or a delta angle; accel X/Y the tangential and centripetal
+//!   accelerometers when the IMU is mounted at radius. Any baud rate the client sets is accepted.
+//! - **CANopen nodes** on a SocketCAN interface, behind a virtual slcan adapter on a pty, or on
+//!   an in-memory bus: a CiA 406 encoder, an accelerometer node with a configured PDO layout and
+//!   a CiA 402 drive that applies the commanded torque (CST) or closes a velocity loop (CSV),
+//!   only in "operation enabled", and brakes on quick stop. Each node boots (boot-up message,
+//!   pre-operational until NMT start), sends its heartbeat, sends its TPDOs after SYNC (or on a
+//!   cyclic timer), serves its objects over expedited SDO, and sends EMCY on a fault.
+//! - **Fault injection** on every device ([`FaultHandle`], from the profile and at run time):
+//!   drop frames, damage frames (bad KVH CRC; a CAN frame a byte short; an slcan line that does
+//!   not parse), garbage bytes, stall, vanish and come back (a pty closed and re-created behind
+//!   a stable link; a node silent, then booting again), a device fault with EMCY.
+//!
+//! # Use
+//!
+//! [`VirtualBench::start`] takes a [`VirtualBenchConfig`] (the profile, e.g.
+//! `devices/virtual-bench.toml`, read with [`VirtualBenchConfig::load`]) and a
+//! [`CanBusChoice`], and returns the handles: [`VirtualBench::imu_path`] (open it as a serial
+//! port at any baud rate), [`VirtualBench::can`] (the [`CanEndpoint`]: a memory bus to open a
+//! port on, or a link config for [`ratebench_link::open_can`]), [`VirtualBench::faults`], the
+//! truth ([`VirtualBench::true_state`], [`VirtualBench::subscribe`]) and
+//! [`VirtualBench::shutdown`]. `ratebench virtual-bench --config devices/virtual-bench.toml`
+//! runs it in its own process.
+//!
+//! What the service must do to use the nodes is what a real bench needs: NMT start (the nodes
+//! are pre-operational after boot), SYNC at its cycle rate (the TPDOs follow it), the drive
+//! brought to "operation enabled" through its controlword (RPDO1 or 0x6040) before it applies
+//! any torque.
+//!
+//! # Units on the wire
+//!
+//! - Encoder: position in `units_per_revolution` per turn (wrapping at the total range, 2³² by
+//!   default), from the bench's encoder channel unwrapped over turns; speed 0x6030 (if mapped)
+//!   in units per second, saturating at ±32767.
+//! - Accelerometer: g, in the configured field layout (saturating at what a field carries).
+//! - Drive: torque in ‰ of `rated_torque_nm`; velocity in `velocity_units_per_rad_s`; position
+//!   in `position_units_per_revolution` (32-bit, wrapping). The drive's own rate and position
+//!   are the true ones (a drive's motor encoder is far finer than the loop needs).
+//!
+//! # Crate features
+//! None.
+
+#![deny(missing_docs)]
+
+mod bench;
+pub mod config;
+mod drive;
+mod error;
+mod faults;
+mod imu;
+mod node;
+mod pty;
+mod runner;
+mod slcan;
+
+pub use bench::{
+    BenchFaults, CanBusChoice, CanEndpoint, MEMORY_BUS_CAPACITY, NodeInfo, VirtualBench,
+};
+pub use config::VirtualBenchConfig;
+pub use error::DeviceError;
+pub use faults::{FaultHandle, FaultSettings, InjectedCounts, MAX_GARBAGE_BYTES};
+pub use runner::{MAX_LAG, TrueState};
+
+/// Random streams of the devices' faults: one seed (the profile's), one ChaCha8 stream per
+/// device, apart from the simulator's own streams.
+mod stream {
+    pub const IMU: u64 = 100;
+    pub const SLCAN: u64 = 101;
+    pub const ENCODER: u64 = 102;
+    pub const ACCELEROMETER: u64 = 103;
+    pub const DRIVE: u64 = 104;
+}
