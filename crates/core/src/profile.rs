@@ -413,16 +413,32 @@ impl ProfileRunner {
     }
 
     /// The setpoint at time `t` (s, same clock as `t0`; call with non-decreasing times).
+    ///
+    /// A profile without segments (one that was not validated) is finished at once. A
+    /// repeating profile whose every segment takes no time (a lone `move-to` the table has
+    /// already reached) stays on its current segment instead of cycling without end.
     pub fn setpoint(&mut self, t: f64) -> Setpoint {
+        // Segments ended within this call that took no time: a whole cycle of them means
+        // time cannot move the profile on.
+        let mut empty_in_a_row = 0;
         loop {
             if self.finished {
                 return Setpoint::STILL;
             }
-            let segment = self.profile.segments[self.index].clone();
+            let Some(segment) = self.profile.segments.get(self.index).cloned() else {
+                self.finished = true;
+                return Setpoint::STILL;
+            };
             let tau = (t - self.segment_start).max(0.0);
             if let Some(d) = self.duration(&segment)
                 && tau >= d
+                && empty_in_a_row < self.profile.segments.len()
             {
+                if d > 0.0 {
+                    empty_in_a_row = 0;
+                } else {
+                    empty_in_a_row += 1;
+                }
                 let end = self.evaluate(&segment, d);
                 let travelled = self.integrate(&segment, d);
                 self.start_angle = end.angle.unwrap_or(self.start_angle + travelled);
@@ -588,6 +604,36 @@ duration = 1.0
         r.setpoint(t + 1.5);
         assert!(r.is_finished());
         assert_eq!(r.setpoint(t + 2.0), Setpoint::STILL);
+    }
+
+    #[test]
+    fn a_repeating_move_to_the_current_angle_holds_instead_of_hanging() {
+        // Regression: a repeating profile of one move-to ran the zero-length move again and
+        // again within one `setpoint` call, for ever, once the table had reached the angle.
+        let text = "repeat = true\n[[segment]]\nkind = \"move-to\"\nangle = 1.0\nmax_rate = 1.0\naccel = 1.0\n";
+        let p = Profile::from_toml(text, "p.toml").unwrap();
+        let mut r = ProfileRunner::new(p.clone(), 0.0, 0.0, 0.0);
+        // 1 rad at 1 rad/s, 1 rad/s²: 1 s up, 1 s down.
+        let s = r.setpoint(10.0);
+        assert_eq!(s.rate, 0.0);
+        assert!((s.angle.unwrap() - 1.0).abs() < 1e-12, "{s:?}");
+        assert_eq!(r.setpoint(20.0), s);
+        assert!(!r.is_finished());
+        // Already there from the start.
+        let mut r = ProfileRunner::new(p, 0.0, 0.0, 1.0);
+        assert_eq!(r.setpoint(5.0).angle, Some(1.0));
+    }
+
+    #[test]
+    fn an_unvalidated_empty_profile_is_finished_not_a_panic() {
+        let p = Profile {
+            unit: AngleUnit::Rad,
+            repeat: true,
+            segments: Vec::new(),
+        };
+        let mut r = ProfileRunner::new(p, 0.0, 0.5, 0.0);
+        assert_eq!(r.setpoint(1.0), Setpoint::STILL);
+        assert!(r.is_finished());
     }
 
     #[test]
