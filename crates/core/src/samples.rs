@@ -364,6 +364,9 @@ impl<W: Write> SamplesWriter<W> {
     }
 
     /// Writes one row; values of columns not in the header are ignored.
+    ///
+    /// A NaN or infinite value is refused (`InvalidInput`, naming the column and the row's
+    /// time) and nothing of the row is written: the reader would refuse the file.
     pub fn write(&mut self, row: &SampleRow) -> std::io::Result<()> {
         use std::fmt::Write as _;
         self.line.clear();
@@ -377,6 +380,16 @@ impl<W: Write> SamplesWriter<W> {
                 Column::OmegaTrue => row.omega_true,
             };
             if let Some(v) = v {
+                if !v.is_finite() {
+                    return Err(std::io::Error::new(
+                        std::io::ErrorKind::InvalidInput,
+                        format!(
+                            "samples row at t = {} s: column `{}` is {v}, expected a finite number",
+                            row.t,
+                            c.name()
+                        ),
+                    ));
+                }
                 let _ = write!(self.line, "{v:?}");
             }
         }
@@ -444,6 +457,31 @@ mod tests {
         let text = String::from_utf8(bytes).unwrap();
         assert!(text.starts_with("t,gyro,encoder,omega_true\n"));
         assert_eq!(read(&text).unwrap(), rows);
+    }
+
+    #[test]
+    fn writer_refuses_values_the_reader_would_refuse() {
+        let mut w = SamplesWriter::new(Vec::new(), &[Column::Channel(Channel::Gyro)]).unwrap();
+        w.write(&SampleRow {
+            t: 0.1,
+            gyro: Some(1.0),
+            ..Default::default()
+        })
+        .unwrap();
+        for (t, gyro) in [(0.2, f64::NAN), (0.2, f64::INFINITY), (f64::NAN, 1.0)] {
+            let e = w
+                .write(&SampleRow {
+                    t,
+                    gyro: Some(gyro),
+                    ..Default::default()
+                })
+                .unwrap_err();
+            assert_eq!(e.kind(), std::io::ErrorKind::InvalidInput);
+            assert!(e.to_string().contains("expected a finite number"), "{e}");
+        }
+        let text = String::from_utf8(w.finish().unwrap()).unwrap();
+        assert_eq!(text, "t,gyro\n0.1,1.0\n");
+        assert_eq!(read(&text).unwrap().len(), 1);
     }
 
     fn kind(text: &str) -> (Option<u64>, Option<String>, SamplesErrorKind) {
