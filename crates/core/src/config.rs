@@ -632,19 +632,27 @@ impl SystematicTable {
         if points.is_empty() {
             return Err("the table has no rows".into());
         }
-        for (i, (a, e)) in points.iter().enumerate() {
-            if !(a.is_finite() && e.is_finite()) {
-                return Err(format!("row {}: angle and error must be finite", i + 1));
-            }
-            if !(0.0..TAU).contains(a) {
-                return Err(format!("row {}: angle {a} rad is outside [0, 2π)", i + 1));
-            }
-            if i > 0 && *a <= points[i - 1].0 {
-                return Err(format!("row {}: angle {a} rad does not increase", i + 1));
-            }
+        if let Some((i, why)) = Self::bad_point(&points) {
+            return Err(format!("row {}: {why}", i + 1));
         }
         let (angles, errors) = points.into_iter().unzip();
         Ok(SystematicTable { angles, errors })
+    }
+
+    /// The index of the first point that breaks the rules of [`SystematicTable::new`], and why.
+    fn bad_point(points: &[(f64, f64)]) -> Option<(usize, String)> {
+        for (i, (a, e)) in points.iter().enumerate() {
+            if !(a.is_finite() && e.is_finite()) {
+                return Some((i, "angle and error must be finite".into()));
+            }
+            if !(0.0..TAU).contains(a) {
+                return Some((i, format!("angle {a} rad is outside [0, 2π)")));
+            }
+            if i > 0 && *a <= points[i - 1].0 {
+                return Some((i, format!("angle {a} rad does not increase")));
+            }
+        }
+        None
     }
 
     /// Reads a CSV with header `angle,error`.
@@ -665,6 +673,8 @@ impl SystematicTable {
             _ => return Err(err(1, "expected the header `angle,error`".into())),
         }
         let mut points = Vec::new();
+        // The file line of each point, for errors about the points.
+        let mut point_lines = Vec::new();
         for (i, line) in lines {
             let n = i as u64 + 1;
             if line.trim().is_empty() {
@@ -688,8 +698,12 @@ impl SystematicTable {
                 }
             };
             points.push((parse(fields[0], "angle")?, parse(fields[1], "error")?));
+            point_lines.push(n);
         }
-        SystematicTable::new(points).map_err(|m| err(0, m))
+        if let Some((i, why)) = Self::bad_point(&points) {
+            return Err(err(point_lines[i], why));
+        }
+        SystematicTable::new(points).map_err(|m| err(1, m))
     }
 
     /// The systematic error at `angle` (any real angle; the table is periodic in 2π), by linear
@@ -870,6 +884,23 @@ seed = 7
         std::fs::write(&p, "angle,error\n0.0,1e-6\n1.0,abc\n").unwrap();
         match SystematicTable::load(&p) {
             Err(ConfigError::Table { line, .. }) => assert_eq!(line, 3),
+            other => panic!("{other:?}"),
+        }
+        // Regression: a point that breaks the table's rules was reported at line 0.
+        std::fs::write(&p, "angle,error\n0.5,1e-6\n\n0.2,2e-6\n").unwrap();
+        match SystematicTable::load(&p) {
+            Err(ConfigError::Table { line, message, .. }) => {
+                assert_eq!(line, 4, "{message}");
+                assert!(message.contains("does not increase"), "{message}");
+            }
+            other => panic!("{other:?}"),
+        }
+        std::fs::write(&p, "angle,error\n").unwrap();
+        match SystematicTable::load(&p) {
+            Err(ConfigError::Table { line, message, .. }) => {
+                assert_eq!(line, 1, "{message}");
+                assert!(message.contains("no rows"), "{message}");
+            }
             other => panic!("{other:?}"),
         }
         std::fs::write(&p, "angle,error\n0.0,1e-6\n3.0,2e-6\n").unwrap();
