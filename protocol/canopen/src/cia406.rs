@@ -389,17 +389,6 @@ impl TpdoScheduler {
         {
             return false;
         }
-        match self.next_due {
-            Some(due) if now < due => false,
-            Some(due) => {
-                let next = due + self.period;
-                self.next_due = Some(if next <= now { now + self.period } else { next });
-                true
-            }
-            None => {
-                self.next_due = Some(now + self.period);
-                true
-            }
-        }
+        crate::periodic_due(&mut self.next_due, self.period, now)
     }
 }

@@ -127,3 +127,30 @@ pub(crate) fn node_of(
         Err(Error::WrongId { what, id, expected })
     }
 }
+
+/// One tick of a periodic timer (heartbeat producer, TPDO cyclic timer): whether it fires at
+/// `now`. The first call fires; then it fires when `now` reaches the due time, and the next
+/// one is due a period later, or a period after `now` if the caller fell a period behind.
+/// Saturates instead of overflowing near [`std::time::Duration::MAX`].
+pub(crate) fn periodic_due(
+    next_due: &mut Option<std::time::Duration>,
+    period: std::time::Duration,
+    now: std::time::Duration,
+) -> bool {
+    match *next_due {
+        Some(due) if now < due => false,
+        Some(due) => {
+            let next = due.saturating_add(period);
+            *next_due = Some(if next <= now {
+                now.saturating_add(period)
+            } else {
+                next
+            });
+            true
+        }
+        None => {
+            *next_due = Some(now.saturating_add(period));
+            true
+        }
+    }
+}

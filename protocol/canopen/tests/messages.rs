@@ -322,6 +322,24 @@ fn heartbeat_producer_period() {
 }
 
 #[test]
+fn periodic_timers_saturate_instead_of_overflowing() {
+    // Regression: `now + period` panicked ("overflow when adding durations") for a huge
+    // period or a clock near Duration::MAX.
+    let mut p = HeartbeatProducer::new(Duration::MAX);
+    assert!(p.poll(Duration::from_secs(1)));
+    assert!(!p.poll(Duration::from_secs(2)));
+    let mut p = HeartbeatProducer::new(Duration::from_millis(100));
+    assert!(p.poll(Duration::MAX - Duration::from_millis(50)));
+    assert!(!p.poll(Duration::MAX - Duration::from_millis(1)));
+    let mut s = ratebench_canopen::cia406::TpdoScheduler::new(
+        ratebench_canopen::pdo::TransmissionType::EventProfile,
+        Duration::MAX,
+    );
+    assert!(s.poll_timer(Duration::from_secs(3)));
+    assert!(!s.poll_timer(Duration::from_secs(4)));
+}
+
+#[test]
 fn emcy_decodes_known_frame() {
     // node 0x12, error 0x8130 (heartbeat error), error register 0x11 (generic + communication)
     let f = frame(0x092, &[0x30, 0x81, 0x11, 0xDE, 0xAD, 0xBE, 0xEF, 0x01]);
