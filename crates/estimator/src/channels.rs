@@ -37,7 +37,7 @@ use std::f64::consts::{PI, TAU};
 use ratebench_core::config::{BiasModel, EncoderModel, SensorModel, Sigma, SystematicTable};
 
 use crate::laws::ErrorLaw;
-use crate::ml::{LocationFit, MlSettings, fit_line, fit_location, ls_trend};
+use crate::ml::{LineFit, LocationFit, MlSettings, fit_location, fit_poly, ls_trend};
 
 /// Which flavour of per-channel estimate a method uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -234,6 +234,11 @@ impl EncoderChannel {
         })
     }
 
+    /// Fewest samples the cubic fit needs (one more with sigma estimated).
+    pub fn min_samples(&self) -> usize {
+        if self.estimate_sigma { 5 } else { 4 }
+    }
+
     /// The random error's law (quantisation included).
     pub fn law(&self) -> &ErrorLaw {
         &self.law
@@ -254,10 +259,11 @@ impl EncoderChannel {
         }
     }
 
-    /// The rate from corrected, unwrapped angles `alpha` at device times `t`: the angles' least-
-    /// squares curvature is removed first (a constant acceleration), then the line is fitted with
-    /// the error law; the slope at `t̄` is orthogonal to the curvature for a symmetric sample
-    /// layout. `alpha` is modified.
+    /// The rate from corrected, unwrapped angles `alpha` at device times `t`: a cubic in time
+    /// fitted by ML with the error law, and the mean over the samples of its derivative (the
+    /// window-average rate, exact for a rate that changes quadratically within the window; a
+    /// straight line's slope is the rate at the centre, which differs from the average by
+    /// `ω''·W²/24`). `alpha` is not modified.
     pub fn rate(
         &self,
         t: &[f64],
@@ -266,28 +272,29 @@ impl EncoderChannel {
         ml: &MlSettings,
         osc: f64,
     ) -> RateEst {
-        let (tbar, m2, _, curv) = ls_trend(t, alpha, true);
-        for (a, t) in alpha.iter_mut().zip(t) {
-            let tau = t - tbar;
-            *a -= curv * (tau * tau - m2);
-        }
-        let f = match flavour {
+        let g;
+        let law = match flavour {
             Flavour::LeastSquares => {
-                let g = if self.estimate_sigma {
+                g = if self.estimate_sigma {
                     PLACEHOLDER
                 } else {
                     ErrorLaw::gaussian(self.law.variance().sqrt()).unwrap_or(PLACEHOLDER)
                 };
-                fit_line(&g, t, alpha, self.estimate_sigma, ml)
+                &g
             }
-            _ => fit_line(&self.law, t, alpha, self.estimate_sigma, ml),
+            _ => &self.law,
         };
-        let n = t.len() as f64;
-        let dof = if self.estimate_sigma && n > 3.0 {
-            (n - 2.0) / (n - 3.0)
-        } else {
-            1.0
+        let f = fit_poly(law, t, alpha, 3, self.estimate_sigma, ml);
+        let (rate, var) = f.mean_derivative();
+        let f = LineFit {
+            slope: rate,
+            slope_variance: var,
+            intercept: f.coef[0],
+            sigma: law.sigma(),
+            iterations: f.iterations,
+            converged: f.converged && var.is_finite(),
         };
+        let dof = 1.0;
         RateEst {
             omega: f.slope * osc,
             v_noise: f.slope_variance * dof * osc * osc,

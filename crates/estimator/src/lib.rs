@@ -24,4 +24,4 @@ pub use laws::ErrorLaw;
 pub use methods::{Method, build};
 pub use output::EstimatesWriter;
 pub use settings::EstimatorSettings;
-pub use window::run_windows;
+pub use window::{Window, run_windows, windows};

@@ -311,14 +311,17 @@ impl RateEstimator for FusionEstimator {
         };
         let bias_var = self.bias_var;
 
-        // Gyro.
+        // Gyro. Its slope (rad/s per device s) also serves the centripetal channel.
+        let mut gyro_slope: Option<f64> = None;
         if let Some((ch, k)) = self.gyro {
             self.collect(rows, Channel::Gyro);
             let need = self.min_n(if ch.sigma.is_none() { 2 } else { 1 });
             if self.buf_y.len() >= need {
-                let f = ch
-                    .fit(&self.buf_t, &self.buf_y, flavour, &ml, &mut self.scratch)
-                    .fit;
+                let tf = ch.fit(&self.buf_t, &self.buf_y, flavour, &ml, &mut self.scratch);
+                let f = tf.fit;
+                if f.converged {
+                    gyro_slope = Some(tf.slope * k);
+                }
                 let mut sens = [0.0; 3];
                 sens[BIAS_GYRO] = k;
                 let e = RateEst {
@@ -343,7 +346,7 @@ impl RateEstimator for FusionEstimator {
         // Encoder.
         if let Some(enc) = self.encoder.take() {
             self.collect(rows, Channel::Encoder);
-            let need = self.min_n(3);
+            let need = self.min_n(enc.min_samples());
             if self.buf_y.len() >= need {
                 enc.correct(&mut self.buf_y);
                 let e = enc.rate(&self.buf_t, &mut self.buf_y, flavour, &ml, self.osc);
@@ -428,15 +431,26 @@ impl RateEstimator for FusionEstimator {
                 let tf = ch.fit(&self.buf_t, &self.buf_y, flavour, &ml, &mut self.scratch);
                 let f = tf.fit;
                 let n = self.buf_y.len();
-                // The mean of ω² over the window exceeds the centre value by ε²·mean(τ²) under
-                // a constant acceleration ε; the slope of ω², 2·ω·ε, gives ε² back.
+                // The mean of ω² over the window exceeds the centre value by the rate's
+                // variance within the window, ε²·mean(τ²) under a constant acceleration ε. ε
+                // comes from the gyro's slope where there is one, else from the slope of ω²
+                // itself, 2·ω·ε (which vanishes near ω = 0 and cannot see a sign change).
                 let xm = f.location * k;
                 let sx = tf.slope * k;
-                let x = if xm > 0.0 {
-                    xm - sx * sx * tf.mean_tau2 / (4.0 * xm)
-                } else {
-                    xm
+                let eps2 = match gyro_slope {
+                    Some(e) => e * e,
+                    None if xm > 0.0 => sx * sx / (4.0 * xm),
+                    None => 0.0,
                 };
+                let x = xm - eps2 * tf.mean_tau2;
+                let half = self
+                    .buf_t
+                    .first()
+                    .zip(self.buf_t.last())
+                    .map_or(0.0, |(a, b)| 0.5 * (b - a));
+                // |ω| must stay above the change across half the window, or ω may change sign
+                // inside it and √(mean ω²) is not |mean ω|.
+                let crosses = x <= eps2 * half * half;
                 let sd = (f.variance + bias_var[BIAS_CENTRIPETAL]).sqrt() * k;
                 let sign = {
                     let (mut sp, mut spw) = (0.0, 0.0);
@@ -468,6 +482,12 @@ impl RateEstimator for FusionEstimator {
                 } else if x.partial_cmp(&(snr * sd)) != Some(std::cmp::Ordering::Greater) {
                     out[Channel::Centripetal.index()] = Some(reject(format!(
                         "ω² = {x:.3e} ± {sd:.3e} rad²/s² is not {snr} standard uncertainties above 0: the rate is too low for the centripetal accelerometer"
+                    )));
+                } else if crosses {
+                    out[Channel::Centripetal.index()] = Some(reject(format!(
+                        "the rate may change sign within the window (|ω| ≈ {:.3e} rad/s, change across half the window ≈ {:.3e} rad/s): √(mean ω²) is not |ω|",
+                        x.max(0.0).sqrt(),
+                        eps2.sqrt() * half
                     )));
                 } else if let Some(sign) = sign {
                     let w = x.sqrt();

@@ -16,6 +16,9 @@
 //! The variance of each estimate is the inverse of the observed information at the maximum
 //! (for the joint fit, the location's element of the inverse 2×2 information).
 
+// Small dense matrices (at most 4×4) read better indexed than iterated.
+#![allow(clippy::needless_range_loop)]
+
 use crate::laws::ErrorLaw;
 
 /// Solver settings (`[estimator.ml]`).
@@ -444,4 +447,247 @@ pub fn ls_trend(t: &[f64], y: &[f64], quadratic: bool) -> (f64, f64, f64, f64) {
     let slope = (suu * sy1 - stu * syu) / det;
     let curv = (s2 * syu - stu * sy1) / det;
     (tbar, m2, slope, curv)
+}
+
+/// A polynomial fit `y ≈ Σ_j β_j·τs^j`, `τs = (t − t̄)/h`, `h = max |t − t̄|`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PolyFit {
+    /// Coefficients `β_0..β_degree` in scaled time (unused entries 0).
+    pub coef: [f64; 4],
+    /// Their covariance, the inverse observed information.
+    pub cov: [[f64; 4]; 4],
+    /// Number of coefficients, `degree + 1`.
+    pub p: usize,
+    /// `t̄`.
+    pub tbar: f64,
+    /// `h`.
+    pub h: f64,
+    /// Mean of `τs²` over the samples.
+    pub mean_tau2: f64,
+    /// Iterations (1 for a Gaussian law).
+    pub iterations: u32,
+    /// Whether the solver converged.
+    pub converged: bool,
+}
+
+impl PolyFit {
+    /// The mean over the samples' times of `dy/dt`, with its variance: the window-average rate
+    /// when `y` is an angle.
+    pub fn mean_derivative(&self) -> (f64, f64) {
+        let mut g = [0.0; 4];
+        if self.p > 1 {
+            g[1] = 1.0 / self.h;
+        }
+        if self.p > 3 {
+            g[3] = 3.0 * self.mean_tau2 / self.h;
+        }
+        // (The τs term averages to zero: τ is centred.)
+        let value = (0..self.p).map(|j| g[j] * self.coef[j]).sum();
+        let mut var = 0.0;
+        for i in 0..self.p {
+            for j in 0..self.p {
+                var += g[i] * self.cov[i][j] * g[j];
+            }
+        }
+        (value, var)
+    }
+}
+
+/// Cholesky solve of the symmetric `p×p` system `a·x = b`; `None` unless `a` is positive definite.
+fn chol_solve(a: &[[f64; 4]; 4], p: usize, b: &[f64; 4]) -> Option<[f64; 4]> {
+    let mut l = [[0.0; 4]; 4];
+    for i in 0..p {
+        for j in 0..=i {
+            let mut s = a[i][j];
+            for k in 0..j {
+                s -= l[i][k] * l[j][k];
+            }
+            if i == j {
+                if s.is_nan() || s <= 0.0 {
+                    return None;
+                }
+                l[i][i] = s.sqrt();
+            } else {
+                l[i][j] = s / l[j][j];
+            }
+        }
+    }
+    let mut z = [0.0; 4];
+    for i in 0..p {
+        let mut s = b[i];
+        for k in 0..i {
+            s -= l[i][k] * z[k];
+        }
+        z[i] = s / l[i][i];
+    }
+    let mut x = [0.0; 4];
+    for i in (0..p).rev() {
+        let mut s = z[i];
+        for k in i + 1..p {
+            s -= l[k][i] * x[k];
+        }
+        x[i] = s / l[i][i];
+    }
+    Some(x)
+}
+
+fn chol_inverse(a: &[[f64; 4]; 4], p: usize) -> Option<[[f64; 4]; 4]> {
+    let mut inv = [[0.0; 4]; 4];
+    for j in 0..p {
+        let mut e = [0.0; 4];
+        e[j] = 1.0;
+        let col = chol_solve(a, p, &e)?;
+        for i in 0..p {
+            inv[i][j] = col[i];
+        }
+    }
+    Some(inv)
+}
+
+/// Fits a polynomial of `degree` (1 to 3) in time to `y` by ML with `law` errors (at least
+/// `degree + 1` points; with `estimate_sigma`, a Gaussian law, and `degree + 2`): Newton with
+/// backtracking from the least-squares start, Fisher scoring where the observed information is
+/// not positive definite. With a Gaussian law this is least squares (one step); with sigma
+/// estimated the residual variance has `n − degree − 1` degrees of freedom.
+pub fn fit_poly(
+    law: &ErrorLaw,
+    t: &[f64],
+    y: &[f64],
+    degree: usize,
+    estimate_sigma: bool,
+    settings: &MlSettings,
+) -> PolyFit {
+    let n = t.len().min(y.len());
+    let p = degree.clamp(1, 3) + 1;
+    let mut fit = PolyFit {
+        coef: [0.0; 4],
+        cov: [[f64::INFINITY; 4]; 4],
+        p,
+        tbar: 0.0,
+        h: 1.0,
+        mean_tau2: 0.0,
+        iterations: 0,
+        converged: false,
+    };
+    let gaussian_est = estimate_sigma && matches!(law, ErrorLaw::Gaussian(_));
+    if n < p + usize::from(gaussian_est) {
+        return fit;
+    }
+    let nf = n as f64;
+    let tbar = t[..n].iter().sum::<f64>() / nf;
+    let h = (0..n).map(|i| (t[i] - tbar).abs()).fold(0.0, f64::max);
+    if h.is_nan() || h <= 0.0 {
+        return fit;
+    }
+    fit.tbar = tbar;
+    fit.h = h;
+    let row = |i: usize| {
+        let s = (t[i] - tbar) / h;
+        [1.0, s, s * s, s * s * s]
+    };
+    fit.mean_tau2 = (0..n).map(|i| row(i)[2]).sum::<f64>() / nf;
+    // X'X and the least-squares start.
+    let (mut xtx, mut xty) = ([[0.0; 4]; 4], [0.0; 4]);
+    for i in 0..n {
+        let x = row(i);
+        for a in 0..p {
+            xty[a] += x[a] * y[i];
+            for b in 0..p {
+                xtx[a][b] += x[a] * x[b];
+            }
+        }
+    }
+    let Some(mut beta) = chol_solve(&xtx, p, &xty) else {
+        return fit;
+    };
+    beta[0] -= law.mean();
+    let terms = |beta: &[f64; 4]| {
+        let (mut l, mut g, mut info) = (0.0, [0.0; 4], [[0.0; 4]; 4]);
+        for i in 0..n {
+            let x = row(i);
+            let r = y[i] - (0..p).map(|j| x[j] * beta[j]).sum::<f64>();
+            let (lp, s, c) = law.eval(r);
+            l += lp;
+            for a in 0..p {
+                g[a] -= s * x[a];
+                for b in 0..p {
+                    info[a][b] -= c * x[a] * x[b];
+                }
+            }
+        }
+        (l, g, info)
+    };
+    if let ErrorLaw::Gaussian(gl) = law {
+        let s2 = if estimate_sigma {
+            let rss: f64 = (0..n)
+                .map(|i| {
+                    let x = row(i);
+                    let r = y[i] - (0..p).map(|j| x[j] * beta[j]).sum::<f64>();
+                    r * r
+                })
+                .sum();
+            rss / (nf - p as f64)
+        } else {
+            gl.sigma * gl.sigma
+        };
+        if let Some(inv) = chol_inverse(&xtx, p) {
+            for a in 0..p {
+                for b in 0..p {
+                    fit.cov[a][b] = s2 * inv[a][b];
+                }
+            }
+            fit.converged = s2.is_finite();
+        }
+        fit.coef = beta;
+        fit.iterations = 1;
+        return fit;
+    }
+    let scale = law.variance().sqrt();
+    let fisher = 1.0 / law.variance();
+    let (mut l, mut g, mut info) = terms(&beta);
+    let mut converged = false;
+    let mut iterations = 0;
+    while iterations < settings.max_iterations {
+        iterations += 1;
+        let step = chol_solve(&info, p, &g).or_else(|| {
+            let mut f = xtx;
+            for r in f.iter_mut() {
+                for v in r.iter_mut() {
+                    *v *= fisher;
+                }
+            }
+            chol_solve(&f, p, &g)
+        });
+        let Some(step) = step else { break };
+        let mut k = 1.0;
+        let mut accepted = false;
+        for _ in 0..40 {
+            let mut next = beta;
+            for j in 0..p {
+                next[j] += k * step[j];
+            }
+            let (nl, ng, ni) = terms(&next);
+            if nl >= l {
+                let small = (0..p).all(|j| (k * step[j]).abs() <= settings.tolerance * scale);
+                (beta, l, g, info) = (next, nl, ng, ni);
+                accepted = true;
+                converged = small;
+                break;
+            }
+            k *= 0.5;
+        }
+        if !accepted {
+            converged = true;
+        }
+        if converged {
+            break;
+        }
+    }
+    fit.coef = beta;
+    fit.iterations = iterations;
+    if let Some(inv) = chol_inverse(&info, p) {
+        fit.cov = inv;
+        fit.converged = converged;
+    }
+    fit
 }

@@ -16,6 +16,26 @@ pub fn run_windows(
     rows: &[SampleRow],
     window_s: f64,
 ) -> Vec<WindowEstimate> {
+    windows(rows, window_s)
+        .into_iter()
+        .map(|w| est.estimate(w.t_start, w.t_end, &rows[w.rows]))
+        .collect()
+}
+
+/// One window of [`windows`]: its bounds and the range of rows in it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Window {
+    /// Start, s.
+    pub t_start: f64,
+    /// End (exclusive), s.
+    pub t_end: f64,
+    /// The rows in the window, as indices into the slice given.
+    pub rows: std::ops::Range<usize>,
+}
+
+/// The windows [`run_windows`] uses, for callers that need the rows of each (e.g. to average a
+/// reference rate over the same window).
+pub fn windows(rows: &[SampleRow], window_s: f64) -> Vec<Window> {
     let mut out = Vec::new();
     let Some(first) = rows.first() else {
         return out;
@@ -29,8 +49,12 @@ pub fn run_windows(
     let mut start = 0usize;
     while start < rows.len() {
         let end = start + rows[start..].partition_point(|r| index(r.t) <= k);
-        let ts = t0 + k as f64 * window_s;
-        out.push(est.estimate(ts, ts + window_s, &rows[start..end]));
+        let t_start = t0 + k as f64 * window_s;
+        out.push(Window {
+            t_start,
+            t_end: t_start + window_s,
+            rows: start..end,
+        });
         start = end;
         k += 1;
     }

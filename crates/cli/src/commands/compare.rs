@@ -1,6 +1,16 @@
-//! `ratebench compare`.
+//! `ratebench compare`: runs every method on the same samples, prints their errors against
+//! `omega_true` where the input has it, and draws the paper's Figs. 7–9 for each method.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use plotters::prelude::*;
+use ratebench_core::{Channel, SampleRow};
+use ratebench_estimator::{
+    ChannelStatus, EstimatorError, Method, WindowEstimate, build, run_windows, windows,
+};
+
+use super::estimate::load;
 
 /// Flags of `ratebench compare`.
 #[derive(clap::Args, Debug)]
@@ -16,8 +26,332 @@ pub struct Args {
     pub plot: Option<PathBuf>,
 }
 
+/// One method's run.
+struct Run {
+    method: Method,
+    out: Vec<WindowEstimate>,
+}
+
+/// Error statistics of a method against the reference.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Stats {
+    windows: usize,
+    compared: usize,
+    rms: f64,
+    mean: f64,
+    rms_normalised: f64,
+}
+
+fn stats(out: &[WindowEstimate], truth: &[Option<f64>]) -> Stats {
+    let (mut n, mut s2, mut s1, mut z2) = (0usize, 0.0, 0.0, 0.0);
+    for (w, t) in out.iter().zip(truth) {
+        if let (Some(f), Some(t)) = (w.fused, t) {
+            let e = f.omega - t;
+            n += 1;
+            s1 += e;
+            s2 += e * e;
+            z2 += (e / f.u).powi(2);
+        }
+    }
+    let k = n.max(1) as f64;
+    Stats {
+        windows: out.iter().filter(|w| w.fused.is_some()).count(),
+        compared: n,
+        rms: (s2 / k).sqrt(),
+        mean: s1 / k,
+        rms_normalised: (z2 / k).sqrt(),
+    }
+}
+
+/// The reference rate of each window: the mean of `omega_true` over its rows.
+fn window_truth(rows: &[SampleRow], window_s: f64) -> Vec<Option<f64>> {
+    windows(rows, window_s)
+        .into_iter()
+        .map(|w| {
+            let v: Vec<f64> = rows[w.rows].iter().filter_map(|r| r.omega_true).collect();
+            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+        })
+        .collect()
+}
+
 /// Runs the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let _ = args;
-    anyhow::bail!("`ratebench compare` is not built yet")
+    let (config, rows) = load(&args.config, &args.input)?;
+    let mut runs = Vec::new();
+    for method in Method::ALL {
+        match build(method, &config) {
+            Ok(mut est) => runs.push(Run {
+                method,
+                out: run_windows(est.as_mut(), &rows, config.window_s),
+            }),
+            // A method this build does not have is reported, not fatal.
+            Err(EstimatorError::Input(why)) if method == Method::Kalman => {
+                eprintln!("{method}: skipped: {why}");
+            }
+            Err(e) => return Err(e).with_context(|| format!("building method `{method}`")),
+        }
+    }
+    let truth = window_truth(&rows, config.window_s);
+    let has_truth = truth.iter().any(Option::is_some);
+    if has_truth {
+        println!(
+            "{:<10} {:>8} {:>8} {:>14} {:>14} {:>12}",
+            "method", "windows", "compared", "rms_err", "mean_err", "rms(err/u)"
+        );
+        for r in &runs {
+            let s = stats(&r.out, &truth);
+            println!(
+                "{:<10} {:>8} {:>8} {:>14.4e} {:>14.4e} {:>12.3}",
+                r.method.name(),
+                s.windows,
+                s.compared,
+                s.rms,
+                s.mean,
+                s.rms_normalised
+            );
+        }
+        println!(
+            "(rad/s; err = fused − mean of omega_true over the window; u = stated standard uncertainty)"
+        );
+    } else {
+        println!(
+            "{}: no omega_true column: no error table",
+            args.input.display()
+        );
+        for r in &runs {
+            let n = r.out.iter().filter(|w| w.fused.is_some()).count();
+            println!(
+                "{:<10} {n} of {} windows with an estimate",
+                r.method.name(),
+                r.out.len()
+            );
+        }
+    }
+    if let Some(p) = &args.plot {
+        plot(p, &runs, &truth).with_context(|| format!("{}: cannot draw the plot", p.display()))?;
+        eprintln!("wrote {}", p.display());
+    }
+    Ok(())
+}
+
+const COLOURS: [RGBColor; 4] = [
+    RGBColor(214, 39, 40),   // gyro
+    RGBColor(44, 160, 44),   // tangential
+    RGBColor(148, 103, 189), // centripetal
+    RGBColor(31, 119, 180),  // encoder
+];
+
+/// The `lo`..`hi` range holding the central 98 % of `v`, padded; a flat or empty set gets a
+/// unit-free small range around its value.
+fn robust_range(mut v: Vec<f64>) -> (f64, f64) {
+    v.retain(|x| x.is_finite());
+    if v.is_empty() {
+        return (-1.0, 1.0);
+    }
+    v.sort_by(f64::total_cmp);
+    let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+    let (lo, hi) = (q(0.01), q(0.99));
+    let pad = ((hi - lo) * 0.08).max(1e-12 * (1.0 + lo.abs().max(hi.abs())));
+    (lo - pad, hi + pad)
+}
+
+/// Splits `(t, Option<y>)` into runs without gaps.
+fn segments(points: impl Iterator<Item = (f64, Option<f64>)>) -> Vec<Vec<(f64, f64)>> {
+    let mut out = vec![Vec::new()];
+    for (t, y) in points {
+        match y {
+            Some(y) if y.is_finite() => out.last_mut().map(|s| s.push((t, y))).unwrap_or(()),
+            _ => {
+                if out.last().is_some_and(|s| !s.is_empty()) {
+                    out.push(Vec::new());
+                }
+            }
+        }
+    }
+    out.retain(|s| !s.is_empty());
+    out
+}
+
+fn plot(path: &Path, runs: &[Run], truth: &[Option<f64>]) -> anyhow::Result<()> {
+    let has_truth = truth.iter().any(Option::is_some);
+    let panel_h = 340u32;
+    let root =
+        BitMapBackend::new(path, (1400, panel_h * runs.len().max(1) as u32)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let areas = root.split_evenly((runs.len().max(1), 1));
+    let t_lo = runs
+        .iter()
+        .flat_map(|r| r.out.first())
+        .map(|w| w.t_start)
+        .fold(f64::INFINITY, f64::min);
+    let t_hi = runs
+        .iter()
+        .flat_map(|r| r.out.last())
+        .map(|w| w.t_end)
+        .fold(f64::NEG_INFINITY, f64::max);
+    let (t_lo, t_hi) = if t_lo < t_hi {
+        (t_lo, t_hi)
+    } else {
+        (0.0, 1.0)
+    };
+    for (area, run) in areas.iter().zip(runs) {
+        let (upper, lower) = area.split_vertically(panel_h * 55 / 100);
+        let mid = |w: &WindowEstimate| 0.5 * (w.t_start + w.t_end);
+        // Upper: each channel's estimate (less the true rate where known).
+        let chan = |c: Channel| {
+            run.out.iter().zip(truth).map(move |(w, t)| {
+                let y = w.channel(c).and_then(|r| {
+                    (r.status == ChannelStatus::Used || r.u.is_finite())
+                        .then_some(r.omega)
+                        .filter(|_| r.status != ChannelStatus::Missing)
+                });
+                (
+                    mid(w),
+                    match (y, t, has_truth) {
+                        (Some(y), Some(t), true) => Some(y - t),
+                        (Some(_), None, true) => None,
+                        (y, _, _) => y,
+                    },
+                )
+            })
+        };
+        let mut all = Vec::new();
+        for c in Channel::ALL {
+            all.extend(chan(c).filter_map(|p| p.1));
+        }
+        let (lo, hi) = robust_range(all);
+        let what = if has_truth {
+            "channel estimate − true rate"
+        } else {
+            "channel estimates"
+        };
+        let mut chart = ChartBuilder::on(&upper)
+            .caption(format!("{}: {what}, rad/s", run.method), ("sans-serif", 18))
+            .margin(6)
+            .x_label_area_size(22)
+            .y_label_area_size(80)
+            .build_cartesian_2d(t_lo..t_hi, lo..hi)?;
+        chart
+            .configure_mesh()
+            .y_label_formatter(&|v| format!("{v:.2e}"))
+            .draw()?;
+        for c in Channel::ALL {
+            let colour = COLOURS[c.index()];
+            let segs = segments(chan(c));
+            if segs.is_empty() {
+                continue;
+            }
+            for (i, s) in segs.into_iter().enumerate() {
+                let series = chart.draw_series(LineSeries::new(s, colour.stroke_width(1)))?;
+                if i == 0 {
+                    series.label(c.name()).legend(move |(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 18, y)], colour.stroke_width(2))
+                    });
+                }
+            }
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .draw()?;
+
+        // Lower: the fused error with its ±u band (the fused rate where there is no truth).
+        let fused: Vec<(f64, Option<(f64, f64)>)> = run
+            .out
+            .iter()
+            .zip(truth)
+            .map(|(w, t)| {
+                let v = match (w.fused, t, has_truth) {
+                    (Some(f), Some(t), true) => Some((f.omega - t, f.u)),
+                    (Some(_), None, true) => None,
+                    (Some(f), _, false) => Some((f.omega, f.u)),
+                    (None, _, _) => None,
+                };
+                (mid(w), v)
+            })
+            .collect();
+        let mut vals = Vec::new();
+        for (_, v) in &fused {
+            if let Some((e, u)) = v {
+                vals.extend([e - u, e + u]);
+            }
+        }
+        let (lo, hi) = robust_range(vals);
+        let what = if has_truth {
+            "fused error ± u"
+        } else {
+            "fused rate ± u"
+        };
+        let mut chart = ChartBuilder::on(&lower)
+            .caption(format!("{}: {what}, rad/s", run.method), ("sans-serif", 16))
+            .margin(6)
+            .x_label_area_size(22)
+            .y_label_area_size(80)
+            .build_cartesian_2d(t_lo..t_hi, lo..hi)?;
+        chart
+            .configure_mesh()
+            .x_desc("t, s")
+            .y_label_formatter(&|v| format!("{v:.2e}"))
+            .draw()?;
+        for s in segments(fused.iter().map(|(t, v)| (*t, v.map(|x| x.0)))) {
+            let lookup = |t: f64| fused.iter().find(|(x, _)| *x == t).and_then(|(_, v)| *v);
+            let mut poly: Vec<(f64, f64)> = s
+                .iter()
+                .filter_map(|(t, _)| lookup(*t).map(|(e, u)| (*t, e + u)))
+                .collect();
+            poly.extend(
+                s.iter()
+                    .rev()
+                    .filter_map(|(t, _)| lookup(*t).map(|(e, u)| (*t, e - u))),
+            );
+            chart.draw_series(std::iter::once(Polygon::new(poly, BLUE.mix(0.18).filled())))?;
+            chart.draw_series(LineSeries::new(s, BLACK.stroke_width(1)))?;
+        }
+        if has_truth {
+            chart.draw_series(LineSeries::new(
+                vec![(t_lo, 0.0), (t_hi, 0.0)],
+                RED.mix(0.5),
+            ))?;
+        }
+    }
+    root.present()?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stats_are_computed_over_windows_with_both() {
+        let w = |omega: Option<f64>| WindowEstimate {
+            t_start: 0.0,
+            t_end: 1.0,
+            fused: omega.map(|omega| ratebench_estimator::Fused { omega, u: 0.5 }),
+            channels: Default::default(),
+        };
+        let out = [w(Some(1.5)), w(Some(0.0)), w(None), w(Some(9.0))];
+        let truth = [Some(1.0), Some(1.0), Some(1.0), None];
+        let s = stats(&out, &truth);
+        assert_eq!((s.windows, s.compared), (3, 2));
+        assert!((s.mean - (-0.25)).abs() < 1e-12);
+        assert!((s.rms - (0.625f64).sqrt()).abs() < 1e-12);
+        assert!((s.rms_normalised - (2.5f64).sqrt()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn segments_break_at_gaps() {
+        let s = segments(
+            [
+                (0.0, Some(1.0)),
+                (1.0, None),
+                (2.0, Some(2.0)),
+                (3.0, Some(f64::NAN)),
+            ]
+            .into_iter(),
+        );
+        assert_eq!(s, vec![vec![(0.0, 1.0)], vec![(2.0, 2.0)]]);
+    }
 }

@@ -1,6 +1,16 @@
-//! `ratebench estimate`.
+//! `ratebench estimate`: runs one estimation method over the windows of a samples CSV and writes
+//! the estimates CSV.
 
-use std::path::PathBuf;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use ratebench_core::samples::read_samples;
+use ratebench_core::{BenchConfig, Channel, SampleRow};
+use ratebench_estimator::{
+    ChannelStatus, EstimatesWriter, EstimatorSettings, Method, WindowEstimate, build, run_windows,
+};
 
 /// Flags of `ratebench estimate`.
 #[derive(clap::Args, Debug)]
@@ -14,13 +24,213 @@ pub struct Args {
     /// Estimates CSV to write.
     #[arg(long)]
     pub output: PathBuf,
-    /// Estimation method: ml, ml-paper, mean, switching, ivw, kalman.
-    #[arg(long, default_value = "ml")]
-    pub method: String,
+    /// Estimation method: ml, ml-paper, mean, switching, ivw, kalman (default: the config's
+    /// `estimator.method`, else ml).
+    #[arg(long)]
+    pub method: Option<String>,
+}
+
+/// Loads the config and the samples, warning about sample columns of channels the config does
+/// not use (they are ignored, so they are named).
+pub(crate) fn load(config: &Path, input: &Path) -> anyhow::Result<(BenchConfig, Vec<SampleRow>)> {
+    let config = BenchConfig::load(config)?;
+    let rows = read_samples(input)?;
+    for c in Channel::ALL {
+        if !config.channels.has(c) && rows.iter().any(|r| r.get(c).is_some()) {
+            tracing::warn!(
+                "{}: column `{}` has samples but channel `{c}` is not configured in {}: ignored",
+                input.display(),
+                c.sample_column(),
+                config.file
+            );
+        }
+    }
+    Ok((config, rows))
+}
+
+/// The channels the config uses, in the fixed order.
+pub(crate) fn channels_in_use(config: &BenchConfig) -> Vec<Channel> {
+    Channel::ALL
+        .into_iter()
+        .filter(|c| config.channels.has(*c))
+        .collect()
 }
 
 /// Runs the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let _ = args;
-    anyhow::bail!("`ratebench estimate` is not built yet")
+    let (config, rows) = load(&args.config, &args.input)?;
+    let method = match &args.method {
+        Some(m) => m.parse::<Method>().context("--method")?,
+        None => EstimatorSettings::from_config(&config)?.method,
+    };
+    let mut est = build(method, &config)?;
+    let out = run_windows(est.as_mut(), &rows, config.window_s);
+    write_estimates(&args.output, &channels_in_use(&config), &out)?;
+    let with = out.iter().filter(|w| w.fused.is_some()).count();
+    let rejected = out
+        .iter()
+        .flat_map(|w| w.channels.iter().flatten())
+        .filter(|c| matches!(c.status, ChannelStatus::Rejected(_)))
+        .count();
+    eprintln!(
+        "{method}: {} windows of {} s, {with} with an estimate, {} without; {rejected} channel-windows rejected; wrote {}",
+        out.len(),
+        config.window_s,
+        out.len() - with,
+        args.output.display()
+    );
+    Ok(())
+}
+
+/// Writes the estimates CSV to `path`.
+pub(crate) fn write_estimates(
+    path: &Path,
+    channels: &[Channel],
+    out: &[WindowEstimate],
+) -> anyhow::Result<()> {
+    let ctx = || format!("{}: cannot write the estimates", path.display());
+    let file = File::create(path).with_context(ctx)?;
+    let mut w = EstimatesWriter::new(BufWriter::new(file), channels).with_context(ctx)?;
+    for e in out {
+        w.write(e).with_context(ctx)?;
+    }
+    w.finish().with_context(ctx)?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const CONFIG: &str = r#"
+[bench]
+radius_m = 0.2
+sample_rate_hz = 100
+window_s = 0.1
+[channels.gyro]
+sigma = 0.01
+[channels.encoder]
+sigma = 1e-4
+"#;
+
+    fn setup(samples: &str) -> (tempfile::TempDir, Args) {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("bench.toml"), CONFIG).unwrap();
+        std::fs::write(dir.path().join("samples.csv"), samples).unwrap();
+        let args = Args {
+            config: dir.path().join("bench.toml"),
+            input: dir.path().join("samples.csv"),
+            output: dir.path().join("est.csv"),
+            method: None,
+        };
+        (dir, args)
+    }
+
+    fn samples(n: usize) -> String {
+        let mut s = String::from("t,gyro,encoder,omega_true\n");
+        for k in 0..n {
+            let t = k as f64 * 0.01;
+            let noise = if k % 2 == 0 { 0.004 } else { -0.004 };
+            s.push_str(&format!(
+                "{t},{},{},0.5\n",
+                0.5 + noise,
+                (0.5 * t) % std::f64::consts::TAU
+            ));
+        }
+        s
+    }
+
+    #[test]
+    fn writes_estimates_for_every_window() {
+        let (_dir, args) = setup(&samples(40));
+        let out = args.output.clone();
+        run(args).unwrap();
+        let text = std::fs::read_to_string(out).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(
+            lines[0],
+            "t_start,t_end,omega,u_omega,omega_gyro,u_gyro,weight_gyro,omega_encoder,u_encoder,weight_encoder"
+        );
+        assert_eq!(lines.len(), 5);
+        for l in &lines[1..] {
+            let f: Vec<f64> = l.split(',').map(|x| x.parse().unwrap()).collect();
+            assert!((f[2] - 0.5).abs() < 4.0 * f[3], "{l}");
+            assert!((f[6] + f[9] - 1.0).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn bad_input_names_file_line_and_column() {
+        let mut text = samples(10);
+        text = text.replacen("0.504", "NaN", 1);
+        let (_dir, args) = setup(&text);
+        let e = format!("{:#}", run(args).unwrap_err());
+        assert!(
+            e.contains("samples.csv:2, column 2 (`gyro`)") && e.contains("not finite"),
+            "{e}"
+        );
+
+        let (_dir, args) = setup("t,gyro\n0.02,1\n0.01,1\n");
+        let e = format!("{:#}", run(args).unwrap_err());
+        assert!(
+            e.contains("samples.csv:3") && e.contains("does not increase"),
+            "{e}"
+        );
+
+        let (_dir, args) = setup("t,gyro,magnetometer\n");
+        let e = format!("{:#}", run(args).unwrap_err());
+        assert!(e.contains("unknown column `magnetometer`"), "{e}");
+
+        let (_dir, mut args) = setup(&samples(10));
+        args.method = Some("median".into());
+        let e = format!("{:#}", run(args).unwrap_err());
+        assert!(
+            e.contains("--method") && e.contains("unknown method `median`"),
+            "{e}"
+        );
+
+        let (dir, args) = setup(&samples(10));
+        std::fs::write(
+            dir.path().join("bench.toml"),
+            CONFIG.replace("radius_m = 0.2\n", ""),
+        )
+        .unwrap();
+        let e = format!("{:#}", run(args).unwrap_err());
+        assert!(e.contains("bench.radius_m") && e.contains("missing"), "{e}");
+
+        let (dir, args) = setup(&samples(10));
+        std::fs::write(
+            dir.path().join("bench.toml"),
+            CONFIG.replace("sigma = 0.01", "sigma = -0.01"),
+        )
+        .unwrap();
+        let e = format!("{:#}", run(args).unwrap_err());
+        assert!(
+            e.contains("channels.gyro.sigma") && e.contains("-0.01"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn all_missing_windows_are_written_empty() {
+        let mut s = String::from("t,gyro,encoder\n");
+        for k in 0..20 {
+            let t = k as f64 * 0.01;
+            if k < 10 {
+                s.push_str(&format!("{t},0.5,{}\n", 0.5 * t));
+            } else {
+                s.push_str(&format!("{t},,\n"));
+            }
+        }
+        let (_dir, args) = setup(&s);
+        let out = args.output.clone();
+        run(args).unwrap();
+        let text = std::fs::read_to_string(out).unwrap();
+        let last = text.lines().nth(2).unwrap();
+        assert_eq!(
+            last.split(',').skip(2).filter(|f| !f.is_empty()).count(),
+            0,
+            "{last}"
+        );
+    }
 }
