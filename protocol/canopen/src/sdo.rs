@@ -265,6 +265,43 @@ fn multiplexer(d: &[u8; 8]) -> (u16, u8) {
     (u16::from_le_bytes([d[1], d[2]]), d[3])
 }
 
+/// Whether an initiate-transfer command byte asks for an expedited transfer (bit `e` set,
+/// reserved bit 4 clear).
+fn is_expedited(cmd: u8) -> bool {
+    cmd & 0b10 != 0 && cmd & 0b1_0000 == 0
+}
+
+/// Decodes an SDO frame of either direction. `side` is (base COB-ID, what is decoded, the
+/// COB-IDs allowed, `request` or `response`). An abort (command 0x80) is the same on both
+/// sides and becomes `abort`; any other command goes to `classify`, whose `None` is an
+/// unknown or unsupported command.
+fn decode_sdo<F: Frame, T>(
+    frame: &F,
+    side: (u16, &'static str, &'static str, &'static str),
+    abort: impl FnOnce(u16, u8, AbortCode) -> T,
+    classify: impl FnOnce(u8, u16, u8, &[u8; 8]) -> Option<T>,
+) -> Result<(NodeId, T)> {
+    let (base, what, expected, direction) = side;
+    let (node, d) = sdo_payload(frame, base, what, expected)?;
+    let (index, subindex) = multiplexer(&d);
+    let cmd = d[0];
+    let decoded = if cmd == 0x80 {
+        Some(abort(
+            index,
+            subindex,
+            AbortCode::from_code(u32::from_le_bytes([d[4], d[5], d[6], d[7]])),
+        ))
+    } else {
+        classify(cmd, index, subindex, &d)
+    };
+    decoded.map(|t| (node, t)).ok_or(Error::SdoCommand {
+        direction,
+        command: cmd,
+        index,
+        subindex,
+    })
+}
+
 fn frame8(cmd: u8, index: u16, subindex: u8, payload: [u8; 4]) -> [u8; 8] {
     let [i0, i1] = index.to_le_bytes();
     [
@@ -275,31 +312,24 @@ fn frame8(cmd: u8, index: u16, subindex: u8, payload: [u8; 4]) -> [u8; 8] {
 impl SdoRequest {
     /// Decodes a request frame; returns the server's node and the request.
     pub fn decode<F: Frame>(frame: &F) -> Result<(NodeId, Self)> {
-        let (node, d) = sdo_payload(frame, SDO_REQUEST_BASE, "SDO request", "0x601..=0x67f")?;
-        let (index, subindex) = multiplexer(&d);
-        let cmd = d[0];
-        let req = match cmd >> 5 {
-            1 if cmd & 0b10 != 0 && cmd & 0b1_0000 == 0 => Self::Download {
+        decode_sdo(
+            frame,
+            (SDO_REQUEST_BASE, "SDO request", "0x601..=0x67f", "request"),
+            |index, subindex, code| Self::Abort {
                 index,
                 subindex,
-                data: ExpeditedData::from_command(cmd, &d),
+                code,
             },
-            2 if cmd & 0b1_1111 == 0 => Self::Upload { index, subindex },
-            4 if cmd & 0b1_1111 == 0 => Self::Abort {
-                index,
-                subindex,
-                code: AbortCode::from_code(u32::from_le_bytes([d[4], d[5], d[6], d[7]])),
-            },
-            _ => {
-                return Err(Error::SdoCommand {
-                    direction: "request",
-                    command: cmd,
+            |cmd, index, subindex, d| match cmd >> 5 {
+                1 if is_expedited(cmd) => Some(Self::Download {
                     index,
                     subindex,
-                });
-            }
-        };
-        Ok((node, req))
+                    data: ExpeditedData::from_command(cmd, d),
+                }),
+                2 if cmd & 0b1_1111 == 0 => Some(Self::Upload { index, subindex }),
+                _ => None,
+            },
+        )
     }
 
     /// Encodes the request to `node`.
@@ -324,31 +354,24 @@ impl SdoRequest {
 impl SdoResponse {
     /// Decodes a reply frame; returns the server's node and the reply.
     pub fn decode<F: Frame>(frame: &F) -> Result<(NodeId, Self)> {
-        let (node, d) = sdo_payload(frame, SDO_REPLY_BASE, "SDO response", "0x581..=0x5ff")?;
-        let (index, subindex) = multiplexer(&d);
-        let cmd = d[0];
-        let resp = match cmd >> 5 {
-            2 if cmd & 0b10 != 0 && cmd & 0b1_0000 == 0 => Self::Upload {
+        decode_sdo(
+            frame,
+            (SDO_REPLY_BASE, "SDO response", "0x581..=0x5ff", "response"),
+            |index, subindex, code| Self::Abort {
                 index,
                 subindex,
-                data: ExpeditedData::from_command(cmd, &d),
+                code,
             },
-            3 if cmd & 0b1_1111 == 0 => Self::Download { index, subindex },
-            4 if cmd & 0b1_1111 == 0 => Self::Abort {
-                index,
-                subindex,
-                code: AbortCode::from_code(u32::from_le_bytes([d[4], d[5], d[6], d[7]])),
-            },
-            _ => {
-                return Err(Error::SdoCommand {
-                    direction: "response",
-                    command: cmd,
+            |cmd, index, subindex, d| match cmd >> 5 {
+                2 if is_expedited(cmd) => Some(Self::Upload {
                     index,
                     subindex,
-                });
-            }
-        };
-        Ok((node, resp))
+                    data: ExpeditedData::from_command(cmd, d),
+                }),
+                3 if cmd & 0b1_1111 == 0 => Some(Self::Download { index, subindex }),
+                _ => None,
+            },
+        )
     }
 
     /// Encodes the reply from `node`.

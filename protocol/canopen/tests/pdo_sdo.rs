@@ -385,6 +385,56 @@ fn sdo_known_frames() {
 }
 
 #[test]
+fn every_sdo_command_byte_is_classified_as_cia_301_says() {
+    for cmd in 0..=255u8 {
+        let d = [cmd, 0x41, 0x60, 0x00, 1, 2, 3, 4];
+        let expedited = cmd & 0b10 != 0 && cmd & 0b1_0000 == 0;
+        let req = SdoRequest::decode(&frame(0x605, &d));
+        match req {
+            Ok((_, SdoRequest::Download { index, .. })) => {
+                assert!(cmd >> 5 == 1 && expedited, "{cmd:#04x}");
+                assert_eq!(index, 0x6041);
+            }
+            Ok((_, SdoRequest::Upload { .. })) => assert_eq!(cmd, 0x40),
+            Ok((_, SdoRequest::Abort { code, .. })) => {
+                assert_eq!(cmd, 0x80);
+                assert_eq!(code.code(), 0x0403_0201);
+            }
+            Err(Error::SdoCommand {
+                direction,
+                command,
+                index,
+                subindex,
+            }) => {
+                assert!(!(cmd >> 5 == 1 && expedited) && cmd != 0x40 && cmd != 0x80);
+                assert_eq!(
+                    (direction, command, index, subindex),
+                    ("request", cmd, 0x6041, 0)
+                );
+            }
+            other => panic!("{cmd:#04x}: {other:?}"),
+        }
+        match SdoResponse::decode(&frame(0x585, &d)) {
+            Ok((_, SdoResponse::Upload { .. })) => {
+                assert!(cmd >> 5 == 2 && expedited, "{cmd:#04x}")
+            }
+            Ok((_, SdoResponse::Download { .. })) => assert_eq!(cmd, 0x60),
+            Ok((_, SdoResponse::Abort { code, .. })) => {
+                assert_eq!(cmd, 0x80);
+                assert_eq!(code.code(), 0x0403_0201);
+            }
+            Err(Error::SdoCommand {
+                direction, command, ..
+            }) => {
+                assert!(!(cmd >> 5 == 2 && expedited) && cmd != 0x60 && cmd != 0x80);
+                assert_eq!((direction, command), ("response", cmd));
+            }
+            other => panic!("{cmd:#04x}: {other:?}"),
+        }
+    }
+}
+
+#[test]
 fn abort_code_table() {
     let codes = [
         (AbortCode::ObjectDoesNotExist, 0x0602_0000),
