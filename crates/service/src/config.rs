@@ -12,7 +12,7 @@
 //!
 //! [service.estimator]
 //! method = "ml"                 # ml, ml-paper, mean, switching, ivw or kalman
-//! rate_hz = 100.0               # estimates per second, Hz, 1..=10000
+//! rate_hz = 100.0               # estimates per second, Hz, 1..=1000
 //!
 //! [service.channel_timeout_s]   # s, > 0, per channel: no sample this long => stale (default 0.05)
 //! gyro = 0.05
@@ -499,10 +499,10 @@ impl Settings {
         )?;
         let r = service.estimator.rate_hz;
         e.check(
-            r.is_finite() && (1.0..=10_000.0).contains(&r),
+            r.is_finite() && (1.0..=1000.0).contains(&r),
             "rate_hz",
             r,
-            "1 to 10000 Hz",
+            "1 to 1000 Hz (the estimator runs on tokio's 1 ms timer)",
         )?;
         let t = Checker::new(f, "service.channel_timeout_s");
         for ch in Channel::ALL {

@@ -134,12 +134,20 @@ impl DriveWriter {
         }
         self.master.set_goal(target.goal);
         let state = feedback.and_then(|f| DriveState::from_statusword(f.statusword).ok());
+        let quick = target.goal == Goal::QuickStop;
         let controlword = match state {
+            // A quick stop is commanded as such (0x02) whatever the drive reports: a faulted
+            // drive ignores it, any other one stops.
+            _ if quick => {
+                if let Some(s) = state {
+                    self.master.next_for_state(s);
+                }
+                cia402::controlword::QUICK_STOP
+            }
             Some(s) => self.master.next_for_state(s),
             // Nothing heard from the drive yet: ask for nothing (disable voltage).
             None => cia402::controlword::DISABLE_VOLTAGE,
         };
-        let quick = target.goal == Goal::QuickStop;
         let enabled = state == Some(DriveState::OperationEnabled) && !quick;
         let torque = if enabled && self.mode == DriveMode::Cst {
             cia402::torque_to_permille(target.torque_nm, self.rated_torque_mnm)?

@@ -16,8 +16,19 @@ pub mod config;
 pub mod controller;
 pub mod drive;
 mod error;
+mod http;
+pub mod links;
 pub mod metrics;
+pub mod record;
+mod runtime;
 pub mod safety;
 pub mod samples;
 
 pub use error::ServiceError;
+pub use prometheus;
+pub use runtime::{ChannelStatusView, RecordOptions, RunOptions, RunReport, Status, run};
+
+#[cfg(test)]
+mod runtime_tests;
+#[cfg(test)]
+mod testbench;

@@ -5,20 +5,19 @@
 //! controlword 0x02: a condition that appears between two cycles is acted on at the next one,
 //! so the quick stop goes out within 2 control cycles of it. The triggers, in the order they
 //! are reported when several hold at once:
-//! drive fault, EMCY, drive heartbeat lost, no fused estimate (none, too old, or no channel
+//! EMCY (it says more than the statusword), drive fault, drive heartbeat lost, no fused estimate (none, too old, or no channel
 //! fresh), uncertainty above the bound, rate above the trip limit.
 //!
 //! A latched quick stop stays until [`Supervisor::clear`] (a new profile posted while no
 //! trigger holds).
 //!
-//! [`ChannelMonitor`] marks a channel stale when it has given no sample for its timeout; a
-//! stale channel is left out of the estimator's windows (so the rest are fused), counted and
-//! logged by the caller from the transitions it returns, and used again from its next sample.
+//! Channel timeouts are applied where the windows are built ([`crate::samples::SampleStore`]):
+//! a channel with no sample for its timeout is stale, left out of the fusion (the rest are
+//! fused), counted and logged, and used again from its next sample.
 
-use ratebench_core::Channel;
 use ratebench_estimator::Fused;
 
-use crate::config::{ChannelTimeouts, ControlConfig};
+use crate::config::ControlConfig;
 
 /// Why a quick stop was commanded (label of `ratebench_quick_stops_total{reason}`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize)]
@@ -120,11 +119,11 @@ impl Supervisor {
     /// The first trigger that holds for `inputs`, if any.
     pub fn trigger(&self, inputs: &SafetyInputs) -> Option<QuickStopReason> {
         use QuickStopReason as R;
-        if inputs.drive_fault {
-            return Some(R::DriveFault);
-        }
         if inputs.emcy {
             return Some(R::Emcy);
+        }
+        if inputs.drive_fault {
+            return Some(R::DriveFault);
         }
         if inputs.heartbeat_lost {
             return Some(R::HeartbeatLost);
@@ -133,12 +132,13 @@ impl Supervisor {
             return Some(R::NoEstimate);
         };
         if !inputs.any_channel_fresh
-            || !(inputs.estimate_age_s <= self.estimate_timeout)
+            || inputs.estimate_age_s.is_nan()
+            || inputs.estimate_age_s > self.estimate_timeout
             || !f.omega.is_finite()
         {
             return Some(R::NoEstimate);
         }
-        if !(f.u <= self.max_uncertainty) {
+        if f.u.is_nan() || f.u > self.max_uncertainty {
             return Some(R::Uncertainty);
         }
         if f.omega.abs() > self.trip_rate {
@@ -220,85 +220,6 @@ impl ChannelState {
     }
 }
 
-/// A channel going stale or coming back.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Transition {
-    /// The channel.
-    pub channel: Channel,
-    /// It went stale (`true`) or came back (`false`).
-    pub stale: bool,
-    /// Time since its last sample, s.
-    pub silent_s: f64,
-}
-
-/// Tracks each channel's last sample and its timeout.
-#[derive(Debug, Clone)]
-pub struct ChannelMonitor {
-    timeouts: [f64; 4],
-    configured: [bool; 4],
-    last: [Option<f64>; 4],
-    stale: [bool; 4],
-}
-
-impl ChannelMonitor {
-    /// A monitor for the `configured` channels with `timeouts`.
-    pub fn new(timeouts: &ChannelTimeouts, configured: [bool; 4]) -> Self {
-        ChannelMonitor {
-            timeouts: Channel::ALL.map(|c| timeouts.get(c)),
-            configured,
-            last: [None; 4],
-            stale: [false; 4],
-        }
-    }
-
-    /// A sample of `channel` arrived at `t` (s).
-    pub fn on_sample(&mut self, channel: Channel, t: f64) {
-        let i = channel.index();
-        self.last[i] = Some(self.last[i].map_or(t, |l| l.max(t)));
-    }
-
-    /// Whether `channel` is fresh at `now`: configured, heard from, within its timeout.
-    pub fn is_fresh(&self, channel: Channel, now: f64) -> bool {
-        let i = channel.index();
-        self.configured[i] && self.last[i].is_some_and(|l| now - l <= self.timeouts[i])
-    }
-
-    /// Whether any channel is fresh at `now`.
-    pub fn any_fresh(&self, now: f64) -> bool {
-        Channel::ALL.into_iter().any(|c| self.is_fresh(c, now))
-    }
-
-    /// The link-level state of `channel` at `now` (ok, stale or missing).
-    pub fn state(&self, channel: Channel, now: f64) -> ChannelState {
-        let i = channel.index();
-        match self.last[i] {
-            _ if !self.configured[i] => ChannelState::Missing,
-            None => ChannelState::Missing,
-            Some(_) if self.is_fresh(channel, now) => ChannelState::Ok,
-            Some(_) => ChannelState::Stale,
-        }
-    }
-
-    /// The channels that went stale or came back since the last call.
-    pub fn poll(&mut self, now: f64) -> Vec<Transition> {
-        let mut out = Vec::new();
-        for c in Channel::ALL {
-            let i = c.index();
-            let Some(last) = self.last[i] else { continue };
-            let stale = !self.is_fresh(c, now);
-            if stale != self.stale[i] {
-                self.stale[i] = stale;
-                out.push(Transition {
-                    channel: c,
-                    stale,
-                    silent_s: now - last,
-                });
-            }
-        }
-        out
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -318,7 +239,8 @@ mod tests {
     #[test]
     fn each_trigger_latches_its_reason() {
         let cfg = ControlConfig::default();
-        let cases: [(fn(&mut SafetyInputs), QuickStopReason); 9] = [
+        type Case = (fn(&mut SafetyInputs), QuickStopReason);
+        let cases: [Case; 9] = [
             (|i| i.drive_fault = true, QuickStopReason::DriveFault),
             (|i| i.emcy = true, QuickStopReason::Emcy),
             (|i| i.heartbeat_lost = true, QuickStopReason::HeartbeatLost),
@@ -350,29 +272,5 @@ mod tests {
             assert!(s.clear(&good()));
             assert_eq!(s.check(&good()), Verdict::Run);
         }
-    }
-
-    #[test]
-    fn stale_channels_go_and_come_back() {
-        let t = ChannelTimeouts::default();
-        let mut m = ChannelMonitor::new(&t, [true, false, false, true]);
-        assert_eq!(m.state(Channel::Gyro, 0.0), ChannelState::Missing);
-        assert!(!m.any_fresh(0.0));
-        m.on_sample(Channel::Gyro, 0.0);
-        m.on_sample(Channel::Encoder, 0.0);
-        assert!(m.poll(0.01).is_empty());
-        m.on_sample(Channel::Encoder, 0.04);
-        let tr = m.poll(0.06);
-        assert_eq!(tr.len(), 1);
-        assert_eq!(tr[0].channel, Channel::Gyro);
-        assert!(tr[0].stale);
-        assert_eq!(m.state(Channel::Gyro, 0.06), ChannelState::Stale);
-        assert!(m.any_fresh(0.06));
-        m.on_sample(Channel::Gyro, 0.07);
-        let tr = m.poll(0.07);
-        assert_eq!((tr[0].channel, tr[0].stale), (Channel::Gyro, false));
-        // The tangential channel is not configured: samples do not make it fresh.
-        m.on_sample(Channel::Tangential, 0.07);
-        assert_eq!(m.state(Channel::Tangential, 0.07), ChannelState::Missing);
     }
 }

@@ -1,0 +1,1151 @@
+//! The service's tasks and [`run`].
+//!
+//! - one reader per link: serial links decode KVH frames ([`crate::links::KvhSamples`]); the CAN
+//!   link sorts frames into encoder and accelerometer samples, drive feedback, heartbeats and
+//!   EMCYs. A link that fails or ends is reopened with exponential back-off (50 ms doubling to
+//!   2 s), counted in `ratebench_link_reconnects_total`.
+//! - the estimator, on `tokio::time::interval` at its rate (`MissedTickBehavior::Skip`): each
+//!   tick takes the window `[now − window_s, now)` of the fresh channels and estimates it.
+//! - the control loop, at its rate: the supervisor, the controller and the drive writer, one
+//!   cycle each period. With `timing = "thread"` (the default) it runs on a dedicated OS thread
+//!   that sleeps to absolute deadlines (`std::thread::sleep`, hrtimer-backed on Linux; a cycle
+//!   that starts more than a period late is a deadline miss, and the schedule restarts from now
+//!   instead of bursting); with `timing = "tokio"` it runs on `tokio::time::interval` with
+//!   `MissedTickBehavior::Skip` (tokio's timer has 1 ms resolution: at most 1 kHz; the tests
+//!   drive it on the paused clock). Either way the period, the compute time and the misses are
+//!   measured into `ratebench_control_loop_period_seconds`, `ratebench_control_compute_seconds`
+//!   and `ratebench_control_deadline_misses_total`.
+//! - the CAN writer, which sends what the control loop queues (SYNC, RPDOs, NMT).
+//! - the HTTP API ([`crate::http`]).
+//!
+//! Time: every receipt is stamped in µs since the run's epoch on the host's monotonic clock
+//! (`tokio::time::Instant`, so the tests' paused clock drives it), taken while holding the sample
+//! store's lock, so that a window's end splits the samples exactly into those before it and
+//! those after it; this is what lets a recording replay bit for bit.
+//!
+//! Start-up: the drive is kept disabled until every safety trigger is clear (a fused estimate
+//! within the bounds, the drive's heartbeat, no fault); then the drive writer brings it to
+//! operation enabled and the profile runs. After that, any trigger latches a quick stop.
+//! Shutdown (the `shutdown` future): the controller ramps to rate 0 under the acceleration
+//! limit, the drive is disabled (switch on disabled), and [`run`] returns `Ok`.
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc as std_mpsc;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::Duration;
+
+use prometheus::Registry;
+use ratebench_canopen::NodeId;
+use ratebench_canopen::cia402::{DriveFeedback, DriveState, Goal};
+use ratebench_canopen::emcy::Emcy;
+use ratebench_canopen::heartbeat::{HeartbeatConsumer, HeartbeatEvent};
+use ratebench_canopen::nmt::NmtState;
+use ratebench_core::Channel;
+use ratebench_core::profile::Profile;
+use ratebench_estimator::{ChannelStatus, Fused, RateEstimator};
+use ratebench_link::Backoff;
+use serde::Serialize;
+use socketcan::CanFrame;
+use tokio::io::AsyncReadExt;
+use tokio::sync::mpsc;
+use tokio::time::{Instant, MissedTickBehavior};
+
+use crate::ServiceError;
+use crate::config::{Settings, Timing};
+use crate::controller::Controller;
+use crate::drive::{DriveTarget, DriveWriter, state_label};
+use crate::links::{CanDispatch, CanMessage, CanOpener, KvhSamples, Links, SerialLink};
+use crate::metrics::Metrics;
+use crate::record::{RecordWriter, Recorder};
+use crate::safety::{ChannelState, QuickStopReason, SafetyInputs, Supervisor, Verdict};
+use crate::samples::{SampleStore, seconds};
+
+/// Options of [`run`] beside the configuration.
+#[derive(Default)]
+pub struct RunOptions {
+    /// A listener already bound (tests bind port 0); else `service.listen` is bound.
+    pub listener: Option<tokio::net::TcpListener>,
+    /// Record into this folder.
+    pub record: Option<RecordOptions>,
+}
+
+/// Where and what to record.
+#[derive(Debug, Clone)]
+pub struct RecordOptions {
+    /// The folder.
+    pub dir: std::path::PathBuf,
+    /// The bench configuration's text, copied into the recording.
+    pub config_text: String,
+    /// Its path.
+    pub config_path: std::path::PathBuf,
+}
+
+/// What a run did, returned when it ends.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunReport {
+    /// Control cycles run.
+    pub cycles: u64,
+    /// Quick stops commanded.
+    pub quick_stops: u64,
+    /// Whether the drive was disabled at the end (or there is no drive).
+    pub drive_disabled: bool,
+    /// Recorder entries dropped.
+    pub record_dropped: u64,
+}
+
+/// A request from the HTTP API to the control loop.
+#[derive(Debug, Clone)]
+pub(crate) enum ControlRequest {
+    Profile(Box<Profile>),
+    Stop { quick: bool },
+}
+
+/// One channel in `/status`.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct ChannelStatusView {
+    /// ok, stale, rejected or missing.
+    pub state: ChannelState,
+    /// Latest estimate, rad/s.
+    pub rate_rad_s: Option<f64>,
+    /// Its uncertainty, rad/s.
+    pub uncertainty_rad_s: Option<f64>,
+    /// Its weight in the fusion, 0–1.
+    pub weight: f64,
+}
+
+/// The body of `GET /status`.
+#[derive(Debug, Clone, Serialize)]
+pub struct Status {
+    /// Fused rate, rad/s.
+    pub rate_rad_s: Option<f64>,
+    /// Its uncertainty, rad/s.
+    pub uncertainty_rad_s: Option<f64>,
+    /// The controller's reference rate, rad/s.
+    pub reference_rad_s: f64,
+    /// Per channel.
+    pub channels: std::collections::BTreeMap<&'static str, ChannelStatusView>,
+    /// Drive state label.
+    pub drive_state: &'static str,
+    /// Commanded torque, N·m.
+    pub torque_commanded_nm: f64,
+    /// The profile being run.
+    pub profile: Profile,
+    /// Index of the running segment, `None` once finished.
+    pub profile_segment: Option<usize>,
+    /// The latched quick stop, if any.
+    pub quick_stop: Option<QuickStopReason>,
+    /// Waiting for every trigger to clear before enabling the drive.
+    pub armed: bool,
+    /// Shutting down.
+    pub stopping: bool,
+}
+
+struct Published {
+    t_end_us: u64,
+    newest_frame_us: Option<u64>,
+    fused: Option<Fused>,
+    seq: u64,
+}
+
+struct Live {
+    estimate: Option<Published>,
+    feedback: Option<DriveFeedback>,
+    heartbeat: HeartbeatConsumer,
+    drive_nmt: Option<NmtState>,
+    emcy: Vec<Emcy>,
+    status: Status,
+}
+
+/// State shared by the tasks.
+pub(crate) struct Shared {
+    epoch: Instant,
+    store: Mutex<SampleStore>,
+    live: Mutex<Live>,
+    pub(crate) metrics: Metrics,
+    pub(crate) registry: Registry,
+    recorder: Option<Recorder>,
+    requests: Mutex<Option<std_mpsc::Sender<ControlRequest>>>,
+    shutdown: AtomicBool,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    // A panicking task must not take the safety logic down with it.
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+impl Shared {
+    fn now_us(&self) -> u64 {
+        Instant::now()
+            .saturating_duration_since(self.epoch)
+            .as_micros() as u64
+    }
+
+    pub(crate) fn status(&self) -> Status {
+        lock(&self.live).status.clone()
+    }
+
+    pub(crate) fn request(&self, r: ControlRequest) -> Result<(), ()> {
+        match &*lock(&self.requests) {
+            Some(tx) => tx.send(r).map_err(|_| ()),
+            None => Err(()),
+        }
+    }
+}
+
+/// Per-channel timeouts in µs.
+pub(crate) fn timeouts_us(settings: &Settings) -> [u64; 4] {
+    Channel::ALL.map(|c| (settings.service.channel_timeout_s.get(c) * 1e6).round() as u64)
+}
+
+/// The CAN dispatcher of a configuration.
+pub(crate) fn can_dispatch(settings: &Settings) -> Result<CanDispatch, ServiceError> {
+    let can = settings.service.can.as_ref();
+    Ok(CanDispatch::new(
+        can.and_then(|c| c.encoder.clone()),
+        can.and_then(|c| c.accelerometer),
+        settings.drive_node,
+        settings.drive_pdos[2].clone(),
+        settings.drive_pdos[3].clone(),
+    )?)
+}
+
+/// Runs the service until `shutdown` completes, then stops the table under the acceleration
+/// limit, disables the drive and returns. `estimator` is the configured method, built by the
+/// caller (`ratebench_estimator::build`).
+pub async fn run(
+    settings: Settings,
+    links: Links,
+    estimator: Box<dyn RateEstimator>,
+    registry: Registry,
+    options: RunOptions,
+    shutdown: impl Future<Output = ()> + Send,
+) -> Result<RunReport, ServiceError> {
+    let settings = Arc::new(settings);
+    let svc = &settings.service;
+    let can_name = svc.can.as_ref().map(|c| c.name.clone());
+    let mut link_names: Vec<&str> = svc.serial.iter().map(|s| s.name.as_str()).collect();
+    if let Some(n) = &can_name {
+        link_names.push(n);
+    }
+    let metrics = Metrics::new(&registry, &link_names)?;
+    if links.can.is_none() && svc.can.is_some() {
+        return Err(ServiceError::Task(
+            "[service.can] is configured but no CAN link was given (set service.can.link)".into(),
+        ));
+    }
+    if links.serial.len() != svc.serial.len() {
+        return Err(ServiceError::Task(format!(
+            "{} serial links configured, {} given",
+            svc.serial.len(),
+            links.serial.len()
+        )));
+    }
+
+    let listener = match options.listener {
+        Some(l) => l,
+        None => tokio::net::TcpListener::bind(settings.listen)
+            .await
+            .map_err(|source| ServiceError::Listen {
+                addr: settings.listen.to_string(),
+                source,
+            })?,
+    };
+    let addr: SocketAddr = listener
+        .local_addr()
+        .map_err(|source| ServiceError::Listen {
+            addr: settings.listen.to_string(),
+            source,
+        })?;
+    if !addr.ip().is_loopback() && svc.token.is_none() {
+        return Err(ServiceError::Config(ratebench_core::ConfigError::Invalid {
+            file: settings.bench.file.clone(),
+            key: "service.token".into(),
+            value: "(absent)".into(),
+            allowed: format!("a token: the API would listen on {addr}, which is not loopback"),
+        }));
+    }
+
+    let (recorder, record_writer): (Option<Recorder>, Option<RecordWriter>) = match &options.record
+    {
+        Some(r) => {
+            let (rec, w) = Recorder::create(
+                &r.dir,
+                &settings,
+                &r.config_text,
+                &r.config_path,
+                can_name.as_deref(),
+                svc.record_queue,
+                metrics.record_dropped.clone(),
+            )?;
+            (Some(rec), Some(w))
+        }
+        None => (None, None),
+    };
+
+    let window_us = (settings.bench.window_s * 1e6).round() as u64;
+    let timeouts = timeouts_us(&settings);
+    let keep_us = window_us + timeouts.iter().copied().max().unwrap_or(0) + 1_000_000;
+    let (req_tx, req_rx) = std_mpsc::channel();
+    let epoch = Instant::now();
+    let mut heartbeat = HeartbeatConsumer::new();
+    let has_drive = svc.can.is_some();
+    if has_drive {
+        heartbeat.watch(
+            settings.drive_node,
+            Duration::from_secs_f64(svc.heartbeat_timeout_s),
+            Duration::ZERO,
+        );
+    }
+    let shared = Arc::new(Shared {
+        epoch,
+        store: Mutex::new(SampleStore::new(timeouts, keep_us)),
+        live: Mutex::new(Live {
+            estimate: None,
+            feedback: None,
+            heartbeat,
+            drive_nmt: None,
+            emcy: Vec::new(),
+            status: Status {
+                rate_rad_s: None,
+                uncertainty_rad_s: None,
+                reference_rad_s: 0.0,
+                channels: Channel::ALL
+                    .into_iter()
+                    .map(|c| {
+                        (
+                            c.name(),
+                            ChannelStatusView {
+                                state: ChannelState::Missing,
+                                rate_rad_s: None,
+                                uncertainty_rad_s: None,
+                                weight: 0.0,
+                            },
+                        )
+                    })
+                    .collect(),
+                drive_state: "unknown",
+                torque_commanded_nm: 0.0,
+                profile: settings.profile.clone(),
+                profile_segment: Some(0),
+                quick_stop: None,
+                armed: false,
+                stopping: false,
+            },
+        }),
+        metrics,
+        registry,
+        recorder,
+        requests: Mutex::new(Some(req_tx)),
+        shutdown: AtomicBool::new(false),
+    });
+
+    // The start-up line: which links were opened, and how.
+    let mut described: Vec<String> = links
+        .serial
+        .iter()
+        .map(|l| {
+            format!(
+                "{} ({}, KVH {:?})",
+                l.config.name,
+                l.opener.describe(),
+                l.config.format
+            )
+        })
+        .collect();
+    if let (Some(c), Some(n)) = (&links.can, &can_name) {
+        described.push(format!("{n} ({})", c.describe()));
+    }
+    tracing::info!(
+        links = %described.join(", "),
+        listen = %addr,
+        method = %svc.estimator.method,
+        control_hz = svc.control.rate_hz,
+        timing = ?svc.control.timing,
+        "ratebench service starting"
+    );
+
+    let mut tasks = tokio::task::JoinSet::new();
+    let (out_tx, out_rx) = mpsc::channel::<CanFrame>(4096);
+    for (i, link) in links.serial.into_iter().enumerate() {
+        tasks.spawn(serial_task(shared.clone(), settings.clone(), i, link));
+    }
+    if let Some(opener) = links.can {
+        let dispatch = can_dispatch(&settings)?;
+        let name = can_name.clone().unwrap_or_default();
+        tasks.spawn(can_task(
+            shared.clone(),
+            opener,
+            name,
+            dispatch,
+            out_rx,
+            settings.drive_node,
+        ));
+    }
+    tasks.spawn(estimator_task(shared.clone(), settings.clone(), estimator));
+    let http_shutdown = Arc::new(tokio::sync::Notify::new());
+    let http = {
+        let router = crate::http::router(shared.clone(), svc.token.clone());
+        let notify = http_shutdown.clone();
+        tokio::spawn(async move {
+            axum::serve(listener, router)
+                .with_graceful_shutdown(async move { notify.notified().await })
+                .await
+        })
+    };
+
+    let core = ControlCore::new(&settings, shared.clone(), req_rx, out_tx, has_drive)?;
+    let control = start_control(
+        core,
+        settings.service.control.timing,
+        settings.service.control.period_s(),
+    );
+
+    tokio::pin!(shutdown);
+    let mut control = control;
+    let report = tokio::select! {
+        r = &mut control => r,
+        () = &mut shutdown => {
+            tracing::info!("shutdown requested: decelerating under the acceleration limit");
+            shared.shutdown.store(true, Ordering::SeqCst);
+            control.await
+        }
+    };
+    let report = report.map_err(|e| ServiceError::Task(format!("control loop: {e}")))?;
+    *lock(&shared.requests) = None;
+    // Let the last frames (the disable controlword) go out before the links close.
+    tokio::time::sleep(Duration::from_millis(20)).await;
+    tasks.abort_all();
+    while tasks.join_next().await.is_some() {}
+    http_shutdown.notify_one();
+    let _ = tokio::time::timeout(Duration::from_secs(2), http).await;
+    let mut report = report;
+    if let Some(w) = record_writer {
+        // The recorder's senders live in `shared`: drop it once every task has ended.
+        drop(shared);
+        report.record_dropped = tokio::task::spawn_blocking(move || w.finish())
+            .await
+            .map_err(|e| ServiceError::Task(format!("recorder: {e}")))??;
+    }
+    tracing::info!(
+        cycles = report.cycles,
+        quick_stops = report.quick_stops,
+        "ratebench service stopped, drive disabled"
+    );
+    Ok(report)
+}
+
+type ControlJoin = std::pin::Pin<Box<dyn Future<Output = Result<RunReport, String>> + Send>>;
+
+fn start_control(mut core: ControlCore, timing: Timing, period_s: f64) -> ControlJoin {
+    let period = Duration::from_secs_f64(period_s);
+    match timing {
+        Timing::Tokio => Box::pin(async move {
+            let mut iv = tokio::time::interval(period);
+            iv.set_missed_tick_behavior(MissedTickBehavior::Skip);
+            loop {
+                let scheduled = iv.tick().await;
+                let start = Instant::now();
+                let late = start.saturating_duration_since(scheduled);
+                if let Some(r) = core.cycle(start.into_std(), late > period) {
+                    return Ok(r);
+                }
+            }
+        }),
+        Timing::Thread => {
+            let (tx, rx) = tokio::sync::oneshot::channel();
+            let spawned = std::thread::Builder::new()
+                .name("ratebench-control".into())
+                .spawn(move || {
+                    let mut next = std::time::Instant::now();
+                    loop {
+                        next += period;
+                        let now = std::time::Instant::now();
+                        if next > now {
+                            std::thread::sleep(next - now);
+                        }
+                        let start = std::time::Instant::now();
+                        let late = start.saturating_duration_since(next);
+                        let missed = late > period;
+                        if missed {
+                            next = start;
+                        }
+                        if let Some(r) = core.cycle(start, missed) {
+                            let _ = tx.send(r);
+                            return;
+                        }
+                    }
+                });
+            Box::pin(async move {
+                spawned.map_err(|e| format!("cannot start the control thread: {e}"))?;
+                rx.await
+                    .map_err(|_| "the control thread ended without a report".to_string())
+            })
+        }
+    }
+}
+
+/// The control loop's state: one [`ControlCore::cycle`] per period.
+struct ControlCore {
+    shared: Arc<Shared>,
+    controller: Controller,
+    supervisor: Supervisor,
+    writer: DriveWriter,
+    requests: std_mpsc::Receiver<ControlRequest>,
+    out: mpsc::Sender<CanFrame>,
+    has_drive: bool,
+    drive_node: NodeId,
+    rated_torque_mnm: u32,
+    configured: [bool; 4],
+    armed: bool,
+    last_start: Option<std::time::Instant>,
+    last_seq: u64,
+    shutdown_since: Option<u64>,
+    disabled_since: Option<u64>,
+    cycles: u64,
+    quick_stops: u64,
+    frames: Vec<CanFrame>,
+    out_full_logged: bool,
+    stop_timeout_s: f64,
+    stopped_since: Option<u64>,
+}
+
+impl ControlCore {
+    fn new(
+        settings: &Settings,
+        shared: Arc<Shared>,
+        requests: std_mpsc::Receiver<ControlRequest>,
+        out: mpsc::Sender<CanFrame>,
+        has_drive: bool,
+    ) -> Result<Self, ServiceError> {
+        let c = settings.service.control;
+        let sync_hz = settings
+            .service
+            .can
+            .as_ref()
+            .map_or(c.rate_hz, |can| can.sync_rate_hz);
+        let pdos = &settings.drive_pdos;
+        Ok(ControlCore {
+            controller: Controller::new(
+                c,
+                settings.service.drive.mode,
+                settings.profile.clone(),
+                0.0,
+                0.0,
+            ),
+            supervisor: Supervisor::new(&c),
+            writer: DriveWriter::new(
+                settings.drive_node,
+                settings.service.drive.mode,
+                pdos[0].clone(),
+                pdos[1].clone(),
+                settings.rated_torque_mnm,
+                settings.service.drive.velocity_units_per_rad_s,
+                (1e6 / sync_hz).round() as u64,
+            ),
+            shared,
+            requests,
+            out,
+            has_drive,
+            drive_node: settings.drive_node,
+            rated_torque_mnm: settings.rated_torque_mnm,
+            configured: Channel::ALL.map(|ch| settings.bench.channels.has(ch)),
+            armed: false,
+            last_start: None,
+            last_seq: 0,
+            shutdown_since: None,
+            disabled_since: None,
+            cycles: 0,
+            quick_stops: 0,
+            frames: Vec::with_capacity(8),
+            out_full_logged: false,
+            stop_timeout_s: c.stop_timeout_s,
+            stopped_since: None,
+        })
+    }
+
+    /// One cycle; `Some(report)` when the service is done.
+    fn cycle(&mut self, start: std::time::Instant, missed: bool) -> Option<RunReport> {
+        let m = self.shared.metrics.clone();
+        if let Some(last) = self.last_start {
+            m.loop_period
+                .observe(start.saturating_duration_since(last).as_secs_f64());
+        }
+        self.last_start = Some(start);
+        if missed {
+            m.deadline_misses.inc();
+        }
+        self.cycles += 1;
+        let now_us = self.shared.now_us();
+        let t = seconds(now_us);
+
+        let any_fresh = {
+            let store = lock(&self.shared.store);
+            Channel::ALL
+                .into_iter()
+                .any(|c| self.configured[c.index()] && store.fresh(c, now_us))
+        };
+        let (fused, age_s, newest, seq, feedback, nmt, hb_lost, hb_age, emcy) = {
+            let mut live = lock(&self.shared.live);
+            let (fused, age_s, newest, seq) = match &live.estimate {
+                Some(p) => (
+                    p.fused,
+                    seconds(now_us.saturating_sub(p.t_end_us)),
+                    p.newest_frame_us,
+                    p.seq,
+                ),
+                None => (None, f64::INFINITY, None, 0),
+            };
+            let now_d = Duration::from_micros(now_us);
+            for ev in live.heartbeat.poll(now_d) {
+                if let HeartbeatEvent::Timeout { node, silent_for } = ev {
+                    tracing::error!(%node, silent_s = silent_for.as_secs_f64(), "drive heartbeat lost");
+                }
+            }
+            let st = live.heartbeat.status(self.drive_node).copied();
+            let hb_lost = self.has_drive && st.is_none_or(|s| s.timed_out);
+            let hb_age = st
+                .and_then(|s| s.last_seen)
+                .map(|l| now_d.saturating_sub(l).as_secs_f64());
+            let emcy = std::mem::take(&mut live.emcy);
+            (
+                fused,
+                age_s,
+                newest,
+                seq,
+                live.feedback,
+                live.drive_nmt,
+                hb_lost,
+                hb_age,
+                emcy,
+            )
+        };
+        let drive_state = feedback.and_then(|f| DriveState::from_statusword(f.statusword).ok());
+        let drive_fault = self.has_drive
+            && matches!(
+                drive_state,
+                Some(DriveState::Fault | DriveState::FaultReactionActive)
+            );
+        let emcy_now = emcy.iter().any(|e| e.error_code != 0);
+        for e in &emcy {
+            tracing::error!(
+                node = %e.node,
+                code = format!("{:#06x}", e.error_code),
+                what = e.description(),
+                register = e.error_register,
+                "EMCY"
+            );
+        }
+        let inputs = SafetyInputs {
+            fused,
+            estimate_age_s: age_s,
+            any_channel_fresh: any_fresh,
+            drive_fault,
+            emcy: emcy_now,
+            heartbeat_lost: hb_lost,
+        };
+
+        let mut urgent = false;
+        while let Ok(r) = self.requests.try_recv() {
+            match r {
+                ControlRequest::Profile(p) => {
+                    if self.supervisor.latched().is_some() {
+                        if self.supervisor.clear(&inputs) {
+                            tracing::info!("quick stop released by a new profile");
+                            self.controller.reset(fused.map(|f| f.omega));
+                        } else {
+                            tracing::warn!(
+                                "new profile taken, but the quick stop stays: a trigger still holds"
+                            );
+                        }
+                    }
+                    self.controller.set_profile(*p, t);
+                    lock(&self.shared.live).status.profile =
+                        self.controller.runner().profile().clone();
+                }
+                ControlRequest::Stop { quick: true } => {
+                    if let Verdict::QuickStop { new: true, .. } =
+                        self.supervisor.latch(QuickStopReason::Operator)
+                    {
+                        self.count_quick_stop(QuickStopReason::Operator);
+                        urgent = true;
+                    }
+                }
+                ControlRequest::Stop { quick: false } => {
+                    self.controller.set_profile(Profile::hold(), t);
+                    lock(&self.shared.live).status.profile = Profile::hold();
+                }
+            }
+        }
+
+        let verdict = if self.armed {
+            self.supervisor.check(&inputs)
+        } else if self.supervisor.trigger(&inputs).is_none() {
+            self.armed = true;
+            tracing::info!("every safety check clear: enabling the drive");
+            Verdict::Run
+        } else {
+            Verdict::Run
+        };
+        let quick = match verdict {
+            Verdict::QuickStop { reason, new } => {
+                if new {
+                    self.count_quick_stop(reason);
+                    tracing::error!(reason = reason.label(), ?inputs, "QUICK STOP");
+                    urgent = true;
+                }
+                true
+            }
+            Verdict::Run => false,
+        };
+
+        let shutting_down = self.shared.shutdown.load(Ordering::SeqCst);
+        if shutting_down && self.shutdown_since.is_none() {
+            self.shutdown_since = Some(now_us);
+            self.controller.begin_stop();
+        }
+        let rate = fused.map(|f| f.omega);
+        let cmd = self.controller.step(t, rate);
+        let stop_timeout_us = (self.stop_timeout_s * 1e6).round() as u64;
+        let goal = if let Some(since) = self.shutdown_since {
+            // Stopped: below the stopped rate for 0.2 s on end (not a zero crossing).
+            if self.controller.stop_complete(rate) {
+                self.stopped_since.get_or_insert(now_us);
+            } else {
+                self.stopped_since = None;
+            }
+            let stopped = self
+                .stopped_since
+                .is_some_and(|s| now_us.saturating_sub(s) >= 200_000);
+            let done = quick
+                || !self.armed
+                || stopped
+                || drive_state != Some(DriveState::OperationEnabled)
+                || now_us.saturating_sub(since) > stop_timeout_us;
+            if done
+                && !stopped
+                && !quick
+                && self.armed
+                && drive_state == Some(DriveState::OperationEnabled)
+            {
+                tracing::warn!("controlled stop timed out: disabling the drive");
+            }
+            if done {
+                Goal::Disabled
+            } else {
+                Goal::OperationEnabled
+            }
+        } else if quick {
+            Goal::QuickStop
+        } else if !self.armed {
+            Goal::Disabled
+        } else {
+            Goal::OperationEnabled
+        };
+        let enabled = drive_state == Some(DriveState::OperationEnabled) || !self.has_drive;
+        let (torque, velocity) = if goal == Goal::OperationEnabled && enabled {
+            (cmd.torque_nm, cmd.velocity_rad_s)
+        } else {
+            self.controller.reset(rate);
+            (0.0, 0.0)
+        };
+
+        self.frames.clear();
+        if self.has_drive {
+            let target = DriveTarget {
+                goal,
+                torque_nm: torque,
+                velocity_rad_s: velocity,
+            };
+            if let Err(e) = self.writer.cycle(
+                now_us,
+                feedback.as_ref(),
+                nmt,
+                target,
+                urgent,
+                &mut self.frames,
+            ) {
+                tracing::error!("drive command not encodable: {e}");
+            }
+            for f in &self.frames {
+                if let Some(r) = &self.shared.recorder {
+                    r.can(now_us, f, true);
+                }
+                if self.out.try_send(*f).is_err() && !self.out_full_logged {
+                    self.out_full_logged = true;
+                    tracing::warn!("CAN send queue full or closed: frames dropped");
+                }
+            }
+        }
+
+        // Metrics and status.
+        if seq != self.last_seq {
+            self.last_seq = seq;
+            if let Some(n) = newest {
+                m.frame_to_command
+                    .observe(seconds(self.shared.now_us().saturating_sub(n)));
+            }
+        }
+        m.rate_setpoint.set(cmd.reference_rate);
+        m.rate_error.set(cmd.error.unwrap_or(0.0));
+        m.torque_commanded.set(torque);
+        if let Some(f) = feedback {
+            m.torque_actual
+                .set(ratebench_canopen::cia402::torque_from_permille(
+                    f.torque,
+                    self.rated_torque_mnm,
+                ));
+        }
+        m.set_drive_state(state_label(drive_state));
+        m.drive_heartbeat_age
+            .set(hb_age.unwrap_or(f64::INFINITY).min(1e9));
+        {
+            let mut live = lock(&self.shared.live);
+            let s = &mut live.status;
+            s.reference_rad_s = cmd.reference_rate;
+            s.drive_state = state_label(drive_state);
+            s.torque_commanded_nm = torque;
+            s.profile_segment = self.controller.runner().segment();
+            s.quick_stop = self.supervisor.latched();
+            s.armed = self.armed;
+            s.stopping = self.shutdown_since.is_some();
+        }
+        m.control_compute.observe(start.elapsed().as_secs_f64());
+
+        let disabled = !self.has_drive
+            || matches!(
+                drive_state,
+                Some(DriveState::SwitchOnDisabled | DriveState::ReadyToSwitchOn) | None
+            );
+        if self.shutdown_since.is_some() && goal == Goal::Disabled {
+            let since = *self.disabled_since.get_or_insert(now_us);
+            // Disabled, or give the drive 1 s to say so (a vanished drive never will).
+            if disabled || now_us.saturating_sub(since) > 1_000_000 {
+                return Some(RunReport {
+                    cycles: self.cycles,
+                    quick_stops: self.quick_stops,
+                    drive_disabled: disabled,
+                    record_dropped: 0,
+                });
+            }
+        }
+        None
+    }
+
+    fn count_quick_stop(&mut self, reason: QuickStopReason) {
+        self.quick_stops += 1;
+        self.shared
+            .metrics
+            .quick_stops
+            .with_label_values(&[reason.label()])
+            .inc();
+    }
+}
+
+async fn serial_task(shared: Arc<Shared>, settings: Arc<Settings>, index: usize, link: SerialLink) {
+    let name = link.config.name.clone();
+    let m = shared.metrics.clone();
+    let gyro_unit = settings
+        .bench
+        .channels
+        .gyro
+        .as_ref()
+        .map(|g| g.unit())
+        .unwrap_or_default();
+    let mut kvh = KvhSamples::new(&link.config, gyro_unit);
+    let mut backoff = Backoff::new(Duration::from_millis(50), Duration::from_secs(2));
+    let mut opened_before = false;
+    let mut buf = vec![0u8; 4096];
+    let mut samples = Vec::with_capacity(64);
+    let mut last = *kvh.stats();
+    loop {
+        let mut stream = match link.opener.open().await {
+            Ok(s) => s,
+            Err(e) => {
+                let d = backoff.next_delay();
+                tracing::warn!(link = %name, "cannot open: {e}; retrying in {d:?}");
+                tokio::time::sleep(d).await;
+                continue;
+            }
+        };
+        if opened_before {
+            m.link_reconnects.with_label_values(&[&name]).inc();
+            kvh.reopened();
+            if let Some(r) = &shared.recorder {
+                r.reopen(index, shared.now_us());
+            }
+            tracing::info!(link = %name, "link reopened");
+        }
+        opened_before = true;
+        backoff.reset();
+        loop {
+            let n = match stream.read(&mut buf).await {
+                Ok(0) => {
+                    tracing::warn!(link = %name, "link closed");
+                    break;
+                }
+                Ok(n) => n,
+                Err(e) => {
+                    tracing::warn!(link = %name, "read failed: {e}");
+                    break;
+                }
+            };
+            let t_us = {
+                let mut store = lock(&shared.store);
+                let t_us = shared.now_us();
+                samples.clear();
+                kvh.feed(&buf[..n], t_us, &mut samples);
+                for s in &samples {
+                    store.push(*s);
+                }
+                t_us
+            };
+            if let Some(r) = &shared.recorder {
+                r.serial(index, t_us, &buf[..n]);
+            }
+            let s = kvh.stats();
+            let l = &[name.as_str()];
+            m.link_frames
+                .with_label_values(l)
+                .inc_by(s.frames - last.frames);
+            m.link_crc_errors
+                .with_label_values(l)
+                .inc_by(s.crc_errors - last.crc_errors);
+            m.link_bytes_skipped
+                .with_label_values(l)
+                .inc_by(s.bytes_skipped - last.bytes_skipped);
+            m.link_sequence_gaps
+                .with_label_values(l)
+                .inc_by(s.sequence_gaps - last.sequence_gaps);
+            if s.crc_errors > last.crc_errors {
+                tracing::debug!(link = %name, total = s.crc_errors, "KVH CRC errors");
+            }
+            last = *s;
+        }
+        let d = backoff.next_delay();
+        tokio::time::sleep(d).await;
+    }
+}
+
+async fn can_task(
+    shared: Arc<Shared>,
+    opener: Box<dyn CanOpener>,
+    name: String,
+    mut dispatch: CanDispatch,
+    out: mpsc::Receiver<CanFrame>,
+    drive_node: NodeId,
+) {
+    let m = shared.metrics.clone();
+    let l = [name.as_str()];
+    let out = Arc::new(tokio::sync::Mutex::new(out));
+    let mut backoff = Backoff::new(Duration::from_millis(50), Duration::from_secs(2));
+    let mut opened_before = false;
+    loop {
+        let (tx, mut rx) = match opener.open().await {
+            Ok(p) => p,
+            Err(e) => {
+                let d = backoff.next_delay();
+                tracing::warn!(link = %name, "cannot open: {e}; retrying in {d:?}");
+                tokio::time::sleep(d).await;
+                continue;
+            }
+        };
+        if opened_before {
+            m.link_reconnects.with_label_values(&l).inc();
+            tracing::info!(link = %name, "link reopened");
+        }
+        opened_before = true;
+        backoff.reset();
+        let writer = {
+            let out = out.clone();
+            let name = name.clone();
+            tokio::spawn(async move {
+                let mut out = out.lock().await;
+                while let Some(f) = out.recv().await {
+                    if let Err(e) = tx.send(f).await {
+                        tracing::warn!(link = %name, "send failed: {e}");
+                        return;
+                    }
+                }
+            })
+        };
+        loop {
+            let ev = match rx.recv().await {
+                Ok(ev) => ev,
+                Err(e) => {
+                    tracing::warn!(link = %name, "receive failed: {e}");
+                    break;
+                }
+            };
+            match ev {
+                ratebench_link::CanEvent::Frame { frame, .. } => {
+                    let (t_us, msg) = {
+                        let mut store = lock(&shared.store);
+                        let t_us = shared.now_us();
+                        let msg = dispatch.dispatch(&frame, t_us);
+                        if let CanMessage::Samples(s) = &msg {
+                            for s in s {
+                                store.push(*s);
+                            }
+                        }
+                        (t_us, msg)
+                    };
+                    if let Some(r) = &shared.recorder {
+                        r.can(t_us, &frame, false);
+                    }
+                    m.link_frames.with_label_values(&l).inc();
+                    match msg {
+                        CanMessage::Drive => lock(&shared.live).feedback = dispatch.feedback,
+                        CanMessage::Heartbeat(hb) => {
+                            let mut live = lock(&shared.live);
+                            let ev = live
+                                .heartbeat
+                                .on_heartbeat(&hb, Duration::from_micros(t_us));
+                            if hb.node == drive_node {
+                                live.drive_nmt = Some(hb.state);
+                            }
+                            drop(live);
+                            for e in ev {
+                                tracing::info!(link = %name, "heartbeat: {e:?}");
+                            }
+                        }
+                        CanMessage::Emcy(e) => lock(&shared.live).emcy.push(e),
+                        CanMessage::Bad(why) => {
+                            tracing::warn!(link = %name, "bad frame: {why}");
+                        }
+                        CanMessage::Samples(_) | CanMessage::Other => {}
+                    }
+                }
+                ratebench_link::CanEvent::BusError { description, .. } => {
+                    m.can_error_frames.with_label_values(&l).inc();
+                    tracing::warn!(link = %name, "bus error: {description}");
+                }
+                ratebench_link::CanEvent::Rejected(why) => {
+                    tracing::warn!(link = %name, "rejected input: {why}");
+                }
+                ratebench_link::CanEvent::Lost(n) => {
+                    tracing::warn!(link = %name, lost = n, "frames lost (receiver fell behind)");
+                }
+            }
+        }
+        writer.abort();
+        let _ = writer.await;
+        let d = backoff.next_delay();
+        tokio::time::sleep(d).await;
+    }
+}
+
+async fn estimator_task(
+    shared: Arc<Shared>,
+    settings: Arc<Settings>,
+    mut estimator: Box<dyn RateEstimator>,
+) {
+    let m = shared.metrics.clone();
+    let window_us = (settings.bench.window_s * 1e6).round() as u64;
+    let configured = Channel::ALL.map(|c| settings.bench.channels.has(c));
+    let mut iv = tokio::time::interval(Duration::from_secs_f64(
+        1.0 / settings.service.estimator.rate_hz,
+    ));
+    iv.set_missed_tick_behavior(MissedTickBehavior::Skip);
+    let mut prev = [ChannelState::Missing; 4];
+    let mut seq = 0u64;
+    loop {
+        iv.tick().await;
+        let (t_start, t_end, rows, newest, fresh, seen) = {
+            let store = lock(&shared.store);
+            let t_end = shared.now_us();
+            let t_start = t_end.saturating_sub(window_us);
+            let (rows, newest) = store.window(t_start, t_end);
+            let fresh = Channel::ALL.map(|c| store.fresh(c, t_end));
+            let seen = Channel::ALL.map(|c| store.last_before(c, t_end).is_some());
+            (t_start, t_end, rows, newest, fresh, seen)
+        };
+        if t_end < window_us {
+            continue;
+        }
+        let t0 = std::time::Instant::now();
+        let est = estimator.estimate(seconds(t_start), seconds(t_end), &rows);
+        m.estimator_compute.observe(t0.elapsed().as_secs_f64());
+        seq += 1;
+        let mut views = [ChannelStatusView {
+            state: ChannelState::Missing,
+            rate_rad_s: None,
+            uncertainty_rad_s: None,
+            weight: 0.0,
+        }; 4];
+        for c in Channel::ALL {
+            let i = c.index();
+            let r = est.channel(c);
+            let state = if !configured[i] || !seen[i] {
+                ChannelState::Missing
+            } else if !fresh[i] {
+                ChannelState::Stale
+            } else if matches!(r.map(|r| &r.status), Some(ChannelStatus::Rejected(_))) {
+                ChannelState::Rejected
+            } else {
+                ChannelState::Ok
+            };
+            if state != prev[i] {
+                match state {
+                    ChannelState::Stale => {
+                        m.channel_rejections
+                            .with_label_values(&[c.name(), "stale"])
+                            .inc();
+                        tracing::warn!(channel = c.name(), "channel stale: left out of the fusion");
+                    }
+                    ChannelState::Rejected => {
+                        m.channel_rejections
+                            .with_label_values(&[c.name(), "estimator"])
+                            .inc();
+                        if let Some(ChannelStatus::Rejected(why)) = r.map(|r| &r.status) {
+                            tracing::warn!(channel = c.name(), "channel rejected: {why}");
+                        }
+                    }
+                    ChannelState::Ok if prev[i] == ChannelState::Stale => {
+                        tracing::info!(channel = c.name(), "channel back: fused again");
+                    }
+                    _ => {}
+                }
+                prev[i] = state;
+            }
+            m.set_channel_state(c, state);
+            let used = r.filter(|r| r.status == ChannelStatus::Used);
+            let n = [c.name()];
+            m.channel_rate
+                .with_label_values(&n)
+                .set(used.map_or(0.0, |r| r.omega));
+            m.channel_uncertainty
+                .with_label_values(&n)
+                .set(used.map_or(0.0, |r| r.u));
+            m.channel_weight
+                .with_label_values(&n)
+                .set(used.map_or(0.0, |r| r.weight));
+            views[i] = ChannelStatusView {
+                state,
+                rate_rad_s: used.map(|r| r.omega),
+                uncertainty_rad_s: used.map(|r| r.u),
+                weight: used.map_or(0.0, |r| r.weight),
+            };
+        }
+        if let Some(f) = est.fused {
+            m.rate.set(f.omega);
+            m.rate_uncertainty.set(f.u);
+        }
+        if let Some(r) = &shared.recorder {
+            r.estimate(&est);
+        }
+        let mut live = lock(&shared.live);
+        live.estimate = Some(Published {
+            t_end_us: t_end,
+            newest_frame_us: newest,
+            fused: est.fused,
+            seq,
+        });
+        live.status.rate_rad_s = est.fused.map(|f| f.omega);
+        live.status.uncertainty_rad_s = est.fused.map(|f| f.u);
+        for c in Channel::ALL {
+            live.status.channels.insert(c.name(), views[c.index()]);
+        }
+    }
+}

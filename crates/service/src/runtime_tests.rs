@@ -1,0 +1,543 @@
+//! Tests of [`crate::run`] against the fake bench of [`crate::testbench`]: on tokio's paused
+//! clock where only the loop matters, in real time where HTTP is involved.
+
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use prometheus::Registry;
+use ratebench_core::profile::Profile;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::sync::oneshot;
+use tokio::task::JoinHandle;
+use tokio::time::{Instant, sleep};
+
+use crate::config::Settings;
+use crate::testbench::{Bench, settings};
+use crate::{RecordOptions, RunOptions, RunReport, ServiceError, run};
+
+struct Running {
+    join: JoinHandle<Result<RunReport, ServiceError>>,
+    stop: oneshot::Sender<()>,
+    registry: Registry,
+    addr: std::net::SocketAddr,
+}
+
+async fn start_with(
+    settings: Settings,
+    bench: &Bench,
+    bind: &str,
+    record: Option<RecordOptions>,
+) -> Running {
+    let registry = Registry::new();
+    let listener = tokio::net::TcpListener::bind(bind).await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let (stop, rx) = oneshot::channel::<()>();
+    let links = bench.links(&settings);
+    let est = bench.estimator();
+    let r = registry.clone();
+    let join = tokio::spawn(async move {
+        run(
+            settings,
+            links,
+            est,
+            r,
+            RunOptions {
+                listener: Some(listener),
+                record,
+            },
+            async move {
+                let _ = rx.await;
+            },
+        )
+        .await
+    });
+    Running {
+        join,
+        stop,
+        registry,
+        addr,
+    }
+}
+
+async fn start(profile: Profile, bench: &Bench) -> Running {
+    start_on(profile, bench, &[]).await
+}
+
+/// For tests in real time, where a loaded machine may delay a task by tens of ms.
+const RELAXED: [(&str, &str); 3] = [
+    ("estimate_timeout_s = 0.02", "estimate_timeout_s = 0.5"),
+    ("window_s = 0.01", "window_s = 0.1"),
+    (
+        "heartbeat_timeout_s = 0.2",
+        "heartbeat_timeout_s = 1.0\n[service.channel_timeout_s]\ngyro = 0.5\nencoder = 0.5",
+    ),
+];
+
+async fn start_on(profile: Profile, bench: &Bench, replace: &[(&str, &str)]) -> Running {
+    let mut s = settings(replace);
+    s.profile = profile;
+    start_with(s, bench, "127.0.0.1:0", None).await
+}
+
+impl Running {
+    async fn shutdown(self) -> RunReport {
+        let _ = self.stop.send(());
+        self.join.await.unwrap().unwrap()
+    }
+
+    /// The value of one series, e.g. `ratebench_channel_state{channel="gyro",state="stale"}`.
+    fn metric(&self, series: &str) -> f64 {
+        let text = crate::metrics::encode(&self.registry);
+        text.lines()
+            .find_map(|l| l.strip_prefix(series)?.strip_prefix(' '))
+            .unwrap_or_else(|| panic!("{series} not in\n{text}"))
+            .parse()
+            .unwrap()
+    }
+}
+
+#[tokio::test(start_paused = true)]
+async fn closed_loop_holds_the_rate_then_stops_under_the_accel_limit() {
+    let bench = Bench::new();
+    bench.start();
+    let words = bench.watch();
+    let svc = start(Profile::constant(1.0), &bench).await;
+    sleep(Duration::from_secs(3)).await;
+    let w = bench.plant.lock().unwrap().w;
+    assert!((w - 1.0).abs() < 1e-3, "rate {w}");
+    assert_eq!(
+        svc.metric("ratebench_drive_state{state=\"operation_enabled\"}"),
+        1.0
+    );
+    assert!((svc.metric("ratebench_rate_radians_per_second") - 1.0).abs() < 1e-3);
+    assert_eq!(
+        svc.metric("ratebench_channel_state{channel=\"gyro\",state=\"ok\"}"),
+        1.0
+    );
+    assert_eq!(
+        svc.metric("ratebench_channel_state{channel=\"encoder\",state=\"ok\"}"),
+        1.0
+    );
+    assert!(svc.metric("ratebench_channel_weight_ratio{channel=\"gyro\"}") > 0.99);
+    let t_stop = Instant::now();
+    let report = svc.shutdown().await;
+    let stop_s = t_stop.elapsed().as_secs_f64();
+    assert_eq!(report.quick_stops, 0);
+    assert!(report.drive_disabled);
+    // 1 rad/s at 2 rad/s² takes 0.5 s; the loop settles below 2 mrad/s a little later.
+    assert!((0.5..2.0).contains(&stop_s), "stop took {stop_s} s");
+    let p = *bench.plant.lock().unwrap();
+    assert!(p.w.abs() < 0.01, "still turning at {}", p.w);
+    // The platform never accelerated beyond the limit (1 ms differences, 10 % for the loop).
+    let a = *bench.max_accel.lock().unwrap();
+    assert!(a <= 2.2, "max |dω/dt| = {a} rad/s²");
+    // The last controlword disabled the drive, and the drive says so.
+    let words = words.lock().unwrap();
+    let last_cw = words.iter().rev().find(|w| w.1 == 0x201).unwrap().2;
+    assert_eq!(last_cw, 0x00, "disable voltage");
+    assert!(
+        !words.iter().any(|w| w.1 == 0x201 && w.2 == 0x02),
+        "no quick stop"
+    );
+}
+
+/// The time of the first quick-stop controlword after `after`.
+type Words = Arc<Mutex<Vec<(Instant, u16, u16)>>>;
+
+fn first_quick_stop(words: &Words, after: Instant) -> Instant {
+    words
+        .lock()
+        .unwrap()
+        .iter()
+        .find(|w| w.0 >= after && w.1 == 0x201 && w.2 == 0x02)
+        .map(|w| w.0)
+        .expect("a quick stop")
+}
+
+const TWO_CYCLES: Duration = Duration::from_millis(2);
+
+#[derive(Debug, Clone, Copy)]
+enum Trigger {
+    Emcy,
+    DriveFault,
+    Heartbeat,
+    AllLinks,
+    Uncertainty,
+    Trip,
+}
+
+async fn quick_stop_case(trigger: Trigger) {
+    let bench = Bench::new();
+    bench.start();
+    let words = bench.watch();
+    let svc = start(Profile::constant(0.5), &bench).await;
+    sleep(Duration::from_millis(1500)).await;
+    assert_eq!(
+        svc.metric("ratebench_drive_state{state=\"operation_enabled\"}"),
+        1.0
+    );
+    let f = &bench.faults;
+    let t0 = Instant::now();
+    let (reason, since) = match trigger {
+        Trigger::Emcy => {
+            f.drive_fault.store(true, Ordering::SeqCst);
+            sleep(Duration::from_millis(300)).await;
+            ("emcy", bench.fault_at.lock().unwrap().unwrap())
+        }
+        Trigger::DriveFault => {
+            f.no_emcy.store(true, Ordering::SeqCst);
+            f.drive_fault.store(true, Ordering::SeqCst);
+            sleep(Duration::from_millis(300)).await;
+            // From the drive's first TPDO that reports the fault.
+            let fault = words
+                .lock()
+                .unwrap()
+                .iter()
+                .find(|w| w.0 >= t0 && w.1 == 0x181 && w.2 & 0x4F == 0x08)
+                .map(|w| w.0)
+                .expect("the drive reports its fault");
+            ("drive_fault", fault)
+        }
+        Trigger::Heartbeat => {
+            f.heartbeat_off.store(true, Ordering::SeqCst);
+            sleep(Duration::from_millis(500)).await;
+            let last = bench.last_heartbeat.lock().unwrap().unwrap();
+            ("heartbeat_lost", last + Duration::from_millis(200))
+        }
+        Trigger::AllLinks => {
+            f.gyro_stall.store(true, Ordering::SeqCst);
+            f.encoder_stall.store(true, Ordering::SeqCst);
+            sleep(Duration::from_millis(300)).await;
+            ("no_estimate", bench.events.lock().unwrap().none.unwrap())
+        }
+        Trigger::Uncertainty => {
+            f.uncertain.store(true, Ordering::SeqCst);
+            sleep(Duration::from_millis(300)).await;
+            (
+                "uncertainty",
+                bench.events.lock().unwrap().uncertain.unwrap(),
+            )
+        }
+        Trigger::Trip => {
+            f.disturbance.store(true, Ordering::SeqCst);
+            sleep(Duration::from_secs(5)).await;
+            ("trip_rate", bench.events.lock().unwrap().trip.unwrap())
+        }
+    };
+    let qs = first_quick_stop(&words, t0);
+    assert!(
+        qs >= since && qs - since <= TWO_CYCLES,
+        "{trigger:?}: quick stop {:?} after the trigger",
+        qs.checked_duration_since(since)
+    );
+    assert_eq!(
+        svc.metric(&format!(
+            "ratebench_quick_stops_total{{reason=\"{reason}\"}}"
+        )),
+        1.0,
+        "{trigger:?}"
+    );
+    if matches!(trigger, Trigger::Emcy | Trigger::DriveFault) {
+        assert_eq!(svc.metric("ratebench_drive_state{state=\"fault\"}"), 1.0);
+    }
+    let report = svc.shutdown().await;
+    assert_eq!(report.quick_stops, 1);
+}
+
+#[tokio::test(start_paused = true)]
+async fn quick_stop_within_two_cycles_on_emcy() {
+    quick_stop_case(Trigger::Emcy).await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn quick_stop_within_two_cycles_on_drive_fault() {
+    quick_stop_case(Trigger::DriveFault).await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn quick_stop_within_two_cycles_on_heartbeat_loss() {
+    quick_stop_case(Trigger::Heartbeat).await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn quick_stop_within_two_cycles_when_every_link_dies() {
+    quick_stop_case(Trigger::AllLinks).await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn quick_stop_within_two_cycles_on_uncertainty() {
+    quick_stop_case(Trigger::Uncertainty).await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn quick_stop_within_two_cycles_on_trip_rate() {
+    quick_stop_case(Trigger::Trip).await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_stale_gyro_is_dropped_and_used_again() {
+    let bench = Bench::new();
+    bench.start();
+    let svc = start(Profile::constant(0.5), &bench).await;
+    sleep(Duration::from_millis(1500)).await;
+    let gyro = |s: &str| format!("ratebench_channel_state{{channel=\"gyro\",state=\"{s}\"}}");
+    assert_eq!(svc.metric(&gyro("ok")), 1.0);
+    bench.faults.gyro_stall.store(true, Ordering::SeqCst);
+    sleep(Duration::from_millis(300)).await;
+    assert_eq!(svc.metric(&gyro("stale")), 1.0);
+    assert_eq!(svc.metric(&gyro("ok")), 0.0);
+    assert_eq!(
+        svc.metric("ratebench_channel_weight_ratio{channel=\"encoder\"}"),
+        1.0
+    );
+    assert_eq!(
+        svc.metric("ratebench_channel_rejections_total{channel=\"gyro\",reason=\"stale\"}"),
+        1.0
+    );
+    // Fused on the encoder alone: still within its resolution of the setpoint.
+    let w = bench.plant.lock().unwrap().w;
+    assert!((w - 0.5).abs() < 0.02, "{w}");
+    bench.faults.gyro_stall.store(false, Ordering::SeqCst);
+    sleep(Duration::from_millis(100)).await;
+    assert_eq!(svc.metric(&gyro("ok")), 1.0);
+    assert!(svc.metric("ratebench_channel_weight_ratio{channel=\"gyro\"}") > 0.99);
+    // A vanished link is reopened with back-off.
+    bench.faults.gyro_vanish.store(true, Ordering::SeqCst);
+    sleep(Duration::from_millis(300)).await;
+    assert_eq!(svc.metric(&gyro("stale")), 1.0);
+    bench.faults.gyro_vanish.store(false, Ordering::SeqCst);
+    sleep(Duration::from_secs(3)).await;
+    assert_eq!(svc.metric(&gyro("ok")), 1.0);
+    assert_eq!(
+        svc.metric("ratebench_link_reconnects_total{link=\"kvh\"}"),
+        1.0
+    );
+    let report = svc.shutdown().await;
+    assert_eq!(report.quick_stops, 0, "the encoder carried the loop");
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_recording_replays_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let bench = Bench::new();
+    bench.start();
+    let mut s = settings(&[]);
+    s.profile = Profile::constant(0.3);
+    let record = RecordOptions {
+        dir: dir.path().to_path_buf(),
+        config_text: crate::testbench::BENCH.to_string(),
+        config_path: "test.toml".into(),
+    };
+    let svc = start_with(s.clone(), &bench, "127.0.0.1:0", Some(record)).await;
+    sleep(Duration::from_millis(800)).await;
+    bench.faults.gyro_stall.store(true, Ordering::SeqCst);
+    sleep(Duration::from_millis(100)).await;
+    bench.faults.gyro_stall.store(false, Ordering::SeqCst);
+    sleep(Duration::from_millis(300)).await;
+    let report = svc.shutdown().await;
+    assert_eq!(report.record_dropped, 0);
+    let mut out = Vec::new();
+    let r = crate::record::replay(dir.path(), &s, bench.estimator(), &mut out).unwrap();
+    assert!(r.windows > 1000, "{r:?}");
+    assert_eq!(r.differing, 0, "{r:?}");
+    assert_eq!(r.dropped, Some(0));
+    let recorded = std::fs::read(dir.path().join("estimates.csv")).unwrap();
+    assert_eq!(
+        out, recorded,
+        "the replayed CSV is the recorded one, byte for byte"
+    );
+    // The CAN log is a candump log: frames both ways.
+    let log = std::fs::read_to_string(dir.path().join("can-can0.log")).unwrap();
+    assert!(
+        log.lines()
+            .any(|l| l.ends_with(" T") && l.contains(" can0 201#"))
+    );
+    assert!(
+        log.lines()
+            .any(|l| l.ends_with(" R") && l.contains(" can0 185#"))
+    );
+}
+
+async fn http(
+    addr: std::net::SocketAddr,
+    method: &str,
+    path: &str,
+    body: Option<&str>,
+    token: Option<&str>,
+) -> (u16, String) {
+    let mut s = tokio::net::TcpStream::connect(("127.0.0.1", addr.port()))
+        .await
+        .unwrap();
+    let body = body.unwrap_or("");
+    let auth = token
+        .map(|t| format!("Authorization: Bearer {t}\r\n"))
+        .unwrap_or_default();
+    let req = format!(
+        "{method} {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n{auth}Content-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}",
+        body.len()
+    );
+    s.write_all(req.as_bytes()).await.unwrap();
+    let mut resp = String::new();
+    s.read_to_string(&mut resp).await.unwrap();
+    let code = resp[9..12].parse().unwrap();
+    let body = resp
+        .split_once("\r\n\r\n")
+        .map(|x| x.1)
+        .unwrap_or("")
+        .to_string();
+    (code, body)
+}
+
+fn promtool_check(text: &str) {
+    let require = std::env::var("RATEBENCH_REQUIRE_TOOLS").as_deref() == Ok("1");
+    let child = std::process::Command::new("promtool")
+        .args(["check", "metrics"])
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn();
+    let mut child = match child {
+        Ok(c) => c,
+        Err(_) if !require => {
+            eprintln!("SKIPPED: promtool not installed");
+            return;
+        }
+        Err(e) => panic!("promtool is required (RATEBENCH_REQUIRE_TOOLS=1): {e}"),
+    };
+    use std::io::Write as _;
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(text.as_bytes())
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "promtool check metrics failed:\n{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+#[tokio::test]
+async fn http_api_metrics_status_profile_stop() {
+    let bench = Bench::new();
+    bench.start();
+    let svc = start_on(Profile::constant(0.2), &bench, &RELAXED).await;
+    sleep(Duration::from_millis(400)).await;
+    let (code, text) = http(svc.addr, "GET", "/metrics", None, None).await;
+    assert_eq!(code, 200);
+    assert!(text.contains("ratebench_control_loop_period_seconds_bucket"));
+    promtool_check(&text);
+
+    let (code, body) = http(svc.addr, "GET", "/status", None, None).await;
+    assert_eq!(code, 200, "{body}");
+    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert!(v["rate_rad_s"].is_number(), "{v}");
+    assert!(v["uncertainty_rad_s"].is_number());
+    assert_eq!(v["channels"]["gyro"]["state"], "ok");
+    assert_eq!(v["channels"]["tangential"]["state"], "missing");
+    assert_eq!(v["drive_state"], "operation_enabled");
+    assert_eq!(v["profile"]["segment"][0]["kind"], "constant");
+
+    let profile = r#"{"unit":"deg","segment":[{"kind":"ramp","rate":5.0,"accel":10.0}]}"#;
+    let (code, body) = http(svc.addr, "POST", "/profile", Some(profile), None).await;
+    assert_eq!(code, 202, "{body}");
+    sleep(Duration::from_millis(50)).await;
+    let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
+    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(v["profile"]["segment"][0]["kind"], "ramp");
+    // Converted to rad at validation.
+    let rate = v["profile"]["segment"][0]["rate"].as_f64().unwrap();
+    assert!((rate - 5f64.to_radians()).abs() < 1e-12);
+
+    for bad in [
+        "{not json",
+        r#"{"segment":[]}"#,
+        r#"{"segment":[{"kind":"ramp","rate":1.0,"accel":-1.0}]}"#,
+    ] {
+        let (code, body) = http(svc.addr, "POST", "/profile", Some(bad), None).await;
+        assert_eq!(code, 400, "{bad}: {body}");
+    }
+    assert_eq!(
+        svc.metric("ratebench_http_requests_rejected_total{reason=\"bad_request\"}"),
+        3.0
+    );
+    let (code, _) = http(svc.addr, "POST", "/stop", None, None).await;
+    assert_eq!(code, 202);
+    sleep(Duration::from_millis(50)).await;
+    let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
+    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(v["profile"]["segment"][0]["kind"], "hold");
+    let (code, _) = http(svc.addr, "POST", "/stop?quick=true", None, None).await;
+    assert_eq!(code, 202);
+    sleep(Duration::from_millis(50)).await;
+    assert_eq!(
+        svc.metric("ratebench_quick_stops_total{reason=\"operator\"}"),
+        1.0
+    );
+    let report = svc.shutdown().await;
+    assert!(report.drive_disabled);
+}
+
+#[tokio::test]
+async fn off_loopback_requests_need_the_token() {
+    let bench = Bench::new();
+    bench.start();
+    let s = settings(&[
+        RELAXED[0],
+        RELAXED[1],
+        (
+            "heartbeat_timeout_s = 0.2",
+            "heartbeat_timeout_s = 1.0\nlisten = \"0.0.0.0:0\"\ntoken = \"s3cret-token\"",
+        ),
+    ]);
+    let svc = start_with(s, &bench, "0.0.0.0:0", None).await;
+    sleep(Duration::from_millis(100)).await;
+    for path in ["/metrics", "/status"] {
+        let (code, _) = http(svc.addr, "GET", path, None, None).await;
+        assert_eq!(code, 401, "{path}");
+        let (code, _) = http(svc.addr, "GET", path, None, Some("wrong-token")).await;
+        assert_eq!(code, 401, "{path}");
+    }
+    let (code, _) = http(svc.addr, "POST", "/stop", None, None).await;
+    assert_eq!(code, 401);
+    let (code, _) = http(svc.addr, "GET", "/status", None, Some("s3cret-token")).await;
+    assert_eq!(code, 200);
+    assert_eq!(
+        svc.metric("ratebench_http_requests_rejected_total{reason=\"unauthorized\"}"),
+        5.0
+    );
+    svc.shutdown().await;
+}
+
+#[tokio::test]
+async fn off_loopback_without_a_token_does_not_start() {
+    let bench = Bench::new();
+    let s = settings(&[]);
+    let listener = tokio::net::TcpListener::bind("0.0.0.0:0").await.unwrap();
+    let r = run(
+        s.clone(),
+        bench.links(&s),
+        bench.estimator(),
+        Registry::new(),
+        RunOptions {
+            listener: Some(listener),
+            record: None,
+        },
+        async {},
+    )
+    .await;
+    match r {
+        Err(ServiceError::Config(e)) => {
+            let m = e.to_string();
+            assert!(
+                m.contains("service.token") && m.contains("not loopback"),
+                "{m}"
+            );
+        }
+        other => panic!("expected a refusal, got {other:?}"),
+    }
+}
