@@ -3,6 +3,9 @@
 //!
 //! `cargo bench -p ratebench-estimator --bench kalman`
 
+// `criterion_group!` defines an undocumented public function.
+#![allow(missing_docs)]
+
 use std::hint::black_box;
 use std::path::Path;
 

@@ -2,9 +2,10 @@
 //! sensors' biases.
 //!
 //! # State
-//! `x = [α, ω, ε, b_g, b_τ, b_c]`: the unwrapped shaft angle (rad), the rate (rad/s), the angular
-//! acceleration (rad/s²), and the per-run biases of the gyro (its unit), the tangential and the
-//! centripetal accelerometer (g), on top of each channel's nominal `bias`.
+//! `x = [α, ω, ε, b_g, b_τ, b_c, s]`: the unwrapped shaft angle (rad), the rate (rad/s), the
+//! angular acceleration (rad/s²), the per-run biases of the gyro (its unit), the tangential and
+//! the centripetal accelerometer (g), on top of each channel's nominal `bias`, and the angle
+//! sum `s` of the rate over the window's rows so far (rad/s, for the window-mean rate).
 //!
 //! # Time
 //! Row times are the device clock, whose real period is `T0/M_osc` (the paper's eq. 10–11,
@@ -45,8 +46,12 @@
 //! reported as [`ChannelStatus::Rejected`] with the counts.
 //!
 //! # What a window reports
-//! - the fused rate is the filter's `ω` after the window's last row (the rate at that instant, not
-//!   the window mean) and `u = sqrt(P_ωω)`;
+//! - the fused rate is, by default (`report = "mean"`), the mean rate over the window's rows:
+//!   the state carries `s = Σ ω_k` over the rows (after each row's updates, `s ← s + ω`, a linear
+//!   map applied to the state and its covariance; restarted at the first row), and the window
+//!   reports `s/n` with `u = sqrt(P_ss)/n`: the quantity the other methods estimate and
+//!   `compare` scores against the mean of `omega_true`. With `report = "end"` it is the
+//!   filter's `ω` after the last row, `u = sqrt(P_ωω)`;
 //! - weights are information shares: each scalar update raises the rate information `1/P_ωω` by
 //!   `1/P⁺_ωω − 1/P⁻_ωω ≥ 0`; a channel's weight is the sum of its raises in the window over the
 //!   sum for the used channels (so they sum to 1);
@@ -68,13 +73,17 @@ use serde::Deserialize;
 
 use crate::{ChannelResult, ChannelStatus, EstimatorError, Fused, RateEstimator, WindowEstimate};
 
-const N: usize = 6;
+const N: usize = 7;
 const A: usize = 0;
 const W: usize = 1;
 const E: usize = 2;
 const BG: usize = 3;
 const BT: usize = 4;
 const BC: usize = 5;
+/// `Σ ω_k` over the window's rows so far: the window-mean rate without cancellation.
+const S: usize = 6;
+/// The kinematic states, in the order of the transition block.
+const KIN: [usize; 3] = [A, W, E];
 
 type Mat = [[f64; N]; N];
 
@@ -98,6 +107,21 @@ pub struct KalmanSettings {
     pub centripetal_bias_walk: f64,
     /// Whether to use the centripetal accelerometer at all; default true.
     pub use_centripetal: bool,
+    /// What a window's fused rate is: `"mean"` (default) or `"end"`.
+    pub report: Report,
+}
+
+/// What a window's fused rate is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Report {
+    /// The mean of the rate over the window's rows, `s/n` with `u = sqrt(P_ss)/n` (`s` = `Σ ω_k`
+    /// over the rows, a state restarted at the first row): the quantity the other methods
+    /// estimate and `compare` checks against the mean of `omega_true` over the rows.
+    #[default]
+    Mean,
+    /// The rate at the window's last row, `u = sqrt(P_ωω)`.
+    End,
 }
 
 impl Default for KalmanSettings {
@@ -111,6 +135,7 @@ impl Default for KalmanSettings {
             tangential_bias_walk: 0.0,
             centripetal_bias_walk: 0.0,
             use_centripetal: true,
+            report: Report::Mean,
         }
     }
 }
@@ -377,7 +402,7 @@ impl KalmanEstimator {
 
     /// The current state `[α, ω, ε, b_g, b_τ, b_c]` (units in the module docs).
     pub fn state(&self) -> [f64; 6] {
-        self.x
+        std::array::from_fn(|i| self.x[i])
     }
 
     /// The current rate and its standard uncertainty, rad/s.
@@ -390,23 +415,25 @@ impl KalmanEstimator {
 
     fn predict(&mut self, dt: f64) {
         let x = &mut self.x;
-        x[A] += x[W] * dt + 0.5 * x[E] * dt * dt;
+        let h = 0.5 * dt * dt;
+        x[A] += x[W] * dt + h * x[E];
         x[W] += x[E] * dt;
         // P ← F P Fᵀ with F the constant-acceleration block on (α, ω, ε).
-        let f = [[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]];
+        let f = [[1.0, dt, h], [0.0, 1.0, dt], [0.0, 0.0, 1.0]];
         let p = &mut self.p;
         // Rows: FP.
         let mut fp = *p;
-        for i in 0..3 {
+        for (a, &i) in KIN.iter().enumerate() {
             for j in 0..N {
-                fp[i][j] = (0..3).map(|k| f[i][k] * p[k][j]).sum();
+                fp[i][j] = (0..3).map(|k| f[a][k] * p[KIN[k]][j]).sum();
             }
         }
         // Columns: (FP)Fᵀ.
         let mut out = fp;
-        for i in 0..N {
-            for j in 0..3 {
-                out[i][j] = (0..3).map(|k| fp[i][k] * f[j][k]).sum();
+        for row in out.iter_mut().zip(fp.iter()) {
+            let (o, r) = row;
+            for (b, &j) in KIN.iter().enumerate() {
+                o[j] = (0..3).map(|k| r[KIN[k]] * f[b][k]).sum();
             }
         }
         let q = self.settings.jerk_psd;
@@ -416,9 +443,9 @@ impl KalmanEstimator {
             [d4 / 8.0, d3 / 3.0, d2 / 2.0],
             [d3 / 6.0, d2 / 2.0, dt],
         ];
-        for i in 0..3 {
-            for j in 0..3 {
-                out[i][j] += q * qk[i][j];
+        for (a, &i) in KIN.iter().enumerate() {
+            for (b, &j) in KIN.iter().enumerate() {
+                out[i][j] += q * qk[a][b];
             }
         }
         for (i, s) in self.sensors.iter().enumerate() {
@@ -448,23 +475,22 @@ impl KalmanEstimator {
         for (xi, ki) in self.x.iter_mut().zip(k) {
             *xi += ki * innovation;
         }
-        // Joseph form: P ← (I − k hᵀ) P (I − k hᵀ)ᵀ + k r kᵀ.
-        let mut ikh = [[0.0; N]; N];
-        for i in 0..N {
-            for j in 0..N {
-                ikh[i][j] = if i == j { 1.0 } else { 0.0 } - k[i] * h[j];
+        // Joseph form, P ← (I − k hᵀ) P (I − k hᵀ)ᵀ + k r kᵀ, evaluated as that product in
+        // O(N²) through its rank-one factors: T = P − k (Ph)ᵀ (P is symmetric, so hᵀP = (Ph)ᵀ),
+        // then T (I − k hᵀ)ᵀ = T − (T h) kᵀ.
+        let mut t = *p;
+        for (ti, ki) in t.iter_mut().zip(k) {
+            for (tij, phj) in ti.iter_mut().zip(ph) {
+                *tij -= ki * phj;
             }
         }
-        let mut t = [[0.0; N]; N];
-        for i in 0..N {
-            for j in 0..N {
-                t[i][j] = (0..N).map(|m| ikh[i][m] * p[m][j]).sum();
-            }
-        }
+        let th: [f64; N] = std::array::from_fn(|i| (0..N).map(|m| t[i][m] * h[m]).sum());
         let mut out = [[0.0; N]; N];
         for i in 0..N {
             for j in i..N {
-                let v: f64 = (0..N).map(|m| t[i][m] * ikh[j][m]).sum::<f64>() + k[i] * r * k[j];
+                let a = t[i][j] - th[i] * k[j] + k[i] * r * k[j];
+                let b = t[j][i] - th[j] * k[i] + k[j] * r * k[i];
+                let v = 0.5 * (a + b);
                 out[i][j] = v;
                 out[j][i] = v;
             }
@@ -594,8 +620,27 @@ impl RateEstimator for KalmanEstimator {
         let enc_before = self.encoder_last;
         let started_before = self.encoder_started;
         let anchor = self.anchor.unwrap_or((self.x[W], self.p[W][W]));
-        for row in rows {
+        for (k, row) in rows.iter().enumerate() {
             self.step(row, &mut stats);
+            // s ← ω at the first row, s ← s + ω after: the linear map x ← T x with
+            // T = I + e_s e_ωᵀ (and P ← T P Tᵀ), applied after the row's updates.
+            if k == 0 {
+                self.x[S] = 0.0;
+                for i in 0..N {
+                    self.p[S][i] = 0.0;
+                    self.p[i][S] = 0.0;
+                }
+            }
+            self.x[S] += self.x[W];
+            let pww = self.p[W][W];
+            let psw = self.p[S][W];
+            for i in 0..N {
+                self.p[S][i] += self.p[W][i];
+            }
+            for i in 0..N {
+                self.p[i][S] = self.p[S][i];
+            }
+            self.p[S][S] = self.p[S][S] + psw + pww;
         }
         let configured = [
             self.sensors[0].is_some(),
@@ -724,7 +769,14 @@ impl RateEstimator for KalmanEstimator {
                 status,
             });
         }
-        let fused = (n_used > 0).then(|| self.rate());
+        let n_rows = rows.len() as f64;
+        let fused = (n_used > 0).then(|| match self.settings.report {
+            Report::Mean => Fused {
+                omega: self.x[S] / n_rows,
+                u: self.p[S][S].max(0.0).sqrt() / n_rows,
+            },
+            Report::End => self.rate(),
+        });
         self.anchor = Some((self.x[W], self.p[W][W]));
         WindowEstimate {
             t_start,

@@ -147,13 +147,28 @@ const DEG_S: f64 = std::f64::consts::PI / 180.0;
 
 /// Runs the filter over `rows` in 1 s windows; returns (error/u, error) of each window, against
 /// the true rate at the window's last row.
-fn normalised_errors(est: &mut dyn RateEstimator, rows: &[SampleRow], rate_hz: f64) -> Vec<f64> {
+/// The true rate a window reports: the mean of `omega_true` over its rows (`report = "mean"`, as
+/// `compare` scores it) or its value at the last row (`report = "end"`).
+fn truth_of(w: &[SampleRow], end: bool) -> f64 {
+    if end {
+        w.last().and_then(|r| r.omega_true).unwrap()
+    } else {
+        w.iter().filter_map(|r| r.omega_true).sum::<f64>() / w.len() as f64
+    }
+}
+
+fn normalised_errors(
+    est: &mut dyn RateEstimator,
+    rows: &[SampleRow],
+    rate_hz: f64,
+    end: bool,
+) -> Vec<f64> {
     let per = rate_hz as usize;
     let mut out = Vec::new();
     for (k, w) in rows.chunks(per).enumerate() {
         let e = est.estimate(k as f64, k as f64 + 1.0, w);
         let f = e.fused.expect("a fused rate");
-        let truth = w.last().and_then(|r| r.omega_true).unwrap();
+        let truth = truth_of(w, end);
         assert!(f.u > 0.0 && f.u.is_finite());
         let weights: f64 = e
             .channels
@@ -200,7 +215,7 @@ fn uncertainty_is_honest_with_all_four_channels() {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let rows = generate(&run, &mut rng);
         let mut est = build(&config).unwrap();
-        all.extend(normalised_errors(est.as_mut(), &rows, run.rate_hz));
+        all.extend(normalised_errors(est.as_mut(), &rows, run.rate_hz, false));
     }
     let r = rms(&all);
     eprintln!(
@@ -212,6 +227,33 @@ fn uncertainty_is_honest_with_all_four_channels() {
         "RMS of (ω̃ − ω)/u = {r} over {}",
         all.len()
     );
+}
+
+/// `report = "end"`: the rate at the window's last row with `u = sqrt(P_ωω)`; on an accelerating
+/// run it differs from the window mean, and each is honest against its own truth.
+#[test]
+fn end_of_window_report_is_honest_too() {
+    let mut run = four_channels();
+    run.accel_sigma = 0.5;
+    let config = config_for(&run, "report = \"end\"\n");
+    let mean_config = config_for(&run, "");
+    let (mut z, mut z_wrong) = (Vec::new(), Vec::new());
+    for seed in 500..530 {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let rows = generate(&run, &mut rng);
+        let mut est = build(&config).unwrap();
+        z.extend(normalised_errors(est.as_mut(), &rows, run.rate_hz, true));
+        // The window mean scored against the end-of-window truth is far off: the two differ.
+        let mut m = build(&mean_config).unwrap();
+        z_wrong.extend(normalised_errors(m.as_mut(), &rows, run.rate_hz, true));
+    }
+    let r = rms(&z);
+    eprintln!(
+        "kalman, report = end: RMS of (ω̃ − ω)/u = {r:.3} over {}",
+        z.len()
+    );
+    assert!((0.85..=1.15).contains(&r), "RMS = {r}");
+    assert!(rms(&z_wrong) > 10.0, "{}", rms(&z_wrong));
 }
 
 /// Without the encoder the gyro's per-run bias cannot be told from the rate: the uncertainty
@@ -244,11 +286,11 @@ fn uncertainty_is_honest_when_the_bias_is_unobservable() {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let rows = generate(&run, &mut rng);
         let mut est = KalmanEstimator::new(&config).unwrap();
-        let z = normalised_errors(&mut est, &rows, run.rate_hz);
+        let z = normalised_errors(&mut est, &rows, run.rate_hz, false);
         per_run.push(*z.last().unwrap());
         let mut b = KalmanEstimator::new(&blind).unwrap();
         blind_z.push(
-            *normalised_errors(&mut b, &rows, run.rate_hz)
+            *normalised_errors(&mut b, &rows, run.rate_hz, false)
                 .last()
                 .unwrap(),
         );
@@ -286,7 +328,7 @@ fn faulty_gyro_is_gated_out_and_counted() {
             let e = est.estimate(k as f64, k as f64 + 1.0, w);
             let g = e.channel(Channel::Gyro).unwrap();
             let f = e.fused.unwrap();
-            let truth = w.last().unwrap().omega_true.unwrap();
+            let truth = truth_of(w, false);
             if k >= 5 {
                 match &g.status {
                     ChannelStatus::Rejected(why) => assert!(why.contains("gated out"), "{why}"),
