@@ -570,23 +570,41 @@ fn bits_of(mapping: &PdoMapping, v: &MappedValue) -> u8 {
         .map_or(64, |e| e.bits)
 }
 
+/// Hands each value to `set` as `(index, subindex)`, its raw bits and its value sign-extended
+/// from its entry's bit length; returns how many `set` took (it returns `false` for an object
+/// its type does not hold).
+fn apply_mapped(
+    mapping: &PdoMapping,
+    values: &[MappedValue],
+    mut set: impl FnMut((u16, u8), u64, i64) -> bool,
+) -> usize {
+    let mut used = 0;
+    for v in values {
+        if set(
+            (v.index, v.subindex),
+            v.raw,
+            sign_extend(v.raw, bits_of(mapping, v)),
+        ) {
+            used += 1;
+        }
+    }
+    used
+}
+
 impl DriveCommand {
     /// Updates the fields mapped in `values` (unpacked with `mapping`); returns how many
     /// values were used (objects this type does not hold are skipped).
     pub fn apply(&mut self, mapping: &PdoMapping, values: &[MappedValue]) -> usize {
-        let mut used = 0;
-        for v in values {
-            let s = sign_extend(v.raw, bits_of(mapping, v));
-            used += 1;
-            match (v.index, v.subindex) {
-                (CONTROLWORD, 0) => self.controlword = v.raw as u16,
+        apply_mapped(mapping, values, |object, raw, s| {
+            match object {
+                (CONTROLWORD, 0) => self.controlword = raw as u16,
                 (TARGET_TORQUE, 0) => self.target_torque = s as i16,
                 (TARGET_VELOCITY, 0) => self.target_velocity = s as i32,
                 (MODES_OF_OPERATION, 0) => self.mode = s as i8,
-                _ => used -= 1,
+                _ => return false,
             }
-        }
-        used
+            true
+        })
     }
 
     /// Raw values for `mapping`, in order; `Err` for an object this type does not hold.
@@ -616,20 +634,17 @@ impl DriveFeedback {
     /// Updates the fields mapped in `values` (unpacked with `mapping`); returns how many
     /// values were used.
     pub fn apply(&mut self, mapping: &PdoMapping, values: &[MappedValue]) -> usize {
-        let mut used = 0;
-        for v in values {
-            let s = sign_extend(v.raw, bits_of(mapping, v));
-            used += 1;
-            match (v.index, v.subindex) {
-                (STATUSWORD, 0) => self.statusword = v.raw as u16,
+        apply_mapped(mapping, values, |object, raw, s| {
+            match object {
+                (STATUSWORD, 0) => self.statusword = raw as u16,
                 (POSITION_ACTUAL, 0) => self.position = s as i32,
                 (VELOCITY_ACTUAL, 0) => self.velocity = s as i32,
                 (TORQUE_ACTUAL, 0) => self.torque = s as i16,
                 (MODES_OF_OPERATION_DISPLAY, 0) => self.mode_display = s as i8,
-                _ => used -= 1,
+                _ => return false,
             }
-        }
-        used
+            true
+        })
     }
 
     /// Raw values for `mapping`, in order; `Err` for an object this type does not hold.

@@ -833,3 +833,18 @@ fn drive_pdo_unknown_object() {
         Err(Error::PdoValueOverflow { index: 0x6040, .. })
     ));
 }
+
+#[test]
+fn drive_pdo_apply_counts_known_objects_and_sign_extends_narrow_entries() {
+    // controlword, an object the type does not hold, target torque in 8 bits
+    let m = PdoMapping::from_raw(&[0x6040_0010, 0x2000_0008, 0x6071_0008]).unwrap();
+    let f: CanFrame = m.pack_frame(0x201, &[0x000F, 0x55, 0xFE]).unwrap();
+    let mut c = DriveCommand::default();
+    assert_eq!(c.apply(&m, &m.unpack(&f).unwrap()), 2);
+    assert_eq!((c.controlword, c.target_torque), (0x000F, -2));
+    let m = PdoMapping::from_raw(&[0x2000_0008, 0x6041_0010, 0x6077_0008]).unwrap();
+    let f: CanFrame = m.pack_frame(0x181, &[0x55, 0x0237, 0x80]).unwrap();
+    let mut fb = DriveFeedback::default();
+    assert_eq!(fb.apply(&m, &m.unpack(&f).unwrap()), 2);
+    assert_eq!((fb.statusword, fb.torque), (0x0237, -128));
+}
