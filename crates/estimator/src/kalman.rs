@@ -467,7 +467,8 @@ impl KalmanEstimator {
         if s.is_nan() || s <= 0.0 || s.is_infinite() {
             return None;
         }
-        if innovation * innovation / s > self.settings.gate_chi2 {
+        // A non-finite reading (rows built in code can hold NaN) is rejected like a gated one.
+        if !innovation.is_finite() || innovation * innovation / s > self.settings.gate_chi2 {
             return None;
         }
         let prior_ww = p[W][W];

@@ -361,6 +361,8 @@ fn missing_channels_and_empty_windows() {
     for r in rows.iter_mut().skip(200).take(100) {
         r.gyro = None;
     }
+    // A NaN that bypassed the CSV reader is rejected and counted, not folded into the state.
+    rows[150].gyro = Some(f64::NAN);
     let mut est = KalmanEstimator::new(&config).unwrap();
     let e = est.estimate(0.0, 0.0, &[]);
     assert!(e.fused.is_none());
@@ -378,6 +380,7 @@ fn missing_channels_and_empty_windows() {
         }
         last = Some(e);
     }
+    assert_eq!(est.rejected()[0], 1, "{:?}", est.rejected());
     let e = last.unwrap();
     let truth = rows.last().unwrap().omega_true.unwrap();
     for c in Channel::ALL {
