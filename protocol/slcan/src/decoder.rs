@@ -112,17 +112,7 @@ impl<T: SlcanLine> Decoder<T> {
             }
             // A BEL ends the line before it; it is decoded on the next call.
             self.take(&input[..i]);
-            let err = if self.line_len > MAX_LINE as u64 {
-                self.too_long()
-            } else {
-                Error::Truncated {
-                    offset: self.line_start(),
-                    line: line_text(&self.buf[..self.len]),
-                    by: "BEL",
-                }
-            };
-            self.reset_line();
-            return (i, Decoded::Error(err));
+            return (i, Decoded::Error(self.cut_short("BEL")));
         }
         // A CR ends the line.
         if self.line_len == 0 {
@@ -163,17 +153,23 @@ impl<T: SlcanLine> Decoder<T> {
         if self.line_len == 0 {
             return None;
         }
+        Some(self.cut_short("end of stream"))
+    }
+
+    /// The error for the held line, ended early `by` a BEL or the end of the stream (a line
+    /// already too long is reported as such), and forgets the line.
+    fn cut_short(&mut self, by: &'static str) -> Error {
         let err = if self.line_len > MAX_LINE as u64 {
             self.too_long()
         } else {
             Error::Truncated {
                 offset: self.line_start(),
                 line: line_text(&self.buf[..self.len]),
-                by: "end of stream",
+                by,
             }
         };
         self.reset_line();
-        Some(err)
+        err
     }
 }
 

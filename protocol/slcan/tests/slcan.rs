@@ -471,6 +471,22 @@ fn an_overlong_line_is_one_error_and_bounded() {
     assert_eq!(used, 5 * MAX_LINE);
     assert!(matches!(d, Decoded::NeedMore));
     assert_eq!(dec.pending(), 5 * MAX_LINE as u64);
+    // The same line ended by the end of the stream, or by a BEL (itself a NACK).
+    assert!(matches!(
+        dec.finish(),
+        Some(Error::LineTooLong { offset: 0, .. })
+    ));
+    assert_eq!(dec.pending(), 0);
+    let mut bel = vec![b'a'; 2 * MAX_LINE];
+    bel.extend_from_slice(b"\x07t0010\r");
+    let items = decode_all(&bel, &[MAX_LINE]);
+    assert_eq!(items.len(), 3, "{items:?}");
+    assert!(matches!(
+        &items[0],
+        Err(Error::LineTooLong { offset: 0, .. })
+    ));
+    assert_eq!(items[1].as_ref().expect("nack"), &Message::Nack);
+    assert!(items[2].is_ok());
 }
 
 #[test]
