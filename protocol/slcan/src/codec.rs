@@ -29,94 +29,63 @@ fn encode_into(r: Result<(), Error>, buf: Vec<u8>, dst: &mut BytesMut) -> Result
     Ok(())
 }
 
-/// The host side: decodes the adapter's [`Message`]s, encodes [`Command`]s.
-#[derive(Debug, Clone)]
-pub struct HostCodec<F> {
-    dec: Decoder<Message<F>>,
-}
-
-impl<F: Frame> Default for HostCodec<F> {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
-impl<F: Frame> HostCodec<F> {
-    /// A codec at the start of a stream.
-    pub fn new() -> Self {
-        HostCodec {
-            dec: Decoder::new(),
+/// Defines a codec: a struct over a [`Decoder`] of `$item` lines that encodes `$out` lines.
+macro_rules! codec {
+    ($(#[$doc:meta])* $name:ident, decodes $item:ident, encodes $out:ident) => {
+        $(#[$doc])*
+        #[derive(Debug, Clone)]
+        pub struct $name<F> {
+            dec: Decoder<$item<F>>,
         }
-    }
-}
 
-impl<F: Frame> tokio_util::codec::Decoder for HostCodec<F> {
-    type Item = Result<Message<F>, Error>;
-    type Error = Error;
-
-    fn decode(&mut self, src: &mut BytesMut) -> Result<Option<Self::Item>, Error> {
-        Ok(decode_into(&mut self.dec, src))
-    }
-
-    fn decode_eof(&mut self, src: &mut BytesMut) -> Result<Option<Self::Item>, Error> {
-        match decode_into(&mut self.dec, src) {
-            Some(item) => Ok(Some(item)),
-            None => Ok(self.dec.finish().map(Err)),
+        impl<F: Frame> Default for $name<F> {
+            fn default() -> Self {
+                Self::new()
+            }
         }
-    }
-}
 
-impl<F: Frame> tokio_util::codec::Encoder<Command<F>> for HostCodec<F> {
-    type Error = Error;
-
-    fn encode(&mut self, item: Command<F>, dst: &mut BytesMut) -> Result<(), Error> {
-        let mut buf = Vec::with_capacity(32);
-        encode_into(item.encode(&mut buf), buf, dst)
-    }
-}
-
-/// The adapter side: decodes the host's [`Command`]s, encodes [`Message`]s.
-#[derive(Debug, Clone)]
-pub struct AdapterCodec<F> {
-    dec: Decoder<Command<F>>,
-}
-
-impl<F: Frame> Default for AdapterCodec<F> {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
-impl<F: Frame> AdapterCodec<F> {
-    /// A codec at the start of a stream.
-    pub fn new() -> Self {
-        AdapterCodec {
-            dec: Decoder::new(),
+        impl<F: Frame> $name<F> {
+            /// A codec at the start of a stream.
+            pub fn new() -> Self {
+                $name {
+                    dec: Decoder::new(),
+                }
+            }
         }
-    }
-}
 
-impl<F: Frame> tokio_util::codec::Decoder for AdapterCodec<F> {
-    type Item = Result<Command<F>, Error>;
-    type Error = Error;
+        impl<F: Frame> tokio_util::codec::Decoder for $name<F> {
+            type Item = Result<$item<F>, Error>;
+            type Error = Error;
 
-    fn decode(&mut self, src: &mut BytesMut) -> Result<Option<Self::Item>, Error> {
-        Ok(decode_into(&mut self.dec, src))
-    }
+            fn decode(&mut self, src: &mut BytesMut) -> Result<Option<Self::Item>, Error> {
+                Ok(decode_into(&mut self.dec, src))
+            }
 
-    fn decode_eof(&mut self, src: &mut BytesMut) -> Result<Option<Self::Item>, Error> {
-        match decode_into(&mut self.dec, src) {
-            Some(item) => Ok(Some(item)),
-            None => Ok(self.dec.finish().map(Err)),
+            fn decode_eof(&mut self, src: &mut BytesMut) -> Result<Option<Self::Item>, Error> {
+                match decode_into(&mut self.dec, src) {
+                    Some(item) => Ok(Some(item)),
+                    None => Ok(self.dec.finish().map(Err)),
+                }
+            }
         }
-    }
+
+        impl<F: Frame> tokio_util::codec::Encoder<$out<F>> for $name<F> {
+            type Error = Error;
+
+            fn encode(&mut self, item: $out<F>, dst: &mut BytesMut) -> Result<(), Error> {
+                let mut buf = Vec::with_capacity(32);
+                encode_into(item.encode(&mut buf), buf, dst)
+            }
+        }
+    };
 }
 
-impl<F: Frame> tokio_util::codec::Encoder<Message<F>> for AdapterCodec<F> {
-    type Error = Error;
+codec!(
+    /// The host side: decodes the adapter's [`Message`]s, encodes [`Command`]s.
+    HostCodec, decodes Message, encodes Command
+);
 
-    fn encode(&mut self, item: Message<F>, dst: &mut BytesMut) -> Result<(), Error> {
-        let mut buf = Vec::with_capacity(32);
-        encode_into(item.encode(&mut buf), buf, dst)
-    }
-}
+codec!(
+    /// The adapter side: decodes the host's [`Command`]s, encodes [`Message`]s.
+    AdapterCodec, decodes Command, encodes Message
+);
