@@ -13,13 +13,8 @@ use ratebench_canopen::{Error, NodeId};
 use socketcan::CanFrame;
 use std::time::Duration;
 
-fn frame(id: u16, data: &[u8]) -> CanFrame {
-    CanFrame::new(StandardId::new(id).expect("test id"), data).expect("test frame")
-}
-
-fn node(n: u8) -> NodeId {
-    NodeId::new(n).expect("test node")
-}
+mod common;
+use common::{frame, node};
 
 fn arb_node() -> impl Strategy<Value = NodeId> {
     (1u8..=127).prop_map(node)

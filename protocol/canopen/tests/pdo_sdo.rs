@@ -3,6 +3,7 @@
 
 use embedded_can::{Frame, StandardId};
 use proptest::prelude::*;
+use ratebench_canopen::Error;
 use ratebench_canopen::pdo::{
     MappingEntry, PdoId, PdoKind, PdoMapping, TransmissionType, sign_extend, signed_raw,
 };
@@ -10,24 +11,14 @@ use ratebench_canopen::sdo::{
     AbortCode, Access, ExpeditedData, ObjectDictionary, SdoOutcome, SdoRequest, SdoResponse,
     SdoTransaction, Value,
 };
-use ratebench_canopen::{Error, NodeId};
 use socketcan::CanFrame;
 use std::time::Duration;
 
-fn frame(id: u16, data: &[u8]) -> CanFrame {
-    CanFrame::new(StandardId::new(id).expect("test id"), data).expect("test frame")
-}
-
-fn node(n: u8) -> NodeId {
-    NodeId::new(n).expect("test node")
-}
+mod common;
+use common::{frame, node};
 
 fn config() -> ProptestConfig {
-    ProptestConfig {
-        rng_seed: proptest::test_runner::RngSeed::Fixed(0x0030_15D0),
-        failure_persistence: None,
-        ..ProptestConfig::default()
-    }
+    common::proptest_config(0x0030_15D0)
 }
 
 /// A mapping of 1..=8 entries whose bit lengths add up to at most 64, with values that fit.

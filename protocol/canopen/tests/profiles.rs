@@ -1,10 +1,11 @@
 //! CiA 406 encoder, accelerometer node and CiA 402 drive: codecs, configuration files, the
 //! position unwrapper, the transmit schedule, and both CiA 402 state machines.
 
-use embedded_can::{Frame, StandardId};
+use embedded_can::Frame;
 use proptest::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use ratebench_canopen::Error;
 use ratebench_canopen::accel::{AccelConfig, AccelReading};
 use ratebench_canopen::cia402::{
     self, ALL_STATES, Command, Drive, DriveCommand, DriveFeedback, DriveState, Goal, Master, Mode,
@@ -15,25 +16,15 @@ use ratebench_canopen::cia406::{
     position_to_angle,
 };
 use ratebench_canopen::pdo::{PdoMapping, TransmissionType};
-use ratebench_canopen::{Error, NodeId};
 use socketcan::CanFrame;
 use std::f64::consts::TAU;
 use std::time::Duration;
 
-fn frame(id: u16, data: &[u8]) -> CanFrame {
-    CanFrame::new(StandardId::new(id).expect("test id"), data).expect("test frame")
-}
-
-fn node(n: u8) -> NodeId {
-    NodeId::new(n).expect("test node")
-}
+mod common;
+use common::{frame, node};
 
 fn config() -> ProptestConfig {
-    ProptestConfig {
-        rng_seed: proptest::test_runner::RngSeed::Fixed(0x0402),
-        failure_persistence: None,
-        ..ProptestConfig::default()
-    }
+    common::proptest_config(0x0402)
 }
 
 // ---------------------------------------------------------------- CiA 406
