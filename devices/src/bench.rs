@@ -410,8 +410,9 @@ impl VirtualBench {
         self.imu_path.as_deref()
     }
 
-    /// The baud rate the client last set on the IMU's pty (the termios constant, `B921600`),
-    /// if one has.
+    /// The baud rate last seen on the IMU's pty: `38400` (a pty's default) until a client sets
+    /// one, then its number (`921600`) or `custom` (a rate set through `termios2`, as
+    /// serialport does); any rate is accepted.
     pub fn imu_peer_baud(&self) -> Option<String> {
         self.imu_peer_baud
             .as_ref()

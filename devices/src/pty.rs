@@ -50,11 +50,36 @@ pub(crate) fn discard_pending(master: &PtyMaster) {
     let _ = termios::tcflush(master.as_fd(), termios::FlushArg::TCIOFLUSH);
 }
 
-/// The baud rate the client set on the slave, as the termios constant's name (`B921600`).
+/// The baud rate the client set on the slave: the number for a standard rate, or `custom` for
+/// a rate set through `termios2` (`BOTHER`, as serialport does for every rate; its value is
+/// not visible through the portable `termios`, and the device accepts any rate anyway).
 pub(crate) fn peer_baud(master: &PtyMaster) -> Option<String> {
-    termios::tcgetattr(master.as_fd())
-        .ok()
-        .map(|t| format!("{:?}", termios::cfgetospeed(&t)))
+    use nix::libc;
+    let t = termios::tcgetattr(master.as_fd()).ok()?;
+    let cbaud = t.control_flags.bits() & libc::CBAUD;
+    let known = [
+        (libc::B1200, 1200),
+        (libc::B2400, 2400),
+        (libc::B4800, 4800),
+        (libc::B9600, 9600),
+        (libc::B19200, 19200),
+        (libc::B38400, 38400),
+        (libc::B57600, 57600),
+        (libc::B115200, 115_200),
+        (libc::B230400, 230_400),
+        (libc::B460800, 460_800),
+        (libc::B500000, 500_000),
+        (libc::B576000, 576_000),
+        (libc::B921600, 921_600),
+        (libc::B1000000, 1_000_000),
+        (libc::B2000000, 2_000_000),
+        (libc::B4000000, 4_000_000),
+    ];
+    Some(match known.iter().find(|(b, _)| *b == cbaud) {
+        Some((_, n)) => n.to_string(),
+        None if cbaud == libc::BOTHER => "custom".to_string(),
+        None => format!("termios speed code {cbaud:#o}"),
+    })
 }
 
 /// A symbolic link that names the current pty of a device.

@@ -1,0 +1,513 @@
+//! The CANopen nodes on an in-memory bus, driven by a test master with ratebench-canopen: NMT,
+//! heartbeat, SYNC-triggered PDOs, SDO, EMCY, the drive's state machine and torque on the
+//! simulated plant, and each injected fault as the master sees it.
+
+mod common;
+
+use std::time::Duration;
+
+use common::{Master, count, data_of, id_of};
+use embedded_can::Frame as _;
+use ratebench_canopen::NodeId;
+use ratebench_canopen::accel::AccelConfig;
+use ratebench_canopen::cia402::{self, DriveFeedback, DriveState, Goal, controlword as cw};
+use ratebench_canopen::cia406::{Encoder, EncoderConfig};
+use ratebench_canopen::emcy::Emcy;
+use ratebench_canopen::heartbeat::{Heartbeat, HeartbeatConsumer, HeartbeatEvent};
+use ratebench_canopen::nmt::NmtState;
+use ratebench_canopen::pdo::PdoMapping;
+use ratebench_canopen::sdo::{ExpeditedData, SdoOutcome, SdoTransaction};
+use ratebench_devices::{CanBusChoice, MEMORY_BUS_CAPACITY, VirtualBench};
+use ratebench_link::{CanFrame, MemoryBus};
+
+const NODES: &str = r#"
+[can]
+bus = "memory"
+
+[can.encoder]
+node = 5
+units_per_revolution = 16777216
+heartbeat_ms = 50
+
+[can.accelerometer]
+node = 6
+tangential = { byte_offset = 0, type = "f32", scale = 1.0 }
+centripetal = { byte_offset = 4, type = "f32", scale = 1.0 }
+heartbeat_ms = 50
+
+[can.drive]
+node = 1
+heartbeat_ms = 50
+"#;
+
+fn node(n: u8) -> NodeId {
+    NodeId::new(n).unwrap()
+}
+
+async fn start() -> (VirtualBench, Master) {
+    let bus = MemoryBus::new("test", MEMORY_BUS_CAPACITY);
+    let (tx, rx) = bus.open();
+    let bench = VirtualBench::start(common::profile(NODES), CanBusChoice::Memory(bus))
+        .await
+        .unwrap();
+    (bench, Master::new(tx, rx))
+}
+
+/// Reads an object over SDO.
+async fn sdo_read(m: &mut Master, n: u8, index: u16, sub: u8) -> Result<u32, String> {
+    let t = SdoTransaction::upload(node(n), index, sub, m.now(), Duration::from_secs(2));
+    m.tx.send(t.request_frame().unwrap()).await.unwrap();
+    loop {
+        let Some((f, _)) = m.recv(Duration::from_secs(3)).await.unwrap() else {
+            return Err("no SDO reply".into());
+        };
+        match t.on_frame(&f) {
+            None => continue,
+            Some(Ok(SdoOutcome::Uploaded(d))) => return Ok(d.to_u32()),
+            Some(Ok(other)) => return Err(format!("{other:?}")),
+            Some(Err(e)) => return Err(e.to_string()),
+        }
+    }
+}
+
+async fn sdo_write(m: &mut Master, n: u8, index: u16, sub: u8, data: &[u8]) -> Result<(), String> {
+    let t = SdoTransaction::download(
+        node(n),
+        index,
+        sub,
+        ExpeditedData::new(data).unwrap(),
+        m.now(),
+        Duration::from_secs(2),
+    );
+    m.tx.send(t.request_frame().unwrap()).await.unwrap();
+    loop {
+        let Some((f, _)) = m.recv(Duration::from_secs(3)).await.unwrap() else {
+            return Err("no SDO reply".into());
+        };
+        match t.on_frame(&f) {
+            None => continue,
+            Some(Ok(SdoOutcome::Downloaded)) => return Ok(()),
+            Some(Ok(other)) => return Err(format!("{other:?}")),
+            Some(Err(e)) => return Err(e.to_string()),
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn nodes_boot_pre_operational_and_send_pdos_after_start_on_every_sync() {
+    let (bench, mut m) = start().await;
+    // Heartbeats say pre-operational; SYNC gives no PDO before NMT start.
+    let mut hb = HeartbeatConsumer::new();
+    for n in [1, 5, 6] {
+        hb.watch(node(n), Duration::from_secs(1), m.now());
+    }
+    let heard = m.collect(Duration::from_millis(300)).await;
+    for (f, at) in &heard {
+        hb.on_frame(f, *at).unwrap();
+    }
+    for n in [1, 5, 6] {
+        assert_eq!(
+            hb.status(node(n)).unwrap().state,
+            Some(NmtState::PreOperational),
+            "node {n}"
+        );
+    }
+    let before = m
+        .syncs(
+            5,
+            Duration::from_millis(10),
+            Duration::from_millis(100),
+            |_| vec![],
+        )
+        .await;
+    for id in [0x185, 0x186, 0x181, 0x281] {
+        assert_eq!(count(&before, id), 0, "PDO {id:#x} before NMT start");
+    }
+
+    m.nmt_start_all().await;
+    let frames = m
+        .syncs(
+            40,
+            Duration::from_millis(5),
+            Duration::from_millis(200),
+            |_| vec![],
+        )
+        .await;
+    assert_eq!(m.lost, 0);
+    for id in [0x185, 0x186, 0x181, 0x281] {
+        assert_eq!(count(&frames, id), 40, "PDO {id:#x}: one per SYNC");
+    }
+    assert!(
+        frames
+            .iter()
+            .any(|f| id_of(f) == 0x705 && f.data() == [NmtState::Operational.code()]),
+        "operational heartbeat"
+    );
+    // The PDOs decode with the protocol crate, and carry the simulated sensors.
+    let mut ec = EncoderConfig::new(node(5));
+    ec.units_per_revolution = 1 << 24;
+    let enc = Encoder::new(ec).unwrap();
+    let truth = bench.true_state();
+    let f = frames.iter().rev().find(|f| id_of(f) == 0x185).unwrap();
+    let r = enc.decode(f).unwrap().unwrap();
+    let angle = ratebench_canopen::cia406::position_to_angle(r.position, 1 << 24);
+    // The table is still (stiction): the encoder reads 0 plus its systematic error (< 3″),
+    // its random error (~0.3″) and one LSB, wrapped to [0, 2π).
+    let err = (angle + 1.0).rem_euclid(std::f64::consts::TAU) - 1.0;
+    assert!(err.abs() < 3e-5, "encoder reads {angle} rad at rest");
+    assert!(truth.omega_rad_s.abs() < 1e-9);
+    let accel: AccelConfig = toml::from_str(
+        "node = 6\ntangential = { byte_offset = 0, type = \"f32\", scale = 1.0 }\n\
+         centripetal = { byte_offset = 4, type = \"f32\", scale = 1.0 }",
+    )
+    .unwrap();
+    let f = frames.iter().rev().find(|f| id_of(f) == 0x186).unwrap();
+    let a = accel.decode(f).unwrap().unwrap();
+    // At rest: the accelerometers' biases b0 ± d (2e-4 ± 5e-5 g, -1e-4 ± 5e-5 g) and noise.
+    assert!((a.tangential - 2e-4).abs() < 3e-4, "{a:?}");
+    assert!((a.centripetal + 1e-4).abs() < 3e-4, "{a:?}");
+
+    // SDO: identity, a write that sticks, aborts for what is not there.
+    assert_eq!(sdo_read(&mut m, 1, 0x1000, 0).await.unwrap(), 0x0002_0192);
+    assert_eq!(sdo_read(&mut m, 1, 0x6076, 0).await.unwrap(), 2000);
+    sdo_write(&mut m, 5, 0x1017, 0, &200u16.to_le_bytes())
+        .await
+        .unwrap();
+    assert_eq!(sdo_read(&mut m, 5, 0x1017, 0).await.unwrap(), 200);
+    let e = sdo_read(&mut m, 5, 0x2000, 0).await.unwrap_err();
+    assert!(
+        e.contains("0x2000") || e.to_lowercase().contains("abort"),
+        "{e}"
+    );
+    let e = sdo_write(&mut m, 1, 0x6060, 0, &[3]).await.unwrap_err();
+    assert!(e.to_lowercase().contains("abort"), "mode 3 refused: {e}");
+    bench.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn injected_can_faults_show_as_missing_pdos_bad_frames_and_missing_heartbeats() {
+    let (bench, mut m) = start().await;
+    m.nmt_start_all().await;
+    let enc = bench.faults().encoder.clone().unwrap();
+    let mut ec = EncoderConfig::new(node(5));
+    ec.units_per_revolution = 1 << 24;
+    let decoder = Encoder::new(ec).unwrap();
+    // Settle: every node operational.
+    m.collect(Duration::from_millis(100)).await;
+
+    // Faults apply to every frame the node sends: heartbeat off (0x1017 = 0) so that the
+    // commanded ones all fall on PDOs.
+    sdo_write(&mut m, 5, 0x1017, 0, &0u16.to_le_bytes())
+        .await
+        .unwrap();
+    m.collect(Duration::from_millis(100)).await;
+    enc.drop_next(3);
+    enc.corrupt_next(2);
+    let frames = m
+        .syncs(
+            30,
+            Duration::from_millis(5),
+            Duration::from_millis(200),
+            |_| vec![],
+        )
+        .await;
+    let pdos = data_of(&frames, 0x185);
+    assert_eq!(pdos.len(), 30 - 3, "3 dropped");
+    let bad = frames
+        .iter()
+        .filter(|f| id_of(f) == 0x185)
+        .filter(|f| decoder.decode(*f).is_err())
+        .count();
+    assert_eq!(bad, 2, "2 damaged PDOs refused by the decoder");
+    let c = enc.counts();
+    assert_eq!((c.dropped, c.corrupted), (3, 2));
+
+    assert_eq!(count(&frames, 0x705), 0, "no heartbeat with 0x1017 = 0");
+
+    // A stall: the heartbeat consumer reports the node silent, then recovered.
+    sdo_write(&mut m, 5, 0x1017, 0, &50u16.to_le_bytes())
+        .await
+        .unwrap();
+    let mut hb = HeartbeatConsumer::new();
+    hb.watch(node(5), Duration::from_millis(200), m.now());
+    enc.stall(Duration::from_millis(600));
+    let mut events = Vec::new();
+    let deadline = m.now() + Duration::from_secs(3);
+    while m.now() < deadline && !events.contains(&HeartbeatEvent::Recovered(node(5))) {
+        if let Ok(Some((f, at))) = m.recv(Duration::from_millis(20)).await {
+            events.extend(hb.on_frame(&f, at).unwrap());
+        }
+        events.extend(hb.poll(m.now()));
+    }
+    assert!(
+        events
+            .iter()
+            .any(|e| matches!(e, HeartbeatEvent::Timeout { node: n, .. } if *n == node(5))),
+        "{events:?}"
+    );
+    assert!(
+        events.contains(&HeartbeatEvent::Recovered(node(5))),
+        "{events:?}"
+    );
+
+    // Vanish: silent, then a boot-up message and pre-operational again.
+    let drive = bench.faults().drive.clone().unwrap();
+    drive.vanish(Duration::from_millis(400));
+    let mut hb = HeartbeatConsumer::new();
+    hb.watch(node(1), Duration::from_millis(200), m.now());
+    let mut events = Vec::new();
+    let deadline = m.now() + Duration::from_secs(4);
+    while m.now() < deadline && !events.contains(&HeartbeatEvent::BootUp(node(1))) {
+        if let Ok(Some((f, at))) = m.recv(Duration::from_millis(20)).await {
+            events.extend(hb.on_frame(&f, at).unwrap());
+        }
+        events.extend(hb.poll(m.now()));
+    }
+    assert!(
+        events
+            .iter()
+            .any(|e| matches!(e, HeartbeatEvent::Timeout { node: n, .. } if *n == node(1))),
+        "{events:?}"
+    );
+    assert!(
+        events.contains(&HeartbeatEvent::BootUp(node(1))),
+        "{events:?}"
+    );
+    let after = m.collect(Duration::from_millis(150)).await;
+    let hb1 = after.iter().find(|(f, _)| id_of(f) == 0x701).unwrap();
+    assert_eq!(
+        Heartbeat::decode(&hb1.0).unwrap().state,
+        NmtState::PreOperational
+    );
+    assert_eq!(drive.counts().reboots, 1);
+    bench.shutdown().await;
+}
+
+/// RPDO1 (controlword, target torque ‰, mode) for node 1.
+fn rpdo1(controlword: u16, torque_permille: i16) -> CanFrame {
+    let m = PdoMapping::from_raw(&cia402::DEFAULT_RPDO1).unwrap();
+    let cmd = cia402::DriveCommand {
+        controlword,
+        target_torque: torque_permille,
+        target_velocity: 0,
+        mode: cia402::Mode::CyclicSyncTorque.code(),
+    };
+    m.pack_frame(0x201, &cmd.raw_values(&m).unwrap()).unwrap()
+}
+
+fn statusword(frames: &[CanFrame]) -> Option<u16> {
+    let m = PdoMapping::from_raw(&cia402::DEFAULT_TPDO1).unwrap();
+    let f = frames.iter().rev().find(|f| id_of(f) == 0x181)?;
+    let mut fb = DriveFeedback::default();
+    fb.apply(&m, &m.unpack(f).ok()?);
+    Some(fb.statusword)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_drive_applies_no_torque_before_operation_enabled_and_stops_on_quick_stop() {
+    let (bench, mut m) = start().await;
+    m.nmt_start_all().await;
+    let mut truth = bench.subscribe();
+    // 250 ‰ of 2 N·m commanded while the controlword says "disable voltage", then
+    // "shutdown" and "switch on": no torque reaches the plant.
+    for word in [cw::DISABLE_VOLTAGE, cw::SHUTDOWN, cw::SWITCH_ON] {
+        truth.borrow_and_update();
+        let frames = m
+            .syncs(
+                20,
+                Duration::from_millis(5),
+                Duration::from_millis(50),
+                |_| vec![rpdo1(word, 250)],
+            )
+            .await;
+        let s = *truth.borrow();
+        assert_eq!(s.commanded_torque_nm, 0.0, "cw {word:#x}");
+        assert_eq!(s.motor_torque_nm, 0.0, "cw {word:#x}");
+        assert_ne!(s.drive_state, Some(DriveState::OperationEnabled));
+        let sw = statusword(&frames).unwrap();
+        assert_ne!(
+            DriveState::from_statusword(sw).unwrap(),
+            DriveState::OperationEnabled
+        );
+    }
+    // The master's state machine brings it to "operation enabled": now the torque applies.
+    let mut master = cia402::Master::new(Goal::OperationEnabled);
+    let mut word = cw::SWITCH_ON;
+    for _ in 0..20 {
+        let frames = m
+            .syncs(
+                2,
+                Duration::from_millis(5),
+                Duration::from_millis(20),
+                |_| vec![rpdo1(word, 250)],
+            )
+            .await;
+        let sw = statusword(&frames).unwrap();
+        if DriveState::from_statusword(sw).unwrap() == DriveState::OperationEnabled {
+            break;
+        }
+        word = master.next(sw).unwrap();
+    }
+    let s = bench
+        .wait_until(Duration::from_secs(3), |s| {
+            s.drive_state == Some(DriveState::OperationEnabled) && s.motor_torque_nm > 0.45
+        })
+        .await
+        .expect("torque applied in operation enabled");
+    assert_eq!(s.commanded_torque_nm, 0.5);
+    // Spin up for a while (0.5 N·m against ~0.06 N·m of friction, J = 0.5 kg·m²).
+    m.syncs(
+        60,
+        Duration::from_millis(5),
+        Duration::from_millis(0),
+        |_| vec![rpdo1(cw::ENABLE_OPERATION, 250)],
+    )
+    .await;
+    let spinning = bench.true_state();
+    assert!(spinning.omega_rad_s > 0.05, "{spinning:?}");
+
+    // Quick stop: the drive brakes against the rate (never drives it), then cuts the torque.
+    let mut braking = 0;
+    let mut seen_quick_stop = false;
+    let mut rx = bench.subscribe();
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(5);
+    let mut stopped = None;
+    while tokio::time::Instant::now() < deadline {
+        m.syncs(
+            1,
+            Duration::from_millis(5),
+            Duration::from_millis(0),
+            |_| vec![rpdo1(cw::QUICK_STOP, 250)],
+        )
+        .await;
+        let s = *rx.borrow_and_update();
+        if s.drive_state == Some(DriveState::QuickStopActive) {
+            seen_quick_stop = true;
+        }
+        if seen_quick_stop {
+            assert!(
+                s.commanded_torque_nm * s.omega_rad_s <= 0.0,
+                "quick stop never drives the table: {s:?}"
+            );
+            if s.commanded_torque_nm != 0.0 {
+                braking += 1;
+            }
+        }
+        if s.drive_state == Some(DriveState::SwitchOnDisabled) && s.motor_torque_nm.abs() < 1e-3 {
+            stopped = Some(s);
+            break;
+        }
+    }
+    let s = stopped.expect("the quick stop ended with no torque");
+    assert!(
+        seen_quick_stop && braking > 0,
+        "it braked ({braking} samples)"
+    );
+    assert_eq!(s.commanded_torque_nm, 0.0);
+    assert!(s.omega_rad_s.abs() < 0.05, "{s:?}");
+    // The commanded 250 ‰ is still in the RPDOs, and still not applied.
+    m.syncs(
+        20,
+        Duration::from_millis(5),
+        Duration::from_millis(20),
+        |_| vec![rpdo1(cw::QUICK_STOP, 250)],
+    )
+    .await;
+    assert_eq!(bench.true_state().commanded_torque_nm, 0.0);
+    bench.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_drive_fault_sends_emcy_cuts_the_torque_and_resets_only_once_cleared() {
+    let (bench, mut m) = start().await;
+    m.nmt_start_all().await;
+    for word in [cw::SHUTDOWN, cw::ENABLE_OPERATION] {
+        m.syncs(
+            4,
+            Duration::from_millis(5),
+            Duration::from_millis(20),
+            |_| vec![rpdo1(word, 100)],
+        )
+        .await;
+    }
+    bench
+        .wait_until(Duration::from_secs(3), |s| s.commanded_torque_nm == 0.2)
+        .await
+        .expect("enabled with 0.2 N·m");
+    let drive = bench.faults().drive.clone().unwrap();
+    drive.raise_fault(0x2310).unwrap();
+    let f = m
+        .wait_for(Duration::from_secs(3), |f| id_of(f) == 0x081)
+        .await
+        .expect("EMCY");
+    let e = Emcy::decode(&f).unwrap();
+    assert_eq!((e.node, e.error_code), (node(1), 0x2310));
+    assert_ne!(e.error_register & 1, 0);
+    let frames = m
+        .syncs(
+            5,
+            Duration::from_millis(5),
+            Duration::from_millis(50),
+            |_| vec![rpdo1(cw::ENABLE_OPERATION, 100)],
+        )
+        .await;
+    assert_eq!(
+        DriveState::from_statusword(statusword(&frames).unwrap()).unwrap(),
+        DriveState::Fault
+    );
+    let s = bench.true_state();
+    assert_eq!(s.commanded_torque_nm, 0.0);
+    assert_eq!(sdo_read(&mut m, 1, 0x1001, 0).await.unwrap() & 1, 1);
+    // A fault reset while the fault is present is refused.
+    for word in [0, cw::FAULT_RESET] {
+        m.syncs(
+            3,
+            Duration::from_millis(5),
+            Duration::from_millis(30),
+            |_| vec![rpdo1(word, 100)],
+        )
+        .await;
+    }
+    let frames = m
+        .syncs(
+            2,
+            Duration::from_millis(5),
+            Duration::from_millis(30),
+            |_| vec![],
+        )
+        .await;
+    assert_eq!(
+        DriveState::from_statusword(statusword(&frames).unwrap()).unwrap(),
+        DriveState::Fault
+    );
+    // Cleared: EMCY 0000, and the next fault reset succeeds.
+    drive.clear_fault().unwrap();
+    let f = m
+        .wait_for(Duration::from_secs(3), |f| id_of(f) == 0x081)
+        .await
+        .expect("EMCY reset");
+    assert_eq!(Emcy::decode(&f).unwrap().error_code, 0);
+    for word in [0, cw::FAULT_RESET] {
+        m.syncs(
+            3,
+            Duration::from_millis(5),
+            Duration::from_millis(30),
+            |_| vec![rpdo1(word, 100)],
+        )
+        .await;
+    }
+    let frames = m
+        .syncs(
+            2,
+            Duration::from_millis(5),
+            Duration::from_millis(30),
+            |_| vec![],
+        )
+        .await;
+    assert_eq!(
+        DriveState::from_statusword(statusword(&frames).unwrap()).unwrap(),
+        DriveState::SwitchOnDisabled
+    );
+    assert_eq!(drive.counts().emcy_sent, 2);
+    bench.shutdown().await;
+}
