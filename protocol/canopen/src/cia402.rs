@@ -591,6 +591,34 @@ fn apply_mapped(
     used
 }
 
+/// A field's value for packing, with its signedness.
+enum Raw {
+    /// An UNSIGNEDn object (controlword, statusword).
+    Unsigned(u64),
+    /// An INTEGERn object.
+    Signed(i64),
+}
+
+/// The raw bits of each entry of `mapping`, in order, from `lookup` (`None`: an object the
+/// type does not hold, an error); `Err` too for a value that does not fit its entry.
+fn raw_values_of(
+    mapping: &PdoMapping,
+    lookup: impl Fn((u16, u8)) -> Option<Raw>,
+) -> Result<Vec<u64>> {
+    mapping
+        .entries()
+        .iter()
+        .map(|e| match lookup((e.index, e.subindex)) {
+            Some(Raw::Unsigned(u)) => check_unsigned(e, u),
+            Some(Raw::Signed(v)) => crate::pdo::signed_raw(*e, v),
+            None => Err(Error::NoObject {
+                index: e.index,
+                subindex: e.subindex,
+            }),
+        })
+        .collect()
+}
+
 impl DriveCommand {
     /// Updates the fields mapped in `values` (unpacked with `mapping`); returns how many
     /// values were used (objects this type does not hold are skipped).
@@ -609,24 +637,15 @@ impl DriveCommand {
 
     /// Raw values for `mapping`, in order; `Err` for an object this type does not hold.
     pub fn raw_values(&self, mapping: &PdoMapping) -> Result<Vec<u64>> {
-        mapping
-            .entries()
-            .iter()
-            .map(|e| {
-                let v: i64 = match (e.index, e.subindex) {
-                    (CONTROLWORD, 0) => self.controlword.into(),
-                    (TARGET_TORQUE, 0) => self.target_torque.into(),
-                    (TARGET_VELOCITY, 0) => self.target_velocity.into(),
-                    (MODES_OF_OPERATION, 0) => self.mode.into(),
-                    (index, subindex) => return Err(Error::NoObject { index, subindex }),
-                };
-                if e.index == CONTROLWORD {
-                    check_unsigned(e, v)
-                } else {
-                    crate::pdo::signed_raw(*e, v)
-                }
+        raw_values_of(mapping, |object| {
+            Some(match object {
+                (CONTROLWORD, 0) => Raw::Unsigned(self.controlword.into()),
+                (TARGET_TORQUE, 0) => Raw::Signed(self.target_torque.into()),
+                (TARGET_VELOCITY, 0) => Raw::Signed(self.target_velocity.into()),
+                (MODES_OF_OPERATION, 0) => Raw::Signed(self.mode.into()),
+                _ => return None,
             })
-            .collect()
+        })
     }
 }
 
@@ -649,31 +668,25 @@ impl DriveFeedback {
 
     /// Raw values for `mapping`, in order; `Err` for an object this type does not hold.
     pub fn raw_values(&self, mapping: &PdoMapping) -> Result<Vec<u64>> {
-        mapping
-            .entries()
-            .iter()
-            .map(|e| {
-                let v: i64 = match (e.index, e.subindex) {
-                    (STATUSWORD, 0) => return check_unsigned(e, self.statusword.into()),
-                    (POSITION_ACTUAL, 0) => self.position.into(),
-                    (VELOCITY_ACTUAL, 0) => self.velocity.into(),
-                    (TORQUE_ACTUAL, 0) => self.torque.into(),
-                    (MODES_OF_OPERATION_DISPLAY, 0) => self.mode_display.into(),
-                    (index, subindex) => return Err(Error::NoObject { index, subindex }),
-                };
-                crate::pdo::signed_raw(*e, v)
+        raw_values_of(mapping, |object| {
+            Some(match object {
+                (STATUSWORD, 0) => Raw::Unsigned(self.statusword.into()),
+                (POSITION_ACTUAL, 0) => Raw::Signed(self.position.into()),
+                (VELOCITY_ACTUAL, 0) => Raw::Signed(self.velocity.into()),
+                (TORQUE_ACTUAL, 0) => Raw::Signed(self.torque.into()),
+                (MODES_OF_OPERATION_DISPLAY, 0) => Raw::Signed(self.mode_display.into()),
+                _ => return None,
             })
-            .collect()
+        })
     }
 }
 
-fn check_unsigned(e: &crate::pdo::MappingEntry, v: i64) -> Result<u64> {
-    let u = v as u64;
-    if v < 0 || u > e.max_raw() {
+fn check_unsigned(e: &crate::pdo::MappingEntry, u: u64) -> Result<u64> {
+    if u > e.max_raw() {
         return Err(Error::PdoValueOverflow {
             index: e.index,
             subindex: e.subindex,
-            value: v.into(),
+            value: u.into(),
             bits: e.bits,
         });
     }

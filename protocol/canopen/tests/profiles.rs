@@ -823,6 +823,39 @@ fn drive_pdo_unknown_object() {
         c.raw_values(&narrow),
         Err(Error::PdoValueOverflow { index: 0x6040, .. })
     ));
+    let fb = DriveFeedback {
+        statusword: 0x237,
+        position: -40_000,
+        ..Default::default()
+    };
+    let m = PdoMapping::from_raw(&[0x6041_0008]).unwrap();
+    assert!(matches!(
+        fb.raw_values(&m),
+        Err(Error::PdoValueOverflow {
+            index: 0x6041,
+            value: 0x237,
+            bits: 8,
+            ..
+        })
+    ));
+    let m = PdoMapping::from_raw(&[0x6064_0010]).unwrap();
+    assert!(matches!(
+        fb.raw_values(&m),
+        Err(Error::PdoValueOverflow {
+            index: 0x6064,
+            value: -40_000,
+            bits: 16,
+            ..
+        })
+    ));
+    let m = PdoMapping::from_raw(&[0x6064_0010, 0x2000_0008]).unwrap();
+    assert_eq!(
+        DriveFeedback::default().raw_values(&m),
+        Err(Error::NoObject {
+            index: 0x2000,
+            subindex: 0
+        })
+    );
 }
 
 #[test]
