@@ -28,9 +28,22 @@ fn python_can_available() -> bool {
     ok
 }
 
+/// Put before every script: imports, and `dump(m)`, which prints a message as one JSON line.
+const PRELUDE: &str = r#"
+import json, sys
+import can
+def dump(m):
+    print(json.dumps({"t_us": round(m.timestamp * 1e6), "channel": m.channel,
+                      "id": m.arbitration_id, "ext": m.is_extended_id,
+                      "remote": m.is_remote_frame, "error": m.is_error_frame,
+                      "dlc": m.dlc, "data": bytes(m.data or b"").hex(), "rx": m.is_rx}))
+"#;
+
+/// Runs [`PRELUDE`] and `script` with `arg` as `sys.argv[1]`; one JSON value per line printed.
 fn python(script: &str, arg: &str) -> Vec<Value> {
+    let script = format!("{PRELUDE}{script}");
     let out = Command::new("python3")
-        .args(["-c", script, arg])
+        .args(["-c", &script, arg])
         .output()
         .expect("run python3");
     assert!(
@@ -60,13 +73,8 @@ fn ext_id(raw: u32) -> Id {
 }
 
 const READ: &str = r#"
-import json, sys
-import can
 for m in can.CanutilsLogReader(sys.argv[1]):
-    print(json.dumps({"t_us": round(m.timestamp * 1e6), "channel": m.channel,
-                      "id": m.arbitration_id, "ext": m.is_extended_id,
-                      "remote": m.is_remote_frame, "error": m.is_error_frame,
-                      "dlc": m.dlc, "data": bytes(m.data or b"").hex(), "rx": m.is_rx}))
+    dump(m)
 "#;
 
 #[test]
@@ -153,8 +161,6 @@ fn python_can_reads_the_logs_we_write() {
 }
 
 const WRITE: &str = r#"
-import json, sys
-import can
 msgs = [
     can.Message(timestamp=1000.123456, arbitration_id=0x123, data=[1, 2, 3], is_extended_id=False, channel="can0"),
     can.Message(timestamp=1000.5, arbitration_id=0x1FFFFFFF, data=bytes(range(8)), is_extended_id=True, channel="can1", is_rx=False),
@@ -166,10 +172,7 @@ with can.CanutilsLogWriter(sys.argv[1]) as w:
     for m in msgs:
         w.on_message_received(m)
 for m in msgs:
-    print(json.dumps({"t_us": round(m.timestamp * 1e6), "channel": m.channel,
-                      "id": m.arbitration_id, "ext": m.is_extended_id,
-                      "remote": m.is_remote_frame, "error": m.is_error_frame,
-                      "dlc": m.dlc, "data": bytes(m.data or b"").hex(), "rx": m.is_rx}))
+    dump(m)
 "#;
 
 #[test]
