@@ -93,7 +93,13 @@ type Mat = [[f64; N]; N];
 pub struct KalmanSettings {
     /// Gate on the normalised innovation squared (chi-square, 1 degree of freedom); default 25.
     pub gate_chi2: f64,
-    /// Power spectral density of the white jerk driving the motion model, rad²/s⁵; default 1e-4.
+    /// Power spectral density of the white jerk driving the motion model, rad²/s⁵; default 100.
+    ///
+    /// Generous on purpose: a servo-controlled table's acceleration moves with its rate loop,
+    /// torque noise and ripple. Too small a value makes the filter trust its motion model over
+    /// the sensors, gate good samples out and diverge (the simulator's example bench does with
+    /// 1e-4); too large a value costs only a little precision. Lower it for a table known to move
+    /// smoothly.
     pub jerk_psd: f64,
     /// Prior standard deviation of the rate, rad/s (the prior mean is 0); default 10.
     pub initial_rate_sigma: f64,
@@ -109,6 +115,11 @@ pub struct KalmanSettings {
     pub use_centripetal: bool,
     /// What a window's fused rate is: `"mean"` (default) or `"end"`.
     pub report: Report,
+    /// When every rate-bearing channel (gyro, centripetal, encoder) giving samples has had this
+    /// many of its samples in a row gated out, the filter is taken to have lost track: the rate
+    /// and acceleration variances are raised again by their priors and the next encoder sample
+    /// sets the angle (counted in [`KalmanEstimator::resets`]); default 50, 0 turns it off.
+    pub reset_after: u32,
 }
 
 /// What a window's fused rate is.
@@ -128,7 +139,7 @@ impl Default for KalmanSettings {
     fn default() -> Self {
         KalmanSettings {
             gate_chi2: 25.0,
-            jerk_psd: 1e-4,
+            jerk_psd: 100.0,
             initial_rate_sigma: 10.0,
             initial_accel_sigma: 1.0,
             gyro_bias_walk: 0.0,
@@ -136,6 +147,7 @@ impl Default for KalmanSettings {
             centripetal_bias_walk: 0.0,
             use_centripetal: true,
             report: Report::Mean,
+            reset_after: 50,
         }
     }
 }
@@ -231,6 +243,9 @@ pub struct KalmanEstimator {
     /// Fused rate and its variance at the end of the previous window (tangential anchor).
     anchor: Option<(f64, f64)>,
     rejected: [u64; 4],
+    /// Per channel, samples gated out in a row.
+    all_gated: [u32; 4],
+    resets: u64,
 }
 
 fn fixed_sigma(config: &BenchConfig, name: &str, sigma: Option<Sigma>) -> Result<f64, ConfigError> {
@@ -392,12 +407,19 @@ impl KalmanEstimator {
             encoder_first: None,
             anchor: None,
             rejected: [0; 4],
+            all_gated: [0; 4],
+            resets: 0,
         })
     }
 
     /// Samples gated out so far, per channel (indexed by [`Channel::index`]).
     pub fn rejected(&self) -> [u64; 4] {
         self.rejected
+    }
+
+    /// Times the filter lost track and re-opened its rate and angle (see `reset_after`).
+    pub fn resets(&self) -> u64 {
+        self.resets
     }
 
     /// The current state `[α, ω, ε, b_g, b_τ, b_c]` (units in the module docs).
@@ -515,6 +537,35 @@ impl KalmanEstimator {
             self.predict(dt);
         }
         self.t_prev = Some(row.t);
+        let before: [(usize, usize); 4] = std::array::from_fn(|i| (stats[i].gated, stats[i].used));
+        self.update_row(row, dt, stats);
+        // Lost track: every rate-bearing channel (gyro, centripetal, encoder; not the tangential,
+        // which sees only the acceleration) that gave a sample in this row has been gated out for
+        // `reset_after` samples in a row.
+        let mut lost = None;
+        for i in [0, 2, 3] {
+            let (gated, used) = before[i];
+            if stats[i].used > used {
+                self.all_gated[i] = 0;
+            } else if stats[i].gated > gated {
+                self.all_gated[i] += 1;
+            }
+            if stats[i].used > used || stats[i].gated > gated {
+                let this =
+                    self.settings.reset_after > 0 && self.all_gated[i] >= self.settings.reset_after;
+                lost = Some(lost.unwrap_or(true) && this);
+            }
+        }
+        if lost == Some(true) {
+            self.p[W][W] += self.settings.initial_rate_sigma.powi(2);
+            self.p[E][E] += self.settings.initial_accel_sigma.powi(2);
+            self.encoder_started = false;
+            self.all_gated = [0; 4];
+            self.resets += 1;
+        }
+    }
+
+    fn update_row(&mut self, row: &SampleRow, dt: f64, stats: &mut [WindowStats; 4]) {
         let gate_count = |st: &mut WindowStats, rej: &mut u64, res: Option<f64>| match res {
             Some(g) => {
                 st.used += 1;
@@ -590,8 +641,14 @@ impl KalmanEstimator {
                 }
                 self.p[A][A] = r;
                 self.encoder_started = true;
-                self.encoder_last = Some((row.t, z));
-                self.encoder_first = Some((row.t, z));
+                let unwrapped = match self.encoder_last {
+                    Some((_, prev)) => prev + wrap_pi(z - prev),
+                    None => z,
+                };
+                self.encoder_last = Some((row.t, unwrapped));
+                if self.encoder_first.is_none() {
+                    self.encoder_first = Some((row.t, z));
+                }
                 stats[3].used += 1;
             } else {
                 let mut h = [0.0; N];
@@ -619,7 +676,6 @@ impl RateEstimator for KalmanEstimator {
     fn estimate(&mut self, t_start: f64, t_end: f64, rows: &[SampleRow]) -> WindowEstimate {
         let mut stats = [WindowStats::default(); 4];
         let enc_before = self.encoder_last;
-        let started_before = self.encoder_started;
         let anchor = self.anchor.unwrap_or((self.x[W], self.p[W][W]));
         for (k, row) in rows.iter().enumerate() {
             self.step(row, &mut stats);
@@ -739,11 +795,7 @@ impl RateEstimator for KalmanEstimator {
                     }
                     Channel::Encoder => {
                         let r = self.encoder.as_ref().map(|e| e.r).unwrap_or(0.0);
-                        let from = if started_before {
-                            enc_before
-                        } else {
-                            self.encoder_first
-                        };
+                        let from = enc_before.or(self.encoder_first);
                         match (from, self.encoder_last) {
                             (Some((t0, a0)), Some((t1, a1))) if t1 > t0 => {
                                 let dt = (t1 - t0) / self.osc;

@@ -32,6 +32,9 @@ struct Run {
     accel_sigma: f64,
     /// Gyro fault: from this time on, add this offset (gyro unit).
     gyro_fault: Option<(f64, f64)>,
+    /// At this time the true rate jumps by this much (rad/s): a knock the motion model cannot
+    /// follow.
+    rate_jump: Option<(f64, f64)>,
 }
 
 fn systematic() -> SystematicTable {
@@ -95,6 +98,12 @@ fn generate(run: &Run, rng: &mut ChaCha8Rng) -> Vec<SampleRow> {
             row.encoder = Some(read.rem_euclid(TAU));
         }
         rows.push(row);
+        if let Some((tj, jump)) = run.rate_jump
+            && t < tj
+            && t + t0 >= tj
+        {
+            omega += jump;
+        }
         // Piecewise-constant acceleration, random walk of white jerk.
         alpha += omega * dt + 0.5 * eps * dt * dt;
         omega += eps * dt;
@@ -203,6 +212,7 @@ fn four_channels() -> Run {
         jerk_psd: 1e-4,
         accel_sigma: 0.05,
         gyro_fault: None,
+        rate_jump: None,
     }
 }
 
@@ -425,4 +435,43 @@ fn bad_settings_are_errors_naming_the_key() {
     config.channels.gyro.as_mut().unwrap().sigma = Some(ratebench_core::config::Sigma::Estimate);
     let e = KalmanEstimator::new(&config).unwrap_err().to_string();
     assert!(e.contains("channels.gyro.sigma"), "{e}");
+}
+
+/// A jump of the true rate that the motion model (tight `jerk_psd`) cannot follow: every
+/// rate-bearing channel is gated out until the filter declares itself lost, re-opens its rate and
+/// angle, and tracks again within its uncertainty.
+#[test]
+fn filter_recovers_after_losing_track() {
+    let mut run = four_channels();
+    run.seconds = 10.0;
+    run.rate_jump = Some((4.0, 0.5));
+    let config = config_for(&run, "");
+    let mut rng = ChaCha8Rng::seed_from_u64(77);
+    let rows = generate(&run, &mut rng);
+    let mut est = KalmanEstimator::new(&config).unwrap();
+    let mut z = Vec::new();
+    for (k, w) in rows.chunks(100).enumerate() {
+        let e = est.estimate(k as f64, k as f64 + 1.0, w);
+        if k >= 6 {
+            let f = e.fused.unwrap();
+            z.push((f.omega - truth_of(w, false)) / f.u);
+        }
+    }
+    assert!(est.resets() >= 1, "resets {}", est.resets());
+    assert!(z.iter().all(|v| v.abs() < 5.0), "{z:?}");
+    // Without the recovery it stays lost.
+    let mut stuck = KalmanEstimator::new(&config_for(&run, "reset_after = 0\n")).unwrap();
+    let mut last = None;
+    for (k, w) in rows.chunks(100).enumerate() {
+        last = Some((
+            stuck.estimate(k as f64, k as f64 + 1.0, w),
+            truth_of(w, false),
+        ));
+    }
+    let (e, truth) = last.unwrap();
+    assert_eq!(stuck.resets(), 0);
+    let lost = e
+        .fused
+        .is_none_or(|f| ((f.omega - truth) / f.u).abs() > 10.0);
+    assert!(lost, "{:?} vs {truth}", e.fused);
 }
