@@ -98,6 +98,33 @@ impl ErfLaw {
     }
 }
 
+impl ErfLaw {
+    /// `(d ln p/de, d² ln p/de²)` at `e`, without the logarithms where the tails are
+    /// representable (within 30 σ), else through [`ErfLaw::eval`].
+    fn derivs(&self, e: f64) -> (f64, f64) {
+        if self.is_gaussian() {
+            let s2 = self.sigma * self.sigma;
+            return (-e / s2, -1.0 / s2);
+        }
+        let (a, sign) = if e < 0.0 { (-e, -1.0) } else { (e, 1.0) };
+        let s = self.sigma;
+        let l = (a - self.d) / s;
+        let u = (a + self.d) / s;
+        if u > 30.0 {
+            let (_, sc, c) = self.eval(e);
+            return (sc, c);
+        }
+        let ql = 0.5 * erfc(l * std::f64::consts::FRAC_1_SQRT_2);
+        let qu = 0.5 * erfc(u * std::f64::consts::FRAC_1_SQRT_2);
+        let pl = (-0.5 * l * l - LN_SQRT_2PI).exp();
+        let pu = (-0.5 * u * u - LN_SQRT_2PI).exp();
+        let dq = ql - qu;
+        let score = (pu - pl) / (s * dq);
+        let curv = (l * pl - u * pu) / (s * s * dq) - score * score;
+        (sign * score, curv)
+    }
+}
+
 /// The Gaussian law `N(0, σ²)`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Gaussian {
@@ -207,6 +234,21 @@ impl ErrorLaw {
             ErrorLaw::Gaussian(g) => g.eval(e),
             ErrorLaw::Erf(l) => l.eval(e),
             ErrorLaw::Mixture(m) => m.eval(e),
+        }
+    }
+
+    /// `(d ln p/de, d² ln p/de²)` at `e`: what a Newton step needs, cheaper than [`Self::eval`].
+    pub fn derivs(&self, e: f64) -> (f64, f64) {
+        match self {
+            ErrorLaw::Gaussian(g) => {
+                let s2 = g.sigma * g.sigma;
+                (-e / s2, -1.0 / s2)
+            }
+            ErrorLaw::Erf(l) => l.derivs(e),
+            ErrorLaw::Mixture(m) => {
+                let (_, s, c) = m.eval(e);
+                (s, c)
+            }
         }
     }
 

@@ -79,6 +79,17 @@ fn mean_var(y: &[f64]) -> (f64, f64) {
     (m, v)
 }
 
+/// `(dL/dθ, d²L/dθ²)` of `Σ ln p(y_i − θ)`.
+fn location_derivs(law: &ErrorLaw, y: &[f64], theta: f64) -> (f64, f64) {
+    let (mut g, mut h) = (0.0, 0.0);
+    for &v in y {
+        let (s, c) = law.derivs(v - theta);
+        g -= s;
+        h += c;
+    }
+    (g, h)
+}
+
 /// `(L, dL/dθ, d²L/dθ²)` of `Σ ln p(y_i − θ)`.
 fn location_terms(law: &ErrorLaw, y: &[f64], theta: f64) -> (f64, f64, f64) {
     let (mut l, mut g, mut h) = (0.0, 0.0, 0.0);
@@ -150,7 +161,7 @@ fn fit_location_fixed(law: &ErrorLaw, y: &[f64], start: f64, settings: &MlSettin
     let mut theta = start.clamp(lo, hi);
     let mut iterations = 0;
     let mut converged = false;
-    let (mut _l, mut g, mut h) = location_terms(law, y, theta);
+    let (mut g, mut h) = location_derivs(law, y, theta);
     while iterations < settings.max_iterations {
         iterations += 1;
         if g > 0.0 {
@@ -166,7 +177,7 @@ fn fit_location_fixed(law: &ErrorLaw, y: &[f64], start: f64, settings: &MlSettin
         };
         let step = next - theta;
         theta = next;
-        (_l, g, h) = location_terms(law, y, theta);
+        (g, h) = location_derivs(law, y, theta);
         if step.abs() <= tol || hi - lo <= tol || g == 0.0 {
             converged = true;
             break;
@@ -610,9 +621,15 @@ pub fn fit_poly(
             l += lp;
             for a in 0..p {
                 g[a] -= s * x[a];
-                for b in 0..p {
-                    info[a][b] -= c * x[a] * x[b];
+                let cx = c * x[a];
+                for b in a..p {
+                    info[a][b] -= cx * x[b];
                 }
+            }
+        }
+        for a in 0..p {
+            for b in 0..a {
+                info[a][b] = info[b][a];
             }
         }
         (l, g, info)

@@ -92,6 +92,15 @@ fn derivatives_match_finite_differences() {
             let fd_s = (law.ln_pdf(e + h) - law.ln_pdf(e - h)) / (2.0 * h);
             let fd_c = (law.score(e + h) - law.score(e - h)) / (2.0 * h);
             let tol = |x: f64| 1e-5 * (1.0 + x.abs());
+            let (ds, dc) = law.derivs(e);
+            assert!(
+                (ds - s).abs() <= 1e-9 * (1.0 + s.abs()),
+                "{law:?} e = {e}: {ds} vs {s}"
+            );
+            assert!(
+                (dc - c).abs() <= 1e-7 * (1.0 + c.abs()),
+                "{law:?} e = {e}: {dc} vs {c}"
+            );
             assert!(
                 (s - fd_s).abs() < tol(s),
                 "{law:?} e = {e}: score {s} vs {fd_s}"

@@ -342,6 +342,38 @@ mod tests {
     }
 
     #[test]
+    fn compares_every_method_and_draws_the_png() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = dir.path().join("bench.toml");
+        std::fs::write(
+            &config,
+            "[bench]\nradius_m = 0.2\nsample_rate_hz = 100\nwindow_s = 0.1\n\
+             [channels.gyro]\nsigma = 0.01\n[channels.encoder]\nsigma = 1e-4\n",
+        )
+        .unwrap();
+        let mut s = String::from("t,gyro,encoder,omega_true\n");
+        for k in 0..200 {
+            let t = k as f64 * 0.01;
+            let w = 1.0 + 0.5 * t;
+            let noise = if k % 2 == 0 { 0.005 } else { -0.005 };
+            let a = (t + 0.25 * t * t).rem_euclid(std::f64::consts::TAU);
+            s.push_str(&format!("{t},{},{a},{w}\n", w + noise));
+        }
+        let input = dir.path().join("samples.csv");
+        std::fs::write(&input, s).unwrap();
+        let plot = dir.path().join("out.png");
+        run(Args {
+            config,
+            input,
+            plot: Some(plot.clone()),
+        })
+        .unwrap();
+        let png = std::fs::read(&plot).unwrap();
+        assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+        assert!(png.len() > 10_000, "{} bytes", png.len());
+    }
+
+    #[test]
     fn segments_break_at_gaps() {
         let s = segments(
             [
