@@ -12,8 +12,10 @@
 //! Read-offs (state which, since conventions differ):
 //! - **angle random walk** `N`: the value at `τ = 1 s` of the line of slope −1/2 fitted (in log-log,
 //!   slope fixed) to the points before the minimum whose local slope to the next point lies in
-//!   `[−0.75, −0.25]`; `N = exp(mean(ln σ_i + ½ ln τ_i))`, in the channel's unit·√s (for a gyro in
-//!   °/h, divide by 60 for °/√h). With no such point, the first point is used.
+//!   `[−0.75, −0.25]`; `N = exp(Σ w_i (ln σ_i + ½ ln τ_i) / Σ w_i)` with `w_i = terms_i/m_i` (about
+//!   the number of independent averages, so the scattered long-τ points weigh little), in the
+//!   channel's unit·√s (for a gyro in °/h, divide by 60 for °/√h). With no such point, the first
+//!   point is used.
 //! - **bias instability** `B = min σ / 0.664`, the flicker floor's factor `sqrt(2 ln 2 / π)`.
 //!
 //! For the encoder the angle itself is the phase: [`overlapping_adev_phase`] on the unwrapped
@@ -125,7 +127,9 @@ pub fn read_off(tau0: f64, points: Vec<AdevPoint>) -> Result<AllanResult, Estima
                 .into(),
         ));
     };
-    let mut logs = Vec::new();
+    // (ln N_i, weight): the weight is the point's number of independent averages, about
+    // terms/m, so the few-sample long-τ points do not drag the fit.
+    let mut logs: Vec<(f64, f64)> = Vec::new();
     for w in usable.windows(2) {
         let (a, b) = (w[0], w[1]);
         if a.tau >= min.tau {
@@ -133,14 +137,15 @@ pub fn read_off(tau0: f64, points: Vec<AdevPoint>) -> Result<AllanResult, Estima
         }
         let slope = (b.adev.ln() - a.adev.ln()) / (b.tau.ln() - a.tau.ln());
         if (-0.75..=-0.25).contains(&slope) {
-            logs.push(a.adev.ln() + 0.5 * a.tau.ln());
+            logs.push((a.adev.ln() + 0.5 * a.tau.ln(), a.terms as f64 / a.m as f64));
         }
     }
     if logs.is_empty() {
         let a = usable[0];
-        logs.push(a.adev.ln() + 0.5 * a.tau.ln());
+        logs.push((a.adev.ln() + 0.5 * a.tau.ln(), 1.0));
     }
-    let arw = (logs.iter().sum::<f64>() / logs.len() as f64).exp();
+    let wsum: f64 = logs.iter().map(|l| l.1).sum();
+    let arw = (logs.iter().map(|l| l.0 * l.1).sum::<f64>() / wsum).exp();
     Ok(AllanResult {
         tau0,
         angle_random_walk: arw,
