@@ -26,6 +26,11 @@ pub(crate) struct SlcanRx {
     start: usize,
     end: usize,
     name: Arc<str>,
+    /// The set-up commands sent at open, in order (`C`, `Sn`, `O`), as text. A Lawicel
+    /// adapter answers each with CR, or BEL when it refuses.
+    init: Vec<String>,
+    /// Replies (CR or BEL) received so far to `init`.
+    init_replies: usize,
 }
 
 pub(crate) async fn open(
@@ -42,15 +47,19 @@ pub(crate) async fn open(
     let (r, mut w) = tokio::io::split(stream);
     let name: Arc<str> = format!("slcan:{path}").into();
     // Close (in case it was left open), set the bit rate, open. The replies (CR or BEL) reach
-    // the receiver, which passes over acknowledgements.
+    // the receiver, which passes over acknowledgements and a refused `C` (the channel was
+    // already closed), and reports a refused `Sn` or `O` as a bus error naming it.
     let mut init = Vec::new();
+    let mut init_text = Vec::new();
     for c in [
         Command::<CanFrame>::Close,
         Command::SetBitrate(rate),
         Command::Open,
     ] {
+        let start = init.len();
         c.encode(&mut init)
             .map_err(|e| LinkError::Config(format!("{name}: {e}")))?;
+        init_text.push(String::from_utf8_lossy(&init[start..init.len() - 1]).into_owned());
     }
     w.write_all(&init).await.map_err(|source| LinkError::Io {
         what: name.to_string(),
@@ -68,6 +77,8 @@ pub(crate) async fn open(
             start: 0,
             end: 0,
             name,
+            init: init_text,
+            init_replies: 0,
         },
     ))
 }
@@ -111,6 +122,24 @@ impl SlcanRx {
                     }
                     Decoded::Item(m) => match m {
                         Message::Frame { frame, .. } => return Ok(CanEvent::Frame { frame, at }),
+                        Message::Ack if self.init_replies < self.init.len() => {
+                            self.init_replies += 1
+                        }
+                        Message::Nack if self.init_replies < self.init.len() => {
+                            let cmd = &self.init[self.init_replies];
+                            self.init_replies += 1;
+                            // `C` on a channel that is already closed is refused by a Lawicel
+                            // adapter; that is the normal case, not a bus error.
+                            if cmd != "C" {
+                                return Ok(CanEvent::BusError {
+                                    frame: None,
+                                    description: format!(
+                                        "adapter refused the set-up command {cmd} (BEL)"
+                                    ),
+                                    at,
+                                });
+                            }
+                        }
                         Message::Nack => {
                             return Ok(CanEvent::BusError {
                                 frame: None,
@@ -203,8 +232,11 @@ mod tests {
         .unwrap();
         assert_eq!(init, b"C\rS6\rO\r");
 
-        // The adapter acknowledges, then sends a garbled line and a frame with a time stamp.
-        adapter.write_all(b"\r\r\rxyz\rt18131122331234\r").unwrap();
+        // The adapter refuses `C` (the channel was closed: not an error) and acknowledges
+        // `S6` and `O`, then sends a garbled line and a frame with a time stamp.
+        adapter
+            .write_all(b"\x07\r\rxyz\rt18131122331234\r")
+            .unwrap();
         match rx.recv().await.unwrap() {
             CanEvent::Rejected(why) => assert!(why.contains("slcan:"), "{why}"),
             other => panic!("expected the garbled line rejected, got {other:?}"),
@@ -219,10 +251,41 @@ mod tests {
 
         let f = socketcan::CanFrame::new(StandardId::new(0x201).unwrap(), &[0xAB, 0x01]).unwrap();
         tx.send(f).await.unwrap();
-        let line = tokio::task::spawn_blocking(move || read_exact_for(&mut adapter, 10))
-            .await
-            .unwrap();
+        let line = tokio::task::spawn_blocking({
+            let mut a = adapter.try_clone_native().unwrap();
+            move || read_exact_for(&mut a, 10)
+        })
+        .await
+        .unwrap();
         assert_eq!(line, b"t2012AB01\r");
+        // Once set up, a BEL is a refused command.
+        adapter.write_all(b"\x07").unwrap();
+        match rx.recv().await.unwrap() {
+            CanEvent::BusError { description, .. } => {
+                assert!(description.contains("refused a command"), "{description}")
+            }
+            other => panic!("{other:?}"),
+        }
+        drop(host_end);
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn an_adapter_that_refuses_to_open_is_reported() {
+        let (mut adapter, host_end) = serialport::TTYPort::pair().unwrap();
+        let config = CanLinkConfig::Slcan {
+            path: host_end.name().unwrap(),
+            bitrate: 125_000,
+            baud: 115_200,
+        };
+        let (_tx, mut rx) = open_can(&config).await.unwrap();
+        // CR to `C`, CR to `S4`, BEL to `O`.
+        adapter.write_all(b"\r\r\x07").unwrap();
+        match rx.recv().await.unwrap() {
+            CanEvent::BusError { description, .. } => {
+                assert!(description.contains("set-up command O "), "{description}")
+            }
+            other => panic!("{other:?}"),
+        }
         drop(host_end);
     }
 
