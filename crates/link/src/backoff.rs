@@ -27,7 +27,7 @@ impl Backoff {
     /// The delay before the next attempt; each call doubles the following one, up to `max`.
     pub fn next_delay(&mut self) -> Duration {
         let d = self.next;
-        self.next = (self.next * 2).min(self.max);
+        self.next = self.next.saturating_mul(2).min(self.max);
         self.attempts += 1;
         d
     }
@@ -56,5 +56,14 @@ mod tests {
         assert_eq!(b.attempts(), 5);
         b.reset();
         assert_eq!(b.next_delay(), Duration::from_millis(100));
+    }
+
+    #[test]
+    fn a_huge_cap_saturates_instead_of_overflowing() {
+        // Regression: doubling a delay above Duration::MAX / 2 panicked.
+        let mut b = Backoff::new(Duration::MAX / 2 + Duration::from_secs(1), Duration::MAX);
+        b.next_delay();
+        assert_eq!(b.next_delay(), Duration::MAX);
+        assert_eq!(b.next_delay(), Duration::MAX);
     }
 }
