@@ -679,9 +679,11 @@ impl ControlCore {
             }
         }
 
+        // The drive is enabled only once it has been heard from (heartbeat and TPDO).
+        let drive_heard = !self.has_drive || (hb_age.is_some() && drive_state.is_some());
         let verdict = if self.armed {
             self.supervisor.check(&inputs)
-        } else if self.supervisor.trigger(&inputs).is_none() {
+        } else if drive_heard && self.supervisor.trigger(&inputs).is_none() {
             self.armed = true;
             tracing::info!("every safety check clear: enabling the drive");
             Verdict::Run

@@ -1,0 +1,269 @@
+//! `ratebench run --virtual`: the virtual bench of `ratebench-devices` started in this process,
+//! and the service's settings and links pointed at it (its IMU's pty, its CAN bus — by default
+//! behind a virtual slcan adapter on a pty, so the service takes the same code path as with a
+//! real USB-CAN adapter).
+//!
+//! The service settings are [`DEFAULT_SERVICE`] unless the caller passes its own `[service]`
+//! table (from `--config`); either way the links, node-IDs, PDO mappings and drive units are
+//! taken from the bench, so they always match it. The result is one configuration text — the
+//! bench's `bench.toml` with that `[service]` and the service's window — which is what a
+//! recording stores, so a virtual run replays like any other.
+//!
+//! The control defaults are sized for the bench's table (`J` = 0.5 kg·m², `devices/bench.toml`):
+//! the estimator works on 10 ms windows back to back (100 Hz), so the fused rate lags the truth
+//! by about 10 ms on average (half a window plus half an update period); a crossover of
+//! 15 rad/s keeps that lag to ~9° of phase. Hence `kp = J·15 ≈ 7.5 N·m/(rad/s)`,
+//! `ki ≈ kp·15/4.5 ≈ 25 N·m/rad`, the inertia as acceleration feedforward, and the bench's
+//! viscous and Coulomb friction as friction feedforward.
+
+use std::path::{Path, PathBuf};
+
+use ratebench_core::BenchConfig;
+use ratebench_devices::{CanBusChoice, CanEndpoint, VirtualBench, VirtualBenchConfig};
+use toml::{Table, Value};
+
+use crate::ServiceError;
+use crate::config::Settings;
+use crate::links::{CanMemory, Links};
+
+/// The estimation window the virtual bench runs with, s.
+pub const WINDOW_S: f64 = 0.01;
+
+/// The `[service]` used with the virtual bench when none is given (links are added from the
+/// bench).
+pub const DEFAULT_SERVICE: &str = r#"
+[estimator]
+method = "ml"
+rate_hz = 100.0             # = 1 / window: windows back to back
+
+[control]
+rate_hz = 1000.0
+timing = "thread"
+kp_nm_per_rad_s = 7.5       # J·ωc with J = 0.5 kg·m², ωc = 15 rad/s
+ki_nm_per_rad = 25.0
+inertia_kg_m2 = 0.5         # acceleration feedforward
+viscous_ff_nm_s = 0.02      # the bench's bearing friction
+coulomb_ff_nm = 0.04
+max_rate_rad_s = 10.0
+max_accel_rad_s2 = 5.0
+max_torque_nm = 6.0
+trip_rate_rad_s = 12.0
+max_uncertainty_rad_s = 0.01
+estimate_timeout_s = 0.05
+"#;
+
+/// A started virtual bench and the service's view of it.
+pub struct VirtualRun {
+    /// The bench (shut it down after the service returned).
+    pub bench: VirtualBench,
+    /// The service settings.
+    pub settings: Settings,
+    /// The links to the bench.
+    pub links: Links,
+    /// The effective configuration text (bench + service), for a recording.
+    pub config_text: String,
+    /// The bench configuration it derives from (relative paths resolve against its folder).
+    pub config_path: PathBuf,
+}
+
+fn bad(key: &str, value: impl ToString, allowed: &str) -> ServiceError {
+    ServiceError::Config(ratebench_core::ConfigError::Invalid {
+        file: "(virtual bench)".into(),
+        key: key.into(),
+        value: value.to_string(),
+        allowed: allowed.into(),
+    })
+}
+
+fn read_table(path: &Path) -> Result<Table, ServiceError> {
+    let file = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|e| {
+        ServiceError::Config(ratebench_core::ConfigError::Io {
+            file: file.clone(),
+            message: e.to_string(),
+        })
+    })?;
+    text.parse().map_err(|e: toml::de::Error| {
+        ServiceError::Config(ratebench_core::ConfigError::Parse {
+            file,
+            message: e.to_string(),
+        })
+    })
+}
+
+fn sub<'a>(t: &'a Table, key: &str) -> Option<&'a Table> {
+    t.get(key).and_then(Value::as_table)
+}
+
+/// Copies `keys` of `from` that are present.
+fn pick(from: &Table, keys: &[&str]) -> Table {
+    keys.iter()
+        .filter_map(|k| from.get(*k).map(|v| (k.to_string(), v.clone())))
+        .collect()
+}
+
+/// Starts the virtual bench of the profile at `path` and builds the service's configuration
+/// and links for it; `service` replaces [`DEFAULT_SERVICE`] (its links are set from the bench).
+pub async fn start_virtual(
+    path: &Path,
+    service: Option<Table>,
+    can: CanBusChoice,
+) -> Result<VirtualRun, ServiceError> {
+    let config = VirtualBenchConfig::load(path)
+        .map_err(|e| ServiceError::Task(format!("virtual bench: {e}")))?;
+    let raw = read_table(path)?;
+    let bench_path = PathBuf::from(&config.bench.file);
+    let mut bench_table = read_table(&bench_path)?;
+    let mut svc = match service {
+        Some(t) => t,
+        None => DEFAULT_SERVICE
+            .parse()
+            .map_err(|e| ServiceError::Task(format!("DEFAULT_SERVICE: {e}")))?,
+    };
+    let imu = config.imu.clone();
+    let nodes = config.can.clone();
+    let vb = VirtualBench::start(config, can)
+        .await
+        .map_err(|e| ServiceError::Task(format!("virtual bench: {e}")))?;
+
+    svc.remove("serial");
+    svc.remove("can");
+    if let (Some(imu), Some(p)) = (imu, vb.imu_path()) {
+        let mut s = Table::new();
+        s.insert("name".into(), "kvh".into());
+        s.insert("path".into(), p.display().to_string().into());
+        s.insert("baud".into(), 921_600.into());
+        let format = match imu.format {
+            ratebench_devices::config::KvhFormat::A => "a",
+            ratebench_devices::config::KvhFormat::B => "b",
+        };
+        s.insert("format".into(), format.into());
+        let output = match imu.gyro_output {
+            ratebench_devices::config::GyroOutput::Rate => "rate",
+            ratebench_devices::config::GyroOutput::DeltaAngle => "delta-angle",
+        };
+        s.insert("gyro_output".into(), output.into());
+        let unit = match imu.gyro_angle_unit {
+            ratebench_devices::config::AngleUnit::Rad => "rad",
+            ratebench_devices::config::AngleUnit::Deg => "deg",
+        };
+        s.insert("gyro_angle_unit".into(), unit.into());
+        s.insert("sample_rate_hz".into(), imu.rate_hz.into());
+        let mut ch = Table::new();
+        ch.insert("gyro".into(), "gyro_z".into());
+        if imu.accel_at_radius {
+            ch.insert("tangential".into(), "accel_x".into());
+            ch.insert("centripetal".into(), "accel_y".into());
+        }
+        s.insert("channels".into(), ch.into());
+        svc.insert("serial".into(), Value::Array(vec![s.into()]));
+    }
+    let mut memory = None;
+    if let (Some(nodes), Some(endpoint)) = (nodes, vb.can()) {
+        let drive = nodes
+            .drive
+            .as_ref()
+            .ok_or_else(|| bad("can.drive", "(absent)", "a drive node on the virtual bench"))?;
+        let mut d = sub(&svc, "drive").cloned().unwrap_or_default();
+        d.insert("node".into(), i64::from(drive.node.get()).into());
+        let mode = match drive.mode {
+            ratebench_devices::config::DriveMode::Cst => "cst",
+            ratebench_devices::config::DriveMode::Csv => "csv",
+        };
+        d.insert("mode".into(), mode.into());
+        d.insert("rated_torque_nm".into(), drive.rated_torque_nm.into());
+        d.insert(
+            "velocity_units_per_rad_s".into(),
+            drive.velocity_units_per_rad_s.into(),
+        );
+        for (k, v) in [
+            ("rpdo1", &drive.rpdo1),
+            ("rpdo2", &drive.rpdo2),
+            ("tpdo1", &drive.tpdo1),
+            ("tpdo2", &drive.tpdo2),
+        ] {
+            let a = v.iter().map(|e| Value::Integer(i64::from(*e))).collect();
+            d.insert(k.into(), Value::Array(a));
+        }
+        svc.insert("drive".into(), d.into());
+        let raw_can = sub(&raw, "can");
+        let mut c = Table::new();
+        c.insert("name".into(), "can0".into());
+        c.insert("sync_rate_hz".into(), 250.0.into());
+        if let Some(e) = raw_can.and_then(|t| sub(t, "encoder")) {
+            let keys = [
+                "node",
+                "position_type",
+                "units_per_revolution",
+                "total_range",
+                "speed",
+                "transmission",
+                "cyclic_timer_ms",
+            ];
+            c.insert("encoder".into(), pick(e, &keys).into());
+        }
+        if let Some(a) = raw_can.and_then(|t| sub(t, "accelerometer")) {
+            let keys = ["node", "tpdo", "tangential", "centripetal"];
+            c.insert("accelerometer".into(), pick(a, &keys).into());
+        }
+        match endpoint {
+            CanEndpoint::Memory(bus) => memory = Some(bus.clone()),
+            other => {
+                let link = match other.link_config() {
+                    Some(ratebench_link::CanLinkConfig::Socketcan { interface }) => {
+                        let mut l = Table::new();
+                        l.insert("transport".into(), "socketcan".into());
+                        l.insert("interface".into(), interface.into());
+                        l
+                    }
+                    Some(ratebench_link::CanLinkConfig::Slcan {
+                        path,
+                        bitrate,
+                        baud,
+                    }) => {
+                        let mut l = Table::new();
+                        l.insert("transport".into(), "slcan".into());
+                        l.insert("path".into(), path.into());
+                        l.insert("bitrate".into(), i64::from(bitrate).into());
+                        l.insert("baud".into(), i64::from(baud).into());
+                        l
+                    }
+                    _ => return Err(bad("can.bus", "?", "a CAN endpoint with a link")),
+                };
+                c.insert("link".into(), link.into());
+            }
+        }
+        svc.insert("can".into(), c.into());
+    }
+    let bench_sec = bench_table
+        .entry("bench")
+        .or_insert_with(|| Value::Table(Table::new()));
+    if let Some(b) = bench_sec.as_table_mut() {
+        b.insert("window_s".into(), WINDOW_S.into());
+    }
+    bench_table.insert("service".into(), svc.into());
+    let text = toml::to_string(&bench_table)
+        .map_err(|e| ServiceError::Task(format!("virtual bench config: {e}")))?;
+    let base = bench_path
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_default();
+    let bench = BenchConfig::from_toml(&text, &config_file_name(&bench_path), &base)?;
+    let settings = Settings::from_bench(bench)?;
+    let mut links = Links::from_settings(&settings);
+    if let Some(bus) = memory {
+        links.can = Some(Box::new(CanMemory(bus)));
+    }
+    tracing::info!("virtual bench started:\n{}", vb.describe().trim_end());
+    Ok(VirtualRun {
+        bench: vb,
+        settings,
+        links,
+        config_text: text,
+        config_path: bench_path,
+    })
+}
+
+fn config_file_name(p: &Path) -> String {
+    format!("{} (virtual bench)", p.display())
+}
