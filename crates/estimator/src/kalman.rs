@@ -56,8 +56,9 @@
 //!   `1/P⁺_ωω − 1/P⁻_ωω ≥ 0`; a channel's weight is the sum of its raises in the window over the
 //!   sum for the used channels (so they sum to 1);
 //! - each channel's own estimate, read through the filter's current bias estimate: gyro
-//!   `(ȳ − b0 − b̂_g)/(M_g/u)`; tangential: the previous window's fused rate plus the integral of
-//!   `(â − b0 − b̂_τ)/k_τ` over the window; centripetal `sign(ω̂)·sqrt((ā − b0 − b̂_c)/k_c)` (0 with
+//!   `(ȳ − b0 − b̂_g)/(M_g/u)`; tangential: the filter's rate at the previous window's last row
+//!   plus the integral (trapezoid) of `(â − b0 − b̂_τ)/k_τ` from there to each of its samples,
+//!   averaged over them (a window mean, like the fused rate); centripetal `sign(ω̂)·sqrt((ā − b0 − b̂_c)/k_c)` (0 with
 //!   `u = sqrt(σ_ā/k_c)` when the argument is not positive); encoder: the chord rate between its
 //!   last sample before the window (or its first in it) and its last in the window. Their
 //!   uncertainties combine the channel's noise over the window with the variance of the bias
@@ -223,6 +224,10 @@ struct WindowStats {
     sum_dt2: f64,
     /// Tangential: the integration span, s.
     span: f64,
+    /// Tangential: Σ over its samples of the integral up to that sample (for the window mean).
+    run_sum: f64,
+    /// Tangential: Σ over its samples of the span up to that sample.
+    run_span: f64,
 }
 
 /// The Kalman filter estimator. See the module docs for the model.
@@ -243,6 +248,8 @@ pub struct KalmanEstimator {
     /// Fused rate and its variance at the end of the previous window (tangential anchor).
     anchor: Option<(f64, f64)>,
     rejected: [u64; 4],
+    /// The last accepted tangential sample `(t, â)`, for the trapezoid.
+    tangential_prev: Option<(f64, f64)>,
     /// Per channel, samples gated out in a row.
     all_gated: [u32; 4],
     resets: u64,
@@ -409,6 +416,7 @@ impl KalmanEstimator {
             rejected: [0; 4],
             all_gated: [0; 4],
             resets: 0,
+            tangential_prev: None,
         })
     }
 
@@ -602,9 +610,20 @@ impl KalmanEstimator {
             let res = self.update(&h, nu, s.r);
             let st = &mut stats[1];
             if gate_count(st, &mut self.rejected[1], res) {
-                st.sum += a * dt;
-                st.sum_dt2 += dt * dt;
-                st.span += dt;
+                // Trapezoid from the previous accepted sample (rectangle for the first).
+                let (step, incr) = match self.tangential_prev {
+                    Some((t0, a0)) => {
+                        let h = (row.t - t0) / self.osc;
+                        (h, 0.5 * (a0 + a) * h)
+                    }
+                    None => (dt, a * dt),
+                };
+                self.tangential_prev = Some((row.t, a));
+                st.sum += incr;
+                st.sum_dt2 += step * step;
+                st.span += step;
+                st.run_sum += st.sum;
+                st.run_span += st.span;
             }
         }
         // Centripetal (EKF).
@@ -770,10 +789,14 @@ impl RateEstimator for KalmanEstimator {
                     Channel::Tangential => {
                         let s = self.sensors[1].as_ref().copied();
                         s.map(|s| {
-                            let integral = st.sum - (s.bias0 + self.x[BT]) * st.span;
+                            // The mean over the window's samples of the rate integrated from the
+                            // previous window's end, to match the fused window mean.
+                            let n = st.used as f64;
+                            let integral = (st.run_sum - (s.bias0 + self.x[BT]) * st.run_span) / n;
                             let om = anchor.0 + integral / s.gain;
+                            let mean_span = st.run_span / n;
                             let var = anchor.1
-                                + (s.r * st.sum_dt2 + self.p[BT][BT] * st.span * st.span)
+                                + (s.r * st.sum_dt2 / 3.0 + self.p[BT][BT] * mean_span * mean_span)
                                     / (s.gain * s.gain);
                             (om, var.max(0.0).sqrt())
                         })
