@@ -2,12 +2,16 @@
 //! and its sensitivity to each per-run bias (method.md, "What each channel gives").
 //!
 //! - Gyro: `y = M_g·ω/u + b0 + b + n` ⇒ `ω = u·(ŷ − b0)/M_g`, `ŷ` the window's location fit.
-//! - Tangential accelerometer: `ω̄_n = ω̃_{n−1} + g/(M_τ·K_τ·r) · ∫ (â − b0) dt / M_osc`, the
-//!   integral taken from the previous window's midpoint to this one's (so that it is the change
-//!   of the window-average rate, exact for a constant angular acceleration) as `D·â`, with `â`
-//!   the location fit of the samples in that span and `D` the midpoint spacing. Re-anchored each
-//!   window to the previous fused rate `ω̃_{n−1}`, whose uncertainty and bias sensitivities it
-//!   inherits; without a previous fused rate it is not used.
+//! - Tangential accelerometer: `ω̄_n = ω̃_{n−1} + g/(M_τ·K_τ·r) · ∫ (â − b0)·K dt / M_osc`. The
+//!   change of the window-average rate between consecutive windows is exactly the integral of
+//!   `ε` against the triangle `K` that rises over the previous window and falls over this one
+//!   (unit height, area `W`); it is computed as the `K`-weighted mean of the samples of both
+//!   windows times the midpoint spacing `D`. This is a linear estimate (a weighted mean, not the
+//!   law's ML; with the per-sample model its per-sample variance is the erf law's plain
+//!   `σ² + d²/3`). Re-anchored each window to the previous fused rate `ω̃_{n−1}`, whose noise
+//!   variance and bias sensitivities it inherits, plus the covariance through the previous
+//!   window's samples, which the previous integral also used; without a previous fused rate it is
+//!   not used.
 //! - Centripetal accelerometer: `ω = sign(ω̃)·√(g·(â − b0)/(M_c·K_c·r))`, delta-method variance
 //!   `(g/(2·M_c·K_c·r·|ω|))²·var(â)`. `â − b0 ≤ 0`, or `ω²` not significantly above zero
 //!   (fewer than `centripetal_min_snr` standard uncertainties, bias included), rejects the channel:
@@ -179,6 +183,40 @@ impl SensorChannel {
             fit,
             slope,
             mean_tau2: m2,
+        }
+    }
+}
+
+impl SensorChannel {
+    /// The variance of one sample's error for a linear (weighted-mean) estimate: `σ²`, plus
+    /// `d_res²/3` with the per-sample model (not in the paper's flavour, which states the noise's
+    /// only); with sigma estimated, the residual variance about a least-squares quadratic in time
+    /// (`n − 3` degrees of freedom; infinite with fewer than four samples).
+    pub fn sample_variance(&self, t: &[f64], y: &[f64], flavour: Flavour) -> f64 {
+        let extra = match (flavour, self.bias_model) {
+            (Flavour::Paper, _) | (_, BiasModel::PerRun) => 0.0,
+            (_, BiasModel::PerSample) => self.d_res * self.d_res / 3.0,
+        };
+        match self.sigma {
+            Some(s) => s * s + extra,
+            None => {
+                let n = y.len();
+                if n < 4 {
+                    return f64::INFINITY;
+                }
+                let (tbar, m2, slope, curv) = ls_trend(t, y, true);
+                let ybar = y.iter().sum::<f64>() / n as f64;
+                let rss: f64 = t
+                    .iter()
+                    .zip(y)
+                    .map(|(t, y)| {
+                        let tau = t - tbar;
+                        let r = y - ybar - slope * tau - curv * (tau * tau - m2);
+                        r * r
+                    })
+                    .sum();
+                rss / (n as f64 - 3.0)
+            }
         }
     }
 }

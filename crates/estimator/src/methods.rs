@@ -140,8 +140,14 @@ pub struct FusionEstimator {
     osc: f64,
     bias_var: [f64; 3],
     anchor: Option<Anchor>,
-    /// Tangential samples `(t, a)` of the previous window from its midpoint on.
-    carry: Vec<(f64, f64)>,
+    /// Tangential samples `(t, a, falling weight)` of the previous window.
+    carry: Vec<(f64, f64, f64)>,
+    /// The previous integral's `c·D` and weight sum, while its samples are reused.
+    prev_delta: Option<(f64, f64)>,
+    /// The tangential channel's weight in the previous fused rate.
+    prev_tangential_weight: f64,
+    /// Half the nominal sample period, s.
+    half_period: f64,
     span_t: Vec<f64>,
     span_y: Vec<f64>,
     scratch: Vec<f64>,
@@ -210,6 +216,9 @@ impl FusionEstimator {
             bias_var,
             anchor: None,
             carry: Vec::new(),
+            prev_delta: None,
+            prev_tangential_weight: 0.0,
+            half_period: 0.5 * config.sample_period_s(),
             span_t: Vec::new(),
             span_y: Vec::new(),
             scratch: Vec::new(),
@@ -362,30 +371,48 @@ impl RateEstimator for FusionEstimator {
             self.encoder = Some(enc);
         }
 
-        // Tangential: samples from the previous window's midpoint to this one's.
+        // Tangential: the change of the window-average rate since the previous window is the
+        // integral of ε against a triangle over both windows (rising over the previous one,
+        // falling over this one, unit height, area W): ∫ â·K dt, as the K-weighted mean of the
+        // samples times the midpoint spacing D. A window's average is over its sample ticks, so
+        // its span is [t_start, t_end) shifted back by half a sample period, and so is K (each
+        // sample stands for the interval around it); without the shift the integral lags by
+        // T0/2, an error ε'·W·T0/2.
         if let Some((ch, k)) = self.tangential {
             self.collect(rows, Channel::Tangential);
             self.span_t.clear();
             self.span_y.clear();
-            if anchor.is_some() {
-                for &(t, y) in &self.carry {
+            let (mut sw, mut sw2, mut swy, mut s_cross) = (0.0, 0.0, 0.0, 0.0);
+            if let Some(a) = anchor {
+                let a_start = 2.0 * a.mid - a.t_end;
+                let wp = (a.t_end - a_start).max(f64::MIN_POSITIVE);
+                for &(t, y, fall) in &self.carry {
+                    let rise = ((t + self.half_period - a_start) / wp).clamp(0.0, 1.0);
                     self.span_t.push(t);
                     self.span_y.push(y);
+                    sw += rise;
+                    sw2 += rise * rise;
+                    swy += rise * y;
+                    s_cross += rise * fall;
                 }
             }
             self.carry.clear();
-            for (t, y) in self.buf_t.iter().zip(&self.buf_y) {
-                if *t < mid {
-                    self.span_t.push(*t);
-                    self.span_y.push(*y);
-                } else {
-                    self.carry.push((*t, *y));
-                }
+            for (&t, &y) in self.buf_t.iter().zip(&self.buf_y) {
+                let fall = ((t_end - t - self.half_period) / width).clamp(0.0, 1.0);
+                self.span_t.push(t);
+                self.span_y.push(y);
+                sw += fall;
+                sw2 += fall * fall;
+                swy += fall * y;
+                self.carry.push((t, y, fall));
             }
+            let prev_delta = self.prev_delta.take();
+            let prev_weight = std::mem::take(&mut self.prev_tangential_weight);
             let span_n = self.span_y.len();
-            let need = self.min_n(if ch.sigma.is_none() { 2 } else { 1 });
+            let need = self.min_n(if ch.sigma.is_none() { 4 } else { 1 });
+            let v1 = ch.sample_variance(&self.span_t, &self.span_y, flavour);
             match anchor {
-                _ if span_n < need => {
+                _ if span_n < need || sw <= 0.0 => {
                     if let Some(r) = out[Channel::Tangential.index()].as_mut() {
                         r.n = span_n;
                     }
@@ -399,24 +426,29 @@ impl RateEstimator for FusionEstimator {
                     }
                 }
                 Some(a) => {
-                    let f = ch
-                        .fit(&self.span_t, &self.span_y, flavour, &ml, &mut self.scratch)
-                        .fit;
                     let cd = k * (mid - a.mid);
+                    let delta = cd * (swy / sw - ch.bias);
+                    let v_delta = cd * cd * v1 * sw2 / (sw * sw);
+                    // The previous window's samples were also in the previous integral (with
+                    // falling weights), which went into the anchor with the tangential weight.
+                    let cov = prev_delta.map_or(0.0, |(cd_prev, s_prev)| {
+                        cd_prev * cd * v1 * s_cross / (s_prev * sw)
+                    });
                     let mut sens = a.beta;
                     sens[BIAS_TANGENTIAL] += cd;
                     let e = RateEst {
-                        omega: a.omega + f.location * cd,
-                        v_noise: a.v_noise + f.variance * cd * cd,
+                        omega: a.omega + delta,
+                        v_noise: a.v_noise + v_delta + 2.0 * prev_weight * cov,
                         sens,
                         n: span_n,
-                        iterations: f.iterations,
-                        converged: f.converged,
+                        iterations: 0,
+                        converged: v1.is_finite(),
                     };
-                    let st = if f.converged {
+                    let st = if e.converged {
+                        self.prev_delta = Some((cd, sw));
                         ChannelStatus::Used
                     } else {
-                        not_converged(&e)
+                        ChannelStatus::Rejected(format!("noise variance {v1} is not usable"))
                     };
                     set(&mut out, &mut ests, Channel::Tangential, e, st, &bias_var);
                 }
@@ -618,6 +650,9 @@ impl RateEstimator for FusionEstimator {
                 .zip(bias_var)
                 .map(|(b, bv)| b * b * bv)
                 .sum::<f64>();
+            if ests[Channel::Tangential.index()].is_some() {
+                self.prev_tangential_weight = w[Channel::Tangential.index()];
+            }
             if omega.is_finite() && u2.is_finite() {
                 fused = Some(Fused {
                     omega,

@@ -14,7 +14,6 @@ use ratebench_estimator::{
     ChannelStatus, EstimatesWriter, Method, RateEstimator, WindowEstimate, build, run_windows,
 };
 
-
 /// The bench used by most tests: all four channels, per-run biases.
 const BENCH: &str = r#"
 [bench]
@@ -71,6 +70,8 @@ struct Sim<'a> {
     eps: f64,
     alpha0: f64,
     table: Option<&'a SystematicTable>,
+    /// A sinusoid on top: amplitude (rad/s), frequency (Hz), phase (rad).
+    sine: (f64, f64, f64),
 }
 
 impl Sim<'_> {
@@ -94,7 +95,10 @@ impl Sim<'_> {
         for k in 0..n {
             let t = k as f64 * t0;
             let tt = t / osc;
-            let w = self.w0 + self.eps * tt;
+            let (amp, f, ph) = self.sine;
+            let om = std::f64::consts::TAU * f;
+            let w = self.w0 + self.eps * tt + amp * (om * tt + ph).sin();
+            let eps = self.eps + amp * om * (om * tt + ph).cos();
             let mut row = SampleRow {
                 t,
                 omega_true: Some(w),
@@ -114,7 +118,7 @@ impl Sim<'_> {
             }
             if let Some(m) = &ch.tangential {
                 let s = sigma(m.sigma);
-                let a = m.scale * m.mount_factor() * self.eps * c.radius_m / c.g_m_s2
+                let a = m.scale * m.mount_factor() * eps * c.radius_m / c.g_m_s2
                     + m.bias
                     + b(1, m.bias_range, rng)
                     + s * gauss(rng);
@@ -129,7 +133,12 @@ impl Sim<'_> {
                 row.accel_centripetal = Some(a);
             }
             if let Some(e) = &ch.encoder {
-                let alpha = self.alpha0 + self.w0 * tt + 0.5 * self.eps * tt * tt;
+                let alpha = self.alpha0 + self.w0 * tt + 0.5 * self.eps * tt * tt
+                    - if amp != 0.0 {
+                        amp / om * ((om * tt + ph).cos() - ph.cos())
+                    } else {
+                        0.0
+                    };
                 let sys = self.table.map_or(0.0, |t| t.error_at(alpha));
                 let zeta = if e.mixture.is_empty() {
                     sigma(e.sigma) * gauss(rng)
@@ -192,6 +201,7 @@ fn normalised_rms(
             eps: 0.5,
             alpha0: 1.0,
             table: None,
+            sine: (0.0, 0.0, 0.0),
         };
         let rows = sim.run(&mut rng, 0.5, bias);
         let mut est = build(method, cfg).unwrap();
@@ -231,14 +241,43 @@ fn ml_uncertainty_is_honest_and_ml_paper_is_over_confident() {
     }
 }
 
+/// Honest on a fast sinusoid too (ω'' ≈ 2.4 rad/s³, ε'' ≈ 3 rad/s⁴): the encoder's cubic fit,
+/// the tangential triangle integral and the centripetal correction keep the window-average rate.
+#[test]
+fn ml_is_honest_on_a_sinusoid() {
+    let cfg = config(BENCH);
+    let mut rng = ChaCha8Rng::seed_from_u64(77);
+    let (mut s, mut n) = (0.0, 0);
+    for _ in 0..150 {
+        let phase = rng.random_range(0.0..TAU);
+        let sim = Sim {
+            cfg: &cfg,
+            w0: 0.2,
+            eps: 0.0,
+            alpha0: 1.0,
+            table: None,
+            sine: (1.5, 0.2, phase),
+        };
+        let rows = sim.run(&mut rng, 1.0, Bias::PerRun);
+        let mut est = build(Method::Ml, &cfg).unwrap();
+        for w in run_windows(est.as_mut(), &rows, cfg.window_s) {
+            let f = w.fused.unwrap();
+            s += ((f.omega - truth(&rows, &w)) / f.u).powi(2);
+            n += 1;
+        }
+    }
+    let z = (s / n as f64).sqrt();
+    eprintln!("sinusoid: ml RMS(z) = {z:.3}");
+    assert!((0.85..=1.15).contains(&z), "RMS of normalised error {z}");
+}
+
 /// With the `per-sample` model on data whose bias really is drawn per sample, `ml` uses the erf
 /// law and adds nothing, and is honest too.
 #[test]
 fn per_sample_model_is_honest_on_per_sample_data() {
-    let text = BENCH.replace(
-        "bias_range = 0.01\n",
-        "bias_range = 0.05\nbias_model = \"per-sample\"\n",
-    );
+    let text = BENCH
+        .replace("bias_range = 0.01\n", "bias_range = 0.05\n")
+        .replace("bias_range", "bias_model = \"per-sample\"\nbias_range");
     let cfg = config(&text);
     let (z, _) = normalised_rms(Method::Ml, &cfg, 120, Bias::PerSample, 9);
     eprintln!("per-sample: ml RMS(z) = {z:.3}");
@@ -261,6 +300,7 @@ fn one_run(
         eps,
         alpha0: 0.3,
         table: None,
+        sine: (0.0, 0.0, 0.0),
     };
     let rows = sim.run(&mut rng, seconds, Bias::PerRun);
     let mut est = build(method, &cfg).unwrap();
@@ -405,6 +445,7 @@ systematic_table = "{}"
         eps: 0.0,
         alpha0: 5.0,
         table: Some(&table),
+        sine: (0.0, 0.0, 0.0),
     };
     let rows = sim.run(&mut rng, 1.0, Bias::PerRun);
     assert!(
@@ -449,6 +490,7 @@ fn oscillator_scale_is_corrected_on_the_clock_based_channels() {
             eps: 2.0,
             alpha0: 0.3,
             table: None,
+            sine: (0.0, 0.0, 0.0),
         }
         .run(&mut rng, 0.6, Bias::PerRun);
         let mut est = build(Method::Ml, &config(BENCH)).unwrap();
@@ -480,6 +522,7 @@ sigma = 1e-5
         eps: 0.0,
         alpha0: 0.0,
         table: None,
+        sine: (0.0, 0.0, 0.0),
     }
     .run(&mut rng, 0.6, Bias::PerRun);
     (cfg, rows)

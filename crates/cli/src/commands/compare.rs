@@ -6,9 +6,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use plotters::prelude::*;
 use ratebench_core::{Channel, SampleRow};
-use ratebench_estimator::{
-    ChannelStatus, EstimatorError, Method, WindowEstimate, build, run_windows, windows,
-};
+use ratebench_estimator::{ChannelStatus, Method, WindowEstimate, build, run_windows, windows};
 
 use super::estimate::load;
 
@@ -84,9 +82,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 method,
                 out: run_windows(est.as_mut(), &rows, config.window_s),
             }),
-            // A method this build does not have is reported, not fatal.
-            Err(EstimatorError::Input(why)) if method == Method::Kalman => {
-                eprintln!("{method}: skipped: {why}");
+            // The Kalman filter needs things the other methods do not (fixed sigmas, its own
+            // section): that it cannot run on this config is reported, not fatal.
+            Err(e) if method == Method::Kalman => {
+                eprintln!("{method}: skipped: {e}");
             }
             Err(e) => return Err(e).with_context(|| format!("building method `{method}`")),
         }
