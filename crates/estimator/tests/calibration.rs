@@ -296,3 +296,53 @@ fn bad_files_and_inputs_are_errors() {
         .to_string();
     assert!(e.contains("shorter than a revolution"), "{e}");
 }
+
+/// Calibrate, apply, estimate: with the calibration applied, the Kalman filter on a later
+/// recording of the same run without the encoder (so the gyro bias is known only through the
+/// calibration) states an uncertainty that covers the truth; without it, the nominal config's
+/// bias (0) and range are wrong and the error is many times the stated uncertainty.
+#[test]
+fn calibrated_config_gives_honest_kalman_uncertainty() {
+    use ratebench_estimator::RateEstimator;
+    use ratebench_estimator::kalman::KalmanEstimator;
+    let (mut z_cal, mut z_raw) = (Vec::new(), Vec::new());
+    for seed in 200..280 {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let truth = draw_truth(&mut rng);
+        let still = record(&[(0.0, 10.0)], &truth, &mut rng);
+        let turns = record(&profile(), &truth, &mut rng);
+        let cal = calibrate(
+            &config(),
+            &still,
+            &turns,
+            &CalibrationSettings::default(),
+            ("bench.toml", "still.csv", "turns.csv"),
+        )
+        .unwrap();
+        // A low-rate run (where the centripetal channel tells little) with the encoder gone.
+        let mut run = record(&[(0.05, 3.0)], &truth, &mut rng);
+        for r in &mut run {
+            r.encoder = None;
+        }
+        let tail = &run[run.len() - 100..];
+        let truth_mean = tail.iter().filter_map(|r| r.omega_true).sum::<f64>() / 100.0;
+        for (applied, out) in [(true, &mut z_cal), (false, &mut z_raw)] {
+            let mut cfg = config();
+            cfg.channels.encoder = None;
+            if applied {
+                cal.apply(&mut cfg);
+            }
+            let mut est = KalmanEstimator::new(&cfg).unwrap();
+            let n = run.len() - 100;
+            est.estimate(0.0, 1.0, &run[..n]);
+            let f = est.estimate(1.0, 2.0, tail).fused.unwrap();
+            out.push((f.omega - truth_mean) / f.u);
+        }
+    }
+    let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
+    let (rc, rr) = (rms(&z_cal), rms(&z_raw));
+    eprintln!("calibration → kalman: RMS z calibrated {rc:.3}, uncalibrated {rr:.1}");
+    // 80 runs: the RMS has a standard deviation of about 0.08.
+    assert!((0.75..=1.25).contains(&rc), "calibrated: RMS z = {rc}");
+    assert!(rr > 5.0, "uncalibrated: RMS z = {rr}");
+}
