@@ -64,6 +64,10 @@ impl AngleUnit {
     }
 }
 
+/// The shortest segment a profile may have, s: a profile is run by a loop of at most 10 kHz,
+/// and shorter segments would only make a repeating profile spin through segments in one call.
+pub const MIN_SEGMENT_S: f64 = 1e-3;
+
 /// One segment of a profile.
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
@@ -235,7 +239,12 @@ impl Profile {
                 }
             };
             match duration {
-                Some(d) => c.positive("duration", d)?,
+                Some(d) => c.check(
+                    d.is_finite() && d >= MIN_SEGMENT_S,
+                    "duration",
+                    d,
+                    "a finite duration of at least 1 ms",
+                )?,
                 None => c.check(
                     i + 1 == n && !self.repeat,
                     "duration",
@@ -643,6 +652,7 @@ duration = 1.0
             TEXT.replace("frequency_hz = 0.5", "frequency_hz = 0"),
             TEXT.replace("duration = 2.0", ""),
             TEXT.replace("kind = \"hold\"", "kind = \"spin\""),
+            TEXT.replace("duration = 1.0", "duration = 1e-9"),
             "segment = []".to_string(),
         ];
         for b in bad {
