@@ -25,3 +25,12 @@ pub use methods::{Method, build};
 pub use output::EstimatesWriter;
 pub use settings::EstimatorSettings;
 pub use window::{Window, run_windows, windows};
+
+/// Reads the bench config at `path` and applies the calibration files its channels name
+/// (`channels.<ch>.calibration`): the config every estimator, offline or in the service, runs
+/// with.
+pub fn load_config(path: &std::path::Path) -> Result<ratebench_core::BenchConfig, EstimatorError> {
+    let mut config = ratebench_core::BenchConfig::load(path)?;
+    calibration::Calibration::apply_configured(&mut config)?;
+    Ok(config)
+}

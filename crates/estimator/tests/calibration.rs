@@ -238,6 +238,20 @@ fn file_round_trip_and_apply() {
     let t = config.channels.tangential.as_ref().unwrap();
     assert_eq!(t.scale, cal.channels.tangential.as_ref().unwrap().scale);
     assert_eq!(config.channels.gyro.as_ref().unwrap().scale, 1.0);
+
+    // The same through a config file, as the commands and the service load it: the path is
+    // taken from the config's folder.
+    let bench = dir.path().join("bench.toml");
+    std::fs::write(
+        &bench,
+        "[bench]\nradius_m = 0.15\nsample_rate_hz = 1000\nwindow_s = 0.1\n\
+         [channels.tangential]\nsigma = 1e-5\ncalibration = \"cal.toml\"\n",
+    )
+    .unwrap();
+    let loaded = ratebench_estimator::load_config(&bench).unwrap();
+    let t = loaded.channels.tangential.as_ref().unwrap();
+    assert_eq!(t.scale, cal.channels.tangential.as_ref().unwrap().scale);
+    assert_eq!(t.bias, cal.channels.tangential.as_ref().unwrap().bias);
 }
 
 #[test]

@@ -30,10 +30,10 @@ pub struct Args {
     pub method: Option<String>,
 }
 
-/// Loads the config and the samples, warning about sample columns of channels the config does
+/// Loads the config (with its calibration files applied) and the samples, warning about sample columns of channels the config does
 /// not use (they are ignored, so they are named).
 pub(crate) fn load(config: &Path, input: &Path) -> anyhow::Result<(BenchConfig, Vec<SampleRow>)> {
-    let config = BenchConfig::load(config)?;
+    let config = ratebench_estimator::load_config(config)?;
     let rows = read_samples(input)?;
     for c in Channel::ALL {
         if !config.channels.has(c) && rows.iter().any(|r| r.get(c).is_some()) {
