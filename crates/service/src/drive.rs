@@ -1,7 +1,7 @@
 //! The drive writer's logic (pure): CiA 402 bring-up and the cyclic frames.
 //!
-//! - NMT start (all nodes) at the first cycle, and again (at most every 0.5 s) while the
-//!   drive's heartbeat says it is not operational;
+//! - NMT start (all nodes) at the first cycle, and again (at most every 0.5 s) while a node's
+//!   heartbeat says it is not operational (it booted again, e.g. after it vanished);
 //! - each SYNC period: SYNC, then RPDO1 (controlword, target torque, mode) and, in CSV mode,
 //!   RPDO2 (controlword, target velocity), with the controlword from
 //!   [`ratebench_canopen::cia402::Master`] heading for the goal (operation enabled, quick stop
@@ -96,7 +96,8 @@ impl DriveWriter {
     }
 
     /// The frames of one control cycle at `now_us`: NMT start when needed, and SYNC + RPDOs
-    /// when the SYNC period is due or `urgent` (a new quick stop).
+    /// when the SYNC period is due or `urgent` (a new quick stop). Returns whether RPDOs went
+    /// out.
     pub fn cycle(
         &mut self,
         now_us: u64,
@@ -105,7 +106,7 @@ impl DriveWriter {
         target: DriveTarget,
         urgent: bool,
         out: &mut Vec<CanFrame>,
-    ) -> Result<(), ServiceError> {
+    ) -> Result<bool, ServiceError> {
         let nmt_due = self.last_nmt_us.is_none()
             || (nmt != Some(NmtState::Operational)
                 && self
@@ -121,7 +122,7 @@ impl DriveWriter {
         }
         let due = self.next_sync_us.is_none_or(|t| now_us >= t);
         if !(due || urgent) {
-            return Ok(());
+            return Ok(false);
         }
         if due {
             let next = self.next_sync_us.unwrap_or(now_us) + self.sync_period_us;
@@ -188,7 +189,7 @@ impl DriveWriter {
             out.push(sync);
             out.extend(pdos);
         }
-        Ok(())
+        Ok(true)
     }
 }
 

@@ -23,6 +23,7 @@ pub mod record;
 mod runtime;
 pub mod safety;
 pub mod samples;
+pub mod stats;
 pub mod virtual_bench;
 
 pub use error::ServiceError;

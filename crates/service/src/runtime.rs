@@ -23,6 +23,10 @@
 //! store's lock, so that a window's end splits the samples exactly into those before it and
 //! those after it; this is what lets a recording replay bit for bit.
 //!
+//! A window without a fused rate (every channel missing or rejected) leaves the last fused rate
+//! in force; when that is older than `estimate_timeout_s`, the supervisor's "no estimate"
+//! trigger commands the quick stop.
+//!
 //! Start-up: the drive is kept disabled until every safety trigger is clear (a fused estimate
 //! within the bounds, the drive's heartbeat, no fault); then the drive writer brings it to
 //! operation enabled and the profile runs. After that, any trigger latches a quick stop.
@@ -61,6 +65,7 @@ use crate::metrics::Metrics;
 use crate::record::{RecordWriter, Recorder};
 use crate::safety::{ChannelState, QuickStopReason, SafetyInputs, Supervisor, Verdict};
 use crate::samples::{SampleStore, seconds};
+use crate::stats::LoopStats;
 
 /// Options of [`run`] beside the configuration.
 #[derive(Default)]
@@ -89,10 +94,14 @@ pub struct RunReport {
     pub cycles: u64,
     /// Quick stops commanded.
     pub quick_stops: u64,
+    /// Each quick stop: s since the start, and why.
+    pub quick_stop_reasons: Vec<(f64, QuickStopReason)>,
     /// Whether the drive was disabled at the end (or there is no drive).
     pub drive_disabled: bool,
     /// Recorder entries dropped.
     pub record_dropped: u64,
+    /// The control loop's timing.
+    pub loop_stats: LoopStats,
 }
 
 /// A request from the HTTP API to the control loop.
@@ -118,10 +127,12 @@ pub struct ChannelStatusView {
 /// The body of `GET /status`.
 #[derive(Debug, Clone, Serialize)]
 pub struct Status {
-    /// Fused rate, rad/s.
+    /// The fused rate in force (the last window that had one), rad/s.
     pub rate_rad_s: Option<f64>,
     /// Its uncertainty, rad/s.
     pub uncertainty_rad_s: Option<f64>,
+    /// Its age (from the end of its window), s.
+    pub estimate_age_s: Option<f64>,
     /// The controller's reference rate, rad/s.
     pub reference_rad_s: f64,
     /// Per channel.
@@ -153,7 +164,8 @@ struct Live {
     estimate: Option<Published>,
     feedback: Option<DriveFeedback>,
     heartbeat: HeartbeatConsumer,
-    drive_nmt: Option<NmtState>,
+    /// NMT state of each node on the bus that sent a heartbeat (drive, encoder, accelerometer).
+    nmt: std::collections::BTreeMap<u8, NmtState>,
     emcy: Vec<Emcy>,
     status: Status,
 }
@@ -197,6 +209,16 @@ impl Shared {
 /// Per-channel timeouts in µs.
 pub(crate) fn timeouts_us(settings: &Settings) -> [u64; 4] {
     Channel::ALL.map(|c| (settings.service.channel_timeout_s.get(c) * 1e6).round() as u64)
+}
+
+/// The node-IDs of the configured CAN nodes.
+fn bus_nodes(settings: &Settings) -> Vec<u8> {
+    let mut n = vec![settings.drive_node.get()];
+    if let Some(c) = &settings.service.can {
+        n.extend(c.encoder.as_ref().map(|e| e.node.get()));
+        n.extend(c.accelerometer.as_ref().map(|a| a.node().get()));
+    }
+    n
 }
 
 /// The CAN dispatcher of a configuration.
@@ -305,11 +327,12 @@ pub async fn run(
             estimate: None,
             feedback: None,
             heartbeat,
-            drive_nmt: None,
+            nmt: std::collections::BTreeMap::new(),
             emcy: Vec::new(),
             status: Status {
                 rate_rad_s: None,
                 uncertainty_rad_s: None,
+                estimate_age_s: None,
                 reference_rad_s: 0.0,
                 channels: Channel::ALL
                     .into_iter()
@@ -380,7 +403,7 @@ pub async fn run(
             name,
             dispatch,
             out_rx,
-            settings.drive_node,
+            bus_nodes(&settings),
         ));
     }
     tasks.spawn(estimator_task(shared.clone(), settings.clone(), estimator));
@@ -509,6 +532,9 @@ struct ControlCore {
     out_full_logged: bool,
     stop_timeout_s: f64,
     stopped_since: Option<u64>,
+    stats: LoopStats,
+    pending_frame_us: Option<u64>,
+    reasons: Vec<(f64, QuickStopReason)>,
 }
 
 impl ControlCore {
@@ -562,6 +588,12 @@ impl ControlCore {
             out_full_logged: false,
             stop_timeout_s: c.stop_timeout_s,
             stopped_since: None,
+            pending_frame_us: None,
+            reasons: Vec::new(),
+            stats: LoopStats {
+                period_s: c.period_s(),
+                ..LoopStats::default()
+            },
         })
     }
 
@@ -569,12 +601,14 @@ impl ControlCore {
     fn cycle(&mut self, start: std::time::Instant, missed: bool) -> Option<RunReport> {
         let m = self.shared.metrics.clone();
         if let Some(last) = self.last_start {
-            m.loop_period
-                .observe(start.saturating_duration_since(last).as_secs_f64());
+            let p = start.saturating_duration_since(last).as_secs_f64();
+            m.loop_period.observe(p);
+            self.stats.period.observe(p);
         }
         self.last_start = Some(start);
         if missed {
             m.deadline_misses.inc();
+            self.stats.deadline_misses += 1;
         }
         self.cycles += 1;
         let now_us = self.shared.now_us();
@@ -615,7 +649,14 @@ impl ControlCore {
                 newest,
                 seq,
                 live.feedback,
-                live.drive_nmt,
+                // Operational only when the drive and every other node heard from are.
+                live.nmt.get(&self.drive_node.get()).map(|_| {
+                    live.nmt
+                        .values()
+                        .copied()
+                        .find(|s| *s != NmtState::Operational)
+                        .unwrap_or(NmtState::Operational)
+                }),
                 hb_lost,
                 hb_age,
                 emcy,
@@ -754,13 +795,14 @@ impl ControlCore {
         };
 
         self.frames.clear();
+        let mut commanded = !self.has_drive;
         if self.has_drive {
             let target = DriveTarget {
                 goal,
                 torque_nm: torque,
                 velocity_rad_s: velocity,
             };
-            if let Err(e) = self.writer.cycle(
+            match self.writer.cycle(
                 now_us,
                 feedback.as_ref(),
                 nmt,
@@ -768,7 +810,8 @@ impl ControlCore {
                 urgent,
                 &mut self.frames,
             ) {
-                tracing::error!("drive command not encodable: {e}");
+                Ok(sent) => commanded = sent,
+                Err(e) => tracing::error!("drive command not encodable: {e}"),
             }
             for f in &self.frames {
                 if let Some(r) = &self.shared.recorder {
@@ -782,12 +825,18 @@ impl ControlCore {
         }
 
         // Metrics and status.
+        // Frame-to-command: from the newest receipt in an estimate to the first command that
+        // goes out after the estimate (the RPDO after the next SYNC).
         if seq != self.last_seq {
             self.last_seq = seq;
-            if let Some(n) = newest {
-                m.frame_to_command
-                    .observe(seconds(self.shared.now_us().saturating_sub(n)));
+            if newest.is_some() {
+                self.pending_frame_us = newest;
             }
+        }
+        if commanded && let Some(n) = self.pending_frame_us.take() {
+            let l = seconds(self.shared.now_us().saturating_sub(n));
+            m.frame_to_command.observe(l);
+            self.stats.frame_to_command.observe(l);
         }
         m.rate_setpoint.set(cmd.reference_rate);
         m.rate_error.set(cmd.error.unwrap_or(0.0));
@@ -806,6 +855,7 @@ impl ControlCore {
             let mut live = lock(&self.shared.live);
             let s = &mut live.status;
             s.reference_rad_s = cmd.reference_rate;
+            s.estimate_age_s = age_s.is_finite().then_some(age_s);
             s.drive_state = state_label(drive_state);
             s.torque_commanded_nm = torque;
             s.profile_segment = self.controller.runner().segment();
@@ -813,7 +863,9 @@ impl ControlCore {
             s.armed = self.armed;
             s.stopping = self.shutdown_since.is_some();
         }
-        m.control_compute.observe(start.elapsed().as_secs_f64());
+        let compute = start.elapsed().as_secs_f64();
+        m.control_compute.observe(compute);
+        self.stats.compute.observe(compute);
 
         let disabled = !self.has_drive
             || matches!(
@@ -827,8 +879,10 @@ impl ControlCore {
                 return Some(RunReport {
                     cycles: self.cycles,
                     quick_stops: self.quick_stops,
+                    quick_stop_reasons: std::mem::take(&mut self.reasons),
                     drive_disabled: disabled,
                     record_dropped: 0,
+                    loop_stats: std::mem::take(&mut self.stats),
                 });
             }
         }
@@ -837,6 +891,7 @@ impl ControlCore {
 
     fn count_quick_stop(&mut self, reason: QuickStopReason) {
         self.quick_stops += 1;
+        self.reasons.push((seconds(self.shared.now_us()), reason));
         self.shared
             .metrics
             .quick_stops
@@ -871,7 +926,9 @@ async fn serial_task(shared: Arc<Shared>, settings: Arc<Settings>, index: usize,
                 continue;
             }
         };
-        if opened_before {
+        if !opened_before {
+            tracing::info!(link = %name, how = %link.opener.describe(), "link opened");
+        } else {
             m.link_reconnects.with_label_values(&[&name]).inc();
             kvh.reopened();
             if let Some(r) = &shared.recorder {
@@ -936,7 +993,7 @@ async fn can_task(
     name: String,
     mut dispatch: CanDispatch,
     out: mpsc::Receiver<CanFrame>,
-    drive_node: NodeId,
+    nodes: Vec<u8>,
 ) {
     let m = shared.metrics.clone();
     let l = [name.as_str()];
@@ -956,6 +1013,8 @@ async fn can_task(
         if opened_before {
             m.link_reconnects.with_label_values(&l).inc();
             tracing::info!(link = %name, "link reopened");
+        } else {
+            tracing::info!(link = %name, how = %opener.describe(), "link opened");
         }
         opened_before = true;
         backoff.reset();
@@ -1004,8 +1063,8 @@ async fn can_task(
                             let ev = live
                                 .heartbeat
                                 .on_heartbeat(&hb, Duration::from_micros(t_us));
-                            if hb.node == drive_node {
-                                live.drive_nmt = Some(hb.state);
+                            if nodes.contains(&hb.node.get()) {
+                                live.nmt.insert(hb.node.get(), hb.state);
                             }
                             drop(live);
                             for e in ev {
@@ -1138,14 +1197,20 @@ async fn estimator_task(
             r.estimate(&est);
         }
         let mut live = lock(&shared.live);
-        live.estimate = Some(Published {
-            t_end_us: t_end,
-            newest_frame_us: newest,
-            fused: est.fused,
-            seq,
-        });
-        live.status.rate_rad_s = est.fused.map(|f| f.omega);
-        live.status.uncertainty_rad_s = est.fused.map(|f| f.u);
+        // A window without a fused rate leaves the last good one in force until it is older
+        // than `estimate_timeout_s`: then the supervisor stops the drive.
+        if est.fused.is_some() {
+            live.estimate = Some(Published {
+                t_end_us: t_end,
+                newest_frame_us: newest,
+                fused: est.fused,
+                seq,
+            });
+        }
+        if let Some(f) = est.fused {
+            live.status.rate_rad_s = Some(f.omega);
+            live.status.uncertainty_rad_s = Some(f.u);
+        }
         for c in Channel::ALL {
             live.status.channels.insert(c.name(), views[c.index()]);
         }

@@ -209,7 +209,9 @@ async fn quick_stop_case(trigger: Trigger) {
             f.gyro_stall.store(true, Ordering::SeqCst);
             f.encoder_stall.store(true, Ordering::SeqCst);
             sleep(Duration::from_millis(300)).await;
-            ("no_estimate", bench.events.lock().unwrap().none.unwrap())
+            // The last fused estimate goes stale after estimate_timeout_s = 20 ms.
+            let last = bench.events.lock().unwrap().last_good.unwrap();
+            ("no_estimate", last + Duration::from_millis(20))
         }
         Trigger::Uncertainty => {
             f.uncertain.store(true, Ordering::SeqCst);

@@ -1,12 +1,13 @@
-//! The safety supervisor and the channel monitor: pure, time passed in.
+//! The safety supervisor: pure, time passed in.
 //!
 //! [`Supervisor::check`] runs once per control cycle, before the command is built. When any
 //! trigger holds it latches a quick stop, and the cycle that saw the trigger already sends
 //! controlword 0x02: a condition that appears between two cycles is acted on at the next one,
 //! so the quick stop goes out within 2 control cycles of it. The triggers, in the order they
 //! are reported when several hold at once:
-//! EMCY (it says more than the statusword), drive fault, drive heartbeat lost, no fused estimate (none, too old, or no channel
-//! fresh), uncertainty above the bound, rate above the trip limit.
+//! EMCY (it says more than the statusword), drive fault, drive heartbeat lost, no fused
+//! estimate (none yet, the last one older than `estimate_timeout_s`, or no channel fresh),
+//! uncertainty above the bound, rate above the trip limit.
 //!
 //! A latched quick stop stays until [`Supervisor::clear`] (a new profile posted while no
 //! trigger holds).

@@ -394,6 +394,8 @@ struct MeanEstimator {
 pub struct Events {
     /// No fused estimate (after having had one).
     pub none: Option<Instant>,
+    /// The last fused estimate.
+    pub last_good: Option<Instant>,
     /// Uncertainty above the bound.
     pub uncertain: Option<Instant>,
     /// |rate| above the trip limit (3 rad/s).
@@ -462,6 +464,7 @@ impl RateEstimator for MeanEstimator {
         });
         if fused.is_some() {
             self.had_estimate = true;
+            self.events.lock().unwrap().last_good = Some(Instant::now());
         } else if self.had_estimate {
             self.events
                 .lock()
