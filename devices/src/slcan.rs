@@ -8,7 +8,9 @@
 //! acknowledgements carry no bus traffic): dropped, damaged (a hex digit replaced, so the line
 //! does not parse) or preceded by a garbage line (`!` and random bytes, one line).
 //!
-//! When no host holds the pty open, the adapter closes its channel (as if the USB host had let
+//! The adapter polls the host's side of the pty every millisecond (a USB full-speed adapter
+//! moves data once per 1 ms USB frame, so the timing is a real adapter's); frames from the bus
+//! are written to the host as they come. When no host holds the pty open, the adapter closes its channel (as if the USB host had let
 //! go) and waits for one. A host that does not read lets the pty fill: its contents are then
 //! discarded (counted as overruns, and the adapter's data-overrun status flag is set).
 
@@ -21,7 +23,6 @@ use rand_chacha::ChaCha8Rng;
 use ratebench_link::{CanEvent, MemoryBus};
 use ratebench_slcan::{Adapter, AdapterDecoder, Decoded, Message, StatusFlags};
 use socketcan::CanFrame;
-use tokio::io::unix::AsyncFd;
 use tokio::sync::watch;
 use tokio::time::Instant;
 
@@ -29,28 +30,31 @@ use crate::DeviceError;
 use crate::faults::{Fate, FaultHandle, garbage};
 use crate::pty::{StableLink, discard_pending, open_pty};
 
-type Master = AsyncFd<nix::pty::PtyMaster>;
+type Master = nix::pty::PtyMaster;
 
 fn new_master(link: &StableLink) -> std::io::Result<Master> {
     let pty = open_pty()?;
     link.point_to(&pty.slave)?;
-    // `AsyncFd::new` is deprecated because a `T: AsRawFd` might not own its descriptor; a
-    // `PtyMaster` owns it and closes it on drop, after the `AsyncFd` deregistered it, which is
-    // the I/O safety `AsyncFd::register` asks for (and that one is `unsafe`, denied here).
-    #[allow(deprecated)]
-    AsyncFd::new(pty.master)
+    Ok(pty.master)
 }
 
-async fn read_some(fd: &Master, buf: &mut [u8]) -> std::io::Result<usize> {
-    loop {
-        let mut guard = fd.readable().await?;
-        match guard.try_io(|inner| {
-            let mut m: &nix::pty::PtyMaster = inner.get_ref();
-            m.read(buf)
-        }) {
-            Ok(r) => return r,
-            Err(_would_block) => continue,
-        }
+/// What one non-blocking read of the host's side gave.
+enum HostRead {
+    Bytes(usize),
+    /// Nothing to read now.
+    Nothing,
+    /// No host holds the pty open (EIO).
+    Gone,
+}
+
+fn read_host(fd: &Master, buf: &mut [u8]) -> HostRead {
+    let mut m: &Master = fd;
+    match m.read(buf) {
+        Ok(0) => HostRead::Gone,
+        Ok(n) => HostRead::Bytes(n),
+        Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => HostRead::Nothing,
+        Err(e) if e.kind() == std::io::ErrorKind::Interrupted => HostRead::Nothing,
+        Err(_) => HostRead::Gone,
     }
 }
 
@@ -75,7 +79,7 @@ impl Bridge {
         if self.out.is_empty() {
             return;
         }
-        let mut m: &nix::pty::PtyMaster = fd.get_ref();
+        let mut m: &Master = fd;
         match m.write(&self.out) {
             Ok(n) if n == self.out.len() => {}
             Ok(_) => self.overrun(fd),
@@ -87,7 +91,7 @@ impl Bridge {
     }
 
     fn overrun(&mut self, fd: &Master) {
-        discard_pending(fd.get_ref());
+        discard_pending(fd);
         self.adapter.raise_status(StatusFlags::DATA_OVERRUN);
         self.faults.count(|c| c.overruns += 1);
     }
@@ -197,49 +201,54 @@ async fn run(
     let mut fd = Some(fd);
     let mut buf = vec![0u8; 4096];
     let mut to_bus = Vec::new();
-    // While no host holds the pty, read again only after this instant.
-    let mut host_wait: Option<Instant> = None;
+    let mut host_present = false;
     let mut back_at: Option<Instant> = None;
     let faults = b.faults.clone();
+    let mut poll = tokio::time::interval(Duration::from_millis(1));
+    poll.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     loop {
-        let reading = fd.is_some() && host_wait.is_none();
         tokio::select! {
             _ = shutdown.changed() => break,
             _ = faults.commanded() => {}
-            _ = tokio::time::sleep_until(host_wait.unwrap_or_else(Instant::now)), if host_wait.is_some() => {
-                host_wait = None;
-            }
-            _ = tokio::time::sleep_until(back_at.unwrap_or_else(Instant::now)), if back_at.is_some() => {
-                match new_master(&link) {
-                    Ok(f) => {
-                        fd = Some(f);
-                        back_at = None;
-                        b.reset();
-                        faults.set_vanished(false);
-                        tracing::info!(device = "slcan", "back at {}", link.path().display());
+            _ = poll.tick() => {
+                if let Some(f) = fd.as_ref() {
+                    loop {
+                        match read_host(f, &mut buf) {
+                            HostRead::Bytes(n) => {
+                                host_present = true;
+                                b.from_host(&buf[..n], &mut to_bus);
+                            }
+                            HostRead::Nothing => break,
+                            HostRead::Gone => {
+                                // No host holds the pty: the channel closes, as when a USB
+                                // host lets go of the adapter.
+                                if host_present {
+                                    tracing::debug!(device = "slcan", "host gone; channel closed");
+                                    host_present = false;
+                                }
+                                if b.adapter.open_mode().is_some() {
+                                    b.reset();
+                                }
+                                break;
+                            }
+                        }
                     }
-                    Err(e) => {
-                        tracing::warn!(device = "slcan", "cannot re-create the pty: {e}; retrying");
-                        back_at = Some(Instant::now() + Duration::from_millis(100));
+                } else if back_at.is_some_and(|t| Instant::now() >= t) {
+                    match new_master(&link) {
+                        Ok(f) => {
+                            fd = Some(f);
+                            back_at = None;
+                            b.reset();
+                            faults.set_vanished(false);
+                            tracing::info!(device = "slcan", "back at {}", link.path().display());
+                        }
+                        Err(e) => {
+                            tracing::warn!(device = "slcan", "cannot re-create the pty: {e}; retrying");
+                            back_at = Some(Instant::now() + Duration::from_millis(100));
+                        }
                     }
                 }
             }
-            r = async {
-                match fd.as_ref() {
-                    Some(f) => read_some(f, &mut buf).await,
-                    None => std::future::pending().await,
-                }
-            }, if reading => match r {
-                Ok(0) | Err(_) => {
-                    // No host holds the pty (EIO): close the channel, look again later.
-                    if b.adapter.open_mode().is_some() {
-                        tracing::debug!(device = "slcan", "host gone; channel closed");
-                    }
-                    b.reset();
-                    host_wait = Some(Instant::now() + Duration::from_millis(20));
-                }
-                Ok(n) => b.from_host(&buf[..n], &mut to_bus),
-            },
             ev = bus_rx.recv() => match ev {
                 Ok(CanEvent::Frame { frame, .. }) => {
                     if fd.is_some() {
@@ -254,6 +263,7 @@ async fn run(
         }
         if let Some(d) = faults.take_vanish() {
             fd = None;
+            host_present = false;
             link.remove();
             b.out.clear();
             faults.set_vanished(true);
