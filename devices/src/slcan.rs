@@ -97,7 +97,7 @@ impl Bridge {
     }
 
     /// The host's bytes: commands in, replies out, frames to the bus.
-    fn from_host(&mut self, mut bytes: &[u8], to_bus: &mut Vec<CanFrame>) {
+    fn on_host_bytes(&mut self, mut bytes: &[u8], to_bus: &mut Vec<CanFrame>) {
         while !bytes.is_empty() {
             let (used, d) = self.decoder.decode(bytes);
             bytes = &bytes[used..];
@@ -122,7 +122,7 @@ impl Bridge {
     }
 
     /// A frame from the bus, to the host if the channel is open.
-    fn from_bus(&mut self, frame: CanFrame) {
+    fn on_bus_frame(&mut self, frame: CanFrame) {
         let ms = self.epoch.elapsed().as_millis() as u64;
         let Some(msg) = self.adapter.received(frame, ms) else {
             return;
@@ -216,7 +216,7 @@ async fn run(
                         match read_host(f, &mut buf) {
                             HostRead::Bytes(n) => {
                                 host_present = true;
-                                b.from_host(&buf[..n], &mut to_bus);
+                                b.on_host_bytes(&buf[..n], &mut to_bus);
                             }
                             HostRead::Nothing => break,
                             HostRead::Gone => {
@@ -252,7 +252,7 @@ async fn run(
             ev = bus_rx.recv() => match ev {
                 Ok(CanEvent::Frame { frame, .. }) => {
                     if fd.is_some() {
-                        b.from_bus(frame);
+                        b.on_bus_frame(frame);
                     } else {
                         faults.count(|c| c.vanished += 1);
                     }
