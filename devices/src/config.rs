@@ -455,8 +455,18 @@ fn split_node<T: serde::de::DeserializeOwned>(
             extras.insert((*k).to_string(), v);
         }
     }
-    let node =
-        T::deserialize(toml::Value::Table(table)).map_err(|e| parse_err(file, section, e))?;
+    let node = T::deserialize(toml::Value::Table(table)).map_err(|e| {
+        let e = e.to_string();
+        parse_err(
+            file,
+            section,
+            format!(
+                "{} (the device's own keys are also allowed: {})",
+                e.trim_end(),
+                keys.join(", ")
+            ),
+        )
+    })?;
     let extras = NodeExtras::deserialize(toml::Value::Table(extras))
         .map_err(|e| parse_err(file, section, e))?;
     Ok((node, extras))
@@ -786,6 +796,10 @@ fn validate_drive(file: &str, d: &DriveNodeConfig) -> Result<(), ConfigError> {
         "1..=240 (TPDOs after every n-th SYNC)",
     )?;
     check_node_faults(file, "can.drive.faults", &d.faults)?;
+    let hex = |raw: &[u32]| {
+        let v: Vec<String> = raw.iter().map(|r| format!("{r:#010x}")).collect();
+        format!("[{}]", v.join(", "))
+    };
     for (key, raw, rx) in [
         ("rpdo1", &d.rpdo1, true),
         ("rpdo2", &d.rpdo2, true),
@@ -795,7 +809,7 @@ fn validate_drive(file: &str, d: &DriveNodeConfig) -> Result<(), ConfigError> {
         let m = PdoMapping::from_raw(raw).map_err(|e| ConfigError::Invalid {
             file: file.to_string(),
             key: format!("can.drive.{key}"),
-            value: format!("{raw:#010x?}"),
+            value: hex(raw),
             allowed: format!("a valid PDO mapping ({e})"),
         })?;
         let held = if rx {
@@ -806,7 +820,7 @@ fn validate_drive(file: &str, d: &DriveNodeConfig) -> Result<(), ConfigError> {
         held.map_err(|e| ConfigError::Invalid {
             file: file.to_string(),
             key: format!("can.drive.{key}"),
-            value: format!("{raw:#010x?}"),
+            value: hex(raw),
             allowed: format!("objects the drive holds in this direction ({e})"),
         })?;
     }
