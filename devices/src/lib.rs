@@ -30,6 +30,33 @@
 //! [`VirtualBench::shutdown`]. `ratebench virtual-bench --config devices/virtual-bench.toml`
 //! runs it in its own process.
 //!
+//! In process (`ratebench run --virtual`), the service and the bench share one tokio runtime
+//! and one memory bus:
+//!
+//! ```no_run
+//! # async fn demo() -> Result<(), Box<dyn std::error::Error>> {
+//! use ratebench_devices::{CanBusChoice, VirtualBench, VirtualBenchConfig};
+//! use ratebench_link::MemoryBus;
+//!
+//! let config = VirtualBenchConfig::load("devices/virtual-bench.toml".as_ref())?;
+//! let bus = MemoryBus::new("bench", ratebench_devices::MEMORY_BUS_CAPACITY);
+//! let bench = VirtualBench::start(config, CanBusChoice::Memory(bus.clone())).await?;
+//! // The gyro: a serial port at the stable path (any baud rate), re-openable after a vanish.
+//! let gyro = ratebench_link::open_serial(&bench.imu_path().unwrap().display().to_string(), 921_600)?;
+//! // The CAN nodes: a port on the same bus (the service's port does not hear itself).
+//! let (can_tx, can_rx) = bus.open();
+//! // Tests compare with the truth and inject faults:
+//! let omega = bench.true_state().omega_rad_s;
+//! bench.faults().imu.as_ref().unwrap().vanish(std::time::Duration::from_secs(1));
+//! # let _ = (gyro, can_tx, can_rx, omega);
+//! bench.shutdown().await;
+//! # Ok(()) }
+//! ```
+//!
+//! With [`CanBusChoice::SlcanPty`] the nodes sit behind a virtual slcan adapter instead and
+//! [`CanEndpoint::link_config`] gives the `CanLinkConfig` to open it with (the whole path a
+//! CANable takes); with [`CanBusChoice::Socketcan`] they are on `vcan0` or a real interface.
+//!
 //! What the service must do to use the nodes is what a real bench needs: NMT start (the nodes
 //! are pre-operational after boot), SYNC at its cycle rate (the TPDOs follow it), the drive
 //! brought to "operation enabled" through its controlword (RPDO1 or 0x6040) before it applies

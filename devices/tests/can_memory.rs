@@ -511,3 +511,101 @@ async fn a_drive_fault_sends_emcy_cuts_the_torque_and_resets_only_once_cleared()
     assert_eq!(drive.counts().emcy_sent, 2);
     bench.shutdown().await;
 }
+
+/// RPDO2 (controlword, target velocity) for node 1.
+fn rpdo2(controlword: u16, velocity: i32) -> CanFrame {
+    let m = PdoMapping::from_raw(&cia402::DEFAULT_RPDO2).unwrap();
+    let cmd = cia402::DriveCommand {
+        controlword,
+        target_torque: 0,
+        target_velocity: velocity,
+        mode: 0,
+    };
+    m.pack_frame(0x301, &cmd.raw_values(&m).unwrap()).unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn in_csv_mode_the_drive_closes_its_velocity_loop_on_the_plant() {
+    let (bench, mut m) = start().await;
+    m.nmt_start_all().await;
+    m.collect(Duration::from_millis(50)).await;
+    // Mode 9 over SDO, then enable with RPDO2 carrying 0.2 rad/s (200 mrad/s).
+    sdo_write(&mut m, 1, 0x6060, 0, &[9]).await.unwrap();
+    assert_eq!(sdo_read(&mut m, 1, 0x6061, 0).await.unwrap(), 9);
+    for word in [cw::SHUTDOWN, cw::ENABLE_OPERATION] {
+        m.syncs(
+            4,
+            Duration::from_millis(5),
+            Duration::from_millis(10),
+            |_| vec![rpdo2(word, 200)],
+        )
+        .await;
+    }
+    let s = bench
+        .wait_until(Duration::from_secs(8), |s| {
+            (s.omega_rad_s - 0.2).abs() < 0.01
+        })
+        .await
+        .unwrap_or_else(|| {
+            panic!(
+                "the velocity loop reaches 0.2 rad/s: {:?}",
+                bench.true_state()
+            )
+        });
+    assert_eq!(s.drive_state, Some(DriveState::OperationEnabled));
+    // TPDO2 reports the velocity in the drive's units (1000 per rad/s).
+    let frames = m
+        .syncs(
+            3,
+            Duration::from_millis(5),
+            Duration::from_millis(30),
+            |_| vec![rpdo2(cw::ENABLE_OPERATION, 200)],
+        )
+        .await;
+    let t2 = PdoMapping::from_raw(&cia402::DEFAULT_TPDO2).unwrap();
+    let f = frames.iter().rev().find(|f| id_of(f) == 0x281).unwrap();
+    let mut fb = DriveFeedback::default();
+    fb.apply(&t2, &t2.unpack(f).unwrap());
+    assert!(
+        (fb.velocity - 200).abs() <= 15,
+        "velocity actual {}",
+        fb.velocity
+    );
+    bench.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_encoder_on_its_cyclic_timer_sends_without_sync_and_follows_0x6200() {
+    let bus = MemoryBus::new("test", MEMORY_BUS_CAPACITY);
+    let (tx, rx) = bus.open();
+    let profile = common::profile(
+        "[can]\nbus = \"memory\"\n[can.encoder]\nnode = 5\ntransmission = 255\ncyclic_timer_ms = 10\nheartbeat_ms = 0\n",
+    );
+    let bench = VirtualBench::start(profile, CanBusChoice::Memory(bus))
+        .await
+        .unwrap();
+    let mut m = Master::new(tx, rx);
+    m.nmt_start_all().await;
+    let heard: Vec<CanFrame> = m
+        .collect(Duration::from_millis(500))
+        .await
+        .into_iter()
+        .map(|(f, _)| f)
+        .collect();
+    let n = count(&heard, 0x185);
+    // 50 due in 500 ms; a loaded machine may skip some ticks, never add any.
+    assert!((5..=52).contains(&n), "{n} timer PDOs in 500 ms");
+    // Timer off (0x6200 = 0): silence.
+    sdo_write(&mut m, 5, 0x6200, 0, &0u16.to_le_bytes())
+        .await
+        .unwrap();
+    m.collect(Duration::from_millis(30)).await;
+    let heard: Vec<CanFrame> = m
+        .collect(Duration::from_millis(300))
+        .await
+        .into_iter()
+        .map(|(f, _)| f)
+        .collect();
+    assert_eq!(count(&heard, 0x185), 0);
+    bench.shutdown().await;
+}

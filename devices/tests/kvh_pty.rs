@@ -248,3 +248,48 @@ async fn the_imu_vanishes_and_comes_back_at_the_same_path() {
         "links removed at shutdown"
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn at_5000_hz_every_frame_arrives_in_order_on_the_device_clock() {
+    let config = common::profile("[imu]\nformat = \"b\"\nrate_hz = 5000.0\n");
+    let bench = VirtualBench::start(config, CanBusChoice::FromConfig)
+        .await
+        .unwrap();
+    let imu = bench.faults().imu.clone().unwrap();
+    let reader = Reader::spawn(bench.imu_path().unwrap().to_path_buf());
+    wait(10, "100 frames", || reader.frames() >= 100).await;
+    let (s0, c0, t0) = (
+        reader.stats(),
+        imu.counts(),
+        reader.with(|s| s.last).unwrap(),
+    );
+    let n0 = reader.frames();
+    wait(20, "2000 more frames", || reader.frames() >= n0 + 2000).await;
+    let (s1, c1, t1) = (
+        reader.stats(),
+        imu.counts(),
+        reader.with(|s| s.last).unwrap(),
+    );
+    let frames = s1.frames - s0.frames;
+    assert_eq!(s1.crc_errors, s0.crc_errors);
+    // Format B's time stamps are the device clock: 200 µs per frame, lost frames included.
+    let dt = t1
+        .timestamp_us
+        .unwrap()
+        .wrapping_sub(t0.timestamp_us.unwrap());
+    let gaps = s1.sequence_gaps - s0.sequence_gaps;
+    assert_eq!(
+        u64::from(dt),
+        (frames + gaps) * 200,
+        "{frames} frames, {gaps} lost"
+    );
+    if c1.overruns == c0.overruns {
+        // Nothing lost to the pty: every frame came, in order.
+        assert_eq!(gaps, 0);
+        assert_eq!(s1.bytes_skipped, s0.bytes_skipped);
+    } else {
+        eprintln!("note: the reader fell behind and the pty overran");
+    }
+    drop(reader);
+    bench.shutdown().await;
+}
