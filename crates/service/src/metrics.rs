@@ -179,7 +179,7 @@ impl Metrics {
             channel_rejections: counter_vec(
                 r,
                 "ratebench_channel_rejections_total",
-                "Times a channel was left out of the fusion, by reason.",
+                "Times a channel went out of the fusion (stale: its timeout passed; estimator: rejected), each episode of consecutive windows once.",
                 &["channel", "reason"],
             )?,
             link_frames: counter_vec(

@@ -430,3 +430,45 @@ pub fn replay(
         .map(|d| d as u64);
     Ok(report)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_full_queue_drops_and_counts_instead_of_blocking() {
+        let dir = tempfile::tempdir().unwrap();
+        let settings = crate::testbench::settings(&[]);
+        let dropped = IntCounter::new("d", "d").unwrap();
+        let (rec, writer) = Recorder::create(
+            dir.path(),
+            &settings,
+            crate::testbench::BENCH,
+            Path::new("test.toml"),
+            Some("can0"),
+            16,
+            dropped.clone(),
+        )
+        .unwrap();
+        let chunk = vec![0xA5u8; 4096];
+        let n = 20_000u64;
+        let t0 = std::time::Instant::now();
+        for t in 0..n {
+            rec.serial(0, t, &chunk);
+        }
+        let send_time = t0.elapsed();
+        drop(rec);
+        let d = writer.finish().unwrap();
+        let written = std::fs::read_to_string(dir.path().join("serial-kvh.cap"))
+            .unwrap()
+            .lines()
+            .count() as u64;
+        // Nothing lost silently: every entry is either written or counted.
+        assert_eq!(written + d, n, "written {written}, dropped {d}");
+        assert_eq!(dropped.get(), d);
+        let meta = std::fs::read_to_string(dir.path().join("meta.toml")).unwrap();
+        assert!(meta.contains(&format!("dropped = {d}")), "{meta}");
+        // 80 MB of hex cannot be written as fast as it is offered: the sender did not wait.
+        assert!(d > 0, "no drop in {send_time:?}");
+    }
+}
