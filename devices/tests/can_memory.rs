@@ -609,3 +609,79 @@ async fn an_encoder_on_its_cyclic_timer_sends_without_sync_and_follows_0x6200() 
     assert_eq!(count(&heard, 0x185), 0);
     bench.shutdown().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stalled_drive_goes_silent_but_obeys_and_a_vanished_one_applies_no_torque() {
+    let (bench, mut m) = start().await;
+    m.nmt_start_all().await;
+    for word in [cw::SHUTDOWN, cw::ENABLE_OPERATION] {
+        m.syncs(
+            4,
+            Duration::from_millis(5),
+            Duration::from_millis(20),
+            |_| vec![rpdo1(word, 100)],
+        )
+        .await;
+    }
+    bench
+        .wait_until(Duration::from_secs(3), |s| s.commanded_torque_nm == 0.2)
+        .await
+        .expect("enabled with 0.2 N·m");
+    let drive = bench.faults().drive.clone().unwrap();
+    // Stalled: no heartbeat, no TPDO, yet the torque stays on (the dangerous case the service
+    // must catch by its heartbeat timeout) and a quick stop in the RPDO still works.
+    drive.stall(Duration::from_millis(800));
+    let frames = m
+        .syncs(
+            40,
+            Duration::from_millis(5),
+            Duration::from_millis(0),
+            |_| vec![rpdo1(cw::ENABLE_OPERATION, 100)],
+        )
+        .await;
+    for id in [0x181, 0x281, 0x701] {
+        assert_eq!(count(&frames, id), 0, "{id:#x} while stalled");
+    }
+    assert_eq!(bench.true_state().commanded_torque_nm, 0.2);
+    m.syncs(
+        4,
+        Duration::from_millis(5),
+        Duration::from_millis(0),
+        |_| vec![rpdo1(cw::QUICK_STOP, 100)],
+    )
+    .await;
+    let s = bench
+        .wait_until(Duration::from_secs(5), |s| {
+            s.drive_state == Some(DriveState::SwitchOnDisabled) && s.commanded_torque_nm == 0.0
+        })
+        .await
+        .expect("the quick stop acts while the drive is silent");
+    assert!(s.omega_rad_s.abs() < 0.05);
+    // Enabled again, then vanished: the power is gone, and so is the torque.
+    for word in [cw::DISABLE_VOLTAGE, cw::SHUTDOWN, cw::ENABLE_OPERATION] {
+        m.syncs(
+            4,
+            Duration::from_millis(5),
+            Duration::from_millis(20),
+            |_| vec![rpdo1(word, 100)],
+        )
+        .await;
+    }
+    bench
+        .wait_until(Duration::from_secs(3), |s| s.commanded_torque_nm == 0.2)
+        .await
+        .expect("enabled again after the stall");
+    drive.vanish(Duration::from_millis(300));
+    let s = bench
+        .wait_until(Duration::from_secs(3), |s| s.drive_state.is_none())
+        .await
+        .expect("vanished");
+    assert_eq!(s.commanded_torque_nm, 0.0);
+    let back = bench
+        .wait_until(Duration::from_secs(3), |s| s.drive_state.is_some())
+        .await
+        .expect("back");
+    assert_eq!(back.drive_state, Some(DriveState::SwitchOnDisabled));
+    assert_eq!(back.commanded_torque_nm, 0.0);
+    bench.shutdown().await;
+}
