@@ -37,6 +37,7 @@
 //! stopped_rate_rad_s = 0.002    # |rate| below this counts as stopped at shutdown, rad/s, > 0
 //! stop_timeout_s = 10.0         # longest controlled stop before the drive is disabled anyway, s
 //! csv_ki_per_s = 1.0            # CSV mode: integral correction of the velocity target, 1/s, >= 0
+//! angle_gain_per_s = 2.0        # move-to: rate correction per rad of angle error, 1/s, >= 0
 //!
 //! [service.drive]
 //! node = 1                      # CANopen node-ID of the CiA 402 drive, 1..=127
@@ -237,6 +238,8 @@ pub struct ControlConfig {
     pub stop_timeout_s: f64,
     /// CSV mode: gain of the integral correction added to the velocity target, 1/s.
     pub csv_ki_per_s: f64,
+    /// Move-to: rate correction per rad of angle error, 1/s.
+    pub angle_gain_per_s: f64,
 }
 
 impl Default for ControlConfig {
@@ -258,6 +261,7 @@ impl Default for ControlConfig {
             stopped_rate_rad_s: 0.002,
             stop_timeout_s: 10.0,
             csv_ki_per_s: 1.0,
+            angle_gain_per_s: 2.0,
         }
     }
 }
@@ -689,6 +693,7 @@ fn validate_control(c: &Checker<'_>, k: &ControlConfig) -> Result<(), ConfigErro
     c.positive("stopped_rate_rad_s", k.stopped_rate_rad_s)?;
     c.positive("stop_timeout_s", k.stop_timeout_s)?;
     c.non_negative("csv_ki_per_s", k.csv_ki_per_s)?;
+    c.non_negative("angle_gain_per_s", k.angle_gain_per_s)?;
     Ok(())
 }
 

@@ -4,6 +4,8 @@
 //! 1. the profile's setpoint (from [`ProfileRunner`]) is clamped to the rate limit and the
 //!    *reference* rate moves towards it no faster than the acceleration limit allows over the
 //!    elapsed time, so the reference never exceeds either limit;
+//!    In a move-to segment the rate setpoint is corrected by `angle_gain_per_s` times the angle
+//!    error (the profile's angle minus the angle integrated from the fused rate);
 //! 2. the acceleration feedforward is the profile's own acceleration where the reference follows
 //!    the profile, and the reference's slope where the limit holds it back;
 //! 3. torque mode (CST): `τ = J·a_ff + b·ω_ref + c·sign(ω_ref) + kp·e + ki·∫e`, with
@@ -128,8 +130,15 @@ impl Controller {
         } else {
             self.runner.setpoint(t)
         };
-        let target = if setpoint.rate.is_finite() {
-            setpoint.rate.clamp(-c.max_rate_rad_s, c.max_rate_rad_s)
+        // A move-to segment also gives an angle: its error, on the angle integrated from the
+        // fused rate, corrects the rate setpoint, so the move ends on the angle.
+        let correction = match setpoint.angle {
+            Some(a) if a.is_finite() => c.angle_gain_per_s * (a - self.angle),
+            _ => 0.0,
+        };
+        let wanted_rate = setpoint.rate + correction;
+        let target = if wanted_rate.is_finite() {
+            wanted_rate.clamp(-c.max_rate_rad_s, c.max_rate_rad_s)
         } else {
             0.0
         };
@@ -347,6 +356,42 @@ mod tests {
             w = 0.99 * cmd.velocity_rad_s;
         }
         assert!((w - 0.5).abs() < 2e-3, "{w}");
+    }
+
+    #[test]
+    fn a_move_ends_on_its_angle_despite_a_rate_offset() {
+        // A drive whose velocity loop runs 5 % slow, no integral correction of the rate: the
+        // angle term alone makes up for it.
+        let end_angle = |angle_gain_per_s: f64| {
+            let c = ControlConfig {
+                csv_ki_per_s: 0.0,
+                angle_gain_per_s,
+                ..cfg()
+            };
+            let profile = Profile {
+                unit: Default::default(),
+                repeat: false,
+                segments: vec![Segment::MoveTo {
+                    angle: 1.0,
+                    max_rate: 0.5,
+                    accel: 0.4,
+                }],
+            };
+            let mut ctl = Controller::new(c, DriveMode::Csv, profile, 0.0, 0.0);
+            let (mut w, mut angle) = (0.0, 0.0);
+            let dt = c.period_s();
+            for k in 0..5000 {
+                let cmd = ctl.step(k as f64 * dt, Some(w));
+                w = 0.95 * cmd.velocity_rad_s;
+                angle += w * dt;
+            }
+            angle
+        };
+        let without = end_angle(0.0);
+        let with = end_angle(2.0);
+        assert!((without - 0.95).abs() < 0.01, "{without}");
+        assert!((with - 1.0).abs() < 0.01, "{with}");
+        assert!((with - 1.0).abs() < 0.2 * (without - 1.0).abs());
     }
 
     fn segment() -> impl Strategy<Value = Segment> {

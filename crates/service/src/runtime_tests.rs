@@ -480,6 +480,17 @@ async fn http_api_metrics_status_profile_stop() {
         svc.metric("ratebench_quick_stops_total{reason=\"operator\"}"),
         1.0
     );
+    let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
+    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(v["quick_stop"], "operator");
+    // A new profile releases the quick stop (no trigger holds) and the drive comes back.
+    let (code, _) = http(svc.addr, "POST", "/profile", Some(profile), None).await;
+    assert_eq!(code, 202);
+    sleep(Duration::from_millis(300)).await;
+    let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
+    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert!(v["quick_stop"].is_null(), "{v}");
+    assert_eq!(v["drive_state"], "operation_enabled", "{v}");
     let report = svc.shutdown().await;
     assert!(report.drive_disabled);
 }
