@@ -174,8 +174,8 @@ pub struct SystemOptions {
     pub seed: u64,
     /// Where the CANopen nodes go (default: as the profile says: slcan over a pty).
     pub can: CanBusChoice,
-    /// TOML merged into the `[service]` table (on top of `DEFAULT_SERVICE`).
-    pub service: String,
+    /// TOML documents merged into the `[service]` table, in order (on top of `DEFAULT_SERVICE`).
+    pub service: Vec<String>,
     /// Record into this folder.
     pub record: Option<PathBuf>,
     /// The address to bind the API to (port 0: any free port).
@@ -183,21 +183,31 @@ pub struct SystemOptions {
 }
 
 impl SystemOptions {
-    /// The defaults with `seed`: slcan over a pty, [`TEST_TIMEOUTS`], loopback.
+    /// The defaults with `seed`: slcan over a pty (as the profile says), [`TEST_TIMEOUTS`],
+    /// loopback.
+    ///
+    /// `RATEBENCH_SYSTEM_CAN=memory` puts the nodes on an in-memory bus instead (no slcan
+    /// adapter, no pty): a diagnostic, to tell a fault of the slcan path from one of the rest.
     pub fn new(seed: u64) -> Self {
+        let can = match std::env::var("RATEBENCH_SYSTEM_CAN").as_deref() {
+            Ok("memory") => CanBusChoice::Memory(ratebench_link::MemoryBus::new(
+                "system-test",
+                ratebench_devices::MEMORY_BUS_CAPACITY,
+            )),
+            _ => CanBusChoice::FromConfig,
+        };
         SystemOptions {
             seed,
-            can: CanBusChoice::FromConfig,
-            service: TEST_TIMEOUTS.to_string(),
+            can,
+            service: vec![TEST_TIMEOUTS.to_string()],
             record: None,
             bind: SocketAddr::from(([127, 0, 0, 1], 0)),
         }
     }
 
-    /// Adds TOML to the `[service]` overrides (later keys win).
+    /// Adds a TOML document to the `[service]` overrides (its keys win over earlier ones).
     pub fn service(mut self, toml: &str) -> Self {
-        self.service.push('\n');
-        self.service.push_str(toml);
+        self.service.push(toml.to_string());
         self
     }
 }
@@ -353,11 +363,12 @@ impl System {
         let mut service: toml::Table = ratebench_service::virtual_bench::DEFAULT_SERVICE
             .parse()
             .map_err(|e| HarnessError::Config(format!("DEFAULT_SERVICE: {e}")))?;
-        let over: toml::Table = options
-            .service
-            .parse()
-            .map_err(|e| HarnessError::Config(format!("service overrides: {e}")))?;
-        merge(&mut service, &over);
+        for text in &options.service {
+            let over: toml::Table = text
+                .parse()
+                .map_err(|e| HarnessError::Config(format!("service overrides {text:?}: {e}")))?;
+            merge(&mut service, &over);
+        }
         let v = ratebench_service::virtual_bench::start_virtual(&path, Some(service), options.can)
             .await?;
         let settings = v.settings;
@@ -1009,3 +1020,79 @@ fn solve3(mut m: [[f64; 3]; 3], mut v: [f64; 3]) -> [f64; 3] {
 
 /// Degrees per second in rad/s.
 pub const DEG_PER_S: f64 = std::f64::consts::PI / 180.0;
+
+// --- the ratebench executable -----------------------------------------------------------------
+
+/// The `ratebench` executable, for the tests that run the command itself.
+///
+/// `RATEBENCH_BIN` names it, if set. Otherwise `cargo build -p ratebench --bin ratebench
+/// --message-format=json` (with the `cargo` that runs the tests, `$CARGO`) builds it, or finds
+/// it up to date in about a second, and its artifact message gives its path: whatever the
+/// target folder and the profile, the test never runs a stale binary. Only when `$CARGO` is not
+/// set (a test binary run by hand) does it fall back to `ratebench` beside the test executable's
+/// folder (`target/<profile>/ratebench` next to `target/<profile>/deps/<test>`), if it is there.
+pub fn ratebench_binary() -> Result<PathBuf, HarnessError> {
+    if let Some(p) = std::env::var_os("RATEBENCH_BIN") {
+        return Ok(PathBuf::from(p));
+    }
+    let Some(cargo) = std::env::var_os("CARGO") else {
+        let beside = std::env::current_exe()
+            .ok()
+            .and_then(|e| Some(e.parent()?.parent()?.join("ratebench")))
+            .filter(|p| p.is_file());
+        return beside.ok_or_else(|| {
+            HarnessError::Config(
+                "no ratebench executable: set RATEBENCH_BIN, or run the tests with cargo".into(),
+            )
+        });
+    };
+    let out = std::process::Command::new(cargo)
+        .args([
+            "build",
+            "-p",
+            "ratebench",
+            "--bin",
+            "ratebench",
+            "--message-format=json",
+        ])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .map_err(io("running cargo build -p ratebench"))?;
+    if !out.status.success() {
+        return Err(HarnessError::Config(format!(
+            "cargo build -p ratebench failed ({}): {}",
+            out.status,
+            String::from_utf8_lossy(&out.stderr)
+        )));
+    }
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|m| m["reason"] == "compiler-artifact" && m["target"]["name"] == "ratebench")
+        .find_map(|m| m["executable"].as_str().map(PathBuf::from))
+        .ok_or_else(|| {
+            HarnessError::Config("cargo build -p ratebench reported no executable".into())
+        })
+}
+
+/// A free TCP port on loopback (bound and released: another process could take it in between,
+/// which on a test machine it does not).
+pub fn free_port() -> Result<u16, HarnessError> {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").map_err(io("binding 127.0.0.1:0"))?;
+    Ok(l.local_addr().map_err(io("the listener's address"))?.port())
+}
+
+/// The `[service]` table the harness runs with ([`ratebench_service::virtual_bench::DEFAULT_SERVICE`]
+/// with `overrides` merged in), as TOML text under a `[service]` header, for a `--config` file.
+pub fn service_section(overrides: &str) -> Result<String, HarnessError> {
+    let mut service: toml::Table = ratebench_service::virtual_bench::DEFAULT_SERVICE
+        .parse()
+        .map_err(|e| HarnessError::Config(format!("DEFAULT_SERVICE: {e}")))?;
+    let over: toml::Table = overrides
+        .parse()
+        .map_err(|e| HarnessError::Config(format!("service overrides: {e}")))?;
+    merge(&mut service, &over);
+    let mut top = toml::Table::new();
+    top.insert("service".into(), service.into());
+    toml::to_string(&top).map_err(|e| HarnessError::Config(e.to_string()))
+}

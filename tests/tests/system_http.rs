@@ -1,0 +1,349 @@
+//! The HTTP side of `ratebench run --virtual`, over real TCP: `/metrics` in the Prometheus text
+//! format (checked with `promtool check metrics`, the reference tool), `/status`, `/profile`,
+//! `/stop`, and the access rules: loopback only without a token, a token required elsewhere,
+//! refused requests answered 401 and counted.
+
+use std::time::Duration;
+
+use ratebench_service::ServiceError;
+use ratebench_system_tests::{
+    DEG_PER_S, HarnessError, System, SystemOptions, exclusive, find_tool, http,
+};
+
+const PROMTOOL_INSTALL: &str = "apt-get install -y --no-install-recommends prometheus";
+
+async fn running(options: SystemOptions) -> System {
+    let sys = System::start(options)
+        .await
+        .expect("start the service on the virtual bench");
+    let running = sys
+        .wait_running(Duration::from_secs(15))
+        .await
+        .expect("GET /status");
+    assert!(
+        running.is_ok(),
+        "the service never enabled the drive: {running:?}"
+    );
+    sys
+}
+
+/// A live scrape, after the table has moved, passes `promtool check metrics` (no errors, no
+/// lint warnings), carries every family the service documents with its type, and the values
+/// agree with `/status`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn metrics_scrape_passes_promtool_and_agrees_with_status() {
+    let test = "metrics_scrape_passes_promtool_and_agrees_with_status";
+    let _x = exclusive().await;
+    let sys = running(SystemOptions::new(41)).await;
+    sys.post_profile(r#"{"unit":"deg","segment":[{"kind":"constant","rate":10.0}]}"#)
+        .await
+        .expect("POST /profile");
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let raw = sys.get("/metrics").await.expect("GET /metrics");
+    // /status and /metrics are two reads of a state that changes every 10 ms: a channel on the
+    // edge (the accelerometers at low rates) may change in between; it is compared where the
+    // reads before and after the scrape agree.
+    let status = sys.status().await.expect("status");
+    let scrape = sys.scrape().await.expect("scrape");
+    let status_after = sys.status().await.expect("status");
+    sys.stop(Duration::from_secs(15)).await.expect("stop");
+
+    assert_eq!(raw.status, 200);
+    assert!(
+        raw.header("content-type")
+            .is_some_and(|c| c.starts_with("text/plain") && c.contains("version=0.0.4")),
+        "content type {:?}",
+        raw.header("content-type")
+    );
+    for (name, kind) in [
+        ("ratebench_rate_radians_per_second", "gauge"),
+        ("ratebench_rate_uncertainty_radians_per_second", "gauge"),
+        ("ratebench_channel_weight_ratio", "gauge"),
+        ("ratebench_channel_state", "gauge"),
+        ("ratebench_link_frames_total", "counter"),
+        ("ratebench_link_crc_errors_total", "counter"),
+        ("ratebench_quick_stops_total", "counter"),
+        ("ratebench_control_loop_period_seconds", "histogram"),
+        ("ratebench_control_compute_seconds", "histogram"),
+        ("ratebench_control_deadline_misses_total", "counter"),
+        ("ratebench_http_requests_rejected_total", "counter"),
+    ] {
+        assert_eq!(
+            scrape.types.get(name).map(String::as_str),
+            Some(kind),
+            "# TYPE of {name}"
+        );
+    }
+    // Histogram buckets from 10 µs.
+    assert!(
+        scrape
+            .get(
+                "ratebench_control_compute_seconds_bucket",
+                &[("le", "0.00001")]
+            )
+            .is_some(),
+        "no 10 µs bucket"
+    );
+    // Frames flowed on both links.
+    for link in ["kvh", "can0"] {
+        let n = scrape
+            .get("ratebench_link_frames_total", &[("link", link)])
+            .unwrap_or(0.0);
+        assert!(n > 500.0, "{link}: {n} frames after > 1 s");
+    }
+    // The fused rate (gauge, rad/s) is the table's 10 °/s, as /status says (both are the
+    // estimator's latest window: within the rate's 1e-3 rad/s of tracking error).
+    let rate = scrape
+        .get("ratebench_rate_radians_per_second", &[])
+        .unwrap_or(f64::NAN);
+    let status_rate = status["rate_rad_s"].as_f64().unwrap_or(f64::NAN);
+    assert!(
+        (rate - 10.0 * DEG_PER_S).abs() < 2e-3 && (status_rate - 10.0 * DEG_PER_S).abs() < 2e-3,
+        "metric {rate}, /status {status_rate}, expected 10 °/s = {}",
+        10.0 * DEG_PER_S
+    );
+    // One state per channel.
+    for ch in ["gyro", "tangential", "centripetal", "encoder"] {
+        let ones = scrape.sum("ratebench_channel_state", &[("channel", ch)]);
+        assert_eq!(ones, 1.0, "{ch}: {ones} states set");
+        let st = status["channels"][ch]["state"].as_str().unwrap_or("?");
+        if status_after["channels"][ch]["state"] != st {
+            continue;
+        }
+        assert_eq!(
+            scrape.get("ratebench_channel_state", &[("channel", ch), ("state", st)]),
+            Some(1.0),
+            "{ch}: /status says {st}"
+        );
+    }
+    assert_eq!(
+        scrape.get("ratebench_drive_state", &[("state", "operation_enabled")]),
+        Some(1.0)
+    );
+
+    let Some(promtool) = find_tool(test, "promtool", PROMTOOL_INSTALL) else {
+        return;
+    };
+    let mut child = tokio::process::Command::new(&promtool)
+        .args(["check", "metrics"])
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| panic!("cannot run {}: {e}", promtool.display()));
+    {
+        use tokio::io::AsyncWriteExt;
+        let mut stdin = child.stdin.take().expect("stdin was piped");
+        stdin
+            .write_all(raw.body.as_bytes())
+            .await
+            .expect("feeding promtool");
+    }
+    let out = child.wait_with_output().await.expect("promtool's output");
+    let said = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        out.status.success() && said.trim().is_empty(),
+        "promtool check metrics ({}):\n{said}",
+        out.status
+    );
+}
+
+/// `/status` over HTTP describes the run; `POST /profile` changes it (and a bad one is refused
+/// with 400 and counted, the run unchanged); `POST /stop` ramps the table to rest.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn status_profile_and_stop_over_http() {
+    let _x = exclusive().await;
+    let sys = running(SystemOptions::new(42)).await;
+    let s = sys.status().await.expect("status");
+    for key in [
+        "rate_rad_s",
+        "uncertainty_rad_s",
+        "reference_rad_s",
+        "channels",
+        "drive_state",
+        "profile",
+        "quick_stop",
+        "armed",
+        "stopping",
+    ] {
+        assert!(s.get(key).is_some(), "/status has no {key}: {s}");
+    }
+    assert!(
+        s["uncertainty_rad_s"]
+            .as_f64()
+            .is_some_and(|u| u > 0.0 && u < 1e-3),
+        "{s}"
+    );
+
+    let accepted = sys
+        .post(
+            "/profile",
+            r#"{"unit":"deg","segment":[{"kind":"ramp","rate":5.0,"accel":50.0,"duration":30.0}]}"#,
+        )
+        .await
+        .expect("POST /profile");
+    assert_eq!(accepted.status, 202, "{}", accepted.body);
+    let at_rate = sys
+        .wait_status(Duration::from_secs(5), |s| {
+            s["profile"]["segment"][0]["kind"] == "ramp"
+                && s["reference_rad_s"]
+                    .as_f64()
+                    .is_some_and(|r| (r - 5.0 * DEG_PER_S).abs() < 1e-9)
+                && s["rate_rad_s"]
+                    .as_f64()
+                    .is_some_and(|r| (r - 5.0 * DEG_PER_S).abs() < 2e-3)
+        })
+        .await
+        .expect("status");
+    assert!(at_rate.is_some(), "/status never showed the ramp's 5 °/s");
+
+    // Refused: not JSON, an unknown segment kind, a bad value.
+    for (body, what) in [
+        ("{not json", "malformed JSON"),
+        (
+            r#"{"segment":[{"kind":"spin","rate":1.0}]}"#,
+            "unknown kind",
+        ),
+        (
+            r#"{"segment":[{"kind":"sinusoid","amplitude":1.0,"frequency_hz":-2.0}]}"#,
+            "negative frequency",
+        ),
+    ] {
+        let r = sys.post("/profile", body).await.expect("POST /profile");
+        assert_eq!(r.status, 400, "{what}: {} {}", r.status, r.body);
+        assert!(!r.body.trim().is_empty(), "{what}: a 400 without a reason");
+    }
+    let scrape = sys.scrape().await.expect("scrape");
+    assert_eq!(
+        scrape.get(
+            "ratebench_http_requests_rejected_total",
+            &[("reason", "bad_request")]
+        ),
+        Some(3.0)
+    );
+    let s = sys.status().await.expect("status");
+    assert_eq!(
+        s["profile"]["segment"][0]["kind"], "ramp",
+        "a refused profile replaced the running one: {s}"
+    );
+
+    let r = sys.post("/stop", "").await.expect("POST /stop");
+    assert_eq!(r.status, 202, "{}", r.body);
+    let rest = sys
+        .wait_status(Duration::from_secs(5), |s| {
+            s["reference_rad_s"] == 0.0 && s["rate_rad_s"].as_f64().is_some_and(|r| r.abs() < 1e-3)
+        })
+        .await
+        .expect("status");
+    let stopped = sys.stop(Duration::from_secs(15)).await.expect("stop");
+    assert!(rest.is_some(), "POST /stop did not bring the table to rest");
+    assert!(
+        stopped.last.omega_rad_s.abs() < 3e-3,
+        "the table at {} rad/s at the end",
+        stopped.last.omega_rad_s
+    );
+    assert_eq!(stopped.report.quick_stops, 0);
+}
+
+/// Off loopback without a token the service does not start: the configuration is refused
+/// (`service.token`) and, given a non-loopback listener anyway, `run` refuses it and nothing
+/// answers on it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn non_loopback_without_a_token_refuses_to_start() {
+    let _x = exclusive().await;
+    let by_config = System::start(SystemOptions::new(43).service("listen = \"0.0.0.0:0\"")).await;
+    match by_config {
+        Err(HarnessError::Service(ServiceError::Config(e))) => {
+            let msg = e.to_string();
+            assert!(msg.contains("service.token"), "{msg}");
+        }
+        Err(other) => panic!("expected a refusal naming service.token, got {other}"),
+        Ok(_) => panic!("the service accepted listen = 0.0.0.0 without a token"),
+    }
+
+    let mut options = SystemOptions::new(43);
+    options.bind = std::net::SocketAddr::from(([0, 0, 0, 0], 0));
+    let sys = System::start(options).await.expect("start");
+    let addr = sys.addr;
+    let mut ended = false;
+    for _ in 0..100 {
+        if sys.service_ended() {
+            ended = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let answer = http(addr, "GET", "/status", None, None).await;
+    let result = sys.stop(Duration::from_secs(5)).await;
+    assert!(
+        ended,
+        "the service is still running on a non-loopback listener without a token"
+    );
+    match result {
+        Err(HarnessError::Service(e)) => {
+            assert!(e.to_string().contains("service.token"), "{e}");
+        }
+        other => panic!("expected a refusal naming service.token, got {other:?}"),
+    }
+    assert!(
+        answer.is_err(),
+        "something answered on {addr}: {:?}",
+        answer.map(|r| r.status)
+    );
+}
+
+/// Bound to every interface with a token: a request without it, or with a wrong one, gets 401
+/// (with `WWW-Authenticate: Bearer`) and is counted in
+/// `ratebench_http_requests_rejected_total{reason="unauthorized"}`; with it, the API answers.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn with_a_token_requests_without_it_get_401_and_are_counted() {
+    let _x = exclusive().await;
+    let token = "s3cret-system-test";
+    let mut options = SystemOptions::new(44).service(&format!("token = \"{token}\""));
+    options.bind = std::net::SocketAddr::from(([0, 0, 0, 0], 0));
+    let sys = System::start(options).await.expect("start");
+    let addr = sys.addr;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    assert!(!sys.service_ended(), "the service ended with a token set");
+    let none = http(addr, "GET", "/status", None, None).await.expect("GET");
+    let wrong = http(addr, "GET", "/metrics", Some("not-the-token"), None)
+        .await
+        .expect("GET");
+    let post = http(addr, "POST", "/stop", None, Some(""))
+        .await
+        .expect("POST");
+    let ok = http(addr, "GET", "/status", Some(token), None)
+        .await
+        .expect("GET");
+    let metrics = http(addr, "GET", "/metrics", Some(token), None)
+        .await
+        .expect("GET");
+    let stopped = sys.stop(Duration::from_secs(15)).await.expect("stop");
+    for (r, what) in [
+        (&none, "no token"),
+        (&wrong, "wrong token"),
+        (&post, "POST without"),
+    ] {
+        assert_eq!(r.status, 401, "{what}: {} {}", r.status, r.body);
+        assert_eq!(r.header("www-authenticate"), Some("Bearer"), "{what}");
+    }
+    assert_eq!(ok.status, 200, "{}", ok.body);
+    assert!(ok.json().is_ok(), "{}", ok.body);
+    assert_eq!(metrics.status, 200);
+    let scrape = ratebench_system_tests::Scrape::parse(&metrics.body).expect("parse");
+    assert_eq!(
+        scrape.get(
+            "ratebench_http_requests_rejected_total",
+            &[("reason", "unauthorized")]
+        ),
+        Some(3.0),
+        "{}",
+        metrics.body
+    );
+    // The refused POST /stop did nothing.
+    assert_eq!(stopped.report.quick_stops, 0);
+}
