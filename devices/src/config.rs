@@ -214,8 +214,9 @@ impl DriveMode {
 /// quick_stop_torque_nm = 1.0        # braking torque of the quick stop ramp, N·m, >= 0 (0: the
 ///                                   # torque is cut at once and the table coasts)
 /// quick_stop_rate_rad_s = 0.005     # |ω| below which the quick stop is done, rad/s, > 0
-/// csv_kp_nm_s_per_rad = 0.5         # CSV velocity loop: N·m per rad/s of error, >= 0
-/// csv_ki_nm_per_rad = 5.0           # CSV velocity loop: N·m per rad of integrated error, >= 0
+/// csv_kp_nm_s_per_rad = 5.0         # CSV velocity loop: N·m per rad/s of error, >= 0
+/// csv_ki_nm_per_rad = 20.0          # CSV velocity loop: N·m per rad of integrated error, >= 0
+///                                   # (with J = 0.5 kg·m²: 10 rad/s, damping 0.8)
 /// transmission = 1                  # TPDO1 and TPDO2 after every n-th SYNC, 1..=240
 /// heartbeat_ms = 100                # producer heartbeat time, ms (0: none)
 /// rpdo1 = [0x60400010, 0x60710010, 0x60600008]   # RPDO1 mapping
@@ -275,8 +276,8 @@ impl Default for DriveNodeConfig {
             quick_stop_option: QuickStopOption::StopThenDisable,
             quick_stop_torque_nm: 1.0,
             quick_stop_rate_rad_s: 0.005,
-            csv_kp_nm_s_per_rad: 0.5,
-            csv_ki_nm_per_rad: 5.0,
+            csv_kp_nm_s_per_rad: 5.0,
+            csv_ki_nm_per_rad: 20.0,
             transmission: 1,
             heartbeat_ms: 100,
             rpdo1: cia402::DEFAULT_RPDO1.to_vec(),

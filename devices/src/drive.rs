@@ -411,7 +411,7 @@ mod tests {
         c.set_mode(9);
         c.command.target_velocity = 1000; // 1 rad/s
         let t = c.output_torque(0.0, 1e-3);
-        assert!((t - (0.5 + 5.0 * 1e-3)).abs() < 1e-12, "{t}");
+        assert!((t - (5.0 + 20.0 * 1e-3)).abs() < 1e-12, "{t}");
         c.set_mode(3);
         assert_eq!(c.refused_modes, 1);
         assert_eq!(c.mode, 9);

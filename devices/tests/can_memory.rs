@@ -541,9 +541,9 @@ async fn in_csv_mode_the_drive_closes_its_velocity_loop_on_the_plant() {
         )
         .await;
     }
-    let s = bench
+    bench
         .wait_until(Duration::from_secs(8), |s| {
-            (s.omega_rad_s - 0.2).abs() < 0.01
+            (s.omega_rad_s - 0.2).abs() < 0.005
         })
         .await
         .unwrap_or_else(|| {
@@ -552,6 +552,10 @@ async fn in_csv_mode_the_drive_closes_its_velocity_loop_on_the_plant() {
                 bench.true_state()
             )
         });
+    // Settled (the default gains damp the loop at 0.8): it stays there.
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let s = bench.true_state();
+    assert!((s.omega_rad_s - 0.2).abs() < 0.01, "{s:?}");
     assert_eq!(s.drive_state, Some(DriveState::OperationEnabled));
     // TPDO2 reports the velocity in the drive's units (1000 per rad/s).
     let frames = m
@@ -567,7 +571,7 @@ async fn in_csv_mode_the_drive_closes_its_velocity_loop_on_the_plant() {
     let mut fb = DriveFeedback::default();
     fb.apply(&t2, &t2.unpack(f).unwrap());
     assert!(
-        (fb.velocity - 200).abs() <= 15,
+        (fb.velocity - 200).abs() <= 10,
         "velocity actual {}",
         fb.velocity
     );

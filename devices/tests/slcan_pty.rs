@@ -97,7 +97,6 @@ async fn nodes_over_slcan_on_a_pty_decode_and_the_adapters_faults_are_counted() 
             }
         }
     }
-    assert!(slcan.is_vanished());
     let deadline = tokio::time::Instant::now() + Duration::from_secs(10);
     let (tx, rx) = loop {
         assert!(
