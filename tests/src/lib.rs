@@ -332,6 +332,9 @@ pub struct Stopped {
     pub bus: Vec<BusFrame>,
     /// The true state after the service returned.
     pub last: TrueState,
+    /// The folder of the bench's configuration files (a recording names it as its source):
+    /// removed when this is dropped.
+    pub config_dir: tempfile::TempDir,
 }
 
 static EXCLUSIVE: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
@@ -474,6 +477,7 @@ impl System {
             truth,
             bus,
             last,
+            config_dir: self._files,
         })
     }
 
