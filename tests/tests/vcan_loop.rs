@@ -1,0 +1,94 @@
+//! The closed loop of `ratebench run --virtual` with the virtual bench's CANopen nodes (encoder,
+//! accelerometer, drive) on a real SocketCAN interface, and the service's CAN link on it through
+//! socketcan's tokio socket: 10 °/s for a short time, the true rate within the bounds of
+//! `system_loop.rs` (whose module docs derive them: the cogging's ~4e-4 rad/s against the
+//! loop's gain; the transport, SocketCAN instead of slcan over a pty, only shortens the delay).
+//!
+//! Needs a vcan interface, so it is `#[ignore]`d by default; name it in `RATEBENCH_VCAN_IF`:
+//!
+//! ```text
+//! sudo modprobe vcan && sudo ip link add dev vcan0 type vcan && sudo ip link set up vcan0
+//! RATEBENCH_VCAN_IF=vcan0 cargo test -p ratebench-system-tests --test vcan_loop -- --ignored
+//! ```
+//!
+//! With `--ignored` but without `RATEBENCH_VCAN_IF` it prints `SKIPPED: ...` and returns, unless
+//! `RATEBENCH_REQUIRE_TOOLS=1`, which makes that a failure (CI and the VM runner set it).
+//!
+//! What the binary needs where it runs (`tests/vcan/run.sh`'s VM): the vcan interface, loopback
+//! up (the API listens on 127.0.0.1), a writable temporary folder (`TMPDIR`, for the bench's
+//! files, which are compiled in, and the IMU's pty link) and ptys (`/dev/ptmx` with devpts
+//! mounted on `/dev/pts`: the KVH IMU is on a pty). No ratebench executable, no source tree.
+//!
+//! The bench's nodes use CANopen identifiers of node-IDs 1, 5 and 6 (NMT 0x000, SYNC 0x080,
+//! PDOs 0x181..0x286, EMCY 0x081..0x086, heartbeats 0x701..0x706): run it alone on its
+//! interface (`--test-threads=1`, one binary at a time, as the VM runner does), not beside
+//! another CANopen master.
+
+use std::time::{Duration, Instant};
+
+use ratebench_devices::CanBusChoice;
+use ratebench_system_tests::{DEG_PER_S, System, SystemOptions, exclusive, mean_rms, skip_or_fail};
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "needs a vcan interface: set RATEBENCH_VCAN_IF, run with --ignored"]
+async fn vcan_closed_loop_tracks_10_deg_per_s() {
+    let test = "vcan_closed_loop_tracks_10_deg_per_s";
+    let ifname = match std::env::var("RATEBENCH_VCAN_IF") {
+        Ok(name) if !name.trim().is_empty() => name.trim().to_owned(),
+        _ => {
+            skip_or_fail(
+                test,
+                "RATEBENCH_VCAN_IF is not set (name a vcan interface, e.g. vcan0)",
+            );
+            return;
+        }
+    };
+    let _x = exclusive().await;
+    let mut options = SystemOptions::new(71);
+    options.can = CanBusChoice::Socketcan(ifname.clone());
+    let sys = System::start(options)
+        .await
+        .unwrap_or_else(|e| panic!("start the service with the nodes on {ifname}: {e}"));
+    let running = sys
+        .wait_running(Duration::from_secs(20))
+        .await
+        .expect("GET /status");
+    assert!(
+        running.is_ok(),
+        "the service never enabled the drive over {ifname}: {running:?}"
+    );
+    sys.post_profile(r#"{"unit":"deg","segment":[{"kind":"constant","rate":10.0}]}"#)
+        .await
+        .expect("POST /profile");
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let from = Instant::now();
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let got = sys.truth.between(from, Instant::now());
+    let scrape = sys.scrape().await.expect("scrape");
+    let stopped = sys.stop(Duration::from_secs(20)).await.expect("stop");
+
+    assert!(got.len() > 300, "only {} true states in 1 s", got.len());
+    let can_frames = scrape
+        .get("ratebench_link_frames_total", &[("link", "can0")])
+        .unwrap_or(0.0);
+    // SYNC at 250 Hz: each of the 3 nodes answers every SYNC; > 2 s of it.
+    assert!(
+        can_frames > 1000.0,
+        "{can_frames} CAN frames received over {ifname}"
+    );
+    let target = 10.0 * DEG_PER_S;
+    let rates: Vec<f64> = got.iter().map(|s| s.state.omega_rad_s).collect();
+    let (mean, rms) = mean_rms(&rates, target);
+    println!(
+        "vcan {ifname}: 10 deg/s, mean error {:.3e} rad/s, rms {rms:.3e} rad/s over {} steps, {can_frames} CAN frames",
+        mean - target,
+        got.len()
+    );
+    assert_eq!(scrape.sum("ratebench_quick_stops_total", &[]), 0.0);
+    assert!(
+        (mean - target).abs() < 1e-3 && rms < 2e-3,
+        "10 °/s over {ifname}: mean error {:.3e} rad/s (bound 1e-3), RMS {rms:.3e} rad/s (bound 2e-3)",
+        mean - target
+    );
+    assert!(stopped.report.drive_disabled, "{:?}", stopped.report);
+}
