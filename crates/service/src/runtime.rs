@@ -5,7 +5,8 @@
 //!   EMCYs. A link that fails or ends is reopened with exponential back-off (50 ms doubling to
 //!   2 s), counted in `ratebench_link_reconnects_total`.
 //! - the estimator, on `tokio::time::interval` at its rate (`MissedTickBehavior::Skip`): each
-//!   tick takes the window `[now − window_s, now)` of the fresh channels and estimates it.
+//!   tick takes the window `[now − window_s, now)` of the fresh channels and estimates it on
+//!   tokio's blocking pool (so a slow window does not hold up the link readers).
 //! - the control loop, at its rate: the supervisor, the controller and the drive writer, one
 //!   cycle each period. With `timing = "thread"` (the default) it runs on a dedicated OS thread
 //!   that sleeps to absolute deadlines (`std::thread::sleep`, hrtimer-backed on Linux; a cycle
@@ -1125,9 +1126,24 @@ async fn estimator_task(
         if t_end < window_us {
             continue;
         }
-        let t0 = std::time::Instant::now();
-        let est = estimator.estimate(seconds(t_start), seconds(t_end), &rows);
-        m.estimator_compute.observe(t0.elapsed().as_secs_f64());
+        // On the blocking pool, so a slow window never holds up the link readers; a panicking
+        // estimator ends the estimates, and the supervisor stops the drive.
+        let job = tokio::task::spawn_blocking(move || {
+            let t0 = std::time::Instant::now();
+            let est = estimator.estimate(seconds(t_start), seconds(t_end), &rows);
+            (estimator, est, t0.elapsed().as_secs_f64())
+        });
+        let est = match job.await {
+            Ok((back, est, compute)) => {
+                estimator = back;
+                m.estimator_compute.observe(compute);
+                est
+            }
+            Err(e) => {
+                tracing::error!("the estimator failed: {e}; no more estimates");
+                return;
+            }
+        };
         seq += 1;
         let mut views = [ChannelStatusView {
             state: ChannelState::Missing,

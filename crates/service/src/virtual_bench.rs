@@ -12,9 +12,12 @@
 //! The control defaults are sized for the bench's table (`J` = 0.5 kg·m², `devices/bench.toml`):
 //! the estimator works on 10 ms windows back to back (100 Hz), so the fused rate lags the truth
 //! by about 10 ms on average (half a window plus half an update period); a crossover of
-//! 15 rad/s keeps that lag to ~9° of phase. Hence `kp = J·15 ≈ 7.5 N·m/(rad/s)`,
-//! `ki ≈ kp·15/4.5 ≈ 25 N·m/rad`, the inertia as acceleration feedforward, and the bench's
-//! viscous and Coulomb friction as friction feedforward.
+//! 15 rad/s keeps that lag to ~9° of phase. Hence `kp = J·15 ≈ 7.5 N·m/(rad/s)`, the inertia as
+//! acceleration feedforward and the bench's friction as friction feedforward. The integral gain
+//! (60 N·m/rad) was chosen on the virtual bench by running 0.01 °/s and 10 °/s for 8 s each
+//! (true rate sampled every 0.5 s): 25 N·m/rad left the table stuck for 4 s at 0.01 °/s,
+//! 60 tracked it within ±20 % (±0.002 °/s) from the first second, 120 went into a stick-slip
+//! limit cycle with kp = 7.5.
 
 use std::path::{Path, PathBuf};
 
@@ -31,7 +34,19 @@ pub const WINDOW_S: f64 = 0.01;
 
 /// The `[service]` used with the virtual bench when none is given (links are added from the
 /// bench).
+///
+/// The timeouts are wider than a real bench's would be (150 ms instead of 50 ms): the virtual
+/// bench shares the machine with the service, and on a loaded developer machine or CI runner a
+/// debug build's tasks are sometimes held up for tens of milliseconds.
 pub const DEFAULT_SERVICE: &str = r#"
+heartbeat_timeout_s = 0.5
+
+[channel_timeout_s]
+gyro = 0.15
+tangential = 0.15
+centripetal = 0.15
+encoder = 0.15
+
 [estimator]
 method = "ml"
 rate_hz = 100.0             # = 1 / window: windows back to back
@@ -40,16 +55,16 @@ rate_hz = 100.0             # = 1 / window: windows back to back
 rate_hz = 1000.0
 timing = "thread"
 kp_nm_per_rad_s = 7.5       # J·ωc with J = 0.5 kg·m², ωc = 15 rad/s
-ki_nm_per_rad = 25.0
+ki_nm_per_rad = 60.0        # stiff enough to break stiction within ~0.5 s at 0.01 °/s
 inertia_kg_m2 = 0.5         # acceleration feedforward
 viscous_ff_nm_s = 0.02      # the bench's bearing friction
-coulomb_ff_nm = 0.04
+coulomb_ff_nm = 0.06        # its breakaway torque (sliding: 0.04; the integral takes the rest)
 max_rate_rad_s = 10.0
 max_accel_rad_s2 = 5.0
 max_torque_nm = 6.0
 trip_rate_rad_s = 12.0
 max_uncertainty_rad_s = 0.01
-estimate_timeout_s = 0.05
+estimate_timeout_s = 0.15
 "#;
 
 /// A started virtual bench and the service's view of it.

@@ -39,19 +39,24 @@ pub struct Args {
     pub record: Option<PathBuf>,
 }
 
-/// Waits for SIGINT or SIGTERM.
-async fn signal() {
-    let term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate());
-    match term {
-        Ok(mut term) => {
-            tokio::select! {
-                _ = tokio::signal::ctrl_c() => tracing::info!("SIGINT"),
-                _ = term.recv() => tracing::info!("SIGTERM"),
+/// Installs the SIGTERM handler now (so no signal is missed while the service starts) and
+/// returns a future that completes on SIGINT or SIGTERM.
+fn signal() -> impl std::future::Future<Output = ()> + Send {
+    use tokio::signal::unix::{SignalKind, signal};
+    let term = signal(SignalKind::terminate());
+    let int = signal(SignalKind::interrupt());
+    async move {
+        match (term, int) {
+            (Ok(mut term), Ok(mut int)) => {
+                tokio::select! {
+                    _ = int.recv() => tracing::info!("SIGINT"),
+                    _ = term.recv() => tracing::info!("SIGTERM"),
+                }
             }
-        }
-        Err(e) => {
-            tracing::warn!("cannot watch SIGTERM ({e}); only SIGINT stops the service");
-            let _ = tokio::signal::ctrl_c().await;
+            (Err(e), _) | (_, Err(e)) => {
+                tracing::warn!("cannot watch SIGTERM/SIGINT ({e}); falling back to Ctrl-C only");
+                let _ = tokio::signal::ctrl_c().await;
+            }
         }
     }
 }
@@ -74,6 +79,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .build()
         .context("starting the async runtime")?;
     runtime.block_on(async move {
+        let stop = signal();
         let (settings, links, bench, config_text, config_path) = if args.virtual_bench {
             let service = match &args.config {
                 Some(p) => BenchConfig::load(p)?.service,
@@ -129,7 +135,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 listener: None,
                 record,
             },
-            signal(),
+            stop,
         )
         .await;
         if let Some(b) = bench {
