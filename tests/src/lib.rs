@@ -978,10 +978,10 @@ pub fn fit_sinusoid(t: &[f64], y: &[f64], omega: f64) -> (f64, f64, f64, f64) {
     let mut v = [0.0f64; 3];
     for (&ti, &yi) in t.iter().zip(y) {
         let x = [(omega * ti).sin(), (omega * ti).cos(), 1.0];
-        for r in 0..3 {
-            v[r] += x[r] * yi;
-            for c in 0..3 {
-                m[r][c] += x[r] * x[c];
+        for ((row, vr), xr) in m.iter_mut().zip(v.iter_mut()).zip(x) {
+            *vr += xr * yi;
+            for (mc, xc) in row.iter_mut().zip(x) {
+                *mc += xr * xc;
             }
         }
     }
@@ -1003,13 +1003,15 @@ fn solve3(mut m: [[f64; 3]; 3], mut v: [f64; 3]) -> [f64; 3] {
             .unwrap_or(col);
         m.swap(col, piv);
         v.swap(col, piv);
-        for r in 0..3 {
-            if r != col && m[col][col] != 0.0 {
-                let f = m[r][col] / m[col][col];
-                for c in 0..3 {
-                    m[r][c] -= f * m[col][c];
+        let pivot = m[col];
+        let pv = v[col];
+        for (r, (row, vr)) in m.iter_mut().zip(v.iter_mut()).enumerate() {
+            if r != col && pivot[col] != 0.0 {
+                let f = row[col] / pivot[col];
+                for (x, p) in row.iter_mut().zip(pivot) {
+                    *x -= f * p;
                 }
-                v[r] -= f * v[col];
+                *vr -= f * pv;
             }
         }
     }
@@ -1099,4 +1101,57 @@ pub fn service_section(overrides: &str) -> Result<String, HarnessError> {
     let mut top = toml::Table::new();
     top.insert("service".into(), service.into());
     toml::to_string(&top).map_err(|e| HarnessError::Config(e.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fit_sinusoid_recovers_amplitude_phase_and_offset() {
+        let w = std::f64::consts::TAU * 0.5;
+        let t: Vec<f64> = (0..2000).map(|i| f64::from(i) * 1e-3).collect();
+        let y: Vec<f64> = t
+            .iter()
+            .map(|&t| 0.2 * (w * t + 0.1).sin() + 0.01)
+            .collect();
+        let (a, p, c, r) = fit_sinusoid(&t, &y, w);
+        assert!((a - 0.2).abs() < 1e-12, "{a}");
+        assert!((p - 0.1).abs() < 1e-12, "{p}");
+        assert!((c - 0.01).abs() < 1e-12, "{c}");
+        assert!(r < 1e-12, "{r}");
+    }
+
+    #[test]
+    fn scrape_parses_labels_types_and_special_values() {
+        let s = Scrape::parse(
+            "# HELP a_total x\n# TYPE a_total counter\na_total{l=\"x\\\"y\",m=\"z\"} 3\nb +Inf\nc_bucket{le=\"0.5\"} 1e-3\n",
+        )
+        .unwrap();
+        assert_eq!(s.types.get("a_total").map(String::as_str), Some("counter"));
+        assert_eq!(s.get("a_total", &[("l", "x\"y"), ("m", "z")]), Some(3.0));
+        assert_eq!(s.get("a_total", &[("m", "other")]), None);
+        assert_eq!(s.get("b", &[]), Some(f64::INFINITY));
+        assert_eq!(s.get("c_bucket", &[("le", "0.5")]), Some(1e-3));
+        assert!(Scrape::parse("novalue\n").is_err());
+        assert!(Scrape::parse("x{l=\"1\" 2\n").is_err());
+    }
+
+    #[test]
+    fn dechunk_joins_chunks_and_refuses_a_short_one() {
+        assert_eq!(
+            dechunk(b"3\r\nabc\r\n2;ext\r\nde\r\n0\r\n\r\n").as_deref(),
+            Some(&b"abcde"[..])
+        );
+        assert_eq!(dechunk(b"5\r\nabc"), None);
+    }
+
+    #[test]
+    fn quick_stop_controlwords() {
+        assert!(is_quick_stop(0x0002));
+        assert!(is_quick_stop(0x000A));
+        for cw in [0x0000, 0x0006, 0x0007, 0x000F, 0x0080, 0x0082] {
+            assert!(!is_quick_stop(cw), "{cw:#06x}");
+        }
+    }
 }

@@ -53,10 +53,27 @@ async fn vcan_closed_loop_tracks_10_deg_per_s() {
         .wait_running(Duration::from_secs(20))
         .await
         .expect("GET /status");
-    assert!(
-        running.is_ok(),
-        "the service never enabled the drive over {ifname}: {running:?}"
-    );
+    if running.is_err() {
+        // Say whether the machine kept real time (a VM without acceleration may not).
+        let t = sys.bench.true_state();
+        let m = sys.scrape().await.expect("scrape");
+        let g = |n: &str, l: &[(&str, &str)]| m.get(n, l).unwrap_or(f64::NAN);
+        panic!(
+            "the service never enabled the drive over {ifname}: {running:?}\n\
+             after {:.1} s: physics at {:.2} s ({} resyncs); frames kvh {} can0 {}; \
+             estimator {} windows, {:.2e} s each; control {} cycles, {} deadline misses",
+            sys.started.elapsed().as_secs_f64(),
+            t.true_time_s,
+            t.resyncs,
+            g("ratebench_link_frames_total", &[("link", "kvh")]),
+            g("ratebench_link_frames_total", &[("link", "can0")]),
+            g("ratebench_estimator_compute_seconds_count", &[]),
+            g("ratebench_estimator_compute_seconds_sum", &[])
+                / g("ratebench_estimator_compute_seconds_count", &[]),
+            g("ratebench_control_compute_seconds_count", &[]),
+            g("ratebench_control_deadline_misses_total", &[]),
+        );
+    }
     sys.post_profile(r#"{"unit":"deg","segment":[{"kind":"constant","rate":10.0}]}"#)
         .await
         .expect("POST /profile");
