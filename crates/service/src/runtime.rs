@@ -237,6 +237,16 @@ pub(crate) fn can_dispatch(settings: &Settings) -> Result<CanDispatch, ServiceEr
 /// Runs the service until `shutdown` completes, then stops the table under the acceleration
 /// limit, disables the drive and returns. `estimator` is the configured method, built by the
 /// caller (`ratebench_estimator::build`).
+///
+/// The HTTP API on the listener (see the `http` module's rules on tokens): `GET /metrics` (the
+/// registry, text format), `GET /status` ([`Status`] as JSON), `POST /profile` (a
+/// `ratebench_core::profile::Profile` as JSON; 202, or 400 naming what is wrong),
+/// `POST /stop` (to rate 0 under the acceleration limit; `?quick=true`: quick stop). When a
+/// token is configured every request needs `Authorization: Bearer <token>` (else 401,
+/// counted); off loopback a token is required, or `run` refuses to start.
+///
+/// Errors: a listen address that cannot be bound, a non-loopback listener without a token, a
+/// recording folder that cannot be written, links that do not match the configuration.
 pub async fn run(
     settings: Settings,
     links: Links,
