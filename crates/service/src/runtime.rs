@@ -1108,6 +1108,18 @@ async fn can_task(
     }
 }
 
+/// Where the estimation window ending at `t_end` starts (µs). When the estimator runs once per
+/// window (`estimator.rate_hz` = 1 / `window_s`), windows follow each other: the next starts at
+/// the previous one's end (half a window to two windows back), so tick jitter neither skips nor
+/// repeats a sample. Otherwise (sliding windows at a faster rate, the first window, or after a
+/// stall) it is the last `window_us`.
+pub(crate) fn next_window_start(last_end: Option<u64>, t_end: u64, window_us: u64) -> u64 {
+    match last_end {
+        Some(e) if e <= t_end && (window_us / 2..=2 * window_us).contains(&(t_end - e)) => e,
+        _ => t_end.saturating_sub(window_us),
+    }
+}
+
 async fn estimator_task(
     shared: Arc<Shared>,
     settings: Arc<Settings>,
@@ -1122,20 +1134,24 @@ async fn estimator_task(
     iv.set_missed_tick_behavior(MissedTickBehavior::Skip);
     let mut prev = [ChannelState::Missing; 4];
     let mut seq = 0u64;
+    // Back-to-back windows start where the last ended (see `next_window_start`): the tangential
+    // channel re-anchors its integral to the previous fused rate only across contiguous windows.
+    let mut last_end: Option<u64> = None;
     loop {
         iv.tick().await;
         let (t_start, t_end, rows, newest, fresh, seen) = {
             let store = lock(&shared.store);
             let t_end = shared.now_us();
-            let t_start = t_end.saturating_sub(window_us);
+            let t_start = next_window_start(last_end, t_end, window_us);
             let (rows, newest) = store.window(t_start, t_end);
             let fresh = Channel::ALL.map(|c| store.fresh(c, t_end));
             let seen = Channel::ALL.map(|c| store.last_before(c, t_end).is_some());
             (t_start, t_end, rows, newest, fresh, seen)
         };
-        if t_end < window_us {
+        if t_end < window_us || t_end <= t_start {
             continue;
         }
+        last_end = Some(t_end);
         // On the blocking pool, so a slow window never holds up the link readers; a panicking
         // estimator ends the estimates, and the supervisor stops the drive.
         let job = tokio::task::spawn_blocking(move || {

@@ -624,3 +624,20 @@ async fn the_virtual_bench_runs_closed_loop() {
     assert!(report.drive_disabled);
     assert!(stopped.omega_rad_s.abs() < 0.01, "{stopped:?}");
 }
+
+#[test]
+fn back_to_back_estimation_windows_are_contiguous() {
+    use crate::runtime::next_window_start;
+    // First window: one window back.
+    assert_eq!(next_window_start(None, 50_000, 10_000), 40_000);
+    // Once per window, a late tick: the window stretches back to the last end (no sample
+    // skipped); an early one starts at the last end (no sample used twice).
+    assert_eq!(next_window_start(Some(40_000), 52_500, 10_000), 40_000);
+    assert_eq!(next_window_start(Some(40_000), 47_000, 10_000), 40_000);
+    // Sliding windows (the estimator runs faster than once per window): the last window.
+    assert_eq!(next_window_start(Some(40_000), 41_000, 10_000), 31_000);
+    // After a stall of more than two windows: one window back, as at the start.
+    assert_eq!(next_window_start(Some(40_000), 70_000, 10_000), 60_000);
+    // A clock that went back (never on a monotonic clock): one window back.
+    assert_eq!(next_window_start(Some(40_000), 30_000, 10_000), 20_000);
+}

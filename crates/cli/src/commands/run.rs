@@ -37,6 +37,13 @@ pub struct Args {
     /// Record every raw frame and the estimates into this folder.
     #[arg(long)]
     pub record: Option<PathBuf>,
+    /// Rate profile (TOML) to run from the start (overrides `service.profile`; default: hold).
+    #[arg(long)]
+    pub profile: Option<PathBuf>,
+    /// File holding the HTTP API's bearer token (overrides `service.token`; surrounding white
+    /// space is dropped). Required when listening off loopback.
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
 }
 
 /// Installs the SIGTERM handler now (so no signal is missed while the service starts) and
@@ -61,14 +68,52 @@ fn signal() -> impl std::future::Future<Output = ()> + Send {
     }
 }
 
-fn with_listen(settings: Settings, listen: Option<String>) -> anyhow::Result<Settings> {
-    match listen {
-        None => Ok(settings),
-        Some(l) => {
-            let mut service = settings.service;
-            service.listen = l;
-            Ok(Settings::new(settings.bench, service)?)
+/// The command line's overrides of the `[service]` section.
+struct Overrides {
+    listen: Option<String>,
+    profile: Option<PathBuf>,
+    token: Option<String>,
+}
+
+impl Overrides {
+    fn from_args(args: &Args) -> anyhow::Result<Self> {
+        let token = match &args.token_file {
+            None => None,
+            Some(p) => {
+                let text = std::fs::read_to_string(p)
+                    .with_context(|| format!("reading the token file {}", p.display()))?;
+                Some(text.trim().to_string())
+            }
+        };
+        let profile = match &args.profile {
+            None => None,
+            Some(p) => Some(
+                std::path::absolute(p).with_context(|| format!("the profile {}", p.display()))?,
+            ),
+        };
+        Ok(Overrides {
+            listen: args.listen.clone(),
+            profile,
+            token,
+        })
+    }
+
+    /// Applies the overrides and checks the result as the config itself is checked.
+    fn apply(self, settings: Settings) -> anyhow::Result<Settings> {
+        if self.listen.is_none() && self.profile.is_none() && self.token.is_none() {
+            return Ok(settings);
         }
+        let mut service = settings.service;
+        if let Some(l) = self.listen {
+            service.listen = l;
+        }
+        if let Some(p) = self.profile {
+            service.profile = Some(p);
+        }
+        if let Some(t) = self.token {
+            service.token = Some(t);
+        }
+        Ok(Settings::new(settings.bench, service)?)
     }
 }
 
@@ -80,6 +125,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .context("starting the async runtime")?;
     runtime.block_on(async move {
         let stop = signal();
+        let overrides = Overrides::from_args(&args)?;
         let (settings, links, bench, config_text, config_path) = if args.virtual_bench {
             let service = match &args.config {
                 Some(p) => BenchConfig::load(p)?.service,
@@ -94,7 +140,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .with_context(|| {
                 format!("starting the virtual bench of {}", args.virtual_config.display())
             })?;
-            let settings = with_listen(v.settings, args.listen.clone())?;
+            let settings = overrides.apply(v.settings)?;
             (settings, v.links, Some(v.bench), v.config_text, v.config_path)
         } else {
             let path = args
@@ -103,8 +149,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 .context("--config is required without --virtual")?;
             let text = std::fs::read_to_string(&path)
                 .with_context(|| format!("reading {}", path.display()))?;
-            let bench = BenchConfig::load(&path)?;
-            let settings = with_listen(Settings::from_bench(bench)?, args.listen.clone())?;
+            let bench = ratebench_estimator::load_config(&path)?;
+            let settings = overrides.apply(Settings::from_bench(bench)?)?;
             if settings.service.can.as_ref().is_some_and(|c| c.link.is_none()) {
                 anyhow::bail!(
                     "{}: [service.can] has no `link`: set link = {{ transport = \"socketcan\", interface = \"can0\" }} or an slcan adapter",
@@ -150,4 +196,65 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         Ok(())
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: Args,
+    }
+
+    fn settings() -> Settings {
+        let root = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
+        let path = std::path::Path::new(root).join("crates/simulator/examples/bench.toml");
+        let mut bench = BenchConfig::load(&path).unwrap();
+        // A bench with no links of its own is enough for the [service] checks.
+        bench.service = None;
+        Settings::from_bench(bench).unwrap()
+    }
+
+    fn args(extra: &[&str]) -> Args {
+        let mut argv = vec!["run", "--virtual"];
+        argv.extend_from_slice(extra);
+        Cli::parse_from(argv).args
+    }
+
+    #[test]
+    fn token_file_and_profile_override_the_config() {
+        let dir = tempfile::tempdir().unwrap();
+        let token = dir.path().join("token");
+        std::fs::write(&token, "  abcdefgh1234\n").unwrap();
+        let profile = dir.path().join("p.toml");
+        std::fs::write(&profile, "[[segment]]\nkind = \"constant\"\nrate = 0.5\n").unwrap();
+        let a = args(&[
+            "--listen",
+            "0.0.0.0:0",
+            "--token-file",
+            token.to_str().unwrap(),
+            "--profile",
+            profile.to_str().unwrap(),
+        ]);
+        let s = Overrides::from_args(&a).unwrap().apply(settings()).unwrap();
+        assert_eq!(s.service.token.as_deref(), Some("abcdefgh1234"));
+        assert!(!s.listen.ip().is_loopback());
+        assert_eq!(s.profile, ratebench_core::profile::Profile::constant(0.5));
+    }
+
+    #[test]
+    fn off_loopback_without_a_token_is_refused_and_a_missing_token_file_named() {
+        let a = args(&["--listen", "0.0.0.0:0"]);
+        let e = Overrides::from_args(&a)
+            .unwrap()
+            .apply(settings())
+            .unwrap_err();
+        assert!(e.to_string().contains("service.token"), "{e}");
+        let a = args(&["--token-file", "/nonexistent/token"]);
+        let e = Overrides::from_args(&a).err().unwrap();
+        assert!(format!("{e:#}").contains("/nonexistent/token"), "{e:#}");
+    }
 }
