@@ -150,19 +150,22 @@ pub fn merge(base: &mut toml::Table, over: &toml::Table) {
 /// [`ratebench_service::virtual_bench::DEFAULT_SERVICE`].
 ///
 /// The defaults (50 ms channel and estimate timeouts, 0.5 s heartbeat) are right for a release
-/// build on a quiet host; a debug build on a loaded 2-core machine (other builds running) can
-/// go 50 ms without scheduling the slcan reader, and a spurious "stale" would stop the table
-/// in the middle of a tracking test. 0.25 s (and 1 s for the heartbeat) is still far shorter
-/// than any fault the tests inject (≥ 1 s), so every fault is still seen as one.
+/// build on a quiet host. Here the whole bench and the service run in one debug-build process,
+/// and with both cores busy elsewhere (two CPU hogs beside the test) that process was seen to
+/// go 0.25 s, once 0.5 s, without taking a sample from any link (the drive's heartbeat silent
+/// 1.5 s): with 0.25 s and then 0.5 s timeouts that stopped the table in 1 of 4 and 1 of 3
+/// runs, in the middle of a tracking test. 1 s (and 2 s for the heartbeat) is still under every
+/// fault the tests inject (≥ 2.5 s), so each is still seen as one, and the timing checks
+/// measure from the timeout actually configured.
 pub const TEST_TIMEOUTS: &str = r#"
-heartbeat_timeout_s = 1.0
+heartbeat_timeout_s = 2.0
 [channel_timeout_s]
-gyro = 0.25
-tangential = 0.25
-centripetal = 0.25
-encoder = 0.25
+gyro = 1.0
+tangential = 1.0
+centripetal = 1.0
+encoder = 1.0
 [control]
-estimate_timeout_s = 0.25
+estimate_timeout_s = 1.0
 "#;
 
 // --- the service under test -----------------------------------------------------------------

@@ -25,9 +25,9 @@ const PERIOD_US: u64 = 1000;
 /// The SYNC period (250 Hz), µs.
 const SYNC_US: u64 = 4000;
 /// The channel timeout of [`TEST_TIMEOUTS`], µs.
-const CHANNEL_TIMEOUT_US: u64 = 250_000;
+const CHANNEL_TIMEOUT_US: u64 = 1_000_000;
 /// The estimate timeout of [`TEST_TIMEOUTS`], µs.
-const ESTIMATE_TIMEOUT_US: u64 = 250_000;
+const ESTIMATE_TIMEOUT_US: u64 = 1_000_000;
 
 async fn running_at_10_deg_per_s(options: SystemOptions) -> System {
     let sys = System::start(options)
@@ -66,7 +66,7 @@ fn state_is(s: &Scrape, channel: &str, state: &str) -> bool {
     ) == Some(1.0)
 }
 
-/// The gyro's link (the KVH IMU's pty) vanishes for 1.5 s: the gyro goes stale and the rest
+/// The gyro's link (the KVH IMU's pty) vanishes for 2.5 s: the gyro goes stale and the rest
 /// (encoder, accelerometers) carry the fusion, without a quick stop, the true rate still within
 /// the 10 °/s bounds of `system_loop.rs` (the encoder alone gives ~1.6e-4 rad/s per 10 ms
 /// window, white: the loop turns that into ~1e-3 N·m of torque noise and ~2e-5 rad/s of rate,
@@ -98,9 +98,9 @@ async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
         .imu
         .clone()
         .expect("the bench has an IMU");
-    imu.vanish(Duration::from_millis(1500));
-    // The timeout (0.25 s) and a margin for a loaded machine.
-    tokio::time::sleep(Duration::from_millis(600)).await;
+    imu.vanish(Duration::from_millis(2500));
+    // The timeout (1 s) and a margin for a loaded machine.
+    tokio::time::sleep(Duration::from_millis(1500)).await;
     let during = sys.scrape().await.expect("scrape");
     let status = sys.status().await.expect("status");
     assert!(
@@ -147,7 +147,7 @@ async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
         mean - target
     );
 
-    // Back after 1.5 s; the service's back-off is at most 2 s after a few failures.
+    // Back after 2.5 s; the service's back-off is at most 2 s after a few failures.
     let back = sys
         .wait_status(Duration::from_secs(5), |s| {
             s["channels"]["gyro"]["state"] == "ok"
@@ -175,14 +175,6 @@ async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
         mean - target
     );
     assert_eq!(stopped.report.quick_stops, 0);
-}
-
-/// The first time at or after `from` that a frame matching `pred` was logged.
-fn first_after(log: &[LoggedFrame], from: u64, pred: impl Fn(&LoggedFrame) -> bool) -> Option<u64> {
-    log.iter()
-        .filter(|f| f.t_us >= from)
-        .find(|f| pred(f))
-        .map(|f| f.t_us)
 }
 
 /// The control thread's lateness around `[from, to]`: the longest gap between the SYNCs it
@@ -235,10 +227,10 @@ async fn every_sensor_link_gone_quick_stop_within_2_control_cycles() {
         faults
             .get(dev)
             .unwrap_or_else(|| panic!("the bench has no {dev}"))
-            .vanish(Duration::from_secs(4));
+            .vanish(Duration::from_secs(6));
     }
     let stopped_status = sys
-        .wait_status(Duration::from_secs(3), |s| s["quick_stop"] == "no_estimate")
+        .wait_status(Duration::from_secs(5), |s| s["quick_stop"] == "no_estimate")
         .await
         .expect("status");
     // The drive's quick stop (1 N·m on 0.5 kg·m²) takes the table from 0.17 rad/s to rest in
@@ -405,23 +397,24 @@ async fn drive_fault_with_emcy_quick_stop_and_fault_reported() {
         .map(|f| f.t_us)
         .unwrap_or(u64::MAX);
     let t_trigger = t_emcy.min(t_fault);
-    let first = log
+    // The first controlword that no longer asks for operation. (A frame stamped just after the
+    // EMCY's receipt may still be 0x0F: its cycle began before the reader handed the EMCY on.)
+    let (t_cmd, cw_first) = log
         .iter()
-        .find(|f| f.t_us >= t_trigger && sent_cw(f).is_some())
-        .expect("a controlword sent after the fault");
-    let cw_first = sent_cw(first).unwrap_or_default();
-    let t_cmd = first_after(&log, t_trigger, |f| {
-        sent_cw(f).is_some_and(|c| c != cw::ENABLE_OPERATION)
-    })
-    .expect("a controlword other than enable operation after the fault");
+        .filter(|f| f.t_us >= t_trigger)
+        .find_map(|f| {
+            sent_cw(f)
+                .filter(|&c| c != cw::ENABLE_OPERATION)
+                .map(|c| (f.t_us, c))
+        })
+        .expect("a controlword other than enable operation after the fault");
     let late = lateness_us(&log, t_trigger, t_cmd);
     println!(
-        "EMCY at {t_emcy} µs, fault statusword at {t_fault} µs, first controlword {cw_first:#06x} at {} µs, quick stop/disable at {t_cmd} µs (control thread up to {late} µs late)",
-        first.t_us
+        "EMCY at {t_emcy} µs, fault statusword at {t_fault} µs, controlword {cw_first:#06x} at {t_cmd} µs (control thread up to {late} µs late)"
     );
     assert!(
         cw_first == cw::QUICK_STOP || cw_first == cw::DISABLE_VOLTAGE,
-        "the first controlword after the fault is {cw_first:#06x}, not quick stop (0x02) or disable voltage (0x00)"
+        "after the fault the drive was sent {cw_first:#06x}, not quick stop (0x02) or disable voltage (0x00)"
     );
     assert!(
         t_cmd <= t_trigger + 2 * PERIOD_US + late,

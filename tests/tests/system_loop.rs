@@ -21,7 +21,8 @@
 //!   eroding the phase margin, expect a few 1e-4 rad/s RMS. Bound: RMS error < 2e-3 rad/s
 //!   (1.1 % of the rate) and |mean error| < 1e-3 rad/s: 4 to 5 times the expected figure, which
 //!   covers a loaded machine's late control cycles, and still fails a loop that is unstable,
-//!   mis-scaled (a 1 % scale error alone is 1.7e-3), or tracking a wrong unit.
+//!   mis-scaled (a 1 % scale error alone is 1.7e-3), or tracking a wrong unit. (Measured over
+//!   slcan: RMS 2.3e-4 to 6.3e-4 rad/s, |mean| up to 2.9e-4 rad/s.)
 //! - 0.01 °/s (1.75e-4 rad/s): the cogging is then at 9e-4 Hz, quasi-static, and the integral
 //!   cancels it (error τ_d·ω/ki ≈ 1e-6 rad/s); the estimate's bias (1e-6) and noise remain.
 //!   Bound: |mean error| < 2e-5 rad/s (11 % of the rate: the sign and size of the rate are
@@ -29,10 +30,15 @@
 //! - 0.5 Hz sinusoid of 10 °/s amplitude (peak acceleration 0.55 rad/s², under the 5 rad/s²
 //!   limit, so the reference is not clipped): with the inertia feedforward the loop has little
 //!   to correct; the closed loop's response at π rad/s (well inside the 15 rad/s bandwidth) is
-//!   within 1 % in amplitude and ~0.02 rad in phase. Fitted over one whole period: amplitude
-//!   within 3 %, phase within 0.06 rad (+ the uncertainty of when the service took the
-//!   profile, half the POST's round trip), offset < 1e-3 rad/s, and the residual (cogging as
-//!   above, at a varying frequency) < 2e-3 rad/s RMS.
+//!   within 1 % in amplitude. The loop closes on the estimate, which lags the truth by half a
+//!   window, up to an update period and the transport (10 to 20 ms), so the TRUE rate leads the
+//!   command by that much: ω·τ = 0.03 to 0.06 rad (measured: +0.033 to +0.054 rad). Fitted over
+//!   one whole period: amplitude within 3 %; phase from −0.03 to +0.11 rad (a lead of up to
+//!   25 ms, ±0.03 rad for the loop's own phase), widened by the uncertainty of when the service
+//!   took the profile (half the POST's round trip); offset < 1e-3 rad/s; residual < 3e-3 rad/s
+//!   RMS: the cogging as at 10 °/s, and the two reversals per period, where the bearings'
+//!   friction flips sign (0.04 N·m Coulomb, 0.06 N·m stiction to break away: an error of up to
+//!   0.1/kp ≈ 1.3e-2 rad/s for the few ms the loop needs) (measured: 1.1e-3 to 1.6e-3).
 //!
 //! Settling: the loop's time constant is 1/15 s, so 1 s after each change is 15 of them; the
 //! measurement windows then span 1 s (constant rates) and one full 2 s period (sinusoid).
@@ -134,31 +140,41 @@ async fn closed_loop_over_ptys_and_slcan_tracks_10_deg_per_s_then_a_0_5_hz_sinus
     tokio::time::sleep(Duration::from_secs(2)).await;
     let got = sys.truth.between(from, Instant::now());
     assert!(got.len() > 600, "only {} true states in 2 s", got.len());
+    // Time base: the physics' own clock (true_time_s), which a late test task does not shift,
+    // put on the host's clock by the median of the receipt times' offsets from it (receipts
+    // come late, rarely early: the median is the typical delivery, well under 1 ms).
+    let mut offsets: Vec<f64> = got
+        .iter()
+        .map(|s| s.at.duration_since(t0).as_secs_f64() - s.state.true_time_s)
+        .collect();
+    offsets.sort_by(f64::total_cmp);
+    let offset_to_host = offsets[offsets.len() / 2];
     let t: Vec<f64> = got
         .iter()
-        .map(|s| s.at.duration_since(t0).as_secs_f64())
+        .map(|s| s.state.true_time_s + offset_to_host)
         .collect();
     let (amp, phase, offset, resid) = fit_sinusoid(&t, &rates(&got), w);
     println!(
         "sinusoid: amplitude {amp:.5} rad/s (commanded {amplitude:.5}), phase {phase:.4} rad, offset {offset:.3e}, residual {resid:.3e}, POST round trip {rtt:?}"
     );
-    let phase_bound = 0.06 + w * rtt.as_secs_f64() / 2.0;
+    let when = w * rtt.as_secs_f64() / 2.0;
+    let (phase_min, phase_max) = (-0.03 - when, 0.11 + when);
     no_quick_stop_and_stop(sys).await;
     assert!(
         (amp / amplitude - 1.0).abs() < 0.03,
         "sinusoid amplitude {amp:.5} rad/s, commanded {amplitude:.5} (bound 3 %)"
     );
     assert!(
-        phase.abs() < phase_bound,
-        "sinusoid phase {phase:.4} rad against the command (bound {phase_bound:.4})"
+        phase > phase_min && phase < phase_max,
+        "sinusoid phase {phase:.4} rad against the command (bounds {phase_min:.4} to {phase_max:.4})"
     );
     assert!(
         offset.abs() < 1e-3,
         "sinusoid offset {offset:.3e} rad/s (bound 1e-3)"
     );
     assert!(
-        resid < 2e-3,
-        "sinusoid residual {resid:.3e} rad/s RMS (bound 2e-3)"
+        resid < 3e-3,
+        "sinusoid residual {resid:.3e} rad/s RMS (bound 3e-3)"
     );
 }
 
