@@ -458,6 +458,8 @@ async fn sigterm_to_ratebench_run_virtual_ramps_to_rest_disables_the_drive_and_e
     let rec = dir.path().join("rec");
     let port = free_port().expect("a free port");
     let addr = std::net::SocketAddr::from(([127, 0, 0, 1], port));
+    let log_path = dir.path().join("ratebench.log");
+    let log_file = std::fs::File::create(&log_path).expect("log file");
     let mut child = tokio::process::Command::new(&exe)
         .arg("run")
         .arg("--virtual")
@@ -469,8 +471,9 @@ async fn sigterm_to_ratebench_run_virtual_ramps_to_rest_disables_the_drive_and_e
         .arg(addr.to_string())
         .arg("--record")
         .arg(&rec)
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
+        // Its log to a file: a pipe nobody reads until the end would fill and block it.
+        .stdout(std::process::Stdio::null())
+        .stderr(log_file.try_clone().expect("log file"))
         .kill_on_drop(true)
         .spawn()
         .unwrap_or_else(|e| panic!("cannot start {}: {e}", exe.display()));
@@ -494,10 +497,10 @@ async fn sigterm_to_ratebench_run_virtual_ramps_to_rest_disables_the_drive_and_e
     }
     if !at_speed {
         let _ = child.start_kill();
-        let out = child.wait_with_output().await.expect("the child's output");
+        let _ = child.wait().await;
         panic!(
-            "ratebench run --virtual never reached 2 rad/s; last /status {last}\nstderr:\n{}",
-            String::from_utf8_lossy(&out.stderr)
+            "ratebench run --virtual never reached 2 rad/s; last /status {last}\nits log:\n{}",
+            std::fs::read_to_string(&log_path).unwrap_or_default()
         );
     }
     let kill = std::process::Command::new("kill")
@@ -506,15 +509,14 @@ async fn sigterm_to_ratebench_run_virtual_ramps_to_rest_disables_the_drive_and_e
         .status()
         .expect("run kill");
     assert!(kill.success(), "kill -TERM {pid} failed");
-    let out = tokio::time::timeout(Duration::from_secs(20), child.wait_with_output())
+    let status = tokio::time::timeout(Duration::from_secs(20), child.wait())
         .await
         .expect("ratebench did not exit within 20 s of SIGTERM")
-        .expect("the child's output");
-    let stderr = String::from_utf8_lossy(&out.stderr);
+        .expect("waiting for ratebench");
     assert!(
-        out.status.success(),
-        "ratebench run exited with {} after SIGTERM\nstderr:\n{stderr}",
-        out.status
+        status.success(),
+        "ratebench run exited with {status} after SIGTERM\nits log:\n{}",
+        std::fs::read_to_string(&log_path).unwrap_or_default()
     );
 
     let log = read_can_log(&rec.join("can-can0.log")).expect("CAN log");
