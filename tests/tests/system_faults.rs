@@ -74,7 +74,7 @@ fn state_is(s: &Scrape, channel: &str, state: &str) -> bool {
 /// is fused again, with the weight it had (the FOG is ~100 times better than the encoder over a
 /// window, so it carries nearly all of it).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "blocked: without the gyro nothing is fused, so the service quick-stops (no_estimate): the encoder is never used (SYNC 250 Hz gives 2-3 encoder samples per 10 ms window, its cubic fit needs 4: Missing in every window, shown as state ok with weight 0), the tangential accelerometer is rejected in every window (\"no previous fused rate to re-anchor the integral to\": the windows are [now - 10 ms, now) at each tick, not back to back), the centripetal is rejected too"]
+#[ignore = "blocked: without the gyro the accelerometers alone carry the fusion and the rate wanders (measured: mean error -3.2e-3 and +1.0e-3 rad/s, RMS 3.4e-3 and 1.4e-2 rad/s over 0.3 s, bounds 1e-3 / 2e-3): the encoder, the drift-free reference, is never used: SYNC at 250 Hz gives it 2-3 samples per 10 ms window and its cubic fit needs 4, so it is Missing in every window (shown as state ok, weight 0)"]
 async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
     let _x = exclusive().await;
     let sys = running_at_10_deg_per_s(SystemOptions::new(31)).await;
@@ -137,8 +137,20 @@ async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
     );
     let target = 10.0 * DEG_PER_S;
     let (mean, rms) = mean_rms(&recent_rates(&sys, Duration::from_millis(300)), target);
+    let weights: Vec<String> = ["gyro", "tangential", "centripetal", "encoder"]
+        .iter()
+        .map(|c| {
+            format!(
+                "{c} {} {:.3}",
+                status["channels"][c]["state"],
+                during
+                    .get("ratebench_channel_weight_ratio", &[("channel", c)])
+                    .unwrap_or(f64::NAN)
+            )
+        })
+        .collect();
     println!(
-        "without the gyro: mean error {:.3e}, rms {rms:.3e} rad/s",
+        "without the gyro: mean error {:.3e}, rms {rms:.3e} rad/s; channels {weights:?}",
         mean - target
     );
     assert!(
@@ -596,7 +608,7 @@ async fn sigterm_to_ratebench_run_virtual_ramps_to_rest_disables_the_drive_and_e
 /// (bound: + 5 % over any 50 ms, for the loop's ripple; the truth is exact), and the drive is
 /// disabled at the end.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "blocked: the controlled stop overshoots the acceleration limit: true deceleration up to 6.3 rad/s² (5.9 over 50 ms, 5.7 over 100 ms; 2 rad/s to rest in 0.382 s instead of 0.4 s) with max_accel_rad_s2 = 5: the reference ramp is limited, the table's response to it is not"]
+#[ignore = "blocked: the controlled stop overshoots the acceleration limit (max_accel_rad_s2 = 5): true deceleration over 50 ms 5.9 to 9.1 rad/s², peak 6.3 to 11.8 rad/s² (7 runs): the reference ramp is limited, the table's response to it is not; once, the drive was disabled with the table still at 1.92 rad/s (left to coast)"]
 async fn controlled_stop_decelerates_under_the_acceleration_limit() {
     let _x = exclusive().await;
     let sys = System::start(SystemOptions::new(35))
