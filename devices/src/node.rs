@@ -72,6 +72,8 @@ impl Role {
 
 /// The CiA 406 encoder.
 pub(crate) struct EncoderRole {
+    /// The profile's configuration, restored by a reset node.
+    initial: EncoderConfig,
     config: EncoderConfig,
     codec: cia406::Encoder,
     scheduler: TpdoScheduler,
@@ -82,6 +84,7 @@ impl EncoderRole {
         Ok(EncoderRole {
             codec: cia406::Encoder::new(cfg.encoder.clone())?,
             scheduler: TpdoScheduler::for_config(&cfg.encoder),
+            initial: cfg.encoder.clone(),
             config: cfg.encoder.clone(),
         })
     }
@@ -260,11 +263,19 @@ impl Node {
     /// Power-on or reset: the object dictionary afresh (application values too if
     /// `application`), the boot-up message, pre-operational.
     fn boot(&mut self, application: bool) {
+        // 0x1017 is a communication parameter: both resets restore it.
+        self.heartbeat_ms = self.heartbeat_ms_default;
         if application {
-            self.heartbeat_ms = self.heartbeat_ms_default;
             self.error_register = 0;
-            if let Role::Drive(d) = &mut self.role {
-                d.reset();
+            match &mut self.role {
+                Role::Drive(d) => d.reset(),
+                Role::Encoder(e) => {
+                    if let Ok(codec) = cia406::Encoder::new(e.initial.clone()) {
+                        e.codec = codec;
+                        e.config = e.initial.clone();
+                    }
+                }
+                Role::Accel(_) => {}
             }
         }
         let mut od = self.role.object_dictionary();

@@ -689,3 +689,29 @@ async fn a_stalled_drive_goes_silent_but_obeys_and_a_vanished_one_applies_no_tor
     assert_eq!(back.commanded_torque_nm, 0.0);
     bench.shutdown().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn nmt_reset_node_boots_again_with_the_profiles_parameters() {
+    let (bench, mut m) = start().await;
+    m.collect(Duration::from_millis(50)).await;
+    sdo_write(&mut m, 5, 0x1017, 0, &20u16.to_le_bytes())
+        .await
+        .unwrap();
+    sdo_write(&mut m, 5, 0x6200, 0, &7u16.to_le_bytes())
+        .await
+        .unwrap();
+    m.send(0x000, &[0x81, 5]).await;
+    let f = m
+        .wait_for(Duration::from_secs(3), |f| {
+            id_of(f) == 0x705 && f.data() == [0]
+        })
+        .await
+        .expect("boot-up message after reset node");
+    assert_eq!(f.data(), [NmtState::BootUp.code()]);
+    assert_eq!(sdo_read(&mut m, 5, 0x1017, 0).await.unwrap(), 50);
+    assert_eq!(sdo_read(&mut m, 5, 0x6200, 0).await.unwrap(), 0);
+    assert_eq!(bench.faults().encoder.as_ref().unwrap().counts().reboots, 1);
+    // The others did not hear a command for them.
+    assert_eq!(bench.faults().drive.as_ref().unwrap().counts().reboots, 0);
+    bench.shutdown().await;
+}
