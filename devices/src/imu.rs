@@ -7,6 +7,11 @@
 //! them as a gap, and they are counted as overruns. A pty does not pace bytes, and a client that
 //! does not read lets the pty fill: then what the pty holds is discarded (a UART overrun,
 //! counted) and the device goes on.
+//!
+//! Each frame carries the latest simulated sample (sample and hold): at `rate_hz` equal to the
+//! bench's sample rate every sample goes out once, and the error laws hold frame by frame; at
+//! another rate samples repeat or are skipped. The IMU's clock is the host's monotonic clock;
+//! the bench's oscillator scale `M_osc` acts on the simulated samples' clock, not on this pacing.
 
 use std::io::Write;
 use std::path::PathBuf;
