@@ -74,7 +74,7 @@ fn state_is(s: &Scrape, channel: &str, state: &str) -> bool {
 /// is fused again, with the weight it had (the FOG is ~100 times better than the encoder over a
 /// window, so it carries nearly all of it).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "blocked: without the gyro the accelerometers alone carry the fusion and the rate wanders (measured: mean error -3.2e-3 and +1.0e-3 rad/s, RMS 3.4e-3 and 1.4e-2 rad/s over 0.3 s, bounds 1e-3 / 2e-3): the encoder, the drift-free reference, is never used: SYNC at 250 Hz gives it 2-3 samples per 10 ms window and its cubic fit needs 4, so it is Missing in every window (shown as state ok, weight 0)"]
+#[ignore = "blocked: without the gyro the rate wanders beyond what the encoder allows (measured at b6385c6: mean error -1.6e-3 to -3.1e-3 rad/s, RMS 1.6e-3 to 5.7e-3 over 0.3 s; bounds 1e-3 / 2e-3): the accelerometers carry 50-100 % of the weight and drift, the encoder (the drift-free reference, ~3e-4 rad/s per window) is used only in some windows: at SYNC 250 Hz a 10 ms window holds 2-3 of its samples and its cubic fit needs 4 (Missing, shown as state ok with weight 0)"]
 async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
     let _x = exclusive().await;
     let sys = running_at_10_deg_per_s(SystemOptions::new(31)).await;
@@ -608,7 +608,7 @@ async fn sigterm_to_ratebench_run_virtual_ramps_to_rest_disables_the_drive_and_e
 /// (bound: + 5 % over any 50 ms, for the loop's ripple; the truth is exact), and the drive is
 /// disabled at the end.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "blocked: the controlled stop overshoots the acceleration limit (max_accel_rad_s2 = 5): true deceleration over 50 ms 5.9 to 9.1 rad/s², peak 6.3 to 11.8 rad/s² (7 runs): the reference ramp is limited, the table's response to it is not; once, the drive was disabled with the table still at 1.92 rad/s (left to coast)"]
+#[ignore = "blocked: the controlled stop overshoots the acceleration limit (max_accel_rad_s2 = 5): true deceleration over 50 ms 5.8 to 6.1 rad/s², peak 6.2 to 6.5 (4 runs, normal load; up to 9.1, peak 11.8, with the CPU starved): the reference ramp is limited, the table's response to it is not; once (starved), the drive was disabled with the table still at 1.92 rad/s, left to coast"]
 async fn controlled_stop_decelerates_under_the_acceleration_limit() {
     let _x = exclusive().await;
     let sys = System::start(SystemOptions::new(35))
