@@ -12,6 +12,8 @@
 /bin/busybox mount -t proc proc /proc
 /bin/busybox mount -t sysfs sysfs /sys
 /bin/busybox mount -t devtmpfs devtmpfs /dev
+/bin/busybox mkdir -p /dev/pts
+/bin/busybox mount -t devpts -o ptmxmode=0666 devpts /dev/pts   # the virtual IMU's pty
 /bin/busybox mount -t tmpfs tmpfs /tmp
 /bin/busybox mount -t tmpfs tmpfs /run
 # The initramfs has no /dev/console of its own: take the console (ttyS0) from devtmpfs.

@@ -12,14 +12,16 @@
 # Usage: bash tests/vcan/run.sh            (from any directory; as root it installs what is missing)
 # Environment:
 #   RATEBENCH_VCAN_TIMEOUT  seconds the VM may run (default 300)
+#   RATEBENCH_VCAN_PROFILE  cargo profile of the test binaries (default release)
 #   RATEBENCH_VCAN_ACCEL    QEMU accelerator (default tcg; /dev/kvm here is not real hardware
 #                           virtualisation and an unmodified kernel hangs under kvm)
 # Cache: tests/vcan/work/ (git-ignored) keeps the kernel package and its unpacked files.
 set -euo pipefail
 
-# The test binaries (test targets of ratebench-system-tests, tests/tests/<name>.rs) run in the VM,
-# each as `<bin> --ignored --test-threads=1`. Every tests/tests/vcan_*.rs must be listed here.
-VCAN_TEST_TARGETS=(vcan_can)
+# The test binaries run in the VM, each as `<bin> --ignored --test-threads=1`: PACKAGE:TARGET
+# pairs (the test target tests/<TARGET>.rs of PACKAGE). Every tests/tests/vcan_*.rs and
+# devices/tests/vcan*.rs must be listed here; target names must be unique.
+VCAN_TEST_TARGETS=(ratebench-system-tests:vcan_can ratebench-system-tests:vcan_loop ratebench-devices:vcan)
 
 # Kernel modules, in load order; their dependencies are checked below to lie within this list.
 VCAN_MODULES=(can can-raw can-dev vcan)
@@ -32,6 +34,9 @@ VCAN_MODULE_PATHS=(
 VCAN_IFACE=vcan0
 VM_TIMEOUT="${RATEBENCH_VCAN_TIMEOUT:-300}"
 VM_ACCEL="${RATEBENCH_VCAN_ACCEL:-tcg}"
+# The tests run in real time inside an emulated machine (TCG is many times slower than the host):
+# built optimised, the virtual bench and the service keep up there; in a debug build they do not.
+VM_CARGO_PROFILE="${RATEBENCH_VCAN_PROFILE:-release}"
 
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 root="$(cd "$here/../.." && pwd)"
@@ -185,25 +190,39 @@ fi
 
 # --- the test binaries -----------------------------------------------------------------------
 
-for f in tests/tests/vcan_*.rs; do
-    [ -e "$f" ] || continue
-    name="$(basename "$f" .rs)"
-    in_list "$name" "${VCAN_TEST_TARGETS[@]}" \
-        || die "$f is not in VCAN_TEST_TARGETS of $0: list it, so that the VM runs it"
+declare -a target_names=()
+declare -A target_package=()
+for pair in "${VCAN_TEST_TARGETS[@]}"; do
+    pkg="${pair%%:*}" t="${pair#*:}"
+    [ -z "${target_package[$t]:-}" ] || die "test target name $t is listed twice in VCAN_TEST_TARGETS"
+    target_package["$t"]="$pkg"
+    target_names+=("$t")
 done
-cargo_args=(test -p ratebench-system-tests --no-run --message-format=json)
-for t in "${VCAN_TEST_TARGETS[@]}"; do
-    cargo_args+=(--test "$t")
+for f in tests/tests/vcan_*.rs:ratebench-system-tests devices/tests/vcan*.rs:ratebench-devices; do
+    pkg="${f##*:}" f="${f%:*}"
+    for g in $f; do
+        [ -e "$g" ] || continue
+        name="$(basename "$g" .rs)"
+        in_list "$pkg:$name" "${VCAN_TEST_TARGETS[@]}" \
+            || die "$g is not in VCAN_TEST_TARGETS of $0: list $pkg:$name, so that the VM runs it"
+    done
 done
-say "cargo ${cargo_args[*]}"
-cargo "${cargo_args[@]}" >"$work/cargo-build.json" || die "cargo ${cargo_args[*]} failed"
+: >"$work/cargo-build.json"
+for pkg in $(printf '%s\n' "${target_package[@]}" | LC_ALL=C sort -u); do
+    cargo_args=(test -p "$pkg" --no-run --message-format=json --profile "$VM_CARGO_PROFILE")
+    for t in "${target_names[@]}"; do
+        [ "${target_package[$t]}" = "$pkg" ] && cargo_args+=(--test "$t")
+    done
+    say "cargo ${cargo_args[*]}"
+    cargo "${cargo_args[@]}" >>"$work/cargo-build.json" || die "cargo ${cargo_args[*]} failed"
+done
 declare -A exe=()
 while IFS=$'\t' read -r name path; do
     exe["$name"]="$path"
 done < <(grep '"reason":"compiler-artifact"' "$work/cargo-build.json" \
     | grep '"kind":\["test"\]' \
     | sed -n 's/.*"target":{[^}]*"name":"\([^"]*\)".*"executable":"\([^"]*\)".*/\1\t\2/p')
-for t in "${VCAN_TEST_TARGETS[@]}"; do
+for t in "${target_names[@]}"; do
     [ -x "${exe[$t]:-/nonexistent}" ] \
         || die "cargo built no test executable for target $t (see $work/cargo-build.json)"
 done
@@ -228,9 +247,13 @@ copy_with_libs() {
 copy_with_libs "$busybox" bin/busybox
 copy_with_libs "$(command -v cansend)" usr/bin/cansend
 copy_with_libs "$(command -v candump)" usr/bin/candump
-for t in "${VCAN_TEST_TARGETS[@]}"; do
+for t in "${target_names[@]}"; do
     copy_with_libs "${exe[$t]}" "tests/$t"
 done
+# The bench profiles and data files the tests read by path (devices/*.toml, *.csv), at the same
+# absolute path as on the host.
+mkdir -p "$stage$root/devices"
+cp -a "$root"/devices/*.toml "$root"/devices/*.csv "$stage$root/devices/"
 mkdir -p "$stage/lib/modules/$krel"
 cp -a "$moddir/." "$stage/lib/modules/$krel/"
 install -m 0755 "$here/init.sh" "$stage/init"
@@ -238,7 +261,7 @@ cat >"$stage/vcan.conf" <<EOF
 KERNEL_RELEASE='$krel'
 MODULES='${VCAN_MODULES[*]}'
 IFACE='$VCAN_IFACE'
-TESTS='${VCAN_TEST_TARGETS[*]}'
+TESTS='${target_names[*]}'
 EOF
 initrd="$work/initramfs.cpio.gz"
 (cd "$stage" && find . | LC_ALL=C sort | "$busybox" cpio -o -H newc 2>/dev/null) | gzip -1 >"$initrd" \
