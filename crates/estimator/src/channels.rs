@@ -28,6 +28,11 @@
 //!   12σ²/(N·W²)`, against `2σ²/W²` for the end-to-end difference `(α_N − α_1)/W`. The slope of a
 //!   least-squares line through a quadratic angle is the rate at the window's centre, which is the
 //!   window-average rate for a constant acceleration. The slope is multiplied by `M_osc`.
+//!   (In code the fit is a polynomial whose mean derivative is taken, of a degree set by the
+//!   number of samples, see [`EncoderChannel::degree`]: a cubic on many, down to the line on two.
+//!   Across contiguous windows the fusion estimator starts each window's fit at the previous
+//!   window's last sample, so that a short window, such as 10 ms at a 250 Hz SYNC, still spans
+//!   its whole width and has the two samples a line needs.)
 //!
 //! Clock: the `t` column is the device clock, `t = n·T0`, while the true sample period is
 //! `T = T0/M_osc` (eq. 10–11), so true time is `t/M_osc`. A rate obtained by *integrating* over
@@ -232,6 +237,10 @@ pub struct TrendFit {
     pub mean_tau2: f64,
 }
 
+/// Fewest encoder samples (sigma known) for which the rate comes from a cubic, see
+/// [`EncoderChannel::degree`].
+pub const CUBIC_MIN_SAMPLES: usize = 8;
+
 const PLACEHOLDER: ErrorLaw = ErrorLaw::Gaussian(crate::laws::Gaussian { sigma: 1.0 });
 
 /// The encoder's error model, ready to fit.
@@ -272,9 +281,32 @@ impl EncoderChannel {
         })
     }
 
-    /// Fewest samples the cubic fit needs (one more with sigma estimated).
+    /// Fewest samples a rate needs: two for a straight line (one more with sigma estimated).
     pub fn min_samples(&self) -> usize {
-        if self.estimate_sigma { 5 } else { 4 }
+        2 + usize::from(self.estimate_sigma)
+    }
+
+    /// The degree of the polynomial fitted to `n` samples: the cubic from [`CUBIC_MIN_SAMPLES`]
+    /// on, else the quadratic from three, else the straight line (each one more with sigma
+    /// estimated); `None` below [`min_samples`](Self::min_samples).
+    ///
+    /// Why not the cubic on fewer: its mean derivative's variance is 5 to 9 times the
+    /// quadratic's on 4 to 6 equally spaced samples (the cubic's is 1/I through the law either
+    /// way, so it would be honest, only poor), while the quadratic's mean derivative is already
+    /// exact for a constant acceleration, and the cubic's correction, `ω''·W²/24`, is far below
+    /// the noise on so short a span. On three samples the quadratic's mean derivative is the
+    /// line's slope (same variance), on two the line is the end-to-end difference.
+    pub fn degree(&self, n: usize) -> Option<usize> {
+        let extra = usize::from(self.estimate_sigma);
+        if n >= CUBIC_MIN_SAMPLES + extra {
+            Some(3)
+        } else if n >= 3 + extra {
+            Some(2)
+        } else if n >= 2 + extra {
+            Some(1)
+        } else {
+            None
+        }
     }
 
     /// The random error's law (quantisation included).
@@ -297,11 +329,14 @@ impl EncoderChannel {
         }
     }
 
-    /// The rate from corrected, unwrapped angles `alpha` at device times `t`: a cubic in time
-    /// fitted by ML with the error law, and the mean over the samples of its derivative (the
-    /// window-average rate, exact for a rate that changes quadratically within the window; a
-    /// straight line's slope is the rate at the centre, which differs from the average by
-    /// `ω''·W²/24`). `alpha` is not modified.
+    /// The rate from corrected, unwrapped angles `alpha` at device times `t`: a polynomial in
+    /// time of [`degree`](Self::degree) (a cubic when there are enough samples) fitted by ML
+    /// with the error law, and the mean over the samples of its derivative (the window-average
+    /// rate, exact for a rate that changes quadratically within the window with the cubic,
+    /// linearly with the quadratic; a straight line's slope is the rate at the centre, which
+    /// differs from the average by `ω''·W²/24`). Its variance is the law's `1/I` at every
+    /// degree. Fewer samples than [`min_samples`](Self::min_samples): not converged, infinite
+    /// variance. `alpha` is not modified.
     pub fn rate(
         &self,
         t: &[f64],
@@ -322,7 +357,17 @@ impl EncoderChannel {
             }
             _ => &self.law,
         };
-        let f = fit_poly(law, t, alpha, 3, self.estimate_sigma, ml);
+        let Some(degree) = self.degree(t.len().min(alpha.len())) else {
+            return RateEst {
+                omega: 0.0,
+                v_noise: f64::INFINITY,
+                sens: [0.0; 3],
+                n: t.len(),
+                iterations: 0,
+                converged: false,
+            };
+        };
+        let f = fit_poly(law, t, alpha, degree, self.estimate_sigma, ml);
         let (rate, var) = f.mean_derivative();
         let f = LineFit {
             slope: rate,

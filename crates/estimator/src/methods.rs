@@ -146,6 +146,9 @@ pub struct FusionEstimator {
     prev_delta: Option<(f64, f64)>,
     /// The tangential channel's weight in the previous fused rate.
     prev_tangential_weight: f64,
+    /// The previous window's end and its last encoder sample `(t, angle as read)`: the start
+    /// point of the next window's encoder fit when the windows are contiguous.
+    encoder_carry: Option<(f64, f64, f64)>,
     /// Half the nominal sample period, s.
     half_period: f64,
     span_t: Vec<f64>,
@@ -218,6 +221,7 @@ impl FusionEstimator {
             carry: Vec::new(),
             prev_delta: None,
             prev_tangential_weight: 0.0,
+            encoder_carry: None,
             half_period: 0.5 * config.sample_period_s(),
             span_t: Vec::new(),
             span_y: Vec::new(),
@@ -353,8 +357,29 @@ impl RateEstimator for FusionEstimator {
         }
 
         // Encoder.
+        // A window with too few samples for the cubic (10 ms at a 250 Hz SYNC has 2 or 3)
+        // starts its fit at the previous window's last sample (read angle, corrected with the
+        // rest) when the windows are contiguous, so that the fit spans the window's width; the
+        // two windows' rates then share that sample's error (a negative correlation between
+        // consecutive encoder rates, not modelled). Windows with enough samples for the cubic
+        // are fitted on their own samples, as before.
         if let Some(enc) = self.encoder.take() {
             self.collect(rows, Channel::Encoder);
+            let carry = self.encoder_carry.take();
+            if let (Some(&t_last), Some(&y_last)) = (self.buf_t.last(), self.buf_y.last()) {
+                self.encoder_carry = Some((t_end, t_last, y_last));
+            } else if let Some((_, t, y)) = carry {
+                // No sample here: the older one still starts the next window's fit.
+                self.encoder_carry = Some((t_end, t, y));
+            }
+            if let Some((prev_end, t, y)) = carry
+                && enc.degree(self.buf_t.len()) != Some(3)
+                && (t_start - prev_end).abs() <= 1e-6 * width
+                && self.buf_t.first().is_none_or(|&t0| t < t0)
+            {
+                self.buf_t.insert(0, t);
+                self.buf_y.insert(0, y);
+            }
             let need = self.min_n(enc.min_samples());
             if self.buf_y.len() >= need {
                 enc.correct(&mut self.buf_y);
@@ -677,4 +702,119 @@ impl RateEstimator for FusionEstimator {
             channels: out,
         }
     }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+    use rand_distr::{Distribution, Normal};
+
+    /// The virtual bench's case: 10 ms windows, encoder samples every 4 ms (SYNC at 250 Hz), so
+    /// two or three per window, fewer than the cubic's four. Every contiguous window after the
+    /// first gives a used encoder rate (the previous window's last sample starts its fit), its
+    /// uncertainty honest: normalised errors of RMS ≈ 1 and the figure the law gives for a line
+    /// over 3 or 4 samples 4 ms apart (1.7e-4 to 2.7e-4 rad/s at σ = 1.5e-6 rad).
+    #[test]
+    fn a_short_window_with_few_encoder_samples_still_gives_an_honest_rate() {
+        let text = r#"
+[bench]
+radius_m = 0.15
+sample_rate_hz = 1000
+window_s = 0.01
+[channels.encoder]
+sigma = 1.5e-6
+"#;
+        let cfg = BenchConfig::from_toml(text, "test.toml", std::path::Path::new(".")).unwrap();
+        let mut est = FusionEstimator::new(Method::Ml, &cfg).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let noise = Normal::new(0.0, 1.5e-6).unwrap();
+        let (w0, eps) = (0.1745, 0.3);
+        let angle = |t: f64| w0 * t + 0.5 * eps * t * t;
+        let (mut z2, mut used, mut u_max, mut u_min) = (0.0, 0usize, 0.0f64, f64::INFINITY);
+        let windows = 400;
+        for k in 0..windows {
+            let (t0, t1) = (k as f64 * 0.01, (k + 1) as f64 * 0.01);
+            // SYNC every 4 ms, offset 1 ms: 3, 2, 3, 2, ... samples per window.
+            let rows: Vec<SampleRow> = (0..)
+                .map(|i| 0.001 + 0.004 * i as f64)
+                .skip_while(|&t| t < t0)
+                .take_while(|&t| t < t1)
+                .map(|t| SampleRow {
+                    t,
+                    gyro: None,
+                    accel_tangential: None,
+                    accel_centripetal: None,
+                    encoder: Some((angle(t) + noise.sample(&mut rng)).rem_euclid(TAU_)),
+                    omega_true: None,
+                })
+                .collect();
+            assert!(rows.len() == 2 || rows.len() == 3, "{} samples", rows.len());
+            let w = est.estimate(t0, t1, &rows);
+            let r = w.channel(Channel::Encoder).unwrap();
+            if k == 0 {
+                // Nothing before the first window: a quadratic on 3 samples or a line on 2.
+                continue;
+            }
+            assert_eq!(r.status, ChannelStatus::Used, "window {k}: {r:?}");
+            assert_eq!(
+                r.n,
+                rows.len() + 1,
+                "window {k}: the carried sample is counted"
+            );
+            // The mean of the derivative over the fitted samples (the carried one included).
+            let ts: Vec<f64> = std::iter::once(rows[0].t - 0.004)
+                .chain(rows.iter().map(|r| r.t))
+                .collect();
+            let tbar = ts.iter().sum::<f64>() / ts.len() as f64;
+            let truth = w0 + eps * tbar;
+            let fused = w.fused.unwrap();
+            assert_eq!(fused.omega, r.omega);
+            assert!((r.weight - 1.0).abs() < 1e-12);
+            z2 += ((r.omega - truth) / r.u).powi(2);
+            u_max = u_max.max(r.u);
+            u_min = u_min.min(r.u);
+            used += 1;
+        }
+        assert_eq!(used, windows - 1);
+        let rms_z = (z2 / used as f64).sqrt();
+        // 399 windows: RMS(z) of an honest estimate is 1 ± ~0.05 (≈ 1/√(2N)); the shared
+        // samples correlate neighbours, so allow ±0.15.
+        assert!((rms_z - 1.0).abs() < 0.15, "RMS(z) = {rms_z}");
+        assert!(
+            (1.6e-4..1.8e-4).contains(&u_min) && (2.6e-4..2.8e-4).contains(&u_max),
+            "u from {u_min:.3e} to {u_max:.3e} rad/s"
+        );
+    }
+
+    /// Windows that are not contiguous do not borrow a sample; two samples give the line, one
+    /// none (Missing, with its count).
+    #[test]
+    fn the_encoder_fit_falls_back_to_a_line_and_needs_two_samples() {
+        let text = "[bench]\nradius_m = 0.15\nsample_rate_hz = 1000\nwindow_s = 0.01\n[channels.encoder]\nsigma = 1e-6\n";
+        let cfg = BenchConfig::from_toml(text, "test.toml", std::path::Path::new(".")).unwrap();
+        let mut est = FusionEstimator::new(Method::Ml, &cfg).unwrap();
+        let row = |t: f64, a: f64| SampleRow {
+            t,
+            gyro: None,
+            accel_tangential: None,
+            accel_centripetal: None,
+            encoder: Some(a),
+            omega_true: None,
+        };
+        let w = est.estimate(0.0, 0.01, &[row(0.002, 0.0), row(0.006, 0.004)]);
+        let r = w.channel(Channel::Encoder).unwrap();
+        assert_eq!(r.status, ChannelStatus::Used);
+        assert!((r.omega - 1.0).abs() < 1e-9, "{r:?}");
+        // σ√2 / 4 ms.
+        assert!((r.u - 1e-6 * 2f64.sqrt() / 0.004).abs() < 1e-9, "{r:?}");
+        // A gap (0.02, not 0.01): no carried sample, one sample of its own.
+        let w = est.estimate(0.02, 0.03, &[row(0.025, 0.025)]);
+        let r = w.channel(Channel::Encoder).unwrap();
+        assert_eq!((r.status.clone(), r.n), (ChannelStatus::Missing, 1));
+        assert!(w.fused.is_none());
+    }
+
+    const TAU_: f64 = std::f64::consts::TAU;
 }

@@ -288,7 +288,7 @@ impl Metrics {
             m.channel_uncertainty.with_label_values(&[n]).set(0.0);
             m.channel_weight.with_label_values(&[n]).set(0.0);
             m.set_channel_state(c, ChannelState::Missing);
-            for reason in ["stale", "estimator"] {
+            for reason in ["stale", "estimator", "too_few_samples"] {
                 m.channel_rejections.with_label_values(&[n, reason]);
             }
         }

@@ -113,10 +113,12 @@ pub(crate) enum ControlRequest {
 }
 
 /// One channel in `/status`.
-#[derive(Debug, Clone, Copy, Serialize)]
+#[derive(Debug, Clone, Serialize)]
 pub struct ChannelStatusView {
-    /// ok, stale, rejected or missing.
+    /// ok (used in the fusion), stale, rejected or missing.
     pub state: ChannelState,
+    /// Why a channel that is not ok is not used (`null` when ok).
+    pub reason: Option<String>,
     /// Latest estimate, rad/s.
     pub rate_rad_s: Option<f64>,
     /// Its uncertainty, rad/s.
@@ -352,6 +354,7 @@ pub async fn run(
                             c.name(),
                             ChannelStatusView {
                                 state: ChannelState::Missing,
+                                reason: Some("no sample yet".into()),
                                 rate_rad_s: None,
                                 uncertainty_rad_s: None,
                                 weight: 0.0,
@@ -1120,6 +1123,44 @@ pub(crate) fn next_window_start(last_end: Option<u64>, t_end: u64, window_us: u6
     }
 }
 
+/// A channel's state after a window, and why it is not used: missing (not configured, or never
+/// heard from), stale (no sample within its timeout), rejected (fresh, but the estimator gave no
+/// usable estimate: its reason, or too few samples in the window), else ok, which is used in
+/// the fusion. A fresh channel without an estimate is never shown ok (with weight 0).
+pub(crate) fn channel_state(
+    configured: bool,
+    seen: bool,
+    fresh: bool,
+    r: Option<&ratebench_estimator::ChannelResult>,
+) -> (ChannelState, Option<String>) {
+    if !configured {
+        return (ChannelState::Missing, Some("not configured".into()));
+    }
+    if !seen {
+        return (ChannelState::Missing, Some("no sample yet".into()));
+    }
+    if !fresh {
+        return (
+            ChannelState::Stale,
+            Some("no sample within its timeout".into()),
+        );
+    }
+    match r.map(|r| (&r.status, r.n)) {
+        Some((ChannelStatus::Used, _)) => (ChannelState::Ok, None),
+        Some((ChannelStatus::Rejected(why), _)) => (ChannelState::Rejected, Some(why.clone())),
+        Some((ChannelStatus::Missing, n)) => (
+            ChannelState::Rejected,
+            Some(format!(
+                "no estimate in the window: {n} sample(s), too few for its fit"
+            )),
+        ),
+        None => (
+            ChannelState::Rejected,
+            Some("the estimator does not report it".into()),
+        ),
+    }
+}
+
 async fn estimator_task(
     shared: Arc<Shared>,
     settings: Arc<Settings>,
@@ -1171,24 +1212,11 @@ async fn estimator_task(
             }
         };
         seq += 1;
-        let mut views = [ChannelStatusView {
-            state: ChannelState::Missing,
-            rate_rad_s: None,
-            uncertainty_rad_s: None,
-            weight: 0.0,
-        }; 4];
+        let mut views: [Option<ChannelStatusView>; 4] = Default::default();
         for c in Channel::ALL {
             let i = c.index();
             let r = est.channel(c);
-            let state = if !configured[i] || !seen[i] {
-                ChannelState::Missing
-            } else if !fresh[i] {
-                ChannelState::Stale
-            } else if matches!(r.map(|r| &r.status), Some(ChannelStatus::Rejected(_))) {
-                ChannelState::Rejected
-            } else {
-                ChannelState::Ok
-            };
+            let (state, reason) = channel_state(configured[i], seen[i], fresh[i], r);
             if state != prev[i] {
                 match state {
                     ChannelState::Stale => {
@@ -1198,12 +1226,18 @@ async fn estimator_task(
                         tracing::warn!(channel = c.name(), "channel stale: left out of the fusion");
                     }
                     ChannelState::Rejected => {
+                        let label = match r.map(|r| &r.status) {
+                            Some(ChannelStatus::Rejected(_)) => "estimator",
+                            _ => "too_few_samples",
+                        };
                         m.channel_rejections
-                            .with_label_values(&[c.name(), "estimator"])
+                            .with_label_values(&[c.name(), label])
                             .inc();
-                        if let Some(ChannelStatus::Rejected(why)) = r.map(|r| &r.status) {
-                            tracing::warn!(channel = c.name(), "channel rejected: {why}");
-                        }
+                        tracing::warn!(
+                            channel = c.name(),
+                            "channel rejected: {}",
+                            reason.as_deref().unwrap_or("")
+                        );
                     }
                     ChannelState::Ok if prev[i] == ChannelState::Stale => {
                         tracing::info!(channel = c.name(), "channel back: fused again");
@@ -1224,12 +1258,13 @@ async fn estimator_task(
             m.channel_weight
                 .with_label_values(&n)
                 .set(used.map_or(0.0, |r| r.weight));
-            views[i] = ChannelStatusView {
+            views[i] = Some(ChannelStatusView {
                 state,
+                reason,
                 rate_rad_s: used.map(|r| r.omega),
                 uncertainty_rad_s: used.map(|r| r.u),
                 weight: used.map_or(0.0, |r| r.weight),
-            };
+            });
         }
         if let Some(f) = est.fused {
             m.rate.set(f.omega);
@@ -1253,8 +1288,10 @@ async fn estimator_task(
             live.status.rate_rad_s = Some(f.omega);
             live.status.uncertainty_rad_s = Some(f.u);
         }
-        for c in Channel::ALL {
-            live.status.channels.insert(c.name(), views[c.index()]);
+        for (c, v) in Channel::ALL.into_iter().zip(views) {
+            if let Some(v) = v {
+                live.status.channels.insert(c.name(), v);
+            }
         }
     }
 }

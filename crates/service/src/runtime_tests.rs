@@ -641,3 +641,52 @@ fn back_to_back_estimation_windows_are_contiguous() {
     // A clock that went back (never on a monotonic clock): one window back.
     assert_eq!(next_window_start(Some(40_000), 30_000, 10_000), 20_000);
 }
+
+/// A fresh channel without an estimate (too few samples for its fit, as the encoder was at
+/// 10 ms windows) is rejected with a reason, never "ok" with weight 0; ok means used.
+#[test]
+fn a_fresh_channel_without_an_estimate_is_rejected_with_a_reason() {
+    use crate::runtime::channel_state;
+    use crate::safety::ChannelState;
+    use ratebench_core::Channel;
+    use ratebench_estimator::{ChannelResult, ChannelStatus};
+    let result = |status: ChannelStatus, n: usize| ChannelResult {
+        channel: Channel::Encoder,
+        omega: 0.0,
+        u: f64::INFINITY,
+        weight: 0.0,
+        n,
+        iterations: 0,
+        converged: true,
+        status,
+    };
+    let missing = result(ChannelStatus::Missing, 1);
+    let (state, reason) = channel_state(true, true, true, Some(&missing));
+    assert_eq!(state, ChannelState::Rejected);
+    let reason = reason.unwrap();
+    assert!(
+        reason.contains("1 sample") && reason.contains("too few"),
+        "{reason}"
+    );
+    let rejected = result(ChannelStatus::Rejected("did not converge".into()), 9);
+    assert_eq!(
+        channel_state(true, true, true, Some(&rejected)),
+        (ChannelState::Rejected, Some("did not converge".into()))
+    );
+    assert_eq!(
+        channel_state(true, true, true, Some(&result(ChannelStatus::Used, 4))),
+        (ChannelState::Ok, None)
+    );
+    assert_eq!(
+        channel_state(true, true, false, Some(&missing)).0,
+        ChannelState::Stale
+    );
+    assert_eq!(
+        channel_state(true, false, false, None).0,
+        ChannelState::Missing
+    );
+    assert_eq!(
+        channel_state(false, false, false, None).0,
+        ChannelState::Missing
+    );
+}
