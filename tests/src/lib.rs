@@ -260,6 +260,32 @@ impl TruthLog {
     pub fn all(&self) -> Vec<TruthSample> {
         self.lock().clone()
     }
+
+    /// The samples of `[from, to)`, checked to be a fair picture of that span: the physics
+    /// advanced in real time over it (its own clock covered at least 90 % of the wall-clock
+    /// span: the bench resyncs, skipping time, when it falls 200 ms behind) and the test saw at
+    /// least `min` steps of it (a starved test task sees only some of the 1 kHz steps; the
+    /// others are lost to it, not to the bench).
+    pub fn measured(
+        &self,
+        from: Instant,
+        to: Instant,
+        min: usize,
+    ) -> Result<Vec<TruthSample>, String> {
+        let got = self.between(from, to);
+        let wall = to.duration_since(from).as_secs_f64();
+        let span = match (got.first(), got.last()) {
+            (Some(a), Some(b)) => b.state.true_time_s - a.state.true_time_s,
+            _ => 0.0,
+        };
+        if got.len() < min || span < 0.9 * wall - 0.01 {
+            return Err(format!(
+                "the truth over {wall:.3} s: {} steps seen (need {min}), spanning {span:.3} s of the physics' time: the bench did not run in real time, or the test was starved",
+                got.len()
+            ));
+        }
+        Ok(got)
+    }
 }
 
 /// A frame seen on the bench's CAN bus by a monitor, stamped at receipt.

@@ -59,14 +59,9 @@ async fn hold_and_measure(sys: &System, json: &str) -> Vec<TruthSample> {
     tokio::time::sleep(Duration::from_secs(1)).await;
     let from = Instant::now();
     tokio::time::sleep(Duration::from_secs(1)).await;
-    let got = sys.truth.between(from, Instant::now());
-    // The physics publishes at 1 kHz; even a badly starved test task sees most steps.
-    assert!(
-        got.len() > 300,
-        "only {} true states in 1 s: the bench's physics is not running in real time",
-        got.len()
-    );
-    got
+    sys.truth
+        .measured(from, Instant::now(), 100)
+        .unwrap_or_else(|e| panic!("{e}"))
 }
 
 async fn start_running() -> System {
@@ -138,8 +133,10 @@ async fn closed_loop_over_ptys_and_slcan_tracks_10_deg_per_s_then_a_0_5_hz_sinus
     tokio::time::sleep(Duration::from_millis(1000)).await;
     let from = Instant::now();
     tokio::time::sleep(Duration::from_secs(2)).await;
-    let got = sys.truth.between(from, Instant::now());
-    assert!(got.len() > 600, "only {} true states in 2 s", got.len());
+    let got = sys
+        .truth
+        .measured(from, Instant::now(), 200)
+        .unwrap_or_else(|e| panic!("{e}"));
     // Time base: the physics' own clock (true_time_s), which a late test task does not shift,
     // put on the host's clock by the median of the receipt times' offsets from it (receipts
     // come late, rarely early: the median is the typical delivery, well under 1 ms).

@@ -80,11 +80,11 @@ async fn vcan_closed_loop_tracks_10_deg_per_s() {
     tokio::time::sleep(Duration::from_secs(1)).await;
     let from = Instant::now();
     tokio::time::sleep(Duration::from_secs(1)).await;
-    let got = sys.truth.between(from, Instant::now());
+    let got = sys.truth.measured(from, Instant::now(), 100);
     let scrape = sys.scrape().await.expect("scrape");
     let stopped = sys.stop(Duration::from_secs(20)).await.expect("stop");
 
-    assert!(got.len() > 300, "only {} true states in 1 s", got.len());
+    let got = got.unwrap_or_else(|e| panic!("{e}"));
     let can_frames = scrape
         .get("ratebench_link_frames_total", &[("link", "can0")])
         .unwrap_or(0.0);
@@ -101,7 +101,17 @@ async fn vcan_closed_loop_tracks_10_deg_per_s() {
         mean - target,
         got.len()
     );
-    assert_eq!(scrape.sum("ratebench_quick_stops_total", &[]), 0.0);
+    let stops: Vec<String> = scrape
+        .samples
+        .iter()
+        .filter(|m| m.name == "ratebench_quick_stops_total" && m.value > 0.0)
+        .map(|m| format!("{:?} {}", m.labels.get("reason"), m.value))
+        .collect();
+    assert!(
+        stops.is_empty(),
+        "quick stops over {ifname}: {stops:?}; tracking: mean error {:.3e}, RMS {rms:.3e} rad/s",
+        mean - target
+    );
     assert!(
         (mean - target).abs() < 1e-3 && rms < 2e-3,
         "10 °/s over {ifname}: mean error {:.3e} rad/s (bound 1e-3), RMS {rms:.3e} rad/s (bound 2e-3)",
