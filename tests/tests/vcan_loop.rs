@@ -19,6 +19,14 @@
 //! files, which are compiled in, and the IMU's pty link) and ptys (`/dev/ptmx` with devpts
 //! mounted on `/dev/pts`: the KVH IMU is on a pty). No ratebench executable, no source tree.
 //!
+//! In the VM (`RATEBENCH_VCAN_EMULATED` set by its init), the machine is emulated in software:
+//! measured there, the 1 kHz control loop ran at about 550 Hz with thousands of deadline misses
+//! and samples arrived late. What the test shows there is that the SocketCAN path closes the
+//! loop (drive enabled over vcan, the table held at 10 °/s, no quick stop, a controlled stop),
+//! not the bench's precision, which `system_loop.rs` shows on the host: so the bounds are wider
+//! (mean error 5e-3, RMS 1.5e-2 rad/s: 3 % and 9 % of the rate) and the uncertainty trip is
+//! raised to 0.05 rad/s, since a late window is a wide one.
+//!
 //! The bench's nodes use CANopen identifiers of node-IDs 1, 5 and 6 (NMT 0x000, SYNC 0x080,
 //! PDOs 0x181..0x286, EMCY 0x081..0x086, heartbeats 0x701..0x706): run it alone on its
 //! interface (`--test-threads=1`, one binary at a time, as the VM runner does), not beside
@@ -44,7 +52,12 @@ async fn vcan_closed_loop_tracks_10_deg_per_s() {
         }
     };
     let _x = exclusive().await;
+    let emulated = std::env::var_os("RATEBENCH_VCAN_EMULATED").is_some();
+    let (mean_bound, rms_bound) = if emulated { (5e-3, 1.5e-2) } else { (1e-3, 2e-3) };
     let mut options = SystemOptions::new(71);
+    if emulated {
+        options = options.service("[control]\nmax_uncertainty_rad_s = 0.05\n");
+    }
     options.can = CanBusChoice::Socketcan(ifname.clone());
     let sys = System::start(options)
         .await
@@ -113,9 +126,10 @@ async fn vcan_closed_loop_tracks_10_deg_per_s() {
         mean - target
     );
     assert!(
-        (mean - target).abs() < 1e-3 && rms < 2e-3,
-        "10 °/s over {ifname}: mean error {:.3e} rad/s (bound 1e-3), RMS {rms:.3e} rad/s (bound 2e-3)",
-        mean - target
+        (mean - target).abs() < mean_bound && rms < rms_bound,
+        "10 °/s over {ifname}: mean error {:.3e} rad/s (bound {mean_bound:e}), RMS {rms:.3e} rad/s (bound {rms_bound:e}){}",
+        mean - target,
+        if emulated { " (emulated machine)" } else { "" }
     );
     assert!(stopped.report.drive_disabled, "{:?}", stopped.report);
 }

@@ -52,7 +52,10 @@ ip link show "$IFACE"
 status=0
 for test in $TESTS; do
     echo "RATEBENCH-VCAN: running /tests/$test --ignored --test-threads=1"
-    RATEBENCH_VCAN_IF="$IFACE" RATEBENCH_REQUIRE_TOOLS=1 "/tests/$test" --ignored --test-threads=1
+    # RATEBENCH_VCAN_EMULATED: real-time tests know the machine is emulated (TCG), slower than
+    # real hardware, and hold it to what it can keep (vcan_loop.rs says how).
+    RATEBENCH_VCAN_IF="$IFACE" RATEBENCH_REQUIRE_TOOLS=1 RATEBENCH_VCAN_EMULATED=1 \
+        "/tests/$test" --ignored --test-threads=1
     rc=$?
     echo "RATEBENCH-VCAN: $test exit=$rc"
     if [ "$rc" -ne 0 ] && [ "$status" -eq 0 ]; then

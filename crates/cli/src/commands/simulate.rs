@@ -16,7 +16,7 @@ use ratebench_sim::{SimConfig, Simulator, run_profile};
 /// Flags of `ratebench simulate`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Bench configuration (TOML) with a [simulation] section.
+    /// Bench configuration (TOML) with a `[simulation]` section.
     #[arg(long)]
     pub config: PathBuf,
     /// Rate profile (TOML).
