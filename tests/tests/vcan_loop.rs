@@ -53,7 +53,11 @@ async fn vcan_closed_loop_tracks_10_deg_per_s() {
     };
     let _x = exclusive().await;
     let emulated = std::env::var_os("RATEBENCH_VCAN_EMULATED").is_some();
-    let (mean_bound, rms_bound) = if emulated { (5e-3, 1.5e-2) } else { (1e-3, 2e-3) };
+    let (mean_bound, rms_bound) = if emulated {
+        (5e-3, 1.5e-2)
+    } else {
+        (1e-3, 2e-3)
+    };
     let mut options = SystemOptions::new(71);
     if emulated {
         options = options.service("[control]\nmax_uncertainty_rad_s = 0.05\n");
