@@ -28,8 +28,11 @@
 //! inertia_kg_m2 = 0.05          # acceleration feedforward τ = J·a_ref, kg·m², >= 0
 //! viscous_ff_nm_s = 0.0         # viscous friction feedforward τ = b·ω_ref, N·m·s, >= 0
 //! coulomb_ff_nm = 0.0           # Coulomb friction feedforward τ = c·sign(ω_ref), N·m, >= 0
+//! breakaway_ff_nm = 0.0         # friction feedforward at rest (|ω̂| < breakaway_below_rad_s), N·m, >= 0
+//! breakaway_below_rad_s = 0.0   # |fused rate| below which the table counts as at rest, rad/s, >= 0
 //! max_rate_rad_s = 10.0         # limit on the commanded rate, rad/s, > 0
 //! max_accel_rad_s2 = 5.0        # limit on the commanded acceleration, rad/s², > 0
+//! approach_s = 0.0              # the reference's last approach to a new rate: exponential, time constant s, >= 0
 //! max_torque_nm = 2.0           # limit on the commanded torque, N·m, > 0
 //! trip_rate_rad_s = 12.0        # fused |rate| above this => quick stop, rad/s, > max_rate_rad_s
 //! max_uncertainty_rad_s = 0.01  # fused uncertainty above this => quick stop, rad/s, > 0
@@ -220,10 +223,19 @@ pub struct ControlConfig {
     pub viscous_ff_nm_s: f64,
     /// Coulomb friction feedforward, N·m.
     pub coulomb_ff_nm: f64,
+    /// Friction feedforward at rest (the breakaway torque), N·m, in place of `coulomb_ff_nm`
+    /// (when larger) while `|ω̂| < breakaway_below_rad_s` and the reference is not 0.
+    pub breakaway_ff_nm: f64,
+    /// The fused |rate| below which the table counts as at rest, rad/s (0: never).
+    pub breakaway_below_rad_s: f64,
     /// Rate limit, rad/s.
     pub max_rate_rad_s: f64,
     /// Acceleration limit, rad/s².
     pub max_accel_rad_s2: f64,
+    /// Time constant of the reference's final approach to a new rate, s (0: a plain ramp at
+    /// the acceleration limit to the end): the reference moves by at most `|left|·dt/approach_s`
+    /// a step, so a ramp ends without a corner the loop cannot follow.
+    pub approach_s: f64,
     /// Torque limit, N·m.
     pub max_torque_nm: f64,
     /// Trip rate, rad/s.
@@ -252,8 +264,11 @@ impl Default for ControlConfig {
             inertia_kg_m2: 0.05,
             viscous_ff_nm_s: 0.0,
             coulomb_ff_nm: 0.0,
+            breakaway_ff_nm: 0.0,
+            breakaway_below_rad_s: 0.0,
             max_rate_rad_s: 10.0,
             max_accel_rad_s2: 5.0,
+            approach_s: 0.0,
             max_torque_nm: 2.0,
             trip_rate_rad_s: 12.0,
             max_uncertainty_rad_s: 0.01,
@@ -678,8 +693,11 @@ fn validate_control(c: &Checker<'_>, k: &ControlConfig) -> Result<(), ConfigErro
     c.non_negative("inertia_kg_m2", k.inertia_kg_m2)?;
     c.non_negative("viscous_ff_nm_s", k.viscous_ff_nm_s)?;
     c.non_negative("coulomb_ff_nm", k.coulomb_ff_nm)?;
+    c.non_negative("breakaway_ff_nm", k.breakaway_ff_nm)?;
+    c.non_negative("breakaway_below_rad_s", k.breakaway_below_rad_s)?;
     c.positive("max_rate_rad_s", k.max_rate_rad_s)?;
     c.positive("max_accel_rad_s2", k.max_accel_rad_s2)?;
+    c.non_negative("approach_s", k.approach_s)?;
     c.positive("max_torque_nm", k.max_torque_nm)?;
     c.positive("trip_rate_rad_s", k.trip_rate_rad_s)?;
     c.check(

@@ -9,8 +9,12 @@
 //! 2. the acceleration feedforward is the profile's own acceleration where the reference follows
 //!    the profile, and the reference's slope where the limit holds it back;
 //! 3. torque mode (CST): `τ = J·a_ff + b·ω_ref + c·sign(ω_ref) + kp·e + ki·∫e`, with
-//!    `e = ω_ref − ω̂` on the fused rate; anti-windup by conditional integration (the integral
-//!    is not advanced while the output is saturated in the direction the error would push it);
+//!    `e = ω̄_ref − ω̂` on the fused rate, `ω̄_ref` the reference averaged over the estimate's own
+//!    window (see [`Controller::step_measured`]); `c` the sliding friction, or the breakaway
+//!    torque while the table is at rest (`|ω̂| < breakaway_below_rad_s`); anti-windup by
+//!    conditional integration (the integral is not advanced while the output is saturated in
+//!    the direction the error would push it, nor while the acceleration limit holds the
+//!    reference back);
 //!    the torque is clamped to the torque limit, and cut to 0 when it would push a table that
 //!    is already beyond the rate limit further out;
 //! 4. velocity mode (CSV): `v = ω_ref + k_i·∫e`, clamped to the rate limit and slewed at the
@@ -55,7 +59,24 @@ pub struct Controller {
     angle: f64,
     last_t: Option<f64>,
     stopping: bool,
+    /// Whether the integral is held this step (a ramp, or its end still in the measurement).
+    hold_integral: bool,
+    /// Whether the reference is on a ramp held back by the acceleration limit, or on its final
+    /// approach.
+    landing: bool,
+    /// The last step the acceleration limit held the reference back, s.
+    ramp_end: Option<f64>,
+    /// The reference over the last [`HISTORY_S`]: `(t, reference)` after each step.
+    history: std::collections::VecDeque<(f64, f64)>,
 }
+
+/// The final approach ends when the reference is this close to the target, relative...
+const LANDED: f64 = 1e-2;
+/// ... or absolute, rad/s (0.02 °/h).
+const LANDED_RAD_S: f64 = 1e-7;
+
+/// How far back the reference is kept, to match a measurement's window, s.
+pub const HISTORY_S: f64 = 0.5;
 
 impl Controller {
     /// A controller running `profile` from time `t0` (s), with the table at `rate` (rad/s).
@@ -71,6 +92,10 @@ impl Controller {
             angle: 0.0,
             last_t: None,
             stopping: false,
+            hold_integral: false,
+            landing: false,
+            ramp_end: None,
+            history: std::collections::VecDeque::new(),
         }
     }
 
@@ -106,6 +131,7 @@ impl Controller {
     /// table's rate (or 0) as the reference, so that a restart begins from where the table is.
     pub fn reset(&mut self, rate: Option<f64>) {
         self.integral = 0.0;
+        self.history.clear();
         self.reference = rate
             .unwrap_or(0.0)
             .clamp(-self.cfg.max_rate_rad_s, self.cfg.max_rate_rad_s);
@@ -117,8 +143,50 @@ impl Controller {
         self.reference
     }
 
-    /// One step at time `t` (s, non-decreasing) with the fused rate `measured` (rad/s).
+    /// One step at time `t` (s, non-decreasing) with the fused rate `measured` (rad/s), taken
+    /// as the rate now: the error is against the reference now.
     pub fn step(&mut self, t: f64, measured: Option<f64>) -> Command {
+        self.step_measured(t, measured, None)
+    }
+
+    /// The mean of the reference over `[from, to]` (s), from the history of the references this
+    /// controller stepped to; `None` when the history does not reach back to `from`.
+    pub fn reference_over(&self, from: f64, to: f64) -> Option<f64> {
+        let first = self.history.front()?;
+        if first.0 > from || to < from {
+            return None;
+        }
+        let (mut sum, mut n) = (0.0, 0usize);
+        for &(t, r) in self.history.iter().rev() {
+            if t < from {
+                break;
+            }
+            if t <= to {
+                sum += r;
+                n += 1;
+            }
+        }
+        (n > 0).then(|| sum / n as f64)
+    }
+
+    /// One step at time `t` (s, non-decreasing) with the fused rate `measured` (rad/s), the
+    /// average over `window` (`[from, to]`, s, on the same clock as `t`).
+    ///
+    /// The error is the mean of the reference over that same window less the measurement: a
+    /// window-average estimate lags the table by half a window and its age, and against the
+    /// reference *now* that lag would read as a rate error during every ramp (5 rad/s² × 15 ms
+    /// = 0.075 rad/s on the virtual bench): the loop would brake harder than the reference (the
+    /// controlled stop overshooting the acceleration limit) and wind the integral up against the
+    /// ramp (the table reversing after a 10 → 0.01 °/s step, then held by stiction while the
+    /// integral unwound). Matched in time, the error is the table's real departure from the
+    /// reference; the feedforward drives the ramp. Without `window`, or when the history does
+    /// not reach back to it, the reference now is used.
+    pub fn step_measured(
+        &mut self,
+        t: f64,
+        measured: Option<f64>,
+        window: Option<(f64, f64)>,
+    ) -> Command {
         let c = self.cfg;
         let dt = match self.last_t {
             Some(last) => (t - last).clamp(0.0, 10.0 * c.period_s()),
@@ -142,8 +210,18 @@ impl Controller {
         } else {
             0.0
         };
-        let max_step = c.max_accel_rad_s2 * dt;
         let wanted = target - self.reference;
+        let mut max_step = c.max_accel_rad_s2 * dt;
+        if dt > 0.0 && wanted.abs() > max_step {
+            self.landing = true;
+        } else if setpoint.accel != 0.0 || wanted.abs() <= (LANDED * target.abs()).max(LANDED_RAD_S)
+        {
+            self.landing = false;
+        }
+        if self.landing && c.approach_s > 0.0 {
+            // The last approach is exponential: no corner at the end of the ramp.
+            max_step = max_step.min(wanted.abs() * (dt / c.approach_s).min(1.0));
+        }
         let step = wanted.clamp(-max_step, max_step);
         let previous = self.reference;
         self.reference = (previous + step).clamp(-c.max_rate_rad_s, c.max_rate_rad_s);
@@ -170,7 +248,34 @@ impl Controller {
         if let Some(w) = measured {
             self.angle += w * dt;
         }
-        let error = measured.map(|w| self.reference - w);
+        self.history.push_back((t, self.reference));
+        while self
+            .history
+            .front()
+            .is_some_and(|&(h, _)| h < t - HISTORY_S)
+        {
+            self.history.pop_front();
+        }
+        let matched = window
+            .and_then(|(from, to)| self.reference_over(from, to))
+            .unwrap_or(self.reference);
+        let error = measured.map(|w| matched - w);
+        // The integral is held while the reference ramps (held back by the acceleration limit,
+        // or on its final approach), and until the measurement's window starts a window's width
+        // after that (so that samples received up to a window late, taken on the ramp, are out
+        // of it): what the error shows then is the lag left (the samples' transport, which the
+        // receipt times that label the window do not show: 3 ms at 5 rad/s² reads as
+        // 0.015 rad/s), not a steady disturbance; integrated, after a 10 → 0.01 °/s step, it
+        // held the table below its breakaway torque.
+        let ramping = limited && self.reference != previous;
+        if ramping {
+            self.ramp_end = Some(t);
+        }
+        self.hold_integral = ramping
+            || match (window, self.ramp_end) {
+                (Some((from, to)), Some(end)) => from < end + (to - from).max(0.0),
+                _ => false,
+            };
         let mut cmd = Command {
             setpoint,
             reference_rate: self.reference,
@@ -197,9 +302,26 @@ impl Controller {
         } else {
             0.0
         };
-        let ff =
-            c.inertia_kg_m2 * accel + c.viscous_ff_nm_s * self.reference + c.coulomb_ff_nm * sign;
-        let candidate = self.integral + e * dt;
+        // Friction: sliding (Coulomb) while the table moves, the breakaway torque while it is
+        // at rest, so that neither the integral has to build up the difference between the two
+        // at every stick (slowly, at a low rate: ki·e·t) nor take it away at every slip.
+        let friction = if w.abs() < c.breakaway_below_rad_s {
+            c.breakaway_ff_nm.max(c.coulomb_ff_nm)
+        } else {
+            c.coulomb_ff_nm
+        };
+        let ff = c.inertia_kg_m2 * accel + c.viscous_ff_nm_s * self.reference + friction * sign;
+        // While the acceleration limit holds the reference back, the feedforward carries the
+        // ramp and the integral is held, until the measurement is clear of the ramp: what the
+        // error shows then is the ramp's transient and what is left of the estimate's lag (the
+        // samples' transport, which the window's receipt times do not show: 3 ms at 5 rad/s²
+        // is 0.015 rad/s), not a steady disturbance, and integrated it would hold a 0.01 °/s
+        // table below its breakaway torque after a step down.
+        let candidate = if self.hold_integral {
+            self.integral
+        } else {
+            self.integral + e * dt
+        };
         let u_candidate = ff + c.kp_nm_per_rad_s * e + c.ki_nm_per_rad * candidate;
         if u_candidate.abs() <= c.max_torque_nm || e * u_candidate < 0.0 {
             self.integral = candidate;
@@ -415,6 +537,179 @@ mod tests {
                 }
             }),
         ]
+    }
+
+    /// The virtual bench's table (devices/bench.toml: J = 0.5 kg·m², viscous 0.02 N·m·s,
+    /// Coulomb 0.04 N·m, breakaway 0.06 N·m, stiction band 1 µrad/s, the cogging and ripple,
+    /// the 300 Hz torque loop) under the virtual bench's control defaults, closed on a fused
+    /// rate as the service gets it: the average of the true rate over 10 ms windows back to
+    /// back, whose samples arrive `transport` late (their receipt times, which label the
+    /// window, lag the measurement), published at the window's end. Returns the true rates
+    /// at 1 kHz from `profile_at` on, and whether the table was ever stuck after `from` s.
+    struct BenchLoop {
+        plant: ratebench_sim::plant::Plant,
+        ctl: Controller,
+        matched: bool,
+        /// The latest fused rate and its window.
+        published: Option<(f64, (f64, f64))>,
+        /// (time, true rate) of the last 100 ms, to form the windows.
+        past: std::collections::VecDeque<(f64, f64)>,
+    }
+
+    fn bench_control() -> ControlConfig {
+        let table: toml::Table = crate::virtual_bench::DEFAULT_SERVICE.parse().unwrap();
+        let control = table["control"].clone();
+        let mut c: ControlConfig = control.try_into().unwrap();
+        c.timing = crate::config::Timing::Thread;
+        c
+    }
+
+    impl BenchLoop {
+        fn new(matched: bool, rate: f64) -> Self {
+            use ratebench_sim::config::{MotorConfig, PlantConfig, TorqueHarmonic};
+            let h = |a: f64, n: u32, p: f64| TorqueHarmonic {
+                amplitude_nm: a,
+                harmonic: n,
+                phase_rad: p,
+            };
+            let plant = PlantConfig {
+                inertia_kg_m2: 0.5,
+                viscous_nm_s_per_rad: 0.02,
+                coulomb_nm: 0.04,
+                stiction_nm: 0.06,
+                stiction_band_rad_s: 1e-6,
+                ripple: vec![h(0.002, 1, 0.0), h(0.003, 32, 0.7), h(0.001, 64, 1.9)],
+            };
+            let motor = MotorConfig {
+                torque_limit_nm: 8.0,
+                bandwidth_hz: Some(300.0),
+            };
+            let plant = ratebench_sim::plant::Plant::new(plant, Default::default(), motor, 0.0);
+            let ctl = Controller::new(
+                bench_control(),
+                DriveMode::Cst,
+                Profile::constant(rate),
+                0.0,
+                0.0,
+            );
+            BenchLoop {
+                plant,
+                ctl,
+                matched,
+                published: None,
+                past: Default::default(),
+            }
+        }
+
+        /// Runs `profile` from `t0` for `secs`: the true rate and whether the table stuck, per ms.
+        fn run(&mut self, t0: f64, secs: f64, profile: Option<Profile>) -> Vec<(f64, bool)> {
+            const DT: f64 = 1e-3;
+            let transport = 0.003;
+            if let Some(p) = profile {
+                self.ctl.set_profile(p, t0);
+            }
+            let mut out = Vec::new();
+            let n = (secs / DT).round() as usize;
+            for k in 0..n {
+                let t = t0 + k as f64 * DT;
+                let past = &mut self.past;
+                past.push_back((t, self.plant.omega()));
+                while past.front().is_some_and(|p| p.0 < t - 0.1) {
+                    past.pop_front();
+                }
+                // A window ends every 10 ms: the samples received in it were taken `transport`
+                // earlier.
+                if k % 10 == 0 && t > 0.0 {
+                    let (from, to) = (t - 0.01, t);
+                    let taken: Vec<f64> = past
+                        .iter()
+                        .filter(|p| p.0 >= from - transport && p.0 < to - transport)
+                        .map(|p| p.1)
+                        .collect();
+                    let mean = taken.iter().sum::<f64>() / taken.len() as f64;
+                    self.published = Some((mean, (from, to)));
+                }
+                let published = self.published;
+                let cmd = match (published, self.matched) {
+                    (Some((w, win)), true) => self.ctl.step_measured(t, Some(w), Some(win)),
+                    (w, _) => self.ctl.step(t, Some(w.map_or(0.0, |w| w.0))),
+                };
+                self.plant.advance(DT, 10, cmd.torque_nm, 0.0);
+                out.push((self.plant.omega(), self.plant.is_stuck()));
+            }
+            out
+        }
+    }
+
+    /// 10 °/s, then 0.01 °/s (the 35 ms ramp at 5 rad/s²): against the reference of the
+    /// estimate's own window the table comes down without reversing or sticking and holds
+    /// 0.01 °/s from 1 s after the step to within 2e-5 rad/s on average (the system test's
+    /// bound); against the reference now (the former error) the estimate's ~13 ms lag reads as
+    /// 0.065 rad/s of error all along the ramp, the table reverses and sticks.
+    #[test]
+    fn the_bench_comes_down_from_10_to_0_01_deg_per_s_without_sticking() {
+        let deg = std::f64::consts::PI / 180.0;
+        for matched in [true, false] {
+            let mut b = BenchLoop::new(matched, 10.0 * deg);
+            let warm = b.run(0.0, 2.0, None);
+            let at10 = warm[1000..].iter().map(|p| p.0).sum::<f64>() / 1000.0;
+            assert!((at10 - 10.0 * deg).abs() < 1e-3, "10 °/s: {at10}");
+            let after = b.run(2.0, 2.0, Some(Profile::constant(0.01 * deg)));
+            let lowest = after.iter().map(|p| p.0).fold(f64::INFINITY, f64::min);
+            let stuck = after.iter().filter(|p| p.1).count();
+            let tail = &after[1000..];
+            let mean = tail.iter().map(|p| p.0).sum::<f64>() / tail.len() as f64;
+            let err = mean - 0.01 * deg;
+            let rms = (tail.iter().map(|p| (p.0 - 0.01 * deg).powi(2)).sum::<f64>()
+                / tail.len() as f64)
+                .sqrt();
+            println!(
+                "matched {matched}: lowest {lowest:.3e} rad/s, stuck {stuck} ms, mean error {err:.3e}, rms {rms:.3e}"
+            );
+            if matched {
+                // The samples' 3 ms of transport, which the receipt times do not show, still
+                // read as 0.015 rad/s of error on a ramp at 5 rad/s²: with a plain ramp to the
+                // end the table dips to -5e-3 rad/s (the loop, τ = J/kp = 67 ms, cannot follow
+                // the corner); the final approach (50 ms) takes the corner away.
+                assert!(lowest > 0.0, "the table reversed to {lowest:.3e} rad/s");
+                assert_eq!(stuck, 0, "the table stuck for {stuck} ms");
+                assert!(err.abs() < 2e-5, "mean error {err:.3e} rad/s");
+                assert!(rms < 5e-5, "RMS error {rms:.3e} rad/s");
+            } else {
+                assert!(
+                    stuck > 0 || err.abs() > 2e-5,
+                    "the former error no longer fails: stuck {stuck} ms, mean error {err:.3e}"
+                );
+            }
+        }
+    }
+
+    /// From rest at 0.01 °/s: the breakaway feedforward (0.06 N·m while |ω̂| < 2e-5 rad/s)
+    /// frees the table as soon as the integral has added the ripple at its angle (a few mN·m),
+    /// instead of the whole 0.02 N·m between Coulomb and breakaway (at a rate error of
+    /// 1.7e-4 rad/s the integral builds 0.01 N·m per second: 2 s); then it slides, at the rate,
+    /// without sticking again (with 0.065 N·m, the excess at the slip overshoots the rate and
+    /// the loop falls into a stick-slip cycle: measured RMS 1.5e-4 rad/s).
+    #[test]
+    fn the_bench_breaks_away_at_0_01_deg_per_s() {
+        let deg = std::f64::consts::PI / 180.0;
+        let mut b = BenchLoop::new(true, 0.01 * deg);
+        let out = b.run(0.0, 2.0, None);
+        let first_move = out.iter().position(|p| !p.1).unwrap_or(out.len());
+        let tail = &out[1000..];
+        let mean = tail.iter().map(|p| p.0).sum::<f64>() / tail.len() as f64;
+        let rms = (tail.iter().map(|p| (p.0 - 0.01 * deg).powi(2)).sum::<f64>()
+            / tail.len() as f64)
+            .sqrt();
+        let stuck = tail.iter().filter(|p| p.1).count();
+        println!(
+            "broke away after {first_move} ms; mean error {:.3e}, rms {rms:.3e}, stuck {stuck} ms of 1000",
+            mean - 0.01 * deg
+        );
+        assert!(first_move < 500, "stuck for {first_move} ms");
+        assert!((mean - 0.01 * deg).abs() < 2e-5, "mean {mean:.3e}");
+        assert_eq!(stuck, 0, "stuck again");
+        assert!(rms < 5e-5, "RMS error {rms:.3e} rad/s");
     }
 
     proptest! {

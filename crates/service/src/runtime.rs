@@ -157,6 +157,7 @@ pub struct Status {
 }
 
 struct Published {
+    t_start_us: u64,
     t_end_us: u64,
     newest_frame_us: Option<u64>,
     fused: Option<Fused>,
@@ -634,16 +635,17 @@ impl ControlCore {
                 .into_iter()
                 .any(|c| self.configured[c.index()] && store.fresh(c, now_us))
         };
-        let (fused, age_s, newest, seq, feedback, nmt, hb_lost, hb_age, emcy) = {
+        let (fused, age_s, newest, seq, window, feedback, nmt, hb_lost, hb_age, emcy) = {
             let mut live = lock(&self.shared.live);
-            let (fused, age_s, newest, seq) = match &live.estimate {
+            let (fused, age_s, newest, seq, window) = match &live.estimate {
                 Some(p) => (
                     p.fused,
                     seconds(now_us.saturating_sub(p.t_end_us)),
                     p.newest_frame_us,
                     p.seq,
+                    Some((seconds(p.t_start_us), seconds(p.t_end_us))),
                 ),
-                None => (None, f64::INFINITY, None, 0),
+                None => (None, f64::INFINITY, None, 0, None),
             };
             let now_d = Duration::from_micros(now_us);
             for ev in live.heartbeat.poll(now_d) {
@@ -662,6 +664,7 @@ impl ControlCore {
                 age_s,
                 newest,
                 seq,
+                window,
                 live.feedback,
                 // Operational only when the drive and every other node heard from are.
                 live.nmt.get(&self.drive_node.get()).map(|_| {
@@ -763,7 +766,7 @@ impl ControlCore {
             self.controller.begin_stop();
         }
         let rate = fused.map(|f| f.omega);
-        let cmd = self.controller.step(t, rate);
+        let cmd = self.controller.step_measured(t, rate, window);
         let stop_timeout_us = (self.stop_timeout_s * 1e6).round() as u64;
         let goal = if let Some(since) = self.shutdown_since {
             // Stopped: below the stopped rate for 0.2 s on end (not a zero crossing).
@@ -1278,6 +1281,7 @@ async fn estimator_task(
         // than `estimate_timeout_s`: then the supervisor stops the drive.
         if est.fused.is_some() {
             live.estimate = Some(Published {
+                t_start_us: t_start,
                 t_end_us: t_end,
                 newest_frame_us: newest,
                 fused: est.fused,

@@ -13,7 +13,17 @@
 //! the estimator works on 10 ms windows back to back (100 Hz), so the fused rate lags the truth
 //! by about 10 ms on average (half a window plus half an update period); a crossover of
 //! 15 rad/s keeps that lag to ~9° of phase. Hence `kp = J·15 ≈ 7.5 N·m/(rad/s)`, the inertia as
-//! acceleration feedforward and the bench's friction as friction feedforward. The integral gain
+//! acceleration feedforward and the bench's friction as friction feedforward: the sliding
+//! (Coulomb, 0.04 N·m) while the table moves, the breakaway torque (0.06 N·m) while it is at
+//! rest (`|ω̂|` below 2e-5 rad/s, 1/9 of 0.01 °/s and ~20 times the fused noise with the gyro).
+//! At 0.01 °/s the loop's error is a few 1e-4 rad/s at most, `kp` turns that into ~1 mN·m, so
+//! the 0.02 N·m between the two frictions must come from the feedforward, not the loop: had
+//! the feedforward stayed at 0.06 while sliding, the table would run ahead by 0.02/kp =
+//! 2.7e-3 rad/s until the integral took it away; at 0.04 on a stuck table, the integral
+//! would need 2 s to break it away. The controller also compares the estimate with the
+//! reference over the estimate's own window and holds the integral over a ramp (see
+//! `controller.rs`): a 10 → 0.01 °/s step then no longer winds the integral below the
+//! breakaway torque. The integral gain
 //! (60 N·m/rad) was chosen on the virtual bench by running 0.01 °/s and 10 °/s for 8 s each
 //! (true rate sampled every 0.5 s): 25 N·m/rad left the table stuck for 4 s at 0.01 °/s,
 //! 60 tracked it within ±20 % (±0.002 °/s) from the first second, 120 went into a stick-slip
@@ -58,9 +68,12 @@ kp_nm_per_rad_s = 7.5       # J·ωc with J = 0.5 kg·m², ωc = 15 rad/s
 ki_nm_per_rad = 60.0        # stiff enough to break stiction within ~0.5 s at 0.01 °/s
 inertia_kg_m2 = 0.5         # acceleration feedforward
 viscous_ff_nm_s = 0.02      # the bench's bearing friction
-coulomb_ff_nm = 0.06        # its breakaway torque (sliding: 0.04; the integral takes the rest)
+coulomb_ff_nm = 0.04        # its sliding friction
+breakaway_ff_nm = 0.06      # its breakaway torque, at rest (the integral adds the ripple)
+breakaway_below_rad_s = 2e-5  # at rest: 1/9 of 0.01 °/s, 20 times the fused noise with the gyro
 max_rate_rad_s = 10.0
 max_accel_rad_s2 = 5.0
+approach_s = 0.05           # the end of a ramp: exponential, 50 ms (the loop's J/kp is 67 ms)
 max_torque_nm = 6.0
 trip_rate_rad_s = 12.0
 max_uncertainty_rad_s = 0.01
