@@ -2,6 +2,7 @@
 //! each subcommand lives in its own module under `commands/`.
 
 mod commands;
+mod out;
 
 use clap::{Parser, Subcommand};
 

@@ -1,6 +1,7 @@
 //! `ratebench allan`: overlapping Allan deviation of one channel, its angle random walk and bias
 //! instability, as a table and optionally a log-log PNG.
 
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
@@ -51,40 +52,48 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let res = channel_adev(&rows, channel, config.as_ref())
         .with_context(|| format!("{}", args.input.display()))?;
     let unit = unit_label(channel, config.as_ref());
-    println!(
-        "overlapping Allan deviation of {channel} ({}), tau0 = {} s",
-        args.input.display(),
-        res.tau0
-    );
-    println!(
-        "{:>8} {:>14} {:>16} {:>10}",
-        "m",
-        "tau s",
-        format!("adev {unit}"),
-        "terms"
-    );
-    for p in &res.points {
-        println!(
-            "{:>8} {:>14.6} {:>16.6e} {:>10}",
-            p.m, p.tau, p.adev, p.terms
-        );
-    }
-    let arw_extra = if unit == "deg/h" {
-        format!(" = {:.6e} deg/sqrt(h)", res.angle_random_walk / 60.0)
-    } else {
-        String::new()
-    };
-    println!(
-        "angle random walk (the -1/2 line at tau = 1 s): {:.6e} {unit}*sqrt(s){arw_extra}",
-        res.angle_random_walk
-    );
-    println!(
-        "bias instability (min adev / {BIAS_INSTABILITY_FACTOR}): {:.6e} {unit} at tau = {} s",
-        res.bias_instability, res.tau_at_min
-    );
+    crate::out::report(|w| {
+        writeln!(
+            w,
+            "overlapping Allan deviation of {channel} ({}), tau0 = {} s",
+            args.input.display(),
+            res.tau0
+        )?;
+        writeln!(
+            w,
+            "{:>8} {:>14} {:>16} {:>10}",
+            "m",
+            "tau s",
+            format!("adev {unit}"),
+            "terms"
+        )?;
+        for p in &res.points {
+            writeln!(
+                w,
+                "{:>8} {:>14.6} {:>16.6e} {:>10}",
+                p.m, p.tau, p.adev, p.terms
+            )?;
+        }
+        let arw_extra = if unit == "deg/h" {
+            format!(" = {:.6e} deg/sqrt(h)", res.angle_random_walk / 60.0)
+        } else {
+            String::new()
+        };
+        writeln!(
+            w,
+            "angle random walk (the -1/2 line at tau = 1 s): {:.6e} {unit}*sqrt(s){arw_extra}",
+            res.angle_random_walk
+        )?;
+        writeln!(
+            w,
+            "bias instability (min adev / {BIAS_INSTABILITY_FACTOR}): {:.6e} {unit} at tau = {} s",
+            res.bias_instability, res.tau_at_min
+        )?;
+        Ok(())
+    })?;
     if let Some(path) = &args.plot {
         draw(path, &res, channel, unit).with_context(|| format!("drawing {}", path.display()))?;
-        println!("plot written to {}", path.display());
+        crate::out::report(|w| Ok(writeln!(w, "plot written to {}", path.display())?))?;
     }
     Ok(())
 }

@@ -6,6 +6,7 @@
 //! channel scale, bias, their standard errors and the residual bias range, with the turns
 //! (rates, angles, durations) and the time it was computed.
 
+use std::io::Write;
 use std::path::PathBuf;
 
 use anyhow::Context;
@@ -71,56 +72,64 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     )?;
     cal.save(&args.output)
         .with_context(|| format!("writing {}", args.output.display()))?;
-    println!(
-        "{} turns, {} refinement iterations, chi²/dof {:.3}{}",
-        cal.turns.len(),
-        cal.iterations,
-        cal.chi2_per_dof,
-        if cal.skipped_segments > 0 {
-            format!(
-                ", {} segments under one revolution skipped",
-                cal.skipped_segments
-            )
-        } else {
-            String::new()
+    crate::out::report(|w| {
+        writeln!(
+            w,
+            "{} turns, {} refinement iterations, chi²/dof {:.3}{}",
+            cal.turns.len(),
+            cal.iterations,
+            cal.chi2_per_dof,
+            if cal.skipped_segments > 0 {
+                format!(
+                    ", {} segments under one revolution skipped",
+                    cal.skipped_segments
+                )
+            } else {
+                String::new()
+            }
+        )?;
+        writeln!(
+            w,
+            "{:>8} {:>10} {:>14} {:>11} {:>12}",
+            "turn", "revs", "rate rad/s", "angle rad", "duration s"
+        )?;
+        for (i, t) in cal.turns.iter().enumerate() {
+            writeln!(
+                w,
+                "{:>8} {:>10} {:>14.9} {:>11.6} {:>12.4}",
+                i + 1,
+                t.revolutions,
+                t.refined_rate_rad_s,
+                t.angle_rad,
+                t.duration_s
+            )?;
         }
-    );
-    println!(
-        "{:>8} {:>10} {:>14} {:>11} {:>12}",
-        "turn", "revs", "rate rad/s", "angle rad", "duration s"
-    );
-    for (i, t) in cal.turns.iter().enumerate() {
-        println!(
-            "{:>8} {:>10} {:>14.9} {:>11.6} {:>12.4}",
-            i + 1,
-            t.revolutions,
-            t.refined_rate_rad_s,
-            t.angle_rad,
-            t.duration_s
-        );
-    }
-    println!(
-        "{:>12} {:>16} {:>11} {:>16} {:>11} {:>11}",
-        "channel", "scale", "± SE", "bias", "± SE", "d_res"
-    );
-    for ch in [
-        ratebench_core::Channel::Gyro,
-        ratebench_core::Channel::Tangential,
-        ratebench_core::Channel::Centripetal,
-    ] {
-        if let Some(c) = cal.channels.get(ch) {
-            println!(
-                "{:>12} {:>16.10} {:>11.3e} {:>16.8e} {:>11.3e} {:>11.3e}",
-                ch.name(),
-                c.scale,
-                c.scale_se,
-                c.bias,
-                c.bias_se,
-                c.residual_bias_range
-            );
+        writeln!(
+            w,
+            "{:>12} {:>16} {:>11} {:>16} {:>11} {:>11}",
+            "channel", "scale", "± SE", "bias", "± SE", "d_res"
+        )?;
+        for ch in [
+            ratebench_core::Channel::Gyro,
+            ratebench_core::Channel::Tangential,
+            ratebench_core::Channel::Centripetal,
+        ] {
+            if let Some(c) = cal.channels.get(ch) {
+                writeln!(
+                    w,
+                    "{:>12} {:>16.10} {:>11.3e} {:>16.8e} {:>11.3e} {:>11.3e}",
+                    ch.name(),
+                    c.scale,
+                    c.scale_se,
+                    c.bias,
+                    c.bias_se,
+                    c.residual_bias_range
+                )?;
+            }
         }
-    }
-    println!("written to {}", args.output.display());
+        writeln!(w, "written to {}", args.output.display())?;
+        Ok(())
+    })?;
     Ok(())
 }
 

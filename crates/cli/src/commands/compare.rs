@@ -1,6 +1,7 @@
 //! `ratebench compare`: runs every method on the same samples, prints their errors against
 //! `omega_true` where the input has it, and draws the paper's Figs. 7–9 for each method.
 
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
@@ -92,40 +93,48 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let truth = window_truth(&rows, config.window_s);
     let has_truth = truth.iter().any(Option::is_some);
-    if has_truth {
-        println!(
-            "{:<10} {:>8} {:>8} {:>14} {:>14} {:>12}",
-            "method", "windows", "compared", "rms_err", "mean_err", "rms(err/u)"
-        );
-        for r in &runs {
-            let s = stats(&r.out, &truth);
-            println!(
-                "{:<10} {:>8} {:>8} {:>14.4e} {:>14.4e} {:>12.3}",
-                r.method.name(),
-                s.windows,
-                s.compared,
-                s.rms,
-                s.mean,
-                s.rms_normalised
-            );
+    crate::out::report(|w| {
+        if has_truth {
+            writeln!(
+                w,
+                "{:<10} {:>8} {:>8} {:>14} {:>14} {:>12}",
+                "method", "windows", "compared", "rms_err", "mean_err", "rms(err/u)"
+            )?;
+            for r in &runs {
+                let s = stats(&r.out, &truth);
+                writeln!(
+                    w,
+                    "{:<10} {:>8} {:>8} {:>14.4e} {:>14.4e} {:>12.3}",
+                    r.method.name(),
+                    s.windows,
+                    s.compared,
+                    s.rms,
+                    s.mean,
+                    s.rms_normalised
+                )?;
+            }
+            writeln!(
+                w,
+                "(rad/s; err = fused − mean of omega_true over the window; u = stated standard uncertainty)"
+            )?;
+        } else {
+            writeln!(
+                w,
+                "{}: no omega_true column: no error table",
+                args.input.display()
+            )?;
+            for r in &runs {
+                let n = r.out.iter().filter(|w| w.fused.is_some()).count();
+                writeln!(
+                    w,
+                    "{:<10} {n} of {} windows with an estimate",
+                    r.method.name(),
+                    r.out.len()
+                )?;
+            }
         }
-        println!(
-            "(rad/s; err = fused − mean of omega_true over the window; u = stated standard uncertainty)"
-        );
-    } else {
-        println!(
-            "{}: no omega_true column: no error table",
-            args.input.display()
-        );
-        for r in &runs {
-            let n = r.out.iter().filter(|w| w.fused.is_some()).count();
-            println!(
-                "{:<10} {n} of {} windows with an estimate",
-                r.method.name(),
-                r.out.len()
-            );
-        }
-    }
+        Ok(())
+    })?;
     if let Some(p) = &args.plot {
         plot(p, &runs, &truth).with_context(|| format!("{}: cannot draw the plot", p.display()))?;
         eprintln!("wrote {}", p.display());

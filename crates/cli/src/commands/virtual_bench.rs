@@ -1,5 +1,6 @@
 //! `ratebench virtual-bench`.
 
+use std::io::Write;
 use std::path::PathBuf;
 
 use anyhow::Context;
@@ -25,8 +26,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let bench = VirtualBench::start(config, CanBusChoice::FromConfig)
             .await
             .with_context(|| format!("starting the virtual bench of {}", args.config.display()))?;
-        println!("{}", bench.describe().trim_end());
-        println!("running; Ctrl-C or SIGTERM stops it");
+        crate::out::report(|w| {
+            writeln!(w, "{}", bench.describe().trim_end())?;
+            writeln!(w, "running; Ctrl-C or SIGTERM stops it")?;
+            Ok(())
+        })?;
         let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
             .context("installing the SIGTERM handler")?;
         let which = tokio::select! {
@@ -38,7 +42,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         };
         tracing::info!("{which}: stopping the virtual bench");
         bench.shutdown().await;
-        println!("stopped");
+        crate::out::report(|w| Ok(writeln!(w, "stopped")?))?;
         Ok(())
     })
 }
