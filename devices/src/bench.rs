@@ -312,83 +312,69 @@ impl VirtualBench {
                 garbage: false,
                 device_fault: true,
             };
+            // One CANopen node: its task on its own end of the bus, its row in `nodes`; returns
+            // its fault handle.
+            let add_node = |bench: &mut VirtualBench,
+                            (device, id, heartbeat_ms): (&'static str, NodeId, u16),
+                            settings,
+                            role: Role,
+                            stream: u64,
+                            (tx, rx)| {
+                let faults = FaultHandle::new(device, settings, node_caps);
+                let node = Node::new(
+                    device,
+                    id,
+                    heartbeat_ms,
+                    role,
+                    faults.clone(),
+                    config.seed,
+                    stream,
+                    tx,
+                    state_rx.clone(),
+                );
+                bench.tasks.push(tokio::spawn(crate::node::run(
+                    node,
+                    rx,
+                    shutdown_rx.clone(),
+                )));
+                bench.nodes.push(NodeInfo { device, node: id });
+                faults
+            };
             if let Some(e) = &can_cfg.encoder {
-                let faults = FaultHandle::new("encoder", e.faults, node_caps);
                 let role =
                     EncoderRole::new(e).map_err(|err| DeviceError::protocol("encoder", err))?;
-                let (tx, rx) = open(&attach).await?;
-                let node = Node::new(
-                    "encoder",
-                    e.encoder.node,
-                    e.heartbeat_ms,
+                let link = open(&attach).await?;
+                bench.faults.encoder = Some(add_node(
+                    &mut bench,
+                    ("encoder", e.encoder.node, e.heartbeat_ms),
+                    e.faults,
                     Role::Encoder(role),
-                    faults.clone(),
-                    config.seed,
                     stream::ENCODER,
-                    tx,
-                    state_rx.clone(),
-                );
-                bench.tasks.push(tokio::spawn(crate::node::run(
-                    node,
-                    rx,
-                    shutdown_rx.clone(),
-                )));
-                bench.nodes.push(NodeInfo {
-                    device: "encoder",
-                    node: e.encoder.node,
-                });
-                bench.faults.encoder = Some(faults);
+                    link,
+                ));
             }
             if let Some(a) = &can_cfg.accelerometer {
-                let faults = FaultHandle::new("accelerometer", a.faults, node_caps);
-                let (tx, rx) = open(&attach).await?;
-                let node = Node::new(
-                    "accelerometer",
-                    a.layout.node(),
-                    a.heartbeat_ms,
+                let link = open(&attach).await?;
+                bench.faults.accelerometer = Some(add_node(
+                    &mut bench,
+                    ("accelerometer", a.layout.node(), a.heartbeat_ms),
+                    a.faults,
                     Role::Accel(AccelRole::new(a)),
-                    faults.clone(),
-                    config.seed,
                     stream::ACCELEROMETER,
-                    tx,
-                    state_rx.clone(),
-                );
-                bench.tasks.push(tokio::spawn(crate::node::run(
-                    node,
-                    rx,
-                    shutdown_rx.clone(),
-                )));
-                bench.nodes.push(NodeInfo {
-                    device: "accelerometer",
-                    node: a.layout.node(),
-                });
-                bench.faults.accelerometer = Some(faults);
+                    link,
+                ));
             }
             if let (Some(d), Some(core)) = (&drive_config, core) {
-                let faults = FaultHandle::new("drive", d.faults, node_caps);
                 let role = DriveRole::new(d, core)?;
-                let (tx, rx) = open(&attach).await?;
-                let node = Node::new(
-                    "drive",
-                    d.node,
-                    d.heartbeat_ms,
+                let link = open(&attach).await?;
+                bench.faults.drive = Some(add_node(
+                    &mut bench,
+                    ("drive", d.node, d.heartbeat_ms),
+                    d.faults,
                     Role::Drive(Box::new(role)),
-                    faults.clone(),
-                    config.seed,
                     stream::DRIVE,
-                    tx,
-                    state_rx.clone(),
-                );
-                bench.tasks.push(tokio::spawn(crate::node::run(
-                    node,
-                    rx,
-                    shutdown_rx.clone(),
-                )));
-                bench.nodes.push(NodeInfo {
-                    device: "drive",
-                    node: d.node,
-                });
-                bench.faults.drive = Some(faults);
+                    link,
+                ));
             }
         }
 

@@ -303,6 +303,25 @@ fn statusword(frames: &[CanFrame]) -> Option<u16> {
     Some(fb.statusword)
 }
 
+/// NMT start, then "shutdown" and "enable operation" in RPDO1 with 100 ‰ of the rated 2 N·m:
+/// returns once the plant sees 0.2 N·m.
+async fn start_and_enable_with_100_permille(bench: &VirtualBench, m: &mut Master) {
+    m.nmt_start_all().await;
+    for word in [cw::SHUTDOWN, cw::ENABLE_OPERATION] {
+        m.syncs(
+            4,
+            Duration::from_millis(5),
+            Duration::from_millis(20),
+            |_| vec![rpdo1(word, 100)],
+        )
+        .await;
+    }
+    bench
+        .wait_until(Duration::from_secs(3), |s| s.commanded_torque_nm == 0.2)
+        .await
+        .expect("enabled with 0.2 N·m");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_drive_applies_no_torque_before_operation_enabled_and_stops_on_quick_stop() {
     let (bench, mut m) = start().await;
@@ -420,20 +439,7 @@ async fn the_drive_applies_no_torque_before_operation_enabled_and_stops_on_quick
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_drive_fault_sends_emcy_cuts_the_torque_and_resets_only_once_cleared() {
     let (bench, mut m) = start().await;
-    m.nmt_start_all().await;
-    for word in [cw::SHUTDOWN, cw::ENABLE_OPERATION] {
-        m.syncs(
-            4,
-            Duration::from_millis(5),
-            Duration::from_millis(20),
-            |_| vec![rpdo1(word, 100)],
-        )
-        .await;
-    }
-    bench
-        .wait_until(Duration::from_secs(3), |s| s.commanded_torque_nm == 0.2)
-        .await
-        .expect("enabled with 0.2 N·m");
+    start_and_enable_with_100_permille(&bench, &mut m).await;
     let drive = bench.faults().drive.clone().unwrap();
     drive.raise_fault(0x2310).unwrap();
     let f = m
@@ -617,20 +623,7 @@ async fn an_encoder_on_its_cyclic_timer_sends_without_sync_and_follows_0x6200() 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stalled_drive_goes_silent_but_obeys_and_a_vanished_one_applies_no_torque() {
     let (bench, mut m) = start().await;
-    m.nmt_start_all().await;
-    for word in [cw::SHUTDOWN, cw::ENABLE_OPERATION] {
-        m.syncs(
-            4,
-            Duration::from_millis(5),
-            Duration::from_millis(20),
-            |_| vec![rpdo1(word, 100)],
-        )
-        .await;
-    }
-    bench
-        .wait_until(Duration::from_secs(3), |s| s.commanded_torque_nm == 0.2)
-        .await
-        .expect("enabled with 0.2 N·m");
+    start_and_enable_with_100_permille(&bench, &mut m).await;
     let drive = bench.faults().drive.clone().unwrap();
     // Stalled: no heartbeat, no TPDO, yet the torque stays on (the dangerous case the service
     // must catch by its heartbeat timeout) and a quick stop in the RPDO still works.
