@@ -24,7 +24,9 @@
 //! random profiles, measurements and time steps.
 //!
 //! For shutdown, [`Controller::begin_stop`] replaces the profile by rate 0: the reference comes
-//! down at the acceleration limit, and [`Controller::stop_complete`] tells when it is done.
+//! down at [`STOP_ACCEL_FRACTION`] of the acceleration limit, the torque bounded so that the
+//! table's own deceleration stays under the limit ([`Controller::torque_bounds`]), and
+//! [`Controller::stop_complete`] tells when it is done.
 
 use ratebench_core::profile::{Profile, ProfileRunner, Setpoint};
 
@@ -74,6 +76,9 @@ pub struct Controller {
 const LANDED: f64 = 1e-2;
 /// ... or absolute, rad/s (0.02 °/h).
 const LANDED_RAD_S: f64 = 1e-7;
+
+/// The controlled stop's ramp, as a fraction of the acceleration limit.
+pub const STOP_ACCEL_FRACTION: f64 = 0.9;
 
 /// How far back the reference is kept, to match a measurement's window, s.
 pub const HISTORY_S: f64 = 0.5;
@@ -211,7 +216,14 @@ impl Controller {
             0.0
         };
         let wanted = target - self.reference;
-        let mut max_step = c.max_accel_rad_s2 * dt;
+        // The controlled stop ramps a margin below the limit, so that the loop's corrections
+        // (bounded below, in `torque`) fit under it.
+        let a_lim = if self.stopping {
+            STOP_ACCEL_FRACTION * c.max_accel_rad_s2
+        } else {
+            c.max_accel_rad_s2
+        };
+        let mut max_step = a_lim * dt;
         if dt > 0.0 && wanted.abs() > max_step {
             self.landing = true;
         } else if setpoint.accel != 0.0 || wanted.abs() <= (LANDED * target.abs()).max(LANDED_RAD_S)
@@ -228,14 +240,12 @@ impl Controller {
         let limited = wanted.abs() > max_step;
         let accel = if limited {
             if dt > 0.0 {
-                ((self.reference - previous) / dt).clamp(-c.max_accel_rad_s2, c.max_accel_rad_s2)
+                ((self.reference - previous) / dt).clamp(-a_lim, a_lim)
             } else {
                 0.0
             }
         } else if setpoint.accel.is_finite() {
-            setpoint
-                .accel
-                .clamp(-c.max_accel_rad_s2, c.max_accel_rad_s2)
+            setpoint.accel.clamp(-a_lim, a_lim)
         } else {
             0.0
         };
@@ -322,20 +332,53 @@ impl Controller {
         } else {
             self.integral + e * dt
         };
+        let (lo, hi) = self.torque_bounds(w);
         let u_candidate = ff + c.kp_nm_per_rad_s * e + c.ki_nm_per_rad * candidate;
-        if u_candidate.abs() <= c.max_torque_nm || e * u_candidate < 0.0 {
+        if (lo..=hi).contains(&u_candidate)
+            || (u_candidate > hi && e < 0.0)
+            || (u_candidate < lo && e > 0.0)
+        {
             self.integral = candidate;
         }
         let u = ff + c.kp_nm_per_rad_s * e + c.ki_nm_per_rad * self.integral;
-        let mut torque = if u.is_finite() {
-            u.clamp(-c.max_torque_nm, c.max_torque_nm)
-        } else {
-            0.0
-        };
+        let mut torque = if u.is_finite() { u.clamp(lo, hi) } else { 0.0 };
         if w.abs() > c.max_rate_rad_s && torque * w > 0.0 {
             torque = 0.0;
         }
         torque
+    }
+
+    /// The torque command's bounds at the measured rate `w`: the torque limit, and, during the
+    /// controlled stop with an inertia configured, the torque that would change the table's
+    /// rate faster than the acceleration limit: `f ± J·a_max` around the torque that holds the
+    /// table, `f` = the friction the feedforward models (`b·ω̂ + c·sign(ω̂)`, up to the
+    /// breakaway torque at rest) plus what the integral has learnt (held over the ramp). So the
+    /// limit holds for the table, not only for the reference: the loop's corrections (what is
+    /// left of the estimate's lag on the ramp, a disturbance) cannot brake it harder than the
+    /// limit. Friction the model leaves out and that falls with the rate (viscous) makes the
+    /// bound conservative: the table then stops more slowly, never faster.
+    pub fn torque_bounds(&self, w: f64) -> (f64, f64) {
+        let c = self.cfg;
+        let (mut lo, mut hi) = (-c.max_torque_nm, c.max_torque_nm);
+        if self.stopping && c.inertia_kg_m2 > 0.0 && w.is_finite() {
+            let span = c.inertia_kg_m2 * c.max_accel_rad_s2;
+            let learnt = c.ki_nm_per_rad * self.integral;
+            let (centre, width) = if w.abs() < c.breakaway_below_rad_s || w == 0.0 {
+                (learnt, span + c.breakaway_ff_nm.max(c.coulomb_ff_nm))
+            } else {
+                (
+                    c.viscous_ff_nm_s * w + c.coulomb_ff_nm * w.signum() + learnt,
+                    span,
+                )
+            };
+            lo = lo.max(centre - width);
+            hi = hi.min(centre + width);
+            if lo > hi {
+                // Only with a learnt torque beyond the torque limit: keep the torque limit.
+                (lo, hi) = (-c.max_torque_nm, c.max_torque_nm);
+            }
+        }
+        (lo, hi)
     }
 
     fn velocity(&mut self, dt: f64, error: Option<f64>) -> f64 {
@@ -434,7 +477,11 @@ mod tests {
 
     #[test]
     fn controlled_stop_decelerates_at_the_limit_and_completes() {
-        let c = cfg();
+        // The plant's viscous friction modelled, as the stop's torque bound expects.
+        let c = ControlConfig {
+            viscous_ff_nm_s: 0.05,
+            ..cfg()
+        };
         let mut ctl = Controller::new(c, DriveMode::Cst, Profile::constant(1.0), 0.0, 0.0);
         let mut plant = Plant {
             j: 0.1,
@@ -461,8 +508,8 @@ mod tests {
             t += dt;
             assert!(t - start < 5.0, "stop did not complete");
         }
-        // 1 rad/s at 0.5 rad/s² takes 2 s.
-        assert!(t - start >= 2.0 - 2.0 * dt, "{}", t - start);
+        // 1 rad/s at 0.9 · 0.5 rad/s² takes 2.2 s.
+        assert!(t - start >= 1.0 / 0.45 - 2.0 * dt, "{}", t - start);
     }
 
     #[test]
@@ -710,6 +757,37 @@ mod tests {
         assert!((mean - 0.01 * deg).abs() < 2e-5, "mean {mean:.3e}");
         assert_eq!(stuck, 0, "stuck again");
         assert!(rms < 5e-5, "RMS error {rms:.3e} rad/s");
+    }
+
+    /// The controlled stop from 2 rad/s on the bench's plant (as the system test): the table's
+    /// own deceleration, over every 50 ms and every 1 ms, stays under the 5 rad/s² limit, with
+    /// 3 ms of transport the window's times do not show, and the table ends at rest.
+    #[test]
+    fn the_bench_stops_under_the_acceleration_limit() {
+        let mut b = BenchLoop::new(true, 2.0);
+        let run = b.run(0.0, 2.0, None);
+        assert!((run[run.len() - 1].0 - 2.0).abs() < 1e-3);
+        b.ctl.begin_stop();
+        let stop = b.run(2.0, 1.5, None);
+        let w: Vec<f64> = std::iter::once(run[run.len() - 1].0)
+            .chain(stop.iter().map(|p| p.0))
+            .collect();
+        let steepest_50 = w
+            .windows(51)
+            .map(|p| (p[0] - p[50]) / 0.05)
+            .fold(0.0, f64::max);
+        let steepest_1 = w
+            .windows(2)
+            .map(|p| (p[0] - p[1]) / 1e-3)
+            .fold(0.0, f64::max);
+        let end = w[w.len() - 1];
+        println!(
+            "stop: steepest {steepest_50:.3} rad/s² over 50 ms, {steepest_1:.3} over 1 ms, end {end:.2e}"
+        );
+        assert!(steepest_50 <= 5.0, "{steepest_50:.3} rad/s² over 50 ms");
+        assert!(steepest_1 <= 5.0 * 1.02, "{steepest_1:.3} rad/s² over 1 ms");
+        assert!(end.abs() < 2e-3, "still at {end} rad/s");
+        assert!(b.ctl.stop_complete(Some(end)));
     }
 
     proptest! {

@@ -778,21 +778,30 @@ impl ControlCore {
             let stopped = self
                 .stopped_since
                 .is_some_and(|s| now_us.saturating_sub(s) >= 200_000);
-            let done = quick
-                || !self.armed
-                || stopped
-                || drive_state != Some(DriveState::OperationEnabled)
-                || now_us.saturating_sub(since) > stop_timeout_us;
-            if done
-                && !stopped
-                && !quick
-                && self.armed
-                && drive_state == Some(DriveState::OperationEnabled)
-            {
-                tracing::warn!("controlled stop timed out: disabling the drive");
+            let timed_out = now_us.saturating_sub(since) > stop_timeout_us;
+            // The drive is disabled only once the table is stopped, or when the stop timed out,
+            // or when there is nothing to stop (never enabled, or no longer in operation).
+            let running = self.armed
+                && matches!(
+                    drive_state,
+                    Some(DriveState::OperationEnabled | DriveState::QuickStopActive)
+                );
+            let done = stopped || timed_out || !running;
+            if done && timed_out && !stopped && running {
+                tracing::error!(
+                    stop_timeout_s = self.stop_timeout_s,
+                    rate_rad_s = ?rate,
+                    quick_stop = quick,
+                    "CONTROLLED STOP TIMED OUT: the table is not stopped; disabling the drive anyway (it may coast)"
+                );
             }
             if done {
                 Goal::Disabled
+            } else if quick {
+                // A trigger during the stop (no estimate, a fault, ...): the drive's quick stop
+                // brings the table down, and the drive is disabled once it is stopped or the
+                // stop timed out; never disabled while it runs (that would let it coast).
+                Goal::QuickStop
             } else {
                 Goal::OperationEnabled
             }

@@ -434,12 +434,24 @@ async fn http_api_metrics_status_profile_stop() {
     assert!(text.contains("ratebench_control_loop_period_seconds_bucket"));
     promtool_check(&text);
 
-    let (code, body) = http(svc.addr, "GET", "/status", None, None).await;
-    assert_eq!(code, 200, "{body}");
-    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    // In real time a starved window can lack the gyro's samples (then it is "rejected" for
+    // that window, with its reason): take the first of a few snapshots where it is ok.
+    let mut v = serde_json::Value::Null;
+    for _ in 0..20 {
+        let (code, body) = http(svc.addr, "GET", "/status", None, None).await;
+        assert_eq!(code, 200, "{body}");
+        v = serde_json::from_str(&body).unwrap();
+        if v["channels"]["gyro"]["state"] == "ok" {
+            break;
+        }
+        assert_eq!(v["channels"]["gyro"]["state"], "rejected", "{v}");
+        assert!(v["channels"]["gyro"]["reason"].is_string(), "{v}");
+        sleep(Duration::from_millis(20)).await;
+    }
     assert!(v["rate_rad_s"].is_number(), "{v}");
     assert!(v["uncertainty_rad_s"].is_number());
-    assert_eq!(v["channels"]["gyro"]["state"], "ok");
+    assert_eq!(v["channels"]["gyro"]["state"], "ok", "{v}");
+    assert!(v["channels"]["gyro"]["reason"].is_null(), "{v}");
     assert_eq!(v["channels"]["tangential"]["state"], "missing");
     assert_eq!(v["drive_state"], "operation_enabled");
     assert_eq!(v["profile"]["segment"][0]["kind"], "constant");
