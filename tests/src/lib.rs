@@ -580,6 +580,26 @@ impl System {
             None => Ok(Err(self.status().await?)),
         }
     }
+
+    /// For tests: [`System::start`], then [`System::wait_running`] for up to 15 s.
+    ///
+    /// # Panics
+    /// If the system does not start, `/status` cannot be read, or the drive is not running by
+    /// then (the message carries the last `/status`).
+    pub async fn start_running(options: SystemOptions) -> System {
+        let sys = System::start(options)
+            .await
+            .expect("start the service on the virtual bench");
+        let running = sys
+            .wait_running(Duration::from_secs(15))
+            .await
+            .expect("GET /status");
+        assert!(
+            running.is_ok(),
+            "the service never enabled the drive: {running:?}"
+        );
+        sys
+    }
 }
 
 // --- HTTP -------------------------------------------------------------------------------------

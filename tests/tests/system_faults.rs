@@ -30,17 +30,7 @@ const CHANNEL_TIMEOUT_US: u64 = 1_000_000;
 const ESTIMATE_TIMEOUT_US: u64 = 1_000_000;
 
 async fn running_at_10_deg_per_s(options: SystemOptions) -> System {
-    let sys = System::start(options)
-        .await
-        .expect("start the service on the virtual bench");
-    let running = sys
-        .wait_running(Duration::from_secs(15))
-        .await
-        .expect("GET /status");
-    assert!(
-        running.is_ok(),
-        "the service never enabled the drive: {running:?}"
-    );
+    let sys = System::start_running(options).await;
     sys.post_profile(r#"{"unit":"deg","segment":[{"kind":"constant","rate":10.0}]}"#)
         .await
         .expect("POST /profile");
@@ -611,17 +601,7 @@ async fn sigterm_to_ratebench_run_virtual_ramps_to_rest_disables_the_drive_and_e
 #[ignore = "blocked: the controlled stop overshoots the acceleration limit (max_accel_rad_s2 = 5): true deceleration over 50 ms 5.8 to 6.1 rad/s², peak 6.2 to 6.5 (4 runs, normal load; up to 9.1, peak 11.8, with the CPU starved): the reference ramp is limited, the table's response to it is not; once (starved), the drive was disabled with the table still at 1.92 rad/s, left to coast"]
 async fn controlled_stop_decelerates_under_the_acceleration_limit() {
     let _x = exclusive().await;
-    let sys = System::start(SystemOptions::new(35))
-        .await
-        .expect("start the service on the virtual bench");
-    let running = sys
-        .wait_running(Duration::from_secs(15))
-        .await
-        .expect("GET /status");
-    assert!(
-        running.is_ok(),
-        "the service never enabled the drive: {running:?}"
-    );
+    let sys = System::start_running(SystemOptions::new(35)).await;
     sys.post_profile(r#"{"segment":[{"kind":"constant","rate":2.0}]}"#)
         .await
         .expect("POST /profile");

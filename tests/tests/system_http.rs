@@ -12,21 +12,6 @@ use ratebench_system_tests::{
 
 const PROMTOOL_INSTALL: &str = "apt-get install -y --no-install-recommends prometheus";
 
-async fn running(options: SystemOptions) -> System {
-    let sys = System::start(options)
-        .await
-        .expect("start the service on the virtual bench");
-    let running = sys
-        .wait_running(Duration::from_secs(15))
-        .await
-        .expect("GET /status");
-    assert!(
-        running.is_ok(),
-        "the service never enabled the drive: {running:?}"
-    );
-    sys
-}
-
 /// A live scrape, after the table has moved, passes `promtool check metrics` (no errors, no
 /// lint warnings), carries every family the service documents with its type, and the values
 /// agree with `/status`.
@@ -34,7 +19,7 @@ async fn running(options: SystemOptions) -> System {
 async fn metrics_scrape_passes_promtool_and_agrees_with_status() {
     let test = "metrics_scrape_passes_promtool_and_agrees_with_status";
     let _x = exclusive().await;
-    let sys = running(SystemOptions::new(41)).await;
+    let sys = System::start_running(SystemOptions::new(41)).await;
     sys.post_profile(r#"{"unit":"deg","segment":[{"kind":"constant","rate":10.0}]}"#)
         .await
         .expect("POST /profile");
@@ -157,7 +142,7 @@ async fn metrics_scrape_passes_promtool_and_agrees_with_status() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn status_profile_and_stop_over_http() {
     let _x = exclusive().await;
-    let sys = running(SystemOptions::new(42)).await;
+    let sys = System::start_running(SystemOptions::new(42)).await;
     let s = sys.status().await.expect("status");
     for key in [
         "rate_rad_s",

@@ -65,18 +65,7 @@ async fn hold_and_measure(sys: &System, json: &str) -> Vec<TruthSample> {
 }
 
 async fn start_running() -> System {
-    let sys = System::start(SystemOptions::new(20_261_213))
-        .await
-        .expect("start the service on the virtual bench");
-    let running = sys
-        .wait_running(Duration::from_secs(15))
-        .await
-        .expect("GET /status");
-    assert!(
-        running.is_ok(),
-        "the service never enabled the drive: {running:?}"
-    );
-    sys
+    System::start_running(SystemOptions::new(20_261_213)).await
 }
 
 /// 10 °/s, checked against the bounds of the module docs.
