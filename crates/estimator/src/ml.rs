@@ -382,24 +382,18 @@ pub fn fit_line(
             // Fisher scoring: expected information J·[[n, 0], [0, Σττ]] (τ is centred).
             (g[0] / (fisher * nf), g[1] / (fisher * stt))
         };
-        let mut k = 1.0;
-        let mut accepted = false;
-        for _ in 0..40 {
+        match backtrack(l, |k| {
             let (na, nb) = (a + k * da, b + k * db);
             let (nl, ng, ni) = terms(na, nb);
-            if nl >= l {
-                let small = (k * da).abs() <= settings.tolerance * scale
+            (nl, (na, nb, ng, ni))
+        }) {
+            Some((k, nl, (na, nb, ng, ni))) => {
+                converged = (k * da).abs() <= settings.tolerance * scale
                     && (k * db).abs() * tmax <= settings.tolerance * scale;
                 (a, b, l, g, info) = (na, nb, nl, ng, ni);
-                accepted = true;
-                converged = small;
-                break;
             }
-            k *= 0.5;
-        }
-        if !accepted {
             // No ascent along the step: at the maximum to rounding.
-            converged = true;
+            None => converged = true,
         }
         if converged {
             break;
@@ -502,6 +496,22 @@ impl PolyFit {
         }
         (value, var)
     }
+}
+
+/// The backtracking line search of both solvers: tries the step fractions `k = 1, 1/2, 1/4, …`
+/// (40 of them) until `eval(k)` gives a log-likelihood no lower than `l`; returns that `k`, its
+/// log-likelihood and the rest of its evaluation, or `None` when no fraction ascends (the
+/// maximum, to rounding).
+fn backtrack<T>(l: f64, mut eval: impl FnMut(f64) -> (f64, T)) -> Option<(f64, f64, T)> {
+    let mut k = 1.0;
+    for _ in 0..40 {
+        let (nl, rest) = eval(k);
+        if nl >= l {
+            return Some((k, nl, rest));
+        }
+        k *= 0.5;
+    }
+    None
 }
 
 /// Cholesky solve of the symmetric `p×p` system `a·x = b`; `None` unless `a` is positive definite.
@@ -676,25 +686,19 @@ pub fn fit_poly(
             chol_solve(&f, p, &g)
         });
         let Some(step) = step else { break };
-        let mut k = 1.0;
-        let mut accepted = false;
-        for _ in 0..40 {
+        match backtrack(l, |k| {
             let mut next = beta;
             for j in 0..p {
                 next[j] += k * step[j];
             }
             let (nl, ng, ni) = terms(&next);
-            if nl >= l {
-                let small = (0..p).all(|j| (k * step[j]).abs() <= settings.tolerance * scale);
+            (nl, (next, ng, ni))
+        }) {
+            Some((k, nl, (next, ng, ni))) => {
+                converged = (0..p).all(|j| (k * step[j]).abs() <= settings.tolerance * scale);
                 (beta, l, g, info) = (next, nl, ng, ni);
-                accepted = true;
-                converged = small;
-                break;
             }
-            k *= 0.5;
-        }
-        if !accepted {
-            converged = true;
+            None => converged = true,
         }
         if converged {
             break;
