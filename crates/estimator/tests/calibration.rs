@@ -118,10 +118,14 @@ fn draw_truth(rng: &mut ChaCha8Rng) -> Truth {
 }
 
 fn run_one(seed: u64) -> (Calibration, Truth) {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let truth = draw_truth(&mut rng);
-    let still = record(&[(0.0, 10.0)], &truth, &mut rng);
-    let turns = record(&profile(), &truth, &mut rng);
+    calibrate_drawn(&mut ChaCha8Rng::seed_from_u64(seed))
+}
+
+/// Draws a bench's truth, records a still and a turns run of it, and calibrates.
+fn calibrate_drawn(rng: &mut ChaCha8Rng) -> (Calibration, Truth) {
+    let truth = draw_truth(rng);
+    let still = record(&[(0.0, 10.0)], &truth, rng);
+    let turns = record(&profile(), &truth, rng);
     let cal = calibrate(
         &config(),
         &still,
@@ -322,17 +326,7 @@ fn calibrated_config_gives_honest_kalman_uncertainty() {
     let (mut z_cal, mut z_raw) = (Vec::new(), Vec::new());
     for seed in 200..280 {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let truth = draw_truth(&mut rng);
-        let still = record(&[(0.0, 10.0)], &truth, &mut rng);
-        let turns = record(&profile(), &truth, &mut rng);
-        let cal = calibrate(
-            &config(),
-            &still,
-            &turns,
-            &CalibrationSettings::default(),
-            ("bench.toml", "still.csv", "turns.csv"),
-        )
-        .unwrap();
+        let (cal, truth) = calibrate_drawn(&mut rng);
         // A low-rate run (where the centripetal channel tells little) with the encoder gone.
         let mut run = record(&[(0.05, 3.0)], &truth, &mut rng);
         for r in &mut run {
