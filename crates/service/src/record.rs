@@ -1,14 +1,17 @@
 //! Recording (`ratebench run --record DIR`) and replay (`ratebench replay DIR`).
 //!
 //! A recording folder holds:
-//! - `bench.toml`: the bench configuration the run used (with `source = ` the path it came from
-//!   in `meta.toml`, so relative file names resolve as they did);
+//! - `bench.toml`: the bench configuration the run used, each file it names (encoder table,
+//!   calibrations, profile: [`FILE_KEYS`]) copied into `files/` and named there, so the folder
+//!   replays on its own (`meta.toml` keeps the `source` it was recorded from, for information);
+//! - `files/`: those files;
 //! - `serial-<link>.cap`: every read of a serial link, one line each, `<t_us> <hex bytes>`, or
 //!   `<t_us> reopen` where the link was reopened (t in µs since the run's epoch);
 //! - `can-<link>.log`: every CAN frame received (`R`) and sent (`T`), as a candump log whose
 //!   time stamps are µs since the run's epoch (it opens in can-utils and python-can);
 //! - `estimates.csv`: the estimates, in the estimates CSV format;
-//! - `meta.toml`: written at the end: how many entries the recorder dropped.
+//! - `meta.toml`: `source`, `self_contained = true`, and, written at the end, how many entries
+//!   the recorder dropped.
 //!
 //! The recorder never blocks the caller: entries go through a bounded queue to a writer thread,
 //! and when the queue is full the entry is dropped and counted
@@ -93,14 +96,15 @@ impl Recorder {
             let p = dir.join(name);
             std::fs::write(&p, text).map_err(|e| rec_err(&p, e))
         };
-        write("bench.toml", config_text)?;
         let source = config_path
             .canonicalize()
             .unwrap_or_else(|_| config_path.to_path_buf());
+        let base = source.parent().unwrap_or(Path::new("."));
+        write("bench.toml", &self_contained(config_text, base, dir)?)?;
         write(
             "meta.toml",
             &format!(
-                "source = {:?}\nfinished = false\n",
+                "source = {:?}\nself_contained = true\nfinished = false\n",
                 source.display().to_string()
             ),
         )?;
@@ -290,16 +294,105 @@ fn to_us(s: &str) -> Option<u64> {
     (v.is_finite() && v >= 0.0).then(|| (v * 1e6).round() as u64)
 }
 
-/// The settings of a recording: its `bench.toml`, with relative paths resolved against the
+/// The configuration keys that name files, as paths of tables: each is resolved against the
+/// configuration's folder.
+pub const FILE_KEYS: [&[&str]; 6] = [
+    &["channels", "gyro", "calibration"],
+    &["channels", "tangential", "calibration"],
+    &["channels", "centripetal", "calibration"],
+    &["channels", "encoder", "calibration"],
+    &["channels", "encoder", "systematic_table"],
+    &["service", "profile"],
+];
+
+/// The folder of a recording that holds the files its configuration names.
+pub const FILES_DIR: &str = "files";
+
+/// The value at `key` (a path of tables) in `t`.
+fn lookup<'a>(t: &'a mut toml::Table, key: &[&str]) -> Option<&'a mut toml::Value> {
+    let (first, rest) = key.split_first()?;
+    let v = t.get_mut(*first)?;
+    if rest.is_empty() {
+        Some(v)
+    } else {
+        lookup(v.as_table_mut()?, rest)
+    }
+}
+
+/// `config_text` with every file it names ([`FILE_KEYS`], resolved against `base`) copied into
+/// `dir/files/` and named there, relative to `dir`: so the recording replays from its own
+/// folder once the one it was recorded from is gone. A named file that cannot be read is an
+/// error naming the key and the path (the recording would not replay).
+fn self_contained(config_text: &str, base: &Path, dir: &Path) -> Result<String, ServiceError> {
+    let mut table: toml::Table = config_text
+        .parse()
+        .map_err(|e: toml::de::Error| rec_err(&dir.join("bench.toml"), e))?;
+    // (name in files/, source) of the files copied so far.
+    let mut copied: Vec<(String, PathBuf)> = Vec::new();
+    for key in FILE_KEYS {
+        let Some(value) = lookup(&mut table, key) else {
+            continue;
+        };
+        let Some(name) = value.as_str() else {
+            // Not a string: the config's own validation names it; leave it as it is.
+            continue;
+        };
+        let src = base.join(name);
+        let stored = match copied.iter().find(|(_, s)| *s == src) {
+            Some((n, _)) => n.clone(),
+            None => {
+                let file_name = src
+                    .file_name()
+                    .map(|f| f.to_string_lossy().into_owned())
+                    .unwrap_or_else(|| "file".into());
+                let mut n = file_name.clone();
+                let mut i = 1;
+                while copied.iter().any(|(c, _)| *c == n) {
+                    i += 1;
+                    n = format!("{i}-{file_name}");
+                }
+                let files = dir.join(FILES_DIR);
+                std::fs::create_dir_all(&files).map_err(|e| rec_err(&files, e))?;
+                std::fs::copy(&src, files.join(&n)).map_err(|e| {
+                    rec_err(
+                        &src,
+                        format!(
+                            "`{}` names this file, which the recording must hold: {e}",
+                            key.join(".")
+                        ),
+                    )
+                })?;
+                copied.push((n.clone(), src));
+                n
+            }
+        };
+        *value = toml::Value::String(format!("{FILES_DIR}/{stored}"));
+    }
+    toml::to_string(&table).map_err(|e| rec_err(&dir.join("bench.toml"), e))
+}
+
+/// The settings of a recording: its `bench.toml`, and the folder its relative paths resolve
+/// against: the recording's own for a self-contained recording (`self_contained = true` in
+/// `meta.toml`: the files it names were copied into `files/`), else (an older recording) the
 /// folder of the configuration it was recorded from (`meta.toml`'s `source`), or the
 /// recording's own folder when that is gone.
 pub fn recording_config(dir: &Path) -> Result<(String, PathBuf), ServiceError> {
     let bench = dir.join("bench.toml");
     let text = std::fs::read_to_string(&bench).map_err(|e| rec_err(&bench, e))?;
     let meta = dir.join("meta.toml");
-    let source = std::fs::read_to_string(&meta)
+    let meta = std::fs::read_to_string(&meta)
         .ok()
-        .and_then(|m| m.parse::<toml::Table>().ok())
+        .and_then(|m| m.parse::<toml::Table>().ok());
+    let self_contained = meta
+        .as_ref()
+        .and_then(|t| t.get("self_contained"))
+        .and_then(toml::Value::as_bool)
+        .unwrap_or(false);
+    if self_contained {
+        return Ok((text, dir.to_path_buf()));
+    }
+    let source = meta
+        .as_ref()
         .and_then(|t| t.get("source").and_then(|s| s.as_str()).map(PathBuf::from));
     let base = source
         .as_ref()
@@ -434,6 +527,7 @@ pub fn replay(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use ratebench_core::BenchConfig;
 
     #[test]
     fn a_full_queue_drops_and_counts_instead_of_blocking() {
@@ -470,5 +564,76 @@ mod tests {
         assert!(meta.contains(&format!("dropped = {d}")), "{meta}");
         // 80 MB of hex cannot be written as fast as it is offered: the sender did not wait.
         assert!(d > 0, "no drop in {send_time:?}");
+    }
+
+    /// A recording holds the files its configuration names (here the encoder's systematic
+    /// table, named relative to the source folder, and a profile in a subfolder, named twice
+    /// the same way is copied once), and its configuration names them there: it loads, with
+    /// the same table, once the source folder is gone.
+    #[test]
+    fn a_recording_holds_the_files_its_configuration_names() {
+        let src = tempfile::tempdir().unwrap();
+        let table = "angle,error\n0.0,1e-6\n3.0,-2e-6\n6.0,1e-6\n";
+        std::fs::write(src.path().join("encoder_sys.csv"), table).unwrap();
+        std::fs::create_dir(src.path().join("profiles")).unwrap();
+        let profile = "[[segment]]\nkind = \"constant\"\nrate = 0.1\n";
+        std::fs::write(src.path().join("profiles/slow.toml"), profile).unwrap();
+        let text = crate::testbench::BENCH
+            .replace(
+                "[channels.encoder]\n",
+                "[channels.encoder]\nsystematic_table = \"encoder_sys.csv\"\n",
+            )
+            .replace(
+                "[service]\n",
+                "[service]\nprofile = \"profiles/slow.toml\"\n",
+            );
+        assert!(text.contains("systematic_table") && text.contains("profile ="));
+        let config_path = src.path().join("bench.toml");
+        std::fs::write(&config_path, &text).unwrap();
+        let live = Settings::from_bench(BenchConfig::load(&config_path).unwrap()).unwrap();
+        let rec = tempfile::tempdir().unwrap();
+        let dropped = IntCounter::new("d", "d").unwrap();
+        let (r, writer) =
+            Recorder::create(rec.path(), &live, &text, &config_path, None, 16, dropped).unwrap();
+        drop(r);
+        writer.finish().unwrap();
+        drop(src);
+        assert!(!config_path.exists());
+
+        let stored = std::fs::read_to_string(rec.path().join("files/encoder_sys.csv")).unwrap();
+        assert_eq!(stored, table);
+        let (text, base) = recording_config(rec.path()).unwrap();
+        assert_eq!(base, rec.path());
+        assert!(text.contains("files/encoder_sys.csv"), "{text}");
+        let file = rec.path().join("bench.toml").display().to_string();
+        let bench = BenchConfig::from_toml(&text, &file, &base).unwrap();
+        assert_eq!(bench.encoder_systematic, live.bench.encoder_systematic);
+        assert!(bench.encoder_systematic.is_some());
+        let replayed = Settings::from_bench(bench).unwrap();
+        assert_eq!(replayed.profile, live.profile);
+
+        // A file that cannot be copied is an error naming the key.
+        let bad = crate::testbench::BENCH.replace(
+            "[channels.encoder]\n",
+            "[channels.encoder]\ncalibration = \"gone.toml\"\n",
+        );
+        let rec2 = tempfile::tempdir().unwrap();
+        let e = match Recorder::create(
+            rec2.path(),
+            &live,
+            &bad,
+            &rec.path().join("x.toml"),
+            None,
+            16,
+            IntCounter::new("d", "d").unwrap(),
+        ) {
+            Err(e) => e,
+            Ok(_) => panic!("a missing file is not an error"),
+        };
+        let msg = e.to_string();
+        assert!(
+            msg.contains("channels.encoder.calibration") && msg.contains("gone.toml"),
+            "{msg}"
+        );
     }
 }
