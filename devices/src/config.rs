@@ -39,7 +39,7 @@
 //! node = 1
 //!
 //! [[events]]                    # faults at given times of the run
-//! at_s = 10.0                   # s after start
+//! at_s = 10.0                   # s after start (at most 1e9)
 //! device = "imu"                # imu, slcan, encoder, accelerometer or drive
 //! fault = "stall"               # stall, vanish (duration_s), drop, corrupt (count),
 //! duration_s = 1.0              # garbage (bytes), fault (code), clear-fault
@@ -58,6 +58,11 @@ use ratebench_sim::SimConfig;
 use serde::Deserialize;
 
 use crate::faults::FaultSettings;
+
+/// The longest time the virtual bench's clocks are asked to reach, s (about 31 years): an
+/// event's `at_s` and `duration_s` and the bench's true sample period. Beyond it a time would
+/// overflow a [`std::time::Duration`] or an `Instant` and panic a device's task.
+pub const MAX_RUN_S: f64 = 1e9;
 
 /// KVH message format.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
@@ -328,13 +333,13 @@ pub enum EventFault {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FaultEvent {
-    /// Seconds after start.
+    /// Seconds after start, `0..=`[`MAX_RUN_S`].
     pub at_s: f64,
     /// The device: imu, slcan, encoder, accelerometer or drive.
     pub device: String,
     /// The fault.
     pub fault: EventFault,
-    /// Duration, s (stall, vanish).
+    /// Duration, s (stall, vanish), `> 0` and at most [`MAX_RUN_S`].
     #[serde(default)]
     pub duration_s: Option<f64>,
     /// Frames (drop, corrupt).
@@ -700,9 +705,32 @@ impl VirtualBenchConfig {
                 }
             }
         }
+        // The physics thread paces itself with the bench's true sample period.
+        let true_period_s = 1.0 / self.bench.sample_rate_hz / self.bench.oscillator_scale;
+        Checker::new(&self.bench.file, "bench").check(
+            true_period_s <= MAX_RUN_S,
+            "sample_rate_hz",
+            format!(
+                "{} (oscillator_scale = {})",
+                self.bench.sample_rate_hz, self.bench.oscillator_scale
+            ),
+            &format!(
+                "a rate whose true period (1/(sample_rate_hz·oscillator_scale)) is at most \
+                 {MAX_RUN_S:e} s, for the virtual bench's real-time clock"
+            ),
+        )?;
+        let within_run = |c: &Checker<'_>, key: &str, v: f64| {
+            c.check(
+                v <= MAX_RUN_S,
+                key,
+                v,
+                &format!("at most {MAX_RUN_S:e} s (a time the bench's clock can reach)"),
+            )
+        };
         for (i, e) in self.events.iter().enumerate() {
             let c = Checker::new(file, &format!("events[{i}]"));
             c.non_negative("at_s", e.at_s)?;
+            within_run(&c, "at_s", e.at_s)?;
             c.check(
                 devices.contains(&e.device.as_str()),
                 "device",
@@ -715,6 +743,7 @@ impl VirtualBenchConfig {
                 EventFault::Stall | EventFault::Vanish => {
                     need(e.duration_s.is_some(), "duration_s", "a duration in s")?;
                     c.positive("duration_s", e.duration_s.unwrap_or(0.0))?;
+                    within_run(&c, "duration_s", e.duration_s.unwrap_or(0.0))?;
                 }
                 EventFault::Drop | EventFault::Corrupt => {
                     need(e.count.is_some(), "count", "a number of frames")?;

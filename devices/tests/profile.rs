@@ -100,6 +100,19 @@ fn bad_profiles_are_refused_by_key_value_and_what_is_allowed() {
             "[imu]\n[[events]]\nat_s = 1.0\ndevice = \"imu\"\nfault = \"vanish\"\n",
             &["events[0].duration_s"][..],
         ),
+        // Times beyond what a Duration or an Instant holds: they panicked the event's task.
+        (
+            "[imu]\n[[events]]\nat_s = 1e20\ndevice = \"imu\"\nfault = \"drop\"\ncount = 1\n",
+            &["events[0].at_s", "100000000000000000000", "at most 1e9 s"][..],
+        ),
+        (
+            "[imu]\n[[events]]\nat_s = 1.0\ndevice = \"imu\"\nfault = \"stall\"\nduration_s = 1e20\n",
+            &[
+                "events[0].duration_s",
+                "100000000000000000000",
+                "at most 1e9 s",
+            ][..],
+        ),
     ] {
         let e = refused(body);
         for w in want {
@@ -108,6 +121,35 @@ fn bad_profiles_are_refused_by_key_value_and_what_is_allowed() {
                 "`{w}` missing from the error for\n{body}\n=> {e}"
             );
         }
+    }
+}
+
+/// A bench config whose true sample period no clock can hold is refused by key (it panicked the
+/// physics thread, leaving a bench whose truth never moved).
+#[test]
+fn a_sample_period_beyond_the_clock_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("bench.toml");
+    let text = std::fs::read_to_string(&shipped).unwrap();
+    let scale = "oscillator_scale = 1.000001";
+    assert!(text.contains(scale));
+    let bench = dir.path().join("bench.toml");
+    std::fs::write(&bench, text.replace(scale, "oscillator_scale = 1e-300")).unwrap();
+    std::fs::copy(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("encoder_sys.csv"),
+        dir.path().join("encoder_sys.csv"),
+    )
+    .unwrap();
+    let profile = format!("bench = {:?}\n[imu]\n", bench.display().to_string());
+    let e = VirtualBenchConfig::from_toml(&profile, "p.toml", Path::new("."))
+        .expect_err("refused")
+        .to_string();
+    for w in [
+        "bench.sample_rate_hz",
+        "oscillator_scale = 0.000",
+        "at most 1e9 s",
+    ] {
+        assert!(e.contains(w), "`{w}` missing from {e}");
     }
 }
 
