@@ -114,12 +114,7 @@ async fn every_metric_the_dashboard_queries_exists_in_a_live_scrape() {
     );
 
     let _x = exclusive().await;
-    let sys = System::start(SystemOptions::new(61)).await.expect("start");
-    let running = sys
-        .wait_running(Duration::from_secs(15))
-        .await
-        .expect("GET /status");
-    assert!(running.is_ok(), "the drive was never enabled: {running:?}");
+    let sys = System::start_running(SystemOptions::new(61)).await;
     // Move, so that every series that only appears once something happened is there.
     sys.post_profile(r#"{"unit":"deg","segment":[{"kind":"constant","rate":10.0}]}"#)
         .await

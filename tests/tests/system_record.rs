@@ -16,12 +16,7 @@ async fn recorded_run_replays_to_the_same_estimates_bit_for_bit() {
     let rec = dir.path().join("rec");
     let mut options = SystemOptions::new(51);
     options.record = Some(rec.clone());
-    let sys = System::start(options).await.expect("start");
-    let running = sys
-        .wait_running(Duration::from_secs(15))
-        .await
-        .expect("GET /status");
-    assert!(running.is_ok(), "the drive was never enabled: {running:?}");
+    let sys = System::start_running(options).await;
     sys.post_profile(r#"{"unit":"deg","segment":[{"kind":"constant","rate":10.0}]}"#)
         .await
         .expect("POST /profile");
