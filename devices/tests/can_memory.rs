@@ -307,7 +307,19 @@ fn statusword(frames: &[CanFrame]) -> Option<u16> {
 /// returns once the plant sees 0.2 N·m.
 async fn start_and_enable_with_100_permille(bench: &VirtualBench, m: &mut Master) {
     m.nmt_start_all().await;
-    for word in [cw::SHUTDOWN, cw::ENABLE_OPERATION] {
+    enable_with_100_permille(
+        bench,
+        m,
+        &[cw::SHUTDOWN, cw::ENABLE_OPERATION],
+        "enabled with 0.2 N·m",
+    )
+    .await;
+}
+
+/// Sends each controlword in `words` for 4 SYNCs in RPDO1 with 100 ‰ of the rated 2 N·m;
+/// returns once the plant sees 0.2 N·m (else fails with `what`).
+async fn enable_with_100_permille(bench: &VirtualBench, m: &mut Master, words: &[u16], what: &str) {
+    for &word in words {
         m.syncs(
             4,
             Duration::from_millis(5),
@@ -319,7 +331,7 @@ async fn start_and_enable_with_100_permille(bench: &VirtualBench, m: &mut Master
     bench
         .wait_until(Duration::from_secs(3), |s| s.commanded_torque_nm == 0.2)
         .await
-        .expect("enabled with 0.2 N·m");
+        .expect(what);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -655,19 +667,13 @@ async fn a_stalled_drive_goes_silent_but_obeys_and_a_vanished_one_applies_no_tor
         .expect("the quick stop acts while the drive is silent");
     assert!(s.omega_rad_s.abs() < 0.05);
     // Enabled again, then vanished: the power is gone, and so is the torque.
-    for word in [cw::DISABLE_VOLTAGE, cw::SHUTDOWN, cw::ENABLE_OPERATION] {
-        m.syncs(
-            4,
-            Duration::from_millis(5),
-            Duration::from_millis(20),
-            |_| vec![rpdo1(word, 100)],
-        )
-        .await;
-    }
-    bench
-        .wait_until(Duration::from_secs(3), |s| s.commanded_torque_nm == 0.2)
-        .await
-        .expect("enabled again after the stall");
+    enable_with_100_permille(
+        &bench,
+        &mut m,
+        &[cw::DISABLE_VOLTAGE, cw::SHUTDOWN, cw::ENABLE_OPERATION],
+        "enabled again after the stall",
+    )
+    .await;
     drive.vanish(Duration::from_millis(300));
     let s = bench
         .wait_until(Duration::from_secs(3), |s| s.drive_state.is_none())
