@@ -2,9 +2,20 @@
 //! head`) taken as the reader having seen enough, not as a failure.
 //!
 //! Rust ignores SIGPIPE, so a write to a closed pipe returns `ErrorKind::BrokenPipe`; `println!`
-//! would panic on it. The commands write through [`report`] instead.
+//! and `eprintln!` would panic on it. The commands write their results through [`report`], and
+//! their remarks to standard error through [`note!`].
 
 use std::io::{self, Write};
+
+/// A remark for the human at standard error (`eprintln!` that cannot panic): a closed or full
+/// stderr loses the remark, never the command's result.
+macro_rules! note {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stderr().lock(), $($arg)*);
+    }};
+}
+pub(crate) use note;
 
 /// Whether `e` (or an error it wraps) is a write to a closed pipe.
 pub fn is_broken_pipe(e: &anyhow::Error) -> bool {

@@ -86,7 +86,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             // The Kalman filter needs things the other methods do not (fixed sigmas, its own
             // section): that it cannot run on this config is reported, not fatal.
             Err(e) if method == Method::Kalman => {
-                eprintln!("{method}: skipped: {e}");
+                crate::out::note!("{method}: skipped: {e}");
             }
             Err(e) => return Err(e).with_context(|| format!("building method `{method}`")),
         }
@@ -137,7 +137,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     })?;
     if let Some(p) = &args.plot {
         plot(p, &runs, &truth).with_context(|| format!("{}: cannot draw the plot", p.display()))?;
-        eprintln!("wrote {}", p.display());
+        crate::out::note!("wrote {}", p.display());
     }
     Ok(())
 }

@@ -72,7 +72,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .flat_map(|w| w.channels.iter().flatten())
         .filter(|c| matches!(c.status, ChannelStatus::Rejected(_)))
         .count();
-    eprintln!(
+    crate::out::note!(
         "{method}: {} windows of {} s, {with} with an estimate, {} without; {rejected} channel-windows rejected; wrote {}",
         out.len(),
         config.window_s,
