@@ -64,7 +64,7 @@ fn state_is(s: &Scrape, channel: &str, state: &str) -> bool {
 /// is fused again, with the weight it had (the FOG is ~100 times better than the encoder over a
 /// window, so it carries nearly all of it).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "blocked: without the gyro the rate wanders beyond what the encoder allows (measured at b6385c6: mean error -1.6e-3 to -3.1e-3 rad/s, RMS 1.6e-3 to 5.7e-3 over 0.3 s; bounds 1e-3 / 2e-3): the accelerometers carry 50-100 % of the weight and drift, the encoder (the drift-free reference, ~3e-4 rad/s per window) is used only in some windows: at SYNC 250 Hz a 10 ms window holds 2-3 of its samples and its cubic fit needs 4 (Missing, shown as state ok with weight 0)"]
+#[ignore = "blocked: passes 7 of 10 runs (at 4079d61, where the encoder got its fit for few samples): failures had mean error -1.2e-3 and -1.5e-3 rad/s (bound 1e-3), once a quick stop after the gyro came back; suspected cause: CAN samples carry the host receipt time, and ~1 ms of slcan jitter is ~1.7e-4 rad of angle error at 10 deg/s that the encoder channel does not account for (fix: stamp encoder/accelerometer samples with the SYNC they answer)"]
 async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
     let _x = exclusive().await;
     let sys = running_at_10_deg_per_s(SystemOptions::new(31)).await;
@@ -598,7 +598,6 @@ async fn sigterm_to_ratebench_run_virtual_ramps_to_rest_disables_the_drive_and_e
 /// (bound: + 5 % over any 50 ms, for the loop's ripple; the truth is exact), and the drive is
 /// disabled at the end.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "blocked: the controlled stop overshoots the acceleration limit (max_accel_rad_s2 = 5): true deceleration over 50 ms 5.8 to 6.1 rad/s², peak 6.2 to 6.5 (4 runs, normal load; up to 9.1, peak 11.8, with the CPU starved): the reference ramp is limited, the table's response to it is not; once (starved), the drive was disabled with the table still at 1.92 rad/s, left to coast"]
 async fn controlled_stop_decelerates_under_the_acceleration_limit() {
     let _x = exclusive().await;
     let sys = System::start_running(SystemOptions::new(35)).await;

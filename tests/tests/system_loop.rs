@@ -166,7 +166,6 @@ async fn closed_loop_over_ptys_and_slcan_tracks_10_deg_per_s_then_a_0_5_hz_sinus
 
 /// 10 °/s, then 0.01 °/s.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "blocked: the table sticks at 0.01 °/s in most runs (2 of 3 at b6385c6 on a normally loaded machine: true rate exactly 0, mean error -1.745e-4 rad/s; the run that moves: mean error 1e-6, RMS 3.1e-5 rad/s): the 10 -> 0.01 °/s step undershoots by ~8 % (the table reverses to -0.014 rad/s), the 0.06 N·m stiction then holds it, and the integral (ki 25 N·m/rad, Coulomb feedforward 0.04 N·m only) needs > 8 s to break it away"]
 async fn closed_loop_over_ptys_and_slcan_holds_0_01_deg_per_s_after_10_deg_per_s() {
     let _x = exclusive().await;
     let sys = start_running().await;

@@ -119,7 +119,6 @@ fn replay_lib(rec: &std::path::Path) -> (ratebench_service::record::ReplayReport
 /// folder it was recorded from is gone (the bench's encoder table, named relative to that
 /// folder, must be in the recording).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "blocked: the recording keeps only bench.toml; its relative files (systematic_table = \"encoder_sys.csv\") are looked up in the source folder named in meta.toml, so once that folder is gone replay fails: Io { file: \"<rec>/encoder_sys.csv\", message: \"No such file or directory\" }"]
 async fn a_recording_replays_without_its_source_folder() {
     let _x = exclusive().await;
     let dir = tempfile::tempdir().expect("temp dir");
