@@ -422,7 +422,8 @@ pub fn calibrate(
     files: (&str, &str, &str),
 ) -> Result<Calibration, EstimatorError> {
     let (config_file, still_file, turns_file) = files;
-    let c = Checker::new(config_file, "calibration");
+    // The settings are the caller's (the command line's flags), not the config file's keys.
+    let c = Checker::new("calibration settings", "");
     c.positive("tolerance", settings.tolerance)?;
     c.positive("min_rate_rad_s", settings.min_rate_rad_s)?;
     c.positive("rate_tolerance", settings.rate_tolerance)?;
@@ -819,6 +820,34 @@ impl Calibration {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn bad_settings_are_named_as_settings_not_as_keys_of_the_config_file() {
+        let config = BenchConfig::from_toml(
+            "[bench]\nradius_m = 0.2\nsample_rate_hz = 100\nwindow_s = 0.1\n\
+             [channels.gyro]\nsigma = 0.01\n",
+            "bench.toml",
+            Path::new("."),
+        )
+        .unwrap();
+        let settings = CalibrationSettings {
+            min_rate_rad_s: -1.0,
+            ..CalibrationSettings::default()
+        };
+        let e = calibrate(
+            &config,
+            &[],
+            &[],
+            &settings,
+            ("bench.toml", "s.csv", "t.csv"),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(!e.contains("bench.toml"), "{e}");
+        for want in ["calibration settings", "`min_rate_rad_s`", "-1", "> 0"] {
+            assert!(e.contains(want), "`{want}` missing from {e}");
+        }
+    }
 
     #[test]
     fn utc_formatting() {
