@@ -30,11 +30,34 @@ pub struct Args {
     pub method: Option<String>,
 }
 
-/// Loads the config (with its calibration files applied) and the samples, warning about sample columns of channels the config does
-/// not use (they are ignored, so they are named).
+/// How many more windows than sample rows a recording may span: every window, an empty one too,
+/// gets an estimate in memory, so a time stamp far off (`t` jumping to 1e9 s in a three-row
+/// file) would otherwise ask for billions of windows and abort the process out of memory. A
+/// million empty windows is 28 h of gaps at 0.1 s windows (about 300 MB of estimates).
+pub(crate) const MAX_EMPTY_WINDOWS: u64 = 1_000_000;
+
+/// Loads the config (with its calibration files applied) and the samples, warning about sample
+/// columns of channels the config does not use (they are ignored, so they are named); refuses a
+/// recording that spans more than [`MAX_EMPTY_WINDOWS`] windows beyond its number of rows.
 pub(crate) fn load(config: &Path, input: &Path) -> anyhow::Result<(BenchConfig, Vec<SampleRow>)> {
     let config = ratebench_estimator::load_config(config)?;
     let rows = read_samples(input)?;
+    if let (Some(first), Some(last)) = (rows.first(), rows.last()) {
+        // The reader guarantees finite, increasing times; the config a window > 0.
+        let spanned = ((last.t - first.t) / config.window_s).floor() + 1.0;
+        let allowed = rows.len() as u64 + MAX_EMPTY_WINDOWS;
+        anyhow::ensure!(
+            spanned <= allowed as f64,
+            "{}: t runs from {} s to {} s: {spanned:e} windows of {} s for {} rows; at most \
+             {MAX_EMPTY_WINDOWS} more windows than rows are allowed (a time stamp far off, or \
+             a recording to split at its gaps)",
+            input.display(),
+            first.t,
+            last.t,
+            config.window_s,
+            rows.len()
+        );
+    }
     for c in Channel::ALL {
         if !config.channels.has(c) && rows.iter().any(|r| r.get(c).is_some()) {
             tracing::warn!(
@@ -138,6 +161,30 @@ sigma = 1e-4
             ));
         }
         s
+    }
+
+    #[test]
+    fn a_time_stamp_far_off_is_refused_before_the_windows_are_made() {
+        // Three rows spanning 1e10 windows: this aborted the process out of memory.
+        let (dir, args) =
+            setup("t,gyro,encoder,omega_true\n0,0.5,0,0.5\n0.01,0.5,0.005,0.5\n1e9,0.5,0.01,0.5\n");
+        let e = run(args).unwrap_err().to_string();
+        for want in [
+            "samples.csv",
+            "1000000000 s",
+            "1e10 windows",
+            "3 rows",
+            "1000000 more",
+        ] {
+            assert!(e.contains(want), "`{want}` missing from {e}");
+        }
+        assert!(!dir.path().join("est.csv").exists());
+        // A million empty windows beyond the rows is still fine.
+        let (_dir, args) = setup(&format!(
+            "t,gyro,encoder,omega_true\n0,0.5,0,0.5\n{},0.5,0.01,0.5\n",
+            0.1 * (MAX_EMPTY_WINDOWS as f64)
+        ));
+        run(args).unwrap();
     }
 
     #[test]
