@@ -1,6 +1,7 @@
 //! `ratebench replay DIR`: re-runs the estimator on a recording of `ratebench run --record DIR`
 //! and checks that it gives the estimates the live run gave, bit for bit.
 
+use std::io::Write;
 use std::path::PathBuf;
 
 use anyhow::Context;
@@ -56,10 +57,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             report.windows
         );
     }
-    println!(
-        "{} windows replayed: identical to the recording, bit for bit ({})",
-        report.windows,
-        out_path.display()
-    );
-    Ok(())
+    crate::out::report(|w| {
+        writeln!(
+            w,
+            "{} windows replayed: identical to the recording, bit for bit ({})",
+            report.windows,
+            out_path.display()
+        )?;
+        Ok(())
+    })
 }
