@@ -482,20 +482,14 @@ impl VirtualBenchConfig {
     /// Reads and checks the profile at `path`; the bench config it names is read relative to
     /// the profile's folder.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Io {
-            file: path.display().to_string(),
-            message: e.to_string(),
-        })?;
+        let text = ratebench_core::config::read_file(path)?;
         let base = path.parent().unwrap_or(Path::new("."));
         Self::from_toml(&text, &path.display().to_string(), base)
     }
 
     /// Parses and checks profile text; `file` names it in errors, `base` resolves `bench`.
     pub fn from_toml(text: &str, file: &str, base: &Path) -> Result<Self, ConfigError> {
-        let raw: RawProfile = toml::from_str(text).map_err(|e| ConfigError::Parse {
-            file: file.to_string(),
-            message: e.to_string(),
-        })?;
+        let raw: RawProfile = ratebench_core::config::parse_toml(text, file)?;
         let bench = BenchConfig::load(&base.join(&raw.bench))?;
         let sim: SimConfig = ratebench_core::config::parse_section(
             &bench.file,

@@ -418,20 +418,14 @@ pub struct BenchConfig {
 impl BenchConfig {
     /// Reads and validates the config at `path`; relative paths in it are taken from its folder.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Io {
-            file: path.display().to_string(),
-            message: e.to_string(),
-        })?;
+        let text = read_file(path)?;
         let base = path.parent().unwrap_or(Path::new("."));
         Self::from_toml(&text, &path.display().to_string(), base)
     }
 
     /// Parses and validates config text; `file` names it in errors, `base` resolves paths.
     pub fn from_toml(text: &str, file: &str, base: &Path) -> Result<Self, ConfigError> {
-        let raw: RawConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
-            file: file.to_string(),
-            message: e.to_string(),
-        })?;
+        let raw: RawConfig = parse_toml(text, file)?;
         let c = Checker::new(file, "bench");
         let missing = |key: &str, why: &str| ConfigError::Missing {
             file: file.to_string(),
@@ -619,6 +613,23 @@ pub fn parse_section<T: DeserializeOwned + Default>(
     }
 }
 
+/// Reads a config file (or a file a config names) as text; the error names the file.
+pub fn read_file(path: &Path) -> Result<String, ConfigError> {
+    std::fs::read_to_string(path).map_err(|e| ConfigError::Io {
+        file: path.display().to_string(),
+        message: e.to_string(),
+    })
+}
+
+/// Parses TOML text into `T`; `file` names it in errors (the parser's message names the line,
+/// column and key).
+pub fn parse_toml<T: DeserializeOwned>(text: &str, file: &str) -> Result<T, ConfigError> {
+    toml::from_str(text).map_err(|e| ConfigError::Parse {
+        file: file.to_string(),
+        message: e.to_string(),
+    })
+}
+
 /// A periodic table of the encoder's systematic error: read angle minus true angle, over a turn.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SystematicTable {
@@ -663,10 +674,7 @@ impl SystematicTable {
             line,
             message,
         };
-        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Io {
-            file: file.clone(),
-            message: e.to_string(),
-        })?;
+        let text = read_file(path)?;
         let mut lines = text.lines().enumerate();
         match lines.next() {
             Some((_, h)) if h.split(',').map(str::trim).eq(["angle", "error"]) => {}

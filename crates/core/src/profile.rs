@@ -162,21 +162,14 @@ impl Profile {
 
     /// Parses a profile from TOML; `file` names it in errors. The result is in rad.
     pub fn from_toml(text: &str, file: &str) -> Result<Self, ConfigError> {
-        let p: Profile = toml::from_str(text).map_err(|e| ConfigError::Parse {
-            file: file.to_string(),
-            message: e.to_string(),
-        })?;
+        let p: Profile = crate::config::parse_toml(text, file)?;
         p.validate(file)
     }
 
     /// Reads a profile file.
     pub fn load(path: &std::path::Path) -> Result<Self, ConfigError> {
-        let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Io {
-            file: file.clone(),
-            message: e.to_string(),
-        })?;
-        Self::from_toml(&text, &file)
+        let text = crate::config::read_file(path)?;
+        Self::from_toml(&text, &path.display().to_string())
     }
 
     /// Checks every value and converts the profile to rad; `file` names it in errors.

@@ -104,19 +104,11 @@ fn bad(key: &str, value: impl ToString, allowed: &str) -> ServiceError {
 }
 
 fn read_table(path: &Path) -> Result<Table, ServiceError> {
-    let file = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|e| {
-        ServiceError::Config(ratebench_core::ConfigError::Io {
-            file: file.clone(),
-            message: e.to_string(),
-        })
-    })?;
-    text.parse().map_err(|e: toml::de::Error| {
-        ServiceError::Config(ratebench_core::ConfigError::Parse {
-            file,
-            message: e.to_string(),
-        })
-    })
+    let text = ratebench_core::config::read_file(path)?;
+    Ok(ratebench_core::config::parse_toml(
+        &text,
+        &path.display().to_string(),
+    )?)
 }
 
 fn sub<'a>(t: &'a Table, key: &str) -> Option<&'a Table> {
