@@ -16,6 +16,8 @@
 /bin/busybox mount -t devpts -o ptmxmode=0666 devpts /dev/pts   # the virtual IMU's pty
 /bin/busybox mount -t tmpfs tmpfs /tmp
 /bin/busybox mount -t tmpfs tmpfs /run
+# The repository's data files, at their host paths (staged by run.sh; see there).
+/bin/busybox cp -a /repo-files/. /
 # The initramfs has no /dev/console of its own: take the console (ttyS0) from devtmpfs.
 exec </dev/console >/dev/console 2>&1
 /bin/busybox --install -s /bin

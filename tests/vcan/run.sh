@@ -250,10 +250,11 @@ copy_with_libs "$(command -v candump)" usr/bin/candump
 for t in "${target_names[@]}"; do
     copy_with_libs "${exe[$t]}" "tests/$t"
 done
-# The bench profiles and data files the tests read by path (devices/*.toml, *.csv), at the same
-# absolute path as on the host.
-mkdir -p "$stage$root/devices"
-cp -a "$root"/devices/*.toml "$root"/devices/*.csv "$stage$root/devices/"
+# The bench profiles and data files the tests read by path (devices/*.toml, *.csv). They are
+# staged under /repo-files and copied to the host's absolute path by /init once its file systems
+# are mounted (the repository may live under /tmp, which the VM mounts a tmpfs over).
+mkdir -p "$stage/repo-files$root/devices"
+cp -a "$root"/devices/*.toml "$root"/devices/*.csv "$stage/repo-files$root/devices/"
 mkdir -p "$stage/lib/modules/$krel"
 cp -a "$moddir/." "$stage/lib/modules/$krel/"
 install -m 0755 "$here/init.sh" "$stage/init"
