@@ -7,7 +7,7 @@
 //! cyclic timers) is the task's monotonic clock since the node booted.
 
 use std::f64::consts::TAU;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use embedded_can::Frame as _;
 use rand::SeedableRng;
@@ -89,10 +89,15 @@ impl EncoderRole {
         })
     }
 
-    /// The reading of the bench's encoder in this node's units.
-    pub(crate) fn reading(config: &EncoderConfig, state: &TrueState) -> EncoderReading {
+    /// The reading of the bench's encoder in this node's units, latched at the host instant
+    /// `now` (see [`TrueState::encoder_at`]).
+    pub(crate) fn reading(
+        config: &EncoderConfig,
+        state: &TrueState,
+        now: Instant,
+    ) -> EncoderReading {
         let upr = f64::from(config.units_per_revolution);
-        let units = (state.encoder_unwrapped_rad.unwrap_or(0.0) * upr / TAU).round() as i64;
+        let units = (state.encoder_at(now).unwrap_or(0.0) * upr / TAU).round() as i64;
         let range = config.total_range.unwrap_or(1 << 32) as i64;
         let wrapped = units.rem_euclid(range);
         let position = match config.position_type {
@@ -109,8 +114,8 @@ impl EncoderRole {
         }
     }
 
-    fn tpdo(&self, state: &TrueState) -> Option<CanFrame> {
-        let r = Self::reading(&self.config, state);
+    fn tpdo(&self, state: &TrueState, now: Instant) -> Option<CanFrame> {
+        let r = Self::reading(&self.config, state, now);
         match self.codec.encode(&r) {
             Ok(f) => Some(f),
             Err(e) => {
@@ -120,8 +125,8 @@ impl EncoderRole {
         }
     }
 
-    fn refresh(&self, od: &mut ObjectDictionary, state: &TrueState) {
-        let r = Self::reading(&self.config, state);
+    fn refresh(&self, od: &mut ObjectDictionary, state: &TrueState, now: Instant) {
+        let r = Self::reading(&self.config, state, now);
         let pos = match self.config.position_type {
             PositionType::U32 => Value::U32(r.position as u32),
             PositionType::I32 => Value::I32(r.position as i32),
@@ -366,11 +371,13 @@ impl Node {
             }
         } else if id == ratebench_canopen::sync::SYNC_COB_ID {
             if ratebench_canopen::sync::Sync::decode(frame).is_ok() && self.nmt.pdo_allowed() {
+                // The instant the SYNC is handled: what a synchronous TPDO's reading is latched at.
+                let now = Instant::now();
                 let state = *self.state.borrow();
                 match &mut self.role {
                     Role::Encoder(e) => {
                         if e.scheduler.on_sync()
-                            && let Some(f) = e.tpdo(&state)
+                            && let Some(f) = e.tpdo(&state, now)
                         {
                             self.emit(f);
                         }
@@ -404,7 +411,7 @@ impl Node {
         let state = *self.state.borrow();
         let _ = self.od.set(0x1001, 0, Value::U8(self.error_register));
         match &self.role {
-            Role::Encoder(e) => e.refresh(&mut self.od, &state),
+            Role::Encoder(e) => e.refresh(&mut self.od, &state, Instant::now()),
             Role::Accel(_) => {}
             Role::Drive(d) => d.refresh(&mut self.od, &state),
         }
@@ -452,7 +459,7 @@ impl Node {
             Role::Encoder(e) => e
                 .scheduler
                 .poll_timer(now)
-                .then(|| e.tpdo(&state))
+                .then(|| e.tpdo(&state, Instant::now()))
                 .flatten(),
             Role::Accel(a) => a
                 .scheduler
@@ -574,16 +581,16 @@ mod tests {
             omega_rad_s: TAU,
             ..TrueState::default()
         };
-        let r = EncoderRole::reading(&c, &s);
+        let r = EncoderRole::reading(&c, &s, Instant::now());
         assert_eq!(r.position, (1i64 << 32) - 250);
         c.position_type = PositionType::I32;
         c.speed = true;
-        let r = EncoderRole::reading(&c, &s);
+        let r = EncoderRole::reading(&c, &s, Instant::now());
         assert_eq!(r.position, -250);
         assert_eq!(r.speed, Some(1000));
         c.total_range = Some(4000);
         c.position_type = PositionType::U32;
-        assert_eq!(EncoderRole::reading(&c, &s).position, 3750);
+        assert_eq!(EncoderRole::reading(&c, &s, Instant::now()).position, 3750);
     }
 
     #[test]

@@ -51,6 +51,30 @@ pub struct TrueState {
     pub encoder_unwrapped_rad: Option<f64>,
     /// Times the runner fell more than [`MAX_LAG`] behind and resynced.
     pub resyncs: u64,
+    /// The host instant this state is true at: the step's place in the runner's schedule, not
+    /// when the (possibly late) thread computed it. `None` for a state not from the runner.
+    pub at: Option<Instant>,
+}
+
+/// How far [`TrueState::encoder_at`] carries a state forward: a few physics steps.
+pub const MAX_EXTRAPOLATION: Duration = Duration::from_millis(5);
+
+impl TrueState {
+    /// The encoder's reading (unwrapped, rad) at the host instant `now`, as a real encoder
+    /// latches it on a SYNC: the step's reading carried forward by the true motion since the
+    /// step, `ω·Δt + ε·Δt²/2`, with `Δt` from [`TrueState::at`] to `now`, at most
+    /// [`MAX_EXTRAPOLATION`]. Without it the reading is up to one step old when it is sent: at
+    /// 10 °/s and 1 ms steps, 1.7e-4 rad, hundreds of times the encoder's own random error,
+    /// and a time error no receiver can know of.
+    pub fn encoder_at(&self, now: Instant) -> Option<f64> {
+        let dt = self.at.map_or(0.0, |at| {
+            now.saturating_duration_since(at)
+                .min(MAX_EXTRAPOLATION)
+                .as_secs_f64()
+        });
+        self.encoder_unwrapped_rad
+            .map(|a| a + self.omega_rad_s * dt + 0.5 * self.epsilon_rad_s2 * dt * dt)
+    }
 }
 
 /// Unwraps the encoder's reading: the exact count when the bench gives counts per turn, else
@@ -117,6 +141,7 @@ pub(crate) fn spawn(
                 };
                 let sample = sim.step(torque);
                 let encoder_unwrapped_rad = unwrap.update(&sim, sample.encoder);
+                let at = next;
                 next += period;
                 let late = Instant::now();
                 if late > next + MAX_LAG {
@@ -135,8 +160,43 @@ pub(crate) fn spawn(
                     drive_state,
                     encoder_unwrapped_rad,
                     resyncs,
+                    at: Some(at),
                 });
             }
         })
         .map_err(|e| DeviceError::io("starting the physics thread", e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_encoder_is_latched_at_the_instant_asked_not_at_the_step() {
+        let at = Instant::now();
+        let s = TrueState {
+            encoder_unwrapped_rad: Some(1.0),
+            omega_rad_s: 0.2,
+            epsilon_rad_s2: 4.0,
+            at: Some(at),
+            ..TrueState::default()
+        };
+        let later = |ms| at + Duration::from_micros(ms);
+        assert_eq!(s.encoder_at(at), Some(1.0));
+        // 1 ms on: 0.2·1e-3 + 4·(1e-3)²/2.
+        let a = s.encoder_at(later(1000)).unwrap();
+        assert!((a - (1.0 + 2e-4 + 2e-6)).abs() < 1e-12, "{a}");
+        // Carried at most MAX_EXTRAPOLATION.
+        let cap = MAX_EXTRAPOLATION.as_secs_f64();
+        let a = s.encoder_at(later(60_000)).unwrap();
+        assert!(
+            (a - (1.0 + 0.2 * cap + 2.0 * cap * cap)).abs() < 1e-12,
+            "{a}"
+        );
+        // A time before the step does not run it backwards; a state without a time is as is.
+        assert_eq!(s.encoder_at(at - Duration::from_millis(1)), Some(1.0));
+        let untimed = TrueState { at: None, ..s };
+        assert_eq!(untimed.encoder_at(later(1000)), Some(1.0));
+        assert_eq!(TrueState::default().encoder_at(at), None);
+    }
 }
