@@ -25,6 +25,9 @@ pub(crate) struct SlcanRx {
     buf: Box<[u8; 4096]>,
     start: usize,
     end: usize,
+    /// When the read that filled `buf` returned: the receipt time of every message that read
+    /// completed (not the time the caller asks for it, which lags when frames come in bursts).
+    read_at: Instant,
     name: Arc<str>,
     /// The set-up commands sent at open, in order (`C`, `Sn`, `O`), as text. A Lawicel
     /// adapter answers each with CR, or BEL when it refuses.
@@ -76,6 +79,7 @@ pub(crate) async fn open(
             buf: Box::new([0; 4096]),
             start: 0,
             end: 0,
+            read_at: Instant::now(),
             name,
             init: init_text,
             init_replies: 0,
@@ -114,7 +118,7 @@ impl SlcanRx {
             while self.start < self.end {
                 let (used, out) = self.decoder.decode(&self.buf[self.start..self.end]);
                 self.start += used;
-                let at = Instant::now();
+                let at = self.read_at;
                 match out {
                     Decoded::NeedMore => break,
                     Decoded::Error(e) => {
@@ -182,6 +186,7 @@ impl SlcanRx {
                     what: self.name.to_string(),
                     source,
                 })?;
+            self.read_at = Instant::now();
             if n == 0 {
                 return Err(LinkError::Closed(self.name.to_string()));
             }
