@@ -20,9 +20,13 @@
 //! - the HTTP API ([`crate::http`]).
 //!
 //! Time: every receipt is stamped in µs since the run's epoch on the host's monotonic clock
-//! (`tokio::time::Instant`, so the tests' paused clock drives it), taken while holding the sample
-//! store's lock, so that a window's end splits the samples exactly into those before it and
-//! those after it; this is what lets a recording replay bit for bit.
+//! (`tokio::time::Instant`, so the tests' paused clock drives it): a serial read when it
+//! returns, a CAN frame when the link read the bytes that completed it (a burst of frames read
+//! at once shares that time, rather than each taking the time the reader got round to it). The
+//! stamp is taken or bounded while holding the sample store's lock, never before the end of a
+//! window already taken ([`SampleStore::stamp`]), so that a window's end splits the samples
+//! exactly into those before it and those after it; this is what lets a recording replay bit
+//! for bit.
 //!
 //! A window without a fused rate (every channel missing or rejected) leaves the last fused rate
 //! in force; when that is older than `estimate_timeout_s`, the supervisor's "no estimate"
@@ -193,9 +197,11 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 
 impl Shared {
     fn now_us(&self) -> u64 {
-        Instant::now()
-            .saturating_duration_since(self.epoch)
-            .as_micros() as u64
+        self.us_since_epoch(Instant::now())
+    }
+
+    fn us_since_epoch(&self, at: Instant) -> u64 {
+        at.saturating_duration_since(self.epoch).as_micros() as u64
     }
 
     pub(crate) fn status(&self) -> Status {
@@ -1066,10 +1072,10 @@ async fn can_task(
                 }
             };
             match ev {
-                ratebench_link::CanEvent::Frame { frame, .. } => {
+                ratebench_link::CanEvent::Frame { frame, at } => {
                     let (t_us, msg) = {
                         let mut store = lock(&shared.store);
-                        let t_us = shared.now_us();
+                        let t_us = store.stamp(shared.us_since_epoch(at));
                         let msg = dispatch.dispatch(&frame, t_us);
                         if let CanMessage::Samples(s) = &msg {
                             for s in s {
@@ -1193,7 +1199,7 @@ async fn estimator_task(
     loop {
         iv.tick().await;
         let (t_start, t_end, rows, newest, fresh, seen) = {
-            let store = lock(&shared.store);
+            let mut store = lock(&shared.store);
             let t_end = shared.now_us();
             let t_start = next_window_start(last_end, t_end, window_us);
             let (rows, newest) = store.window(t_start, t_end);

@@ -35,6 +35,8 @@ pub struct SampleStore {
     per_channel: [VecDeque<Sample>; 4],
     timeouts_us: [u64; 4],
     keep_us: u64,
+    /// The end of the latest window taken.
+    cut_us: u64,
 }
 
 impl SampleStore {
@@ -44,7 +46,16 @@ impl SampleStore {
             per_channel: Default::default(),
             timeouts_us,
             keep_us,
+            cut_us: 0,
         }
+    }
+
+    /// A receipt time as the store takes it: `t_us`, but never before the end of a window
+    /// already taken. A frame stamped when its bytes were read may reach the store after a
+    /// window that its time falls in was cut; it then belongs to the next window, so that what a
+    /// window held is final when it is cut (a recording of the stamped times replays exactly).
+    pub fn stamp(&self, t_us: u64) -> u64 {
+        t_us.max(self.cut_us)
     }
 
     /// Adds a sample (times of one channel are non-decreasing; an older one is dropped).
@@ -78,7 +89,8 @@ impl SampleStore {
 
     /// The rows of the window `[t_start_us, t_end_us)` from the fresh channels, and the newest
     /// receipt time in it.
-    pub fn window(&self, t_start_us: u64, t_end_us: u64) -> (Vec<SampleRow>, Option<u64>) {
+    pub fn window(&mut self, t_start_us: u64, t_end_us: u64) -> (Vec<SampleRow>, Option<u64>) {
+        self.cut_us = self.cut_us.max(t_end_us);
         let mut all: Vec<Sample> = Vec::new();
         for c in Channel::ALL {
             if !self.fresh(c, t_end_us) {
