@@ -164,4 +164,22 @@ mod tests {
         let (rows, _) = st.window(8000, 9000);
         assert_eq!(rows.len(), 1);
     }
+
+    #[test]
+    fn a_frame_stamped_before_a_window_already_cut_goes_to_the_next() {
+        let mut st = SampleStore::new([50_000; 4], 1_000_000);
+        assert_eq!(st.stamp(700), 700);
+        st.push(s(Channel::Encoder, 500, 1.0));
+        let (rows, _) = st.window(0, 1000);
+        assert_eq!(rows.len(), 1);
+        // Read at 900 µs, but reaching the store after the window [0, 1000) was cut: at 1000.
+        let t = st.stamp(900);
+        assert_eq!(t, 1000);
+        st.push(s(Channel::Encoder, t, 2.0));
+        let (rows, _) = st.window(0, 1000);
+        assert_eq!(rows.len(), 1, "the cut window is unchanged");
+        let (rows, _) = st.window(1000, 2000);
+        assert_eq!((rows.len(), rows[0].encoder), (1, Some(2.0)));
+        assert_eq!(st.stamp(2500), 2500);
+    }
 }
