@@ -26,6 +26,7 @@
 //! sigma = 1.5e-6             # random error sigma, rad, or "estimate"
 //! mixture = [ { weight = 0.9, mean = 0.0, sigma = 1.2e-6 }, { weight = 0.1, mean = 0.0, sigma = 4e-6 } ]
 //! systematic_table = "encoder_sys.csv"   # CSV `angle,error` in rad (optional)
+//! time_jitter_s = 1e-4       # sample times' jitter against the latching instants, s (default 0)
 //! ```
 //!
 //! The sections `[estimator]`, `[simulation]` and `[service]` belong to the crates that use them:
@@ -333,6 +334,12 @@ pub struct EncoderModel {
     /// Systematic error table (CSV `angle,error`, rad), resolved against the config's folder.
     #[serde(default)]
     pub systematic_table: Option<PathBuf>,
+    /// Standard deviation of the sample times' error against the instants the angles were
+    /// latched (the acquisition's time-stamping jitter, such as a CAN frame's receipt time
+    /// against its SYNC), s. A time error `δt` reads as an angle error `ω·δt`; 0: the times are
+    /// exact.
+    #[serde(default)]
+    pub time_jitter_s: f64,
     /// Calibration file.
     #[serde(default)]
     pub calibration: Option<PathBuf>,
@@ -473,6 +480,12 @@ impl BenchConfig {
             }
             validate_sigma(&c, e.sigma)?;
             validate_mixture(&c, "mixture", &e.mixture)?;
+            c.check(
+                e.time_jitter_s.is_finite() && e.time_jitter_s >= 0.0,
+                "time_jitter_s",
+                e.time_jitter_s,
+                "a time in s, >= 0",
+            )?;
             c.check(
                 e.sigma.is_some() || !e.mixture.is_empty(),
                 "sigma",

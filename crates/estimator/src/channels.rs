@@ -22,7 +22,9 @@
 //!   (the error is far below the table's angle step, so reading it at the read rather than the true
 //!   angle changes nothing), the angles are unwrapped across 2π, and the rate is the slope of an
 //!   ML straight-line fit of angle against time with the random error's law (the mixture, each
-//!   component widened by the quantisation variance `q²/12`, `q = 2π/counts_per_turn`). Angle
+//!   component widened by the quantisation variance `q²/12`, `q = 2π/counts_per_turn`, and by
+//!   the time stamps' jitter read as angle, `(ω·σ_t)²`, `σ_t` = `time_jitter_s` and `ω` the
+//!   window's end-to-end slope). Angle
 //!   errors are i.i.d., so fitting the angles (rather than differencing them, which makes the
 //!   differences MA(1)-correlated) is efficient: Gaussian errors give `var = σ²/Σ(t−t̄)² ≈
 //!   12σ²/(N·W²)`, against `2σ²/W²` for the end-to-end difference `(α_N − α_1)/W`. The slope of a
@@ -249,6 +251,7 @@ pub struct EncoderChannel {
     law: ErrorLaw,
     estimate_sigma: bool,
     table: Option<SystematicTable>,
+    time_jitter_s: f64,
 }
 
 impl EncoderChannel {
@@ -278,6 +281,7 @@ impl EncoderChannel {
             law,
             estimate_sigma,
             table: table.cloned(),
+            time_jitter_s: m.time_jitter_s,
         })
     }
 
@@ -314,6 +318,17 @@ impl EncoderChannel {
         &self.law
     }
 
+    /// The law of the angle errors of a window turning at `omega` (rad/s): the random error's
+    /// law widened by the time stamps' jitter read as angle, `(ω·σ_t)²`. `None` when there is
+    /// no jitter to add (or sigma is estimated, which takes it in).
+    pub fn law_at(&self, omega: f64) -> Option<ErrorLaw> {
+        let extra = (omega * self.time_jitter_s).powi(2);
+        if self.estimate_sigma || extra.is_nan() || extra <= 0.0 {
+            return None;
+        }
+        self.law.widened(extra)
+    }
+
     /// Removes the systematic error and unwraps `angles` (rad, as read) in place.
     pub fn correct(&self, angles: &mut [f64]) {
         let mut prev: Option<(f64, f64)> = None; // (raw, unwrapped)
@@ -345,17 +360,25 @@ impl EncoderChannel {
         ml: &MlSettings,
         osc: f64,
     ) -> RateEst {
+        // The rate the jitter is scaled by: the end-to-end slope (its own error, of order the
+        // jitter over the window, changes the widening by that fraction only).
+        let n = t.len().min(alpha.len());
+        let jittered = (n >= 2)
+            .then(|| (alpha[n - 1] - alpha[0]) / (t[n - 1] - t[0]))
+            .filter(|w| w.is_finite())
+            .and_then(|w| self.law_at(w));
+        let base = jittered.as_ref().unwrap_or(&self.law);
         let g;
         let law = match flavour {
             Flavour::LeastSquares => {
                 g = if self.estimate_sigma {
                     PLACEHOLDER
                 } else {
-                    ErrorLaw::gaussian(self.law.variance().sqrt()).unwrap_or(PLACEHOLDER)
+                    ErrorLaw::gaussian(base.variance().sqrt()).unwrap_or(PLACEHOLDER)
                 };
                 &g
             }
-            _ => &self.law,
+            _ => base,
         };
         let Some(degree) = self.degree(t.len().min(alpha.len())) else {
             return RateEst {

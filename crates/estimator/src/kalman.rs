@@ -31,7 +31,8 @@
 //! - encoder: the reading with the systematic table removed (`α ≈ α̂ − Δα0(α̂ − Δα0(α̂))`) and the
 //!   mixture's mean subtracted, compared with the predicted angle modulo 2π (the innovation is
 //!   wrapped to `(−π, π]`, which unwraps the angle). Its variance is the mixture's (or `σ²`) plus
-//!   the quantisation `q²/12`. The first encoder sample sets the angle (the prior is diffuse).
+//!   the quantisation `q²/12`, plus the time stamps' jitter read as angle, `(ω̂·σ_t)²` at the
+//!   predicted rate (`time_jitter_s`). The first encoder sample sets the angle (the prior is diffuse).
 //!
 //! # Bias, honestly
 //! With `bias_model = "per-run"` each bias state starts at 0 with variance `d_res²/3` (the
@@ -208,6 +209,8 @@ struct SensorConst {
 struct EncoderConst {
     mean: f64,
     r: f64,
+    /// `time_jitter_s²`: the time stamps' variance, read as angle through the rate.
+    jitter_var: f64,
     table: Option<SystematicTable>,
 }
 
@@ -328,6 +331,7 @@ fn encoder_const(config: &BenchConfig, e: &EncoderModel) -> Result<EncoderConst,
     Ok(EncoderConst {
         mean,
         r,
+        jitter_var: e.time_jitter_s * e.time_jitter_s,
         table: config.encoder_systematic.clone(),
     })
 }
@@ -650,7 +654,7 @@ impl KalmanEstimator {
         if let (Some(raw), Some(enc)) = (row.encoder, self.encoder.as_ref()) {
             stats[3].seen += 1;
             let z = enc.correct(raw);
-            let r = enc.r;
+            let r = enc.r + enc.jitter_var * self.x[W] * self.x[W];
             if !self.encoder_started {
                 // Diffuse angle prior: the first reading sets the angle.
                 self.x[A] = z;

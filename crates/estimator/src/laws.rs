@@ -362,6 +362,27 @@ impl ErrorLaw {
         }
     }
 
+    /// The law of the error plus an independent Gaussian error of variance `extra` (≥ 0): the
+    /// Gaussian's and the erf law's `σ²`, and every mixture component's, grow by `extra`
+    /// (exact for each; the erf law's uniform part is unchanged). `None` for a negative or
+    /// non-finite `extra`.
+    pub fn widened(&self, extra: f64) -> Option<Self> {
+        if !(extra.is_finite() && extra >= 0.0) {
+            return None;
+        }
+        let w = |s: f64| (s * s + extra).sqrt();
+        match self {
+            ErrorLaw::Gaussian(g) => ErrorLaw::gaussian(w(g.sigma)),
+            ErrorLaw::Erf(l) => ErrorLaw::erf(l.d, w(l.sigma)),
+            ErrorLaw::Mixture(m) => ErrorLaw::mixture(
+                &m.components()
+                    .iter()
+                    .map(|&(weight, mean, s)| (weight, mean, w(s)))
+                    .collect::<Vec<_>>(),
+            ),
+        }
+    }
+
     /// The noise sigma (the Gaussian's or the erf law's `σ`; a mixture's standard deviation).
     pub fn sigma(&self) -> f64 {
         match self {
@@ -396,5 +417,21 @@ mod tests {
         let asym = -0.5e6 - (1000.0f64).ln() - LN_SQRT_2PI - 1e-6;
         assert!((lq - asym).abs() < 1e-9, "{lq} {asym}");
         assert!((h - 1000.001).abs() < 1e-6, "{h}");
+    }
+
+    #[test]
+    fn a_widened_law_adds_the_variance_to_every_part() {
+        let g = ErrorLaw::gaussian(3.0).unwrap().widened(16.0).unwrap();
+        assert_eq!(g.sigma(), 5.0);
+        let e = ErrorLaw::erf(2.0, 3.0).unwrap();
+        let ew = e.widened(16.0).unwrap();
+        assert!((ew.variance() - (e.variance() + 16.0)).abs() < 1e-9);
+        let m = ErrorLaw::mixture(&[(0.8, 0.0, 1.0), (0.2, 0.5, 2.0)]).unwrap();
+        let mw = m.widened(0.25).unwrap();
+        assert!((mw.variance() - (m.variance() + 0.25)).abs() < 1e-12);
+        assert!((mw.mean() - m.mean()).abs() < 1e-15);
+        assert_eq!(m.widened(0.0), Some(m.clone()));
+        assert_eq!(m.widened(-1.0), None);
+        assert_eq!(m.widened(f64::NAN), None);
     }
 }

@@ -711,42 +711,46 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
     use rand_distr::{Distribution, Normal};
 
-    /// The virtual bench's case: 10 ms windows, encoder samples every 4 ms (SYNC at 250 Hz), so
-    /// two or three per window, fewer than the cubic's four. Every contiguous window after the
-    /// first gives a used encoder rate (the previous window's last sample starts its fit), its
-    /// uncertainty honest: normalised errors of RMS ≈ 1 and the figure the law gives for a line
-    /// over 3 or 4 samples 4 ms apart (1.7e-4 to 2.7e-4 rad/s at σ = 1.5e-6 rad).
-    #[test]
-    fn a_short_window_with_few_encoder_samples_still_gives_an_honest_rate() {
-        let text = r#"
-[bench]
-radius_m = 0.15
-sample_rate_hz = 1000
-window_s = 0.01
-[channels.encoder]
-sigma = 1.5e-6
-"#;
-        let cfg = BenchConfig::from_toml(text, "test.toml", std::path::Path::new(".")).unwrap();
+    /// The encoder at 10 °/s in 10 ms windows, a sample every 4 ms (SYNC at 250 Hz, offset
+    /// 1 ms: 3, 2, 3, 2, ... per window), its random error σ = 1.5e-6 rad, each sample stamped
+    /// `jitter_true` s (standard deviation, Gaussian) off the instant it was latched, and the
+    /// channel told `time_jitter_s = jitter_model`. Returns the RMS of the normalised errors of
+    /// the used encoder rates, and their least and greatest uncertainty, rad/s.
+    fn short_window_encoder(jitter_true: f64, jitter_model: f64) -> (f64, f64, f64) {
+        let text = format!(
+            "[bench]\nradius_m = 0.15\nsample_rate_hz = 1000\nwindow_s = 0.01\n[channels.encoder]\nsigma = 1.5e-6\ntime_jitter_s = {jitter_model:e}\n"
+        );
+        let cfg = BenchConfig::from_toml(&text, "test.toml", std::path::Path::new(".")).unwrap();
         let mut est = FusionEstimator::new(Method::Ml, &cfg).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let noise = Normal::new(0.0, 1.5e-6).unwrap();
         let (w0, eps) = (0.1745, 0.3);
         let angle = |t: f64| w0 * t + 0.5 * eps * t * t;
-        let (mut z2, mut used, mut u_max, mut u_min) = (0.0, 0usize, 0.0f64, f64::INFINITY);
         let windows = 400;
+        // (stamped time, reading): latched at 1 + 4k ms.
+        let samples: Vec<(f64, f64)> = (0..windows * 10 / 4 + 1)
+            .map(|i| {
+                let t = 0.001 + 0.004 * i as f64;
+                let stamp = t + jitter_true * noise.sample(&mut rng) / 1.5e-6;
+                (stamp, (angle(t) + noise.sample(&mut rng)).rem_euclid(TAU_))
+            })
+            .collect();
+        let (mut z2, mut used, mut u_max, mut u_min) = (0.0, 0usize, 0.0f64, f64::INFINITY);
         for k in 0..windows {
             let (t0, t1) = (k as f64 * 0.01, (k + 1) as f64 * 0.01);
-            // SYNC every 4 ms, offset 1 ms: 3, 2, 3, 2, ... samples per window.
-            let rows: Vec<SampleRow> = (0..)
-                .map(|i| 0.001 + 0.004 * i as f64)
-                .skip_while(|&t| t < t0)
-                .take_while(|&t| t < t1)
-                .map(|t| SampleRow {
+            let inside: Vec<(f64, f64)> = samples
+                .iter()
+                .copied()
+                .filter(|&(t, _)| t >= t0 && t < t1)
+                .collect();
+            let rows: Vec<SampleRow> = inside
+                .iter()
+                .map(|&(t, a)| SampleRow {
                     t,
                     gyro: None,
                     accel_tangential: None,
                     accel_centripetal: None,
-                    encoder: Some((angle(t) + noise.sample(&mut rng)).rem_euclid(TAU_)),
+                    encoder: Some(a),
                     omega_true: None,
                 })
                 .collect();
@@ -763,9 +767,12 @@ sigma = 1.5e-6
                 rows.len() + 1,
                 "window {k}: the carried sample is counted"
             );
-            // The mean of the derivative over the fitted samples (the carried one included).
-            let ts: Vec<f64> = std::iter::once(rows[0].t - 0.004)
-                .chain(rows.iter().map(|r| r.t))
+            // The mean of the derivative over the fitted samples (the carried one included),
+            // at the instants they were latched: the true rate the fit estimates.
+            let carried = samples.iter().rev().find(|&&(t, _)| t < t0).unwrap().0;
+            let ts: Vec<f64> = std::iter::once(carried)
+                .chain(inside.iter().map(|&(t, _)| t))
+                .map(|stamp| 0.001 + 0.004 * ((stamp - 0.001) / 0.004).round())
                 .collect();
             let tbar = ts.iter().sum::<f64>() / ts.len() as f64;
             let truth = w0 + eps * tbar;
@@ -778,13 +785,48 @@ sigma = 1.5e-6
             used += 1;
         }
         assert_eq!(used, windows - 1);
-        let rms_z = (z2 / used as f64).sqrt();
+        ((z2 / used as f64).sqrt(), u_min, u_max)
+    }
+
+    /// The virtual bench's case with exact times: two or three samples per window, fewer than
+    /// the cubic's four. Every contiguous window after the first gives a used encoder rate (the
+    /// previous window's last sample starts its fit), its uncertainty honest: normalised errors
+    /// of RMS ≈ 1 and the figure the law gives for a line over 3 or 4 samples 4 ms apart
+    /// (1.7e-4 to 2.7e-4 rad/s at σ = 1.5e-6 rad).
+    #[test]
+    fn a_short_window_with_few_encoder_samples_still_gives_an_honest_rate() {
+        let (rms_z, u_min, u_max) = short_window_encoder(0.0, 0.0);
         // 399 windows: RMS(z) of an honest estimate is 1 ± ~0.05 (≈ 1/√(2N)); the shared
         // samples correlate neighbours, so allow ±0.15.
         assert!((rms_z - 1.0).abs() < 0.15, "RMS(z) = {rms_z}");
         assert!(
             (1.6e-4..1.8e-4).contains(&u_min) && (2.6e-4..2.8e-4).contains(&u_max),
             "u from {u_min:.3e} to {u_max:.3e} rad/s"
+        );
+    }
+
+    /// Stamps 100 µs off the latching instants (what the virtual bench's slcan link gives) are
+    /// 1.7e-5 rad of angle at 10 °/s, eleven times the encoder's random error: told nothing of
+    /// them, the channel reports an uncertainty many times too small; told `time_jitter_s`, it
+    /// is honest again, with the larger uncertainty the jitter implies (√(σ² + (ω·σ_t)²) in
+    /// place of σ: 11.7 times the exact-time figures at 10 °/s).
+    #[test]
+    fn time_stamp_jitter_is_counted_in_the_encoder_uncertainty() {
+        let (blind, _, _) = short_window_encoder(1e-4, 0.0);
+        assert!(
+            blind > 5.0,
+            "RMS(z) = {blind} without the jitter in the model"
+        );
+        let (rms_z, u_min, u_max) = short_window_encoder(1e-4, 1e-4);
+        assert!((rms_z - 1.0).abs() < 0.15, "RMS(z) = {rms_z}");
+        // The rate grows from 0.1745 to 1.3745 rad/s over the 4 s (ε = 0.3 rad/s²), and the
+        // widening with it.
+        let k = |w: f64| (1.0 + (w * 1e-4 / 1.5e-6).powi(2)).sqrt();
+        let (k0, k1) = (k(0.1745), k(1.3745));
+        assert!(
+            (1.6e-4 * k0..1.8e-4 * k0).contains(&u_min)
+                && (2.6e-4 * k1..2.8e-4 * k1).contains(&u_max),
+            "u from {u_min:.3e} to {u_max:.3e} rad/s, expected ×{k0:.2} to ×{k1:.2} the exact-time figures"
         );
     }
 
