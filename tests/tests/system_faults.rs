@@ -64,7 +64,6 @@ fn state_is(s: &Scrape, channel: &str, state: &str) -> bool {
 /// is fused again, with the weight it had (the FOG is ~100 times better than the encoder over a
 /// window, so it carries nearly all of it).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "blocked: passes 7 of 10 runs (at 4079d61, where the encoder got its fit for few samples): failures had mean error -1.2e-3 and -1.5e-3 rad/s (bound 1e-3), once a quick stop after the gyro came back; suspected cause: CAN samples carry the host receipt time, and ~1 ms of slcan jitter is ~1.7e-4 rad of angle error at 10 deg/s that the encoder channel does not account for (fix: stamp encoder/accelerometer samples with the SYNC they answer)"]
 async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
     let _x = exclusive().await;
     let sys = running_at_10_deg_per_s(SystemOptions::new(31)).await;
