@@ -44,6 +44,10 @@ pub struct Metrics {
     pub link_reconnects: IntCounterVec,
     /// `ratebench_can_error_frames_total{link}`.
     pub can_error_frames: IntCounterVec,
+    /// `ratebench_can_rejected_frames_total{link}`: input that did not decode.
+    pub can_rejected_frames: IntCounterVec,
+    /// `ratebench_can_frames_lost_total{link}`: frames the receiver fell behind on.
+    pub can_frames_lost: IntCounterVec,
     /// `ratebench_drive_state{state}`: 1 for the current CiA 402 state, else 0.
     pub drive_state: GaugeVec,
     /// `ratebench_drive_heartbeat_age_seconds`.
@@ -129,9 +133,15 @@ fn histogram(r: &Registry, name: &str, help: &str) -> Result<Histogram, promethe
 }
 
 impl Metrics {
-    /// Registers every metric in `registry`, with the per-link series of `links` (serial and
-    /// CAN names) and every channel, state and reason present from the start.
-    pub fn new(registry: &Registry, links: &[&str]) -> Result<Metrics, prometheus::Error> {
+    /// Registers every metric in `registry`, with every channel, state and reason present from
+    /// the start, and the per-link series of each link that has them: the frame and reconnect
+    /// counters for every link, CRC errors, skipped bytes and sequence gaps for the serial
+    /// links (`serial`), error, rejected and lost frames for the CAN links (`can`).
+    pub fn new(
+        registry: &Registry,
+        serial: &[&str],
+        can: &[&str],
+    ) -> Result<Metrics, prometheus::Error> {
         let r = registry;
         let ch = &["channel"];
         let link = &["link"];
@@ -218,6 +228,18 @@ impl Metrics {
                 "CAN bus error frames and adapter error reports.",
                 link,
             )?,
+            can_rejected_frames: counter_vec(
+                r,
+                "ratebench_can_rejected_frames_total",
+                "CAN input that did not decode: a frame of a node in use that does not unpack (a TPDO of the wrong length, a bad heartbeat or EMCY), an slcan line that does not parse.",
+                link,
+            )?,
+            can_frames_lost: counter_vec(
+                r,
+                "ratebench_can_frames_lost_total",
+                "CAN frames lost because the receiver fell behind.",
+                link,
+            )?,
             drive_state: gauge_vec(
                 r,
                 "ratebench_drive_state",
@@ -292,16 +314,25 @@ impl Metrics {
                 m.channel_rejections.with_label_values(&[n, reason]);
             }
         }
-        for l in links {
-            for v in [
-                &m.link_frames,
-                &m.link_crc_errors,
-                &m.link_bytes_skipped,
-                &m.link_sequence_gaps,
-                &m.link_reconnects,
-                &m.can_error_frames,
-            ] {
-                v.with_label_values(&[*l]);
+        let serial_series = [
+            &m.link_frames,
+            &m.link_reconnects,
+            &m.link_crc_errors,
+            &m.link_bytes_skipped,
+            &m.link_sequence_gaps,
+        ];
+        let can_series = [
+            &m.link_frames,
+            &m.link_reconnects,
+            &m.can_error_frames,
+            &m.can_rejected_frames,
+            &m.can_frames_lost,
+        ];
+        for (links, series) in [(serial, serial_series), (can, can_series)] {
+            for l in links {
+                for v in series {
+                    v.with_label_values(&[*l]);
+                }
             }
         }
         m.set_drive_state("unknown");
@@ -349,7 +380,7 @@ mod tests {
     #[test]
     fn every_name_is_registered_once_with_its_labels() {
         let r = Registry::new();
-        let m = Metrics::new(&r, &["kvh", "can0"]).unwrap();
+        let m = Metrics::new(&r, &["kvh"], &["can0"]).unwrap();
         m.set_channel_state(Channel::Gyro, ChannelState::Stale);
         let text = encode(&r);
         for name in [
@@ -369,6 +400,9 @@ mod tests {
             "ratebench_link_sequence_gaps_total{link=\"kvh\"}",
             "ratebench_link_reconnects_total{link=\"can0\"}",
             "ratebench_can_error_frames_total{link=\"can0\"}",
+            "ratebench_can_rejected_frames_total{link=\"can0\"} 0",
+            "ratebench_can_frames_lost_total{link=\"can0\"} 0",
+            "ratebench_link_frames_total{link=\"can0\"} 0",
             "ratebench_drive_state{state=\"unknown\"} 1",
             "ratebench_drive_heartbeat_age_seconds",
             "ratebench_motor_torque_commanded_newton_meters",
@@ -384,7 +418,16 @@ mod tests {
         ] {
             assert!(text.contains(name), "{name} missing from\n{text}");
         }
+        // A serial link has no CAN series, a CAN link no CRC or sequence numbers.
+        for name in [
+            "ratebench_can_error_frames_total{link=\"kvh\"}",
+            "ratebench_can_rejected_frames_total{link=\"kvh\"}",
+            "ratebench_link_crc_errors_total{link=\"can0\"}",
+            "ratebench_link_sequence_gaps_total{link=\"can0\"}",
+        ] {
+            assert!(!text.contains(name), "{name} in\n{text}");
+        }
         // Registering twice in one registry is refused, not silently merged.
-        assert!(Metrics::new(&r, &[]).is_err());
+        assert!(Metrics::new(&r, &[], &[]).is_err());
     }
 }

@@ -267,11 +267,9 @@ pub async fn run(
     let settings = Arc::new(settings);
     let svc = &settings.service;
     let can_name = svc.can.as_ref().map(|c| c.name.clone());
-    let mut link_names: Vec<&str> = svc.serial.iter().map(|s| s.name.as_str()).collect();
-    if let Some(n) = &can_name {
-        link_names.push(n);
-    }
-    let metrics = Metrics::new(&registry, &link_names)?;
+    let serial_names: Vec<&str> = svc.serial.iter().map(|s| s.name.as_str()).collect();
+    let can_names: Vec<&str> = can_name.iter().map(String::as_str).collect();
+    let metrics = Metrics::new(&registry, &serial_names, &can_names)?;
     if links.can.is_none() && svc.can.is_some() {
         return Err(ServiceError::Task(
             "[service.can] is configured but no CAN link was given (set service.can.link)".into(),
@@ -1105,6 +1103,7 @@ async fn can_task(
                         }
                         CanMessage::Emcy(e) => lock(&shared.live).emcy.push(e),
                         CanMessage::Bad(why) => {
+                            m.can_rejected_frames.with_label_values(&l).inc();
                             tracing::warn!(link = %name, "bad frame: {why}");
                         }
                         CanMessage::Samples(_) | CanMessage::Other => {}
@@ -1115,9 +1114,11 @@ async fn can_task(
                     tracing::warn!(link = %name, "bus error: {description}");
                 }
                 ratebench_link::CanEvent::Rejected(why) => {
+                    m.can_rejected_frames.with_label_values(&l).inc();
                     tracing::warn!(link = %name, "rejected input: {why}");
                 }
                 ratebench_link::CanEvent::Lost(n) => {
+                    m.can_frames_lost.with_label_values(&l).inc_by(n);
                     tracing::warn!(link = %name, lost = n, "frames lost (receiver fell behind)");
                 }
             }

@@ -319,6 +319,31 @@ async fn a_stale_gyro_is_dropped_and_used_again() {
     assert_eq!(report.quick_stops, 0, "the encoder carried the loop");
 }
 
+/// CAN input that does not decode is counted per link and logged, and the rest goes on: a
+/// drive TPDO one byte long and a heartbeat without its state byte.
+#[tokio::test(start_paused = true)]
+async fn a_can_frame_that_does_not_decode_is_counted() {
+    let bench = Bench::new();
+    bench.start();
+    let svc = start(Profile::constant(0.5), &bench).await;
+    sleep(Duration::from_millis(500)).await;
+    let rejected = "ratebench_can_rejected_frames_total{link=\"can0\"}";
+    assert_eq!(svc.metric(rejected), 0.0);
+    let (tx, _rx) = bench.bus.open();
+    for (id, data) in [(0x181u16, &[0x27u8][..]), (0x701, &[][..])] {
+        let f: ratebench_link::CanFrame = ratebench_canopen::build_frame(id, data).unwrap();
+        tx.send(f).await.unwrap();
+    }
+    sleep(Duration::from_millis(100)).await;
+    assert_eq!(svc.metric(rejected), 2.0);
+    assert_eq!(
+        svc.metric("ratebench_channel_state{channel=\"encoder\",state=\"ok\"}"),
+        1.0
+    );
+    let report = svc.shutdown().await;
+    assert_eq!(report.quick_stops, 0);
+}
+
 #[tokio::test(start_paused = true)]
 async fn a_recording_replays_bit_for_bit() {
     let dir = tempfile::tempdir().unwrap();
