@@ -63,8 +63,8 @@ impl TrueState {
     /// The encoder's reading (unwrapped, rad) at the host instant `now`, as a real encoder
     /// latches it on a SYNC: the step's reading carried forward by the true motion since the
     /// step, `ω·Δt + ε·Δt²/2`, with `Δt` from [`TrueState::at`] to `now`, at most
-    /// [`MAX_EXTRAPOLATION`]. Without it the reading is up to one step old when it is sent: at
-    /// 10 °/s and 1 ms steps, 1.7e-4 rad, hundreds of times the encoder's own random error,
+    /// `MAX_EXTRAPOLATION` (5 ms). Without it the reading is up to one step old when it is sent: at
+    /// 10 °/s and 1 ms steps, 1.7e-4 rad, over a hundred times the encoder's random error,
     /// and a time error no receiver can know of.
     pub fn encoder_at(&self, now: Instant) -> Option<f64> {
         let dt = self.at.map_or(0.0, |at| {
