@@ -4,6 +4,11 @@
 //! compute time p50/p99/max, period p50/p99/max and jitter, deadline misses, and the latency
 //! from a frame's receipt to the command that follows it.
 //!
+//! `RATEBENCH_LOOP_PRIORITIES` (default `0`) lists the control thread's
+//! `service.control.realtime_priority` values to run each rate with, comma-separated: `0,50`
+//! compares ordinary scheduling with `SCHED_FIFO` at 50 in one run (that needs root or
+//! `CAP_SYS_NICE`).
+//!
 //! `cargo bench -p ratebench-service --bench control_loop`
 
 use std::path::Path;
@@ -23,19 +28,36 @@ fn main() {
         .enable_all()
         .build()
         .expect("a tokio runtime");
+    let priorities: Vec<u8> = std::env::var("RATEBENCH_LOOP_PRIORITIES")
+        .unwrap_or_else(|_| "0".into())
+        .split(',')
+        .map(|p| {
+            p.trim()
+                .parse()
+                .expect("RATEBENCH_LOOP_PRIORITIES: comma-separated priorities 0 to 99")
+        })
+        .collect();
     for rate in [1000.0, 10_000.0] {
-        let stats = rt.block_on(one(rate, secs));
-        println!("control loop at {rate} Hz for {secs} s on the virtual bench:\n{stats}\n");
+        for &priority in &priorities {
+            let stats = rt.block_on(one(rate, priority, secs));
+            println!(
+                "control loop at {rate} Hz, realtime_priority {priority}, for {secs} s on the virtual bench:\n{stats}\n"
+            );
+        }
     }
 }
 
-async fn one(rate: f64, secs: u64) -> String {
+async fn one(rate: f64, priority: u8, secs: u64) -> String {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../devices/virtual-bench.toml");
     let mut service: toml::Table = DEFAULT_SERVICE.parse().expect("DEFAULT_SERVICE");
     service["control"]
         .as_table_mut()
         .expect("[control]")
         .insert("rate_hz".into(), rate.into());
+    service["control"]
+        .as_table_mut()
+        .expect("[control]")
+        .insert("realtime_priority".into(), i64::from(priority).into());
     let bus = ratebench_link::MemoryBus::new("bench", ratebench_devices::MEMORY_BUS_CAPACITY);
     let v = start_virtual(
         &path,

@@ -23,6 +23,7 @@
 //! [service.control]
 //! rate_hz = 1000.0              # control loop rate, Hz, 1000..=10000
 //! timing = "thread"             # "thread" (dedicated thread, any rate) or "tokio" (<= 1000 Hz)
+//! realtime_priority = 0         # 0: ordinary scheduling; 1..=99: SCHED_FIFO (thread timing)
 //! kp_nm_per_rad_s = 0.5         # proportional gain, N·m per rad/s, >= 0
 //! ki_nm_per_rad = 5.0           # integral gain, N·m per rad (of accumulated rate error), >= 0
 //! inertia_kg_m2 = 0.05          # acceleration feedforward τ = J·a_ref, kg·m², >= 0
@@ -213,6 +214,10 @@ pub struct ControlConfig {
     pub rate_hz: f64,
     /// How the loop keeps its period.
     pub timing: Timing,
+    /// The control thread's real-time priority: 0 for ordinary scheduling, 1 to 99 for
+    /// `SCHED_FIFO` at that priority (needs `CAP_SYS_NICE` or an `RLIMIT_RTPRIO` that allows
+    /// it; refused at start otherwise). Only with `timing = "thread"`.
+    pub realtime_priority: u8,
     /// Proportional gain, N·m per rad/s.
     pub kp_nm_per_rad_s: f64,
     /// Integral gain, N·m per rad.
@@ -259,6 +264,7 @@ impl Default for ControlConfig {
         ControlConfig {
             rate_hz: 1000.0,
             timing: Timing::Thread,
+            realtime_priority: 0,
             kp_nm_per_rad_s: 0.5,
             ki_nm_per_rad: 5.0,
             inertia_kg_m2: 0.05,
@@ -688,6 +694,18 @@ fn validate_control(c: &Checker<'_>, k: &ControlConfig) -> Result<(), ConfigErro
             "at most 1000 Hz with timing = \"tokio\" (tokio's timer has 1 ms resolution)",
         )?;
     }
+    c.check(
+        k.realtime_priority <= 99,
+        "realtime_priority",
+        k.realtime_priority,
+        "0 (ordinary scheduling) or a SCHED_FIFO priority 1 to 99",
+    )?;
+    c.check(
+        k.realtime_priority == 0 || k.timing == Timing::Thread,
+        "realtime_priority",
+        k.realtime_priority,
+        "0 with timing = \"tokio\" (the priority is the control thread's)",
+    )?;
     c.non_negative("kp_nm_per_rad_s", k.kp_nm_per_rad_s)?;
     c.non_negative("ki_nm_per_rad", k.ki_nm_per_rad)?;
     c.non_negative("inertia_kg_m2", k.inertia_kg_m2)?;
@@ -768,6 +786,14 @@ sigma = 1e-5
             (
                 "[service.control]\ntiming = \"tokio\"\nrate_hz = 2000",
                 "service.control.rate_hz",
+            ),
+            (
+                "[service.control]\nrealtime_priority = 100",
+                "service.control.realtime_priority",
+            ),
+            (
+                "[service.control]\ntiming = \"tokio\"\nrealtime_priority = 10",
+                "service.control.realtime_priority",
             ),
             (
                 "[service.control]\nmax_torque_nm = -1",

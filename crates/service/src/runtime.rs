@@ -11,7 +11,8 @@
 //!   cycle each period. With `timing = "thread"` (the default) it runs on a dedicated OS thread
 //!   that sleeps to absolute deadlines (`std::thread::sleep`, hrtimer-backed on Linux; a cycle
 //!   that starts more than a period late is a deadline miss, and the schedule restarts from now
-//!   instead of bursting); with `timing = "tokio"` it runs on `tokio::time::interval` with
+//!   instead of bursting), with its timer slack at 1 ns and, with `realtime_priority` 1 to 99,
+//!   in `SCHED_FIFO` (refused at start when the process may not); with `timing = "tokio"` it runs on `tokio::time::interval` with
 //!   `MissedTickBehavior::Skip` (tokio's timer has 1 ms resolution: at most 1 kHz; the tests
 //!   drive it on the paused clock). Either way the period, the compute time and the misses are
 //!   measured into `ratebench_control_loop_period_seconds`, `ratebench_control_compute_seconds`
@@ -442,6 +443,7 @@ pub async fn run(
         core,
         settings.service.control.timing,
         settings.service.control.period_s(),
+        settings.service.control.realtime_priority,
     );
 
     tokio::pin!(shutdown);
@@ -480,7 +482,41 @@ pub async fn run(
 
 type ControlJoin = std::pin::Pin<Box<dyn Future<Output = Result<RunReport, String>> + Send>>;
 
-fn start_control(mut core: ControlCore, timing: Timing, period_s: f64) -> ControlJoin {
+/// Readies the calling thread for the control loop: its timer slack at the least (1 ns; the
+/// kernel's default of 50 µs lets every sleep overrun by up to that, half a period at 10 kHz)
+/// and, with `priority` 1 to 99, `SCHED_FIFO` at that priority, so that ordinary threads (the
+/// runtime's, the estimator's, a build) no longer delay its wake-ups.
+fn ready_control_thread(priority: u8) -> Result<(), String> {
+    #[cfg(target_os = "linux")]
+    nix::sys::prctl::set_timerslack(1)
+        .map_err(|e| format!("cannot set the control thread's timer slack: {e}"))?;
+    if priority > 0 {
+        use thread_priority::{
+            RealtimeThreadSchedulePolicy, ThreadPriority, ThreadPriorityValue,
+            ThreadSchedulePolicy, set_thread_priority_and_policy, thread_native_id,
+        };
+        let value = ThreadPriorityValue::try_from(priority)
+            .map_err(|e| format!("realtime_priority {priority}: {e}"))?;
+        set_thread_priority_and_policy(
+            thread_native_id(),
+            ThreadPriority::Crossplatform(value),
+            ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo),
+        )
+        .map_err(|e| {
+            format!(
+                "cannot run the control thread in SCHED_FIFO at priority {priority} ({e:?}): it needs CAP_SYS_NICE or an RLIMIT_RTPRIO of at least {priority}; set service.control.realtime_priority = 0 for ordinary scheduling"
+            )
+        })?;
+    }
+    Ok(())
+}
+
+fn start_control(
+    mut core: ControlCore,
+    timing: Timing,
+    period_s: f64,
+    priority: u8,
+) -> ControlJoin {
     let period = Duration::from_secs_f64(period_s);
     match timing {
         Timing::Tokio => Box::pin(async move {
@@ -500,6 +536,10 @@ fn start_control(mut core: ControlCore, timing: Timing, period_s: f64) -> Contro
             let spawned = std::thread::Builder::new()
                 .name("ratebench-control".into())
                 .spawn(move || {
+                    if let Err(e) = ready_control_thread(priority) {
+                        let _ = tx.send(Err(e));
+                        return;
+                    }
                     let mut next = std::time::Instant::now();
                     loop {
                         next += period;
@@ -514,7 +554,7 @@ fn start_control(mut core: ControlCore, timing: Timing, period_s: f64) -> Contro
                             next = start;
                         }
                         if let Some(r) = core.cycle(start, missed) {
-                            let _ = tx.send(r);
+                            let _ = tx.send(Ok(r));
                             return;
                         }
                     }
@@ -522,7 +562,7 @@ fn start_control(mut core: ControlCore, timing: Timing, period_s: f64) -> Contro
             Box::pin(async move {
                 spawned.map_err(|e| format!("cannot start the control thread: {e}"))?;
                 rx.await
-                    .map_err(|_| "the control thread ended without a report".to_string())
+                    .map_err(|_| "the control thread ended without a report".to_string())?
             })
         }
     }
