@@ -3,7 +3,7 @@
 //!
 //! The harness ([`System::start`]) runs the service the way `ratebench run --virtual` does
 //! (`crates/cli/src/commands/run.rs`): the virtual bench of `ratebench-devices` started in this
-//! process with [`ratebench_service::virtual_bench::start_virtual`] (its KVH IMU on a pty, its
+//! process with [`ratebench_virtual::start_virtual`] (its KVH IMU on a pty, its
 //! CANopen nodes behind the virtual slcan adapter on a pty, or on a SocketCAN interface), the
 //! configured estimator built with [`ratebench_estimator::build`], and
 //! [`ratebench_service::run`] with a fresh registry. The only differences from the command are
@@ -147,7 +147,7 @@ pub fn merge(base: &mut toml::Table, over: &toml::Table) {
 }
 
 /// The timeouts the tests run with, on top of
-/// [`ratebench_service::virtual_bench::DEFAULT_SERVICE`].
+/// [`ratebench_virtual::DEFAULT_SERVICE`].
 ///
 /// The defaults (50 ms channel and estimate timeouts, 0.5 s heartbeat) are right for a release
 /// build on a quiet host. Here the whole bench and the service run in one debug-build process,
@@ -392,7 +392,7 @@ impl System {
             .tempdir()
             .map_err(io("creating a temporary folder"))?;
         let path = write_bench_files(files.path(), options.seed)?;
-        let mut service: toml::Table = ratebench_service::virtual_bench::DEFAULT_SERVICE
+        let mut service: toml::Table = ratebench_virtual::DEFAULT_SERVICE
             .parse()
             .map_err(|e| HarnessError::Config(format!("DEFAULT_SERVICE: {e}")))?;
         for text in &options.service {
@@ -401,8 +401,7 @@ impl System {
                 .map_err(|e| HarnessError::Config(format!("service overrides {text:?}: {e}")))?;
             merge(&mut service, &over);
         }
-        let v = ratebench_service::virtual_bench::start_virtual(&path, Some(service), options.can)
-            .await?;
+        let v = ratebench_virtual::start_virtual(&path, Some(service), options.can).await?;
         let settings = v.settings;
         let method: ratebench_estimator::Method = settings
             .service
@@ -1137,10 +1136,10 @@ pub fn free_port() -> Result<u16, HarnessError> {
     Ok(l.local_addr().map_err(io("the listener's address"))?.port())
 }
 
-/// The `[service]` table the harness runs with ([`ratebench_service::virtual_bench::DEFAULT_SERVICE`]
+/// The `[service]` table the harness runs with ([`ratebench_virtual::DEFAULT_SERVICE`]
 /// with `overrides` merged in), as TOML text under a `[service]` header, for a `--config` file.
 pub fn service_section(overrides: &str) -> Result<String, HarnessError> {
-    let mut service: toml::Table = ratebench_service::virtual_bench::DEFAULT_SERVICE
+    let mut service: toml::Table = ratebench_virtual::DEFAULT_SERVICE
         .parse()
         .map_err(|e| HarnessError::Config(format!("DEFAULT_SERVICE: {e}")))?;
     let over: toml::Table = overrides

@@ -604,7 +604,10 @@ mod tests {
     }
 
     fn bench_control() -> ControlConfig {
-        let table: toml::Table = crate::virtual_bench::DEFAULT_SERVICE.parse().unwrap();
+        // The virtual bench's service settings (ratebench-virtual's DEFAULT_SERVICE).
+        let table: toml::Table = include_str!("../../../devices/virtual-service.toml")
+            .parse()
+            .unwrap();
         let control = table["control"].clone();
         let mut c: ControlConfig = control.try_into().unwrap();
         c.timing = crate::config::Timing::Thread;

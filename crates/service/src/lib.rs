@@ -6,7 +6,9 @@
 //! [`run`] is the service (mini-redis style): it takes the checked settings, the links, the
 //! estimator, a Prometheus registry and a shutdown future, and returns a [`RunReport`] after a
 //! controlled stop. The binary (`ratebench run`) only parses flags and calls it; tests call it
-//! with in-memory links, a listener on port 0 and tokio's paused clock.
+//! with in-memory links, a listener on port 0 and tokio's paused clock. The virtual bench
+//! (`run --virtual`) is composed with it in `ratebench-virtual`, so this crate does not depend
+//! on the simulated devices.
 //!
 //! - [`config`]: the `[service]` section of the bench configuration, every key with its unit,
 //!   checked at start.
@@ -18,7 +20,6 @@
 //! - [`metrics`]: the Prometheus metrics (names fixed for the Grafana dashboard).
 //! - [`record`]: recording and bit-exact replay.
 //! - [`stats`]: the loop's timing statistics in the run report.
-//! - [`virtual_bench`]: `ratebench run --virtual`, the virtual bench in this process.
 //! - the HTTP API (`GET /metrics`, `GET /status`, `POST /profile`, `POST /stop`) is described
 //!   in the runtime's docs of [`run`] and served on the metrics listener.
 //!
@@ -39,7 +40,6 @@ mod runtime;
 pub mod safety;
 pub mod samples;
 pub mod stats;
-pub mod virtual_bench;
 
 pub use error::ServiceError;
 pub use prometheus;

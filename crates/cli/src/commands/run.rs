@@ -131,7 +131,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 Some(p) => BenchConfig::load(p)?.service,
                 None => None,
             };
-            let v = ratebench_service::virtual_bench::start_virtual(
+            let v = ratebench_virtual::start_virtual(
                 &args.virtual_config,
                 service,
                 CanBusChoice::FromConfig,

@@ -35,50 +35,16 @@ use ratebench_core::BenchConfig;
 use ratebench_devices::{CanBusChoice, CanEndpoint, VirtualBench, VirtualBenchConfig};
 use toml::{Table, Value};
 
-use crate::ServiceError;
-use crate::config::Settings;
-use crate::links::{CanMemory, Links};
+use ratebench_service::ServiceError;
+use ratebench_service::config::Settings;
+use ratebench_service::links::{CanMemory, Links};
 
 /// The estimation window the virtual bench runs with, s.
 pub const WINDOW_S: f64 = 0.01;
 
 /// The `[service]` used with the virtual bench when none is given (links are added from the
-/// bench).
-///
-/// The timeouts are wider than a real bench's would be (150 ms instead of 50 ms): the virtual
-/// bench shares the machine with the service, and on a loaded developer machine or CI runner a
-/// debug build's tasks are sometimes held up for tens of milliseconds.
-pub const DEFAULT_SERVICE: &str = r#"
-heartbeat_timeout_s = 0.5
-
-[channel_timeout_s]
-gyro = 0.15
-tangential = 0.15
-centripetal = 0.15
-encoder = 0.15
-
-[estimator]
-method = "ml"
-rate_hz = 100.0             # = 1 / window: windows back to back
-
-[control]
-rate_hz = 1000.0
-timing = "thread"
-kp_nm_per_rad_s = 7.5       # J·ωc with J = 0.5 kg·m², ωc = 15 rad/s
-ki_nm_per_rad = 60.0        # stiff enough to break stiction within ~0.5 s at 0.01 °/s
-inertia_kg_m2 = 0.5         # acceleration feedforward
-viscous_ff_nm_s = 0.02      # the bench's bearing friction
-coulomb_ff_nm = 0.04        # its sliding friction
-breakaway_ff_nm = 0.06      # its breakaway torque, at rest (the integral adds the ripple)
-breakaway_below_rad_s = 2e-5  # at rest: 1/9 of 0.01 °/s, 20 times the fused noise with the gyro
-max_rate_rad_s = 10.0
-max_accel_rad_s2 = 5.0
-approach_s = 0.05           # the end of a ramp: exponential, 50 ms (the loop's J/kp is 67 ms)
-max_torque_nm = 6.0
-trip_rate_rad_s = 12.0
-max_uncertainty_rad_s = 0.01
-estimate_timeout_s = 0.15
-"#;
+/// bench): `devices/virtual-service.toml`, whose comments say why each value.
+pub const DEFAULT_SERVICE: &str = include_str!("../../../devices/virtual-service.toml");
 
 /// A started virtual bench and the service's view of it.
 pub struct VirtualRun {

@@ -9,15 +9,15 @@
 //! compares ordinary scheduling with `SCHED_FIFO` at 50 in one run (that needs root or
 //! `CAP_SYS_NICE`).
 //!
-//! `cargo bench -p ratebench-service --bench control_loop`
+//! `cargo bench -p ratebench-virtual --bench control_loop`
 
 use std::path::Path;
 use std::time::Duration;
 
 use ratebench_core::profile::{Profile, Segment};
 use ratebench_service::prometheus::Registry;
-use ratebench_service::virtual_bench::{DEFAULT_SERVICE, start_virtual};
 use ratebench_service::{RunOptions, run};
+use ratebench_virtual::{DEFAULT_SERVICE, start_virtual};
 
 fn main() {
     let secs: u64 = std::env::var("RATEBENCH_LOOP_SECONDS")
