@@ -4,6 +4,7 @@
 //! Nothing here does IO beyond reading and writing the project's own files, and nothing here knows
 //! a wire format, a clock or a thread.
 
+pub mod angle;
 pub mod channel;
 pub mod config;
 pub mod profile;

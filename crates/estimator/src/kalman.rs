@@ -65,11 +65,12 @@
 //!   uncertainties combine the channel's noise over the window with the variance of the bias
 //!   state (correlations with the fused rate are ignored: they are for display, not fusion).
 
-use std::f64::consts::{PI, TAU};
+use std::f64::consts::TAU;
 
 use ratebench_core::config::{
     BiasModel, Checker, EncoderModel, SensorModel, Sigma, SystematicTable,
 };
+use ratebench_core::angle::wrap_pi;
 use ratebench_core::{BenchConfig, Channel, ConfigError, SampleRow};
 use serde::Deserialize;
 
@@ -334,12 +335,6 @@ fn encoder_const(config: &BenchConfig, e: &EncoderModel) -> Result<EncoderConst,
         jitter_var: e.time_jitter_s * e.time_jitter_s,
         table: config.encoder_systematic.clone(),
     })
-}
-
-/// `x` wrapped to `(−π, π]`.
-fn wrap_pi(x: f64) -> f64 {
-    let y = x - TAU * (x / TAU).round();
-    if y <= -PI { y + TAU } else { y }
 }
 
 impl EncoderConst {
@@ -867,16 +862,3 @@ impl RateEstimator for KalmanEstimator {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn wrap_pi_is_in_range() {
-        for x in [-10.0, -PI, -3.0, 0.0, 3.0, PI, 7.0, 100.0] {
-            let y = wrap_pi(x);
-            assert!(y > -PI && y <= PI, "{x} -> {y}");
-            assert!(((x - y) / TAU - ((x - y) / TAU).round()).abs() < 1e-9);
-        }
-    }
-}
