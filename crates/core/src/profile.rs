@@ -112,7 +112,9 @@ pub enum Segment {
         #[serde(default)]
         duration: Option<f64>,
     },
-    /// A trapezoidal move from rest to an absolute angle, ending at rest.
+    /// A trapezoidal move from rest to an absolute angle, ending at rest. The service takes
+    /// the angle as the encoder's, unwrapped over turns from the turn the table is in when it
+    /// first reads the encoder.
     MoveTo {
         /// Target angle.
         angle: f64,

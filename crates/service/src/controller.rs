@@ -5,7 +5,8 @@
 //!    *reference* rate moves towards it no faster than the acceleration limit allows over the
 //!    elapsed time, so the reference never exceeds either limit;
 //!    In a move-to segment the rate setpoint is corrected by `angle_gain_per_s` times the angle
-//!    error (the profile's angle minus the angle integrated from the fused rate);
+//!    error (the profile's angle minus the table's: the encoder's reading when the service has
+//!    one, [`Controller::set_angle`], carried forward between readings by the fused rate);
 //! 2. the acceleration feedforward is the profile's own acceleration where the reference follows
 //!    the profile, and the reference's slope where the limit holds it back;
 //! 3. torque mode (CST): `τ = J·a_ff + b·ω_ref + c·sign(ω_ref) + kp·e + ki·∫e`, with
@@ -59,6 +60,8 @@ pub struct Controller {
     integral: f64,
     velocity: f64,
     angle: f64,
+    /// Whether `angle` was set from a measurement for this step (not to be integrated).
+    angle_measured: bool,
     last_t: Option<f64>,
     stopping: bool,
     /// Whether the integral is held this step (a ramp, or its end still in the measurement).
@@ -95,6 +98,7 @@ impl Controller {
             integral: 0.0,
             velocity: reference,
             angle: 0.0,
+            angle_measured: false,
             last_t: None,
             stopping: false,
             hold_integral: false,
@@ -141,6 +145,23 @@ impl Controller {
             .unwrap_or(0.0)
             .clamp(-self.cfg.max_rate_rad_s, self.cfg.max_rate_rad_s);
         self.velocity = self.reference;
+    }
+
+    /// The table's angle as the controller has it, rad: the last measured angle
+    /// ([`Controller::set_angle`]) carried forward by the fused rate, or the fused rate
+    /// integrated from 0 when none was measured.
+    pub fn angle(&self) -> f64 {
+        self.angle
+    }
+
+    /// The table's measured angle at the time of the next step, rad (the encoder's reading,
+    /// unwrapped, brought to that time): a move-to ends on this angle, not on one integrated
+    /// from the rate, which drifts with the rate's error.
+    pub fn set_angle(&mut self, angle: f64) {
+        if angle.is_finite() {
+            self.angle = angle;
+            self.angle_measured = true;
+        }
     }
 
     /// The reference rate, rad/s.
@@ -198,13 +219,19 @@ impl Controller {
             None => 0.0,
         };
         self.last_t = Some(self.last_t.map_or(t, |last| last.max(t)));
+        // The angle now: measured for this step, or carried forward by the fused rate.
+        if !std::mem::take(&mut self.angle_measured)
+            && let Some(w) = measured
+        {
+            self.angle += w * dt;
+        }
         let setpoint = if self.stopping {
             Setpoint::STILL
         } else {
             self.runner.setpoint(t)
         };
-        // A move-to segment also gives an angle: its error, on the angle integrated from the
-        // fused rate, corrects the rate setpoint, so the move ends on the angle.
+        // A move-to segment also gives an angle: its error corrects the rate setpoint, so the
+        // move ends on the angle.
         let correction = match setpoint.angle {
             Some(a) if a.is_finite() => c.angle_gain_per_s * (a - self.angle),
             _ => 0.0,
@@ -255,9 +282,6 @@ impl Controller {
         } else {
             accel
         };
-        if let Some(w) = measured {
-            self.angle += w * dt;
-        }
         self.history.push_back((t, self.reference));
         while self
             .history
@@ -561,6 +585,51 @@ mod tests {
         assert!((without - 0.95).abs() < 0.01, "{without}");
         assert!((with - 1.0).abs() < 0.01, "{with}");
         assert!((with - 1.0).abs() < 0.2 * (without - 1.0).abs());
+    }
+
+    /// The table starts at 0.7 rad and its measured rate reads 3 % high: integrated, the
+    /// controller's angle would start at 0 and run ahead, and the move would end 0.7 rad plus
+    /// 3 % short. Given the measured angle every 4th step (an encoder at a 250 Hz SYNC), the
+    /// move ends on the angle asked, absolute.
+    #[test]
+    fn a_move_ends_on_the_measured_angle() {
+        // No integral correction of the rate (it would settle the angle too, only slowly).
+        let c = ControlConfig {
+            angle_gain_per_s: 2.0,
+            csv_ki_per_s: 0.0,
+            ..cfg()
+        };
+        let profile = Profile {
+            unit: Default::default(),
+            repeat: false,
+            segments: vec![Segment::MoveTo {
+                angle: 1.0,
+                max_rate: 0.5,
+                accel: 0.4,
+            }],
+        };
+        let run = |measure: bool| {
+            let mut ctl = Controller::new(c, DriveMode::Csv, profile.clone(), 0.0, 0.0);
+            let (mut w, mut angle) = (0.0, 0.7);
+            let dt = c.period_s();
+            if measure {
+                ctl.set_angle(angle);
+                ctl.set_profile(profile.clone(), 0.0);
+            }
+            for k in 0..6000 {
+                if measure && k % 4 == 0 {
+                    ctl.set_angle(angle);
+                }
+                let cmd = ctl.step(k as f64 * dt, Some(1.03 * w));
+                w = cmd.velocity_rad_s;
+                angle += w * dt;
+            }
+            angle
+        };
+        let measured = run(true);
+        assert!((measured - 1.0).abs() < 1e-3, "{measured}");
+        let integrated = run(false);
+        assert!((integrated - 1.0).abs() > 0.5, "{integrated}");
     }
 
     fn segment() -> impl Strategy<Value = Segment> {

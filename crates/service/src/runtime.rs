@@ -53,6 +53,8 @@ use ratebench_canopen::emcy::Emcy;
 use ratebench_canopen::heartbeat::{HeartbeatConsumer, HeartbeatEvent};
 use ratebench_canopen::nmt::NmtState;
 use ratebench_core::Channel;
+use ratebench_core::angle::wrap_pi;
+use ratebench_core::config::SystematicTable;
 use ratebench_core::profile::Profile;
 use ratebench_estimator::{ChannelStatus, Fused, RateEstimator};
 use ratebench_link::Backoff;
@@ -70,7 +72,7 @@ use crate::links::{CanDispatch, CanMessage, CanOpener, KvhSamples, Links, Serial
 use crate::metrics::Metrics;
 use crate::record::{RecordWriter, Recorder};
 use crate::safety::{ChannelState, QuickStopReason, SafetyInputs, Supervisor, Verdict};
-use crate::samples::{SampleStore, seconds};
+use crate::samples::{Sample, SampleStore, seconds};
 use crate::stats::LoopStats;
 
 /// Options of [`run`] beside the configuration.
@@ -594,6 +596,10 @@ struct ControlCore {
     stats: LoopStats,
     pending_frame_us: Option<u64>,
     reasons: Vec<(f64, QuickStopReason)>,
+    /// The encoder's systematic error table, removed from its readings for the angle.
+    encoder_systematic: Option<SystematicTable>,
+    /// Whether an encoder reading has set the controller's angle (the first one sets the turn).
+    angle_seen: bool,
 }
 
 impl ControlCore {
@@ -649,11 +655,36 @@ impl ControlCore {
             stopped_since: None,
             pending_frame_us: None,
             reasons: Vec::new(),
+            encoder_systematic: settings.bench.encoder_systematic.clone(),
+            angle_seen: false,
             stats: LoopStats {
                 period_s: c.period_s(),
                 ..LoopStats::default()
             },
         })
+    }
+
+    /// Sets the controller's angle from the encoder's newest reading `s` (systematic error
+    /// removed), brought from its time to `now_us` by the fused rate. The first reading is taken
+    /// as it is, in `[0, 2π)`: the move-to angles are the encoder's, turn 0 the one the table
+    /// started in. Later ones are unwrapped to the turn nearest the controller's own angle
+    /// (the last reading carried forward by the fused rate), which holds while the rate's error
+    /// over a gap in the readings stays under half a turn.
+    fn observe_angle(&mut self, s: Sample, now_us: u64, rate: Option<f64>) {
+        let raw = s.value
+            - self
+                .encoder_systematic
+                .as_ref()
+                .map_or(0.0, |t| t.error_at(s.value));
+        let ahead = rate.unwrap_or(0.0) * seconds(now_us.saturating_sub(s.t_us));
+        let then = if self.angle_seen {
+            let predicted = self.controller.angle() - ahead;
+            predicted + wrap_pi(raw - predicted)
+        } else {
+            raw
+        };
+        self.angle_seen = true;
+        self.controller.set_angle(then + ahead);
     }
 
     /// One cycle; `Some(report)` when the service is done.
@@ -673,11 +704,16 @@ impl ControlCore {
         let now_us = self.shared.now_us();
         let t = seconds(now_us);
 
-        let any_fresh = {
+        let (any_fresh, encoder) = {
             let store = lock(&self.shared.store);
-            Channel::ALL
+            let any_fresh = Channel::ALL
                 .into_iter()
-                .any(|c| self.configured[c.index()] && store.fresh(c, now_us))
+                .any(|c| self.configured[c.index()] && store.fresh(c, now_us));
+            let encoder = store
+                .fresh(Channel::Encoder, now_us)
+                .then(|| store.latest(Channel::Encoder))
+                .flatten();
+            (any_fresh, encoder)
         };
         let (fused, age_s, newest, seq, window, feedback, nmt, hb_lost, hb_age, emcy) = {
             let mut live = lock(&self.shared.live);
@@ -788,6 +824,10 @@ impl ControlCore {
         } else if drive_heard && self.supervisor.trigger(&inputs).is_none() {
             self.armed = true;
             tracing::info!("every safety check clear: enabling the drive");
+            // The profile starts now, from where the table is (its angle for a move-to), not
+            // from the service's start: bring-up took time, and the angle was not known then.
+            let profile = self.controller.runner().profile().clone();
+            self.controller.set_profile(profile, t);
             Verdict::Run
         } else {
             Verdict::Run
@@ -810,6 +850,9 @@ impl ControlCore {
             self.controller.begin_stop();
         }
         let rate = fused.map(|f| f.omega);
+        if let Some(s) = encoder {
+            self.observe_angle(s, now_us, rate);
+        }
         let cmd = self.controller.step_measured(t, rate, window);
         let stop_timeout_us = (self.stop_timeout_s * 1e6).round() as u64;
         let goal = if let Some(since) = self.shutdown_since {

@@ -319,6 +319,35 @@ async fn a_stale_gyro_is_dropped_and_used_again() {
     assert_eq!(report.quick_stops, 0, "the encoder carried the loop");
 }
 
+/// A move-to ends on the encoder's angle, not on an angle counted from where the service
+/// started: the table starts at 1 rad, the profile asks for 0.5 rad.
+#[tokio::test(start_paused = true)]
+async fn a_move_to_ends_on_the_encoders_angle() {
+    use ratebench_core::profile::Segment;
+    let bench = Bench::new();
+    bench.plant.lock().unwrap().angle = 1.0;
+    bench.start();
+    let profile = Profile {
+        unit: Default::default(),
+        repeat: false,
+        segments: vec![Segment::MoveTo {
+            angle: 0.5,
+            max_rate: 0.5,
+            accel: 1.0,
+        }],
+    };
+    let svc = start(profile, &bench).await;
+    sleep(Duration::from_secs(5)).await;
+    let (angle, w) = {
+        let p = bench.plant.lock().unwrap();
+        (p.angle, p.w)
+    };
+    let report = svc.shutdown().await;
+    assert!((angle - 0.5).abs() < 2e-3, "the move ended at {angle} rad");
+    assert!(w.abs() < 1e-3, "still moving at {w} rad/s");
+    assert_eq!(report.quick_stops, 0);
+}
+
 /// CAN input that does not decode is counted per link and logged, and the rest goes on: a
 /// drive TPDO one byte long and a heartbeat without its state byte.
 #[tokio::test(start_paused = true)]

@@ -74,6 +74,11 @@ impl SampleStore {
         true
     }
 
+    /// `channel`'s newest sample.
+    pub fn latest(&self, channel: Channel) -> Option<Sample> {
+        self.per_channel[channel.index()].back().copied()
+    }
+
     /// The time of `channel`'s newest sample before `t_us`.
     pub fn last_before(&self, channel: Channel, t_us: u64) -> Option<u64> {
         let q = &self.per_channel[channel.index()];
