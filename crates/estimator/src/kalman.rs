@@ -67,10 +67,10 @@
 
 use std::f64::consts::TAU;
 
+use ratebench_core::angle::wrap_pi;
 use ratebench_core::config::{
     BiasModel, Checker, EncoderModel, SensorModel, Sigma, SystematicTable,
 };
-use ratebench_core::angle::wrap_pi;
 use ratebench_core::{BenchConfig, Channel, ConfigError, SampleRow};
 use serde::Deserialize;
 
@@ -861,4 +861,3 @@ impl RateEstimator for KalmanEstimator {
         }
     }
 }
-
