@@ -154,6 +154,15 @@ impl Profile {
         })
     }
 
+    /// A move from rest to `angle` (rad) at up to `max_rate` (rad/s) and `accel` (rad/s²).
+    pub fn move_to(angle: f64, max_rate: f64, accel: f64) -> Self {
+        Profile::single(Segment::MoveTo {
+            angle,
+            max_rate,
+            accel,
+        })
+    }
+
     fn single(segment: Segment) -> Self {
         Profile {
             unit: AngleUnit::Rad,

@@ -561,15 +561,7 @@ mod tests {
                 angle_gain_per_s,
                 ..cfg()
             };
-            let profile = Profile {
-                unit: Default::default(),
-                repeat: false,
-                segments: vec![Segment::MoveTo {
-                    angle: 1.0,
-                    max_rate: 0.5,
-                    accel: 0.4,
-                }],
-            };
+            let profile = Profile::move_to(1.0, 0.5, 0.4);
             let mut ctl = Controller::new(c, DriveMode::Csv, profile, 0.0, 0.0);
             let (mut w, mut angle) = (0.0, 0.0);
             let dt = c.period_s();
@@ -599,15 +591,7 @@ mod tests {
             csv_ki_per_s: 0.0,
             ..cfg()
         };
-        let profile = Profile {
-            unit: Default::default(),
-            repeat: false,
-            segments: vec![Segment::MoveTo {
-                angle: 1.0,
-                max_rate: 0.5,
-                accel: 0.4,
-            }],
-        };
+        let profile = Profile::move_to(1.0, 0.5, 0.4);
         let run = |measure: bool| {
             let mut ctl = Controller::new(c, DriveMode::Csv, profile.clone(), 0.0, 0.0);
             let (mut w, mut angle) = (0.0, 0.7);

@@ -323,19 +323,10 @@ async fn a_stale_gyro_is_dropped_and_used_again() {
 /// started: the table starts at 1 rad, the profile asks for 0.5 rad.
 #[tokio::test(start_paused = true)]
 async fn a_move_to_ends_on_the_encoders_angle() {
-    use ratebench_core::profile::Segment;
     let bench = Bench::new();
     bench.plant.lock().unwrap().angle = 1.0;
     bench.start();
-    let profile = Profile {
-        unit: Default::default(),
-        repeat: false,
-        segments: vec![Segment::MoveTo {
-            angle: 0.5,
-            max_rate: 0.5,
-            accel: 1.0,
-        }],
-    };
+    let profile = Profile::move_to(0.5, 0.5, 1.0);
     let svc = start(profile, &bench).await;
     sleep(Duration::from_secs(5)).await;
     let (angle, w) = {
