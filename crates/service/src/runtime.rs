@@ -488,6 +488,14 @@ type ControlJoin = std::pin::Pin<Box<dyn Future<Output = Result<RunReport, Strin
 /// kernel's default of 50 µs lets every sleep overrun by up to that, half a period at 10 kHz)
 /// and, with `priority` 1 to 99, `SCHED_FIFO` at that priority, so that ordinary threads (the
 /// runtime's, the estimator's, a build) no longer delay its wake-ups.
+///
+/// What it does not fix: the cycle takes `std::sync::Mutex`es (the sample store, the live
+/// state) that the link readers, the estimator and the HTTP API, all ordinary threads, also
+/// take. Those are not priority-inheriting, so a real-time cycle that finds one held waits until
+/// the holder gets a CPU again, which on a loaded 2-core machine took up to 82 ms in the loop
+/// benchmark (60 s at 10 kHz, `RATEBENCH_LOOP_PRIORITIES=0,50`), against 9.8 ms at ordinary
+/// priority. A real-time loop wants the hand-over to the cycle free of locks (snapshots
+/// published atomically) first.
 fn ready_control_thread(priority: u8) -> Result<(), String> {
     #[cfg(target_os = "linux")]
     nix::sys::prctl::set_timerslack(1)
