@@ -380,7 +380,10 @@ impl EncoderChannel {
             }
             _ => base,
         };
-        let Some(degree) = self.degree(t.len().min(alpha.len())) else {
+        // The degree is set by the distinct times: readings that share a time stamp (frames
+        // that one read of a link delivered together) pin the polynomial at one instant only.
+        let distinct = 1 + t[..n].windows(2).filter(|w| w[1] != w[0]).count();
+        let Some(degree) = self.degree(distinct.min(n)) else {
             return RateEst {
                 omega: 0.0,
                 v_noise: f64::INFINITY,

@@ -858,5 +858,34 @@ mod tests {
         assert!(w.fused.is_none());
     }
 
+    /// Two readings with one time stamp (a link's single read delivered both frames) count as
+    /// one instant: three readings at two instants get the line through them, not a quadratic
+    /// that their times cannot determine (the fit failed, "did not converge (0 iterations)").
+    #[test]
+    fn readings_that_share_a_time_stamp_still_give_a_rate() {
+        let text = "[bench]\nradius_m = 0.15\nsample_rate_hz = 1000\nwindow_s = 0.01\n[channels.encoder]\nsigma = 1e-6\n";
+        let cfg = BenchConfig::from_toml(text, "test.toml", std::path::Path::new(".")).unwrap();
+        let mut est = FusionEstimator::new(Method::Ml, &cfg).unwrap();
+        let row = |t: f64, a: f64| SampleRow {
+            t,
+            gyro: None,
+            accel_tangential: None,
+            accel_centripetal: None,
+            encoder: Some(a),
+            omega_true: None,
+        };
+        let rows = [
+            row(0.002, 0.0),
+            row(0.006, 0.004 - 1e-6),
+            row(0.006, 0.004 + 1e-6),
+        ];
+        let w = est.estimate(0.0, 0.01, &rows);
+        let r = w.channel(Channel::Encoder).unwrap();
+        assert_eq!(r.status, ChannelStatus::Used, "{r:?}");
+        assert!((r.omega - 1.0).abs() < 1e-9, "{r:?}");
+        // One reading at 2 ms, the mean of two at 6 ms: σ·√(1 + 1/2) / 4 ms.
+        assert!((r.u - 1e-6 * 1.5f64.sqrt() / 0.004).abs() < 1e-9, "{r:?}");
+    }
+
     const TAU_: f64 = std::f64::consts::TAU;
 }
