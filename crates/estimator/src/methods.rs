@@ -711,17 +711,32 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
     use rand_distr::{Distribution, Normal};
 
+    /// The `ml` estimator of a bench with the encoder alone (1 kHz, 10 ms windows), its random
+    /// error `sigma` (rad), its stamps' jitter `time_jitter_s` (s).
+    fn encoder_only(sigma: f64, time_jitter_s: f64) -> FusionEstimator {
+        let text = format!(
+            "[bench]\nradius_m = 0.15\nsample_rate_hz = 1000\nwindow_s = 0.01\n[channels.encoder]\nsigma = {sigma:e}\ntime_jitter_s = {time_jitter_s:e}\n"
+        );
+        let cfg = BenchConfig::from_toml(&text, "test.toml", std::path::Path::new(".")).unwrap();
+        FusionEstimator::new(Method::Ml, &cfg).unwrap()
+    }
+
+    /// A row with an encoder reading `a` (rad) at `t` (s) and nothing else.
+    fn encoder_row(t: f64, a: f64) -> SampleRow {
+        SampleRow {
+            t,
+            encoder: Some(a),
+            ..SampleRow::default()
+        }
+    }
+
     /// The encoder at 10 °/s in 10 ms windows, a sample every 4 ms (SYNC at 250 Hz, offset
     /// 1 ms: 3, 2, 3, 2, ... per window), its random error σ = 1.5e-6 rad, each sample stamped
     /// `jitter_true` s (standard deviation, Gaussian) off the instant it was latched, and the
     /// channel told `time_jitter_s = jitter_model`. Returns the RMS of the normalised errors of
     /// the used encoder rates, and their least and greatest uncertainty, rad/s.
     fn short_window_encoder(jitter_true: f64, jitter_model: f64) -> (f64, f64, f64) {
-        let text = format!(
-            "[bench]\nradius_m = 0.15\nsample_rate_hz = 1000\nwindow_s = 0.01\n[channels.encoder]\nsigma = 1.5e-6\ntime_jitter_s = {jitter_model:e}\n"
-        );
-        let cfg = BenchConfig::from_toml(&text, "test.toml", std::path::Path::new(".")).unwrap();
-        let mut est = FusionEstimator::new(Method::Ml, &cfg).unwrap();
+        let mut est = encoder_only(1.5e-6, jitter_model);
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let noise = Normal::new(0.0, 1.5e-6).unwrap();
         let (w0, eps) = (0.1745, 0.3);
@@ -743,17 +758,7 @@ mod tests {
                 .copied()
                 .filter(|&(t, _)| t >= t0 && t < t1)
                 .collect();
-            let rows: Vec<SampleRow> = inside
-                .iter()
-                .map(|&(t, a)| SampleRow {
-                    t,
-                    gyro: None,
-                    accel_tangential: None,
-                    accel_centripetal: None,
-                    encoder: Some(a),
-                    omega_true: None,
-                })
-                .collect();
+            let rows: Vec<SampleRow> = inside.iter().map(|&(t, a)| encoder_row(t, a)).collect();
             assert!(rows.len() == 2 || rows.len() == 3, "{} samples", rows.len());
             let w = est.estimate(t0, t1, &rows);
             let r = w.channel(Channel::Encoder).unwrap();
@@ -834,17 +839,8 @@ mod tests {
     /// none (Missing, with its count).
     #[test]
     fn the_encoder_fit_falls_back_to_a_line_and_needs_two_samples() {
-        let text = "[bench]\nradius_m = 0.15\nsample_rate_hz = 1000\nwindow_s = 0.01\n[channels.encoder]\nsigma = 1e-6\n";
-        let cfg = BenchConfig::from_toml(text, "test.toml", std::path::Path::new(".")).unwrap();
-        let mut est = FusionEstimator::new(Method::Ml, &cfg).unwrap();
-        let row = |t: f64, a: f64| SampleRow {
-            t,
-            gyro: None,
-            accel_tangential: None,
-            accel_centripetal: None,
-            encoder: Some(a),
-            omega_true: None,
-        };
+        let mut est = encoder_only(1e-6, 0.0);
+        let row = encoder_row;
         let w = est.estimate(0.0, 0.01, &[row(0.002, 0.0), row(0.006, 0.004)]);
         let r = w.channel(Channel::Encoder).unwrap();
         assert_eq!(r.status, ChannelStatus::Used);
@@ -863,17 +859,8 @@ mod tests {
     /// that their times cannot determine (the fit failed, "did not converge (0 iterations)").
     #[test]
     fn readings_that_share_a_time_stamp_still_give_a_rate() {
-        let text = "[bench]\nradius_m = 0.15\nsample_rate_hz = 1000\nwindow_s = 0.01\n[channels.encoder]\nsigma = 1e-6\n";
-        let cfg = BenchConfig::from_toml(text, "test.toml", std::path::Path::new(".")).unwrap();
-        let mut est = FusionEstimator::new(Method::Ml, &cfg).unwrap();
-        let row = |t: f64, a: f64| SampleRow {
-            t,
-            gyro: None,
-            accel_tangential: None,
-            accel_centripetal: None,
-            encoder: Some(a),
-            omega_true: None,
-        };
+        let mut est = encoder_only(1e-6, 0.0);
+        let row = encoder_row;
         let rows = [
             row(0.002, 0.0),
             row(0.006, 0.004 - 1e-6),
