@@ -491,11 +491,11 @@ type ControlJoin = std::pin::Pin<Box<dyn Future<Output = Result<RunReport, Strin
 ///
 /// What it does not fix: the cycle takes `std::sync::Mutex`es (the sample store, the live
 /// state) that the link readers, the estimator and the HTTP API, all ordinary threads, also
-/// take. Those are not priority-inheriting, so a real-time cycle that finds one held waits until
-/// the holder gets a CPU again, which on a loaded 2-core machine took up to 82 ms in the loop
-/// benchmark (60 s at 10 kHz, `RATEBENCH_LOOP_PRIORITIES=0,50`), against 9.8 ms at ordinary
-/// priority. A real-time loop wants the hand-over to the cycle free of locks (snapshots
-/// published atomically) first.
+/// take, and those are not priority-inheriting: a real-time cycle that finds one held waits
+/// until the holder gets a CPU again. In the loop benchmark (60 s at 10 kHz,
+/// `RATEBENCH_LOOP_PRIORITIES=0,50`) the longest period was 82 ms in `SCHED_FIFO` against
+/// 9.8 ms at ordinary priority; such a wait is the likely cause (not yet traced). A real-time
+/// loop wants the hand-over to the cycle free of locks (snapshots published atomically) first.
 fn ready_control_thread(priority: u8) -> Result<(), String> {
     #[cfg(target_os = "linux")]
     nix::sys::prctl::set_timerslack(1)
