@@ -489,13 +489,13 @@ type ControlJoin = std::pin::Pin<Box<dyn Future<Output = Result<RunReport, Strin
 /// and, with `priority` 1 to 99, `SCHED_FIFO` at that priority, so that ordinary threads (the
 /// runtime's, the estimator's, a build) no longer delay its wake-ups.
 ///
-/// What it does not fix: the cycle takes `std::sync::Mutex`es (the sample store, the live
-/// state) that the link readers, the estimator and the HTTP API, all ordinary threads, also
-/// take, and those are not priority-inheriting: a real-time cycle that finds one held waits
-/// until the holder gets a CPU again. In the loop benchmark (60 s at 10 kHz,
-/// `RATEBENCH_LOOP_PRIORITIES=0,50`) the longest period was 82 ms in `SCHED_FIFO` against
-/// 9.8 ms at ordinary priority; such a wait is the likely cause (not yet traced). A real-time
-/// loop wants the hand-over to the cycle free of locks (snapshots published atomically) first.
+/// What it does not fix: stalls from outside the process. In the loop benchmark
+/// (`RATEBENCH_LOOP_PRIORITIES=0,50`) the longest period was tens of ms at either priority,
+/// in one run or another (82 ms in `SCHED_FIFO` at 10 kHz, 22 ms at ordinary priority at
+/// 1 kHz), while the cycle's waits for its locks (the sample store and the live state, shared
+/// with ordinary threads and not priority-inheriting) measured at most 0.5 ms: the machine
+/// itself (a virtual one, its CPUs shared) stopped the thread, which no priority inside it
+/// prevents.
 fn ready_control_thread(priority: u8) -> Result<(), String> {
     #[cfg(target_os = "linux")]
     nix::sys::prctl::set_timerslack(1)
