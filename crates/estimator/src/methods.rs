@@ -9,6 +9,12 @@
 //! | `ivw`       | Gaussian least squares                     | plain + `d_res²/3` (per-run)     | inverse variance |
 //! | `kalman`    | state-space filter (its own module)        | its covariance                   | — |
 //!
+//! Consistency (`ml`, `ivw`): with three or more channels in a window, a channel whose rate
+//! differs from the fusion of the others by more than `consistency_gate_chi2` (normalised
+//! squared difference, default 25: 5 σ) is left out and named, one at a time, the worst first:
+//! a timing glitch, a slipping encoder or a faulty sensor then does not carry the fused rate,
+//! nor, through the tangential channel's re-anchoring, the windows after it.
+//!
 //! Bias models (per channel): with `per-run` (one bias for the whole run, the default) the
 //! window's samples share one bias, so the within-window law is the noise's (Gaussian) and the
 //! residual bias adds `d_res²/3` to the channel's variance; with `per-sample` (the paper's
@@ -590,6 +596,25 @@ impl RateEstimator for FusionEstimator {
             }
         }
 
+        // Consistency (ml, ivw): with three or more channels, the one whose rate differs most
+        // from the fusion of the others, by more than the gate in its normalised squared
+        // difference, is left out, and the test repeats on the rest. With two, which one is
+        // wrong cannot be told, and both stay (the fused uncertainty is the safety's to judge).
+        let gate = self.settings.consistency_gate_chi2;
+        if matches!(self.method, Method::Ml | Method::Ivw) && gate > 0.0 {
+            while let Some((c, z2, others, u_others)) = least_consistent(&ests, &bias_var)
+                && z2 > gate
+            {
+                ests[c.index()] = None;
+                if let Some(r) = out[c.index()].as_mut() {
+                    r.status = ChannelStatus::Rejected(format!(
+                        "inconsistent with the other channels: {:.3e} rad/s against their {others:.3e} ± {u_others:.3e} (normalised squared difference {z2:.1} > {gate})",
+                        r.omega
+                    ));
+                }
+            }
+        }
+
         // Weights.
         let mut w = [0.0; 4];
         match self.method {
@@ -702,6 +727,37 @@ impl RateEstimator for FusionEstimator {
             channels: out,
         }
     }
+}
+
+/// Among three or more used channels, the one least consistent with the inverse-variance
+/// fusion of the others: `(channel, z², the others' rate, its standard uncertainty)`, `z²` the
+/// squared difference over the sum of the two variances. `None` with fewer than three.
+fn least_consistent(
+    ests: &[Option<RateEst>; 4],
+    bias_var: &[f64; 3],
+) -> Option<(Channel, f64, f64, f64)> {
+    let used: Vec<(Channel, f64, f64)> = Channel::ALL
+        .into_iter()
+        .filter_map(|c| ests[c.index()].map(|e| (c, e.omega, e.total_variance(bias_var))))
+        .collect();
+    if used.len() < 3 {
+        return None;
+    }
+    let mut worst: Option<(Channel, f64, f64, f64)> = None;
+    for &(c, omega, v) in &used {
+        let (sp, spw) = used
+            .iter()
+            .filter(|o| o.0 != c)
+            .fold((0.0, 0.0), |(sp, spw), &(_, w, vo)| {
+                (sp + 1.0 / vo, spw + w / vo)
+            });
+        let others = spw / sp;
+        let z2 = (omega - others).powi(2) / (v + 1.0 / sp);
+        if worst.is_none_or(|w| z2 > w.1) {
+            worst = Some((c, z2, others, (1.0 / sp).sqrt()));
+        }
+    }
+    worst
 }
 
 #[cfg(test)]

@@ -6,6 +6,9 @@
 //! min_samples = 2             # a channel with fewer samples in a window is left out (>= 1)
 //! centripetal_min_snr = 3.0   # the centripetal channel is used only where its ω² estimate
 //!                             # exceeds this many standard uncertainties (> 0)
+//! consistency_gate_chi2 = 25  # ml and ivw: with three or more channels, one whose rate differs
+//!                             # from the others' fusion by more than this normalised squared
+//!                             # difference is left out (>= 0; 0: never)
 //!
 //! [estimator.ml]
 //! max_iterations = 60         # solver iteration limit (>= 1)
@@ -74,6 +77,9 @@ pub struct EstimatorSettings {
     pub min_samples: usize,
     /// The centripetal channel's significance threshold on `ω²`.
     pub centripetal_min_snr: f64,
+    /// The consistency gate of `ml` and `ivw` on a channel's normalised squared difference
+    /// from the fusion of the others (0: off).
+    pub consistency_gate_chi2: f64,
     /// ML solver settings.
     pub ml: MlSettings,
     /// Switching method settings.
@@ -88,6 +94,7 @@ impl Default for EstimatorSettings {
             method: Method::Ml,
             min_samples: 2,
             centripetal_min_snr: 3.0,
+            consistency_gate_chi2: 25.0,
             ml: MlSettings::default(),
             switching: SwitchingSettings::default(),
             kalman: None,
@@ -108,6 +115,12 @@ impl EstimatorSettings {
             "at least 1",
         )?;
         c.positive("centripetal_min_snr", s.centripetal_min_snr)?;
+        c.check(
+            s.consistency_gate_chi2.is_finite() && s.consistency_gate_chi2 >= 0.0,
+            "consistency_gate_chi2",
+            s.consistency_gate_chi2,
+            "a number >= 0 (0: no gate)",
+        )?;
         c.check(
             s.ml.max_iterations >= 1,
             "ml.max_iterations",

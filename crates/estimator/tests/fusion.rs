@@ -749,3 +749,59 @@ fn bad_estimator_settings_name_their_key() {
     let s = ratebench_estimator::EstimatorSettings::from_config(&cfg).unwrap();
     assert!(s.kalman.unwrap().contains_key("anything"));
 }
+
+/// A channel that disagrees with the rest is left out of `ml`: over one window the encoder
+/// reads a rate 0.05 rad/s off (its angles drift by 0.05 rad/s × t, as a slipping coupling
+/// or a burst of late time stamps would make them), the others agree with the truth. That
+/// window fuses without the encoder, named as inconsistent, and the fused rate stays within
+/// 3 u of the truth; no window of the clean run leaves a channel out.
+#[test]
+fn a_channel_inconsistent_with_the_others_is_left_out() {
+    let cfg = config(BENCH);
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let sim = Sim {
+        cfg: &cfg,
+        w0: 1.0,
+        eps: 0.0,
+        alpha0: 0.3,
+        table: None,
+        sine: (0.0, 0.0, 0.0),
+    };
+    let clean = sim.run(&mut rng, 1.2, Bias::PerRun);
+    let inconsistent = |w: &WindowEstimate| {
+        Channel::ALL.into_iter().find(|&c| {
+            w.channel(c).is_some_and(|r| {
+                matches!(&r.status, ChannelStatus::Rejected(why) if why.contains("inconsistent"))
+            })
+        })
+    };
+    let mut est = build(Method::Ml, &cfg).unwrap();
+    let out = run_windows(est.as_mut(), &clean, cfg.window_s);
+    assert!(
+        out.iter().all(|w| inconsistent(w).is_none()),
+        "a clean run left a channel out"
+    );
+    // Window 6 ([0.6, 0.7) s): the encoder's angles drift by 0.05 rad/s over it.
+    let mut faulty = clean.clone();
+    for row in faulty.iter_mut().filter(|r| (0.6..0.7).contains(&r.t)) {
+        if let Some(a) = row.encoder.as_mut() {
+            *a = (*a + 0.05 * (row.t - 0.6)).rem_euclid(TAU);
+        }
+    }
+    let mut est = build(Method::Ml, &cfg).unwrap();
+    let out = run_windows(est.as_mut(), &faulty, cfg.window_s);
+    let w = &out[6];
+    assert_eq!(inconsistent(w), Some(Channel::Encoder), "{w:?}");
+    let f = w.fused.unwrap();
+    let t = truth(&faulty, w);
+    assert!(
+        (f.omega - t).abs() < 3.0 * f.u,
+        "{} vs {t} (u {})",
+        f.omega,
+        f.u
+    );
+    assert_eq!(w.channel(Channel::Encoder).unwrap().weight, 0.0);
+    // The window after is consistent again (its fit starts at the faulty window's last angle,
+    // which the drift left 5e-3 rad off: that one window may reject it too, none later).
+    assert!(out[8..].iter().all(|w| inconsistent(w).is_none()));
+}
