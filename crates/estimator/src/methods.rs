@@ -11,9 +11,13 @@
 //!
 //! Consistency (`ml`, `ivw`): with three or more channels in a window, a channel whose rate
 //! differs from the fusion of the others by more than `consistency_gate_chi2` (normalised
-//! squared difference, default 25: 5 σ) is left out and named, one at a time, the worst first:
-//! a timing glitch, a slipping encoder or a faulty sensor then does not carry the fused rate,
-//! nor, through the tangential channel's re-anchoring, the windows after it.
+//! squared difference, default 25: 5 σ) is left out and named, when it is the one channel
+//! whose leaving out makes the rest agree (two precise channels at odds, the rest too coarse to
+//! side with either, leave the window as it is): a timing glitch, a slipping encoder or a
+//! faulty sensor then does not carry the fused rate,
+//! nor, through the tangential channel's re-anchoring, the windows after it. Two channels that
+//! disagree so are both left out, and the window has no fused rate: which is wrong cannot be
+//! told, and their fusion would claim an uncertainty its error does not have.
 //!
 //! Bias models (per channel): with `per-run` (one bias for the whole run, the default) the
 //! window's samples share one bias, so the within-window law is the noise's (Gaussian) and the
@@ -596,21 +600,38 @@ impl RateEstimator for FusionEstimator {
             }
         }
 
-        // Consistency (ml, ivw): with three or more channels, the one whose rate differs most
-        // from the fusion of the others, by more than the gate in its normalised squared
-        // difference, is left out, and the test repeats on the rest. With two, which one is
-        // wrong cannot be told, and both stay (the fused uncertainty is the safety's to judge).
+        // Consistency (ml, ivw), see `inconsistent`: with three or more channels, the one whose
+        // leaving out makes the rest agree is left out. Two that disagree are both left out:
+        // which one is wrong cannot be told, and their fusion would be wrong with an
+        // uncertainty that does not show it; the window then has no fused rate (the last one
+        // stays in force, and the safety's estimate timeout bounds how long).
         let gate = self.settings.consistency_gate_chi2;
         if matches!(self.method, Method::Ml | Method::Ivw) && gate > 0.0 {
-            while let Some((c, z2, others, u_others)) = least_consistent(&ests, &bias_var)
-                && z2 > gate
-            {
+            while let Some((c, z2, others, u_others)) = inconsistent(&ests, &bias_var, gate) {
+                let pair = ests.iter().flatten().count() == 2;
+                let why = |omega: f64, others: f64, u_others: f64| {
+                    ChannelStatus::Rejected(format!(
+                        "inconsistent with the other {}: {omega:.3e} rad/s against {others:.3e} ± {u_others:.3e} (normalised squared difference {z2:.1} > {gate})",
+                        if pair { "channel" } else { "channels" }
+                    ))
+                };
+                if pair {
+                    let used: Vec<(Channel, RateEst)> = Channel::ALL
+                        .into_iter()
+                        .filter_map(|c| ests[c.index()].map(|e| (c, e)))
+                        .collect();
+                    for (i, (c, e)) in used.iter().enumerate() {
+                        let (_, eo) = used[1 - i];
+                        if let Some(r) = out[c.index()].as_mut() {
+                            r.status = why(e.omega, eo.omega, eo.total_variance(&bias_var).sqrt());
+                        }
+                        ests[c.index()] = None;
+                    }
+                    break;
+                }
                 ests[c.index()] = None;
                 if let Some(r) = out[c.index()].as_mut() {
-                    r.status = ChannelStatus::Rejected(format!(
-                        "inconsistent with the other channels: {:.3e} rad/s against their {others:.3e} ± {u_others:.3e} (normalised squared difference {z2:.1} > {gate})",
-                        r.omega
-                    ));
+                    r.status = why(r.omega, others, u_others);
                 }
             }
         }
@@ -729,35 +750,63 @@ impl RateEstimator for FusionEstimator {
     }
 }
 
-/// Among three or more used channels, the one least consistent with the inverse-variance
-/// fusion of the others: `(channel, z², the others' rate, its standard uncertainty)`, `z²` the
-/// squared difference over the sum of the two variances. `None` with fewer than three.
-fn least_consistent(
+/// The channel to leave out for inconsistency, if one can be told: `(channel, z², the
+/// others' rate, its standard uncertainty)`, `z²` a channel's squared difference from the
+/// inverse-variance fusion of the others over the sum of the two variances.
+///
+/// - Two channels: the pair, when they disagree beyond `gate` (the first is returned; `z²` is
+///   the same for both, and the caller leaves both out).
+/// - Three or more: the one channel, among those beyond `gate`, whose leaving out makes the rest
+///   agree (every one of them within `gate` of the others). When several would (two precise
+///   channels that disagree, the rest too coarse to side with either) or none would (more than
+///   one fault), nothing can be told and `None` is returned: the window fuses as it is.
+fn inconsistent(
     ests: &[Option<RateEst>; 4],
     bias_var: &[f64; 3],
+    gate: f64,
 ) -> Option<(Channel, f64, f64, f64)> {
     let used: Vec<(Channel, f64, f64)> = Channel::ALL
         .into_iter()
         .filter_map(|c| ests[c.index()].map(|e| (c, e.omega, e.total_variance(bias_var))))
         .collect();
-    if used.len() < 3 {
+    // Each channel of `set` against the fusion of the rest of `set`.
+    let scores = |set: &[(Channel, f64, f64)]| -> Vec<(Channel, f64, f64, f64)> {
+        set.iter()
+            .map(|&(c, omega, v)| {
+                let (sp, spw) = set
+                    .iter()
+                    .filter(|o| o.0 != c)
+                    .fold((0.0, 0.0), |(sp, spw), &(_, w, vo)| {
+                        (sp + 1.0 / vo, spw + w / vo)
+                    });
+                let others = spw / sp;
+                (
+                    c,
+                    (omega - others).powi(2) / (v + 1.0 / sp),
+                    others,
+                    (1.0 / sp).sqrt(),
+                )
+            })
+            .collect()
+    };
+    if used.len() < 2 {
         return None;
     }
-    let mut worst: Option<(Channel, f64, f64, f64)> = None;
-    for &(c, omega, v) in &used {
-        let (sp, spw) = used
-            .iter()
-            .filter(|o| o.0 != c)
-            .fold((0.0, 0.0), |(sp, spw), &(_, w, vo)| {
-                (sp + 1.0 / vo, spw + w / vo)
-            });
-        let others = spw / sp;
-        let z2 = (omega - others).powi(2) / (v + 1.0 / sp);
-        if worst.is_none_or(|w| z2 > w.1) {
-            worst = Some((c, z2, others, (1.0 / sp).sqrt()));
+    let all = scores(&used);
+    if used.len() == 2 {
+        return all.first().copied().filter(|s| s.1 > gate);
+    }
+    let mut found = None;
+    for s in all.iter().filter(|s| s.1 > gate) {
+        let rest: Vec<_> = used.iter().copied().filter(|u| u.0 != s.0).collect();
+        if scores(&rest).iter().all(|r| r.1 <= gate) {
+            if found.is_some() {
+                return None;
+            }
+            found = Some(*s);
         }
     }
-    worst
+    found
 }
 
 #[cfg(test)]
@@ -928,6 +977,48 @@ mod tests {
         assert!((r.omega - 1.0).abs() < 1e-9, "{r:?}");
         // One reading at 2 ms, the mean of two at 6 ms: σ·√(1 + 1/2) / 4 ms.
         assert!((r.u - 1e-6 * 1.5f64.sqrt() / 0.004).abs() < 1e-9, "{r:?}");
+    }
+
+    /// Which channel the consistency gate leaves out: the one that alone disagrees; none
+    /// when two precise channels disagree and the rest cannot side with either; the pair.
+    #[test]
+    fn the_gate_leaves_out_only_a_channel_it_can_tell() {
+        let est = |omega: f64, u: f64| {
+            Some(RateEst {
+                omega,
+                v_noise: u * u,
+                sens: [0.0; 3],
+                n: 10,
+                iterations: 0,
+                converged: true,
+            })
+        };
+        let no_bias = [0.0; 3];
+        // Gyro, tangential and centripetal agree; the encoder is 20 σ off.
+        let ests = [
+            est(1.0, 1e-3),
+            est(1.0005, 1e-3),
+            est(0.999, 5e-3),
+            est(1.03, 1.5e-3),
+        ];
+        let got = inconsistent(&ests, &no_bias, 25.0).map(|g| g.0);
+        assert_eq!(got, Some(Channel::Encoder));
+        // Gyro and tangential (both precise) 10 σ apart, the encoder too coarse to side: none.
+        let ests = [est(1.0, 1e-4), est(1.0014, 1e-4), None, est(1.0, 1e-2)];
+        assert_eq!(inconsistent(&ests, &no_bias, 25.0), None);
+        // A pair at odds: named (the caller leaves both out); a pair that agrees: none.
+        let ests = [est(1.0, 1e-4), None, None, est(1.01, 1e-3)];
+        assert_eq!(
+            inconsistent(&ests, &no_bias, 25.0).map(|g| g.0),
+            Some(Channel::Gyro)
+        );
+        let ests = [est(1.0, 1e-4), None, None, est(1.001, 1e-3)];
+        assert_eq!(inconsistent(&ests, &no_bias, 25.0), None);
+        // One channel: nothing to compare.
+        assert_eq!(
+            inconsistent(&[est(1.0, 1e-4), None, None, None], &no_bias, 25.0),
+            None
+        );
     }
 
     const TAU_: f64 = std::f64::consts::TAU;

@@ -805,3 +805,29 @@ fn a_channel_inconsistent_with_the_others_is_left_out() {
     // which the drift left 5e-3 rad off: that one window may reject it too, none later).
     assert!(out[8..].iter().all(|w| inconsistent(w).is_none()));
 }
+
+/// Two channels that disagree beyond the gate are both left out and the window has no fused
+/// rate (which one is wrong cannot be told); agreeing windows fuse as before.
+#[test]
+fn two_channels_that_disagree_give_no_fused_rate() {
+    let (cfg, mut rows) = gyro_encoder_rows();
+    // Window 2 ([0.2, 0.3) s): the encoder's angles drift by 0.01 rad/s over it.
+    for r in rows.iter_mut().filter(|r| (0.2..0.3).contains(&r.t)) {
+        if let Some(a) = r.encoder.as_mut() {
+            *a = (*a + 0.01 * (r.t - 0.2)).rem_euclid(TAU);
+        }
+    }
+    let mut est = build(Method::Ml, &cfg).unwrap();
+    let out = run_windows(est.as_mut(), &rows, cfg.window_s);
+    let rejected = |w: &WindowEstimate, c: Channel| matches!(&w.channel(c).unwrap().status, ChannelStatus::Rejected(why) if why.contains("inconsistent with the other channel"));
+    let w = &out[2];
+    assert!(w.fused.is_none(), "{w:?}");
+    assert!(
+        rejected(w, Channel::Gyro) && rejected(w, Channel::Encoder),
+        "{w:?}"
+    );
+    for (i, w) in out.iter().enumerate().filter(|(i, _)| *i < 2 || *i > 3) {
+        let f = w.fused.unwrap_or_else(|| panic!("window {i}: {w:?}"));
+        assert!((f.omega - 0.5).abs() < 4.5 * f.u, "window {i}: {f:?}");
+    }
+}
