@@ -74,7 +74,19 @@ struct Sim<'a> {
     sine: (f64, f64, f64),
 }
 
-impl Sim<'_> {
+impl<'a> Sim<'a> {
+    /// A constant rate `w0` from the angle `alpha0`, no systematic table, no sinusoid.
+    fn constant(cfg: &'a BenchConfig, w0: f64, alpha0: f64) -> Self {
+        Sim {
+            cfg,
+            w0,
+            eps: 0.0,
+            alpha0,
+            table: None,
+            sine: (0.0, 0.0, 0.0),
+        }
+    }
+
     fn run(&self, rng: &mut ChaCha8Rng, seconds: f64, bias: Bias) -> Vec<SampleRow> {
         let c = self.cfg;
         let t0 = 1.0 / c.sample_rate_hz;
@@ -516,15 +528,7 @@ sigma = 1e-5
 "#;
     let cfg = config(text);
     let mut rng = ChaCha8Rng::seed_from_u64(21);
-    let rows = Sim {
-        cfg: &cfg,
-        w0: 0.5,
-        eps: 0.0,
-        alpha0: 0.0,
-        table: None,
-        sine: (0.0, 0.0, 0.0),
-    }
-    .run(&mut rng, 0.6, Bias::PerRun);
+    let rows = Sim::constant(&cfg, 0.5, 0.0).run(&mut rng, 0.6, Bias::PerRun);
     (cfg, rows)
 }
 
@@ -759,15 +763,7 @@ fn bad_estimator_settings_name_their_key() {
 fn a_channel_inconsistent_with_the_others_is_left_out() {
     let cfg = config(BENCH);
     let mut rng = ChaCha8Rng::seed_from_u64(11);
-    let sim = Sim {
-        cfg: &cfg,
-        w0: 1.0,
-        eps: 0.0,
-        alpha0: 0.3,
-        table: None,
-        sine: (0.0, 0.0, 0.0),
-    };
-    let clean = sim.run(&mut rng, 1.2, Bias::PerRun);
+    let clean = Sim::constant(&cfg, 1.0, 0.3).run(&mut rng, 1.2, Bias::PerRun);
     let inconsistent = |w: &WindowEstimate| {
         Channel::ALL.into_iter().find(|&c| {
             w.channel(c).is_some_and(|r| {
