@@ -26,7 +26,11 @@
 //! - 0.01 °/s (1.75e-4 rad/s): the cogging is then at 9e-4 Hz, quasi-static, and the integral
 //!   cancels it (error τ_d·ω/ki ≈ 1e-6 rad/s); the estimate's bias (1e-6) and noise remain.
 //!   Bound: |mean error| < 2e-5 rad/s (11 % of the rate: the sign and size of the rate are
-//!   right, so the table neither sticks nor runs away) and RMS < 5e-5 rad/s.
+//!   right, so the table neither sticks nor runs away) and RMS < 5e-5 rad/s, over 2 s: at this
+//!   rate the table turns only 1.7e-4 rad a second, and one hold-up of the machine (stalls of
+//!   tens of ms, seen in CI and in the loop benchmark at any priority) lets stiction take a
+//!   visible share of that: a clean-clone CI run and a full local test run each measured
+//!   −2.5e-5 over 1 s, where runs on a quiet machine give a few 1e-6.
 //! - 0.5 Hz sinusoid of 10 °/s amplitude (peak acceleration 0.55 rad/s², under the 5 rad/s²
 //!   limit, so the reference is not clipped): with the inertia feedforward the loop has little
 //!   to correct; the closed loop's response at π rad/s (well inside the 15 rad/s bandwidth) is
@@ -41,7 +45,8 @@
 //!   0.1/kp ≈ 1.3e-2 rad/s for the few ms the loop needs) (measured: 1.1e-3 to 1.6e-3).
 //!
 //! Settling: the loop's time constant is 1/15 s, so 1 s after each change is 15 of them; the
-//! measurement windows then span 1 s (constant rates) and one full 2 s period (sinusoid).
+//! measurement windows then span 1 s (10 °/s), 2 s (0.01 °/s) and one full 2 s period
+//! (sinusoid).
 
 use std::time::{Duration, Instant};
 
@@ -53,12 +58,13 @@ fn rates(samples: &[TruthSample]) -> Vec<f64> {
     samples.iter().map(|s| s.state.omega_rad_s).collect()
 }
 
-/// Holds `rate` for 1 s of settling, then returns the truth over the next 1 s.
-async fn hold_and_measure(sys: &System, json: &str) -> Vec<TruthSample> {
+/// Holds the profile `json` for 1 s of settling, then returns the truth over the next
+/// `span`.
+async fn hold_and_measure(sys: &System, json: &str, span: Duration) -> Vec<TruthSample> {
     sys.post_profile(json).await.expect("POST /profile");
     tokio::time::sleep(Duration::from_secs(1)).await;
     let from = Instant::now();
-    tokio::time::sleep(Duration::from_secs(1)).await;
+    tokio::time::sleep(span).await;
     sys.truth
         .measured(from, Instant::now(), 100)
         .unwrap_or_else(|e| panic!("{e}"))
@@ -74,6 +80,7 @@ async fn track_10_deg_per_s(sys: &System) {
     let got = hold_and_measure(
         sys,
         r#"{"unit":"deg","segment":[{"kind":"constant","rate":10.0}]}"#,
+        Duration::from_secs(1),
     )
     .await;
     let (mean, rms) = mean_rms(&rates(&got), target);
@@ -174,6 +181,7 @@ async fn closed_loop_over_ptys_and_slcan_holds_0_01_deg_per_s_after_10_deg_per_s
     let got = hold_and_measure(
         &sys,
         r#"{"unit":"deg","segment":[{"kind":"constant","rate":0.01}]}"#,
+        Duration::from_secs(2),
     )
     .await;
     let (mean, rms) = mean_rms(&rates(&got), target);
