@@ -36,14 +36,7 @@ async fn nodes_over_slcan_on_a_pty_decode_and_the_adapters_faults_are_counted() 
     let mut m = Master::new(tx, rx);
     m.nmt_start_all().await;
     m.collect(Duration::from_millis(100)).await;
-    let frames = m
-        .syncs(
-            20,
-            Duration::from_millis(10),
-            Duration::from_millis(300),
-            |_| vec![],
-        )
-        .await;
+    let frames = m.sync_burst().await;
     assert_eq!(
         count(&frames, 0x185),
         20,
@@ -62,14 +55,7 @@ async fn nodes_over_slcan_on_a_pty_decode_and_the_adapters_faults_are_counted() 
     slcan.insert_garbage(30).unwrap();
     slcan.corrupt_next(1);
     slcan.drop_next(2);
-    let frames = m
-        .syncs(
-            20,
-            Duration::from_millis(10),
-            Duration::from_millis(300),
-            |_| vec![],
-        )
-        .await;
+    let frames = m.sync_burst().await;
     // 2 frame lines dropped, 1 damaged (rejected by the host), 2 garbage lines (rejected).
     assert_eq!(count(&frames, 0x185), 20 - 2 - 1);
     assert_eq!(m.rejected, 3);

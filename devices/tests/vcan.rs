@@ -51,14 +51,7 @@ async fn nodes_on_socketcan_answer_nmt_and_sync() {
     m.collect(Duration::from_millis(100)).await;
     let enc = bench.faults().encoder.clone().unwrap();
     enc.drop_next(2);
-    let frames = m
-        .syncs(
-            20,
-            Duration::from_millis(10),
-            Duration::from_millis(300),
-            |_| vec![],
-        )
-        .await;
+    let frames = m.sync_burst().await;
     assert_eq!(count(&frames, 0x185), 18);
     assert_eq!(count(&frames, 0x181), 20);
     assert_eq!(count(&frames, 0x281), 20);

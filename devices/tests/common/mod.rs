@@ -113,6 +113,17 @@ impl Master {
         }
     }
 
+    /// The burst most tests use: 20 SYNCs 10 ms apart and nothing else, then 300 ms to settle.
+    pub async fn sync_burst(&mut self) -> Vec<CanFrame> {
+        self.syncs(
+            20,
+            Duration::from_millis(10),
+            Duration::from_millis(300),
+            |_| vec![],
+        )
+        .await
+    }
+
     /// Sends `n` SYNCs `every` apart, calling `each(k)` for extra frames to send after SYNC k,
     /// and returns every frame heard meanwhile and `settle` after.
     pub async fn syncs(
