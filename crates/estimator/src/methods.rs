@@ -757,7 +757,7 @@ impl RateEstimator for FusionEstimator {
 /// - Two channels: the pair, when they disagree beyond `gate` (the first is returned; `z²` is
 ///   the same for both, and the caller leaves both out).
 /// - Three or more: the one channel, among those beyond `gate`, whose leaving out makes the rest
-///   agree (every one of them within `gate` of the others). When several would (two precise
+///   agree (every one of them within `gate` of the others), unless it is the most precise. When several would (two precise
 ///   channels that disagree, the rest too coarse to side with either) or none would (more than
 ///   one fault), nothing can be told and `None` is returned: the window fuses as it is.
 fn inconsistent(
@@ -796,6 +796,9 @@ fn inconsistent(
     if used.len() == 2 {
         return all.first().copied().filter(|s| s.1 > gate);
     }
+    // The most precise channel is never left out on the word of coarser ones, which may share
+    // one error (the CAN-borne channels share their time stamps).
+    let most_precise = used.iter().min_by(|a, b| a.2.total_cmp(&b.2)).map(|u| u.0);
     let mut found = None;
     for s in all.iter().filter(|s| s.1 > gate) {
         let rest: Vec<_> = used.iter().copied().filter(|u| u.0 != s.0).collect();
@@ -806,7 +809,7 @@ fn inconsistent(
             found = Some(*s);
         }
     }
-    found
+    found.filter(|s| Some(s.0) != most_precise)
 }
 
 #[cfg(test)]
@@ -1005,6 +1008,9 @@ mod tests {
         assert_eq!(got, Some(Channel::Encoder));
         // Gyro and tangential (both precise) 10 σ apart, the encoder too coarse to side: none.
         let ests = [est(1.0, 1e-4), est(1.0014, 1e-4), None, est(1.0, 1e-2)];
+        assert_eq!(inconsistent(&ests, &no_bias, 25.0), None);
+        // The most precise (the gyro) against two coarser ones that agree with each other: kept.
+        let ests = [est(1.0, 1e-5), est(1.003, 1e-4), None, est(1.003, 1e-4)];
         assert_eq!(inconsistent(&ests, &no_bias, 25.0), None);
         // A pair at odds: named (the caller leaves both out); a pair that agrees: none.
         let ests = [est(1.0, 1e-4), None, None, est(1.01, 1e-3)];
