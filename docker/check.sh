@@ -8,9 +8,13 @@
 #      a non-empty PromQL expression;
 #   4. every expression is valid PromQL: promtool check rules on recording rules made of them,
 #      with Grafana's $__rate_interval / $__interval / $__range replaced by fixed ranges;
-#   5. the provisioning YAML files parse (only where python3 has the yaml module).
+#   5. the provisioning YAML files parse (only where python3 has the yaml module);
+#   6. the alert rules (docker/prometheus/alerts.yml, which prometheus.yml loads): promtool check
+#      rules, and their unit tests, promtool test rules docker/prometheus/alerts.test.yml.
 # Whether every ratebench_* name the dashboard queries is exported is checked against a live
-# scrape by a test of the service, not here.
+# scrape by a test of the service, not here; that every dashboard expression returns data from
+# a real Prometheus scraping `ratebench run --virtual`, and that the rules load there, is checked
+# by tests/prometheus/live.sh.
 #
 # Usage: bash docker/check.sh   (from any directory). Exits non-zero when a check fails.
 set -euo pipefail
@@ -18,6 +22,8 @@ set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 cd "$here"
 config=prometheus/prometheus.yml
+alerts=prometheus/alerts.yml
+alert_tests=prometheus/alerts.test.yml
 dashboard=grafana/dashboards/ratebench.json
 datasources=grafana/provisioning/datasources/prometheus.yaml
 providers=grafana/provisioning/dashboards/ratebench.yaml
@@ -54,8 +60,9 @@ trap 'rm -rf "$tmp"' EXIT
 
 # 1. The config names its token file relative to its own folder (compose mounts the secret
 # there), and promtool checks that the file exists: check the unchanged config beside a
-# stand-in token.
+# stand-in token, and beside the rule file it loads (also checked there).
 cp "$config" "$tmp/prometheus.yml"
+cp "$alerts" "$tmp/alerts.yml"
 echo "stand-in-token-for-promtool" >"$tmp/ratebench_token"
 if promtool check config "$tmp/prometheus.yml"; then
     pass "promtool check config $config"
@@ -146,6 +153,19 @@ EOF
     fi
 else
     echo "check.sh: SKIPPED: YAML parse of the provisioning files (python3 has no yaml module)"
+fi
+
+# 6.
+if promtool check rules "$alerts"; then
+    pass "promtool check rules $alerts"
+else
+    fail "promtool check rules $alerts"
+fi
+# promtool resolves the test file's rule_files relative to the test file.
+if promtool test rules "$alert_tests"; then
+    pass "promtool test rules $alert_tests"
+else
+    fail "promtool test rules $alert_tests"
 fi
 
 echo "check.sh: $passed passed, $failed failed"

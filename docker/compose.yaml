@@ -31,6 +31,7 @@ services:
       - --storage.tsdb.retention.time=2d
     volumes:
       - ./prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - ./prometheus/alerts.yml:/etc/prometheus/alerts.yml:ro
       - prometheus-data:/prometheus
     secrets:
       # prometheus.yml names it relative to its own folder.

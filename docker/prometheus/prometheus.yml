@@ -4,6 +4,12 @@ global:
   scrape_timeout: 1s
   evaluation_interval: 1s
 
+# Alert rules (tests: alerts.test.yml). Relative to this file's folder: compose mounts it beside
+# this file in /etc/prometheus/. No Alertmanager is configured: the alerts show in Prometheus
+# (Alerts page, /api/v1/alerts) and Grafana; add `alerting: alertmanagers:` to send them on.
+rule_files:
+  - alerts.yml
+
 scrape_configs:
   - job_name: ratebench
     metrics_path: /metrics
