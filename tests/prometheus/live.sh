@@ -181,8 +181,9 @@ http GET /status || true
 python3 - "$tmp/body" <<'EOF' || true
 import json, sys
 s = json.load(open(sys.argv[1]))
-print("live: /status after the run: rate {} rad/s, uncertainty {} rad/s, drive {}, quick stop {}".format(
-    s.get("rate_rad_s"), s.get("uncertainty_rad_s"), s.get("drive_state"), s.get("quick_stop")))
+print("live: /status after the run: rate {:.6g} rad/s, uncertainty {:.3g} rad/s, drive {}, quick stop {}".format(
+    s.get("rate_rad_s") or float("nan"), s.get("uncertainty_rad_s") or float("nan"),
+    s.get("drive_state"), s.get("quick_stop") or "none latched"))
 EOF
 
 # 4.
