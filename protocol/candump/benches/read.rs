@@ -45,6 +45,17 @@ fn bench(c: &mut Criterion) {
             black_box(n)
         })
     });
+    g.bench_function("read_lines_ref", |b| {
+        b.iter(|| {
+            let mut r = Reader::<_, CanFrame>::new(black_box(&log[..]));
+            let mut n = 0u64;
+            while let Ok(Some(e)) = r.next_ref() {
+                black_box(&e);
+                n += 1;
+            }
+            black_box(n)
+        })
+    });
     g.bench_function("write_lines", |b| {
         b.iter(|| {
             let mut w = Writer::new(Vec::with_capacity(log.len()));

@@ -10,9 +10,19 @@
 //! (1436509052.250300) can0 123#01 R            direction field (candump -x, python-can)
 //! ```
 //!
-//! Lines are parsed by socketcan's [`socketcan::dump`] module (the can-utils grammar: exactly
+//! The grammar is socketcan's [`socketcan::dump`] module's (the can-utils grammar: exactly
 //! six fractional digits, the id's width picks standard or extended, an optional `R`/`T`
-//! direction field), and converted to any [`embedded_can::Frame`] `F`. This crate adds line
+//! direction field), and frames are converted to any [`embedded_can::Frame`] `F`.
+//!
+//! # Speed
+//! A line in the usual spelling (single spaces, printable ASCII, `\n` or `\r\n`) is read in
+//! one pass over its bytes, straight from the `BufRead`'s buffer, without allocation
+//! ([`Reader::next_ref`], [`parse_line_ref`]). Any other line goes to socketcan's reader, so
+//! what is accepted and every error are that general parser's; the crate's tests check the
+//! two agree on generated lines.
+//!
+//! # Checks
+//! This crate adds line
 //! numbers and the line text to every error, skips blank lines, bounds line length, turns
 //! CAN FD lines (`##`) into a clean [`Error::Unsupported`], and writes lines itself (socketcan's
 //! writer is tied to its own frame types).
@@ -37,6 +47,8 @@ use socketcan::dump::{self, ParseError};
 
 #[cfg(feature = "codec")]
 pub mod codec;
+#[cfg(test)]
+mod differential;
 
 /// The `CAN_ERR_FLAG` bit that marks an error frame's id.
 pub const ERROR_FLAG: u32 = 0x2000_0000;
@@ -146,6 +158,229 @@ pub struct Entry<F> {
     pub direction: Option<Direction>,
 }
 
+/// One log line with its interface name borrowed: what [`Reader::next_ref`] and
+/// [`parse_line_ref`] return, without allocating.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EntryRef<'a, F> {
+    /// Time stamp, microseconds since the Unix epoch (or any origin the log used).
+    pub timestamp_us: u64,
+    /// Interface name, e.g. `can0` (no whitespace).
+    pub interface: &'a str,
+    /// The frame.
+    pub record: Record<F>,
+    /// The direction field, when the line has one.
+    pub direction: Option<Direction>,
+}
+
+impl<F> EntryRef<'_, F> {
+    /// The owned [`Entry`] (allocates the interface name).
+    pub fn into_entry(self) -> Entry<F> {
+        Entry {
+            timestamp_us: self.timestamp_us,
+            interface: self.interface.to_owned(),
+            record: self.record,
+            direction: self.direction,
+        }
+    }
+}
+
+/// A hex digit's value, or `NOT_HEX`.
+const NOT_HEX: u8 = 0xFF;
+static HEX: [u8; 256] = {
+    let mut t = [NOT_HEX; 256];
+    let mut i = 0;
+    while i < 10 {
+        t[b'0' as usize + i] = i as u8;
+        i += 1;
+    }
+    let mut i = 0;
+    while i < 6 {
+        t[b'a' as usize + i] = 10 + i as u8;
+        t[b'A' as usize + i] = 10 + i as u8;
+        i += 1;
+    }
+    t
+};
+
+/// What [`scan`] read from the start of a buffer.
+struct Scanned<F> {
+    timestamp_us: u64,
+    /// The interface name's byte range in the buffer.
+    interface: (usize, usize),
+    record: Record<F>,
+    direction: Option<Direction>,
+    /// Bytes of the line, its `\n` or `\r\n` included.
+    len: usize,
+    /// Whether the line ended with a newline (rather than with the buffer).
+    newline: bool,
+}
+
+impl<F> Scanned<F> {
+    fn into_ref(self, interface: &str) -> EntryRef<'_, F> {
+        EntryRef {
+            timestamp_us: self.timestamp_us,
+            interface,
+            record: self.record,
+            direction: self.direction,
+        }
+    }
+}
+
+/// The fast path: one pass over a line at the start of `b`, in the spelling candump,
+/// python-can and this crate write: `(digits.6digits) name id#data[ R|T]`, single spaces,
+/// printable ASCII, an optional `\r` before the newline. It returns `None` for anything else,
+/// and then the caller asks [`parse_line_slow`], so it must never accept a line the slow
+/// path would reject or read differently (the crate's tests check this on generated lines).
+/// No allocation; no indexing that can panic.
+#[inline]
+fn scan<F: Frame>(b: &[u8]) -> Option<Scanned<F>> {
+    let mut i = 1;
+    if *b.first()? != b'(' {
+        return None;
+    }
+    // Seconds: one or more digits.
+    let mut sec: u64 = 0;
+    while let Some(&c) = b.get(i)
+        && c.is_ascii_digit()
+    {
+        sec = sec.checked_mul(10)?.checked_add(u64::from(c - b'0'))?;
+        i += 1;
+    }
+    if i == 1 || b.get(i) != Some(&b'.') {
+        return None;
+    }
+    i += 1;
+    // Exactly six fractional digits, `)` and a space.
+    let mut us: u64 = 0;
+    for &c in b.get(i..i + 6)? {
+        if !c.is_ascii_digit() {
+            return None;
+        }
+        us = us * 10 + u64::from(c - b'0');
+    }
+    i += 6;
+    if b.get(i..i + 2)? != b") " {
+        return None;
+    }
+    i += 2;
+    let timestamp_us = sec.checked_mul(1_000_000)?.checked_add(us)?;
+    // The interface: printable ASCII, then a space.
+    let name_start = i;
+    while let Some(&c) = b.get(i)
+        && c.is_ascii_graphic()
+    {
+        i += 1;
+    }
+    if i == name_start || b.get(i) != Some(&b' ') {
+        return None;
+    }
+    let interface = (name_start, i);
+    i += 1;
+    // The id: 3 or 8 hex digits, then `#`.
+    let id_start = i;
+    let mut raw: u32 = 0;
+    loop {
+        let h = HEX[usize::from(*b.get(i)?)];
+        if h == NOT_HEX {
+            break;
+        }
+        if i - id_start == 8 {
+            return None;
+        }
+        raw = raw << 4 | u32::from(h);
+        i += 1;
+    }
+    let extended = match i - id_start {
+        3 => false,
+        8 => true,
+        _ => return None,
+    };
+    if b.get(i) != Some(&b'#') {
+        return None;
+    }
+    i += 1;
+    let record = if raw & ERROR_FLAG != 0 {
+        let (data, _, end) = hex_bytes(b, i)?;
+        i = end;
+        Record::Error(ErrorFrame {
+            class: raw & ERROR_CLASS_MASK,
+            data,
+        })
+    } else {
+        let id = if extended {
+            Id::Extended(embedded_can::ExtendedId::new(raw)?)
+        } else {
+            Id::Standard(embedded_can::StandardId::new(u16::try_from(raw).ok()?)?)
+        };
+        if b.get(i) == Some(&b'R') {
+            i += 1;
+            let dlc = match b.get(i) {
+                Some(&c @ b'0'..=b'8') => {
+                    i += 1;
+                    usize::from(c - b'0')
+                }
+                _ => 0,
+            };
+            Record::Frame(F::new_remote(id, dlc)?)
+        } else {
+            let (data, n, end) = hex_bytes(b, i)?;
+            i = end;
+            Record::Frame(F::new(id, data.get(..n)?)?)
+        }
+    };
+    // An optional direction field.
+    let mut direction = None;
+    if b.get(i) == Some(&b' ') {
+        direction = Some(match b.get(i + 1)? {
+            b'R' | b'r' => Direction::Rx,
+            b'T' | b't' => Direction::Tx,
+            _ => return None,
+        });
+        i += 2;
+    }
+    // The end of the line.
+    let (len, newline) = match b.get(i) {
+        None => (i, false),
+        Some(b'\n') => (i + 1, true),
+        Some(b'\r') => match b.get(i + 1) {
+            None => (i + 1, false),
+            Some(b'\n') => (i + 2, true),
+            Some(_) => return None,
+        },
+        Some(_) => return None,
+    };
+    Some(Scanned {
+        timestamp_us,
+        interface,
+        record,
+        direction,
+        len,
+        newline,
+    })
+}
+
+/// Up to eight bytes as hex pairs from `b[i..]`: the bytes, their number and the index after
+/// them. `None` for an odd digit or a ninth byte.
+#[inline]
+fn hex_bytes(b: &[u8], mut i: usize) -> Option<([u8; 8], usize, usize)> {
+    let mut data = [0u8; 8];
+    let mut n = 0;
+    while let Some(&c) = b.get(i) {
+        let hi = HEX[usize::from(c)];
+        if hi == NOT_HEX {
+            break;
+        }
+        let lo = HEX[usize::from(*b.get(i + 1)?)];
+        if lo == NOT_HEX {
+            return None;
+        }
+        *data.get_mut(n)? = hi << 4 | lo;
+        n += 1;
+        i += 2;
+    }
+    Some((data, n, i))
+}
+
 fn shorten(line: &str) -> String {
     line.chars().take(120).collect()
 }
@@ -169,10 +404,43 @@ fn reason(e: &ParseError) -> &'static str {
     }
 }
 
-/// Parses one line (without its newline); `line_no` (from 1) goes into errors.
+/// Parses one line (a newline, if any, ends it); `line_no` (from 1) goes into errors.
 ///
-/// Blank lines are not records: use [`Reader`], which skips them, or check first.
+/// Blank lines are not records: use [`Reader`], which skips them, or check first. The
+/// interface name is the one allocation on a good line; [`parse_line_ref`] borrows it instead.
 pub fn parse_line<F: Frame>(line: &str, line_no: u64) -> Result<Entry<F>, Error> {
+    parse_line_ref(line, line_no).map(EntryRef::into_entry)
+}
+
+/// Parses one line like [`parse_line`], with the interface name borrowed from `line`: a good
+/// line in the usual spelling does not allocate.
+pub fn parse_line_ref<F: Frame>(line: &str, line_no: u64) -> Result<EntryRef<'_, F>, Error> {
+    if let Some(s) = scan::<F>(line.as_bytes())
+        && s.len == line.len()
+        && let Some(interface) = line.get(s.interface.0..s.interface.1)
+    {
+        return Ok(s.into_ref(interface));
+    }
+    let e = parse_line_slow::<F>(line, line_no)?;
+    // The slow path's interface is one of the line's fields: borrow an equal slice of it.
+    let Some(at) = line.find(e.interface.as_str()) else {
+        return Err(Error::Syntax {
+            line: line_no,
+            text: shorten(line.trim()),
+            reason: "bad interface name",
+        });
+    };
+    Ok(EntryRef {
+        timestamp_us: e.timestamp_us,
+        interface: &line[at..at + e.interface.len()],
+        record: e.record,
+        direction: e.direction,
+    })
+}
+
+/// The general parser, socketcan's `dump` reader with this crate's checks: every line the
+/// fast [`scan`] declines comes here, so its verdicts (and error texts) are the reference.
+fn parse_line_slow<F: Frame>(line: &str, line_no: u64) -> Result<Entry<F>, Error> {
     let text = line.trim();
     let frame_field = text.split_whitespace().nth(2).unwrap_or("");
     if frame_field.contains("##") {
@@ -318,10 +586,16 @@ pub fn format_line<F: Frame>(entry: &Entry<F>, out: &mut String) -> Result<(), E
 ///
 /// Yields one `Result` per non-blank line; a bad line is an error item naming its line number
 /// and reading goes on. Only IO errors are worth stopping for ([`Error::Io`]).
+///
+/// [`Reader::next_ref`] reads without allocating: a line in the usual spelling is parsed in
+/// one pass straight from the `BufRead`'s buffer, and the interface name is copied into a
+/// buffer the reader keeps. [`Reader::next_entry`] and the `Iterator` allocate the interface
+/// name of each owned [`Entry`].
 #[derive(Debug)]
 pub struct Reader<R, F> {
     inner: R,
     buf: Vec<u8>,
+    interface: String,
     line_no: u64,
     blank: u64,
     _f: core::marker::PhantomData<fn() -> F>,
@@ -333,6 +607,7 @@ impl<R: BufRead, F: Frame> Reader<R, F> {
         Reader {
             inner,
             buf: Vec::with_capacity(128),
+            interface: String::with_capacity(16),
             line_no: 0,
             blank: 0,
             _f: core::marker::PhantomData,
@@ -367,6 +642,35 @@ impl<R: BufRead, F: Frame> Reader<R, F> {
 
     /// The next record, `Ok(None)` at the end of the log.
     pub fn next_entry(&mut self) -> Result<Option<Entry<F>>, Error> {
+        Ok(self.next_ref()?.map(EntryRef::into_entry))
+    }
+
+    /// The next record with its interface name borrowed from the reader, `Ok(None)` at the
+    /// end of the log. No heap allocation once the reader's buffers have grown to the log's
+    /// lines (and none at all for lines that fit the `BufRead`'s buffer whole).
+    pub fn next_ref(&mut self) -> Result<Option<EntryRef<'_, F>>, Error> {
+        // The fast path: a whole line in the usual spelling in the buffer.
+        match self.inner.fill_buf() {
+            Ok(avail) => {
+                if let Some(s) = scan::<F>(avail)
+                    && s.newline
+                    && let Some(name) = avail.get(s.interface.0..s.interface.1)
+                    && let Ok(name) = std::str::from_utf8(name)
+                {
+                    self.interface.clear();
+                    self.interface.push_str(name);
+                    let len = s.len;
+                    self.inner.consume(len);
+                    self.line_no += 1;
+                    return Ok(Some(s.into_ref(&self.interface)));
+                }
+            }
+            // `read_until` below retries these.
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e.into()),
+        }
+        // Everything else: a line split across the buffer's end, the last line without a
+        // newline, blank, over-long, not text, unusual spellings, bad lines.
         loop {
             self.buf.clear();
             let n = io::Read::take(&mut self.inner, MAX_LINE as u64 + 1)
@@ -389,7 +693,15 @@ impl<R: BufRead, F: Frame> Reader<R, F> {
                 self.blank += 1;
                 continue;
             }
-            return parse_line(text, self.line_no).map(Some);
+            let e = parse_line_ref::<F>(text, self.line_no)?;
+            self.interface.clear();
+            self.interface.push_str(e.interface);
+            return Ok(Some(EntryRef {
+                timestamp_us: e.timestamp_us,
+                interface: &self.interface,
+                record: e.record,
+                direction: e.direction,
+            }));
         }
     }
 }
