@@ -238,12 +238,16 @@ fn scan<F: Frame>(b: &[u8]) -> Option<Scanned<F>> {
     if *b.first()? != b'(' {
         return None;
     }
-    // Seconds: one or more digits.
+    // Seconds: 1 to 19 digits (more overflow once in microseconds: the general parser
+    // says so), so the sum cannot overflow.
     let mut sec: u64 = 0;
     while let Some(&c) = b.get(i)
         && c.is_ascii_digit()
     {
-        sec = sec.checked_mul(10)?.checked_add(u64::from(c - b'0'))?;
+        if i == 20 {
+            return None;
+        }
+        sec = sec * 10 + u64::from(c - b'0');
         i += 1;
     }
     if i == 1 || b.get(i) != Some(&b'.') {
@@ -655,10 +659,15 @@ impl<R: BufRead, F: Frame> Reader<R, F> {
                 if let Some(s) = scan::<F>(avail)
                     && s.newline
                     && let Some(name) = avail.get(s.interface.0..s.interface.1)
-                    && let Ok(name) = std::str::from_utf8(name)
                 {
-                    self.interface.clear();
-                    self.interface.push_str(name);
+                    // Logs name one or two interfaces: copy only when it changes.
+                    if self.interface.as_bytes() != name {
+                        let Ok(name) = std::str::from_utf8(name) else {
+                            return self.next_slow();
+                        };
+                        self.interface.clear();
+                        self.interface.push_str(name);
+                    }
                     let len = s.len;
                     self.inner.consume(len);
                     self.line_no += 1;
@@ -669,8 +678,12 @@ impl<R: BufRead, F: Frame> Reader<R, F> {
             Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
             Err(e) => return Err(e.into()),
         }
-        // Everything else: a line split across the buffer's end, the last line without a
-        // newline, blank, over-long, not text, unusual spellings, bad lines.
+        self.next_slow()
+    }
+
+    /// Everything the fast path leaves: a line split across the buffer's end, the last
+    /// line without a newline, blank, over-long, not text, unusual spellings, bad lines.
+    fn next_slow(&mut self) -> Result<Option<EntryRef<'_, F>>, Error> {
         loop {
             self.buf.clear();
             let n = io::Read::take(&mut self.inner, MAX_LINE as u64 + 1)
