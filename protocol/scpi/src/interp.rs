@@ -490,7 +490,7 @@ impl<H: Handler> Interpreter<H> {
                 };
                 let header = u
                     .text
-                    .split(|c: char| c.is_ascii_whitespace())
+                    .split(|c: char| c <= ' ') // IEEE 488.2 white space
                     .next()
                     .unwrap_or("");
                 let table = Arc::clone(&self.table);

@@ -389,3 +389,15 @@ fn bytes_that_are_not_utf8_are_invalid_characters() {
     assert_eq!(next_error(&mut s), 0);
     assert_eq!(s.handler().sequence.as_deref(), Some("\u{fffd}.toml"));
 }
+
+#[test]
+fn control_characters_are_white_space_and_errors_name_the_header_alone() {
+    let mut s = scpi();
+    s.execute("RATE\u{1}7\n");
+    assert_eq!(s.handler().rate, 7.0);
+    s.execute("BOGUS\t1\n");
+    assert_eq!(
+        s.execute("SYST:ERR?\n"),
+        "-113,\"Undefined header;BOGUS\"\n"
+    );
+}
