@@ -316,6 +316,7 @@ impl VirtualBench {
             // its fault handle.
             let add_node = |bench: &mut VirtualBench,
                             (device, id, heartbeat_ms): (&'static str, NodeId, u16),
+                            identity,
                             settings,
                             role: Role,
                             stream: u64,
@@ -325,6 +326,7 @@ impl VirtualBench {
                     device,
                     id,
                     heartbeat_ms,
+                    identity,
                     role,
                     faults.clone(),
                     config.seed,
@@ -347,6 +349,7 @@ impl VirtualBench {
                 bench.faults.encoder = Some(add_node(
                     &mut bench,
                     ("encoder", e.encoder.node, e.heartbeat_ms),
+                    e.identity.resolve(0x0406, e.encoder.node, "encoder"),
                     e.faults,
                     Role::Encoder(role),
                     stream::ENCODER,
@@ -358,6 +361,7 @@ impl VirtualBench {
                 bench.faults.accelerometer = Some(add_node(
                     &mut bench,
                     ("accelerometer", a.layout.node(), a.heartbeat_ms),
+                    a.identity.resolve(0x0404, a.layout.node(), "accelerometer"),
                     a.faults,
                     Role::Accel(AccelRole::new(a)),
                     stream::ACCELEROMETER,
@@ -365,11 +369,13 @@ impl VirtualBench {
                 ));
             }
             if let (Some(d), Some(core)) = (&drive_config, core) {
-                let role = DriveRole::new(d, core)?;
+                let role = DriveRole::new(core);
+                role.pdo_set(d.node)?;
                 let link = open(&attach).await?;
                 bench.faults.drive = Some(add_node(
                     &mut bench,
                     ("drive", d.node, d.heartbeat_ms),
+                    d.identity.resolve(0x0402, d.node, "drive"),
                     d.faults,
                     Role::Drive(Box::new(role)),
                     stream::DRIVE,

@@ -163,6 +163,8 @@ pub struct EncoderNodeConfig {
     pub encoder: EncoderConfig,
     /// Producer heartbeat time, ms (0: none).
     pub heartbeat_ms: u16,
+    /// Identity objects.
+    pub identity: IdentityConfig,
     /// Random faults.
     pub faults: FaultSettings,
 }
@@ -181,6 +183,8 @@ pub struct AccelNodeConfig {
     pub cyclic_timer_ms: u16,
     /// Producer heartbeat time, ms (0: none).
     pub heartbeat_ms: u16,
+    /// Identity objects.
+    pub identity: IdentityConfig,
     /// Random faults.
     pub faults: FaultSettings,
 }
@@ -206,6 +210,108 @@ impl DriveMode {
     }
 }
 
+/// A node's identity (0x1018, 0x1008, 0x1009, 0x100A), the `identity` table of a node; every
+/// key is optional, the defaults are distinct per node:
+///
+/// ```toml
+/// identity = { vendor_id = 0x00524243, product_code = 0x0402, revision = 0x00010000,
+///              serial = 0x52420001, device_name = "ratebench virtual drive",
+///              hardware_version = "virtual", software_version = "0.1.0" }
+/// ```
+///
+/// The default vendor-ID 0x00524243 ("RBC") is not one CiA assigned: a virtual node is nobody's
+/// product. Product codes default to the profile (0x0406, 0x0404, 0x0402), the serial number to
+/// 0x52420000 + node-ID.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IdentityConfig {
+    /// Vendor-ID, 0x1018:01 (not 0).
+    pub vendor_id: Option<u32>,
+    /// Product code, 0x1018:02.
+    pub product_code: Option<u32>,
+    /// Revision number, 0x1018:03 (major in the high 16 bits).
+    pub revision: Option<u32>,
+    /// Serial number, 0x1018:04.
+    pub serial: Option<u32>,
+    /// Manufacturer device name, 0x1008.
+    pub device_name: Option<String>,
+    /// Manufacturer hardware version, 0x1009.
+    pub hardware_version: Option<String>,
+    /// Manufacturer software version, 0x100A.
+    pub software_version: Option<String>,
+}
+
+/// The default vendor-ID of the virtual nodes (see [`IdentityConfig`]).
+pub const DEFAULT_VENDOR_ID: u32 = 0x0052_4243;
+
+/// A node's identity with every default filled in.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Identity {
+    /// 0x1018:01.
+    pub vendor_id: u32,
+    /// 0x1018:02.
+    pub product_code: u32,
+    /// 0x1018:03.
+    pub revision: u32,
+    /// 0x1018:04.
+    pub serial: u32,
+    /// 0x1008.
+    pub device_name: String,
+    /// 0x1009.
+    pub hardware_version: String,
+    /// 0x100A.
+    pub software_version: String,
+}
+
+impl IdentityConfig {
+    /// The identity of a node of `profile` (0x0406, 0x0404, 0x0402) and `node`, named `name`.
+    pub fn resolve(&self, profile: u32, node: NodeId, name: &str) -> Identity {
+        Identity {
+            vendor_id: self.vendor_id.unwrap_or(DEFAULT_VENDOR_ID),
+            product_code: self.product_code.unwrap_or(profile),
+            revision: self.revision.unwrap_or(0x0001_0000),
+            serial: self.serial.unwrap_or(0x5242_0000 + u32::from(node.get())),
+            device_name: self
+                .device_name
+                .clone()
+                .unwrap_or_else(|| format!("ratebench virtual {name}")),
+            hardware_version: self
+                .hardware_version
+                .clone()
+                .unwrap_or_else(|| "virtual".to_string()),
+            software_version: self
+                .software_version
+                .clone()
+                .unwrap_or_else(|| env!("CARGO_PKG_VERSION").to_string()),
+        }
+    }
+
+    fn validate(&self, file: &str, key: &str) -> Result<(), ConfigError> {
+        let c = Checker::new(file, key);
+        c.check(
+            self.vendor_id != Some(0),
+            "vendor_id",
+            0,
+            "a vendor-ID other than 0 (0 is no vendor)",
+        )?;
+        for (k, v) in [
+            ("device_name", &self.device_name),
+            ("hardware_version", &self.hardware_version),
+            ("software_version", &self.software_version),
+        ] {
+            if let Some(v) = v {
+                c.check(
+                    !v.is_empty() && v.len() <= 64 && v.is_ascii(),
+                    k,
+                    v,
+                    "1..=64 ASCII characters (a VISIBLE_STRING)",
+                )?;
+            }
+        }
+        Ok(())
+    }
+}
+
 /// The `[can.drive]` table: a CiA 402 drive. Keys, units and defaults:
 ///
 /// ```toml
@@ -223,6 +329,14 @@ impl DriveMode {
 /// csv_ki_nm_per_rad = 20.0          # CSV velocity loop: N·m per rad of integrated error, >= 0
 ///                                   # (with J = 0.5 kg·m²: 10 rad/s, damping 0.8)
 /// transmission = 1                  # TPDO1 and TPDO2 after every n-th SYNC, 1..=240
+/// rpdo_transmission = 1             # RPDO1/2 transmission type (0x1400/1:02): 0..=240 applied
+///                                   # at the next SYNC, 254/255 applied on receipt
+/// rpdo_timeout_ms = 0               # RPDO deadline (0x1400/1:05), ms: no RPDO for that long
+///                                   # while operational takes the 0x6007 action (0: off)
+/// abort_connection_option = 1       # 0x6007 on a lost master (heartbeat or RPDO deadline):
+///                                   # 0 none, 1 fault, 2 disable voltage, 3 quick stop
+/// consumer_heartbeat = []           # 0x1016 entries: node-ID << 16 | time ms (e.g. 0x007F012C:
+///                                   # node 127 within 300 ms); at most 4
 /// heartbeat_ms = 100                # producer heartbeat time, ms (0: none)
 /// rpdo1 = [0x60400010, 0x60710010, 0x60600008]   # RPDO1 mapping
 /// rpdo2 = [0x60400010, 0x60FF0020]               # RPDO2 mapping
@@ -255,6 +369,16 @@ pub struct DriveNodeConfig {
     pub csv_ki_nm_per_rad: f64,
     /// TPDOs after every n-th SYNC.
     pub transmission: u8,
+    /// RPDO1/2 transmission type.
+    pub rpdo_transmission: u8,
+    /// RPDO deadline, ms (0: off).
+    pub rpdo_timeout_ms: u16,
+    /// 0x6007: 0 no action, 1 fault, 2 disable voltage, 3 quick stop.
+    pub abort_connection_option: i16,
+    /// 0x1016 entries at power-on (node-ID << 16 | ms).
+    pub consumer_heartbeat: Vec<u32>,
+    /// Identity objects.
+    pub identity: IdentityConfig,
     /// Producer heartbeat time, ms.
     pub heartbeat_ms: u16,
     /// RPDO1 mapping.
@@ -284,6 +408,11 @@ impl Default for DriveNodeConfig {
             csv_kp_nm_s_per_rad: 5.0,
             csv_ki_nm_per_rad: 20.0,
             transmission: 1,
+            rpdo_transmission: 1,
+            rpdo_timeout_ms: 0,
+            abort_connection_option: 1,
+            consumer_heartbeat: Vec::new(),
+            identity: IdentityConfig::default(),
             heartbeat_ms: 100,
             rpdo1: cia402::DEFAULT_RPDO1.to_vec(),
             rpdo2: cia402::DEFAULT_RPDO2.to_vec(),
@@ -431,6 +560,8 @@ struct NodeExtras {
     transmission: TransmissionType,
     #[serde(default)]
     cyclic_timer_ms: u16,
+    #[serde(default)]
+    identity: IdentityConfig,
 }
 
 fn default_heartbeat() -> u16 {
@@ -546,11 +677,12 @@ impl VirtualBenchConfig {
                     file,
                     "can.encoder",
                     t,
-                    &["heartbeat_ms", "faults"],
+                    &["heartbeat_ms", "faults", "identity"],
                 )?;
                 Some(EncoderNodeConfig {
                     encoder,
                     heartbeat_ms: x.heartbeat_ms,
+                    identity: x.identity,
                     faults: x.faults,
                 })
             }
@@ -572,7 +704,13 @@ impl VirtualBenchConfig {
                     file,
                     "can.accelerometer",
                     t,
-                    &["heartbeat_ms", "faults", "transmission", "cyclic_timer_ms"],
+                    &[
+                        "heartbeat_ms",
+                        "faults",
+                        "transmission",
+                        "cyclic_timer_ms",
+                        "identity",
+                    ],
                 )?;
                 Some(AccelNodeConfig {
                     layout,
@@ -580,6 +718,7 @@ impl VirtualBenchConfig {
                     transmission: x.transmission,
                     cyclic_timer_ms: x.cyclic_timer_ms,
                     heartbeat_ms: x.heartbeat_ms,
+                    identity: x.identity,
                     faults: x.faults,
                 })
             }
@@ -652,6 +791,7 @@ impl VirtualBenchConfig {
                     .validate()
                     .map_err(|err| invalid("can.encoder", err.to_string(), "a valid encoder"))?;
                 check_node_faults(file, "can.encoder.faults", &e.faults)?;
+                e.identity.validate(file, "can.encoder.identity")?;
                 check_transmission(
                     file,
                     "can.encoder",
@@ -670,6 +810,7 @@ impl VirtualBenchConfig {
             if let Some(a) = &can.accelerometer {
                 devices.push("accelerometer");
                 check_node_faults(file, "can.accelerometer.faults", &a.faults)?;
+                a.identity.validate(file, "can.accelerometer.identity")?;
                 check_transmission(file, "can.accelerometer", a.transmission, a.cyclic_timer_ms)?;
                 if self.bench.channels.tangential.is_none()
                     || self.bench.channels.centripetal.is_none()
@@ -820,6 +961,34 @@ fn validate_drive(file: &str, d: &DriveNodeConfig) -> Result<(), ConfigError> {
         "1..=240 (TPDOs after every n-th SYNC)",
     )?;
     check_node_faults(file, "can.drive.faults", &d.faults)?;
+    d.identity.validate(file, "can.drive.identity")?;
+    c.check(
+        d.rpdo_transmission <= 240 || d.rpdo_transmission >= 254,
+        "rpdo_transmission",
+        d.rpdo_transmission,
+        "0..=240 (applied at the next SYNC) or 254/255 (applied on receipt)",
+    )?;
+    c.check(
+        (0..=3).contains(&d.abort_connection_option),
+        "abort_connection_option",
+        d.abort_connection_option,
+        "0 (no action), 1 (fault), 2 (disable voltage) or 3 (quick stop)",
+    )?;
+    c.check(
+        d.consumer_heartbeat.len() <= crate::node::CONSUMER_ENTRIES as usize,
+        "consumer_heartbeat",
+        d.consumer_heartbeat.len(),
+        "at most 4 entries",
+    )?;
+    for (i, e) in d.consumer_heartbeat.iter().enumerate() {
+        let node = (e >> 16) & 0xFF;
+        c.check(
+            e >> 24 == 0 && (*e & 0xFFFF == 0 || (1..=127).contains(&node)),
+            &format!("consumer_heartbeat[{i}]"),
+            format!("{e:#010x}"),
+            "node-ID (1..=127) << 16 | time in ms",
+        )?;
+    }
     let hex = |raw: &[u32]| {
         let v: Vec<String> = raw.iter().map(|r| format!("{r:#010x}")).collect();
         format!("[{}]", v.join(", "))

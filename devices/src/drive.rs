@@ -13,10 +13,13 @@
 use std::f64::consts::TAU;
 use std::sync::{Arc, Mutex, MutexGuard};
 
+use ratebench_canopen::NodeId;
 use ratebench_canopen::cia402::{
     self, Drive, DriveCommand, DriveFeedback, DriveState, QuickStopOption,
 };
-use ratebench_canopen::pdo::{PdoId, PdoMapping};
+use ratebench_canopen::pdo::{
+    Mappable, MappedValue, PdoId, PdoKind, PdoMapping, PdoParams, PdoSet,
+};
 use ratebench_canopen::sdo::{Access, ObjectDictionary, Value};
 use ratebench_link::CanFrame;
 
@@ -36,6 +39,8 @@ pub(crate) struct DriveCore {
     integral: f64,
     /// RPDOs or SDO writes asking for a mode the drive does not have.
     pub(crate) refused_modes: u64,
+    /// A fault reset took the drive out of fault (the node sends EMCY 0x0000).
+    fault_reset: bool,
 }
 
 impl DriveCore {
@@ -50,6 +55,7 @@ impl DriveCore {
             powered: false,
             integral: 0.0,
             refused_modes: 0,
+            fault_reset: false,
         };
         core.reset();
         core
@@ -62,6 +68,7 @@ impl DriveCore {
         self.command = DriveCommand::default();
         self.mode = self.config.mode.code();
         self.integral = 0.0;
+        self.fault_reset = false;
     }
 
     /// The state, `None` without power.
@@ -81,7 +88,17 @@ impl DriveCore {
 
     fn apply_controlword(&mut self, cw: u16) {
         self.command.controlword = cw;
-        self.sm.apply_controlword(cw);
+        let before = self.sm.state();
+        let after = self.sm.apply_controlword(cw);
+        if before == DriveState::Fault && after != DriveState::Fault {
+            self.fault_reset = true;
+        }
+    }
+
+    /// Whether the mode is CST or CSV (the drive follows the target every cycle).
+    fn cyclic_mode(&self) -> bool {
+        self.mode == cia402::Mode::CyclicSyncTorque.code()
+            || self.mode == cia402::Mode::CyclicSyncVelocity.code()
     }
 
     /// The torque to apply over the next step of `dt` s, the motor turning at `omega` rad/s.
@@ -128,54 +145,82 @@ impl DriveCore {
     }
 }
 
-/// The drive's CANopen side.
+/// Statusword bit 12 in the cyclic synchronous modes: 1 = the drive follows the command value
+/// (0 = target ignored).
+pub(crate) const SW_FOLLOWING: u16 = 1 << 12;
+
+/// Supported drive modes 0x6502: bit 8 CSV, bit 9 CST.
+pub(crate) const SUPPORTED_MODES: u32 = (1 << 8) | (1 << 9);
+
+/// The drive's CANopen side: RPDOs in (applied at once, or at the next SYNC for a synchronous
+/// transmission type), TPDO values, the objects it serves over SDO.
 pub(crate) struct DriveRole {
     core: Arc<Mutex<DriveCore>>,
-    rpdo: [(u16, PdoMapping); 2],
-    tpdo: [(u16, PdoMapping); 2],
-    syncs: u8,
+    /// Synchronous RPDOs received since the last SYNC, applied at the next one (the last of each
+    /// RPDO wins).
+    pending: [Option<(PdoMapping, Vec<MappedValue>)>; 4],
     /// RPDOs that did not decode (too short).
     pub(crate) bad_rpdos: u64,
 }
 
-fn mapping(raw: &[u32], device: &str) -> Result<PdoMapping, DeviceError> {
-    PdoMapping::from_raw(raw).map_err(|e| DeviceError::protocol(device, e))
-}
-
 impl DriveRole {
-    pub(crate) fn new(
-        config: &DriveNodeConfig,
-        core: Arc<Mutex<DriveCore>>,
-    ) -> Result<Self, DeviceError> {
-        let n = config.node;
-        let id = |kind: fn(u8, ratebench_canopen::NodeId) -> ratebench_canopen::Result<PdoId>,
-                  k: u8| {
-            kind(k, n)
-                .map(|p| p.cob_id())
-                .map_err(|e| DeviceError::protocol("drive", e))
-        };
-        Ok(DriveRole {
-            rpdo: [
-                (id(PdoId::rpdo, 1)?, mapping(&config.rpdo1, "drive")?),
-                (id(PdoId::rpdo, 2)?, mapping(&config.rpdo2, "drive")?),
-            ],
-            tpdo: [
-                (id(PdoId::tpdo, 1)?, mapping(&config.tpdo1, "drive")?),
-                (id(PdoId::tpdo, 2)?, mapping(&config.tpdo2, "drive")?),
-            ],
+    pub(crate) fn new(core: Arc<Mutex<DriveCore>>) -> Self {
+        DriveRole {
             core,
-            syncs: 0,
+            pending: Default::default(),
             bad_rpdos: 0,
-        })
+        }
     }
 
     fn core(&self) -> MutexGuard<'_, DriveCore> {
         self.core.lock().unwrap_or_else(|e| e.into_inner())
     }
 
+    pub(crate) fn config(&self) -> DriveNodeConfig {
+        self.core().config.clone()
+    }
+
+    /// The PDOs at power-on: RPDO1/2 and TPDO1/2 as configured, 3 and 4 not valid.
+    pub(crate) fn pdo_set(&self, node: NodeId) -> Result<PdoSet, DeviceError> {
+        let c = self.config();
+        let mappable = [
+            (cia402::CONTROLWORD, 16, false, true),
+            (cia402::TARGET_TORQUE, 16, false, true),
+            (cia402::MODES_OF_OPERATION, 8, false, true),
+            (cia402::TARGET_VELOCITY, 32, false, true),
+            (cia402::STATUSWORD, 16, true, false),
+            (cia402::TORQUE_ACTUAL, 16, true, false),
+            (cia402::MODES_OF_OPERATION_DISPLAY, 8, true, false),
+            (cia402::POSITION_ACTUAL, 32, true, false),
+            (cia402::VELOCITY_ACTUAL, 32, true, false),
+        ]
+        .map(|(index, bits, tpdo, rpdo)| Mappable {
+            index,
+            subindex: 0,
+            bits,
+            tpdo,
+            rpdo,
+        })
+        .to_vec();
+        let mut set = PdoSet::new(node, mappable);
+        let err = |e| DeviceError::protocol("drive", e);
+        for (k, m) in [(1u8, &c.rpdo1), (2, &c.rpdo2)] {
+            let id = PdoId::rpdo(k, node).map_err(err)?.cob_id();
+            let mut p = PdoParams::valid(id, c.rpdo_transmission, m);
+            p.event_timer_ms = c.rpdo_timeout_ms;
+            set.set(PdoKind::Rpdo, k, p).map_err(err)?;
+        }
+        for (k, m) in [(1u8, &c.tpdo1), (2, &c.tpdo2)] {
+            let id = PdoId::tpdo(k, node).map_err(err)?.cob_id();
+            set.set(PdoKind::Tpdo, k, PdoParams::valid(id, c.transmission, m))
+                .map_err(err)?;
+        }
+        Ok(set)
+    }
+
     pub(crate) fn reset(&mut self) {
         self.core().reset();
-        self.syncs = 0;
+        self.pending = Default::default();
     }
 
     pub(crate) fn power(&mut self, on: bool) {
@@ -194,6 +239,27 @@ impl DriveRole {
         self.core().sm.clear_fault();
     }
 
+    /// The action of 0x6007 on a lost connection: 1 fault (the caller raises it), 2 disable
+    /// voltage, 3 quick stop; 0 nothing.
+    pub(crate) fn abort_connection(&mut self, option: i16) {
+        let mut c = self.core();
+        match option {
+            1 => c.sm.raise_fault(),
+            2 => {
+                c.sm.apply_controlword(cia402::controlword::DISABLE_VOLTAGE);
+            }
+            3 => {
+                c.sm.apply_controlword(cia402::controlword::QUICK_STOP);
+            }
+            _ => {}
+        }
+    }
+
+    /// Whether a fault reset took the drive out of fault since the last call.
+    pub(crate) fn take_fault_reset(&mut self) -> bool {
+        std::mem::take(&mut self.core().fault_reset)
+    }
+
     fn feedback(&self, state: &TrueState) -> DriveFeedback {
         let c = self.core();
         let cfg = &c.config;
@@ -208,8 +274,12 @@ impl DriveRole {
             .clamp(f64::from(i32::MIN), f64::from(i32::MAX)) as i32;
         let units =
             (state.theta_rad * f64::from(cfg.position_units_per_revolution) / TAU).round() as i64;
+        let mut statusword = c.sm.statusword();
+        if c.sm.state() == DriveState::OperationEnabled && c.cyclic_mode() {
+            statusword |= SW_FOLLOWING;
+        }
         DriveFeedback {
-            statusword: c.sm.statusword(),
+            statusword,
             // The 32-bit position counter wraps.
             position: units.rem_euclid(1 << 32) as u32 as i32,
             velocity,
@@ -218,45 +288,52 @@ impl DriveRole {
         }
     }
 
-    /// TPDO1 and TPDO2 when a SYNC makes them due.
-    pub(crate) fn on_sync(&mut self, state: &TrueState) -> Vec<CanFrame> {
-        let n = self.core().config.transmission.max(1);
-        self.syncs += 1;
-        if self.syncs < n {
-            return Vec::new();
-        }
-        self.syncs = 0;
-        let fb = self.feedback(state);
-        let mut out = Vec::with_capacity(2);
-        for (id, m) in &self.tpdo {
-            match fb
-                .raw_values(m)
-                .and_then(|v| m.pack_frame::<CanFrame>(*id, &v))
-            {
-                Ok(f) => out.push(f),
-                Err(e) => tracing::warn!(device = "drive", "cannot build TPDO {id:#05x}: {e}"),
-            }
-        }
-        out
+    /// The raw values of a TPDO's mapping.
+    pub(crate) fn tpdo_values(
+        &self,
+        mapping: &PdoMapping,
+        state: &TrueState,
+    ) -> ratebench_canopen::Result<Vec<u64>> {
+        self.feedback(state).raw_values(mapping)
     }
 
-    /// An RPDO (other frames are ignored).
-    pub(crate) fn on_frame(&mut self, id: u16, frame: &CanFrame) {
-        let Some((_, m)) = self.rpdo.iter().find(|(cob, _)| *cob == id) else {
-            return;
+    /// A SYNC: the synchronous RPDOs received since the last one take effect.
+    pub(crate) fn on_sync(&mut self) {
+        for p in std::mem::take(&mut self.pending).into_iter().flatten() {
+            self.apply(&p.0, &p.1);
+        }
+    }
+
+    /// An RPDO frame on `id`: `Some(number)` if it is one of the valid RPDOs (decoded or not).
+    pub(crate) fn on_frame(&mut self, pdos: &PdoSet, id: u16, frame: &CanFrame) -> Option<u8> {
+        let (k, p) = pdos
+            .rpdos()
+            .iter()
+            .enumerate()
+            .find(|(_, p)| p.is_valid() && p.can_id() == id)?;
+        let Ok(m) = p.pdo_mapping() else {
+            return Some(k as u8 + 1);
         };
         let values = match m.unpack(frame) {
             Ok(v) => v,
             Err(e) => {
                 self.bad_rpdos += 1;
                 tracing::debug!(device = "drive", "RPDO refused: {e}");
-                return;
+                return Some(k as u8 + 1);
             }
         };
-        let m = m.clone();
+        if p.is_synchronous() {
+            self.pending[k] = Some((m, values));
+        } else {
+            self.apply(&m, &values);
+        }
+        Some(k as u8 + 1)
+    }
+
+    fn apply(&mut self, m: &PdoMapping, values: &[MappedValue]) {
         let mut c = self.core();
         let mut cmd = c.command;
-        cmd.apply(&m, &values);
+        cmd.apply(m, values);
         c.command.target_torque = cmd.target_torque;
         c.command.target_velocity = cmd.target_velocity;
         if m.position(cia402::MODES_OF_OPERATION, 0).is_some() {
@@ -276,6 +353,13 @@ impl DriveRole {
         let mut od = ObjectDictionary::new();
         od.insert(cia402::CONTROLWORD, 0, Value::U16(0), Access::ReadWrite)
             .insert(cia402::STATUSWORD, 0, Value::U16(0), Access::ReadOnly)
+            .insert(ERROR_CODE, 0, Value::U16(0), Access::ReadOnly)
+            .insert(
+                ABORT_CONNECTION_OPTION,
+                0,
+                Value::I16(c.config.abort_connection_option),
+                Access::ReadWrite,
+            )
             .insert(
                 cia402::QUICK_STOP_OPTION,
                 0,
@@ -304,7 +388,13 @@ impl DriveRole {
                 Access::Const,
             )
             .insert(cia402::TORQUE_ACTUAL, 0, Value::I16(0), Access::ReadOnly)
-            .insert(cia402::TARGET_VELOCITY, 0, Value::I32(0), Access::ReadWrite);
+            .insert(cia402::TARGET_VELOCITY, 0, Value::I32(0), Access::ReadWrite)
+            .insert(
+                SUPPORTED_DRIVE_MODES,
+                0,
+                Value::U32(SUPPORTED_MODES),
+                Access::Const,
+            );
         let _ = od.set_allowed(
             cia402::MODES_OF_OPERATION,
             0,
@@ -313,14 +403,16 @@ impl DriveRole {
                 cia402::Mode::CyclicSyncTorque.code().into(),
             ],
         );
+        let _ = od.set_allowed(ABORT_CONNECTION_OPTION, 0, &[0, 1, 2, 3]);
         od
     }
 
-    /// Live values before an SDO request is served.
-    pub(crate) fn refresh(&self, od: &mut ObjectDictionary, state: &TrueState) {
+    /// Live values before an SDO request is served; `error_code` is 0x603F.
+    pub(crate) fn refresh(&self, od: &mut ObjectDictionary, state: &TrueState, error_code: u16) {
         let fb = self.feedback(state);
         let c = self.core();
         let _ = od.set(cia402::STATUSWORD, 0, Value::U16(fb.statusword));
+        let _ = od.set(ERROR_CODE, 0, Value::U16(error_code));
         let _ = od.set(cia402::CONTROLWORD, 0, Value::U16(c.command.controlword));
         let _ = od.set(cia402::MODES_OF_OPERATION, 0, Value::I8(c.mode));
         let _ = od.set(
@@ -355,6 +447,13 @@ impl DriveRole {
         }
     }
 }
+
+/// Error code 0x603F (UNSIGNED16): the code of the last fault, 0 when none.
+pub(crate) const ERROR_CODE: u16 = 0x603F;
+/// Abort connection option code 0x6007 (INTEGER16).
+pub(crate) const ABORT_CONNECTION_OPTION: u16 = 0x6007;
+/// Supported drive modes 0x6502 (UNSIGNED32).
+pub(crate) const SUPPORTED_DRIVE_MODES: u16 = 0x6502;
 
 #[cfg(test)]
 mod tests {

@@ -498,22 +498,36 @@ async fn a_drive_fault_sends_emcy_cuts_the_torque_and_resets_only_once_cleared()
         DriveState::from_statusword(statusword(&frames).unwrap()).unwrap(),
         DriveState::Fault
     );
-    // Cleared: EMCY 0000, and the next fault reset succeeds.
+    assert_eq!(sdo_read(&mut m, 1, 0x603F, 0).await.unwrap(), 0x2310);
+    // Cleared: the drive stays in fault (0x1001 and 0x603F keep the fault, no EMCY yet) until
+    // the master resets it; then EMCY 0000 with the error register 0.
     drive.clear_fault().unwrap();
-    let f = m
-        .wait_for(Duration::from_secs(3), |f| id_of(f) == 0x081)
-        .await
-        .expect("EMCY reset");
-    assert_eq!(Emcy::decode(&f).unwrap().error_code, 0);
+    let heard = m.collect(Duration::from_millis(200)).await;
+    assert_eq!(
+        count(&heard.iter().map(|(f, _)| *f).collect::<Vec<_>>(), 0x081),
+        0
+    );
+    assert_eq!(sdo_read(&mut m, 1, 0x1001, 0).await.unwrap(), 0x03);
+    assert_eq!(sdo_read(&mut m, 1, 0x603F, 0).await.unwrap(), 0x2310);
+    let mut reset_frames = Vec::new();
     for word in [0, cw::FAULT_RESET] {
-        m.syncs(
-            3,
-            Duration::from_millis(5),
-            Duration::from_millis(30),
-            |_| vec![rpdo1(word, 100)],
-        )
-        .await;
+        reset_frames.extend(
+            m.syncs(
+                3,
+                Duration::from_millis(5),
+                Duration::from_millis(30),
+                |_| vec![rpdo1(word, 100)],
+            )
+            .await,
+        );
     }
+    let emcy: Vec<Emcy> = reset_frames
+        .iter()
+        .filter(|f| id_of(f) == 0x081)
+        .map(|f| Emcy::decode(f).unwrap())
+        .collect();
+    assert_eq!(emcy.len(), 1, "{emcy:?}");
+    assert_eq!((emcy[0].error_code, emcy[0].error_register), (0, 0));
     let frames = m
         .syncs(
             2,
@@ -526,6 +540,8 @@ async fn a_drive_fault_sends_emcy_cuts_the_torque_and_resets_only_once_cleared()
         DriveState::from_statusword(statusword(&frames).unwrap()).unwrap(),
         DriveState::SwitchOnDisabled
     );
+    assert_eq!(sdo_read(&mut m, 1, 0x1001, 0).await.unwrap(), 0);
+    assert_eq!(sdo_read(&mut m, 1, 0x603F, 0).await.unwrap(), 0);
     assert_eq!(drive.counts().emcy_sent, 2);
     bench.shutdown().await;
 }

@@ -412,3 +412,393 @@ impl TransmissionType {
         }
     }
 }
+
+// --- the PDO objects of a node (CiA 301 §7.5.2.35–38) -----------------------------------------
+
+use crate::sdo::{AbortCode, Access, ObjectDictionary, Value};
+
+/// RPDO communication parameters: 0x1400 + (n − 1).
+pub const RPDO_COMM_BASE: u16 = 0x1400;
+/// RPDO mapping parameters: 0x1600 + (n − 1).
+pub const RPDO_MAP_BASE: u16 = 0x1600;
+/// TPDO communication parameters: 0x1800 + (n − 1).
+pub const TPDO_COMM_BASE: u16 = 0x1800;
+/// TPDO mapping parameters: 0x1A00 + (n − 1).
+pub const TPDO_MAP_BASE: u16 = 0x1A00;
+/// COB-ID bit 31: the PDO does not exist (is not valid).
+pub const COB_ID_INVALID: u32 = 1 << 31;
+/// COB-ID bit 30: no RTR allowed on this PDO.
+pub const COB_ID_NO_RTR: u32 = 1 << 30;
+/// COB-ID bit 29: 29-bit CAN-ID (not supported: writing it is refused).
+pub const COB_ID_EXTENDED: u32 = 1 << 29;
+/// Entries a mapping object holds (sub-indices 1..=8).
+pub const MAX_MAPPED: u8 = 8;
+
+/// One PDO's communication and mapping parameters as the node holds them.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PdoParams {
+    /// Sub-index 1: COB-ID with its flag bits (31 not valid, 30 no RTR).
+    pub cob_id: u32,
+    /// Sub-index 2: transmission type.
+    pub transmission: u8,
+    /// Sub-index 3 (TPDO only): inhibit time, multiples of 100 µs.
+    pub inhibit_100us: u16,
+    /// Sub-index 5: event timer, ms (TPDO: the cyclic timer of types 254/255; RPDO: the
+    /// deadline within which the next RPDO must arrive, 0 = not monitored).
+    pub event_timer_ms: u16,
+    /// Sub-index 6 (TPDO only): SYNC start value.
+    pub sync_start: u8,
+    /// The mapping entries in force (sub-index 0 is their number).
+    pub mapping: Vec<u32>,
+}
+
+impl PdoParams {
+    /// A PDO that exists with `cob_id`, transmission type and mapping (no RTR on a TPDO).
+    pub fn valid(cob_id: u16, transmission: u8, mapping: &[u32]) -> Self {
+        Self {
+            cob_id: u32::from(cob_id) | COB_ID_NO_RTR,
+            transmission,
+            inhibit_100us: 0,
+            event_timer_ms: 0,
+            sync_start: 0,
+            mapping: mapping.to_vec(),
+        }
+    }
+
+    /// A PDO that does not exist (bit 31 set) on `cob_id`, with no mapping.
+    pub fn invalid(cob_id: u16) -> Self {
+        Self {
+            cob_id: u32::from(cob_id) | COB_ID_INVALID | COB_ID_NO_RTR,
+            transmission: 255,
+            inhibit_100us: 0,
+            event_timer_ms: 0,
+            sync_start: 0,
+            mapping: Vec::new(),
+        }
+    }
+
+    /// Whether the PDO exists (COB-ID bit 31 clear).
+    pub fn is_valid(&self) -> bool {
+        self.cob_id & COB_ID_INVALID == 0
+    }
+
+    /// The 11-bit CAN-ID.
+    pub fn can_id(&self) -> u16 {
+        (self.cob_id & 0x7FF) as u16
+    }
+
+    /// The mapping in force; `Err` if it is not a valid mapping (it cannot be: writes are
+    /// checked).
+    pub fn pdo_mapping(&self) -> Result<PdoMapping> {
+        PdoMapping::from_raw(&self.mapping)
+    }
+
+    /// Whether the transmission type is synchronous (0..=240): an RPDO of such a type is applied
+    /// at the next SYNC, a TPDO is sent on SYNC.
+    pub fn is_synchronous(&self) -> bool {
+        self.transmission <= 240
+    }
+}
+
+/// An object a PDO may map: its index, sub-index, length in bits, and the directions allowed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Mappable {
+    /// Object index.
+    pub index: u16,
+    /// Object sub-index.
+    pub subindex: u8,
+    /// Its length in bits (a mapping entry must have exactly this length).
+    pub bits: u8,
+    /// Whether a TPDO may map it (the node sends it).
+    pub tpdo: bool,
+    /// Whether an RPDO may map it (the node receives it).
+    pub rpdo: bool,
+}
+
+/// The four RPDOs and four TPDOs of a node: their objects in the object dictionary, and the
+/// checks of CiA 301's dynamic mapping procedure on SDO writes.
+///
+/// Writes are refused with the abort a master expects:
+/// - a mapping entry or sub-index 0 while the PDO exists (COB-ID bit 31 clear): 0x06010000;
+/// - a mapping entry while sub-index 0 is not 0: 0x06010000;
+/// - a mapping entry of an object the node does not have: 0x06020000; of an object that cannot
+///   be mapped in that direction, or with another length than the object's: 0x06040041;
+/// - sub-index 0 above 8, or a count whose entries add up to more than 64 bits: 0x06040042; a
+///   count that takes in an empty (0) or invalid entry: 0x06040041;
+/// - a COB-ID whose CAN-ID changes while the PDO exists, with bit 29 (29-bit ID) set, or a
+///   CAN-ID CANopen reserves: 0x06090030;
+/// - a reserved transmission type (241..=251), or 252/253 on an RPDO: 0x06090030.
+///
+/// The inhibit time and the SYNC start value are stored as written; the node does not use them.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PdoSet {
+    rpdo: [PdoParams; 4],
+    tpdo: [PdoParams; 4],
+    mappable: Vec<Mappable>,
+}
+
+fn comm_index(kind: PdoKind, n: usize) -> u16 {
+    match kind {
+        PdoKind::Rpdo => RPDO_COMM_BASE + n as u16,
+        PdoKind::Tpdo => TPDO_COMM_BASE + n as u16,
+    }
+}
+
+fn map_index(kind: PdoKind, n: usize) -> u16 {
+    match kind {
+        PdoKind::Rpdo => RPDO_MAP_BASE + n as u16,
+        PdoKind::Tpdo => TPDO_MAP_BASE + n as u16,
+    }
+}
+
+/// CAN-IDs CANopen restricts (CiA 301 table 43: NMT, the node-IDs' low range, TIME's
+/// neighbourhood, SDO, LSS/NMT redundancy, heartbeat): a PDO may not use them.
+pub fn is_restricted_can_id(id: u16) -> bool {
+    matches!(
+        id,
+        0x000..=0x07F | 0x101..=0x180 | 0x581..=0x5FF | 0x601..=0x67F | 0x6E0..=0x6FF | 0x701..=0x7FF
+    )
+}
+
+impl PdoSet {
+    /// The predefined connection set of `node`: every PDO on its default COB-ID, not valid,
+    /// nothing mapped; `mappable` lists what the node lets a PDO carry.
+    pub fn new(node: NodeId, mappable: Vec<Mappable>) -> Self {
+        let default = |kind, n: u8| {
+            // 1..=4 is a valid PDO number
+            let id = PdoId::new(kind, n, node).map_or(0, |p| p.cob_id());
+            PdoParams::invalid(id)
+        };
+        Self {
+            rpdo: [1, 2, 3, 4].map(|n| default(PdoKind::Rpdo, n)),
+            tpdo: [1, 2, 3, 4].map(|n| default(PdoKind::Tpdo, n)),
+            mappable,
+        }
+    }
+
+    /// Replaces PDO `number` (1..=4) of `kind`; `Err` for another number or a mapping that is
+    /// not valid.
+    pub fn set(&mut self, kind: PdoKind, number: u8, params: PdoParams) -> Result<()> {
+        if !(1..=4).contains(&number) {
+            return Err(Error::PdoNumber(number));
+        }
+        if params.mapping.len() > usize::from(MAX_MAPPED) {
+            return Err(Error::MappingTooLong {
+                bits: params.mapping.len() as u32 * 8,
+            });
+        }
+        params.pdo_mapping()?;
+        let slot = match kind {
+            PdoKind::Rpdo => &mut self.rpdo,
+            PdoKind::Tpdo => &mut self.tpdo,
+        };
+        slot[usize::from(number - 1)] = params;
+        Ok(())
+    }
+
+    /// PDO `number` (1..=4) of `kind`.
+    pub fn get(&self, kind: PdoKind, number: u8) -> Option<&PdoParams> {
+        let slot = match kind {
+            PdoKind::Rpdo => &self.rpdo,
+            PdoKind::Tpdo => &self.tpdo,
+        };
+        slot.get(usize::from(number).checked_sub(1)?)
+    }
+
+    /// The RPDOs, 1 to 4.
+    pub fn rpdos(&self) -> &[PdoParams; 4] {
+        &self.rpdo
+    }
+
+    /// The TPDOs, 1 to 4.
+    pub fn tpdos(&self) -> &[PdoParams; 4] {
+        &self.tpdo
+    }
+
+    /// The objects a PDO may map.
+    pub fn mappable(&self) -> &[Mappable] {
+        &self.mappable
+    }
+
+    /// Adds the 16 PDO objects to `od` with the current parameters.
+    pub fn insert_into(&self, od: &mut ObjectDictionary) {
+        for (kind, set) in [(PdoKind::Rpdo, &self.rpdo), (PdoKind::Tpdo, &self.tpdo)] {
+            for (n, p) in set.iter().enumerate() {
+                let c = comm_index(kind, n);
+                let tpdo = kind == PdoKind::Tpdo;
+                od.insert(c, 0, Value::U8(if tpdo { 6 } else { 5 }), Access::Const)
+                    .insert(c, 1, Value::U32(p.cob_id), Access::ReadWrite)
+                    .insert(c, 2, Value::U8(p.transmission), Access::ReadWrite);
+                if tpdo {
+                    od.insert(c, 3, Value::U16(p.inhibit_100us), Access::ReadWrite);
+                }
+                od.insert(c, 5, Value::U16(p.event_timer_ms), Access::ReadWrite);
+                if tpdo {
+                    od.insert(c, 6, Value::U8(p.sync_start), Access::ReadWrite);
+                }
+                let m = map_index(kind, n);
+                od.insert(m, 0, Value::U8(p.mapping.len() as u8), Access::ReadWrite);
+                for s in 1..=MAX_MAPPED {
+                    let raw = p.mapping.get(usize::from(s - 1)).copied().unwrap_or(0);
+                    od.insert(m, s, Value::U32(raw), Access::ReadWrite);
+                }
+            }
+        }
+    }
+
+    /// Which PDO an index belongs to: (kind, 0-based number, is the mapping object).
+    fn locate(index: u16) -> Option<(PdoKind, usize, bool)> {
+        let (kind, mapping, base) = match index {
+            0x1400..=0x1403 => (PdoKind::Rpdo, false, RPDO_COMM_BASE),
+            0x1600..=0x1603 => (PdoKind::Rpdo, true, RPDO_MAP_BASE),
+            0x1800..=0x1803 => (PdoKind::Tpdo, false, TPDO_COMM_BASE),
+            0x1A00..=0x1A03 => (PdoKind::Tpdo, true, TPDO_MAP_BASE),
+            _ => return None,
+        };
+        Some((kind, usize::from(index - base), mapping))
+    }
+
+    /// Whether `index` is one of the 16 PDO objects.
+    pub fn covers(index: u16) -> bool {
+        Self::locate(index).is_some()
+    }
+
+    fn params(&self, kind: PdoKind, n: usize) -> &PdoParams {
+        match kind {
+            PdoKind::Rpdo => &self.rpdo[n],
+            PdoKind::Tpdo => &self.tpdo[n],
+        }
+    }
+
+    fn check_entry(&self, od: &ObjectDictionary, kind: PdoKind, raw: u32) -> Result<(), AbortCode> {
+        if raw == 0 {
+            return Ok(());
+        }
+        let (index, subindex, bits) = ((raw >> 16) as u16, (raw >> 8) as u8, raw as u8);
+        let known = self.mappable.iter().find(|m| {
+            m.index == index
+                && m.subindex == subindex
+                && match kind {
+                    PdoKind::Tpdo => m.tpdo,
+                    PdoKind::Rpdo => m.rpdo,
+                }
+        });
+        match known {
+            Some(m) if m.bits == bits => Ok(()),
+            Some(_) => Err(AbortCode::CannotMap),
+            None if od.get(index, subindex).is_none() => Err(AbortCode::ObjectDoesNotExist),
+            None => Err(AbortCode::CannotMap),
+        }
+    }
+
+    /// Checks an SDO write of `value` to `index:subindex` against the mapping procedure, before
+    /// the dictionary stores it; `Ok` for objects that are not PDO objects. `od` is the node's
+    /// dictionary as it is (the mapping entries already written are read from it).
+    pub fn check_write(
+        &self,
+        od: &ObjectDictionary,
+        index: u16,
+        subindex: u8,
+        value: Value,
+    ) -> Result<(), AbortCode> {
+        let Some((kind, n, is_map)) = Self::locate(index) else {
+            return Ok(());
+        };
+        let p = self.params(kind, n);
+        let v = value.as_i64();
+        if is_map {
+            if p.is_valid() {
+                return Err(AbortCode::UnsupportedAccess);
+            }
+            if subindex == 0 {
+                let count = u8::try_from(v).unwrap_or(u8::MAX);
+                if count > MAX_MAPPED {
+                    return Err(AbortCode::PdoLengthExceeded);
+                }
+                let mut bits = 0u32;
+                for s in 1..=count {
+                    let Some(Value::U32(raw)) = od.get(index, s) else {
+                        return Err(AbortCode::CannotMap);
+                    };
+                    if raw == 0 {
+                        return Err(AbortCode::CannotMap);
+                    }
+                    self.check_entry(od, kind, raw)?;
+                    bits += raw & 0xFF;
+                }
+                if bits > 64 {
+                    return Err(AbortCode::PdoLengthExceeded);
+                }
+                return Ok(());
+            }
+            if od.get(index, 0) != Some(Value::U8(0)) {
+                return Err(AbortCode::UnsupportedAccess);
+            }
+            return self.check_entry(od, kind, v as u32);
+        }
+        match subindex {
+            1 => {
+                let new = v as u32;
+                if new & COB_ID_EXTENDED != 0 {
+                    return Err(AbortCode::ValueRangeExceeded);
+                }
+                let id = (new & 0x7FF) as u16;
+                if new & 0x1FFF_F800 != 0 {
+                    return Err(AbortCode::ValueRangeExceeded);
+                }
+                let both_valid = p.is_valid() && new & COB_ID_INVALID == 0;
+                if both_valid && id != p.can_id() {
+                    return Err(AbortCode::ValueRangeExceeded);
+                }
+                if new & COB_ID_INVALID == 0 && is_restricted_can_id(id) {
+                    return Err(AbortCode::ValueRangeExceeded);
+                }
+                Ok(())
+            }
+            2 => {
+                let t = v as u8;
+                let reserved =
+                    (241..=251).contains(&t) || (kind == PdoKind::Rpdo && (t == 252 || t == 253));
+                if reserved {
+                    Err(AbortCode::ValueRangeExceeded)
+                } else {
+                    Ok(())
+                }
+            }
+            _ => Ok(()),
+        }
+    }
+
+    /// After a write to `index` succeeded: reads the PDO's parameters back from `od`. Returns
+    /// the PDO that changed, if `index` is a PDO object.
+    pub fn written(&mut self, od: &ObjectDictionary, index: u16) -> Option<(PdoKind, u8)> {
+        let (kind, n, _) = Self::locate(index)?;
+        let c = comm_index(kind, n);
+        let m = map_index(kind, n);
+        let u32_of = |i, s| match od.get(i, s) {
+            Some(Value::U32(v)) => Some(v),
+            _ => None,
+        };
+        let u16_of = |i, s| match od.get(i, s) {
+            Some(Value::U16(v)) => Some(v),
+            _ => None,
+        };
+        let u8_of = |i, s| match od.get(i, s) {
+            Some(Value::U8(v)) => Some(v),
+            _ => None,
+        };
+        let count = u8_of(m, 0).unwrap_or(0).min(MAX_MAPPED);
+        let mapping = (1..=count).filter_map(|s| u32_of(m, s)).collect();
+        let p = match kind {
+            PdoKind::Rpdo => &mut self.rpdo[n],
+            PdoKind::Tpdo => &mut self.tpdo[n],
+        };
+        p.cob_id = u32_of(c, 1).unwrap_or(p.cob_id);
+        p.transmission = u8_of(c, 2).unwrap_or(p.transmission);
+        p.inhibit_100us = u16_of(c, 3).unwrap_or(p.inhibit_100us);
+        p.event_timer_ms = u16_of(c, 5).unwrap_or(p.event_timer_ms);
+        p.sync_start = u8_of(c, 6).unwrap_or(p.sync_start);
+        p.mapping = mapping;
+        Some((kind, n as u8 + 1))
+    }
+}
