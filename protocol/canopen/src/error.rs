@@ -124,9 +124,9 @@ pub enum Error {
     /// A PDO transmission type that is reserved (241..=251).
     #[error("PDO transmission type {0} is reserved, allowed 0..=240 and 252..=255")]
     TransmissionType(u8),
-    /// The SDO command specifier is unknown or not one this crate supports (segmented, block).
+    /// The SDO command specifier is unknown or not one this crate supports (block transfers).
     #[error(
-        "SDO {direction} for {index:#06x}:{subindex:#04x}: command byte {command:#04x} is unknown or unsupported (only expedited transfers and aborts are)"
+        "SDO {direction} for {index:#06x}:{subindex:#04x}: command byte {command:#04x} is unknown or unsupported (expedited and segmented transfers and aborts are, block transfers are not)"
     )]
     SdoCommand {
         /// `request` or `response`.

@@ -1,6 +1,6 @@
-//! CANopen for ratebench: a CiA 301 subset (NMT, SYNC, heartbeat, EMCY, PDO, expedited SDO), the
-//! CiA 406 encoder profile, an accelerometer PDO described by configuration, and the CiA 402
-//! drive profile, both the drive side and the master side.
+//! CANopen for ratebench: a CiA 301 subset (NMT, SYNC, heartbeat, EMCY, PDO, expedited and
+//! segmented SDO), the CiA 406 encoder profile, an accelerometer PDO described by
+//! configuration, and the CiA 402 drive profile, both the drive side and the master side.
 //!
 //! The crate does no IO and has no clock: frames go in and out as any
 //! [`embedded_can::Frame`] (SocketCAN, slcan, a replayed log or an in-memory bus), and time,
@@ -16,7 +16,8 @@
 //! - [`heartbeat`]: heartbeat producer and consumer.
 //! - [`emcy`]: emergency messages and error-code descriptions.
 //! - [`pdo`]: PDO COB-IDs, configurable mappings, transmission types.
-//! - [`sdo`]: expedited SDO client and server, abort codes, an [`sdo::ObjectDictionary`].
+//! - [`sdo`]: SDO codecs (expedited and segmented), abort codes, an [`sdo::ObjectDictionary`]
+//!   server.
 //! - [`cia406`]: encoder profile.
 //! - [`accel`]: accelerometer node with a configurable PDO layout.
 //! - [`cia402`]: drive profile, drive-side and master-side state machines.

@@ -357,12 +357,24 @@ fn sdo_known_frames() {
     };
     assert!(!data.size_indicated());
     assert_eq!(data.to_u32(), 0x0403_0201);
-    // segmented upload response is refused with a clear error
+    // a segmented upload response with the size indicated
     assert_eq!(
         SdoResponse::decode(&frame(0x581, &[0x41, 0x08, 0x10, 0, 20, 0, 0, 0])),
+        Ok((
+            node(1),
+            SdoResponse::InitiateUpload {
+                index: 0x1008,
+                subindex: 0,
+                size: Some(20)
+            }
+        ))
+    );
+    // a block upload request is refused with a clear error
+    assert_eq!(
+        SdoRequest::decode(&frame(0x601, &[0xA0, 0x08, 0x10, 0, 20, 0, 0, 0])),
         Err(Error::SdoCommand {
-            direction: "response",
-            command: 0x41,
+            direction: "request",
+            command: 0xA0,
             index: 0x1008,
             subindex: 0
         })
@@ -380,11 +392,35 @@ fn every_sdo_command_byte_is_classified_as_cia_301_says() {
     for cmd in 0..=255u8 {
         let d = [cmd, 0x41, 0x60, 0x00, 1, 2, 3, 4];
         let expedited = cmd & 0b10 != 0 && cmd & 0b1_0000 == 0;
+        let segmented = cmd & 0b1_0010 == 0;
+        let toggle = cmd & 0x10 != 0;
         let req = SdoRequest::decode(&frame(0x605, &d));
         match req {
             Ok((_, SdoRequest::Download { index, .. })) => {
                 assert!(cmd >> 5 == 1 && expedited, "{cmd:#04x}");
                 assert_eq!(index, 0x6041);
+            }
+            Ok((_, SdoRequest::InitiateDownload { index, size, .. })) => {
+                assert!(cmd >> 5 == 1 && segmented, "{cmd:#04x}");
+                assert_eq!(index, 0x6041);
+                assert_eq!(size, (cmd & 1 != 0).then_some(0x0403_0201));
+            }
+            Ok((
+                _,
+                SdoRequest::DownloadSegment {
+                    toggle: t,
+                    last,
+                    data,
+                },
+            )) => {
+                assert_eq!(cmd >> 5, 0, "{cmd:#04x}");
+                assert_eq!((t, last), (toggle, cmd & 1 != 0));
+                let n = usize::from((cmd >> 1) & 7);
+                assert_eq!(data.as_bytes(), &d[1..8 - n]);
+            }
+            Ok((_, SdoRequest::UploadSegment { toggle: t })) => {
+                assert_eq!(cmd & 0xEF, 0x60, "{cmd:#04x}");
+                assert_eq!(t, toggle);
             }
             Ok((_, SdoRequest::Upload { .. })) => assert_eq!(cmd, 0x40),
             Ok((_, SdoRequest::Abort { code, .. })) => {
@@ -397,7 +433,14 @@ fn every_sdo_command_byte_is_classified_as_cia_301_says() {
                 index,
                 subindex,
             }) => {
-                assert!(!(cmd >> 5 == 1 && expedited) && cmd != 0x40 && cmd != 0x80);
+                assert!(
+                    !(cmd >> 5 == 1 && (expedited || segmented))
+                        && cmd >> 5 != 0
+                        && cmd & 0xEF != 0x60
+                        && cmd != 0x40
+                        && cmd != 0x80,
+                    "{cmd:#04x}"
+                );
                 assert_eq!(
                     (direction, command, index, subindex),
                     ("request", cmd, 0x6041, 0)
@@ -409,6 +452,27 @@ fn every_sdo_command_byte_is_classified_as_cia_301_says() {
             Ok((_, SdoResponse::Upload { .. })) => {
                 assert!(cmd >> 5 == 2 && expedited, "{cmd:#04x}")
             }
+            Ok((_, SdoResponse::InitiateUpload { size, .. })) => {
+                assert!(cmd >> 5 == 2 && segmented, "{cmd:#04x}");
+                assert_eq!(size, (cmd & 1 != 0).then_some(0x0403_0201));
+            }
+            Ok((
+                _,
+                SdoResponse::UploadSegment {
+                    toggle: t,
+                    last,
+                    data,
+                },
+            )) => {
+                assert_eq!(cmd >> 5, 0, "{cmd:#04x}");
+                assert_eq!((t, last), (toggle, cmd & 1 != 0));
+                let n = usize::from((cmd >> 1) & 7);
+                assert_eq!(data.as_bytes(), &d[1..8 - n]);
+            }
+            Ok((_, SdoResponse::DownloadSegment { toggle: t })) => {
+                assert_eq!(cmd & 0xEF, 0x20, "{cmd:#04x}");
+                assert_eq!(t, toggle);
+            }
             Ok((_, SdoResponse::Download { .. })) => assert_eq!(cmd, 0x60),
             Ok((_, SdoResponse::Abort { code, .. })) => {
                 assert_eq!(cmd, 0x80);
@@ -417,7 +481,14 @@ fn every_sdo_command_byte_is_classified_as_cia_301_says() {
             Err(Error::SdoCommand {
                 direction, command, ..
             }) => {
-                assert!(!(cmd >> 5 == 2 && expedited) && cmd != 0x60 && cmd != 0x80);
+                assert!(
+                    !(cmd >> 5 == 2 && (expedited || segmented))
+                        && cmd >> 5 != 0
+                        && cmd & 0xEF != 0x20
+                        && cmd != 0x60
+                        && cmd != 0x80,
+                    "{cmd:#04x}"
+                );
                 assert_eq!((direction, command), ("response", cmd));
             }
             other => panic!("{cmd:#04x}: {other:?}"),
@@ -485,8 +556,9 @@ fn sdo_client_against_server() {
     let ms = Duration::from_millis;
     let mut od = sample_od();
     let up = |i, s| SdoTransaction::upload(node(5), i, s, ms(0), ms(100));
-    let down =
-        |i, s, v: Value| SdoTransaction::download(node(5), i, s, v.to_expedited(), ms(0), ms(100));
+    let down = |i, s, v: Value| {
+        SdoTransaction::download(node(5), i, s, v.to_expedited().unwrap(), ms(0), ms(100))
+    };
     // read
     let SdoOutcome::Uploaded(d) = transact(&mut od, &up(0x6041, 0)).unwrap() else {
         panic!("not an upload")
@@ -582,8 +654,8 @@ fn sdo_abort_paths() {
     // failed writes changed nothing
     assert_eq!(od.get(0x6071, 0), Some(Value::I16(0)));
     assert_eq!(od.get(0x6060, 0), Some(Value::I8(0)));
-    // a segmented download request is answered with "invalid command"
-    let seg = frame(0x605, &[0x21, 0x40, 0x60, 0, 8, 0, 0, 0]);
+    // a block download request is answered with "invalid command"
+    let seg = frame(0x605, &[0xC2, 0x40, 0x60, 0, 8, 0, 0, 0]);
     let reply = od.serve(node(5), &seg).unwrap().unwrap().reply;
     assert_eq!(
         SdoResponse::decode(&reply).unwrap().1,
