@@ -80,6 +80,7 @@
 mod bench;
 pub mod config;
 mod drive;
+pub mod eds;
 mod error;
 mod faults;
 mod imu;

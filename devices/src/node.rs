@@ -8,7 +8,9 @@
 //! cyclic timers, consumer heartbeat, RPDO deadline) is the task's monotonic clock since the
 //! node booted.
 //!
-//! Objects every node has (CiA 301): 0x1000 device type, 0x1001 error register, 0x1005 COB-ID
+//! Objects every node has (CiA 301): 0x1000 device type, 0x1001 error register, 0x1008 device
+//! name, 0x1009 hardware version, 0x100A software version (VISIBLE_STRING, uploaded segmented
+//! when longer than 4 bytes), 0x1005 COB-ID
 //! SYNC, 0x1006 communication cycle period (µs, stored), 0x1014 COB-ID EMCY, 0x1016 consumer
 //! heartbeat time (4 entries), 0x1017 producer heartbeat time, 0x1018 identity (vendor-ID,
 //! product code, revision, serial number), 0x1400–0x1403 / 0x1600–0x1603 RPDO and
@@ -430,11 +432,13 @@ impl EncoderRole {
         let _ = od.set(OPERATING_STATUS, 0, Value::U16(self.operating));
     }
 
-    fn check_write(&self, index: u16, value: Value) -> Result<(), AbortCode> {
+    fn check_write(&self, index: u16, value: &Value) -> Result<(), AbortCode> {
         match index {
-            cia406::TOTAL_MEASURING_RANGE if value.as_i64() == 1 => Err(AbortCode::ValueTooLow),
+            cia406::TOTAL_MEASURING_RANGE if value.as_i64() == Some(1) => {
+                Err(AbortCode::ValueTooLow)
+            }
             PRESET_VALUE => {
-                let v = value.as_i64();
+                let v = value.as_i64().unwrap_or(0);
                 let raw = v.rem_euclid(1 << 32);
                 if raw >= self.range() {
                     Err(AbortCode::ValueTooHigh)
@@ -459,7 +463,7 @@ impl EncoderRole {
             }
             (OPERATING_PARAMETERS, Some(Value::U16(v))) => self.operating = v,
             (PRESET_VALUE, Some(v)) => {
-                let preset = v.as_i64().rem_euclid(1 << 32);
+                let preset = v.as_i64().unwrap_or(0).rem_euclid(1 << 32);
                 let counted = Self::counted(
                     &self.config,
                     self.operating & CODE_SEQUENCE_BIT != 0,
@@ -877,6 +881,24 @@ impl Node {
         .insert(0x1014, 0, Value::U32(0x80 + id), Access::ReadWrite)
         .insert(0x1016, 0, Value::U8(CONSUMER_ENTRIES), Access::Const)
         .insert(0x1017, 0, Value::U16(self.heartbeat_ms), Access::ReadWrite)
+        .insert(
+            0x1008,
+            0,
+            Value::VisibleString(self.identity.device_name.clone()),
+            Access::Const,
+        )
+        .insert(
+            0x1009,
+            0,
+            Value::VisibleString(self.identity.hardware_version.clone()),
+            Access::Const,
+        )
+        .insert(
+            0x100A,
+            0,
+            Value::VisibleString(self.identity.software_version.clone()),
+            Access::Const,
+        )
         .insert(0x1018, 0, Value::U8(4), Access::Const)
         .insert(
             0x1018,
@@ -1076,9 +1098,9 @@ impl Node {
     }
 
     /// The node's own checks of a write, before the dictionary stores it.
-    fn check_write(&self, index: u16, sub: u8, v: Value) -> Result<(), AbortCode> {
+    fn check_write(&self, index: u16, sub: u8, v: &Value) -> Result<(), AbortCode> {
         self.pdos.check_write(&self.od, index, sub, v)?;
-        let raw = v.as_i64() as u32;
+        let raw = v.as_i64().unwrap_or(0) as u32;
         match (index, sub) {
             // A consumer, not a SYNC producer; 11-bit only.
             (0x1005, 0) if raw & 0xE000_0000 != 0 || raw & 0x1FFF_F800 != 0 => {
@@ -1135,7 +1157,7 @@ impl Node {
                 data.as_bytes().get(..cur.len())
             };
             if let Some(v) = bytes.and_then(|b| cur.same_type_from(b))
-                && let Err(code) = self.check_write(index, subindex, v)
+                && let Err(code) = self.check_write(index, subindex, &v)
             {
                 let abort = SdoResponse::Abort {
                     index,
@@ -1342,6 +1364,18 @@ impl Node {
         if let Role::Drive(d) = &mut self.role {
             d.power(on);
         }
+    }
+
+    /// Power on and boot, without a bus (to describe the node).
+    pub(crate) fn power_on_boot(&mut self) {
+        self.power(true);
+        self.boot(true);
+        self.out.clear();
+    }
+
+    /// The dictionary and the mappable objects.
+    pub(crate) fn dictionary(&self) -> (ObjectDictionary, Vec<Mappable>) {
+        (self.od.clone(), self.pdos.mappable().to_vec())
     }
 
     fn tick(&self) -> Duration {

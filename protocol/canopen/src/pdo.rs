@@ -699,13 +699,16 @@ impl PdoSet {
         od: &ObjectDictionary,
         index: u16,
         subindex: u8,
-        value: Value,
+        value: &Value,
     ) -> Result<(), AbortCode> {
         let Some((kind, n, is_map)) = Self::locate(index) else {
             return Ok(());
         };
         let p = self.params(kind, n);
-        let v = value.as_i64();
+        // Every PDO object is an integer; another type is the dictionary's to refuse.
+        let Some(v) = value.as_i64() else {
+            return Ok(());
+        };
         if is_map {
             if p.is_valid() {
                 return Err(AbortCode::UnsupportedAccess);

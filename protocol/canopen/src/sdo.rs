@@ -1145,6 +1145,14 @@ impl ObjectDictionary {
         Ok(v)
     }
 
+    /// Every object in index/sub-index order, with its value and access (to describe the
+    /// dictionary, e.g. in an EDS file).
+    pub fn objects(&self) -> impl Iterator<Item = (u16, u8, &Value, Access)> + '_ {
+        self.entries
+            .iter()
+            .map(|((i, s), e)| (*i, *s, &e.value, e.access))
+    }
+
     /// Whether a segmented transfer is in progress (for tests and diagnostics).
     pub fn transfer_in_progress(&self) -> bool {
         self.transfer.is_some()
