@@ -730,3 +730,180 @@ async fn nmt_reset_node_boots_again_with_the_profiles_parameters() {
     assert_eq!(bench.faults().drive.as_ref().unwrap().counts().reboots, 0);
     bench.shutdown().await;
 }
+
+/// The master's heartbeat (node 127, operational).
+fn master_heartbeat() -> CanFrame {
+    common::frame(0x77F, &[0x05])
+}
+
+/// The drive watches node 127's heartbeat within 300 ms (0x1016) and takes `option` (0x6007)
+/// when it stops. Runs the table up at 100 per mille with heartbeats every 100 ms, then the
+/// master dies (no heartbeat, SYNC or RPDO): returns the time from its last heartbeat to the
+/// drive leaving operation enabled, the state it went to, the rate then, and what the master's
+/// port heard meanwhile.
+async fn master_dies(option: i16) -> (VirtualBench, Master, Duration, DriveState, f64) {
+    let (bench, mut m) = start().await;
+    sdo_write(&mut m, 1, 0x1016, 1, &0x007F_012Cu32.to_le_bytes())
+        .await
+        .unwrap();
+    sdo_write(&mut m, 1, 0x6007, 0, &option.to_le_bytes())
+        .await
+        .unwrap();
+    assert_eq!(sdo_read(&mut m, 1, 0x1016, 1).await.unwrap(), 0x007F_012C);
+    m.send(0x77F, &[0x05]).await;
+    start_and_enable_with_100_permille(&bench, &mut m).await;
+    // 1 s at 100 per mille, SYNC every 5 ms, heartbeat every 100 ms.
+    m.syncs(200, Duration::from_millis(5), Duration::ZERO, |k| {
+        let mut v = vec![rpdo1(cw::ENABLE_OPERATION, 100)];
+        if k % 20 == 0 {
+            v.push(master_heartbeat());
+        }
+        v
+    })
+    .await;
+    m.send(0x77F, &[0x05]).await;
+    let last = tokio::time::Instant::now();
+    let omega = bench.true_state().omega_rad_s;
+    assert!(omega > 0.1, "the table turns: {omega} rad/s");
+    assert_eq!(
+        bench.true_state().drive_state,
+        Some(DriveState::OperationEnabled)
+    );
+    let s = bench
+        .wait_until(Duration::from_secs(2), |s| {
+            s.drive_state != Some(DriveState::OperationEnabled)
+        })
+        .await
+        .expect("the drive leaves operation enabled");
+    let after = last.elapsed();
+    (bench, m, after, s.drive_state.unwrap(), s.omega_rad_s)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_master_heartbeat_lost_the_drive_quick_stops_within_the_consumer_time() {
+    let (bench, mut m, after, state, omega) = master_dies(3).await;
+    println!("option 3: left operation enabled {after:?} after the last heartbeat, {omega} rad/s");
+    assert!(
+        after >= Duration::from_millis(280) && after <= Duration::from_millis(340),
+        "0x1016 is 300 ms: {after:?}"
+    );
+    assert_eq!(state, DriveState::QuickStopActive);
+    // The drive's own quick stop brings the table to rest, with no master on the bus.
+    let t0 = tokio::time::Instant::now();
+    let s = bench
+        .wait_until(Duration::from_secs(3), |s| s.omega_rad_s.abs() <= 0.005)
+        .await
+        .expect("the table comes to rest");
+    println!("at rest {:?} later", t0.elapsed());
+    let s2 = bench
+        .wait_until(Duration::from_secs(1), |s| {
+            s.drive_state == Some(DriveState::SwitchOnDisabled)
+        })
+        .await
+        .expect("quick stop done: switch on disabled");
+    assert_eq!(s2.commanded_torque_nm, 0.0);
+    assert!(s.omega_rad_s.abs() <= 0.005);
+    let heard: Vec<CanFrame> = m
+        .collect(Duration::from_millis(50))
+        .await
+        .into_iter()
+        .map(|(f, _)| f)
+        .collect();
+    let emcy: Vec<Emcy> = heard
+        .iter()
+        .filter(|f| id_of(f) == 0x081)
+        .map(|f| Emcy::decode(f).unwrap())
+        .collect();
+    assert_eq!(
+        emcy.iter()
+            .map(|e| (e.error_code, e.error_register))
+            .collect::<Vec<_>>(),
+        [(0x8130, 0x11)]
+    );
+    // The heartbeat back: EMCY 0000, the error register clear.
+    m.send(0x77F, &[0x05]).await;
+    let f = m
+        .wait_for(Duration::from_secs(1), |f| id_of(f) == 0x081)
+        .await
+        .expect("EMCY reset");
+    let e = Emcy::decode(&f).unwrap();
+    assert_eq!((e.error_code, e.error_register), (0, 0));
+    bench.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_master_heartbeat_lost_the_drive_faults_or_disables_as_0x6007_says() {
+    for (option, expected) in [(1, DriveState::Fault), (2, DriveState::SwitchOnDisabled)] {
+        let (bench, mut m, after, state, omega) = master_dies(option).await;
+        println!("option {option}: {state:?} {after:?} after the last heartbeat, {omega} rad/s");
+        assert!(
+            after >= Duration::from_millis(280) && after <= Duration::from_millis(340),
+            "option {option}: {after:?}"
+        );
+        // Fault: through fault reaction active to fault.
+        let s = bench
+            .wait_until(Duration::from_secs(1), |s| s.drive_state == Some(expected))
+            .await
+            .unwrap_or_else(|| panic!("option {option}: {expected:?}"));
+        assert_eq!(s.commanded_torque_nm, 0.0);
+        // No torque: the table coasts down on its friction.
+        let later = bench
+            .wait_until(Duration::from_secs(3), |s| s.omega_rad_s < omega - 0.05)
+            .await
+            .unwrap_or_else(|| panic!("option {option}: the table decelerates"));
+        assert_eq!(later.commanded_torque_nm, 0.0);
+        if option == 1 {
+            assert_eq!(sdo_read(&mut m, 1, 0x603F, 0).await.unwrap(), 0x8130);
+            assert_eq!(sdo_read(&mut m, 1, 0x1001, 0).await.unwrap(), 0x11);
+        }
+        bench.shutdown().await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rpdos_that_stop_past_their_deadline_quick_stop_the_drive() {
+    let (bench, mut m) = start().await;
+    sdo_write(&mut m, 1, 0x1400, 5, &50u16.to_le_bytes())
+        .await
+        .unwrap();
+    sdo_write(&mut m, 1, 0x6007, 0, &3i16.to_le_bytes())
+        .await
+        .unwrap();
+    start_and_enable_with_100_permille(&bench, &mut m).await;
+    m.syncs(100, Duration::from_millis(5), Duration::ZERO, |_| {
+        vec![rpdo1(cw::ENABLE_OPERATION, 100)]
+    })
+    .await;
+    let last = tokio::time::Instant::now();
+    // SYNCs go on; the RPDOs stop.
+    let frames = m
+        .syncs(30, Duration::from_millis(5), Duration::ZERO, |_| vec![])
+        .await;
+    let s = bench.true_state();
+    assert_ne!(s.drive_state, Some(DriveState::OperationEnabled));
+    let emcy: Vec<Emcy> = frames
+        .iter()
+        .filter(|f| id_of(f) == 0x081)
+        .map(|f| Emcy::decode(f).unwrap())
+        .collect();
+    assert_eq!(emcy.len(), 1, "{emcy:?}");
+    assert_eq!(emcy[0].error_code, 0x8250);
+    // When it stopped: the first TPDO1 without operation enabled, 5 ms apart.
+    let m1 = PdoMapping::from_raw(&cia402::DEFAULT_TPDO1).unwrap();
+    let first = frames
+        .iter()
+        .filter(|f| id_of(f) == 0x181)
+        .position(|f| {
+            let mut fb = DriveFeedback::default();
+            fb.apply(&m1, &m1.unpack(f).unwrap());
+            DriveState::from_statusword(fb.statusword).unwrap() != DriveState::OperationEnabled
+        })
+        .expect("a TPDO1 out of operation enabled");
+    let at_ms = first * 5;
+    println!(
+        "quick stop {at_ms} ms (+-5) after the last RPDO; {:?} since",
+        last.elapsed()
+    );
+    assert!((40..=80).contains(&at_ms), "deadline 50 ms: {at_ms} ms");
+    bench.shutdown().await;
+}
