@@ -226,9 +226,20 @@ impl VirtualBench {
                 .as_ref()
                 .map(|g| g.unit().to_rad_per_s())
                 .unwrap_or(1.0);
+            let sigma =
+                |m: Option<&ratebench_core::config::SensorModel>| match m.and_then(|m| m.sigma) {
+                    Some(ratebench_core::config::Sigma::Fixed(s)) => s,
+                    _ => 0.0,
+                };
+            let noise = crate::imu::Noise {
+                gyro_rad_s: sigma(config.bench.channels.gyro.as_ref()) * gyro_to_rad_s,
+                accel_g: sigma(config.bench.channels.tangential.as_ref()),
+                sample_rate_hz: config.bench.sample_rate_hz,
+            };
             let t = crate::imu::spawn(
                 imu.clone(),
                 gyro_to_rad_s,
+                noise,
                 StableLink::new(link_dir.join("kvh")),
                 faults.clone(),
                 state_rx.clone(),

@@ -1,6 +1,18 @@
 //! The virtual KVH 1775 IMU: frames from the simulated gyro (and accelerometers) on a pty,
 //! paced by the IMU's own clock on a dedicated thread.
 //!
+//! Its two modes (see [`ratebench_kvh::command`]): in normal mode it sends binary frames and
+//! listens for `=CONFIG,1` and `?BIT` (the BIT message follows the next frame; other input is
+//! ignored); in configuration mode the binary output stops and it answers `=CONFIG,0|1`,
+//! `?CONFIG`, `?BIT`, `=DR`/`?DR` (the new rate takes effect when it returns to normal mode),
+//! `=BAUD`/`?BAUD` (stored; a pty has no line rate), `?TEMP`, and `INVALID,<line>` to anything
+//! else. The rate at start is the profile's `rate_hz`.
+//!
+//! The X and Y gyros (and the accelerometers not taken from the bench's channels: X/Y when the
+//! IMU is on the axis, Z always) carry white noise of the bench's gyro and tangential
+//! accelerometer channels (their `sigma` per bench sample, scaled to the IMU's rate), around 0
+//! (gyros) and (0, 0, 1 g).
+//!
 //! Frame `k` (k = 1, 2, …) is due `k / rate_hz` after start (absolute deadlines, so lateness does
 //! not accumulate). If the thread falls more than half a second behind (a stopped process), it
 //! skips to the present; the skipped frames' sequence numbers are not sent, so a decoder counts
@@ -20,8 +32,10 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use rand::Rng;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use ratebench_kvh::command::{BitMessage, Command, CommandError, Reply};
 use ratebench_kvh::{Frame, HEADER_A, Sequence, Status};
 use tokio::sync::watch;
 
@@ -36,26 +50,88 @@ const MAX_SLEEP: Duration = Duration::from_millis(20);
 /// How far behind the thread may fall before it skips to the present.
 const MAX_LAG: Duration = Duration::from_millis(500);
 
+/// White noise of the axes the bench does not simulate, per bench sample.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub(crate) struct Noise {
+    /// Gyro X/Y, rad/s.
+    pub(crate) gyro_rad_s: f64,
+    /// Accelerometers, g.
+    pub(crate) accel_g: f64,
+    /// The bench's sample rate, Hz (the sigmas are per sample at this rate).
+    pub(crate) sample_rate_hz: f64,
+}
+
+/// A standard normal draw (Box–Muller).
+fn gauss(rng: &mut ChaCha8Rng) -> f64 {
+    let u1: f64 = rng.random::<f64>().max(f64::MIN_POSITIVE);
+    let u2: f64 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
 /// The values of one frame from the bench's state.
 pub(crate) struct FrameMaker {
     config: ImuConfig,
     /// rad/s per unit of the bench's gyro channel.
     gyro_to_rad_s: f64,
     period_s: f64,
+    noise: Noise,
 }
 
 impl FrameMaker {
+    #[cfg(test)]
     pub(crate) fn new(config: ImuConfig, gyro_to_rad_s: f64) -> Self {
+        Self::with_noise(config, gyro_to_rad_s, Noise::default())
+    }
+
+    pub(crate) fn with_noise(config: ImuConfig, gyro_to_rad_s: f64, noise: Noise) -> Self {
         let period_s = 1.0 / config.rate_hz;
         FrameMaker {
             config,
             gyro_to_rad_s,
             period_s,
+            noise,
         }
     }
 
-    /// Frame number `k` from the latest state.
+    /// The same IMU at another data rate.
+    fn at_rate(&self, rate_hz: f64) -> Self {
+        let mut c = self.config.clone();
+        c.rate_hz = rate_hz;
+        Self::with_noise(c, self.gyro_to_rad_s, self.noise)
+    }
+
+    /// Frame number `k` from the latest state, without noise, its time stamp `k` periods.
+    #[cfg(test)]
     pub(crate) fn frame(&self, k: u64, state: &TrueState) -> Frame {
+        self.frame_at(k, k as f64 * self.period_s, state, None)
+    }
+
+    /// Frame number `k` at device time `t_s` from the latest state, with noise drawn from `rng`.
+    pub(crate) fn frame_at(
+        &self,
+        k: u64,
+        t_s: f64,
+        state: &TrueState,
+        mut rng: Option<&mut ChaCha8Rng>,
+    ) -> Frame {
+        // Averaging over the frame period: the per-sample sigma shrinks with the samples in it.
+        let per_frame = (self.noise.sample_rate_hz * self.period_s).max(1.0).sqrt();
+        let mut draw = |sigma: f64| match rng.as_deref_mut() {
+            Some(r) if sigma > 0.0 => gauss(r) * sigma / per_frame,
+            _ => 0.0,
+        };
+        let unit = self.config.gyro_angle_unit.per_rad()
+            * match self.config.gyro_output {
+                GyroOutput::Rate => 1.0,
+                GyroOutput::DeltaAngle => self.period_s,
+            };
+        let gx = draw(self.noise.gyro_rad_s) * unit;
+        let gy = draw(self.noise.gyro_rad_s) * unit;
+        let (ax, ay, az) = (
+            draw(self.noise.accel_g),
+            draw(self.noise.accel_g),
+            1.0 + draw(self.noise.accel_g),
+        );
         let mut status = Status::NORMAL;
         let gyro_z = match state.sample.gyro {
             Some(g) => {
@@ -81,18 +157,18 @@ impl FrameMaker {
             [
                 axis(state.sample.accel_tangential, ratebench_kvh::Axis::X),
                 axis(state.sample.accel_centripetal, ratebench_kvh::Axis::Y),
-                1.0,
+                az as f32,
             ]
         } else {
-            [0.0, 0.0, 1.0]
+            [ax as f32, ay as f32, az as f32]
         };
         let timestamp_us = match self.config.format {
             KvhFormat::A => None,
             // The device clock in µs, wrapping at 2^32 as the IMU's counter does.
-            KvhFormat::B => Some((k as f64 * self.period_s * 1e6).round() as u64 as u32),
+            KvhFormat::B => Some((t_s * 1e6).round() as u64 as u32),
         };
         Frame {
-            gyro: [0.0, 0.0, gyro_z as f32],
+            gyro: [gx as f32, gy as f32, gyro_z as f32],
             accel,
             status,
             sequence: Sequence::wrapping(k),
@@ -110,9 +186,12 @@ pub(crate) struct ImuTask {
 }
 
 /// Creates the pty, points the stable link at it, and starts the IMU's thread.
+// Private: the IMU's parts.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn spawn(
     config: ImuConfig,
     gyro_to_rad_s: f64,
+    noise: Noise,
     link: StableLink,
     faults: FaultHandle,
     state: watch::Receiver<TrueState>,
@@ -128,7 +207,7 @@ pub(crate) fn spawn(
     })?;
     let path = link.path().to_path_buf();
     let peer = Arc::new(Mutex::new(None));
-    let maker = FrameMaker::new(config.clone(), gyro_to_rad_s);
+    let maker = FrameMaker::with_noise(config.clone(), gyro_to_rad_s, noise);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     rng.set_stream(crate::stream::IMU);
     let peer2 = peer.clone();
@@ -143,10 +222,123 @@ pub(crate) fn spawn(
     })
 }
 
+/// The IMU's command side: its mode, the settings commands change, and the bytes of a line
+/// being received.
+struct Console {
+    config_mode: bool,
+    rate_hz: f64,
+    baud: u32,
+    temperature: i16,
+    line: Vec<u8>,
+    /// A `?BIT` in normal mode: the BIT message follows the next frame.
+    bit_due: bool,
+    /// The data rate changed: the frame maker takes it when output resumes.
+    rate_changed: bool,
+}
+
+impl Console {
+    fn new(config: &ImuConfig) -> Self {
+        Console {
+            config_mode: false,
+            rate_hz: config.rate_hz,
+            baud: 921_600,
+            temperature: config.temperature,
+            line: Vec::new(),
+            bit_due: false,
+            rate_changed: false,
+        }
+    }
+
+    /// Bytes received: the replies to every complete line, appended to `out`.
+    fn input(&mut self, bytes: &[u8], out: &mut Vec<u8>) {
+        for &b in bytes {
+            if b == b'\r' || b == b'\n' {
+                if !self.line.is_empty() {
+                    let line = String::from_utf8_lossy(&self.line).into_owned();
+                    self.line.clear();
+                    self.command(&line, out);
+                }
+            } else if self.line.len() < 256 {
+                self.line.push(b);
+            }
+        }
+    }
+
+    fn command(&mut self, line: &str, out: &mut Vec<u8>) {
+        let reply = |r: Reply, out: &mut Vec<u8>| out.extend_from_slice(r.line().as_bytes());
+        let cmd = match Command::parse(line) {
+            Ok(c) => c,
+            // Normal mode ignores what it does not act on.
+            Err(_) if !self.config_mode => return,
+            Err(CommandError::Unknown(_)) | Err(CommandError::BadParameter { .. }) => {
+                reply(Reply::Invalid(line.trim().to_string()), out);
+                return;
+            }
+        };
+        if !self.config_mode {
+            match cmd {
+                Command::Config(true) => {
+                    self.config_mode = true;
+                    reply(Reply::Config(true), out);
+                }
+                Command::Bit => self.bit_due = true,
+                _ => {}
+            }
+            return;
+        }
+        match cmd {
+            Command::Config(on) => {
+                self.config_mode = on;
+                reply(Reply::Config(on), out);
+            }
+            Command::QueryConfig => reply(Reply::Config(true), out),
+            Command::Bit => out.extend_from_slice(&BitMessage::ALL_PASSED.encode()),
+            Command::SetDataRate(r) => {
+                self.rate_hz = f64::from(r);
+                self.rate_changed = true;
+                reply(Reply::DataRate(r), out);
+            }
+            Command::QueryDataRate => reply(Reply::DataRate(self.rate_hz.round() as u16), out),
+            Command::SetBaud(b) => {
+                self.baud = b;
+                reply(Reply::Baud(b), out);
+            }
+            Command::QueryBaud => reply(Reply::Baud(self.baud), out),
+            Command::QueryTemp => reply(Reply::Temp(f32::from(self.temperature)), out),
+        }
+    }
+}
+
+/// Writes `buf` to the pty; a full pty (a client that does not read) is discarded and counted.
+fn write_out(p: &crate::pty::Pty, buf: &[u8], faults: &FaultHandle, logged: &mut bool) {
+    if buf.is_empty() {
+        return;
+    }
+    match (&p.master).write(buf) {
+        Ok(n) if n == buf.len() => {}
+        Ok(_) => {
+            // Part of it fit: the client does not read and the pty is full.
+            discard_pending(&p.master);
+            faults.count(|c| c.overruns += 1);
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+            // The client does not read: discard what the pty holds, as a UART overruns.
+            discard_pending(&p.master);
+            faults.count(|c| c.overruns += 1);
+        }
+        Err(e) => {
+            if !*logged {
+                tracing::warn!(device = "imu", "writing to the pty: {e}");
+                *logged = true;
+            }
+        }
+    }
+}
+
 // Private: the thread's state, moved in once.
 #[allow(clippy::too_many_arguments)]
 fn run(
-    maker: FrameMaker,
+    mut maker: FrameMaker,
     pty: crate::pty::Pty,
     link: StableLink,
     faults: FaultHandle,
@@ -155,13 +347,19 @@ fn run(
     mut rng: ChaCha8Rng,
     peer: Arc<Mutex<Option<String>>>,
 ) {
-    let period = Duration::from_secs_f64(maker.period_s);
+    let mut period = Duration::from_secs_f64(maker.period_s);
+    let mut noise_rng = rng.clone();
+    noise_rng.set_stream(crate::stream::IMU + 1000);
     let mut pty = Some(pty);
     let mut back_at: Option<Instant> = None;
     let start = Instant::now();
     let mut k: u64 = 0;
+    let mut device_t = 0.0f64;
     let mut next = start + period;
     let mut buf = Vec::with_capacity(128);
+    let mut replies = Vec::with_capacity(128);
+    let mut input = [0u8; 256];
+    let mut console = Console::new(&maker.config);
     let mut last_baud_check = start;
     let mut write_error_logged = false;
     while !stop.load(Ordering::Relaxed) {
@@ -180,6 +378,8 @@ fn run(
                     pty = Some(p);
                     back_at = None;
                     faults.set_vanished(false);
+                    // Power-on: normal mode at the configured rate.
+                    console = Console::new(&maker.config);
                 }
                 Err(e) => {
                     tracing::warn!(device = "imu", "cannot re-create the pty: {e}; retrying");
@@ -187,24 +387,50 @@ fn run(
                 }
             }
         }
+        // Commands: what the client wrote (nothing, or an error without a client, is no input).
+        if let Some(p) = pty.as_ref() {
+            replies.clear();
+            while let Ok(n) = std::io::Read::read(&mut &p.master, &mut input) {
+                if n == 0 {
+                    break;
+                }
+                console.input(&input[..n], &mut replies);
+            }
+            let was_config = console.config_mode;
+            write_out(p, &replies, &faults, &mut write_error_logged);
+            if console.rate_changed && !console.config_mode {
+                console.rate_changed = false;
+                maker = maker.at_rate(console.rate_hz);
+                period = Duration::from_secs_f64(maker.period_s);
+                next = now + period;
+            }
+            if was_config {
+                // No binary output: the schedule starts again when the mode ends.
+                next = now + period;
+                std::thread::sleep(Duration::from_millis(2));
+                continue;
+            }
+        }
         if now < next {
-            std::thread::sleep((next - now).min(MAX_SLEEP));
+            std::thread::sleep((next - now).min(MAX_SLEEP).min(Duration::from_millis(5)));
             continue;
         }
         if now > next + MAX_LAG {
             // Skip to the present; the frames not sent show as a sequence gap.
             let behind = ((now - next).as_secs_f64() / maker.period_s) as u64;
             k += behind;
+            device_t += behind as f64 * maker.period_s;
             next += period * behind as u32;
             faults.count(|c| c.overruns += behind);
         }
         k += 1;
+        device_t += maker.period_s;
         next += period;
         let Some(p) = pty.as_ref() else {
             faults.count(|c| c.vanished += 1);
             continue;
         };
-        let frame = maker.frame(k, &state.borrow());
+        let frame = maker.frame_at(k, device_t, &state.borrow(), Some(&mut noise_rng));
         buf.clear();
         match faults.fate(&mut rng) {
             Fate::Drop | Fate::Stalled => continue,
@@ -225,25 +451,10 @@ fn run(
                 }
             }
         }
-        match (&p.master).write(&buf) {
-            Ok(n) if n == buf.len() => {}
-            Ok(_) => {
-                // Part of it fit: the client does not read and the pty is full.
-                discard_pending(&p.master);
-                faults.count(|c| c.overruns += 1);
-            }
-            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                // The client does not read: discard what the pty holds, as a UART overruns.
-                discard_pending(&p.master);
-                faults.count(|c| c.overruns += 1);
-            }
-            Err(e) => {
-                if !write_error_logged {
-                    tracing::warn!(device = "imu", "writing to the pty: {e}");
-                    write_error_logged = true;
-                }
-            }
+        if std::mem::take(&mut console.bit_due) {
+            buf.extend_from_slice(&BitMessage::ALL_PASSED.encode());
         }
+        write_out(p, &buf, &faults, &mut write_error_logged);
         if now.duration_since(last_baud_check) > Duration::from_millis(500) {
             last_baud_check = now;
             *peer.lock().unwrap_or_else(|e| e.into_inner()) = peer_baud(&p.master);

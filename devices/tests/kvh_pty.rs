@@ -138,8 +138,22 @@ async fn kvh_frames_decode_over_a_pty_and_each_fault_shows_in_the_decoder() {
     let f = reader.with(|s| s.last).unwrap();
     assert_eq!(f.format(), Format::B);
     assert_eq!(f.status, Status::NORMAL);
-    assert_eq!(f.accel, [0.0, 0.0, 1.0]);
-    let deg_h = f64::from(f.gyro[2]) / (std::f64::consts::PI / 180.0 / 3600.0);
+    // Accelerometers at (0, 0, 1 g) and gyros X/Y at 0, with the bench's white noise (3e-5 g
+    // and 0.5 °/h per 1 kHz sample, /√2 at 500 Hz): not exactly there, within 10 sigma.
+    let deg_h = |v: f32| f64::from(v) / (std::f64::consts::PI / 180.0 / 3600.0);
+    let noisy = |v: f64, sigma: f64| v != 0.0 && v.abs() < 10.0 * sigma;
+    assert!(
+        noisy(f64::from(f.accel[0]), 3e-5) && noisy(f64::from(f.accel[1]), 3e-5),
+        "{:?}",
+        f.accel
+    );
+    assert!(noisy(f64::from(f.accel[2]) - 1.0, 3e-5), "{:?}", f.accel);
+    assert!(
+        noisy(deg_h(f.gyro[0]), 0.5) && noisy(deg_h(f.gyro[1]), 0.5),
+        "{:?}",
+        f.gyro
+    );
+    let deg_h = deg_h(f.gyro[2]);
     assert!((deg_h - 0.2).abs() < 4.0, "gyro Z {deg_h} °/h");
     // Format B's device clock: 500 Hz → 2000 µs per frame, whatever the host's timing.
     let ts = f.timestamp_us.unwrap();

@@ -19,6 +19,14 @@ pub enum Error {
     )]
     ReservedStatusBits(u8),
 
+    /// A text reply that is none of the device's replies.
+    #[error("KVH reply {0:?} is not a reply of the device (CONFIG, DR, BAUD, TEMP, INVALID)")]
+    Reply(String),
+
+    /// A BIT message that is missing, cut short or fails its checksum.
+    #[error("KVH BIT message: {0}")]
+    Bit(String),
+
     /// A sequence number above 127.
     #[error("KVH sequence number {0} is out of range (allowed 0..=127)")]
     SequenceOutOfRange(u8),

@@ -46,6 +46,11 @@
 //! byte on and searches for the next header, so a frame that starts inside a damaged one is
 //! still found. A frame that fails its CRC is never passed on.
 //!
+//! # Commands
+//!
+//! [`command`]: the ASCII commands and replies of the configuration mode (`=CONFIG`, `?BIT`,
+//! `=DR`/`?DR`, `=BAUD`/`?BAUD`, `?TEMP`) and the binary BIT message, both sides.
+//!
 //! # Channels
 //!
 //! [`ChannelMap`] (deserialisable from a config file) maps a frame's fields to ratebench's
@@ -63,6 +68,7 @@
 mod channel;
 #[cfg(feature = "codec")]
 mod codec;
+pub mod command;
 mod decoder;
 mod error;
 mod frame;
