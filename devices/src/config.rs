@@ -29,6 +29,7 @@
 //! transmission = 1              # TPDO1 after every n-th SYNC (1..=240), or 254/255 for the timer
 //! cyclic_timer_ms = 0           # ms, the timer period (0x6200) for transmission 254/255
 //! heartbeat_ms = 100            # ms, producer heartbeat time (0x1017), 0 = none
+//! identity = { serial = 7 }     # 0x1018 / 0x1008-0x100A, every node (see IdentityConfig)
 //!
 //! [can.accelerometer]           # accelerometer node (ratebench-canopen's AccelConfig keys, plus
 //! node = 6                      # transmission, cyclic_timer_ms, heartbeat_ms and faults)
@@ -338,6 +339,7 @@ impl IdentityConfig {
 /// consumer_heartbeat = []           # 0x1016 entries: node-ID << 16 | time ms (e.g. 0x007F012C:
 ///                                   # node 127 within 300 ms); at most 4
 /// heartbeat_ms = 100                # producer heartbeat time, ms (0: none)
+/// identity = { serial = 7 }         # 0x1018 / 0x1008-0x100A (see IdentityConfig)
 /// rpdo1 = [0x60400010, 0x60710010, 0x60600008]   # RPDO1 mapping
 /// rpdo2 = [0x60400010, 0x60FF0020]               # RPDO2 mapping
 /// tpdo1 = [0x60410010, 0x60770010, 0x60610008]   # TPDO1 mapping

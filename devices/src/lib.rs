@@ -13,7 +13,11 @@
 //!   a CiA 402 drive that applies the commanded torque (CST) or closes a velocity loop (CSV),
 //!   only in "operation enabled", and brakes on quick stop. Each node boots (boot-up message,
 //!   pre-operational until NMT start), sends its heartbeat, sends its TPDOs after SYNC (or on a
-//!   cyclic timer), serves its objects over expedited SDO, and sends EMCY on a fault.
+//!   cyclic timer), serves its objects over expedited and segmented SDO (the CiA 301
+//!   communication objects, identity, PDO parameters remappable by CiA 301's procedure, the
+//!   profile's objects), watches the master's heartbeat (0x1016), and sends EMCY on a fault
+//!   and EMCY 0000 when it is gone. The drive stops itself (0x6007) when the master's
+//!   heartbeat or RPDOs stop. [`eds`] writes each node's EDS from its dictionary.
 //! - **Fault injection** on every device ([`FaultHandle`], from the profile and at run time):
 //!   drop frames, damage frames (bad KVH CRC; a CAN frame a byte short; an slcan line that does
 //!   not parse), garbage bytes, stall, vanish and come back (a pty closed and re-created behind

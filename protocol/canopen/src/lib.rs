@@ -15,7 +15,9 @@
 //! - [`sync`]: the SYNC message.
 //! - [`heartbeat`]: heartbeat producer and consumer.
 //! - [`emcy`]: emergency messages and error-code descriptions.
-//! - [`pdo`]: PDO COB-IDs, configurable mappings, transmission types.
+//! - [`pdo`]: PDO COB-IDs, configurable mappings, transmission types, and a node's PDO
+//!   communication and mapping objects with CiA 301's dynamic mapping procedure
+//!   ([`pdo::PdoSet`]).
 //! - [`sdo`]: SDO codecs (expedited and segmented), abort codes, an [`sdo::ObjectDictionary`]
 //!   server.
 //! - [`cia406`]: encoder profile.
