@@ -18,6 +18,9 @@
 //! - [`pdo`]: PDO COB-IDs, configurable mappings, transmission types.
 //! - [`sdo`]: SDO codecs (expedited and segmented), abort codes, an [`sdo::ObjectDictionary`]
 //!   server.
+//! - [`client`]: an SDO client (expedited and segmented, with a timeout).
+//! - [`boot`]: boot-up of nodes by the master (identity check, configuration, read-back).
+//! - [`master`]: the master's own heartbeat producer.
 //! - [`cia406`]: encoder profile.
 //! - [`accel`]: accelerometer node with a configurable PDO layout.
 //! - [`cia402`]: drive profile, drive-side and master-side state machines.
@@ -28,11 +31,14 @@
 #![deny(missing_docs)]
 
 pub mod accel;
+pub mod boot;
 pub mod cia402;
 pub mod cia406;
+pub mod client;
 pub mod emcy;
 mod error;
 pub mod heartbeat;
+pub mod master;
 pub mod nmt;
 pub mod pdo;
 pub mod sdo;

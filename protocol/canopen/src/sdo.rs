@@ -4,7 +4,8 @@
 //! unknown), the codecs report them as an [`Error::SdoCommand`].
 //!
 //! [`SdoRequest`] and [`SdoResponse`] are the frame codecs. [`SdoTransaction`] is a one-frame
-//! expedited client (build the request, match the reply). [`ObjectDictionary`] is the server
+//! expedited client (build the request, match the reply); the full client, with segmented
+//! transfers and timeouts, is [`crate::client::SdoClient`]. [`ObjectDictionary`] is the server
 //! side that virtual nodes use: it serves expedited and segmented transfers of its values,
 //! VISIBLE_STRING, OCTET_STRING and DOMAIN included.
 
