@@ -14,7 +14,44 @@
 //! enable the drive.
 //!
 //! No IO, no clock: the caller passes `now` and every received frame, and sends the frames
-//! returned.
+//! returned:
+//!
+//! ```text
+//! let mut set = BootSet::new(&setups, &master_heartbeat, BootOptions::default(), now)?;
+//! // for every frame received:   send(set.on_frame(&frame, now))
+//! // every few milliseconds:     send(set.poll(now))
+//! // before enabling the drive:  set.all_ready()  (false: log set.errors(), stay disabled)
+//! ```
+//!
+//! A node that sends a boot-up message again, even after its boot-up ended, is booted again
+//! (it lost its configuration), and is not ready until that ends.
+//!
+//! A setup as a TOML table (the keys of [`NodeSetup`] and [`PdoSetup`]):
+//!
+//! ```toml
+//! node_id = 1
+//! configure = true                 # false: only read and compare
+//! heartbeat_producer_ms = 50       # 0x1017
+//! heartbeat_consumer_ms = 250      # 0x1016 sub 1, watching the master (<= 3 periods)
+//! abort_connection = "quick_stop"  # 0x6007: no_action, fault, disable_voltage, quick_stop
+//! sync_period_us = 10000           # 0x1006, only if the node has it
+//! mode = 10                        # 0x6060 (10: cyclic synchronous torque)
+//!
+//! [identity]                       # each key optional
+//! vendor_id = 0x0000_0A1B
+//! product_code = 0x1234
+//!
+//! [[rpdo]]
+//! number = 1
+//! transmission_type = 1            # synchronous, every SYNC
+//! event_timer_ms = 300             # RPDO deadline monitoring
+//! mapping = [0x60400010, 0x60710010]
+//!
+//! [[tpdo]]
+//! number = 1
+//! transmission_type = 1
+//! mapping = [0x60410010, 0x606C0020, 0x60770010]
+//! ```
 
 use crate::client::{SdoClient, SdoError, Step, Transferred};
 use crate::heartbeat::Heartbeat;
@@ -774,6 +811,15 @@ impl BootUp {
                 && hb.node == self.node()
             {
                 self.nmt = Some(hb.state);
+                if hb.state == NmtState::BootUp {
+                    // the node reset after its boot-up ended: whatever it had is gone (or it
+                    // was replaced), so it is not ready until booted again
+                    self.reboots = 0;
+                    self.seen_at = Some(now);
+                    self.finished_at = None;
+                    self.state = NodeState::Configuring;
+                    self.restart(now, &mut out);
+                }
             }
             return out;
         }
@@ -806,16 +852,7 @@ impl BootUp {
                             now,
                         );
                     } else {
-                        if let Some(f) = self.client.cancel(AbortCode::GeneralError) {
-                            out.push(f);
-                        }
-                        self.ops
-                            .retain(|o| *o != Op::Nmt(NmtCommand::EnterPreOperational));
-                        self.pos = 0;
-                        self.tries = 0;
-                        self.differences.clear();
-                        self.skipped.clear();
-                        self.advance(now, &mut out);
+                        self.restart(now, &mut out);
                     }
                 }
                 _ => {}
@@ -826,6 +863,21 @@ impl BootUp {
             self.on_step(step, now, &mut out);
         }
         out
+    }
+
+    /// Starts the boot-up again from its first step (the node sent a boot-up message).
+    fn restart<F: Frame>(&mut self, now: Duration, out: &mut Vec<F>) {
+        if let Some(f) = self.client.cancel(AbortCode::GeneralError) {
+            out.push(f);
+        }
+        // a node that just booted is pre-operational
+        self.ops
+            .retain(|o| *o != Op::Nmt(NmtCommand::EnterPreOperational));
+        self.pos = 0;
+        self.tries = 0;
+        self.differences.clear();
+        self.skipped.clear();
+        self.advance(now, out);
     }
 
     /// Handles the passing of time at `now` (boot-up wait and SDO timeouts); returns the
@@ -951,24 +1003,19 @@ impl BootUp {
                 what,
                 expected,
             }) => {
-                let e = Expect::of(0, 4);
-                let actual = e.read(&bytes).map(|v| v as u32);
-                match (expected, actual) {
-                    (Some(x), Some(a)) if x != a => Err(BootError::Identity {
+                // UNSIGNED32; a shorter answer is zero-extended, a longer one is cut
+                let mut b = [0; 4];
+                let n = bytes.len().min(4);
+                b[..n].copy_from_slice(&bytes[..n]);
+                let actual = u32::from_le_bytes(b);
+                match expected {
+                    Some(x) if x != actual => Err(BootError::Identity {
                         node,
                         index,
                         subindex,
                         what,
                         expected: x,
-                        actual: a,
-                    }),
-                    (Some(x), None) => Err(BootError::Identity {
-                        node,
-                        index,
-                        subindex,
-                        what,
-                        expected: x,
-                        actual: 0,
+                        actual,
                     }),
                     _ => Ok(()),
                 }

@@ -1052,3 +1052,89 @@ fn master_heartbeat_producer() {
     let s: MasterHeartbeatSetup = toml::from_str("node_id = 126\nperiod_ms = 50").unwrap();
     assert_eq!(s.period(), ms(50));
 }
+
+#[test]
+fn a_boot_up_message_after_the_end_boots_the_node_again() {
+    let mut set = BootSet::new(&[setup_without_tpdo2()], &master(), opts(), ms(0)).unwrap();
+    let mut nodes = [TestNode::new(5, 0x1234)];
+    let boot = nodes[0].boot_up();
+    run_boot(&mut set, &mut nodes, &[boot]);
+    assert!(set.all_ready());
+    // the node resets: defaults back, boot-up message
+    nodes[0].od = drive_od(0x1234);
+    nodes[0].nmt = NmtState::PreOperational;
+    let out = set.on_frame(&boot, ms(5000));
+    assert!(!set.all_ready(), "not ready while booted again");
+    assert_eq!(*set.node(node(5)).unwrap().state(), NodeState::Configuring);
+    assert_eq!(out.len(), 1, "the first read goes out at once");
+    let replies: Vec<CanFrame> = out.iter().filter_map(|f| nodes[0].handle(f)).collect();
+    run_boot(&mut set, &mut nodes, &replies);
+    assert!(set.all_ready());
+    assert_eq!(nodes[0].od.get(0x1600, 0), Some(Value::U8(2)));
+    // a failed node gets another chance at its next boot-up message
+    let mut set = BootSet::new(&[setup_without_tpdo2()], &master(), opts(), ms(0)).unwrap();
+    let mut nodes = [TestNode::new(5, 0x9999)];
+    run_boot(&mut set, &mut nodes, &[boot]);
+    assert!(!set.all_ready());
+    nodes[0].od = drive_od(0x1234); // the right drive was fitted
+    run_boot(&mut set, &mut nodes, &[boot]);
+    assert!(set.all_ready());
+}
+
+mod client_properties {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(common::proptest_config(0xC11E_0007))]
+
+        /// Any bytes written through the client come back the same through it, and the
+        /// number of requests is what CiA 301 says: 1 expedited, else 1 + ceil(n / 7).
+        #[test]
+        fn client_round_trip(data in proptest::collection::vec(any::<u8>(), 0..100)) {
+            let mut od = ObjectDictionary::new();
+            od.insert(0x2000, 0, Value::Domain(vec![9]), Access::ReadWrite);
+            let mut c = SdoClient::new(node(5), ms(100));
+            let f = c.start_download(0x2000, 0, &data, ms(0)).unwrap();
+            let (r, sent) = run(&mut c, &mut od, f);
+            prop_assert_eq!(r.unwrap(), Transferred::Downloaded);
+            let expected = if (1..=4).contains(&data.len()) {
+                1
+            } else {
+                1 + data.len().div_ceil(7).max(1)
+            };
+            prop_assert_eq!(sent, expected);
+            let f = c.start_upload(0x2000, 0, ms(0)).unwrap();
+            let (r, _) = run(&mut c, &mut od, f);
+            prop_assert_eq!(r.unwrap(), Transferred::Uploaded(data));
+        }
+
+        /// Whatever the server sends, the client never panics, and every frame it sends is a
+        /// valid SDO request; once it reports an outcome it is idle.
+        #[test]
+        fn client_survives_any_reply(
+            replies in proptest::collection::vec(any::<[u8; 8]>(), 1..20),
+            upload: bool,
+            len in 0usize..20,
+        ) {
+            let mut c = SdoClient::new(node(5), ms(100));
+            let first: CanFrame = if upload {
+                c.start_upload(0x2000, 0, ms(0)).unwrap()
+            } else {
+                c.start_download(0x2000, 0, &vec![7; len], ms(0)).unwrap()
+            };
+            prop_assert!(SdoRequest::decode(&first).is_ok());
+            for d in replies {
+                if let Some(step) = c.on_frame(&frame(0x585, &d), ms(1)) {
+                    if let Some(f) = &step.send {
+                        prop_assert!(SdoRequest::decode(f).is_ok());
+                    }
+                    if step.done.is_some() {
+                        prop_assert!(!c.is_busy());
+                        break;
+                    }
+                }
+            }
+        }
+    }
+}
