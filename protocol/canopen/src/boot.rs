@@ -477,14 +477,15 @@ enum Op {
         value: Expect,
         optional: bool,
     },
+    /// Read a PDO's COB-ID (sub 1) and, if the PDO is valid, write it back with bit 31 set.
+    DisablePdo { index: u16, what: String },
     /// Send an NMT command to the node.
     Nmt(NmtCommand),
 }
 
 /// The write steps a setup asks for, in order.
 fn writes(s: &NodeSetup, master: NodeId) -> Vec<Op> {
-    let mut ops = Vec::new();
-    let mut w = |index, subindex, what: String, value: Expect, optional| {
+    fn w(ops: &mut Vec<Op>, index: u16, subindex: u8, what: String, value: Expect, optional: bool) {
         ops.push(Op::Write {
             index,
             subindex,
@@ -492,9 +493,11 @@ fn writes(s: &NodeSetup, master: NodeId) -> Vec<Op> {
             value,
             optional,
         })
-    };
+    }
+    let mut ops = Vec::new();
     if let Some(t) = s.heartbeat_producer_ms {
         w(
+            &mut ops,
             0x1017,
             0,
             "producer heartbeat time".into(),
@@ -505,6 +508,7 @@ fn writes(s: &NodeSetup, master: NodeId) -> Vec<Op> {
     if let Some(t) = s.heartbeat_consumer_ms {
         let v = u32::from(master.get()) << 16 | u32::from(t);
         w(
+            &mut ops,
             0x1016,
             1,
             format!("consumer heartbeat of node {master}"),
@@ -514,6 +518,7 @@ fn writes(s: &NodeSetup, master: NodeId) -> Vec<Op> {
     }
     if let Some(c) = s.sync_cob_id {
         w(
+            &mut ops,
             0x1005,
             0,
             "COB-ID SYNC".into(),
@@ -523,6 +528,7 @@ fn writes(s: &NodeSetup, master: NodeId) -> Vec<Op> {
     }
     if let Some(p) = s.sync_period_us {
         w(
+            &mut ops,
             0x1006,
             0,
             "communication cycle period".into(),
@@ -547,7 +553,13 @@ fn writes(s: &NodeSetup, master: NodeId) -> Vec<Op> {
                 width: 4,
                 mask: !0x4000_0000,
             };
+            // CiA 301: the COB-ID may not change while the PDO exists; disable the current one
+            ops.push(Op::DisablePdo {
+                index: comm,
+                what: format!("{name} COB-ID"),
+            });
             w(
+                &mut ops,
                 comm,
                 1,
                 format!("{name} COB-ID, disabled"),
@@ -555,6 +567,7 @@ fn writes(s: &NodeSetup, master: NodeId) -> Vec<Op> {
                 false,
             );
             w(
+                &mut ops,
                 comm,
                 2,
                 format!("{name} transmission type"),
@@ -563,6 +576,7 @@ fn writes(s: &NodeSetup, master: NodeId) -> Vec<Op> {
             );
             if let Some(t) = p.inhibit_time_100us {
                 w(
+                    &mut ops,
                     comm,
                     3,
                     format!("{name} inhibit time"),
@@ -572,6 +586,7 @@ fn writes(s: &NodeSetup, master: NodeId) -> Vec<Op> {
             }
             if let Some(t) = p.event_timer_ms {
                 w(
+                    &mut ops,
                     comm,
                     5,
                     format!("{name} event timer"),
@@ -581,6 +596,7 @@ fn writes(s: &NodeSetup, master: NodeId) -> Vec<Op> {
             }
             if let Some(m) = &p.mapping {
                 w(
+                    &mut ops,
                     map,
                     0,
                     format!("{name} mapping count, 0"),
@@ -591,6 +607,7 @@ fn writes(s: &NodeSetup, master: NodeId) -> Vec<Op> {
                     // at most 64 one-bit entries, so the subindex fits
                     let sub = (j + 1) as u8;
                     w(
+                        &mut ops,
                         map,
                         sub,
                         format!("{name} mapping entry {sub}"),
@@ -599,6 +616,7 @@ fn writes(s: &NodeSetup, master: NodeId) -> Vec<Op> {
                     );
                 }
                 w(
+                    &mut ops,
                     map,
                     0,
                     format!("{name} mapping count"),
@@ -608,6 +626,7 @@ fn writes(s: &NodeSetup, master: NodeId) -> Vec<Op> {
             }
             if p.enabled {
                 w(
+                    &mut ops,
                     comm,
                     1,
                     format!("{name} COB-ID, enabled"),
@@ -619,6 +638,7 @@ fn writes(s: &NodeSetup, master: NodeId) -> Vec<Op> {
     }
     if let Some(a) = s.abort_connection {
         w(
+            &mut ops,
             0x6007,
             0,
             "abort connection option code".into(),
@@ -628,6 +648,7 @@ fn writes(s: &NodeSetup, master: NodeId) -> Vec<Op> {
     }
     if let Some(m) = s.mode {
         w(
+            &mut ops,
             0x6060,
             0,
             "modes of operation".into(),
@@ -714,6 +735,8 @@ pub struct BootStats {
 pub struct BootUp {
     setup: NodeSetup,
     opts: BootOptions,
+    /// The steps as built from the setup (a restart goes back to them).
+    template: Vec<Op>,
     ops: Vec<Op>,
     pos: usize,
     client: SdoClient,
@@ -750,6 +773,7 @@ impl BootUp {
         Ok(Self {
             setup: setup.clone(),
             opts,
+            template: ops.clone(),
             ops,
             pos: 0,
             client: SdoClient::new(setup.node_id, opts.sdo_timeout),
@@ -870,9 +894,8 @@ impl BootUp {
         if let Some(f) = self.client.cancel(AbortCode::GeneralError) {
             out.push(f);
         }
-        // a node that just booted is pre-operational
-        self.ops
-            .retain(|o| *o != Op::Nmt(NmtCommand::EnterPreOperational));
+        // a node that just booted is pre-operational: no NMT command first
+        self.ops = self.template.clone();
         self.pos = 0;
         self.tries = 0;
         self.differences.clear();
@@ -912,6 +935,7 @@ impl BootUp {
         match self.ops.get(self.pos) {
             Some(Op::Identity { what, .. }) => (*what).to_string(),
             Some(Op::Write { what, .. } | Op::Check { what, .. }) => what.clone(),
+            Some(Op::DisablePdo { what, .. }) => format!("{what}, read to disable the PDO"),
             _ => String::new(),
         }
     }
@@ -1020,6 +1044,34 @@ impl BootUp {
                     _ => Ok(()),
                 }
             }
+            Some(Op::DisablePdo { index, what }) => {
+                let Some(cob) = Expect::of(0, 4).read(&bytes) else {
+                    return Err(BootError::ReadBack {
+                        node,
+                        differences: vec![Difference {
+                            index,
+                            subindex: 1,
+                            what,
+                            expected: 0,
+                            actual: None,
+                            error: Some(format!("{} bytes read, a COB-ID has 4", bytes.len())),
+                        }],
+                    });
+                };
+                if cob & 0x8000_0000 == 0 {
+                    self.ops.insert(
+                        self.pos + 1,
+                        Op::Write {
+                            index,
+                            subindex: 1,
+                            what: format!("{what}, the current one disabled"),
+                            value: Expect::of(cob | 0x8000_0000, 4),
+                            optional: false,
+                        },
+                    );
+                }
+                Ok(())
+            }
             Some(Op::Check {
                 index,
                 subindex,
@@ -1057,6 +1109,7 @@ impl BootUp {
                 | Op::Check {
                     index, subindex, ..
                 } => self.client.start_upload(index, subindex, now),
+                Op::DisablePdo { index, .. } => self.client.start_upload(index, 1, now),
                 Op::Write {
                     index,
                     subindex,

@@ -328,7 +328,7 @@ fn boot_up_of_python_canopen_nodes() {
             assert_eq!(error.abort_code(), Some(AbortCode::ObjectDoesNotExist));
             assert_eq!(
                 e.to_string(),
-                "node 7: 0x1802 sub 1: SDO abort 0x06020000 (object does not exist in the object dictionary) [TPDO3 COB-ID, disabled]"
+                "node 7: 0x1802 sub 1: SDO abort 0x06020000 (object does not exist in the object dictionary) [TPDO3 COB-ID, read to disable the PDO]"
             );
         }
         other => panic!("node 7: {other:?}"),
@@ -403,8 +403,13 @@ fn boot_up_time_on_the_slcan_pty() {
         );
         figures.push((st.sdo_requests, ms));
     }
-    // every boot-up makes the same round trips
-    assert!(figures.iter().all(|f| f.0 == figures[0].0), "{figures:?}");
+    // the first boot-up finds every PDO disabled (the EDS defaults); the next ones find
+    // RPDO1 and TPDO1 valid and disable each before changing it: 2 writes more
+    assert!(
+        figures[1..].iter().all(|f| f.0 == figures[1].0),
+        "{figures:?}"
+    );
+    assert_eq!(figures[1].0, figures[0].0 + 2, "{figures:?}");
     let at = s.now() + Duration::from_millis(100);
     let (ok, out) = s.finish(at);
     assert!(ok, "python's checks failed: {out:#?}");

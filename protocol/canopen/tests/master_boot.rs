@@ -395,30 +395,43 @@ impl TestNode {
             } => Some((index, subindex)),
             _ => None,
         };
-        let reply =
-            if let Some(&(_, code)) = obj.and_then(|o| self.refuse.iter().find(|(r, _)| *r == o)) {
-                let (index, subindex) = obj.unwrap();
-                Some(
-                    SdoResponse::Abort {
-                        index,
-                        subindex,
-                        code,
-                    }
-                    .encode(self.id)
-                    .unwrap(),
-                )
-            } else if let Some(o) = obj.filter(|o| self.ignore.contains(o)) {
-                Some(
-                    SdoResponse::Download {
-                        index: o.0,
-                        subindex: o.1,
-                    }
-                    .encode(self.id)
-                    .unwrap(),
-                )
-            } else {
-                self.od.serve(self.id, f).map(|a| a.unwrap().reply)
-            };
+        // CiA 301: a PDO's COB-ID may not change while the PDO exists (bit 31 clear)
+        let cob_change_while_valid = match (req, obj) {
+            (SdoRequest::Download { data, .. }, Some((i, 1)))
+                if (0x1400..=0x15FF).contains(&i) || (0x1800..=0x19FF).contains(&i) =>
+            {
+                matches!(self.od.get(i, 1), Some(Value::U32(cur))
+                    if cur & 0x8000_0000 == 0 && (data.to_u32() ^ cur) & 0x3FFF_FFFF != 0)
+            }
+            _ => false,
+        };
+        let refused = obj
+            .and_then(|o| self.refuse.iter().find(|(r, _)| *r == o))
+            .map(|r| r.1)
+            .or(cob_change_while_valid.then_some(AbortCode::ValueRangeExceeded));
+        let reply = if let Some(code) = refused {
+            let (index, subindex) = obj.unwrap();
+            Some(
+                SdoResponse::Abort {
+                    index,
+                    subindex,
+                    code,
+                }
+                .encode(self.id)
+                .unwrap(),
+            )
+        } else if let Some(o) = obj.filter(|o| self.ignore.contains(o)) {
+            Some(
+                SdoResponse::Download {
+                    index: o.0,
+                    subindex: o.1,
+                }
+                .encode(self.id)
+                .unwrap(),
+            )
+        } else {
+            self.od.serve(self.id, f).map(|a| a.unwrap().reply)
+        };
         if self.lose.contains(&k) { None } else { reply }
     }
 }
@@ -600,10 +613,13 @@ fn boot_up_configures_reads_back_and_starts() {
         disable < count0 && count0 < entry1 && entry1 < entry2 && entry2 < count && count < enable
     );
     let last_write = objs.iter().rposition(|o| o.0).unwrap();
+    // the read-back starts with 0x1017, the first object written
     let first_read_back = objs
         .iter()
-        .position(|o| !o.0 && o.1 != 0x1000 && o.1 != 0x1018)
+        .position(|o| !o.0 && (o.1, o.2) == (0x1017, 0))
         .unwrap();
+    // before a PDO's COB-ID is written, it is read (to disable a valid PDO first)
+    assert!(pos(false, 0x1400, 1, &[]) < disable);
     assert!(last_write < first_read_back);
     // identity: 0x1000 and the 3 expected 0x1018 values were read before any write
     let first_write = objs.iter().position(|o| o.0).unwrap();
@@ -1137,4 +1153,57 @@ mod client_properties {
             }
         }
     }
+}
+
+#[test]
+fn a_valid_pdo_is_disabled_before_its_cob_id_changes() {
+    // the node ships with RPDO1 valid on 0x305 and TPDO1 valid on its predefined 0x185
+    let mut set = BootSet::new(&[setup_without_tpdo2()], &master(), opts(), ms(0)).unwrap();
+    let mut nodes = [TestNode::new(5, 0x1234)];
+    nodes[0].od.set(0x1400, 1, Value::U32(0x305)).unwrap();
+    nodes[0].od.set(0x1800, 1, Value::U32(0x4000_0185)).unwrap();
+    let boot = nodes[0].boot_up();
+    let (_, sent) = run_boot(&mut set, &mut nodes, &[boot]);
+    assert_eq!(*set.node(node(5)).unwrap().state(), NodeState::Configured);
+    let cob_writes: Vec<(u16, u32)> = sent
+        .iter()
+        .filter_map(|f| match SdoRequest::decode(f).ok()?.1 {
+            SdoRequest::Download {
+                index,
+                subindex: 1,
+                data,
+            } if index == 0x1400 || index == 0x1800 => Some((index, data.to_u32())),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(
+        cob_writes,
+        vec![
+            (0x1400, 0x8000_0305), // the current one disabled
+            (0x1400, 0x8000_0205), // the new one, still disabled
+            (0x1400, 0x0000_0205), // enabled after the mapping
+            (0x1800, 0xC000_0185), // bit 30 as the node had it
+            (0x1800, 0x8000_0185),
+            (0x1800, 0x0000_0185),
+        ]
+    );
+    assert_eq!(nodes[0].od.get(0x1400, 1), Some(Value::U32(0x205)));
+    // without the disabling step this node refuses the change: the rule is enforced
+    let mut n = TestNode::new(5, 0x1234);
+    n.od.set(0x1400, 1, Value::U32(0x305)).unwrap();
+    let f: CanFrame = SdoRequest::Download {
+        index: 0x1400,
+        subindex: 1,
+        data: ratebench_canopen::sdo::ExpeditedData::new(&0x8000_0205u32.to_le_bytes()).unwrap(),
+    }
+    .encode(node(5))
+    .unwrap();
+    let r = SdoResponse::decode(&n.handle(&f).unwrap()).unwrap().1;
+    assert!(matches!(
+        r,
+        SdoResponse::Abort {
+            code: AbortCode::ValueRangeExceeded,
+            ..
+        }
+    ));
 }
