@@ -855,9 +855,10 @@ impl BootUp {
                 NodeState::Waiting => {
                     self.seen_at = Some(now);
                     self.state = NodeState::Configuring;
-                    // configuring needs pre-operational; a node already running is sent there
-                    if self.setup.configure
-                        && matches!(hb.state, NmtState::Operational | NmtState::Stopped)
+                    // configuring needs pre-operational, so a node already running is sent
+                    // there; a stopped node has no SDO, so it is sent there even to verify
+                    if hb.state == NmtState::Stopped
+                        || (self.setup.configure && hb.state == NmtState::Operational)
                     {
                         self.ops.insert(0, Op::Nmt(NmtCommand::EnterPreOperational));
                     }

@@ -878,6 +878,25 @@ fn waits_for_boot_up_or_heartbeat() {
         nodes[0].nmt_seen,
         vec![NmtCommand::EnterPreOperational, NmtCommand::Start]
     );
+    // a stopped node has no SDO: sent to pre-operational even to be verified only
+    let mut verify = setup_without_tpdo2();
+    verify.configure = false;
+    let mut set = BootSet::new(&[verify.clone()], &master(), opts(), ms(0)).unwrap();
+    nodes[0].nmt = NmtState::Stopped;
+    let hb = nodes[0].heartbeat();
+    let (_, sent) = run_boot(&mut set, &mut nodes, &[hb]);
+    assert!(set.all_ready());
+    assert_eq!(
+        nmt_commands(&sent),
+        vec![NmtCommand::EnterPreOperational, NmtCommand::Start]
+    );
+    // an operational node is verified as it runs
+    let mut set = BootSet::new(&[verify], &master(), opts(), ms(0)).unwrap();
+    let hb = nodes[0].heartbeat();
+    assert_eq!(nodes[0].nmt, NmtState::Operational);
+    let (_, sent) = run_boot(&mut set, &mut nodes, &[hb]);
+    assert!(set.all_ready());
+    assert_eq!(nmt_commands(&sent), vec![NmtCommand::Start]);
     // other nodes' heartbeats do not count
     let mut b = BootUp::new(&setup_without_tpdo2(), &master(), opts(), ms(0)).unwrap();
     assert!(b.on_frame(&frame(0x706, &[0]), ms(1)).is_empty());
