@@ -907,3 +907,61 @@ async fn rpdos_that_stop_past_their_deadline_quick_stop_the_drive() {
     assert!((40..=80).contains(&at_ms), "deadline 50 ms: {at_ms} ms");
     bench.shutdown().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_encoders_preset_code_sequence_and_range_objects_act_on_the_position() {
+    let (bench, mut m) = start().await;
+    // 2^24 units per turn over the 2^32 counter: 0x6002 reads 0 (2^32 does not fit in 32 bits).
+    assert_eq!(sdo_read(&mut m, 5, 0x6002, 0).await.unwrap(), 0);
+    assert_eq!(sdo_read(&mut m, 5, 0x6001, 0).await.unwrap(), 1 << 24);
+    assert_eq!(sdo_read(&mut m, 5, 0x6501, 0).await.unwrap(), 1 << 24);
+    assert_eq!(sdo_read(&mut m, 5, 0x6502, 0).await.unwrap(), 256);
+    assert_eq!(sdo_read(&mut m, 5, 0x6000, 0).await.unwrap(), 0x0004);
+    assert_eq!(sdo_read(&mut m, 5, 0x6030, 0).await.unwrap(), 1);
+    assert_eq!(sdo_read(&mut m, 5, 0x6509, 0).await.unwrap(), 0);
+    // The table is at rest: the position holds within the encoder's noise (a few units).
+    let near = |a: u32, b: u32, tol: u32| (a.wrapping_sub(b) as i32).unsigned_abs() <= tol;
+    let p0 = sdo_read(&mut m, 5, 0x6004, 0).await.unwrap();
+    // Preset: the position reads the preset now, and 0x6509 holds the shift.
+    sdo_write(&mut m, 5, 0x6003, 0, &1000u32.to_le_bytes())
+        .await
+        .unwrap();
+    let p1 = sdo_read(&mut m, 5, 0x6004, 0).await.unwrap();
+    assert!(near(p1, 1000, 50), "preset 1000, position {p1}");
+    let offset = sdo_read(&mut m, 5, 0x6509, 0).await.unwrap() as i32;
+    assert!(
+        near(p0.wrapping_add(offset as u32), 1000, 50),
+        "p0 {p0} + offset {offset}"
+    );
+    // Code sequence (0x6000 bit 0): the count runs the other way: position = offset − count.
+    sdo_write(&mut m, 5, 0x6000, 0, &0x0005u16.to_le_bytes())
+        .await
+        .unwrap();
+    assert_eq!(sdo_read(&mut m, 5, 0x6500, 0).await.unwrap(), 0x0005);
+    let p2 = sdo_read(&mut m, 5, 0x6004, 0).await.unwrap();
+    let want = 1000u32.wrapping_sub(p0.wrapping_mul(2));
+    assert!(near(p2, want, 100), "offset - count = {want}, read {p2}");
+    let e = sdo_write(&mut m, 5, 0x6000, 0, &0x0002u16.to_le_bytes())
+        .await
+        .unwrap_err();
+    assert!(e.contains("0x06090030"), "bits other than 0 and 2: {e}");
+    // A range of 100000 units: the position wraps below it; a preset beyond it is refused.
+    sdo_write(&mut m, 5, 0x6002, 0, &100_000u32.to_le_bytes())
+        .await
+        .unwrap();
+    assert!(sdo_read(&mut m, 5, 0x6004, 0).await.unwrap() < 100_000);
+    let e = sdo_write(&mut m, 5, 0x6003, 0, &100_000u32.to_le_bytes())
+        .await
+        .unwrap_err();
+    assert!(e.contains("0x06090031"), "{e}");
+    assert_eq!(
+        sdo_read(&mut m, 5, 0x6002, 0).await.unwrap(),
+        100_000,
+        "the range as written"
+    );
+    let e = sdo_write(&mut m, 5, 0x6002, 0, &1u32.to_le_bytes())
+        .await
+        .unwrap_err();
+    assert!(e.contains("0x06090032"), "{e}");
+    bench.shutdown().await;
+}
