@@ -17,6 +17,12 @@
 //! 0x1800–0x1803 / 0x1A00–0x1A03 TPDO communication and mapping parameters (see
 //! [`PdoSet`] for the dynamic mapping procedure and its aborts).
 //!
+//! The node checks a write against the mapping procedure (and its own rules: 0x1005, 0x1014,
+//! 0x1016 one entry per node, the encoder's preset and range) before the dictionary takes it,
+//! for expedited downloads: every object it checks is at most 4 bytes, which masters write
+//! expedited. A segmented download of such an object is stored by the dictionary's rules only
+//! (type, access, range), not these.
+//!
 //! The TPDOs a node sends are those of its PDO objects: valid ones, on their COB-ID, packed from
 //! their mapping; synchronous types (0..=240) on every n-th SYNC (0: every SYNC), 254/255 on the
 //! event timer (sub-index 5). An RPDO of a synchronous type takes effect at the next SYNC, one of
