@@ -330,8 +330,8 @@ impl IdentityConfig {
 /// csv_ki_nm_per_rad = 20.0          # CSV velocity loop: N·m per rad of integrated error, >= 0
 ///                                   # (with J = 0.5 kg·m²: 10 rad/s, damping 0.8)
 /// transmission = 1                  # TPDO1 and TPDO2 after every n-th SYNC, 1..=240
-/// rpdo_transmission = 1             # RPDO1/2 transmission type (0x1400/1:02): 0..=240 applied
-///                                   # at the next SYNC, 254/255 applied on receipt
+/// rpdo_transmission = 255           # RPDO1/2 transmission type (0x1400/1:02): 254/255 applied
+///                                   # on receipt, 0..=240 at the next SYNC (see below)
 /// rpdo_timeout_ms = 0               # RPDO deadline (0x1400/1:05), ms: no RPDO for that long
 ///                                   # while operational takes the 0x6007 action (0: off)
 /// abort_connection_option = 1       # 0x6007 on a lost master (heartbeat or RPDO deadline):
@@ -346,6 +346,14 @@ impl IdentityConfig {
 /// tpdo2 = [0x60640020, 0x606C0020]               # TPDO2 mapping
 /// faults = { drop_probability = 0.0 }            # random faults
 /// ```
+///
+/// The RPDOs default to type 255 (applied when received), as many servo drives ship: the
+/// service sends SYNC, then the RPDOs, so with a synchronous type its command takes effect one
+/// SYNC later, and an RPDO that a loaded machine delays past the next SYNC takes effect two
+/// later. Measured: `cargo test -p ratebench-system-tests --test system_faults gyro_link`
+/// failed 3 runs of 6 with type 1 (twice the mean error after the gyro's return, 1.2e-3 and
+/// 1.9e-3 rad/s against 1e-3; once earlier, not traced) and passed 5 of 5 with 255. A master that wants synchronous RPDOs
+/// writes 0x1400:02 (or sets `rpdo_transmission`).
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DriveNodeConfig {
@@ -410,7 +418,7 @@ impl Default for DriveNodeConfig {
             csv_kp_nm_s_per_rad: 5.0,
             csv_ki_nm_per_rad: 20.0,
             transmission: 1,
-            rpdo_transmission: 1,
+            rpdo_transmission: 255,
             rpdo_timeout_ms: 0,
             abort_connection_option: 1,
             consumer_heartbeat: Vec::new(),

@@ -965,3 +965,39 @@ async fn the_encoders_preset_code_sequence_and_range_objects_act_on_the_position
     assert!(e.contains("0x06090032"), "{e}");
     bench.shutdown().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_synchronous_rpdo_takes_effect_at_the_next_sync_an_event_one_at_once() {
+    let (bench, mut m) = start().await;
+    m.nmt_start_all().await;
+    let state = |sw: u32| DriveState::from_statusword(sw as u16).unwrap();
+    // Type 255 (the default): applied when received.
+    assert_eq!(sdo_read(&mut m, 1, 0x1400, 2).await.unwrap(), 255);
+    m.tx.send(rpdo1(cw::SHUTDOWN, 0)).await.unwrap();
+    m.collect(Duration::from_millis(30)).await;
+    let sw = sdo_read(&mut m, 1, 0x6041, 0).await.unwrap();
+    assert_eq!(state(sw), DriveState::ReadyToSwitchOn, "{sw:#06x}");
+    // Type 1: held until the next SYNC.
+    sdo_write(&mut m, 1, 0x1400, 2, &[1]).await.unwrap();
+    m.tx.send(rpdo1(cw::SWITCH_ON, 0)).await.unwrap();
+    m.collect(Duration::from_millis(50)).await;
+    let sw = sdo_read(&mut m, 1, 0x6041, 0).await.unwrap();
+    assert_eq!(
+        state(sw),
+        DriveState::ReadyToSwitchOn,
+        "not before the SYNC: {sw:#06x}"
+    );
+    m.send(0x080, &[]).await;
+    m.collect(Duration::from_millis(30)).await;
+    let sw = sdo_read(&mut m, 1, 0x6041, 0).await.unwrap();
+    assert_eq!(state(sw), DriveState::SwitchedOn, "at the SYNC: {sw:#06x}");
+    // Of two RPDOs before one SYNC, the last one counts.
+    m.tx.send(rpdo1(cw::ENABLE_OPERATION, 0)).await.unwrap();
+    m.tx.send(rpdo1(cw::SHUTDOWN, 0)).await.unwrap();
+    m.collect(Duration::from_millis(30)).await;
+    m.send(0x080, &[]).await;
+    m.collect(Duration::from_millis(30)).await;
+    let sw = sdo_read(&mut m, 1, 0x6041, 0).await.unwrap();
+    assert_eq!(state(sw), DriveState::ReadyToSwitchOn, "{sw:#06x}");
+    bench.shutdown().await;
+}
