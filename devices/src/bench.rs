@@ -226,9 +226,20 @@ impl VirtualBench {
                 .as_ref()
                 .map(|g| g.unit().to_rad_per_s())
                 .unwrap_or(1.0);
+            let sigma =
+                |m: Option<&ratebench_core::config::SensorModel>| match m.and_then(|m| m.sigma) {
+                    Some(ratebench_core::config::Sigma::Fixed(s)) => s,
+                    _ => 0.0,
+                };
+            let noise = crate::imu::Noise {
+                gyro_rad_s: sigma(config.bench.channels.gyro.as_ref()) * gyro_to_rad_s,
+                accel_g: sigma(config.bench.channels.tangential.as_ref()),
+                sample_rate_hz: config.bench.sample_rate_hz,
+            };
             let t = crate::imu::spawn(
                 imu.clone(),
                 gyro_to_rad_s,
+                noise,
                 StableLink::new(link_dir.join("kvh")),
                 faults.clone(),
                 state_rx.clone(),
@@ -316,6 +327,7 @@ impl VirtualBench {
             // its fault handle.
             let add_node = |bench: &mut VirtualBench,
                             (device, id, heartbeat_ms): (&'static str, NodeId, u16),
+                            identity,
                             settings,
                             role: Role,
                             stream: u64,
@@ -325,6 +337,7 @@ impl VirtualBench {
                     device,
                     id,
                     heartbeat_ms,
+                    identity,
                     role,
                     faults.clone(),
                     config.seed,
@@ -347,6 +360,7 @@ impl VirtualBench {
                 bench.faults.encoder = Some(add_node(
                     &mut bench,
                     ("encoder", e.encoder.node, e.heartbeat_ms),
+                    e.identity.resolve(0x0406, e.encoder.node, "encoder"),
                     e.faults,
                     Role::Encoder(role),
                     stream::ENCODER,
@@ -358,6 +372,7 @@ impl VirtualBench {
                 bench.faults.accelerometer = Some(add_node(
                     &mut bench,
                     ("accelerometer", a.layout.node(), a.heartbeat_ms),
+                    a.identity.resolve(0x0404, a.layout.node(), "accelerometer"),
                     a.faults,
                     Role::Accel(AccelRole::new(a)),
                     stream::ACCELEROMETER,
@@ -365,11 +380,13 @@ impl VirtualBench {
                 ));
             }
             if let (Some(d), Some(core)) = (&drive_config, core) {
-                let role = DriveRole::new(d, core)?;
+                let role = DriveRole::new(core);
+                role.pdo_set(d.node)?;
                 let link = open(&attach).await?;
                 bench.faults.drive = Some(add_node(
                     &mut bench,
                     ("drive", d.node, d.heartbeat_ms),
+                    d.identity.resolve(0x0402, d.node, "drive"),
                     d.faults,
                     Role::Drive(Box::new(role)),
                     stream::DRIVE,

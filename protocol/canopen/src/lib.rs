@@ -1,6 +1,6 @@
-//! CANopen for ratebench: a CiA 301 subset (NMT, SYNC, heartbeat, EMCY, PDO, expedited SDO), the
-//! CiA 406 encoder profile, an accelerometer PDO described by configuration, and the CiA 402
-//! drive profile, both the drive side and the master side.
+//! CANopen for ratebench: a CiA 301 subset (NMT, SYNC, heartbeat, EMCY, PDO, expedited and
+//! segmented SDO), the CiA 406 encoder profile, an accelerometer PDO described by
+//! configuration, and the CiA 402 drive profile, both the drive side and the master side.
 //!
 //! The crate does no IO and has no clock: frames go in and out as any
 //! [`embedded_can::Frame`] (SocketCAN, slcan, a replayed log or an in-memory bus), and time,
@@ -15,8 +15,14 @@
 //! - [`sync`]: the SYNC message.
 //! - [`heartbeat`]: heartbeat producer and consumer.
 //! - [`emcy`]: emergency messages and error-code descriptions.
-//! - [`pdo`]: PDO COB-IDs, configurable mappings, transmission types.
-//! - [`sdo`]: expedited SDO client and server, abort codes, an [`sdo::ObjectDictionary`].
+//! - [`pdo`]: PDO COB-IDs, configurable mappings, transmission types, and a node's PDO
+//!   communication and mapping objects with CiA 301's dynamic mapping procedure
+//!   ([`pdo::PdoSet`]).
+//! - [`sdo`]: SDO codecs (expedited and segmented), abort codes, an [`sdo::ObjectDictionary`]
+//!   server.
+//! - [`client`]: an SDO client (expedited and segmented, with a timeout).
+//! - [`boot`]: boot-up of nodes by the master (identity check, configuration, read-back).
+//! - [`master`]: the master's own heartbeat producer.
 //! - [`cia406`]: encoder profile.
 //! - [`accel`]: accelerometer node with a configurable PDO layout.
 //! - [`cia402`]: drive profile, drive-side and master-side state machines.
@@ -27,11 +33,14 @@
 #![deny(missing_docs)]
 
 pub mod accel;
+pub mod boot;
 pub mod cia402;
 pub mod cia406;
+pub mod client;
 pub mod emcy;
 mod error;
 pub mod heartbeat;
+pub mod master;
 pub mod nmt;
 pub mod pdo;
 pub mod sdo;
