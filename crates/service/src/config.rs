@@ -673,6 +673,28 @@ impl Settings {
     }
 }
 
+impl Settings {
+    /// The estimation window, µs (`bench.window_s`).
+    pub fn window_us(&self) -> u64 {
+        (self.bench.window_s * 1e6).round() as u64
+    }
+
+    /// Each channel's timeout, µs, in [`Channel::ALL`]'s order.
+    pub fn timeouts_us(&self) -> [u64; 4] {
+        Channel::ALL.map(|c| (self.service.channel_timeout_s.get(c) * 1e6).round() as u64)
+    }
+
+    /// The node-IDs of the configured CAN nodes: the drive, the encoder, the accelerometer.
+    pub fn bus_nodes(&self) -> Vec<u8> {
+        let mut n = vec![self.drive_node.get()];
+        if let Some(c) = &self.service.can {
+            n.extend(c.encoder.as_ref().map(|e| e.node.get()));
+            n.extend(c.accelerometer.as_ref().map(|a| a.node().get()));
+        }
+        n
+    }
+}
+
 fn is_label(s: &str) -> bool {
     !s.is_empty()
         && s.chars()

@@ -24,7 +24,7 @@ use axum::routing::{get, post};
 use ratebench_core::profile::Profile;
 use serde::Deserialize;
 
-use crate::runtime::{ControlRequest, Shared};
+use crate::runtime::shared::{ControlRequest, Shared};
 
 #[derive(Clone)]
 struct Api {

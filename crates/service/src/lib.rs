@@ -41,7 +41,7 @@ pub mod safety;
 pub mod samples;
 pub mod stats;
 
-pub use error::ServiceError;
+pub use error::{ControlError, ServiceError};
 pub use prometheus;
 pub use runtime::{ChannelStatusView, RecordOptions, RunOptions, RunReport, Status, run};
 

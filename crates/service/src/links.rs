@@ -22,7 +22,7 @@ use ratebench_link::{CanLinkConfig, CanRx, CanTx, LinkError, MemoryBus};
 use socketcan::CanFrame;
 use tokio::io::AsyncRead;
 
-use crate::config::{AngleUnit, GyroOutput, KvhFormat, SerialConfig};
+use crate::config::{AngleUnit, GyroOutput, KvhFormat, SerialConfig, Settings};
 use crate::samples::Sample;
 
 /// A boxed future, for the object-safe opener traits.
@@ -115,7 +115,7 @@ pub struct Links {
 impl Links {
     /// The links the configuration names, opened by path / interface. A CAN section without
     /// `link` gives no CAN opener here (the caller supplies one, e.g. a memory bus).
-    pub fn from_settings(settings: &crate::config::Settings) -> Links {
+    pub fn from_settings(settings: &Settings) -> Links {
         let serial = settings
             .service
             .serial
@@ -253,6 +253,18 @@ impl CanDispatch {
             ],
             feedback: None,
         })
+    }
+
+    /// The dispatcher of the nodes `settings` configures.
+    pub fn from_settings(settings: &Settings) -> Result<Self, ratebench_canopen::Error> {
+        let can = settings.service.can.as_ref();
+        CanDispatch::new(
+            can.and_then(|c| c.encoder.clone()),
+            can.and_then(|c| c.accelerometer),
+            settings.drive_node,
+            settings.drive_pdos[2].clone(),
+            settings.drive_pdos[3].clone(),
+        )
     }
 
     /// Decodes `frame` received at `t_us`.

@@ -35,7 +35,7 @@ use socketcan::CanFrame;
 
 use crate::ServiceError;
 use crate::config::Settings;
-use crate::links::{CanMessage, KvhSamples};
+use crate::links::{CanDispatch, CanMessage, KvhSamples};
 use crate::samples::{Sample, SampleStore};
 
 /// One thing to record.
@@ -411,7 +411,7 @@ pub fn replay(
     mut estimator: Box<dyn RateEstimator>,
     out: impl Write,
 ) -> Result<ReplayReport, ServiceError> {
-    let timeouts = crate::runtime::timeouts_us(settings);
+    let timeouts = settings.timeouts_us();
     let mut store = SampleStore::new(timeouts, u64::MAX);
     let mut samples: Vec<Sample> = Vec::new();
     for s in &settings.service.serial {
@@ -440,7 +440,7 @@ pub fn replay(
     if let Some(can) = &settings.service.can {
         let path = dir.join(format!("can-{}.log", can.name));
         let file = File::open(&path).map_err(|e| rec_err(&path, e))?;
-        let mut dispatch = crate::runtime::can_dispatch(settings)?;
+        let mut dispatch = CanDispatch::from_settings(settings)?;
         let mut reader = ratebench_candump::Reader::<_, CanFrame>::new(BufReader::new(file));
         loop {
             match reader.next_entry() {

@@ -69,6 +69,16 @@ fn bad(key: &str, value: impl ToString, allowed: &str) -> ServiceError {
     })
 }
 
+fn bench_err<E>(what: &'static str) -> impl FnOnce(E) -> ServiceError
+where
+    E: std::error::Error + Send + Sync + 'static,
+{
+    move |e| ServiceError::Bench {
+        what,
+        source: Box::new(e),
+    }
+}
+
 fn read_table(path: &Path) -> Result<Table, ServiceError> {
     let text = ratebench_core::config::read_file(path)?;
     Ok(ratebench_core::config::parse_toml(
@@ -95,8 +105,7 @@ pub async fn start_virtual(
     service: Option<Table>,
     can: CanBusChoice,
 ) -> Result<VirtualRun, ServiceError> {
-    let config = VirtualBenchConfig::load(path)
-        .map_err(|e| ServiceError::Task(format!("virtual bench: {e}")))?;
+    let config = VirtualBenchConfig::load(path).map_err(bench_err("virtual bench"))?;
     let raw = read_table(path)?;
     let bench_path = PathBuf::from(&config.bench.file);
     let mut bench_table = read_table(&bench_path)?;
@@ -104,13 +113,13 @@ pub async fn start_virtual(
         Some(t) => t,
         None => DEFAULT_SERVICE
             .parse()
-            .map_err(|e| ServiceError::Task(format!("DEFAULT_SERVICE: {e}")))?,
+            .map_err(bench_err("DEFAULT_SERVICE"))?,
     };
     let imu = config.imu.clone();
     let nodes = config.can.clone();
     let vb = VirtualBench::start(config, can)
         .await
-        .map_err(|e| ServiceError::Task(format!("virtual bench: {e}")))?;
+        .map_err(bench_err("virtual bench"))?;
 
     svc.remove("serial");
     svc.remove("can");
@@ -228,8 +237,7 @@ pub async fn start_virtual(
         b.insert("window_s".into(), WINDOW_S.into());
     }
     bench_table.insert("service".into(), svc.into());
-    let text = toml::to_string(&bench_table)
-        .map_err(|e| ServiceError::Task(format!("virtual bench config: {e}")))?;
+    let text = toml::to_string(&bench_table).map_err(bench_err("virtual bench config"))?;
     let base = bench_path
         .parent()
         .map(Path::to_path_buf)

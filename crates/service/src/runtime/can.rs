@@ -1,0 +1,171 @@
+//! The CAN link: its reader sorts frames into samples, drive feedback, heartbeats and EMCYs;
+//! its writer sends what the control loop queues (SYNC, RPDOs, NMT).
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use ratebench_link::{CanEvent, CanRx, CanTx};
+use socketcan::CanFrame;
+use tokio::sync::mpsc;
+use tokio_util::sync::CancellationToken;
+
+use super::reconnect::{Session, reconnecting};
+use super::shared::{Shared, lock};
+use crate::links::{CanDispatch, CanMessage, CanOpener};
+
+/// How long the writer may take, at shutdown, to send what the control loop queued last.
+const DRAIN_TIMEOUT: Duration = Duration::from_secs(1);
+
+/// Runs the CAN link until `cancel`, reopening it when it fails: reads frames into the store
+/// and the live state, and sends the frames queued on `out`. `nodes` are the configured
+/// node-IDs, whose NMT states the control loop checks. At `cancel` the writer sends what is
+/// still queued (the control loop has ended, so the queue is closed) before the task ends.
+pub(super) async fn can_task(
+    shared: Arc<Shared>,
+    opener: Box<dyn CanOpener>,
+    name: String,
+    dispatch: CanDispatch,
+    out: mpsc::Receiver<CanFrame>,
+    nodes: Vec<u8>,
+    cancel: CancellationToken,
+) {
+    let mut reader = Reader {
+        shared: &shared,
+        name: &name,
+        dispatch,
+        nodes,
+        out: Arc::new(tokio::sync::Mutex::new(out)),
+    };
+    reconnecting(
+        &name,
+        &opener.describe(),
+        &shared.metrics,
+        &cancel,
+        || opener.open(),
+        &mut reader,
+    )
+    .await;
+}
+
+impl Session for Reader<'_> {
+    type Conn = (CanTx, CanRx);
+
+    /// Reads until the link fails, while a writer task sends the queued frames; at `cancel`,
+    /// lets the writer send what is left before it ends.
+    async fn run(&mut self, (tx, rx): (CanTx, CanRx), _reopened: bool, cancel: &CancellationToken) {
+        let name = self.name;
+        let mut writer = tokio::spawn(write(tx, self.out.clone(), name.to_string()));
+        self.read_until_failed(rx, cancel).await;
+        if cancel.is_cancelled() {
+            if tokio::time::timeout(DRAIN_TIMEOUT, &mut writer)
+                .await
+                .is_err()
+            {
+                tracing::warn!(link = %name, "the last frames were not sent in time");
+                writer.abort();
+            }
+        } else {
+            writer.abort();
+        }
+        let _ = writer.await;
+    }
+}
+
+/// Sends the frames of `out` until it is closed and empty, or the link fails.
+async fn write(tx: CanTx, out: Arc<tokio::sync::Mutex<mpsc::Receiver<CanFrame>>>, name: String) {
+    let mut out = out.lock().await;
+    while let Some(f) = out.recv().await {
+        if let Err(e) = tx.send(f).await {
+            tracing::warn!(link = %name, "send failed: {e}");
+            return;
+        }
+    }
+}
+
+/// The receiving side of the CAN link, kept across reopenings.
+struct Reader<'a> {
+    shared: &'a Shared,
+    name: &'a str,
+    dispatch: CanDispatch,
+    nodes: Vec<u8>,
+    /// The frames the control loop queues, shared with each connection's writer.
+    out: Arc<tokio::sync::Mutex<mpsc::Receiver<CanFrame>>>,
+}
+
+impl Reader<'_> {
+    /// Takes the link's events until it fails, or `cancel`.
+    async fn read_until_failed(&mut self, mut rx: CanRx, cancel: &CancellationToken) {
+        let m = &self.shared.metrics;
+        let l = [self.name];
+        loop {
+            let ev = tokio::select! {
+                ev = rx.recv() => ev,
+                () = cancel.cancelled() => return,
+            };
+            match ev {
+                Ok(CanEvent::Frame { frame, at }) => self.frame(&frame, at),
+                Ok(CanEvent::BusError { description, .. }) => {
+                    m.can_error_frames.with_label_values(&l).inc();
+                    tracing::warn!(link = %self.name, "bus error: {description}");
+                }
+                Ok(CanEvent::Rejected(why)) => {
+                    m.can_rejected_frames.with_label_values(&l).inc();
+                    tracing::warn!(link = %self.name, "rejected input: {why}");
+                }
+                Ok(CanEvent::Lost(n)) => {
+                    m.can_frames_lost.with_label_values(&l).inc_by(n);
+                    tracing::warn!(link = %self.name, lost = n, "frames lost (receiver fell behind)");
+                }
+                Err(e) => {
+                    tracing::warn!(link = %self.name, "receive failed: {e}");
+                    return;
+                }
+            }
+        }
+    }
+
+    /// One frame read at `at`: stamped under the store's lock, its samples stored, the rest
+    /// into the live state.
+    fn frame(&mut self, frame: &CanFrame, at: tokio::time::Instant) {
+        let shared = self.shared;
+        let m = &shared.metrics;
+        let l = [self.name];
+        let (t_us, msg) = {
+            let mut store = lock(&shared.store);
+            let t_us = store.stamp(shared.us_since_epoch(at));
+            let msg = self.dispatch.dispatch(frame, t_us);
+            if let CanMessage::Samples(s) = &msg {
+                for s in s {
+                    store.push(*s);
+                }
+            }
+            (t_us, msg)
+        };
+        if let Some(r) = &shared.recorder {
+            r.can(t_us, frame, false);
+        }
+        m.link_frames.with_label_values(&l).inc();
+        match msg {
+            CanMessage::Drive => lock(&shared.live).feedback = self.dispatch.feedback,
+            CanMessage::Heartbeat(hb) => {
+                let mut live = lock(&shared.live);
+                let ev = live
+                    .heartbeat
+                    .on_heartbeat(&hb, Duration::from_micros(t_us));
+                if self.nodes.contains(&hb.node.get()) {
+                    live.nmt.insert(hb.node.get(), hb.state);
+                }
+                drop(live);
+                for e in ev {
+                    tracing::info!(link = %self.name, "heartbeat: {e:?}");
+                }
+            }
+            CanMessage::Emcy(e) => lock(&shared.live).emcy.push(e),
+            CanMessage::Bad(why) => {
+                m.can_rejected_frames.with_label_values(&l).inc();
+                tracing::warn!(link = %self.name, "bad frame: {why}");
+            }
+            CanMessage::Samples(_) | CanMessage::Other => {}
+        }
+    }
+}

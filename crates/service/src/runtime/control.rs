@@ -1,0 +1,326 @@
+//! The control task: each period it gathers a [`Snapshot`] of the store and the live state,
+//! lets [`decide`] decide, then emits the decision: the drive's frames, the metrics and the
+//! status. It runs on a dedicated thread or on tokio's timer ([`super::timing`]).
+
+use std::sync::Arc;
+use std::sync::mpsc as std_mpsc;
+use std::time::Duration;
+
+use ratebench_canopen::NodeId;
+use ratebench_canopen::cia402::{DriveState, torque_from_permille};
+use ratebench_canopen::heartbeat::HeartbeatEvent;
+use ratebench_core::Channel;
+use socketcan::CanFrame;
+use tokio::sync::mpsc;
+use tokio_util::sync::CancellationToken;
+
+use super::decide::{Decision, Snapshot, State, bus_nmt, decide};
+use super::shared::{ControlRequest, Shared, lock};
+use crate::ServiceError;
+use crate::config::Settings;
+use crate::controller::Controller;
+use crate::drive::{DriveTarget, DriveWriter, state_label};
+use crate::safety::{QuickStopReason, Supervisor};
+use crate::samples::seconds;
+use crate::stats::LoopStats;
+
+/// What a run did, returned when it ends.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunReport {
+    /// Control cycles run.
+    pub cycles: u64,
+    /// Quick stops commanded.
+    pub quick_stops: u64,
+    /// Each quick stop: s since the start, and why.
+    pub quick_stop_reasons: Vec<(f64, QuickStopReason)>,
+    /// Whether the drive was disabled at the end (or there is no drive).
+    pub drive_disabled: bool,
+    /// Recorder entries dropped.
+    pub record_dropped: u64,
+    /// The control loop's timing.
+    pub loop_stats: LoopStats,
+}
+
+/// The control loop: one [`ControlCore::cycle`] per period.
+pub(super) struct ControlCore {
+    shared: Arc<Shared>,
+    state: State,
+    writer: DriveWriter,
+    requests: std_mpsc::Receiver<ControlRequest>,
+    out: mpsc::Sender<CanFrame>,
+    /// Cancelled when shutdown is requested: the loop then stops the table and ends.
+    stop: CancellationToken,
+    drive_node: NodeId,
+    rated_torque_mnm: u32,
+    configured: [bool; 4],
+    last_start: Option<std::time::Instant>,
+    last_seq: u64,
+    cycles: u64,
+    quick_stops: u64,
+    frames: Vec<CanFrame>,
+    out_full_logged: bool,
+    stats: LoopStats,
+    /// The newest receipt of an estimate not yet followed by a command, µs.
+    pending_frame_us: Option<u64>,
+    reasons: Vec<(f64, QuickStopReason)>,
+}
+
+impl ControlCore {
+    /// The loop of `settings`, reading `shared`, taking `requests`, queuing frames on `out`
+    /// (when `has_drive`), stopping once `stop` is cancelled.
+    pub(super) fn new(
+        settings: &Settings,
+        shared: Arc<Shared>,
+        requests: std_mpsc::Receiver<ControlRequest>,
+        out: mpsc::Sender<CanFrame>,
+        has_drive: bool,
+        stop: CancellationToken,
+    ) -> Result<Self, ServiceError> {
+        let c = settings.service.control;
+        let sync_hz = settings
+            .service
+            .can
+            .as_ref()
+            .map_or(c.rate_hz, |can| can.sync_rate_hz);
+        let pdos = &settings.drive_pdos;
+        let controller = Controller::new(
+            c,
+            settings.service.drive.mode,
+            settings.profile.clone(),
+            0.0,
+            0.0,
+        );
+        Ok(ControlCore {
+            state: State::new(
+                controller,
+                Supervisor::new(&c),
+                has_drive,
+                c.stop_timeout_s,
+                settings.bench.encoder_systematic.clone(),
+            ),
+            writer: DriveWriter::new(
+                settings.drive_node,
+                settings.service.drive.mode,
+                pdos[0].clone(),
+                pdos[1].clone(),
+                settings.rated_torque_mnm,
+                settings.service.drive.velocity_units_per_rad_s,
+                (1e6 / sync_hz).round() as u64,
+            ),
+            shared,
+            requests,
+            out,
+            stop,
+            drive_node: settings.drive_node,
+            rated_torque_mnm: settings.rated_torque_mnm,
+            configured: Channel::ALL.map(|ch| settings.bench.channels.has(ch)),
+            last_start: None,
+            last_seq: 0,
+            cycles: 0,
+            quick_stops: 0,
+            frames: Vec::with_capacity(8),
+            out_full_logged: false,
+            pending_frame_us: None,
+            reasons: Vec::new(),
+            stats: LoopStats {
+                period_s: c.period_s(),
+                ..LoopStats::default()
+            },
+        })
+    }
+
+    /// One cycle started at `start` (`missed`: more than a period late); `Some(report)` when
+    /// the service is done.
+    pub(super) fn cycle(&mut self, start: std::time::Instant, missed: bool) -> Option<RunReport> {
+        self.time(start, missed);
+        let snapshot = self.gather();
+        let decision = decide(&snapshot, &mut self.state);
+        for reason in &decision.new_quick_stops {
+            self.count_quick_stop(*reason);
+        }
+        let commanded = self.send(&snapshot, &decision);
+        self.publish(&snapshot, &decision, commanded);
+        let compute = start.elapsed().as_secs_f64();
+        self.shared.metrics.control_compute.observe(compute);
+        self.stats.compute.observe(compute);
+        decision.done.map(|drive_disabled| RunReport {
+            cycles: self.cycles,
+            quick_stops: self.quick_stops,
+            quick_stop_reasons: std::mem::take(&mut self.reasons),
+            drive_disabled,
+            record_dropped: 0,
+            loop_stats: std::mem::take(&mut self.stats),
+        })
+    }
+
+    /// The loop's timing: the period since the last cycle, and the deadline misses.
+    fn time(&mut self, start: std::time::Instant, missed: bool) {
+        let m = &self.shared.metrics;
+        if let Some(last) = self.last_start {
+            let p = start.saturating_duration_since(last).as_secs_f64();
+            m.loop_period.observe(p);
+            self.stats.period.observe(p);
+        }
+        self.last_start = Some(start);
+        if missed {
+            m.deadline_misses.inc();
+            self.stats.deadline_misses += 1;
+        }
+        self.cycles += 1;
+    }
+
+    /// What the cycle sees: the store's freshness and encoder, the estimate in force, the
+    /// drive's feedback and heartbeat, the EMCYs (logged here) and the requests since the last
+    /// cycle.
+    fn gather(&mut self) -> Snapshot {
+        let now_us = self.shared.now_us();
+        let (any_fresh, encoder) = {
+            let store = lock(&self.shared.store);
+            let any_fresh = Channel::ALL
+                .into_iter()
+                .any(|c| self.configured[c.index()] && store.fresh(c, now_us));
+            let encoder = store
+                .fresh(Channel::Encoder, now_us)
+                .then(|| store.latest(Channel::Encoder))
+                .flatten();
+            (any_fresh, encoder)
+        };
+        let mut s = Snapshot {
+            now_us,
+            any_fresh,
+            encoder,
+            estimate_age_s: f64::INFINITY,
+            shutting_down: self.stop.is_cancelled(),
+            ..Snapshot::default()
+        };
+        let emcy = {
+            let mut live = lock(&self.shared.live);
+            if let Some(p) = &live.estimate {
+                s.fused = p.fused;
+                s.estimate_age_s = seconds(now_us.saturating_sub(p.t_end_us));
+                s.newest_frame_us = p.newest_frame_us;
+                s.seq = p.seq;
+                s.window = Some((seconds(p.t_start_us), seconds(p.t_end_us)));
+            }
+            let now_d = Duration::from_micros(now_us);
+            for ev in live.heartbeat.poll(now_d) {
+                if let HeartbeatEvent::Timeout { node, silent_for } = ev {
+                    tracing::error!(%node, silent_s = silent_for.as_secs_f64(), "drive heartbeat lost");
+                }
+            }
+            let st = live.heartbeat.status(self.drive_node).copied();
+            s.heartbeat_lost = self.state.has_drive && st.is_none_or(|s| s.timed_out);
+            s.heartbeat_age_s = st
+                .and_then(|s| s.last_seen)
+                .map(|l| now_d.saturating_sub(l).as_secs_f64());
+            s.feedback = live.feedback;
+            s.nmt = bus_nmt(&live.nmt, self.drive_node);
+            std::mem::take(&mut live.emcy)
+        };
+        s.drive_state = s
+            .feedback
+            .and_then(|f| DriveState::from_statusword(f.statusword).ok());
+        s.emcy = emcy.iter().any(|e| e.error_code != 0);
+        for e in &emcy {
+            tracing::error!(
+                node = %e.node,
+                code = format!("{:#06x}", e.error_code),
+                what = e.description(),
+                register = e.error_register,
+                "EMCY"
+            );
+        }
+        while let Ok(r) = self.requests.try_recv() {
+            s.requests.push(r);
+        }
+        s
+    }
+
+    /// Queues the drive's frames for `d` (and records them); `true` when a command went out
+    /// (always, without a drive).
+    fn send(&mut self, s: &Snapshot, d: &Decision) -> bool {
+        if !self.state.has_drive {
+            return true;
+        }
+        self.frames.clear();
+        let target = DriveTarget {
+            goal: d.goal,
+            torque_nm: d.torque_nm,
+            velocity_rad_s: d.velocity_rad_s,
+        };
+        let mut commanded = false;
+        match self.writer.cycle(
+            s.now_us,
+            s.feedback.as_ref(),
+            s.nmt,
+            target,
+            d.urgent,
+            &mut self.frames,
+        ) {
+            Ok(sent) => commanded = sent,
+            Err(e) => tracing::error!("drive command not encodable: {e}"),
+        }
+        for f in &self.frames {
+            if let Some(r) = &self.shared.recorder {
+                r.can(s.now_us, f, true);
+            }
+            if self.out.try_send(*f).is_err() && !self.out_full_logged {
+                self.out_full_logged = true;
+                tracing::warn!("CAN send queue full or closed: frames dropped");
+            }
+        }
+        commanded
+    }
+
+    /// The cycle's metrics and status.
+    fn publish(&mut self, s: &Snapshot, d: &Decision, commanded: bool) {
+        let m = &self.shared.metrics;
+        // Frame-to-command: from the newest receipt in an estimate to the first command that
+        // goes out after the estimate (the RPDO after the next SYNC).
+        if s.seq != self.last_seq {
+            self.last_seq = s.seq;
+            if s.newest_frame_us.is_some() {
+                self.pending_frame_us = s.newest_frame_us;
+            }
+        }
+        if commanded && let Some(n) = self.pending_frame_us.take() {
+            let l = seconds(self.shared.now_us().saturating_sub(n));
+            m.frame_to_command.observe(l);
+            self.stats.frame_to_command.observe(l);
+        }
+        m.rate_setpoint.set(d.command.reference_rate);
+        m.rate_error.set(d.command.error.unwrap_or(0.0));
+        m.torque_commanded.set(d.torque_nm);
+        if let Some(f) = s.feedback {
+            m.torque_actual
+                .set(torque_from_permille(f.torque, self.rated_torque_mnm));
+        }
+        m.set_drive_state(state_label(s.drive_state));
+        m.drive_heartbeat_age
+            .set(s.heartbeat_age_s.unwrap_or(f64::INFINITY).min(1e9));
+        let st = &self.state;
+        let mut live = lock(&self.shared.live);
+        let status = &mut live.status;
+        if let Some(p) = &d.profile {
+            status.profile = p.clone();
+        }
+        status.reference_rad_s = d.command.reference_rate;
+        status.estimate_age_s = s.estimate_age_s.is_finite().then_some(s.estimate_age_s);
+        status.drive_state = state_label(s.drive_state);
+        status.torque_commanded_nm = d.torque_nm;
+        status.profile_segment = st.controller.runner().segment();
+        status.quick_stop = st.supervisor.latched();
+        status.armed = st.armed;
+        status.stopping = st.shutdown_since.is_some();
+    }
+
+    fn count_quick_stop(&mut self, reason: QuickStopReason) {
+        self.quick_stops += 1;
+        self.reasons.push((seconds(self.shared.now_us()), reason));
+        self.shared
+            .metrics
+            .quick_stops
+            .with_label_values(&[reason.label()])
+            .inc();
+    }
+}

@@ -1,0 +1,368 @@
+//! One control cycle's decision, pure: from what the cycle saw (a [`Snapshot`]) and the loop's
+//! state ([`State`]: the controller, the supervisor, the arming and the stop) to what it does
+//! ([`Decision`]: the drive's goal, the torque or velocity, the quick stops to count, whether
+//! the service is done). No IO besides log lines; the control task gathers the snapshot and
+//! emits the decision (frames, metrics, status).
+//!
+//! The rules:
+//! - the drive is kept disabled until it has been heard from (heartbeat and TPDO) and no
+//!   safety trigger holds; then the loop is armed, the profile starts from where the table is
+//!   and the drive is enabled. After that, any trigger latches a quick stop.
+//! - an operator's quick stop latches at once; a new profile releases a latched quick stop
+//!   when no trigger holds; a (controlled) stop request runs the hold profile.
+//! - at shutdown the controller ramps to rate 0 under the acceleration limit; the drive is
+//!   disabled once the table has been stopped for 0.2 s, when the stop timed out, or when there
+//!   is nothing to stop. A trigger during the stop hands it to the drive's quick stop. The
+//!   service is done once the drive says it is disabled, or 1 s after asking it to.
+
+use ratebench_canopen::NodeId;
+use ratebench_canopen::cia402::{DriveFeedback, DriveState, Goal};
+use ratebench_canopen::nmt::NmtState;
+use ratebench_core::angle::wrap_pi;
+use ratebench_core::config::SystematicTable;
+use ratebench_core::profile::Profile;
+use ratebench_estimator::Fused;
+
+use super::shared::ControlRequest;
+use crate::controller::{Command, Controller};
+use crate::safety::{QuickStopReason, SafetyInputs, Supervisor, Verdict};
+use crate::samples::{Sample, seconds};
+
+/// How long the table must stay below the stopped rate before the drive is disabled, µs.
+const STOPPED_FOR_US: u64 = 200_000;
+/// How long the drive may take to report itself disabled at shutdown, µs (a vanished drive
+/// never will).
+const DISABLE_GRACE_US: u64 = 1_000_000;
+
+/// What one cycle saw.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Snapshot {
+    /// Now, µs since the run's epoch.
+    pub(crate) now_us: u64,
+    /// Whether at least one configured channel is fresh.
+    pub(crate) any_fresh: bool,
+    /// The encoder's newest reading, when fresh.
+    pub(crate) encoder: Option<Sample>,
+    /// The fused rate in force.
+    pub(crate) fused: Option<Fused>,
+    /// Its age from the end of its window, s (infinite before the first).
+    pub(crate) estimate_age_s: f64,
+    /// Its window, s.
+    pub(crate) window: Option<(f64, f64)>,
+    /// The newest receipt in that window, µs.
+    pub(crate) newest_frame_us: Option<u64>,
+    /// Counts the published windows.
+    pub(crate) seq: u64,
+    /// The drive's latest TPDO.
+    pub(crate) feedback: Option<DriveFeedback>,
+    /// The drive's state from its statusword.
+    pub(crate) drive_state: Option<DriveState>,
+    /// The bus's NMT state: operational only when the drive and every other node heard from
+    /// are (`None` before the drive's first heartbeat).
+    pub(crate) nmt: Option<NmtState>,
+    /// The drive's heartbeat has timed out (or never came).
+    pub(crate) heartbeat_lost: bool,
+    /// The time since the drive's last heartbeat, s.
+    pub(crate) heartbeat_age_s: Option<f64>,
+    /// An EMCY with a non-zero error code arrived since the last cycle.
+    pub(crate) emcy: bool,
+    /// The HTTP API's requests since the last cycle, in order.
+    pub(crate) requests: Vec<ControlRequest>,
+    /// Shutdown was requested.
+    pub(crate) shutting_down: bool,
+}
+
+/// The control loop's state across cycles.
+pub(crate) struct State {
+    pub(crate) controller: Controller,
+    pub(crate) supervisor: Supervisor,
+    /// Whether there is a drive (a CAN bus); without one the loop runs the controller alone.
+    pub(crate) has_drive: bool,
+    /// Every trigger was clear once, with the drive heard from: the drive may be enabled.
+    pub(crate) armed: bool,
+    /// When shutdown began, µs.
+    pub(crate) shutdown_since: Option<u64>,
+    stopped_since: Option<u64>,
+    disabled_since: Option<u64>,
+    stop_timeout_us: u64,
+    stop_timeout_s: f64,
+    /// The encoder's systematic error table, removed from its readings for the angle.
+    encoder_systematic: Option<SystematicTable>,
+    /// Whether an encoder reading has set the controller's angle (the first one sets the turn).
+    angle_seen: bool,
+}
+
+/// What one cycle does.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Decision {
+    /// The drive's goal.
+    pub(crate) goal: Goal,
+    /// The torque to command, N·m (0 unless enabled).
+    pub(crate) torque_nm: f64,
+    /// The velocity to command, rad/s (0 unless enabled).
+    pub(crate) velocity_rad_s: f64,
+    /// Send the drive's frames now, not at the next SYNC (a quick stop was just latched).
+    pub(crate) urgent: bool,
+    /// The quick stops latched in this cycle, to count.
+    pub(crate) new_quick_stops: Vec<QuickStopReason>,
+    /// The controller's output.
+    pub(crate) command: Command,
+    /// The profile now run, when a request changed it.
+    pub(crate) profile: Option<Profile>,
+    /// `Some(drive_disabled)` when the service is done.
+    pub(crate) done: Option<bool>,
+}
+
+impl State {
+    /// The state before the first cycle.
+    pub(crate) fn new(
+        controller: Controller,
+        supervisor: Supervisor,
+        has_drive: bool,
+        stop_timeout_s: f64,
+        encoder_systematic: Option<SystematicTable>,
+    ) -> State {
+        State {
+            controller,
+            supervisor,
+            has_drive,
+            armed: false,
+            shutdown_since: None,
+            stopped_since: None,
+            disabled_since: None,
+            stop_timeout_us: (stop_timeout_s * 1e6).round() as u64,
+            stop_timeout_s,
+            encoder_systematic,
+            angle_seen: false,
+        }
+    }
+
+    /// Takes the HTTP API's requests in order; `true` when one latched a quick stop.
+    fn take_requests(&mut self, s: &Snapshot, inputs: &SafetyInputs, d: &mut Seen) -> bool {
+        let t = seconds(s.now_us);
+        let mut urgent = false;
+        for r in &s.requests {
+            match r {
+                ControlRequest::Profile(p) => {
+                    if self.supervisor.latched().is_some() {
+                        if self.supervisor.clear(inputs) {
+                            tracing::info!("quick stop released by a new profile");
+                            self.controller.reset(s.fused.map(|f| f.omega));
+                        } else {
+                            tracing::warn!(
+                                "new profile taken, but the quick stop stays: a trigger still holds"
+                            );
+                        }
+                    }
+                    self.controller.set_profile((**p).clone(), t);
+                    d.profile = Some(self.controller.runner().profile().clone());
+                }
+                ControlRequest::Stop { quick: true } => {
+                    if let Verdict::QuickStop { new: true, .. } =
+                        self.supervisor.latch(QuickStopReason::Operator)
+                    {
+                        d.new_quick_stops.push(QuickStopReason::Operator);
+                        urgent = true;
+                    }
+                }
+                ControlRequest::Stop { quick: false } => {
+                    self.controller.set_profile(Profile::hold(), t);
+                    d.profile = Some(Profile::hold());
+                }
+            }
+        }
+        urgent
+    }
+
+    /// Arms the loop once the drive has been heard from and no trigger holds, then asks the
+    /// supervisor; `(quick stop in force, newly latched)`.
+    fn supervise(&mut self, s: &Snapshot, inputs: &SafetyInputs, d: &mut Seen) -> (bool, bool) {
+        let drive_heard =
+            !self.has_drive || (s.heartbeat_age_s.is_some() && s.drive_state.is_some());
+        let verdict = if self.armed {
+            self.supervisor.check(inputs)
+        } else if drive_heard && self.supervisor.trigger(inputs).is_none() {
+            self.armed = true;
+            tracing::info!("every safety check clear: enabling the drive");
+            // The profile starts now, from where the table is (its angle for a move-to), not
+            // from the service's start: bring-up took time, and the angle was not known then.
+            let profile = self.controller.runner().profile().clone();
+            self.controller.set_profile(profile, seconds(s.now_us));
+            Verdict::Run
+        } else {
+            Verdict::Run
+        };
+        match verdict {
+            Verdict::QuickStop { reason, new } => {
+                if new {
+                    d.new_quick_stops.push(reason);
+                    tracing::error!(reason = reason.label(), ?inputs, "QUICK STOP");
+                }
+                (true, new)
+            }
+            Verdict::Run => (false, false),
+        }
+    }
+
+    /// Sets the controller's angle from the encoder's newest reading `e` (systematic error
+    /// removed), brought from its time to `now_us` by the fused rate. The first reading is
+    /// taken as it is, in `[0, 2π)`: the move-to angles are the encoder's, turn 0 the one the
+    /// table started in. Later ones are unwrapped to the turn nearest the controller's own
+    /// angle (the last reading carried forward by the fused rate), which holds while the
+    /// rate's error over a gap in the readings stays under half a turn.
+    fn observe_angle(&mut self, e: Sample, now_us: u64, rate: Option<f64>) {
+        let raw = e.value
+            - self
+                .encoder_systematic
+                .as_ref()
+                .map_or(0.0, |t| t.error_at(e.value));
+        let ahead = rate.unwrap_or(0.0) * seconds(now_us.saturating_sub(e.t_us));
+        let then = if self.angle_seen {
+            let predicted = self.controller.angle() - ahead;
+            predicted + wrap_pi(raw - predicted)
+        } else {
+            raw
+        };
+        self.angle_seen = true;
+        self.controller.set_angle(then + ahead);
+    }
+
+    /// The drive's goal: disabled until armed, quick stop while one is latched, else enabled;
+    /// during shutdown, disabled once the stop is over.
+    fn goal(&mut self, s: &Snapshot, quick: bool, rate: Option<f64>) -> Goal {
+        let now_us = s.now_us;
+        let Some(since) = self.shutdown_since else {
+            return if quick {
+                Goal::QuickStop
+            } else if !self.armed {
+                Goal::Disabled
+            } else {
+                Goal::OperationEnabled
+            };
+        };
+        // Stopped: below the stopped rate for 0.2 s on end (not a zero crossing).
+        if self.controller.stop_complete(rate) {
+            self.stopped_since.get_or_insert(now_us);
+        } else {
+            self.stopped_since = None;
+        }
+        let stopped = self
+            .stopped_since
+            .is_some_and(|s| now_us.saturating_sub(s) >= STOPPED_FOR_US);
+        let timed_out = now_us.saturating_sub(since) > self.stop_timeout_us;
+        // The drive is disabled only once the table is stopped, or when the stop timed out,
+        // or when there is nothing to stop (never enabled, or no longer in operation).
+        let running = self.armed
+            && matches!(
+                s.drive_state,
+                Some(DriveState::OperationEnabled | DriveState::QuickStopActive)
+            );
+        let done = stopped || timed_out || !running;
+        if done && timed_out && !stopped && running {
+            tracing::error!(
+                stop_timeout_s = self.stop_timeout_s,
+                rate_rad_s = ?rate,
+                quick_stop = quick,
+                "CONTROLLED STOP TIMED OUT: the table is not stopped; disabling the drive anyway (it may coast)"
+            );
+        }
+        if done {
+            Goal::Disabled
+        } else if quick {
+            // A trigger during the stop (no estimate, a fault, ...): the drive's quick stop
+            // brings the table down, and the drive is disabled once it is stopped or the
+            // stop timed out; never disabled while it runs (that would let it coast).
+            Goal::QuickStop
+        } else {
+            Goal::OperationEnabled
+        }
+    }
+
+    /// `Some(drive_disabled)` once shutdown has disabled the drive, or given it 1 s to say so.
+    fn done(&mut self, s: &Snapshot, goal: Goal) -> Option<bool> {
+        if self.shutdown_since.is_none() || goal != Goal::Disabled {
+            return None;
+        }
+        let disabled = !self.has_drive
+            || matches!(
+                s.drive_state,
+                Some(DriveState::SwitchOnDisabled | DriveState::ReadyToSwitchOn) | None
+            );
+        let since = *self.disabled_since.get_or_insert(s.now_us);
+        (disabled || s.now_us.saturating_sub(since) > DISABLE_GRACE_US).then_some(disabled)
+    }
+}
+
+/// The safety supervisor's inputs in `s`.
+fn safety_inputs(s: &Snapshot, has_drive: bool) -> SafetyInputs {
+    SafetyInputs {
+        fused: s.fused,
+        estimate_age_s: s.estimate_age_s,
+        any_channel_fresh: s.any_fresh,
+        drive_fault: has_drive
+            && matches!(
+                s.drive_state,
+                Some(DriveState::Fault | DriveState::FaultReactionActive)
+            ),
+        emcy: s.emcy,
+        heartbeat_lost: s.heartbeat_lost,
+    }
+}
+
+/// One cycle's decision (see the module's rules).
+pub(crate) fn decide(s: &Snapshot, st: &mut State) -> Decision {
+    let inputs = safety_inputs(s, st.has_drive);
+    let mut seen = Seen::default();
+    let urgent_request = st.take_requests(s, &inputs, &mut seen);
+    let (quick, urgent_verdict) = st.supervise(s, &inputs, &mut seen);
+    if s.shutting_down && st.shutdown_since.is_none() {
+        st.shutdown_since = Some(s.now_us);
+        st.controller.begin_stop();
+    }
+    let rate = s.fused.map(|f| f.omega);
+    if let Some(e) = s.encoder {
+        st.observe_angle(e, s.now_us, rate);
+    }
+    let command = st
+        .controller
+        .step_measured(seconds(s.now_us), rate, s.window);
+    let goal = st.goal(s, quick, rate);
+    let enabled = s.drive_state == Some(DriveState::OperationEnabled) || !st.has_drive;
+    let (torque_nm, velocity_rad_s) = if goal == Goal::OperationEnabled && enabled {
+        (command.torque_nm, command.velocity_rad_s)
+    } else {
+        st.controller.reset(rate);
+        (0.0, 0.0)
+    };
+    Decision {
+        goal,
+        torque_nm,
+        velocity_rad_s,
+        urgent: urgent_request || urgent_verdict,
+        new_quick_stops: seen.new_quick_stops,
+        command,
+        profile: seen.profile,
+        done: st.done(s, goal),
+    }
+}
+
+/// What the requests and the supervisor changed in a cycle, for its [`Decision`].
+#[derive(Default)]
+struct Seen {
+    new_quick_stops: Vec<QuickStopReason>,
+    profile: Option<Profile>,
+}
+
+/// The NMT state of the bus from each node's: operational only when the drive and every other
+/// node heard from are; `None` before the drive's first heartbeat.
+pub(crate) fn bus_nmt(
+    nmt: &std::collections::BTreeMap<u8, NmtState>,
+    drive: NodeId,
+) -> Option<NmtState> {
+    nmt.get(&drive.get()).map(|_| {
+        nmt.values()
+            .copied()
+            .find(|s| *s != NmtState::Operational)
+            .unwrap_or(NmtState::Operational)
+    })
+}

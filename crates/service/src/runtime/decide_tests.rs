@@ -1,0 +1,314 @@
+//! [`decide`] fed snapshots, cycle by cycle, as `safety.rs` is tested: arming, quick stops,
+//! requests and the controlled stop.
+
+use std::collections::BTreeMap;
+
+use ratebench_canopen::NodeId;
+use ratebench_canopen::cia402::{DriveState, Goal};
+use ratebench_canopen::nmt::NmtState;
+use ratebench_core::profile::Profile;
+use ratebench_estimator::Fused;
+
+use super::decide::{Snapshot, State, bus_nmt, decide};
+use super::shared::ControlRequest;
+use crate::config::{ControlConfig, DriveMode};
+use crate::controller::Controller;
+use crate::safety::{QuickStopReason, Supervisor};
+
+const PERIOD_US: u64 = 1_000;
+
+fn state(profile: Profile, has_drive: bool) -> State {
+    let cfg = ControlConfig::default();
+    State::new(
+        Controller::new(cfg, DriveMode::Cst, profile, 0.0, 0.0),
+        Supervisor::new(&cfg),
+        has_drive,
+        cfg.stop_timeout_s,
+        None,
+    )
+}
+
+/// A cycle at `now_us` that sees everything well: a fresh, precise estimate of `rate`, the
+/// drive heard from and in operation.
+fn good(now_us: u64, rate: f64) -> Snapshot {
+    Snapshot {
+        now_us,
+        any_fresh: true,
+        fused: Some(Fused {
+            omega: rate,
+            u: 1e-4,
+        }),
+        estimate_age_s: 0.001,
+        drive_state: Some(DriveState::OperationEnabled),
+        heartbeat_age_s: Some(0.01),
+        ..Snapshot::default()
+    }
+}
+
+/// Runs `decide` on `good(t, rate)` for each cycle in `from_us..to_us`, returning the last
+/// decision's goal.
+fn run_good(st: &mut State, from_us: u64, to_us: u64, rate: f64) -> Goal {
+    let mut goal = Goal::Disabled;
+    let mut t = from_us;
+    while t < to_us {
+        goal = decide(&good(t, rate), st).goal;
+        t += PERIOD_US;
+    }
+    goal
+}
+
+#[test]
+fn the_drive_stays_disabled_until_heard_from_and_every_trigger_is_clear() {
+    let mut st = state(Profile::constant(1.0), true);
+    // No heartbeat yet.
+    let mut s = good(0, 0.0);
+    s.heartbeat_age_s = None;
+    let d = decide(&s, &mut st);
+    assert_eq!(d.goal, Goal::Disabled);
+    assert!(!st.armed);
+    assert_eq!((d.torque_nm, d.velocity_rad_s), (0.0, 0.0));
+    // Heard from, but no estimate: a trigger holds; no quick stop before arming.
+    let mut s = good(PERIOD_US, 0.0);
+    s.fused = None;
+    let d = decide(&s, &mut st);
+    assert_eq!(d.goal, Goal::Disabled);
+    assert!(d.new_quick_stops.is_empty() && !d.urgent);
+    assert!(!st.armed);
+    // Everything clear: armed and enabled; the profile's ramp asks for positive torque.
+    let d = decide(&good(2 * PERIOD_US, 0.0), &mut st);
+    assert!(st.armed);
+    assert_eq!(d.goal, Goal::OperationEnabled);
+    let d = decide(&good(3 * PERIOD_US, 0.0), &mut st);
+    assert!(d.torque_nm > 0.0, "{d:?}");
+    assert_eq!(d.torque_nm, d.command.torque_nm);
+    assert_eq!(d.done, None);
+}
+
+#[test]
+fn no_torque_while_the_drive_is_not_yet_in_operation() {
+    let mut st = state(Profile::constant(1.0), true);
+    let mut s = good(0, 0.0);
+    s.drive_state = Some(DriveState::SwitchedOn);
+    decide(&s, &mut st);
+    s.now_us = PERIOD_US;
+    let d = decide(&s, &mut st);
+    assert!(st.armed);
+    assert_eq!(d.goal, Goal::OperationEnabled);
+    assert_eq!(d.torque_nm, 0.0);
+    assert!(d.command.torque_nm != 0.0, "{d:?}");
+}
+
+#[test]
+fn a_trigger_after_arming_latches_one_quick_stop() {
+    let mut st = state(Profile::hold(), true);
+    assert_eq!(
+        run_good(&mut st, 0, 10 * PERIOD_US, 0.0),
+        Goal::OperationEnabled
+    );
+    let mut s = good(10 * PERIOD_US, 0.0);
+    s.heartbeat_lost = true;
+    let d = decide(&s, &mut st);
+    assert_eq!(d.goal, Goal::QuickStop);
+    assert!(d.urgent);
+    assert_eq!(d.new_quick_stops, vec![QuickStopReason::HeartbeatLost]);
+    assert_eq!((d.torque_nm, d.velocity_rad_s), (0.0, 0.0));
+    // Latched: still a quick stop once the trigger clears, but not a new one.
+    let d = decide(&good(11 * PERIOD_US, 0.0), &mut st);
+    assert_eq!(d.goal, Goal::QuickStop);
+    assert!(!d.urgent && d.new_quick_stops.is_empty());
+    assert_eq!(
+        st.supervisor.latched(),
+        Some(QuickStopReason::HeartbeatLost)
+    );
+}
+
+#[test]
+fn a_drive_fault_is_a_trigger_only_with_a_drive() {
+    let mut st = state(Profile::hold(), true);
+    run_good(&mut st, 0, 5 * PERIOD_US, 0.0);
+    let mut s = good(5 * PERIOD_US, 0.0);
+    s.drive_state = Some(DriveState::Fault);
+    assert_eq!(
+        decide(&s, &mut st).new_quick_stops,
+        vec![QuickStopReason::DriveFault]
+    );
+}
+
+#[test]
+fn an_operator_quick_stop_latches_and_a_new_profile_releases_it() {
+    let mut st = state(Profile::hold(), true);
+    run_good(&mut st, 0, 5 * PERIOD_US, 0.0);
+    let mut s = good(5 * PERIOD_US, 0.0);
+    s.requests = vec![ControlRequest::Stop { quick: true }];
+    let d = decide(&s, &mut st);
+    assert_eq!(d.goal, Goal::QuickStop);
+    assert!(d.urgent);
+    assert_eq!(d.new_quick_stops, vec![QuickStopReason::Operator]);
+    // A second one changes nothing.
+    s.now_us += PERIOD_US;
+    let d = decide(&s, &mut st);
+    assert!(!d.urgent && d.new_quick_stops.is_empty());
+    // A new profile with no trigger holding: released, enabled, the profile shown.
+    let mut s = good(7 * PERIOD_US, 0.0);
+    s.requests = vec![ControlRequest::Profile(Box::new(Profile::constant(0.5)))];
+    let d = decide(&s, &mut st);
+    assert_eq!(d.goal, Goal::OperationEnabled);
+    assert_eq!(st.supervisor.latched(), None);
+    assert_eq!(d.profile, Some(Profile::constant(0.5)));
+}
+
+#[test]
+fn a_new_profile_does_not_release_a_quick_stop_while_a_trigger_holds() {
+    let mut st = state(Profile::hold(), true);
+    run_good(&mut st, 0, 5 * PERIOD_US, 0.0);
+    let mut s = good(5 * PERIOD_US, 0.0);
+    s.emcy = true;
+    assert_eq!(
+        decide(&s, &mut st).new_quick_stops,
+        vec![QuickStopReason::Emcy]
+    );
+    s.now_us += PERIOD_US;
+    s.requests = vec![ControlRequest::Profile(Box::new(Profile::constant(0.5)))];
+    let d = decide(&s, &mut st);
+    assert_eq!(d.goal, Goal::QuickStop);
+    assert_eq!(st.supervisor.latched(), Some(QuickStopReason::Emcy));
+    // The profile is taken all the same.
+    assert_eq!(d.profile, Some(Profile::constant(0.5)));
+}
+
+#[test]
+fn a_controlled_stop_request_runs_the_hold_profile() {
+    let mut st = state(Profile::constant(1.0), true);
+    run_good(&mut st, 0, 5 * PERIOD_US, 0.0);
+    let mut s = good(5 * PERIOD_US, 0.0);
+    s.requests = vec![ControlRequest::Stop { quick: false }];
+    let d = decide(&s, &mut st);
+    assert_eq!(d.profile, Some(Profile::hold()));
+    assert_eq!(d.goal, Goal::OperationEnabled);
+    assert!(d.new_quick_stops.is_empty());
+}
+
+#[test]
+fn shutdown_disables_the_drive_once_stopped_for_0_2_s_then_is_done() {
+    let mut st = state(Profile::hold(), true);
+    run_good(&mut st, 0, 5 * PERIOD_US, 0.0);
+    let t0 = 5 * PERIOD_US;
+    let at = |t: u64| {
+        let mut s = good(t, 0.0);
+        s.shutting_down = true;
+        s
+    };
+    let d = decide(&at(t0), &mut st);
+    assert_eq!(st.shutdown_since, Some(t0));
+    assert!(st.controller.is_stopping());
+    assert_eq!(d.goal, Goal::OperationEnabled, "not stopped for 0.2 s yet");
+    let d = decide(&at(t0 + 199_000), &mut st);
+    assert_eq!(d.goal, Goal::OperationEnabled);
+    let d = decide(&at(t0 + 200_000), &mut st);
+    assert_eq!(d.goal, Goal::Disabled);
+    assert_eq!(d.done, None, "the drive has not said it is disabled");
+    let mut s = at(t0 + 201_000);
+    s.drive_state = Some(DriveState::SwitchOnDisabled);
+    let d = decide(&s, &mut st);
+    assert_eq!(d.goal, Goal::Disabled);
+    assert_eq!(d.done, Some(true));
+}
+
+#[test]
+fn shutdown_gives_a_silent_drive_1_s_to_say_it_is_disabled() {
+    let mut st = state(Profile::hold(), true);
+    run_good(&mut st, 0, 5 * PERIOD_US, 0.0);
+    let mut s = good(5 * PERIOD_US, 0.0);
+    s.shutting_down = true;
+    s.drive_state = Some(DriveState::Fault);
+    // A fault: not running, so nothing to stop: disabled at once.
+    let d = decide(&s, &mut st);
+    assert_eq!(d.goal, Goal::Disabled);
+    assert_eq!(d.done, None);
+    s.now_us += 1_000_000;
+    assert_eq!(decide(&s, &mut st).done, None);
+    s.now_us += 1;
+    assert_eq!(decide(&s, &mut st).done, Some(false));
+}
+
+#[test]
+fn a_stop_that_never_ends_times_out_and_disables() {
+    let mut st = state(Profile::hold(), true);
+    run_good(&mut st, 0, 5 * PERIOD_US, 0.0);
+    let timeout_us = (ControlConfig::default().stop_timeout_s * 1e6) as u64;
+    let t0 = 5 * PERIOD_US;
+    // The table keeps turning at 1 rad/s whatever is commanded.
+    let mut s = good(t0, 1.0);
+    s.shutting_down = true;
+    assert_eq!(decide(&s, &mut st).goal, Goal::OperationEnabled);
+    s.now_us = t0 + timeout_us;
+    assert_eq!(decide(&s, &mut st).goal, Goal::OperationEnabled);
+    s.now_us = t0 + timeout_us + 1;
+    assert_eq!(decide(&s, &mut st).goal, Goal::Disabled);
+}
+
+#[test]
+fn a_trigger_during_the_stop_hands_it_to_the_drives_quick_stop() {
+    let mut st = state(Profile::hold(), true);
+    run_good(&mut st, 0, 5 * PERIOD_US, 0.0);
+    let mut s = good(5 * PERIOD_US, 1.0);
+    s.shutting_down = true;
+    decide(&s, &mut st);
+    s.now_us += PERIOD_US;
+    s.fused = None;
+    let d = decide(&s, &mut st);
+    assert_eq!(d.goal, Goal::QuickStop);
+    assert_eq!(d.new_quick_stops, vec![QuickStopReason::NoEstimate]);
+    // Once the drive's quick stop has the table stopped, the drive is disabled.
+    s.drive_state = Some(DriveState::QuickStopActive);
+    s.fused = Some(Fused {
+        omega: 0.0,
+        u: 1e-4,
+    });
+    s.now_us += PERIOD_US;
+    assert_eq!(decide(&s, &mut st).goal, Goal::QuickStop);
+    s.now_us += 200_000;
+    assert_eq!(decide(&s, &mut st).goal, Goal::Disabled);
+}
+
+#[test]
+fn without_a_drive_the_controller_runs_alone_and_stops_at_once() {
+    let mut st = state(Profile::constant(1.0), false);
+    let mut s = good(0, 0.0);
+    s.drive_state = None;
+    s.heartbeat_age_s = None;
+    decide(&s, &mut st);
+    assert!(st.armed);
+    s.now_us = PERIOD_US;
+    let d = decide(&s, &mut st);
+    assert_eq!(d.goal, Goal::OperationEnabled);
+    assert!(d.torque_nm > 0.0);
+    // A drive fault cannot be seen without a drive.
+    s.drive_state = Some(DriveState::Fault);
+    s.now_us += PERIOD_US;
+    assert!(decide(&s, &mut st).new_quick_stops.is_empty());
+    // Shutdown: nothing to stop, so disabled and done in the same cycle.
+    s.drive_state = None;
+    s.shutting_down = true;
+    s.now_us += PERIOD_US;
+    let d = decide(&s, &mut st);
+    assert_eq!(d.goal, Goal::Disabled);
+    assert_eq!(d.done, Some(true));
+}
+
+#[test]
+fn the_bus_is_operational_only_when_every_node_heard_from_is() {
+    let drive = NodeId::new(1).unwrap();
+    let mut nmt = BTreeMap::new();
+    assert_eq!(bus_nmt(&nmt, drive), None);
+    nmt.insert(5, NmtState::Operational);
+    assert_eq!(
+        bus_nmt(&nmt, drive),
+        None,
+        "no heartbeat from the drive yet"
+    );
+    nmt.insert(1, NmtState::Operational);
+    assert_eq!(bus_nmt(&nmt, drive), Some(NmtState::Operational));
+    nmt.insert(5, NmtState::PreOperational);
+    assert_eq!(bus_nmt(&nmt, drive), Some(NmtState::PreOperational));
+}

@@ -1,0 +1,223 @@
+//! The estimator task: at its rate, the window of fresh samples to the estimator, and its
+//! result to the metrics, `/status`, the recording and the control loop.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use ratebench_core::Channel;
+use ratebench_estimator::{ChannelStatus, RateEstimator, WindowEstimate};
+use tokio::time::MissedTickBehavior;
+use tokio_util::sync::CancellationToken;
+
+use super::shared::{ChannelStatusView, Published, Shared, lock};
+use crate::config::Settings;
+use crate::safety::ChannelState;
+use crate::samples::seconds;
+
+/// Where the estimation window ending at `t_end` starts (µs). When the estimator runs once per
+/// window (`estimator.rate_hz` = 1 / `window_s`), windows follow each other: the next starts at
+/// the previous one's end (half a window to two windows back), so tick jitter neither skips nor
+/// repeats a sample. Otherwise (sliding windows at a faster rate, the first window, or after a
+/// stall) it is the last `window_us`.
+pub(crate) fn next_window_start(last_end: Option<u64>, t_end: u64, window_us: u64) -> u64 {
+    match last_end {
+        Some(e) if e <= t_end && (window_us / 2..=2 * window_us).contains(&(t_end - e)) => e,
+        _ => t_end.saturating_sub(window_us),
+    }
+}
+
+/// A channel's state after a window, and why it is not used: missing (not configured, or never
+/// heard from), stale (no sample within its timeout), rejected (fresh, but the estimator gave no
+/// usable estimate: its reason, or too few samples in the window), else ok, which is used in
+/// the fusion. A fresh channel without an estimate is never shown ok (with weight 0).
+pub(crate) fn channel_state(
+    configured: bool,
+    seen: bool,
+    fresh: bool,
+    r: Option<&ratebench_estimator::ChannelResult>,
+) -> (ChannelState, Option<String>) {
+    if !configured {
+        return (ChannelState::Missing, Some("not configured".into()));
+    }
+    if !seen {
+        return (ChannelState::Missing, Some("no sample yet".into()));
+    }
+    if !fresh {
+        return (
+            ChannelState::Stale,
+            Some("no sample within its timeout".into()),
+        );
+    }
+    match r.map(|r| (&r.status, r.n)) {
+        Some((ChannelStatus::Used, _)) => (ChannelState::Ok, None),
+        Some((ChannelStatus::Rejected(why), _)) => (ChannelState::Rejected, Some(why.clone())),
+        Some((ChannelStatus::Missing, n)) => (
+            ChannelState::Rejected,
+            Some(format!(
+                "no estimate in the window: {n} sample(s), too few for its fit"
+            )),
+        ),
+        None => (
+            ChannelState::Rejected,
+            Some("the estimator does not report it".into()),
+        ),
+    }
+}
+
+/// Estimates, on `tokio::time::interval` at `service.estimator.rate_hz` (missed ticks
+/// skipped), the window `[start, now)` of the fresh channels (see [`next_window_start`]), on
+/// tokio's blocking pool so that a slow window never holds up the link readers. Ends at
+/// `cancel`, or when the estimator panics (then the estimates age, and the supervisor stops
+/// the drive).
+pub(super) async fn estimator_task(
+    shared: Arc<Shared>,
+    settings: Arc<Settings>,
+    mut estimator: Box<dyn RateEstimator>,
+    cancel: CancellationToken,
+) {
+    let m = &shared.metrics;
+    let window_us = settings.window_us();
+    let configured = Channel::ALL.map(|c| settings.bench.channels.has(c));
+    let mut iv = tokio::time::interval(Duration::from_secs_f64(
+        1.0 / settings.service.estimator.rate_hz,
+    ));
+    iv.set_missed_tick_behavior(MissedTickBehavior::Skip);
+    let mut prev = [ChannelState::Missing; 4];
+    let mut seq = 0u64;
+    // Back-to-back windows start where the last ended (see `next_window_start`): the tangential
+    // channel re-anchors its integral to the previous fused rate only across contiguous windows.
+    let mut last_end: Option<u64> = None;
+    loop {
+        tokio::select! {
+            _ = iv.tick() => {}
+            () = cancel.cancelled() => return,
+        }
+        let (t_start, t_end, rows, newest, fresh, seen) = {
+            let mut store = lock(&shared.store);
+            let t_end = shared.now_us();
+            let t_start = next_window_start(last_end, t_end, window_us);
+            let (rows, newest) = store.window(t_start, t_end);
+            let fresh = Channel::ALL.map(|c| store.fresh(c, t_end));
+            let seen = Channel::ALL.map(|c| store.last_before(c, t_end).is_some());
+            (t_start, t_end, rows, newest, fresh, seen)
+        };
+        if t_end < window_us || t_end <= t_start {
+            continue;
+        }
+        last_end = Some(t_end);
+        let job = tokio::task::spawn_blocking(move || {
+            let t0 = std::time::Instant::now();
+            let est = estimator.estimate(seconds(t_start), seconds(t_end), &rows);
+            (estimator, est, t0.elapsed().as_secs_f64())
+        });
+        let est = match job.await {
+            Ok((back, est, compute)) => {
+                estimator = back;
+                m.estimator_compute.observe(compute);
+                est
+            }
+            Err(e) => {
+                tracing::error!("the estimator failed: {e}; no more estimates");
+                return;
+            }
+        };
+        seq += 1;
+        let views = Channel::ALL.map(|c| {
+            let i = c.index();
+            channel_view(
+                &shared,
+                c,
+                &est,
+                (configured[i], seen[i], fresh[i]),
+                &mut prev[i],
+            )
+        });
+        if let Some(f) = est.fused {
+            m.rate.set(f.omega);
+            m.rate_uncertainty.set(f.u);
+        }
+        if let Some(r) = &shared.recorder {
+            r.estimate(&est);
+        }
+        let mut live = lock(&shared.live);
+        // A window without a fused rate leaves the last good one in force until it is older
+        // than `estimate_timeout_s`: then the supervisor stops the drive.
+        if let Some(f) = est.fused {
+            live.estimate = Some(Published {
+                t_start_us: t_start,
+                t_end_us: t_end,
+                newest_frame_us: newest,
+                fused: Some(f),
+                seq,
+            });
+            live.status.rate_rad_s = Some(f.omega);
+            live.status.uncertainty_rad_s = Some(f.u);
+        }
+        for (c, v) in Channel::ALL.into_iter().zip(views) {
+            live.status.channels.insert(c.name(), v);
+        }
+    }
+}
+
+/// Channel `c` after the window `est`: its state from `(configured, seen, fresh)` and the
+/// estimate, logged and counted when it changed from `prev`, into the metrics, and its view
+/// for `/status`.
+fn channel_view(
+    shared: &Shared,
+    c: Channel,
+    est: &WindowEstimate,
+    (configured, seen, fresh): (bool, bool, bool),
+    prev: &mut ChannelState,
+) -> ChannelStatusView {
+    let m = &shared.metrics;
+    let r = est.channel(c);
+    let (state, reason) = channel_state(configured, seen, fresh, r);
+    if state != *prev {
+        match state {
+            ChannelState::Stale => {
+                m.channel_rejections
+                    .with_label_values(&[c.name(), "stale"])
+                    .inc();
+                tracing::warn!(channel = c.name(), "channel stale: left out of the fusion");
+            }
+            ChannelState::Rejected => {
+                let label = match r.map(|r| &r.status) {
+                    Some(ChannelStatus::Rejected(_)) => "estimator",
+                    _ => "too_few_samples",
+                };
+                m.channel_rejections
+                    .with_label_values(&[c.name(), label])
+                    .inc();
+                tracing::warn!(
+                    channel = c.name(),
+                    "channel rejected: {}",
+                    reason.as_deref().unwrap_or("")
+                );
+            }
+            ChannelState::Ok if *prev == ChannelState::Stale => {
+                tracing::info!(channel = c.name(), "channel back: fused again");
+            }
+            _ => {}
+        }
+        *prev = state;
+    }
+    m.set_channel_state(c, state);
+    let used = r.filter(|r| r.status == ChannelStatus::Used);
+    let n = [c.name()];
+    m.channel_rate
+        .with_label_values(&n)
+        .set(used.map_or(0.0, |r| r.omega));
+    m.channel_uncertainty
+        .with_label_values(&n)
+        .set(used.map_or(0.0, |r| r.u));
+    m.channel_weight
+        .with_label_values(&n)
+        .set(used.map_or(0.0, |r| r.weight));
+    ChannelStatusView {
+        state,
+        reason,
+        rate_rad_s: used.map(|r| r.omega),
+        uncertainty_rad_s: used.map(|r| r.u),
+        weight: used.map_or(0.0, |r| r.weight),
+    }
+}

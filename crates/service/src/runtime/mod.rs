@@ -1,0 +1,382 @@
+//! The service's tasks and [`run`].
+//!
+//! - one reader per link ([`serial`], [`can`]): serial links decode KVH frames
+//!   ([`crate::links::KvhSamples`]); the CAN link sorts frames into encoder and accelerometer
+//!   samples, drive feedback, heartbeats and EMCYs. A link that fails or ends is reopened with
+//!   exponential back-off (50 ms doubling to 2 s, [`reconnect`]), counted in
+//!   `ratebench_link_reconnects_total`.
+//! - the estimator ([`estimator`]), on `tokio::time::interval` at its rate (`MissedTickBehavior::Skip`): each
+//!   tick takes the window `[now − window_s, now)` of the fresh channels and estimates it on
+//!   tokio's blocking pool (so a slow window does not hold up the link readers).
+//! - the control loop ([`control`], [`decide`], [`timing`]), at its rate: the supervisor, the
+//!   controller and the drive writer, one cycle each period. With `timing = "thread"` (the default) it runs on a dedicated OS thread
+//!   that sleeps to absolute deadlines (`std::thread::sleep`, hrtimer-backed on Linux; a cycle
+//!   that starts more than a period late is a deadline miss, and the schedule restarts from now
+//!   instead of bursting), with its timer slack at 1 ns and, with `realtime_priority` 1 to 99,
+//!   in `SCHED_FIFO` (refused at start when the process may not); with `timing = "tokio"` it runs on `tokio::time::interval` with
+//!   `MissedTickBehavior::Skip` (tokio's timer has 1 ms resolution: at most 1 kHz; the tests
+//!   drive it on the paused clock). Either way the period, the compute time and the misses are
+//!   measured into `ratebench_control_loop_period_seconds`, `ratebench_control_compute_seconds`
+//!   and `ratebench_control_deadline_misses_total`.
+//! - the CAN writer, which sends what the control loop queues (SYNC, RPDOs, NMT).
+//! - [`shared`]: the state the tasks share (the sample store, the live state, the recorder).
+//! - the HTTP API ([`crate::http`]).
+//!
+//! Time: every receipt is stamped in µs since the run's epoch on the host's monotonic clock
+//! (`tokio::time::Instant`, so the tests' paused clock drives it): a serial read when it
+//! returns, a CAN frame when the link read the bytes that completed it (a burst of frames read
+//! at once shares that time, rather than each taking the time the reader got round to it). The
+//! stamp is taken or bounded while holding the sample store's lock, never before the end of a
+//! window already taken ([`crate::samples::SampleStore::stamp`]), so that a window's end splits the samples
+//! exactly into those before it and those after it; this is what lets a recording replay bit
+//! for bit.
+//!
+//! A window without a fused rate (every channel missing or rejected) leaves the last fused rate
+//! in force; when that is older than `estimate_timeout_s`, the supervisor's "no estimate"
+//! trigger commands the quick stop.
+//!
+//! Start-up: the drive is kept disabled until every safety trigger is clear (a fused estimate
+//! within the bounds, the drive's heartbeat, no fault); then the drive writer brings it to
+//! operation enabled and the profile runs. After that, any trigger latches a quick stop.
+//! Shutdown (the `shutdown` future): the controller ramps to rate 0 under the acceleration
+//! limit, the drive is disabled (switch on disabled); then the link readers and the estimator
+//! are cancelled and awaited, the CAN writer first sends what the control loop queued last,
+//! the HTTP server ends its requests, the recorder writes what it holds, and [`run`] returns
+//! `Ok`.
+
+mod can;
+mod control;
+mod decide;
+mod estimator;
+mod reconnect;
+mod serial;
+pub(crate) mod shared;
+mod timing;
+
+#[cfg(test)]
+mod decide_tests;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::sync::mpsc as std_mpsc;
+use std::time::Duration;
+
+use prometheus::Registry;
+use ratebench_canopen::heartbeat::HeartbeatConsumer;
+use ratebench_estimator::RateEstimator;
+use socketcan::CanFrame;
+use tokio::net::TcpListener;
+use tokio::sync::mpsc;
+use tokio::task::JoinSet;
+use tokio_util::sync::CancellationToken;
+
+use crate::ServiceError;
+use crate::config::Settings;
+use crate::links::{CanDispatch, Links};
+use crate::metrics::Metrics;
+use crate::record::Recorder;
+use crate::samples::SampleStore;
+
+pub use control::RunReport;
+#[cfg(test)]
+pub(crate) use estimator::{channel_state, next_window_start};
+use shared::Shared;
+pub use shared::{ChannelStatusView, Status};
+
+/// Frames the control loop may queue for the CAN writer before it drops (and logs) them.
+const CAN_QUEUE: usize = 4096;
+/// How long the HTTP server may take to end its requests at shutdown.
+const HTTP_DRAIN_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// Options of [`run`] beside the configuration.
+#[derive(Default)]
+pub struct RunOptions {
+    /// A listener already bound (tests bind port 0); else `service.listen` is bound.
+    pub listener: Option<TcpListener>,
+    /// Record into this folder.
+    pub record: Option<RecordOptions>,
+}
+
+/// Where and what to record.
+#[derive(Debug, Clone)]
+pub struct RecordOptions {
+    /// The folder.
+    pub dir: std::path::PathBuf,
+    /// The bench configuration's text, copied into the recording.
+    pub config_text: String,
+    /// Its path.
+    pub config_path: std::path::PathBuf,
+}
+
+/// Runs the service until `shutdown` completes, then stops the table under the acceleration
+/// limit, disables the drive and returns. `estimator` is the configured method, built by the
+/// caller (`ratebench_estimator::build`).
+///
+/// The HTTP API on the listener (see the `http` module's rules on tokens): `GET /metrics` (the
+/// registry, text format), `GET /status` ([`Status`] as JSON), `POST /profile` (a
+/// `ratebench_core::profile::Profile` as JSON; 202, or 400 naming what is wrong),
+/// `POST /stop` (to rate 0 under the acceleration limit; `?quick=true`: quick stop). When a
+/// token is configured every request needs `Authorization: Bearer <token>` (else 401,
+/// counted); off loopback a token is required, or `run` refuses to start.
+///
+/// Errors: a listen address that cannot be bound, a non-loopback listener without a token, a
+/// recording folder that cannot be written, links that do not match the configuration.
+pub async fn run(
+    settings: Settings,
+    links: Links,
+    estimator: Box<dyn RateEstimator>,
+    registry: Registry,
+    options: RunOptions,
+    shutdown: impl Future<Output = ()> + Send,
+) -> Result<RunReport, ServiceError> {
+    let settings = Arc::new(settings);
+    let metrics = new_metrics(&settings, &registry)?;
+    check_links(&settings, &links)?;
+    let listener = listen(&settings, options.listener).await?;
+    let (recorder, record_writer) = match &options.record {
+        Some(r) => {
+            let (rec, w) = Recorder::create(
+                &r.dir,
+                &settings,
+                &r.config_text,
+                &r.config_path,
+                settings.service.can.as_ref().map(|c| c.name.as_str()),
+                settings.service.record_queue,
+                metrics.record_dropped.clone(),
+            )?;
+            (Some(rec), Some(w))
+        }
+        None => (None, None),
+    };
+    let (req_tx, req_rx) = std_mpsc::channel();
+    let shared = Arc::new(Shared::new(
+        SampleStore::new(settings.timeouts_us(), keep_us(&settings)),
+        shared::Live::new(heartbeat(&settings), settings.profile.clone()),
+        metrics,
+        registry,
+        recorder,
+        req_tx,
+    ));
+    log_start(&settings, &links, &listener.local_addr);
+
+    // Cancelled in this order at shutdown: the control loop's stop, then the tasks that feed
+    // it, then the HTTP server. Dropped early (an error), the guards cancel the last two.
+    let stop = CancellationToken::new();
+    let tasks_done = CancellationToken::new();
+    let http_done = CancellationToken::new();
+    let tasks_guard = tasks_done.clone().drop_guard();
+    let http_guard = http_done.clone().drop_guard();
+
+    let (out_tx, out_rx) = mpsc::channel::<CanFrame>(CAN_QUEUE);
+    let mut tasks = spawn_tasks(&shared, &settings, links, estimator, out_rx, &tasks_done)?;
+    let router = crate::http::router(shared.clone(), settings.service.token.clone());
+    let http = tokio::spawn(async move {
+        axum::serve(listener.listener, router)
+            .with_graceful_shutdown(http_done.cancelled_owned())
+            .await
+    });
+    let has_drive = settings.service.can.is_some();
+    let core = control::ControlCore::new(
+        &settings,
+        shared.clone(),
+        req_rx,
+        out_tx,
+        has_drive,
+        stop.clone(),
+    )?;
+    let c = &settings.service.control;
+    let mut control = timing::start_control(core, c.timing, c.period_s(), c.realtime_priority);
+
+    tokio::pin!(shutdown);
+    let report = tokio::select! {
+        r = &mut control => r,
+        () = &mut shutdown => {
+            tracing::info!("shutdown requested: decelerating under the acceleration limit");
+            stop.cancel();
+            control.await
+        }
+    };
+    let mut report = report?;
+    shared.close_requests();
+    // The control loop has ended, so its frame queue is closed: the CAN writer sends what is
+    // left in it, then the links and the estimator end.
+    drop(tasks_guard);
+    while let Some(r) = tasks.join_next().await {
+        if let Err(source) = r
+            && source.is_panic()
+        {
+            tracing::error!("a task of the service panicked: {source}");
+        }
+    }
+    drop(http_guard);
+    let _ = tokio::time::timeout(HTTP_DRAIN_TIMEOUT, http).await;
+    if let Some(w) = record_writer {
+        // The recorder's senders live in `shared`: drop it once every task has ended.
+        drop(shared);
+        report.record_dropped = tokio::task::spawn_blocking(move || w.finish())
+            .await
+            .map_err(|source| ServiceError::Join {
+                task: "recorder",
+                source,
+            })??;
+    }
+    tracing::info!(
+        cycles = report.cycles,
+        quick_stops = report.quick_stops,
+        "ratebench service stopped, drive disabled"
+    );
+    Ok(report)
+}
+
+/// The metrics of the configured links, registered in `registry`.
+fn new_metrics(settings: &Settings, registry: &Registry) -> Result<Metrics, ServiceError> {
+    let svc = &settings.service;
+    let serial: Vec<&str> = svc.serial.iter().map(|s| s.name.as_str()).collect();
+    let can: Vec<&str> = svc.can.iter().map(|c| c.name.as_str()).collect();
+    Ok(Metrics::new(registry, &serial, &can)?)
+}
+
+/// Refuses links that do not match the configuration.
+fn check_links(settings: &Settings, links: &Links) -> Result<(), ServiceError> {
+    let svc = &settings.service;
+    if links.can.is_none() && svc.can.is_some() {
+        return Err(ServiceError::Links(
+            "[service.can] is configured but no CAN link was given (set service.can.link)".into(),
+        ));
+    }
+    if links.serial.len() != svc.serial.len() {
+        return Err(ServiceError::Links(format!(
+            "{} serial links configured, {} given",
+            svc.serial.len(),
+            links.serial.len()
+        )));
+    }
+    Ok(())
+}
+
+/// The API's listener and its address.
+struct Listening {
+    listener: TcpListener,
+    local_addr: SocketAddr,
+}
+
+/// Binds `service.listen` unless a listener is given; refuses a non-loopback address without
+/// a token.
+async fn listen(
+    settings: &Settings,
+    given: Option<TcpListener>,
+) -> Result<Listening, ServiceError> {
+    let listen_err = |source| ServiceError::Listen {
+        addr: settings.listen.to_string(),
+        source,
+    };
+    let listener = match given {
+        Some(l) => l,
+        None => TcpListener::bind(settings.listen)
+            .await
+            .map_err(listen_err)?,
+    };
+    let local_addr = listener.local_addr().map_err(listen_err)?;
+    if !local_addr.ip().is_loopback() && settings.service.token.is_none() {
+        return Err(ServiceError::Config(ratebench_core::ConfigError::Invalid {
+            file: settings.bench.file.clone(),
+            key: "service.token".into(),
+            value: "(absent)".into(),
+            allowed: format!(
+                "a token: the API would listen on {local_addr}, which is not loopback"
+            ),
+        }));
+    }
+    Ok(Listening {
+        listener,
+        local_addr,
+    })
+}
+
+/// How long the sample store keeps samples, µs: a window, the longest channel timeout and 1 s.
+fn keep_us(settings: &Settings) -> u64 {
+    let timeouts = settings.timeouts_us();
+    settings.window_us() + timeouts.iter().copied().max().unwrap_or(0) + 1_000_000
+}
+
+/// The heartbeat consumer, watching the drive when there is one.
+fn heartbeat(settings: &Settings) -> HeartbeatConsumer {
+    let mut heartbeat = HeartbeatConsumer::new();
+    if settings.service.can.is_some() {
+        heartbeat.watch(
+            settings.drive_node,
+            Duration::from_secs_f64(settings.service.heartbeat_timeout_s),
+            Duration::ZERO,
+        );
+    }
+    heartbeat
+}
+
+/// The start-up line: which links were opened, and how.
+fn log_start(settings: &Settings, links: &Links, addr: &SocketAddr) {
+    let svc = &settings.service;
+    let mut described: Vec<String> = links
+        .serial
+        .iter()
+        .map(|l| {
+            format!(
+                "{} ({}, KVH {:?})",
+                l.config.name,
+                l.opener.describe(),
+                l.config.format
+            )
+        })
+        .collect();
+    if let (Some(c), Some(can)) = (&links.can, &svc.can) {
+        described.push(format!("{} ({})", can.name, c.describe()));
+    }
+    tracing::info!(
+        links = %described.join(", "),
+        listen = %addr,
+        method = %svc.estimator.method,
+        control_hz = svc.control.rate_hz,
+        timing = ?svc.control.timing,
+        "ratebench service starting"
+    );
+}
+
+/// Spawns a reader per link and the estimator, each ending at `done`.
+fn spawn_tasks(
+    shared: &Arc<Shared>,
+    settings: &Arc<Settings>,
+    links: Links,
+    estimator: Box<dyn RateEstimator>,
+    out: mpsc::Receiver<CanFrame>,
+    done: &CancellationToken,
+) -> Result<JoinSet<()>, ServiceError> {
+    let mut tasks = JoinSet::new();
+    for (i, link) in links.serial.into_iter().enumerate() {
+        tasks.spawn(serial::serial_task(
+            shared.clone(),
+            settings.clone(),
+            i,
+            link,
+            done.clone(),
+        ));
+    }
+    if let Some(opener) = links.can {
+        let name = settings.service.can.as_ref().map(|c| c.name.clone());
+        tasks.spawn(can::can_task(
+            shared.clone(),
+            opener,
+            name.unwrap_or_default(),
+            CanDispatch::from_settings(settings)?,
+            out,
+            settings.bus_nodes(),
+            done.clone(),
+        ));
+    }
+    tasks.spawn(estimator::estimator_task(
+        shared.clone(),
+        settings.clone(),
+        estimator,
+        done.clone(),
+    ));
+    Ok(tasks)
+}

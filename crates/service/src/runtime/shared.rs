@@ -1,0 +1,215 @@
+//! The state the tasks share: the sample store the links fill and the estimator reads, the
+//! live state the control loop reads and the HTTP API shows, the recorder, and the queue of
+//! requests from the HTTP API to the control loop.
+
+use std::collections::BTreeMap;
+use std::sync::mpsc as std_mpsc;
+use std::sync::{Mutex, MutexGuard};
+
+use prometheus::Registry;
+use ratebench_canopen::cia402::DriveFeedback;
+use ratebench_canopen::emcy::Emcy;
+use ratebench_canopen::heartbeat::HeartbeatConsumer;
+use ratebench_canopen::nmt::NmtState;
+use ratebench_core::Channel;
+use ratebench_core::profile::Profile;
+use ratebench_estimator::Fused;
+use serde::Serialize;
+use tokio::time::Instant;
+
+use crate::metrics::Metrics;
+use crate::record::Recorder;
+use crate::safety::{ChannelState, QuickStopReason};
+use crate::samples::SampleStore;
+
+/// A request from the HTTP API to the control loop.
+#[derive(Debug, Clone)]
+pub(crate) enum ControlRequest {
+    Profile(Box<Profile>),
+    Stop { quick: bool },
+}
+
+/// The control loop no longer takes requests: the service is stopping.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("the service is stopping")]
+pub(crate) struct Stopping;
+
+/// One channel in `/status`.
+#[derive(Debug, Clone, Serialize)]
+pub struct ChannelStatusView {
+    /// ok (used in the fusion), stale, rejected or missing.
+    pub state: ChannelState,
+    /// Why a channel that is not ok is not used (`null` when ok).
+    pub reason: Option<String>,
+    /// Latest estimate, rad/s.
+    pub rate_rad_s: Option<f64>,
+    /// Its uncertainty, rad/s.
+    pub uncertainty_rad_s: Option<f64>,
+    /// Its weight in the fusion, 0–1.
+    pub weight: f64,
+}
+
+/// The body of `GET /status`.
+#[derive(Debug, Clone, Serialize)]
+pub struct Status {
+    /// The fused rate in force (the last window that had one), rad/s.
+    pub rate_rad_s: Option<f64>,
+    /// Its uncertainty, rad/s.
+    pub uncertainty_rad_s: Option<f64>,
+    /// Its age (from the end of its window), s.
+    pub estimate_age_s: Option<f64>,
+    /// The controller's reference rate, rad/s.
+    pub reference_rad_s: f64,
+    /// Per channel.
+    pub channels: BTreeMap<&'static str, ChannelStatusView>,
+    /// Drive state label.
+    pub drive_state: &'static str,
+    /// Commanded torque, N·m.
+    pub torque_commanded_nm: f64,
+    /// The profile being run.
+    pub profile: Profile,
+    /// Index of the running segment, `None` once finished.
+    pub profile_segment: Option<usize>,
+    /// The latched quick stop, if any.
+    pub quick_stop: Option<QuickStopReason>,
+    /// Waiting for every trigger to clear before enabling the drive.
+    pub armed: bool,
+    /// Shutting down.
+    pub stopping: bool,
+}
+
+impl Status {
+    /// The status before the first window and the first cycle: every channel missing.
+    pub(crate) fn initial(profile: Profile) -> Status {
+        Status {
+            rate_rad_s: None,
+            uncertainty_rad_s: None,
+            estimate_age_s: None,
+            reference_rad_s: 0.0,
+            channels: Channel::ALL
+                .into_iter()
+                .map(|c| {
+                    (
+                        c.name(),
+                        ChannelStatusView {
+                            state: ChannelState::Missing,
+                            reason: Some("no sample yet".into()),
+                            rate_rad_s: None,
+                            uncertainty_rad_s: None,
+                            weight: 0.0,
+                        },
+                    )
+                })
+                .collect(),
+            drive_state: "unknown",
+            torque_commanded_nm: 0.0,
+            profile,
+            profile_segment: Some(0),
+            quick_stop: None,
+            armed: false,
+            stopping: false,
+        }
+    }
+}
+
+/// The newest window with a fused rate, as the estimator published it.
+pub(crate) struct Published {
+    pub(crate) t_start_us: u64,
+    pub(crate) t_end_us: u64,
+    /// The newest receipt in the window, µs (for the frame-to-command latency).
+    pub(crate) newest_frame_us: Option<u64>,
+    pub(crate) fused: Option<Fused>,
+    /// Counts the windows published, so the control loop sees a new one.
+    pub(crate) seq: u64,
+}
+
+/// What the link readers and the estimator learn, for the control loop and `/status`.
+pub(crate) struct Live {
+    pub(crate) estimate: Option<Published>,
+    pub(crate) feedback: Option<DriveFeedback>,
+    pub(crate) heartbeat: HeartbeatConsumer,
+    /// NMT state of each node on the bus that sent a heartbeat (drive, encoder, accelerometer).
+    pub(crate) nmt: BTreeMap<u8, NmtState>,
+    /// EMCYs received since the control loop last took them.
+    pub(crate) emcy: Vec<Emcy>,
+    pub(crate) status: Status,
+}
+
+impl Live {
+    pub(crate) fn new(heartbeat: HeartbeatConsumer, profile: Profile) -> Live {
+        Live {
+            estimate: None,
+            feedback: None,
+            heartbeat,
+            nmt: BTreeMap::new(),
+            emcy: Vec::new(),
+            status: Status::initial(profile),
+        }
+    }
+}
+
+/// State shared by the tasks.
+pub(crate) struct Shared {
+    epoch: Instant,
+    pub(crate) store: Mutex<SampleStore>,
+    pub(crate) live: Mutex<Live>,
+    pub(crate) metrics: Metrics,
+    pub(crate) registry: Registry,
+    pub(crate) recorder: Option<Recorder>,
+    requests: Mutex<Option<std_mpsc::Sender<ControlRequest>>>,
+}
+
+/// Locks `m`, also when a task panicked while holding it: a panicking task must not take the
+/// safety logic down with it.
+pub(crate) fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+impl Shared {
+    pub(crate) fn new(
+        store: SampleStore,
+        live: Live,
+        metrics: Metrics,
+        registry: Registry,
+        recorder: Option<Recorder>,
+        requests: std_mpsc::Sender<ControlRequest>,
+    ) -> Shared {
+        Shared {
+            epoch: Instant::now(),
+            store: Mutex::new(store),
+            live: Mutex::new(live),
+            metrics,
+            registry,
+            recorder,
+            requests: Mutex::new(Some(requests)),
+        }
+    }
+
+    /// µs since the run's epoch, now.
+    pub(crate) fn now_us(&self) -> u64 {
+        self.us_since_epoch(Instant::now())
+    }
+
+    /// µs since the run's epoch at `at` (0 before it).
+    pub(crate) fn us_since_epoch(&self, at: Instant) -> u64 {
+        at.saturating_duration_since(self.epoch).as_micros() as u64
+    }
+
+    /// A copy of the status, for `GET /status`.
+    pub(crate) fn status(&self) -> Status {
+        lock(&self.live).status.clone()
+    }
+
+    /// Queues `r` for the control loop; refused once it has stopped taking requests.
+    pub(crate) fn request(&self, r: ControlRequest) -> Result<(), Stopping> {
+        match &*lock(&self.requests) {
+            Some(tx) => tx.send(r).map_err(|_| Stopping),
+            None => Err(Stopping),
+        }
+    }
+
+    /// Refuses every later request (the control loop has ended).
+    pub(crate) fn close_requests(&self) {
+        *lock(&self.requests) = None;
+    }
+}
