@@ -403,12 +403,7 @@ impl System {
         }
         let v = ratebench_virtual::start_virtual(&path, Some(service), options.can).await?;
         let settings = v.settings;
-        let method: ratebench_estimator::Method = settings
-            .service
-            .estimator
-            .method
-            .parse()
-            .map_err(|e| HarnessError::Config(format!("service.estimator.method: {e}")))?;
+        let method = settings.service.estimator.method;
         let estimator = ratebench_estimator::build(method, &settings.bench)
             .map_err(|e| HarnessError::Config(format!("estimator: {e}")))?;
         let listener = tokio::net::TcpListener::bind(options.bind)

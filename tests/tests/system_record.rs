@@ -107,8 +107,7 @@ fn replay_lib(rec: &std::path::Path) -> (ratebench_service::record::ReplayReport
     let bench = ratebench_core::BenchConfig::from_toml(&text, &file, &base)
         .unwrap_or_else(|e| panic!("the recording's bench config: {e}"));
     let settings = Settings::from_bench(bench).expect("settings");
-    let method: ratebench_estimator::Method =
-        settings.service.estimator.method.parse().expect("method");
+    let method = settings.service.estimator.method;
     let estimator = ratebench_estimator::build(method, &settings.bench).expect("estimator");
     let mut out = Vec::new();
     let report = replay(rec, &settings, estimator, &mut out).expect("replay");

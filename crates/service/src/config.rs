@@ -85,13 +85,11 @@ use ratebench_canopen::cia406::EncoderConfig;
 use ratebench_canopen::pdo::PdoMapping;
 use ratebench_core::config::{Checker, ConfigError, parse_section};
 use ratebench_core::{BenchConfig, Channel};
+use ratebench_estimator::Method;
 use serde::Deserialize;
 
 /// The default listen address of `/metrics` and the HTTP API.
 pub const DEFAULT_LISTEN: &str = "127.0.0.1:9187";
-
-/// The estimation methods the estimator crate offers, by name.
-pub const METHODS: [&str; 6] = ["ml", "ml-paper", "mean", "switching", "ivw", "kalman"];
 
 /// The `[service]` section.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -108,7 +106,7 @@ pub struct ServiceConfig {
     /// Entries the recorder queue holds before it drops (and counts) new ones.
     pub record_queue: usize,
     /// The estimator.
-    pub estimator: EstimatorSettings,
+    pub estimator: EstimationConfig,
     /// Per-channel timeouts.
     pub channel_timeout_s: ChannelTimeouts,
     /// The control loop.
@@ -129,7 +127,7 @@ impl Default for ServiceConfig {
             heartbeat_timeout_s: 0.5,
             profile: None,
             record_queue: 65_536,
-            estimator: EstimatorSettings::default(),
+            estimator: EstimationConfig::default(),
             channel_timeout_s: ChannelTimeouts::default(),
             control: ControlConfig::default(),
             drive: DriveConfig::default(),
@@ -139,20 +137,21 @@ impl Default for ServiceConfig {
     }
 }
 
-/// `[service.estimator]`.
+/// `[service.estimator]`: which method the service runs, and how often (the method's own
+/// settings are the bench's `[estimator]` section, `ratebench_estimator::EstimatorSettings`).
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
-pub struct EstimatorSettings {
-    /// Method name, one of [`METHODS`].
-    pub method: String,
+pub struct EstimationConfig {
+    /// The method.
+    pub method: Method,
     /// Estimates per second, Hz.
     pub rate_hz: f64,
 }
 
-impl Default for EstimatorSettings {
+impl Default for EstimationConfig {
     fn default() -> Self {
-        EstimatorSettings {
-            method: "ml".to_string(),
+        EstimationConfig {
+            method: Method::Ml,
             rate_hz: 100.0,
         }
     }
@@ -474,186 +473,25 @@ impl Settings {
     /// its key, the value and what is allowed.
     pub fn from_bench(bench: BenchConfig) -> Result<Settings, ConfigError> {
         let file = bench.file.clone();
+        check_method_name(&file, bench.service.as_ref())?;
         let service: ServiceConfig = parse_section(&file, "service", bench.service.as_ref())?;
         Self::new(bench, service)
     }
 
     /// Checks `service` against `bench`.
     pub fn new(bench: BenchConfig, service: ServiceConfig) -> Result<Settings, ConfigError> {
-        let file = bench.file.clone();
-        let f = file.as_str();
-        let c = Checker::new(f, "service");
-        let listen: SocketAddr = match service.listen.parse() {
-            Ok(a) => a,
-            Err(_) => {
-                return Err(ConfigError::Invalid {
-                    file: file.clone(),
-                    key: "service.listen".into(),
-                    value: format!("{:?}", service.listen),
-                    allowed: "an IP address and port, e.g. \"127.0.0.1:9187\"".into(),
-                });
-            }
-        };
-        if let Some(t) = &service.token {
-            c.check(
-                t.len() >= 8 && t.chars().all(|ch| ch.is_ascii_graphic()),
-                "token",
-                "(hidden)",
-                "at least 8 printable ASCII characters without spaces",
-            )?;
-        }
-        c.check(
-            listen.ip().is_loopback() || service.token.is_some(),
-            "token",
-            "(absent)",
-            "a token when `service.listen` is not a loopback address",
-        )?;
-        c.positive("heartbeat_timeout_s", service.heartbeat_timeout_s)?;
-        c.check(
-            service.record_queue >= 16,
-            "record_queue",
-            service.record_queue,
-            "at least 16 entries",
-        )?;
-        let e = Checker::new(f, "service.estimator");
-        e.check(
-            METHODS.contains(&service.estimator.method.as_str()),
-            "method",
-            format!("{:?}", service.estimator.method),
-            "one of ml, ml-paper, mean, switching, ivw, kalman",
-        )?;
-        let r = service.estimator.rate_hz;
-        e.check(
-            r.is_finite() && (1.0..=1000.0).contains(&r),
-            "rate_hz",
-            r,
-            "1 to 1000 Hz (the estimator runs on tokio's 1 ms timer)",
-        )?;
-        let t = Checker::new(f, "service.channel_timeout_s");
-        for ch in Channel::ALL {
-            t.positive(ch.name(), service.channel_timeout_s.get(ch))?;
-        }
+        let f = bench.file.as_str();
+        let listen = check_api(f, &service)?;
+        check_estimation(f, &service)?;
         validate_control(&Checker::new(f, "service.control"), &service.control)?;
-        let d = Checker::new(f, "service.drive");
-        let dr = &service.drive;
-        let drive_node = NodeId::new(dr.node).map_err(|_| ConfigError::Invalid {
-            file: file.clone(),
-            key: "service.drive.node".into(),
-            value: dr.node.to_string(),
-            allowed: "a node-ID 1..=127".into(),
-        })?;
-        d.positive("rated_torque_nm", dr.rated_torque_nm)?;
-        let mnm = (dr.rated_torque_nm * 1000.0).round();
-        d.check(
-            (1.0..=f64::from(u32::MAX)).contains(&mnm),
-            "rated_torque_nm",
-            dr.rated_torque_nm,
-            "0.001 N·m to 4.29e6 N·m",
-        )?;
-        d.positive("velocity_units_per_rad_s", dr.velocity_units_per_rad_s)?;
-        d.check(
-            service.control.max_torque_nm <= dr.rated_torque_nm * 32.767,
-            "rated_torque_nm",
-            dr.rated_torque_nm,
-            "at least max_torque_nm / 32.767 (target torque is an i16 in per mille)",
-        )?;
-        let mapping = |key: &str, raw: &[u32]| {
-            PdoMapping::from_raw(raw).map_err(|err| ConfigError::Invalid {
-                file: file.clone(),
-                key: format!("service.drive.{key}"),
-                value: format!("{raw:#010x?}"),
-                allowed: format!("a valid PDO mapping of at most 64 bits ({err})"),
-            })
-        };
-        let drive_pdos = [
-            mapping("rpdo1", &dr.rpdo1)?,
-            mapping("rpdo2", &dr.rpdo2)?,
-            mapping("tpdo1", &dr.tpdo1)?,
-            mapping("tpdo2", &dr.tpdo2)?,
-        ];
+        let (drive_node, rated_torque_mnm, drive_pdos) = check_drive(f, &service)?;
         for (i, s) in service.serial.iter().enumerate() {
-            let sc = Checker::new(f, &format!("service.serial[{i}]"));
-            sc.check(!s.path.is_empty(), "path", "\"\"", "a device path")?;
-            sc.check(s.baud >= 300, "baud", s.baud, "at least 300 bit/s")?;
-            sc.positive("sample_rate_hz", s.sample_rate_hz)?;
-            sc.check(
-                is_label(&s.name),
-                "name",
-                format!("{:?}", s.name),
-                "a label of letters, digits, '_' or '-'",
-            )?;
-            for (ch, mapped) in [
-                (Channel::Gyro, true),
-                (Channel::Tangential, s.channels.tangential.is_some()),
-                (Channel::Centripetal, s.channels.centripetal.is_some()),
-            ] {
-                if mapped {
-                    sc.check(
-                        bench.channels.has(ch),
-                        &format!("channels.{}", ch.name()),
-                        "(mapped)",
-                        &format!("a channel that [channels.{}] configures", ch.name()),
-                    )?;
-                }
-            }
+            check_serial(f, i, s, &bench)?;
         }
         if let Some(can) = &service.can {
-            let cc = Checker::new(f, "service.can");
-            let s = can.sync_rate_hz;
-            cc.check(
-                s.is_finite() && s >= 1.0 && s <= service.control.rate_hz,
-                "sync_rate_hz",
-                s,
-                "1 Hz to the control rate",
-            )?;
-            cc.check(
-                is_label(&can.name),
-                "name",
-                format!("{:?}", can.name),
-                "a label of letters, digits, '_' or '-'",
-            )?;
-            if let Some(enc) = &can.encoder {
-                enc.validate().map_err(|err| ConfigError::Invalid {
-                    file: file.clone(),
-                    key: "service.can.encoder".into(),
-                    value: format!("node {}", enc.node),
-                    allowed: err.to_string(),
-                })?;
-                cc.check(
-                    bench.channels.has(Channel::Encoder),
-                    "encoder",
-                    "(set)",
-                    "an encoder that [channels.encoder] configures",
-                )?;
-            }
-            if can.accelerometer.is_some() {
-                cc.check(
-                    bench.channels.has(Channel::Tangential)
-                        || bench.channels.has(Channel::Centripetal),
-                    "accelerometer",
-                    "(set)",
-                    "an accelerometer whose channels [channels] configures",
-                )?;
-            }
-            let mut nodes = vec![(dr.node, "drive.node")];
-            if let Some(e) = &can.encoder {
-                nodes.push((e.node.get(), "can.encoder.node"));
-            }
-            if let Some(a) = &can.accelerometer {
-                nodes.push((a.node().get(), "can.accelerometer.node"));
-            }
-            for i in 0..nodes.len() {
-                for j in 0..i {
-                    c.check(
-                        nodes[i].0 != nodes[j].0,
-                        nodes[i].1,
-                        nodes[i].0,
-                        &format!("a node-ID different from {}", nodes[j].1),
-                    )?;
-                }
-            }
+            check_can(f, can, &service, &bench)?;
         }
-        let base = Path::new(&file)
+        let base = Path::new(f)
             .parent()
             .map(Path::to_path_buf)
             .unwrap_or_default();
@@ -666,11 +504,222 @@ impl Settings {
             listen,
             drive_node,
             drive_pdos,
-            rated_torque_mnm: mnm as u32,
+            rated_torque_mnm,
             profile,
             service,
         })
     }
+}
+
+/// Refuses a `service.estimator.method` string that names no method, with the key (a value of
+/// another type is left to the parser, which names it).
+fn check_method_name(file: &str, service: Option<&toml::Table>) -> Result<(), ConfigError> {
+    let method = service
+        .and_then(|s| s.get("estimator"))
+        .and_then(|e| e.get("method"))
+        .and_then(toml::Value::as_str);
+    match method {
+        Some(m) if m.parse::<Method>().is_err() => Err(ConfigError::Invalid {
+            file: file.to_string(),
+            key: "service.estimator.method".into(),
+            value: format!("{m:?}"),
+            allowed: format!("one of {}", Method::ALL.map(Method::name).join(", ")),
+        }),
+        _ => Ok(()),
+    }
+}
+
+/// The listen address, the token, and the keys at the top of `[service]`.
+fn check_api(f: &str, service: &ServiceConfig) -> Result<SocketAddr, ConfigError> {
+    let c = Checker::new(f, "service");
+    let listen: SocketAddr = service.listen.parse().map_err(|_| ConfigError::Invalid {
+        file: f.to_string(),
+        key: "service.listen".into(),
+        value: format!("{:?}", service.listen),
+        allowed: "an IP address and port, e.g. \"127.0.0.1:9187\"".into(),
+    })?;
+    if let Some(t) = &service.token {
+        c.check(
+            t.len() >= 8 && t.chars().all(|ch| ch.is_ascii_graphic()),
+            "token",
+            "(hidden)",
+            "at least 8 printable ASCII characters without spaces",
+        )?;
+    }
+    c.check(
+        listen.ip().is_loopback() || service.token.is_some(),
+        "token",
+        "(absent)",
+        "a token when `service.listen` is not a loopback address",
+    )?;
+    c.positive("heartbeat_timeout_s", service.heartbeat_timeout_s)?;
+    c.check(
+        service.record_queue >= 16,
+        "record_queue",
+        service.record_queue,
+        "at least 16 entries",
+    )?;
+    Ok(listen)
+}
+
+/// `[service.estimator]` and `[service.channel_timeout_s]`.
+fn check_estimation(f: &str, service: &ServiceConfig) -> Result<(), ConfigError> {
+    let r = service.estimator.rate_hz;
+    Checker::new(f, "service.estimator").check(
+        r.is_finite() && (1.0..=1000.0).contains(&r),
+        "rate_hz",
+        r,
+        "1 to 1000 Hz (the estimator runs on tokio's 1 ms timer)",
+    )?;
+    let t = Checker::new(f, "service.channel_timeout_s");
+    for ch in Channel::ALL {
+        t.positive(ch.name(), service.channel_timeout_s.get(ch))?;
+    }
+    Ok(())
+}
+
+/// `[service.drive]`: its node-ID, its rated torque in mN·m and its PDO mappings.
+fn check_drive(
+    f: &str,
+    service: &ServiceConfig,
+) -> Result<(NodeId, u32, [PdoMapping; 4]), ConfigError> {
+    let d = Checker::new(f, "service.drive");
+    let dr = &service.drive;
+    let drive_node = NodeId::new(dr.node).map_err(|_| ConfigError::Invalid {
+        file: f.to_string(),
+        key: "service.drive.node".into(),
+        value: dr.node.to_string(),
+        allowed: "a node-ID 1..=127".into(),
+    })?;
+    d.positive("rated_torque_nm", dr.rated_torque_nm)?;
+    let mnm = (dr.rated_torque_nm * 1000.0).round();
+    d.check(
+        (1.0..=f64::from(u32::MAX)).contains(&mnm),
+        "rated_torque_nm",
+        dr.rated_torque_nm,
+        "0.001 N·m to 4.29e6 N·m",
+    )?;
+    d.positive("velocity_units_per_rad_s", dr.velocity_units_per_rad_s)?;
+    d.check(
+        service.control.max_torque_nm <= dr.rated_torque_nm * 32.767,
+        "rated_torque_nm",
+        dr.rated_torque_nm,
+        "at least max_torque_nm / 32.767 (target torque is an i16 in per mille)",
+    )?;
+    let mapping = |key: &str, raw: &[u32]| {
+        PdoMapping::from_raw(raw).map_err(|err| ConfigError::Invalid {
+            file: f.to_string(),
+            key: format!("service.drive.{key}"),
+            value: format!("{raw:#010x?}"),
+            allowed: format!("a valid PDO mapping of at most 64 bits ({err})"),
+        })
+    };
+    let pdos = [
+        mapping("rpdo1", &dr.rpdo1)?,
+        mapping("rpdo2", &dr.rpdo2)?,
+        mapping("tpdo1", &dr.tpdo1)?,
+        mapping("tpdo2", &dr.tpdo2)?,
+    ];
+    Ok((drive_node, mnm as u32, pdos))
+}
+
+/// `[[service.serial]]` entry `i`: its port, its label, and channels that the bench configures.
+fn check_serial(
+    f: &str,
+    i: usize,
+    s: &SerialConfig,
+    bench: &BenchConfig,
+) -> Result<(), ConfigError> {
+    let sc = Checker::new(f, &format!("service.serial[{i}]"));
+    sc.check(!s.path.is_empty(), "path", "\"\"", "a device path")?;
+    sc.check(s.baud >= 300, "baud", s.baud, "at least 300 bit/s")?;
+    sc.positive("sample_rate_hz", s.sample_rate_hz)?;
+    sc.check(
+        is_label(&s.name),
+        "name",
+        format!("{:?}", s.name),
+        "a label of letters, digits, '_' or '-'",
+    )?;
+    for (ch, mapped) in [
+        (Channel::Gyro, true),
+        (Channel::Tangential, s.channels.tangential.is_some()),
+        (Channel::Centripetal, s.channels.centripetal.is_some()),
+    ] {
+        if mapped {
+            sc.check(
+                bench.channels.has(ch),
+                &format!("channels.{}", ch.name()),
+                "(mapped)",
+                &format!("a channel that [channels.{}] configures", ch.name()),
+            )?;
+        }
+    }
+    Ok(())
+}
+
+/// `[service.can]`: the SYNC rate, the label, nodes that the bench configures, and distinct
+/// node-IDs.
+fn check_can(
+    f: &str,
+    can: &CanConfig,
+    service: &ServiceConfig,
+    bench: &BenchConfig,
+) -> Result<(), ConfigError> {
+    let cc = Checker::new(f, "service.can");
+    let s = can.sync_rate_hz;
+    cc.check(
+        s.is_finite() && s >= 1.0 && s <= service.control.rate_hz,
+        "sync_rate_hz",
+        s,
+        "1 Hz to the control rate",
+    )?;
+    cc.check(
+        is_label(&can.name),
+        "name",
+        format!("{:?}", can.name),
+        "a label of letters, digits, '_' or '-'",
+    )?;
+    if let Some(enc) = &can.encoder {
+        enc.validate().map_err(|err| ConfigError::Invalid {
+            file: f.to_string(),
+            key: "service.can.encoder".into(),
+            value: format!("node {}", enc.node),
+            allowed: err.to_string(),
+        })?;
+        cc.check(
+            bench.channels.has(Channel::Encoder),
+            "encoder",
+            "(set)",
+            "an encoder that [channels.encoder] configures",
+        )?;
+    }
+    if can.accelerometer.is_some() {
+        cc.check(
+            bench.channels.has(Channel::Tangential) || bench.channels.has(Channel::Centripetal),
+            "accelerometer",
+            "(set)",
+            "an accelerometer whose channels [channels] configures",
+        )?;
+    }
+    let mut nodes = vec![(service.drive.node, "drive.node")];
+    if let Some(e) = &can.encoder {
+        nodes.push((e.node.get(), "can.encoder.node"));
+    }
+    if let Some(a) = &can.accelerometer {
+        nodes.push((a.node().get(), "can.accelerometer.node"));
+    }
+    let c = Checker::new(f, "service");
+    for i in 0..nodes.len() {
+        for j in 0..i {
+            c.check(
+                nodes[i].0 != nodes[j].0,
+                nodes[i].1,
+                nodes[i].0,
+                &format!("a node-ID different from {}", nodes[j].1),
+            )?;
+        }
+    }
+    Ok(())
 }
 
 impl Settings {
@@ -877,6 +926,22 @@ sigma = 1e-5
                 }
                 other => panic!("{text}: expected a parse error, got {other:?}"),
             }
+        }
+    }
+
+    #[test]
+    fn the_method_is_the_estimators_type() {
+        assert_eq!(settings("").unwrap().service.estimator.method, Method::Ml);
+        let s = settings("[service.estimator]\nmethod = \"kalman\"").unwrap();
+        assert_eq!(s.service.estimator.method, Method::Kalman);
+        let (_, allowed) = bad_key("[service.estimator]\nmethod = \"best\"");
+        assert_eq!(allowed, "one of ml, ml-paper, mean, switching, ivw, kalman");
+        // Not a string: the parser names the type.
+        match settings("[service.estimator]\nmethod = 3") {
+            Err(ConfigError::Parse { message, .. }) => {
+                assert!(message.contains("[service]"), "{message}")
+            }
+            other => panic!("expected a parse error, got {other:?}"),
         }
     }
 

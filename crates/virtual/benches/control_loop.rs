@@ -78,7 +78,7 @@ async fn one(rate: f64, priority: u8, secs: u64) -> String {
             duration: None,
         }],
     };
-    let method: ratebench_estimator::Method = s.service.estimator.method.parse().expect("method");
+    let method = s.service.estimator.method;
     let est = ratebench_estimator::build(method, &s.bench).expect("estimator");
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
         .await

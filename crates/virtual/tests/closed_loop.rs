@@ -38,7 +38,7 @@ async fn the_virtual_bench_runs_closed_loop() {
     .unwrap();
     let mut s = v.settings;
     s.profile = Profile::constant(0.2);
-    let method: ratebench_estimator::Method = s.service.estimator.method.parse().unwrap();
+    let method = s.service.estimator.method;
     let est = ratebench_estimator::build(method, &s.bench).unwrap();
     let registry = Registry::new();
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();

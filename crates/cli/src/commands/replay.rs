@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use ratebench_core::BenchConfig;
-use ratebench_estimator::{Method, build};
+use ratebench_estimator::build;
 use ratebench_service::config::Settings;
 use ratebench_service::record::{recording_config, replay};
 
@@ -27,13 +27,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let file = args.dir.join("bench.toml").display().to_string();
     let bench = BenchConfig::from_toml(&text, &file, &base)?;
     let settings = Settings::from_bench(bench)?;
-    let method: Method = settings
-        .service
-        .estimator
-        .method
-        .parse()
-        .map_err(|e| anyhow::anyhow!("service.estimator.method: {e}"))?;
-    let estimator = build(method, &settings.bench)?;
+    let estimator = build(settings.service.estimator.method, &settings.bench)?;
     let out_path = args
         .output
         .clone()

@@ -13,7 +13,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use ratebench_core::BenchConfig;
 use ratebench_devices::CanBusChoice;
-use ratebench_estimator::{Method, build};
+use ratebench_estimator::build;
 use ratebench_service::config::Settings;
 use ratebench_service::links::Links;
 use ratebench_service::prometheus::Registry;
@@ -160,13 +160,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let links = Links::from_settings(&settings);
             (settings, links, None, text, path)
         };
-        let method: Method = settings
-            .service
-            .estimator
-            .method
-            .parse()
-            .map_err(|e| anyhow::anyhow!("service.estimator.method: {e}"))?;
-        let estimator = build(method, &settings.bench)?;
+        let estimator = build(settings.service.estimator.method, &settings.bench)?;
         let record = args.record.clone().map(|dir| RecordOptions {
             dir,
             config_text,
