@@ -92,7 +92,160 @@ pub fn time_buckets() -> Vec<f64> {
     (0..16).map(|i| 10e-6 * f64::from(1u32 << i)).collect()
 }
 
-fn gauge(r: &Registry, name: &str, help: &str) -> Result<Gauge, prometheus::Error> {
+/// A metric's name and help text.
+#[derive(Clone, Copy)]
+struct Def {
+    name: &'static str,
+    help: &'static str,
+}
+
+/// `ratebench_rate_radians_per_second`.
+const RATE: Def = Def {
+    name: "ratebench_rate_radians_per_second",
+    help: "Fused table rate.",
+};
+/// `ratebench_rate_uncertainty_radians_per_second`.
+const RATE_UNCERTAINTY: Def = Def {
+    name: "ratebench_rate_uncertainty_radians_per_second",
+    help: "Standard uncertainty of the fused rate.",
+};
+/// `ratebench_rate_setpoint_radians_per_second`.
+const RATE_SETPOINT: Def = Def {
+    name: "ratebench_rate_setpoint_radians_per_second",
+    help: "Reference rate of the controller (profile setpoint under the rate and acceleration limits).",
+};
+/// `ratebench_rate_error_radians_per_second`.
+const RATE_ERROR: Def = Def {
+    name: "ratebench_rate_error_radians_per_second",
+    help: "Reference rate minus fused rate.",
+};
+/// `ratebench_channel_rate_radians_per_second`.
+const CHANNEL_RATE: Def = Def {
+    name: "ratebench_channel_rate_radians_per_second",
+    help: "Rate estimate of one channel over the latest window.",
+};
+/// `ratebench_channel_uncertainty_radians_per_second`.
+const CHANNEL_UNCERTAINTY: Def = Def {
+    name: "ratebench_channel_uncertainty_radians_per_second",
+    help: "Standard uncertainty of one channel's estimate.",
+};
+/// `ratebench_channel_weight_ratio`.
+const CHANNEL_WEIGHT: Def = Def {
+    name: "ratebench_channel_weight_ratio",
+    help: "Weight of one channel in the fused rate (0 to 1).",
+};
+/// `ratebench_channel_state`.
+const CHANNEL_STATE: Def = Def {
+    name: "ratebench_channel_state",
+    help: "1 for the channel's current state (ok, stale, rejected, missing), else 0.",
+};
+/// `ratebench_channel_rejections_total`.
+const CHANNEL_REJECTIONS: Def = Def {
+    name: "ratebench_channel_rejections_total",
+    help: "Times a channel went out of the fusion (stale: its timeout passed; estimator: rejected), each episode of consecutive windows once.",
+};
+/// `ratebench_link_frames_total`.
+const LINK_FRAMES: Def = Def {
+    name: "ratebench_link_frames_total",
+    help: "Good frames received on a link.",
+};
+/// `ratebench_link_crc_errors_total`.
+const LINK_CRC_ERRORS: Def = Def {
+    name: "ratebench_link_crc_errors_total",
+    help: "Frames that failed their CRC on a link.",
+};
+/// `ratebench_link_bytes_skipped_total`.
+const LINK_BYTES_SKIPPED: Def = Def {
+    name: "ratebench_link_bytes_skipped_total",
+    help: "Bytes skipped while resynchronising on a link.",
+};
+/// `ratebench_link_sequence_gaps_total`.
+const LINK_SEQUENCE_GAPS: Def = Def {
+    name: "ratebench_link_sequence_gaps_total",
+    help: "Frames lost according to the sequence numbers on a link.",
+};
+/// `ratebench_link_reconnects_total`.
+const LINK_RECONNECTS: Def = Def {
+    name: "ratebench_link_reconnects_total",
+    help: "Times a link was reopened after it vanished.",
+};
+/// `ratebench_can_error_frames_total`.
+const CAN_ERROR_FRAMES: Def = Def {
+    name: "ratebench_can_error_frames_total",
+    help: "CAN bus error frames and adapter error reports.",
+};
+/// `ratebench_can_rejected_frames_total`.
+const CAN_REJECTED_FRAMES: Def = Def {
+    name: "ratebench_can_rejected_frames_total",
+    help: "CAN input that did not decode: a frame of a node in use that does not unpack (a TPDO of the wrong length, a bad heartbeat or EMCY), an slcan line that does not parse.",
+};
+/// `ratebench_can_frames_lost_total`.
+const CAN_FRAMES_LOST: Def = Def {
+    name: "ratebench_can_frames_lost_total",
+    help: "CAN frames lost because the receiver fell behind.",
+};
+/// `ratebench_drive_state`.
+const DRIVE_STATE: Def = Def {
+    name: "ratebench_drive_state",
+    help: "1 for the drive's current CiA 402 state, else 0.",
+};
+/// `ratebench_drive_heartbeat_age_seconds`.
+const DRIVE_HEARTBEAT_AGE: Def = Def {
+    name: "ratebench_drive_heartbeat_age_seconds",
+    help: "Time since the drive's last heartbeat.",
+};
+/// `ratebench_motor_torque_commanded_newton_meters`.
+const TORQUE_COMMANDED: Def = Def {
+    name: "ratebench_motor_torque_commanded_newton_meters",
+    help: "Torque commanded to the drive.",
+};
+/// `ratebench_motor_torque_actual_newton_meters`.
+const TORQUE_ACTUAL: Def = Def {
+    name: "ratebench_motor_torque_actual_newton_meters",
+    help: "Torque the drive reports (0x6077).",
+};
+/// `ratebench_control_loop_period_seconds`.
+const LOOP_PERIOD: Def = Def {
+    name: "ratebench_control_loop_period_seconds",
+    help: "Time between the starts of two control cycles.",
+};
+/// `ratebench_control_compute_seconds`.
+const CONTROL_COMPUTE: Def = Def {
+    name: "ratebench_control_compute_seconds",
+    help: "Compute time of one control cycle.",
+};
+/// `ratebench_estimator_compute_seconds`.
+const ESTIMATOR_COMPUTE: Def = Def {
+    name: "ratebench_estimator_compute_seconds",
+    help: "Compute time of one estimator window.",
+};
+/// `ratebench_frame_to_command_latency_seconds`.
+const FRAME_TO_COMMAND: Def = Def {
+    name: "ratebench_frame_to_command_latency_seconds",
+    help: "From the receipt of the newest frame an estimate used to the command that follows it.",
+};
+/// `ratebench_control_deadline_misses_total`.
+const DEADLINE_MISSES: Def = Def {
+    name: "ratebench_control_deadline_misses_total",
+    help: "Control cycles that started more than one period late.",
+};
+/// `ratebench_quick_stops_total`.
+const QUICK_STOPS: Def = Def {
+    name: "ratebench_quick_stops_total",
+    help: "Quick stops commanded, by reason.",
+};
+/// `ratebench_http_requests_rejected_total`.
+const HTTP_REJECTED: Def = Def {
+    name: "ratebench_http_requests_rejected_total",
+    help: "HTTP requests refused, by reason.",
+};
+/// `ratebench_record_dropped_total`.
+const RECORD_DROPPED: Def = Def {
+    name: "ratebench_record_dropped_total",
+    help: "Recorder entries dropped because the writer could not keep up.",
+};
+
+fn gauge(r: &Registry, Def { name, help }: Def) -> Result<Gauge, prometheus::Error> {
     let g = Gauge::new(name, help)?;
     r.register(Box::new(g.clone()))?;
     Ok(g)
@@ -100,8 +253,7 @@ fn gauge(r: &Registry, name: &str, help: &str) -> Result<Gauge, prometheus::Erro
 
 fn gauge_vec(
     r: &Registry,
-    name: &str,
-    help: &str,
+    Def { name, help }: Def,
     labels: &[&str],
 ) -> Result<GaugeVec, prometheus::Error> {
     let g = GaugeVec::new(Opts::new(name, help), labels)?;
@@ -111,8 +263,7 @@ fn gauge_vec(
 
 fn counter_vec(
     r: &Registry,
-    name: &str,
-    help: &str,
+    Def { name, help }: Def,
     labels: &[&str],
 ) -> Result<IntCounterVec, prometheus::Error> {
     let c = IntCounterVec::new(Opts::new(name, help), labels)?;
@@ -120,13 +271,13 @@ fn counter_vec(
     Ok(c)
 }
 
-fn counter(r: &Registry, name: &str, help: &str) -> Result<IntCounter, prometheus::Error> {
+fn counter(r: &Registry, Def { name, help }: Def) -> Result<IntCounter, prometheus::Error> {
     let c = IntCounter::new(name, help)?;
     r.register(Box::new(c.clone()))?;
     Ok(c)
 }
 
-fn histogram(r: &Registry, name: &str, help: &str) -> Result<Histogram, prometheus::Error> {
+fn histogram(r: &Registry, Def { name, help }: Def) -> Result<Histogram, prometheus::Error> {
     let h = Histogram::with_opts(HistogramOpts::new(name, help).buckets(time_buckets()))?;
     r.register(Box::new(h.clone()))?;
     Ok(h)
@@ -146,164 +297,44 @@ impl Metrics {
         let ch = &["channel"];
         let link = &["link"];
         let m = Metrics {
-            rate: gauge(r, "ratebench_rate_radians_per_second", "Fused table rate.")?,
-            rate_uncertainty: gauge(
-                r,
-                "ratebench_rate_uncertainty_radians_per_second",
-                "Standard uncertainty of the fused rate.",
-            )?,
-            rate_setpoint: gauge(
-                r,
-                "ratebench_rate_setpoint_radians_per_second",
-                "Reference rate of the controller (profile setpoint under the rate and acceleration limits).",
-            )?,
-            rate_error: gauge(
-                r,
-                "ratebench_rate_error_radians_per_second",
-                "Reference rate minus fused rate.",
-            )?,
-            channel_rate: gauge_vec(
-                r,
-                "ratebench_channel_rate_radians_per_second",
-                "Rate estimate of one channel over the latest window.",
-                ch,
-            )?,
-            channel_uncertainty: gauge_vec(
-                r,
-                "ratebench_channel_uncertainty_radians_per_second",
-                "Standard uncertainty of one channel's estimate.",
-                ch,
-            )?,
-            channel_weight: gauge_vec(
-                r,
-                "ratebench_channel_weight_ratio",
-                "Weight of one channel in the fused rate (0 to 1).",
-                ch,
-            )?,
-            channel_state: gauge_vec(
-                r,
-                "ratebench_channel_state",
-                "1 for the channel's current state (ok, stale, rejected, missing), else 0.",
-                &["channel", "state"],
-            )?,
-            channel_rejections: counter_vec(
-                r,
-                "ratebench_channel_rejections_total",
-                "Times a channel went out of the fusion (stale: its timeout passed; estimator: rejected), each episode of consecutive windows once.",
-                &["channel", "reason"],
-            )?,
-            link_frames: counter_vec(
-                r,
-                "ratebench_link_frames_total",
-                "Good frames received on a link.",
-                link,
-            )?,
-            link_crc_errors: counter_vec(
-                r,
-                "ratebench_link_crc_errors_total",
-                "Frames that failed their CRC on a link.",
-                link,
-            )?,
-            link_bytes_skipped: counter_vec(
-                r,
-                "ratebench_link_bytes_skipped_total",
-                "Bytes skipped while resynchronising on a link.",
-                link,
-            )?,
-            link_sequence_gaps: counter_vec(
-                r,
-                "ratebench_link_sequence_gaps_total",
-                "Frames lost according to the sequence numbers on a link.",
-                link,
-            )?,
-            link_reconnects: counter_vec(
-                r,
-                "ratebench_link_reconnects_total",
-                "Times a link was reopened after it vanished.",
-                link,
-            )?,
-            can_error_frames: counter_vec(
-                r,
-                "ratebench_can_error_frames_total",
-                "CAN bus error frames and adapter error reports.",
-                link,
-            )?,
-            can_rejected_frames: counter_vec(
-                r,
-                "ratebench_can_rejected_frames_total",
-                "CAN input that did not decode: a frame of a node in use that does not unpack (a TPDO of the wrong length, a bad heartbeat or EMCY), an slcan line that does not parse.",
-                link,
-            )?,
-            can_frames_lost: counter_vec(
-                r,
-                "ratebench_can_frames_lost_total",
-                "CAN frames lost because the receiver fell behind.",
-                link,
-            )?,
-            drive_state: gauge_vec(
-                r,
-                "ratebench_drive_state",
-                "1 for the drive's current CiA 402 state, else 0.",
-                &["state"],
-            )?,
-            drive_heartbeat_age: gauge(
-                r,
-                "ratebench_drive_heartbeat_age_seconds",
-                "Time since the drive's last heartbeat.",
-            )?,
-            torque_commanded: gauge(
-                r,
-                "ratebench_motor_torque_commanded_newton_meters",
-                "Torque commanded to the drive.",
-            )?,
-            torque_actual: gauge(
-                r,
-                "ratebench_motor_torque_actual_newton_meters",
-                "Torque the drive reports (0x6077).",
-            )?,
-            loop_period: histogram(
-                r,
-                "ratebench_control_loop_period_seconds",
-                "Time between the starts of two control cycles.",
-            )?,
-            control_compute: histogram(
-                r,
-                "ratebench_control_compute_seconds",
-                "Compute time of one control cycle.",
-            )?,
-            estimator_compute: histogram(
-                r,
-                "ratebench_estimator_compute_seconds",
-                "Compute time of one estimator window.",
-            )?,
-            frame_to_command: histogram(
-                r,
-                "ratebench_frame_to_command_latency_seconds",
-                "From the receipt of the newest frame an estimate used to the command that follows it.",
-            )?,
-            deadline_misses: counter(
-                r,
-                "ratebench_control_deadline_misses_total",
-                "Control cycles that started more than one period late.",
-            )?,
-            quick_stops: counter_vec(
-                r,
-                "ratebench_quick_stops_total",
-                "Quick stops commanded, by reason.",
-                &["reason"],
-            )?,
-            http_rejected: counter_vec(
-                r,
-                "ratebench_http_requests_rejected_total",
-                "HTTP requests refused, by reason.",
-                &["reason"],
-            )?,
-            record_dropped: counter(
-                r,
-                "ratebench_record_dropped_total",
-                "Recorder entries dropped because the writer could not keep up.",
-            )?,
+            rate: gauge(r, RATE)?,
+            rate_uncertainty: gauge(r, RATE_UNCERTAINTY)?,
+            rate_setpoint: gauge(r, RATE_SETPOINT)?,
+            rate_error: gauge(r, RATE_ERROR)?,
+            channel_rate: gauge_vec(r, CHANNEL_RATE, ch)?,
+            channel_uncertainty: gauge_vec(r, CHANNEL_UNCERTAINTY, ch)?,
+            channel_weight: gauge_vec(r, CHANNEL_WEIGHT, ch)?,
+            channel_state: gauge_vec(r, CHANNEL_STATE, &["channel", "state"])?,
+            channel_rejections: counter_vec(r, CHANNEL_REJECTIONS, &["channel", "reason"])?,
+            link_frames: counter_vec(r, LINK_FRAMES, link)?,
+            link_crc_errors: counter_vec(r, LINK_CRC_ERRORS, link)?,
+            link_bytes_skipped: counter_vec(r, LINK_BYTES_SKIPPED, link)?,
+            link_sequence_gaps: counter_vec(r, LINK_SEQUENCE_GAPS, link)?,
+            link_reconnects: counter_vec(r, LINK_RECONNECTS, link)?,
+            can_error_frames: counter_vec(r, CAN_ERROR_FRAMES, link)?,
+            can_rejected_frames: counter_vec(r, CAN_REJECTED_FRAMES, link)?,
+            can_frames_lost: counter_vec(r, CAN_FRAMES_LOST, link)?,
+            drive_state: gauge_vec(r, DRIVE_STATE, &["state"])?,
+            drive_heartbeat_age: gauge(r, DRIVE_HEARTBEAT_AGE)?,
+            torque_commanded: gauge(r, TORQUE_COMMANDED)?,
+            torque_actual: gauge(r, TORQUE_ACTUAL)?,
+            loop_period: histogram(r, LOOP_PERIOD)?,
+            control_compute: histogram(r, CONTROL_COMPUTE)?,
+            estimator_compute: histogram(r, ESTIMATOR_COMPUTE)?,
+            frame_to_command: histogram(r, FRAME_TO_COMMAND)?,
+            deadline_misses: counter(r, DEADLINE_MISSES)?,
+            quick_stops: counter_vec(r, QUICK_STOPS, &["reason"])?,
+            http_rejected: counter_vec(r, HTTP_REJECTED, &["reason"])?,
+            record_dropped: counter(r, RECORD_DROPPED)?,
         };
+        m.preset(serial, can);
+        Ok(m)
+    }
+
+    /// Creates every series the dashboard expects from the start: each channel, state and
+    /// reason, and the per-link series of each link that has them.
+    fn preset(&self, serial: &[&str], can: &[&str]) {
+        let m = self;
         for c in Channel::ALL {
             let n = c.name();
             m.channel_rate.with_label_values(&[n]).set(0.0);
@@ -342,7 +373,6 @@ impl Metrics {
         for r in ["unauthorized", "bad_request"] {
             m.http_rejected.with_label_values(&[r]);
         }
-        Ok(m)
     }
 
     /// Sets `ratebench_channel_state` of `channel` to `state`.
