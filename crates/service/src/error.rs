@@ -24,12 +24,12 @@ pub enum ServiceError {
     #[error("metrics: {0}")]
     Metrics(#[from] prometheus::Error),
     /// The recording folder could not be written, or a recording could not be read.
-    #[error("recording {path}: {message}")]
+    #[error("recording {path}: {source}")]
     Record {
         /// The file.
         path: String,
         /// What went wrong.
-        message: String,
+        source: Box<dyn std::error::Error + Send + Sync>,
     },
     /// A CANopen value could not be encoded (a configuration that the drive cannot take).
     #[error("CANopen: {0}")]

@@ -107,12 +107,8 @@ async fn profile(State(api): State<Api>, body: Bytes) -> Response {
         Ok(p) => p,
         Err(e) => return bad_request(&api, e.to_string()),
     };
-    if api
-        .shared
-        .request(ControlRequest::Profile(Box::new(p)))
-        .is_err()
-    {
-        return (StatusCode::SERVICE_UNAVAILABLE, "the service is stopping\n").into_response();
+    if let Err(e) = api.shared.request(ControlRequest::Profile(Box::new(p))) {
+        return (StatusCode::SERVICE_UNAVAILABLE, format!("{e}\n")).into_response();
     }
     (StatusCode::ACCEPTED, "profile accepted\n").into_response()
 }
@@ -125,8 +121,8 @@ struct StopQuery {
 
 async fn stop(State(api): State<Api>, Query(q): Query<StopQuery>) -> Response {
     let quick = q.quick;
-    if api.shared.request(ControlRequest::Stop { quick }).is_err() {
-        return (StatusCode::SERVICE_UNAVAILABLE, "the service is stopping\n").into_response();
+    if let Err(e) = api.shared.request(ControlRequest::Stop { quick }) {
+        return (StatusCode::SERVICE_UNAVAILABLE, format!("{e}\n")).into_response();
     }
     let what = if quick {
         "quick stop commanded\n"

@@ -68,15 +68,18 @@ pub struct Recorder {
 /// The writer thread of a recording; [`RecordWriter::finish`] flushes it.
 #[derive(Debug)]
 pub struct RecordWriter {
-    join: JoinHandle<Result<(), String>>,
+    join: JoinHandle<Result<(), BoxError>>,
     dropped: IntCounter,
     dir: PathBuf,
 }
 
-fn rec_err(path: &Path, e: impl std::fmt::Display) -> ServiceError {
+/// Any error, kept as the source of a [`ServiceError::Record`].
+type BoxError = Box<dyn std::error::Error + Send + Sync>;
+
+fn rec_err(path: &Path, e: impl Into<BoxError>) -> ServiceError {
     ServiceError::Record {
         path: path.display().to_string(),
-        message: e.to_string(),
+        source: e.into(),
     }
 }
 
@@ -219,7 +222,7 @@ fn write_loop(
     mut serial: Vec<BufWriter<File>>,
     mut can: Option<(BufWriter<File>, String)>,
     mut estimates: EstimatesWriter<BufWriter<File>>,
-) -> Result<(), String> {
+) -> Result<(), BoxError> {
     let mut line = String::new();
     while let Ok(e) = rx.recv() {
         line.clear();
@@ -230,12 +233,12 @@ fn write_loop(
                     line.push(' ');
                     hex(&bytes, &mut line);
                     line.push('\n');
-                    w.write_all(line.as_bytes()).map_err(|e| e.to_string())?;
+                    w.write_all(line.as_bytes())?;
                 }
             }
             Entry::Reopen { link, t_us } => {
                 if let Some(w) = serial.get_mut(link) {
-                    writeln!(w, "{t_us} reopen").map_err(|e| e.to_string())?;
+                    writeln!(w, "{t_us} reopen")?;
                 }
             }
             Entry::Can { t_us, frame, sent } => {
@@ -246,23 +249,23 @@ fn write_loop(
                         record: Record::Frame(frame),
                         direction: Some(if sent { Direction::Tx } else { Direction::Rx }),
                     };
-                    ratebench_candump::format_line(&entry, &mut line).map_err(|e| e.to_string())?;
+                    ratebench_candump::format_line(&entry, &mut line)?;
                     if !line.ends_with('\n') {
                         line.push('\n');
                     }
-                    w.write_all(line.as_bytes()).map_err(|e| e.to_string())?;
+                    w.write_all(line.as_bytes())?;
                 }
             }
-            Entry::Estimate(e) => estimates.write(&e).map_err(|e| e.to_string())?,
+            Entry::Estimate(e) => estimates.write(&e)?,
         }
     }
     for mut w in serial {
-        w.flush().map_err(|e| e.to_string())?;
+        w.flush()?;
     }
     if let Some((mut w, _)) = can {
-        w.flush().map_err(|e| e.to_string())?;
+        w.flush()?;
     }
-    estimates.finish().map_err(|e| e.to_string())?;
+    estimates.finish()?;
     Ok(())
 }
 
@@ -528,6 +531,22 @@ pub fn replay(
 mod tests {
     use super::*;
     use ratebench_core::BenchConfig;
+
+    #[test]
+    fn a_recording_that_cannot_be_read_keeps_the_os_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let missing = dir.path().join("nothing-here");
+        let err = recording_config(&missing).unwrap_err();
+        let ServiceError::Record { path, .. } = &err else {
+            panic!("expected a recording error, got {err:?}");
+        };
+        assert_eq!(path, &missing.join("bench.toml").display().to_string());
+        let source = std::error::Error::source(&err).expect("a source");
+        let io = source
+            .downcast_ref::<std::io::Error>()
+            .expect("the OS error as the source");
+        assert_eq!(io.kind(), std::io::ErrorKind::NotFound);
+    }
 
     #[test]
     fn a_full_queue_drops_and_counts_instead_of_blocking() {
