@@ -125,6 +125,7 @@ impl Controller {
     }
 
     /// Whether a controlled stop is under way.
+    #[cfg(test)]
     pub fn is_stopping(&self) -> bool {
         self.stopping
     }
@@ -165,12 +166,14 @@ impl Controller {
     }
 
     /// The reference rate, rad/s.
+    #[cfg(test)]
     pub fn reference(&self) -> f64 {
         self.reference
     }
 
     /// One step at time `t` (s, non-decreasing) with the fused rate `measured` (rad/s), taken
     /// as the rate now: the error is against the reference now.
+    #[cfg(test)]
     pub fn step(&mut self, t: f64, measured: Option<f64>) -> Command {
         self.step_measured(t, measured, None)
     }

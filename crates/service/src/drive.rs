@@ -16,8 +16,8 @@ use ratebench_canopen::pdo::{PdoId, PdoMapping};
 use ratebench_canopen::sync::Sync;
 use socketcan::CanFrame;
 
-use crate::ServiceError;
 use crate::config::DriveMode;
+use crate::error::ServiceError;
 
 /// The label of a CiA 402 state in `ratebench_drive_state{state}` and `/status`.
 pub fn state_label(state: Option<DriveState>) -> &'static str {

@@ -10,18 +10,32 @@
 //! (`run --virtual`) is composed with it in `ratebench-virtual`, so this crate does not depend
 //! on the simulated devices.
 //!
+//! # Public API
+//!
+//! What the binary, the virtual bench and the system tests use:
+//!
+//! - [`run`], with [`RunOptions`] and [`RecordOptions`]; it returns a [`RunReport`] (its
+//!   [`QuickStopReason`]s and [`LoopStats`] of [`FineHistogram`]s) or a [`ServiceError`]
+//!   (a [`ControlError`] when the control loop could not run).
+//! - [`Status`] and [`ChannelStatusView`] (with [`ChannelState`]): the body of `GET /status`.
 //! - [`config`]: the `[service]` section of the bench configuration, every key with its unit,
-//!   checked at start.
-//! - [`controller`]: the rate loop (pure).
-//! - [`safety`]: the quick-stop supervisor (pure).
-//! - [`drive`]: CiA 402 bring-up and the cyclic SYNC + RPDO frames (pure).
-//! - [`samples`]: timestamped samples and the estimator's windows (pure; shared with replay).
-//! - [`links`]: how links are opened and reopened, and how their frames become samples.
-//! - [`metrics`]: the Prometheus metrics (names fixed for the Grafana dashboard).
-//! - [`record`]: recording and bit-exact replay.
-//! - [`stats`]: the loop's timing statistics in the run report.
-//! - the HTTP API (`GET /metrics`, `GET /status`, `POST /profile`, `POST /stop`) is described
-//!   in the runtime's docs of [`run`] and served on the metrics listener.
+//!   checked at start: [`config::Settings`] and the sections it holds.
+//! - [`links`]: the links [`run`] reads: [`links::Links`] of [`links::SerialLink`]s and a CAN
+//!   bus, opened by a [`links::SerialOpener`] or a [`links::CanOpener`] (a real port, a pty,
+//!   or the in-memory [`links::CanMemory`]).
+//! - [`record`]: bit-exact replay of a recording ([`record::replay`],
+//!   [`record::recording_config`], [`record::ReplayReport`]).
+//! - [`prometheus`], re-exported for the registry [`run`] takes.
+//!
+//! The HTTP API (`GET /metrics`, `GET /status`, `POST /profile`, `POST /stop`) is described in
+//! the docs of [`run`] and served on the metrics listener.
+//!
+//! # Inside
+//!
+//! The rate loop (`controller`), the quick-stop supervisor (`safety`), CiA 402 bring-up and the
+//! cyclic frames (`drive`), the samples and windows (`samples`, shared with replay), the
+//! Prometheus metrics (`metrics`, names fixed for the Grafana dashboard) and the loop's timing
+//! statistics (`stats`) are pure and private; `runtime` composes them into tasks.
 //!
 //! # Crate features
 //! None.
@@ -29,21 +43,23 @@
 #![deny(missing_docs)]
 
 pub mod config;
-pub mod controller;
-pub mod drive;
+pub(crate) mod controller;
+pub(crate) mod drive;
 mod error;
 mod http;
 pub mod links;
-pub mod metrics;
+pub(crate) mod metrics;
 pub mod record;
 mod runtime;
-pub mod safety;
-pub mod samples;
-pub mod stats;
+pub(crate) mod safety;
+pub(crate) mod samples;
+pub(crate) mod stats;
 
 pub use error::{ControlError, ServiceError};
 pub use prometheus;
 pub use runtime::{ChannelStatusView, RecordOptions, RunOptions, RunReport, Status, run};
+pub use safety::{ChannelState, QuickStopReason};
+pub use stats::{FineHistogram, LoopStats};
 
 #[cfg(test)]
 mod runtime_tests;

@@ -1,7 +1,7 @@
 //! The links: how they are opened (and reopened), and how their frames become samples.
 //!
-//! The decoding half is pure and shared with `replay`: [`KvhSamples`] turns the bytes of a
-//! serial read into samples, [`CanDispatch`] sorts CAN frames into samples, drive feedback,
+//! The decoding half is pure and shared with `replay`: `KvhSamples` turns the bytes of a
+//! serial read into samples, `CanDispatch` sorts CAN frames into samples, drive feedback,
 //! heartbeats and EMCYs. The opening half is a pair of small traits, [`SerialOpener`] and
 //! [`CanOpener`], so the service runs on real ports, on ptys and on an in-memory bus alike.
 
@@ -49,7 +49,7 @@ pub trait CanOpener: Send + Sync + 'static {
 
 /// A serial port by path and baud rate, through tokio-serial.
 #[derive(Debug, Clone)]
-pub struct SerialPort {
+pub(crate) struct SerialPort {
     /// Device path.
     pub path: String,
     /// Baud rate.
@@ -70,7 +70,7 @@ impl SerialOpener for SerialPort {
 
 /// A CAN bus from its config (SocketCAN or slcan), through `ratebench-link`.
 #[derive(Debug, Clone)]
-pub struct CanByConfig(pub CanLinkConfig);
+pub(crate) struct CanByConfig(pub CanLinkConfig);
 
 impl CanOpener for CanByConfig {
     fn open(&self) -> BoxFuture<'_, Result<(CanTx, CanRx), LinkError>> {
@@ -140,7 +140,7 @@ impl Links {
 
 /// Turns a KVH link's bytes into samples.
 #[derive(Debug, Clone)]
-pub struct KvhSamples {
+pub(crate) struct KvhSamples {
     decoder: StreamDecoder,
     map: ChannelMap,
     gyro_to_bench: f64,
@@ -206,7 +206,7 @@ impl KvhSamples {
 
 /// What one CAN frame meant.
 #[derive(Debug, Clone, PartialEq)]
-pub enum CanMessage {
+pub(crate) enum CanMessage {
     /// Samples (encoder angle, accelerometers).
     Samples(Vec<Sample>),
     /// The drive's TPDO updated its feedback.
@@ -223,7 +223,7 @@ pub enum CanMessage {
 
 /// Sorts CAN frames by COB-ID and decodes them.
 #[derive(Debug, Clone)]
-pub struct CanDispatch {
+pub(crate) struct CanDispatch {
     encoder: Option<(Encoder, EncoderConfig)>,
     accel: Option<AccelConfig>,
     drive_tpdo: [(u16, PdoMapping); 2],

@@ -2,7 +2,7 @@
 //!
 //! A recording folder holds:
 //! - `bench.toml`: the bench configuration the run used, each file it names (encoder table,
-//!   calibrations, profile: [`FILE_KEYS`]) copied into `files/` and named there, so the folder
+//!   calibrations, profile: `FILE_KEYS`) copied into `files/` and named there, so the folder
 //!   replays on its own (`meta.toml` keeps the `source` it was recorded from, for information);
 //! - `files/`: those files;
 //! - `serial-<link>.cap`: every read of a serial link, one line each, `<t_us> <hex bytes>`, or
@@ -33,8 +33,8 @@ use ratebench_core::Channel;
 use ratebench_estimator::{EstimatesWriter, RateEstimator, WindowEstimate};
 use socketcan::CanFrame;
 
-use crate::ServiceError;
 use crate::config::Settings;
+use crate::error::ServiceError;
 use crate::links::{CanDispatch, CanMessage, KvhSamples};
 use crate::samples::{Sample, SampleStore};
 
@@ -60,14 +60,14 @@ enum Entry {
 
 /// The live side: cheap to clone, never blocks.
 #[derive(Debug, Clone)]
-pub struct Recorder {
+pub(crate) struct Recorder {
     tx: SyncSender<Entry>,
     dropped: IntCounter,
 }
 
 /// The writer thread of a recording; [`RecordWriter::finish`] flushes it.
 #[derive(Debug)]
-pub struct RecordWriter {
+pub(crate) struct RecordWriter {
     join: JoinHandle<Result<(), BoxError>>,
     dropped: IntCounter,
     dir: PathBuf,
@@ -299,7 +299,7 @@ fn to_us(s: &str) -> Option<u64> {
 
 /// The configuration keys that name files, as paths of tables: each is resolved against the
 /// configuration's folder.
-pub const FILE_KEYS: [&[&str]; 6] = [
+pub(crate) const FILE_KEYS: [&[&str]; 6] = [
     &["channels", "gyro", "calibration"],
     &["channels", "tangential", "calibration"],
     &["channels", "centripetal", "calibration"],
@@ -309,7 +309,7 @@ pub const FILE_KEYS: [&[&str]; 6] = [
 ];
 
 /// The folder of a recording that holds the files its configuration names.
-pub const FILES_DIR: &str = "files";
+pub(crate) const FILES_DIR: &str = "files";
 
 /// The value at `key` (a path of tables) in `t`.
 fn lookup<'a>(t: &'a mut toml::Table, key: &[&str]) -> Option<&'a mut toml::Value> {

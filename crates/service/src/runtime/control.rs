@@ -16,10 +16,10 @@ use tokio_util::sync::CancellationToken;
 
 use super::decide::{Decision, Snapshot, State, bus_nmt, decide};
 use super::shared::{ControlRequest, Shared, lock};
-use crate::ServiceError;
 use crate::config::Settings;
 use crate::controller::Controller;
 use crate::drive::{DriveTarget, DriveWriter, state_label};
+use crate::error::ServiceError;
 use crate::safety::{QuickStopReason, Supervisor};
 use crate::samples::seconds;
 use crate::stats::LoopStats;

@@ -71,8 +71,8 @@ use tokio::sync::mpsc;
 use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
 
-use crate::ServiceError;
 use crate::config::Settings;
+use crate::error::ServiceError;
 use crate::links::{CanDispatch, Links};
 use crate::metrics::Metrics;
 use crate::record::Recorder;

@@ -8,8 +8,8 @@ use std::time::Duration;
 use tokio::time::{Instant, MissedTickBehavior};
 
 use super::control::{ControlCore, RunReport};
-use crate::ControlError;
 use crate::config::Timing;
+use crate::error::ControlError;
 
 /// The running control loop; its report when the service is done.
 pub(super) type ControlJoin = Pin<Box<dyn Future<Output = Result<RunReport, ControlError>> + Send>>;
