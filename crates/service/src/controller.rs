@@ -204,12 +204,10 @@ impl Controller {
     /// The error is the mean of the reference over that same window less the measurement: a
     /// window-average estimate lags the table by half a window and its age, and against the
     /// reference *now* that lag would read as a rate error during every ramp (5 rad/s² × 15 ms
-    /// = 0.075 rad/s on the virtual bench): the loop would brake harder than the reference (the
-    /// controlled stop overshooting the acceleration limit) and wind the integral up against the
-    /// ramp (the table reversing after a 10 → 0.01 °/s step, then held by stiction while the
-    /// integral unwound). Matched in time, the error is the table's real departure from the
-    /// reference; the feedforward drives the ramp. Without `window`, or when the history does
-    /// not reach back to it, the reference now is used.
+    /// = 0.075 rad/s on the virtual bench): the loop would brake harder than the reference and
+    /// wind the integral up against the ramp. Matched in time, the error is the table's real
+    /// departure from the reference; the feedforward drives the ramp. Without `window`, or
+    /// when the history does not reach back to it, the reference now is used.
     pub fn step_measured(
         &mut self,
         t: f64,

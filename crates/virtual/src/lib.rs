@@ -9,25 +9,17 @@
 //! bench's `bench.toml` with that `[service]` and the service's window — which is what a
 //! recording stores, so a virtual run replays like any other.
 //!
-//! The control defaults are sized for the bench's table (`J` = 0.5 kg·m², `devices/bench.toml`):
-//! the estimator works on 10 ms windows back to back (100 Hz), so the fused rate lags the truth
-//! by about 10 ms on average (half a window plus half an update period); a crossover of
-//! 15 rad/s keeps that lag to ~9° of phase. Hence `kp = J·15 ≈ 7.5 N·m/(rad/s)`, the inertia as
-//! acceleration feedforward and the bench's friction as friction feedforward: the sliding
-//! (Coulomb, 0.04 N·m) while the table moves, the breakaway torque (0.06 N·m) while it is at
-//! rest (`|ω̂|` below 2e-5 rad/s, 1/9 of 0.01 °/s and ~20 times the fused noise with the gyro).
-//! At 0.01 °/s the loop's error is a few 1e-4 rad/s at most, `kp` turns that into ~1 mN·m, so
-//! the 0.02 N·m between the two frictions must come from the feedforward, not the loop: had
-//! the feedforward stayed at 0.06 while sliding, the table would run ahead by 0.02/kp =
-//! 2.7e-3 rad/s until the integral took it away; at 0.04 on a stuck table, the integral
-//! would need 2 s to break it away. The controller also compares the estimate with the
-//! reference over the estimate's own window and holds the integral over a ramp (see
-//! `controller.rs`): a 10 → 0.01 °/s step then no longer winds the integral below the
-//! breakaway torque. The integral gain
-//! (60 N·m/rad) was chosen on the virtual bench by running 0.01 °/s and 10 °/s for 8 s each
-//! (true rate sampled every 0.5 s): 25 N·m/rad left the table stuck for 4 s at 0.01 °/s,
-//! 60 tracked it within ±20 % (±0.002 °/s) from the first second, 120 went into a stick-slip
-//! limit cycle with kp = 7.5.
+//! The control defaults are sized for the bench's table (`J` = 0.5 kg·m²,
+//! `devices/bench.toml`): the estimator works on 10 ms windows back to back (100 Hz), so the
+//! fused rate lags the truth by about 10 ms (half a window plus half an update period); a
+//! crossover of 15 rad/s keeps that lag to ~9° of phase, hence `kp = J·15 ≈ 7.5 N·m/(rad/s)`.
+//! The inertia is the acceleration feedforward and the bench's friction the friction
+//! feedforward: the sliding (Coulomb) friction, 0.04 N·m, while the table moves, the breakaway
+//! torque, 0.06 N·m, while it is at rest (`|ω̂|` below 2e-5 rad/s, 1/9 of 0.01 °/s and ~20
+//! times the fused noise with the gyro). At 0.01 °/s the loop's error is a few 1e-4 rad/s,
+//! which `kp` turns into ~1 mN·m, so the 0.02 N·m between the two frictions must come from
+//! the feedforward, not from the loop. The integral gain is 60 N·m/rad: lower gains leave the
+//! table stuck at 0.01 °/s for seconds, higher ones put it into a stick-slip cycle.
 
 use std::path::{Path, PathBuf};
 

@@ -5,19 +5,22 @@
 //!   samples, drive feedback, heartbeats and EMCYs. A link that fails or ends is reopened with
 //!   exponential back-off (50 ms doubling to 2 s, [`reconnect`]), counted in
 //!   `ratebench_link_reconnects_total`.
-//! - the estimator ([`estimator`]), on `tokio::time::interval` at its rate (`MissedTickBehavior::Skip`): each
-//!   tick takes the window `[now − window_s, now)` of the fresh channels and estimates it on
-//!   tokio's blocking pool (so a slow window does not hold up the link readers).
+//! - the estimator ([`estimator`]), on `tokio::time::interval` at its rate
+//!   (`MissedTickBehavior::Skip`): each tick takes the window `[now − window_s, now)` of the
+//!   fresh channels and estimates it on tokio's blocking pool (so a slow window does not hold
+//!   up the link readers).
 //! - the control loop ([`control`], [`decide`], [`timing`]), at its rate: the supervisor, the
-//!   controller and the drive writer, one cycle each period. With `timing = "thread"` (the default) it runs on a dedicated OS thread
-//!   that sleeps to absolute deadlines (`std::thread::sleep`, hrtimer-backed on Linux; a cycle
-//!   that starts more than a period late is a deadline miss, and the schedule restarts from now
-//!   instead of bursting), with its timer slack at 1 ns and, with `realtime_priority` 1 to 99,
-//!   in `SCHED_FIFO` (refused at start when the process may not); with `timing = "tokio"` it runs on `tokio::time::interval` with
-//!   `MissedTickBehavior::Skip` (tokio's timer has 1 ms resolution: at most 1 kHz; the tests
-//!   drive it on the paused clock). Either way the period, the compute time and the misses are
-//!   measured into `ratebench_control_loop_period_seconds`, `ratebench_control_compute_seconds`
-//!   and `ratebench_control_deadline_misses_total`.
+//!   controller and the drive writer, one cycle each period. With `timing = "thread"` (the
+//!   default) it runs on a dedicated OS thread that sleeps to absolute deadlines
+//!   (`std::thread::sleep`, hrtimer-backed on Linux; a cycle that starts more than a period
+//!   late is a deadline miss, and the schedule restarts from now instead of bursting), with
+//!   its timer slack at 1 ns and, with `realtime_priority` 1 to 99, in `SCHED_FIFO` (refused at
+//!   start when the process may not); with `timing = "tokio"` it runs on
+//!   `tokio::time::interval` with `MissedTickBehavior::Skip` (tokio's timer has 1 ms
+//!   resolution: at most 1 kHz; the tests drive it on the paused clock). Either way the
+//!   period, the compute time and the misses are measured into
+//!   `ratebench_control_loop_period_seconds`, `ratebench_control_compute_seconds` and
+//!   `ratebench_control_deadline_misses_total`.
 //! - the CAN writer, which sends what the control loop queues (SYNC, RPDOs, NMT).
 //! - [`shared`]: the state the tasks share (the sample store, the live state, the recorder).
 //! - the HTTP API ([`crate::http`]).
@@ -27,9 +30,9 @@
 //! returns, a CAN frame when the link read the bytes that completed it (a burst of frames read
 //! at once shares that time, rather than each taking the time the reader got round to it). The
 //! stamp is taken or bounded while holding the sample store's lock, never before the end of a
-//! window already taken ([`crate::samples::SampleStore::stamp`]), so that a window's end splits the samples
-//! exactly into those before it and those after it; this is what lets a recording replay bit
-//! for bit.
+//! window already taken ([`crate::samples::SampleStore::stamp`]), so that a window's end
+//! splits the samples exactly into those before it and those after it; this is what lets a
+//! recording replay bit for bit.
 //!
 //! A window without a fused rate (every channel missing or rejected) leaves the last fused rate
 //! in force; when that is older than `estimate_timeout_s`, the supervisor's "no estimate"
