@@ -59,14 +59,13 @@ impl Session for Reader<'_> {
         if cancel.is_cancelled() {
             if tokio::time::timeout(DRAIN_TIMEOUT, &mut writer)
                 .await
-                .is_err()
+                .is_ok()
             {
-                tracing::warn!(link = %name, "the last frames were not sent in time");
-                writer.abort();
+                return;
             }
-        } else {
-            writer.abort();
+            tracing::warn!(link = %name, "the last frames were not sent in time");
         }
+        writer.abort();
         let _ = writer.await;
     }
 }
@@ -166,6 +165,76 @@ impl Reader<'_> {
                 tracing::warn!(link = %self.name, "bad frame: {why}");
             }
             CanMessage::Samples(_) | CanMessage::Other => {}
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use embedded_can::{Frame, StandardId};
+    use prometheus::Registry;
+    use ratebench_canopen::heartbeat::HeartbeatConsumer;
+    use ratebench_core::profile::Profile;
+    use ratebench_link::MemoryBus;
+
+    use super::*;
+    use crate::links::CanMemory;
+    use crate::metrics::Metrics;
+    use crate::runtime::shared::Live;
+    use crate::samples::SampleStore;
+
+    fn frame(id: u16, byte: u8) -> CanFrame {
+        CanFrame::new(StandardId::new(id).unwrap(), &[byte]).unwrap()
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn at_cancel_the_writer_sends_what_the_ended_control_loop_queued() {
+        let settings = crate::testbench::settings(&[]);
+        let registry = Registry::new();
+        let metrics = Metrics::new(&registry, &[], &["can0"]).unwrap();
+        let (requests, _keep) = std::sync::mpsc::channel();
+        let shared = Arc::new(Shared::new(
+            SampleStore::new([50_000; 4], 1_000_000),
+            Live::new(HeartbeatConsumer::new(), Profile::hold()),
+            metrics,
+            registry,
+            None,
+            requests,
+        ));
+        let bus = MemoryBus::new("test", 64);
+        let mut monitor = bus.monitor();
+        let (out, queued) = mpsc::channel(16);
+        let cancel = CancellationToken::new();
+        let task = tokio::spawn(can_task(
+            shared,
+            Box::new(CanMemory(bus.clone())),
+            "can0".into(),
+            CanDispatch::from_settings(&settings).unwrap(),
+            queued,
+            settings.bus_nodes(),
+            cancel.clone(),
+        ));
+        tokio::time::sleep(Duration::from_millis(10)).await;
+        // The control loop's last frames are still queued (the writer has not run since) when
+        // the task sees the cancel: they go out all the same, and the task ends once the queue,
+        // closed with the control loop, is empty.
+        cancel.cancel();
+        for i in 0..3 {
+            out.try_send(frame(0x201, i)).unwrap();
+        }
+        drop(out);
+        tokio::time::timeout(Duration::from_secs(5), task)
+            .await
+            .expect("the CAN task ends at cancel")
+            .unwrap();
+        for i in 0..3 {
+            let received = tokio::time::timeout(Duration::from_secs(1), monitor.recv())
+                .await
+                .unwrap_or_else(|_| panic!("frame {i} was not sent"));
+            match received.unwrap() {
+                CanEvent::Frame { frame, .. } => assert_eq!(frame.data(), &[i]),
+                other => panic!("expected frame {i}, got {other:?}"),
+            }
         }
     }
 }

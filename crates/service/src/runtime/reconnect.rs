@@ -86,3 +86,72 @@ async fn sleep_or_cancel(d: Duration, cancel: &CancellationToken) -> bool {
         () = cancel.cancelled() => true,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::sync::{Arc, Mutex};
+
+    use prometheus::Registry;
+    use tokio::time::Instant;
+
+    use super::*;
+
+    /// Records each connection (its number, whether a reopening, when); the link then ends at
+    /// once.
+    struct Recording(Vec<(u32, bool, Duration)>, Instant);
+
+    impl Session for Recording {
+        type Conn = u32;
+
+        async fn run(&mut self, conn: u32, reopened: bool, _cancel: &CancellationToken) {
+            self.0.push((conn, reopened, self.1.elapsed()));
+        }
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn backs_off_while_opening_fails_reopens_and_ends_at_cancel() {
+        let metrics = Metrics::new(&Registry::new(), &["kvh"], &[]).unwrap();
+        let cancel = CancellationToken::new();
+        let t0 = Instant::now();
+        let attempts = Arc::new(Mutex::new(Vec::new()));
+        let mut session = Recording(Vec::new(), t0);
+        let stopper = {
+            let cancel = cancel.clone();
+            tokio::spawn(async move {
+                tokio::time::sleep(Duration::from_millis(230)).await;
+                cancel.cancel();
+            })
+        };
+        let log = attempts.clone();
+        reconnecting(
+            "kvh",
+            "a test port",
+            &metrics,
+            &cancel,
+            || {
+                let mut log = log.lock().unwrap();
+                let n = log.len() as u32;
+                log.push(t0.elapsed());
+                // The first two attempts fail.
+                std::future::ready(if n < 2 { Err("no such port") } else { Ok(n) })
+            },
+            &mut session,
+        )
+        .await;
+        stopper.await.unwrap();
+        let ms = Duration::from_millis;
+        // 50 ms, then 100 ms after the failures; after an open the delay is back to 50 ms.
+        assert_eq!(
+            *attempts.lock().unwrap(),
+            vec![ms(0), ms(50), ms(150), ms(200)]
+        );
+        assert_eq!(session.0, vec![(2, false, ms(150)), (3, true, ms(200))]);
+        assert_eq!(
+            metrics.link_reconnects.with_label_values(&["kvh"]).get(),
+            1,
+            "only the reopening is counted"
+        );
+        // Cancelled during the back-off after the second connection, at 230 ms.
+        assert_eq!(t0.elapsed(), ms(230));
+    }
+}
