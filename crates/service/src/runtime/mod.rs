@@ -124,7 +124,8 @@ pub struct RecordOptions {
 /// counted); off loopback a token is required, or `run` refuses to start.
 ///
 /// Errors: a listen address that cannot be bound, a non-loopback listener without a token, a
-/// recording folder that cannot be written, links that do not match the configuration.
+/// recording folder that cannot be written, links that do not match the configuration, a
+/// control thread that cannot start or take its `realtime_priority`.
 pub async fn run(
     settings: Settings,
     links: Links,
