@@ -1,0 +1,171 @@
+//! The `[service]` checks: every bad value refused with its key, the defaults valid.
+
+use super::*;
+
+pub(crate) const BENCH: &str = r#"
+[bench]
+radius_m = 0.15
+sample_rate_hz = 1000
+window_s = 0.01
+
+[channels.gyro]
+unit = "rad/s"
+sigma = 1e-4
+
+[channels.encoder]
+sigma = 1e-5
+"#;
+
+fn settings(service: &str) -> Result<Settings, ConfigError> {
+    let text = format!("{BENCH}\n[service]\n{service}");
+    let bench = BenchConfig::from_toml(&text, "bench.toml", Path::new("/cfg"))?;
+    Settings::from_bench(bench)
+}
+
+fn bad_key(service: &str) -> (String, String) {
+    match settings(service) {
+        Err(ConfigError::Invalid { key, allowed, .. }) => (key, allowed),
+        other => panic!("expected an invalid value for {service:?}, got {other:?}"),
+    }
+}
+
+#[test]
+fn defaults_are_valid_and_loopback() {
+    let s = settings("").unwrap();
+    assert_eq!(s.listen.to_string(), DEFAULT_LISTEN);
+    assert_eq!(s.rated_torque_mnm, 2000);
+    assert_eq!(s.service.control.rate_hz, 1000.0);
+}
+
+#[test]
+fn bad_values_name_their_key() {
+    let cases = [
+        (
+            "[service.control]\nrate_hz = 500",
+            "service.control.rate_hz",
+        ),
+        (
+            "[service.control]\nrate_hz = 20000",
+            "service.control.rate_hz",
+        ),
+        (
+            "[service.control]\ntiming = \"tokio\"\nrate_hz = 2000",
+            "service.control.rate_hz",
+        ),
+        (
+            "[service.control]\nrealtime_priority = 100",
+            "service.control.realtime_priority",
+        ),
+        (
+            "[service.control]\ntiming = \"tokio\"\nrealtime_priority = 10",
+            "service.control.realtime_priority",
+        ),
+        (
+            "[service.control]\nmax_torque_nm = -1",
+            "service.control.max_torque_nm",
+        ),
+        (
+            "[service.control]\ntrip_rate_rad_s = 5",
+            "service.control.trip_rate_rad_s",
+        ),
+        (
+            "[service.estimator]\nmethod = \"best\"",
+            "service.estimator.method",
+        ),
+        (
+            "[service.estimator]\nrate_hz = 0",
+            "service.estimator.rate_hz",
+        ),
+        ("[service.drive]\nnode = 0", "service.drive.node"),
+        ("[service.drive]\nnode = 200", "service.drive.node"),
+        (
+            "[service.drive]\nrpdo1 = [0x60400011, 0x60710070]",
+            "service.drive.rpdo1",
+        ),
+        ("listen = \"localhost\"", "service.listen"),
+        ("listen = \"0.0.0.0:9187\"", "service.token"),
+        ("token = \"short\"", "service.token"),
+        (
+            "[service.channel_timeout_s]\ngyro = 0",
+            "service.channel_timeout_s.gyro",
+        ),
+        (
+            "[[service.serial]]\npath = \"/dev/x\"\nchannels = { gyro = \"gyro_z\", tangential = \"accel_x\" }",
+            "service.serial[0].channels.tangential",
+        ),
+        (
+            "[service.can]\nsync_rate_hz = 5000",
+            "service.can.sync_rate_hz",
+        ),
+        (
+            "[service.can]\nencoder = { node = 1 }",
+            "service.can.encoder.node",
+        ),
+    ];
+    for (text, key) in cases {
+        assert_eq!(bad_key(text).0, key, "{text}");
+    }
+}
+
+#[test]
+fn unknown_keys_and_types_are_refused() {
+    for text in [
+        "lisen = \"127.0.0.1:1\"",
+        "[service.control]\nkp = 1.0",
+        "[service.drive]\nmode = \"csp\"",
+    ] {
+        match settings(text) {
+            Err(ConfigError::Parse { message, .. }) => {
+                assert!(message.contains("[service]"), "{message}")
+            }
+            other => panic!("{text}: expected a parse error, got {other:?}"),
+        }
+    }
+}
+
+#[test]
+fn the_method_is_the_estimators_type() {
+    assert_eq!(settings("").unwrap().service.estimator.method, Method::Ml);
+    let s = settings("[service.estimator]\nmethod = \"kalman\"").unwrap();
+    assert_eq!(s.service.estimator.method, Method::Kalman);
+    let (_, allowed) = bad_key("[service.estimator]\nmethod = \"best\"");
+    assert_eq!(allowed, "one of ml, ml-paper, mean, switching, ivw, kalman");
+    // Not a string: the parser names the type.
+    match settings("[service.estimator]\nmethod = 3") {
+        Err(ConfigError::Parse { message, .. }) => {
+            assert!(message.contains("[service]"), "{message}")
+        }
+        other => panic!("expected a parse error, got {other:?}"),
+    }
+}
+
+#[test]
+fn off_loopback_with_a_token_is_accepted() {
+    let s = settings("listen = \"0.0.0.0:0\"\ntoken = \"abcdefgh12\"").unwrap();
+    assert!(!s.listen.ip().is_loopback());
+}
+
+#[test]
+fn links_parse() {
+    let s = settings(
+        r#"
+[[service.serial]]
+path = "/dev/ttyUSB0"
+format = "b"
+gyro_output = "delta-angle"
+gyro_angle_unit = "deg"
+
+[service.can]
+link = { transport = "slcan", path = "/dev/ttyACM0", bitrate = 500000 }
+encoder = { node = 5 }
+"#,
+    )
+    .unwrap();
+    assert_eq!(s.service.serial[0].format, KvhFormat::B);
+    let can = s.service.can.unwrap();
+    assert_eq!(can.encoder.unwrap().node.get(), 5);
+    assert!(matches!(
+        can.link,
+        Some(ratebench_link::CanLinkConfig::Slcan { .. })
+    ));
+}
