@@ -125,6 +125,7 @@ impl Controller {
     }
 
     /// Whether a controlled stop is under way.
+    #[cfg(test)]
     pub fn is_stopping(&self) -> bool {
         self.stopping
     }
@@ -165,12 +166,14 @@ impl Controller {
     }
 
     /// The reference rate, rad/s.
+    #[cfg(test)]
     pub fn reference(&self) -> f64 {
         self.reference
     }
 
     /// One step at time `t` (s, non-decreasing) with the fused rate `measured` (rad/s), taken
     /// as the rate now: the error is against the reference now.
+    #[cfg(test)]
     pub fn step(&mut self, t: f64, measured: Option<f64>) -> Command {
         self.step_measured(t, measured, None)
     }
@@ -201,12 +204,10 @@ impl Controller {
     /// The error is the mean of the reference over that same window less the measurement: a
     /// window-average estimate lags the table by half a window and its age, and against the
     /// reference *now* that lag would read as a rate error during every ramp (5 rad/s² × 15 ms
-    /// = 0.075 rad/s on the virtual bench): the loop would brake harder than the reference (the
-    /// controlled stop overshooting the acceleration limit) and wind the integral up against the
-    /// ramp (the table reversing after a 10 → 0.01 °/s step, then held by stiction while the
-    /// integral unwound). Matched in time, the error is the table's real departure from the
-    /// reference; the feedforward drives the ramp. Without `window`, or when the history does
-    /// not reach back to it, the reference now is used.
+    /// = 0.075 rad/s on the virtual bench): the loop would brake harder than the reference and
+    /// wind the integral up against the ramp. Matched in time, the error is the table's real
+    /// departure from the reference; the feedforward drives the ramp. Without `window`, or
+    /// when the history does not reach back to it, the reference now is used.
     pub fn step_measured(
         &mut self,
         t: f64,

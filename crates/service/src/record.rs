@@ -2,7 +2,7 @@
 //!
 //! A recording folder holds:
 //! - `bench.toml`: the bench configuration the run used, each file it names (encoder table,
-//!   calibrations, profile: [`FILE_KEYS`]) copied into `files/` and named there, so the folder
+//!   calibrations, profile: `FILE_KEYS`) copied into `files/` and named there, so the folder
 //!   replays on its own (`meta.toml` keeps the `source` it was recorded from, for information);
 //! - `files/`: those files;
 //! - `serial-<link>.cap`: every read of a serial link, one line each, `<t_us> <hex bytes>`, or
@@ -33,9 +33,9 @@ use ratebench_core::Channel;
 use ratebench_estimator::{EstimatesWriter, RateEstimator, WindowEstimate};
 use socketcan::CanFrame;
 
-use crate::ServiceError;
 use crate::config::Settings;
-use crate::links::{CanMessage, KvhSamples};
+use crate::error::ServiceError;
+use crate::links::{CanDispatch, CanMessage, KvhSamples};
 use crate::samples::{Sample, SampleStore};
 
 /// One thing to record.
@@ -60,23 +60,26 @@ enum Entry {
 
 /// The live side: cheap to clone, never blocks.
 #[derive(Debug, Clone)]
-pub struct Recorder {
+pub(crate) struct Recorder {
     tx: SyncSender<Entry>,
     dropped: IntCounter,
 }
 
 /// The writer thread of a recording; [`RecordWriter::finish`] flushes it.
 #[derive(Debug)]
-pub struct RecordWriter {
-    join: JoinHandle<Result<(), String>>,
+pub(crate) struct RecordWriter {
+    join: JoinHandle<Result<(), BoxError>>,
     dropped: IntCounter,
     dir: PathBuf,
 }
 
-fn rec_err(path: &Path, e: impl std::fmt::Display) -> ServiceError {
+/// Any error, kept as the source of a [`ServiceError::Record`].
+type BoxError = Box<dyn std::error::Error + Send + Sync>;
+
+fn rec_err(path: &Path, e: impl Into<BoxError>) -> ServiceError {
     ServiceError::Record {
         path: path.display().to_string(),
-        message: e.to_string(),
+        source: e.into(),
     }
 }
 
@@ -219,7 +222,7 @@ fn write_loop(
     mut serial: Vec<BufWriter<File>>,
     mut can: Option<(BufWriter<File>, String)>,
     mut estimates: EstimatesWriter<BufWriter<File>>,
-) -> Result<(), String> {
+) -> Result<(), BoxError> {
     let mut line = String::new();
     while let Ok(e) = rx.recv() {
         line.clear();
@@ -230,12 +233,12 @@ fn write_loop(
                     line.push(' ');
                     hex(&bytes, &mut line);
                     line.push('\n');
-                    w.write_all(line.as_bytes()).map_err(|e| e.to_string())?;
+                    w.write_all(line.as_bytes())?;
                 }
             }
             Entry::Reopen { link, t_us } => {
                 if let Some(w) = serial.get_mut(link) {
-                    writeln!(w, "{t_us} reopen").map_err(|e| e.to_string())?;
+                    writeln!(w, "{t_us} reopen")?;
                 }
             }
             Entry::Can { t_us, frame, sent } => {
@@ -246,23 +249,23 @@ fn write_loop(
                         record: Record::Frame(frame),
                         direction: Some(if sent { Direction::Tx } else { Direction::Rx }),
                     };
-                    ratebench_candump::format_line(&entry, &mut line).map_err(|e| e.to_string())?;
+                    ratebench_candump::format_line(&entry, &mut line)?;
                     if !line.ends_with('\n') {
                         line.push('\n');
                     }
-                    w.write_all(line.as_bytes()).map_err(|e| e.to_string())?;
+                    w.write_all(line.as_bytes())?;
                 }
             }
-            Entry::Estimate(e) => estimates.write(&e).map_err(|e| e.to_string())?,
+            Entry::Estimate(e) => estimates.write(&e)?,
         }
     }
     for mut w in serial {
-        w.flush().map_err(|e| e.to_string())?;
+        w.flush()?;
     }
     if let Some((mut w, _)) = can {
-        w.flush().map_err(|e| e.to_string())?;
+        w.flush()?;
     }
-    estimates.finish().map_err(|e| e.to_string())?;
+    estimates.finish()?;
     Ok(())
 }
 
@@ -296,7 +299,7 @@ fn to_us(s: &str) -> Option<u64> {
 
 /// The configuration keys that name files, as paths of tables: each is resolved against the
 /// configuration's folder.
-pub const FILE_KEYS: [&[&str]; 6] = [
+pub(crate) const FILE_KEYS: [&[&str]; 6] = [
     &["channels", "gyro", "calibration"],
     &["channels", "tangential", "calibration"],
     &["channels", "centripetal", "calibration"],
@@ -306,7 +309,7 @@ pub const FILE_KEYS: [&[&str]; 6] = [
 ];
 
 /// The folder of a recording that holds the files its configuration names.
-pub const FILES_DIR: &str = "files";
+pub(crate) const FILES_DIR: &str = "files";
 
 /// The value at `key` (a path of tables) in `t`.
 fn lookup<'a>(t: &'a mut toml::Table, key: &[&str]) -> Option<&'a mut toml::Value> {
@@ -411,7 +414,7 @@ pub fn replay(
     mut estimator: Box<dyn RateEstimator>,
     out: impl Write,
 ) -> Result<ReplayReport, ServiceError> {
-    let timeouts = crate::runtime::timeouts_us(settings);
+    let timeouts = settings.timeouts_us();
     let mut store = SampleStore::new(timeouts, u64::MAX);
     let mut samples: Vec<Sample> = Vec::new();
     for s in &settings.service.serial {
@@ -440,7 +443,7 @@ pub fn replay(
     if let Some(can) = &settings.service.can {
         let path = dir.join(format!("can-{}.log", can.name));
         let file = File::open(&path).map_err(|e| rec_err(&path, e))?;
-        let mut dispatch = crate::runtime::can_dispatch(settings)?;
+        let mut dispatch = CanDispatch::from_settings(settings)?;
         let mut reader = ratebench_candump::Reader::<_, CanFrame>::new(BufReader::new(file));
         loop {
             match reader.next_entry() {
@@ -528,6 +531,22 @@ pub fn replay(
 mod tests {
     use super::*;
     use ratebench_core::BenchConfig;
+
+    #[test]
+    fn a_recording_that_cannot_be_read_keeps_the_os_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let missing = dir.path().join("nothing-here");
+        let err = recording_config(&missing).unwrap_err();
+        let ServiceError::Record { path, .. } = &err else {
+            panic!("expected a recording error, got {err:?}");
+        };
+        assert_eq!(path, &missing.join("bench.toml").display().to_string());
+        let source = std::error::Error::source(&err).expect("a source");
+        let io = source
+            .downcast_ref::<std::io::Error>()
+            .expect("the OS error as the source");
+        assert_eq!(io.kind(), std::io::ErrorKind::NotFound);
+    }
 
     #[test]
     fn a_full_queue_drops_and_counts_instead_of_blocking() {
