@@ -686,19 +686,13 @@ impl KalmanEstimator {
     }
 }
 
-impl RateEstimator for KalmanEstimator {
-    fn name(&self) -> &'static str {
-        "kalman"
-    }
-
-    fn estimate(&mut self, t_start: f64, t_end: f64, rows: &[SampleRow]) -> WindowEstimate {
-        let mut stats = [WindowStats::default(); 4];
-        let enc_before = self.encoder_last;
-        let anchor = self.anchor.unwrap_or((self.x[W], self.p[W][W]));
+impl KalmanEstimator {
+    /// Runs the filter over the window's rows, accumulating `s`, the sum of the rates after
+    /// each row: `s ← ω` at the first row, `s ← s + ω` after (the linear map `x ← T x` with
+    /// `T = I + e_s e_ωᵀ`, and `P ← T P Tᵀ`, applied after the row's updates).
+    fn run_rows(&mut self, rows: &[SampleRow], stats: &mut [WindowStats; 4]) {
         for (k, row) in rows.iter().enumerate() {
-            self.step(row, &mut stats);
-            // s ← ω at the first row, s ← s + ω after: the linear map x ← T x with
-            // T = I + e_s e_ωᵀ (and P ← T P Tᵀ), applied after the row's updates.
+            self.step(row, stats);
             if k == 0 {
                 self.x[S] = 0.0;
                 for i in 0..N {
@@ -717,6 +711,10 @@ impl RateEstimator for KalmanEstimator {
             }
             self.p[S][S] = self.p[S][S] + psw + pww;
         }
+    }
+
+    /// Each configured channel's status in the window (`None`: not configured).
+    fn statuses(&self, stats: &[WindowStats; 4]) -> [Option<ChannelStatus>; 4] {
         let configured = [
             self.sensors[0].is_some(),
             self.sensors[1].is_some(),
@@ -746,6 +744,91 @@ impl RateEstimator for KalmanEstimator {
             let i = c.index();
             statuses[i] = configured[i].then(|| status_of(&stats[i]));
         }
+        statuses
+    }
+
+    /// Channel `c`'s own rate and uncertainty over the window, from its samples' statistics
+    /// `st` (for display and weights; the fused rate is the filter's). `anchor` is the rate and
+    /// its variance at the previous window's end, `enc_before` the encoder's last accepted
+    /// reading before this window, `w_hat` the filter's rate now.
+    fn channel_rate(
+        &self,
+        c: Channel,
+        st: &WindowStats,
+        anchor: (f64, f64),
+        enc_before: Option<(f64, f64)>,
+        w_hat: f64,
+    ) -> (f64, f64) {
+        if st.used == 0 {
+            return (0.0, 0.0);
+        }
+        match c {
+            Channel::Gyro => {
+                let s = self.sensors[0].as_ref().copied();
+                s.map(|s| {
+                    let mean = st.sum / st.used as f64;
+                    let om = (mean - s.bias0 - self.x[BG]) / s.gain;
+                    let var = s.r / st.used as f64 + self.p[BG][BG];
+                    (om, var.sqrt() / s.gain.abs())
+                })
+                .unwrap_or((0.0, 0.0))
+            }
+            Channel::Tangential => {
+                let s = self.sensors[1].as_ref().copied();
+                s.map(|s| {
+                    // The mean over the window's samples of the rate integrated from the
+                    // previous window's end, to match the fused window mean.
+                    let n = st.used as f64;
+                    let integral = (st.run_sum - (s.bias0 + self.x[BT]) * st.run_span) / n;
+                    let om = anchor.0 + integral / s.gain;
+                    let mean_span = st.run_span / n;
+                    let var = anchor.1
+                        + (s.r * st.sum_dt2 / 3.0 + self.p[BT][BT] * mean_span * mean_span)
+                            / (s.gain * s.gain);
+                    (om, var.max(0.0).sqrt())
+                })
+                .unwrap_or((0.0, 0.0))
+            }
+            Channel::Centripetal => {
+                let s = self.sensors[2].as_ref().copied();
+                s.map(|s| {
+                    let m = st.sum / st.used as f64 - s.bias0 - self.x[BC];
+                    let sd = (s.r / st.used as f64 + self.p[BC][BC]).sqrt();
+                    if m > 0.0 && s.gain > 0.0 {
+                        let om = (m / s.gain).sqrt();
+                        (om.copysign(w_hat), sd / (2.0 * s.gain * om))
+                    } else {
+                        (0.0, (sd / s.gain.abs()).sqrt())
+                    }
+                })
+                .unwrap_or((0.0, 0.0))
+            }
+            Channel::Encoder => {
+                let r = self.encoder.as_ref().map(|e| e.r).unwrap_or(0.0);
+                let from = enc_before.or(self.encoder_first);
+                match (from, self.encoder_last) {
+                    (Some((t0, a0)), Some((t1, a1))) if t1 > t0 => {
+                        let dt = (t1 - t0) / self.osc;
+                        ((a1 - a0) / dt, (2.0 * r).sqrt() / dt)
+                    }
+                    _ => (w_hat, self.p[W][W].max(0.0).sqrt()),
+                }
+            }
+        }
+    }
+}
+
+impl RateEstimator for KalmanEstimator {
+    fn name(&self) -> &'static str {
+        "kalman"
+    }
+
+    fn estimate(&mut self, t_start: f64, t_end: f64, rows: &[SampleRow]) -> WindowEstimate {
+        let mut stats = [WindowStats::default(); 4];
+        let enc_before = self.encoder_last;
+        let anchor = self.anchor.unwrap_or((self.x[W], self.p[W][W]));
+        self.run_rows(rows, &mut stats);
+        let statuses = self.statuses(&stats);
         let total_info: f64 = (0..4)
             .filter(|&i| statuses[i] == Some(ChannelStatus::Used))
             .map(|i| stats[i].info)
@@ -771,63 +854,7 @@ impl RateEstimator for KalmanEstimator {
                 continue;
             };
             let st = &stats[i];
-            let (omega, u) = if st.used == 0 {
-                (0.0, 0.0)
-            } else {
-                match c {
-                    Channel::Gyro => {
-                        let s = self.sensors[0].as_ref().copied();
-                        s.map(|s| {
-                            let mean = st.sum / st.used as f64;
-                            let om = (mean - s.bias0 - self.x[BG]) / s.gain;
-                            let var = s.r / st.used as f64 + self.p[BG][BG];
-                            (om, var.sqrt() / s.gain.abs())
-                        })
-                        .unwrap_or((0.0, 0.0))
-                    }
-                    Channel::Tangential => {
-                        let s = self.sensors[1].as_ref().copied();
-                        s.map(|s| {
-                            // The mean over the window's samples of the rate integrated from the
-                            // previous window's end, to match the fused window mean.
-                            let n = st.used as f64;
-                            let integral = (st.run_sum - (s.bias0 + self.x[BT]) * st.run_span) / n;
-                            let om = anchor.0 + integral / s.gain;
-                            let mean_span = st.run_span / n;
-                            let var = anchor.1
-                                + (s.r * st.sum_dt2 / 3.0 + self.p[BT][BT] * mean_span * mean_span)
-                                    / (s.gain * s.gain);
-                            (om, var.max(0.0).sqrt())
-                        })
-                        .unwrap_or((0.0, 0.0))
-                    }
-                    Channel::Centripetal => {
-                        let s = self.sensors[2].as_ref().copied();
-                        s.map(|s| {
-                            let m = st.sum / st.used as f64 - s.bias0 - self.x[BC];
-                            let sd = (s.r / st.used as f64 + self.p[BC][BC]).sqrt();
-                            if m > 0.0 && s.gain > 0.0 {
-                                let om = (m / s.gain).sqrt();
-                                (om.copysign(w_hat), sd / (2.0 * s.gain * om))
-                            } else {
-                                (0.0, (sd / s.gain.abs()).sqrt())
-                            }
-                        })
-                        .unwrap_or((0.0, 0.0))
-                    }
-                    Channel::Encoder => {
-                        let r = self.encoder.as_ref().map(|e| e.r).unwrap_or(0.0);
-                        let from = enc_before.or(self.encoder_first);
-                        match (from, self.encoder_last) {
-                            (Some((t0, a0)), Some((t1, a1))) if t1 > t0 => {
-                                let dt = (t1 - t0) / self.osc;
-                                ((a1 - a0) / dt, (2.0 * r).sqrt() / dt)
-                            }
-                            _ => (w_hat, self.p[W][W].max(0.0).sqrt()),
-                        }
-                    }
-                }
-            };
+            let (omega, u) = self.channel_rate(c, st, anchor, enc_before, w_hat);
             let (omega, u) = if omega.is_finite() && u.is_finite() {
                 (omega, u)
             } else {

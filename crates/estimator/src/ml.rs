@@ -565,6 +565,55 @@ fn chol_inverse(a: &[[f64; 4]; 4], p: usize) -> Option<[[f64; 4]; 4]> {
     Some(inv)
 }
 
+/// The samples of a polynomial fit in scaled time `τs = (t − t̄)/h`, `p` coefficients.
+struct PolyDesign<'a> {
+    t: &'a [f64],
+    y: &'a [f64],
+    n: usize,
+    p: usize,
+    tbar: f64,
+    h: f64,
+}
+
+impl PolyDesign<'_> {
+    /// The powers of sample `i`'s scaled time.
+    fn row(&self, i: usize) -> [f64; 4] {
+        let s = (self.t[i] - self.tbar) / self.h;
+        [1.0, s, s * s, s * s * s]
+    }
+
+    /// Sample `i`'s residual at `beta`.
+    fn residual(&self, i: usize, beta: &[f64; 4]) -> f64 {
+        let x = self.row(i);
+        self.y[i] - (0..self.p).map(|j| x[j] * beta[j]).sum::<f64>()
+    }
+
+    /// Log-likelihood, gradient and observed information at `beta` under `law`.
+    fn terms(&self, law: &ErrorLaw, beta: &[f64; 4]) -> (f64, [f64; 4], [[f64; 4]; 4]) {
+        let p = self.p;
+        let (mut l, mut g, mut info) = (0.0, [0.0; 4], [[0.0; 4]; 4]);
+        for i in 0..self.n {
+            let x = self.row(i);
+            let r = self.residual(i, beta);
+            let (lp, s, c) = law.eval(r);
+            l += lp;
+            for a in 0..p {
+                g[a] -= s * x[a];
+                let cx = c * x[a];
+                for b in a..p {
+                    info[a][b] -= cx * x[b];
+                }
+            }
+        }
+        for a in 0..p {
+            for b in 0..a {
+                info[a][b] = info[b][a];
+            }
+        }
+        (l, g, info)
+    }
+}
+
 /// Fits a polynomial of `degree` (1 to 3) in time to `y` by ML with `law` errors (at least
 /// `degree + 1` points; with `estimate_sigma`, a Gaussian law, and `degree + 2`): Newton with
 /// backtracking from the least-squares start, Fisher scoring where the observed information is
@@ -602,15 +651,19 @@ pub fn fit_poly(
     }
     fit.tbar = tbar;
     fit.h = h;
-    let row = |i: usize| {
-        let s = (t[i] - tbar) / h;
-        [1.0, s, s * s, s * s * s]
+    let d = PolyDesign {
+        t,
+        y,
+        n,
+        p,
+        tbar,
+        h,
     };
-    fit.mean_tau2 = (0..n).map(|i| row(i)[2]).sum::<f64>() / nf;
+    fit.mean_tau2 = (0..n).map(|i| d.row(i)[2]).sum::<f64>() / nf;
     // X'X and the least-squares start.
     let (mut xtx, mut xty) = ([[0.0; 4]; 4], [0.0; 4]);
     for i in 0..n {
-        let x = row(i);
+        let x = d.row(i);
         for a in 0..p {
             xty[a] += x[a] * y[i];
             for b in 0..p {
@@ -622,34 +675,11 @@ pub fn fit_poly(
         return fit;
     };
     beta[0] -= law.mean();
-    let terms = |beta: &[f64; 4]| {
-        let (mut l, mut g, mut info) = (0.0, [0.0; 4], [[0.0; 4]; 4]);
-        for i in 0..n {
-            let x = row(i);
-            let r = y[i] - (0..p).map(|j| x[j] * beta[j]).sum::<f64>();
-            let (lp, s, c) = law.eval(r);
-            l += lp;
-            for a in 0..p {
-                g[a] -= s * x[a];
-                let cx = c * x[a];
-                for b in a..p {
-                    info[a][b] -= cx * x[b];
-                }
-            }
-        }
-        for a in 0..p {
-            for b in 0..a {
-                info[a][b] = info[b][a];
-            }
-        }
-        (l, g, info)
-    };
     if let ErrorLaw::Gaussian(gl) = law {
         let s2 = if estimate_sigma {
             let rss: f64 = (0..n)
                 .map(|i| {
-                    let x = row(i);
-                    let r = y[i] - (0..p).map(|j| x[j] * beta[j]).sum::<f64>();
+                    let r = d.residual(i, &beta);
                     r * r
                 })
                 .sum();
@@ -669,15 +699,28 @@ pub fn fit_poly(
         fit.iterations = 1;
         return fit;
     }
+    newton_poly(&d, law, &xtx, beta, settings, fit)
+}
+
+/// The ML iterations of [`fit_poly`] for a non-Gaussian law, from the start `beta`.
+fn newton_poly(
+    d: &PolyDesign<'_>,
+    law: &ErrorLaw,
+    xtx: &[[f64; 4]; 4],
+    mut beta: [f64; 4],
+    settings: &MlSettings,
+    mut fit: PolyFit,
+) -> PolyFit {
+    let p = d.p;
     let scale = law.variance().sqrt();
     let fisher = 1.0 / law.variance();
-    let (mut l, mut g, mut info) = terms(&beta);
+    let (mut l, mut g, mut info) = d.terms(law, &beta);
     let mut converged = false;
     let mut iterations = 0;
     while iterations < settings.max_iterations {
         iterations += 1;
         let step = chol_solve(&info, p, &g).or_else(|| {
-            let mut f = xtx;
+            let mut f = *xtx;
             for r in f.iter_mut() {
                 for v in r.iter_mut() {
                     *v *= fisher;
@@ -691,7 +734,7 @@ pub fn fit_poly(
             for j in 0..p {
                 next[j] += k * step[j];
             }
-            let (nl, ng, ni) = terms(&next);
+            let (nl, ng, ni) = d.terms(law, &next);
             (nl, (next, ng, ni))
         }) {
             Some((k, nl, (next, ng, ni))) => {

@@ -204,127 +204,169 @@ fn plot(path: &Path, runs: &[Run], truth: &[Option<f64>]) -> anyhow::Result<()> 
     };
     for (area, run) in areas.iter().zip(runs) {
         let (upper, lower) = area.split_vertically(panel_h * 55 / 100);
-        let mid = |w: &WindowEstimate| 0.5 * (w.t_start + w.t_end);
-        // Upper: each channel's estimate (less the true rate where known).
-        let chan = |c: Channel| {
-            run.out.iter().zip(truth).map(move |(w, t)| {
-                let y = w.channel(c).and_then(|r| {
-                    (r.status == ChannelStatus::Used || r.u.is_finite())
-                        .then_some(r.omega)
-                        .filter(|_| r.status != ChannelStatus::Missing)
-                });
-                (
-                    mid(w),
-                    match (y, t, has_truth) {
-                        (Some(y), Some(t), true) => Some(y - t),
-                        (Some(_), None, true) => None,
-                        (y, _, _) => y,
-                    },
-                )
-            })
+        let view = View {
+            run,
+            truth,
+            has_truth,
+            t: (t_lo, t_hi),
         };
-        let mut all = Vec::new();
-        for c in Channel::ALL {
-            all.extend(chan(c).filter_map(|p| p.1));
-        }
-        let (lo, hi) = robust_range(all);
-        let what = if has_truth {
-            "channel estimate − true rate"
-        } else {
-            "channel estimates"
-        };
-        let mut chart = ChartBuilder::on(&upper)
-            .caption(format!("{}: {what}, rad/s", run.method), ("sans-serif", 18))
-            .margin(6)
-            .x_label_area_size(22)
-            .y_label_area_size(80)
-            .build_cartesian_2d(t_lo..t_hi, lo..hi)?;
-        chart
-            .configure_mesh()
-            .y_label_formatter(&|v| format!("{v:.2e}"))
-            .draw()?;
-        for c in Channel::ALL {
-            let colour = COLOURS[c.index()];
-            let segs = segments(chan(c));
-            if segs.is_empty() {
-                continue;
-            }
-            for (i, s) in segs.into_iter().enumerate() {
-                let series = chart.draw_series(LineSeries::new(s, colour.stroke_width(1)))?;
-                if i == 0 {
-                    series.label(c.name()).legend(move |(x, y)| {
-                        PathElement::new(vec![(x, y), (x + 18, y)], colour.stroke_width(2))
-                    });
-                }
-            }
-        }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()?;
-
-        // Lower: the fused error with its ±u band (the fused rate where there is no truth).
-        let fused: Vec<(f64, Option<(f64, f64)>)> = run
-            .out
-            .iter()
-            .zip(truth)
-            .map(|(w, t)| {
-                let v = match (w.fused, t, has_truth) {
-                    (Some(f), Some(t), true) => Some((f.omega - t, f.u)),
-                    (Some(_), None, true) => None,
-                    (Some(f), _, false) => Some((f.omega, f.u)),
-                    (None, _, _) => None,
-                };
-                (mid(w), v)
-            })
-            .collect();
-        let mut vals = Vec::new();
-        for (_, v) in &fused {
-            if let Some((e, u)) = v {
-                vals.extend([e - u, e + u]);
-            }
-        }
-        let (lo, hi) = robust_range(vals);
-        let what = if has_truth {
-            "fused error ± u"
-        } else {
-            "fused rate ± u"
-        };
-        let mut chart = ChartBuilder::on(&lower)
-            .caption(format!("{}: {what}, rad/s", run.method), ("sans-serif", 16))
-            .margin(6)
-            .x_label_area_size(22)
-            .y_label_area_size(80)
-            .build_cartesian_2d(t_lo..t_hi, lo..hi)?;
-        chart
-            .configure_mesh()
-            .x_desc("t, s")
-            .y_label_formatter(&|v| format!("{v:.2e}"))
-            .draw()?;
-        for s in segments(fused.iter().map(|(t, v)| (*t, v.map(|x| x.0)))) {
-            let lookup = |t: f64| fused.iter().find(|(x, _)| *x == t).and_then(|(_, v)| *v);
-            let mut poly: Vec<(f64, f64)> = s
-                .iter()
-                .filter_map(|(t, _)| lookup(*t).map(|(e, u)| (*t, e + u)))
-                .collect();
-            poly.extend(
-                s.iter()
-                    .rev()
-                    .filter_map(|(t, _)| lookup(*t).map(|(e, u)| (*t, e - u))),
-            );
-            chart.draw_series(std::iter::once(Polygon::new(poly, BLUE.mix(0.18).filled())))?;
-            chart.draw_series(LineSeries::new(s, BLACK.stroke_width(1)))?;
-        }
-        if has_truth {
-            chart.draw_series(LineSeries::new(
-                vec![(t_lo, 0.0), (t_hi, 0.0)],
-                RED.mix(0.5),
-            ))?;
-        }
+        plot_channels(&upper, &view)?;
+        plot_fused(&lower, &view)?;
     }
     root.present()?;
+    Ok(())
+}
+
+/// What one method's panels show.
+struct View<'a> {
+    run: &'a Run,
+    truth: &'a [Option<f64>],
+    has_truth: bool,
+    /// The time axis, s.
+    t: (f64, f64),
+}
+
+fn mid(w: &WindowEstimate) -> f64 {
+    0.5 * (w.t_start + w.t_end)
+}
+
+type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
+
+/// The upper panel: each channel's estimate (less the true rate where known).
+fn plot_channels(upper: &Area<'_>, view: &View<'_>) -> anyhow::Result<()> {
+    let View {
+        run,
+        truth,
+        has_truth,
+        t: (t_lo, t_hi),
+    } = *view;
+    let chan = |c: Channel| {
+        run.out.iter().zip(truth).map(move |(w, t)| {
+            let y = w.channel(c).and_then(|r| {
+                (r.status == ChannelStatus::Used || r.u.is_finite())
+                    .then_some(r.omega)
+                    .filter(|_| r.status != ChannelStatus::Missing)
+            });
+            (
+                mid(w),
+                match (y, t, has_truth) {
+                    (Some(y), Some(t), true) => Some(y - t),
+                    (Some(_), None, true) => None,
+                    (y, _, _) => y,
+                },
+            )
+        })
+    };
+    let mut all = Vec::new();
+    for c in Channel::ALL {
+        all.extend(chan(c).filter_map(|p| p.1));
+    }
+    let (lo, hi) = robust_range(all);
+    let what = if has_truth {
+        "channel estimate − true rate"
+    } else {
+        "channel estimates"
+    };
+    let mut chart = ChartBuilder::on(upper)
+        .caption(format!("{}: {what}, rad/s", run.method), ("sans-serif", 18))
+        .margin(6)
+        .x_label_area_size(22)
+        .y_label_area_size(80)
+        .build_cartesian_2d(t_lo..t_hi, lo..hi)?;
+    chart
+        .configure_mesh()
+        .y_label_formatter(&|v| format!("{v:.2e}"))
+        .draw()?;
+    for c in Channel::ALL {
+        let colour = COLOURS[c.index()];
+        let segs = segments(chan(c));
+        if segs.is_empty() {
+            continue;
+        }
+        for (i, s) in segs.into_iter().enumerate() {
+            let series = chart.draw_series(LineSeries::new(s, colour.stroke_width(1)))?;
+            if i == 0 {
+                series.label(c.name()).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 18, y)], colour.stroke_width(2))
+                });
+            }
+        }
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()?;
+
+    Ok(())
+}
+
+/// The lower panel: the fused error with its ±u band (the fused rate where there is no truth).
+fn plot_fused(lower: &Area<'_>, view: &View<'_>) -> anyhow::Result<()> {
+    let View {
+        run,
+        truth,
+        has_truth,
+        t: (t_lo, t_hi),
+    } = *view;
+    let fused: Vec<(f64, Option<(f64, f64)>)> = run
+        .out
+        .iter()
+        .zip(truth)
+        .map(|(w, t)| {
+            let v = match (w.fused, t, has_truth) {
+                (Some(f), Some(t), true) => Some((f.omega - t, f.u)),
+                (Some(_), None, true) => None,
+                (Some(f), _, false) => Some((f.omega, f.u)),
+                (None, _, _) => None,
+            };
+            (mid(w), v)
+        })
+        .collect();
+    let mut vals = Vec::new();
+    for (_, v) in &fused {
+        if let Some((e, u)) = v {
+            vals.extend([e - u, e + u]);
+        }
+    }
+    let (lo, hi) = robust_range(vals);
+    let what = if has_truth {
+        "fused error ± u"
+    } else {
+        "fused rate ± u"
+    };
+    let mut chart = ChartBuilder::on(lower)
+        .caption(format!("{}: {what}, rad/s", run.method), ("sans-serif", 16))
+        .margin(6)
+        .x_label_area_size(22)
+        .y_label_area_size(80)
+        .build_cartesian_2d(t_lo..t_hi, lo..hi)?;
+    chart
+        .configure_mesh()
+        .x_desc("t, s")
+        .y_label_formatter(&|v| format!("{v:.2e}"))
+        .draw()?;
+    for s in segments(fused.iter().map(|(t, v)| (*t, v.map(|x| x.0)))) {
+        let lookup = |t: f64| fused.iter().find(|(x, _)| *x == t).and_then(|(_, v)| *v);
+        let mut poly: Vec<(f64, f64)> = s
+            .iter()
+            .filter_map(|(t, _)| lookup(*t).map(|(e, u)| (*t, e + u)))
+            .collect();
+        poly.extend(
+            s.iter()
+                .rev()
+                .filter_map(|(t, _)| lookup(*t).map(|(e, u)| (*t, e - u))),
+        );
+        chart.draw_series(std::iter::once(Polygon::new(poly, BLUE.mix(0.18).filled())))?;
+        chart.draw_series(LineSeries::new(s, BLACK.stroke_width(1)))?;
+    }
+    if has_truth {
+        chart.draw_series(LineSeries::new(
+            vec![(t_lo, 0.0), (t_hi, 0.0)],
+            RED.mix(0.5),
+        ))?;
+    }
     Ok(())
 }
 

@@ -38,11 +38,18 @@ use std::str::FromStr;
 
 use ratebench_core::{BenchConfig, Channel, SampleRow};
 
-use crate::channels::{
-    BIAS_CENTRIPETAL, BIAS_GYRO, BIAS_TANGENTIAL, EncoderChannel, Flavour, RateEst, SensorChannel,
-};
+#[cfg(test)]
+use crate::channels::RateEst;
+use crate::channels::{EncoderChannel, Flavour, SensorChannel};
 use crate::settings::EstimatorSettings;
-use crate::{ChannelResult, ChannelStatus, EstimatorError, Fused, RateEstimator, WindowEstimate};
+use crate::{ChannelStatus, EstimatorError, Fused, RateEstimator, WindowEstimate};
+
+mod gate;
+mod per_channel;
+
+#[cfg(test)]
+use gate::inconsistent;
+use per_channel::{Channels, WindowSpan};
 
 /// An estimation method.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -246,15 +253,6 @@ impl FusionEstimator {
         self.bias_var
     }
 
-    fn configured(&self, c: Channel) -> bool {
-        match c {
-            Channel::Gyro => self.gyro.is_some(),
-            Channel::Tangential => self.tangential.is_some(),
-            Channel::Centripetal => self.centripetal.is_some(),
-            Channel::Encoder => self.encoder.is_some(),
-        }
-    }
-
     fn min_n(&self, at_least: usize) -> usize {
         self.settings.min_samples.max(at_least)
     }
@@ -271,378 +269,17 @@ impl FusionEstimator {
     }
 }
 
-fn result(channel: Channel, status: ChannelStatus) -> ChannelResult {
-    ChannelResult {
-        channel,
-        omega: 0.0,
-        u: f64::INFINITY,
-        weight: 0.0,
-        n: 0,
-        iterations: 0,
-        converged: true,
-        status,
-    }
-}
-
-fn not_converged(e: &RateEst) -> ChannelStatus {
-    ChannelStatus::Rejected(format!(
-        "the ML fit did not converge ({} iterations)",
-        e.iterations
-    ))
-}
-
-impl RateEstimator for FusionEstimator {
-    fn name(&self) -> &'static str {
-        self.method.name()
-    }
-
-    fn estimate(&mut self, t_start: f64, t_end: f64, rows: &[SampleRow]) -> WindowEstimate {
-        let mid = 0.5 * (t_start + t_end);
-        let ml = self.settings.ml;
-        let flavour = self.flavour;
-        let width = (t_end - t_start).abs().max(f64::MIN_POSITIVE);
-        let anchor = self
-            .anchor
-            .filter(|a| (t_start - a.t_end).abs() <= 1e-6 * width && mid > a.mid);
-        let mut out: [Option<ChannelResult>; 4] = Default::default();
-        let mut ests: [Option<RateEst>; 4] = [None; 4];
-        for c in Channel::ALL {
-            if self.configured(c) {
-                out[c.index()] = Some(result(c, ChannelStatus::Missing));
-            }
-        }
-        let set = |out: &mut [Option<ChannelResult>; 4],
-                   ests: &mut [Option<RateEst>; 4],
-                   c: Channel,
-                   e: RateEst,
-                   status: ChannelStatus,
-                   bias_var: &[f64; 3]| {
-            let r = ChannelResult {
-                channel: c,
-                omega: if e.omega.is_finite() { e.omega } else { 0.0 },
-                u: e.total_variance(bias_var).sqrt(),
-                weight: 0.0,
-                n: e.n,
-                iterations: e.iterations,
-                converged: e.converged,
-                status: status.clone(),
-            };
-            if status == ChannelStatus::Used {
-                ests[c.index()] = Some(e);
-            }
-            out[c.index()] = Some(r);
-        };
+impl FusionEstimator {
+    /// The fusion weights of the channels in `ch` (the switching method leaves out those it
+    /// does not select).
+    fn weights(&self, ch: &mut Channels, anchor: Option<Anchor>) -> [f64; 4] {
         let bias_var = self.bias_var;
-
-        // Gyro. Its slope (rad/s per device s) also serves the centripetal channel.
-        let mut gyro_slope: Option<f64> = None;
-        if let Some((ch, k)) = self.gyro {
-            self.collect(rows, Channel::Gyro);
-            let need = self.min_n(if ch.sigma.is_none() { 2 } else { 1 });
-            if self.buf_y.len() >= need {
-                let tf = ch.fit(&self.buf_t, &self.buf_y, flavour, &ml, &mut self.scratch);
-                let f = tf.fit;
-                if f.converged {
-                    gyro_slope = Some(tf.slope * k);
-                }
-                let mut sens = [0.0; 3];
-                sens[BIAS_GYRO] = k;
-                let e = RateEst {
-                    omega: f.location * k,
-                    v_noise: f.variance * k * k,
-                    sens,
-                    n: self.buf_y.len(),
-                    iterations: f.iterations,
-                    converged: f.converged,
-                };
-                let st = if f.converged {
-                    ChannelStatus::Used
-                } else {
-                    not_converged(&e)
-                };
-                set(&mut out, &mut ests, Channel::Gyro, e, st, &bias_var);
-            } else if let Some(r) = out[Channel::Gyro.index()].as_mut() {
-                r.n = self.buf_y.len();
-            }
-        }
-
-        // Encoder.
-        // A window with too few samples for the cubic (10 ms at a 250 Hz SYNC has 2 or 3)
-        // starts its fit at the previous window's last sample (read angle, corrected with the
-        // rest) when the windows are contiguous, so that the fit spans the window's width; the
-        // two windows' rates then share that sample's error (a negative correlation between
-        // consecutive encoder rates, not modelled). Windows with enough samples for the cubic
-        // are fitted on their own samples, as before.
-        if let Some(enc) = self.encoder.take() {
-            self.collect(rows, Channel::Encoder);
-            let carry = self.encoder_carry.take();
-            if let (Some(&t_last), Some(&y_last)) = (self.buf_t.last(), self.buf_y.last()) {
-                self.encoder_carry = Some((t_end, t_last, y_last));
-            } else if let Some((_, t, y)) = carry {
-                // No sample here: the older one still starts the next window's fit.
-                self.encoder_carry = Some((t_end, t, y));
-            }
-            if let Some((prev_end, t, y)) = carry
-                && enc.degree(self.buf_t.len()) != Some(3)
-                && (t_start - prev_end).abs() <= 1e-6 * width
-                && self.buf_t.first().is_none_or(|&t0| t < t0)
-            {
-                self.buf_t.insert(0, t);
-                self.buf_y.insert(0, y);
-            }
-            let need = self.min_n(enc.min_samples());
-            if self.buf_y.len() >= need {
-                enc.correct(&mut self.buf_y);
-                let e = enc.rate(&self.buf_t, &mut self.buf_y, flavour, &ml, self.osc);
-                let st = if e.converged {
-                    ChannelStatus::Used
-                } else {
-                    not_converged(&e)
-                };
-                set(&mut out, &mut ests, Channel::Encoder, e, st, &bias_var);
-            } else if let Some(r) = out[Channel::Encoder.index()].as_mut() {
-                r.n = self.buf_y.len();
-            }
-            self.encoder = Some(enc);
-        }
-
-        // Tangential: the change of the window-average rate since the previous window is the
-        // integral of ε against a triangle over both windows (rising over the previous one,
-        // falling over this one, unit height, area W): ∫ â·K dt, as the K-weighted mean of the
-        // samples times the midpoint spacing D. A window's average is over its sample ticks, so
-        // its span is [t_start, t_end) shifted back by half a sample period, and so is K (each
-        // sample stands for the interval around it); without the shift the integral lags by
-        // T0/2, an error ε'·W·T0/2.
-        if let Some((ch, k)) = self.tangential {
-            self.collect(rows, Channel::Tangential);
-            self.span_t.clear();
-            self.span_y.clear();
-            let (mut sw, mut sw2, mut swy, mut s_cross) = (0.0, 0.0, 0.0, 0.0);
-            if let Some(a) = anchor {
-                let a_start = 2.0 * a.mid - a.t_end;
-                let wp = (a.t_end - a_start).max(f64::MIN_POSITIVE);
-                for &(t, y, fall) in &self.carry {
-                    let rise = ((t + self.half_period - a_start) / wp).clamp(0.0, 1.0);
-                    self.span_t.push(t);
-                    self.span_y.push(y);
-                    sw += rise;
-                    sw2 += rise * rise;
-                    swy += rise * y;
-                    s_cross += rise * fall;
-                }
-            }
-            self.carry.clear();
-            for (&t, &y) in self.buf_t.iter().zip(&self.buf_y) {
-                let fall = ((t_end - t - self.half_period) / width).clamp(0.0, 1.0);
-                self.span_t.push(t);
-                self.span_y.push(y);
-                sw += fall;
-                sw2 += fall * fall;
-                swy += fall * y;
-                self.carry.push((t, y, fall));
-            }
-            let prev_delta = self.prev_delta.take();
-            let prev_weight = std::mem::take(&mut self.prev_tangential_weight);
-            let span_n = self.span_y.len();
-            let need = self.min_n(if ch.sigma.is_none() { 4 } else { 1 });
-            let v1 = ch.sample_variance(&self.span_t, &self.span_y, flavour);
-            match anchor {
-                _ if span_n < need || sw <= 0.0 => {
-                    if let Some(r) = out[Channel::Tangential.index()].as_mut() {
-                        r.n = span_n;
-                    }
-                }
-                None => {
-                    if let Some(r) = out[Channel::Tangential.index()].as_mut() {
-                        r.n = span_n;
-                        r.status = ChannelStatus::Rejected(
-                            "no previous fused rate to re-anchor the integral to".into(),
-                        );
-                    }
-                }
-                Some(a) => {
-                    let cd = k * (mid - a.mid);
-                    let delta = cd * (swy / sw - ch.bias);
-                    let v_delta = cd * cd * v1 * sw2 / (sw * sw);
-                    // The previous window's samples were also in the previous integral (with
-                    // falling weights), which went into the anchor with the tangential weight.
-                    let cov = prev_delta.map_or(0.0, |(cd_prev, s_prev)| {
-                        cd_prev * cd * v1 * s_cross / (s_prev * sw)
-                    });
-                    let mut sens = a.beta;
-                    sens[BIAS_TANGENTIAL] += cd;
-                    let e = RateEst {
-                        omega: a.omega + delta,
-                        v_noise: a.v_noise + v_delta + 2.0 * prev_weight * cov,
-                        sens,
-                        n: span_n,
-                        iterations: 0,
-                        converged: v1.is_finite(),
-                    };
-                    let st = if e.converged {
-                        self.prev_delta = Some((cd, sw));
-                        ChannelStatus::Used
-                    } else {
-                        ChannelStatus::Rejected(format!("noise variance {v1} is not usable"))
-                    };
-                    set(&mut out, &mut ests, Channel::Tangential, e, st, &bias_var);
-                }
-            }
-        }
-
-        // Centripetal: |ω| from ω², the sign from the others.
-        if let Some((ch, k)) = self.centripetal {
-            self.collect(rows, Channel::Centripetal);
-            let need = self.min_n(if ch.sigma.is_none() { 2 } else { 1 });
-            if self.buf_y.len() >= need {
-                let tf = ch.fit(&self.buf_t, &self.buf_y, flavour, &ml, &mut self.scratch);
-                let f = tf.fit;
-                let n = self.buf_y.len();
-                // The mean of ω² over the window exceeds the centre value by the rate's
-                // variance within the window, ε²·mean(τ²) under a constant acceleration ε. ε
-                // comes from the gyro's slope where there is one, else from the slope of ω²
-                // itself, 2·ω·ε (which vanishes near ω = 0 and cannot see a sign change).
-                let xm = f.location * k;
-                let sx = tf.slope * k;
-                let eps2 = match gyro_slope {
-                    Some(e) => e * e,
-                    None if xm > 0.0 => sx * sx / (4.0 * xm),
-                    None => 0.0,
-                };
-                let x = xm - eps2 * tf.mean_tau2;
-                let half = self
-                    .buf_t
-                    .first()
-                    .zip(self.buf_t.last())
-                    .map_or(0.0, |(a, b)| 0.5 * (b - a));
-                // |ω| must stay above the change across half the window, or ω may change sign
-                // inside it and √(mean ω²) is not |mean ω|.
-                let crosses = x <= eps2 * half * half;
-                let sd = (f.variance + bias_var[BIAS_CENTRIPETAL]).sqrt() * k;
-                let sign = {
-                    let (mut sp, mut spw) = (0.0, 0.0);
-                    for e in ests.iter().flatten() {
-                        let p = 1.0 / e.total_variance(&bias_var);
-                        if p.is_finite() {
-                            sp += p;
-                            spw += p * e.omega;
-                        }
-                    }
-                    if sp > 0.0 {
-                        Some(if spw < 0.0 { -1.0 } else { 1.0 })
-                    } else {
-                        anchor.map(|a| if a.omega < 0.0 { -1.0 } else { 1.0 })
-                    }
-                };
-                let snr = self.settings.centripetal_min_snr;
-                let reject = |why: String| ChannelResult {
-                    n,
-                    iterations: f.iterations,
-                    converged: f.converged,
-                    ..result(Channel::Centripetal, ChannelStatus::Rejected(why))
-                };
-                if !f.converged {
-                    out[Channel::Centripetal.index()] = Some(reject(format!(
-                        "the ML fit did not converge ({} iterations)",
-                        f.iterations
-                    )));
-                } else if x.partial_cmp(&(snr * sd)) != Some(std::cmp::Ordering::Greater) {
-                    out[Channel::Centripetal.index()] = Some(reject(format!(
-                        "ω² = {x:.3e} ± {sd:.3e} rad²/s² is not {snr} standard uncertainties above 0: the rate is too low for the centripetal accelerometer"
-                    )));
-                } else if crosses {
-                    out[Channel::Centripetal.index()] = Some(reject(format!(
-                        "the rate may change sign within the window (|ω| ≈ {:.3e} rad/s, change across half the window ≈ {:.3e} rad/s): √(mean ω²) is not |ω|",
-                        x.max(0.0).sqrt(),
-                        eps2.sqrt() * half
-                    )));
-                } else if let Some(sign) = sign {
-                    let w = x.sqrt();
-                    let dw = sign * k / (2.0 * w);
-                    let mut sens = [0.0; 3];
-                    sens[BIAS_CENTRIPETAL] = dw;
-                    let e = RateEst {
-                        omega: sign * w,
-                        v_noise: f.variance * dw * dw,
-                        sens,
-                        n,
-                        iterations: f.iterations,
-                        converged: true,
-                    };
-                    set(
-                        &mut out,
-                        &mut ests,
-                        Channel::Centripetal,
-                        e,
-                        ChannelStatus::Used,
-                        &bias_var,
-                    );
-                } else {
-                    out[Channel::Centripetal.index()] = Some(reject(
-                        "no sign: the centripetal accelerometer gives |ω| only and no other channel or previous window gives the sign".into(),
-                    ));
-                }
-            } else if let Some(r) = out[Channel::Centripetal.index()].as_mut() {
-                r.n = self.buf_y.len();
-            }
-        }
-
-        // A used channel must have a finite, positive variance.
-        for c in Channel::ALL {
-            if let Some(e) = ests[c.index()] {
-                let v = e.total_variance(&bias_var);
-                if !(v.is_finite() && v > 0.0) {
-                    ests[c.index()] = None;
-                    if let Some(r) = out[c.index()].as_mut() {
-                        r.status = ChannelStatus::Rejected(format!("variance {v} is not usable"));
-                    }
-                }
-            }
-        }
-
-        // Consistency (ml, ivw), see `inconsistent`: with three or more channels, the one whose
-        // leaving out makes the rest agree is left out. Two that disagree are both left out:
-        // which one is wrong cannot be told, and their fusion would be wrong with an
-        // uncertainty that does not show it; the window then has no fused rate (the last one
-        // stays in force, and the safety's estimate timeout bounds how long).
-        let gate = self.settings.consistency_gate_chi2;
-        if matches!(self.method, Method::Ml | Method::Ivw) && gate > 0.0 {
-            while let Some((c, z2, others, u_others)) = inconsistent(&ests, &bias_var, gate) {
-                let pair = ests.iter().flatten().count() == 2;
-                let why = |omega: f64, others: f64, u_others: f64| {
-                    ChannelStatus::Rejected(format!(
-                        "inconsistent with the other {}: {omega:.3e} rad/s against {others:.3e} ± {u_others:.3e} (normalised squared difference {z2:.1} > {gate})",
-                        if pair { "channel" } else { "channels" }
-                    ))
-                };
-                if pair {
-                    let used: Vec<(Channel, RateEst)> = Channel::ALL
-                        .into_iter()
-                        .filter_map(|c| ests[c.index()].map(|e| (c, e)))
-                        .collect();
-                    for (i, (c, e)) in used.iter().enumerate() {
-                        let (_, eo) = used[1 - i];
-                        if let Some(r) = out[c.index()].as_mut() {
-                            r.status = why(e.omega, eo.omega, eo.total_variance(&bias_var).sqrt());
-                        }
-                        ests[c.index()] = None;
-                    }
-                    break;
-                }
-                ests[c.index()] = None;
-                if let Some(r) = out[c.index()].as_mut() {
-                    r.status = why(r.omega, others, u_others);
-                }
-            }
-        }
-
-        // Weights.
         let mut w = [0.0; 4];
         match self.method {
             Method::Mean => {
-                let k = ests.iter().flatten().count() as f64;
+                let k = ch.ests.iter().flatten().count() as f64;
                 for c in Channel::ALL {
-                    if ests[c.index()].is_some() {
+                    if ch.ests[c.index()].is_some() {
                         w[c.index()] = 1.0 / k;
                     }
                 }
@@ -650,7 +287,7 @@ impl RateEstimator for FusionEstimator {
             Method::Switching => {
                 let rate = anchor.map(|a| a.omega.abs()).or_else(|| {
                     let (mut sp, mut spw) = (0.0, 0.0);
-                    for e in ests.iter().flatten() {
+                    for e in ch.ests.iter().flatten() {
                         let p = 1.0 / e.total_variance(&bias_var);
                         sp += p;
                         spw += p * e.omega;
@@ -668,26 +305,26 @@ impl RateEstimator for FusionEstimator {
                     if let Some(c) = order
                         .into_iter()
                         .map(|j| ranges[j].channel)
-                        .find(|c| ests[c.index()].is_some())
+                        .find(|c| ch.ests[c.index()].is_some())
                     {
                         w[c.index()] = 1.0;
                     }
                 }
                 for c in Channel::ALL {
-                    if ests[c.index()].is_some() && w[c.index()] == 0.0 {
-                        ests[c.index()] = None;
-                        if let Some(r) = out[c.index()].as_mut() {
-                            r.status = ChannelStatus::Rejected(
+                    if ch.ests[c.index()].is_some() && w[c.index()] == 0.0 {
+                        ch.leave_out(
+                            c,
+                            ChannelStatus::Rejected(
                                 "not the channel the switching method selects at this rate".into(),
-                            );
-                        }
+                            ),
+                        );
                     }
                 }
             }
             _ => {
                 let mut sp = 0.0;
                 for c in Channel::ALL {
-                    if let Some(e) = ests[c.index()] {
+                    if let Some(e) = ch.ests[c.index()] {
                         let p = 1.0 / e.total_variance(&bias_var);
                         w[c.index()] = p;
                         sp += p;
@@ -698,30 +335,34 @@ impl RateEstimator for FusionEstimator {
                 }
             }
         }
+        w
+    }
 
-        // Fusion.
+    /// The fused rate of the channels left in `ch` with weights `w`, its uncertainty that of
+    /// the linear combination formed; it becomes the next window's anchor.
+    fn fuse(&mut self, ch: &mut Channels, w: &[f64; 4], span: &WindowSpan) -> Option<Fused> {
         let mut fused = None;
-        if ests.iter().any(Option::is_some) {
+        if ch.ests.iter().any(Option::is_some) {
             let (mut omega, mut v, mut beta) = (0.0, 0.0, [0.0; 3]);
             for c in Channel::ALL {
-                if let Some(e) = ests[c.index()] {
+                if let Some(e) = ch.ests[c.index()] {
                     let wc = w[c.index()];
                     omega += wc * e.omega;
                     v += wc * wc * e.v_noise;
                     for (b, s) in beta.iter_mut().zip(e.sens) {
                         *b += wc * s;
                     }
-                    if let Some(r) = out[c.index()].as_mut() {
+                    if let Some(r) = ch.out[c.index()].as_mut() {
                         r.weight = wc;
                     }
                 }
             }
             let u2 = v + beta
                 .iter()
-                .zip(bias_var)
+                .zip(self.bias_var)
                 .map(|(b, bv)| b * b * bv)
                 .sum::<f64>();
-            if ests[Channel::Tangential.index()].is_some() {
+            if ch.ests[Channel::Tangential.index()].is_some() {
                 self.prev_tangential_weight = w[Channel::Tangential.index()];
             }
             if omega.is_finite() && u2.is_finite() {
@@ -730,8 +371,8 @@ impl RateEstimator for FusionEstimator {
                     u: u2.sqrt(),
                 });
                 self.anchor = Some(Anchor {
-                    t_end,
-                    mid,
+                    t_end: span.t_end,
+                    mid: span.mid,
                     omega,
                     v_noise: v,
                     beta,
@@ -741,75 +382,46 @@ impl RateEstimator for FusionEstimator {
         if fused.is_none() {
             self.anchor = None;
         }
+        fused
+    }
+}
+
+impl RateEstimator for FusionEstimator {
+    fn name(&self) -> &'static str {
+        self.method.name()
+    }
+
+    fn estimate(&mut self, t_start: f64, t_end: f64, rows: &[SampleRow]) -> WindowEstimate {
+        let mid = 0.5 * (t_start + t_end);
+        let width = (t_end - t_start).abs().max(f64::MIN_POSITIVE);
+        let anchor = self
+            .anchor
+            .filter(|a| (t_start - a.t_end).abs() <= 1e-6 * width && mid > a.mid);
+        let span = WindowSpan {
+            t_start,
+            t_end,
+            mid,
+            width,
+            anchor,
+        };
+        let mut ch = Channels::default();
+        let (gyro, gyro_slope) = self.gyro_rate(rows);
+        ch.put(gyro);
+        ch.put(self.encoder_rate(rows, &span));
+        ch.put(self.tangential_rate(rows, &span));
+        let centripetal = self.centripetal_rate(rows, &span, gyro_slope, &ch.ests);
+        ch.put(centripetal);
+        self.reject_unusable(&mut ch);
+        self.reject_inconsistent(&mut ch);
+        let w = self.weights(&mut ch, anchor);
+        let fused = self.fuse(&mut ch, &w, &span);
         WindowEstimate {
             t_start,
             t_end,
             fused,
-            channels: out,
+            channels: ch.out,
         }
     }
-}
-
-/// The channel to leave out for inconsistency, if one can be told: `(channel, z², the
-/// others' rate, its standard uncertainty)`, `z²` a channel's squared difference from the
-/// inverse-variance fusion of the others over the sum of the two variances.
-///
-/// - Two channels: the pair, when they disagree beyond `gate` (the first is returned; `z²` is
-///   the same for both, and the caller leaves both out).
-/// - Three or more: the one channel, among those beyond `gate`, whose leaving out makes the rest
-///   agree (every one of them within `gate` of the others), unless it is the most precise. When several would (two precise
-///   channels that disagree, the rest too coarse to side with either) or none would (more than
-///   one fault), nothing can be told and `None` is returned: the window fuses as it is.
-fn inconsistent(
-    ests: &[Option<RateEst>; 4],
-    bias_var: &[f64; 3],
-    gate: f64,
-) -> Option<(Channel, f64, f64, f64)> {
-    let used: Vec<(Channel, f64, f64)> = Channel::ALL
-        .into_iter()
-        .filter_map(|c| ests[c.index()].map(|e| (c, e.omega, e.total_variance(bias_var))))
-        .collect();
-    // Each channel of `set` against the fusion of the rest of `set`.
-    let scores = |set: &[(Channel, f64, f64)]| -> Vec<(Channel, f64, f64, f64)> {
-        set.iter()
-            .map(|&(c, omega, v)| {
-                let (sp, spw) = set
-                    .iter()
-                    .filter(|o| o.0 != c)
-                    .fold((0.0, 0.0), |(sp, spw), &(_, w, vo)| {
-                        (sp + 1.0 / vo, spw + w / vo)
-                    });
-                let others = spw / sp;
-                (
-                    c,
-                    (omega - others).powi(2) / (v + 1.0 / sp),
-                    others,
-                    (1.0 / sp).sqrt(),
-                )
-            })
-            .collect()
-    };
-    if used.len() < 2 {
-        return None;
-    }
-    let all = scores(&used);
-    if used.len() == 2 {
-        return all.first().copied().filter(|s| s.1 > gate);
-    }
-    // The most precise channel is never left out on the word of coarser ones, which may share
-    // one error (the CAN-borne channels share their time stamps).
-    let most_precise = used.iter().min_by(|a, b| a.2.total_cmp(&b.2)).map(|u| u.0);
-    let mut found = None;
-    for s in all.iter().filter(|s| s.1 > gate) {
-        let rest: Vec<_> = used.iter().copied().filter(|u| u.0 != s.0).collect();
-        if scores(&rest).iter().all(|r| r.1 <= gate) {
-            if found.is_some() {
-                return None;
-            }
-            found = Some(*s);
-        }
-    }
-    found.filter(|s| Some(s.0) != most_precise)
 }
 
 #[cfg(test)]

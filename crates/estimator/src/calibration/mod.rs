@@ -47,16 +47,23 @@
 //! at the solution. The residual bias range is `d_res = √3·SE(b)` (the uniform law with the same
 //! variance as the estimate's error).
 
-use std::f64::consts::TAU;
 use std::path::Path;
 use std::time::{SystemTime, UNIX_EPOCH};
 
-use nalgebra::{DMatrix, DVector};
 use ratebench_core::config::Checker;
 use ratebench_core::{BenchConfig, Channel, ConfigError, SampleRow};
 use serde::{Deserialize, Serialize};
 
 use crate::EstimatorError;
+
+mod problem;
+mod turns;
+
+use problem::{
+    Layout, Refined, check_settings, observations, refine, sensors_of, start_values,
+    still_statistics,
+};
+use turns::{detect_turns, encoder_variance};
 
 /// How turns are found and when the refinement stops.
 #[derive(Debug, Clone, PartialEq)]
@@ -238,180 +245,6 @@ fn mean_var(v: &[f64]) -> (f64, f64) {
     (mean, var)
 }
 
-/// The encoder's random-error variance per reading (mixture or sigma, plus quantisation), rad².
-fn encoder_variance(config: &BenchConfig) -> Result<f64, EstimatorError> {
-    let e = config.channels.encoder.as_ref().ok_or_else(|| {
-        input(format!(
-            "{}: calibration needs the encoder ([channels.encoder]) to time the turns",
-            config.file
-        ))
-    })?;
-    let var = if e.mixture.is_empty() {
-        match e.sigma {
-            Some(ratebench_core::config::Sigma::Fixed(s)) => s * s,
-            _ => {
-                return Err(ConfigError::Invalid {
-                    file: config.file.clone(),
-                    key: "channels.encoder.sigma".into(),
-                    value: "\"estimate\"".into(),
-                    allowed: "a fixed sigma or a mixture for calibration".into(),
-                }
-                .into());
-            }
-        }
-    } else {
-        let mean: f64 = e.mixture.iter().map(|c| c.weight * c.mean).sum();
-        e.mixture
-            .iter()
-            .map(|c| c.weight * (c.sigma * c.sigma + c.mean * c.mean))
-            .sum::<f64>()
-            - mean * mean
-    };
-    let q = e.counts_per_turn.map(|n| TAU / n as f64).unwrap_or(0.0);
-    Ok(var + q * q / 12.0)
-}
-
-struct DetectedTurn {
-    row_a: usize,
-    row_b: usize,
-    revolutions: u32,
-    angle: f64,
-    duration: f64,
-}
-
-fn detect_turns(
-    config: &BenchConfig,
-    rows: &[SampleRow],
-    settings: &CalibrationSettings,
-    enc_var: f64,
-    file: &str,
-) -> Result<(Vec<DetectedTurn>, u32), EstimatorError> {
-    let osc = config.oscillator_scale;
-    let table = config.encoder_systematic.as_ref();
-    // (row index, t, unwrapped corrected angle)
-    let mut enc: Vec<(usize, f64, f64)> = Vec::new();
-    for (i, r) in rows.iter().enumerate() {
-        if let Some(raw) = r.encoder {
-            let a = match table {
-                Some(t) => raw - t.error_at(raw - t.error_at(raw)),
-                None => raw,
-            };
-            let u = match enc.last() {
-                Some(&(_, _, p)) => {
-                    let d = a - p;
-                    p + d - TAU * (d / TAU).round()
-                }
-                None => a,
-            };
-            enc.push((i, r.t, u));
-        }
-    }
-    if enc.len() < 10 {
-        return Err(input(format!(
-            "{file}: {} encoder samples: the turns recording needs the encoder to find the turns",
-            enc.len()
-        )));
-    }
-    let block_s = settings.block_s.unwrap_or(config.window_s);
-    let span = enc[enc.len() - 1].1 - enc[0].1;
-    let per_block = ((block_s / span * (enc.len() - 1) as f64).round() as usize).max(2);
-    // Blocks: [start, end] indices into enc (sharing the boundary sample).
-    let mut blocks = Vec::new();
-    let mut s = 0;
-    while s + per_block < enc.len() {
-        let e = s + per_block;
-        let dt = (enc[e].1 - enc[s].1) / osc;
-        let rate = (enc[e].2 - enc[s].2) / dt;
-        let noise = (2.0 * enc_var).sqrt() / dt;
-        blocks.push((s, e, rate, noise));
-        s = e;
-    }
-    let mut groups: Vec<Vec<(usize, usize, f64, f64)>> = Vec::new();
-    let mut current: Vec<(usize, usize, f64, f64)> = Vec::new();
-    for b in blocks {
-        let moving = b.2.abs() >= settings.min_rate_rad_s;
-        let fits = !current.is_empty() && {
-            let mean = current.iter().map(|c| c.2).sum::<f64>() / current.len() as f64;
-            (b.2 - mean).abs() <= (settings.rate_tolerance * mean.abs()).max(5.0 * b.3)
-        };
-        if moving && (current.is_empty() || fits) {
-            current.push(b);
-        } else {
-            if current.len() >= 3 {
-                groups.push(std::mem::take(&mut current));
-            }
-            current.clear();
-            if moving {
-                current.push(b);
-            }
-        }
-    }
-    if current.len() >= 3 {
-        groups.push(current);
-    }
-    let mut turns = Vec::new();
-    let mut skipped = 0;
-    for g in groups {
-        let a = g[1].0;
-        let end = g[g.len() - 2].1;
-        let total = enc[end].2 - enc[a].2;
-        let k = (total.abs() / TAU).floor();
-        if k < 1.0 {
-            skipped += 1;
-            continue;
-        }
-        let target = enc[a].2 + total.signum() * TAU * k;
-        let b = (a..=end)
-            .min_by(|&x, &y| {
-                (enc[x].2 - target)
-                    .abs()
-                    .total_cmp(&(enc[y].2 - target).abs())
-            })
-            .unwrap_or(end);
-        let duration = (enc[b].1 - enc[a].1) / osc;
-        turns.push(DetectedTurn {
-            row_a: enc[a].0,
-            row_b: enc[b].0,
-            revolutions: k as u32,
-            angle: enc[b].2 - enc[a].2,
-            duration,
-        });
-    }
-    Ok((turns, skipped))
-}
-
-/// One observation of the joint least-squares problem.
-#[derive(Debug, Clone, Copy)]
-enum Obs {
-    /// Encoder rate of turn `i`.
-    EncoderRate { turn: usize },
-    /// Still mean of channel slot `k` (its bias).
-    Still { k: usize },
-    /// Mean output of channel slot `k` during turn `i` (gyro, centripetal, tangential).
-    TurnMean { k: usize, turn: usize },
-    /// Tangential integral from the middle of turn `i` to the middle of `i + 1`, over `span` s.
-    Integral { k: usize, turn: usize, span: f64 },
-}
-
-/// A sensor channel being calibrated: its slot in the parameter vector and its input's gain.
-#[derive(Debug, Clone, Copy)]
-struct Sensor {
-    channel: Channel,
-    /// Gyro: 1/u; accelerometers: K·r/g.
-    gain: f64,
-}
-
-impl Sensor {
-    /// The channel's true input at rate `w` (before the scale factor), and its derivative.
-    fn input(&self, w: f64) -> (f64, f64) {
-        match self.channel {
-            Channel::Gyro => (self.gain * w, self.gain),
-            Channel::Centripetal => (self.gain * w * w, 2.0 * self.gain * w),
-            _ => (0.0, 0.0),
-        }
-    }
-}
-
 /// Computes a calibration from a still and a turns recording (module docs for the method).
 /// `files` names `(config, still, turns)` in the result and in error messages.
 pub fn calibrate(
@@ -422,50 +255,9 @@ pub fn calibrate(
     files: (&str, &str, &str),
 ) -> Result<Calibration, EstimatorError> {
     let (config_file, still_file, turns_file) = files;
-    // The settings are the caller's (the command line's flags), not the config file's keys.
-    let c = Checker::new("calibration settings", "");
-    c.positive("tolerance", settings.tolerance)?;
-    c.positive("min_rate_rad_s", settings.min_rate_rad_s)?;
-    c.positive("rate_tolerance", settings.rate_tolerance)?;
-    if let Some(b) = settings.block_s {
-        c.positive("block_s", b)?;
-    }
-    let mut sensors = Vec::new();
-    for ch in [Channel::Gyro, Channel::Tangential, Channel::Centripetal] {
-        if let Some(m) = config.channels.sensor(ch) {
-            let gain = match ch {
-                Channel::Gyro => 1.0 / m.unit().to_rad_per_s(),
-                _ => m.mount_factor() * config.radius_m / config.g_m_s2,
-            };
-            sensors.push(Sensor { channel: ch, gain });
-        }
-    }
-    if sensors.is_empty() {
-        return Err(input(format!(
-            "{config_file}: no gyro or accelerometer configured: nothing to calibrate"
-        )));
-    }
-    if still.len() < 2 {
-        return Err(input(format!(
-            "{still_file}: {} rows: the still recording needs at least 2",
-            still.len()
-        )));
-    }
-    // Stage 1, step 1: still means.
-    let mut still_stats = Vec::new();
-    for s in &sensors {
-        let v: Vec<f64> = still.iter().filter_map(|r| r.get(s.channel)).collect();
-        if v.len() < 2 {
-            return Err(input(format!(
-                "{still_file}: {} samples of `{}`: the still recording needs at least 2 of every \
-                 configured sensor",
-                v.len(),
-                s.channel.sample_column()
-            )));
-        }
-        let (mean, var) = mean_var(&v);
-        still_stats.push((mean, var, v.len()));
-    }
+    check_settings(settings)?;
+    let sensors = sensors_of(config, config_file)?;
+    let still_stats = still_statistics(still, &sensors, still_file)?;
     // Step 2: the turns.
     let enc_var = encoder_variance(config)?;
     let (turns, skipped) = detect_turns(config, turns_rows, settings, enc_var, turns_file)?;
@@ -475,201 +267,39 @@ pub fn calibrate(
              ({skipped} constant-rate segments were shorter than a revolution)"
         )));
     }
-    let m = turns.len();
+    let layout = Layout {
+        m: turns.len(),
+        sensors: sensors.len(),
+    };
     let enc_rates: Vec<f64> = turns.iter().map(|t| t.angle / t.duration).collect();
     let enc_rate_var: Vec<f64> = turns
         .iter()
         .map(|t| 2.0 * enc_var / (t.duration * t.duration))
         .collect();
-    // Observations and their values and variances.
-    let mut obs: Vec<(Obs, f64, f64)> = Vec::new();
-    for i in 0..m {
-        obs.push((Obs::EncoderRate { turn: i }, enc_rates[i], enc_rate_var[i]));
-    }
-    for (k, s) in sensors.iter().enumerate() {
-        let (mean, var, n) = still_stats[k];
-        obs.push((
-            Obs::Still { k },
-            mean,
-            (var / n as f64).max(f64::MIN_POSITIVE),
-        ));
-        for (i, t) in turns.iter().enumerate() {
-            let v: Vec<f64> = turns_rows[t.row_a..=t.row_b]
-                .iter()
-                .filter_map(|r| r.get(s.channel))
-                .collect();
-            if v.len() >= 2 {
-                let (mean, var) = mean_var(&v);
-                obs.push((
-                    Obs::TurnMean { k, turn: i },
-                    mean,
-                    (var / v.len() as f64).max(f64::MIN_POSITIVE),
-                ));
-            }
-        }
-        if s.channel == Channel::Tangential {
-            for i in 0..m.saturating_sub(1) {
-                let a = (turns[i].row_a + turns[i].row_b) / 2;
-                let b = (turns[i + 1].row_a + turns[i + 1].row_b) / 2;
-                let mut sum = 0.0;
-                let mut sum_dt2 = 0.0;
-                let mut complete = true;
-                for j in a..b {
-                    let dt = (turns_rows[j + 1].t - turns_rows[j].t) / config.oscillator_scale;
-                    match turns_rows[j].accel_tangential {
-                        Some(v) => {
-                            sum += v * dt;
-                            sum_dt2 += dt * dt;
-                        }
-                        None => complete = false,
-                    }
-                }
-                if complete && b > a {
-                    let span = (turns_rows[b].t - turns_rows[a].t) / config.oscillator_scale;
-                    let var = (still_stats[k].1 * sum_dt2).max(f64::MIN_POSITIVE);
-                    obs.push((Obs::Integral { k, turn: i, span }, sum, var));
-                }
-            }
-        }
-    }
-    // Parameters: ω_0..ω_{m-1}, then (M_k, b_k) per sensor.
-    let np = m + 2 * sensors.len();
-    let mi = |k: usize| m + 2 * k;
-    let bi = |k: usize| m + 2 * k + 1;
-    let mut theta = DVector::<f64>::zeros(np);
-    for i in 0..m {
-        theta[i] = enc_rates[i];
-    }
-    // Step 3: the paper's weighted least squares for each scale, from the still bias.
-    for (k, s) in sensors.iter().enumerate() {
-        let b0 = still_stats[k].0;
-        theta[bi(k)] = b0;
-        let (mut num, mut den) = (0.0, 0.0);
-        for &(o, y, var) in &obs {
-            let (x, yy) = match o {
-                Obs::TurnMean { k: kk, turn } if kk == k && s.channel != Channel::Tangential => {
-                    (s.input(enc_rates[turn]).0, y - b0)
-                }
-                Obs::Integral { k: kk, turn, span } if kk == k => (
-                    s.gain * (enc_rates[turn + 1] - enc_rates[turn]),
-                    y - b0 * span,
-                ),
-                _ => continue,
-            };
-            num += x * yy / var;
-            den += x * x / var;
-        }
-        if !(den > 0.0 && num.is_finite()) {
-            return Err(input(format!(
-                "{turns_file}: cannot calibrate the {} scale factor: {}",
-                s.channel,
-                if s.channel == Channel::Tangential {
-                    "no change of rate between two detected turns"
-                } else {
-                    "no turn at a non-zero rate"
-                }
-            )));
-        }
-        theta[mi(k)] = num / den;
-    }
-    // Refinement (eq. 38–41): Gauss-Newton on the joint weighted least squares.
-    let predict = |theta: &DVector<f64>, o: Obs| -> (f64, Vec<(usize, f64)>) {
-        match o {
-            Obs::EncoderRate { turn } => (theta[turn], vec![(turn, 1.0)]),
-            Obs::Still { k } => (theta[bi(k)], vec![(bi(k), 1.0)]),
-            Obs::TurnMean { k, turn } => {
-                let s = sensors[k];
-                let (x, dx) = s.input(theta[turn]);
-                let mk = theta[mi(k)];
-                (
-                    mk * x + theta[bi(k)],
-                    vec![(turn, mk * dx), (mi(k), x), (bi(k), 1.0)],
-                )
-            }
-            Obs::Integral { k, turn, span } => {
-                let s = sensors[k];
-                let dw = theta[turn + 1] - theta[turn];
-                let mk = theta[mi(k)];
-                (
-                    mk * s.gain * dw + theta[bi(k)] * span,
-                    vec![
-                        (turn + 1, mk * s.gain),
-                        (turn, -mk * s.gain),
-                        (mi(k), s.gain * dw),
-                        (bi(k), span),
-                    ],
-                )
-            }
-        }
-    };
-    let mut iterations = 0;
-    let mut cov;
-    let mut chi2;
-    loop {
-        let mut nmat = DMatrix::<f64>::zeros(np, np);
-        let mut rhs = DVector::<f64>::zeros(np);
-        chi2 = 0.0;
-        for &(o, y, var) in &obs {
-            let (f, jac) = predict(&theta, o);
-            let r = y - f;
-            chi2 += r * r / var;
-            for &(a, ja) in &jac {
-                rhs[a] += ja * r / var;
-                for &(b, jb) in &jac {
-                    nmat[(a, b)] += ja * jb / var;
-                }
-            }
-        }
-        // Scale the normal equations to unit diagonal before factoring: the parameters differ
-        // by many orders of magnitude.
-        let d: Vec<f64> = (0..np)
-            .map(|i| {
-                let v = nmat[(i, i)];
-                if v > 0.0 { 1.0 / v.sqrt() } else { 1.0 }
-            })
-            .collect();
-        let scaled = DMatrix::from_fn(np, np, |i, j| nmat[(i, j)] * d[i] * d[j]);
-        let chol = scaled.cholesky().ok_or_else(|| {
-            input(format!(
-                "{turns_file}: the calibration problem is singular: the turns do not determine \
-                 every scale factor and bias"
-            ))
-        })?;
-        let inv = chol.inverse();
-        cov = DMatrix::from_fn(np, np, |i, j| inv[(i, j)] * d[i] * d[j]);
-        let step = &cov * &rhs;
-        if iterations >= settings.max_iterations {
-            return Err(input(format!(
-                "{turns_file}: the refinement did not converge to {} in {} iterations",
-                settings.tolerance, settings.max_iterations
-            )));
-        }
-        iterations += 1;
-        theta += &step;
-        let mut worst: f64 = 0.0;
-        for i in 0..m {
-            worst = worst.max((step[i] / theta[i]).abs());
-        }
-        for k in 0..sensors.len() {
-            worst = worst.max((step[mi(k)] / theta[mi(k)]).abs());
-        }
-        if worst.is_nan() {
-            return Err(input(format!(
-                "{turns_file}: the refinement diverged (not a number)"
-            )));
-        }
-        if worst < settings.tolerance {
-            break;
-        }
-    }
-    let dof = obs.len().saturating_sub(np).max(1);
+    let obs = observations(
+        config,
+        &sensors,
+        &still_stats,
+        &turns,
+        turns_rows,
+        (&enc_rates, &enc_rate_var),
+    );
+    let theta = start_values(layout, &sensors, &still_stats, &obs, &enc_rates, turns_file)?;
+    let Refined {
+        theta,
+        cov,
+        chi2,
+        iterations,
+    } = refine(layout, &sensors, &obs, theta, settings, turns_file)?;
+    let dof = obs.len().saturating_sub(layout.len()).max(1);
     let mut channels = CalibratedChannels::default();
     for (k, s) in sensors.iter().enumerate() {
-        let bias_se = cov[(bi(k), bi(k))].max(0.0).sqrt();
+        let (mi, bi) = (layout.mi(k), layout.bi(k));
+        let bias_se = cov[(bi, bi)].max(0.0).sqrt();
         let cal = ChannelCalibration {
-            scale: theta[mi(k)],
-            scale_se: cov[(mi(k), mi(k))].max(0.0).sqrt(),
-            bias: theta[bi(k)],
+            scale: theta[mi],
+            scale_se: cov[(mi, mi)].max(0.0).sqrt(),
+            bias: theta[bi],
             bias_se,
             residual_bias_range: 3f64.sqrt() * bias_se,
             still_sigma: still_stats[k].1.sqrt(),

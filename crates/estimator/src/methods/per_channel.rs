@@ -1,0 +1,398 @@
+//! Each channel's rate over a window, as an [`Outcome`]: its reported row and, when used,
+//! the estimate that goes on to the gate, the weights and the fusion.
+
+use ratebench_core::{Channel, SampleRow};
+
+use super::{Anchor, FusionEstimator};
+use crate::channels::{BIAS_CENTRIPETAL, BIAS_GYRO, BIAS_TANGENTIAL, RateEst};
+use crate::{ChannelResult, ChannelStatus};
+
+pub(super) fn result(channel: Channel, status: ChannelStatus) -> ChannelResult {
+    ChannelResult {
+        channel,
+        omega: 0.0,
+        u: f64::INFINITY,
+        weight: 0.0,
+        n: 0,
+        iterations: 0,
+        converged: true,
+        status,
+    }
+}
+
+pub(super) fn not_converged(e: &RateEst) -> ChannelStatus {
+    ChannelStatus::Rejected(format!(
+        "the ML fit did not converge ({} iterations)",
+        e.iterations
+    ))
+}
+
+/// One channel's outcome in a window: the row reported for it and, when it is used, the
+/// estimate that goes on to the gate, the weights and the fusion.
+#[derive(Debug, Clone)]
+pub(super) struct Outcome {
+    pub(super) result: ChannelResult,
+    pub(super) est: Option<RateEst>,
+}
+
+impl Outcome {
+    /// No estimate: too few samples (`n` of them).
+    pub(super) fn missing(channel: Channel, n: usize) -> Self {
+        let mut result = result(channel, ChannelStatus::Missing);
+        result.n = n;
+        Outcome { result, est: None }
+    }
+
+    /// A channel that had samples but gave no rate, for the reason `why`.
+    pub(super) fn rejected(result: ChannelResult) -> Self {
+        Outcome { result, est: None }
+    }
+
+    /// The channel's estimate `e` with `status`: kept for the fusion only when `Used`.
+    pub(super) fn of(
+        channel: Channel,
+        e: RateEst,
+        status: ChannelStatus,
+        bias_var: &[f64; 3],
+    ) -> Self {
+        let result = ChannelResult {
+            channel,
+            omega: if e.omega.is_finite() { e.omega } else { 0.0 },
+            u: e.total_variance(bias_var).sqrt(),
+            weight: 0.0,
+            n: e.n,
+            iterations: e.iterations,
+            converged: e.converged,
+            status: status.clone(),
+        };
+        let est = (status == ChannelStatus::Used).then_some(e);
+        Outcome { result, est }
+    }
+}
+
+/// The window's channels: each one's reported row (`None` when not configured) and the
+/// estimates still in the running (`None` when missing or left out).
+#[derive(Debug, Default)]
+pub(super) struct Channels {
+    pub(super) out: [Option<ChannelResult>; 4],
+    pub(super) ests: [Option<RateEst>; 4],
+}
+
+impl Channels {
+    pub(super) fn put(&mut self, o: Option<Outcome>) {
+        if let Some(o) = o {
+            let i = o.result.channel.index();
+            self.ests[i] = o.est;
+            self.out[i] = Some(o.result);
+        }
+    }
+
+    /// Leaves `c` out of the fusion with `status`.
+    pub(super) fn leave_out(&mut self, c: Channel, status: ChannelStatus) {
+        self.ests[c.index()] = None;
+        if let Some(r) = self.out[c.index()].as_mut() {
+            r.status = status;
+        }
+    }
+}
+
+/// What the window's estimate needs of its place in the run.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct WindowSpan {
+    pub(super) t_start: f64,
+    pub(super) t_end: f64,
+    pub(super) mid: f64,
+    pub(super) width: f64,
+    /// The previous window's fused rate, when that window ends where this one starts.
+    pub(super) anchor: Option<Anchor>,
+}
+
+impl FusionEstimator {
+    /// The gyro's rate, and its slope (rad/s per device s) for the centripetal channel.
+    pub(super) fn gyro_rate(&mut self, rows: &[SampleRow]) -> (Option<Outcome>, Option<f64>) {
+        let Some((ch, k)) = self.gyro else {
+            return (None, None);
+        };
+        self.collect(rows, Channel::Gyro);
+        let need = self.min_n(if ch.sigma.is_none() { 2 } else { 1 });
+        if self.buf_y.len() < need {
+            return (
+                Some(Outcome::missing(Channel::Gyro, self.buf_y.len())),
+                None,
+            );
+        }
+        let ml = self.settings.ml;
+        let tf = ch.fit(
+            &self.buf_t,
+            &self.buf_y,
+            self.flavour,
+            &ml,
+            &mut self.scratch,
+        );
+        let f = tf.fit;
+        let gyro_slope = f.converged.then_some(tf.slope * k);
+        let mut sens = [0.0; 3];
+        sens[BIAS_GYRO] = k;
+        let e = RateEst {
+            omega: f.location * k,
+            v_noise: f.variance * k * k,
+            sens,
+            n: self.buf_y.len(),
+            iterations: f.iterations,
+            converged: f.converged,
+        };
+        let st = if f.converged {
+            ChannelStatus::Used
+        } else {
+            not_converged(&e)
+        };
+        let o = Outcome::of(Channel::Gyro, e, st, &self.bias_var);
+        (Some(o), gyro_slope)
+    }
+
+    /// The encoder's rate.
+    ///
+    /// A window with too few samples for the cubic (10 ms at a 250 Hz SYNC has 2 or 3) starts
+    /// its fit at the previous window's last sample (read angle, corrected with the rest) when
+    /// the windows are contiguous, so that the fit spans the window's width; the two windows'
+    /// rates then share that sample's error (a negative correlation between consecutive
+    /// encoder rates, not modelled). Windows with enough samples for the cubic are fitted on
+    /// their own samples.
+    pub(super) fn encoder_rate(
+        &mut self,
+        rows: &[SampleRow],
+        span: &WindowSpan,
+    ) -> Option<Outcome> {
+        let enc = self.encoder.take()?;
+        self.collect(rows, Channel::Encoder);
+        let carry = self.encoder_carry.take();
+        if let (Some(&t_last), Some(&y_last)) = (self.buf_t.last(), self.buf_y.last()) {
+            self.encoder_carry = Some((span.t_end, t_last, y_last));
+        } else if let Some((_, t, y)) = carry {
+            // No sample here: the older one still starts the next window's fit.
+            self.encoder_carry = Some((span.t_end, t, y));
+        }
+        if let Some((prev_end, t, y)) = carry
+            && enc.degree(self.buf_t.len()) != Some(3)
+            && (span.t_start - prev_end).abs() <= 1e-6 * span.width
+            && self.buf_t.first().is_none_or(|&t0| t < t0)
+        {
+            self.buf_t.insert(0, t);
+            self.buf_y.insert(0, y);
+        }
+        let need = self.min_n(enc.min_samples());
+        let o = if self.buf_y.len() >= need {
+            let ml = self.settings.ml;
+            enc.correct(&mut self.buf_y);
+            let e = enc.rate(&self.buf_t, &mut self.buf_y, self.flavour, &ml, self.osc);
+            let st = if e.converged {
+                ChannelStatus::Used
+            } else {
+                not_converged(&e)
+            };
+            Outcome::of(Channel::Encoder, e, st, &self.bias_var)
+        } else {
+            Outcome::missing(Channel::Encoder, self.buf_y.len())
+        };
+        self.encoder = Some(enc);
+        Some(o)
+    }
+
+    /// The tangential channel's rate: the previous fused rate plus the change since.
+    ///
+    /// The change of the window-average rate since the previous window is the integral of ε
+    /// against a triangle over both windows (rising over the previous one, falling over this
+    /// one, unit height, area W): ∫ â·K dt, as the K-weighted mean of the samples times the
+    /// midpoint spacing D. A window's average is over its sample ticks, so its span is
+    /// [t_start, t_end) shifted back by half a sample period, and so is K (each sample stands
+    /// for the interval around it); without the shift the integral lags by T0/2, an error
+    /// ε'·W·T0/2.
+    pub(super) fn tangential_rate(
+        &mut self,
+        rows: &[SampleRow],
+        span: &WindowSpan,
+    ) -> Option<Outcome> {
+        let (ch, k) = self.tangential?;
+        self.collect(rows, Channel::Tangential);
+        self.span_t.clear();
+        self.span_y.clear();
+        let (mut sw, mut sw2, mut swy, mut s_cross) = (0.0, 0.0, 0.0, 0.0);
+        if let Some(a) = span.anchor {
+            let a_start = 2.0 * a.mid - a.t_end;
+            let wp = (a.t_end - a_start).max(f64::MIN_POSITIVE);
+            for &(t, y, fall) in &self.carry {
+                let rise = ((t + self.half_period - a_start) / wp).clamp(0.0, 1.0);
+                self.span_t.push(t);
+                self.span_y.push(y);
+                sw += rise;
+                sw2 += rise * rise;
+                swy += rise * y;
+                s_cross += rise * fall;
+            }
+        }
+        self.carry.clear();
+        for (&t, &y) in self.buf_t.iter().zip(&self.buf_y) {
+            let fall = ((span.t_end - t - self.half_period) / span.width).clamp(0.0, 1.0);
+            self.span_t.push(t);
+            self.span_y.push(y);
+            sw += fall;
+            sw2 += fall * fall;
+            swy += fall * y;
+            self.carry.push((t, y, fall));
+        }
+        let prev_delta = self.prev_delta.take();
+        let prev_weight = std::mem::take(&mut self.prev_tangential_weight);
+        let span_n = self.span_y.len();
+        let need = self.min_n(if ch.sigma.is_none() { 4 } else { 1 });
+        let v1 = ch.sample_variance(&self.span_t, &self.span_y, self.flavour);
+        let a = match span.anchor {
+            _ if span_n < need || sw <= 0.0 => {
+                return Some(Outcome::missing(Channel::Tangential, span_n));
+            }
+            None => {
+                let mut r = result(
+                    Channel::Tangential,
+                    ChannelStatus::Rejected(
+                        "no previous fused rate to re-anchor the integral to".into(),
+                    ),
+                );
+                r.n = span_n;
+                return Some(Outcome::rejected(r));
+            }
+            Some(a) => a,
+        };
+        let cd = k * (span.mid - a.mid);
+        let delta = cd * (swy / sw - ch.bias);
+        let v_delta = cd * cd * v1 * sw2 / (sw * sw);
+        // The previous window's samples were also in the previous integral (with falling
+        // weights), which went into the anchor with the tangential weight.
+        let cov = prev_delta.map_or(0.0, |(cd_prev, s_prev)| {
+            cd_prev * cd * v1 * s_cross / (s_prev * sw)
+        });
+        let mut sens = a.beta;
+        sens[BIAS_TANGENTIAL] += cd;
+        let e = RateEst {
+            omega: a.omega + delta,
+            v_noise: a.v_noise + v_delta + 2.0 * prev_weight * cov,
+            sens,
+            n: span_n,
+            iterations: 0,
+            converged: v1.is_finite(),
+        };
+        let st = if e.converged {
+            self.prev_delta = Some((cd, sw));
+            ChannelStatus::Used
+        } else {
+            ChannelStatus::Rejected(format!("noise variance {v1} is not usable"))
+        };
+        Some(Outcome::of(Channel::Tangential, e, st, &self.bias_var))
+    }
+
+    /// The centripetal channel's rate: |ω| from ω², the sign from the channels already in
+    /// `ests` (else the previous window's).
+    pub(super) fn centripetal_rate(
+        &mut self,
+        rows: &[SampleRow],
+        span: &WindowSpan,
+        gyro_slope: Option<f64>,
+        ests: &[Option<RateEst>; 4],
+    ) -> Option<Outcome> {
+        let (ch, k) = self.centripetal?;
+        self.collect(rows, Channel::Centripetal);
+        let need = self.min_n(if ch.sigma.is_none() { 2 } else { 1 });
+        if self.buf_y.len() < need {
+            return Some(Outcome::missing(Channel::Centripetal, self.buf_y.len()));
+        }
+        let bias_var = self.bias_var;
+        let ml = self.settings.ml;
+        let tf = ch.fit(
+            &self.buf_t,
+            &self.buf_y,
+            self.flavour,
+            &ml,
+            &mut self.scratch,
+        );
+        let f = tf.fit;
+        let n = self.buf_y.len();
+        // The mean of ω² over the window exceeds the centre value by the rate's variance
+        // within the window, ε²·mean(τ²) under a constant acceleration ε. ε comes from the
+        // gyro's slope where there is one, else from the slope of ω² itself, 2·ω·ε (which
+        // vanishes near ω = 0 and cannot see a sign change).
+        let xm = f.location * k;
+        let sx = tf.slope * k;
+        let eps2 = match gyro_slope {
+            Some(e) => e * e,
+            None if xm > 0.0 => sx * sx / (4.0 * xm),
+            None => 0.0,
+        };
+        let x = xm - eps2 * tf.mean_tau2;
+        let half = self
+            .buf_t
+            .first()
+            .zip(self.buf_t.last())
+            .map_or(0.0, |(a, b)| 0.5 * (b - a));
+        // |ω| must stay above the change across half the window, or ω may change sign inside
+        // it and √(mean ω²) is not |mean ω|.
+        let crosses = x <= eps2 * half * half;
+        let sd = (f.variance + bias_var[BIAS_CENTRIPETAL]).sqrt() * k;
+        let sign = {
+            let (mut sp, mut spw) = (0.0, 0.0);
+            for e in ests.iter().flatten() {
+                let p = 1.0 / e.total_variance(&bias_var);
+                if p.is_finite() {
+                    sp += p;
+                    spw += p * e.omega;
+                }
+            }
+            if sp > 0.0 {
+                Some(if spw < 0.0 { -1.0 } else { 1.0 })
+            } else {
+                span.anchor.map(|a| if a.omega < 0.0 { -1.0 } else { 1.0 })
+            }
+        };
+        let snr = self.settings.centripetal_min_snr;
+        let reject = |why: String| {
+            Outcome::rejected(ChannelResult {
+                n,
+                iterations: f.iterations,
+                converged: f.converged,
+                ..result(Channel::Centripetal, ChannelStatus::Rejected(why))
+            })
+        };
+        let o = if !f.converged {
+            reject(format!(
+                "the ML fit did not converge ({} iterations)",
+                f.iterations
+            ))
+        } else if x.partial_cmp(&(snr * sd)) != Some(std::cmp::Ordering::Greater) {
+            reject(format!(
+                "ω² = {x:.3e} ± {sd:.3e} rad²/s² is not {snr} standard uncertainties above 0: the rate is too low for the centripetal accelerometer"
+            ))
+        } else if crosses {
+            reject(format!(
+                "the rate may change sign within the window (|ω| ≈ {:.3e} rad/s, change across half the window ≈ {:.3e} rad/s): √(mean ω²) is not |ω|",
+                x.max(0.0).sqrt(),
+                eps2.sqrt() * half
+            ))
+        } else if let Some(sign) = sign {
+            let w = x.sqrt();
+            let dw = sign * k / (2.0 * w);
+            let mut sens = [0.0; 3];
+            sens[BIAS_CENTRIPETAL] = dw;
+            let e = RateEst {
+                omega: sign * w,
+                v_noise: f.variance * dw * dw,
+                sens,
+                n,
+                iterations: f.iterations,
+                converged: true,
+            };
+            Outcome::of(Channel::Centripetal, e, ChannelStatus::Used, &bias_var)
+        } else {
+            reject(
+                "no sign: the centripetal accelerometer gives |ω| only and no other channel or previous window gives the sign".into(),
+            )
+        };
+        Some(o)
+    }
+}
