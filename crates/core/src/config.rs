@@ -17,6 +17,7 @@
 //! bias_model = "per-run"     # per-run (default) or per-sample
 //! sigma = 0.1                # white-noise sigma, channel unit, or "estimate"
 //! calibration = "cal.toml"   # optional calibration file (relative to this file)
+//! range = 1080000            # full scale: |output| above it is refused as impossible (optional)
 //!
 //! [channels.tangential]      # and [channels.centripetal]: same keys, in g, plus
 //! mount_factor = 1.0         # K: mount factor (> 0)
@@ -27,6 +28,7 @@
 //! mixture = [ { weight = 0.9, mean = 0.0, sigma = 1.2e-6 }, { weight = 0.1, mean = 0.0, sigma = 4e-6 } ]
 //! systematic_table = "encoder_sys.csv"   # CSV `angle,error` in rad (optional)
 //! time_jitter_s = 1e-4       # sample times' jitter against the latching instants, s (default 0)
+//! range = 1e9                # |angle| above it, rad, is refused as impossible (default 2^30)
 //! ```
 //!
 //! The sections `[estimator]`, `[simulation]` and `[service]` belong to the crates that use them:
@@ -300,6 +302,10 @@ pub struct SensorModel {
     /// Calibration file, resolved against the config's folder.
     #[serde(default)]
     pub calibration: Option<PathBuf>,
+    /// Full scale, channel unit: an output whose magnitude exceeds it cannot come from the
+    /// sensor and is refused at input (`None`: no limit).
+    #[serde(default)]
+    pub range: Option<f64>,
 }
 
 impl SensorModel {
@@ -343,6 +349,21 @@ pub struct EncoderModel {
     /// Calibration file.
     #[serde(default)]
     pub calibration: Option<PathBuf>,
+    /// Largest magnitude of a reading, rad: above it a reading is refused at input
+    /// (default [`EncoderModel::DEFAULT_RANGE_RAD`]).
+    #[serde(default)]
+    pub range: Option<f64>,
+}
+
+impl EncoderModel {
+    /// The default [`range`](Self::range): 2^30 rad, past which an f64 angle resolves no
+    /// better than 2.4e-7 rad (a 24-bit encoder's count is 3.7e-7 rad).
+    pub const DEFAULT_RANGE_RAD: f64 = 1_073_741_824.0;
+
+    /// The range in force, rad.
+    pub fn range(&self) -> f64 {
+        self.range.unwrap_or(Self::DEFAULT_RANGE_RAD)
+    }
 }
 
 /// The `[channels]` section: a missing channel is not in use.
@@ -486,6 +507,14 @@ impl BenchConfig {
                 e.time_jitter_s,
                 "a time in s, >= 0",
             )?;
+            if let Some(r) = e.range {
+                c.check(
+                    r.is_finite() && r >= TAU,
+                    "range",
+                    r,
+                    "a finite angle in rad, >= 2π",
+                )?;
+            }
             c.check(
                 e.sigma.is_some() || !e.mixture.is_empty(),
                 "sigma",
@@ -573,6 +602,14 @@ fn validate_sensor(
     c.non_negative("bias_range", m.bias_range)?;
     if let Some(d) = m.residual_bias_range {
         c.non_negative("residual_bias_range", d)?;
+    }
+    if let Some(r) = m.range {
+        c.check(
+            r.is_finite() && r > m.bias.abs(),
+            "range",
+            r,
+            &format!("a finite full scale > |bias| = {}", m.bias.abs()),
+        )?;
     }
     validate_sigma(&c, m.sigma)?;
     c.check(

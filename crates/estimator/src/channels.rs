@@ -190,6 +190,7 @@ impl SensorChannel {
             fit,
             slope,
             mean_tau2: m2,
+            tbar,
         }
     }
 }
@@ -237,6 +238,8 @@ pub struct TrendFit {
     pub slope: f64,
     /// Mean of `(t − t̄)²` over the samples, s².
     pub mean_tau2: f64,
+    /// `t̄`, the samples' mean time, s: the time `location` is the value at.
+    pub tbar: f64,
 }
 
 /// Fewest encoder samples (sigma known) for which the rate comes from a cubic, see
@@ -313,6 +316,17 @@ impl EncoderChannel {
         }
     }
 
+    /// The standard deviation of one reading's random error (quantisation included), rad;
+    /// `None` when it is estimated.
+    pub fn random_sigma(&self) -> Option<f64> {
+        (!self.estimate_sigma).then(|| self.law.variance().sqrt())
+    }
+
+    /// The time stamps' jitter, s.
+    pub fn time_jitter_s(&self) -> f64 {
+        self.time_jitter_s
+    }
+
     /// The random error's law (quantisation included).
     pub fn law(&self) -> &ErrorLaw {
         &self.law
@@ -360,6 +374,20 @@ impl EncoderChannel {
         ml: &MlSettings,
         osc: f64,
     ) -> RateEst {
+        self.rate_over(t, alpha, flavour, ml, osc, None)
+    }
+
+    /// [`rate`](Self::rate), with the derivative averaged over the times `over` (the window's
+    /// sample ticks, when some lack an encoder reading) in place of the readings' own.
+    pub fn rate_over(
+        &self,
+        t: &[f64],
+        alpha: &mut [f64],
+        flavour: Flavour,
+        ml: &MlSettings,
+        osc: f64,
+        over: Option<&[f64]>,
+    ) -> RateEst {
         // The rate the jitter is scaled by: the end-to-end slope (its own error, of order the
         // jitter over the window, changes the widening by that fraction only).
         let n = t.len().min(alpha.len());
@@ -394,7 +422,15 @@ impl EncoderChannel {
             };
         };
         let f = fit_poly(law, t, alpha, degree, self.estimate_sigma, ml);
-        let (rate, var) = f.mean_derivative();
+        let (rate, var) = match over {
+            Some(ts) => f.mean_derivative_over(ts),
+            None => f.mean_derivative(),
+        };
+        let widen = if self.estimate_sigma {
+            1.0
+        } else {
+            misfit_factor(&f, law, t, alpha)
+        };
         let f = LineFit {
             slope: rate,
             slope_variance: var,
@@ -403,14 +439,43 @@ impl EncoderChannel {
             iterations: f.iterations,
             converged: f.converged && var.is_finite(),
         };
-        let dof = 1.0;
         RateEst {
             omega: f.slope * osc,
-            v_noise: f.slope_variance * dof * osc * osc,
+            v_noise: f.slope_variance * widen * osc * osc,
             sens: [0.0; 3],
             n: t.len(),
             iterations: f.iterations,
             converged: f.converged,
         }
+    }
+}
+
+/// The factor the encoder's rate variance is widened by when the polynomial does not fit the
+/// window's angles (a change of acceleration inside the window, which no cubic follows): the
+/// residuals' `χ²/dof` against the law (the Birge ratio), when it exceeds what noise gives
+/// (`1 + 3·√(2/dof)`, three standard deviations of the ratio); else 1. Needs 3 degrees of
+/// freedom.
+fn misfit_factor(f: &crate::ml::PolyFit, law: &ErrorLaw, t: &[f64], alpha: &[f64]) -> f64 {
+    let n = t.len().min(alpha.len());
+    let dof = n.saturating_sub(f.p);
+    if dof < 3 || !f.converged {
+        return 1.0;
+    }
+    let (mean, var) = (law.mean(), law.variance());
+    let chi2: f64 = (0..n)
+        .map(|i| {
+            let s = (t[i] - f.tbar) / f.h;
+            let x = [1.0, s, s * s, s * s * s];
+            let p: f64 = (0..f.p).map(|j| x[j] * f.coef[j]).sum();
+            let r = alpha[i] - p - mean;
+            r * r / var
+        })
+        .sum();
+    let ratio = chi2 / dof as f64;
+    let limit = 1.0 + 3.0 * (2.0 / dof as f64).sqrt();
+    if ratio.is_finite() && ratio > limit {
+        ratio
+    } else {
+        1.0
     }
 }

@@ -63,6 +63,51 @@ impl WindowEstimate {
     }
 }
 
+/// What an estimator refused since it was built, per channel (indexed by
+/// [`Channel::index`]): samples refused at input or as outliers, and channel-windows left out
+/// of the fusion as inconsistent with the other channels. For metrics: each field is a
+/// counter that only grows.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Rejections {
+    /// Samples not finite or beyond the channel's `range`.
+    pub out_of_range: [u64; 4],
+    /// Samples in a stuck run (identical values), after the run's first.
+    pub stuck: [u64; 4],
+    /// Samples refused as isolated spikes.
+    pub spikes: [u64; 4],
+    /// Channel-windows left out because a window's first or last sample looked like a spike
+    /// (there it cannot be told from a change of acceleration).
+    pub edge_suspect: [u64; 4],
+    /// Channel-windows left out by the consistency gate.
+    pub inconsistent: [u64; 4],
+}
+
+impl Rejections {
+    /// Samples refused in `channel` (range, stuck and spikes).
+    pub fn samples(&self, channel: Channel) -> u64 {
+        let i = channel.index();
+        self.out_of_range[i] + self.stuck[i] + self.spikes[i]
+    }
+
+    /// Everything refused in `channel`: samples and channel-windows.
+    pub fn total(&self, channel: Channel) -> u64 {
+        let i = channel.index();
+        self.samples(channel) + self.edge_suspect[i] + self.inconsistent[i]
+    }
+
+    /// The counts since `earlier`, per field.
+    pub fn since(&self, earlier: &Rejections) -> Rejections {
+        let d = |a: [u64; 4], b: [u64; 4]| std::array::from_fn(|i| a[i].saturating_sub(b[i]));
+        Rejections {
+            out_of_range: d(self.out_of_range, earlier.out_of_range),
+            stuck: d(self.stuck, earlier.stuck),
+            spikes: d(self.spikes, earlier.spikes),
+            edge_suspect: d(self.edge_suspect, earlier.edge_suspect),
+            inconsistent: d(self.inconsistent, earlier.inconsistent),
+        }
+    }
+}
+
 /// An estimation method. Methods keep state between windows (the tangential channel re-anchors
 /// to the previous fused rate, the encoder differences across window edges, the Kalman filter
 /// carries its state), so windows must be given in time order.
@@ -73,4 +118,10 @@ pub trait RateEstimator: Send {
     /// Estimates the rate over `[t_start, t_end)` from the rows in it, sorted by `t`. Rows carry
     /// raw channel outputs (config units); a channel absent from every row is `Missing`.
     fn estimate(&mut self, t_start: f64, t_end: f64, rows: &[SampleRow]) -> WindowEstimate;
+
+    /// What the method refused since it was built (zeros for a method that refuses nothing
+    /// of its own).
+    fn rejections(&self) -> Rejections {
+        Rejections::default()
+    }
 }

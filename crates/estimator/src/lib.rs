@@ -15,11 +15,14 @@ pub mod laws;
 pub mod methods;
 pub mod ml;
 pub mod output;
+pub mod screen;
 pub mod settings;
 pub mod window;
 
 pub use error::EstimatorError;
-pub use estimate::{ChannelResult, ChannelStatus, Fused, RateEstimator, WindowEstimate};
+pub use estimate::{
+    ChannelResult, ChannelStatus, Fused, RateEstimator, Rejections, WindowEstimate,
+};
 pub use laws::ErrorLaw;
 pub use methods::{Method, build};
 pub use output::EstimatesWriter;

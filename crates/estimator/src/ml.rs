@@ -487,6 +487,38 @@ impl PolyFit {
             g[3] = 3.0 * self.mean_tau2 / self.h;
         }
         // (The τs term averages to zero: τ is centred.)
+        self.derivative_with(&g)
+    }
+
+    /// The mean over the times `ts` of `dy/dt`, with its variance (empty `ts`: as
+    /// [`mean_derivative`](Self::mean_derivative)).
+    pub fn mean_derivative_over(&self, ts: &[f64]) -> (f64, f64) {
+        if ts.is_empty() {
+            return self.mean_derivative();
+        }
+        let n = ts.len() as f64;
+        let (mut m1, mut m2) = (0.0, 0.0);
+        for &t in ts {
+            let s = (t - self.tbar) / self.h;
+            m1 += s;
+            m2 += s * s;
+        }
+        let (m1, m2) = (m1 / n, m2 / n);
+        let mut g = [0.0; 4];
+        if self.p > 1 {
+            g[1] = 1.0 / self.h;
+        }
+        if self.p > 2 {
+            g[2] = 2.0 * m1 / self.h;
+        }
+        if self.p > 3 {
+            g[3] = 3.0 * m2 / self.h;
+        }
+        self.derivative_with(&g)
+    }
+
+    /// `g·coef` and `gᵀ·cov·g`.
+    fn derivative_with(&self, g: &[f64; 4]) -> (f64, f64) {
         let value = (0..self.p).map(|j| g[j] * self.coef[j]).sum();
         let mut var = 0.0;
         for i in 0..self.p {

@@ -5,23 +5,39 @@
 //! standard uncertainty, the used channels' weights sum to 1. A window without an estimate has
 //! empty `omega,u_omega`; a channel left out of a window (missing, rejected, or not selected)
 //! has empty fields. Numbers use Rust's shortest round-trip formatting.
+//!
+//! Written with [`EstimatesWriter::with_rejections`], each row ends with `rejected_<ch>` for
+//! every channel in use: the samples of the window the estimator refused in that channel
+//! (out of range, stuck, spikes; see [`crate::screen`]) plus 1 when the channel was left out
+//! of the window for a suspect edge sample or by the consistency gate.
 
 use std::io::Write;
 
 use ratebench_core::Channel;
 
-use crate::{ChannelStatus, WindowEstimate};
+use crate::{ChannelStatus, Rejections, WindowEstimate};
 
 /// Writes estimates CSV rows for the channels `channels` (those in use).
 pub struct EstimatesWriter<W: Write> {
     out: W,
     channels: Vec<Channel>,
     line: String,
+    rejections: bool,
 }
 
 impl<W: Write> EstimatesWriter<W> {
     /// Writes the header. `channels` are put in the fixed order whatever order they come in.
-    pub fn new(mut out: W, channels: &[Channel]) -> std::io::Result<Self> {
+    pub fn new(out: W, channels: &[Channel]) -> std::io::Result<Self> {
+        Self::create(out, channels, false)
+    }
+
+    /// As [`new`](Self::new), with the `rejected_<ch>` columns: rows are written with
+    /// [`write_counted`](Self::write_counted).
+    pub fn with_rejections(out: W, channels: &[Channel]) -> std::io::Result<Self> {
+        Self::create(out, channels, true)
+    }
+
+    fn create(mut out: W, channels: &[Channel], rejections: bool) -> std::io::Result<Self> {
         let channels: Vec<Channel> = Channel::ALL
             .into_iter()
             .filter(|c| channels.contains(c))
@@ -31,11 +47,17 @@ impl<W: Write> EstimatesWriter<W> {
             let n = c.name();
             header.push_str(&format!(",omega_{n},u_{n},weight_{n}"));
         }
+        if rejections {
+            for c in &channels {
+                header.push_str(&format!(",rejected_{}", c.name()));
+            }
+        }
         writeln!(out, "{header}")?;
         Ok(EstimatesWriter {
             out,
             channels,
             line: String::new(),
+            rejections,
         })
     }
 
@@ -44,8 +66,14 @@ impl<W: Write> EstimatesWriter<W> {
         &self.channels
     }
 
-    /// Writes one window.
+    /// Writes one window (without rejection counts: zeros in the `rejected_<ch>` columns).
     pub fn write(&mut self, e: &WindowEstimate) -> std::io::Result<()> {
+        self.write_counted(e, &Rejections::default())
+    }
+
+    /// Writes one window with what was refused in it (the estimator's
+    /// [`rejections`](crate::RateEstimator::rejections) after the window less before it).
+    pub fn write_counted(&mut self, e: &WindowEstimate, rej: &Rejections) -> std::io::Result<()> {
         use std::fmt::Write as _;
         self.line.clear();
         let _ = write!(self.line, "{:?},{:?},", e.t_start, e.t_end);
@@ -60,6 +88,11 @@ impl<W: Write> EstimatesWriter<W> {
                     let _ = write!(self.line, ",{:?},{:?},{:?}", r.omega, r.u, r.weight);
                 }
                 _ => self.line.push_str(",,,"),
+            }
+        }
+        if self.rejections {
+            for c in &self.channels {
+                let _ = write!(self.line, ",{}", rej.total(*c));
             }
         }
         self.line.push('\n');

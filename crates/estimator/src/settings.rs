@@ -9,6 +9,11 @@
 //! consistency_gate_chi2 = 25  # ml and ivw: with three or more channels, one whose rate differs
 //!                             # from the others' fusion by more than this normalised squared
 //!                             # difference is left out (>= 0; 0: never)
+//! outlier_sigmas = 8          # ml, ivw, mean, switching: a sample this many standard
+//!                             # deviations off the line through its neighbours, flanked as a
+//!                             # spike is, is refused (>= 3; 0: no spike test)
+//! stuck_samples = 5           # that many identical consecutive values are a stuck output:
+//!                             # all but the first refused (>= 2; 0: no stuck test)
 //!
 //! [estimator.ml]
 //! max_iterations = 60         # solver iteration limit (>= 1)
@@ -80,6 +85,10 @@ pub struct EstimatorSettings {
     /// The consistency gate of `ml` and `ivw` on a channel's normalised squared difference
     /// from the fusion of the others (0: off).
     pub consistency_gate_chi2: f64,
+    /// The spike test's threshold, standard deviations (0: off), see [`crate::screen`].
+    pub outlier_sigmas: f64,
+    /// The shortest stuck run (0: off), see [`crate::screen`].
+    pub stuck_samples: usize,
     /// ML solver settings.
     pub ml: MlSettings,
     /// Switching method settings.
@@ -95,6 +104,8 @@ impl Default for EstimatorSettings {
             min_samples: 2,
             centripetal_min_snr: 3.0,
             consistency_gate_chi2: 25.0,
+            outlier_sigmas: 8.0,
+            stuck_samples: 5,
             ml: MlSettings::default(),
             switching: SwitchingSettings::default(),
             kalman: None,
@@ -120,6 +131,18 @@ impl EstimatorSettings {
             "consistency_gate_chi2",
             s.consistency_gate_chi2,
             "a number >= 0 (0: no gate)",
+        )?;
+        c.check(
+            s.outlier_sigmas == 0.0 || (s.outlier_sigmas.is_finite() && s.outlier_sigmas >= 3.0),
+            "outlier_sigmas",
+            s.outlier_sigmas,
+            "0 (no spike test) or a finite number >= 3",
+        )?;
+        c.check(
+            s.stuck_samples != 1,
+            "stuck_samples",
+            s.stuck_samples,
+            "0 (no stuck test) or at least 2",
         )?;
         c.check(
             s.ml.max_iterations >= 1,

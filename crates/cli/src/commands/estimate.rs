@@ -9,7 +9,8 @@ use anyhow::Context;
 use ratebench_core::samples::read_samples;
 use ratebench_core::{BenchConfig, Channel, SampleRow};
 use ratebench_estimator::{
-    ChannelStatus, EstimatesWriter, EstimatorSettings, Method, WindowEstimate, build, run_windows,
+    ChannelStatus, EstimatesWriter, EstimatorSettings, Method, Rejections, WindowEstimate, build,
+    windows,
 };
 
 /// Flags of `ratebench estimate`.
@@ -87,8 +88,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         None => EstimatorSettings::from_config(&config)?.method,
     };
     let mut est = build(method, &config)?;
-    let out = run_windows(est.as_mut(), &rows, config.window_s);
-    write_estimates(&args.output, &channels_in_use(&config), &out)?;
+    let mut out = Vec::new();
+    let mut refused = Vec::new();
+    for w in windows(&rows, config.window_s) {
+        let before = est.rejections();
+        out.push(est.estimate(w.t_start, w.t_end, &rows[w.rows]));
+        refused.push(est.rejections().since(&before));
+    }
+    let channels = channels_in_use(&config);
+    write_counted(&args.output, &channels, &out, &refused)?;
     let with = out.iter().filter(|w| w.fused.is_some()).count();
     let rejected = out
         .iter()
@@ -102,20 +110,37 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         out.len() - with,
         args.output.display()
     );
+    let total = est.rejections();
+    for c in channels {
+        let i = c.index();
+        if total.total(c) > 0 {
+            crate::out::note!(
+                "{c}: refused {} samples out of range, {} stuck, {} spikes; left out {} windows for a suspect edge sample, {} as inconsistent",
+                total.out_of_range[i],
+                total.stuck[i],
+                total.spikes[i],
+                total.edge_suspect[i],
+                total.inconsistent[i]
+            );
+        }
+    }
     Ok(())
 }
 
-/// Writes the estimates CSV to `path`.
-pub(crate) fn write_estimates(
+/// Writes the estimates CSV to `path` with the `rejected_<ch>` columns, `refused[k]` what was
+/// refused in window `k`.
+fn write_counted(
     path: &Path,
     channels: &[Channel],
     out: &[WindowEstimate],
+    refused: &[Rejections],
 ) -> anyhow::Result<()> {
     let ctx = || format!("{}: cannot write the estimates", path.display());
     let file = File::create(path).with_context(ctx)?;
-    let mut w = EstimatesWriter::new(BufWriter::new(file), channels).with_context(ctx)?;
-    for e in out {
-        w.write(e).with_context(ctx)?;
+    let mut w =
+        EstimatesWriter::with_rejections(BufWriter::new(file), channels).with_context(ctx)?;
+    for (e, r) in out.iter().zip(refused) {
+        w.write_counted(e, r).with_context(ctx)?;
     }
     w.finish().with_context(ctx)?;
     Ok(())
@@ -196,7 +221,7 @@ sigma = 1e-4
         let lines: Vec<&str> = text.lines().collect();
         assert_eq!(
             lines[0],
-            "t_start,t_end,omega,u_omega,omega_gyro,u_gyro,weight_gyro,omega_encoder,u_encoder,weight_encoder"
+            "t_start,t_end,omega,u_omega,omega_gyro,u_gyro,weight_gyro,omega_encoder,u_encoder,weight_encoder,rejected_gyro,rejected_encoder"
         );
         assert_eq!(lines.len(), 5);
         for l in &lines[1..] {
@@ -274,10 +299,13 @@ sigma = 1e-4
         run(args).unwrap();
         let text = std::fs::read_to_string(out).unwrap();
         let last = text.lines().nth(2).unwrap();
+        // The rates and uncertainties are empty; the rejection counts (the last two) are 0.
+        let f: Vec<&str> = last.split(',').collect();
         assert_eq!(
-            last.split(',').skip(2).filter(|f| !f.is_empty()).count(),
+            f[2..10].iter().filter(|f| !f.is_empty()).count(),
             0,
             "{last}"
         );
+        assert_eq!(&f[10..], ["0", "0"], "{last}");
     }
 }

@@ -29,7 +29,7 @@ impl FusionEstimator {
     /// which one is wrong cannot be told, and their fusion would be wrong with an uncertainty
     /// that does not show it; the window then has no fused rate (the last one stays in force,
     /// and the safety's estimate timeout bounds how long).
-    pub(super) fn reject_inconsistent(&self, ch: &mut Channels) {
+    pub(super) fn reject_inconsistent(&mut self, ch: &mut Channels) {
         let gate = self.settings.consistency_gate_chi2;
         if !(matches!(self.method, Method::Ml | Method::Ivw) && gate > 0.0) {
             return;
@@ -52,11 +52,13 @@ impl FusionEstimator {
                     let (_, eo) = used[1 - i];
                     let st = why(e.omega, eo.omega, eo.total_variance(&bias_var).sqrt());
                     ch.leave_out(*c, st);
+                    self.rejections.inconsistent[c.index()] += 1;
                 }
                 break;
             }
             let omega = ch.out[c.index()].as_ref().map_or(0.0, |r| r.omega);
             ch.leave_out(c, why(omega, others, u_others));
+            self.rejections.inconsistent[c.index()] += 1;
         }
     }
 }
@@ -68,7 +70,9 @@ impl FusionEstimator {
 /// - Two channels: the pair, when they disagree beyond `gate` (the first is returned; `z²` is
 ///   the same for both, and the caller leaves both out).
 /// - Three or more: the one channel, among those beyond `gate`, whose leaving out makes the rest
-///   agree (every one of them within `gate` of the others), unless it is the most precise. When several would (two precise
+///   agree (every one of them within `gate` of the others), the most precise included: two or
+///   more channels that agree against one outweigh its precision (a single bad sample can make
+///   any channel look the most precise, such as a huge centripetal value). When several would (two precise
 ///   channels that disagree, the rest too coarse to side with either) or none would (more than
 ///   one fault), nothing can be told and `None` is returned: the window fuses as it is.
 pub(super) fn inconsistent(
@@ -107,9 +111,6 @@ pub(super) fn inconsistent(
     if used.len() == 2 {
         return all.first().copied().filter(|s| s.1 > gate);
     }
-    // The most precise channel is never left out on the word of coarser ones, which may share
-    // one error (the CAN-borne channels share their time stamps).
-    let most_precise = used.iter().min_by(|a, b| a.2.total_cmp(&b.2)).map(|u| u.0);
     let mut found = None;
     for s in all.iter().filter(|s| s.1 > gate) {
         let rest: Vec<_> = used.iter().copied().filter(|u| u.0 != s.0).collect();
@@ -120,5 +121,5 @@ pub(super) fn inconsistent(
             found = Some(*s);
         }
     }
-    found.filter(|s| Some(s.0) != most_precise)
+    found
 }

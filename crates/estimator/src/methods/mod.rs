@@ -41,8 +41,9 @@ use ratebench_core::{BenchConfig, Channel, SampleRow};
 #[cfg(test)]
 use crate::channels::RateEst;
 use crate::channels::{EncoderChannel, Flavour, SensorChannel};
+use crate::screen::{Screen, Screened};
 use crate::settings::EstimatorSettings;
-use crate::{ChannelStatus, EstimatorError, Fused, RateEstimator, WindowEstimate};
+use crate::{ChannelStatus, EstimatorError, Fused, RateEstimator, Rejections, WindowEstimate};
 
 mod gate;
 mod per_channel;
@@ -173,6 +174,12 @@ pub struct FusionEstimator {
     scratch: Vec<f64>,
     buf_t: Vec<f64>,
     buf_y: Vec<f64>,
+    /// Each channel's sample screening (indexed by [`Channel::index`]).
+    screens: [Option<Screen>; 4],
+    /// The centripetal channel's largest `|ω|`, from its accelerometer's range, rad/s.
+    centripetal_full_scale: Option<f64>,
+    /// What was refused so far.
+    rejections: Rejections,
 }
 
 impl FusionEstimator {
@@ -224,6 +231,11 @@ impl FusionEstimator {
             c.as_ref().map_or(0.0, |(c, _)| c.bias_variance(flavour))
         };
         let bias_var = [bv(&gyro), bv(&tangential), bv(&centripetal)];
+        let screens = screens(config, &settings, encoder.as_ref());
+        let centripetal_full_scale = ch.centripetal.as_ref().and_then(|m| {
+            let k = centripetal.map_or(0.0, |c| c.1);
+            m.range.map(|r| (k.abs() * (r + m.bias.abs())).sqrt())
+        });
         Ok(FusionEstimator {
             method,
             flavour,
@@ -245,6 +257,9 @@ impl FusionEstimator {
             scratch: Vec::new(),
             buf_t: Vec::new(),
             buf_y: Vec::new(),
+            screens,
+            centripetal_full_scale,
+            rejections: Rejections::default(),
         })
     }
 
@@ -257,7 +272,11 @@ impl FusionEstimator {
         self.settings.min_samples.max(at_least)
     }
 
-    fn collect(&mut self, rows: &[SampleRow], c: Channel) {
+    /// The window's samples of `c` into `buf_t`, `buf_y`, those out of range refused and,
+    /// with `outliers` (the sensors; the encoder's are screened once corrected), stuck runs
+    /// and spikes too. Returns the normalised residual of an edge sample that looks like a
+    /// spike, if one does.
+    fn collect(&mut self, rows: &[SampleRow], c: Channel, outliers: bool) -> Option<f64> {
         self.buf_t.clear();
         self.buf_y.clear();
         for r in rows {
@@ -266,7 +285,71 @@ impl FusionEstimator {
                 self.buf_y.push(v);
             }
         }
+        let screen = self.screens[c.index()]?;
+        let mut out = Screened::default();
+        screen.range(&mut self.buf_t, &mut self.buf_y, &mut out);
+        if outliers {
+            screen.outliers(&mut self.buf_t, &mut self.buf_y, &mut out);
+        }
+        self.count(c, &out);
+        out.edge_suspect
     }
+
+    /// Adds a screening's refusals of `c` to the counts.
+    fn count(&mut self, c: Channel, out: &Screened) {
+        let i = c.index();
+        let r = &mut self.rejections;
+        r.out_of_range[i] += out.out_of_range;
+        r.stuck[i] += out.stuck;
+        r.spikes[i] += out.spikes;
+        r.edge_suspect[i] += u64::from(out.edge_suspect.is_some());
+    }
+}
+
+/// Each configured channel's screening (module [`crate::screen`]).
+fn screens(
+    config: &BenchConfig,
+    settings: &EstimatorSettings,
+    encoder: Option<&EncoderChannel>,
+) -> [Option<Screen>; 4] {
+    let ch = &config.channels;
+    let base = Screen {
+        range: f64::MAX,
+        sigma: None,
+        extra: 0.0,
+        resolution: 0.0,
+        outlier_sigmas: settings.outlier_sigmas,
+        stuck_samples: settings.stuck_samples,
+        stuck_needs_motion: false,
+        edges: false,
+    };
+    // Edge samples are left to the range, the stuck test and the consistency gate: at a
+    // window's edge a spike and a change of acceleration look the same, and a precise gyro
+    // sees every such change.
+    let sensor = |m: &ratebench_core::config::SensorModel| {
+        let c = SensorChannel::from_model(m);
+        let per_sample = m.bias_model == ratebench_core::config::BiasModel::PerSample;
+        Screen {
+            range: m.range.unwrap_or(f64::MAX),
+            sigma: c.sigma,
+            extra: if per_sample { c.d_res } else { 0.0 },
+            ..base
+        }
+    };
+    let mut out = [None; 4];
+    out[Channel::Gyro.index()] = ch.gyro.as_ref().map(sensor);
+    out[Channel::Tangential.index()] = ch.tangential.as_ref().map(sensor);
+    out[Channel::Centripetal.index()] = ch.centripetal.as_ref().map(sensor);
+    out[Channel::Encoder.index()] = ch.encoder.as_ref().zip(encoder).map(|(m, e)| Screen {
+        range: m.range(),
+        sigma: e.random_sigma(),
+        resolution: m
+            .counts_per_turn
+            .map_or(0.0, |n| std::f64::consts::TAU / n as f64),
+        stuck_needs_motion: true,
+        ..base
+    });
+    out
 }
 
 impl FusionEstimator {
@@ -397,15 +480,22 @@ impl RateEstimator for FusionEstimator {
         let anchor = self
             .anchor
             .filter(|a| (t_start - a.t_end).abs() <= 1e-6 * width && mid > a.mid);
+        let t_ref = if rows.is_empty() {
+            mid
+        } else {
+            rows.iter().map(|r| r.t).sum::<f64>() / rows.len() as f64
+        };
         let span = WindowSpan {
             t_start,
             t_end,
             mid,
             width,
             anchor,
+            t_ref,
+            n_rows: rows.len(),
         };
         let mut ch = Channels::default();
-        let (gyro, gyro_slope) = self.gyro_rate(rows);
+        let (gyro, gyro_slope) = self.gyro_rate(rows, &span);
         ch.put(gyro);
         ch.put(self.encoder_rate(rows, &span));
         ch.put(self.tangential_rate(rows, &span));
@@ -421,6 +511,10 @@ impl RateEstimator for FusionEstimator {
             fused,
             channels: ch.out,
         }
+    }
+
+    fn rejections(&self) -> Rejections {
+        self.rejections
     }
 }
 
@@ -621,9 +715,13 @@ mod tests {
         // Gyro and tangential (both precise) 10 σ apart, the encoder too coarse to side: none.
         let ests = [est(1.0, 1e-4), est(1.0014, 1e-4), None, est(1.0, 1e-2)];
         assert_eq!(inconsistent(&ests, &no_bias, 25.0), None);
-        // The most precise (the gyro) against two coarser ones that agree with each other: kept.
+        // The most precise (the gyro) against two coarser ones that agree with each other: left
+        // out (issue 14: one bad sample can make any channel the most precise).
         let ests = [est(1.0, 1e-5), est(1.003, 1e-4), None, est(1.003, 1e-4)];
-        assert_eq!(inconsistent(&ests, &no_bias, 25.0), None);
+        assert_eq!(
+            inconsistent(&ests, &no_bias, 25.0).map(|g| g.0),
+            Some(Channel::Gyro)
+        );
         // A pair at odds: named (the caller leaves both out); a pair that agrees: none.
         let ests = [est(1.0, 1e-4), None, None, est(1.01, 1e-3)];
         assert_eq!(

@@ -4,7 +4,9 @@
 use ratebench_core::{Channel, SampleRow};
 
 use super::{Anchor, FusionEstimator};
+use crate::channels::EncoderChannel;
 use crate::channels::{BIAS_CENTRIPETAL, BIAS_GYRO, BIAS_TANGENTIAL, RateEst};
+use crate::screen::Screened;
 use crate::{ChannelResult, ChannelStatus};
 
 pub(super) fn result(channel: Channel, status: ChannelStatus) -> ChannelResult {
@@ -105,15 +107,41 @@ pub(super) struct WindowSpan {
     pub(super) width: f64,
     /// The previous window's fused rate, when that window ends where this one starts.
     pub(super) anchor: Option<Anchor>,
+    /// The mean time of the window's rows, s: a channel whose samples miss some rows gives
+    /// its rate at (or averaged over) the rows' times, so that every channel estimates the
+    /// same quantity.
+    pub(super) t_ref: f64,
+    /// The window's rows.
+    pub(super) n_rows: usize,
+}
+
+/// Why a channel is left out when an edge sample of its window looks like a spike.
+fn edge_spike(z: f64) -> ChannelStatus {
+    ChannelStatus::Rejected(format!(
+        "the window's first or last sample is {z:.1} standard deviations off the line through \
+         the next two, as a spike would be: at a window's edge a spike cannot be told from a \
+         change of acceleration"
+    ))
+}
+
+/// `o` left out for `status`, its estimate dropped.
+fn left_out(mut o: Outcome, status: ChannelStatus) -> Outcome {
+    o.result.status = status;
+    o.est = None;
+    o
 }
 
 impl FusionEstimator {
     /// The gyro's rate, and its slope (rad/s per device s) for the centripetal channel.
-    pub(super) fn gyro_rate(&mut self, rows: &[SampleRow]) -> (Option<Outcome>, Option<f64>) {
+    pub(super) fn gyro_rate(
+        &mut self,
+        rows: &[SampleRow],
+        span: &WindowSpan,
+    ) -> (Option<Outcome>, Option<f64>) {
         let Some((ch, k)) = self.gyro else {
             return (None, None);
         };
-        self.collect(rows, Channel::Gyro);
+        let suspect = self.collect(rows, Channel::Gyro, true);
         let need = self.min_n(if ch.sigma.is_none() { 2 } else { 1 });
         if self.buf_y.len() < need {
             return (
@@ -133,9 +161,16 @@ impl FusionEstimator {
         let gyro_slope = f.converged.then_some(tf.slope * k);
         let mut sens = [0.0; 3];
         sens[BIAS_GYRO] = k;
+        let (mut omega, mut v_noise) = (f.location * k, f.variance * k * k);
+        let dt = span.t_ref - tf.tbar;
+        if self.buf_y.len() != span.n_rows && dt != 0.0 && tf.mean_tau2 > 0.0 {
+            // The value at the rows' mean time, along the fitted slope (variance σ²/Σ(t−t̄)²).
+            omega += tf.slope * k * dt;
+            v_noise += f.variance / tf.mean_tau2 * dt * dt * k * k;
+        }
         let e = RateEst {
-            omega: f.location * k,
-            v_noise: f.variance * k * k,
+            omega,
+            v_noise,
             sens,
             n: self.buf_y.len(),
             iterations: f.iterations,
@@ -147,6 +182,10 @@ impl FusionEstimator {
             not_converged(&e)
         };
         let o = Outcome::of(Channel::Gyro, e, st, &self.bias_var);
+        let o = match suspect {
+            Some(z) => left_out(o, edge_spike(z)),
+            None => o,
+        };
         (Some(o), gyro_slope)
     }
 
@@ -164,7 +203,8 @@ impl FusionEstimator {
         span: &WindowSpan,
     ) -> Option<Outcome> {
         let enc = self.encoder.take()?;
-        self.collect(rows, Channel::Encoder);
+        self.collect(rows, Channel::Encoder, false);
+        let own = self.buf_y.len();
         let carry = self.encoder_carry.take();
         if let (Some(&t_last), Some(&y_last)) = (self.buf_t.last(), self.buf_y.last()) {
             self.encoder_carry = Some((span.t_end, t_last, y_last));
@@ -184,18 +224,50 @@ impl FusionEstimator {
         let o = if self.buf_y.len() >= need {
             let ml = self.settings.ml;
             enc.correct(&mut self.buf_y);
-            let e = enc.rate(&self.buf_t, &mut self.buf_y, self.flavour, &ml, self.osc);
+            let suspect = self.encoder_outliers(&enc);
+            let over: Option<Vec<f64>> =
+                (own != span.n_rows).then(|| rows.iter().map(|r| r.t).collect());
+            let e = enc.rate_over(
+                &self.buf_t,
+                &mut self.buf_y,
+                self.flavour,
+                &ml,
+                self.osc,
+                over.as_deref(),
+            );
             let st = if e.converged {
                 ChannelStatus::Used
             } else {
                 not_converged(&e)
             };
-            Outcome::of(Channel::Encoder, e, st, &self.bias_var)
+            let o = Outcome::of(Channel::Encoder, e, st, &self.bias_var);
+            match suspect {
+                Some(z) => left_out(o, edge_spike(z)),
+                None => o,
+            }
         } else {
             Outcome::missing(Channel::Encoder, self.buf_y.len())
         };
         self.encoder = Some(enc);
         Some(o)
+    }
+
+    /// Refuses stuck runs and spikes among the corrected encoder angles in `buf_t`, `buf_y`,
+    /// the random error widened by the time stamps' jitter at the window's rate.
+    fn encoder_outliers(&mut self, enc: &EncoderChannel) -> Option<f64> {
+        let mut screen = self.screens[Channel::Encoder.index()]?;
+        let n = self.buf_y.len();
+        if n >= 2 {
+            let span = self.buf_t[n - 1] - self.buf_t[0];
+            let w = (self.buf_y[n - 1] - self.buf_y[0]) / span;
+            if let (Some(s), true) = (screen.sigma, w.is_finite()) {
+                screen.sigma = Some(s.hypot(w * enc.time_jitter_s()));
+            }
+        }
+        let mut out = Screened::default();
+        screen.outliers(&mut self.buf_t, &mut self.buf_y, &mut out);
+        self.count(Channel::Encoder, &out);
+        out.edge_suspect
     }
 
     /// The tangential channel's rate: the previous fused rate plus the change since.
@@ -213,7 +285,7 @@ impl FusionEstimator {
         span: &WindowSpan,
     ) -> Option<Outcome> {
         let (ch, k) = self.tangential?;
-        self.collect(rows, Channel::Tangential);
+        let suspect = self.collect(rows, Channel::Tangential, true);
         self.span_t.clear();
         self.span_y.clear();
         let (mut sw, mut sw2, mut swy, mut s_cross) = (0.0, 0.0, 0.0, 0.0);
@@ -279,7 +351,9 @@ impl FusionEstimator {
             iterations: 0,
             converged: v1.is_finite(),
         };
-        let st = if e.converged {
+        let st = if let Some(z) = suspect {
+            edge_spike(z)
+        } else if e.converged {
             self.prev_delta = Some((cd, sw));
             ChannelStatus::Used
         } else {
@@ -298,22 +372,29 @@ impl FusionEstimator {
         ests: &[Option<RateEst>; 4],
     ) -> Option<Outcome> {
         let (ch, k) = self.centripetal?;
-        self.collect(rows, Channel::Centripetal);
+        let suspect = self.collect(rows, Channel::Centripetal, true);
         let need = self.min_n(if ch.sigma.is_none() { 2 } else { 1 });
         if self.buf_y.len() < need {
             return Some(Outcome::missing(Channel::Centripetal, self.buf_y.len()));
         }
         let bias_var = self.bias_var;
         let ml = self.settings.ml;
-        let tf = ch.fit(
+        let mut tf = ch.fit(
             &self.buf_t,
             &self.buf_y,
             self.flavour,
             &ml,
             &mut self.scratch,
         );
-        let f = tf.fit;
         let n = self.buf_y.len();
+        let dt = span.t_ref - tf.tbar;
+        if n != span.n_rows && dt != 0.0 && tf.mean_tau2 > 0.0 {
+            // ω² at the rows' mean time, along the fitted slope.
+            tf.fit.location += tf.slope * dt;
+            tf.fit.variance += tf.fit.variance / tf.mean_tau2 * dt * dt;
+            tf.mean_tau2 += dt * dt;
+        }
+        let f = tf.fit;
         // The mean of ω² over the window exceeds the centre value by the rate's variance
         // within the window, ε²·mean(τ²) under a constant acceleration ε. ε comes from the
         // gyro's slope where there is one, else from the slope of ω² itself, 2·ω·ε (which
@@ -359,7 +440,12 @@ impl FusionEstimator {
                 ..result(Channel::Centripetal, ChannelStatus::Rejected(why))
             })
         };
-        let o = if !f.converged {
+        let o = if let Some(z) = suspect {
+            reject(match edge_spike(z) {
+                ChannelStatus::Rejected(why) => why,
+                _ => String::new(),
+            })
+        } else if !f.converged {
             reject(format!(
                 "the ML fit did not converge ({} iterations)",
                 f.iterations
@@ -376,7 +462,10 @@ impl FusionEstimator {
             ))
         } else if let Some(sign) = sign {
             let w = x.sqrt();
-            let dw = sign * k / (2.0 * w);
+            // The delta method's |dω/dx| = k/(2ω), at most what the accelerometer's full
+            // scale allows: a rate beyond it cannot be measured, so no smaller uncertainty.
+            let w_u = self.centripetal_full_scale.map_or(w, |fs| w.min(fs));
+            let dw = sign * k / (2.0 * w_u);
             let mut sens = [0.0; 3];
             sens[BIAS_CENTRIPETAL] = dw;
             let e = RateEst {
