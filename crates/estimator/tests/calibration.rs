@@ -306,6 +306,26 @@ fn bad_files_and_inputs_are_errors() {
         e.contains("still.csv") && e.contains("accel_tangential"),
         "{e}"
     );
+    // A "still" recording that turns: refused, with the figure and what was expected.
+    let moving = record(&profile(), &truth, &mut rng);
+    let e = calibrate(
+        &config(),
+        &moving,
+        &turns_ok(&truth, &mut rng),
+        &settings,
+        files,
+    )
+    .unwrap_err()
+    .to_string();
+    for want in [
+        "still.csv",
+        "moves",
+        "`encoder`",
+        "χ²/dof = ",
+        "about 1 (at most 4.00)",
+    ] {
+        assert!(e.contains(want), "`{want}` missing from {e}");
+    }
     // Turns that are all shorter than a revolution.
     let short: Vec<(f64, f64)> = [0.5, 1.0].into_iter().map(|w| (w, 3.0)).collect();
     let turns = record(&short, &truth, &mut rng);
@@ -353,4 +373,9 @@ fn calibrated_config_gives_honest_kalman_uncertainty() {
     // 80 runs: the RMS has a standard deviation of about 0.08.
     assert!((0.75..=1.25).contains(&rc), "calibrated: RMS z = {rc}");
     assert!(rr > 5.0, "uncalibrated: RMS z = {rr}");
+}
+
+/// A turns recording of the test profile.
+fn turns_ok(truth: &Truth, rng: &mut ChaCha8Rng) -> Vec<SampleRow> {
+    record(&profile(), truth, rng)
 }

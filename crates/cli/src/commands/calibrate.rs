@@ -237,6 +237,46 @@ mod tests {
         assert!(cal.channels.tangential.is_none());
     }
 
+    /// A "still" file with motion in it: an error (the binary exits 1) with the figure and
+    /// what was expected, and no calibration written.
+    #[test]
+    fn a_still_file_that_moves_is_refused_with_the_figure() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = dir.path().join("bench.toml");
+        std::fs::write(
+            &config,
+            "[bench]\nradius_m = 0.1\nsample_rate_hz = 100\nwindow_s = 0.5\n\
+             [channels.gyro]\nbias_range = 0.01\nsigma = 5.8e-5\n\
+             [channels.encoder]\nsigma = 1.2e-6\n",
+        )
+        .unwrap();
+        let mut rng = Lcg(4);
+        let tau = std::f64::consts::TAU;
+        let turning = record(&[(0.2, 3.0)], &mut rng, 0.0);
+        let still = dir.path().join("still.csv");
+        write(&still, &turning);
+        let turns = dir.path().join("turns.csv");
+        write(&turns, &record(&[(1.0, 2.5 * tau + 2.0)], &mut rng, 0.0));
+        let output = dir.path().join("cal.toml");
+        let e = run(Args {
+            config,
+            still,
+            turns,
+            output: output.clone(),
+            tolerance: 1e-10,
+            max_iterations: 50,
+            min_rate: 1e-3,
+            block: None,
+            rate_tolerance: 1e-3,
+        })
+        .unwrap_err();
+        let e = format!("{e:#}");
+        for want in ["still.csv", "moves", "χ²/dof = ", "was expected"] {
+            assert!(e.contains(want), "`{want}` missing from {e}");
+        }
+        assert!(!output.exists());
+    }
+
     #[test]
     fn a_bad_samples_file_is_an_error_naming_it() {
         let dir = tempfile::tempdir().unwrap();

@@ -6,7 +6,10 @@
 //! - the **still** recording: a samples CSV with the platform held still. Each configured sensor
 //!   channel's mean is its static bias (`ξ_k0`: the gyro's mean output, `a_τ0`, `a_c0`), with
 //!   the standard error `s/√n` (white noise assumed; the gyro's includes the Earth-rate component
-//!   along the axis, which is a bias for this bench in this place);
+//!   along the axis, which is a bias for this bench in this place). A still recording that
+//!   moves is refused: the encoder's angles (corrected, unwrapped) and every sensor with a
+//!   fixed sigma must spread about their mean by `χ²/dof = s²/σ²` of at most 4 (and within
+//!   5 standard deviations of the ratio of 1), the error giving the figure;
 //! - the **turns** recording (`--turns`): a samples CSV of one run holding a sequence of
 //!   constant rates, with the encoder. The turns are found from the encoder alone, by this rule:
 //!   1. the encoder angle is corrected (systematic table removed) and unwrapped; time is
@@ -21,7 +24,9 @@
 //!      angle is nearest to `α_a ± 2π·k`, `k` the largest whole number of revolutions that fits:
 //!      over whole revolutions the encoder's systematic error is the same at both ends and cancels
 //!      (whatever is left of the table's own error). A segment of less than one revolution is
-//!      skipped (and counted in [`Calibration::skipped_segments`]);
+//!      skipped (and counted in [`Calibration::skipped_segments`]); a turn whose end sample is
+//!      further from `α_a ± 2π·k` than half the largest step between readings plus 5 σ of two
+//!      readings is not whole and is an error;
 //!   5. the turn's angle is `α_i = α_b − α_a` (measured, not `2πk`), its duration `T_i`, its rate
 //!      `ω_i = α_i/T_i` with variance `2·R_enc/T_i²`.
 //!
@@ -60,7 +65,7 @@ mod problem;
 mod turns;
 
 use problem::{
-    Layout, Refined, check_settings, observations, refine, sensors_of, start_values,
+    Layout, Refined, check_settings, check_still, observations, refine, sensors_of, start_values,
     still_statistics,
 };
 use turns::{detect_turns, encoder_variance};
@@ -260,6 +265,7 @@ pub fn calibrate(
     let still_stats = still_statistics(still, &sensors, still_file)?;
     // Step 2: the turns.
     let enc_var = encoder_variance(config)?;
+    check_still(config, still, Some(enc_var), still_file)?;
     let (turns, skipped) = detect_turns(config, turns_rows, settings, enc_var, turns_file)?;
     if turns.is_empty() {
         return Err(input(format!(

@@ -134,6 +134,76 @@ pub(super) fn still_statistics(
     Ok(still_stats)
 }
 
+/// The largest `χ²/dof` of a still channel's spread about its mean, against its noise model,
+/// that is taken for noise: the model's σ may be off by some tens of per cent (the encoder's
+/// random error varies over the turn), but a platform that moves spreads the angle by many
+/// orders more.
+pub(super) const STILL_CHI2_LIMIT: f64 = 4.0;
+
+/// Refuses a still recording that moves: for the encoder (corrected and unwrapped) and every
+/// sensor with a fixed sigma, the spread about the mean as `χ²/dof = Σ(y − ȳ)²/σ²/(n − 1)`
+/// must be within [`STILL_CHI2_LIMIT`] and within 5 standard deviations of the ratio's
+/// (`√(2/(n − 1))`) of 1.
+pub(super) fn check_still(
+    config: &BenchConfig,
+    still: &[SampleRow],
+    enc_var: Option<f64>,
+    still_file: &str,
+) -> Result<(), EstimatorError> {
+    let mut checks: Vec<(Channel, Vec<f64>, f64)> = Vec::new();
+    if let Some(var) = enc_var {
+        let table = config.encoder_systematic.as_ref();
+        let mut angles: Vec<f64> = Vec::new();
+        for raw in still.iter().filter_map(|r| r.encoder) {
+            let a = match table {
+                Some(t) => raw - t.error_at(raw - t.error_at(raw)),
+                None => raw,
+            };
+            let u = match angles.last() {
+                Some(&p) => {
+                    p + (a - p) - std::f64::consts::TAU * ((a - p) / std::f64::consts::TAU).round()
+                }
+                None => a,
+            };
+            angles.push(u);
+        }
+        checks.push((Channel::Encoder, angles, var));
+    }
+    for ch in [Channel::Gyro, Channel::Tangential, Channel::Centripetal] {
+        if let Some(ratebench_core::config::Sigma::Fixed(s)) =
+            config.channels.sensor(ch).and_then(|m| m.sigma)
+        {
+            let v: Vec<f64> = still.iter().filter_map(|r| r.get(ch)).collect();
+            checks.push((ch, v, s * s));
+        }
+    }
+    for (ch, v, var) in checks {
+        if v.len() < 3 {
+            continue;
+        }
+        let (_, s2) = mean_var(&v);
+        let dof = (v.len() - 1) as f64;
+        let ratio = s2 / var;
+        let limit = STILL_CHI2_LIMIT.max(1.0 + 5.0 * (2.0 / dof).sqrt());
+        if ratio.is_nan() || ratio > limit {
+            let ratio = if ratio < 1e4 {
+                format!("{ratio:.4}")
+            } else {
+                format!("{ratio:.4e}")
+            };
+            return Err(input(format!(
+                "{still_file}: the platform moves in the still recording: `{}` spreads about \
+                 its mean by χ²/dof = {ratio:.4} against its noise model (σ = {:.3e}, {} \
+                 samples), where about 1 (at most {limit:.2}) was expected",
+                ch.sample_column(),
+                var.sqrt(),
+                v.len()
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// The tangential integrals between the middles of consecutive turns, of sensor slot `k`.
 pub(super) fn tangential_integrals(
     config: &BenchConfig,

@@ -137,6 +137,23 @@ pub(super) fn detect_turns(
                     .total_cmp(&(enc[y].2 - target).abs())
             })
             .unwrap_or(end);
+        // Whole: the end sample within half the largest step between readings (plus the
+        // noise of two readings) of α_a ± 2πk, else the systematic error does not cancel.
+        let step = (a..end)
+            .map(|i| (enc[i + 1].2 - enc[i].2).abs())
+            .fold(0.0, f64::max);
+        let off = enc[b].2 - target;
+        let allowed = 0.5 * step + 5.0 * (2.0 * enc_var).sqrt();
+        if off.abs() > allowed {
+            return Err(input(format!(
+                "{file}: the turn from t = {} s to {} s is not whole: its angle is {:.9} rad, \
+                 {off:.3e} rad from {k} revolutions, where at most {allowed:.3e} rad (half the \
+                 largest step between readings and 5 σ of two readings) was expected",
+                rows[enc[a].0].t,
+                rows[enc[b].0].t,
+                enc[b].2 - enc[a].2,
+            )));
+        }
         let duration = (enc[b].1 - enc[a].1) / osc;
         turns.push(DetectedTurn {
             row_a: enc[a].0,
