@@ -62,6 +62,29 @@ pub enum Flavour {
     Paper,
 }
 
+/// Fewest degrees of freedom of an estimated sigma: with `ν` of them the standardised error
+/// follows Student's t with `ν` degrees of freedom, whose variance `ν/(ν − 2)` is finite
+/// only from 3 on.
+pub const ESTIMATE_MIN_DOF: usize = 3;
+
+/// The factor a variance computed with an estimated sigma (`ν` degrees of freedom) is widened
+/// by: the variance of Student's t, `ν/(ν − 2)` (infinite below [`ESTIMATE_MIN_DOF`]).
+pub fn student_t_factor(dof: usize) -> f64 {
+    if dof < ESTIMATE_MIN_DOF {
+        f64::INFINITY
+    } else {
+        dof as f64 / (dof as f64 - 2.0)
+    }
+}
+
+/// Fewest samples a sensor channel with an estimated sigma needs in a window: its fit takes
+/// the centre value and the slope, so `ESTIMATE_MIN_DOF + 2`.
+pub const SENSOR_ESTIMATE_MIN_SAMPLES: usize = ESTIMATE_MIN_DOF + 2;
+
+/// Fewest samples the tangential channel with an estimated sigma needs over its span: its
+/// sigma comes from the residuals about a quadratic, `ESTIMATE_MIN_DOF + 3`.
+pub const TANGENTIAL_ESTIMATE_MIN_SAMPLES: usize = ESTIMATE_MIN_DOF + 3;
+
 /// Index of each per-run bias source in a sensitivity vector.
 pub const BIAS_GYRO: usize = 0;
 /// The tangential accelerometer's bias.
@@ -182,8 +205,9 @@ impl SensorChannel {
             }
         };
         if est && n > 2.0 {
-            // One more degree of freedom went into the slope.
-            fit.variance *= (n - 1.0) / (n - 2.0);
+            // One more degree of freedom went into the slope; and the standardised error of a
+            // mean with an estimated sigma is Student's t with n − 2 degrees of freedom.
+            fit.variance *= (n - 1.0) / (n - 2.0) * student_t_factor(y.len() - 2);
         }
         fit.location -= self.bias;
         TrendFit {
@@ -223,7 +247,7 @@ impl SensorChannel {
                         r * r
                     })
                     .sum();
-                rss / (n as f64 - 3.0)
+                rss / (n as f64 - 3.0) * student_t_factor(n - 3)
             }
         }
     }
@@ -288,9 +312,20 @@ impl EncoderChannel {
         })
     }
 
-    /// Fewest samples a rate needs: two for a straight line (one more with sigma estimated).
+    /// Fewest samples a rate needs: two for a straight line ([`ESTIMATE_MIN_DOF`] more with
+    /// sigma estimated).
     pub fn min_samples(&self) -> usize {
-        2 + usize::from(self.estimate_sigma)
+        2 + self.extra()
+    }
+
+    /// The samples a fit needs beyond its coefficients: the estimated sigma's degrees of
+    /// freedom.
+    fn extra(&self) -> usize {
+        if self.estimate_sigma {
+            ESTIMATE_MIN_DOF
+        } else {
+            0
+        }
     }
 
     /// The degree of the polynomial fitted to `n` samples: the cubic from [`CUBIC_MIN_SAMPLES`]
@@ -304,7 +339,7 @@ impl EncoderChannel {
     /// the noise on so short a span. On three samples the quadratic's mean derivative is the
     /// line's slope (same variance), on two the line is the end-to-end difference.
     pub fn degree(&self, n: usize) -> Option<usize> {
-        let extra = usize::from(self.estimate_sigma);
+        let extra = self.extra();
         if n >= CUBIC_MIN_SAMPLES + extra {
             Some(3)
         } else if n >= 3 + extra {
@@ -426,7 +461,7 @@ impl EncoderChannel {
             Some(ts) => f.mean_derivative_over(ts),
             None => f.mean_derivative(),
         };
-        let widen = if self.estimate_sigma {
+        let mut widen = if self.estimate_sigma {
             1.0
         } else {
             misfit_factor(&f, law, t, alpha)
@@ -439,6 +474,9 @@ impl EncoderChannel {
             iterations: f.iterations,
             converged: f.converged && var.is_finite(),
         };
+        if self.estimate_sigma {
+            widen *= student_t_factor(n.saturating_sub(degree + 1));
+        }
         RateEst {
             omega: f.slope * osc,
             v_noise: f.slope_variance * widen * osc * osc,

@@ -4,8 +4,10 @@
 use ratebench_core::{Channel, SampleRow};
 
 use super::{Anchor, FusionEstimator};
-use crate::channels::EncoderChannel;
 use crate::channels::{BIAS_CENTRIPETAL, BIAS_GYRO, BIAS_TANGENTIAL, RateEst};
+use crate::channels::{
+    ESTIMATE_MIN_DOF, EncoderChannel, SENSOR_ESTIMATE_MIN_SAMPLES, TANGENTIAL_ESTIMATE_MIN_SAMPLES,
+};
 use crate::screen::Screened;
 use crate::{ChannelResult, ChannelStatus};
 
@@ -124,6 +126,24 @@ fn edge_spike(z: f64) -> ChannelStatus {
     ))
 }
 
+/// A channel with `n` samples where it needs `need`: missing, or, when it has samples and its
+/// sigma is `estimated` from them, rejected with a note (Student's t needs
+/// [`ESTIMATE_MIN_DOF`] degrees of freedom for a finite variance).
+fn too_few(channel: Channel, n: usize, need: usize, estimated: bool) -> Outcome {
+    if n == 0 || !estimated {
+        return Outcome::missing(channel, n);
+    }
+    let mut r = result(
+        channel,
+        ChannelStatus::Rejected(format!(
+            "{n} samples: too few to estimate sigma from (at least {need}, for \
+             {ESTIMATE_MIN_DOF} degrees of freedom: the Student-t widening of u is finite from 3)"
+        )),
+    );
+    r.n = n;
+    Outcome::rejected(r)
+}
+
 /// `o` left out for `status`, its estimate dropped.
 fn left_out(mut o: Outcome, status: ChannelStatus) -> Outcome {
     o.result.status = status;
@@ -142,10 +162,19 @@ impl FusionEstimator {
             return (None, None);
         };
         let suspect = self.collect(rows, Channel::Gyro, true);
-        let need = self.min_n(if ch.sigma.is_none() { 2 } else { 1 });
+        let need = self.min_n(if ch.sigma.is_none() {
+            SENSOR_ESTIMATE_MIN_SAMPLES
+        } else {
+            1
+        });
         if self.buf_y.len() < need {
             return (
-                Some(Outcome::missing(Channel::Gyro, self.buf_y.len())),
+                Some(too_few(
+                    Channel::Gyro,
+                    self.buf_y.len(),
+                    need,
+                    ch.sigma.is_none(),
+                )),
                 None,
             );
         }
@@ -246,7 +275,8 @@ impl FusionEstimator {
                 None => o,
             }
         } else {
-            Outcome::missing(Channel::Encoder, self.buf_y.len())
+            let estimated = enc.random_sigma().is_none();
+            too_few(Channel::Encoder, self.buf_y.len(), need, estimated)
         };
         self.encoder = Some(enc);
         Some(o)
@@ -315,11 +345,16 @@ impl FusionEstimator {
         let prev_delta = self.prev_delta.take();
         let prev_weight = std::mem::take(&mut self.prev_tangential_weight);
         let span_n = self.span_y.len();
-        let need = self.min_n(if ch.sigma.is_none() { 4 } else { 1 });
+        let need = self.min_n(if ch.sigma.is_none() {
+            TANGENTIAL_ESTIMATE_MIN_SAMPLES
+        } else {
+            1
+        });
         let v1 = ch.sample_variance(&self.span_t, &self.span_y, self.flavour);
         let a = match span.anchor {
             _ if span_n < need || sw <= 0.0 => {
-                return Some(Outcome::missing(Channel::Tangential, span_n));
+                let estimated = ch.sigma.is_none() && sw > 0.0;
+                return Some(too_few(Channel::Tangential, span_n, need, estimated));
             }
             None => {
                 let mut r = result(
@@ -373,9 +408,18 @@ impl FusionEstimator {
     ) -> Option<Outcome> {
         let (ch, k) = self.centripetal?;
         let suspect = self.collect(rows, Channel::Centripetal, true);
-        let need = self.min_n(if ch.sigma.is_none() { 2 } else { 1 });
+        let need = self.min_n(if ch.sigma.is_none() {
+            SENSOR_ESTIMATE_MIN_SAMPLES
+        } else {
+            1
+        });
         if self.buf_y.len() < need {
-            return Some(Outcome::missing(Channel::Centripetal, self.buf_y.len()));
+            return Some(too_few(
+                Channel::Centripetal,
+                self.buf_y.len(),
+                need,
+                ch.sigma.is_none(),
+            ));
         }
         let bias_var = self.bias_var;
         let ml = self.settings.ml;
