@@ -48,7 +48,9 @@ use std::f64::consts::{PI, TAU};
 use ratebench_core::config::{BiasModel, EncoderModel, SensorModel, Sigma, SystematicTable};
 
 use crate::laws::ErrorLaw;
-use crate::ml::{LineFit, LocationFit, MlSettings, fit_location, fit_poly, ls_trend};
+use crate::ml::{
+    CubicPrior, LineFit, LocationFit, MlSettings, fit_location, fit_poly_with_prior, ls_trend,
+};
 
 /// Which flavour of per-channel estimate a method uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -266,6 +268,16 @@ pub struct TrendFit {
     pub tbar: f64,
 }
 
+/// What the window adds to the encoder's own samples in [`EncoderChannel::rate_over`].
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RateContext<'a> {
+    /// The times to average the derivative over (the window's rows, when some lack an
+    /// encoder reading; `None`: the readings' own).
+    pub over: Option<&'a [f64]>,
+    /// The joint model's prior on the cubic's third derivative (the tangential channel's).
+    pub prior: Option<CubicPrior>,
+}
+
 /// Fewest encoder samples (sigma known) for which the rate comes from a cubic, see
 /// [`EncoderChannel::degree`].
 pub const CUBIC_MIN_SAMPLES: usize = 8;
@@ -409,11 +421,11 @@ impl EncoderChannel {
         ml: &MlSettings,
         osc: f64,
     ) -> RateEst {
-        self.rate_over(t, alpha, flavour, ml, osc, None)
+        self.rate_over(t, alpha, flavour, ml, osc, RateContext::default())
     }
 
-    /// [`rate`](Self::rate), with the derivative averaged over the times `over` (the window's
-    /// sample ticks, when some lack an encoder reading) in place of the readings' own.
+    /// [`rate`](Self::rate), with the window's [`RateContext`]: the derivative averaged over
+    /// its rows' times, and the tangential channel's prior on the cubic term.
     pub fn rate_over(
         &self,
         t: &[f64],
@@ -421,8 +433,9 @@ impl EncoderChannel {
         flavour: Flavour,
         ml: &MlSettings,
         osc: f64,
-        over: Option<&[f64]>,
+        context: RateContext<'_>,
     ) -> RateEst {
+        let RateContext { over, prior } = context;
         // The rate the jitter is scaled by: the end-to-end slope (its own error, of order the
         // jitter over the window, changes the widening by that fraction only).
         let n = t.len().min(alpha.len());
@@ -456,7 +469,7 @@ impl EncoderChannel {
                 converged: false,
             };
         };
-        let f = fit_poly(law, t, alpha, degree, self.estimate_sigma, ml);
+        let f = fit_poly_with_prior(law, t, alpha, degree, self.estimate_sigma, ml, prior);
         let (rate, var) = match over {
             Some(ts) => f.mean_derivative_over(ts),
             None => f.mean_derivative(),

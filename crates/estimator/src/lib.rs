@@ -4,6 +4,27 @@
 //! time comes in with the samples. The method follows `shared/design/method.md` (the 2019 paper's
 //! maximum-likelihood fusion, corrected where the paper is wrong), beside the baselines the paper
 //! compares against and a Kalman filter.
+//!
+//! # The window model of the fusion methods
+//! Every channel estimates the same quantity, the mean rate over the window's rows (a channel
+//! missing some rows gives its value at their mean time), from samples screened first
+//! ([`screen`]: out of range, stuck runs, spikes; every refusal counted in [`Rejections`]).
+//! - Gyro and centripetal: a location fit of the detrended samples.
+//! - Tangential: the previous fused rate plus the integral of `ε` since (module
+//!   [`channels`]).
+//! - Encoder, the joint model: the angles are fitted by a polynomial in time (a cubic when
+//!   the window has 8 samples or more) by ML with the encoder's error law, and the cubic's
+//!   third derivative, the rate's curvature, has a Gaussian prior from the tangential
+//!   accelerometer of the same window: the least-squares slope of its `ε`, `α''' = k·â'/M_osc`,
+//!   with that slope's variance `σ_a²/Σ(t − t̄)²` (a per-run accelerometer bias does not enter
+//!   a slope). In a steady window the prior holds the cubic term near zero, and the rate costs
+//!   what a straight line's does (the constant-rate bound, 1.02× in `tests/joint.rs`, against
+//!   1.83× with a free cubic); where the acceleration changes, the tangential slope follows
+//!   it. When the residuals still do not fit (a step in acceleration inside the window), the
+//!   rate's variance is widened by their `χ²/dof` (above `1 + 3·√(2/dof)`).
+//! - The consistency gate ([`methods`]) may leave out any one channel that the others agree
+//!   against, the most precise included; the fusion is inverse-variance with the per-run
+//!   biases' sensitivities tracked.
 
 pub mod allan;
 pub mod calibration;

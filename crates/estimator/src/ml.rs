@@ -597,6 +597,16 @@ fn chol_inverse(a: &[[f64; 4]; 4], p: usize) -> Option<[[f64; 4]; 4]> {
     Some(inv)
 }
 
+/// A Gaussian prior on a cubic's third derivative `d³y/dt³` (the joint window model: the
+/// tangential accelerometer's slope of `ε` constrains the encoder's cubic term).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CubicPrior {
+    /// Prior mean of `d³y/dt³`.
+    pub third_derivative: f64,
+    /// Its variance.
+    pub variance: f64,
+}
+
 /// The samples of a polynomial fit in scaled time `τs = (t − t̄)/h`, `p` coefficients.
 struct PolyDesign<'a> {
     t: &'a [f64],
@@ -605,6 +615,8 @@ struct PolyDesign<'a> {
     p: usize,
     tbar: f64,
     h: f64,
+    /// The prior on the cubic coefficient `β_3`: `(mean, 1/variance)`.
+    prior: Option<(f64, f64)>,
 }
 
 impl PolyDesign<'_> {
@@ -642,6 +654,12 @@ impl PolyDesign<'_> {
                 info[a][b] = info[b][a];
             }
         }
+        if let Some((mean, precision)) = self.prior {
+            let r = beta[3] - mean;
+            l -= 0.5 * r * r * precision;
+            g[3] -= r * precision;
+            info[3][3] += precision;
+        }
         (l, g, info)
     }
 }
@@ -658,6 +676,21 @@ pub fn fit_poly(
     degree: usize,
     estimate_sigma: bool,
     settings: &MlSettings,
+) -> PolyFit {
+    fit_poly_with_prior(law, t, y, degree, estimate_sigma, settings, None)
+}
+
+/// [`fit_poly`] with a Gaussian prior on the cubic's third derivative (used with degree 3 and
+/// a known sigma only; otherwise ignored): its log-density is added to the likelihood, so the
+/// cubic term costs the rate no more variance than the prior leaves it.
+pub fn fit_poly_with_prior(
+    law: &ErrorLaw,
+    t: &[f64],
+    y: &[f64],
+    degree: usize,
+    estimate_sigma: bool,
+    settings: &MlSettings,
+    prior: Option<CubicPrior>,
 ) -> PolyFit {
     let n = t.len().min(y.len());
     let p = degree.clamp(1, 3) + 1;
@@ -683,6 +716,12 @@ pub fn fit_poly(
     }
     fit.tbar = tbar;
     fit.h = h;
+    // The cubic coefficient in scaled time is the third derivative times h³/6.
+    let c3 = h * h * h / 6.0;
+    let prior = prior
+        .filter(|q| p == 4 && !estimate_sigma && q.variance > 0.0)
+        .map(|q| (q.third_derivative * c3, 1.0 / (q.variance * c3 * c3)))
+        .filter(|(m, w)| m.is_finite() && w.is_finite());
     let d = PolyDesign {
         t,
         y,
@@ -690,6 +729,7 @@ pub fn fit_poly(
         p,
         tbar,
         h,
+        prior,
     };
     fit.mean_tau2 = (0..n).map(|i| d.row(i)[2]).sum::<f64>() / nf;
     // X'X and the least-squares start.
@@ -702,6 +742,13 @@ pub fn fit_poly(
                 xtx[a][b] += x[a] * x[b];
             }
         }
+    }
+    if let Some((mean, precision)) = prior {
+        // The prior as one more observation of the cubic coefficient, in the units of X'X
+        // (the law's variance).
+        let w = precision * law.variance();
+        xtx[3][3] += w;
+        xty[3] += w * mean;
     }
     let Some(mut beta) = chol_solve(&xtx, p, &xty) else {
         return fit;

@@ -6,8 +6,10 @@ use ratebench_core::{Channel, SampleRow};
 use super::{Anchor, FusionEstimator};
 use crate::channels::{BIAS_CENTRIPETAL, BIAS_GYRO, BIAS_TANGENTIAL, RateEst};
 use crate::channels::{
-    ESTIMATE_MIN_DOF, EncoderChannel, SENSOR_ESTIMATE_MIN_SAMPLES, TANGENTIAL_ESTIMATE_MIN_SAMPLES,
+    ESTIMATE_MIN_DOF, EncoderChannel, RateContext, SENSOR_ESTIMATE_MIN_SAMPLES,
+    TANGENTIAL_ESTIMATE_MIN_SAMPLES,
 };
+use crate::ml::{CubicPrior, ls_trend};
 use crate::screen::Screened;
 use crate::{ChannelResult, ChannelStatus};
 
@@ -256,13 +258,17 @@ impl FusionEstimator {
             let suspect = self.encoder_outliers(&enc);
             let over: Option<Vec<f64>> =
                 (own != span.n_rows).then(|| rows.iter().map(|r| r.t).collect());
+            let prior = self.jerk_prior(rows);
             let e = enc.rate_over(
                 &self.buf_t,
                 &mut self.buf_y,
                 self.flavour,
                 &ml,
                 self.osc,
-                over.as_deref(),
+                RateContext {
+                    over: over.as_deref(),
+                    prior,
+                },
             );
             let st = if e.converged {
                 ChannelStatus::Used
@@ -280,6 +286,41 @@ impl FusionEstimator {
         };
         self.encoder = Some(enc);
         Some(o)
+    }
+
+    /// The joint window model's prior on the encoder cubic's third derivative (device time):
+    /// the tangential accelerometer's least-squares slope of `ε` over the window's rows,
+    /// `α''' = k·â'/M_osc` with the variance of that slope, `σ²/Σ(t − t̄)²` (its per-run bias
+    /// does not enter a slope). `None` without a tangential channel with a fixed sigma, or
+    /// with fewer than 4 of its samples.
+    fn jerk_prior(&mut self, rows: &[SampleRow]) -> Option<CubicPrior> {
+        let (ch, k) = self.tangential?;
+        let sigma = ch.sigma?;
+        let range = self.screens[Channel::Tangential.index()].map_or(f64::MAX, |s| s.range);
+        self.span_t.clear();
+        self.span_y.clear();
+        for r in rows {
+            if let Some(a) = r
+                .accel_tangential
+                .filter(|a| a.is_finite() && a.abs() <= range)
+            {
+                self.span_t.push(r.t);
+                self.span_y.push(a);
+            }
+        }
+        if self.span_y.len() < 4 {
+            return None;
+        }
+        let (_, m2, slope, _) = ls_trend(&self.span_t, &self.span_y, false);
+        let s2 = m2 * self.span_y.len() as f64;
+        if s2.is_nan() || s2 <= 0.0 {
+            return None;
+        }
+        let g = k / self.osc;
+        Some(CubicPrior {
+            third_derivative: g * slope,
+            variance: g * g * sigma * sigma / s2,
+        })
     }
 
     /// Refuses stuck runs and spikes among the corrected encoder angles in `buf_t`, `buf_y`,
