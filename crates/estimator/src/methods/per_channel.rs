@@ -119,6 +119,27 @@ pub(super) struct WindowSpan {
     pub(super) n_rows: usize,
 }
 
+/// The sign of the inverse-variance fusion of `ests`, else of the previous fused rate.
+fn sign_of(
+    ests: &[Option<RateEst>; 4],
+    bias_var: &[f64; 3],
+    anchor: Option<Anchor>,
+) -> Option<f64> {
+    let (mut sp, mut spw) = (0.0, 0.0);
+    for e in ests.iter().flatten() {
+        let p = 1.0 / e.total_variance(bias_var);
+        if p.is_finite() {
+            sp += p;
+            spw += p * e.omega;
+        }
+    }
+    if sp > 0.0 {
+        Some(if spw < 0.0 { -1.0 } else { 1.0 })
+    } else {
+        anchor.map(|a| if a.omega < 0.0 { -1.0 } else { 1.0 })
+    }
+}
+
 /// Why a channel is left out when an edge sample of its window looks like a spike.
 fn edge_spike(z: f64) -> ChannelStatus {
     ChannelStatus::Rejected(format!(
@@ -501,21 +522,7 @@ impl FusionEstimator {
         // it and √(mean ω²) is not |mean ω|.
         let crosses = x <= eps2 * half * half;
         let sd = (f.variance + bias_var[BIAS_CENTRIPETAL]).sqrt() * k;
-        let sign = {
-            let (mut sp, mut spw) = (0.0, 0.0);
-            for e in ests.iter().flatten() {
-                let p = 1.0 / e.total_variance(&bias_var);
-                if p.is_finite() {
-                    sp += p;
-                    spw += p * e.omega;
-                }
-            }
-            if sp > 0.0 {
-                Some(if spw < 0.0 { -1.0 } else { 1.0 })
-            } else {
-                span.anchor.map(|a| if a.omega < 0.0 { -1.0 } else { 1.0 })
-            }
-        };
+        let sign = sign_of(ests, &bias_var, span.anchor);
         let snr = self.settings.centripetal_min_snr;
         let reject = |why: String| {
             Outcome::rejected(ChannelResult {
