@@ -48,7 +48,9 @@ use std::f64::consts::{PI, TAU};
 use ratebench_core::config::{BiasModel, EncoderModel, SensorModel, Sigma, SystematicTable};
 
 use crate::laws::ErrorLaw;
-use crate::ml::{LineFit, LocationFit, MlSettings, fit_location, fit_poly, ls_trend};
+use crate::ml::{
+    CubicPrior, LineFit, LocationFit, MlSettings, fit_location, fit_poly_with_prior, ls_trend,
+};
 
 /// Which flavour of per-channel estimate a method uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -61,6 +63,29 @@ pub enum Flavour {
     /// noise's `σ̂/√N`, no bias term.
     Paper,
 }
+
+/// Fewest degrees of freedom of an estimated sigma: with `ν` of them the standardised error
+/// follows Student's t with `ν` degrees of freedom, whose variance `ν/(ν − 2)` is finite
+/// only from 3 on.
+pub const ESTIMATE_MIN_DOF: usize = 3;
+
+/// The factor a variance computed with an estimated sigma (`ν` degrees of freedom) is widened
+/// by: the variance of Student's t, `ν/(ν − 2)` (infinite below [`ESTIMATE_MIN_DOF`]).
+pub fn student_t_factor(dof: usize) -> f64 {
+    if dof < ESTIMATE_MIN_DOF {
+        f64::INFINITY
+    } else {
+        dof as f64 / (dof as f64 - 2.0)
+    }
+}
+
+/// Fewest samples a sensor channel with an estimated sigma needs in a window: its fit takes
+/// the centre value and the slope, so `ESTIMATE_MIN_DOF + 2`.
+pub const SENSOR_ESTIMATE_MIN_SAMPLES: usize = ESTIMATE_MIN_DOF + 2;
+
+/// Fewest samples the tangential channel with an estimated sigma needs over its span: its
+/// sigma comes from the residuals about a quadratic, `ESTIMATE_MIN_DOF + 3`.
+pub const TANGENTIAL_ESTIMATE_MIN_SAMPLES: usize = ESTIMATE_MIN_DOF + 3;
 
 /// Index of each per-run bias source in a sensitivity vector.
 pub const BIAS_GYRO: usize = 0;
@@ -182,14 +207,16 @@ impl SensorChannel {
             }
         };
         if est && n > 2.0 {
-            // One more degree of freedom went into the slope.
-            fit.variance *= (n - 1.0) / (n - 2.0);
+            // One more degree of freedom went into the slope; and the standardised error of a
+            // mean with an estimated sigma is Student's t with n − 2 degrees of freedom.
+            fit.variance *= (n - 1.0) / (n - 2.0) * student_t_factor(y.len() - 2);
         }
         fit.location -= self.bias;
         TrendFit {
             fit,
             slope,
             mean_tau2: m2,
+            tbar,
         }
     }
 }
@@ -222,7 +249,7 @@ impl SensorChannel {
                         r * r
                     })
                     .sum();
-                rss / (n as f64 - 3.0)
+                rss / (n as f64 - 3.0) * student_t_factor(n - 3)
             }
         }
     }
@@ -237,6 +264,18 @@ pub struct TrendFit {
     pub slope: f64,
     /// Mean of `(t − t̄)²` over the samples, s².
     pub mean_tau2: f64,
+    /// `t̄`, the samples' mean time, s: the time `location` is the value at.
+    pub tbar: f64,
+}
+
+/// What the window adds to the encoder's own samples in [`EncoderChannel::rate_over`].
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RateContext<'a> {
+    /// The times to average the derivative over (the window's rows, when some lack an
+    /// encoder reading; `None`: the readings' own).
+    pub over: Option<&'a [f64]>,
+    /// The joint model's prior on the cubic's third derivative (the tangential channel's).
+    pub prior: Option<CubicPrior>,
 }
 
 /// Fewest encoder samples (sigma known) for which the rate comes from a cubic, see
@@ -285,9 +324,20 @@ impl EncoderChannel {
         })
     }
 
-    /// Fewest samples a rate needs: two for a straight line (one more with sigma estimated).
+    /// Fewest samples a rate needs: two for a straight line ([`ESTIMATE_MIN_DOF`] more with
+    /// sigma estimated).
     pub fn min_samples(&self) -> usize {
-        2 + usize::from(self.estimate_sigma)
+        2 + self.extra()
+    }
+
+    /// The samples a fit needs beyond its coefficients: the estimated sigma's degrees of
+    /// freedom.
+    fn extra(&self) -> usize {
+        if self.estimate_sigma {
+            ESTIMATE_MIN_DOF
+        } else {
+            0
+        }
     }
 
     /// The degree of the polynomial fitted to `n` samples: the cubic from [`CUBIC_MIN_SAMPLES`]
@@ -301,7 +351,7 @@ impl EncoderChannel {
     /// the noise on so short a span. On three samples the quadratic's mean derivative is the
     /// line's slope (same variance), on two the line is the end-to-end difference.
     pub fn degree(&self, n: usize) -> Option<usize> {
-        let extra = usize::from(self.estimate_sigma);
+        let extra = self.extra();
         if n >= CUBIC_MIN_SAMPLES + extra {
             Some(3)
         } else if n >= 3 + extra {
@@ -311,6 +361,17 @@ impl EncoderChannel {
         } else {
             None
         }
+    }
+
+    /// The standard deviation of one reading's random error (quantisation included), rad;
+    /// `None` when it is estimated.
+    pub fn random_sigma(&self) -> Option<f64> {
+        (!self.estimate_sigma).then(|| self.law.variance().sqrt())
+    }
+
+    /// The time stamps' jitter, s.
+    pub fn time_jitter_s(&self) -> f64 {
+        self.time_jitter_s
     }
 
     /// The random error's law (quantisation included).
@@ -360,6 +421,21 @@ impl EncoderChannel {
         ml: &MlSettings,
         osc: f64,
     ) -> RateEst {
+        self.rate_over(t, alpha, flavour, ml, osc, RateContext::default())
+    }
+
+    /// [`rate`](Self::rate), with the window's [`RateContext`]: the derivative averaged over
+    /// its rows' times, and the tangential channel's prior on the cubic term.
+    pub fn rate_over(
+        &self,
+        t: &[f64],
+        alpha: &mut [f64],
+        flavour: Flavour,
+        ml: &MlSettings,
+        osc: f64,
+        context: RateContext<'_>,
+    ) -> RateEst {
+        let RateContext { over, prior } = context;
         // The rate the jitter is scaled by: the end-to-end slope (its own error, of order the
         // jitter over the window, changes the widening by that fraction only).
         let n = t.len().min(alpha.len());
@@ -393,8 +469,16 @@ impl EncoderChannel {
                 converged: false,
             };
         };
-        let f = fit_poly(law, t, alpha, degree, self.estimate_sigma, ml);
-        let (rate, var) = f.mean_derivative();
+        let f = fit_poly_with_prior(law, t, alpha, degree, self.estimate_sigma, ml, prior);
+        let (rate, var) = match over {
+            Some(ts) => f.mean_derivative_over(ts),
+            None => f.mean_derivative(),
+        };
+        let mut widen = if self.estimate_sigma {
+            1.0
+        } else {
+            misfit_factor(&f, law, t, alpha)
+        };
         let f = LineFit {
             slope: rate,
             slope_variance: var,
@@ -403,14 +487,46 @@ impl EncoderChannel {
             iterations: f.iterations,
             converged: f.converged && var.is_finite(),
         };
-        let dof = 1.0;
+        if self.estimate_sigma {
+            widen *= student_t_factor(n.saturating_sub(degree + 1));
+        }
         RateEst {
             omega: f.slope * osc,
-            v_noise: f.slope_variance * dof * osc * osc,
+            v_noise: f.slope_variance * widen * osc * osc,
             sens: [0.0; 3],
             n: t.len(),
             iterations: f.iterations,
             converged: f.converged,
         }
+    }
+}
+
+/// The factor the encoder's rate variance is widened by when the polynomial does not fit the
+/// window's angles (a change of acceleration inside the window, which no cubic follows): the
+/// residuals' `χ²/dof` against the law (the Birge ratio), when it exceeds what noise gives
+/// (`1 + 3·√(2/dof)`, three standard deviations of the ratio); else 1. Needs 3 degrees of
+/// freedom.
+fn misfit_factor(f: &crate::ml::PolyFit, law: &ErrorLaw, t: &[f64], alpha: &[f64]) -> f64 {
+    let n = t.len().min(alpha.len());
+    let dof = n.saturating_sub(f.p);
+    if dof < 3 || !f.converged {
+        return 1.0;
+    }
+    let (mean, var) = (law.mean(), law.variance());
+    let chi2: f64 = (0..n)
+        .map(|i| {
+            let s = (t[i] - f.tbar) / f.h;
+            let x = [1.0, s, s * s, s * s * s];
+            let p: f64 = (0..f.p).map(|j| x[j] * f.coef[j]).sum();
+            let r = alpha[i] - p - mean;
+            r * r / var
+        })
+        .sum();
+    let ratio = chi2 / dof as f64;
+    let limit = 1.0 + 3.0 * (2.0 / dof as f64).sqrt();
+    if ratio.is_finite() && ratio > limit {
+        ratio
+    } else {
+        1.0
     }
 }

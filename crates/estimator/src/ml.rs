@@ -487,6 +487,38 @@ impl PolyFit {
             g[3] = 3.0 * self.mean_tau2 / self.h;
         }
         // (The τs term averages to zero: τ is centred.)
+        self.derivative_with(&g)
+    }
+
+    /// The mean over the times `ts` of `dy/dt`, with its variance (empty `ts`: as
+    /// [`mean_derivative`](Self::mean_derivative)).
+    pub fn mean_derivative_over(&self, ts: &[f64]) -> (f64, f64) {
+        if ts.is_empty() {
+            return self.mean_derivative();
+        }
+        let n = ts.len() as f64;
+        let (mut m1, mut m2) = (0.0, 0.0);
+        for &t in ts {
+            let s = (t - self.tbar) / self.h;
+            m1 += s;
+            m2 += s * s;
+        }
+        let (m1, m2) = (m1 / n, m2 / n);
+        let mut g = [0.0; 4];
+        if self.p > 1 {
+            g[1] = 1.0 / self.h;
+        }
+        if self.p > 2 {
+            g[2] = 2.0 * m1 / self.h;
+        }
+        if self.p > 3 {
+            g[3] = 3.0 * m2 / self.h;
+        }
+        self.derivative_with(&g)
+    }
+
+    /// `g·coef` and `gᵀ·cov·g`.
+    fn derivative_with(&self, g: &[f64; 4]) -> (f64, f64) {
         let value = (0..self.p).map(|j| g[j] * self.coef[j]).sum();
         let mut var = 0.0;
         for i in 0..self.p {
@@ -565,6 +597,73 @@ fn chol_inverse(a: &[[f64; 4]; 4], p: usize) -> Option<[[f64; 4]; 4]> {
     Some(inv)
 }
 
+/// A Gaussian prior on a cubic's third derivative `d³y/dt³` (the joint window model: the
+/// tangential accelerometer's slope of `ε` constrains the encoder's cubic term).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CubicPrior {
+    /// Prior mean of `d³y/dt³`.
+    pub third_derivative: f64,
+    /// Its variance.
+    pub variance: f64,
+}
+
+/// The samples of a polynomial fit in scaled time `τs = (t − t̄)/h`, `p` coefficients.
+struct PolyDesign<'a> {
+    t: &'a [f64],
+    y: &'a [f64],
+    n: usize,
+    p: usize,
+    tbar: f64,
+    h: f64,
+    /// The prior on the cubic coefficient `β_3`: `(mean, 1/variance)`.
+    prior: Option<(f64, f64)>,
+}
+
+impl PolyDesign<'_> {
+    /// The powers of sample `i`'s scaled time.
+    fn row(&self, i: usize) -> [f64; 4] {
+        let s = (self.t[i] - self.tbar) / self.h;
+        [1.0, s, s * s, s * s * s]
+    }
+
+    /// Sample `i`'s residual at `beta`.
+    fn residual(&self, i: usize, beta: &[f64; 4]) -> f64 {
+        let x = self.row(i);
+        self.y[i] - (0..self.p).map(|j| x[j] * beta[j]).sum::<f64>()
+    }
+
+    /// Log-likelihood, gradient and observed information at `beta` under `law`.
+    fn terms(&self, law: &ErrorLaw, beta: &[f64; 4]) -> (f64, [f64; 4], [[f64; 4]; 4]) {
+        let p = self.p;
+        let (mut l, mut g, mut info) = (0.0, [0.0; 4], [[0.0; 4]; 4]);
+        for i in 0..self.n {
+            let x = self.row(i);
+            let r = self.residual(i, beta);
+            let (lp, s, c) = law.eval(r);
+            l += lp;
+            for a in 0..p {
+                g[a] -= s * x[a];
+                let cx = c * x[a];
+                for b in a..p {
+                    info[a][b] -= cx * x[b];
+                }
+            }
+        }
+        for a in 0..p {
+            for b in 0..a {
+                info[a][b] = info[b][a];
+            }
+        }
+        if let Some((mean, precision)) = self.prior {
+            let r = beta[3] - mean;
+            l -= 0.5 * r * r * precision;
+            g[3] -= r * precision;
+            info[3][3] += precision;
+        }
+        (l, g, info)
+    }
+}
+
 /// Fits a polynomial of `degree` (1 to 3) in time to `y` by ML with `law` errors (at least
 /// `degree + 1` points; with `estimate_sigma`, a Gaussian law, and `degree + 2`): Newton with
 /// backtracking from the least-squares start, Fisher scoring where the observed information is
@@ -577,6 +676,21 @@ pub fn fit_poly(
     degree: usize,
     estimate_sigma: bool,
     settings: &MlSettings,
+) -> PolyFit {
+    fit_poly_with_prior(law, t, y, degree, estimate_sigma, settings, None)
+}
+
+/// [`fit_poly`] with a Gaussian prior on the cubic's third derivative (used with degree 3 and
+/// a known sigma only; otherwise ignored): its log-density is added to the likelihood, so the
+/// cubic term costs the rate no more variance than the prior leaves it.
+pub fn fit_poly_with_prior(
+    law: &ErrorLaw,
+    t: &[f64],
+    y: &[f64],
+    degree: usize,
+    estimate_sigma: bool,
+    settings: &MlSettings,
+    prior: Option<CubicPrior>,
 ) -> PolyFit {
     let n = t.len().min(y.len());
     let p = degree.clamp(1, 3) + 1;
@@ -602,15 +716,26 @@ pub fn fit_poly(
     }
     fit.tbar = tbar;
     fit.h = h;
-    let row = |i: usize| {
-        let s = (t[i] - tbar) / h;
-        [1.0, s, s * s, s * s * s]
+    // The cubic coefficient in scaled time is the third derivative times h³/6.
+    let c3 = h * h * h / 6.0;
+    let prior = prior
+        .filter(|q| p == 4 && !estimate_sigma && q.variance > 0.0)
+        .map(|q| (q.third_derivative * c3, 1.0 / (q.variance * c3 * c3)))
+        .filter(|(m, w)| m.is_finite() && w.is_finite());
+    let d = PolyDesign {
+        t,
+        y,
+        n,
+        p,
+        tbar,
+        h,
+        prior,
     };
-    fit.mean_tau2 = (0..n).map(|i| row(i)[2]).sum::<f64>() / nf;
+    fit.mean_tau2 = (0..n).map(|i| d.row(i)[2]).sum::<f64>() / nf;
     // X'X and the least-squares start.
     let (mut xtx, mut xty) = ([[0.0; 4]; 4], [0.0; 4]);
     for i in 0..n {
-        let x = row(i);
+        let x = d.row(i);
         for a in 0..p {
             xty[a] += x[a] * y[i];
             for b in 0..p {
@@ -618,38 +743,22 @@ pub fn fit_poly(
             }
         }
     }
+    if let Some((mean, precision)) = prior {
+        // The prior as one more observation of the cubic coefficient, in the units of X'X
+        // (the law's variance).
+        let w = precision * law.variance();
+        xtx[3][3] += w;
+        xty[3] += w * mean;
+    }
     let Some(mut beta) = chol_solve(&xtx, p, &xty) else {
         return fit;
     };
     beta[0] -= law.mean();
-    let terms = |beta: &[f64; 4]| {
-        let (mut l, mut g, mut info) = (0.0, [0.0; 4], [[0.0; 4]; 4]);
-        for i in 0..n {
-            let x = row(i);
-            let r = y[i] - (0..p).map(|j| x[j] * beta[j]).sum::<f64>();
-            let (lp, s, c) = law.eval(r);
-            l += lp;
-            for a in 0..p {
-                g[a] -= s * x[a];
-                let cx = c * x[a];
-                for b in a..p {
-                    info[a][b] -= cx * x[b];
-                }
-            }
-        }
-        for a in 0..p {
-            for b in 0..a {
-                info[a][b] = info[b][a];
-            }
-        }
-        (l, g, info)
-    };
     if let ErrorLaw::Gaussian(gl) = law {
         let s2 = if estimate_sigma {
             let rss: f64 = (0..n)
                 .map(|i| {
-                    let x = row(i);
-                    let r = y[i] - (0..p).map(|j| x[j] * beta[j]).sum::<f64>();
+                    let r = d.residual(i, &beta);
                     r * r
                 })
                 .sum();
@@ -669,15 +778,28 @@ pub fn fit_poly(
         fit.iterations = 1;
         return fit;
     }
+    newton_poly(&d, law, &xtx, beta, settings, fit)
+}
+
+/// The ML iterations of [`fit_poly`] for a non-Gaussian law, from the start `beta`.
+fn newton_poly(
+    d: &PolyDesign<'_>,
+    law: &ErrorLaw,
+    xtx: &[[f64; 4]; 4],
+    mut beta: [f64; 4],
+    settings: &MlSettings,
+    mut fit: PolyFit,
+) -> PolyFit {
+    let p = d.p;
     let scale = law.variance().sqrt();
     let fisher = 1.0 / law.variance();
-    let (mut l, mut g, mut info) = terms(&beta);
+    let (mut l, mut g, mut info) = d.terms(law, &beta);
     let mut converged = false;
     let mut iterations = 0;
     while iterations < settings.max_iterations {
         iterations += 1;
         let step = chol_solve(&info, p, &g).or_else(|| {
-            let mut f = xtx;
+            let mut f = *xtx;
             for r in f.iter_mut() {
                 for v in r.iter_mut() {
                     *v *= fisher;
@@ -691,7 +813,7 @@ pub fn fit_poly(
             for j in 0..p {
                 next[j] += k * step[j];
             }
-            let (nl, ng, ni) = terms(&next);
+            let (nl, ng, ni) = d.terms(law, &next);
             (nl, (next, ng, ni))
         }) {
             Some((k, nl, (next, ng, ni))) => {
