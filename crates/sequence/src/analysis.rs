@@ -14,7 +14,10 @@
 //!   (at least half the record in its sum), carried to `τ = T` along the curve's own slope over
 //!   its last three points, bounded below by white noise's `−1/2`:
 //!   `u_y = σ(τ_k)·(T/τ_k)^max(s, −1/2)`. For white noise that is `σ/√n`; for correlated
-//!   samples it is larger than the sample standard deviation over `√n` would say.
+//!   samples it is larger than the sample standard deviation over `√n` would say. By default
+//!   (`dut_noise = "pooled"`) the steps' `u` are pooled ([`pooled_u`]): a single step's curve
+//!   has few degrees of freedom at `τ_k`, and noisy weights would move the fitted SF of a
+//!   nonlinear DUT by more than its `u` says.
 //!
 //! The fit of `y = SF·x + bias` is York's errors-in-variables line (York et al. 2004, the
 //! maximum-likelihood straight line with errors in both coordinates, uncorrelated here): it is
@@ -31,7 +34,7 @@
 use ratebench_estimator::allan::{octave_factors, overlapping_adev_rate};
 use serde::Serialize;
 
-use crate::config::Sequence;
+use crate::config::{DutNoise, Sequence};
 
 /// One of the table's fused estimates: the mean rate over a window ending at `t`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -428,6 +431,12 @@ pub struct DutMean {
     pub tau_k: f64,
     /// `s`: the slope used from `τ_k` to `T` (the curve's, within `[−1/2, 1/2]`).
     pub slope: f64,
+    /// `T = n·τ0`, s.
+    pub span_s: f64,
+    /// `σ(τ_k)`.
+    pub adev_k: f64,
+    /// The curve's slope over its last three points, before the bounds.
+    pub raw_slope: f64,
 }
 
 /// The DUT's mean over a dwell and its Allan-based `u` (see the module docs); the error names
@@ -466,6 +475,9 @@ pub fn dut_mean(samples: &[(f64, f64)]) -> Result<DutMean, String> {
             allan: curve,
             tau_k: last.tau,
             slope: -0.5,
+            span_s: t_total,
+            adev_k: 0.0,
+            raw_slope: -0.5,
         });
     }
     let tail: Vec<_> = usable
@@ -494,7 +506,33 @@ pub fn dut_mean(samples: &[(f64, f64)]) -> Result<DutMean, String> {
         allan: curve,
         tau_k: last.tau,
         slope: s,
+        span_s: t_total,
+        adev_k: last.adev,
+        raw_slope: slope,
     })
+}
+
+/// The DUT-mean `u` of each step from all steps' curves. The slope is pooled first,
+/// `s̄ = clamp(mean_j s_j, −1/2, 1/2)` over the steps' unbounded slopes (bounding each noisy
+/// slope before averaging would bias `u` up), then each step's `σ_j(τ_k)` is carried to step
+/// `i`'s span and the variances averaged: `u_i² = mean_j σ_j(τ_kj)²·(T_i/τ_kj)^(2s̄)`.
+pub fn pooled_u(means: &[DutMean]) -> Vec<f64> {
+    if means.is_empty() {
+        return Vec::new();
+    }
+    let n = means.len() as f64;
+    let s = (means.iter().map(|m| m.raw_slope).sum::<f64>() / n).clamp(-0.5, 0.5);
+    means
+        .iter()
+        .map(|mi| {
+            let v = means
+                .iter()
+                .map(|mj| mj.adev_k * mj.adev_k * (mi.span_s / mj.tau_k).powf(2.0 * s))
+                .sum::<f64>()
+                / n;
+            v.sqrt()
+        })
+        .collect()
 }
 
 /// One step's results.
@@ -514,8 +552,11 @@ pub struct StepResult {
     pub windows: usize,
     /// DUT mean, output unit.
     pub dut_mean: f64,
-    /// Its standard uncertainty (Allan-based).
+    /// Its standard uncertainty (Allan-based; pooled over the steps unless `dut_noise =
+    /// "per-step"`).
     pub dut_mean_u: f64,
+    /// The `u` from this step's own Allan curve.
+    pub dut_mean_u_own: f64,
     /// DUT samples averaged.
     pub dut_samples: usize,
     /// Dwell, s.
@@ -587,6 +628,7 @@ pub struct Results {
 pub fn analyse(seq: &Sequence, records: &[StepRecord]) -> Result<Results, AnalysisError> {
     let k = seq.unit.to_rad_s();
     let mut points = Vec::with_capacity(records.len());
+    let mut means = Vec::with_capacity(records.len());
     let mut steps = Vec::with_capacity(records.len());
     for r in records {
         let err = |why: String| AnalysisError::Step {
@@ -613,12 +655,9 @@ pub fn analyse(seq: &Sequence, records: &[StepRecord]) -> Result<Results, Analys
             seq.reference_correlation,
         )
         .ok_or_else(|| err("no table window lies inside the dwell".into()))?;
-        let DutMean {
-            mean: y,
-            u: uy,
-            allan,
-            ..
-        } = dut_mean(&dwell).map_err(err)?;
+        let dm = dut_mean(&dwell).map_err(err)?;
+        let (y, uy) = (dm.mean, dm.u);
+        means.push(dm.clone());
         points.push(FitPoint {
             x: x / k,
             ux: ux / k,
@@ -634,14 +673,21 @@ pub fn analyse(seq: &Sequence, records: &[StepRecord]) -> Result<Results, Analys
             windows,
             dut_mean: y,
             dut_mean_u: uy,
+            dut_mean_u_own: uy,
             dut_samples: dwell.len(),
             dwell_s: r.dwell_end_s - r.dwell_start_s,
             residual: 0.0,
             residual_u: 0.0,
             residual_ppm: 0.0,
             residual_u_ppm: 0.0,
-            allan,
+            allan: dm.allan,
         });
+    }
+    if seq.dut_noise == DutNoise::Pooled {
+        for (i, u) in pooled_u(&means).into_iter().enumerate() {
+            points[i].uy = u;
+            steps[i].dut_mean_u = u;
+        }
     }
     let full_scale = seq.dut.full_scale;
     let summary = fit_summary(&points, full_scale)?;

@@ -6,6 +6,7 @@
 //! settle_s = 5.0          # default settle time after the ramp, s (>= 0)
 //! runs = 1                # the whole sequence is run this many times (repeatability), 1..=100
 //! reference_correlation = 1.0  # correlation between the table's window errors, 0..=1 (see docs)
+//! dut_noise = "pooled"    # DUT mean's u from the Allan curves of all steps ("pooled") or its own ("per-step")
 //!
 //! [dut]
 //! name = "fog-1"
@@ -67,6 +68,17 @@ impl SeqUnit {
             SeqUnit::RadPerS => "rad/s",
         }
     }
+}
+
+/// Whose Allan curve gives a step's DUT-mean `u`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DutNoise {
+    /// All steps' (the DUT's noise taken as independent of rate): steadier weights (default).
+    #[default]
+    Pooled,
+    /// Each step's own.
+    PerStep,
 }
 
 /// The columns of an ASCII DUT line.
@@ -225,6 +237,8 @@ struct SequenceRaw {
     runs: u32,
     #[serde(default = "default_correlation")]
     reference_correlation: f64,
+    #[serde(default)]
+    dut_noise: DutNoise,
     dut: Dut,
     #[serde(rename = "step", default)]
     steps: Vec<StepRaw>,
@@ -275,6 +289,8 @@ pub struct Sequence {
     pub runs: u32,
     /// Correlation `ρ` between the errors of the table's windows within one dwell, 0..=1.
     pub reference_correlation: f64,
+    /// Whose Allan curve gives a step's DUT-mean `u`.
+    pub dut_noise: DutNoise,
     /// The DUT.
     pub dut: Dut,
     /// The steps, in order.
@@ -521,6 +537,7 @@ impl SequenceRaw {
             accel_rad_s2: self.accel * k,
             runs: self.runs,
             reference_correlation: rho,
+            dut_noise: self.dut_noise,
             dut: self.dut,
             steps,
         })

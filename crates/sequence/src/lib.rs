@@ -28,7 +28,7 @@ pub use analysis::{
     analyse, york_fit,
 };
 pub use ascii::{AsciiDecoder, AsciiRecord, LineError};
-pub use config::{Dut, DutLink, Dwell, SeqUnit, Sequence, Step, StepTiming};
+pub use config::{Dut, DutLink, DutNoise, Dwell, SeqUnit, Sequence, Step, StepTiming};
 pub use report::{ReportError, write_outputs};
 
 /// A sequence file that could not be read or is not valid.
