@@ -782,8 +782,9 @@ mod tests {
 
     #[test]
     fn york_matches_the_published_pearson_york_slope() {
-        // Pearson's data with York's weights (York 1966; York et al. 2004, table II):
-        // b = −0.4805, a = 5.4799.
+        // Pearson's data with York's weights (York 1966; York et al. 2004: b = −0.4805,
+        // a = 5.4799). The 16 digits are the minimum of S(b, a) = Σ (y − a − bx)²/(u_y² + b²u_x²)
+        // found by mpmath's findroot on its gradient at 40 digits.
         let x = [0.0, 0.9, 1.8, 2.6, 3.3, 4.4, 5.2, 6.1, 6.5, 7.4];
         let wx = [
             1000.0, 1000.0, 500.0, 800.0, 200.0, 80.0, 60.0, 20.0, 1.8, 1.0,
