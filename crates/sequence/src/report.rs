@@ -289,6 +289,8 @@ fn plot_allan(r: &Results, path: &Path) -> Result<(), ReportError> {
         .configure_mesh()
         .x_desc("τ, s")
         .y_desc(format!("overlapping Allan deviation, {}", r.output_unit))
+        .x_label_formatter(&|v| format!("{v:.3}"))
+        .y_label_formatter(&|v| format!("{v:.1e}"))
         .draw()
         .map_err(|e| plot_err(path, e))?;
     let n = r.steps.len().max(1);

@@ -382,6 +382,10 @@ fn results_json_report_and_plots_are_written() {
     let r = run(7, 1e-3);
     let dir = tempfile::tempdir().unwrap();
     let files = ratebench_sequence::write_outputs(&r.results, dir.path()).unwrap();
+    // to look at them: RATEBENCH_SEQUENCE_OUT=/some/dir
+    if let Ok(keep) = std::env::var("RATEBENCH_SEQUENCE_OUT") {
+        ratebench_sequence::write_outputs(&r.results, std::path::Path::new(&keep)).unwrap();
+    }
     assert_eq!(files.len(), 5);
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("results.json")).unwrap())
