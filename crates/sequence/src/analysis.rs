@@ -624,64 +624,75 @@ pub struct Results {
     pub steps: Vec<StepResult>,
 }
 
+/// One record's input rate, DUT mean and their u (before pooling and the fit).
+fn reduce_step(
+    seq: &Sequence,
+    r: &StepRecord,
+) -> Result<(FitPoint, StepResult, DutMean), AnalysisError> {
+    let k = seq.unit.to_rad_s();
+    let err = |why: String| AnalysisError::Step {
+        run: r.run + 1,
+        step: r.step + 1,
+        why,
+    };
+    let step = seq.steps.get(r.step).ok_or_else(|| {
+        err(format!(
+            "no such step (the sequence has {})",
+            seq.steps.len()
+        ))
+    })?;
+    let dwell: Vec<(f64, f64)> = r
+        .dut
+        .iter()
+        .copied()
+        .filter(|(t, _)| *t >= r.dwell_start_s && *t <= r.dwell_end_s)
+        .collect();
+    let (x, ux, windows) = input_rate(
+        &r.reference,
+        r.dwell_start_s,
+        r.dwell_end_s,
+        seq.reference_correlation,
+    )
+    .ok_or_else(|| err("no table window lies inside the dwell".into()))?;
+    let dm = dut_mean(&dwell).map_err(err)?;
+    let (y, uy) = (dm.mean, dm.u);
+    let point = FitPoint {
+        x: x / k,
+        ux: ux / k,
+        y,
+        uy,
+    };
+    let result = StepResult {
+        run: r.run + 1,
+        step: r.step + 1,
+        nominal_rate: step.rate,
+        input_rate: x / k,
+        input_rate_u: ux / k,
+        windows,
+        dut_mean: y,
+        dut_mean_u: uy,
+        dut_mean_u_own: uy,
+        dut_samples: dwell.len(),
+        dwell_s: r.dwell_end_s - r.dwell_start_s,
+        residual: 0.0,
+        residual_u: 0.0,
+        residual_ppm: 0.0,
+        residual_u_ppm: 0.0,
+        allan: dm.allan.clone(),
+    };
+    Ok((point, result, dm))
+}
+
 /// Analyses a sequence's records (one per step and run, any order).
 pub fn analyse(seq: &Sequence, records: &[StepRecord]) -> Result<Results, AnalysisError> {
-    let k = seq.unit.to_rad_s();
     let mut points = Vec::with_capacity(records.len());
     let mut means = Vec::with_capacity(records.len());
     let mut steps = Vec::with_capacity(records.len());
     for r in records {
-        let err = |why: String| AnalysisError::Step {
-            run: r.run + 1,
-            step: r.step + 1,
-            why,
-        };
-        let step = seq.steps.get(r.step).ok_or_else(|| {
-            err(format!(
-                "no such step (the sequence has {})",
-                seq.steps.len()
-            ))
-        })?;
-        let dwell: Vec<(f64, f64)> = r
-            .dut
-            .iter()
-            .copied()
-            .filter(|(t, _)| *t >= r.dwell_start_s && *t <= r.dwell_end_s)
-            .collect();
-        let (x, ux, windows) = input_rate(
-            &r.reference,
-            r.dwell_start_s,
-            r.dwell_end_s,
-            seq.reference_correlation,
-        )
-        .ok_or_else(|| err("no table window lies inside the dwell".into()))?;
-        let dm = dut_mean(&dwell).map_err(err)?;
-        let (y, uy) = (dm.mean, dm.u);
-        means.push(dm.clone());
-        points.push(FitPoint {
-            x: x / k,
-            ux: ux / k,
-            y,
-            uy,
-        });
-        steps.push(StepResult {
-            run: r.run + 1,
-            step: r.step + 1,
-            nominal_rate: step.rate,
-            input_rate: x / k,
-            input_rate_u: ux / k,
-            windows,
-            dut_mean: y,
-            dut_mean_u: uy,
-            dut_mean_u_own: uy,
-            dut_samples: dwell.len(),
-            dwell_s: r.dwell_end_s - r.dwell_start_s,
-            residual: 0.0,
-            residual_u: 0.0,
-            residual_ppm: 0.0,
-            residual_u_ppm: 0.0,
-            allan: dm.allan,
-        });
+        let (p, st, dm) = reduce_step(seq, r)?;
+        points.push(p);
+        steps.push(st);
+        means.push(dm);
     }
     if seq.dut_noise == DutNoise::Pooled {
         for (i, u) in pooled_u(&means).into_iter().enumerate() {

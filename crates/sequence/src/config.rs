@@ -474,63 +474,7 @@ impl SequenceRaw {
         }
         let mut steps = Vec::with_capacity(self.steps.len());
         for (i, s) in self.steps.iter().enumerate() {
-            let n = i + 1;
-            let sbad = |key: &str, value: String, allowed: &str| SequenceError::Step {
-                file: file.to_string(),
-                step: n,
-                key: key.to_string(),
-                value,
-                allowed: allowed.to_string(),
-            };
-            if !s.rate.is_finite() || s.rate.abs() > d.full_scale {
-                return Err(sbad(
-                    "rate",
-                    s.rate.to_string(),
-                    &format!("a finite rate within dut.full_scale = ±{}", d.full_scale),
-                ));
-            }
-            let settle = s.settle_s.unwrap_or(self.settle_s);
-            if !(settle.is_finite() && settle >= 0.0) {
-                return Err(sbad("settle_s", settle.to_string(), "a finite number >= 0"));
-            }
-            let dwell = match (s.dwell_turns, s.dwell_s) {
-                (Some(_), Some(_)) | (None, None) => {
-                    return Err(sbad(
-                        "dwell_turns",
-                        format!("{:?}, dwell_s = {:?}", s.dwell_turns, s.dwell_s),
-                        "given alone: exactly one of dwell_turns and dwell_s per step",
-                    ));
-                }
-                (Some(t), None) => {
-                    if !(t.is_finite() && t >= 1.0 && t.fract() == 0.0 && t <= 1e6) {
-                        return Err(sbad(
-                            "dwell_turns",
-                            t.to_string(),
-                            "a whole number >= 1 (at most 1e6)",
-                        ));
-                    }
-                    if s.rate == 0.0 {
-                        return Err(sbad(
-                            "dwell_turns",
-                            t.to_string(),
-                            "used with a non-zero rate (at rate 0, give dwell_s)",
-                        ));
-                    }
-                    Dwell::Turns(t as u32)
-                }
-                (None, Some(sec)) => {
-                    if !(sec.is_finite() && sec > 0.0) {
-                        return Err(sbad("dwell_s", sec.to_string(), "a finite number > 0"));
-                    }
-                    Dwell::Seconds(sec)
-                }
-            };
-            steps.push(Step {
-                rate: s.rate,
-                rate_rad_s: s.rate * k,
-                settle_s: settle,
-                dwell,
-            });
+            steps.push(s.validate(file, i + 1, self.settle_s, d.full_scale, k)?);
         }
         Ok(Sequence {
             unit: self.unit,
@@ -540,6 +484,77 @@ impl SequenceRaw {
             dut_noise: self.dut_noise,
             dut: self.dut,
             steps,
+        })
+    }
+}
+
+impl StepRaw {
+    /// Checks step `n` (1-based); `settle_default` s, `full_scale` and `k` (rad/s per unit)
+    /// from the file.
+    fn validate(
+        &self,
+        file: &str,
+        n: usize,
+        settle_default: f64,
+        full_scale: f64,
+        k: f64,
+    ) -> Result<Step, SequenceError> {
+        let s = self;
+        let sbad = |key: &str, value: String, allowed: &str| SequenceError::Step {
+            file: file.to_string(),
+            step: n,
+            key: key.to_string(),
+            value,
+            allowed: allowed.to_string(),
+        };
+        if !s.rate.is_finite() || s.rate.abs() > full_scale {
+            return Err(sbad(
+                "rate",
+                s.rate.to_string(),
+                &format!("a finite rate within dut.full_scale = ±{}", full_scale),
+            ));
+        }
+        let settle = s.settle_s.unwrap_or(settle_default);
+        if !(settle.is_finite() && settle >= 0.0) {
+            return Err(sbad("settle_s", settle.to_string(), "a finite number >= 0"));
+        }
+        let dwell = match (s.dwell_turns, s.dwell_s) {
+            (Some(_), Some(_)) | (None, None) => {
+                return Err(sbad(
+                    "dwell_turns",
+                    format!("{:?}, dwell_s = {:?}", s.dwell_turns, s.dwell_s),
+                    "given alone: exactly one of dwell_turns and dwell_s per step",
+                ));
+            }
+            (Some(t), None) => {
+                if !(t.is_finite() && t >= 1.0 && t.fract() == 0.0 && t <= 1e6) {
+                    return Err(sbad(
+                        "dwell_turns",
+                        t.to_string(),
+                        "a whole number >= 1 (at most 1e6)",
+                    ));
+                }
+                if s.rate == 0.0 {
+                    return Err(sbad(
+                        "dwell_turns",
+                        t.to_string(),
+                        "used with a non-zero rate (at rate 0, give dwell_s)",
+                    ));
+                }
+                Dwell::Turns(t as u32)
+            }
+            (None, Some(sec)) => {
+                if !(sec.is_finite() && sec > 0.0) {
+                    return Err(sbad("dwell_s", sec.to_string(), "a finite number > 0"));
+                }
+                Dwell::Seconds(sec)
+            }
+        };
+        Ok(Step {
+            rate: s.rate,
+            rate_rad_s: s.rate * k,
+            settle_s: settle,
+            dwell,
         })
     }
 }
