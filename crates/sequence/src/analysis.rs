@@ -792,7 +792,7 @@ mod tests {
     }
 
     #[test]
-    fn york_matches_the_published_pearson_york_slope() {
+    fn york_is_the_exact_minimum_on_pearson_york_data() {
         // Pearson's data with York's weights (York 1966; York et al. 2004: b = −0.4805,
         // a = 5.4799). The 16 digits are the minimum of S(b, a) = Σ (y − a − bx)²/(u_y² + b²u_x²)
         // found by mpmath's findroot on its gradient at 40 digits.
