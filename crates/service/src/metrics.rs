@@ -32,6 +32,11 @@ pub struct Metrics {
     pub channel_state: GaugeVec,
     /// `ratebench_channel_rejections_total{channel,reason}`.
     pub channel_rejections: IntCounterVec,
+    /// `ratebench_channel_rejected_samples_total{channel,reason}`: samples the estimator refused.
+    pub channel_rejected_samples: IntCounterVec,
+    /// `ratebench_channel_rejected_windows_total{channel,reason}`: channel-windows the estimator
+    /// left out.
+    pub channel_rejected_windows: IntCounterVec,
     /// `ratebench_link_frames_total{link}`.
     pub link_frames: IntCounterVec,
     /// `ratebench_link_crc_errors_total{link}`.
@@ -144,6 +149,20 @@ const CHANNEL_REJECTIONS: Def = Def {
     name: "ratebench_channel_rejections_total",
     help: "Times a channel went out of the fusion (stale: its timeout passed; estimator: rejected), each episode of consecutive windows once.",
 };
+/// `ratebench_channel_rejected_samples_total`.
+const CHANNEL_REJECTED_SAMPLES: Def = Def {
+    name: "ratebench_channel_rejected_samples_total",
+    help: "Samples the estimator refused, by channel and reason: out_of_range (not finite or beyond the channel's range), stuck (a run of identical values, after its first), spike (an isolated outlier).",
+};
+/// `ratebench_channel_rejected_windows_total`.
+const CHANNEL_REJECTED_WINDOWS: Def = Def {
+    name: "ratebench_channel_rejected_windows_total",
+    help: "Windows in which the estimator left a channel out, by channel and reason: edge_suspect (its first or last sample looked like a spike), inconsistent (the consistency gate).",
+};
+/// The `reason` label values of `ratebench_channel_rejected_samples_total`.
+pub const SAMPLE_REJECTION_REASONS: [&str; 3] = ["out_of_range", "stuck", "spike"];
+/// The `reason` label values of `ratebench_channel_rejected_windows_total`.
+pub const WINDOW_REJECTION_REASONS: [&str; 2] = ["edge_suspect", "inconsistent"];
 /// `ratebench_link_frames_total`.
 const LINK_FRAMES: Def = Def {
     name: "ratebench_link_frames_total",
@@ -306,6 +325,16 @@ impl Metrics {
             channel_weight: gauge_vec(r, CHANNEL_WEIGHT, ch)?,
             channel_state: gauge_vec(r, CHANNEL_STATE, &["channel", "state"])?,
             channel_rejections: counter_vec(r, CHANNEL_REJECTIONS, &["channel", "reason"])?,
+            channel_rejected_samples: counter_vec(
+                r,
+                CHANNEL_REJECTED_SAMPLES,
+                &["channel", "reason"],
+            )?,
+            channel_rejected_windows: counter_vec(
+                r,
+                CHANNEL_REJECTED_WINDOWS,
+                &["channel", "reason"],
+            )?,
             link_frames: counter_vec(r, LINK_FRAMES, link)?,
             link_crc_errors: counter_vec(r, LINK_CRC_ERRORS, link)?,
             link_bytes_skipped: counter_vec(r, LINK_BYTES_SKIPPED, link)?,
@@ -337,12 +366,19 @@ impl Metrics {
         let m = self;
         for c in Channel::ALL {
             let n = c.name();
-            m.channel_rate.with_label_values(&[n]).set(0.0);
-            m.channel_uncertainty.with_label_values(&[n]).set(0.0);
+            // No estimate yet: NaN, not a false 0 rad/s (see [`Metrics::set_channel_estimate`]).
+            m.channel_rate.with_label_values(&[n]).set(f64::NAN);
+            m.channel_uncertainty.with_label_values(&[n]).set(f64::NAN);
             m.channel_weight.with_label_values(&[n]).set(0.0);
             m.set_channel_state(c, ChannelState::Missing);
             for reason in ["stale", "estimator", "too_few_samples"] {
                 m.channel_rejections.with_label_values(&[n, reason]);
+            }
+            for reason in SAMPLE_REJECTION_REASONS {
+                m.channel_rejected_samples.with_label_values(&[n, reason]);
+            }
+            for reason in WINDOW_REJECTION_REASONS {
+                m.channel_rejected_windows.with_label_values(&[n, reason]);
             }
         }
         let serial_series = [
@@ -381,6 +417,44 @@ impl Metrics {
             self.channel_state
                 .with_label_values(&[channel.name(), s.label()])
                 .set(if s == state { 1.0 } else { 0.0 });
+        }
+    }
+
+    /// Sets the rate, uncertainty and weight gauges of `channel` from its estimate in the
+    /// fusion, `(omega, u, weight)`, or, for a channel left out of the window's fusion, the rate
+    /// and uncertainty to NaN (a dashboard then draws a gap, not a false 0 rad/s line that
+    /// looks like a measurement) and the weight to 0, its true weight.
+    pub fn set_channel_estimate(&self, channel: Channel, used: Option<(f64, f64, f64)>) {
+        let n = [channel.name()];
+        let (omega, u, weight) = used.unwrap_or((f64::NAN, f64::NAN, 0.0));
+        self.channel_rate.with_label_values(&n).set(omega);
+        self.channel_uncertainty.with_label_values(&n).set(u);
+        self.channel_weight.with_label_values(&n).set(weight);
+    }
+
+    /// Adds the estimator's refusals since the last call, `new` (the counts of
+    /// [`ratebench_estimator::Rejections::since`]), to the rejection counters.
+    pub fn add_rejections(&self, new: &ratebench_estimator::Rejections) {
+        for c in Channel::ALL {
+            let i = c.index();
+            let n = c.name();
+            for (reason, v) in SAMPLE_REJECTION_REASONS.into_iter().zip([
+                new.out_of_range[i],
+                new.stuck[i],
+                new.spikes[i],
+            ]) {
+                self.channel_rejected_samples
+                    .with_label_values(&[n, reason])
+                    .inc_by(v);
+            }
+            for (reason, v) in WINDOW_REJECTION_REASONS
+                .into_iter()
+                .zip([new.edge_suspect[i], new.inconsistent[i]])
+            {
+                self.channel_rejected_windows
+                    .with_label_values(&[n, reason])
+                    .inc_by(v);
+            }
         }
     }
 
@@ -457,7 +531,92 @@ mod tests {
         ] {
             assert!(!text.contains(name), "{name} in\n{text}");
         }
+        // A channel without an estimate shows no rate (NaN), not 0 rad/s.
+        assert!(
+            text.contains("ratebench_channel_rate_radians_per_second{channel=\"gyro\"} NaN"),
+            "{text}"
+        );
+        for c in Channel::ALL {
+            for r in SAMPLE_REJECTION_REASONS {
+                let s = format!(
+                    "ratebench_channel_rejected_samples_total{{channel=\"{}\",reason=\"{r}\"}} 0",
+                    c.name()
+                );
+                assert!(text.contains(&s), "{s} missing");
+            }
+            for r in WINDOW_REJECTION_REASONS {
+                let s = format!(
+                    "ratebench_channel_rejected_windows_total{{channel=\"{}\",reason=\"{r}\"}} 0",
+                    c.name()
+                );
+                assert!(text.contains(&s), "{s} missing");
+            }
+        }
         // Registering twice in one registry is refused, not silently merged.
         assert!(Metrics::new(&r, &[], &[]).is_err());
+    }
+
+    /// Parses the value of the series `name{labels}` out of `text`.
+    fn value(text: &str, series: &str) -> f64 {
+        let line = text
+            .lines()
+            .find(|l| l.starts_with(series) && l[series.len()..].starts_with(' '))
+            .unwrap_or_else(|| panic!("{series} missing"));
+        line[series.len()..].trim().parse().unwrap()
+    }
+
+    #[test]
+    fn rejections_add_per_channel_and_reason_and_unused_channels_show_nan() {
+        let r = Registry::new();
+        let m = Metrics::new(&r, &[], &[]).unwrap();
+        let mut a = ratebench_estimator::Rejections::default();
+        a.out_of_range[Channel::Centripetal.index()] = 3;
+        a.spikes[Channel::Gyro.index()] = 2;
+        a.inconsistent[Channel::Encoder.index()] = 5;
+        m.add_rejections(&a);
+        let mut b = a;
+        b.spikes[Channel::Gyro.index()] = 7;
+        b.edge_suspect[Channel::Tangential.index()] = 1;
+        m.add_rejections(&b.since(&a));
+        let text = encode(&r);
+        let s = |c: &str, reason: &str| {
+            value(
+                &text,
+                &format!(
+                    "ratebench_channel_rejected_samples_total{{channel=\"{c}\",reason=\"{reason}\"}}"
+                ),
+            )
+        };
+        let w = |c: &str, reason: &str| {
+            value(
+                &text,
+                &format!(
+                    "ratebench_channel_rejected_windows_total{{channel=\"{c}\",reason=\"{reason}\"}}"
+                ),
+            )
+        };
+        assert_eq!(s("centripetal", "out_of_range"), 3.0);
+        assert_eq!(s("gyro", "spike"), 7.0);
+        assert_eq!(s("gyro", "out_of_range"), 0.0);
+        assert_eq!(s("centripetal", "spike"), 0.0);
+        assert_eq!(w("encoder", "inconsistent"), 5.0);
+        assert_eq!(w("tangential", "edge_suspect"), 1.0);
+        assert_eq!(w("gyro", "inconsistent"), 0.0);
+
+        m.set_channel_estimate(Channel::Gyro, Some((0.1, 1e-6, 0.9)));
+        m.set_channel_estimate(Channel::Encoder, None);
+        let text = encode(&r);
+        let g = |name: &str, c: &str| value(&text, &format!("{name}{{channel=\"{c}\"}}"));
+        assert_eq!(g("ratebench_channel_rate_radians_per_second", "gyro"), 0.1);
+        assert_eq!(g("ratebench_channel_weight_ratio", "gyro"), 0.9);
+        assert!(g("ratebench_channel_rate_radians_per_second", "encoder").is_nan());
+        assert!(
+            g(
+                "ratebench_channel_uncertainty_radians_per_second",
+                "encoder"
+            )
+            .is_nan()
+        );
+        assert_eq!(g("ratebench_channel_weight_ratio", "encoder"), 0.0);
     }
 }

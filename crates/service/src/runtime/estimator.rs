@@ -87,6 +87,8 @@ pub(super) async fn estimator_task(
     // Back-to-back windows start where the last ended (see `next_window_start`): the tangential
     // channel re-anchors its integral to the previous fused rate only across contiguous windows.
     let mut last_end: Option<u64> = None;
+    // The estimator's refusal counters at the last window: the metrics take the increments.
+    let mut rejected = estimator.rejections();
     loop {
         tokio::select! {
             _ = iv.tick() => {}
@@ -108,12 +110,16 @@ pub(super) async fn estimator_task(
         let job = tokio::task::spawn_blocking(move || {
             let t0 = std::time::Instant::now();
             let est = estimator.estimate(seconds(t_start), seconds(t_end), &rows);
-            (estimator, est, t0.elapsed().as_secs_f64())
+            let compute = t0.elapsed().as_secs_f64();
+            let rejections = estimator.rejections();
+            (estimator, est, compute, rejections)
         });
         let est = match job.await {
-            Ok((back, est, compute)) => {
+            Ok((back, est, compute, rejections)) => {
                 estimator = back;
                 m.estimator_compute.observe(compute);
+                m.add_rejections(&rejections.since(&rejected));
+                rejected = rejections;
                 est
             }
             Err(e) => {
@@ -203,16 +209,7 @@ fn channel_view(
     }
     m.set_channel_state(c, state);
     let used = r.filter(|r| r.status == ChannelStatus::Used);
-    let n = [c.name()];
-    m.channel_rate
-        .with_label_values(&n)
-        .set(used.map_or(0.0, |r| r.omega));
-    m.channel_uncertainty
-        .with_label_values(&n)
-        .set(used.map_or(0.0, |r| r.u));
-    m.channel_weight
-        .with_label_values(&n)
-        .set(used.map_or(0.0, |r| r.weight));
+    m.set_channel_estimate(c, used.map(|r| (r.omega, r.u, r.weight)));
     ChannelStatusView {
         state,
         reason,
