@@ -7,6 +7,8 @@ use std::time::Duration;
 
 use prometheus::Registry;
 use ratebench_core::profile::Profile;
+use ratebench_core::{Channel, SampleRow};
+use ratebench_estimator::{RateEstimator, Rejections, WindowEstimate};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
@@ -29,12 +31,21 @@ async fn start_with(
     bind: &str,
     record: Option<RecordOptions>,
 ) -> Running {
+    start_with_estimator(settings, bench, bind, record, bench.estimator()).await
+}
+
+async fn start_with_estimator(
+    settings: Settings,
+    bench: &Bench,
+    bind: &str,
+    record: Option<RecordOptions>,
+    est: Box<dyn RateEstimator>,
+) -> Running {
     let registry = Registry::new();
     let listener = tokio::net::TcpListener::bind(bind).await.unwrap();
     let addr = listener.local_addr().unwrap();
     let (stop, rx) = oneshot::channel::<()>();
     let links = bench.links(&settings);
-    let est = bench.estimator();
     let r = registry.clone();
     let join = tokio::spawn(async move {
         run(
@@ -317,6 +328,73 @@ async fn a_stale_gyro_is_dropped_and_used_again() {
     );
     let report = svc.shutdown().await;
     assert_eq!(report.quick_stops, 0, "the encoder carried the loop");
+}
+
+/// The bench's estimator, reporting refusals that grow with each window: 3 gyro spikes and
+/// one inconsistent encoder window per window (`calls` counts the windows).
+struct Refusing {
+    inner: Box<dyn RateEstimator>,
+    calls: Arc<std::sync::atomic::AtomicU64>,
+}
+
+impl RateEstimator for Refusing {
+    fn name(&self) -> &'static str {
+        "refusing"
+    }
+
+    fn estimate(&mut self, t_start: f64, t_end: f64, rows: &[SampleRow]) -> WindowEstimate {
+        self.calls.fetch_add(1, Ordering::SeqCst);
+        self.inner.estimate(t_start, t_end, rows)
+    }
+
+    fn rejections(&self) -> Rejections {
+        let n = self.calls.load(Ordering::SeqCst);
+        let mut r = Rejections::default();
+        r.spikes[Channel::Gyro.index()] = 3 * n;
+        r.inconsistent[Channel::Encoder.index()] = n;
+        r
+    }
+}
+
+/// The estimator's refusals reach the metrics once each, per channel and reason: the
+/// counters follow the estimator's totals (adding increments, not totals again).
+#[tokio::test(start_paused = true)]
+async fn the_estimators_rejections_are_counted_in_the_metrics() {
+    let bench = Bench::new();
+    bench.start();
+    let calls = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let est = Box::new(Refusing {
+        inner: bench.estimator(),
+        calls: calls.clone(),
+    });
+    let mut s = settings(&[]);
+    s.profile = Profile::constant(0.5);
+    let svc = start_with_estimator(s, &bench, "127.0.0.1:0", None, est).await;
+    sleep(Duration::from_millis(500)).await;
+    let spikes =
+        svc.metric("ratebench_channel_rejected_samples_total{channel=\"gyro\",reason=\"spike\"}");
+    let inconsistent = svc.metric(
+        "ratebench_channel_rejected_windows_total{channel=\"encoder\",reason=\"inconsistent\"}",
+    );
+    let n = calls.load(Ordering::SeqCst) as f64;
+    assert!(n >= 100.0, "{n} windows");
+    // Every window but the one in flight is counted, and no total is added twice.
+    assert_eq!(spikes, 3.0 * inconsistent);
+    assert!(
+        inconsistent <= n && n <= inconsistent + 2.0,
+        "{inconsistent} of {n}"
+    );
+    for (series, reason) in [
+        ("samples", "spike"),
+        ("samples", "out_of_range"),
+        ("windows", "inconsistent"),
+    ] {
+        let s = format!(
+            "ratebench_channel_rejected_{series}_total{{channel=\"tangential\",reason=\"{reason}\"}}"
+        );
+        assert_eq!(svc.metric(&s), 0.0, "{s}");
+    }
+    svc.shutdown().await;
 }
 
 /// A move-to ends on the encoder's angle, not on an angle counted from where the service
