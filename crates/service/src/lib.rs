@@ -42,6 +42,7 @@
 
 #![deny(missing_docs)]
 
+pub mod clock;
 pub mod config;
 pub(crate) mod controller;
 pub(crate) mod drive;

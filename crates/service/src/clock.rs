@@ -1,0 +1,266 @@
+//! A device's clock mapped to host time: the offset-and-drift estimator for time stamps a
+//! device puts in its frames (the KVH 1775's format B time stamp, µs, 32 bits).
+//!
+//! A frame stamped `d` by the device is read by the host at `h = d·(1 + drift) + offset +
+//! delay`, with `delay ≥ 0` (transmission, UART and scheduler latency), varying from frame to
+//! frame. The host receipt time alone carries that variation into the samples' times; the
+//! device's stamps do not. The estimator follows the lower envelope of `h − d`: per block of
+//! [`DeviceClock::BLOCK`] frames it keeps the frame of least `h − d` (the one least delayed),
+//! and fits a line in `d` through the last [`DeviceClock::BLOCKS`] such minima (least
+//! squares). [`DeviceClock::map`] gives `d` in host time through that line: the device's
+//! time base with the host's offset and rate, plus the least delay seen (a constant latency,
+//! which no receiver can tell from the offset).
+//!
+//! The 32-bit device counter is unwrapped (it wraps every 71.6 min at 1 µs); a jump of the
+//! device's time against the host's by more than [`DeviceClock::MAX_STEP_US`] (a device
+//! reset, a reopened link) starts the estimate again. Pure: no IO, no clock of its own.
+
+/// The offset-and-drift estimator of one device's clock (see the module docs).
+#[derive(Debug, Clone, Default)]
+pub struct DeviceClock {
+    /// The last raw device stamp and the number of wraps counted.
+    last_raw: Option<u32>,
+    wraps: u64,
+    /// The current block's least `h − d` and its `(d, h)`.
+    block_min: Option<(i128, u64, u64)>,
+    in_block: usize,
+    /// The minima of the last blocks, `(d, h)`, oldest first.
+    minima: std::collections::VecDeque<(u64, u64)>,
+    /// The fitted line: `h = h0 + (d − d0)·rate` (rate = 1 + drift).
+    fit: Option<Line>,
+    /// Times the estimate started again after a jump.
+    restarts: u64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Line {
+    d0: u64,
+    h0: f64,
+    rate: f64,
+}
+
+impl DeviceClock {
+    /// Frames per block: the least delayed of each block is kept.
+    pub const BLOCK: usize = 100;
+    /// Blocks the line is fitted through.
+    pub const BLOCKS: usize = 32;
+    /// A jump of `h − d` beyond this (µs) against the fit restarts the estimate.
+    pub const MAX_STEP_US: f64 = 1e6;
+
+    /// A clock with no frame seen yet.
+    pub fn new() -> DeviceClock {
+        DeviceClock::default()
+    }
+
+    /// Takes the frame stamped `device_us` by the device and read at `host_us`, and returns
+    /// its time in host time: through the fitted line once there is one, else `host_us`.
+    pub fn observe(&mut self, device_us: u32, host_us: u64) -> u64 {
+        let d = self.unwrap(device_us);
+        if let Some(line) = self.fit {
+            let predicted = line.at(d);
+            // The frame cannot have been read before it was stamped (by more than the fit's
+            // error): a large step either way is a reset of the device or of the link.
+            if (host_us as f64 - predicted).abs() > Self::MAX_STEP_US {
+                self.restart(device_us);
+                return self.observe(device_us, host_us);
+            }
+        }
+        let lag = i128::from(host_us) - i128::from(d);
+        if self.block_min.is_none_or(|(m, _, _)| lag < m) {
+            self.block_min = Some((lag, d, host_us));
+        }
+        self.in_block += 1;
+        if self.in_block >= Self::BLOCK {
+            if let Some((_, bd, bh)) = self.block_min.take() {
+                self.minima.push_back((bd, bh));
+                if self.minima.len() > Self::BLOCKS {
+                    self.minima.pop_front();
+                }
+                self.fit = Line::fit(&self.minima).or(self.fit);
+            }
+            self.in_block = 0;
+        }
+        self.map_unwrapped(d).unwrap_or(host_us)
+    }
+
+    /// The time in host time of the device stamp `device_us` (of a frame already observed or
+    /// close to one), once the line is fitted.
+    pub fn map(&self, device_us: u32) -> Option<u64> {
+        let raw = u64::from(device_us);
+        let last = self.last_raw.map(u64::from)?;
+        // The unwrapped stamp nearest the last one.
+        let base = self.wraps << 32;
+        let d = if raw + (1 << 31) < last {
+            base + (1 << 32) + raw
+        } else if raw > last + (1 << 31) && base > 0 {
+            base - (1 << 32) + raw
+        } else {
+            base + raw
+        };
+        self.map_unwrapped(d)
+    }
+
+    /// The fitted drift of the device's clock against the host's (e.g. 5e-5: the host counts
+    /// 50 ppm more), once fitted.
+    pub fn drift(&self) -> Option<f64> {
+        self.fit.map(|l| l.rate - 1.0)
+    }
+
+    /// Times the estimate started again after a jump.
+    pub fn restarts(&self) -> u64 {
+        self.restarts
+    }
+
+    fn map_unwrapped(&self, d: u64) -> Option<u64> {
+        let h = self.fit?.at(d);
+        (h.is_finite() && h >= 0.0).then(|| h.round() as u64)
+    }
+
+    fn unwrap(&mut self, raw: u32) -> u64 {
+        if let Some(last) = self.last_raw
+            && raw < last
+            && last - raw > 1 << 31
+        {
+            self.wraps += 1;
+        }
+        self.last_raw = Some(raw);
+        (self.wraps << 32) + u64::from(raw)
+    }
+
+    fn restart(&mut self, raw: u32) {
+        let restarts = self.restarts + 1;
+        *self = DeviceClock::new();
+        self.restarts = restarts;
+        // The new epoch starts at this stamp: no wrap counted against the old one.
+        self.last_raw = Some(raw);
+    }
+}
+
+impl Line {
+    fn at(&self, d: u64) -> f64 {
+        self.h0 + (d as f64 - self.d0 as f64) * self.rate
+    }
+
+    /// The least-squares line through `points` `(d, h)`; with one point, rate 1 through it.
+    fn fit(points: &std::collections::VecDeque<(u64, u64)>) -> Option<Line> {
+        let &(d0, h0) = points.back()?;
+        let n = points.len() as f64;
+        // Centred on the newest point, in f64 (spans of hours in µs keep full precision).
+        let xs: Vec<(f64, f64)> = points
+            .iter()
+            .map(|&(d, h)| (d as f64 - d0 as f64, h as f64 - h0 as f64))
+            .collect();
+        let (mx, my) = xs
+            .iter()
+            .fold((0.0, 0.0), |(a, b), (x, y)| (a + x / n, b + y / n));
+        let sxx: f64 = xs.iter().map(|(x, _)| (x - mx) * (x - mx)).sum();
+        let sxy: f64 = xs.iter().map(|(x, y)| (x - mx) * (y - my)).sum();
+        let rate = if points.len() >= 2 && sxx > 0.0 {
+            sxy / sxx
+        } else {
+            1.0
+        };
+        // A device clock off by more than 1 % is not a clock to follow.
+        if !(0.99..=1.01).contains(&rate) {
+            return None;
+        }
+        Some(Line {
+            d0,
+            h0: h0 as f64 + my - mx * rate,
+            rate,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A device 50 ppm slow against the host, stamping every 1 ms from `start`, read after a
+    /// delay of 200 µs plus a heavy-tailed part (up to ~3 ms).
+    struct Link {
+        seed: u64,
+    }
+
+    impl Link {
+        fn delay_us(&mut self) -> f64 {
+            self.seed = self
+                .seed
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            let u = (self.seed >> 11) as f64 / (1u64 << 53) as f64;
+            200.0 + 300.0 * (-(1.0 - u).ln())
+        }
+    }
+
+    fn run(start: u32, n: usize) -> (DeviceClock, Vec<(f64, f64)>) {
+        let mut c = DeviceClock::new();
+        let mut link = Link { seed: 7 };
+        let rate = 1.0 + 50e-6;
+        let offset = 5e6;
+        let mut out = Vec::new();
+        for i in 0..n {
+            let d = start.wrapping_add((i as u32) * 1000);
+            let d_unwrapped = f64::from(start) + i as f64 * 1000.0;
+            let emitted = offset + d_unwrapped * rate;
+            let host = (emitted + link.delay_us()).round() as u64;
+            let mapped = c.observe(d, host) as f64;
+            out.push((mapped - emitted, host as f64 - emitted));
+        }
+        (c, out)
+    }
+
+    fn sd(x: &[f64]) -> f64 {
+        let m = x.iter().sum::<f64>() / x.len() as f64;
+        (x.iter().map(|v| (v - m).powi(2)).sum::<f64>() / x.len() as f64).sqrt()
+    }
+
+    #[test]
+    fn the_device_clock_follows_offset_and_drift_with_far_less_jitter_than_receipt() {
+        let (c, out) = run(1_000, 20_000);
+        let drift = c.drift().unwrap();
+        assert!((drift - 50e-6).abs() < 5e-6, "drift {drift}");
+        // After the first blocks: the mapped times' error against the emission instants.
+        let tail = &out[5_000..];
+        let mapped: Vec<f64> = tail.iter().map(|p| p.0).collect();
+        let receipt: Vec<f64> = tail.iter().map(|p| p.1).collect();
+        let (sm, sr) = (sd(&mapped), sd(&receipt));
+        println!(
+            "drift {drift:.3e} (true 5e-5); time error sd: mapped {sm:.2} µs, receipt {sr:.1} µs"
+        );
+        assert!(sr > 250.0, "receipt jitter {sr} µs");
+        assert!(sm < 10.0, "mapped jitter {sm} µs against receipt {sr} µs");
+        // The constant latency left is about the least delay (200 µs), never negative.
+        let mean = mapped.iter().sum::<f64>() / mapped.len() as f64;
+        assert!((150.0..260.0).contains(&mean), "latency {mean} µs");
+    }
+
+    #[test]
+    fn the_32_bit_device_counter_is_unwrapped() {
+        // Starts 5 s before the counter wraps, runs 20 s across it.
+        let (c, out) = run(u32::MAX - 5_000_000, 20_000);
+        assert_eq!(c.restarts(), 0);
+        let tail: Vec<f64> = out[6_000..].iter().map(|p| p.0).collect();
+        assert!(sd(&tail) < 10.0, "jitter across the wrap {}", sd(&tail));
+        assert!(tail.iter().all(|e| e.abs() < 1_000.0));
+        // A stamp just before the last one maps to just before it.
+        let last = (u32::MAX - 5_000_000).wrapping_add(19_999 * 1000);
+        let a = c.map(last).unwrap();
+        let b = c.map(last.wrapping_sub(2_000)).unwrap();
+        assert!(a > b && (a - b).abs_diff(2_000) < 5, "{a} {b}");
+    }
+
+    #[test]
+    fn a_device_reset_restarts_the_estimate_and_receipt_time_is_used_until_refitted() {
+        let mut c = DeviceClock::new();
+        for i in 0..1_000u32 {
+            c.observe(i * 1000, 5_000_000 + u64::from(i) * 1000 + 300);
+        }
+        assert!(c.drift().is_some());
+        // The device restarts its counter at 0, 1 s later.
+        let host = 7_000_000;
+        assert_eq!(c.observe(0, host), host);
+        assert_eq!(c.restarts(), 1);
+        assert_eq!(c.drift(), None);
+    }
+}
