@@ -32,6 +32,8 @@ enum Command {
     Run(commands::run::Args),
     /// Re-run the estimator on a recording.
     Replay(commands::replay::Args),
+    /// Rate-test sequences of a gyro under test: analyse the saved records.
+    Sequence(commands::sequence::Args),
 }
 
 fn main() -> std::process::ExitCode {
@@ -55,6 +57,7 @@ fn main() -> std::process::ExitCode {
         Command::VirtualBench(a) => commands::virtual_bench::run(a),
         Command::Run(a) => commands::run::run(a),
         Command::Replay(a) => commands::replay::run(a),
+        Command::Sequence(a) => commands::sequence::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -182,7 +182,8 @@ fn segments(points: impl Iterator<Item = (f64, Option<f64>)>) -> Vec<Vec<(f64, f
 
 fn plot(path: &Path, runs: &[Run], truth: &[Option<f64>]) -> anyhow::Result<()> {
     let has_truth = truth.iter().any(Option::is_some);
-    let panel_h = 340u32;
+    // Room for one strip per channel above the fused panel.
+    let panel_h = 620u32;
     let root =
         BitMapBackend::new(path, (1400, panel_h * runs.len().max(1) as u32)).into_drawing_area();
     root.fill(&WHITE)?;
@@ -203,7 +204,7 @@ fn plot(path: &Path, runs: &[Run], truth: &[Option<f64>]) -> anyhow::Result<()> 
         (0.0, 1.0)
     };
     for (area, run) in areas.iter().zip(runs) {
-        let (upper, lower) = area.split_vertically(panel_h * 55 / 100);
+        let (upper, lower) = area.split_vertically(panel_h * 68 / 100);
         let view = View {
             run,
             truth,
@@ -229,6 +230,9 @@ struct View<'a> {
 fn mid(w: &WindowEstimate) -> f64 {
     0.5 * (w.t_start + w.t_end)
 }
+
+/// One channel's plotted points, split at gaps.
+type ChannelSeries = (Channel, Vec<Vec<(f64, f64)>>);
 
 type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
 
@@ -257,49 +261,58 @@ fn plot_channels(upper: &Area<'_>, view: &View<'_>) -> anyhow::Result<()> {
             )
         })
     };
-    let mut all = Vec::new();
-    for c in Channel::ALL {
-        all.extend(chan(c).filter_map(|p| p.1));
-    }
-    let (lo, hi) = robust_range(all);
+    let series: Vec<ChannelSeries> = Channel::ALL
+        .into_iter()
+        .map(|c| (c, segments(chan(c))))
+        .filter(|(_, s)| !s.is_empty())
+        .collect();
     let what = if has_truth {
-        "channel estimate − true rate"
+        "estimate − true rate"
     } else {
-        "channel estimates"
+        "estimate"
     };
-    let mut chart = ChartBuilder::on(upper)
-        .caption(format!("{}: {what}, rad/s", run.method), ("sans-serif", 18))
-        .margin(6)
-        .x_label_area_size(22)
-        .y_label_area_size(80)
-        .build_cartesian_2d(t_lo..t_hi, lo..hi)?;
-    chart
-        .configure_mesh()
-        .y_label_formatter(&|v| format!("{v:.2e}"))
-        .draw()?;
-    for c in Channel::ALL {
+    if series.is_empty() {
+        upper.titled(
+            &format!("{}: no channel estimate", run.method),
+            ("sans-serif", 18),
+        )?;
+        return Ok(());
+    }
+    let ranges = channel_ranges(&series);
+    let rows = upper.split_evenly((series.len(), 1));
+    for ((area, (c, segs)), (_, (lo, hi))) in rows.iter().zip(&series).zip(ranges) {
         let colour = COLOURS[c.index()];
-        let segs = segments(chan(c));
-        if segs.is_empty() {
-            continue;
-        }
-        for (i, s) in segs.into_iter().enumerate() {
-            let series = chart.draw_series(LineSeries::new(s, colour.stroke_width(1)))?;
-            if i == 0 {
-                series.label(c.name()).legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 18, y)], colour.stroke_width(2))
-                });
-            }
+        let mut chart = ChartBuilder::on(area)
+            .caption(
+                format!("{}: {c} {what}, rad/s", run.method),
+                ("sans-serif", 15),
+            )
+            .margin(4)
+            .x_label_area_size(18)
+            .y_label_area_size(80)
+            .build_cartesian_2d(t_lo..t_hi, lo..hi)?;
+        chart
+            .configure_mesh()
+            .y_labels(4)
+            .y_label_formatter(&|v| format!("{v:.2e}"))
+            .draw()?;
+        for s in segs {
+            chart.draw_series(LineSeries::new(s.iter().copied(), colour.stroke_width(1)))?;
         }
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .draw()?;
-
     Ok(())
+}
+
+/// Each channel's own y range (its central 98 %, [`robust_range`]): one imprecise channel (the
+/// centripetal one, whose errors are orders of magnitude larger) must not flatten the others.
+fn channel_ranges(series: &[ChannelSeries]) -> Vec<(Channel, (f64, f64))> {
+    series
+        .iter()
+        .map(|(c, segs)| {
+            let v = segs.iter().flatten().map(|p| p.1).collect();
+            (*c, robust_range(v))
+        })
+        .collect()
 }
 
 /// The lower panel: the fused error with its ±u band (the fused rate where there is no truth).
@@ -421,6 +434,41 @@ mod tests {
         let png = std::fs::read(&plot).unwrap();
         assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
         assert!(png.len() > 10_000, "{} bytes", png.len());
+    }
+
+    #[test]
+    fn each_channel_gets_its_own_range() {
+        // Centripetal errors of ±0.05 rad/s, encoder errors of ±1e-5: one shared range would
+        // make the encoder a flat line.
+        let strip = |amp: f64| -> Vec<Vec<(f64, f64)>> {
+            vec![
+                (0..200)
+                    .map(|k| (k as f64, amp * ((k as f64) * 0.37).sin()))
+                    .collect(),
+            ]
+        };
+        let series = vec![
+            (Channel::Encoder, strip(1e-5)),
+            (Channel::Centripetal, strip(0.05)),
+            (Channel::Gyro, strip(2e-4)),
+        ];
+        let r = channel_ranges(&series);
+        let span = |i: usize| r[i].1.1 - r[i].1.0;
+        assert_eq!(
+            r.iter().map(|x| x.0).collect::<Vec<_>>(),
+            vec![Channel::Encoder, Channel::Centripetal, Channel::Gyro]
+        );
+        // Each span is about 2.2 × its amplitude (98 % of a sine plus 8 % padding each side).
+        for (i, amp) in [1e-5, 0.05, 2e-4].into_iter().enumerate() {
+            assert!(
+                span(i) > 1.8 * amp && span(i) < 2.4 * amp,
+                "{:?}: span {} for amplitude {amp}",
+                r[i].0,
+                span(i)
+            );
+            assert!(r[i].1.0 < 0.0 && r[i].1.1 > 0.0);
+        }
+        assert!(span(1) / span(0) > 1e3);
     }
 
     #[test]

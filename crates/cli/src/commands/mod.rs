@@ -6,5 +6,6 @@ pub mod compare;
 pub mod estimate;
 pub mod replay;
 pub mod run;
+pub mod sequence;
 pub mod simulate;
 pub mod virtual_bench;
