@@ -1,5 +1,23 @@
 //! `ratebench allan`: overlapping Allan deviation of one channel, its angle random walk and bias
 //! instability, as a table and optionally a log-log PNG.
+//!
+//! **Motion.** The Allan deviation of a channel on a turning table is that of the motion (on the
+//! example profile ~1e4 °/h at τ = 1 s), not of the sensor. Before computing, the table's rate
+//! is taken from `omega_true` (simulated files) or else from the encoder, averaged over blocks
+//! of 1 s (a tenth of the record if shorter; for the encoder the angle difference across the
+//! block); the table moves when those block rates span more than [`MOTION_THRESHOLD_RAD_S`]
+//! peak to peak. A moving file is refused unless `--residual` (or `--allow-motion`, which
+//! computes the deviation of the motion with a warning). With neither column, motion cannot be
+//! checked, and a warning says so.
+//!
+//! **`--residual`** (gyro only, needs `--config`): the deviation of the gyro's residual
+//! `gyro − M_g·ω_ref` (channel unit; a constant bias does not change an Allan deviation):
+//! - where the file has `omega_true` (simulated), `ω_ref` is `omega_true`, per sample;
+//! - otherwise `ω_ref` is the table's fused rate that the estimator (the config's method)
+//!   computes over the same file per window, **with the gyro left out of the fusion** (a
+//!   reference containing the gyro would hide part of its noise); the residual is then the
+//!   window mean of the gyro less that rate, at `τ0 = window_s`, so the curve starts at one
+//!   window and includes the reference's own noise.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -7,7 +25,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use plotters::prelude::*;
 use ratebench_core::samples::read_samples;
-use ratebench_core::{BenchConfig, Channel};
+use ratebench_core::{BenchConfig, Channel, SampleRow};
 use ratebench_estimator::allan::{AllanResult, BIAS_INSTABILITY_FACTOR, channel_adev};
 
 /// Flags of `ratebench allan`.
@@ -25,6 +43,158 @@ pub struct Args {
     /// PNG of the Allan deviation to draw.
     #[arg(long)]
     pub plot: Option<PathBuf>,
+    /// Deviation of the gyro's residual against the table's rate (`omega_true` where the file
+    /// has it, else the fused rate without the gyro); needs --config.
+    #[arg(long)]
+    pub residual: bool,
+    /// Compute the deviation of a moving file anyway (it is that of the motion), with a warning.
+    #[arg(long, conflicts_with = "residual")]
+    pub allow_motion: bool,
+}
+
+/// The table moves when its 1 s block rates span more than this, rad/s peak to peak (20.6 °/h,
+/// 0.0057 °/s). It is 50 times the encoder's block-rate noise on the example bench (1.5e-6 rad
+/// per reading, so ~2e-6 rad/s over 1 s) and 17 times below a profile step of 0.1 °/s.
+pub const MOTION_THRESHOLD_RAD_S: f64 = 1e-4;
+
+/// What the motion check found.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Motion {
+    /// Where the table's rate came from: `omega_true` or `encoder`.
+    pub source: &'static str,
+    /// Block length, s.
+    pub block_s: f64,
+    /// Peak-to-peak of the block rates, rad/s.
+    pub peak_to_peak: f64,
+    /// Mean of the block rates, rad/s.
+    pub mean: f64,
+}
+
+impl Motion {
+    /// Whether the table moved (see [`MOTION_THRESHOLD_RAD_S`]).
+    pub fn moving(&self) -> bool {
+        self.peak_to_peak > MOTION_THRESHOLD_RAD_S
+    }
+}
+
+/// The table's block rates from `omega_true`, else from the unwrapped encoder angle; `None`
+/// when the file has neither (or fewer than two blocks' worth).
+pub fn detect_motion(rows: &[SampleRow]) -> Option<Motion> {
+    let truth: Vec<(f64, f64)> = rows
+        .iter()
+        .filter_map(|r| r.omega_true.map(|w| (r.t, w)))
+        .collect();
+    let enc: Vec<(f64, f64)> = rows
+        .iter()
+        .filter_map(|r| r.encoder.map(|a| (r.t, a)))
+        .collect();
+    let (source, pts) = if truth.len() >= 4 {
+        ("omega_true", truth)
+    } else if enc.len() >= 4 {
+        // Unwrap the angle.
+        let mut out = Vec::with_capacity(enc.len());
+        let mut prev: Option<f64> = None;
+        for (t, a) in enc {
+            let u = match prev {
+                Some(p) => {
+                    p + (a - p) - std::f64::consts::TAU * ((a - p) / std::f64::consts::TAU).round()
+                }
+                None => a,
+            };
+            out.push((t, u));
+            prev = Some(u);
+        }
+        ("encoder", out)
+    } else {
+        return None;
+    };
+    let span = pts[pts.len() - 1].0 - pts[0].0;
+    if span.is_nan() || span <= 0.0 {
+        return None;
+    }
+    let block_s = 1.0f64.min(span / 10.0);
+    let mut rates = Vec::new();
+    let mut start = 0;
+    for i in 1..pts.len() {
+        if pts[i].0 - pts[start].0 >= block_s || i == pts.len() - 1 && rates.is_empty() {
+            let block = &pts[start..=i];
+            let r = if source == "encoder" {
+                (pts[i].1 - pts[start].1) / (pts[i].0 - pts[start].0)
+            } else {
+                block.iter().map(|p| p.1).sum::<f64>() / block.len() as f64
+            };
+            rates.push(r);
+            start = i;
+        }
+    }
+    let lo = rates.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = rates.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    Some(Motion {
+        source,
+        block_s,
+        peak_to_peak: hi - lo,
+        mean: rates.iter().sum::<f64>() / rates.len() as f64,
+    })
+}
+
+/// The gyro's residual against the table's rate, as rows with `gyro` = the residual (channel
+/// unit), and the name of the reference used (see the module docs).
+pub fn gyro_residual(
+    rows: &[SampleRow],
+    config: &BenchConfig,
+) -> anyhow::Result<(Vec<SampleRow>, String)> {
+    let gyro = config.channels.gyro.as_ref().ok_or_else(|| {
+        anyhow::anyhow!(
+            "--residual: {} has no [channels.gyro], needed for the gyro's unit and scale",
+            config.file
+        )
+    })?;
+    // rad/s to channel unit, through the gyro's scale M_g.
+    let k = gyro.scale / gyro.unit().to_rad_per_s();
+    let row = |t: f64, v: f64| SampleRow {
+        t,
+        gyro: Some(v),
+        accel_tangential: None,
+        accel_centripetal: None,
+        encoder: None,
+        omega_true: None,
+    };
+    if rows.iter().any(|r| r.omega_true.is_some()) {
+        let out: Vec<SampleRow> = rows
+            .iter()
+            .filter_map(|r| match (r.gyro, r.omega_true) {
+                (Some(g), Some(w)) => Some(row(r.t, g - k * w)),
+                _ => None,
+            })
+            .collect();
+        return Ok((out, "omega_true (simulated file)".into()));
+    }
+    let mut without = config.clone();
+    without.channels.gyro = None;
+    let method = ratebench_estimator::EstimatorSettings::from_config(&without)?.method;
+    let mut est = ratebench_estimator::build(method, &without).with_context(|| {
+        format!(
+            "--residual: the fused reference without the gyro ({})",
+            config.file
+        )
+    })?;
+    let mut out = Vec::new();
+    for w in ratebench_estimator::windows(rows, config.window_s) {
+        let part = &rows[w.rows];
+        let e = est.estimate(w.t_start, w.t_end, part);
+        let g: Vec<f64> = part.iter().filter_map(|r| r.gyro).collect();
+        if let (Some(f), false) = (e.fused, g.is_empty()) {
+            let mean = g.iter().sum::<f64>() / g.len() as f64;
+            out.push(row(w.t_end, mean - k * f.omega));
+        }
+    }
+    Ok((
+        out,
+        format!(
+            "the fused rate without the gyro ({method}, windows of {} s)",
+            config.window_s
+        ),
+    ))
 }
 
 /// The unit of the channel's deviation, for labels.
@@ -37,7 +207,7 @@ fn unit_label(channel: Channel, config: Option<&BenchConfig>) -> &'static str {
             Some(ratebench_core::config::RateUnit::DegPerHour) => "deg/h",
             Some(ratebench_core::config::RateUnit::DegPerSecond) => "deg/s",
             Some(ratebench_core::config::RateUnit::RadPerSecond) => "rad/s",
-            None => "gyro unit",
+            None => "unit of the gyro column (unknown: give --config)",
         },
         Channel::Tangential | Channel::Centripetal => "g",
         Channel::Encoder => "rad/s",
@@ -49,13 +219,51 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let channel: Channel = args.channel.parse()?;
     let config = args.config.as_deref().map(BenchConfig::load).transpose()?;
     let rows = read_samples(&args.input)?;
-    let res = channel_adev(&rows, channel, config.as_ref())
-        .with_context(|| format!("{}", args.input.display()))?;
+    let motion = detect_motion(&rows);
+    let mut what = String::new();
+    let res = if args.residual {
+        anyhow::ensure!(
+            channel == Channel::Gyro,
+            "--residual is for the gyro channel, not {channel}"
+        );
+        let config = config.as_ref().ok_or_else(|| {
+            anyhow::anyhow!("--residual needs --config (the gyro's unit and scale)")
+        })?;
+        let (res_rows, reference) = gyro_residual(&rows, config)?;
+        what = format!(", residual against {reference}");
+        channel_adev(&res_rows, channel, Some(config))
+    } else {
+        match &motion {
+            Some(m) if m.moving() => {
+                let msg = format!(
+                    "{}: the table moves ({} block rates over {} s span {:.3e} rad/s = {:.3e} \
+                     deg/h peak to peak, more than {MOTION_THRESHOLD_RAD_S:e} rad/s): the Allan \
+                     deviation of {channel} would be that of the motion, not of the sensor; use \
+                     --residual (the gyro against the table's rate), or --allow-motion",
+                    args.input.display(),
+                    m.source,
+                    m.block_s,
+                    m.peak_to_peak,
+                    m.peak_to_peak.to_degrees() * 3600.0
+                );
+                anyhow::ensure!(args.allow_motion, "{msg}");
+                tracing::warn!("{msg}; computed anyway (--allow-motion)");
+                what = ", of a MOVING table: the motion's deviation".into();
+            }
+            Some(_) => {}
+            None => tracing::warn!(
+                "{}: no omega_true or encoder column: whether the table moved cannot be checked",
+                args.input.display()
+            ),
+        }
+        channel_adev(&rows, channel, config.as_ref())
+    }
+    .with_context(|| format!("{}", args.input.display()))?;
     let unit = unit_label(channel, config.as_ref());
     crate::out::report(|w| {
         writeln!(
             w,
-            "overlapping Allan deviation of {channel} ({}), tau0 = {} s",
+            "overlapping Allan deviation of {channel}{what} ({}), tau0 = {} s",
             args.input.display(),
             res.tau0
         )?;
@@ -92,13 +300,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Ok(())
     })?;
     if let Some(path) = &args.plot {
-        draw(path, &res, channel, unit).with_context(|| format!("drawing {}", path.display()))?;
+        draw(path, &res, &format!("{channel}{what}"), unit)
+            .with_context(|| format!("drawing {}", path.display()))?;
         crate::out::report(|w| Ok(writeln!(w, "plot written to {}", path.display())?))?;
     }
     Ok(())
 }
 
-fn draw(path: &Path, res: &AllanResult, channel: Channel, unit: &str) -> anyhow::Result<()> {
+fn draw(path: &Path, res: &AllanResult, channel: &str, unit: &str) -> anyhow::Result<()> {
     let pts: Vec<(f64, f64)> = res
         .points
         .iter()
@@ -189,11 +398,61 @@ mod tests {
             channel: "gyro".into(),
             config: None,
             plot: Some(plot.clone()),
+            residual: false,
+            allow_motion: false,
         })
         .unwrap();
         let png = std::fs::read(&plot).unwrap();
         assert!(png.len() > 5_000, "{} bytes", png.len());
         assert_eq!(&png[1..4], b"PNG");
+    }
+
+    #[test]
+    fn motion_is_detected_from_omega_true_or_the_encoder() {
+        let row = |t: f64, enc: Option<f64>, w: Option<f64>| SampleRow {
+            t,
+            gyro: Some(0.0),
+            accel_tangential: None,
+            accel_centripetal: None,
+            encoder: enc,
+            omega_true: w,
+        };
+        // 10 s at 100 Hz. A rate of 2e-4 rad/s from t = 5 s is motion (2 × the threshold); a
+        // constant 1 rad/s with wrapping angles is not; 1e-5 rad/s of steps is not.
+        let rate = |t: f64, step: f64| if t < 5.0 { 0.0 } else { step };
+        let ts: Vec<f64> = (0..1000).map(|i| i as f64 * 0.01).collect();
+        let truth: Vec<SampleRow> = ts
+            .iter()
+            .map(|&t| row(t, None, Some(rate(t, 2e-4))))
+            .collect();
+        let m = detect_motion(&truth).unwrap();
+        assert_eq!(m.source, "omega_true");
+        assert!(m.moving() && (m.peak_to_peak - 2e-4).abs() < 1e-12, "{m:?}");
+        let small: Vec<SampleRow> = ts
+            .iter()
+            .map(|&t| row(t, None, Some(rate(t, 1e-5))))
+            .collect();
+        assert!(!detect_motion(&small).unwrap().moving());
+        let turning: Vec<SampleRow> = ts
+            .iter()
+            .map(|&t| row(t, Some(t.rem_euclid(std::f64::consts::TAU)), None))
+            .collect();
+        let m = detect_motion(&turning).unwrap();
+        assert_eq!(m.source, "encoder");
+        assert!(!m.moving() && (m.mean - 1.0).abs() < 1e-9, "{m:?}");
+        let accelerating: Vec<SampleRow> = ts
+            .iter()
+            .map(|&t| {
+                row(
+                    t,
+                    Some((0.5 * 1e-3 * t * t).rem_euclid(std::f64::consts::TAU)),
+                    None,
+                )
+            })
+            .collect();
+        assert!(detect_motion(&accelerating).unwrap().moving());
+        let none: Vec<SampleRow> = ts.iter().map(|&t| row(t, None, None)).collect();
+        assert_eq!(detect_motion(&none), None);
     }
 
     #[test]
@@ -203,6 +462,8 @@ mod tests {
             channel: "magnetometer".into(),
             config: None,
             plot: None,
+            residual: false,
+            allow_motion: false,
         })
         .unwrap_err();
         assert!(e.to_string().contains("magnetometer"), "{e}");
