@@ -81,7 +81,9 @@ use std::path::{Path, PathBuf};
 
 use ratebench_canopen::NodeId;
 use ratebench_canopen::accel::AccelConfig;
+use ratebench_canopen::boot::{BootOptions, BootSet, NodeSetup};
 use ratebench_canopen::cia406::EncoderConfig;
+use ratebench_canopen::master::MasterHeartbeatSetup;
 use ratebench_canopen::pdo::PdoMapping;
 use ratebench_core::config::{Checker, ConfigError, parse_section};
 use ratebench_core::{BenchConfig, Channel};
@@ -440,6 +442,40 @@ pub struct CanConfig {
     /// The accelerometer node.
     #[serde(default)]
     pub accelerometer: Option<AccelConfig>,
+    /// The master's own heartbeat (`{ node_id, period_ms }`), which the nodes' consumer
+    /// heartbeat (0x1016) watches; required when `node` is set.
+    #[serde(default)]
+    pub master: Option<MasterHeartbeatSetup>,
+    /// `[[service.can.node]]`: the boot-up of each node by SDO before the drive may be
+    /// enabled (identity check, configuration, read back, NMT start; the keys of
+    /// `ratebench_canopen::boot::NodeSetup`). Empty: no boot-up, the nodes are started as
+    /// they are.
+    #[serde(default)]
+    pub node: Vec<NodeSetup>,
+    /// How long the boot-up waits for a node's boot-up message or heartbeat, s.
+    #[serde(default = "default_boot_timeout")]
+    pub boot_timeout_s: f64,
+    /// How long the boot-up waits for each SDO reply, ms (1..=10000).
+    #[serde(default = "default_sdo_timeout")]
+    pub sdo_timeout_ms: u32,
+}
+
+fn default_boot_timeout() -> f64 {
+    10.0
+}
+fn default_sdo_timeout() -> u32 {
+    500
+}
+
+impl CanConfig {
+    /// The boot-up timing of this configuration.
+    pub fn boot_options(&self) -> BootOptions {
+        BootOptions {
+            boot_timeout: std::time::Duration::from_secs_f64(self.boot_timeout_s.clamp(0.0, 1e6)),
+            sdo_timeout: std::time::Duration::from_millis(u64::from(self.sdo_timeout_ms)),
+            ..BootOptions::default()
+        }
+    }
 }
 
 fn default_can_name() -> String {
@@ -701,6 +737,7 @@ fn check_can(
             "an accelerometer whose channels [channels] configures",
         )?;
     }
+    check_boot(f, can, &cc)?;
     let mut nodes = vec![(service.drive.node, "drive.node")];
     if let Some(e) = &can.encoder {
         nodes.push((e.node.get(), "can.encoder.node"));
@@ -720,6 +757,66 @@ fn check_can(
         }
     }
     Ok(())
+}
+
+/// `[service.can]`'s boot-up: a master heartbeat when nodes are set up, every setup valid
+/// against it (consumer times, PDO numbers, COB-IDs), each node-ID once.
+fn check_boot(f: &str, can: &CanConfig, cc: &Checker) -> Result<(), ConfigError> {
+    cc.check(
+        can.boot_timeout_s.is_finite() && can.boot_timeout_s > 0.0 && can.boot_timeout_s <= 600.0,
+        "boot_timeout_s",
+        can.boot_timeout_s,
+        "more than 0 and at most 600 s",
+    )?;
+    cc.check(
+        (1..=10_000).contains(&can.sdo_timeout_ms),
+        "sdo_timeout_ms",
+        can.sdo_timeout_ms,
+        "1..=10000 ms",
+    )?;
+    let invalid = |key: String, err: ratebench_canopen::Error| match err {
+        ratebench_canopen::Error::Config {
+            key: k,
+            value,
+            allowed,
+        } => ConfigError::Invalid {
+            file: f.to_string(),
+            key: format!("{key}: {k}"),
+            value,
+            allowed,
+        },
+        other => ConfigError::Invalid {
+            file: f.to_string(),
+            key,
+            value: "(set)".into(),
+            allowed: other.to_string(),
+        },
+    };
+    if let Some(m) = &can.master {
+        m.validate()
+            .map_err(|e| invalid("service.can.master".into(), e))?;
+    }
+    if can.node.is_empty() {
+        return Ok(());
+    }
+    let Some(master) = &can.master else {
+        return Err(ConfigError::Invalid {
+            file: f.to_string(),
+            key: "service.can.master".into(),
+            value: "(absent)".into(),
+            allowed: "{ node_id, period_ms }: the master's heartbeat, which [[service.can.node]] \
+                      consumer heartbeats watch"
+                .into(),
+        });
+    };
+    BootSet::new(
+        &can.node,
+        master,
+        can.boot_options(),
+        std::time::Duration::ZERO,
+    )
+    .map(|_| ())
+    .map_err(|e| invalid("service.can.node".into(), e))
 }
 
 impl Settings {

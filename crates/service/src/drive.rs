@@ -59,6 +59,9 @@ pub struct DriveWriter {
     next_sync_us: Option<u64>,
     last_nmt_us: Option<u64>,
     sync_counter: u8,
+    /// Whether the writer sends NMT start itself (false when the boot-up starts each node
+    /// once it is configured).
+    nmt_start: bool,
 }
 
 impl DriveWriter {
@@ -84,7 +87,15 @@ impl DriveWriter {
             next_sync_us: None,
             last_nmt_us: None,
             sync_counter: 0,
+            nmt_start: true,
         }
+    }
+
+    /// The writer without its NMT start: the boot-up (`[[service.can.node]]`) starts each
+    /// node once it is configured, and a start sent before would run a node unconfigured.
+    pub fn without_nmt_start(mut self) -> Self {
+        self.nmt_start = false;
+        self
     }
 
     /// The mode code sent in 0x6060.
@@ -107,11 +118,12 @@ impl DriveWriter {
         urgent: bool,
         out: &mut Vec<CanFrame>,
     ) -> Result<bool, ServiceError> {
-        let nmt_due = self.last_nmt_us.is_none()
-            || (nmt != Some(NmtState::Operational)
-                && self
-                    .last_nmt_us
-                    .is_some_and(|l| now_us.saturating_sub(l) >= 500_000));
+        let nmt_due = self.nmt_start
+            && (self.last_nmt_us.is_none()
+                || (nmt != Some(NmtState::Operational)
+                    && self
+                        .last_nmt_us
+                        .is_some_and(|l| now_us.saturating_sub(l) >= 500_000)));
         if nmt_due {
             let msg = NmtMessage {
                 command: NmtCommand::Start,

@@ -57,7 +57,9 @@ pub(crate) mod stats;
 
 pub use error::{ControlError, ServiceError};
 pub use prometheus;
-pub use runtime::{ChannelStatusView, RecordOptions, RunOptions, RunReport, Status, run};
+pub use runtime::{
+    BootView, ChannelStatusView, NodeBootView, RecordOptions, RunOptions, RunReport, Status, run,
+};
 pub use safety::{ChannelState, QuickStopReason};
 pub use stats::{FineHistogram, LoopStats};
 

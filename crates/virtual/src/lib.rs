@@ -83,6 +83,95 @@ fn sub<'a>(t: &'a Table, key: &str) -> Option<&'a Table> {
     t.get(key).and_then(Value::as_table)
 }
 
+/// The boot-up of the virtual bench's nodes (`[[service.can.node]]`), as a real bench's
+/// would be: every node's identity (vendor-ID, product code, serial number) is checked; the
+/// drive gets its PDOs (RPDOs applied on receipt, 255: the service sends SYNC, then the RPDO),
+/// its heartbeat, a consumer heartbeat of 3 master periods of `period_ms` and the quick stop
+/// as its abort connection option; the encoder and the accelerometer their heartbeat.
+fn boot_nodes(
+    nodes: &ratebench_devices::config::CanConfig,
+    drive: &ratebench_devices::config::DriveNodeConfig,
+    period_ms: i64,
+) -> Value {
+    use ratebench_devices::config::{DriveMode, IdentityConfig};
+    let identity = |id: &IdentityConfig, profile: u32, node, name| {
+        let r = id.resolve(profile, node, name);
+        let mut t = Table::new();
+        t.insert("vendor_id".into(), i64::from(r.vendor_id).into());
+        t.insert("product_code".into(), i64::from(r.product_code).into());
+        t.insert("serial_number".into(), i64::from(r.serial).into());
+        Value::Table(t)
+    };
+    let pdo = |number: i64, transmission: i64, mapping: &[u32]| {
+        let mut t = Table::new();
+        t.insert("number".into(), number.into());
+        t.insert("transmission_type".into(), transmission.into());
+        let m = mapping
+            .iter()
+            .map(|e| Value::Integer(i64::from(*e)))
+            .collect();
+        t.insert("mapping".into(), Value::Array(m));
+        Value::Table(t)
+    };
+    let mut list = Vec::new();
+    let mut d = Table::new();
+    d.insert("node_id".into(), i64::from(drive.node.get()).into());
+    d.insert(
+        "identity".into(),
+        identity(&drive.identity, 0x0402, drive.node, "drive"),
+    );
+    d.insert(
+        "heartbeat_producer_ms".into(),
+        i64::from(drive.heartbeat_ms).into(),
+    );
+    d.insert("heartbeat_consumer_ms".into(), (3 * period_ms).into());
+    d.insert("abort_connection".into(), "quick_stop".into());
+    let mode = match drive.mode {
+        DriveMode::Cst => 10,
+        DriveMode::Csv => 9,
+    };
+    d.insert("mode".into(), mode.into());
+    d.insert(
+        "rpdo".into(),
+        Value::Array(vec![pdo(1, 255, &drive.rpdo1), pdo(2, 255, &drive.rpdo2)]),
+    );
+    let tt = i64::from(drive.transmission);
+    d.insert(
+        "tpdo".into(),
+        Value::Array(vec![pdo(1, tt, &drive.tpdo1), pdo(2, tt, &drive.tpdo2)]),
+    );
+    list.push(Value::Table(d));
+    if let Some(e) = &nodes.encoder {
+        let node = e.encoder.node;
+        let mut t = Table::new();
+        t.insert("node_id".into(), i64::from(node.get()).into());
+        t.insert(
+            "identity".into(),
+            identity(&e.identity, 0x0406, node, "encoder"),
+        );
+        t.insert(
+            "heartbeat_producer_ms".into(),
+            i64::from(e.heartbeat_ms).into(),
+        );
+        list.push(Value::Table(t));
+    }
+    if let Some(a) = &nodes.accelerometer {
+        let node = a.layout.node();
+        let mut t = Table::new();
+        t.insert("node_id".into(), i64::from(node.get()).into());
+        t.insert(
+            "identity".into(),
+            identity(&a.identity, 0x0404, node, "accelerometer"),
+        );
+        t.insert(
+            "heartbeat_producer_ms".into(),
+            i64::from(a.heartbeat_ms).into(),
+        );
+        list.push(Value::Table(t));
+    }
+    Value::Array(list)
+}
+
 /// Copies `keys` of `from` that are present.
 fn pick(from: &Table, keys: &[&str]) -> Table {
     keys.iter()
@@ -114,7 +203,9 @@ pub async fn start_virtual(
         .map_err(bench_err("virtual bench"))?;
 
     svc.remove("serial");
-    svc.remove("can");
+    // The master's heartbeat and the boot-up settings of the given `[service.can]` are kept;
+    // its links and nodes come from the bench.
+    let given_can = svc.remove("can").and_then(|v| v.as_table().cloned());
     if let (Some(imu), Some(p)) = (imu, vb.imu_path()) {
         let mut s = Table::new();
         s.insert("name".into(), "kvh".into());
@@ -192,6 +283,19 @@ pub async fn start_virtual(
         if let Some(a) = raw_can.and_then(|t| sub(t, "accelerometer")) {
             let keys = ["node", "tpdo", "tangential", "centripetal"];
             c.insert("accelerometer".into(), pick(a, &keys).into());
+        }
+        if let Some(given) = &given_can {
+            let keys = ["master", "node", "boot_timeout_s", "sdo_timeout_ms"];
+            c.extend(pick(given, &keys));
+        }
+        if let Some(master) = c.get("master").and_then(Value::as_table)
+            && !c.contains_key("node")
+        {
+            let period = master
+                .get("period_ms")
+                .and_then(Value::as_integer)
+                .unwrap_or(100);
+            c.insert("node".into(), boot_nodes(&nodes, drive, period));
         }
         match endpoint {
             CanEndpoint::Memory(bus) => memory = Some(bus.clone()),

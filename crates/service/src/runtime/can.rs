@@ -9,12 +9,20 @@ use socketcan::CanFrame;
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
+use super::boot::{BootFrame, wanted};
 use super::reconnect::{Session, reconnecting};
 use super::shared::{Shared, lock};
 use crate::links::{CanDispatch, CanMessage, CanOpener};
 
 /// How long the writer may take, at shutdown, to send what the control loop queued last.
 const DRAIN_TIMEOUT: Duration = Duration::from_secs(1);
+
+/// The nodes on the bus, for the reader: their node-IDs (whose NMT states the control loop
+/// checks), and where the frames their boot-up answers to go, when they are booted.
+pub(super) struct BusNodes {
+    pub(super) nodes: Vec<u8>,
+    pub(super) boot: Option<mpsc::UnboundedSender<BootFrame>>,
+}
 
 /// Runs the CAN link until `cancel`, reopening it when it fails: reads frames into the store
 /// and the live state, and sends the frames queued on `out`. `nodes` are the configured
@@ -26,7 +34,7 @@ pub(super) async fn can_task(
     name: String,
     dispatch: CanDispatch,
     out: mpsc::Receiver<CanFrame>,
-    nodes: Vec<u8>,
+    BusNodes { nodes, boot }: BusNodes,
     cancel: CancellationToken,
 ) {
     let mut reader = Reader {
@@ -34,6 +42,7 @@ pub(super) async fn can_task(
         name: &name,
         dispatch,
         nodes,
+        boot,
         out: Arc::new(tokio::sync::Mutex::new(out)),
     };
     reconnecting(
@@ -87,6 +96,8 @@ struct Reader<'a> {
     name: &'a str,
     dispatch: CanDispatch,
     nodes: Vec<u8>,
+    /// Where the frames the boot-up answers to go (SDO replies, boot-up and heartbeats).
+    boot: Option<mpsc::UnboundedSender<BootFrame>>,
     /// The frames the control loop queues, shared with each connection's writer.
     out: Arc<tokio::sync::Mutex<mpsc::Receiver<CanFrame>>>,
 }
@@ -142,6 +153,11 @@ impl Reader<'_> {
         };
         if let Some(r) = &shared.recorder {
             r.can(t_us, frame, false);
+        }
+        if let Some(b) = &self.boot
+            && wanted(frame)
+        {
+            let _ = b.send((*frame, t_us));
         }
         m.link_frames.with_label_values(&l).inc();
         match msg {
@@ -211,7 +227,10 @@ mod tests {
             "can0".into(),
             CanDispatch::from_settings(&settings).unwrap(),
             queued,
-            settings.bus_nodes(),
+            BusNodes {
+                nodes: settings.bus_nodes(),
+                boot: None,
+            },
             cancel.clone(),
         ));
         tokio::time::sleep(Duration::from_millis(10)).await;

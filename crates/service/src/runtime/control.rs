@@ -90,6 +90,25 @@ impl ControlCore {
             0.0,
             0.0,
         );
+        let writer = DriveWriter::new(
+            settings.drive_node,
+            settings.service.drive.mode,
+            pdos[0].clone(),
+            pdos[1].clone(),
+            settings.rated_torque_mnm,
+            settings.service.drive.velocity_units_per_rad_s,
+            (1e6 / sync_hz).round() as u64,
+        );
+        let boots = settings
+            .service
+            .can
+            .as_ref()
+            .is_some_and(|can| !can.node.is_empty());
+        let writer = if boots {
+            writer.without_nmt_start()
+        } else {
+            writer
+        };
         Ok(ControlCore {
             state: State::new(
                 controller,
@@ -98,15 +117,7 @@ impl ControlCore {
                 c.stop_timeout_s,
                 settings.bench.encoder_systematic.clone(),
             ),
-            writer: DriveWriter::new(
-                settings.drive_node,
-                settings.service.drive.mode,
-                pdos[0].clone(),
-                pdos[1].clone(),
-                settings.rated_torque_mnm,
-                settings.service.drive.velocity_units_per_rad_s,
-                (1e6 / sync_hz).round() as u64,
-            ),
+            writer,
             shared,
             requests,
             out,
@@ -215,6 +226,7 @@ impl ControlCore {
                 .map(|l| now_d.saturating_sub(l).as_secs_f64());
             s.feedback = live.feedback;
             s.nmt = bus_nmt(&live.nmt, self.drive_node);
+            s.boot_pending = !live.status.boot.ready;
             std::mem::take(&mut live.emcy)
         };
         s.drive_state = s

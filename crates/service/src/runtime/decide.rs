@@ -70,6 +70,9 @@ pub(crate) struct Snapshot {
     pub(crate) requests: Vec<ControlRequest>,
     /// Shutdown was requested.
     pub(crate) shutting_down: bool,
+    /// A configured node's boot-up has not ended ready (waiting, configuring or failed): the
+    /// drive is kept disabled.
+    pub(crate) boot_pending: bool,
 }
 
 /// The control loop's state across cycles.
@@ -181,7 +184,7 @@ impl State {
             !self.has_drive || (s.heartbeat_age_s.is_some() && s.drive_state.is_some());
         let verdict = if self.armed {
             self.supervisor.check(inputs)
-        } else if drive_heard && self.supervisor.trigger(inputs).is_none() {
+        } else if drive_heard && !s.boot_pending && self.supervisor.trigger(inputs).is_none() {
             self.armed = true;
             tracing::info!("every safety check clear: enabling the drive");
             // The profile starts now, from where the table is (its angle for a move-to), not

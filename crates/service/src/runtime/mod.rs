@@ -47,6 +47,7 @@
 //! the HTTP server ends its requests, the recorder writes what it holds, and [`run`] returns
 //! `Ok`.
 
+pub(crate) mod boot;
 mod can;
 mod control;
 mod decide;
@@ -66,7 +67,9 @@ use std::sync::mpsc as std_mpsc;
 use std::time::Duration;
 
 use prometheus::Registry;
+use ratebench_canopen::boot::BootSet;
 use ratebench_canopen::heartbeat::HeartbeatConsumer;
+use ratebench_canopen::master::MasterHeartbeat;
 use ratebench_estimator::RateEstimator;
 use socketcan::CanFrame;
 use tokio::net::TcpListener;
@@ -81,11 +84,12 @@ use crate::metrics::Metrics;
 use crate::record::Recorder;
 use crate::samples::SampleStore;
 
+pub use boot::{BootView, NodeBootView};
 pub use control::RunReport;
 #[cfg(test)]
 pub(crate) use estimator::{channel_state, next_window_start};
-use shared::Shared;
 pub use shared::{ChannelStatusView, Status};
+use shared::{Shared, lock};
 
 /// Frames the control loop may queue for the CAN writer before it drops (and logs) them.
 const CAN_QUEUE: usize = 4096;
@@ -173,7 +177,27 @@ pub async fn run(
     let http_guard = http_done.clone().drop_guard();
 
     let (out_tx, out_rx) = mpsc::channel::<CanFrame>(CAN_QUEUE);
-    let mut tasks = spawn_tasks(&shared, &settings, links, estimator, out_rx, &tasks_done)?;
+    let boot = boot_setup(&settings)?;
+    lock(&shared.live).status.boot = boot::BootView::initial(
+        &boot
+            .as_ref()
+            .map(|(set, _)| {
+                set.nodes()
+                    .iter()
+                    .map(|b| b.node().get())
+                    .collect::<Vec<_>>()
+            })
+            .unwrap_or_default(),
+    );
+    let mut tasks = spawn_tasks(
+        &shared,
+        &settings,
+        links,
+        estimator,
+        (out_rx, out_tx.clone()),
+        boot,
+        &tasks_done,
+    )?;
     let router = crate::http::router(shared.clone(), settings.service.token.clone());
     let http = tokio::spawn(async move {
         axum::serve(listener.listener, router)
@@ -345,13 +369,39 @@ fn log_start(settings: &Settings, links: &Links, addr: &SocketAddr) {
     );
 }
 
-/// Spawns a reader per link and the estimator, each ending at `done`.
+/// The boot-up of `[[service.can.node]]` and the master heartbeat of `service.can.master`,
+/// when configured.
+fn boot_setup(
+    settings: &Settings,
+) -> Result<Option<(BootSet, Option<MasterHeartbeat>)>, ServiceError> {
+    let Some(can) = &settings.service.can else {
+        return Ok(None);
+    };
+    let Some(master) = &can.master else {
+        return Ok(None);
+    };
+    let bad = |e: ratebench_canopen::Error| {
+        ServiceError::Config(ratebench_core::ConfigError::Invalid {
+            file: settings.bench.file.clone(),
+            key: "service.can.node".into(),
+            value: "(set)".into(),
+            allowed: e.to_string(),
+        })
+    };
+    let set = BootSet::new(&can.node, master, can.boot_options(), Duration::ZERO).map_err(bad)?;
+    let hb = MasterHeartbeat::new(master).map_err(bad)?;
+    Ok(Some((set, Some(hb))))
+}
+
+/// Spawns a reader per link, the boot-up and the estimator, each ending at `done`. `out` is
+/// the CAN writer's queue (its receiver, and a sender for the boot-up).
 fn spawn_tasks(
     shared: &Arc<Shared>,
     settings: &Arc<Settings>,
     links: Links,
     estimator: Box<dyn RateEstimator>,
-    out: mpsc::Receiver<CanFrame>,
+    (out, out_tx): (mpsc::Receiver<CanFrame>, mpsc::Sender<CanFrame>),
+    boot: Option<(BootSet, Option<MasterHeartbeat>)>,
     done: &CancellationToken,
 ) -> Result<JoinSet<()>, ServiceError> {
     let mut tasks = JoinSet::new();
@@ -366,13 +416,28 @@ fn spawn_tasks(
     }
     if let Some(opener) = links.can {
         let name = settings.service.can.as_ref().map(|c| c.name.clone());
+        let boot_tx = boot.map(|(set, hb)| {
+            let (tx, rx) = mpsc::unbounded_channel();
+            tasks.spawn(boot::boot_task(
+                shared.clone(),
+                set,
+                hb,
+                rx,
+                out_tx,
+                done.clone(),
+            ));
+            tx
+        });
         tasks.spawn(can::can_task(
             shared.clone(),
             opener,
             name.unwrap_or_default(),
             CanDispatch::from_settings(settings)?,
             out,
-            settings.bus_nodes(),
+            can::BusNodes {
+                nodes: settings.bus_nodes(),
+                boot: boot_tx,
+            },
             done.clone(),
         ));
     }

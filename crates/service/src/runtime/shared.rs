@@ -76,6 +76,9 @@ pub struct Status {
     pub armed: bool,
     /// Shutting down.
     pub stopping: bool,
+    /// The boot-up of the CANopen nodes (`[[service.can.node]]`): the drive is not enabled
+    /// until `ready`.
+    pub boot: super::boot::BootView,
 }
 
 impl Status {
@@ -108,6 +111,7 @@ impl Status {
             quick_stop: None,
             armed: false,
             stopping: false,
+            boot: super::boot::BootView::initial(&[]),
         }
     }
 }
