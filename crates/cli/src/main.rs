@@ -60,7 +60,13 @@ fn main() -> std::process::ExitCode {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             out::note!("error: {e:#}");
-            std::process::ExitCode::FAILURE
+            if e.downcast_ref::<commands::run::DriveNotDisabled>()
+                .is_some()
+            {
+                std::process::ExitCode::from(commands::run::DriveNotDisabled::EXIT_CODE)
+            } else {
+                std::process::ExitCode::FAILURE
+            }
         }
     }
 }

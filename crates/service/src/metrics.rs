@@ -75,7 +75,7 @@ pub struct Metrics {
 }
 
 /// The label values of `ratebench_drive_state{state}`.
-pub const DRIVE_STATES: [&str; 9] = [
+pub const DRIVE_STATES: [&str; 10] = [
     "not_ready_to_switch_on",
     "switch_on_disabled",
     "ready_to_switch_on",
@@ -85,6 +85,7 @@ pub const DRIVE_STATES: [&str; 9] = [
     "fault_reaction_active",
     "fault",
     "unknown",
+    "lost",
 ];
 
 /// Histogram buckets from 10 µs to about 0.33 s, doubling.

@@ -142,6 +142,53 @@ async fn closed_loop_holds_the_rate_then_stops_under_the_accel_limit() {
     );
 }
 
+/// The drive vanishes from the bus (no TPDO, no heartbeat) while it runs: within the
+/// heartbeat timeout (0.2 s) `/status` and `ratebench_drive_state` say `lost` (not its last
+/// state), a quick stop is counted with reason `drive_lost`, the loss is logged once; at
+/// shutdown the drive cannot be confirmed disabled, and the report says so.
+#[tokio::test(start_paused = true)]
+async fn a_drive_gone_from_the_bus_is_lost_and_not_confirmed_disabled() {
+    let bench = Bench::new();
+    bench.start();
+    let svc = start(Profile::constant(0.5), &bench).await;
+    sleep(Duration::from_millis(1500)).await;
+    assert_eq!(
+        svc.metric("ratebench_drive_state{state=\"operation_enabled\"}"),
+        1.0
+    );
+    assert_eq!(svc.metric("ratebench_drive_state{state=\"lost\"}"), 0.0);
+    bench.faults.drive_gone.store(true, Ordering::SeqCst);
+    sleep(Duration::from_millis(150)).await;
+    assert_eq!(
+        svc.metric("ratebench_drive_state{state=\"lost\"}"),
+        0.0,
+        "not before the timeout"
+    );
+    sleep(Duration::from_millis(150)).await;
+    assert_eq!(svc.metric("ratebench_drive_state{state=\"lost\"}"), 1.0);
+    assert_eq!(
+        svc.metric("ratebench_drive_state{state=\"operation_enabled\"}"),
+        0.0,
+        "never the stale state"
+    );
+    let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
+    assert!(body.contains("\"drive_state\":\"lost\""), "{body}");
+    assert_eq!(
+        svc.metric("ratebench_quick_stops_total{reason=\"drive_lost\"}"),
+        1.0
+    );
+    assert_eq!(
+        svc.metric("ratebench_quick_stops_total{reason=\"heartbeat_lost\"}"),
+        0.0
+    );
+    let report = svc.shutdown().await;
+    assert!(
+        !report.drive_disabled,
+        "a lost drive is not confirmed disabled"
+    );
+    assert_eq!(report.quick_stops, 1);
+}
+
 /// The time of the first quick-stop controlword after `after`.
 type Words = Arc<Mutex<Vec<(Instant, u16, u16)>>>;
 

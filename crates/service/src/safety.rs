@@ -5,7 +5,8 @@
 //! controlword 0x02: a condition that appears between two cycles is acted on at the next one,
 //! so the quick stop goes out within 2 control cycles of it. The triggers, in the order they
 //! are reported when several hold at once:
-//! EMCY (it says more than the statusword), drive fault, drive heartbeat lost, no fused
+//! EMCY (it says more than the statusword), drive fault, drive lost (heartbeat and TPDOs),
+//! drive heartbeat lost, no fused
 //! estimate (none yet, the last one older than `estimate_timeout_s`, or no channel fresh),
 //! uncertainty above the bound, rate above the trip limit.
 //!
@@ -28,6 +29,9 @@ pub enum QuickStopReason {
     DriveFault,
     /// The drive sent an emergency message.
     Emcy,
+    /// Nothing came from the drive: its heartbeat timed out and no TPDO came for half the
+    /// heartbeat timeout; the drive or its bus is gone.
+    DriveLost,
     /// The drive's heartbeat stopped.
     HeartbeatLost,
     /// No fused estimate: none yet, too old, or every channel stale.
@@ -42,9 +46,10 @@ pub enum QuickStopReason {
 
 impl QuickStopReason {
     /// Every reason, for metrics initialisation.
-    pub const ALL: [QuickStopReason; 7] = [
+    pub const ALL: [QuickStopReason; 8] = [
         QuickStopReason::DriveFault,
         QuickStopReason::Emcy,
+        QuickStopReason::DriveLost,
         QuickStopReason::HeartbeatLost,
         QuickStopReason::NoEstimate,
         QuickStopReason::Uncertainty,
@@ -57,6 +62,7 @@ impl QuickStopReason {
         match self {
             QuickStopReason::DriveFault => "drive_fault",
             QuickStopReason::Emcy => "emcy",
+            QuickStopReason::DriveLost => "drive_lost",
             QuickStopReason::HeartbeatLost => "heartbeat_lost",
             QuickStopReason::NoEstimate => "no_estimate",
             QuickStopReason::Uncertainty => "uncertainty",
@@ -81,6 +87,8 @@ pub struct SafetyInputs {
     pub emcy: bool,
     /// The drive's heartbeat is lost.
     pub heartbeat_lost: bool,
+    /// The drive's heartbeat timed out and no TPDO came for half the heartbeat timeout.
+    pub drive_lost: bool,
 }
 
 /// The supervisor's verdict for one cycle.
@@ -125,6 +133,9 @@ impl Supervisor {
         }
         if inputs.drive_fault {
             return Some(R::DriveFault);
+        }
+        if inputs.drive_lost {
+            return Some(R::DriveLost);
         }
         if inputs.heartbeat_lost {
             return Some(R::HeartbeatLost);
@@ -241,10 +252,11 @@ mod tests {
     fn each_trigger_latches_its_reason() {
         let cfg = ControlConfig::default();
         type Case = (fn(&mut SafetyInputs), QuickStopReason);
-        let cases: [Case; 9] = [
+        let cases: [Case; 10] = [
             (|i| i.drive_fault = true, QuickStopReason::DriveFault),
             (|i| i.emcy = true, QuickStopReason::Emcy),
             (|i| i.heartbeat_lost = true, QuickStopReason::HeartbeatLost),
+            (|i| i.drive_lost = true, QuickStopReason::DriveLost),
             (|i| i.fused = None, QuickStopReason::NoEstimate),
             (|i| i.estimate_age_s = 1.0, QuickStopReason::NoEstimate),
             (|i| i.any_channel_fresh = false, QuickStopReason::NoEstimate),

@@ -95,6 +95,9 @@ pub struct Faults {
     pub encoder_stall: AtomicBool,
     /// The drive stops its heartbeat.
     pub heartbeat_off: AtomicBool,
+    /// The drive is gone from the bus: it sends nothing (no heartbeat, no TPDO) and hears
+    /// nothing, and keeps its last torque (the encoder goes on).
+    pub drive_gone: AtomicBool,
     /// The drive faults (and sends an EMCY unless `no_emcy`).
     pub drive_fault: AtomicBool,
     /// A drive fault comes without an EMCY.
@@ -313,7 +316,7 @@ impl Bench {
                                     nmt.apply(&m);
                                 }
                             }
-                            0x201 if nmt.pdo_allowed() => {
+                            0x201 if nmt.pdo_allowed() && !faults.drive_gone.load(Ordering::SeqCst) => {
                                 if let Ok(v) = rpdo1.unpack(&frame) {
                                     let mut cmd = cia402::DriveCommand::default();
                                     cmd.apply(&rpdo1, &v);
@@ -354,8 +357,15 @@ impl Bench {
                         }
                     }
                 }
+                let gone = faults.drive_gone.load(Ordering::SeqCst);
                 for f in send {
-                    let _ = tx.send(f).await;
+                    let from_drive = matches!(
+                        standard_data_id(&f),
+                        Some(id) if id & 0x7F == u16::from(drive_node.get())
+                    );
+                    if !(gone && from_drive) {
+                        let _ = tx.send(f).await;
+                    }
                 }
             }
         });

@@ -188,8 +188,33 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 "the recorder dropped entries: the recording will not replay bit for bit"
             );
         }
+        if !report.drive_disabled {
+            return Err(DriveNotDisabled.into());
+        }
         Ok(())
     })
+}
+
+/// The service stopped, but the drive could not be confirmed disabled (it was lost, or never
+/// reported switch on disabled): `ratebench run` exits with [`DriveNotDisabled::EXIT_CODE`].
+#[derive(Debug, Clone, Copy)]
+pub struct DriveNotDisabled;
+
+impl std::fmt::Display for DriveNotDisabled {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "the drive could not be confirmed disabled (exit status {})",
+            Self::EXIT_CODE
+        )
+    }
+}
+
+impl std::error::Error for DriveNotDisabled {}
+
+impl DriveNotDisabled {
+    /// The exit status of `ratebench run` when the drive could not be confirmed disabled.
+    pub const EXIT_CODE: u8 = 3;
 }
 
 #[cfg(test)]

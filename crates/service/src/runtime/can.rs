@@ -161,7 +161,11 @@ impl Reader<'_> {
         }
         m.link_frames.with_label_values(&l).inc();
         match msg {
-            CanMessage::Drive => lock(&shared.live).feedback = self.dispatch.feedback,
+            CanMessage::Drive => {
+                let mut live = lock(&shared.live);
+                live.feedback = self.dispatch.feedback;
+                live.feedback_us = Some(t_us);
+            }
             CanMessage::Heartbeat(hb) => {
                 let mut live = lock(&shared.live);
                 let ev = live

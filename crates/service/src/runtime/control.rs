@@ -59,6 +59,11 @@ pub(super) struct ControlCore {
     quick_stops: u64,
     frames: Vec<CanFrame>,
     out_full_logged: bool,
+    /// Whether the drive is lost and that was logged (one line per loss).
+    lost_logged: bool,
+    /// The heartbeat timeout, µs (`heartbeat_timeout_s`): the drive is lost when its heartbeat
+    /// timed out and no TPDO came for half of it.
+    drive_lost_after_us: u64,
     stats: LoopStats,
     /// The newest receipt of an estimate not yet followed by a command, µs.
     pending_frame_us: Option<u64>,
@@ -131,6 +136,8 @@ impl ControlCore {
             quick_stops: 0,
             frames: Vec::with_capacity(8),
             out_full_logged: false,
+            lost_logged: false,
+            drive_lost_after_us: (settings.service.heartbeat_timeout_s * 1e6).round() as u64,
             pending_frame_us: None,
             reasons: Vec::new(),
             stats: LoopStats {
@@ -225,13 +232,32 @@ impl ControlCore {
                 .and_then(|s| s.last_seen)
                 .map(|l| now_d.saturating_sub(l).as_secs_f64());
             s.feedback = live.feedback;
+            // Lost: heard from once, then its heartbeat timed out and no TPDO came for half
+            // the heartbeat timeout either (TPDOs come every SYNC, heartbeats more rarely: a
+            // heartbeat alone lost, with the TPDOs still coming, is `heartbeat_lost`).
+            let tpdo_silent = live
+                .feedback_us
+                .is_none_or(|l| now_us.saturating_sub(l) > self.drive_lost_after_us / 2);
+            let heard = live.feedback_us.is_some() || st.is_some_and(|s| s.last_seen.is_some());
+            s.drive_lost =
+                self.state.has_drive && heard && st.is_none_or(|s| s.timed_out) && tpdo_silent;
             s.nmt = bus_nmt(&live.nmt, self.drive_node);
             s.boot_pending = !live.status.boot.ready;
             std::mem::take(&mut live.emcy)
         };
+        // A lost drive's last state is stale: never acted on, never shown.
         s.drive_state = s
             .feedback
+            .filter(|_| !s.drive_lost)
             .and_then(|f| DriveState::from_statusword(f.statusword).ok());
+        if s.drive_lost && !self.lost_logged {
+            tracing::error!(
+                node = %self.drive_node,
+                timeout_s = self.drive_lost_after_us as f64 * 1e-6,
+                "DRIVE LOST: no TPDO and no heartbeat from the drive; its state is unknown"
+            );
+        }
+        self.lost_logged = s.drive_lost;
         s.emcy = emcy.iter().any(|e| e.error_code != 0);
         for e in &emcy {
             tracing::error!(
@@ -307,7 +333,12 @@ impl ControlCore {
             m.torque_actual
                 .set(torque_from_permille(f.torque, self.rated_torque_mnm));
         }
-        m.set_drive_state(state_label(s.drive_state));
+        let label = if s.drive_lost {
+            "lost"
+        } else {
+            state_label(s.drive_state)
+        };
+        m.set_drive_state(label);
         m.drive_heartbeat_age
             .set(s.heartbeat_age_s.unwrap_or(f64::INFINITY).min(1e9));
         let st = &self.state;
@@ -318,7 +349,7 @@ impl ControlCore {
         }
         status.reference_rad_s = d.command.reference_rate;
         status.estimate_age_s = s.estimate_age_s.is_finite().then_some(s.estimate_age_s);
-        status.drive_state = state_label(s.drive_state);
+        status.drive_state = label;
         status.torque_commanded_nm = d.torque_nm;
         status.profile_segment = st.controller.runner().segment();
         status.quick_stop = st.supervisor.latched();

@@ -62,6 +62,10 @@ pub(crate) struct Snapshot {
     pub(crate) nmt: Option<NmtState>,
     /// The drive's heartbeat has timed out (or never came).
     pub(crate) heartbeat_lost: bool,
+    /// The drive was heard from, then its heartbeat timed out and no TPDO came for half the
+    /// heartbeat timeout: its state is unknown (`drive_state` is `None`), and at shutdown it cannot be
+    /// confirmed disabled.
+    pub(crate) drive_lost: bool,
     /// The time since the drive's last heartbeat, s.
     pub(crate) heartbeat_age_s: Option<f64>,
     /// An EMCY with a non-zero error code arrived since the last cycle.
@@ -286,11 +290,13 @@ impl State {
         if self.shutdown_since.is_none() || goal != Goal::Disabled {
             return None;
         }
+        // A lost drive is not confirmed disabled, whatever it last said.
         let disabled = !self.has_drive
-            || matches!(
-                s.drive_state,
-                Some(DriveState::SwitchOnDisabled | DriveState::ReadyToSwitchOn) | None
-            );
+            || (!s.drive_lost
+                && matches!(
+                    s.drive_state,
+                    Some(DriveState::SwitchOnDisabled | DriveState::ReadyToSwitchOn) | None
+                ));
         let since = *self.disabled_since.get_or_insert(s.now_us);
         (disabled || s.now_us.saturating_sub(since) > DISABLE_GRACE_US).then_some(disabled)
     }
@@ -309,6 +315,7 @@ fn safety_inputs(s: &Snapshot, has_drive: bool) -> SafetyInputs {
             ),
         emcy: s.emcy,
         heartbeat_lost: s.heartbeat_lost,
+        drive_lost: has_drive && s.drive_lost,
     }
 }
 

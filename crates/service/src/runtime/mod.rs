@@ -249,11 +249,20 @@ pub async fn run(
                 source,
             })??;
     }
-    tracing::info!(
-        cycles = report.cycles,
-        quick_stops = report.quick_stops,
-        "ratebench service stopped, drive disabled"
-    );
+    if report.drive_disabled {
+        tracing::info!(
+            cycles = report.cycles,
+            quick_stops = report.quick_stops,
+            "ratebench service stopped, drive disabled"
+        );
+    } else {
+        tracing::error!(
+            cycles = report.cycles,
+            quick_stops = report.quick_stops,
+            "ratebench service stopped, but the drive could NOT be confirmed disabled (lost, or \
+             it did not report switch on disabled): check the drive before approaching the table"
+        );
+    }
     Ok(report)
 }
 

@@ -131,6 +131,8 @@ pub(crate) struct Published {
 pub(crate) struct Live {
     pub(crate) estimate: Option<Published>,
     pub(crate) feedback: Option<DriveFeedback>,
+    /// When the drive's last TPDO came, µs since the epoch.
+    pub(crate) feedback_us: Option<u64>,
     pub(crate) heartbeat: HeartbeatConsumer,
     /// NMT state of each node on the bus that sent a heartbeat (drive, encoder, accelerometer).
     pub(crate) nmt: BTreeMap<u8, NmtState>,
@@ -144,6 +146,7 @@ impl Live {
         Live {
             estimate: None,
             feedback: None,
+            feedback_us: None,
             heartbeat,
             nmt: BTreeMap::new(),
             emcy: Vec::new(),
