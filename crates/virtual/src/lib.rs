@@ -187,6 +187,95 @@ pub async fn start_virtual(
     can: CanBusChoice,
 ) -> Result<VirtualRun, ServiceError> {
     let config = VirtualBenchConfig::load(path).map_err(bench_err("virtual bench"))?;
+    let bench_path = PathBuf::from(&config.bench.file);
+    let vb = VirtualBench::start(config.clone(), can)
+        .await
+        .map_err(bench_err("virtual bench"))?;
+    let (bench_table, memory) = compose(path, &config, &vb, service)?;
+    let text = toml::to_string(&bench_table).map_err(bench_err("virtual bench config"))?;
+    let base = bench_path
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_default();
+    let bench = BenchConfig::from_toml(&text, &config_file_name(&bench_path), &base)?;
+    let settings = Settings::from_bench(bench)?;
+    let mut links = Links::from_settings(&settings);
+    if let Some(bus) = memory {
+        links.can = Some(Box::new(CanMemory(bus)));
+    }
+    tracing::info!("virtual bench started:\n{}", vb.describe().trim_end());
+    Ok(VirtualRun {
+        bench: vb,
+        settings,
+        links,
+        config_text: text,
+        config_path: bench_path,
+    })
+}
+
+/// A ready `ratebench run --config` file for the links the running bench `vb` (of the
+/// profile at `path`) opened: its bench configuration with a `[service]` table (`service`, or
+/// [`DEFAULT_SERVICE`]) naming its pty and its slcan pty or SocketCAN interface, with the
+/// relative file names of the bench made absolute, so that the file works from any folder.
+/// Refused for a bench on an in-memory CAN bus (another process cannot reach it).
+pub fn service_config(
+    path: &Path,
+    vb: &VirtualBench,
+    service: Option<Table>,
+) -> Result<String, ServiceError> {
+    let config = VirtualBenchConfig::load(path).map_err(bench_err("virtual bench"))?;
+    let bench_path = PathBuf::from(&config.bench.file);
+    let (mut table, memory) = compose(path, &config, vb, service)?;
+    if memory.is_some() {
+        return Err(bad(
+            "can.bus",
+            "memory",
+            "slcan-pty or socketcan: another process cannot reach an in-memory bus",
+        ));
+    }
+    let base = bench_path
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_default();
+    let base = std::fs::canonicalize(&base).unwrap_or(base);
+    absolutize(&mut table, &base);
+    let text = toml::to_string(&table).map_err(bench_err("virtual bench config"))?;
+    Ok(format!(
+        "# Written by `ratebench virtual-bench --service-config` for the links of the running\n\
+         # virtual bench of {}: run `ratebench run --config` on this file.\n{text}",
+        path.display()
+    ))
+}
+
+/// Makes every string of `t` that names an existing file relative to `base` absolute.
+fn absolutize(t: &mut Table, base: &Path) {
+    for (_, v) in t.iter_mut() {
+        match v {
+            Value::String(s) if Path::new(s.as_str()).is_relative() && base.join(&*s).is_file() => {
+                let abs = base.join(&*s).display().to_string();
+                *s = abs;
+            }
+            Value::Table(t) => absolutize(t, base),
+            Value::Array(a) => {
+                for e in a {
+                    if let Value::Table(t) = e {
+                        absolutize(t, base);
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+}
+
+/// The bench configuration of the profile at `path` with the `[service]` table for the links
+/// `vb` opened; the in-memory bus, if the nodes are on one.
+fn compose(
+    path: &Path,
+    config: &VirtualBenchConfig,
+    vb: &VirtualBench,
+    service: Option<Table>,
+) -> Result<(Table, Option<ratebench_link::MemoryBus>), ServiceError> {
     let raw = read_table(path)?;
     let bench_path = PathBuf::from(&config.bench.file);
     let mut bench_table = read_table(&bench_path)?;
@@ -198,9 +287,6 @@ pub async fn start_virtual(
     };
     let imu = config.imu.clone();
     let nodes = config.can.clone();
-    let vb = VirtualBench::start(config, can)
-        .await
-        .map_err(bench_err("virtual bench"))?;
 
     svc.remove("serial");
     // The master's heartbeat and the boot-up settings of the given `[service.can]` are kept;
@@ -333,25 +419,7 @@ pub async fn start_virtual(
         b.insert("window_s".into(), WINDOW_S.into());
     }
     bench_table.insert("service".into(), svc.into());
-    let text = toml::to_string(&bench_table).map_err(bench_err("virtual bench config"))?;
-    let base = bench_path
-        .parent()
-        .map(Path::to_path_buf)
-        .unwrap_or_default();
-    let bench = BenchConfig::from_toml(&text, &config_file_name(&bench_path), &base)?;
-    let settings = Settings::from_bench(bench)?;
-    let mut links = Links::from_settings(&settings);
-    if let Some(bus) = memory {
-        links.can = Some(Box::new(CanMemory(bus)));
-    }
-    tracing::info!("virtual bench started:\n{}", vb.describe().trim_end());
-    Ok(VirtualRun {
-        bench: vb,
-        settings,
-        links,
-        config_text: text,
-        config_path: bench_path,
-    })
+    Ok((bench_table, memory))
 }
 
 fn config_file_name(p: &Path) -> String {

@@ -12,6 +12,11 @@ pub struct Args {
     /// Virtual bench profile (TOML).
     #[arg(long, default_value = "devices/virtual-bench.toml")]
     pub config: PathBuf,
+    /// Write a ready `ratebench run --config` file for the links this bench opened (its pty
+    /// and its slcan pty or SocketCAN interface) to this path, with the default service
+    /// settings (boot-up by SDO and the master heartbeat on).
+    #[arg(long)]
+    pub service_config: Option<PathBuf>,
 }
 
 /// Runs the command: starts the bench in real time, prints what to connect to, and runs until
@@ -26,11 +31,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let bench = VirtualBench::start(config, CanBusChoice::FromConfig)
             .await
             .with_context(|| format!("starting the virtual bench of {}", args.config.display()))?;
+        if let Some(out) = &args.service_config {
+            let text = ratebench_virtual::service_config(&args.config, &bench, None)
+                .context("composing the service configuration")?;
+            std::fs::write(out, text).with_context(|| format!("writing {}", out.display()))?;
+            tracing::info!(
+                "wrote {}: run `ratebench run --config {}`",
+                out.display(),
+                out.display()
+            );
+        }
         crate::out::report(|w| {
             writeln!(w, "{}", bench.describe().trim_end())?;
             writeln!(w, "running; Ctrl-C or SIGTERM stops it")?;
             Ok(())
         })?;
+        let states = tokio::spawn(log_states(bench.subscribe()));
         let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
             .context("installing the SIGTERM handler")?;
         let which = tokio::select! {
@@ -41,8 +57,35 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             _ = term.recv() => "SIGTERM",
         };
         tracing::info!("{which}: stopping the virtual bench");
+        states.abort();
         bench.shutdown().await;
         crate::out::report(|w| Ok(writeln!(w, "stopped")?))?;
         Ok(())
     })
+}
+
+/// Logs the bench's drive state when it changes, and when the table comes to rest (|rate|
+/// below 1 mrad/s after it was above 10 mrad/s): what a test or an operator watches when the
+/// service is in another process (a kill -9 of it, a lost link).
+async fn log_states(mut rx: tokio::sync::watch::Receiver<ratebench_devices::TrueState>) {
+    let mut last = None;
+    let mut moving = false;
+    while rx.changed().await.is_ok() {
+        let t = rx.borrow_and_update().clone();
+        if t.drive_state != last {
+            tracing::info!(
+                state = ?t.drive_state,
+                rate_rad_s = t.omega_rad_s,
+                motor_torque_nm = t.motor_torque_nm,
+                "bench: drive state"
+            );
+            last = t.drive_state;
+        }
+        if t.omega_rad_s.abs() > 0.01 {
+            moving = true;
+        } else if moving && t.omega_rad_s.abs() < 1e-3 {
+            moving = false;
+            tracing::info!(rate_rad_s = t.omega_rad_s, "bench: table at rest");
+        }
+    }
 }
