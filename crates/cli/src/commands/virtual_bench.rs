@@ -71,7 +71,7 @@ async fn log_states(mut rx: tokio::sync::watch::Receiver<ratebench_devices::True
     let mut last = None;
     let mut moving = false;
     while rx.changed().await.is_ok() {
-        let t = rx.borrow_and_update().clone();
+        let t = *rx.borrow_and_update();
         if t.drive_state != last {
             tracing::info!(
                 state = ?t.drive_state,
