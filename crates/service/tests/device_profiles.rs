@@ -36,5 +36,22 @@ fn real_bench_templates_are_accepted_with_their_links() {
         for c in Channel::ALL {
             assert!(s.bench.channels.has(c), "{name}: {c}");
         }
+        // The boot-up: the master's heartbeat, the drive configured (its PDOs as the service
+        // uses them, watching the master within 3 periods), the ADC node only verified.
+        let master = can.master.expect("a master heartbeat");
+        assert_eq!(
+            (master.node_id.get(), master.period_ms),
+            (127, 100),
+            "{name}"
+        );
+        let ids: Vec<u8> = can.node.iter().map(|n| n.node_id.get()).collect();
+        assert_eq!(ids, [1, 5, 32], "{name}");
+        let drive = &can.node[0];
+        assert!(drive.configure, "{name}");
+        assert_eq!(drive.identity.device_type, Some(0x0002_0192), "{name}");
+        assert_eq!(drive.heartbeat_consumer_ms, Some(300), "{name}");
+        assert_eq!(drive.rpdo.len(), 2, "{name}");
+        assert_eq!(drive.tpdo.len(), 2, "{name}");
+        assert!(!can.node[2].configure, "{name}");
     }
 }
