@@ -169,3 +169,37 @@ encoder = { node = 5 }
         Some(ratebench_link::CanLinkConfig::Slcan { .. })
     ));
 }
+
+#[test]
+fn boot_up_settings_name_their_key() {
+    // Nodes without the master's heartbeat: their consumer heartbeats would watch nothing.
+    let (key, allowed) = bad_key("[service.can]\n[[service.can.node]]\nnode_id = 1");
+    assert_eq!(key, "service.can.master");
+    assert!(allowed.contains("node_id, period_ms"), "{allowed}");
+    // A consumer time beyond 3 master periods.
+    let (key, allowed) = bad_key(
+        "[service.can]\nmaster = { node_id = 127, period_ms = 100 }\n\
+         [[service.can.node]]\nnode_id = 1\nheartbeat_consumer_ms = 301",
+    );
+    assert_eq!(key, "service.can.node: node 1: heartbeat_consumer_ms");
+    assert!(allowed.contains("101..=300 ms"), "{allowed}");
+    // The master's own node-ID.
+    let (key, _) = bad_key(
+        "[service.can]\nmaster = { node_id = 1, period_ms = 100 }\n[[service.can.node]]\nnode_id = 1",
+    );
+    assert_eq!(key, "service.can.node: node 1: node_id");
+    let (key, _) = bad_key("[service.can]\nmaster = { node_id = 127, period_ms = 0 }");
+    assert_eq!(key, "service.can.master: period_ms");
+    let (key, _) = bad_key("[service.can]\nsdo_timeout_ms = 0");
+    assert_eq!(key, "service.can.sdo_timeout_ms");
+    // A valid one parses into the setups.
+    let s = settings(
+        "[service.can]\nmaster = { node_id = 127, period_ms = 100 }\n\
+         [[service.can.node]]\nnode_id = 1\nheartbeat_consumer_ms = 300\n\
+         identity = { vendor_id = 0x1234 }",
+    )
+    .unwrap();
+    let can = s.service.can.unwrap();
+    assert_eq!(can.node[0].identity.vendor_id, Some(0x1234));
+    assert_eq!(can.boot_options().sdo_timeout.as_millis(), 500);
+}
