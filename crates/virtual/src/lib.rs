@@ -83,6 +83,80 @@ fn sub<'a>(t: &'a Table, key: &str) -> Option<&'a Table> {
     t.get(key).and_then(Value::as_table)
 }
 
+/// The `[service.can]` table for the bench's nodes on `endpoint`: the encoder and the
+/// accelerometer as the bench's `raw_can` has them, the master heartbeat and boot-up settings
+/// of `given` (the caller's `[service.can]`), the nodes' setups generated when it has a master
+/// and no nodes, and the link; the in-memory bus, if the nodes are on one.
+fn can_table(
+    raw_can: Option<&Table>,
+    given_can: Option<&Table>,
+    nodes: &ratebench_devices::config::CanConfig,
+    drive: &ratebench_devices::config::DriveNodeConfig,
+    endpoint: &CanEndpoint,
+) -> Result<(Table, Option<ratebench_link::MemoryBus>), ServiceError> {
+    let mut memory = None;
+    let mut c = Table::new();
+    c.insert("name".into(), "can0".into());
+    c.insert("sync_rate_hz".into(), 250.0.into());
+    if let Some(e) = raw_can.and_then(|t| sub(t, "encoder")) {
+        let keys = [
+            "node",
+            "position_type",
+            "units_per_revolution",
+            "total_range",
+            "speed",
+            "transmission",
+            "cyclic_timer_ms",
+        ];
+        c.insert("encoder".into(), pick(e, &keys).into());
+    }
+    if let Some(a) = raw_can.and_then(|t| sub(t, "accelerometer")) {
+        let keys = ["node", "tpdo", "tangential", "centripetal"];
+        c.insert("accelerometer".into(), pick(a, &keys).into());
+    }
+    if let Some(given) = given_can {
+        let keys = ["master", "node", "boot_timeout_s", "sdo_timeout_ms"];
+        c.extend(pick(given, &keys));
+    }
+    if let Some(master) = c.get("master").and_then(Value::as_table)
+        && !c.contains_key("node")
+    {
+        let period = master
+            .get("period_ms")
+            .and_then(Value::as_integer)
+            .unwrap_or(100);
+        c.insert("node".into(), boot_nodes(nodes, drive, period));
+    }
+    match endpoint {
+        CanEndpoint::Memory(bus) => memory = Some(bus.clone()),
+        other => {
+            let link = match other.link_config() {
+                Some(ratebench_link::CanLinkConfig::Socketcan { interface }) => {
+                    let mut l = Table::new();
+                    l.insert("transport".into(), "socketcan".into());
+                    l.insert("interface".into(), interface.into());
+                    l
+                }
+                Some(ratebench_link::CanLinkConfig::Slcan {
+                    path,
+                    bitrate,
+                    baud,
+                }) => {
+                    let mut l = Table::new();
+                    l.insert("transport".into(), "slcan".into());
+                    l.insert("path".into(), path.into());
+                    l.insert("bitrate".into(), i64::from(bitrate).into());
+                    l.insert("baud".into(), i64::from(baud).into());
+                    l
+                }
+                _ => return Err(bad("can.bus", "?", "a CAN endpoint with a link")),
+            };
+            c.insert("link".into(), link.into());
+        }
+    }
+    Ok((c, memory))
+}
+
 /// The boot-up of the virtual bench's nodes (`[[service.can.node]]`), as a real bench's
 /// would be: every node's identity (vendor-ID, product code, serial number) is checked; the
 /// drive gets its PDOs (RPDOs applied on receipt, 255: the service sends SYNC, then the RPDO),
@@ -350,66 +424,14 @@ fn compose(
             d.insert(k.into(), Value::Array(a));
         }
         svc.insert("drive".into(), d.into());
-        let raw_can = sub(&raw, "can");
-        let mut c = Table::new();
-        c.insert("name".into(), "can0".into());
-        c.insert("sync_rate_hz".into(), 250.0.into());
-        if let Some(e) = raw_can.and_then(|t| sub(t, "encoder")) {
-            let keys = [
-                "node",
-                "position_type",
-                "units_per_revolution",
-                "total_range",
-                "speed",
-                "transmission",
-                "cyclic_timer_ms",
-            ];
-            c.insert("encoder".into(), pick(e, &keys).into());
-        }
-        if let Some(a) = raw_can.and_then(|t| sub(t, "accelerometer")) {
-            let keys = ["node", "tpdo", "tangential", "centripetal"];
-            c.insert("accelerometer".into(), pick(a, &keys).into());
-        }
-        if let Some(given) = &given_can {
-            let keys = ["master", "node", "boot_timeout_s", "sdo_timeout_ms"];
-            c.extend(pick(given, &keys));
-        }
-        if let Some(master) = c.get("master").and_then(Value::as_table)
-            && !c.contains_key("node")
-        {
-            let period = master
-                .get("period_ms")
-                .and_then(Value::as_integer)
-                .unwrap_or(100);
-            c.insert("node".into(), boot_nodes(&nodes, drive, period));
-        }
-        match endpoint {
-            CanEndpoint::Memory(bus) => memory = Some(bus.clone()),
-            other => {
-                let link = match other.link_config() {
-                    Some(ratebench_link::CanLinkConfig::Socketcan { interface }) => {
-                        let mut l = Table::new();
-                        l.insert("transport".into(), "socketcan".into());
-                        l.insert("interface".into(), interface.into());
-                        l
-                    }
-                    Some(ratebench_link::CanLinkConfig::Slcan {
-                        path,
-                        bitrate,
-                        baud,
-                    }) => {
-                        let mut l = Table::new();
-                        l.insert("transport".into(), "slcan".into());
-                        l.insert("path".into(), path.into());
-                        l.insert("bitrate".into(), i64::from(bitrate).into());
-                        l.insert("baud".into(), i64::from(baud).into());
-                        l
-                    }
-                    _ => return Err(bad("can.bus", "?", "a CAN endpoint with a link")),
-                };
-                c.insert("link".into(), link.into());
-            }
-        }
+        let (c, mem) = can_table(
+            sub(&raw, "can"),
+            given_can.as_ref(),
+            &nodes,
+            drive,
+            endpoint,
+        )?;
+        memory = mem;
         svc.insert("can".into(), c.into());
     }
     let bench_sec = bench_table

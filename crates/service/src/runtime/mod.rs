@@ -178,17 +178,6 @@ pub async fn run(
 
     let (out_tx, out_rx) = mpsc::channel::<CanFrame>(CAN_QUEUE);
     let boot = boot_setup(&settings)?;
-    lock(&shared.live).status.boot = boot::BootView::initial(
-        &boot
-            .as_ref()
-            .map(|(set, _)| {
-                set.nodes()
-                    .iter()
-                    .map(|b| b.node().get())
-                    .collect::<Vec<_>>()
-            })
-            .unwrap_or_default(),
-    );
     let mut tasks = spawn_tasks(
         &shared,
         &settings,
@@ -249,6 +238,12 @@ pub async fn run(
                 source,
             })??;
     }
+    log_stopped(&report);
+    Ok(report)
+}
+
+/// The last line: stopped, and whether the drive was confirmed disabled.
+fn log_stopped(report: &RunReport) {
     if report.drive_disabled {
         tracing::info!(
             cycles = report.cycles,
@@ -263,7 +258,6 @@ pub async fn run(
              it did not report switch on disabled): check the drive before approaching the table"
         );
     }
-    Ok(report)
 }
 
 /// The metrics of the configured links, registered in `registry`.
@@ -426,6 +420,8 @@ fn spawn_tasks(
     if let Some(opener) = links.can {
         let name = settings.service.can.as_ref().map(|c| c.name.clone());
         let boot_tx = boot.map(|(set, hb)| {
+            let nodes: Vec<u8> = set.nodes().iter().map(|b| b.node().get()).collect();
+            lock(&shared.live).status.boot = boot::BootView::initial(&nodes);
             let (tx, rx) = mpsc::unbounded_channel();
             tasks.spawn(boot::boot_task(
                 shared.clone(),
