@@ -83,6 +83,169 @@ fn sub<'a>(t: &'a Table, key: &str) -> Option<&'a Table> {
     t.get(key).and_then(Value::as_table)
 }
 
+/// The `[service.can]` table for the bench's nodes on `endpoint`: the encoder and the
+/// accelerometer as the bench's `raw_can` has them, the master heartbeat and boot-up settings
+/// of `given` (the caller's `[service.can]`), the nodes' setups generated when it has a master
+/// and no nodes, and the link; the in-memory bus, if the nodes are on one.
+fn can_table(
+    raw_can: Option<&Table>,
+    given_can: Option<&Table>,
+    nodes: &ratebench_devices::config::CanConfig,
+    drive: &ratebench_devices::config::DriveNodeConfig,
+    endpoint: &CanEndpoint,
+) -> Result<(Table, Option<ratebench_link::MemoryBus>), ServiceError> {
+    let mut memory = None;
+    let mut c = Table::new();
+    c.insert("name".into(), "can0".into());
+    c.insert("sync_rate_hz".into(), 250.0.into());
+    if let Some(e) = raw_can.and_then(|t| sub(t, "encoder")) {
+        let keys = [
+            "node",
+            "position_type",
+            "units_per_revolution",
+            "total_range",
+            "speed",
+            "transmission",
+            "cyclic_timer_ms",
+        ];
+        c.insert("encoder".into(), pick(e, &keys).into());
+    }
+    if let Some(a) = raw_can.and_then(|t| sub(t, "accelerometer")) {
+        let keys = ["node", "tpdo", "tangential", "centripetal"];
+        c.insert("accelerometer".into(), pick(a, &keys).into());
+    }
+    if let Some(given) = given_can {
+        let keys = ["master", "node", "boot_timeout_s", "sdo_timeout_ms"];
+        c.extend(pick(given, &keys));
+    }
+    if let Some(master) = c.get("master").and_then(Value::as_table)
+        && !c.contains_key("node")
+    {
+        let period = master
+            .get("period_ms")
+            .and_then(Value::as_integer)
+            .unwrap_or(100);
+        c.insert("node".into(), boot_nodes(nodes, drive, period));
+    }
+    match endpoint {
+        CanEndpoint::Memory(bus) => memory = Some(bus.clone()),
+        other => {
+            let link = match other.link_config() {
+                Some(ratebench_link::CanLinkConfig::Socketcan { interface }) => {
+                    let mut l = Table::new();
+                    l.insert("transport".into(), "socketcan".into());
+                    l.insert("interface".into(), interface.into());
+                    l
+                }
+                Some(ratebench_link::CanLinkConfig::Slcan {
+                    path,
+                    bitrate,
+                    baud,
+                }) => {
+                    let mut l = Table::new();
+                    l.insert("transport".into(), "slcan".into());
+                    l.insert("path".into(), path.into());
+                    l.insert("bitrate".into(), i64::from(bitrate).into());
+                    l.insert("baud".into(), i64::from(baud).into());
+                    l
+                }
+                _ => return Err(bad("can.bus", "?", "a CAN endpoint with a link")),
+            };
+            c.insert("link".into(), link.into());
+        }
+    }
+    Ok((c, memory))
+}
+
+/// The boot-up of the virtual bench's nodes (`[[service.can.node]]`), as a real bench's
+/// would be: every node's identity (vendor-ID, product code, serial number) is checked; the
+/// drive gets its PDOs (RPDOs applied on receipt, 255: the service sends SYNC, then the RPDO),
+/// its heartbeat, a consumer heartbeat of 3 master periods of `period_ms` and the quick stop
+/// as its abort connection option; the encoder and the accelerometer their heartbeat.
+fn boot_nodes(
+    nodes: &ratebench_devices::config::CanConfig,
+    drive: &ratebench_devices::config::DriveNodeConfig,
+    period_ms: i64,
+) -> Value {
+    use ratebench_devices::config::{DriveMode, IdentityConfig};
+    let identity = |id: &IdentityConfig, profile: u32, node, name| {
+        let r = id.resolve(profile, node, name);
+        let mut t = Table::new();
+        t.insert("vendor_id".into(), i64::from(r.vendor_id).into());
+        t.insert("product_code".into(), i64::from(r.product_code).into());
+        t.insert("serial_number".into(), i64::from(r.serial).into());
+        Value::Table(t)
+    };
+    let pdo = |number: i64, transmission: i64, mapping: &[u32]| {
+        let mut t = Table::new();
+        t.insert("number".into(), number.into());
+        t.insert("transmission_type".into(), transmission.into());
+        let m = mapping
+            .iter()
+            .map(|e| Value::Integer(i64::from(*e)))
+            .collect();
+        t.insert("mapping".into(), Value::Array(m));
+        Value::Table(t)
+    };
+    let mut list = Vec::new();
+    let mut d = Table::new();
+    d.insert("node_id".into(), i64::from(drive.node.get()).into());
+    d.insert(
+        "identity".into(),
+        identity(&drive.identity, 0x0402, drive.node, "drive"),
+    );
+    d.insert(
+        "heartbeat_producer_ms".into(),
+        i64::from(drive.heartbeat_ms).into(),
+    );
+    d.insert("heartbeat_consumer_ms".into(), (3 * period_ms).into());
+    d.insert("abort_connection".into(), "quick_stop".into());
+    let mode = match drive.mode {
+        DriveMode::Cst => 10,
+        DriveMode::Csv => 9,
+    };
+    d.insert("mode".into(), mode.into());
+    d.insert(
+        "rpdo".into(),
+        Value::Array(vec![pdo(1, 255, &drive.rpdo1), pdo(2, 255, &drive.rpdo2)]),
+    );
+    let tt = i64::from(drive.transmission);
+    d.insert(
+        "tpdo".into(),
+        Value::Array(vec![pdo(1, tt, &drive.tpdo1), pdo(2, tt, &drive.tpdo2)]),
+    );
+    list.push(Value::Table(d));
+    if let Some(e) = &nodes.encoder {
+        let node = e.encoder.node;
+        let mut t = Table::new();
+        t.insert("node_id".into(), i64::from(node.get()).into());
+        t.insert(
+            "identity".into(),
+            identity(&e.identity, 0x0406, node, "encoder"),
+        );
+        t.insert(
+            "heartbeat_producer_ms".into(),
+            i64::from(e.heartbeat_ms).into(),
+        );
+        list.push(Value::Table(t));
+    }
+    if let Some(a) = &nodes.accelerometer {
+        let node = a.layout.node();
+        let mut t = Table::new();
+        t.insert("node_id".into(), i64::from(node.get()).into());
+        t.insert(
+            "identity".into(),
+            identity(&a.identity, 0x0404, node, "accelerometer"),
+        );
+        t.insert(
+            "heartbeat_producer_ms".into(),
+            i64::from(a.heartbeat_ms).into(),
+        );
+        list.push(Value::Table(t));
+    }
+    Value::Array(list)
+}
+
 /// Copies `keys` of `from` that are present.
 fn pick(from: &Table, keys: &[&str]) -> Table {
     keys.iter()
@@ -98,6 +261,95 @@ pub async fn start_virtual(
     can: CanBusChoice,
 ) -> Result<VirtualRun, ServiceError> {
     let config = VirtualBenchConfig::load(path).map_err(bench_err("virtual bench"))?;
+    let bench_path = PathBuf::from(&config.bench.file);
+    let vb = VirtualBench::start(config.clone(), can)
+        .await
+        .map_err(bench_err("virtual bench"))?;
+    let (bench_table, memory) = compose(path, &config, &vb, service)?;
+    let text = toml::to_string(&bench_table).map_err(bench_err("virtual bench config"))?;
+    let base = bench_path
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_default();
+    let bench = BenchConfig::from_toml(&text, &config_file_name(&bench_path), &base)?;
+    let settings = Settings::from_bench(bench)?;
+    let mut links = Links::from_settings(&settings);
+    if let Some(bus) = memory {
+        links.can = Some(Box::new(CanMemory(bus)));
+    }
+    tracing::info!("virtual bench started:\n{}", vb.describe().trim_end());
+    Ok(VirtualRun {
+        bench: vb,
+        settings,
+        links,
+        config_text: text,
+        config_path: bench_path,
+    })
+}
+
+/// A ready `ratebench run --config` file for the links the running bench `vb` (of the
+/// profile at `path`) opened: its bench configuration with a `[service]` table (`service`, or
+/// [`DEFAULT_SERVICE`]) naming its pty and its slcan pty or SocketCAN interface, with the
+/// relative file names of the bench made absolute, so that the file works from any folder.
+/// Refused for a bench on an in-memory CAN bus (another process cannot reach it).
+pub fn service_config(
+    path: &Path,
+    vb: &VirtualBench,
+    service: Option<Table>,
+) -> Result<String, ServiceError> {
+    let config = VirtualBenchConfig::load(path).map_err(bench_err("virtual bench"))?;
+    let bench_path = PathBuf::from(&config.bench.file);
+    let (mut table, memory) = compose(path, &config, vb, service)?;
+    if memory.is_some() {
+        return Err(bad(
+            "can.bus",
+            "memory",
+            "slcan-pty or socketcan: another process cannot reach an in-memory bus",
+        ));
+    }
+    let base = bench_path
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_default();
+    let base = std::fs::canonicalize(&base).unwrap_or(base);
+    absolutize(&mut table, &base);
+    let text = toml::to_string(&table).map_err(bench_err("virtual bench config"))?;
+    Ok(format!(
+        "# Written by `ratebench virtual-bench --service-config` for the links of the running\n\
+         # virtual bench of {}: run `ratebench run --config` on this file.\n{text}",
+        path.display()
+    ))
+}
+
+/// Makes every string of `t` that names an existing file relative to `base` absolute.
+fn absolutize(t: &mut Table, base: &Path) {
+    for (_, v) in t.iter_mut() {
+        match v {
+            Value::String(s) if Path::new(s.as_str()).is_relative() && base.join(&*s).is_file() => {
+                let abs = base.join(&*s).display().to_string();
+                *s = abs;
+            }
+            Value::Table(t) => absolutize(t, base),
+            Value::Array(a) => {
+                for e in a {
+                    if let Value::Table(t) = e {
+                        absolutize(t, base);
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+}
+
+/// The bench configuration of the profile at `path` with the `[service]` table for the links
+/// `vb` opened; the in-memory bus, if the nodes are on one.
+fn compose(
+    path: &Path,
+    config: &VirtualBenchConfig,
+    vb: &VirtualBench,
+    service: Option<Table>,
+) -> Result<(Table, Option<ratebench_link::MemoryBus>), ServiceError> {
     let raw = read_table(path)?;
     let bench_path = PathBuf::from(&config.bench.file);
     let mut bench_table = read_table(&bench_path)?;
@@ -109,12 +361,11 @@ pub async fn start_virtual(
     };
     let imu = config.imu.clone();
     let nodes = config.can.clone();
-    let vb = VirtualBench::start(config, can)
-        .await
-        .map_err(bench_err("virtual bench"))?;
 
     svc.remove("serial");
-    svc.remove("can");
+    // The master's heartbeat and the boot-up settings of the given `[service.can]` are kept;
+    // its links and nodes come from the bench.
+    let given_can = svc.remove("can").and_then(|v| v.as_table().cloned());
     if let (Some(imu), Some(p)) = (imu, vb.imu_path()) {
         let mut s = Table::new();
         s.insert("name".into(), "kvh".into());
@@ -173,53 +424,14 @@ pub async fn start_virtual(
             d.insert(k.into(), Value::Array(a));
         }
         svc.insert("drive".into(), d.into());
-        let raw_can = sub(&raw, "can");
-        let mut c = Table::new();
-        c.insert("name".into(), "can0".into());
-        c.insert("sync_rate_hz".into(), 250.0.into());
-        if let Some(e) = raw_can.and_then(|t| sub(t, "encoder")) {
-            let keys = [
-                "node",
-                "position_type",
-                "units_per_revolution",
-                "total_range",
-                "speed",
-                "transmission",
-                "cyclic_timer_ms",
-            ];
-            c.insert("encoder".into(), pick(e, &keys).into());
-        }
-        if let Some(a) = raw_can.and_then(|t| sub(t, "accelerometer")) {
-            let keys = ["node", "tpdo", "tangential", "centripetal"];
-            c.insert("accelerometer".into(), pick(a, &keys).into());
-        }
-        match endpoint {
-            CanEndpoint::Memory(bus) => memory = Some(bus.clone()),
-            other => {
-                let link = match other.link_config() {
-                    Some(ratebench_link::CanLinkConfig::Socketcan { interface }) => {
-                        let mut l = Table::new();
-                        l.insert("transport".into(), "socketcan".into());
-                        l.insert("interface".into(), interface.into());
-                        l
-                    }
-                    Some(ratebench_link::CanLinkConfig::Slcan {
-                        path,
-                        bitrate,
-                        baud,
-                    }) => {
-                        let mut l = Table::new();
-                        l.insert("transport".into(), "slcan".into());
-                        l.insert("path".into(), path.into());
-                        l.insert("bitrate".into(), i64::from(bitrate).into());
-                        l.insert("baud".into(), i64::from(baud).into());
-                        l
-                    }
-                    _ => return Err(bad("can.bus", "?", "a CAN endpoint with a link")),
-                };
-                c.insert("link".into(), link.into());
-            }
-        }
+        let (c, mem) = can_table(
+            sub(&raw, "can"),
+            given_can.as_ref(),
+            &nodes,
+            drive,
+            endpoint,
+        )?;
+        memory = mem;
         svc.insert("can".into(), c.into());
     }
     let bench_sec = bench_table
@@ -229,25 +441,7 @@ pub async fn start_virtual(
         b.insert("window_s".into(), WINDOW_S.into());
     }
     bench_table.insert("service".into(), svc.into());
-    let text = toml::to_string(&bench_table).map_err(bench_err("virtual bench config"))?;
-    let base = bench_path
-        .parent()
-        .map(Path::to_path_buf)
-        .unwrap_or_default();
-    let bench = BenchConfig::from_toml(&text, &config_file_name(&bench_path), &base)?;
-    let settings = Settings::from_bench(bench)?;
-    let mut links = Links::from_settings(&settings);
-    if let Some(bus) = memory {
-        links.can = Some(Box::new(CanMemory(bus)));
-    }
-    tracing::info!("virtual bench started:\n{}", vb.describe().trim_end());
-    Ok(VirtualRun {
-        bench: vb,
-        settings,
-        links,
-        config_text: text,
-        config_path: bench_path,
-    })
+    Ok((bench_table, memory))
 }
 
 fn config_file_name(p: &Path) -> String {

@@ -62,6 +62,10 @@ pub(crate) struct Snapshot {
     pub(crate) nmt: Option<NmtState>,
     /// The drive's heartbeat has timed out (or never came).
     pub(crate) heartbeat_lost: bool,
+    /// The drive was heard from, then its heartbeat timed out and no TPDO came for half the
+    /// heartbeat timeout: its state is unknown (`drive_state` is `None`), and at shutdown it cannot be
+    /// confirmed disabled.
+    pub(crate) drive_lost: bool,
     /// The time since the drive's last heartbeat, s.
     pub(crate) heartbeat_age_s: Option<f64>,
     /// An EMCY with a non-zero error code arrived since the last cycle.
@@ -70,6 +74,9 @@ pub(crate) struct Snapshot {
     pub(crate) requests: Vec<ControlRequest>,
     /// Shutdown was requested.
     pub(crate) shutting_down: bool,
+    /// A configured node's boot-up has not ended ready (waiting, configuring or failed): the
+    /// drive is kept disabled.
+    pub(crate) boot_pending: bool,
 }
 
 /// The control loop's state across cycles.
@@ -181,7 +188,7 @@ impl State {
             !self.has_drive || (s.heartbeat_age_s.is_some() && s.drive_state.is_some());
         let verdict = if self.armed {
             self.supervisor.check(inputs)
-        } else if drive_heard && self.supervisor.trigger(inputs).is_none() {
+        } else if drive_heard && !s.boot_pending && self.supervisor.trigger(inputs).is_none() {
             self.armed = true;
             tracing::info!("every safety check clear: enabling the drive");
             // The profile starts now, from where the table is (its angle for a move-to), not
@@ -283,11 +290,13 @@ impl State {
         if self.shutdown_since.is_none() || goal != Goal::Disabled {
             return None;
         }
+        // A lost drive is not confirmed disabled, whatever it last said.
         let disabled = !self.has_drive
-            || matches!(
-                s.drive_state,
-                Some(DriveState::SwitchOnDisabled | DriveState::ReadyToSwitchOn) | None
-            );
+            || (!s.drive_lost
+                && matches!(
+                    s.drive_state,
+                    Some(DriveState::SwitchOnDisabled | DriveState::ReadyToSwitchOn) | None
+                ));
         let since = *self.disabled_since.get_or_insert(s.now_us);
         (disabled || s.now_us.saturating_sub(since) > DISABLE_GRACE_US).then_some(disabled)
     }
@@ -306,6 +315,7 @@ fn safety_inputs(s: &Snapshot, has_drive: bool) -> SafetyInputs {
             ),
         emcy: s.emcy,
         heartbeat_lost: s.heartbeat_lost,
+        drive_lost: has_drive && s.drive_lost,
     }
 }
 

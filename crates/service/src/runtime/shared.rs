@@ -76,6 +76,9 @@ pub struct Status {
     pub armed: bool,
     /// Shutting down.
     pub stopping: bool,
+    /// The boot-up of the CANopen nodes (`[[service.can.node]]`): the drive is not enabled
+    /// until `ready`.
+    pub boot: super::boot::BootView,
 }
 
 impl Status {
@@ -108,6 +111,7 @@ impl Status {
             quick_stop: None,
             armed: false,
             stopping: false,
+            boot: super::boot::BootView::initial(&[]),
         }
     }
 }
@@ -127,6 +131,8 @@ pub(crate) struct Published {
 pub(crate) struct Live {
     pub(crate) estimate: Option<Published>,
     pub(crate) feedback: Option<DriveFeedback>,
+    /// When the drive's last TPDO came, µs since the epoch.
+    pub(crate) feedback_us: Option<u64>,
     pub(crate) heartbeat: HeartbeatConsumer,
     /// NMT state of each node on the bus that sent a heartbeat (drive, encoder, accelerometer).
     pub(crate) nmt: BTreeMap<u8, NmtState>,
@@ -140,6 +146,7 @@ impl Live {
         Live {
             estimate: None,
             feedback: None,
+            feedback_us: None,
             heartbeat,
             nmt: BTreeMap::new(),
             emcy: Vec::new(),
