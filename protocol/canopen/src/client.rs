@@ -369,8 +369,14 @@ impl SdoClient {
         if initiating && object.is_some_and(|o| o != (want_i, want_s)) {
             return None;
         }
+        Some(self.on_reply(resp, now))
+    }
+
+    /// The next step on `resp`, a reply for the transfer in progress.
+    fn on_reply<F: Frame>(&mut self, resp: SdoResponse, now: Duration) -> Step<F> {
+        let (want_i, want_s) = (self.index, self.subindex);
         let state = core::mem::replace(&mut self.state, State::Idle);
-        Some(match (state, resp) {
+        match (state, resp) {
             // an abort ends any transfer; the server names the object it was transferring
             (_, SdoResponse::Abort { code, .. }) => {
                 let err = self.error(SdoErrorKind::Abort(code));
@@ -393,24 +399,7 @@ impl SdoClient {
                     subindex,
                     size,
                 },
-            ) if (index, subindex) == (want_i, want_s) => {
-                let size = size.map(|s| usize::try_from(s).unwrap_or(usize::MAX));
-                if let Some(n) = size.filter(|&n| n > MAX_TRANSFER_LEN) {
-                    return Some(self.protocol(
-                        format!("server announces {n} bytes, at most {MAX_TRANSFER_LEN} taken"),
-                        AbortCode::OutOfMemory,
-                    ));
-                }
-                self.next(
-                    SdoRequest::UploadSegment { toggle: false },
-                    State::Uploading {
-                        toggle: false,
-                        size,
-                        data: Vec::new(),
-                    },
-                    now,
-                )
-            }
+            ) if (index, subindex) == (want_i, want_s) => self.initiate_upload(size, now),
             (
                 State::Uploading {
                     toggle,
@@ -424,28 +413,28 @@ impl SdoClient {
                 },
             ) => {
                 if t != toggle {
-                    return Some(self.protocol(
+                    return self.protocol(
                         format!(
                             "upload segment with toggle {}, expected {}",
                             u8::from(t),
                             u8::from(toggle)
                         ),
                         AbortCode::ToggleBit,
-                    ));
+                    );
                 }
                 data.extend_from_slice(seg.as_bytes());
                 let limit = size.unwrap_or(MAX_TRANSFER_LEN);
                 if data.len() > limit {
-                    return Some(self.protocol(
+                    return self.protocol(
                         format!(
                             "{} bytes received, {limit} indicated or allowed",
                             data.len()
                         ),
                         AbortCode::LengthTooHigh,
-                    ));
+                    );
                 }
                 if !last {
-                    return Some(self.next(
+                    return self.next(
                         SdoRequest::UploadSegment { toggle: !toggle },
                         State::Uploading {
                             toggle: !toggle,
@@ -453,13 +442,13 @@ impl SdoClient {
                             data,
                         },
                         now,
-                    ));
+                    );
                 }
                 if let Some(n) = size.filter(|&n| n != data.len()) {
-                    return Some(self.protocol(
+                    return self.protocol(
                         format!("{} bytes received, {n} indicated", data.len()),
                         AbortCode::LengthTooLow,
-                    ));
+                    );
                 }
                 self.finish(None, Ok(Transferred::Uploaded(data)))
             }
@@ -476,28 +465,59 @@ impl SdoClient {
             (
                 State::Downloading { data, end, toggle },
                 SdoResponse::DownloadSegment { toggle: t },
-            ) => {
-                if t != toggle {
-                    return Some(self.protocol(
-                        format!(
-                            "download segment confirmed with toggle {}, expected {}",
-                            u8::from(t),
-                            u8::from(toggle)
-                        ),
-                        AbortCode::ToggleBit,
-                    ));
-                }
-                if end >= data.len() {
-                    self.finish(None, Ok(Transferred::Downloaded))
-                } else {
-                    self.send_segment(data, end, !toggle, now)
-                }
-            }
+            ) => self.download_confirmed(data, end, toggle, t, now),
             (state, resp) => {
                 let what = format!("unexpected reply {resp:?} in state {}", state_name(&state));
                 self.protocol(what, AbortCode::InvalidCommand)
             }
-        })
+        }
+    }
+
+    /// The reply to an initiate upload, `size` bytes indicated: upload the first segment.
+    fn initiate_upload<F: Frame>(&mut self, size: Option<u32>, now: Duration) -> Step<F> {
+        let size = size.map(|s| usize::try_from(s).unwrap_or(usize::MAX));
+        if let Some(n) = size.filter(|&n| n > MAX_TRANSFER_LEN) {
+            return self.protocol(
+                format!("server announces {n} bytes, at most {MAX_TRANSFER_LEN} taken"),
+                AbortCode::OutOfMemory,
+            );
+        }
+        self.next(
+            SdoRequest::UploadSegment { toggle: false },
+            State::Uploading {
+                toggle: false,
+                size,
+                data: Vec::new(),
+            },
+            now,
+        )
+    }
+
+    /// The server confirmed a download segment with toggle `t`: send the next one after
+    /// `end` of `data`, or end the transfer.
+    fn download_confirmed<F: Frame>(
+        &mut self,
+        data: Vec<u8>,
+        end: usize,
+        toggle: bool,
+        t: bool,
+        now: Duration,
+    ) -> Step<F> {
+        if t != toggle {
+            return self.protocol(
+                format!(
+                    "download segment confirmed with toggle {}, expected {}",
+                    u8::from(t),
+                    u8::from(toggle)
+                ),
+                AbortCode::ToggleBit,
+            );
+        }
+        if end >= data.len() {
+            self.finish(None, Ok(Transferred::Downloaded))
+        } else {
+            self.send_segment(data, end, !toggle, now)
+        }
     }
 
     /// At `now`: if the reply is overdue, the transfer ends with a timeout and the client
