@@ -234,6 +234,56 @@ impl<F> Scanned<F> {
 /// No allocation; no indexing that can panic.
 #[inline]
 fn scan<F: Frame>(b: &[u8]) -> Option<Scanned<F>> {
+    let (timestamp_us, mut i) = scan_timestamp(b)?;
+    // The interface: printable ASCII, then a space.
+    let name_start = i;
+    while let Some(&c) = b.get(i)
+        && c.is_ascii_graphic()
+    {
+        i += 1;
+    }
+    if i == name_start || b.get(i) != Some(&b' ') {
+        return None;
+    }
+    let interface = (name_start, i);
+    i += 1;
+    let (record, end) = scan_record(b, i)?;
+    i = end;
+    // An optional direction field.
+    let mut direction = None;
+    if b.get(i) == Some(&b' ') {
+        direction = Some(match b.get(i + 1)? {
+            b'R' | b'r' => Direction::Rx,
+            b'T' | b't' => Direction::Tx,
+            _ => return None,
+        });
+        i += 2;
+    }
+    // The end of the line.
+    let (len, newline) = match b.get(i) {
+        None => (i, false),
+        Some(b'\n') => (i + 1, true),
+        Some(b'\r') => match b.get(i + 1) {
+            None => (i + 1, false),
+            Some(b'\n') => (i + 2, true),
+            Some(_) => return None,
+        },
+        Some(_) => return None,
+    };
+    Some(Scanned {
+        timestamp_us,
+        interface,
+        record,
+        direction,
+        len,
+        newline,
+    })
+}
+
+/// The `(seconds.microseconds) ` at the start of `b`: the time stamp in µs and the index
+/// after it.
+#[inline]
+fn scan_timestamp(b: &[u8]) -> Option<(u64, usize)> {
     let mut i = 1;
     if *b.first()? != b'(' {
         return None;
@@ -268,18 +318,13 @@ fn scan<F: Frame>(b: &[u8]) -> Option<Scanned<F>> {
     }
     i += 2;
     let timestamp_us = sec.checked_mul(1_000_000)?.checked_add(us)?;
-    // The interface: printable ASCII, then a space.
-    let name_start = i;
-    while let Some(&c) = b.get(i)
-        && c.is_ascii_graphic()
-    {
-        i += 1;
-    }
-    if i == name_start || b.get(i) != Some(&b' ') {
-        return None;
-    }
-    let interface = (name_start, i);
-    i += 1;
+    Some((timestamp_us, i))
+}
+
+/// The `id#data` (or `id#R`, or an error frame) at `b[i..]`: the record and the index after
+/// it.
+#[inline]
+fn scan_record<F: Frame>(b: &[u8], mut i: usize) -> Option<(Record<F>, usize)> {
     // The id: 3 or 8 hex digits, then `#`.
     let id_start = i;
     let mut raw: u32 = 0;
@@ -332,35 +377,7 @@ fn scan<F: Frame>(b: &[u8]) -> Option<Scanned<F>> {
             Record::Frame(F::new(id, data.get(..n)?)?)
         }
     };
-    // An optional direction field.
-    let mut direction = None;
-    if b.get(i) == Some(&b' ') {
-        direction = Some(match b.get(i + 1)? {
-            b'R' | b'r' => Direction::Rx,
-            b'T' | b't' => Direction::Tx,
-            _ => return None,
-        });
-        i += 2;
-    }
-    // The end of the line.
-    let (len, newline) = match b.get(i) {
-        None => (i, false),
-        Some(b'\n') => (i + 1, true),
-        Some(b'\r') => match b.get(i + 1) {
-            None => (i + 1, false),
-            Some(b'\n') => (i + 2, true),
-            Some(_) => return None,
-        },
-        Some(_) => return None,
-    };
-    Some(Scanned {
-        timestamp_us,
-        interface,
-        record,
-        direction,
-        len,
-        newline,
-    })
+    Some((record, i))
 }
 
 /// Up to eight bytes as hex pairs from `b[i..]`: the bytes, their number and the index after
