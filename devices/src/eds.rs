@@ -296,7 +296,14 @@ pub fn eds(d: &NodeDescription) -> String {
         }
     }
     let mut out = String::new();
-    let w = &mut out;
+    write_info(&mut out, d);
+    write_object_lists(&mut out, &objects);
+    write_objects(&mut out, d, &objects);
+    out
+}
+
+/// The file-level sections: [FileInfo], [DeviceInfo], [DummyUsage] and [Comments].
+fn write_info(w: &mut String, d: &NodeDescription) {
     let id = &d.identity;
     let (product, profile) = match d.device {
         "encoder" => ("ratebench virtual encoder (CiA 406)", "CiA 406"),
@@ -349,6 +356,10 @@ pub fn eds(d: &NodeDescription) -> String {
     for (i, c) in comments.iter().enumerate() {
         let _ = writeln!(w, "Line{}={c}", i + 1);
     }
+}
+
+/// The lists of the objects: [MandatoryObjects], [OptionalObjects], [ManufacturerObjects].
+fn write_object_lists(w: &mut String, objects: &[(u16, Vec<Sub<'_>>)]) {
     let mandatory: Vec<u16> = [0x1000u16, 0x1001, 0x1018]
         .into_iter()
         .filter(|i| objects.iter().any(|(o, _)| o == i))
@@ -374,8 +385,12 @@ pub fn eds(d: &NodeDescription) -> String {
             let _ = writeln!(w, "{}={i:#06X}", k + 1);
         }
     }
+}
+
+/// One section per object, and one per subindex of an array or a record.
+fn write_objects(w: &mut String, d: &NodeDescription, objects: &[(u16, Vec<Sub<'_>>)]) {
     let mappable = |i: u16, s: u8| d.mappable.iter().any(|m| m.index == i && m.subindex == s);
-    for (index, subs) in &objects {
+    for (index, subs) in objects {
         let (name, sub_names) = names(*index, d.device);
         let single = subs.len() == 1 && subs[0].0 == 0 && sub_names.is_empty();
         let _ = writeln!(w, "\n[{index:04X}]");
@@ -409,5 +424,4 @@ pub fn eds(d: &NodeDescription) -> String {
             let _ = writeln!(w, "PDOMapping={}", u8::from(mappable(*index, *s)));
         }
     }
-    out
 }

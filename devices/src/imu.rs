@@ -335,6 +335,70 @@ fn write_out(p: &crate::pty::Pty, buf: &[u8], faults: &FaultHandle, logged: &mut
     }
 }
 
+/// A vanish the faults asked for (the pty closed, the link removed), or the pty re-created
+/// when its time `back_at` has come; `true` if it came back (a power-on).
+fn vanish_and_return(
+    link: &StableLink,
+    faults: &FaultHandle,
+    pty: &mut Option<crate::pty::Pty>,
+    back_at: &mut Option<Instant>,
+    now: Instant,
+) -> bool {
+    if let Some(d) = faults.take_vanish() {
+        *pty = None;
+        link.remove();
+        faults.set_vanished(true);
+        *back_at = Some(now + d);
+        tracing::info!(device = "imu", "vanished for {d:?}");
+    }
+    if back_at.is_some_and(|t| now >= t) {
+        match open_pty().and_then(|p| link.point_to(&p.slave).map(|()| p)) {
+            Ok(p) => {
+                tracing::info!(device = "imu", "back on {}", p.slave.display());
+                *pty = Some(p);
+                *back_at = None;
+                faults.set_vanished(false);
+                return true;
+            }
+            Err(e) => {
+                tracing::warn!(device = "imu", "cannot re-create the pty: {e}; retrying");
+                *back_at = Some(now + Duration::from_millis(100));
+            }
+        }
+    }
+    false
+}
+
+/// The bytes of `frame` into `buf` as the faults decide (garbage before it, a damaged CRC);
+/// `false` if the frame is dropped.
+fn frame_with_faults(
+    frame: &Frame,
+    faults: &FaultHandle,
+    rng: &mut ChaCha8Rng,
+    buf: &mut Vec<u8>,
+) -> bool {
+    match faults.fate(rng) {
+        Fate::Drop | Fate::Stalled => return false,
+        Fate::Send {
+            garbage: burst,
+            corrupt,
+        } => {
+            if let Some(n) = burst {
+                // Never the header's first byte, so the garbage cannot start a frame.
+                garbage(rng, n, (HEADER_A >> 24) as u8, buf);
+            }
+            let (bytes, len) = frame.to_array();
+            let at = buf.len();
+            buf.extend_from_slice(&bytes[..len]);
+            if corrupt {
+                // Flip bits of the CRC: the frame fails its check.
+                buf[at + len - 1] ^= 0xA5;
+            }
+        }
+    }
+    true
+}
+
 // Private: the thread's state, moved in once.
 #[allow(clippy::too_many_arguments)]
 fn run(
@@ -364,28 +428,9 @@ fn run(
     let mut write_error_logged = false;
     while !stop.load(Ordering::Relaxed) {
         let now = Instant::now();
-        if let Some(d) = faults.take_vanish() {
-            pty = None;
-            link.remove();
-            faults.set_vanished(true);
-            back_at = Some(now + d);
-            tracing::info!(device = "imu", "vanished for {d:?}");
-        }
-        if back_at.is_some_and(|t| now >= t) {
-            match open_pty().and_then(|p| link.point_to(&p.slave).map(|()| p)) {
-                Ok(p) => {
-                    tracing::info!(device = "imu", "back on {}", p.slave.display());
-                    pty = Some(p);
-                    back_at = None;
-                    faults.set_vanished(false);
-                    // Power-on: normal mode at the configured rate.
-                    console = Console::new(&maker.config);
-                }
-                Err(e) => {
-                    tracing::warn!(device = "imu", "cannot re-create the pty: {e}; retrying");
-                    back_at = Some(now + Duration::from_millis(100));
-                }
-            }
+        if vanish_and_return(&link, &faults, &mut pty, &mut back_at, now) {
+            // Power-on: normal mode at the configured rate.
+            console = Console::new(&maker.config);
         }
         // Commands: what the client wrote (nothing, or an error without a client, is no input).
         if let Some(p) = pty.as_ref() {
@@ -432,24 +477,8 @@ fn run(
         };
         let frame = maker.frame_at(k, device_t, &state.borrow(), Some(&mut noise_rng));
         buf.clear();
-        match faults.fate(&mut rng) {
-            Fate::Drop | Fate::Stalled => continue,
-            Fate::Send {
-                garbage: burst,
-                corrupt,
-            } => {
-                if let Some(n) = burst {
-                    // Never the header's first byte, so the garbage cannot start a frame.
-                    garbage(&mut rng, n, (HEADER_A >> 24) as u8, &mut buf);
-                }
-                let (bytes, len) = frame.to_array();
-                let at = buf.len();
-                buf.extend_from_slice(&bytes[..len]);
-                if corrupt {
-                    // Flip bits of the CRC: the frame fails its check.
-                    buf[at + len - 1] ^= 0xA5;
-                }
-            }
+        if !frame_with_faults(&frame, &faults, &mut rng, &mut buf) {
+            continue;
         }
         if std::mem::take(&mut console.bit_due) {
             buf.extend_from_slice(&BitMessage::ALL_PASSED.encode());
