@@ -1,0 +1,249 @@
+//! The accelerometer's role: its manufacturer objects, layout and TPDO values.
+
+use embedded_can::Frame as _;
+use ratebench_canopen::NodeId;
+use ratebench_canopen::accel::{AccelReading, ByteOrder, FieldLayout, FieldType};
+use ratebench_canopen::pdo::{Mappable, PdoId, PdoKind, PdoMapping, PdoParams, PdoSet};
+use ratebench_canopen::sdo::{Access, ObjectDictionary, Value};
+use ratebench_link::CanFrame;
+
+use crate::config::AccelNodeConfig;
+use crate::runner::TrueState;
+
+use super::{ACCEL_READINGS, ACCEL_SCALING, raw_values};
+
+/// The accelerometer node: device type 0, its readings in the manufacturer objects 0x2000:01
+/// (tangential) and 0x2000:02 (centripetal), the raw field values of the configured layout, and
+/// their scale and offset in 0x2001 (REAL32, read only). TPDO n (the `tpdo` key) is sent with the
+/// configured layout; a master that maps it anew gets the objects it maps, packed as CiA 301 says.
+pub(crate) struct AccelRole {
+    config: AccelNodeConfig,
+    /// The master changed the TPDO's mapping: send what the mapping says, not the layout.
+    pub(super) remapped: bool,
+}
+
+fn field_type_bits(f: &FieldLayout) -> u8 {
+    (f.kind.size() * 8) as u8
+}
+
+/// The range of g a field can carry: `raw · scale + offset` over the raw type's range.
+fn field_range(f: &FieldLayout) -> (f64, f64) {
+    let (lo, hi) = match f.kind {
+        FieldType::I16 => (f64::from(i16::MIN), f64::from(i16::MAX)),
+        FieldType::I32 => (f64::from(i32::MIN), f64::from(i32::MAX)),
+        FieldType::F32 => (f64::from(-f32::MAX), f64::from(f32::MAX)),
+    };
+    let (a, b) = (lo * f.scale + f.offset, hi * f.scale + f.offset);
+    (a.min(b), a.max(b))
+}
+
+impl AccelRole {
+    pub(crate) fn new(cfg: &AccelNodeConfig) -> Self {
+        AccelRole {
+            config: cfg.clone(),
+            remapped: false,
+        }
+    }
+
+    pub(super) fn tpdo_number(&self) -> u8 {
+        PdoId::from_cob_id(self.config.layout.cob_id()).map_or(1, |p| p.number())
+    }
+
+    fn reading(&self, state: &TrueState) -> AccelReading {
+        // An ADC saturates: a reading outside what a field can carry is sent at its limit.
+        let sat = |v: Option<f64>, f: &FieldLayout| {
+            let (lo, hi) = field_range(f);
+            v.unwrap_or(0.0).clamp(lo, hi)
+        };
+        AccelReading {
+            tangential: sat(state.sample.accel_tangential, &self.config.fields[0]),
+            centripetal: sat(state.sample.accel_centripetal, &self.config.fields[1]),
+        }
+    }
+
+    /// The raw bits of a field's value (little-endian, as an object holds it).
+    fn raw_of(f: &FieldLayout, g: f64) -> u64 {
+        let at0 = FieldLayout {
+            byte_offset: 0,
+            byte_order: ByteOrder::Little,
+            ..*f
+        };
+        let one = ratebench_canopen::accel::AccelConfig::new(
+            NodeId::new(1).unwrap_or_else(|_| unreachable!()),
+            1,
+            at0,
+            FieldLayout {
+                byte_offset: 4,
+                kind: FieldType::I16,
+                byte_order: ByteOrder::Little,
+                scale: 1.0,
+                offset: 0.0,
+            },
+        );
+        let Ok(one) = one else { return 0 };
+        match one.encode::<CanFrame>(&AccelReading {
+            tangential: g,
+            centripetal: 0.0,
+        }) {
+            Ok(fr) => {
+                let mut b = [0u8; 8];
+                let d = fr.data();
+                b[..d.len().min(8)].copy_from_slice(&d[..d.len().min(8)]);
+                u64::from_le_bytes(b) & ((1u64 << (f.kind.size() * 8)) - 1)
+            }
+            Err(_) => 0,
+        }
+    }
+
+    /// The mapping entries of the configured layout, in byte order with dummy entries (the
+    /// UNSIGNED8 type, 0x0005) over gaps.
+    fn layout_mapping(&self) -> Vec<u32> {
+        let mut fields: Vec<(u8, u8, u8)> = self
+            .config
+            .fields
+            .iter()
+            .enumerate()
+            .map(|(i, f)| (f.byte_offset, i as u8 + 1, field_type_bits(f)))
+            .collect();
+        fields.sort();
+        let mut out = Vec::new();
+        let mut at = 0u8;
+        for (offset, sub, bits) in fields {
+            while at < offset {
+                out.push(0x0005_0008);
+                at += 1;
+            }
+            out.push(u32::from(ACCEL_READINGS) << 16 | u32::from(sub) << 8 | u32::from(bits));
+            at += bits / 8;
+        }
+        out
+    }
+
+    pub(super) fn pdo_set(&self, node: NodeId) -> ratebench_canopen::Result<PdoSet> {
+        let f = &self.config.fields;
+        let mut mappable: Vec<Mappable> = (0..2)
+            .map(|i| Mappable {
+                index: ACCEL_READINGS,
+                subindex: i as u8 + 1,
+                bits: field_type_bits(&f[i]),
+                tpdo: true,
+                rpdo: false,
+            })
+            .collect();
+        mappable.push(Mappable {
+            index: 0x0005,
+            subindex: 0,
+            bits: 8,
+            tpdo: true,
+            rpdo: false,
+        });
+        let mut set = PdoSet::new(node, mappable);
+        let mut p = PdoParams::valid(
+            self.config.layout.cob_id(),
+            self.config.transmission.code(),
+            &self.layout_mapping(),
+        );
+        p.event_timer_ms = self.config.cyclic_timer_ms;
+        set.set(PdoKind::Tpdo, self.tpdo_number(), p)?;
+        Ok(set)
+    }
+
+    pub(super) fn tpdo_values(
+        &self,
+        mapping: &PdoMapping,
+        state: &TrueState,
+    ) -> ratebench_canopen::Result<Vec<u64>> {
+        let r = self.reading(state);
+        let f = self.config.fields;
+        raw_values(mapping, |i, s| match (i, s) {
+            (ACCEL_READINGS, 1) => Some(Self::raw_of(&f[0], r.tangential)),
+            (ACCEL_READINGS, 2) => Some(Self::raw_of(&f[1], r.centripetal)),
+            (0x0005, 0) => Some(0),
+            _ => None,
+        })
+    }
+
+    /// The TPDO with the configured layout (byte order and offsets as configured).
+    pub(super) fn layout_tpdo(&self, state: &TrueState, cob_id: u16) -> Option<CanFrame> {
+        match self.config.layout.encode::<CanFrame>(&self.reading(state)) {
+            Ok(f) => ratebench_canopen::build_frame(cob_id, f.data()).ok(),
+            Err(e) => {
+                tracing::warn!(device = "accelerometer", "cannot encode reading: {e}");
+                None
+            }
+        }
+    }
+
+    fn raw_value(f: &FieldLayout, raw: u64) -> Value {
+        match f.kind {
+            FieldType::I16 => Value::I16(raw as u16 as i16),
+            FieldType::I32 => Value::I32(raw as u32 as i32),
+            FieldType::F32 => Value::U32(raw as u32),
+        }
+    }
+
+    pub(super) fn object_dictionary(&self) -> ObjectDictionary {
+        let f = &self.config.fields;
+        let mut od = ObjectDictionary::new();
+        od.insert(ACCEL_READINGS, 0, Value::U8(2), Access::Const)
+            .insert(
+                ACCEL_READINGS,
+                1,
+                Self::raw_value(&f[0], 0),
+                Access::ReadOnly,
+            )
+            .insert(
+                ACCEL_READINGS,
+                2,
+                Self::raw_value(&f[1], 0),
+                Access::ReadOnly,
+            )
+            .insert(ACCEL_SCALING, 0, Value::U8(4), Access::Const);
+        for (i, v) in [f[0].scale, f[0].offset, f[1].scale, f[1].offset]
+            .into_iter()
+            .enumerate()
+        {
+            od.insert(
+                ACCEL_SCALING,
+                i as u8 + 1,
+                Value::U32((v as f32).to_bits()),
+                Access::Const,
+            );
+        }
+        od
+    }
+
+    pub(super) fn refresh(&self, od: &mut ObjectDictionary, state: &TrueState) {
+        let r = self.reading(state);
+        let f = &self.config.fields;
+        let _ = od.set(
+            ACCEL_READINGS,
+            1,
+            Self::raw_value(&f[0], Self::raw_of(&f[0], r.tangential)),
+        );
+        let _ = od.set(
+            ACCEL_READINGS,
+            2,
+            Self::raw_value(&f[1], Self::raw_of(&f[1], r.centripetal)),
+        );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ratebench_canopen::accel::ByteOrder;
+
+    #[test]
+    fn a_field_saturates_at_its_raw_range() {
+        let f = FieldLayout {
+            byte_offset: 0,
+            kind: FieldType::I16,
+            byte_order: ByteOrder::Little,
+            scale: -0.001,
+            offset: 0.5,
+        };
+        let (lo, hi) = field_range(&f);
+        assert!((lo - (0.5 - 32.767)).abs() < 1e-9 && (hi - (0.5 + 32.768)).abs() < 1e-9);
+    }
+}
