@@ -205,6 +205,14 @@ impl System {
         self.join.is_finished()
     }
 
+    /// Asks the service to stop (as SIGTERM does) without waiting: the HTTP API stays up
+    /// during the controlled stop. [`System::stop`] then waits for the end.
+    pub fn request_stop(&mut self) {
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+    }
+
     /// Asks the service to stop (as SIGTERM does), waits for it (at most `timeout`), then
     /// shuts the bench down.
     pub async fn stop(mut self, timeout: Duration) -> Result<Stopped, HarnessError> {

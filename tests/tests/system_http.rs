@@ -332,3 +332,83 @@ async fn with_a_token_requests_without_it_get_401_and_are_counted() {
     // The refused POST /stop did nothing.
     assert_eq!(stopped.report.quick_stops, 0);
 }
+
+/// Stopping is final: after the shutdown request (the `shutdown` future, as SIGTERM triggers
+/// it) at 10 °/s, `POST /profile` with a ramp to 5 rad/s is refused with 409 naming the
+/// shutdown, every time it is tried during the stop; the table decelerates to rest under the
+/// 5 rad/s² limit of `DEFAULT_SERVICE` (+ 5 % over any 50 ms, as in
+/// `controlled_stop_decelerates_under_the_acceleration_limit`), never faster than 10 °/s, and
+/// the drive ends disabled. (Before the fix the ramp got 202 and the table ran up to 5 rad/s.)
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_profile_posted_during_the_shutdown_stop_is_refused() {
+    let _x = exclusive().await;
+    let mut sys = System::start_running(SystemOptions::new(47)).await;
+    sys.post_profile(r#"{"unit":"deg","segment":[{"kind":"constant","rate":10.0}]}"#)
+        .await
+        .expect("POST /profile");
+    let at_rate = sys
+        .wait_status(Duration::from_secs(5), |s| {
+            s["rate_rad_s"]
+                .as_f64()
+                .is_some_and(|r| (r - 10.0 * DEG_PER_S).abs() < 2e-3)
+        })
+        .await
+        .expect("status");
+    assert!(at_rate.is_some(), "the table never reached 10 °/s");
+    sys.request_stop();
+    let ramp = r#"{"segment":[{"kind":"ramp","rate":5.0,"accel":50.0,"duration":30.0}]}"#;
+    let mut refused = 0;
+    let mut saw_stopping = false;
+    // Tried until the service has ended (the API closes with it).
+    while !sys.service_ended() {
+        let Ok(r) = sys.post("/profile", ramp).await else {
+            break;
+        };
+        assert_eq!(r.status, 409, "POST /profile during the stop: {}", r.body);
+        assert!(r.body.contains("stopping"), "{}", r.body);
+        refused += 1;
+        if let Ok(s) = sys.status().await {
+            saw_stopping |= s["stopping"] == true;
+            assert!(
+                s["reference_rad_s"]
+                    .as_f64()
+                    .is_some_and(|r| r <= 10.0 * DEG_PER_S + 1e-9),
+                "the reference rose during the stop: {s}"
+            );
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let stopped = sys.stop(Duration::from_secs(15)).await.expect("stop");
+    let v: Vec<(f64, f64)> = stopped
+        .truth
+        .iter()
+        .map(|s| (s.state.true_time_s, s.state.omega_rad_s))
+        .collect();
+    let top = v
+        .iter()
+        .rposition(|p| (p.1 - 10.0 * DEG_PER_S).abs() < 0.005)
+        .expect("the table at 10 °/s");
+    let fastest = v[top..].iter().map(|p| p.1.abs()).fold(0.0, f64::max);
+    let mut steepest = 0.0f64;
+    for w in v[top..].windows(50) {
+        let (a, b) = (w[0], w[w.len() - 1]);
+        steepest = steepest.max(-(b.1 - a.1) / (b.0 - a.0));
+    }
+    println!(
+        "shutdown stop: {refused} profiles refused (409), fastest {fastest:.4} rad/s after the \
+         top, steepest 50 ms deceleration {steepest:.3} rad/s², end {:.5} rad/s",
+        stopped.last.omega_rad_s
+    );
+    assert!(refused >= 3, "only {refused} requests made during the stop");
+    assert!(saw_stopping, "/status never said stopping");
+    assert!(
+        fastest < 10.0 * DEG_PER_S + 0.005,
+        "the table ran up to {fastest} rad/s during the stop"
+    );
+    assert!(stopped.report.drive_disabled, "{:?}", stopped.report);
+    assert!(stopped.last.omega_rad_s.abs() < 0.003, "{:?}", stopped.last);
+    assert!(
+        steepest <= 5.0 * 1.05,
+        "the table decelerated at {steepest:.3} rad/s² over 50 ms, above the 5 rad/s² limit"
+    );
+}

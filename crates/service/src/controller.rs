@@ -137,6 +137,11 @@ impl Controller {
             && rate.is_some_and(|r| r.abs() < self.cfg.stopped_rate_rad_s)
     }
 
+    /// Whether `rate` says the table is at rest (below the stopped rate; unknown is not).
+    pub fn at_rest(&self, rate: Option<f64>) -> bool {
+        rate.is_some_and(|r| r.abs() < self.cfg.stopped_rate_rad_s)
+    }
+
     /// After a quick stop or while the drive is not enabled: forget the integral, and take the
     /// table's rate (or 0) as the reference, so that a restart begins from where the table is.
     pub fn reset(&mut self, rate: Option<f64>) {

@@ -3,8 +3,14 @@
 //! - `GET /metrics`: the registry in the Prometheus text format;
 //! - `GET /status`: JSON: rate, uncertainty, reference, channels, drive state, profile, quick stop;
 //! - `POST /profile`: a profile as JSON (the structure of core's profile files), validated, then
-//!   run from the current rate; it also releases a latched quick stop when no trigger holds;
-//! - `POST /stop`: ramps to rate 0 under the acceleration limit (`?quick=true`: quick stop).
+//!   run from the current rate; refused with 409 and the reason during shutdown and while a
+//!   quick stop is latched;
+//! - `POST /stop`: ramps to rate 0 under the acceleration limit (`?quick=true`: quick stop);
+//! - `POST /reset`: clears a latched quick stop when no trigger holds and the table is at rest,
+//!   then holds; else 409 naming the triggers that still hold.
+//!
+//! Every state-changing request is answered by the control loop itself (within a cycle), so a
+//! 202 means the loop took it. A refusal is counted with `reason="conflict"`.
 //!
 //! Access: loopback only by default. When a token is configured, every request must carry
 //! `Authorization: Bearer <token>`; the service refuses to listen on a non-loopback address
@@ -24,7 +30,7 @@ use axum::routing::{get, post};
 use ratebench_core::profile::Profile;
 use serde::Deserialize;
 
-use crate::runtime::shared::{ControlRequest, Shared};
+use crate::runtime::shared::{ControlRequest, Refusal, Shared};
 
 #[derive(Clone)]
 struct Api {
@@ -43,6 +49,7 @@ pub(crate) fn router(shared: Arc<Shared>, token: Option<String>) -> Router {
         .route("/status", get(status))
         .route("/profile", post(profile))
         .route("/stop", post(stop))
+        .route("/reset", post(reset))
         .layer(middleware::from_fn_with_state(api.clone(), auth))
         .with_state(api)
 }
@@ -107,10 +114,52 @@ async fn profile(State(api): State<Api>, body: Bytes) -> Response {
         Ok(p) => p,
         Err(e) => return bad_request(&api, e.to_string()),
     };
-    if let Err(e) = api.shared.request(ControlRequest::Profile(Box::new(p))) {
-        return (StatusCode::SERVICE_UNAVAILABLE, format!("{e}\n")).into_response();
+    if let Err(r) = ask(&api, ControlRequest::Profile(Box::new(p))).await {
+        return r;
     }
     (StatusCode::ACCEPTED, "profile accepted\n").into_response()
+}
+
+/// How long a handler waits for the control loop's answer (it answers within a cycle).
+const ANSWER_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// Sends `r` to the control loop and waits for its answer: `Err` is the response to give
+/// (409 with the reason when it is refused or the service is stopping).
+async fn ask(api: &Api, r: ControlRequest) -> Result<(), Response> {
+    let conflict = |why: String| {
+        api.shared
+            .metrics
+            .http_rejected
+            .with_label_values(&["conflict"])
+            .inc();
+        Err((StatusCode::CONFLICT, format!("{why}\n")).into_response())
+    };
+    let Ok(answer) = api.shared.request(r) else {
+        return conflict(Refusal::Stopping.to_string());
+    };
+    match tokio::time::timeout(ANSWER_TIMEOUT, answer).await {
+        Ok(Ok(Ok(()))) => Ok(()),
+        Ok(Ok(Err(refused))) => conflict(refused.to_string()),
+        // The control loop ended without taking it.
+        Ok(Err(_)) => conflict(Refusal::Stopping.to_string()),
+        Err(_) => Err((
+            StatusCode::SERVICE_UNAVAILABLE,
+            format!(
+                "the control loop did not answer within {} s\n",
+                ANSWER_TIMEOUT.as_secs()
+            ),
+        )
+            .into_response()),
+    }
+}
+
+/// `POST /reset`: clears a latched quick stop once no trigger holds and the table is at rest
+/// (409 naming what still holds otherwise); the hold profile then runs.
+async fn reset(State(api): State<Api>) -> Response {
+    if let Err(r) = ask(&api, ControlRequest::Reset).await {
+        return r;
+    }
+    (StatusCode::ACCEPTED, "no quick stop latched: holding\n").into_response()
 }
 
 #[derive(Deserialize)]
@@ -121,8 +170,8 @@ struct StopQuery {
 
 async fn stop(State(api): State<Api>, Query(q): Query<StopQuery>) -> Response {
     let quick = q.quick;
-    if let Err(e) = api.shared.request(ControlRequest::Stop { quick }) {
-        return (StatusCode::SERVICE_UNAVAILABLE, format!("{e}\n")).into_response();
+    if let Err(r) = ask(&api, ControlRequest::Stop { quick }).await {
+        return r;
     }
     let what = if quick {
         "quick stop commanded\n"

@@ -370,7 +370,7 @@ impl Metrics {
         for r in QuickStopReason::ALL {
             m.quick_stops.with_label_values(&[r.label()]);
         }
-        for r in ["unauthorized", "bad_request"] {
+        for r in ["unauthorized", "bad_request", "conflict"] {
             m.http_rejected.with_label_values(&[r]);
         }
     }

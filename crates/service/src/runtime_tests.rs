@@ -530,6 +530,22 @@ async fn http_api_metrics_status_profile_stop() {
     let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
     let v: serde_json::Value = serde_json::from_str(&body).unwrap();
     assert_eq!(v["profile"]["segment"][0]["kind"], "hold");
+    // The controlled stop brings the table to rest (the quick stop below then finds it there:
+    // this bench's drive lets the table coast after a quick stop).
+    let mut at_rest = false;
+    for _ in 0..200 {
+        let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
+        let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+        if v["rate_rad_s"].as_f64().is_some_and(|r| r.abs() < 1e-3) {
+            at_rest = true;
+            break;
+        }
+        sleep(Duration::from_millis(20)).await;
+    }
+    assert!(
+        at_rest,
+        "the controlled stop never brought the table to rest"
+    );
     let (code, _) = http(svc.addr, "POST", "/stop?quick=true", None, None).await;
     assert_eq!(code, 202);
     sleep(Duration::from_millis(50)).await;
@@ -540,9 +556,32 @@ async fn http_api_metrics_status_profile_stop() {
     let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
     let v: serde_json::Value = serde_json::from_str(&body).unwrap();
     assert_eq!(v["quick_stop"], "operator");
-    // A new profile releases the quick stop (no trigger holds) and the drive comes back.
-    let (code, _) = http(svc.addr, "POST", "/profile", Some(profile), None).await;
-    assert_eq!(code, 202);
+    // A new profile is refused while it is latched (409, naming it), the quick stop stays;
+    // the operator's reset clears it (no trigger holds, the table at rest), then the profile
+    // runs and the drive comes back.
+    let (code, body) = http(svc.addr, "POST", "/profile", Some(profile), None).await;
+    assert_eq!(code, 409, "{body}");
+    assert!(body.contains("quick stop (operator) is latched"), "{body}");
+    sleep(Duration::from_millis(50)).await;
+    let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
+    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(v["quick_stop"], "operator", "{v}");
+    let mut cleared = false;
+    for _ in 0..100 {
+        sleep(Duration::from_millis(50)).await;
+        let (code, body) = http(svc.addr, "POST", "/reset", None, None).await;
+        if code == 202 {
+            cleared = true;
+            break;
+        }
+        assert!(code == 409 && body.contains("not at rest"), "{code} {body}");
+    }
+    assert!(
+        cleared,
+        "the quick stop never cleared with the table at rest"
+    );
+    let (code, body) = http(svc.addr, "POST", "/profile", Some(profile), None).await;
+    assert_eq!(code, 202, "{body}");
     sleep(Duration::from_millis(300)).await;
     let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
     let v: serde_json::Value = serde_json::from_str(&body).unwrap();

@@ -9,8 +9,8 @@
 //! estimate (none yet, the last one older than `estimate_timeout_s`, or no channel fresh),
 //! uncertainty above the bound, rate above the trip limit.
 //!
-//! A latched quick stop stays until [`Supervisor::clear`] (a new profile posted while no
-//! trigger holds).
+//! A latched quick stop stays until [`Supervisor::release`] (the operator's `POST /reset`,
+//! taken only while no trigger holds; the refusal names the triggers that still hold).
 //!
 //! Channel timeouts are applied where the windows are built ([`crate::samples::SampleStore`]):
 //! a channel with no sample for its timeout is stale, left out of the fusion (the rest are
@@ -119,33 +119,47 @@ impl Supervisor {
 
     /// The first trigger that holds for `inputs`, if any.
     pub fn trigger(&self, inputs: &SafetyInputs) -> Option<QuickStopReason> {
+        self.each_trigger(inputs).next()
+    }
+
+    /// Every trigger that holds for `inputs`, in the order they are reported.
+    pub fn triggers(&self, inputs: &SafetyInputs) -> Vec<QuickStopReason> {
+        self.each_trigger(inputs).collect()
+    }
+
+    /// The triggers that hold, lazily (no allocation in the control cycle). "No estimate"
+    /// hides the uncertainty and trip-rate checks: they need an estimate.
+    fn each_trigger<'a>(
+        &'a self,
+        inputs: &'a SafetyInputs,
+    ) -> impl Iterator<Item = QuickStopReason> + 'a {
         use QuickStopReason as R;
-        if inputs.emcy {
-            return Some(R::Emcy);
-        }
-        if inputs.drive_fault {
-            return Some(R::DriveFault);
-        }
-        if inputs.heartbeat_lost {
-            return Some(R::HeartbeatLost);
-        }
-        let Some(f) = inputs.fused else {
-            return Some(R::NoEstimate);
+        let no_estimate = match inputs.fused {
+            None => true,
+            Some(f) => {
+                !inputs.any_channel_fresh
+                    || inputs.estimate_age_s.is_nan()
+                    || inputs.estimate_age_s > self.estimate_timeout
+                    || !f.omega.is_finite()
+            }
         };
-        if !inputs.any_channel_fresh
-            || inputs.estimate_age_s.is_nan()
-            || inputs.estimate_age_s > self.estimate_timeout
-            || !f.omega.is_finite()
-        {
-            return Some(R::NoEstimate);
-        }
-        if f.u.is_nan() || f.u > self.max_uncertainty {
-            return Some(R::Uncertainty);
-        }
-        if f.omega.abs() > self.trip_rate {
-            return Some(R::TripRate);
-        }
-        None
+        let fused = inputs.fused.filter(|_| !no_estimate);
+        [
+            (R::Emcy, inputs.emcy),
+            (R::DriveFault, inputs.drive_fault),
+            (R::HeartbeatLost, inputs.heartbeat_lost),
+            (R::NoEstimate, no_estimate),
+            (
+                R::Uncertainty,
+                fused.is_some_and(|f| f.u.is_nan() || f.u > self.max_uncertainty),
+            ),
+            (
+                R::TripRate,
+                fused.is_some_and(|f| f.omega.abs() > self.trip_rate),
+            ),
+        ]
+        .into_iter()
+        .filter_map(|(r, holds)| holds.then_some(r))
     }
 
     /// Checks one cycle; latches the first trigger.
@@ -178,12 +192,16 @@ impl Supervisor {
         self.latched
     }
 
-    /// Releases the latch if no trigger holds now; returns whether it is released.
-    pub fn clear(&mut self, inputs: &SafetyInputs) -> bool {
-        if self.trigger(inputs).is_none() {
+    /// Releases the latch if no trigger holds now; else keeps it and returns the triggers
+    /// that still hold.
+    pub fn release(&mut self, inputs: &SafetyInputs) -> Result<(), Vec<QuickStopReason>> {
+        let holding = self.triggers(inputs);
+        if holding.is_empty() {
             self.latched = None;
+            Ok(())
+        } else {
+            Err(holding)
         }
-        self.latched.is_none()
     }
 }
 
@@ -261,6 +279,30 @@ mod tests {
                 QuickStopReason::TripRate,
             ),
         ];
+        // Several at once are all named, in the order of the module's list.
+        let s = Supervisor::new(&cfg);
+        let mut bad = good();
+        bad.emcy = true;
+        bad.heartbeat_lost = true;
+        bad.fused.as_mut().unwrap().omega = -13.0;
+        assert_eq!(
+            s.triggers(&bad),
+            vec![
+                QuickStopReason::Emcy,
+                QuickStopReason::HeartbeatLost,
+                QuickStopReason::TripRate
+            ]
+        );
+        bad.fused = None;
+        assert_eq!(
+            s.triggers(&bad),
+            vec![
+                QuickStopReason::Emcy,
+                QuickStopReason::HeartbeatLost,
+                QuickStopReason::NoEstimate
+            ]
+        );
+        assert!(s.triggers(&good()).is_empty());
         for (make, reason) in cases {
             let mut s = Supervisor::new(&cfg);
             assert_eq!(s.check(&good()), Verdict::Run);
@@ -269,8 +311,9 @@ mod tests {
             assert_eq!(s.check(&bad), Verdict::QuickStop { reason, new: true });
             // Latched even when the trigger goes away, until cleared.
             assert_eq!(s.check(&good()), Verdict::QuickStop { reason, new: false });
-            assert!(!s.clear(&bad));
-            assert!(s.clear(&good()));
+            assert_eq!(s.release(&bad), Err(vec![reason]));
+            assert_eq!(s.latched(), Some(reason));
+            assert_eq!(s.release(&good()), Ok(()));
             assert_eq!(s.check(&good()), Verdict::Run);
         }
     }

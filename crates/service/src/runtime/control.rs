@@ -15,7 +15,7 @@ use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
 use super::decide::{Decision, Snapshot, State, bus_nmt, decide};
-use super::shared::{ControlRequest, Shared, lock};
+use super::shared::{Answer, Envelope, Shared, lock};
 use crate::config::Settings;
 use crate::controller::Controller;
 use crate::drive::{DriveTarget, DriveWriter, state_label};
@@ -46,7 +46,9 @@ pub(super) struct ControlCore {
     shared: Arc<Shared>,
     state: State,
     writer: DriveWriter,
-    requests: std_mpsc::Receiver<ControlRequest>,
+    requests: std_mpsc::Receiver<Envelope>,
+    /// Where to send the answers to this cycle's requests, in order.
+    replies: Vec<Option<tokio::sync::oneshot::Sender<Answer>>>,
     out: mpsc::Sender<CanFrame>,
     /// Cancelled when shutdown is requested: the loop then stops the table and ends.
     stop: CancellationToken,
@@ -71,7 +73,7 @@ impl ControlCore {
     pub(super) fn new(
         settings: &Settings,
         shared: Arc<Shared>,
-        requests: std_mpsc::Receiver<ControlRequest>,
+        requests: std_mpsc::Receiver<Envelope>,
         out: mpsc::Sender<CanFrame>,
         has_drive: bool,
         stop: CancellationToken,
@@ -109,6 +111,7 @@ impl ControlCore {
             ),
             shared,
             requests,
+            replies: Vec::new(),
             out,
             stop,
             drive_node: settings.drive_node,
@@ -135,6 +138,12 @@ impl ControlCore {
         self.time(start, missed);
         let snapshot = self.gather();
         let decision = decide(&snapshot, &mut self.state);
+        for (reply, answer) in self.replies.drain(..).zip(&decision.answers) {
+            if let Some(reply) = reply {
+                // The handler may have given up waiting: nobody to tell.
+                let _ = reply.send(answer.clone());
+            }
+        }
         for reason in &decision.new_quick_stops {
             self.count_quick_stop(*reason);
         }
@@ -230,8 +239,10 @@ impl ControlCore {
                 "EMCY"
             );
         }
-        while let Ok(r) = self.requests.try_recv() {
-            s.requests.push(r);
+        self.replies.clear();
+        while let Ok(env) = self.requests.try_recv() {
+            s.requests.push(env.request);
+            self.replies.push(env.reply);
         }
         s
     }

@@ -8,8 +8,12 @@
 //! - the drive is kept disabled until it has been heard from (heartbeat and TPDO) and no
 //!   safety trigger holds; then the loop is armed, the profile starts from where the table is
 //!   and the drive is enabled. After that, any trigger latches a quick stop.
-//! - an operator's quick stop latches at once; a new profile releases a latched quick stop
-//!   when no trigger holds; a (controlled) stop request runs the hold profile.
+//! - an operator's quick stop latches at once; a latched quick stop stays until the operator's
+//!   reset, taken only when no trigger holds and the table is at rest (the refusal names what
+//!   holds), after which the hold profile runs; a profile posted while one is latched is
+//!   refused; a (controlled) stop request runs the hold profile.
+//! - stopping is final: from shutdown on, no request starts motion (a profile or a reset is
+//!   refused), and the loop does not arm.
 //! - at shutdown the controller ramps to rate 0 under the acceleration limit; the drive is
 //!   disabled once the table has been stopped for 0.2 s, when the stop timed out, or when there
 //!   is nothing to stop. A trigger during the stop hands it to the drive's quick stop. The
@@ -23,7 +27,7 @@ use ratebench_core::config::SystematicTable;
 use ratebench_core::profile::Profile;
 use ratebench_estimator::Fused;
 
-use super::shared::ControlRequest;
+use super::shared::{Answer, ControlRequest, Refusal};
 use crate::controller::{Command, Controller};
 use crate::safety::{QuickStopReason, SafetyInputs, Supervisor, Verdict};
 use crate::samples::{Sample, seconds};
@@ -109,6 +113,8 @@ pub(crate) struct Decision {
     pub(crate) command: Command,
     /// The profile now run, when a request changed it.
     pub(crate) profile: Option<Profile>,
+    /// The answer to each of the snapshot's requests, in order.
+    pub(crate) answers: Vec<Answer>,
     /// `Some(drive_disabled)` when the service is done.
     pub(crate) done: Option<bool>,
 }
@@ -137,26 +143,29 @@ impl State {
         }
     }
 
-    /// Takes the HTTP API's requests in order; `true` when one latched a quick stop.
+    /// Takes the HTTP API's requests in order, answering each in `d.answers`; `true` when
+    /// one latched a quick stop.
+    ///
+    /// Stopping is final: from shutdown on, and while a quick stop is latched, no request can
+    /// start motion (a profile is refused, a controlled stop changes nothing during shutdown).
+    /// Only `Reset` clears a latched quick stop, and only when no trigger holds and the table
+    /// is at rest; the refusal names what still holds.
     fn take_requests(&mut self, s: &Snapshot, inputs: &SafetyInputs, d: &mut Seen) -> bool {
         let t = seconds(s.now_us);
+        let stopping = s.shutting_down || self.shutdown_since.is_some();
+        let rate = s.fused.map(|f| f.omega);
         let mut urgent = false;
         for r in &s.requests {
-            match r {
-                ControlRequest::Profile(p) => {
-                    if self.supervisor.latched().is_some() {
-                        if self.supervisor.clear(inputs) {
-                            tracing::info!("quick stop released by a new profile");
-                            self.controller.reset(s.fused.map(|f| f.omega));
-                        } else {
-                            tracing::warn!(
-                                "new profile taken, but the quick stop stays: a trigger still holds"
-                            );
-                        }
+            let answer = match r {
+                ControlRequest::Profile(_) if stopping => Err(Refusal::Stopping),
+                ControlRequest::Profile(p) => match self.supervisor.latched() {
+                    Some(latched) => Err(Refusal::Latched(latched)),
+                    None => {
+                        self.controller.set_profile((**p).clone(), t);
+                        d.profile = Some(self.controller.runner().profile().clone());
+                        Ok(())
                     }
-                    self.controller.set_profile((**p).clone(), t);
-                    d.profile = Some(self.controller.runner().profile().clone());
-                }
+                },
                 ControlRequest::Stop { quick: true } => {
                     if let Verdict::QuickStop { new: true, .. } =
                         self.supervisor.latch(QuickStopReason::Operator)
@@ -164,14 +173,56 @@ impl State {
                         d.new_quick_stops.push(QuickStopReason::Operator);
                         urgent = true;
                     }
+                    Ok(())
                 }
+                // Already ramping to rest under the acceleration limit.
+                ControlRequest::Stop { quick: false } if stopping => Ok(()),
                 ControlRequest::Stop { quick: false } => {
                     self.controller.set_profile(Profile::hold(), t);
                     d.profile = Some(Profile::hold());
+                    Ok(())
                 }
+                ControlRequest::Reset if stopping => Err(Refusal::Stopping),
+                ControlRequest::Reset => self.reset(inputs, rate, t, d),
+            };
+            if let Err(e) = &answer {
+                tracing::warn!("request refused: {e}");
             }
+            d.answers.push(answer);
         }
         urgent
+    }
+
+    /// The operator's reset: releases a latched quick stop when no trigger holds and the
+    /// table is at rest; the hold profile then runs (nothing starts by itself).
+    fn reset(&mut self, inputs: &SafetyInputs, rate: Option<f64>, t: f64, d: &mut Seen) -> Answer {
+        let Some(latched) = self.supervisor.latched() else {
+            return Ok(());
+        };
+        let at_rest = self.controller.at_rest(rate);
+        let holding = self.supervisor.triggers(inputs);
+        if !holding.is_empty() || !at_rest {
+            return Err(Refusal::Holding {
+                latched,
+                holding,
+                rate_rad_s: rate.filter(|_| !at_rest),
+            });
+        }
+        if let Err(holding) = self.supervisor.release(inputs) {
+            return Err(Refusal::Holding {
+                latched,
+                holding,
+                rate_rad_s: None,
+            });
+        }
+        tracing::info!(
+            reason = latched.label(),
+            "quick stop cleared by the operator"
+        );
+        self.controller.reset(rate);
+        self.controller.set_profile(Profile::hold(), t);
+        d.profile = Some(Profile::hold());
+        Ok(())
     }
 
     /// Arms the loop once the drive has been heard from and no trigger holds, then asks the
@@ -181,7 +232,11 @@ impl State {
             !self.has_drive || (s.heartbeat_age_s.is_some() && s.drive_state.is_some());
         let verdict = if self.armed {
             self.supervisor.check(inputs)
-        } else if drive_heard && self.supervisor.trigger(inputs).is_none() {
+        } else if drive_heard
+            && !s.shutting_down
+            && self.shutdown_since.is_none()
+            && self.supervisor.trigger(inputs).is_none()
+        {
             self.armed = true;
             tracing::info!("every safety check clear: enabling the drive");
             // The profile starts now, from where the table is (its angle for a move-to), not
@@ -342,6 +397,7 @@ pub(crate) fn decide(s: &Snapshot, st: &mut State) -> Decision {
         new_quick_stops: seen.new_quick_stops,
         command,
         profile: seen.profile,
+        answers: seen.answers,
         done: st.done(s, goal),
     }
 }
@@ -351,6 +407,7 @@ pub(crate) fn decide(s: &Snapshot, st: &mut State) -> Decision {
 struct Seen {
     new_quick_stops: Vec<QuickStopReason>,
     profile: Option<Profile>,
+    answers: Vec<Answer>,
 }
 
 /// The NMT state of the bus from each node's: operational only when the drive and every other

@@ -10,7 +10,7 @@ use ratebench_core::profile::Profile;
 use ratebench_estimator::Fused;
 
 use super::decide::{Snapshot, State, bus_nmt, decide};
-use super::shared::ControlRequest;
+use super::shared::{ControlRequest, Refusal};
 use crate::config::{ControlConfig, DriveMode};
 use crate::controller::Controller;
 use crate::safety::{QuickStopReason, Supervisor};
@@ -135,7 +135,7 @@ fn a_drive_fault_is_a_trigger_only_with_a_drive() {
 }
 
 #[test]
-fn an_operator_quick_stop_latches_and_a_new_profile_releases_it() {
+fn an_operator_quick_stop_latches_until_a_reset_and_a_profile_is_refused_meanwhile() {
     let mut st = state(Profile::hold(), true);
     run_good(&mut st, 0, 5 * PERIOD_US, 0.0);
     let mut s = good(5 * PERIOD_US, 0.0);
@@ -144,21 +144,39 @@ fn an_operator_quick_stop_latches_and_a_new_profile_releases_it() {
     assert_eq!(d.goal, Goal::QuickStop);
     assert!(d.urgent);
     assert_eq!(d.new_quick_stops, vec![QuickStopReason::Operator]);
+    assert_eq!(d.answers, vec![Ok(())]);
     // A second one changes nothing.
     s.now_us += PERIOD_US;
     let d = decide(&s, &mut st);
     assert!(!d.urgent && d.new_quick_stops.is_empty());
-    // A new profile with no trigger holding: released, enabled, the profile shown.
+    // A new profile, no trigger holding: refused, the latch stays, nothing runs.
     let mut s = good(7 * PERIOD_US, 0.0);
     s.requests = vec![ControlRequest::Profile(Box::new(Profile::constant(0.5)))];
     let d = decide(&s, &mut st);
-    assert_eq!(d.goal, Goal::OperationEnabled);
+    assert_eq!(
+        d.answers,
+        vec![Err(Refusal::Latched(QuickStopReason::Operator))]
+    );
+    assert_eq!(d.goal, Goal::QuickStop);
+    assert_eq!(d.profile, None);
+    assert_eq!(st.supervisor.latched(), Some(QuickStopReason::Operator));
+    // The reset clears it and holds; then a profile runs.
+    let mut s = good(8 * PERIOD_US, 0.0);
+    s.requests = vec![ControlRequest::Reset];
+    let d = decide(&s, &mut st);
+    assert_eq!(d.answers, vec![Ok(())]);
     assert_eq!(st.supervisor.latched(), None);
+    assert_eq!(d.profile, Some(Profile::hold()));
+    assert_eq!(d.goal, Goal::OperationEnabled);
+    let mut s = good(9 * PERIOD_US, 0.0);
+    s.requests = vec![ControlRequest::Profile(Box::new(Profile::constant(0.5)))];
+    let d = decide(&s, &mut st);
+    assert_eq!(d.answers, vec![Ok(())]);
     assert_eq!(d.profile, Some(Profile::constant(0.5)));
 }
 
 #[test]
-fn a_new_profile_does_not_release_a_quick_stop_while_a_trigger_holds() {
+fn a_reset_is_refused_naming_the_triggers_that_hold_and_a_moving_table() {
     let mut st = state(Profile::hold(), true);
     run_good(&mut st, 0, 5 * PERIOD_US, 0.0);
     let mut s = good(5 * PERIOD_US, 0.0);
@@ -168,12 +186,78 @@ fn a_new_profile_does_not_release_a_quick_stop_while_a_trigger_holds() {
         vec![QuickStopReason::Emcy]
     );
     s.now_us += PERIOD_US;
-    s.requests = vec![ControlRequest::Profile(Box::new(Profile::constant(0.5)))];
+    s.drive_state = Some(DriveState::Fault);
+    s.requests = vec![ControlRequest::Reset];
     let d = decide(&s, &mut st);
+    let refused = Refusal::Holding {
+        latched: QuickStopReason::Emcy,
+        holding: vec![QuickStopReason::Emcy, QuickStopReason::DriveFault],
+        rate_rad_s: None,
+    };
+    assert_eq!(d.answers, vec![Err(refused.clone())]);
+    let text = refused.to_string();
+    assert!(
+        text.contains("emcy") && text.contains("drive_fault"),
+        "{text}"
+    );
     assert_eq!(d.goal, Goal::QuickStop);
     assert_eq!(st.supervisor.latched(), Some(QuickStopReason::Emcy));
-    // The profile is taken all the same.
-    assert_eq!(d.profile, Some(Profile::constant(0.5)));
+    // Every trigger gone, but the table still turning: refused, naming the rate.
+    let mut s = good(7 * PERIOD_US, 0.5);
+    s.requests = vec![ControlRequest::Reset];
+    let d = decide(&s, &mut st);
+    assert_eq!(
+        d.answers,
+        vec![Err(Refusal::Holding {
+            latched: QuickStopReason::Emcy,
+            holding: vec![],
+            rate_rad_s: Some(0.5),
+        })]
+    );
+    assert_eq!(st.supervisor.latched(), Some(QuickStopReason::Emcy));
+}
+
+#[test]
+fn from_shutdown_on_nothing_starts_motion() {
+    let mut st = state(Profile::constant(1.0), true);
+    run_good(&mut st, 0, 5 * PERIOD_US, 1.0);
+    let mut s = good(5 * PERIOD_US, 1.0);
+    s.shutting_down = true;
+    // The request arrives in the very cycle that sees the shutdown.
+    s.requests = vec![
+        ControlRequest::Profile(Box::new(Profile::constant(5.0))),
+        ControlRequest::Stop { quick: false },
+        ControlRequest::Reset,
+    ];
+    let d = decide(&s, &mut st);
+    assert_eq!(
+        d.answers,
+        vec![Err(Refusal::Stopping), Ok(()), Err(Refusal::Stopping)]
+    );
+    assert_eq!(d.profile, None);
+    assert!(st.controller.is_stopping());
+    // And in a later one: still refused, still stopping, the reference never rises.
+    let first_ref = d.command.reference_rate;
+    assert!(first_ref > 0.0, "the table was not moving: {first_ref}");
+    let mut last_ref = first_ref;
+    for k in 1..50u64 {
+        let mut s = good((5 + k) * PERIOD_US, 1.0);
+        s.shutting_down = true;
+        s.requests = vec![ControlRequest::Profile(Box::new(Profile::constant(5.0)))];
+        let d = decide(&s, &mut st);
+        assert_eq!(d.answers, vec![Err(Refusal::Stopping)], "cycle {k}");
+        assert!(st.controller.is_stopping(), "cycle {k}");
+        assert!(
+            d.command.reference_rate <= last_ref,
+            "cycle {k}: reference {} after {last_ref}",
+            d.command.reference_rate
+        );
+        last_ref = d.command.reference_rate;
+    }
+    assert!(
+        last_ref < first_ref,
+        "the reference did not ramp down: {first_ref} then {last_ref}"
+    );
 }
 
 #[test]

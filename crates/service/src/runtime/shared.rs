@@ -25,8 +25,61 @@ use crate::samples::SampleStore;
 /// A request from the HTTP API to the control loop.
 #[derive(Debug, Clone)]
 pub(crate) enum ControlRequest {
+    /// Run this profile (refused while stopping or while a quick stop is latched).
     Profile(Box<Profile>),
+    /// Ramp to rest (`quick`: latch an operator's quick stop).
     Stop { quick: bool },
+    /// The operator clears a latched quick stop (refused while a trigger holds or the table
+    /// is not at rest).
+    Reset,
+}
+
+/// Why the control loop refused a request (answered 409 Conflict).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub(crate) enum Refusal {
+    /// Shutdown (SIGTERM, SIGINT) is under way: nothing may start motion until it ends.
+    #[error("the service is stopping (shutdown requested): no motion can start")]
+    Stopping,
+    /// A quick stop is latched: only `POST /reset` may clear it.
+    #[error(
+        "a quick stop ({}) is latched: POST /reset clears it once the table is at rest and no trigger holds",
+        .0.label()
+    )]
+    Latched(QuickStopReason),
+    /// `POST /reset` while the latch may not clear.
+    #[error("the quick stop ({}) stays: {}", .latched.label(), holding_text(.holding, *.rate_rad_s))]
+    Holding {
+        /// The latched reason.
+        latched: QuickStopReason,
+        /// The triggers that hold now.
+        holding: Vec<QuickStopReason>,
+        /// The fused rate, when the table is not at rest.
+        rate_rad_s: Option<f64>,
+    },
+}
+
+fn holding_text(holding: &[QuickStopReason], rate: Option<f64>) -> String {
+    let mut parts = Vec::new();
+    if !holding.is_empty() {
+        let names: Vec<&str> = holding.iter().map(|r| r.label()).collect();
+        parts.push(format!("triggers still hold: {}", names.join(", ")));
+    }
+    if let Some(r) = rate {
+        parts.push(format!("the table is not at rest ({r:.4} rad/s)"));
+    }
+    if parts.is_empty() {
+        parts.push("the table is not at rest (no rate known)".into());
+    }
+    parts.join("; ")
+}
+
+/// The control loop's answer to a request.
+pub(crate) type Answer = Result<(), Refusal>;
+
+/// A request and where to send its answer.
+pub(crate) struct Envelope {
+    pub(crate) request: ControlRequest,
+    pub(crate) reply: Option<tokio::sync::oneshot::Sender<Answer>>,
 }
 
 /// The control loop no longer takes requests: the service is stopping.
@@ -156,7 +209,7 @@ pub(crate) struct Shared {
     pub(crate) metrics: Metrics,
     pub(crate) registry: Registry,
     pub(crate) recorder: Option<Recorder>,
-    requests: Mutex<Option<std_mpsc::Sender<ControlRequest>>>,
+    requests: Mutex<Option<std_mpsc::Sender<Envelope>>>,
 }
 
 /// Locks `m`, also when a task panicked while holding it: a panicking task must not take the
@@ -172,7 +225,7 @@ impl Shared {
         metrics: Metrics,
         registry: Registry,
         recorder: Option<Recorder>,
-        requests: std_mpsc::Sender<ControlRequest>,
+        requests: std_mpsc::Sender<Envelope>,
     ) -> Shared {
         Shared {
             epoch: Instant::now(),
@@ -200,12 +253,22 @@ impl Shared {
         lock(&self.live).status.clone()
     }
 
-    /// Queues `r` for the control loop; refused once it has stopped taking requests.
-    pub(crate) fn request(&self, r: ControlRequest) -> Result<(), Stopping> {
+    /// Queues `r` for the control loop, which answers it in its next cycle; refused once it
+    /// has stopped taking requests.
+    pub(crate) fn request(
+        &self,
+        r: ControlRequest,
+    ) -> Result<tokio::sync::oneshot::Receiver<Answer>, Stopping> {
+        let (reply, answer) = tokio::sync::oneshot::channel();
+        let env = Envelope {
+            request: r,
+            reply: Some(reply),
+        };
         match &*lock(&self.requests) {
-            Some(tx) => tx.send(r).map_err(|_| Stopping),
-            None => Err(Stopping),
+            Some(tx) => tx.send(env).map_err(|_| Stopping)?,
+            None => return Err(Stopping),
         }
+        Ok(answer)
     }
 
     /// Refuses every later request (the control loop has ended).
