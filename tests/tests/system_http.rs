@@ -231,7 +231,11 @@ async fn status_profile_and_stop_over_http() {
         "the table at {} rad/s at the end",
         stopped.last.omega_rad_s
     );
-    assert_eq!(stopped.report.quick_stops, 0);
+    assert_eq!(
+        stopped.report.quick_stops, 0,
+        "{:?}",
+        stopped.report.quick_stop_reasons
+    );
 }
 
 /// Off loopback without a token the service does not start: the configuration is refused

@@ -6,6 +6,8 @@
 //! [service]
 //! listen = "127.0.0.1:9187"     # address of /metrics and the HTTP API (host:port)
 //! token = "s3cret"              # bearer token; required when `listen` is not a loopback address
+//! allowed_origins = []          # Origins allowed to change state (default: none)
+//! allowed_hosts = []            # Host names answered besides the listen address and localhost
 //! heartbeat_timeout_s = 0.5     # s, > 0: drive heartbeat silent this long => quick stop
 //! profile = "profile.toml"      # rate profile run at start (relative to the config); default: hold
 //! record_queue = 65536          # entries the recorder may hold before it drops (and counts)
@@ -99,6 +101,12 @@ pub struct ServiceConfig {
     pub listen: String,
     /// Bearer token of the HTTP API; required off loopback.
     pub token: Option<String>,
+    /// Origins (`scheme://host[:port]`) whose pages may change state through the API; a
+    /// state-changing request with another `Origin` header gets 403. Empty by default.
+    pub allowed_origins: Vec<String>,
+    /// Host names (with or without a port) the API answers besides the listen address and
+    /// `localhost`; another `Host` header gets 403 (DNS rebinding).
+    pub allowed_hosts: Vec<String>,
     /// Drive heartbeat timeout, s.
     pub heartbeat_timeout_s: f64,
     /// Profile file run at start, relative to the config's folder (default: hold).
@@ -124,6 +132,8 @@ impl Default for ServiceConfig {
         ServiceConfig {
             listen: DEFAULT_LISTEN.to_string(),
             token: None,
+            allowed_origins: Vec::new(),
+            allowed_hosts: Vec::new(),
             heartbeat_timeout_s: 0.5,
             profile: None,
             record_queue: 65_536,

@@ -23,26 +23,52 @@ use std::sync::Arc;
 use axum::Router;
 use axum::body::Bytes;
 use axum::extract::{Query, Request, State};
-use axum::http::{StatusCode, header};
+use axum::http::{Method, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use ratebench_core::profile::Profile;
 use serde::Deserialize;
+use sha2::{Digest, Sha256};
+use subtle::ConstantTimeEq;
 
 use crate::runtime::shared::{ControlRequest, Refusal, Shared};
+
+/// Who may use the API (see the module's docs).
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Access {
+    /// The bearer token, if any.
+    pub(crate) token: Option<String>,
+    /// Origins allowed to change state.
+    pub(crate) allowed_origins: Vec<String>,
+    /// Host names answered besides the listen address and `localhost`.
+    pub(crate) allowed_hosts: Vec<String>,
+    /// The address the API listens on.
+    pub(crate) local_addr: Option<std::net::SocketAddr>,
+}
 
 #[derive(Clone)]
 struct Api {
     shared: Arc<Shared>,
-    token: Option<Arc<str>>,
+    /// SHA-256 of the token: compared to the digest of the one presented, in constant time.
+    token_digest: Option<[u8; 32]>,
+    origins: Arc<[String]>,
+    hosts: Arc<[String]>,
+    local_addr: Option<std::net::SocketAddr>,
 }
 
 /// The router of the API.
-pub(crate) fn router(shared: Arc<Shared>, token: Option<String>) -> Router {
+pub(crate) fn router(shared: Arc<Shared>, access: Access) -> Router {
     let api = Api {
         shared,
-        token: token.map(Into::into),
+        token_digest: access.token.as_deref().map(digest),
+        origins: access.allowed_origins.into(),
+        hosts: access
+            .allowed_hosts
+            .iter()
+            .map(|h| h.to_ascii_lowercase())
+            .collect(),
+        local_addr: access.local_addr,
     };
     Router::new()
         .route("/metrics", get(metrics))
@@ -51,17 +77,129 @@ pub(crate) fn router(shared: Arc<Shared>, token: Option<String>) -> Router {
         .route("/stop", post(stop))
         .route("/reset", post(reset))
         .layer(middleware::from_fn_with_state(api.clone(), auth))
+        .layer(middleware::from_fn_with_state(api.clone(), browser_guard))
         .with_state(api)
 }
 
+fn digest(b: &str) -> [u8; 32] {
+    Sha256::digest(b.as_bytes()).into()
+}
+
+/// A refused request: counted by `reason`, answered `code` with `message`.
+fn refuse(api: &Api, code: StatusCode, reason: &str, message: String) -> Response {
+    api.shared
+        .metrics
+        .http_rejected
+        .with_label_values(&[reason])
+        .inc();
+    tracing::warn!(reason, "HTTP request refused: {message}");
+    (code, format!("{message}\n")).into_response()
+}
+
+/// What a browser could send on a hostile page's behalf is refused before anything else:
+/// every preflight (`OPTIONS`), and on a state-changing request (any method but GET and
+/// HEAD) a foreign `Host` (DNS rebinding), an `Origin` outside the allow-list, or a body type
+/// other than JSON (which a page cannot send cross-origin without the refused preflight).
+async fn browser_guard(State(api): State<Api>, req: Request, next: Next) -> Response {
+    let method = req.method().clone();
+    if method == Method::OPTIONS {
+        return refuse(
+            &api,
+            StatusCode::FORBIDDEN,
+            "preflight",
+            "cross-origin requests are not allowed (OPTIONS preflight refused)".into(),
+        );
+    }
+    if method == Method::GET || method == Method::HEAD {
+        return next.run(req).await;
+    }
+    let h = req.headers();
+    let host = h.get(header::HOST).and_then(|v| v.to_str().ok());
+    if !host.is_some_and(|host| host_allowed(&api, host)) {
+        return refuse(
+            &api,
+            StatusCode::FORBIDDEN,
+            "host",
+            format!(
+                "Host {host:?} is not this service's address, localhost or a name in service.allowed_hosts"
+            ),
+        );
+    }
+    if let Some(origin) = h.get(header::ORIGIN) {
+        let origin = origin.to_str().unwrap_or("(not text)");
+        if !api.origins.iter().any(|o| o == origin) {
+            return refuse(
+                &api,
+                StatusCode::FORBIDDEN,
+                "origin",
+                format!("Origin {origin:?} is not in service.allowed_origins"),
+            );
+        }
+    }
+    let ctype = h.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok());
+    let json = ctype.is_some_and(|c| {
+        c.split(';')
+            .next()
+            .is_some_and(|m| m.trim().eq_ignore_ascii_case("application/json"))
+    });
+    if !json {
+        return refuse(
+            &api,
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "content_type",
+            format!(
+                "{method} needs Content-Type: application/json (got {:?})",
+                ctype.unwrap_or("none")
+            ),
+        );
+    }
+    next.run(req).await
+}
+
+/// Whether `host` (a `Host` header: name or IP, optional port) names this service: the
+/// listen address (any address when it listens on all), a loopback address, `localhost`,
+/// or a configured name. An IP literal cannot be rebound by DNS; a name can.
+fn host_allowed(api: &Api, host: &str) -> bool {
+    let host = host.trim().to_ascii_lowercase();
+    if api.hosts.contains(&host) {
+        return true;
+    }
+    let name = match host.strip_prefix('[') {
+        Some(v6) => v6.split(']').next().unwrap_or(""),
+        None => host.rsplit_once(':').map_or(host.as_str(), |(n, port)| {
+            if port.chars().all(|c| c.is_ascii_digit()) {
+                n
+            } else {
+                host.as_str()
+            }
+        }),
+    };
+    if name == "localhost" || api.hosts.iter().any(|h| h == name) {
+        return true;
+    }
+    match name.parse::<std::net::IpAddr>() {
+        Ok(ip) => {
+            ip.is_loopback()
+                || api
+                    .local_addr
+                    .is_some_and(|a| a.ip() == ip || a.ip().is_unspecified())
+        }
+        Err(_) => false,
+    }
+}
+
 async fn auth(State(api): State<Api>, req: Request, next: Next) -> Response {
-    if let Some(token) = &api.token {
-        let ok = req
+    if let Some(want) = &api.token_digest {
+        // RFC 7235: the scheme is case-insensitive. The token's digest is compared, so the
+        // time taken does not depend on where it differs nor on its length.
+        let given = req
             .headers()
             .get(header::AUTHORIZATION)
             .and_then(|v| v.to_str().ok())
-            .and_then(|v| v.strip_prefix("Bearer "))
-            .is_some_and(|t| constant_time_eq(t.as_bytes(), token.as_bytes()));
+            .and_then(|v| v.trim_start().split_once(' '))
+            .filter(|(scheme, _)| scheme.eq_ignore_ascii_case("bearer"))
+            .map(|(_, t)| digest(t.trim()));
+        let ok = given.is_some_and(|g| bool::from(g.ct_eq(want)));
         if !ok {
             api.shared
                 .metrics
@@ -77,10 +215,6 @@ async fn auth(State(api): State<Api>, req: Request, next: Next) -> Response {
         }
     }
     next.run(req).await
-}
-
-fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
 async fn metrics(State(api): State<Api>) -> Response {

@@ -27,8 +27,8 @@
 //!   [`record::recording_config`], [`record::ReplayReport`]).
 //! - [`prometheus`], re-exported for the registry [`run`] takes.
 //!
-//! The HTTP API (`GET /metrics`, `GET /status`, `POST /profile`, `POST /stop`) is described in
-//! the docs of [`run`] and served on the metrics listener.
+//! The HTTP API (`GET /metrics`, `GET /status`, `POST /profile`, `POST /stop`, `POST /reset`)
+//! is described in the docs of [`run`] and served on the metrics listener.
 //!
 //! # Inside
 //!

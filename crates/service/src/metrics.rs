@@ -370,7 +370,15 @@ impl Metrics {
         for r in QuickStopReason::ALL {
             m.quick_stops.with_label_values(&[r.label()]);
         }
-        for r in ["unauthorized", "bad_request", "conflict"] {
+        for r in [
+            "unauthorized",
+            "bad_request",
+            "conflict",
+            "preflight",
+            "host",
+            "origin",
+            "content_type",
+        ] {
             m.http_rejected.with_label_values(&[r]);
         }
     }

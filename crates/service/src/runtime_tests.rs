@@ -436,6 +436,111 @@ async fn http(
     (code, body)
 }
 
+/// Sends `raw` (a whole HTTP/1.1 request) to `addr`; the status code and the body.
+async fn raw_http(addr: std::net::SocketAddr, raw: &str) -> (u16, String) {
+    let mut s = tokio::net::TcpStream::connect(("127.0.0.1", addr.port()))
+        .await
+        .unwrap();
+    s.write_all(raw.as_bytes()).await.unwrap();
+    let mut resp = String::new();
+    s.read_to_string(&mut resp).await.unwrap();
+    let code = resp[9..12].parse().unwrap();
+    let body = resp.split_once("\r\n\r\n").map_or("", |x| x.1).to_string();
+    (code, body)
+}
+
+/// The requests a hostile page makes a browser send: a "simple" cross-origin POST
+/// (`text/plain`, no preflight), the same with JSON (which the browser would preflight: the
+/// preflight itself), and a DNS-rebinding page's request (same-origin to the browser, so no
+/// `Origin`, but a foreign `Host`). Each is refused and counted; the profile is unchanged and
+/// a latched quick stop stays latched.
+#[tokio::test]
+async fn requests_a_browser_sends_for_a_hostile_page_are_refused() {
+    let bench = Bench::new();
+    bench.start();
+    let svc = start_on(Profile::constant(0.2), &bench, &RELAXED).await;
+    sleep(Duration::from_millis(400)).await;
+    let (code, _) = http(svc.addr, "POST", "/stop?quick=true", None, None).await;
+    assert_eq!(code, 202);
+    sleep(Duration::from_millis(50)).await;
+    let port = svc.addr.port();
+    let profile = r#"{"segment":[{"kind":"constant","rate":1.5}]}"#;
+    let len = profile.len();
+    let cases = [
+        (
+            format!(
+                "POST /profile HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nOrigin: http://evil.example\r\nContent-Type: text/plain\r\nContent-Length: {len}\r\nConnection: close\r\n\r\n{profile}"
+            ),
+            403,
+            "origin",
+        ),
+        (
+            format!(
+                "POST /reset HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nOrigin: http://evil.example\r\nContent-Type: text/plain\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
+            ),
+            403,
+            "origin",
+        ),
+        (
+            format!(
+                "OPTIONS /profile HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nOrigin: http://evil.example\r\nAccess-Control-Request-Method: POST\r\nAccess-Control-Request-Headers: content-type\r\nConnection: close\r\n\r\n"
+            ),
+            403,
+            "preflight",
+        ),
+        (
+            format!(
+                "POST /profile HTTP/1.1\r\nHost: evil.example:{port}\r\nContent-Type: application/json\r\nContent-Length: {len}\r\nConnection: close\r\n\r\n{profile}"
+            ),
+            403,
+            "host",
+        ),
+        (
+            format!(
+                "POST /reset HTTP/1.1\r\nHost: evil.example:{port}\r\nContent-Type: application/json\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
+            ),
+            403,
+            "host",
+        ),
+        (
+            format!(
+                "POST /profile HTTP/1.1\r\nHost: localhost:{port}\r\nContent-Type: text/plain\r\nContent-Length: {len}\r\nConnection: close\r\n\r\n{profile}"
+            ),
+            415,
+            "content_type",
+        ),
+    ];
+    for (raw, want, reason) in &cases {
+        let (code, body) = raw_http(svc.addr, raw).await;
+        assert_eq!(code, *want, "{reason}: {raw}\n=> {body}");
+        assert!(!body.is_empty(), "{raw}: no reason given");
+    }
+    for reason in ["origin", "preflight", "host", "content_type"] {
+        let want = cases.iter().filter(|c| c.2 == reason).count() as f64;
+        assert_eq!(
+            svc.metric(&format!(
+                "ratebench_http_requests_rejected_total{{reason=\"{reason}\"}}"
+            )),
+            want,
+            "{reason}"
+        );
+    }
+    sleep(Duration::from_millis(50)).await;
+    let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
+    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(v["quick_stop"], "operator", "{v}");
+    assert_eq!(v["profile"]["segment"][0]["kind"], "constant", "{v}");
+    assert_eq!(v["profile"]["segment"][0]["rate"], 0.2, "{v}");
+    // The same request from the service's own address, as JSON and without an Origin: taken
+    // (refused only for the latched quick stop, by the control loop).
+    let ok = format!(
+        "POST /profile HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: application/json; charset=utf-8\r\nContent-Length: {len}\r\nConnection: close\r\n\r\n{profile}"
+    );
+    let (code, body) = raw_http(svc.addr, &ok).await;
+    assert_eq!(code, 409, "{body}");
+    svc.shutdown().await;
+}
+
 fn promtool_check(text: &str) {
     let require = std::env::var("RATEBENCH_REQUIRE_TOOLS").as_deref() == Ok("1");
     let child = std::process::Command::new("promtool")
@@ -532,18 +637,22 @@ async fn http_api_metrics_status_profile_stop() {
     assert_eq!(v["profile"]["segment"][0]["kind"], "hold");
     // The controlled stop brings the table to rest (the quick stop below then finds it there:
     // this bench's drive lets the table coast after a quick stop).
-    let mut at_rest = false;
-    for _ in 0..200 {
+    let mut still = 0;
+    for _ in 0..300 {
         let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
         let v: serde_json::Value = serde_json::from_str(&body).unwrap();
         if v["rate_rad_s"].as_f64().is_some_and(|r| r.abs() < 1e-3) {
-            at_rest = true;
-            break;
+            still += 1;
+            if still == 10 {
+                break;
+            }
+        } else {
+            still = 0;
         }
         sleep(Duration::from_millis(20)).await;
     }
-    assert!(
-        at_rest,
+    assert_eq!(
+        still, 10,
         "the controlled stop never brought the table to rest"
     );
     let (code, _) = http(svc.addr, "POST", "/stop?quick=true", None, None).await;
@@ -566,20 +675,18 @@ async fn http_api_metrics_status_profile_stop() {
     let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
     let v: serde_json::Value = serde_json::from_str(&body).unwrap();
     assert_eq!(v["quick_stop"], "operator", "{v}");
-    let mut cleared = false;
+    let mut last = String::new();
     for _ in 0..100 {
-        sleep(Duration::from_millis(50)).await;
         let (code, body) = http(svc.addr, "POST", "/reset", None, None).await;
         if code == 202 {
-            cleared = true;
+            last.clear();
             break;
         }
         assert!(code == 409 && body.contains("not at rest"), "{code} {body}");
+        last = body;
+        sleep(Duration::from_millis(50)).await;
     }
-    assert!(
-        cleared,
-        "the quick stop never cleared with the table at rest"
-    );
+    assert!(last.is_empty(), "the quick stop never cleared: {last}");
     let (code, body) = http(svc.addr, "POST", "/profile", Some(profile), None).await;
     assert_eq!(code, 202, "{body}");
     sleep(Duration::from_millis(300)).await;
@@ -615,9 +722,24 @@ async fn off_loopback_requests_need_the_token() {
     assert_eq!(code, 401);
     let (code, _) = http(svc.addr, "GET", "/status", None, Some("s3cret-token")).await;
     assert_eq!(code, 200);
+    // RFC 7235: the scheme is case-insensitive; a prefix of the token is not the token.
+    let port = svc.addr.port();
+    for (auth, want) in [
+        ("bearer s3cret-token", 200),
+        ("BEARER s3cret-token", 200),
+        ("Bearer s3cret", 401),
+        ("Bearer s3cret-token-and-more", 401),
+        ("Basic s3cret-token", 401),
+    ] {
+        let raw = format!(
+            "GET /status HTTP/1.1\r\nHost: localhost\r\nAuthorization: {auth}\r\nConnection: close\r\n\r\n"
+        );
+        let (code, _) = raw_http(svc.addr, &raw).await;
+        assert_eq!(code, want, "{auth} on port {port}");
+    }
     assert_eq!(
         svc.metric("ratebench_http_requests_rejected_total{reason=\"unauthorized\"}"),
-        5.0
+        8.0
     );
     svc.shutdown().await;
 }

@@ -75,11 +75,31 @@ struct Overrides {
     token: Option<String>,
 }
 
+/// Refuses a token file that its group or others may read or write (as ssh does with keys).
+fn check_token_file_mode(p: &std::path::Path) -> anyhow::Result<()> {
+    use std::os::unix::fs::PermissionsExt;
+    let mode = std::fs::metadata(p)
+        .with_context(|| format!("reading the token file {}", p.display()))?
+        .permissions()
+        .mode();
+    if mode & 0o077 != 0 {
+        anyhow::bail!(
+            "the token file {} has mode {:04o}: group and others may access it; \
+             allowed: no access for group and others (chmod 600 {})",
+            p.display(),
+            mode & 0o7777,
+            p.display()
+        );
+    }
+    Ok(())
+}
+
 impl Overrides {
     fn from_args(args: &Args) -> anyhow::Result<Self> {
         let token = match &args.token_file {
             None => None,
             Some(p) => {
+                check_token_file_mode(p)?;
                 let text = std::fs::read_to_string(p)
                     .with_context(|| format!("reading the token file {}", p.display()))?;
                 Some(text.trim().to_string())
@@ -223,6 +243,8 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let token = dir.path().join("token");
         std::fs::write(&token, "  abcdefgh1234\n").unwrap();
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(&token, std::fs::Permissions::from_mode(0o600)).unwrap();
         let profile = dir.path().join("p.toml");
         std::fs::write(&profile, "[[segment]]\nkind = \"constant\"\nrate = 0.5\n").unwrap();
         let a = args(&[
@@ -237,6 +259,27 @@ mod tests {
         assert_eq!(s.service.token.as_deref(), Some("abcdefgh1234"));
         assert!(!s.listen.ip().is_loopback());
         assert_eq!(s.profile, ratebench_core::profile::Profile::constant(0.5));
+    }
+
+    #[test]
+    fn a_token_file_readable_by_group_or_others_is_refused() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = tempfile::tempdir().unwrap();
+        let token = dir.path().join("token");
+        std::fs::write(&token, "abcdefgh1234\n").unwrap();
+        for mode in [0o644, 0o640, 0o604, 0o620] {
+            std::fs::set_permissions(&token, std::fs::Permissions::from_mode(mode)).unwrap();
+            let a = args(&["--token-file", token.to_str().unwrap()]);
+            let e = Overrides::from_args(&a).err().expect("refused");
+            let text = e.to_string();
+            assert!(
+                text.contains(&format!("{mode:04o}")) && text.contains("chmod 600"),
+                "{mode:o}: {text}"
+            );
+        }
+        std::fs::set_permissions(&token, std::fs::Permissions::from_mode(0o400)).unwrap();
+        let a = args(&["--token-file", token.to_str().unwrap()]);
+        assert!(Overrides::from_args(&a).is_ok());
     }
 
     #[test]

@@ -118,8 +118,12 @@ pub struct RecordOptions {
 ///
 /// The HTTP API on the listener (see the `http` module's rules on tokens): `GET /metrics` (the
 /// registry, text format), `GET /status` ([`Status`] as JSON), `POST /profile` (a
-/// `ratebench_core::profile::Profile` as JSON; 202, or 400 naming what is wrong),
-/// `POST /stop` (to rate 0 under the acceleration limit; `?quick=true`: quick stop). When a
+/// `ratebench_core::profile::Profile` as JSON; 202, or 400 naming what is wrong, or 409
+/// during shutdown and while a quick stop is latched), `POST /stop` (to rate 0 under the
+/// acceleration limit; `?quick=true`: quick stop), `POST /reset` (clears a latched quick stop
+/// when no trigger holds and the table is at rest; else 409 naming what holds). State-changing
+/// requests need `Content-Type: application/json`, an allowed `Origin` if any and a `Host`
+/// naming this service (else 415/403, counted); preflights are refused. When a
 /// token is configured every request needs `Authorization: Bearer <token>` (else 401,
 /// counted); off loopback a token is required, or `run` refuses to start.
 ///
@@ -174,7 +178,15 @@ pub async fn run(
 
     let (out_tx, out_rx) = mpsc::channel::<CanFrame>(CAN_QUEUE);
     let mut tasks = spawn_tasks(&shared, &settings, links, estimator, out_rx, &tasks_done)?;
-    let router = crate::http::router(shared.clone(), settings.service.token.clone());
+    let router = crate::http::router(
+        shared.clone(),
+        crate::http::Access {
+            token: settings.service.token.clone(),
+            allowed_origins: settings.service.allowed_origins.clone(),
+            allowed_hosts: settings.service.allowed_hosts.clone(),
+            local_addr: Some(listener.local_addr),
+        },
+    );
     let http = tokio::spawn(async move {
         axum::serve(listener.listener, router)
             .with_graceful_shutdown(http_done.cancelled_owned())
