@@ -360,7 +360,8 @@ async fn a_profile_posted_during_the_shutdown_stop_is_refused() {
         .expect("status");
     assert!(at_rate.is_some(), "the table never reached 10 °/s");
     sys.request_stop();
-    let ramp = r#"{"segment":[{"kind":"ramp","rate":5.0,"accel":50.0,"duration":30.0}]}"#;
+    // Within the limits (10 rad/s, 5 rad/s²): refused only because the service is stopping.
+    let ramp = r#"{"segment":[{"kind":"ramp","rate":5.0,"accel":5.0,"duration":30.0}]}"#;
     let mut refused = 0;
     let mut saw_stopping = false;
     // Tried until the service has ended (the API closes with it).

@@ -35,6 +35,7 @@
 //! breakaway_below_rad_s = 0.0   # |fused rate| below which the table counts as at rest, rad/s, >= 0
 //! max_rate_rad_s = 10.0         # limit on the commanded rate, rad/s, > 0
 //! max_accel_rad_s2 = 5.0        # limit on the commanded acceleration, rad/s², > 0
+//! max_angle_rad = 6283.19       # limit on a move-to's |angle|, rad (1000 turns), > 0
 //! approach_s = 0.0              # the reference's last approach to a new rate: exponential, time constant s, >= 0
 //! max_torque_nm = 2.0           # limit on the commanded torque, N·m, > 0
 //! trip_rate_rad_s = 12.0        # fused |rate| above this => quick stop, rad/s, > max_rate_rad_s
@@ -246,6 +247,8 @@ pub struct ControlConfig {
     pub max_rate_rad_s: f64,
     /// Acceleration limit, rad/s².
     pub max_accel_rad_s2: f64,
+    /// Position limit: the largest |angle| of a move-to, rad.
+    pub max_angle_rad: f64,
     /// Time constant of the reference's final approach to a new rate, s (0: a plain ramp at
     /// the acceleration limit to the end): the reference moves by at most `|left|·dt/approach_s`
     /// a step, so a ramp ends without a corner the loop cannot follow.
@@ -283,6 +286,7 @@ impl Default for ControlConfig {
             breakaway_below_rad_s: 0.0,
             max_rate_rad_s: 10.0,
             max_accel_rad_s2: 5.0,
+            max_angle_rad: 2000.0 * std::f64::consts::PI,
             approach_s: 0.0,
             max_torque_nm: 2.0,
             trip_rate_rad_s: 12.0,
@@ -796,6 +800,7 @@ fn validate_control(c: &Checker<'_>, k: &ControlConfig) -> Result<(), ConfigErro
     c.non_negative("breakaway_below_rad_s", k.breakaway_below_rad_s)?;
     c.positive("max_rate_rad_s", k.max_rate_rad_s)?;
     c.positive("max_accel_rad_s2", k.max_accel_rad_s2)?;
+    c.positive("max_angle_rad", k.max_angle_rad)?;
     c.non_negative("approach_s", k.approach_s)?;
     c.positive("max_torque_nm", k.max_torque_nm)?;
     c.positive("trip_rate_rad_s", k.trip_rate_rad_s)?;

@@ -889,3 +889,149 @@ mod tests {
         }
     }
 }
+
+/// Refuses a profile (validated, in rad) that asks for more than the limits of `cfg`: a rate
+/// above `max_rate_rad_s` (a sinusoid's offset plus amplitude), an acceleration above
+/// `max_accel_rad_s2` (a sinusoid's peak `2π·f·amplitude`), a move-to angle beyond
+/// `max_angle_rad`. The error names the segment, the value and the limit. (The loop would
+/// otherwise clamp them silently: the table would not do what was asked.)
+pub fn check_limits(cfg: &ControlConfig, profile: &Profile) -> Result<(), String> {
+    use ratebench_core::profile::Segment;
+    let rate_key = (
+        "service.control.max_rate_rad_s",
+        cfg.max_rate_rad_s,
+        "rad/s",
+    );
+    let accel_key = (
+        "service.control.max_accel_rad_s2",
+        cfg.max_accel_rad_s2,
+        "rad/s²",
+    );
+    let angle_key = ("service.control.max_angle_rad", cfg.max_angle_rad, "rad");
+    for (i, seg) in profile.segments.iter().enumerate() {
+        let (kind, asks): (&str, Vec<Ask>) = match seg {
+            Segment::Hold { .. } => ("hold", vec![]),
+            Segment::Constant { rate, .. } => ("constant", vec![("rate", rate.abs(), rate_key)]),
+            Segment::Ramp { rate, accel, .. } => (
+                "ramp",
+                vec![
+                    ("rate", rate.abs(), rate_key),
+                    ("accel", accel.abs(), accel_key),
+                ],
+            ),
+            Segment::Sinusoid {
+                amplitude,
+                frequency_hz,
+                offset,
+                ..
+            } => (
+                "sinusoid",
+                vec![
+                    (
+                        "|offset| + |amplitude|",
+                        offset.abs() + amplitude.abs(),
+                        rate_key,
+                    ),
+                    (
+                        "peak acceleration 2π·frequency_hz·|amplitude|",
+                        2.0 * std::f64::consts::PI * frequency_hz.abs() * amplitude.abs(),
+                        accel_key,
+                    ),
+                ],
+            ),
+            Segment::MoveTo {
+                angle,
+                max_rate,
+                accel,
+            } => (
+                "move-to",
+                vec![
+                    ("|angle|", angle.abs(), angle_key),
+                    ("max_rate", max_rate.abs(), rate_key),
+                    ("accel", accel.abs(), accel_key),
+                ],
+            ),
+        };
+        for (what, value, (key, limit, unit)) in asks {
+            if value.is_nan() || value > limit {
+                return Err(format!(
+                    "segment {i} ({kind}): {what} = {} {unit} is beyond {key} = {limit} {unit}",
+                    number(value)
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// What a segment asks for: what, how much, and the limit (key, value, unit).
+type Ask = (&'static str, f64, Limit);
+/// A limit: its key, its value and its unit.
+type Limit = (&'static str, f64, &'static str);
+
+/// `v` for a message: in exponent form when very large or small.
+fn number(v: f64) -> String {
+    if v != 0.0 && !(1e-3..1e6).contains(&v.abs()) {
+        format!("{v:e}")
+    } else {
+        format!("{v}")
+    }
+}
+
+#[cfg(test)]
+mod limit_tests {
+    use super::*;
+
+    fn profile(json: &str) -> Profile {
+        serde_json::from_str::<Profile>(json)
+            .unwrap()
+            .validate("test")
+            .unwrap()
+    }
+
+    #[test]
+    fn profiles_beyond_the_limits_are_refused_naming_the_limit_and_the_value() {
+        let cfg = ControlConfig::default();
+        for (json, names) in [
+            (
+                r#"{"segment":[{"kind":"constant","rate":100.0}]}"#,
+                &["segment 0 (constant)", "rate = 100", "max_rate_rad_s = 10"][..],
+            ),
+            (
+                r#"{"segment":[{"kind":"hold","duration":1.0},{"kind":"ramp","rate":-11.0,"accel":1.0}]}"#,
+                &["segment 1 (ramp)", "rate = 11", "max_rate_rad_s"],
+            ),
+            (
+                r#"{"segment":[{"kind":"ramp","rate":1.0,"accel":50.0}]}"#,
+                &["accel = 50", "max_accel_rad_s2 = 5"],
+            ),
+            (
+                r#"{"segment":[{"kind":"move-to","angle":1e300,"max_rate":1.0,"accel":1.0}]}"#,
+                &["|angle| = 1e300", "max_angle_rad"],
+            ),
+            (
+                r#"{"segment":[{"kind":"sinusoid","amplitude":1.0,"frequency_hz":1.0}]}"#,
+                &["peak acceleration", "6.28", "max_accel_rad_s2"],
+            ),
+            (
+                r#"{"segment":[{"kind":"sinusoid","amplitude":6.0,"frequency_hz":0.01,"offset":5.0}]}"#,
+                &["|offset| + |amplitude| = 11", "max_rate_rad_s"],
+            ),
+        ] {
+            let e = check_limits(&cfg, &profile(json)).expect_err(json);
+            for n in names {
+                assert!(e.contains(n), "{json}: {e} lacks {n}");
+            }
+        }
+        // At the limits: taken.
+        for json in [
+            r#"{"segment":[{"kind":"constant","rate":10.0}]}"#,
+            r#"{"segment":[{"kind":"ramp","rate":-10.0,"accel":5.0}]}"#,
+            r#"{"segment":[{"kind":"move-to","angle":6000.0,"max_rate":10.0,"accel":5.0}]}"#,
+            r#"{"segment":[{"kind":"sinusoid","amplitude":0.5,"frequency_hz":1.0}]}"#,
+            r#"{"segment":[{"kind":"hold"}]}"#,
+        ] {
+            assert_eq!(check_limits(&cfg, &profile(json)), Ok(()), "{json}");
+        }
+    }
+}

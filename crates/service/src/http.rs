@@ -45,6 +45,8 @@ pub(crate) struct Access {
     pub(crate) allowed_hosts: Vec<String>,
     /// The address the API listens on.
     pub(crate) local_addr: Option<std::net::SocketAddr>,
+    /// The control limits a profile must keep to.
+    pub(crate) control: crate::config::ControlConfig,
 }
 
 #[derive(Clone)]
@@ -55,6 +57,7 @@ struct Api {
     origins: Arc<[String]>,
     hosts: Arc<[String]>,
     local_addr: Option<std::net::SocketAddr>,
+    control: crate::config::ControlConfig,
 }
 
 /// The router of the API.
@@ -69,6 +72,7 @@ pub(crate) fn router(shared: Arc<Shared>, access: Access) -> Router {
             .map(|h| h.to_ascii_lowercase())
             .collect(),
         local_addr: access.local_addr,
+        control: access.control,
     };
     Router::new()
         .route("/metrics", get(metrics))
@@ -248,6 +252,14 @@ async fn profile(State(api): State<Api>, body: Bytes) -> Response {
         Ok(p) => p,
         Err(e) => return bad_request(&api, e.to_string()),
     };
+    if let Err(e) = crate::controller::check_limits(&api.control, &p) {
+        return refuse(
+            &api,
+            StatusCode::BAD_REQUEST,
+            "limit",
+            format!("POST /profile: {e}"),
+        );
+    }
     if let Err(r) = ask(&api, ControlRequest::Profile(Box::new(p))).await {
         return r;
     }

@@ -378,6 +378,7 @@ impl Metrics {
             "host",
             "origin",
             "content_type",
+            "limit",
         ] {
             m.http_rejected.with_label_values(&[r]);
         }

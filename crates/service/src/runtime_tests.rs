@@ -538,6 +538,28 @@ async fn requests_a_browser_sends_for_a_hostile_page_are_refused() {
     );
     let (code, body) = raw_http(svc.addr, &ok).await;
     assert_eq!(code, 409, "{body}");
+    // Beyond the limits (this bench: 2 rad/s): refused with 400 naming limit and value, not
+    // clamped.
+    for (bad, names) in [
+        (
+            r#"{"segment":[{"kind":"constant","rate":100.0}]}"#,
+            ["rate = 100", "max_rate_rad_s = 2"],
+        ),
+        (
+            r#"{"segment":[{"kind":"move-to","angle":1e300,"max_rate":1.0,"accel":1.0}]}"#,
+            ["|angle| = 1e300", "max_angle_rad"],
+        ),
+    ] {
+        let (code, body) = http(svc.addr, "POST", "/profile", Some(bad), None).await;
+        assert_eq!(code, 400, "{bad}: {body}");
+        for n in names {
+            assert!(body.contains(n), "{bad}: {body} lacks {n}");
+        }
+    }
+    assert_eq!(
+        svc.metric("ratebench_http_requests_rejected_total{reason=\"limit\"}"),
+        2.0
+    );
     svc.shutdown().await;
 }
 

@@ -185,6 +185,7 @@ pub async fn run(
             allowed_origins: settings.service.allowed_origins.clone(),
             allowed_hosts: settings.service.allowed_hosts.clone(),
             local_addr: Some(listener.local_addr),
+            control: settings.service.control,
         },
     );
     let http = tokio::spawn(async move {
