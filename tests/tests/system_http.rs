@@ -417,3 +417,80 @@ async fn a_profile_posted_during_the_shutdown_stop_is_refused() {
         "the table decelerated at {steepest:.3} rad/s² over 50 ms, above the 5 rad/s² limit"
     );
 }
+
+/// Readers never stall the loop: with a profile at the size limit (65 536 segments, 2.7 MB of
+/// JSON), 30 s without pollers, then 30 s with 200 concurrent clients polling `/status` (which
+/// carries the whole profile) and `/metrics` back to back: no quick stop in either, and the
+/// deadline misses with the pollers compared with those without (printed; bound: no more
+/// than twice as many plus 20, for a 2-core machine shared with other work).
+///
+/// FAILS today, hence ignored: the status copy no longer holds the live lock for the profile
+/// (it is behind an `Arc`), but each `/status` still serialises the whole 2.7 MB profile, and
+/// 200 of them starve the 2 cores: measured (two runs) 213 and 802 misses quiet, 2 074 and
+/// 2 032 with pollers (93 responses in 30 s each), and 1 quick stop (`no_estimate`, 0.5 s
+/// after the pollers started). What is left: `/status` to carry a summary of the
+/// profile (and `GET /profile` the profile, serialised once per change).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "fails: /status serialises the whole profile (see the doc comment)"]
+async fn pollers_do_not_stall_the_loop_with_a_profile_at_the_size_limit() {
+    let _x = exclusive().await;
+    let sys = std::sync::Arc::new(
+        System::start_running(SystemOptions::new(48).service("max_profile_bytes = 3145728")).await,
+    );
+    let seg = r#"{"kind":"constant","rate":0.1,"duration":1}"#;
+    let profile = format!(r#"{{"segment":[{}]}}"#, vec![seg; 65_536].join(","));
+    let r = sys.post("/profile", &profile).await.expect("POST /profile");
+    assert_eq!(r.status, 202, "{}", r.body);
+    let phase = Duration::from_secs(30);
+    let misses = |s: &ratebench_system_tests::Scrape| {
+        s.get("ratebench_control_deadline_misses_total", &[])
+            .unwrap_or(f64::NAN)
+    };
+    let quick = |s: &ratebench_system_tests::Scrape| s.sum("ratebench_quick_stops_total", &[]);
+    let s0 = sys.scrape().await.expect("scrape");
+    tokio::time::sleep(phase).await;
+    let s1 = sys.scrape().await.expect("scrape");
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let mut pollers = Vec::new();
+    for i in 0..200 {
+        let sys = sys.clone();
+        let stop = stop.clone();
+        pollers.push(tokio::spawn(async move {
+            let mut n = 0u64;
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                let path = if (i + n).is_multiple_of(2) {
+                    "/status"
+                } else {
+                    "/metrics"
+                };
+                if sys.get(path).await.is_ok() {
+                    n += 1;
+                }
+            }
+            n
+        }));
+    }
+    tokio::time::sleep(phase).await;
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let mut served = 0;
+    for p in pollers {
+        served += p.await.expect("poller");
+    }
+    let s2 = sys.scrape().await.expect("scrape");
+    let (quiet, busy) = (misses(&s1) - misses(&s0), misses(&s2) - misses(&s1));
+    println!(
+        "size-limit profile: deadline misses {quiet} in 30 s without pollers, {busy} in 30 s \
+         with 200 pollers ({served} responses); quick stops {} then {}",
+        quick(&s1) - quick(&s0),
+        quick(&s2) - quick(&s1)
+    );
+    let sys = std::sync::Arc::into_inner(sys).expect("pollers ended");
+    let stopped = sys.stop(Duration::from_secs(15)).await.expect("stop");
+    println!("quick stops: {:?}", stopped.report.quick_stop_reasons);
+    assert_eq!(quick(&s2), 0.0, "quick stops during the run");
+    assert!(served > 200, "the pollers were served only {served} times");
+    assert!(
+        busy <= 2.0 * quiet + 20.0,
+        "deadline misses {busy} with pollers, {quiet} without"
+    );
+}

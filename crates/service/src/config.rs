@@ -8,6 +8,8 @@
 //! token = "s3cret"              # bearer token; required when `listen` is not a loopback address
 //! allowed_origins = []          # Origins allowed to change state (default: none)
 //! allowed_hosts = []            # Host names answered besides the listen address and localhost
+//! max_profile_segments = 65536  # segments a POST /profile may carry, >= 1
+//! max_profile_bytes = 2097152   # bytes a POST /profile body may have, >= 1024
 //! heartbeat_timeout_s = 0.5     # s, > 0: drive heartbeat silent this long => quick stop
 //! profile = "profile.toml"      # rate profile run at start (relative to the config); default: hold
 //! record_queue = 65536          # entries the recorder may hold before it drops (and counts)
@@ -108,6 +110,10 @@ pub struct ServiceConfig {
     /// Host names (with or without a port) the API answers besides the listen address and
     /// `localhost`; another `Host` header gets 403 (DNS rebinding).
     pub allowed_hosts: Vec<String>,
+    /// The most segments a profile posted to the API may have.
+    pub max_profile_segments: usize,
+    /// The largest body of `POST /profile`, bytes.
+    pub max_profile_bytes: usize,
     /// Drive heartbeat timeout, s.
     pub heartbeat_timeout_s: f64,
     /// Profile file run at start, relative to the config's folder (default: hold).
@@ -135,6 +141,8 @@ impl Default for ServiceConfig {
             token: None,
             allowed_origins: Vec::new(),
             allowed_hosts: Vec::new(),
+            max_profile_segments: 65_536,
+            max_profile_bytes: 2 << 20,
             heartbeat_timeout_s: 0.5,
             profile: None,
             record_queue: 65_536,
@@ -565,6 +573,18 @@ fn check_api(f: &str, service: &ServiceConfig) -> Result<SocketAddr, ConfigError
         "token",
         "(absent)",
         "a token when `service.listen` is not a loopback address",
+    )?;
+    c.check(
+        service.max_profile_segments >= 1,
+        "max_profile_segments",
+        service.max_profile_segments,
+        "at least 1",
+    )?;
+    c.check(
+        service.max_profile_bytes >= 1024,
+        "max_profile_bytes",
+        service.max_profile_bytes,
+        "at least 1024 bytes",
     )?;
     c.positive("heartbeat_timeout_s", service.heartbeat_timeout_s)?;
     c.check(

@@ -22,6 +22,8 @@ use std::sync::Arc;
 
 use axum::Router;
 use axum::body::Bytes;
+use axum::extract::DefaultBodyLimit;
+use axum::extract::rejection::BytesRejection;
 use axum::extract::{Query, Request, State};
 use axum::http::{Method, StatusCode, header};
 use axum::middleware::{self, Next};
@@ -47,6 +49,10 @@ pub(crate) struct Access {
     pub(crate) local_addr: Option<std::net::SocketAddr>,
     /// The control limits a profile must keep to.
     pub(crate) control: crate::config::ControlConfig,
+    /// The most segments of a posted profile.
+    pub(crate) max_segments: usize,
+    /// The largest body of a posted profile, bytes.
+    pub(crate) max_bytes: usize,
 }
 
 #[derive(Clone)]
@@ -58,6 +64,8 @@ struct Api {
     hosts: Arc<[String]>,
     local_addr: Option<std::net::SocketAddr>,
     control: crate::config::ControlConfig,
+    max_segments: usize,
+    max_bytes: usize,
 }
 
 /// The router of the API.
@@ -73,13 +81,17 @@ pub(crate) fn router(shared: Arc<Shared>, access: Access) -> Router {
             .collect(),
         local_addr: access.local_addr,
         control: access.control,
+        max_segments: access.max_segments,
+        max_bytes: access.max_bytes,
     };
+    let body_limit = DefaultBodyLimit::max(access.max_bytes);
     Router::new()
         .route("/metrics", get(metrics))
         .route("/status", get(status))
         .route("/profile", post(profile))
         .route("/stop", post(stop))
         .route("/reset", post(reset))
+        .layer(body_limit)
         .layer(middleware::from_fn_with_state(api.clone(), auth))
         .layer(middleware::from_fn_with_state(api.clone(), browser_guard))
         .with_state(api)
@@ -243,11 +255,38 @@ fn bad_request(api: &Api, message: String) -> Response {
     (StatusCode::BAD_REQUEST, format!("{message}\n")).into_response()
 }
 
-async fn profile(State(api): State<Api>, body: Bytes) -> Response {
+async fn profile(State(api): State<Api>, body: Result<Bytes, BytesRejection>) -> Response {
+    let body = match body {
+        Ok(b) => b,
+        Err(e) if e.status() == StatusCode::PAYLOAD_TOO_LARGE => {
+            return refuse(
+                &api,
+                StatusCode::PAYLOAD_TOO_LARGE,
+                "too_large",
+                format!(
+                    "POST /profile: the body is larger than service.max_profile_bytes = {} bytes",
+                    api.max_bytes
+                ),
+            );
+        }
+        Err(e) => return bad_request(&api, format!("POST /profile: {e}")),
+    };
     let p: Profile = match serde_json::from_slice(&body) {
         Ok(p) => p,
         Err(e) => return bad_request(&api, format!("POST /profile: {e}")),
     };
+    if p.segments.len() > api.max_segments {
+        return refuse(
+            &api,
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "too_large",
+            format!(
+                "POST /profile: {} segments, above service.max_profile_segments = {}",
+                p.segments.len(),
+                api.max_segments
+            ),
+        );
+    }
     let p = match p.validate("POST /profile") {
         Ok(p) => p,
         Err(e) => return bad_request(&api, e.to_string()),

@@ -379,6 +379,7 @@ impl Metrics {
             "origin",
             "content_type",
             "limit",
+            "too_large",
         ] {
             m.http_rejected.with_label_values(&[r]);
         }

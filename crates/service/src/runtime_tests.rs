@@ -560,6 +560,28 @@ async fn requests_a_browser_sends_for_a_hostile_page_are_refused() {
         svc.metric("ratebench_http_requests_rejected_total{reason=\"limit\"}"),
         2.0
     );
+    // Too large: one segment over service.max_profile_segments (65 536), and a body over
+    // service.max_profile_bytes (2 MiB): 413 naming the limit.
+    let seg = r#"{"kind":"hold","duration":1}"#;
+    let many = format!(r#"{{"segment":[{}]}}"#, vec![seg; 65_537].join(","));
+    assert!(many.len() < 2 << 20, "{} bytes", many.len());
+    let (code, body) = http(svc.addr, "POST", "/profile", Some(&many), None).await;
+    assert_eq!(code, 413, "{body}");
+    assert!(
+        body.contains("65537 segments") && body.contains("max_profile_segments = 65536"),
+        "{body}"
+    );
+    let big = format!(r#"{{"segment":[{seg}]{}}}"#, " ".repeat(2 << 20));
+    let (code, body) = http(svc.addr, "POST", "/profile", Some(&big), None).await;
+    assert_eq!(code, 413, "{body}");
+    assert!(body.contains("max_profile_bytes = 2097152"), "{body}");
+    assert_eq!(
+        svc.metric("ratebench_http_requests_rejected_total{reason=\"too_large\"}"),
+        2.0
+    );
+    let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
+    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(v["profile"]["segment"][0]["rate"], 0.2, "{v}");
     svc.shutdown().await;
 }
 

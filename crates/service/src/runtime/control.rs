@@ -310,10 +310,14 @@ impl ControlCore {
         m.drive_heartbeat_age
             .set(s.heartbeat_age_s.unwrap_or(f64::INFINITY).min(1e9));
         let st = &self.state;
+        // Built before the lock: the lock is held for a few assignments only.
+        let new_profile = d.profile.clone().map(Arc::new);
+        // The replaced profile is freed after the lock is released (declared before it).
+        let mut _old_profile = None;
         let mut live = lock(&self.shared.live);
         let status = &mut live.status;
-        if let Some(p) = &d.profile {
-            status.profile = p.clone();
+        if let Some(p) = new_profile {
+            _old_profile = Some(std::mem::replace(&mut status.profile, p));
         }
         status.reference_rad_s = d.command.reference_rate;
         status.estimate_age_s = s.estimate_age_s.is_finite().then_some(s.estimate_age_s);

@@ -186,6 +186,8 @@ pub async fn run(
             allowed_hosts: settings.service.allowed_hosts.clone(),
             local_addr: Some(listener.local_addr),
             control: settings.service.control,
+            max_segments: settings.service.max_profile_segments,
+            max_bytes: settings.service.max_profile_bytes,
         },
     );
     let http = tokio::spawn(async move {

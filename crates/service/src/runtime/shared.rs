@@ -4,7 +4,7 @@
 
 use std::collections::BTreeMap;
 use std::sync::mpsc as std_mpsc;
-use std::sync::{Mutex, MutexGuard};
+use std::sync::{Arc, Mutex, MutexGuard};
 
 use prometheus::Registry;
 use ratebench_canopen::cia402::DriveFeedback;
@@ -119,8 +119,10 @@ pub struct Status {
     pub drive_state: &'static str,
     /// Commanded torque, N·m.
     pub torque_commanded_nm: f64,
-    /// The profile being run.
-    pub profile: Profile,
+    /// The profile being run: shared, so that a copy of the status (taken under the live
+    /// state's lock, which the control loop also takes) copies a pointer, not the profile.
+    #[serde(serialize_with = "serialize_profile")]
+    pub profile: Arc<Profile>,
     /// Index of the running segment, `None` once finished.
     pub profile_segment: Option<usize>,
     /// The latched quick stop, if any.
@@ -129,6 +131,10 @@ pub struct Status {
     pub armed: bool,
     /// Shutting down.
     pub stopping: bool,
+}
+
+fn serialize_profile<S: serde::Serializer>(p: &Arc<Profile>, s: S) -> Result<S::Ok, S::Error> {
+    p.as_ref().serialize(s)
 }
 
 impl Status {
@@ -156,7 +162,7 @@ impl Status {
                 .collect(),
             drive_state: "unknown",
             torque_commanded_nm: 0.0,
-            profile,
+            profile: Arc::new(profile),
             profile_segment: Some(0),
             quick_stop: None,
             armed: false,
@@ -248,7 +254,8 @@ impl Shared {
         at.saturating_duration_since(self.epoch).as_micros() as u64
     }
 
-    /// A copy of the status, for `GET /status`.
+    /// A copy of the status, for `GET /status`: a few hundred bytes copied under the lock
+    /// (the profile is behind an `Arc`); serialising happens after it is released.
     pub(crate) fn status(&self) -> Status {
         lock(&self.live).status.clone()
     }
