@@ -231,7 +231,11 @@ async fn status_profile_and_stop_over_http() {
         "the table at {} rad/s at the end",
         stopped.last.omega_rad_s
     );
-    assert_eq!(stopped.report.quick_stops, 0);
+    assert_eq!(
+        stopped.report.quick_stops, 0,
+        "{:?}",
+        stopped.report.quick_stop_reasons
+    );
 }
 
 /// Off loopback without a token the service does not start: the configuration is refused
@@ -331,4 +335,162 @@ async fn with_a_token_requests_without_it_get_401_and_are_counted() {
     );
     // The refused POST /stop did nothing.
     assert_eq!(stopped.report.quick_stops, 0);
+}
+
+/// Stopping is final: after the shutdown request (the `shutdown` future, as SIGTERM triggers
+/// it) at 10 °/s, `POST /profile` with a ramp to 5 rad/s is refused with 409 naming the
+/// shutdown, every time it is tried during the stop; the table decelerates to rest under the
+/// 5 rad/s² limit of `DEFAULT_SERVICE` (+ 5 % over any 50 ms, as in
+/// `controlled_stop_decelerates_under_the_acceleration_limit`), never faster than 10 °/s, and
+/// the drive ends disabled. (Before the fix the ramp got 202 and the table ran up to 5 rad/s.)
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_profile_posted_during_the_shutdown_stop_is_refused() {
+    let _x = exclusive().await;
+    let mut sys = System::start_running(SystemOptions::new(47)).await;
+    sys.post_profile(r#"{"unit":"deg","segment":[{"kind":"constant","rate":10.0}]}"#)
+        .await
+        .expect("POST /profile");
+    let at_rate = sys
+        .wait_status(Duration::from_secs(5), |s| {
+            s["rate_rad_s"]
+                .as_f64()
+                .is_some_and(|r| (r - 10.0 * DEG_PER_S).abs() < 2e-3)
+        })
+        .await
+        .expect("status");
+    assert!(at_rate.is_some(), "the table never reached 10 °/s");
+    sys.request_stop();
+    // Within the limits (10 rad/s, 5 rad/s²): refused only because the service is stopping.
+    let ramp = r#"{"segment":[{"kind":"ramp","rate":5.0,"accel":5.0,"duration":30.0}]}"#;
+    let mut refused = 0;
+    let mut saw_stopping = false;
+    // Tried until the service has ended (the API closes with it).
+    while !sys.service_ended() {
+        let Ok(r) = sys.post("/profile", ramp).await else {
+            break;
+        };
+        assert_eq!(r.status, 409, "POST /profile during the stop: {}", r.body);
+        assert!(r.body.contains("stopping"), "{}", r.body);
+        refused += 1;
+        if let Ok(s) = sys.status().await {
+            saw_stopping |= s["stopping"] == true;
+            assert!(
+                s["reference_rad_s"]
+                    .as_f64()
+                    .is_some_and(|r| r <= 10.0 * DEG_PER_S + 1e-9),
+                "the reference rose during the stop: {s}"
+            );
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let stopped = sys.stop(Duration::from_secs(15)).await.expect("stop");
+    let v: Vec<(f64, f64)> = stopped
+        .truth
+        .iter()
+        .map(|s| (s.state.true_time_s, s.state.omega_rad_s))
+        .collect();
+    let top = v
+        .iter()
+        .rposition(|p| (p.1 - 10.0 * DEG_PER_S).abs() < 0.005)
+        .expect("the table at 10 °/s");
+    let fastest = v[top..].iter().map(|p| p.1.abs()).fold(0.0, f64::max);
+    let mut steepest = 0.0f64;
+    for w in v[top..].windows(50) {
+        let (a, b) = (w[0], w[w.len() - 1]);
+        steepest = steepest.max(-(b.1 - a.1) / (b.0 - a.0));
+    }
+    println!(
+        "shutdown stop: {refused} profiles refused (409), fastest {fastest:.4} rad/s after the \
+         top, steepest 50 ms deceleration {steepest:.3} rad/s², end {:.5} rad/s",
+        stopped.last.omega_rad_s
+    );
+    assert!(refused >= 3, "only {refused} requests made during the stop");
+    assert!(saw_stopping, "/status never said stopping");
+    assert!(
+        fastest < 10.0 * DEG_PER_S + 0.005,
+        "the table ran up to {fastest} rad/s during the stop"
+    );
+    assert!(stopped.report.drive_disabled, "{:?}", stopped.report);
+    assert!(stopped.last.omega_rad_s.abs() < 0.003, "{:?}", stopped.last);
+    assert!(
+        steepest <= 5.0 * 1.05,
+        "the table decelerated at {steepest:.3} rad/s² over 50 ms, above the 5 rad/s² limit"
+    );
+}
+
+/// Readers never stall the loop: with a profile at the size limit (65 536 segments, 2.7 MB of
+/// JSON), 30 s without pollers, then 30 s with 200 concurrent clients polling `/status` (which
+/// carries the whole profile) and `/metrics` back to back: no quick stop in either, and the
+/// deadline misses with the pollers compared with those without (printed; bound: no more
+/// than twice as many plus 20, for a 2-core machine shared with other work).
+///
+/// FAILS today, hence ignored: the status copy no longer holds the live lock for the profile
+/// (it is behind an `Arc`), but each `/status` still serialises the whole 2.7 MB profile, and
+/// 200 of them starve the 2 cores: measured (two runs) 213 and 802 misses quiet, 2 074 and
+/// 2 032 with pollers (93 responses in 30 s each), and 1 quick stop (`no_estimate`, 0.5 s
+/// after the pollers started). What is left: `/status` to carry a summary of the
+/// profile (and `GET /profile` the profile, serialised once per change).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "fails: /status serialises the whole profile (see the doc comment)"]
+async fn pollers_do_not_stall_the_loop_with_a_profile_at_the_size_limit() {
+    let _x = exclusive().await;
+    let sys = std::sync::Arc::new(
+        System::start_running(SystemOptions::new(48).service("max_profile_bytes = 3145728")).await,
+    );
+    let seg = r#"{"kind":"constant","rate":0.1,"duration":1}"#;
+    let profile = format!(r#"{{"segment":[{}]}}"#, vec![seg; 65_536].join(","));
+    let r = sys.post("/profile", &profile).await.expect("POST /profile");
+    assert_eq!(r.status, 202, "{}", r.body);
+    let phase = Duration::from_secs(30);
+    let misses = |s: &ratebench_system_tests::Scrape| {
+        s.get("ratebench_control_deadline_misses_total", &[])
+            .unwrap_or(f64::NAN)
+    };
+    let quick = |s: &ratebench_system_tests::Scrape| s.sum("ratebench_quick_stops_total", &[]);
+    let s0 = sys.scrape().await.expect("scrape");
+    tokio::time::sleep(phase).await;
+    let s1 = sys.scrape().await.expect("scrape");
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let mut pollers = Vec::new();
+    for i in 0..200 {
+        let sys = sys.clone();
+        let stop = stop.clone();
+        pollers.push(tokio::spawn(async move {
+            let mut n = 0u64;
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                let path = if (i + n).is_multiple_of(2) {
+                    "/status"
+                } else {
+                    "/metrics"
+                };
+                if sys.get(path).await.is_ok() {
+                    n += 1;
+                }
+            }
+            n
+        }));
+    }
+    tokio::time::sleep(phase).await;
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let mut served = 0;
+    for p in pollers {
+        served += p.await.expect("poller");
+    }
+    let s2 = sys.scrape().await.expect("scrape");
+    let (quiet, busy) = (misses(&s1) - misses(&s0), misses(&s2) - misses(&s1));
+    println!(
+        "size-limit profile: deadline misses {quiet} in 30 s without pollers, {busy} in 30 s \
+         with 200 pollers ({served} responses); quick stops {} then {}",
+        quick(&s1) - quick(&s0),
+        quick(&s2) - quick(&s1)
+    );
+    let sys = std::sync::Arc::into_inner(sys).expect("pollers ended");
+    let stopped = sys.stop(Duration::from_secs(15)).await.expect("stop");
+    println!("quick stops: {:?}", stopped.report.quick_stop_reasons);
+    assert_eq!(quick(&s2), 0.0, "quick stops during the run");
+    assert!(served > 200, "the pollers were served only {served} times");
+    assert!(
+        busy <= 2.0 * quiet + 20.0,
+        "deadline misses {busy} with pollers, {quiet} without"
+    );
 }

@@ -6,6 +6,10 @@
 //! [service]
 //! listen = "127.0.0.1:9187"     # address of /metrics and the HTTP API (host:port)
 //! token = "s3cret"              # bearer token; required when `listen` is not a loopback address
+//! allowed_origins = []          # Origins allowed to change state (default: none)
+//! allowed_hosts = []            # Host names answered besides the listen address and localhost
+//! max_profile_segments = 65536  # segments a POST /profile may carry, >= 1
+//! max_profile_bytes = 2097152   # bytes a POST /profile body may have, >= 1024
 //! heartbeat_timeout_s = 0.5     # s, > 0: drive heartbeat silent this long => quick stop
 //! profile = "profile.toml"      # rate profile run at start (relative to the config); default: hold
 //! record_queue = 65536          # entries the recorder may hold before it drops (and counts)
@@ -33,6 +37,7 @@
 //! breakaway_below_rad_s = 0.0   # |fused rate| below which the table counts as at rest, rad/s, >= 0
 //! max_rate_rad_s = 10.0         # limit on the commanded rate, rad/s, > 0
 //! max_accel_rad_s2 = 5.0        # limit on the commanded acceleration, rad/s², > 0
+//! max_angle_rad = 6283.19       # limit on a move-to's |angle|, rad (1000 turns), > 0
 //! approach_s = 0.0              # the reference's last approach to a new rate: exponential, time constant s, >= 0
 //! max_torque_nm = 2.0           # limit on the commanded torque, N·m, > 0
 //! trip_rate_rad_s = 12.0        # fused |rate| above this => quick stop, rad/s, > max_rate_rad_s
@@ -103,6 +108,16 @@ pub struct ServiceConfig {
     pub listen: String,
     /// Bearer token of the HTTP API; required off loopback.
     pub token: Option<String>,
+    /// Origins (`scheme://host[:port]`) whose pages may change state through the API; a
+    /// state-changing request with another `Origin` header gets 403. Empty by default.
+    pub allowed_origins: Vec<String>,
+    /// Host names (with or without a port) the API answers besides the listen address and
+    /// `localhost`; another `Host` header gets 403 (DNS rebinding).
+    pub allowed_hosts: Vec<String>,
+    /// The most segments a profile posted to the API may have.
+    pub max_profile_segments: usize,
+    /// The largest body of `POST /profile`, bytes.
+    pub max_profile_bytes: usize,
     /// Drive heartbeat timeout, s.
     pub heartbeat_timeout_s: f64,
     /// Profile file run at start, relative to the config's folder (default: hold).
@@ -128,6 +143,10 @@ impl Default for ServiceConfig {
         ServiceConfig {
             listen: DEFAULT_LISTEN.to_string(),
             token: None,
+            allowed_origins: Vec::new(),
+            allowed_hosts: Vec::new(),
+            max_profile_segments: 65_536,
+            max_profile_bytes: 2 << 20,
             heartbeat_timeout_s: 0.5,
             profile: None,
             record_queue: 65_536,
@@ -240,6 +259,8 @@ pub struct ControlConfig {
     pub max_rate_rad_s: f64,
     /// Acceleration limit, rad/s².
     pub max_accel_rad_s2: f64,
+    /// Position limit: the largest |angle| of a move-to, rad.
+    pub max_angle_rad: f64,
     /// Time constant of the reference's final approach to a new rate, s (0: a plain ramp at
     /// the acceleration limit to the end): the reference moves by at most `|left|·dt/approach_s`
     /// a step, so a ramp ends without a corner the loop cannot follow.
@@ -277,6 +298,7 @@ impl Default for ControlConfig {
             breakaway_below_rad_s: 0.0,
             max_rate_rad_s: 10.0,
             max_accel_rad_s2: 5.0,
+            max_angle_rad: 2000.0 * std::f64::consts::PI,
             approach_s: 0.0,
             max_torque_nm: 2.0,
             trip_rate_rad_s: 12.0,
@@ -590,6 +612,18 @@ fn check_api(f: &str, service: &ServiceConfig) -> Result<SocketAddr, ConfigError
         "(absent)",
         "a token when `service.listen` is not a loopback address",
     )?;
+    c.check(
+        service.max_profile_segments >= 1,
+        "max_profile_segments",
+        service.max_profile_segments,
+        "at least 1",
+    )?;
+    c.check(
+        service.max_profile_bytes >= 1024,
+        "max_profile_bytes",
+        service.max_profile_bytes,
+        "at least 1024 bytes",
+    )?;
     c.positive("heartbeat_timeout_s", service.heartbeat_timeout_s)?;
     c.check(
         service.record_queue >= 16,
@@ -825,6 +859,7 @@ fn validate_control(c: &Checker<'_>, k: &ControlConfig) -> Result<(), ConfigErro
     c.non_negative("breakaway_below_rad_s", k.breakaway_below_rad_s)?;
     c.positive("max_rate_rad_s", k.max_rate_rad_s)?;
     c.positive("max_accel_rad_s2", k.max_accel_rad_s2)?;
+    c.positive("max_angle_rad", k.max_angle_rad)?;
     c.non_negative("approach_s", k.approach_s)?;
     c.positive("max_torque_nm", k.max_torque_nm)?;
     c.positive("trip_rate_rad_s", k.trip_rate_rad_s)?;

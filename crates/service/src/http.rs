@@ -3,8 +3,14 @@
 //! - `GET /metrics`: the registry in the Prometheus text format;
 //! - `GET /status`: JSON: rate, uncertainty, reference, channels, drive state, profile, quick stop;
 //! - `POST /profile`: a profile as JSON (the structure of core's profile files), validated, then
-//!   run from the current rate; it also releases a latched quick stop when no trigger holds;
-//! - `POST /stop`: ramps to rate 0 under the acceleration limit (`?quick=true`: quick stop).
+//!   run from the current rate; refused with 409 and the reason during shutdown and while a
+//!   quick stop is latched;
+//! - `POST /stop`: ramps to rate 0 under the acceleration limit (`?quick=true`: quick stop);
+//! - `POST /reset`: clears a latched quick stop when no trigger holds and the table is at rest,
+//!   then holds; else 409 naming the triggers that still hold.
+//!
+//! Every state-changing request is answered by the control loop itself (within a cycle), so a
+//! 202 means the loop took it. A refusal is counted with `reason="conflict"`.
 //!
 //! Access: loopback only by default. When a token is configured, every request must carry
 //! `Authorization: Bearer <token>`; the service refuses to listen on a non-loopback address
@@ -16,45 +22,200 @@ use std::sync::Arc;
 
 use axum::Router;
 use axum::body::Bytes;
+use axum::extract::DefaultBodyLimit;
+use axum::extract::rejection::BytesRejection;
 use axum::extract::{Query, Request, State};
-use axum::http::{StatusCode, header};
+use axum::http::{Method, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use ratebench_core::profile::Profile;
 use serde::Deserialize;
+use sha2::{Digest, Sha256};
+use subtle::ConstantTimeEq;
 
-use crate::runtime::shared::{ControlRequest, Shared};
+use crate::runtime::shared::{ControlRequest, Refusal, Shared};
+
+/// Who may use the API (see the module's docs).
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Access {
+    /// The bearer token, if any.
+    pub(crate) token: Option<String>,
+    /// Origins allowed to change state.
+    pub(crate) allowed_origins: Vec<String>,
+    /// Host names answered besides the listen address and `localhost`.
+    pub(crate) allowed_hosts: Vec<String>,
+    /// The address the API listens on.
+    pub(crate) local_addr: Option<std::net::SocketAddr>,
+    /// The control limits a profile must keep to.
+    pub(crate) control: crate::config::ControlConfig,
+    /// The most segments of a posted profile.
+    pub(crate) max_segments: usize,
+    /// The largest body of a posted profile, bytes.
+    pub(crate) max_bytes: usize,
+}
 
 #[derive(Clone)]
 struct Api {
     shared: Arc<Shared>,
-    token: Option<Arc<str>>,
+    /// SHA-256 of the token: compared to the digest of the one presented, in constant time.
+    token_digest: Option<[u8; 32]>,
+    origins: Arc<[String]>,
+    hosts: Arc<[String]>,
+    local_addr: Option<std::net::SocketAddr>,
+    control: crate::config::ControlConfig,
+    max_segments: usize,
+    max_bytes: usize,
 }
 
 /// The router of the API.
-pub(crate) fn router(shared: Arc<Shared>, token: Option<String>) -> Router {
+pub(crate) fn router(shared: Arc<Shared>, access: Access) -> Router {
     let api = Api {
         shared,
-        token: token.map(Into::into),
+        token_digest: access.token.as_deref().map(digest),
+        origins: access.allowed_origins.into(),
+        hosts: access
+            .allowed_hosts
+            .iter()
+            .map(|h| h.to_ascii_lowercase())
+            .collect(),
+        local_addr: access.local_addr,
+        control: access.control,
+        max_segments: access.max_segments,
+        max_bytes: access.max_bytes,
     };
+    let body_limit = DefaultBodyLimit::max(access.max_bytes);
     Router::new()
         .route("/metrics", get(metrics))
         .route("/status", get(status))
         .route("/profile", post(profile))
         .route("/stop", post(stop))
+        .route("/reset", post(reset))
+        .layer(body_limit)
         .layer(middleware::from_fn_with_state(api.clone(), auth))
+        .layer(middleware::from_fn_with_state(api.clone(), browser_guard))
         .with_state(api)
 }
 
+fn digest(b: &str) -> [u8; 32] {
+    Sha256::digest(b.as_bytes()).into()
+}
+
+/// A refused request: counted by `reason`, answered `code` with `message`.
+fn refuse(api: &Api, code: StatusCode, reason: &str, message: String) -> Response {
+    api.shared
+        .metrics
+        .http_rejected
+        .with_label_values(&[reason])
+        .inc();
+    tracing::warn!(reason, "HTTP request refused: {message}");
+    (code, format!("{message}\n")).into_response()
+}
+
+/// What a browser could send on a hostile page's behalf is refused before anything else:
+/// every preflight (`OPTIONS`), and on a state-changing request (any method but GET and
+/// HEAD) a foreign `Host` (DNS rebinding), an `Origin` outside the allow-list, or a body type
+/// other than JSON (which a page cannot send cross-origin without the refused preflight).
+async fn browser_guard(State(api): State<Api>, req: Request, next: Next) -> Response {
+    let method = req.method().clone();
+    if method == Method::OPTIONS {
+        return refuse(
+            &api,
+            StatusCode::FORBIDDEN,
+            "preflight",
+            "cross-origin requests are not allowed (OPTIONS preflight refused)".into(),
+        );
+    }
+    if method == Method::GET || method == Method::HEAD {
+        return next.run(req).await;
+    }
+    let h = req.headers();
+    let host = h.get(header::HOST).and_then(|v| v.to_str().ok());
+    if !host.is_some_and(|host| host_allowed(&api, host)) {
+        return refuse(
+            &api,
+            StatusCode::FORBIDDEN,
+            "host",
+            format!(
+                "Host {host:?} is not this service's address, localhost or a name in service.allowed_hosts"
+            ),
+        );
+    }
+    if let Some(origin) = h.get(header::ORIGIN) {
+        let origin = origin.to_str().unwrap_or("(not text)");
+        if !api.origins.iter().any(|o| o == origin) {
+            return refuse(
+                &api,
+                StatusCode::FORBIDDEN,
+                "origin",
+                format!("Origin {origin:?} is not in service.allowed_origins"),
+            );
+        }
+    }
+    let ctype = h.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok());
+    let json = ctype.is_some_and(|c| {
+        c.split(';')
+            .next()
+            .is_some_and(|m| m.trim().eq_ignore_ascii_case("application/json"))
+    });
+    if !json {
+        return refuse(
+            &api,
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "content_type",
+            format!(
+                "{method} needs Content-Type: application/json (got {:?})",
+                ctype.unwrap_or("none")
+            ),
+        );
+    }
+    next.run(req).await
+}
+
+/// Whether `host` (a `Host` header: name or IP, optional port) names this service: the
+/// listen address (any address when it listens on all), a loopback address, `localhost`,
+/// or a configured name. An IP literal cannot be rebound by DNS; a name can.
+fn host_allowed(api: &Api, host: &str) -> bool {
+    let host = host.trim().to_ascii_lowercase();
+    if api.hosts.contains(&host) {
+        return true;
+    }
+    let name = match host.strip_prefix('[') {
+        Some(v6) => v6.split(']').next().unwrap_or(""),
+        None => host.rsplit_once(':').map_or(host.as_str(), |(n, port)| {
+            if port.chars().all(|c| c.is_ascii_digit()) {
+                n
+            } else {
+                host.as_str()
+            }
+        }),
+    };
+    if name == "localhost" || api.hosts.iter().any(|h| h == name) {
+        return true;
+    }
+    match name.parse::<std::net::IpAddr>() {
+        Ok(ip) => {
+            ip.is_loopback()
+                || api
+                    .local_addr
+                    .is_some_and(|a| a.ip() == ip || a.ip().is_unspecified())
+        }
+        Err(_) => false,
+    }
+}
+
 async fn auth(State(api): State<Api>, req: Request, next: Next) -> Response {
-    if let Some(token) = &api.token {
-        let ok = req
+    if let Some(want) = &api.token_digest {
+        // RFC 7235: the scheme is case-insensitive. The token's digest is compared, so the
+        // time taken does not depend on where it differs nor on its length.
+        let given = req
             .headers()
             .get(header::AUTHORIZATION)
             .and_then(|v| v.to_str().ok())
-            .and_then(|v| v.strip_prefix("Bearer "))
-            .is_some_and(|t| constant_time_eq(t.as_bytes(), token.as_bytes()));
+            .and_then(|v| v.trim_start().split_once(' '))
+            .filter(|(scheme, _)| scheme.eq_ignore_ascii_case("bearer"))
+            .map(|(_, t)| digest(t.trim()));
+        let ok = given.is_some_and(|g| bool::from(g.ct_eq(want)));
         if !ok {
             api.shared
                 .metrics
@@ -70,10 +231,6 @@ async fn auth(State(api): State<Api>, req: Request, next: Next) -> Response {
         }
     }
     next.run(req).await
-}
-
-fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
 async fn metrics(State(api): State<Api>) -> Response {
@@ -98,19 +255,96 @@ fn bad_request(api: &Api, message: String) -> Response {
     (StatusCode::BAD_REQUEST, format!("{message}\n")).into_response()
 }
 
-async fn profile(State(api): State<Api>, body: Bytes) -> Response {
+async fn profile(State(api): State<Api>, body: Result<Bytes, BytesRejection>) -> Response {
+    let body = match body {
+        Ok(b) => b,
+        Err(e) if e.status() == StatusCode::PAYLOAD_TOO_LARGE => {
+            return refuse(
+                &api,
+                StatusCode::PAYLOAD_TOO_LARGE,
+                "too_large",
+                format!(
+                    "POST /profile: the body is larger than service.max_profile_bytes = {} bytes",
+                    api.max_bytes
+                ),
+            );
+        }
+        Err(e) => return bad_request(&api, format!("POST /profile: {e}")),
+    };
     let p: Profile = match serde_json::from_slice(&body) {
         Ok(p) => p,
         Err(e) => return bad_request(&api, format!("POST /profile: {e}")),
     };
+    if p.segments.len() > api.max_segments {
+        return refuse(
+            &api,
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "too_large",
+            format!(
+                "POST /profile: {} segments, above service.max_profile_segments = {}",
+                p.segments.len(),
+                api.max_segments
+            ),
+        );
+    }
     let p = match p.validate("POST /profile") {
         Ok(p) => p,
         Err(e) => return bad_request(&api, e.to_string()),
     };
-    if let Err(e) = api.shared.request(ControlRequest::Profile(Box::new(p))) {
-        return (StatusCode::SERVICE_UNAVAILABLE, format!("{e}\n")).into_response();
+    if let Err(e) = crate::controller::check_limits(&api.control, &p) {
+        return refuse(
+            &api,
+            StatusCode::BAD_REQUEST,
+            "limit",
+            format!("POST /profile: {e}"),
+        );
+    }
+    if let Err(r) = ask(&api, ControlRequest::Profile(Box::new(p))).await {
+        return r;
     }
     (StatusCode::ACCEPTED, "profile accepted\n").into_response()
+}
+
+/// How long a handler waits for the control loop's answer (it answers within a cycle).
+const ANSWER_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// Sends `r` to the control loop and waits for its answer: `Err` is the response to give
+/// (409 with the reason when it is refused or the service is stopping).
+async fn ask(api: &Api, r: ControlRequest) -> Result<(), Response> {
+    let conflict = |why: String| {
+        api.shared
+            .metrics
+            .http_rejected
+            .with_label_values(&["conflict"])
+            .inc();
+        Err((StatusCode::CONFLICT, format!("{why}\n")).into_response())
+    };
+    let Ok(answer) = api.shared.request(r) else {
+        return conflict(Refusal::Stopping.to_string());
+    };
+    match tokio::time::timeout(ANSWER_TIMEOUT, answer).await {
+        Ok(Ok(Ok(()))) => Ok(()),
+        Ok(Ok(Err(refused))) => conflict(refused.to_string()),
+        // The control loop ended without taking it.
+        Ok(Err(_)) => conflict(Refusal::Stopping.to_string()),
+        Err(_) => Err((
+            StatusCode::SERVICE_UNAVAILABLE,
+            format!(
+                "the control loop did not answer within {} s\n",
+                ANSWER_TIMEOUT.as_secs()
+            ),
+        )
+            .into_response()),
+    }
+}
+
+/// `POST /reset`: clears a latched quick stop once no trigger holds and the table is at rest
+/// (409 naming what still holds otherwise); the hold profile then runs.
+async fn reset(State(api): State<Api>) -> Response {
+    if let Err(r) = ask(&api, ControlRequest::Reset).await {
+        return r;
+    }
+    (StatusCode::ACCEPTED, "no quick stop latched: holding\n").into_response()
 }
 
 #[derive(Deserialize)]
@@ -121,8 +355,8 @@ struct StopQuery {
 
 async fn stop(State(api): State<Api>, Query(q): Query<StopQuery>) -> Response {
     let quick = q.quick;
-    if let Err(e) = api.shared.request(ControlRequest::Stop { quick }) {
-        return (StatusCode::SERVICE_UNAVAILABLE, format!("{e}\n")).into_response();
+    if let Err(r) = ask(&api, ControlRequest::Stop { quick }).await {
+        return r;
     }
     let what = if quick {
         "quick stop commanded\n"

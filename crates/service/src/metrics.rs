@@ -407,7 +407,17 @@ impl Metrics {
         for r in QuickStopReason::ALL {
             m.quick_stops.with_label_values(&[r.label()]);
         }
-        for r in ["unauthorized", "bad_request"] {
+        for r in [
+            "unauthorized",
+            "bad_request",
+            "conflict",
+            "preflight",
+            "host",
+            "origin",
+            "content_type",
+            "limit",
+            "too_large",
+        ] {
             m.http_rejected.with_label_values(&[r]);
         }
     }

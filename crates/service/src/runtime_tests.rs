@@ -561,6 +561,155 @@ async fn http(
     (code, body)
 }
 
+/// Sends `raw` (a whole HTTP/1.1 request) to `addr`; the status code and the body.
+async fn raw_http(addr: std::net::SocketAddr, raw: &str) -> (u16, String) {
+    let mut s = tokio::net::TcpStream::connect(("127.0.0.1", addr.port()))
+        .await
+        .unwrap();
+    s.write_all(raw.as_bytes()).await.unwrap();
+    let mut resp = String::new();
+    s.read_to_string(&mut resp).await.unwrap();
+    let code = resp[9..12].parse().unwrap();
+    let body = resp.split_once("\r\n\r\n").map_or("", |x| x.1).to_string();
+    (code, body)
+}
+
+/// The requests a hostile page makes a browser send: a "simple" cross-origin POST
+/// (`text/plain`, no preflight), the same with JSON (which the browser would preflight: the
+/// preflight itself), and a DNS-rebinding page's request (same-origin to the browser, so no
+/// `Origin`, but a foreign `Host`). Each is refused and counted; the profile is unchanged and
+/// a latched quick stop stays latched.
+#[tokio::test]
+async fn requests_a_browser_sends_for_a_hostile_page_are_refused() {
+    let bench = Bench::new();
+    bench.start();
+    let svc = start_on(Profile::constant(0.2), &bench, &RELAXED).await;
+    sleep(Duration::from_millis(400)).await;
+    let (code, _) = http(svc.addr, "POST", "/stop?quick=true", None, None).await;
+    assert_eq!(code, 202);
+    sleep(Duration::from_millis(50)).await;
+    let port = svc.addr.port();
+    let profile = r#"{"segment":[{"kind":"constant","rate":1.5}]}"#;
+    let len = profile.len();
+    let cases = [
+        (
+            format!(
+                "POST /profile HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nOrigin: http://evil.example\r\nContent-Type: text/plain\r\nContent-Length: {len}\r\nConnection: close\r\n\r\n{profile}"
+            ),
+            403,
+            "origin",
+        ),
+        (
+            format!(
+                "POST /reset HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nOrigin: http://evil.example\r\nContent-Type: text/plain\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
+            ),
+            403,
+            "origin",
+        ),
+        (
+            format!(
+                "OPTIONS /profile HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nOrigin: http://evil.example\r\nAccess-Control-Request-Method: POST\r\nAccess-Control-Request-Headers: content-type\r\nConnection: close\r\n\r\n"
+            ),
+            403,
+            "preflight",
+        ),
+        (
+            format!(
+                "POST /profile HTTP/1.1\r\nHost: evil.example:{port}\r\nContent-Type: application/json\r\nContent-Length: {len}\r\nConnection: close\r\n\r\n{profile}"
+            ),
+            403,
+            "host",
+        ),
+        (
+            format!(
+                "POST /reset HTTP/1.1\r\nHost: evil.example:{port}\r\nContent-Type: application/json\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
+            ),
+            403,
+            "host",
+        ),
+        (
+            format!(
+                "POST /profile HTTP/1.1\r\nHost: localhost:{port}\r\nContent-Type: text/plain\r\nContent-Length: {len}\r\nConnection: close\r\n\r\n{profile}"
+            ),
+            415,
+            "content_type",
+        ),
+    ];
+    for (raw, want, reason) in &cases {
+        let (code, body) = raw_http(svc.addr, raw).await;
+        assert_eq!(code, *want, "{reason}: {raw}\n=> {body}");
+        assert!(!body.is_empty(), "{raw}: no reason given");
+    }
+    for reason in ["origin", "preflight", "host", "content_type"] {
+        let want = cases.iter().filter(|c| c.2 == reason).count() as f64;
+        assert_eq!(
+            svc.metric(&format!(
+                "ratebench_http_requests_rejected_total{{reason=\"{reason}\"}}"
+            )),
+            want,
+            "{reason}"
+        );
+    }
+    sleep(Duration::from_millis(50)).await;
+    let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
+    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(v["quick_stop"], "operator", "{v}");
+    assert_eq!(v["profile"]["segment"][0]["kind"], "constant", "{v}");
+    assert_eq!(v["profile"]["segment"][0]["rate"], 0.2, "{v}");
+    // The same request from the service's own address, as JSON and without an Origin: taken
+    // (refused only for the latched quick stop, by the control loop).
+    let ok = format!(
+        "POST /profile HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: application/json; charset=utf-8\r\nContent-Length: {len}\r\nConnection: close\r\n\r\n{profile}"
+    );
+    let (code, body) = raw_http(svc.addr, &ok).await;
+    assert_eq!(code, 409, "{body}");
+    // Beyond the limits (this bench: 2 rad/s): refused with 400 naming limit and value, not
+    // clamped.
+    for (bad, names) in [
+        (
+            r#"{"segment":[{"kind":"constant","rate":100.0}]}"#,
+            ["rate = 100", "max_rate_rad_s = 2"],
+        ),
+        (
+            r#"{"segment":[{"kind":"move-to","angle":1e300,"max_rate":1.0,"accel":1.0}]}"#,
+            ["|angle| = 1e300", "max_angle_rad"],
+        ),
+    ] {
+        let (code, body) = http(svc.addr, "POST", "/profile", Some(bad), None).await;
+        assert_eq!(code, 400, "{bad}: {body}");
+        for n in names {
+            assert!(body.contains(n), "{bad}: {body} lacks {n}");
+        }
+    }
+    assert_eq!(
+        svc.metric("ratebench_http_requests_rejected_total{reason=\"limit\"}"),
+        2.0
+    );
+    // Too large: one segment over service.max_profile_segments (65 536), and a body over
+    // service.max_profile_bytes (2 MiB): 413 naming the limit.
+    let seg = r#"{"kind":"hold","duration":1}"#;
+    let many = format!(r#"{{"segment":[{}]}}"#, vec![seg; 65_537].join(","));
+    assert!(many.len() < 2 << 20, "{} bytes", many.len());
+    let (code, body) = http(svc.addr, "POST", "/profile", Some(&many), None).await;
+    assert_eq!(code, 413, "{body}");
+    assert!(
+        body.contains("65537 segments") && body.contains("max_profile_segments = 65536"),
+        "{body}"
+    );
+    let big = format!(r#"{{"segment":[{seg}]{}}}"#, " ".repeat(2 << 20));
+    let (code, body) = http(svc.addr, "POST", "/profile", Some(&big), None).await;
+    assert_eq!(code, 413, "{body}");
+    assert!(body.contains("max_profile_bytes = 2097152"), "{body}");
+    assert_eq!(
+        svc.metric("ratebench_http_requests_rejected_total{reason=\"too_large\"}"),
+        2.0
+    );
+    let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
+    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(v["profile"]["segment"][0]["rate"], 0.2, "{v}");
+    svc.shutdown().await;
+}
+
 fn promtool_check(text: &str) {
     let require = std::env::var("RATEBENCH_REQUIRE_TOOLS").as_deref() == Ok("1");
     let child = std::process::Command::new("promtool")
@@ -655,6 +804,26 @@ async fn http_api_metrics_status_profile_stop() {
     let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
     let v: serde_json::Value = serde_json::from_str(&body).unwrap();
     assert_eq!(v["profile"]["segment"][0]["kind"], "hold");
+    // The controlled stop brings the table to rest (the quick stop below then finds it there:
+    // this bench's drive lets the table coast after a quick stop).
+    let mut still = 0;
+    for _ in 0..300 {
+        let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
+        let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+        if v["rate_rad_s"].as_f64().is_some_and(|r| r.abs() < 1e-3) {
+            still += 1;
+            if still == 10 {
+                break;
+            }
+        } else {
+            still = 0;
+        }
+        sleep(Duration::from_millis(20)).await;
+    }
+    assert_eq!(
+        still, 10,
+        "the controlled stop never brought the table to rest"
+    );
     let (code, _) = http(svc.addr, "POST", "/stop?quick=true", None, None).await;
     assert_eq!(code, 202);
     sleep(Duration::from_millis(50)).await;
@@ -665,9 +834,30 @@ async fn http_api_metrics_status_profile_stop() {
     let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
     let v: serde_json::Value = serde_json::from_str(&body).unwrap();
     assert_eq!(v["quick_stop"], "operator");
-    // A new profile releases the quick stop (no trigger holds) and the drive comes back.
-    let (code, _) = http(svc.addr, "POST", "/profile", Some(profile), None).await;
-    assert_eq!(code, 202);
+    // A new profile is refused while it is latched (409, naming it), the quick stop stays;
+    // the operator's reset clears it (no trigger holds, the table at rest), then the profile
+    // runs and the drive comes back.
+    let (code, body) = http(svc.addr, "POST", "/profile", Some(profile), None).await;
+    assert_eq!(code, 409, "{body}");
+    assert!(body.contains("quick stop (operator) is latched"), "{body}");
+    sleep(Duration::from_millis(50)).await;
+    let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
+    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(v["quick_stop"], "operator", "{v}");
+    let mut last = String::new();
+    for _ in 0..100 {
+        let (code, body) = http(svc.addr, "POST", "/reset", None, None).await;
+        if code == 202 {
+            last.clear();
+            break;
+        }
+        assert!(code == 409 && body.contains("not at rest"), "{code} {body}");
+        last = body;
+        sleep(Duration::from_millis(50)).await;
+    }
+    assert!(last.is_empty(), "the quick stop never cleared: {last}");
+    let (code, body) = http(svc.addr, "POST", "/profile", Some(profile), None).await;
+    assert_eq!(code, 202, "{body}");
     sleep(Duration::from_millis(300)).await;
     let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
     let v: serde_json::Value = serde_json::from_str(&body).unwrap();
@@ -701,9 +891,24 @@ async fn off_loopback_requests_need_the_token() {
     assert_eq!(code, 401);
     let (code, _) = http(svc.addr, "GET", "/status", None, Some("s3cret-token")).await;
     assert_eq!(code, 200);
+    // RFC 7235: the scheme is case-insensitive; a prefix of the token is not the token.
+    let port = svc.addr.port();
+    for (auth, want) in [
+        ("bearer s3cret-token", 200),
+        ("BEARER s3cret-token", 200),
+        ("Bearer s3cret", 401),
+        ("Bearer s3cret-token-and-more", 401),
+        ("Basic s3cret-token", 401),
+    ] {
+        let raw = format!(
+            "GET /status HTTP/1.1\r\nHost: localhost\r\nAuthorization: {auth}\r\nConnection: close\r\n\r\n"
+        );
+        let (code, _) = raw_http(svc.addr, &raw).await;
+        assert_eq!(code, want, "{auth} on port {port}");
+    }
     assert_eq!(
         svc.metric("ratebench_http_requests_rejected_total{reason=\"unauthorized\"}"),
-        5.0
+        8.0
     );
     svc.shutdown().await;
 }

@@ -15,7 +15,7 @@ use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
 use super::decide::{Decision, Snapshot, State, bus_nmt, decide};
-use super::shared::{ControlRequest, Shared, lock};
+use super::shared::{Answer, Envelope, Shared, lock};
 use crate::config::Settings;
 use crate::controller::Controller;
 use crate::drive::{DriveTarget, DriveWriter, state_label};
@@ -46,7 +46,9 @@ pub(super) struct ControlCore {
     shared: Arc<Shared>,
     state: State,
     writer: DriveWriter,
-    requests: std_mpsc::Receiver<ControlRequest>,
+    requests: std_mpsc::Receiver<Envelope>,
+    /// Where to send the answers to this cycle's requests, in order.
+    replies: Vec<Option<tokio::sync::oneshot::Sender<Answer>>>,
     out: mpsc::Sender<CanFrame>,
     /// Cancelled when shutdown is requested: the loop then stops the table and ends.
     stop: CancellationToken,
@@ -76,7 +78,7 @@ impl ControlCore {
     pub(super) fn new(
         settings: &Settings,
         shared: Arc<Shared>,
-        requests: std_mpsc::Receiver<ControlRequest>,
+        requests: std_mpsc::Receiver<Envelope>,
         out: mpsc::Sender<CanFrame>,
         has_drive: bool,
         stop: CancellationToken,
@@ -125,6 +127,7 @@ impl ControlCore {
             writer,
             shared,
             requests,
+            replies: Vec::new(),
             out,
             stop,
             drive_node: settings.drive_node,
@@ -153,6 +156,12 @@ impl ControlCore {
         self.time(start, missed);
         let snapshot = self.gather();
         let decision = decide(&snapshot, &mut self.state);
+        for (reply, answer) in self.replies.drain(..).zip(&decision.answers) {
+            if let Some(reply) = reply {
+                // The handler may have given up waiting: nobody to tell.
+                let _ = reply.send(answer.clone());
+            }
+        }
         for reason in &decision.new_quick_stops {
             self.count_quick_stop(*reason);
         }
@@ -268,8 +277,10 @@ impl ControlCore {
                 "EMCY"
             );
         }
-        while let Ok(r) = self.requests.try_recv() {
-            s.requests.push(r);
+        self.replies.clear();
+        while let Ok(env) = self.requests.try_recv() {
+            s.requests.push(env.request);
+            self.replies.push(env.reply);
         }
         s
     }
@@ -342,10 +353,14 @@ impl ControlCore {
         m.drive_heartbeat_age
             .set(s.heartbeat_age_s.unwrap_or(f64::INFINITY).min(1e9));
         let st = &self.state;
+        // Built before the lock: the lock is held for a few assignments only.
+        let new_profile = d.profile.clone().map(Arc::new);
+        // The replaced profile is freed after the lock is released (declared before it).
+        let mut _old_profile = None;
         let mut live = lock(&self.shared.live);
         let status = &mut live.status;
-        if let Some(p) = &d.profile {
-            status.profile = p.clone();
+        if let Some(p) = new_profile {
+            _old_profile = Some(std::mem::replace(&mut status.profile, p));
         }
         status.reference_rad_s = d.command.reference_rate;
         status.estimate_age_s = s.estimate_age_s.is_finite().then_some(s.estimate_age_s);

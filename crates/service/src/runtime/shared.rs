@@ -4,7 +4,7 @@
 
 use std::collections::BTreeMap;
 use std::sync::mpsc as std_mpsc;
-use std::sync::{Mutex, MutexGuard};
+use std::sync::{Arc, Mutex, MutexGuard};
 
 use prometheus::Registry;
 use ratebench_canopen::cia402::DriveFeedback;
@@ -25,8 +25,61 @@ use crate::samples::SampleStore;
 /// A request from the HTTP API to the control loop.
 #[derive(Debug, Clone)]
 pub(crate) enum ControlRequest {
+    /// Run this profile (refused while stopping or while a quick stop is latched).
     Profile(Box<Profile>),
+    /// Ramp to rest (`quick`: latch an operator's quick stop).
     Stop { quick: bool },
+    /// The operator clears a latched quick stop (refused while a trigger holds or the table
+    /// is not at rest).
+    Reset,
+}
+
+/// Why the control loop refused a request (answered 409 Conflict).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub(crate) enum Refusal {
+    /// Shutdown (SIGTERM, SIGINT) is under way: nothing may start motion until it ends.
+    #[error("the service is stopping (shutdown requested): no motion can start")]
+    Stopping,
+    /// A quick stop is latched: only `POST /reset` may clear it.
+    #[error(
+        "a quick stop ({}) is latched: POST /reset clears it once the table is at rest and no trigger holds",
+        .0.label()
+    )]
+    Latched(QuickStopReason),
+    /// `POST /reset` while the latch may not clear.
+    #[error("the quick stop ({}) stays: {}", .latched.label(), holding_text(.holding, *.rate_rad_s))]
+    Holding {
+        /// The latched reason.
+        latched: QuickStopReason,
+        /// The triggers that hold now.
+        holding: Vec<QuickStopReason>,
+        /// The fused rate, when the table is not at rest.
+        rate_rad_s: Option<f64>,
+    },
+}
+
+fn holding_text(holding: &[QuickStopReason], rate: Option<f64>) -> String {
+    let mut parts = Vec::new();
+    if !holding.is_empty() {
+        let names: Vec<&str> = holding.iter().map(|r| r.label()).collect();
+        parts.push(format!("triggers still hold: {}", names.join(", ")));
+    }
+    if let Some(r) = rate {
+        parts.push(format!("the table is not at rest ({r:.4} rad/s)"));
+    }
+    if parts.is_empty() {
+        parts.push("the table is not at rest (no rate known)".into());
+    }
+    parts.join("; ")
+}
+
+/// The control loop's answer to a request.
+pub(crate) type Answer = Result<(), Refusal>;
+
+/// A request and where to send its answer.
+pub(crate) struct Envelope {
+    pub(crate) request: ControlRequest,
+    pub(crate) reply: Option<tokio::sync::oneshot::Sender<Answer>>,
 }
 
 /// The control loop no longer takes requests: the service is stopping.
@@ -66,8 +119,10 @@ pub struct Status {
     pub drive_state: &'static str,
     /// Commanded torque, N·m.
     pub torque_commanded_nm: f64,
-    /// The profile being run.
-    pub profile: Profile,
+    /// The profile being run: shared, so that a copy of the status (taken under the live
+    /// state's lock, which the control loop also takes) copies a pointer, not the profile.
+    #[serde(serialize_with = "serialize_profile")]
+    pub profile: Arc<Profile>,
     /// Index of the running segment, `None` once finished.
     pub profile_segment: Option<usize>,
     /// The latched quick stop, if any.
@@ -79,6 +134,10 @@ pub struct Status {
     /// The boot-up of the CANopen nodes (`[[service.can.node]]`): the drive is not enabled
     /// until `ready`.
     pub boot: super::boot::BootView,
+}
+
+fn serialize_profile<S: serde::Serializer>(p: &Arc<Profile>, s: S) -> Result<S::Ok, S::Error> {
+    p.as_ref().serialize(s)
 }
 
 impl Status {
@@ -106,7 +165,7 @@ impl Status {
                 .collect(),
             drive_state: "unknown",
             torque_commanded_nm: 0.0,
-            profile,
+            profile: Arc::new(profile),
             profile_segment: Some(0),
             quick_stop: None,
             armed: false,
@@ -163,7 +222,7 @@ pub(crate) struct Shared {
     pub(crate) metrics: Metrics,
     pub(crate) registry: Registry,
     pub(crate) recorder: Option<Recorder>,
-    requests: Mutex<Option<std_mpsc::Sender<ControlRequest>>>,
+    requests: Mutex<Option<std_mpsc::Sender<Envelope>>>,
 }
 
 /// Locks `m`, also when a task panicked while holding it: a panicking task must not take the
@@ -179,7 +238,7 @@ impl Shared {
         metrics: Metrics,
         registry: Registry,
         recorder: Option<Recorder>,
-        requests: std_mpsc::Sender<ControlRequest>,
+        requests: std_mpsc::Sender<Envelope>,
     ) -> Shared {
         Shared {
             epoch: Instant::now(),
@@ -202,17 +261,28 @@ impl Shared {
         at.saturating_duration_since(self.epoch).as_micros() as u64
     }
 
-    /// A copy of the status, for `GET /status`.
+    /// A copy of the status, for `GET /status`: a few hundred bytes copied under the lock
+    /// (the profile is behind an `Arc`); serialising happens after it is released.
     pub(crate) fn status(&self) -> Status {
         lock(&self.live).status.clone()
     }
 
-    /// Queues `r` for the control loop; refused once it has stopped taking requests.
-    pub(crate) fn request(&self, r: ControlRequest) -> Result<(), Stopping> {
+    /// Queues `r` for the control loop, which answers it in its next cycle; refused once it
+    /// has stopped taking requests.
+    pub(crate) fn request(
+        &self,
+        r: ControlRequest,
+    ) -> Result<tokio::sync::oneshot::Receiver<Answer>, Stopping> {
+        let (reply, answer) = tokio::sync::oneshot::channel();
+        let env = Envelope {
+            request: r,
+            reply: Some(reply),
+        };
         match &*lock(&self.requests) {
-            Some(tx) => tx.send(r).map_err(|_| Stopping),
-            None => Err(Stopping),
+            Some(tx) => tx.send(env).map_err(|_| Stopping)?,
+            None => return Err(Stopping),
         }
+        Ok(answer)
     }
 
     /// Refuses every later request (the control loop has ended).
