@@ -6,13 +6,16 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use ratebench_canopen::NodeId;
-use ratebench_link::{CanLinkConfig, MemoryBus, open_can};
+use ratebench_link::{CanLinkConfig, CanRx, CanTx, LinkError, MemoryBus, open_can};
 use ratebench_sim::Simulator;
 use tokio::sync::watch;
 
-use crate::config::{CanBusConfig, EventFault, FaultEvent, VirtualBenchConfig};
+use crate::config::{
+    CanBusConfig, CanConfig, DriveNodeConfig, EventFault, FaultEvent, Identity, ImuConfig,
+    VirtualBenchConfig,
+};
 use crate::drive::{DriveCore, DriveRole};
-use crate::faults::{Caps, FaultHandle};
+use crate::faults::{Caps, FaultHandle, FaultSettings};
 use crate::node::{AccelRole, EncoderRole, Node, Role};
 use crate::pty::StableLink;
 use crate::runner::TrueState;
@@ -157,21 +160,7 @@ impl VirtualBench {
     ) -> Result<VirtualBench, DeviceError> {
         config.validate()?;
         let sim = Simulator::new(&config.bench, &config.sim, config.seed)?;
-        let (link_dir, temp_dir) = match &config.link_dir {
-            Some(d) => {
-                std::fs::create_dir_all(d).map_err(|e| {
-                    DeviceError::io(format!("creating the link folder {}", d.display()), e)
-                })?;
-                (d.clone(), None)
-            }
-            None => {
-                let t = tempfile::Builder::new()
-                    .prefix("ratebench-vbench-")
-                    .tempdir()
-                    .map_err(|e| DeviceError::io("creating a temporary link folder", e))?;
-                (t.path().to_path_buf(), Some(t))
-            }
-        };
+        let (link_dir, temp_dir) = link_folder(&config)?;
         let (state_tx, state_rx) = watch::channel(TrueState::default());
         let (shutdown_tx, shutdown_rx) = watch::channel(false);
         let stop = Arc::new(AtomicBool::new(false));
@@ -211,188 +200,20 @@ impl VirtualBench {
         )?);
 
         if let Some(imu) = &config.imu {
-            let faults = FaultHandle::new(
-                "imu",
-                imu.faults,
-                Caps {
-                    garbage: true,
-                    device_fault: false,
-                },
-            );
-            let gyro_to_rad_s = config
-                .bench
-                .channels
-                .gyro
-                .as_ref()
-                .map(|g| g.unit().to_rad_per_s())
-                .unwrap_or(1.0);
-            let sigma =
-                |m: Option<&ratebench_core::config::SensorModel>| match m.and_then(|m| m.sigma) {
-                    Some(ratebench_core::config::Sigma::Fixed(s)) => s,
-                    _ => 0.0,
-                };
-            let noise = crate::imu::Noise {
-                gyro_rad_s: sigma(config.bench.channels.gyro.as_ref()) * gyro_to_rad_s,
-                accel_g: sigma(config.bench.channels.tangential.as_ref()),
-                sample_rate_hz: config.bench.sample_rate_hz,
-            };
-            let t = crate::imu::spawn(
-                imu.clone(),
-                gyro_to_rad_s,
-                noise,
-                StableLink::new(link_dir.join("kvh")),
-                faults.clone(),
-                state_rx.clone(),
-                stop.clone(),
-                config.seed,
-            )?;
-            bench.threads.push(t.thread);
-            bench.imu_path = Some(t.link);
-            bench.imu_peer_baud = Some(t.peer_baud);
-            bench.faults.imu = Some(faults);
+            bench.start_imu(&config, imu, &state_rx, &stop)?;
         }
 
         if let Some(can_cfg) = &config.can {
-            enum Attach {
-                Memory(MemoryBus),
-                Socketcan(String),
-            }
-            let attach = match (can, &can_cfg.bus) {
-                (CanBusChoice::Memory(bus), _) => {
-                    bench.can = Some(CanEndpoint::Memory(bus.clone()));
-                    Attach::Memory(bus)
-                }
-                (CanBusChoice::Socketcan(i), _) => {
-                    bench.can = Some(CanEndpoint::Socketcan {
-                        interface: i.clone(),
-                    });
-                    Attach::Socketcan(i)
-                }
-                (CanBusChoice::FromConfig, CanBusConfig::Socketcan { interface: i }) => {
-                    let i = i.clone();
-                    bench.can = Some(CanEndpoint::Socketcan {
-                        interface: i.clone(),
-                    });
-                    Attach::Socketcan(i)
-                }
-                (CanBusChoice::FromConfig, CanBusConfig::Memory) => {
-                    let bus = MemoryBus::new("virtual-bench", MEMORY_BUS_CAPACITY);
-                    bench.can = Some(CanEndpoint::Memory(bus.clone()));
-                    Attach::Memory(bus)
-                }
-                (CanBusChoice::SlcanPty, _)
-                | (CanBusChoice::FromConfig, CanBusConfig::SlcanPty) => {
-                    let bus = MemoryBus::new("virtual-slcan", MEMORY_BUS_CAPACITY);
-                    let faults = FaultHandle::new(
-                        "slcan",
-                        can_cfg.slcan_faults,
-                        Caps {
-                            garbage: true,
-                            device_fault: false,
-                        },
-                    );
-                    let t = crate::slcan::spawn(
-                        StableLink::new(link_dir.join("slcan")),
-                        faults.clone(),
-                        bus.clone(),
-                        shutdown_rx.clone(),
-                        config.seed,
-                    )?;
-                    bench.tasks.push(t.task);
-                    bench.can = Some(CanEndpoint::Slcan {
-                        path: t.link,
-                        bus: bus.clone(),
-                    });
-                    bench.faults.slcan = Some(faults);
-                    Attach::Memory(bus)
-                }
+            let attach = bench.attach_can(can, can_cfg, config.seed, &shutdown_rx)?;
+            let wiring = Wiring {
+                attach,
+                seed: config.seed,
+                state_rx: &state_rx,
+                shutdown_rx: &shutdown_rx,
             };
-            let open = |attach: &Attach| {
-                let attach = match attach {
-                    Attach::Memory(b) => Ok(b.clone()),
-                    Attach::Socketcan(i) => Err(i.clone()),
-                };
-                async move {
-                    match attach {
-                        Ok(b) => Ok(b.open()),
-                        Err(interface) => open_can(&CanLinkConfig::Socketcan { interface }).await,
-                    }
-                }
-            };
-            let node_caps = Caps {
-                garbage: false,
-                device_fault: true,
-            };
-            // One CANopen node: its task on its own end of the bus, its row in `nodes`; returns
-            // its fault handle.
-            let add_node = |bench: &mut VirtualBench,
-                            (device, id, heartbeat_ms): (&'static str, NodeId, u16),
-                            identity,
-                            settings,
-                            role: Role,
-                            stream: u64,
-                            (tx, rx)| {
-                let faults = FaultHandle::new(device, settings, node_caps);
-                let node = Node::new(
-                    device,
-                    id,
-                    heartbeat_ms,
-                    identity,
-                    role,
-                    faults.clone(),
-                    config.seed,
-                    stream,
-                    tx,
-                    state_rx.clone(),
-                );
-                bench.tasks.push(tokio::spawn(crate::node::run(
-                    node,
-                    rx,
-                    shutdown_rx.clone(),
-                )));
-                bench.nodes.push(NodeInfo { device, node: id });
-                faults
-            };
-            if let Some(e) = &can_cfg.encoder {
-                let role =
-                    EncoderRole::new(e).map_err(|err| DeviceError::protocol("encoder", err))?;
-                let link = open(&attach).await?;
-                bench.faults.encoder = Some(add_node(
-                    &mut bench,
-                    ("encoder", e.encoder.node, e.heartbeat_ms),
-                    e.identity.resolve(0x0406, e.encoder.node, "encoder"),
-                    e.faults,
-                    Role::Encoder(role),
-                    stream::ENCODER,
-                    link,
-                ));
-            }
-            if let Some(a) = &can_cfg.accelerometer {
-                let link = open(&attach).await?;
-                bench.faults.accelerometer = Some(add_node(
-                    &mut bench,
-                    ("accelerometer", a.layout.node(), a.heartbeat_ms),
-                    a.identity.resolve(0x0404, a.layout.node(), "accelerometer"),
-                    a.faults,
-                    Role::Accel(AccelRole::new(a)),
-                    stream::ACCELEROMETER,
-                    link,
-                ));
-            }
-            if let (Some(d), Some(core)) = (&drive_config, core) {
-                let role = DriveRole::new(core);
-                role.pdo_set(d.node)?;
-                let link = open(&attach).await?;
-                bench.faults.drive = Some(add_node(
-                    &mut bench,
-                    ("drive", d.node, d.heartbeat_ms),
-                    d.identity.resolve(0x0402, d.node, "drive"),
-                    d.faults,
-                    Role::Drive(Box::new(role)),
-                    stream::DRIVE,
-                    link,
-                ));
-            }
+            bench
+                .start_nodes(can_cfg, drive_config.as_ref(), core, &wiring)
+                .await?;
         }
 
         for event in &config.events {
@@ -406,6 +227,202 @@ impl VirtualBench {
         }
         tracing::info!("virtual bench started:\n{}", bench.describe());
         Ok(bench)
+    }
+
+    /// Starts the IMU's thread on its pty, with the noise of the bench's gyro and tangential
+    /// accelerometer.
+    fn start_imu(
+        &mut self,
+        config: &VirtualBenchConfig,
+        imu: &ImuConfig,
+        state_rx: &watch::Receiver<TrueState>,
+        stop: &Arc<AtomicBool>,
+    ) -> Result<(), DeviceError> {
+        let faults = FaultHandle::new(
+            "imu",
+            imu.faults,
+            Caps {
+                garbage: true,
+                device_fault: false,
+            },
+        );
+        let gyro_to_rad_s = config
+            .bench
+            .channels
+            .gyro
+            .as_ref()
+            .map(|g| g.unit().to_rad_per_s())
+            .unwrap_or(1.0);
+        let sigma = |m: Option<&ratebench_core::config::SensorModel>| match m.and_then(|m| m.sigma)
+        {
+            Some(ratebench_core::config::Sigma::Fixed(s)) => s,
+            _ => 0.0,
+        };
+        let noise = crate::imu::Noise {
+            gyro_rad_s: sigma(config.bench.channels.gyro.as_ref()) * gyro_to_rad_s,
+            accel_g: sigma(config.bench.channels.tangential.as_ref()),
+            sample_rate_hz: config.bench.sample_rate_hz,
+        };
+        let t = crate::imu::spawn(
+            imu.clone(),
+            gyro_to_rad_s,
+            noise,
+            StableLink::new(self.link_dir.join("kvh")),
+            faults.clone(),
+            state_rx.clone(),
+            stop.clone(),
+            config.seed,
+        )?;
+        self.threads.push(t.thread);
+        self.imu_path = Some(t.link);
+        self.imu_peer_baud = Some(t.peer_baud);
+        self.faults.imu = Some(faults);
+        Ok(())
+    }
+
+    /// Chooses the CAN bus the nodes attach to (and the endpoint clients use), starting the
+    /// slcan adapter on its pty when the bus is behind one.
+    fn attach_can(
+        &mut self,
+        can: CanBusChoice,
+        can_cfg: &CanConfig,
+        seed: u64,
+        shutdown_rx: &watch::Receiver<bool>,
+    ) -> Result<Attach, DeviceError> {
+        Ok(match (can, &can_cfg.bus) {
+            (CanBusChoice::Memory(bus), _) => {
+                self.can = Some(CanEndpoint::Memory(bus.clone()));
+                Attach::Memory(bus)
+            }
+            (CanBusChoice::Socketcan(i), _) => {
+                self.can = Some(CanEndpoint::Socketcan {
+                    interface: i.clone(),
+                });
+                Attach::Socketcan(i)
+            }
+            (CanBusChoice::FromConfig, CanBusConfig::Socketcan { interface: i }) => {
+                let i = i.clone();
+                self.can = Some(CanEndpoint::Socketcan {
+                    interface: i.clone(),
+                });
+                Attach::Socketcan(i)
+            }
+            (CanBusChoice::FromConfig, CanBusConfig::Memory) => {
+                let bus = MemoryBus::new("virtual-bench", MEMORY_BUS_CAPACITY);
+                self.can = Some(CanEndpoint::Memory(bus.clone()));
+                Attach::Memory(bus)
+            }
+            (CanBusChoice::SlcanPty, _) | (CanBusChoice::FromConfig, CanBusConfig::SlcanPty) => {
+                let bus = MemoryBus::new("virtual-slcan", MEMORY_BUS_CAPACITY);
+                let faults = FaultHandle::new(
+                    "slcan",
+                    can_cfg.slcan_faults,
+                    Caps {
+                        garbage: true,
+                        device_fault: false,
+                    },
+                );
+                let t = crate::slcan::spawn(
+                    StableLink::new(self.link_dir.join("slcan")),
+                    faults.clone(),
+                    bus.clone(),
+                    shutdown_rx.clone(),
+                    seed,
+                )?;
+                self.tasks.push(t.task);
+                self.can = Some(CanEndpoint::Slcan {
+                    path: t.link,
+                    bus: bus.clone(),
+                });
+                self.faults.slcan = Some(faults);
+                Attach::Memory(bus)
+            }
+        })
+    }
+
+    /// Starts the encoder, accelerometer and drive nodes the profile has, each on its own end
+    /// of the bus.
+    async fn start_nodes(
+        &mut self,
+        can_cfg: &CanConfig,
+        drive_config: Option<&DriveNodeConfig>,
+        core: Option<Arc<Mutex<DriveCore>>>,
+        w: &Wiring<'_>,
+    ) -> Result<(), DeviceError> {
+        if let Some(e) = &can_cfg.encoder {
+            let role = EncoderRole::new(e).map_err(|err| DeviceError::protocol("encoder", err))?;
+            let link = w.attach.open().await?;
+            self.faults.encoder = Some(self.add_node(
+                w,
+                ("encoder", e.encoder.node, e.heartbeat_ms),
+                e.identity.resolve(0x0406, e.encoder.node, "encoder"),
+                e.faults,
+                (Role::Encoder(role), stream::ENCODER),
+                link,
+            ));
+        }
+        if let Some(a) = &can_cfg.accelerometer {
+            let link = w.attach.open().await?;
+            self.faults.accelerometer = Some(self.add_node(
+                w,
+                ("accelerometer", a.layout.node(), a.heartbeat_ms),
+                a.identity.resolve(0x0404, a.layout.node(), "accelerometer"),
+                a.faults,
+                (Role::Accel(AccelRole::new(a)), stream::ACCELEROMETER),
+                link,
+            ));
+        }
+        if let (Some(d), Some(core)) = (drive_config, core) {
+            let role = DriveRole::new(core);
+            role.pdo_set(d.node)?;
+            let link = w.attach.open().await?;
+            self.faults.drive = Some(self.add_node(
+                w,
+                ("drive", d.node, d.heartbeat_ms),
+                d.identity.resolve(0x0402, d.node, "drive"),
+                d.faults,
+                (Role::Drive(Box::new(role)), stream::DRIVE),
+                link,
+            ));
+        }
+        Ok(())
+    }
+
+    /// One CANopen node (with its role and its random stream): its task on its own end of the
+    /// bus, its row in `nodes`; returns its fault handle.
+    fn add_node(
+        &mut self,
+        w: &Wiring<'_>,
+        (device, id, heartbeat_ms): (&'static str, NodeId, u16),
+        identity: Identity,
+        settings: FaultSettings,
+        (role, stream): (Role, u64),
+        (tx, rx): (CanTx, CanRx),
+    ) -> FaultHandle {
+        let node_caps = Caps {
+            garbage: false,
+            device_fault: true,
+        };
+        let faults = FaultHandle::new(device, settings, node_caps);
+        let node = Node::new(
+            device,
+            id,
+            heartbeat_ms,
+            identity,
+            role,
+            faults.clone(),
+            w.seed,
+            stream,
+            tx,
+            w.state_rx.clone(),
+        );
+        self.tasks.push(tokio::spawn(crate::node::run(
+            node,
+            rx,
+            w.shutdown_rx.clone(),
+        )));
+        self.nodes.push(NodeInfo { device, node: id });
+        faults
     }
 
     /// The IMU's stable serial path (a link to its current pty), if the bench has an IMU.
@@ -537,6 +554,57 @@ impl VirtualBench {
         }
         drop(self.temp_dir.take());
     }
+}
+
+/// The folder of the stable links: the profile's `link_dir` (created if absent), or a new
+/// temporary folder, removed with the returned guard.
+fn link_folder(
+    config: &VirtualBenchConfig,
+) -> Result<(PathBuf, Option<tempfile::TempDir>), DeviceError> {
+    Ok(match &config.link_dir {
+        Some(d) => {
+            std::fs::create_dir_all(d).map_err(|e| {
+                DeviceError::io(format!("creating the link folder {}", d.display()), e)
+            })?;
+            (d.clone(), None)
+        }
+        None => {
+            let t = tempfile::Builder::new()
+                .prefix("ratebench-vbench-")
+                .tempdir()
+                .map_err(|e| DeviceError::io("creating a temporary link folder", e))?;
+            (t.path().to_path_buf(), Some(t))
+        }
+    })
+}
+
+/// The bus the CANopen nodes attach to.
+enum Attach {
+    Memory(MemoryBus),
+    Socketcan(String),
+}
+
+impl Attach {
+    /// A node's own end of the bus.
+    async fn open(&self) -> Result<(CanTx, CanRx), LinkError> {
+        match self {
+            Attach::Memory(b) => Ok(b.open()),
+            Attach::Socketcan(i) => {
+                open_can(&CanLinkConfig::Socketcan {
+                    interface: i.clone(),
+                })
+                .await
+            }
+        }
+    }
+}
+
+/// What every CANopen node of a bench is started with.
+struct Wiring<'a> {
+    attach: Attach,
+    seed: u64,
+    state_rx: &'a watch::Receiver<TrueState>,
+    shutdown_rx: &'a watch::Receiver<bool>,
 }
 
 impl Drop for VirtualBench {

@@ -30,33 +30,7 @@ const MAX_FN_LINES: usize = 120;
 /// workspace root, `None` for the file's length or `Some(function)` for one function, named
 /// `Type::method` or `function`). An entry that no longer offends is printed as stale: remove
 /// it then. Nothing may be added here: a new offender is split before it is merged.
-const KNOWN_OFFENDERS: &[(&str, Option<&str>)] = &[
-    // Named in issue 10.
-    ("crates/service/src/runtime.rs", None), // 1 408 lines
-    ("crates/service/src/runtime.rs", Some("run")), // 222
-    ("crates/service/src/runtime.rs", Some("ControlCore::cycle")), // 313
-    (
-        "crates/estimator/src/methods.rs",
-        Some("FusionEstimator::estimate"),
-    ), // 452
-    ("crates/estimator/src/calibration.rs", Some("calibrate")), // 300
-    ("crates/service/src/config.rs", Some("Settings::new")), // 192
-    // Found by this guard.
-    ("crates/service/src/runtime.rs", Some("estimator_task")), // 135
-    ("crates/service/src/metrics.rs", Some("Metrics::new")),   // 207
-    (
-        "crates/estimator/src/kalman.rs",
-        Some("KalmanEstimator::estimate"),
-    ), // 169
-    ("crates/estimator/src/ml.rs", Some("fit_poly")),          // 142
-    ("crates/cli/src/commands/compare.rs", Some("plot")),      // 147
-    ("crates/virtual/src/lib.rs", Some("start_virtual")),      // 159
-    ("devices/src/bench.rs", Some("VirtualBench::start")),     // 239
-    (
-        "devices/src/config.rs",
-        Some("VirtualBenchConfig::validate"),
-    ), // 162
-];
+const KNOWN_OFFENDERS: &[(&str, Option<&str>)] = &[];
 
 /// One source file's figures.
 #[derive(Debug)]
