@@ -31,6 +31,9 @@ use ratebench_service::ServiceError;
 use ratebench_service::config::Settings;
 use ratebench_service::links::{CanMemory, Links};
 
+pub mod embedded;
+pub use embedded::start_embedded;
+
 /// The estimation window the virtual bench runs with, s.
 pub const WINDOW_S: f64 = 0.01;
 

@@ -4,7 +4,7 @@
 //!
 //! - `ratebench run --config bench.toml`: the links of the config's `[service]` section.
 //! - `ratebench run --virtual [--virtual-config devices/virtual-bench.toml] [--config bench.toml]`:
-//!   starts the virtual bench in this process and connects to it over its ptys (the KVH IMU, and
+//!   starts the virtual bench (by default the one embedded in the binary) in this process and connects to it over its ptys (the KVH IMU, and
 //!   the CAN nodes behind a virtual slcan adapter); `--config` then only supplies the `[service]`
 //!   settings (the links come from the bench).
 
@@ -28,9 +28,10 @@ pub struct Args {
     /// Start the virtual bench in this process and run against it.
     #[arg(long = "virtual")]
     pub virtual_bench: bool,
-    /// The virtual bench's profile (with `--virtual`).
-    #[arg(long, default_value = "devices/virtual-bench.toml")]
-    pub virtual_config: PathBuf,
+    /// The virtual bench's profile (with `--virtual`); default: the one embedded in the
+    /// binary (`ratebench virtual-bench --print-config DIR` writes it out for editing).
+    #[arg(long)]
+    pub virtual_config: Option<PathBuf>,
     /// Listen address of /metrics and the HTTP API (overrides the config).
     #[arg(long)]
     pub listen: Option<String>,
@@ -126,20 +127,26 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     runtime.block_on(async move {
         let stop = signal();
         let overrides = Overrides::from_args(&args)?;
+        // The embedded virtual bench's files, kept until the run ends (a recording reads them).
+        let mut embedded = None;
         let (settings, links, bench, config_text, config_path) = if args.virtual_bench {
             let service = match &args.config {
                 Some(p) => BenchConfig::load(p)?.service,
                 None => None,
             };
-            let v = ratebench_virtual::start_virtual(
-                &args.virtual_config,
-                service,
-                CanBusChoice::FromConfig,
-            )
-            .await
-            .with_context(|| {
-                format!("starting the virtual bench of {}", args.virtual_config.display())
-            })?;
+            let v = match &args.virtual_config {
+                Some(p) => ratebench_virtual::start_virtual(p, service, CanBusChoice::FromConfig)
+                    .await
+                    .with_context(|| format!("starting the virtual bench of {}", p.display()))?,
+                None => {
+                    let (v, files) =
+                        ratebench_virtual::start_embedded(service, CanBusChoice::FromConfig)
+                            .await
+                            .context("starting the embedded virtual bench")?;
+                    embedded = Some(files);
+                    v
+                }
+            };
             let settings = overrides.apply(v.settings)?;
             (settings, v.links, Some(v.bench), v.config_text, v.config_path)
         } else {
@@ -181,6 +188,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         if let Some(b) = bench {
             b.shutdown().await;
         }
+        drop(embedded);
         let report = result?;
         if report.record_dropped > 0 {
             tracing::warn!(

@@ -9,9 +9,15 @@ use ratebench_devices::{CanBusChoice, VirtualBench, VirtualBenchConfig};
 /// Flags of `ratebench virtual-bench`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Virtual bench profile (TOML).
-    #[arg(long, default_value = "devices/virtual-bench.toml")]
-    pub config: PathBuf,
+    /// Virtual bench profile (TOML); default: the one embedded in the binary.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Write the embedded virtual bench (`virtual-bench.toml`, `bench.toml`,
+    /// `encoder_sys.csv`, `virtual-service.toml`) into this folder, for editing, and exit;
+    /// refuses to overwrite existing files. Run the edited bench with `--config
+    /// DIR/virtual-bench.toml` (or `ratebench run --virtual --virtual-config ...`).
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "service_config"])]
+    pub print_config: Option<PathBuf>,
     /// Write a ready `ratebench run --config` file for the links this bench opened (its pty
     /// and its slcan pty or SocketCAN interface) to this path, with the default service
     /// settings (boot-up by SDO and the master heartbeat on).
@@ -22,7 +28,31 @@ pub struct Args {
 /// Runs the command: starts the bench in real time, prints what to connect to, and runs until
 /// SIGINT or SIGTERM, then stops every device and exits 0.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let config = VirtualBenchConfig::load(&args.config)?;
+    if let Some(dir) = &args.print_config {
+        let written = ratebench_virtual::embedded::write_files(dir).with_context(|| {
+            format!("writing the embedded virtual bench into {}", dir.display())
+        })?;
+        return crate::out::report(|w| {
+            for p in &written {
+                writeln!(w, "{}", p.display())?;
+            }
+            Ok(())
+        });
+    }
+    // The embedded bench's files, kept while the bench runs.
+    let (path, _embedded) = match &args.config {
+        Some(p) => (p.clone(), None),
+        None => {
+            let files = ratebench_virtual::embedded::Materialized::new()
+                .context("writing the embedded virtual bench")?;
+            (files.profile(), Some(files))
+        }
+    };
+    let shown = match &args.config {
+        Some(p) => p.display().to_string(),
+        None => "(embedded)".to_string(),
+    };
+    let config = VirtualBenchConfig::load(&path)?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
@@ -30,9 +60,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     runtime.block_on(async move {
         let bench = VirtualBench::start(config, CanBusChoice::FromConfig)
             .await
-            .with_context(|| format!("starting the virtual bench of {}", args.config.display()))?;
+            .with_context(|| format!("starting the virtual bench of {shown}"))?;
         if let Some(out) = &args.service_config {
-            let text = ratebench_virtual::service_config(&args.config, &bench, None)
+            let text = ratebench_virtual::service_config(&path, &bench, None)
                 .context("composing the service configuration")?;
             std::fs::write(out, text).with_context(|| format!("writing {}", out.display()))?;
             tracing::info!(
