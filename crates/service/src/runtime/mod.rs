@@ -191,18 +191,7 @@ pub async fn run(
         boot,
         &tasks_done,
     )?;
-    let router = crate::http::router(
-        shared.clone(),
-        crate::http::Access {
-            token: settings.service.token.clone(),
-            allowed_origins: settings.service.allowed_origins.clone(),
-            allowed_hosts: settings.service.allowed_hosts.clone(),
-            local_addr: Some(listener.local_addr),
-            control: settings.service.control,
-            max_segments: settings.service.max_profile_segments,
-            max_bytes: settings.service.max_profile_bytes,
-        },
-    );
+    let router = crate::http::router(shared.clone(), http_access(&settings, listener.local_addr));
     let http = tokio::spawn(async move {
         axum::serve(listener.listener, router)
             .with_graceful_shutdown(http_done.cancelled_owned())
@@ -255,6 +244,19 @@ pub async fn run(
     }
     log_stopped(&report);
     Ok(report)
+}
+
+/// Who may use the HTTP API and what it accepts, from the settings.
+fn http_access(settings: &Settings, local_addr: SocketAddr) -> crate::http::Access {
+    crate::http::Access {
+        token: settings.service.token.clone(),
+        allowed_origins: settings.service.allowed_origins.clone(),
+        allowed_hosts: settings.service.allowed_hosts.clone(),
+        local_addr: Some(local_addr),
+        control: settings.service.control,
+        max_segments: settings.service.max_profile_segments,
+        max_bytes: settings.service.max_profile_bytes,
+    }
 }
 
 /// The last line: stopped, and whether the drive was confirmed disabled.
