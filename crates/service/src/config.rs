@@ -67,6 +67,7 @@
 //! gyro_angle_unit = "rad"       # "rad" or "deg": the angle unit of the gyro fields
 //! sample_rate_hz = 1000.0       # the IMU's data rate, Hz (for delta-angle), > 0
 //! channels = { gyro = "gyro_z", tangential = "accel_x", centripetal = "accel_y" }
+//! verify = true                 # check BIT, data rate and format at each open (configuration mode)
 //!
 //! [service.can]                 # the CAN bus of the encoder, accelerometer and drive nodes
 //! name = "can0"                 # link label in metrics and logs
@@ -426,6 +427,13 @@ pub struct SerialConfig {
     /// Field-to-channel map.
     #[serde(default)]
     pub channels: ratebench_kvh::ChannelMap,
+    /// Check the IMU at each open: BIT, data rate and format (`verify = false` skips it).
+    #[serde(default = "default_verify")]
+    pub verify: bool,
+}
+
+fn default_verify() -> bool {
+    true
 }
 
 fn default_serial_name() -> String {

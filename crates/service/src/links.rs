@@ -20,7 +20,7 @@ use ratebench_core::config::RateUnit;
 use ratebench_kvh::{ChannelMap, Decoder, DecoderStats, Formats, StreamDecoder};
 use ratebench_link::{CanLinkConfig, CanRx, CanTx, LinkError, MemoryBus};
 use socketcan::CanFrame;
-use tokio::io::AsyncRead;
+use tokio::io::{AsyncRead, AsyncWrite};
 
 use crate::config::{AngleUnit, GyroOutput, KvhFormat, SerialConfig, Settings};
 use crate::samples::Sample;
@@ -28,8 +28,12 @@ use crate::samples::Sample;
 /// A boxed future, for the object-safe opener traits.
 pub type BoxFuture<'a, T> = Pin<Box<dyn Future<Output = T> + Send + 'a>>;
 
+/// What a serial link is: bytes both ways (the start check writes commands).
+pub trait SerialIo: AsyncRead + AsyncWrite + Send + Unpin {}
+impl<T: AsyncRead + AsyncWrite + Send + Unpin> SerialIo for T {}
+
 /// A byte stream from a serial port, pty or test pipe.
-pub type SerialStream = Box<dyn AsyncRead + Send + Unpin>;
+pub type SerialStream = Box<dyn SerialIo>;
 
 /// Opens (and, after it vanished, reopens) a serial link.
 pub trait SerialOpener: Send + Sync + 'static {

@@ -67,6 +67,7 @@ estimate_timeout_s = 0.02
 [[service.serial]]
 name = "kvh"
 path = "(memory)"
+verify = false
 
 [service.can]
 name = "can0"

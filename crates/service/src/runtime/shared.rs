@@ -134,6 +134,8 @@ pub struct Status {
     /// The boot-up of the CANopen nodes (`[[service.can.node]]`): the drive is not enabled
     /// until `ready`.
     pub boot: super::boot::BootView,
+    /// The serial links kept out by a failed start check (`verify`): link name → the error.
+    pub link_errors: BTreeMap<String, String>,
 }
 
 fn serialize_profile<S: serde::Serializer>(p: &Arc<Profile>, s: S) -> Result<S::Ok, S::Error> {
@@ -171,6 +173,7 @@ impl Status {
             armed: false,
             stopping: false,
             boot: super::boot::BootView::initial(&[]),
+            link_errors: BTreeMap::new(),
         }
     }
 }
