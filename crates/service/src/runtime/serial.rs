@@ -516,6 +516,45 @@ mod tests {
         assert!(e.contains("verify = false"), "{e}");
     }
 
+    #[tokio::test]
+    async fn a_failed_bit_is_an_error_naming_the_bits_and_the_imu_is_put_back() {
+        // A scripted IMU: answers every command, its BIT has gyro byte 2 bit 3 failed.
+        let (a, mut peer) = tokio::io::duplex(1024);
+        let imu = tokio::spawn(async move {
+            let mut got = String::new();
+            let mut buf = [0u8; 256];
+            while let Ok(n) = peer.read(&mut buf).await {
+                if n == 0 {
+                    break;
+                }
+                let text = String::from_utf8_lossy(&buf[..n]).to_string();
+                got.push_str(&text);
+                for l in text.lines() {
+                    let out = match Command::parse(l) {
+                        Ok(Command::Config(on)) => Reply::Config(on).line().into_bytes(),
+                        Ok(Command::Bit) => BitMessage {
+                            results: [0x7F, 0x7F, 0x77, 0x7F, 0x7F, 0x7F],
+                        }
+                        .encode()
+                        .to_vec(),
+                        _ => Vec::new(),
+                    };
+                    if peer.write_all(&out).await.is_err() {
+                        return got;
+                    }
+                }
+            }
+            got
+        });
+        let mut stream: SerialStream = Box::new(a);
+        let cfg: SerialConfig = toml::from_str("path = \"/dev/x\"").unwrap();
+        let e = verify(&mut stream, &cfg).await.unwrap_err();
+        assert!(e.contains("BIT failed: byte 2 bit 3"), "{e}");
+        drop(stream);
+        let sent = imu.await.unwrap();
+        assert_eq!(sent, "=CONFIG,1\r\n?BIT\r\n=CONFIG,0\r\n");
+    }
+
     #[test]
     fn failed_bits_are_named() {
         let b = BitMessage {
