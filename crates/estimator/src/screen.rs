@@ -108,24 +108,7 @@ impl Screen {
             }
             a = b;
         }
-        if drop.is_empty() {
-            return;
-        }
-        let mut k = 0;
-        let mut i = 0;
-        retain_pairs(
-            t,
-            y,
-            |_, _| {
-                let keep = drop.get(k) != Some(&i);
-                if !keep {
-                    k += 1;
-                }
-                i += 1;
-                keep
-            },
-            &mut out.stuck,
-        );
+        drop_indices(t, y, &drop, &mut out.stuck);
     }
 
     /// Whether the run `[a, b)` lasted long enough, at the window's end-to-end rate, for the
@@ -197,24 +180,7 @@ impl Screen {
                 }
             }
         }
-        if drop.is_empty() {
-            return;
-        }
-        let mut k = 0;
-        let mut i = 0;
-        retain_pairs(
-            t,
-            y,
-            |_, _| {
-                let keep = drop.get(k) != Some(&i);
-                if !keep {
-                    k += 1;
-                }
-                i += 1;
-                keep
-            },
-            &mut out.spikes,
-        );
+        drop_indices(t, y, &drop, &mut out.spikes);
     }
 }
 
@@ -239,6 +205,29 @@ fn extrapolation(j: f64, k: f64, i: f64) -> (f64, f64) {
     } else {
         (2.0, -1.0)
     }
+}
+
+/// Removes the samples at the ascending indices `drop` from `t` and `y`, counting them in
+/// `counter`.
+fn drop_indices(t: &mut Vec<f64>, y: &mut Vec<f64>, drop: &[usize], counter: &mut u64) {
+    if drop.is_empty() {
+        return;
+    }
+    let mut k = 0;
+    let mut i = 0;
+    retain_pairs(
+        t,
+        y,
+        |_, _| {
+            let keep = drop.get(k) != Some(&i);
+            if !keep {
+                k += 1;
+            }
+            i += 1;
+            keep
+        },
+        counter,
+    );
 }
 
 /// Keeps the pairs `keep` accepts, counting the others into `refused`.
