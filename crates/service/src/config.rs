@@ -804,6 +804,17 @@ fn check_can(
 }
 
 impl Settings {
+    /// The unit the gyro reports in (its `[channels.gyro] unit`; the default without a gyro),
+    /// which the KVH decoder converts from, live and in replay.
+    pub fn gyro_unit(&self) -> ratebench_core::config::RateUnit {
+        self.bench
+            .channels
+            .gyro
+            .as_ref()
+            .map(|g| g.unit())
+            .unwrap_or_default()
+    }
+
     /// The estimation window, µs (`bench.window_s`).
     pub fn window_us(&self) -> u64 {
         (self.bench.window_s * 1e6).round() as u64

@@ -420,13 +420,7 @@ pub fn replay(
     for s in &settings.service.serial {
         let path = dir.join(format!("serial-{}.cap", s.name));
         let file = File::open(&path).map_err(|e| rec_err(&path, e))?;
-        let gyro_unit = settings
-            .bench
-            .channels
-            .gyro
-            .as_ref()
-            .map(|g| g.unit())
-            .unwrap_or_default();
+        let gyro_unit = settings.gyro_unit();
         let mut kvh = KvhSamples::new(s, gyro_unit);
         for (i, line) in BufReader::new(file).lines().enumerate() {
             let line = line.map_err(|e| rec_err(&path, e))?;

@@ -25,13 +25,7 @@ pub(super) async fn serial_task(
     cancel: CancellationToken,
 ) {
     let name = link.config.name.clone();
-    let gyro_unit = settings
-        .bench
-        .channels
-        .gyro
-        .as_ref()
-        .map(|g| g.unit())
-        .unwrap_or_default();
+    let gyro_unit = settings.gyro_unit();
     let mut reader = Reader {
         shared: &shared,
         name: &name,
