@@ -52,7 +52,7 @@ pub use command::{free_port, ratebench_binary};
 pub use error::HarnessError;
 pub use http::{HttpResponse, http};
 pub use observe::{BusFrame, BusLog, TruthLog, TruthSample};
-pub use recording::{EstimateRow, LoggedFrame, read_can_log, read_estimates};
+pub use recording::{EstimateRow, LoggedFrame, read_can_log, read_estimates, recording_epoch_us};
 pub use scrape::{MetricSample, Scrape};
 pub use stats::{DEG_PER_S, fit_sinusoid, mean_rms};
 pub use system::{Stopped, System, SystemOptions, exclusive, init_logs};

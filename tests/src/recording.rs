@@ -1,4 +1,5 @@
-//! Reading a recording folder: the CAN log (candump format) and the estimates CSV.
+//! Reading a recording folder: the CAN log (candump format, Unix time), its epoch
+//! (`meta.toml`) and the estimates CSV.
 
 use std::path::Path;
 
@@ -9,7 +10,8 @@ use crate::error::{HarnessError, io};
 /// One line of a recording's `can-<link>.log`.
 #[derive(Debug, Clone, Copy)]
 pub struct LoggedFrame {
-    /// µs since the run's epoch (the service's clock).
+    /// µs since the run's epoch (the service's clock): the log's Unix time stamp less the
+    /// run's epoch ([`recording_epoch_us`]).
     pub t_us: u64,
     /// The frame.
     pub frame: CanFrame,
@@ -17,8 +19,27 @@ pub struct LoggedFrame {
     pub sent: bool,
 }
 
-/// Reads a recording's CAN log.
+/// The run's epoch in Unix time, µs (`epoch_unix_us` in the recording's `meta.toml`; 0 for
+/// a recording from before the CAN log carried Unix time).
+pub fn recording_epoch_us(dir: &Path) -> Result<u64, HarnessError> {
+    let path = dir.join("meta.toml");
+    let text = std::fs::read_to_string(&path).map_err(io(format!("reading {}", path.display())))?;
+    for (i, line) in text.lines().enumerate() {
+        if let Some(v) = line.strip_prefix("epoch_unix_us = ") {
+            return v.trim().parse().map_err(|_| HarnessError::Recording {
+                path: path.display().to_string(),
+                line_no: i + 1,
+                why: format!("epoch_unix_us = {v}: not an integer"),
+            });
+        }
+    }
+    Ok(0)
+}
+
+/// Reads a recording's CAN log, its times on the service's clock (the folder's `meta.toml`
+/// gives the epoch).
 pub fn read_can_log(path: &Path) -> Result<Vec<LoggedFrame>, HarnessError> {
+    let epoch = recording_epoch_us(path.parent().unwrap_or(Path::new(".")))?;
     let text = std::fs::read_to_string(path).map_err(io(format!("reading {}", path.display())))?;
     let mut out = Vec::new();
     for (i, line) in text.lines().enumerate() {
@@ -34,8 +55,16 @@ pub fn read_can_log(path: &Path) -> Result<Vec<LoggedFrame>, HarnessError> {
                 }
             })?;
         if let ratebench_candump::Record::Frame(frame) = e.record {
+            let t_us =
+                e.timestamp_us
+                    .checked_sub(epoch)
+                    .ok_or_else(|| HarnessError::Recording {
+                        path: path.display().to_string(),
+                        line_no: i + 1,
+                        why: format!("time stamp before the run's epoch ({epoch} µs)"),
+                    })?;
             out.push(LoggedFrame {
-                t_us: e.timestamp_us,
+                t_us,
                 frame,
                 sent: e.direction == Some(ratebench_candump::Direction::Tx),
             });

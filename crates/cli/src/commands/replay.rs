@@ -8,7 +8,7 @@ use anyhow::Context;
 use ratebench_core::BenchConfig;
 use ratebench_estimator::build;
 use ratebench_service::config::Settings;
-use ratebench_service::record::{recording_config, replay};
+use ratebench_service::record::{ReplayReport, recording_config, replay};
 
 /// Flags of `ratebench replay`.
 #[derive(clap::Args, Debug)]
@@ -20,8 +20,10 @@ pub struct Args {
     pub output: Option<PathBuf>,
 }
 
-/// Runs the command: exit 0 when every window matches, an error naming the first difference
-/// otherwise.
+/// Runs the command: exit 0 when every window replayed matches, an error naming the first
+/// difference otherwise. A recording that was not finished (a run killed or crashed) is
+/// flagged, and replayed up to its cut: the windows whose inputs are complete in every file
+/// (see `ratebench_service::record`); a torn last line is dropped with a note.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let (text, base) = recording_config(&args.dir)?;
     let file = args.dir.join("bench.toml").display().to_string();
@@ -43,21 +45,65 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(d) = report.dropped.filter(|d| *d > 0) {
         tracing::warn!(dropped = d, "the recorder dropped entries during the run");
     }
+    let lines = summary(&report);
     if report.differing > 0 {
         let (rec, rep) = report.first_difference.unwrap_or_default();
         anyhow::bail!(
-            "{} of {} windows differ from the recording; first:\n  recorded: {rec}\n  replayed: {rep}",
+            "{}\n{} of {} {}windows differ from the recording; first:\n  recorded: {rec}\n  replayed: {rep}",
+            lines.join("\n"),
             report.differing,
-            report.windows
+            report.windows,
+            if report.cut.is_some() {
+                "complete "
+            } else {
+                ""
+            },
         );
     }
     crate::out::report(|w| {
+        for l in &lines {
+            writeln!(w, "{l}")?;
+        }
         writeln!(
             w,
-            "{} windows replayed: identical to the recording, bit for bit ({})",
-            report.windows,
+            "{}: identical to the recording, bit for bit ({})",
+            counts(&report),
             out_path.display()
         )?;
         Ok(())
     })
+}
+
+/// "N windows replayed", or for a cut recording "N complete windows replayed, M after the cut
+/// skipped".
+fn counts(r: &ReplayReport) -> String {
+    match &r.cut {
+        None => format!("{} windows replayed", r.windows),
+        Some(_) => format!(
+            "{} complete windows replayed, {} after the cut skipped",
+            r.windows, r.skipped_after_cut
+        ),
+    }
+}
+
+/// The lines that tell what was not replayed and why: the notes, and an unfinished recording
+/// flagged with its cut.
+fn summary(r: &ReplayReport) -> Vec<String> {
+    let mut lines: Vec<String> = r.notes.iter().map(|n| format!("note: {n}")).collect();
+    if !r.finished {
+        let cut = match &r.cut {
+            Some(c) => format!(
+                "cut at t = {}.{:06} s, where {} ends",
+                c.t_us / 1_000_000,
+                c.t_us % 1_000_000,
+                c.file
+            ),
+            None => "no input file to cut at".into(),
+        };
+        lines.push(format!(
+            "NOT FINISHED: meta.toml does not say finished = true (the run was killed or crashed \
+             before it closed the recording; drops unknown): replayed up to the {cut}"
+        ));
+    }
+    lines
 }

@@ -35,9 +35,13 @@ pub struct Args {
     /// Listen address of /metrics and the HTTP API (overrides the config).
     #[arg(long)]
     pub listen: Option<String>,
-    /// Record every raw frame and the estimates into this folder.
+    /// Record every raw frame and the estimates into this folder (new or empty, unless
+    /// `--force`).
     #[arg(long)]
     pub record: Option<PathBuf>,
+    /// With `--record`: record into a folder that is not empty, over its recording files.
+    #[arg(long, requires = "record")]
+    pub force: bool,
     /// Rate profile (TOML) to run from the start (overrides `service.profile`; default: hold).
     #[arg(long)]
     pub profile: Option<PathBuf>,
@@ -146,6 +150,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .context("starting the async runtime")?;
     runtime.block_on(async move {
         let stop = signal();
+        if let Some(dir) = &args.record {
+            ratebench_service::record::check_record_dir(dir, args.force)?;
+        }
         let overrides = Overrides::from_args(&args)?;
         // The embedded virtual bench's files, kept until the run ends (a recording reads them).
         let mut embedded = None;

@@ -1,0 +1,349 @@
+//! `ratebench replay`: the recording's inputs decoded again, the recorded windows
+//! re-estimated, and the result compared with the recorded estimates (see the module docs of
+//! [`super`] for the cut of a recording that was not finished).
+
+use std::io::{BufRead, Read, Write};
+use std::path::Path;
+
+use embedded_can::Frame as _;
+use ratebench_candump::{Direction, Record};
+use ratebench_core::Channel;
+use ratebench_estimator::{EstimatesWriter, RateEstimator};
+use socketcan::CanFrame;
+
+use super::tail::{open_complete, torn_note};
+use super::{ESTIMATES_CSV, META_TOML, can_file, rec_err, serial_file};
+use crate::config::Settings;
+use crate::error::ServiceError;
+use crate::links::{CanDispatch, CanMessage, KvhSamples};
+use crate::samples::{Sample, SampleStore};
+
+/// Where a recording that was not finished is cut.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Cut {
+    /// The earliest end of an input file, µs since the run's epoch: every input stamped
+    /// before it is in the recording.
+    pub t_us: u64,
+    /// The input file that ends there (its name in the recording).
+    pub file: String,
+}
+
+/// What a replay found.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ReplayReport {
+    /// Windows re-estimated and compared (for a cut recording: those wholly before the cut).
+    pub windows: usize,
+    /// Windows whose CSV line differs from the recorded one (0: bit for bit).
+    pub differing: usize,
+    /// The first differing window: recorded line, replayed line.
+    pub first_difference: Option<(String, String)>,
+    /// Entries the recorder had dropped (a recording with drops cannot replay exactly);
+    /// `None` when `meta.toml` does not say (a recording that was not finished).
+    pub dropped: Option<u64>,
+    /// `meta.toml` says `finished = true`: the run closed the recording. When false (a run
+    /// killed or crashed, or no `meta.toml`), the recording is replayed up to its [`Cut`].
+    pub finished: bool,
+    /// The cut of a recording that was not finished (`None` when finished).
+    pub cut: Option<Cut>,
+    /// Recorded windows that end after the cut: not replayed.
+    pub skipped_after_cut: usize,
+    /// What was dropped on the way (torn last lines), each naming the file and the line.
+    pub notes: Vec<String>,
+}
+
+/// What `meta.toml` says.
+struct Meta {
+    finished: bool,
+    dropped: Option<u64>,
+    epoch_unix_us: u64,
+}
+
+fn read_meta(dir: &Path, notes: &mut Vec<String>) -> Result<Meta, ServiceError> {
+    let path = dir.join(META_TOML);
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            notes.push(format!(
+                "{META_TOML} is missing: the recording is taken as not finished, its CAN log \
+                 as stamped from the run's epoch"
+            ));
+            return Ok(Meta {
+                finished: false,
+                dropped: None,
+                epoch_unix_us: 0,
+            });
+        }
+        Err(e) => return Err(rec_err(&path, e)),
+    };
+    let t: toml::Table = text
+        .parse()
+        .map_err(|e: toml::de::Error| rec_err(&path, e))?;
+    let uint = |key: &str| -> Result<Option<u64>, ServiceError> {
+        match t.get(key) {
+            None => Ok(None),
+            Some(v) => v
+                .as_integer()
+                .and_then(|i| u64::try_from(i).ok())
+                .map(Some)
+                .ok_or_else(|| rec_err(&path, format!("`{key}` = {v}: expected an integer >= 0"))),
+        }
+    };
+    Ok(Meta {
+        finished: t
+            .get("finished")
+            .and_then(toml::Value::as_bool)
+            .unwrap_or(false),
+        dropped: uint("dropped")?,
+        // Recordings from before the CAN log carried Unix time have none: their stamps are
+        // the service's times.
+        epoch_unix_us: uint("epoch_unix_us")?.unwrap_or(0),
+    })
+}
+
+fn parse_hex(s: &str) -> Option<Vec<u8>> {
+    if !s.len().is_multiple_of(2) {
+        return None;
+    }
+    (0..s.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(s.get(i..i + 2)?, 16).ok())
+        .collect()
+}
+
+fn to_us(s: &str) -> Option<u64> {
+    let v: f64 = s.parse().ok()?;
+    (v.is_finite() && v >= 0.0).then(|| (v * 1e6).round() as u64)
+}
+
+/// One input file read: where it ends (its last input's time, 0 when it has none).
+struct InputEnd {
+    file: String,
+    t_us: u64,
+}
+
+/// Decodes a serial capture into `samples`.
+fn read_serial(
+    dir: &Path,
+    settings: &Settings,
+    link: &crate::config::SerialConfig,
+    samples: &mut Vec<Sample>,
+    notes: &mut Vec<String>,
+) -> Result<InputEnd, ServiceError> {
+    let name = serial_file(&link.name);
+    let path = dir.join(&name);
+    let complete = open_complete(&path)?;
+    let mut kvh = KvhSamples::new(link, settings.gyro_unit());
+    let mut last = 0;
+    let mut n = 0u64;
+    for (i, line) in complete.reader.lines().enumerate() {
+        let line = line.map_err(|e| rec_err(&path, e))?;
+        n = i as u64 + 1;
+        let bad = || {
+            rec_err(
+                &path,
+                format!("line {n}: expected `<t_us> <hex>` or `<t_us> reopen`"),
+            )
+        };
+        let (t, rest) = line.split_once(' ').ok_or_else(bad)?;
+        let t: u64 = t.parse().map_err(|_| bad())?;
+        if rest == "reopen" {
+            kvh.reopened();
+        } else {
+            kvh.feed(&parse_hex(rest).ok_or_else(bad)?, t, samples);
+        }
+        last = t;
+    }
+    if complete.torn_bytes > 0 {
+        notes.push(torn_note(&path, n + 1, complete.torn_bytes));
+    }
+    Ok(InputEnd {
+        file: name,
+        t_us: last,
+    })
+}
+
+/// Decodes the received frames of a CAN log into `samples`; its end is its last received
+/// frame's (frames sent are not inputs, and come from other tasks).
+fn read_can(
+    dir: &Path,
+    settings: &Settings,
+    link: &str,
+    epoch_unix_us: u64,
+    samples: &mut Vec<Sample>,
+    notes: &mut Vec<String>,
+) -> Result<InputEnd, ServiceError> {
+    let name = can_file(link);
+    let path = dir.join(&name);
+    let complete = open_complete(&path)?;
+    let mut dispatch = CanDispatch::from_settings(settings)?;
+    let mut reader = ratebench_candump::Reader::<_, CanFrame>::new(complete.reader);
+    let mut last = 0;
+    loop {
+        match reader.next_ref() {
+            Ok(None) => break,
+            Ok(Some(e)) => {
+                if e.direction == Some(Direction::Tx) {
+                    continue;
+                }
+                let Some(t) = e.timestamp_us.checked_sub(epoch_unix_us) else {
+                    let ts = e.timestamp_us;
+                    return Err(rec_err(
+                        &path,
+                        format!(
+                            "line {}: time stamp {}.{:06} is before the run's epoch \
+                             ({META_TOML}: epoch_unix_us = {epoch_unix_us})",
+                            reader.line_no(),
+                            ts / 1_000_000,
+                            ts % 1_000_000
+                        ),
+                    ));
+                };
+                if let Record::Frame(f) = e.record
+                    && !f.is_remote_frame()
+                    && let CanMessage::Samples(s) = dispatch.dispatch(&f, t)
+                {
+                    samples.extend(s);
+                }
+                last = t;
+            }
+            Err(e) => return Err(rec_err(&path, e)),
+        }
+    }
+    if complete.torn_bytes > 0 {
+        notes.push(torn_note(&path, reader.line_no() + 1, complete.torn_bytes));
+    }
+    Ok(InputEnd {
+        file: name,
+        t_us: last,
+    })
+}
+
+/// Re-runs `estimator` over the recording in `dir` made with `settings`, writes the estimates
+/// CSV to `out`, and compares it with the recorded one line by line.
+///
+/// A recording that was not finished is replayed up to its cut (see the module docs): the
+/// windows that end after it are counted in [`ReplayReport::skipped_after_cut`], not compared.
+/// A torn last line of any file is dropped with a note; a bad line elsewhere is an error
+/// naming the file and the line.
+pub fn replay(
+    dir: &Path,
+    settings: &Settings,
+    mut estimator: Box<dyn RateEstimator>,
+    out: impl Write,
+) -> Result<ReplayReport, ServiceError> {
+    let mut notes = Vec::new();
+    let meta = read_meta(dir, &mut notes)?;
+    let timeouts = settings.timeouts_us();
+    let mut store = SampleStore::new(timeouts, u64::MAX);
+    let mut samples: Vec<Sample> = Vec::new();
+    let mut ends: Vec<InputEnd> = Vec::new();
+    for s in &settings.service.serial {
+        ends.push(read_serial(dir, settings, s, &mut samples, &mut notes)?);
+    }
+    if let Some(can) = &settings.service.can {
+        ends.push(read_can(
+            dir,
+            settings,
+            &can.name,
+            meta.epoch_unix_us,
+            &mut samples,
+            &mut notes,
+        )?);
+    }
+    // The live store took samples in receipt order; per channel that is time order.
+    samples.sort_by_key(|s| s.t_us);
+    for s in samples {
+        store.push(s);
+    }
+    let cut = if meta.finished {
+        None
+    } else {
+        ends.into_iter().min_by_key(|e| e.t_us).map(|e| Cut {
+            t_us: e.t_us,
+            file: e.file,
+        })
+    };
+
+    let est_path = dir.join(ESTIMATES_CSV);
+    let mut complete = open_complete(&est_path)?;
+    let mut text = String::new();
+    complete
+        .reader
+        .read_to_string(&mut text)
+        .map_err(|e| rec_err(&est_path, e))?;
+    let mut lines = text.lines();
+    let header = lines.next();
+    if complete.torn_bytes > 0 {
+        let n = text.lines().count() as u64 + 1;
+        notes.push(torn_note(&est_path, n, complete.torn_bytes));
+    }
+    if header.is_none() {
+        notes.push(format!(
+            "{ESTIMATES_CSV} has no header line: no window to replay"
+        ));
+    }
+    let channels: Vec<Channel> = Channel::ALL
+        .into_iter()
+        .filter(|c| settings.bench.channels.has(*c))
+        .collect();
+    let mut replayed: Vec<u8> = Vec::new();
+    let mut w = EstimatesWriter::new(&mut replayed, &channels).map_err(|e| rec_err(dir, e))?;
+    let mut report = ReplayReport {
+        windows: 0,
+        differing: 0,
+        first_difference: None,
+        dropped: meta.dropped,
+        finished: meta.finished,
+        cut,
+        skipped_after_cut: 0,
+        notes: Vec::new(),
+    };
+    let mut recorded_lines = Vec::new();
+    for (i, line) in lines.enumerate() {
+        let mut f = line.split(',');
+        let (Some(a), Some(b)) = (f.next().and_then(to_us), f.next().and_then(to_us)) else {
+            return Err(rec_err(
+                &est_path,
+                format!("line {}: expected t_start,t_end in s", i + 2),
+            ));
+        };
+        // Once a window is past the cut, so is every later one (the estimator's state runs
+        // through the windows in order).
+        if report.skipped_after_cut > 0 || report.cut.as_ref().is_some_and(|c| b > c.t_us) {
+            report.skipped_after_cut += 1;
+            continue;
+        }
+        let (rows, _) = store.window(a, b);
+        let est = estimator.estimate(
+            crate::samples::seconds(a),
+            crate::samples::seconds(b),
+            &rows,
+        );
+        w.write(&est).map_err(|e| rec_err(dir, e))?;
+        recorded_lines.push(line);
+        report.windows += 1;
+    }
+    w.finish().map_err(|e| rec_err(dir, e))?;
+    let replayed_text = String::from_utf8_lossy(&replayed).into_owned();
+    let mut rl = replayed_text.lines();
+    let replayed_header = rl.next();
+    if let Some(h) = header
+        && replayed_header != Some(h)
+    {
+        report.differing += 1;
+        report.first_difference = Some((h.to_string(), replayed_header.unwrap_or("").into()));
+    }
+    for (rec, rep) in recorded_lines.iter().zip(rl) {
+        if *rec != rep {
+            report.differing += 1;
+            if report.first_difference.is_none() {
+                report.first_difference = Some((rec.to_string(), rep.to_string()));
+            }
+        }
+    }
+    let mut out = out;
+    out.write_all(&replayed).map_err(|e| rec_err(dir, e))?;
+    out.flush().map_err(|e| rec_err(dir, e))?;
+    report.notes = notes;
+    Ok(report)
+}
