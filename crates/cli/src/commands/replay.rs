@@ -21,7 +21,7 @@ pub struct Args {
 }
 
 /// Runs the command: exit 0 when every window replayed matches, an error naming the first
-/// difference otherwise. A recording that was not finished (a run killed or crashed) is
+/// difference otherwise (or, for a cut recording, that no window was complete). A recording that was not finished (a run killed or crashed) is
 /// flagged, and replayed up to its cut: the windows whose inputs are complete in every file
 /// (see `ratebench_service::record`); a torn last line is dropped with a note.
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -58,6 +58,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             } else {
                 ""
             },
+        );
+    }
+    if report.windows == 0 && report.skipped_after_cut > 0 {
+        anyhow::bail!(
+            "{}\nno complete window to compare: all {} recorded windows end after the cut",
+            lines.join("\n"),
+            report.skipped_after_cut
         );
     }
     crate::out::report(|w| {
