@@ -277,9 +277,15 @@ async fn the_can_log_is_stamped_in_unix_time_from_the_epoch_in_meta() {
         epoch >= before && epoch - before < 60_000_000,
         "{epoch} vs {before}"
     );
-    assert_eq!(
-        meta_value(dir.path(), "epoch_utc").map(|v| v.to_string()),
-        Some(utc(epoch))
+    // A TOML date-time, spelled as `utc` spells it.
+    assert!(matches!(
+        meta_value(dir.path(), "epoch_utc"),
+        Some(toml::Value::Datetime(_))
+    ));
+    let meta = std::fs::read_to_string(dir.path().join(META_TOML)).unwrap();
+    assert!(
+        meta.contains(&format!("\nepoch_utc = {}\n", utc(epoch))),
+        "{meta}"
     );
     let log = std::fs::read_to_string(dir.path().join("can-can0.log")).unwrap();
     let mut n = 0;
