@@ -45,7 +45,8 @@
 //! - finds the cut ([`ReplayReport::cut`]): the earliest time at which an input file
 //!   (`serial-*.cap`, the received frames of `can-*.log`) ends. Each input file is written
 //!   in its producer's time order (one link reader each), so every input stamped before the
-//!   cut is in the recording;
+//!   cut is in the recording. An input file without a line cuts at 0: a link that sent
+//!   nothing cannot be told from a file that lost all it held;
 //! - replays the windows of `estimates.csv` that end at or before the cut (a window
 //!   `[a, b)` holds the samples stamped before `b`), compares them bit for bit, and counts the
 //!   windows after the cut as skipped ([`ReplayReport::skipped_after_cut`]).
