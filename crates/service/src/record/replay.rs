@@ -218,6 +218,37 @@ fn read_can(
     })
 }
 
+/// Every input file decoded into a store of samples, and where each file ends.
+fn read_inputs(
+    dir: &Path,
+    settings: &Settings,
+    epoch_unix_us: u64,
+    notes: &mut Vec<String>,
+) -> Result<(SampleStore, Vec<InputEnd>), ServiceError> {
+    let mut store = SampleStore::new(settings.timeouts_us(), u64::MAX);
+    let mut samples: Vec<Sample> = Vec::new();
+    let mut ends: Vec<InputEnd> = Vec::new();
+    for s in &settings.service.serial {
+        ends.push(read_serial(dir, settings, s, &mut samples, notes)?);
+    }
+    if let Some(can) = &settings.service.can {
+        ends.push(read_can(
+            dir,
+            settings,
+            &can.name,
+            epoch_unix_us,
+            &mut samples,
+            notes,
+        )?);
+    }
+    // The live store took samples in receipt order; per channel that is time order.
+    samples.sort_by_key(|s| s.t_us);
+    for s in samples {
+        store.push(s);
+    }
+    Ok((store, ends))
+}
+
 /// Re-runs `estimator` over the recording in `dir` made with `settings`, writes the estimates
 /// CSV to `out`, and compares it with the recorded one line by line.
 ///
@@ -233,28 +264,7 @@ pub fn replay(
 ) -> Result<ReplayReport, ServiceError> {
     let mut notes = Vec::new();
     let meta = read_meta(dir, &mut notes)?;
-    let timeouts = settings.timeouts_us();
-    let mut store = SampleStore::new(timeouts, u64::MAX);
-    let mut samples: Vec<Sample> = Vec::new();
-    let mut ends: Vec<InputEnd> = Vec::new();
-    for s in &settings.service.serial {
-        ends.push(read_serial(dir, settings, s, &mut samples, &mut notes)?);
-    }
-    if let Some(can) = &settings.service.can {
-        ends.push(read_can(
-            dir,
-            settings,
-            &can.name,
-            meta.epoch_unix_us,
-            &mut samples,
-            &mut notes,
-        )?);
-    }
-    // The live store took samples in receipt order; per channel that is time order.
-    samples.sort_by_key(|s| s.t_us);
-    for s in samples {
-        store.push(s);
-    }
+    let (mut store, ends) = read_inputs(dir, settings, meta.epoch_unix_us, &mut notes)?;
     let cut = if meta.finished {
         None
     } else {
