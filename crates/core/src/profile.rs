@@ -415,6 +415,16 @@ impl ProfileRunner {
         (!self.finished).then_some(self.index)
     }
 
+    /// The time left in the running segment at `t` (s, the clock of `t0`): `None` when the
+    /// segment runs until the next profile, or the profile is finished.
+    pub fn segment_time_left(&self, t: f64) -> Option<f64> {
+        if self.finished {
+            return None;
+        }
+        let d = self.duration(self.profile.segments.get(self.index)?)?;
+        Some((d - (t - self.segment_start).max(0.0)).max(0.0))
+    }
+
     /// Whether the profile has run out (it then asks for rate 0).
     pub fn is_finished(&self) -> bool {
         self.finished

@@ -10,6 +10,7 @@
 //! allowed_hosts = []            # Host names answered besides the listen address and localhost
 //! max_profile_segments = 65536  # segments a POST /profile may carry, >= 1
 //! max_profile_bytes = 2097152   # bytes a POST /profile body may have, >= 1024
+//! http_read_timeout_ms = 10000  # a request's header, and its body, must arrive within this, ms, 1..=600000
 //! heartbeat_timeout_s = 0.5     # s, > 0: drive heartbeat silent this long => quick stop
 //! profile = "profile.toml"      # rate profile run at start (relative to the config); default: hold
 //! record_queue = 65536          # entries the recorder may hold before it drops (and counts)
@@ -85,6 +86,7 @@
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
+mod api;
 mod boot;
 
 use ratebench_canopen::NodeId;
@@ -119,6 +121,9 @@ pub struct ServiceConfig {
     pub max_profile_segments: usize,
     /// The largest body of `POST /profile`, bytes.
     pub max_profile_bytes: usize,
+    /// How long a request's header may take to arrive, and then its body, ms: a slower or
+    /// half-open connection is closed (and counted, `reason="timeout"`).
+    pub http_read_timeout_ms: u64,
     /// Drive heartbeat timeout, s.
     pub heartbeat_timeout_s: f64,
     /// Profile file run at start, relative to the config's folder (default: hold).
@@ -148,6 +153,7 @@ impl Default for ServiceConfig {
             allowed_hosts: Vec::new(),
             max_profile_segments: 65_536,
             max_profile_bytes: 2 << 20,
+            http_read_timeout_ms: 10_000,
             heartbeat_timeout_s: 0.5,
             profile: None,
             record_queue: 65_536,
@@ -549,7 +555,7 @@ impl Settings {
     /// Checks `service` against `bench`.
     pub fn new(bench: BenchConfig, service: ServiceConfig) -> Result<Settings, ConfigError> {
         let f = bench.file.as_str();
-        let listen = check_api(f, &service)?;
+        let listen = api::check_api(f, &service)?;
         check_estimation(f, &service)?;
         validate_control(&Checker::new(f, "service.control"), &service.control)?;
         let (drive_node, rated_torque_mnm, drive_pdos) = check_drive(f, &service)?;
@@ -595,51 +601,6 @@ fn check_method_name(file: &str, service: Option<&toml::Table>) -> Result<(), Co
         }),
         _ => Ok(()),
     }
-}
-
-/// The listen address, the token, and the keys at the top of `[service]`.
-fn check_api(f: &str, service: &ServiceConfig) -> Result<SocketAddr, ConfigError> {
-    let c = Checker::new(f, "service");
-    let listen: SocketAddr = service.listen.parse().map_err(|_| ConfigError::Invalid {
-        file: f.to_string(),
-        key: "service.listen".into(),
-        value: format!("{:?}", service.listen),
-        allowed: "an IP address and port, e.g. \"127.0.0.1:9187\"".into(),
-    })?;
-    if let Some(t) = &service.token {
-        c.check(
-            t.len() >= 8 && t.chars().all(|ch| ch.is_ascii_graphic()),
-            "token",
-            "(hidden)",
-            "at least 8 printable ASCII characters without spaces",
-        )?;
-    }
-    c.check(
-        listen.ip().is_loopback() || service.token.is_some(),
-        "token",
-        "(absent)",
-        "a token when `service.listen` is not a loopback address",
-    )?;
-    c.check(
-        service.max_profile_segments >= 1,
-        "max_profile_segments",
-        service.max_profile_segments,
-        "at least 1",
-    )?;
-    c.check(
-        service.max_profile_bytes >= 1024,
-        "max_profile_bytes",
-        service.max_profile_bytes,
-        "at least 1024 bytes",
-    )?;
-    c.positive("heartbeat_timeout_s", service.heartbeat_timeout_s)?;
-    c.check(
-        service.record_queue >= 16,
-        "record_queue",
-        service.record_queue,
-        "at least 16 entries",
-    )?;
-    Ok(listen)
 }
 
 /// `[service.estimator]` and `[service.channel_timeout_s]`.

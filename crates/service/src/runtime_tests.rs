@@ -9,6 +9,7 @@ use prometheus::Registry;
 use ratebench_core::profile::Profile;
 use ratebench_core::{Channel, SampleRow};
 use ratebench_estimator::{RateEstimator, Rejections, WindowEstimate};
+use sha2::Digest as _;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
@@ -654,8 +655,11 @@ async fn requests_a_browser_sends_for_a_hostile_page_are_refused() {
     let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
     let v: serde_json::Value = serde_json::from_str(&body).unwrap();
     assert_eq!(v["quick_stop"], "operator", "{v}");
-    assert_eq!(v["profile"]["segment"][0]["kind"], "constant", "{v}");
-    assert_eq!(v["profile"]["segment"][0]["rate"], 0.2, "{v}");
+    assert_eq!(v["profile"]["kind"], "constant", "{v}");
+    let (_, body) = http(svc.addr, "GET", "/profile", None, None).await;
+    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(v["segment"][0]["kind"], "constant", "{v}");
+    assert_eq!(v["segment"][0]["rate"], 0.2, "{v}");
     // The same request from the service's own address, as JSON and without an Origin: taken
     // (refused only for the latched quick stop, by the control loop).
     let ok = format!(
@@ -704,9 +708,9 @@ async fn requests_a_browser_sends_for_a_hostile_page_are_refused() {
         svc.metric("ratebench_http_requests_rejected_total{reason=\"too_large\"}"),
         2.0
     );
-    let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
+    let (_, body) = http(svc.addr, "GET", "/profile", None, None).await;
     let v: serde_json::Value = serde_json::from_str(&body).unwrap();
-    assert_eq!(v["profile"]["segment"][0]["rate"], 0.2, "{v}");
+    assert_eq!(v["segment"][0]["rate"], 0.2, "{v}");
     svc.shutdown().await;
 }
 
@@ -773,7 +777,8 @@ async fn http_api_metrics_status_profile_stop() {
     assert!(v["channels"]["gyro"]["reason"].is_null(), "{v}");
     assert_eq!(v["channels"]["tangential"]["state"], "missing");
     assert_eq!(v["drive_state"], "operation_enabled");
-    assert_eq!(v["profile"]["segment"][0]["kind"], "constant");
+    assert_eq!(v["profile"]["kind"], "constant", "{v}");
+    assert_eq!(v["profile"]["segments"], 1, "{v}");
 
     let profile = r#"{"unit":"deg","segment":[{"kind":"ramp","rate":5.0,"accel":10.0}]}"#;
     let (code, body) = http(svc.addr, "POST", "/profile", Some(profile), None).await;
@@ -781,9 +786,24 @@ async fn http_api_metrics_status_profile_stop() {
     sleep(Duration::from_millis(50)).await;
     let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
     let v: serde_json::Value = serde_json::from_str(&body).unwrap();
-    assert_eq!(v["profile"]["segment"][0]["kind"], "ramp");
+    assert_eq!(v["profile"]["kind"], "ramp", "{v}");
+    assert_eq!(v["profile"]["segment"], 0, "{v}");
+    // A ramp without a duration runs until the next profile.
+    assert!(v["profile"]["segment_time_left_s"].is_null(), "{v}");
+    let summary = v["profile"].clone();
+    let (code, body) = http(svc.addr, "GET", "/profile", None, None).await;
+    assert_eq!(code, 200, "{body}");
+    // The summary describes the bytes served: their length and their SHA-256.
+    assert_eq!(summary["bytes"], body.len(), "{summary}");
+    let digest: String = sha2::Sha256::digest(body.as_bytes())
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect();
+    assert_eq!(summary["sha256"], digest, "{summary}");
+    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(v["segment"][0]["kind"], "ramp");
     // Converted to rad at validation.
-    let rate = v["profile"]["segment"][0]["rate"].as_f64().unwrap();
+    let rate = v["segment"][0]["rate"].as_f64().unwrap();
     assert!((rate - 5f64.to_radians()).abs() < 1e-12);
 
     for bad in [
@@ -803,7 +823,7 @@ async fn http_api_metrics_status_profile_stop() {
     sleep(Duration::from_millis(50)).await;
     let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
     let v: serde_json::Value = serde_json::from_str(&body).unwrap();
-    assert_eq!(v["profile"]["segment"][0]["kind"], "hold");
+    assert_eq!(v["profile"]["kind"], "hold", "{v}");
     // The controlled stop brings the table to rest (the quick stop below then finds it there:
     // this bench's drive lets the table coast after a quick stop).
     let mut still = 0;
@@ -821,8 +841,10 @@ async fn http_api_metrics_status_profile_stop() {
         sleep(Duration::from_millis(20)).await;
     }
     assert_eq!(
-        still, 10,
-        "the controlled stop never brought the table to rest"
+        still,
+        10,
+        "the controlled stop never brought the table to rest: {}",
+        http(svc.addr, "GET", "/status", None, None).await.1
     );
     let (code, _) = http(svc.addr, "POST", "/stop?quick=true", None, None).await;
     assert_eq!(code, 202);

@@ -15,7 +15,7 @@ use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
 use super::decide::{Decision, Snapshot, State, bus_nmt, decide};
-use super::shared::{Answer, Envelope, Shared, lock};
+use super::shared::{Answer, DriveError, Envelope, ProfileSummary, Shared, lock, segment_kind};
 use crate::config::Settings;
 use crate::controller::Controller;
 use crate::drive::{DriveTarget, DriveWriter, state_label};
@@ -49,6 +49,13 @@ pub(super) struct ControlCore {
     requests: std_mpsc::Receiver<Envelope>,
     /// Where to send the answers to this cycle's requests, in order.
     replies: Vec<Option<tokio::sync::oneshot::Sender<Answer>>>,
+    /// Where to send the answer of the fault reset under way.
+    waiting_resets: Vec<tokio::sync::oneshot::Sender<Answer>>,
+    /// The drive's last error (its last EMCY with a non-zero code); cleared once the drive
+    /// is out of fault and has sent the error reset (EMCY 0x0000).
+    drive_error: Option<DriveError>,
+    /// The drive sent the error reset (EMCY 0x0000) since its last error.
+    error_reset_seen: bool,
     out: mpsc::Sender<CanFrame>,
     /// Cancelled when shutdown is requested: the loop then stops the table and ends.
     stop: CancellationToken,
@@ -128,6 +135,9 @@ impl ControlCore {
             shared,
             requests,
             replies: Vec::new(),
+            waiting_resets: Vec::new(),
+            drive_error: None,
+            error_reset_seen: false,
             out,
             stop,
             drive_node: settings.drive_node,
@@ -157,8 +167,16 @@ impl ControlCore {
         let snapshot = self.gather();
         let decision = decide(&snapshot, &mut self.state);
         for (reply, answer) in self.replies.drain(..).zip(&decision.answers) {
-            if let Some(reply) = reply {
+            match (reply, answer) {
                 // The handler may have given up waiting: nobody to tell.
+                (Some(reply), Some(answer)) => drop(reply.send(answer.clone())),
+                // Answered when the fault reset ends.
+                (Some(reply), None) => self.waiting_resets.push(reply),
+                (None, _) => {}
+            }
+        }
+        if let Some(answer) = &decision.reset_done {
+            for reply in self.waiting_resets.drain(..) {
                 let _ = reply.send(answer.clone());
             }
         }
@@ -268,21 +286,48 @@ impl ControlCore {
         }
         self.lost_logged = s.drive_lost;
         s.emcy = emcy.iter().any(|e| e.error_code != 0);
-        for e in &emcy {
-            tracing::error!(
-                node = %e.node,
-                code = format!("{:#06x}", e.error_code),
-                what = e.description(),
-                register = e.error_register,
-                "EMCY"
-            );
-        }
+        self.take_emcy(&emcy, s.drive_state);
+        s.drive_error = self.drive_error;
         self.replies.clear();
         while let Ok(env) = self.requests.try_recv() {
             s.requests.push(env.request);
             self.replies.push(env.reply);
         }
         s
+    }
+
+    /// Logs the EMCYs (an error at error level; the error reset, code 0x0000, at info) and
+    /// keeps the drive's last error.
+    fn take_emcy(&mut self, emcy: &[ratebench_canopen::emcy::Emcy], state: Option<DriveState>) {
+        for e in emcy {
+            let code = format!("{:#06x}", e.error_code);
+            let drive = e.node == self.drive_node;
+            if e.error_code == 0 {
+                tracing::info!(node = %e.node, code, "EMCY: error reset (no error)");
+                self.error_reset_seen |= drive;
+                continue;
+            }
+            tracing::error!(
+                node = %e.node,
+                code,
+                what = e.description(),
+                register = e.error_register,
+                vendor = ?e.vendor,
+                "EMCY"
+            );
+            if drive {
+                self.drive_error = Some(DriveError::of(e));
+                self.error_reset_seen = false;
+            }
+        }
+        let in_fault = matches!(
+            state,
+            Some(DriveState::Fault | DriveState::FaultReactionActive)
+        );
+        if self.error_reset_seen && !in_fault && state.is_some() {
+            self.drive_error = None;
+            self.error_reset_seen = false;
+        }
     }
 
     /// Queues the drive's frames for `d` (and records them); `true` when a command went out
@@ -353,23 +398,38 @@ impl ControlCore {
         m.drive_heartbeat_age
             .set(s.heartbeat_age_s.unwrap_or(f64::INFINITY).min(1e9));
         let st = &self.state;
-        // Built before the lock: the lock is held for a few assignments only.
-        let new_profile = d.profile.clone().map(Arc::new);
-        // The replaced profile is freed after the lock is released (declared before it).
-        let mut _old_profile = None;
-        let mut live = lock(&self.shared.live);
-        let status = &mut live.status;
-        if let Some(p) = new_profile {
-            _old_profile = Some(std::mem::replace(&mut status.profile, p));
+        let runner = st.controller.runner();
+        let segment = runner.segment();
+        let kind = segment
+            .and_then(|i| runner.profile().segments.get(i))
+            .map(segment_kind);
+        let time_left = runner.segment_time_left(seconds(s.now_us));
+        // Under the lock: a few assignments and the copy of a few hundred bytes (the status
+        // holds a summary of the profile, not the profile).
+        let copy = {
+            let mut live = lock(&self.shared.live);
+            let status = &mut live.status;
+            if let Some(doc) = &d.profile {
+                status.profile = ProfileSummary::of(doc);
+            }
+            status.profile.segment = segment;
+            status.profile.kind = kind;
+            status.profile.segment_time_left_s = time_left;
+            status.reference_rad_s = d.command.reference_rate;
+            status.estimate_age_s = s.estimate_age_s.is_finite().then_some(s.estimate_age_s);
+            status.drive_state = label;
+            status.torque_commanded_nm = d.torque_nm;
+            status.quick_stop = st.supervisor.latched();
+            status.drive_error = s.drive_error.map(|e| e.view());
+            status.fault_reset = st.fault_reset_since.is_some();
+            status.armed = st.armed;
+            status.stopping = st.shutdown_since.is_some();
+            status.clone()
+        };
+        self.shared.publish_status(copy);
+        if let Some(doc) = &d.profile {
+            self.shared.publish_profile(doc.clone());
         }
-        status.reference_rad_s = d.command.reference_rate;
-        status.estimate_age_s = s.estimate_age_s.is_finite().then_some(s.estimate_age_s);
-        status.drive_state = label;
-        status.torque_commanded_nm = d.torque_nm;
-        status.profile_segment = st.controller.runner().segment();
-        status.quick_stop = st.supervisor.latched();
-        status.armed = st.armed;
-        status.stopping = st.shutdown_since.is_some();
     }
 
     fn count_quick_stop(&mut self, reason: QuickStopReason) {

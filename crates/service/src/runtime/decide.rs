@@ -19,6 +19,8 @@
 //!   is nothing to stop. A trigger during the stop hands it to the drive's quick stop. The
 //!   service is done once the drive says it is disabled, or 1 s after asking it to.
 
+use std::sync::Arc;
+
 use ratebench_canopen::NodeId;
 use ratebench_canopen::cia402::{DriveFeedback, DriveState, Goal};
 use ratebench_canopen::nmt::NmtState;
@@ -27,7 +29,7 @@ use ratebench_core::config::SystematicTable;
 use ratebench_core::profile::Profile;
 use ratebench_estimator::Fused;
 
-use super::shared::{Answer, ControlRequest, Refusal};
+use super::shared::{Answer, ControlRequest, DriveError, ProfileDoc, Refusal};
 use crate::controller::{Command, Controller};
 use crate::safety::{QuickStopReason, SafetyInputs, Supervisor, Verdict};
 use crate::samples::{Sample, seconds};
@@ -37,6 +39,9 @@ const STOPPED_FOR_US: u64 = 200_000;
 /// How long the drive may take to report itself disabled at shutdown, µs (a vanished drive
 /// never will).
 const DISABLE_GRACE_US: u64 = 1_000_000;
+/// How long `POST /reset` sends the fault reset for a drive in fault to leave it, µs (a
+/// drive leaves fault within a few SYNC periods once its cause is gone).
+pub(crate) const FAULT_RESET_TIMEOUT_US: u64 = 1_000_000;
 
 /// What one cycle saw.
 #[derive(Debug, Clone, Default)]
@@ -74,6 +79,8 @@ pub(crate) struct Snapshot {
     pub(crate) heartbeat_age_s: Option<f64>,
     /// An EMCY with a non-zero error code arrived since the last cycle.
     pub(crate) emcy: bool,
+    /// The drive's last error (its last EMCY with a non-zero code).
+    pub(crate) drive_error: Option<DriveError>,
     /// The HTTP API's requests since the last cycle, in order.
     pub(crate) requests: Vec<ControlRequest>,
     /// Shutdown was requested.
@@ -101,6 +108,10 @@ pub(crate) struct State {
     encoder_systematic: Option<SystematicTable>,
     /// Whether an encoder reading has set the controller's angle (the first one sets the turn).
     angle_seen: bool,
+    /// The hold profile, serialised once.
+    hold: Arc<ProfileDoc>,
+    /// Since when the fault reset of `POST /reset` is sent, µs.
+    pub(crate) fault_reset_since: Option<u64>,
 }
 
 /// What one cycle does.
@@ -119,9 +130,13 @@ pub(crate) struct Decision {
     /// The controller's output.
     pub(crate) command: Command,
     /// The profile now run, when a request changed it.
-    pub(crate) profile: Option<Profile>,
-    /// The answer to each of the snapshot's requests, in order.
-    pub(crate) answers: Vec<Answer>,
+    pub(crate) profile: Option<Arc<ProfileDoc>>,
+    /// The answer to each of the snapshot's requests, in order; `None` for a `Reset` that
+    /// sent the fault reset: answered in [`Decision::reset_done`] once the drive is out of
+    /// fault, or stays in it.
+    pub(crate) answers: Vec<Option<Answer>>,
+    /// The answer to the `Reset`s waiting for the fault reset, when it ended this cycle.
+    pub(crate) reset_done: Option<Answer>,
     /// `Some(drive_disabled)` when the service is done.
     pub(crate) done: Option<bool>,
 }
@@ -147,6 +162,8 @@ impl State {
             stop_timeout_s,
             encoder_systematic,
             angle_seen: false,
+            hold: Arc::new(ProfileDoc::new(Profile::hold())),
+            fault_reset_since: None,
         }
     }
 
@@ -165,11 +182,14 @@ impl State {
         for r in &s.requests {
             let answer = match r {
                 ControlRequest::Profile(_) if stopping => Err(Refusal::Stopping),
+                ControlRequest::Profile(_) if inputs.drive_fault => {
+                    Err(Refusal::DriveFault(s.drive_error))
+                }
                 ControlRequest::Profile(p) => match self.supervisor.latched() {
                     Some(latched) => Err(Refusal::Latched(latched)),
                     None => {
-                        self.controller.set_profile((**p).clone(), t);
-                        d.profile = Some(self.controller.runner().profile().clone());
+                        self.controller.set_profile(p.profile.clone(), t);
+                        d.profile = Some(p.clone());
                         Ok(())
                     }
                 },
@@ -185,19 +205,86 @@ impl State {
                 // Already ramping to rest under the acceleration limit.
                 ControlRequest::Stop { quick: false } if stopping => Ok(()),
                 ControlRequest::Stop { quick: false } => {
-                    self.controller.set_profile(Profile::hold(), t);
-                    d.profile = Some(Profile::hold());
+                    self.hold(t, d);
                     Ok(())
                 }
                 ControlRequest::Reset if stopping => Err(Refusal::Stopping),
+                ControlRequest::Reset if inputs.drive_fault => {
+                    match self.fault_reset(s, inputs, rate) {
+                        Some(answer) => answer,
+                        None => {
+                            d.answers.push(None);
+                            continue;
+                        }
+                    }
+                }
                 ControlRequest::Reset => self.reset(inputs, rate, t, d),
             };
             if let Err(e) = &answer {
                 tracing::warn!("request refused: {e}");
             }
-            d.answers.push(answer);
+            d.answers.push(Some(answer));
         }
         urgent
+    }
+
+    /// `POST /reset` with the drive in fault: refused while the table moves; else the fault
+    /// reset is sent (controlword bit 7, rising edges: the drive's goal is "disabled" while it
+    /// is, so the drive is never enabled by it) and the answer waits for its end (`None`).
+    fn fault_reset(
+        &mut self,
+        s: &Snapshot,
+        inputs: &SafetyInputs,
+        rate: Option<f64>,
+    ) -> Option<Answer> {
+        let latched = self
+            .supervisor
+            .latched()
+            .unwrap_or(QuickStopReason::DriveFault);
+        if !self.controller.at_rest(rate) {
+            return Some(Err(Refusal::Holding {
+                latched,
+                holding: self.supervisor.triggers(inputs),
+                rate_rad_s: rate,
+            }));
+        }
+        if self.fault_reset_since.is_none() {
+            tracing::info!(error = ?s.drive_error, "POST /reset: sending the drive's fault reset");
+            self.fault_reset_since = Some(s.now_us);
+        }
+        None
+    }
+
+    /// The fault reset under way: once the drive has left fault, the latch is cleared as by
+    /// a reset (or the answer names what still holds); after [`FAULT_RESET_TIMEOUT_US`] in
+    /// fault, the answer says it stays.
+    fn fault_reset_progress(&mut self, s: &Snapshot, inputs: &SafetyInputs, d: &mut Seen) {
+        let Some(since) = self.fault_reset_since else {
+            return;
+        };
+        let waited = s.now_us.saturating_sub(since);
+        let answer = if s.shutting_down {
+            Err(Refusal::Stopping)
+        } else if !inputs.drive_fault {
+            tracing::info!(
+                waited_s = seconds(waited),
+                "the drive left fault after the fault reset"
+            );
+            let rate = s.fused.map(|f| f.omega);
+            self.reset(inputs, rate, seconds(s.now_us), d)
+        } else if waited > FAULT_RESET_TIMEOUT_US {
+            Err(Refusal::FaultStays {
+                waited_s: seconds(waited),
+                error: s.drive_error,
+            })
+        } else {
+            return;
+        };
+        if let Err(e) = &answer {
+            tracing::warn!("POST /reset refused: {e}");
+        }
+        self.fault_reset_since = None;
+        d.reset_done = Some(answer);
     }
 
     /// The operator's reset: releases a latched quick stop when no trigger holds and the
@@ -227,9 +314,14 @@ impl State {
             "quick stop cleared by the operator"
         );
         self.controller.reset(rate);
-        self.controller.set_profile(Profile::hold(), t);
-        d.profile = Some(Profile::hold());
+        self.hold(t, d);
         Ok(())
+    }
+
+    /// Runs the hold profile from `t`.
+    fn hold(&mut self, t: f64, d: &mut Seen) {
+        self.controller.set_profile(self.hold.profile.clone(), t);
+        d.profile = Some(self.hold.clone());
     }
 
     /// Arms the loop once the drive has been heard from and no trigger holds, then asks the
@@ -295,7 +387,11 @@ impl State {
     fn goal(&mut self, s: &Snapshot, quick: bool, rate: Option<f64>) -> Goal {
         let now_us = s.now_us;
         let Some(since) = self.shutdown_since else {
-            return if quick {
+            return if quick && self.fault_reset_since.is_some() {
+                // The drive is in fault (no torque): disabled is the goal that sends the
+                // fault reset, and it leaves fault to switch on disabled, not to operation.
+                Goal::Disabled
+            } else if quick {
                 Goal::QuickStop
             } else if !self.armed {
                 Goal::Disabled
@@ -380,6 +476,7 @@ pub(crate) fn decide(s: &Snapshot, st: &mut State) -> Decision {
     let inputs = safety_inputs(s, st.has_drive);
     let mut seen = Seen::default();
     let urgent_request = st.take_requests(s, &inputs, &mut seen);
+    st.fault_reset_progress(s, &inputs, &mut seen);
     let (quick, urgent_verdict) = st.supervise(s, &inputs, &mut seen);
     if s.shutting_down && st.shutdown_since.is_none() {
         st.shutdown_since = Some(s.now_us);
@@ -409,6 +506,7 @@ pub(crate) fn decide(s: &Snapshot, st: &mut State) -> Decision {
         command,
         profile: seen.profile,
         answers: seen.answers,
+        reset_done: seen.reset_done,
         done: st.done(s, goal),
     }
 }
@@ -417,8 +515,9 @@ pub(crate) fn decide(s: &Snapshot, st: &mut State) -> Decision {
 #[derive(Default)]
 struct Seen {
     new_quick_stops: Vec<QuickStopReason>,
-    profile: Option<Profile>,
-    answers: Vec<Answer>,
+    profile: Option<Arc<ProfileDoc>>,
+    answers: Vec<Option<Answer>>,
+    reset_done: Option<Answer>,
 }
 
 /// The NMT state of the bus from each node's: operational only when the drive and every other

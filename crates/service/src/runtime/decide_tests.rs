@@ -10,12 +10,20 @@ use ratebench_core::profile::Profile;
 use ratebench_estimator::Fused;
 
 use super::decide::{Snapshot, State, bus_nmt, decide};
-use super::shared::{ControlRequest, Refusal};
+use super::shared::{ControlRequest, ProfileDoc, Refusal};
 use crate::config::{ControlConfig, DriveMode};
 use crate::controller::Controller;
 use crate::safety::{QuickStopReason, Supervisor};
 
 const PERIOD_US: u64 = 1_000;
+
+/// The answers given in the cycle (a `None`, waiting for a fault reset, fails the test).
+fn now(d: &super::decide::Decision) -> Vec<super::shared::Answer> {
+    d.answers
+        .iter()
+        .map(|a| a.clone().expect("an answer now, not after a fault reset"))
+        .collect()
+}
 
 fn state(profile: Profile, has_drive: bool) -> State {
     let cfg = ControlConfig::default();
@@ -144,17 +152,17 @@ fn an_operator_quick_stop_latches_until_a_reset_and_a_profile_is_refused_meanwhi
     assert_eq!(d.goal, Goal::QuickStop);
     assert!(d.urgent);
     assert_eq!(d.new_quick_stops, vec![QuickStopReason::Operator]);
-    assert_eq!(d.answers, vec![Ok(())]);
+    assert_eq!(now(&d), vec![Ok(())]);
     // A second one changes nothing.
     s.now_us += PERIOD_US;
     let d = decide(&s, &mut st);
     assert!(!d.urgent && d.new_quick_stops.is_empty());
     // A new profile, no trigger holding: refused, the latch stays, nothing runs.
     let mut s = good(7 * PERIOD_US, 0.0);
-    s.requests = vec![ControlRequest::Profile(Box::new(Profile::constant(0.5)))];
+    s.requests = vec![ProfileDoc::request(Profile::constant(0.5))];
     let d = decide(&s, &mut st);
     assert_eq!(
-        d.answers,
+        now(&d),
         vec![Err(Refusal::Latched(QuickStopReason::Operator))]
     );
     assert_eq!(d.goal, Goal::QuickStop);
@@ -164,15 +172,18 @@ fn an_operator_quick_stop_latches_until_a_reset_and_a_profile_is_refused_meanwhi
     let mut s = good(8 * PERIOD_US, 0.0);
     s.requests = vec![ControlRequest::Reset];
     let d = decide(&s, &mut st);
-    assert_eq!(d.answers, vec![Ok(())]);
+    assert_eq!(now(&d), vec![Ok(())]);
     assert_eq!(st.supervisor.latched(), None);
-    assert_eq!(d.profile, Some(Profile::hold()));
+    assert_eq!(d.profile.map(|p| p.profile.clone()), Some(Profile::hold()));
     assert_eq!(d.goal, Goal::OperationEnabled);
     let mut s = good(9 * PERIOD_US, 0.0);
-    s.requests = vec![ControlRequest::Profile(Box::new(Profile::constant(0.5)))];
+    s.requests = vec![ProfileDoc::request(Profile::constant(0.5))];
     let d = decide(&s, &mut st);
-    assert_eq!(d.answers, vec![Ok(())]);
-    assert_eq!(d.profile, Some(Profile::constant(0.5)));
+    assert_eq!(now(&d), vec![Ok(())]);
+    assert_eq!(
+        d.profile.map(|p| p.profile.clone()),
+        Some(Profile::constant(0.5))
+    );
 }
 
 #[test]
@@ -186,18 +197,19 @@ fn a_reset_is_refused_naming_the_triggers_that_hold_and_a_moving_table() {
         vec![QuickStopReason::Emcy]
     );
     s.now_us += PERIOD_US;
-    s.drive_state = Some(DriveState::Fault);
+    s.emcy = false;
+    s.heartbeat_lost = true;
     s.requests = vec![ControlRequest::Reset];
     let d = decide(&s, &mut st);
     let refused = Refusal::Holding {
         latched: QuickStopReason::Emcy,
-        holding: vec![QuickStopReason::Emcy, QuickStopReason::DriveFault],
+        holding: vec![QuickStopReason::HeartbeatLost],
         rate_rad_s: None,
     };
-    assert_eq!(d.answers, vec![Err(refused.clone())]);
+    assert_eq!(now(&d), vec![Err(refused.clone())]);
     let text = refused.to_string();
     assert!(
-        text.contains("emcy") && text.contains("drive_fault"),
+        text.contains("emcy") && text.contains("heartbeat_lost"),
         "{text}"
     );
     assert_eq!(d.goal, Goal::QuickStop);
@@ -207,7 +219,7 @@ fn a_reset_is_refused_naming_the_triggers_that_hold_and_a_moving_table() {
     s.requests = vec![ControlRequest::Reset];
     let d = decide(&s, &mut st);
     assert_eq!(
-        d.answers,
+        now(&d),
         vec![Err(Refusal::Holding {
             latched: QuickStopReason::Emcy,
             holding: vec![],
@@ -225,13 +237,13 @@ fn from_shutdown_on_nothing_starts_motion() {
     s.shutting_down = true;
     // The request arrives in the very cycle that sees the shutdown.
     s.requests = vec![
-        ControlRequest::Profile(Box::new(Profile::constant(5.0))),
+        ProfileDoc::request(Profile::constant(5.0)),
         ControlRequest::Stop { quick: false },
         ControlRequest::Reset,
     ];
     let d = decide(&s, &mut st);
     assert_eq!(
-        d.answers,
+        now(&d),
         vec![Err(Refusal::Stopping), Ok(()), Err(Refusal::Stopping)]
     );
     assert_eq!(d.profile, None);
@@ -243,9 +255,9 @@ fn from_shutdown_on_nothing_starts_motion() {
     for k in 1..50u64 {
         let mut s = good((5 + k) * PERIOD_US, 1.0);
         s.shutting_down = true;
-        s.requests = vec![ControlRequest::Profile(Box::new(Profile::constant(5.0)))];
+        s.requests = vec![ProfileDoc::request(Profile::constant(5.0))];
         let d = decide(&s, &mut st);
-        assert_eq!(d.answers, vec![Err(Refusal::Stopping)], "cycle {k}");
+        assert_eq!(now(&d), vec![Err(Refusal::Stopping)], "cycle {k}");
         assert!(st.controller.is_stopping(), "cycle {k}");
         assert!(
             d.command.reference_rate <= last_ref,
@@ -267,7 +279,7 @@ fn a_controlled_stop_request_runs_the_hold_profile() {
     let mut s = good(5 * PERIOD_US, 0.0);
     s.requests = vec![ControlRequest::Stop { quick: false }];
     let d = decide(&s, &mut st);
-    assert_eq!(d.profile, Some(Profile::hold()));
+    assert_eq!(d.profile.map(|p| p.profile.clone()), Some(Profile::hold()));
     assert_eq!(d.goal, Goal::OperationEnabled);
     assert!(d.new_quick_stops.is_empty());
 }
@@ -395,4 +407,121 @@ fn the_bus_is_operational_only_when_every_node_heard_from_is() {
     assert_eq!(bus_nmt(&nmt, drive), Some(NmtState::Operational));
     nmt.insert(5, NmtState::PreOperational);
     assert_eq!(bus_nmt(&nmt, drive), Some(NmtState::PreOperational));
+}
+
+/// An armed loop that latched a drive fault (EMCY 0x2310, statusword fault) at `t_us`, the
+/// table at rest.
+fn faulted(t_us: u64) -> (State, Snapshot) {
+    let mut st = state(Profile::hold(), true);
+    run_good(&mut st, 0, t_us, 0.0);
+    let mut s = good(t_us, 0.0);
+    s.emcy = true;
+    s.drive_state = Some(DriveState::Fault);
+    s.drive_error = Some(super::shared::DriveError {
+        code: 0x2310,
+        register: 0x03,
+        vendor: [1, 2, 3, 4, 5],
+    });
+    decide(&s, &mut st);
+    s.emcy = false;
+    (st, s)
+}
+
+#[test]
+fn a_profile_during_a_drive_fault_is_refused_naming_the_fault() {
+    let (mut st, mut s) = faulted(5 * PERIOD_US);
+    s.now_us += PERIOD_US;
+    s.requests = vec![ProfileDoc::request(Profile::constant(0.5))];
+    let d = decide(&s, &mut st);
+    let answers = now(&d);
+    let Err(refused) = &answers[0] else {
+        panic!("a profile taken during a drive fault: {answers:?}");
+    };
+    assert!(
+        matches!(refused, Refusal::DriveFault(Some(_))),
+        "{refused:?}"
+    );
+    let text = refused.to_string();
+    assert!(
+        text.contains("0x2310") && text.contains("POST /reset"),
+        "{text}"
+    );
+    assert_eq!(d.profile, None);
+}
+
+#[test]
+fn a_reset_in_fault_sends_the_fault_reset_then_clears_the_latch() {
+    let (mut st, mut s) = faulted(5 * PERIOD_US);
+    assert_eq!(st.supervisor.latched(), Some(QuickStopReason::Emcy));
+    // Before the reset: quick stop, which a faulted drive answers with nothing.
+    s.now_us += PERIOD_US;
+    assert_eq!(decide(&s, &mut st).goal, Goal::QuickStop);
+    // The reset: answered later; the goal that sends the fault reset (disabled) meanwhile.
+    s.now_us += PERIOD_US;
+    s.requests = vec![ControlRequest::Reset];
+    let d = decide(&s, &mut st);
+    assert_eq!(d.answers, vec![None]);
+    assert_eq!(d.reset_done, None);
+    assert_eq!(d.goal, Goal::Disabled);
+    s.requests.clear();
+    for _ in 0..3 {
+        s.now_us += PERIOD_US;
+        let d = decide(&s, &mut st);
+        assert_eq!(d.goal, Goal::Disabled);
+        assert_eq!(d.reset_done, None);
+    }
+    // The drive leaves fault: the latch clears, the hold profile runs.
+    s.now_us += PERIOD_US;
+    s.drive_state = Some(DriveState::SwitchOnDisabled);
+    let d = decide(&s, &mut st);
+    assert_eq!(d.reset_done, Some(Ok(())));
+    assert_eq!(st.supervisor.latched(), None);
+    assert_eq!(d.profile.map(|p| p.profile.clone()), Some(Profile::hold()));
+    assert_eq!(d.goal, Goal::OperationEnabled);
+}
+
+#[test]
+fn a_reset_in_fault_names_the_fault_when_the_drive_stays_in_it() {
+    let (mut st, mut s) = faulted(5 * PERIOD_US);
+    s.now_us += PERIOD_US;
+    s.requests = vec![ControlRequest::Reset];
+    assert_eq!(decide(&s, &mut st).answers, vec![None]);
+    s.requests.clear();
+    let start = s.now_us;
+    let mut done = None;
+    while done.is_none() && s.now_us < start + 2 * super::decide::FAULT_RESET_TIMEOUT_US {
+        s.now_us += PERIOD_US;
+        done = decide(&s, &mut st).reset_done;
+    }
+    let waited = s.now_us - start;
+    assert!(
+        waited > super::decide::FAULT_RESET_TIMEOUT_US
+            && waited <= super::decide::FAULT_RESET_TIMEOUT_US + 2 * PERIOD_US,
+        "answered after {waited} µs"
+    );
+    let Some(Err(refused)) = done else {
+        panic!("no refusal: {done:?}");
+    };
+    assert!(matches!(refused, Refusal::FaultStays { .. }), "{refused:?}");
+    assert!(refused.to_string().contains("0x2310"), "{refused}");
+    assert_eq!(st.supervisor.latched(), Some(QuickStopReason::Emcy));
+    // Back to the quick stop's goal.
+    s.now_us += PERIOD_US;
+    assert_eq!(decide(&s, &mut st).goal, Goal::QuickStop);
+}
+
+#[test]
+fn a_reset_in_fault_is_refused_while_the_table_moves() {
+    let (mut st, _) = faulted(5 * PERIOD_US);
+    let mut s = good(7 * PERIOD_US, 0.5);
+    s.drive_state = Some(DriveState::Fault);
+    s.requests = vec![ControlRequest::Reset];
+    let d = decide(&s, &mut st);
+    let answers = now(&d);
+    let Err(Refusal::Holding { rate_rad_s, .. }) = &answers[0] else {
+        panic!("not refused: {answers:?}");
+    };
+    assert_eq!(*rate_rad_s, Some(0.5));
+    assert_eq!(d.goal, Goal::QuickStop, "a fault reset went out");
+    assert_eq!(st.fault_reset_since, None);
 }

@@ -192,11 +192,13 @@ pub async fn run(
         &tasks_done,
     )?;
     let router = crate::http::router(shared.clone(), http_access(&settings, listener.local_addr));
-    let http = tokio::spawn(async move {
-        axum::serve(listener.listener, router)
-            .with_graceful_shutdown(http_done.cancelled_owned())
-            .await
-    });
+    let http = tokio::spawn(crate::http::serve(
+        listener.listener,
+        router,
+        shared.clone(),
+        http_read_timeout(&settings),
+        http_done,
+    ));
     let has_drive = settings.service.can.is_some();
     let core = control::ControlCore::new(
         &settings,
@@ -256,7 +258,12 @@ fn http_access(settings: &Settings, local_addr: SocketAddr) -> crate::http::Acce
         control: settings.service.control,
         max_segments: settings.service.max_profile_segments,
         max_bytes: settings.service.max_profile_bytes,
+        read_timeout: http_read_timeout(settings),
     }
+}
+
+fn http_read_timeout(settings: &Settings) -> std::time::Duration {
+    std::time::Duration::from_millis(settings.service.http_read_timeout_ms)
 }
 
 /// The last line: stopped, and whether the drive was confirmed disabled.

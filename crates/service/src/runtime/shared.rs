@@ -15,6 +15,7 @@ use ratebench_core::Channel;
 use ratebench_core::profile::Profile;
 use ratebench_estimator::Fused;
 use serde::Serialize;
+use tokio::sync::watch;
 use tokio::time::Instant;
 
 use crate::metrics::Metrics;
@@ -26,7 +27,7 @@ use crate::samples::SampleStore;
 #[derive(Debug, Clone)]
 pub(crate) enum ControlRequest {
     /// Run this profile (refused while stopping or while a quick stop is latched).
-    Profile(Box<Profile>),
+    Profile(Arc<ProfileDoc>),
     /// Ramp to rest (`quick`: latch an operator's quick stop).
     Stop { quick: bool },
     /// The operator clears a latched quick stop (refused while a trigger holds or the table
@@ -56,6 +57,87 @@ pub(crate) enum Refusal {
         /// The fused rate, when the table is not at rest.
         rate_rad_s: Option<f64>,
     },
+    /// The drive is in fault: no profile until `POST /reset` has taken it out.
+    #[error(
+        "the drive is in fault{}: remove the cause, then POST /reset sends the fault reset",
+        error_text(.0)
+    )]
+    DriveFault(Option<DriveError>),
+    /// `POST /reset` sent the fault reset, and the drive stayed in fault.
+    #[error(
+        "the drive stays in fault after the fault reset ({:.1} s){}: its cause still holds \
+         (remove it at the drive, then POST /reset again)",
+        .waited_s,
+        error_text(.error)
+    )]
+    FaultStays {
+        /// How long the fault reset was sent, s.
+        waited_s: f64,
+        /// The drive's error.
+        error: Option<DriveError>,
+    },
+}
+
+/// The drive's last error: the code of its last EMCY with a non-zero code (the virtual and most
+/// drives also hold it in 0x603F, which their TPDOs here do not carry), its error register and
+/// its manufacturer-specific bytes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct DriveError {
+    pub(crate) code: u16,
+    pub(crate) register: u8,
+    pub(crate) vendor: [u8; 5],
+}
+
+impl DriveError {
+    /// The error an EMCY reports.
+    pub(crate) fn of(e: &Emcy) -> DriveError {
+        DriveError {
+            code: e.error_code,
+            register: e.error_register,
+            vendor: e.vendor,
+        }
+    }
+
+    /// What `/status` shows of it.
+    pub(crate) fn view(&self) -> DriveErrorView {
+        DriveErrorView {
+            code: format!("{:#06x}", self.code),
+            description: ratebench_canopen::emcy::describe_error_code(self.code),
+            register: format!("{:#04x}", self.register),
+            vendor: self.vendor.iter().map(|b| format!("{b:02x}")).collect(),
+            source: "emcy",
+        }
+    }
+}
+
+impl std::fmt::Display for DriveError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let v = self.view();
+        write!(
+            f,
+            "error code {} ({}), error register {}, vendor bytes {}",
+            v.code, v.description, v.register, v.vendor
+        )
+    }
+}
+
+/// The drive's last error in `/status`.
+#[derive(Debug, Clone, Serialize)]
+pub struct DriveErrorView {
+    /// The CiA 301 emergency error code, hex (`0x2310`).
+    pub code: String,
+    /// What the code means (its CiA 301 class).
+    pub description: &'static str,
+    /// The error register (0x1001), hex.
+    pub register: String,
+    /// The manufacturer-specific bytes, hex.
+    pub vendor: String,
+    /// Where it was read: `emcy` (the drive's last EMCY).
+    pub source: &'static str,
+}
+
+fn error_text(e: &Option<DriveError>) -> String {
+    e.map_or_else(|| " (no EMCY received)".to_string(), |e| format!(": {e}"))
 }
 
 fn holding_text(holding: &[QuickStopReason], rate: Option<f64>) -> String {
@@ -82,10 +164,116 @@ pub(crate) struct Envelope {
     pub(crate) reply: Option<tokio::sync::oneshot::Sender<Answer>>,
 }
 
+/// Why [`Shared::submit`] got no `Ok`.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub(crate) enum Unanswered {
+    /// The control loop refused it (409).
+    #[error("{0}")]
+    Refused(Refusal),
+    /// The control loop did not answer in time (503).
+    #[error("the control loop did not answer within {} s", .0.as_secs_f64())]
+    Timeout(std::time::Duration),
+}
+
 /// The control loop no longer takes requests: the service is stopping.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 #[error("the service is stopping")]
 pub(crate) struct Stopping;
+
+/// A profile as the service serves it: the profile, its JSON (the body of `GET /profile`,
+/// serialised once, when it is made, never by the control loop) and the JSON's SHA-256.
+#[derive(Debug)]
+pub(crate) struct ProfileDoc {
+    /// The profile (validated: in rad).
+    pub(crate) profile: Profile,
+    /// Its JSON.
+    pub(crate) json: axum::body::Bytes,
+    /// SHA-256 of `json`, lower-case hex.
+    pub(crate) sha256: Arc<str>,
+}
+
+impl ProfileDoc {
+    /// Serialises and hashes `profile` (a few ms for a profile at the size limit: do it off
+    /// the control loop).
+    pub(crate) fn new(profile: Profile) -> ProfileDoc {
+        use sha2::Digest as _;
+        // A profile is numbers and names: serialising it cannot fail (a NaN would be `null`).
+        let json = serde_json::to_vec(&profile).unwrap_or_else(|_| b"null".to_vec());
+        let digest = sha2::Sha256::digest(&json);
+        let sha256: String = digest.iter().map(|b| format!("{b:02x}")).collect();
+        ProfileDoc {
+            profile,
+            json: json.into(),
+            sha256: sha256.into(),
+        }
+    }
+
+    /// A request to run this profile.
+    #[cfg(test)]
+    pub(crate) fn request(profile: Profile) -> ControlRequest {
+        ControlRequest::Profile(Arc::new(ProfileDoc::new(profile)))
+    }
+}
+
+impl PartialEq for ProfileDoc {
+    fn eq(&self, other: &Self) -> bool {
+        self.sha256 == other.sha256
+    }
+}
+
+/// The profile in `/status`: a summary of a few numbers, whatever the profile's size (the
+/// profile itself is `GET /profile`).
+#[derive(Debug, Clone, Serialize)]
+pub struct ProfileSummary {
+    /// Its segments.
+    pub segments: usize,
+    /// Whether it starts again after the last segment.
+    pub repeat: bool,
+    /// The size of its JSON (`GET /profile`), bytes.
+    pub bytes: usize,
+    /// SHA-256 of its JSON (`GET /profile`), hex.
+    #[serde(serialize_with = "serialize_str")]
+    pub sha256: Arc<str>,
+    /// Index of the running segment, `None` once finished.
+    pub segment: Option<usize>,
+    /// The running segment's kind (`hold`, `constant`, `ramp`, `sinusoid`, `move-to`),
+    /// `None` once finished.
+    pub kind: Option<&'static str>,
+    /// Time left in the running segment, s (`None`: it runs until the next profile, or the
+    /// profile is finished).
+    pub segment_time_left_s: Option<f64>,
+}
+
+fn serialize_str<S: serde::Serializer>(v: &Arc<str>, s: S) -> Result<S::Ok, S::Error> {
+    s.serialize_str(v)
+}
+
+impl ProfileSummary {
+    /// `doc` before it started: its first segment running.
+    pub(crate) fn of(doc: &ProfileDoc) -> ProfileSummary {
+        ProfileSummary {
+            segments: doc.profile.segments.len(),
+            repeat: doc.profile.repeat,
+            bytes: doc.json.len(),
+            sha256: doc.sha256.clone(),
+            segment: Some(0),
+            kind: doc.profile.segments.first().map(segment_kind),
+            segment_time_left_s: None,
+        }
+    }
+}
+
+/// The kind of a segment, as in the profile's JSON.
+pub(crate) fn segment_kind(s: &ratebench_core::profile::Segment) -> &'static str {
+    use ratebench_core::profile::Segment;
+    match s {
+        Segment::Hold { .. } => "hold",
+        Segment::Constant { .. } => "constant",
+        Segment::Ramp { .. } => "ramp",
+        Segment::Sinusoid { .. } => "sinusoid",
+        Segment::MoveTo { .. } => "move-to",
+    }
+}
 
 /// One channel in `/status`.
 #[derive(Debug, Clone, Serialize)]
@@ -119,14 +307,15 @@ pub struct Status {
     pub drive_state: &'static str,
     /// Commanded torque, N·m.
     pub torque_commanded_nm: f64,
-    /// The profile being run: shared, so that a copy of the status (taken under the live
-    /// state's lock, which the control loop also takes) copies a pointer, not the profile.
-    #[serde(serialize_with = "serialize_profile")]
-    pub profile: Arc<Profile>,
-    /// Index of the running segment, `None` once finished.
-    pub profile_segment: Option<usize>,
+    /// The profile being run, summarised (`GET /profile` gives the whole of it).
+    pub profile: ProfileSummary,
     /// The latched quick stop, if any.
     pub quick_stop: Option<QuickStopReason>,
+    /// The drive's last error (its last EMCY with a non-zero code), until the drive is out of
+    /// fault and has sent the error reset (EMCY 0x0000).
+    pub drive_error: Option<DriveErrorView>,
+    /// A fault reset is being sent (`POST /reset` with the drive in fault).
+    pub fault_reset: bool,
     /// Waiting for every trigger to clear before enabling the drive.
     pub armed: bool,
     /// Shutting down.
@@ -138,13 +327,9 @@ pub struct Status {
     pub link_errors: BTreeMap<String, String>,
 }
 
-fn serialize_profile<S: serde::Serializer>(p: &Arc<Profile>, s: S) -> Result<S::Ok, S::Error> {
-    p.as_ref().serialize(s)
-}
-
 impl Status {
     /// The status before the first window and the first cycle: every channel missing.
-    pub(crate) fn initial(profile: Profile) -> Status {
+    pub(crate) fn initial(profile: &ProfileDoc) -> Status {
         Status {
             rate_rad_s: None,
             uncertainty_rad_s: None,
@@ -167,9 +352,10 @@ impl Status {
                 .collect(),
             drive_state: "unknown",
             torque_commanded_nm: 0.0,
-            profile: Arc::new(profile),
-            profile_segment: Some(0),
+            profile: ProfileSummary::of(profile),
             quick_stop: None,
+            drive_error: None,
+            fault_reset: false,
             armed: false,
             stopping: false,
             boot: super::boot::BootView::initial(&[]),
@@ -201,10 +387,13 @@ pub(crate) struct Live {
     /// EMCYs received since the control loop last took them.
     pub(crate) emcy: Vec<Emcy>,
     pub(crate) status: Status,
+    /// The profile at the start (the control loop publishes the later ones in [`Shared`]).
+    pub(crate) profile: Arc<ProfileDoc>,
 }
 
 impl Live {
     pub(crate) fn new(heartbeat: HeartbeatConsumer, profile: Profile) -> Live {
+        let profile = Arc::new(ProfileDoc::new(profile));
         Live {
             estimate: None,
             feedback: None,
@@ -212,7 +401,8 @@ impl Live {
             heartbeat,
             nmt: BTreeMap::new(),
             emcy: Vec::new(),
-            status: Status::initial(profile),
+            status: Status::initial(&profile),
+            profile,
         }
     }
 }
@@ -226,6 +416,13 @@ pub(crate) struct Shared {
     pub(crate) registry: Registry,
     pub(crate) recorder: Option<Recorder>,
     requests: Mutex<Option<std_mpsc::Sender<Envelope>>>,
+    /// The status the control loop publishes each cycle, for `GET /status`: a reader holds
+    /// the channel's lock for the copy of a pointer, and takes no lock the control loop or
+    /// a link reader holds.
+    view: watch::Sender<Arc<Status>>,
+    /// The profile in force, for `GET /profile` (published by the control loop when it
+    /// changes).
+    profile: watch::Sender<Arc<ProfileDoc>>,
 }
 
 /// Locks `m`, also when a task panicked while holding it: a panicking task must not take the
@@ -243,7 +440,11 @@ impl Shared {
         recorder: Option<Recorder>,
         requests: std_mpsc::Sender<Envelope>,
     ) -> Shared {
+        let view = watch::Sender::new(Arc::new(live.status.clone()));
+        let profile = watch::Sender::new(live.profile.clone());
         Shared {
+            view,
+            profile,
             epoch: Instant::now(),
             store: Mutex::new(store),
             live: Mutex::new(live),
@@ -264,10 +465,26 @@ impl Shared {
         at.saturating_duration_since(self.epoch).as_micros() as u64
     }
 
-    /// A copy of the status, for `GET /status`: a few hundred bytes copied under the lock
-    /// (the profile is behind an `Arc`); serialising happens after it is released.
-    pub(crate) fn status(&self) -> Status {
-        lock(&self.live).status.clone()
+    /// The status last published, for `GET /status` (a pointer copied under the channel's
+    /// lock, which the control loop holds only to swap the pointer).
+    pub(crate) fn status(&self) -> Arc<Status> {
+        self.view.borrow().clone()
+    }
+
+    /// Publishes `status` (the control loop, each cycle).
+    pub(crate) fn publish_status(&self, status: Status) {
+        // The one replaced is freed here, unless a reader still holds it.
+        drop(self.view.send_replace(Arc::new(status)));
+    }
+
+    /// The profile in force, for `GET /profile`.
+    pub(crate) fn profile(&self) -> Arc<ProfileDoc> {
+        self.profile.borrow().clone()
+    }
+
+    /// Publishes the profile in force (the control loop, when it changes).
+    pub(crate) fn publish_profile(&self, doc: Arc<ProfileDoc>) {
+        drop(self.profile.send_replace(doc));
     }
 
     /// Queues `r` for the control loop, which answers it in its next cycle; refused once it
@@ -286,6 +503,25 @@ impl Shared {
             None => return Err(Stopping),
         }
         Ok(answer)
+    }
+
+    /// Sends `r` to the control loop and waits up to `timeout` for its answer: the one path
+    /// by which the HTTP API (and any other front end) changes the motion.
+    pub(crate) async fn submit(
+        &self,
+        r: ControlRequest,
+        timeout: std::time::Duration,
+    ) -> Result<(), Unanswered> {
+        let answer = self
+            .request(r)
+            .map_err(|Stopping| Unanswered::Refused(Refusal::Stopping))?;
+        match tokio::time::timeout(timeout, answer).await {
+            Ok(Ok(Ok(()))) => Ok(()),
+            Ok(Ok(Err(refused))) => Err(Unanswered::Refused(refused)),
+            // The control loop ended without taking it.
+            Ok(Err(_)) => Err(Unanswered::Refused(Refusal::Stopping)),
+            Err(_) => Err(Unanswered::Timeout(timeout)),
+        }
     }
 
     /// Refuses every later request (the control loop has ended).

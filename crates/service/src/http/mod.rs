@@ -1,16 +1,29 @@
 //! The HTTP API, on the same listener as `/metrics` (axum):
 //!
 //! - `GET /metrics`: the registry in the Prometheus text format;
-//! - `GET /status`: JSON: rate, uncertainty, reference, channels, drive state, profile, quick stop;
+//! - `GET /status`: JSON: rate, uncertainty, reference, channels, drive state, quick stop, and
+//!   a summary of the profile (segments, bytes, SHA-256, the running segment, its kind and
+//!   time left): the status the control loop publishes each cycle, a few hundred bytes
+//!   whatever the profile;
+//! - `GET /profile`: the profile in force as JSON, serialised once when it was posted (its
+//!   SHA-256 is the summary's and the `ETag`);
 //! - `POST /profile`: a profile as JSON (the structure of core's profile files), validated, then
-//!   run from the current rate; refused with 409 and the reason during shutdown and while a
-//!   quick stop is latched;
+//!   run from the current rate; refused with 409 and the reason during shutdown, while a
+//!   quick stop is latched and while the drive is in fault (naming its error);
 //! - `POST /stop`: ramps to rate 0 under the acceleration limit (`?quick=true`: quick stop);
 //! - `POST /reset`: clears a latched quick stop when no trigger holds and the table is at rest,
-//!   then holds; else 409 naming the triggers that still hold.
+//!   then holds; else 409 naming the triggers that still hold. With the drive in fault (and
+//!   the table at rest) it first sends the CiA 402 fault reset and answers once the drive has
+//!   left fault (then as above) or stayed in it for 1 s (409 naming its error).
 //!
 //! Every state-changing request is answered by the control loop itself (within a cycle), so a
-//! 202 means the loop took it. A refusal is counted with `reason="conflict"`.
+//! 202 means the loop took it; each one taken is logged at info with the client's address. A
+//! refusal is counted with `reason="conflict"`. Parsing, checking and serialising a posted
+//! profile happen on a blocking thread, never on the runtime's workers (which carry the
+//! links) nor on the control loop.
+//!
+//! Timeouts: see [`serve`]; a body that does not arrive within `service.http_read_timeout_ms`
+//! gets 408, counted with `reason="timeout"`.
 //!
 //! Access: loopback only by default. When a token is configured, every request must carry
 //! `Authorization: Bearer <token>`; the service refuses to listen on a non-loopback address
@@ -18,23 +31,24 @@
 //! `ratebench_http_requests_rejected_total{reason="unauthorized"}`; a malformed body gets 400,
 //! counted with `reason="bad_request"`.
 
+mod profile;
+mod serve;
+
 use std::sync::Arc;
 
 use axum::Router;
-use axum::body::Bytes;
 use axum::extract::DefaultBodyLimit;
-use axum::extract::rejection::BytesRejection;
-use axum::extract::{Query, Request, State};
+use axum::extract::{Request, State};
 use axum::http::{Method, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
-use ratebench_core::profile::Profile;
-use serde::Deserialize;
 use sha2::{Digest, Sha256};
 use subtle::ConstantTimeEq;
 
-use crate::runtime::shared::{ControlRequest, Refusal, Shared};
+pub(crate) use serve::serve;
+
+use crate::runtime::shared::Shared;
 
 /// Who may use the API (see the module's docs).
 #[derive(Debug, Clone, Default)]
@@ -53,10 +67,12 @@ pub(crate) struct Access {
     pub(crate) max_segments: usize,
     /// The largest body of a posted profile, bytes.
     pub(crate) max_bytes: usize,
+    /// How long a request's header, then its body, may take to arrive.
+    pub(crate) read_timeout: std::time::Duration,
 }
 
 #[derive(Clone)]
-struct Api {
+pub(super) struct Api {
     shared: Arc<Shared>,
     /// SHA-256 of the token: compared to the digest of the one presented, in constant time.
     token_digest: Option<[u8; 32]>,
@@ -66,6 +82,7 @@ struct Api {
     control: crate::config::ControlConfig,
     max_segments: usize,
     max_bytes: usize,
+    read_timeout: std::time::Duration,
 }
 
 /// The router of the API.
@@ -83,14 +100,15 @@ pub(crate) fn router(shared: Arc<Shared>, access: Access) -> Router {
         control: access.control,
         max_segments: access.max_segments,
         max_bytes: access.max_bytes,
+        read_timeout: access.read_timeout,
     };
     let body_limit = DefaultBodyLimit::max(access.max_bytes);
     Router::new()
         .route("/metrics", get(metrics))
         .route("/status", get(status))
-        .route("/profile", post(profile))
-        .route("/stop", post(stop))
-        .route("/reset", post(reset))
+        .route("/profile", post(profile::post).get(profile::get))
+        .route("/stop", post(profile::stop))
+        .route("/reset", post(profile::reset))
         .layer(body_limit)
         .layer(middleware::from_fn_with_state(api.clone(), auth))
         .layer(middleware::from_fn_with_state(api.clone(), browser_guard))
@@ -102,7 +120,7 @@ fn digest(b: &str) -> [u8; 32] {
 }
 
 /// A refused request: counted by `reason`, answered `code` with `message`.
-fn refuse(api: &Api, code: StatusCode, reason: &str, message: String) -> Response {
+pub(super) fn refuse(api: &Api, code: StatusCode, reason: &str, message: String) -> Response {
     api.shared
         .metrics
         .http_rejected
@@ -243,125 +261,5 @@ async fn metrics(State(api): State<Api>) -> Response {
 
 async fn status(State(api): State<Api>) -> Response {
     let s = api.shared.status();
-    axum::Json(s).into_response()
-}
-
-fn bad_request(api: &Api, message: String) -> Response {
-    api.shared
-        .metrics
-        .http_rejected
-        .with_label_values(&["bad_request"])
-        .inc();
-    (StatusCode::BAD_REQUEST, format!("{message}\n")).into_response()
-}
-
-async fn profile(State(api): State<Api>, body: Result<Bytes, BytesRejection>) -> Response {
-    let body = match body {
-        Ok(b) => b,
-        Err(e) if e.status() == StatusCode::PAYLOAD_TOO_LARGE => {
-            return refuse(
-                &api,
-                StatusCode::PAYLOAD_TOO_LARGE,
-                "too_large",
-                format!(
-                    "POST /profile: the body is larger than service.max_profile_bytes = {} bytes",
-                    api.max_bytes
-                ),
-            );
-        }
-        Err(e) => return bad_request(&api, format!("POST /profile: {e}")),
-    };
-    let p: Profile = match serde_json::from_slice(&body) {
-        Ok(p) => p,
-        Err(e) => return bad_request(&api, format!("POST /profile: {e}")),
-    };
-    if p.segments.len() > api.max_segments {
-        return refuse(
-            &api,
-            StatusCode::PAYLOAD_TOO_LARGE,
-            "too_large",
-            format!(
-                "POST /profile: {} segments, above service.max_profile_segments = {}",
-                p.segments.len(),
-                api.max_segments
-            ),
-        );
-    }
-    let p = match p.validate("POST /profile") {
-        Ok(p) => p,
-        Err(e) => return bad_request(&api, e.to_string()),
-    };
-    if let Err(e) = crate::controller::check_limits(&api.control, &p) {
-        return refuse(
-            &api,
-            StatusCode::BAD_REQUEST,
-            "limit",
-            format!("POST /profile: {e}"),
-        );
-    }
-    if let Err(r) = ask(&api, ControlRequest::Profile(Box::new(p))).await {
-        return r;
-    }
-    (StatusCode::ACCEPTED, "profile accepted\n").into_response()
-}
-
-/// How long a handler waits for the control loop's answer (it answers within a cycle).
-const ANSWER_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(2);
-
-/// Sends `r` to the control loop and waits for its answer: `Err` is the response to give
-/// (409 with the reason when it is refused or the service is stopping).
-async fn ask(api: &Api, r: ControlRequest) -> Result<(), Response> {
-    let conflict = |why: String| {
-        api.shared
-            .metrics
-            .http_rejected
-            .with_label_values(&["conflict"])
-            .inc();
-        Err((StatusCode::CONFLICT, format!("{why}\n")).into_response())
-    };
-    let Ok(answer) = api.shared.request(r) else {
-        return conflict(Refusal::Stopping.to_string());
-    };
-    match tokio::time::timeout(ANSWER_TIMEOUT, answer).await {
-        Ok(Ok(Ok(()))) => Ok(()),
-        Ok(Ok(Err(refused))) => conflict(refused.to_string()),
-        // The control loop ended without taking it.
-        Ok(Err(_)) => conflict(Refusal::Stopping.to_string()),
-        Err(_) => Err((
-            StatusCode::SERVICE_UNAVAILABLE,
-            format!(
-                "the control loop did not answer within {} s\n",
-                ANSWER_TIMEOUT.as_secs()
-            ),
-        )
-            .into_response()),
-    }
-}
-
-/// `POST /reset`: clears a latched quick stop once no trigger holds and the table is at rest
-/// (409 naming what still holds otherwise); the hold profile then runs.
-async fn reset(State(api): State<Api>) -> Response {
-    if let Err(r) = ask(&api, ControlRequest::Reset).await {
-        return r;
-    }
-    (StatusCode::ACCEPTED, "no quick stop latched: holding\n").into_response()
-}
-
-#[derive(Deserialize)]
-struct StopQuery {
-    #[serde(default)]
-    quick: bool,
-}
-
-async fn stop(State(api): State<Api>, Query(q): Query<StopQuery>) -> Response {
-    let quick = q.quick;
-    if let Err(r) = ask(&api, ControlRequest::Stop { quick }).await {
-        return r;
-    }
-    let what = if quick {
-        "quick stop commanded\n"
-    } else {
-        "stopping at the acceleration limit\n"
-    };
-    (StatusCode::ACCEPTED, what).into_response()
+    axum::Json(s.as_ref()).into_response()
 }
