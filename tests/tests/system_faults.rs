@@ -441,6 +441,98 @@ async fn drive_fault_with_emcy_quick_stop_and_fault_reported() {
     );
 }
 
+/// Recovery from a drive fault without a restart: the drive raises a fault (EMCY 0x2310); a
+/// profile is refused naming it; `POST /reset` is refused while the table coasts or while the
+/// fault's cause holds (the fault reset is sent, the drive stays in fault: 409 naming the
+/// error); once the cause is gone (EMCY 0x0000), `POST /reset` sends the fault reset, the drive
+/// leaves fault, the latch clears, and a new profile runs at its rate.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_drive_fault_is_cleared_by_post_reset_and_a_new_profile_runs() {
+    let _x = exclusive().await;
+    let sys = running_at_10_deg_per_s(SystemOptions::new(35)).await;
+    let drive = sys
+        .bench
+        .faults()
+        .drive
+        .clone()
+        .expect("the bench has a drive");
+    drive.raise_fault(0x2310).expect("raise a drive fault");
+    let faulted = sys
+        .wait_status(Duration::from_secs(3), |s| {
+            s["drive_state"] == "fault" && s["drive_error"]["code"] == "0x2310"
+        })
+        .await
+        .expect("status")
+        .unwrap_or_else(|| panic!("/status never showed the fault and its error code"));
+    assert!(faulted["quick_stop"].is_string(), "{faulted}");
+    // A profile during the fault: 409 naming the drive's error.
+    let r = sys
+        .post(
+            "/profile",
+            r#"{"unit":"deg","segment":[{"kind":"constant","rate":5.0}]}"#,
+        )
+        .await
+        .expect("POST /profile");
+    assert_eq!(r.status, 409, "{}", r.body);
+    assert!(r.body.contains("0x2310"), "{}", r.body);
+    // At once, the table still coasting from 10 °/s (or, stopped already, the fault's cause
+    // still there): refused.
+    let r = sys.post("/reset", "").await.expect("POST /reset");
+    assert_eq!(r.status, 409, "{}", r.body);
+    assert!(
+        r.body.contains("not at rest") || r.body.contains("stays in fault"),
+        "{}",
+        r.body
+    );
+    let rest = sys
+        .wait_status(Duration::from_secs(10), |s| {
+            s["rate_rad_s"].as_f64().is_some_and(|w| w.abs() < 1e-4)
+        })
+        .await
+        .expect("status");
+    assert!(
+        rest.is_some(),
+        "the table never came to rest after the fault"
+    );
+    // At rest, the cause still there: the fault reset goes out, the drive stays in fault.
+    let r = sys.post("/reset", "").await.expect("POST /reset");
+    assert_eq!(r.status, 409, "{}", r.body);
+    assert!(
+        r.body.contains("stays in fault") && r.body.contains("0x2310"),
+        "{}",
+        r.body
+    );
+    // The cause removed: the reset takes the drive out of fault and clears the latch.
+    drive.clear_fault().expect("clear the fault");
+    let r = sys.post("/reset", "").await.expect("POST /reset");
+    assert_eq!(r.status, 202, "{}", r.body);
+    let s = sys.status().await.expect("status");
+    assert!(s["quick_stop"].is_null(), "{s}");
+    let r = sys
+        .post(
+            "/profile",
+            r#"{"unit":"deg","segment":[{"kind":"constant","rate":5.0}]}"#,
+        )
+        .await
+        .expect("POST /profile");
+    assert_eq!(r.status, 202, "{}", r.body);
+    let running = sys
+        .wait_status(Duration::from_secs(5), |s| {
+            s["drive_state"] == "operation_enabled"
+                && s["rate_rad_s"]
+                    .as_f64()
+                    .is_some_and(|w| (w - 5.0 * DEG_PER_S).abs() < 2e-3)
+        })
+        .await
+        .expect("status");
+    let stopped = sys.stop(Duration::from_secs(15)).await.expect("stop");
+    let running = running.unwrap_or_else(|| panic!("the new profile never ran at 5 °/s"));
+    assert!(running["drive_error"].is_null(), "{running}");
+    assert!(running["quick_stop"].is_null(), "{running}");
+    assert_eq!(stopped.report.quick_stops, 1, "{:?}", stopped.report);
+    assert!(stopped.report.drive_disabled);
+}
+
 /// SIGTERM to the real `ratebench run --virtual`: the table, at 2 rad/s, is brought to rest by
 /// a ramp (checked on the drive's own velocity, TPDO2 at 250 Hz in the recording, in mrad/s:
 /// 0.4 s at the 5 rad/s² limit; not a quick stop, not a coast, which friction alone would

@@ -542,3 +542,88 @@ async fn pollers_do_not_stall_the_loop_with_a_profile_at_the_size_limit() {
          SCHED_FIFO: {realtime})"
     );
 }
+
+/// Half-open and slow connections are closed (`service.http_read_timeout_ms = 500`): a
+/// header sent in half, then dribbled a byte every 100 ms (slowloris), is cut within the
+/// timeout of its first byte; a `POST /profile` whose body stops short gets 408. Each is
+/// counted with `reason="timeout"`, and the API still answers.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn half_sent_headers_and_bodies_are_cut_after_the_read_timeout() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let _x = exclusive().await;
+    let sys =
+        System::start_running(SystemOptions::new(49).service("http_read_timeout_ms = 500")).await;
+    let mut conn = tokio::net::TcpStream::connect(sys.addr)
+        .await
+        .expect("connect");
+    let start = std::time::Instant::now();
+    conn.write_all(format!("GET /status HTTP/1.1\r\nHost: {}\r\n", sys.addr).as_bytes())
+        .await
+        .expect("half a header");
+    // Dribble: one header byte every 100 ms, until the service closes the connection.
+    let mut got = Vec::new();
+    let closed_after = loop {
+        let mut buf = [0u8; 512];
+        match tokio::time::timeout(Duration::from_millis(100), conn.read(&mut buf)).await {
+            Ok(Ok(0)) | Ok(Err(_)) => break start.elapsed(),
+            Ok(Ok(n)) => got.extend_from_slice(&buf[..n]),
+            Err(_) => {
+                if conn.write_all(b"X").await.is_err() {
+                    break start.elapsed();
+                }
+            }
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "the half-sent header was still open after 10 s"
+        );
+    };
+    println!(
+        "half-sent header closed after {:.3} s (timeout 0.5 s); it got {:?}",
+        closed_after.as_secs_f64(),
+        String::from_utf8_lossy(&got)
+    );
+    assert!(
+        closed_after >= Duration::from_millis(450) && closed_after < Duration::from_secs(3),
+        "closed after {closed_after:?}, timeout 500 ms"
+    );
+    assert!(
+        !String::from_utf8_lossy(&got).contains("200 OK"),
+        "a half-sent header was answered"
+    );
+
+    // A body that stops short.
+    let mut conn = tokio::net::TcpStream::connect(sys.addr)
+        .await
+        .expect("connect");
+    conn.write_all(
+        format!(
+            "POST /profile HTTP/1.1\r\nHost: {}\r\nContent-Type: application/json\r\n\
+             Content-Length: 100\r\nConnection: close\r\n\r\n{{\"segment\":",
+            sys.addr
+        )
+        .as_bytes(),
+    )
+    .await
+    .expect("half a body");
+    let mut answer = Vec::new();
+    let read = tokio::time::timeout(Duration::from_secs(10), conn.read_to_end(&mut answer)).await;
+    let answer = String::from_utf8_lossy(&answer).into_owned();
+    assert!(read.is_ok(), "the half-sent body was still open after 10 s");
+    assert!(answer.starts_with("HTTP/1.1 408"), "{answer}");
+    assert!(answer.contains("http_read_timeout_ms"), "{answer}");
+
+    let scrape = sys.scrape().await.expect("scrape");
+    let status = sys.get("/status").await.expect("GET /status");
+    sys.stop(Duration::from_secs(15)).await.expect("stop");
+    assert_eq!(
+        scrape.get(
+            "ratebench_http_requests_rejected_total",
+            &[("reason", "timeout")]
+        ),
+        Some(2.0),
+        "{}",
+        scrape.text
+    );
+    assert_eq!(status.status, 200, "{}", status.body);
+}

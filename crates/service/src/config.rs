@@ -570,7 +570,20 @@ impl Settings {
             .map(Path::to_path_buf)
             .unwrap_or_default();
         let profile = match &service.profile {
-            Some(p) => ratebench_core::profile::Profile::load(&base.join(p))?,
+            Some(p) => {
+                let path = base.join(p);
+                let profile = ratebench_core::profile::Profile::load(&path)?;
+                // Refused as `POST /profile` refuses it: the loop would clamp it silently.
+                crate::controller::check_limits(&service.control, &profile).map_err(|why| {
+                    ConfigError::Invalid {
+                        file: f.to_string(),
+                        key: "service.profile".into(),
+                        value: path.display().to_string(),
+                        allowed: format!("a profile within the control limits ({why})"),
+                    }
+                })?;
+                profile
+            }
             None => ratebench_core::profile::Profile::hold(),
         };
         Ok(Settings {

@@ -417,6 +417,7 @@ impl Metrics {
             "content_type",
             "limit",
             "too_large",
+            "timeout",
         ] {
             m.http_rejected.with_label_values(&[r]);
         }

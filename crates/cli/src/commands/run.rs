@@ -138,6 +138,27 @@ impl Overrides {
     }
 }
 
+/// Refuses a configuration that gives the service nothing to do: no link at all (it would
+/// run forever reading nothing), or a CAN bus without its link.
+fn check_links(path: &std::path::Path, settings: &Settings) -> anyhow::Result<()> {
+    let svc = &settings.service;
+    if svc.serial.is_empty() && svc.can.is_none() {
+        anyhow::bail!(
+            "{}: [service] configures no link (no [[service.serial]] and no [service.can]): \
+             the service would read nothing and command no drive; add the bench's links, or \
+             run --virtual",
+            path.display()
+        );
+    }
+    if svc.can.as_ref().is_some_and(|c| c.link.is_none()) {
+        anyhow::bail!(
+            "{}: [service.can] has no `link`: set link = {{ transport = \"socketcan\", interface = \"can0\" }} or an slcan adapter",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
 /// Runs the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -168,7 +189,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 }
             };
             let settings = overrides.apply(v.settings)?;
-            (settings, v.links, Some(v.bench), v.config_text, v.config_path)
+            (
+                settings,
+                v.links,
+                Some(v.bench),
+                v.config_text,
+                v.config_path,
+            )
         } else {
             let path = args
                 .config
@@ -178,12 +205,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 .with_context(|| format!("reading {}", path.display()))?;
             let bench = ratebench_estimator::load_config(&path)?;
             let settings = overrides.apply(Settings::from_bench(bench)?)?;
-            if settings.service.can.as_ref().is_some_and(|c| c.link.is_none()) {
-                anyhow::bail!(
-                    "{}: [service.can] has no `link`: set link = {{ transport = \"socketcan\", interface = \"can0\" }} or an slcan adapter",
-                    path.display()
-                );
-            }
+            check_links(&path, &settings)?;
             let links = Links::from_settings(&settings);
             (settings, links, None, text, path)
         };
@@ -313,6 +335,40 @@ mod tests {
         std::fs::set_permissions(&token, std::fs::Permissions::from_mode(0o400)).unwrap();
         let a = args(&["--token-file", token.to_str().unwrap()]);
         assert!(Overrides::from_args(&a).is_ok());
+    }
+
+    #[test]
+    fn a_config_without_links_is_refused() {
+        let path = std::path::Path::new("bench.toml");
+        let e = check_links(path, &settings()).unwrap_err().to_string();
+        assert!(
+            e.contains("bench.toml") && e.contains("no link") && e.contains("[[service.serial]]"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_startup_profile_beyond_the_limits_is_refused_naming_the_key_and_the_limit() {
+        let dir = tempfile::tempdir().unwrap();
+        let profile = dir.path().join("fast.toml");
+        std::fs::write(&profile, "[[segment]]\nkind = \"constant\"\nrate = 100.0\n").unwrap();
+        let a = args(&["--profile", profile.to_str().unwrap()]);
+        let e = Overrides::from_args(&a)
+            .unwrap()
+            .apply(settings())
+            .unwrap_err()
+            .to_string();
+        let limit = settings().service.control.max_rate_rad_s;
+        assert!(
+            e.contains("service.profile")
+                && e.contains("fast.toml")
+                && e.contains("rate = 100 rad/s")
+                && e.contains(&format!("service.control.max_rate_rad_s = {limit}")),
+            "{e}"
+        );
+        // Within the limits: taken.
+        std::fs::write(&profile, "[[segment]]\nkind = \"constant\"\nrate = 0.5\n").unwrap();
+        assert!(Overrides::from_args(&a).unwrap().apply(settings()).is_ok());
     }
 
     #[test]
