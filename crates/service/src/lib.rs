@@ -17,7 +17,8 @@
 //! - [`run`], with [`RunOptions`] and [`RecordOptions`]; it returns a [`RunReport`] (its
 //!   [`QuickStopReason`]s and [`LoopStats`] of [`FineHistogram`]s) or a [`ServiceError`]
 //!   (a [`ControlError`] when the control loop could not run).
-//! - [`Status`] and [`ChannelStatusView`] (with [`ChannelState`]): the body of `GET /status`.
+//! - [`Status`], [`ChannelStatusView`] (with [`ChannelState`]), [`ProfileSummary`] and
+//!   [`DriveErrorView`]: the body of `GET /status`.
 //! - [`config`]: the `[service]` section of the bench configuration, every key with its unit,
 //!   checked at start: [`config::Settings`] and the sections it holds.
 //! - [`links`]: the links [`run`] reads: [`links::Links`] of [`links::SerialLink`]s and a CAN
@@ -27,7 +28,8 @@
 //!   [`record::recording_config`], [`record::ReplayReport`]).
 //! - [`prometheus`], re-exported for the registry [`run`] takes.
 //!
-//! The HTTP API (`GET /metrics`, `GET /status`, `POST /profile`, `POST /stop`, `POST /reset`)
+//! The HTTP API (`GET /metrics`, `GET /status`, `GET /profile`, `POST /profile`, `POST /stop`,
+//! `POST /reset`)
 //! is described in the docs of [`run`] and served on the metrics listener.
 //!
 //! # Inside
@@ -59,7 +61,8 @@ pub(crate) mod stats;
 pub use error::{ControlError, ServiceError};
 pub use prometheus;
 pub use runtime::{
-    BootView, ChannelStatusView, NodeBootView, RecordOptions, RunOptions, RunReport, Status, run,
+    BootView, ChannelStatusView, DriveErrorView, NodeBootView, ProfileSummary, RecordOptions,
+    RunOptions, RunReport, Status, run,
 };
 pub use safety::{ChannelState, QuickStopReason};
 pub use stats::{FineHistogram, LoopStats};

@@ -22,7 +22,7 @@
 //! profile happen on a blocking thread, never on the runtime's workers (which carry the
 //! links) nor on the control loop.
 //!
-//! Timeouts: see [`serve`]; a body that does not arrive within `service.http_read_timeout_ms`
+//! The API's own thread and the timeouts: see [`spawn`]; a body that does not arrive within `service.http_read_timeout_ms`
 //! gets 408, counted with `reason="timeout"`.
 //!
 //! Access: loopback only by default. When a token is configured, every request must carry
@@ -46,7 +46,7 @@ use axum::routing::{get, post};
 use sha2::{Digest, Sha256};
 use subtle::ConstantTimeEq;
 
-pub(crate) use serve::serve;
+pub(crate) use serve::spawn;
 
 use crate::runtime::shared::Shared;
 

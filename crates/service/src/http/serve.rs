@@ -1,6 +1,11 @@
 //! The API's listener: one task per connection, HTTP/1.1 (hyper), each request carrying the
 //! client's address (`ConnectInfo`) for the log of what it changed.
 //!
+//! The API runs on its own thread and runtime ([`spawn`]): its load (hundreds of clients, a
+//! profile of megabytes) cannot delay the tasks on the service's runtime (the CAN reader, the
+//! master's heartbeat, the estimator), which the drive's heartbeat consumer and the safety
+//! supervisor watch.
+//!
 //! A request's header must arrive within `service.http_read_timeout_ms` of its first byte
 //! (hyper's header read timeout: a connection that sends half a header, one byte at a time
 //! or not at all is closed); the body then has as long again (`POST /profile`). Each closed
@@ -22,9 +27,38 @@ use tower::ServiceExt as _;
 
 use crate::runtime::shared::Shared;
 
+/// Starts [`serve`] on a thread of its own (`ratebench-http`), with a runtime of its own; the
+/// receiver completes when it has ended.
+pub(crate) fn spawn(
+    listener: TcpListener,
+    router: Router,
+    shared: Arc<Shared>,
+    read_timeout: Duration,
+    done: CancellationToken,
+) -> std::io::Result<tokio::sync::oneshot::Receiver<()>> {
+    // Moved to the new runtime's reactor (tokio leaves it non-blocking).
+    let listener = listener.into_std()?;
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    let (ended, ended_rx) = tokio::sync::oneshot::channel();
+    std::thread::Builder::new()
+        .name("ratebench-http".into())
+        .spawn(move || {
+            runtime.block_on(async move {
+                match TcpListener::from_std(listener) {
+                    Ok(l) => serve(l, router, shared, read_timeout, done).await,
+                    Err(e) => tracing::error!("HTTP API: cannot take the listener: {e}"),
+                }
+            });
+            let _ = ended.send(());
+        })?;
+    Ok(ended_rx)
+}
+
 /// Serves `router` on `listener` until `done` is cancelled, then lets the open connections
 /// finish their request (the caller bounds how long it waits).
-pub(crate) async fn serve(
+async fn serve(
     listener: TcpListener,
     router: Router,
     shared: Arc<Shared>,

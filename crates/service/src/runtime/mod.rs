@@ -88,7 +88,7 @@ pub use boot::{BootView, NodeBootView};
 pub use control::RunReport;
 #[cfg(test)]
 pub(crate) use estimator::{channel_state, next_window_start};
-pub use shared::{ChannelStatusView, Status};
+pub use shared::{ChannelStatusView, DriveErrorView, ProfileSummary, Status};
 use shared::{Shared, lock};
 
 /// Frames the control loop may queue for the CAN writer before it drops (and logs) them.
@@ -121,11 +121,13 @@ pub struct RecordOptions {
 /// caller (`ratebench_estimator::build`).
 ///
 /// The HTTP API on the listener (see the `http` module's rules on tokens): `GET /metrics` (the
-/// registry, text format), `GET /status` ([`Status`] as JSON), `POST /profile` (a
+/// registry, text format), `GET /status` ([`Status`] as JSON, with a [`ProfileSummary`]),
+/// `GET /profile` (the profile in force as JSON), `POST /profile` (a
 /// `ratebench_core::profile::Profile` as JSON; 202, or 400 naming what is wrong, or 409
-/// during shutdown and while a quick stop is latched), `POST /stop` (to rate 0 under the
-/// acceleration limit; `?quick=true`: quick stop), `POST /reset` (clears a latched quick stop
-/// when no trigger holds and the table is at rest; else 409 naming what holds). State-changing
+/// during shutdown, while a quick stop is latched and while the drive is in fault), `POST
+/// /stop` (to rate 0 under the acceleration limit; `?quick=true`: quick stop), `POST /reset`
+/// (clears a latched quick stop when no trigger holds and the table is at rest, after the
+/// drive's fault reset when it is in fault; else 409 naming what holds). State-changing
 /// requests need `Content-Type: application/json`, an allowed `Origin` if any and a `Host`
 /// naming this service (else 415/403, counted); preflights are refused. When a
 /// token is configured every request needs `Authorization: Bearer <token>` (else 401,
@@ -192,13 +194,15 @@ pub async fn run(
         &tasks_done,
     )?;
     let router = crate::http::router(shared.clone(), http_access(&settings, listener.local_addr));
-    let http = tokio::spawn(crate::http::serve(
+    let addr = listener.local_addr.to_string();
+    let http = crate::http::spawn(
         listener.listener,
         router,
         shared.clone(),
         http_read_timeout(&settings),
         http_done,
-    ));
+    )
+    .map_err(|source| ServiceError::Listen { addr, source })?;
     let has_drive = settings.service.can.is_some();
     let core = control::ControlCore::new(
         &settings,
