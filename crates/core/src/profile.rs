@@ -563,6 +563,27 @@ impl ProfileRunner {
 mod tests {
     use super::*;
 
+    #[test]
+    fn segment_time_left_counts_down_and_is_none_for_open_segments() {
+        let p = Profile {
+            unit: AngleUnit::Rad,
+            repeat: false,
+            segments: vec![
+                Segment::Constant {
+                    rate: 0.1,
+                    duration: Some(2.0),
+                },
+                Segment::Hold { duration: None },
+            ],
+        };
+        let mut r = ProfileRunner::new(p, 1.0, 0.0, 0.0);
+        r.setpoint(1.5);
+        assert_eq!(r.segment_time_left(1.5), Some(1.5));
+        r.setpoint(3.5);
+        assert_eq!(r.segment(), Some(1));
+        assert_eq!(r.segment_time_left(3.5), None);
+    }
+
     const TEXT: &str = r#"
 unit = "deg"
 [[segment]]
