@@ -415,6 +415,16 @@ impl ProfileRunner {
         (!self.finished).then_some(self.index)
     }
 
+    /// The time left in the running segment at `t` (s, the clock of `t0`): `None` when the
+    /// segment runs until the next profile, or the profile is finished.
+    pub fn segment_time_left(&self, t: f64) -> Option<f64> {
+        if self.finished {
+            return None;
+        }
+        let d = self.duration(self.profile.segments.get(self.index)?)?;
+        Some((d - (t - self.segment_start).max(0.0)).max(0.0))
+    }
+
     /// Whether the profile has run out (it then asks for rate 0).
     pub fn is_finished(&self) -> bool {
         self.finished
@@ -552,6 +562,27 @@ impl ProfileRunner {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn segment_time_left_counts_down_and_is_none_for_open_segments() {
+        let p = Profile {
+            unit: AngleUnit::Rad,
+            repeat: false,
+            segments: vec![
+                Segment::Constant {
+                    rate: 0.1,
+                    duration: Some(2.0),
+                },
+                Segment::Hold { duration: None },
+            ],
+        };
+        let mut r = ProfileRunner::new(p, 1.0, 0.0, 0.0);
+        r.setpoint(1.5);
+        assert_eq!(r.segment_time_left(1.5), Some(1.5));
+        r.setpoint(3.5);
+        assert_eq!(r.segment(), Some(1));
+        assert_eq!(r.segment_time_left(3.5), None);
+    }
 
     const TEXT: &str = r#"
 unit = "deg"
