@@ -19,6 +19,7 @@ use crate::faults::{Caps, FaultHandle, FaultSettings};
 use crate::node::{AccelRole, EncoderRole, Node, Role};
 use crate::pty::StableLink;
 use crate::runner::TrueState;
+use crate::truth::TruthHistory;
 use crate::{DeviceError, stream};
 
 /// Frames a memory bus holds per receiver before a slow one loses the oldest (and is told).
@@ -141,6 +142,7 @@ pub struct VirtualBench {
     nodes: Vec<NodeInfo>,
     faults: BenchFaults,
     state: watch::Receiver<TrueState>,
+    truth: TruthHistory,
     stop: Arc<AtomicBool>,
     shutdown_tx: watch::Sender<bool>,
     threads: Vec<std::thread::JoinHandle<()>>,
@@ -172,6 +174,7 @@ impl VirtualBench {
             nodes: Vec::new(),
             faults: BenchFaults::default(),
             state: state_rx.clone(),
+            truth: TruthHistory::default(),
             stop: stop.clone(),
             shutdown_tx,
             threads: Vec::new(),
@@ -196,6 +199,7 @@ impl VirtualBench {
             cpt,
             core.clone(),
             state_tx,
+            bench.truth.clone(),
             stop.clone(),
         )?);
 
@@ -457,6 +461,11 @@ impl VirtualBench {
     /// The latest true state.
     pub fn true_state(&self) -> TrueState {
         *self.state.borrow()
+    }
+
+    /// The true angle and rate over the last seconds, by host instant (every physics step).
+    pub fn truth(&self) -> TruthHistory {
+        self.truth.clone()
     }
 
     /// A receiver of every new true state (one per physics step; a slow reader sees the latest).

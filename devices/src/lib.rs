@@ -92,6 +92,7 @@ mod node;
 mod pty;
 mod runner;
 mod slcan;
+pub mod truth;
 
 pub use bench::{
     BenchFaults, CanBusChoice, CanEndpoint, MEMORY_BUS_CAPACITY, NodeInfo, VirtualBench,
@@ -100,6 +101,7 @@ pub use config::VirtualBenchConfig;
 pub use error::DeviceError;
 pub use faults::{FaultHandle, FaultSettings, InjectedCounts, MAX_GARBAGE_BYTES};
 pub use runner::{MAX_LAG, TrueState};
+pub use truth::{TruthAt, TruthHistory};
 
 /// Random streams of the devices' faults: one seed (the profile's), one ChaCha8 stream per
 /// device, apart from the simulator's own streams.

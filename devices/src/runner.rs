@@ -110,6 +110,7 @@ pub(crate) fn spawn(
     counts_per_turn: Option<u64>,
     drive: Option<Arc<Mutex<DriveCore>>>,
     tx: watch::Sender<TrueState>,
+    history: crate::truth::TruthHistory,
     stop: Arc<AtomicBool>,
 ) -> Result<JoinHandle<()>, DeviceError> {
     let period_s = sim.true_period();
@@ -148,6 +149,7 @@ pub(crate) fn spawn(
                     resyncs += 1;
                     next = late + period;
                 }
+                history.push(at, sim.theta(), sim.omega(), sim.epsilon());
                 tx.send_replace(TrueState {
                     index: sim.sample_index(),
                     true_time_s: sim.true_time(),

@@ -55,6 +55,7 @@ mod runtime;
 pub(crate) mod safety;
 pub(crate) mod samples;
 pub(crate) mod stats;
+pub mod truth;
 
 pub use error::{ControlError, ServiceError};
 pub use prometheus;

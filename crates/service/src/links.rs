@@ -114,6 +114,9 @@ pub struct Links {
     pub serial: Vec<SerialLink>,
     /// The CAN bus (needed for the drive).
     pub can: Option<Box<dyn CanOpener>>,
+    /// The virtual bench's truth (`run --virtual` only): `/status` shows it and a recording
+    /// gets `truth.csv` ([`crate::truth`]).
+    pub truth: Option<crate::truth::TruthFn>,
 }
 
 impl Links {
@@ -138,7 +141,11 @@ impl Links {
             .as_ref()
             .and_then(|c| c.link.clone())
             .map(|l| Box::new(CanByConfig(l)) as Box<dyn CanOpener>);
-        Links { serial, can }
+        Links {
+            serial,
+            can,
+            truth: None,
+        }
     }
 }
 

@@ -189,6 +189,7 @@ impl Bench {
                 }),
             }],
             can: Some(Box::new(CanMemory(self.bus.clone()))),
+            truth: None,
         }
     }
 

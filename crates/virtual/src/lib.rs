@@ -280,6 +280,7 @@ pub async fn start_virtual(
     if let Some(bus) = memory {
         links.can = Some(Box::new(CanMemory(bus)));
     }
+    links.truth = Some(truth_fn(vb.truth()));
     tracing::info!("virtual bench started:\n{}", vb.describe().trim_end());
     Ok(VirtualRun {
         bench: vb,
@@ -287,6 +288,16 @@ pub async fn start_virtual(
         links,
         config_text: text,
         config_path: bench_path,
+    })
+}
+
+/// The bench's truth as the service asks for it (`/status`'s `virtual_truth`, `truth.csv`).
+fn truth_fn(history: ratebench_devices::TruthHistory) -> ratebench_service::truth::TruthFn {
+    std::sync::Arc::new(move |t| {
+        history.at(t).map(|s| ratebench_service::truth::TruthPoint {
+            angle_rad: s.theta_rad,
+            rate_rad_s: s.omega_rad_s,
+        })
     })
 }
 

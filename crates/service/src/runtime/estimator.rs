@@ -13,6 +13,7 @@ use super::shared::{ChannelStatusView, Published, Shared, lock};
 use crate::config::Settings;
 use crate::safety::ChannelState;
 use crate::samples::seconds;
+use crate::truth::TruthTrack;
 
 /// Where the estimation window ending at `t_end` starts (µs). When the estimator runs once per
 /// window (`estimator.rate_hz` = 1 / `window_s`), windows follow each other: the next starts at
@@ -72,7 +73,7 @@ pub(crate) fn channel_state(
 pub(super) async fn estimator_task(
     shared: Arc<Shared>,
     settings: Arc<Settings>,
-    mut estimator: Box<dyn RateEstimator>,
+    (mut estimator, mut truth): (Box<dyn RateEstimator>, Option<TruthTrack>),
     cancel: CancellationToken,
 ) {
     let m = &shared.metrics;
@@ -92,7 +93,12 @@ pub(super) async fn estimator_task(
     loop {
         tokio::select! {
             _ = iv.tick() => {}
-            () = cancel.cancelled() => return,
+            () = cancel.cancelled() => {
+                if let Some(t) = &mut truth {
+                    t.finish();
+                }
+                return;
+            }
         }
         let (t_start, t_end, rows, newest, fresh, seen) = {
             let mut store = lock(&shared.store);
@@ -124,6 +130,9 @@ pub(super) async fn estimator_task(
             }
             Err(e) => {
                 tracing::error!("the estimator failed: {e}; no more estimates");
+                if let Some(t) = &mut truth {
+                    t.finish();
+                }
                 return;
             }
         };
@@ -145,7 +154,14 @@ pub(super) async fn estimator_task(
         if let Some(r) = &shared.recorder {
             r.estimate(&est);
         }
+        let virtual_truth = truth.as_mut().and_then(|t| {
+            let at = (shared.instant_at(t_start), shared.instant_at(t_end));
+            t.window((t_start, t_end), at, seconds(t_end))
+        });
         let mut live = lock(&shared.live);
+        if virtual_truth.is_some() {
+            live.status.virtual_truth = virtual_truth;
+        }
         // A window without a fused rate leaves the last good one in force until it is older
         // than `estimate_timeout_s`: then the supervisor stops the drive.
         if let Some(f) = est.fused {

@@ -182,11 +182,18 @@ pub async fn run(
 
     let (out_tx, out_rx) = mpsc::channel::<CanFrame>(CAN_QUEUE);
     let boot = boot_setup(&settings)?;
+    let truth = match links.truth.clone() {
+        Some(f) => Some(crate::truth::TruthTrack::new(
+            f,
+            options.record.as_ref().map(|r| r.dir.as_path()),
+        )?),
+        None => None,
+    };
     let mut tasks = spawn_tasks(
         &shared,
         &settings,
         links,
-        estimator,
+        (estimator, truth),
         (out_rx, out_tx.clone()),
         boot,
         &tasks_done,
@@ -419,7 +426,7 @@ fn spawn_tasks(
     shared: &Arc<Shared>,
     settings: &Arc<Settings>,
     links: Links,
-    estimator: Box<dyn RateEstimator>,
+    (estimator, truth): (Box<dyn RateEstimator>, Option<crate::truth::TruthTrack>),
     (out, out_tx): (mpsc::Receiver<CanFrame>, mpsc::Sender<CanFrame>),
     boot: Option<(BootSet, Option<MasterHeartbeat>)>,
     done: &CancellationToken,
@@ -466,7 +473,7 @@ fn spawn_tasks(
     tasks.spawn(estimator::estimator_task(
         shared.clone(),
         settings.clone(),
-        estimator,
+        (estimator, truth),
         done.clone(),
     ));
     Ok(tasks)

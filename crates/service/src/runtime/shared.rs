@@ -136,6 +136,9 @@ pub struct Status {
     pub boot: super::boot::BootView,
     /// The serial links kept out by a failed start check (`verify`): link name → the error.
     pub link_errors: BTreeMap<String, String>,
+    /// The virtual bench's truth at the end of the newest window (`run --virtual` only, else
+    /// `null`): see [`crate::truth`].
+    pub virtual_truth: Option<crate::truth::VirtualTruth>,
 }
 
 fn serialize_profile<S: serde::Serializer>(p: &Arc<Profile>, s: S) -> Result<S::Ok, S::Error> {
@@ -174,6 +177,7 @@ impl Status {
             stopping: false,
             boot: super::boot::BootView::initial(&[]),
             link_errors: BTreeMap::new(),
+            virtual_truth: None,
         }
     }
 }
@@ -257,6 +261,11 @@ impl Shared {
     /// µs since the run's epoch, now.
     pub(crate) fn now_us(&self) -> u64 {
         self.us_since_epoch(Instant::now())
+    }
+
+    /// The host instant `t_us` µs after the run's epoch (for the virtual bench's truth).
+    pub(crate) fn instant_at(&self, t_us: u64) -> std::time::Instant {
+        (self.epoch + std::time::Duration::from_micros(t_us)).into_std()
     }
 
     /// µs since the run's epoch at `at` (0 before it).

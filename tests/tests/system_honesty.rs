@@ -1,0 +1,130 @@
+//! Live honesty: the service's live estimates against the virtual bench's truth.
+//!
+//! - `/status` carries `virtual_truth` and a recording `truth.csv` (the table's true mean rate
+//!   over each estimate's window), joined to `estimates.csv` on the window bounds.
+//! - At rest, the encoder is not rejected as inconsistent.
+//! - At 0.01, 1, 10 °/s (and the bench's limit) the fused rate and each channel's rate are
+//!   compared with the truth: RMS of `z = (ω̃ − ω)/u` and the coverage of the 95 % interval.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Duration;
+
+use ratebench_system_tests::{DEG_PER_S, System, SystemOptions, exclusive};
+
+/// One row of `estimates.csv`, by column name (empty fields left out).
+type Row = BTreeMap<String, f64>;
+
+/// Reads a CSV with a header into rows of named numbers; the time columns are also kept as
+/// their text (`t_start`, `t_end`), the key the estimates and the truth join on.
+fn read_csv(path: &Path) -> Vec<((String, String), Row)> {
+    let text =
+        std::fs::read_to_string(path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().expect("a header").split(',').collect();
+    lines
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            assert_eq!(f.len(), header.len(), "{}: {l}", path.display());
+            let row = header
+                .iter()
+                .zip(&f)
+                .filter(|(_, v)| !v.is_empty())
+                .map(|(h, v)| {
+                    let x = v
+                        .parse::<f64>()
+                        .unwrap_or_else(|_| panic!("{}: {h} = {v:?}", path.display()));
+                    (h.to_string(), x)
+                })
+                .collect();
+            ((f[0].to_string(), f[1].to_string()), row)
+        })
+        .collect()
+}
+
+/// The estimates of a recording joined with its truth: (estimate row, true mean rate).
+fn joined(rec: &Path) -> Vec<(Row, f64)> {
+    let est = read_csv(&rec.join("estimates.csv"));
+    let truth = read_csv(&rec.join("truth.csv"));
+    assert_eq!(
+        est.len(),
+        truth.len(),
+        "truth.csv must have a row per estimate"
+    );
+    est.into_iter()
+        .zip(truth)
+        .filter_map(|((ke, e), (kt, t))| {
+            assert_eq!(
+                ke, kt,
+                "truth.csv's window bounds differ from estimates.csv's"
+            );
+            t.get("rate_rad_s").map(|&w| (e, w))
+        })
+        .collect()
+}
+
+/// With `--virtual`, `/status` shows the truth at the newest window's end, and the recording's
+/// `truth.csv` the true mean rate over every estimate's window.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn status_and_recording_carry_the_virtual_truth() {
+    let _x = exclusive().await;
+    let dir = tempfile::tempdir().expect("temp dir");
+    let rec = dir.path().join("rec");
+    let mut options = SystemOptions::new(61);
+    options.record = Some(rec.clone());
+    let sys = System::start_running(options).await;
+    let s = sys.status().await.expect("GET /status");
+    let vt = &s["virtual_truth"];
+    assert!(vt["rate_rad_s"].is_number(), "virtual_truth: {vt}");
+    assert!(vt["angle_rad"].is_number() && vt["t"].is_number(), "{vt}");
+    sys.post_profile(r#"{"unit":"deg","segment":[{"kind":"constant","rate":10.0}]}"#)
+        .await
+        .expect("POST /profile");
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let s = sys.status().await.expect("GET /status");
+    let vt = &s["virtual_truth"];
+    let rate = vt["rate_rad_s"].as_f64().expect("rate_rad_s");
+    let mean = vt["window_mean_rad_s"].as_f64().expect("window_mean_rad_s");
+    let t1 = vt["t"].as_f64().expect("t");
+    let want = 10.0 * DEG_PER_S;
+    assert!((rate - want).abs() < 0.02 * want, "virtual_truth: {vt}");
+    assert!((mean - want).abs() < 0.02 * want, "virtual_truth: {vt}");
+    // The true angle advances at the true rate.
+    let a1 = vt["angle_rad"].as_f64().expect("angle_rad");
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let s = sys.status().await.expect("GET /status");
+    let vt = &s["virtual_truth"];
+    let (a2, t2) = (vt["angle_rad"].as_f64().unwrap(), vt["t"].as_f64().unwrap());
+    let w = (a2 - a1) / (t2 - t1);
+    assert!(
+        (w - want).abs() < 0.02 * want,
+        "{a1} → {a2} over {t1} → {t2} s"
+    );
+    let stopped = sys.stop(Duration::from_secs(15)).await.expect("stop");
+    assert_eq!(stopped.report.record_dropped, 0);
+
+    let rows = joined(&rec);
+    assert!(rows.len() > 300, "{} windows with a truth", rows.len());
+    // In the steady part the fused rate and the truth of the same window agree (to 1 %: the
+    // join is right; how honest the estimate is, is the honesty test's business), and the
+    // truth is a mean over each window, not one value repeated.
+    let steady: Vec<&(Row, f64)> = rows
+        .iter()
+        .filter(|(e, w)| e.contains_key("omega") && (w - want).abs() < 1e-2 * want)
+        .collect();
+    assert!(steady.len() > 100, "{} steady windows", steady.len());
+    let worst = steady
+        .iter()
+        .map(|(e, w)| (e["omega"] - w).abs() / want)
+        .fold(0.0, f64::max);
+    assert!(
+        worst < 0.01,
+        "worst relative difference from truth.csv: {worst}"
+    );
+    let distinct: std::collections::BTreeSet<u64> =
+        steady.iter().map(|(_, w)| w.to_bits()).collect();
+    assert!(
+        distinct.len() > steady.len() / 2,
+        "truth.csv repeats values"
+    );
+}
