@@ -185,6 +185,31 @@ pub(crate) struct ImuTask {
     pub(crate) peer_baud: Arc<Mutex<Option<String>>>,
 }
 
+/// How long a frame waits for a physics step it has not sent yet.
+const MAX_STEP_WAIT: Duration = Duration::from_millis(20);
+
+/// The state a frame carries: the latest, once its step differs from `sent` (the step the
+/// previous frame carried; `None`: any). A physics thread that is late (a loaded host) would
+/// otherwise have the IMU send its last sample again under a new sequence number, a reading
+/// no real IMU repeats: at a load average of 7 on 2 cores, 32 % of the frames held the
+/// previous frame's gyro value, in runs of up to 25, which the estimator's stuck test then
+/// refused. The wait is bounded by [`MAX_STEP_WAIT`] (a stopped physics thread: the held
+/// sample goes out).
+fn fresh_state(
+    state: &watch::Receiver<TrueState>,
+    sent: Option<u64>,
+    stop: &AtomicBool,
+) -> TrueState {
+    let deadline = Instant::now() + MAX_STEP_WAIT;
+    loop {
+        let s = *state.borrow();
+        if sent != Some(s.index) || Instant::now() >= deadline || stop.load(Ordering::Relaxed) {
+            return s;
+        }
+        std::thread::sleep(Duration::from_micros(200));
+    }
+}
+
 /// Creates the pty, points the stable link at it, and starts the IMU's thread.
 // Private: the IMU's parts.
 #[allow(clippy::too_many_arguments)]
@@ -418,6 +443,9 @@ fn run(
     let mut back_at: Option<Instant> = None;
     let start = Instant::now();
     let mut k: u64 = 0;
+    // The physics step the last frame carried: at a rate no faster than the physics, each frame
+    // carries a step of its own (see `fresh_state`).
+    let mut last_index: Option<u64> = None;
     let mut device_t = 0.0f64;
     let mut next = start + period;
     let mut buf = Vec::with_capacity(128);
@@ -475,7 +503,10 @@ fn run(
             faults.count(|c| c.vanished += 1);
             continue;
         };
-        let frame = maker.frame_at(k, device_t, &state.borrow(), Some(&mut noise_rng));
+        let one_per_step = maker.period_s * maker.noise.sample_rate_hz >= 0.999;
+        let st = fresh_state(&state, last_index.filter(|_| one_per_step), &stop);
+        last_index = Some(st.index);
+        let frame = maker.frame_at(k, device_t, &st, Some(&mut noise_rng));
         buf.clear();
         if !frame_with_faults(&frame, &faults, &mut rng, &mut buf) {
             continue;

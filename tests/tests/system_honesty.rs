@@ -128,3 +128,66 @@ async fn status_and_recording_carry_the_virtual_truth() {
         "truth.csv repeats values"
     );
 }
+
+/// `ratebench_channel_rejected_windows_total{reason="inconsistent"}` and
+/// `ratebench_channel_rejected_samples_total{reason="stuck"}` per channel.
+fn rejections(s: &ratebench_system_tests::Scrape) -> ([f64; 4], [f64; 4]) {
+    let names = ["gyro", "tangential", "centripetal", "encoder"];
+    let get = |metric: &str, c: &str, reason: &str| {
+        s.get(metric, &[("channel", c), ("reason", reason)])
+            .unwrap_or(0.0)
+    };
+    (
+        names.map(|c| {
+            get(
+                "ratebench_channel_rejected_windows_total",
+                c,
+                "inconsistent",
+            )
+        }),
+        names.map(|c| get("ratebench_channel_rejected_samples_total", c, "stuck")),
+    )
+}
+
+/// At rest on the virtual bench (the table held by its stiction), no channel is rejected as
+/// inconsistent, and the stuck test refuses no gyro run: the encoder's few readings per 10 ms
+/// window are judged by their own law's tails, the bench's encoder noise is what the model says,
+/// and the IMU sends each physics step once. 30 s here (the 60 s figure is in the report of
+/// issue 14).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn at_rest_no_channel_is_rejected_as_inconsistent() {
+    let _x = exclusive().await;
+    let sys = System::start_running(SystemOptions::new(62)).await;
+    let before = rejections(&sys.scrape().await.expect("GET /metrics"));
+    let span = Duration::from_secs(30);
+    tokio::time::sleep(span).await;
+    let after = rejections(&sys.scrape().await.expect("GET /metrics"));
+    let s = sys.status().await.expect("GET /status");
+    let stopped = sys.stop(Duration::from_secs(15)).await.expect("stop");
+    let moved = stopped
+        .truth
+        .iter()
+        .map(|t| t.state.omega_rad_s.abs())
+        .fold(0.0, f64::max);
+    println!(
+        "at rest for {span:?}: inconsistent windows {:?}, stuck samples {:?} (gyro, tangential, centripetal, encoder); the table's largest |ω| {moved:.2e} rad/s; /status {}",
+        std::array::from_fn::<f64, 4, _>(|i| after.0[i] - before.0[i]),
+        std::array::from_fn::<f64, 4, _>(|i| after.1[i] - before.1[i]),
+        s["rate_rad_s"]
+    );
+    assert!(moved < 1e-4, "the table moved: {moved} rad/s");
+    for i in 0..4 {
+        assert_eq!(
+            after.0[i] - before.0[i],
+            0.0,
+            "inconsistency rejections of channel {i} at rest"
+        );
+    }
+    // Two equal gyro readings in a row happen by chance (its LSB is 1/500 of its noise); a
+    // stuck run needs more of them.
+    assert!(
+        after.1[0] - before.1[0] <= 10.0,
+        "stuck gyro samples at rest: {}",
+        after.1[0] - before.1[0]
+    );
+}

@@ -109,6 +109,12 @@ pub struct RateEst {
     pub iterations: u32,
     /// Whether the solver converged.
     pub converged: bool,
+    /// The factor the consistency gate's threshold is multiplied by for this rate: 1 for a
+    /// Gaussian error; above 1 where the rate's error has heavier tails than a Gaussian of its
+    /// variance (the encoder's few-sample rates, whose error is a mixture of Gaussians), so that
+    /// the gate refuses a sound channel no more often than it would a Gaussian one, see
+    /// [`tail_scale`].
+    pub gate_scale: f64,
 }
 
 impl RateEst {
@@ -291,9 +297,19 @@ pub struct EncoderChannel {
     estimate_sigma: bool,
     table: Option<SystematicTable>,
     time_jitter_s: f64,
+    /// The consistency gate's threshold the few-sample rates' [`RateEst::gate_scale`] is
+    /// computed for (0: no gate, scale 1).
+    gate_chi2: f64,
 }
 
 impl EncoderChannel {
+    /// The same channel, its few-sample rates' gate scale computed for the consistency gate
+    /// `gate_chi2` (the fusion's `consistency_gate_chi2`; 0: none).
+    pub fn with_gate(mut self, gate_chi2: f64) -> Self {
+        self.gate_chi2 = gate_chi2;
+        self
+    }
+
     /// From the config's model and systematic table.
     pub fn from_model(m: &EncoderModel, table: Option<&SystematicTable>) -> Option<Self> {
         let q2 = m
@@ -321,6 +337,7 @@ impl EncoderChannel {
             estimate_sigma,
             table: table.cloned(),
             time_jitter_s: m.time_jitter_s,
+            gate_chi2: 0.0,
         })
     }
 
@@ -467,7 +484,21 @@ impl EncoderChannel {
                 n: t.len(),
                 iterations: 0,
                 converged: false,
+                gate_scale: 1.0,
             };
+        };
+        // Below the cubic (a line or a quadratic through 2 to 7 readings) the fit is least
+        // squares with the law's variance: the ML's 1/I is an asymptotic bound, which so few
+        // readings of a mixture do not reach (their slope is a fixed linear combination of the
+        // readings, whatever the law: its variance is the law's variance times Σc², about 1.17
+        // times 1/I with the example bench's mixture), and least squares loses nothing there.
+        let few = degree < 3 && !self.estimate_sigma;
+        let g_few;
+        let law = if few {
+            g_few = ErrorLaw::gaussian(law.variance().sqrt()).unwrap_or(PLACEHOLDER);
+            &g_few
+        } else {
+            law
         };
         let f = fit_poly_with_prior(law, t, alpha, degree, self.estimate_sigma, ml, prior);
         let (rate, var) = match over {
@@ -490,6 +521,13 @@ impl EncoderChannel {
         if self.estimate_sigma {
             widen *= student_t_factor(n.saturating_sub(degree + 1));
         }
+        let gate_scale = if few && self.gate_chi2 > 0.0 {
+            let ts = over.unwrap_or(&t[..n]);
+            slope_coefficients(&t[..n], ts, degree)
+                .map_or(1.0, |c| tail_scale(base, &c, self.gate_chi2))
+        } else {
+            1.0
+        };
         RateEst {
             omega: f.slope * osc,
             v_noise: f.slope_variance * widen * osc * osc,
@@ -497,8 +535,163 @@ impl EncoderChannel {
             n: t.len(),
             iterations: f.iterations,
             converged: f.converged,
+            gate_scale,
         }
     }
+}
+
+/// Most readings [`tail_scale`] enumerates the mixture's components over (2^7 = 128 terms
+/// for two components); beyond, the rate's error is taken as Gaussian (scale 1).
+pub const TAIL_MAX_READINGS: usize = 7;
+
+/// The weights `c` of the least-squares rate of a polynomial of `degree` (1 or 2) through
+/// readings at `t`: the rate, the mean over `over` of the polynomial's derivative, is
+/// `Σ c_i α_i`. `None` when the fit is singular (fewer distinct times than coefficients).
+pub fn slope_coefficients(t: &[f64], over: &[f64], degree: usize) -> Option<Vec<f64>> {
+    let n = t.len();
+    let p = degree + 1;
+    if !(2..=3).contains(&p) || n < p || over.is_empty() {
+        return None;
+    }
+    let tbar = t.iter().sum::<f64>() / n as f64;
+    let h = t
+        .iter()
+        .map(|x| (x - tbar).abs())
+        .fold(0.0, f64::max)
+        .max(f64::MIN_POSITIVE);
+    let row = |x: f64| {
+        let s = (x - tbar) / h;
+        [1.0, s, s * s]
+    };
+    // Normal equations M a = Xᵀα; the rate is D·a with D the mean derivative's row.
+    let mut m = [[0.0; 3]; 3];
+    for &x in t {
+        let r = row(x);
+        for i in 0..p {
+            for j in 0..p {
+                m[i][j] += r[i] * r[j];
+            }
+        }
+    }
+    let sbar = over.iter().map(|x| (x - tbar) / h).sum::<f64>() / over.len() as f64;
+    let d = [0.0, 1.0 / h, 2.0 * sbar / h];
+    // x = M⁻¹ D (M is symmetric), by Gaussian elimination with partial pivoting.
+    let mut a = m;
+    let mut b = d;
+    for col in 0..p {
+        let piv = (col..p).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
+        if a[piv][col].abs() < 1e-12 * a[0][0].abs().max(1.0) {
+            return None;
+        }
+        a.swap(col, piv);
+        b.swap(col, piv);
+        let pivot = a[col];
+        for r in col + 1..p {
+            let f = a[r][col] / pivot[col];
+            for (v, pv) in a[r].iter_mut().zip(pivot).take(p).skip(col) {
+                *v -= f * pv;
+            }
+            b[r] -= f * b[col];
+        }
+    }
+    let mut x = [0.0; 3];
+    for i in (0..p).rev() {
+        let tail: f64 = (i + 1..p).map(|k| a[i][k] * x[k]).sum();
+        x[i] = (b[i] - tail) / a[i][i];
+    }
+    let c: Vec<f64> = t
+        .iter()
+        .map(|&ti| {
+            let r = row(ti);
+            (0..p).map(|k| r[k] * x[k]).sum()
+        })
+        .collect();
+    c.iter().all(|v| v.is_finite()).then_some(c)
+}
+
+/// The factor by which a consistency gate `gate` (on the squared rate difference over its
+/// variance) must be raised for a rate `Σ c_i e_i` whose reading errors `e_i` follow `law`, so
+/// that a sound channel is refused as rarely as a Gaussian one at `gate`: `T²/(gate·v)`, with
+/// `v = Var(e)·Σc²` the rate's variance and `T` the threshold that `|Σ c_i e_i|` exceeds with
+/// the Gaussian's probability at `gate`, `erfc(√(gate/2))`.
+///
+/// A mixture's `Σ c_i e_i` is itself a mixture of Gaussians, one per choice of component for
+/// each reading (weight `Π w`, variance `Σ c_i² σ²`; the components' means, shared by every
+/// reading, are left out): with the example bench's encoder (85 % at 1.2 µrad, 15 % at
+/// 2.6 µrad) the difference of two readings exceeds 5 of its standard deviations 8 times as
+/// often as a Gaussian does, which at a 10 ms window and a 250 Hz SYNC refused a sound encoder
+/// about once every 30 s at rest. 1 for a Gaussian or erf law, for more than
+/// [`TAIL_MAX_READINGS`] readings, or for a `gate` that is not positive. The others' variance,
+/// which makes the difference more Gaussian, is not included: the raised gate is, if anything,
+/// a little wide.
+pub fn tail_scale(law: &ErrorLaw, c: &[f64], gate: f64) -> f64 {
+    let ErrorLaw::Mixture(m) = law else {
+        return 1.0;
+    };
+    let comps: Vec<(f64, f64)> = m.components().iter().map(|&(w, _, s)| (w, s * s)).collect();
+    let n = c.len();
+    if comps.len() < 2 || n == 0 || n > TAIL_MAX_READINGS || !(gate > 0.0 && gate.is_finite()) {
+        return 1.0;
+    }
+    let k = comps.len();
+    let mut terms = Vec::with_capacity(k.pow(n as u32));
+    let mut idx = vec![0usize; n];
+    loop {
+        let (mut w, mut v) = (1.0, 0.0);
+        for (i, &j) in idx.iter().enumerate() {
+            w *= comps[j].0;
+            v += c[i] * c[i] * comps[j].1;
+        }
+        if w > 0.0 && v > 0.0 {
+            terms.push((w, v));
+        }
+        // The next choice of components (an odometer over the readings).
+        let mut i = 0;
+        while i < n {
+            idx[i] += 1;
+            if idx[i] < k {
+                break;
+            }
+            idx[i] = 0;
+            i += 1;
+        }
+        if i == n {
+            break;
+        }
+    }
+    let var: f64 = m
+        .components()
+        .iter()
+        .map(|&(w, _, s)| w * s * s)
+        .sum::<f64>()
+        * c.iter().map(|x| x * x).sum::<f64>();
+    let p = statrs::function::erf::erfc((gate / 2.0).sqrt());
+    let tail = |t: f64| -> f64 {
+        terms
+            .iter()
+            .map(|&(w, v)| w * statrs::function::erf::erfc(t / (2.0 * v).sqrt()))
+            .sum()
+    };
+    if !(var > 0.0 && var.is_finite() && p > 0.0) {
+        return 1.0;
+    }
+    // The tail falls with t: bisect for tail(t) = p between the Gaussian's threshold scaled
+    // down and up (in log t).
+    let t0 = (gate * var).sqrt();
+    let (mut lo, mut hi) = (t0 / 4.0, t0 * 16.0);
+    if tail(hi) > p || tail(lo) < p {
+        return 1.0;
+    }
+    for _ in 0..60 {
+        let mid = (lo * hi).sqrt();
+        if tail(mid) > p {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    let t = (lo * hi).sqrt();
+    t * t / (gate * var)
 }
 
 /// The factor the encoder's rate variance is widened by when the polynomial does not fit the
@@ -528,5 +721,78 @@ fn misfit_factor(f: &crate::ml::PolyFit, law: &ErrorLaw, t: &[f64], alpha: &[f64
         ratio
     } else {
         1.0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::SeedableRng;
+
+    use super::*;
+
+    #[test]
+    fn slope_coefficients_give_the_fits_mean_derivative() {
+        // A line through two readings: the end-to-end difference.
+        let c = slope_coefficients(&[1.0, 1.004], &[1.0, 1.004], 1).unwrap();
+        assert!(
+            (c[0] + 250.0).abs() < 1e-9 && (c[1] - 250.0).abs() < 1e-9,
+            "{c:?}"
+        );
+        // A quadratic through three readings, its derivative averaged over other times: exact
+        // for any quadratic angle.
+        let t = [0.0, 0.004, 0.009];
+        let over = [0.001, 0.002, 0.003, 0.008];
+        let c = slope_coefficients(&t, &over, 2).unwrap();
+        let (a0, a1, a2) = (0.3, 1.7, -40.0);
+        let rate: f64 = t
+            .iter()
+            .zip(&c)
+            .map(|(t, c)| c * (a0 + a1 * t + a2 * t * t))
+            .sum();
+        let want = over.iter().map(|x| a1 + 2.0 * a2 * x).sum::<f64>() / over.len() as f64;
+        assert!((rate - want).abs() < 1e-9, "{rate} against {want}");
+        // Two readings at one time cannot give a slope.
+        assert_eq!(slope_coefficients(&[1.0, 1.0], &[1.0], 1), None);
+    }
+
+    /// The raised gate refuses a sound few-reading encoder rate as often as the plain gate
+    /// refuses a Gaussian one: checked by drawing the readings' errors from the law, at a gate
+    /// of 9 (probability 0.27 %, which a million draws measure to 2 %).
+    #[test]
+    fn the_raised_gate_refuses_a_mixture_as_rarely_as_a_gaussian() {
+        let gauss = ErrorLaw::gaussian(1.5e-6).unwrap();
+        assert_eq!(tail_scale(&gauss, &[-250.0, 250.0], 25.0), 1.0);
+        let same = ErrorLaw::mixture(&[(0.5, 0.0, 1.5e-6), (0.5, 0.0, 1.5e-6)]).unwrap();
+        assert!((tail_scale(&same, &[-250.0, 250.0], 25.0) - 1.0).abs() < 1e-6);
+
+        let law = ErrorLaw::mixture(&[(0.85, 0.0, 1.2e-6), (0.15, 0.0, 2.6e-6)]).unwrap();
+        let gate = 9.0;
+        let p = statrs::function::erf::erfc((gate / 2.0_f64).sqrt());
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for t in [&[0.0, 0.004][..], &[0.0, 0.004, 0.008]] {
+            let c = slope_coefficients(t, t, t.len() - 1).unwrap();
+            let scale = tail_scale(&law, &c, gate);
+            let var = law.variance() * c.iter().map(|x| x * x).sum::<f64>();
+            let draws = 1_000_000;
+            let (mut plain, mut raised) = (0u32, 0u32);
+            for _ in 0..draws {
+                let e: f64 = c.iter().map(|c| c * law.sample(&mut rng)).sum();
+                let z2 = e * e / var;
+                plain += u32::from(z2 > gate);
+                raised += u32::from(z2 > gate * scale);
+            }
+            let (plain, raised) = (plain as f64 / draws as f64, raised as f64 / draws as f64);
+            assert!(scale > 1.05, "{} readings: scale {scale}", t.len());
+            assert!(plain > 1.2 * p, "the plain gate: {plain} against {p}");
+            assert!(
+                (raised / p - 1.0).abs() < 0.1,
+                "{} readings: {raised} against {p}",
+                t.len()
+            );
+        }
+        // At the service's gate of 25, two readings of the bench's mixture: the gate is raised
+        // about 2.1 times (|z| from 5 to about 7.3).
+        let s25 = tail_scale(&law, &[-250.0, 250.0], 25.0);
+        assert!((1.8..2.6).contains(&s25), "{s25}");
     }
 }

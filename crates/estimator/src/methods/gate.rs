@@ -37,9 +37,20 @@ impl FusionEstimator {
         let bias_var = self.bias_var;
         while let Some((c, z2, others, u_others)) = inconsistent(&ch.ests, &bias_var, gate) {
             let pair = ch.ests.iter().flatten().count() == 2;
+            // The threshold that was passed: the gate, raised for a heavy-tailed rate.
+            let scale = if pair {
+                ch.ests
+                    .iter()
+                    .flatten()
+                    .map(|e| e.gate_scale.max(1e-3))
+                    .fold(0.0, f64::max)
+            } else {
+                ch.ests[c.index()].map_or(1.0, |e| e.gate_scale.max(1e-3))
+            };
+            let limit = gate * scale;
             let why = |omega: f64, others: f64, u_others: f64| {
                 ChannelStatus::Rejected(format!(
-                    "inconsistent with the other {}: {omega:.3e} rad/s against {others:.3e} ± {u_others:.3e} (normalised squared difference {z2:.1} > {gate})",
+                    "inconsistent with the other {}: {omega:.3e} rad/s against {others:.3e} ± {u_others:.3e} (normalised squared difference {z2:.1} > {limit:.1})",
                     if pair { "channel" } else { "channels" }
                 ))
             };
@@ -72,7 +83,9 @@ impl FusionEstimator {
 /// - Three or more: the one channel, among those beyond `gate`, whose leaving out makes the rest
 ///   agree (every one of them within `gate` of the others), the most precise included: two or
 ///   more channels that agree against one outweigh its precision (a single bad sample can make
-///   any channel look the most precise, such as a huge centripetal value). When several would (two precise
+///   any channel look the most precise, such as a huge centripetal value). Each channel's
+///   threshold is `gate` times its [`RateEst::gate_scale`] (raised for a heavy-tailed rate,
+///   the encoder's on few readings); a pair is held to the larger of the two. When several would (two precise
 ///   channels that disagree, the rest too coarse to side with either) or none would (more than
 ///   one fault), nothing can be told and `None` is returned: the window fuses as it is.
 pub(super) fn inconsistent(
@@ -84,6 +97,8 @@ pub(super) fn inconsistent(
         .into_iter()
         .filter_map(|c| ests[c.index()].map(|e| (c, e.omega, e.total_variance(bias_var))))
         .collect();
+    // Each channel's own threshold: the gate raised for a heavy-tailed rate (`gate_scale`).
+    let limit = |c: Channel| gate * ests[c.index()].map_or(1.0, |e| e.gate_scale.max(1e-3));
     // Each channel of `set` against the fusion of the rest of `set`.
     let scores = |set: &[(Channel, f64, f64)]| -> Vec<(Channel, f64, f64, f64)> {
         set.iter()
@@ -109,12 +124,13 @@ pub(super) fn inconsistent(
     }
     let all = scores(&used);
     if used.len() == 2 {
-        return all.first().copied().filter(|s| s.1 > gate);
+        let pair = limit(used[0].0).max(limit(used[1].0));
+        return all.first().copied().filter(|s| s.1 > pair);
     }
     let mut found = None;
-    for s in all.iter().filter(|s| s.1 > gate) {
+    for s in all.iter().filter(|s| s.1 > limit(s.0)) {
         let rest: Vec<_> = used.iter().copied().filter(|u| u.0 != s.0).collect();
-        if scores(&rest).iter().all(|r| r.1 <= gate) {
+        if scores(&rest).iter().all(|r| r.1 <= limit(r.0)) {
             if found.is_some() {
                 return None;
             }

@@ -217,14 +217,14 @@ impl FusionEstimator {
         let encoder = match ch.encoder.as_ref() {
             None => None,
             Some(m) => Some(
-                EncoderChannel::from_model(m, config.encoder_systematic.as_ref()).ok_or_else(
-                    || {
+                EncoderChannel::from_model(m, config.encoder_systematic.as_ref())
+                    .ok_or_else(|| {
                         EstimatorError::Input(format!(
                             "{}: `channels.encoder` has neither a valid mixture nor a sigma",
                             config.file
                         ))
-                    },
-                )?,
+                    })?
+                    .with_gate(settings.consistency_gate_chi2),
             ),
         };
         let bv = |c: &Option<(SensorChannel, f64)>| {
@@ -700,6 +700,7 @@ mod tests {
                 n: 10,
                 iterations: 0,
                 converged: true,
+                gate_scale: 1.0,
             })
         };
         let no_bias = [0.0; 3];

@@ -227,6 +227,7 @@ impl FusionEstimator {
             n: self.buf_y.len(),
             iterations: f.iterations,
             converged: f.converged,
+            gate_scale: 1.0,
         };
         let st = if f.converged {
             ChannelStatus::Used
@@ -293,6 +294,13 @@ impl FusionEstimator {
             );
             let st = if e.converged {
                 ChannelStatus::Used
+            } else if e.iterations == 0 {
+                // No fit was started: the readings share too few time stamps (frames that one
+                // read of the link delivered together) for even a line.
+                ChannelStatus::Rejected(format!(
+                    "no fit: its {} reading(s) have fewer distinct time stamps than its line needs",
+                    e.n
+                ))
             } else {
                 not_converged(&e)
             };
@@ -447,6 +455,7 @@ impl FusionEstimator {
             n: span_n,
             iterations: 0,
             converged: v1.is_finite(),
+            gate_scale: 1.0,
         };
         let st = if let Some(z) = suspect {
             edge_spike(z)
@@ -567,6 +576,7 @@ impl FusionEstimator {
                 n,
                 iterations: f.iterations,
                 converged: true,
+                gate_scale: 1.0,
             };
             Outcome::of(Channel::Centripetal, e, ChannelStatus::Used, &bias_var)
         } else {
