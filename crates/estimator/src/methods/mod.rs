@@ -535,6 +535,55 @@ mod tests {
         FusionEstimator::new(Method::Ml, &cfg).unwrap()
     }
 
+    /// Gyro samples bunched at the end of a window (one read delivered them after a stall)
+    /// while the encoder's readings spread over it: the gyro's value cannot be carried to the
+    /// window's mean time, and it is left out, naming why, instead of being fused with an
+    /// uncertainty of ~1e4 rad/s (which the service's uncertainty bound turned into a quick
+    /// stop). Spread over the window, the same samples are used.
+    #[test]
+    fn a_bunched_gyro_is_left_out_rather_than_carried_far() {
+        let text = "[bench]\nradius_m = 0.15\nsample_rate_hz = 1000\nwindow_s = 0.01\n\
+                    [channels.gyro]\nunit = \"rad/s\"\nsigma = 1e-6\n\
+                    [channels.encoder]\nsigma = 1.5e-6\n";
+        let cfg = BenchConfig::from_toml(text, "test.toml", std::path::Path::new(".")).unwrap();
+        let mut est = FusionEstimator::new(Method::Ml, &cfg).unwrap();
+        let w = 0.2;
+        let gyro = |t: f64, g: f64| SampleRow {
+            t,
+            gyro: Some(g),
+            ..SampleRow::default()
+        };
+        let mut rows = vec![
+            encoder_row(0.001, w * 0.001),
+            encoder_row(0.005, w * 0.005),
+            encoder_row(0.009, w * 0.009),
+        ];
+        rows.extend(
+            (0..5).map(|i| gyro(0.0099 + 1e-8 * f64::from(i), w + 1e-6 * f64::from(i % 2))),
+        );
+        rows.sort_by(|a, b| a.t.total_cmp(&b.t));
+        let e = est.estimate(0.0, 0.01, &rows);
+        let g = e.channel(Channel::Gyro).unwrap();
+        assert!(
+            matches!(&g.status, ChannelStatus::Rejected(why) if why.contains("too bunched")),
+            "{g:?}"
+        );
+        let f = e.fused.expect("the encoder still gives a rate");
+        assert!(f.u < 1e-2, "{f:?}");
+
+        let mut est = FusionEstimator::new(Method::Ml, &cfg).unwrap();
+        let mut rows = vec![encoder_row(0.001, w * 0.001), encoder_row(0.009, w * 0.009)];
+        rows.extend(
+            (0..10).map(|i| gyro(0.0005 + 0.001 * f64::from(i), w + 1e-6 * f64::from(i % 2))),
+        );
+        rows.sort_by(|a, b| a.t.total_cmp(&b.t));
+        let e = est.estimate(0.0, 0.01, &rows);
+        assert_eq!(
+            e.channel(Channel::Gyro).unwrap().status,
+            ChannelStatus::Used
+        );
+    }
+
     /// A row with an encoder reading `a` (rad) at `t` (s) and nothing else.
     fn encoder_row(t: f64, a: f64) -> SampleRow {
         SampleRow {

@@ -149,6 +149,10 @@ fn edge_spike(z: f64) -> ChannelStatus {
     ))
 }
 
+/// How far, in rms spreads of its own sample times, the gyro's value may be carried along its
+/// fitted slope to the window's mean time (further, the channel is left out for the window).
+const MAX_CARRY_SPREADS: f64 = 4.0;
+
 /// A channel with `n` samples where it needs `need`: missing, or, when it has samples and its
 /// sigma is `estimated` from them, rejected with a note (Student's t needs
 /// [`ESTIMATE_MIN_DOF`] degrees of freedom for a finite variance).
@@ -215,7 +219,32 @@ impl FusionEstimator {
         sens[BIAS_GYRO] = k;
         let (mut omega, mut v_noise) = (f.location * k, f.variance * k * k);
         let dt = span.t_ref - tf.tbar;
-        if self.buf_y.len() != span.n_rows && dt != 0.0 && tf.mean_tau2 > 0.0 {
+        let carried = self.buf_y.len() != span.n_rows && dt != 0.0;
+        if carried && dt * dt > MAX_CARRY_SPREADS.powi(2) * tf.mean_tau2 {
+            // Samples bunched in time (frames that one read delivered together, after a stall)
+            // far from the window's mean time: their slope cannot carry the value there. Left
+            // out rather than fused with a variance of 1e4 (rad/s)², which the safety's
+            // uncertainty bound then turned into a quick stop.
+            let n = self.buf_y.len();
+            let e = RateEst {
+                omega,
+                v_noise: f64::INFINITY,
+                sens,
+                n,
+                iterations: f.iterations,
+                converged: false,
+                gate_scale: 1.0,
+            };
+            let st = ChannelStatus::Rejected(format!(
+                "its {n} samples span {:.1e} s (rms) and lie {dt:.1e} s from the window's mean time: too bunched to carry there",
+                tf.mean_tau2.sqrt()
+            ));
+            return (
+                Some(Outcome::of(Channel::Gyro, e, st, &self.bias_var)),
+                None,
+            );
+        }
+        if carried && tf.mean_tau2 > 0.0 {
             // The value at the rows' mean time, along the fitted slope (variance σ²/Σ(t−t̄)²).
             omega += tf.slope * k * dt;
             v_noise += f.variance / tf.mean_tau2 * dt * dt * k * k;
