@@ -191,3 +191,121 @@ async fn at_rest_no_channel_is_rejected_as_inconsistent() {
         after.1[0] - before.1[0]
     );
 }
+
+/// The rates of the live honesty test, °/s: each held 25 s (the first 3 s after reaching it
+/// left out), from 0.01 °/s up to 100 °/s (the bench's `max_rate_rad_s` is 10 rad/s).
+const LEVELS_DEG_S: [f64; 4] = [0.01, 1.0, 10.0, 100.0];
+/// How long each rate is held, s.
+const HOLD_S: f64 = 25.0;
+/// What is left out after a rate is reached, s.
+const SETTLE_S: f64 = 3.0;
+
+/// RMS of `z`, the fraction of `|z| < 1.96`, and the count.
+fn honesty(z: &[f64]) -> (f64, f64, usize) {
+    let n = z.len();
+    let rms = (z.iter().map(|z| z * z).sum::<f64>() / n as f64).sqrt();
+    let covered = z.iter().filter(|z| z.abs() < 1.96).count() as f64 / n as f64;
+    (rms, covered, n)
+}
+
+/// The live fused rate and each channel's against the truth, at 0.01, 1, 10 and 100 °/s for
+/// 25 s each: RMS(z) in [0.8, 1.2] and the 95 % interval covering 90–99 % of the windows, for
+/// the fused rate and for every channel that has estimates at that rate.
+///
+/// Ignored: it fails, for a reason measured and not yet fixed (issue 14, the report of its
+/// live part). The samples are stamped at receipt, and the gyro's frames reach the service
+/// 1–3 ms after the instant they were taken (more, and irregularly, on a loaded host), while the
+/// table's true rate changes by 1.6e-5 rad/s (0.01 °/s) to 5.7e-5 rad/s (1 °/s) from one 10 ms
+/// window to the next (loop noise, cogging) against a gyro u of 8e-7 rad/s: at load 11, the
+/// gyro's RMS(z) was 2.3 at 0.01 °/s and 39 at 1 °/s (16 with the truth shifted by 3 ms), the
+/// encoder's 0.95 and 3.5, the tangential's 0.81 and 3.6. Source time stamps (SYNC for the CAN
+/// nodes, KVH format B's device time) are what it waits for. Run it with `--ignored`.
+#[ignore = "fails until the samples carry source time stamps: see the doc comment"]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn live_estimates_are_honest_against_the_truth() {
+    let _x = exclusive().await;
+    let dir = tempfile::tempdir().expect("temp dir");
+    let rec = dir.path().join("rec");
+    let mut options = SystemOptions::new(63);
+    options.record = Some(rec.clone());
+    let sys = System::start_running(options).await;
+    let segments: Vec<String> = LEVELS_DEG_S
+        .iter()
+        .map(|r| {
+            format!(
+                r#"{{"kind":"ramp","rate":{r},"accel":{},"duration":{HOLD_S}}}"#,
+                r.max(1.0)
+            )
+        })
+        .collect();
+    let profile = format!(
+        r#"{{"unit":"deg","segment":[{},{{"kind":"ramp","rate":0,"accel":100}}]}}"#,
+        segments.join(",")
+    );
+    sys.post_profile(&profile).await.expect("POST /profile");
+    let total = HOLD_S * LEVELS_DEG_S.len() as f64 + 3.0;
+    tokio::time::sleep(Duration::from_secs_f64(total)).await;
+    let end = sys.status().await.expect("GET /status");
+    let stopped = sys.stop(Duration::from_secs(30)).await.expect("stop");
+    let rows = joined(&rec);
+    if std::env::var_os("RATEBENCH_HONESTY_KEEP").is_some() {
+        println!("the recording: {}", dir.keep().join("rec").display());
+    }
+
+    let channels = ["", "_gyro", "_tangential", "_centripetal", "_encoder"];
+    let mut failures = Vec::new();
+    println!("rate °/s  channel      windows  RMS(z)  coverage");
+    for level in LEVELS_DEG_S {
+        let want = level * DEG_PER_S;
+        let near = |w: f64| (w - want).abs() < (0.05 * want).max(2e-5);
+        let Some(first) = rows
+            .iter()
+            .find(|(_, w)| near(*w))
+            .map(|(e, _)| e["t_start"])
+        else {
+            failures.push(format!("{level} °/s was never reached"));
+            continue;
+        };
+        let steady: Vec<&(Row, f64)> = rows
+            .iter()
+            .filter(|(e, w)| {
+                let t = e["t_start"];
+                near(*w) && t > first + SETTLE_S && t < first + HOLD_S - 1.0
+            })
+            .collect();
+        for c in channels {
+            let (k, ku) = (
+                format!("omega{c}"),
+                if c.is_empty() {
+                    "u_omega".to_string()
+                } else {
+                    format!("u{c}")
+                },
+            );
+            let z: Vec<f64> = steady
+                .iter()
+                .filter_map(|(e, w)| Some((e.get(&k)? - w) / e.get(&ku)?))
+                .collect();
+            let name = if c.is_empty() { "fused" } else { &c[1..] };
+            // A channel without estimates at this rate (the centripetal one at low rates) is
+            // left out of the table.
+            if z.len() < 100 {
+                println!("{level:>8}  {name:<12} {:>7}  (too few)", z.len());
+                continue;
+            }
+            let (rms, covered, n) = honesty(&z);
+            println!("{level:>8}  {name:<12} {n:>7}  {rms:>6.2}  {covered:>8.3}");
+            if !(0.8..=1.2).contains(&rms) || !(0.90..=0.99).contains(&covered) {
+                failures.push(format!(
+                    "{level} °/s, {name}: RMS(z) {rms:.2}, coverage {covered:.3} over {n} windows"
+                ));
+            }
+        }
+    }
+    assert_eq!(
+        stopped.report.quick_stops, 0,
+        "a quick stop during the run: {}",
+        end["quick_stop"]
+    );
+    assert!(failures.is_empty(), "not honest: {failures:#?}");
+}
