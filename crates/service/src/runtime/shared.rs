@@ -325,6 +325,9 @@ pub struct Status {
     pub boot: super::boot::BootView,
     /// The serial links kept out by a failed start check (`verify`): link name → the error.
     pub link_errors: BTreeMap<String, String>,
+    /// The virtual bench's truth at the end of the newest window (`run --virtual` only, else
+    /// `null`): see [`crate::truth`].
+    pub virtual_truth: Option<crate::truth::VirtualTruth>,
 }
 
 impl Status {
@@ -360,6 +363,7 @@ impl Status {
             stopping: false,
             boot: super::boot::BootView::initial(&[]),
             link_errors: BTreeMap::new(),
+            virtual_truth: None,
         }
     }
 }
@@ -458,6 +462,11 @@ impl Shared {
     /// µs since the run's epoch, now.
     pub(crate) fn now_us(&self) -> u64 {
         self.us_since_epoch(Instant::now())
+    }
+
+    /// The host instant `t_us` µs after the run's epoch (for the virtual bench's truth).
+    pub(crate) fn instant_at(&self, t_us: u64) -> std::time::Instant {
+        (self.epoch + std::time::Duration::from_micros(t_us)).into_std()
     }
 
     /// µs since the run's epoch at `at` (0 before it).

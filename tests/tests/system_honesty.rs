@@ -1,0 +1,311 @@
+//! Live honesty: the service's live estimates against the virtual bench's truth.
+//!
+//! - `/status` carries `virtual_truth` and a recording `truth.csv` (the table's true mean rate
+//!   over each estimate's window), joined to `estimates.csv` on the window bounds.
+//! - At rest, the encoder is not rejected as inconsistent.
+//! - At 0.01, 1, 10 °/s (and the bench's limit) the fused rate and each channel's rate are
+//!   compared with the truth: RMS of `z = (ω̃ − ω)/u` and the coverage of the 95 % interval.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Duration;
+
+use ratebench_system_tests::{DEG_PER_S, System, SystemOptions, exclusive};
+
+/// One row of `estimates.csv`, by column name (empty fields left out).
+type Row = BTreeMap<String, f64>;
+
+/// Reads a CSV with a header into rows of named numbers; the time columns are also kept as
+/// their text (`t_start`, `t_end`), the key the estimates and the truth join on.
+fn read_csv(path: &Path) -> Vec<((String, String), Row)> {
+    let text =
+        std::fs::read_to_string(path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().expect("a header").split(',').collect();
+    lines
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            assert_eq!(f.len(), header.len(), "{}: {l}", path.display());
+            let row = header
+                .iter()
+                .zip(&f)
+                .filter(|(_, v)| !v.is_empty())
+                .map(|(h, v)| {
+                    let x = v
+                        .parse::<f64>()
+                        .unwrap_or_else(|_| panic!("{}: {h} = {v:?}", path.display()));
+                    (h.to_string(), x)
+                })
+                .collect();
+            ((f[0].to_string(), f[1].to_string()), row)
+        })
+        .collect()
+}
+
+/// The estimates of a recording joined with its truth: (estimate row, true mean rate).
+fn joined(rec: &Path) -> Vec<(Row, f64)> {
+    let est = read_csv(&rec.join("estimates.csv"));
+    let truth = read_csv(&rec.join("truth.csv"));
+    assert_eq!(
+        est.len(),
+        truth.len(),
+        "truth.csv must have a row per estimate"
+    );
+    est.into_iter()
+        .zip(truth)
+        .filter_map(|((ke, e), (kt, t))| {
+            assert_eq!(
+                ke, kt,
+                "truth.csv's window bounds differ from estimates.csv's"
+            );
+            t.get("rate_rad_s").map(|&w| (e, w))
+        })
+        .collect()
+}
+
+/// With `--virtual`, `/status` shows the truth at the newest window's end, and the recording's
+/// `truth.csv` the true mean rate over every estimate's window.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn status_and_recording_carry_the_virtual_truth() {
+    let _x = exclusive().await;
+    let dir = tempfile::tempdir().expect("temp dir");
+    let rec = dir.path().join("rec");
+    let mut options = SystemOptions::new(61);
+    options.record = Some(rec.clone());
+    let sys = System::start_running(options).await;
+    let s = sys.status().await.expect("GET /status");
+    let vt = &s["virtual_truth"];
+    assert!(vt["rate_rad_s"].is_number(), "virtual_truth: {vt}");
+    assert!(vt["angle_rad"].is_number() && vt["t"].is_number(), "{vt}");
+    sys.post_profile(r#"{"unit":"deg","segment":[{"kind":"constant","rate":10.0}]}"#)
+        .await
+        .expect("POST /profile");
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let s = sys.status().await.expect("GET /status");
+    let vt = &s["virtual_truth"];
+    let rate = vt["rate_rad_s"].as_f64().expect("rate_rad_s");
+    let mean = vt["window_mean_rad_s"].as_f64().expect("window_mean_rad_s");
+    let t1 = vt["t"].as_f64().expect("t");
+    let want = 10.0 * DEG_PER_S;
+    assert!((rate - want).abs() < 0.02 * want, "virtual_truth: {vt}");
+    assert!((mean - want).abs() < 0.02 * want, "virtual_truth: {vt}");
+    // The true angle advances at the true rate.
+    let a1 = vt["angle_rad"].as_f64().expect("angle_rad");
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let s = sys.status().await.expect("GET /status");
+    let vt = &s["virtual_truth"];
+    let (a2, t2) = (vt["angle_rad"].as_f64().unwrap(), vt["t"].as_f64().unwrap());
+    let w = (a2 - a1) / (t2 - t1);
+    assert!(
+        (w - want).abs() < 0.02 * want,
+        "{a1} → {a2} over {t1} → {t2} s"
+    );
+    let stopped = sys.stop(Duration::from_secs(15)).await.expect("stop");
+    assert_eq!(stopped.report.record_dropped, 0);
+
+    let rows = joined(&rec);
+    assert!(rows.len() > 300, "{} windows with a truth", rows.len());
+    // In the steady part the fused rate and the truth of the same window agree (to 1 %: the
+    // join is right; how honest the estimate is, is the honesty test's business), and the
+    // truth is a mean over each window, not one value repeated.
+    let steady: Vec<&(Row, f64)> = rows
+        .iter()
+        .filter(|(e, w)| e.contains_key("omega") && (w - want).abs() < 1e-2 * want)
+        .collect();
+    assert!(steady.len() > 100, "{} steady windows", steady.len());
+    let worst = steady
+        .iter()
+        .map(|(e, w)| (e["omega"] - w).abs() / want)
+        .fold(0.0, f64::max);
+    assert!(
+        worst < 0.01,
+        "worst relative difference from truth.csv: {worst}"
+    );
+    let distinct: std::collections::BTreeSet<u64> =
+        steady.iter().map(|(_, w)| w.to_bits()).collect();
+    assert!(
+        distinct.len() > steady.len() / 2,
+        "truth.csv repeats values"
+    );
+}
+
+/// `ratebench_channel_rejected_windows_total{reason="inconsistent"}` and
+/// `ratebench_channel_rejected_samples_total{reason="stuck"}` per channel.
+fn rejections(s: &ratebench_system_tests::Scrape) -> ([f64; 4], [f64; 4]) {
+    let names = ["gyro", "tangential", "centripetal", "encoder"];
+    let get = |metric: &str, c: &str, reason: &str| {
+        s.get(metric, &[("channel", c), ("reason", reason)])
+            .unwrap_or(0.0)
+    };
+    (
+        names.map(|c| {
+            get(
+                "ratebench_channel_rejected_windows_total",
+                c,
+                "inconsistent",
+            )
+        }),
+        names.map(|c| get("ratebench_channel_rejected_samples_total", c, "stuck")),
+    )
+}
+
+/// At rest on the virtual bench (the table held by its stiction), no channel is rejected as
+/// inconsistent, and the stuck test refuses no gyro run: the encoder's few readings per 10 ms
+/// window are judged by their own law's tails, the bench's encoder noise is what the model says,
+/// and the IMU sends each physics step once. 30 s here (the 60 s figure is in the report of
+/// issue 14).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn at_rest_no_channel_is_rejected_as_inconsistent() {
+    let _x = exclusive().await;
+    let sys = System::start_running(SystemOptions::new(62)).await;
+    let before = rejections(&sys.scrape().await.expect("GET /metrics"));
+    let span = Duration::from_secs(30);
+    tokio::time::sleep(span).await;
+    let after = rejections(&sys.scrape().await.expect("GET /metrics"));
+    let s = sys.status().await.expect("GET /status");
+    let stopped = sys.stop(Duration::from_secs(15)).await.expect("stop");
+    let moved = stopped
+        .truth
+        .iter()
+        .map(|t| t.state.omega_rad_s.abs())
+        .fold(0.0, f64::max);
+    println!(
+        "at rest for {span:?}: inconsistent windows {:?}, stuck samples {:?} (gyro, tangential, centripetal, encoder); the table's largest |ω| {moved:.2e} rad/s; /status {}",
+        std::array::from_fn::<f64, 4, _>(|i| after.0[i] - before.0[i]),
+        std::array::from_fn::<f64, 4, _>(|i| after.1[i] - before.1[i]),
+        s["rate_rad_s"]
+    );
+    assert!(moved < 1e-4, "the table moved: {moved} rad/s");
+    for i in 0..4 {
+        assert_eq!(
+            after.0[i] - before.0[i],
+            0.0,
+            "inconsistency rejections of channel {i} at rest"
+        );
+    }
+    // Two equal gyro readings in a row happen by chance (its LSB is 1/500 of its noise); a
+    // stuck run needs more of them.
+    assert!(
+        after.1[0] - before.1[0] <= 10.0,
+        "stuck gyro samples at rest: {}",
+        after.1[0] - before.1[0]
+    );
+}
+
+/// The rates of the live honesty test, °/s: each held 25 s (the first 3 s after reaching it
+/// left out), from 0.01 °/s up to 100 °/s (the bench's `max_rate_rad_s` is 10 rad/s).
+const LEVELS_DEG_S: [f64; 4] = [0.01, 1.0, 10.0, 100.0];
+/// How long each rate is held, s.
+const HOLD_S: f64 = 25.0;
+/// What is left out after a rate is reached, s.
+const SETTLE_S: f64 = 3.0;
+
+/// RMS of `z`, the fraction of `|z| < 1.96`, and the count.
+fn honesty(z: &[f64]) -> (f64, f64, usize) {
+    let n = z.len();
+    let rms = (z.iter().map(|z| z * z).sum::<f64>() / n as f64).sqrt();
+    let covered = z.iter().filter(|z| z.abs() < 1.96).count() as f64 / n as f64;
+    (rms, covered, n)
+}
+
+/// The live fused rate and each channel's against the truth, at 0.01, 1, 10 and 100 °/s for
+/// 25 s each: RMS(z) in [0.8, 1.2] and the 95 % interval covering 90–99 % of the windows, for
+/// the fused rate and for every channel that has estimates at that rate.
+///
+/// Ignored: it fails, for a reason measured and not yet fixed (issue 14, the report of its
+/// live part). The samples are stamped at receipt, and the gyro's frames reach the service
+/// 1–3 ms after the instant they were taken (more, and irregularly, on a loaded host), while the
+/// table's true rate changes by 1.6e-5 rad/s (0.01 °/s) to 5.7e-5 rad/s (1 °/s) from one 10 ms
+/// window to the next (loop noise, cogging) against a gyro u of 8e-7 rad/s: at load 11, the
+/// gyro's RMS(z) was 2.3 at 0.01 °/s and 39 at 1 °/s (16 with the truth shifted by 3 ms), the
+/// encoder's 0.95 and 3.5, the tangential's 0.81 and 3.6. Source time stamps (SYNC for the CAN
+/// nodes, KVH format B's device time) are what it waits for. Run it with `--ignored`.
+#[ignore = "fails until the samples carry source time stamps: see the doc comment"]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn live_estimates_are_honest_against_the_truth() {
+    let _x = exclusive().await;
+    let dir = tempfile::tempdir().expect("temp dir");
+    let rec = dir.path().join("rec");
+    let mut options = SystemOptions::new(63);
+    options.record = Some(rec.clone());
+    let sys = System::start_running(options).await;
+    let segments: Vec<String> = LEVELS_DEG_S
+        .iter()
+        .map(|r| {
+            format!(
+                r#"{{"kind":"ramp","rate":{r},"accel":{},"duration":{HOLD_S}}}"#,
+                r.max(1.0)
+            )
+        })
+        .collect();
+    let profile = format!(
+        r#"{{"unit":"deg","segment":[{},{{"kind":"ramp","rate":0,"accel":100}}]}}"#,
+        segments.join(",")
+    );
+    sys.post_profile(&profile).await.expect("POST /profile");
+    let total = HOLD_S * LEVELS_DEG_S.len() as f64 + 3.0;
+    tokio::time::sleep(Duration::from_secs_f64(total)).await;
+    let end = sys.status().await.expect("GET /status");
+    let stopped = sys.stop(Duration::from_secs(30)).await.expect("stop");
+    let rows = joined(&rec);
+    if std::env::var_os("RATEBENCH_HONESTY_KEEP").is_some() {
+        println!("the recording: {}", dir.keep().join("rec").display());
+    }
+
+    let channels = ["", "_gyro", "_tangential", "_centripetal", "_encoder"];
+    let mut failures = Vec::new();
+    println!("rate °/s  channel      windows  RMS(z)  coverage");
+    for level in LEVELS_DEG_S {
+        let want = level * DEG_PER_S;
+        let near = |w: f64| (w - want).abs() < (0.05 * want).max(2e-5);
+        let Some(first) = rows
+            .iter()
+            .find(|(_, w)| near(*w))
+            .map(|(e, _)| e["t_start"])
+        else {
+            failures.push(format!("{level} °/s was never reached"));
+            continue;
+        };
+        let steady: Vec<&(Row, f64)> = rows
+            .iter()
+            .filter(|(e, w)| {
+                let t = e["t_start"];
+                near(*w) && t > first + SETTLE_S && t < first + HOLD_S - 1.0
+            })
+            .collect();
+        for c in channels {
+            let (k, ku) = (
+                format!("omega{c}"),
+                if c.is_empty() {
+                    "u_omega".to_string()
+                } else {
+                    format!("u{c}")
+                },
+            );
+            let z: Vec<f64> = steady
+                .iter()
+                .filter_map(|(e, w)| Some((e.get(&k)? - w) / e.get(&ku)?))
+                .collect();
+            let name = if c.is_empty() { "fused" } else { &c[1..] };
+            // A channel without estimates at this rate (the centripetal one at low rates) is
+            // left out of the table.
+            if z.len() < 100 {
+                println!("{level:>8}  {name:<12} {:>7}  (too few)", z.len());
+                continue;
+            }
+            let (rms, covered, n) = honesty(&z);
+            println!("{level:>8}  {name:<12} {n:>7}  {rms:>6.2}  {covered:>8.3}");
+            if !(0.8..=1.2).contains(&rms) || !(0.90..=0.99).contains(&covered) {
+                failures.push(format!(
+                    "{level} °/s, {name}: RMS(z) {rms:.2}, coverage {covered:.3} over {n} windows"
+                ));
+            }
+        }
+    }
+    assert_eq!(
+        stopped.report.quick_stops, 0,
+        "a quick stop during the run: {}",
+        end["quick_stop"]
+    );
+    assert!(failures.is_empty(), "not honest: {failures:#?}");
+}
