@@ -22,6 +22,10 @@
 //!   drop frames, damage frames (bad KVH CRC; a CAN frame a byte short; an slcan line that does
 //!   not parse), garbage bytes, stall, vanish and come back (a pty closed and re-created behind
 //!   a stable link; a node silent, then booting again), a device fault with EMCY.
+//! - **A virtual gyro under test** ([`VirtualDut`], [`dut`]) on its own pty, for rate tests
+//!   (`ratebench sequence run --virtual`): a configured scale factor, asymmetry, quadratic and
+//!   cubic terms, bias, white noise, bias instability and quantisation, on the true rate, as
+//!   ASCII lines `t,rate`.
 //!
 //! # Use
 //!
@@ -84,6 +88,7 @@
 mod bench;
 pub mod config;
 mod drive;
+pub mod dut;
 pub mod eds;
 mod error;
 mod faults;
@@ -97,6 +102,7 @@ pub use bench::{
     BenchFaults, CanBusChoice, CanEndpoint, MEMORY_BUS_CAPACITY, NodeInfo, VirtualBench,
 };
 pub use config::VirtualBenchConfig;
+pub use dut::{DutConfig, VirtualDut};
 pub use error::DeviceError;
 pub use faults::{FaultHandle, FaultSettings, InjectedCounts, MAX_GARBAGE_BYTES};
 pub use runner::{MAX_LAG, TrueState};
