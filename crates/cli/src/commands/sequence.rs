@@ -1,5 +1,5 @@
-//! `ratebench sequence analyse DIR`: the analysis of a rate-test sequence from its saved records
-//! (`sequence run` needs the service and lives with it).
+//! `ratebench sequence analyse DIR`: the analysis of a rate-test sequence from its saved records;
+//! `ratebench sequence run` ([`run`]): the sequence run on the table, recorded, then analysed.
 //!
 //! The records in `DIR` (described in `docs/sequence.md`, "The records directory"):
 //! - `sequence.toml`: the sequence file that was run;
@@ -10,6 +10,9 @@
 //!
 //! all on one time base, s. The outputs (`results.json`, `report.md`, the PNGs) are written into
 //! `DIR`, or into `--output`.
+
+mod client;
+pub mod run;
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -27,6 +30,9 @@ pub struct Args {
 /// What to do with a sequence.
 #[derive(clap::Subcommand, Debug)]
 pub enum SequenceCommand {
+    /// Run a sequence on the table (or the virtual bench with `--virtual`), record the DUT
+    /// and the table's fused rate, and analyse them.
+    Run(run::RunArgs),
     /// Analyse the records saved in DIR: results.json, report.md and the plots.
     Analyse(AnalyseArgs),
 }
@@ -45,6 +51,7 @@ pub struct AnalyseArgs {
 pub fn run(args: Args) -> anyhow::Result<()> {
     match args.command {
         SequenceCommand::Analyse(a) => analyse_dir(&a.dir, a.output.as_deref().unwrap_or(&a.dir)),
+        SequenceCommand::Run(a) => run::run(a),
     }
 }
 

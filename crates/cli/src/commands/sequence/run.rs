@@ -1,0 +1,831 @@
+//! `ratebench sequence run --config bench.toml --sequence seq.toml --output DIR` (or
+//! `--virtual`): the steps of a sequence run on the table by the service, the DUT and the
+//! table's fused rate recorded on one time base, then the analysis.
+//!
+//! 1. Before anything starts: the sequence file is checked (a bad key or value is refused,
+//!    naming it), its rates and acceleration against the service's limits, the output folder
+//!    (refused when not empty, unless `--force`), and the DUT's link is opened.
+//! 2. The service starts in this process (every safety rule of `ratebench run` in force) with
+//!    its API on a loopback port chosen by the OS, holding the table at rest. Once it is armed
+//!    (every safety check clear, the drive enabled) and the DUT's lines arrive, the sequence's
+//!    profile ([`Sequence::to_profile`]) is posted to `POST /profile`, the path every client
+//!    takes: the service checks it against its limits as any other.
+//! 3. While it runs: the DUT's lines are read and stamped, `GET /status` is polled every
+//!    [`POLL`] for the fused rate, its u and its window, and for a quick stop, a stop, a
+//!    replaced profile or the end; "step k of n, time left" goes to stderr.
+//! 4. Then the service stops (ramp to rest, drive disabled), the records are written
+//!    (`sequence.toml`, `steps.csv`, `dut.csv`, `reference.csv`, `run.json`) and analysed
+//!    (`results.json`, `report.md`, the plots). A run that did not finish writes the steps it
+//!    completed, flags `run.json` with `"complete": false` and the reason, and fails.
+//!
+//! The time base: seconds since this command's epoch, on the host's monotonic clock. A DUT line
+//! `t,rate` is placed through its own time stamp, mapped to host time by the offset-and-drift
+//! estimator of the service ([`ratebench_service::clock::DeviceClock`]); a line `rate` by its
+//! receipt. A fused window is placed at the status's time less the estimate's age. The profile
+//! starts between the sending of `POST /profile` and its answer (the control loop takes it in
+//! its next cycle); the dwells are placed from the sending, so they can only start early (into
+//! the settle time), never late (into the next ramp).
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use anyhow::{Context, bail};
+use ratebench_core::profile::Profile;
+use ratebench_devices::{CanBusChoice, DutConfig, VirtualDut};
+use ratebench_sequence::config::AsciiColumns;
+use ratebench_sequence::{AsciiDecoder, DutLink, Sequence, StepTiming};
+use ratebench_service::clock::DeviceClock;
+use ratebench_service::config::Settings;
+use ratebench_service::links::Links;
+use ratebench_service::prometheus::Registry;
+use ratebench_service::{RunOptions, RunReport, ServiceError};
+use tokio::io::AsyncReadExt;
+use tokio::time::Instant;
+
+use super::client::{Api, StatusView};
+
+/// How often `GET /status` is polled.
+pub const POLL: Duration = Duration::from_millis(20);
+/// How long the service may take to arm (boot-up, first estimates, drive enabled).
+const READY_TIMEOUT: Duration = Duration::from_secs(60);
+/// The most start-up quick stops `--reset-start-quick-stops` clears.
+const MAX_START_RESETS: u32 = 3;
+/// How long the service must stay armed, without a quick stop, before the profile is posted.
+const READY_STEADY: Duration = Duration::from_secs(2);
+/// How long after its expected end a sequence may still be running before it is abandoned.
+const OVERRUN: Duration = Duration::from_secs(60);
+/// The files a run writes (removed first with `--force`).
+const OUTPUTS: [&str; 10] = [
+    "sequence.toml",
+    "steps.csv",
+    "dut.csv",
+    "reference.csv",
+    "run.json",
+    "results.json",
+    "report.md",
+    "output_vs_rate.png",
+    "residuals_ppm.png",
+    "dut_allan.png",
+];
+
+/// Flags of `ratebench sequence run`.
+#[derive(clap::Args, Debug)]
+pub struct RunArgs {
+    /// Bench configuration (TOML) with its `[service]` section (with `--virtual`: only the
+    /// `[service]` settings are taken).
+    #[arg(long, required_unless_present = "virtual_bench")]
+    pub config: Option<PathBuf>,
+    /// The sequence file (TOML, `docs/sequence.md`).
+    #[arg(long)]
+    pub sequence: PathBuf,
+    /// Folder for the records and the results (must be empty or absent, unless `--force`).
+    #[arg(long)]
+    pub output: PathBuf,
+    /// Run on the virtual bench in this process, with a virtual DUT in place of the
+    /// sequence's DUT link (its path is replaced by the virtual DUT's pty).
+    #[arg(long = "virtual")]
+    pub virtual_bench: bool,
+    /// The virtual bench's profile (with `--virtual`; default: the embedded one).
+    #[arg(long)]
+    pub virtual_config: Option<PathBuf>,
+    /// The virtual DUT's true parameters (TOML, with `--virtual`; default: SF 1.0005, 50 ppm
+    /// asymmetry, 0.02 °/s bias, 0.02 °/s white noise at 100 Hz, 0.002 °/s bias instability).
+    #[arg(long)]
+    pub virtual_dut: Option<PathBuf>,
+    /// Clear a quick stop that latches before the sequence starts (the table held at rest):
+    /// `POST /reset`, which the service grants only at rest with no trigger holding; at most
+    /// 3 times. A quick stop once the sequence runs always ends it.
+    #[arg(long)]
+    pub reset_start_quick_stops: bool,
+    /// Write into a folder that is not empty (the run's own files in it are replaced).
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// One time base: seconds since the command's epoch.
+#[derive(Debug, Clone, Copy)]
+struct Clock {
+    epoch: Instant,
+}
+
+impl Clock {
+    fn s(&self) -> f64 {
+        self.epoch.elapsed().as_secs_f64()
+    }
+    fn us(&self) -> u64 {
+        self.epoch.elapsed().as_micros() as u64
+    }
+}
+
+/// A fused window as the status showed it.
+#[derive(Debug, Clone, Copy)]
+struct Window {
+    t: f64,
+    window_s: f64,
+    rate: f64,
+    u: f64,
+}
+
+/// What the DUT reader collects.
+#[derive(Debug, Default)]
+struct DutLog {
+    samples: Vec<(f64, f64)>,
+    accepted: u64,
+    rejected: u64,
+    rejections: Vec<String>,
+    errors: Vec<String>,
+}
+
+/// How the run went.
+#[derive(Debug, Default)]
+struct Outcome {
+    /// When `POST /profile` was sent and answered, s.
+    start: Option<(f64, f64)>,
+    /// When the run ended (finished or abandoned), s.
+    end_s: f64,
+    /// Why it did not finish.
+    error: Option<String>,
+    windows: Vec<Window>,
+}
+
+/// Runs the command.
+pub fn run(args: RunArgs) -> anyhow::Result<()> {
+    let text = std::fs::read_to_string(&args.sequence)
+        .with_context(|| format!("reading {}", args.sequence.display()))?;
+    let file = args.sequence.display().to_string();
+    let seq = Sequence::from_toml(&text, &file)?;
+    let DutLink::Ascii {
+        path,
+        baud,
+        columns,
+    } = &seq.dut.link
+    else {
+        bail!(
+            "{file}: dut.link.kind: `sequence run` reads kind = \"ascii\" only so far \
+             (kvh and canopen-tpdo are accepted by `sequence analyse` records, not opened here)"
+        );
+    };
+    let dut = match (&args.virtual_dut, args.virtual_bench) {
+        (Some(_), false) => bail!("--virtual-dut needs --virtual"),
+        (Some(p), true) => {
+            let t =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            Some(DutConfig::from_toml(&t, &p.display().to_string())?)
+        }
+        (None, true) => Some(DutConfig::default()),
+        (None, false) => None,
+    };
+    prepare_output(&args.output, args.force)?;
+    let link = (path.clone(), *baud, *columns);
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    let outcome = runtime.block_on(run_on_bench(&args, &seq, link, dut))?;
+    let (outcome, dut_log, dut_cfg) = outcome;
+    let complete = outcome.error.is_none();
+    write_records(
+        &args.output,
+        &text,
+        &seq,
+        &outcome,
+        &dut_log,
+        dut_cfg.as_ref(),
+    )?;
+    if let Some(e) = outcome.error {
+        bail!(
+            "the sequence did not finish: {e}; the steps completed before are in {} \
+             (run.json: \"complete\": false)",
+            args.output.display()
+        );
+    }
+    debug_assert!(complete);
+    super::analyse_dir(&args.output, &args.output)
+}
+
+/// Refuses a folder that is not empty unless `force` (then removes the run's own files).
+fn prepare_output(dir: &Path, force: bool) -> anyhow::Result<()> {
+    if dir.exists() {
+        let mut entries = std::fs::read_dir(dir)
+            .with_context(|| format!("reading the output folder {}", dir.display()))?;
+        if entries.next().is_some() {
+            if !force {
+                bail!(
+                    "the output folder {} is not empty: choose another, or --force to write \
+                     into it",
+                    dir.display()
+                );
+            }
+            for f in OUTPUTS {
+                let p = dir.join(f);
+                if p.exists() {
+                    std::fs::remove_file(&p)
+                        .with_context(|| format!("removing {}", p.display()))?;
+                }
+            }
+        }
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))
+}
+
+/// The service's settings and links, and the virtual bench behind them if any.
+struct Bench {
+    settings: Settings,
+    links: Links,
+    bench: Option<ratebench_devices::VirtualBench>,
+    _embedded: Option<ratebench_virtual::embedded::Materialized>,
+}
+
+async fn start_bench(args: &RunArgs) -> anyhow::Result<Bench> {
+    if args.virtual_bench {
+        let service = match &args.config {
+            Some(p) => ratebench_core::BenchConfig::load(p)?.service,
+            None => None,
+        };
+        let (v, embedded) = match &args.virtual_config {
+            Some(p) => (
+                ratebench_virtual::start_virtual(p, service, CanBusChoice::FromConfig)
+                    .await
+                    .with_context(|| format!("starting the virtual bench of {}", p.display()))?,
+                None,
+            ),
+            None => {
+                let (v, files) =
+                    ratebench_virtual::start_embedded(service, CanBusChoice::FromConfig)
+                        .await
+                        .context("starting the embedded virtual bench")?;
+                (v, Some(files))
+            }
+        };
+        return Ok(Bench {
+            settings: v.settings,
+            links: v.links,
+            bench: Some(v.bench),
+            _embedded: embedded,
+        });
+    }
+    let path = args
+        .config
+        .clone()
+        .context("--config is required without --virtual")?;
+    let settings = Settings::from_bench(ratebench_estimator::load_config(&path)?)?;
+    if settings
+        .service
+        .can
+        .as_ref()
+        .is_some_and(|c| c.link.is_none())
+    {
+        bail!("{}: [service.can] has no `link`", path.display());
+    }
+    let links = Links::from_settings(&settings);
+    Ok(Bench {
+        settings,
+        links,
+        bench: None,
+        _embedded: None,
+    })
+}
+
+/// Refuses a sequence beyond the service's rate or acceleration limit, naming the step.
+fn check_limits(seq: &Sequence, settings: &Settings, file: &str) -> anyhow::Result<()> {
+    let c = &settings.service.control;
+    for (i, s) in seq.steps.iter().enumerate() {
+        if s.rate_rad_s.abs() > c.max_rate_rad_s {
+            bail!(
+                "{file}: sequence step {}: rate = {} {} ({:.4} rad/s) is beyond the service's \
+                 control.max_rate_rad_s = {}",
+                i + 1,
+                s.rate,
+                seq.unit.name(),
+                s.rate_rad_s,
+                c.max_rate_rad_s
+            );
+        }
+    }
+    if seq.accel_rad_s2 > c.max_accel_rad_s2 {
+        bail!(
+            "{file}: sequence: accel = {:.4} rad/s² is beyond the service's \
+             control.max_accel_rad_s2 = {}",
+            seq.accel_rad_s2,
+            c.max_accel_rad_s2
+        );
+    }
+    Ok(())
+}
+
+type RunResult = (Outcome, DutLog, Option<DutConfig>);
+
+/// Starts the bench, the DUT and the service, runs the sequence, stops them all.
+async fn run_on_bench(
+    args: &RunArgs,
+    seq: &Sequence,
+    (path, baud, columns): (String, u32, AsciiColumns),
+    dut_cfg: Option<DutConfig>,
+) -> anyhow::Result<RunResult> {
+    let clock = Clock {
+        epoch: Instant::now(),
+    };
+    let mut b = start_bench(args).await?;
+    let file = args.sequence.display().to_string();
+    let prepared = prepare(&mut b, seq, &file, dut_cfg.clone(), path, baud).await;
+    let (dut, port) = match prepared {
+        Ok(p) => p,
+        Err(e) => {
+            if let Some(bench) = b.bench {
+                bench.shutdown().await;
+            }
+            return Err(e);
+        }
+    };
+    let log = Arc::new(Mutex::new(DutLog::default()));
+    let reader = tokio::spawn(read_dut(port, columns, clock, log.clone()));
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .context("binding the API's loopback port")?;
+    let api = Api {
+        addr: listener.local_addr()?,
+        token: b.settings.service.token.clone(),
+    };
+    let window_s = b.settings.window_us() as f64 * 1e-6;
+    let estimator =
+        ratebench_estimator::build(b.settings.service.estimator.method, &b.settings.bench)?;
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let service = tokio::spawn(ratebench_service::run(
+        b.settings,
+        b.links,
+        estimator,
+        Registry::new(),
+        RunOptions {
+            listener: Some(listener),
+            record: None,
+        },
+        async move {
+            let _ = stop_rx.await;
+        },
+    ));
+    let outcome = follow(
+        &api,
+        args.reset_start_quick_stops,
+        seq,
+        clock,
+        &log,
+        window_s,
+    )
+    .await;
+    let _ = stop_tx.send(());
+    let report = service.await;
+    reader.abort();
+    if let Some(d) = dut {
+        d.shutdown();
+    }
+    if let Some(bench) = b.bench {
+        bench.shutdown().await;
+    }
+    let mut outcome = outcome;
+    if let Some(e) = service_problem(report) {
+        outcome.error.get_or_insert(e);
+    }
+    let log = std::mem::take(&mut *log.lock().unwrap_or_else(|e| e.into_inner()));
+    Ok((outcome, log, dut_cfg))
+}
+
+/// What went wrong with the service itself, if anything.
+fn service_problem(
+    r: Result<Result<RunReport, ServiceError>, tokio::task::JoinError>,
+) -> Option<String> {
+    match r {
+        Err(e) => Some(format!("the service's task failed: {e}")),
+        Ok(Err(e)) => Some(format!("the service stopped with an error: {e}")),
+        Ok(Ok(rep)) if !rep.drive_disabled => Some(
+            "the service stopped, but the drive could NOT be confirmed disabled: check the \
+             drive before approaching the table"
+                .into(),
+        ),
+        Ok(Ok(_)) => None,
+    }
+}
+
+/// The checks before anything moves, the virtual DUT, and the DUT's port opened.
+async fn prepare(
+    b: &mut Bench,
+    seq: &Sequence,
+    file: &str,
+    dut_cfg: Option<DutConfig>,
+    path: String,
+    baud: u32,
+) -> anyhow::Result<(Option<VirtualDut>, tokio_serial::SerialStream)> {
+    check_limits(seq, &b.settings, file)?;
+    // Held at rest until the sequence's profile is posted.
+    b.settings.profile = Profile::hold();
+    let (dut, path) = match (dut_cfg, &b.bench) {
+        (Some(cfg), Some(bench)) => {
+            let d = VirtualDut::start(cfg, bench.subscribe(), &bench.link_dir().join("dut"))
+                .context("starting the virtual DUT")?;
+            let p = d.path().display().to_string();
+            (Some(d), p)
+        }
+        _ => (None, path),
+    };
+    let port = ratebench_link::open_serial(&path, baud)
+        .with_context(|| format!("{file}: dut.link.path = {path:?}: opening the DUT's port"))?;
+    Ok((dut, port))
+}
+
+/// Reads the DUT's lines into `log`, each placed on the run's time base.
+async fn read_dut(
+    mut port: tokio_serial::SerialStream,
+    columns: AsciiColumns,
+    clock: Clock,
+    log: Arc<Mutex<DutLog>>,
+) {
+    let mut dec = AsciiDecoder::new(columns);
+    let mut dc = DeviceClock::new();
+    let mut buf = [0u8; 4096];
+    loop {
+        let n = match port.read(&mut buf).await {
+            Ok(0) => {
+                tokio::time::sleep(Duration::from_millis(10)).await;
+                continue;
+            }
+            Ok(n) => n,
+            Err(e) if e.kind() == std::io::ErrorKind::TimedOut => continue,
+            Err(e) => {
+                note_error(&log, format!("reading the DUT: {e}"));
+                tokio::time::sleep(Duration::from_millis(100)).await;
+                continue;
+            }
+        };
+        let host_us = clock.us();
+        let recs = dec.push(&buf[..n]);
+        let mut l = log.lock().unwrap_or_else(|e| e.into_inner());
+        for r in recs {
+            let t_us = match r.t {
+                // The DUT's stamp, µs, wrapping at 32 bits as the clock estimator expects.
+                Some(t) => dc.observe((t * 1e6).round().max(0.0) as u64 as u32, host_us),
+                None => host_us,
+            };
+            l.samples.push((t_us as f64 * 1e-6, r.rate));
+        }
+        l.accepted = dec.accepted();
+        l.rejected = dec.rejected();
+        if l.rejections.len() < dec.rejections().len() {
+            l.rejections = dec.rejections().iter().map(|e| e.to_string()).collect();
+        }
+        drop(l);
+    }
+}
+
+/// Keeps the first 32 errors of the DUT's link.
+fn note_error(log: &Mutex<DutLog>, e: String) {
+    let mut l = log.lock().unwrap_or_else(|e| e.into_inner());
+    if l.errors.len() < 32 {
+        l.errors.push(e);
+    }
+}
+
+/// Keeps the status's fused window, once per window.
+fn take_window(windows: &mut Vec<Window>, s: &StatusView, at_s: f64, window_s: f64) {
+    let (Some(rate), Some(u), Some(age)) = (s.rate_rad_s, s.uncertainty_rad_s, s.estimate_age_s)
+    else {
+        return;
+    };
+    let t = at_s - age;
+    if windows.last().is_some_and(|w| t - w.t < window_s / 2.0) {
+        return;
+    }
+    windows.push(Window {
+        t,
+        window_s,
+        rate,
+        u,
+    });
+}
+
+/// Waits until the service is armed and the DUT speaks, posts the profile, and follows it to
+/// its end, or to the first reason it cannot finish.
+async fn follow(
+    api: &Api,
+    allow_reset: bool,
+    seq: &Sequence,
+    clock: Clock,
+    log: &Mutex<DutLog>,
+    window_s: f64,
+) -> Outcome {
+    let mut out = Outcome::default();
+    let r = async {
+        wait_ready(api, allow_reset, clock, log, window_s, &mut out.windows).await?;
+        let (profile, _) = seq.to_profile();
+        let body = serde_json::to_string(&profile).context("the profile as JSON")?;
+        let sent = clock.s();
+        let (code, answer) = api.post("/profile", &body).await?;
+        let answered = clock.s();
+        if code != 202 {
+            bail!(
+                "the service refused the sequence's profile ({code}): {}",
+                answer.trim()
+            );
+        }
+        out.start = Some((sent, answered));
+        eprintln!(
+            "sequence started: {} steps, about {:.0} s",
+            seq.steps.len() * seq.runs as usize,
+            seq.expected_duration_s()
+        );
+        watch(api, seq, clock, sent, window_s, &mut out.windows).await
+    };
+    let interrupted = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    let result = tokio::select! {
+        r = r => r,
+        () = interrupted => Err(anyhow::anyhow!("interrupted (SIGINT)")),
+    };
+    out.end_s = clock.s();
+    if let Err(e) = result {
+        out.error = Some(format!("{e:#}"));
+    }
+    out
+}
+
+/// Waits until the service is armed with its drive enabled and the DUT's lines arrive.
+async fn wait_ready(
+    api: &Api,
+    allow_reset: bool,
+    clock: Clock,
+    log: &Mutex<DutLog>,
+    window_s: f64,
+    windows: &mut Vec<Window>,
+) -> anyhow::Result<()> {
+    let until = Instant::now() + READY_TIMEOUT;
+    let mut last = None;
+    let mut ready_since: Option<Instant> = None;
+    let mut resets = if allow_reset { 0 } else { MAX_START_RESETS };
+    let mut next_reset = Instant::now();
+    loop {
+        // The service may not be listening for the first few milliseconds.
+        if let Ok(s) = api.status().await {
+            take_window(windows, &s, clock.s(), window_s);
+            if let Some(q) = &s.quick_stop {
+                if resets >= MAX_START_RESETS {
+                    bail!(
+                        "a quick stop ({q}) latched before the sequence started{}",
+                        if allow_reset {
+                            format!(" ({resets} cleared before)")
+                        } else {
+                            " (--reset-start-quick-stops clears one latched before the start)"
+                                .into()
+                        }
+                    );
+                }
+                ready_since = None;
+                if Instant::now() >= next_reset {
+                    resets += 1;
+                    next_reset = Instant::now() + Duration::from_millis(500);
+                    let (code, why) = api.post("/reset", "{}").await?;
+                    eprintln!(
+                        "a quick stop ({q}) latched before the sequence started, the table held \
+                         at rest: POST /reset ({resets} of {MAX_START_RESETS}): {code} {}",
+                        why.trim()
+                    );
+                }
+                tokio::time::sleep(POLL).await;
+                continue;
+            }
+            let drive_ok = s.drive_state == "operation_enabled" || s.drive_state == "unknown";
+            let dut_lines = log.lock().unwrap_or_else(|e| e.into_inner()).accepted;
+            if s.armed && drive_ok && dut_lines >= 10 {
+                // Steady for a while: the estimator's first windows are settled.
+                let since = *ready_since.get_or_insert_with(Instant::now);
+                if since.elapsed() >= READY_STEADY {
+                    return Ok(());
+                }
+            } else {
+                ready_since = None;
+            }
+            last = Some((s.armed, s.drive_state.clone(), dut_lines));
+        }
+        if Instant::now() > until {
+            let (armed, drive, lines) = last.unwrap_or((false, "(no status)".into(), 0));
+            bail!(
+                "not ready within {READY_TIMEOUT:?}: armed = {armed}, drive {drive}, \
+                 {lines} DUT lines"
+            );
+        }
+        tokio::time::sleep(POLL).await;
+    }
+}
+
+/// Follows the running profile (started at `start_s`): the windows, progress, the end.
+async fn watch(
+    api: &Api,
+    seq: &Sequence,
+    clock: Clock,
+    start_s: f64,
+    window_s: f64,
+    windows: &mut Vec<Window>,
+) -> anyhow::Result<()> {
+    let total = seq.expected_duration_s();
+    let expected = Some(seq.to_profile().0.segments.len());
+    let segments =
+        |p: &serde_json::Value| p.get("segment").and_then(|v| v.as_array()).map(Vec::len);
+    let deadline = total + OVERRUN.as_secs_f64();
+    let mut ours: Option<serde_json::Value> = None;
+    let mut shown = (0, f64::NEG_INFINITY);
+    loop {
+        let s = api.status().await?;
+        let now = clock.s();
+        take_window(windows, &s, now, window_s);
+        let elapsed = now - start_s;
+        let (k, n, left) = seq.progress(elapsed);
+        if let Some(q) = &s.quick_stop {
+            bail!("quick stop ({q}) during step {k} of {n}");
+        }
+        if s.stopping {
+            bail!("the service is shutting down (step {k} of {n})");
+        }
+        match &ours {
+            // The answer to the POST may come before the status shows the new profile.
+            None if segments(&s.profile) == expected => ours = Some(s.profile.clone()),
+            None if elapsed > 1.0 => bail!("the service does not show the posted profile"),
+            None => {}
+            Some(p) if *p != s.profile => bail!(
+                "the profile was stopped or replaced (POST /stop or /profile) during step {k} \
+                 of {n}"
+            ),
+            Some(_) => {}
+        }
+        if ours.is_some() && s.profile_segment.is_none() {
+            eprintln!("sequence finished after {elapsed:.1} s");
+            return Ok(());
+        }
+        if elapsed > deadline {
+            bail!("still running {elapsed:.0} s after the start, {total:.0} s expected");
+        }
+        if k != shown.0 || elapsed - shown.1 >= 5.0 {
+            shown = (k, elapsed);
+            let step = seq.steps[(k - 1) % seq.steps.len()];
+            eprintln!(
+                "step {k} of {n}: {} {}, {:.0} s left",
+                step.rate,
+                seq.unit.name(),
+                left
+            );
+        }
+        tokio::time::sleep(POLL).await;
+    }
+}
+
+/// The steps whose dwell ended before `end_s` (all, for a finished run), placed at `start_s`.
+fn placed_steps(timings: &[StepTiming], start_s: f64, end_s: f64, complete: bool) -> Vec<String> {
+    timings
+        .iter()
+        .filter(|t| complete || start_s + t.dwell_end_s <= end_s)
+        .map(|t| {
+            format!(
+                "{},{},{:.6},{:.6}",
+                t.run,
+                t.step,
+                start_s + t.dwell_start_s,
+                start_s + t.dwell_end_s
+            )
+        })
+        .collect()
+}
+
+/// Writes the records of the run into `dir`.
+fn write_records(
+    dir: &Path,
+    text: &str,
+    seq: &Sequence,
+    o: &Outcome,
+    log: &DutLog,
+    dut: Option<&DutConfig>,
+) -> anyhow::Result<()> {
+    let write = |name: &str, body: String| {
+        let p = dir.join(name);
+        std::fs::write(&p, body).with_context(|| format!("writing {}", p.display()))
+    };
+    write("sequence.toml", text.to_string())?;
+    let (_, timings) = seq.to_profile();
+    let complete = o.error.is_none();
+    let steps = match o.start {
+        Some((start, _)) => placed_steps(&timings, start, o.end_s, complete),
+        None => Vec::new(),
+    };
+    let mut s = String::from("run,step,dwell_start_s,dwell_end_s\n");
+    for l in &steps {
+        s += l;
+        s.push('\n');
+    }
+    write("steps.csv", s)?;
+    let mut samples = log.samples.clone();
+    samples.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut d = String::from("t,output\n");
+    for (t, y) in &samples {
+        d += &format!("{t:.6},{y:e}\n");
+    }
+    write("dut.csv", d)?;
+    let mut r = String::from("t,window_s,rate,u\n");
+    for w in &o.windows {
+        r += &format!("{:.6},{},{:e},{:e}\n", w.t, w.window_s, w.rate, w.u);
+    }
+    write("reference.csv", r)?;
+    let run = serde_json::json!({
+        "complete": complete,
+        "error": o.error,
+        "profile_start_s": o.start.map(|s| s.0),
+        "profile_start_answered_s": o.start.map(|s| s.1),
+        "end_s": o.end_s,
+        "steps_recorded": steps.len(),
+        "steps_total": timings.len(),
+        "dut_lines": log.accepted,
+        "dut_lines_rejected": log.rejected,
+        "dut_rejections": log.rejections,
+        "dut_link_errors": log.errors,
+        "reference_windows": o.windows.len(),
+        "poll_s": POLL.as_secs_f64(),
+        "virtual_dut": dut.map(virtual_dut_json),
+    });
+    write("run.json", serde_json::to_string_pretty(&run)? + "\n")
+}
+
+fn virtual_dut_json(c: &DutConfig) -> serde_json::Value {
+    serde_json::json!({
+        "scale_factor": c.scale_factor,
+        "asymmetry": c.asymmetry,
+        "quadratic": c.quadratic,
+        "cubic": c.cubic,
+        "bias": c.bias,
+        "white_noise": c.white_noise,
+        "bias_instability": c.bias_instability,
+        "bias_correlation_s": c.bias_correlation_s,
+        "quantization": c.quantization,
+        "rate_hz": c.rate_hz,
+        "seed": c.seed,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn status(rate: Option<f64>, age: f64) -> StatusView {
+        StatusView {
+            rate_rad_s: rate,
+            uncertainty_rad_s: Some(1e-5),
+            estimate_age_s: Some(age),
+            profile: serde_json::Value::Null,
+            profile_segment: Some(0),
+            quick_stop: None,
+            armed: true,
+            stopping: false,
+            drive_state: "operation_enabled".into(),
+        }
+    }
+
+    #[test]
+    fn each_window_is_kept_once_at_its_end() {
+        let mut w = Vec::new();
+        // Polls every 4 ms, windows of 10 ms ending at 1.000, 1.010, ...
+        for i in 0..10 {
+            let at = 1.0 + 0.004 * i as f64;
+            let age = (at - 1.0) % 0.01;
+            take_window(&mut w, &status(Some(0.1), age), at, 0.01);
+        }
+        let ends: Vec<f64> = w.iter().map(|x| (x.t * 1000.0).round()).collect();
+        assert_eq!(ends, vec![1000.0, 1010.0, 1020.0, 1030.0]);
+        take_window(&mut w, &status(None, 0.0), 2.0, 0.01);
+        assert_eq!(w.len(), 4);
+    }
+
+    #[test]
+    fn a_partial_run_keeps_only_the_completed_dwells() {
+        let timings: Vec<StepTiming> = (0..3)
+            .map(|k| StepTiming {
+                run: 0,
+                step: k,
+                segment: k,
+                start_s: 10.0 * k as f64,
+                dwell_start_s: 10.0 * k as f64 + 2.0,
+                dwell_end_s: 10.0 * k as f64 + 9.0,
+            })
+            .collect();
+        let p = placed_steps(&timings, 5.0, 25.0, false);
+        assert_eq!(p, vec!["0,0,7.000000,14.000000", "0,1,17.000000,24.000000"]);
+        assert_eq!(placed_steps(&timings, 5.0, 25.0, true).len(), 3);
+    }
+
+    #[test]
+    fn a_non_empty_output_folder_is_refused_without_force() {
+        let d = tempfile::tempdir().unwrap();
+        prepare_output(&d.path().join("new"), false).unwrap();
+        std::fs::write(d.path().join("new/results.json"), "{}").unwrap();
+        std::fs::write(d.path().join("new/notes.txt"), "mine").unwrap();
+        let e = prepare_output(&d.path().join("new"), false).unwrap_err();
+        assert!(e.to_string().contains("--force"), "{e}");
+        prepare_output(&d.path().join("new"), true).unwrap();
+        assert!(!d.path().join("new/results.json").exists());
+        assert!(d.path().join("new/notes.txt").exists());
+    }
+}
