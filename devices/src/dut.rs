@@ -83,7 +83,7 @@ pub enum DutColumns {
 /// bias = 0.02               # output unit (default 0)
 /// white_noise = 0.02        # standard deviation per sample, output unit (>= 0; default 0)
 /// bias_instability = 0.002  # standard deviation of the Gauss-Markov bias, output unit (>= 0)
-/// bias_correlation_s = 10.0 # its correlation time, s (> 0; default 10)
+/// bias_correlation_s = 1.0  # its correlation time, s (> 0; default 1)
 /// quantization = 0.0        # output resolution, output unit (>= 0; 0: none)
 /// rate_hz = 100.0           # lines per second, 1..=2000 (default 100)
 /// columns = "t,rate"        # or "rate"
@@ -117,7 +117,7 @@ pub struct DutConfig {
     #[serde(default)]
     pub bias_instability: f64,
     /// Its correlation time, s.
-    #[serde(default = "ten")]
+    #[serde(default = "one_s")]
     pub bias_correlation_s: f64,
     /// Output resolution, output unit (0: none).
     #[serde(default)]
@@ -136,8 +136,8 @@ pub struct DutConfig {
 fn one() -> f64 {
     1.0
 }
-fn ten() -> f64 {
-    10.0
+fn one_s() -> f64 {
+    1.0
 }
 fn hundred() -> f64 {
     100.0
@@ -148,7 +148,8 @@ fn seed_one() -> u64 {
 
 impl Default for DutConfig {
     /// A DUT with the figures of the honesty test: SF 1 + 500 ppm, 50 ppm asymmetry,
-    /// a 0.02 °/s bias, 0.02 °/s white noise at 100 Hz and a 0.002 °/s bias instability.
+    /// a 0.02 °/s bias, 0.02 °/s white noise at 100 Hz and a 0.002 °/s bias instability over
+    /// 1 s.
     fn default() -> Self {
         DutConfig {
             unit: DutUnit::DegPerS,
@@ -159,7 +160,7 @@ impl Default for DutConfig {
             bias: 0.02,
             white_noise: 0.02,
             bias_instability: 0.002,
-            bias_correlation_s: 10.0,
+            bias_correlation_s: 1.0,
             quantization: 0.0,
             rate_hz: 100.0,
             columns: DutColumns::TimeRate,

@@ -78,12 +78,35 @@ struct Judged {
     asym_z: f64,
 }
 
-async fn run_sequence(dir: &Path, seed: u64) -> (Output, PathBuf) {
+/// The table without its gyro: the virtual bench's IMU and the bench's gyro channel removed, so
+/// the fused rate comes from the encoder and the accelerometers.
+fn remove_gyro(dir: &Path, profile: &Path) {
+    let edit = |p: &Path, f: &dyn Fn(&mut toml::Table)| {
+        let mut t: toml::Table = std::fs::read_to_string(p).unwrap().parse().unwrap();
+        f(&mut t);
+        std::fs::write(p, toml::to_string(&t).unwrap()).unwrap();
+    };
+    edit(profile, &|t| {
+        t.remove("imu");
+    });
+    edit(&dir.join("bench.toml"), &|t| {
+        for section in ["channels", "simulation"] {
+            if let Some(s) = t.get_mut(section).and_then(|v| v.as_table_mut()) {
+                s.remove("gyro");
+            }
+        }
+    });
+}
+
+async fn run_sequence(dir: &Path, seed: u64, coarse: bool) -> (Output, PathBuf) {
     let exe = tokio::task::spawn_blocking(ratebench_binary)
         .await
         .expect("join")
         .expect("the ratebench binary");
     let profile = write_bench_files(dir, seed).expect("bench files");
+    if coarse {
+        remove_gyro(dir, &profile);
+    }
     std::fs::write(dir.join("seq.toml"), SEQUENCE).unwrap();
     std::fs::write(dir.join("dut.toml"), dut(seed)).unwrap();
     // `--config` with `--virtual`: a bench file whose `[service]` (the test timeouts) is used.
@@ -211,7 +234,7 @@ fn show(output: &Output) -> String {
 async fn a_short_sequence_recovers_the_virtual_duts_scale_factor_bias_and_asymmetry() {
     let _x = exclusive().await;
     let dir = tempfile::tempdir().unwrap();
-    let (output, out) = run_sequence(dir.path(), 3).await;
+    let (output, out) = run_sequence(dir.path(), 3, false).await;
     assert!(output.status.success(), "{}", show(&output));
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(
@@ -252,7 +275,7 @@ async fn repeated_sequences_give_honest_scale_factor_uncertainties() {
     let mut zs = Vec::new();
     for seed in 100..100 + seeds {
         let dir = tempfile::tempdir().unwrap();
-        let (output, out) = run_sequence(dir.path(), seed).await;
+        let (output, out) = run_sequence(dir.path(), seed, false).await;
         if !output.status.success() {
             println!("seed {seed}: did not finish: {}", show(&output));
             continue;
@@ -281,4 +304,78 @@ async fn repeated_sequences_give_honest_scale_factor_uncertainties() {
         "SF inside ±2u in {inside}/{}",
         zs.len()
     );
+}
+
+/// The table's u matters: without the gyro the table's fused u per window is larger, and the
+/// SF's u grows over the table-exact fit's by `sqrt(1 + SF²·u_x²/u_y²)` (`docs/sequence.md`,
+/// "How much the table's u adds to the SF's u"), with the steps' mean `u_x²` and `u_y²`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn without_the_gyro_the_tables_u_grows_the_scale_factors_u_as_predicted() {
+    let _x = exclusive().await;
+    let dir = tempfile::tempdir().unwrap();
+    let (output, out) = run_sequence(dir.path(), 4, true).await;
+    assert!(output.status.success(), "{}", show(&output));
+    let r = json(&out.join("results.json"));
+    let steps = r["steps"].as_array().unwrap();
+    let mean = |k: &str| steps.iter().map(|s| f(s, k).powi(2)).sum::<f64>() / steps.len() as f64;
+    let (ux2, uy2) = (mean("input_rate_u"), mean("dut_mean_u"));
+    let sf = f(&r, "scale_factor");
+    let predicted = (1.0 + sf * sf * ux2 / uy2).sqrt();
+    let (with, without) = (
+        f(&r, "scale_factor_u"),
+        f(&r, "scale_factor_u_without_table"),
+    );
+    let ratio = with / without;
+    println!(
+        "no gyro: u_x {:.3e}, u_y {:.3e} deg/s (RMS over steps); u_SF {with:.3e}, table exact \
+         {without:.3e}: ratio {ratio:.4}, predicted {predicted:.4}",
+        ux2.sqrt(),
+        uy2.sqrt()
+    );
+    // The coarser table matters here (it would not with the gyro: u_x << u_y).
+    assert!(predicted > 1.05, "the table's u is not coarse: {predicted}");
+    assert!(
+        (ratio / predicted - 1.0).abs() < 0.1,
+        "ratio {ratio} against {predicted}"
+    );
+    let truth = DutConfig::from_toml(&dut(4), "dut.toml").unwrap();
+    let z = (sf - truth.scale_factor) / with;
+    assert!(z.abs() < 4.0, "SF {sf} ± {with}: z = {z}");
+}
+
+/// A step beyond the service's rate limit is refused before the service starts, naming the
+/// step and the limit; nothing moved and no record was written.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_step_beyond_the_services_rate_limit_is_refused_before_anything_moves() {
+    let _x = exclusive().await;
+    let exe = tokio::task::spawn_blocking(ratebench_binary)
+        .await
+        .expect("join")
+        .expect("the ratebench binary");
+    let dir = tempfile::tempdir().unwrap();
+    // 600 °/s = 10.47 rad/s, within the DUT's full scale, beyond max_rate_rad_s = 10.
+    let seq = SEQUENCE
+        .replace("full_scale = 100.0", "full_scale = 1000.0")
+        .replace("rate = -90.0", "rate = -600.0");
+    std::fs::write(dir.path().join("seq.toml"), seq).unwrap();
+    let out = dir.path().join("out");
+    let output = tokio::process::Command::new(exe)
+        .args(["sequence", "run", "--virtual", "--sequence"])
+        .arg(dir.path().join("seq.toml"))
+        .arg("--output")
+        .arg(&out)
+        .output()
+        .await
+        .unwrap();
+    let err = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success(), "{err}");
+    assert!(
+        err.contains("step 7") && err.contains("rate = -600") && err.contains("max_rate_rad_s"),
+        "{err}"
+    );
+    assert!(
+        !err.contains("service starting"),
+        "the service started: {err}"
+    );
+    assert!(!out.join("dut.csv").exists() && !out.join("results.json").exists());
 }

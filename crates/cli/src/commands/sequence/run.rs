@@ -90,7 +90,8 @@ pub struct RunArgs {
     #[arg(long)]
     pub virtual_config: Option<PathBuf>,
     /// The virtual DUT's true parameters (TOML, with `--virtual`; default: SF 1.0005, 50 ppm
-    /// asymmetry, 0.02 °/s bias, 0.02 °/s white noise at 100 Hz, 0.002 °/s bias instability).
+    /// asymmetry, 0.02 °/s bias, 0.02 °/s white noise at 100 Hz, 0.002 °/s bias instability
+    /// over 1 s).
     #[arg(long)]
     pub virtual_dut: Option<PathBuf>,
     /// Clear a quick stop that latches before the sequence starts (the table held at rest):
@@ -184,7 +185,6 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
         .context("starting the async runtime")?;
     let outcome = runtime.block_on(run_on_bench(&args, &seq, link, dut))?;
     let (outcome, dut_log, dut_cfg) = outcome;
-    let complete = outcome.error.is_none();
     write_records(
         &args.output,
         &text,
@@ -200,7 +200,6 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
             args.output.display()
         );
     }
-    debug_assert!(complete);
     super::analyse_dir(&args.output, &args.output)
 }
 
@@ -632,8 +631,23 @@ async fn watch(
     let deadline = total + OVERRUN.as_secs_f64();
     let mut ours: Option<serde_json::Value> = None;
     let mut shown = (0, f64::NEG_INFINITY);
+    let mut failing_since: Option<f64> = None;
     loop {
-        let s = api.status().await?;
+        let s = match api.status().await {
+            Ok(s) => {
+                failing_since = None;
+                s
+            }
+            // A poll lost on a loaded machine is not the end; two seconds of them are.
+            Err(e) => {
+                let since = *failing_since.get_or_insert(clock.s());
+                if clock.s() - since > 2.0 {
+                    return Err(e.context("GET /status failing for 2 s"));
+                }
+                tokio::time::sleep(POLL).await;
+                continue;
+            }
+        };
         let now = clock.s();
         take_window(windows, &s, now, window_s);
         let elapsed = now - start_s;
