@@ -1,5 +1,5 @@
 //! `ratebench sequence analyse DIR`: the analysis of a rate-test sequence from its saved records;
-//! `ratebench sequence run` ([`run`]): the sequence run on the table, recorded, then analysed.
+//! `ratebench sequence run` ([`mod@run`]): the sequence run on the table, recorded, then analysed.
 //!
 //! The records in `DIR` (described in `docs/sequence.md`, "The records directory"):
 //! - `sequence.toml`: the sequence file that was run;
