@@ -830,6 +830,78 @@ mod tests {
         assert_eq!(placed_steps(&timings, 5.0, 25.0, true).len(), 3);
     }
 
+    const SEQ: &str = "accel = 10.0\nsettle_s = 1.0\n[dut]\nscale_factor = 1.0\n\
+        full_scale = 100.0\nlink = { kind = \"ascii\", path = \"/dev/null\", columns = \"rate\" }\n\
+        [[step]]\nrate = 10.0\ndwell_s = 2.0\n[[step]]\nrate = -10.0\ndwell_s = 2.0\n";
+
+    /// What `sequence run` writes is what `sequence analyse` reads: the dwells placed from the
+    /// profile's start, the samples and windows on the same time base; a partial run keeps
+    /// the completed steps and says so.
+    #[test]
+    fn the_records_written_are_the_records_analyse_reads() {
+        let seq = Sequence::from_toml(SEQ, "seq.toml").unwrap();
+        let (_, timings) = seq.to_profile();
+        let start = 3.0;
+        let end = start + timings[1].dwell_end_s + 1.0;
+        let rate_at = |t: f64| {
+            let k = timings
+                .iter()
+                .rposition(|s| start + s.start_s <= t)
+                .unwrap_or(0);
+            seq.steps[k].rate
+        };
+        let mut o = Outcome {
+            start: Some((start, start + 0.002)),
+            end_s: end,
+            ..Outcome::default()
+        };
+        let mut log = DutLog::default();
+        for i in 0..((end * 100.0) as usize) {
+            let t = i as f64 * 0.01 + 0.005;
+            log.samples.push((t, 2.0 * rate_at(t)));
+            o.windows.push(Window {
+                t,
+                window_s: 0.01,
+                rate: rate_at(t).to_radians(),
+                u: 1e-5,
+            });
+        }
+        let dir = tempfile::tempdir().unwrap();
+        write_records(dir.path(), SEQ, &seq, &o, &log, None).unwrap();
+        let (read, records) = super::super::load_records(dir.path()).unwrap();
+        assert_eq!(read, seq);
+        assert_eq!(records.len(), 2);
+        for (r, t) in records.iter().zip(&timings) {
+            assert!((r.dwell_start_s - (start + t.dwell_start_s)).abs() < 1e-6);
+            assert!((r.dwell_end_s - (start + t.dwell_end_s)).abs() < 1e-6);
+            // 2 s at 100 Hz, every one at the step's rate.
+            assert!((199..=201).contains(&r.dut.len()), "{}", r.dut.len());
+            let want = 2.0 * seq.steps[r.step].rate;
+            assert!(r.dut.iter().all(|(_, y)| *y == want));
+            assert!(r.reference.len() >= 199);
+        }
+        let run: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.path().join("run.json")).unwrap())
+                .unwrap();
+        assert_eq!(run["complete"], true);
+        assert_eq!(run["steps_recorded"], 2);
+
+        // Stopped during the second dwell: only the first step, flagged.
+        o.end_s = start + timings[1].dwell_start_s + 0.5;
+        o.error = Some("quick stop (\"emcy\") during step 2 of 2".into());
+        let dir = tempfile::tempdir().unwrap();
+        write_records(dir.path(), SEQ, &seq, &o, &log, None).unwrap();
+        let (_, records) = super::super::load_records(dir.path()).unwrap();
+        assert_eq!(records.len(), 1);
+        assert_eq!(records[0].step, 0);
+        let run: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.path().join("run.json")).unwrap())
+                .unwrap();
+        assert_eq!(run["complete"], false);
+        assert_eq!(run["steps_recorded"], 1);
+        assert!(run["error"].as_str().unwrap().contains("emcy"));
+    }
+
     #[test]
     fn a_non_empty_output_folder_is_refused_without_force() {
         let d = tempfile::tempdir().unwrap();
