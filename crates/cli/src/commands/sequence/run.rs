@@ -46,7 +46,7 @@ use tokio::time::Instant;
 use super::client::{Api, StatusView};
 
 /// How often `GET /status` is polled.
-pub const POLL: Duration = Duration::from_millis(20);
+pub const POLL: Duration = Duration::from_millis(50);
 /// How long the service may take to arm (boot-up, first estimates, drive enabled).
 const READY_TIMEOUT: Duration = Duration::from_secs(60);
 /// The most start-up quick stops `--reset-start-quick-stops` clears.
