@@ -14,6 +14,8 @@
 //! profile = "profile.toml"      # rate profile run at start (relative to the config); default: hold
 //! record_queue = 65536          # entries the recorder may hold before it drops (and counts)
 //!
+//! [service.scpi]               # SCPI over TCP, off when absent: keys in [`ScpiConfig`]
+//!
 //! [service.estimator]
 //! method = "ml"                 # ml, ml-paper, mean, switching, ivw or kalman
 //! rate_hz = 100.0               # estimates per second, Hz, 1..=1000
@@ -85,7 +87,10 @@
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
+mod api;
 mod boot;
+
+pub use api::ScpiConfig;
 
 use ratebench_canopen::NodeId;
 use ratebench_canopen::accel::AccelConfig;
@@ -137,6 +142,8 @@ pub struct ServiceConfig {
     pub serial: Vec<SerialConfig>,
     /// The CAN bus, if any.
     pub can: Option<CanConfig>,
+    /// The SCPI server (`[service.scpi]`), off when absent.
+    pub scpi: Option<ScpiConfig>,
 }
 
 impl Default for ServiceConfig {
@@ -157,6 +164,7 @@ impl Default for ServiceConfig {
             drive: DriveConfig::default(),
             serial: Vec::new(),
             can: None,
+            scpi: None,
         }
     }
 }
@@ -549,7 +557,7 @@ impl Settings {
     /// Checks `service` against `bench`.
     pub fn new(bench: BenchConfig, service: ServiceConfig) -> Result<Settings, ConfigError> {
         let f = bench.file.as_str();
-        let listen = check_api(f, &service)?;
+        let listen = api::check_api(f, &service)?;
         check_estimation(f, &service)?;
         validate_control(&Checker::new(f, "service.control"), &service.control)?;
         let (drive_node, rated_torque_mnm, drive_pdos) = check_drive(f, &service)?;
@@ -595,51 +603,6 @@ fn check_method_name(file: &str, service: Option<&toml::Table>) -> Result<(), Co
         }),
         _ => Ok(()),
     }
-}
-
-/// The listen address, the token, and the keys at the top of `[service]`.
-fn check_api(f: &str, service: &ServiceConfig) -> Result<SocketAddr, ConfigError> {
-    let c = Checker::new(f, "service");
-    let listen: SocketAddr = service.listen.parse().map_err(|_| ConfigError::Invalid {
-        file: f.to_string(),
-        key: "service.listen".into(),
-        value: format!("{:?}", service.listen),
-        allowed: "an IP address and port, e.g. \"127.0.0.1:9187\"".into(),
-    })?;
-    if let Some(t) = &service.token {
-        c.check(
-            t.len() >= 8 && t.chars().all(|ch| ch.is_ascii_graphic()),
-            "token",
-            "(hidden)",
-            "at least 8 printable ASCII characters without spaces",
-        )?;
-    }
-    c.check(
-        listen.ip().is_loopback() || service.token.is_some(),
-        "token",
-        "(absent)",
-        "a token when `service.listen` is not a loopback address",
-    )?;
-    c.check(
-        service.max_profile_segments >= 1,
-        "max_profile_segments",
-        service.max_profile_segments,
-        "at least 1",
-    )?;
-    c.check(
-        service.max_profile_bytes >= 1024,
-        "max_profile_bytes",
-        service.max_profile_bytes,
-        "at least 1024 bytes",
-    )?;
-    c.positive("heartbeat_timeout_s", service.heartbeat_timeout_s)?;
-    c.check(
-        service.record_queue >= 16,
-        "record_queue",
-        service.record_queue,
-        "at least 16 entries",
-    )?;
-    Ok(listen)
 }
 
 /// `[service.estimator]` and `[service.channel_timeout_s]`.

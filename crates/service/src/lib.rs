@@ -54,6 +54,7 @@ pub mod record;
 mod runtime;
 pub(crate) mod safety;
 pub(crate) mod samples;
+mod scpi;
 pub(crate) mod stats;
 
 pub use error::{ControlError, ServiceError};

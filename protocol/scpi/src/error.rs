@@ -75,10 +75,15 @@ codes! {
     SETTINGS_CONFLICT = -221, "Settings conflict";
     /// -222: a value outside the allowed range.
     DATA_OUT_OF_RANGE = -222, "Data out of range";
+    /// -223: more data than the device takes (e.g. more profile steps than its limit).
+    TOO_MUCH_DATA = -223, "Too much data";
     /// -224: a value that is not one of the allowed ones.
     ILLEGAL_PARAMETER_VALUE = -224, "Illegal parameter value";
     /// -300: a device-specific error this list has no better number for.
     DEVICE_SPECIFIC_ERROR = -300, "Device-specific error";
+    /// -363: a program message longer than the input buffer (the server's line limit); it
+    /// was discarded up to its newline.
+    INPUT_BUFFER_OVERRUN = -363, "Input buffer overrun";
     /// -350: more errors than the queue holds; the newest were discarded.
     QUEUE_OVERFLOW = -350, "Queue overflow";
     /// -400: a query error this list has no better number for.

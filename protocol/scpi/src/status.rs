@@ -54,6 +54,7 @@ pub struct Status {
     sre: u8,
     queue: VecDeque<Error>,
     capacity: usize,
+    errors_total: u64,
 }
 
 impl Default for Status {
@@ -72,6 +73,7 @@ impl Status {
             sre: 0,
             queue: VecDeque::with_capacity(capacity),
             capacity,
+            errors_total: 0,
         }
     }
 
@@ -83,6 +85,7 @@ impl Status {
             return;
         }
         self.esr |= e.code.esr_bit();
+        self.errors_total = self.errors_total.saturating_add(1);
         if self.queue.len() < self.capacity {
             self.queue.push_back(e);
             return;
@@ -100,6 +103,12 @@ impl Status {
         self.queue
             .pop_front()
             .unwrap_or_else(|| Error::bare(Code::NO_ERROR))
+    }
+
+    /// Errors pushed since the session began, including those the queue discarded and
+    /// those read or cleared since (for a server's error counter).
+    pub fn errors_total(&self) -> u64 {
+        self.errors_total
     }
 
     /// Errors in the queue.

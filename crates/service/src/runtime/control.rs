@@ -363,6 +363,7 @@ impl ControlCore {
             _old_profile = Some(std::mem::replace(&mut status.profile, p));
         }
         status.reference_rad_s = d.command.reference_rate;
+        status.angle_rad = Some(st.controller.angle());
         status.estimate_age_s = s.estimate_age_s.is_finite().then_some(s.estimate_age_s);
         status.drive_state = label;
         status.torque_commanded_nm = d.torque_nm;

@@ -23,7 +23,8 @@
 //!   `ratebench_control_deadline_misses_total`.
 //! - the CAN writer, which sends what the control loop queues (SYNC, RPDOs, NMT).
 //! - [`shared`]: the state the tasks share (the sample store, the live state, the recorder).
-//! - the HTTP API ([`crate::http`]).
+//! - the HTTP API ([`crate::http`]), and the SCPI server (`crate::scpi`) when
+//!   `[service.scpi]` is configured: both end after the control loop's stop.
 //!
 //! Time: every receipt is stamped in µs since the run's epoch on the host's monotonic clock
 //! (`tokio::time::Instant`, so the tests' paused clock drives it): a serial read when it
@@ -146,6 +147,7 @@ pub async fn run(
     let metrics = new_metrics(&settings, &registry)?;
     check_links(&settings, &links)?;
     let listener = listen(&settings, options.listener).await?;
+    let scpi_bound = crate::scpi::bind(&settings).await?;
     let (recorder, record_writer) = match &options.record {
         Some(r) => {
             let (rec, w) = Recorder::create(
@@ -191,6 +193,15 @@ pub async fn run(
         boot,
         &tasks_done,
     )?;
+    let scpi = match scpi_bound {
+        Some(b) => Some(crate::scpi::spawn(
+            b,
+            &settings,
+            shared.clone(),
+            http_done.clone(),
+        )?),
+        None => None,
+    };
     let router = crate::http::router(shared.clone(), http_access(&settings, listener.local_addr));
     let http = tokio::spawn(async move {
         axum::serve(listener.listener, router)
@@ -232,6 +243,9 @@ pub async fn run(
     }
     drop(http_guard);
     let _ = tokio::time::timeout(HTTP_DRAIN_TIMEOUT, http).await;
+    if let Some(scpi) = scpi {
+        let _ = tokio::time::timeout(HTTP_DRAIN_TIMEOUT, scpi).await;
+    }
     if let Some(w) = record_writer {
         // The recorder's senders live in `shared`: drop it once every task has ended.
         drop(shared);

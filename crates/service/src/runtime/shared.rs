@@ -113,6 +113,9 @@ pub struct Status {
     pub estimate_age_s: Option<f64>,
     /// The controller's reference rate, rad/s.
     pub reference_rad_s: f64,
+    /// The table's angle, rad: the encoder's reading unwrapped over turns (the frame of a
+    /// move-to's angles), carried forward by the fused rate; `None` before the first cycle.
+    pub angle_rad: Option<f64>,
     /// Per channel.
     pub channels: BTreeMap<&'static str, ChannelStatusView>,
     /// Drive state label.
@@ -150,6 +153,7 @@ impl Status {
             uncertainty_rad_s: None,
             estimate_age_s: None,
             reference_rad_s: 0.0,
+            angle_rad: None,
             channels: Channel::ALL
                 .into_iter()
                 .map(|c| {
