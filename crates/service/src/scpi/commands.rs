@@ -78,8 +78,17 @@ impl Session {
     /// refusal (a latched quick stop, shutdown) is -221 with the loop's reason; no answer
     /// within [`super::ANSWER_TIMEOUT`] is -200.
     fn submit(&self, header: &str, request: ControlRequest) -> Result<(), Error> {
-        let refused =
-            |r: Refusal| Error::new(Code::SETTINGS_CONFLICT, format!("{header} refused: {r}"));
+        let refused = |r: Refusal| {
+            let hint = match r {
+                Refusal::Stopping => "",
+                // The loop's reason names the HTTP API's reset.
+                Refusal::Latched(_) | Refusal::Holding { .. } => " (over SCPI: STOP:RESet)",
+            };
+            Error::new(
+                Code::SETTINGS_CONFLICT,
+                format!("{header} refused: {r}{hint}"),
+            )
+        };
         let Ok(answer) = self.ctx.shared.request(request) else {
             return Err(refused(Refusal::Stopping));
         };
