@@ -151,3 +151,72 @@ pub(super) fn check_api(f: &str, service: &ServiceConfig) -> Result<SocketAddr, 
     }
     Ok(listen)
 }
+
+#[cfg(test)]
+mod tests {
+    use std::path::Path;
+
+    use ratebench_core::BenchConfig;
+    use ratebench_core::config::ConfigError;
+
+    use crate::config::Settings;
+    use crate::config::tests::BENCH;
+
+    fn settings(service: &str) -> Result<Settings, ConfigError> {
+        let text = format!("{BENCH}\n[service]\n{service}");
+        let bench = BenchConfig::from_toml(&text, "bench.toml", Path::new("/cfg"))?;
+        Settings::from_bench(bench)
+    }
+
+    #[test]
+    fn scpi_is_off_unless_configured_and_its_defaults_are_valid() {
+        assert_eq!(settings("").unwrap().service.scpi, None);
+        let s = settings("[service.scpi]\n").unwrap();
+        let scpi = s.service.scpi.unwrap();
+        assert_eq!(scpi.listen_addr(), Some("127.0.0.1:5025".parse().unwrap()));
+        assert_eq!((scpi.max_clients, scpi.max_line_bytes), (8, 4096));
+    }
+
+    #[test]
+    fn bad_scpi_values_name_their_key() {
+        let cases = [
+            (
+                "listen = \"localhost:5025\"",
+                "service.scpi.listen",
+                "IP address",
+            ),
+            (
+                "listen = \"0.0.0.0:5025\"",
+                "service.scpi.listen",
+                "service.token",
+            ),
+            ("max_clients = 0", "service.scpi.max_clients", "1..=1024"),
+            (
+                "max_line_bytes = 10",
+                "service.scpi.max_line_bytes",
+                "64..=",
+            ),
+            ("idle_timeout_s = 0.0", "service.scpi.idle_timeout_s", "> 0"),
+            ("model = \"a,b\"", "service.scpi.model", "no comma"),
+            ("serial = \"\"", "service.scpi.serial", "1 to 64"),
+        ];
+        for (line, want_key, want_allowed) in cases {
+            match settings(&format!("[service.scpi]\n{line}\n")) {
+                Err(ConfigError::Invalid { key, allowed, .. }) => {
+                    assert_eq!(key, want_key, "{line}");
+                    assert!(allowed.contains(want_allowed), "{line}: {allowed}");
+                }
+                other => panic!("{line}: expected an invalid value, got {other:?}"),
+            }
+        }
+        // An unknown key is refused by name.
+        let e = settings("[service.scpi]\nport = 5025\n").unwrap_err();
+        assert!(e.to_string().contains("port"), "{e}");
+    }
+
+    #[test]
+    fn off_loopback_scpi_needs_the_token() {
+        let s = settings("token = \"0123456789ab\"\n[service.scpi]\nlisten = \"0.0.0.0:5025\"\n");
+        assert!(s.is_ok(), "{s:?}");
+    }
+}
