@@ -232,6 +232,21 @@ fn the_error_queue_overflows_as_scpi_says() {
         "-109,\"Missing parameter;RATE takes 1 parameter(s), got 0\"\n"
     );
     assert_eq!(s.execute("SYST:ERR:ALL?\n"), "0,\"No error\"\n");
+    // Every error was counted, the discarded ones too, and *CLS does not reset the count.
+    assert_eq!(s.status().errors_total(), cap as u64 + 2 + 1);
+    s.execute("*CLS\n");
+    assert_eq!(s.status().errors_total(), cap as u64 + 3);
+}
+
+#[test]
+fn the_servers_codes_have_their_class() {
+    let mut st = Status::default();
+    st.push_error(Error::bare(Code::INPUT_BUFFER_OVERRUN));
+    assert_eq!(st.esr(), esr::DDE);
+    st.push_error(Error::bare(Code::TOO_MUCH_DATA));
+    assert_eq!(st.esr(), esr::DDE | esr::EXE);
+    assert_eq!(st.pop_error().response(), "-363,\"Input buffer overrun\"");
+    assert_eq!(st.pop_error().response(), "-223,\"Too much data\"");
 }
 
 #[test]

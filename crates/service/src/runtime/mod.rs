@@ -147,7 +147,6 @@ pub async fn run(
     let metrics = new_metrics(&settings, &registry)?;
     check_links(&settings, &links)?;
     let listener = listen(&settings, options.listener).await?;
-    let scpi_bound = crate::scpi::bind(&settings).await?;
     let (recorder, record_writer) = match &options.record {
         Some(r) => {
             let (rec, w) = Recorder::create(
@@ -182,6 +181,7 @@ pub async fn run(
     let tasks_guard = tasks_done.clone().drop_guard();
     let http_guard = http_done.clone().drop_guard();
 
+    let scpi = crate::scpi::start(&settings, &shared, &http_done).await?;
     let (out_tx, out_rx) = mpsc::channel::<CanFrame>(CAN_QUEUE);
     let boot = boot_setup(&settings)?;
     let mut tasks = spawn_tasks(
@@ -193,15 +193,6 @@ pub async fn run(
         boot,
         &tasks_done,
     )?;
-    let scpi = match scpi_bound {
-        Some(b) => Some(crate::scpi::spawn(
-            b,
-            &settings,
-            shared.clone(),
-            http_done.clone(),
-        )?),
-        None => None,
-    };
     let router = crate::http::router(shared.clone(), http_access(&settings, listener.local_addr));
     let http = tokio::spawn(async move {
         axum::serve(listener.listener, router)
@@ -243,9 +234,7 @@ pub async fn run(
     }
     drop(http_guard);
     let _ = tokio::time::timeout(HTTP_DRAIN_TIMEOUT, http).await;
-    if let Some(scpi) = scpi {
-        let _ = tokio::time::timeout(HTTP_DRAIN_TIMEOUT, scpi).await;
-    }
+    let _ = tokio::time::timeout(HTTP_DRAIN_TIMEOUT, scpi).await;
     if let Some(w) = record_writer {
         // The recorder's senders live in `shared`: drop it once every task has ended.
         drop(shared);

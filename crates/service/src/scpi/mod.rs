@@ -127,17 +127,30 @@ fn digest(s: &str) -> [u8; 32] {
 }
 
 /// The bound SCPI listener, not yet serving.
-pub(crate) struct Bound {
+struct Bound {
     listener: TcpListener,
     config: ScpiConfig,
     /// Where it listens.
-    pub(crate) local_addr: SocketAddr,
+    local_addr: SocketAddr,
+}
+
+/// Binds and serves `[service.scpi]` until `done` (see [`bind`] and [`spawn`]); without the
+/// section, the task ends at once.
+pub(crate) async fn start(
+    settings: &Settings,
+    shared: &Arc<Shared>,
+    done: &CancellationToken,
+) -> Result<tokio::task::JoinHandle<()>, ServiceError> {
+    match bind(settings).await? {
+        Some(b) => spawn(b, settings, shared.clone(), done.clone()),
+        None => Ok(tokio::spawn(async {})),
+    }
 }
 
 /// Binds `[service.scpi] listen` when the section is present; refuses a non-loopback address
 /// without `service.token` (the configuration check refuses it first; this checks the
 /// address actually bound).
-pub(crate) async fn bind(settings: &Settings) -> Result<Option<Bound>, ServiceError> {
+async fn bind(settings: &Settings) -> Result<Option<Bound>, ServiceError> {
     let Some(config) = settings.service.scpi.clone() else {
         return Ok(None);
     };
@@ -169,7 +182,7 @@ pub(crate) async fn bind(settings: &Settings) -> Result<Option<Bound>, ServiceEr
 }
 
 /// Serves `bound` until `done`; then closes every session (waiting up to [`DRAIN_TIMEOUT`]).
-pub(crate) fn spawn(
+fn spawn(
     bound: Bound,
     settings: &Settings,
     shared: Arc<Shared>,
