@@ -6,6 +6,8 @@
 //!   profile polled to its end, -113 and -222 in `SYSTem:ERRor?`, and a quick stop that a
 //!   motion command cannot cancel (-221). Skipped (`SKIPPED:`) without python3 + pyvisa +
 //!   pyvisa-py, a failure then with `RATEBENCH_REQUIRE_TOOLS=1`.
+//! - `scpi_off_loopback_without_a_token_refuses_to_start`: `run --scpi-listen 0.0.0.0:PORT`
+//!   without a token exits with an error naming `service.scpi.listen` and `service.token`.
 //! - `hostile_clients_leave_the_service_and_other_sessions_alone`: the service in-process, with
 //!   a token: a 1 MB line, a client that never sends a newline, binary garbage, 100
 //!   connections at once, and the token's rule; the table keeps running throughout.
@@ -202,14 +204,26 @@ async fn hostile_clients_leave_the_service_and_other_sessions_alone() {
     let mut again = Client::connect(scpi).await;
     assert!(again.query("*IDN?").await.starts_with("ratebench,"));
 
-    // Through all that the first session and the table went on.
-    let rate = c.query("MEAS:RATE?").await;
-    let v: Vec<f64> = rate
-        .split(',')
-        .map(|s| s.parse().expect("a number"))
-        .collect();
-    assert_eq!(v.len(), 2, "{rate}");
-    assert!((v[0] - 2.0).abs() < 0.05, "rate {rate}, commanded 2 °/s");
+    // Through all that the first session and the table went on: the mean of 10 readings
+    // over 1 s within 0.1 °/s of the commanded 2 °/s (the loop's tracking error on this
+    // loaded machine, a debug build, was seen at 0.07 °/s in a single reading).
+    let mut sum = 0.0;
+    for _ in 0..10 {
+        let rate = c.query("MEAS:RATE?").await;
+        let v: Vec<f64> = rate
+            .split(',')
+            .map(|s| s.parse().expect("a number"))
+            .collect();
+        assert_eq!(v.len(), 2, "{rate}");
+        assert!(v[1] > 0.0 && v[1] < 0.5, "u in {rate}");
+        sum += v[0];
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let mean = sum / 10.0;
+    assert!(
+        (mean - 2.0).abs() < 0.1,
+        "mean rate {mean}, commanded 2 °/s"
+    );
     assert_eq!(c.query("STAT?").await, "RUNNING");
 
     let m = scrape(&sys);
@@ -372,10 +386,8 @@ async fn pyvisa_drives_the_table_over_scpi() {
     let profile = write_bench_files(dir.path(), 62).expect("bench files");
     let scpi_port = free_port().expect("a free port");
     let bench = std::fs::read_to_string(dir.path().join("bench.toml")).expect("bench.toml");
-    let service = service_section(&format!(
-        "{TEST_TIMEOUTS}\n[scpi]\nlisten = \"127.0.0.1:{scpi_port}\"\n"
-    ))
-    .expect("service section");
+    // SCPI from the command line (`--scpi-listen`), not from the config.
+    let service = service_section(TEST_TIMEOUTS).expect("service section");
     // The supervisor's uncertainty bound lifted (0.01 rad/s -> 1e9): on this 2-core machine at
     // a load average of 10 to 13, the bench in its own debug-build process published windows
     // with u = 1.4e4 to 2.3e6 rad/s (a channel set that cannot see the rate), which latched
@@ -404,6 +416,8 @@ async fn pyvisa_drives_the_table_over_scpi() {
         .arg(&config)
         .arg("--listen")
         .arg(format!("127.0.0.1:{http_port}"))
+        .arg("--scpi-listen")
+        .arg(format!("127.0.0.1:{scpi_port}"))
         .stdout(std::process::Stdio::null())
         .stderr(log_file)
         .kill_on_drop(true)
@@ -458,6 +472,26 @@ async fn pyvisa_drives_the_table_over_scpi() {
         .expect("ratebench exits within 30 s of SIGTERM")
         .expect("wait for ratebench");
     assert!(status.success(), "exit {status}; the log:\n{}", log());
+}
+
+/// Off loopback without a token, `run` refuses to start and names the key.
+#[test]
+fn scpi_off_loopback_without_a_token_refuses_to_start() {
+    let exe = ratebench_binary().expect("the ratebench executable");
+    let port = free_port().expect("a free port");
+    let out = std::process::Command::new(&exe)
+        .args(["run", "--virtual", "--scpi-listen"])
+        .arg(format!("0.0.0.0:{port}"))
+        .arg("--listen")
+        .arg(format!("127.0.0.1:{}", free_port().expect("a free port")))
+        .output()
+        .expect("run ratebench");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "it started: {err}");
+    assert!(
+        err.contains("service.scpi.listen") && err.contains("service.token"),
+        "{err}"
+    );
 }
 
 fn check_pyvisa_results(out: &str) {

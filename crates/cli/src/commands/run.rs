@@ -7,6 +7,7 @@
 //!   starts the virtual bench (by default the one embedded in the binary) in this process and connects to it over its ptys (the KVH IMU, and
 //!   the CAN nodes behind a virtual slcan adapter); `--config` then only supplies the `[service]`
 //!   settings (the links come from the bench).
+//! - `--scpi-listen 127.0.0.1:5025` also serves SCPI (`docs/scpi.md`), with either.
 
 use std::path::PathBuf;
 
@@ -35,6 +36,10 @@ pub struct Args {
     /// Listen address of /metrics and the HTTP API (overrides the config).
     #[arg(long)]
     pub listen: Option<String>,
+    /// Serve SCPI on this address (`host:port`, e.g. 127.0.0.1:5025; docs/scpi.md): the
+    /// `[service.scpi]` section's `listen`, its other keys kept or defaulted.
+    #[arg(long)]
+    pub scpi_listen: Option<String>,
     /// Record every raw frame and the estimates into this folder.
     #[arg(long)]
     pub record: Option<PathBuf>,
@@ -72,6 +77,7 @@ fn signal() -> impl std::future::Future<Output = ()> + Send {
 /// The command line's overrides of the `[service]` section.
 struct Overrides {
     listen: Option<String>,
+    scpi_listen: Option<String>,
     profile: Option<PathBuf>,
     token: Option<String>,
 }
@@ -114,6 +120,7 @@ impl Overrides {
         };
         Ok(Overrides {
             listen: args.listen.clone(),
+            scpi_listen: args.scpi_listen.clone(),
             profile,
             token,
         })
@@ -121,12 +128,19 @@ impl Overrides {
 
     /// Applies the overrides and checks the result as the config itself is checked.
     fn apply(self, settings: Settings) -> anyhow::Result<Settings> {
-        if self.listen.is_none() && self.profile.is_none() && self.token.is_none() {
+        if self.listen.is_none()
+            && self.scpi_listen.is_none()
+            && self.profile.is_none()
+            && self.token.is_none()
+        {
             return Ok(settings);
         }
         let mut service = settings.service;
         if let Some(l) = self.listen {
             service.listen = l;
+        }
+        if let Some(l) = self.scpi_listen {
+            service.scpi.get_or_insert_default().listen = l;
         }
         if let Some(p) = self.profile {
             service.profile = Some(p);
