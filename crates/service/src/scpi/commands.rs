@@ -123,8 +123,8 @@ impl Session {
             return Err(Error::new(
                 Code::TOO_MUCH_DATA,
                 format!(
-                    "{header}: the profile has {} steps, service.max_profile_segments",
-                    self.steps.len()
+                    "{header}: the profile already has service.max_profile_segments = {} steps",
+                    self.ctx.max_segments
                 ),
             ));
         }
