@@ -15,6 +15,8 @@
 //! profile = "profile.toml"      # rate profile run at start (relative to the config); default: hold
 //! record_queue = 65536          # entries the recorder may hold before it drops (and counts)
 //!
+//! [service.scpi]               # SCPI over TCP, off when absent: keys in [`ScpiConfig`]
+//!
 //! [service.estimator]
 //! method = "ml"                 # ml, ml-paper, mean, switching, ivw or kalman
 //! rate_hz = 100.0               # estimates per second, Hz, 1..=1000
@@ -89,6 +91,8 @@ use std::path::{Path, PathBuf};
 mod api;
 mod boot;
 
+pub use api::ScpiConfig;
+
 use ratebench_canopen::NodeId;
 use ratebench_canopen::accel::AccelConfig;
 use ratebench_canopen::boot::{BootOptions, NodeSetup};
@@ -142,6 +146,8 @@ pub struct ServiceConfig {
     pub serial: Vec<SerialConfig>,
     /// The CAN bus, if any.
     pub can: Option<CanConfig>,
+    /// The SCPI server (`[service.scpi]`), off when absent.
+    pub scpi: Option<ScpiConfig>,
 }
 
 impl Default for ServiceConfig {
@@ -163,6 +169,7 @@ impl Default for ServiceConfig {
             drive: DriveConfig::default(),
             serial: Vec::new(),
             can: None,
+            scpi: None,
         }
     }
 }

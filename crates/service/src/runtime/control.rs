@@ -416,6 +416,7 @@ impl ControlCore {
             status.profile.kind = kind;
             status.profile.segment_time_left_s = time_left;
             status.reference_rad_s = d.command.reference_rate;
+            status.angle_rad = Some(st.controller.angle());
             status.estimate_age_s = s.estimate_age_s.is_finite().then_some(s.estimate_age_s);
             status.drive_state = label;
             status.torque_commanded_nm = d.torque_nm;

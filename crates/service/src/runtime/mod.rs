@@ -23,7 +23,8 @@
 //!   `ratebench_control_deadline_misses_total`.
 //! - the CAN writer, which sends what the control loop queues (SYNC, RPDOs, NMT).
 //! - [`shared`]: the state the tasks share (the sample store, the live state, the recorder).
-//! - the HTTP API ([`crate::http`]).
+//! - the HTTP API ([`crate::http`]), and the SCPI server (`crate::scpi`) when
+//!   `[service.scpi]` is configured: both end after the control loop's stop.
 //!
 //! Time: every receipt is stamped in µs since the run's epoch on the host's monotonic clock
 //! (`tokio::time::Instant`, so the tests' paused clock drives it): a serial read when it
@@ -182,6 +183,7 @@ pub async fn run(
     let tasks_guard = tasks_done.clone().drop_guard();
     let http_guard = http_done.clone().drop_guard();
 
+    let scpi = crate::scpi::start(&settings, &shared, &http_done).await?;
     let (out_tx, out_rx) = mpsc::channel::<CanFrame>(CAN_QUEUE);
     let boot = boot_setup(&settings)?;
     let truth = match links.truth.clone() {
@@ -245,6 +247,7 @@ pub async fn run(
     }
     drop(http_guard);
     let _ = tokio::time::timeout(HTTP_DRAIN_TIMEOUT, http).await;
+    let _ = tokio::time::timeout(HTTP_DRAIN_TIMEOUT, scpi).await;
     if let Some(w) = record_writer {
         // The recorder's senders live in `shared`: drop it once every task has ended.
         drop(shared);
