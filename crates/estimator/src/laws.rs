@@ -125,6 +125,87 @@ impl ErfLaw {
     }
 }
 
+/// The log-density of the erf law and its first and second derivatives in the error `e` and in
+/// `τ = ln σ`, at one `e`: what a Newton step on `(θ, ln σ)` needs (see [`ErfLaw::joint_terms`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct JointTerms {
+    /// `ln p`.
+    pub ln_p: f64,
+    /// `∂ ln p/∂e`.
+    pub d_e: f64,
+    /// `∂² ln p/∂e²`.
+    pub d_ee: f64,
+    /// `∂ ln p/∂τ`, `τ = ln σ`.
+    pub d_t: f64,
+    /// `∂² ln p/∂e∂τ`.
+    pub d_et: f64,
+    /// `∂² ln p/∂τ²`.
+    pub d_tt: f64,
+}
+
+impl ErfLaw {
+    /// `ln p` and its derivatives in `e` and `τ = ln σ` at `e` (analytic; within 30 σ from
+    /// the tails themselves, as [`ErrorLaw::derivs`], beyond from the same tail ratios as
+    /// [`ErrorLaw::eval`], so as stable far into the tails).
+    ///
+    /// With `a = |e|`, `l = (a − d)/σ`, `u = (a + d)/σ`, `D = Q(l) − Q(u)` (so `p = D/2d`, and
+    /// `σ` is not in the normaliser), `P = φ(l)/D`, `R = φ(u)/D`:
+    /// `D_a/D = (R − P)/σ`, `D_τ/D = lP − uR`, `D_aa/D = (lP − uR)/σ²`,
+    /// `D_aτ/D = ((u² − 1)R − (l² − 1)P)/σ`, `D_ττ/D = (l³ − l)P − (u³ − u)R`, and
+    /// `(ln D)_xy = D_xy/D − (D_x/D)(D_y/D)`. Below `d/σ = 1e-5` the law is the Gaussian's.
+    pub fn joint_terms(&self, e: f64) -> JointTerms {
+        let s = self.sigma;
+        if self.is_gaussian() {
+            let z = e / s;
+            return JointTerms {
+                ln_p: -0.5 * z * z - s.ln() - LN_SQRT_2PI,
+                d_e: -e / (s * s),
+                d_ee: -1.0 / (s * s),
+                d_t: z * z - 1.0,
+                d_et: 2.0 * e / (s * s),
+                d_tt: -2.0 * z * z,
+            };
+        }
+        let (a, sign) = if e < 0.0 { (-e, -1.0) } else { (e, 1.0) };
+        let l = (a - self.d) / s;
+        let u = (a + self.d) / s;
+        let (ln_p, p, r) = if u <= 30.0 {
+            // The tails are representable: D, φ(l) and φ(u) directly (as `derivs`).
+            let ql = 0.5 * erfc(l * std::f64::consts::FRAC_1_SQRT_2);
+            let qu = 0.5 * erfc(u * std::f64::consts::FRAC_1_SQRT_2);
+            let pl = (-0.5 * l * l - LN_SQRT_2PI).exp();
+            let pu = (-0.5 * u * u - LN_SQRT_2PI).exp();
+            let dq = ql - qu;
+            (dq.ln() - self.ln_2d, pl / dq, pu / dq)
+        } else {
+            let (lql, hl) = tail(l);
+            let (lqu, hu) = tail(u);
+            let lr = lqu - lql; // ln(Q(u)/Q(l)) < 0
+            let rho = lr.exp();
+            let one_minus_rho = -lr.exp_m1();
+            // φ(l)/D = (φ(l)/Q(l))/(1 − ρ), φ(u)/D = (φ(u)/Q(u))·ρ/(1 − ρ).
+            (
+                lql + one_minus_rho.ln() - self.ln_2d,
+                hl / one_minus_rho,
+                hu * rho / one_minus_rho,
+            )
+        };
+        let da = (r - p) / s;
+        let dt = l * p - u * r;
+        let daa = dt / (s * s);
+        let dat = ((u * u - 1.0) * r - (l * l - 1.0) * p) / s;
+        let dtt = (l * l * l - l) * p - (u * u * u - u) * r;
+        JointTerms {
+            ln_p,
+            d_e: sign * da,
+            d_ee: daa - da * da,
+            d_t: dt,
+            d_et: sign * (dat - da * dt),
+            d_tt: dtt - dt * dt,
+        }
+    }
+}
+
 /// The Gaussian law `N(0, σ²)`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Gaussian {
@@ -417,6 +498,45 @@ mod tests {
         let asym = -0.5e6 - (1000.0f64).ln() - LN_SQRT_2PI - 1e-6;
         assert!((lq - asym).abs() < 1e-9, "{lq} {asym}");
         assert!((h - 1000.001).abs() < 1e-6, "{h}");
+    }
+
+    #[test]
+    fn joint_terms_match_finite_differences_of_ln_p() {
+        // Central differences of ln p in e and in τ = ln σ, at the body, the flanks and far
+        // into the tails, for d/σ from the Gaussian limit to a wide uniform part.
+        let h = 1e-4;
+        for (d, sigma) in [(1e-9, 1.0), (0.5, 1.0), (2.0, 0.7), (10.0, 1.0)] {
+            let law = |t: f64| ErfLaw::new(d, t.exp()).unwrap();
+            let tau = f64::ln(sigma);
+            for e in [0.0, 0.3, -1.1, 2.5, -7.0, 14.0, 40.0] {
+                let j = law(tau).joint_terms(e);
+                let lp = |e: f64, t: f64| law(t).eval(e).0;
+                let (lp0, sc, cv) = law(tau).eval(e);
+                assert!((j.ln_p - lp0).abs() <= 1e-12 * (1.0 + lp0.abs()), "{d} {e}");
+                assert!((j.d_e - sc).abs() <= 1e-9 * (1.0 + sc.abs()), "{d} {e}");
+                assert!((j.d_ee - cv).abs() <= 1e-9 * (1.0 + cv.abs()), "{d} {e}");
+                let fd_t = (lp(e, tau + h) - lp(e, tau - h)) / (2.0 * h);
+                let fd_tt = (lp(e, tau + h) - 2.0 * lp0 + lp(e, tau - h)) / (h * h);
+                let de = |t: f64| law(t).eval(e).1;
+                let fd_et = (de(tau + h) - de(tau - h)) / (2.0 * h);
+                let tol = |x: f64| 1e-5 * (1.0 + x.abs());
+                assert!(
+                    (j.d_t - fd_t).abs() < tol(fd_t),
+                    "{d} {e}: {} {fd_t}",
+                    j.d_t
+                );
+                assert!(
+                    (j.d_tt - fd_tt).abs() < 1e-3 * (1.0 + fd_tt.abs()),
+                    "{d} {e}: {} {fd_tt}",
+                    j.d_tt
+                );
+                assert!(
+                    (j.d_et - fd_et).abs() < tol(fd_et),
+                    "{d} {e}: {} {fd_et}",
+                    j.d_et
+                );
+            }
+        }
     }
 
     #[test]

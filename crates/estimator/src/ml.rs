@@ -194,7 +194,160 @@ fn fit_location_fixed(law: &ErrorLaw, y: &[f64], start: f64, settings: &MlSettin
     }
 }
 
+/// The joint `(θ, σ)` fit of the erf law: Newton on `(θ, ln σ)` ([`erf_joint_newton`]), and
+/// the golden-section profile search ([`fit_erf_joint_golden`]) where Newton does not end at an
+/// interior maximum.
 fn fit_erf_joint(
+    law: &ErrorLaw,
+    d: f64,
+    y: &[f64],
+    mean: f64,
+    var: f64,
+    settings: &MlSettings,
+) -> LocationFit {
+    let sd = var.sqrt();
+    if y.len() >= 2
+        && sd.is_finite()
+        && sd > 0.0
+        && let Some(fit) = erf_joint_newton(d, y, mean, var, settings)
+    {
+        return fit;
+    }
+    fit_erf_joint_golden(law, d, y, mean, var, settings)
+}
+
+/// The start of the joint fit and its search range in `ln σ`: eq. 32's `σ` (the sample
+/// variance less the bias part `d²/3` of the erf law, at least a hundredth of it), and
+/// `[ln(σ0/30), ln(3·sd)]`.
+fn erf_joint_start(d: f64, var: f64) -> (f64, f64, f64) {
+    let s0 = (var - d * d / 3.0).max(0.01 * var).sqrt();
+    (s0.ln(), (s0 / 30.0).ln(), (3.0 * var.sqrt()).ln())
+}
+
+/// `(L, ∇L, ∇²L)` of `L(θ, τ) = Σ ln p(y_i − θ; σ = e^τ)` for the erf law of half-range `d`
+/// (`∂/∂θ = −∂/∂e`); `None` where the law is not defined (`σ` not finite and > 0).
+fn erf_joint_terms(d: f64, y: &[f64], theta: f64, tau: f64) -> Option<(f64, [f64; 2], [f64; 3])> {
+    let law = crate::laws::ErfLaw::new(d, tau.exp())?;
+    let (mut l, mut g_t, mut g_s, mut h_tt, mut h_ts, mut h_ss) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    for &v in y {
+        let j = law.joint_terms(v - theta);
+        l += j.ln_p;
+        g_t -= j.d_e;
+        g_s += j.d_t;
+        h_tt += j.d_ee;
+        h_ts -= j.d_et;
+        h_ss += j.d_tt;
+    }
+    Some((l, [g_t, g_s], [h_tt, h_ts, h_ss]))
+}
+
+/// Newton on `(θ, τ = ln σ)` with the analytic derivatives of [`ErfLaw::joint_terms`], from
+/// the sample mean and eq. 32's `σ`, with a backtracking line search (the step halved until
+/// the likelihood rises by Armijo's rule, `ln σ` moving at most 1 a step). Where the observed
+/// information is not positive definite (far from the maximum, when `d ≫ σ`), the step is
+/// the location's Newton step and `±1/2` in `ln σ`, uphill.
+///
+/// It stops when the Newton step is below `1e-4` of each estimate's own statistical standard
+/// deviation (the square roots of the diagonal of the inverse observed information; for `θ`
+/// at most `1e-4 σ`, for `ln σ` at most 1e-4), and takes that step; as Newton converges
+/// quadratically, what is left of the error after it is far smaller still. `None` (the caller falls back to the golden-section search) when the information is
+/// not finite, the line search fails, the iterations run out, or the
+/// maximum is within `1e-3` of the golden-section search's range in `ln σ` (which reports that
+/// as not converged).
+///
+/// [`ErfLaw::joint_terms`]: crate::laws::ErfLaw::joint_terms
+fn erf_joint_newton(
+    d: f64,
+    y: &[f64],
+    mean: f64,
+    var: f64,
+    settings: &MlSettings,
+) -> Option<LocationFit> {
+    const STEP_OF_SD: f64 = 1e-4;
+    let (tau0, lo, hi) = erf_joint_start(d, var);
+    let (mut theta, mut tau) = (mean, tau0);
+    let (mut l, mut g, mut h) = erf_joint_terms(d, y, theta, tau)?;
+    let mut passes = 1u32;
+    for _ in 0..settings.max_iterations {
+        let [h_tt, h_ts, h_ss] = h;
+        let det = h_tt * h_ss - h_ts * h_ts;
+        if !(h_tt < 0.0 && h_tt.is_finite() && g[0].is_finite() && g[1].is_finite()) {
+            return None;
+        }
+        let concave = det > 0.0 && det.is_finite();
+        // Newton direction −H⁻¹g, and the standard deviations from −H⁻¹. Where L is not
+        // concave (σ well below the width of the uniform part, d ≫ σ), the location's own
+        // Newton step (the erf law is log-concave in θ) and a step of 1/2 in ln σ uphill.
+        let (mut d_theta, mut d_tau, sd_theta, sd_tau) = if concave {
+            (
+                -(h_ss * g[0] - h_ts * g[1]) / det,
+                -(h_tt * g[1] - h_ts * g[0]) / det,
+                (-h_ss / det).sqrt(),
+                (-h_tt / det).sqrt(),
+            )
+        } else {
+            (-g[0] / h_tt, 0.5 * g[1].signum(), 0.0, 0.0)
+        };
+        if concave
+            && d_theta.abs() <= STEP_OF_SD * sd_theta.min(tau.exp())
+            && d_tau.abs() <= STEP_OF_SD * sd_tau.min(1.0)
+        {
+            // Converged: the step is taken, the information not evaluated again (it moves by
+            // about the step over the estimate's standard deviation, 1e-4 of itself).
+            return finish(theta + d_theta, tau + d_tau, h, passes, lo, hi);
+        }
+        if d_tau.abs() > 1.0 {
+            let k = 1.0 / d_tau.abs();
+            d_theta *= k;
+            d_tau *= k;
+        }
+        let slope = g[0] * d_theta + g[1] * d_tau;
+        let mut t = 1.0;
+        let accepted = loop {
+            let (th, ta) = (theta + t * d_theta, tau + t * d_tau);
+            passes += 1;
+            if let Some(next) = erf_joint_terms(d, y, th, ta)
+                && next.0.is_finite()
+                && next.0 >= l + 1e-4 * t * slope
+            {
+                break Some((th, ta, next));
+            }
+            t *= 0.5;
+            if t < 1e-10 {
+                break None;
+            }
+        };
+        let (th, ta, next) = accepted?;
+        (theta, tau) = (th, ta);
+        (l, g, h) = next;
+    }
+    None
+}
+
+/// The joint fit at `(θ, ln σ)` with the observed information `h`, if `ln σ` is inside the
+/// golden-section search's range by at least 1e-3 (else `None`: the fallback reports it).
+fn finish(theta: f64, tau: f64, h: [f64; 3], passes: u32, lo: f64, hi: f64) -> Option<LocationFit> {
+    if !(theta.is_finite() && tau - lo >= 1e-3 && hi - tau >= 1e-3) {
+        return None;
+    }
+    // The location's element of the inverse observed information; at the maximum it is the
+    // same in (θ, σ) as in (θ, ln σ).
+    let [h_tt, h_ts, h_ss] = h;
+    let (a, c) = (-h_tt, -h_ss);
+    let info = if c > 0.0 { a - h_ts * h_ts / c } else { a };
+    let ok = info.is_finite() && info > 0.0;
+    Some(LocationFit {
+        location: theta,
+        variance: if ok { 1.0 / info } else { f64::INFINITY },
+        sigma: tau.exp(),
+        iterations: passes,
+        converged: ok,
+    })
+}
+
+/// The golden-section profile search over `ln σ` to 1e-7, the location re-solved (warm) at
+/// each `σ`: the joint fit's fallback.
+fn fit_erf_joint_golden(
     law: &ErrorLaw,
     d: f64,
     y: &[f64],
@@ -833,4 +986,100 @@ fn newton_poly(
         fit.converged = converged;
     }
     fit
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    /// Newton on (θ, ln σ) against the golden-section profile search it replaces, on many
+    /// seeded windows of N = 100 (and some of 10 and 1000) at d/σ from 0.2 to 10: the same θ
+    /// and σ within 1e-6 σ, the same variance within 1e-4 of itself; where Newton gives up
+    /// (a window whose σ collapses), the golden-section result exactly.
+    #[test]
+    fn newton_matches_the_golden_section_search() {
+        let settings = MlSettings::default();
+        let (mut cases, mut fallbacks) = (0, [0usize; 6]);
+        for (k, (d_over_s, n)) in [
+            (0.2, 100),
+            (1.0, 100),
+            (3.0, 100),
+            (10.0, 100),
+            (1.0, 10),
+            (5.0, 1000),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let sigma = 0.02;
+            let law = ErrorLaw::erf(d_over_s * sigma, sigma).unwrap();
+            let seeds = if n == 1000 { 10 } else { 100 };
+            for seed in 0..seeds {
+                let mut rng = ChaCha8Rng::seed_from_u64(1000 * k as u64 + seed);
+                let truth = 0.17 + 0.01 * seed as f64;
+                let y: Vec<f64> = (0..n).map(|_| truth + law.sample(&mut rng)).collect();
+                let (m, v) = mean_var(&y);
+                let d = d_over_s * sigma;
+                let golden = fit_erf_joint_golden(&law, d, &y, m, v, &settings);
+                let Some(newton) = erf_joint_newton(d, &y, m, v, &settings) else {
+                    // The fallback: the golden-section result itself, and only where σ has
+                    // collapsed (the likelihood flat across the uniform part).
+                    assert_eq!(fit_location(&law, &y, true, &settings), golden);
+                    assert!(
+                        golden.sigma < 0.1 * sigma,
+                        "{d_over_s} {n} {seed}: {golden:?}"
+                    );
+                    fallbacks[k] += 1;
+                    continue;
+                };
+                assert!(
+                    newton.converged && golden.converged,
+                    "{d_over_s} {n} {seed}"
+                );
+                let s = golden.sigma;
+                assert!(
+                    (newton.location - golden.location).abs() <= 1e-6 * s,
+                    "θ: {} vs {} (d/σ {d_over_s}, N {n}, seed {seed})",
+                    newton.location,
+                    golden.location
+                );
+                assert!(
+                    (newton.sigma - golden.sigma).abs() <= 1e-6 * s,
+                    "σ: {} vs {} (d/σ {d_over_s}, N {n}, seed {seed})",
+                    newton.sigma,
+                    golden.sigma
+                );
+                assert!(
+                    (newton.variance / golden.variance - 1.0).abs() < 1e-4,
+                    "variance: {} vs {} (d/σ {d_over_s}, N {n}, seed {seed})",
+                    newton.variance,
+                    golden.variance
+                );
+                // And what callers get is Newton's.
+                assert_eq!(fit_location(&law, &y, true, &settings), newton);
+                cases += 1;
+            }
+        }
+        assert_eq!(cases + fallbacks.iter().sum::<usize>(), 5 * 100 + 10);
+        // Newton on nearly every window of 100: the fallbacks are the windows whose σ
+        // collapses, 5 of 100 at d/σ = 10 and none below.
+        assert_eq!(&fallbacks[..3], &[0, 0, 0], "{fallbacks:?}");
+        assert!(fallbacks[3] <= 8 && fallbacks[5] == 0, "{fallbacks:?}");
+    }
+
+    #[test]
+    fn a_maximum_at_the_search_range_falls_back_to_the_golden_section_result() {
+        // Every sample equal but one: the likelihood grows without bound as σ shrinks, so
+        // the maximum is at the range's lower end, which is reported as not converged.
+        let settings = MlSettings::default();
+        let law = ErrorLaw::erf(0.001, 0.02).unwrap();
+        let mut y = vec![0.5; 50];
+        y[7] = 0.5 + 1e-9;
+        let fit = fit_location(&law, &y, true, &settings);
+        let (m, v) = mean_var(&y);
+        assert_eq!(fit, fit_erf_joint_golden(&law, 0.001, &y, m, v, &settings));
+        assert!(!fit.converged);
+    }
 }
