@@ -198,6 +198,7 @@ impl Decoder {
     }
 
     /// Decodes from the front of `buf`. See [`Decoded`] for what to do with the answer.
+    #[inline]
     pub fn decode(&mut self, buf: &[u8]) -> Decoded {
         // Fast path, the steady state: a whole frame at the front of the buffer.
         if let Some(head) = buf.first_chunk::<4>()
@@ -323,6 +324,24 @@ impl Decoder {
         self.in_sync = true;
     }
 
+    /// The accepted format whose header starts `buf`, if any.
+    #[inline]
+    fn accepted_format_at(&self, buf: &[u8]) -> Option<Format> {
+        let head = buf.first_chunk::<4>()?;
+        Format::from_header(u32::from_be_bytes(*head)).filter(|f| self.formats.accepts(*f))
+    }
+
+    /// Whether `buf` (shorter than a header) is a prefix of an accepted header; an empty
+    /// `buf` is not.
+    #[inline]
+    fn is_header_prefix(&self, buf: &[u8]) -> bool {
+        let n = buf.len();
+        n > 0
+            && n < HEADER_LEN
+            && ((self.formats.accepts(Format::A) && buf == &HEADER_A_BYTES[..n])
+                || (self.formats.accepts(Format::B) && buf == &HEADER_B_BYTES[..n]))
+    }
+
     /// Index of the first place in `rest` where an accepted header starts, or where a prefix
     /// of one runs to the end of `rest`; `rest.len()` if none.
     #[inline]
@@ -347,7 +366,8 @@ impl Decoder {
 /// A [`Decoder`] with a 40-byte carry buffer, for bytes that come in chunks of any size
 /// (a serial read, a fuzzer's input): [`StreamDecoder::feed`] hands each frame to a callback
 /// and keeps the tail of an incomplete frame for the next chunk. Whole frames inside a chunk
-/// are decoded in place; only frames split between chunks are copied. No allocation.
+/// are decoded in place, and the tail of a chunk that starts a frame is kept without a search;
+/// only frames split between chunks are copied. No allocation.
 #[derive(Debug, Clone)]
 pub struct StreamDecoder {
     decoder: Decoder,
@@ -412,6 +432,29 @@ impl StreamDecoder {
         }
         // Then decode in place; keep the incomplete tail.
         loop {
+            // The steady state, without the general search: a whole frame at the front, or
+            // the start of one (a header, or a prefix of one) running to the chunk's end,
+            // which is all the carry keeps. Anything else takes the general path.
+            if let Some(format) = self.decoder.accepted_format_at(chunk) {
+                let len = format.frame_len();
+                if chunk.len() < len {
+                    self.keep(chunk, len);
+                    return frames;
+                }
+                if let Some(Ok(frame)) = parse_checked(format, chunk) {
+                    self.decoder.accept(&frame, format);
+                    self.decoder.stats.bytes_consumed += len as u64;
+                    on_frame(frame);
+                    frames += 1;
+                    chunk = &chunk[len..];
+                    continue;
+                }
+            } else if chunk.is_empty()
+                || chunk.len() < HEADER_LEN && self.decoder.is_header_prefix(chunk)
+            {
+                self.keep(chunk, HEADER_LEN);
+                return frames;
+            }
             match self.decoder.decode(chunk) {
                 Decoded::Frame { frame, consumed } => {
                     on_frame(frame);
@@ -429,6 +472,16 @@ impl StreamDecoder {
                 }
             }
         }
+    }
+
+    /// Holds `tail` (a possible frame start, shorter than `needed` <= 40 bytes) for the next
+    /// chunk: what [`Decoder::decode`] answers `Incomplete { consumed: 0, needed }` to.
+    #[inline]
+    fn keep(&mut self, tail: &[u8], needed: usize) {
+        let n = tail.len().min(MAX_FRAME_LEN);
+        self.carry[..n].copy_from_slice(&tail[..n]);
+        self.carry_len = n;
+        self.needed = needed;
     }
 
     /// Bytes held from earlier chunks, waiting for the rest of a frame.
