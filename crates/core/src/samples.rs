@@ -155,10 +155,163 @@ pub struct SamplesError {
     pub kind: SamplesErrorKind,
 }
 
+/// Parses one field: ASCII whitespace trimmed, empty is `None` (no sample), else a finite
+/// number.
+///
+/// The number is parsed with `fast-float2` (Eisel–Lemire with an exact fallback, correctly
+/// rounded like `str::parse::<f64>`, so the same bits: tested on the repository's CSV files
+/// and on awkward values). Where it refuses a field, `str::parse` decides, so a field is
+/// accepted exactly when `str::parse` accepts it.
+#[inline]
+fn parse_field(raw: &[u8]) -> Result<Option<f64>, SamplesErrorKind> {
+    let field = raw.trim_ascii();
+    if field.is_empty() {
+        return Ok(None);
+    }
+    let v = match fast_float2::parse::<f64, _>(field) {
+        Ok(v) => v,
+        Err(_) => std::str::from_utf8(field)
+            .ok()
+            .and_then(|f| f.parse::<f64>().ok())
+            .ok_or_else(|| SamplesErrorKind::NotANumber {
+                value: String::from_utf8_lossy(field).into_owned(),
+            })?,
+    };
+    if v.is_finite() {
+        Ok(Some(v))
+    } else {
+        Err(SamplesErrorKind::NotFinite {
+            value: String::from_utf8_lossy(field).into_owned(),
+        })
+    }
+}
+
+/// The value columns of [`SampleColumns`], by index.
+const VALUE_COLUMNS: [Column; 5] = [
+    Column::Channel(Channel::Gyro),
+    Column::Channel(Channel::Tangential),
+    Column::Channel(Channel::Centripetal),
+    Column::Channel(Channel::Encoder),
+    Column::OmegaTrue,
+];
+
+fn value_index(column: Column) -> Option<usize> {
+    VALUE_COLUMNS.iter().position(|c| *c == column)
+}
+
+/// A samples CSV as column vectors: `t`, and the value columns that were asked for and are in
+/// the file, one value a row. A row whose field is empty (that channel gave no sample at the
+/// tick) holds NaN, which the reader never produces for a written value (it refuses NaN), so
+/// NaN means "missing" and nothing else.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct SampleColumns {
+    /// Time of each row, s, strictly increasing.
+    pub t: Vec<f64>,
+    values: [Option<Vec<f64>>; 5],
+}
+
+impl SampleColumns {
+    /// The number of rows.
+    pub fn len(&self) -> usize {
+        self.t.len()
+    }
+
+    /// Whether there is no row.
+    pub fn is_empty(&self) -> bool {
+        self.t.is_empty()
+    }
+
+    /// The column's values (NaN where missing), if it was read; `t` for [`Column::Time`].
+    pub fn column(&self, column: Column) -> Option<&[f64]> {
+        match value_index(column) {
+            Some(i) => self.values[i].as_deref(),
+            None => Some(&self.t),
+        }
+    }
+
+    /// The channel's values (NaN where missing), if its column was read.
+    pub fn channel(&self, channel: Channel) -> Option<&[f64]> {
+        self.column(Column::Channel(channel))
+    }
+
+    /// Takes a value column out (freeing it here); `None` if not read, or for `t`.
+    pub fn take(&mut self, column: Column) -> Option<Vec<f64>> {
+        value_index(column).and_then(|i| self.values[i].take())
+    }
+
+    /// Sets a value column (NaN where missing); `values` must have one value a row.
+    ///
+    /// # Errors
+    /// A length other than [`Self::len`], or `t` as the column, is refused (naming both).
+    pub fn set(&mut self, column: Column, values: Vec<f64>) -> Result<(), String> {
+        let Some(i) = value_index(column) else {
+            return Err(format!("column `{}` is not a value column", column.name()));
+        };
+        if values.len() != self.t.len() {
+            return Err(format!(
+                "column `{}`: {} values for {} rows",
+                column.name(),
+                values.len(),
+                self.t.len()
+            ));
+        }
+        self.values[i] = Some(values);
+        Ok(())
+    }
+
+    /// Row `i` with the columns read (the others `None`).
+    ///
+    /// # Panics
+    /// If `i >= self.len()`.
+    pub fn row(&self, i: usize) -> SampleRow {
+        let get = |k: usize| {
+            self.values[k]
+                .as_ref()
+                .map(|v| v[i])
+                .filter(|v| !v.is_nan())
+        };
+        SampleRow {
+            t: self.t[i],
+            gyro: get(0),
+            accel_tangential: get(1),
+            accel_centripetal: get(2),
+            encoder: get(3),
+            omega_true: get(4),
+        }
+    }
+
+    /// Every row, as [`SampleRow`]s.
+    pub fn to_rows(&self) -> Vec<SampleRow> {
+        (0..self.len()).map(|i| self.row(i)).collect()
+    }
+
+    /// The columns of `rows` (every value column; those with no value at all are left out).
+    pub fn from_rows(rows: &[SampleRow]) -> SampleColumns {
+        let mut out = SampleColumns {
+            t: rows.iter().map(|r| r.t).collect(),
+            values: Default::default(),
+        };
+        for (k, c) in VALUE_COLUMNS.into_iter().enumerate() {
+            let get = |r: &SampleRow| match c {
+                Column::Channel(ch) => r.get(ch),
+                _ => r.omega_true,
+            };
+            if rows.iter().any(|r| get(r).is_some()) {
+                out.values[k] = Some(rows.iter().map(|r| get(r).unwrap_or(f64::NAN)).collect());
+            }
+        }
+        out
+    }
+}
+
 /// Reads a samples CSV row by row, checking every field.
+///
+/// One [`csv::ByteRecord`] is reused for every row, and fields are parsed from its bytes
+/// (see [`parse_field`]): no allocation a row.
 pub struct SamplesReader<R: Read> {
     file: String,
-    records: csv::StringRecordsIntoIter<R>,
+    csv: csv::Reader<R>,
+    record: csv::ByteRecord,
     columns: Vec<Column>,
     previous_t: Option<f64>,
 }
@@ -181,8 +334,8 @@ impl<R: Read> SamplesReader<R> {
     pub fn new(reader: R, name: &str) -> Result<Self, SamplesError> {
         let mut csv = csv::ReaderBuilder::new()
             .has_headers(false)
-            .trim(csv::Trim::All)
             .flexible(true)
+            .buffer_capacity(1 << 16)
             .from_reader(reader);
         let err = |line, column, kind| SamplesError {
             file: name.to_string(),
@@ -199,6 +352,7 @@ impl<R: Read> SamplesReader<R> {
         }
         let mut columns = Vec::with_capacity(first.len());
         for (i, name) in first.iter().enumerate() {
+            let name = name.trim();
             let where_ = Some(format!("{} (`{name}`)", i + 1));
             let column = Column::from_name(name).ok_or_else(|| {
                 err(
@@ -221,7 +375,8 @@ impl<R: Read> SamplesReader<R> {
         }
         Ok(SamplesReader {
             file: name.to_string(),
-            records: csv.into_records(),
+            csv,
+            record: csv::ByteRecord::new(),
             columns,
             previous_t: None,
         })
@@ -246,70 +401,126 @@ impl<R: Read> SamplesReader<R> {
         }
     }
 
-    fn parse_row(&mut self, record: &csv::StringRecord) -> Result<SampleRow, SamplesError> {
-        let line = record.position().map(|p| p.line());
-        if record.len() != self.columns.len() {
-            return Err(self.error(
-                line,
-                None,
-                SamplesErrorKind::Csv(format!(
-                    "{} fields, expected {} as in the header",
-                    record.len(),
-                    self.columns.len()
-                )),
-            ));
-        }
-        let mut row = SampleRow::default();
-        let mut t = None;
-        for (i, field) in record.iter().enumerate() {
-            let value = if field.is_empty() {
-                None
-            } else {
-                let v: f64 = field.parse().map_err(|_| {
-                    self.error(
-                        line,
-                        Some(i),
-                        SamplesErrorKind::NotANumber {
-                            value: field.into(),
-                        },
-                    )
-                })?;
-                if !v.is_finite() {
+    /// Reads the next record into `self.record`: `Ok(false)` at the end; checks its number of
+    /// fields.
+    fn read_next(&mut self) -> Result<bool, SamplesError> {
+        match self.csv.read_byte_record(&mut self.record) {
+            Ok(false) => Ok(false),
+            Ok(true) => {
+                if self.record.len() != self.columns.len() {
+                    let line = self.record.position().map(|p| p.line());
                     return Err(self.error(
                         line,
-                        Some(i),
-                        SamplesErrorKind::NotFinite {
-                            value: field.into(),
-                        },
+                        None,
+                        SamplesErrorKind::Csv(format!(
+                            "{} fields, expected {} as in the header",
+                            self.record.len(),
+                            self.columns.len()
+                        )),
                     ));
                 }
-                Some(v)
-            };
+                Ok(true)
+            }
+            Err(e) => {
+                let line = e.position().map(|p| p.line());
+                Err(self.error(line, None, SamplesErrorKind::Csv(e.to_string())))
+            }
+        }
+    }
+
+    /// Parses field `i` of the current record.
+    #[inline]
+    fn field(&self, i: usize) -> Result<Option<f64>, SamplesError> {
+        parse_field(&self.record[i]).map_err(|kind| {
+            let line = self.record.position().map(|p| p.line());
+            self.error(line, Some(i), kind)
+        })
+    }
+
+    /// Checks the current record's time `t` (field `i`) against the previous row's.
+    fn check_time(&mut self, t: Option<f64>, i: usize) -> Result<f64, SamplesError> {
+        let line = || self.record.position().map(|p| p.line());
+        let t = t.ok_or_else(|| self.error(line(), Some(i), SamplesErrorKind::EmptyTime))?;
+        if let Some(previous) = self.previous_t
+            && t <= previous
+        {
+            return Err(self.error(
+                line(),
+                Some(i),
+                SamplesErrorKind::TimeNotIncreasing { t, previous },
+            ));
+        }
+        self.previous_t = Some(t);
+        Ok(t)
+    }
+
+    fn parse_row(&mut self) -> Result<SampleRow, SamplesError> {
+        let mut row = SampleRow::default();
+        let mut t = None;
+        let mut time_at = 0;
+        for i in 0..self.columns.len() {
+            let value = self.field(i)?;
             match self.columns[i] {
                 Column::Time => {
-                    t =
-                        Some(value.ok_or_else(|| {
-                            self.error(line, Some(i), SamplesErrorKind::EmptyTime)
-                        })?)
+                    if value.is_none() {
+                        let line = self.record.position().map(|p| p.line());
+                        return Err(self.error(line, Some(i), SamplesErrorKind::EmptyTime));
+                    }
+                    t = value;
+                    time_at = i;
                 }
                 Column::Channel(c) => row.set(c, value),
                 Column::OmegaTrue => row.omega_true = value,
             }
         }
-        let t = t.ok_or_else(|| self.error(line, None, SamplesErrorKind::MissingTime))?;
-        if let Some(previous) = self.previous_t
-            && t <= previous
-        {
-            let col = self.columns.iter().position(|c| *c == Column::Time);
-            return Err(self.error(
-                line,
-                col,
-                SamplesErrorKind::TimeNotIncreasing { t, previous },
-            ));
-        }
-        self.previous_t = Some(t);
-        row.t = t;
+        row.t = self.check_time(t, time_at)?;
         Ok(row)
+    }
+
+    /// Reads the rest of the file as column vectors: `t`, and of `wanted` the value columns
+    /// the file has (a column not in the file is not in the result; `t` need not be listed).
+    /// Every field of every column is still checked as [`SamplesReader`] does row by row; only
+    /// the wanted columns are kept.
+    pub fn read_columns(mut self, wanted: &[Column]) -> Result<SampleColumns, SamplesError> {
+        let time_at = self
+            .columns
+            .iter()
+            .position(|c| *c == Column::Time)
+            .unwrap_or(0);
+        // The kept columns, in file order: (field index, value column index, values).
+        let mut kept: Vec<(usize, usize, Vec<f64>)> = self
+            .columns
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| wanted.contains(c))
+            .filter_map(|(i, c)| value_index(*c).map(|k| (i, k, Vec::new())))
+            .collect();
+        let mut out = SampleColumns::default();
+        while self.read_next()? {
+            let mut t = None;
+            let mut next_kept = 0;
+            for i in 0..self.columns.len() {
+                let value = self.field(i)?;
+                if i == time_at {
+                    if value.is_none() {
+                        let line = self.record.position().map(|p| p.line());
+                        return Err(self.error(line, Some(i), SamplesErrorKind::EmptyTime));
+                    }
+                    t = value;
+                } else if let Some((at, _, col)) = kept.get_mut(next_kept)
+                    && *at == i
+                {
+                    col.push(value.unwrap_or(f64::NAN));
+                    next_kept += 1;
+                }
+            }
+            let t = self.check_time(t, time_at)?;
+            out.t.push(t);
+        }
+        for (_, k, col) in kept {
+            out.values[k] = Some(col);
+        }
+        Ok(out)
     }
 }
 
@@ -317,24 +528,23 @@ impl<R: Read> Iterator for SamplesReader<R> {
     type Item = Result<SampleRow, SamplesError>;
 
     fn next(&mut self) -> Option<Self::Item> {
-        let record = match self.records.next()? {
-            Ok(r) => r,
-            Err(e) => {
-                let line = e.position().map(|p| p.line());
-                return Some(Err(self.error(
-                    line,
-                    None,
-                    SamplesErrorKind::Csv(e.to_string()),
-                )));
-            }
-        };
-        Some(self.parse_row(&record))
+        match self.read_next() {
+            Ok(false) => None,
+            Ok(true) => Some(self.parse_row()),
+            Err(e) => Some(Err(e)),
+        }
     }
 }
 
 /// Reads a whole samples CSV file.
 pub fn read_samples(path: &Path) -> Result<Vec<SampleRow>, SamplesError> {
     SamplesReader::open(path)?.collect()
+}
+
+/// Reads `t` and the `wanted` value columns of a samples CSV file, checking every field (see
+/// [`SamplesReader::read_columns`]).
+pub fn read_columns(path: &Path, wanted: &[Column]) -> Result<SampleColumns, SamplesError> {
+    SamplesReader::open(path)?.read_columns(wanted)
 }
 
 /// Writes the samples CSV. Numbers are written with Rust's shortest round-trip formatting, so a
@@ -542,6 +752,274 @@ mod tests {
             kind("t,gyro\n0.1,1,2\n").2,
             SamplesErrorKind::Csv(_)
         ));
+    }
+
+    /// What `str::parse::<f64>` makes of a field (ASCII whitespace trimmed): `Ok(None)` when
+    /// empty, the bits of a finite number, or which error.
+    fn reference(raw: &[u8]) -> Result<Option<u64>, &'static str> {
+        let f = raw.trim_ascii();
+        if f.is_empty() {
+            return Ok(None);
+        }
+        match std::str::from_utf8(f)
+            .ok()
+            .and_then(|f| f.parse::<f64>().ok())
+        {
+            Some(v) if v.is_finite() => Ok(Some(v.to_bits())),
+            Some(_) => Err("not finite"),
+            None => Err("not a number"),
+        }
+    }
+
+    fn ours(raw: &[u8]) -> Result<Option<u64>, &'static str> {
+        match parse_field(raw) {
+            Ok(v) => Ok(v.map(f64::to_bits)),
+            Err(SamplesErrorKind::NotFinite { .. }) => Err("not finite"),
+            Err(SamplesErrorKind::NotANumber { .. }) => Err("not a number"),
+            Err(e) => panic!("unexpected {e}"),
+        }
+    }
+
+    /// Awkward fields: signed zeros, subnormals and their rounding edges, the largest
+    /// finite and just past it, 17 and 800 digits, halfway cases, exponent forms, and what
+    /// `str::parse` refuses.
+    const AWKWARD: &[&str] = &[
+        "0",
+        "-0",
+        "+0",
+        "-0.0",
+        "0e0",
+        "-0e-5",
+        "000001.000",
+        "1e-308",
+        "2.2250738585072011e-308",
+        "2.2250738585072014e-308",
+        "4.9e-324",
+        "5e-324",
+        "2.4703282292062327e-324",
+        "2.4703282292062328e-324",
+        "1e-400",
+        "-1e-400",
+        "1.7976931348623157e308",
+        "1.7976931348623158e308",
+        "1.7976931348623159e308",
+        "1e309",
+        "0.1",
+        "0.30000000000000004",
+        "0.1234567890123456789",
+        "6.283185307179586",
+        "9007199254740993",
+        "9007199254740992.5",
+        "123456789012345678901234567890",
+        "-.5e-3",
+        ".5",
+        "5.",
+        "1E+05",
+        "1e+5",
+        "1e-05",
+        "1.5e0",
+        "+1.5",
+        " 1.5 ",
+        "\t2\t",
+        ".",
+        "e5",
+        "1e",
+        "1e+",
+        "1e-",
+        "+",
+        "-",
+        "--1",
+        "1_0",
+        "0x10",
+        "1,5",
+        "1.2.3",
+        "1e5e5",
+        "inf",
+        "-inf",
+        "+inf",
+        "Infinity",
+        "-infinity",
+        "INF",
+        "NaN",
+        "nan",
+        "-nan",
+        "+NaN",
+        "snan",
+        "1d5",
+        "1.0f",
+        "\u{a0}1",
+        "１",
+        "1e5000000000",
+        "1e-5000000000",
+        "0.000000000000000000000000000000000000000000001e45",
+    ];
+
+    #[test]
+    fn fields_parse_bit_for_bit_as_str_parse() {
+        let long = format!("0.{}", "1234567890".repeat(80));
+        let mut cases: Vec<String> = AWKWARD.iter().map(|s| s.to_string()).collect();
+        cases.push(long);
+        // Every f64 bit pattern class: shortest round-trip, `{:e}`, and 17 significant
+        // digits, of pseudo-random bits (subnormals and huge values included).
+        let mut x: u64 = 0x9E37_79B9_7F4A_7C15;
+        let mut next = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x
+        };
+        for _ in 0..20_000 {
+            let v = f64::from_bits(next());
+            cases.push(format!("{v:?}"));
+            cases.push(format!("{v:e}"));
+            cases.push(format!("{v:.16e}"));
+        }
+        // Random decimal strings: up to 25 digits, a point anywhere, an exponent to ±350.
+        for _ in 0..60_000 {
+            let r = next();
+            let digits = 1 + (r % 25) as usize;
+            let mut s = String::new();
+            if r & (1 << 8) != 0 {
+                s.push('-');
+            }
+            let point = (r >> 9) as usize % (digits + 2);
+            for k in 0..digits {
+                if k == point {
+                    s.push('.');
+                }
+                s.push(char::from(b'0' + (next() % 10) as u8));
+            }
+            if r & (1 << 20) != 0 {
+                s.push_str(&format!("e{}", (next() % 701) as i64 - 350));
+            }
+            cases.push(s);
+        }
+        let mut accepted = 0;
+        for c in &cases {
+            let (a, b) = (ours(c.as_bytes()), reference(c.as_bytes()));
+            assert_eq!(a, b, "field `{c}`");
+            accepted += usize::from(matches!(a, Ok(Some(_))));
+        }
+        // The test parses: most cases are numbers, the awkward refusals are refused.
+        assert!(accepted > 100_000, "{accepted}");
+        assert_eq!(ours(b"-0"), Ok(Some((-0.0f64).to_bits())));
+        assert_eq!(ours(b"1e"), Err("not a number"));
+        assert_eq!(ours(b"inf"), Err("not finite"));
+        assert_eq!(ours(b"  "), Ok(None));
+    }
+
+    #[test]
+    fn the_repository_csv_files_parse_bit_for_bit() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let mut fields = 0;
+        for file in [
+            "crates/simulator/examples/encoder_sys.csv",
+            "devices/encoder_sys.csv",
+        ] {
+            let text = std::fs::read_to_string(root.join(file)).unwrap();
+            for line in text.lines() {
+                for f in line.split(',') {
+                    assert_eq!(ours(f.as_bytes()), reference(f.as_bytes()), "{file}: `{f}`");
+                    fields += 1;
+                }
+            }
+        }
+        assert!(fields > 100, "{fields}");
+    }
+
+    /// A file with the awkward values in every column, empty fields among them, read both
+    /// ways: every value is `str::parse`'s bit for bit, an empty field stays missing (None in
+    /// rows, NaN in columns), and the columns not asked for are not kept.
+    #[test]
+    fn a_file_of_awkward_values_reads_bit_for_bit_both_ways() {
+        let good: Vec<&str> = AWKWARD
+            .iter()
+            .copied()
+            .filter(|f| matches!(reference(f.as_bytes()), Ok(Some(_))))
+            .collect();
+        let mut text = String::from("t, gyro ,encoder,omega_true,accel_tangential\n");
+        let mut expect: Vec<[Option<u64>; 4]> = Vec::new();
+        for i in 0..300usize {
+            let mut row = [None; 4];
+            text.push_str(&format!("{}", 0.001 * (i + 1) as f64));
+            for (k, slot) in row.iter_mut().enumerate() {
+                text.push(',');
+                if (i + k) % 7 != 3 {
+                    let f = good[(i * 5 + k * 11) % good.len()];
+                    text.push_str(f);
+                    *slot = reference(f.as_bytes()).unwrap();
+                }
+            }
+            text.push('\n');
+            expect.push(row);
+        }
+        assert!(good.len() > 30);
+        let rows = read(&text).unwrap();
+        let cols = SamplesReader::new(text.as_bytes(), "test.csv")
+            .unwrap()
+            .read_columns(&[
+                Column::Channel(Channel::Gyro),
+                Column::Channel(Channel::Encoder),
+                Column::OmegaTrue,
+                Column::Channel(Channel::Centripetal),
+            ])
+            .unwrap();
+        assert_eq!(rows.len(), 300);
+        assert_eq!(cols.len(), 300);
+        assert!(cols.channel(Channel::Tangential).is_none(), "not asked for");
+        assert!(
+            cols.channel(Channel::Centripetal).is_none(),
+            "not in the file"
+        );
+        let bits = |v: Option<f64>| v.map(f64::to_bits);
+        let col_bits = |c: Column, i: usize| {
+            let v = cols.column(c).unwrap()[i];
+            (!v.is_nan()).then_some(v.to_bits())
+        };
+        for (i, (r, e)) in rows.iter().zip(&expect).enumerate() {
+            assert_eq!(r.t.to_bits(), cols.t[i].to_bits());
+            assert_eq!(bits(r.gyro), e[0], "row {i}");
+            assert_eq!(bits(r.encoder), e[1], "row {i}");
+            assert_eq!(bits(r.omega_true), e[2], "row {i}");
+            assert_eq!(bits(r.accel_tangential), e[3], "row {i}");
+            assert_eq!(col_bits(Column::Channel(Channel::Gyro), i), e[0], "row {i}");
+            assert_eq!(
+                col_bits(Column::Channel(Channel::Encoder), i),
+                e[1],
+                "row {i}"
+            );
+            assert_eq!(col_bits(Column::OmegaTrue, i), e[2], "row {i}");
+            let mut back = cols.row(i);
+            back.accel_tangential = r.accel_tangential;
+            assert_eq!(bits(back.gyro), bits(r.gyro));
+            assert_eq!(back.t.to_bits(), r.t.to_bits());
+        }
+        // Missing values are there, as NaN in the columns.
+        assert!(expect.iter().any(|e| e[0].is_none()));
+        assert_eq!(SampleColumns::from_rows(&rows).to_rows(), rows);
+    }
+
+    #[test]
+    fn columns_keep_the_row_reader_errors() {
+        let cols = |text: &str| {
+            SamplesReader::new(text.as_bytes(), "test.csv")
+                .and_then(|r| r.read_columns(&[Column::Channel(Channel::Gyro)]))
+        };
+        for text in [
+            "t,gyro,encoder\n0.1,1.0,2\n0.2,1.o,2\n",
+            "t,gyro,encoder\n0.1,1.0,x\n",
+            "t,gyro\n0.1,NaN\n",
+            "t,gyro\n0.2,1\n0.1,1\n",
+            "t,gyro\n,1\n",
+            "t,gyro\n0.1,1,2\n",
+        ] {
+            assert_eq!(cols(text).unwrap_err(), read(text).unwrap_err(), "{text}");
+        }
+        let e = cols("t,gyro,encoder\n0.1,1.0,2\n0.2,1.0,2.x\n").unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "test.csv:3, column 3 (`encoder`): `2.x` is not a number"
+        );
     }
 
     #[test]

@@ -167,42 +167,79 @@ pub fn channel_adev(
     channel: Channel,
     config: Option<&BenchConfig>,
 ) -> Result<AllanResult, EstimatorError> {
-    let samples: Vec<(f64, f64)> = rows
+    let t: Vec<f64> = rows.iter().map(|r| r.t).collect();
+    let values: Vec<f64> = rows
         .iter()
-        .filter_map(|r| r.get(channel).map(|v| (r.t, v)))
+        .map(|r| r.get(channel).unwrap_or(f64::NAN))
         .collect();
-    if samples.len() < 3 {
+    channel_adev_columns(&t, &values, channel, config)
+}
+
+/// [`channel_adev`] on column vectors: the rows' times `t` and the channel's `values`, NaN
+/// where the row has no sample (as [`ratebench_core::samples::SampleColumns`] holds them).
+///
+/// Where every row has a sample the columns are used as they are; the median step is found
+/// by selection (`select_nth_unstable_by`) in one scratch buffer, which then holds the phase,
+/// so the memory beyond the columns is one value a sample.
+pub fn channel_adev_columns(
+    t: &[f64],
+    values: &[f64],
+    channel: Channel,
+    config: Option<&BenchConfig>,
+) -> Result<AllanResult, EstimatorError> {
+    if t.len() != values.len() {
         return Err(EstimatorError::Input(format!(
-            "Allan deviation of {channel}: {} samples, need at least 3",
-            samples.len()
+            "Allan deviation of {channel}: {} times for {} values",
+            t.len(),
+            values.len()
         )));
     }
-    let mut steps: Vec<f64> = samples.windows(2).map(|w| w[1].0 - w[0].0).collect();
-    let mut sorted = steps.clone();
-    sorted.sort_by(f64::total_cmp);
-    let median = sorted[sorted.len() / 2];
-    for (i, s) in steps.iter_mut().enumerate() {
-        if (*s - median).abs() > 0.01 * median {
+    // The channel's samples: the columns themselves when none is missing.
+    let compact: (Vec<f64>, Vec<f64>);
+    let (t, values) = if values.iter().any(|v| v.is_nan()) {
+        compact = t
+            .iter()
+            .zip(values)
+            .filter(|(_, v)| !v.is_nan())
+            .map(|(t, v)| (*t, *v))
+            .unzip();
+        (&compact.0[..], &compact.1[..])
+    } else {
+        (t, values)
+    };
+    let n = t.len();
+    if n < 3 {
+        return Err(EstimatorError::Input(format!(
+            "Allan deviation of {channel}: {n} samples, need at least 3"
+        )));
+    }
+    // One scratch buffer: the steps (for the median), then the phase.
+    let mut scratch: Vec<f64> = Vec::with_capacity(n + 1);
+    scratch.extend(t.windows(2).map(|w| w[1] - w[0]));
+    let mid = scratch.len() / 2;
+    let (_, median, _) = scratch.select_nth_unstable_by(mid, f64::total_cmp);
+    let median = *median;
+    for (i, w) in t.windows(2).enumerate() {
+        let s = w[1] - w[0];
+        if (s - median).abs() > 0.01 * median {
             return Err(EstimatorError::Input(format!(
-                "Allan deviation of {channel}: the step from t = {} s to t = {} s is {} s, the \
+                "Allan deviation of {channel}: the step from t = {} s to t = {} s is {s} s, the \
                  median step is {median} s: the samples must be evenly spaced (no gaps, no \
                  missing samples)",
-                samples[i].0,
-                samples[i + 1].0,
-                *s
+                t[i],
+                t[i + 1],
             )));
         }
     }
     // τ0 from the whole span: the median of differences of decimal time stamps is off in the
     // last digits.
-    let mean_step = (samples[samples.len() - 1].0 - samples[0].0) / (samples.len() - 1) as f64;
+    let mean_step = (t[n - 1] - t[0]) / (n - 1) as f64;
     let tau0 = mean_step / config.map(|c| c.oscillator_scale).unwrap_or(1.0);
-    let values: Vec<f64> = samples.iter().map(|s| s.1).collect();
+    scratch.clear();
     let points = if channel == Channel::Encoder {
         let table = config.and_then(|c| c.encoder_systematic.as_ref());
-        let mut x = Vec::with_capacity(values.len());
         let mut prev: Option<f64> = None;
-        for v in values {
+        for &v in values {
             let a = match table {
                 Some(t) => v - t.error_at(v - t.error_at(v)),
                 None => v,
@@ -214,12 +251,18 @@ pub fn channel_adev(
                 }
                 None => a,
             };
-            x.push(u);
+            scratch.push(u);
             prev = Some(u);
         }
-        overlapping_adev_phase(&x, tau0, &octave_factors(x.len()))
+        overlapping_adev_phase(&scratch, tau0, &octave_factors(scratch.len()))
     } else {
-        overlapping_adev_rate(&values, tau0, &octave_factors(values.len() + 1))
+        let mut acc = 0.0;
+        scratch.push(0.0);
+        for v in values {
+            acc += v * tau0;
+            scratch.push(acc);
+        }
+        overlapping_adev_phase(&scratch, tau0, &octave_factors(values.len() + 1))
     };
     read_off(tau0, points)
 }

@@ -24,9 +24,13 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use plotters::prelude::*;
-use ratebench_core::samples::read_samples;
+use std::f64::consts::TAU;
+
+use ratebench_core::samples::{Column, SampleColumns, read_columns};
 use ratebench_core::{BenchConfig, Channel, SampleRow};
-use ratebench_estimator::allan::{AllanResult, BIAS_INSTABILITY_FACTOR, channel_adev};
+use ratebench_estimator::allan::{
+    AllanResult, BIAS_INSTABILITY_FACTOR, channel_adev, channel_adev_columns,
+};
 
 /// Flags of `ratebench allan`.
 #[derive(clap::Args, Debug)]
@@ -77,55 +81,69 @@ impl Motion {
     }
 }
 
-/// The table's block rates from `omega_true`, else from the unwrapped encoder angle; `None`
-/// when the file has neither (or fewer than two blocks' worth).
+/// [`detect_motion_columns`] on rows.
+#[cfg(test)]
 pub fn detect_motion(rows: &[SampleRow]) -> Option<Motion> {
-    let truth: Vec<(f64, f64)> = rows
-        .iter()
-        .filter_map(|r| r.omega_true.map(|w| (r.t, w)))
-        .collect();
-    let enc: Vec<(f64, f64)> = rows
-        .iter()
-        .filter_map(|r| r.encoder.map(|a| (r.t, a)))
-        .collect();
-    let (source, pts) = if truth.len() >= 4 {
-        ("omega_true", truth)
-    } else if enc.len() >= 4 {
-        // Unwrap the angle.
-        let mut out = Vec::with_capacity(enc.len());
-        let mut prev: Option<f64> = None;
-        for (t, a) in enc {
-            let u = match prev {
-                Some(p) => {
-                    p + (a - p) - std::f64::consts::TAU * ((a - p) / std::f64::consts::TAU).round()
-                }
-                None => a,
-            };
-            out.push((t, u));
-            prev = Some(u);
-        }
-        ("encoder", out)
+    detect_motion_columns(&SampleColumns::from_rows(rows))
+}
+
+/// The table's block rates from `omega_true`, else from the unwrapped encoder angle; `None`
+/// when the file has neither (or fewer than two blocks' worth). One pass over the column,
+/// without a copy (a missing value is NaN).
+pub fn detect_motion_columns(cols: &SampleColumns) -> Option<Motion> {
+    let count = |c: Option<&[f64]>| c.map_or(0, |v| v.iter().filter(|x| !x.is_nan()).count());
+    let truth = cols.column(Column::OmegaTrue);
+    let enc = cols.channel(Channel::Encoder);
+    let (source, values, len) = if count(truth) >= 4 {
+        ("omega_true", truth?, count(truth))
+    } else if count(enc) >= 4 {
+        ("encoder", enc?, count(enc))
     } else {
         return None;
     };
-    let span = pts[pts.len() - 1].0 - pts[0].0;
+    let t = &cols.t;
+    let first = values.iter().position(|v| !v.is_nan())?;
+    let last = values.iter().rposition(|v| !v.is_nan())?;
+    let span = t[last] - t[first];
     if span.is_nan() || span <= 0.0 {
         return None;
     }
     let block_s = 1.0f64.min(span / 10.0);
     let mut rates = Vec::new();
-    let mut start = 0;
-    for i in 1..pts.len() {
-        if pts[i].0 - pts[start].0 >= block_s || i == pts.len() - 1 && rates.is_empty() {
-            let block = &pts[start..=i];
+    // The block's start: its row, time and (for the encoder, unwrapped) value.
+    let (mut start_row, mut start_t) = (first, t[first]);
+    let mut prev: Option<f64> = None;
+    let mut start_u = 0.0;
+    let mut k = 0usize; // index among the present values
+    for (row, &v) in values.iter().enumerate() {
+        if v.is_nan() {
+            continue;
+        }
+        // The encoder's angle, unwrapped.
+        let u = if source == "encoder" {
+            let u = match prev {
+                Some(p) => p + (v - p) - TAU * ((v - p) / TAU).round(),
+                None => v,
+            };
+            prev = Some(u);
+            u
+        } else {
+            v
+        };
+        if k == 0 {
+            start_u = u;
+        } else if t[row] - start_t >= block_s || k == len - 1 && rates.is_empty() {
             let r = if source == "encoder" {
-                (pts[i].1 - pts[start].1) / (pts[i].0 - pts[start].0)
+                (u - start_u) / (t[row] - start_t)
             } else {
-                block.iter().map(|p| p.1).sum::<f64>() / block.len() as f64
+                let block = values[start_row..=row].iter().filter(|x| !x.is_nan());
+                let n = block.clone().count();
+                block.sum::<f64>() / n as f64
             };
             rates.push(r);
-            start = i;
+            (start_row, start_t, start_u) = (row, t[row], u);
         }
+        k += 1;
     }
     let lo = rates.iter().copied().fold(f64::INFINITY, f64::min);
     let hi = rates.iter().copied().fold(f64::NEG_INFINITY, f64::max);
@@ -218,8 +236,18 @@ fn unit_label(channel: Channel, config: Option<&BenchConfig>) -> &'static str {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let channel: Channel = args.channel.parse()?;
     let config = args.config.as_deref().map(BenchConfig::load).transpose()?;
-    let rows = read_samples(&args.input)?;
-    let motion = detect_motion(&rows);
+    // Only the columns needed: t, the channel, and what tells the motion (and, for the
+    // residual against the fused rate, every channel the estimator uses).
+    let mut wanted = vec![
+        Column::Channel(channel),
+        Column::OmegaTrue,
+        Column::Channel(Channel::Encoder),
+    ];
+    if args.residual {
+        wanted.extend(Channel::ALL.map(Column::Channel));
+    }
+    let mut cols = read_columns(&args.input, &wanted)?;
+    let motion = detect_motion_columns(&cols);
     let mut what = String::new();
     let res = if args.residual {
         anyhow::ensure!(
@@ -229,7 +257,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let config = config.as_ref().ok_or_else(|| {
             anyhow::anyhow!("--residual needs --config (the gyro's unit and scale)")
         })?;
-        let (res_rows, reference) = gyro_residual(&rows, config)?;
+        let (res_rows, reference) = gyro_residual(&cols.to_rows(), config)?;
         what = format!(", residual against {reference}");
         channel_adev(&res_rows, channel, Some(config))
     } else {
@@ -256,7 +284,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 args.input.display()
             ),
         }
-        channel_adev(&rows, channel, config.as_ref())
+        // The motion is known: free the columns the deviation does not use.
+        for c in [Column::OmegaTrue, Column::Channel(Channel::Encoder)] {
+            if c != Column::Channel(channel) {
+                drop(cols.take(c));
+            }
+        }
+        // A file without the channel's column has no sample of it.
+        match cols.channel(channel) {
+            Some(values) => channel_adev_columns(&cols.t, values, channel, config.as_ref()),
+            None => channel_adev_columns(&[], &[], channel, config.as_ref()),
+        }
     }
     .with_context(|| format!("{}", args.input.display()))?;
     let unit = unit_label(channel, config.as_ref());
