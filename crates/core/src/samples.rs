@@ -307,7 +307,8 @@ impl SampleColumns {
 /// Reads a samples CSV row by row, checking every field.
 ///
 /// One [`csv::ByteRecord`] is reused for every row, and fields are parsed from its bytes
-/// (see [`parse_field`]): no allocation a row.
+/// (ASCII whitespace trimmed, `fast-float2`, `str::parse` deciding what it refuses): no
+/// allocation a row.
 pub struct SamplesReader<R: Read> {
     file: String,
     csv: csv::Reader<R>,
