@@ -209,7 +209,6 @@ impl ProfileDoc {
     }
 
     /// A request to run this profile.
-    #[cfg(test)]
     pub(crate) fn request(profile: Profile) -> ControlRequest {
         ControlRequest::Profile(Arc::new(ProfileDoc::new(profile)))
     }

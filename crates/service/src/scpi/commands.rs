@@ -13,7 +13,7 @@ use ratebench_scpi::status::stb;
 use ratebench_scpi::{Args, Code, Command, Error, Handler, Identity, Response, Table, Units};
 
 use super::Context;
-use crate::runtime::shared::{ControlRequest, Refusal};
+use crate::runtime::shared::{ControlRequest, ProfileDoc, Refusal, Unanswered};
 
 const DEG: f64 = 180.0 / std::f64::consts::PI;
 
@@ -82,38 +82,34 @@ impl Session {
             let hint = match r {
                 Refusal::Stopping => "",
                 // The loop's reason names the HTTP API's reset.
-                Refusal::Latched(_) | Refusal::Holding { .. } => " (over SCPI: STOP:RESet)",
+                Refusal::Latched(_)
+                | Refusal::Holding { .. }
+                | Refusal::DriveFault(_)
+                | Refusal::FaultStays { .. } => " (over SCPI: STOP:RESet)",
             };
             Error::new(
                 Code::SETTINGS_CONFLICT,
                 format!("{header} refused: {r}{hint}"),
             )
         };
-        let Ok(answer) = self.ctx.shared.request(request) else {
-            return Err(refused(Refusal::Stopping));
-        };
+        let shared = &self.ctx.shared;
         let got = self
             .ctx
             .runtime
-            .block_on(async { tokio::time::timeout(super::ANSWER_TIMEOUT, answer).await });
+            .block_on(shared.submit(request, super::ANSWER_TIMEOUT));
         match got {
-            Ok(Ok(Ok(()))) => Ok(()),
-            Ok(Ok(Err(r))) => Err(refused(r)),
-            Ok(Err(_)) => Err(refused(Refusal::Stopping)),
-            Err(_) => Err(Error::new(
-                Code::EXECUTION_ERROR,
-                format!(
-                    "{header}: the control loop did not answer within {} s",
-                    super::ANSWER_TIMEOUT.as_secs()
-                ),
-            )),
+            Ok(()) => Ok(()),
+            Err(Unanswered::Refused(r)) => Err(refused(r)),
+            Err(e @ Unanswered::Timeout(_)) => {
+                Err(Error::new(Code::EXECUTION_ERROR, format!("{header}: {e}")))
+            }
         }
     }
 
     /// Runs one segment now (the current profile is replaced).
     fn run_now(&self, header: &str, segment: Segment) -> Result<(), Error> {
         let p = self.checked(header, vec![segment], false)?;
-        self.submit(header, ControlRequest::Profile(Box::new(p)))
+        self.submit(header, ProfileDoc::request(p))
     }
 
     /// Adds a step to the session's profile, after checking it alone (so a step beyond a
@@ -180,9 +176,9 @@ fn state(s: &crate::Status) -> &'static str {
     } else if !s.armed {
         "ARMING"
     } else {
-        match s.profile_segment.and_then(|i| s.profile.segments.get(i)) {
-            None | Some(Segment::Hold { .. }) => "IDLE",
-            Some(_) => "RUNNING",
+        match (s.profile.segment, s.profile.kind) {
+            (None, _) | (_, Some("hold")) => "IDLE",
+            _ => "RUNNING",
         }
     }
 }
@@ -362,14 +358,14 @@ fn profile_run(s: &mut Session, a: &Args<'_, '_>) -> Result<(), Error> {
         ));
     }
     let p = s.checked(a.header(), s.steps.clone(), s.repeat)?;
-    s.submit(a.header(), ControlRequest::Profile(Box::new(p)))
+    s.submit(a.header(), ProfileDoc::request(p))
 }
 
 fn profile_segment(s: &mut Session, a: &Args<'_, '_>, r: &mut Response) -> Result<(), Error> {
     a.count(0, 0)?;
     let st = s.ctx.shared.status();
-    let k = st.profile_segment.map_or(0, |i| i as i64 + 1);
-    r.int(k).int(st.profile.segments.len() as i64);
+    let k = st.profile.segment.map_or(0, |i| i as i64 + 1);
+    r.int(k).int(st.profile.segments as i64);
     Ok(())
 }
 
