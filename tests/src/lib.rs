@@ -30,6 +30,7 @@
 //! - `http`: the HTTP client ([`http`]); `scrape`: `/metrics` parsing ([`Scrape`]);
 //! - `recording`: the recording's CAN log and estimates CSV;
 //! - `wire`: the drive's controlword on the bus; `stats`: numeric helpers;
+//! - `process`: `ratebench` commands as processes of their own ([`Kill`], [`log_lines`]);
 //! - `tools`: external tools and [`skip_or_fail`]; `command`: the `ratebench` executable;
 //! - `error`: [`HarnessError`].
 
@@ -40,6 +41,7 @@ mod command;
 mod error;
 mod http;
 mod observe;
+mod process;
 mod recording;
 mod scrape;
 mod stats;
@@ -52,6 +54,9 @@ pub use command::{free_port, ratebench_binary};
 pub use error::HarnessError;
 pub use http::{HttpResponse, http};
 pub use observe::{BusFrame, BusLog, TruthLog, TruthSample};
+pub use process::{
+    Kill, LogLines, drain_for, field, log_lines, next_line_with, strip_ansi, wait_for,
+};
 pub use recording::{EstimateRow, LoggedFrame, read_can_log, read_estimates};
 pub use scrape::{MetricSample, Scrape};
 pub use stats::{DEG_PER_S, fit_sinusoid, mean_rms};

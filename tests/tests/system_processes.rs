@@ -3,72 +3,12 @@
 //! killed with SIGKILL at 10 °/s, and the drive, watching the master's heartbeat (100 ms,
 //! consumer time 3 periods), takes its own quick stop and brings the table to rest.
 
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
-use std::sync::mpsc;
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use ratebench_system_tests::{free_port, ratebench_binary, write_bench_files};
-
-/// The bench process's log lines, each with the time it was read, ANSI colours removed.
-fn lines(child: &mut Child) -> mpsc::Receiver<(Instant, String)> {
-    let (tx, rx) = mpsc::channel();
-    let err = child.stderr.take().expect("stderr piped");
-    std::thread::spawn(move || {
-        for l in BufReader::new(err).lines() {
-            let Ok(l) = l else { return };
-            let mut plain = String::with_capacity(l.len());
-            let mut esc = false;
-            for c in l.chars() {
-                match (esc, c) {
-                    (false, '\u{1b}') => esc = true,
-                    (true, 'm') => esc = false,
-                    (true, _) => {}
-                    (false, c) => plain.push(c),
-                }
-            }
-            if tx.send((Instant::now(), plain)).is_err() {
-                return;
-            }
-        }
-    });
-    rx
-}
-
-/// The first line containing every one of `words` within `timeout`.
-fn wait_for(
-    rx: &mpsc::Receiver<(Instant, String)>,
-    words: &[&str],
-    timeout: Duration,
-) -> (Instant, String) {
-    let end = Instant::now() + timeout;
-    loop {
-        let left = end.saturating_duration_since(Instant::now());
-        match rx.recv_timeout(left) {
-            Ok((t, l)) if words.iter().all(|w| l.contains(w)) => return (t, l),
-            Ok(_) => {}
-            Err(_) => panic!("no bench log line with {words:?} within {timeout:?}"),
-        }
-    }
-}
-
-/// `key=value` in a log line, as a number.
-fn field(line: &str, key: &str) -> f64 {
-    let at = line.find(&format!("{key}=")).expect(key) + key.len() + 1;
-    let v: String = line[at..]
-        .chars()
-        .take_while(|c| c.is_ascii_digit() || matches!(c, '.' | '-' | 'e'))
-        .collect();
-    v.parse().unwrap_or_else(|_| panic!("{key} in {line}"))
-}
-
-struct Kill(Child);
-impl Drop for Kill {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
+use ratebench_system_tests::{
+    Kill, field, free_port, log_lines, ratebench_binary, wait_for, write_bench_files,
+};
 
 #[test]
 fn kill_9_of_the_service_leaves_the_drive_to_stop_the_table() {
@@ -95,7 +35,7 @@ fn kill_9_of_the_service_leaves_the_drive_to_stop_the_table() {
             .spawn()
             .unwrap(),
     );
-    let log = lines(&mut bench.0);
+    let log = log_lines(&mut bench.0);
     wait_for(&log, &["wrote"], Duration::from_secs(30));
     let port = free_port().unwrap();
     let mut service = Kill(
@@ -128,7 +68,7 @@ fn kill_9_of_the_service_leaves_the_drive_to_stop_the_table() {
         &["bench: drive state", "QuickStopActive"],
         Duration::from_secs(3),
     );
-    let rate = field(&qs, "rate_rad_s");
+    let rate = field(&qs, "rate_rad_s").unwrap_or_else(|| panic!("no rate in {qs}"));
     let (t_rest, _) = wait_for(&log, &["bench: table at rest"], Duration::from_secs(5));
     let to_qs = t_qs.duration_since(killed);
     let to_rest = t_rest.duration_since(killed);
