@@ -6,7 +6,9 @@
 //! 0x1000 and 0x1018 and compares them, puts the node in pre-operational if it is not there,
 //! writes the configuration over SDO (mappings by CiA 301's procedure: disable the PDO by
 //! setting the COB-ID's bit 31, set the mapping count to 0, write the entries, set the count,
-//! enable the PDO), reads back every value written, and sends NMT start. A node with
+//! enable the PDO), reads back every value written, and sends NMT start. A node that sends
+//! heartbeats (or is set up to) is ready only once its heartbeat says operational
+//! ([`NodeState::Starting`] until then, failed after the boot timeout). A node with
 //! `configure = false` is only verified, by reading the same values.
 //!
 //! [`BootSet`] runs several nodes and answers the one question the drive enable depends on:
@@ -130,6 +132,17 @@ fn list(d: &[Difference]) -> String {
         .join("; ")
 }
 
+/// A node's NMT state as a word, for messages (`None`: no heartbeat heard).
+fn nmt_word(state: Option<NmtState>) -> &'static str {
+    match state {
+        None => "nothing (no heartbeat)",
+        Some(NmtState::BootUp) => "boot-up",
+        Some(NmtState::Stopped) => "stopped",
+        Some(NmtState::Operational) => "operational",
+        Some(NmtState::PreOperational) => "pre-operational",
+    }
+}
+
 /// Why a node failed its boot-up; every variant names the node.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[non_exhaustive]
@@ -185,6 +198,19 @@ pub enum BootError {
         /// Every difference.
         differences: Vec<Difference>,
     },
+    /// NMT start was sent, but the node's heartbeat did not say operational in time.
+    #[error(
+        "node {node}: NMT start sent {waited_ms} ms ago, but its heartbeat still says {}, not operational",
+        nmt_word(*.state)
+    )]
+    NotStarted {
+        /// The node.
+        node: NodeId,
+        /// The state of its last heartbeat (`None`: none came).
+        state: Option<NmtState>,
+        /// How long the master waited since NMT start.
+        waited_ms: u128,
+    },
     /// The node booted again (boot-up message) while being configured, too often.
     #[error("node {node}: rebooted {count} times during its configuration")]
     Rebooted {
@@ -210,6 +236,9 @@ pub enum NodeState {
     Waiting,
     /// Reading, writing and reading back.
     Configuring,
+    /// NMT start sent; waiting for the node's heartbeat to say operational (a node that
+    /// produces a heartbeat is not ready before it reports operational).
+    Starting,
     /// Configured, read back and started: ready.
     Configured,
     /// Verified by reading (`configure = false`) and started: ready.
@@ -255,6 +284,10 @@ pub struct BootUp {
     waiting_since: Duration,
     seen_at: Option<Duration>,
     nmt: Option<NmtState>,
+    /// Whether a heartbeat (not only a boot-up message) came from the node.
+    beats: bool,
+    /// When NMT start was sent (the wait for operational starts then).
+    started_at: Option<Duration>,
     tries: u8,
     retries: u32,
     reboots: u32,
@@ -292,6 +325,8 @@ impl BootUp {
             waiting_since: now,
             seen_at: None,
             nmt: None,
+            beats: false,
+            started_at: None,
             tries: 0,
             retries: 0,
             reboots: 0,
@@ -362,6 +397,7 @@ impl BootUp {
             && hb.node == self.node()
         {
             self.nmt = Some(hb.state);
+            self.beats |= hb.state != NmtState::BootUp;
             match self.state {
                 NodeState::Waiting => {
                     self.seen_at = Some(now);
@@ -375,7 +411,9 @@ impl BootUp {
                     }
                     self.advance(now, &mut out);
                 }
-                NodeState::Configuring if hb.state == NmtState::BootUp => {
+                NodeState::Starting if hb.state == NmtState::Operational => self.ready(now),
+                NodeState::Configuring | NodeState::Starting if hb.state == NmtState::BootUp => {
+                    self.state = NodeState::Configuring;
                     // the node reset: its configuration is gone, start again
                     self.reboots += 1;
                     if self.reboots > 3 {
@@ -438,9 +476,35 @@ impl BootUp {
                     self.on_step(step, now, &mut out);
                 }
             }
+            NodeState::Starting => {
+                let waited = now.saturating_sub(self.started_at.unwrap_or(now));
+                if waited > self.opts.boot_timeout {
+                    let e = BootError::NotStarted {
+                        node: self.node(),
+                        state: self.nmt,
+                        waited_ms: waited.as_millis(),
+                    };
+                    self.fail(e, now);
+                }
+            }
             _ => {}
         }
         out
+    }
+
+    /// Whether the node says its NMT state: it sent heartbeats, or it is set up to.
+    fn reports_state(&self) -> bool {
+        self.beats || self.setup.heartbeat_producer_ms.is_some_and(|t| t > 0)
+    }
+
+    /// The boot-up ended well: configured (or verified) and started.
+    fn ready(&mut self, now: Duration) {
+        self.state = if self.setup.configure {
+            NodeState::Configured
+        } else {
+            NodeState::Verified
+        };
+        self.finished_at = Some(now);
     }
 
     fn current_what(&self) -> String {
@@ -666,13 +730,15 @@ impl BootUp {
             }
             return;
         }
-        // all steps done
-        self.state = if self.setup.configure {
-            NodeState::Configured
+        // all steps done, NMT start sent: a node that reports its state is ready once it
+        // says operational (until then its PDOs and its CiA 402 state machine are not
+        // running); one that never sends a heartbeat is taken at its word
+        if self.reports_state() {
+            self.state = NodeState::Starting;
+            self.started_at = Some(now);
         } else {
-            NodeState::Verified
-        };
-        self.finished_at = Some(now);
+            self.ready(now);
+        }
     }
 }
 

@@ -317,6 +317,13 @@ struct TestNode {
     lose: Vec<usize>,
     requests: usize,
     nmt_seen: Vec<NmtCommand>,
+    /// How long the node takes to reach operational after NMT start, ms (its heartbeat says
+    /// pre-operational until then).
+    start_delay_ms: u64,
+    /// Ms left before a delayed start takes effect.
+    starting: Option<u64>,
+    /// Ms since its last heartbeat.
+    since_beat: u64,
 }
 
 fn drive_od(product: u32) -> ObjectDictionary {
@@ -357,7 +364,32 @@ impl TestNode {
             lose: Vec::new(),
             requests: 0,
             nmt_seen: Vec::new(),
+            start_delay_ms: 0,
+            starting: None,
+            since_beat: 0,
         }
+    }
+
+    /// One ms passes: a delayed start may take effect, and the producer heartbeat (0x1017,
+    /// 0 = none) is due every period.
+    fn tick(&mut self) -> Option<CanFrame> {
+        if let Some(left) = self.starting {
+            if left <= 1 {
+                self.nmt = NmtState::Operational;
+                self.starting = None;
+            } else {
+                self.starting = Some(left - 1);
+            }
+        }
+        let period = match self.od.get(0x1017, 0) {
+            Some(Value::U16(p)) if p > 0 => u64::from(p),
+            _ => return None,
+        };
+        self.since_beat += 1;
+        (self.since_beat >= period).then(|| {
+            self.since_beat = 0;
+            self.heartbeat()
+        })
     }
 
     fn boot_up(&self) -> CanFrame {
@@ -373,7 +405,12 @@ impl TestNode {
         if let Ok(m) = NmtMessage::decode(f) {
             if m.target.addresses(self.id) {
                 self.nmt_seen.push(m.command);
+                self.starting = None;
                 self.nmt = match m.command {
+                    NmtCommand::Start if self.start_delay_ms > 0 => {
+                        self.starting = Some(self.start_delay_ms);
+                        self.nmt
+                    }
                     NmtCommand::Start => NmtState::Operational,
                     NmtCommand::Stop => NmtState::Stopped,
                     _ => NmtState::PreOperational,
@@ -436,8 +473,9 @@ impl TestNode {
     }
 }
 
-/// Runs a boot-up set against nodes on a lossless in-memory bus, 1 ms per tick, until every
-/// boot-up has ended; returns the time it took and every frame the master sent.
+/// Runs a boot-up set against nodes on a lossless in-memory bus, 1 ms per tick (each node's
+/// heartbeat at the period written to its 0x1017), until every boot-up has ended; returns the
+/// time it took and every frame the master sent.
 fn run_boot(
     set: &mut BootSet,
     nodes: &mut [TestNode],
@@ -462,6 +500,9 @@ fn run_boot(
             return (now, sent);
         }
         now += ms(1);
+        for n in nodes.iter_mut() {
+            to_master.extend(n.tick());
+        }
     }
     panic!("boot-up did not end");
 }
@@ -931,6 +972,7 @@ fn a_node_that_reboots_mid_configuration_is_configured_again() {
             break;
         }
         now += ms(1);
+        inbox.extend(n.tick());
     }
     assert!(rebooted);
     assert_eq!(*b.state(), NodeState::Configured, "{:?}", b.state());
@@ -980,6 +1022,86 @@ fn all_ready_needs_every_node() {
     )
     .unwrap_err();
     assert!(e.to_string().contains("node 5: node_id"), "{e}");
+}
+
+/// Runs one node's boot-up, 1 ms per tick, for `limit` ms or until it ends; returns, per ms,
+/// whether the set was ready and whether the node was operational, and the ms NMT start went
+/// out.
+fn watch_start(set: &mut BootSet, n: &mut TestNode, limit: u64) -> (Vec<(bool, bool)>, u64) {
+    let mut inbox = vec![n.boot_up()];
+    let mut seen = Vec::new();
+    let mut start_at = None;
+    for t in 0..limit {
+        let now = ms(t);
+        let mut out = Vec::new();
+        for f in inbox.drain(..) {
+            out.extend(set.on_frame(&f, now));
+        }
+        out.extend(set.poll::<CanFrame>(now));
+        for f in out {
+            if NmtMessage::decode(&f).is_ok_and(|m| m.command == NmtCommand::Start) {
+                start_at.get_or_insert(t);
+            }
+            inbox.extend(n.handle(&f));
+        }
+        seen.push((set.all_ready(), n.nmt == NmtState::Operational));
+        if set.finished() {
+            break;
+        }
+        inbox.extend(n.tick());
+    }
+    (seen, start_at.expect("NMT start sent"))
+}
+
+#[test]
+fn not_ready_before_the_node_reports_operational() {
+    // the node takes 400 ms after NMT start to reach operational; its heartbeat (50 ms, as
+    // configured) says pre-operational until then
+    let mut set = BootSet::new(&[setup_without_tpdo2()], &master(), opts(), ms(0)).unwrap();
+    let mut n = TestNode::new(5, 0x1234);
+    n.start_delay_ms = 400;
+    let (seen, start_at) = watch_start(&mut set, &mut n, 5_000);
+    let ready_at = seen.iter().position(|s| s.0).expect("ready at last") as u64;
+    let operational_at = seen.iter().position(|s| s.1).expect("operational") as u64;
+    assert!(
+        seen.iter().all(|&(ready, op)| !ready || op),
+        "ready while the node was not operational"
+    );
+    assert_eq!(operational_at, start_at + 400, "the node's own delay");
+    // its next heartbeat (at most a period, 50 ms, later) says operational
+    assert!(
+        ready_at >= operational_at && ready_at <= operational_at + 51,
+        "start {start_at} ms, operational {operational_at} ms, ready {ready_at} ms"
+    );
+    let b = set.node(node(5)).unwrap();
+    assert_eq!(*b.state(), NodeState::Configured);
+    assert_eq!(b.nmt_state(), Some(NmtState::Operational));
+    assert_eq!(
+        b.stats().elapsed,
+        Some(ms(ready_at)),
+        "the boot-up time includes the wait"
+    );
+
+    // a node that never gets there stays out, named, after the boot timeout (1 s)
+    let mut set = BootSet::new(&[setup_without_tpdo2()], &master(), opts(), ms(0)).unwrap();
+    let mut n = TestNode::new(5, 0x1234);
+    n.start_delay_ms = 60_000;
+    let (seen, start_at) = watch_start(&mut set, &mut n, 5_000);
+    assert!(seen.iter().all(|s| !s.0), "never ready");
+    assert_eq!(seen.len() as u64, start_at + 1002, "failed after 1 s");
+    assert_eq!(
+        set.errors()[0].to_string(),
+        "node 5: NMT start sent 1001 ms ago, but its heartbeat still says pre-operational, not operational"
+    );
+
+    // a node set up without a heartbeat, that never sent one, is taken at its word
+    let mut quiet = setup_without_tpdo2();
+    quiet.heartbeat_producer_ms = None;
+    let mut set = BootSet::new(&[quiet], &master(), opts(), ms(0)).unwrap();
+    let mut n = TestNode::new(5, 0x1234);
+    n.start_delay_ms = 400;
+    let (seen, start_at) = watch_start(&mut set, &mut n, 5_000);
+    assert_eq!(seen.iter().position(|s| s.0), Some(start_at as usize));
 }
 
 // ---------------------------------------------------------------- setup validation

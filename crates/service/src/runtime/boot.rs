@@ -6,7 +6,10 @@
 //! boot-up and heartbeat messages 0x700 + n); the task sends the requests and the heartbeat
 //! through the CAN writer's queue, and publishes each node's state in the live state: the
 //! control loop keeps the drive disabled while any node is not configured or verified
-//! ([`BootView::ready`]), and `/status` shows each node's state and error.
+//! ([`BootView::ready`]), and `/status` shows each node's state and error. A node that
+//! produces a heartbeat is ready only once its heartbeat says operational after NMT start
+//! (`starting` until then): the drive's enable sequence never goes to a node that is not
+//! running its PDOs yet.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -14,6 +17,7 @@ use std::time::Duration;
 use embedded_can::{Frame, Id};
 use ratebench_canopen::boot::{BootSet, NodeState};
 use ratebench_canopen::master::MasterHeartbeat;
+use ratebench_canopen::nmt::NmtState;
 use serde::Serialize;
 use socketcan::CanFrame;
 use tokio::sync::mpsc;
@@ -41,8 +45,12 @@ pub(crate) fn wanted(frame: &CanFrame) -> bool {
 pub struct NodeBootView {
     /// The node-ID.
     pub node: u8,
-    /// waiting, configuring, configured, verified or failed.
+    /// waiting, configuring, starting (NMT start sent, its heartbeat not yet operational),
+    /// configured, verified or failed.
     pub state: &'static str,
+    /// The NMT state of the node's last heartbeat (boot_up, stopped, operational,
+    /// pre_operational), `null` before one came.
+    pub nmt: Option<&'static str>,
     /// Why it failed (names the node, the object, the abort or the values), `null` otherwise.
     pub error: Option<String>,
     /// SDO requests sent so far (round trips).
@@ -71,6 +79,7 @@ impl BootView {
                 .map(|&node| NodeBootView {
                     node,
                     state: "waiting",
+                    nmt: None,
                     error: None,
                     sdo_requests: 0,
                     elapsed_ms: None,
@@ -89,6 +98,7 @@ impl BootView {
                     let (state, error) = match b.state() {
                         NodeState::Waiting => ("waiting", None),
                         NodeState::Configuring => ("configuring", None),
+                        NodeState::Starting => ("starting", None),
                         NodeState::Configured => ("configured", None),
                         NodeState::Verified => ("verified", None),
                         NodeState::Failed(e) => ("failed", Some(e.to_string())),
@@ -97,6 +107,7 @@ impl BootView {
                     NodeBootView {
                         node: b.node().get(),
                         state,
+                        nmt: b.nmt_state().map(nmt_label),
                         error,
                         sdo_requests: st.sdo_requests,
                         elapsed_ms: st.elapsed.map(|d| d.as_secs_f64() * 1e3),
@@ -104,6 +115,16 @@ impl BootView {
                 })
                 .collect(),
         }
+    }
+}
+
+/// The label of an NMT state in `/status`.
+fn nmt_label(s: NmtState) -> &'static str {
+    match s {
+        NmtState::BootUp => "boot_up",
+        NmtState::Stopped => "stopped",
+        NmtState::Operational => "operational",
+        NmtState::PreOperational => "pre_operational",
     }
 }
 
