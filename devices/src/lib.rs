@@ -100,6 +100,7 @@ pub use config::VirtualBenchConfig;
 pub use error::DeviceError;
 pub use faults::{FaultHandle, FaultSettings, InjectedCounts, MAX_GARBAGE_BYTES};
 pub use runner::{MAX_LAG, TrueState};
+pub use slcan::SlcanTap;
 
 /// Random streams of the devices' faults: one seed (the profile's), one ChaCha8 stream per
 /// device, apart from the simulator's own streams.

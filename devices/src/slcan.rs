@@ -190,6 +190,55 @@ pub(crate) fn spawn(
     Ok(SlcanTask { task, link: path })
 }
 
+/// A second slcan adapter on the bench's bus, for a third-party host (python-can's `slcan`
+/// interface, a CANopen tool): frames it transmits go on the bus beside the nodes' and the
+/// first adapter's, and it receives every frame on the bus, as a second USB adapter plugged
+/// into the same bus would. No faults apply to it. It stops when dropped.
+#[derive(Debug)]
+pub struct SlcanTap {
+    path: PathBuf,
+    stop: watch::Sender<bool>,
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl SlcanTap {
+    /// Opens the tap's pty with a stable link at `path` and starts its adapter on `bus`. Needs
+    /// a tokio runtime.
+    ///
+    /// # Errors
+    /// When the pty or its link cannot be created (the path named).
+    pub fn open(bus: &MemoryBus, path: PathBuf) -> Result<SlcanTap, DeviceError> {
+        let (stop, stop_rx) = watch::channel(false);
+        let faults = FaultHandle::new(
+            "slcan-tap",
+            crate::faults::FaultSettings::default(),
+            crate::faults::Caps {
+                garbage: false,
+                device_fault: false,
+            },
+        );
+        let t = spawn(StableLink::new(path), faults, bus.clone(), stop_rx, 0)?;
+        Ok(SlcanTap {
+            path: t.link,
+            stop,
+            task: t.task,
+        })
+    }
+
+    /// The tap's stable path (python-can: `interface="slcan", channel=<path>`).
+    pub fn path(&self) -> &std::path::Path {
+        &self.path
+    }
+}
+
+impl Drop for SlcanTap {
+    fn drop(&mut self) {
+        let _ = self.stop.send(true);
+        self.task.abort();
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
 async fn run(
     mut b: Bridge,
     fd: Master,

@@ -23,6 +23,11 @@ pub struct Args {
     /// settings (boot-up by SDO and the master heartbeat on).
     #[arg(long)]
     pub service_config: Option<PathBuf>,
+    /// Offer a second slcan adapter on the bench's CAN bus, at `<links>/slcan-tap`, for a
+    /// third-party host beside the service: python-can (`interface="slcan",
+    /// channel=<path>`), a python `canopen` node or master. Needs `bus = "slcan-pty"`.
+    #[arg(long, conflicts_with = "print_config")]
+    pub slcan_tap: bool,
 }
 
 /// Runs the command: starts the bench in real time, prints what to connect to, and runs until
@@ -71,8 +76,28 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 out.display()
             );
         }
+        let tap = if args.slcan_tap {
+            let Some(ratebench_devices::CanEndpoint::Slcan { bus, .. }) = bench.can() else {
+                anyhow::bail!(
+                    "--slcan-tap needs the bench's CAN bus behind an slcan pty (can.bus = \"slcan-pty\" in {shown})"
+                );
+            };
+            let tap = ratebench_devices::SlcanTap::open(bus, bench.link_dir().join("slcan-tap"))
+                .context("opening the slcan tap")?;
+            tracing::info!(path = %tap.path().display(), "slcan tap open");
+            Some(tap)
+        } else {
+            None
+        };
         crate::out::report(|w| {
             writeln!(w, "{}", bench.describe().trim_end())?;
+            if let Some(t) = &tap {
+                writeln!(
+                    w,
+                    "slcan tap (a second adapter on the same bus): serial {}",
+                    t.path().display()
+                )?;
+            }
             writeln!(w, "running; Ctrl-C or SIGTERM stops it")?;
             Ok(())
         })?;
@@ -88,6 +113,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         };
         tracing::info!("{which}: stopping the virtual bench");
         states.abort();
+        drop(tap);
         bench.shutdown().await;
         crate::out::report(|w| Ok(writeln!(w, "stopped")?))?;
         Ok(())
