@@ -76,6 +76,30 @@ pub fn write_files(dir: &Path) -> Result<Vec<PathBuf>, ServiceError> {
     Ok(written)
 }
 
+/// The folder `ratebench virtual-bench --service-config PATH` runs the embedded bench from:
+/// `<PATH without its extension>-bench/` beside PATH (`/x/svc.toml`: `/x/svc-bench/`), so that
+/// the files the written service configuration names (the encoder's `systematic_table`) stay
+/// where it says after the bench has stopped.
+pub fn beside(service_config: &Path) -> PathBuf {
+    let stem = service_config
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "service".into());
+    service_config.with_file_name(format!("{stem}-bench"))
+}
+
+/// Writes the embedded files into `dir` (created if missing), replacing earlier copies, and
+/// returns the profile's path: the folder is the one [`beside`] names, which this command
+/// owns (written again at every start, as the service configuration beside it is).
+pub fn write_files_over(dir: &Path) -> Result<PathBuf, ServiceError> {
+    std::fs::create_dir_all(dir).map_err(io_err(format!("creating {}", dir.display())))?;
+    for (name, text) in FILES {
+        let p = dir.join(name);
+        std::fs::write(&p, text).map_err(io_err(format!("writing {}", p.display())))?;
+    }
+    Ok(dir.join(PROFILE))
+}
+
 /// The embedded files written into a private temporary folder, removed on drop.
 #[derive(Debug)]
 pub struct Materialized {
@@ -165,6 +189,27 @@ mod tests {
             "edited"
         );
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn write_files_over_replaces_and_beside_names_the_folder() {
+        let tmp =
+            std::env::temp_dir().join(format!("ratebench-embedded-over-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&tmp);
+        std::fs::create_dir(&tmp).unwrap();
+        let svc = tmp.join("svc.toml");
+        let dir = beside(&svc);
+        assert_eq!(dir, tmp.join("svc-bench"));
+        let profile = write_files_over(&dir).unwrap();
+        std::fs::write(dir.join("encoder_sys.csv"), "stale").unwrap();
+        assert_eq!(write_files_over(&dir).unwrap(), profile);
+        assert_eq!(
+            std::fs::read_to_string(dir.join("encoder_sys.csv")).unwrap(),
+            FILES[2].1
+        );
+        let c = ratebench_devices::VirtualBenchConfig::load(&profile).unwrap();
+        assert!(c.bench.file.ends_with("bench.toml"));
+        std::fs::remove_dir_all(&tmp).unwrap();
     }
 
     #[test]

@@ -20,7 +20,10 @@ pub struct Args {
     pub print_config: Option<PathBuf>,
     /// Write a ready `ratebench run --config` file for the links this bench opened (its pty
     /// and its slcan pty or SocketCAN interface) to this path, with the default service
-    /// settings (boot-up by SDO and the master heartbeat on).
+    /// settings (boot-up by SDO and the master heartbeat on). With the embedded bench, its
+    /// files (the encoder table the configuration names) are written beside it, into
+    /// `<PATH without extension>-bench/`, so the configuration stays whole after the bench
+    /// has stopped.
     #[arg(long)]
     pub service_config: Option<PathBuf>,
     /// Offer a second slcan adapter on the bench's CAN bus, at `<links>/slcan-tap`, for a
@@ -44,10 +47,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             Ok(())
         });
     }
-    // The embedded bench's files, kept while the bench runs.
-    let (path, _embedded) = match &args.config {
-        Some(p) => (p.clone(), None),
-        None => {
+    // The embedded bench's files: kept while the bench runs, or, when a service configuration
+    // is written, beside it (that file names them, and outlives this bench).
+    let (path, _embedded) = match (&args.config, &args.service_config) {
+        (Some(p), _) => (p.clone(), None),
+        (None, Some(out)) => {
+            let dir = ratebench_virtual::embedded::beside(out);
+            let profile =
+                ratebench_virtual::embedded::write_files_over(&dir).with_context(|| {
+                    format!("writing the embedded virtual bench into {}", dir.display())
+                })?;
+            (profile, None)
+        }
+        (None, None) => {
             let files = ratebench_virtual::embedded::Materialized::new()
                 .context("writing the embedded virtual bench")?;
             (files.profile(), Some(files))
