@@ -58,6 +58,14 @@ async fn the_enable_sequence_waits_for_the_drives_operational_heartbeat() {
         ms(first_enable),
         ms(operational)
     );
+    for n in status["boot"]["nodes"].as_array().into_iter().flatten() {
+        println!(
+            "boot-up of node {} over slcan: {} SDO round trips in {:.1} ms",
+            n["node"],
+            n["sdo_requests"],
+            n["elapsed_ms"].as_f64().unwrap_or(f64::NAN)
+        );
+    }
     // /status shows the drive's reported state.
     let drive = status["boot"]["nodes"]
         .as_array()

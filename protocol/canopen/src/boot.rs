@@ -71,6 +71,10 @@ use plan::{Expect, Op, checks, identity_ops, writes};
 use setup::config_err;
 pub use setup::{AbortConnection, Identity, NodeSetup, PdoSetup};
 
+/// How often NMT start is sent again while a started node's heartbeat does not say
+/// operational.
+pub const NMT_START_REPEAT: Duration = Duration::from_millis(500);
+
 /// Timing of a boot-up.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct BootOptions {
@@ -286,8 +290,11 @@ pub struct BootUp {
     nmt: Option<NmtState>,
     /// Whether a heartbeat (not only a boot-up message) came from the node.
     beats: bool,
-    /// When NMT start was sent (the wait for operational starts then).
+    /// When NMT start was first sent (the wait for operational starts then).
     started_at: Option<Duration>,
+    /// When NMT start was last sent (NMT is unconfirmed: it is sent again while the node's
+    /// heartbeat says otherwise, every [`NMT_START_REPEAT`]).
+    start_sent_at: Option<Duration>,
     tries: u8,
     retries: u32,
     reboots: u32,
@@ -327,6 +334,7 @@ impl BootUp {
             nmt: None,
             beats: false,
             started_at: None,
+            start_sent_at: None,
             tries: 0,
             retries: 0,
             reboots: 0,
@@ -476,20 +484,42 @@ impl BootUp {
                     self.on_step(step, now, &mut out);
                 }
             }
-            NodeState::Starting => {
-                let waited = now.saturating_sub(self.started_at.unwrap_or(now));
-                if waited > self.opts.boot_timeout {
-                    let e = BootError::NotStarted {
-                        node: self.node(),
-                        state: self.nmt,
-                        waited_ms: waited.as_millis(),
-                    };
-                    self.fail(e, now);
-                }
-            }
+            NodeState::Starting => self.poll_starting(now, &mut out),
             _ => {}
         }
         out
+    }
+
+    /// While waiting for operational: NMT start again every [`NMT_START_REPEAT`] (an NMT
+    /// command is unconfirmed, one lost frame must not cost the node), and the node fails
+    /// after the boot timeout.
+    fn poll_starting<F: Frame>(&mut self, now: Duration, out: &mut Vec<F>) {
+        let waited = now.saturating_sub(self.started_at.unwrap_or(now));
+        if waited > self.opts.boot_timeout {
+            let e = BootError::NotStarted {
+                node: self.node(),
+                state: self.nmt,
+                waited_ms: waited.as_millis(),
+            };
+            self.fail(e, now);
+            return;
+        }
+        let last = self.start_sent_at.unwrap_or(now);
+        if now.saturating_sub(last) >= NMT_START_REPEAT {
+            let start = NmtMessage {
+                command: NmtCommand::Start,
+                target: NmtTarget::Node(self.node()),
+            };
+            match start.encode() {
+                Ok(f) => out.push(f),
+                Err(error) => {
+                    let node = self.node();
+                    self.fail(BootError::Frame { node, error }, now);
+                    return;
+                }
+            }
+            self.start_sent_at = Some(now);
+        }
     }
 
     /// Whether the node says its NMT state: it sent heartbeats, or it is set up to.
@@ -736,6 +766,7 @@ impl BootUp {
         if self.reports_state() {
             self.state = NodeState::Starting;
             self.started_at = Some(now);
+            self.start_sent_at = Some(now);
         } else {
             self.ready(now);
         }

@@ -324,6 +324,8 @@ struct TestNode {
     starting: Option<u64>,
     /// Ms since its last heartbeat.
     since_beat: u64,
+    /// NMT start commands lost before they reach the node.
+    lose_starts: u32,
 }
 
 fn drive_od(product: u32) -> ObjectDictionary {
@@ -367,6 +369,7 @@ impl TestNode {
             start_delay_ms: 0,
             starting: None,
             since_beat: 0,
+            lose_starts: 0,
         }
     }
 
@@ -403,6 +406,10 @@ impl TestNode {
     /// The node's answer to a frame on the bus.
     fn handle(&mut self, f: &CanFrame) -> Option<CanFrame> {
         if let Ok(m) = NmtMessage::decode(f) {
+            if m.command == NmtCommand::Start && self.lose_starts > 0 {
+                self.lose_starts -= 1;
+                return None;
+            }
             if m.target.addresses(self.id) {
                 self.nmt_seen.push(m.command);
                 self.starting = None;
@@ -1092,6 +1099,23 @@ fn not_ready_before_the_node_reports_operational() {
     assert_eq!(
         set.errors()[0].to_string(),
         "node 5: NMT start sent 1001 ms ago, but its heartbeat still says pre-operational, not operational"
+    );
+
+    // a lost NMT start is sent again after 500 ms while the heartbeat says pre-operational
+    let mut set = BootSet::new(&[setup_without_tpdo2()], &master(), opts(), ms(0)).unwrap();
+    let mut n = TestNode::new(5, 0x1234);
+    n.lose_starts = 1;
+    let (seen, start_at) = watch_start(&mut set, &mut n, 5_000);
+    let operational_at = seen.iter().position(|s| s.1).expect("operational") as u64;
+    assert_eq!(operational_at, start_at + 500, "the second NMT start");
+    assert!(set.all_ready());
+    assert_eq!(
+        n.nmt_seen
+            .iter()
+            .filter(|c| **c == NmtCommand::Start)
+            .count(),
+        1,
+        "one start lost, one received"
     );
 
     // a node set up without a heartbeat, that never sent one, is taken at its word
