@@ -330,7 +330,9 @@ impl SdoClient {
 
     /// Handles a received frame at `now`: `None` if it is not an SDO reply from this server,
     /// no transfer is in progress, or it is a stale reply (an initiate reply or abort for
-    /// another object than the one being initiated); else the next step. A reply of the wrong
+    /// another object than the one being initiated, or an initiate reply of the other kind:
+    /// a download confirmed during an upload's initiation, or the reverse); else the next
+    /// step. A reply of the wrong
     /// kind, a toggle bit not alternated or a length beyond the indicated size ends the
     /// transfer with a protocol error and an abort frame to send.
     pub fn on_frame<F: Frame>(&mut self, frame: &F, now: Duration) -> Option<Step<F>> {
@@ -366,7 +368,18 @@ impl SdoClient {
             } => Some((index, subindex)),
             SdoResponse::UploadSegment { .. } | SdoResponse::DownloadSegment { .. } => None,
         };
-        if initiating && object.is_some_and(|o| o != (want_i, want_s)) {
+        // ... and so is one of the other kind (a download confirmed while an upload is
+        // initiated, or the reverse): the late reply to a write that timed out and was sent
+        // again, whose first reply was taken, arriving during the read back of that object
+        let other_kind = matches!(
+            (&self.state, &resp),
+            (State::UploadInit, SdoResponse::Download { .. })
+                | (
+                    State::DownloadExpedited | State::DownloadInit { .. },
+                    SdoResponse::Upload { .. } | SdoResponse::InitiateUpload { .. },
+                )
+        );
+        if initiating && (other_kind || object.is_some_and(|o| o != (want_i, want_s))) {
             return None;
         }
         Some(self.on_reply(resp, now))

@@ -231,23 +231,38 @@ fn client_aborts_a_server_that_breaks_the_protocol() {
         )
         .unwrap();
     assert_eq!(abort_sent(&s), AbortCode::LengthTooHigh);
-    // a reply of the wrong kind
+    // a reply of the wrong kind in the middle of a segmented upload
     let _ = c.start_upload::<CanFrame>(0x1008, 0, ms(0)).unwrap();
+    c.on_frame(
+        &reply(SdoResponse::InitiateUpload {
+            index: 0x1008,
+            subindex: 0,
+            size: Some(10),
+        }),
+        ms(1),
+    );
     let s = c
         .on_frame(
             &reply(SdoResponse::Download {
                 index: 0x1008,
                 subindex: 0,
             }),
-            ms(1),
+            ms(2),
         )
         .unwrap();
     assert_eq!(abort_sent(&s), AbortCode::InvalidCommand);
-    // a stale reply for another object is ignored, the transfer goes on
+    // a stale reply is ignored, the transfer goes on: one for another object, and, for the
+    // same object, a download confirmation while an upload is initiated (the late reply to a
+    // write that timed out and was sent again, arriving during its read back; seen in the
+    // vcan VM)
     let _ = c.start_upload::<CanFrame>(0x1008, 0, ms(0)).unwrap();
     for stale in [
         SdoResponse::Download {
             index: 0x1017,
+            subindex: 0,
+        },
+        SdoResponse::Download {
+            index: 0x1008,
             subindex: 0,
         },
         SdoResponse::Abort {
