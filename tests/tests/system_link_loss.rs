@@ -126,11 +126,32 @@ async fn slcan_link_lost_drive_stops_itself_service_exits_3() {
     assert_eq!(before["drive_state"], "operation_enabled", "{before}");
     assert_eq!(before["boot"]["ready"], true, "{before}");
     assert!(before["quick_stop"].is_null(), "{before}");
-    let (t_vanish, _) = wait_for(
-        &bench_log,
-        &["slcan", "vanished for"],
-        Duration::from_secs_f64(VANISH_AT_S + 5.0),
-    );
+    // Until the vanish, the drive stays in operation enabled (a change before it is a stop
+    // of the service's own, not the link's loss: named, with the service's reasons).
+    let t_vanish = loop {
+        let (t, l) = wait_for(
+            &bench_log,
+            &[""],
+            Duration::from_secs_f64(VANISH_AT_S + 5.0),
+        );
+        if l.contains("slcan") && l.contains("vanished for") {
+            break t;
+        }
+        if l.contains("bench: drive state") {
+            let s = status(addr).await;
+            let m = http(addr, "GET", "/metrics", None, None)
+                .await
+                .unwrap()
+                .body;
+            let stops: Vec<&str> = m
+                .lines()
+                .filter(|l| l.starts_with("ratebench_quick_stops_total") && !l.ends_with(" 0"))
+                .collect();
+            panic!(
+                "the drive left operation enabled before the link vanished: {l}\n/status: {s}\nquick stops: {stops:?}"
+            );
+        }
+    };
     assert!(
         t_vanish.duration_since(t_enabled) > Duration::from_secs(1),
         "the link vanished {:?} after the drive was enabled: not yet at 10 °/s",

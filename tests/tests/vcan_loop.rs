@@ -27,6 +27,12 @@
 //! (mean error 5e-3, RMS 1.5e-2 rad/s: 3 % and 9 % of the rate) and the uncertainty trip is
 //! raised to 0.05 rad/s, since a late window is a wide one.
 //!
+//! The service boots every node over SDO on the vcan interface before it enables the drive
+//! (`DEFAULT_SERVICE` has `[service.can] master`, so the bench's nodes get their
+//! `[[service.can.node]]` setups: identity checked, PDOs, heartbeats, 0x1016, 0x6007, 0x6060
+//! written and read back, NMT start, operational heartbeat): the test asserts each node
+//! `configured` and `operational` in `/status.boot`, and prints its SDO round trips and time.
+//!
 //! The bench's nodes use CANopen identifiers of node-IDs 1, 5 and 6 (NMT 0x000, SYNC 0x080,
 //! PDOs 0x181..0x286, EMCY 0x081..0x086, heartbeats 0x701..0x706): run it alone on its
 //! interface (`--test-threads=1`, one binary at a time, as the VM runner does), not beside
@@ -60,14 +66,19 @@ async fn vcan_closed_loop_tracks_10_deg_per_s() {
     };
     let mut options = SystemOptions::new(71);
     if emulated {
-        options = options.service("[control]\nmax_uncertainty_rad_s = 0.05\n");
+        // The emulated machine ran the bench's physics at about a sixth of real time (3.6 s
+        // in 22.9 s), and the nodes answered SDO that late: with the default 500 ms timeout,
+        // node 1 timed out on 0x1016 and a retried write's late reply met node 6's read back.
+        options = options.service(
+            "[control]\nmax_uncertainty_rad_s = 0.05\n[can]\nsdo_timeout_ms = 3000\nboot_timeout_s = 60.0\n",
+        );
     }
     options.can = CanBusChoice::Socketcan(ifname.clone());
     let sys = System::start(options)
         .await
         .unwrap_or_else(|e| panic!("start the service with the nodes on {ifname}: {e}"));
     let running = sys
-        .wait_running(Duration::from_secs(20))
+        .wait_running(Duration::from_secs(if emulated { 60 } else { 20 }))
         .await
         .expect("GET /status");
     if running.is_err() {
@@ -91,6 +102,8 @@ async fn vcan_closed_loop_tracks_10_deg_per_s() {
             g("ratebench_control_deadline_misses_total", &[]),
         );
     }
+    let status = running.expect("checked above");
+    assert_boot_over_sdo(&status, &ifname);
     sys.post_profile(r#"{"unit":"deg","segment":[{"kind":"constant","rate":10.0}]}"#)
         .await
         .expect("POST /profile");
@@ -136,4 +149,29 @@ async fn vcan_closed_loop_tracks_10_deg_per_s() {
         if emulated { " (emulated machine)" } else { "" }
     );
     assert!(stopped.report.drive_disabled, "{:?}", stopped.report);
+}
+
+/// Every node of the bench (1 drive, 5 encoder, 6 accelerometer) was booted over SDO on
+/// `ifname`: configured, its heartbeat operational, and the SDO round trips it took.
+fn assert_boot_over_sdo(status: &serde_json::Value, ifname: &str) {
+    assert_eq!(status["boot"]["ready"], true, "{status}");
+    let nodes = status["boot"]["nodes"]
+        .as_array()
+        .cloned()
+        .unwrap_or_default();
+    let mut ids: Vec<u64> = nodes.iter().filter_map(|n| n["node"].as_u64()).collect();
+    ids.sort_unstable();
+    assert_eq!(ids, [1, 5, 6], "the nodes booted over SDO: {status}");
+    for n in &nodes {
+        assert_eq!(n["state"], "configured", "{n}");
+        assert_eq!(n["nmt"], "operational", "{n}");
+        let trips = n["sdo_requests"].as_u64().unwrap_or(0);
+        // At least the identity (0x1000, 0x1018 subs) and 0x1017 written and read back.
+        assert!(trips >= 5, "node {}: {trips} SDO round trips", n["node"]);
+        println!(
+            "boot-up of node {} over {ifname}: {trips} SDO round trips in {:.1} ms",
+            n["node"],
+            n["elapsed_ms"].as_f64().unwrap_or(f64::NAN)
+        );
+    }
 }
