@@ -107,6 +107,7 @@ pub use dut::{DutConfig, VirtualDut};
 pub use error::DeviceError;
 pub use faults::{FaultHandle, FaultSettings, InjectedCounts, MAX_GARBAGE_BYTES};
 pub use runner::{MAX_LAG, TrueState};
+pub use slcan::SlcanTap;
 pub use truth::{TruthAt, TruthHistory};
 
 /// Random streams of the devices' faults: one seed (the profile's), one ChaCha8 stream per

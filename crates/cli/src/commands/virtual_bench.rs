@@ -20,9 +20,17 @@ pub struct Args {
     pub print_config: Option<PathBuf>,
     /// Write a ready `ratebench run --config` file for the links this bench opened (its pty
     /// and its slcan pty or SocketCAN interface) to this path, with the default service
-    /// settings (boot-up by SDO and the master heartbeat on).
+    /// settings (boot-up by SDO and the master heartbeat on). With the embedded bench, its
+    /// files (the encoder table the configuration names) are written beside it, into
+    /// `<PATH without extension>-bench/`, so the configuration stays whole after the bench
+    /// has stopped.
     #[arg(long)]
     pub service_config: Option<PathBuf>,
+    /// Offer a second slcan adapter on the bench's CAN bus, at `<links>/slcan-tap`, for a
+    /// third-party host beside the service: python-can (`interface="slcan",
+    /// channel=<path>`), a python `canopen` node or master. Needs `bus = "slcan-pty"`.
+    #[arg(long, conflicts_with = "print_config")]
+    pub slcan_tap: bool,
 }
 
 /// Runs the command: starts the bench in real time, prints what to connect to, and runs until
@@ -39,10 +47,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             Ok(())
         });
     }
-    // The embedded bench's files, kept while the bench runs.
-    let (path, _embedded) = match &args.config {
-        Some(p) => (p.clone(), None),
-        None => {
+    // The embedded bench's files: kept while the bench runs, or, when a service configuration
+    // is written, beside it (that file names them, and outlives this bench).
+    let (path, _embedded) = match (&args.config, &args.service_config) {
+        (Some(p), _) => (p.clone(), None),
+        (None, Some(out)) => {
+            let dir = ratebench_virtual::embedded::beside(out);
+            let profile =
+                ratebench_virtual::embedded::write_files_over(&dir).with_context(|| {
+                    format!("writing the embedded virtual bench into {}", dir.display())
+                })?;
+            (profile, None)
+        }
+        (None, None) => {
             let files = ratebench_virtual::embedded::Materialized::new()
                 .context("writing the embedded virtual bench")?;
             (files.profile(), Some(files))
@@ -71,8 +88,28 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 out.display()
             );
         }
+        let tap = if args.slcan_tap {
+            let Some(ratebench_devices::CanEndpoint::Slcan { bus, .. }) = bench.can() else {
+                anyhow::bail!(
+                    "--slcan-tap needs the bench's CAN bus behind an slcan pty (can.bus = \"slcan-pty\" in {shown})"
+                );
+            };
+            let tap = ratebench_devices::SlcanTap::open(bus, bench.link_dir().join("slcan-tap"))
+                .context("opening the slcan tap")?;
+            tracing::info!(path = %tap.path().display(), "slcan tap open");
+            Some(tap)
+        } else {
+            None
+        };
         crate::out::report(|w| {
             writeln!(w, "{}", bench.describe().trim_end())?;
+            if let Some(t) = &tap {
+                writeln!(
+                    w,
+                    "slcan tap (a second adapter on the same bus): serial {}",
+                    t.path().display()
+                )?;
+            }
             writeln!(w, "running; Ctrl-C or SIGTERM stops it")?;
             Ok(())
         })?;
@@ -88,6 +125,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         };
         tracing::info!("{which}: stopping the virtual bench");
         states.abort();
+        drop(tap);
         bench.shutdown().await;
         crate::out::report(|w| Ok(writeln!(w, "stopped")?))?;
         Ok(())
