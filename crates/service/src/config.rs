@@ -44,7 +44,7 @@
 //! approach_s = 0.0              # the reference's last approach to a new rate: exponential, time constant s, >= 0
 //! max_torque_nm = 2.0           # limit on the commanded torque, N·m, > 0
 //! trip_rate_rad_s = 12.0        # fused |rate| above this => quick stop, rad/s, > max_rate_rad_s
-//! max_uncertainty_rad_s = 0.01  # fused uncertainty above this => quick stop, rad/s, > 0
+//! max_uncertainty_rad_s = 0.01  # a window above this is passed over; none within it for estimate_timeout_s => quick stop, rad/s, > 0
 //! estimate_timeout_s = 0.05     # newest fused estimate older than this => quick stop, s, > 0
 //! stopped_rate_rad_s = 0.002    # |rate| below this counts as stopped at shutdown, rad/s, > 0
 //! stop_timeout_s = 10.0         # longest controlled stop before the drive is disabled anyway, s

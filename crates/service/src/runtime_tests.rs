@@ -287,8 +287,14 @@ async fn quick_stop_case(trigger: Trigger) {
         }
     };
     let qs = first_quick_stop(&words, t0);
+    // A window too uncertain is passed over, the last one within the bound stays in force
+    // until it is older than estimate_timeout_s (20 ms): the quick stop comes then.
+    let slack = match trigger {
+        Trigger::Uncertainty => Duration::from_millis(20),
+        _ => Duration::ZERO,
+    };
     assert!(
-        qs >= since && qs - since <= TWO_CYCLES,
+        qs >= since && qs - since <= TWO_CYCLES + slack,
         "{trigger:?}: quick stop {:?} after the trigger",
         qs.checked_duration_since(since)
     );
@@ -329,6 +335,39 @@ async fn quick_stop_within_two_cycles_when_every_link_dies() {
 #[tokio::test(start_paused = true)]
 async fn quick_stop_within_two_cycles_on_uncertainty() {
     quick_stop_case(Trigger::Uncertainty).await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_few_windows_too_uncertain_are_ridden_through() {
+    let bench = Bench::new();
+    bench.start();
+    let words = bench.watch();
+    let svc = start(Profile::constant(0.5), &bench).await;
+    sleep(Duration::from_millis(1500)).await;
+    let t0 = Instant::now();
+    // About 5 windows of 1 ms with u = 1 rad/s (bound 0.01), well inside estimate_timeout_s.
+    bench.faults.uncertain.store(true, Ordering::SeqCst);
+    sleep(Duration::from_millis(5)).await;
+    bench.faults.uncertain.store(false, Ordering::SeqCst);
+    sleep(Duration::from_millis(300)).await;
+    assert!(
+        bench.events.lock().unwrap().uncertain.is_some(),
+        "no window was too uncertain"
+    );
+    assert!(
+        words
+            .lock()
+            .unwrap()
+            .iter()
+            .all(|w| w.0 < t0 || w.1 != 0x201 || w.2 != 0x02),
+        "a quick stop went out"
+    );
+    assert_eq!(
+        svc.metric("ratebench_drive_state{state=\"operation_enabled\"}"),
+        1.0
+    );
+    let report = svc.shutdown().await;
+    assert_eq!(report.quick_stops, 0);
 }
 
 #[tokio::test(start_paused = true)]

@@ -10,6 +10,12 @@
 //! estimate (none yet, the last one older than `estimate_timeout_s`, or no channel fresh),
 //! uncertainty above the bound, rate above the trip limit.
 //!
+//! A window whose fused uncertainty is above the bound is not acted on: the control loop keeps
+//! the last window within it ([`Supervisor::certain`]), whose age then grows. One starved
+//! window (a host that stalled the service for a few milliseconds, a window left with one
+//! encoder reading) is thus ridden through, and a quick stop with reason `uncertainty` comes
+//! once no window within the bound has ended for `estimate_timeout_s`.
+//!
 //! A latched quick stop stays until [`Supervisor::release`] (the operator's `POST /reset`,
 //! taken only while no trigger holds; the refusal names the triggers that still hold).
 //!
@@ -81,6 +87,9 @@ pub struct SafetyInputs {
     pub estimate_age_s: f64,
     /// Whether at least one channel is fresh.
     pub any_channel_fresh: bool,
+    /// Whether newer windows than `fused` came with an uncertainty above the bound (and were
+    /// passed over): a `fused` too old is then reported as `uncertainty`, not `no_estimate`.
+    pub uncertain_newer: bool,
     /// The drive's statusword says fault or fault reaction.
     pub drive_fault: bool,
     /// An EMCY with a non-zero error code arrived since the last cycle.
@@ -125,6 +134,11 @@ impl Supervisor {
         }
     }
 
+    /// Whether `fused`'s uncertainty is within the bound, so the loop may act on it.
+    pub fn certain(&self, fused: &Fused) -> bool {
+        fused.u <= self.max_uncertainty
+    }
+
     /// The first trigger that holds for `inputs`, if any.
     pub fn trigger(&self, inputs: &SafetyInputs) -> Option<QuickStopReason> {
         self.each_trigger(inputs).next()
@@ -157,10 +171,10 @@ impl Supervisor {
             (R::DriveFault, inputs.drive_fault),
             (R::DriveLost, inputs.drive_lost),
             (R::HeartbeatLost, inputs.heartbeat_lost),
-            (R::NoEstimate, no_estimate),
+            (R::NoEstimate, no_estimate && !inputs.uncertain_newer),
             (
                 R::Uncertainty,
-                fused.is_some_and(|f| f.u.is_nan() || f.u > self.max_uncertainty),
+                (no_estimate && inputs.uncertain_newer) || fused.is_some_and(|f| !self.certain(&f)),
             ),
             (
                 R::TripRate,
@@ -313,6 +327,23 @@ mod tests {
             ]
         );
         assert!(s.triggers(&good()).is_empty());
+        // Newer windows passed over as too uncertain: a usable one still fresh holds nothing;
+        // once it is too old, the reason is the uncertainty, not a missing estimate.
+        let mut passed = good();
+        passed.uncertain_newer = true;
+        assert!(s.triggers(&passed).is_empty());
+        passed.estimate_age_s = 1.0;
+        assert_eq!(s.triggers(&passed), vec![QuickStopReason::Uncertainty]);
+        passed.fused = None;
+        assert_eq!(s.triggers(&passed), vec![QuickStopReason::Uncertainty]);
+        assert!(s.certain(&Fused {
+            omega: 1.0,
+            u: 0.01
+        }));
+        assert!(!s.certain(&Fused {
+            omega: 1.0,
+            u: f64::NAN
+        }));
         for (make, reason) in cases {
             let mut s = Supervisor::new(&cfg);
             assert_eq!(s.check(&good()), Verdict::Run);

@@ -15,7 +15,9 @@ use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
 use super::decide::{Decision, Snapshot, State, bus_nmt, decide};
-use super::shared::{Answer, DriveError, Envelope, ProfileSummary, Shared, lock, segment_kind};
+use super::shared::{
+    Answer, DriveError, Envelope, ProfileSummary, Published, Shared, lock, segment_kind,
+};
 use crate::config::Settings;
 use crate::controller::Controller;
 use crate::drive::{DriveTarget, DriveWriter, state_label};
@@ -77,6 +79,11 @@ pub(super) struct ControlCore {
     /// The newest receipt of an estimate not yet followed by a command, µs.
     pending_frame_us: Option<u64>,
     reasons: Vec<(f64, QuickStopReason)>,
+    /// The newest window acted on: the newest published whose uncertainty is within the
+    /// bound (or that has no fused rate, which the supervisor sees as no estimate).
+    acted: Option<Published>,
+    /// The newest window passed over as too uncertain since `acted`, and how many were.
+    passed_over: Option<(u64, u64)>,
 }
 
 impl ControlCore {
@@ -153,6 +160,8 @@ impl ControlCore {
             drive_lost_after_us: (settings.service.heartbeat_timeout_s * 1e6).round() as u64,
             pending_frame_us: None,
             reasons: Vec::new(),
+            acted: None,
+            passed_over: None,
             stats: LoopStats {
                 period_s: c.period_s(),
                 ..LoopStats::default()
@@ -214,6 +223,35 @@ impl ControlCore {
         self.cycles += 1;
     }
 
+    /// The window the cycle acts on, given the newest published: that one, unless its fused
+    /// uncertainty is above the bound; then the last one acted on stays in force (its age
+    /// grows, so the supervisor stops the table once it is older than `estimate_timeout_s`).
+    /// The first window of a run passed over is logged, the run's length when it ends.
+    fn in_force(&mut self, newest: Option<Published>) -> Option<Published> {
+        let p = newest?;
+        match p.fused {
+            Some(f) if !self.state.supervisor.certain(&f) => match &mut self.passed_over {
+                Some((seq, n)) if *seq != p.seq => (*seq, *n) = (p.seq, *n + 1),
+                Some(_) => {}
+                None => {
+                    tracing::warn!(
+                        u_rad_s = f.u,
+                        "fused uncertainty above max_uncertainty_rad_s: window passed over, \
+                             the last one within it stays in force"
+                    );
+                    self.passed_over = Some((p.seq, 1));
+                }
+            },
+            _ => {
+                if let Some((_, n)) = self.passed_over.take() {
+                    tracing::info!(windows = n, "fused uncertainty within the bound again");
+                }
+                self.acted = Some(p);
+            }
+        }
+        self.acted
+    }
+
     /// What the cycle sees: the store's freshness and encoder, the estimate in force, the
     /// drive's feedback and heartbeat, the EMCYs (logged here) and the requests since the last
     /// cycle.
@@ -239,14 +277,16 @@ impl ControlCore {
             ..Snapshot::default()
         };
         let emcy = {
-            let mut live = lock(&self.shared.live);
-            if let Some(p) = &live.estimate {
+            let shared = Arc::clone(&self.shared);
+            let mut live = lock(&shared.live);
+            if let Some(p) = self.in_force(live.estimate) {
                 s.fused = p.fused;
                 s.estimate_age_s = seconds(now_us.saturating_sub(p.t_end_us));
                 s.newest_frame_us = p.newest_frame_us;
                 s.seq = p.seq;
                 s.window = Some((seconds(p.t_start_us), seconds(p.t_end_us)));
             }
+            s.uncertain_newer = self.passed_over.is_some();
             let now_d = Duration::from_micros(now_us);
             for ev in live.heartbeat.poll(now_d) {
                 if let HeartbeatEvent::Timeout { node, silent_for } = ev {

@@ -62,6 +62,8 @@ pub(crate) struct Snapshot {
     pub(crate) newest_frame_us: Option<u64>,
     /// Counts the published windows.
     pub(crate) seq: u64,
+    /// Newer windows than `fused`'s were passed over: their uncertainty is above the bound.
+    pub(crate) uncertain_newer: bool,
     /// The drive's latest TPDO.
     pub(crate) feedback: Option<DriveFeedback>,
     /// The drive's state from its statusword.
@@ -463,6 +465,7 @@ fn safety_inputs(s: &Snapshot, has_drive: bool) -> SafetyInputs {
         fused: s.fused,
         estimate_age_s: s.estimate_age_s,
         any_channel_fresh: s.any_fresh,
+        uncertain_newer: s.uncertain_newer,
         drive_fault: has_drive
             && matches!(
                 s.drive_state,

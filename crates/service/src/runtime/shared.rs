@@ -372,6 +372,7 @@ impl Status {
 }
 
 /// The newest window with a fused rate, as the estimator published it.
+#[derive(Debug, Clone, Copy)]
 pub(crate) struct Published {
     pub(crate) t_start_us: u64,
     pub(crate) t_end_us: u64,
