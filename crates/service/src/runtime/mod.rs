@@ -82,7 +82,7 @@ use crate::config::Settings;
 use crate::error::ServiceError;
 use crate::links::{CanDispatch, Links};
 use crate::metrics::Metrics;
-use crate::record::Recorder;
+use crate::record::{RecordWriter, Recorder};
 use crate::samples::SampleStore;
 
 pub use boot::{BootView, NodeBootView};
@@ -117,6 +117,41 @@ pub struct RecordOptions {
     pub config_path: std::path::PathBuf,
 }
 
+/// The recorder of `record`, if any, and its writer (finished at the end of `run`).
+fn open_recorder(
+    settings: &Settings,
+    record: Option<&RecordOptions>,
+    metrics: &Metrics,
+) -> Result<(Option<Recorder>, Option<RecordWriter>), ServiceError> {
+    let Some(r) = record else {
+        return Ok((None, None));
+    };
+    let (rec, w) = Recorder::create(
+        &r.dir,
+        settings,
+        &r.config_text,
+        &r.config_path,
+        settings.service.can.as_ref().map(|c| c.name.as_str()),
+        settings.service.record_queue,
+        metrics.record_dropped.clone(),
+    )?;
+    Ok((Some(rec), Some(w)))
+}
+
+/// The virtual bench's truth, tracked per window (and written to `truth.csv` when recording).
+fn truth_track(
+    links: &Links,
+    record: Option<&RecordOptions>,
+) -> Result<Option<crate::truth::TruthTrack>, ServiceError> {
+    match links.truth.clone() {
+        Some(f) => Ok(Some(crate::truth::TruthTrack::new(
+            f,
+            record.map(|r| r.dir.as_path()),
+        )?)),
+        None => Ok(None),
+    }
+}
+
 /// Runs the service until `shutdown` completes, then stops the table under the acceleration
 /// limit, disables the drive and returns. `estimator` is the configured method, built by the
 /// caller (`ratebench_estimator::build`).
@@ -149,21 +184,7 @@ pub async fn run(
     let metrics = new_metrics(&settings, &registry)?;
     check_links(&settings, &links)?;
     let listener = listen(&settings, options.listener).await?;
-    let (recorder, record_writer) = match &options.record {
-        Some(r) => {
-            let (rec, w) = Recorder::create(
-                &r.dir,
-                &settings,
-                &r.config_text,
-                &r.config_path,
-                settings.service.can.as_ref().map(|c| c.name.as_str()),
-                settings.service.record_queue,
-                metrics.record_dropped.clone(),
-            )?;
-            (Some(rec), Some(w))
-        }
-        None => (None, None),
-    };
+    let (recorder, record_writer) = open_recorder(&settings, options.record.as_ref(), &metrics)?;
     let (req_tx, req_rx) = std_mpsc::channel();
     let shared = Arc::new(Shared::new(
         SampleStore::new(settings.timeouts_us(), keep_us(&settings)),
@@ -186,13 +207,7 @@ pub async fn run(
     let scpi = crate::scpi::start(&settings, &shared, &http_done).await?;
     let (out_tx, out_rx) = mpsc::channel::<CanFrame>(CAN_QUEUE);
     let boot = boot_setup(&settings)?;
-    let truth = match links.truth.clone() {
-        Some(f) => Some(crate::truth::TruthTrack::new(
-            f,
-            options.record.as_ref().map(|r| r.dir.as_path()),
-        )?),
-        None => None,
-    };
+    let truth = truth_track(&links, options.record.as_ref())?;
     let mut tasks = spawn_tasks(
         &shared,
         &settings,
