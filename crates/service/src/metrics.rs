@@ -20,6 +20,11 @@ pub struct Metrics {
     pub rate_uncertainty: Gauge,
     /// `ratebench_rate_setpoint_radians_per_second`: the limited reference rate.
     pub rate_setpoint: Gauge,
+    /// `ratebench_fresh_rate_radians_per_second`: the per-sample gyro rate the controller acts
+    /// on (not certified; see `runtime::fresh`).
+    pub fresh_rate: Gauge,
+    /// `ratebench_fresh_rate_uncertainty_radians_per_second`: its standard uncertainty.
+    pub fresh_rate_uncertainty: Gauge,
     /// `ratebench_rate_error_radians_per_second`: reference minus fused rate.
     pub rate_error: Gauge,
     /// `ratebench_channel_rate_radians_per_second{channel}`.
@@ -114,6 +119,16 @@ const RATE: Def = Def {
 const RATE_UNCERTAINTY: Def = Def {
     name: "ratebench_rate_uncertainty_radians_per_second",
     help: "Standard uncertainty of the fused rate.",
+};
+/// `ratebench_fresh_rate_radians_per_second`.
+const FRESH_RATE: Def = Def {
+    name: "ratebench_fresh_rate_radians_per_second",
+    help: "Fresh table rate the controller acts on: the gyro's per-sample filter (not the certified rate).",
+};
+/// `ratebench_fresh_rate_uncertainty_radians_per_second`.
+const FRESH_RATE_UNCERTAINTY: Def = Def {
+    name: "ratebench_fresh_rate_uncertainty_radians_per_second",
+    help: "Standard uncertainty of the fresh rate.",
 };
 /// `ratebench_rate_setpoint_radians_per_second`.
 const RATE_SETPOINT: Def = Def {
@@ -320,6 +335,8 @@ impl Metrics {
             rate: gauge(r, RATE)?,
             rate_uncertainty: gauge(r, RATE_UNCERTAINTY)?,
             rate_setpoint: gauge(r, RATE_SETPOINT)?,
+            fresh_rate: gauge(r, FRESH_RATE)?,
+            fresh_rate_uncertainty: gauge(r, FRESH_RATE_UNCERTAINTY)?,
             rate_error: gauge(r, RATE_ERROR)?,
             channel_rate: gauge_vec(r, CHANNEL_RATE, ch)?,
             channel_uncertainty: gauge_vec(r, CHANNEL_UNCERTAINTY, ch)?,
@@ -502,6 +519,8 @@ mod tests {
             "ratebench_rate_radians_per_second",
             "ratebench_rate_uncertainty_radians_per_second",
             "ratebench_rate_setpoint_radians_per_second",
+            "ratebench_fresh_rate_radians_per_second",
+            "ratebench_fresh_rate_uncertainty_radians_per_second",
             "ratebench_rate_error_radians_per_second",
             "ratebench_channel_rate_radians_per_second{channel=\"gyro\"}",
             "ratebench_channel_uncertainty_radians_per_second{channel=\"encoder\"}",

@@ -79,6 +79,13 @@ impl SampleStore {
         self.per_channel[channel.index()].back().copied()
     }
 
+    /// `channel`'s samples received after `t_us` (every one kept when `None`), oldest first.
+    pub fn after(&self, channel: Channel, t_us: Option<u64>) -> impl Iterator<Item = &Sample> {
+        let q = &self.per_channel[channel.index()];
+        let a = t_us.map_or(0, |t| q.partition_point(|s| s.t_us <= t));
+        q.range(a..)
+    }
+
     /// The time of `channel`'s newest sample before `t_us`.
     pub fn last_before(&self, channel: Channel, t_us: u64) -> Option<u64> {
         let q = &self.per_channel[channel.index()];

@@ -2,7 +2,10 @@
 //! nodes on a memory bus, the real `ml` estimator), at 1 kHz and 10 kHz, for
 //! `RATEBENCH_LOOP_SECONDS` (default 60) each, holding a 0.5 Hz sinusoid of 0.2 rad/s:
 //! compute time p50/p99/max, period p50/p99/max and jitter, deadline misses, and the latency
-//! from a frame's receipt to the command that follows it.
+//! from a frame's receipt to the command that follows it, and the tracking error: the RMS of
+//! the table's true rate (the bench's physics) less the controller's reference rate (the
+//! `ratebench_rate_setpoint_radians_per_second` gauge, fitted to take out its age: see
+//! `track`), after the first 2 s.
 //!
 //! `RATEBENCH_LOOP_PRIORITIES` (default `0`) lists the control thread's
 //! `service.control.realtime_priority` values to run each rate with, comma-separated: `0,50`
@@ -83,11 +86,18 @@ async fn one(rate: f64, priority: u8, secs: u64) -> String {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
         .await
         .expect("a port");
+    let registry = Registry::new();
+    let tracking = tokio::spawn(track(
+        registry.clone(),
+        v.bench.subscribe(),
+        secs,
+        1.0 / rate,
+    ));
     let report = run(
         s,
         v.links,
         est,
-        Registry::new(),
+        registry,
         RunOptions {
             listener: Some(listener),
             record: None,
@@ -96,9 +106,74 @@ async fn one(rate: f64, priority: u8, secs: u64) -> String {
     )
     .await
     .expect("the run");
+    let (rms, n) = tracking.await.expect("the tracking sampler");
     v.bench.shutdown().await;
     format!(
-        "{}\nquick stops        {:?}",
-        report.loop_stats, report.quick_stop_reasons
+        "{}\ntracking error     RMS={:.3e} rad/s over n={n} samples (true rate − reference)\nquick stops        {:?}",
+        report.loop_stats, rms, report.quick_stop_reasons
     )
+}
+
+/// The RMS of the true rate less the reference rate from 2 s to `secs` − 0.5 s.
+///
+/// Every 5 ms the latest true state (rate, and its true time) is taken with the reference
+/// gauge. The gauge is as old as the last control cycle (0 to a period, `period_s / 2` on
+/// average) and the true state as the last physics step (`PHYSICS_STEP_S / 2`), which read
+/// directly would add up to a period times the reference's slope (6e-4 rad/s at 1 kHz) of
+/// noise to what is measured: so the reference is fitted as `a·sin(2πft) + b·cos(2πft)` of the
+/// true time (its frequency known, its phase against the bench's clock not), the fit moved by
+/// the difference of the mean ages, and each true rate compared with the fitted reference at
+/// its true time.
+/// The bench's physics step (`devices/bench.toml`: 1 kHz), s.
+const PHYSICS_STEP_S: f64 = 1e-3;
+
+async fn track(
+    registry: Registry,
+    truth: tokio::sync::watch::Receiver<ratebench_devices::TrueState>,
+    secs: u64,
+    period_s: f64,
+) -> (f64, u64) {
+    let reference = |r: &Registry| {
+        r.gather()
+            .iter()
+            .find(|f| f.name() == "ratebench_rate_setpoint_radians_per_second")
+            .and_then(|f| f.get_metric().first().map(|m| m.get_gauge().get_value()))
+    };
+    let mut iv = tokio::time::interval(Duration::from_millis(5));
+    let t0 = tokio::time::Instant::now();
+    let mut points = Vec::new();
+    while t0.elapsed().as_secs_f64() < secs as f64 - 0.5 {
+        iv.tick().await;
+        if t0.elapsed().as_secs_f64() < 2.0 {
+            continue;
+        }
+        let st = *truth.borrow();
+        if let Some(r) = reference(&registry) {
+            points.push((st.true_time_s, st.omega_rad_s, r));
+        }
+    }
+    let w = 2.0 * std::f64::consts::PI * 0.5;
+    // Least squares of r on (sin wt, cos wt).
+    let (mut ss, mut sc, mut cc, mut sr, mut cr) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for &(t, _, r) in &points {
+        let (s, c) = (w * t).sin_cos();
+        ss += s * s;
+        sc += s * c;
+        cc += c * c;
+        sr += s * r;
+        cr += c * r;
+    }
+    let det = ss * cc - sc * sc;
+    let a = (sr * cc - cr * sc) / det;
+    let b = (cr * ss - sr * sc) / det;
+    let sum: f64 = points
+        .iter()
+        .map(|&(t, omega, _)| {
+            let tr = t + (period_s - PHYSICS_STEP_S) / 2.0;
+            let e = omega - (a * (w * tr).sin() + b * (w * tr).cos());
+            e * e
+        })
+        .sum();
+    let n = points.len() as u64;
+    ((sum / n.max(1) as f64).sqrt(), n)
 }

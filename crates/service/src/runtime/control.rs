@@ -69,6 +69,10 @@ pub(super) struct ControlCore {
     stats: LoopStats,
     /// The newest receipt of an estimate not yet followed by a command, µs.
     pending_frame_us: Option<u64>,
+    /// The fresh rate's filter, fed with every gyro sample (`None`: no usable gyro).
+    fresh: Option<super::fresh::FreshFilter>,
+    /// The fresh rate's newest sample already counted in `pending_frame_us`, µs.
+    last_fresh_us: Option<u64>,
     reasons: Vec<(f64, QuickStopReason)>,
 }
 
@@ -142,6 +146,8 @@ impl ControlCore {
             lost_logged: false,
             drive_lost_after_us: (settings.service.heartbeat_timeout_s * 1e6).round() as u64,
             pending_frame_us: None,
+            fresh: fresh_filter(settings),
+            last_fresh_us: None,
             reasons: Vec::new(),
             stats: LoopStats {
                 period_s: c.period_s(),
@@ -210,12 +216,18 @@ impl ControlCore {
                 .fresh(Channel::Encoder, now_us)
                 .then(|| store.latest(Channel::Encoder))
                 .flatten();
+            if let Some(f) = self.fresh.as_mut() {
+                for g in store.after(Channel::Gyro, f.last_t_us()) {
+                    f.push(g.t_us, g.value);
+                }
+            }
             (any_fresh, encoder)
         };
         let mut s = Snapshot {
             now_us,
             any_fresh,
             encoder,
+            fresh: super::fresh::in_force(self.fresh.as_ref().and_then(|f| f.latest()), now_us),
             estimate_age_s: f64::INFINITY,
             shutting_down: self.stop.is_cancelled(),
             ..Snapshot::default()
@@ -326,12 +338,22 @@ impl ControlCore {
         let m = &self.shared.metrics;
         // Frame-to-command: from the newest receipt in an estimate to the first command that
         // goes out after the estimate (the RPDO after the next SYNC).
+        // With the fresh rate in force, the newest gyro sample it took is that receipt.
         if s.seq != self.last_seq {
             self.last_seq = s.seq;
-            if s.newest_frame_us.is_some() {
+            if s.newest_frame_us.is_some() && s.fresh.is_none() {
                 self.pending_frame_us = s.newest_frame_us;
             }
         }
+        if let Some(f) = s.fresh
+            && self.last_fresh_us != Some(f.t_us)
+        {
+            self.last_fresh_us = Some(f.t_us);
+            self.pending_frame_us = Some(f.t_us);
+        }
+        m.fresh_rate.set(s.fresh.map_or(f64::NAN, |f| f.omega));
+        m.fresh_rate_uncertainty
+            .set(s.fresh.map_or(f64::NAN, |f| f.u));
         if commanded && let Some(n) = self.pending_frame_us.take() {
             let l = seconds(self.shared.now_us().saturating_sub(n));
             m.frame_to_command.observe(l);
@@ -364,6 +386,8 @@ impl ControlCore {
         }
         status.reference_rad_s = d.command.reference_rate;
         status.estimate_age_s = s.estimate_age_s.is_finite().then_some(s.estimate_age_s);
+        status.fresh_rate_rad_s = s.fresh.map(|f| f.omega);
+        status.fresh_uncertainty_rad_s = s.fresh.map(|f| f.u);
         status.drive_state = label;
         status.torque_commanded_nm = d.torque_nm;
         status.profile_segment = st.controller.runner().segment();
@@ -381,4 +405,16 @@ impl ControlCore {
             .with_label_values(&[reason.label()])
             .inc();
     }
+}
+
+/// The fresh rate's filter for `settings`, logged: without one the controller acts on the
+/// window estimate.
+fn fresh_filter(settings: &Settings) -> Option<super::fresh::FreshFilter> {
+    let f = super::fresh::FreshFilter::new(&settings.bench, &settings.service.control);
+    if f.is_none() {
+        tracing::info!(
+            "no fresh rate (no gyro with a fixed sigma): the controller acts on the window estimate"
+        );
+    }
+    f
 }

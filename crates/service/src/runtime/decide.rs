@@ -57,6 +57,8 @@ pub(crate) struct Snapshot {
     pub(crate) newest_frame_us: Option<u64>,
     /// Counts the published windows.
     pub(crate) seq: u64,
+    /// The fresh rate in force (`super::fresh`): what the controller acts on when present.
+    pub(crate) fresh: Option<super::fresh::FreshRate>,
     /// The drive's latest TPDO.
     pub(crate) feedback: Option<DriveFeedback>,
     /// The drive's state from its statusword.
@@ -386,12 +388,22 @@ pub(crate) fn decide(s: &Snapshot, st: &mut State) -> Decision {
         st.controller.begin_stop();
     }
     let rate = s.fused.map(|f| f.omega);
+    // The controller acts on the fresh rate when one is in force, matched to the reference
+    // over `fresh::MATCH_US` before its newest sample's receipt (the samples' transport); the
+    // certified window estimate stays what the supervisor and the stop use.
+    let (control_rate, control_window) = match s.fresh {
+        Some(f) => {
+            let from = seconds(f.t_us.saturating_sub(super::fresh::MATCH_US));
+            (Some(f.omega), Some((from, seconds(f.t_us))))
+        }
+        None => (rate, s.window),
+    };
     if let Some(e) = s.encoder {
-        st.observe_angle(e, s.now_us, rate);
+        st.observe_angle(e, s.now_us, control_rate);
     }
     let command = st
         .controller
-        .step_measured(seconds(s.now_us), rate, s.window);
+        .step_measured(seconds(s.now_us), control_rate, control_window);
     let goal = st.goal(s, quick, rate);
     let enabled = s.drive_state == Some(DriveState::OperationEnabled) || !st.has_drive;
     let (torque_nm, velocity_rad_s) = if goal == Goal::OperationEnabled && enabled {

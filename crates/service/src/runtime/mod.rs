@@ -22,6 +22,15 @@
 //!   `ratebench_control_loop_period_seconds`, `ratebench_control_compute_seconds` and
 //!   `ratebench_control_deadline_misses_total`.
 //! - the CAN writer, which sends what the control loop queues (SYNC, RPDOs, NMT).
+//! - which estimate feeds what: the controller acts on the *fresh rate* ([`fresh`]), a
+//!   per-sample Kalman filter on the gyro that the control loop runs on every gyro sample
+//!   received since its last cycle, when its newest sample is at most 5 ms old; otherwise (no
+//!   gyro with a fixed sigma, a silent gyro) on the window estimate. The *window ML estimate*
+//!   stays the certified rate: `/status`'s `rate_rad_s` and `uncertainty_rad_s`,
+//!   `ratebench_rate_radians_per_second`, the recording, the safety supervisor (no estimate,
+//!   uncertainty, trip rate) and the stop's "at rest". The fresh rate and its own u are
+//!   exported as `fresh_rate_rad_s` / `fresh_uncertainty_rad_s` and
+//!   `ratebench_fresh_rate_radians_per_second` / `..._uncertainty_...`.
 //! - [`shared`]: the state the tasks share (the sample store, the live state, the recorder).
 //! - the HTTP API ([`crate::http`]).
 //!
@@ -52,6 +61,7 @@ mod can;
 mod control;
 mod decide;
 mod estimator;
+mod fresh;
 mod reconnect;
 mod serial;
 pub(crate) mod shared;

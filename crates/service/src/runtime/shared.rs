@@ -111,6 +111,11 @@ pub struct Status {
     pub uncertainty_rad_s: Option<f64>,
     /// Its age (from the end of its window), s.
     pub estimate_age_s: Option<f64>,
+    /// The fresh rate the controller acts on (the gyro's per-sample filter, not certified),
+    /// rad/s; `None` when there is none in force (the controller then acts on `rate_rad_s`).
+    pub fresh_rate_rad_s: Option<f64>,
+    /// Its standard uncertainty, rad/s.
+    pub fresh_uncertainty_rad_s: Option<f64>,
     /// The controller's reference rate, rad/s.
     pub reference_rad_s: f64,
     /// Per channel.
@@ -149,6 +154,8 @@ impl Status {
             rate_rad_s: None,
             uncertainty_rad_s: None,
             estimate_age_s: None,
+            fresh_rate_rad_s: None,
+            fresh_uncertainty_rad_s: None,
             reference_rad_s: 0.0,
             channels: Channel::ALL
                 .into_iter()
