@@ -389,7 +389,7 @@ pub(crate) fn decide(s: &Snapshot, st: &mut State) -> Decision {
     }
     let rate = s.fused.map(|f| f.omega);
     // The controller acts on the fresh rate when one is in force, matched to the reference
-    // over `fresh::MATCH_US` before its newest sample's receipt (the samples' transport); the
+    // over `fresh::MATCH_US` before its newest sample's receipt (when it was taken); the
     // certified window estimate stays what the supervisor and the stop use.
     let (control_rate, control_window) = match s.fresh {
         Some(f) => {

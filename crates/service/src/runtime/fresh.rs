@@ -36,10 +36,11 @@ pub(crate) const RESTART_AFTER_US: u64 = 50_000;
 pub(crate) const MAX_AGE_US: u64 = 5_000;
 
 /// The controller matches the fresh rate to its reference averaged over this long before the
-/// newest sample's receipt, µs: a sample reaches the service some 3 ms after it was taken (the
-/// pty's transport and the reader's bursts, see `crate::controller`), so the reference over
-/// the 6 ms before the receipt is centred on when it was taken.
-pub(crate) const MATCH_US: u64 = 6_000;
+/// newest sample's receipt, µs (the reference half a millisecond before the receipt: about
+/// when the newest sample was taken). Chosen on the virtual bench's 0.5 Hz sinusoid
+/// (`tests/tests/system_loop.rs`): 6 ms left the table 2.5 ms behind the reference (phase
+/// −0.0079 rad), 1 ms left it on it (−0.0001 rad).
+pub(crate) const MATCH_US: u64 = 1_000;
 
 /// The fresh rate after a sample.
 #[derive(Debug, Clone, Copy, PartialEq)]
