@@ -78,6 +78,14 @@ pub(super) struct ControlCore {
     stats: LoopStats,
     /// The newest receipt of an estimate not yet followed by a command, µs.
     pending_frame_us: Option<u64>,
+    /// The fresh rate's filter, fed with every gyro sample (`None`: no usable gyro).
+    fresh: Option<super::fresh::FreshFilter>,
+    /// The fresh rate's newest sample already counted in `pending_frame_us`, µs.
+    last_fresh_us: Option<u64>,
+    /// The fresh filter's refused samples already counted in the metric.
+    fresh_refused: u64,
+    /// The acceleration limit, rad/s² (the fresh rate's agreement with the window estimate).
+    max_accel_rad_s2: f64,
     reasons: Vec<(f64, QuickStopReason)>,
     /// The newest window acted on: the newest published whose uncertainty is within the
     /// bound (or that has no fused rate, which the supervisor sees as no estimate).
@@ -159,6 +167,10 @@ impl ControlCore {
             lost_logged: false,
             drive_lost_after_us: (settings.service.heartbeat_timeout_s * 1e6).round() as u64,
             pending_frame_us: None,
+            fresh: fresh_filter(settings),
+            last_fresh_us: None,
+            fresh_refused: 0,
+            max_accel_rad_s2: c.max_accel_rad_s2,
             reasons: Vec::new(),
             acted: None,
             passed_over: None,
@@ -266,6 +278,11 @@ impl ControlCore {
                 .fresh(Channel::Encoder, now_us)
                 .then(|| store.latest(Channel::Encoder))
                 .flatten();
+            if let Some(f) = self.fresh.as_mut() {
+                for g in store.after(Channel::Gyro, f.last_t_us()) {
+                    f.push(g.t_us, g.value);
+                }
+            }
             (any_fresh, encoder)
         };
         let mut s = Snapshot {
@@ -287,6 +304,15 @@ impl ControlCore {
                 s.window = Some((seconds(p.t_start_us), seconds(p.t_end_us)));
             }
             s.uncertain_newer = self.passed_over.is_some();
+            let certified = self
+                .acted
+                .and_then(|p| p.fused.map(|f| (f.omega, f.u, p.t_start_us)));
+            s.fresh = super::fresh::in_force(
+                self.fresh.as_ref().and_then(|f| f.latest()),
+                now_us,
+                certified,
+                self.max_accel_rad_s2,
+            );
             let now_d = Duration::from_micros(now_us);
             for ev in live.heartbeat.poll(now_d) {
                 if let HeartbeatEvent::Timeout { node, silent_for } = ev {
@@ -411,12 +437,32 @@ impl ControlCore {
         let m = &self.shared.metrics;
         // Frame-to-command: from the newest receipt in an estimate to the first command that
         // goes out after the estimate (the RPDO after the next SYNC).
+        // With the fresh rate in force, the newest gyro sample it took is that receipt.
         if s.seq != self.last_seq {
             self.last_seq = s.seq;
-            if s.newest_frame_us.is_some() {
+            if s.newest_frame_us.is_some() && s.fresh.is_none() {
                 self.pending_frame_us = s.newest_frame_us;
             }
         }
+        if let Some(f) = s.fresh
+            && self.last_fresh_us != Some(f.t_us)
+        {
+            self.last_fresh_us = Some(f.t_us);
+            self.pending_frame_us = Some(f.t_us);
+        }
+        m.fresh_rate.set(s.fresh.map_or(f64::NAN, |f| f.omega));
+        if let Some(f) = &self.fresh
+            && f.refused() > self.fresh_refused
+        {
+            if self.fresh_refused == 0 {
+                tracing::warn!("fresh rate: a gyro sample beyond the filter's gate was refused");
+            }
+            m.fresh_rate_rejected
+                .inc_by(f.refused() - self.fresh_refused);
+            self.fresh_refused = f.refused();
+        }
+        m.fresh_rate_uncertainty
+            .set(s.fresh.map_or(f64::NAN, |f| f.u));
         if commanded && let Some(n) = self.pending_frame_us.take() {
             let l = seconds(self.shared.now_us().saturating_sub(n));
             m.frame_to_command.observe(l);
@@ -458,6 +504,8 @@ impl ControlCore {
             status.reference_rad_s = d.command.reference_rate;
             status.angle_rad = Some(st.controller.angle());
             status.estimate_age_s = s.estimate_age_s.is_finite().then_some(s.estimate_age_s);
+            status.fresh_rate_rad_s = s.fresh.map(|f| f.omega);
+            status.fresh_uncertainty_rad_s = s.fresh.map(|f| f.u);
             status.drive_state = label;
             status.torque_commanded_nm = d.torque_nm;
             status.quick_stop = st.supervisor.latched();
@@ -482,4 +530,16 @@ impl ControlCore {
             .with_label_values(&[reason.label()])
             .inc();
     }
+}
+
+/// The fresh rate's filter for `settings`, logged: without one the controller acts on the
+/// window estimate.
+fn fresh_filter(settings: &Settings) -> Option<super::fresh::FreshFilter> {
+    let f = super::fresh::FreshFilter::new(&settings.bench, &settings.service.control);
+    if f.is_none() {
+        tracing::info!(
+            "no fresh rate (no gyro with a fixed sigma): the controller acts on the window estimate"
+        );
+    }
+    f
 }
