@@ -14,9 +14,9 @@
 //! - on SIGTERM, the service cannot confirm the drive disabled: it exits with status 3, says
 //!   so once, and does not log the stop timeout once per control cycle.
 //!
-//! The vanish lasts 10 s rather than the 40 s: everything above happens within 2 s
-//! of its start, and the service has exited (SIGTERM 3 s after the start) well before the
-//! link comes back, so a longer vanish changes nothing the test sees.
+//! The vanish lasts the 40 s; everything above happens within 3 s of its start and the
+//! service has exited (SIGTERM 3 s after the start) long before the link comes back, so the
+//! test does not wait for it.
 
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -30,7 +30,7 @@ use ratebench_system_tests::{
 /// boot the three nodes over SDO, check the KVH and ramp to 10 °/s (about 6 s on a quiet host).
 const VANISH_AT_S: f64 = 16.0;
 /// How long it stays away.
-const VANISH_S: f64 = 10.0;
+const VANISH_S: f64 = 40.0;
 
 /// The sensors' timeouts of the written service configuration raised to 1 s (as the in-process
 /// tests run, `TEST_TIMEOUTS`): on a loaded host the defaults (0.15 s) can stop the table

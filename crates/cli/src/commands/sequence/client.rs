@@ -17,10 +17,8 @@ pub(super) struct StatusView {
     pub uncertainty_rad_s: Option<f64>,
     /// Its age from its window's end, s.
     pub estimate_age_s: Option<f64>,
-    /// The profile being run.
-    pub profile: serde_json::Value,
-    /// Its running segment, `None` once finished.
-    pub profile_segment: Option<usize>,
+    /// The profile being run, as `/status` summarises it.
+    pub profile: ProfileView,
     /// The latched quick stop.
     pub quick_stop: Option<serde_json::Value>,
     /// Every safety check was clear and the drive is being (or was) enabled.
@@ -29,6 +27,17 @@ pub(super) struct StatusView {
     pub stopping: bool,
     /// The drive's state label.
     pub drive_state: String,
+}
+
+/// The fields of `/status`'s profile summary the run follows.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+pub(super) struct ProfileView {
+    /// Its segments.
+    pub segments: usize,
+    /// SHA-256 of its JSON: which profile it is.
+    pub sha256: String,
+    /// Its running segment, `None` once finished.
+    pub segment: Option<usize>,
 }
 
 /// The API of the service started in this process.

@@ -43,6 +43,8 @@ use ratebench_service::{RunOptions, RunReport, ServiceError};
 use tokio::io::AsyncReadExt;
 use tokio::time::Instant;
 
+#[cfg(test)]
+use super::client::ProfileView;
 use super::client::{Api, StatusView};
 
 /// How often `GET /status` is polled.
@@ -625,11 +627,10 @@ async fn watch(
     windows: &mut Vec<Window>,
 ) -> anyhow::Result<()> {
     let total = seq.expected_duration_s();
-    let expected = Some(seq.to_profile().0.segments.len());
-    let segments =
-        |p: &serde_json::Value| p.get("segment").and_then(|v| v.as_array()).map(Vec::len);
+    let expected = seq.to_profile().0.segments.len();
     let deadline = total + OVERRUN.as_secs_f64();
-    let mut ours: Option<serde_json::Value> = None;
+    // The posted profile's SHA-256, once the status shows it.
+    let mut ours: Option<String> = None;
     let mut shown = (0, f64::NEG_INFINITY);
     let mut failing_since: Option<f64> = None;
     loop {
@@ -660,16 +661,16 @@ async fn watch(
         }
         match &ours {
             // The answer to the POST may come before the status shows the new profile.
-            None if segments(&s.profile) == expected => ours = Some(s.profile.clone()),
+            None if s.profile.segments == expected => ours = Some(s.profile.sha256.clone()),
             None if elapsed > 1.0 => bail!("the service does not show the posted profile"),
             None => {}
-            Some(p) if *p != s.profile => bail!(
+            Some(p) if *p != s.profile.sha256 => bail!(
                 "the profile was stopped or replaced (POST /stop or /profile) during step {k} \
                  of {n}"
             ),
             Some(_) => {}
         }
-        if ours.is_some() && s.profile_segment.is_none() {
+        if ours.is_some() && s.profile.segment.is_none() {
             eprintln!("sequence finished after {elapsed:.1} s");
             return Ok(());
         }
@@ -789,8 +790,11 @@ mod tests {
             rate_rad_s: rate,
             uncertainty_rad_s: Some(1e-5),
             estimate_age_s: Some(age),
-            profile: serde_json::Value::Null,
-            profile_segment: Some(0),
+            profile: ProfileView {
+                segments: 1,
+                sha256: "0".into(),
+                segment: Some(0),
+            },
             quick_stop: None,
             armed: true,
             stopping: false,
