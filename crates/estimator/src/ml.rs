@@ -7,7 +7,7 @@
 //!   (Gaussian, erf law) decreases, so the root is kept in a bracket and a Newton step that
 //!   leaves it, or a non-negative curvature, falls back to bisection; a mixture is not
 //!   log-concave, and the same scheme converges to a local maximum next to the start.
-//! - Location and sigma (erf law, [`joint`]): Newton on `(θ, ln σ)` with the law's analytic
+//! - Location and sigma (erf law, in `ml/joint.rs`): Newton on `(θ, ln σ)` with the law's analytic
 //!   derivatives from eq. 32's start; where it does not end at an interior maximum, the profile
 //!   likelihood in `ln σ` by golden-section search, the location re-solved (warm) at each `σ`;
 //!   a maximum on the search's bound is reported as not converged.
