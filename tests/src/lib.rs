@@ -55,7 +55,8 @@ pub use error::HarnessError;
 pub use http::{HttpResponse, http};
 pub use observe::{BusFrame, BusLog, TruthLog, TruthSample};
 pub use process::{
-    Kill, LogLines, drain_for, field, log_lines, next_line_with, strip_ansi, wait_for,
+    Kill, LogLines, drain_for, field, log_lines, next_line_with, ramp_profile, spawn_logged,
+    strip_ansi, wait_for,
 };
 pub use recording::{EstimateRow, LoggedFrame, read_can_log, read_estimates, recording_epoch_us};
 pub use scrape::{MetricSample, Scrape};

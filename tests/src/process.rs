@@ -3,7 +3,8 @@
 //! a process left running when the test ends.
 
 use std::io::{BufRead, BufReader};
-use std::process::Child;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
@@ -16,6 +17,37 @@ impl Drop for Kill {
         let _ = self.0.kill();
         let _ = self.0.wait();
     }
+}
+
+/// Starts `cmd` in `dir`, its stdout discarded and its stderr read by [`log_lines`]: the
+/// process (killed when dropped) and its log lines (keep them while it runs, so its stderr
+/// stays read).
+///
+/// # Panics
+/// If the process cannot be started.
+pub fn spawn_logged(cmd: &mut Command, dir: &Path) -> (Kill, LogLines) {
+    let child = cmd
+        .current_dir(dir)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| panic!("cannot start {cmd:?}: {e}"));
+    let mut kill = Kill(child);
+    let log = log_lines(&mut kill.0);
+    (kill, log)
+}
+
+/// Writes `name` in `dir`: a profile that ramps to `rate_deg_s` °/s at 20 °/s² and holds it.
+///
+/// # Panics
+/// If the file cannot be written.
+pub fn ramp_profile(dir: &Path, name: &str, rate_deg_s: f64) -> PathBuf {
+    let path = dir.join(name);
+    let text = format!(
+        "unit = \"deg\"\n[[segment]]\nkind = \"ramp\"\nrate = {rate_deg_s:?}\naccel = 20.0\n"
+    );
+    std::fs::write(&path, text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    path
 }
 
 /// A process's log lines (its stderr, ANSI colours removed), each with the time it was read.

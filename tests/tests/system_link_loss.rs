@@ -18,12 +18,12 @@
 //! service has exited (SIGTERM 3 s after the start) long before the link comes back, so the
 //! test does not wait for it.
 
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use ratebench_system_tests::{
-    Kill, Scrape, drain_for, field, free_port, http, log_lines, merge, ratebench_binary, wait_for,
-    write_bench_files,
+    Scrape, drain_for, field, free_port, http, merge, ramp_profile, ratebench_binary, spawn_logged,
+    wait_for, write_bench_files,
 };
 
 /// When the slcan adapter vanishes, s after the bench started: time for the service to start,
@@ -65,31 +65,21 @@ async fn slcan_link_lost_drive_stops_itself_service_exits_3() {
     ));
     std::fs::write(&profile, text).unwrap();
     let svc = dir.path().join("service.toml");
-    let p10 = dir.path().join("p10.toml");
-    std::fs::write(
-        &p10,
-        "unit = \"deg\"\n[[segment]]\nkind = \"ramp\"\nrate = 10.0\naccel = 20.0\n",
-    )
-    .unwrap();
-    let mut bench = Kill(
+    let p10 = ramp_profile(dir.path(), "p10.toml", 10.0);
+    let (bench, bench_log) = spawn_logged(
         Command::new(&bin)
             .arg("virtual-bench")
             .arg("--config")
             .arg(&profile)
             .arg("--service-config")
-            .arg(&svc)
-            .current_dir(dir.path())
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap(),
+            .arg(&svc),
+        dir.path(),
     );
-    let bench_log = log_lines(&mut bench.0);
     wait_for(&bench_log, &["wrote"], Duration::from_secs(30));
     relax_sensor_timeouts(&svc);
     let port = free_port().unwrap();
     let addr = std::net::SocketAddr::from(([127, 0, 0, 1], port));
-    let mut service = Kill(
+    let (mut service, service_log) = spawn_logged(
         Command::new(&bin)
             .arg("run")
             .arg("--config")
@@ -97,15 +87,10 @@ async fn slcan_link_lost_drive_stops_itself_service_exits_3() {
             .arg("--profile")
             .arg(&p10)
             .arg("--listen")
-            .arg(addr.to_string())
-            .current_dir(dir.path())
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap(),
+            .arg(addr.to_string()),
+        dir.path(),
     );
     let spawned = Instant::now();
-    let service_log = log_lines(&mut service.0);
     let (t_enabled, _) = wait_for(
         &bench_log,
         &["bench: drive state", "OperationEnabled"],

@@ -3,11 +3,11 @@
 //! killed with SIGKILL at 10 °/s, and the drive, watching the master's heartbeat (100 ms,
 //! consumer time 3 periods), takes its own quick stop and brings the table to rest.
 
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use ratebench_system_tests::{
-    Kill, field, free_port, log_lines, ratebench_binary, wait_for, write_bench_files,
+    field, free_port, ramp_profile, ratebench_binary, spawn_logged, wait_for, write_bench_files,
 };
 
 #[test]
@@ -16,29 +16,19 @@ fn kill_9_of_the_service_leaves_the_drive_to_stop_the_table() {
     let dir = tempfile::tempdir().unwrap();
     let profile = write_bench_files(dir.path(), 7).unwrap();
     let svc = dir.path().join("service.toml");
-    let p10 = dir.path().join("p10.toml");
-    std::fs::write(
-        &p10,
-        "unit = \"deg\"\n[[segment]]\nkind = \"ramp\"\nrate = 10.0\naccel = 20.0\n",
-    )
-    .unwrap();
-    let mut bench = Kill(
+    let p10 = ramp_profile(dir.path(), "p10.toml", 10.0);
+    let (_bench, log) = spawn_logged(
         Command::new(&bin)
             .arg("virtual-bench")
             .arg("--config")
             .arg(&profile)
             .arg("--service-config")
-            .arg(&svc)
-            .current_dir(dir.path())
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap(),
+            .arg(&svc),
+        dir.path(),
     );
-    let log = log_lines(&mut bench.0);
     wait_for(&log, &["wrote"], Duration::from_secs(30));
     let port = free_port().unwrap();
-    let mut service = Kill(
+    let (mut service, _service_log) = spawn_logged(
         Command::new(&bin)
             .arg("run")
             .arg("--config")
@@ -46,12 +36,8 @@ fn kill_9_of_the_service_leaves_the_drive_to_stop_the_table() {
             .arg("--profile")
             .arg(&p10)
             .arg("--listen")
-            .arg(format!("127.0.0.1:{port}"))
-            .current_dir(dir.path())
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
+            .arg(format!("127.0.0.1:{port}")),
+        dir.path(),
     );
     // Booted over SDO, enabled, at 10 °/s after the 0.5 s ramp.
     wait_for(

@@ -25,8 +25,8 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use ratebench_system_tests::{
-    Kill, LogLines, exclusive, find_tool, free_port, http, log_lines, ratebench_binary,
-    skip_or_fail, wait_for, write_bench_files,
+    Kill, LogLines, exclusive, find_tool, free_port, http, ratebench_binary, skip_or_fail,
+    spawn_logged, wait_for, write_bench_files,
 };
 
 const EDS: &str = include_str!("../../protocol/canopen/tests/data/test_drive.eds");
@@ -186,21 +186,16 @@ impl Run {
         let dir = tempfile::tempdir().unwrap();
         let profile = write_bench_files(dir.path(), 9).unwrap();
         let svc = dir.path().join("service.toml");
-        let mut bench = Kill(
+        let (bench, log) = spawn_logged(
             Command::new(&bin)
                 .arg("virtual-bench")
                 .arg("--config")
                 .arg(&profile)
                 .arg("--service-config")
                 .arg(&svc)
-                .arg("--slcan-tap")
-                .current_dir(dir.path())
-                .stdout(Stdio::null())
-                .stderr(Stdio::piped())
-                .spawn()
-                .unwrap(),
+                .arg("--slcan-tap"),
+            dir.path(),
         );
-        let log = log_lines(&mut bench.0);
         wait_for(&log, &["wrote"], Duration::from_secs(30));
         let (_, open) = wait_for(&log, &["slcan tap open"], Duration::from_secs(10));
         let tap = open
@@ -225,20 +220,15 @@ impl Run {
         std::fs::write(&svc, toml::to_string(&cfg).unwrap()).unwrap();
         let port = free_port().unwrap();
         let addr = std::net::SocketAddr::from(([127, 0, 0, 1], port));
-        let mut service = Kill(
+        let (service, service_log) = spawn_logged(
             Command::new(&bin)
                 .arg("run")
                 .arg("--config")
                 .arg(&svc)
                 .arg("--listen")
-                .arg(addr.to_string())
-                .current_dir(dir.path())
-                .stdout(Stdio::null())
-                .stderr(Stdio::piped())
-                .spawn()
-                .unwrap(),
+                .arg(addr.to_string()),
+            dir.path(),
         );
-        let service_log = log_lines(&mut service.0);
         Run {
             _bench: bench,
             _service: service,

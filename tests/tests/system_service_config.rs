@@ -5,10 +5,10 @@
 //! `ratebench run --config PATH` runs on it (the drive enabled).
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
-use ratebench_system_tests::{BENCH_FILES, Kill, free_port, log_lines, ratebench_binary, wait_for};
+use ratebench_system_tests::{BENCH_FILES, free_port, ratebench_binary, spawn_logged, wait_for};
 
 /// Every string of `v` that names an absolute path.
 fn paths_in(v: &toml::Value, out: &mut Vec<PathBuf>) {
@@ -25,18 +25,13 @@ fn the_written_service_config_names_files_that_exist_and_stay() {
     let bin = ratebench_binary().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let svc = dir.path().join("svc.toml");
-    let mut bench = Kill(
+    let (mut bench, log) = spawn_logged(
         Command::new(&bin)
             .arg("virtual-bench")
             .arg("--service-config")
-            .arg(&svc)
-            .current_dir(dir.path())
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap(),
+            .arg(&svc),
+        dir.path(),
     );
-    let log = log_lines(&mut bench.0);
     wait_for(&log, &["wrote"], Duration::from_secs(30));
     let cfg: toml::Table = std::fs::read_to_string(&svc).unwrap().parse().unwrap();
     let table = cfg["channels"]["encoder"]["systematic_table"]
@@ -68,18 +63,14 @@ fn the_written_service_config_names_files_that_exist_and_stay() {
 
     // The service runs on it: the drive enabled.
     let port = free_port().unwrap();
-    let mut service = Kill(
+    let (mut service, _service_log) = spawn_logged(
         Command::new(&bin)
             .arg("run")
             .arg("--config")
             .arg(&svc)
             .arg("--listen")
-            .arg(format!("127.0.0.1:{port}"))
-            .current_dir(dir.path())
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
+            .arg(format!("127.0.0.1:{port}")),
+        dir.path(),
     );
     wait_for(
         &log,
