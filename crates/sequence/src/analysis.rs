@@ -329,6 +329,9 @@ pub struct FitSummary {
     pub nonlinearity_u_ppm: f64,
     /// Index of the point with the largest |residual|.
     pub nonlinearity_point: usize,
+    /// What a perfectly linear DUT would show with the same points' `u`
+    /// ([`linear_nonlinearity`]), ppm of full-scale output.
+    pub nonlinearity_noise_ppm: f64,
     /// The asymmetry fit, when there are steps of both signs.
     pub asymmetry: Option<AsymmetryFit>,
 }
@@ -368,7 +371,9 @@ pub fn fit_summary(points: &[FitPoint], full_scale: f64) -> Result<FitSummary, A
             if r.abs() > bv { (i, r.abs()) } else { (bk, bv) }
         });
     let asymmetry = asymmetry_fit(points).ok();
+    let noise = linear_nonlinearity(points, &fit, NOISE_DRAWS);
     Ok(FitSummary {
+        nonlinearity_noise_ppm: noise / fs_out * 1e6,
         nonlinearity_ppm: residuals[k].abs() / fs_out * 1e6,
         nonlinearity_u_ppm: residuals_u[k] / fs_out * 1e6,
         nonlinearity_point: k,
@@ -380,13 +385,144 @@ pub fn fit_summary(points: &[FitPoint], full_scale: f64) -> Result<FitSummary, A
     })
 }
 
-/// The table's input rate over a dwell: mean and `u` (rad/s), the number of windows used.
+/// Draws of [`linear_nonlinearity`] in [`fit_summary`].
+pub const NOISE_DRAWS: usize = 1000;
+
+/// The mean largest |residual| (output unit) a perfectly linear DUT would show with these
+/// points' `u`: over `draws` draws of independent errors `e_i ~ N(0, 1/W_i)` (the fit's
+/// weights), the line refitted with the same weights and the largest |residual| taken.
+/// Deterministic (a fixed-seed generator). The nonlinearity figure, a largest |residual|, is
+/// biased up by the noise: by about this much when the DUT is linear, by up to ~0.6 of the
+/// residual's `u` when a few steps share the largest true residual, and by nearly nothing
+/// when one step's residual stands out.
+pub fn linear_nonlinearity(points: &[FitPoint], fit: &LineFit, draws: usize) -> f64 {
+    let w: Vec<f64> = points.iter().map(|p| fit.weight(p)).collect();
+    let sw: f64 = w.iter().sum();
+    let xbar = points.iter().zip(&w).map(|(p, w)| w * p.x).sum::<f64>() / sw;
+    let sxx: f64 = points
+        .iter()
+        .zip(&w)
+        .map(|(p, w)| w * (p.x - xbar).powi(2))
+        .sum();
+    if draws == 0 || !(sw.is_finite() && sxx.is_finite() && sxx > 0.0) {
+        return 0.0;
+    }
+    let mut g = Gauss::new(0x5EED_5EED);
+    let mut e = vec![0.0; points.len()];
+    let mut total = 0.0;
+    for _ in 0..draws {
+        for (ei, wi) in e.iter_mut().zip(&w) {
+            *ei = g.next() / wi.sqrt();
+        }
+        let ebar = e.iter().zip(&w).map(|(e, w)| w * e).sum::<f64>() / sw;
+        let b = points
+            .iter()
+            .zip(&e)
+            .zip(&w)
+            .map(|((p, e), w)| w * (p.x - xbar) * (e - ebar))
+            .sum::<f64>()
+            / sxx;
+        total += points
+            .iter()
+            .zip(&e)
+            .map(|(p, e)| (e - ebar - b * (p.x - xbar)).abs())
+            .fold(0.0, f64::max);
+    }
+    total / draws as f64
+}
+
+/// Standard normal draws: splitmix64 and the Box-Muller transform (no dependency, fixed seed).
+struct Gauss {
+    state: u64,
+    spare: Option<f64>,
+}
+
+impl Gauss {
+    fn new(seed: u64) -> Self {
+        Gauss {
+            state: seed,
+            spare: None,
+        }
+    }
+
+    fn uniform(&mut self) -> f64 {
+        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        // (0, 1]: never 0, so the logarithm is finite
+        ((z >> 11) as f64 + 1.0) / (1u64 << 53) as f64
+    }
+
+    fn next(&mut self) -> f64 {
+        if let Some(v) = self.spare.take() {
+            return v;
+        }
+        let (u1, u2) = (self.uniform(), self.uniform());
+        let r = (-2.0 * u1.ln()).sqrt();
+        let a = std::f64::consts::TAU * u2;
+        self.spare = Some(r * a.sin());
+        r * a.cos()
+    }
+}
+
+/// The table's input rate over one dwell, from its fused windows (rad/s).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct InputRate {
+    /// The weighted mean of the window rates, rad/s.
+    pub rate: f64,
+    /// Its standard uncertainty, rad/s (see [`input_rate`]).
+    pub u: f64,
+    /// Windows inside the dwell.
+    pub windows: usize,
+    /// `1/Σ w̃_i²`: the number of equal windows the weights are worth (`windows` when every
+    /// window weighs the same; less when some are down-weighted).
+    pub effective_windows: f64,
+    /// `σ_ω`, rad/s: the true rate's fluctuation between windows, from the robust scatter of
+    /// the window rates less the typical window `u` (`sqrt(max(0, (1.4826·MAD)² − m²))`).
+    pub fluctuation: f64,
+    /// `m`, rad/s: the median window `u`.
+    pub median_window_u: f64,
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+/// The table's input rate over a dwell, from the fused windows lying inside it; `None` when
+/// there is none.
+///
+/// Each window's rate is the dwell's mean true rate, plus the true rate's fluctuation over that
+/// window (the DUT sees it too: not an error, but a spread of variance `σ_ω²`), plus the
+/// window's estimation error (its stated `u_i`). The windows are weighted as in a
+/// random-effects mean, `w_i = 1/(σ_ω² + u_i²)`, `w̃ = w/Σw`: where the fluctuation dominates
+/// (the usual case with the gyro) every window weighs the same, so the mean stays the time
+/// average the DUT's mean is compared with, and a window whose `u` is far above the others
+/// (a window without a gyro sample) weighs little instead of dominating. `σ_ω` comes from the
+/// median absolute deviation of the rates, so an outlier rate does not inflate it.
+///
+/// The estimation errors follow an equicorrelated model with correlation `ρ` (`rho`): a part
+/// common to the dwell's windows, of standard deviation `√ρ·a_i`, `a_i = min(u_i, m)` with `m`
+/// the median window `u` (a window with a larger `u` has the excess as its own noise), and an
+/// independent rest, shared by windows that overlap. The `u` of the weighted mean is then
+///
+/// `u² = ρ·(Σ w̃_i a_i)² + (n/n_eff)·Σ w̃_i²·(u_i² − ρ·a_i²)`, `n_eff = min(n, T/w)`,
+///
+/// for `n` windows of mean length `w` spanning `T` (`n/n_eff` counts the windows sharing
+/// their noise). With equal `u_i = u` it is `ρ·u² + (1 − ρ)·u²/n_eff`.
 pub fn input_rate(
     reference: &[WindowRate],
     dwell_start_s: f64,
     dwell_end_s: f64,
     rho: f64,
-) -> Option<(f64, f64, usize)> {
+) -> Option<InputRate> {
     let eps = 1e-9 * dwell_end_s.abs().max(1.0);
     let inside: Vec<&WindowRate> = reference
         .iter()
@@ -404,9 +540,27 @@ pub fn input_rate(
         return None;
     }
     let nf = n as f64;
-    let mean = inside.iter().map(|w| w.rate).sum::<f64>() / nf;
-    let ubar = inside.iter().map(|w| w.u).sum::<f64>() / nf;
-    let u2 = inside.iter().map(|w| w.u * w.u).sum::<f64>() / nf;
+    let m = median(&mut inside.iter().map(|w| w.u).collect::<Vec<_>>());
+    let mid = median(&mut inside.iter().map(|w| w.rate).collect::<Vec<_>>());
+    let mad = median(
+        &mut inside
+            .iter()
+            .map(|w| (w.rate - mid).abs())
+            .collect::<Vec<_>>(),
+    );
+    let fluct2 = ((1.4826 * mad).powi(2) - m * m).max(0.0);
+    // never a zero variance: a floor far below the typical one keeps the weights finite
+    let floor = 1e-12 * (fluct2 + m * m);
+    let raw: Vec<f64> = inside
+        .iter()
+        .map(|w| {
+            let v = fluct2 + w.u * w.u;
+            if floor > 0.0 { 1.0 / v.max(floor) } else { 1.0 }
+        })
+        .collect();
+    let sw: f64 = raw.iter().sum();
+    let wt: Vec<f64> = raw.iter().map(|w| w / sw).collect();
+    let rate = inside.iter().zip(&wt).map(|(w, k)| k * w.rate).sum::<f64>();
     let first = inside
         .iter()
         .map(|w| w.t - w.window_s)
@@ -414,8 +568,24 @@ pub fn input_rate(
     let last = inside.iter().map(|w| w.t).fold(f64::NEG_INFINITY, f64::max);
     let wmean = inside.iter().map(|w| w.window_s).sum::<f64>() / nf;
     let n_eff = nf.min(((last - first) / wmean).max(1.0));
-    let var = rho * ubar * ubar + (1.0 - rho) * u2 / n_eff;
-    Some((mean, var.sqrt(), n))
+    let common: f64 = inside.iter().zip(&wt).map(|(w, k)| k * w.u.min(m)).sum();
+    let own: f64 = inside
+        .iter()
+        .zip(&wt)
+        .map(|(w, k)| {
+            let a = w.u.min(m);
+            k * k * (w.u * w.u - rho * a * a)
+        })
+        .sum();
+    let var = rho * common * common + nf / n_eff * own;
+    Some(InputRate {
+        rate,
+        u: var.max(0.0).sqrt(),
+        windows: n,
+        effective_windows: 1.0 / wt.iter().map(|k| k * k).sum::<f64>(),
+        fluctuation: fluct2.sqrt(),
+        median_window_u: m,
+    })
 }
 
 /// The DUT's mean over a dwell, its Allan-based `u` and the curve it came from.
@@ -550,6 +720,10 @@ pub struct StepResult {
     pub input_rate_u: f64,
     /// Table windows averaged.
     pub windows: usize,
+    /// What the windows' weights are worth in equal windows ([`InputRate::effective_windows`]).
+    pub effective_windows: f64,
+    /// The true rate's fluctuation between windows, sequence unit ([`InputRate::fluctuation`]).
+    pub input_rate_fluctuation: f64,
     /// DUT mean, output unit.
     pub dut_mean: f64,
     /// Its standard uncertainty (Allan-based; pooled over the steps unless `dut_noise =
@@ -608,6 +782,10 @@ pub struct Results {
     pub nonlinearity_u_ppm: f64,
     /// Step (1-based) of the largest residual.
     pub nonlinearity_step: usize,
+    /// The nonlinearity a perfectly linear DUT would show with the same `u`, ppm of
+    /// full-scale output: the noise floor of `nonlinearity_ppm`, which is biased up by noise
+    /// ([`linear_nonlinearity`]).
+    pub nonlinearity_noise_ppm: f64,
     /// `(SF₊ − SF₋)/SF`, ppm (absent without steps of both signs).
     pub asymmetry_ppm: Option<f64>,
     /// Its standard uncertainty.
@@ -647,13 +825,14 @@ fn reduce_step(
         .copied()
         .filter(|(t, _)| *t >= r.dwell_start_s && *t <= r.dwell_end_s)
         .collect();
-    let (x, ux, windows) = input_rate(
+    let ir = input_rate(
         &r.reference,
         r.dwell_start_s,
         r.dwell_end_s,
         seq.reference_correlation,
     )
     .ok_or_else(|| err("no table window lies inside the dwell".into()))?;
+    let (x, ux) = (ir.rate, ir.u);
     let dm = dut_mean(&dwell).map_err(err)?;
     let (y, uy) = (dm.mean, dm.u);
     let point = FitPoint {
@@ -668,7 +847,9 @@ fn reduce_step(
         nominal_rate: step.rate,
         input_rate: x / k,
         input_rate_u: ux / k,
-        windows,
+        windows: ir.windows,
+        effective_windows: ir.effective_windows,
+        input_rate_fluctuation: ir.fluctuation / k,
         dut_mean: y,
         dut_mean_u: uy,
         dut_mean_u_own: uy,
@@ -752,6 +933,7 @@ pub fn analyse(seq: &Sequence, records: &[StepRecord]) -> Result<Results, Analys
         nonlinearity_ppm: summary.nonlinearity_ppm,
         nonlinearity_u_ppm: summary.nonlinearity_u_ppm,
         nonlinearity_step: steps[summary.nonlinearity_point].step,
+        nonlinearity_noise_ppm: summary.nonlinearity_noise_ppm,
         asymmetry_ppm: summary.asymmetry.map(|a| a.asymmetry_ppm),
         asymmetry_u_ppm: summary.asymmetry.map(|a| a.asymmetry_u_ppm),
         scale_factor_positive: summary.asymmetry.map(|a| a.scale_factor_positive),
@@ -857,11 +1039,13 @@ mod tests {
                 u: 0.01,
             })
             .collect();
-        let (m, u, n) = input_rate(&w, 0.0, 10.0, 0.0).unwrap();
+        let r = input_rate(&w, 0.0, 10.0, 0.0).unwrap();
+        let (m, u, n) = (r.rate, r.u, r.windows);
         assert_eq!(n, 100);
+        assert!((r.effective_windows - 100.0).abs() < 1e-9);
         assert!((m - 1.0).abs() < 1e-12);
         assert!((u - 0.001).abs() < 1e-12, "{u}");
-        let (_, u, _) = input_rate(&w, 0.0, 10.0, 1.0).unwrap();
+        let u = input_rate(&w, 0.0, 10.0, 1.0).unwrap().u;
         assert!((u - 0.01).abs() < 1e-12);
         // windows of 1 s every 0.1 s overlap: only ~10 independent
         let w: Vec<WindowRate> = (10..=100)
@@ -872,9 +1056,148 @@ mod tests {
                 u: 0.01,
             })
             .collect();
-        let (_, u, _) = input_rate(&w, 0.0, 10.0, 0.0).unwrap();
+        let u = input_rate(&w, 0.0, 10.0, 0.0).unwrap().u;
         assert!((u - 0.01 / 10f64.sqrt()).abs() < 1e-9, "{u}");
         assert!(input_rate(&w, 20.0, 30.0, 0.0).is_none());
+    }
+
+    /// Windows of unequal `u` (a quarter of them 3 times the others), errors drawn from the
+    /// model (a common part `√ρ·a_i`, an independent rest), over 4000 dwells: the scatter of
+    /// the weighted mean is the stated `u`, for `ρ` = 0, 0.5 and 1.
+    #[test]
+    fn input_rate_u_is_the_scatter_of_the_weighted_mean_under_its_model() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let z = Normal::new(0.0, 1.0).unwrap();
+        let us: Vec<f64> = (0..40)
+            .map(|i| if i % 4 == 0 { 3e-3 } else { 1e-3 })
+            .collect();
+        for rho in [0.0, 0.5, 1.0] {
+            let (mut errs, mut stated) = (Vec::new(), 0.0);
+            for _ in 0..4000 {
+                let c = z.sample(&mut rng);
+                let w: Vec<WindowRate> = us
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &u)| {
+                        let a = u.min(1e-3);
+                        let own = (u * u - rho * a * a).sqrt();
+                        WindowRate {
+                            t: (i + 1) as f64 * 0.1,
+                            window_s: 0.1,
+                            rate: 2.0 + rho.sqrt() * a * c + own * z.sample(&mut rng),
+                            u,
+                        }
+                    })
+                    .collect();
+                let r = input_rate(&w, 0.0, 4.0, rho).unwrap();
+                errs.push(r.rate - 2.0);
+                stated = r.u;
+            }
+            let sd = (errs.iter().map(|e| e * e).sum::<f64>() / errs.len() as f64).sqrt();
+            // 4000 draws: the sample sd is within ±4.5 % of the truth at 4 sigma
+            assert!(
+                (sd / stated - 1.0).abs() < 0.045,
+                "rho {rho}: scatter {sd:.4e} against stated u {stated:.4e}"
+            );
+        }
+    }
+
+    /// A few windows with a u 1000 times the others' and a rate off by that u (no gyro sample
+    /// in the window) neither move the dwell's rate nor its u; the plain mean of u would have
+    /// made the step's u 30 times larger.
+    #[test]
+    fn outlier_windows_do_not_dominate_the_dwell() {
+        let w: Vec<WindowRate> = (0..100)
+            .map(|i| {
+                let bad = i % 33 == 5;
+                // the true rate fluctuates (a ripple) by much more than a window's u
+                let ripple = 1e-2 * (i as f64 * 0.9).sin();
+                WindowRate {
+                    t: (i + 1) as f64 * 0.05,
+                    window_s: 0.01,
+                    rate: 1.0 + ripple + if bad { 1e-3 * 1000.0 } else { 0.0 },
+                    u: if bad { 1e-3 * 1000.0 } else { 1e-3 },
+                }
+            })
+            .collect();
+        let clean: Vec<WindowRate> = w.iter().copied().filter(|w| w.u < 1.0).collect();
+        let r = input_rate(&w, 0.0, 5.0, 1.0).unwrap();
+        let c = input_rate(&clean, 0.0, 5.0, 1.0).unwrap();
+        assert_eq!(r.windows, 100);
+        assert_eq!(c.windows, 97);
+        assert!((r.u / c.u - 1.0).abs() < 1e-3, "{} vs {}", r.u, c.u);
+        assert!((c.u - 1e-3).abs() < 1e-12, "{}", c.u);
+        assert!(
+            (r.rate - c.rate).abs() < 0.01 * c.u,
+            "{} vs {}",
+            r.rate,
+            c.rate
+        );
+        // the clean windows weigh alike (the fluctuation dominates their u): the plain mean
+        let plain = clean.iter().map(|w| w.rate).sum::<f64>() / clean.len() as f64;
+        assert!((c.rate - plain).abs() < 1e-12);
+        assert!(
+            (r.effective_windows - 97.0).abs() < 0.01,
+            "{}",
+            r.effective_windows
+        );
+        // 1.4826·MAD of a sinusoid is 1.05 times its amplitude (its sd is 0.71 times)
+        assert!(
+            r.fluctuation > 5e-3 && r.fluctuation < 1.2e-2,
+            "{}",
+            r.fluctuation
+        );
+        let plain_u = w.iter().map(|w| w.u).sum::<f64>() / 100.0;
+        assert!(plain_u > 30.0 * r.u);
+    }
+
+    /// The noise floor of the nonlinearity against an independent draw (rand's ChaCha, an
+    /// unweighted refit, 20000 draws) for six equal-u points: the two agree within their
+    /// Monte Carlo scatter, and the floor scales with u.
+    #[test]
+    fn the_linear_duts_nonlinearity_is_the_mean_largest_residual_of_noise() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let xs = [-90.0, -50.0, -20.0, 20.0, 50.0, 90.0];
+        let pts: Vec<FitPoint> = xs
+            .iter()
+            .map(|&x| FitPoint {
+                x,
+                ux: 0.0,
+                y: 1.0005 * x,
+                uy: 1e-3,
+            })
+            .collect();
+        let fit = york_fit(&pts).unwrap();
+        let floor = linear_nonlinearity(&pts, &fit, 20000);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let z = Normal::new(0.0, 1e-3).unwrap();
+        let (n, mut total) = (20000, 0.0);
+        for _ in 0..n {
+            let e: Vec<f64> = xs.iter().map(|_| z.sample(&mut rng)).collect();
+            let m = e.iter().sum::<f64>() / 6.0;
+            let b = xs.iter().zip(&e).map(|(x, e)| x * e).sum::<f64>()
+                / xs.iter().map(|x| x * x).sum::<f64>();
+            total += xs
+                .iter()
+                .zip(&e)
+                .map(|(x, e)| (e - m - b * x).abs())
+                .fold(0.0, f64::max);
+        }
+        let reference = total / n as f64;
+        // each mean has a relative scatter of about 0.4/sqrt(20000) = 0.3 %
+        assert!(
+            (floor / reference - 1.0).abs() < 0.015,
+            "{floor:.4e} vs {reference:.4e}"
+        );
+        // about 1.3 u for six points: well above one u, below the largest of six |N(0, u)|
+        assert!(floor > 1.0e-3 && floor < 1.6e-3, "{floor}");
+        let doubled: Vec<FitPoint> = pts.iter().map(|p| FitPoint { uy: 2e-3, ..*p }).collect();
+        let f2 = york_fit(&doubled).unwrap();
+        let floor2 = linear_nonlinearity(&doubled, &f2, 20000);
+        assert!((floor2 / floor - 2.0).abs() < 1e-9, "{floor2} vs {floor}");
     }
 
     #[test]

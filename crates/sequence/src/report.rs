@@ -103,6 +103,12 @@ pub fn report_markdown(r: &Results) -> String {
         r.chi2, r.dof
     );
     s += &format!(
+        "The nonlinearity is the largest |residual|, so noise biases it up: a perfectly linear DUT \
+         with these u would show {:.2} ppm of full-scale output on average. A figure well above \
+         that is the DUT's.\n\n",
+        r.nonlinearity_noise_ppm
+    );
+    s += &format!(
         "| run | step | nominal ({iu}) | input ({iu}) | u | DUT mean ({ou}) | u | residual (ppm FS) | u |\n\
          |---|---|---|---|---|---|---|---|---|\n"
     );

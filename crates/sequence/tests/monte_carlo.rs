@@ -12,7 +12,7 @@
 
 use std::f64::consts::TAU;
 
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use ratebench_sequence::analysis::{FitPoint, fit_summary};
@@ -30,17 +30,22 @@ const RHO: f64 = 0.3;
 const MAGNITUDES: [f64; 5] = [10.0, 20.0, 50.0, 80.0, 100.0];
 const DWELL_S: f64 = 36.0;
 
-fn sequence_text(rho: f64) -> String {
+fn sequence_text(rho: f64, dwell_s: f64) -> String {
     let mut s = format!(
         "unit = \"deg/s\"\naccel = 20.0\nsettle_s = 1.0\nreference_correlation = {rho}\n\n\
          [dut]\nname = \"synthetic\"\nscale_factor = 1.0\nfull_scale = {FS}\noutput_unit = \"deg/s\"\n\
          link = {{ kind = \"ascii\", path = \"/dev/null\", columns = \"t,rate\" }}\n\n\
-         [[step]]\nrate = 0.0\ndwell_s = {DWELL_S}\n"
+         [[step]]\nrate = 0.0\ndwell_s = {dwell_s}\n"
     );
     for m in MAGNITUDES {
         for sign in [1.0, -1.0] {
-            let turns = m * DWELL_S / 360.0;
-            s += &format!("\n[[step]]\nrate = {}\ndwell_turns = {turns}\n", sign * m);
+            let turns = m * dwell_s / 360.0;
+            if turns >= 1.0 && turns.fract() == 0.0 {
+                s += &format!("\n[[step]]\nrate = {}\ndwell_turns = {turns}\n", sign * m);
+            } else {
+                // short dwells: seconds (the synthetic DUT sees no Earth rate to cancel)
+                s += &format!("\n[[step]]\nrate = {}\ndwell_s = {dwell_s}\n", sign * m);
+            }
         }
     }
     s
@@ -106,15 +111,43 @@ struct Run {
     predicted_sf_u: f64,
 }
 
-/// One synthetic sequence: `table_u` is each window's u, °/s.
+/// A synthetic design: `table_u` is each window's u, °/s; a fraction `outliers` of the
+/// windows have 30 times that u (and an error drawn at it); `linear` drops the nonlinearity.
+#[derive(Clone, Copy)]
+struct Design {
+    table_u: f64,
+    dwell_s: f64,
+    outliers: f64,
+    linear: bool,
+    /// The DUT's AR(1) noise (0.01 °/s in the long design; 0 leaves white noise only).
+    ar_sigma: f64,
+}
+
+const LONG: Design = Design {
+    table_u: 1e-3,
+    dwell_s: DWELL_S,
+    outliers: 0.0,
+    linear: false,
+    ar_sigma: 0.01,
+};
+
+/// One synthetic sequence of the long design with windows of u `table_u`, °/s.
 fn run(seed: u64, table_u: f64) -> Run {
-    let seq = Sequence::from_toml(&sequence_text(RHO), "mc.toml").unwrap();
+    run_design(seed, Design { table_u, ..LONG })
+}
+
+fn run_design(seed: u64, d: Design) -> Run {
+    let table_u = d.table_u;
+    let seq = Sequence::from_toml(&sequence_text(RHO, d.dwell_s), "mc.toml").unwrap();
     let rates: Vec<f64> = seq.steps.iter().map(|s| s.rate).collect();
-    let nl = Nonlinearity::new(&rates);
+    let mut nl = Nonlinearity::new(&rates);
+    if d.linear {
+        nl.scale = 0.0;
+    }
     let (_, timings) = seq.to_profile();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let z = Normal::new(0.0, 1.0).unwrap();
-    let (white, ar_sigma, phi): (f64, f64, f64) = (0.02, 0.01, 0.9);
+    let (white, ar_sigma, phi): (f64, f64, f64) = (0.02, d.ar_sigma, 0.9);
     let mut records = Vec::new();
     let mut exact = Vec::new();
     for t in &timings {
@@ -138,17 +171,25 @@ fn run(seed: u64, table_u: f64) -> Run {
             dut.push((time, y + white * z.sample(&mut rng) + ar));
         }
         let nw = ((t1 - t0) / WINDOW_S).floor() as usize;
+        // the analysis's model: a part common to the dwell, √ρ·min(u_i, m), and the rest own
         let common = RHO.sqrt() * table_u * z.sample(&mut rng);
         let reference: Vec<WindowRate> = (0..nw)
             .map(|j| {
                 let (a, b) = (t0 + j as f64 * WINDOW_S, t0 + (j + 1) as f64 * WINDOW_S);
-                let e = common + (1.0 - RHO).sqrt() * table_u * z.sample(&mut rng);
+                // (no draw without outliers: the long design's draws stay as they were)
+                let u = if d.outliers > 0.0 && rng.random::<f64>() < d.outliers {
+                    30.0 * table_u
+                } else {
+                    table_u
+                };
+                let own = (u * u - RHO * table_u * table_u).sqrt();
+                let e = common + own * z.sample(&mut rng);
                 let d2r = std::f64::consts::PI / 180.0;
                 WindowRate {
                     t: b,
                     window_s: WINDOW_S,
                     rate: (omega_mean(a, b) + e) * d2r,
-                    u: table_u * d2r,
+                    u: u * d2r,
                 }
             })
             .collect();
@@ -402,10 +443,9 @@ fn results_json_report_and_plots_are_written() {
     ] {
         assert!(json[key].is_number(), "{key}: {}", json[key]);
     }
-    assert_eq!(
-        json["scale_factor"].as_f64().unwrap(),
-        r.results.scale_factor
-    );
+    // (serde_json's parser may round the last bit)
+    let sf = json["scale_factor"].as_f64().unwrap();
+    assert!((sf - r.results.scale_factor).abs() <= 4.0 * f64::EPSILON * sf.abs());
     let steps = json["steps"].as_array().unwrap();
     assert_eq!(steps.len(), 11);
     for key in ["input_rate", "input_rate_u", "dut_mean", "dut_mean_u"] {
@@ -419,4 +459,136 @@ fn results_json_report_and_plots_are_written() {
         assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{png}");
         assert!(bytes.len() > 5000, "{png}: {} bytes", bytes.len());
     }
+}
+
+/// The z of SF, bias, asymmetry and nonlinearity against their truth over `seeds` seeds.
+fn coverage(design: Design, seeds: u64, first: u64) -> ([Vec<f64>; 4], String) {
+    let names = ["SF", "bias", "asymmetry", "nonlinearity"];
+    let mut z: [Vec<f64>; 4] = Default::default();
+    let mut floor_over_u = 0.0;
+    for seed in first..first + seeds {
+        let r = run_design(seed, design);
+        let res = &r.results;
+        z[0].push((res.scale_factor - SF) / res.scale_factor_u);
+        z[1].push((res.bias - r.truth_bias) / res.bias_u);
+        z[2].push((res.asymmetry_ppm.unwrap() - r.truth_asym) / res.asymmetry_u_ppm.unwrap());
+        z[3].push((res.nonlinearity_ppm - r.truth_nl) / res.nonlinearity_u_ppm);
+        floor_over_u += res.nonlinearity_noise_ppm / res.nonlinearity_u_ppm / seeds as f64;
+    }
+    let n = seeds as f64;
+    let mut line = format!("{seeds} seeds:");
+    for (k, name) in names.iter().enumerate() {
+        let inside = z[k].iter().filter(|v| v.abs() <= 2.0).count() as f64 / n;
+        let inside1 = z[k].iter().filter(|v| v.abs() <= 1.0).count() as f64 / n;
+        line += &format!(
+            " {name}: ±2u {:.1} %, ±1u {:.1} %, mean z {:+.2}, RMS z {:.2};",
+            100.0 * inside,
+            100.0 * inside1,
+            mean_of(&z[k]),
+            rms_of(&z[k])
+        );
+    }
+    line += &format!(" nonlinearity noise floor {floor_over_u:.2} u");
+    (z, line)
+}
+
+fn mean_of(v: &[f64]) -> f64 {
+    v.iter().sum::<f64>() / v.len() as f64
+}
+
+fn rms_of(v: &[f64]) -> f64 {
+    (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt()
+}
+
+fn inside_2u(v: &[f64]) -> f64 {
+    v.iter().filter(|x| x.abs() <= 2.0).count() as f64 / v.len() as f64
+}
+
+fn mc_seeds() -> u64 {
+    std::env::var("RATEBENCH_MC_SEEDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1000)
+}
+
+/// The short design (4 s dwells, 2 % of the table's windows 30 times coarser, a white-noise
+/// DUT) over `RATEBENCH_MC_SEEDS` seeds (default 1000): the SF, bias and asymmetry intervals
+/// hold their truth as often as an honest u says (95.4 % within ±2u; the binomial scatter of
+/// that fraction is 0.7 % at 1000 seeds), with RMS z near 1 and no bias; the nonlinearity
+/// (a largest residual, biased up by noise) within ±2u in at least 90 %. The DUT mean's u is
+/// about 7 % conservative here (RMS z 0.93): the pooled Allan slope is noisy over 200-sample
+/// dwells, and bounding it at white noise's −1/2 keeps only its flatter side; the bounds
+/// below allow that, not a u that is too small.
+#[test]
+fn intervals_cover_their_truth_over_thousands_of_seeds() {
+    let white = Design {
+        table_u: 1e-3,
+        dwell_s: 4.0,
+        outliers: 0.02,
+        linear: false,
+        ar_sigma: 0.0,
+    };
+    let (z, line) = coverage(white, mc_seeds(), 10_000);
+    println!("white-noise DUT, 4 s dwells, 2 % coarse windows, {line}");
+    for (k, name) in ["SF", "bias", "asymmetry"].iter().enumerate() {
+        let (c, m, r) = (inside_2u(&z[k]), mean_of(&z[k]), rms_of(&z[k]));
+        assert!(c > 0.93 && c < 0.99, "{name}: ±2u holds the truth in {c}");
+        assert!(m.abs() < 0.15, "{name}: mean z {m}");
+        assert!(r > 0.82 && r < 1.1, "{name}: RMS z {r}");
+    }
+    let c = inside_2u(&z[3]);
+    assert!(c >= 0.9, "nonlinearity ±2u: {c}");
+    // biased up, by less than its u (the largest true residual is shared by few steps)
+    let m = mean_of(&z[3]);
+    assert!(m > 0.0 && m < 1.0, "nonlinearity: mean z {m}");
+}
+
+/// The same with the DUT's correlated noise (AR(1), 0.19 s correlation time) in 4 s dwells:
+/// the Allan curve at `T/4` has not reached its white-noise slope, so the DUT mean's u,
+/// carried along the curve's own slope, is conservative. The intervals hold their truth at
+/// least as often as an honest u would; the RMS z says by how much the u is too large.
+#[test]
+fn with_correlated_dut_noise_in_short_dwells_the_intervals_are_conservative() {
+    let correlated = Design {
+        table_u: 1e-3,
+        dwell_s: 4.0,
+        outliers: 0.02,
+        linear: false,
+        ar_sigma: 0.01,
+    };
+    let (z, line) = coverage(correlated, mc_seeds() / 2, 20_000);
+    println!("AR(1) DUT, 4 s dwells, {line}");
+    for (k, name) in ["SF", "bias", "asymmetry", "nonlinearity"]
+        .iter()
+        .enumerate()
+    {
+        let (c, r) = (inside_2u(&z[k]), rms_of(&z[k]));
+        assert!(c > 0.93, "{name}: ±2u holds the truth in {c}");
+        assert!(r > 0.5 && r < 1.1, "{name}: RMS z {r}");
+    }
+}
+
+/// A linear DUT: the nonlinearity figure is then noise alone, and its mean over seeds is what
+/// `nonlinearity_noise_ppm` predicts.
+#[test]
+fn a_linear_duts_nonlinearity_is_its_noise_floor() {
+    let linear = Design {
+        table_u: 1e-3,
+        dwell_s: 4.0,
+        outliers: 0.0,
+        linear: true,
+        ar_sigma: 0.0,
+    };
+    let (mut nl, mut floor) = (Vec::new(), Vec::new());
+    for seed in 0..400 {
+        let r = run_design(50_000 + seed, linear);
+        nl.push(r.results.nonlinearity_ppm);
+        floor.push(r.results.nonlinearity_noise_ppm);
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let (m, f) = (mean(&nl), mean(&floor));
+    let se = std(&nl) / (nl.len() as f64).sqrt();
+    println!("linear DUT: mean nonlinearity {m:.3} ± {se:.3} ppm, predicted floor {f:.3} ppm");
+    assert!((m - f).abs() < 4.0 * se + 0.03 * f, "{m} vs {f} (se {se})");
+    assert!(m > 0.0 && f > 0.0);
 }
