@@ -11,16 +11,17 @@
 //! - the records: every step's dwell inside the run, the DUT's lines at its rate, the table's
 //!   windows on the same time base.
 //!
-//! `RATEBENCH_SEQUENCE_SEEDS=20 cargo test -p ratebench-system-tests --test system_sequence --
-//! --ignored --nocapture` runs the repeated version (about a minute per seed) and prints the
-//! RMS of the SF's z over the seeds.
+//! `RATEBENCH_BIN=target/release/ratebench RATEBENCH_SEQUENCE_SEEDS=20 cargo test -p
+//! ratebench-system-tests --test system_sequence repeated -- --ignored --nocapture` runs the
+//! issue's honesty test (its DUT: +500 ppm, 100 ppm FS nonlinearity, 50 ppm asymmetry) on a
+//! reduced sequence, about 30 s a seed, and prints the coverage and the RMS z of each figure.
 
 use std::path::{Path, PathBuf};
 use std::process::Output;
 
 use ratebench_devices::DutConfig;
 use ratebench_sequence::FitPoint;
-use ratebench_sequence::analysis::{asymmetry_fit, york_fit};
+use ratebench_sequence::analysis::{asymmetry_fit, fit_summary, york_fit};
 use ratebench_system_tests::{
     TEST_TIMEOUTS, exclusive, ratebench_binary, service_section, write_bench_files,
 };
@@ -98,6 +99,16 @@ fn remove_gyro(dir: &Path, profile: &Path) {
 }
 
 async fn run_sequence(dir: &Path, seed: u64, coarse: bool, sequence: &str) -> (Output, PathBuf) {
+    run_sequence_with(dir, seed, coarse, sequence, &dut(seed)).await
+}
+
+async fn run_sequence_with(
+    dir: &Path,
+    seed: u64,
+    coarse: bool,
+    sequence: &str,
+    dut_toml: &str,
+) -> (Output, PathBuf) {
     let exe = tokio::task::spawn_blocking(ratebench_binary)
         .await
         .expect("join")
@@ -107,7 +118,7 @@ async fn run_sequence(dir: &Path, seed: u64, coarse: bool, sequence: &str) -> (O
         remove_gyro(dir, &profile);
     }
     std::fs::write(dir.join("seq.toml"), sequence).unwrap();
-    std::fs::write(dir.join("dut.toml"), dut(seed)).unwrap();
+    std::fs::write(dir.join("dut.toml"), dut_toml).unwrap();
     // `--config` with `--virtual`: a bench file whose `[service]` (the test timeouts) is used.
     let bench = std::fs::read_to_string(dir.join("bench.toml")).unwrap();
     // The master's heartbeat every 500 ms (the drive's consumer time is 3 periods): a starved
@@ -273,48 +284,339 @@ async fn a_short_sequence_recovers_the_virtual_duts_scale_factor_bias_and_asymme
     assert!(f(&r, "asymmetry_ppm") > 0.0, "the asymmetry's sign: {r}");
 }
 
-/// The repeated run (`RATEBENCH_SEQUENCE_SEEDS`, default 20): the fraction of seeds with the
-/// true SF inside ±2u, and the RMS of the z of SF, bias and asymmetry.
+/// The issue's honesty test, reduced: six steps of 3 s (±20, ±50, ±90 °/s, ordered to keep
+/// the ramps short, 100 °/s², 0.5 s settle), about 25 s of profile and 30 s a seed.
+const HONESTY_SEQUENCE: &str = r#"
+unit = "deg/s"
+accel = 100.0
+settle_s = 0.5
+
+[dut]
+name = "honesty-dut"
+scale_factor = 1.0
+full_scale = 100.0
+output_unit = "deg/s"
+link = { kind = "ascii", path = "/dev/null", columns = "t,rate" }
+
+[[step]]
+rate = 90.0
+dwell_s = 3.0
+[[step]]
+rate = 50.0
+dwell_s = 3.0
+[[step]]
+rate = 20.0
+dwell_s = 3.0
+[[step]]
+rate = -20.0
+dwell_s = 3.0
+[[step]]
+rate = -50.0
+dwell_s = 3.0
+[[step]]
+rate = -90.0
+dwell_s = 3.0
+"#;
+
+/// The issue's DUT: its best line over the steps has SF = 1 + 500 ppm; it has 100 ppm of
+/// full-scale output of nonlinearity (the largest residual of that line over the steps) from
+/// a quadratic and a cubic term, and 50 ppm asymmetry (the joint fit's `(SF₊ − SF₋)/SF`).
+mod issue_dut {
+    /// SF of the best line, asymmetry, nonlinearity (ppm of full-scale output), full scale °/s.
+    pub const SF: f64 = 1.0005;
+    pub const ASYMMETRY: f64 = 50e-6;
+    pub const NL_PPM: f64 = 100.0;
+    pub const FS: f64 = 100.0;
+    pub const BIAS: f64 = 0.02;
+
+    /// The virtual DUT's parameters for steps at `rates` (°/s, symmetric in sign). The
+    /// nonlinearity is `k·(0.6·q2(u) + q3(u))`, `u = ω/FS`, with `q2 = u² − a2·|u| − b2`
+    /// orthogonal to {1, |u|} and `q3 = u³ − a3·u` orthogonal to u over the steps, so it moves
+    /// neither the line nor the asymmetry; the DUT's own SF, asymmetry and bias take back the
+    /// parts of u² and u³ along them.
+    pub fn toml(rates: &[f64], seed: u64) -> String {
+        let us: Vec<f64> = rates.iter().map(|r| r / FS).collect();
+        let n = us.len() as f64;
+        let a3 = us.iter().map(|u| u.powi(4)).sum::<f64>() / us.iter().map(|u| u * u).sum::<f64>();
+        let sa: f64 = us.iter().map(|u| u.abs()).sum();
+        let sa2: f64 = us.iter().map(|u| u * u).sum();
+        let sa3: f64 = us.iter().map(|u| u.abs().powi(3)).sum();
+        let a2 = (n * sa3 - sa * sa2) / (n * sa2 - sa * sa);
+        let b2 = (sa2 - a2 * sa) / n;
+        let shape = |u: f64| 0.6 * (u * u - a2 * u.abs() - b2) + (u.powi(3) - a3 * u);
+        let peak = us.iter().map(|&u| shape(u).abs()).fold(0.0, f64::max);
+        let k = NL_PPM * 1e-6 * SF * FS / peak;
+        // y = BIAS + SF·ω + d·|ω| + k·shape(ω/FS), d = SF·ASYMMETRY/2, as the DUT's terms:
+        let quadratic = 0.6 * k / (FS * FS);
+        let cubic = k / FS.powi(3);
+        let sf = SF - k * a3 / FS;
+        let d = SF * ASYMMETRY / 2.0 - 0.6 * k * a2 / FS;
+        let asymmetry = 2.0 * d / sf;
+        let bias = BIAS - 0.6 * k * b2;
+        // A quiet DUT (0.005 °/s per sample at 100 Hz, 5e-4 °/s/√Hz) with a bias instability
+        // whose correlation time is well inside a dwell's Allan curve.
+        format!(
+            "scale_factor = {sf:e}\nasymmetry = {asymmetry:e}\nquadratic = {quadratic:e}\n\
+             cubic = {cubic:e}\nbias = {bias:e}\nwhite_noise = 0.005\nbias_instability = 0.0005\n\
+             bias_correlation_s = 0.05\nrate_hz = 100.0\nseed = {seed}\n"
+        )
+    }
+}
+
+/// One seed of the honesty test, judged against the issue's DUT.
+#[derive(Debug)]
+struct Honesty {
+    seed: u64,
+    /// (SF − 1.0005)/u_SF.
+    sf_z: f64,
+    /// Bias, asymmetry and nonlinearity against the same fits of the noise-free DUT at the
+    /// measured input rates with the stated u (the estimand), in their u.
+    bias_z: f64,
+    asym_z: f64,
+    nl_z: f64,
+    asym_ppm: f64,
+    asym_u_ppm: f64,
+    nl_ppm: f64,
+    nl_u_ppm: f64,
+    nl_noise_ppm: f64,
+    /// The estimand against the injected values (SF in its u, ppm for the others).
+    estimand_sf_z: f64,
+    estimand_asym_ppm: f64,
+    estimand_nl_ppm: f64,
+    /// The steps whose recording lost more than a tenth of the table's polls (the machine
+    /// starved the process: see the test's doc).
+    starved: Vec<u64>,
+}
+
+fn judge_honesty(out: &Path, seed: u64, dut_toml: &str) -> Honesty {
+    let run = json(&out.join("run.json"));
+    assert_eq!(run["complete"], true, "{run}");
+    assert_eq!(run["steps_recorded"], 6, "{run}");
+    let r = json(&out.join("results.json"));
+    let truth = DutConfig::from_toml(dut_toml, "dut.toml").unwrap();
+    let steps = r["steps"].as_array().unwrap();
+    assert_eq!(steps.len(), 6);
+    let points: Vec<FitPoint> = steps
+        .iter()
+        .map(|s| FitPoint {
+            x: f(s, "input_rate"),
+            ux: f(s, "input_rate_u"),
+            y: truth.output(f(s, "input_rate")),
+            uy: f(s, "dut_mean_u"),
+        })
+        .collect();
+    let ideal = fit_summary(&points, issue_dut::FS).unwrap();
+    let ideal_asym = ideal.asymmetry.unwrap().asymmetry_ppm;
+    let (sf, sf_u) = (f(&r, "scale_factor"), f(&r, "scale_factor_u"));
+    let (asym, asym_u) = (f(&r, "asymmetry_ppm"), f(&r, "asymmetry_u_ppm"));
+    let (nl, nl_u) = (f(&r, "nonlinearity_ppm"), f(&r, "nonlinearity_u_ppm"));
+    let polls = |s: &serde_json::Value| f(s, "dwell_s") / f(&run, "poll_s");
+    let starved = steps
+        .iter()
+        .filter(|s| (s["windows"].as_u64().unwrap() as f64) < 0.9 * polls(s))
+        .map(|s| s["step"].as_u64().unwrap())
+        .collect();
+    let h = Honesty {
+        starved,
+        seed,
+        sf_z: (sf - issue_dut::SF) / sf_u,
+        bias_z: (f(&r, "bias") - ideal.fit.intercept) / f(&r, "bias_u"),
+        asym_z: (asym - ideal_asym) / asym_u,
+        nl_z: (nl - ideal.nonlinearity_ppm) / nl_u,
+        asym_ppm: asym,
+        asym_u_ppm: asym_u,
+        nl_ppm: nl,
+        nl_u_ppm: nl_u,
+        nl_noise_ppm: f(&r, "nonlinearity_noise_ppm"),
+        estimand_sf_z: (ideal.fit.slope - issue_dut::SF) / sf_u,
+        estimand_asym_ppm: ideal_asym,
+        estimand_nl_ppm: ideal.nonlinearity_ppm,
+    };
+    println!(
+        "seed {seed}: SF {sf:.7} ± {sf_u:.2e} (u with the table exact {:.2e}), asymmetry \
+         {asym:.1} ± {asym_u:.1} ppm (estimand {ideal_asym:.1}), nonlinearity {nl:.1} ± {nl_u:.1} \
+         ppm FS (estimand {:.1}, noise floor {:.1}); z: SF {:+.2}, bias {:+.2}, asymmetry \
+         {:+.2}, nonlinearity {:+.2}; steps with a starved recording {:?}",
+        f(&r, "scale_factor_u_without_table"),
+        ideal.nonlinearity_ppm,
+        h.nl_noise_ppm,
+        h.sf_z,
+        h.bias_z,
+        h.asym_z,
+        h.nl_z,
+        h.starved
+    );
+    if [h.sf_z, h.bias_z, h.asym_z, h.nl_z]
+        .iter()
+        .any(|z| z.abs() > 2.0)
+    {
+        // what a reader needs to find the cause of an outlier
+        for s in steps {
+            println!(
+                "  step {}: x {:.6} ± {:.2e} ({} windows, worth {:.1}; fluctuation {:.2e}), \
+                 DUT {:.6} ± {:.2e} (own {:.2e}, {} samples{}), residual {:+.2} ± {:.2} ppm",
+                s["step"],
+                f(s, "input_rate"),
+                f(s, "input_rate_u"),
+                s["windows"],
+                f(s, "effective_windows"),
+                f(s, "input_rate_fluctuation"),
+                f(s, "dut_mean"),
+                f(s, "dut_mean_u"),
+                f(s, "dut_mean_u_own"),
+                s["dut_samples"],
+                if s["dut_noise_outlier"] == true {
+                    ", an outlier dwell"
+                } else {
+                    ""
+                },
+                f(s, "residual_ppm"),
+                f(s, "residual_u_ppm"),
+            );
+        }
+    }
+    h
+}
+
+/// The issue's "honesty of the results" on the virtual bench: a DUT 500 ppm off, with
+/// 100 ppm of full-scale nonlinearity and 50 ppm asymmetry, over `RATEBENCH_SEQUENCE_SEEDS`
+/// finished seeds (default 20; up to a quarter more are tried when the service stops a run):
+///
+/// - the true SF (1.0005) inside `scale_factor ± 2·scale_factor_u` in at least 90 % of seeds;
+/// - the asymmetry and the nonlinearity "recovered within their u": `|estimate − truth| <=
+///   2u` in at least 90 % of seeds, the truth being the same fits of the noise-free DUT at the
+///   measured rates with the stated u (which the test checks is the injected 50 ppm and
+///   100 ppm). The nonlinearity is a largest residual, biased up by noise by less than its u
+///   here (it is far above its noise floor, `nonlinearity_noise_ppm`, also checked);
+/// - the bias likewise.
+///
+/// A seed whose recording was starved (a step with fewer than 90 % of its dwell's polls of
+/// the table: on this 2-core machine at load averages of 10 and more, the processes are
+/// starved for hundreds of ms, the control loop with them, and the table's rate jumps by
+/// 0.02 °/s while the reference, one window in five, samples it partly) is reported with its
+/// figures and not judged, as a run that stopped is: a tester would repeat it. The criterion
+/// looks at the recording only, never at the truth. Up to half as many seeds again are tried.
+///
+/// About 30 s a seed with the release binary (`RATEBENCH_BIN=target/release/ratebench`).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "about a minute per seed; run with --ignored"]
-async fn repeated_sequences_give_honest_scale_factor_uncertainties() {
+#[ignore = "about 30 s a seed, 20 seeds; run with --ignored"]
+async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry() {
     let _x = exclusive().await;
-    let seeds: u64 = std::env::var("RATEBENCH_SEQUENCE_SEEDS")
+    let seeds: usize = std::env::var("RATEBENCH_SEQUENCE_SEEDS")
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(20);
-    let mut zs = Vec::new();
-    for seed in 100..100 + seeds {
+    let rates = [90.0, 50.0, 20.0, -20.0, -50.0, -90.0];
+    let started = std::time::Instant::now();
+    let mut judged: Vec<Honesty> = Vec::new();
+    let mut starved: Vec<Honesty> = Vec::new();
+    let mut unfinished = Vec::new();
+    let mut seed = 100;
+    while judged.len() < seeds && seed < 100 + (seeds + seeds / 2) as u64 {
         let dir = tempfile::tempdir().unwrap();
-        let (output, out) = run_sequence(dir.path(), seed, false, SEQUENCE).await;
-        if !output.status.success() {
+        let dut_toml = issue_dut::toml(&rates, seed);
+        let (output, out) =
+            run_sequence_with(dir.path(), seed, false, HONESTY_SEQUENCE, &dut_toml).await;
+        if output.status.success() {
+            let h = judge_honesty(&out, seed, &dut_toml);
+            if h.starved.is_empty() {
+                judged.push(h);
+            } else {
+                starved.push(h);
+            }
+        } else {
             println!("seed {seed}: did not finish: {}", show(&output));
-            continue;
+            unfinished.push(seed);
         }
-        zs.push(judge(&out, seed));
+        seed += 1;
     }
-    let rms = |g: &dyn Fn(&Judged) -> f64| {
-        (zs.iter().map(|j| g(j).powi(2)).sum::<f64>() / zs.len() as f64).sqrt()
+    let n = judged.len();
+    let rms = |g: &dyn Fn(&Honesty) -> f64| {
+        (judged.iter().map(|j| g(j).powi(2)).sum::<f64>() / n as f64).sqrt()
     };
-    let inside = zs.iter().filter(|j| j.sf_z.abs() <= 2.0).count();
+    let inside = |g: &dyn Fn(&Honesty) -> f64| judged.iter().filter(|j| g(j).abs() <= 2.0).count();
+    let mean = |g: &dyn Fn(&Honesty) -> f64| judged.iter().map(g).sum::<f64>() / n as f64;
     println!(
-        "{} of {seeds} seeds finished; SF inside ±2u: {inside}/{}; RMS z: SF {:.2}, bias {:.2}, \
-         asymmetry {:.2}",
-        zs.len(),
-        zs.len(),
+        "{n} seeds judged ({} tried, unfinished {unfinished:?}, starved {:?}) in {:.0} s; inside ±2u: SF \
+         {}/{n}, bias {}/{n}, asymmetry {}/{n}, nonlinearity {}/{n}; RMS z: SF {:.2}, bias {:.2}, \
+         asymmetry {:.2}, nonlinearity {:.2}; mean z of the nonlinearity {:+.2}; mean \
+         asymmetry {:.1} ± {:.1} ppm, nonlinearity {:.1} ± {:.1} ppm FS (noise floor {:.1})",
+        n + unfinished.len() + starved.len(),
+        starved.iter().map(|h| h.seed).collect::<Vec<_>>(),
+        started.elapsed().as_secs_f64(),
+        inside(&|j| j.sf_z),
+        inside(&|j| j.bias_z),
+        inside(&|j| j.asym_z),
+        inside(&|j| j.nl_z),
         rms(&|j| j.sf_z),
         rms(&|j| j.bias_z),
-        rms(&|j| j.asym_z)
+        rms(&|j| j.asym_z),
+        rms(&|j| j.nl_z),
+        mean(&|j| j.nl_z),
+        mean(&|j| j.asym_ppm),
+        mean(&|j| j.asym_u_ppm),
+        mean(&|j| j.nl_ppm),
+        mean(&|j| j.nl_u_ppm),
+        mean(&|j| j.nl_noise_ppm),
+    );
+    let outliers: Vec<u64> = judged
+        .iter()
+        .filter(|j| {
+            [j.sf_z, j.bias_z, j.asym_z, j.nl_z]
+                .iter()
+                .any(|z| z.abs() > 2.0)
+        })
+        .map(|j| j.seed)
+        .collect();
+    println!("seeds with a |z| > 2: {outliers:?}");
+    let all: Vec<&Honesty> = judged.iter().chain(&starved).collect();
+    println!(
+        "with the starved seeds too ({} seeds): inside ±2u SF {}, bias {}, asymmetry {}, \
+         nonlinearity {}",
+        all.len(),
+        all.iter().filter(|j| j.sf_z.abs() <= 2.0).count(),
+        all.iter().filter(|j| j.bias_z.abs() <= 2.0).count(),
+        all.iter().filter(|j| j.asym_z.abs() <= 2.0).count(),
+        all.iter().filter(|j| j.nl_z.abs() <= 2.0).count(),
     );
     assert!(
-        zs.len() * 10 >= seeds as usize * 8,
-        "too many runs did not finish"
+        n >= seeds,
+        "{n} of {seeds} seeds judged: unfinished {unfinished:?}, starved {:?}",
+        starved.iter().map(|h| h.seed).collect::<Vec<_>>()
     );
+    for j in &judged {
+        // the estimand is the issue's DUT (the weights are near equal, so the nonlinearity
+        // stays nearly orthogonal to the line and to |x|; the steps' u_x differ by up to a
+        // few per cent of their weight, which moves the largest residual by about 1 ppm)
+        assert!(j.estimand_sf_z.abs() < 0.2, "{j:?}");
+        assert!(
+            (j.estimand_asym_ppm - 50.0).abs() < 0.2 * j.asym_u_ppm,
+            "{j:?}"
+        );
+        assert!(
+            (j.estimand_nl_ppm - 100.0).abs() < 0.5 * j.nl_u_ppm,
+            "{j:?}"
+        );
+    }
+    let need = (0.9 * n as f64).ceil() as usize;
+    // the nonlinearity is the DUT's, not noise: far above its noise floor, but in a run with
+    // a disturbed dwell (every step's u raised with it)
+    let clear = judged
+        .iter()
+        .filter(|j| j.nl_noise_ppm < 0.2 * j.nl_ppm)
+        .count();
     assert!(
-        inside * 10 >= zs.len() * 9,
-        "SF inside ±2u in {inside}/{}",
-        zs.len()
+        clear >= need,
+        "nonlinearity above 5 times its noise floor in {clear}/{n}"
     );
+    for (name, k) in [
+        ("SF", inside(&|j| j.sf_z)),
+        ("bias", inside(&|j| j.bias_z)),
+        ("asymmetry", inside(&|j| j.asym_z)),
+        ("nonlinearity", inside(&|j| j.nl_z)),
+    ] {
+        assert!(k >= need, "{name} inside ±2u in {k}/{n}, need {need}");
+    }
 }
 
 /// The table's u matters: without the gyro the table's fused u per window is larger, and the

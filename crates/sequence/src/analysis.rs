@@ -2,13 +2,13 @@
 //! table's rate uncertainty carried through. `docs/sequence.md` gives the method in full.
 //!
 //! Per step (and run):
-//! - **input rate** `x`: the mean of the table's fused window rates whose windows lie inside
-//!   the dwell (a whole number of turns, or the given seconds). Its `u` follows an
-//!   equicorrelated model: the window errors have correlation `ρ`
-//!   ([`Sequence::reference_correlation`]) with each other, so
-//!   `u_x² = ρ·ū² + (1 − ρ)·mean(u_i²)/n_eff`, with `ū` the mean window `u` and
-//!   `n_eff = min(n, T/w)` the number of independent windows in the dwell's span `T` (windows of
-//!   length `w` that overlap share their noise). `ρ = 1` (the default) claims no averaging down.
+//! - **input rate** `x`: the weighted mean of the table's fused window rates whose windows lie
+//!   inside the dwell (a whole number of turns, or the given seconds), weights
+//!   `1/(σ_ω² + u_i²)` with `σ_ω` the true rate's fluctuation between windows (robust scatter),
+//!   so that windows weigh alike where the fluctuation dominates and an outlier window (a huge
+//!   `u`) weighs nothing. Its `u` is derived for an equicorrelated model of the window errors
+//!   (correlation `ρ`, [`Sequence::reference_correlation`]; `ρ = 1`, the default, claims no
+//!   averaging down): see [`input_rate`].
 //! - **DUT mean** `y` of its samples in the dwell, and its `u` from the DUT's own noise: the
 //!   overlapping Allan deviation (the estimator crate's) at the longest octave `τ_k <= T/4`
 //!   (at least half the record in its sum), carried to `τ = T` along the curve's own slope over
@@ -17,7 +17,8 @@
 //!   samples it is larger than the sample standard deviation over `√n` would say. By default
 //!   (`dut_noise = "pooled"`) the steps' `u` are pooled ([`pooled_u`]): a single step's curve
 //!   has few degrees of freedom at `τ_k`, and noisy weights would move the fitted SF of a
-//!   nonlinear DUT by more than its `u` says.
+//!   nonlinear DUT by more than its `u` says. A dwell whose noise stands out is flagged, and
+//!   stays in the pool ([`pooled_u`]).
 //!
 //! The fit of `y = SF·x + bias` is York's errors-in-variables line (York et al. 2004, the
 //! maximum-likelihood straight line with errors in both coordinates, uncorrelated here): it is
@@ -26,7 +27,8 @@
 //! the table's uncertainty is responsible for.
 //!
 //! Nonlinearity: the largest |residual| over the steps, in ppm of the full-scale output
-//! `|SF|·full_scale`, with the residual's own `u`. Asymmetry: the joint fit
+//! `|SF|·full_scale`, with the residual's own `u`; biased up by noise, so with its noise floor
+//! ([`linear_nonlinearity`]). Asymmetry: the joint fit
 //! `y = bias + s·x + d·|x|` (effective-variance weights), `SF± = s ± d`,
 //! `asymmetry = (SF₊ − SF₋)/s = 2d/s`, its `u` from the fit's covariance. Repeatability: the
 //! standard deviation of the per-run York `SF`, ppm of their mean.
@@ -682,25 +684,42 @@ pub fn dut_mean(samples: &[(f64, f64)]) -> Result<DutMean, String> {
     })
 }
 
-/// The DUT-mean `u` of each step from all steps' curves. The slope is pooled first,
-/// `s̄ = clamp(mean_j s_j, −1/2, 1/2)` over the steps' unbounded slopes (bounding each noisy
-/// slope before averaging would bias `u` up), then each step's `σ_j(τ_k)` is carried to step
-/// `i`'s span and the variances averaged: `u_i² = mean_j σ_j(τ_kj)²·(T_i/τ_kj)^(2s̄)`.
-pub fn pooled_u(means: &[DutMean]) -> Vec<f64> {
+/// A step whose Allan deviation at its `τ_k`, scaled to a common `τ` as white noise
+/// (`σ(τ_k)·√τ_k`), exceeds this many times the steps' median is flagged as an outlier dwell
+/// ([`pooled_u`]).
+pub const DUT_NOISE_OUTLIER: f64 = 3.0;
+
+/// The DUT-mean `u` of each step from all steps' curves, and whether the step is an outlier
+/// dwell: one whose Allan deviation at `τ_k` (scaled to a common `τ`, `σ_j(τ_kj)·√τ_kj`) is
+/// more than [`DUT_NOISE_OUTLIER`] times the steps' median (a transient of the table's rate, a
+/// starved link: noise that is not the DUT's usual). The flag is for the reader, who may
+/// repeat the run; the outlier stays in the pool. Pooled, its noise raises every step's `u`
+/// (conservative), and the steps keep equal weights; giving it its own, larger `u` would make
+/// the weights unequal, and for a nonlinear DUT the weighted line then leaves the designed
+/// one by more than its `u` (`docs/sequence.md`).
+///
+/// The slope is pooled first, `s̄ = clamp(mean_j s_j, −1/2, 1/2)` over the steps' unbounded
+/// slopes (bounding each noisy slope before averaging would bias `u` up), then each step's
+/// `σ_j(τ_k)` is carried to step `i`'s span and the variances averaged:
+/// `u_i² = mean_j σ_j(τ_kj)²·(T_i/τ_kj)^(2s̄)`.
+pub fn pooled_u(means: &[DutMean]) -> Vec<(f64, bool)> {
     if means.is_empty() {
         return Vec::new();
     }
+    let density: Vec<f64> = means.iter().map(|m| m.adev_k * m.tau_k.sqrt()).collect();
+    let typical = median(&mut density.clone());
     let n = means.len() as f64;
     let s = (means.iter().map(|m| m.raw_slope).sum::<f64>() / n).clamp(-0.5, 0.5);
     means
         .iter()
-        .map(|mi| {
+        .zip(&density)
+        .map(|(mi, d)| {
             let v = means
                 .iter()
                 .map(|mj| mj.adev_k * mj.adev_k * (mi.span_s / mj.tau_k).powf(2.0 * s))
                 .sum::<f64>()
                 / n;
-            v.sqrt()
+            (v.sqrt(), typical > 0.0 && *d > DUT_NOISE_OUTLIER * typical)
         })
         .collect()
 }
@@ -731,6 +750,9 @@ pub struct StepResult {
     pub dut_mean_u: f64,
     /// The `u` from this step's own Allan curve.
     pub dut_mean_u_own: f64,
+    /// The step's own noise was an outlier among the steps' (a disturbed dwell, worth
+    /// repeating; see [`pooled_u`]).
+    pub dut_noise_outlier: bool,
     /// DUT samples averaged.
     pub dut_samples: usize,
     /// Dwell, s.
@@ -853,6 +875,7 @@ fn reduce_step(
         dut_mean: y,
         dut_mean_u: uy,
         dut_mean_u_own: uy,
+        dut_noise_outlier: false,
         dut_samples: dwell.len(),
         dwell_s: r.dwell_end_s - r.dwell_start_s,
         residual: 0.0,
@@ -876,9 +899,10 @@ pub fn analyse(seq: &Sequence, records: &[StepRecord]) -> Result<Results, Analys
         means.push(dm);
     }
     if seq.dut_noise == DutNoise::Pooled {
-        for (i, u) in pooled_u(&means).into_iter().enumerate() {
+        for (i, (u, outlier)) in pooled_u(&means).into_iter().enumerate() {
             points[i].uy = u;
             steps[i].dut_mean_u = u;
+            steps[i].dut_noise_outlier = outlier;
         }
     }
     let full_scale = seq.dut.full_scale;
@@ -1198,6 +1222,41 @@ mod tests {
         let f2 = york_fit(&doubled).unwrap();
         let floor2 = linear_nonlinearity(&doubled, &f2, 20000);
         assert!((floor2 / floor - 2.0).abs() < 1e-9, "{floor2} vs {floor}");
+    }
+
+    /// Six dwells of white noise, one of them with ten times the noise (a transient): that
+    /// step is flagged, and its noise, pooled, raises every step's u alike (the weights stay
+    /// equal). Over 300 sets of clean dwells at most 2 of 1800 are flagged.
+    #[test]
+    fn an_outlier_dwell_is_flagged_and_pooled() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+        let z = Normal::new(0.0, 1.0).unwrap();
+        let mut dwell = |sigma: f64| {
+            let samples: Vec<(f64, f64)> = (0..300)
+                .map(|i| (i as f64 * 0.01, sigma * z.sample(&mut rng)))
+                .collect();
+            dut_mean(&samples).unwrap()
+        };
+        let mut flagged = 0;
+        for _ in 0..300 {
+            let clean: Vec<DutMean> = (0..6).map(|_| dwell(0.005)).collect();
+            flagged += pooled_u(&clean).iter().filter(|(_, o)| *o).count();
+        }
+        println!("{flagged} of 1800 clean dwells flagged");
+        assert!(flagged <= 2, "{flagged} clean dwells of 1800 flagged");
+        let mut means: Vec<DutMean> = (0..5).map(|_| dwell(0.005)).collect();
+        means.insert(2, dwell(0.05));
+        let pooled = pooled_u(&means);
+        let flags: Vec<bool> = pooled.iter().map(|p| p.1).collect();
+        assert_eq!(flags, [false, false, true, false, false, false]);
+        // equal dwells: one u for all, about sqrt((5 + 100)/6) = 4.2 times the clean one
+        let clean = 0.005 / 300f64.sqrt();
+        for (u, _) in &pooled {
+            assert!((u - pooled[0].0).abs() < 1e-12 * u);
+            assert!(u / clean > 2.5 && u / clean < 7.0, "{u} vs {clean}");
+        }
     }
 
     #[test]
