@@ -33,6 +33,8 @@
 //! realtime_priority = 0         # 0: ordinary scheduling; 1..=99: SCHED_FIFO (thread timing)
 //! kp_nm_per_rad_s = 0.5         # proportional gain, N·m per rad/s, >= 0
 //! ki_nm_per_rad = 5.0           # integral gain, N·m per rad (of accumulated rate error), >= 0
+//! fresh_kp_nm_per_rad_s = 0.0   # proportional gain on the fresh (per-sample) rate, >= 0; 0: kp and ki on either rate
+//! fresh_ki_nm_per_rad = 0.0     # integral gain on the fresh rate, N·m per rad, >= 0
 //! inertia_kg_m2 = 0.05          # acceleration feedforward τ = J·a_ref, kg·m², >= 0
 //! viscous_ff_nm_s = 0.0         # viscous friction feedforward τ = b·ω_ref, N·m·s, >= 0
 //! coulomb_ff_nm = 0.0           # Coulomb friction feedforward τ = c·sign(ω_ref), N·m, >= 0
@@ -258,6 +260,13 @@ pub struct ControlConfig {
     pub kp_nm_per_rad_s: f64,
     /// Integral gain, N·m per rad.
     pub ki_nm_per_rad: f64,
+    /// Proportional gain while the controller acts on the fresh rate (a per-sample rate, about
+    /// a sample period old), N·m per rad/s; 0: `kp_nm_per_rad_s` and `ki_nm_per_rad` on either
+    /// feedback.
+    pub fresh_kp_nm_per_rad_s: f64,
+    /// Integral gain while the controller acts on the fresh rate, N·m per rad (with
+    /// `fresh_kp_nm_per_rad_s > 0` only).
+    pub fresh_ki_nm_per_rad: f64,
     /// Acceleration feedforward (inertia), kg·m².
     pub inertia_kg_m2: f64,
     /// Viscous friction feedforward, N·m·s.
@@ -305,6 +314,8 @@ impl Default for ControlConfig {
             realtime_priority: 0,
             kp_nm_per_rad_s: 0.5,
             ki_nm_per_rad: 5.0,
+            fresh_kp_nm_per_rad_s: 0.0,
+            fresh_ki_nm_per_rad: 0.0,
             inertia_kg_m2: 0.05,
             viscous_ff_nm_s: 0.0,
             coulomb_ff_nm: 0.0,
@@ -852,6 +863,8 @@ fn validate_control(c: &Checker<'_>, k: &ControlConfig) -> Result<(), ConfigErro
     )?;
     c.non_negative("kp_nm_per_rad_s", k.kp_nm_per_rad_s)?;
     c.non_negative("ki_nm_per_rad", k.ki_nm_per_rad)?;
+    c.non_negative("fresh_kp_nm_per_rad_s", k.fresh_kp_nm_per_rad_s)?;
+    c.non_negative("fresh_ki_nm_per_rad", k.fresh_ki_nm_per_rad)?;
     c.non_negative("inertia_kg_m2", k.inertia_kg_m2)?;
     c.non_negative("viscous_ff_nm_s", k.viscous_ff_nm_s)?;
     c.non_negative("coulomb_ff_nm", k.coulomb_ff_nm)?;

@@ -9,7 +9,8 @@
 //!    one, [`Controller::set_angle`], carried forward between readings by the fused rate);
 //! 2. the acceleration feedforward is the profile's own acceleration where the reference follows
 //!    the profile, and the reference's slope where the limit holds it back;
-//! 3. torque mode (CST): `τ = J·a_ff + b·ω_ref + c·sign(ω_ref) + kp·e + ki·∫e`, with
+//! 3. torque mode (CST): `τ = J·a_ff + b·ω_ref + c·sign(ω_ref) + kp·e + ki·∫e` (`kp`, `ki` the
+//!    gains in force, see below), with
 //!    `e = ω̄_ref − ω̂` on the fused rate, `ω̄_ref` the reference averaged over the estimate's own
 //!    window (see [`Controller::step_measured`]); `c` the sliding friction, or the breakaway
 //!    torque while the table is at rest (`|ω̂| < breakaway_below_rad_s`); anti-windup by
@@ -23,6 +24,36 @@
 //!
 //! Every command obeys the limits; the property test `limits_are_never_exceeded` checks it over
 //! random profiles, measurements and time steps.
+//!
+//! # Two sets of gains: the fresh rate and the window estimate
+//!
+//! The service tells the controller which rate it acts on ([`Controller::set_fresh_feedback`]):
+//! the fresh rate (a per-sample rate, about a sample period plus its transport old, see the
+//! runtime's `fresh` module) or the window estimate (up to a window and an estimator period old,
+//! 10 to 20 ms on the virtual bench). The delay bounds the loop's crossover `ωc ≈ kp/J`: each
+//! millisecond costs `ωc·1 ms` of phase. On the window estimate the virtual bench runs
+//! `kp = 7.5` (ωc = 15 rad/s, 9° per 10 ms); on the fresh rate, with `fresh_kp_nm_per_rad_s`
+//! set, it runs `fresh_kp = 50, fresh_ki = 1250` (ωc = 100 rad/s, the PI's zero at 25 rad/s):
+//! 6° a millisecond, and stable with the rate as old as the loop takes it (5 ms and its
+//! transport: `the_fresh_gains_stay_stable_on_a_5_ms_old_rate`); at 100 rad/s the integral's
+//! zero takes 14° and the motor's 300 Hz torque loop 3°.
+//!
+//! Why it pays on the loop bench's 0.5 Hz sinusoid (0.2 rad/s): with the window gains most of
+//! the error was what the loop leaves of torque it cannot see coming, at `1/|J·s + kp + ki/s|`
+//! (19 N·m/(rad/s) at 0.5 Hz, ~10 at 1 Hz): the cogging at the angle (3 mN·m at 32 a turn, at
+//! 32·ω up to 6 rad/s) and the feedforward's delay (`J·a` acts a physics step and the motor's
+//! lag after it is computed: `J·ȧ·τ`, 2 mN·m at 2 ms). With the fresh gains the loop takes both
+//! down about twenty times (`the_fresh_gains_track_the_sinusoid_far_closer`: 1.3e-4 → 7.7e-6 rad/s
+//! RMS on the model bench). The integral is kept as the torque it adds (`Σ ki·e·dt`), so a switch
+//! between the two sets (the fresh rate too old, or out of agreement with the window estimate,
+//! and back) does not step the torque.
+//!
+//! The error against a fresh rate is the reference over the 1 ms before the sample's receipt
+//! less the rate ([`Controller::reference_over`]), the reference read as linear between the
+//! loop's steps: the mean of the steps that fall in the window would be the reference at one
+//! step, up to a period away from the window's middle as the loop's clock drifts against the
+//! sensors', 0.63 rad/s² × up to 1 ms of error that is not the table's, which a stiff loop
+//! follows (on the model bench it made the fresh gains no better than the window gains).
 //!
 //! For shutdown, [`Controller::begin_stop`] replaces the profile by rate 0: the reference comes
 //! down at [`STOP_ACCEL_FRACTION`] of the acceleration limit, the torque bounded so that the
@@ -57,7 +88,13 @@ pub struct Controller {
     mode: DriveMode,
     runner: ProfileRunner,
     reference: f64,
+    /// The integral term: in torque mode the torque it adds, N·m (`Σ ki·e·dt`, so that a change
+    /// of gains between the fresh and the window feedback does not step the torque); in
+    /// velocity mode `∫e dt`, rad.
     integral: f64,
+    /// Whether the next steps' rate is the fresh rate (the fresh gains apply), see
+    /// [`Controller::set_fresh_feedback`].
+    fresh: bool,
     velocity: f64,
     angle: f64,
     /// Whether `angle` was set from a measurement for this step (not to be integrated).
@@ -96,6 +133,7 @@ impl Controller {
             runner: ProfileRunner::new(profile, t0, reference, 0.0),
             reference,
             integral: 0.0,
+            fresh: false,
             velocity: reference,
             angle: 0.0,
             angle_measured: false,
@@ -170,6 +208,24 @@ impl Controller {
         }
     }
 
+    /// Says whether the rate of the next steps is the fresh rate (a per-sample rate about a
+    /// sample period old) or the window estimate (up to a window and an estimator period old):
+    /// with the fresh rate the loop runs on the fresh gains, when configured
+    /// (`fresh_kp_nm_per_rad_s > 0`), otherwise on `kp_nm_per_rad_s` and `ki_nm_per_rad`.
+    pub fn set_fresh_feedback(&mut self, fresh: bool) {
+        self.fresh = fresh;
+    }
+
+    /// The gains of the torque loop in force: `(kp, ki)`, N·m per rad/s and N·m per rad.
+    pub fn gains(&self) -> (f64, f64) {
+        let c = &self.cfg;
+        if self.fresh && c.fresh_kp_nm_per_rad_s > 0.0 {
+            (c.fresh_kp_nm_per_rad_s, c.fresh_ki_nm_per_rad)
+        } else {
+            (c.kp_nm_per_rad_s, c.ki_nm_per_rad)
+        }
+    }
+
     /// The reference rate, rad/s.
     #[cfg(test)]
     pub fn reference(&self) -> f64 {
@@ -184,23 +240,52 @@ impl Controller {
     }
 
     /// The mean of the reference over `[from, to]` (s), from the history of the references this
-    /// controller stepped to; `None` when the history does not reach back to `from`.
+    /// controller stepped to, read as linear between its steps (and held after the last);
+    /// `None` when the history does not reach back to `from`, or `to < from`. At `from == to`,
+    /// the reference then.
+    ///
+    /// Linear, not the mean of the steps that fall in the window: against the fresh rate the
+    /// window is 1 ms (`fresh::MATCH_US`), one step at 1 kHz, and the mean of the steps would
+    /// be the reference at whichever step falls in it, up to a period away from the window's
+    /// middle, as the loop's clock drifts against the sensors': on the 0.5 Hz sinusoid of
+    /// 0.2 rad/s, up to 0.63 rad/s² × 1 ms of error that is not the table's, which a stiff
+    /// loop follows.
     pub fn reference_over(&self, from: f64, to: f64) -> Option<f64> {
-        let first = self.history.front()?;
-        if first.0 > from || to < from {
+        let h = &self.history;
+        let first = h.front()?;
+        if first.0 > from || to < from || !to.is_finite() {
             return None;
         }
-        let (mut sum, mut n) = (0.0, 0usize);
-        for &(t, r) in self.history.iter().rev() {
-            if t < from {
+        // The last step at or before `from`.
+        let start = h.partition_point(|&(t, _)| t <= from).max(1) - 1;
+        let at = |i: usize, x: f64| -> f64 {
+            let (ta, ra) = h[i];
+            match h.get(i + 1) {
+                Some(&(tb, rb)) if tb > ta => {
+                    ra + (rb - ra) * ((x - ta) / (tb - ta)).clamp(0.0, 1.0)
+                }
+                Some(&(_, rb)) => rb,
+                None => ra,
+            }
+        };
+        if to == from {
+            return Some(at(start, from));
+        }
+        let mut sum = 0.0;
+        let mut i = start;
+        loop {
+            let lo = h[i].0.max(from);
+            let end = h.get(i + 1).map_or(f64::INFINITY, |n| n.0);
+            let hi = end.min(to);
+            if hi > lo {
+                sum += (hi - lo) * 0.5 * (at(i, lo) + at(i, hi));
+            }
+            if end >= to || i + 1 >= h.len() {
                 break;
             }
-            if t <= to {
-                sum += r;
-                n += 1;
-            }
+            i += 1;
         }
-        (n > 0).then(|| sum / n as f64)
+        Some(sum / (to - from))
     }
 
     /// One step at time `t` (s, non-decreasing) with the fused rate `measured` (rad/s), the
@@ -357,20 +442,21 @@ impl Controller {
         // samples' transport, which the window's receipt times do not show: 3 ms at 5 rad/s²
         // is 0.015 rad/s), not a steady disturbance, and integrated it would hold a 0.01 °/s
         // table below its breakaway torque after a step down.
+        let (kp, ki) = self.gains();
         let candidate = if self.hold_integral {
             self.integral
         } else {
-            self.integral + e * dt
+            self.integral + ki * e * dt
         };
         let (lo, hi) = self.torque_bounds(w);
-        let u_candidate = ff + c.kp_nm_per_rad_s * e + c.ki_nm_per_rad * candidate;
+        let u_candidate = ff + kp * e + candidate;
         if (lo..=hi).contains(&u_candidate)
             || (u_candidate > hi && e < 0.0)
             || (u_candidate < lo && e > 0.0)
         {
             self.integral = candidate;
         }
-        let u = ff + c.kp_nm_per_rad_s * e + c.ki_nm_per_rad * self.integral;
+        let u = ff + kp * e + self.integral;
         let mut torque = if u.is_finite() { u.clamp(lo, hi) } else { 0.0 };
         if w.abs() > c.max_rate_rad_s && torque * w > 0.0 {
             torque = 0.0;
@@ -392,7 +478,7 @@ impl Controller {
         let (mut lo, mut hi) = (-c.max_torque_nm, c.max_torque_nm);
         if self.stopping && c.inertia_kg_m2 > 0.0 && w.is_finite() {
             let span = c.inertia_kg_m2 * c.max_accel_rad_s2;
-            let learnt = c.ki_nm_per_rad * self.integral;
+            let learnt = self.integral;
             let (centre, width) = if w.abs() < c.breakaway_below_rad_s || w == 0.0 {
                 (learnt, span + c.breakaway_ff_nm.max(c.coulomb_ff_nm))
             } else {
@@ -499,7 +585,7 @@ mod tests {
             }
         }
         // Without anti-windup ki·∫e would be ~20·18 N·m: then overshoot for many seconds.
-        assert!(ctl.integral * c.ki_nm_per_rad <= c.max_torque_nm + 1e-9);
+        assert!(ctl.integral <= c.max_torque_nm + 1e-9);
         // The table frees itself at the reference: the torque leaves saturation at once.
         let cmd = ctl.step(20.001, Some(1.0));
         assert!(cmd.torque_nm < c.max_torque_nm, "{cmd:?}");
@@ -748,6 +834,341 @@ mod tests {
             }
             out
         }
+    }
+
+    /// The virtual bench's table (as [`BenchLoop`]'s, with the torque noise and the 50 Hz
+    /// pick-up of `devices/bench.toml`) on the fresh rate, as the service runs it: the physics
+    /// steps every 1 ms with the torque held over the step (the drive applies what it has at
+    /// the step's start); the gyro's sample of a step's end (the true rate and the gyro's white
+    /// noise, 0.5 °/h a sample) is received `receipt_s` later; the control loop runs `cycles`
+    /// times a physics step, its clock apart from the physics' (its cycles fall anywhere in
+    /// the step), on the newest sample received, matched to the reference over
+    /// `fresh::MATCH_US` (1 ms) before its receipt, as `decide` does.
+    struct FreshLoop {
+        cfg: ControlConfig,
+        /// Control cycles per physics step.
+        cycles: u32,
+        /// From a sample's instant to its receipt, s.
+        receipt_s: f64,
+        /// When the controlled stop begins, s.
+        stop_at: Option<f64>,
+    }
+
+    /// One physics step of a [`FreshLoop`].
+    #[derive(Debug, Clone, Copy)]
+    struct FreshStep {
+        /// The step's end, s.
+        t: f64,
+        /// The true rate then, rad/s.
+        omega: f64,
+        /// The profile's rate then, rad/s.
+        profile: f64,
+        /// Whether the table is stuck.
+        stuck: bool,
+    }
+
+    impl FreshLoop {
+        fn new(cfg: ControlConfig) -> Self {
+            FreshLoop {
+                cfg,
+                cycles: 1,
+                receipt_s: 5e-4,
+                stop_at: None,
+            }
+        }
+
+        fn run(&self, profile: Profile, secs: f64) -> Vec<FreshStep> {
+            use rand::{Rng, SeedableRng};
+            use ratebench_sim::config::{
+                DisturbanceConfig, MotorConfig, PlantConfig, TimeSinusoid, TorqueHarmonic,
+            };
+            const DT: f64 = 1e-3;
+            const MATCH_S: f64 = 1e-3; // runtime::fresh::MATCH_US
+            let h = |a: f64, n: u32, p: f64| TorqueHarmonic {
+                amplitude_nm: a,
+                harmonic: n,
+                phase_rad: p,
+            };
+            let plant = PlantConfig {
+                inertia_kg_m2: 0.5,
+                viscous_nm_s_per_rad: 0.02,
+                coulomb_nm: 0.04,
+                stiction_nm: 0.06,
+                stiction_band_rad_s: 1e-6,
+                ripple: vec![h(0.002, 1, 0.0), h(0.003, 32, 0.7), h(0.001, 64, 1.9)],
+            };
+            let disturbance = DisturbanceConfig {
+                constant_nm: 0.0,
+                noise_nm: 2e-4,
+                sinusoids: vec![TimeSinusoid {
+                    amplitude_nm: 5e-4,
+                    frequency_hz: 50.0,
+                    phase_rad: 0.0,
+                }],
+            };
+            let motor = MotorConfig {
+                torque_limit_nm: 8.0,
+                bandwidth_hz: Some(300.0),
+            };
+            let mut plant = ratebench_sim::plant::Plant::new(plant, disturbance, motor, 0.0);
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+            let mut gauss = move || {
+                let (u1, u2): (f64, f64) = (rng.random::<f64>().max(1e-300), rng.random());
+                (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+            };
+            let mut phases = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+            let gyro_sigma = 0.5 * std::f64::consts::PI / 180.0 / 3600.0;
+            let mut reference = ProfileRunner::new(profile.clone(), 0.0, 0.0, 0.0);
+            let mut ctl = Controller::new(self.cfg, DriveMode::Cst, profile, 0.0, 0.0);
+            let mut torque = 0.0;
+            let mut queue = std::collections::VecDeque::new();
+            let mut newest: Option<(f64, (f64, f64))> = None;
+            let mut out = Vec::new();
+            let cycles = self.cycles.max(1);
+            for k in 0..(secs / DT).round() as usize {
+                let t = k as f64 * DT;
+                plant.advance(DT, 10, torque, 2e-4 * gauss());
+                let sampled = plant.omega() + gyro_sigma * gauss();
+                queue.push_back((t + DT + self.receipt_s, sampled));
+                let phase = phases.random::<f64>() * DT / f64::from(cycles);
+                for c in 0..cycles {
+                    let tc = t + DT + phase + f64::from(c) * DT / f64::from(cycles);
+                    if self.stop_at.is_some_and(|at| tc >= at) && !ctl.is_stopping() {
+                        ctl.begin_stop();
+                    }
+                    while let Some(&(receipt, w)) = queue.front().filter(|q| q.0 <= tc) {
+                        queue.pop_front();
+                        newest = Some((w, (receipt - MATCH_S, receipt)));
+                    }
+                    ctl.set_fresh_feedback(newest.is_some());
+                    let cmd = match newest {
+                        Some((w, win)) => ctl.step_measured(tc, Some(w), Some(win)),
+                        None => ctl.step_measured(tc, Some(0.0), None),
+                    };
+                    // The drive holds the last command at the next step's start.
+                    torque = cmd.torque_nm;
+                }
+                out.push(FreshStep {
+                    t: t + DT,
+                    omega: plant.omega(),
+                    profile: reference.setpoint(t + DT).rate,
+                    stuck: plant.is_stuck(),
+                });
+            }
+            out
+        }
+    }
+
+    fn rms(v: impl Iterator<Item = f64>) -> f64 {
+        let (sum, n) = v.fold((0.0, 0usize), |(s, n), e| (s + e * e, n + 1));
+        (sum / n.max(1) as f64).sqrt()
+    }
+
+    fn sine() -> Profile {
+        Profile {
+            unit: Default::default(),
+            repeat: false,
+            segments: vec![Segment::Sinusoid {
+                amplitude: 0.2,
+                frequency_hz: 0.5,
+                phase: 0.0,
+                offset: 0.0,
+                duration: None,
+            }],
+        }
+    }
+
+    /// The tracking error of `run` from 2 s on: its RMS, and the RMS of what is left once its
+    /// part at 0.5 Hz (a gain or a lag) is taken out.
+    fn tracking(run: &[FreshStep]) -> (f64, f64) {
+        let tail: Vec<&FreshStep> = run.iter().filter(|s| s.t >= 2.0).collect();
+        let w = std::f64::consts::PI;
+        let n = tail.len() as f64;
+        let (gs, gc) = tail.iter().fold((0.0, 0.0), |(a, b), s| {
+            let e = s.omega - s.profile;
+            (
+                a + 2.0 * e * (w * s.t).sin() / n,
+                b + 2.0 * e * (w * s.t).cos() / n,
+            )
+        });
+        let all = rms(tail.iter().map(|s| s.omega - s.profile));
+        let rest = rms(tail
+            .iter()
+            .map(|s| s.omega - s.profile - gs * (w * s.t).sin() - gc * (w * s.t).cos()));
+        (all, rest)
+    }
+
+    /// The 0.5 Hz sinusoid of 0.2 rad/s (the loop bench's) on the fresh rate at 1 kHz and
+    /// 10 kHz: with the virtual bench's fresh gains (kp 50, ki 1250) the error is under a
+    /// quarter of the window gains' (kp 7.5, ki 60) on the same fresh rate, where the ripple
+    /// at the angle (3 mN·m at 32 per turn) and the feedforward's delay (the torque acts a step
+    /// and the motor's lag later) were most of it. Measured: 1.33e-4 → 7.8e-6 rad/s at 1 kHz.
+    #[test]
+    fn the_fresh_gains_track_the_sinusoid_far_closer() {
+        let fresh = bench_control();
+        assert!(fresh.fresh_kp_nm_per_rad_s > fresh.kp_nm_per_rad_s);
+        let window_gains = ControlConfig {
+            fresh_kp_nm_per_rad_s: 0.0,
+            ..fresh
+        };
+        for cycles in [1, 10] {
+            let mut with = FreshLoop::new(fresh);
+            with.cycles = cycles;
+            let mut without = FreshLoop::new(window_gains);
+            without.cycles = cycles;
+            let (new, new_rest) = tracking(&with.run(sine(), 8.0));
+            let (old, _) = tracking(&without.run(sine(), 8.0));
+            println!(
+                "{cycles} cycles a step: window gains {old:.3e}, fresh gains {new:.3e} rad/s (rest {new_rest:.3e})"
+            );
+            assert!(new < 0.25 * old, "{new:.3e} against {old:.3e}");
+            assert!(new < 2e-5, "{new:.3e} rad/s");
+        }
+    }
+
+    /// The fresh gains' margin: with the fresh rate as old as the loop takes it (5 ms,
+    /// `fresh::MAX_AGE_US`, and its transport) the loop still settles; what is left is the
+    /// lag of a reference matched 5 ms off (the part at 0.5 Hz), not an oscillation.
+    #[test]
+    fn the_fresh_gains_stay_stable_on_a_5_ms_old_rate() {
+        let mut l = FreshLoop::new(bench_control());
+        l.receipt_s = 5.5e-3;
+        let (all, rest) = tracking(&l.run(sine(), 8.0));
+        println!("5.5 ms late: error {all:.3e} rad/s, without its 0.5 Hz part {rest:.3e}");
+        assert!(rest < 2e-4, "{rest:.3e} rad/s besides the lag");
+        // 5 ms of lag on a slope of 0.63 rad/s²: 2.2e-3 rad/s RMS.
+        assert!(all < 3e-3, "{all:.3e} rad/s");
+    }
+
+    /// 10 °/s, then 0.01 °/s on the fresh rate with the fresh gains: the table comes down
+    /// without reversing or sticking, and holds 0.01 °/s to within 2e-5 rad/s on average and
+    /// RMS from 1 s after the step (the window loop's bounds, [`BenchLoop`]).
+    #[test]
+    fn on_the_fresh_rate_the_bench_comes_down_to_0_01_deg_per_s_without_sticking() {
+        let deg = std::f64::consts::PI / 180.0;
+        let profile = Profile {
+            unit: Default::default(),
+            repeat: false,
+            segments: vec![
+                Segment::Constant {
+                    rate: 10.0 * deg,
+                    duration: Some(2.0),
+                },
+                Segment::Constant {
+                    rate: 0.01 * deg,
+                    duration: None,
+                },
+            ],
+        };
+        let run = FreshLoop::new(bench_control()).run(profile, 4.0);
+        let at10: Vec<f64> = run
+            .iter()
+            .filter(|s| s.t > 1.0 && s.t <= 2.0)
+            .map(|s| s.omega)
+            .collect();
+        let mean10 = at10.iter().sum::<f64>() / at10.len() as f64;
+        assert!((mean10 - 10.0 * deg).abs() < 1e-4, "10 °/s: {mean10}");
+        let after: Vec<&FreshStep> = run.iter().filter(|s| s.t > 2.0).collect();
+        let lowest = after.iter().map(|s| s.omega).fold(f64::INFINITY, f64::min);
+        let stuck = after.iter().filter(|s| s.stuck).count();
+        let tail: Vec<f64> = after
+            .iter()
+            .filter(|s| s.t > 3.0)
+            .map(|s| s.omega - 0.01 * deg)
+            .collect();
+        let mean = tail.iter().sum::<f64>() / tail.len() as f64;
+        let rms = rms(tail.iter().copied());
+        println!(
+            "lowest {lowest:.3e} rad/s, stuck {stuck} ms, mean error {mean:.3e}, rms {rms:.3e}"
+        );
+        assert!(lowest > 0.0, "the table reversed to {lowest:.3e} rad/s");
+        assert_eq!(stuck, 0, "the table stuck for {stuck} ms");
+        assert!(mean.abs() < 2e-5, "mean error {mean:.3e} rad/s");
+        assert!(rms < 2e-5, "RMS error {rms:.3e} rad/s");
+    }
+
+    /// From rest at 0.01 °/s on the fresh rate: the table breaks away within 0.5 s and slides at
+    /// the rate without sticking again.
+    #[test]
+    fn on_the_fresh_rate_the_bench_breaks_away_at_0_01_deg_per_s() {
+        let deg = std::f64::consts::PI / 180.0;
+        let run = FreshLoop::new(bench_control()).run(Profile::constant(0.01 * deg), 2.0);
+        let first_move = run.iter().position(|s| !s.stuck).unwrap_or(run.len());
+        let tail: Vec<&FreshStep> = run.iter().filter(|s| s.t > 1.0).collect();
+        let mean = tail.iter().map(|s| s.omega - 0.01 * deg).sum::<f64>() / tail.len() as f64;
+        let rms = rms(tail.iter().map(|s| s.omega - 0.01 * deg));
+        let stuck = tail.iter().filter(|s| s.stuck).count();
+        println!(
+            "broke away after {first_move} ms; mean error {mean:.3e}, rms {rms:.3e}, stuck {stuck} ms"
+        );
+        assert!(first_move < 500, "stuck for {first_move} ms");
+        assert!(mean.abs() < 2e-5, "mean {mean:.3e}");
+        assert_eq!(stuck, 0, "stuck again");
+        assert!(rms < 2e-5, "RMS error {rms:.3e} rad/s");
+    }
+
+    /// The controlled stop from 2 rad/s on the fresh rate with the fresh gains: the table's own
+    /// deceleration over every 50 ms and every 1 ms stays under the 5 rad/s² limit, and it ends
+    /// at rest.
+    #[test]
+    fn on_the_fresh_rate_the_bench_stops_under_the_acceleration_limit() {
+        let mut l = FreshLoop::new(bench_control());
+        l.stop_at = Some(2.0);
+        let run = l.run(Profile::constant(2.0), 3.5);
+        let before = run.iter().rfind(|s| s.t < 2.0).map(|s| s.omega);
+        assert!(before.is_some_and(|w| (w - 2.0).abs() < 1e-3), "{before:?}");
+        let w: Vec<f64> = run
+            .iter()
+            .filter(|s| s.t >= 1.999)
+            .map(|s| s.omega)
+            .collect();
+        let steepest_50 = w
+            .windows(51)
+            .map(|p| (p[0] - p[50]) / 0.05)
+            .fold(0.0, f64::max);
+        let steepest_1 = w
+            .windows(2)
+            .map(|p| (p[0] - p[1]) / 1e-3)
+            .fold(0.0, f64::max);
+        let end = w[w.len() - 1];
+        println!(
+            "stop: steepest {steepest_50:.3} rad/s² over 50 ms, {steepest_1:.3} over 1 ms, end {end:.2e}"
+        );
+        assert!(steepest_50 <= 5.0, "{steepest_50:.3} rad/s² over 50 ms");
+        assert!(steepest_1 <= 5.0 * 1.02, "{steepest_1:.3} rad/s² over 1 ms");
+        assert!(end.abs() < 2e-3, "still at {end} rad/s");
+    }
+
+    /// The reference over a window is the mean of the reference read as linear between the
+    /// steps, wherever the window falls between them: on a ramp, the reference at its middle.
+    #[test]
+    fn the_reference_over_a_window_is_read_between_the_steps() {
+        let c = cfg();
+        let mut ctl = Controller::new(c, DriveMode::Cst, Profile::constant(1.0), 0.0, 0.0);
+        // Ramping at 0.5 rad/s² from 0, a step every 1 ms.
+        for k in 0..200 {
+            ctl.step(k as f64 * 1e-3, Some(0.0));
+        }
+        for (from, to) in [
+            (0.1003, 0.1013),
+            (0.1, 0.11),
+            (0.15025, 0.15075),
+            (0.1234, 0.1234),
+        ] {
+            let mid = 0.5 * (from + to);
+            let got = ctl.reference_over(from, to).unwrap();
+            assert!(
+                (got - 0.5 * mid).abs() < 1e-12,
+                "[{from}, {to}]: {got} against {}",
+                0.5 * mid
+            );
+        }
+        // After the last step: held.
+        let last = ctl.reference();
+        assert!((last - 0.5 * 0.199).abs() < 1e-12, "{last}");
+        assert!((ctl.reference_over(0.199, 0.3).unwrap() - last).abs() < 1e-15);
+        assert_eq!(ctl.reference_over(-1.0, 0.1), None);
+        assert_eq!(ctl.reference_over(0.1, 0.05), None);
     }
 
     /// 10 °/s, then 0.01 °/s (the 35 ms ramp at 5 rad/s²): against the reference of the

@@ -504,6 +504,7 @@ pub(crate) fn decide(s: &Snapshot, st: &mut State) -> Decision {
     if let Some(e) = s.encoder {
         st.observe_angle(e, s.now_us, control_rate);
     }
+    st.controller.set_fresh_feedback(s.fresh.is_some());
     let command = st
         .controller
         .step_measured(seconds(s.now_us), control_rate, control_window);
