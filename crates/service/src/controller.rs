@@ -342,7 +342,13 @@ impl Controller {
             c.max_accel_rad_s2
         };
         let mut max_step = a_lim * dt;
-        if dt > 0.0 && wanted.abs() > max_step {
+        // The final approach is to a target that stands still (a step of rate). One that moves
+        // (a sinusoid the reference fell behind, after a late cycle: at 10 kHz, any cycle more
+        // than 1 ms late, since `dt` is capped at 10 periods) is caught up at the limit: an
+        // exponential approach would trail it by `slope × approach_s` (0.63 rad/s² × 50 ms =
+        // 0.03 rad/s on the loop bench's sinusoid), and, that being more than the limit allows
+        // in a step, stay on for as long as it moves.
+        if dt > 0.0 && wanted.abs() > max_step && setpoint.accel == 0.0 {
             self.landing = true;
         } else if setpoint.accel != 0.0 || wanted.abs() <= (LANDED * target.abs()).max(LANDED_RAD_S)
         {
@@ -852,6 +858,9 @@ mod tests {
         receipt_s: f64,
         /// When the controlled stop begins, s.
         stop_at: Option<f64>,
+        /// Every `.0` s the host stalls for `.1` s: no control cycle runs (the drive holds the
+        /// last command) and the samples taken are received at the stall's end.
+        stalls: Option<(f64, f64)>,
     }
 
     /// One physics step of a [`FreshLoop`].
@@ -874,6 +883,7 @@ mod tests {
                 cycles: 1,
                 receipt_s: 5e-4,
                 stop_at: None,
+                stalls: None,
             }
         }
 
@@ -929,10 +939,21 @@ mod tests {
                 let t = k as f64 * DT;
                 plant.advance(DT, 10, torque, 2e-4 * gauss());
                 let sampled = plant.omega() + gyro_sigma * gauss();
-                queue.push_back((t + DT + self.receipt_s, sampled));
+                let stalled = |x: f64| {
+                    self.stalls
+                        .map(|(every, len)| {
+                            (x.rem_euclid(every) < len).then(|| x - x.rem_euclid(every) + len)
+                        })
+                        .unwrap_or(None)
+                };
+                let receipt = t + DT + self.receipt_s;
+                queue.push_back((stalled(receipt).unwrap_or(receipt), sampled));
                 let phase = phases.random::<f64>() * DT / f64::from(cycles);
                 for c in 0..cycles {
                     let tc = t + DT + phase + f64::from(c) * DT / f64::from(cycles);
+                    if stalled(tc).is_some() {
+                        continue;
+                    }
                     if self.stop_at.is_some_and(|at| tc >= at) && !ctl.is_stopping() {
                         ctl.begin_stop();
                     }
@@ -1029,6 +1050,26 @@ mod tests {
     /// The fresh gains' margin: with the fresh rate as old as the loop takes it (5 ms,
     /// `fresh::MAX_AGE_US`, and its transport) the loop still settles; what is left is the
     /// lag of a reference matched 5 ms off (the part at 0.5 Hz), not an oscillation.
+    /// A loaded host: every 0.5 s the loop stalls 15 ms (the drive holds the last torque) and
+    /// the samples of the stall arrive at its end. The fresh gains recover sooner than the
+    /// window gains: measured 2.6e-4 against 5.1e-4 rad/s RMS.
+    #[test]
+    fn the_fresh_gains_recover_from_stalls_sooner() {
+        let fresh = bench_control();
+        let window_gains = ControlConfig {
+            fresh_kp_nm_per_rad_s: 0.0,
+            ..fresh
+        };
+        let run = |c: ControlConfig| {
+            let mut l = FreshLoop::new(c);
+            l.stalls = Some((0.5, 0.015));
+            tracking(&l.run(sine(), 8.0)).0
+        };
+        let (new, old) = (run(fresh), run(window_gains));
+        println!("15 ms stalls every 0.5 s: window gains {old:.3e}, fresh gains {new:.3e} rad/s");
+        assert!(new < 0.7 * old, "{new:.3e} against {old:.3e}");
+    }
+
     #[test]
     fn the_fresh_gains_stay_stable_on_a_5_ms_old_rate() {
         let mut l = FreshLoop::new(bench_control());
@@ -1137,6 +1178,40 @@ mod tests {
         assert!(steepest_50 <= 5.0, "{steepest_50:.3} rad/s² over 50 ms");
         assert!(steepest_1 <= 5.0 * 1.02, "{steepest_1:.3} rad/s² over 1 ms");
         assert!(end.abs() < 2e-3, "still at {end} rad/s");
+    }
+
+    /// After a late cycle on a sinusoid (20 ms without a step, at 10 kHz: `dt` capped at 1 ms,
+    /// so the profile moved 0.013 rad/s, more than the limit allows the step) the reference
+    /// catches the profile up at the acceleration limit, and follows it again within 10 ms; it does not fall into the final approach, which trailed a moving profile
+    /// by its slope × `approach_s` (0.03 rad/s) for as long as it moved.
+    #[test]
+    fn after_a_late_cycle_the_reference_catches_a_sinusoid_up() {
+        let c = ControlConfig {
+            rate_hz: 10_000.0,
+            ..bench_control()
+        };
+        let mut ctl = Controller::new(c, DriveMode::Cst, sine(), 0.0, 0.0);
+        let profile = |t: f64| 0.2 * (std::f64::consts::PI * t).sin();
+        let mut t = 0.0;
+        while t < 1.0 {
+            ctl.step(t, Some(profile(t)));
+            t += 1e-4;
+        }
+        // 20 ms late.
+        t += 2e-2;
+        let mut worst_after_10ms = 0.0f64;
+        let resume = t;
+        while t < resume + 0.3 {
+            let cmd = ctl.step(t, Some(profile(t)));
+            if t > resume + 0.01 {
+                worst_after_10ms = worst_after_10ms.max((cmd.reference_rate - profile(t)).abs());
+            }
+            t += 1e-4;
+        }
+        println!(
+            "reference off the profile from 10 ms after the late cycle: at most {worst_after_10ms:.3e} rad/s"
+        );
+        assert!(worst_after_10ms < 1e-4, "{worst_after_10ms:.3e} rad/s");
     }
 
     /// The reference over a window is the mean of the reference read as linear between the

@@ -7,6 +7,11 @@
 //! `ratebench_rate_setpoint_radians_per_second` gauge, fitted to take out its age: see
 //! `track`), after the first 2 s.
 //!
+//! `RATEBENCH_LOOP_RATES` (default `1000,10000`) lists the loop rates to run, Hz;
+//! `RATEBENCH_LOOP_DUMP` names a folder to write each run's tracking points to
+//! (`loop-<rate>.csv`: host and true times, true rate, reference, angle, whether the fresh rate
+//! was in force).
+//!
 //! `RATEBENCH_LOOP_PRIORITIES` (default `0`) lists the control thread's
 //! `service.control.realtime_priority` values to run each rate with, comma-separated: `0,50`
 //! compares ordinary scheduling with `SCHED_FIFO` at 50 in one run (that needs root or
@@ -40,7 +45,16 @@ fn main() {
                 .expect("RATEBENCH_LOOP_PRIORITIES: comma-separated priorities 0 to 99")
         })
         .collect();
-    for rate in [1000.0, 10_000.0] {
+    let rates: Vec<f64> = std::env::var("RATEBENCH_LOOP_RATES")
+        .unwrap_or_else(|_| "1000,10000".into())
+        .split(',')
+        .map(|r| {
+            r.trim()
+                .parse()
+                .expect("RATEBENCH_LOOP_RATES: comma-separated rates, Hz")
+        })
+        .collect();
+    for rate in rates {
         for &priority in &priorities {
             let stats = rt.block_on(one(rate, priority, secs));
             println!(
@@ -145,12 +159,13 @@ async fn track(
     secs: u64,
     period_s: f64,
 ) -> [Tracking; 2] {
-    let reference = |r: &Registry| {
+    let gauge = |r: &Registry, name: &str| {
         r.gather()
             .iter()
-            .find(|f| f.name() == "ratebench_rate_setpoint_radians_per_second")
+            .find(|f| f.name() == name)
             .and_then(|f| f.get_metric().first().map(|m| m.get_gauge().get_value()))
     };
+    let reference = |r: &Registry| gauge(r, "ratebench_rate_setpoint_radians_per_second");
     let mut iv = tokio::time::interval(Duration::from_millis(5));
     let t0 = tokio::time::Instant::now();
     let host0 = std::time::Instant::now();
@@ -174,6 +189,8 @@ async fn track(
                 omega: st.omega_rad_s,
                 reference: r,
                 theta: st.theta_rad,
+                fresh: gauge(&registry, "ratebench_fresh_rate_radians_per_second")
+                    .is_some_and(f64::is_finite),
             });
         }
     }
@@ -187,6 +204,17 @@ async fn track(
     // On the host's clock, which the service's reference runs on: the gauge read at `host_s`
     // is half a period old on average, the true state is the one scheduled for `at_s`.
     let on_host = decompose(&points, |p| p.host_s - period_s / 2.0, |p| p.at_s);
+    if let Ok(dir) = std::env::var("RATEBENCH_LOOP_DUMP") {
+        let path = Path::new(&dir).join(format!("loop-{}.csv", (1.0 / period_s).round()));
+        let mut text = String::from("host_s,at_s,true_time_s,omega,reference,theta,fresh\n");
+        for p in &points {
+            text += &format!(
+                "{},{},{},{},{},{},{}\n",
+                p.host_s, p.at_s, p.true_time_s, p.omega, p.reference, p.theta, p.fresh as u8
+            );
+        }
+        std::fs::write(&path, text).expect("RATEBENCH_LOOP_DUMP: a writable folder");
+    }
     [on_true, on_host]
 }
 
@@ -205,6 +233,8 @@ struct Point {
     reference: f64,
     /// True angle, rad.
     theta: f64,
+    /// Whether the controller acted on the fresh rate then.
+    fresh: bool,
 }
 
 /// The error of the true rates against the reference fitted as `a·sin(2πft) + b·cos(2πft)` of
@@ -266,7 +296,15 @@ fn decompose(
         .map(|x| x.iter().zip(&rc).map(|(x, c)| x * c).sum())
         .collect();
     let rest: Vec<f64> = after_wave.iter().zip(&ripple).map(|(e, r)| e - r).collect();
+    let fresh: Vec<f64> = errors
+        .iter()
+        .zip(points)
+        .filter(|(_, p)| p.fresh)
+        .map(|(e, _)| *e)
+        .collect();
     Tracking {
+        fresh_fraction: fresh.len() as f64 / n.max(1) as f64,
+        fresh_rms: rms(&fresh),
         rms: rms(&errors),
         n: n as u64,
         amplitude: amp,
@@ -285,6 +323,10 @@ const RIPPLE_HARMONICS: [f64; 3] = [1.0, 32.0, 64.0];
 struct Tracking {
     /// RMS of the true rate less the reference, rad/s.
     rms: f64,
+    /// The fraction of the points at which the controller acted on the fresh rate.
+    fresh_fraction: f64,
+    /// The error's RMS at those points, rad/s.
+    fresh_rms: f64,
     /// Points.
     n: u64,
     /// The fitted reference's amplitude, rad/s (the profile's: 0.2).
@@ -308,7 +350,8 @@ impl Tracking {
              reference amplitude {:.5} rad/s)\n\
              \x20 at 0.5 Hz        RMS={:.3e} rad/s (gain {:+.3e} rad/s, lag {:+.1} µs)\n\
              \x20 ripple 1,32,64/turn RMS={:.3e} rad/s\n\
-             \x20 rest             RMS={:.3e} rad/s",
+             \x20 rest             RMS={:.3e} rad/s\n\
+             \x20 on the fresh rate {:.1} % of the time, RMS={:.3e} rad/s then",
             self.rms,
             self.n,
             self.amplitude,
@@ -317,6 +360,8 @@ impl Tracking {
             self.lag_s * 1e6,
             self.ripple_rms,
             self.rest_rms,
+            100.0 * self.fresh_fraction,
+            self.fresh_rms,
         )
     }
 }
