@@ -342,18 +342,12 @@ impl Controller {
             c.max_accel_rad_s2
         };
         let mut max_step = a_lim * dt;
-        // The final approach is to a target that stands still (a step of rate). One that moves
-        // (a sinusoid the reference fell behind, after a late cycle: at 10 kHz, any cycle more
-        // than 1 ms late, since `dt` is capped at 10 periods) is caught up at the limit: an
-        // exponential approach would trail it by `slope × approach_s` (0.63 rad/s² × 50 ms =
-        // 0.03 rad/s on the loop bench's sinusoid), and, that being more than the limit allows
-        // in a step, stay on for as long as it moves.
-        if dt > 0.0 && wanted.abs() > max_step && setpoint.accel == 0.0 {
-            self.landing = true;
-        } else if setpoint.accel != 0.0 || wanted.abs() <= (LANDED * target.abs()).max(LANDED_RAD_S)
-        {
-            self.landing = false;
-        }
+        self.update_landing(
+            dt > 0.0 && wanted.abs() > max_step,
+            &setpoint,
+            wanted,
+            target,
+        );
         if self.landing && c.approach_s > 0.0 {
             // The last approach is exponential: no corner at the end of the ramp.
             max_step = max_step.min(wanted.abs() * (dt / c.approach_s).min(1.0));
@@ -420,6 +414,25 @@ impl Controller {
             DriveMode::Csv => cmd.velocity_rad_s = self.velocity(dt, error),
         }
         cmd
+    }
+
+    /// Whether the reference is on its final approach, given whether the acceleration limit
+    /// holds it back this step (`held`), the setpoint, what is left to the target and the
+    /// target.
+    ///
+    /// The final approach is to a target that stands still (a step of rate). One that moves
+    /// (a sinusoid the reference fell behind after a late cycle: at 10 kHz, a cycle some 8 ms
+    /// late, `dt` being capped at 10 periods) is caught up at the limit: an exponential
+    /// approach would trail it by `slope × approach_s` (0.63 rad/s² × 50 ms = 0.03 rad/s on the
+    /// loop bench's sinusoid), and, that being more than the limit allows a step, stay on for
+    /// as long as it moves.
+    fn update_landing(&mut self, held: bool, setpoint: &Setpoint, wanted: f64, target: f64) {
+        if held && setpoint.accel == 0.0 {
+            self.landing = true;
+        } else if setpoint.accel != 0.0 || wanted.abs() <= (LANDED * target.abs()).max(LANDED_RAD_S)
+        {
+            self.landing = false;
+        }
     }
 
     fn torque(&mut self, dt: f64, measured: Option<f64>, error: Option<f64>, accel: f64) -> f64 {
