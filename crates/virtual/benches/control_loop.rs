@@ -143,8 +143,9 @@ async fn one(rate: f64, priority: u8, secs: u64) -> String {
 /// - On the bench's true time (the figure before the error's parts were shown): the fit moved
 ///   by the difference of the mean ages. When the physics thread falls behind and resyncs
 ///   (`TrueState::resyncs`, under load), the true time slips against the host's clock the
-///   service's reference runs on; the fitted sinusoid then averages over the slips and comes
-///   out smaller than the reference (0.2 rad/s), which reads as a gain error.
+///   service's reference runs on. In ordinary runs the fitted amplitude is the profile's
+///   (0.2000 rad/s) on either clock; it comes out smaller only in runs with stalls of tens of
+///   ms (0.197 and less seen at load 10 to 13), which the printed amplitude shows.
 /// - On the host's clock: the gauge read at `host_s − period_s / 2` against the true state at
 ///   the host instant its physics step was scheduled for.
 ///
