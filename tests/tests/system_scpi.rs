@@ -368,10 +368,157 @@ fn python_with_pyvisa(test: &str) -> Option<std::path::PathBuf> {
     Some(python)
 }
 
+/// The last `key=` line's value (a retried step reports each attempt; the last one counts).
 fn value<'a>(out: &'a str, key: &str) -> &'a str {
     out.lines()
+        .rev()
         .find_map(|l| l.strip_prefix(&format!("{key}=")))
         .unwrap_or_else(|| panic!("no {key}= in the pyvisa output:\n{out}"))
+}
+
+/// `ratebench run --virtual` as a process with SCPI on a free port, its log in `dir`.
+struct Service {
+    child: tokio::process::Child,
+    scpi_port: u16,
+    log_path: std::path::PathBuf,
+}
+
+impl Service {
+    /// Starts it (the bench of `seed`, `extra` arguments added) and waits for its SCPI port.
+    /// `lift_uncertainty`: the supervisor's uncertainty bound lifted (below).
+    async fn start(
+        dir: &std::path::Path,
+        seed: u64,
+        lift_uncertainty: bool,
+        extra: &[std::ffi::OsString],
+    ) -> Service {
+        let exe = ratebench_binary().expect("the ratebench executable");
+        let profile = write_bench_files(dir, seed).expect("bench files");
+        let scpi_port = free_port().expect("a free port");
+        let bench = std::fs::read_to_string(dir.join("bench.toml")).expect("bench.toml");
+        // SCPI from the command line (`--scpi-listen`), not from the config. The master's
+        // heartbeat every 500 ms (the drive's consumer time is 3 periods): a starved process
+        // on a loaded machine has been seen to miss 300 ms, which the drive answers with an
+        // EMCY and the service with a quick stop (as in system_sequence.rs).
+        let service = service_section(&format!(
+            "{TEST_TIMEOUTS}\n[can]\nmaster = {{ node_id = 127, period_ms = 500 }}\n"
+        ))
+        .expect("service section");
+        let mut service: toml::Table = service.parse().expect("the service section");
+        // The supervisor's uncertainty bound lifted (0.01 rad/s -> 1e9): on this 2-core machine
+        // at a load average of 10 to 13, the bench in its own debug-build process published
+        // windows with u = 1.4e4 to 2.3e6 rad/s (a channel set that cannot see the rate), which
+        // latched the "uncertainty" quick stop during the start or the ramp in 4 runs of 4.
+        // That test is about the SCPI path; the quick stop it checks is the operator's. (Not
+        // for a sequence: such windows would be its reference.)
+        if lift_uncertainty {
+            service["service"]["control"]
+                .as_table_mut()
+                .expect("[service.control]")
+                .insert("max_uncertainty_rad_s".into(), 1e9.into());
+        }
+        let config = dir.join("service.toml");
+        std::fs::write(&config, format!("{bench}\n{service}")).expect("service config");
+        let http_port = free_port().expect("a free port");
+        let log_path = dir.join("ratebench.log");
+        let log_file = std::fs::File::create(&log_path).expect("log file");
+        let child = tokio::process::Command::new(&exe)
+            .arg("run")
+            .arg("--virtual")
+            .arg("--virtual-config")
+            .arg(&profile)
+            .arg("--config")
+            .arg(&config)
+            .arg("--listen")
+            .arg(format!("127.0.0.1:{http_port}"))
+            .arg("--scpi-listen")
+            .arg(format!("127.0.0.1:{scpi_port}"))
+            .args(extra)
+            .stdout(std::process::Stdio::null())
+            .stderr(log_file)
+            .kill_on_drop(true)
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start {}: {e}", exe.display()));
+        let s = Service {
+            child,
+            scpi_port,
+            log_path,
+        };
+        // The SCPI port answers once the service is up.
+        let t0 = Instant::now();
+        while TcpStream::connect(("127.0.0.1", scpi_port)).await.is_err() {
+            assert!(
+                t0.elapsed() < Duration::from_secs(60),
+                "no SCPI listener within 60 s; the log:\n{}",
+                s.log()
+            );
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+        s
+    }
+
+    fn log(&self) -> String {
+        std::fs::read_to_string(&self.log_path).unwrap_or_default()
+    }
+
+    /// Runs the pyvisa `script` (in `dir`) with `args` after the port; its stdout, checked
+    /// to have exited 0. The service's quick stops and refusals are printed, to read beside
+    /// a failure.
+    async fn client(
+        &self,
+        python: &std::path::Path,
+        dir: &std::path::Path,
+        script: &str,
+        args: &[&str],
+        within: Duration,
+    ) -> String {
+        let path = dir.join("client.py");
+        std::fs::File::create(&path)
+            .and_then(|mut f| f.write_all(script.as_bytes()))
+            .expect("the client script");
+        let client = tokio::process::Command::new(python)
+            .arg(&path)
+            .arg(self.scpi_port.to_string())
+            .args(args)
+            .output();
+        let client = tokio::time::timeout(within, client)
+            .await
+            .unwrap_or_else(|_| panic!("the pyvisa client within {within:?}"))
+            .expect("run the pyvisa client");
+        let out = String::from_utf8_lossy(&client.stdout).to_string();
+        assert!(
+            client.status.success(),
+            "the pyvisa client failed:\n{out}\n{}\nthe service's log:\n{}",
+            String::from_utf8_lossy(&client.stderr),
+            self.log()
+        );
+        println!("{out}");
+        for l in self.log().lines().filter(|l| {
+            l.contains("quick stop")
+                || l.contains("refused")
+                || l.contains("QUICK")
+                || l.contains("SCPI: sequence")
+        }) {
+            println!("service: {l}");
+        }
+        out
+    }
+
+    /// SIGTERM, and a clean exit within 30 s.
+    async fn stop(mut self) {
+        let pid = self.child.id().expect("the child's pid");
+        let kill = std::process::Command::new("kill")
+            .arg("-TERM")
+            .arg(pid.to_string())
+            .status()
+            .expect("run kill");
+        assert!(kill.success());
+        let status = tokio::time::timeout(Duration::from_secs(30), self.child.wait())
+            .await
+            .expect("ratebench exits within 30 s of SIGTERM")
+            .expect("wait for ratebench");
+        assert!(status.success(), "exit {status}; the log:\n{}", self.log());
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -381,97 +528,19 @@ async fn pyvisa_drives_the_table_over_scpi() {
         return;
     };
     let _x = exclusive().await;
-    let exe = ratebench_binary().expect("the ratebench executable");
     let dir = tempfile::tempdir().expect("temp dir");
-    let profile = write_bench_files(dir.path(), 62).expect("bench files");
-    let scpi_port = free_port().expect("a free port");
-    let bench = std::fs::read_to_string(dir.path().join("bench.toml")).expect("bench.toml");
-    // SCPI from the command line (`--scpi-listen`), not from the config.
-    let service = service_section(TEST_TIMEOUTS).expect("service section");
-    // The supervisor's uncertainty bound lifted (0.01 rad/s -> 1e9): on this 2-core machine at
-    // a load average of 10 to 13, the bench in its own debug-build process published windows
-    // with u = 1.4e4 to 2.3e6 rad/s (a channel set that cannot see the rate), which latched
-    // the "uncertainty" quick stop during the start or the ramp in 4 runs of 4. This test is
-    // about the SCPI path; the quick stop it checks is the operator's.
-    let mut service: toml::Table = service.parse().expect("the service section");
-    service["service"]["control"]
-        .as_table_mut()
-        .expect("[service.control]")
-        .insert("max_uncertainty_rad_s".into(), 1e9.into());
-    let config = dir.path().join("service.toml");
-    std::fs::write(&config, format!("{bench}\n{service}")).expect("service config");
-    let script = dir.path().join("client.py");
-    std::fs::File::create(&script)
-        .and_then(|mut f| f.write_all(PYVISA_SCRIPT.as_bytes()))
-        .expect("the client script");
-    let http_port = free_port().expect("a free port");
-    let log_path = dir.path().join("ratebench.log");
-    let log_file = std::fs::File::create(&log_path).expect("log file");
-    let mut child = tokio::process::Command::new(&exe)
-        .arg("run")
-        .arg("--virtual")
-        .arg("--virtual-config")
-        .arg(&profile)
-        .arg("--config")
-        .arg(&config)
-        .arg("--listen")
-        .arg(format!("127.0.0.1:{http_port}"))
-        .arg("--scpi-listen")
-        .arg(format!("127.0.0.1:{scpi_port}"))
-        .stdout(std::process::Stdio::null())
-        .stderr(log_file)
-        .kill_on_drop(true)
-        .spawn()
-        .unwrap_or_else(|e| panic!("cannot start {}: {e}", exe.display()));
-    let log = || std::fs::read_to_string(&log_path).unwrap_or_default();
-
-    // The SCPI port answers once the service is up.
-    let t0 = Instant::now();
-    while TcpStream::connect(("127.0.0.1", scpi_port)).await.is_err() {
-        assert!(
-            t0.elapsed() < Duration::from_secs(60),
-            "no SCPI listener within 60 s; the log:\n{}",
-            log()
-        );
-        tokio::time::sleep(Duration::from_millis(200)).await;
-    }
-    let client = tokio::process::Command::new(&python)
-        .arg(&script)
-        .arg(scpi_port.to_string())
-        .output();
-    let client = tokio::time::timeout(Duration::from_secs(120), client)
-        .await
-        .expect("the pyvisa client within 120 s")
-        .expect("run the pyvisa client");
-    let out = String::from_utf8_lossy(&client.stdout).to_string();
-    assert!(
-        client.status.success(),
-        "the pyvisa client failed:\n{out}\n{}\nthe service's log:\n{}",
-        String::from_utf8_lossy(&client.stderr),
-        log()
-    );
-    println!("{out}");
-    // The service's quick stops and refusals, to read beside a failure.
-    for l in log()
-        .lines()
-        .filter(|l| l.contains("quick stop") || l.contains("refused") || l.contains("QUICK"))
-    {
-        println!("service: {l}");
-    }
+    let service = Service::start(dir.path(), 62, true, &[]).await;
+    let out = service
+        .client(
+            &python,
+            dir.path(),
+            PYVISA_SCRIPT,
+            &[],
+            Duration::from_secs(120),
+        )
+        .await;
     check_pyvisa_results(&out);
-
-    let pid = child.id().expect("the child's pid");
-    let kill = std::process::Command::new("kill")
-        .arg("-TERM")
-        .arg(pid.to_string())
-        .status()
-        .expect("run kill");
-    assert!(kill.success());
-    let status = tokio::time::timeout(Duration::from_secs(30), child.wait())
-        .await
-        .expect("ratebench exits within 30 s of SIGTERM")
-        .expect("wait for ratebench");
-    assert!(status.success(), "exit {status}; the log:\n{}", log());
+    service.stop().await;
 }
 
 /// Off loopback without a token, `run` refuses to start and names the key.
@@ -579,4 +648,347 @@ fn check_pyvisa_results(out: &str) {
     // ESR: the execution errors (bit 4) and the command error (bit 5) since *CLS.
     assert_eq!(value(out, "esr"), "48");
     assert_eq!(value(out, "state_after"), "QSTOP");
+}
+
+/// The DUT's true parameters for the sequence test: 500 ppm over its nominal SF 1.
+const SEQ_DUT: &str = "scale_factor = 1.0005\nasymmetry = 0.0\nbias = 0.02\nwhite_noise = 0.02\n\
+    bias_instability = 0.001\nbias_correlation_s = 0.5\nrate_hz = 100.0\nseed = 7\n";
+
+/// A short sequence: three steps of 3 s dwell, both signs, about 17 s on the table. Its DUT
+/// link names /dev/null: `run --virtual` reads its virtual DUT in its place.
+fn seq_toml(first_rate: f64, extra: &str) -> String {
+    let full_scale = first_rate.abs().max(100.0);
+    format!(
+        "unit = \"deg/s\"\naccel = 60.0\nsettle_s = 1.0\n{extra}\n[dut]\nname = \"virtual-dut\"\n\
+         scale_factor = 1.0\nfull_scale = {full_scale}\noutput_unit = \"deg/s\"\n\
+         link = {{ kind = \"ascii\", path = \"/dev/null\", columns = \"t,rate\" }}\n\n\
+         [[step]]\nrate = {first_rate}\ndwell_s = 3.0\n[[step]]\nrate = -30.0\ndwell_s = 3.0\n\
+         [[step]]\nrate = 60.0\ndwell_s = 3.0\n"
+    )
+}
+
+/// The sequence client: argv = port, then the folder of the sequence files and outputs.
+const PYVISA_SEQUENCE_SCRIPT: &str = r#"
+import sys, time, os
+import pyvisa
+port = int(sys.argv[1])
+d = sys.argv[2]
+rm = pyvisa.ResourceManager("@py")
+t = rm.open_resource(f"TCPIP::127.0.0.1::{port}::SOCKET",
+                     read_termination="\n", write_termination="\n", timeout=10000)
+def out(k, v):
+    print(f"{k}={v}", flush=True)
+def q(s):
+    return t.query(s)
+def err(cmd):
+    t.write(cmd)
+    return q("SYST:ERR?")
+def wait_idle():
+    end = time.time() + 60
+    state = ""
+    while time.time() < end:
+        state = q("STAT?")
+        if state == "IDLE":
+            break
+        if state == "QSTOP":
+            t.write("STOP:RESET")
+            q("SYST:ERR?")
+        time.sleep(0.2)
+    return state
+def poll(until_step=None, limit=120):
+    """SEQ:STAT? every 0.2 s while RUNNING (or until the step reaches until_step)."""
+    seen = []
+    lefts = []
+    end = time.time() + limit
+    reply = ""
+    while time.time() < end:
+        reply = q("SEQ:STAT?")
+        f = reply.split(",")
+        state, k, n, left = f[0], int(f[1]), int(f[2]), float(f[3])
+        if not seen or seen[-1] != (state, k, n):
+            seen.append((state, k, n))
+        if state == "RUNNING":
+            lefts.append(left)
+        if state != "RUNNING" or (until_step is not None and k >= until_step):
+            break
+        time.sleep(0.2)
+    return reply, seen, lefts
+path = lambda name: os.path.join(d, name)
+
+out("ready", wait_idle())
+out("seq_idle", q("SEQ:STAT?"))
+out("res_idle", q("SEQ:RES?"))
+t.write("*CLS")
+# Refused before anything moves: a bad key, a rate beyond the limit, a missing file, an
+# output folder that is not empty; SEQ:ABOR with nothing running.
+out("err_bad_key", err(f'SEQ:RUN "{path("bad.toml")}","{path("out-bad")}"'))
+out("err_fast", err(f'SEQ:RUN "{path("fast.toml")}","{path("out-fast")}"'))
+out("err_missing", err(f'SEQ:RUN "{path("none.toml")}","{path("out-none")}"'))
+out("err_not_empty", err(f'SEQ:RUN "{path("seq.toml")}","{d}"'))
+out("err_abort_idle", err("SEQ:ABOR"))
+out("state_after_refusals", q("STAT?"))
+out("segment_after_refusals", q("PROF:SEGM?"))
+out("seq_after_refusals", q("SEQ:STAT?").split(",")[0])
+# The sequence, polled to its end; a second RUN during it is refused. A run that a quick
+# stop of the machine's load ends (a debug build on a loaded 2-core machine can miss its
+# deadlines: "no_estimate", "emcy") is run again, at most 3 times, each attempt reported.
+for attempt in range(3):
+    out("ready_run", wait_idle())
+    o = path(f"out1-{attempt}")
+    out("err_run", err(f'SEQ:RUN "{path("seq.toml")}","{o}"'))
+    out("err_second", err(f'SEQ:RUN "{path("seq.toml")}","{path("out2")}"'))
+    reply, seen, lefts = poll()
+    out("attempt", f"{attempt}: {reply} {q('SEQ:STAT:REAS?')}")
+    if reply.startswith("DONE"):
+        break
+out("final", reply)
+out("seen", ";".join(f"{s}:{k}/{n}" for s, k, n in seen))
+out("lefts", ",".join(f"{x:.1f}" for x in lefts))
+out("result", q("SEQ:RES?"))
+out("output", q("SEQ:OUTP?"))
+out("reason_done", q("SEQ:STAT:REAS?"))
+# Aborted during its first dwell: the table brought to rest and held.
+for attempt in range(3):
+    out("ready_abort", wait_idle())
+    out("err_run3", err(f'SEQ:RUN "{path("seq.toml")}","{path(f"out3-{attempt}")}"'))
+    reply, seen, _ = poll(until_step=1)
+    time.sleep(3.0)
+    out("err_abort", err("SEQ:ABOR"))
+    reply, seen, _ = poll()
+    out("attempt_abort", f"{attempt}: {reply} {q('SEQ:STAT:REAS?')}")
+    if reply.startswith("ABORTED"):
+        break
+out("out3", q("SEQ:OUTP?"))
+out("final_abort", reply)
+out("reason_abort", q("SEQ:STAT:REAS?"))
+time.sleep(3.0)
+out("state_abort", q("STAT?"))
+out("rate_abort", q("MEAS:RATE?"))
+# A quick stop during a sequence ends it as failed; the stop stays.
+for attempt in range(3):
+    out("ready_qs", wait_idle())
+    out("err_run4", err(f'SEQ:RUN "{path("seq.toml")}","{path(f"out4-{attempt}")}"'))
+    reply, seen, _ = poll(until_step=1)
+    time.sleep(3.0)
+    if not reply.startswith("RUNNING"):
+        continue
+    out("err_qs", err("STOP:QUICK"))
+    break
+reply, seen, _ = poll()
+out("final_qs", reply)
+out("reason_qs", q("SEQ:STAT:REAS?"))
+out("state_qs", q("STAT?"))
+out("err_run_qs", err(f'SEQ:RUN "{path("seq.toml")}","{path("out5")}"'))
+out("err_rate_qs", err("RATE 1"))
+out("state_qs_after", q("STAT?"))
+t.close()
+"#;
+
+/// The reply's fields, split at commas.
+fn fields(s: &str) -> Vec<&str> {
+    s.split(',').collect()
+}
+
+/// A field as a number.
+fn num(s: &str) -> f64 {
+    s.parse()
+        .unwrap_or_else(|e| panic!("{s:?} is not a number: {e}"))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn pyvisa_runs_a_sequence_and_polls_it() {
+    let test = "pyvisa_runs_a_sequence_and_polls_it";
+    let Some(python) = python_with_pyvisa(test) else {
+        return;
+    };
+    let _x = exclusive().await;
+    let dir = tempfile::tempdir().expect("temp dir");
+    let d = dir.path();
+    std::fs::write(d.join("dut.toml"), SEQ_DUT).expect("dut.toml");
+    std::fs::write(d.join("seq.toml"), seq_toml(30.0, "")).expect("seq.toml");
+    std::fs::write(d.join("bad.toml"), seq_toml(30.0, "setle_s = 2.0")).expect("bad.toml");
+    std::fs::write(d.join("fast.toml"), seq_toml(5000.0, "")).expect("fast.toml");
+    let extra = ["--virtual-dut".into(), d.join("dut.toml").into_os_string()];
+    let service = Service::start(d, 63, false, &extra).await;
+    let out = service
+        .client(
+            &python,
+            d,
+            PYVISA_SEQUENCE_SCRIPT,
+            &[d.to_str().expect("a UTF-8 temp dir")],
+            Duration::from_secs(240),
+        )
+        .await;
+    let nan = "9.91E37";
+    assert_eq!(value(&out, "ready"), "IDLE");
+    assert_eq!(
+        value(&out, "seq_idle"),
+        format!("IDLE,0,0,{nan},{nan},{nan}")
+    );
+    assert_eq!(fields(value(&out, "res_idle")), [nan; 7]);
+    let e = value(&out, "err_bad_key");
+    assert!(
+        e.starts_with("-224,\"Illegal parameter value;SEQ:RUN: ") && e.contains("setle_s"),
+        "{e}"
+    );
+    let e = value(&out, "err_fast");
+    assert!(
+        e.starts_with("-222,\"Data out of range;SEQ:RUN: ")
+            && e.contains("step 1")
+            && e.contains("control.max_rate_rad_s"),
+        "{e}"
+    );
+    let e = value(&out, "err_missing");
+    assert!(
+        e.starts_with("-256,\"File name not found;") && e.contains("none.toml"),
+        "{e}"
+    );
+    let e = value(&out, "err_not_empty");
+    assert!(
+        e.starts_with("-257,\"File name error;") && e.contains("not empty"),
+        "{e}"
+    );
+    let e = value(&out, "err_abort_idle");
+    assert!(
+        e.starts_with("-221,\"Settings conflict;SEQ:ABOR: no sequence is running"),
+        "{e}"
+    );
+    // Nothing moved, nothing started, nothing written.
+    assert_eq!(value(&out, "state_after_refusals"), "IDLE");
+    assert_eq!(value(&out, "seq_after_refusals"), "IDLE");
+    for o in ["out-bad", "out-fast", "out-none"] {
+        assert!(!d.join(o).exists(), "{o} was created");
+    }
+
+    assert_eq!(value(&out, "err_run"), "0,\"No error\"");
+    let e = value(&out, "err_second");
+    assert!(
+        e.starts_with("-213,\"Init ignored;SEQ:RUN: a sequence is running"),
+        "{e}"
+    );
+    assert!(
+        !d.join("out2").exists(),
+        "the refused second run wrote out2"
+    );
+    // Polled: RUNNING through steps 1, 2, 3 of 3 in order (step 0 while the service gets
+    // ready), then DONE with 3 of 3.
+    let seen: Vec<&str> = value(&out, "seen").split(';').collect();
+    let last = *seen.last().expect("polled");
+    assert_eq!(last, "DONE:3/3", "{seen:?}");
+    let running: Vec<&str> = seen[..seen.len() - 1].to_vec();
+    let steps: Vec<&str> = running
+        .iter()
+        .filter_map(|s| s.strip_prefix("RUNNING:"))
+        .filter(|s| *s != "0/3")
+        .collect();
+    assert_eq!(steps, ["1/3", "2/3", "3/3"], "{seen:?}");
+    // The time left counts down (polled every 0.2 s: never up by more than rounding).
+    let lefts: Vec<f64> = value(&out, "lefts").split(',').map(num).collect();
+    assert!(lefts.len() >= 20, "{lefts:?}");
+    assert!(lefts.windows(2).all(|w| w[1] <= w[0] + 0.05), "{lefts:?}");
+    assert!(
+        lefts[0] > 10.0 && *lefts.last().expect("a left") < 5.0,
+        "{lefts:?}"
+    );
+
+    // results.json in the output folder; SEQ:STAT? and SEQ:RES? report its figures.
+    let output = value(&out, "output");
+    let out1 = std::path::PathBuf::from(output.trim_matches('"'));
+    assert!(
+        out1.starts_with(d) && out1.display().to_string().contains("out1-"),
+        "SEQ:OUTP? {output}"
+    );
+    let results: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out1.join("results.json")).expect("results.json"),
+    )
+    .expect("results.json is JSON");
+    let sf = results["scale_factor"].as_f64().expect("scale_factor");
+    let sf_u = results["scale_factor_u"].as_f64().expect("scale_factor_u");
+    println!("SF {sf} ± {sf_u}, true 1.0005");
+    assert!(sf_u > 0.0 && sf_u < 1e-3, "u(SF) = {sf_u}");
+    assert!(
+        (sf - 1.0005).abs() <= 3.0 * sf_u,
+        "SF {sf} ± {sf_u}: the true 1.0005 is outside 3 u"
+    );
+    let f = fields(value(&out, "final"));
+    assert_eq!(f[..4], ["DONE", "3", "3", nan], "{f:?}");
+    assert!((num(f[4]) - sf).abs() <= 1e-9 * sf, "{f:?} vs {sf}");
+    assert!((num(f[5]) - sf_u).abs() <= 1e-6 * sf_u, "{f:?} vs {sf_u}");
+    let r = fields(value(&out, "result"));
+    assert_eq!(r.len(), 7, "{r:?}");
+    for (i, key) in [
+        "scale_factor",
+        "scale_factor_u",
+        "bias",
+        "bias_u",
+        "nonlinearity_ppm",
+        "asymmetry_ppm",
+        "asymmetry_u_ppm",
+    ]
+    .iter()
+    .enumerate()
+    {
+        let want = results[key].as_f64().unwrap_or_else(|| panic!("{key}"));
+        let got = num(r[i]);
+        assert!(
+            (got - want).abs() <= 1e-6 * want.abs().max(1e-12),
+            "SEQ:RES? field {i} ({key}): {got}, results.json {want}"
+        );
+    }
+    assert_eq!(value(&out, "reason_done"), "\"\"");
+    let run: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out1.join("run.json")).expect("run.json"))
+            .expect("run.json is JSON");
+    assert_eq!(run["complete"], true);
+    assert_eq!(run["virtual_dut"]["scale_factor"], 1.0005);
+
+    // Aborted: ABORTED at its step, the table brought to rest and holding, the completed
+    // steps recorded and flagged.
+    assert_eq!(value(&out, "err_run3"), "0,\"No error\"");
+    assert_eq!(value(&out, "err_abort"), "0,\"No error\"");
+    let f = fields(value(&out, "final_abort"));
+    assert_eq!(f[0], "ABORTED", "{f:?}");
+    assert!(["1", "2"].contains(&f[1]) && f[2] == "3", "{f:?}");
+    assert!(f[3..].iter().all(|x| *x == nan), "{f:?}");
+    let reason = value(&out, "reason_abort");
+    assert!(
+        reason.contains("aborted (SEQuence:ABORt)") && reason.contains("POST /stop"),
+        "{reason}"
+    );
+    assert_eq!(value(&out, "state_abort"), "IDLE");
+    let rate_abort = num(fields(value(&out, "rate_abort"))[0]);
+    assert!(
+        rate_abort.abs() < 0.5,
+        "rate after the abort: {rate_abort} °/s"
+    );
+    let out3 = std::path::PathBuf::from(value(&out, "out3").trim_matches('"'));
+    let run3: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out3.join("run.json")).expect("out3's run.json"),
+    )
+    .expect("run.json is JSON");
+    assert_eq!(run3["complete"], false);
+    assert!(!out3.join("results.json").exists());
+
+    // A quick stop: FAILED, naming it; the stop stays (another sequence and a rate are
+    // refused with -221).
+    assert_eq!(value(&out, "err_run4"), "0,\"No error\"");
+    assert_eq!(value(&out, "err_qs"), "0,\"No error\"");
+    let f = fields(value(&out, "final_qs"));
+    assert_eq!(f[0], "FAILED", "{f:?}");
+    let reason = value(&out, "reason_qs");
+    assert!(
+        reason.contains("quick stop") && reason.contains("operator"),
+        "{reason}"
+    );
+    assert_eq!(value(&out, "state_qs"), "QSTOP");
+    for key in ["err_run_qs", "err_rate_qs"] {
+        let e = value(&out, key);
+        assert!(
+            e.starts_with("-221,\"Settings conflict;") && e.contains("quick stop (operator)"),
+            "{key}: {e}"
+        );
+    }
+    assert!(!d.join("out5").exists());
+    assert_eq!(value(&out, "state_qs_after"), "QSTOP");
+    service.stop().await;
 }

@@ -14,7 +14,8 @@
 //!
 //! What the binary, the virtual bench and the system tests use:
 //!
-//! - [`run`], with [`RunOptions`] and [`RecordOptions`]; it returns a [`RunReport`] (its
+//! - [`run`] (or [`run_with`] and the [`SequenceJobs`] SCPI starts), with [`RunOptions`] and
+//!   [`RecordOptions`]; it returns a [`RunReport`] (its
 //!   [`QuickStopReason`]s and [`LoopStats`] of [`FineHistogram`]s) or a [`ServiceError`]
 //!   (a [`ControlError`] when the control loop could not run).
 //! - [`Status`], [`ChannelStatusView`] (with [`ChannelState`]), [`ProfileSummary`] and
@@ -64,9 +65,12 @@ pub use error::{ControlError, ServiceError};
 pub use prometheus;
 pub use runtime::{
     BootView, ChannelStatusView, DriveErrorView, NodeBootView, ProfileSummary, RecordOptions,
-    RunOptions, RunReport, Status, run,
+    RunOptions, RunReport, Status, run, run_with,
 };
 pub use safety::{ChannelState, QuickStopReason};
+pub use scpi::jobs::{
+    JobError, JobErrorKind, JobResults, JobState, JobStatus, SequenceJobs, resolve_paths,
+};
 pub use stats::{FineHistogram, LoopStats};
 
 #[cfg(test)]

@@ -69,6 +69,10 @@ codes! {
     BLOCK_DATA_NOT_ALLOWED = -168, "Block data not allowed";
     /// -200: an execution error this list has no better number for.
     EXECUTION_ERROR = -200, "Execution error";
+    /// -213: a start request ignored because a run of the same kind is already in progress
+    /// (SCPI's "a measurement initiation was ignored as another measurement was already in
+    /// progress"): a second `SEQuence:RUN` while one runs.
+    INIT_IGNORED = -213, "Init ignored";
     /// -203: a command that changes state, before `SYSTem:AUTHenticate` (or a bad token).
     COMMAND_PROTECTED = -203, "Command protected";
     /// -221: valid on its own, but not in the device's present state.
@@ -79,6 +83,11 @@ codes! {
     TOO_MUCH_DATA = -223, "Too much data";
     /// -224: a value that is not one of the allowed ones.
     ILLEGAL_PARAMETER_VALUE = -224, "Illegal parameter value";
+    /// -256: a file named by a parameter does not exist (or cannot be read).
+    FILE_NAME_NOT_FOUND = -256, "File name not found";
+    /// -257: a file name that is not allowed (an absolute path or `..` where only names
+    /// under a configured root are taken, a folder that is not empty, ...).
+    FILE_NAME_ERROR = -257, "File name error";
     /// -300: a device-specific error this list has no better number for.
     DEVICE_SPECIFIC_ERROR = -300, "Device-specific error";
     /// -363: a program message longer than the input buffer (the server's line limit); it

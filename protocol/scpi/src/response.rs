@@ -12,10 +12,34 @@ pub(crate) fn push_string(out: &mut String, s: &str) {
         if c == '"' {
             out.push('"');
         }
-        // A newline would end the response message.
-        out.push(if c == '\n' { ' ' } else { c });
+        match c {
+            // A newline would end the response message.
+            '\n' | '\r' => out.push(' '),
+            c if c.is_ascii() => out.push(c),
+            // String data is 7-bit ASCII (IEEE 488.2 §7.7.5): the units the messages use
+            // spelled in it, anything else as '?'.
+            '²' => out.push_str("^2"),
+            '³' => out.push_str("^3"),
+            '°' => out.push_str("deg"),
+            'µ' | 'μ' => out.push('u'),
+            '±' => out.push_str("+/-"),
+            '−' | '–' | '—' => out.push('-'),
+            '·' | '×' => out.push('*'),
+            _ => out.push('?'),
+        }
     }
     out.push('"');
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn strings_go_out_in_ascii_on_one_line() {
+        let mut out = String::new();
+        super::push_string(&mut out, "a \"b\"\r\n2 rad/s² ± 1 µs, 3 °/s, 5 − 1 ✓");
+        assert_eq!(out, "\"a \"\"b\"\"  2 rad/s^2 +/- 1 us, 3 deg/s, 5 - 1 ?\"");
+        assert!(out.is_ascii());
+    }
 }
 
 /// One query's response: data elements separated by commas.

@@ -7,18 +7,25 @@
 //!   starts the virtual bench (by default the one embedded in the binary) in this process and connects to it over its ptys (the KVH IMU, and
 //!   the CAN nodes behind a virtual slcan adapter); `--config` then only supplies the `[service]`
 //!   settings (the links come from the bench).
-//! - `--scpi-listen 127.0.0.1:5025` also serves SCPI (`docs/scpi.md`), with either.
+//! - `--scpi-listen 127.0.0.1:5025` also serves SCPI (`docs/scpi.md`), with either. SCPI's
+//!   `SEQuence:RUN` runs rate-test sequences in this process, as `ratebench sequence run`
+//!   does, against this service's HTTP API ([`super::sequence::job::Jobs`]). With
+//!   `--virtual`, a virtual DUT (`--virtual-dut`, or the default one) runs on its own pty
+//!   beside the bench, and those sequences read it in place of their `dut.link.path`.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 
 use anyhow::Context;
 use ratebench_core::BenchConfig;
-use ratebench_devices::CanBusChoice;
+use ratebench_devices::{CanBusChoice, DutConfig, VirtualDut};
 use ratebench_estimator::build;
 use ratebench_service::config::Settings;
 use ratebench_service::links::Links;
 use ratebench_service::prometheus::Registry;
-use ratebench_service::{RecordOptions, RunOptions};
+use ratebench_service::{RecordOptions, RunOptions, SequenceJobs};
+
+use super::sequence::job::{Jobs, ServiceTarget, VirtualDutLink};
 
 /// Flags of `ratebench run`.
 #[derive(clap::Args, Debug)]
@@ -33,6 +40,11 @@ pub struct Args {
     /// binary (`ratebench virtual-bench --print-config DIR` writes it out for editing).
     #[arg(long)]
     pub virtual_config: Option<PathBuf>,
+    /// The virtual DUT's true parameters (TOML, with `--virtual`; default: those of
+    /// `sequence run --virtual`): a second gyro on its own pty (`<links>/dut`), which the
+    /// sequences started over SCPI read.
+    #[arg(long, requires = "virtual_bench")]
+    pub virtual_dut: Option<PathBuf>,
     /// Listen address of /metrics and the HTTP API (overrides the config).
     #[arg(long)]
     pub listen: Option<String>,
@@ -189,6 +201,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             ratebench_service::record::check_record_dir(dir, args.force)?;
         }
         let overrides = Overrides::from_args(&args)?;
+        let dut_config = match &args.virtual_dut {
+            Some(p) => {
+                let t = std::fs::read_to_string(p)
+                    .with_context(|| format!("reading {}", p.display()))?;
+                Some(DutConfig::from_toml(&t, &p.display().to_string())?)
+            }
+            None => args.virtual_bench.then(DutConfig::default),
+        };
         // The embedded virtual bench's files, kept until the run ends (a recording reads them).
         let mut embedded = None;
         let (settings, links, bench, config_text, config_path) = if args.virtual_bench {
@@ -230,24 +250,75 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let links = Links::from_settings(&settings);
             (settings, links, None, text, path)
         };
+        // The virtual DUT beside the virtual bench.
+        let dut = match (&bench, dut_config) {
+            (Some(b), Some(cfg)) => {
+                let d = VirtualDut::start(cfg.clone(), b.subscribe(), &b.link_dir().join("dut"))
+                    .context("starting the virtual DUT")?;
+                tracing::info!(path = %d.path().display(), "virtual DUT");
+                Some((d, cfg))
+            }
+            _ => None,
+        };
         let estimator = build(settings.service.estimator.method, &settings.bench)?;
+        // With SCPI, the API's listener is bound here: the sequences started over SCPI reach
+        // the service through it.
+        let listener = match &settings.service.scpi {
+            Some(_) => Some(
+                tokio::net::TcpListener::bind(settings.listen)
+                    .await
+                    .with_context(|| format!("cannot listen on {}", settings.listen))?,
+            ),
+            None => None,
+        };
+        let jobs = match &listener {
+            Some(listener) => {
+                let mut addr = listener.local_addr().context("the API's address")?;
+                if addr.ip().is_unspecified() {
+                    addr.set_ip(match addr {
+                        std::net::SocketAddr::V4(_) => std::net::Ipv4Addr::LOCALHOST.into(),
+                        std::net::SocketAddr::V6(_) => std::net::Ipv6Addr::LOCALHOST.into(),
+                    });
+                }
+                let target = ServiceTarget {
+                    addr,
+                    token: settings.service.token.clone(),
+                    control: settings.service.control,
+                    window_s: settings.window_us() as f64 * 1e-6,
+                };
+                let link = dut.as_ref().map(|(d, cfg)| VirtualDutLink {
+                    path: d.path().to_path_buf(),
+                    config: cfg.clone(),
+                });
+                Some(Arc::new(Jobs::new(
+                    tokio::runtime::Handle::current(),
+                    target,
+                    link,
+                )))
+            }
+            None => None,
+        };
         let record = args.record.clone().map(|dir| RecordOptions {
             dir,
             config_text,
             config_path,
         });
-        let result = ratebench_service::run(
+        let result = ratebench_service::run_with(
             settings,
             links,
             estimator,
             Registry::new(),
-            RunOptions {
-                listener: None,
-                record,
-            },
+            RunOptions { listener, record },
+            jobs.clone().map(|j| j as Arc<dyn SequenceJobs>),
             stop,
         )
         .await;
+        if let Some(j) = &jobs {
+            j.finish(std::time::Duration::from_secs(30)).await;
+        }
+        if let Some((d, _)) = dut {
+            d.shutdown();
+        }
         if let Some(b) = bench {
             b.shutdown().await;
         }

@@ -12,6 +12,7 @@
 //! `DIR`, or into `--output`.
 
 mod client;
+pub mod job;
 pub mod run;
 
 use std::io::Write;

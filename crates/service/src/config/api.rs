@@ -19,7 +19,15 @@ use super::ServiceConfig;
 /// idle_timeout_s = 600.0      # no complete message this long: the connection is closed, s, > 0
 /// model = "ratebench"         # *IDN? model field
 /// serial = "0"                # *IDN? serial number field
+/// sequence_root = "/srv/ratebench/sequences"  # optional, an absolute path: see below
 /// ```
+///
+/// `sequence_root`: where `SEQuence:RUN "<sequence>","<output>"` finds its files. When set,
+/// both paths are taken relative to it, from every client, and a path that is absolute, has
+/// a `..` component or leads out of it (through a symbolic link) is refused (-257). When
+/// absent, the paths are taken as given (absolute, or relative to the service's working
+/// directory), but only from a loopback client: off loopback `SEQuence:RUN` is refused
+/// (-257), since it reads and writes files on the service's host.
 ///
 /// When `service.token` is set, a session must send `SYSTem:AUTHenticate "<token>"` before
 /// any command that changes state (the same token as the HTTP API's bearer token).
@@ -38,6 +46,9 @@ pub struct ScpiConfig {
     pub model: String,
     /// `*IDN?`'s serial number field.
     pub serial: String,
+    /// The folder `SEQuence:RUN`'s paths are taken under (absolute); `None`: any path, from
+    /// loopback clients only.
+    pub sequence_root: Option<std::path::PathBuf>,
 }
 
 impl Default for ScpiConfig {
@@ -49,6 +60,7 @@ impl Default for ScpiConfig {
             idle_timeout_s: 600.0,
             model: "ratebench".into(),
             serial: "0".into(),
+            sequence_root: None,
         }
     }
 }
@@ -90,6 +102,14 @@ fn check_scpi(f: &str, scpi: &ScpiConfig, has_token: bool) -> Result<(), ConfigE
         "64..=1048576 bytes",
     )?;
     c.positive("idle_timeout_s", scpi.idle_timeout_s)?;
+    if let Some(root) = &scpi.sequence_root {
+        c.check(
+            root.is_absolute(),
+            "sequence_root",
+            root.display(),
+            "an absolute path to a folder",
+        )?;
+    }
     for (key, v) in [("model", &scpi.model), ("serial", &scpi.serial)] {
         c.check(
             !v.is_empty()
@@ -205,6 +225,11 @@ mod tests {
             ("idle_timeout_s = 0.0", "service.scpi.idle_timeout_s", "> 0"),
             ("model = \"a,b\"", "service.scpi.model", "no comma"),
             ("serial = \"\"", "service.scpi.serial", "1 to 64"),
+            (
+                "sequence_root = \"runs\"",
+                "service.scpi.sequence_root",
+                "absolute",
+            ),
         ];
         for (line, want_key, want_allowed) in cases {
             match settings(&format!("[service.scpi]\n{line}\n")) {

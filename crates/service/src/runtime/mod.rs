@@ -190,6 +190,23 @@ pub async fn run(
     options: RunOptions,
     shutdown: impl Future<Output = ()> + Send,
 ) -> Result<RunReport, ServiceError> {
+    run_with(
+        settings, links, estimator, registry, options, None, shutdown,
+    )
+    .await
+}
+
+/// [`run`], with the runner of the sequences that SCPI's `SEQuence:RUN` starts
+/// ([`crate::SequenceJobs`]; `ratebench run` passes the one of `ratebench sequence run`).
+pub async fn run_with(
+    settings: Settings,
+    links: Links,
+    estimator: Box<dyn RateEstimator>,
+    registry: Registry,
+    options: RunOptions,
+    sequences: Option<Arc<dyn crate::SequenceJobs>>,
+    shutdown: impl Future<Output = ()> + Send,
+) -> Result<RunReport, ServiceError> {
     let settings = Arc::new(settings);
     let metrics = new_metrics(&settings, &registry)?;
     check_links(&settings, &links)?;
@@ -214,7 +231,7 @@ pub async fn run(
     let tasks_guard = tasks_done.clone().drop_guard();
     let http_guard = http_done.clone().drop_guard();
 
-    let scpi = crate::scpi::start(&settings, &shared, &http_done).await?;
+    let scpi = crate::scpi::start(&settings, &shared, sequences, &http_done).await?;
     let (out_tx, out_rx) = mpsc::channel::<CanFrame>(CAN_QUEUE);
     let boot = boot_setup(&settings)?;
     let truth = truth_track(&links, options.record.as_ref())?;

@@ -13,6 +13,7 @@ use ratebench_scpi::status::stb;
 use ratebench_scpi::{Args, Code, Command, Error, Handler, Identity, Response, Table, Units};
 
 use super::Context;
+use super::jobs::{JobError, JobErrorKind, SequenceJobs, resolve_paths};
 use crate::runtime::shared::{ControlRequest, ProfileDoc, Refusal, Unanswered};
 
 const DEG: f64 = 180.0 / std::f64::consts::PI;
@@ -22,15 +23,32 @@ pub(crate) struct Session {
     ctx: Arc<Context>,
     steps: Vec<Segment>,
     repeat: bool,
+    /// The client is on loopback (`SEQuence:RUN` takes any path from it when no
+    /// `sequence_root` is set).
+    loopback: bool,
 }
 
 impl Session {
-    pub(crate) fn new(ctx: Arc<Context>) -> Self {
+    pub(crate) fn new(ctx: Arc<Context>, loopback: bool) -> Self {
         Session {
             ctx,
             steps: Vec::new(),
             repeat: false,
+            loopback,
         }
+    }
+
+    /// The sequence runner, or -200 when the service was started without one.
+    fn jobs(&self, header: &str) -> Result<&dyn SequenceJobs, Error> {
+        self.ctx.sequences.as_deref().ok_or_else(|| {
+            Error::new(
+                Code::EXECUTION_ERROR,
+                format!(
+                    "{header}: this service runs no sequences (it was started without a \
+                     sequence runner; `ratebench run` has one)"
+                ),
+            )
+        })
     }
 
     /// The control limits, in the units on the wire.
@@ -403,6 +421,96 @@ fn state_drive(s: &mut Session, a: &Args<'_, '_>, r: &mut Response) -> Result<()
     Ok(())
 }
 
+/// A refusal of the sequence runner as an SCPI error (`docs/scpi.md`, "Sequences").
+fn job_error(header: &str, e: JobError) -> Error {
+    let code = match e.kind {
+        JobErrorKind::Busy => Code::INIT_IGNORED,
+        JobErrorKind::NotRunning => Code::SETTINGS_CONFLICT,
+        JobErrorKind::NotFound => Code::FILE_NAME_NOT_FOUND,
+        JobErrorKind::BadPath => Code::FILE_NAME_ERROR,
+        JobErrorKind::BadSequence => Code::ILLEGAL_PARAMETER_VALUE,
+        JobErrorKind::Limits => Code::DATA_OUT_OF_RANGE,
+        JobErrorKind::Other => Code::EXECUTION_ERROR,
+    };
+    Error::new(code, format!("{header}: {}", e.message))
+}
+
+/// `SEQuence:RUN "<sequence file>","<output folder>"`.
+fn sequence_run(s: &mut Session, a: &Args<'_, '_>) -> Result<(), Error> {
+    a.count(2, 2)?;
+    let header = a.header();
+    let (seq, out) = (a.string(0)?, a.string(1)?);
+    let jobs = s.jobs(header)?;
+    let st = s.ctx.shared.status();
+    if st.stopping || st.quick_stop.is_some() {
+        return Err(Error::new(
+            Code::SETTINGS_CONFLICT,
+            format!(
+                "{header} refused: {} (over SCPI: STOP:RESet)",
+                match st.quick_stop {
+                    Some(q) => format!("a quick stop ({}) is latched", q.label()),
+                    None => "the service is shutting down".into(),
+                }
+            ),
+        ));
+    }
+    let (seq, out) = resolve_paths(s.ctx.sequence_root.as_deref(), s.loopback, seq, out)
+        .map_err(|e| job_error(header, e))?;
+    jobs.start(&seq, &out).map_err(|e| job_error(header, e))
+}
+
+/// `SEQuence:STATus?`: `<state>,<step>,<steps>,<left s>,<SF>,<SF u>`.
+fn sequence_status(s: &mut Session, a: &Args<'_, '_>, r: &mut Response) -> Result<(), Error> {
+    a.count(0, 0)?;
+    let st = s.jobs(a.header())?.status();
+    let res = st.results;
+    r.chars(st.state.word())
+        .int(st.step as i64)
+        .int(st.steps as i64)
+        .float(st.left_s.unwrap_or(f64::NAN))
+        .float(res.map_or(f64::NAN, |x| x.scale_factor))
+        .float(res.map_or(f64::NAN, |x| x.scale_factor_u));
+    Ok(())
+}
+
+/// `SEQuence:STATus:REASon?`: why the last sequence failed or was aborted.
+fn sequence_reason(s: &mut Session, a: &Args<'_, '_>, r: &mut Response) -> Result<(), Error> {
+    a.count(0, 0)?;
+    r.string(&s.jobs(a.header())?.status().reason);
+    Ok(())
+}
+
+/// `SEQuence:OUTPut?`: the output folder of the running or last sequence.
+fn sequence_output(s: &mut Session, a: &Args<'_, '_>, r: &mut Response) -> Result<(), Error> {
+    a.count(0, 0)?;
+    let out = s.jobs(a.header())?.status().output;
+    r.string(&out.map(|p| p.display().to_string()).unwrap_or_default());
+    Ok(())
+}
+
+/// `SEQuence:RESult?`: `<SF>,<SF u>,<bias>,<bias u>,<nonlinearity ppm>,<asymmetry ppm>,
+/// <asymmetry u ppm>`, each 9.91E37 when unknown.
+fn sequence_result(s: &mut Session, a: &Args<'_, '_>, r: &mut Response) -> Result<(), Error> {
+    a.count(0, 0)?;
+    let res = s.jobs(a.header())?.status().results;
+    let v = |o: Option<f64>| o.unwrap_or(f64::NAN);
+    r.float(v(res.map(|x| x.scale_factor)))
+        .float(v(res.map(|x| x.scale_factor_u)))
+        .float(v(res.map(|x| x.bias)))
+        .float(v(res.map(|x| x.bias_u)))
+        .float(v(res.map(|x| x.nonlinearity_ppm)))
+        .float(v(res.and_then(|x| x.asymmetry_ppm)))
+        .float(v(res.and_then(|x| x.asymmetry_u_ppm)));
+    Ok(())
+}
+
+/// `SEQuence:ABORt`: ends the running sequence (the table to rest and held).
+fn sequence_abort(s: &mut Session, a: &Args<'_, '_>) -> Result<(), Error> {
+    a.count(0, 0)?;
+    let header = a.header();
+    s.jobs(header)?.abort().map_err(|e| job_error(header, e))
+}
+
 /// The command table (`docs/scpi.md` lists it).
 pub(crate) fn table() -> Table<Session> {
     let mut t = Table::new();
@@ -434,6 +542,14 @@ pub(crate) fn table() -> Table<Session> {
         Command::new("STATe:REASon").query(state_reason),
         Command::new("STATe:DRIVe").query(state_drive),
         Command::new("STATe").query(state_query),
+        Command::new("SEQuence:RUN").set(sequence_run).protected(),
+        Command::new("SEQuence:ABORt")
+            .set(sequence_abort)
+            .protected(),
+        Command::new("SEQuence:STATus:REASon").query(sequence_reason),
+        Command::new("SEQuence:STATus").query(sequence_status),
+        Command::new("SEQuence:OUTPut").query(sequence_output),
+        Command::new("SEQuence:RESult").query(sequence_result),
     ];
     for c in commands {
         if let Err(e) = t.add(c) {

@@ -19,10 +19,15 @@
 //!   session's error queue), `ratebench_scpi_rejected_total{reason}` (`too_many_clients`,
 //!   `line_too_long`, `idle_timeout`).
 //!
+//! - Sequences (`SEQuence:...`, [`jobs`]): started through the [`jobs::SequenceJobs`] the
+//!   hosting command passed to [`crate::run_with`], their paths resolved by
+//!   [`jobs::resolve_paths`] under `sequence_root`, or from loopback clients only.
+//!
 //! The interpreter is synchronous: each batch of messages runs on tokio's blocking pool, where
 //! a motion command waits (at most [`ANSWER_TIMEOUT`]) for the control loop's answer.
 
 mod commands;
+pub mod jobs;
 
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -111,6 +116,8 @@ pub(crate) struct Context {
     token_digest: Option<[u8; 32]>,
     model: String,
     serial: String,
+    sequences: Option<Arc<dyn jobs::SequenceJobs>>,
+    sequence_root: Option<std::path::PathBuf>,
 }
 
 impl Context {
@@ -139,10 +146,11 @@ struct Bound {
 pub(crate) async fn start(
     settings: &Settings,
     shared: &Arc<Shared>,
+    sequences: Option<Arc<dyn jobs::SequenceJobs>>,
     done: &CancellationToken,
 ) -> Result<tokio::task::JoinHandle<()>, ServiceError> {
     match bind(settings).await? {
-        Some(b) => spawn(b, settings, shared.clone(), done.clone()),
+        Some(b) => spawn(b, settings, shared.clone(), sequences, done.clone()),
         None => Ok(tokio::spawn(async {})),
     }
 }
@@ -186,6 +194,7 @@ fn spawn(
     bound: Bound,
     settings: &Settings,
     shared: Arc<Shared>,
+    sequences: Option<Arc<dyn jobs::SequenceJobs>>,
     done: CancellationToken,
 ) -> Result<tokio::task::JoinHandle<()>, ServiceError> {
     let metrics = ScpiMetrics::new(&shared.registry)?;
@@ -197,6 +206,8 @@ fn spawn(
         token_digest: settings.service.token.as_deref().map(digest),
         model: bound.config.model.clone(),
         serial: bound.config.serial.clone(),
+        sequences,
+        sequence_root: bound.config.sequence_root.clone(),
     });
     tracing::info!(
         listen = %bound.local_addr,
@@ -232,7 +243,7 @@ async fn serve(bound: Bound, ctx: Arc<Context>, metrics: ScpiMetrics, done: Canc
                     };
                     metrics.accepted.inc();
                     let conn = Connection {
-                        interp: Some(new_interpreter(&table, &ctx)),
+                        interp: Some(new_interpreter(&table, &ctx, peer)),
                         metrics: metrics.clone(),
                         limits,
                         peer,
@@ -259,8 +270,13 @@ async fn serve(bound: Bound, ctx: Arc<Context>, metrics: ScpiMetrics, done: Canc
     sessions.abort_all();
 }
 
-fn new_interpreter(table: &Arc<Table<Session>>, ctx: &Arc<Context>) -> Interpreter<Session> {
-    let mut interp = Interpreter::new(table.clone(), Session::new(ctx.clone()));
+fn new_interpreter(
+    table: &Arc<Table<Session>>,
+    ctx: &Arc<Context>,
+    peer: SocketAddr,
+) -> Interpreter<Session> {
+    let loopback = peer.ip().to_canonical().is_loopback();
+    let mut interp = Interpreter::new(table.clone(), Session::new(ctx.clone(), loopback));
     interp.require_authentication(ctx.token_digest.is_some());
     interp
 }

@@ -59,15 +59,19 @@ fn the_framer_holds_at_most_its_limit_whatever_the_bytes() {
 fn every_command_of_the_table_is_in_it() {
     let t = commands::table();
     let patterns: Vec<&str> = t.entries().map(|e| e.pattern).collect();
-    // 5 built-ins and the 22 commands of commands::table (an invalid or repeated pattern
+    // 5 built-ins and the 28 commands of commands::table (an invalid or repeated pattern
     // would be missing).
-    assert_eq!(patterns.len(), 5 + 22, "{patterns:?}");
+    assert_eq!(patterns.len(), 5 + 28, "{patterns:?}");
     for p in [
         "[SOURce]:RATE",
         "MEASure:RATE",
         "MOVE[:ABSolute]",
         "STOP:QUICk",
         "PROFile:RUN",
+        "SEQuence:RUN",
+        "SEQuence:STATus",
+        "SEQuence:STATus:REASon",
+        "SEQuence:RESult",
     ] {
         assert!(patterns.contains(&p), "{p} missing from {patterns:?}");
     }
@@ -80,6 +84,8 @@ fn every_command_of_the_table_is_in_it() {
         "STOP:QUICk",
         "STOP:RESet",
         "STOP[:IMMediate]",
+        "SEQuence:RUN",
+        "SEQuence:ABORt",
     ];
     for e in t.entries() {
         assert_eq!(e.protected, moves.contains(&e.pattern), "{e:?}");

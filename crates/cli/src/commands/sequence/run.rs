@@ -18,6 +18,10 @@
 //!    (`results.json`, `report.md`, the plots). A run that did not finish writes the steps it
 //!    completed, flags `run.json` with `"complete": false` and the reason, and fails.
 //!
+//! Steps 1 and 3 and the records are [`run_sequence`] and its helpers, which the sequences
+//! started over SCPI (`SEQuence:RUN` in `ratebench run`, [`super::job`]) run too, against
+//! the service already running: one code path for both.
+//!
 //! The time base: seconds since this command's epoch, on the host's monotonic clock. A DUT line
 //! `t,rate` is placed through its own time stamp, mapped to host time by the offset-and-drift
 //! estimator of the service ([`ratebench_service::clock::DeviceClock`]); a line `rate` by its
@@ -36,10 +40,10 @@ use ratebench_devices::{CanBusChoice, DutConfig, VirtualDut};
 use ratebench_sequence::config::AsciiColumns;
 use ratebench_sequence::{AsciiDecoder, DutLink, Sequence, StepTiming};
 use ratebench_service::clock::DeviceClock;
-use ratebench_service::config::Settings;
+use ratebench_service::config::{ControlConfig, Settings};
 use ratebench_service::links::Links;
 use ratebench_service::prometheus::Registry;
-use ratebench_service::{RunOptions, RunReport, ServiceError};
+use ratebench_service::{JobError, JobErrorKind, RunOptions, RunReport, ServiceError};
 use tokio::io::AsyncReadExt;
 use tokio::time::Instant;
 
@@ -108,11 +112,17 @@ pub struct RunArgs {
 
 /// One time base: seconds since the command's epoch.
 #[derive(Debug, Clone, Copy)]
-struct Clock {
+pub(super) struct Clock {
     epoch: Instant,
 }
 
 impl Clock {
+    /// A time base starting now.
+    pub(super) fn now() -> Self {
+        Clock {
+            epoch: Instant::now(),
+        }
+    }
     fn s(&self) -> f64 {
         self.epoch.elapsed().as_secs_f64()
     }
@@ -132,7 +142,7 @@ struct Window {
 
 /// What the DUT reader collects.
 #[derive(Debug, Default)]
-struct DutLog {
+pub(super) struct DutLog {
     samples: Vec<(f64, f64)>,
     accepted: u64,
     rejected: u64,
@@ -142,33 +152,90 @@ struct DutLog {
 
 /// How the run went.
 #[derive(Debug, Default)]
-struct Outcome {
+pub(super) struct Outcome {
     /// When `POST /profile` was sent and answered, s.
     start: Option<(f64, f64)>,
     /// When the run ended (finished or abandoned), s.
     end_s: f64,
     /// Why it did not finish.
-    error: Option<String>,
+    pub error: Option<String>,
+    /// It was ended by its caller (`SEQuence:ABORt`), not by what happened on the table.
+    pub aborted: bool,
     windows: Vec<Window>,
 }
 
-/// Runs the command.
-pub fn run(args: RunArgs) -> anyhow::Result<()> {
-    let text = std::fs::read_to_string(&args.sequence)
-        .with_context(|| format!("reading {}", args.sequence.display()))?;
-    let file = args.sequence.display().to_string();
-    let seq = Sequence::from_toml(&text, &file)?;
+/// Where a running sequence is, for "step k of n, time left" (and `SEQuence:STATus?`).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub(super) struct Progress {
+    /// The step running, 1-based over all runs; 0 before the profile starts.
+    pub step: usize,
+    /// The steps over all runs.
+    pub steps: usize,
+    /// Time left, s.
+    pub left_s: f64,
+}
+
+/// Why the caller ends a run early.
+#[derive(Debug, Clone)]
+pub(super) struct Interrupt {
+    /// The reason recorded (`run.json`'s `error`).
+    pub reason: String,
+    /// Bring the table to rest (`POST /stop`): the service keeps running after the sequence.
+    pub stop_table: bool,
+}
+
+/// A sequence file read and checked, and its DUT's link.
+#[derive(Debug, Clone)]
+pub(super) struct Checked {
+    /// The file's text (copied into the records).
+    pub text: String,
+    /// The sequence.
+    pub seq: Sequence,
+    /// The file's name as given, for errors.
+    pub file: String,
+    /// The DUT's ASCII link: path, baud rate, columns.
+    pub link: (String, u32, AsciiColumns),
+}
+
+/// Reads and checks the sequence file `path`: a file that cannot be read is
+/// [`JobErrorKind::NotFound`]; a bad key or value, or a DUT link this runner does not open,
+/// [`JobErrorKind::BadSequence`], naming the key.
+pub(super) fn load_sequence(path: &Path) -> Result<Checked, JobError> {
+    let text = std::fs::read_to_string(path).map_err(|e| {
+        JobError::new(
+            JobErrorKind::NotFound,
+            format!("reading {}: {e}", path.display()),
+        )
+    })?;
+    let file = path.display().to_string();
+    let seq = Sequence::from_toml(&text, &file)
+        .map_err(|e| JobError::new(JobErrorKind::BadSequence, e.to_string()))?;
     let DutLink::Ascii {
         path,
         baud,
         columns,
     } = &seq.dut.link
     else {
-        bail!(
-            "{file}: dut.link.kind: `sequence run` reads kind = \"ascii\" only so far \
-             (kvh and canopen-tpdo are accepted by `sequence analyse` records, not opened here)"
-        );
+        return Err(JobError::new(
+            JobErrorKind::BadSequence,
+            format!(
+                "{file}: dut.link.kind: `sequence run` reads kind = \"ascii\" only so far \
+                 (kvh and canopen-tpdo are accepted by `sequence analyse` records, not opened \
+                 here)"
+            ),
+        ));
     };
+    let link = (path.clone(), *baud, *columns);
+    Ok(Checked {
+        text,
+        seq,
+        file,
+        link,
+    })
+}
+/// Runs the command.
+pub fn run(args: RunArgs) -> anyhow::Result<()> {
+    let checked = load_sequence(&args.sequence)?;
     let dut = match (&args.virtual_dut, args.virtual_bench) {
         (Some(_), false) => bail!("--virtual-dut needs --virtual"),
         (Some(p), true) => {
@@ -180,17 +247,16 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
         (None, false) => None,
     };
     prepare_output(&args.output, args.force)?;
-    let link = (path.clone(), *baud, *columns);
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
         .context("starting the async runtime")?;
-    let outcome = runtime.block_on(run_on_bench(&args, &seq, link, dut))?;
+    let outcome = runtime.block_on(run_on_bench(&args, &checked, dut))?;
     let (outcome, dut_log, dut_cfg) = outcome;
     write_records(
         &args.output,
-        &text,
-        &seq,
+        &checked.text,
+        &checked.seq,
         &outcome,
         &dut_log,
         dut_cfg.as_ref(),
@@ -205,8 +271,17 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     super::analyse_dir(&args.output, &args.output)
 }
 
+/// Analyses the records in `dir` into `dir` (`results.json`, `report.md`, the plots).
+pub(super) fn analyse_records(dir: &Path) -> anyhow::Result<ratebench_sequence::Results> {
+    let (seq, records) = super::load_records(dir)?;
+    let results = ratebench_sequence::analyse(&seq, &records)
+        .with_context(|| format!("analysing {}", dir.display()))?;
+    ratebench_sequence::write_outputs(&results, dir)?;
+    Ok(results)
+}
+
 /// Refuses a folder that is not empty unless `force` (then removes the run's own files).
-fn prepare_output(dir: &Path, force: bool) -> anyhow::Result<()> {
+pub(super) fn prepare_output(dir: &Path, force: bool) -> anyhow::Result<()> {
     if dir.exists() {
         let mut entries = std::fs::read_dir(dir)
             .with_context(|| format!("reading the output folder {}", dir.display()))?;
@@ -288,12 +363,13 @@ async fn start_bench(args: &RunArgs) -> anyhow::Result<Bench> {
     })
 }
 
-/// Refuses a sequence beyond the service's rate or acceleration limit, naming the step.
-fn check_limits(seq: &Sequence, settings: &Settings, file: &str) -> anyhow::Result<()> {
-    let c = &settings.service.control;
+/// Refuses a sequence beyond the service's rate or acceleration limit, naming the step
+/// ([`JobErrorKind::Limits`]).
+pub(super) fn check_limits(seq: &Sequence, c: &ControlConfig, file: &str) -> Result<(), JobError> {
+    let limits = |m: String| Err(JobError::new(JobErrorKind::Limits, m));
     for (i, s) in seq.steps.iter().enumerate() {
         if s.rate_rad_s.abs() > c.max_rate_rad_s {
-            bail!(
+            return limits(format!(
                 "{file}: sequence step {}: rate = {} {} ({:.4} rad/s) is beyond the service's \
                  control.max_rate_rad_s = {}",
                 i + 1,
@@ -301,16 +377,15 @@ fn check_limits(seq: &Sequence, settings: &Settings, file: &str) -> anyhow::Resu
                 seq.unit.name(),
                 s.rate_rad_s,
                 c.max_rate_rad_s
-            );
+            ));
         }
     }
     if seq.accel_rad_s2 > c.max_accel_rad_s2 {
-        bail!(
+        return limits(format!(
             "{file}: sequence: accel = {:.4} rad/s² is beyond the service's \
              control.max_accel_rad_s2 = {}",
-            seq.accel_rad_s2,
-            c.max_accel_rad_s2
-        );
+            seq.accel_rad_s2, c.max_accel_rad_s2
+        ));
     }
     Ok(())
 }
@@ -320,16 +395,14 @@ type RunResult = (Outcome, DutLog, Option<DutConfig>);
 /// Starts the bench, the DUT and the service, runs the sequence, stops them all.
 async fn run_on_bench(
     args: &RunArgs,
-    seq: &Sequence,
-    (path, baud, columns): (String, u32, AsciiColumns),
+    checked: &Checked,
     dut_cfg: Option<DutConfig>,
 ) -> anyhow::Result<RunResult> {
-    let clock = Clock {
-        epoch: Instant::now(),
-    };
+    let clock = Clock::now();
+    let seq = &checked.seq;
+    let (path, baud, columns) = checked.link.clone();
     let mut b = start_bench(args).await?;
-    let file = args.sequence.display().to_string();
-    let prepared = prepare(&mut b, seq, &file, dut_cfg.clone(), path, baud).await;
+    let prepared = prepare(&mut b, seq, &checked.file, dut_cfg.clone(), path, baud).await;
     let (dut, port) = match prepared {
         Ok(p) => p,
         Err(e) => {
@@ -339,8 +412,6 @@ async fn run_on_bench(
             return Err(e);
         }
     };
-    let log = Arc::new(Mutex::new(DutLog::default()));
-    let reader = tokio::spawn(read_dut(port, columns, clock, log.clone()));
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
         .await
         .context("binding the API's loopback port")?;
@@ -365,18 +436,27 @@ async fn run_on_bench(
             let _ = stop_rx.await;
         },
     ));
-    let outcome = follow(
+    let interrupt = async {
+        let _ = tokio::signal::ctrl_c().await;
+        Interrupt {
+            reason: "interrupted (SIGINT)".into(),
+            stop_table: false,
+        }
+    };
+    let progress = Mutex::new(Progress::default());
+    let (outcome, log) = run_sequence(
         &api,
-        args.reset_start_quick_stops,
-        seq,
-        clock,
-        &log,
         window_s,
+        seq,
+        (port, columns),
+        clock,
+        args.reset_start_quick_stops,
+        &progress,
+        interrupt,
     )
     .await;
     let _ = stop_tx.send(());
     let report = service.await;
-    reader.abort();
     if let Some(d) = dut {
         d.shutdown();
     }
@@ -387,8 +467,40 @@ async fn run_on_bench(
     if let Some(e) = service_problem(report) {
         outcome.error.get_or_insert(e);
     }
-    let log = std::mem::take(&mut *log.lock().unwrap_or_else(|e| e.into_inner()));
     Ok((outcome, log, dut_cfg))
+}
+
+/// The sequence run on a service already running, whose API is `api`: the DUT's lines read
+/// from `port`, the profile posted once the service is ready, followed to its end, to the
+/// first reason it cannot finish, or to `interrupt`. What `sequence run` and `SEQuence:RUN`
+/// both run.
+#[allow(clippy::too_many_arguments)]
+pub(super) async fn run_sequence(
+    api: &Api,
+    window_s: f64,
+    seq: &Sequence,
+    (port, columns): (tokio_serial::SerialStream, AsciiColumns),
+    clock: Clock,
+    allow_reset: bool,
+    progress: &Mutex<Progress>,
+    interrupt: impl std::future::Future<Output = Interrupt>,
+) -> (Outcome, DutLog) {
+    let log = Arc::new(Mutex::new(DutLog::default()));
+    let reader = tokio::spawn(read_dut(port, columns, clock, log.clone()));
+    let outcome = follow(
+        api,
+        allow_reset,
+        seq,
+        clock,
+        &log,
+        window_s,
+        progress,
+        interrupt,
+    )
+    .await;
+    reader.abort();
+    let log = std::mem::take(&mut *log.lock().unwrap_or_else(|e| e.into_inner()));
+    (outcome, log)
 }
 
 /// What went wrong with the service itself, if anything.
@@ -416,7 +528,7 @@ async fn prepare(
     path: String,
     baud: u32,
 ) -> anyhow::Result<(Option<VirtualDut>, tokio_serial::SerialStream)> {
-    check_limits(seq, &b.settings, file)?;
+    check_limits(seq, &b.settings.service.control, file)?;
     // Held at rest until the sequence's profile is posted.
     b.settings.profile = Profile::hold();
     let (dut, path) = match (dut_cfg, &b.bench) {
@@ -504,7 +616,8 @@ fn take_window(windows: &mut Vec<Window>, s: &StatusView, at_s: f64, window_s: f
 }
 
 /// Waits until the service is armed and the DUT speaks, posts the profile, and follows it to
-/// its end, or to the first reason it cannot finish.
+/// its end, to the first reason it cannot finish, or to `interrupt`.
+#[allow(clippy::too_many_arguments)]
 async fn follow(
     api: &Api,
     allow_reset: bool,
@@ -512,8 +625,16 @@ async fn follow(
     clock: Clock,
     log: &Mutex<DutLog>,
     window_s: f64,
+    progress: &Mutex<Progress>,
+    interrupt: impl std::future::Future<Output = Interrupt>,
 ) -> Outcome {
     let mut out = Outcome::default();
+    set_progress(
+        progress,
+        0,
+        seq.steps.len() * seq.runs as usize,
+        seq.expected_duration_s(),
+    );
     let r = async {
         wait_ready(api, allow_reset, clock, log, window_s, &mut out.windows).await?;
         let (profile, _) = seq.to_profile();
@@ -533,20 +654,38 @@ async fn follow(
             seq.steps.len() * seq.runs as usize,
             seq.expected_duration_s()
         );
-        watch(api, seq, clock, sent, window_s, &mut out.windows).await
-    };
-    let interrupted = async {
-        let _ = tokio::signal::ctrl_c().await;
+        watch(api, seq, clock, sent, window_s, &mut out.windows, progress).await
     };
     let result = tokio::select! {
-        r = r => r,
-        () = interrupted => Err(anyhow::anyhow!("interrupted (SIGINT)")),
+        r = r => r.map_err(|e| (format!("{e:#}"), false)),
+        i = interrupt => Err((interrupted(api, i).await, true)),
     };
     out.end_s = clock.s();
-    if let Err(e) = result {
-        out.error = Some(format!("{e:#}"));
+    if let Err((e, aborted)) = result {
+        out.aborted = aborted;
+        out.error = Some(e);
     }
     out
+}
+
+/// The reason of `i`, after the table was stopped if it asks for it.
+async fn interrupted(api: &Api, i: Interrupt) -> String {
+    if !i.stop_table {
+        return i.reason;
+    }
+    match api.post("/stop", "{}").await {
+        Ok((200..=299, _)) => format!("{}: the table brought to rest (POST /stop)", i.reason),
+        Ok((code, body)) => format!("{}: POST /stop answered {code}: {}", i.reason, body.trim()),
+        Err(e) => format!("{}: POST /stop failed: {e:#}", i.reason),
+    }
+}
+
+fn set_progress(p: &Mutex<Progress>, step: usize, steps: usize, left_s: f64) {
+    *p.lock().unwrap_or_else(|e| e.into_inner()) = Progress {
+        step,
+        steps,
+        left_s,
+    };
 }
 
 /// Waits until the service is armed with its drive enabled and the DUT's lines arrive.
@@ -625,6 +764,7 @@ async fn watch(
     start_s: f64,
     window_s: f64,
     windows: &mut Vec<Window>,
+    progress: &Mutex<Progress>,
 ) -> anyhow::Result<()> {
     let total = seq.expected_duration_s();
     let expected = seq.to_profile().0.segments.len();
@@ -653,6 +793,7 @@ async fn watch(
         take_window(windows, &s, now, window_s);
         let elapsed = now - start_s;
         let (k, n, left) = seq.progress(elapsed);
+        set_progress(progress, k, n, left);
         if let Some(q) = &s.quick_stop {
             bail!("quick stop ({q}) during step {k} of {n}");
         }
@@ -671,6 +812,7 @@ async fn watch(
             Some(_) => {}
         }
         if ours.is_some() && s.profile.segment.is_none() {
+            set_progress(progress, n, n, 0.0);
             eprintln!("sequence finished after {elapsed:.1} s");
             return Ok(());
         }
@@ -709,7 +851,7 @@ fn placed_steps(timings: &[StepTiming], start_s: f64, end_s: f64, complete: bool
 }
 
 /// Writes the records of the run into `dir`.
-fn write_records(
+pub(super) fn write_records(
     dir: &Path,
     text: &str,
     seq: &Sequence,
