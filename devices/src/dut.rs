@@ -3,7 +3,10 @@
 //!
 //! It reads the simulated table's true rate ([`TrueState::omega_rad_s`]) at its own data rate,
 //! on its own thread, and writes one plain ASCII line per sample, `t,rate` (its own time stamp,
-//! s, and its output) or `rate`, in the unit of [`DutConfig::unit`]. Its output, for an input
+//! s, and its output) or `rate`, in the unit of [`DutConfig::unit`]; or, with
+//! `format = "kvh"`, one KVH 1775 format B frame per sample (its time stamp in µs, its output
+//! as the gyro Z field's rate, in the unit's angle: rad or deg; the other fields 0, every
+//! status bit valid). Its output, for an input
 //! `ω` in that unit:
 //!
 //! ```text
@@ -72,6 +75,18 @@ pub enum DutColumns {
     Rate,
 }
 
+/// What the DUT writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+pub enum DutFormat {
+    /// ASCII lines, [`DutColumns`] (default).
+    #[default]
+    #[serde(rename = "ascii")]
+    Ascii,
+    /// KVH 1775 format B frames: gyro Z is the output (a rate), with the DUT's time stamp.
+    #[serde(rename = "kvh")]
+    Kvh,
+}
+
 /// The virtual DUT's true parameters (a TOML table; every key optional).
 ///
 /// ```toml
@@ -86,7 +101,8 @@ pub enum DutColumns {
 /// bias_correlation_s = 1.0  # its correlation time, s (> 0; default 1)
 /// quantization = 0.0        # output resolution, output unit (>= 0; 0: none)
 /// rate_hz = 100.0           # lines per second, 1..=2000 (default 100)
-/// columns = "t,rate"        # or "rate"
+/// columns = "t,rate"        # or "rate" (ASCII lines)
+/// format = "ascii"          # or "kvh": KVH 1775 format B frames, gyro Z the output
 /// seed = 1                  # of the noise (default 1)
 /// ```
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -128,6 +144,9 @@ pub struct DutConfig {
     /// The columns of a line.
     #[serde(default)]
     pub columns: DutColumns,
+    /// ASCII lines or KVH frames.
+    #[serde(default)]
+    pub format: DutFormat,
     /// Seed of the noise.
     #[serde(default = "seed_one")]
     pub seed: u64,
@@ -164,6 +183,7 @@ impl Default for DutConfig {
             quantization: 0.0,
             rate_hz: 100.0,
             columns: DutColumns::TimeRate,
+            format: DutFormat::Ascii,
             seed: 1,
         }
     }
@@ -279,13 +299,42 @@ fn normal(rng: &mut ChaCha8Rng) -> f64 {
 
 /// The line of sample `k` (1-based) at the input `rate`, noise included.
 fn line(c: &DutConfig, noise: &mut Noise, k: u64, rate: f64) -> String {
-    let mut y = c.output(rate) + noise.next();
-    if c.quantization > 0.0 {
-        y = (y / c.quantization).round() * c.quantization;
-    }
+    let y = sample(c, noise, rate);
     match c.columns {
         DutColumns::TimeRate => format!("{:.6},{y:.9e}\n", k as f64 / c.rate_hz),
         DutColumns::Rate => format!("{y:.9e}\n"),
+    }
+}
+
+/// The output for the input `rate`, noise and quantisation included.
+fn sample(c: &DutConfig, noise: &mut Noise, rate: f64) -> f64 {
+    let y = c.output(rate) + noise.next();
+    if c.quantization > 0.0 {
+        (y / c.quantization).round() * c.quantization
+    } else {
+        y
+    }
+}
+
+/// The bytes of sample `k` (1-based) at the input `rate`: a line, or a KVH frame.
+fn bytes(c: &DutConfig, noise: &mut Noise, k: u64, rate: f64) -> Vec<u8> {
+    match c.format {
+        DutFormat::Ascii => line(c, noise, k, rate).into_bytes(),
+        DutFormat::Kvh => {
+            let y = sample(c, noise, rate);
+            let frame = ratebench_kvh::Frame {
+                gyro: [0.0, 0.0, y as f32],
+                accel: [0.0; 3],
+                status: ratebench_kvh::Status::NORMAL,
+                sequence: ratebench_kvh::Sequence::wrapping(k),
+                temperature: 25,
+                // The DUT's clock in µs, wrapping at 2^32 as a KVH's counter does.
+                timestamp_us: Some((k as f64 / c.rate_hz * 1e6).round() as u64 as u32),
+            };
+            let mut out = Vec::with_capacity(frame.encoded_len());
+            frame.encode(&mut out);
+            out
+        }
     }
 }
 
@@ -372,8 +421,8 @@ fn run(
         k += 1;
         next += period;
         let rate = truth.borrow().omega_rad_s * to_unit;
-        let text = line(&config, &mut noise, k, rate);
-        match (&pty.master).write(text.as_bytes()) {
+        let text = bytes(&config, &mut noise, k, rate);
+        match (&pty.master).write(&text) {
             Ok(n) if n == text.len() => {}
             Ok(_) => discard_pending(&pty.master),
             Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => discard_pending(&pty.master),
@@ -492,5 +541,48 @@ mod tests {
         }
         dut.shutdown();
         assert!(!dir.path().join("dut").exists());
+    }
+
+    #[test]
+    fn kvh_frames_on_the_pty_carry_the_output_and_the_dut_clock() {
+        use std::io::Read;
+        let dir = tempfile::tempdir().unwrap();
+        let state = TrueState {
+            omega_rad_s: -0.25,
+            ..TrueState::default()
+        };
+        let (_tx, rx) = watch::channel(state);
+        let c = DutConfig {
+            white_noise: 0.0,
+            bias_instability: 0.0,
+            rate_hz: 200.0,
+            format: DutFormat::Kvh,
+            ..DutConfig::default()
+        };
+        let dut = VirtualDut::start(c.clone(), rx, &dir.path().join("dut")).unwrap();
+        let mut f = std::fs::File::open(dut.path()).unwrap();
+        let mut dec = ratebench_kvh::StreamDecoder::new(ratebench_kvh::Decoder::with_formats(
+            ratebench_kvh::Formats::OnlyB,
+        ));
+        let mut frames = Vec::new();
+        let mut buf = [0u8; 256];
+        while frames.len() < 20 {
+            let n = f.read(&mut buf).unwrap();
+            dec.feed(&buf[..n], |fr| frames.push(fr));
+        }
+        let want = c.output(-0.25 * 180.0 / PI) as f32;
+        let mut last = None;
+        for fr in &frames {
+            assert_eq!(fr.field(ratebench_kvh::Field::GyroZ), Some(want));
+            // 200 Hz: the DUT's clock steps 5000 µs a frame (a multiple when the thread was
+            // starved and skipped samples).
+            let ts = fr.timestamp_us.expect("format B");
+            if let Some(l) = last {
+                let d = ts.wrapping_sub(l);
+                assert!(d > 0 && d % 5000 == 0, "{d} µs: {frames:?}");
+            }
+            last = Some(ts);
+        }
+        dut.shutdown();
     }
 }

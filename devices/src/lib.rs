@@ -103,7 +103,7 @@ pub use bench::{
     BenchFaults, CanBusChoice, CanEndpoint, MEMORY_BUS_CAPACITY, NodeInfo, VirtualBench,
 };
 pub use config::VirtualBenchConfig;
-pub use dut::{DutConfig, VirtualDut};
+pub use dut::{DutColumns, DutConfig, DutFormat, DutUnit, VirtualDut};
 pub use error::DeviceError;
 pub use faults::{FaultHandle, FaultSettings, InjectedCounts, MAX_GARBAGE_BYTES};
 pub use runner::{MAX_LAG, TrueState};

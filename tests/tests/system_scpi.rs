@@ -6,6 +6,17 @@
 //!   profile polled to its end, -113 and -222 in `SYSTem:ERRor?`, and a quick stop that a
 //!   motion command cannot cancel (-221). Skipped (`SKIPPED:`) without python3 + pyvisa +
 //!   pyvisa-py, a failure then with `RATEBENCH_REQUIRE_TOOLS=1`.
+//! - `pyvisa_runs_a_sequence_and_polls_it`: pyvisa starts a short DUT sequence (3 steps of
+//!   3 s) with `SEQ:RUN` on `run --virtual --virtual-dut`, polls `SEQ:STAT?` to DONE (the
+//!   steps 1, 2, 3 of 3 in order, the time left counting down), finds `results.json` with the
+//!   DUT's true SF within 3 u and `SEQ:STAT?`/`SEQ:RES?` reporting its figures; before that,
+//!   the refusals (-224 a bad key, named; -222 beyond the limits; -256 no file; -257 a folder
+//!   that is not empty; -221 nothing to abort), with nothing moved or written; a second
+//!   `SEQ:RUN` during the run is -213; `SEQ:ABOR` during a dwell ends it ABORTED with the
+//!   table at rest and holding; a quick stop during one ends it FAILED, and the stop stays
+//!   (`SEQ:RUN` and `RATE` then -221). Same skip rule.
+//! - `pyvisa_runs_a_sequence_on_a_kvh_dut`: the same over a virtual DUT writing KVH format B
+//!   frames, read by the sequence's `dut.link.kind = "kvh"`: the SF within 3 u.
 //! - `scpi_off_loopback_without_a_token_refuses_to_start`: `run --scpi-listen 0.0.0.0:PORT`
 //!   without a token exits with an error naming `service.scpi.listen` and `service.token`.
 //! - `hostile_clients_leave_the_service_and_other_sessions_alone`: the service in-process, with
@@ -905,7 +916,11 @@ async fn pyvisa_runs_a_sequence_and_polls_it() {
     let sf = results["scale_factor"].as_f64().expect("scale_factor");
     let sf_u = results["scale_factor_u"].as_f64().expect("scale_factor_u");
     println!("SF {sf} ± {sf_u}, true 1.0005");
-    assert!(sf_u > 0.0 && sf_u < 1e-3, "u(SF) = {sf_u}");
+    // The check that matters is the truth within 3 u; the bound on u only says the fit means
+    // something (under 1 %). Measured u: 2.4e-5 and 8.2e-5 typically, 2.9e-3 to 7.8e-3 at a
+    // load average of 11 when the table's fused reference had outlier windows in a dwell
+    // (that step's input_rate_u 0.71 °/s); the analysis carries them into u, as it should.
+    assert!(sf_u > 0.0 && sf_u < 1e-2, "u(SF) = {sf_u}");
     assert!(
         (sf - 1.0005).abs() <= 3.0 * sf_u,
         "SF {sf} ± {sf_u}: the true 1.0005 is outside 3 u"
@@ -990,5 +1005,123 @@ async fn pyvisa_runs_a_sequence_and_polls_it() {
     }
     assert!(!d.join("out5").exists());
     assert_eq!(value(&out, "state_qs_after"), "QSTOP");
+    service.stop().await;
+}
+
+/// The KVH DUT: the same true parameters, as KVH 1775 format B frames at 200 Hz.
+const KVH_DUT: &str = "format = \"kvh\"\nscale_factor = 1.0005\nbias = 0.02\nwhite_noise = 0.02\n\
+    bias_instability = 0.001\nbias_correlation_s = 0.5\nrate_hz = 200.0\nseed = 8\n";
+
+/// The sequence client for the KVH DUT: argv = port, the sequence file, the output prefix.
+const PYVISA_KVH_SCRIPT: &str = r#"
+import sys, time
+import pyvisa
+port, seq, prefix = int(sys.argv[1]), sys.argv[2], sys.argv[3]
+rm = pyvisa.ResourceManager("@py")
+t = rm.open_resource(f"TCPIP::127.0.0.1::{port}::SOCKET",
+                     read_termination="\n", write_termination="\n", timeout=10000)
+def out(k, v):
+    print(f"{k}={v}", flush=True)
+def wait_idle():
+    end = time.time() + 60
+    state = ""
+    while time.time() < end:
+        state = t.query("STAT?")
+        if state == "IDLE":
+            break
+        if state == "QSTOP":
+            t.write("STOP:RESET")
+            t.query("SYST:ERR?")
+        time.sleep(0.2)
+    return state
+# A run that a quick stop of the machine's load ends is run again, at most 3 times.
+for attempt in range(3):
+    out("ready", wait_idle())
+    t.write(f'SEQ:RUN "{seq}","{prefix}-{attempt}"')
+    out("err_run", t.query("SYST:ERR?"))
+    end = time.time() + 120
+    while time.time() < end:
+        reply = t.query("SEQ:STAT?")
+        if not reply.startswith("RUNNING"):
+            break
+        time.sleep(0.3)
+    out("attempt", f"{attempt}: {reply} {t.query('SEQ:STAT:REAS?')}")
+    if reply.startswith("DONE"):
+        break
+out("final", reply)
+out("output", t.query("SEQ:OUTP?"))
+t.close()
+"#;
+
+/// The KVH DUT link end to end: `run --virtual` with a virtual DUT writing KVH format B
+/// frames, a sequence with `dut.link.kind = "kvh"` started over SCPI: the frames are decoded
+/// (gyro Z, a rate in °/s), placed by their own time stamps, and the fitted SF holds the true
+/// one within 3 u.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn pyvisa_runs_a_sequence_on_a_kvh_dut() {
+    let test = "pyvisa_runs_a_sequence_on_a_kvh_dut";
+    let Some(python) = python_with_pyvisa(test) else {
+        return;
+    };
+    let _x = exclusive().await;
+    let dir = tempfile::tempdir().expect("temp dir");
+    let d = dir.path();
+    std::fs::write(d.join("dut.toml"), KVH_DUT).expect("dut.toml");
+    let seq = seq_toml(30.0, "").replace(
+        "link = { kind = \"ascii\", path = \"/dev/null\", columns = \"t,rate\" }",
+        "link = { kind = \"kvh\", path = \"/dev/null\", field = \"gyro_z\", \
+         gyro_output = \"rate\", gyro_angle_unit = \"deg\", sample_rate_hz = 200.0 }",
+    );
+    assert!(seq.contains("kvh"), "{seq}");
+    std::fs::write(d.join("kvh-seq.toml"), &seq).expect("kvh-seq.toml");
+    let extra = ["--virtual-dut".into(), d.join("dut.toml").into_os_string()];
+    let service = Service::start(d, 64, false, &extra).await;
+    let seq_path = d.join("kvh-seq.toml");
+    let prefix = d.join("kvh-out");
+    let out = service
+        .client(
+            &python,
+            d,
+            PYVISA_KVH_SCRIPT,
+            &[
+                seq_path.to_str().expect("UTF-8"),
+                prefix.to_str().expect("UTF-8"),
+            ],
+            Duration::from_secs(400),
+        )
+        .await;
+    assert_eq!(value(&out, "err_run"), "0,\"No error\"");
+    let f = fields(value(&out, "final"));
+    assert_eq!(f[..3], ["DONE", "3", "3"], "{f:?}");
+    let output = std::path::PathBuf::from(value(&out, "output").trim_matches('"'));
+    let results: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(output.join("results.json")).expect("results.json"),
+    )
+    .expect("results.json is JSON");
+    let sf = results["scale_factor"].as_f64().expect("scale_factor");
+    let sf_u = results["scale_factor_u"].as_f64().expect("scale_factor_u");
+    println!("KVH DUT: SF {sf} ± {sf_u}, true 1.0005");
+    // As in pyvisa_runs_a_sequence_and_polls_it: u under 1 % (6.7e-5 measured by hand at a
+    // load average of 11, 2.9e-3 in a run whose reference had outlier windows).
+    assert!(sf_u > 0.0 && sf_u < 1e-2, "u(SF) = {sf_u}");
+    assert!(
+        (sf - 1.0005).abs() <= 3.0 * sf_u,
+        "SF {sf} ± {sf_u}: the true 1.0005 is outside 3 u"
+    );
+    let run: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(output.join("run.json")).expect("run.json"))
+            .expect("run.json is JSON");
+    // 200 frames/s over the whole run (about 20 s): thousands decoded, next to none lost to
+    // a bad CRC (a frame cut when the port was opened mid-stream at most).
+    let lines = run["dut_lines"].as_u64().expect("dut_lines");
+    let rejected = run["dut_lines_rejected"].as_u64().expect("rejected");
+    println!("KVH DUT: {lines} frames decoded, {rejected} rejected");
+    assert!(lines > 2000, "{lines} frames");
+    assert!(
+        rejected <= 2,
+        "{rejected} rejected: {}",
+        run["dut_rejections"]
+    );
+    assert_eq!(run["virtual_dut"]["scale_factor"], 1.0005);
     service.stop().await;
 }

@@ -432,7 +432,9 @@ fn job_error(header: &str, e: JobError) -> Error {
         JobErrorKind::Limits => Code::DATA_OUT_OF_RANGE,
         JobErrorKind::Other => Code::EXECUTION_ERROR,
     };
-    Error::new(code, format!("{header}: {}", e.message))
+    // One line, single-spaced (a TOML error's caret diagram spans several lines).
+    let message = e.message.split_whitespace().collect::<Vec<_>>().join(" ");
+    Error::new(code, format!("{header}: {message}"))
 }
 
 /// `SEQuence:RUN "<sequence file>","<output folder>"`.

@@ -104,13 +104,12 @@ impl Jobs {
     }
 
     fn open_dut(&self, checked: &Checked) -> Result<tokio_serial::SerialStream, JobError> {
-        let (path, baud, _) = &checked.link;
         let path = match &self.dut {
             Some(d) => d.path.display().to_string(),
-            None => path.clone(),
+            None => checked.link.path().to_string(),
         };
         let _in_runtime = self.runtime.enter();
-        ratebench_link::open_serial(&path, *baud).map_err(|e| {
+        super::run::open_dut_port(&path, checked.link.baud()).map_err(|e| {
             JobError::new(
                 JobErrorKind::Other,
                 format!(
@@ -139,6 +138,9 @@ impl SequenceJobs for Jobs {
         }
         let checked = load_sequence(sequence)?;
         check_limits(&checked.seq, &self.target.control, &checked.file)?;
+        if let Some(d) = &self.dut {
+            checked.link.check_virtual(&checked.file, &d.config)?;
+        }
         let not_empty = std::fs::read_dir(output).is_ok_and(|mut d| d.next().is_some());
         if not_empty {
             return Err(JobError::new(
@@ -252,7 +254,7 @@ impl Run {
             &api,
             self.target.window_s,
             &self.checked.seq,
-            (port, self.checked.link.2),
+            (port, &self.checked.link),
             Clock::now(),
             false,
             &progress,
@@ -378,10 +380,11 @@ mod tests {
             ),
             (
                 file(
-                    "kvh.toml",
+                    "tpdo.toml",
                     good(10.0, "/dev/null").replace(
                         "kind = \"ascii\", path = \"/dev/null\", columns = \"rate\"",
-                        "kind = \"kvh\", path = \"/dev/null\"",
+                        "kind = \"canopen-tpdo\", node = 9, rate = { byte_offset = 0, \
+                         type = \"i16\", scale = 0.01 }",
                     ),
                 ),
                 JobErrorKind::BadSequence,
