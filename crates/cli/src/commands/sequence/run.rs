@@ -709,6 +709,9 @@ pub(super) async fn run_sequence(
     interrupt: impl std::future::Future<Output = Interrupt>,
 ) -> (Outcome, DutLog) {
     let log = Arc::new(Mutex::new(DutLog::default()));
+    // What the DUT wrote since the port was opened (while the service started) is dropped
+    // too: the reader starts now.
+    discard_buffered(&port, link.path());
     let reader = tokio::spawn(read_dut(port, DutDecoder::new(link), clock, log.clone()));
     let outcome = follow(
         api,
@@ -777,12 +780,17 @@ pub(super) fn open_dut_port(
     path: &str,
     baud: u32,
 ) -> Result<tokio_serial::SerialStream, ratebench_link::LinkError> {
-    use tokio_serial::SerialPort as _;
     let port = ratebench_link::open_serial(path, baud)?;
+    discard_buffered(&port, path);
+    Ok(port)
+}
+
+/// Drops the bytes `port` holds unread (logged when the port refuses).
+fn discard_buffered(port: &tokio_serial::SerialStream, path: &str) {
+    use tokio_serial::SerialPort as _;
     if let Err(e) = port.clear(tokio_serial::ClearBuffer::Input) {
         tracing::warn!("the DUT's port {path}: its input buffer was not cleared: {e}");
     }
-    Ok(port)
 }
 
 /// Reads the DUT's lines into `log`, each placed on the run's time base.
