@@ -1,5 +1,6 @@
 //! `ratebench sequence run` refuses, before anything starts, what it cannot run: a bad sequence
-//! file (naming the file, the step and the key), a DUT link it does not open, a non-empty
+//! file (naming the file, the step and the key), a DUT link it does not open (canopen-tpdo;
+//! ascii and kvh are opened), a virtual DUT that does not write what the link reads, a non-empty
 //! output folder without `--force`. In every case no output folder is made and no bench is
 //! started (the command fails within a second).
 
@@ -78,10 +79,36 @@ fn a_bad_sequence_file_is_refused_naming_the_key_and_nothing_starts() {
         d,
         &GOOD.replace(
             r#"link = { kind = "ascii", path = "/dev/null", columns = "t,rate" }"#,
-            r#"link = { kind = "kvh", path = "/dev/ttyUSB9" }"#,
+            r#"link = { kind = "canopen-tpdo", node = 9, rate = { byte_offset = 0, type = "i16", scale = 0.01 } }"#,
         ),
-        &["dut.link.kind", "ascii"],
+        &["dut.link.kind", "ascii", "kvh", "canopen-tpdo"],
     );
+    // A KVH link with a virtual DUT that writes ASCII lines.
+    let dut = d.join("dut.toml");
+    std::fs::write(&dut, "format = \"ascii\"\n").unwrap();
+    let kvh = GOOD.replace(
+        r#"link = { kind = "ascii", path = "/dev/null", columns = "t,rate" }"#,
+        r#"link = { kind = "kvh", path = "/dev/null" }"#,
+    );
+    let p = d.join("seq.toml");
+    std::fs::write(&p, kvh).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_ratebench"))
+        .args(["sequence", "run", "--virtual", "--sequence"])
+        .arg(&p)
+        .arg("--output")
+        .arg(d.join("out"))
+        .arg("--virtual-dut")
+        .arg(&dut)
+        .output()
+        .expect("running ratebench");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(
+        err.contains("dut.link") && err.contains("virtual DUT") && err.contains("Ascii"),
+        "{err}"
+    );
+    assert!(!err.contains("virtual bench started"), "{err}");
+    assert!(!d.join("out").exists());
 }
 
 #[test]
