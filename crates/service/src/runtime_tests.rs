@@ -578,6 +578,18 @@ async fn http(
     body: Option<&str>,
     token: Option<&str>,
 ) -> (u16, String) {
+    let (code, _, body) = http_with_head(addr, method, path, body, token).await;
+    (code, body)
+}
+
+/// As [`http`], with the response's header block (status line and headers) too.
+async fn http_with_head(
+    addr: std::net::SocketAddr,
+    method: &str,
+    path: &str,
+    body: Option<&str>,
+    token: Option<&str>,
+) -> (u16, String, String) {
     let mut s = tokio::net::TcpStream::connect(("127.0.0.1", addr.port()))
         .await
         .unwrap();
@@ -593,12 +605,17 @@ async fn http(
     let mut resp = String::new();
     s.read_to_string(&mut resp).await.unwrap();
     let code = resp[9..12].parse().unwrap();
-    let body = resp
-        .split_once("\r\n\r\n")
-        .map(|x| x.1)
-        .unwrap_or("")
-        .to_string();
-    (code, body)
+    let (head, body) = resp.split_once("\r\n\r\n").unwrap_or((&resp, ""));
+    (code, head.to_string(), body.to_string())
+}
+
+/// The value of header `name` (case-insensitive) in a response's header block.
+fn header_value<'a>(head: &'a str, name: &str) -> Option<&'a str> {
+    head.lines().find_map(|l| {
+        l.split_once(':')
+            .filter(|(k, _)| k.trim().eq_ignore_ascii_case(name))
+            .map(|(_, v)| v.trim())
+    })
 }
 
 /// Sends `raw` (a whole HTTP/1.1 request) to `addr`; the status code and the body.
@@ -820,8 +837,16 @@ async fn http_api_metrics_status_profile_stop() {
     assert_eq!(v["profile"]["segments"], 1, "{v}");
 
     let profile = r#"{"unit":"deg","segment":[{"kind":"ramp","rate":5.0,"accel":10.0}]}"#;
-    let (code, body) = http(svc.addr, "POST", "/profile", Some(profile), None).await;
+    let (code, head, body) =
+        http_with_head(svc.addr, "POST", "/profile", Some(profile), None).await;
     assert_eq!(code, 202, "{body}");
+    // The answer names the accepted profile by its SHA-256: in the body and as ETag.
+    let answer: serde_json::Value = serde_json::from_str(&body).unwrap();
+    let posted = answer["sha256"].as_str().unwrap().to_string();
+    assert_eq!(posted.len(), 64, "{answer}");
+    assert_eq!(answer["segments"], 1, "{answer}");
+    let etag = format!("\"{posted}\"");
+    assert_eq!(header_value(&head, "etag"), Some(etag.as_str()), "{head}");
     sleep(Duration::from_millis(50)).await;
     let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
     let v: serde_json::Value = serde_json::from_str(&body).unwrap();
@@ -830,8 +855,11 @@ async fn http_api_metrics_status_profile_stop() {
     // A ramp without a duration runs until the next profile.
     assert!(v["profile"]["segment_time_left_s"].is_null(), "{v}");
     let summary = v["profile"].clone();
-    let (code, body) = http(svc.addr, "GET", "/profile", None, None).await;
+    assert_eq!(summary["sha256"], posted, "{summary}");
+    let (code, head, body) = http_with_head(svc.addr, "GET", "/profile", None, None).await;
     assert_eq!(code, 200, "{body}");
+    assert_eq!(header_value(&head, "etag"), Some(etag.as_str()), "{head}");
+    assert_eq!(answer["bytes"], body.len(), "{answer}");
     // The summary describes the bytes served: their length and their SHA-256.
     assert_eq!(summary["bytes"], body.len(), "{summary}");
     let digest: String = sha2::Sha256::digest(body.as_bytes())

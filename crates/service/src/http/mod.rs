@@ -8,7 +8,9 @@
 //! - `GET /profile`: the profile in force as JSON, serialised once when it was posted (its
 //!   SHA-256 is the summary's and the `ETag`);
 //! - `POST /profile`: a profile as JSON (the structure of core's profile files), validated, then
-//!   run from the current rate; refused with 409 and the reason during shutdown, while a
+//!   run from the current rate, answered 202 with the accepted profile's SHA-256 (the
+//!   summary's and `GET /profile`'s) as `ETag` and in a JSON body (`accepted`, `sha256`,
+//!   `segments`, `bytes`); refused with 409 and the reason during shutdown, while a
 //!   quick stop is latched and while the drive is in fault (naming its error);
 //! - `POST /stop`: ramps to rate 0 under the acceleration limit (`?quick=true`: quick stop);
 //! - `POST /reset`: clears a latched quick stop when no trigger holds and the table is at rest,

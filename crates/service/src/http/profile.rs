@@ -34,11 +34,16 @@ pub(super) async fn get(State(api): State<Api>) -> Response {
     (
         [
             (header::CONTENT_TYPE, "application/json".to_string()),
-            (header::ETAG, format!("\"{}\"", doc.sha256)),
+            (header::ETAG, etag(&doc)),
         ],
         doc.json.clone(),
     )
         .into_response()
+}
+
+/// The `ETag` of a profile: its SHA-256 (of the bytes `GET /profile` serves), quoted.
+fn etag(doc: &ProfileDoc) -> String {
+    format!("\"{}\"", doc.sha256)
 }
 
 /// A posted profile that passed every check, ready for the control loop.
@@ -122,11 +127,30 @@ pub(super) async fn post(State(api): State<Api>, req: Request) -> Response {
     };
     let doc = std::sync::Arc::new(checked.doc);
     let summary = summary(&doc);
-    if let Err(r) = ask(&api, ControlRequest::Profile(doc)).await {
+    if let Err(r) = ask(&api, ControlRequest::Profile(doc.clone())).await {
         return r;
     }
     tracing::info!(client = %who, "profile changed by POST /profile: {summary}");
-    (StatusCode::ACCEPTED, "profile accepted\n").into_response()
+    accepted(&doc)
+}
+
+/// The answer to an accepted `POST /profile`: 202 with the profile's SHA-256 (the one
+/// `GET /profile` sends as its `ETag` and `/status` in its summary: [`ProfileDoc::new`]
+/// computes it once) as `ETag` and in a JSON body, with its segments and size, so that a
+/// client knows which profile is its own without guessing.
+fn accepted(doc: &ProfileDoc) -> Response {
+    let body = serde_json::json!({
+        "accepted": true,
+        "sha256": &*doc.sha256,
+        "segments": doc.profile.segments.len(),
+        "bytes": doc.json.len(),
+    });
+    (
+        StatusCode::ACCEPTED,
+        [(header::ETAG, etag(doc))],
+        axum::Json(body),
+    )
+        .into_response()
 }
 
 /// A profile in a few words, for the log.

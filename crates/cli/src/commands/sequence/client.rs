@@ -40,6 +40,63 @@ pub(super) struct ProfileView {
     pub segment: Option<usize>,
 }
 
+/// The answer to an accepted `POST /profile` (202): the accepted profile's SHA-256, the one
+/// `/status` shows in its profile summary (and `GET /profile` as its `ETag`).
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+pub(super) struct Accepted {
+    /// SHA-256 of the profile's JSON, as the service serialised it.
+    pub sha256: String,
+}
+
+impl Accepted {
+    /// Parses the body of a 202 answer to `POST /profile`.
+    pub fn parse(body: &str) -> anyhow::Result<Accepted> {
+        serde_json::from_str(body)
+            .with_context(|| format!("POST /profile: the answer has no profile hash: {body:?}"))
+    }
+}
+
+/// Where `/status` stands against the profile this client posted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Shows {
+    /// Not yet: the status still shows the profile before it (it is published once a cycle,
+    /// so it may lag the answer).
+    NotYet,
+    /// Ours.
+    Ours,
+    /// Another one, after ours: ours was stopped or replaced.
+    Replaced,
+}
+
+/// The profile this client posted, followed in `/status` by its SHA-256.
+#[derive(Debug, Clone)]
+pub(super) struct Posted {
+    sha256: String,
+    shown: bool,
+}
+
+impl Posted {
+    /// Follows the profile `answer` (the 202's body) accepted.
+    pub fn new(answer: &str) -> anyhow::Result<Posted> {
+        Ok(Posted {
+            sha256: Accepted::parse(answer)?.sha256,
+            shown: false,
+        })
+    }
+
+    /// Where the status's profile `p` stands.
+    pub fn check(&mut self, p: &ProfileView) -> Shows {
+        if p.sha256 == self.sha256 {
+            self.shown = true;
+            Shows::Ours
+        } else if self.shown {
+            Shows::Replaced
+        } else {
+            Shows::NotYet
+        }
+    }
+}
+
 /// The API of the service started in this process.
 #[derive(Debug, Clone)]
 pub(super) struct Api {
@@ -158,5 +215,36 @@ mod tests {
         assert!(parse_response(b"garbage\r\n\r\n").is_err());
         let bad = b"HTTP/1.1 200 OK\r\ntransfer-encoding: chunked\r\n\r\nzz\r\n";
         assert!(parse_response(bad).is_err());
+    }
+
+    fn view(sha256: &str, segments: usize) -> ProfileView {
+        ProfileView {
+            segments,
+            sha256: sha256.into(),
+            segment: Some(0),
+        }
+    }
+
+    #[test]
+    fn the_posted_profile_is_followed_by_the_answers_hash() {
+        let ours = "ab".repeat(32);
+        let answer = format!(r#"{{"accepted":true,"sha256":"{ours}","segments":3,"bytes":90}}"#);
+        assert_eq!(
+            Accepted::parse(&answer).unwrap(),
+            Accepted {
+                sha256: ours.clone()
+            }
+        );
+        let mut p = Posted::new(&answer).unwrap();
+        // Before the status shows it: the old profile, even one with as many segments.
+        assert_eq!(p.check(&view("00", 3)), Shows::NotYet);
+        assert_eq!(p.check(&view("00", 1)), Shows::NotYet);
+        assert_eq!(p.check(&view(&ours, 3)), Shows::Ours);
+        assert_eq!(p.check(&view(&ours, 3)), Shows::Ours);
+        // Once shown, any other profile (even with the same segment count) replaced it.
+        assert_eq!(p.check(&view("cd", 3)), Shows::Replaced);
+        // An answer without the hash (an older service) is an error, not a guess.
+        let err = Posted::new("profile accepted\n").unwrap_err();
+        assert!(format!("{err:#}").contains("no profile hash"), "{err:#}");
     }
 }

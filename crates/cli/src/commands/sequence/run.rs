@@ -45,7 +45,7 @@ use tokio::time::Instant;
 
 #[cfg(test)]
 use super::client::ProfileView;
-use super::client::{Api, StatusView};
+use super::client::{Api, Posted, Shows, StatusView};
 
 /// How often `GET /status` is polled.
 pub const POLL: Duration = Duration::from_millis(50);
@@ -527,13 +527,14 @@ async fn follow(
                 answer.trim()
             );
         }
+        let ours = Posted::new(&answer)?;
         out.start = Some((sent, answered));
         eprintln!(
             "sequence started: {} steps, about {:.0} s",
             seq.steps.len() * seq.runs as usize,
             seq.expected_duration_s()
         );
-        watch(api, seq, clock, sent, window_s, &mut out.windows).await
+        watch(api, seq, ours, clock, sent, window_s, &mut out.windows).await
     };
     let interrupted = async {
         let _ = tokio::signal::ctrl_c().await;
@@ -621,16 +622,14 @@ async fn wait_ready(
 async fn watch(
     api: &Api,
     seq: &Sequence,
+    mut ours: Posted,
     clock: Clock,
     start_s: f64,
     window_s: f64,
     windows: &mut Vec<Window>,
 ) -> anyhow::Result<()> {
     let total = seq.expected_duration_s();
-    let expected = seq.to_profile().0.segments.len();
     let deadline = total + OVERRUN.as_secs_f64();
-    // The posted profile's SHA-256, once the status shows it.
-    let mut ours: Option<String> = None;
     let mut shown = (0, f64::NEG_INFINITY);
     let mut failing_since: Option<f64> = None;
     loop {
@@ -659,18 +658,17 @@ async fn watch(
         if s.stopping {
             bail!("the service is shutting down (step {k} of {n})");
         }
-        match &ours {
+        let shows = ours.check(&s.profile);
+        match shows {
             // The answer to the POST may come before the status shows the new profile.
-            None if s.profile.segments == expected => ours = Some(s.profile.sha256.clone()),
-            None if elapsed > 1.0 => bail!("the service does not show the posted profile"),
-            None => {}
-            Some(p) if *p != s.profile.sha256 => bail!(
+            Shows::NotYet if elapsed > 1.0 => bail!("the service does not show the posted profile"),
+            Shows::NotYet | Shows::Ours => {}
+            Shows::Replaced => bail!(
                 "the profile was stopped or replaced (POST /stop or /profile) during step {k} \
                  of {n}"
             ),
-            Some(_) => {}
         }
-        if ours.is_some() && s.profile.segment.is_none() {
+        if shows == Shows::Ours && s.profile.segment.is_none() {
             eprintln!("sequence finished after {elapsed:.1} s");
             return Ok(());
         }
