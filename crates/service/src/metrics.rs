@@ -81,6 +81,8 @@ pub struct Metrics {
     pub deadline_misses: IntCounter,
     /// `ratebench_quick_stops_total{reason}`.
     pub quick_stops: IntCounterVec,
+    /// `ratebench_estimate_windows_passed_over_total`.
+    pub estimate_windows_passed_over: IntCounter,
     /// `ratebench_http_requests_rejected_total{reason}`.
     pub http_rejected: IntCounterVec,
     /// `ratebench_record_dropped_total`.
@@ -277,6 +279,12 @@ const QUICK_STOPS: Def = Def {
     name: "ratebench_quick_stops_total",
     help: "Quick stops commanded, by reason.",
 };
+/// `ratebench_estimate_windows_passed_over_total`.
+const ESTIMATE_WINDOWS_PASSED_OVER: Def = Def {
+    name: "ratebench_estimate_windows_passed_over_total",
+    help: "Estimate windows the control loop passed over because their fused uncertainty was \
+           above control.max_uncertainty_rad_s (the last window within it stayed in force).",
+};
 /// `ratebench_http_requests_rejected_total`.
 const HTTP_REJECTED: Def = Def {
     name: "ratebench_http_requests_rejected_total",
@@ -380,6 +388,7 @@ impl Metrics {
             frame_to_command: histogram(r, FRAME_TO_COMMAND)?,
             deadline_misses: counter(r, DEADLINE_MISSES)?,
             quick_stops: counter_vec(r, QUICK_STOPS, &["reason"])?,
+            estimate_windows_passed_over: counter(r, ESTIMATE_WINDOWS_PASSED_OVER)?,
             http_rejected: counter_vec(r, HTTP_REJECTED, &["reason"])?,
             record_dropped: counter(r, RECORD_DROPPED)?,
         };

@@ -366,6 +366,10 @@ async fn a_few_windows_too_uncertain_are_ridden_through() {
         svc.metric("ratebench_drive_state{state=\"operation_enabled\"}"),
         1.0
     );
+    // Each window passed over is counted: about 5 windows of 1 ms were too uncertain.
+    let passed = svc.metric("ratebench_estimate_windows_passed_over_total");
+    println!("windows passed over: {passed}");
+    assert!((3.0..=7.0).contains(&passed), "{passed}");
     let report = svc.shutdown().await;
     assert_eq!(report.quick_stops, 0);
 }

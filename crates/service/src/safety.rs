@@ -88,7 +88,9 @@ pub struct SafetyInputs {
     /// Whether at least one channel is fresh.
     pub any_channel_fresh: bool,
     /// Whether newer windows than `fused` came with an uncertainty above the bound (and were
-    /// passed over): a `fused` too old is then reported as `uncertainty`, not `no_estimate`.
+    /// passed over): a `fused` too old (or none acted on yet) is then reported as
+    /// `uncertainty`, not `no_estimate`; stale channels or a non-finite rate stay
+    /// `no_estimate`.
     pub uncertain_newer: bool,
     /// The drive's statusword says fault or fault reaction.
     pub drive_fault: bool,
@@ -156,25 +158,25 @@ impl Supervisor {
         inputs: &'a SafetyInputs,
     ) -> impl Iterator<Item = QuickStopReason> + 'a {
         use QuickStopReason as R;
-        let no_estimate = match inputs.fused {
-            None => true,
-            Some(f) => {
-                !inputs.any_channel_fresh
-                    || inputs.estimate_age_s.is_nan()
-                    || inputs.estimate_age_s > self.estimate_timeout
-                    || !f.omega.is_finite()
-            }
-        };
+        let stale = !inputs.any_channel_fresh;
+        let bad_rate = inputs.fused.is_some_and(|f| !f.omega.is_finite());
+        let too_old = inputs.fused.is_none()
+            || inputs.estimate_age_s.is_nan()
+            || inputs.estimate_age_s > self.estimate_timeout;
+        let no_estimate = stale || bad_rate || too_old;
+        // Windows passed over as too uncertain explain an estimate that aged out (or none
+        // acted on yet), not channels gone stale nor a non-finite rate.
+        let uncertain_out = inputs.uncertain_newer && too_old && !stale && !bad_rate;
         let fused = inputs.fused.filter(|_| !no_estimate);
         [
             (R::Emcy, inputs.emcy),
             (R::DriveFault, inputs.drive_fault),
             (R::DriveLost, inputs.drive_lost),
             (R::HeartbeatLost, inputs.heartbeat_lost),
-            (R::NoEstimate, no_estimate && !inputs.uncertain_newer),
+            (R::NoEstimate, no_estimate && !uncertain_out),
             (
                 R::Uncertainty,
-                (no_estimate && inputs.uncertain_newer) || fused.is_some_and(|f| !self.certain(&f)),
+                uncertain_out || fused.is_some_and(|f| !self.certain(&f)),
             ),
             (
                 R::TripRate,
@@ -336,6 +338,20 @@ mod tests {
         assert_eq!(s.triggers(&passed), vec![QuickStopReason::Uncertainty]);
         passed.fused = None;
         assert_eq!(s.triggers(&passed), vec![QuickStopReason::Uncertainty]);
+        // Stale channels are no estimate, whatever was passed over before they went stale.
+        let mut stale = good();
+        stale.uncertain_newer = true;
+        stale.any_channel_fresh = false;
+        assert_eq!(s.triggers(&stale), vec![QuickStopReason::NoEstimate]);
+        stale.estimate_age_s = 1.0;
+        assert_eq!(s.triggers(&stale), vec![QuickStopReason::NoEstimate]);
+        stale.fused = None;
+        assert_eq!(s.triggers(&stale), vec![QuickStopReason::NoEstimate]);
+        // So is a non-finite rate in force.
+        let mut nan = good();
+        nan.uncertain_newer = true;
+        nan.fused.as_mut().unwrap().omega = f64::NAN;
+        assert_eq!(s.triggers(&nan), vec![QuickStopReason::NoEstimate]);
         assert!(s.certain(&Fused {
             omega: 1.0,
             u: 0.01

@@ -87,6 +87,13 @@ pub(super) struct ControlCore {
     /// The acceleration limit, rad/s² (the fresh rate's agreement with the window estimate).
     max_accel_rad_s2: f64,
     reasons: Vec<(f64, QuickStopReason)>,
+    /// The window in force and the windows passed over since.
+    in_force: InForce,
+}
+
+/// The window the loop acts on, and the run of windows passed over since it.
+#[derive(Debug, Default)]
+struct InForce {
     /// The newest window acted on: the newest published whose uncertainty is within the
     /// bound (or that has no fused rate, which the supervisor sees as no estimate).
     acted: Option<Published>,
@@ -172,8 +179,7 @@ impl ControlCore {
             fresh_refused: 0,
             max_accel_rad_s2: c.max_accel_rad_s2,
             reasons: Vec::new(),
-            acted: None,
-            passed_over: None,
+            in_force: InForce::default(),
             stats: LoopStats {
                 period_s: c.period_s(),
                 ..LoopStats::default()
@@ -234,18 +240,30 @@ impl ControlCore {
         }
         self.cycles += 1;
     }
+}
 
+impl InForce {
     /// The window the cycle acts on, given the newest published: that one, unless its fused
-    /// uncertainty is above the bound; then the last one acted on stays in force (its age
-    /// grows, so the supervisor stops the table once it is older than `estimate_timeout_s`).
-    /// The first window of a run passed over is logged, the run's length when it ends.
-    fn in_force(&mut self, newest: Option<Published>) -> Option<Published> {
+    /// uncertainty is above the bound of `supervisor`; then the last one acted on stays in
+    /// force (its age grows, so the supervisor stops the table once it is older than
+    /// `estimate_timeout_s`). Each window passed over is counted in `passed_over_total`; the
+    /// first of a run is logged, the run's length when it ends.
+    fn update(
+        &mut self,
+        supervisor: &Supervisor,
+        newest: Option<Published>,
+        passed_over_total: &prometheus::IntCounter,
+    ) -> Option<Published> {
         let p = newest?;
         match p.fused {
-            Some(f) if !self.state.supervisor.certain(&f) => match &mut self.passed_over {
-                Some((seq, n)) if *seq != p.seq => (*seq, *n) = (p.seq, *n + 1),
+            Some(f) if !supervisor.certain(&f) => match &mut self.passed_over {
+                Some((seq, n)) if *seq != p.seq => {
+                    (*seq, *n) = (p.seq, *n + 1);
+                    passed_over_total.inc();
+                }
                 Some(_) => {}
                 None => {
+                    passed_over_total.inc();
                     tracing::warn!(
                         u_rad_s = f.u,
                         "fused uncertainty above max_uncertainty_rad_s: window passed over, \
@@ -263,7 +281,9 @@ impl ControlCore {
         }
         self.acted
     }
+}
 
+impl ControlCore {
     /// What the cycle sees: the store's freshness and encoder, the estimate in force, the
     /// drive's feedback and heartbeat, the EMCYs (logged here) and the requests since the last
     /// cycle.
@@ -294,17 +314,22 @@ impl ControlCore {
             ..Snapshot::default()
         };
         let emcy = {
-            let shared = Arc::clone(&self.shared);
-            let mut live = lock(&shared.live);
-            if let Some(p) = self.in_force(live.estimate) {
+            let mut live = lock(&self.shared.live);
+            let passed_over_total = &self.shared.metrics.estimate_windows_passed_over;
+            let newest = live.estimate;
+            if let Some(p) = self
+                .in_force
+                .update(&self.state.supervisor, newest, passed_over_total)
+            {
                 s.fused = p.fused;
                 s.estimate_age_s = seconds(now_us.saturating_sub(p.t_end_us));
                 s.newest_frame_us = p.newest_frame_us;
                 s.seq = p.seq;
                 s.window = Some((seconds(p.t_start_us), seconds(p.t_end_us)));
             }
-            s.uncertain_newer = self.passed_over.is_some();
+            s.uncertain_newer = self.in_force.passed_over.is_some();
             let certified = self
+                .in_force
                 .acted
                 .and_then(|p| p.fused.map(|f| (f.omega, f.u, p.t_start_us)));
             s.fresh = super::fresh::in_force(
