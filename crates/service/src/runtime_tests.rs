@@ -960,6 +960,79 @@ async fn http_api_metrics_status_profile_stop() {
     assert!(report.drive_disabled);
 }
 
+/// A drive fault whose EMCY never comes: with the CANopen master configured, the service
+/// reads the drive's 0x603F when the fault bit rises, so `/status` names the error; after
+/// the fault reset, 0x603F reads 0 and the error is gone (no EMCY 0x0000 either).
+#[tokio::test]
+async fn a_fault_without_emcy_is_named_from_0x603f() {
+    let bench = Bench::new();
+    bench.start();
+    let mut replace = RELAXED.to_vec();
+    replace.push((
+        "encoder = { node = 5 }",
+        "encoder = { node = 5 }\nmaster = { node_id = 127, period_ms = 100 }",
+    ));
+    let svc = start_on(Profile::hold(), &bench, &replace).await;
+    let status = || async {
+        let (code, body) = http(svc.addr, "GET", "/status", None, None).await;
+        assert_eq!(code, 200, "{body}");
+        serde_json::from_str::<serde_json::Value>(&body).unwrap()
+    };
+    let mut v = serde_json::Value::Null;
+    for _ in 0..100 {
+        v = status().await;
+        if v["drive_state"] == "operation_enabled" {
+            break;
+        }
+        sleep(Duration::from_millis(20)).await;
+    }
+    assert_eq!(v["drive_state"], "operation_enabled", "{v}");
+    bench.faults.no_emcy.store(true, Ordering::SeqCst);
+    bench.faults.drive_fault.store(true, Ordering::SeqCst);
+    for _ in 0..100 {
+        v = status().await;
+        if v["drive_error"].is_object() {
+            break;
+        }
+        sleep(Duration::from_millis(20)).await;
+    }
+    assert_eq!(v["drive_state"], "fault", "{v}");
+    assert_eq!(v["drive_error"]["code"], "0x2310", "{v}");
+    assert_eq!(v["drive_error"]["source"], "0x603F", "{v}");
+    assert!(v["drive_error"]["register"].is_null(), "{v}");
+    assert_eq!(v["quick_stop"], "drive_fault", "{v}");
+    // A profile is refused naming the error read.
+    let ramp = r#"{"segment":[{"kind":"constant","rate":0.1}]}"#;
+    let (code, body) = http(svc.addr, "POST", "/profile", Some(ramp), None).await;
+    assert_eq!(code, 409, "{body}");
+    assert!(body.contains("0x2310") && body.contains("0x603F"), "{body}");
+    // The cause removed; the fault reset (the table at rest) takes the drive out of fault.
+    bench.faults.drive_fault.store(false, Ordering::SeqCst);
+    let mut answer = (0, String::new());
+    for _ in 0..50 {
+        answer = http(svc.addr, "POST", "/reset", None, None).await;
+        if answer.0 == 202 {
+            break;
+        }
+        sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(answer.0, 202, "{}", answer.1);
+    for _ in 0..50 {
+        v = status().await;
+        if v["drive_error"].is_null() {
+            break;
+        }
+        sleep(Duration::from_millis(20)).await;
+    }
+    assert!(v["drive_error"].is_null(), "{v}");
+    assert_ne!(v["drive_state"], "fault", "{v}");
+    assert_eq!(
+        svc.metric("ratebench_quick_stops_total{reason=\"emcy\"}"),
+        0.0
+    );
+    svc.shutdown().await;
+}
+
 #[tokio::test]
 async fn off_loopback_requests_need_the_token() {
     let bench = Bench::new();

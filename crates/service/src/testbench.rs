@@ -99,7 +99,8 @@ pub struct Faults {
     /// The drive is gone from the bus: it sends nothing (no heartbeat, no TPDO) and hears
     /// nothing, and keeps its last torque (the encoder goes on).
     pub drive_gone: AtomicBool,
-    /// The drive faults (and sends an EMCY unless `no_emcy`).
+    /// The drive faults (and sends an EMCY unless `no_emcy`); cleared, the fault's cause is
+    /// gone (a fault reset then takes the drive out of fault).
     pub drive_fault: AtomicBool,
     /// A drive fault comes without an EMCY.
     pub no_emcy: AtomicBool,
@@ -307,6 +308,10 @@ impl Bench {
                             if !faults.no_emcy.load(Ordering::SeqCst) {
                                 send.push(e.encode().unwrap());
                             }
+                        } else if faulted && !faults.drive_fault.load(Ordering::SeqCst) {
+                            // The cause removed: a fault reset now takes the drive out.
+                            faulted = false;
+                            drive.clear_fault();
                         }
                     }
                     ev = rx.recv() => {
@@ -327,6 +332,20 @@ impl Bench {
                                         drive.quick_stop_done();
                                     }
                                     target_torque = cmd.target_torque;
+                                }
+                            }
+                            // SDO: the error code 0x603F, 0x2310 while in fault (the only
+                            // object the service reads after boot-up).
+                            0x601 => {
+                                use ratebench_canopen::sdo::{ExpeditedData, SdoRequest, SdoResponse};
+                                if let Ok((_, SdoRequest::Upload { index: 0x603F, subindex: 0 })) =
+                                    SdoRequest::decode(&frame)
+                                {
+                                    let code: u16 = if drive.state() == DriveState::Fault { 0x2310 } else { 0 };
+                                    if let Ok(data) = ExpeditedData::new(&code.to_le_bytes()) {
+                                        let r = SdoResponse::Upload { index: 0x603F, subindex: 0, data };
+                                        send.extend(r.encode::<CanFrame>(drive_node).ok());
+                                    }
                                 }
                             }
                             0x080 if nmt.pdo_allowed() => {

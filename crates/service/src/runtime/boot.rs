@@ -10,12 +10,18 @@
 //! produces a heartbeat is ready only once its heartbeat says operational after NMT start
 //! (`starting` until then): the drive's enable sequence never goes to a node that is not
 //! running its PDOs yet.
+//!
+//! The same task reads the drive's error code 0x603F by SDO when the control loop asks
+//! ([`Shared::read_error_code`], set when the drive's fault bit changes), once every node is
+//! ready, and hands the value to the control loop ([`super::shared::Live::error_code`]).
 
 use std::sync::Arc;
 use std::time::Duration;
 
 use embedded_can::{Frame, Id};
+use ratebench_canopen::NodeId;
 use ratebench_canopen::boot::{BootSet, NodeState};
+use ratebench_canopen::client::{SdoClient, Step, Transferred};
 use ratebench_canopen::master::MasterHeartbeat;
 use ratebench_canopen::nmt::NmtState;
 use serde::Serialize;
@@ -128,16 +134,67 @@ fn nmt_label(s: NmtState) -> &'static str {
     }
 }
 
+/// The drive's error code object (CiA 402).
+const ERROR_CODE: u16 = 0x603F;
+
+/// Reads the drive's 0x603F when the control loop asks.
+struct ErrorCodeReader {
+    client: SdoClient,
+}
+
+impl ErrorCodeReader {
+    /// Starts a read when one is asked for and every node is `ready` (no boot-up transfer
+    /// is then under way on the drive's SDO server).
+    fn poll(&mut self, shared: &Shared, ready: bool, now: Duration, frames: &mut Vec<CanFrame>) {
+        use std::sync::atomic::Ordering;
+        if let Some(step) = self.client.poll(now) {
+            self.step(shared, step, frames);
+        }
+        if self.client.is_busy() || !ready || !shared.read_error_code.swap(false, Ordering::Relaxed)
+        {
+            return;
+        }
+        match self.client.start_upload(ERROR_CODE, 0, now) {
+            Ok(f) => frames.push(f),
+            Err(e) => tracing::warn!("reading the drive's error code: {e}"),
+        }
+    }
+
+    fn on_frame(&mut self, shared: &Shared, f: &CanFrame, now: Duration, out: &mut Vec<CanFrame>) {
+        if let Some(step) = self.client.on_frame(f, now) {
+            self.step(shared, step, out);
+        }
+    }
+
+    fn step(&mut self, shared: &Shared, step: Step<CanFrame>, frames: &mut Vec<CanFrame>) {
+        frames.extend(step.send);
+        match step.done {
+            Some(Ok(Transferred::Uploaded(b))) if b.len() >= 2 => {
+                lock(&shared.live).error_code = Some(u16::from_le_bytes([b[0], b[1]]));
+            }
+            Some(Ok(other)) => {
+                tracing::warn!("the drive's 0x603F: not a UNSIGNED16: {other:?}");
+            }
+            Some(Err(e)) => tracing::warn!("reading the drive's error code failed: {e}"),
+            None => {}
+        }
+    }
+}
+
 /// Runs the boot-up of `set` and the master heartbeat until `cancel`: frames from `rx`, time
-/// from the run's clock; requests and heartbeats go out on `out`.
+/// from the run's clock; requests and heartbeats go out on `out`. `drive` (its node-ID and
+/// the SDO timeout): whose 0x603F to read when the control loop asks.
 pub(super) async fn boot_task(
     shared: Arc<Shared>,
-    mut set: BootSet,
-    mut heartbeat: Option<MasterHeartbeat>,
+    (mut set, mut heartbeat): (BootSet, Option<MasterHeartbeat>),
+    drive: Option<(NodeId, Duration)>,
     mut rx: mpsc::UnboundedReceiver<BootFrame>,
     out: mpsc::Sender<CanFrame>,
     cancel: CancellationToken,
 ) {
+    let mut reader = drive.map(|(node, timeout)| ErrorCodeReader {
+        client: SdoClient::new(node, timeout),
+    });
     let mut tick = tokio::time::interval(POLL);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut shown = BootView::of(&set);
@@ -148,7 +205,11 @@ pub(super) async fn boot_task(
             () = cancel.cancelled() => return,
             f = rx.recv() => match f {
                 Some((frame, t_us)) => {
-                    frames.extend(set.on_frame(&frame, Duration::from_micros(t_us)));
+                    let at = Duration::from_micros(t_us);
+                    frames.extend(set.on_frame(&frame, at));
+                    if let Some(r) = &mut reader {
+                        r.on_frame(&shared, &frame, at, &mut frames);
+                    }
                     t_us
                 }
                 None => return,
@@ -157,6 +218,9 @@ pub(super) async fn boot_task(
         };
         let now = Duration::from_micros(now_us);
         frames.extend(set.poll::<CanFrame>(now));
+        if let Some(r) = &mut reader {
+            r.poll(&shared, shown.ready, now, &mut frames);
+        }
         if let Some(hb) = &mut heartbeat {
             match hb.poll::<CanFrame>(now) {
                 Some(Ok(f)) => frames.push(f),

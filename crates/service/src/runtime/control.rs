@@ -15,9 +15,8 @@ use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
 use super::decide::{Decision, Snapshot, State, bus_nmt, decide};
-use super::shared::{
-    Answer, DriveError, Envelope, ProfileSummary, Published, Shared, lock, segment_kind,
-};
+use super::drive_error::ErrorTrack;
+use super::shared::{Answer, Envelope, ProfileSummary, Published, Shared, lock, segment_kind};
 use crate::config::Settings;
 use crate::controller::Controller;
 use crate::drive::{DriveTarget, DriveWriter, state_label};
@@ -53,11 +52,8 @@ pub(super) struct ControlCore {
     replies: Vec<Option<tokio::sync::oneshot::Sender<Answer>>>,
     /// Where to send the answer of the fault reset under way.
     waiting_resets: Vec<tokio::sync::oneshot::Sender<Answer>>,
-    /// The drive's last error (its last EMCY with a non-zero code); cleared once the drive
-    /// is out of fault and has sent the error reset (EMCY 0x0000).
-    drive_error: Option<DriveError>,
-    /// The drive sent the error reset (EMCY 0x0000) since its last error.
-    error_reset_seen: bool,
+    /// The drive's error, from its EMCYs and its 0x603F.
+    drive_error: ErrorTrack,
     out: mpsc::Sender<CanFrame>,
     /// Cancelled when shutdown is requested: the loop then stops the table and ends.
     stop: CancellationToken,
@@ -158,8 +154,7 @@ impl ControlCore {
             requests,
             replies: Vec::new(),
             waiting_resets: Vec::new(),
-            drive_error: None,
-            error_reset_seen: false,
+            drive_error: ErrorTrack::default(),
             out,
             stop,
             drive_node: settings.drive_node,
@@ -313,7 +308,7 @@ impl ControlCore {
             shutting_down: self.stop.is_cancelled(),
             ..Snapshot::default()
         };
-        let emcy = {
+        let (emcy, error_code) = {
             let mut live = lock(&self.shared.live);
             let passed_over_total = &self.shared.metrics.estimate_windows_passed_over;
             let newest = live.estimate;
@@ -361,7 +356,7 @@ impl ControlCore {
                 self.state.has_drive && heard && st.is_none_or(|s| s.timed_out) && tpdo_silent;
             s.nmt = bus_nmt(&live.nmt, self.drive_node);
             s.boot_pending = !live.status.boot.ready;
-            std::mem::take(&mut live.emcy)
+            (std::mem::take(&mut live.emcy), live.error_code.take())
         };
         // A lost drive's last state is stale: never acted on, never shown.
         s.drive_state = s
@@ -377,8 +372,8 @@ impl ControlCore {
         }
         self.lost_logged = s.drive_lost;
         s.emcy = emcy.iter().any(|e| e.error_code != 0);
-        self.take_emcy(&emcy, s.drive_state);
-        s.drive_error = self.drive_error;
+        self.take_emcy(&emcy, s.drive_state, error_code);
+        s.drive_error = self.drive_error.current();
         self.replies.clear();
         while let Ok(env) = self.requests.try_recv() {
             s.requests.push(env.request);
@@ -388,14 +383,22 @@ impl ControlCore {
     }
 
     /// Logs the EMCYs (an error at error level; the error reset, code 0x0000, at info) and
-    /// keeps the drive's last error.
-    fn take_emcy(&mut self, emcy: &[ratebench_canopen::emcy::Emcy], state: Option<DriveState>) {
+    /// keeps the drive's error, with its 0x603F (`error_code`, when read), which is asked for
+    /// when the fault bit changes.
+    fn take_emcy(
+        &mut self,
+        emcy: &[ratebench_canopen::emcy::Emcy],
+        state: Option<DriveState>,
+        error_code: Option<u16>,
+    ) {
         for e in emcy {
             let code = format!("{:#06x}", e.error_code);
             let drive = e.node == self.drive_node;
             if e.error_code == 0 {
                 tracing::info!(node = %e.node, code, "EMCY: error reset (no error)");
-                self.error_reset_seen |= drive;
+                if drive {
+                    self.drive_error.on_emcy(e);
+                }
                 continue;
             }
             tracing::error!(
@@ -407,17 +410,21 @@ impl ControlCore {
                 "EMCY"
             );
             if drive {
-                self.drive_error = Some(DriveError::of(e));
-                self.error_reset_seen = false;
+                self.drive_error.on_emcy(e);
             }
         }
-        let in_fault = matches!(
-            state,
-            Some(DriveState::Fault | DriveState::FaultReactionActive)
-        );
-        if self.error_reset_seen && !in_fault && state.is_some() {
-            self.drive_error = None;
-            self.error_reset_seen = false;
+        self.drive_error.on_state(state);
+        if let Some(code) = error_code {
+            tracing::info!(
+                code = format!("{code:#06x}"),
+                "drive error code 0x603F read"
+            );
+            self.drive_error.on_error_code(code);
+        }
+        if self.drive_error.take_read_wanted() {
+            self.shared
+                .read_error_code
+                .store(true, std::sync::atomic::Ordering::Relaxed);
         }
     }
 

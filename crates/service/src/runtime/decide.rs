@@ -253,9 +253,10 @@ impl State {
             }));
         }
         if self.fault_reset_since.is_none() {
-            let error = s
-                .drive_error
-                .map_or_else(|| "no EMCY received".into(), |e| e.to_string());
+            let error = s.drive_error.map_or_else(
+                || "no EMCY received, 0x603F not read".into(),
+                |e| e.to_string(),
+            );
             tracing::info!(error, "POST /reset: sending the drive's fault reset");
             self.fault_reset_since = Some(s.now_us);
         }

@@ -419,8 +419,9 @@ fn faulted(t_us: u64) -> (State, Snapshot) {
     s.drive_state = Some(DriveState::Fault);
     s.drive_error = Some(super::shared::DriveError {
         code: 0x2310,
-        register: 0x03,
-        vendor: [1, 2, 3, 4, 5],
+        register: Some(0x03),
+        vendor: Some([1, 2, 3, 4, 5]),
+        source: "emcy",
     });
     decide(&s, &mut st);
     s.emcy = false;

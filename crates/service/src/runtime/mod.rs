@@ -61,6 +61,7 @@ pub(crate) mod boot;
 mod can;
 mod control;
 mod decide;
+mod drive_error;
 mod estimator;
 mod fresh;
 mod reconnect;
@@ -486,10 +487,15 @@ fn spawn_tasks(
             let nodes: Vec<u8> = set.nodes().iter().map(|b| b.node().get()).collect();
             lock(&shared.live).status.boot = boot::BootView::initial(&nodes);
             let (tx, rx) = mpsc::unbounded_channel();
+            let sdo_timeout = settings
+                .service
+                .can
+                .as_ref()
+                .map_or(Duration::from_millis(500), |c| c.boot_options().sdo_timeout);
             tasks.spawn(boot::boot_task(
                 shared.clone(),
-                set,
-                hb,
+                (set, hb),
+                Some((settings.drive_node, sdo_timeout)),
                 rx,
                 out_tx,
                 done.clone(),

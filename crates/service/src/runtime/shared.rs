@@ -78,14 +78,16 @@ pub(crate) enum Refusal {
     },
 }
 
-/// The drive's last error: the code of its last EMCY with a non-zero code (the virtual and most
-/// drives also hold it in 0x603F, which their TPDOs here do not carry), its error register and
-/// its manufacturer-specific bytes.
+/// The drive's error (see `drive_error.rs`): the code of its last EMCY with a non-zero code,
+/// with its error register and manufacturer-specific bytes, or the code its 0x603F gave when
+/// read on a fault (no register, no vendor bytes).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) struct DriveError {
     pub(crate) code: u16,
-    pub(crate) register: u8,
-    pub(crate) vendor: [u8; 5],
+    pub(crate) register: Option<u8>,
+    pub(crate) vendor: Option<[u8; 5]>,
+    /// Where it was read: `emcy` or `0x603F`.
+    pub(crate) source: &'static str,
 }
 
 impl DriveError {
@@ -93,8 +95,19 @@ impl DriveError {
     pub(crate) fn of(e: &Emcy) -> DriveError {
         DriveError {
             code: e.error_code,
-            register: e.error_register,
-            vendor: e.vendor,
+            register: Some(e.error_register),
+            vendor: Some(e.vendor),
+            source: "emcy",
+        }
+    }
+
+    /// The error the drive's error code object 0x603F holds.
+    pub(crate) fn of_error_code(code: u16) -> DriveError {
+        DriveError {
+            code,
+            register: None,
+            vendor: None,
+            source: "0x603F",
         }
     }
 
@@ -103,9 +116,11 @@ impl DriveError {
         DriveErrorView {
             code: format!("{:#06x}", self.code),
             description: ratebench_canopen::emcy::describe_error_code(self.code),
-            register: format!("{:#04x}", self.register),
-            vendor: self.vendor.iter().map(|b| format!("{b:02x}")).collect(),
-            source: "emcy",
+            register: self.register.map(|r| format!("{r:#04x}")),
+            vendor: self
+                .vendor
+                .map(|v| v.iter().map(|b| format!("{b:02x}")).collect()),
+            source: self.source,
         }
     }
 }
@@ -113,11 +128,11 @@ impl DriveError {
 impl std::fmt::Display for DriveError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let v = self.view();
-        write!(
-            f,
-            "error code {} ({}), error register {}, vendor bytes {}",
-            v.code, v.description, v.register, v.vendor
-        )
+        write!(f, "error code {} ({})", v.code, v.description)?;
+        match (v.register, v.vendor) {
+            (Some(r), Some(b)) => write!(f, ", error register {r}, vendor bytes {b}"),
+            _ => write!(f, ", read from 0x603F"),
+        }
     }
 }
 
@@ -128,16 +143,20 @@ pub struct DriveErrorView {
     pub code: String,
     /// What the code means (its CiA 301 class).
     pub description: &'static str,
-    /// The error register (0x1001), hex.
-    pub register: String,
-    /// The manufacturer-specific bytes, hex.
-    pub vendor: String,
-    /// Where it was read: `emcy` (the drive's last EMCY).
+    /// The error register (0x1001), hex (`null` when read from 0x603F).
+    pub register: Option<String>,
+    /// The manufacturer-specific bytes, hex (`null` when read from 0x603F).
+    pub vendor: Option<String>,
+    /// Where it was read: `emcy` (the drive's last EMCY) or `0x603F` (its error code object,
+    /// read by SDO when the fault bit rose, with no EMCY of that code).
     pub source: &'static str,
 }
 
 fn error_text(e: &Option<DriveError>) -> String {
-    e.map_or_else(|| " (no EMCY received)".to_string(), |e| format!(": {e}"))
+    e.map_or_else(
+        || " (no EMCY received, 0x603F not read)".to_string(),
+        |e| format!(": {e}"),
+    )
 }
 
 fn holding_text(holding: &[QuickStopReason], rate: Option<f64>) -> String {
@@ -401,6 +420,9 @@ pub(crate) struct Live {
     pub(crate) nmt: BTreeMap<u8, NmtState>,
     /// EMCYs received since the control loop last took them.
     pub(crate) emcy: Vec<Emcy>,
+    /// The drive's 0x603F as the boot-up task last read it (asked by
+    /// [`Shared::read_error_code`]), until the control loop takes it.
+    pub(crate) error_code: Option<u16>,
     pub(crate) status: Status,
     /// The profile at the start (the control loop publishes the later ones in [`Shared`]).
     pub(crate) profile: Arc<ProfileDoc>,
@@ -416,6 +438,7 @@ impl Live {
             heartbeat,
             nmt: BTreeMap::new(),
             emcy: Vec::new(),
+            error_code: None,
             status: Status::initial(&profile),
             profile,
         }
@@ -431,6 +454,9 @@ pub(crate) struct Shared {
     pub(crate) registry: Registry,
     pub(crate) recorder: Option<Recorder>,
     requests: Mutex<Option<std_mpsc::Sender<Envelope>>>,
+    /// Set by the control loop when the drive's fault bit changed: the boot-up task then
+    /// reads the drive's 0x603F into [`Live::error_code`].
+    pub(crate) read_error_code: std::sync::atomic::AtomicBool,
     /// The status the control loop publishes each cycle, for `GET /status`: a reader holds
     /// the channel's lock for the copy of a pointer, and takes no lock the control loop or
     /// a link reader holds.
@@ -467,6 +493,7 @@ impl Shared {
             registry,
             recorder,
             requests: Mutex::new(Some(requests)),
+            read_error_code: std::sync::atomic::AtomicBool::new(false),
         }
     }
 
