@@ -896,26 +896,44 @@ async fn http_api_metrics_status_profile_stop() {
     let v: serde_json::Value = serde_json::from_str(&body).unwrap();
     assert_eq!(v["profile"]["kind"], "hold", "{v}");
     // The controlled stop brings the table to rest (the quick stop below then finds it there:
-    // this bench's drive lets the table coast after a quick stop).
+    // this bench's drive lets the table coast after a quick stop). At rest is the service's
+    // own test (`controller.at_rest`: |fused rate| < control.stopped_rate_rad_s, which the
+    // reset below requires too), and the true rate of the bench must be there as well: the
+    // table stopped, not only its estimate. Under load, the hold settles with a jitter of
+    // about ±1.5e-3 rad/s on both (a fixed 1e-3 bound made this test flaky); a table still
+    // turning at the ramp's 5 °/s (0.087 rad/s), or coasting, stays far outside.
+    let rest = settings(&RELAXED).service.control.stopped_rate_rad_s;
     let mut still = 0;
+    let mut worst = (0.0f64, 0.0f64);
     for _ in 0..300 {
         let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
         let v: serde_json::Value = serde_json::from_str(&body).unwrap();
-        if v["rate_rad_s"].as_f64().is_some_and(|r| r.abs() < 1e-3) {
+        let truth = bench.plant.lock().unwrap().w;
+        let rate = v["rate_rad_s"].as_f64();
+        if truth.abs() < rest && rate.is_some_and(|r| r.abs() < rest) {
             still += 1;
+            worst = (
+                worst.0.max(rate.unwrap_or(0.0).abs()),
+                worst.1.max(truth.abs()),
+            );
             if still == 10 {
                 break;
             }
         } else {
             still = 0;
+            worst = (0.0, 0.0);
         }
         sleep(Duration::from_millis(20)).await;
     }
     assert_eq!(
         still,
         10,
-        "the controlled stop never brought the table to rest: {}",
+        "the controlled stop never brought the table to rest (|rate| and |truth| < {rest}): {}",
         http(svc.addr, "GET", "/status", None, None).await.1
+    );
+    println!(
+        "at rest: largest |rate| {:.2e}, |truth| {:.2e} rad/s over 10 polls",
+        worst.0, worst.1
     );
     let (code, _) = http(svc.addr, "POST", "/stop?quick=true", None, None).await;
     assert_eq!(code, 202);
