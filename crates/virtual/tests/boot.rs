@@ -2,24 +2,13 @@
 //! time): a node whose identity does not match, or whose configuration a node refuses with an
 //! SDO abort, stays out, `/status` names why, and the drive is never enabled.
 
+mod common;
+
 use std::time::Duration;
 
 use ratebench_core::profile::Profile;
-use ratebench_service::prometheus::Registry;
-use ratebench_service::{RunOptions, run};
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
-use tokio::sync::oneshot;
 
-/// `GET /status` on `addr`: the body.
-async fn status(addr: std::net::SocketAddr) -> String {
-    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
-    s.write_all(b"GET /status HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
-        .await
-        .unwrap();
-    let mut body = String::new();
-    s.read_to_string(&mut body).await.unwrap();
-    body
-}
+use common::{Service, start_bench};
 
 /// Runs the service against the virtual bench with the drive's setup `drive_node` (TOML of a
 /// `[[service.can.node]]`) for 3 s at a commanded 0.2 rad/s; the statuses seen, the report,
@@ -27,45 +16,16 @@ async fn status(addr: std::net::SocketAddr) -> String {
 async fn run_with_drive_setup(
     drive_node: &str,
 ) -> (Vec<String>, ratebench_service::RunReport, f64, f64) {
-    let path =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../devices/virtual-bench.toml");
-    let bus = ratebench_link::MemoryBus::new("vboot", ratebench_devices::MEMORY_BUS_CAPACITY);
     let mut service: toml::Table = ratebench_virtual::DEFAULT_SERVICE.parse().unwrap();
     let can: toml::Table = toml::from_str(&format!(
         "master = {{ node_id = 127, period_ms = 100 }}\nboot_timeout_s = 5.0\n[[node]]\n{drive_node}"
     ))
     .unwrap();
     service.insert("can".into(), can.into());
-    let v = ratebench_virtual::start_virtual(
-        &path,
-        Some(service),
-        ratebench_devices::CanBusChoice::Memory(bus),
-    )
-    .await
-    .unwrap();
+    let v = start_bench("vboot", Some(service)).await;
     let mut s = v.settings;
     s.profile = Profile::constant(0.2);
-    let est = ratebench_estimator::build(s.service.estimator.method, &s.bench).unwrap();
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
-    let (stop, rx) = oneshot::channel::<()>();
-    let links = v.links;
-    let join = tokio::spawn(async move {
-        run(
-            s,
-            links,
-            est,
-            Registry::new(),
-            RunOptions {
-                listener: Some(listener),
-                record: None,
-            },
-            async move {
-                let _ = rx.await;
-            },
-        )
-        .await
-    });
+    let svc = Service::spawn(s, v.links).await;
     let mut statuses = Vec::new();
     let (mut rate, mut torque) = (0.0f64, 0.0f64);
     for _ in 0..30 {
@@ -73,10 +33,9 @@ async fn run_with_drive_setup(
         let t = v.bench.true_state();
         rate = rate.max(t.omega_rad_s.abs());
         torque = torque.max(t.motor_torque_nm.abs());
-        statuses.push(status(addr).await);
+        statuses.push(svc.status().await);
     }
-    let _ = stop.send(());
-    let report = join.await.unwrap().unwrap();
+    let report = svc.stop().await.unwrap();
     v.bench.shutdown().await;
     (statuses, report, rate, torque)
 }

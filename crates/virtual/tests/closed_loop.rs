@@ -1,12 +1,13 @@
 //! `start_virtual` wired to the service: the real virtual bench of `ratebench-devices` in
 //! real time, the real `ml` estimator.
 
+mod common;
+
 use std::time::Duration;
 
 use ratebench_core::profile::Profile;
-use ratebench_service::prometheus::Registry;
-use ratebench_service::{RunOptions, run};
-use tokio::sync::oneshot;
+
+use common::{Service, start_bench};
 
 /// The real virtual bench of `ratebench-devices` (its KVH IMU on a pty, its CANopen nodes on a
 /// memory bus), the real `ml` estimator, in real time: the table comes up to the commanded
@@ -14,9 +15,6 @@ use tokio::sync::oneshot;
 /// `tests/`; this one guards the wiring of `start_virtual`.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_virtual_bench_runs_closed_loop() {
-    let path =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../devices/virtual-bench.toml");
-    let bus = ratebench_link::MemoryBus::new("vbench", ratebench_devices::MEMORY_BUS_CAPACITY);
     // Timeouts relaxed for a loaded CI machine: this test is about the wiring, the timeouts
     // have their own tests on the paused clock.
     let mut service: toml::Table = ratebench_virtual::DEFAULT_SERVICE.parse().unwrap();
@@ -29,38 +27,10 @@ async fn the_virtual_bench_runs_closed_loop() {
         .as_table_mut()
         .unwrap()
         .insert("estimate_timeout_s".into(), 0.25.into());
-    let v = ratebench_virtual::start_virtual(
-        &path,
-        Some(service),
-        ratebench_devices::CanBusChoice::Memory(bus),
-    )
-    .await
-    .unwrap();
+    let v = start_bench("vbench", Some(service)).await;
     let mut s = v.settings;
     s.profile = Profile::constant(0.2);
-    let method = s.service.estimator.method;
-    let est = ratebench_estimator::build(method, &s.bench).unwrap();
-    let registry = Registry::new();
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let (stop, rx) = oneshot::channel::<()>();
-    let links = v.links;
-    let r = registry.clone();
-    let join = tokio::spawn(async move {
-        run(
-            s,
-            links,
-            est,
-            r,
-            RunOptions {
-                listener: Some(listener),
-                record: None,
-            },
-            async move {
-                let _ = rx.await;
-            },
-        )
-        .await
-    });
+    let svc = Service::spawn(s, v.links).await;
     let reached = v
         .bench
         .wait_until(Duration::from_secs(10), |t| {
@@ -68,8 +38,7 @@ async fn the_virtual_bench_runs_closed_loop() {
         })
         .await;
     let truth = v.bench.true_state();
-    let _ = stop.send(());
-    let report = join.await.unwrap().unwrap();
+    let report = svc.stop().await.unwrap();
     let stopped = v.bench.true_state();
     v.bench.shutdown().await;
     assert_eq!(report.quick_stops, 0, "{truth:?}");
