@@ -52,7 +52,7 @@
 //!   windows after the cut as skipped ([`ReplayReport::skipped_after_cut`]).
 //!
 //! A finished recording has no cut: every window is replayed. A recording without drops
-//! replays bit for bit: [`replay`] decodes the same bytes at the same times into the same
+//! replays bit for bit: [`replay()`] decodes the same bytes at the same times into the same
 //! samples, builds the same windows (bounds from `estimates.csv`) and runs a fresh estimator
 //! over them, and compares its CSV lines with the recorded ones.
 
