@@ -374,6 +374,37 @@ async fn a_few_windows_too_uncertain_are_ridden_through() {
     assert_eq!(report.quick_stops, 0);
 }
 
+/// A drive whose heartbeat drops back to pre-operational once enabled takes no PDO: the
+/// loop cannot command it, so it is a quick stop (`drive_not_operational`), and the drive is
+/// not enabled again while it stays there.
+#[tokio::test(start_paused = true)]
+async fn a_drive_that_leaves_operational_is_a_quick_stop() {
+    let bench = Bench::new();
+    bench.start();
+    let svc = start(Profile::constant(0.5), &bench).await;
+    sleep(Duration::from_millis(1500)).await;
+    assert_eq!(
+        svc.metric("ratebench_drive_state{state=\"operation_enabled\"}"),
+        1.0
+    );
+    bench.faults.pre_operational.store(true, Ordering::SeqCst);
+    sleep(Duration::from_millis(300)).await;
+    assert_eq!(
+        svc.metric("ratebench_quick_stops_total{reason=\"drive_not_operational\"}"),
+        1.0
+    );
+    let report = svc.shutdown().await;
+    assert_eq!(report.quick_stops, 1);
+    assert_eq!(
+        report
+            .quick_stop_reasons
+            .iter()
+            .map(|r| r.1)
+            .collect::<Vec<_>>(),
+        vec![crate::QuickStopReason::DriveNotOperational]
+    );
+}
+
 #[tokio::test(start_paused = true)]
 async fn quick_stop_within_two_cycles_on_trip_rate() {
     quick_stop_case(Trigger::Trip).await;

@@ -40,6 +40,9 @@ pub enum QuickStopReason {
     DriveLost,
     /// The drive's heartbeat stopped.
     HeartbeatLost,
+    /// The drive's heartbeat says it is not operational (pre-operational, stopped, boot-up):
+    /// it does not take the PDOs, so the loop cannot command it.
+    DriveNotOperational,
     /// No fused estimate: none yet, too old, or every channel stale.
     NoEstimate,
     /// The fused uncertainty is above the configured bound.
@@ -52,11 +55,12 @@ pub enum QuickStopReason {
 
 impl QuickStopReason {
     /// Every reason, for metrics initialisation.
-    pub const ALL: [QuickStopReason; 8] = [
+    pub const ALL: [QuickStopReason; 9] = [
         QuickStopReason::DriveFault,
         QuickStopReason::Emcy,
         QuickStopReason::DriveLost,
         QuickStopReason::HeartbeatLost,
+        QuickStopReason::DriveNotOperational,
         QuickStopReason::NoEstimate,
         QuickStopReason::Uncertainty,
         QuickStopReason::TripRate,
@@ -70,6 +74,7 @@ impl QuickStopReason {
             QuickStopReason::Emcy => "emcy",
             QuickStopReason::DriveLost => "drive_lost",
             QuickStopReason::HeartbeatLost => "heartbeat_lost",
+            QuickStopReason::DriveNotOperational => "drive_not_operational",
             QuickStopReason::NoEstimate => "no_estimate",
             QuickStopReason::Uncertainty => "uncertainty",
             QuickStopReason::TripRate => "trip_rate",
@@ -100,6 +105,8 @@ pub struct SafetyInputs {
     pub heartbeat_lost: bool,
     /// The drive's heartbeat timed out and no TPDO came for half the heartbeat timeout.
     pub drive_lost: bool,
+    /// The drive's last heartbeat says it is not operational.
+    pub drive_not_operational: bool,
 }
 
 /// The supervisor's verdict for one cycle.
@@ -173,6 +180,7 @@ impl Supervisor {
             (R::DriveFault, inputs.drive_fault),
             (R::DriveLost, inputs.drive_lost),
             (R::HeartbeatLost, inputs.heartbeat_lost),
+            (R::DriveNotOperational, inputs.drive_not_operational),
             (R::NoEstimate, no_estimate && !uncertain_out),
             (
                 R::Uncertainty,
@@ -284,11 +292,15 @@ mod tests {
     fn each_trigger_latches_its_reason() {
         let cfg = ControlConfig::default();
         type Case = (fn(&mut SafetyInputs), QuickStopReason);
-        let cases: [Case; 10] = [
+        let cases: [Case; 11] = [
             (|i| i.drive_fault = true, QuickStopReason::DriveFault),
             (|i| i.emcy = true, QuickStopReason::Emcy),
             (|i| i.heartbeat_lost = true, QuickStopReason::HeartbeatLost),
             (|i| i.drive_lost = true, QuickStopReason::DriveLost),
+            (
+                |i| i.drive_not_operational = true,
+                QuickStopReason::DriveNotOperational,
+            ),
             (|i| i.fused = None, QuickStopReason::NoEstimate),
             (|i| i.estimate_age_s = 1.0, QuickStopReason::NoEstimate),
             (|i| i.any_channel_fresh = false, QuickStopReason::NoEstimate),

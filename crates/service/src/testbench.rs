@@ -104,6 +104,9 @@ pub struct Faults {
     pub drive_fault: AtomicBool,
     /// A drive fault comes without an EMCY.
     pub no_emcy: AtomicBool,
+    /// The drive drops back to pre-operational by itself (its heartbeat says so; it takes no
+    /// PDO and sends none).
+    pub pre_operational: AtomicBool,
     /// A disturbance torque of 2 N·m on the platform.
     pub disturbance: AtomicBool,
     /// The estimator reports a large uncertainty.
@@ -294,6 +297,12 @@ impl Bench {
                 let mut send: Vec<CanFrame> = Vec::new();
                 tokio::select! {
                     _ = hb.tick() => {
+                        if faults.pre_operational.swap(false, Ordering::SeqCst) {
+                            nmt.apply(&NmtMessage {
+                                command: ratebench_canopen::nmt::NmtCommand::EnterPreOperational,
+                                target: ratebench_canopen::nmt::NmtTarget::Node(drive_node),
+                            });
+                        }
                         if !faults.heartbeat_off.load(Ordering::SeqCst) {
                             let h = Heartbeat { node: drive_node, state: nmt.state() };
                             send.push(h.encode().unwrap());

@@ -26,7 +26,9 @@
 //! ```
 //!
 //! A node that sends a boot-up message again, even after its boot-up ended, is booted again
-//! (it lost its configuration), and is not ready until that ends.
+//! (it lost its configuration), and is not ready until that ends. A node whose heartbeat
+//! drops back to pre-operational or stopped after its boot-up keeps its configuration but is
+//! not ready while its heartbeat says so ([`BootUp::is_ready`]).
 //!
 //! A setup as a TOML table (the keys of [`NodeSetup`] and [`PdoSetup`]):
 //!
@@ -374,6 +376,14 @@ impl BootUp {
     /// The NMT state of the node's last heartbeat.
     pub fn nmt_state(&self) -> Option<NmtState> {
         self.nmt
+    }
+
+    /// Whether the node may be used now: configured (or verified) and, for a node that
+    /// reports its NMT state, its last heartbeat says operational. A node that drops back to
+    /// pre-operational (or stopped) after its boot-up is not ready until its heartbeat says
+    /// operational again; its boot-up state stays what it was.
+    pub fn is_ready(&self) -> bool {
+        self.state.is_ready() && (!self.reports_state() || self.nmt == Some(NmtState::Operational))
     }
 
     fn fail(&mut self, e: BootError, now: Duration) {
@@ -814,11 +824,12 @@ impl BootSet {
         self.nodes.iter_mut().flat_map(|b| b.poll(now)).collect()
     }
 
-    /// Whether every node is configured or verified: the only state in which the caller may
-    /// enable the drive. `false` while any node is waiting, configuring or failed, and
-    /// `false` for an empty set (nothing was checked).
+    /// Whether every node is configured or verified and, if it reports its NMT state,
+    /// operational now ([`BootUp::is_ready`]): the only state in which the caller may enable
+    /// the drive. `false` while any node is waiting, configuring, failed or no longer
+    /// operational, and `false` for an empty set (nothing was checked).
     pub fn all_ready(&self) -> bool {
-        !self.nodes.is_empty() && self.nodes.iter().all(|b| b.state().is_ready())
+        !self.nodes.is_empty() && self.nodes.iter().all(BootUp::is_ready)
     }
 
     /// Whether every boot-up has ended (ready or failed).

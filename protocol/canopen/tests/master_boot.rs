@@ -1387,3 +1387,36 @@ fn a_valid_pdo_is_disabled_before_its_cob_id_changes() {
         }
     ));
 }
+
+#[test]
+fn a_booted_node_is_ready_only_while_its_heartbeat_says_operational() {
+    let mut set = BootSet::new(&[drive_setup()], &master(), opts(), ms(0)).unwrap();
+    let mut nodes = [TestNode::new(5, 0x1234)];
+    for (sub, v) in [
+        (1, Value::U32(0x8000_0000)),
+        (2, Value::U8(0)),
+        (5, Value::U16(0)),
+    ] {
+        nodes[0].od.insert(0x1801, sub, v, Access::ReadWrite);
+    }
+    let boot = nodes[0].boot_up();
+    let _ = run_boot(&mut set, &mut nodes, &[boot]);
+    assert!(set.all_ready());
+    let hb = |s: NmtState| frame(0x705, &[s.code()]);
+    let t = ms(10_000);
+    // The node drops back to pre-operational by itself (no boot-up message): it keeps its
+    // configuration (no new boot-up, no frame sent), but it is not ready.
+    assert!(set.on_frame(&hb(NmtState::PreOperational), t).is_empty());
+    let b = set.node(node(5)).unwrap();
+    assert_eq!(*b.state(), NodeState::Configured);
+    assert_eq!(b.nmt_state(), Some(NmtState::PreOperational));
+    assert!(!b.is_ready());
+    assert!(!set.all_ready());
+    assert!(set.poll::<CanFrame>(t + ms(600)).is_empty());
+    // Stopped: not ready either; operational again: ready.
+    set.on_frame(&hb(NmtState::Stopped), t + ms(700));
+    assert!(!set.all_ready());
+    set.on_frame(&hb(NmtState::Operational), t + ms(800));
+    assert!(set.node(node(5)).unwrap().is_ready());
+    assert!(set.all_ready());
+}

@@ -8,8 +8,12 @@
 //! control loop keeps the drive disabled while any node is not configured or verified
 //! ([`BootView::ready`]), and `/status` shows each node's state and error. A node that
 //! produces a heartbeat is ready only once its heartbeat says operational after NMT start
-//! (`starting` until then): the drive's enable sequence never goes to a node that is not
-//! running its PDOs yet.
+//! (`starting` until then), and only while it says so: a node whose heartbeat drops back to
+//! pre-operational or stopped keeps its state (`configured`, its `nmt` showing where it is)
+//! but the view is not `ready` until it is operational again. The drive's enable sequence
+//! never goes to a node that is not running its PDOs; a drive that leaves operational once
+//! enabled is a quick stop (`drive_not_operational`, from its own heartbeat in the control
+//! loop).
 //!
 //! The same task reads the drive's error code 0x603F by SDO when the control loop asks
 //! ([`Shared::read_error_code`], set when the drive's fault bit changes), once every node is
@@ -68,8 +72,9 @@ pub struct NodeBootView {
 /// The boot-up as the control loop and `/status` see it.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct BootView {
-    /// Whether every configured node is configured or verified (true without boot-up
-    /// configuration): the drive may be enabled only then.
+    /// Whether every configured node is configured or verified and, if it has a heartbeat,
+    /// operational now (true without boot-up configuration): the drive may be enabled only
+    /// then.
     pub ready: bool,
     /// Each configured node.
     pub nodes: Vec<NodeBootView>,
@@ -267,5 +272,17 @@ fn log_changes(before: &BootView, after: &BootView) {
     }
     if after.ready && !before.ready {
         tracing::info!("every node booted: the drive may be enabled");
+    }
+    if before.ready && !after.ready {
+        for n in after.nodes.iter().filter(|n| n.error.is_none()) {
+            if n.nmt.is_some_and(|s| s != "operational") {
+                tracing::warn!(
+                    node = n.node,
+                    state = n.state,
+                    nmt = n.nmt,
+                    "node left operational: not ready until its heartbeat says operational"
+                );
+            }
+        }
     }
 }

@@ -355,6 +355,7 @@ impl ControlCore {
             s.drive_lost =
                 self.state.has_drive && heard && st.is_none_or(|s| s.timed_out) && tpdo_silent;
             s.nmt = bus_nmt(&live.nmt, self.drive_node);
+            s.drive_nmt = live.nmt.get(&self.drive_node.get()).copied();
             s.boot_pending = !live.status.boot.ready;
             (std::mem::take(&mut live.emcy), live.error_code.take())
         };

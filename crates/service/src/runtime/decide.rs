@@ -73,6 +73,8 @@ pub(crate) struct Snapshot {
     /// The bus's NMT state: operational only when the drive and every other node heard from
     /// are (`None` before the drive's first heartbeat).
     pub(crate) nmt: Option<NmtState>,
+    /// The NMT state of the drive's own last heartbeat (`None` before the first).
+    pub(crate) drive_nmt: Option<NmtState>,
     /// The drive's heartbeat has timed out (or never came).
     pub(crate) heartbeat_lost: bool,
     /// The drive was heard from, then its heartbeat timed out and no TPDO came for half the
@@ -477,6 +479,11 @@ fn safety_inputs(s: &Snapshot, has_drive: bool) -> SafetyInputs {
         emcy: s.emcy,
         heartbeat_lost: s.heartbeat_lost,
         drive_lost: has_drive && s.drive_lost,
+        // A drive that left operational (or never got there) takes no PDO: like a drive whose
+        // boot-up has not ended, it cannot be enabled, and once armed it is a quick stop.
+        drive_not_operational: has_drive
+            && !s.drive_lost
+            && s.drive_nmt.is_some_and(|n| n != NmtState::Operational),
     }
 }
 
