@@ -366,8 +366,43 @@ async fn a_few_windows_too_uncertain_are_ridden_through() {
         svc.metric("ratebench_drive_state{state=\"operation_enabled\"}"),
         1.0
     );
+    // Each window passed over is counted: about 5 windows of 1 ms were too uncertain.
+    let passed = svc.metric("ratebench_estimate_windows_passed_over_total");
+    println!("windows passed over: {passed}");
+    assert!((3.0..=7.0).contains(&passed), "{passed}");
     let report = svc.shutdown().await;
     assert_eq!(report.quick_stops, 0);
+}
+
+/// A drive whose heartbeat drops back to pre-operational once enabled takes no PDO: the
+/// loop cannot command it, so it is a quick stop (`drive_not_operational`), and the drive is
+/// not enabled again while it stays there.
+#[tokio::test(start_paused = true)]
+async fn a_drive_that_leaves_operational_is_a_quick_stop() {
+    let bench = Bench::new();
+    bench.start();
+    let svc = start(Profile::constant(0.5), &bench).await;
+    sleep(Duration::from_millis(1500)).await;
+    assert_eq!(
+        svc.metric("ratebench_drive_state{state=\"operation_enabled\"}"),
+        1.0
+    );
+    bench.faults.pre_operational.store(true, Ordering::SeqCst);
+    sleep(Duration::from_millis(300)).await;
+    assert_eq!(
+        svc.metric("ratebench_quick_stops_total{reason=\"drive_not_operational\"}"),
+        1.0
+    );
+    let report = svc.shutdown().await;
+    assert_eq!(report.quick_stops, 1);
+    assert_eq!(
+        report
+            .quick_stop_reasons
+            .iter()
+            .map(|r| r.1)
+            .collect::<Vec<_>>(),
+        vec![crate::QuickStopReason::DriveNotOperational]
+    );
 }
 
 #[tokio::test(start_paused = true)]
@@ -578,6 +613,18 @@ async fn http(
     body: Option<&str>,
     token: Option<&str>,
 ) -> (u16, String) {
+    let (code, _, body) = http_with_head(addr, method, path, body, token).await;
+    (code, body)
+}
+
+/// As [`http`], with the response's header block (status line and headers) too.
+async fn http_with_head(
+    addr: std::net::SocketAddr,
+    method: &str,
+    path: &str,
+    body: Option<&str>,
+    token: Option<&str>,
+) -> (u16, String, String) {
     let mut s = tokio::net::TcpStream::connect(("127.0.0.1", addr.port()))
         .await
         .unwrap();
@@ -593,12 +640,17 @@ async fn http(
     let mut resp = String::new();
     s.read_to_string(&mut resp).await.unwrap();
     let code = resp[9..12].parse().unwrap();
-    let body = resp
-        .split_once("\r\n\r\n")
-        .map(|x| x.1)
-        .unwrap_or("")
-        .to_string();
-    (code, body)
+    let (head, body) = resp.split_once("\r\n\r\n").unwrap_or((&resp, ""));
+    (code, head.to_string(), body.to_string())
+}
+
+/// The value of header `name` (case-insensitive) in a response's header block.
+fn header_value<'a>(head: &'a str, name: &str) -> Option<&'a str> {
+    head.lines().find_map(|l| {
+        l.split_once(':')
+            .filter(|(k, _)| k.trim().eq_ignore_ascii_case(name))
+            .map(|(_, v)| v.trim())
+    })
 }
 
 /// Sends `raw` (a whole HTTP/1.1 request) to `addr`; the status code and the body.
@@ -820,8 +872,16 @@ async fn http_api_metrics_status_profile_stop() {
     assert_eq!(v["profile"]["segments"], 1, "{v}");
 
     let profile = r#"{"unit":"deg","segment":[{"kind":"ramp","rate":5.0,"accel":10.0}]}"#;
-    let (code, body) = http(svc.addr, "POST", "/profile", Some(profile), None).await;
+    let (code, head, body) =
+        http_with_head(svc.addr, "POST", "/profile", Some(profile), None).await;
     assert_eq!(code, 202, "{body}");
+    // The answer names the accepted profile by its SHA-256: in the body and as ETag.
+    let answer: serde_json::Value = serde_json::from_str(&body).unwrap();
+    let posted = answer["sha256"].as_str().unwrap().to_string();
+    assert_eq!(posted.len(), 64, "{answer}");
+    assert_eq!(answer["segments"], 1, "{answer}");
+    let etag = format!("\"{posted}\"");
+    assert_eq!(header_value(&head, "etag"), Some(etag.as_str()), "{head}");
     sleep(Duration::from_millis(50)).await;
     let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
     let v: serde_json::Value = serde_json::from_str(&body).unwrap();
@@ -830,8 +890,11 @@ async fn http_api_metrics_status_profile_stop() {
     // A ramp without a duration runs until the next profile.
     assert!(v["profile"]["segment_time_left_s"].is_null(), "{v}");
     let summary = v["profile"].clone();
-    let (code, body) = http(svc.addr, "GET", "/profile", None, None).await;
+    assert_eq!(summary["sha256"], posted, "{summary}");
+    let (code, head, body) = http_with_head(svc.addr, "GET", "/profile", None, None).await;
     assert_eq!(code, 200, "{body}");
+    assert_eq!(header_value(&head, "etag"), Some(etag.as_str()), "{head}");
+    assert_eq!(answer["bytes"], body.len(), "{answer}");
     // The summary describes the bytes served: their length and their SHA-256.
     assert_eq!(summary["bytes"], body.len(), "{summary}");
     let digest: String = sha2::Sha256::digest(body.as_bytes())
@@ -864,26 +927,44 @@ async fn http_api_metrics_status_profile_stop() {
     let v: serde_json::Value = serde_json::from_str(&body).unwrap();
     assert_eq!(v["profile"]["kind"], "hold", "{v}");
     // The controlled stop brings the table to rest (the quick stop below then finds it there:
-    // this bench's drive lets the table coast after a quick stop).
+    // this bench's drive lets the table coast after a quick stop). At rest is the service's
+    // own test (`controller.at_rest`: |fused rate| < control.stopped_rate_rad_s, which the
+    // reset below requires too), and the true rate of the bench must be there as well: the
+    // table stopped, not only its estimate. Under load, the hold settles with a jitter of
+    // about ±1.5e-3 rad/s on both (a fixed 1e-3 bound made this test flaky); a table still
+    // turning at the ramp's 5 °/s (0.087 rad/s), or coasting, stays far outside.
+    let rest = settings(&RELAXED).service.control.stopped_rate_rad_s;
     let mut still = 0;
+    let mut worst = (0.0f64, 0.0f64);
     for _ in 0..300 {
         let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
         let v: serde_json::Value = serde_json::from_str(&body).unwrap();
-        if v["rate_rad_s"].as_f64().is_some_and(|r| r.abs() < 1e-3) {
+        let truth = bench.plant.lock().unwrap().w;
+        let rate = v["rate_rad_s"].as_f64();
+        if truth.abs() < rest && rate.is_some_and(|r| r.abs() < rest) {
             still += 1;
+            worst = (
+                worst.0.max(rate.unwrap_or(0.0).abs()),
+                worst.1.max(truth.abs()),
+            );
             if still == 10 {
                 break;
             }
         } else {
             still = 0;
+            worst = (0.0, 0.0);
         }
         sleep(Duration::from_millis(20)).await;
     }
     assert_eq!(
         still,
         10,
-        "the controlled stop never brought the table to rest: {}",
+        "the controlled stop never brought the table to rest (|rate| and |truth| < {rest}): {}",
         http(svc.addr, "GET", "/status", None, None).await.1
+    );
+    println!(
+        "at rest: largest |rate| {:.2e}, |truth| {:.2e} rad/s over 10 polls",
+        worst.0, worst.1
     );
     let (code, _) = http(svc.addr, "POST", "/stop?quick=true", None, None).await;
     assert_eq!(code, 202);
@@ -926,6 +1007,79 @@ async fn http_api_metrics_status_profile_stop() {
     assert_eq!(v["drive_state"], "operation_enabled", "{v}");
     let report = svc.shutdown().await;
     assert!(report.drive_disabled);
+}
+
+/// A drive fault whose EMCY never comes: with the CANopen master configured, the service
+/// reads the drive's 0x603F when the fault bit rises, so `/status` names the error; after
+/// the fault reset, 0x603F reads 0 and the error is gone (no EMCY 0x0000 either).
+#[tokio::test]
+async fn a_fault_without_emcy_is_named_from_0x603f() {
+    let bench = Bench::new();
+    bench.start();
+    let mut replace = RELAXED.to_vec();
+    replace.push((
+        "encoder = { node = 5 }",
+        "encoder = { node = 5 }\nmaster = { node_id = 127, period_ms = 100 }",
+    ));
+    let svc = start_on(Profile::hold(), &bench, &replace).await;
+    let status = || async {
+        let (code, body) = http(svc.addr, "GET", "/status", None, None).await;
+        assert_eq!(code, 200, "{body}");
+        serde_json::from_str::<serde_json::Value>(&body).unwrap()
+    };
+    let mut v = serde_json::Value::Null;
+    for _ in 0..100 {
+        v = status().await;
+        if v["drive_state"] == "operation_enabled" {
+            break;
+        }
+        sleep(Duration::from_millis(20)).await;
+    }
+    assert_eq!(v["drive_state"], "operation_enabled", "{v}");
+    bench.faults.no_emcy.store(true, Ordering::SeqCst);
+    bench.faults.drive_fault.store(true, Ordering::SeqCst);
+    for _ in 0..100 {
+        v = status().await;
+        if v["drive_error"].is_object() {
+            break;
+        }
+        sleep(Duration::from_millis(20)).await;
+    }
+    assert_eq!(v["drive_state"], "fault", "{v}");
+    assert_eq!(v["drive_error"]["code"], "0x2310", "{v}");
+    assert_eq!(v["drive_error"]["source"], "0x603F", "{v}");
+    assert!(v["drive_error"]["register"].is_null(), "{v}");
+    assert_eq!(v["quick_stop"], "drive_fault", "{v}");
+    // A profile is refused naming the error read.
+    let ramp = r#"{"segment":[{"kind":"constant","rate":0.1}]}"#;
+    let (code, body) = http(svc.addr, "POST", "/profile", Some(ramp), None).await;
+    assert_eq!(code, 409, "{body}");
+    assert!(body.contains("0x2310") && body.contains("0x603F"), "{body}");
+    // The cause removed; the fault reset (the table at rest) takes the drive out of fault.
+    bench.faults.drive_fault.store(false, Ordering::SeqCst);
+    let mut answer = (0, String::new());
+    for _ in 0..50 {
+        answer = http(svc.addr, "POST", "/reset", None, None).await;
+        if answer.0 == 202 {
+            break;
+        }
+        sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(answer.0, 202, "{}", answer.1);
+    for _ in 0..50 {
+        v = status().await;
+        if v["drive_error"].is_null() {
+            break;
+        }
+        sleep(Duration::from_millis(20)).await;
+    }
+    assert!(v["drive_error"].is_null(), "{v}");
+    assert_ne!(v["drive_state"], "fault", "{v}");
+    assert_eq!(
+        svc.metric("ratebench_quick_stops_total{reason=\"emcy\"}"),
+        0.0
+    );
+    svc.shutdown().await;
 }
 
 #[tokio::test]

@@ -99,10 +99,14 @@ pub struct Faults {
     /// The drive is gone from the bus: it sends nothing (no heartbeat, no TPDO) and hears
     /// nothing, and keeps its last torque (the encoder goes on).
     pub drive_gone: AtomicBool,
-    /// The drive faults (and sends an EMCY unless `no_emcy`).
+    /// The drive faults (and sends an EMCY unless `no_emcy`); cleared, the fault's cause is
+    /// gone (a fault reset then takes the drive out of fault).
     pub drive_fault: AtomicBool,
     /// A drive fault comes without an EMCY.
     pub no_emcy: AtomicBool,
+    /// The drive drops back to pre-operational by itself (its heartbeat says so; it takes no
+    /// PDO and sends none).
+    pub pre_operational: AtomicBool,
     /// A disturbance torque of 2 N·m on the platform.
     pub disturbance: AtomicBool,
     /// The estimator reports a large uncertainty.
@@ -293,6 +297,12 @@ impl Bench {
                 let mut send: Vec<CanFrame> = Vec::new();
                 tokio::select! {
                     _ = hb.tick() => {
+                        if faults.pre_operational.swap(false, Ordering::SeqCst) {
+                            nmt.apply(&NmtMessage {
+                                command: ratebench_canopen::nmt::NmtCommand::EnterPreOperational,
+                                target: ratebench_canopen::nmt::NmtTarget::Node(drive_node),
+                            });
+                        }
                         if !faults.heartbeat_off.load(Ordering::SeqCst) {
                             let h = Heartbeat { node: drive_node, state: nmt.state() };
                             send.push(h.encode().unwrap());
@@ -307,6 +317,10 @@ impl Bench {
                             if !faults.no_emcy.load(Ordering::SeqCst) {
                                 send.push(e.encode().unwrap());
                             }
+                        } else if faulted && !faults.drive_fault.load(Ordering::SeqCst) {
+                            // The cause removed: a fault reset now takes the drive out.
+                            faulted = false;
+                            drive.clear_fault();
                         }
                     }
                     ev = rx.recv() => {
@@ -327,6 +341,20 @@ impl Bench {
                                         drive.quick_stop_done();
                                     }
                                     target_torque = cmd.target_torque;
+                                }
+                            }
+                            // SDO: the error code 0x603F, 0x2310 while in fault (the only
+                            // object the service reads after boot-up).
+                            0x601 => {
+                                use ratebench_canopen::sdo::{ExpeditedData, SdoRequest, SdoResponse};
+                                if let Ok((_, SdoRequest::Upload { index: 0x603F, subindex: 0 })) =
+                                    SdoRequest::decode(&frame)
+                                {
+                                    let code: u16 = if drive.state() == DriveState::Fault { 0x2310 } else { 0 };
+                                    if let Ok(data) = ExpeditedData::new(&code.to_le_bytes()) {
+                                        let r = SdoResponse::Upload { index: 0x603F, subindex: 0, data };
+                                        send.extend(r.encode::<CanFrame>(drive_node).ok());
+                                    }
                                 }
                             }
                             0x080 if nmt.pdo_allowed() => {
