@@ -186,6 +186,81 @@ fn parse_field(raw: &[u8]) -> Result<Option<f64>, SamplesErrorKind> {
     }
 }
 
+/// Checks one field as [`parse_field`] would, without computing its value: `Ok` exactly when
+/// [`parse_field`] gives `Ok`, else the same error.
+///
+/// A field of the plain decimal form `[+-]? digits [. digits] [(e|E) [+-]? digits]` (at least
+/// one mantissa digit, at most 40 mantissa characters, an exponent of at most 3 digits below
+/// 250) is a finite number that `str::parse` accepts (below 10^40 · 10^250); anything else is
+/// decided by [`parse_field`] itself.
+#[inline]
+fn check_field(raw: &[u8]) -> Result<(), SamplesErrorKind> {
+    let field = raw.trim_ascii();
+    if field.is_empty() || plain_decimal(field) {
+        return Ok(());
+    }
+    parse_field(field).map(drop)
+}
+
+/// The number of ASCII digits `f` starts with, eight bytes at a time.
+#[inline]
+fn digit_run(f: &[u8]) -> usize {
+    let mut i = 0;
+    while let Some(chunk) = f.get(i..i + 8) {
+        let x = u64::from_le_bytes(chunk.try_into().unwrap_or([0; 8]));
+        // Each byte is a digit iff its high nibble is 3 and adding 6 keeps it 3.
+        let high = x & 0xF0F0_F0F0_F0F0_F0F0;
+        let carry = x.wrapping_add(0x0606_0606_0606_0606) & 0xF0F0_F0F0_F0F0_F0F0;
+        if high != 0x3030_3030_3030_3030 || carry != 0x3030_3030_3030_3030 {
+            break;
+        }
+        i += 8;
+    }
+    while i < f.len() && f[i].is_ascii_digit() {
+        i += 1;
+    }
+    i
+}
+
+/// Whether `f` is a plain decimal that is surely finite (see [`check_field`]).
+#[inline]
+fn plain_decimal(f: &[u8]) -> bool {
+    let mut i = usize::from(matches!(f.first(), Some(b'+' | b'-')));
+    let mantissa_start = i;
+    let mut digits = 0usize;
+    let mut run = digit_run(&f[i..]);
+    i += run;
+    digits += run;
+    if i < f.len() && f[i] == b'.' {
+        i += 1;
+        run = digit_run(&f[i..]);
+        i += run;
+        digits += run;
+    }
+    if digits == 0 || i - mantissa_start > 40 {
+        return false;
+    }
+    if i == f.len() {
+        return true;
+    }
+    if !matches!(f[i], b'e' | b'E') {
+        return false;
+    }
+    i += 1;
+    if i < f.len() && matches!(f[i], b'+' | b'-') {
+        i += 1;
+    }
+    let exp_start = i;
+    let mut exp = 0u32;
+    while i < f.len() && f[i].is_ascii_digit() {
+        exp = exp
+            .saturating_mul(10)
+            .saturating_add(u32::from(f[i] - b'0'));
+        i += 1;
+    }
+    i == f.len() && (1..=3).contains(&(i - exp_start)) && exp < 250
+}
+
 /// The value columns of [`SampleColumns`], by index.
 const VALUE_COLUMNS: [Column; 5] = [
     Column::Channel(Channel::Gyro),
@@ -481,47 +556,84 @@ impl<R: Read> SamplesReader<R> {
     /// Reads the rest of the file as column vectors: `t`, and of `wanted` the value columns
     /// the file has (a column not in the file is not in the result; `t` need not be listed).
     /// Every field of every column is still checked as [`SamplesReader`] does row by row; only
-    /// the wanted columns are kept.
+    /// the wanted columns are parsed to values and kept (the others are checked by
+    /// [`check_field`], which accepts and refuses exactly what the parser does).
     pub fn read_columns(mut self, wanted: &[Column]) -> Result<SampleColumns, SamplesError> {
+        let mut out = SampleColumns::default();
+        self.read_columns_into(wanted, &mut out)?;
+        Ok(out)
+    }
+
+    /// [`Self::read_columns`], appending to `out` (whose value columns must be those
+    /// [`Self::kept_columns`] gives, or absent).
+    fn read_columns_into(
+        &mut self,
+        wanted: &[Column],
+        out: &mut SampleColumns,
+    ) -> Result<(), SamplesError> {
         let time_at = self
             .columns
             .iter()
             .position(|c| *c == Column::Time)
             .unwrap_or(0);
-        // The kept columns, in file order: (field index, value column index, values).
-        let mut kept: Vec<(usize, usize, Vec<f64>)> = self
+        // Per field: the value column it fills, if wanted.
+        let slots: Vec<Option<usize>> = self
             .columns
             .iter()
-            .enumerate()
-            .filter(|(_, c)| wanted.contains(c))
-            .filter_map(|(i, c)| value_index(*c).map(|k| (i, k, Vec::new())))
-            .collect();
-        let mut out = SampleColumns::default();
-        while self.read_next()? {
-            let mut t = None;
-            let mut next_kept = 0;
-            for i in 0..self.columns.len() {
-                let value = self.field(i)?;
-                if i == time_at {
-                    if value.is_none() {
-                        let line = self.record.position().map(|p| p.line());
-                        return Err(self.error(line, Some(i), SamplesErrorKind::EmptyTime));
-                    }
-                    t = value;
-                } else if let Some((at, _, col)) = kept.get_mut(next_kept)
-                    && *at == i
-                {
-                    col.push(value.unwrap_or(f64::NAN));
-                    next_kept += 1;
+            .map(|c| {
+                if wanted.contains(c) {
+                    value_index(*c)
+                } else {
+                    None
                 }
+            })
+            .collect();
+        let mut kept: Vec<(usize, Vec<f64>)> = slots
+            .iter()
+            .enumerate()
+            .filter_map(|(i, k)| k.map(|k| (i, out.values[k].take().unwrap_or_default())))
+            .collect();
+        let mut t_col = std::mem::take(&mut out.t);
+        let result = (|| {
+            while self.read_next()? {
+                let mut t = None;
+                let mut next_kept = 0;
+                for (i, slot) in slots.iter().enumerate() {
+                    if i == time_at {
+                        t = self.field(i)?;
+                        if t.is_none() {
+                            let line = self.record.position().map(|p| p.line());
+                            return Err(self.error(line, Some(i), SamplesErrorKind::EmptyTime));
+                        }
+                    } else if slot.is_some() {
+                        let value = self.field(i)?;
+                        kept[next_kept].1.push(value.unwrap_or(f64::NAN));
+                        next_kept += 1;
+                    } else {
+                        self.check(i)?;
+                    }
+                }
+                let t = self.check_time(t, time_at)?;
+                t_col.push(t);
             }
-            let t = self.check_time(t, time_at)?;
-            out.t.push(t);
+            Ok(())
+        })();
+        out.t = t_col;
+        for (i, col) in kept {
+            if let Some(k) = slots[i] {
+                out.values[k] = Some(col);
+            }
         }
-        for (_, k, col) in kept {
-            out.values[k] = Some(col);
-        }
-        Ok(out)
+        result
+    }
+
+    /// Checks field `i` of the current record without keeping its value.
+    #[inline]
+    fn check(&self, i: usize) -> Result<(), SamplesError> {
+        check_field(&self.record[i]).map_err(|kind| {
+            let line = self.record.position().map(|p| p.line());
+            self.error(line, Some(i), kind)
+        })
     }
 }
 
@@ -544,8 +656,128 @@ pub fn read_samples(path: &Path) -> Result<Vec<SampleRow>, SamplesError> {
 
 /// Reads `t` and the `wanted` value columns of a samples CSV file, checking every field (see
 /// [`SamplesReader::read_columns`]).
+///
+/// A file of at least [`SPLIT_MIN_BYTES`] is read in two halves on two threads where the
+/// machine has two cores: the second half starts after the first line end past the middle.
+/// The result is that of reading the file in one pass, bit for bit: the halves are joined only
+/// when both read without error, neither holds a quote (a quoted field could hold a line end),
+/// and time increases across the join; otherwise the file is read again in one pass, which
+/// gives the error with its line.
 pub fn read_columns(path: &Path, wanted: &[Column]) -> Result<SampleColumns, SamplesError> {
-    SamplesReader::open(path)?.read_columns(wanted)
+    read_columns_split(path, wanted, SPLIT_MIN_BYTES)
+}
+
+/// The size from which [`read_columns`] reads a file in two halves, bytes.
+pub const SPLIT_MIN_BYTES: u64 = 1 << 20;
+
+fn read_columns_split(
+    path: &Path,
+    wanted: &[Column],
+    min_bytes: u64,
+) -> Result<SampleColumns, SamplesError> {
+    let reader = SamplesReader::open(path)?;
+    let two_cores = std::thread::available_parallelism().is_ok_and(|n| n.get() >= 2);
+    if two_cores && let Some(cols) = read_halves(path, &reader, wanted, min_bytes) {
+        return Ok(cols);
+    }
+    reader.read_columns(wanted)
+}
+
+/// A reader that notes whether a quote passed through it.
+struct QuoteWatch<R> {
+    inner: R,
+    quote: bool,
+}
+
+impl<R: Read> Read for QuoteWatch<R> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let n = self.inner.read(buf)?;
+        self.quote |= buf[..n].contains(&b'"');
+        Ok(n)
+    }
+}
+
+/// The two halves of the file's rows, read in parallel and joined; `None` where the one-pass
+/// read must decide (see [`read_columns`]).
+fn read_halves(
+    path: &Path,
+    header: &SamplesReader<File>,
+    wanted: &[Column],
+    min_bytes: u64,
+) -> Option<SampleColumns> {
+    use std::io::{Seek, SeekFrom};
+    let start = header.csv.position().byte();
+    let size = std::fs::metadata(path).ok()?.len();
+    if size < min_bytes || size <= start {
+        return None;
+    }
+    // The second half starts after the first line end at or past the middle.
+    let mid = start + (size - start) / 2;
+    let mut probe = File::open(path).ok()?;
+    probe.seek(SeekFrom::Start(mid)).ok()?;
+    let mut buf = vec![0u8; 1 << 16];
+    let mut at = mid;
+    let split = loop {
+        let n = probe.read(&mut buf).ok()?;
+        if n == 0 {
+            return None;
+        }
+        if let Some(k) = buf[..n].iter().position(|&b| b == b'\n') {
+            break at + k as u64 + 1;
+        }
+        at += n as u64;
+    };
+    drop(buf);
+    let half = |from: u64, len: Option<u64>| -> Option<(SampleColumns, bool)> {
+        let mut file = File::open(path).ok()?;
+        file.seek(SeekFrom::Start(from)).ok()?;
+        let inner: Box<dyn Read + Send> = match len {
+            Some(len) => Box::new(file.take(len)),
+            None => Box::new(file),
+        };
+        let csv = csv::ReaderBuilder::new()
+            .has_headers(false)
+            .flexible(true)
+            .buffer_capacity(1 << 16)
+            .from_reader(QuoteWatch {
+                inner,
+                quote: false,
+            });
+        let mut reader = SamplesReader {
+            file: header.file.clone(),
+            csv,
+            record: csv::ByteRecord::new(),
+            columns: header.columns.clone(),
+            previous_t: None,
+        };
+        let mut out = SampleColumns::default();
+        reader.read_columns_into(wanted, &mut out).ok()?;
+        Some((out, reader.csv.get_ref().quote))
+    };
+    let (first, second) = std::thread::scope(|s| {
+        let second = s.spawn(|| half(split, None));
+        let first = half(start, Some(split - start));
+        (first, second.join().ok().flatten())
+    });
+    let ((mut out, q1), (mut rest, q2)) = (first?, second?);
+    if q1 || q2 {
+        return None;
+    }
+    if let (Some(last), Some(next)) = (out.t.last(), rest.t.first())
+        && next <= last
+    {
+        return None;
+    }
+    // Column by column, each half's column freed once copied: the peak is the file's columns
+    // and one half column.
+    out.t.extend_from_slice(&rest.t);
+    drop(std::mem::take(&mut rest.t));
+    for k in 0..VALUE_COLUMNS.len() {
+        if let (Some(a), Some(b)) = (out.values[k].as_mut(), rest.values[k].take()) {
+            a.extend_from_slice(&b);
+        }
+    }
+    Some(out)
 }
 
 /// Writes the samples CSV. Numbers are written with Rust's shortest round-trip formatting, so a
@@ -895,10 +1127,44 @@ mod tests {
             }
             cases.push(s);
         }
+        // The checker's edges: mantissa length, exponent digits and size.
+        for c in [
+            "1e249",
+            "1e250",
+            "9.99e249",
+            "-1e-249",
+            "1e-250",
+            "1e0249",
+            "1e+99",
+            "1e-",
+            "1.e5",
+            ".e5",
+            "+.5",
+            "-.",
+            "0.1234567890123456789012345678901234567",
+            "0.12345678901234567890123456789012345678",
+            "1234567890123456789012345678901234567890e249",
+            "12345678901234567890123456789012345678901e249",
+            "99999999999999999999999999999999999999999e280",
+            "12345678.12345678e12",
+            "1234567:",
+            "12345678:",
+            "12345678/",
+            "0.000000000000000000000000000000000000000000001e300",
+        ] {
+            cases.push(c.into());
+        }
+        cases.push(format!("{}e10", "9".repeat(300)));
+        cases.push("9".repeat(309));
         let mut accepted = 0;
         for c in &cases {
             let (a, b) = (ours(c.as_bytes()), reference(c.as_bytes()));
             assert_eq!(a, b, "field `{c}`");
+            assert_eq!(
+                check_field(c.as_bytes()),
+                parse_field(c.as_bytes()).map(drop),
+                "checking `{c}`"
+            );
             accepted += usize::from(matches!(a, Ok(Some(_))));
         }
         // The test parses: most cases are numbers, the awkward refusals are refused.
@@ -1020,6 +1286,124 @@ mod tests {
         assert_eq!(
             e.to_string(),
             "test.csv:3, column 3 (`encoder`): `2.x` is not a number"
+        );
+    }
+
+    /// The columns' bits (NaN for missing compares equal), for exact comparison.
+    fn col_bits(c: &SampleColumns) -> Vec<Vec<u64>> {
+        let mut out = vec![c.t.iter().map(|v| v.to_bits()).collect()];
+        for k in 0..VALUE_COLUMNS.len() {
+            out.push(c.values[k].iter().flatten().map(|v| v.to_bits()).collect());
+        }
+        out
+    }
+
+    /// A file read in two halves on two threads is the file read in one pass, bit for bit,
+    /// and where the halves cannot be joined (an error in either, a quote, time that does not
+    /// increase across the join) the one-pass read decides, error line included.
+    #[test]
+    fn a_file_read_in_halves_is_the_file_read_in_one_pass() {
+        let dir = tempfile::tempdir().unwrap();
+        let wanted = [
+            Column::Channel(Channel::Gyro),
+            Column::OmegaTrue,
+            Column::Channel(Channel::Encoder),
+        ];
+        let mut x: u64 = 0x2545_F491_4F6C_DD1D;
+        let mut rows = Vec::new();
+        for i in 0..4000usize {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            let g = f64::from_bits(x) % 1e3;
+            let g = if g.is_finite() { g } else { 0.5 };
+            let gyro = if i % 13 == 5 {
+                String::new()
+            } else {
+                format!("{g:?}")
+            };
+            rows.push(format!(
+                "{:?},{gyro},{:e},{:?},{}",
+                i as f64 * 1e-3,
+                (x >> 11) as f64 / 3.0,
+                (i as f64).sin(),
+                if i % 3 == 0 { "0.0" } else { "" }
+            ));
+        }
+        let header = "t,gyro,accel_tangential,encoder,omega_true";
+        let file = |name: &str, rows: &[String], end: &str| {
+            let path = dir.path().join(name);
+            let mut text = format!("{header}{end}");
+            for r in rows {
+                text.push_str(r);
+                text.push_str(end);
+            }
+            std::fs::write(&path, text).unwrap();
+            path
+        };
+        let one_pass = |path: &Path| SamplesReader::open(path).unwrap().read_columns(&wanted);
+        let halves = |path: &Path| {
+            let header = SamplesReader::open(path).unwrap();
+            read_halves(path, &header, &wanted, 0)
+        };
+        for (name, end) in [("lf.csv", "\n"), ("crlf.csv", "\r\n")] {
+            let path = file(name, &rows, end);
+            let joined = halves(&path).expect("joined");
+            let seq = one_pass(&path).unwrap();
+            assert_eq!(seq.len(), 4000);
+            assert_eq!(col_bits(&joined), col_bits(&seq), "{name}");
+            let via = read_columns_split(&path, &wanted, 0).unwrap();
+            assert_eq!(col_bits(&via), col_bits(&seq), "{name}");
+            assert!(via.channel(Channel::Tangential).is_none());
+        }
+        // An error in the second half, in a column not kept, and at the first half's end.
+        for (at, bad) in [(3500, "1.o"), (2500, "x"), (100, "NaN"), (1999, "")] {
+            let mut broken = rows.clone();
+            let mut fields: Vec<&str> = broken[at].split(',').collect();
+            let k = if bad.is_empty() { 0 } else { 2 };
+            fields[k] = bad;
+            broken[at] = fields.join(",");
+            let path = file("broken.csv", &broken, "\n");
+            assert!(halves(&path).is_none(), "{at}");
+            let e = read_columns_split(&path, &wanted, 0).unwrap_err();
+            assert_eq!(e, one_pass(&path).unwrap_err());
+            assert_eq!(e.line, Some(at as u64 + 2), "{e}");
+        }
+        // Time that goes back across the join: each half alone is fine.
+        let path = file("lf.csv", &rows, "\n");
+        let size = std::fs::metadata(&path).unwrap().len();
+        let text = std::fs::read_to_string(&path).unwrap();
+        let mid = (header.len() as u64 + 1 + (size - header.len() as u64 - 1) / 2) as usize;
+        let join = mid + text[mid..].find('\n').unwrap() + 1;
+        let first_after: usize = text[..join].lines().count() - 1;
+        let mut back = rows.clone();
+        back[first_after] =
+            back[first_after].replacen(&format!("{:?}", first_after as f64 * 1e-3), "0.0005", 1);
+        let path = file("back.csv", &back, "\n");
+        assert!(halves(&path).is_none());
+        let e = read_columns_split(&path, &wanted, 0).unwrap_err();
+        assert!(
+            matches!(e.kind, SamplesErrorKind::TimeNotIncreasing { .. }),
+            "{e}"
+        );
+        assert_eq!(e, one_pass(&path).unwrap_err());
+        // A quoted field anywhere: the one pass reads it.
+        let mut quoted = rows.clone();
+        let mut fields: Vec<String> = quoted[10].split(',').map(String::from).collect();
+        fields[1] = format!("\"{}\"", fields[1]);
+        quoted[10] = fields.join(",");
+        let path = file("quoted.csv", &quoted, "\n");
+        assert!(halves(&path).is_none());
+        let seq = one_pass(&path).unwrap();
+        assert_eq!(
+            col_bits(&read_columns_split(&path, &wanted, 0).unwrap()),
+            col_bits(&seq)
+        );
+        let plain = one_pass(&file("plain.csv", &rows, "\n")).unwrap();
+        assert_eq!(
+            col_bits(&seq),
+            col_bits(&plain),
+            "the quotes are not part of the value"
         );
     }
 

@@ -69,12 +69,49 @@ pub fn octave_factors(n_phase: usize) -> Vec<usize> {
     out
 }
 
+/// From this many phase points, [`overlapping_adev_phase`] shares the factors between two
+/// threads where the machine has two cores.
+const PARALLEL_MIN_POINTS: usize = 1 << 16;
+
 /// Overlapping Allan deviation from phase data `x` (angle) sampled every `tau0`, at the factors
 /// `ms` (factors with no term are left out).
+///
+/// Each factor's sum is computed in one pass in index order, so the result does not depend on
+/// the threads: from [`PARALLEL_MIN_POINTS`] points, on two cores, every other factor is
+/// computed on a second thread (each costs about one pass over `x`).
 pub fn overlapping_adev_phase(x: &[f64], tau0: f64, ms: &[usize]) -> Vec<AdevPoint> {
+    let two_cores = std::thread::available_parallelism().is_ok_and(|n| n.get() >= 2);
+    if !two_cores || x.len() < PARALLEL_MIN_POINTS || ms.len() < 2 {
+        return adev_points(x, tau0, ms);
+    }
+    let tagged: Vec<(usize, usize)> = ms.iter().copied().enumerate().collect();
+    let (even, odd): (Vec<_>, Vec<_>) = tagged.into_iter().partition(|(k, _)| k % 2 == 0);
+    let (pa, pb) = std::thread::scope(|s| {
+        let other = s.spawn(|| tagged_points(x, tau0, &odd));
+        let here = tagged_points(x, tau0, &even);
+        (here, other.join())
+    });
+    let pb = pb.unwrap_or_else(|_| tagged_points(x, tau0, &odd));
+    // Back in the order of `ms`.
+    let mut out: Vec<(usize, AdevPoint)> = pa.into_iter().chain(pb).collect();
+    out.sort_by_key(|p| p.0);
+    out.into_iter().map(|p| p.1).collect()
+}
+
+/// [`overlapping_adev_phase`] on this thread.
+fn adev_points(x: &[f64], tau0: f64, ms: &[usize]) -> Vec<AdevPoint> {
+    let tagged: Vec<(usize, usize)> = ms.iter().copied().enumerate().collect();
+    tagged_points(x, tau0, &tagged)
+        .into_iter()
+        .map(|p| p.1)
+        .collect()
+}
+
+/// The points of the factors `(tag, m)`, each with its tag.
+fn tagged_points(x: &[f64], tau0: f64, ms: &[(usize, usize)]) -> Vec<(usize, AdevPoint)> {
     let n = x.len();
     let mut out = Vec::with_capacity(ms.len());
-    for &m in ms {
+    for &(tag, m) in ms {
         if m == 0 || n <= 2 * m {
             continue;
         }
@@ -85,12 +122,15 @@ pub fn overlapping_adev_phase(x: &[f64], tau0: f64, ms: &[usize]) -> Vec<AdevPoi
             sum += d * d;
         }
         let tau = m as f64 * tau0;
-        out.push(AdevPoint {
-            m,
-            tau,
-            adev: (sum / (2.0 * tau * tau * terms as f64)).sqrt(),
-            terms,
-        });
+        out.push((
+            tag,
+            AdevPoint {
+                m,
+                tau,
+                adev: (sum / (2.0 * tau * tau * terms as f64)).sqrt(),
+                terms,
+            },
+        ));
     }
     out
 }
@@ -295,6 +335,34 @@ mod tests {
             "{}",
             res.angle_random_walk
         );
+    }
+
+    /// On two threads (enough points) the curve is that of one thread, bit for bit, in the
+    /// order of the factors asked for.
+    #[test]
+    fn the_curve_on_two_threads_is_that_of_one() {
+        let mut s: u64 = 99;
+        let x: Vec<f64> = (0..PARALLEL_MIN_POINTS + 5)
+            .scan(0.0, |acc, _| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                *acc += (s >> 11) as f64 / (1u64 << 53) as f64 - 0.5;
+                Some(*acc)
+            })
+            .collect();
+        let mut ms = octave_factors(x.len());
+        ms.extend([3, 0, 1 << 20, 5, 1]);
+        let one = adev_points(&x, 0.01, &ms);
+        let two = overlapping_adev_phase(&x, 0.01, &ms);
+        assert_eq!(
+            one.len(),
+            ms.len() - 2,
+            "no point for m = 0 or beyond the data"
+        );
+        assert_eq!(one, two);
+        assert_eq!(two[two.len() - 3].m, 3);
+        assert_eq!(two[two.len() - 1].m, 1);
     }
 
     #[test]

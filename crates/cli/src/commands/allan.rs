@@ -26,7 +26,7 @@ use anyhow::Context;
 use plotters::prelude::*;
 use std::f64::consts::TAU;
 
-use ratebench_core::samples::{Column, SampleColumns, read_columns};
+use ratebench_core::samples::{Column, SampleColumns, SamplesReader, read_columns};
 use ratebench_core::{BenchConfig, Channel, SampleRow};
 use ratebench_estimator::allan::{
     AllanResult, BIAS_INSTABILITY_FACTOR, channel_adev, channel_adev_columns,
@@ -238,15 +238,27 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let config = args.config.as_deref().map(BenchConfig::load).transpose()?;
     // Only the columns needed: t, the channel, and what tells the motion (and, for the
     // residual against the fused rate, every channel the estimator uses).
-    let mut wanted = vec![
-        Column::Channel(channel),
-        Column::OmegaTrue,
-        Column::Channel(Channel::Encoder),
-    ];
+    // The encoder tells the motion only where `omega_true` cannot (see
+    // [`detect_motion_columns`]): it is read when the file has no `omega_true`, or again when
+    // that column has fewer than 4 values.
+    let header = SamplesReader::open(&args.input)?.columns().to_vec();
+    let mut wanted = vec![Column::Channel(channel), Column::OmegaTrue];
     if args.residual {
         wanted.extend(Channel::ALL.map(Column::Channel));
+    } else if !header.contains(&Column::OmegaTrue) {
+        wanted.push(Column::Channel(Channel::Encoder));
     }
     let mut cols = read_columns(&args.input, &wanted)?;
+    let truth_values = cols
+        .column(Column::OmegaTrue)
+        .map_or(0, |v| v.iter().filter(|x| !x.is_nan()).count());
+    if truth_values < 4
+        && header.contains(&Column::Channel(Channel::Encoder))
+        && cols.channel(Channel::Encoder).is_none()
+    {
+        wanted.push(Column::Channel(Channel::Encoder));
+        cols = read_columns(&args.input, &wanted)?;
+    }
     let motion = detect_motion_columns(&cols);
     let mut what = String::new();
     let res = if args.residual {
@@ -491,6 +503,36 @@ mod tests {
         assert!(detect_motion(&accelerating).unwrap().moving());
         let none: Vec<SampleRow> = ts.iter().map(|&t| row(t, None, None)).collect();
         assert_eq!(detect_motion(&none), None);
+    }
+
+    /// The encoder is read for the motion only where `omega_true` cannot tell it: a file
+    /// whose `omega_true` column is empty is checked on its (accelerating) encoder and refused; the
+    /// same file with a still `omega_true` is not.
+    #[test]
+    fn the_encoder_tells_the_motion_where_omega_true_is_empty() {
+        let dir = tempfile::tempdir().unwrap();
+        let write = |name: &str, truth: &str| {
+            let path = dir.path().join(name);
+            let mut text = String::from("t,gyro,encoder,omega_true\n");
+            for i in 0..2000 {
+                let t = i as f64 * 0.01;
+                let g = if i % 2 == 0 { 10.0 } else { 10.5 };
+                text += &format!("{t},{g},{},{truth}\n", (5e-5 * t * t).rem_euclid(6.0));
+            }
+            std::fs::write(&path, text).unwrap();
+            path
+        };
+        let args = |input: PathBuf| Args {
+            input,
+            channel: "gyro".into(),
+            config: None,
+            plot: None,
+            residual: false,
+            allow_motion: false,
+        };
+        let e = run(args(write("empty.csv", ""))).unwrap_err().to_string();
+        assert!(e.contains("the table moves (encoder"), "{e}");
+        run(args(write("still.csv", "0.0"))).unwrap();
     }
 
     #[test]
