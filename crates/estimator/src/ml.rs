@@ -761,7 +761,7 @@ mod tests {
     #[test]
     fn newton_matches_the_golden_section_search() {
         let settings = MlSettings::default();
-        let (mut cases, mut fallbacks) = (0, [0usize; 6]);
+        let (mut cases, mut fallbacks, mut collapsed) = (0, [0usize; 6], [0usize; 6]);
         for (k, (d_over_s, n)) in [
             (0.2, 100),
             (1.0, 100),
@@ -783,6 +783,19 @@ mod tests {
                 let (m, v) = mean_var(&y);
                 let d = d_over_s * sigma;
                 let golden = fit_erf_joint_golden(&law, d, &y, m, v, &settings);
+                let (lo, hi) = y
+                    .iter()
+                    .fold((f64::MAX, f64::MIN), |(a, b), &x| (a.min(x), b.max(x)));
+                if hi - lo < 2.0 * d {
+                    // σ collapses (span < 2d): both refuse at once, at the midrange.
+                    let newton = erf_joint_newton(d, &y, m, v, &settings);
+                    assert_eq!(newton, Some(golden), "{d_over_s} {n} {seed}");
+                    assert_eq!(fit_location(&law, &y, true, &settings), golden);
+                    assert!(!golden.converged && golden.iterations == 0 && golden.sigma == 0.0);
+                    assert_eq!(golden.location, 0.5 * (lo + hi));
+                    collapsed[k] += 1;
+                    continue;
+                }
                 let Some(newton) = erf_joint_newton(d, &y, m, v, &settings) else {
                     // The fallback: the golden-section result itself, and only where σ has
                     // collapsed (the likelihood flat across the uniform part).
@@ -822,11 +835,67 @@ mod tests {
                 cases += 1;
             }
         }
-        assert_eq!(cases + fallbacks.iter().sum::<usize>(), 5 * 100 + 10);
-        // Newton on nearly every window of 100: the fallbacks are the windows whose σ
-        // collapses, 5 of 100 at d/σ = 10 and none below.
-        assert_eq!(&fallbacks[..3], &[0, 0, 0], "{fallbacks:?}");
-        assert!(fallbacks[3] <= 8 && fallbacks[5] == 0, "{fallbacks:?}");
+        let total = cases + fallbacks.iter().sum::<usize>() + collapsed.iter().sum::<usize>();
+        assert_eq!(total, 5 * 100 + 10);
+        // Newton on nearly every window of 100; the windows whose σ collapses are refused,
+        // about 5 of 100 at d/σ = 10 and none below.
+        assert_eq!(&collapsed[..3], &[0, 0, 0], "{collapsed:?}");
+        assert!(
+            (1..=8).contains(&collapsed[3]) && collapsed[5] == 0,
+            "{collapsed:?}"
+        );
+        assert!(
+            fallbacks.iter().sum::<usize>() <= 2,
+            "{fallbacks:?} {collapsed:?}"
+        );
+    }
+
+    /// Samples spanning less than 2d: the likelihood rises toward its bound −N·ln(2d) as σ
+    /// shrinks (no maximum), and both solvers refuse the window at once; a span just over 2d
+    /// has an interior maximum, and is fitted.
+    #[test]
+    fn a_window_whose_sigma_collapses_is_refused_at_once() {
+        let settings = MlSettings::default();
+        let (d, n) = (5.0f64, 100usize);
+        let y: Vec<f64> = (0..n)
+            .map(|i| 2.0 + 4.9 * ((i * 37 % n) as f64 / (n - 1) as f64 * 2.0 - 1.0))
+            .collect();
+        let (m, v) = mean_var(&y);
+        let bound = -(n as f64) * (2.0 * d).ln();
+        let mut previous = f64::NEG_INFINITY;
+        let at = |sigma: f64| location_terms(&ErrorLaw::erf(d, sigma).unwrap(), &y, 2.0).0;
+        for sigma in [1.0, 0.5, 0.3, 0.2, 0.1] {
+            let l = at(sigma);
+            assert!(l > previous && l <= bound, "σ {sigma}: L {l}");
+            previous = l;
+        }
+        assert!(at(0.01) >= previous && bound - at(0.01) < 1e-6);
+        let law = ErrorLaw::erf(d, 1.0).unwrap();
+        let fit = fit_location(&law, &y, true, &settings);
+        let refused = LocationFit {
+            location: 2.0,
+            variance: f64::INFINITY,
+            sigma: 0.0,
+            iterations: 0,
+            converged: false,
+        };
+        assert!((fit.location - 2.0).abs() < 1e-12, "{fit:?}");
+        assert_eq!(
+            LocationFit {
+                location: 2.0,
+                ..fit
+            },
+            refused
+        );
+        assert_eq!(fit_erf_joint_golden(&law, d, &y, m, v, &settings), fit);
+        assert_eq!(erf_joint_newton(d, &y, m, v, &settings), Some(fit));
+        // Stretched to a span of 2.02 d: fitted, σ small but positive.
+        let wide: Vec<f64> = y.iter().map(|x| 2.0 + (x - 2.0) * 10.1 / 9.8).collect();
+        let fit = fit_location(&law, &wide, true, &settings);
+        assert!(
+            fit.converged && fit.sigma > 0.0 && fit.variance.is_finite(),
+            "{fit:?}"
+        );
     }
 
     #[test]

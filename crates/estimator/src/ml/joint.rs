@@ -28,6 +28,32 @@ pub(super) fn fit_erf_joint(
     fit_erf_joint_golden(law, d, y, mean, var, settings)
 }
 
+/// Where the samples span less than `2d`, the likelihood has no maximum: the joint fit
+/// refused, at once.
+///
+/// The erf law's density is at most `1/(2d)` (the uniform part's, reached only as `σ → 0`),
+/// so `L(θ, σ) < −N·ln(2d)` everywhere, and where every sample lies within `d` of some `θ`
+/// (span `< 2d`) the likelihood tends to that bound as `σ → 0`: the ML estimate of `σ` is 0,
+/// on the boundary, and `θ` is any point of `[max − d, min + d]`, so no information, no
+/// variance. (At `d/σ = 5` and N = 100 it is one window in about 200.) The window is refused
+/// for the channel: not converged, infinite variance, `σ = 0` (the ML value), the location
+/// at the centre of those maxima (the midrange), no iteration. With a span `≥ 2d`, a sample
+/// leaves the support as `σ → 0` and `L → −∞`, so the maximum is interior.
+fn sigma_collapses(d: f64, y: &[f64]) -> Option<LocationFit> {
+    let (lo, hi) = y
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| {
+            (a.min(x), b.max(x))
+        });
+    (y.len() >= 2 && hi - lo < 2.0 * d).then_some(LocationFit {
+        location: 0.5 * (lo + hi),
+        variance: f64::INFINITY,
+        sigma: 0.0,
+        iterations: 0,
+        converged: false,
+    })
+}
+
 /// The start of the joint fit and its search range in `ln σ`: eq. 32's `σ` (the sample
 /// variance less the bias part `d²/3` of the erf law, at least a hundredth of it), and
 /// `[ln(σ0/30), ln(3·sd)]`.
@@ -62,7 +88,9 @@ fn erf_joint_terms(d: f64, y: &[f64], theta: f64, tau: f64) -> Option<(f64, [f64
 /// It stops when the Newton step is below `1e-4` of each estimate's own statistical standard
 /// deviation (the square roots of the diagonal of the inverse observed information; for `θ`
 /// at most `1e-4 σ`, for `ln σ` at most 1e-4), and takes that step; as Newton converges
-/// quadratically, what is left of the error after it is far smaller still. `None` (the caller falls back to the golden-section search) when the information is
+/// quadratically, what is left of the error after it is far smaller still. Where the samples
+/// span less than `2d`, the refusal of [`sigma_collapses`], at once. `None` (the caller falls
+/// back to the golden-section search) when the information is
 /// not finite, the line search fails, the iterations run out, or the
 /// maximum is within `1e-3` of the golden-section search's range in `ln σ` (which reports that
 /// as not converged).
@@ -76,6 +104,9 @@ pub(super) fn erf_joint_newton(
     settings: &MlSettings,
 ) -> Option<LocationFit> {
     const STEP_OF_SD: f64 = 1e-4;
+    if let Some(refused) = sigma_collapses(d, y) {
+        return Some(refused);
+    }
     let (tau0, lo, hi) = erf_joint_start(d, var);
     let (mut theta, mut tau) = (mean, tau0);
     let (mut l, mut g, mut h) = erf_joint_terms(d, y, theta, tau)?;
@@ -158,7 +189,8 @@ fn finish(theta: f64, tau: f64, h: [f64; 3], passes: u32, lo: f64, hi: f64) -> O
 }
 
 /// The golden-section profile search over `ln σ` to 1e-7, the location re-solved (warm) at
-/// each `σ`: the joint fit's fallback.
+/// each `σ`: the joint fit's fallback. Where the samples span less than `2d`, the refusal of
+/// [`sigma_collapses`], at once.
 pub(super) fn fit_erf_joint_golden(
     law: &ErrorLaw,
     d: f64,
@@ -177,6 +209,9 @@ pub(super) fn fit_erf_joint_golden(
     };
     if y.len() < 2 || sd.is_nan() || sd <= 0.0 {
         return not_converged(mean, law.sigma(), 0);
+    }
+    if let Some(refused) = sigma_collapses(d, y) {
+        return refused;
     }
     // Eq. 32: start from the sample variance, less the bias part d²/3 of the erf law.
     let s0 = (var - d * d / 3.0).max(0.01 * var).sqrt();
