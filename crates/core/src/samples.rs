@@ -186,20 +186,23 @@ fn parse_field(raw: &[u8]) -> Result<Option<f64>, SamplesErrorKind> {
     }
 }
 
-/// Checks one field as [`parse_field`] would, without computing its value: `Ok` exactly when
-/// [`parse_field`] gives `Ok`, else the same error.
+/// Checks one field as [`parse_field`] would, without computing its value: `Ok(whether it
+/// holds a value)` exactly when [`parse_field`] gives `Ok`, else the same error.
 ///
 /// A field of the plain decimal form `[+-]? digits [. digits] [(e|E) [+-]? digits]` (at least
 /// one mantissa digit, at most 40 mantissa characters, an exponent of at most 3 digits below
 /// 250) is a finite number that `str::parse` accepts (below 10^40 · 10^250); anything else is
 /// decided by [`parse_field`] itself.
 #[inline]
-fn check_field(raw: &[u8]) -> Result<(), SamplesErrorKind> {
+fn check_field(raw: &[u8]) -> Result<bool, SamplesErrorKind> {
     let field = raw.trim_ascii();
-    if field.is_empty() || plain_decimal(field) {
-        return Ok(());
+    if field.is_empty() {
+        return Ok(false);
     }
-    parse_field(field).map(drop)
+    if plain_decimal(field) {
+        return Ok(true);
+    }
+    parse_field(field).map(|v| v.is_some())
 }
 
 /// The number of ASCII digits `f` starts with, eight bytes at a time.
@@ -283,6 +286,8 @@ pub struct SampleColumns {
     /// Time of each row, s, strictly increasing.
     pub t: Vec<f64>,
     values: [Option<Vec<f64>>; 5],
+    /// Of the value columns in the file but not read, those with a value in some row.
+    unkept_values: [bool; 5],
 }
 
 impl SampleColumns {
@@ -301,6 +306,20 @@ impl SampleColumns {
         match value_index(column) {
             Some(i) => self.values[i].as_deref(),
             None => Some(&self.t),
+        }
+    }
+
+    /// Whether the column has a value in some row: read or not (the reader checks every
+    /// field), a column not in the file has none. `t` always has.
+    pub fn has_values(&self, column: Column) -> bool {
+        match value_index(column) {
+            Some(i) => {
+                self.unkept_values[i]
+                    || self.values[i]
+                        .as_ref()
+                        .is_some_and(|v| v.iter().any(|x| !x.is_nan()))
+            }
+            None => !self.t.is_empty(),
         }
     }
 
@@ -365,6 +384,7 @@ impl SampleColumns {
         let mut out = SampleColumns {
             t: rows.iter().map(|r| r.t).collect(),
             values: Default::default(),
+            unkept_values: [false; 5],
         };
         for (k, c) in VALUE_COLUMNS.into_iter().enumerate() {
             let get = |r: &SampleRow| match c {
@@ -588,6 +608,19 @@ impl<R: Read> SamplesReader<R> {
                 }
             })
             .collect();
+        // Per field not kept: its value column, to note that it has values.
+        let unkept: Vec<Option<usize>> = self
+            .columns
+            .iter()
+            .zip(&slots)
+            .map(|(c, slot)| {
+                if slot.is_none() {
+                    value_index(*c)
+                } else {
+                    None
+                }
+            })
+            .collect();
         let mut kept: Vec<(usize, Vec<f64>)> = slots
             .iter()
             .enumerate()
@@ -609,8 +642,10 @@ impl<R: Read> SamplesReader<R> {
                         let value = self.field(i)?;
                         kept[next_kept].1.push(value.unwrap_or(f64::NAN));
                         next_kept += 1;
-                    } else {
-                        self.check(i)?;
+                    } else if self.check(i)?
+                        && let Some(k) = unkept[i]
+                    {
+                        out.unkept_values[k] = true;
                     }
                 }
                 let t = self.check_time(t, time_at)?;
@@ -627,9 +662,10 @@ impl<R: Read> SamplesReader<R> {
         result
     }
 
-    /// Checks field `i` of the current record without keeping its value.
+    /// Checks field `i` of the current record without keeping its value: whether it holds
+    /// one.
     #[inline]
-    fn check(&self, i: usize) -> Result<(), SamplesError> {
+    fn check(&self, i: usize) -> Result<bool, SamplesError> {
         check_field(&self.record[i]).map_err(|kind| {
             let line = self.record.position().map(|p| p.line());
             self.error(line, Some(i), kind)
@@ -776,6 +812,7 @@ fn read_halves(
         if let (Some(a), Some(b)) = (out.values[k].as_mut(), rest.values[k].take()) {
             a.extend_from_slice(&b);
         }
+        out.unkept_values[k] |= rest.unkept_values[k];
     }
     Some(out)
 }
@@ -1162,7 +1199,7 @@ mod tests {
             assert_eq!(a, b, "field `{c}`");
             assert_eq!(
                 check_field(c.as_bytes()),
-                parse_field(c.as_bytes()).map(drop),
+                parse_field(c.as_bytes()).map(|v| v.is_some()),
                 "checking `{c}`"
             );
             accepted += usize::from(matches!(a, Ok(Some(_))));
@@ -1282,6 +1319,13 @@ mod tests {
         ] {
             assert_eq!(cols(text).unwrap_err(), read(text).unwrap_err(), "{text}");
         }
+        let empty = cols("t,gyro,encoder\n0.1,1.0, \n0.2,2.0,\n").unwrap();
+        assert!(!empty.has_values(Column::Channel(Channel::Encoder)));
+        assert!(empty.has_values(Column::Channel(Channel::Gyro)));
+        let one = cols("t,gyro,encoder\n0.1,,\n0.2,,-1e-3\n").unwrap();
+        assert!(one.has_values(Column::Channel(Channel::Encoder)));
+        assert!(!one.has_values(Column::Channel(Channel::Gyro)));
+        assert!(!one.has_values(Column::OmegaTrue), "not in the file");
         let e = cols("t,gyro,encoder\n0.1,1.0,2\n0.2,1.0,2.x\n").unwrap_err();
         assert_eq!(
             e.to_string(),
@@ -1355,6 +1399,11 @@ mod tests {
             let via = read_columns_split(&path, &wanted, 0).unwrap();
             assert_eq!(col_bits(&via), col_bits(&seq), "{name}");
             assert!(via.channel(Channel::Tangential).is_none());
+            for c in Column::ALL {
+                let expect = c != Column::Channel(Channel::Centripetal);
+                assert_eq!(via.has_values(c), expect, "{c:?}");
+                assert_eq!(seq.has_values(c), expect, "{c:?}");
+            }
         }
         // An error in the second half, in a column not kept, and at the first half's end.
         for (at, bad) in [(3500, "1.o"), (2500, "x"), (100, "NaN"), (1999, "")] {

@@ -6,11 +6,11 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use ratebench_core::samples::read_samples;
+use ratebench_core::samples::{Column, SampleColumns, read_columns, read_samples};
 use ratebench_core::{BenchConfig, Channel, SampleRow};
 use ratebench_estimator::{
-    ChannelStatus, EstimatesWriter, EstimatorSettings, Method, Rejections, WindowEstimate, build,
-    windows,
+    ChannelStatus, EstimatesWriter, EstimatorSettings, Method, Rejections, Window, WindowEstimate,
+    build,
 };
 
 /// Flags of `ratebench estimate`.
@@ -44,32 +44,97 @@ pub(crate) fn load(config: &Path, input: &Path) -> anyhow::Result<(BenchConfig, 
     let config = ratebench_estimator::load_config(config)?;
     let rows = read_samples(input)?;
     if let (Some(first), Some(last)) = (rows.first(), rows.last()) {
-        // The reader guarantees finite, increasing times; the config a window > 0.
-        let spanned = ((last.t - first.t) / config.window_s).floor() + 1.0;
-        let allowed = rows.len() as u64 + MAX_EMPTY_WINDOWS;
-        anyhow::ensure!(
-            spanned <= allowed as f64,
-            "{}: t runs from {} s to {} s: {spanned:e} windows of {} s for {} rows; at most \
-             {MAX_EMPTY_WINDOWS} more windows than rows are allowed (a time stamp far off, or \
-             a recording to split at its gaps)",
-            input.display(),
-            first.t,
-            last.t,
-            config.window_s,
-            rows.len()
-        );
+        check_span(input, &config, first.t, last.t, rows.len())?;
     }
     for c in Channel::ALL {
         if !config.channels.has(c) && rows.iter().any(|r| r.get(c).is_some()) {
-            tracing::warn!(
-                "{}: column `{}` has samples but channel `{c}` is not configured in {}: ignored",
-                input.display(),
-                c.sample_column(),
-                config.file
-            );
+            warn_unused(input, &config, c);
         }
     }
     Ok((config, rows))
+}
+
+/// [`load`] as columns: `t` and the configured channels' columns only (every field still
+/// checked), for `estimate`, which cuts its windows' rows from them.
+fn load_columns(config: &Path, input: &Path) -> anyhow::Result<(BenchConfig, SampleColumns)> {
+    let config = ratebench_estimator::load_config(config)?;
+    let wanted: Vec<Column> = channels_in_use(&config)
+        .into_iter()
+        .map(Column::Channel)
+        .collect();
+    let cols = read_columns(input, &wanted)?;
+    if let (Some(first), Some(last)) = (cols.t.first(), cols.t.last()) {
+        check_span(input, &config, *first, *last, cols.len())?;
+    }
+    for c in Channel::ALL {
+        if !config.channels.has(c) && cols.has_values(Column::Channel(c)) {
+            warn_unused(input, &config, c);
+        }
+    }
+    Ok((config, cols))
+}
+
+/// Refuses a recording from `first` to `last` s in `rows` rows that spans more than
+/// [`MAX_EMPTY_WINDOWS`] windows beyond its number of rows.
+fn check_span(
+    input: &Path,
+    config: &BenchConfig,
+    first: f64,
+    last: f64,
+    rows: usize,
+) -> anyhow::Result<()> {
+    // The reader guarantees finite, increasing times; the config a window > 0.
+    let spanned = ((last - first) / config.window_s).floor() + 1.0;
+    let allowed = rows as u64 + MAX_EMPTY_WINDOWS;
+    anyhow::ensure!(
+        spanned <= allowed as f64,
+        "{}: t runs from {} s to {} s: {spanned:e} windows of {} s for {} rows; at most \
+         {MAX_EMPTY_WINDOWS} more windows than rows are allowed (a time stamp far off, or \
+         a recording to split at its gaps)",
+        input.display(),
+        first,
+        last,
+        config.window_s,
+        rows
+    );
+    Ok(())
+}
+
+fn warn_unused(input: &Path, config: &BenchConfig, c: Channel) {
+    tracing::warn!(
+        "{}: column `{}` has samples but channel `{c}` is not configured in {}: ignored",
+        input.display(),
+        c.sample_column(),
+        config.file
+    );
+}
+
+/// The windows of [`ratebench_estimator::windows`] cut from the rows' times alone, without
+/// rows: the same rule (window `k` holds the rows with `⌊(t − t₀)/w + 1e-9⌋ = k`, every
+/// window to the last row's, an empty one too), tested equal to it.
+fn windows_of_times(t: &[f64], window_s: f64) -> Vec<Window> {
+    let mut out = Vec::new();
+    let Some(&t0) = t.first() else {
+        return out;
+    };
+    if !(window_s.is_finite() && window_s > 0.0) {
+        return out;
+    }
+    let index = |t: f64| ((t - t0) / window_s + 1e-9).floor() as u64;
+    let mut k = 0u64;
+    let mut start = 0usize;
+    while start < t.len() {
+        let end = start + t[start..].partition_point(|&t| index(t) <= k);
+        let t_start = t0 + k as f64 * window_s;
+        out.push(Window {
+            t_start,
+            t_end: t_start + window_s,
+            rows: start..end,
+        });
+        start = end;
+        k += 1;
+    }
+    out
 }
 
 /// The channels the config uses, in the fixed order.
@@ -82,7 +147,7 @@ pub(crate) fn channels_in_use(config: &BenchConfig) -> Vec<Channel> {
 
 /// Runs the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let (config, rows) = load(&args.config, &args.input)?;
+    let (config, cols) = load_columns(&args.config, &args.input)?;
     let method = match &args.method {
         Some(m) => m.parse::<Method>().context("--method")?,
         None => EstimatorSettings::from_config(&config)?.method,
@@ -90,9 +155,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut est = build(method, &config)?;
     let mut out = Vec::new();
     let mut refused = Vec::new();
-    for w in windows(&rows, config.window_s) {
+    // One window's rows at a time, from the columns.
+    let mut rows: Vec<SampleRow> = Vec::new();
+    for w in windows_of_times(&cols.t, config.window_s) {
+        rows.clear();
+        rows.extend(w.rows.map(|i| cols.row(i)));
         let before = est.rejections();
-        out.push(est.estimate(w.t_start, w.t_end, &rows[w.rows]));
+        out.push(est.estimate(w.t_start, w.t_end, &rows));
         refused.push(est.rejections().since(&before));
     }
     let channels = channels_in_use(&config);
@@ -186,6 +255,80 @@ sigma = 1e-4
             ));
         }
         s
+    }
+
+    /// The windows cut from the times are those of `windows` on the rows, gaps, jittered
+    /// stamps and window edges included.
+    #[test]
+    fn windows_of_times_are_the_windows_of_rows() {
+        let mut t = Vec::new();
+        let mut x = 0.013;
+        for k in 0..5000u64 {
+            x += if k % 997 == 0 {
+                1.234
+            } else {
+                0.001 + 1e-7 * ((k * 7919) % 13) as f64
+            };
+            t.push(x);
+        }
+        t.extend([t[4999] + 0.1, t[4999] + 0.2 - 1e-12, t[4999] + 0.3]);
+        let rows: Vec<SampleRow> = t
+            .iter()
+            .map(|&t| SampleRow {
+                t,
+                ..Default::default()
+            })
+            .collect();
+        for w in [0.1, 0.01, 0.0137, 1.0, 1e3, 0.0, f64::NAN] {
+            let ours = windows_of_times(&t, w);
+            assert_eq!(ours, ratebench_estimator::windows(&rows, w), "window {w}");
+            assert_eq!(ours.is_empty(), w.is_nan() || w <= 0.0, "window {w}");
+        }
+        assert!(windows_of_times(&[], 0.1).is_empty());
+    }
+
+    /// `run`, which cuts each window's rows from the columns, writes the file the rows read
+    /// whole would give, byte for byte (with a channel the config does not use in the file).
+    #[test]
+    fn the_columns_give_the_estimates_of_the_rows() {
+        let mut text = String::from("t,gyro,accel_tangential,encoder,omega_true\n");
+        for k in 0..3000usize {
+            let t = k as f64 * 0.01;
+            let noise = [0.004, -0.003, 0.001, -0.002][k % 4];
+            let gyro = if k % 17 == 3 {
+                String::new()
+            } else {
+                format!("{}", 0.5 + noise)
+            };
+            text.push_str(&format!(
+                "{t},{gyro},{},{},0.5\n",
+                1e-4 * noise,
+                (0.5 * t + 1e-4 * noise) % std::f64::consts::TAU
+            ));
+        }
+        let (dir, args) = setup(&text);
+        let (config, rows) = load(&args.config, &args.input).unwrap();
+        let mut est = build(
+            EstimatorSettings::from_config(&config).unwrap().method,
+            &config,
+        )
+        .unwrap();
+        let (mut out, mut refused) = (Vec::new(), Vec::new());
+        for w in ratebench_estimator::windows(&rows, config.window_s) {
+            let before = est.rejections();
+            out.push(est.estimate(w.t_start, w.t_end, &rows[w.rows]));
+            refused.push(est.rejections().since(&before));
+        }
+        let expected = dir.path().join("expected.csv");
+        write_counted(&expected, &channels_in_use(&config), &out, &refused).unwrap();
+        let output = args.output.clone();
+        run(args).unwrap();
+        let (a, b) = (
+            std::fs::read(&output).unwrap(),
+            std::fs::read(&expected).unwrap(),
+        );
+        assert!(a.len() > 10_000 && out.iter().filter(|w| w.fused.is_some()).count() > 250);
+        assert!(a == b, "the estimates differ");
     }
 
     #[test]
