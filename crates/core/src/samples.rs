@@ -577,7 +577,7 @@ impl<R: Read> SamplesReader<R> {
     /// the file has (a column not in the file is not in the result; `t` need not be listed).
     /// Every field of every column is still checked as [`SamplesReader`] does row by row; only
     /// the wanted columns are parsed to values and kept (the others are checked by
-    /// [`check_field`], which accepts and refuses exactly what the parser does).
+    /// a checker that does not compute the value, and accepts and refuses exactly what the parser does).
     pub fn read_columns(mut self, wanted: &[Column]) -> Result<SampleColumns, SamplesError> {
         let mut out = SampleColumns::default();
         self.read_columns_into(wanted, &mut out)?;

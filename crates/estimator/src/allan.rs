@@ -77,7 +77,7 @@ const PARALLEL_MIN_POINTS: usize = 1 << 16;
 /// `ms` (factors with no term are left out).
 ///
 /// Each factor's sum is computed in one pass in index order, so the result does not depend on
-/// the threads: from [`PARALLEL_MIN_POINTS`] points, on two cores, every other factor is
+/// the threads: from 2^16 points, on two cores, every other factor is
 /// computed on a second thread (each costs about one pass over `x`).
 pub fn overlapping_adev_phase(x: &[f64], tau0: f64, ms: &[usize]) -> Vec<AdevPoint> {
     let two_cores = std::thread::available_parallelism().is_ok_and(|n| n.get() >= 2);
