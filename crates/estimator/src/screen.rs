@@ -153,9 +153,11 @@ impl Screen {
         let limit = |i: usize| self.outlier_sigmas * sigma * g[i] + 2.0 * self.extra;
         let opposite = |i: usize, j: usize| e[j] * e[i].signum() < -0.25 * e[i].abs();
         let drop: Vec<usize> = (1..n - 1)
+            // The bound first: most samples are within it, and the flank test is then skipped.
             .filter(|&i| {
-                let flanked = (i == 1 || opposite(i, i - 1)) && (i == n - 2 || opposite(i, i + 1));
-                e[i].abs() > limit(i) && flanked
+                e[i].abs() > limit(i)
+                    && (i == 1 || opposite(i, i - 1))
+                    && (i == n - 2 || opposite(i, i + 1))
             })
             .collect();
         // The edges: ê against the line through the two samples inside.
