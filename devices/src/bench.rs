@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use ratebench_canopen::NodeId;
 use ratebench_link::{CanLinkConfig, CanRx, CanTx, LinkError, MemoryBus, open_can};
-use ratebench_sim::Simulator;
+use ratebench_sim::{SensorBank, Simulator};
 use tokio::sync::watch;
 
 use crate::config::{
@@ -162,6 +162,12 @@ impl VirtualBench {
     ) -> Result<VirtualBench, DeviceError> {
         config.validate()?;
         let sim = Simulator::new(&config.bench, &config.sim, config.seed)?;
+        // Each device samples the bench's sensors at its own instants, from a bank of its own.
+        let banks = Banks {
+            imu: sim.sensors(stream::IMU),
+            encoder: sim.sensors(stream::ENCODER),
+            accelerometer: sim.sensors(stream::ACCELEROMETER),
+        };
         let (link_dir, temp_dir) = link_folder(&config)?;
         let (state_tx, state_rx) = watch::channel(TrueState::default());
         let (shutdown_tx, shutdown_rx) = watch::channel(false);
@@ -204,7 +210,12 @@ impl VirtualBench {
         )?);
 
         if let Some(imu) = &config.imu {
-            bench.start_imu(&config, imu, &state_rx, &stop)?;
+            let sampler = crate::imu::Sampler::new(
+                bench.truth.clone(),
+                banks.imu.clone(),
+                imu.accel_at_radius,
+            );
+            bench.start_imu(&config, imu, sampler, &stop)?;
         }
 
         if let Some(can_cfg) = &config.can {
@@ -214,6 +225,8 @@ impl VirtualBench {
                 seed: config.seed,
                 state_rx: &state_rx,
                 shutdown_rx: &shutdown_rx,
+                truth: bench.truth.clone(),
+                banks,
             };
             bench
                 .start_nodes(can_cfg, drive_config.as_ref(), core, &wiring)
@@ -239,7 +252,7 @@ impl VirtualBench {
         &mut self,
         config: &VirtualBenchConfig,
         imu: &ImuConfig,
-        state_rx: &watch::Receiver<TrueState>,
+        sampler: crate::imu::Sampler,
         stop: &Arc<AtomicBool>,
     ) -> Result<(), DeviceError> {
         let faults = FaultHandle::new(
@@ -273,7 +286,7 @@ impl VirtualBench {
             noise,
             StableLink::new(self.link_dir.join("kvh")),
             faults.clone(),
-            state_rx.clone(),
+            sampler,
             stop.clone(),
             config.seed,
         )?;
@@ -354,7 +367,9 @@ impl VirtualBench {
         w: &Wiring<'_>,
     ) -> Result<(), DeviceError> {
         if let Some(e) = &can_cfg.encoder {
-            let role = EncoderRole::new(e).map_err(|err| DeviceError::protocol("encoder", err))?;
+            let sampler = crate::node::NodeSampler::new(w.truth.clone(), w.banks.encoder.clone());
+            let role = EncoderRole::new(e, sampler)
+                .map_err(|err| DeviceError::protocol("encoder", err))?;
             let link = w.attach.open().await?;
             self.faults.encoder = Some(self.add_node(
                 w,
@@ -372,7 +387,16 @@ impl VirtualBench {
                 ("accelerometer", a.layout.node(), a.heartbeat_ms),
                 a.identity.resolve(0x0404, a.layout.node(), "accelerometer"),
                 a.faults,
-                (Role::Accel(AccelRole::new(a)), stream::ACCELEROMETER),
+                (
+                    Role::Accel(AccelRole::new(
+                        a,
+                        crate::node::NodeSampler::new(
+                            w.truth.clone(),
+                            w.banks.accelerometer.clone(),
+                        ),
+                    )),
+                    stream::ACCELEROMETER,
+                ),
                 link,
             ));
         }
@@ -614,6 +638,16 @@ struct Wiring<'a> {
     seed: u64,
     state_rx: &'a watch::Receiver<TrueState>,
     shutdown_rx: &'a watch::Receiver<bool>,
+    /// The truth the nodes sample at their SYNC instants.
+    truth: TruthHistory,
+    banks: Banks,
+}
+
+/// The devices' sensor banks: the bench's sensors, each device with its own noise.
+struct Banks {
+    imu: SensorBank,
+    encoder: SensorBank,
+    accelerometer: SensorBank,
 }
 
 impl Drop for VirtualBench {

@@ -46,6 +46,10 @@ pub fn describe(config: &VirtualBenchConfig) -> Result<Vec<NodeDescription>, Dev
     };
     let bus = MemoryBus::new("eds", 64);
     let (_state_tx, state_rx) = watch::channel(crate::runner::TrueState::default());
+    // The sensors are not sampled here (no SYNC), but the roles are built with them.
+    let sim = ratebench_sim::Simulator::new(&config.bench, &config.sim, config.seed)?;
+    let sampler =
+        || crate::node::NodeSampler::new(crate::truth::TruthHistory::default(), sim.sensors(0));
     let mut out = Vec::new();
     let mut add = |device: &'static str, node: NodeId, identity: Identity, role: Role| {
         let (tx, _rx) = bus.open();
@@ -80,7 +84,8 @@ pub fn describe(config: &VirtualBenchConfig) -> Result<Vec<NodeDescription>, Dev
         });
     };
     if let Some(e) = &can.encoder {
-        let role = EncoderRole::new(e).map_err(|err| DeviceError::protocol("encoder", err))?;
+        let role =
+            EncoderRole::new(e, sampler()).map_err(|err| DeviceError::protocol("encoder", err))?;
         add(
             "encoder",
             e.encoder.node,
@@ -93,7 +98,7 @@ pub fn describe(config: &VirtualBenchConfig) -> Result<Vec<NodeDescription>, Dev
             "accelerometer",
             a.layout.node(),
             a.identity.resolve(0x0404, a.layout.node(), "accelerometer"),
-            Role::Accel(AccelRole::new(a)),
+            Role::Accel(AccelRole::new(a, sampler())),
         );
     }
     if let Some(d) = &can.drive {

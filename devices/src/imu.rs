@@ -13,17 +13,32 @@
 //! accelerometer channels (their `sigma` per bench sample, scaled to the IMU's rate), around 0
 //! (gyros) and (0, 0, 1 g).
 //!
-//! Frame `k` (k = 1, 2, …) is due `k / rate_hz` after start (absolute deadlines, so lateness does
-//! not accumulate). If the thread falls more than half a second behind (a stopped process), it
-//! skips to the present; the skipped frames' sequence numbers are not sent, so a decoder counts
-//! them as a gap, and they are counted as overruns. A pty does not pace bytes, and a client that
-//! does not read lets the pty fill: then what the pty holds is discarded (a UART overrun,
-//! counted) and the device goes on.
+//! # Its clock and its samples
+//! The IMU's clock is the host's monotonic clock, counted from its power-on (the bench's start,
+//! or its return after a vanish). Frame `k` stands for the instant `k / rate_hz` after power-on
+//! (absolute deadlines, so lateness does not accumulate), and carries the bench's sensors
+//! sampled at that instant: the true rate, angle and acceleration there (interpolated between
+//! the physics steps, [`crate::TruthHistory`]; the thread waits up to [`MAX_STEP_WAIT`] for a
+//! late physics thread to pass the instant, then carries the newest step forward), put through
+//! the gyro's (and, with `accel_at_radius`, the accelerometers') error laws with a new noise
+//! draw per frame ([`ratebench_sim::SensorBank`], its own random stream). So no frame repeats
+//! a reading, and frame `k`'s values are the truth at frame `k`'s instant, whatever the
+//! thread's and the physics' lateness. The white noise's sigma is the bench's per sample,
+//! divided by `√(f_s / rate_hz)` when the IMU is slower than the bench's sample rate `f_s`
+//! (it averages over its longer period); at a faster rate it stays the bench's.
 //!
-//! Each frame carries the latest simulated sample (sample and hold): at `rate_hz` equal to the
-//! bench's sample rate every sample goes out once, and the error laws hold frame by frame; at
-//! another rate samples repeat or are skipped. The IMU's clock is the host's monotonic clock;
-//! the bench's oscillator scale `M_osc` acts on the simulated samples' clock, not on this pacing.
+//! Format B's time stamp is that instant on the IMU's clock, in µs (wrapping at 2^32, as the
+//! IMU's counter does): always a whole number of frame periods since power-on (after
+//! configuration mode or a new rate, output resumes on that grid), so it tells a receiver
+//! exactly when the frame's sample was taken, however late the frame is written and read.
+//! A power-on (the return after a vanish) restarts the counter at 0.
+//!
+//! If the thread falls more than half a second behind (a stopped process), it skips to the
+//! present; the skipped frames' sequence numbers are not sent, so a decoder counts them as a
+//! gap, and they are counted as overruns. A pty does not pace bytes, and a client that does not
+//! read lets the pty fill: then what the pty holds is discarded (a UART overrun, counted) and
+//! the device goes on. The bench's oscillator scale `M_osc` acts on the simulator's own sample
+//! clock, not on the IMU's.
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -35,15 +50,16 @@ use std::time::{Duration, Instant};
 use rand::Rng;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use ratebench_core::SampleRow;
 use ratebench_kvh::command::{BitMessage, Command, CommandError, Reply};
 use ratebench_kvh::{Frame, HEADER_A, Sequence, Status};
-use tokio::sync::watch;
+use ratebench_sim::SensorBank;
 
 use crate::DeviceError;
 use crate::config::{GyroOutput, ImuConfig, KvhFormat};
 use crate::faults::{Fate, FaultHandle, garbage};
 use crate::pty::{StableLink, discard_pending, open_pty, peer_baud};
-use crate::runner::TrueState;
+use crate::truth::TruthHistory;
 
 /// The longest the thread sleeps at once, so it notices stop and fault commands.
 const MAX_SLEEP: Duration = Duration::from_millis(20);
@@ -100,22 +116,35 @@ impl FrameMaker {
         Self::with_noise(c, self.gyro_to_rad_s, self.noise)
     }
 
-    /// Frame number `k` from the latest state, without noise, its time stamp `k` periods.
+    /// Frame number `k` carrying `sample`, without noise on the other axes, its time stamp `k`
+    /// periods.
     #[cfg(test)]
-    pub(crate) fn frame(&self, k: u64, state: &TrueState) -> Frame {
-        self.frame_at(k, k as f64 * self.period_s, state, None)
+    pub(crate) fn frame(&self, k: u64, sample: &SampleRow) -> Frame {
+        self.frame_at(
+            k,
+            (k as f64 * self.period_s * 1e6).round() as u64,
+            sample,
+            None,
+        )
     }
 
-    /// Frame number `k` at device time `t_s` from the latest state, with noise drawn from `rng`.
+    /// The factor on a per-sample sigma of the bench for one frame: averaging over a frame
+    /// period longer than the bench's sample period shrinks it.
+    fn sigma_scale(&self) -> f64 {
+        1.0 / (self.noise.sample_rate_hz * self.period_s).max(1.0).sqrt()
+    }
+
+    /// Frame number `k` at device time `t_us` (µs since power-on) carrying `sample` (the bench's
+    /// sensors at that instant: gyro in the bench's gyro unit, accelerometers in g), with the
+    /// other axes' noise drawn from `rng`.
     pub(crate) fn frame_at(
         &self,
         k: u64,
-        t_s: f64,
-        state: &TrueState,
+        t_us: u64,
+        sample: &SampleRow,
         mut rng: Option<&mut ChaCha8Rng>,
     ) -> Frame {
-        // Averaging over the frame period: the per-sample sigma shrinks with the samples in it.
-        let per_frame = (self.noise.sample_rate_hz * self.period_s).max(1.0).sqrt();
+        let per_frame = 1.0 / self.sigma_scale();
         let mut draw = |sigma: f64| match rng.as_deref_mut() {
             Some(r) if sigma > 0.0 => gauss(r) * sigma / per_frame,
             _ => 0.0,
@@ -133,7 +162,7 @@ impl FrameMaker {
             1.0 + draw(self.noise.accel_g),
         );
         let mut status = Status::NORMAL;
-        let gyro_z = match state.sample.gyro {
+        let gyro_z = match sample.gyro {
             Some(g) => {
                 let rate = g * self.gyro_to_rad_s * self.config.gyro_angle_unit.per_rad();
                 match self.config.gyro_output {
@@ -155,8 +184,8 @@ impl FrameMaker {
                 }
             };
             [
-                axis(state.sample.accel_tangential, ratebench_kvh::Axis::X),
-                axis(state.sample.accel_centripetal, ratebench_kvh::Axis::Y),
+                axis(sample.accel_tangential, ratebench_kvh::Axis::X),
+                axis(sample.accel_centripetal, ratebench_kvh::Axis::Y),
                 az as f32,
             ]
         } else {
@@ -165,7 +194,7 @@ impl FrameMaker {
         let timestamp_us = match self.config.format {
             KvhFormat::A => None,
             // The device clock in µs, wrapping at 2^32 as the IMU's counter does.
-            KvhFormat::B => Some((t_s * 1e6).round() as u64 as u32),
+            KvhFormat::B => Some(t_us as u32),
         };
         Frame {
             gyro: [gx as f32, gy as f32, gyro_z as f32],
@@ -185,29 +214,57 @@ pub(crate) struct ImuTask {
     pub(crate) peer_baud: Arc<Mutex<Option<String>>>,
 }
 
-/// How long a frame waits for a physics step it has not sent yet.
-const MAX_STEP_WAIT: Duration = Duration::from_millis(20);
+/// How long a frame waits for the physics to step past its instant.
+pub(crate) const MAX_STEP_WAIT: Duration = Duration::from_millis(20);
 
-/// The state a frame carries: the latest, once its step differs from `sent` (the step the
-/// previous frame carried; `None`: any). A physics thread that is late (a loaded host) would
-/// otherwise have the IMU send its last sample again under a new sequence number, a reading
-/// no real IMU repeats: at a load average of 7 on 2 cores, 32 % of the frames held the
-/// previous frame's gyro value, in runs of up to 25, which the estimator's stuck test then
-/// refused. The wait is bounded by [`MAX_STEP_WAIT`] (a stopped physics thread: the held
-/// sample goes out).
-fn fresh_state(
-    state: &watch::Receiver<TrueState>,
-    sent: Option<u64>,
-    stop: &AtomicBool,
-) -> TrueState {
-    let deadline = Instant::now() + MAX_STEP_WAIT;
-    loop {
-        let s = *state.borrow();
-        if sent != Some(s.index) || Instant::now() >= deadline || stop.load(Ordering::Relaxed) {
-            return s;
+/// The IMU's sensors: the bench's truth sampled at a frame's instant through the error laws.
+pub(crate) struct Sampler {
+    truth: TruthHistory,
+    bank: SensorBank,
+    /// Take the accelerometers from the bench (`accel_at_radius`).
+    accels: bool,
+}
+
+impl Sampler {
+    pub(crate) fn new(truth: TruthHistory, bank: SensorBank, accels: bool) -> Self {
+        Sampler {
+            truth,
+            bank,
+            accels,
         }
-        std::thread::sleep(Duration::from_micros(200));
     }
+
+    /// The sample of the instant `at` (frames `period_s` apart, the white noise's sigma times
+    /// `scale`): every channel `None` (sent as invalid) when the physics has no truth there
+    /// (stopped for longer than [`crate::truth::TRUTH_EXTRAPOLATION`]).
+    fn sample(&mut self, at: Instant, period_s: f64, scale: f64) -> SampleRow {
+        let Some(t) = self.truth.at_when_stepped(at, MAX_STEP_WAIT) else {
+            return SampleRow::default();
+        };
+        let gyro = self.bank.gyro(t.omega_rad_s, period_s, scale);
+        let (accel_tangential, accel_centripetal) = if self.accels {
+            (
+                self.bank.tangential(t.epsilon_rad_s2, scale),
+                self.bank.centripetal(t.omega_rad_s, scale),
+            )
+        } else {
+            (None, None)
+        };
+        SampleRow {
+            gyro,
+            accel_tangential,
+            accel_centripetal,
+            omega_true: Some(t.omega_rad_s),
+            ..SampleRow::default()
+        }
+    }
+}
+
+/// The first instant on the IMU's frame grid (`start` + whole periods) after `now`.
+fn next_on_grid(start: Instant, now: Instant, period: Duration) -> Instant {
+    let p = period.as_nanos().max(1);
+    let n = now.saturating_duration_since(start).as_nanos() / p + 1;
+    start + Duration::from_nanos((n * p).min(u128::from(u64::MAX)) as u64)
 }
 
 /// Creates the pty, points the stable link at it, and starts the IMU's thread.
@@ -219,7 +276,7 @@ pub(crate) fn spawn(
     noise: Noise,
     link: StableLink,
     faults: FaultHandle,
-    state: watch::Receiver<TrueState>,
+    sampler: Sampler,
     stop: Arc<AtomicBool>,
     seed: u64,
 ) -> Result<ImuTask, DeviceError> {
@@ -238,7 +295,7 @@ pub(crate) fn spawn(
     let peer2 = peer.clone();
     let thread = std::thread::Builder::new()
         .name("virtual-kvh".into())
-        .spawn(move || run(maker, pty, link, faults, state, stop, rng, peer2))
+        .spawn(move || run(maker, pty, link, faults, sampler, stop, rng, peer2))
         .map_err(|e| DeviceError::io("starting the IMU's thread", e))?;
     Ok(ImuTask {
         thread,
@@ -431,7 +488,7 @@ fn run(
     pty: crate::pty::Pty,
     link: StableLink,
     faults: FaultHandle,
-    state: watch::Receiver<TrueState>,
+    mut sampler: Sampler,
     stop: Arc<AtomicBool>,
     mut rng: ChaCha8Rng,
     peer: Arc<Mutex<Option<String>>>,
@@ -441,12 +498,9 @@ fn run(
     noise_rng.set_stream(crate::stream::IMU + 1000);
     let mut pty = Some(pty);
     let mut back_at: Option<Instant> = None;
-    let start = Instant::now();
+    // Power-on: the device clock's zero.
+    let mut start = Instant::now();
     let mut k: u64 = 0;
-    // The physics step the last frame carried: at a rate no faster than the physics, each frame
-    // carries a step of its own (see `fresh_state`).
-    let mut last_index: Option<u64> = None;
-    let mut device_t = 0.0f64;
     let mut next = start + period;
     let mut buf = Vec::with_capacity(128);
     let mut replies = Vec::with_capacity(128);
@@ -457,8 +511,12 @@ fn run(
     while !stop.load(Ordering::Relaxed) {
         let now = Instant::now();
         if vanish_and_return(&link, &faults, &mut pty, &mut back_at, now) {
-            // Power-on: normal mode at the configured rate.
+            // Power-on: normal mode at the configured rate, the clock from 0.
             console = Console::new(&maker.config);
+            maker = maker.at_rate(console.rate_hz);
+            period = Duration::from_secs_f64(maker.period_s);
+            start = now;
+            next = start + period;
         }
         // Commands: what the client wrote (nothing, or an error without a client, is no input).
         if let Some(p) = pty.as_ref() {
@@ -475,11 +533,11 @@ fn run(
                 console.rate_changed = false;
                 maker = maker.at_rate(console.rate_hz);
                 period = Duration::from_secs_f64(maker.period_s);
-                next = now + period;
+                next = next_on_grid(start, now, period);
             }
             if was_config {
-                // No binary output: the schedule starts again when the mode ends.
-                next = now + period;
+                // No binary output: the schedule starts again when the mode ends, on the grid.
+                next = next_on_grid(start, now, period);
                 std::thread::sleep(Duration::from_millis(2));
                 continue;
             }
@@ -492,21 +550,20 @@ fn run(
             // Skip to the present; the frames not sent show as a sequence gap.
             let behind = ((now - next).as_secs_f64() / maker.period_s) as u64;
             k += behind;
-            device_t += behind as f64 * maker.period_s;
             next += period * behind as u32;
             faults.count(|c| c.overruns += behind);
         }
         k += 1;
-        device_t += maker.period_s;
+        // The instant frame k stands for: its sample's, and its time stamp's.
+        let due = next;
         next += period;
         let Some(p) = pty.as_ref() else {
             faults.count(|c| c.vanished += 1);
             continue;
         };
-        let one_per_step = maker.period_s * maker.noise.sample_rate_hz >= 0.999;
-        let st = fresh_state(&state, last_index.filter(|_| one_per_step), &stop);
-        last_index = Some(st.index);
-        let frame = maker.frame_at(k, device_t, &st, Some(&mut noise_rng));
+        let sample = sampler.sample(due, maker.period_s, maker.sigma_scale());
+        let t_us = due.saturating_duration_since(start).as_micros() as u64;
+        let frame = maker.frame_at(k, t_us, &sample, Some(&mut noise_rng));
         buf.clear();
         if !frame_with_faults(&frame, &faults, &mut rng, &mut buf) {
             continue;
@@ -527,17 +584,13 @@ fn run(
 mod tests {
     use super::*;
     use crate::config::AngleUnit;
-    use ratebench_core::SampleRow;
 
-    fn state(gyro: Option<f64>, tan: Option<f64>, cen: Option<f64>) -> TrueState {
-        TrueState {
-            sample: SampleRow {
-                gyro,
-                accel_tangential: tan,
-                accel_centripetal: cen,
-                ..SampleRow::default()
-            },
-            ..TrueState::default()
+    fn state(gyro: Option<f64>, tan: Option<f64>, cen: Option<f64>) -> SampleRow {
+        SampleRow {
+            gyro,
+            accel_tangential: tan,
+            accel_centripetal: cen,
+            ..SampleRow::default()
         }
     }
 
@@ -575,5 +628,63 @@ mod tests {
         assert_eq!(f.timestamp_us, Some(130_000));
         let f = FrameMaker::new(c, 1.0).frame(1, &state(None, Some(0.0), Some(0.0)));
         assert!(!f.status.gyro_valid(ratebench_kvh::Axis::Z));
+    }
+
+    /// The IMU's sample is the truth at the frame's instant, not at the physics step before
+    /// it: between two steps 1 ms apart, a rate that changes by 0.02 rad/s per ms is read at
+    /// the instant asked (within the gyro's bias, scale error and noise, ~3e-5 rad/s), and two
+    /// samples of one instant differ (a new noise draw each).
+    #[test]
+    fn a_frame_samples_the_truth_at_its_own_instant() {
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"));
+        let config = crate::config::VirtualBenchConfig::from_toml(
+            "bench = \"bench.toml\"\nseed = 3\n",
+            "test.toml",
+            std::path::Path::new(dir),
+        )
+        .unwrap();
+        let sim = ratebench_sim::Simulator::new(&config.bench, &config.sim, 3).unwrap();
+        let truth = TruthHistory::default();
+        let t0 = Instant::now();
+        let w = |t: f64| 1.0 + 0.5 * (40.0 * t).sin();
+        let th = |t: f64| t - 0.5 / 40.0 * ((40.0 * t).cos() - 1.0);
+        let e = |t: f64| 20.0 * (40.0 * t).cos();
+        for k in 0..100u64 {
+            let t = k as f64 * 1e-3;
+            truth.push(t0 + Duration::from_millis(k), th(t), w(t), e(t));
+        }
+        let mut sampler = Sampler::new(truth, sim.sensors(9), true);
+        let deg_h = std::f64::consts::PI / 180.0 / 3600.0;
+        let mut last = None;
+        for us in [1_500u64, 10_250, 10_750, 33_100, 80_900] {
+            let at = t0 + Duration::from_micros(us);
+            let s = sampler.sample(at, 1e-3, 1.0);
+            let g = s.gyro.unwrap() * deg_h;
+            let want = w(us as f64 * 1e-6);
+            assert!(
+                (g - want).abs() < 1e-4,
+                "{us} µs: gyro {g} rad/s, truth {want}"
+            );
+            assert_ne!(Some(s.gyro), last, "a new draw");
+            last = Some(s.gyro);
+            let again = sampler.sample(at, 1e-3, 1.0);
+            assert_ne!(again.gyro, s.gyro, "the same instant twice: two draws");
+            // The accelerometers at radius are sampled at the same instant.
+            assert!(s.accel_tangential.is_some() && s.accel_centripetal.is_some());
+        }
+        // No truth there (the physics stopped): the frame's channels are invalid.
+        let s = sampler.sample(t0 + Duration::from_secs(5), 1e-3, 1.0);
+        assert_eq!((s.gyro, s.accel_tangential), (None, None));
+    }
+
+    #[test]
+    fn the_frame_grid_resumes_on_whole_periods_since_power_on() {
+        let start = Instant::now();
+        let p = Duration::from_micros(2000);
+        let n = next_on_grid(start, start + Duration::from_micros(7_300), p);
+        assert_eq!(n - start, Duration::from_micros(8_000));
+        let n = next_on_grid(start, start + Duration::from_micros(8_000), p);
+        assert_eq!(n - start, Duration::from_micros(10_000));
+        assert_eq!(next_on_grid(start, start, p) - start, p);
     }
 }

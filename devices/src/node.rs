@@ -59,11 +59,13 @@ use crate::runner::TrueState;
 mod accel;
 mod encoder;
 mod pdo;
+mod sample;
 mod sdo;
 
 pub(crate) use accel::AccelRole;
 pub(crate) use encoder::EncoderRole;
 use pdo::scheduler_of;
+pub(crate) use sample::NodeSampler;
 
 /// Device type 0x1000: CiA 406 encoder, multi-turn absolute rotary (profile 406, type 2).
 pub(crate) const DEVICE_TYPE_ENCODER: u32 = 0x0002_0196;
@@ -143,15 +145,24 @@ impl Role {
         }
     }
 
+    /// A sensor's readings of the instant `at` (the drive latches nothing).
+    fn latch(&mut self, at: Instant) {
+        match self {
+            Role::Encoder(e) => e.latch(at),
+            Role::Accel(a) => a.latch(at),
+            Role::Drive(_) => {}
+        }
+    }
+
+    /// A TPDO's values: a sensor's latched readings, the drive's from `state`.
     fn tpdo_values(
         &self,
         mapping: &PdoMapping,
         state: &TrueState,
-        now: Instant,
     ) -> ratebench_canopen::Result<Vec<u64>> {
         match self {
-            Role::Encoder(e) => e.tpdo_values(mapping, state, now),
-            Role::Accel(a) => a.tpdo_values(mapping, state),
+            Role::Encoder(e) => e.tpdo_values(mapping),
+            Role::Accel(a) => a.tpdo_values(mapping),
             Role::Drive(d) => d.tpdo_values(mapping, state),
         }
     }
@@ -463,7 +474,8 @@ impl Node {
         self.send_emcy(0x0000);
     }
 
-    fn handle_frame(&mut self, frame: &CanFrame) {
+    /// A frame received at `at` (the link's receipt instant).
+    fn handle_frame(&mut self, frame: &CanFrame, at: Instant) {
         let Some(id) = standard_data_id(frame) else {
             return;
         };
@@ -486,7 +498,7 @@ impl Node {
             }
         } else if id == self.sync_id {
             if frame.data().len() <= 1 && self.nmt.pdo_allowed() {
-                self.on_sync();
+                self.on_sync(at);
             }
         } else if id == ratebench_canopen::sdo::SDO_REQUEST_BASE + node {
             if self.nmt.sdo_allowed() {
@@ -598,12 +610,11 @@ impl Node {
         let state = *self.state.borrow();
         for k in 0..4 {
             let p = &self.pdos.tpdos()[k];
-            if p.is_valid()
-                && !p.is_synchronous()
-                && self.schedulers[k].poll_timer(now)
-                && let Some(f) = self.tpdo_frame(k, &state, Instant::now())
-            {
-                self.emit(f);
+            if p.is_valid() && !p.is_synchronous() && self.schedulers[k].poll_timer(now) {
+                self.role.latch(Instant::now());
+                if let Some(f) = self.tpdo_frame(k, &state) {
+                    self.emit(f);
+                }
             }
         }
         self.after_drive();
@@ -675,7 +686,7 @@ pub(crate) async fn run(mut node: Node, mut rx: CanRx, mut shutdown: watch::Rece
             _ = shutdown.changed() => break,
             _ = faults.commanded() => {}
             ev = rx.recv() => match ev {
-                Ok(CanEvent::Frame { frame, .. }) => node.handle_frame(&frame),
+                Ok(CanEvent::Frame { frame, at }) => node.handle_frame(&frame, at.into_std()),
                 Ok(_) => {}
                 Err(e) => {
                     tracing::warn!(device = node.name, "bus link ended: {e}");

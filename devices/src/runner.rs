@@ -60,12 +60,12 @@ pub struct TrueState {
 pub const MAX_EXTRAPOLATION: Duration = Duration::from_millis(5);
 
 impl TrueState {
-    /// The encoder's reading (unwrapped, rad) at the host instant `now`, as a real encoder
-    /// latches it on a SYNC: the step's reading carried forward by the true motion since the
-    /// step, `ω·Δt + ε·Δt²/2`, with `Δt` from [`TrueState::at`] to `now`, at most
-    /// `MAX_EXTRAPOLATION` (5 ms). Without it the reading is up to one step old when it is sent: at
-    /// 10 °/s and 1 ms steps, 1.7e-4 rad, over a hundred times the encoder's random error,
-    /// and a time error no receiver can know of.
+    /// The step's encoder reading (unwrapped, rad) carried to the host instant `now` by the true
+    /// motion since the step, `ω·Δt + ε·Δt²/2`, with `Δt` from [`TrueState::at`] to `now`, at
+    /// most `MAX_EXTRAPOLATION` (5 ms): for a client that has only this state. (The virtual
+    /// encoder node does not use it: it reads the encoder afresh at the true angle of the SYNC
+    /// it answers, with a new draw of its random error, so that two SYNCs in one step do not
+    /// share one.)
     pub fn encoder_at(&self, now: Instant) -> Option<f64> {
         let dt = self.at.map_or(0.0, |at| {
             now.saturating_duration_since(at)

@@ -25,6 +25,10 @@ pub struct TruthAt {
     pub theta_rad: f64,
     /// True rate, rad/s.
     pub omega_rad_s: f64,
+    /// True angular acceleration, rad/s²: between two steps the second derivative of the
+    /// cubic (its integral over a step is that step's change of rate, exactly), after the
+    /// newest step that step's.
+    pub epsilon_rad_s2: f64,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -62,6 +66,24 @@ impl TruthHistory {
         }
     }
 
+    /// The host instant of the newest step recorded (`None` before the first).
+    pub fn newest(&self) -> Option<Instant> {
+        self.lock().back().map(|s| s.at)
+    }
+
+    /// The truth at host instant `t` once the physics has stepped past it: waits (sleeping
+    /// 200 µs at a time) until a step at or after `t` is recorded, for at most `wait`, then
+    /// answers as [`TruthHistory::at`] does (carried forward from the newest step if the
+    /// physics is still behind). For a device thread that samples the truth at its own instant;
+    /// not for an async task (it blocks).
+    pub fn at_when_stepped(&self, t: Instant, wait: Duration) -> Option<TruthAt> {
+        let deadline = Instant::now() + wait;
+        while self.newest().is_none_or(|n| n < t) && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_micros(200));
+        }
+        self.at(t)
+    }
+
     /// The truth at host instant `t`: between two steps, the cubic that matches both steps'
     /// angle and rate (Hermite); after the newest, that step carried forward by its rate and
     /// acceleration for at most [`TRUTH_EXTRAPOLATION`]. `None` before the oldest step kept,
@@ -79,6 +101,7 @@ impl TruthHistory {
             None if t.duration_since(s0.at) <= TRUTH_EXTRAPOLATION => Some(TruthAt {
                 theta_rad: s0.theta + s0.omega * dt + 0.5 * s0.epsilon * dt * dt,
                 omega_rad_s: s0.omega + s0.epsilon * dt,
+                epsilon_rad_s2: s0.epsilon,
             }),
             None => None,
         }
@@ -92,6 +115,7 @@ fn hermite(a: &Step, b: &Step, len: f64, dt: f64) -> TruthAt {
         return TruthAt {
             theta_rad: a.theta,
             omega_rad_s: a.omega,
+            epsilon_rad_s2: a.epsilon,
         };
     }
     let s = dt / len;
@@ -107,9 +131,16 @@ fn hermite(a: &Step, b: &Step, len: f64, dt: f64) -> TruthAt {
     let d01 = (-6.0 * s2 + 6.0 * s) / len;
     let d11 = 3.0 * s2 - 2.0 * s;
     let omega = d00 * a.theta + d10 * a.omega + d01 * b.theta + d11 * b.omega;
+    // d²/dt², on the angle's change (not the angles themselves: an angle of hundreds of rad
+    // would lose digits in the sum).
+    let e_theta = (6.0 - 12.0 * s) / (len * len);
+    let e10 = (6.0 * s - 4.0) / len;
+    let e11 = (6.0 * s - 2.0) / len;
+    let epsilon = e_theta * (b.theta - a.theta) + e10 * a.omega + e11 * b.omega;
     TruthAt {
         theta_rad: theta,
         omega_rad_s: omega,
+        epsilon_rad_s2: epsilon,
     }
 }
 
@@ -141,6 +172,7 @@ mod tests {
                 (a.omega_rad_s - (w0 + eps * t)).abs() < 1e-9,
                 "{us} µs: {a:?}"
             );
+            assert!((a.epsilon_rad_s2 - eps).abs() < 1e-6, "{us} µs: {a:?}");
         }
         let late = t0 + Duration::from_millis(99) + TRUTH_EXTRAPOLATION + Duration::from_millis(1);
         assert_eq!(h.at(late), None, "too far past the newest step");
@@ -152,6 +184,68 @@ mod tests {
         // Out-of-order steps are ignored.
         h.push(t0, 99.0, 99.0, 99.0);
         assert!((h.at(t0).unwrap().theta_rad - 1.0).abs() < 1e-15);
+    }
+
+    /// Between steps the acceleration is the cubic's: its mean over a step is the step's
+    /// change of rate divided by its length, whatever the rate did (here a sine, 1 ms steps, at
+    /// an angle of 300 rad, where the digits of the angle count).
+    #[test]
+    fn the_acceleration_between_steps_integrates_to_the_change_of_rate() {
+        let t0 = Instant::now();
+        let w = |t: f64| 2.0 + 0.5 * (40.0 * t).sin();
+        let th = |t: f64| 300.0 + 2.0 * t - 0.5 / 40.0 * ((40.0 * t).cos() - 1.0);
+        let e = |t: f64| 20.0 * (40.0 * t).cos();
+        let h = TruthHistory::default();
+        for k in 0..50u64 {
+            let t = k as f64 * 1e-3;
+            h.push(t0 + Duration::from_millis(k), th(t), w(t), e(t));
+        }
+        for k in [3u64, 17, 40] {
+            // The mean of ε over step k (midpoint rule on 100 points).
+            let mean = (0..100)
+                .map(|i| {
+                    let at = t0 + Duration::from_micros(k * 1000 + i * 10 + 5);
+                    h.at(at).unwrap().epsilon_rad_s2
+                })
+                .sum::<f64>()
+                / 100.0;
+            let want = (w((k + 1) as f64 * 1e-3) - w(k as f64 * 1e-3)) / 1e-3;
+            assert!((mean - want).abs() < 1e-3, "step {k}: {mean} vs {want}");
+            let mid = h.at(t0 + Duration::from_micros(k * 1000 + 500)).unwrap();
+            let exact = e(k as f64 * 1e-3 + 5e-4);
+            assert!(
+                (mid.epsilon_rad_s2 - exact).abs() < 0.05,
+                "{mid:?} vs {exact}"
+            );
+        }
+    }
+
+    #[test]
+    fn waiting_for_a_step_returns_once_the_physics_is_past_the_instant() {
+        let t0 = Instant::now();
+        let h = TruthHistory::default();
+        h.push(t0, 0.0, 1.0, 0.0);
+        let h2 = h.clone();
+        let pusher = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(30));
+            h2.push(t0 + Duration::from_millis(10), 0.02, 3.0, 0.0);
+        });
+        // 10 ms after the only step: waits for the step pushed 30 ms on, and interpolates.
+        let a = h
+            .at_when_stepped(t0 + Duration::from_millis(5), Duration::from_secs(5))
+            .unwrap();
+        pusher.join().unwrap();
+        assert!(h.newest() == Some(t0 + Duration::from_millis(10)));
+        assert!((a.omega_rad_s - 2.0).abs() < 0.6, "{a:?}");
+        assert!(
+            a.omega_rad_s > 1.0 + 1e-9,
+            "interpolated, not carried forward: {a:?}"
+        );
+        // A bounded wait: past the newest step it carries the newest forward.
+        let far = h
+            .at_when_stepped(t0 + Duration::from_millis(20), Duration::from_millis(1))
+            .unwrap();
+        assert!((far.omega_rad_s - 3.0).abs() < 1e-12, "{far:?}");
     }
 
     #[test]

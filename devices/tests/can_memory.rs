@@ -1001,3 +1001,72 @@ async fn a_synchronous_rpdo_takes_effect_at_the_next_sync_an_event_one_at_once()
     assert_eq!(state(sw), DriveState::ReadyToSwitchOn, "{sw:#06x}");
     bench.shutdown().await;
 }
+
+/// SYNCs faster than the physics steps (about three per 1 ms step): every SYNC gets readings of
+/// its own instant, with a new draw of the sensors' noise. Before, the accelerometer sent the
+/// latest physics step's sample, so two SYNCs in one step repeated a reading (43 stuck
+/// samples per accelerometer in 30 s at rest, on the live service). At rest the readings are
+/// the accelerometers' bias plus their white noise (sigma 3e-5 g) and the encoder's count
+/// plus its random error (sigma 1.5e-6 rad, LSB 3.7e-7 rad).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn syncs_faster_than_the_physics_each_get_a_reading_of_their_own() {
+    let (_bench, mut m) = start().await;
+    m.nmt_start_all().await;
+    let n = 600;
+    let frames = m
+        .syncs(
+            n,
+            Duration::from_micros(300),
+            Duration::from_millis(200),
+            |_| vec![],
+        )
+        .await;
+    let accel: AccelConfig = toml::from_str(
+        "node = 6\ntangential = { byte_offset = 0, type = \"f32\", scale = 1.0 }\n\
+         centripetal = { byte_offset = 4, type = \"f32\", scale = 1.0 }",
+    )
+    .unwrap();
+    let readings: Vec<(f64, f64)> = frames
+        .iter()
+        .filter(|f| id_of(f) == 0x186)
+        .map(|f| {
+            let a = accel.decode(f).unwrap().unwrap();
+            (a.tangential, a.centripetal)
+        })
+        .collect();
+    assert!(readings.len() >= n * 9 / 10, "{} readings", readings.len());
+    let repeats = readings.windows(2).filter(|w| w[0] == w[1]).count();
+    assert_eq!(repeats, 0, "repeated accelerometer readings");
+    let sd = |x: &[f64]| {
+        let m = x.iter().sum::<f64>() / x.len() as f64;
+        (x.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (x.len() - 1) as f64).sqrt()
+    };
+    let tan: Vec<f64> = readings.iter().map(|r| r.0).collect();
+    let cen: Vec<f64> = readings.iter().map(|r| r.1).collect();
+    for (what, x) in [("tangential", &tan), ("centripetal", &cen)] {
+        let s = sd(x);
+        assert!((2.4e-5..3.6e-5).contains(&s), "{what}: sd {s} g, law 3e-5");
+    }
+    let mut ec = EncoderConfig::new(node(5));
+    ec.units_per_revolution = 1 << 24;
+    let enc = Encoder::new(ec).unwrap();
+    let angles: Vec<f64> = frames
+        .iter()
+        .filter(|f| id_of(f) == 0x185)
+        .map(|f| {
+            let r = enc.decode(f).unwrap().unwrap();
+            let a = ratebench_canopen::cia406::position_to_angle(r.position, 1 << 24);
+            (a + 1.0).rem_euclid(std::f64::consts::TAU) - 1.0
+        })
+        .collect();
+    assert!(
+        angles.len() >= n * 9 / 10,
+        "{} encoder readings",
+        angles.len()
+    );
+    let s = sd(&angles);
+    assert!(
+        (1.2e-6..1.9e-6).contains(&s),
+        "encoder: sd {s} rad, law 1.5e-6"
+    );
+}

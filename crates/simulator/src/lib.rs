@@ -28,4 +28,4 @@ pub use config::SimConfig;
 pub use control::{RateController, RunSummary, run_profile};
 pub use error::SimError;
 pub use plant::{EnergyLedger, Plant};
-pub use simulator::{RunDraws, Simulator};
+pub use simulator::{RunDraws, SensorBank, Simulator};

@@ -121,10 +121,15 @@ impl Sensor {
     }
 
     fn measure(&mut self, x: f64, dt: f64) -> f64 {
+        self.measure_scaled(x, dt, 1.0)
+    }
+
+    /// [`Sensor::measure`] with the white noise's sigma times `scale` (1: the bench's law).
+    fn measure_scaled(&mut self, x: f64, dt: f64, scale: f64) -> f64 {
         if self.walk_sigma > 0.0 {
             self.walk += self.walk_sigma * dt.sqrt() * normal(&mut self.rng);
         }
-        let n = self.sigma * normal(&mut self.rng);
+        let n = self.sigma * scale * normal(&mut self.rng);
         quantise(
             self.gain * x + self.b0 + self.bias + n + self.walk,
             self.lsb,
@@ -193,14 +198,29 @@ impl Encoder {
         mean + sigma * normal(&mut self.rng)
     }
 
-    fn measure(&mut self, alpha: f64) -> f64 {
+    /// The reading before quantisation and wrapping: `α + Δα0(α) + f(α)·ζ`.
+    fn read(&mut self, alpha: f64) -> f64 {
         let sys = self
             .systematic
             .as_ref()
             .map(|t| t.error_at(alpha))
             .unwrap_or(0.0);
         let zeta = self.sigma_factor.sigma_factor(alpha) * self.random_error();
-        let read = alpha + sys + zeta;
+        alpha + sys + zeta
+    }
+
+    /// The reading at the unwrapped angle `alpha`, unwrapped: rounded to a count (times
+    /// `2π/counts_per_turn`) when the encoder has counts, else as read.
+    fn measure_unwrapped(&mut self, alpha: f64) -> f64 {
+        let read = self.read(alpha);
+        match self.counts_per_turn {
+            Some(cpt) => (read * cpt as f64 / TAU).round() * (TAU / cpt as f64),
+            None => read,
+        }
+    }
+
+    fn measure(&mut self, alpha: f64) -> f64 {
+        let read = self.read(alpha);
         match self.counts_per_turn {
             Some(cpt) => {
                 let count = (read * cpt as f64 / TAU).round() as i64;
@@ -249,6 +269,7 @@ pub struct Simulator {
     disturbance_rng: ChaCha8Rng,
     epsilon: f64,
     last_row: Option<SampleRow>,
+    seed: u64,
 }
 
 impl Simulator {
@@ -340,6 +361,7 @@ impl Simulator {
             disturbance_rng: rng(seed, stream::DISTURBANCE),
             epsilon: 0.0,
             last_row: None,
+            seed,
         })
     }
 
@@ -385,6 +407,32 @@ impl Simulator {
         };
         self.last_row = Some(row);
         row
+    }
+
+    /// The bench's sensors with this run's biases and error laws, to be sampled at true states
+    /// of the caller's choosing (a virtual device sampling at its own instants, see
+    /// [`SensorBank`]). Their noise comes from random streams of their own, derived from the
+    /// run's seed and `stream` (one per device): the bank's draws neither change nor repeat the
+    /// simulator's, and the same seed and stream give the same draws. The gyro's random walk
+    /// starts from its value now.
+    pub fn sensors(&self, stream: u64) -> SensorBank {
+        let fork = |channel: u64| rng(self.seed, (stream + 1) << 8 | channel);
+        let sensor = |s: &Option<Sensor>, channel: u64| {
+            s.as_ref().map(|s| Sensor {
+                rng: fork(channel),
+                ..s.clone()
+            })
+        };
+        SensorBank {
+            gyro: sensor(&self.gyro, stream::GYRO),
+            tangential: sensor(&self.tangential, stream::TANGENTIAL),
+            centripetal: sensor(&self.centripetal, stream::CENTRIPETAL),
+            encoder: self.encoder.as_ref().map(|e| Encoder {
+                rng: fork(stream::ENCODER),
+                last_count: None,
+                ..e.clone()
+            }),
+        }
     }
 
     /// The sample returned by the last [`Simulator::step`] (`None` before the first).
@@ -487,5 +535,63 @@ impl Simulator {
     /// The `[simulation]` settings in force.
     pub fn config(&self) -> &SimConfig {
         &self.sim
+    }
+}
+
+/// The bench's four sensors, with a run's biases and error laws (the measurement equations of
+/// [`Simulator`]), sampled at any true state: what a virtual device uses to take its sample at
+/// its own instant (a KVH frame's time stamp, the SYNC a CANopen node answers) instead of the
+/// simulator's latest step. Every call draws new noise (no reading repeats); the quantisation,
+/// the systematic table and the bias random walk are the simulator's. Made by
+/// [`Simulator::sensors`].
+#[derive(Debug, Clone)]
+pub struct SensorBank {
+    gyro: Option<Sensor>,
+    tangential: Option<Sensor>,
+    centripetal: Option<Sensor>,
+    encoder: Option<Encoder>,
+}
+
+impl SensorBank {
+    /// The gyro (bench's gyro unit) at true rate `omega` (rad/s); `dt` (s) is the time since
+    /// its previous sample (the random walk's step), `scale` multiplies the white noise's sigma
+    /// (1: the bench's law at its sample rate). `None` without a gyro.
+    pub fn gyro(&mut self, omega: f64, dt: f64, scale: f64) -> Option<f64> {
+        self.gyro
+            .as_mut()
+            .map(|s| s.measure_scaled(omega, dt, scale))
+    }
+
+    /// The tangential accelerometer (g) at true acceleration `epsilon` (rad/s²), its noise's
+    /// sigma times `scale`. `None` without one.
+    pub fn tangential(&mut self, epsilon: f64, scale: f64) -> Option<f64> {
+        self.tangential
+            .as_mut()
+            .map(|s| s.measure_scaled(epsilon, 0.0, scale))
+    }
+
+    /// The centripetal accelerometer (g) at true rate `omega` (rad/s), its noise's sigma times
+    /// `scale`. `None` without one.
+    pub fn centripetal(&mut self, omega: f64, scale: f64) -> Option<f64> {
+        self.centripetal
+            .as_mut()
+            .map(|s| s.measure_scaled(omega * omega, 0.0, scale))
+    }
+
+    /// The encoder at the true unwrapped angle `theta` (rad): its reading unwrapped over turns
+    /// (a whole number of counts times `2π/counts_per_turn` when it has counts). `None` without
+    /// one.
+    pub fn encoder_unwrapped(&mut self, theta: f64) -> Option<f64> {
+        self.encoder.as_mut().map(|e| e.measure_unwrapped(theta))
+    }
+
+    /// Whether `channel` is simulated.
+    pub fn has(&self, channel: Channel) -> bool {
+        match channel {
+            Channel::Gyro => self.gyro.is_some(),
+            Channel::Tangential => self.tangential.is_some(),
+            Channel::Centripetal => self.centripetal.is_some(),
+            Channel::Encoder => self.encoder.is_some(),
+        }
     }
 }

@@ -592,3 +592,74 @@ fn across_runs_the_gyro_error_follows_the_erf_law() {
     assert!(fit < KS_1PCT, "KS {fit}");
     assert!(gauss > KS_1PCT, "KS against a Gaussian {gauss}");
 }
+
+/// A sensor bank (what a virtual device samples at its own instants) follows the simulator's
+/// laws at any true state given to it: the run's biases, each sigma (times the scale asked),
+/// a new draw at every call (two calls at the same state differ), streams of its own (the
+/// simulator's draws are the same with or without a bank), and the same draws for the same
+/// seed and stream.
+#[test]
+fn a_sensor_bank_samples_the_laws_at_the_state_given_with_draws_of_its_own() {
+    let b = bench(BENCH);
+    let u = RateUnit::DegPerHour.to_rad_per_s();
+    let r_g = 0.15 / 9.80665;
+    let mut plain = Simulator::new(&b, &fast(), 21).unwrap();
+    let mut with_bank = Simulator::new(&b, &fast(), 21).unwrap();
+    let d = with_bank.draws();
+    let mut bank = with_bank.sensors(3);
+    let mut again = with_bank.sensors(3);
+    let mut other = with_bank.sensors(4);
+    let n = 20_000;
+    let (mut eg, mut et, mut ec, mut ee) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut repeats = 0;
+    for k in 0..n {
+        // Any state, not the simulator's: the bank is sampled where the caller says.
+        let w = 0.3 * (f64::from(k) * 1e-3).sin();
+        let eps = 2.0 * (f64::from(k) * 7e-3).cos();
+        let theta = 5.0 + f64::from(k) * 1e-4;
+        let g = bank.gyro(w, 1e-3, 0.5).unwrap();
+        eg.push(g - (1.00003 * w / u + 0.2 + d.gyro_bias));
+        repeats += usize::from(g == bank.gyro(w, 1e-3, 0.5).unwrap());
+        let t = bank.tangential(eps, 1.0).unwrap();
+        et.push(t - (1.0002 * 0.998 * eps * r_g + 2e-4 + d.tangential_bias));
+        let c = bank.centripetal(w, 1.0).unwrap();
+        ec.push(c - (0.9998 * 1.001 * w * w * r_g - 1e-4 + d.centripetal_bias));
+        ee.push(bank.encoder_unwrapped(theta).unwrap() - theta);
+        assert_eq!(again.gyro(w, 1e-3, 0.5), Some(g), "same seed and stream");
+        again.gyro(w, 1e-3, 0.5);
+        assert_ne!(other.gyro(w, 1e-3, 0.5), Some(g), "another stream");
+        assert_eq!(plain.step(0.1), with_bank.step(0.1), "step {k}");
+    }
+    assert!(repeats < 5, "{repeats} repeated gyro readings");
+    for (what, e, sigma) in [
+        ("gyro", &eg, 0.25),
+        ("tangential", &et, 3e-5),
+        ("centripetal", &ec, 3e-5),
+    ] {
+        assert_moments(what, e, sigma);
+        let fit = ks(e.clone(), |x| phi(x / sigma));
+        assert!(fit < KS_1PCT, "{what}: KS {fit}");
+    }
+    // The encoder (no counts in this bench): the mixture around the true angle, unwrapped.
+    let fit = ks(ee.clone(), mixture_cdf);
+    assert!(fit < KS_1PCT, "encoder: KS {fit}");
+}
+
+/// With counts per turn, the bank's encoder reading is a whole number of counts, unwrapped over
+/// turns (a multi-turn count), within a count and the noise of the angle.
+#[test]
+fn a_sensor_banks_encoder_counts_whole_counts_over_turns() {
+    let text = BENCH.replace(
+        "[channels.encoder]\n",
+        "[channels.encoder]\ncounts_per_turn = 65536\n",
+    );
+    let s = Simulator::new(&bench(&text), &fast(), 5).unwrap();
+    let mut bank = s.sensors(0);
+    let lsb = TAU / 65536.0;
+    for theta in [-20.0, -0.1, 0.0, 3.0, 7.0, 100.0] {
+        let r = bank.encoder_unwrapped(theta).unwrap();
+        let counts = r / lsb;
+        assert!((counts - counts.round()).abs() < 1e-6, "{theta}: {counts}");
+        assert!((r - theta).abs() < lsb + 2e-5, "{theta}: {r}");
+    }
+}

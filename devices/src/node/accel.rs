@@ -7,19 +7,29 @@ use ratebench_canopen::pdo::{Mappable, PdoId, PdoKind, PdoMapping, PdoParams, Pd
 use ratebench_canopen::sdo::{Access, ObjectDictionary, Value};
 use ratebench_link::CanFrame;
 
-use crate::config::AccelNodeConfig;
-use crate::runner::TrueState;
+use std::time::Instant;
 
+use crate::config::AccelNodeConfig;
+
+use super::sample::NodeSampler;
 use super::{ACCEL_READINGS, ACCEL_SCALING, raw_values};
 
 /// The accelerometer node: device type 0, its readings in the manufacturer objects 0x2000:01
 /// (tangential) and 0x2000:02 (centripetal), the raw field values of the configured layout, and
 /// their scale and offset in 0x2001 (REAL32, read only). TPDO n (the `tpdo` key) is sent with the
 /// configured layout; a master that maps it anew gets the objects it maps, packed as CiA 301 says.
+///
+/// Its readings are latched at the instant of the SYNC it answers (or of the SDO read, or of the
+/// timer's TPDO): the bench's true acceleration and rate there, through the accelerometers'
+/// error laws with a new noise draw per latch ([`AccelRole::latch`]). Two SYNCs never give the
+/// same reading, however the physics steps fall between them.
 pub(crate) struct AccelRole {
     config: AccelNodeConfig,
     /// The master changed the TPDO's mapping: send what the mapping says, not the layout.
     pub(super) remapped: bool,
+    sampler: NodeSampler,
+    /// The latest latched readings, g: (tangential, centripetal).
+    latched: (Option<f64>, Option<f64>),
 }
 
 fn field_type_bits(f: &FieldLayout) -> u8 {
@@ -38,26 +48,40 @@ fn field_range(f: &FieldLayout) -> (f64, f64) {
 }
 
 impl AccelRole {
-    pub(crate) fn new(cfg: &AccelNodeConfig) -> Self {
+    pub(crate) fn new(cfg: &AccelNodeConfig, sampler: NodeSampler) -> Self {
         AccelRole {
             config: cfg.clone(),
             remapped: false,
+            sampler,
+            latched: (None, None),
         }
+    }
+
+    /// Latches the readings of the instant `at`: the truth there through the error laws (no
+    /// reading when the bench has no truth there: sent as 0 g).
+    pub(super) fn latch(&mut self, at: Instant) {
+        self.latched = match self.sampler.truth(at) {
+            Some(t) => (
+                self.sampler.bank.tangential(t.epsilon_rad_s2, 1.0),
+                self.sampler.bank.centripetal(t.omega_rad_s, 1.0),
+            ),
+            None => (None, None),
+        };
     }
 
     pub(super) fn tpdo_number(&self) -> u8 {
         PdoId::from_cob_id(self.config.layout.cob_id()).map_or(1, |p| p.number())
     }
 
-    fn reading(&self, state: &TrueState) -> AccelReading {
+    fn reading(&self) -> AccelReading {
         // An ADC saturates: a reading outside what a field can carry is sent at its limit.
         let sat = |v: Option<f64>, f: &FieldLayout| {
             let (lo, hi) = field_range(f);
             v.unwrap_or(0.0).clamp(lo, hi)
         };
         AccelReading {
-            tangential: sat(state.sample.accel_tangential, &self.config.fields[0]),
-            centripetal: sat(state.sample.accel_centripetal, &self.config.fields[1]),
+            tangential: sat(self.latched.0, &self.config.fields[0]),
+            centripetal: sat(self.latched.1, &self.config.fields[1]),
         }
     }
 
@@ -148,12 +172,9 @@ impl AccelRole {
         Ok(set)
     }
 
-    pub(super) fn tpdo_values(
-        &self,
-        mapping: &PdoMapping,
-        state: &TrueState,
-    ) -> ratebench_canopen::Result<Vec<u64>> {
-        let r = self.reading(state);
+    /// The values of `mapping` from the latched readings.
+    pub(super) fn tpdo_values(&self, mapping: &PdoMapping) -> ratebench_canopen::Result<Vec<u64>> {
+        let r = self.reading();
         let f = self.config.fields;
         raw_values(mapping, |i, s| match (i, s) {
             (ACCEL_READINGS, 1) => Some(Self::raw_of(&f[0], r.tangential)),
@@ -163,9 +184,10 @@ impl AccelRole {
         })
     }
 
-    /// The TPDO with the configured layout (byte order and offsets as configured).
-    pub(super) fn layout_tpdo(&self, state: &TrueState, cob_id: u16) -> Option<CanFrame> {
-        match self.config.layout.encode::<CanFrame>(&self.reading(state)) {
+    /// The TPDO with the configured layout (byte order and offsets as configured), from the
+    /// latched readings.
+    pub(super) fn layout_tpdo(&self, cob_id: u16) -> Option<CanFrame> {
+        match self.config.layout.encode::<CanFrame>(&self.reading()) {
             Ok(f) => ratebench_canopen::build_frame(cob_id, f.data()).ok(),
             Err(e) => {
                 tracing::warn!(device = "accelerometer", "cannot encode reading: {e}");
@@ -213,8 +235,10 @@ impl AccelRole {
         od
     }
 
-    pub(super) fn refresh(&self, od: &mut ObjectDictionary, state: &TrueState) {
-        let r = self.reading(state);
+    /// The reading objects as read by SDO at `now` (latched then).
+    pub(super) fn refresh(&mut self, od: &mut ObjectDictionary, now: Instant) {
+        self.latch(now);
+        let r = self.reading();
         let f = &self.config.fields;
         let _ = od.set(
             ACCEL_READINGS,

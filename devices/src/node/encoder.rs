@@ -9,9 +9,17 @@ use ratebench_canopen::pdo::{Mappable, PdoId, PdoKind, PdoMapping, PdoParams, Pd
 use ratebench_canopen::sdo::{AbortCode, Access, ObjectDictionary, Value};
 
 use crate::config::EncoderNodeConfig;
-use crate::runner::TrueState;
 
 use super::raw_values;
+use super::sample::NodeSampler;
+
+/// What the encoder latched: its reading unwrapped over turns (rad) and the true rate (rad/s,
+/// for the speed object).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub(crate) struct Latched {
+    pub(crate) angle_rad: Option<f64>,
+    pub(crate) omega_rad_s: f64,
+}
 
 /// CiA 406 operating parameters 0x6000 (UNSIGNED16): bit 0 code sequence (1: the position
 /// counts down when the shaft turns the positive way), bit 2 scaling function (always on: the
@@ -35,7 +43,9 @@ pub(crate) const OFFSET_VALUE: u16 = 0x6509;
 const SCALING_BIT: u16 = 1 << 2;
 const CODE_SEQUENCE_BIT: u16 = 1 << 0;
 
-/// The CiA 406 encoder.
+/// The CiA 406 encoder. Its position is latched at the instant of the SYNC it answers (or of
+/// the SDO read, the preset, the timer's TPDO): the bench's encoder read at the true angle of
+/// that instant, through its error law with a new draw per latch ([`EncoderRole::latch`]).
 ///
 /// 0x6002 (total measuring range, UNSIGNED32) is the counter's modulus. A counter that wraps
 /// at 2^32 has a range that does not fit in 32 bits: it reads 0 (2^32 modulo 2^32), and
@@ -49,10 +59,15 @@ pub(crate) struct EncoderRole {
     /// 0x6509: added to the counted position (preset).
     offset: i64,
     booted: Instant,
+    sampler: NodeSampler,
+    latched: Latched,
 }
 
 impl EncoderRole {
-    pub(crate) fn new(cfg: &EncoderNodeConfig) -> ratebench_canopen::Result<Self> {
+    pub(crate) fn new(
+        cfg: &EncoderNodeConfig,
+        sampler: NodeSampler,
+    ) -> ratebench_canopen::Result<Self> {
         cia406::Encoder::new(cfg.encoder.clone())?;
         Ok(EncoderRole {
             initial: cfg.encoder.clone(),
@@ -60,7 +75,21 @@ impl EncoderRole {
             operating: SCALING_BIT,
             offset: 0,
             booted: Instant::now(),
+            sampler,
+            latched: Latched::default(),
         })
+    }
+
+    /// Latches the reading of the instant `at`: the encoder read at the true angle there (no
+    /// reading, sent as 0, when the bench has no truth there).
+    pub(super) fn latch(&mut self, at: Instant) {
+        self.latched = match self.sampler.truth(at) {
+            Some(t) => Latched {
+                angle_rad: self.sampler.bank.encoder_unwrapped(t.theta_rad),
+                omega_rad_s: t.omega_rad_s,
+            },
+            None => Latched::default(),
+        };
     }
 
     pub(super) fn reset(&mut self) {
@@ -73,20 +102,15 @@ impl EncoderRole {
         self.config.total_range.unwrap_or(1 << 32) as i64
     }
 
-    /// The reading of the bench's encoder in this node's units, latched at the host instant
-    /// `now` (see [`TrueState::encoder_at`]).
+    /// A latched reading in this node's units.
     #[cfg(test)]
-    pub(crate) fn reading(
-        config: &EncoderConfig,
-        state: &TrueState,
-        now: Instant,
-    ) -> EncoderReading {
-        Self::reading_with(config, false, 0, state, now)
+    pub(crate) fn reading(config: &EncoderConfig, latched: &Latched) -> EncoderReading {
+        Self::reading_with(config, false, 0, latched)
     }
 
-    fn counted(config: &EncoderConfig, ccw: bool, state: &TrueState, now: Instant) -> i64 {
+    fn counted(config: &EncoderConfig, ccw: bool, latched: &Latched) -> i64 {
         let upr = f64::from(config.units_per_revolution);
-        let units = (state.encoder_at(now).unwrap_or(0.0) * upr / TAU).round() as i64;
+        let units = (latched.angle_rad.unwrap_or(0.0) * upr / TAU).round() as i64;
         if ccw { -units } else { units }
     }
 
@@ -94,11 +118,10 @@ impl EncoderRole {
         config: &EncoderConfig,
         ccw: bool,
         offset: i64,
-        state: &TrueState,
-        now: Instant,
+        latched: &Latched,
     ) -> EncoderReading {
         let upr = f64::from(config.units_per_revolution);
-        let units = Self::counted(config, ccw, state, now) + offset;
+        let units = Self::counted(config, ccw, latched) + offset;
         let range = config.total_range.unwrap_or(1 << 32) as i64;
         let wrapped = units.rem_euclid(range);
         let position = match config.position_type {
@@ -107,7 +130,7 @@ impl EncoderRole {
             PositionType::I32 => i64::from(wrapped as u32 as i32),
         };
         let sign = if ccw { -1.0 } else { 1.0 };
-        let speed = (sign * state.omega_rad_s * upr / TAU)
+        let speed = (sign * latched.omega_rad_s * upr / TAU)
             .round()
             .clamp(f64::from(i16::MIN), f64::from(i16::MAX)) as i16;
         EncoderReading {
@@ -116,20 +139,20 @@ impl EncoderRole {
         }
     }
 
-    fn current(&self, state: &TrueState, now: Instant) -> EncoderReading {
+    /// The latched reading, in this node's units and with its preset.
+    fn current(&self) -> EncoderReading {
         let mut r = Self::reading_with(
             &self.config,
             self.operating & CODE_SEQUENCE_BIT != 0,
             self.offset,
-            state,
-            now,
+            &self.latched,
         );
         if r.speed.is_none() {
             let c = EncoderConfig {
                 speed: true,
                 ..self.config.clone()
             };
-            r.speed = Self::reading_with(&c, self.operating & 1 != 0, 0, state, now).speed;
+            r.speed = Self::reading_with(&c, self.operating & 1 != 0, 0, &self.latched).speed;
         }
         r
     }
@@ -169,13 +192,9 @@ impl EncoderRole {
         Ok(set)
     }
 
-    pub(super) fn tpdo_values(
-        &self,
-        mapping: &PdoMapping,
-        state: &TrueState,
-        now: Instant,
-    ) -> ratebench_canopen::Result<Vec<u64>> {
-        let r = self.current(state, now);
+    /// The values of `mapping` from the latched reading.
+    pub(super) fn tpdo_values(&self, mapping: &PdoMapping) -> ratebench_canopen::Result<Vec<u64>> {
+        let r = self.current();
         raw_values(mapping, |i, s| match (i, s) {
             (cia406::POSITION_VALUE, 0) => Some(r.position as u32 as u64),
             (cia406::SPEED_VALUE, 1) => Some(u64::from(r.speed.unwrap_or(0) as u16)),
@@ -270,8 +289,10 @@ impl EncoderRole {
         od
     }
 
-    pub(super) fn refresh(&self, od: &mut ObjectDictionary, state: &TrueState, now: Instant) {
-        let r = self.current(state, now);
+    /// The position objects as read by SDO at `now` (latched then).
+    pub(super) fn refresh(&mut self, od: &mut ObjectDictionary, now: Instant) {
+        self.latch(now);
+        let r = self.current();
         let _ = od.set(cia406::POSITION_VALUE, 0, self.position_value(r.position));
         let _ = od.set(cia406::SPEED_VALUE, 1, Value::I16(r.speed.unwrap_or(0)));
         let tenths_h = (self.booted.elapsed().as_secs() / 360).min(u64::from(u32::MAX)) as u32;
@@ -299,13 +320,7 @@ impl EncoderRole {
     }
 
     /// Returns the new TPDO1 event timer if 0x6200 changed.
-    pub(super) fn written(
-        &mut self,
-        od: &mut ObjectDictionary,
-        index: u16,
-        state: &TrueState,
-        now: Instant,
-    ) {
+    pub(super) fn written(&mut self, od: &mut ObjectDictionary, index: u16, now: Instant) {
         match (index, od.get(index, 0)) {
             (cia406::UNITS_PER_REVOLUTION, Some(Value::U32(upr))) if upr > 0 => {
                 self.config.units_per_revolution = upr;
@@ -318,11 +333,11 @@ impl EncoderRole {
             (OPERATING_PARAMETERS, Some(Value::U16(v))) => self.operating = v,
             (PRESET_VALUE, Some(v)) => {
                 let preset = v.as_i64().unwrap_or(0).rem_euclid(1 << 32);
+                self.latch(now);
                 let counted = Self::counted(
                     &self.config,
                     self.operating & CODE_SEQUENCE_BIT != 0,
-                    state,
-                    now,
+                    &self.latched,
                 );
                 self.offset = (preset - counted).rem_euclid(self.range());
                 if self.offset >= 1 << 31 {
@@ -342,20 +357,19 @@ mod tests {
     fn encoder_position_wraps_and_scales() {
         let mut c = EncoderConfig::new(NodeId::new(5).unwrap());
         c.units_per_revolution = 1000;
-        let s = TrueState {
-            encoder_unwrapped_rad: Some(-TAU / 4.0),
+        let s = Latched {
+            angle_rad: Some(-TAU / 4.0),
             omega_rad_s: TAU,
-            ..TrueState::default()
         };
-        let r = EncoderRole::reading(&c, &s, Instant::now());
+        let r = EncoderRole::reading(&c, &s);
         assert_eq!(r.position, (1i64 << 32) - 250);
         c.position_type = PositionType::I32;
         c.speed = true;
-        let r = EncoderRole::reading(&c, &s, Instant::now());
+        let r = EncoderRole::reading(&c, &s);
         assert_eq!(r.position, -250);
         assert_eq!(r.speed, Some(1000));
         c.total_range = Some(4000);
         c.position_type = PositionType::U32;
-        assert_eq!(EncoderRole::reading(&c, &s, Instant::now()).position, 3750);
+        assert_eq!(EncoderRole::reading(&c, &s).position, 3750);
     }
 }

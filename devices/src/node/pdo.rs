@@ -21,37 +21,40 @@ pub(super) fn scheduler_of(p: &PdoParams) -> TpdoScheduler {
 }
 
 impl Node {
-    pub(super) fn on_sync(&mut self) {
-        // The instant the SYNC is handled: what a synchronous TPDO's reading is latched at.
-        let now = Instant::now();
+    /// A SYNC received at `at` (its instant on the bus, as the link reported it): the sensor
+    /// roles latch their readings of that instant (once, for every TPDO it triggers), then
+    /// the synchronous TPDOs due go out.
+    pub(super) fn on_sync(&mut self, at: Instant) {
         let state = *self.state.borrow();
-        if let Role::Drive(d) = &mut self.role {
-            d.on_sync();
+        match &mut self.role {
+            Role::Drive(d) => d.on_sync(),
+            role => role.latch(at),
         }
         for k in 0..4 {
             let p = &self.pdos.tpdos()[k];
             if p.is_valid()
                 && p.is_synchronous()
                 && self.schedulers[k].on_sync()
-                && let Some(f) = self.tpdo_frame(k, &state, now)
+                && let Some(f) = self.tpdo_frame(k, &state)
             {
                 self.emit(f);
             }
         }
     }
 
-    pub(super) fn tpdo_frame(&self, k: usize, state: &TrueState, now: Instant) -> Option<CanFrame> {
+    /// TPDO `k + 1` from the latched readings (a sensor's) or `state` (the drive's).
+    pub(super) fn tpdo_frame(&self, k: usize, state: &TrueState) -> Option<CanFrame> {
         let p = &self.pdos.tpdos()[k];
         if let Role::Accel(a) = &self.role
             && !a.remapped
             && usize::from(a.tpdo_number()) == k + 1
         {
-            return a.layout_tpdo(state, p.can_id());
+            return a.layout_tpdo(p.can_id());
         }
         let m = p.pdo_mapping().ok()?;
         match self
             .role
-            .tpdo_values(&m, state, now)
+            .tpdo_values(&m, state)
             .and_then(|v| m.pack_frame::<CanFrame>(p.can_id(), &v))
         {
             Ok(f) => Some(f),

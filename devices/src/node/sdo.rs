@@ -51,9 +51,9 @@ impl Node {
         let state = *self.state.borrow();
         let _ = self.od.set(0x1001, 0, Value::U8(self.error_register()));
         let error_code = self.latched.or(self.device_error).or(self.comm_error);
-        match &self.role {
-            Role::Encoder(e) => e.refresh(&mut self.od, &state, Instant::now()),
-            Role::Accel(a) => a.refresh(&mut self.od, &state),
+        match &mut self.role {
+            Role::Encoder(e) => e.refresh(&mut self.od, Instant::now()),
+            Role::Accel(a) => a.refresh(&mut self.od, Instant::now()),
             Role::Drive(d) => d.refresh(&mut self.od, &state, error_code.unwrap_or(0)),
         }
         if let Ok((
@@ -144,10 +144,9 @@ impl Node {
                     .set(cia406::CYCLIC_TIMER, 0, Value::U16(p.event_timer_ms));
             }
         }
-        let state = *self.state.borrow();
         match &mut self.role {
             Role::Encoder(e) => {
-                e.written(&mut self.od, index, &state, Instant::now());
+                e.written(&mut self.od, index, Instant::now());
                 if index == cia406::CYCLIC_TIMER
                     && let Some(Value::U16(ms)) = self.od.get(index, 0)
                 {

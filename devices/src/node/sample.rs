@@ -1,0 +1,28 @@
+//! What a sensor node latches: the bench's truth at the node's instant (the SYNC it answers)
+//! through the bench's error laws, a new draw at every latch.
+
+use std::time::Instant;
+
+use ratebench_sim::SensorBank;
+
+use crate::truth::{TruthAt, TruthHistory};
+
+/// A node's sensors: the truth at an instant (interpolated between the physics steps, carried
+/// forward from the newest step when the physics is behind, [`TruthHistory::at`]) and the
+/// bank that turns it into readings.
+pub(crate) struct NodeSampler {
+    truth: TruthHistory,
+    pub(super) bank: SensorBank,
+}
+
+impl NodeSampler {
+    pub(crate) fn new(truth: TruthHistory, bank: SensorBank) -> Self {
+        NodeSampler { truth, bank }
+    }
+
+    /// The truth at `at` (`None` before the physics' first step, or when it has stopped for
+    /// longer than [`crate::truth::TRUTH_EXTRAPOLATION`]).
+    pub(super) fn truth(&self, at: Instant) -> Option<TruthAt> {
+        self.truth.at(at)
+    }
+}
