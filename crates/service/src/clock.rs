@@ -14,6 +14,9 @@
 //! The 32-bit device counter is unwrapped (it wraps every 71.6 min at 1 µs); a jump of the
 //! device's time against the host's by more than [`DeviceClock::MAX_STEP_US`] (a device
 //! reset, a reopened link) starts the estimate again. Pure: no IO, no clock of its own.
+//!
+//! [`SerialStamper`] applies it to a KVH link's samples (format B frames; format A frames,
+//! which have no device time, keep their receipt time), the same way live and in replay.
 
 /// The offset-and-drift estimator of one device's clock (see the module docs).
 #[derive(Debug, Clone, Default)]
@@ -136,6 +139,83 @@ impl DeviceClock {
     }
 }
 
+/// The time stamps of one KVH link's samples, live ([`crate::runtime`]'s serial reader) and in
+/// `replay`, from the same inputs: each read's bytes, its receipt time and the end of the
+/// latest estimation window cut before it.
+///
+/// A format B frame's samples are stamped at the frame's device time mapped to host time by
+/// the link's [`DeviceClock`] (observed once per frame, at the read's receipt time): the
+/// instant the IMU took the sample, plus the least delay seen, instead of the receipt time
+/// with its jitter (the IMU's frames wait in the UART, the pty or the reader's scheduling for
+/// 0.1 to several ms). Until the clock has its first fit (the first [`DeviceClock::BLOCK`]
+/// frames) and after a restart, the receipt time. A format A frame has no device time: its
+/// samples keep the receipt time.
+///
+/// A mapped time is never before the end of a window already cut (`cut_us`: what the window
+/// held is final when it is cut, see [`crate::samples::SampleStore::stamp`]; such a sample is
+/// counted as late and goes to the next window) nor before the link's previous stamp (a refit
+/// of the line may move the mapping back by a few µs; the store takes a channel's samples in
+/// time order).
+///
+/// Replay reproduces `cut_us` from the recorded window ends: the live reader takes its receipt
+/// time strictly after the latest cut (`max(now, cut + 1)`, under the store's lock), so the
+/// windows cut before a read are exactly those whose end is before its receipt time
+/// ([`cut_before`]).
+#[derive(Debug, Clone, Default)]
+pub(crate) struct SerialStamper {
+    clock: DeviceClock,
+    /// The device time of the last frame observed.
+    last_device: Option<u64>,
+    /// The link's last format-B stamp.
+    last_stamp: u64,
+    late: u64,
+}
+
+impl SerialStamper {
+    /// Stamps in place the samples of one read (received at their `t_us`), with `cut_us` the
+    /// end of the latest window cut before the read.
+    pub(crate) fn stamp(&mut self, samples: &mut [crate::samples::Sample], cut_us: u64) {
+        for s in samples {
+            let Some(d) = s.device_us else { continue };
+            if self.last_device != Some(d) {
+                self.last_device = Some(d);
+                // Format B's stamp is 32 bits: `device_us` holds it as read.
+                self.clock.observe(d as u32, s.t_us);
+            }
+            let mapped = self.clock.map(d as u32).unwrap_or(s.t_us);
+            if mapped < cut_us {
+                self.late += 1;
+            }
+            let t = mapped.max(cut_us).max(self.last_stamp);
+            self.last_stamp = t;
+            s.t_us = t;
+        }
+    }
+
+    /// Times the device clock's estimate started again (a device reset, a reopened link).
+    pub(crate) fn restarts(&self) -> u64 {
+        self.clock.restarts()
+    }
+
+    /// Samples whose device time fell in a window already cut (stamped at its end).
+    pub(crate) fn late(&self) -> u64 {
+        self.late
+    }
+
+    /// The fitted drift of the device's clock, once fitted.
+    pub(crate) fn drift(&self) -> Option<f64> {
+        self.clock.drift()
+    }
+}
+
+/// The end of the latest window cut before a read received at `t_us`, from the window ends in
+/// the order they were cut (`ends`, non-decreasing, as `estimates.csv` lists them): the
+/// latest end before `t_us`, 0 if none (see [`SerialStamper`]).
+pub(crate) fn cut_before(ends: &[u64], t_us: u64) -> u64 {
+    let n = ends.partition_point(|e| *e < t_us);
+    n.checked_sub(1).map_or(0, |i| ends[i])
+}
+
 impl Line {
     fn at(&self, d: u64) -> f64 {
         self.h0 + (d as f64 - self.d0 as f64) * self.rate
@@ -248,6 +328,97 @@ mod tests {
         let a = c.map(last).unwrap();
         let b = c.map(last.wrapping_sub(2_000)).unwrap();
         assert!(a > b && (a - b).abs_diff(2_000) < 5, "{a} {b}");
+    }
+
+    fn sample(t_us: u64, device_us: Option<u64>) -> crate::samples::Sample {
+        crate::samples::Sample {
+            channel: ratebench_core::Channel::Gyro,
+            t_us,
+            device_us,
+            value: 0.0,
+        }
+    }
+
+    /// Frames stamped every 1 ms by the device, read in bursts of 1 to 4 frames after a
+    /// delay of 600 µs plus a heavy tail (mean 1.5 ms), while windows are cut every 10 ms of
+    /// host time: once fitted, a sample is stamped at its device time plus a constant (the
+    /// least delay), or, when that fell in a window already cut (late, counted), at the cut;
+    /// never before the cut, never going back. Format A samples keep their receipt time.
+    #[test]
+    fn a_links_samples_are_stamped_at_their_device_time_after_the_cut_in_order() {
+        let mut st = SerialStamper::default();
+        let mut link = Link { seed: 11 };
+        let offset = 2_000_000u64;
+        let (mut at_cut, mut n) = (0, 0);
+        let mut errors = Vec::new();
+        let mut last = 0;
+        let mut k = 0u64;
+        while k < 20_000 {
+            let burst = 1 + k % 4;
+            let frames: Vec<u64> = (k..k + burst).collect();
+            k += burst;
+            let newest = *frames.last().unwrap();
+            let receipt = offset + newest * 1000 + (link.delay_us() * 3.0) as u64;
+            let cut = (receipt - 1) / 10_000 * 10_000;
+            let mut s: Vec<_> = frames
+                .iter()
+                .map(|d| sample(receipt, Some(d * 1000)))
+                .collect();
+            s.push(sample(receipt, None));
+            st.stamp(&mut s, cut);
+            let a = s.pop().unwrap();
+            assert_eq!(a.t_us, receipt, "format A keeps its receipt time");
+            for (x, d) in s.iter().zip(&frames) {
+                assert!(
+                    x.t_us >= cut && x.t_us >= last,
+                    "{x:?} after {last}, cut {cut}"
+                );
+                last = x.t_us;
+                // After the first fits.
+                if *d < 5_000 {
+                    continue;
+                }
+                n += 1;
+                if x.t_us == cut {
+                    at_cut += 1;
+                } else {
+                    errors.push(x.t_us as f64 - (offset + d * 1000) as f64);
+                }
+            }
+        }
+        errors.sort_by(f64::total_cmp);
+        let median = errors[errors.len() / 2];
+        let on_time = errors
+            .iter()
+            .filter(|e| (**e - median).abs() < 60.0)
+            .count();
+        println!(
+            "{n} samples: {on_time} at device time + {median} µs (± 60 µs), {at_cut} late \
+             (at the cut); receipt delays 600 µs + 900 µs on average"
+        );
+        // The least delay is 600 µs; the lower envelope of blocks of reads is a little above.
+        assert!((600.0..700.0).contains(&median), "latency {median} µs");
+        assert!(
+            on_time + at_cut >= n - n / 50,
+            "{on_time} + {at_cut} of {n}"
+        );
+        assert!(st.late() >= at_cut as u64);
+        assert_eq!(st.restarts(), 0);
+        assert!(st.drift().is_some_and(|d| d.abs() < 1e-5));
+    }
+
+    #[test]
+    fn the_cut_before_a_read_is_the_latest_window_end_before_its_receipt() {
+        let ends = [10_000, 20_000, 20_000, 30_001];
+        assert_eq!(cut_before(&ends, 5), 0);
+        assert_eq!(
+            cut_before(&ends, 10_000),
+            0,
+            "read at that µs: before that cut"
+        );
+        assert_eq!(cut_before(&ends, 10_001), 10_000);
+        assert_eq!(cut_before(&ends, 30_001), 20_000);
+        assert_eq!(cut_before(&ends, 99_999), 30_001);
     }
 
     #[test]

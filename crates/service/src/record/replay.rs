@@ -121,18 +121,21 @@ struct InputEnd {
     t_us: u64,
 }
 
-/// Decodes a serial capture into `samples`.
+/// Decodes a serial capture into `samples`, stamped as the live reader did (format B: device
+/// time mapped to host time, after the window cut before each read, found from the recorded
+/// window ends `cuts`: [`crate::clock::SerialStamper`]).
 fn read_serial(
     dir: &Path,
     settings: &Settings,
     link: &crate::config::SerialConfig,
-    samples: &mut Vec<Sample>,
+    (samples, cuts): (&mut Vec<Sample>, &[u64]),
     notes: &mut Vec<String>,
 ) -> Result<InputEnd, ServiceError> {
     let name = serial_file(&link.name);
     let path = dir.join(&name);
     let complete = open_complete(&path)?;
     let mut kvh = KvhSamples::new(link, settings.gyro_unit());
+    let mut stamper = crate::clock::SerialStamper::default();
     let mut last = 0;
     let mut n = 0u64;
     for (i, line) in complete.reader.lines().enumerate() {
@@ -149,7 +152,10 @@ fn read_serial(
         if rest == "reopen" {
             kvh.reopened();
         } else {
+            let from = samples.len();
             kvh.feed(&parse_hex(rest).ok_or_else(bad)?, t, samples);
+            let cut = crate::clock::cut_before(cuts, t);
+            stamper.stamp(&mut samples[from..], cut);
         }
         last = t;
     }
@@ -222,14 +228,14 @@ fn read_can(
 fn read_inputs(
     dir: &Path,
     settings: &Settings,
-    epoch_unix_us: u64,
+    (epoch_unix_us, cuts): (u64, &[u64]),
     notes: &mut Vec<String>,
 ) -> Result<(SampleStore, Vec<InputEnd>), ServiceError> {
     let mut store = SampleStore::new(settings.timeouts_us(), u64::MAX);
     let mut samples: Vec<Sample> = Vec::new();
     let mut ends: Vec<InputEnd> = Vec::new();
     for s in &settings.service.serial {
-        ends.push(read_serial(dir, settings, s, &mut samples, notes)?);
+        ends.push(read_serial(dir, settings, s, (&mut samples, cuts), notes)?);
     }
     if let Some(can) = &settings.service.can {
         ends.push(read_can(
@@ -264,7 +270,25 @@ pub fn replay(
 ) -> Result<ReplayReport, ServiceError> {
     let mut notes = Vec::new();
     let meta = read_meta(dir, &mut notes)?;
-    let (mut store, ends) = read_inputs(dir, settings, meta.epoch_unix_us, &mut notes)?;
+    let est_path = dir.join(ESTIMATES_CSV);
+    let mut complete = open_complete(&est_path)?;
+    let mut text = String::new();
+    complete
+        .reader
+        .read_to_string(&mut text)
+        .map_err(|e| rec_err(&est_path, e))?;
+    // The windows' ends, in the order they were cut: the serial stamps depend on them.
+    let window_ends: Vec<u64> = text
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split(',').nth(1).and_then(to_us))
+        .collect();
+    let (mut store, ends) = read_inputs(
+        dir,
+        settings,
+        (meta.epoch_unix_us, &window_ends),
+        &mut notes,
+    )?;
     let cut = if meta.finished {
         None
     } else {
@@ -274,13 +298,6 @@ pub fn replay(
         })
     };
 
-    let est_path = dir.join(ESTIMATES_CSV);
-    let mut complete = open_complete(&est_path)?;
-    let mut text = String::new();
-    complete
-        .reader
-        .read_to_string(&mut text)
-        .map_err(|e| rec_err(&est_path, e))?;
     let mut lines = text.lines();
     let header = lines.next();
     if complete.torn_bytes > 0 {

@@ -1,4 +1,14 @@
 //! The reader of one serial link: KVH frames into samples.
+//!
+//! Time stamps: a read is stamped when it returns (under the sample store's lock, strictly
+//! after the end of the latest window cut). A format B frame's samples then take the frame's
+//! device time mapped to host time by the link's offset-and-drift estimator (the lower
+//! envelope of receipt minus device time, [`crate::clock::SerialStamper`]): the instant the IMU
+//! sampled, not the instant its bytes were read. Format A frames have no device time and keep
+//! the read's time. The recording stores each read's bytes and receipt time, from which replay
+//! recomputes the same mapping. Restarts of the device clock's estimate (a device reset, a
+//! reopened link) are counted and logged, as are samples whose device time fell in a window
+//! already cut (they go to the next window).
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -11,6 +21,7 @@ use tokio_util::sync::CancellationToken;
 
 use super::reconnect::{Session, reconnecting};
 use super::shared::{Shared, lock};
+use crate::clock::SerialStamper;
 use crate::config::{KvhFormat, SerialConfig, Settings};
 use crate::links::{KvhSamples, SerialLink, SerialStream};
 use crate::samples::Sample;
@@ -35,6 +46,8 @@ pub(super) async fn serial_task(
         buf: vec![0u8; 4096],
         samples: Vec::with_capacity(64),
         last: Default::default(),
+        stamper: SerialStamper::default(),
+        logged: (0, 0),
     };
     reader.last = *reader.kvh.stats();
     let opener = &link.opener;
@@ -111,6 +124,11 @@ struct Reader<'a> {
     samples: Vec<Sample>,
     /// The decoder's counters when last counted into the metrics.
     last: DecoderStats,
+    /// The format B stamps (kept across reopenings: a reopened link whose device clock jumped
+    /// restarts the estimate itself).
+    stamper: SerialStamper,
+    /// The stamper's restarts and late samples when last logged.
+    logged: (u64, u64),
 }
 
 impl Reader<'_> {
@@ -143,14 +161,20 @@ impl Reader<'_> {
         let last = self.last;
         let t_us = {
             let mut store = lock(&shared.store);
-            let t_us = shared.now_us();
+            // The end of the latest window cut (a time is never stamped before it).
+            let cut = store.stamp(0);
+            // Strictly after that cut, so that replay tells the windows cut before this read
+            // by their ends alone (see `SerialStamper`).
+            let t_us = shared.now_us().max(cut + 1);
             self.samples.clear();
             self.kvh.feed(&self.buf[..n], t_us, &mut self.samples);
+            self.stamper.stamp(&mut self.samples, cut);
             for s in &self.samples {
                 store.push(*s);
             }
             t_us
         };
+        self.log_stamps();
         if let Some(r) = &shared.recorder {
             r.serial(self.index, t_us, &self.buf[..n]);
         }
@@ -175,6 +199,34 @@ impl Reader<'_> {
         self.last = *s;
     }
 }
+
+impl Reader<'_> {
+    /// Logs a restart of the device clock's estimate, and the late samples every
+    /// [`LATE_LOG_EVERY`].
+    fn log_stamps(&mut self) {
+        let (restarts, late) = (self.stamper.restarts(), self.stamper.late());
+        if restarts > self.logged.0 {
+            tracing::warn!(
+                link = %self.name,
+                restarts,
+                "the IMU's device clock jumped (a reset or a reopened link): its mapping to \
+                 host time starts again; receipt times until it is fitted"
+            );
+        }
+        if late / LATE_LOG_EVERY > self.logged.1 / LATE_LOG_EVERY {
+            tracing::info!(
+                link = %self.name,
+                late,
+                drift = self.stamper.drift().unwrap_or(0.0),
+                "samples whose device time fell in a window already cut (moved to the next)"
+            );
+        }
+        self.logged = (restarts, late);
+    }
+}
+
+/// The late samples between two log lines.
+const LATE_LOG_EVERY: u64 = 1000;
 
 /// How long a link whose check failed waits before it is reopened and checked again.
 const RECHECK_AFTER: Duration = Duration::from_secs(2);
