@@ -18,8 +18,10 @@
 //! or its return after a vanish). Frame `k` stands for the instant `k / rate_hz` after power-on
 //! (absolute deadlines, so lateness does not accumulate), and carries the bench's sensors
 //! sampled at that instant: the true rate, angle and acceleration there (interpolated between
-//! the physics steps, [`crate::TruthHistory`]; the thread waits up to [`MAX_STEP_WAIT`] for a
-//! late physics thread to pass the instant, then carries the newest step forward), put through
+//! the physics steps, [`crate::TruthHistory`], or carried forward from the newest step by its
+//! rate and acceleration when that is at most [`STEP_AHEAD`] before the instant, so that the
+//! frame goes out at once, as a real IMU's does; a physics thread later than that is waited for,
+//! up to [`MAX_STEP_WAIT`]), put through
 //! the gyro's (and, with `accel_at_radius`, the accelerometers') error laws with a new noise
 //! draw per frame ([`ratebench_sim::SensorBank`], its own random stream). So no frame repeats
 //! a reading, and frame `k`'s values are the truth at frame `k`'s instant, whatever the
@@ -214,8 +216,11 @@ pub(crate) struct ImuTask {
     pub(crate) peer_baud: Arc<Mutex<Option<String>>>,
 }
 
-/// How long a frame waits for the physics to step past its instant.
+/// How long a frame waits for a late physics thread to come near its instant.
 pub(crate) const MAX_STEP_WAIT: Duration = Duration::from_millis(20);
+/// How far before a frame's instant the newest physics step may be for the frame to go out
+/// without waiting (the truth carried forward from it by its rate and acceleration).
+pub(crate) const STEP_AHEAD: Duration = Duration::from_millis(2);
 
 /// The IMU's sensors: the bench's truth sampled at a frame's instant through the error laws.
 pub(crate) struct Sampler {
@@ -235,10 +240,9 @@ impl Sampler {
     }
 
     /// The sample of the instant `at` (frames `period_s` apart, the white noise's sigma times
-    /// `scale`): every channel `None` (sent as invalid) when the physics has no truth there
-    /// (stopped for longer than [`crate::truth::TRUTH_EXTRAPOLATION`]).
+    /// `scale`): every channel `None` (sent as invalid) before the physics' first step.
     fn sample(&mut self, at: Instant, period_s: f64, scale: f64) -> SampleRow {
-        let Some(t) = self.truth.at_when_stepped(at, MAX_STEP_WAIT) else {
+        let Some(t) = self.truth.at_when_near(at, STEP_AHEAD, MAX_STEP_WAIT) else {
             return SampleRow::default();
         };
         let gyro = self.bank.gyro(t.omega_rad_s, period_s, scale);
@@ -672,8 +676,9 @@ mod tests {
             // The accelerometers at radius are sampled at the same instant.
             assert!(s.accel_tangential.is_some() && s.accel_centripetal.is_some());
         }
-        // No truth there (the physics stopped): the frame's channels are invalid.
-        let s = sampler.sample(t0 + Duration::from_secs(5), 1e-3, 1.0);
+        // Before the physics' first step: the frame's channels are invalid.
+        let mut none = Sampler::new(TruthHistory::default(), sim.sensors(10), true);
+        let s = none.sample(t0, 1e-3, 1.0);
         assert_eq!((s.gyro, s.accel_tangential), (None, None));
     }
 

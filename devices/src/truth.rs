@@ -71,17 +71,38 @@ impl TruthHistory {
         self.lock().back().map(|s| s.at)
     }
 
-    /// The truth at host instant `t` once the physics has stepped past it: waits (sleeping
-    /// 200 µs at a time) until a step at or after `t` is recorded, for at most `wait`, then
-    /// answers as [`TruthHistory::at`] does (carried forward from the newest step if the
-    /// physics is still behind). For a device thread that samples the truth at its own instant;
-    /// not for an async task (it blocks).
-    pub fn at_when_stepped(&self, t: Instant, wait: Duration) -> Option<TruthAt> {
+    /// The truth at host instant `t` once the physics is close to it: waits (sleeping 200 µs at
+    /// a time) until a step no earlier than `t − ahead` is recorded, for at most `wait`, then
+    /// answers as [`TruthHistory::at_or_carried`] does (interpolated, or carried forward from
+    /// the newest step). For a device thread that samples the truth at its
+    /// own instant and sends at once, as a real sensor does: with `ahead` a step or two, it
+    /// neither waits for the physics' next step (which would add up to a step to its latency)
+    /// nor carries a late physics' state far. Not for an async task (it blocks).
+    pub fn at_when_near(&self, t: Instant, ahead: Duration, wait: Duration) -> Option<TruthAt> {
         let deadline = Instant::now() + wait;
-        while self.newest().is_none_or(|n| n < t) && Instant::now() < deadline {
+        let from = t.checked_sub(ahead).unwrap_or(t);
+        while self.newest().is_none_or(|n| n < from) && Instant::now() < deadline {
             std::thread::sleep(Duration::from_micros(200));
         }
-        self.at(t)
+        self.at_or_carried(t)
+    }
+
+    /// [`TruthHistory::at`], or, past [`TRUTH_EXTRAPOLATION`] after the newest step (a physics
+    /// thread stopped or starved for longer), that step carried forward at its rate: the
+    /// devices' best guess of where the table is. `None` before the first step (or before the
+    /// oldest step kept).
+    pub fn at_or_carried(&self, t: Instant) -> Option<TruthAt> {
+        if let Some(a) = self.at(t) {
+            return Some(a);
+        }
+        let h = self.lock();
+        let s = *h.back()?;
+        let dt = t.checked_duration_since(s.at)?.as_secs_f64();
+        Some(TruthAt {
+            theta_rad: s.theta + s.omega * dt,
+            omega_rad_s: s.omega,
+            epsilon_rad_s2: 0.0,
+        })
     }
 
     /// The truth at host instant `t`: between two steps, the cubic that matches both steps'
@@ -230,9 +251,14 @@ mod tests {
             std::thread::sleep(Duration::from_millis(30));
             h2.push(t0 + Duration::from_millis(10), 0.02, 3.0, 0.0);
         });
-        // 10 ms after the only step: waits for the step pushed 30 ms on, and interpolates.
+        // 5 ms after the only step, 2 ms ahead allowed: waits for the step pushed 30 ms on,
+        // and interpolates.
         let a = h
-            .at_when_stepped(t0 + Duration::from_millis(5), Duration::from_secs(5))
+            .at_when_near(
+                t0 + Duration::from_millis(5),
+                Duration::from_millis(2),
+                Duration::from_secs(5),
+            )
             .unwrap();
         pusher.join().unwrap();
         assert!(h.newest() == Some(t0 + Duration::from_millis(10)));
@@ -243,9 +269,29 @@ mod tests {
         );
         // A bounded wait: past the newest step it carries the newest forward.
         let far = h
-            .at_when_stepped(t0 + Duration::from_millis(20), Duration::from_millis(1))
+            .at_when_near(
+                t0 + Duration::from_millis(20),
+                Duration::ZERO,
+                Duration::from_millis(1),
+            )
             .unwrap();
         assert!((far.omega_rad_s - 3.0).abs() < 1e-12, "{far:?}");
+        // A physics thread stopped for a second: carried at its rate, where `at` gives up.
+        let late = t0 + Duration::from_millis(1010);
+        assert_eq!(h.at(late), None);
+        let c = h.at_or_carried(late).unwrap();
+        assert!((c.theta_rad - (0.02 + 3.0)).abs() < 1e-9, "{c:?}");
+        // Within `ahead` of the newest step: no wait, carried forward.
+        let t = Instant::now();
+        let near = h
+            .at_when_near(
+                t0 + Duration::from_millis(11),
+                Duration::from_millis(2),
+                Duration::from_secs(5),
+            )
+            .unwrap();
+        assert!(t.elapsed() < Duration::from_secs(1));
+        assert!((near.omega_rad_s - 3.0).abs() < 1e-12, "{near:?}");
     }
 
     #[test]

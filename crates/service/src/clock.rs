@@ -151,11 +151,13 @@ impl DeviceClock {
 /// frames) and after a restart, the receipt time. A format A frame has no device time: its
 /// samples keep the receipt time.
 ///
-/// A mapped time is never before the end of a window already cut (`cut_us`: what the window
-/// held is final when it is cut, see [`crate::samples::SampleStore::stamp`]; such a sample is
-/// counted as late and goes to the next window) nor before the link's previous stamp (a refit
-/// of the line may move the mapping back by a few µs; the store takes a channel's samples in
-/// time order).
+/// A sample whose mapped time falls before the end of a window already cut (`cut_us`) is
+/// dropped and counted as late: what a window held is final when it is cut (see
+/// [`crate::samples::SampleStore::stamp`]), and a sample moved to the next window would put a
+/// reading of one instant at another (on a loaded host 14 % of the gyro's samples came after
+/// their window was cut, by up to 0.2 s). A stamp never goes before the link's previous one
+/// (a refit of the line may move the mapping back by a few µs; the store takes a channel's
+/// samples in time order).
 ///
 /// Replay reproduces `cut_us` from the recorded window ends: the live reader takes its receipt
 /// time strictly after the latest cut (`max(now, cut + 1)`, under the store's lock), so the
@@ -172,24 +174,36 @@ pub(crate) struct SerialStamper {
 }
 
 impl SerialStamper {
-    /// Stamps in place the samples of one read (received at their `t_us`), with `cut_us` the
-    /// end of the latest window cut before the read.
-    pub(crate) fn stamp(&mut self, samples: &mut [crate::samples::Sample], cut_us: u64) {
-        for s in samples {
-            let Some(d) = s.device_us else { continue };
-            if self.last_device != Some(d) {
-                self.last_device = Some(d);
-                // Format B's stamp is 32 bits: `device_us` holds it as read.
-                self.clock.observe(d as u32, s.t_us);
+    /// Stamps in place the samples `samples[from..]` of one read (received at their `t_us`),
+    /// with `cut_us` the end of the latest window cut before the read, and drops the late ones.
+    pub(crate) fn stamp(
+        &mut self,
+        samples: &mut Vec<crate::samples::Sample>,
+        from: usize,
+        cut_us: u64,
+    ) {
+        let mut keep = from;
+        for i in from..samples.len() {
+            let mut s = samples[i];
+            if let Some(d) = s.device_us {
+                if self.last_device != Some(d) {
+                    self.last_device = Some(d);
+                    // Format B's stamp is 32 bits: `device_us` holds it as read.
+                    self.clock.observe(d as u32, s.t_us);
+                }
+                let mapped = self.clock.map(d as u32).unwrap_or(s.t_us);
+                if mapped < cut_us {
+                    self.late += 1;
+                    continue;
+                }
+                let t = mapped.max(self.last_stamp);
+                self.last_stamp = t;
+                s.t_us = t;
             }
-            let mapped = self.clock.map(d as u32).unwrap_or(s.t_us);
-            if mapped < cut_us {
-                self.late += 1;
-            }
-            let t = mapped.max(cut_us).max(self.last_stamp);
-            self.last_stamp = t;
-            s.t_us = t;
+            samples[keep] = s;
+            keep += 1;
         }
+        samples.truncate(keep);
     }
 
     /// Times the device clock's estimate started again (a device reset, a reopened link).
@@ -197,7 +211,7 @@ impl SerialStamper {
         self.clock.restarts()
     }
 
-    /// Samples whose device time fell in a window already cut (stamped at its end).
+    /// Samples dropped because their device time fell in a window already cut.
     pub(crate) fn late(&self) -> u64 {
         self.late
     }
@@ -342,14 +356,14 @@ mod tests {
     /// Frames stamped every 1 ms by the device, read in bursts of 1 to 4 frames after a
     /// delay of 600 µs plus a heavy tail (mean 1.5 ms), while windows are cut every 10 ms of
     /// host time: once fitted, a sample is stamped at its device time plus a constant (the
-    /// least delay), or, when that fell in a window already cut (late, counted), at the cut;
-    /// never before the cut, never going back. Format A samples keep their receipt time.
+    /// least delay), or dropped (counted) when that fell in a window already cut; never
+    /// before the cut, never going back. Format A samples keep their receipt time.
     #[test]
     fn a_links_samples_are_stamped_at_their_device_time_after_the_cut_in_order() {
         let mut st = SerialStamper::default();
         let mut link = Link { seed: 11 };
         let offset = 2_000_000u64;
-        let (mut at_cut, mut n) = (0, 0);
+        let (mut dropped, mut n) = (0, 0);
         let mut errors = Vec::new();
         let mut last = 0;
         let mut k = 0u64;
@@ -360,30 +374,27 @@ mod tests {
             let newest = *frames.last().unwrap();
             let receipt = offset + newest * 1000 + (link.delay_us() * 3.0) as u64;
             let cut = (receipt - 1) / 10_000 * 10_000;
-            let mut s: Vec<_> = frames
-                .iter()
-                .map(|d| sample(receipt, Some(d * 1000)))
-                .collect();
-            s.push(sample(receipt, None));
-            st.stamp(&mut s, cut);
-            let a = s.pop().unwrap();
-            assert_eq!(a.t_us, receipt, "format A keeps its receipt time");
-            for (x, d) in s.iter().zip(&frames) {
+            let mut s = vec![sample(receipt, None)];
+            s.extend(frames.iter().map(|d| sample(receipt, Some(d * 1000))));
+            let late = st.late();
+            st.stamp(&mut s, 1, cut);
+            assert_eq!(s[0].t_us, receipt, "format A keeps its receipt time");
+            assert_eq!(s.len() as u64 - 1 + st.late() - late, burst);
+            for x in &s[1..] {
                 assert!(
                     x.t_us >= cut && x.t_us >= last,
                     "{x:?} after {last}, cut {cut}"
                 );
                 last = x.t_us;
+                let d = x.device_us.unwrap() / 1000;
                 // After the first fits.
-                if *d < 5_000 {
-                    continue;
-                }
-                n += 1;
-                if x.t_us == cut {
-                    at_cut += 1;
-                } else {
+                if d >= 5_000 {
+                    n += 1;
                     errors.push(x.t_us as f64 - (offset + d * 1000) as f64);
                 }
+            }
+            if frames[0] >= 5_000 {
+                dropped += burst - (s.len() as u64 - 1);
             }
         }
         errors.sort_by(f64::total_cmp);
@@ -393,16 +404,13 @@ mod tests {
             .filter(|e| (**e - median).abs() < 60.0)
             .count();
         println!(
-            "{n} samples: {on_time} at device time + {median} µs (± 60 µs), {at_cut} late \
-             (at the cut); receipt delays 600 µs + 900 µs on average"
+            "{n} samples kept: {on_time} at device time + {median} µs (± 60 µs); {dropped} \
+             late, dropped; receipt delays 600 µs + 900 µs on average"
         );
         // The least delay is 600 µs; the lower envelope of blocks of reads is a little above.
         assert!((600.0..700.0).contains(&median), "latency {median} µs");
-        assert!(
-            on_time + at_cut >= n - n / 50,
-            "{on_time} + {at_cut} of {n}"
-        );
-        assert!(st.late() >= at_cut as u64);
+        assert!(on_time >= n - n / 50, "{on_time} of {n}");
+        assert!(dropped > 0 && dropped < n as u64, "{dropped} dropped");
         assert_eq!(st.restarts(), 0);
         assert!(st.drift().is_some_and(|d| d.abs() < 1e-5));
     }

@@ -571,6 +571,37 @@ async fn a_recording_replays_bit_for_bit() {
     );
 }
 
+/// Format B frames (device time stamps, read up to 2 ms late, in bursts): live, their samples
+/// are stamped at their device time mapped to host time, some after a window already cut;
+/// replay recomputes the same stamps from the recorded reads and window ends, bit for bit.
+#[tokio::test(start_paused = true)]
+async fn a_recording_of_format_b_frames_replays_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let bench = Bench::new();
+    bench.faults.gyro_device_time.store(true, Ordering::SeqCst);
+    bench.start();
+    let mut s = settings(&[]);
+    s.profile = Profile::constant(0.3);
+    let record = RecordOptions {
+        dir: dir.path().to_path_buf(),
+        config_text: crate::testbench::BENCH.to_string(),
+        config_path: "test.toml".into(),
+    };
+    let svc = start_with(s.clone(), &bench, "127.0.0.1:0", Some(record)).await;
+    sleep(Duration::from_millis(1500)).await;
+    let report = svc.shutdown().await;
+    assert_eq!(report.record_dropped, 0);
+    let cap = std::fs::read_to_string(dir.path().join("serial-kvh.cap")).unwrap();
+    // Format B frames (header FE81FF56), three to a read.
+    assert!(cap.lines().filter(|l| l.contains("fe81ff56")).count() > 300);
+    let mut out = Vec::new();
+    let r = crate::record::replay(dir.path(), &s, bench.estimator(), &mut out).unwrap();
+    assert!(r.windows > 1000, "{r:?}");
+    assert_eq!(r.differing, 0, "{r:?}");
+    let recorded = std::fs::read(dir.path().join("estimates.csv")).unwrap();
+    assert_eq!(out, recorded, "the replayed CSV is the recorded one");
+}
+
 async fn http(
     addr: std::net::SocketAddr,
     method: &str,

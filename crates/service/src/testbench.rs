@@ -90,6 +90,9 @@ pub fn settings(replace: &[(&str, &str)]) -> Settings {
 pub struct Faults {
     /// The gyro sends nothing (the pipe stays open).
     pub gyro_stall: AtomicBool,
+    /// The gyro sends format B frames stamped with its device time (1 ms per frame), three
+    /// at a time (so their receipt lags their device time by 0 to 2 ms).
+    pub gyro_device_time: AtomicBool,
     /// The gyro's pipe closes (the link vanishes; it comes back when cleared).
     pub gyro_vanish: AtomicBool,
     /// The encoder sends nothing.
@@ -236,6 +239,7 @@ impl Bench {
         tokio::spawn(async move {
             let mut iv = tokio::time::interval(Duration::from_millis(1));
             let mut seq = 0u64;
+            let mut buf = Vec::new();
             let mut pipe: Option<tokio::io::DuplexStream> = None;
             loop {
                 iv.tick().await;
@@ -251,20 +255,24 @@ impl Bench {
                 }
                 let Some(p) = pipe.as_mut() else { continue };
                 let w = plant.lock().unwrap().w;
+                let device_time = faults.gyro_device_time.load(Ordering::SeqCst);
                 let f = Frame {
                     gyro: [0.0, 0.0, w as f32],
                     accel: [0.0, 0.0, 1.0],
                     status: Status::NORMAL,
                     sequence: Sequence::wrapping(seq),
                     temperature: 20,
-                    timestamp_us: None,
+                    timestamp_us: device_time.then_some((seq * 1000) as u32),
                 };
                 seq += 1;
-                let mut buf = Vec::new();
                 f.encode(&mut buf);
+                if device_time && !seq.is_multiple_of(3) {
+                    continue;
+                }
                 if p.write_all(&buf).await.is_err() {
                     pipe = None;
                 }
+                buf.clear();
             }
         });
         self.start_nodes();

@@ -8,8 +8,8 @@ use ratebench_sim::SensorBank;
 use crate::truth::{TruthAt, TruthHistory};
 
 /// A node's sensors: the truth at an instant (interpolated between the physics steps, carried
-/// forward from the newest step when the physics is behind, [`TruthHistory::at`]) and the
-/// bank that turns it into readings.
+/// forward from the newest step when the physics is behind, [`TruthHistory::at_or_carried`])
+/// and the bank that turns it into readings.
 pub(crate) struct NodeSampler {
     truth: TruthHistory,
     pub(super) bank: SensorBank,
@@ -20,9 +20,9 @@ impl NodeSampler {
         NodeSampler { truth, bank }
     }
 
-    /// The truth at `at` (`None` before the physics' first step, or when it has stopped for
-    /// longer than [`crate::truth::TRUTH_EXTRAPOLATION`]).
+    /// The truth at `at` ([`TruthHistory::at_or_carried`]: `None` before the physics' first
+    /// step only).
     pub(super) fn truth(&self, at: Instant) -> Option<TruthAt> {
-        self.truth.at(at)
+        self.truth.at_or_carried(at)
     }
 }

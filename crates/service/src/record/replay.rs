@@ -122,8 +122,8 @@ struct InputEnd {
 }
 
 /// Decodes a serial capture into `samples`, stamped as the live reader did (format B: device
-/// time mapped to host time, after the window cut before each read, found from the recorded
-/// window ends `cuts`: [`crate::clock::SerialStamper`]).
+/// time mapped to host time, a sample before the window cut before its read dropped, the
+/// cut found from the recorded window ends `cuts`: [`crate::clock::SerialStamper`]).
 fn read_serial(
     dir: &Path,
     settings: &Settings,
@@ -155,7 +155,7 @@ fn read_serial(
             let from = samples.len();
             kvh.feed(&parse_hex(rest).ok_or_else(bad)?, t, samples);
             let cut = crate::clock::cut_before(cuts, t);
-            stamper.stamp(&mut samples[from..], cut);
+            stamper.stamp(samples, from, cut);
         }
         last = t;
     }

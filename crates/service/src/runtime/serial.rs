@@ -7,8 +7,8 @@
 //! sampled, not the instant its bytes were read. Format A frames have no device time and keep
 //! the read's time. The recording stores each read's bytes and receipt time, from which replay
 //! recomputes the same mapping. Restarts of the device clock's estimate (a device reset, a
-//! reopened link) are counted and logged, as are samples whose device time fell in a window
-//! already cut (they go to the next window).
+//! reopened link) are counted and logged, as are the samples dropped because their device
+//! time fell in a window already cut.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -168,7 +168,7 @@ impl Reader<'_> {
             let t_us = shared.now_us().max(cut + 1);
             self.samples.clear();
             self.kvh.feed(&self.buf[..n], t_us, &mut self.samples);
-            self.stamper.stamp(&mut self.samples, cut);
+            self.stamper.stamp(&mut self.samples, 0, cut);
             for s in &self.samples {
                 store.push(*s);
             }
@@ -218,7 +218,7 @@ impl Reader<'_> {
                 link = %self.name,
                 late,
                 drift = self.stamper.drift().unwrap_or(0.0),
-                "samples whose device time fell in a window already cut (moved to the next)"
+                "samples dropped: their device time fell in a window already cut"
             );
         }
         self.logged = (restarts, late);
