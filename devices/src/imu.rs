@@ -216,11 +216,11 @@ pub(crate) struct ImuTask {
     pub(crate) peer_baud: Arc<Mutex<Option<String>>>,
 }
 
-/// How long a frame waits for a late physics thread to come near its instant: longer than the
-/// physics' own [`crate::MAX_LAG`], after which it resyncs. A frame that waited goes out late,
-/// but with the truth of its instant in it and its instant in its time stamp; the service
-/// drops it if its window was already cut.
-pub(crate) const MAX_STEP_WAIT: Duration = Duration::from_millis(250);
+/// How long a frame waits for a late physics thread to come near its instant (then the newest
+/// step is carried forward). A frame that waited goes out late, with its instant in its time
+/// stamp; the service drops it if its window was already cut. Longer waits (250 ms) made the
+/// gyro's samples late in bursts on a loaded host, and the closed loop worse.
+pub(crate) const MAX_STEP_WAIT: Duration = Duration::from_millis(20);
 /// How far before a frame's instant the newest physics step may be for the frame to go out
 /// without waiting (the truth carried forward from it by its rate and acceleration).
 pub(crate) const STEP_AHEAD: Duration = Duration::from_millis(2);

@@ -474,20 +474,6 @@ impl Node {
         self.send_emcy(0x0000);
     }
 
-    /// Whether `frame` is a SYNC this node acts on.
-    fn is_sync(&self, frame: &CanFrame) -> bool {
-        standard_data_id(frame) == Some(self.sync_id) && self.nmt.pdo_allowed()
-    }
-
-    /// A sensor node about to latch at `at` waits for a late physics to come near it.
-    async fn wait_for_physics(&self, at: Instant) {
-        match &self.role {
-            Role::Encoder(e) => e.sampler().wait_near(at).await,
-            Role::Accel(a) => a.sampler().wait_near(at).await,
-            Role::Drive(_) => {}
-        }
-    }
-
     /// A frame received at `at` (the link's receipt instant).
     fn handle_frame(&mut self, frame: &CanFrame, at: Instant) {
         let Some(id) = standard_data_id(frame) else {
@@ -700,13 +686,7 @@ pub(crate) async fn run(mut node: Node, mut rx: CanRx, mut shutdown: watch::Rece
             _ = shutdown.changed() => break,
             _ = faults.commanded() => {}
             ev = rx.recv() => match ev {
-                Ok(CanEvent::Frame { frame, at }) => {
-                    let at = at.into_std();
-                    if node.is_sync(&frame) {
-                        node.wait_for_physics(at).await;
-                    }
-                    node.handle_frame(&frame, at);
-                }
+                Ok(CanEvent::Frame { frame, at }) => node.handle_frame(&frame, at.into_std()),
                 Ok(_) => {}
                 Err(e) => {
                     tracing::warn!(device = node.name, "bus link ended: {e}");

@@ -57,11 +57,6 @@ impl AccelRole {
         }
     }
 
-    /// Its sensors.
-    pub(super) fn sampler(&self) -> &NodeSampler {
-        &self.sampler
-    }
-
     /// Latches the readings of the instant `at`: the truth there through the error laws (no
     /// reading when the bench has no truth there: sent as 0 g).
     pub(super) fn latch(&mut self, at: Instant) {

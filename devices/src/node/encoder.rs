@@ -80,11 +80,6 @@ impl EncoderRole {
         })
     }
 
-    /// Its sensors.
-    pub(super) fn sampler(&self) -> &NodeSampler {
-        &self.sampler
-    }
-
     /// Latches the reading of the instant `at`: the encoder read at the true angle there (no
     /// reading, sent as 0, when the bench has no truth there).
     pub(super) fn latch(&mut self, at: Instant) {

@@ -5,16 +5,17 @@ use std::time::Instant;
 
 use ratebench_sim::SensorBank;
 
-use crate::imu::STEP_AHEAD;
 use crate::truth::{TruthAt, TruthHistory};
-
-/// How long a node about to latch waits for a late physics (its heartbeat and SDO wait too:
-/// far below the consumers' timeouts).
-pub(crate) const NODE_STEP_WAIT: std::time::Duration = std::time::Duration::from_millis(50);
 
 /// A node's sensors: the truth at an instant (interpolated between the physics steps, carried
 /// forward from the newest step when the physics is behind, [`TruthHistory::at_or_carried`])
 /// and the bank that turns it into readings.
+///
+/// A node does not wait for a late physics before it latches: its TPDO would go out late, and
+/// a receiver that stamps CAN frames at receipt would put the reading at the wrong instant (it
+/// was tried: at load 12 on 2 cores, a wait of up to 50 ms for the physics to come within 2 ms
+/// of the SYNC took the encoder's RMS(z) at 1 °/s from 2.0 to 9.6, the tangential's from 0.8
+/// to 7.7, and the closed loop with them).
 pub(crate) struct NodeSampler {
     truth: TruthHistory,
     pub(super) bank: SensorBank,
@@ -23,19 +24,6 @@ pub(crate) struct NodeSampler {
 impl NodeSampler {
     pub(crate) fn new(truth: TruthHistory, bank: SensorBank) -> Self {
         NodeSampler { truth, bank }
-    }
-
-    /// Waits (asynchronously, 200 µs at a time, at most [`NODE_STEP_WAIT`]) until the physics
-    /// has a step no earlier than [`STEP_AHEAD`] before `at`: a node about to latch at `at`
-    /// does not carry a late physics' state far (on a loaded host the physics thread falls
-    /// behind by tens of ms). Its TPDO goes out later, still answering its SYNC.
-    pub(super) async fn wait_near(&self, at: Instant) {
-        let from = at.checked_sub(STEP_AHEAD).unwrap_or(at);
-        let deadline = tokio::time::Instant::now() + NODE_STEP_WAIT;
-        while self.truth.newest().is_none_or(|n| n < from) && tokio::time::Instant::now() < deadline
-        {
-            tokio::time::sleep(std::time::Duration::from_micros(200)).await;
-        }
     }
 
     /// The truth at `at` ([`TruthHistory::at_or_carried`]: `None` before the physics' first
