@@ -152,7 +152,7 @@ fn rejections(s: &ratebench_system_tests::Scrape) -> ([f64; 4], [f64; 4]) {
 /// At rest on the virtual bench (the table held by its stiction), no channel is rejected as
 /// inconsistent, and the stuck test refuses no gyro run: the encoder's few readings per 10 ms
 /// window are judged by their own law's tails, the bench's encoder noise is what the model says,
-/// and the IMU sends each physics step once. 30 s here (the 60 s figure is in the report of
+/// and every IMU frame and every SYNC's TPDO carries a sample of its own instant (no repeats). 30 s here (the 60 s figure is in the report of
 /// issue 14).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn at_rest_no_channel_is_rejected_as_inconsistent() {
@@ -212,15 +212,20 @@ fn honesty(z: &[f64]) -> (f64, f64, usize) {
 /// 25 s each: RMS(z) in [0.8, 1.2] and the 95 % interval covering 90–99 % of the windows, for
 /// the fused rate and for every channel that has estimates at that rate.
 ///
-/// Ignored: it fails, for a reason measured and not yet fixed (issue 14, the report of its
-/// live part). The samples are stamped at receipt, and the gyro's frames reach the service
-/// 1–3 ms after the instant they were taken (more, and irregularly, on a loaded host), while the
-/// table's true rate changes by 1.6e-5 rad/s (0.01 °/s) to 5.7e-5 rad/s (1 °/s) from one 10 ms
-/// window to the next (loop noise, cogging) against a gyro u of 8e-7 rad/s: at load 11, the
-/// gyro's RMS(z) was 2.3 at 0.01 °/s and 39 at 1 °/s (16 with the truth shifted by 3 ms), the
-/// encoder's 0.95 and 3.5, the tangential's 0.81 and 3.6. Source time stamps (SYNC for the CAN
-/// nodes, KVH format B's device time) are what it waits for. Run it with `--ignored`.
-#[ignore = "fails until the samples carry source time stamps: see the doc comment"]
+/// Ignored: it fails, for reasons measured and not all fixed (issue 14). Before source time
+/// stamps, at load 11 the gyro's RMS(z) was 2.3 at 0.01 °/s and 39 at 1 °/s (16 with the truth
+/// shifted by 3 ms): its samples were stamped at receipt, 1–3 ms after they were taken, and
+/// the virtual IMU sent the latest physics step (sample and hold). Now the virtual devices
+/// sample the truth at their own instants (the IMU at its frame's, the CANopen nodes at the
+/// SYNC's), and the gyro's format B samples are stamped at their device time mapped to host
+/// time. On this 2-core machine at load 12 (the only load it could be measured at), the gyro's
+/// RMS(z) was 1.5–1.9 at 0.01 °/s and 1.5 at 1 °/s (before: 2.0 and 2.0 at load 1–8); what
+/// is left: heavy tails (2.8 % of windows beyond 4σ at 0.01 °/s) from a starved physics
+/// thread that the devices must carry forward, its stamps about 0.5–1 ms late against the
+/// truth (RMS(z) falls by 0.05–0.15 with the truth 0.5–1 ms earlier), and the CAN channels,
+/// still stamped at receipt (their SYNC stamping is the other half of the issue), which the
+/// fused rate and the closed loop follow. Run it with `--ignored`.
+#[ignore = "fails until the CAN samples carry SYNC stamps and on a loaded host: see the doc"]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn live_estimates_are_honest_against_the_truth() {
     let _x = exclusive().await;

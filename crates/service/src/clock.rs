@@ -15,7 +15,7 @@
 //! device's time against the host's by more than [`DeviceClock::MAX_STEP_US`] (a device
 //! reset, a reopened link) starts the estimate again. Pure: no IO, no clock of its own.
 //!
-//! [`SerialStamper`] applies it to a KVH link's samples (format B frames; format A frames,
+//! `SerialStamper` (crate-private) applies it to a KVH link's samples (format B frames; format A frames,
 //! which have no device time, keep their receipt time), the same way live and in replay.
 
 /// The offset-and-drift estimator of one device's clock (see the module docs).
