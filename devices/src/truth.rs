@@ -117,6 +117,14 @@ impl TruthHistory {
         match h.get(i) {
             Some(s1) => {
                 let len = s1.at.duration_since(s0.at).as_secs_f64();
+                // The step before s0 gives the physics' step: a much longer one is a resync.
+                let step = i
+                    .checked_sub(2)
+                    .and_then(|k| h.get(k))
+                    .map(|p| s0.at.duration_since(p.at).as_secs_f64());
+                if step.is_some_and(|p| len > RESYNC_GAP * p) {
+                    return Some(across_gap(&s0, s1, len, dt));
+                }
                 Some(hermite(&s0, s1, len, dt))
             }
             None if t.duration_since(s0.at) <= TRUTH_EXTRAPOLATION => Some(TruthAt {
@@ -126,6 +134,24 @@ impl TruthHistory {
             }),
             None => None,
         }
+    }
+}
+
+/// Two steps further apart than this many of the physics' steps are the two sides of a resync
+/// (the physics fell more than [`crate::MAX_LAG`] behind and went on from the present).
+const RESYNC_GAP: f64 = 4.0;
+
+/// Across a resync gap the physics did not move the table in host time (its state after the
+/// gap is one step on from the one before it): the angle and the rate linear between the
+/// steps, no acceleration. A cubic through the two steps' rates over the long gap would invent
+/// a swing of the angle (±ω·gap/4) and accelerations of ±6ω/gap, which the virtual sensors
+/// would then read (at 10 °/s and a 0.2 s gap: ±5 rad/s²).
+fn across_gap(a: &Step, b: &Step, len: f64, dt: f64) -> TruthAt {
+    let s = (dt / len).clamp(0.0, 1.0);
+    TruthAt {
+        theta_rad: a.theta + s * (b.theta - a.theta),
+        omega_rad_s: a.omega + s * (b.omega - a.omega),
+        epsilon_rad_s2: 0.0,
     }
 }
 
@@ -292,6 +318,32 @@ mod tests {
             .unwrap();
         assert!(t.elapsed() < Duration::from_secs(1));
         assert!((near.omega_rad_s - 3.0).abs() < 1e-12, "{near:?}");
+    }
+
+    /// A resync: steps every 1 ms, then one 200 ms later that is one step of motion on (the
+    /// physics paused in host time). Inside the gap the truth is linear between the steps,
+    /// with no invented swing of the angle or acceleration; outside it, the cubic as before.
+    #[test]
+    fn across_a_resync_gap_the_truth_is_linear_not_a_swing() {
+        let t0 = Instant::now();
+        let h = TruthHistory::default();
+        let w = 0.17;
+        for k in 0..10u64 {
+            h.push(t0 + Duration::from_millis(k), w * k as f64 * 1e-3, w, 0.0);
+        }
+        h.push(t0 + Duration::from_millis(209), w * 10e-3, w, 0.0);
+        let (a, b) = (9e-3 * w, 10e-3 * w);
+        for ms in [10u64, 50, 109, 200] {
+            let x = h.at(t0 + Duration::from_millis(ms)).unwrap();
+            assert!(
+                x.theta_rad >= a - 1e-12 && x.theta_rad <= b + 1e-12,
+                "{ms} ms: {x:?}"
+            );
+            assert_eq!(x.epsilon_rad_s2, 0.0, "{ms} ms");
+            assert!((x.omega_rad_s - w).abs() < 1e-12);
+        }
+        let x = h.at(t0 + Duration::from_micros(4500)).unwrap();
+        assert!((x.theta_rad - w * 4.5e-3).abs() < 1e-12, "{x:?}");
     }
 
     #[test]
