@@ -21,8 +21,7 @@
 //! the physics steps, [`crate::TruthHistory`], or carried forward from the newest step by its
 //! rate and acceleration when that is at most [`STEP_AHEAD`] before the instant, so that the
 //! frame goes out at once, as a real IMU's does; a physics thread later than that is waited for,
-//! up to [`MAX_STEP_WAIT`], and if still behind the frame's channels are sent invalid rather
-//! than a guess), put through
+//! up to [`MAX_STEP_WAIT`], then carried forward all the same), put through
 //! the gyro's (and, with `accel_at_radius`, the accelerometers') error laws with a new noise
 //! draw per frame ([`ratebench_sim::SensorBank`], its own random stream). So no frame repeats
 //! a reading, and frame `k`'s values are the truth at frame `k`'s instant, whatever the
@@ -232,8 +231,6 @@ pub(crate) struct Sampler {
     bank: SensorBank,
     /// Take the accelerometers from the bench (`accel_at_radius`).
     accels: bool,
-    /// Frames sent invalid because the physics had not come near their instant.
-    unknown: u64,
 }
 
 impl Sampler {
@@ -242,32 +239,19 @@ impl Sampler {
             truth,
             bank,
             accels,
-            unknown: 0,
         }
     }
 
     /// The sample of the instant `at` (frames `period_s` apart, the white noise's sigma times
-    /// `scale`): every channel `None` (sent as invalid) before the physics' first step, or when
-    /// the physics is still more than [`STEP_AHEAD`] behind after [`MAX_STEP_WAIT`] (counted,
-    /// logged at every power of two).
+    /// `scale`): every channel `None` (sent as invalid) before the physics' first step. A
+    /// physics still more than [`STEP_AHEAD`] behind after [`MAX_STEP_WAIT`] is carried forward
+    /// ([`TruthHistory::at_or_carried`]): sending such frames invalid instead was tried, and at
+    /// load 13 it left whole windows without a gyro sample (the physics thread is then behind
+    /// by more than 22 ms for long stretches).
     fn sample(&mut self, at: Instant, period_s: f64, scale: f64) -> SampleRow {
         let Some(t) = self.truth.at_when_near(at, STEP_AHEAD, MAX_STEP_WAIT) else {
             return SampleRow::default();
         };
-        if self.truth.newest().is_none_or(|n| n + STEP_AHEAD < at) {
-            // The physics is further behind than the wait: the bench does not know the truth
-            // here, and a guess carried forward would be a reading of no instant.
-            self.unknown += 1;
-            if self.unknown.is_power_of_two() {
-                tracing::info!(
-                    device = "imu",
-                    frames = self.unknown,
-                    "frames sent invalid: the physics thread was more than {:?} behind",
-                    MAX_STEP_WAIT + STEP_AHEAD
-                );
-            }
-            return SampleRow::default();
-        }
         let gyro = self.bank.gyro(t.omega_rad_s, period_s, scale);
         let (accel_tangential, accel_centripetal) = if self.accels {
             (
@@ -703,13 +687,12 @@ mod tests {
         let mut none = Sampler::new(TruthHistory::default(), sim.sensors(10), true);
         let s = none.sample(t0, 1e-3, 1.0);
         assert_eq!((s.gyro, s.accel_tangential), (None, None));
-        // A physics 30 ms behind the frame (newest step at 99 ms): after the wait, invalid,
-        // not a value carried forward; 1 ms behind: carried, valid.
-        let s = sampler.sample(t0 + Duration::from_millis(129), 1e-3, 1.0);
-        assert_eq!((s.gyro, s.accel_centripetal), (None, None));
-        assert_eq!(sampler.unknown, 1);
-        let s = sampler.sample(t0 + Duration::from_millis(100), 1e-3, 1.0);
-        assert!(s.gyro.is_some());
+        // A physics 30 ms behind the frame (newest step at 99 ms): after the wait, carried
+        // forward (valid); 1 ms behind: carried, valid.
+        for ms in [129, 100] {
+            let s = sampler.sample(t0 + Duration::from_millis(ms), 1e-3, 1.0);
+            assert!(s.gyro.is_some(), "{ms} ms");
+        }
     }
 
     #[test]
