@@ -6,8 +6,9 @@
 //! frame. The host receipt time alone carries that variation into the samples' times; the
 //! device's stamps do not. The estimator follows the lower envelope of `h − d`: per block of
 //! [`DeviceClock::BLOCK`] frames it keeps the frame of least `h − d` (the one least delayed),
-//! and fits a line in `d` through the last [`DeviceClock::BLOCKS`] such minima (least
-//! squares). [`DeviceClock::map`] gives `d` in host time through that line: the device's
+//! and fits a line in `d` under the last [`DeviceClock::BLOCKS`] such minima (their lower
+//! envelope: the slope between the least delayed of the older and of the newer half, through
+//! the lowest). [`DeviceClock::map`] gives `d` in host time through that line: the device's
 //! time base with the host's offset and rate, plus the least delay seen (a constant latency,
 //! which no receiver can tell from the offset).
 //!
@@ -235,32 +236,41 @@ impl Line {
         self.h0 + (d as f64 - self.d0 as f64) * self.rate
     }
 
-    /// The least-squares line through `points` `(d, h)`; with one point, rate 1 through it.
+    /// The lower envelope of `points` `(d, h)`: the slope through the least delayed point of
+    /// the older half and that of the newer half, and the line through the lowest point with it
+    /// (every point on or above it); with one point, rate 1 through it. Least squares through
+    /// the minima would follow a stretch of blocks whose every frame was held up (a device or a
+    /// host busy for a second): their raised minima tilt its slope and lift its mean, and that
+    /// delay went into every stamp (on a loaded host the virtual IMU's stamps came out 2 ms and
+    /// more late against the truth).
     fn fit(points: &std::collections::VecDeque<(u64, u64)>) -> Option<Line> {
         let &(d0, h0) = points.back()?;
-        let n = points.len() as f64;
         // Centred on the newest point, in f64 (spans of hours in µs keep full precision).
         let xs: Vec<(f64, f64)> = points
             .iter()
             .map(|&(d, h)| (d as f64 - d0 as f64, h as f64 - h0 as f64))
             .collect();
-        let (mx, my) = xs
-            .iter()
-            .fold((0.0, 0.0), |(a, b), (x, y)| (a + x / n, b + y / n));
-        let sxx: f64 = xs.iter().map(|(x, _)| (x - mx) * (x - mx)).sum();
-        let sxy: f64 = xs.iter().map(|(x, y)| (x - mx) * (y - my)).sum();
-        let rate = if points.len() >= 2 && sxx > 0.0 {
-            sxy / sxx
-        } else {
-            1.0
+        let lowest_of = |part: &[(f64, f64)]| {
+            part.iter()
+                .copied()
+                .min_by(|a, b| (a.1 - a.0).total_cmp(&(b.1 - b.0)))
+        };
+        let half = xs.len() / 2;
+        let rate = match (lowest_of(&xs[..half]), lowest_of(&xs[half..])) {
+            (Some(a), Some(b)) if b.0 > a.0 => (b.1 - a.1) / (b.0 - a.0),
+            _ => 1.0,
         };
         // A device clock off by more than 1 % is not a clock to follow.
         if !(0.99..=1.01).contains(&rate) {
             return None;
         }
+        let lowest = xs
+            .iter()
+            .map(|(x, y)| y - x * rate)
+            .fold(f64::INFINITY, f64::min);
         Some(Line {
             d0,
-            h0: h0 as f64 + my - mx * rate,
+            h0: h0 as f64 + lowest,
             rate,
         })
     }
@@ -413,6 +423,28 @@ mod tests {
         assert!(dropped > 0 && dropped < n as u64, "{dropped} dropped");
         assert_eq!(st.restarts(), 0);
         assert!(st.drift().is_some_and(|d| d.abs() < 1e-5));
+    }
+
+    /// Ten blocks (1 s) in which every frame is held up by 2 ms more (a busy device or host):
+    /// the stamps stay at the least delay (300 µs), not 2 ms later, during and after it.
+    #[test]
+    fn a_stretch_of_held_up_frames_does_not_move_the_stamps() {
+        let mut c = DeviceClock::new();
+        let mut worst: f64 = 0.0;
+        for i in 0..6_000u64 {
+            let d = i * 1000;
+            let held = if (3_000..4_000).contains(&i) {
+                2_000
+            } else {
+                0
+            };
+            let h = 5_000_000 + d + 300 + (i * 7919 % 200) + held;
+            let mapped = c.observe(d as u32, h) as f64;
+            if i >= 2_000 {
+                worst = worst.max((mapped - (5_000_000 + d + 300) as f64).abs());
+            }
+        }
+        assert!(worst < 20.0, "stamps moved by {worst} µs");
     }
 
     #[test]
