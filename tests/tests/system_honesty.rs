@@ -213,18 +213,18 @@ fn honesty(z: &[f64]) -> (f64, f64, usize) {
 /// the fused rate and for every channel that has estimates at that rate.
 ///
 /// Ignored: it fails, for reasons measured and not all fixed (issue 14). Before source time
-/// stamps, at load 11 the gyro's RMS(z) was 2.3 at 0.01 °/s and 39 at 1 °/s (16 with the truth
-/// shifted by 3 ms): its samples were stamped at receipt, 1–3 ms after they were taken, and
-/// the virtual IMU sent the latest physics step (sample and hold). Now the virtual devices
+/// stamps the gyro's RMS(z) was 2.0, 2.0, 4.8 and 4.5 at 0.01, 1, 10 and 100 °/s (load 1–8 on
+/// this 2-core machine): its samples were stamped at receipt, 1–3 ms after they were taken,
+/// and the virtual IMU sent the latest physics step (sample and hold). Now the virtual devices
 /// sample the truth at their own instants (the IMU at its frame's, the CANopen nodes at the
 /// SYNC's), and the gyro's format B samples are stamped at their device time mapped to host
-/// time. On this 2-core machine at load 12 (the only load it could be measured at), the gyro's
-/// RMS(z) was 1.5–1.9 at 0.01 °/s and 1.5 at 1 °/s (before: 2.0 and 2.0 at load 1–8); what
-/// is left: heavy tails (2.8 % of windows beyond 4σ at 0.01 °/s) from a starved physics
-/// thread that the devices must carry forward, its stamps about 0.5–1 ms late against the
-/// truth (RMS(z) falls by 0.05–0.15 with the truth 0.5–1 ms earlier), and the CAN channels,
-/// still stamped at receipt (their SYNC stamping is the other half of the issue), which the
-/// fused rate and the closed loop follow. Run it with `--ignored`.
+/// time; at load 6–8 the gyro's RMS(z) was 1.44, 1.29 and 1.42 at 0.01, 1 and 10 °/s (robust
+/// standard deviation of z 1.16–1.32, 0.5–1.4 % of windows beyond 4σ), lowest with the truth
+/// unshifted (±0.5 ms raises it), and the tangential 0.79–0.81, the encoder 1.03, 1.67, 1.18.
+/// Left: the CAN channels are stamped at receipt (their SYNC stamping is the other half of the
+/// issue), the host's load (the physics thread falls tens of ms behind at load 12), and a
+/// quick stop by EMCY that ended 4 of the 7 runs at 10 °/s or before (not yet explained).
+/// Run it with `--ignored`.
 #[ignore = "fails until the CAN samples carry SYNC stamps and on a loaded host: see the doc"]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn live_estimates_are_honest_against_the_truth() {
