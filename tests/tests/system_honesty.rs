@@ -221,7 +221,10 @@ fn honesty(z: &[f64]) -> (f64, f64, usize) {
 /// time; at load 6–8 the gyro's RMS(z) was 1.44, 1.29 and 1.42 at 0.01, 1 and 10 °/s (robust
 /// standard deviation of z 1.16–1.32, 0.5–1.4 % of windows beyond 4σ), lowest with the truth
 /// unshifted (±0.5 ms raises it), and the tangential 0.79–0.81, the encoder 1.03, 1.67, 1.18.
-/// Left: the CAN channels are stamped at receipt (their SYNC stamping is the other half of the
+/// At load 3–4 (a whole run): gyro 1.26, 1.20, 1.51, 2.63 at 0.01, 1, 10, 100 °/s, and 1.23,
+/// 1.16, 1.15, 1.88 with the truth 0.5 ms earlier (the least IMU-to-service latency, which the
+/// device clock's envelope cannot tell from its offset); tangential 0.76–0.78, centripetal
+/// 0.70–0.72, encoder 0.97–1.17. Left: the CAN channels are stamped at receipt (their SYNC stamping is the other half of the
 /// issue), the host's load (the physics thread falls tens of ms behind at load 12), and a
 /// quick stop by EMCY that ended 4 of the 7 runs at 10 °/s or before (not yet explained).
 /// Run it with `--ignored`.
