@@ -6,14 +6,18 @@
 //! frame. The host receipt time alone carries that variation into the samples' times; the
 //! device's stamps do not. The estimator follows the lower envelope of `h − d`: per block of
 //! [`DeviceClock::BLOCK`] frames it keeps the frame of least `h − d` (the one least delayed),
-//! and fits a line in `d` through the last [`DeviceClock::BLOCKS`] such minima (least
-//! squares). [`DeviceClock::map`] gives `d` in host time through that line: the device's
+//! and fits a line in `d` under the last [`DeviceClock::BLOCKS`] such minima (their lower
+//! envelope: the slope between the least delayed of the older and of the newer half, through
+//! the lowest). [`DeviceClock::map`] gives `d` in host time through that line: the device's
 //! time base with the host's offset and rate, plus the least delay seen (a constant latency,
 //! which no receiver can tell from the offset).
 //!
 //! The 32-bit device counter is unwrapped (it wraps every 71.6 min at 1 µs); a jump of the
 //! device's time against the host's by more than [`DeviceClock::MAX_STEP_US`] (a device
 //! reset, a reopened link) starts the estimate again. Pure: no IO, no clock of its own.
+//!
+//! `SerialStamper` (crate-private) applies it to a KVH link's samples (format B frames; format A frames,
+//! which have no device time, keep their receipt time), the same way live and in replay.
 
 /// The offset-and-drift estimator of one device's clock (see the module docs).
 #[derive(Debug, Clone, Default)]
@@ -136,37 +140,137 @@ impl DeviceClock {
     }
 }
 
+/// The time stamps of one KVH link's samples, live ([`crate::runtime`]'s serial reader) and in
+/// `replay`, from the same inputs: each read's bytes, its receipt time and the end of the
+/// latest estimation window cut before it.
+///
+/// A format B frame's samples are stamped at the frame's device time mapped to host time by
+/// the link's [`DeviceClock`] (observed once per frame, at the read's receipt time): the
+/// instant the IMU took the sample, plus the least delay seen, instead of the receipt time
+/// with its jitter (the IMU's frames wait in the UART, the pty or the reader's scheduling for
+/// 0.1 to several ms). Until the clock has its first fit (the first [`DeviceClock::BLOCK`]
+/// frames) and after a restart, the receipt time. A format A frame has no device time: its
+/// samples keep the receipt time.
+///
+/// A sample whose mapped time falls before the end of a window already cut (`cut_us`) is
+/// dropped and counted as late: what a window held is final when it is cut (see
+/// [`crate::samples::SampleStore::stamp`]), and a sample moved to the next window would put a
+/// reading of one instant at another (on a loaded host 14 % of the gyro's samples came after
+/// their window was cut, by up to 0.2 s). A stamp never goes before the link's previous one
+/// (a refit of the line may move the mapping back by a few µs; the store takes a channel's
+/// samples in time order).
+///
+/// Replay reproduces `cut_us` from the recorded window ends: the live reader takes its receipt
+/// time strictly after the latest cut (`max(now, cut + 1)`, under the store's lock), so the
+/// windows cut before a read are exactly those whose end is before its receipt time
+/// ([`cut_before`]).
+#[derive(Debug, Clone, Default)]
+pub(crate) struct SerialStamper {
+    clock: DeviceClock,
+    /// The device time of the last frame observed.
+    last_device: Option<u64>,
+    /// The link's last format-B stamp.
+    last_stamp: u64,
+    late: u64,
+}
+
+impl SerialStamper {
+    /// Stamps in place the samples `samples[from..]` of one read (received at their `t_us`),
+    /// with `cut_us` the end of the latest window cut before the read, and drops the late ones.
+    pub(crate) fn stamp(
+        &mut self,
+        samples: &mut Vec<crate::samples::Sample>,
+        from: usize,
+        cut_us: u64,
+    ) {
+        let mut keep = from;
+        for i in from..samples.len() {
+            let mut s = samples[i];
+            if let Some(d) = s.device_us {
+                if self.last_device != Some(d) {
+                    self.last_device = Some(d);
+                    // Format B's stamp is 32 bits: `device_us` holds it as read.
+                    self.clock.observe(d as u32, s.t_us);
+                }
+                let mapped = self.clock.map(d as u32).unwrap_or(s.t_us);
+                if mapped < cut_us {
+                    self.late += 1;
+                    continue;
+                }
+                let t = mapped.max(self.last_stamp);
+                self.last_stamp = t;
+                s.t_us = t;
+            }
+            samples[keep] = s;
+            keep += 1;
+        }
+        samples.truncate(keep);
+    }
+
+    /// Times the device clock's estimate started again (a device reset, a reopened link).
+    pub(crate) fn restarts(&self) -> u64 {
+        self.clock.restarts()
+    }
+
+    /// Samples dropped because their device time fell in a window already cut.
+    pub(crate) fn late(&self) -> u64 {
+        self.late
+    }
+
+    /// The fitted drift of the device's clock, once fitted.
+    pub(crate) fn drift(&self) -> Option<f64> {
+        self.clock.drift()
+    }
+}
+
+/// The end of the latest window cut before a read received at `t_us`, from the window ends in
+/// the order they were cut (`ends`, non-decreasing, as `estimates.csv` lists them): the
+/// latest end before `t_us`, 0 if none (see [`SerialStamper`]).
+pub(crate) fn cut_before(ends: &[u64], t_us: u64) -> u64 {
+    let n = ends.partition_point(|e| *e < t_us);
+    n.checked_sub(1).map_or(0, |i| ends[i])
+}
+
 impl Line {
     fn at(&self, d: u64) -> f64 {
         self.h0 + (d as f64 - self.d0 as f64) * self.rate
     }
 
-    /// The least-squares line through `points` `(d, h)`; with one point, rate 1 through it.
+    /// The lower envelope of `points` `(d, h)`: the slope through the least delayed point of
+    /// the older half and that of the newer half, and the line through the lowest point with it
+    /// (every point on or above it); with one point, rate 1 through it. Least squares through
+    /// the minima would follow a stretch of blocks whose every frame was held up (a device or a
+    /// host busy for a second): their raised minima tilt its slope and lift its mean, and that
+    /// delay went into every stamp (on a loaded host the virtual IMU's stamps came out 2 ms and
+    /// more late against the truth).
     fn fit(points: &std::collections::VecDeque<(u64, u64)>) -> Option<Line> {
         let &(d0, h0) = points.back()?;
-        let n = points.len() as f64;
         // Centred on the newest point, in f64 (spans of hours in µs keep full precision).
         let xs: Vec<(f64, f64)> = points
             .iter()
             .map(|&(d, h)| (d as f64 - d0 as f64, h as f64 - h0 as f64))
             .collect();
-        let (mx, my) = xs
-            .iter()
-            .fold((0.0, 0.0), |(a, b), (x, y)| (a + x / n, b + y / n));
-        let sxx: f64 = xs.iter().map(|(x, _)| (x - mx) * (x - mx)).sum();
-        let sxy: f64 = xs.iter().map(|(x, y)| (x - mx) * (y - my)).sum();
-        let rate = if points.len() >= 2 && sxx > 0.0 {
-            sxy / sxx
-        } else {
-            1.0
+        let lowest_of = |part: &[(f64, f64)]| {
+            part.iter()
+                .copied()
+                .min_by(|a, b| (a.1 - a.0).total_cmp(&(b.1 - b.0)))
+        };
+        let half = xs.len() / 2;
+        let rate = match (lowest_of(&xs[..half]), lowest_of(&xs[half..])) {
+            (Some(a), Some(b)) if b.0 > a.0 => (b.1 - a.1) / (b.0 - a.0),
+            _ => 1.0,
         };
         // A device clock off by more than 1 % is not a clock to follow.
         if !(0.99..=1.01).contains(&rate) {
             return None;
         }
+        let lowest = xs
+            .iter()
+            .map(|(x, y)| y - x * rate)
+            .fold(f64::INFINITY, f64::min);
         Some(Line {
             d0,
-            h0: h0 as f64 + my - mx * rate,
+            h0: h0 as f64 + lowest,
             rate,
         })
     }
@@ -248,6 +352,113 @@ mod tests {
         let a = c.map(last).unwrap();
         let b = c.map(last.wrapping_sub(2_000)).unwrap();
         assert!(a > b && (a - b).abs_diff(2_000) < 5, "{a} {b}");
+    }
+
+    fn sample(t_us: u64, device_us: Option<u64>) -> crate::samples::Sample {
+        crate::samples::Sample {
+            channel: ratebench_core::Channel::Gyro,
+            t_us,
+            device_us,
+            value: 0.0,
+        }
+    }
+
+    /// Frames stamped every 1 ms by the device, read in bursts of 1 to 4 frames after a
+    /// delay of 600 µs plus a heavy tail (mean 1.5 ms), while windows are cut every 10 ms of
+    /// host time: once fitted, a sample is stamped at its device time plus a constant (the
+    /// least delay), or dropped (counted) when that fell in a window already cut; never
+    /// before the cut, never going back. Format A samples keep their receipt time.
+    #[test]
+    fn a_links_samples_are_stamped_at_their_device_time_after_the_cut_in_order() {
+        let mut st = SerialStamper::default();
+        let mut link = Link { seed: 11 };
+        let offset = 2_000_000u64;
+        let (mut dropped, mut n) = (0, 0);
+        let mut errors = Vec::new();
+        let mut last = 0;
+        let mut k = 0u64;
+        while k < 20_000 {
+            let burst = 1 + k % 4;
+            let frames: Vec<u64> = (k..k + burst).collect();
+            k += burst;
+            let newest = *frames.last().unwrap();
+            let receipt = offset + newest * 1000 + (link.delay_us() * 3.0) as u64;
+            let cut = (receipt - 1) / 10_000 * 10_000;
+            let mut s = vec![sample(receipt, None)];
+            s.extend(frames.iter().map(|d| sample(receipt, Some(d * 1000))));
+            let late = st.late();
+            st.stamp(&mut s, 1, cut);
+            assert_eq!(s[0].t_us, receipt, "format A keeps its receipt time");
+            assert_eq!(s.len() as u64 - 1 + st.late() - late, burst);
+            for x in &s[1..] {
+                assert!(
+                    x.t_us >= cut && x.t_us >= last,
+                    "{x:?} after {last}, cut {cut}"
+                );
+                last = x.t_us;
+                let d = x.device_us.unwrap() / 1000;
+                // After the first fits.
+                if d >= 5_000 {
+                    n += 1;
+                    errors.push(x.t_us as f64 - (offset + d * 1000) as f64);
+                }
+            }
+            if frames[0] >= 5_000 {
+                dropped += burst - (s.len() as u64 - 1);
+            }
+        }
+        errors.sort_by(f64::total_cmp);
+        let median = errors[errors.len() / 2];
+        let on_time = errors
+            .iter()
+            .filter(|e| (**e - median).abs() < 60.0)
+            .count();
+        println!(
+            "{n} samples kept: {on_time} at device time + {median} µs (± 60 µs); {dropped} \
+             late, dropped; receipt delays 600 µs + 900 µs on average"
+        );
+        // The least delay is 600 µs; the lower envelope of blocks of reads is a little above.
+        assert!((600.0..700.0).contains(&median), "latency {median} µs");
+        assert!(on_time >= n - n / 50, "{on_time} of {n}");
+        assert!(dropped > 0 && dropped < n as u64, "{dropped} dropped");
+        assert_eq!(st.restarts(), 0);
+        assert!(st.drift().is_some_and(|d| d.abs() < 1e-5));
+    }
+
+    /// Ten blocks (1 s) in which every frame is held up by 2 ms more (a busy device or host):
+    /// the stamps stay at the least delay (300 µs), not 2 ms later, during and after it.
+    #[test]
+    fn a_stretch_of_held_up_frames_does_not_move_the_stamps() {
+        let mut c = DeviceClock::new();
+        let mut worst: f64 = 0.0;
+        for i in 0..6_000u64 {
+            let d = i * 1000;
+            let held = if (3_000..4_000).contains(&i) {
+                2_000
+            } else {
+                0
+            };
+            let h = 5_000_000 + d + 300 + (i * 7919 % 200) + held;
+            let mapped = c.observe(d as u32, h) as f64;
+            if i >= 2_000 {
+                worst = worst.max((mapped - (5_000_000 + d + 300) as f64).abs());
+            }
+        }
+        assert!(worst < 20.0, "stamps moved by {worst} µs");
+    }
+
+    #[test]
+    fn the_cut_before_a_read_is_the_latest_window_end_before_its_receipt() {
+        let ends = [10_000, 20_000, 20_000, 30_001];
+        assert_eq!(cut_before(&ends, 5), 0);
+        assert_eq!(
+            cut_before(&ends, 10_000),
+            0,
+            "read at that µs: before that cut"
+        );
+        assert_eq!(cut_before(&ends, 10_001), 10_000);
+        assert_eq!(cut_before(&ends, 30_001), 20_000);
+        assert_eq!(cut_before(&ends, 99_999), 30_001);
     }
 
     #[test]
