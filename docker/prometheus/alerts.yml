@@ -39,7 +39,9 @@ groups:
             quick-stop ramp and the stop stays latched until an operator clears it. Find the cause
             before moving the table again: `curl -s {{ $labels.instance }}/status` and the
             service's log. drive_fault / emcy: the drive's error code (0x603F) and its display;
-            heartbeat_lost / drive_lost: the CAN link and the drive's power; no_estimate: every
+            heartbeat_lost / drive_lost: the CAN link and the drive's power;
+            drive_not_operational: the drive's heartbeat left NMT operational (a reset or an NMT
+            command from another master); no_estimate: every
             channel stale (links, cables); uncertainty: the channels' uncertainties on the
             dashboard; trip_rate: the rate exceeded the trip limit (controller gains, the load);
             operator: someone sent POST /stop?quick=true.
