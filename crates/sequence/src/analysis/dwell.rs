@@ -1,0 +1,460 @@
+//! The per-dwell statistics of the analysis, one step and run at a time: the table's input
+//! rate over a dwell from its fused windows ([`input_rate`], the random-effects weighted mean
+//! and its `u` under the equicorrelated model of the window errors), the DUT's mean over the
+//! dwell and its Allan-based `u` ([`dut_mean`]), and the pooling of the steps' DUT `u`, with
+//! the flag of an outlier dwell ([`pooled_u`]).
+//!
+//! The parent module, [`crate::analysis`], re-exports every public item here; its docs give
+//! the method, and it fits the line through the points these statistics make.
+
+use ratebench_estimator::allan::{octave_factors, overlapping_adev_rate};
+use serde::Serialize;
+
+use super::WindowRate;
+
+/// The table's input rate over one dwell, from its fused windows (rad/s).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct InputRate {
+    /// The weighted mean of the window rates, rad/s.
+    pub rate: f64,
+    /// Its standard uncertainty, rad/s (see [`input_rate`]).
+    pub u: f64,
+    /// Windows inside the dwell.
+    pub windows: usize,
+    /// `1/Σ w̃_i²`: the number of equal windows the weights are worth (`windows` when every
+    /// window weighs the same; less when some are down-weighted).
+    pub effective_windows: f64,
+    /// `σ_ω`, rad/s: the true rate's fluctuation between windows, from the robust scatter of
+    /// the window rates less the typical window `u` (`sqrt(max(0, (1.4826·MAD)² − m²))`).
+    pub fluctuation: f64,
+    /// `m`, rad/s: the median window `u`.
+    pub median_window_u: f64,
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+/// The table's input rate over a dwell, from the fused windows lying inside it; `None` when
+/// there is none.
+///
+/// Each window's rate is the dwell's mean true rate, plus the true rate's fluctuation over that
+/// window (the DUT sees it too: not an error, but a spread of variance `σ_ω²`), plus the
+/// window's estimation error (its stated `u_i`). The windows are weighted as in a
+/// random-effects mean, `w_i = 1/(σ_ω² + u_i²)`, `w̃ = w/Σw`: where the fluctuation dominates
+/// (the usual case with the gyro) every window weighs the same, so the mean stays the time
+/// average the DUT's mean is compared with, and a window whose `u` is far above the others
+/// (a window without a gyro sample) weighs little instead of dominating. `σ_ω` comes from the
+/// median absolute deviation of the rates, so an outlier rate does not inflate it.
+///
+/// The estimation errors follow an equicorrelated model with correlation `ρ` (`rho`): a part
+/// common to the dwell's windows, of standard deviation `√ρ·a_i`, `a_i = min(u_i, m)` with `m`
+/// the median window `u` (a window with a larger `u` has the excess as its own noise), and an
+/// independent rest, shared by windows that overlap. The `u` of the weighted mean is then
+///
+/// `u² = ρ·(Σ w̃_i a_i)² + (n/n_eff)·Σ w̃_i²·(u_i² − ρ·a_i²)`, `n_eff = min(n, T/w)`,
+///
+/// for `n` windows of mean length `w` spanning `T` (`n/n_eff` counts the windows sharing
+/// their noise). With equal `u_i = u` it is `ρ·u² + (1 − ρ)·u²/n_eff`.
+pub fn input_rate(
+    reference: &[WindowRate],
+    dwell_start_s: f64,
+    dwell_end_s: f64,
+    rho: f64,
+) -> Option<InputRate> {
+    let eps = 1e-9 * dwell_end_s.abs().max(1.0);
+    let inside: Vec<&WindowRate> = reference
+        .iter()
+        .filter(|w| {
+            w.t - w.window_s >= dwell_start_s - eps
+                && w.t <= dwell_end_s + eps
+                && w.rate.is_finite()
+                && w.u.is_finite()
+                && w.u >= 0.0
+                && w.window_s > 0.0
+        })
+        .collect();
+    let n = inside.len();
+    if n == 0 {
+        return None;
+    }
+    let nf = n as f64;
+    let m = median(&mut inside.iter().map(|w| w.u).collect::<Vec<_>>());
+    let mid = median(&mut inside.iter().map(|w| w.rate).collect::<Vec<_>>());
+    let mad = median(
+        &mut inside
+            .iter()
+            .map(|w| (w.rate - mid).abs())
+            .collect::<Vec<_>>(),
+    );
+    let fluct2 = ((1.4826 * mad).powi(2) - m * m).max(0.0);
+    // never a zero variance: a floor far below the typical one keeps the weights finite
+    let floor = 1e-12 * (fluct2 + m * m);
+    let raw: Vec<f64> = inside
+        .iter()
+        .map(|w| {
+            let v = fluct2 + w.u * w.u;
+            if floor > 0.0 { 1.0 / v.max(floor) } else { 1.0 }
+        })
+        .collect();
+    let sw: f64 = raw.iter().sum();
+    let wt: Vec<f64> = raw.iter().map(|w| w / sw).collect();
+    let rate = inside.iter().zip(&wt).map(|(w, k)| k * w.rate).sum::<f64>();
+    let first = inside
+        .iter()
+        .map(|w| w.t - w.window_s)
+        .fold(f64::INFINITY, f64::min);
+    let last = inside.iter().map(|w| w.t).fold(f64::NEG_INFINITY, f64::max);
+    let wmean = inside.iter().map(|w| w.window_s).sum::<f64>() / nf;
+    let n_eff = nf.min(((last - first) / wmean).max(1.0));
+    let common: f64 = inside.iter().zip(&wt).map(|(w, k)| k * w.u.min(m)).sum();
+    let own: f64 = inside
+        .iter()
+        .zip(&wt)
+        .map(|(w, k)| {
+            let a = w.u.min(m);
+            k * k * (w.u * w.u - rho * a * a)
+        })
+        .sum();
+    let var = rho * common * common + nf / n_eff * own;
+    Some(InputRate {
+        rate,
+        u: var.max(0.0).sqrt(),
+        windows: n,
+        effective_windows: 1.0 / wt.iter().map(|k| k * k).sum::<f64>(),
+        fluctuation: fluct2.sqrt(),
+        median_window_u: m,
+    })
+}
+
+/// The DUT's mean over a dwell, its Allan-based `u` and the curve it came from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DutMean {
+    /// Mean output.
+    pub mean: f64,
+    /// Its standard uncertainty: `σ(τ_k)·(T/τ_k)^s`.
+    pub u: f64,
+    /// The overlapping Allan deviation `(τ s, σ)` at octave `τ`.
+    pub allan: Vec<(f64, f64)>,
+    /// `τ_k`, s: the longest octave with at least half the record in its sum.
+    pub tau_k: f64,
+    /// `s`: the slope used from `τ_k` to `T` (the curve's, within `[−1/2, 1/2]`).
+    pub slope: f64,
+    /// `T = n·τ0`, s.
+    pub span_s: f64,
+    /// `σ(τ_k)`.
+    pub adev_k: f64,
+    /// The curve's slope over its last three points, before the bounds.
+    pub raw_slope: f64,
+}
+
+/// The DUT's mean over a dwell and its Allan-based `u` (see the docs of [`crate::analysis`]);
+/// the error names what is wrong with the samples.
+pub fn dut_mean(samples: &[(f64, f64)]) -> Result<DutMean, String> {
+    let n = samples.len();
+    if n < 8 {
+        return Err(format!(
+            "{n} DUT samples in the dwell: at least 8 are needed"
+        ));
+    }
+    if samples
+        .iter()
+        .any(|(t, y)| !t.is_finite() || !y.is_finite())
+    {
+        return Err("a DUT sample is not finite".into());
+    }
+    let span = samples[n - 1].0 - samples[0].0;
+    if span <= 0.0 || samples.windows(2).any(|w| w[1].0 <= w[0].0) {
+        return Err("DUT sample times do not increase".into());
+    }
+    let tau0 = span / (n - 1) as f64;
+    let y: Vec<f64> = samples.iter().map(|s| s.1).collect();
+    let mean = y.iter().sum::<f64>() / n as f64;
+    let pts = overlapping_adev_rate(&y, tau0, &octave_factors(n + 1));
+    let curve: Vec<(f64, f64)> = pts.iter().map(|p| (p.tau, p.adev)).collect();
+    let usable: Vec<_> = pts.iter().filter(|p| 4 * p.m <= n).collect();
+    let Some(last) = usable.last() else {
+        return Err(format!("{n} DUT samples: too few for an Allan deviation"));
+    };
+    let t_total = n as f64 * tau0;
+    if last.adev == 0.0 {
+        return Ok(DutMean {
+            mean,
+            u: 0.0,
+            allan: curve,
+            tau_k: last.tau,
+            slope: -0.5,
+            span_s: t_total,
+            adev_k: 0.0,
+            raw_slope: -0.5,
+        });
+    }
+    let tail: Vec<_> = usable
+        .iter()
+        .rev()
+        .take(3)
+        .filter(|p| p.adev > 0.0)
+        .collect();
+    let slope = if tail.len() >= 2 {
+        let lx: Vec<f64> = tail.iter().map(|p| p.tau.ln()).collect();
+        let ly: Vec<f64> = tail.iter().map(|p| p.adev.ln()).collect();
+        let (mx, my) = (
+            lx.iter().sum::<f64>() / lx.len() as f64,
+            ly.iter().sum::<f64>() / ly.len() as f64,
+        );
+        let sxx: f64 = lx.iter().map(|x| (x - mx).powi(2)).sum();
+        let sxy: f64 = lx.iter().zip(&ly).map(|(x, y)| (x - mx) * (y - my)).sum();
+        sxy / sxx
+    } else {
+        -0.5
+    };
+    let s = slope.clamp(-0.5, 0.5);
+    Ok(DutMean {
+        mean,
+        u: last.adev * (t_total / last.tau).powf(s),
+        allan: curve,
+        tau_k: last.tau,
+        slope: s,
+        span_s: t_total,
+        adev_k: last.adev,
+        raw_slope: slope,
+    })
+}
+
+/// A step whose Allan deviation at its `τ_k`, scaled to a common `τ` as white noise
+/// (`σ(τ_k)·√τ_k`), exceeds this many times the steps' median is flagged as an outlier dwell
+/// ([`pooled_u`]).
+pub const DUT_NOISE_OUTLIER: f64 = 3.0;
+
+/// The DUT-mean `u` of each step from all steps' curves, and whether the step is an outlier
+/// dwell: one whose Allan deviation at `τ_k` (scaled to a common `τ`, `σ_j(τ_kj)·√τ_kj`) is
+/// more than [`DUT_NOISE_OUTLIER`] times the steps' median (a transient of the table's rate, a
+/// starved link: noise that is not the DUT's usual). The flag is for the reader, who may
+/// repeat the run; the outlier stays in the pool. Pooled, its noise raises every step's `u`
+/// (conservative), and the steps keep equal weights; giving it its own, larger `u` would make
+/// the weights unequal, and for a nonlinear DUT the weighted line then leaves the designed
+/// one by more than its `u` (`docs/sequence.md`).
+///
+/// The slope is pooled first, `s̄ = clamp(mean_j s_j, −1/2, 1/2)` over the steps' unbounded
+/// slopes (bounding each noisy slope before averaging would bias `u` up), then each step's
+/// `σ_j(τ_k)` is carried to step `i`'s span and the variances averaged:
+/// `u_i² = mean_j σ_j(τ_kj)²·(T_i/τ_kj)^(2s̄)`.
+pub fn pooled_u(means: &[DutMean]) -> Vec<(f64, bool)> {
+    if means.is_empty() {
+        return Vec::new();
+    }
+    let density: Vec<f64> = means.iter().map(|m| m.adev_k * m.tau_k.sqrt()).collect();
+    let typical = median(&mut density.clone());
+    let n = means.len() as f64;
+    let s = (means.iter().map(|m| m.raw_slope).sum::<f64>() / n).clamp(-0.5, 0.5);
+    means
+        .iter()
+        .zip(&density)
+        .map(|(mi, d)| {
+            let v = means
+                .iter()
+                .map(|mj| mj.adev_k * mj.adev_k * (mi.span_s / mj.tau_k).powf(2.0 * s))
+                .sum::<f64>()
+                / n;
+            (v.sqrt(), typical > 0.0 && *d > DUT_NOISE_OUTLIER * typical)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn input_rate_u_follows_the_correlation_model() {
+        let w: Vec<WindowRate> = (1..=100)
+            .map(|i| WindowRate {
+                t: i as f64 * 0.1,
+                window_s: 0.1,
+                rate: 1.0,
+                u: 0.01,
+            })
+            .collect();
+        let r = input_rate(&w, 0.0, 10.0, 0.0).unwrap();
+        let (m, u, n) = (r.rate, r.u, r.windows);
+        assert_eq!(n, 100);
+        assert!((r.effective_windows - 100.0).abs() < 1e-9);
+        assert!((m - 1.0).abs() < 1e-12);
+        assert!((u - 0.001).abs() < 1e-12, "{u}");
+        let u = input_rate(&w, 0.0, 10.0, 1.0).unwrap().u;
+        assert!((u - 0.01).abs() < 1e-12);
+        // windows of 1 s every 0.1 s overlap: only ~10 independent
+        let w: Vec<WindowRate> = (10..=100)
+            .map(|i| WindowRate {
+                t: i as f64 * 0.1,
+                window_s: 1.0,
+                rate: 1.0,
+                u: 0.01,
+            })
+            .collect();
+        let u = input_rate(&w, 0.0, 10.0, 0.0).unwrap().u;
+        assert!((u - 0.01 / 10f64.sqrt()).abs() < 1e-9, "{u}");
+        assert!(input_rate(&w, 20.0, 30.0, 0.0).is_none());
+    }
+
+    /// Windows of unequal `u` (a quarter of them 3 times the others), errors drawn from the
+    /// model (a common part `√ρ·a_i`, an independent rest), over 4000 dwells: the scatter of
+    /// the weighted mean is the stated `u`, for `ρ` = 0, 0.5 and 1.
+    #[test]
+    fn input_rate_u_is_the_scatter_of_the_weighted_mean_under_its_model() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let z = Normal::new(0.0, 1.0).unwrap();
+        let us: Vec<f64> = (0..40)
+            .map(|i| if i % 4 == 0 { 3e-3 } else { 1e-3 })
+            .collect();
+        for rho in [0.0, 0.5, 1.0] {
+            let (mut errs, mut stated) = (Vec::new(), 0.0);
+            for _ in 0..4000 {
+                let c = z.sample(&mut rng);
+                let w: Vec<WindowRate> = us
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &u)| {
+                        let a = u.min(1e-3);
+                        let own = (u * u - rho * a * a).sqrt();
+                        WindowRate {
+                            t: (i + 1) as f64 * 0.1,
+                            window_s: 0.1,
+                            rate: 2.0 + rho.sqrt() * a * c + own * z.sample(&mut rng),
+                            u,
+                        }
+                    })
+                    .collect();
+                let r = input_rate(&w, 0.0, 4.0, rho).unwrap();
+                errs.push(r.rate - 2.0);
+                stated = r.u;
+            }
+            let sd = (errs.iter().map(|e| e * e).sum::<f64>() / errs.len() as f64).sqrt();
+            // 4000 draws: the sample sd is within ±4.5 % of the truth at 4 sigma
+            assert!(
+                (sd / stated - 1.0).abs() < 0.045,
+                "rho {rho}: scatter {sd:.4e} against stated u {stated:.4e}"
+            );
+        }
+    }
+
+    /// A few windows with a u 1000 times the others' and a rate off by that u (no gyro sample
+    /// in the window) neither move the dwell's rate nor its u; the plain mean of u would have
+    /// made the step's u 30 times larger.
+    #[test]
+    fn outlier_windows_do_not_dominate_the_dwell() {
+        let w: Vec<WindowRate> = (0..100)
+            .map(|i| {
+                let bad = i % 33 == 5;
+                // the true rate fluctuates (a ripple) by much more than a window's u
+                let ripple = 1e-2 * (i as f64 * 0.9).sin();
+                WindowRate {
+                    t: (i + 1) as f64 * 0.05,
+                    window_s: 0.01,
+                    rate: 1.0 + ripple + if bad { 1e-3 * 1000.0 } else { 0.0 },
+                    u: if bad { 1e-3 * 1000.0 } else { 1e-3 },
+                }
+            })
+            .collect();
+        let clean: Vec<WindowRate> = w.iter().copied().filter(|w| w.u < 1.0).collect();
+        let r = input_rate(&w, 0.0, 5.0, 1.0).unwrap();
+        let c = input_rate(&clean, 0.0, 5.0, 1.0).unwrap();
+        assert_eq!(r.windows, 100);
+        assert_eq!(c.windows, 97);
+        assert!((r.u / c.u - 1.0).abs() < 1e-3, "{} vs {}", r.u, c.u);
+        assert!((c.u - 1e-3).abs() < 1e-12, "{}", c.u);
+        assert!(
+            (r.rate - c.rate).abs() < 0.01 * c.u,
+            "{} vs {}",
+            r.rate,
+            c.rate
+        );
+        // the clean windows weigh alike (the fluctuation dominates their u): the plain mean
+        let plain = clean.iter().map(|w| w.rate).sum::<f64>() / clean.len() as f64;
+        assert!((c.rate - plain).abs() < 1e-12);
+        assert!(
+            (r.effective_windows - 97.0).abs() < 0.01,
+            "{}",
+            r.effective_windows
+        );
+        // 1.4826·MAD of a sinusoid is 1.05 times its amplitude (its sd is 0.71 times)
+        assert!(
+            r.fluctuation > 5e-3 && r.fluctuation < 1.2e-2,
+            "{}",
+            r.fluctuation
+        );
+        let plain_u = w.iter().map(|w| w.u).sum::<f64>() / 100.0;
+        assert!(plain_u > 30.0 * r.u);
+    }
+
+    /// Six dwells of white noise, one of them with ten times the noise (a transient): that
+    /// step is flagged, and its noise, pooled, raises every step's u alike (the weights stay
+    /// equal). Over 300 sets of clean dwells at most 2 of 1800 are flagged.
+    #[test]
+    fn an_outlier_dwell_is_flagged_and_pooled() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+        let z = Normal::new(0.0, 1.0).unwrap();
+        let mut dwell = |sigma: f64| {
+            let samples: Vec<(f64, f64)> = (0..300)
+                .map(|i| (i as f64 * 0.01, sigma * z.sample(&mut rng)))
+                .collect();
+            dut_mean(&samples).unwrap()
+        };
+        let mut flagged = 0;
+        for _ in 0..300 {
+            let clean: Vec<DutMean> = (0..6).map(|_| dwell(0.005)).collect();
+            flagged += pooled_u(&clean).iter().filter(|(_, o)| *o).count();
+        }
+        println!("{flagged} of 1800 clean dwells flagged");
+        assert!(flagged <= 2, "{flagged} clean dwells of 1800 flagged");
+        let mut means: Vec<DutMean> = (0..5).map(|_| dwell(0.005)).collect();
+        means.insert(2, dwell(0.05));
+        let pooled = pooled_u(&means);
+        let flags: Vec<bool> = pooled.iter().map(|p| p.1).collect();
+        assert_eq!(flags, [false, false, true, false, false, false]);
+        // equal dwells: one u for all, about sqrt((5 + 100)/6) = 4.2 times the clean one
+        let clean = 0.005 / 300f64.sqrt();
+        for (u, _) in &pooled {
+            assert!((u - pooled[0].0).abs() < 1e-12 * u);
+            assert!(u / clean > 2.5 && u / clean < 7.0, "{u} vs {clean}");
+        }
+    }
+
+    #[test]
+    fn dut_mean_u_is_sigma_over_sqrt_n_for_white_noise_and_larger_when_correlated() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let nd = Normal::new(0.0, 1.0).unwrap();
+        let n = 4096;
+        let white: Vec<(f64, f64)> = (0..n)
+            .map(|i| (i as f64 * 0.01, nd.sample(&mut rng)))
+            .collect();
+        let u = dut_mean(&white).unwrap().u;
+        let expect = 1.0 / (n as f64).sqrt();
+        assert!(u > 0.6 * expect && u < 1.8 * expect, "{u} vs {expect}");
+        // AR(1) with φ = 0.95: the mean's std is σ·sqrt((1+φ)/(1−φ))/√n, ~6× the naive one
+        let phi: f64 = 0.95;
+        let mut v = 0.0;
+        let ar: Vec<(f64, f64)> = (0..n)
+            .map(|i| {
+                v = phi * v + (1.0 - phi * phi).sqrt() * nd.sample(&mut rng);
+                (i as f64 * 0.01, v)
+            })
+            .collect();
+        let u = dut_mean(&ar).unwrap().u;
+        let truth = ((1.0 + phi) / (1.0 - phi)).sqrt() / (n as f64).sqrt();
+        assert!(u > 0.6 * truth && u < 1.8 * truth, "{u} vs {truth}");
+        assert!(dut_mean(&white[..5]).unwrap_err().contains("at least 8"));
+    }
+}
