@@ -232,23 +232,23 @@ fn unit_label(channel: Channel, config: Option<&BenchConfig>) -> &'static str {
     }
 }
 
-/// Runs the command.
-pub fn run(args: Args) -> anyhow::Result<()> {
-    let channel: Channel = args.channel.parse()?;
-    let config = args.config.as_deref().map(BenchConfig::load).transpose()?;
-    // Only the columns needed: t, the channel, and what tells the motion (and, for the
-    // residual against the fused rate, every channel the estimator uses).
-    // The encoder tells the motion only where `omega_true` cannot (see
-    // [`detect_motion_columns`]): it is read when the file has no `omega_true`, or again when
-    // that column has fewer than 4 values.
-    let header = SamplesReader::open(&args.input)?.columns().to_vec();
+/// Reads from `input` only the columns needed: t, `channel`, and what tells the motion (and,
+/// for the residual against the fused rate, every channel the estimator uses). The encoder
+/// tells the motion only where `omega_true` cannot (see [`detect_motion_columns`]): it is read
+/// when the file has no `omega_true`, or again when that column has fewer than 4 values.
+fn read_needed_columns(
+    input: &Path,
+    channel: Channel,
+    residual: bool,
+) -> anyhow::Result<SampleColumns> {
+    let header = SamplesReader::open(input)?.columns().to_vec();
     let mut wanted = vec![Column::Channel(channel), Column::OmegaTrue];
-    if args.residual {
+    if residual {
         wanted.extend(Channel::ALL.map(Column::Channel));
     } else if !header.contains(&Column::OmegaTrue) {
         wanted.push(Column::Channel(Channel::Encoder));
     }
-    let mut cols = read_columns(&args.input, &wanted)?;
+    let mut cols = read_columns(input, &wanted)?;
     let truth_values = cols
         .column(Column::OmegaTrue)
         .map_or(0, |v| v.iter().filter(|x| !x.is_nan()).count());
@@ -257,8 +257,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         && cols.channel(Channel::Encoder).is_none()
     {
         wanted.push(Column::Channel(Channel::Encoder));
-        cols = read_columns(&args.input, &wanted)?;
+        cols = read_columns(input, &wanted)?;
     }
+    Ok(cols)
+}
+
+/// Runs the command.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let channel: Channel = args.channel.parse()?;
+    let config = args.config.as_deref().map(BenchConfig::load).transpose()?;
+    let mut cols = read_needed_columns(&args.input, channel, args.residual)?;
     let motion = detect_motion_columns(&cols);
     let mut what = String::new();
     let res = if args.residual {

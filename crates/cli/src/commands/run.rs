@@ -189,6 +189,103 @@ fn check_links(path: &std::path::Path, settings: &Settings) -> anyhow::Result<()
     Ok(())
 }
 
+/// The service's settings and links (the command line's overrides applied), the virtual bench
+/// behind them if any, and the configuration a recording keeps.
+struct Bench {
+    settings: Settings,
+    links: Links,
+    bench: Option<ratebench_devices::VirtualBench>,
+    /// The effective configuration text, and the file it derives from.
+    config_text: String,
+    config_path: PathBuf,
+    /// The embedded virtual bench's files, kept until the run ends (a recording reads them).
+    embedded: Option<ratebench_virtual::embedded::Materialized>,
+}
+
+/// Starts the virtual bench (with `--virtual`) or reads the config's links, and applies the
+/// overrides.
+async fn start_bench(args: &Args, overrides: Overrides) -> anyhow::Result<Bench> {
+    if args.virtual_bench {
+        let mut embedded = None;
+        let service = match &args.config {
+            Some(p) => BenchConfig::load(p)?.service,
+            None => None,
+        };
+        let v = match &args.virtual_config {
+            Some(p) => ratebench_virtual::start_virtual(p, service, CanBusChoice::FromConfig)
+                .await
+                .with_context(|| format!("starting the virtual bench of {}", p.display()))?,
+            None => {
+                let (v, files) =
+                    ratebench_virtual::start_embedded(service, CanBusChoice::FromConfig)
+                        .await
+                        .context("starting the embedded virtual bench")?;
+                embedded = Some(files);
+                v
+            }
+        };
+        let settings = overrides.apply(v.settings)?;
+        return Ok(Bench {
+            settings,
+            links: v.links,
+            bench: Some(v.bench),
+            config_text: v.config_text,
+            config_path: v.config_path,
+            embedded,
+        });
+    }
+    let path = args
+        .config
+        .clone()
+        .context("--config is required without --virtual")?;
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let bench = ratebench_estimator::load_config(&path)?;
+    let settings = overrides.apply(Settings::from_bench(bench)?)?;
+    check_links(&path, &settings)?;
+    let links = Links::from_settings(&settings);
+    Ok(Bench {
+        settings,
+        links,
+        bench: None,
+        config_text: text,
+        config_path: path,
+        embedded: None,
+    })
+}
+
+/// The runner of the sequences started over SCPI, reaching the service through the API's
+/// `listener` (its loopback address when it listens on all of them), and reading the virtual
+/// DUT `dut` in place of their link if there is one.
+fn sequence_jobs(
+    listener: &tokio::net::TcpListener,
+    settings: &Settings,
+    dut: Option<&(VirtualDut, DutConfig)>,
+) -> anyhow::Result<Arc<Jobs>> {
+    let mut addr = listener.local_addr().context("the API's address")?;
+    if addr.ip().is_unspecified() {
+        addr.set_ip(match addr {
+            std::net::SocketAddr::V4(_) => std::net::Ipv4Addr::LOCALHOST.into(),
+            std::net::SocketAddr::V6(_) => std::net::Ipv6Addr::LOCALHOST.into(),
+        });
+    }
+    let target = ServiceTarget {
+        addr,
+        token: settings.service.token.clone(),
+        control: settings.service.control,
+        window_s: settings.window_us() as f64 * 1e-6,
+    };
+    let link = dut.map(|(d, cfg)| VirtualDutLink {
+        path: d.path().to_path_buf(),
+        config: cfg.clone(),
+    });
+    Ok(Arc::new(Jobs::new(
+        tokio::runtime::Handle::current(),
+        target,
+        link,
+    )))
+}
+
 /// Runs the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -209,47 +306,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
             None => args.virtual_bench.then(DutConfig::default),
         };
-        // The embedded virtual bench's files, kept until the run ends (a recording reads them).
-        let mut embedded = None;
-        let (settings, links, bench, config_text, config_path) = if args.virtual_bench {
-            let service = match &args.config {
-                Some(p) => BenchConfig::load(p)?.service,
-                None => None,
-            };
-            let v = match &args.virtual_config {
-                Some(p) => ratebench_virtual::start_virtual(p, service, CanBusChoice::FromConfig)
-                    .await
-                    .with_context(|| format!("starting the virtual bench of {}", p.display()))?,
-                None => {
-                    let (v, files) =
-                        ratebench_virtual::start_embedded(service, CanBusChoice::FromConfig)
-                            .await
-                            .context("starting the embedded virtual bench")?;
-                    embedded = Some(files);
-                    v
-                }
-            };
-            let settings = overrides.apply(v.settings)?;
-            (
-                settings,
-                v.links,
-                Some(v.bench),
-                v.config_text,
-                v.config_path,
-            )
-        } else {
-            let path = args
-                .config
-                .clone()
-                .context("--config is required without --virtual")?;
-            let text = std::fs::read_to_string(&path)
-                .with_context(|| format!("reading {}", path.display()))?;
-            let bench = ratebench_estimator::load_config(&path)?;
-            let settings = overrides.apply(Settings::from_bench(bench)?)?;
-            check_links(&path, &settings)?;
-            let links = Links::from_settings(&settings);
-            (settings, links, None, text, path)
-        };
+        // `embedded` first: dropped after the bench, as at the end.
+        let Bench {
+            embedded,
+            settings,
+            links,
+            bench,
+            config_text,
+            config_path,
+        } = start_bench(&args, overrides).await?;
         // The virtual DUT beside the virtual bench.
         let dut = match (&bench, dut_config) {
             (Some(b), Some(cfg)) => {
@@ -272,30 +337,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             None => None,
         };
         let jobs = match &listener {
-            Some(listener) => {
-                let mut addr = listener.local_addr().context("the API's address")?;
-                if addr.ip().is_unspecified() {
-                    addr.set_ip(match addr {
-                        std::net::SocketAddr::V4(_) => std::net::Ipv4Addr::LOCALHOST.into(),
-                        std::net::SocketAddr::V6(_) => std::net::Ipv6Addr::LOCALHOST.into(),
-                    });
-                }
-                let target = ServiceTarget {
-                    addr,
-                    token: settings.service.token.clone(),
-                    control: settings.service.control,
-                    window_s: settings.window_us() as f64 * 1e-6,
-                };
-                let link = dut.as_ref().map(|(d, cfg)| VirtualDutLink {
-                    path: d.path().to_path_buf(),
-                    config: cfg.clone(),
-                });
-                Some(Arc::new(Jobs::new(
-                    tokio::runtime::Handle::current(),
-                    target,
-                    link,
-                )))
-            }
+            Some(listener) => Some(sequence_jobs(listener, &settings, dut.as_ref())?),
             None => None,
         };
         let record = args.record.clone().map(|dir| RecordOptions {

@@ -12,6 +12,7 @@
 //! `DIR`, or into `--output`.
 
 mod client;
+mod dut;
 pub mod job;
 pub mod run;
 
