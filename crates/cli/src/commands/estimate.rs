@@ -9,8 +9,7 @@ use anyhow::Context;
 use ratebench_core::samples::{Column, SampleColumns, read_columns, read_samples};
 use ratebench_core::{BenchConfig, Channel, SampleRow};
 use ratebench_estimator::{
-    ChannelStatus, EstimatesWriter, EstimatorSettings, Method, Rejections, Window, WindowEstimate,
-    build,
+    ChannelStatus, EstimatesWriter, EstimatorSettings, Method, Rejections, WindowEstimate, build,
 };
 
 /// Flags of `ratebench estimate`.
@@ -109,34 +108,6 @@ fn warn_unused(input: &Path, config: &BenchConfig, c: Channel) {
     );
 }
 
-/// The windows of [`ratebench_estimator::windows`] cut from the rows' times alone, without
-/// rows: the same rule (window `k` holds the rows with `⌊(t − t₀)/w + 1e-9⌋ = k`, every
-/// window to the last row's, an empty one too), tested equal to it.
-fn windows_of_times(t: &[f64], window_s: f64) -> Vec<Window> {
-    let mut out = Vec::new();
-    let Some(&t0) = t.first() else {
-        return out;
-    };
-    if !(window_s.is_finite() && window_s > 0.0) {
-        return out;
-    }
-    let index = |t: f64| ((t - t0) / window_s + 1e-9).floor() as u64;
-    let mut k = 0u64;
-    let mut start = 0usize;
-    while start < t.len() {
-        let end = start + t[start..].partition_point(|&t| index(t) <= k);
-        let t_start = t0 + k as f64 * window_s;
-        out.push(Window {
-            t_start,
-            t_end: t_start + window_s,
-            rows: start..end,
-        });
-        start = end;
-        k += 1;
-    }
-    out
-}
-
 /// The channels the config uses, in the fixed order.
 pub(crate) fn channels_in_use(config: &BenchConfig) -> Vec<Channel> {
     Channel::ALL
@@ -157,7 +128,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut refused = Vec::new();
     // One window's rows at a time, from the columns.
     let mut rows: Vec<SampleRow> = Vec::new();
-    for w in windows_of_times(&cols.t, config.window_s) {
+    for w in ratebench_estimator::window::windows_by(&cols.t, |&t| t, config.window_s) {
         rows.clear();
         rows.extend(w.rows.map(|i| cols.row(i)));
         let before = est.rejections();
@@ -255,36 +226,6 @@ sigma = 1e-4
             ));
         }
         s
-    }
-
-    /// The windows cut from the times are those of `windows` on the rows, gaps, jittered
-    /// stamps and window edges included.
-    #[test]
-    fn windows_of_times_are_the_windows_of_rows() {
-        let mut t = Vec::new();
-        let mut x = 0.013;
-        for k in 0..5000u64 {
-            x += if k % 997 == 0 {
-                1.234
-            } else {
-                0.001 + 1e-7 * ((k * 7919) % 13) as f64
-            };
-            t.push(x);
-        }
-        t.extend([t[4999] + 0.1, t[4999] + 0.2 - 1e-12, t[4999] + 0.3]);
-        let rows: Vec<SampleRow> = t
-            .iter()
-            .map(|&t| SampleRow {
-                t,
-                ..Default::default()
-            })
-            .collect();
-        for w in [0.1, 0.01, 0.0137, 1.0, 1e3, 0.0, f64::NAN] {
-            let ours = windows_of_times(&t, w);
-            assert_eq!(ours, ratebench_estimator::windows(&rows, w), "window {w}");
-            assert_eq!(ours.is_empty(), w.is_nan() || w <= 0.0, "window {w}");
-        }
-        assert!(windows_of_times(&[], 0.1).is_empty());
     }
 
     /// `run`, which cuts each window's rows from the columns, writes the file the rows read
