@@ -9,6 +9,7 @@ pub mod channel;
 pub mod config;
 pub mod profile;
 pub mod samples;
+pub mod utc;
 
 pub use channel::Channel;
 pub use config::{BenchConfig, ConfigError};

@@ -56,6 +56,8 @@ use std::path::Path;
 use std::time::{SystemTime, UNIX_EPOCH};
 
 use ratebench_core::config::Checker;
+/// Seconds since the Unix epoch as `YYYY-MM-DDTHH:MM:SSZ` (UTC), as calibration files carry it.
+pub use ratebench_core::utc::format_utc;
 use ratebench_core::{BenchConfig, Channel, ConfigError, SampleRow};
 use serde::{Deserialize, Serialize};
 
@@ -215,28 +217,6 @@ pub struct Calibration {
 
 fn input(msg: String) -> EstimatorError {
     EstimatorError::Input(msg)
-}
-
-/// Formats seconds since the Unix epoch as `YYYY-MM-DDTHH:MM:SSZ` (proleptic Gregorian, UTC).
-pub fn format_utc(secs: u64) -> String {
-    let days = (secs / 86_400) as i64;
-    let rem = secs % 86_400;
-    // Days to civil date (H. Hinnant's algorithm).
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z - era * 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    let y = yoe + era * 400 + i64::from(m <= 2);
-    format!(
-        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z",
-        rem / 3600,
-        rem % 3600 / 60,
-        rem % 60
-    )
 }
 
 fn mean_var(v: &[f64]) -> (f64, f64) {

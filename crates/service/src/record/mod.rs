@@ -68,6 +68,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use prometheus::IntCounter;
 use ratebench_candump::{Direction, Entry as DumpEntry, Record};
 use ratebench_core::Channel;
+use ratebench_core::utc::format_utc_us as utc;
 use ratebench_estimator::{EstimatesWriter, WindowEstimate};
 use socketcan::CanFrame;
 
@@ -248,30 +249,6 @@ fn write_atomic(path: &Path, text: &str) -> Result<(), ServiceError> {
     f.write_all(text.as_bytes()).map_err(|e| rec_err(&tmp, e))?;
     f.sync_all().map_err(|e| rec_err(&tmp, e))?;
     std::fs::rename(&tmp, path).map_err(|e| rec_err(path, e))
-}
-
-/// `t_us` µs since the Unix epoch as a UTC date and time, RFC 3339 (`2026-12-17T00:15:00.123456Z`).
-fn utc(t_us: u64) -> String {
-    let secs = t_us / 1_000_000;
-    let days = (secs / 86_400) as i64;
-    let s = secs % 86_400;
-    // Days to the civil date (H. Hinnant's algorithm, proleptic Gregorian).
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z.rem_euclid(146_097);
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    let y = yoe + era * 400 + i64::from(m <= 2);
-    format!(
-        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}.{:06}Z",
-        s / 3600,
-        s / 60 % 60,
-        s % 60,
-        t_us % 1_000_000
-    )
 }
 
 /// The text of a new recording's `meta.toml`.
