@@ -390,20 +390,30 @@ async fn listen(
             .map_err(listen_err)?,
     };
     let local_addr = listener.local_addr().map_err(listen_err)?;
-    if !local_addr.ip().is_loopback() && settings.service.token.is_none() {
-        return Err(ServiceError::Config(ratebench_core::ConfigError::Invalid {
-            file: settings.bench.file.clone(),
-            key: "service.token".into(),
-            value: "(absent)".into(),
-            allowed: format!(
-                "a token: the API would listen on {local_addr}, which is not loopback"
-            ),
-        }));
-    }
+    token_off_loopback(settings, "the API", local_addr)?;
     Ok(Listening {
         listener,
         local_addr,
     })
+}
+
+/// Refuses `local_addr`, the address `what` (the API, SCPI) is bound to, when it is not
+/// loopback and `service.token` is not set: the check of the address actually bound, which a
+/// configured `0.0.0.0` or a host name only shows once bound.
+pub(crate) fn token_off_loopback(
+    settings: &Settings,
+    what: &str,
+    local_addr: std::net::SocketAddr,
+) -> Result<(), ServiceError> {
+    if local_addr.ip().is_loopback() || settings.service.token.is_some() {
+        return Ok(());
+    }
+    Err(ServiceError::Config(ratebench_core::ConfigError::Invalid {
+        file: settings.bench.file.clone(),
+        key: "service.token".into(),
+        value: "(absent)".into(),
+        allowed: format!("a token: {what} would listen on {local_addr}, which is not loopback"),
+    }))
 }
 
 /// How long the sample store keeps samples, µs: a window, the longest channel timeout and 1 s.

@@ -174,14 +174,7 @@ async fn bind(settings: &Settings) -> Result<Option<Bound>, ServiceError> {
     })?;
     let listener = TcpListener::bind(addr).await.map_err(listen_err)?;
     let local_addr = listener.local_addr().map_err(listen_err)?;
-    if !local_addr.ip().is_loopback() && settings.service.token.is_none() {
-        return Err(ServiceError::Config(ratebench_core::ConfigError::Invalid {
-            file: settings.bench.file.clone(),
-            key: "service.token".into(),
-            value: "(absent)".into(),
-            allowed: format!("a token: SCPI would listen on {local_addr}, which is not loopback"),
-        }));
-    }
+    crate::runtime::token_off_loopback(settings, "SCPI", local_addr)?;
     Ok(Some(Bound {
         listener,
         config,
