@@ -22,6 +22,9 @@
 //!
 //! A client that does not read loses lines (the pty is flushed, as a UART overruns); the DUT
 //! never blocks.
+//!
+//! With `format = "canopen"` the same model is a CANopen node on the bench's CAN bus instead
+//! ([`VirtualCanDut`], in `dut/can.rs`): its output goes out in a TPDO, one per SYNC.
 
 use std::f64::consts::PI;
 use std::io::Write;
@@ -40,6 +43,9 @@ use tokio::sync::watch;
 use crate::DeviceError;
 use crate::pty::{StableLink, discard_pending, open_pty};
 use crate::runner::TrueState;
+
+mod can;
+pub use can::{CanDutLink, VirtualCanDut};
 
 /// The unit of the DUT's input and output.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
@@ -85,6 +91,10 @@ pub enum DutFormat {
     /// KVH 1775 format B frames: gyro Z is the output (a rate), with the DUT's time stamp.
     #[serde(rename = "kvh")]
     Kvh,
+    /// A CANopen node on the bench's CAN bus answering each SYNC with a TPDO
+    /// ([`VirtualCanDut`]); not a pty.
+    #[serde(rename = "canopen")]
+    Canopen,
 }
 
 /// The virtual DUT's true parameters (a TOML table; every key optional).
@@ -102,7 +112,8 @@ pub enum DutFormat {
 /// quantization = 0.0        # output resolution, output unit (>= 0; 0: none)
 /// rate_hz = 100.0           # lines per second, 1..=2000 (default 100)
 /// columns = "t,rate"        # or "rate" (ASCII lines)
-/// format = "ascii"          # or "kvh": KVH 1775 format B frames, gyro Z the output
+/// format = "ascii"          # or "kvh": KVH 1775 format B frames, gyro Z the output;
+///                           # or "canopen": a node on the CAN bus ([`VirtualCanDut`])
 /// seed = 1                  # of the noise (default 1)
 /// ```
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -267,6 +278,9 @@ struct Noise {
     phi: f64,
     drive: f64,
     white: f64,
+    /// The bias instability's standard deviation and correlation time, s.
+    sigma_b: f64,
+    tau_s: f64,
 }
 
 impl Noise {
@@ -280,12 +294,23 @@ impl Noise {
             phi,
             drive: c.bias_instability * (1.0 - phi * phi).sqrt(),
             white: c.white_noise,
+            sigma_b: c.bias_instability,
+            tau_s: c.bias_correlation_s,
         }
     }
 
-    /// The next sample's noise.
+    /// The next sample's noise (samples at `rate_hz`).
     fn next(&mut self) -> f64 {
         self.bias = self.phi * self.bias + self.drive * normal(&mut self.rng);
+        self.bias + self.white * normal(&mut self.rng)
+    }
+
+    /// The noise of a sample `dt_s` after the last (for a DUT sampled at irregular instants,
+    /// e.g. on SYNC): the Gauss-Markov bias stepped over `dt_s`, the white noise per sample.
+    fn next_after(&mut self, dt_s: f64) -> f64 {
+        let phi = (-dt_s.max(0.0) / self.tau_s).exp();
+        let drive = self.sigma_b * (1.0 - phi * phi).sqrt();
+        self.bias = phi * self.bias + drive * normal(&mut self.rng);
         self.bias + self.white * normal(&mut self.rng)
     }
 }
@@ -308,7 +333,13 @@ fn line(c: &DutConfig, noise: &mut Noise, k: u64, rate: f64) -> String {
 
 /// The output for the input `rate`, noise and quantisation included.
 fn sample(c: &DutConfig, noise: &mut Noise, rate: f64) -> f64 {
-    let y = c.output(rate) + noise.next();
+    let n = noise.next();
+    with_noise(c, rate, n)
+}
+
+/// The output for the input `rate` with the noise `n`, quantised.
+fn with_noise(c: &DutConfig, rate: f64, n: f64) -> f64 {
+    let y = c.output(rate) + n;
     if c.quantization > 0.0 {
         (y / c.quantization).round() * c.quantization
     } else {
@@ -319,7 +350,7 @@ fn sample(c: &DutConfig, noise: &mut Noise, rate: f64) -> f64 {
 /// The bytes of sample `k` (1-based) at the input `rate`: a line, or a KVH frame.
 fn bytes(c: &DutConfig, noise: &mut Noise, k: u64, rate: f64) -> Vec<u8> {
     match c.format {
-        DutFormat::Ascii => line(c, noise, k, rate).into_bytes(),
+        DutFormat::Ascii | DutFormat::Canopen => line(c, noise, k, rate).into_bytes(),
         DutFormat::Kvh => {
             let y = sample(c, noise, rate);
             let frame = ratebench_kvh::Frame {
@@ -355,6 +386,16 @@ impl VirtualDut {
         link: &Path,
     ) -> Result<VirtualDut, DeviceError> {
         config.validate("(virtual DUT)")?;
+        if config.format == DutFormat::Canopen {
+            return Err(ConfigError::Invalid {
+                file: "(virtual DUT)".into(),
+                key: "format".into(),
+                value: "canopen".into(),
+                allowed: "ascii or kvh on a pty (a canopen DUT is a VirtualCanDut on the bus)"
+                    .into(),
+            }
+            .into());
+        }
         let pty = open_pty().map_err(|e| DeviceError::io("opening the DUT's pty", e))?;
         let stable = StableLink::new(link.to_path_buf());
         stable.point_to(&pty.slave).map_err(|e| {

@@ -16,7 +16,7 @@
 //! link = { kind = "ascii", path = "/dev/ttyUSB2", baud = 115200, columns = "t,rate" }
 //! # or:  { kind = "kvh", path = "/dev/ttyUSB1", baud = 921600, field = "gyro_z",
 //! #        gyro_output = "rate", gyro_angle_unit = "deg", sample_rate_hz = 1000.0 }
-//! # or:  { kind = "canopen-tpdo", node = 0x30, tpdo = 1,
+//! # or:  { kind = "canopen-tpdo", node = 0x30, tpdo = 1,     # cob_id = 0x1B0, length = 4
 //! #        rate = { byte_offset = 0, type = "f32", scale = 1.0 } }
 //!
 //! [[step]]
@@ -142,11 +142,19 @@ pub enum DutLink {
     /// A CANopen node's TPDO on the bench's CAN bus; one field carries the DUT's output,
     /// `raw * scale + offset` in the DUT's output unit.
     CanopenTpdo {
-        /// Node-ID, 1..=127.
+        /// Node-ID, 1..=127, none of the bench's own nodes.
         node: u8,
         /// TPDO number, 1..=4.
         #[serde(default = "default_tpdo")]
         tpdo: u8,
+        /// The TPDO's COB-ID, when the DUT does not use its predefined one
+        /// (0x180 + 0x100·(tpdo − 1) + node): 0x181..=0x57F, as CiA 301 allots to PDOs.
+        #[serde(default)]
+        cob_id: Option<u16>,
+        /// The TPDO's data length, bytes (1..=8, at least the field's end): a frame of
+        /// another length is refused. Without it, a frame too short for the field is.
+        #[serde(default)]
+        length: Option<u8>,
         /// Where the output sits in the PDO.
         rate: ratebench_canopen::accel::FieldLayout,
     },
@@ -160,6 +168,23 @@ pub enum DutLink {
         /// The columns of a line.
         columns: AsciiColumns,
     },
+}
+
+impl DutLink {
+    /// The COB-ID of a `canopen-tpdo` link's TPDO: the configured `cob_id`, or the
+    /// predefined one, 0x180 + 0x100·(tpdo − 1) + node (`None` for a serial link).
+    pub fn tpdo_cob_id(&self) -> Option<u16> {
+        match self {
+            DutLink::CanopenTpdo {
+                node, tpdo, cob_id, ..
+            } => {
+                Some(cob_id.unwrap_or(
+                    0x180 + 0x100 * u16::from(tpdo.saturating_sub(1)) + u16::from(*node),
+                ))
+            }
+            _ => None,
+        }
+    }
 }
 
 fn default_kvh_baud() -> u32 {
@@ -591,12 +616,37 @@ fn validate_link(link: &DutLink) -> Result<(), (String, String, String)> {
                 );
             }
         }
-        DutLink::CanopenTpdo { node, tpdo, rate } => {
+        DutLink::CanopenTpdo {
+            node,
+            tpdo,
+            cob_id,
+            length,
+            rate,
+        } => {
             if !(1..=127).contains(node) {
                 return e("node", node.to_string(), "1..=127");
             }
             if !(1..=4).contains(tpdo) {
                 return e("tpdo", tpdo.to_string(), "1..=4");
+            }
+            if let Some(id) = cob_id
+                && !(0x181..=0x57F).contains(id)
+            {
+                return e(
+                    "cob_id",
+                    format!("{id:#05x}"),
+                    "0x181..=0x57F (the COB-IDs CiA 301 allots to PDOs)",
+                );
+            }
+            let end = usize::from(rate.byte_offset) + rate.kind.size();
+            if let Some(n) = length
+                && !(end.max(1)..=8).contains(&usize::from(*n))
+            {
+                return e(
+                    "length",
+                    n.to_string(),
+                    &format!("{end}..=8 (the field `rate` ends at byte {end})"),
+                );
             }
             let end = usize::from(rate.byte_offset) + rate.kind.size();
             if end > 8 {
@@ -627,4 +677,60 @@ fn validate_link(link: &DutLink) -> Result<(), (String, String, String)> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn with_link(link: &str) -> Result<Sequence, SequenceError> {
+        let text = format!(
+            "accel = 10.0\n[dut]\nscale_factor = 1.0\nfull_scale = 100.0\nlink = {link}\n\
+             [[step]]\nrate = 10.0\ndwell_turns = 1\n"
+        );
+        Sequence::from_toml(&text, "seq.toml")
+    }
+
+    #[test]
+    fn a_canopen_link_has_its_predefined_or_its_configured_cob_id() {
+        let rate = "rate = { byte_offset = 0, type = \"f32\", scale = 1.0 }";
+        let s = with_link(&format!(
+            "{{ kind = \"canopen-tpdo\", node = 0x30, {rate} }}"
+        ))
+        .unwrap();
+        assert_eq!(s.dut.link.tpdo_cob_id(), Some(0x1B0));
+        let s = with_link(&format!(
+            "{{ kind = \"canopen-tpdo\", node = 0x30, tpdo = 3, {rate} }}"
+        ))
+        .unwrap();
+        assert_eq!(s.dut.link.tpdo_cob_id(), Some(0x3B0));
+        let s = with_link(&format!(
+            "{{ kind = \"canopen-tpdo\", node = 0x30, cob_id = 0x2F0, length = 8, {rate} }}"
+        ))
+        .unwrap();
+        assert_eq!(s.dut.link.tpdo_cob_id(), Some(0x2F0));
+        for (link, want) in [
+            (
+                format!("{{ kind = \"canopen-tpdo\", node = 128, {rate} }}"),
+                "dut.link.node = 128: must be 1..=127",
+            ),
+            (
+                format!("{{ kind = \"canopen-tpdo\", node = 1, cob_id = 0x80, {rate} }}"),
+                "dut.link.cob_id = 0x080",
+            ),
+            (
+                format!("{{ kind = \"canopen-tpdo\", node = 1, length = 3, {rate} }}"),
+                "dut.link.length = 3: must be 4..=8",
+            ),
+            (
+                "{ kind = \"canopen-tpdo\", node = 1, rate = { byte_offset = 7, type = \"i16\", \
+                 scale = 1.0 } }"
+                    .to_string(),
+                "dut.link.rate.byte_offset = 7: must be 0..=6",
+            ),
+        ] {
+            let e = with_link(&link).unwrap_err().to_string();
+            assert!(e.contains(want), "{link}: {e}");
+        }
+    }
 }

@@ -209,7 +209,9 @@ fn every_link_kind_parses() {
     );
     let s = Sequence::from_toml(&can, "seq.toml").unwrap();
     match s.dut.link {
-        DutLink::CanopenTpdo { node, tpdo, rate } => {
+        DutLink::CanopenTpdo {
+            node, tpdo, rate, ..
+        } => {
             assert_eq!((node, tpdo, rate.byte_offset), (0x30, 2, 4));
             assert_eq!(rate.scale, 1e-6);
         }

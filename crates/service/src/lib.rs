@@ -49,6 +49,7 @@ pub mod clock;
 pub mod config;
 pub(crate) mod controller;
 pub(crate) mod drive;
+pub mod dut_tap;
 mod error;
 mod http;
 pub mod links;

@@ -117,6 +117,8 @@ pub struct Links {
     /// The virtual bench's truth (`run --virtual` only): `/status` shows it and a recording
     /// gets `truth.csv` ([`crate::truth`]).
     pub truth: Option<crate::truth::TruthFn>,
+    /// A tap on the CAN link for a device under test ([`crate::dut_tap`]).
+    pub can_tap: Option<crate::dut_tap::CanTap>,
 }
 
 impl Links {
@@ -145,6 +147,7 @@ impl Links {
             serial,
             can,
             truth: None,
+            can_tap: None,
         }
     }
 }

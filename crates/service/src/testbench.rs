@@ -197,6 +197,7 @@ impl Bench {
             }],
             can: Some(Box::new(CanMemory(self.bus.clone()))),
             truth: None,
+            can_tap: None,
         }
     }
 

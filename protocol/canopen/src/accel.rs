@@ -81,6 +81,37 @@ impl FieldLayout {
         usize::from(self.byte_offset) + self.kind.size()
     }
 
+    /// Data bytes a PDO needs to carry this field: its offset plus its size.
+    pub fn byte_end(&self) -> usize {
+        self.end()
+    }
+
+    /// The value (`raw * scale + offset`) of this field in the data bytes `data` of the PDO
+    /// `id` (for errors); `Err` if `data` ends before the field, or the value is not finite.
+    pub fn decode_value(&self, id: u16, data: &[u8]) -> Result<f64> {
+        if data.len() < self.end() {
+            return Err(Error::PdoTooShort {
+                id,
+                len: data.len(),
+                needed: self.end(),
+            });
+        }
+        self.decode("value", data)
+    }
+
+    /// Writes `value` into this field's bytes of `out`; `Err` if it does not fit the raw type
+    /// or the field does not fit the 8 bytes.
+    pub fn encode_value(&self, value: f64, out: &mut [u8; 8]) -> Result<()> {
+        if self.end() > 8 {
+            return Err(Error::Config {
+                key: "byte_offset".into(),
+                value: self.byte_offset.to_string(),
+                allowed: format!("0..={}", 8 - self.kind.size()),
+            });
+        }
+        self.encode("value", value, out)
+    }
+
     fn validate(&self, name: &str) -> Result<()> {
         let bad = |key: &str, value: String, allowed: &str| Error::Config {
             key: format!("{name}.{key}"),

@@ -22,6 +22,8 @@ const DRAIN_TIMEOUT: Duration = Duration::from_secs(1);
 pub(super) struct BusNodes {
     pub(super) nodes: Vec<u8>,
     pub(super) boot: Option<mpsc::UnboundedSender<BootFrame>>,
+    /// The DUT's tap: offered every frame with its stamp ([`crate::dut_tap`]).
+    pub(super) tap: Option<crate::dut_tap::CanTap>,
 }
 
 /// Runs the CAN link until `cancel`, reopening it when it fails: reads frames into the store
@@ -34,7 +36,7 @@ pub(super) async fn can_task(
     name: String,
     dispatch: CanDispatch,
     out: mpsc::Receiver<CanFrame>,
-    BusNodes { nodes, boot }: BusNodes,
+    BusNodes { nodes, boot, tap }: BusNodes,
     cancel: CancellationToken,
 ) {
     let mut reader = Reader {
@@ -43,6 +45,7 @@ pub(super) async fn can_task(
         dispatch,
         nodes,
         boot,
+        tap,
         out: Arc::new(tokio::sync::Mutex::new(out)),
     };
     reconnecting(
@@ -98,6 +101,7 @@ struct Reader<'a> {
     nodes: Vec<u8>,
     /// Where the frames the boot-up answers to go (SDO replies, boot-up and heartbeats).
     boot: Option<mpsc::UnboundedSender<BootFrame>>,
+    tap: Option<crate::dut_tap::CanTap>,
     /// The frames the control loop queues, shared with each connection's writer.
     out: Arc<tokio::sync::Mutex<mpsc::Receiver<CanFrame>>>,
 }
@@ -153,6 +157,9 @@ impl Reader<'_> {
         };
         if let Some(r) = &shared.recorder {
             r.can(t_us, frame, false);
+        }
+        if let Some(tap) = &self.tap {
+            tap.offer(frame, t_us, shared.instant_at(t_us));
         }
         if let Some(b) = &self.boot
             && wanted(frame)
@@ -234,6 +241,7 @@ mod tests {
             BusNodes {
                 nodes: settings.bus_nodes(),
                 boot: None,
+                tap: None,
             },
             cancel.clone(),
         ));

@@ -538,6 +538,7 @@ fn spawn_tasks(
             can::BusNodes {
                 nodes: settings.bus_nodes(),
                 boot: boot_tx,
+                tap: links.can_tap,
             },
             done.clone(),
         ));
