@@ -1,6 +1,6 @@
 //! `ratebench sequence run` refuses, before anything starts, what it cannot run: a bad sequence
-//! file (naming the file, the step and the key), a DUT link it does not open (canopen-tpdo;
-//! ascii and kvh are opened), a virtual DUT that does not write what the link reads, a non-empty
+//! file (naming the file, the step and the key; a CAN DUT's node-ID out of range among them),
+//! a virtual DUT that does not write what the link reads, a non-empty
 //! output folder without `--force`. In every case no output folder is made and no bench is
 //! started (the command fails within a second).
 
@@ -79,9 +79,9 @@ fn a_bad_sequence_file_is_refused_naming_the_key_and_nothing_starts() {
         d,
         &GOOD.replace(
             r#"link = { kind = "ascii", path = "/dev/null", columns = "t,rate" }"#,
-            r#"link = { kind = "canopen-tpdo", node = 9, rate = { byte_offset = 0, type = "i16", scale = 0.01 } }"#,
+            r#"link = { kind = "canopen-tpdo", node = 128, rate = { byte_offset = 0, type = "i16", scale = 0.01 } }"#,
         ),
-        &["dut.link.kind", "ascii", "kvh", "canopen-tpdo"],
+        &["seq.toml", "dut.link.node = 128", "1..=127"],
     );
     // A KVH link with a virtual DUT that writes ASCII lines.
     let dut = d.join("dut.toml");

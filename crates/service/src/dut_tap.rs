@@ -3,7 +3,8 @@
 //! (`ratebench sequence run` reading a `canopen-tpdo` DUT).
 //!
 //! The CAN reader offers every frame to the tap after it has stamped it (the stamp its own
-//! samples get, under the store's lock), whatever the dispatcher made of it; the tap passes on
+//! samples get, under the store's lock, and the receipt instant it came from), whatever the
+//! dispatcher made of it; the tap passes on
 //! those whose standard COB-ID the subscriber asked for. It never blocks the reader: a
 //! subscriber that falls [`TAP_CAPACITY`] frames behind loses the newest, counted in
 //! [`TapReceiver::dropped`]. A tap with no subscriber costs one uncontended lock per frame.
@@ -36,10 +37,12 @@ pub const TAP_CAPACITY: usize = 8192;
 pub struct TappedFrame {
     /// The frame.
     pub frame: CanFrame,
-    /// The service's receipt stamp, µs since its epoch (the stamp its own CAN samples get).
+    /// The service's stamp, µs since its epoch: the one its own CAN samples get (the receipt,
+    /// but never before the end of a window the store has already cut).
     pub t_us: u64,
-    /// The host instant of that stamp (on the monotonic clock), to place the frame on
-    /// another time base of the same process.
+    /// The receipt instant the stamp was taken from (the link's, on the host's monotonic
+    /// clock; increasing frame by frame), to place the frame on another time base of the
+    /// same process.
     pub at: std::time::Instant,
 }
 
@@ -119,9 +122,10 @@ impl CanTap {
         *self.lock() = None;
     }
 
-    /// Offers a frame stamped `t_us` (host instant `at`): passed on if its COB-ID is
-    /// subscribed to. Called by the CAN reader; never blocks.
-    pub(crate) fn offer(&self, frame: &CanFrame, t_us: u64, at: std::time::Instant) {
+    /// Offers a frame stamped `t_us`, received at `at`: passed on if its COB-ID is
+    /// subscribed to. Called by the service's CAN reader (public for tests and other
+    /// in-process links); never blocks.
+    pub fn offer(&self, frame: &CanFrame, t_us: u64, at: std::time::Instant) {
         let Some(id) = ratebench_canopen::standard_data_id(frame) else {
             return;
         };

@@ -4,9 +4,11 @@
 //!
 //! What the node does, as a CiA 301 node that a lab has set up beforehand (it has no SDO server:
 //! the bench's master never configures a DUT):
-//! - at start it sends its boot-up message (0x700 + node, `00`) and is pre-operational;
+//! - at start it sends its boot-up message (0x700 + node, `00`) and starts itself: it is
+//!   self-starting (a CiA 302 "NMT start-up" of its own, as a lab sets a DUT up), since the
+//!   bench's master starts only the nodes it boots (or all nodes, when it boots none);
 //! - NMT (COB-ID 0) addressed to it or to all: start, stop, enter pre-operational; a reset
-//!   sends the boot-up again (pre-operational);
+//!   sends the boot-up again, and it starts itself again;
 //! - a heartbeat every [`HEARTBEAT_PERIOD`] in every state;
 //! - on each SYNC (0x080) while operational: its output for the table's true rate at the
 //!   SYNC's instant (the bench's [`TruthHistory`]), its noise stepped over the time since the
@@ -22,7 +24,7 @@ use std::time::Duration;
 use ratebench_canopen::NodeId;
 use ratebench_canopen::accel::{FieldLayout, FieldType};
 use ratebench_canopen::heartbeat::Heartbeat;
-use ratebench_canopen::nmt::{NMT_COB_ID, NmtMessage, NmtNode, NmtOutcome};
+use ratebench_canopen::nmt::{NMT_COB_ID, NmtCommand, NmtMessage, NmtNode, NmtOutcome, NmtTarget};
 use ratebench_canopen::sync::SYNC_COB_ID;
 use ratebench_canopen::{build_frame, standard_data_id};
 use ratebench_core::ConfigError;
@@ -173,9 +175,14 @@ impl Node {
         .ok()
     }
 
+    /// Boot-up, then its own start (self-starting).
     async fn boot(&mut self) {
         let hb = self.nmt.boot();
         self.send(hb.encode().ok()).await;
+        self.nmt.apply(&NmtMessage {
+            command: NmtCommand::Start,
+            target: NmtTarget::Node(self.nmt.node()),
+        });
     }
 
     async fn run(mut self, mut rx: CanRx) {
@@ -242,7 +249,6 @@ mod tests {
     use super::*;
     use embedded_can::Frame as _;
     use ratebench_canopen::accel::ByteOrder;
-    use ratebench_canopen::nmt::{NmtCommand, NmtTarget};
 
     fn layout() -> FieldLayout {
         FieldLayout {
@@ -268,8 +274,9 @@ mod tests {
         }
     }
 
-    /// The node boots, sends no TPDO before NMT start, then answers each SYNC with its model's
-    /// output for the true rate in the configured layout and length; a stop silences it.
+    /// The node boots and starts itself, answers each SYNC with its model's output for the
+    /// true rate in the configured layout and length; an NMT stop silences it, a start brings
+    /// it back, a reset sends its boot-up again and it starts itself again.
     #[tokio::test]
     async fn the_node_answers_sync_with_its_output_once_started() {
         let bus = MemoryBus::new("dut-test", 256);
@@ -296,16 +303,6 @@ mod tests {
         let (master, _mrx) = bus.open();
         let sync: CanFrame = build_frame(SYNC_COB_ID, &[]).unwrap();
         master.send(sync).await.unwrap();
-        // Pre-operational: no TPDO.
-        let early = tokio::time::timeout(Duration::from_millis(200), next_frame(&mut mon, 0x1B0));
-        assert!(early.await.is_err(), "a TPDO before NMT start");
-        let start = NmtMessage {
-            command: NmtCommand::Start,
-            target: NmtTarget::All,
-        };
-        master.send(start.encode().unwrap()).await.unwrap();
-        tokio::time::sleep(Duration::from_millis(20)).await;
-        master.send(sync).await.unwrap();
         let f = next_frame(&mut mon, 0x1B0).await;
         assert_eq!(f.data().len(), 8);
         let got = layout().decode_value(0x1B0, f.data()).unwrap();
@@ -322,6 +319,28 @@ mod tests {
         master.send(sync).await.unwrap();
         let late = tokio::time::timeout(Duration::from_millis(200), next_frame(&mut mon, 0x1B0));
         assert!(late.await.is_err(), "a TPDO while stopped");
+        let nmt = |command| NmtMessage {
+            command,
+            target: NmtTarget::All,
+        };
+        master
+            .send(nmt(NmtCommand::Start).encode().unwrap())
+            .await
+            .unwrap();
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        master.send(sync).await.unwrap();
+        next_frame(&mut mon, 0x1B0).await;
+        master
+            .send(nmt(NmtCommand::ResetCommunication).encode().unwrap())
+            .await
+            .unwrap();
+        assert_eq!(
+            next_frame(&mut mon, 0x730).await.data(),
+            &[0],
+            "boot-up again"
+        );
+        master.send(sync).await.unwrap();
+        next_frame(&mut mon, 0x1B0).await;
         dut.shutdown();
     }
 

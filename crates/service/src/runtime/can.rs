@@ -159,7 +159,7 @@ impl Reader<'_> {
             r.can(t_us, frame, false);
         }
         if let Some(tap) = &self.tap {
-            tap.offer(frame, t_us, shared.instant_at(t_us));
+            tap.offer(frame, t_us, at.into_std());
         }
         if let Some(b) = &self.boot
             && wanted(frame)

@@ -6,14 +6,29 @@
 //! A sample with its own time stamp is placed through it, mapped to host time by the
 //! offset-and-drift estimator of the service ([`ratebench_service::clock::DeviceClock`]); one
 //! without, by its receipt.
+//!
+//! A `canopen-tpdo` DUT is read from the service's own CAN link, in this process, through its
+//! tap ([`ratebench_service::dut_tap`]): the frames of the DUT's TPDO COB-ID, each with the
+//! stamp the service gives its own CAN samples (receipt, under the sample store's lock), moved
+//! onto the run's time base by the host instant of that stamp. Before anything moves the
+//! DUT's node-ID and COB-ID are checked against the bench's nodes ([`DutPort::check_bus`]).
+//! What the master does with the DUT's node: nothing of its own. It does not boot it (no SDO:
+//! the DUT's TPDO is set up by the lab), does not watch its heartbeat (the heartbeat consumer
+//! and the bus's NMT state take the bench's nodes only), and its NMT "start all nodes"
+//! broadcast starts the DUT too. An EMCY from the DUT is, like any node's, a quick stop.
 
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use ratebench_devices::DutConfig;
+use embedded_can::Frame as _;
+use ratebench_canopen::accel::FieldLayout;
+use ratebench_devices::dut::{CanDutLink, VirtualCanDut};
+use ratebench_devices::{DutConfig, VirtualDut};
 use ratebench_sequence::config::{AsciiColumns, KvhGyroOutput};
 use ratebench_sequence::{AsciiDecoder, DutLink};
 use ratebench_service::clock::DeviceClock;
+use ratebench_service::config::Settings;
+use ratebench_service::dut_tap::{CanTap, TapReceiver};
 use ratebench_service::{JobError, JobErrorKind};
 use tokio::io::AsyncReadExt;
 
@@ -59,12 +74,49 @@ pub(super) enum DutPort {
         /// The IMU's data rate, Hz.
         sample_rate_hz: f64,
     },
+    /// A CANopen node's TPDO on the service's CAN link.
+    Can {
+        /// Node-ID.
+        node: u8,
+        /// The TPDO's COB-ID.
+        cob_id: u16,
+        /// The data length required, if configured.
+        length: Option<u8>,
+        /// The output's field.
+        layout: FieldLayout,
+    },
+}
+
+/// Where the DUT reader reads from.
+pub(super) enum DutInput {
+    /// A serial port (ASCII lines or KVH frames).
+    Serial(tokio_serial::SerialStream),
+    /// The service's CAN tap, subscribed to the DUT's TPDO.
+    Can(TapReceiver),
+}
+
+/// A virtual DUT started for the run.
+pub(super) enum VirtualDevice {
+    /// On a pty.
+    Pty(VirtualDut),
+    /// A node on the virtual bench's CAN bus.
+    Can(VirtualCanDut),
+}
+
+impl VirtualDevice {
+    /// Stops it.
+    pub(super) fn shutdown(self) {
+        match self {
+            VirtualDevice::Pty(d) => d.shutdown(),
+            VirtualDevice::Can(d) => d.shutdown(),
+        }
+    }
 }
 
 impl DutPort {
-    /// The port of the sequence file `file`'s `dut.link`: a link this runner does not open is
-    /// [`JobErrorKind::BadSequence`], naming the key.
-    pub fn from_link(link: &DutLink, file: &str) -> Result<Self, JobError> {
+    /// The port of the sequence file `_file`'s `dut.link` (every kind is read by `sequence
+    /// run`; [`DutPort::require_serial`] refuses a CAN DUT where it is not).
+    pub fn from_link(link: &DutLink, _file: &str) -> Result<Self, JobError> {
         Ok(match link {
             DutLink::Ascii {
                 path,
@@ -89,31 +141,105 @@ impl DutPort {
                 output: *gyro_output,
                 sample_rate_hz: *sample_rate_hz,
             },
-            DutLink::CanopenTpdo { .. } => {
-                return Err(JobError::new(
-                    JobErrorKind::BadSequence,
-                    format!(
-                        "{file}: dut.link.kind: `sequence run` reads kind = \"ascii\" and \"kvh\" \
-                         so far (canopen-tpdo is accepted by `sequence analyse` records, not \
-                         opened here)"
-                    ),
-                ));
-            }
+            DutLink::CanopenTpdo {
+                node, length, rate, ..
+            } => DutPort::Can {
+                node: *node,
+                // A canopen-tpdo link always has one.
+                cob_id: link.tpdo_cob_id().unwrap_or_default(),
+                length: *length,
+                layout: *rate,
+            },
         })
     }
 
-    /// The serial device path.
+    /// The serial device path (a CAN DUT has none: "the CAN bus").
     pub fn path(&self) -> &str {
         match self {
             DutPort::Ascii { path, .. } | DutPort::Kvh { path, .. } => path,
+            DutPort::Can { .. } => "the CAN bus",
         }
     }
 
-    /// The baud rate.
+    /// The baud rate (0 for a CAN DUT).
     pub fn baud(&self) -> u32 {
         match self {
             DutPort::Ascii { baud, .. } | DutPort::Kvh { baud, .. } => *baud,
+            DutPort::Can { .. } => 0,
         }
+    }
+
+    /// Refuses a CAN DUT where only a serial one is read (`SEQuence:RUN` so far), naming the
+    /// key ([`JobErrorKind::BadSequence`]).
+    pub fn require_serial(&self, file: &str) -> Result<(), JobError> {
+        match self {
+            DutPort::Can { .. } => Err(JobError::new(
+                JobErrorKind::BadSequence,
+                format!(
+                    "{file}: dut.link.kind = \"canopen-tpdo\": SEQuence:RUN reads serial DUT \
+                     links (kind = \"ascii\" or \"kvh\") so far; run a CAN DUT with \
+                     `ratebench sequence run`"
+                ),
+            )),
+            _ => Ok(()),
+        }
+    }
+
+    /// Refuses a CAN DUT that the bench's bus cannot carry: no CAN bus in `settings`, or a
+    /// node-ID or TPDO COB-ID of one of the bench's own nodes (the drive, the encoder, the
+    /// accelerometer), naming the key and the node ([`JobErrorKind::BadSequence`]). Serial
+    /// links pass.
+    pub fn check_bus(&self, file: &str, settings: &Settings) -> Result<(), JobError> {
+        let DutPort::Can { node, cob_id, .. } = self else {
+            return Ok(());
+        };
+        let bad = |m: String| {
+            Err(JobError::new(
+                JobErrorKind::BadSequence,
+                format!("{file}: {m}"),
+            ))
+        };
+        let Some(can) = settings.service.can.as_ref() else {
+            return bad(
+                "dut.link.kind = \"canopen-tpdo\": the bench has no CAN bus ([service.can])".into(),
+            );
+        };
+        let mut nodes = vec![("drive", settings.drive_node.get())];
+        let mut ids: Vec<(&str, u16)> = Vec::new();
+        if let Some(e) = &can.encoder {
+            nodes.push(("encoder", e.node.get()));
+            if let Ok(enc) = ratebench_canopen::cia406::Encoder::new(e.clone()) {
+                ids.push(("encoder", enc.cob_id()));
+            }
+        }
+        if let Some(a) = &can.accelerometer {
+            nodes.push(("accelerometer", a.node().get()));
+            ids.push(("accelerometer", a.cob_id()));
+        }
+        for (role, n) in &nodes {
+            if n == node {
+                return bad(format!(
+                    "dut.link.node = {node} ({node:#04x}) is the bench's {role} node: the DUT \
+                     needs a node-ID of its own (1..=127, none of {})",
+                    nodes
+                        .iter()
+                        .map(|(r, n)| format!("{r} {n}"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                ));
+            }
+            // The predefined PDO COB-IDs of the bench's nodes (TPDO and RPDO 1..=4).
+            for base in (0x180u16..=0x500).step_by(0x80) {
+                ids.push((role, base + u16::from(*n)));
+            }
+        }
+        if let Some((role, _)) = ids.iter().find(|(_, id)| id == cob_id) {
+            return bad(format!(
+                "dut.link.cob_id = {cob_id:#05x} is a PDO COB-ID of the bench's {role} node: \
+                 give the DUT's TPDO a COB-ID of its own"
+            ));
+        }
+        Ok(())
     }
 
     /// The format a virtual DUT must write for this link to read it.
@@ -121,6 +247,7 @@ impl DutPort {
         match self {
             DutPort::Ascii { .. } => ratebench_devices::DutFormat::Ascii,
             DutPort::Kvh { .. } => ratebench_devices::DutFormat::Kvh,
+            DutPort::Can { .. } => ratebench_devices::DutFormat::Canopen,
         }
     }
 
@@ -137,6 +264,7 @@ impl DutPort {
             (DutPort::Kvh { field, output, .. }, ratebench_devices::DutFormat::Kvh) => {
                 *field == ratebench_kvh::Field::GyroZ && *output == KvhGyroOutput::Rate
             }
+            (DutPort::Can { .. }, ratebench_devices::DutFormat::Canopen) => true,
             _ => false,
         };
         if ok {
@@ -174,6 +302,8 @@ impl DutDecoder {
     fn new(port: &DutPort) -> Self {
         match port {
             DutPort::Ascii { columns, .. } => DutDecoder::Ascii(AsciiDecoder::new(*columns)),
+            // Not read from a byte stream: its frames go to a `CanDecoder`.
+            DutPort::Can { .. } => DutDecoder::Ascii(AsciiDecoder::new(AsciiColumns::Rate)),
             DutPort::Kvh {
                 field,
                 output,
@@ -278,17 +408,171 @@ pub(super) fn open_dut_port(
     Ok(port)
 }
 
-/// Starts reading the DUT's samples from `port`, decoded as `link` says, into `log`, each
+/// Starts reading the DUT's samples from `input`, decoded as `link` says, into `log`, each
 /// placed on `clock`'s time base; what the DUT wrote since the port was opened (while the
 /// service started) is dropped too: the reader starts now. It reads until aborted.
 pub(super) fn start_reader(
-    port: tokio_serial::SerialStream,
+    input: DutInput,
     link: &DutPort,
     clock: Clock,
     log: Arc<Mutex<DutLog>>,
 ) -> tokio::task::JoinHandle<()> {
-    discard_buffered(&port, link.path());
-    tokio::spawn(read_dut(port, DutDecoder::new(link), clock, log))
+    match (input, CanDecoder::new(link)) {
+        (DutInput::Can(rx), Some(dec)) => tokio::spawn(read_can(rx, dec, clock, log)),
+        (DutInput::Can(_), None) => {
+            note_error(&log, "a serial DUT link given a CAN input".into());
+            tokio::spawn(async {})
+        }
+        (DutInput::Serial(port), _) => {
+            discard_buffered(&port, link.path());
+            tokio::spawn(read_dut(port, DutDecoder::new(link), clock, log))
+        }
+    }
+}
+
+/// Subscribes to the CAN DUT's TPDO on the service's tap (put into the service's links
+/// before it starts), and, on the virtual bench's bus `bus` with `virtual_dut` given, starts
+/// the virtual DUT node that sends it. `None` for a serial link.
+pub(super) fn open_can_dut(
+    link: &DutPort,
+    tap: &CanTap,
+    virtual_dut: Option<(
+        DutConfig,
+        &ratebench_link::MemoryBus,
+        ratebench_devices::TruthHistory,
+    )>,
+) -> anyhow::Result<Option<(Option<VirtualCanDut>, TapReceiver)>> {
+    let DutPort::Can {
+        node,
+        cob_id,
+        length,
+        layout,
+    } = link
+    else {
+        return Ok(None);
+    };
+    let rx = tap.subscribe([*cob_id]);
+    let dut = match virtual_dut {
+        Some((cfg, bus, truth)) => Some(VirtualCanDut::start(
+            cfg,
+            CanDutLink {
+                node: *node,
+                cob_id: *cob_id,
+                length: *length,
+                layout: *layout,
+            },
+            bus,
+            truth,
+        )?),
+        None => None,
+    };
+    Ok(Some((dut, rx)))
+}
+
+/// The decoder of a CAN DUT's TPDOs: the field of the configured layout, the length checked.
+#[derive(Debug)]
+struct CanDecoder {
+    cob_id: u16,
+    length: Option<u8>,
+    layout: FieldLayout,
+    accepted: u64,
+    rejected: u64,
+    rejections: Vec<String>,
+}
+
+impl CanDecoder {
+    fn new(port: &DutPort) -> Option<Self> {
+        match port {
+            DutPort::Can {
+                cob_id,
+                length,
+                layout,
+                ..
+            } => Some(CanDecoder {
+                cob_id: *cob_id,
+                length: *length,
+                layout: *layout,
+                accepted: 0,
+                rejected: 0,
+                rejections: Vec::new(),
+            }),
+            _ => None,
+        }
+    }
+
+    /// The DUT's output in `data` (a TPDO's data bytes), or `None`, counted, logged (the
+    /// first 32) and kept as a rejection naming what was wrong. `same_time`: the frame was
+    /// received in the same µs as the last sample kept (a burst after a stall): refused, as
+    /// the analysis needs increasing times.
+    fn push(&mut self, data: &[u8], same_time: bool) -> Option<f64> {
+        let why = match self.length {
+            Some(n) if data.len() != usize::from(n) => Some(format!(
+                "TPDO {:#05x}: {} data bytes, dut.link.length = {n}",
+                self.cob_id,
+                data.len()
+            )),
+            _ if same_time => Some(format!(
+                "TPDO {:#05x}: received in the same µs as the previous one",
+                self.cob_id
+            )),
+            _ => None,
+        };
+        let r = match why {
+            Some(w) => Err(w),
+            None => self
+                .layout
+                .decode_value(self.cob_id, data)
+                .map_err(|e| format!("TPDO {:#05x}: {e}", self.cob_id)),
+        };
+        match r {
+            Ok(y) => {
+                self.accepted += 1;
+                Some(y)
+            }
+            Err(why) => {
+                self.rejected += 1;
+                if self.rejections.len() < 32 {
+                    tracing::warn!(
+                        rejected = self.rejected,
+                        "the DUT's CAN frame refused: {why}"
+                    );
+                    self.rejections.push(why);
+                }
+                None
+            }
+        }
+    }
+}
+
+/// Reads the CAN DUT's TPDOs from the service's tap into `log`, each placed on the run's
+/// time base by the service's own stamp.
+async fn read_can(mut rx: TapReceiver, mut dec: CanDecoder, clock: Clock, log: Arc<Mutex<DutLog>>) {
+    let mut dropped = 0;
+    let mut last_us = None;
+    while let Some(f) = rx.recv().await {
+        let t_us = clock.us_at(f.at);
+        let y = dec.push(f.frame.data(), last_us.is_some_and(|l| t_us <= l));
+        let mut l = log.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(y) = y {
+            l.samples.push((t_us as f64 * 1e-6, y));
+            last_us = Some(t_us);
+        }
+        l.accepted = dec.accepted;
+        l.rejected = dec.rejected;
+        if l.rejections.len() < dec.rejections.len() {
+            l.rejections.clone_from(&dec.rejections);
+        }
+        let d = rx.dropped();
+        if d > dropped {
+            dropped = d;
+            if l.errors.len() < 32 {
+                l.errors.push(format!(
+                    "{d} DUT frames dropped: the reader fell behind the service's CAN tap"
+                ));
+            }
+        }
+    }
+    note_error(&log, "the service's CAN tap closed".into());
 }
 
 /// Drops the bytes `port` holds unread (logged when the port refuses).
@@ -408,6 +692,93 @@ mod tests {
         let r = dec.rejections();
         assert_eq!(r.len(), 1);
         assert!(r[0].contains("frame 2") && r[0].contains("GyroZ"), "{r:?}");
+    }
+
+    fn can_port(length: Option<u8>) -> DutPort {
+        DutPort::Can {
+            node: 0x30,
+            cob_id: 0x1B0,
+            length,
+            layout: FieldLayout {
+                byte_offset: 2,
+                kind: ratebench_canopen::accel::FieldType::I16,
+                byte_order: ratebench_canopen::accel::ByteOrder::Little,
+                scale: 0.01,
+                offset: 1.0,
+            },
+        }
+    }
+
+    fn frame(id: u16, data: &[u8]) -> ratebench_link::CanFrame {
+        ratebench_canopen::build_frame(id, data).unwrap()
+    }
+
+    /// TPDOs through the service's tap: the field decoded (`raw · scale + offset`), each
+    /// placed by its receipt instant on the run's clock; a frame of the wrong length (with
+    /// `length` set) or too short for the field counted and kept as a rejection, not a
+    /// sample; another COB-ID not seen at all.
+    #[tokio::test]
+    async fn can_tpdos_through_the_tap_become_dut_samples_and_bad_lengths_are_counted() {
+        let clock = Clock::now();
+        let tap = CanTap::new();
+        let port = can_port(Some(4));
+        let log = Arc::new(Mutex::new(DutLog::default()));
+        let rx = tap.subscribe([0x1B0]);
+        let reader = start_reader(DutInput::Can(rx), &port, clock, log.clone());
+        let t0 = std::time::Instant::now();
+        let ms = |n| t0 + Duration::from_millis(n);
+        // 250 raw → 3.5; -100 raw → 0.0.
+        tap.offer(&frame(0x1B0, &[9, 9, 250, 0]), 1, ms(10));
+        tap.offer(&frame(0x1B0, &[9, 9, 0x9C, 0xFF, 0, 0]), 2, ms(14));
+        tap.offer(&frame(0x1B0, &[9, 9, 0x9C]), 3, ms(18));
+        tap.offer(&frame(0x1B1, &[9, 9, 250, 0]), 4, ms(20));
+        tap.offer(&frame(0x1B0, &[9, 9, 0x9C, 0xFF]), 5, ms(22));
+        tap.offer(&frame(0x1B0, &[9, 9, 0x9C, 0xFF]), 5, ms(22));
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        reader.abort();
+        let l = log.lock().unwrap();
+        let ys: Vec<f64> = l.samples.iter().map(|s| s.1).collect();
+        assert_eq!(ys, [3.5, 0.0]);
+        let dt = l.samples[1].0 - l.samples[0].0;
+        assert!((dt - 0.012).abs() < 1e-6, "{dt}");
+        assert_eq!((l.accepted, l.rejected), (2, 3));
+        assert!(
+            l.rejections[0].contains("6 data bytes, dut.link.length = 4"),
+            "{:?}",
+            l.rejections
+        );
+        assert!(
+            l.rejections[1].contains("3 data bytes"),
+            "{:?}",
+            l.rejections
+        );
+        assert!(l.rejections[2].contains("same µs"), "{:?}", l.rejections);
+        // Without `length`, a longer frame is taken, a shorter one refused.
+        let mut dec = CanDecoder::new(&can_port(None)).unwrap();
+        assert_eq!(dec.push(&[0, 0, 250, 0, 1, 2, 3, 4], false), Some(3.5));
+        assert_eq!(dec.push(&[0, 0, 250], false), None);
+        assert_eq!((dec.accepted, dec.rejected), (1, 1));
+    }
+
+    #[test]
+    fn a_can_dut_is_refused_over_scpi_and_needs_a_virtual_canopen_dut() {
+        let port = can_port(None);
+        let e = port.require_serial("s.toml").unwrap_err();
+        assert_eq!(e.kind, JobErrorKind::BadSequence);
+        assert!(e.message.contains("s.toml: dut.link.kind"), "{e}");
+        let can = DutConfig {
+            format: ratebench_devices::DutFormat::Canopen,
+            ..DutConfig::default()
+        };
+        assert!(port.check_virtual("s.toml", &can).is_ok());
+        assert!(port.check_virtual("s.toml", &DutConfig::default()).is_err());
+        let ascii = DutPort::Ascii {
+            path: "x".into(),
+            baud: 115_200,
+            columns: AsciiColumns::TimeRate,
+        };
+        assert!(ascii.check_virtual("s.toml", &can).is_err());
+        assert!(ascii.require_serial("s.toml").is_ok());
     }
 
     #[test]

@@ -137,6 +137,7 @@ impl SequenceJobs for Jobs {
             ));
         }
         let checked = load_sequence(sequence)?;
+        checked.link.require_serial(&checked.file)?;
         check_limits(&checked.seq, &self.target.control, &checked.file)?;
         if let Some(d) = &self.dut {
             checked.link.check_virtual(&checked.file, &d.config)?;
@@ -254,7 +255,7 @@ impl Run {
             &api,
             self.target.window_s,
             &self.checked.seq,
-            (port, &self.checked.link),
+            (super::dut::DutInput::Serial(port), &self.checked.link),
             Clock::now(),
             false,
             &progress,

@@ -40,6 +40,7 @@ use ratebench_devices::{CanBusChoice, DutConfig, VirtualDut};
 use ratebench_sequence::config::AsciiColumns;
 use ratebench_sequence::{Sequence, StepTiming};
 use ratebench_service::config::{ControlConfig, Settings};
+use ratebench_service::dut_tap::CanTap;
 use ratebench_service::links::Links;
 use ratebench_service::prometheus::Registry;
 use ratebench_service::{JobError, JobErrorKind, RunOptions, RunReport, ServiceError};
@@ -49,7 +50,7 @@ use tokio::time::Instant;
 use super::client::ProfileView;
 use super::client::{Api, Posted, Shows, StatusView};
 pub(super) use super::dut::open_dut_port;
-use super::dut::{DutLog, DutPort};
+use super::dut::{DutInput, DutLog, DutPort, VirtualDevice};
 
 /// How often `GET /status` is polled.
 pub const POLL: Duration = Duration::from_millis(50);
@@ -129,6 +130,12 @@ impl Clock {
     /// Microseconds since the epoch.
     pub(super) fn us(&self) -> u64 {
         self.epoch.elapsed().as_micros() as u64
+    }
+    /// Microseconds from the epoch to the host instant `at` (0 before it).
+    pub(super) fn us_at(&self, at: std::time::Instant) -> u64 {
+        Instant::from_std(at)
+            .saturating_duration_since(self.epoch)
+            .as_micros() as u64
     }
 }
 
@@ -469,7 +476,7 @@ pub(super) async fn run_sequence(
     api: &Api,
     window_s: f64,
     seq: &Sequence,
-    (port, link): (tokio_serial::SerialStream, &DutPort),
+    (port, link): (DutInput, &DutPort),
     clock: Clock,
     allow_reset: bool,
     progress: &Mutex<Progress>,
@@ -516,23 +523,46 @@ async fn prepare(
     file: &str,
     dut_cfg: Option<DutConfig>,
     link: &DutPort,
-) -> anyhow::Result<(Option<VirtualDut>, tokio_serial::SerialStream)> {
+) -> anyhow::Result<(Option<VirtualDevice>, DutInput)> {
     let (path, baud) = (link.path().to_string(), link.baud());
     check_limits(seq, &b.settings.service.control, file)?;
+    link.check_bus(file, &b.settings)?;
     // Held at rest until the sequence's profile is posted.
     b.settings.profile = Profile::hold();
+    if let DutPort::Can { .. } = link {
+        // The DUT's TPDO, from the service's own CAN link (its node on the virtual bench's bus).
+        let tap = b.links.can_tap.get_or_insert_with(CanTap::new).clone();
+        let bus = b.bench.as_ref().and_then(|v| match v.can() {
+            Some(ratebench_devices::CanEndpoint::Memory(bus))
+            | Some(ratebench_devices::CanEndpoint::Slcan { bus, .. }) => Some(bus.clone()),
+            _ => None,
+        });
+        let virtual_dut = match (dut_cfg, &b.bench, &bus) {
+            (Some(cfg), Some(v), Some(bus)) => Some((cfg, bus, v.truth())),
+            (Some(_), Some(_), None) => bail!(
+                "{file}: dut.link.kind = \"canopen-tpdo\": the virtual DUT node needs the \
+                 virtual bench's CAN bus in this process (can.bus = \"memory\" or \
+                 \"slcan-pty\")"
+            ),
+            _ => None,
+        };
+        let (dut, rx) = super::dut::open_can_dut(link, &tap, virtual_dut)
+            .context("starting the virtual CAN DUT")?
+            .context("a CAN DUT link")?;
+        return Ok((dut.map(VirtualDevice::Can), DutInput::Can(rx)));
+    }
     let (dut, path) = match (dut_cfg, &b.bench) {
         (Some(cfg), Some(bench)) => {
             let d = VirtualDut::start(cfg, bench.subscribe(), &bench.link_dir().join("dut"))
                 .context("starting the virtual DUT")?;
             let p = d.path().display().to_string();
-            (Some(d), p)
+            (Some(VirtualDevice::Pty(d)), p)
         }
         _ => (None, path),
     };
     let port = open_dut_port(&path, baud)
         .with_context(|| format!("{file}: dut.link.path = {path:?}: opening the DUT's port"))?;
-    Ok((dut, port))
+    Ok((dut, DutInput::Serial(port)))
 }
 
 /// Keeps the status's fused window, once per window.
