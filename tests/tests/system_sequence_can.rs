@@ -128,7 +128,10 @@ async fn a_can_dut_sequence_recovers_the_scale_factor_and_bias_within_their_u() 
     let rejected = rec["dut_lines_rejected"].as_u64().unwrap();
     // Only same-µs receipts (bursts after a stall of the reader) may be refused: the
     // layout and the length are the DUT's.
-    assert!(rejected * 50 <= lines, "{rejected} of {lines} TPDOs refused: {rec}");
+    assert!(
+        rejected * 50 <= lines,
+        "{rejected} of {lines} TPDOs refused: {rec}"
+    );
     for r in rec["dut_rejections"].as_array().unwrap() {
         assert!(r.as_str().unwrap().contains("same µs"), "{r}");
     }
@@ -141,7 +144,10 @@ async fn a_can_dut_sequence_recovers_the_scale_factor_and_bias_within_their_u() 
         let n = s["dut_samples"].as_u64().unwrap();
         assert!((600..=760).contains(&n), "DUT samples in a dwell: {s}");
         let (x, nominal) = (f(s, "input_rate"), f(s, "nominal_rate"));
-        assert!((x - nominal).abs() < 0.05, "input rate {x} against {nominal}");
+        assert!(
+            (x - nominal).abs() < 0.05,
+            "input rate {x} against {nominal}"
+        );
         // The DUT's mean is its model at the table's rate (same time base: a shifted one
         // would take ramp samples into the dwell), within 5 u plus the bias instability.
         let y = f(s, "dut_mean");
@@ -205,15 +211,24 @@ async fn a_bad_can_layout_or_node_is_refused_naming_the_key() {
     let f32_at = |o: u8| format!("rate = {{ byte_offset = {o}, type = \"f32\", scale = 1.0 }}");
     for (link, want) in [
         (
-            format!("link = {{ kind = \"canopen-tpdo\", node = 0, {} }}", f32_at(0)),
+            format!(
+                "link = {{ kind = \"canopen-tpdo\", node = 0, {} }}",
+                f32_at(0)
+            ),
             "dut.link.node = 0: must be 1..=127",
         ),
         (
-            format!("link = {{ kind = \"canopen-tpdo\", node = 128, {} }}", f32_at(0)),
+            format!(
+                "link = {{ kind = \"canopen-tpdo\", node = 128, {} }}",
+                f32_at(0)
+            ),
             "dut.link.node = 128: must be 1..=127",
         ),
         (
-            format!("link = {{ kind = \"canopen-tpdo\", node = 0x30, {} }}", f32_at(5)),
+            format!(
+                "link = {{ kind = \"canopen-tpdo\", node = 0x30, {} }}",
+                f32_at(5)
+            ),
             "dut.link.rate.byte_offset = 5: must be 0..=4",
         ),
         (
