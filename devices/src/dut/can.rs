@@ -80,6 +80,193 @@ impl CanDutLink {
     }
 }
 
+impl CanDutLink {
+    /// The node's EDS (CiA 306): device type 0, error register, producer heartbeat
+    /// ([`HEARTBEAT_PERIOD`]), the TPDO's communication parameters (its COB-ID, `$NODEID+…`
+    /// when it is the predefined one of TPDO n, then in 0x1800 + n − 1; else in 0x1800;
+    /// transmission type 1, every SYNC) and mapping (the output 0x2000, dummy entries
+    /// 0x0005 over the other bytes up to `length`), the output 0x2000 (the field's raw type)
+    /// and its scale and offset (0x2001:01/02, REAL32). What a DUT vendor's EDS tells a lab,
+    /// for tools that decode the TPDO; the virtual node itself serves no SDO. A big-endian
+    /// field has no CiA 301 mapping: refused, naming `byte_order`.
+    pub fn eds(&self) -> Result<String, ConfigError> {
+        let (_, len) = self.check()?;
+        let f = &self.layout;
+        if f.byte_order == ratebench_canopen::accel::ByteOrder::Big {
+            return Err(ConfigError::Invalid {
+                file: "(virtual CAN DUT)".into(),
+                key: "rate.byte_order".into(),
+                value: "big".into(),
+                allowed: "little: a CiA 301 PDO maps objects little-endian (an EDS cannot \
+                          describe a big-endian field)"
+                    .into(),
+            });
+        }
+        let (data_type, bits) = match f.kind {
+            FieldType::I16 => (0x0003, 16),
+            FieldType::I32 => (0x0004, 32),
+            FieldType::F32 => (0x0008, 32),
+        };
+        // The TPDO slot: n for the predefined COB-ID of TPDO n, else 1.
+        let node = u16::from(self.node);
+        let predefined = (1..=4u16).find(|n| self.cob_id == 0x180 + 0x100 * (n - 1) + node);
+        let slot = predefined.unwrap_or(1) - 1;
+        let cob = match predefined {
+            Some(n) => format!("$NODEID+0x{:X}", 0x180 + 0x100 * (n - 1)),
+            None => format!("0x{:X}", self.cob_id),
+        };
+        // Dummy UNSIGNED8 entries (0x0005, 8 bits) over the bytes before and after the field.
+        const DUMMY: u32 = 0x0005_0008;
+        let mut mapping = vec![DUMMY; usize::from(f.byte_offset)];
+        mapping.push(0x2000_0000 | bits);
+        mapping.extend(std::iter::repeat_n(DUMMY, len - f.byte_end()));
+        let mut s = String::new();
+        let mut w = |line: String| {
+            s.push_str(&line);
+            s.push_str("\r\n");
+        };
+        let var =
+            |w: &mut dyn FnMut(String), sec: &str, name: &str, dt: u16, acc: &str, def: &str| {
+                w(format!("[{sec}]"));
+                w(format!("ParameterName={name}"));
+                w("ObjectType=0x7".into());
+                w(format!("DataType=0x{dt:04X}"));
+                w(format!("AccessType={acc}"));
+                w(format!("DefaultValue={def}"));
+                w("PDOMapping=0".into());
+                w(String::new());
+            };
+        for l in [
+            "[FileInfo]",
+            "FileName=virtual_can_dut.eds",
+            "FileVersion=1",
+            "FileRevision=0",
+            "EDSVersion=4.0",
+            "Description=ratebench virtual CAN DUT: its output in one TPDO per SYNC",
+            "CreatedBy=ratebench-devices",
+            "",
+            "[DeviceInfo]",
+            "VendorName=ratebench",
+            "ProductName=virtual CAN DUT",
+            "BaudRate_500=1",
+            "SimpleBootUpSlave=1",
+            "Granularity=8",
+            "NrOfRXPDO=0",
+            "NrOfTXPDO=1",
+            "",
+            "[DummyUsage]",
+            "Dummy0001=0",
+            "Dummy0002=0",
+            "Dummy0003=0",
+            "Dummy0004=0",
+            "Dummy0005=1",
+            "Dummy0006=0",
+            "Dummy0007=0",
+            "",
+            "[MandatoryObjects]",
+            "SupportedObjects=2",
+            "1=0x1000",
+            "2=0x1001",
+            "",
+        ] {
+            w(l.into());
+        }
+        var(&mut w, "1000", "Device type", 0x0007, "ro", "0");
+        var(&mut w, "1001", "Error register", 0x0005, "ro", "0");
+        let tpdo_comm = 0x1800 + slot;
+        let tpdo_map = 0x1A00 + slot;
+        w("[OptionalObjects]".into());
+        w("SupportedObjects=3".into());
+        w("1=0x1017".into());
+        w(format!("2=0x{tpdo_comm:04X}"));
+        w(format!("3=0x{tpdo_map:04X}"));
+        w(String::new());
+        var(
+            &mut w,
+            "1017",
+            "Producer heartbeat time",
+            0x0006,
+            "ro",
+            &HEARTBEAT_PERIOD.as_millis().to_string(),
+        );
+        let record =
+            |w: &mut dyn FnMut(String), index: u16, name: &str, subs: &[(String, u16, String)]| {
+                w(format!("[{index:04X}]"));
+                w(format!("ParameterName={name}"));
+                w("ObjectType=0x9".into());
+                w(format!("SubNumber={}", subs.len() + 1));
+                w(String::new());
+                w(format!("[{index:04X}sub0]"));
+                w("ParameterName=Highest sub-index supported".into());
+                w("ObjectType=0x7".into());
+                w("DataType=0x0005".into());
+                w("AccessType=const".into());
+                w(format!("DefaultValue={}", subs.len()));
+                w("PDOMapping=0".into());
+                w(String::new());
+                for (i, (n, dt, def)) in subs.iter().enumerate() {
+                    w(format!("[{index:04X}sub{}]", i + 1));
+                    w(format!("ParameterName={n}"));
+                    w("ObjectType=0x7".into());
+                    w(format!("DataType=0x{dt:04X}"));
+                    w("AccessType=ro".into());
+                    w(format!("DefaultValue={def}"));
+                    w("PDOMapping=0".into());
+                    w(String::new());
+                }
+            };
+        record(
+            &mut w,
+            tpdo_comm,
+            &format!("TPDO {} communication parameter", slot + 1),
+            &[
+                ("COB-ID".into(), 0x0007, cob),
+                ("Transmission type".into(), 0x0005, "1".into()),
+            ],
+        );
+        let entries: Vec<(String, u16, String)> = mapping
+            .iter()
+            .enumerate()
+            .map(|(i, m)| {
+                (
+                    format!("Mapped object {}", i + 1),
+                    0x0007,
+                    format!("0x{m:08X}"),
+                )
+            })
+            .collect();
+        record(
+            &mut w,
+            tpdo_map,
+            &format!("TPDO {} mapping parameter", slot + 1),
+            &entries,
+        );
+        w("[ManufacturerObjects]".into());
+        w("SupportedObjects=2".into());
+        w("1=0x2000".into());
+        w("2=0x2001".into());
+        w(String::new());
+        w("[2000]".into());
+        w("ParameterName=DUT output".into());
+        w("ObjectType=0x7".into());
+        w(format!("DataType=0x{data_type:04X}"));
+        w("AccessType=ro".into());
+        w("DefaultValue=0".into());
+        w("PDOMapping=1".into());
+        w(String::new());
+        record(
+            &mut w,
+            0x2001,
+            "DUT output scaling: output = raw * scale + offset",
+            &[
+                ("Scale".into(), 0x0008, format!("{:e}", f.scale as f32)),
+                ("Offset".into(), 0x0008, format!("{:e}", f.offset as f32)),
+            ],
+        );
+        Ok(s)
+    }
+}
+
 /// A running CAN DUT node (a task on the caller's tokio runtime).
 #[derive(Debug)]
 pub struct VirtualCanDut {
@@ -95,6 +282,19 @@ impl VirtualCanDut {
         link: CanDutLink,
         bus: &MemoryBus,
         truth: TruthHistory,
+    ) -> Result<VirtualCanDut, DeviceError> {
+        Self::start_with(config, link, bus, move |t| {
+            truth.at_or_carried(t).map(|a| a.omega_rad_s)
+        })
+    }
+
+    /// [`VirtualCanDut::start`] with the true rate (rad/s) at an instant from `rate`
+    /// (`None`: no truth there, taken as 0).
+    pub fn start_with(
+        config: DutConfig,
+        link: CanDutLink,
+        bus: &MemoryBus,
+        rate: impl Fn(std::time::Instant) -> Option<f64> + Send + Sync + 'static,
     ) -> Result<VirtualCanDut, DeviceError> {
         config.validate("(virtual DUT)")?;
         if config.format != DutFormat::Canopen {
@@ -114,7 +314,7 @@ impl VirtualCanDut {
             config,
             link,
             len,
-            truth,
+            rate: Box::new(rate),
             last_sync: None,
             tx,
         };
@@ -135,13 +335,16 @@ impl Drop for VirtualCanDut {
     }
 }
 
+/// The true rate, rad/s, at an instant.
+type TrueRate = Box<dyn Fn(std::time::Instant) -> Option<f64> + Send + Sync>;
+
 struct Node {
     nmt: NmtNode,
     noise: Noise,
     config: DutConfig,
     link: CanDutLink,
     len: usize,
-    truth: TruthHistory,
+    rate: TrueRate,
     last_sync: Option<std::time::Instant>,
     tx: CanTx,
 }
@@ -230,7 +433,7 @@ impl Node {
             at.saturating_duration_since(l).as_secs_f64()
         });
         self.last_sync = Some(at);
-        let omega = self.truth.at_or_carried(at).map_or(0.0, |t| t.omega_rad_s);
+        let omega = (self.rate)(at).unwrap_or(0.0);
         let rate = omega * self.config.unit.per_rad_s();
         let n = self.noise.next_after(dt);
         let (lo, hi) = field_range(&self.link.layout);
