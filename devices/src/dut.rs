@@ -45,6 +45,7 @@ use crate::pty::{StableLink, discard_pending, open_pty};
 use crate::runner::TrueState;
 
 mod can;
+mod eds;
 pub use can::{CanDutLink, VirtualCanDut};
 
 /// The unit of the DUT's input and output.

@@ -430,6 +430,38 @@ pub(super) fn start_reader(
     }
 }
 
+/// The CAN DUT's input, and its virtual node with `--virtual` (`bench` and `dut_cfg`): the
+/// service's tap put into `links` (before the service starts), subscribed to the DUT's TPDO;
+/// the node on the virtual bench's bus, which must be in this process (memory, or behind the
+/// slcan pty).
+pub(super) fn prepare_can(
+    link: &DutPort,
+    file: &str,
+    links: &mut ratebench_service::links::Links,
+    bench: Option<&ratebench_devices::VirtualBench>,
+    dut_cfg: Option<DutConfig>,
+) -> anyhow::Result<(Option<VirtualDevice>, DutInput)> {
+    use anyhow::Context as _;
+    let tap = links.can_tap.get_or_insert_with(CanTap::new).clone();
+    let bus = bench.and_then(|v| match v.can() {
+        Some(ratebench_devices::CanEndpoint::Memory(bus))
+        | Some(ratebench_devices::CanEndpoint::Slcan { bus, .. }) => Some(bus.clone()),
+        _ => None,
+    });
+    let virtual_dut = match (dut_cfg, bench, &bus) {
+        (Some(cfg), Some(v), Some(bus)) => Some((cfg, bus, v.truth())),
+        (Some(_), Some(_), None) => anyhow::bail!(
+            "{file}: dut.link.kind = \"canopen-tpdo\": the virtual DUT node needs the virtual \
+             bench's CAN bus in this process (can.bus = \"memory\" or \"slcan-pty\")"
+        ),
+        _ => None,
+    };
+    let (dut, rx) = open_can_dut(link, &tap, virtual_dut)
+        .context("starting the virtual CAN DUT")?
+        .context("a CAN DUT link")?;
+    Ok((dut.map(VirtualDevice::Can), DutInput::Can(rx)))
+}
+
 /// Subscribes to the CAN DUT's TPDO on the service's tap (put into the service's links
 /// before it starts), and, on the virtual bench's bus `bus` with `virtual_dut` given, starts
 /// the virtual DUT node that sends it. `None` for a serial link.

@@ -40,7 +40,6 @@ use ratebench_devices::{CanBusChoice, DutConfig, VirtualDut};
 use ratebench_sequence::config::AsciiColumns;
 use ratebench_sequence::{Sequence, StepTiming};
 use ratebench_service::config::{ControlConfig, Settings};
-use ratebench_service::dut_tap::CanTap;
 use ratebench_service::links::Links;
 use ratebench_service::prometheus::Registry;
 use ratebench_service::{JobError, JobErrorKind, RunOptions, RunReport, ServiceError};
@@ -530,26 +529,7 @@ async fn prepare(
     // Held at rest until the sequence's profile is posted.
     b.settings.profile = Profile::hold();
     if let DutPort::Can { .. } = link {
-        // The DUT's TPDO, from the service's own CAN link (its node on the virtual bench's bus).
-        let tap = b.links.can_tap.get_or_insert_with(CanTap::new).clone();
-        let bus = b.bench.as_ref().and_then(|v| match v.can() {
-            Some(ratebench_devices::CanEndpoint::Memory(bus))
-            | Some(ratebench_devices::CanEndpoint::Slcan { bus, .. }) => Some(bus.clone()),
-            _ => None,
-        });
-        let virtual_dut = match (dut_cfg, &b.bench, &bus) {
-            (Some(cfg), Some(v), Some(bus)) => Some((cfg, bus, v.truth())),
-            (Some(_), Some(_), None) => bail!(
-                "{file}: dut.link.kind = \"canopen-tpdo\": the virtual DUT node needs the \
-                 virtual bench's CAN bus in this process (can.bus = \"memory\" or \
-                 \"slcan-pty\")"
-            ),
-            _ => None,
-        };
-        let (dut, rx) = super::dut::open_can_dut(link, &tap, virtual_dut)
-            .context("starting the virtual CAN DUT")?
-            .context("a CAN DUT link")?;
-        return Ok((dut.map(VirtualDevice::Can), DutInput::Can(rx)));
+        return super::dut::prepare_can(link, file, &mut b.links, b.bench.as_ref(), dut_cfg);
     }
     let (dut, path) = match (dut_cfg, &b.bench) {
         (Some(cfg), Some(bench)) => {
