@@ -5,7 +5,7 @@
 //!
 //! - A short sequence recovers the DUT's true scale factor and bias within their stated u
 //!   (|z| < 4, as `system_sequence.rs` judges the ASCII DUT), with one DUT sample per SYNC
-//!   (250 Hz) through each dwell and few TPDOs refused.
+//!   (250 Hz) through each dwell and no TPDO refused.
 //! - A DUT node-ID or COB-ID of one of the bench's own nodes is refused naming the key and
 //!   the node, before the table moves (no sequence started, no records).
 //! - A bad layout or node-ID is refused naming the key, before the bench starts.
@@ -46,10 +46,15 @@ rate = -80.0
 dwell_s = 3.0
 "#;
 
-/// A DUT 500 ppm off its nominal SF, with a bias, white noise and a bias instability.
-const DUT: &str = "format = \"canopen\"\nscale_factor = 1.0005\nbias = 0.02\n\
-                   white_noise = 0.02\nbias_instability = 0.001\nbias_correlation_s = 0.5\n\
-                   seed = 7\n";
+/// A DUT 500 ppm off its nominal SF, with a bias, white noise and a bias instability; its
+/// noise's seed 7, or `RATEBENCH_CAN_DUT_SEED`.
+fn dut() -> String {
+    let seed = std::env::var("RATEBENCH_CAN_DUT_SEED").unwrap_or_else(|_| "7".into());
+    format!(
+        "format = \"canopen\"\nscale_factor = 1.0005\nbias = 0.02\nwhite_noise = 0.02\n\
+         bias_instability = 0.001\nbias_correlation_s = 0.5\nseed = {seed}\n"
+    )
+}
 
 /// The DUT's link in `SEQUENCE` replaced by `link`.
 fn with_link(link: &str) -> String {
@@ -67,7 +72,7 @@ async fn run(dir: &Path, sequence: &str) -> (Output, PathBuf) {
         .expect("the ratebench binary");
     let profile = write_bench_files(dir, 7).expect("bench files");
     std::fs::write(dir.join("seq.toml"), sequence).unwrap();
-    std::fs::write(dir.join("dut.toml"), DUT).unwrap();
+    std::fs::write(dir.join("dut.toml"), dut()).unwrap();
     let bench = std::fs::read_to_string(dir.join("bench.toml")).unwrap();
     // As in system_sequence.rs: the master's heartbeat every 500 ms (a loaded machine).
     let service = service_section(&format!(
@@ -126,17 +131,10 @@ async fn a_can_dut_sequence_recovers_the_scale_factor_and_bias_within_their_u() 
     assert_eq!(rec["steps_recorded"], 4, "{rec}");
     let lines = rec["dut_lines"].as_u64().unwrap();
     let rejected = rec["dut_lines_rejected"].as_u64().unwrap();
-    // Only same-µs receipts (bursts after a stall of the reader) may be refused: the
-    // layout and the length are the DUT's.
-    assert!(
-        rejected * 50 <= lines,
-        "{rejected} of {lines} TPDOs refused: {rec}"
-    );
-    for r in rec["dut_rejections"].as_array().unwrap() {
-        assert!(r.as_str().unwrap().contains("same µs"), "{r}");
-    }
+    // The layout and the length are the DUT's: no TPDO refused.
+    assert_eq!(rejected, 0, "{lines} TPDOs: {rec}");
     let r = json(&out.join("results.json"));
-    let truth = DutConfig::from_toml(DUT, "dut.toml").unwrap();
+    let truth = DutConfig::from_toml(&dut(), "dut.toml").unwrap();
     let steps = r["steps"].as_array().unwrap();
     assert_eq!(steps.len(), 4);
     for s in steps {
@@ -164,7 +162,7 @@ async fn a_can_dut_sequence_recovers_the_scale_factor_and_bias_within_their_u() 
     let bias_z = (bias - truth.bias) / bias_u;
     println!(
         "CAN DUT: SF {sf:.7} ± {sf_u:.2e} (true {}), z {sf_z:.2}; bias {bias:.5} ± \
-         {bias_u:.1e} (true {}), z {bias_z:.2}; {lines} TPDOs, {rejected} refused",
+         {bias_u:.1e} (true {}), z {bias_z:.2}; {lines} TPDOs",
         truth.scale_factor, truth.bias
     );
     assert!(sf_z.abs() < 4.0, "SF z = {sf_z}");

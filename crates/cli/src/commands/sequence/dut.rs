@@ -533,19 +533,13 @@ impl CanDecoder {
     }
 
     /// The DUT's output in `data` (a TPDO's data bytes), or `None`, counted, logged (the
-    /// first 32) and kept as a rejection naming what was wrong. `same_time`: the frame was
-    /// received in the same µs as the last sample kept (a burst after a stall): refused, as
-    /// the analysis needs increasing times.
-    fn push(&mut self, data: &[u8], same_time: bool) -> Option<f64> {
+    /// first 32) and kept as a rejection naming what was wrong.
+    fn push(&mut self, data: &[u8]) -> Option<f64> {
         let why = match self.length {
             Some(n) if data.len() != usize::from(n) => Some(format!(
                 "TPDO {:#05x}: {} data bytes, dut.link.length = {n}",
                 self.cob_id,
                 data.len()
-            )),
-            _ if same_time => Some(format!(
-                "TPDO {:#05x}: received in the same µs as the previous one",
-                self.cob_id
             )),
             _ => None,
         };
@@ -580,12 +574,27 @@ impl CanDecoder {
 /// time base by the service's own stamp.
 async fn read_can(mut rx: TapReceiver, mut dec: CanDecoder, clock: Clock, log: Arc<Mutex<DutLog>>) {
     let mut dropped = 0;
-    let mut last_us = None;
+    let mut last_us: Option<u64> = None;
+    let mut bunched = 0u64;
     while let Some(f) = rx.recv().await {
-        let t_us = clock.us_at(f.at);
-        let y = dec.push(f.frame.data(), last_us.is_some_and(|l| t_us <= l));
+        let y = dec.push(f.frame.data());
         let mut l = log.lock().unwrap_or_else(|e| e.into_inner());
         if let Some(y) = y {
+            // Frames read in one burst (an slcan read, a reader that stalled) share their
+            // receipt µs: placed 1 µs apart in their order, so that times increase.
+            let mut t_us = clock.us_at(f.at);
+            if let Some(last) = last_us
+                && t_us <= last
+            {
+                t_us = last + 1;
+                bunched += 1;
+                if bunched == 1 && l.errors.len() < 32 {
+                    l.errors.push(
+                        "DUT TPDOs received in one burst (the same µs) are placed 1 µs apart"
+                            .into(),
+                    );
+                }
+            }
             l.samples.push((t_us as f64 * 1e-6, y));
             last_us = Some(t_us);
         }
@@ -764,16 +773,19 @@ mod tests {
         tap.offer(&frame(0x1B0, &[9, 9, 0x9C, 0xFF, 0, 0]), 2, ms(14));
         tap.offer(&frame(0x1B0, &[9, 9, 0x9C]), 3, ms(18));
         tap.offer(&frame(0x1B1, &[9, 9, 250, 0]), 4, ms(20));
-        tap.offer(&frame(0x1B0, &[9, 9, 0x9C, 0xFF]), 5, ms(22));
+        tap.offer(&frame(0x1B0, &[9, 9, 250, 0]), 5, ms(22));
         tap.offer(&frame(0x1B0, &[9, 9, 0x9C, 0xFF]), 5, ms(22));
         tokio::time::sleep(Duration::from_millis(100)).await;
         reader.abort();
         let l = log.lock().unwrap();
         let ys: Vec<f64> = l.samples.iter().map(|s| s.1).collect();
-        assert_eq!(ys, [3.5, 0.0]);
-        let dt = l.samples[1].0 - l.samples[0].0;
-        assert!((dt - 0.012).abs() < 1e-6, "{dt}");
-        assert_eq!((l.accepted, l.rejected), (2, 3));
+        assert_eq!(ys, [3.5, 3.5, 0.0]);
+        // Placed by receipt (12 ms apart); the two received in the same µs 1 µs apart.
+        let t: Vec<f64> = l.samples.iter().map(|s| s.0).collect();
+        assert!((t[1] - t[0] - 0.012).abs() < 1.5e-6, "{t:?}");
+        assert!((t[2] - t[1] - 1e-6).abs() < 1e-9, "{t:?}");
+        assert_eq!((l.accepted, l.rejected), (3, 2));
+        assert_eq!(l.errors.len(), 1, "{:?}", l.errors);
         assert!(
             l.rejections[0].contains("6 data bytes, dut.link.length = 4"),
             "{:?}",
@@ -784,11 +796,10 @@ mod tests {
             "{:?}",
             l.rejections
         );
-        assert!(l.rejections[2].contains("same µs"), "{:?}", l.rejections);
         // Without `length`, a longer frame is taken, a shorter one refused.
         let mut dec = CanDecoder::new(&can_port(None)).unwrap();
-        assert_eq!(dec.push(&[0, 0, 250, 0, 1, 2, 3, 4], false), Some(3.5));
-        assert_eq!(dec.push(&[0, 0, 250], false), None);
+        assert_eq!(dec.push(&[0, 0, 250, 0, 1, 2, 3, 4]), Some(3.5));
+        assert_eq!(dec.push(&[0, 0, 250]), None);
         assert_eq!((dec.accepted, dec.rejected), (1, 1));
     }
 
