@@ -90,7 +90,7 @@ impl Eds {
 
 impl CanDutLink {
     /// The node's EDS (CiA 306): device type 0, error register, producer heartbeat
-    /// ([`HEARTBEAT_PERIOD`]), the TPDO's communication parameters (its COB-ID, `$NODEID+…`
+    /// (1000 ms, the node's period), the TPDO's communication parameters (its COB-ID, `$NODEID+…`
     /// when it is the predefined one of TPDO n, then in 0x1800 + n − 1; else in 0x1800;
     /// transmission type 1, every SYNC) and mapping (the output 0x2000, dummy entries
     /// 0x0005 over the other bytes up to `length`), the output 0x2000 (the field's raw type)
