@@ -5,6 +5,11 @@
 //!   a summary of the profile (segments, bytes, SHA-256, the running segment, its kind and
 //!   time left): the status the control loop publishes each cycle, a few hundred bytes
 //!   whatever the profile;
+//! - `GET /estimates?after=<seq>&max=<k>`: the fused windows the estimator certified, each
+//!   numbered, after window `seq`, at most `k` an answer (default and bound 2000), from a ring
+//!   of the last 60 s; the answer counts the windows after `seq` that were overwritten
+//!   (`missed`), so a client reading every window knows when it lost some (see
+//!   `estimates.rs` and `docs/api.md`);
 //! - `GET /profile`: the profile in force as JSON, serialised once when it was posted (its
 //!   SHA-256 is the summary's and the `ETag`);
 //! - `POST /profile`: a profile as JSON (the structure of core's profile files), validated, then
@@ -33,6 +38,7 @@
 //! `ratebench_http_requests_rejected_total{reason="unauthorized"}`; a malformed body gets 400,
 //! counted with `reason="bad_request"`.
 
+mod estimates;
 mod profile;
 mod serve;
 
@@ -108,6 +114,7 @@ pub(crate) fn router(shared: Arc<Shared>, access: Access) -> Router {
     Router::new()
         .route("/metrics", get(metrics))
         .route("/status", get(status))
+        .route("/estimates", get(estimates::get))
         .route("/profile", post(profile::post).get(profile::get))
         .route("/stop", post(profile::stop))
         .route("/reset", post(profile::reset))

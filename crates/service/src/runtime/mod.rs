@@ -64,6 +64,7 @@ mod decide;
 mod drive_error;
 mod estimator;
 mod fresh;
+pub(crate) mod history;
 mod reconnect;
 mod serial;
 pub(crate) mod shared;

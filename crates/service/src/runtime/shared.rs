@@ -453,6 +453,8 @@ pub(crate) struct Shared {
     pub(crate) metrics: Metrics,
     pub(crate) registry: Registry,
     pub(crate) recorder: Option<Recorder>,
+    /// The latest certified windows, for `GET /estimates` (the estimator pushes each one).
+    pub(crate) history: Mutex<super::history::History>,
     requests: Mutex<Option<std_mpsc::Sender<Envelope>>>,
     /// Set by the control loop when the drive's fault bit changed: the boot-up task then
     /// reads the drive's 0x603F into [`Live::error_code`].
@@ -492,6 +494,7 @@ impl Shared {
             metrics,
             registry,
             recorder,
+            history: Mutex::new(super::history::History::default()),
             requests: Mutex::new(Some(requests)),
             read_error_code: std::sync::atomic::AtomicBool::new(false),
         }
