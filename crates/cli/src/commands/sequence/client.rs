@@ -1,5 +1,5 @@
-//! The service's HTTP API as `sequence run` uses it: `GET /status` and `POST /profile`, the
-//! same requests any client makes (so every check of the API applies to the sequence too).
+//! The service's HTTP API as `sequence run` uses it: `GET /status`, `GET /estimates` (every
+//! fused window) and `POST /profile`, the same requests any client makes (so every check of the API applies to the sequence too).
 //! One exchange per connection (`Connection: close`), on loopback.
 
 use std::net::SocketAddr;
@@ -8,15 +8,10 @@ use std::time::Duration;
 use anyhow::{Context, bail};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
-/// The fields of `GET /status` the run follows (the rest is ignored).
+/// The fields of `GET /status` the run follows (the rest is ignored; the fused windows come
+/// from `GET /estimates`, every one of them).
 #[derive(Debug, Clone, serde::Deserialize)]
 pub(super) struct StatusView {
-    /// The fused rate in force, rad/s.
-    pub rate_rad_s: Option<f64>,
-    /// Its u, rad/s.
-    pub uncertainty_rad_s: Option<f64>,
-    /// Its age from its window's end, s.
-    pub estimate_age_s: Option<f64>,
     /// The profile being run, as `/status` summarises it.
     pub profile: ProfileView,
     /// The latched quick stop.
@@ -38,6 +33,34 @@ pub(super) struct ProfileView {
     pub sha256: String,
     /// Its running segment, `None` once finished.
     pub segment: Option<usize>,
+}
+
+/// One fused window of `GET /estimates`.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize)]
+pub(super) struct EstimateView {
+    /// Its number (consecutive).
+    pub seq: u64,
+    /// Start, µs on the service's clock.
+    pub t_start_us: u64,
+    /// End, µs on the service's clock.
+    pub t_end_us: u64,
+    /// Fused rate, rad/s.
+    pub rate_rad_s: f64,
+    /// Its u, rad/s.
+    pub uncertainty_rad_s: f64,
+}
+
+/// An answer of `GET /estimates` (the fields the run uses).
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+pub(super) struct EstimatesPage {
+    /// The service's clock at the answer, µs.
+    pub now_us: u64,
+    /// Windows after the one asked for that the service had already dropped.
+    pub missed: u64,
+    /// More windows wait after these.
+    pub more: bool,
+    /// The windows, oldest first.
+    pub windows: Vec<EstimateView>,
 }
 
 /// The answer to an accepted `POST /profile` (202): the accepted profile's SHA-256, the one
@@ -115,6 +138,21 @@ impl Api {
             bail!("GET /status: status {code}: {}", body.trim());
         }
         serde_json::from_str(&body).with_context(|| format!("GET /status: body {body:?}"))
+    }
+
+    /// `GET /estimates?after=<after>`: the fused windows numbered after `after`.
+    pub async fn estimates(&self, after: u64) -> anyhow::Result<EstimatesPage> {
+        let path = format!("/estimates?after={after}");
+        let (code, body) = self.exchange("GET", &path, None).await?;
+        if code != 200 {
+            bail!("GET {path}: status {code}: {}", body.trim());
+        }
+        serde_json::from_str(&body).with_context(|| {
+            format!(
+                "GET {path}: a body that is not the windows: {:?}",
+                body.chars().take(200).collect::<String>()
+            )
+        })
     }
 
     /// `POST path` with a JSON body: the status code and the body.

@@ -11,8 +11,10 @@
 //!    profile ([`Sequence::to_profile`]) is posted to `POST /profile`, the path every client
 //!    takes: the service checks it against its limits as any other.
 //! 3. While it runs: the DUT's lines are read and stamped, `GET /status` is polled every
-//!    [`POLL`] for the fused rate, its u and its window, and for a quick stop, a stop, a
-//!    replaced profile or the end; "step k of n, time left" goes to stderr.
+//!    [`POLL`] for a quick stop, a stop, a replaced profile or the end, and `GET /estimates`
+//!    as often for every fused window since the last (rate, u, window; a window the service
+//!    dropped before it was read is counted in `run.json`, and the analysis sees the gap);
+//!    "step k of n, time left" goes to stderr.
 //! 4. Then the service stops (ramp to rest, drive disabled), the records are written
 //!    (`sequence.toml`, `steps.csv`, `dut.csv`, `reference.csv`, `run.json`) and analysed
 //!    (`results.json`, `report.md`, the plots). A run that did not finish writes the steps it
@@ -25,7 +27,9 @@
 //! The time base: seconds since this command's epoch, on the host's monotonic clock. A DUT line
 //! `t,rate` is placed through its own time stamp, mapped to host time by the offset-and-drift
 //! estimator of the service ([`ratebench_service::clock::DeviceClock`]); a line `rate` by its
-//! receipt. A fused window is placed at the status's time less the estimate's age. The profile
+//! receipt. A fused window's start and end are on the service's clock: they are placed through
+//! the offset of that clock on this one, from the `GET /estimates` answer with the shortest
+//! round trip (its `now_us` taken at the middle of the exchange). The profile
 //! starts between the sending of `POST /profile` and its answer (the control loop takes it in
 //! its next cycle); the dwells are placed from the sending, so they can only start early (into
 //! the settle time), never late (into the next ramp).
@@ -45,9 +49,7 @@ use ratebench_service::prometheus::Registry;
 use ratebench_service::{JobError, JobErrorKind, RunOptions, RunReport, ServiceError};
 use tokio::time::Instant;
 
-#[cfg(test)]
-use super::client::ProfileView;
-use super::client::{Api, Posted, Shows, StatusView};
+use super::client::{Api, EstimatesPage, Posted, Shows};
 pub(super) use super::dut::open_dut_port;
 use super::dut::{DutLog, DutPort};
 
@@ -132,7 +134,7 @@ impl Clock {
     }
 }
 
-/// A fused window as the status showed it.
+/// A fused window, placed on the run's clock.
 #[derive(Debug, Clone, Copy)]
 struct Window {
     t: f64,
@@ -153,6 +155,120 @@ pub(super) struct Outcome {
     /// It was ended by its caller (`SEQuence:ABORt`), not by what happened on the table.
     pub aborted: bool,
     windows: Vec<Window>,
+    /// What reading the windows met: those missed, the clock offset's round trip, failures.
+    reference: ReferenceStats,
+}
+
+/// How reading the table's windows went (`run.json`).
+#[derive(Debug, Default, Clone, Copy)]
+struct ReferenceStats {
+    /// Windows the service dropped before they were read.
+    missed: u64,
+    /// The round trip of the answer the clock offset came from, s.
+    round_trip_s: Option<f64>,
+    /// `GET /estimates` that failed (the next one reads from where the last ended).
+    failures: u64,
+    /// Breaks between consecutive windows longer than 1.5 estimation windows (windows
+    /// without a fused rate, a stalled estimator, or missed ones), and their total, s.
+    gaps: u64,
+    gap_s: f64,
+}
+
+/// The breaks between consecutive windows longer than 1.5 windows of `window_s`: how many,
+/// and their total length, s.
+fn gaps(windows: &[Window], window_s: f64) -> (u64, f64) {
+    let (mut n, mut total) = (0, 0.0);
+    for w in windows.windows(2) {
+        let gap = (w[1].t - w[1].window_s) - w[0].t;
+        if gap > 0.5 * window_s {
+            n += 1;
+            total += gap;
+        }
+    }
+    (n, total)
+}
+
+/// The most pages of `GET /estimates` read in one poll (each up to 2000 windows).
+const MAX_PAGES: usize = 16;
+
+/// The table's fused windows, every one, read from `GET /estimates` from where the last read
+/// ended, kept on the service's clock and placed on the run's at the end.
+#[derive(Debug, Default)]
+struct Reference {
+    /// The number of the last window read (0: none yet).
+    after: u64,
+    /// `(seq, start µs, end µs, rate, u)` on the service's clock.
+    windows: Vec<(u64, u64, u64, f64, f64)>,
+    /// `(round trip s, offset s)`: the run's clock less the service's, from the answer with
+    /// the shortest round trip.
+    offset: Option<(f64, f64)>,
+    stats: ReferenceStats,
+}
+
+impl Reference {
+    /// Reads the windows since the last read (page after page while more wait).
+    async fn poll(&mut self, api: &Api, clock: Clock) {
+        for _ in 0..MAX_PAGES {
+            let sent = clock.s();
+            match api.estimates(self.after).await {
+                Ok(p) => {
+                    let more = p.more;
+                    self.take(p, sent, clock.s());
+                    if !more {
+                        return;
+                    }
+                }
+                Err(e) => {
+                    self.stats.failures += 1;
+                    tracing::debug!("GET /estimates: {e:#}");
+                    return;
+                }
+            }
+        }
+    }
+
+    /// Takes an answer sent at `sent` and received at `received` (s on the run's clock).
+    fn take(&mut self, p: EstimatesPage, sent: f64, received: f64) {
+        let rtt = received - sent;
+        if self.offset.is_none_or(|(r, _)| rtt < r) {
+            self.offset = Some((rtt, 0.5 * (sent + received) - p.now_us as f64 * 1e-6));
+            self.stats.round_trip_s = Some(rtt);
+        }
+        // Before the first read nothing was expected: windows dropped before it are not missed.
+        if self.after > 0 && p.missed > 0 {
+            self.stats.missed += p.missed;
+            eprintln!(
+                "warning: {} of the table's windows were dropped by the service before they                  were read (after window {}): the dwells they fall in are flagged",
+                p.missed, self.after
+            );
+        }
+        for w in p.windows {
+            if w.seq > self.after && w.t_end_us > w.t_start_us {
+                self.after = w.seq;
+                self.windows.push((
+                    w.seq,
+                    w.t_start_us,
+                    w.t_end_us,
+                    w.rate_rad_s,
+                    w.uncertainty_rad_s,
+                ));
+            }
+        }
+    }
+
+    /// The windows placed on the run's clock (end of window, length).
+    fn placed(&self) -> Vec<Window> {
+        let offset = self.offset.map_or(0.0, |o| o.1);
+        self.windows
+            .iter()
+            .map(|&(_, start, end, rate, u)| Window {
+                t: end as f64 * 1e-6 + offset,
+                window_s: (end - start) as f64 * 1e-6,
+                rate,
+                u,
+            })
+            .collect()
+    }
 }
 
 /// Where a running sequence is, for "step k of n, time left" (and `SEQuence:STATus?`).
@@ -535,24 +651,6 @@ async fn prepare(
     Ok((dut, port))
 }
 
-/// Keeps the status's fused window, once per window.
-fn take_window(windows: &mut Vec<Window>, s: &StatusView, at_s: f64, window_s: f64) {
-    let (Some(rate), Some(u), Some(age)) = (s.rate_rad_s, s.uncertainty_rad_s, s.estimate_age_s)
-    else {
-        return;
-    };
-    let t = at_s - age;
-    if windows.last().is_some_and(|w| t - w.t < window_s / 2.0) {
-        return;
-    }
-    windows.push(Window {
-        t,
-        window_s,
-        rate,
-        u,
-    });
-}
-
 /// Waits until the service is armed and the DUT speaks, posts the profile, and follows it to
 /// its end, to the first reason it cannot finish, or to `interrupt`.
 #[allow(clippy::too_many_arguments)]
@@ -573,8 +671,9 @@ async fn follow(
         seq.steps.len() * seq.runs as usize,
         seq.expected_duration_s(),
     );
+    let mut reference = Reference::default();
     let r = async {
-        wait_ready(api, allow_reset, clock, log, window_s, &mut out.windows).await?;
+        wait_ready(api, allow_reset, clock, log, &mut reference).await?;
         let (profile, _) = seq.to_profile();
         let body = serde_json::to_string(&profile).context("the profile as JSON")?;
         let sent = clock.s();
@@ -594,22 +693,18 @@ async fn follow(
             seq.expected_duration_s()
         );
         let posted = PostedAt { ours, at_s: sent };
-        watch(
-            api,
-            seq,
-            posted,
-            clock,
-            window_s,
-            &mut out.windows,
-            progress,
-        )
-        .await
+        watch(api, seq, posted, clock, &mut reference, progress).await
     };
     let result = tokio::select! {
         r = r => r.map_err(|e| (format!("{e:#}"), false)),
         i = interrupt => Err((interrupted(api, i).await, true)),
     };
     out.end_s = clock.s();
+    // The windows up to the end (the last dwell's last ones).
+    reference.poll(api, clock).await;
+    out.windows = reference.placed();
+    out.reference = reference.stats;
+    (out.reference.gaps, out.reference.gap_s) = gaps(&out.windows, window_s);
     if let Err((e, aborted)) = result {
         out.aborted = aborted;
         out.error = Some(e);
@@ -643,8 +738,7 @@ async fn wait_ready(
     allow_reset: bool,
     clock: Clock,
     log: &Mutex<DutLog>,
-    window_s: f64,
-    windows: &mut Vec<Window>,
+    reference: &mut Reference,
 ) -> anyhow::Result<()> {
     let until = Instant::now() + READY_TIMEOUT;
     let mut last = None;
@@ -654,7 +748,7 @@ async fn wait_ready(
     loop {
         // The service may not be listening for the first few milliseconds.
         if let Ok(s) = api.status().await {
-            take_window(windows, &s, clock.s(), window_s);
+            reference.poll(api, clock).await;
             if let Some(q) = &s.quick_stop {
                 if resets >= MAX_START_RESETS {
                     bail!(
@@ -717,8 +811,7 @@ async fn watch(
     seq: &Sequence,
     posted: PostedAt,
     clock: Clock,
-    window_s: f64,
-    windows: &mut Vec<Window>,
+    reference: &mut Reference,
     progress: &Mutex<Progress>,
 ) -> anyhow::Result<()> {
     let PostedAt {
@@ -745,8 +838,8 @@ async fn watch(
                 continue;
             }
         };
+        reference.poll(api, clock).await;
         let now = clock.s();
-        take_window(windows, &s, now, window_s);
         let elapsed = now - start_s;
         let (k, n, left) = seq.progress(elapsed);
         set_progress(progress, k, n, left);
@@ -856,6 +949,11 @@ pub(super) fn write_records(
         "dut_rejections": log.rejections,
         "dut_link_errors": log.errors,
         "reference_windows": o.windows.len(),
+        "reference_windows_missed": o.reference.missed,
+        "reference_clock_round_trip_s": o.reference.round_trip_s,
+        "reference_read_failures": o.reference.failures,
+        "reference_gaps": o.reference.gaps,
+        "reference_gap_s": o.reference.gap_s,
         "poll_s": POLL.as_secs_f64(),
         "virtual_dut": dut.map(virtual_dut_json),
     });
@@ -882,36 +980,57 @@ fn virtual_dut_json(c: &DutConfig) -> serde_json::Value {
 mod tests {
     use super::*;
 
-    fn status(rate: Option<f64>, age: f64) -> StatusView {
-        StatusView {
-            rate_rad_s: rate,
-            uncertainty_rad_s: Some(1e-5),
-            estimate_age_s: Some(age),
-            profile: ProfileView {
-                segments: 1,
-                sha256: "0".into(),
-                segment: Some(0),
-            },
-            quick_stop: None,
-            armed: true,
-            stopping: false,
-            drive_state: "operation_enabled".into(),
+    fn page(now_us: u64, missed: u64, seqs: std::ops::RangeInclusive<u64>) -> EstimatesPage {
+        EstimatesPage {
+            now_us,
+            missed,
+            more: false,
+            windows: seqs
+                .map(|k| super::super::client::EstimateView {
+                    seq: k,
+                    t_start_us: k * 10_000,
+                    t_end_us: (k + 1) * 10_000,
+                    rate_rad_s: k as f64,
+                    uncertainty_rad_s: 1e-5,
+                })
+                .collect(),
         }
     }
 
+    /// Every window once, in order, whatever the answers repeat; the ones the service
+    /// dropped after the first read counted (not those before it); the clock offset from the
+    /// answer with the shortest round trip.
     #[test]
-    fn each_window_is_kept_once_at_its_end() {
-        let mut w = Vec::new();
-        // Polls every 4 ms, windows of 10 ms ending at 1.000, 1.010, ...
-        for i in 0..10 {
-            let at = 1.0 + 0.004 * i as f64;
-            let age = (at - 1.0) % 0.01;
-            take_window(&mut w, &status(Some(0.1), age), at, 0.01);
-        }
-        let ends: Vec<f64> = w.iter().map(|x| (x.t * 1000.0).round()).collect();
-        assert_eq!(ends, vec![1000.0, 1010.0, 1020.0, 1030.0]);
-        take_window(&mut w, &status(None, 0.0), 2.0, 0.01);
-        assert_eq!(w.len(), 4);
+    fn every_window_is_kept_once_and_the_missed_ones_counted() {
+        let mut r = Reference::default();
+        // The first read: the service dropped 40 before it, which the run never expected.
+        r.take(page(1_000_000, 40, 41..=50), 5.000, 5.010);
+        assert_eq!(r.stats.missed, 0);
+        // The same windows again (an answer repeated), then the next ones.
+        r.take(page(1_050_000, 0, 45..=55), 5.050, 5.052);
+        // Ten windows dropped before the next read: 56..=65 are missed.
+        r.take(page(1_200_000, 10, 66..=70), 5.200, 5.206);
+        let seqs: Vec<u64> = r.windows.iter().map(|w| w.0).collect();
+        let want: Vec<u64> = (41..=55).chain(66..=70).collect();
+        assert_eq!(seqs, want);
+        assert_eq!(r.stats.missed, 10);
+        // The offset of the 2 ms round trip: 5.051 s on the run's clock at 1.05 s on the
+        // service's.
+        let (rtt, off) = r.offset.unwrap();
+        assert!(
+            (rtt - 0.002).abs() < 1e-9 && (off - 4.001).abs() < 1e-9,
+            "{rtt} {off}"
+        );
+        let w = r.placed();
+        assert_eq!(w.len(), 20);
+        // window 41 ends at 0.42 s on the service's clock
+        assert!((w[0].t - (0.42 + 4.001)).abs() < 1e-9, "{}", w[0].t);
+        assert!((w[0].window_s - 0.01).abs() < 1e-12);
+        assert_eq!(w[0].rate, 41.0);
+        // the missed windows are one break of 10 windows
+        let (n, total) = gaps(&w, 0.01);
+        assert_eq!(n, 1);
+        assert!((total - 0.10).abs() < 1e-9, "{total}");
     }
 
     #[test]
