@@ -43,7 +43,9 @@ use crate::config::{DutNoise, Sequence};
 
 mod dwell;
 
-pub use dwell::{DUT_NOISE_OUTLIER, DutMean, InputRate, dut_mean, input_rate, pooled_u};
+pub use dwell::{
+    DUT_NOISE_OUTLIER, DutMean, InputRate, dut_mean, input_rate, pooled_u, reference_residuals,
+};
 
 /// One of the table's fused estimates: the mean rate over a window ending at `t`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -495,13 +497,29 @@ pub struct StepResult {
     pub effective_windows: f64,
     /// The true rate's fluctuation between windows, sequence unit ([`InputRate::fluctuation`]).
     pub input_rate_fluctuation: f64,
+    /// The fraction of the dwell the table's windows cover ([`InputRate::coverage`]).
+    pub reference_coverage: f64,
+    /// The longest stretch of the dwell without a table window, s.
+    pub reference_longest_gap_s: f64,
+    /// The sampling `u` the uncovered part adds to `input_rate_u` ([`InputRate::gap_u`]).
+    pub input_rate_gap_u: f64,
+    /// The part of `input_rate_u` independent between windows ([`InputRate::independent_u`]),
+    /// taken out of the DUT's `u` (it is in the residual the DUT's noise is measured on).
+    pub input_rate_independent_u: f64,
+    /// The windows cover less than [`MIN_COVERAGE`] of the dwell: windows were missed (the
+    /// service dropped them, or had no fused rate); `input_rate_u` includes the sampling
+    /// error, and the step is worth repeating.
+    pub reference_incomplete: bool,
     /// DUT mean, output unit.
     pub dut_mean: f64,
     /// Its standard uncertainty (Allan-based; pooled over the steps unless `dut_noise =
     /// "per-step"`).
     pub dut_mean_u: f64,
-    /// The `u` from this step's own Allan curve.
+    /// The `u` from this step's own Allan curve (of the residual against the reference).
     pub dut_mean_u_own: f64,
+    /// The `u` the raw DUT samples' own Allan curve would give: with the table's rate
+    /// fluctuation (its ripple) counted as DUT noise. For comparison only.
+    pub dut_mean_u_raw: f64,
     /// The step's own noise was an outlier among the steps' (a disturbed dwell, worth
     /// repeating; see [`pooled_u`]).
     pub dut_noise_outlier: bool,
@@ -517,9 +535,14 @@ pub struct StepResult {
     pub residual_ppm: f64,
     /// Its standard uncertainty, ppm.
     pub residual_u_ppm: f64,
-    /// The DUT's overlapping Allan deviation `(τ s, σ output unit)` over the dwell.
+    /// The overlapping Allan deviation `(τ s, σ output unit)` over the dwell of the DUT's
+    /// residual against the table's reference (the DUT's own noise).
     pub allan: Vec<(f64, f64)>,
 }
+
+/// A dwell whose table windows cover less than this fraction is flagged
+/// ([`StepResult::reference_incomplete`]).
+pub const MIN_COVERAGE: f64 = 0.95;
 
 /// Everything `results.json` holds.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -607,8 +630,17 @@ fn reduce_step(
     )
     .ok_or_else(|| err("no table window lies inside the dwell".into()))?;
     let (x, ux) = (ir.rate, ir.u);
-    let dm = dut_mean(&dwell).map_err(err)?;
-    let (y, uy) = (dm.mean, dm.u);
+    // The DUT's noise on its residual against the reference; its mean on the raw samples.
+    let residual = reference_residuals(
+        &dwell,
+        &r.reference,
+        (r.dwell_start_s, r.dwell_end_s),
+        seq.dut.scale_factor / k,
+    )
+    .ok_or_else(|| err("no table window to take the DUT's residual against".into()))?;
+    let dm = dut_mean(&residual).map_err(err)?;
+    let raw = dut_mean(&dwell).map_err(err)?;
+    let (y, uy) = (raw.mean, dm.u);
     let point = FitPoint {
         x: x / k,
         ux: ux / k,
@@ -624,9 +656,15 @@ fn reduce_step(
         windows: ir.windows,
         effective_windows: ir.effective_windows,
         input_rate_fluctuation: ir.fluctuation / k,
+        reference_coverage: ir.coverage,
+        reference_longest_gap_s: ir.longest_gap_s,
+        input_rate_gap_u: ir.gap_u / k,
+        input_rate_independent_u: ir.independent_u / k,
+        reference_incomplete: ir.coverage < MIN_COVERAGE,
         dut_mean: y,
         dut_mean_u: uy,
         dut_mean_u_own: uy,
+        dut_mean_u_raw: raw.u,
         dut_noise_outlier: false,
         dut_samples: dwell.len(),
         dwell_s: r.dwell_end_s - r.dwell_start_s,
@@ -656,6 +694,14 @@ pub fn analyse(seq: &Sequence, records: &[StepRecord]) -> Result<Results, Analys
             steps[i].dut_mean_u = u;
             steps[i].dut_noise_outlier = outlier;
         }
+    }
+    // The residual's noise holds the table's noise independent between windows, which
+    // `u_x` holds already: out of `u_y`, once (docs/sequence.md).
+    let sf = seq.dut.scale_factor;
+    for (p, st) in points.iter_mut().zip(steps.iter_mut()) {
+        let table = sf * st.input_rate_independent_u;
+        p.uy = (p.uy * p.uy - table * table).max(0.0).sqrt();
+        st.dut_mean_u = p.uy;
     }
     let full_scale = seq.dut.full_scale;
     let summary = fit_summary(&points, full_scale)?;

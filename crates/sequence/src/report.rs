@@ -126,7 +126,52 @@ pub fn report_markdown(r: &Results) -> String {
             st.residual_u_ppm
         );
     }
-    s += "\nPlots: `output_vs_rate.png`, `residuals_ppm.png`, `dut_allan.png`.\n";
+    s += &format!(
+        "\nThe table's windows: every fused window of each dwell is averaged; a dwell they cover \
+         less than {:.0} % of (windows the service dropped before they were read, or without a \
+         fused rate) has the sampling error of the part covered in its u, and is flagged:\n\n",
+        100.0 * crate::analysis::MIN_COVERAGE
+    );
+    let incomplete: Vec<&crate::StepResult> = r
+        .steps
+        .iter()
+        .filter(|st| st.reference_incomplete)
+        .collect();
+    if incomplete.is_empty() {
+        s += "- no dwell is short of windows.\n";
+    }
+    for st in incomplete {
+        s += &format!(
+            "- **run {} step {}: the table's windows cover {:.1} % of the dwell** (longest gap \
+             {:.3} s, {} windows): its input u includes {:.2e} {iu} of sampling error; worth \
+             repeating.\n",
+            st.run,
+            st.step,
+            100.0 * st.reference_coverage,
+            st.reference_longest_gap_s,
+            st.windows,
+            st.input_rate_gap_u
+        );
+    }
+    for st in r.steps.iter().filter(|st| st.dut_noise_outlier) {
+        s += &format!(
+            "- **run {} step {}: the DUT's noise in this dwell stands out** among the steps' (a \
+             disturbed dwell, worth repeating).\n",
+            st.run, st.step
+        );
+    }
+    s += &format!(
+        "\nThe DUT's u is computed on its residual against the table's reference (output less \
+         nominal SF times the table's rate): the table's rate fluctuation, which both see, is \
+         not counted as DUT noise. Raw samples' Allan u over the steps, for comparison: {}.\n",
+        r.steps
+            .iter()
+            .map(|st| format!("{:.2e}", st.dut_mean_u_raw))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    s += "\nPlots: `output_vs_rate.png`, `residuals_ppm.png`, `dut_allan.png` (the Allan \
+          deviation of the DUT's residual against the table).\n";
     s
 }
 

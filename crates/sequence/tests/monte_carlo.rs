@@ -93,11 +93,11 @@ impl Nonlinearity {
     }
 }
 
-fn response(nl: &Nonlinearity, w: f64) -> f64 {
+fn response(nl: &Nonlinearity, w: f64, asym: f64) -> f64 {
     let sf = if w >= 0.0 {
-        SF * (1.0 + ASYM / 2.0)
+        SF * (1.0 + asym / 2.0)
     } else {
-        SF * (1.0 - ASYM / 2.0)
+        SF * (1.0 - asym / 2.0)
     };
     sf * w + BIAS + nl.value(w)
 }
@@ -112,7 +112,8 @@ struct Run {
 }
 
 /// A synthetic design: `table_u` is each window's u, °/s; a fraction `outliers` of the
-/// windows have 30 times that u (and an error drawn at it); `linear` drops the nonlinearity.
+/// windows have 30 times that u (and an error drawn at it); `linear` drops the nonlinearity
+/// and the asymmetry (whose `|ω|` term a line leaves in the residuals too).
 #[derive(Clone, Copy)]
 struct Design {
     table_u: f64,
@@ -121,6 +122,13 @@ struct Design {
     linear: bool,
     /// The DUT's AR(1) noise (0.01 °/s in the long design; 0 leaves white noise only).
     ar_sigma: f64,
+    /// The reference's window length, s.
+    window_s: f64,
+    /// The table's rate ripple, 36 per turn (a rate table's cogging), RMS °/s: the true rate,
+    /// which the DUT and the reference both see.
+    ripple: f64,
+    /// The table's slow rate wander (AR(1), 0.3 s correlation time), RMS °/s, likewise.
+    wander: f64,
 }
 
 const LONG: Design = Design {
@@ -129,6 +137,9 @@ const LONG: Design = Design {
     outliers: 0.0,
     linear: false,
     ar_sigma: 0.01,
+    window_s: WINDOW_S,
+    ripple: 0.0,
+    wander: 0.0,
 };
 
 /// One synthetic sequence of the long design with windows of u `table_u`, °/s.
@@ -141,6 +152,7 @@ fn run_design(seed: u64, d: Design) -> Run {
     let seq = Sequence::from_toml(&sequence_text(RHO, d.dwell_s), "mc.toml").unwrap();
     let rates: Vec<f64> = seq.steps.iter().map(|s| s.rate).collect();
     let mut nl = Nonlinearity::new(&rates);
+    let asym = if d.linear { 0.0 } else { ASYM };
     if d.linear {
         nl.scale = 0.0;
     }
@@ -155,9 +167,38 @@ fn run_design(seed: u64, d: Design) -> Run {
         let (t0, t1) = (t.dwell_start_s, t.dwell_end_s);
         // the table's true rate: nominal + a small wobble, whose window means are exact
         let (wa, wf) = (2e-3, 0.7);
-        let omega = |time: f64| nominal + wa * (TAU * wf * time).sin();
+        // with a ripple or a wander: those on a 1 ms grid (no draw without them: the other
+        // designs' draws stay as they were)
+        let fine = 1e-3;
+        let grid: Vec<f64> = if d.ripple > 0.0 || d.wander > 0.0 {
+            let phase = rng.random::<f64>() * TAU;
+            let f_ripple = 36.0 * nominal.abs() / 360.0;
+            let phi_w = (-fine / 0.3f64).exp();
+            let mut a = 0.0;
+            (0..=((t1 - t0) / fine).ceil() as usize)
+                .map(|i| {
+                    let time = t0 + i as f64 * fine;
+                    a = phi_w * a + (1.0 - phi_w * phi_w).sqrt() * d.wander * z.sample(&mut rng);
+                    d.ripple * 2f64.sqrt() * (TAU * f_ripple * time + phase).sin() + a
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let index = |time: f64| (((time - t0) / fine).round().max(0.0) as usize).min(grid.len());
+        let extra = |time: f64| grid.get(index(time)).copied().unwrap_or(0.0);
+        let extra_mean = |a: f64, b: f64| {
+            let (i, j) = (index(a), index(b).max(index(a) + 1).min(grid.len()));
+            if i >= j {
+                0.0
+            } else {
+                grid[i..j].iter().sum::<f64>() / (j - i) as f64
+            }
+        };
+        let omega = |time: f64| nominal + wa * (TAU * wf * time).sin() + extra(time);
         let omega_mean = |a: f64, b: f64| {
             nominal - wa * ((TAU * wf * b).cos() - (TAU * wf * a).cos()) / (TAU * wf * (b - a))
+                + extra_mean(a, b)
         };
         let n = ((t1 - t0) * DUT_HZ).floor() as usize;
         let mut ar = 0.0;
@@ -166,16 +207,17 @@ fn run_design(seed: u64, d: Design) -> Run {
         for i in 0..n {
             let time = t0 + (i as f64 + 0.5) / DUT_HZ;
             ar = phi * ar + (1.0 - phi * phi).sqrt() * ar_sigma * z.sample(&mut rng);
-            let y = response(&nl, omega(time));
+            let y = response(&nl, omega(time), asym);
             exact_y += y / n as f64;
             dut.push((time, y + white * z.sample(&mut rng) + ar));
         }
-        let nw = ((t1 - t0) / WINDOW_S).floor() as usize;
+        let window_s = d.window_s;
+        let nw = ((t1 - t0) / window_s).floor() as usize;
         // the analysis's model: a part common to the dwell, √ρ·min(u_i, m), and the rest own
         let common = RHO.sqrt() * table_u * z.sample(&mut rng);
         let reference: Vec<WindowRate> = (0..nw)
             .map(|j| {
-                let (a, b) = (t0 + j as f64 * WINDOW_S, t0 + (j + 1) as f64 * WINDOW_S);
+                let (a, b) = (t0 + j as f64 * window_s, t0 + (j + 1) as f64 * window_s);
                 // (no draw without outliers: the long design's draws stay as they were)
                 let u = if d.outliers > 0.0 && rng.random::<f64>() < d.outliers {
                     30.0 * table_u
@@ -187,13 +229,13 @@ fn run_design(seed: u64, d: Design) -> Run {
                 let d2r = std::f64::consts::PI / 180.0;
                 WindowRate {
                     t: b,
-                    window_s: WINDOW_S,
+                    window_s,
                     rate: (omega_mean(a, b) + e) * d2r,
                     u: u * d2r,
                 }
             })
             .collect();
-        let x_exact = omega_mean(t0, t0 + nw as f64 * WINDOW_S);
+        let x_exact = omega_mean(t0, t0 + nw as f64 * window_s);
         exact.push((x_exact, exact_y));
         records.push(StepRecord {
             run: t.run,
@@ -527,6 +569,7 @@ fn intervals_cover_their_truth_over_thousands_of_seeds() {
         outliers: 0.02,
         linear: false,
         ar_sigma: 0.0,
+        ..LONG
     };
     let (z, line) = coverage(white, mc_seeds(), 10_000);
     println!("white-noise DUT, 4 s dwells, 2 % coarse windows, {line}");
@@ -555,6 +598,7 @@ fn with_correlated_dut_noise_in_short_dwells_the_intervals_are_conservative() {
         outliers: 0.02,
         linear: false,
         ar_sigma: 0.01,
+        ..LONG
     };
     let (z, line) = coverage(correlated, mc_seeds() / 2, 20_000);
     println!("AR(1) DUT, 4 s dwells, {line}");
@@ -578,6 +622,7 @@ fn a_linear_duts_nonlinearity_is_its_noise_floor() {
         outliers: 0.0,
         linear: true,
         ar_sigma: 0.0,
+        ..LONG
     };
     let (mut nl, mut floor) = (Vec::new(), Vec::new());
     for seed in 0..400 {
@@ -591,4 +636,75 @@ fn a_linear_duts_nonlinearity_is_its_noise_floor() {
     println!("linear DUT: mean nonlinearity {m:.3} ± {se:.3} ppm, predicted floor {f:.3} ppm");
     assert!((m - f).abs() < 4.0 * se + 0.03 * f, "{m} vs {f} (se {se})");
     assert!(m > 0.0 && f > 0.0);
+}
+
+/// The table's real rate fluctuation, a ripple of 36 per turn (0.018 °/s RMS, as measured on
+/// the virtual bench) and a slow wander (0.005 °/s RMS, 0.3 s), seen by both the DUT and the
+/// reference (10 ms windows): the DUT's u is computed on its residual against the
+/// reference, so the fluctuation is not counted as DUT noise. Over 300 seeds: the intervals
+/// hold their truth as an honest u says (SF, bias, asymmetry within ±2u in 93 to 99 %, RMS z
+/// 0.8 to 1.15), the DUT's u is that of the same DUT on a still table (within 10 %), while
+/// the raw samples' Allan curve would have made it larger by the fluctuation.
+#[test]
+fn the_tables_ripple_is_in_neither_the_duts_u_nor_the_results_error() {
+    let still = Design {
+        table_u: 1e-4,
+        dwell_s: 4.0,
+        outliers: 0.0,
+        linear: false,
+        ar_sigma: 0.0,
+        window_s: 0.01,
+        ..LONG
+    };
+    let rippled = Design {
+        ripple: 0.018,
+        wander: 0.005,
+        ..still
+    };
+    let seeds = (mc_seeds() / 3).max(30);
+    let (z, line) = coverage(rippled, seeds, 30_000);
+    println!("table ripple 0.018 °/s RMS and wander 0.005 °/s, {line}");
+    for (k, name) in ["SF", "bias", "asymmetry"].iter().enumerate() {
+        let (c, r) = (inside_2u(&z[k]), rms_of(&z[k]));
+        assert!(
+            c > 0.93 && c <= 0.99 + 1.0 / seeds as f64,
+            "{name}: ±2u holds the truth in {c}"
+        );
+        assert!(r > 0.8 && r < 1.15, "{name}: RMS z {r}");
+    }
+    assert!(
+        inside_2u(&z[3]) >= 0.9,
+        "nonlinearity ±2u: {}",
+        inside_2u(&z[3])
+    );
+    // the DUT's u with and without the fluctuation, and what the raw samples would say
+    let (mut u_still, mut u_rippled, mut u_raw) = (0.0, 0.0, 0.0);
+    let n = 40;
+    for seed in 0..n {
+        let a = run_design(40_000 + seed, still);
+        let b = run_design(40_000 + seed, rippled);
+        let moving: Vec<_> = b
+            .results
+            .steps
+            .iter()
+            .filter(|s| s.nominal_rate != 0.0)
+            .collect();
+        u_still += a.results.steps.iter().map(|s| s.dut_mean_u).sum::<f64>();
+        u_rippled += b.results.steps.iter().map(|s| s.dut_mean_u).sum::<f64>();
+        u_raw += moving.iter().map(|s| s.dut_mean_u_raw).sum::<f64>() / moving.len() as f64
+            * b.results.steps.len() as f64;
+    }
+    let (q, q_raw) = (u_rippled / u_still, u_raw / u_still);
+    println!(
+        "DUT mean u with the table's fluctuation / on a still table: {q:.3} (residual), \
+         {q_raw:.3} (raw samples)"
+    );
+    assert!(
+        (q - 1.0).abs() < 0.1,
+        "the residual's u: {q} times the still table's"
+    );
+    assert!(
+        q_raw > 1.2,
+        "the raw samples' u: {q_raw} times the still table's"
+    );
 }

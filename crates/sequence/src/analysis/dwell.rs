@@ -29,6 +29,18 @@ pub struct InputRate {
     pub fluctuation: f64,
     /// `m`, rad/s: the median window `u`.
     pub median_window_u: f64,
+    /// The fraction of the dwell the windows cover (1 when every window was recorded; about
+    /// 0.2 when one window in five was).
+    pub coverage: f64,
+    /// The longest stretch of the dwell without a window, s.
+    pub longest_gap_s: f64,
+    /// The sampling `u` of the windows' mean against the dwell's mean rate, rad/s, from the
+    /// uncovered part (0 with full coverage; see [`input_rate`]); included in `u`.
+    pub gap_u: f64,
+    /// The part of `u` that is independent between windows, rad/s
+    /// (`sqrt((n/n_eff)·Σ w̃_i²·(u_i² − ρ·a_i²))`): what of the table's noise also shows in
+    /// the DUT-less-reference residual ([`reference_residuals`]).
+    pub independent_u: f64,
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -62,23 +74,29 @@ fn median(v: &mut [f64]) -> f64 {
 ///
 /// for `n` windows of mean length `w` spanning `T` (`n/n_eff` counts the windows sharing
 /// their noise). With equal `u_i = u` it is `ρ·u² + (1 − ρ)·u²/n_eff`.
+///
+/// The dwell's mean rate is the mean over the whole dwell `D`; windows missing from it (not
+/// recorded, or without a fused rate) leave the windows' mean a sample of it. With the
+/// uncovered stretches `g_j` (coverage `f = 1 − Σg_j/D`), the sampling variance is added:
+///
+/// `u_gap² = max(δ²·(1 − f)/n, σ_ω²·Σ_j (g_j/D)²)`,
+///
+/// the first term for windows missing here and there (the finite-population correction of a
+/// mean of `n` windows out of `n/f`), with `δ²` the fluctuation between neighbouring windows
+/// received (half the squared robust scatter of their successive differences, less `m²`): a
+/// slow ripple sampled one window in five is averaged well, and `δ` is small; the second term
+/// for a fluctuation correlated over a whole gap (the gap's mean off by `σ_ω`), summed over
+/// the long gaps (longer than twice the windows' usual spacing). Both vanish when every
+/// window is there.
 pub fn input_rate(
     reference: &[WindowRate],
     dwell_start_s: f64,
     dwell_end_s: f64,
     rho: f64,
 ) -> Option<InputRate> {
-    let eps = 1e-9 * dwell_end_s.abs().max(1.0);
     let inside: Vec<&WindowRate> = reference
         .iter()
-        .filter(|w| {
-            w.t - w.window_s >= dwell_start_s - eps
-                && w.t <= dwell_end_s + eps
-                && w.rate.is_finite()
-                && w.u.is_finite()
-                && w.u >= 0.0
-                && w.window_s > 0.0
-        })
+        .filter(|w| lies_inside(w, dwell_start_s, dwell_end_s))
         .collect();
     let n = inside.len();
     if n == 0 {
@@ -122,7 +140,41 @@ pub fn input_rate(
             k * k * (w.u * w.u - rho * a * a)
         })
         .sum();
-    let var = rho * common * common + nf / n_eff * own;
+    let independent = (nf / n_eff * own).max(0.0);
+    let (coverage, gaps) = coverage(&inside, dwell_start_s, dwell_end_s);
+    let span = (dwell_end_s - dwell_start_s).max(f64::MIN_POSITIVE);
+    let mut by_time: Vec<(f64, f64)> = inside.iter().map(|w| (w.t, w.rate)).collect();
+    by_time.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let local2 = if by_time.len() >= 2 {
+        let mad_d = median(
+            &mut by_time
+                .windows(2)
+                .map(|p| (p[1].1 - p[0].1).abs())
+                .collect::<Vec<_>>(),
+        );
+        ((1.4826 * mad_d).powi(2) / 2.0 - m * m).max(0.0)
+    } else {
+        fluct2
+    };
+    // the long gaps: more than twice the windows' usual spacing (all of them when there are
+    // too few windows to tell a spacing)
+    let spacing = if by_time.len() >= 2 {
+        median(
+            &mut by_time
+                .windows(2)
+                .map(|p| p[1].0 - p[0].0)
+                .collect::<Vec<_>>(),
+        )
+    } else {
+        0.0
+    };
+    let block: f64 = gaps
+        .iter()
+        .filter(|g| **g > 2.0 * spacing)
+        .map(|g| (g / span).powi(2))
+        .sum();
+    let gap2 = (local2 * (1.0 - coverage) / nf).max(fluct2 * block);
+    let var = rho * common * common + independent + gap2;
     Some(InputRate {
         rate,
         u: var.max(0.0).sqrt(),
@@ -130,7 +182,101 @@ pub fn input_rate(
         effective_windows: 1.0 / wt.iter().map(|k| k * k).sum::<f64>(),
         fluctuation: fluct2.sqrt(),
         median_window_u: m,
+        coverage,
+        longest_gap_s: gaps.iter().copied().fold(0.0, f64::max),
+        gap_u: gap2.sqrt(),
+        independent_u: independent.sqrt(),
     })
+}
+
+/// Whether window `w` is usable and lies wholly inside the dwell `[start, end]` (to rounding).
+fn lies_inside(w: &WindowRate, start: f64, end: f64) -> bool {
+    let eps = 1e-9 * end.abs().max(1.0);
+    w.t - w.window_s >= start - eps
+        && w.t <= end + eps
+        && w.rate.is_finite()
+        && w.u.is_finite()
+        && w.u >= 0.0
+        && w.window_s > 0.0
+}
+
+/// The fraction of `[start, end]` the windows cover, and the lengths of the stretches they
+/// leave uncovered (at the ends too).
+fn coverage(windows: &[&WindowRate], start: f64, end: f64) -> (f64, Vec<f64>) {
+    let span = end - start;
+    if span <= 0.0 {
+        return (1.0, Vec::new());
+    }
+    let mut iv: Vec<(f64, f64)> = windows
+        .iter()
+        .map(|w| ((w.t - w.window_s).max(start), w.t.min(end)))
+        .filter(|(a, b)| b > a)
+        .collect();
+    iv.sort_by(|a, b| a.0.total_cmp(&b.0));
+    // a break shorter than a millionth of the span (rounding of the times) is no gap
+    let tol = 1e-6 * span;
+    let (mut gaps, mut reach) = (Vec::new(), start);
+    for (a, b) in iv {
+        if a - reach > tol {
+            gaps.push(a - reach);
+        }
+        reach = reach.max(b);
+    }
+    if end - reach > tol {
+        gaps.push(end - reach);
+    }
+    let covered = span - gaps.iter().sum::<f64>();
+    ((covered / span).clamp(0.0, 1.0), gaps)
+}
+
+/// The DUT's samples less the table's reference times `scale` (the nominal SF, output unit
+/// per rad/s): `r_j = y_j − scale·ω̂(t_j)`, `ω̂` the rates of the windows lying inside the
+/// dwell `[dwell_start_s, dwell_end_s]` (those [`input_rate`] averages) interpolated linearly
+/// between their midpoints (beyond the first and the last, extrapolated by up to half a
+/// window, then held).
+/// The table's true rate fluctuation (its ripple) is common to the DUT and the reference, so
+/// the residual's noise is the DUT's own (and the part of the table's noise that is
+/// independent between windows, [`InputRate::independent_u`]): the DUT's `u` is computed on
+/// it (`docs/sequence.md`, "The DUT's noise against the table's reference"). `None` without a
+/// usable window.
+pub fn reference_residuals(
+    dut: &[(f64, f64)],
+    reference: &[WindowRate],
+    (dwell_start_s, dwell_end_s): (f64, f64),
+    scale: f64,
+) -> Option<Vec<(f64, f64)>> {
+    let mut mid: Vec<(f64, f64)> = reference
+        .iter()
+        .filter(|w| lies_inside(w, dwell_start_s, dwell_end_s))
+        .map(|w| (w.t - 0.5 * w.window_s, w.rate))
+        .collect();
+    if mid.is_empty() {
+        return None;
+    }
+    mid.sort_by(|a, b| a.0.total_cmp(&b.0));
+    if mid.len() == 1 {
+        return Some(
+            dut.iter()
+                .map(|&(t, y)| (t, y - scale * mid[0].1))
+                .collect(),
+        );
+    }
+    let n = mid.len();
+    // beyond the first and the last midpoints: extrapolated by up to half a window (the
+    // samples at the dwell's ends), then held
+    let half = |i: usize, j: usize| 0.5 * (mid[j].0 - mid[i].0).abs();
+    let (lo, hi) = (mid[0].0 - half(0, 1), mid[n - 1].0 + half(n - 2, n - 1));
+    let at = |t: f64| {
+        let t = t.clamp(lo, hi);
+        let k = mid.partition_point(|m| m.0 <= t).clamp(1, n - 1);
+        let ((t0, r0), (t1, r1)) = (mid[k - 1], mid[k]);
+        if t1 > t0 {
+            r0 + (r1 - r0) * (t - t0) / (t1 - t0)
+        } else {
+            r1
+        }
+    };
+    Some(dut.iter().map(|&(t, y)| (t, y - scale * at(t))).collect())
 }
 
 /// The DUT's mean over a dwell, its Allan-based `u` and the curve it came from.
@@ -358,7 +504,7 @@ mod tests {
                 let ripple = 1e-2 * (i as f64 * 0.9).sin();
                 WindowRate {
                     t: (i + 1) as f64 * 0.05,
-                    window_s: 0.01,
+                    window_s: 0.05,
                     rate: 1.0 + ripple + if bad { 1e-3 * 1000.0 } else { 0.0 },
                     u: if bad { 1e-3 * 1000.0 } else { 1e-3 },
                 }
@@ -369,8 +515,14 @@ mod tests {
         let c = input_rate(&clean, 0.0, 5.0, 1.0).unwrap();
         assert_eq!(r.windows, 100);
         assert_eq!(c.windows, 97);
-        assert!((r.u / c.u - 1.0).abs() < 1e-3, "{} vs {}", r.u, c.u);
-        assert!((c.u - 1e-3).abs() < 1e-12, "{}", c.u);
+        // every window there: no sampling term; without the three, three gaps of 0.05 s
+        assert_eq!((r.coverage, r.gap_u), (1.0, 0.0));
+        assert!((c.coverage - 0.97).abs() < 1e-9, "{}", c.coverage);
+        assert!((c.longest_gap_s - 0.05).abs() < 1e-9);
+        assert!(c.gap_u > 0.0);
+        let c_u = (c.u * c.u - c.gap_u * c.gap_u).sqrt();
+        assert!((r.u / c_u - 1.0).abs() < 1e-3, "{} vs {}", r.u, c_u);
+        assert!((c_u - 1e-3).abs() < 1e-12, "{}", c_u);
         assert!(
             (r.rate - c.rate).abs() < 0.01 * c.u,
             "{} vs {}",
@@ -393,6 +545,122 @@ mod tests {
         );
         let plain_u = w.iter().map(|w| w.u).sum::<f64>() / 100.0;
         assert!(plain_u > 30.0 * r.u);
+    }
+
+    /// The table's rate with a ripple (36 per turn at 20 and 90 °/s, 0.018 °/s RMS) and white
+    /// fluctuation, 10 ms windows over a 3 s dwell, at a random phase: the mean of every
+    /// window is the dwell's mean (no sampling term); one window in five (what polling
+    /// `/status` kept), or a block of 0.37 s missing, leave a sampling error whose scatter over
+    /// 600 dwells the gap term covers (stated `u_gap` >= 0.9 times the scatter). It is a
+    /// bound: a periodic ripple sampled at drifting phases averages better than a random
+    /// fluctuation (one in five: 2 to 8 times the scatter here; asserted below 10), and such a
+    /// step is flagged (coverage below [`crate::analysis::MIN_COVERAGE`]).
+    #[test]
+    fn missing_windows_add_their_sampling_error_to_the_tables_u() {
+        use rand::{Rng, SeedableRng};
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(31);
+        let z = Normal::new(0.0, 1.0).unwrap();
+        let amp = 0.018 * std::f64::consts::SQRT_2;
+        // the scatter's relative sd is 1/sqrt(2·600) = 2.9 %: 0.9 is 3.5 of them below
+        const DRAWS: usize = 600;
+        for rate in [20.0f64, 90.0] {
+            let f_ripple = 36.0 * rate / 360.0;
+            for (name, keep) in [
+                (
+                    "one in five",
+                    &(|i: usize| i.is_multiple_of(5)) as &dyn Fn(usize) -> bool,
+                ),
+                ("0.37 s missing", &(|i: usize| !(100..137).contains(&i))),
+                ("all", &(|_| true)),
+            ] {
+                let (mut errs, mut stated) = (Vec::new(), Vec::new());
+                for _ in 0..DRAWS {
+                    let phase = rng.random::<f64>() * std::f64::consts::TAU;
+                    let all: Vec<WindowRate> = (0..300)
+                        .map(|i| {
+                            let (a, b) = (i as f64 * 0.01, (i + 1) as f64 * 0.01);
+                            let w = std::f64::consts::TAU * f_ripple;
+                            // the ripple's mean over the window, and a white fluctuation
+                            let ripple =
+                                amp * ((w * a + phase).cos() - (w * b + phase).cos()) / (w * 0.01);
+                            WindowRate {
+                                t: b,
+                                window_s: 0.01,
+                                rate: rate + ripple + 0.005 * z.sample(&mut rng),
+                                u: 1e-6,
+                            }
+                        })
+                        .collect();
+                    let truth = all.iter().map(|w| w.rate).sum::<f64>() / 300.0;
+                    let kept: Vec<WindowRate> = all
+                        .iter()
+                        .enumerate()
+                        .filter(|(i, _)| keep(*i))
+                        .map(|(_, w)| *w)
+                        .collect();
+                    let r = input_rate(&kept, 0.0, 3.0, 1.0).unwrap();
+                    errs.push(r.rate - truth);
+                    stated.push(r.gap_u);
+                }
+                let sd = (errs.iter().map(|e| e * e).sum::<f64>() / DRAWS as f64).sqrt();
+                let u = (stated.iter().map(|e| e * e).sum::<f64>() / DRAWS as f64).sqrt();
+                println!("{rate} °/s, {name}: scatter {sd:.2e}, stated gap u {u:.2e}");
+                if name == "all" {
+                    assert!(sd < 1e-12 && u == 0.0, "{sd} {u}");
+                } else {
+                    assert!(u >= 0.9 * sd, "{rate} °/s, {name}: {u} vs {sd}");
+                    if name == "one in five" {
+                        assert!(u <= 10.0 * sd, "{rate} °/s, {name}: {u} vs {sd}");
+                    }
+                }
+            }
+        }
+    }
+
+    /// A DUT of SF 2 on a table whose rate ripples (0.5 Hz, far above the DUT's noise): its
+    /// residual against the reference (10 ms windows) is the DUT's constant offset to within
+    /// the interpolation's error, and a window outside the dwell (a ramp's) is not used.
+    #[test]
+    fn the_residual_against_the_reference_removes_the_tables_ripple() {
+        let rate = |t: f64| 1.0 + 0.05 * (std::f64::consts::TAU * 0.5 * t).sin();
+        let mean = |a: f64, b: f64| {
+            let w = std::f64::consts::TAU * 0.5;
+            1.0 - 0.05 * ((w * b).cos() - (w * a).cos()) / (w * (b - a))
+        };
+        let mut reference: Vec<WindowRate> = (1..=400)
+            .map(|i| {
+                let b = i as f64 * 0.01;
+                WindowRate {
+                    t: b,
+                    window_s: 0.01,
+                    rate: mean(b - 0.01, b),
+                    u: 1e-6,
+                }
+            })
+            .collect();
+        // a window ending at the dwell's start, at a ramp's rate: outside
+        reference.insert(
+            0,
+            WindowRate {
+                t: 0.0,
+                window_s: 0.01,
+                rate: 9.0,
+                u: 1e-6,
+            },
+        );
+        let dut: Vec<(f64, f64)> = (0..400)
+            .map(|i| {
+                let t = 0.003 + i as f64 * 0.01;
+                (t, 2.0 * rate(t) + 0.1)
+            })
+            .collect();
+        let r = reference_residuals(&dut, &reference, (0.0, 4.0), 2.0).unwrap();
+        assert_eq!(r.len(), 400);
+        let worst = r.iter().map(|(_, v)| (v - 0.1).abs()).fold(0.0, f64::max);
+        // the raw output swings by ±0.1; the residual by the interpolation's error only
+        assert!(worst < 1e-4, "{worst}");
+        assert!(reference_residuals(&dut, &reference, (10.0, 11.0), 2.0).is_none());
     }
 
     /// Six dwells of white noise, one of them with ten times the noise (a transient): that

@@ -238,7 +238,8 @@ impl Reference {
         if self.after > 0 && p.missed > 0 {
             self.stats.missed += p.missed;
             eprintln!(
-                "warning: {} of the table's windows were dropped by the service before they                  were read (after window {}): the dwells they fall in are flagged",
+                "warning: {} of the table's windows were dropped by the service before they \
+                 were read (after window {}): the dwells they fall in are flagged",
                 p.missed, self.after
             );
         }
