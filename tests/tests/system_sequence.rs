@@ -178,8 +178,11 @@ fn judge(out: &Path, seed: u64) -> Judged {
         // and the table's windows through the whole dwell.
         let n = s["dut_samples"].as_u64().unwrap();
         assert!((300..=401).contains(&n), "DUT samples in a dwell: {s}");
+        // Every 10 ms window of the dwell (400 bar the ones across its ends, and those the
+        // estimator skips when the machine starves it), not one in five (80).
         let w = s["windows"].as_u64().unwrap();
-        assert!(w >= 50, "table windows in a 4 s dwell: {s}");
+        assert!(w >= 300, "table windows in a 4 s dwell: {s}");
+        assert!(f(s, "reference_coverage") > 0.75, "{s}");
         // The table's mean over the dwell is the nominal rate (the loop follows the profile).
         let (x, nominal) = (f(s, "input_rate"), f(s, "nominal_rate"));
         assert!(
@@ -284,11 +287,12 @@ async fn a_short_sequence_recovers_the_virtual_duts_scale_factor_bias_and_asymme
     assert!(f(&r, "asymmetry_ppm") > 0.0, "the asymmetry's sign: {r}");
 }
 
-/// The issue's honesty test, reduced: six steps of 3 s (±20, ±50, ±90 °/s, ordered to keep
-/// the ramps short, 100 °/s², 0.5 s settle), about 25 s of profile and 30 s a seed.
+/// The issue's honesty test, reduced: six steps of 2 s (±20, ±50, ±90 °/s, ordered to keep
+/// the ramps short, 200 °/s² (the service's limit is 286), 0.5 s settle), about 17 s of
+/// profile.
 const HONESTY_SEQUENCE: &str = r#"
 unit = "deg/s"
-accel = 100.0
+accel = 200.0
 settle_s = 0.5
 
 [dut]
@@ -300,22 +304,22 @@ link = { kind = "ascii", path = "/dev/null", columns = "t,rate" }
 
 [[step]]
 rate = 90.0
-dwell_s = 3.0
+dwell_s = 2.0
 [[step]]
 rate = 50.0
-dwell_s = 3.0
+dwell_s = 2.0
 [[step]]
 rate = 20.0
-dwell_s = 3.0
+dwell_s = 2.0
 [[step]]
 rate = -20.0
-dwell_s = 3.0
+dwell_s = 2.0
 [[step]]
 rate = -50.0
-dwell_s = 3.0
+dwell_s = 2.0
 [[step]]
 rate = -90.0
-dwell_s = 3.0
+dwell_s = 2.0
 "#;
 
 /// The issue's DUT: its best line over the steps has SF = 1 + 500 ppm; it has 100 ppm of
@@ -383,8 +387,8 @@ struct Honesty {
     estimand_sf_z: f64,
     estimand_asym_ppm: f64,
     estimand_nl_ppm: f64,
-    /// The steps whose recording lost more than a tenth of the table's polls (the machine
-    /// starved the process: see the test's doc).
+    /// The steps the analysis flagged as short of the table's windows (coverage below 95 %:
+    /// windows without a fused rate, or dropped before they were read; see the test's doc).
     starved: Vec<u64>,
 }
 
@@ -410,12 +414,13 @@ fn judge_honesty(out: &Path, seed: u64, dut_toml: &str) -> Honesty {
     let (sf, sf_u) = (f(&r, "scale_factor"), f(&r, "scale_factor_u"));
     let (asym, asym_u) = (f(&r, "asymmetry_ppm"), f(&r, "asymmetry_u_ppm"));
     let (nl, nl_u) = (f(&r, "nonlinearity_ppm"), f(&r, "nonlinearity_u_ppm"));
-    let polls = |s: &serde_json::Value| f(s, "dwell_s") / f(&run, "poll_s");
     let starved = steps
         .iter()
-        .filter(|s| (s["windows"].as_u64().unwrap() as f64) < 0.9 * polls(s))
+        .filter(|s| s["reference_incomplete"] == true)
         .map(|s| s["step"].as_u64().unwrap())
         .collect();
+    // Every window was read: none dropped by the service's ring.
+    assert_eq!(run["reference_windows_missed"], 0, "{run}");
     let h = Honesty {
         starved,
         seed,
@@ -453,17 +458,20 @@ fn judge_honesty(out: &Path, seed: u64, dut_toml: &str) -> Honesty {
         // what a reader needs to find the cause of an outlier
         for s in steps {
             println!(
-                "  step {}: x {:.6} ± {:.2e} ({} windows, worth {:.1}; fluctuation {:.2e}), \
-                 DUT {:.6} ± {:.2e} (own {:.2e}, {} samples{}), residual {:+.2} ± {:.2} ppm",
+                "  step {}: x {:.6} ± {:.2e} ({} windows, worth {:.1}, coverage {:.3}; \
+                 fluctuation {:.2e}), DUT {:.6} ± {:.2e} (own {:.2e}, raw {:.2e}, {} \
+                 samples{}), residual {:+.2} ± {:.2} ppm",
                 s["step"],
                 f(s, "input_rate"),
                 f(s, "input_rate_u"),
                 s["windows"],
                 f(s, "effective_windows"),
+                f(s, "reference_coverage"),
                 f(s, "input_rate_fluctuation"),
                 f(s, "dut_mean"),
                 f(s, "dut_mean_u"),
                 f(s, "dut_mean_u_own"),
+                f(s, "dut_mean_u_raw"),
                 s["dut_samples"],
                 if s["dut_noise_outlier"] == true {
                     ", an outlier dwell"
@@ -490,16 +498,16 @@ fn judge_honesty(out: &Path, seed: u64, dut_toml: &str) -> Honesty {
 ///   here (it is far above its noise floor, `nonlinearity_noise_ppm`, also checked);
 /// - the bias likewise.
 ///
-/// A seed whose recording was starved (a step with fewer than 90 % of its dwell's polls of
-/// the table: on this 2-core machine at load averages of 10 and more, the processes are
-/// starved for hundreds of ms, the control loop with them, and the table's rate jumps by
-/// 0.02 °/s while the reference, one window in five, samples it partly) is reported with its
-/// figures and not judged, as a run that stopped is: a tester would repeat it. The criterion
-/// looks at the recording only, never at the truth. Up to half as many seeds again are tried.
+/// Every finished seed is judged. A seed with a dwell the analysis flags
+/// `reference_incomplete` (the table's windows cover less than 95 % of it, as when on this
+/// 2-core machine at load averages of 10 and more the estimator is starved and skips ticks)
+/// is listed: the sampling error of the missing windows is in that step's `u_x`. A seed the
+/// service stops is not judged (a tester would repeat it); up to half as many seeds again are
+/// tried.
 ///
-/// About 30 s a seed with the release binary (`RATEBENCH_BIN=target/release/ratebench`).
+/// About 22 s a seed with the release binary (`RATEBENCH_BIN=target/release/ratebench`).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "about 30 s a seed, 20 seeds; run with --ignored"]
+#[ignore = "about 22 s a seed, 20 seeds; run with --ignored"]
 async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry() {
     let _x = exclusive().await;
     let seeds: usize = std::env::var("RATEBENCH_SEQUENCE_SEEDS")
@@ -509,7 +517,8 @@ async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry(
     let rates = [90.0, 50.0, 20.0, -20.0, -50.0, -90.0];
     let started = std::time::Instant::now();
     let mut judged: Vec<Honesty> = Vec::new();
-    let mut starved: Vec<Honesty> = Vec::new();
+    // Seeds with a dwell short of windows: judged too (the sampling error is in u_x), listed.
+    let mut starved: Vec<u64> = Vec::new();
     let mut unfinished = Vec::new();
     let mut seed = 100;
     while judged.len() < seeds && seed < 100 + (seeds + seeds / 2) as u64 {
@@ -519,11 +528,10 @@ async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry(
             run_sequence_with(dir.path(), seed, false, HONESTY_SEQUENCE, &dut_toml).await;
         if output.status.success() {
             let h = judge_honesty(&out, seed, &dut_toml);
-            if h.starved.is_empty() {
-                judged.push(h);
-            } else {
-                starved.push(h);
+            if !h.starved.is_empty() {
+                starved.push(h.seed);
             }
+            judged.push(h);
         } else {
             println!("seed {seed}: did not finish: {}", show(&output));
             unfinished.push(seed);
@@ -537,12 +545,12 @@ async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry(
     let inside = |g: &dyn Fn(&Honesty) -> f64| judged.iter().filter(|j| g(j).abs() <= 2.0).count();
     let mean = |g: &dyn Fn(&Honesty) -> f64| judged.iter().map(g).sum::<f64>() / n as f64;
     println!(
-        "{n} seeds judged ({} tried, unfinished {unfinished:?}, starved {:?}) in {:.0} s; inside ±2u: SF \
+        "{n} seeds judged ({} tried, unfinished {unfinished:?}; with a dwell short of windows \
+         {starved:?}) in {:.0} s; inside ±2u: SF \
          {}/{n}, bias {}/{n}, asymmetry {}/{n}, nonlinearity {}/{n}; RMS z: SF {:.2}, bias {:.2}, \
          asymmetry {:.2}, nonlinearity {:.2}; mean z of the nonlinearity {:+.2}; mean \
          asymmetry {:.1} ± {:.1} ppm, nonlinearity {:.1} ± {:.1} ppm FS (noise floor {:.1})",
-        n + unfinished.len() + starved.len(),
-        starved.iter().map(|h| h.seed).collect::<Vec<_>>(),
+        n + unfinished.len(),
         started.elapsed().as_secs_f64(),
         inside(&|j| j.sf_z),
         inside(&|j| j.bias_z),
@@ -569,20 +577,9 @@ async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry(
         .map(|j| j.seed)
         .collect();
     println!("seeds with a |z| > 2: {outliers:?}");
-    let all: Vec<&Honesty> = judged.iter().chain(&starved).collect();
-    println!(
-        "with the starved seeds too ({} seeds): inside ±2u SF {}, bias {}, asymmetry {}, \
-         nonlinearity {}",
-        all.len(),
-        all.iter().filter(|j| j.sf_z.abs() <= 2.0).count(),
-        all.iter().filter(|j| j.bias_z.abs() <= 2.0).count(),
-        all.iter().filter(|j| j.asym_z.abs() <= 2.0).count(),
-        all.iter().filter(|j| j.nl_z.abs() <= 2.0).count(),
-    );
     assert!(
         n >= seeds,
-        "{n} of {seeds} seeds judged: unfinished {unfinished:?}, starved {:?}",
-        starved.iter().map(|h| h.seed).collect::<Vec<_>>()
+        "{n} of {seeds} seeds judged: unfinished {unfinished:?}"
     );
     for j in &judged {
         // the estimand is the issue's DUT (the weights are near equal, so the nonlinearity
@@ -711,4 +708,56 @@ async fn a_step_beyond_the_services_rate_limit_is_refused_before_anything_moves(
         "the service started: {err}"
     );
     assert!(!out.join("dut.csv").exists() && !out.join("results.json").exists());
+}
+
+/// The table's reference against a noise-free DUT (SF 1, no bias, no noise: its dwell mean is
+/// the true rate as it samples it, at 100 Hz): on the honesty test's steps, `x − y` over the
+/// dwells against the stated `u_x`. Before every window was read (one in five, from
+/// `/status`), the RMS was 9.5e-5 °/s against a stated 4.6e-5 (24 dwells). Now every window
+/// of a dwell is averaged: the RMS of `(y − x)/u_x` must be below 2 (it printed about 2.1
+/// before, with the sampling error not in `u_x`). A dwell may still lack a few windows (the
+/// estimator, starved on a loaded machine, skips ticks): their sampling error is in `u_x`.
+/// `RATEBENCH_NOISE_FREE_RUNS` runs (default 2), about 22 s each.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "about 22 s a run; run with --ignored"]
+async fn a_noise_free_dut_agrees_with_the_reference_within_its_u() {
+    let _x = exclusive().await;
+    let runs: u64 = std::env::var("RATEBENCH_NOISE_FREE_RUNS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(2);
+    let (mut d2, mut u2, mut z2, mut n) = (0.0, 0.0, 0.0, 0.0);
+    for seed in 0..runs {
+        let dir = tempfile::tempdir().unwrap();
+        let dut = format!("scale_factor = 1.0\nrate_hz = 100.0\nseed = {seed}\n");
+        let (output, out) =
+            run_sequence_with(dir.path(), 200 + seed, false, HONESTY_SEQUENCE, &dut).await;
+        assert!(output.status.success(), "{}", show(&output));
+        let run = json(&out.join("run.json"));
+        assert_eq!(run["reference_windows_missed"], 0, "{run}");
+        let r = json(&out.join("results.json"));
+        for s in r["steps"].as_array().unwrap() {
+            let (x, ux, y) = (f(s, "input_rate"), f(s, "input_rate_u"), f(s, "dut_mean"));
+            println!(
+                "seed {seed} step {}: y − x = {:+.2e} °/s, u_x {ux:.2e} (gap u {:.1e}, \
+                 coverage {:.4}, {} windows), u_y {:.2e}",
+                s["step"],
+                y - x,
+                f(s, "input_rate_gap_u"),
+                f(s, "reference_coverage"),
+                s["windows"],
+                f(s, "dut_mean_u"),
+            );
+            d2 += (y - x).powi(2);
+            u2 += ux * ux;
+            z2 += ((y - x) / ux).powi(2);
+            n += 1.0;
+        }
+    }
+    let (rms, u, z) = ((d2 / n).sqrt(), (u2 / n).sqrt(), (z2 / n).sqrt());
+    println!(
+        "noise-free DUT, {n} dwells: RMS(y − x) {rms:.2e} °/s against RMS u_x {u:.2e}; RMS z \
+         {z:.2}"
+    );
+    assert!(z < 2.0, "RMS (y − x)/u_x = {z}");
 }
