@@ -287,8 +287,8 @@ async fn a_short_sequence_recovers_the_virtual_duts_scale_factor_bias_and_asymme
     assert!(f(&r, "asymmetry_ppm") > 0.0, "the asymmetry's sign: {r}");
 }
 
-/// The issue's honesty test, reduced: six steps of 2 s (±20, ±50, ±90 °/s, ordered to keep
-/// the ramps short, 200 °/s² (the service's limit is 286), 0.5 s settle), about 17 s of
+/// The issue's honesty test, reduced: six steps of 1.5 s (±20, ±50, ±90 °/s, ordered to keep
+/// the ramps short, 200 °/s² (the service's limit is 286), 0.5 s settle), about 14 s of
 /// profile.
 const HONESTY_SEQUENCE: &str = r#"
 unit = "deg/s"
@@ -304,22 +304,22 @@ link = { kind = "ascii", path = "/dev/null", columns = "t,rate" }
 
 [[step]]
 rate = 90.0
-dwell_s = 2.0
+dwell_s = 1.5
 [[step]]
 rate = 50.0
-dwell_s = 2.0
+dwell_s = 1.5
 [[step]]
 rate = 20.0
-dwell_s = 2.0
+dwell_s = 1.5
 [[step]]
 rate = -20.0
-dwell_s = 2.0
+dwell_s = 1.5
 [[step]]
 rate = -50.0
-dwell_s = 2.0
+dwell_s = 1.5
 [[step]]
 rate = -90.0
-dwell_s = 2.0
+dwell_s = 1.5
 "#;
 
 /// The issue's DUT: its best line over the steps has SF = 1 + 500 ppm; it has 100 ppm of
@@ -505,9 +505,9 @@ fn judge_honesty(out: &Path, seed: u64, dut_toml: &str) -> Honesty {
 /// service stops is not judged (a tester would repeat it); up to half as many seeds again are
 /// tried.
 ///
-/// About 22 s a seed with the release binary (`RATEBENCH_BIN=target/release/ratebench`).
+/// About 20 s a seed with the release binary (`RATEBENCH_BIN=target/release/ratebench`).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "about 22 s a seed, 20 seeds; run with --ignored"]
+#[ignore = "about 20 s a seed, 20 seeds; run with --ignored"]
 async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry() {
     let _x = exclusive().await;
     let seeds: usize = std::env::var("RATEBENCH_SEQUENCE_SEEDS")
@@ -717,9 +717,9 @@ async fn a_step_beyond_the_services_rate_limit_is_refused_before_anything_moves(
 /// of a dwell is averaged: the RMS of `(y − x)/u_x` must be below 2 (it printed about 2.1
 /// before, with the sampling error not in `u_x`). A dwell may still lack a few windows (the
 /// estimator, starved on a loaded machine, skips ticks): their sampling error is in `u_x`.
-/// `RATEBENCH_NOISE_FREE_RUNS` runs (default 2), about 22 s each.
+/// `RATEBENCH_NOISE_FREE_RUNS` runs (default 2), about 20 s each.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "about 22 s a run; run with --ignored"]
+#[ignore = "about 20 s a run; run with --ignored"]
 async fn a_noise_free_dut_agrees_with_the_reference_within_its_u() {
     let _x = exclusive().await;
     let runs: u64 = std::env::var("RATEBENCH_NOISE_FREE_RUNS")

@@ -501,7 +501,9 @@ pub struct StepResult {
     pub reference_coverage: f64,
     /// The longest stretch of the dwell without a table window, s.
     pub reference_longest_gap_s: f64,
-    /// The sampling `u` the uncovered part adds to `input_rate_u` ([`InputRate::gap_u`]).
+    /// The sampling `u` of the uncovered part ([`InputRate::gap_u`]): in `input_rate_u` as
+    /// such with `dut_noise = "per-step"`; pooled over the steps (the mean of their squares)
+    /// by default, as the DUT's noise is.
     pub input_rate_gap_u: f64,
     /// The part of `input_rate_u` independent between windows ([`InputRate::independent_u`]),
     /// taken out of the DUT's `u` (it is in the residual the DUT's noise is measured on).
@@ -694,6 +696,21 @@ pub fn analyse(seq: &Sequence, records: &[StepRecord]) -> Result<Results, Analys
             steps[i].dut_mean_u = u;
             steps[i].dut_noise_outlier = outlier;
         }
+        // The sampling error of missing windows, pooled likewise: a step short of windows
+        // would otherwise weigh less, and for a nonlinear DUT the weighted line then leaves
+        // the designed one (docs/sequence.md). Its variance is spread over the steps, the
+        // step is flagged.
+        let n = steps.len().max(1) as f64;
+        let gap2 = steps
+            .iter()
+            .map(|s| s.input_rate_gap_u.powi(2))
+            .sum::<f64>()
+            / n;
+        for (p, st) in points.iter_mut().zip(steps.iter_mut()) {
+            let rest = (p.ux * p.ux - st.input_rate_gap_u.powi(2)).max(0.0);
+            p.ux = (rest + gap2).sqrt();
+            st.input_rate_u = p.ux;
+        }
     }
     // The residual's noise holds the table's noise independent between windows, which
     // `u_x` holds already: out of `u_y`, once (docs/sequence.md).
@@ -829,6 +846,85 @@ mod tests {
             "{}",
             f.intercept_u
         );
+    }
+
+    /// Four steps, the table's rate rippling; one dwell lacks a fifth of its windows: it is
+    /// flagged, its sampling error is pooled over the steps (every step's `u_x` alike, the
+    /// weights equal), and the DUT's u is that of its own noise, not of the ripple.
+    #[test]
+    fn a_dwell_short_of_windows_is_flagged_and_its_sampling_error_pooled() {
+        let text = "unit = \"deg/s\"\naccel = 20.0\nsettle_s = 1.0\n[dut]\nscale_factor = 1.0\n\
+            full_scale = 100.0\nlink = { kind = \"ascii\", path = \"/dev/null\", columns = \"rate\" }\n\
+            [[step]]\nrate = 10.0\ndwell_s = 4.0\n[[step]]\nrate = -10.0\ndwell_s = 4.0\n\
+            [[step]]\nrate = 50.0\ndwell_s = 4.0\n[[step]]\nrate = -50.0\ndwell_s = 4.0\n";
+        let seq = Sequence::from_toml(text, "seq.toml").unwrap();
+        let mut g = Gauss::new(7);
+        let d2r = std::f64::consts::PI / 180.0;
+        let records: Vec<StepRecord> = seq
+            .steps
+            .iter()
+            .enumerate()
+            .map(|(k, st)| {
+                let t0 = 10.0 * k as f64;
+                let ripple = |t: f64| 0.02 * (std::f64::consts::TAU * 1.3 * t).sin();
+                let reference = (0..400)
+                    .filter(|i| k != 2 || !(100..180).contains(i))
+                    .map(|i| {
+                        let b = t0 + (i + 1) as f64 * 0.01;
+                        WindowRate {
+                            t: b,
+                            window_s: 0.01,
+                            rate: (st.rate + ripple(b - 0.005)) * d2r,
+                            u: 1e-5 * d2r,
+                        }
+                    })
+                    .collect();
+                let dut = (0..400)
+                    .map(|i| {
+                        let t = t0 + 0.005 + i as f64 * 0.01;
+                        (t, st.rate + ripple(t) + 0.01 * g.next())
+                    })
+                    .collect();
+                StepRecord {
+                    run: 0,
+                    step: k,
+                    dwell_start_s: t0,
+                    dwell_end_s: t0 + 4.0,
+                    dut,
+                    reference,
+                }
+            })
+            .collect();
+        let r = analyse(&seq, &records).unwrap();
+        let flags: Vec<bool> = r.steps.iter().map(|s| s.reference_incomplete).collect();
+        assert_eq!(flags, [false, false, true, false]);
+        assert!((r.steps[2].reference_coverage - 0.795).abs() < 0.01);
+        assert!(r.steps[2].input_rate_gap_u > 10.0 * r.steps[0].input_rate_gap_u);
+        let ux: Vec<f64> = r.steps.iter().map(|s| s.input_rate_u).collect();
+        for u in &ux {
+            assert!((u / ux[0] - 1.0).abs() < 1e-3, "{ux:?}");
+        }
+        // pooled: the mean of the steps' gap variances is in every step's u
+        let gap2 = r
+            .steps
+            .iter()
+            .map(|s| s.input_rate_gap_u.powi(2))
+            .sum::<f64>()
+            / 4.0;
+        assert!(
+            ux[0] >= gap2.sqrt() && gap2.sqrt() > 0.5 * ux[0],
+            "{ux:?} {gap2}"
+        );
+        // the DUT's own u in the complete dwells: its white noise (0.01 over 400 samples:
+        // 5e-4), not the ripple's; across the gap the residual keeps the ripple, which the
+        // pooled u carries (conservative)
+        for s in r.steps.iter().filter(|s| !s.reference_incomplete) {
+            let own = s.dut_mean_u_own;
+            assert!(own > 2.5e-4 && own < 1e-3, "{own}");
+            assert!(s.dut_mean_u_raw > 2.0 * own, "{} {own}", s.dut_mean_u_raw);
+            assert!(s.dut_mean_u >= own);
+        }
+        assert!(r.steps[2].dut_mean_u_own > 2.0 * r.steps[0].dut_mean_u_own);
     }
 
     #[test]
