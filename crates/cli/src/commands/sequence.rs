@@ -14,6 +14,7 @@
 mod client;
 mod dut;
 pub mod job;
+mod reference;
 pub mod run;
 
 use std::io::Write;
