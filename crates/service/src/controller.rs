@@ -48,12 +48,16 @@
 //! between the two sets (the fresh rate too old, or out of agreement with the window estimate,
 //! and back) does not step the torque.
 //!
-//! The error against a fresh rate is the reference over the 1 ms before the sample's receipt
-//! less the rate ([`Controller::reference_over`]), the reference read as linear between the
-//! loop's steps: the mean of the steps that fall in the window would be the reference at one
-//! step, up to a period away from the window's middle as the loop's clock drifts against the
-//! sensors', 0.63 rad/s² × up to 1 ms of error that is not the table's, which a stiff loop
-//! follows (on the model bench it made the fresh gains no better than the window gains).
+//! The error against a fresh rate is the reference at the sample's stamp (its instant: the
+//! runtime's `fresh::matched_window`) less the rate ([`Controller::reference_over`]), the
+//! reference read as linear between the loop's steps: the step nearest the stamp would be up
+//! to half a period away from it as the loop's clock drifts against the sensors',
+//! 0.63 rad/s² × up to 0.5 ms of error that is not the table's, which a stiff loop follows.
+//! A stiff loop drives that error to zero, so the table follows the reference shifted by
+//! `sample instant − matched instant`: matched at the instant, there is no lag whatever the
+//! sample's transport (`the_lag_does_not_follow_the_transport_with_stamps_at_the_instant`);
+//! the former rule, the reference over the 1 ms before the stamp, left the table 0.5 ms
+//! behind. What is left is what the stamp is late by (a constant: a link's `latency_s`).
 //!
 //! For shutdown, [`Controller::begin_stop`] replaces the profile by rate 0: the reference comes
 //! down at [`STOP_ACCEL_FRACTION`] of the acceleration limit, the torque bounded so that the
@@ -244,12 +248,11 @@ impl Controller {
     /// `None` when the history does not reach back to `from`, or `to < from`. At `from == to`,
     /// the reference then.
     ///
-    /// Linear, not the mean of the steps that fall in the window: against the fresh rate the
-    /// window is 1 ms (`fresh::MATCH_US`), one step at 1 kHz, and the mean of the steps would
-    /// be the reference at whichever step falls in it, up to a period away from the window's
-    /// middle, as the loop's clock drifts against the sensors': on the 0.5 Hz sinusoid of
-    /// 0.2 rad/s, up to 0.63 rad/s² × 1 ms of error that is not the table's, which a stiff
-    /// loop follows.
+    /// Linear, not the steps that fall in the window: against the fresh rate the window is an
+    /// instant (the sample's stamp, `fresh::matched_window`), and the nearest step would be up
+    /// to half a period away from it, as the loop's clock drifts against the sensors': on the
+    /// 0.5 Hz sinusoid of 0.2 rad/s, up to 0.63 rad/s² × 0.5 ms of error that is not the
+    /// table's, which a stiff loop follows.
     pub fn reference_over(&self, from: f64, to: f64) -> Option<f64> {
         let h = &self.history;
         let first = h.front()?;
@@ -859,16 +862,22 @@ mod tests {
     /// pick-up of `devices/bench.toml`) on the fresh rate, as the service runs it: the physics
     /// steps every 1 ms with the torque held over the step (the drive applies what it has at
     /// the step's start); the gyro's sample of a step's end (the true rate and the gyro's white
-    /// noise, 0.5 °/h a sample) is received `receipt_s` later; the control loop runs `cycles`
-    /// times a physics step, its clock apart from the physics' (its cycles fall anywhere in
-    /// the step), on the newest sample received, matched to the reference over
-    /// `fresh::MATCH_US` (1 ms) before its receipt, as `decide` does.
+    /// noise, 0.5 °/h a sample) is received `receipt_s` later, stamped `stamp_s` after its
+    /// instant; the control loop runs `cycles` times a physics step, its clock apart from the
+    /// physics' (its cycles fall anywhere in the step), on the newest sample received, matched
+    /// to the reference at its stamp (`fresh::matched_window`), as `decide` does, or, with
+    /// `match_s > 0`, averaged over that long before the stamp (the former rule).
     struct FreshLoop {
         cfg: ControlConfig,
         /// Control cycles per physics step.
         cycles: u32,
         /// From a sample's instant to its receipt, s.
         receipt_s: f64,
+        /// From a sample's instant to its stamp, s (format B: the least transport delay the
+        /// device clock's mapping keeps, 0 here; format A: the receipt's, `receipt_s`).
+        stamp_s: f64,
+        /// The reference is averaged over this long before the stamp, s (0: at the stamp).
+        match_s: f64,
         /// When the controlled stop begins, s.
         stop_at: Option<f64>,
         /// Every `.0` s the host stalls for `.1` s: no control cycle runs (the drive holds the
@@ -895,6 +904,8 @@ mod tests {
                 cfg,
                 cycles: 1,
                 receipt_s: 5e-4,
+                stamp_s: 0.0,
+                match_s: 0.0,
                 stop_at: None,
                 stalls: None,
             }
@@ -906,7 +917,6 @@ mod tests {
                 DisturbanceConfig, MotorConfig, PlantConfig, TimeSinusoid, TorqueHarmonic,
             };
             const DT: f64 = 1e-3;
-            const MATCH_S: f64 = 1e-3; // runtime::fresh::MATCH_US
             let h = |a: f64, n: u32, p: f64| TorqueHarmonic {
                 amplitude_nm: a,
                 harmonic: n,
@@ -960,7 +970,8 @@ mod tests {
                         .unwrap_or(None)
                 };
                 let receipt = t + DT + self.receipt_s;
-                queue.push_back((stalled(receipt).unwrap_or(receipt), sampled));
+                let stamp = t + DT + self.stamp_s;
+                queue.push_back((stalled(receipt).unwrap_or(receipt), stamp, sampled));
                 let phase = phases.random::<f64>() * DT / f64::from(cycles);
                 for c in 0..cycles {
                     let tc = t + DT + phase + f64::from(c) * DT / f64::from(cycles);
@@ -970,9 +981,9 @@ mod tests {
                     if self.stop_at.is_some_and(|at| tc >= at) && !ctl.is_stopping() {
                         ctl.begin_stop();
                     }
-                    while let Some(&(receipt, w)) = queue.front().filter(|q| q.0 <= tc) {
+                    while let Some(&(_, stamp, w)) = queue.front().filter(|q| q.0 <= tc) {
                         queue.pop_front();
-                        newest = Some((w, (receipt - MATCH_S, receipt)));
+                        newest = Some((w, (stamp - self.match_s, stamp)));
                     }
                     ctl.set_fresh_feedback(newest.is_some());
                     let cmd = match newest {
@@ -1032,6 +1043,74 @@ mod tests {
         (all, rest)
     }
 
+    /// The table's lag behind the profile in `run` from 2 s on, s: the error's part along the
+    /// profile's derivative (`A·ω0·cos ω0t` for `A·sin ω0t`, [`sine`]) over its amplitude.
+    fn lag_s(run: &[FreshStep]) -> f64 {
+        let tail: Vec<&FreshStep> = run.iter().filter(|s| s.t >= 2.0).collect();
+        let w = std::f64::consts::PI;
+        // Least squares of the error on sin and cos (not the orthogonality of a whole number
+        // of periods: the tail is 6 s, three periods, so both agree).
+        let (mut ss, mut sc, mut cc, mut es, mut ec) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        for p in &tail {
+            let (sn, cs) = (w * p.t).sin_cos();
+            let e = p.omega - p.profile;
+            (ss, sc, cc, es, ec) = (
+                ss + sn * sn,
+                sc + sn * cs,
+                cc + cs * cs,
+                es + e * sn,
+                ec + e * cs,
+            );
+        }
+        let det = ss * cc - sc * sc;
+        let along_cos = (ss * ec - sc * es) / det;
+        // ω(t) = A·sin(ω0(t − lag)) ≈ A·sin ω0t − A·ω0·lag·cos ω0t.
+        -along_cos / (0.2 * w)
+    }
+
+    /// The run-to-run lag (issue 15): the fresh rate's transport changes from run to run (and
+    /// with the load); the controller compares the rate with the reference at the sample's
+    /// stamp, so with stamps at the sample's instant (format B, the device's time) the table is
+    /// on the reference whatever the transport: |lag| < 15 µs for a sample received 0.2, 1 or
+    /// 3 ms after its instant, at 1 and 10 control cycles a physics step. The former rule (the
+    /// reference over the 1 ms before the stamp) leaves it 0.5 ms behind; with stamps at the
+    /// receipt (format A, no `latency_s`) it leads by the transport (its rate is compared with
+    /// the reference that late), which is what a link's `latency_s` subtracts.
+    #[test]
+    fn the_lag_does_not_follow_the_transport_with_stamps_at_the_instant() {
+        for cycles in [1, 10] {
+            for receipt_s in [2e-4, 1e-3, 3e-3] {
+                let mut l = FreshLoop::new(bench_control());
+                (l.cycles, l.receipt_s) = (cycles, receipt_s);
+                let run = l.run(sine(), 8.0);
+                let (now, rest) = tracking(&run);
+                let now_lag = lag_s(&run);
+                l.match_s = 1e-3;
+                let former = lag_s(&l.run(sine(), 8.0));
+                l.match_s = 0.0;
+                l.stamp_s = receipt_s;
+                let at_receipt = lag_s(&l.run(sine(), 8.0));
+                println!(
+                    "{cycles} cycles a step, received {:.1} ms late: lag {:+.1} µs (RMS {now:.2e}, \
+                     rest {rest:.2e} rad/s); former rule {:+.1} µs; stamped at receipt {:+.1} µs",
+                    receipt_s * 1e3,
+                    now_lag * 1e6,
+                    former * 1e6,
+                    at_receipt * 1e6
+                );
+                assert!(now_lag.abs() < 15e-6, "lag {now_lag:e} s");
+                assert!(
+                    (former - 5e-4).abs() < 30e-6,
+                    "former rule: lag {former:e} s"
+                );
+                assert!(
+                    (at_receipt + receipt_s).abs() < 30e-6,
+                    "stamped at receipt: lag {at_receipt:e} s"
+                );
+            }
+        }
+    }
+
     /// The 0.5 Hz sinusoid of 0.2 rad/s (the loop bench's) on the fresh rate at 1 kHz and
     /// 10 kHz: with the virtual bench's fresh gains (kp 50, ki 1250) the error is under a
     /// quarter of the window gains' (kp 7.5, ki 60) on the same fresh rate, where the ripple
@@ -1061,8 +1140,8 @@ mod tests {
     }
 
     /// The fresh gains' margin: with the fresh rate as old as the loop takes it (5 ms,
-    /// `fresh::MAX_AGE_US`, and its transport) the loop still settles; what is left is the
-    /// lag of a reference matched 5 ms off (the part at 0.5 Hz), not an oscillation.
+    /// `fresh::MAX_AGE_US`, and its transport) the loop still settles, matched at the
+    /// samples' stamps: what is left is not an oscillation.
     /// A loaded host: every 0.5 s the loop stalls 15 ms (the drive holds the last torque) and
     /// the samples of the stall arrive at its end. The fresh gains recover sooner than the
     /// window gains: measured 2.6e-4 against 5.1e-4 rad/s RMS.

@@ -500,13 +500,10 @@ pub(crate) fn decide(s: &Snapshot, st: &mut State) -> Decision {
     }
     let rate = s.fused.map(|f| f.omega);
     // The controller acts on the fresh rate when one is in force, matched to the reference
-    // over `fresh::MATCH_US` before its newest sample's receipt (when it was taken); the
-    // certified window estimate stays what the supervisor and the stop use.
+    // at its newest sample's stamp (`fresh::matched_window`); the certified window estimate
+    // stays what the supervisor and the stop use.
     let (control_rate, control_window) = match s.fresh {
-        Some(f) => {
-            let from = seconds(f.t_us.saturating_sub(super::fresh::MATCH_US));
-            (Some(f.omega), Some((from, seconds(f.t_us))))
-        }
+        Some(f) => (Some(f.omega), Some(super::fresh::matched_window(&f))),
         None => (rate, s.window),
     };
     if let Some(e) = s.encoder {

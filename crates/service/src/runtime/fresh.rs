@@ -48,20 +48,34 @@ pub(crate) const GATE: f64 = 8.0;
 pub(crate) const RESTART_AFTER_REJECTED: u32 = 3;
 
 /// How old the fresh rate may be for the controller to act on it, µs (from the newest gyro
-/// sample's receipt to the cycle): older, it falls back to the window estimate.
+/// sample's stamp to the cycle): older, it falls back to the window estimate.
 pub(crate) const MAX_AGE_US: u64 = 5_000;
 
-/// The controller matches the fresh rate to its reference averaged over this long before the
-/// newest sample's receipt, µs (the reference half a millisecond before the receipt: about
-/// when the newest sample was taken). Chosen on the virtual bench's 0.5 Hz sinusoid
-/// (`tests/tests/system_loop.rs`): 6 ms left the table 2.5 ms behind the reference (phase
-/// −0.0079 rad), 1 ms left it on it (−0.0001 rad).
-pub(crate) const MATCH_US: u64 = 1_000;
+/// The instant the controller compares the fresh rate `f` with its reference at, `(from, to)`
+/// s on the run's clock: the newest sample's time stamp, both ends (the reference there, read
+/// between the loop's steps, [`crate::controller::Controller::reference_over`]).
+///
+/// The stamp, not a window before it: a gyro sample is the rate at its instant, and the stamp
+/// is that instant (format B: the IMU's own time, mapped by `clock::DeviceClock` with the
+/// least transport delay it saw; format A: the receipt, less the link's `latency_s` once
+/// configured). The controller drives `reference(matched) − ω(sample)` to zero, so the table
+/// follows the reference shifted by `sample instant − matched instant`: the former rule (the
+/// reference averaged over the 1 ms before the stamp, centred 0.5 ms before it) left the table
+/// that far behind (+455 µs measured at 1 kHz on the virtual bench against the reference on
+/// the wall clock, the fresh rate being the truth 34 µs before its stamp). The rule was tuned
+/// on a model whose stamps were receipts 0.5 ms after the sample, and on a loop bench whose
+/// measure of the lag was itself off by up to a period (see `benches/control_loop.rs`).
+/// What a stamp is late by, a constant, is left as lag: the links' `latency_s` takes it out.
+pub(crate) fn matched_window(f: &FreshRate) -> (f64, f64) {
+    let t = seconds(f.t_us);
+    (t, t)
+}
 
 /// The fresh rate after a sample.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct FreshRate {
-    /// The newest gyro sample's receipt, µs since the run's epoch.
+    /// The newest gyro sample's time stamp, µs since the run's epoch (its instant, see
+    /// [`matched_window`]).
     pub(crate) t_us: u64,
     /// The rate, rad/s.
     pub(crate) omega: f64,
@@ -126,7 +140,7 @@ impl FreshFilter {
         })
     }
 
-    /// Takes the gyro sample `value` (gyro unit) received at `t_us`; a sample older than the
+    /// Takes the gyro sample `value` (gyro unit) stamped `t_us`; a sample older than the
     /// last one is ignored, one not finite or beyond the gate is refused and counted.
     pub(crate) fn push(&mut self, t_us: u64, value: f64) {
         let w = (value - self.bias) * self.per_unit;
@@ -213,7 +227,7 @@ impl FreshFilter {
         self.last
     }
 
-    /// The newest sample's receipt, µs.
+    /// The newest sample's stamp, µs.
     pub(crate) fn last_t_us(&self) -> Option<u64> {
         self.last.map(|l| l.t_us)
     }
