@@ -4,8 +4,8 @@
 //! compute time p50/p99/max, period p50/p99/max and jitter, deadline misses, and the latency
 //! from a frame's receipt to the command that follows it, and the tracking error: the RMS of
 //! the table's true rate (the bench's physics) less the controller's reference rate (the
-//! `ratebench_rate_setpoint_radians_per_second` gauge, fitted to take out its age: see
-//! `track`), after the first 2 s.
+//! `ratebench_rate_setpoint_radians_per_second` gauge, fitted to take out its mean age: see
+//! `track`), after the first 2 s; and, for comparison, the same by the former measure.
 //!
 //! `RATEBENCH_LOOP_RATES` (default `1000,10000`) lists the loop rates to run, Hz;
 //! `RATEBENCH_LOOP_DUMP` names a folder to write each run's tracking points to
@@ -101,12 +101,8 @@ async fn one(rate: f64, priority: u8, secs: u64) -> String {
         .await
         .expect("a port");
     let registry = Registry::new();
-    let tracking = tokio::spawn(track(
-        registry.clone(),
-        v.bench.subscribe(),
-        secs,
-        1.0 / rate,
-    ));
+    let (sampler_registry, truth) = (registry.clone(), v.bench.subscribe());
+    let tracking = tokio::task::spawn_blocking(move || sample(sampler_registry, truth, secs));
     let report = run(
         s,
         v.links,
@@ -120,46 +116,95 @@ async fn one(rate: f64, priority: u8, secs: u64) -> String {
     )
     .await
     .expect("the run");
-    let [on_true, on_host] = tracking.await.expect("the tracking sampler");
+    let (first, timed, given_up) = tracking.await.expect("the tracking sampler");
     v.bench.shutdown().await;
+    let compute_s = report.loop_stats.compute.mean().unwrap_or(0.0);
+    let [on_true, on_host] = track(&timed, compute_s);
+    let [former_true, former_host] = former_track(&first, 1.0 / rate);
+    if let Ok(dir) = std::env::var("RATEBENCH_LOOP_DUMP") {
+        dump(&timed, Path::new(&dir), rate);
+    }
     format!(
-        "{}\n{}\n{}\nquick stops        {:?}",
+        "{}\n{}\n{}\n  ({given_up} points given up: the gauge unchanged for {} ms)\n\
+         former measure (the gauge taken as period/2 old, the truth as a physics step/2):\n{}\n{}\n\
+         quick stops        {:?}",
         report.loop_stats,
         on_true.show("on the bench's true time"),
         on_host.show("on the host's clock"),
+        CHANGE_WAIT_S * 1e3,
+        former_true.brief("on the bench's true time"),
+        former_host.brief("on the host's clock"),
         report.quick_stop_reasons
     )
 }
 
 /// The tracking error from 2 s to `secs` − 0.5 s, on two clocks, with its parts.
 ///
-/// Every 5 ms the latest true state (rate, angle, its true time and the host instant it is
-/// scheduled for) is taken with the reference gauge. The gauge is as old as the last control
-/// cycle (0 to a period, `period_s / 2` on average) and the true state as the last physics step
-/// (`PHYSICS_STEP_S / 2`), which read directly would add up to a period times the reference's
-/// slope (6e-4 rad/s at 1 kHz) of noise to what is measured: so the reference is fitted as
-/// `a·sin(2πft) + b·cos(2πft)` (its frequency known, its phase against the clock not), and each
-/// true rate compared with the fitted reference at its own time.
-/// - On the bench's true time (the figure before the error's parts were shown): the fit moved
-///   by the difference of the mean ages. When the physics thread falls behind and resyncs
-///   (`TrueState::resyncs`, under load), the true time slips against the host's clock the
-///   service's reference runs on. In ordinary runs the fitted amplitude is the profile's
-///   (0.2000 rad/s) on either clock; it comes out smaller only in runs with stalls of tens of
-///   ms (0.197 and less seen at load 10 to 13), which the printed amplitude shows.
-/// - On the host's clock: the gauge read at `host_s − period_s / 2` against the true state at
-///   the host instant its physics step was scheduled for.
+/// Every 4.5 to 5.5 ms (at random, on a thread of its own: see [`sample`]) the sampler reads
+/// the reference gauge, then reads it again until it changes: the new value is the reference
+/// of the control cycle that set it between the last read that saw the old value and the read
+/// that saw it (a gather of the registry apart, 10 to 50 µs), at that cycle's start, its
+/// compute earlier (`compute_s`, the run's mean). With it the latest true state (rate, angle,
+/// its true time and the host instant it is scheduled for). The reference is fitted as
+/// `a·sin(2πft) + b·cos(2πft)` at the cycles' instants (its frequency known, its phase against
+/// the clock not) and each true rate compared with the fitted reference at its own instant.
+/// - On the host's clock, which the service's reference runs on: the fit at the cycle's
+///   instant, the truth at the host instant it is scheduled for (`at_s`).
+/// - On the bench's true time: the same instants carried to the true time by the true state's
+///   own pair (`true_time_s` at `at_s`). When the physics thread falls behind and resyncs
+///   (`TrueState::resyncs`, under load) the true time slips against the host's clock; the two
+///   figures then differ.
+///
+/// The former measure ([`former_track`]) took the first read's gauge as `period_s / 2` old
+/// (the truth as half a physics step, on the true time), and read it on tokio's 1 ms timer
+/// wheel, in one phase with the control cycles for a whole run: the gauge's mean age was off
+/// `period_s / 2` by up to half a period, run to run, and more under load (late cycles, 873 µs
+/// at 1 kHz at load 6 in a trace of the cycles), which showed as a lag of up to ±500 µs that
+/// was the measure's. It is still shown, on the first reads (now at random instants).
 ///
 /// The parts (see [`decompose`]): the error at 0.5 Hz, in phase with the reference (gain) and
 /// with its derivative (lag), the part at the ripple's angle harmonics, and the rest.
+fn track(points: &[Point], compute_s: f64) -> [Tracking; 2] {
+    let on_host = decompose(points, |p| p.cycle_s - compute_s, |p| p.at_s);
+    let on_true = decompose(
+        points,
+        |p| p.true_time_s + (p.cycle_s - compute_s - p.at_s),
+        |p| p.true_time_s,
+    );
+    [on_true, on_host]
+}
+
+/// The former measure (before issue 15's analysis), for comparison: the gauge taken as
+/// `period_s / 2` old, the truth as half a physics step (on the true time).
+fn former_track(points: &[Point], period_s: f64) -> [Tracking; 2] {
+    let on_true = decompose(
+        points,
+        |p| p.true_time_s,
+        |p| p.true_time_s + (period_s - PHYSICS_STEP_S) / 2.0,
+    );
+    let on_host = decompose(points, |p| p.host_s - period_s / 2.0, |p| p.at_s);
+    [on_true, on_host]
+}
+
 /// The bench's physics step (`devices/bench.toml`: 1 kHz), s.
 const PHYSICS_STEP_S: f64 = 1e-3;
 
-async fn track(
+/// How long the sampler waits for the gauge to change before it gives the point up, s (a
+/// stalled loop: counted, not a point).
+const CHANGE_WAIT_S: f64 = 0.02;
+
+/// The tracking sampler, on a thread of its own: from 2 s to `secs` − 0.5 s, every 4.5 to
+/// 5.5 ms (uniform, from a xorshift generator seeded by the clock, and µs sleeps: the first
+/// reads fall anywhere against the control cycles, not in one phase with them for a run as on
+/// tokio's 1 ms timer), the first read of the reference gauge and the latest true state, then
+/// the read that sees the gauge change and the true state then (see [`track`]). Returns the
+/// first reads, the timed ones, and how many points were given up (no change within
+/// [`CHANGE_WAIT_S`]).
+fn sample(
     registry: Registry,
     truth: tokio::sync::watch::Receiver<ratebench_devices::TrueState>,
     secs: u64,
-    period_s: f64,
-) -> [Tracking; 2] {
+) -> (Vec<Point>, Vec<Point>, u64) {
     let gauge = |r: &Registry, name: &str| {
         r.gather()
             .iter()
@@ -167,56 +212,87 @@ async fn track(
             .and_then(|f| f.get_metric().first().map(|m| m.get_gauge().get_value()))
     };
     let reference = |r: &Registry| gauge(r, "ratebench_rate_setpoint_radians_per_second");
-    let mut iv = tokio::time::interval(Duration::from_millis(5));
-    let t0 = tokio::time::Instant::now();
     let host0 = std::time::Instant::now();
     let host = |i: std::time::Instant| {
         i.checked_duration_since(host0)
             .map_or_else(|| -(host0 - i).as_secs_f64(), |d| d.as_secs_f64())
     };
-    let mut points: Vec<Point> = Vec::new();
-    while t0.elapsed().as_secs_f64() < secs as f64 - 0.5 {
-        iv.tick().await;
-        if t0.elapsed().as_secs_f64() < 2.0 {
+    let mut seed = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0x9E37_79B9_7F4A_7C15, |d| d.as_nanos() as u64)
+        | 1;
+    let mut uniform = move || {
+        seed ^= seed << 13;
+        seed ^= seed >> 7;
+        seed ^= seed << 17;
+        (seed >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let point = |r: f64, st: &ratebench_devices::TrueState, at, read: f64, cycle: f64| Point {
+        true_time_s: st.true_time_s,
+        host_s: read,
+        cycle_s: cycle,
+        at_s: host(at),
+        omega: st.omega_rad_s,
+        reference: r,
+        theta: st.theta_rad,
+        fresh: gauge(&registry, "ratebench_fresh_rate_radians_per_second")
+            .is_some_and(f64::is_finite),
+    };
+    let (mut first, mut timed, mut given_up) = (Vec::new(), Vec::new(), 0);
+    while host0.elapsed().as_secs_f64() < secs as f64 - 0.5 {
+        std::thread::sleep(Duration::from_secs_f64(4.5e-3 + 1e-3 * uniform()));
+        if host0.elapsed().as_secs_f64() < 2.0 {
             continue;
         }
-        let now = std::time::Instant::now();
+        let start = std::time::Instant::now();
         let st = *truth.borrow();
-        if let (Some(r), Some(at)) = (reference(&registry), st.at) {
-            points.push(Point {
-                true_time_s: st.true_time_s,
-                host_s: host(now),
-                at_s: host(at),
-                omega: st.omega_rad_s,
-                reference: r,
-                theta: st.theta_rad,
-                fresh: gauge(&registry, "ratebench_fresh_rate_radians_per_second")
-                    .is_some_and(f64::is_finite),
-            });
+        let (Some(r0), Some(at)) = (reference(&registry), st.at) else {
+            continue;
+        };
+        first.push(point(r0, &st, at, host(start), f64::NAN));
+        // Read again until the gauge changes: the cycle that changed it set it after the
+        // start of the last read that saw the old value, before the end of this one.
+        let mut before = start;
+        loop {
+            let this = std::time::Instant::now();
+            let r = reference(&registry);
+            let end = std::time::Instant::now();
+            if end.duration_since(start).as_secs_f64() > CHANGE_WAIT_S {
+                given_up += 1;
+                break;
+            }
+            if let Some(r) = r.filter(|r| *r != r0) {
+                let st = *truth.borrow();
+                if let Some(at) = st.at {
+                    let cycle = (host(before) + host(end)) / 2.0;
+                    timed.push(point(r, &st, at, host(end), cycle));
+                }
+                break;
+            }
+            before = this;
         }
     }
-    // On the bench's true time (the former figure): the reference's fit moved by the
-    // difference of the mean ages.
-    let on_true = decompose(
-        &points,
-        |p| p.true_time_s,
-        |p| p.true_time_s + (period_s - PHYSICS_STEP_S) / 2.0,
-    );
-    // On the host's clock, which the service's reference runs on: the gauge read at `host_s`
-    // is half a period old on average, the true state is the one scheduled for `at_s`.
-    let on_host = decompose(&points, |p| p.host_s - period_s / 2.0, |p| p.at_s);
-    if let Ok(dir) = std::env::var("RATEBENCH_LOOP_DUMP") {
-        let path = Path::new(&dir).join(format!("loop-{}.csv", (1.0 / period_s).round()));
-        let mut text = String::from("host_s,at_s,true_time_s,omega,reference,theta,fresh\n");
-        for p in &points {
-            text += &format!(
-                "{},{},{},{},{},{},{}\n",
-                p.host_s, p.at_s, p.true_time_s, p.omega, p.reference, p.theta, p.fresh as u8
-            );
-        }
-        std::fs::write(&path, text).expect("RATEBENCH_LOOP_DUMP: a writable folder");
+    (first, timed, given_up)
+}
+
+/// Writes the timed tracking points to `dir/loop-<rate>.csv`.
+fn dump(points: &[Point], dir: &Path, rate: f64) {
+    let path = dir.join(format!("loop-{}.csv", rate.round()));
+    let mut text = String::from("host_s,cycle_s,at_s,true_time_s,omega,reference,theta,fresh\n");
+    for p in points {
+        text += &format!(
+            "{},{},{},{},{},{},{},{}\n",
+            p.host_s,
+            p.cycle_s,
+            p.at_s,
+            p.true_time_s,
+            p.omega,
+            p.reference,
+            p.theta,
+            p.fresh as u8
+        );
     }
-    [on_true, on_host]
+    std::fs::write(&path, text).expect("RATEBENCH_LOOP_DUMP: a writable folder");
 }
 
 /// One reading of the tracking sampler.
@@ -226,6 +302,8 @@ struct Point {
     true_time_s: f64,
     /// When the sampler read the gauge, host s.
     host_s: f64,
+    /// When the control cycle that set the gauge published it, host s (NaN: not known).
+    cycle_s: f64,
     /// The host instant the true state is scheduled for, host s.
     at_s: f64,
     /// True rate, rad/s.
@@ -271,6 +349,8 @@ fn decompose(
     let amp = a.hypot(b);
     let (ua, ub) = (a / amp, b / amp);
     let in_phase = g[0] * ua + g[1] * ub;
+    // A table `L` behind: ω = r(t − L) ≈ r − L·ṙ, the error −L·ṙ, its quadrature `L·A·2πf`
+    // (the former `−quadrature` showed a table behind as a negative lag).
     let quadrature = g[0] * ub - g[1] * ua;
     let after_wave: Vec<f64> = errors
         .iter()
@@ -311,7 +391,7 @@ fn decompose(
         amplitude: amp,
         wave_rms: in_phase.hypot(quadrature) / std::f64::consts::SQRT_2,
         in_phase,
-        lag_s: -quadrature / (amp * w),
+        lag_s: quadrature / (amp * w),
         ripple_rms: rms(&ripple),
         rest_rms: rms(&rest),
     }
@@ -363,6 +443,18 @@ impl Tracking {
             self.rest_rms,
             100.0 * self.fresh_fraction,
             self.fresh_rms,
+        )
+    }
+}
+
+impl Tracking {
+    /// One line: the RMS and the lag.
+    fn brief(&self, clock: &str) -> String {
+        format!(
+            "  tracking error   RMS={:.3e} rad/s, at 0.5 Hz RMS={:.3e} rad/s (lag {:+.1} µs), {clock}",
+            self.rms,
+            self.wave_rms,
+            self.lag_s * 1e6
         )
     }
 }
