@@ -143,7 +143,8 @@ async fn one(rate: f64, priority: u8, secs: u64) -> String {
 /// Every 4.5 to 5.5 ms (at random, on a thread of its own: see [`sample`]) the sampler reads
 /// the reference gauge, then reads it again until it changes: the new value is the reference
 /// of the control cycle that set it between the last read that saw the old value and the read
-/// that saw it (a gather of the registry apart, 10 to 50 µs), at that cycle's start, its
+/// that saw it (a 50 µs sleep and a gather of the registry apart: the cycles fall anywhere in
+/// that interval, so its middle is their instant on average), at that cycle's start, its
 /// compute earlier (`compute_s`, the run's mean). With it the latest true state (rate, angle,
 /// its true time and the host instant it is scheduled for). The reference is fitted as
 /// `a·sin(2πft) + b·cos(2πft)` at the cycles' instants (its frequency known, its phase against
@@ -270,6 +271,8 @@ fn sample(
                 break;
             }
             before = this;
+            // Not a spin: at 1 kHz that took a fifth of a core from the loop it measures.
+            std::thread::sleep(Duration::from_micros(50));
         }
     }
     (first, timed, given_up)
