@@ -28,6 +28,15 @@
 //!   acceleration limit allows between the window's start and the sample. Otherwise it acts on
 //!   the window estimate, which the robust layer screened.
 //!
+//! The controller compares the fresh rate with its reference at the newest sample's time
+//! stamp ([`matched_window`]), which is the sample's instant: a stiff loop drives that error
+//! to zero, so any instant between the two would show as a lag of the table of that much (the
+//! former rule, the reference over the 1 ms before the stamp, left it 455 µs behind). The
+//! stamps are the store's: what a link's `latency_s` subtracts (a constant delay from the
+//! sampling instant to the stamp) moves them, and the fresh rate with them. A lag the
+//! certified estimator gives its window's estimate must not reach the fresh rate, which is
+//! the rate at its newest sample, not a window's.
+//!
 //! A gap of more than [`RESTART_AFTER_US`] between samples restarts the filter from the next
 //! sample. Without a gyro, or with a gyro whose `sigma` is `"estimate"` (no known noise for
 //! the filter), there is no fresh rate and the controller acts on the window estimate.
