@@ -43,7 +43,9 @@ use crate::config::{DutNoise, Sequence};
 
 mod dwell;
 
-pub use dwell::{DUT_NOISE_OUTLIER, DutMean, InputRate, dut_mean, input_rate, pooled_u};
+pub use dwell::{
+    DUT_NOISE_OUTLIER, DutMean, InputRate, dut_mean, input_rate, pooled_u, reference_residuals,
+};
 
 /// One of the table's fused estimates: the mean rate over a window ending at `t`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -495,13 +497,31 @@ pub struct StepResult {
     pub effective_windows: f64,
     /// The true rate's fluctuation between windows, sequence unit ([`InputRate::fluctuation`]).
     pub input_rate_fluctuation: f64,
+    /// The fraction of the dwell the table's windows cover ([`InputRate::coverage`]).
+    pub reference_coverage: f64,
+    /// The longest stretch of the dwell without a table window, s.
+    pub reference_longest_gap_s: f64,
+    /// The sampling `u` of the uncovered part ([`InputRate::gap_u`]): in `input_rate_u` as
+    /// such with `dut_noise = "per-step"`; pooled over the steps (the mean of their squares)
+    /// by default, as the DUT's noise is.
+    pub input_rate_gap_u: f64,
+    /// The part of `input_rate_u` independent between windows ([`InputRate::independent_u`]),
+    /// taken out of the DUT's `u` (it is in the residual the DUT's noise is measured on).
+    pub input_rate_independent_u: f64,
+    /// The windows cover less than [`MIN_COVERAGE`] of the dwell: windows were missed (the
+    /// service dropped them, or had no fused rate); `input_rate_u` includes the sampling
+    /// error, and the step is worth repeating.
+    pub reference_incomplete: bool,
     /// DUT mean, output unit.
     pub dut_mean: f64,
     /// Its standard uncertainty (Allan-based; pooled over the steps unless `dut_noise =
     /// "per-step"`).
     pub dut_mean_u: f64,
-    /// The `u` from this step's own Allan curve.
+    /// The `u` from this step's own Allan curve (of the residual against the reference).
     pub dut_mean_u_own: f64,
+    /// The `u` the raw DUT samples' own Allan curve would give: with the table's rate
+    /// fluctuation (its ripple) counted as DUT noise. For comparison only.
+    pub dut_mean_u_raw: f64,
     /// The step's own noise was an outlier among the steps' (a disturbed dwell, worth
     /// repeating; see [`pooled_u`]).
     pub dut_noise_outlier: bool,
@@ -517,9 +537,14 @@ pub struct StepResult {
     pub residual_ppm: f64,
     /// Its standard uncertainty, ppm.
     pub residual_u_ppm: f64,
-    /// The DUT's overlapping Allan deviation `(τ s, σ output unit)` over the dwell.
+    /// The overlapping Allan deviation `(τ s, σ output unit)` over the dwell of the DUT's
+    /// residual against the table's reference (the DUT's own noise).
     pub allan: Vec<(f64, f64)>,
 }
+
+/// A dwell whose table windows cover less than this fraction is flagged
+/// ([`StepResult::reference_incomplete`]).
+pub const MIN_COVERAGE: f64 = 0.95;
 
 /// Everything `results.json` holds.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -607,8 +632,17 @@ fn reduce_step(
     )
     .ok_or_else(|| err("no table window lies inside the dwell".into()))?;
     let (x, ux) = (ir.rate, ir.u);
-    let dm = dut_mean(&dwell).map_err(err)?;
-    let (y, uy) = (dm.mean, dm.u);
+    // The DUT's noise on its residual against the reference; its mean on the raw samples.
+    let residual = reference_residuals(
+        &dwell,
+        &r.reference,
+        (r.dwell_start_s, r.dwell_end_s),
+        seq.dut.scale_factor / k,
+    )
+    .ok_or_else(|| err("no table window to take the DUT's residual against".into()))?;
+    let dm = dut_mean(&residual).map_err(err)?;
+    let raw = dut_mean(&dwell).map_err(err)?;
+    let (y, uy) = (raw.mean, dm.u);
     let point = FitPoint {
         x: x / k,
         ux: ux / k,
@@ -624,9 +658,15 @@ fn reduce_step(
         windows: ir.windows,
         effective_windows: ir.effective_windows,
         input_rate_fluctuation: ir.fluctuation / k,
+        reference_coverage: ir.coverage,
+        reference_longest_gap_s: ir.longest_gap_s,
+        input_rate_gap_u: ir.gap_u / k,
+        input_rate_independent_u: ir.independent_u / k,
+        reference_incomplete: ir.coverage < MIN_COVERAGE,
         dut_mean: y,
         dut_mean_u: uy,
         dut_mean_u_own: uy,
+        dut_mean_u_raw: raw.u,
         dut_noise_outlier: false,
         dut_samples: dwell.len(),
         dwell_s: r.dwell_end_s - r.dwell_start_s,
@@ -656,6 +696,29 @@ pub fn analyse(seq: &Sequence, records: &[StepRecord]) -> Result<Results, Analys
             steps[i].dut_mean_u = u;
             steps[i].dut_noise_outlier = outlier;
         }
+        // The sampling error of missing windows, pooled likewise: a step short of windows
+        // would otherwise weigh less, and for a nonlinear DUT the weighted line then leaves
+        // the designed one (docs/sequence.md). Its variance is spread over the steps, the
+        // step is flagged.
+        let n = steps.len().max(1) as f64;
+        let gap2 = steps
+            .iter()
+            .map(|s| s.input_rate_gap_u.powi(2))
+            .sum::<f64>()
+            / n;
+        for (p, st) in points.iter_mut().zip(steps.iter_mut()) {
+            let rest = (p.ux * p.ux - st.input_rate_gap_u.powi(2)).max(0.0);
+            p.ux = (rest + gap2).sqrt();
+            st.input_rate_u = p.ux;
+        }
+    }
+    // The residual's noise holds the table's noise independent between windows, which
+    // `u_x` holds already: out of `u_y`, once (docs/sequence.md).
+    let sf = seq.dut.scale_factor;
+    for (p, st) in points.iter_mut().zip(steps.iter_mut()) {
+        let table = sf * st.input_rate_independent_u;
+        p.uy = (p.uy * p.uy - table * table).max(0.0).sqrt();
+        st.dut_mean_u = p.uy;
     }
     let full_scale = seq.dut.full_scale;
     let summary = fit_summary(&points, full_scale)?;
@@ -783,6 +846,85 @@ mod tests {
             "{}",
             f.intercept_u
         );
+    }
+
+    /// Four steps, the table's rate rippling; one dwell lacks a fifth of its windows: it is
+    /// flagged, its sampling error is pooled over the steps (every step's `u_x` alike, the
+    /// weights equal), and the DUT's u is that of its own noise, not of the ripple.
+    #[test]
+    fn a_dwell_short_of_windows_is_flagged_and_its_sampling_error_pooled() {
+        let text = "unit = \"deg/s\"\naccel = 20.0\nsettle_s = 1.0\n[dut]\nscale_factor = 1.0\n\
+            full_scale = 100.0\nlink = { kind = \"ascii\", path = \"/dev/null\", columns = \"rate\" }\n\
+            [[step]]\nrate = 10.0\ndwell_s = 4.0\n[[step]]\nrate = -10.0\ndwell_s = 4.0\n\
+            [[step]]\nrate = 50.0\ndwell_s = 4.0\n[[step]]\nrate = -50.0\ndwell_s = 4.0\n";
+        let seq = Sequence::from_toml(text, "seq.toml").unwrap();
+        let mut g = Gauss::new(7);
+        let d2r = std::f64::consts::PI / 180.0;
+        let records: Vec<StepRecord> = seq
+            .steps
+            .iter()
+            .enumerate()
+            .map(|(k, st)| {
+                let t0 = 10.0 * k as f64;
+                let ripple = |t: f64| 0.02 * (std::f64::consts::TAU * 1.3 * t).sin();
+                let reference = (0..400)
+                    .filter(|i| k != 2 || !(100..180).contains(i))
+                    .map(|i| {
+                        let b = t0 + (i + 1) as f64 * 0.01;
+                        WindowRate {
+                            t: b,
+                            window_s: 0.01,
+                            rate: (st.rate + ripple(b - 0.005)) * d2r,
+                            u: 1e-5 * d2r,
+                        }
+                    })
+                    .collect();
+                let dut = (0..400)
+                    .map(|i| {
+                        let t = t0 + 0.005 + i as f64 * 0.01;
+                        (t, st.rate + ripple(t) + 0.01 * g.next())
+                    })
+                    .collect();
+                StepRecord {
+                    run: 0,
+                    step: k,
+                    dwell_start_s: t0,
+                    dwell_end_s: t0 + 4.0,
+                    dut,
+                    reference,
+                }
+            })
+            .collect();
+        let r = analyse(&seq, &records).unwrap();
+        let flags: Vec<bool> = r.steps.iter().map(|s| s.reference_incomplete).collect();
+        assert_eq!(flags, [false, false, true, false]);
+        assert!((r.steps[2].reference_coverage - 0.795).abs() < 0.01);
+        assert!(r.steps[2].input_rate_gap_u > 10.0 * r.steps[0].input_rate_gap_u);
+        let ux: Vec<f64> = r.steps.iter().map(|s| s.input_rate_u).collect();
+        for u in &ux {
+            assert!((u / ux[0] - 1.0).abs() < 1e-3, "{ux:?}");
+        }
+        // pooled: the mean of the steps' gap variances is in every step's u
+        let gap2 = r
+            .steps
+            .iter()
+            .map(|s| s.input_rate_gap_u.powi(2))
+            .sum::<f64>()
+            / 4.0;
+        assert!(
+            ux[0] >= gap2.sqrt() && gap2.sqrt() > 0.5 * ux[0],
+            "{ux:?} {gap2}"
+        );
+        // the DUT's own u in the complete dwells: its white noise (0.01 over 400 samples:
+        // 5e-4), not the ripple's; across the gap the residual keeps the ripple, which the
+        // pooled u carries (conservative)
+        for s in r.steps.iter().filter(|s| !s.reference_incomplete) {
+            let own = s.dut_mean_u_own;
+            assert!(own > 2.5e-4 && own < 1e-3, "{own}");
+            assert!(s.dut_mean_u_raw > 2.0 * own, "{} {own}", s.dut_mean_u_raw);
+            assert!(s.dut_mean_u >= own);
+        }
+        assert!(r.steps[2].dut_mean_u_own > 2.0 * r.steps[0].dut_mean_u_own);
     }
 
     #[test]

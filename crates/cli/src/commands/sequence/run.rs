@@ -11,8 +11,10 @@
 //!    profile ([`Sequence::to_profile`]) is posted to `POST /profile`, the path every client
 //!    takes: the service checks it against its limits as any other.
 //! 3. While it runs: the DUT's lines are read and stamped, `GET /status` is polled every
-//!    [`POLL`] for the fused rate, its u and its window, and for a quick stop, a stop, a
-//!    replaced profile or the end; "step k of n, time left" goes to stderr.
+//!    [`POLL`] for a quick stop, a stop, a replaced profile or the end, and `GET /estimates`
+//!    as often for every fused window since the last (rate, u, window; a window the service
+//!    dropped before it was read is counted in `run.json`, and the analysis sees the gap);
+//!    "step k of n, time left" goes to stderr.
 //! 4. Then the service stops (ramp to rest, drive disabled), the records are written
 //!    (`sequence.toml`, `steps.csv`, `dut.csv`, `reference.csv`, `run.json`) and analysed
 //!    (`results.json`, `report.md`, the plots). A run that did not finish writes the steps it
@@ -25,7 +27,9 @@
 //! The time base: seconds since this command's epoch, on the host's monotonic clock. A DUT line
 //! `t,rate` is placed through its own time stamp, mapped to host time by the offset-and-drift
 //! estimator of the service ([`ratebench_service::clock::DeviceClock`]); a line `rate` by its
-//! receipt. A fused window is placed at the status's time less the estimate's age. The profile
+//! receipt. A fused window's start and end are on the service's clock: they are placed through
+//! the offset of that clock on this one, from the `GET /estimates` answer with the shortest
+//! round trip (its `now_us` taken at the middle of the exchange). The profile
 //! starts between the sending of `POST /profile` and its answer (the control loop takes it in
 //! its next cycle); the dwells are placed from the sending, so they can only start early (into
 //! the settle time), never late (into the next ramp).
@@ -45,11 +49,10 @@ use ratebench_service::prometheus::Registry;
 use ratebench_service::{JobError, JobErrorKind, RunOptions, RunReport, ServiceError};
 use tokio::time::Instant;
 
-#[cfg(test)]
-use super::client::ProfileView;
-use super::client::{Api, Posted, Shows, StatusView};
+use super::client::{Api, Posted, Shows};
 pub(super) use super::dut::open_dut_port;
 use super::dut::{DutInput, DutLog, DutPort, VirtualDevice};
+use super::reference::{Reference, ReferenceStats, Window, gaps};
 
 /// How often `GET /status` is polled.
 pub const POLL: Duration = Duration::from_millis(50);
@@ -123,7 +126,7 @@ impl Clock {
             epoch: Instant::now(),
         }
     }
-    fn s(&self) -> f64 {
+    pub(super) fn s(&self) -> f64 {
         self.epoch.elapsed().as_secs_f64()
     }
     /// Microseconds since the epoch.
@@ -138,15 +141,6 @@ impl Clock {
     }
 }
 
-/// A fused window as the status showed it.
-#[derive(Debug, Clone, Copy)]
-struct Window {
-    t: f64,
-    window_s: f64,
-    rate: f64,
-    u: f64,
-}
-
 /// How the run went.
 #[derive(Debug, Default)]
 pub(super) struct Outcome {
@@ -159,6 +153,8 @@ pub(super) struct Outcome {
     /// It was ended by its caller (`SEQuence:ABORt`), not by what happened on the table.
     pub aborted: bool,
     windows: Vec<Window>,
+    /// What reading the windows met: those missed, the clock offset's round trip, failures.
+    reference: ReferenceStats,
 }
 
 /// Where a running sequence is, for "step k of n, time left" (and `SEQuence:STATus?`).
@@ -545,24 +541,6 @@ async fn prepare(
     Ok((dut, DutInput::Serial(port)))
 }
 
-/// Keeps the status's fused window, once per window.
-fn take_window(windows: &mut Vec<Window>, s: &StatusView, at_s: f64, window_s: f64) {
-    let (Some(rate), Some(u), Some(age)) = (s.rate_rad_s, s.uncertainty_rad_s, s.estimate_age_s)
-    else {
-        return;
-    };
-    let t = at_s - age;
-    if windows.last().is_some_and(|w| t - w.t < window_s / 2.0) {
-        return;
-    }
-    windows.push(Window {
-        t,
-        window_s,
-        rate,
-        u,
-    });
-}
-
 /// Waits until the service is armed and the DUT speaks, posts the profile, and follows it to
 /// its end, to the first reason it cannot finish, or to `interrupt`.
 #[allow(clippy::too_many_arguments)]
@@ -583,8 +561,9 @@ async fn follow(
         seq.steps.len() * seq.runs as usize,
         seq.expected_duration_s(),
     );
+    let mut reference = Reference::default();
     let r = async {
-        wait_ready(api, allow_reset, clock, log, window_s, &mut out.windows).await?;
+        wait_ready(api, allow_reset, clock, log, &mut reference).await?;
         let (profile, _) = seq.to_profile();
         let body = serde_json::to_string(&profile).context("the profile as JSON")?;
         let sent = clock.s();
@@ -604,22 +583,18 @@ async fn follow(
             seq.expected_duration_s()
         );
         let posted = PostedAt { ours, at_s: sent };
-        watch(
-            api,
-            seq,
-            posted,
-            clock,
-            window_s,
-            &mut out.windows,
-            progress,
-        )
-        .await
+        watch(api, seq, posted, clock, &mut reference, progress).await
     };
     let result = tokio::select! {
         r = r => r.map_err(|e| (format!("{e:#}"), false)),
         i = interrupt => Err((interrupted(api, i).await, true)),
     };
     out.end_s = clock.s();
+    // The windows up to the end (the last dwell's last ones).
+    reference.poll(api, clock).await;
+    out.windows = reference.placed();
+    out.reference = reference.stats;
+    (out.reference.gaps, out.reference.gap_s) = gaps(&out.windows, window_s);
     if let Err((e, aborted)) = result {
         out.aborted = aborted;
         out.error = Some(e);
@@ -653,8 +628,7 @@ async fn wait_ready(
     allow_reset: bool,
     clock: Clock,
     log: &Mutex<DutLog>,
-    window_s: f64,
-    windows: &mut Vec<Window>,
+    reference: &mut Reference,
 ) -> anyhow::Result<()> {
     let until = Instant::now() + READY_TIMEOUT;
     let mut last = None;
@@ -664,7 +638,7 @@ async fn wait_ready(
     loop {
         // The service may not be listening for the first few milliseconds.
         if let Ok(s) = api.status().await {
-            take_window(windows, &s, clock.s(), window_s);
+            reference.poll(api, clock).await;
             if let Some(q) = &s.quick_stop {
                 if resets >= MAX_START_RESETS {
                     bail!(
@@ -727,8 +701,7 @@ async fn watch(
     seq: &Sequence,
     posted: PostedAt,
     clock: Clock,
-    window_s: f64,
-    windows: &mut Vec<Window>,
+    reference: &mut Reference,
     progress: &Mutex<Progress>,
 ) -> anyhow::Result<()> {
     let PostedAt {
@@ -755,8 +728,8 @@ async fn watch(
                 continue;
             }
         };
+        reference.poll(api, clock).await;
         let now = clock.s();
-        take_window(windows, &s, now, window_s);
         let elapsed = now - start_s;
         let (k, n, left) = seq.progress(elapsed);
         set_progress(progress, k, n, left);
@@ -866,6 +839,11 @@ pub(super) fn write_records(
         "dut_rejections": log.rejections,
         "dut_link_errors": log.errors,
         "reference_windows": o.windows.len(),
+        "reference_windows_missed": o.reference.missed,
+        "reference_clock_round_trip_s": o.reference.round_trip_s,
+        "reference_read_failures": o.reference.failures,
+        "reference_gaps": o.reference.gaps,
+        "reference_gap_s": o.reference.gap_s,
         "poll_s": POLL.as_secs_f64(),
         "virtual_dut": dut.map(virtual_dut_json),
     });
@@ -891,38 +869,6 @@ fn virtual_dut_json(c: &DutConfig) -> serde_json::Value {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn status(rate: Option<f64>, age: f64) -> StatusView {
-        StatusView {
-            rate_rad_s: rate,
-            uncertainty_rad_s: Some(1e-5),
-            estimate_age_s: Some(age),
-            profile: ProfileView {
-                segments: 1,
-                sha256: "0".into(),
-                segment: Some(0),
-            },
-            quick_stop: None,
-            armed: true,
-            stopping: false,
-            drive_state: "operation_enabled".into(),
-        }
-    }
-
-    #[test]
-    fn each_window_is_kept_once_at_its_end() {
-        let mut w = Vec::new();
-        // Polls every 4 ms, windows of 10 ms ending at 1.000, 1.010, ...
-        for i in 0..10 {
-            let at = 1.0 + 0.004 * i as f64;
-            let age = (at - 1.0) % 0.01;
-            take_window(&mut w, &status(Some(0.1), age), at, 0.01);
-        }
-        let ends: Vec<f64> = w.iter().map(|x| (x.t * 1000.0).round()).collect();
-        assert_eq!(ends, vec![1000.0, 1010.0, 1020.0, 1030.0]);
-        take_window(&mut w, &status(None, 0.0), 2.0, 0.01);
-        assert_eq!(w.len(), 4);
-    }
 
     #[test]
     fn a_partial_run_keeps_only_the_completed_dwells() {
