@@ -51,7 +51,7 @@ use tokio::time::Instant;
 
 use super::client::{Api, Posted, Shows};
 pub(super) use super::dut::open_dut_port;
-use super::dut::{DutLog, DutPort};
+use super::dut::{DutInput, DutLog, DutPort, VirtualDevice};
 use super::reference::{Reference, ReferenceStats, Window, gaps};
 
 /// How often `GET /status` is polled.
@@ -132,6 +132,12 @@ impl Clock {
     /// Microseconds since the epoch.
     pub(super) fn us(&self) -> u64 {
         self.epoch.elapsed().as_micros() as u64
+    }
+    /// Microseconds from the epoch to the host instant `at` (0 before it).
+    pub(super) fn us_at(&self, at: std::time::Instant) -> u64 {
+        Instant::from_std(at)
+            .saturating_duration_since(self.epoch)
+            .as_micros() as u64
     }
 }
 
@@ -465,7 +471,7 @@ pub(super) async fn run_sequence(
     api: &Api,
     window_s: f64,
     seq: &Sequence,
-    (port, link): (tokio_serial::SerialStream, &DutPort),
+    (port, link): (DutInput, &DutPort),
     clock: Clock,
     allow_reset: bool,
     progress: &Mutex<Progress>,
@@ -512,23 +518,27 @@ async fn prepare(
     file: &str,
     dut_cfg: Option<DutConfig>,
     link: &DutPort,
-) -> anyhow::Result<(Option<VirtualDut>, tokio_serial::SerialStream)> {
+) -> anyhow::Result<(Option<VirtualDevice>, DutInput)> {
     let (path, baud) = (link.path().to_string(), link.baud());
     check_limits(seq, &b.settings.service.control, file)?;
+    link.check_bus(file, &b.settings)?;
     // Held at rest until the sequence's profile is posted.
     b.settings.profile = Profile::hold();
+    if let DutPort::Can { .. } = link {
+        return super::dut::prepare_can(link, file, &mut b.links, b.bench.as_ref(), dut_cfg);
+    }
     let (dut, path) = match (dut_cfg, &b.bench) {
         (Some(cfg), Some(bench)) => {
             let d = VirtualDut::start(cfg, bench.subscribe(), &bench.link_dir().join("dut"))
                 .context("starting the virtual DUT")?;
             let p = d.path().display().to_string();
-            (Some(d), p)
+            (Some(VirtualDevice::Pty(d)), p)
         }
         _ => (None, path),
     };
     let port = open_dut_port(&path, baud)
         .with_context(|| format!("{file}: dut.link.path = {path:?}: opening the DUT's port"))?;
-    Ok((dut, port))
+    Ok((dut, DutInput::Serial(port)))
 }
 
 /// Waits until the service is armed and the DUT speaks, posts the profile, and follows it to
