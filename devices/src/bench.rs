@@ -146,6 +146,8 @@ pub struct VirtualBench {
     stop: Arc<AtomicBool>,
     shutdown_tx: watch::Sender<bool>,
     threads: Vec<std::thread::JoinHandle<()>>,
+    /// The CAN devices' own thread (nodes, slcan adapter, fault events).
+    devices: crate::devthread::DeviceThread,
     tasks: Vec<tokio::task::JoinHandle<()>>,
     link_dir: PathBuf,
     temp_dir: Option<tempfile::TempDir>,
@@ -161,6 +163,7 @@ impl VirtualBench {
         can: CanBusChoice,
     ) -> Result<VirtualBench, DeviceError> {
         config.validate()?;
+        crate::watch::init();
         let sim = Simulator::new(&config.bench, &config.sim, config.seed)?;
         // Each device samples the bench's sensors at its own instants, from a bank of its own.
         let banks = Banks {
@@ -184,6 +187,7 @@ impl VirtualBench {
             stop: stop.clone(),
             shutdown_tx,
             threads: Vec::new(),
+            devices: crate::devthread::DeviceThread::start()?,
             tasks: Vec::new(),
             link_dir: link_dir.clone(),
             temp_dir,
@@ -235,7 +239,7 @@ impl VirtualBench {
 
         for event in &config.events {
             if let Some(h) = bench.faults.get(&event.device) {
-                bench.tasks.push(tokio::spawn(run_event(
+                bench.tasks.push(bench.devices.spawn(run_event(
                     event.clone(),
                     h.clone(),
                     shutdown_rx.clone(),
@@ -339,16 +343,16 @@ impl VirtualBench {
                         device_fault: false,
                     },
                 );
-                let t = crate::slcan::spawn(
+                let (link, task) = crate::slcan::prepare(
                     StableLink::new(self.link_dir.join("slcan")),
                     faults.clone(),
                     bus.clone(),
                     shutdown_rx.clone(),
                     seed,
                 )?;
-                self.tasks.push(t.task);
+                self.tasks.push(self.devices.spawn(task));
                 self.can = Some(CanEndpoint::Slcan {
-                    path: t.link,
+                    path: link,
                     bus: bus.clone(),
                 });
                 self.faults.slcan = Some(faults);
@@ -370,7 +374,7 @@ impl VirtualBench {
             let sampler = crate::node::NodeSampler::new(w.truth.clone(), w.banks.encoder.clone());
             let role = EncoderRole::new(e, sampler)
                 .map_err(|err| DeviceError::protocol("encoder", err))?;
-            let link = w.attach.open().await?;
+            let link = self.open_link(&w.attach).await?;
             self.faults.encoder = Some(self.add_node(
                 w,
                 ("encoder", e.encoder.node, e.heartbeat_ms),
@@ -381,7 +385,7 @@ impl VirtualBench {
             ));
         }
         if let Some(a) = &can_cfg.accelerometer {
-            let link = w.attach.open().await?;
+            let link = self.open_link(&w.attach).await?;
             self.faults.accelerometer = Some(self.add_node(
                 w,
                 ("accelerometer", a.layout.node(), a.heartbeat_ms),
@@ -403,7 +407,7 @@ impl VirtualBench {
         if let (Some(d), Some(core)) = (drive_config, core) {
             let role = DriveRole::new(core);
             role.pdo_set(d.node)?;
-            let link = w.attach.open().await?;
+            let link = self.open_link(&w.attach).await?;
             self.faults.drive = Some(self.add_node(
                 w,
                 ("drive", d.node, d.heartbeat_ms),
@@ -414,6 +418,17 @@ impl VirtualBench {
             ));
         }
         Ok(())
+    }
+
+    /// A node's own end of the bus, opened on the devices' thread (a SocketCAN socket
+    /// registers with the runtime that opens it, and the node runs there).
+    async fn open_link(&self, attach: &Attach) -> Result<(CanTx, CanRx), DeviceError> {
+        let a = attach.clone();
+        self.devices
+            .spawn(async move { a.open().await })
+            .await
+            .map_err(|e| DeviceError::io("opening a node's CAN link", std::io::Error::other(e)))?
+            .map_err(DeviceError::from)
     }
 
     /// One CANopen node (with its role and its random stream): its task on its own end of the
@@ -444,11 +459,10 @@ impl VirtualBench {
             tx,
             w.state_rx.clone(),
         );
-        self.tasks.push(tokio::spawn(crate::node::run(
-            node,
-            rx,
-            w.shutdown_rx.clone(),
-        )));
+        self.tasks.push(
+            self.devices
+                .spawn(crate::node::run(node, rx, w.shutdown_rx.clone())),
+        );
         self.nodes.push(NodeInfo { device, node: id });
         faults
     }
@@ -575,7 +589,8 @@ impl VirtualBench {
                 abort.abort();
             }
         }
-        let threads = std::mem::take(&mut self.threads);
+        let mut threads = std::mem::take(&mut self.threads);
+        threads.extend(self.devices.stop());
         let _ = tokio::task::spawn_blocking(move || {
             for t in threads {
                 let _ = t.join();
@@ -612,6 +627,7 @@ fn link_folder(
 }
 
 /// The bus the CANopen nodes attach to.
+#[derive(Clone)]
 enum Attach {
     Memory(MemoryBus),
     Socketcan(String),

@@ -21,7 +21,8 @@
 //! the physics steps, [`crate::TruthHistory`], or carried forward from the newest step by its
 //! rate and acceleration when that is at most [`STEP_AHEAD`] before the instant, so that the
 //! frame goes out at once, as a real IMU's does; a physics thread later than that is waited for,
-//! up to [`MAX_STEP_WAIT`], then carried forward all the same), put through
+//! up to [`MAX_STEP_WAIT`] once per stall of the physics, not per frame, then carried forward
+//! all the same), put through
 //! the gyro's (and, with `accel_at_radius`, the accelerometers') error laws with a new noise
 //! draw per frame ([`ratebench_sim::SensorBank`], its own random stream). So no frame repeats
 //! a reading, and frame `k`'s values are the truth at frame `k`'s instant, whatever the
@@ -220,6 +221,12 @@ pub(crate) struct ImuTask {
 /// step is carried forward). A frame that waited goes out late, with its instant in its time
 /// stamp; the service drops it if its window was already cut. Longer waits (250 ms) made the
 /// gyro's samples late in bursts on a loaded host, and the closed loop worse.
+///
+/// One wait per stall of the physics, not one per frame: once a frame has waited this long in
+/// vain, the frames after it do not wait (they carry the newest step forward and go out on
+/// time) until the physics is near a frame's instant again. Waits per frame chained: a physics
+/// thread starved for 200 ms held the IMU to one frame per 20 ms, each later than the last, and
+/// the service dropped them all as late (the gyro's windows empty for 230 ms, issue 14).
 pub(crate) const MAX_STEP_WAIT: Duration = Duration::from_millis(20);
 /// How far before a frame's instant the newest physics step may be for the frame to go out
 /// without waiting (the truth carried forward from it by its rate and acceleration).
@@ -231,6 +238,11 @@ pub(crate) struct Sampler {
     bank: SensorBank,
     /// Take the accelerometers from the bench (`accel_at_radius`).
     accels: bool,
+    /// A frame waited [`MAX_STEP_WAIT`] for the physics in vain, and the physics has not been
+    /// near a frame's instant since: the frames do not wait.
+    physics_behind: bool,
+    /// Frames that waited [`MAX_STEP_WAIT`] in vain.
+    pub(crate) waits_timed_out: u64,
 }
 
 impl Sampler {
@@ -239,7 +251,22 @@ impl Sampler {
             truth,
             bank,
             accels,
+            physics_behind: false,
+            waits_timed_out: 0,
         }
+    }
+
+    /// The truth at `at`: waited for (at most [`MAX_STEP_WAIT`], and not while the physics is
+    /// known to be behind), then interpolated or carried forward.
+    fn truth_at(&mut self, at: Instant) -> Option<crate::truth::TruthAt> {
+        if self.physics_behind {
+            let near = self.truth.newest().is_some_and(|n| n + STEP_AHEAD >= at);
+            self.physics_behind = !near;
+        } else if !self.truth.wait_near(at, STEP_AHEAD, MAX_STEP_WAIT) {
+            self.physics_behind = true;
+            self.waits_timed_out += 1;
+        }
+        self.truth.at_or_carried(at)
     }
 
     /// The sample of the instant `at` (frames `period_s` apart, the white noise's sigma times
@@ -249,7 +276,7 @@ impl Sampler {
     /// load 13 it left whole windows without a gyro sample (the physics thread is then behind
     /// by more than 22 ms for long stretches).
     fn sample(&mut self, at: Instant, period_s: f64, scale: f64) -> SampleRow {
-        let Some(t) = self.truth.at_when_near(at, STEP_AHEAD, MAX_STEP_WAIT) else {
+        let Some(t) = self.truth_at(at) else {
             return SampleRow::default();
         };
         let gyro = self.bank.gyro(t.omega_rad_s, period_s, scale);
@@ -583,6 +610,7 @@ fn run(
             buf.extend_from_slice(&BitMessage::ALL_PASSED.encode());
         }
         write_out(p, &buf, &faults, &mut write_error_logged);
+        crate::watch::beat(crate::watch::Beat::ImuFrame);
         if now.duration_since(last_baud_check) > Duration::from_millis(500) {
             last_baud_check = now;
             *peer.lock().unwrap_or_else(|e| e.into_inner()) = peer_baud(&p.master);
@@ -693,6 +721,79 @@ mod tests {
             let s = sampler.sample(t0 + Duration::from_millis(ms), 1e-3, 1.0);
             assert!(s.gyro.is_some(), "{ms} ms");
         }
+    }
+
+    /// A physics thread that stops (starved, or stopped) holds one frame for
+    /// [`MAX_STEP_WAIT`], not every frame: the frames after it go out at once, the truth carried
+    /// forward, until the physics is near a frame's instant again; then a frame waits again.
+    /// (Each frame waited up to 20 ms before: 10 frames of a stalled physics took 200 ms, and
+    /// the gyro went silent for as long as the physics did, issue 14.)
+    #[test]
+    fn a_stalled_physics_holds_one_frame_not_every_frame() {
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"));
+        let config = crate::config::VirtualBenchConfig::from_toml(
+            "bench = \"bench.toml\"\nseed = 3\n",
+            "test.toml",
+            std::path::Path::new(dir),
+        )
+        .unwrap();
+        let sim = ratebench_sim::Simulator::new(&config.bench, &config.sim, 3).unwrap();
+        let truth = TruthHistory::default();
+        let t0 = Instant::now();
+        truth.push(t0, 0.0, 0.25, 0.0);
+        let mut sampler = Sampler::new(truth.clone(), sim.sensors(11), false);
+        // Ten frames 1 ms apart, 50 ms after the newest step: the physics is stalled.
+        let start = Instant::now();
+        for k in 0..10u64 {
+            let at = t0 + Duration::from_millis(50 + k);
+            let s = sampler.sample(at, 1e-3, 1.0);
+            // Carried forward at the step's rate.
+            assert_eq!(s.omega_true, Some(0.25), "frame {k}");
+        }
+        let took = start.elapsed();
+        assert_eq!(
+            sampler.waits_timed_out, 1,
+            "one wait per stall, took {took:?}"
+        );
+        assert!(
+            took < MAX_STEP_WAIT * 9,
+            "ten frames of a stalled physics took {took:?}"
+        );
+        // The physics catches up past the frames' instants: the next frame does not wait, and
+        // the one after a new stall waits again (once).
+        for k in 1..=70u64 {
+            truth.push(t0 + Duration::from_millis(k), 0.0, 0.25, 0.0);
+        }
+        let _ = sampler.sample(t0 + Duration::from_millis(70), 1e-3, 1.0);
+        assert_eq!(sampler.waits_timed_out, 1);
+        for k in 0..5u64 {
+            let _ = sampler.sample(t0 + Duration::from_millis(120 + k), 1e-3, 1.0);
+        }
+        assert_eq!(sampler.waits_timed_out, 2);
+    }
+
+    /// A frame waiting for a late physics is woken by the step it waits for, not by a poll:
+    /// it returns as soon as the step is pushed (well before its bound).
+    #[test]
+    fn a_waiting_frame_is_woken_by_the_step() {
+        let truth = TruthHistory::default();
+        let t0 = Instant::now();
+        truth.push(t0, 0.0, 0.0, 0.0);
+        let h = truth.clone();
+        let pusher = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(20));
+            h.push(t0 + Duration::from_millis(10), 0.0, 0.0, 0.0);
+        });
+        let start = Instant::now();
+        let near = truth.wait_near(
+            t0 + Duration::from_millis(10),
+            Duration::ZERO,
+            Duration::from_secs(10),
+        );
+        let took = start.elapsed();
+        pusher.join().unwrap();
+        assert!(near);
+        assert!(took < Duration::from_secs(5), "{took:?}");
     }
 
     #[test]

@@ -87,6 +87,7 @@
 
 mod bench;
 pub mod config;
+mod devthread;
 mod drive;
 pub mod dut;
 pub mod eds;
@@ -98,6 +99,7 @@ mod pty;
 mod runner;
 mod slcan;
 pub mod truth;
+mod watch;
 
 pub use bench::{
     BenchFaults, CanBusChoice, CanEndpoint, MEMORY_BUS_CAPACITY, NodeInfo, VirtualBench,

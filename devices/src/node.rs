@@ -440,6 +440,9 @@ impl Node {
     }
 
     async fn flush(&mut self) {
+        if !self.out.is_empty() {
+            crate::watch::beat(self.beats().1);
+        }
         for f in self.out.drain(..) {
             if let Err(e) = self.tx.send(f).await
                 && !self.send_error_logged
@@ -668,6 +671,16 @@ impl Node {
         (self.od.clone(), self.pdos.mappable().to_vec())
     }
 
+    /// The stall watch's beats of this node: its loop's, its sending's.
+    fn beats(&self) -> (crate::watch::Beat, crate::watch::Beat) {
+        use crate::watch::Beat;
+        match self.role {
+            Role::Encoder(_) => (Beat::EncoderLoop, Beat::EncoderSent),
+            Role::Accel(_) => (Beat::AccelLoop, Beat::AccelSent),
+            Role::Drive(_) => (Beat::DriveLoop, Beat::DriveSent),
+        }
+    }
+
     fn tick(&self) -> Duration {
         Duration::from_millis(1)
     }
@@ -681,7 +694,9 @@ pub(crate) async fn run(mut node: Node, mut rx: CanRx, mut shutdown: watch::Rece
     let mut tick = tokio::time::interval(node.tick());
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let faults = node.faults.clone();
+    let loop_beat = node.beats().0;
     loop {
+        crate::watch::beat(loop_beat);
         tokio::select! {
             _ = shutdown.changed() => break,
             _ = faults.commanded() => {}

@@ -150,6 +150,7 @@ pub(crate) fn spawn(
                     next = late + period;
                 }
                 history.push(at, sim.theta(), sim.omega(), sim.epsilon());
+                crate::watch::beat(crate::watch::Beat::Physics);
                 tx.send_replace(TrueState {
                     index: sim.sample_index(),
                     true_time_s: sim.true_time(),

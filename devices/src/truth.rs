@@ -7,7 +7,7 @@
 //! does): a reader that is late never misses a step.
 
 use std::collections::VecDeque;
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 /// How long the history keeps the steps.
@@ -42,11 +42,18 @@ struct Step {
 /// The steps of the last [`TRUTH_HISTORY`], shared by the physics thread (which adds them) and
 /// the readers. Cheap to clone.
 #[derive(Debug, Clone, Default)]
-pub struct TruthHistory(Arc<Mutex<VecDeque<Step>>>);
+pub struct TruthHistory(Arc<Shared>);
+
+/// The steps, and the condition variable a waiting reader sleeps on until the next step.
+#[derive(Debug, Default)]
+struct Shared {
+    steps: Mutex<VecDeque<Step>>,
+    stepped: Condvar,
+}
 
 impl TruthHistory {
     fn lock(&self) -> std::sync::MutexGuard<'_, VecDeque<Step>> {
-        self.0.lock().unwrap_or_else(|e| e.into_inner())
+        self.0.steps.lock().unwrap_or_else(|e| e.into_inner())
     }
 
     /// Records the step true at `at`; forgets those older than [`TRUTH_HISTORY`] before it.
@@ -64,6 +71,8 @@ impl TruthHistory {
         while h.front().is_some_and(|f| f.at + TRUTH_HISTORY < at) {
             h.pop_front();
         }
+        drop(h);
+        self.0.stepped.notify_all();
     }
 
     /// The host instant of the newest step recorded (`None` before the first).
@@ -71,20 +80,40 @@ impl TruthHistory {
         self.lock().back().map(|s| s.at)
     }
 
-    /// The truth at host instant `t` once the physics is close to it: waits (sleeping 200 µs at
-    /// a time) until a step no earlier than `t − ahead` is recorded, for at most `wait`, then
-    /// answers as [`TruthHistory::at_or_carried`] does (interpolated, or carried forward from
-    /// the newest step). For a device thread that samples the truth at its
-    /// own instant and sends at once, as a real sensor does: with `ahead` a step or two, it
-    /// neither waits for the physics' next step (which would add up to a step to its latency)
-    /// nor carries a late physics' state far. Not for an async task (it blocks).
+    /// The truth at host instant `t` once the physics is close to it: waits until a step no
+    /// earlier than `t − ahead` is recorded, for at most `wait` ([`TruthHistory::wait_near`]),
+    /// then answers as [`TruthHistory::at_or_carried`] does (interpolated, or carried forward
+    /// from the newest step). For a device thread that samples the truth at its own instant
+    /// and sends at once, as a real sensor does: with `ahead` a step or two, it neither waits
+    /// for the physics' next step (which would add up to a step to its latency) nor carries a
+    /// late physics' state far. Not for an async task (it blocks).
     pub fn at_when_near(&self, t: Instant, ahead: Duration, wait: Duration) -> Option<TruthAt> {
+        self.wait_near(t, ahead, wait);
+        self.at_or_carried(t)
+    }
+
+    /// Waits until a step no earlier than `t − ahead` is recorded, for at most `wait`; whether
+    /// one is. The wait sleeps on a condition variable the physics signals at every step (no
+    /// polling: a waiting device takes no CPU from the late physics thread it waits for).
+    pub fn wait_near(&self, t: Instant, ahead: Duration, wait: Duration) -> bool {
         let deadline = Instant::now() + wait;
         let from = t.checked_sub(ahead).unwrap_or(t);
-        while self.newest().is_none_or(|n| n < from) && Instant::now() < deadline {
-            std::thread::sleep(Duration::from_micros(200));
+        let mut h = self.lock();
+        loop {
+            if h.back().is_some_and(|n| n.at >= from) {
+                return true;
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return false;
+            }
+            h = self
+                .0
+                .stepped
+                .wait_timeout(h, deadline - now)
+                .unwrap_or_else(|e| e.into_inner())
+                .0;
         }
-        self.at_or_carried(t)
     }
 
     /// [`TruthHistory::at`], or, past [`TRUTH_EXTRAPOLATION`] after the newest step (a physics
