@@ -187,7 +187,7 @@ impl VirtualBench {
             stop: stop.clone(),
             shutdown_tx,
             threads: Vec::new(),
-            devices: crate::devthread::DeviceThread::start()?,
+            devices: crate::devthread::DeviceThread::start(config.realtime_priority)?,
             tasks: Vec::new(),
             link_dir: link_dir.clone(),
             temp_dir,
@@ -211,6 +211,7 @@ impl VirtualBench {
             state_tx,
             bench.truth.clone(),
             stop.clone(),
+            config.realtime_priority,
         )?);
 
         if let Some(imu) = &config.imu {
@@ -292,7 +293,7 @@ impl VirtualBench {
             faults.clone(),
             sampler,
             stop.clone(),
-            config.seed,
+            (config.seed, config.realtime_priority),
         )?;
         self.threads.push(t.thread);
         self.imu_path = Some(t.link);

@@ -27,8 +27,9 @@ pub(crate) struct DeviceThread {
 }
 
 impl DeviceThread {
-    /// Starts the thread and its runtime (time and I/O enabled).
-    pub(crate) fn start() -> Result<DeviceThread, DeviceError> {
+    /// Starts the thread and its runtime (time and I/O enabled), at SCHED_FIFO `priority`
+    /// (0: ordinary scheduling; see [`raise_priority`]).
+    pub(crate) fn start(priority: u8) -> Result<DeviceThread, DeviceError> {
         let rt = tokio::runtime::Builder::new_current_thread()
             .enable_all()
             .build()
@@ -38,6 +39,7 @@ impl DeviceThread {
         let thread = std::thread::Builder::new()
             .name("virtual-bench-can".into())
             .spawn(move || {
+                raise_priority(priority, "virtual-bench-can");
                 rt.block_on(async {
                     let _ = stopped.await;
                 });
@@ -68,6 +70,38 @@ impl DeviceThread {
     }
 }
 
+/// Puts the calling thread (`name`, for the log) at SCHED_FIFO `priority` (0: leaves it as
+/// it is). Refused (no `CAP_SYS_NICE`, an RT limit of 0): a warning, and the thread goes on at
+/// ordinary priority. A real device does not share its CPU with its master; at ordinary
+/// priority on a loaded host, the bench's threads were descheduled for tens of ms at a time,
+/// holding the locks they share with each other, and every input of the service stopped.
+pub(crate) fn raise_priority(priority: u8, name: &str) {
+    if priority == 0 {
+        return;
+    }
+    use thread_priority::{
+        RealtimeThreadSchedulePolicy, ThreadPriority, ThreadPriorityValue, ThreadSchedulePolicy,
+        set_thread_priority_and_policy, thread_native_id,
+    };
+    let value = match ThreadPriorityValue::try_from(priority) {
+        Ok(v) => v,
+        Err(e) => {
+            tracing::warn!("{name}: realtime_priority {priority}: {e}; ordinary scheduling");
+            return;
+        }
+    };
+    if let Err(e) = set_thread_priority_and_policy(
+        thread_native_id(),
+        ThreadPriority::Crossplatform(value),
+        ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo),
+    ) {
+        tracing::warn!(
+            "{name}: SCHED_FIFO at {priority} refused ({e:?}); ordinary scheduling (set \
+             realtime_priority = 0 in the virtual bench profile to not ask)"
+        );
+    }
+}
+
 impl Drop for DeviceThread {
     fn drop(&mut self) {
         // Ends the thread without waiting for it.
@@ -88,7 +122,7 @@ mod tests {
             .enable_all()
             .build()
             .unwrap();
-        let mut dev = DeviceThread::start().unwrap();
+        let mut dev = DeviceThread::start(0).unwrap();
         let ticks = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
         let t = ticks.clone();
         let _entered = caller.enter();

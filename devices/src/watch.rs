@@ -204,7 +204,8 @@ fn run(dir: PathBuf, threshold: Duration) {
             );
             let _ = f.flush();
         }
-        if gdb.is_none() || dumps >= MAX_DUMPS {
+        // Not the start-up (the nodes boot, the service configures them).
+        if gdb.is_none() || dumps >= MAX_DUMPS || now < 3_000_000_000 {
             continue;
         }
         dumps += 1;

@@ -5,7 +5,8 @@
 //! from a frame's receipt to the command that follows it, and the tracking error: the RMS of
 //! the table's true rate (the bench's physics) less the controller's reference rate (the
 //! `ratebench_rate_setpoint_radians_per_second` gauge, fitted to take out its age: see
-//! `track`), after the first 2 s.
+//! `track`), after the first 2 s; and the physics' worst lateness: the oldest true state
+//! the tracking sampler read (every 5 ms), as the time since its step's scheduled instant.
 //!
 //! `RATEBENCH_LOOP_RATES` (default `1000,10000`) lists the loop rates to run, Hz;
 //! `RATEBENCH_LOOP_DUMP` names a folder to write each run's tracking points to
@@ -120,13 +121,16 @@ async fn one(rate: f64, priority: u8, secs: u64) -> String {
     )
     .await
     .expect("the run");
-    let [on_true, on_host] = tracking.await.expect("the tracking sampler");
+    let ([on_true, on_host], worst_age_s) = tracking.await.expect("the tracking sampler");
+    let physics = v.bench.true_state();
     v.bench.shutdown().await;
     format!(
-        "{}\n{}\n{}\nquick stops        {:?}",
+        "{}\n{}\n{}\nphysics            oldest state read {:.1} ms after its step's instant (every 5 ms), {} resyncs\nquick stops        {:?}",
         report.loop_stats,
         on_true.show("on the bench's true time"),
         on_host.show("on the host's clock"),
+        worst_age_s * 1e3,
+        physics.resyncs,
         report.quick_stop_reasons
     )
 }
@@ -159,7 +163,7 @@ async fn track(
     truth: tokio::sync::watch::Receiver<ratebench_devices::TrueState>,
     secs: u64,
     period_s: f64,
-) -> [Tracking; 2] {
+) -> ([Tracking; 2], f64) {
     let gauge = |r: &Registry, name: &str| {
         r.gather()
             .iter()
@@ -216,7 +220,9 @@ async fn track(
         }
         std::fs::write(&path, text).expect("RATEBENCH_LOOP_DUMP: a writable folder");
     }
-    [on_true, on_host]
+    // The physics' worst lateness as a reader saw it: the age of the newest step's state.
+    let worst_age_s = points.iter().map(|p| p.host_s - p.at_s).fold(0.0, f64::max);
+    ([on_true, on_host], worst_age_s)
 }
 
 /// One reading of the tracking sampler.
