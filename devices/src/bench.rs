@@ -146,8 +146,6 @@ pub struct VirtualBench {
     stop: Arc<AtomicBool>,
     shutdown_tx: watch::Sender<bool>,
     threads: Vec<std::thread::JoinHandle<()>>,
-    /// The CAN devices' own thread (nodes, slcan adapter, fault events).
-    devices: crate::devthread::DeviceThread,
     tasks: Vec<tokio::task::JoinHandle<()>>,
     link_dir: PathBuf,
     temp_dir: Option<tempfile::TempDir>,
@@ -187,7 +185,6 @@ impl VirtualBench {
             stop: stop.clone(),
             shutdown_tx,
             threads: Vec::new(),
-            devices: crate::devthread::DeviceThread::start(config.realtime_priority)?,
             tasks: Vec::new(),
             link_dir: link_dir.clone(),
             temp_dir,
@@ -211,7 +208,6 @@ impl VirtualBench {
             state_tx,
             bench.truth.clone(),
             stop.clone(),
-            config.realtime_priority,
         )?);
 
         if let Some(imu) = &config.imu {
@@ -240,7 +236,7 @@ impl VirtualBench {
 
         for event in &config.events {
             if let Some(h) = bench.faults.get(&event.device) {
-                bench.tasks.push(bench.devices.spawn(run_event(
+                bench.tasks.push(tokio::spawn(run_event(
                     event.clone(),
                     h.clone(),
                     shutdown_rx.clone(),
@@ -293,7 +289,7 @@ impl VirtualBench {
             faults.clone(),
             sampler,
             stop.clone(),
-            (config.seed, config.realtime_priority),
+            config.seed,
         )?;
         self.threads.push(t.thread);
         self.imu_path = Some(t.link);
@@ -344,16 +340,16 @@ impl VirtualBench {
                         device_fault: false,
                     },
                 );
-                let (link, task) = crate::slcan::prepare(
+                let t = crate::slcan::spawn(
                     StableLink::new(self.link_dir.join("slcan")),
                     faults.clone(),
                     bus.clone(),
                     shutdown_rx.clone(),
                     seed,
                 )?;
-                self.tasks.push(self.devices.spawn(task));
+                self.tasks.push(t.task);
                 self.can = Some(CanEndpoint::Slcan {
-                    path: link,
+                    path: t.link,
                     bus: bus.clone(),
                 });
                 self.faults.slcan = Some(faults);
@@ -375,7 +371,7 @@ impl VirtualBench {
             let sampler = crate::node::NodeSampler::new(w.truth.clone(), w.banks.encoder.clone());
             let role = EncoderRole::new(e, sampler)
                 .map_err(|err| DeviceError::protocol("encoder", err))?;
-            let link = self.open_link(&w.attach).await?;
+            let link = w.attach.open().await?;
             self.faults.encoder = Some(self.add_node(
                 w,
                 ("encoder", e.encoder.node, e.heartbeat_ms),
@@ -386,7 +382,7 @@ impl VirtualBench {
             ));
         }
         if let Some(a) = &can_cfg.accelerometer {
-            let link = self.open_link(&w.attach).await?;
+            let link = w.attach.open().await?;
             self.faults.accelerometer = Some(self.add_node(
                 w,
                 ("accelerometer", a.layout.node(), a.heartbeat_ms),
@@ -408,7 +404,7 @@ impl VirtualBench {
         if let (Some(d), Some(core)) = (drive_config, core) {
             let role = DriveRole::new(core);
             role.pdo_set(d.node)?;
-            let link = self.open_link(&w.attach).await?;
+            let link = w.attach.open().await?;
             self.faults.drive = Some(self.add_node(
                 w,
                 ("drive", d.node, d.heartbeat_ms),
@@ -419,17 +415,6 @@ impl VirtualBench {
             ));
         }
         Ok(())
-    }
-
-    /// A node's own end of the bus, opened on the devices' thread (a SocketCAN socket
-    /// registers with the runtime that opens it, and the node runs there).
-    async fn open_link(&self, attach: &Attach) -> Result<(CanTx, CanRx), DeviceError> {
-        let a = attach.clone();
-        self.devices
-            .spawn(async move { a.open().await })
-            .await
-            .map_err(|e| DeviceError::io("opening a node's CAN link", std::io::Error::other(e)))?
-            .map_err(DeviceError::from)
     }
 
     /// One CANopen node (with its role and its random stream): its task on its own end of the
@@ -460,10 +445,11 @@ impl VirtualBench {
             tx,
             w.state_rx.clone(),
         );
-        self.tasks.push(
-            self.devices
-                .spawn(crate::node::run(node, rx, w.shutdown_rx.clone())),
-        );
+        self.tasks.push(tokio::spawn(crate::node::run(
+            node,
+            rx,
+            w.shutdown_rx.clone(),
+        )));
         self.nodes.push(NodeInfo { device, node: id });
         faults
     }
@@ -590,8 +576,7 @@ impl VirtualBench {
                 abort.abort();
             }
         }
-        let mut threads = std::mem::take(&mut self.threads);
-        threads.extend(self.devices.stop());
+        let threads = std::mem::take(&mut self.threads);
         let _ = tokio::task::spawn_blocking(move || {
             for t in threads {
                 let _ = t.join();
@@ -628,7 +613,6 @@ fn link_folder(
 }
 
 /// The bus the CANopen nodes attach to.
-#[derive(Clone)]
 enum Attach {
     Memory(MemoryBus),
     Socketcan(String),

@@ -7,9 +7,6 @@
 //! seed = 7                      # seed of the simulation and of the random faults
 //! link_dir = "/tmp/rb"          # optional: folder of the stable pty links (default: a new
 //!                               # temporary folder, removed at shutdown)
-//! realtime_priority = 10        # SCHED_FIFO priority of the bench's threads (physics, IMU, CAN
-//!                               # devices), 1..=99; 0: ordinary scheduling. Refused (no
-//!                               # CAP_SYS_NICE): a warning, and ordinary scheduling
 //!
 //! [imu]                         # a KVH 1775 on a pty (absent: no IMU)
 //! format = "a"                  # "a" (36 B) or "b" (40 B, with a µs time stamp)
@@ -510,24 +507,12 @@ pub struct VirtualBenchConfig {
     pub seed: u64,
     /// Folder of the stable pty links; `None`: a temporary folder.
     pub link_dir: Option<PathBuf>,
-    /// SCHED_FIFO priority of the bench's threads (physics, IMU, CAN devices), 1..=99; 0:
-    /// ordinary scheduling. Real devices do not share a CPU with their master: at ordinary
-    /// priority, on a loaded host, the bench's threads were descheduled for tens to hundreds of
-    /// ms (and while holding the locks they share), and every input stopped (issue 14).
-    pub realtime_priority: u8,
     /// The IMU, if any.
     pub imu: Option<ImuConfig>,
     /// The CANopen nodes, if any.
     pub can: Option<CanConfig>,
     /// Scheduled faults.
     pub events: Vec<FaultEvent>,
-}
-
-/// The bench's threads' SCHED_FIFO priority when the profile does not say.
-pub const DEFAULT_REALTIME_PRIORITY: u8 = 10;
-
-fn default_realtime_priority() -> u8 {
-    DEFAULT_REALTIME_PRIORITY
 }
 
 #[derive(Deserialize)]
@@ -538,8 +523,6 @@ struct RawProfile {
     seed: u64,
     #[serde(default)]
     link_dir: Option<PathBuf>,
-    #[serde(default = "default_realtime_priority")]
-    realtime_priority: u8,
     #[serde(default)]
     imu: Option<ImuConfig>,
     #[serde(default)]
@@ -666,7 +649,6 @@ impl VirtualBenchConfig {
             sim,
             seed: raw.seed,
             link_dir: raw.link_dir.map(|d| base.join(d)),
-            realtime_priority: raw.realtime_priority,
             imu: raw.imu,
             can,
             events: raw.events,

@@ -316,7 +316,7 @@ pub(crate) fn spawn(
     faults: FaultHandle,
     sampler: Sampler,
     stop: Arc<AtomicBool>,
-    (seed, priority): (u64, u8),
+    seed: u64,
 ) -> Result<ImuTask, DeviceError> {
     let pty = open_pty().map_err(|e| DeviceError::io("opening the IMU's pty", e))?;
     link.point_to(&pty.slave).map_err(|e| {
@@ -333,10 +333,7 @@ pub(crate) fn spawn(
     let peer2 = peer.clone();
     let thread = std::thread::Builder::new()
         .name("virtual-kvh".into())
-        .spawn(move || {
-            crate::devthread::raise_priority(priority, "virtual-kvh");
-            run(maker, pty, link, faults, sampler, stop, rng, peer2)
-        })
+        .spawn(move || run(maker, pty, link, faults, sampler, stop, rng, peer2))
         .map_err(|e| DeviceError::io("starting the IMU's thread", e))?;
     Ok(ImuTask {
         thread,

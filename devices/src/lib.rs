@@ -87,7 +87,6 @@
 
 mod bench;
 pub mod config;
-mod devthread;
 mod drive;
 pub mod dut;
 pub mod eds;

@@ -112,7 +112,6 @@ pub(crate) fn spawn(
     tx: watch::Sender<TrueState>,
     history: crate::truth::TruthHistory,
     stop: Arc<AtomicBool>,
-    priority: u8,
 ) -> Result<JoinHandle<()>, DeviceError> {
     let period_s = sim.true_period();
     let mut unwrap = EncoderUnwrap {
@@ -123,7 +122,6 @@ pub(crate) fn spawn(
     std::thread::Builder::new()
         .name("virtual-bench-physics".into())
         .spawn(move || {
-            crate::devthread::raise_priority(priority, "virtual-bench-physics");
             let period = Duration::from_secs_f64(period_s);
             let mut next = Instant::now() + period;
             let mut resyncs = 0;

@@ -161,8 +161,7 @@ pub(crate) struct SlcanTask {
     pub(crate) link: PathBuf,
 }
 
-/// Creates the pty and its stable link and starts the adapter's task on `bus`, on the current
-/// runtime.
+/// Creates the pty and its stable link and starts the adapter's task on `bus`.
 pub(crate) fn spawn(
     link: StableLink,
     faults: FaultHandle,
@@ -170,28 +169,6 @@ pub(crate) fn spawn(
     shutdown: watch::Receiver<bool>,
     seed: u64,
 ) -> Result<SlcanTask, DeviceError> {
-    let (link, task) = prepare(link, faults, bus, shutdown, seed)?;
-    Ok(SlcanTask {
-        task: tokio::spawn(task),
-        link,
-    })
-}
-
-/// Creates the pty and its stable link; the adapter's task on `bus`, for the caller to spawn
-/// where it runs its devices.
-pub(crate) fn prepare(
-    link: StableLink,
-    faults: FaultHandle,
-    bus: MemoryBus,
-    shutdown: watch::Receiver<bool>,
-    seed: u64,
-) -> Result<
-    (
-        PathBuf,
-        impl std::future::Future<Output = ()> + Send + 'static,
-    ),
-    DeviceError,
-> {
     let fd = new_master(&link).map_err(|e| {
         DeviceError::io(
             format!("creating the slcan pty at {}", link.path().display()),
@@ -209,7 +186,8 @@ pub(crate) fn prepare(
         epoch: Instant::now(),
         out: Vec::with_capacity(256),
     };
-    Ok((path, run(bridge, fd, link, bus, shutdown)))
+    let task = tokio::spawn(run(bridge, fd, link, bus, shutdown));
+    Ok(SlcanTask { task, link: path })
 }
 
 /// A second slcan adapter on the bench's bus, for a third-party host (python-can's `slcan`

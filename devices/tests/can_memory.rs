@@ -93,68 +93,6 @@ async fn sdo_write(m: &mut Master, n: u8, index: u16, sub: u8, data: &[u8]) -> R
     }
 }
 
-/// The nodes answer every SYNC and keep their heartbeats while the runtime that started the
-/// bench is held (its one thread blocked for 400 ms, as a stuck worker of the service's
-/// runtime is in `run --virtual`): they run on the bench's own device thread. As tasks on the
-/// starter's runtime they were silent for as long (issue 14: no TPDO and the master's
-/// heartbeat unheard for 230-320 ms, then the drive's EMCY 0x8130).
-#[test]
-fn the_nodes_answer_while_the_runtime_that_started_them_is_blocked() {
-    let starter = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap();
-    let bus = MemoryBus::new("test", MEMORY_BUS_CAPACITY);
-    let bench = starter
-        .block_on(VirtualBench::start(
-            common::profile(NODES),
-            CanBusChoice::Memory(bus.clone()),
-        ))
-        .unwrap();
-    let (ready_tx, ready_rx) = std::sync::mpsc::channel();
-    let master = std::thread::spawn(move || {
-        let rt = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
-            .build()
-            .unwrap();
-        rt.block_on(async move {
-            let (tx, rx) = bus.open();
-            let mut m = Master::new(tx, rx);
-            m.nmt_start_all().await;
-            let _ = m.collect(Duration::from_millis(200)).await;
-            ready_tx.send(()).unwrap();
-            // 30 SYNCs 10 ms apart, all within the 400 ms the starter is blocked.
-            m.syncs(
-                30,
-                Duration::from_millis(10),
-                Duration::from_millis(20),
-                |_| vec![],
-            )
-            .await
-        })
-    });
-    ready_rx.recv().unwrap();
-    let blocked = std::time::Instant::now();
-    starter.block_on(async { std::thread::sleep(Duration::from_millis(400)) });
-    let frames = master.join().unwrap();
-    assert!(blocked.elapsed() >= Duration::from_millis(400));
-    for id in [0x185, 0x186, 0x181] {
-        assert!(
-            count(&frames, id) >= 27,
-            "{id:#x}: {} answers to 30 SYNCs while the starter was blocked",
-            count(&frames, id)
-        );
-    }
-    for hb in [0x705, 0x706, 0x701] {
-        assert!(
-            count(&frames, hb) >= 4,
-            "heartbeat {hb:#x}: {}",
-            count(&frames, hb)
-        );
-    }
-    starter.block_on(bench.shutdown());
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn nodes_boot_pre_operational_and_send_pdos_after_start_on_every_sync() {
     let (bench, mut m) = start().await;

@@ -53,10 +53,6 @@ fn refused(body: &str) -> String {
 fn bad_profiles_are_refused_by_key_value_and_what_is_allowed() {
     for (body, want) in [
         (
-            "realtime_priority = 100\n",
-            &["bad.toml", "realtime_priority", "100", "1..=99"][..],
-        ),
-        (
             "[imu]\nrate_hz = 6000.0\n",
             &["bad.toml", "imu.rate_hz", "6000", "1..=5000"][..],
         ),

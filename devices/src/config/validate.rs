@@ -24,12 +24,6 @@ impl VirtualBenchConfig {
     /// Checks every value against the bench config and the protocols (also run by
     /// [`crate::VirtualBench::start`], so a profile built in code is checked too).
     pub fn validate(&self) -> Result<(), ConfigError> {
-        Checker::new(self.file.as_str(), "").check(
-            self.realtime_priority <= 99,
-            "realtime_priority",
-            self.realtime_priority,
-            "0 (ordinary scheduling) or a SCHED_FIFO priority 1..=99",
-        )?;
         let mut devices = vec![];
         if let Some(imu) = &self.imu {
             self.check_imu(imu)?;
