@@ -161,6 +161,7 @@ impl VirtualBench {
         can: CanBusChoice,
     ) -> Result<VirtualBench, DeviceError> {
         config.validate()?;
+        crate::watch::init();
         let sim = Simulator::new(&config.bench, &config.sim, config.seed)?;
         // Each device samples the bench's sensors at its own instants, from a bank of its own.
         let banks = Banks {

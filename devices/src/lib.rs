@@ -98,6 +98,7 @@ mod pty;
 mod runner;
 mod slcan;
 pub mod truth;
+mod watch;
 
 pub use bench::{
     BenchFaults, CanBusChoice, CanEndpoint, MEMORY_BUS_CAPACITY, NodeInfo, VirtualBench,

@@ -117,6 +117,7 @@ async fn one(rate: f64, priority: u8, secs: u64) -> String {
     .await
     .expect("the run");
     let (first, timed, given_up) = tracking.await.expect("the tracking sampler");
+    let physics = v.bench.true_state();
     v.bench.shutdown().await;
     let compute_s = report.loop_stats.compute.mean().unwrap_or(0.0);
     let [on_true, on_host] = track(&timed, compute_s);
@@ -127,6 +128,7 @@ async fn one(rate: f64, priority: u8, secs: u64) -> String {
     format!(
         "{}\n{}\n{}\n  ({given_up} points given up: the gauge unchanged for {} ms)\n\
          former measure (the gauge taken as period/2 old, the truth as a physics step/2):\n{}\n{}\n\
+         physics            {} resyncs\n\
          quick stops        {:?}",
         report.loop_stats,
         on_true.show("on the bench's true time"),
@@ -134,6 +136,7 @@ async fn one(rate: f64, priority: u8, secs: u64) -> String {
         CHANGE_WAIT_S * 1e3,
         former_true.brief("on the bench's true time"),
         former_host.brief("on the host's clock"),
+        physics.resyncs,
         report.quick_stop_reasons
     )
 }
