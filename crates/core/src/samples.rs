@@ -12,10 +12,15 @@
 //! not increase or an unknown column is an error naming the file, line and column.
 
 use std::fs::File;
-use std::io::{Read, Write};
+use std::io::Read;
 use std::path::Path;
 
 use crate::Channel;
+
+mod fast;
+mod write;
+
+pub use write::SamplesWriter;
 
 /// One row of the samples CSV.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -199,7 +204,7 @@ fn check_field(raw: &[u8]) -> Result<bool, SamplesErrorKind> {
     if field.is_empty() {
         return Ok(false);
     }
-    if plain_decimal(field) {
+    if fast::plain_len(field) == Some(field.len()) {
         return Ok(true);
     }
     parse_field(field).map(|v| v.is_some())
@@ -223,45 +228,6 @@ fn digit_run(f: &[u8]) -> usize {
         i += 1;
     }
     i
-}
-
-/// Whether `f` is a plain decimal that is surely finite (see [`check_field`]).
-#[inline]
-fn plain_decimal(f: &[u8]) -> bool {
-    let mut i = usize::from(matches!(f.first(), Some(b'+' | b'-')));
-    let mantissa_start = i;
-    let mut digits = 0usize;
-    let mut run = digit_run(&f[i..]);
-    i += run;
-    digits += run;
-    if i < f.len() && f[i] == b'.' {
-        i += 1;
-        run = digit_run(&f[i..]);
-        i += run;
-        digits += run;
-    }
-    if digits == 0 || i - mantissa_start > 40 {
-        return false;
-    }
-    if i == f.len() {
-        return true;
-    }
-    if !matches!(f[i], b'e' | b'E') {
-        return false;
-    }
-    i += 1;
-    if i < f.len() && matches!(f[i], b'+' | b'-') {
-        i += 1;
-    }
-    let exp_start = i;
-    let mut exp = 0u32;
-    while i < f.len() && f[i].is_ascii_digit() {
-        exp = exp
-            .saturating_mul(10)
-            .saturating_add(u32::from(f[i] - b'0'));
-        i += 1;
-    }
-    i == f.len() && (1..=3).contains(&(i - exp_start)) && exp < 250
 }
 
 /// The value columns of [`SampleColumns`], by index.
@@ -713,10 +679,48 @@ fn read_columns_split(
 ) -> Result<SampleColumns, SamplesError> {
     let reader = SamplesReader::open(path)?;
     let two_cores = std::thread::available_parallelism().is_ok_and(|n| n.get() >= 2);
-    if two_cores && let Some(cols) = read_halves(path, &reader, wanted, min_bytes) {
+    let start = reader.csv.position().byte();
+    let split = if two_cores {
+        split_point(path, start, min_bytes)
+    } else {
+        None
+    };
+    let plan = fast::Plan::new(&reader.columns, wanted);
+    if let Some(cols) = fast::read(path, start, split, &plan) {
+        return Ok(cols);
+    }
+    if split.is_some()
+        && let Some(cols) = read_halves(path, &reader, wanted, min_bytes)
+    {
         return Ok(cols);
     }
     reader.read_columns(wanted)
+}
+
+/// Where the second half of the file's rows starts: after the first line end at or past the
+/// middle of the rows from byte `start`; `None` for a file under `min_bytes` or without a line
+/// end past the middle.
+fn split_point(path: &Path, start: u64, min_bytes: u64) -> Option<u64> {
+    use std::io::{Seek, SeekFrom};
+    let size = std::fs::metadata(path).ok()?.len();
+    if size < min_bytes || size <= start {
+        return None;
+    }
+    let mid = start + (size - start) / 2;
+    let mut probe = File::open(path).ok()?;
+    probe.seek(SeekFrom::Start(mid)).ok()?;
+    let mut buf = vec![0u8; 1 << 16];
+    let mut at = mid;
+    loop {
+        let n = probe.read(&mut buf).ok()?;
+        if n == 0 {
+            return None;
+        }
+        if let Some(k) = buf[..n].iter().position(|&b| b == b'\n') {
+            return Some(at + k as u64 + 1);
+        }
+        at += n as u64;
+    }
 }
 
 /// A reader that notes whether a quote passed through it.
@@ -743,27 +747,7 @@ fn read_halves(
 ) -> Option<SampleColumns> {
     use std::io::{Seek, SeekFrom};
     let start = header.csv.position().byte();
-    let size = std::fs::metadata(path).ok()?.len();
-    if size < min_bytes || size <= start {
-        return None;
-    }
-    // The second half starts after the first line end at or past the middle.
-    let mid = start + (size - start) / 2;
-    let mut probe = File::open(path).ok()?;
-    probe.seek(SeekFrom::Start(mid)).ok()?;
-    let mut buf = vec![0u8; 1 << 16];
-    let mut at = mid;
-    let split = loop {
-        let n = probe.read(&mut buf).ok()?;
-        if n == 0 {
-            return None;
-        }
-        if let Some(k) = buf[..n].iter().position(|&b| b == b'\n') {
-            break at + k as u64 + 1;
-        }
-        at += n as u64;
-    };
-    drop(buf);
+    let split = split_point(path, start, min_bytes)?;
     let half = |from: u64, len: Option<u64>| -> Option<(SampleColumns, bool)> {
         let mut file = File::open(path).ok()?;
         file.seek(SeekFrom::Start(from)).ok()?;
@@ -815,73 +799,6 @@ fn read_halves(
         out.unkept_values[k] |= rest.unkept_values[k];
     }
     Some(out)
-}
-
-/// Writes the samples CSV. Numbers are written with Rust's shortest round-trip formatting, so a
-/// file read back gives the same `f64`s bit for bit.
-pub struct SamplesWriter<W: Write> {
-    out: W,
-    columns: Vec<Column>,
-    line: String,
-}
-
-impl<W: Write> SamplesWriter<W> {
-    /// Starts a file with the given columns (`t` is always written first and need not be listed).
-    pub fn new(mut out: W, columns: &[Column]) -> std::io::Result<Self> {
-        let mut cols = vec![Column::Time];
-        cols.extend(
-            Column::ALL
-                .into_iter()
-                .filter(|c| *c != Column::Time && columns.contains(c)),
-        );
-        let header: Vec<&str> = cols.iter().map(|c| c.name()).collect();
-        writeln!(out, "{}", header.join(","))?;
-        Ok(SamplesWriter {
-            out,
-            columns: cols,
-            line: String::new(),
-        })
-    }
-
-    /// Writes one row; values of columns not in the header are ignored.
-    ///
-    /// A NaN or infinite value is refused (`InvalidInput`, naming the column and the row's
-    /// time) and nothing of the row is written: the reader would refuse the file.
-    pub fn write(&mut self, row: &SampleRow) -> std::io::Result<()> {
-        use std::fmt::Write as _;
-        self.line.clear();
-        for (i, c) in self.columns.iter().enumerate() {
-            if i > 0 {
-                self.line.push(',');
-            }
-            let v = match c {
-                Column::Time => Some(row.t),
-                Column::Channel(ch) => row.get(*ch),
-                Column::OmegaTrue => row.omega_true,
-            };
-            if let Some(v) = v {
-                if !v.is_finite() {
-                    return Err(std::io::Error::new(
-                        std::io::ErrorKind::InvalidInput,
-                        format!(
-                            "samples row at t = {} s: column `{}` is {v}, expected a finite number",
-                            row.t,
-                            c.name()
-                        ),
-                    ));
-                }
-                let _ = write!(self.line, "{v:?}");
-            }
-        }
-        self.line.push('\n');
-        self.out.write_all(self.line.as_bytes())
-    }
-
-    /// Flushes and returns the writer.
-    pub fn finish(mut self) -> std::io::Result<W> {
-        self.out.flush()?;
-        Ok(self.out)
-    }
 }
 
 #[cfg(test)]
@@ -1053,7 +970,7 @@ mod tests {
     /// Awkward fields: signed zeros, subnormals and their rounding edges, the largest
     /// finite and just past it, 17 and 800 digits, halfway cases, exponent forms, and what
     /// `str::parse` refuses.
-    const AWKWARD: &[&str] = &[
+    pub(super) const AWKWARD: &[&str] = &[
         "0",
         "-0",
         "+0",
@@ -1334,7 +1251,7 @@ mod tests {
     }
 
     /// The columns' bits (NaN for missing compares equal), for exact comparison.
-    fn col_bits(c: &SampleColumns) -> Vec<Vec<u64>> {
+    pub(super) fn col_bits(c: &SampleColumns) -> Vec<Vec<u64>> {
         let mut out = vec![c.t.iter().map(|v| v.to_bits()).collect()];
         for k in 0..VALUE_COLUMNS.len() {
             out.push(c.values[k].iter().flatten().map(|v| v.to_bits()).collect());
