@@ -213,14 +213,18 @@ fn check_field(raw: &[u8]) -> Result<bool, SamplesErrorKind> {
 /// The number of ASCII digits `f` starts with, eight bytes at a time.
 #[inline]
 fn digit_run(f: &[u8]) -> usize {
+    const THREES: u64 = 0x3030_3030_3030_3030;
+    const HIGH: u64 = 0xF0F0_F0F0_F0F0_F0F0;
     let mut i = 0;
     while let Some(chunk) = f.get(i..i + 8) {
         let x = u64::from_le_bytes(chunk.try_into().unwrap_or([0; 8]));
-        // Each byte is a digit iff its high nibble is 3 and adding 6 keeps it 3.
-        let high = x & 0xF0F0_F0F0_F0F0_F0F0;
-        let carry = x.wrapping_add(0x0606_0606_0606_0606) & 0xF0F0_F0F0_F0F0_F0F0;
-        if high != 0x3030_3030_3030_3030 || carry != 0x3030_3030_3030_3030 {
-            break;
+        // A byte is a digit iff its high nibble is 3 and adding 6 keeps it 3. The sum's
+        // carries run from a non-digit byte upwards only, so every byte below the first
+        // non-digit one is judged right: the first nonzero byte of `other` is that one.
+        let other =
+            ((x & HIGH) ^ THREES) | ((x.wrapping_add(0x0606_0606_0606_0606) & HIGH) ^ THREES);
+        if other != 0 {
+            return i + (other.trailing_zeros() / 8) as usize;
         }
         i += 8;
     }

@@ -614,6 +614,46 @@ mod tests {
         assert!(refused > 40, "{refused}");
     }
 
+    /// The eight-at-a-time digit count is the byte loop's, for every byte value at every
+    /// position after a run of digits, and on random mixes of digits and other bytes.
+    #[test]
+    fn digit_runs_count_as_a_byte_loop() {
+        let naive = |f: &[u8]| f.iter().take_while(|b| b.is_ascii_digit()).count();
+        let mut cases: Vec<Vec<u8>> = Vec::new();
+        for run in 0..20 {
+            for b in 0..=255u8 {
+                let mut f = vec![b'7'; run];
+                f.push(b);
+                f.extend_from_slice(b"\xff\xfa12345678");
+                cases.push(f);
+            }
+        }
+        let mut x: u64 = 0x1234_5678_9ABC_DEF1;
+        for _ in 0..20_000 {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            let len = (x % 30) as usize;
+            let f: Vec<u8> = (0..len)
+                .map(|k| {
+                    let r = (x >> (k % 8 * 8)) as u8;
+                    if r.is_multiple_of(5) {
+                        r
+                    } else {
+                        b'0' + r % 10
+                    }
+                })
+                .collect();
+            cases.push(f);
+        }
+        let mut longest = 0;
+        for f in &cases {
+            assert_eq!(digit_run(f), naive(f), "{f:?}");
+            longest = longest.max(naive(f));
+        }
+        assert!(longest >= 19, "{longest}");
+    }
+
     #[test]
     fn plain_decimals_are_measured_as_the_checker_decides() {
         for (f, len) in [
