@@ -663,12 +663,20 @@ pub fn read_samples(path: &Path) -> Result<Vec<SampleRow>, SamplesError> {
 /// Reads `t` and the `wanted` value columns of a samples CSV file, checking every field (see
 /// [`SamplesReader::read_columns`]).
 ///
+/// The `csv` crate reads the header. The rows are first read by a fast path for quote-free
+/// numeric rows (one pass a row over the file's bytes, splitting and parsing at once, in a
+/// 256 KiB buffer), which gives up on any row it does not accept (a quote, a byte that is not
+/// part of a number, a field count other than the header's, an empty or non-increasing `t`, a
+/// value that is not a finite number); the `csv` path then reads the file, as below, and gives
+/// the result or the error with its row and column. Both paths give the same columns, bit for
+/// bit, where the fast path accepts a file.
+///
 /// A file of at least [`SPLIT_MIN_BYTES`] is read in two halves on two threads where the
-/// machine has two cores: the second half starts after the first line end past the middle.
-/// The result is that of reading the file in one pass, bit for bit: the halves are joined only
-/// when both read without error, neither holds a quote (a quoted field could hold a line end),
-/// and time increases across the join; otherwise the file is read again in one pass, which
-/// gives the error with its line.
+/// machine has two cores (by either path): the second half starts after the first line end
+/// past the middle. The result is that of reading the file in one pass, bit for bit: the
+/// halves are joined only when both read without error, neither holds a quote (a quoted field
+/// could hold a line end), and time increases across the join; otherwise the file is read
+/// again in one pass, which gives the error with its line.
 pub fn read_columns(path: &Path, wanted: &[Column]) -> Result<SampleColumns, SamplesError> {
     read_columns_split(path, wanted, SPLIT_MIN_BYTES)
 }
