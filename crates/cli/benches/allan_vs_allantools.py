@@ -11,8 +11,10 @@ folder, then runs, best of three each:
 - `ratebench allan --input FILE --channel gyro` (build it first: `cargo build --release -p
   ratebench`; the default binary is target/release/ratebench);
 - `python3 -c "import pandas, allantools; ...read_csv...; oadev(gyro, rate, 'freq', 'octave')"`.
-It prints the wall time and the peak resident memory of each process (wait4's ru_maxrss), the
-ratio, and the load average. Without pandas or allantools it prints `SKIPPED:` for the peer.
+It prints the wall time, the CPU time (user + system, all threads) and the peak resident memory
+of each process (wait4's ru_utime, ru_stime, ru_maxrss), the ratio, and the load average. On a
+loaded machine the wall times swing (ratebench's two reading threads then share cores with
+others); the CPU times vary less. Without pandas or allantools it prints `SKIPPED:` for the peer.
 Nothing here is run by CI.
 """
 
@@ -58,7 +60,7 @@ def write_file(path, rows):
 
 
 def run(cmd):
-    """(wall s, peak RSS MiB, stdout) of one process."""
+    """(wall s, peak RSS MiB, stdout, CPU s) of one process."""
     t0 = time.perf_counter()
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     out = p.stdout.read()
@@ -68,12 +70,14 @@ def run(cmd):
     p.returncode = os.waitstatus_to_exitcode(status)
     if p.returncode != 0:
         raise RuntimeError(f"{cmd[0]} exited with {p.returncode}: {err.decode()[-400:]}")
-    return dt, usage.ru_maxrss / 1024.0, out.decode()
+    return dt, usage.ru_maxrss / 1024.0, out.decode(), usage.ru_utime + usage.ru_stime
 
 
 def best(cmd, runs=3):
+    """(best wall s, largest peak RSS MiB, stdout, least CPU s) of `runs` runs."""
     results = [run(cmd) for _ in range(runs)]
-    return min(r[0] for r in results), max(r[1] for r in results), results[0][2]
+    return (min(r[0] for r in results), max(r[1] for r in results), results[0][2],
+            min(r[3] for r in results))
 
 
 def load():
@@ -96,19 +100,21 @@ def main():
         write_file(path, args.rows)
         size = os.path.getsize(path) / 2**20
         print(f"samples CSV: {args.rows} rows, {size:.1f} MiB (load {load()})")
-        ours, ours_rss, out = best([args.bin, "allan", "--input", path, "--channel", "gyro"])
-        print(f"ratebench allan: {ours * 1e3:.0f} ms, peak RSS {ours_rss:.1f} MiB")
+        ours, ours_rss, out, ours_cpu = best(
+            [args.bin, "allan", "--input", path, "--channel", "gyro"])
+        print(f"ratebench allan: {ours * 1e3:.0f} ms, CPU {ours_cpu * 1e3:.0f} ms, peak RSS "
+              f"{ours_rss:.1f} MiB")
         try:
             import allantools  # noqa: F401
             import pandas  # noqa: F401
         except ImportError as e:
             print(f"SKIPPED: allantools.oadev with pandas ({e})")
             return
-        theirs, theirs_rss, _ = best([sys.executable, "-c", PEER, path])
-        print(f"pandas.read_csv + allantools.oadev: {theirs * 1e3:.0f} ms, peak RSS "
-              f"{theirs_rss:.1f} MiB")
+        theirs, theirs_rss, _, theirs_cpu = best([sys.executable, "-c", PEER, path])
+        print(f"pandas.read_csv + allantools.oadev: {theirs * 1e3:.0f} ms, CPU "
+              f"{theirs_cpu * 1e3:.0f} ms, peak RSS {theirs_rss:.1f} MiB")
         print(f"ratio: ratebench allan is {theirs / ours:.1f}x faster, whole process against "
-              f"whole process (load {load()})")
+              f"whole process ({theirs_cpu / ours_cpu:.1f}x less CPU) (load {load()})")
 
 
 main()
