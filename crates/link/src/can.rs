@@ -66,7 +66,10 @@ pub enum CanEvent {
     Frame {
         /// The frame.
         frame: CanFrame,
-        /// Receipt time.
+        /// Receipt time: on SocketCAN the kernel's receive time stamp (SO_TIMESTAMPNS) where
+        /// the kernel gives one, else the time it was read; on the memory bus the instant it was
+        /// sent (a wire delivers a frame to every node at once); on slcan the time its line was
+        /// read.
         at: Instant,
     },
     /// A bus error: a SocketCAN error frame, or an slcan adapter's error or state report.
@@ -130,7 +133,11 @@ impl CanTx {
             TxInner::Slcan(s) => s.send(frame).await,
             TxInner::Memory { id, tx, .. } => {
                 // With no receiver attached the frame is simply not heard, as on a wire.
-                let _ = tx.send(BusFrame { from: *id, frame });
+                let _ = tx.send(BusFrame {
+                    from: *id,
+                    frame,
+                    at: Instant::now(),
+                });
                 Ok(())
             }
         }
@@ -178,11 +185,17 @@ impl CanRx {
     pub async fn recv(&mut self) -> Result<CanEvent, LinkError> {
         match &mut self.0 {
             RxInner::Socket(s, name) => {
-                let frame = s.read_frame().await.map_err(|source| LinkError::Io {
-                    what: name.to_string(),
-                    source,
-                })?;
-                let at = Instant::now();
+                let (frame, stamps) =
+                    s.read_frame_with_timestamps()
+                        .await
+                        .map_err(|source| LinkError::Io {
+                            what: name.to_string(),
+                            source,
+                        })?;
+                let at = stamps
+                    .socket
+                    .and_then(|t| kernel_instant(t, std::time::SystemTime::now(), Instant::now()))
+                    .unwrap_or_else(Instant::now);
                 Ok(match frame {
                     CanFrame::Error(e) => CanEvent::BusError {
                         frame: Some(frame),
@@ -199,7 +212,7 @@ impl CanRx {
                     Ok(f) => {
                         return Ok(CanEvent::Frame {
                             frame: f.frame,
-                            at: Instant::now(),
+                            at: f.at,
                         });
                     }
                     Err(broadcast::error::RecvError::Lagged(n)) => return Ok(CanEvent::Lost(n)),
@@ -210,6 +223,22 @@ impl CanRx {
             },
         }
     }
+}
+
+/// The host instant of a kernel receive time stamp `stamp` (wall clock), given the wall clock
+/// `now_wall` and the monotonic clock `now` read together: `now` less the stamp's age. `None`
+/// for a stamp in the future or more than 10 s old (the wall clock was stepped): the frame then
+/// takes its read time.
+pub(crate) fn kernel_instant(
+    stamp: std::time::SystemTime,
+    now_wall: std::time::SystemTime,
+    now: Instant,
+) -> Option<Instant> {
+    let age = now_wall.duration_since(stamp).ok()?;
+    if age > std::time::Duration::from_secs(10) {
+        return None;
+    }
+    now.checked_sub(age)
 }
 
 /// Opens a CAN link from its config.
@@ -227,6 +256,9 @@ pub async fn open_can(config: &CanLinkConfig) -> Result<(CanTx, CanRx), LinkErro
                     what: format!("socketcan {interface} (error filter)"),
                     source,
                 })?;
+            // The kernel's receive time stamp of each frame (SO_TIMESTAMPNS), where the kernel
+            // gives one; without it, frames take the time they are read.
+            let _ = s.set_recv_timestamp(true);
             let s = Arc::new(s);
             let name: Arc<str> = format!("socketcan:{interface}").into();
             Ok((
@@ -253,6 +285,44 @@ mod tests {
 
     fn frame(id: u16, data: &[u8]) -> CanFrame {
         CanFrame::new(StandardId::new(id).unwrap(), data).unwrap()
+    }
+
+    #[test]
+    fn a_kernel_stamp_becomes_the_instant_its_age_ago() {
+        use std::time::{Duration, SystemTime};
+        let wall = SystemTime::UNIX_EPOCH + Duration::from_secs(1_800_000_000);
+        let now = Instant::now();
+        let at = kernel_instant(wall - Duration::from_micros(250), wall, now).unwrap();
+        assert_eq!(now - at, Duration::from_micros(250));
+        // From the future, or older than 10 s (a stepped wall clock): none.
+        assert_eq!(
+            kernel_instant(wall + Duration::from_micros(1), wall, now),
+            None
+        );
+        assert_eq!(
+            kernel_instant(wall - Duration::from_secs(11), wall, now),
+            None
+        );
+    }
+
+    /// A frame on the memory bus is received at the instant it was sent, however late the
+    /// receiver reads it (as on a wire).
+    #[tokio::test]
+    async fn memory_frames_carry_the_instant_they_were_sent() {
+        let bus = MemoryBus::new("t", 8);
+        let (a_tx, _a_rx) = bus.open();
+        let (_b_tx, mut b_rx) = bus.open();
+        let before = Instant::now();
+        a_tx.send(frame(0x80, &[])).await.unwrap();
+        let sent = Instant::now();
+        tokio::time::sleep(std::time::Duration::from_millis(3)).await;
+        match b_rx.recv().await.unwrap() {
+            CanEvent::Frame { at, .. } => {
+                assert!(at >= before && at <= sent, "{at:?} not in the send");
+                assert!(Instant::now() - at >= std::time::Duration::from_millis(3));
+            }
+            other => panic!("{other:?}"),
+        }
     }
 
     #[test]

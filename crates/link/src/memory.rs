@@ -9,11 +9,13 @@ use tokio::sync::broadcast;
 use crate::can::{CanRx, CanTx};
 
 /// A frame on the memory bus, with the port that sent it (ports do not hear themselves, like a
-/// SocketCAN raw socket without `CAN_RAW_RECV_OWN_MSGS`).
+/// SocketCAN raw socket without `CAN_RAW_RECV_OWN_MSGS`) and the instant it was sent: as on a
+/// wire, every port receives it at that instant, however late its task reads it.
 #[derive(Debug, Clone)]
 pub(crate) struct BusFrame {
     pub(crate) from: u64,
     pub(crate) frame: CanFrame,
+    pub(crate) at: tokio::time::Instant,
 }
 
 /// An in-memory CAN bus. Clone it to share; [`MemoryBus::open`] attaches a port.

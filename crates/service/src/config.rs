@@ -77,6 +77,9 @@
 //! link = { transport = "socketcan", interface = "can0" }
 //! # or: link = { transport = "slcan", path = "/dev/ttyACM0", bitrate = 500000, baud = 115200 }
 //! sync_rate_hz = 1000.0         # SYNC (and RPDO) rate, Hz, 1..=control rate
+//! stamp = "sync"                # CAN samples stamped by their SYNC ("sync") or on receipt
+//! sync_counter = 0              # SYNC counter overflow value (0x1019): 0 = none, 2..=240
+//! # tpdo_sync = [ { cob_id = 0x185, every = 2, start = 1 } ]  # TPDOs the counter tells
 //! encoder = { node = 5, units_per_revolution = 131072 }          # CiA 406 encoder (optional)
 //! accelerometer = { node = 32, tangential = { byte_offset = 0, type = "f32", scale = 1.0 },
 //!                   centripetal = { byte_offset = 4, type = "f32", scale = 1.0 } } # (optional)
@@ -481,6 +484,18 @@ pub struct CanConfig {
     /// SYNC (and RPDO) rate, Hz.
     #[serde(default = "default_sync_rate")]
     pub sync_rate_hz: f64,
+    /// How the CAN samples are stamped: `"sync"` (the time of the SYNC the TPDO answers, see
+    /// [`crate::samples::SyncClock`]) or `"receipt"` (the frame's receipt time).
+    #[serde(default)]
+    pub stamp: crate::samples::CanStamp,
+    /// The SYNC counter's overflow value (CiA 301 object 0x1019): 0, SYNC without a counter;
+    /// 2..=240, the SYNC carries a counter 1..=this (the nodes' 0x1019 must say the same).
+    #[serde(default)]
+    pub sync_counter: u8,
+    /// `[[service.can.tpdo_sync]]`: TPDOs whose SYNC the counter tells (their COB-ID,
+    /// transmission type `every` and SYNC start value `start`); needs `sync_counter`.
+    #[serde(default)]
+    pub tpdo_sync: Vec<crate::samples::TpdoSync>,
     /// The CiA 406 encoder node.
     #[serde(default)]
     pub encoder: Option<EncoderConfig>,
@@ -734,6 +749,40 @@ fn check_can(
         s,
         "1 Hz to the control rate",
     )?;
+    let n = can.sync_counter;
+    cc.check(
+        n == 0 || (2..=240).contains(&n),
+        "sync_counter",
+        n,
+        "0 (no SYNC counter) or 2..=240 (the counter's overflow value, 0x1019)",
+    )?;
+    for (i, t) in can.tpdo_sync.iter().enumerate() {
+        let key = |k: &str| format!("tpdo_sync[{i}].{k}");
+        cc.check(
+            n >= 2,
+            &key("cob_id"),
+            format!("{:#05x}", t.cob_id),
+            "a TPDO told by the SYNC counter: set sync_counter (2..=240) first",
+        )?;
+        cc.check(
+            (0x001..=0x7FF).contains(&t.cob_id) && t.cob_id != 0x080,
+            &key("cob_id"),
+            format!("{:#05x}", t.cob_id),
+            "an 11-bit COB-ID other than SYNC's (0x080)",
+        )?;
+        cc.check(
+            (1..=240).contains(&t.every) && n.is_multiple_of(t.every.max(1)),
+            &key("every"),
+            t.every,
+            &format!("a transmission type 1..=240 that divides sync_counter ({n})"),
+        )?;
+        cc.check(
+            (1..=n).contains(&t.start),
+            &key("start"),
+            t.start,
+            &format!("a SYNC start value 1..=sync_counter ({n})"),
+        )?;
+    }
     cc.check(
         is_label(&can.name),
         "name",

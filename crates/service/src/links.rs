@@ -23,7 +23,7 @@ use socketcan::CanFrame;
 use tokio::io::{AsyncRead, AsyncWrite};
 
 use crate::config::{AngleUnit, GyroOutput, KvhFormat, SerialConfig, Settings};
-use crate::samples::Sample;
+use crate::samples::{CanStamp, Sample, Stamp, SyncClock, SyncStamping};
 
 /// A boxed future, for the object-safe opener traits.
 pub type BoxFuture<'a, T> = Pin<Box<dyn Future<Output = T> + Send + 'a>>;
@@ -232,6 +232,37 @@ pub(crate) enum CanMessage {
     Bad(String),
 }
 
+/// Stamps the samples `msg` of a frame received at `t_rx_us` (its receipt time as the store
+/// took it) by the SYNC it answers ([`SyncClock::stamp`]); `floor` is applied to a SYNC's time
+/// (the store's [`crate::samples::SampleStore::stamp`] live, none in replay: by
+/// [`SyncClock`]'s rule it never moves one). Returns the stamp; on [`Stamp::Late`] the samples
+/// are removed. The same function stamps live and in replay.
+pub(crate) fn stamp_samples(
+    clock: &mut SyncClock,
+    frame: &CanFrame,
+    t_rx_us: u64,
+    msg: &mut CanMessage,
+    floor: impl Fn(u64) -> u64,
+) -> Option<Stamp> {
+    let CanMessage::Samples(samples) = msg else {
+        return None;
+    };
+    let cob = standard_data_id(frame)?;
+    let stamp = clock.stamp(cob, t_rx_us);
+    let t = match stamp {
+        Stamp::Sync(t) => floor(t),
+        Stamp::Receipt(t) => t,
+        Stamp::Late => {
+            samples.clear();
+            return Some(stamp);
+        }
+    };
+    for s in samples.iter_mut() {
+        s.t_us = t;
+    }
+    Some(stamp)
+}
+
 /// Sorts CAN frames by COB-ID and decodes them.
 #[derive(Debug, Clone)]
 pub(crate) struct CanDispatch {
@@ -240,6 +271,8 @@ pub(crate) struct CanDispatch {
     drive_tpdo: [(u16, PdoMapping); 2],
     /// The drive's latest feedback.
     pub feedback: Option<DriveFeedback>,
+    /// How the samples are stamped (the SYNC clock's configuration).
+    pub stamping: SyncStamping,
 }
 
 impl CanDispatch {
@@ -263,19 +296,36 @@ impl CanDispatch {
                 (PdoId::tpdo(2, drive)?.cob_id(), tpdo2),
             ],
             feedback: None,
+            stamping: SyncStamping::default(),
         })
     }
 
-    /// The dispatcher of the nodes `settings` configures.
+    /// The dispatcher of the nodes `settings` configures, stamping as it says
+    /// (`[service.can] stamp`, `sync_counter`, `tpdo_sync`, `sync_rate_hz`).
     pub fn from_settings(settings: &Settings) -> Result<Self, ratebench_canopen::Error> {
         let can = settings.service.can.as_ref();
-        CanDispatch::new(
+        let mut d = CanDispatch::new(
             can.and_then(|c| c.encoder.clone()),
             can.and_then(|c| c.accelerometer),
             settings.drive_node,
             settings.drive_pdos[2].clone(),
             settings.drive_pdos[3].clone(),
-        )
+        )?;
+        if let Some(c) = can {
+            d.stamping = SyncStamping {
+                mode: c.stamp,
+                counter_overflow: c.sync_counter,
+                tpdos: c.tpdo_sync.clone(),
+                period_us: (1e6 / c.sync_rate_hz).round() as u64,
+            };
+        }
+        Ok(d)
+    }
+
+    /// The same, stamping in `mode` (a recording's `can_stamps`).
+    pub fn with_mode(mut self, mode: CanStamp) -> Self {
+        self.stamping.mode = mode;
+        self
     }
 
     /// Decodes `frame` received at `t_us`.

@@ -10,6 +10,7 @@
 use std::collections::VecDeque;
 
 use ratebench_core::{Channel, SampleRow};
+use serde::Deserialize;
 
 /// One channel's sample.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -37,6 +38,8 @@ pub struct SampleStore {
     keep_us: u64,
     /// The end of the latest window taken.
     cut_us: u64,
+    /// The SYNCs sent, that the CAN samples are stamped with (under the store's lock).
+    pub sync: SyncClock,
 }
 
 impl SampleStore {
@@ -47,7 +50,17 @@ impl SampleStore {
             timeouts_us,
             keep_us,
             cut_us: 0,
+            sync: SyncClock::default(),
         }
+    }
+
+    /// Where a window cut at `now_us` ends: `now_us`, or with the CAN samples stamped by their
+    /// SYNC, a recent SYNC's time ([`SyncClock::window_end`]); never before the last cut.
+    pub fn window_end(&self, now_us: u64) -> u64 {
+        self.sync
+            .window_end(now_us)
+            .unwrap_or(now_us)
+            .max(self.cut_us)
     }
 
     /// A receipt time as the store takes it: `t_us`, but never before the end of a window
@@ -56,6 +69,11 @@ impl SampleStore {
     /// window held is final when it is cut (a recording of the stamped times replays exactly).
     pub fn stamp(&self, t_us: u64) -> u64 {
         t_us.max(self.cut_us)
+    }
+
+    /// The end of the latest window taken, µs.
+    pub fn cut_us(&self) -> u64 {
+        self.cut_us
     }
 
     /// Adds a sample (times of one channel are non-decreasing; an older one is dropped).
@@ -135,6 +153,247 @@ impl SampleStore {
     }
 }
 
+/// How CAN samples are stamped (`[service.can] stamp`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CanStamp {
+    /// With the time of the SYNC the TPDO answers (see [`SyncClock`]).
+    #[default]
+    Sync,
+    /// With the host's receipt time of the frame (recordings made before SYNC stamping).
+    Receipt,
+}
+
+impl CanStamp {
+    /// The name in `[service.can] stamp` and in a recording's `meta.toml` (`can_stamps`).
+    pub fn name(self) -> &'static str {
+        match self {
+            CanStamp::Sync => "sync",
+            CanStamp::Receipt => "receipt",
+        }
+    }
+}
+
+/// A TPDO sent on every `every`-th SYNC from the SYNC whose counter is `start` on (its
+/// transmission type and SYNC start value, sub-index 6, with the SYNC counter on): the SYNC it
+/// answers is known from the counter, even when it comes after the next SYNC
+/// (`[[service.can.tpdo_sync]]`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TpdoSync {
+    /// The TPDO's COB-ID.
+    pub cob_id: u16,
+    /// Its transmission type: it answers every `every`-th SYNC, 1..=240.
+    pub every: u8,
+    /// Its SYNC start value: the counter of the first SYNC it answers, 1..=the overflow value.
+    pub start: u8,
+}
+
+impl TpdoSync {
+    /// Whether the TPDO answers the SYNC with `counter` (1..=overflow; `overflow` is a
+    /// multiple of `every`, so the counters it answers are the same in every cycle).
+    fn answers(&self, counter: u8) -> bool {
+        let every = self.every.max(1);
+        counter >= 1 && (counter % every) == (self.start % every)
+    }
+}
+
+/// What the CAN samples' stamping needs to know: the mode, the SYNC counter, the TPDOs whose
+/// SYNC the counter tells, and the SYNC period.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct SyncStamping {
+    /// How CAN samples are stamped.
+    pub mode: CanStamp,
+    /// The SYNC counter's overflow value (0x1019): 0, no counter; 2..=240, the SYNC carries a
+    /// counter 1..=overflow.
+    pub counter_overflow: u8,
+    /// The TPDOs whose SYNC the counter tells.
+    pub tpdos: Vec<TpdoSync>,
+    /// The SYNC period, µs.
+    pub period_us: u64,
+}
+
+/// A SYNC the service sent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct SentSync {
+    /// Its number since the start (every SYNC sent counts).
+    seq: u64,
+    /// Its counter, if it carries one.
+    counter: Option<u8>,
+    /// When it was handed to the bus, µs since the epoch.
+    t_us: u64,
+}
+
+/// The time a received TPDO's samples take.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stamp {
+    /// The time of the SYNC it answers.
+    Sync(u64),
+    /// Its receipt time: CAN samples are stamped on receipt, no SYNC was sent yet, or the last
+    /// one it could answer is older than [`SyncClock::max_age_us`] (a TPDO that is not
+    /// synchronous, or SYNCs that stopped).
+    Receipt(u64),
+    /// It answers a SYNC older than the one before the last sent: its window may be cut
+    /// already, so it is dropped (and counted).
+    Late,
+}
+
+/// The SYNCs the service sent and the stamps of the TPDOs that answer them.
+///
+/// The writer registers each SYNC ([`SyncClock::sent`]) under the store's lock just before it
+/// hands the frame to the bus, and the reader stamps each TPDO ([`SyncClock::stamp`]) under the
+/// same lock: a TPDO answering SYNC n can only be read after SYNC n was registered, so it is
+/// never stamped with SYNC n−1 (nor, being read before SYNC n+1 is registered in the usual
+/// case, with SYNC n+1). The SYNC's time is when the writer hands it to the bus, not when the
+/// control loop queued it: the nodes latch their readings when they receive the SYNC, which
+/// is the send plus the frame's time on the wire, the same for every SYNC.
+///
+/// Which SYNC a TPDO answers: a TPDO carries no SYNC counter (CiA 301), so
+/// - a TPDO of [`SyncStamping::tpdos`] (SYNC counter on, its start value and transmission type
+///   known) answers the latest SYNC whose counter it answers: one that comes after the next SYNC
+///   was sent still gets its own SYNC's time, as long as the next SYNC is not one it answers;
+/// - any other answers the last SYNC sent before its receipt: one that comes after the next SYNC
+///   was sent takes the next SYNC's time, one period late (a node that answers more than a
+///   period late is a node out of its synchronous window; [`crate::samples`] cannot tell).
+///
+/// Windows end at a SYNC ([`SyncClock::window_end`]): the one before the last sent when some
+/// TPDO's SYNC is told by the counter (it may come a period late), else the last. A sample
+/// answering an older SYNC than that is [`Stamp::Late`], so no sample is ever stamped into a
+/// window already cut, and the decision depends on the order of SYNCs sent and frames received
+/// only, which a recording keeps: replay stamps exactly as live did.
+#[derive(Debug, Clone, Default)]
+pub struct SyncClock {
+    config: SyncStamping,
+    sent: VecDeque<SentSync>,
+    seq: u64,
+    counter: u8,
+    late: u64,
+}
+
+/// How many SYNCs the clock keeps: enough for a TPDO that answers every 240th SYNC.
+const KEEP_SYNCS: usize = 256;
+
+impl SyncClock {
+    /// A clock for `config`.
+    pub fn new(config: SyncStamping) -> Self {
+        SyncClock {
+            config,
+            ..SyncClock::default()
+        }
+    }
+
+    /// TPDOs dropped as [`Stamp::Late`].
+    #[cfg(test)]
+    fn late(&self) -> u64 {
+        self.late
+    }
+
+    /// The oldest a SYNC may be at a TPDO's receipt for the TPDO to take its time: four SYNC
+    /// periods, and at least 50 ms (a slow adapter's latency).
+    pub fn max_age_us(&self) -> u64 {
+        (4 * self.config.period_us).max(50_000)
+    }
+
+    /// A SYNC handed to the bus at `t_us`; returns its counter (1..=overflow), when the
+    /// SYNC carries one.
+    pub fn sent(&mut self, t_us: u64) -> Option<u8> {
+        let counter = (self.config.counter_overflow >= 2).then(|| {
+            self.counter = if self.counter >= self.config.counter_overflow {
+                1
+            } else {
+                self.counter + 1
+            };
+            self.counter
+        });
+        self.seq += 1;
+        self.sent.push_back(SentSync {
+            seq: self.seq,
+            counter,
+            t_us,
+        });
+        if self.sent.len() > KEEP_SYNCS {
+            self.sent.pop_front();
+        }
+        counter
+    }
+
+    /// A SYNC seen in a recording: sent at `t_us` with `counter`. Replay registers the
+    /// recorded SYNCs with it, so the counter is the recorded one.
+    pub fn replayed(&mut self, t_us: u64, counter: Option<u8>) {
+        self.sent(t_us);
+        if let Some(s) = self.sent.back_mut() {
+            s.counter = counter;
+        }
+        if let Some(c) = counter {
+            self.counter = c;
+        }
+    }
+
+    /// How many SYNCs back a TPDO may answer and still be stamped: 2 when some TPDO's SYNC
+    /// is told by the counter, else 1 (the last).
+    fn depth(&self) -> u64 {
+        if self.config.counter_overflow >= 2 && !self.config.tpdos.is_empty() {
+            2
+        } else {
+            1
+        }
+    }
+
+    /// Where a window cut at `now_us` ends, with SYNC stamps: the SYNC [`Self::depth`] back
+    /// from the last, if the last is at most [`Self::max_age_us`] old; `None` (cut at
+    /// `now_us`) otherwise, or on receipt stamps.
+    pub fn window_end(&self, now_us: u64) -> Option<u64> {
+        if self.config.mode != CanStamp::Sync {
+            return None;
+        }
+        let last = self.sent.back()?;
+        if now_us.saturating_sub(last.t_us) > self.max_age_us() {
+            return None;
+        }
+        let back = usize::try_from(self.depth() - 1).unwrap_or(0);
+        let i = self.sent.len().checked_sub(1 + back)?;
+        Some(self.sent[i].t_us)
+    }
+
+    /// The stamp of a TPDO with COB-ID `cob_id` received at `t_rx_us` (its receipt time as the
+    /// store took it); a late one is counted.
+    pub fn stamp(&mut self, cob_id: u16, t_rx_us: u64) -> Stamp {
+        if self.config.mode != CanStamp::Sync {
+            return Stamp::Receipt(t_rx_us);
+        }
+        let Some(last) = self.sent.back().copied() else {
+            return Stamp::Receipt(t_rx_us);
+        };
+        let told = if self.config.counter_overflow >= 2 {
+            self.config.tpdos.iter().find(|t| t.cob_id == cob_id)
+        } else {
+            None
+        };
+        let answered = match told {
+            Some(t) => self
+                .sent
+                .iter()
+                .rev()
+                .find(|s| s.counter.is_some_and(|c| t.answers(c)))
+                .copied(),
+            None => Some(last),
+        };
+        let Some(s) = answered else {
+            // None it answers among those kept: far too old.
+            self.late += 1;
+            return Stamp::Late;
+        };
+        if t_rx_us.saturating_sub(s.t_us) > self.max_age_us() {
+            return Stamp::Receipt(t_rx_us);
+        }
+        if s.seq + self.depth() <= last.seq {
+            self.late += 1;
+            return Stamp::Late;
+        }
+        Stamp::Sync(s.t_us)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -193,5 +452,151 @@ mod tests {
         let (rows, _) = st.window(1000, 2000);
         assert_eq!((rows.len(), rows[0].encoder), (1, Some(2.0)));
         assert_eq!(st.stamp(2500), 2500);
+    }
+}
+
+#[cfg(test)]
+mod sync_tests {
+    use super::*;
+
+    const ENC: u16 = 0x185;
+    const ACC: u16 = 0x1A0;
+
+    fn clock(counter_overflow: u8, tpdos: Vec<TpdoSync>) -> SyncClock {
+        SyncClock::new(SyncStamping {
+            mode: CanStamp::Sync,
+            counter_overflow,
+            tpdos,
+            period_us: 4000,
+        })
+    }
+
+    #[test]
+    fn a_tpdo_takes_the_time_of_the_sync_it_answers_not_its_receipt() {
+        let mut c = clock(0, Vec::new());
+        assert_eq!(c.stamp(ENC, 500), Stamp::Receipt(500), "no SYNC sent yet");
+        assert_eq!(c.sent(1000), None, "no counter without sync_counter");
+        // Read 340 µs and 410 µs after the SYNC: both take its time.
+        assert_eq!(c.stamp(ENC, 1340), Stamp::Sync(1000));
+        assert_eq!(c.stamp(ACC, 1410), Stamp::Sync(1000));
+        c.sent(5000);
+        assert_eq!(c.stamp(ENC, 5200), Stamp::Sync(5000));
+        // Windows end at the last SYNC: what answers it goes to the next window.
+        assert_eq!(c.window_end(6000), Some(5000));
+    }
+
+    /// Without a counter, a TPDO that answers SYNC n but is read after SYNC n+1 went out
+    /// cannot be told from an answer to SYNC n+1: it takes SYNC n+1's time, one period late.
+    #[test]
+    fn without_a_counter_a_late_tpdo_takes_the_next_syncs_time() {
+        let mut c = clock(0, Vec::new());
+        c.sent(1000);
+        c.sent(5000);
+        assert_eq!(c.stamp(ENC, 5100), Stamp::Sync(5000));
+        assert_eq!(c.late(), 0);
+    }
+
+    #[test]
+    fn the_counter_counts_from_1_to_the_overflow_value() {
+        let mut c = clock(3, Vec::new());
+        let counters: Vec<_> = (0..7).map(|k| c.sent(1000 * k)).collect();
+        let want = [1, 2, 3, 1, 2, 3, 1].map(Some);
+        assert_eq!(counters, want);
+        // Every counter is one a SYNC frame can carry.
+        for n in counters.into_iter().flatten() {
+            ratebench_canopen::sync::Sync { counter: Some(n) }
+                .encode::<socketcan::CanFrame>()
+                .unwrap();
+        }
+    }
+
+    /// With the counter, a TPDO sent on every 2nd SYNC from counter 1 answers the SYNCs
+    /// counted 1 and 3: read after SYNC n+1 (counter 2) went out, it still takes SYNC n's
+    /// time; windows end a SYNC earlier, so it is never stamped into a window already cut.
+    #[test]
+    fn with_the_counter_a_late_tpdo_keeps_its_own_syncs_time() {
+        let every2 = TpdoSync {
+            cob_id: ENC,
+            every: 2,
+            start: 1,
+        };
+        let mut c = clock(4, vec![every2]);
+        assert_eq!(c.sent(1000), Some(1));
+        assert_eq!(c.stamp(ENC, 1200), Stamp::Sync(1000));
+        assert_eq!(c.sent(5000), Some(2));
+        assert_eq!(c.window_end(5500), Some(1000), "the SYNC before the last");
+        // The answer to SYNC 1, read after SYNC 2 went out.
+        assert_eq!(c.stamp(ENC, 5100), Stamp::Sync(1000));
+        // Another TPDO (every SYNC, not told by the counter) takes the last SYNC.
+        assert_eq!(c.stamp(ACC, 5100), Stamp::Sync(5000));
+        assert_eq!(c.sent(9000), Some(3));
+        assert_eq!(c.stamp(ENC, 9100), Stamp::Sync(9000));
+        assert_eq!(c.late(), 0);
+    }
+
+    /// An answer to a SYNC older than the one before the last may fall into a window already
+    /// cut: it is dropped and counted, never stamped into the past.
+    #[test]
+    fn an_answer_older_than_the_sync_before_the_last_is_late() {
+        let every4 = TpdoSync {
+            cob_id: ENC,
+            every: 4,
+            start: 1,
+        };
+        let mut c = clock(4, vec![every4]);
+        c.sent(1000);
+        c.sent(5000);
+        c.sent(9000);
+        assert_eq!(c.window_end(9500), Some(5000));
+        assert_eq!(c.stamp(ENC, 9300), Stamp::Late);
+        assert_eq!(c.late(), 1);
+    }
+
+    #[test]
+    fn a_sync_too_old_or_receipt_mode_gives_the_receipt_time() {
+        let mut c = clock(0, Vec::new());
+        c.sent(1000);
+        assert_eq!(c.max_age_us(), 50_000);
+        // SYNCs stopped (the link was down): the TPDO is not an answer to the last one.
+        assert_eq!(c.stamp(ENC, 51_001), Stamp::Receipt(51_001));
+        assert_eq!(c.stamp(ENC, 51_000), Stamp::Sync(1000));
+        // Windows are then cut at the time asked.
+        assert_eq!(c.window_end(51_001), None);
+        let mut r = SyncClock::new(SyncStamping {
+            mode: CanStamp::Receipt,
+            period_us: 4000,
+            ..SyncStamping::default()
+        });
+        r.sent(1000);
+        assert_eq!(r.stamp(ENC, 1200), Stamp::Receipt(1200));
+        assert_eq!(r.window_end(1300), None);
+    }
+
+    #[test]
+    fn the_store_cuts_windows_at_the_sync_and_never_before_the_last_cut() {
+        let mut st = SampleStore::new([50_000; 4], 1_000_000);
+        st.sync = clock(0, Vec::new());
+        assert_eq!(st.window_end(3000), 3000, "no SYNC yet: now");
+        st.sync.sent(4000);
+        assert_eq!(st.window_end(6000), 4000);
+        st.window(0, 6000);
+        assert_eq!(st.window_end(6500), 6000, "not before the last cut");
+    }
+
+    /// Replay registers the recorded SYNCs with their recorded counters, and stamps as live.
+    #[test]
+    fn replayed_syncs_stamp_as_live() {
+        let every2 = TpdoSync {
+            cob_id: ENC,
+            every: 2,
+            start: 1,
+        };
+        let mut live = clock(4, vec![every2]);
+        let mut replay = clock(4, vec![every2]);
+        for (k, t_rx) in [(0u64, 200u64), (1, 4900), (2, 8100), (3, 16_300)] {
+            let c = live.sent(4000 * k);
+            replay.replayed(4000 * k, c);
+            assert_eq!(live.stamp(ENC, t_rx), replay.stamp(ENC, t_rx));
+        }
     }
 }

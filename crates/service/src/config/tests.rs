@@ -101,6 +101,30 @@ fn bad_values_name_their_key() {
             "[service.can]\nencoder = { node = 1 }",
             "service.can.encoder.node",
         ),
+        (
+            "[service.can]\nsync_counter = 1",
+            "service.can.sync_counter",
+        ),
+        (
+            "[service.can]\nsync_counter = 241",
+            "service.can.sync_counter",
+        ),
+        (
+            "[service.can]\ntpdo_sync = [{ cob_id = 0x185, every = 1, start = 1 }]",
+            "service.can.tpdo_sync[0].cob_id",
+        ),
+        (
+            "[service.can]\nsync_counter = 4\ntpdo_sync = [{ cob_id = 0x080, every = 1, start = 1 }]",
+            "service.can.tpdo_sync[0].cob_id",
+        ),
+        (
+            "[service.can]\nsync_counter = 4\ntpdo_sync = [{ cob_id = 0x185, every = 3, start = 1 }]",
+            "service.can.tpdo_sync[0].every",
+        ),
+        (
+            "[service.can]\nsync_counter = 4\ntpdo_sync = [{ cob_id = 0x185, every = 2, start = 5 }]",
+            "service.can.tpdo_sync[0].start",
+        ),
     ];
     for (text, key) in cases {
         assert_eq!(bad_key(text).0, key, "{text}");
@@ -202,4 +226,33 @@ fn boot_up_settings_name_their_key() {
     let can = s.service.can.unwrap();
     assert_eq!(can.node[0].identity.vendor_id, Some(0x1234));
     assert_eq!(can.boot_options().sdo_timeout.as_millis(), 500);
+}
+
+#[test]
+fn can_stamping_keys_reach_the_dispatcher() {
+    let s = settings(
+        "[service.can]\nsync_rate_hz = 500\nstamp = \"receipt\"\nsync_counter = 4\n\
+         tpdo_sync = [{ cob_id = 0x185, every = 2, start = 1 }]",
+    )
+    .unwrap();
+    let d = crate::links::CanDispatch::from_settings(&s).unwrap();
+    assert_eq!(d.stamping.mode, crate::samples::CanStamp::Receipt);
+    assert_eq!(d.stamping.counter_overflow, 4);
+    assert_eq!(d.stamping.period_us, 2000);
+    assert_eq!(
+        d.stamping.tpdos,
+        vec![crate::samples::TpdoSync {
+            cob_id: 0x185,
+            every: 2,
+            start: 1
+        }]
+    );
+    // By default: SYNC stamps, no counter.
+    let d = crate::links::CanDispatch::from_settings(&settings("[service.can]").unwrap()).unwrap();
+    assert_eq!(d.stamping.mode, crate::samples::CanStamp::Sync);
+    assert_eq!(d.stamping.counter_overflow, 0);
+    let e = settings("[service.can]\nstamp = \"later\"")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("later") && e.contains("sync"), "{e}");
 }

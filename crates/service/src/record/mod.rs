@@ -8,7 +8,9 @@
 //! - `files/`: those files;
 //! - `serial-<link>.cap`: every read of a serial link, one line each, `<t_us> <hex bytes>`, or
 //!   `<t_us> reopen` where the link was reopened (t in µs since the run's epoch);
-//! - `can-<link>.log`: every CAN frame received (`R`) and sent (`T`), as a candump log
+//! - `can-<link>.log`: every CAN frame received (`R`) and sent (`T`; a SYNC with the time the
+//!   writer handed it to the bus and its counter, the others with the time the control loop
+//!   queued them), as a candump log
 //!   (`candump -L` format) whose time stamps are wall-clock Unix time, as `candump -l` writes
 //!   them: `epoch_unix_us + t_us`, so can-utils (`log2asc`, `canplayer`) and python-can date
 //!   it right;
@@ -16,8 +18,10 @@
 //! - `meta.toml`: `source`, `self_contained = true`, `epoch_unix_us` (the Unix time of the
 //!   run's epoch, µs: t = 0 of the other files, taken as the service starts, within a
 //!   millisecond of its monotonic epoch; the CAN log's time stamps less it are the service's
-//!   times exactly) and `epoch_utc` (the same, readable), and `finished = false`; at a clean
-//!   end `finished = true` and how many entries the recorder `dropped`.
+//!   times exactly) and `epoch_utc` (the same, readable), `can_stamps` (with a CAN link: how
+//!   its samples were stamped, `"sync"` or `"receipt"`; a recording without it was stamped on
+//!   receipt), and `finished = false`; at a clean end `finished = true` and how many entries
+//!   the recorder `dropped`.
 //!
 //! Other files (the virtual bench may add its `truth.csv` through [`extra_file`]) are left
 //! alone by replay.
@@ -73,6 +77,7 @@ use socketcan::CanFrame;
 
 use crate::config::Settings;
 use crate::error::ServiceError;
+use crate::samples::CanStamp;
 
 mod files;
 mod replay;
@@ -274,13 +279,21 @@ fn utc(t_us: u64) -> String {
     )
 }
 
-/// The text of a new recording's `meta.toml`.
-fn meta_text(source: &Path, epoch_unix_us: u64) -> String {
+/// The text of a new recording's `meta.toml`; `can_stamps` is how its CAN samples were
+/// stamped (`[service.can] stamp`), when it has a CAN link.
+fn meta_text(source: &Path, epoch_unix_us: u64, can_stamps: Option<CanStamp>) -> String {
+    let stamps = can_stamps.map_or(String::new(), |s| {
+        format!(
+            "# CAN samples stamped by the SYNC they answer (\"sync\") or on receipt.\n\
+             can_stamps = \"{}\"\n",
+            s.name()
+        )
+    });
     format!(
         "source = {:?}\nself_contained = true\n\
          # t = 0 of serial-*.cap and estimates.csv in Unix time; the can-*.log time stamps are\n\
          # epoch_unix_us + t.\n\
-         epoch_unix_us = {epoch_unix_us}\nepoch_utc = {}\nfinished = false\n",
+         epoch_unix_us = {epoch_unix_us}\nepoch_utc = {}\n{stamps}finished = false\n",
         source.display().to_string(),
         utc(epoch_unix_us)
     )
@@ -332,7 +345,11 @@ impl Recorder {
             .duration_since(UNIX_EPOCH)
             .map(|d| d.as_micros() as u64)
             .map_err(|e| rec_err(dir, format!("the system clock is before 1970: {e}")))?;
-        write_atomic(&dir.join(META_TOML), &meta_text(&source, epoch_unix_us))?;
+        let stamps = settings.service.can.as_ref().map(|c| c.stamp);
+        write_atomic(
+            &dir.join(META_TOML),
+            &meta_text(&source, epoch_unix_us, stamps),
+        )?;
         let (tx, rx) = sync_channel(queue);
         let files = Files {
             serial,

@@ -15,8 +15,8 @@ use super::tail::{open_complete, torn_note};
 use super::{ESTIMATES_CSV, META_TOML, can_file, rec_err, serial_file};
 use crate::config::Settings;
 use crate::error::ServiceError;
-use crate::links::{CanDispatch, CanMessage, KvhSamples};
-use crate::samples::{Sample, SampleStore};
+use crate::links::{CanDispatch, CanMessage, KvhSamples, stamp_samples};
+use crate::samples::{CanStamp, Sample, SampleStore, SyncClock};
 
 /// Where a recording that was not finished is cut.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -56,6 +56,9 @@ struct Meta {
     finished: bool,
     dropped: Option<u64>,
     epoch_unix_us: u64,
+    /// How the CAN samples were stamped (`can_stamps`; absent: on receipt, as before SYNC
+    /// stamps).
+    can_stamps: CanStamp,
 }
 
 fn read_meta(dir: &Path, notes: &mut Vec<String>) -> Result<Meta, ServiceError> {
@@ -71,6 +74,7 @@ fn read_meta(dir: &Path, notes: &mut Vec<String>) -> Result<Meta, ServiceError> 
                 finished: false,
                 dropped: None,
                 epoch_unix_us: 0,
+                can_stamps: CanStamp::Receipt,
             });
         }
         Err(e) => return Err(rec_err(&path, e)),
@@ -97,6 +101,19 @@ fn read_meta(dir: &Path, notes: &mut Vec<String>) -> Result<Meta, ServiceError> 
         // Recordings from before the CAN log carried Unix time have none: their stamps are
         // the service's times.
         epoch_unix_us: uint("epoch_unix_us")?.unwrap_or(0),
+        can_stamps: match t.get("can_stamps") {
+            None => CanStamp::Receipt,
+            Some(v) => match v.as_str() {
+                Some("sync") => CanStamp::Sync,
+                Some("receipt") => CanStamp::Receipt,
+                _ => {
+                    return Err(rec_err(
+                        &path,
+                        format!("`can_stamps` = {v}: expected \"sync\" or \"receipt\""),
+                    ));
+                }
+            },
+        },
     })
 }
 
@@ -162,20 +179,21 @@ fn read_serial(
     })
 }
 
-/// Decodes the received frames of a CAN log into `samples`; its end is its last received
+/// Decodes the received frames of a CAN log into `samples`, stamped by the SYNCs sent before
+/// them in the log (as live: see [`crate::samples::SyncClock`]); its end is its last received
 /// frame's (frames sent are not inputs, and come from other tasks).
 fn read_can(
     dir: &Path,
     settings: &Settings,
-    link: &str,
-    epoch_unix_us: u64,
+    (link, epoch_unix_us, mode): (&str, u64, CanStamp),
     samples: &mut Vec<Sample>,
     notes: &mut Vec<String>,
 ) -> Result<InputEnd, ServiceError> {
     let name = can_file(link);
     let path = dir.join(&name);
     let complete = open_complete(&path)?;
-    let mut dispatch = CanDispatch::from_settings(settings)?;
+    let mut dispatch = CanDispatch::from_settings(settings)?.with_mode(mode);
+    let mut clock = SyncClock::new(dispatch.stamping.clone());
     let mut reader = ratebench_candump::Reader::<_, CanFrame>::new(complete.reader);
     let mut last = 0;
     loop {
@@ -183,6 +201,14 @@ fn read_can(
             Ok(None) => break,
             Ok(Some(e)) => {
                 if e.direction == Some(Direction::Tx) {
+                    // The SYNCs, recorded by the writer as they went out, in stamping order.
+                    if let Record::Frame(f) = e.record
+                        && ratebench_canopen::standard_data_id(&f)
+                            == Some(ratebench_canopen::sync::SYNC_COB_ID)
+                    {
+                        let t = e.timestamp_us.saturating_sub(epoch_unix_us);
+                        clock.replayed(t, f.data().first().copied());
+                    }
                     continue;
                 }
                 let Some(t) = e.timestamp_us.checked_sub(epoch_unix_us) else {
@@ -200,9 +226,12 @@ fn read_can(
                 };
                 if let Record::Frame(f) = e.record
                     && !f.is_remote_frame()
-                    && let CanMessage::Samples(s) = dispatch.dispatch(&f, t)
                 {
-                    samples.extend(s);
+                    let mut msg = dispatch.dispatch(&f, t);
+                    stamp_samples(&mut clock, &f, t, &mut msg, |t| t);
+                    if let CanMessage::Samples(s) = msg {
+                        samples.extend(s);
+                    }
                 }
                 last = t;
             }
@@ -222,7 +251,7 @@ fn read_can(
 fn read_inputs(
     dir: &Path,
     settings: &Settings,
-    epoch_unix_us: u64,
+    (epoch_unix_us, can_stamps): (u64, CanStamp),
     notes: &mut Vec<String>,
 ) -> Result<(SampleStore, Vec<InputEnd>), ServiceError> {
     let mut store = SampleStore::new(settings.timeouts_us(), u64::MAX);
@@ -235,8 +264,7 @@ fn read_inputs(
         ends.push(read_can(
             dir,
             settings,
-            &can.name,
-            epoch_unix_us,
+            (&can.name, epoch_unix_us, can_stamps),
             &mut samples,
             notes,
         )?);
@@ -264,7 +292,12 @@ pub fn replay(
 ) -> Result<ReplayReport, ServiceError> {
     let mut notes = Vec::new();
     let meta = read_meta(dir, &mut notes)?;
-    let (mut store, ends) = read_inputs(dir, settings, meta.epoch_unix_us, &mut notes)?;
+    let (mut store, ends) = read_inputs(
+        dir,
+        settings,
+        (meta.epoch_unix_us, meta.can_stamps),
+        &mut notes,
+    )?;
     let cut = if meta.finished {
         None
     } else {

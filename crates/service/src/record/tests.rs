@@ -418,3 +418,99 @@ async fn a_bad_line_in_the_middle_is_an_error_naming_file_and_line() {
     assert_eq!(r.differing, 0);
     assert!(r.notes.is_empty(), "{:?}", r.notes);
 }
+
+/// A finished recording of `ms` of real time of the fake bench with the configuration `text`
+/// (the CAN samples' receipt times then differ from their SYNCs' by the host's scheduling).
+async fn record_real(dir: &Path, text: &str, ms: u64) -> (Settings, crate::testbench::Bench) {
+    use crate::{RecordOptions, RunOptions};
+    let bench = crate::testbench::Bench::new();
+    bench.start();
+    let b = BenchConfig::from_toml(text, "test.toml", Path::new("/")).unwrap();
+    let mut s = Settings::from_bench(b).unwrap();
+    s.profile = ratebench_core::profile::Profile::constant(0.3);
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let (stop, rx) = tokio::sync::oneshot::channel::<()>();
+    let run = crate::run(
+        s.clone(),
+        bench.links(&s),
+        bench.estimator(),
+        prometheus::Registry::new(),
+        RunOptions {
+            listener: Some(listener),
+            record: Some(RecordOptions {
+                dir: dir.to_path_buf(),
+                config_text: text.to_string(),
+                config_path: "test.toml".into(),
+            }),
+        },
+        async move {
+            let _ = rx.await;
+        },
+    );
+    let join = tokio::spawn(run);
+    tokio::time::sleep(Duration::from_millis(ms)).await;
+    let _ = stop.send(());
+    let report = join.await.unwrap().unwrap();
+    assert_eq!(report.record_dropped, 0);
+    (s, bench)
+}
+
+/// The SYNC stamps of issue 14 replay bit for bit: the writer records each SYNC (with its
+/// counter) as it goes out, the reader each frame, in the order the stamps were decided, and
+/// replay decides them again from that order. The same recording replayed as if stamped on
+/// receipt gives other estimates: the SYNC stamps are what the estimates were made of.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sync_stamps_replay_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = crate::testbench::BENCH.replace(
+        "[service.can]\n",
+        "[service.can]\nsync_counter = 8\nsync_rate_hz = 500\n",
+    );
+    let (s, bench) = record_real(dir.path(), &text, 1500).await;
+    assert_eq!(
+        meta_value(dir.path(), "can_stamps").and_then(|v| v.as_str().map(String::from)),
+        Some("sync".into())
+    );
+    // Every SYNC is recorded once, by the writer, with its counter 1..=8 in turn.
+    let log = std::fs::read_to_string(dir.path().join("can-can0.log")).unwrap();
+    let syncs: Vec<u8> = log
+        .lines()
+        .filter(|l| l.contains(" can0 080#"))
+        .map(|l| {
+            assert!(l.ends_with(" T"), "{l}");
+            let hex = l.split('#').nth(1).unwrap().split(' ').next().unwrap();
+            u8::from_str_radix(hex, 16).unwrap()
+        })
+        .collect();
+    assert!(syncs.len() > 200, "{} SYNCs", syncs.len());
+    for w in syncs.windows(2) {
+        assert_eq!(w[1], w[0] % 8 + 1, "counter sequence {w:?}");
+    }
+    // Encoder frames are read after the SYNC they answer: stamps differ from receipt times.
+    let mut out = Vec::new();
+    let r = replay(dir.path(), &s, bench.estimator(), &mut out).unwrap();
+    assert!(r.windows > 200, "{r:?}");
+    assert_eq!(r.differing, 0, "{r:?}");
+    assert_eq!(
+        out,
+        std::fs::read(dir.path().join(ESTIMATES_CSV)).unwrap(),
+        "byte for byte"
+    );
+    let meta = dir.path().join(META_TOML);
+    let text = std::fs::read_to_string(&meta).unwrap();
+    std::fs::write(
+        &meta,
+        text.replace("can_stamps = \"sync\"", "can_stamps = \"receipt\""),
+    )
+    .unwrap();
+    let r = replay(dir.path(), &s, bench.estimator(), Vec::new()).unwrap();
+    assert!(r.differing > 0, "receipt stamps replay the same: {r:?}");
+    // A bad value is an error naming the key.
+    std::fs::write(
+        &meta,
+        text.replace("can_stamps = \"sync\"", "can_stamps = \"soon\""),
+    )
+    .unwrap();
+    let e = replay(dir.path(), &s, bench.estimator(), Vec::new()).unwrap_err();
+    assert!(e.to_string().contains("can_stamps"), "{e}");
+}

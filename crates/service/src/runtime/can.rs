@@ -1,5 +1,22 @@
 //! The CAN link: its reader sorts frames into samples, drive feedback, heartbeats and EMCYs;
 //! its writer sends what the control loop queues (SYNC, RPDOs, NMT).
+//!
+//! # Time stamps
+//! The encoder's and the accelerometer's TPDOs answer the SYNC: the nodes latch their readings
+//! when they receive it. Their samples therefore take the time of the SYNC they answer
+//! (`[service.can] stamp = "sync"`, the default; see [`crate::samples::SyncClock`] for which
+//! SYNC that is), not the time the reader got the frame, which adds the nodes' reply time, the
+//! bus and the host's scheduling to every sample.
+//!
+//! The SYNC's time is taken by the writer, under the store's lock, just before it hands the
+//! frame to the bus ([`crate::samples::SyncClock::sent`], which also gives the frame its
+//! counter when `sync_counter` is set), not when the control loop queued it: the queue and the
+//! writer's wake-up are host jitter the node never sees, while the hand-over is followed by the
+//! frame's fixed time on the wire. The reader stamps each frame under the same lock, so a TPDO
+//! answering SYNC n, which can only be read after SYNC n went out, is never stamped with SYNC
+//! n−1. The writer records the SYNC (with that time and its counter) and the reader each
+//! frame it read while they hold the lock, so the recording keeps the order the stamps were
+//! decided in, and replay decides them again in that order.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -11,8 +28,13 @@ use tokio_util::sync::CancellationToken;
 
 use super::boot::{BootFrame, wanted};
 use super::reconnect::{Session, reconnecting};
+use embedded_can::Frame as _;
+use ratebench_canopen::standard_data_id;
+use ratebench_canopen::sync::{SYNC_COB_ID, Sync};
+
 use super::shared::{Shared, lock};
-use crate::links::{CanDispatch, CanMessage, CanOpener};
+use crate::links::{CanDispatch, CanMessage, CanOpener, stamp_samples};
+use crate::samples::{Stamp, SyncClock};
 
 /// How long the writer may take, at shutdown, to send what the control loop queued last.
 const DRAIN_TIMEOUT: Duration = Duration::from_secs(1);
@@ -37,7 +59,10 @@ pub(super) async fn can_task(
     BusNodes { nodes, boot }: BusNodes,
     cancel: CancellationToken,
 ) {
+    lock(&shared.store).sync = SyncClock::new(dispatch.stamping.clone());
     let mut reader = Reader {
+        owner: shared.clone(),
+        late_logged: false,
         shared: &shared,
         name: &name,
         dispatch,
@@ -63,7 +88,12 @@ impl Session for Reader<'_> {
     /// lets the writer send what is left before it ends.
     async fn run(&mut self, (tx, rx): (CanTx, CanRx), _reopened: bool, cancel: &CancellationToken) {
         let name = self.name;
-        let mut writer = tokio::spawn(write(tx, self.out.clone(), name.to_string()));
+        let mut writer = tokio::spawn(write(
+            tx,
+            self.out.clone(),
+            name.to_string(),
+            self.owner.clone(),
+        ));
         self.read_until_failed(rx, cancel).await;
         if cancel.is_cancelled() {
             if tokio::time::timeout(DRAIN_TIMEOUT, &mut writer)
@@ -79,10 +109,20 @@ impl Session for Reader<'_> {
     }
 }
 
-/// Sends the frames of `out` until it is closed and empty, or the link fails.
-async fn write(tx: CanTx, out: Arc<tokio::sync::Mutex<mpsc::Receiver<CanFrame>>>, name: String) {
+/// Sends the frames of `out` until it is closed and empty, or the link fails. A SYNC is
+/// registered with the store's [`SyncClock`] (which gives its counter) and recorded, under the
+/// store's lock, just before it is sent (see the module docs).
+async fn write(
+    tx: CanTx,
+    out: Arc<tokio::sync::Mutex<mpsc::Receiver<CanFrame>>>,
+    name: String,
+    shared: Arc<Shared>,
+) {
     let mut out = out.lock().await;
-    while let Some(f) = out.recv().await {
+    while let Some(mut f) = out.recv().await {
+        if is_sync(&f) {
+            f = sync_sent(&shared, f);
+        }
         if let Err(e) = tx.send(f).await {
             tracing::warn!(link = %name, "send failed: {e}");
             return;
@@ -90,8 +130,34 @@ async fn write(tx: CanTx, out: Arc<tokio::sync::Mutex<mpsc::Receiver<CanFrame>>>
     }
 }
 
+/// Whether `f` is a SYNC (COB-ID 0x080, no counter byte yet: the control loop queues it so).
+fn is_sync(f: &CanFrame) -> bool {
+    standard_data_id(f) == Some(SYNC_COB_ID) && f.data().len() <= 1 && !f.is_remote_frame()
+}
+
+/// The SYNC `f` goes out now: registered with the clock under the store's lock, given its
+/// counter, recorded with the time it is handed to the bus.
+fn sync_sent(shared: &Shared, f: CanFrame) -> CanFrame {
+    let mut store = lock(&shared.store);
+    let t_us = shared.now_us();
+    let counter = store.sync.sent(t_us);
+    let f = match counter {
+        Some(c) => Sync { counter: Some(c) }.encode().unwrap_or(f),
+        None => f,
+    };
+    if let Some(r) = &shared.recorder {
+        r.can(t_us, &f, true);
+    }
+    drop(store);
+    f
+}
+
 /// The receiving side of the CAN link, kept across reopenings.
 struct Reader<'a> {
+    /// The shared state, for the writer task.
+    owner: Arc<Shared>,
+    /// Whether a late TPDO was logged (once per run; each is counted).
+    late_logged: bool,
     shared: &'a Shared,
     name: &'a str,
     dispatch: CanDispatch,
@@ -134,25 +200,38 @@ impl Reader<'_> {
         }
     }
 
-    /// One frame read at `at`: stamped under the store's lock, its samples stored, the rest
-    /// into the live state.
+    /// One frame read at `at`: stamped and recorded under the store's lock, its samples (by
+    /// the SYNC they answer) stored, the rest into the live state.
     fn frame(&mut self, frame: &CanFrame, at: tokio::time::Instant) {
         let shared = self.shared;
         let m = &shared.metrics;
         let l = [self.name];
-        let (t_us, msg) = {
+        let (t_us, msg, stamp) = {
             let mut store = lock(&shared.store);
             let t_us = store.stamp(shared.us_since_epoch(at));
-            let msg = self.dispatch.dispatch(frame, t_us);
+            let mut msg = self.dispatch.dispatch(frame, t_us);
+            let cut = store.cut_us();
+            let stamp = stamp_samples(&mut store.sync, frame, t_us, &mut msg, |t| t.max(cut));
             if let CanMessage::Samples(s) = &msg {
                 for s in s {
                     store.push(*s);
                 }
             }
-            (t_us, msg)
+            if let Some(r) = &shared.recorder {
+                r.can(t_us, frame, false);
+            }
+            (t_us, msg, stamp)
         };
-        if let Some(r) = &shared.recorder {
-            r.can(t_us, frame, false);
+        if stamp == Some(Stamp::Late) {
+            m.can_rejected_frames.with_label_values(&l).inc();
+            if !self.late_logged {
+                self.late_logged = true;
+                tracing::warn!(
+                    link = %self.name,
+                    "a TPDO answered a SYNC older than the one before the last: its samples \
+                     are dropped (counted in ratebench_can_rejected_frames_total; logged once)"
+                );
+            }
         }
         if let Some(b) = &self.boot
             && wanted(frame)
@@ -205,6 +284,201 @@ mod tests {
 
     fn frame(id: u16, byte: u8) -> CanFrame {
         CanFrame::new(StandardId::new(id).unwrap(), &[byte]).unwrap()
+    }
+
+    fn shared(can_text: &str) -> (Arc<Shared>, crate::config::Settings) {
+        let settings = crate::testbench::settings(&[("[service.can]\n", can_text)]);
+        let registry = Registry::new();
+        let metrics = Metrics::new(&registry, &[], &["can0"]).unwrap();
+        let (requests, _keep) = std::sync::mpsc::channel();
+        let shared = Arc::new(Shared::new(
+            SampleStore::new([50_000; 4], 10_000_000),
+            Live::new(HeartbeatConsumer::new(), Profile::hold()),
+            metrics,
+            registry,
+            None,
+            requests,
+        ));
+        (shared, settings)
+    }
+
+    /// An encoder node on the bus that answers SYNC k (k = 1, 2, ...) `delay_us(k)` after it
+    /// got it; returns the service times at which it got each SYNC.
+    fn answering_node(
+        bus: &MemoryBus,
+        shared: Arc<Shared>,
+        delay_us: fn(u64) -> u64,
+    ) -> Arc<std::sync::Mutex<Vec<u64>>> {
+        use ratebench_canopen::cia406::{Encoder, EncoderConfig, EncoderReading};
+        let got = Arc::new(std::sync::Mutex::new(Vec::new()));
+        let g = got.clone();
+        let (tx, mut rx) = bus.open();
+        let enc = Encoder::new(EncoderConfig::new(
+            ratebench_canopen::NodeId::new(5).unwrap(),
+        ))
+        .unwrap();
+        tokio::spawn(async move {
+            let mut k = 0u64;
+            while let Ok(ev) = rx.recv().await {
+                let CanEvent::Frame { frame, .. } = ev else {
+                    continue;
+                };
+                if standard_data_id(&frame) != Some(SYNC_COB_ID) {
+                    continue;
+                }
+                k += 1;
+                g.lock().unwrap().push(shared.now_us());
+                let f: CanFrame = enc
+                    .encode(&EncoderReading {
+                        position: k as i64,
+                        speed: None,
+                    })
+                    .unwrap();
+                let tx = tx.clone();
+                let d = delay_us(k);
+                tokio::spawn(async move {
+                    tokio::time::sleep(Duration::from_micros(d)).await;
+                    let _ = tx.send(f).await;
+                });
+            }
+        });
+        got
+    }
+
+    /// Runs the CAN task with `n` SYNCs queued every `period_us`; returns the encoder samples
+    /// stored (time, position) and the times the node got each SYNC.
+    async fn syncs_answered(
+        can_text: &str,
+        n: u64,
+        period_us: u64,
+        delay_us: fn(u64) -> u64,
+    ) -> (Vec<(u64, u64)>, Vec<u64>) {
+        let (shared, settings) = shared(can_text);
+        let bus = MemoryBus::new("test", 256);
+        let got = answering_node(&bus, shared.clone(), delay_us);
+        let (out, queued) = mpsc::channel(16);
+        let cancel = CancellationToken::new();
+        let task = tokio::spawn(can_task(
+            shared.clone(),
+            Box::new(CanMemory(bus.clone())),
+            "can0".into(),
+            CanDispatch::from_settings(&settings).unwrap(),
+            queued,
+            BusNodes {
+                nodes: settings.bus_nodes(),
+                boot: None,
+            },
+            cancel.clone(),
+        ));
+        tokio::time::sleep(Duration::from_millis(1)).await;
+        for _ in 0..n {
+            // Queued by the control loop some time before the writer sends it.
+            out.send(Sync { counter: None }.encode().unwrap())
+                .await
+                .unwrap();
+            tokio::time::sleep(Duration::from_micros(period_us)).await;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        cancel.cancel();
+        drop(out);
+        task.await.unwrap();
+        let store = lock(&shared.store);
+        let upr = f64::from(
+            ratebench_canopen::cia406::EncoderConfig::new(
+                ratebench_canopen::NodeId::new(5).unwrap(),
+            )
+            .units_per_revolution,
+        );
+        let samples = store
+            .after(ratebench_core::Channel::Encoder, None)
+            .map(|s| {
+                let position = (s.value * upr / std::f64::consts::TAU).round() as u64;
+                (s.t_us, position)
+            })
+            .collect();
+        let got = got.lock().unwrap().clone();
+        (samples, got)
+    }
+
+    /// The TPDO answering SYNC k, sent 1 ms after it, takes the time SYNC k went out (the
+    /// node got it at that very time: the memory bus delivers at once), not its receipt.
+    #[tokio::test(start_paused = true)]
+    async fn a_tpdo_is_stamped_with_the_sync_it_answers() {
+        let (samples, got) = syncs_answered("[service.can]\n", 20, 4000, |_| 1000).await;
+        assert_eq!(samples.len(), 20, "{samples:?}");
+        assert_eq!(got.len(), 20);
+        for (t, k) in &samples {
+            let k = *k as usize;
+            assert_eq!(*t, got[k - 1], "SYNC {k}: stamped {t}, sent {}", got[k - 1]);
+        }
+    }
+
+    /// On receipt stamps, the same TPDOs take their receipt time, 1 ms after their SYNC.
+    #[tokio::test(start_paused = true)]
+    async fn receipt_stamps_are_the_receipt_time() {
+        let (samples, got) =
+            syncs_answered("[service.can]\nstamp = \"receipt\"\n", 10, 4000, |_| 1000).await;
+        assert_eq!(samples.len(), 10);
+        for (t, k) in &samples {
+            assert_eq!(*t, got[*k as usize - 1] + 1000, "{samples:?} {got:?}");
+        }
+    }
+
+    /// Without a counter, a TPDO read after the next SYNC went out takes the next SYNC's time
+    /// (documented in `SyncClock`): SYNC 5's answer comes 5 ms late, after SYNC 6 (4 ms on).
+    #[tokio::test(start_paused = true)]
+    async fn without_a_counter_a_late_tpdo_takes_the_next_sync() {
+        let late = |k| if k == 5 { 5000 } else { 1000 };
+        let (samples, got) = syncs_answered("[service.can]\n", 10, 4000, late).await;
+        let five = samples
+            .iter()
+            .find(|(_, k)| *k == 5)
+            .expect("SYNC 5's answer");
+        assert_eq!(five.0, got[5], "SYNC 6's time");
+        for (t, k) in samples.iter().filter(|(_, k)| *k != 5) {
+            assert_eq!(*t, got[*k as usize - 1]);
+        }
+    }
+
+    /// The SYNC goes out with its counter when `sync_counter` is set.
+    #[tokio::test(start_paused = true)]
+    async fn the_writer_gives_each_sync_its_counter() {
+        let (shared, settings) = shared("[service.can]\nsync_counter = 3\n");
+        let bus = MemoryBus::new("test", 64);
+        let mut monitor = bus.monitor();
+        let (out, queued) = mpsc::channel(16);
+        let cancel = CancellationToken::new();
+        let task = tokio::spawn(can_task(
+            shared,
+            Box::new(CanMemory(bus.clone())),
+            "can0".into(),
+            CanDispatch::from_settings(&settings).unwrap(),
+            queued,
+            BusNodes {
+                nodes: settings.bus_nodes(),
+                boot: None,
+            },
+            cancel.clone(),
+        ));
+        for _ in 0..5 {
+            out.send(Sync { counter: None }.encode().unwrap())
+                .await
+                .unwrap();
+        }
+        let mut counters = Vec::new();
+        for _ in 0..5 {
+            let ev = tokio::time::timeout(Duration::from_secs(1), monitor.recv())
+                .await
+                .unwrap()
+                .unwrap();
+            if let CanEvent::Frame { frame, .. } = ev {
+                counters.push(Sync::decode(&frame).unwrap().counter);
+            }
+        }
+        assert_eq!(counters, [1, 2, 3, 1, 2].map(Some));
+        cancel.cancel();
+        drop(out);
+        task.await.unwrap();
     }
 
     #[tokio::test(start_paused = true)]

@@ -421,7 +421,13 @@ impl ControlCore {
             Err(e) => tracing::error!("drive command not encodable: {e}"),
         }
         for f in &self.frames {
-            if let Some(r) = &self.shared.recorder {
+            // A SYNC is recorded by the CAN writer, with the time it goes out (the samples
+            // that answer it take that time).
+            let sync = ratebench_canopen::standard_data_id(f)
+                == Some(ratebench_canopen::sync::SYNC_COB_ID);
+            if let Some(r) = &self.shared.recorder
+                && !sync
+            {
                 r.can(s.now_us, f, true);
             }
             if self.out.try_send(*f).is_err() && !self.out_full_logged {
