@@ -233,25 +233,22 @@ pub(crate) enum CanMessage {
 }
 
 /// Stamps the samples `msg` of a frame received at `t_rx_us` (its receipt time as the store
-/// took it) by the SYNC it answers ([`SyncClock::stamp`]); `floor` is applied to a SYNC's time
-/// (the store's [`crate::samples::SampleStore::stamp`] live, none in replay: by
-/// [`SyncClock`]'s rule it never moves one). Returns the stamp; on [`Stamp::Late`] the samples
-/// are removed. The same function stamps live and in replay.
+/// took it, strictly after `cut_us`, the end of the latest window cut) by the SYNC it answers
+/// ([`SyncClock::stamp`]). Returns the stamp; on [`Stamp::Late`] the samples are removed. The
+/// same function stamps live and in replay.
 pub(crate) fn stamp_samples(
     clock: &mut SyncClock,
     frame: &CanFrame,
-    t_rx_us: u64,
+    (t_rx_us, cut_us): (u64, u64),
     msg: &mut CanMessage,
-    floor: impl Fn(u64) -> u64,
 ) -> Option<Stamp> {
     let CanMessage::Samples(samples) = msg else {
         return None;
     };
     let cob = standard_data_id(frame)?;
-    let stamp = clock.stamp(cob, t_rx_us);
+    let stamp = clock.stamp(cob, t_rx_us, cut_us);
     let t = match stamp {
-        Stamp::Sync(t) => floor(t),
-        Stamp::Receipt(t) => t,
+        Stamp::Sync(t) | Stamp::Receipt(t) => t,
         Stamp::Late => {
             samples.clear();
             return Some(stamp);

@@ -54,26 +54,12 @@ impl SampleStore {
         }
     }
 
-    /// Where a window cut at `now_us` ends: `now_us`, or with the CAN samples stamped by their
-    /// SYNC, a recent SYNC's time ([`SyncClock::window_end`]); never before the last cut.
-    pub fn window_end(&self, now_us: u64) -> u64 {
-        self.sync
-            .window_end(now_us)
-            .unwrap_or(now_us)
-            .max(self.cut_us)
-    }
-
     /// A receipt time as the store takes it: `t_us`, but never before the end of a window
     /// already taken. A frame stamped when its bytes were read may reach the store after a
     /// window that its time falls in was cut; it then belongs to the next window, so that what a
     /// window held is final when it is cut (a recording of the stamped times replays exactly).
     pub fn stamp(&self, t_us: u64) -> u64 {
         t_us.max(self.cut_us)
-    }
-
-    /// The end of the latest window taken, µs.
-    pub fn cut_us(&self) -> u64 {
-        self.cut_us
     }
 
     /// Adds a sample (times of one channel are non-decreasing; an older one is dropped).
@@ -233,8 +219,9 @@ pub enum Stamp {
     /// one it could answer is older than [`SyncClock::max_age_us`] (a TPDO that is not
     /// synchronous, or SYNCs that stopped).
     Receipt(u64),
-    /// It answers a SYNC older than the one before the last sent: its window may be cut
-    /// already, so it is dropped (and counted).
+    /// It answers a SYNC before the end of the latest window cut (it came after the window
+    /// its SYNC falls in was estimated), or one no longer kept: it is dropped (and counted),
+    /// never stamped into the past nor moved to another time.
     Late,
 }
 
@@ -243,24 +230,27 @@ pub enum Stamp {
 /// The writer registers each SYNC ([`SyncClock::sent`]) under the store's lock just before it
 /// hands the frame to the bus, and the reader stamps each TPDO ([`SyncClock::stamp`]) under the
 /// same lock: a TPDO answering SYNC n can only be read after SYNC n was registered, so it is
-/// never stamped with SYNC n−1 (nor, being read before SYNC n+1 is registered in the usual
-/// case, with SYNC n+1). The SYNC's time is when the writer hands it to the bus, not when the
-/// control loop queued it: the nodes latch their readings when they receive the SYNC, which
-/// is the send plus the frame's time on the wire, the same for every SYNC.
+/// never stamped with SYNC n−1. The SYNC's time is when the writer hands it to the bus, not
+/// when the control loop queued it: the nodes latch their readings when they receive the SYNC,
+/// which is the hand-over plus the frame's time on the wire (on a real bus about 50 µs at
+/// 1 Mbit/s, the same for every SYNC; on the memory bus nothing), while the queue and the
+/// writer's wake-up are host jitter that the nodes never see.
 ///
 /// Which SYNC a TPDO answers: a TPDO carries no SYNC counter (CiA 301), so
-/// - a TPDO of [`SyncStamping::tpdos`] (SYNC counter on, its start value and transmission type
-///   known) answers the latest SYNC whose counter it answers: one that comes after the next SYNC
-///   was sent still gets its own SYNC's time, as long as the next SYNC is not one it answers;
-/// - any other answers the last SYNC sent before its receipt: one that comes after the next SYNC
-///   was sent takes the next SYNC's time, one period late (a node that answers more than a
-///   period late is a node out of its synchronous window; [`crate::samples`] cannot tell).
+/// - a TPDO of [`SyncStamping::tpdos`] (SYNC counter on, its SYNC start value and transmission
+///   type known) answers the latest SYNC whose counter it answers: one read after the next
+///   SYNC went out still gets its own SYNC's time, as long as the next SYNC is not one it
+///   answers (a TPDO sent on every SYNC gains nothing from the counter);
+/// - any other answers the last SYNC sent before its receipt: one read after the next SYNC went
+///   out takes the next SYNC's time, a period late. Nothing on the bus tells the two apart; a
+///   node that answers a period late is out of its synchronous window (0x1007).
 ///
-/// Windows end at a SYNC ([`SyncClock::window_end`]): the one before the last sent when some
-/// TPDO's SYNC is told by the counter (it may come a period late), else the last. A sample
-/// answering an older SYNC than that is [`Stamp::Late`], so no sample is ever stamped into a
-/// window already cut, and the decision depends on the order of SYNCs sent and frames received
-/// only, which a recording keeps: replay stamps exactly as live did.
+/// A TPDO whose SYNC falls before the end of the latest window cut came too late for its
+/// window: it is [`Stamp::Late`], dropped and counted, so what a window held is final when it
+/// is cut. Its receipt time is taken strictly after that cut (see `runtime::can`), so the
+/// windows cut before it are those whose end is before its receipt time ([`cut_before`]): the
+/// decision depends on the recorded SYNCs, receipt times and window ends only, and replay makes
+/// it again exactly as live did.
 #[derive(Debug, Clone, Default)]
 pub struct SyncClock {
     config: SyncStamping,
@@ -329,35 +319,10 @@ impl SyncClock {
         }
     }
 
-    /// How many SYNCs back a TPDO may answer and still be stamped: 2 when some TPDO's SYNC
-    /// is told by the counter, else 1 (the last).
-    fn depth(&self) -> u64 {
-        if self.config.counter_overflow >= 2 && !self.config.tpdos.is_empty() {
-            2
-        } else {
-            1
-        }
-    }
-
-    /// Where a window cut at `now_us` ends, with SYNC stamps: the SYNC [`Self::depth`] back
-    /// from the last, if the last is at most [`Self::max_age_us`] old; `None` (cut at
-    /// `now_us`) otherwise, or on receipt stamps.
-    pub fn window_end(&self, now_us: u64) -> Option<u64> {
-        if self.config.mode != CanStamp::Sync {
-            return None;
-        }
-        let last = self.sent.back()?;
-        if now_us.saturating_sub(last.t_us) > self.max_age_us() {
-            return None;
-        }
-        let back = usize::try_from(self.depth() - 1).unwrap_or(0);
-        let i = self.sent.len().checked_sub(1 + back)?;
-        Some(self.sent[i].t_us)
-    }
-
     /// The stamp of a TPDO with COB-ID `cob_id` received at `t_rx_us` (its receipt time as the
-    /// store took it); a late one is counted.
-    pub fn stamp(&mut self, cob_id: u16, t_rx_us: u64) -> Stamp {
+    /// store took it), with `cut_us` the end of the latest window cut before it; a late one is
+    /// counted.
+    pub fn stamp(&mut self, cob_id: u16, t_rx_us: u64, cut_us: u64) -> Stamp {
         if self.config.mode != CanStamp::Sync {
             return Stamp::Receipt(t_rx_us);
         }
@@ -386,12 +351,21 @@ impl SyncClock {
         if t_rx_us.saturating_sub(s.t_us) > self.max_age_us() {
             return Stamp::Receipt(t_rx_us);
         }
-        if s.seq + self.depth() <= last.seq {
+        if s.t_us < cut_us {
             self.late += 1;
             return Stamp::Late;
         }
         Stamp::Sync(s.t_us)
     }
+}
+
+/// The end of the latest window cut before a frame received at `t_us`, from the window ends in
+/// the order they were cut (`ends`, non-decreasing, as `estimates.csv` lists them): the latest
+/// end strictly before `t_us` (a receipt is stamped strictly after the latest cut, and at most
+/// at the time of the next one), 0 when none.
+pub fn cut_before(ends: &[u64], t_us: u64) -> u64 {
+    let n = ends.partition_point(|e| *e < t_us);
+    n.checked_sub(1).map_or(0, |i| ends[i])
 }
 
 #[cfg(test)]
@@ -474,15 +448,17 @@ mod sync_tests {
     #[test]
     fn a_tpdo_takes_the_time_of_the_sync_it_answers_not_its_receipt() {
         let mut c = clock(0, Vec::new());
-        assert_eq!(c.stamp(ENC, 500), Stamp::Receipt(500), "no SYNC sent yet");
+        assert_eq!(
+            c.stamp(ENC, 500, 0),
+            Stamp::Receipt(500),
+            "no SYNC sent yet"
+        );
         assert_eq!(c.sent(1000), None, "no counter without sync_counter");
         // Read 340 µs and 410 µs after the SYNC: both take its time.
-        assert_eq!(c.stamp(ENC, 1340), Stamp::Sync(1000));
-        assert_eq!(c.stamp(ACC, 1410), Stamp::Sync(1000));
+        assert_eq!(c.stamp(ENC, 1340, 0), Stamp::Sync(1000));
+        assert_eq!(c.stamp(ACC, 1410, 0), Stamp::Sync(1000));
         c.sent(5000);
-        assert_eq!(c.stamp(ENC, 5200), Stamp::Sync(5000));
-        // Windows end at the last SYNC: what answers it goes to the next window.
-        assert_eq!(c.window_end(6000), Some(5000));
+        assert_eq!(c.stamp(ENC, 5200, 0), Stamp::Sync(5000));
     }
 
     /// Without a counter, a TPDO that answers SYNC n but is read after SYNC n+1 went out
@@ -492,7 +468,7 @@ mod sync_tests {
         let mut c = clock(0, Vec::new());
         c.sent(1000);
         c.sent(5000);
-        assert_eq!(c.stamp(ENC, 5100), Stamp::Sync(5000));
+        assert_eq!(c.stamp(ENC, 5100, 0), Stamp::Sync(5000));
         assert_eq!(c.late(), 0);
     }
 
@@ -512,7 +488,7 @@ mod sync_tests {
 
     /// With the counter, a TPDO sent on every 2nd SYNC from counter 1 answers the SYNCs
     /// counted 1 and 3: read after SYNC n+1 (counter 2) went out, it still takes SYNC n's
-    /// time; windows end a SYNC earlier, so it is never stamped into a window already cut.
+    /// time.
     #[test]
     fn with_the_counter_a_late_tpdo_keeps_its_own_syncs_time() {
         let every2 = TpdoSync {
@@ -522,33 +498,28 @@ mod sync_tests {
         };
         let mut c = clock(4, vec![every2]);
         assert_eq!(c.sent(1000), Some(1));
-        assert_eq!(c.stamp(ENC, 1200), Stamp::Sync(1000));
+        assert_eq!(c.stamp(ENC, 1200, 0), Stamp::Sync(1000));
         assert_eq!(c.sent(5000), Some(2));
-        assert_eq!(c.window_end(5500), Some(1000), "the SYNC before the last");
         // The answer to SYNC 1, read after SYNC 2 went out.
-        assert_eq!(c.stamp(ENC, 5100), Stamp::Sync(1000));
+        assert_eq!(c.stamp(ENC, 5100, 0), Stamp::Sync(1000));
         // Another TPDO (every SYNC, not told by the counter) takes the last SYNC.
-        assert_eq!(c.stamp(ACC, 5100), Stamp::Sync(5000));
+        assert_eq!(c.stamp(ACC, 5100, 0), Stamp::Sync(5000));
         assert_eq!(c.sent(9000), Some(3));
-        assert_eq!(c.stamp(ENC, 9100), Stamp::Sync(9000));
+        assert_eq!(c.stamp(ENC, 9100, 0), Stamp::Sync(9000));
         assert_eq!(c.late(), 0);
     }
 
-    /// An answer to a SYNC older than the one before the last may fall into a window already
-    /// cut: it is dropped and counted, never stamped into the past.
+    /// An answer to a SYNC before the latest window cut came after its window was estimated:
+    /// dropped and counted, never stamped into the past.
     #[test]
-    fn an_answer_older_than_the_sync_before_the_last_is_late() {
-        let every4 = TpdoSync {
-            cob_id: ENC,
-            every: 4,
-            start: 1,
-        };
-        let mut c = clock(4, vec![every4]);
+    fn an_answer_to_a_sync_before_the_cut_is_late() {
+        let mut c = clock(0, Vec::new());
         c.sent(1000);
-        c.sent(5000);
-        c.sent(9000);
-        assert_eq!(c.window_end(9500), Some(5000));
-        assert_eq!(c.stamp(ENC, 9300), Stamp::Late);
+        // The window [.., 1200) was cut before the answer was read (at 1201, after the cut).
+        assert_eq!(c.stamp(ENC, 1201, 1200), Stamp::Late);
+        // A SYNC exactly at the cut is in the next window: fine.
+        c.sent(2000);
+        assert_eq!(c.stamp(ENC, 2300, 2000), Stamp::Sync(2000));
         assert_eq!(c.late(), 1);
     }
 
@@ -558,29 +529,25 @@ mod sync_tests {
         c.sent(1000);
         assert_eq!(c.max_age_us(), 50_000);
         // SYNCs stopped (the link was down): the TPDO is not an answer to the last one.
-        assert_eq!(c.stamp(ENC, 51_001), Stamp::Receipt(51_001));
-        assert_eq!(c.stamp(ENC, 51_000), Stamp::Sync(1000));
-        // Windows are then cut at the time asked.
-        assert_eq!(c.window_end(51_001), None);
+        assert_eq!(c.stamp(ENC, 51_001, 0), Stamp::Receipt(51_001));
+        assert_eq!(c.stamp(ENC, 51_000, 0), Stamp::Sync(1000));
         let mut r = SyncClock::new(SyncStamping {
             mode: CanStamp::Receipt,
             period_us: 4000,
             ..SyncStamping::default()
         });
         r.sent(1000);
-        assert_eq!(r.stamp(ENC, 1200), Stamp::Receipt(1200));
-        assert_eq!(r.window_end(1300), None);
+        assert_eq!(r.stamp(ENC, 1200, 0), Stamp::Receipt(1200));
     }
 
     #[test]
-    fn the_store_cuts_windows_at_the_sync_and_never_before_the_last_cut() {
-        let mut st = SampleStore::new([50_000; 4], 1_000_000);
-        st.sync = clock(0, Vec::new());
-        assert_eq!(st.window_end(3000), 3000, "no SYNC yet: now");
-        st.sync.sent(4000);
-        assert_eq!(st.window_end(6000), 4000);
-        st.window(0, 6000);
-        assert_eq!(st.window_end(6500), 6000, "not before the last cut");
+    fn the_cut_before_a_receipt_is_the_latest_window_end_before_it() {
+        let ends = [10_000, 20_000, 30_001];
+        assert_eq!(cut_before(&ends, 5), 0);
+        assert_eq!(cut_before(&ends, 10_000), 0, "at that µs: before that cut");
+        assert_eq!(cut_before(&ends, 10_001), 10_000);
+        assert_eq!(cut_before(&ends, 30_001), 20_000);
+        assert_eq!(cut_before(&ends, 99_999), 30_001);
     }
 
     /// Replay registers the recorded SYNCs with their recorded counters, and stamps as live.
@@ -596,7 +563,7 @@ mod sync_tests {
         for (k, t_rx) in [(0u64, 200u64), (1, 4900), (2, 8100), (3, 16_300)] {
             let c = live.sent(4000 * k);
             replay.replayed(4000 * k, c);
-            assert_eq!(live.stamp(ENC, t_rx), replay.stamp(ENC, t_rx));
+            assert_eq!(live.stamp(ENC, t_rx, 0), replay.stamp(ENC, t_rx, 0));
         }
     }
 }

@@ -16,7 +16,7 @@ use super::{ESTIMATES_CSV, META_TOML, can_file, rec_err, serial_file};
 use crate::config::Settings;
 use crate::error::ServiceError;
 use crate::links::{CanDispatch, CanMessage, KvhSamples, stamp_samples};
-use crate::samples::{CanStamp, Sample, SampleStore, SyncClock};
+use crate::samples::{CanStamp, Sample, SampleStore, SyncClock, cut_before};
 
 /// Where a recording that was not finished is cut.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -180,12 +180,13 @@ fn read_serial(
 }
 
 /// Decodes the received frames of a CAN log into `samples`, stamped by the SYNCs sent before
-/// them in the log (as live: see [`crate::samples::SyncClock`]); its end is its last received
+/// them in the log and the windows cut before them, found from the recorded window ends
+/// `window_ends` (as live: see [`crate::samples::SyncClock`]); its end is its last received
 /// frame's (frames sent are not inputs, and come from other tasks).
 fn read_can(
     dir: &Path,
     settings: &Settings,
-    (link, epoch_unix_us, mode): (&str, u64, CanStamp),
+    (link, epoch_unix_us, mode, window_ends): (&str, u64, CanStamp, &[u64]),
     samples: &mut Vec<Sample>,
     notes: &mut Vec<String>,
 ) -> Result<InputEnd, ServiceError> {
@@ -228,7 +229,8 @@ fn read_can(
                     && !f.is_remote_frame()
                 {
                     let mut msg = dispatch.dispatch(&f, t);
-                    stamp_samples(&mut clock, &f, t, &mut msg, |t| t);
+                    let cut = cut_before(window_ends, t);
+                    stamp_samples(&mut clock, &f, (t, cut), &mut msg);
                     if let CanMessage::Samples(s) = msg {
                         samples.extend(s);
                     }
@@ -251,7 +253,7 @@ fn read_can(
 fn read_inputs(
     dir: &Path,
     settings: &Settings,
-    (epoch_unix_us, can_stamps): (u64, CanStamp),
+    (epoch_unix_us, can_stamps, window_ends): (u64, CanStamp, &[u64]),
     notes: &mut Vec<String>,
 ) -> Result<(SampleStore, Vec<InputEnd>), ServiceError> {
     let mut store = SampleStore::new(settings.timeouts_us(), u64::MAX);
@@ -264,7 +266,7 @@ fn read_inputs(
         ends.push(read_can(
             dir,
             settings,
-            (&can.name, epoch_unix_us, can_stamps),
+            (&can.name, epoch_unix_us, can_stamps, window_ends),
             &mut samples,
             notes,
         )?);
@@ -292,10 +294,23 @@ pub fn replay(
 ) -> Result<ReplayReport, ServiceError> {
     let mut notes = Vec::new();
     let meta = read_meta(dir, &mut notes)?;
+    let est_path = dir.join(ESTIMATES_CSV);
+    let mut complete = open_complete(&est_path)?;
+    let mut text = String::new();
+    complete
+        .reader
+        .read_to_string(&mut text)
+        .map_err(|e| rec_err(&est_path, e))?;
+    // The windows' ends, in the order they were cut: the CAN stamps depend on them.
+    let window_ends: Vec<u64> = text
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split(',').nth(1).and_then(to_us))
+        .collect();
     let (mut store, ends) = read_inputs(
         dir,
         settings,
-        (meta.epoch_unix_us, meta.can_stamps),
+        (meta.epoch_unix_us, meta.can_stamps, &window_ends),
         &mut notes,
     )?;
     let cut = if meta.finished {
@@ -307,13 +322,6 @@ pub fn replay(
         })
     };
 
-    let est_path = dir.join(ESTIMATES_CSV);
-    let mut complete = open_complete(&est_path)?;
-    let mut text = String::new();
-    complete
-        .reader
-        .read_to_string(&mut text)
-        .map_err(|e| rec_err(&est_path, e))?;
     let mut lines = text.lines();
     let header = lines.next();
     if complete.torn_bytes > 0 {

@@ -14,9 +14,13 @@
 //! writer's wake-up are host jitter the node never sees, while the hand-over is followed by the
 //! frame's fixed time on the wire. The reader stamps each frame under the same lock, so a TPDO
 //! answering SYNC n, which can only be read after SYNC n went out, is never stamped with SYNC
-//! n−1. The writer records the SYNC (with that time and its counter) and the reader each
-//! frame it read while they hold the lock, so the recording keeps the order the stamps were
-//! decided in, and replay decides them again in that order.
+//! n−1. A frame's receipt time is the link's (the kernel's stamp on SocketCAN, the send instant
+//! on the memory bus), taken strictly after the end of the latest window cut; a TPDO whose
+//! SYNC falls before that end came too late for its window and is dropped, counted in
+//! `ratebench_can_rejected_frames_total`. The writer records the SYNC (with its time and
+//! counter) and the reader each frame it read while they hold the lock, so the recording keeps
+//! the order the stamps were decided in, and replay decides them again in that order, the cuts
+//! found from the recorded window ends.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -208,10 +212,12 @@ impl Reader<'_> {
         let l = [self.name];
         let (t_us, msg, stamp) = {
             let mut store = lock(&shared.store);
-            let t_us = store.stamp(shared.us_since_epoch(at));
+            // Strictly after the latest cut, so that replay tells the windows cut before this
+            // frame from the recorded window ends (`crate::samples::cut_before`).
+            let cut = store.stamp(0);
+            let t_us = shared.us_since_epoch(at).max(cut + 1);
             let mut msg = self.dispatch.dispatch(frame, t_us);
-            let cut = store.cut_us();
-            let stamp = stamp_samples(&mut store.sync, frame, t_us, &mut msg, |t| t.max(cut));
+            let stamp = stamp_samples(&mut store.sync, frame, (t_us, cut), &mut msg);
             if let CanMessage::Samples(s) = &msg {
                 for s in s {
                     store.push(*s);
@@ -228,7 +234,7 @@ impl Reader<'_> {
                 self.late_logged = true;
                 tracing::warn!(
                     link = %self.name,
-                    "a TPDO answered a SYNC older than the one before the last: its samples \
+                    "a TPDO came after the window of the SYNC it answers was cut: its samples \
                      are dropped (counted in ratebench_can_rejected_frames_total; logged once)"
                 );
             }

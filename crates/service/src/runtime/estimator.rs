@@ -102,17 +102,18 @@ pub(super) async fn estimator_task(
         }
         let (t_start, t_end, rows, newest, fresh, seen) = {
             let mut store = lock(&shared.store);
-            // At a SYNC when the CAN samples take their SYNC's time (`SampleStore::window_end`).
-            let t_end = store.window_end(shared.now_us());
+            let t_end = shared.now_us();
             let t_start = next_window_start(last_end, t_end, window_us);
+            // A window not estimated is not cut either: every cut is a recorded window end,
+            // which replay needs to stamp as live did (`crate::samples::cut_before`).
+            if t_end < window_us || t_end <= t_start {
+                continue;
+            }
             let (rows, newest) = store.window(t_start, t_end);
             let fresh = Channel::ALL.map(|c| store.fresh(c, t_end));
             let seen = Channel::ALL.map(|c| store.last_before(c, t_end).is_some());
             (t_start, t_end, rows, newest, fresh, seen)
         };
-        if t_end < window_us || t_end <= t_start || last_end == Some(t_end) {
-            continue;
-        }
         last_end = Some(t_end);
         let job = tokio::task::spawn_blocking(move || {
             let t0 = std::time::Instant::now();
