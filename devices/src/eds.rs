@@ -202,6 +202,7 @@ fn names(index: u16, device: &str) -> (&'static str, &'static [&'static str]) {
         (0x1001, _) => ("Error register", &[]),
         (0x1005, _) => ("COB-ID SYNC message", &[]),
         (0x1006, _) => ("Communication cycle period", &[]),
+        (0x1019, _) => ("Synchronous counter overflow value", &[]),
         (0x1008, _) => ("Manufacturer device name", &[]),
         (0x1009, _) => ("Manufacturer hardware version", &[]),
         (0x100A, _) => ("Manufacturer software version", &[]),

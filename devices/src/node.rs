@@ -11,7 +11,9 @@
 //! Objects every node has (CiA 301): 0x1000 device type, 0x1001 error register, 0x1008 device
 //! name, 0x1009 hardware version, 0x100A software version (VISIBLE_STRING, uploaded segmented
 //! when longer than 4 bytes), 0x1005 COB-ID
-//! SYNC, 0x1006 communication cycle period (µs, stored), 0x1014 COB-ID EMCY, 0x1016 consumer
+//! SYNC, 0x1006 communication cycle period (µs, stored), 0x1019 synchronous counter overflow
+//! value (0, or 2..=240; stored: a SYNC is taken with or without its counter byte), 0x1014
+//! COB-ID EMCY, 0x1016 consumer
 //! heartbeat time (4 entries), 0x1017 producer heartbeat time, 0x1018 identity (vendor-ID,
 //! product code, revision, serial number), 0x1400–0x1403 / 0x1600–0x1603 RPDO and
 //! 0x1800–0x1803 / 0x1A00–0x1A03 TPDO communication and mapping parameters (see
@@ -347,6 +349,7 @@ impl Node {
         )
         .insert(0x1005, 0, Value::U32(0x80), Access::ReadWrite)
         .insert(0x1006, 0, Value::U32(0), Access::ReadWrite)
+        .insert(0x1019, 0, Value::U8(0), Access::ReadWrite)
         .insert(0x1014, 0, Value::U32(0x80 + id), Access::ReadWrite)
         .insert(0x1016, 0, Value::U8(CONSUMER_ENTRIES), Access::Const)
         .insert(0x1017, 0, Value::U16(self.heartbeat_ms), Access::ReadWrite)

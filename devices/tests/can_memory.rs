@@ -1001,3 +1001,44 @@ async fn a_synchronous_rpdo_takes_effect_at_the_next_sync_an_event_one_at_once()
     assert_eq!(state(sw), DriveState::ReadyToSwitchOn, "{sw:#06x}");
     bench.shutdown().await;
 }
+
+/// 0x1019 (CiA 301 synchronous counter overflow value): 0 or 2..=240 is stored, 1 (reserved)
+/// and 241 are refused; a node set to count takes SYNCs with their counter byte.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_sync_counter_overflow_value_is_checked_and_counted_syncs_are_answered() {
+    let (bench, mut m) = start().await;
+    assert_eq!(sdo_read(&mut m, 5, 0x1019, 0).await.unwrap(), 0);
+    for bad in [1u8, 241] {
+        let e = sdo_write(&mut m, 5, 0x1019, 0, &[bad]).await.unwrap_err();
+        assert!(
+            e.to_lowercase().contains("abort") || e.contains("0609"),
+            "{bad}: {e}"
+        );
+    }
+    sdo_write(&mut m, 5, 0x1019, 0, &[8]).await.unwrap();
+    assert_eq!(sdo_read(&mut m, 5, 0x1019, 0).await.unwrap(), 8);
+    m.nmt_start_all().await;
+    m.collect(Duration::from_millis(50)).await;
+    let mut heard = Vec::new();
+    for k in 0..20u8 {
+        m.send(0x080, &[k % 8 + 1]).await;
+        heard.extend(
+            m.collect(Duration::from_millis(5))
+                .await
+                .into_iter()
+                .map(|(f, _)| f),
+        );
+    }
+    heard.extend(
+        m.collect(Duration::from_millis(100))
+            .await
+            .into_iter()
+            .map(|(f, _)| f),
+    );
+    let n = count(&heard, 0x185);
+    assert!(
+        (18..=20).contains(&n),
+        "{n} encoder TPDOs for 20 counted SYNCs"
+    );
+    bench.shutdown().await;
+}

@@ -22,6 +22,8 @@ impl Node {
                 Err(AbortCode::ValueRangeExceeded)
             }
             (0x1014, 0) if raw & 0x7FFF_F800 != 0 => Err(AbortCode::ValueRangeExceeded),
+            // CiA 301: 0 (no counter) or the counter's overflow value 2..=240; 1 is reserved.
+            (0x1019, 0) if raw == 1 || raw > 240 => Err(AbortCode::ValueRangeExceeded),
             (0x1016, s) if s >= 1 => {
                 if raw >> 24 != 0 {
                     return Err(AbortCode::ValueRangeExceeded);
