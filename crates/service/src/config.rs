@@ -485,7 +485,7 @@ pub struct CanConfig {
     #[serde(default = "default_sync_rate")]
     pub sync_rate_hz: f64,
     /// How the CAN samples are stamped: `"sync"` (the time of the SYNC the TPDO answers, see
-    /// [`crate::samples::SyncClock`]) or `"receipt"` (the frame's receipt time).
+    /// `docs/config.md`, "CAN time stamps") or `"receipt"` (the frame's receipt time).
     #[serde(default)]
     pub stamp: crate::samples::CanStamp,
     /// The SYNC counter's overflow value (CiA 301 object 0x1019): 0, SYNC without a counter;

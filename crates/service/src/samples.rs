@@ -215,8 +215,8 @@ struct SentSync {
 pub enum Stamp {
     /// The time of the SYNC it answers.
     Sync(u64),
-    /// Its receipt time: CAN samples are stamped on receipt, no SYNC was sent yet, or the last
-    /// one it could answer is older than [`SyncClock::max_age_us`] (a TPDO that is not
+    /// Its receipt time: CAN samples are stamped on receipt, no SYNC it could answer was sent
+    /// before it, or the last one is older than [`SyncClock::max_age_us`] (a TPDO that is not
     /// synchronous, or SYNCs that stopped).
     Receipt(u64),
     /// It answers a SYNC before the end of the latest window cut (it came after the window
@@ -241,9 +241,11 @@ pub enum Stamp {
 ///   type known) answers the latest SYNC whose counter it answers: one read after the next
 ///   SYNC went out still gets its own SYNC's time, as long as the next SYNC is not one it
 ///   answers (a TPDO sent on every SYNC gains nothing from the counter);
-/// - any other answers the last SYNC sent before its receipt: one read after the next SYNC went
-///   out takes the next SYNC's time, a period late. Nothing on the bus tells the two apart; a
-///   node that answers a period late is out of its synchronous window (0x1007).
+/// - any other answers the last SYNC sent before its receipt time (the link's: the kernel's
+///   stamp on SocketCAN, the bus instant on the memory bus), so a frame the reader gets late,
+///   after the next SYNC went out, still takes its own SYNC; one the node sent a period late
+///   takes the next SYNC's time. Nothing on the bus tells the two apart; a node that answers a
+///   period late is out of its synchronous window (0x1007).
 ///
 /// A TPDO whose SYNC falls before the end of the latest window cut came too late for its
 /// window: it is [`Stamp::Late`], dropped and counted, so what a window held is final when it
@@ -326,27 +328,26 @@ impl SyncClock {
         if self.config.mode != CanStamp::Sync {
             return Stamp::Receipt(t_rx_us);
         }
-        let Some(last) = self.sent.back().copied() else {
+        if self.sent.is_empty() {
             return Stamp::Receipt(t_rx_us);
-        };
+        }
         let told = if self.config.counter_overflow >= 2 {
             self.config.tpdos.iter().find(|t| t.cob_id == cob_id)
         } else {
             None
         };
+        // By time, not by the order of the reads: a frame read late, after the next SYNC was
+        // registered, was still received before it (its receipt time is the link's).
+        let mut before = self.sent.iter().rev().filter(|s| s.t_us <= t_rx_us);
         let answered = match told {
-            Some(t) => self
-                .sent
-                .iter()
-                .rev()
+            Some(t) => before
                 .find(|s| s.counter.is_some_and(|c| t.answers(c)))
                 .copied(),
-            None => Some(last),
+            None => before.next().copied(),
         };
         let Some(s) = answered else {
-            // None it answers among those kept: far too old.
-            self.late += 1;
-            return Stamp::Late;
+            // Received before every SYNC kept that it could answer: not an answer to one.
+            return Stamp::Receipt(t_rx_us);
         };
         if t_rx_us.saturating_sub(s.t_us) > self.max_age_us() {
             return Stamp::Receipt(t_rx_us);
@@ -461,14 +462,21 @@ mod sync_tests {
         assert_eq!(c.stamp(ENC, 5200, 0), Stamp::Sync(5000));
     }
 
-    /// Without a counter, a TPDO that answers SYNC n but is read after SYNC n+1 went out
+    /// Without a counter, a TPDO that answers SYNC n but is received after SYNC n+1 went out
     /// cannot be told from an answer to SYNC n+1: it takes SYNC n+1's time, one period late.
+    /// One received before SYNC n+1 but read after it takes SYNC n's.
     #[test]
     fn without_a_counter_a_late_tpdo_takes_the_next_syncs_time() {
         let mut c = clock(0, Vec::new());
         c.sent(1000);
         c.sent(5000);
         assert_eq!(c.stamp(ENC, 5100, 0), Stamp::Sync(5000));
+        assert_eq!(
+            c.stamp(ENC, 4900, 0),
+            Stamp::Sync(1000),
+            "received before SYNC 2"
+        );
+        assert_eq!(c.stamp(ENC, 900, 0), Stamp::Receipt(900), "before any SYNC");
         assert_eq!(c.late(), 0);
     }
 

@@ -309,7 +309,7 @@ mod tests {
     }
 
     /// An encoder node on the bus that answers SYNC k (k = 1, 2, ...) `delay_us(k)` after it
-    /// got it; returns the service times at which it got each SYNC.
+    /// got it; returns the service times of each SYNC's instant on the bus.
     fn answering_node(
         bus: &MemoryBus,
         shared: Arc<Shared>,
@@ -326,14 +326,15 @@ mod tests {
         tokio::spawn(async move {
             let mut k = 0u64;
             while let Ok(ev) = rx.recv().await {
-                let CanEvent::Frame { frame, .. } = ev else {
+                let CanEvent::Frame { frame, at } = ev else {
                     continue;
                 };
                 if standard_data_id(&frame) != Some(SYNC_COB_ID) {
                     continue;
                 }
                 k += 1;
-                g.lock().unwrap().push(shared.now_us());
+                // The SYNC's instant on the bus (the memory bus carries its send instant).
+                g.lock().unwrap().push(shared.us_since_epoch(at));
                 let f: CanFrame = enc
                     .encode(&EncoderReading {
                         position: k as i64,
@@ -444,6 +445,33 @@ mod tests {
         for (t, k) in samples.iter().filter(|(_, k)| *k != 5) {
             assert_eq!(*t, got[*k as usize - 1]);
         }
+    }
+
+    /// In real time, on the memory bus: each TPDO's stamp is its SYNC's registration, taken
+    /// just before the hand-over, so it is at or before the instant the SYNC was on the bus
+    /// (the node's `at`) and close to it. Prints the hand-over's delay.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn in_real_time_the_stamp_is_the_syncs_instant_on_the_bus() {
+        let (samples, got) = syncs_answered("[service.can]\n", 200, 2000, |_| 0).await;
+        assert!(samples.len() >= 150, "{} of 200 answered", samples.len());
+        let mut d: Vec<u64> = samples
+            .iter()
+            .map(|(t, k)| {
+                let on_bus = got[*k as usize - 1];
+                assert!(
+                    *t <= on_bus,
+                    "SYNC {k}: stamped {t} after its bus instant {on_bus}"
+                );
+                on_bus - t
+            })
+            .collect();
+        d.sort_unstable();
+        let (med, max) = (d[d.len() / 2], d[d.len() - 1]);
+        println!(
+            "SYNC stamp to bus instant: median {med} µs, max {max} µs over {} SYNCs",
+            d.len()
+        );
+        assert!(med <= 200, "median hand-over {med} µs");
     }
 
     /// The SYNC goes out with its counter when `sync_counter` is set.
