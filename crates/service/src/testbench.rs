@@ -90,6 +90,9 @@ pub fn settings(replace: &[(&str, &str)]) -> Settings {
 pub struct Faults {
     /// The gyro sends nothing (the pipe stays open).
     pub gyro_stall: AtomicBool,
+    /// The gyro sends format B frames stamped with its device time (1 ms per frame), three
+    /// at a time (so their receipt lags their device time by 0 to 2 ms).
+    pub gyro_device_time: AtomicBool,
     /// The gyro's pipe closes (the link vanishes; it comes back when cleared).
     pub gyro_vanish: AtomicBool,
     /// The encoder sends nothing.
@@ -99,10 +102,14 @@ pub struct Faults {
     /// The drive is gone from the bus: it sends nothing (no heartbeat, no TPDO) and hears
     /// nothing, and keeps its last torque (the encoder goes on).
     pub drive_gone: AtomicBool,
-    /// The drive faults (and sends an EMCY unless `no_emcy`).
+    /// The drive faults (and sends an EMCY unless `no_emcy`); cleared, the fault's cause is
+    /// gone (a fault reset then takes the drive out of fault).
     pub drive_fault: AtomicBool,
     /// A drive fault comes without an EMCY.
     pub no_emcy: AtomicBool,
+    /// The drive drops back to pre-operational by itself (its heartbeat says so; it takes no
+    /// PDO and sends none).
+    pub pre_operational: AtomicBool,
     /// A disturbance torque of 2 N·m on the platform.
     pub disturbance: AtomicBool,
     /// The estimator reports a large uncertainty.
@@ -236,6 +243,7 @@ impl Bench {
         tokio::spawn(async move {
             let mut iv = tokio::time::interval(Duration::from_millis(1));
             let mut seq = 0u64;
+            let mut buf = Vec::new();
             let mut pipe: Option<tokio::io::DuplexStream> = None;
             loop {
                 iv.tick().await;
@@ -251,20 +259,24 @@ impl Bench {
                 }
                 let Some(p) = pipe.as_mut() else { continue };
                 let w = plant.lock().unwrap().w;
+                let device_time = faults.gyro_device_time.load(Ordering::SeqCst);
                 let f = Frame {
                     gyro: [0.0, 0.0, w as f32],
                     accel: [0.0, 0.0, 1.0],
                     status: Status::NORMAL,
                     sequence: Sequence::wrapping(seq),
                     temperature: 20,
-                    timestamp_us: None,
+                    timestamp_us: device_time.then_some((seq * 1000) as u32),
                 };
                 seq += 1;
-                let mut buf = Vec::new();
                 f.encode(&mut buf);
+                if device_time && !seq.is_multiple_of(3) {
+                    continue;
+                }
                 if p.write_all(&buf).await.is_err() {
                     pipe = None;
                 }
+                buf.clear();
             }
         });
         self.start_nodes();
@@ -293,6 +305,12 @@ impl Bench {
                 let mut send: Vec<CanFrame> = Vec::new();
                 tokio::select! {
                     _ = hb.tick() => {
+                        if faults.pre_operational.swap(false, Ordering::SeqCst) {
+                            nmt.apply(&NmtMessage {
+                                command: ratebench_canopen::nmt::NmtCommand::EnterPreOperational,
+                                target: ratebench_canopen::nmt::NmtTarget::Node(drive_node),
+                            });
+                        }
                         if !faults.heartbeat_off.load(Ordering::SeqCst) {
                             let h = Heartbeat { node: drive_node, state: nmt.state() };
                             send.push(h.encode().unwrap());
@@ -307,6 +325,10 @@ impl Bench {
                             if !faults.no_emcy.load(Ordering::SeqCst) {
                                 send.push(e.encode().unwrap());
                             }
+                        } else if faulted && !faults.drive_fault.load(Ordering::SeqCst) {
+                            // The cause removed: a fault reset now takes the drive out.
+                            faulted = false;
+                            drive.clear_fault();
                         }
                     }
                     ev = rx.recv() => {
@@ -327,6 +349,20 @@ impl Bench {
                                         drive.quick_stop_done();
                                     }
                                     target_torque = cmd.target_torque;
+                                }
+                            }
+                            // SDO: the error code 0x603F, 0x2310 while in fault (the only
+                            // object the service reads after boot-up).
+                            0x601 => {
+                                use ratebench_canopen::sdo::{ExpeditedData, SdoRequest, SdoResponse};
+                                if let Ok((_, SdoRequest::Upload { index: 0x603F, subindex: 0 })) =
+                                    SdoRequest::decode(&frame)
+                                {
+                                    let code: u16 = if drive.state() == DriveState::Fault { 0x2310 } else { 0 };
+                                    if let Ok(data) = ExpeditedData::new(&code.to_le_bytes()) {
+                                        let r = SdoResponse::Upload { index: 0x603F, subindex: 0, data };
+                                        send.extend(r.encode::<CanFrame>(drive_node).ok());
+                                    }
                                 }
                             }
                             0x080 if nmt.pdo_allowed() => {

@@ -138,18 +138,21 @@ struct InputEnd {
     t_us: u64,
 }
 
-/// Decodes a serial capture into `samples`.
+/// Decodes a serial capture into `samples`, stamped as the live reader did (format B: device
+/// time mapped to host time, a sample before the window cut before its read dropped, the
+/// cut found from the recorded window ends `cuts`: [`crate::clock::SerialStamper`]).
 fn read_serial(
     dir: &Path,
     settings: &Settings,
     link: &crate::config::SerialConfig,
-    samples: &mut Vec<Sample>,
+    (samples, cuts): (&mut Vec<Sample>, &[u64]),
     notes: &mut Vec<String>,
 ) -> Result<InputEnd, ServiceError> {
     let name = serial_file(&link.name);
     let path = dir.join(&name);
     let complete = open_complete(&path)?;
     let mut kvh = KvhSamples::new(link, settings.gyro_unit());
+    let mut stamper = crate::clock::SerialStamper::default();
     let mut last = 0;
     let mut n = 0u64;
     for (i, line) in complete.reader.lines().enumerate() {
@@ -166,7 +169,10 @@ fn read_serial(
         if rest == "reopen" {
             kvh.reopened();
         } else {
+            let from = samples.len();
             kvh.feed(&parse_hex(rest).ok_or_else(bad)?, t, samples);
+            let cut = cut_before(cuts, t);
+            stamper.stamp(samples, from, cut);
         }
         last = t;
     }
@@ -260,7 +266,13 @@ fn read_inputs(
     let mut samples: Vec<Sample> = Vec::new();
     let mut ends: Vec<InputEnd> = Vec::new();
     for s in &settings.service.serial {
-        ends.push(read_serial(dir, settings, s, &mut samples, notes)?);
+        ends.push(read_serial(
+            dir,
+            settings,
+            s,
+            (&mut samples, window_ends),
+            notes,
+        )?);
     }
     if let Some(can) = &settings.service.can {
         ends.push(read_can(
@@ -301,7 +313,7 @@ pub fn replay(
         .reader
         .read_to_string(&mut text)
         .map_err(|e| rec_err(&est_path, e))?;
-    // The windows' ends, in the order they were cut: the CAN stamps depend on them.
+    // The windows' ends, in the order they were cut: the serial and CAN stamps depend on them.
     let window_ends: Vec<u64> = text
         .lines()
         .skip(1)

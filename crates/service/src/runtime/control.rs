@@ -15,9 +15,8 @@ use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
 use super::decide::{Decision, Snapshot, State, bus_nmt, decide};
-use super::shared::{
-    Answer, DriveError, Envelope, ProfileSummary, Published, Shared, lock, segment_kind,
-};
+use super::drive_error::ErrorTrack;
+use super::shared::{Answer, Envelope, ProfileSummary, Published, Shared, lock, segment_kind};
 use crate::config::Settings;
 use crate::controller::Controller;
 use crate::drive::{DriveTarget, DriveWriter, state_label};
@@ -53,11 +52,8 @@ pub(super) struct ControlCore {
     replies: Vec<Option<tokio::sync::oneshot::Sender<Answer>>>,
     /// Where to send the answer of the fault reset under way.
     waiting_resets: Vec<tokio::sync::oneshot::Sender<Answer>>,
-    /// The drive's last error (its last EMCY with a non-zero code); cleared once the drive
-    /// is out of fault and has sent the error reset (EMCY 0x0000).
-    drive_error: Option<DriveError>,
-    /// The drive sent the error reset (EMCY 0x0000) since its last error.
-    error_reset_seen: bool,
+    /// The drive's error, from its EMCYs and its 0x603F.
+    drive_error: ErrorTrack,
     out: mpsc::Sender<CanFrame>,
     /// Cancelled when shutdown is requested: the loop then stops the table and ends.
     stop: CancellationToken,
@@ -87,6 +83,13 @@ pub(super) struct ControlCore {
     /// The acceleration limit, rad/s² (the fresh rate's agreement with the window estimate).
     max_accel_rad_s2: f64,
     reasons: Vec<(f64, QuickStopReason)>,
+    /// The window in force and the windows passed over since.
+    in_force: InForce,
+}
+
+/// The window the loop acts on, and the run of windows passed over since it.
+#[derive(Debug, Default)]
+struct InForce {
     /// The newest window acted on: the newest published whose uncertainty is within the
     /// bound (or that has no fused rate, which the supervisor sees as no estimate).
     acted: Option<Published>,
@@ -151,8 +154,7 @@ impl ControlCore {
             requests,
             replies: Vec::new(),
             waiting_resets: Vec::new(),
-            drive_error: None,
-            error_reset_seen: false,
+            drive_error: ErrorTrack::default(),
             out,
             stop,
             drive_node: settings.drive_node,
@@ -172,8 +174,7 @@ impl ControlCore {
             fresh_refused: 0,
             max_accel_rad_s2: c.max_accel_rad_s2,
             reasons: Vec::new(),
-            acted: None,
-            passed_over: None,
+            in_force: InForce::default(),
             stats: LoopStats {
                 period_s: c.period_s(),
                 ..LoopStats::default()
@@ -234,18 +235,30 @@ impl ControlCore {
         }
         self.cycles += 1;
     }
+}
 
+impl InForce {
     /// The window the cycle acts on, given the newest published: that one, unless its fused
-    /// uncertainty is above the bound; then the last one acted on stays in force (its age
-    /// grows, so the supervisor stops the table once it is older than `estimate_timeout_s`).
-    /// The first window of a run passed over is logged, the run's length when it ends.
-    fn in_force(&mut self, newest: Option<Published>) -> Option<Published> {
+    /// uncertainty is above the bound of `supervisor`; then the last one acted on stays in
+    /// force (its age grows, so the supervisor stops the table once it is older than
+    /// `estimate_timeout_s`). Each window passed over is counted in `passed_over_total`; the
+    /// first of a run is logged, the run's length when it ends.
+    fn update(
+        &mut self,
+        supervisor: &Supervisor,
+        newest: Option<Published>,
+        passed_over_total: &prometheus::IntCounter,
+    ) -> Option<Published> {
         let p = newest?;
         match p.fused {
-            Some(f) if !self.state.supervisor.certain(&f) => match &mut self.passed_over {
-                Some((seq, n)) if *seq != p.seq => (*seq, *n) = (p.seq, *n + 1),
+            Some(f) if !supervisor.certain(&f) => match &mut self.passed_over {
+                Some((seq, n)) if *seq != p.seq => {
+                    (*seq, *n) = (p.seq, *n + 1);
+                    passed_over_total.inc();
+                }
                 Some(_) => {}
                 None => {
+                    passed_over_total.inc();
                     tracing::warn!(
                         u_rad_s = f.u,
                         "fused uncertainty above max_uncertainty_rad_s: window passed over, \
@@ -263,7 +276,9 @@ impl ControlCore {
         }
         self.acted
     }
+}
 
+impl ControlCore {
     /// What the cycle sees: the store's freshness and encoder, the estimate in force, the
     /// drive's feedback and heartbeat, the EMCYs (logged here) and the requests since the last
     /// cycle.
@@ -293,18 +308,23 @@ impl ControlCore {
             shutting_down: self.stop.is_cancelled(),
             ..Snapshot::default()
         };
-        let emcy = {
-            let shared = Arc::clone(&self.shared);
-            let mut live = lock(&shared.live);
-            if let Some(p) = self.in_force(live.estimate) {
+        let (emcy, error_code) = {
+            let mut live = lock(&self.shared.live);
+            let passed_over_total = &self.shared.metrics.estimate_windows_passed_over;
+            let newest = live.estimate;
+            if let Some(p) = self
+                .in_force
+                .update(&self.state.supervisor, newest, passed_over_total)
+            {
                 s.fused = p.fused;
                 s.estimate_age_s = seconds(now_us.saturating_sub(p.t_end_us));
                 s.newest_frame_us = p.newest_frame_us;
                 s.seq = p.seq;
                 s.window = Some((seconds(p.t_start_us), seconds(p.t_end_us)));
             }
-            s.uncertain_newer = self.passed_over.is_some();
+            s.uncertain_newer = self.in_force.passed_over.is_some();
             let certified = self
+                .in_force
                 .acted
                 .and_then(|p| p.fused.map(|f| (f.omega, f.u, p.t_start_us)));
             s.fresh = super::fresh::in_force(
@@ -335,8 +355,9 @@ impl ControlCore {
             s.drive_lost =
                 self.state.has_drive && heard && st.is_none_or(|s| s.timed_out) && tpdo_silent;
             s.nmt = bus_nmt(&live.nmt, self.drive_node);
+            s.drive_nmt = live.nmt.get(&self.drive_node.get()).copied();
             s.boot_pending = !live.status.boot.ready;
-            std::mem::take(&mut live.emcy)
+            (std::mem::take(&mut live.emcy), live.error_code.take())
         };
         // A lost drive's last state is stale: never acted on, never shown.
         s.drive_state = s
@@ -352,8 +373,8 @@ impl ControlCore {
         }
         self.lost_logged = s.drive_lost;
         s.emcy = emcy.iter().any(|e| e.error_code != 0);
-        self.take_emcy(&emcy, s.drive_state);
-        s.drive_error = self.drive_error;
+        self.take_emcy(&emcy, s.drive_state, error_code);
+        s.drive_error = self.drive_error.current();
         self.replies.clear();
         while let Ok(env) = self.requests.try_recv() {
             s.requests.push(env.request);
@@ -363,14 +384,22 @@ impl ControlCore {
     }
 
     /// Logs the EMCYs (an error at error level; the error reset, code 0x0000, at info) and
-    /// keeps the drive's last error.
-    fn take_emcy(&mut self, emcy: &[ratebench_canopen::emcy::Emcy], state: Option<DriveState>) {
+    /// keeps the drive's error, with its 0x603F (`error_code`, when read), which is asked for
+    /// when the fault bit changes.
+    fn take_emcy(
+        &mut self,
+        emcy: &[ratebench_canopen::emcy::Emcy],
+        state: Option<DriveState>,
+        error_code: Option<u16>,
+    ) {
         for e in emcy {
             let code = format!("{:#06x}", e.error_code);
             let drive = e.node == self.drive_node;
             if e.error_code == 0 {
                 tracing::info!(node = %e.node, code, "EMCY: error reset (no error)");
-                self.error_reset_seen |= drive;
+                if drive {
+                    self.drive_error.on_emcy(e);
+                }
                 continue;
             }
             tracing::error!(
@@ -382,17 +411,21 @@ impl ControlCore {
                 "EMCY"
             );
             if drive {
-                self.drive_error = Some(DriveError::of(e));
-                self.error_reset_seen = false;
+                self.drive_error.on_emcy(e);
             }
         }
-        let in_fault = matches!(
-            state,
-            Some(DriveState::Fault | DriveState::FaultReactionActive)
-        );
-        if self.error_reset_seen && !in_fault && state.is_some() {
-            self.drive_error = None;
-            self.error_reset_seen = false;
+        self.drive_error.on_state(state);
+        if let Some(code) = error_code {
+            tracing::info!(
+                code = format!("{code:#06x}"),
+                "drive error code 0x603F read"
+            );
+            self.drive_error.on_error_code(code);
+        }
+        if self.drive_error.take_read_wanted() {
+            self.shared
+                .read_error_code
+                .store(true, std::sync::atomic::Ordering::Relaxed);
         }
     }
 

@@ -73,6 +73,8 @@ pub(crate) struct Snapshot {
     /// The bus's NMT state: operational only when the drive and every other node heard from
     /// are (`None` before the drive's first heartbeat).
     pub(crate) nmt: Option<NmtState>,
+    /// The NMT state of the drive's own last heartbeat (`None` before the first).
+    pub(crate) drive_nmt: Option<NmtState>,
     /// The drive's heartbeat has timed out (or never came).
     pub(crate) heartbeat_lost: bool,
     /// The drive was heard from, then its heartbeat timed out and no TPDO came for half the
@@ -253,9 +255,10 @@ impl State {
             }));
         }
         if self.fault_reset_since.is_none() {
-            let error = s
-                .drive_error
-                .map_or_else(|| "no EMCY received".into(), |e| e.to_string());
+            let error = s.drive_error.map_or_else(
+                || "no EMCY received, 0x603F not read".into(),
+                |e| e.to_string(),
+            );
             tracing::info!(error, "POST /reset: sending the drive's fault reset");
             self.fault_reset_since = Some(s.now_us);
         }
@@ -476,6 +479,11 @@ fn safety_inputs(s: &Snapshot, has_drive: bool) -> SafetyInputs {
         emcy: s.emcy,
         heartbeat_lost: s.heartbeat_lost,
         drive_lost: has_drive && s.drive_lost,
+        // A drive that left operational (or never got there) takes no PDO: like a drive whose
+        // boot-up has not ended, it cannot be enabled, and once armed it is a quick stop.
+        drive_not_operational: has_drive
+            && !s.drive_lost
+            && s.drive_nmt.is_some_and(|n| n != NmtState::Operational),
     }
 }
 
@@ -504,6 +512,7 @@ pub(crate) fn decide(s: &Snapshot, st: &mut State) -> Decision {
     if let Some(e) = s.encoder {
         st.observe_angle(e, s.now_us, control_rate);
     }
+    st.controller.set_fresh_feedback(s.fresh.is_some());
     let command = st
         .controller
         .step_measured(seconds(s.now_us), control_rate, control_window);

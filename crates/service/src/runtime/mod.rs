@@ -61,6 +61,7 @@ pub(crate) mod boot;
 mod can;
 mod control;
 mod decide;
+mod drive_error;
 mod estimator;
 mod fresh;
 mod reconnect;
@@ -190,6 +191,23 @@ pub async fn run(
     options: RunOptions,
     shutdown: impl Future<Output = ()> + Send,
 ) -> Result<RunReport, ServiceError> {
+    run_with(
+        settings, links, estimator, registry, options, None, shutdown,
+    )
+    .await
+}
+
+/// [`run`], with the runner of the sequences that SCPI's `SEQuence:RUN` starts
+/// ([`crate::SequenceJobs`]; `ratebench run` passes the one of `ratebench sequence run`).
+pub async fn run_with(
+    settings: Settings,
+    links: Links,
+    estimator: Box<dyn RateEstimator>,
+    registry: Registry,
+    options: RunOptions,
+    sequences: Option<Arc<dyn crate::SequenceJobs>>,
+    shutdown: impl Future<Output = ()> + Send,
+) -> Result<RunReport, ServiceError> {
     let settings = Arc::new(settings);
     let metrics = new_metrics(&settings, &registry)?;
     check_links(&settings, &links)?;
@@ -214,7 +232,7 @@ pub async fn run(
     let tasks_guard = tasks_done.clone().drop_guard();
     let http_guard = http_done.clone().drop_guard();
 
-    let scpi = crate::scpi::start(&settings, &shared, &http_done).await?;
+    let scpi = crate::scpi::start(&settings, &shared, sequences, &http_done).await?;
     let (out_tx, out_rx) = mpsc::channel::<CanFrame>(CAN_QUEUE);
     let boot = boot_setup(&settings)?;
     let truth = truth_track(&links, options.record.as_ref())?;
@@ -486,10 +504,15 @@ fn spawn_tasks(
             let nodes: Vec<u8> = set.nodes().iter().map(|b| b.node().get()).collect();
             lock(&shared.live).status.boot = boot::BootView::initial(&nodes);
             let (tx, rx) = mpsc::unbounded_channel();
+            let sdo_timeout = settings
+                .service
+                .can
+                .as_ref()
+                .map_or(Duration::from_millis(500), |c| c.boot_options().sdo_timeout);
             tasks.spawn(boot::boot_task(
                 shared.clone(),
-                set,
-                hb,
+                (set, hb),
+                Some((settings.drive_node, sdo_timeout)),
                 rx,
                 out_tx,
                 done.clone(),

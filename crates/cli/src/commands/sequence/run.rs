@@ -18,6 +18,10 @@
 //!    (`results.json`, `report.md`, the plots). A run that did not finish writes the steps it
 //!    completed, flags `run.json` with `"complete": false` and the reason, and fails.
 //!
+//! Steps 1 and 3 and the records are [`run_sequence`] and its helpers, which the sequences
+//! started over SCPI (`SEQuence:RUN` in `ratebench run`, [`super::job`]) run too, against
+//! the service already running: one code path for both.
+//!
 //! The time base: seconds since this command's epoch, on the host's monotonic clock. A DUT line
 //! `t,rate` is placed through its own time stamp, mapped to host time by the offset-and-drift
 //! estimator of the service ([`ratebench_service::clock::DeviceClock`]); a line `rate` by its
@@ -33,19 +37,19 @@ use std::time::Duration;
 use anyhow::{Context, bail};
 use ratebench_core::profile::Profile;
 use ratebench_devices::{CanBusChoice, DutConfig, VirtualDut};
-use ratebench_sequence::config::AsciiColumns;
+use ratebench_sequence::config::{AsciiColumns, KvhGyroOutput};
 use ratebench_sequence::{AsciiDecoder, DutLink, Sequence, StepTiming};
 use ratebench_service::clock::DeviceClock;
-use ratebench_service::config::Settings;
+use ratebench_service::config::{ControlConfig, Settings};
 use ratebench_service::links::Links;
 use ratebench_service::prometheus::Registry;
-use ratebench_service::{RunOptions, RunReport, ServiceError};
+use ratebench_service::{JobError, JobErrorKind, RunOptions, RunReport, ServiceError};
 use tokio::io::AsyncReadExt;
 use tokio::time::Instant;
 
 #[cfg(test)]
 use super::client::ProfileView;
-use super::client::{Api, StatusView};
+use super::client::{Api, Posted, Shows, StatusView};
 
 /// How often `GET /status` is polled.
 pub const POLL: Duration = Duration::from_millis(50);
@@ -108,11 +112,17 @@ pub struct RunArgs {
 
 /// One time base: seconds since the command's epoch.
 #[derive(Debug, Clone, Copy)]
-struct Clock {
+pub(super) struct Clock {
     epoch: Instant,
 }
 
 impl Clock {
+    /// A time base starting now.
+    pub(super) fn now() -> Self {
+        Clock {
+            epoch: Instant::now(),
+        }
+    }
     fn s(&self) -> f64 {
         self.epoch.elapsed().as_secs_f64()
     }
@@ -132,7 +142,7 @@ struct Window {
 
 /// What the DUT reader collects.
 #[derive(Debug, Default)]
-struct DutLog {
+pub(super) struct DutLog {
     samples: Vec<(f64, f64)>,
     accepted: u64,
     rejected: u64,
@@ -142,33 +152,300 @@ struct DutLog {
 
 /// How the run went.
 #[derive(Debug, Default)]
-struct Outcome {
+pub(super) struct Outcome {
     /// When `POST /profile` was sent and answered, s.
     start: Option<(f64, f64)>,
     /// When the run ended (finished or abandoned), s.
     end_s: f64,
     /// Why it did not finish.
-    error: Option<String>,
+    pub error: Option<String>,
+    /// It was ended by its caller (`SEQuence:ABORt`), not by what happened on the table.
+    pub aborted: bool,
     windows: Vec<Window>,
+}
+
+/// Where a running sequence is, for "step k of n, time left" (and `SEQuence:STATus?`).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub(super) struct Progress {
+    /// The step running, 1-based over all runs; 0 before the profile starts.
+    pub step: usize,
+    /// The steps over all runs.
+    pub steps: usize,
+    /// Time left, s.
+    pub left_s: f64,
+}
+
+/// Why the caller ends a run early.
+#[derive(Debug, Clone)]
+pub(super) struct Interrupt {
+    /// The reason recorded (`run.json`'s `error`).
+    pub reason: String,
+    /// Bring the table to rest (`POST /stop`): the service keeps running after the sequence.
+    pub stop_table: bool,
+}
+
+/// A sequence file read and checked, and its DUT's link.
+#[derive(Debug, Clone)]
+pub(super) struct Checked {
+    /// The file's text (copied into the records).
+    pub text: String,
+    /// The sequence.
+    pub seq: Sequence,
+    /// The file's name as given, for errors.
+    pub file: String,
+    /// The DUT's link.
+    pub link: DutPort,
+}
+
+/// A DUT link this runner opens: a serial port and how its bytes decode.
+#[derive(Debug, Clone, PartialEq)]
+pub(super) enum DutPort {
+    /// ASCII lines, `t,rate` or `rate`.
+    Ascii {
+        /// Serial device path.
+        path: String,
+        /// Baud rate.
+        baud: u32,
+        /// The columns of a line.
+        columns: AsciiColumns,
+    },
+    /// A KVH 1750/1775 (formats A and B): one gyro field is the DUT's output.
+    Kvh {
+        /// Serial device path.
+        path: String,
+        /// Baud rate.
+        baud: u32,
+        /// The gyro field.
+        field: ratebench_kvh::Field,
+        /// Rate, or delta angle per sample (then divided by the sample period).
+        output: KvhGyroOutput,
+        /// The IMU's data rate, Hz.
+        sample_rate_hz: f64,
+    },
+}
+
+impl DutPort {
+    /// The serial device path.
+    pub fn path(&self) -> &str {
+        match self {
+            DutPort::Ascii { path, .. } | DutPort::Kvh { path, .. } => path,
+        }
+    }
+
+    /// The baud rate.
+    pub fn baud(&self) -> u32 {
+        match self {
+            DutPort::Ascii { baud, .. } | DutPort::Kvh { baud, .. } => *baud,
+        }
+    }
+
+    /// The format a virtual DUT must write for this link to read it.
+    pub fn virtual_format(&self) -> ratebench_devices::DutFormat {
+        match self {
+            DutPort::Ascii { .. } => ratebench_devices::DutFormat::Ascii,
+            DutPort::Kvh { .. } => ratebench_devices::DutFormat::Kvh,
+        }
+    }
+
+    /// Refuses a virtual DUT that writes what this link does not read (ASCII lines, or KVH
+    /// frames, with their columns), naming both.
+    pub fn check_virtual(&self, file: &str, dut: &DutConfig) -> Result<(), JobError> {
+        use ratebench_devices::DutColumns;
+        let ok = match (self, dut.format) {
+            (DutPort::Ascii { columns, .. }, ratebench_devices::DutFormat::Ascii) => matches!(
+                (columns, dut.columns),
+                (AsciiColumns::TimeRate, DutColumns::TimeRate)
+                    | (AsciiColumns::Rate, DutColumns::Rate)
+            ),
+            (DutPort::Kvh { field, output, .. }, ratebench_devices::DutFormat::Kvh) => {
+                *field == ratebench_kvh::Field::GyroZ && *output == KvhGyroOutput::Rate
+            }
+            _ => false,
+        };
+        if ok {
+            return Ok(());
+        }
+        Err(JobError::new(
+            JobErrorKind::BadSequence,
+            format!(
+                "{file}: dut.link = {self:?} does not read what the virtual DUT writes (format \
+                 {:?}, columns {:?}; a KVH virtual DUT writes gyro_z as a rate): set the \
+                 virtual DUT's `format`/`columns` to match",
+                dut.format, dut.columns
+            ),
+        ))
+    }
+}
+
+/// The decoder of a [`DutPort`]'s bytes.
+enum DutDecoder {
+    Ascii(AsciiDecoder),
+    Kvh {
+        stream: Box<ratebench_kvh::StreamDecoder>,
+        field: ratebench_kvh::Field,
+        per_value: f64,
+        /// Frames whose field was invalid (status) or not finite.
+        invalid: u64,
+        rejections: Vec<String>,
+    },
+}
+
+/// One DUT sample: its own time stamp (µs, wrapping at 32 bits) if it has one, its output.
+type DutSample = (Option<u32>, f64);
+
+impl DutDecoder {
+    fn new(port: &DutPort) -> Self {
+        match port {
+            DutPort::Ascii { columns, .. } => DutDecoder::Ascii(AsciiDecoder::new(*columns)),
+            DutPort::Kvh {
+                field,
+                output,
+                sample_rate_hz,
+                ..
+            } => DutDecoder::Kvh {
+                stream: Box::new(ratebench_kvh::StreamDecoder::new(
+                    ratebench_kvh::Decoder::with_formats(ratebench_kvh::Formats::Both),
+                )),
+                field: *field,
+                per_value: match output {
+                    KvhGyroOutput::Rate => 1.0,
+                    KvhGyroOutput::DeltaAngle => *sample_rate_hz,
+                },
+                invalid: 0,
+                rejections: Vec::new(),
+            },
+        }
+    }
+
+    /// The samples in `bytes` (the next bytes read).
+    fn push(&mut self, bytes: &[u8]) -> Vec<DutSample> {
+        match self {
+            DutDecoder::Ascii(d) => d
+                .push(bytes)
+                .into_iter()
+                // The DUT's stamp, s, as µs wrapping at 32 bits as the clock estimator expects.
+                .map(|r| {
+                    (
+                        r.t.map(|t| (t * 1e6).round().max(0.0) as u64 as u32),
+                        r.rate,
+                    )
+                })
+                .collect(),
+            DutDecoder::Kvh {
+                stream,
+                field,
+                per_value,
+                invalid,
+                rejections,
+            } => {
+                let mut out = Vec::new();
+                stream.feed(bytes, |f| match f.field(*field) {
+                    Some(v) => out.push((f.timestamp_us, f64::from(v) * *per_value)),
+                    None => {
+                        *invalid += 1;
+                        if rejections.len() < 32 {
+                            rejections.push(format!(
+                                "frame {}: {field:?} marked invalid or not finite",
+                                f.sequence.get()
+                            ));
+                        }
+                    }
+                });
+                out
+            }
+        }
+    }
+
+    fn accepted(&self) -> u64 {
+        match self {
+            DutDecoder::Ascii(d) => d.accepted(),
+            DutDecoder::Kvh {
+                stream, invalid, ..
+            } => stream.stats().frames.saturating_sub(*invalid),
+        }
+    }
+
+    fn rejected(&self) -> u64 {
+        match self {
+            DutDecoder::Ascii(d) => d.rejected(),
+            DutDecoder::Kvh {
+                stream, invalid, ..
+            } => {
+                // Frames with an invalid or non-finite value were passed on, and counted in
+                // `invalid` when it is this field's.
+                let s = stream.stats();
+                invalid + s.crc_errors + s.malformed
+            }
+        }
+    }
+
+    fn rejections(&self) -> Vec<String> {
+        match self {
+            DutDecoder::Ascii(d) => d.rejections().iter().map(|e| e.to_string()).collect(),
+            DutDecoder::Kvh { rejections, .. } => rejections.clone(),
+        }
+    }
+}
+
+/// Reads and checks the sequence file `path`: a file that cannot be read is
+/// [`JobErrorKind::NotFound`]; a bad key or value, or a DUT link this runner does not open,
+/// [`JobErrorKind::BadSequence`], naming the key.
+pub(super) fn load_sequence(path: &Path) -> Result<Checked, JobError> {
+    let text = std::fs::read_to_string(path).map_err(|e| {
+        JobError::new(
+            JobErrorKind::NotFound,
+            format!("reading {}: {e}", path.display()),
+        )
+    })?;
+    let file = path.display().to_string();
+    let seq = Sequence::from_toml(&text, &file)
+        .map_err(|e| JobError::new(JobErrorKind::BadSequence, e.to_string()))?;
+    let link = match &seq.dut.link {
+        DutLink::Ascii {
+            path,
+            baud,
+            columns,
+        } => DutPort::Ascii {
+            path: path.clone(),
+            baud: *baud,
+            columns: *columns,
+        },
+        DutLink::Kvh {
+            path,
+            baud,
+            field,
+            gyro_output,
+            sample_rate_hz,
+            ..
+        } => DutPort::Kvh {
+            path: path.clone(),
+            baud: *baud,
+            field: *field,
+            output: *gyro_output,
+            sample_rate_hz: *sample_rate_hz,
+        },
+        DutLink::CanopenTpdo { .. } => {
+            return Err(JobError::new(
+                JobErrorKind::BadSequence,
+                format!(
+                    "{file}: dut.link.kind: `sequence run` reads kind = \"ascii\" and \"kvh\" \
+                     so far (canopen-tpdo is accepted by `sequence analyse` records, not \
+                     opened here)"
+                ),
+            ));
+        }
+    };
+    Ok(Checked {
+        text,
+        seq,
+        file,
+        link,
+    })
 }
 
 /// Runs the command.
 pub fn run(args: RunArgs) -> anyhow::Result<()> {
-    let text = std::fs::read_to_string(&args.sequence)
-        .with_context(|| format!("reading {}", args.sequence.display()))?;
-    let file = args.sequence.display().to_string();
-    let seq = Sequence::from_toml(&text, &file)?;
-    let DutLink::Ascii {
-        path,
-        baud,
-        columns,
-    } = &seq.dut.link
-    else {
-        bail!(
-            "{file}: dut.link.kind: `sequence run` reads kind = \"ascii\" only so far \
-             (kvh and canopen-tpdo are accepted by `sequence analyse` records, not opened here)"
-        );
-    };
+    let checked = load_sequence(&args.sequence)?;
     let dut = match (&args.virtual_dut, args.virtual_bench) {
         (Some(_), false) => bail!("--virtual-dut needs --virtual"),
         (Some(p), true) => {
@@ -176,21 +453,34 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
                 std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
             Some(DutConfig::from_toml(&t, &p.display().to_string())?)
         }
-        (None, true) => Some(DutConfig::default()),
+        // The default virtual DUT writes what the sequence's link reads.
+        (None, true) => Some(DutConfig {
+            format: checked.link.virtual_format(),
+            columns: match &checked.link {
+                DutPort::Ascii {
+                    columns: AsciiColumns::Rate,
+                    ..
+                } => ratebench_devices::DutColumns::Rate,
+                _ => ratebench_devices::DutColumns::TimeRate,
+            },
+            ..DutConfig::default()
+        }),
         (None, false) => None,
     };
+    if let Some(d) = &dut {
+        checked.link.check_virtual(&checked.file, d)?;
+    }
     prepare_output(&args.output, args.force)?;
-    let link = (path.clone(), *baud, *columns);
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
         .context("starting the async runtime")?;
-    let outcome = runtime.block_on(run_on_bench(&args, &seq, link, dut))?;
+    let outcome = runtime.block_on(run_on_bench(&args, &checked, dut))?;
     let (outcome, dut_log, dut_cfg) = outcome;
     write_records(
         &args.output,
-        &text,
-        &seq,
+        &checked.text,
+        &checked.seq,
         &outcome,
         &dut_log,
         dut_cfg.as_ref(),
@@ -205,8 +495,17 @@ pub fn run(args: RunArgs) -> anyhow::Result<()> {
     super::analyse_dir(&args.output, &args.output)
 }
 
+/// Analyses the records in `dir` into `dir` (`results.json`, `report.md`, the plots).
+pub(super) fn analyse_records(dir: &Path) -> anyhow::Result<ratebench_sequence::Results> {
+    let (seq, records) = super::load_records(dir)?;
+    let results = ratebench_sequence::analyse(&seq, &records)
+        .with_context(|| format!("analysing {}", dir.display()))?;
+    ratebench_sequence::write_outputs(&results, dir)?;
+    Ok(results)
+}
+
 /// Refuses a folder that is not empty unless `force` (then removes the run's own files).
-fn prepare_output(dir: &Path, force: bool) -> anyhow::Result<()> {
+pub(super) fn prepare_output(dir: &Path, force: bool) -> anyhow::Result<()> {
     if dir.exists() {
         let mut entries = std::fs::read_dir(dir)
             .with_context(|| format!("reading the output folder {}", dir.display()))?;
@@ -288,12 +587,13 @@ async fn start_bench(args: &RunArgs) -> anyhow::Result<Bench> {
     })
 }
 
-/// Refuses a sequence beyond the service's rate or acceleration limit, naming the step.
-fn check_limits(seq: &Sequence, settings: &Settings, file: &str) -> anyhow::Result<()> {
-    let c = &settings.service.control;
+/// Refuses a sequence beyond the service's rate or acceleration limit, naming the step
+/// ([`JobErrorKind::Limits`]).
+pub(super) fn check_limits(seq: &Sequence, c: &ControlConfig, file: &str) -> Result<(), JobError> {
+    let limits = |m: String| Err(JobError::new(JobErrorKind::Limits, m));
     for (i, s) in seq.steps.iter().enumerate() {
         if s.rate_rad_s.abs() > c.max_rate_rad_s {
-            bail!(
+            return limits(format!(
                 "{file}: sequence step {}: rate = {} {} ({:.4} rad/s) is beyond the service's \
                  control.max_rate_rad_s = {}",
                 i + 1,
@@ -301,16 +601,15 @@ fn check_limits(seq: &Sequence, settings: &Settings, file: &str) -> anyhow::Resu
                 seq.unit.name(),
                 s.rate_rad_s,
                 c.max_rate_rad_s
-            );
+            ));
         }
     }
     if seq.accel_rad_s2 > c.max_accel_rad_s2 {
-        bail!(
+        return limits(format!(
             "{file}: sequence: accel = {:.4} rad/s² is beyond the service's \
              control.max_accel_rad_s2 = {}",
-            seq.accel_rad_s2,
-            c.max_accel_rad_s2
-        );
+            seq.accel_rad_s2, c.max_accel_rad_s2
+        ));
     }
     Ok(())
 }
@@ -320,16 +619,13 @@ type RunResult = (Outcome, DutLog, Option<DutConfig>);
 /// Starts the bench, the DUT and the service, runs the sequence, stops them all.
 async fn run_on_bench(
     args: &RunArgs,
-    seq: &Sequence,
-    (path, baud, columns): (String, u32, AsciiColumns),
+    checked: &Checked,
     dut_cfg: Option<DutConfig>,
 ) -> anyhow::Result<RunResult> {
-    let clock = Clock {
-        epoch: Instant::now(),
-    };
+    let clock = Clock::now();
+    let seq = &checked.seq;
     let mut b = start_bench(args).await?;
-    let file = args.sequence.display().to_string();
-    let prepared = prepare(&mut b, seq, &file, dut_cfg.clone(), path, baud).await;
+    let prepared = prepare(&mut b, seq, &checked.file, dut_cfg.clone(), &checked.link).await;
     let (dut, port) = match prepared {
         Ok(p) => p,
         Err(e) => {
@@ -339,8 +635,6 @@ async fn run_on_bench(
             return Err(e);
         }
     };
-    let log = Arc::new(Mutex::new(DutLog::default()));
-    let reader = tokio::spawn(read_dut(port, columns, clock, log.clone()));
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
         .await
         .context("binding the API's loopback port")?;
@@ -365,18 +659,27 @@ async fn run_on_bench(
             let _ = stop_rx.await;
         },
     ));
-    let outcome = follow(
+    let interrupt = async {
+        let _ = tokio::signal::ctrl_c().await;
+        Interrupt {
+            reason: "interrupted (SIGINT)".into(),
+            stop_table: false,
+        }
+    };
+    let progress = Mutex::new(Progress::default());
+    let (outcome, log) = run_sequence(
         &api,
-        args.reset_start_quick_stops,
-        seq,
-        clock,
-        &log,
         window_s,
+        seq,
+        (port, &checked.link),
+        clock,
+        args.reset_start_quick_stops,
+        &progress,
+        interrupt,
     )
     .await;
     let _ = stop_tx.send(());
     let report = service.await;
-    reader.abort();
     if let Some(d) = dut {
         d.shutdown();
     }
@@ -387,8 +690,43 @@ async fn run_on_bench(
     if let Some(e) = service_problem(report) {
         outcome.error.get_or_insert(e);
     }
-    let log = std::mem::take(&mut *log.lock().unwrap_or_else(|e| e.into_inner()));
     Ok((outcome, log, dut_cfg))
+}
+
+/// The sequence run on a service already running, whose API is `api`: the DUT's lines read
+/// from `port`, the profile posted once the service is ready, followed to its end, to the
+/// first reason it cannot finish, or to `interrupt`. What `sequence run` and `SEQuence:RUN`
+/// both run.
+#[allow(clippy::too_many_arguments)]
+pub(super) async fn run_sequence(
+    api: &Api,
+    window_s: f64,
+    seq: &Sequence,
+    (port, link): (tokio_serial::SerialStream, &DutPort),
+    clock: Clock,
+    allow_reset: bool,
+    progress: &Mutex<Progress>,
+    interrupt: impl std::future::Future<Output = Interrupt>,
+) -> (Outcome, DutLog) {
+    let log = Arc::new(Mutex::new(DutLog::default()));
+    // What the DUT wrote since the port was opened (while the service started) is dropped
+    // too: the reader starts now.
+    discard_buffered(&port, link.path());
+    let reader = tokio::spawn(read_dut(port, DutDecoder::new(link), clock, log.clone()));
+    let outcome = follow(
+        api,
+        allow_reset,
+        seq,
+        clock,
+        &log,
+        window_s,
+        progress,
+        interrupt,
+    )
+    .await;
+    reader.abort();
+    let log = std::mem::take(&mut *log.lock().unwrap_or_else(|e| e.into_inner()));
+    (outcome, log)
 }
 
 /// What went wrong with the service itself, if anything.
@@ -413,10 +751,10 @@ async fn prepare(
     seq: &Sequence,
     file: &str,
     dut_cfg: Option<DutConfig>,
-    path: String,
-    baud: u32,
+    link: &DutPort,
 ) -> anyhow::Result<(Option<VirtualDut>, tokio_serial::SerialStream)> {
-    check_limits(seq, &b.settings, file)?;
+    let (path, baud) = (link.path().to_string(), link.baud());
+    check_limits(seq, &b.settings.service.control, file)?;
     // Held at rest until the sequence's profile is posted.
     b.settings.profile = Profile::hold();
     let (dut, path) = match (dut_cfg, &b.bench) {
@@ -428,19 +766,40 @@ async fn prepare(
         }
         _ => (None, path),
     };
-    let port = ratebench_link::open_serial(&path, baud)
+    let port = open_dut_port(&path, baud)
         .with_context(|| format!("{file}: dut.link.path = {path:?}: opening the DUT's port"))?;
     Ok((dut, port))
+}
+
+/// Opens the DUT's serial port and drops what it had buffered: lines or frames written
+/// before this run, which would reach the reader in one burst, all late, and throw the DUT
+/// clock's estimate of its offset off for its first blocks (measured: a 0.1 s lag of the DUT
+/// samples behind the table during the first step, with a virtual DUT that had been writing
+/// into its pty for minutes).
+pub(super) fn open_dut_port(
+    path: &str,
+    baud: u32,
+) -> Result<tokio_serial::SerialStream, ratebench_link::LinkError> {
+    let port = ratebench_link::open_serial(path, baud)?;
+    discard_buffered(&port, path);
+    Ok(port)
+}
+
+/// Drops the bytes `port` holds unread (logged when the port refuses).
+fn discard_buffered(port: &tokio_serial::SerialStream, path: &str) {
+    use tokio_serial::SerialPort as _;
+    if let Err(e) = port.clear(tokio_serial::ClearBuffer::Input) {
+        tracing::warn!("the DUT's port {path}: its input buffer was not cleared: {e}");
+    }
 }
 
 /// Reads the DUT's lines into `log`, each placed on the run's time base.
 async fn read_dut(
     mut port: tokio_serial::SerialStream,
-    columns: AsciiColumns,
+    mut dec: DutDecoder,
     clock: Clock,
     log: Arc<Mutex<DutLog>>,
 ) {
-    let mut dec = AsciiDecoder::new(columns);
     let mut dc = DeviceClock::new();
     let mut buf = [0u8; 4096];
     loop {
@@ -460,18 +819,18 @@ async fn read_dut(
         let host_us = clock.us();
         let recs = dec.push(&buf[..n]);
         let mut l = log.lock().unwrap_or_else(|e| e.into_inner());
-        for r in recs {
-            let t_us = match r.t {
-                // The DUT's stamp, µs, wrapping at 32 bits as the clock estimator expects.
-                Some(t) => dc.observe((t * 1e6).round().max(0.0) as u64 as u32, host_us),
+        for (t, y) in recs {
+            let t_us = match t {
+                Some(t) => dc.observe(t, host_us),
                 None => host_us,
             };
-            l.samples.push((t_us as f64 * 1e-6, r.rate));
+            l.samples.push((t_us as f64 * 1e-6, y));
         }
         l.accepted = dec.accepted();
         l.rejected = dec.rejected();
-        if l.rejections.len() < dec.rejections().len() {
-            l.rejections = dec.rejections().iter().map(|e| e.to_string()).collect();
+        let rejections = dec.rejections();
+        if l.rejections.len() < rejections.len() {
+            l.rejections = rejections;
         }
         drop(l);
     }
@@ -504,7 +863,8 @@ fn take_window(windows: &mut Vec<Window>, s: &StatusView, at_s: f64, window_s: f
 }
 
 /// Waits until the service is armed and the DUT speaks, posts the profile, and follows it to
-/// its end, or to the first reason it cannot finish.
+/// its end, to the first reason it cannot finish, or to `interrupt`.
+#[allow(clippy::too_many_arguments)]
 async fn follow(
     api: &Api,
     allow_reset: bool,
@@ -512,8 +872,16 @@ async fn follow(
     clock: Clock,
     log: &Mutex<DutLog>,
     window_s: f64,
+    progress: &Mutex<Progress>,
+    interrupt: impl std::future::Future<Output = Interrupt>,
 ) -> Outcome {
     let mut out = Outcome::default();
+    set_progress(
+        progress,
+        0,
+        seq.steps.len() * seq.runs as usize,
+        seq.expected_duration_s(),
+    );
     let r = async {
         wait_ready(api, allow_reset, clock, log, window_s, &mut out.windows).await?;
         let (profile, _) = seq.to_profile();
@@ -527,26 +895,55 @@ async fn follow(
                 answer.trim()
             );
         }
+        let ours = Posted::new(&answer)?;
         out.start = Some((sent, answered));
         eprintln!(
             "sequence started: {} steps, about {:.0} s",
             seq.steps.len() * seq.runs as usize,
             seq.expected_duration_s()
         );
-        watch(api, seq, clock, sent, window_s, &mut out.windows).await
-    };
-    let interrupted = async {
-        let _ = tokio::signal::ctrl_c().await;
+        let posted = PostedAt { ours, at_s: sent };
+        watch(
+            api,
+            seq,
+            posted,
+            clock,
+            window_s,
+            &mut out.windows,
+            progress,
+        )
+        .await
     };
     let result = tokio::select! {
-        r = r => r,
-        () = interrupted => Err(anyhow::anyhow!("interrupted (SIGINT)")),
+        r = r => r.map_err(|e| (format!("{e:#}"), false)),
+        i = interrupt => Err((interrupted(api, i).await, true)),
     };
     out.end_s = clock.s();
-    if let Err(e) = result {
-        out.error = Some(format!("{e:#}"));
+    if let Err((e, aborted)) = result {
+        out.aborted = aborted;
+        out.error = Some(e);
     }
     out
+}
+
+/// The reason of `i`, after the table was stopped if it asks for it.
+async fn interrupted(api: &Api, i: Interrupt) -> String {
+    if !i.stop_table {
+        return i.reason;
+    }
+    match api.post("/stop", "{}").await {
+        Ok((200..=299, _)) => format!("{}: the table brought to rest (POST /stop)", i.reason),
+        Ok((code, body)) => format!("{}: POST /stop answered {code}: {}", i.reason, body.trim()),
+        Err(e) => format!("{}: POST /stop failed: {e:#}", i.reason),
+    }
+}
+
+fn set_progress(p: &Mutex<Progress>, step: usize, steps: usize, left_s: f64) {
+    *p.lock().unwrap_or_else(|e| e.into_inner()) = Progress {
+        step,
+        steps,
+        left_s,
+    };
 }
 
 /// Waits until the service is armed with its drive enabled and the DUT's lines arrive.
@@ -617,20 +1014,28 @@ async fn wait_ready(
     }
 }
 
-/// Follows the running profile (started at `start_s`): the windows, progress, the end.
+/// The profile `sequence run` posted, and when (s on the run's clock) it was sent.
+struct PostedAt {
+    ours: Posted,
+    at_s: f64,
+}
+
+/// Follows the running profile `posted`: the windows, progress, the end.
 async fn watch(
     api: &Api,
     seq: &Sequence,
+    posted: PostedAt,
     clock: Clock,
-    start_s: f64,
     window_s: f64,
     windows: &mut Vec<Window>,
+    progress: &Mutex<Progress>,
 ) -> anyhow::Result<()> {
+    let PostedAt {
+        mut ours,
+        at_s: start_s,
+    } = posted;
     let total = seq.expected_duration_s();
-    let expected = seq.to_profile().0.segments.len();
     let deadline = total + OVERRUN.as_secs_f64();
-    // The posted profile's SHA-256, once the status shows it.
-    let mut ours: Option<String> = None;
     let mut shown = (0, f64::NEG_INFINITY);
     let mut failing_since: Option<f64> = None;
     loop {
@@ -653,24 +1058,25 @@ async fn watch(
         take_window(windows, &s, now, window_s);
         let elapsed = now - start_s;
         let (k, n, left) = seq.progress(elapsed);
+        set_progress(progress, k, n, left);
         if let Some(q) = &s.quick_stop {
             bail!("quick stop ({q}) during step {k} of {n}");
         }
         if s.stopping {
             bail!("the service is shutting down (step {k} of {n})");
         }
-        match &ours {
+        let shows = ours.check(&s.profile);
+        match shows {
             // The answer to the POST may come before the status shows the new profile.
-            None if s.profile.segments == expected => ours = Some(s.profile.sha256.clone()),
-            None if elapsed > 1.0 => bail!("the service does not show the posted profile"),
-            None => {}
-            Some(p) if *p != s.profile.sha256 => bail!(
+            Shows::NotYet if elapsed > 1.0 => bail!("the service does not show the posted profile"),
+            Shows::NotYet | Shows::Ours => {}
+            Shows::Replaced => bail!(
                 "the profile was stopped or replaced (POST /stop or /profile) during step {k} \
                  of {n}"
             ),
-            Some(_) => {}
         }
-        if ours.is_some() && s.profile.segment.is_none() {
+        if shows == Shows::Ours && s.profile.segment.is_none() {
+            set_progress(progress, n, n, 0.0);
             eprintln!("sequence finished after {elapsed:.1} s");
             return Ok(());
         }
@@ -709,7 +1115,7 @@ fn placed_steps(timings: &[StepTiming], start_s: f64, end_s: f64, complete: bool
 }
 
 /// Writes the records of the run into `dir`.
-fn write_records(
+pub(super) fn write_records(
     dir: &Path,
     text: &str,
     seq: &Sequence,
@@ -917,5 +1323,103 @@ mod tests {
         prepare_output(&d.path().join("new"), true).unwrap();
         assert!(!d.path().join("new/results.json").exists());
         assert!(d.path().join("new/notes.txt").exists());
+    }
+
+    fn kvh(gyro_z: f32, seq: u64, ts: Option<u32>, valid: bool) -> Vec<u8> {
+        let mut status = ratebench_kvh::Status::NORMAL;
+        if !valid {
+            status = ratebench_kvh::Status::from_bits(status.bits() & !0b100).unwrap();
+        }
+        let f = ratebench_kvh::Frame {
+            gyro: [0.5, -0.5, gyro_z],
+            accel: [0.0; 3],
+            status,
+            sequence: ratebench_kvh::Sequence::wrapping(seq),
+            temperature: 20,
+            timestamp_us: ts,
+        };
+        let mut out = Vec::new();
+        f.encode(&mut out);
+        out
+    }
+
+    /// KVH frames, split anywhere between reads: the configured field, a delta angle turned
+    /// into a rate by the data rate, format B's time stamp kept (format A's absent), a frame
+    /// with the field marked invalid and a corrupted one counted as rejected, not samples.
+    #[test]
+    fn kvh_frames_become_dut_samples() {
+        let port = DutPort::Kvh {
+            path: "/dev/null".into(),
+            baud: 921_600,
+            field: ratebench_kvh::Field::GyroZ,
+            output: KvhGyroOutput::DeltaAngle,
+            sample_rate_hz: 200.0,
+        };
+        let mut dec = DutDecoder::new(&port);
+        let mut bytes = Vec::new();
+        bytes.extend(kvh(0.001, 0, Some(1_000), true));
+        bytes.extend(kvh(0.002, 1, Some(6_000), true));
+        bytes.extend(kvh(0.003, 2, Some(11_000), false));
+        let mut bad = kvh(0.004, 3, Some(16_000), true);
+        bad[6] ^= 0x40;
+        bytes.extend(bad);
+        bytes.extend(kvh(0.005, 4, None, true));
+        let mut got = Vec::new();
+        for chunk in bytes.chunks(7) {
+            got.extend(dec.push(chunk));
+        }
+        let want = [
+            (Some(1_000), f64::from(0.001f32) * 200.0),
+            (Some(6_000), f64::from(0.002f32) * 200.0),
+            (None, f64::from(0.005f32) * 200.0),
+        ];
+        assert_eq!(got, want);
+        assert_eq!(dec.accepted(), 3);
+        assert_eq!(dec.rejected(), 2, "the invalid field and the bad CRC");
+        let r = dec.rejections();
+        assert_eq!(r.len(), 1);
+        assert!(r[0].contains("frame 2") && r[0].contains("GyroZ"), "{r:?}");
+    }
+
+    #[test]
+    fn a_virtual_dut_must_write_what_the_link_reads() {
+        let ascii = DutPort::Ascii {
+            path: "x".into(),
+            baud: 115_200,
+            columns: AsciiColumns::TimeRate,
+        };
+        let kvh = DutPort::Kvh {
+            path: "x".into(),
+            baud: 921_600,
+            field: ratebench_kvh::Field::GyroZ,
+            output: KvhGyroOutput::Rate,
+            sample_rate_hz: 1000.0,
+        };
+        let lines = DutConfig::default();
+        let frames = DutConfig {
+            format: ratebench_devices::DutFormat::Kvh,
+            ..DutConfig::default()
+        };
+        assert!(ascii.check_virtual("s.toml", &lines).is_ok());
+        assert!(kvh.check_virtual("s.toml", &frames).is_ok());
+        for (port, dut) in [(&ascii, &frames), (&kvh, &lines)] {
+            let e = port.check_virtual("s.toml", dut).unwrap_err();
+            assert_eq!(e.kind, JobErrorKind::BadSequence);
+            assert!(e.message.contains("s.toml: dut.link"), "{e}");
+        }
+        let rate_only = DutPort::Ascii {
+            path: "x".into(),
+            baud: 115_200,
+            columns: AsciiColumns::Rate,
+        };
+        assert!(rate_only.check_virtual("s.toml", &lines).is_err());
+        let y = DutPort::Kvh {
+            path: "x".into(),
+            baud: 921_600,
+            field: ratebench_kvh::Field::GyroY,
+            output: KvhGyroOutput::Rate,
+            sample_rate_hz: 1000.0,
+        };
+        assert!(y.check_virtual("s.toml", &frames).is_err());
     }
 }
