@@ -163,7 +163,7 @@ impl DeviceClock {
 /// Replay reproduces `cut_us` from the recorded window ends: the live reader takes its receipt
 /// time strictly after the latest cut (`max(now, cut + 1)`, under the store's lock), so the
 /// windows cut before a read are exactly those whose end is before its receipt time
-/// ([`cut_before`]).
+/// ([`crate::samples::cut_before`]).
 #[derive(Debug, Clone, Default)]
 pub(crate) struct SerialStamper {
     clock: DeviceClock,
@@ -221,14 +221,6 @@ impl SerialStamper {
     pub(crate) fn drift(&self) -> Option<f64> {
         self.clock.drift()
     }
-}
-
-/// The end of the latest window cut before a read received at `t_us`, from the window ends in
-/// the order they were cut (`ends`, non-decreasing, as `estimates.csv` lists them): the
-/// latest end before `t_us`, 0 if none (see [`SerialStamper`]).
-pub(crate) fn cut_before(ends: &[u64], t_us: u64) -> u64 {
-    let n = ends.partition_point(|e| *e < t_us);
-    n.checked_sub(1).map_or(0, |i| ends[i])
 }
 
 impl Line {
@@ -445,20 +437,6 @@ mod tests {
             }
         }
         assert!(worst < 20.0, "stamps moved by {worst} µs");
-    }
-
-    #[test]
-    fn the_cut_before_a_read_is_the_latest_window_end_before_its_receipt() {
-        let ends = [10_000, 20_000, 20_000, 30_001];
-        assert_eq!(cut_before(&ends, 5), 0);
-        assert_eq!(
-            cut_before(&ends, 10_000),
-            0,
-            "read at that µs: before that cut"
-        );
-        assert_eq!(cut_before(&ends, 10_001), 10_000);
-        assert_eq!(cut_before(&ends, 30_001), 20_000);
-        assert_eq!(cut_before(&ends, 99_999), 30_001);
     }
 
     #[test]

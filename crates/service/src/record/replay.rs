@@ -15,8 +15,8 @@ use super::tail::{open_complete, torn_note};
 use super::{ESTIMATES_CSV, META_TOML, can_file, rec_err, serial_file};
 use crate::config::Settings;
 use crate::error::ServiceError;
-use crate::links::{CanDispatch, CanMessage, KvhSamples};
-use crate::samples::{Sample, SampleStore};
+use crate::links::{CanDispatch, CanMessage, KvhSamples, stamp_samples};
+use crate::samples::{CanStamp, Sample, SampleStore, SyncClock, cut_before};
 
 /// Where a recording that was not finished is cut.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -56,6 +56,9 @@ struct Meta {
     finished: bool,
     dropped: Option<u64>,
     epoch_unix_us: u64,
+    /// How the CAN samples were stamped (`can_stamps`; absent: on receipt, as before SYNC
+    /// stamps).
+    can_stamps: CanStamp,
 }
 
 fn read_meta(dir: &Path, notes: &mut Vec<String>) -> Result<Meta, ServiceError> {
@@ -71,6 +74,7 @@ fn read_meta(dir: &Path, notes: &mut Vec<String>) -> Result<Meta, ServiceError> 
                 finished: false,
                 dropped: None,
                 epoch_unix_us: 0,
+                can_stamps: CanStamp::Receipt,
             });
         }
         Err(e) => return Err(rec_err(&path, e)),
@@ -97,6 +101,19 @@ fn read_meta(dir: &Path, notes: &mut Vec<String>) -> Result<Meta, ServiceError> 
         // Recordings from before the CAN log carried Unix time have none: their stamps are
         // the service's times.
         epoch_unix_us: uint("epoch_unix_us")?.unwrap_or(0),
+        can_stamps: match t.get("can_stamps") {
+            None => CanStamp::Receipt,
+            Some(v) => match v.as_str() {
+                Some("sync") => CanStamp::Sync,
+                Some("receipt") => CanStamp::Receipt,
+                _ => {
+                    return Err(rec_err(
+                        &path,
+                        format!("`can_stamps` = {v}: expected \"sync\" or \"receipt\""),
+                    ));
+                }
+            },
+        },
     })
 }
 
@@ -154,7 +171,7 @@ fn read_serial(
         } else {
             let from = samples.len();
             kvh.feed(&parse_hex(rest).ok_or_else(bad)?, t, samples);
-            let cut = crate::clock::cut_before(cuts, t);
+            let cut = cut_before(cuts, t);
             stamper.stamp(samples, from, cut);
         }
         last = t;
@@ -168,20 +185,22 @@ fn read_serial(
     })
 }
 
-/// Decodes the received frames of a CAN log into `samples`; its end is its last received
+/// Decodes the received frames of a CAN log into `samples`, stamped by the SYNCs sent before
+/// them in the log and the windows cut before them, found from the recorded window ends
+/// `window_ends` (as live: see [`crate::samples::SyncClock`]); its end is its last received
 /// frame's (frames sent are not inputs, and come from other tasks).
 fn read_can(
     dir: &Path,
     settings: &Settings,
-    link: &str,
-    epoch_unix_us: u64,
+    (link, epoch_unix_us, mode, window_ends): (&str, u64, CanStamp, &[u64]),
     samples: &mut Vec<Sample>,
     notes: &mut Vec<String>,
 ) -> Result<InputEnd, ServiceError> {
     let name = can_file(link);
     let path = dir.join(&name);
     let complete = open_complete(&path)?;
-    let mut dispatch = CanDispatch::from_settings(settings)?;
+    let mut dispatch = CanDispatch::from_settings(settings)?.with_mode(mode);
+    let mut clock = SyncClock::new(dispatch.stamping.clone());
     let mut reader = ratebench_candump::Reader::<_, CanFrame>::new(complete.reader);
     let mut last = 0;
     loop {
@@ -189,6 +208,14 @@ fn read_can(
             Ok(None) => break,
             Ok(Some(e)) => {
                 if e.direction == Some(Direction::Tx) {
+                    // The SYNCs, recorded by the writer as they went out, in stamping order.
+                    if let Record::Frame(f) = e.record
+                        && ratebench_canopen::standard_data_id(&f)
+                            == Some(ratebench_canopen::sync::SYNC_COB_ID)
+                    {
+                        let t = e.timestamp_us.saturating_sub(epoch_unix_us);
+                        clock.replayed(t, f.data().first().copied());
+                    }
                     continue;
                 }
                 let Some(t) = e.timestamp_us.checked_sub(epoch_unix_us) else {
@@ -206,9 +233,13 @@ fn read_can(
                 };
                 if let Record::Frame(f) = e.record
                     && !f.is_remote_frame()
-                    && let CanMessage::Samples(s) = dispatch.dispatch(&f, t)
                 {
-                    samples.extend(s);
+                    let mut msg = dispatch.dispatch(&f, t);
+                    let cut = cut_before(window_ends, t);
+                    stamp_samples(&mut clock, &f, (t, cut), &mut msg);
+                    if let CanMessage::Samples(s) = msg {
+                        samples.extend(s);
+                    }
                 }
                 last = t;
             }
@@ -228,21 +259,26 @@ fn read_can(
 fn read_inputs(
     dir: &Path,
     settings: &Settings,
-    (epoch_unix_us, cuts): (u64, &[u64]),
+    (epoch_unix_us, can_stamps, window_ends): (u64, CanStamp, &[u64]),
     notes: &mut Vec<String>,
 ) -> Result<(SampleStore, Vec<InputEnd>), ServiceError> {
     let mut store = SampleStore::new(settings.timeouts_us(), u64::MAX);
     let mut samples: Vec<Sample> = Vec::new();
     let mut ends: Vec<InputEnd> = Vec::new();
     for s in &settings.service.serial {
-        ends.push(read_serial(dir, settings, s, (&mut samples, cuts), notes)?);
+        ends.push(read_serial(
+            dir,
+            settings,
+            s,
+            (&mut samples, window_ends),
+            notes,
+        )?);
     }
     if let Some(can) = &settings.service.can {
         ends.push(read_can(
             dir,
             settings,
-            &can.name,
-            epoch_unix_us,
+            (&can.name, epoch_unix_us, can_stamps, window_ends),
             &mut samples,
             notes,
         )?);
@@ -277,7 +313,7 @@ pub fn replay(
         .reader
         .read_to_string(&mut text)
         .map_err(|e| rec_err(&est_path, e))?;
-    // The windows' ends, in the order they were cut: the serial stamps depend on them.
+    // The windows' ends, in the order they were cut: the serial and CAN stamps depend on them.
     let window_ends: Vec<u64> = text
         .lines()
         .skip(1)
@@ -286,7 +322,7 @@ pub fn replay(
     let (mut store, ends) = read_inputs(
         dir,
         settings,
-        (meta.epoch_unix_us, &window_ends),
+        (meta.epoch_unix_us, meta.can_stamps, &window_ends),
         &mut notes,
     )?;
     let cut = if meta.finished {

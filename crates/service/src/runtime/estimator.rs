@@ -104,14 +104,16 @@ pub(super) async fn estimator_task(
             let mut store = lock(&shared.store);
             let t_end = shared.now_us();
             let t_start = next_window_start(last_end, t_end, window_us);
+            // A window not estimated is not cut either: every cut is a recorded window end,
+            // which replay needs to stamp as live did (`crate::samples::cut_before`).
+            if t_end < window_us || t_end <= t_start {
+                continue;
+            }
             let (rows, newest) = store.window(t_start, t_end);
             let fresh = Channel::ALL.map(|c| store.fresh(c, t_end));
             let seen = Channel::ALL.map(|c| store.last_before(c, t_end).is_some());
             (t_start, t_end, rows, newest, fresh, seen)
         };
-        if t_end < window_us || t_end <= t_start {
-            continue;
-        }
         last_end = Some(t_end);
         let job = tokio::task::spawn_blocking(move || {
             let t0 = std::time::Instant::now();
