@@ -152,31 +152,54 @@ impl DeviceClock {
 /// frames) and after a restart, the receipt time. A format A frame has no device time: its
 /// samples keep the receipt time.
 ///
-/// A sample whose mapped time falls before the end of a window already cut (`cut_us`) is
-/// dropped and counted as late: what a window held is final when it is cut (see
-/// [`crate::samples::SampleStore::stamp`]), and a sample moved to the next window would put a
-/// reading of one instant at another (on a loaded host 14 % of the gyro's samples came after
-/// their window was cut, by up to 0.2 s). A stamp never goes before the link's previous one
-/// (a refit of the line may move the mapping back by a few µs; the store takes a channel's
-/// samples in time order).
+/// The link's `latency_s` (a constant delay from the IMU's sampling instant to the stamp: its
+/// filter's group delay, the least transport delay that the envelope cannot tell from the
+/// offset) is subtracted from every stamp, format A's receipt times included.
 ///
-/// Replay reproduces `cut_us` from the recorded window ends: the live reader takes its receipt
-/// time strictly after the latest cut (`max(now, cut + 1)`, under the store's lock), so the
-/// windows cut before a read are exactly those whose end is before its receipt time
+/// A sample whose stamp falls before the end of a window already cut (`cut_us`) is
+/// dropped and counted as late: what a window held is final when it is cut (see
+/// [`crate::samples::SampleStore::cut_end`]), and a sample moved to the next window would put
+/// a reading of one instant at another (on a loaded host, without a window lag, 14 % of the
+/// gyro's samples came after their window was cut, by up to 0.2 s; the window lag,
+/// `[service.estimator] window_lag_s`, gives them time). A stamp never goes before the link's
+/// previous one (a refit of the line may move the mapping back by a few µs; the store takes a
+/// channel's samples in time order).
+///
+/// Replay reproduces `cut_us` from the recorded window ends and the lag: the live reader
+/// takes its receipt time strictly after the time the latest window was cut at
+/// ([`crate::samples::SampleStore::receipt`], under the store's lock), so the windows cut
+/// before a read are exactly those cut (at their end plus the lag) before its receipt time
 /// ([`crate::samples::cut_before`]).
 #[derive(Debug, Clone, Default)]
 pub(crate) struct SerialStamper {
     clock: DeviceClock,
+    /// The link's `latency_s`, µs: subtracted from every stamp.
+    latency_us: u64,
     /// The device time of the last frame observed.
     last_device: Option<u64>,
-    /// The link's last format-B stamp.
+    /// The link's last stamp.
     last_stamp: u64,
+    /// Samples and frames dropped as late.
     late: u64,
+    late_frames: u64,
+    /// The delays of the last read's frames kept (receipt minus stamp), µs.
+    delays: Vec<u64>,
 }
 
 impl SerialStamper {
+    /// A stamper whose stamps are the sampling instants: `latency_us` before the device time
+    /// mapped to host time (or the receipt time), the link's `latency_s`.
+    pub(crate) fn new(latency_us: u64) -> Self {
+        SerialStamper {
+            latency_us,
+            ..SerialStamper::default()
+        }
+    }
+
     /// Stamps in place the samples `samples[from..]` of one read (received at their `t_us`),
-    /// with `cut_us` the end of the latest window cut before the read, and drops the late ones.
+    /// with `cut_us` the end of the latest window cut before the read, and drops the late ones:
+    /// those whose stamp (the device time mapped to host time, or the receipt time for format
+    /// A, less the latency) falls before `cut_us`.
     pub(crate) fn stamp(
         &mut self,
         samples: &mut Vec<crate::samples::Sample>,
@@ -184,27 +207,55 @@ impl SerialStamper {
         cut_us: u64,
     ) {
         let mut keep = from;
+        self.delays.clear();
+        // The frame of the previous sample (its device time, or its receipt time for format
+        // A) and whether it was dropped: samples of one frame share their stamp.
+        let mut frame: Option<(Option<u64>, u64)> = None;
         for i in from..samples.len() {
             let mut s = samples[i];
-            if let Some(d) = s.device_us {
-                if self.last_device != Some(d) {
-                    self.last_device = Some(d);
-                    // Format B's stamp is 32 bits: `device_us` holds it as read.
-                    self.clock.observe(d as u32, s.t_us);
+            let key = (s.device_us, s.t_us);
+            let new_frame = frame != Some(key);
+            frame = Some(key);
+            let sampled = match s.device_us {
+                Some(d) => {
+                    if self.last_device != Some(d) {
+                        self.last_device = Some(d);
+                        // Format B's stamp is 32 bits: `device_us` holds it as read.
+                        self.clock.observe(d as u32, s.t_us);
+                    }
+                    self.clock.map(d as u32).unwrap_or(s.t_us)
                 }
-                let mapped = self.clock.map(d as u32).unwrap_or(s.t_us);
-                if mapped < cut_us {
-                    self.late += 1;
-                    continue;
+                None => s.t_us,
+            };
+            let t = sampled.saturating_sub(self.latency_us);
+            if t < cut_us {
+                self.late += 1;
+                if new_frame {
+                    self.late_frames += 1;
                 }
-                let t = mapped.max(self.last_stamp);
-                self.last_stamp = t;
-                s.t_us = t;
+                continue;
             }
+            let t = t.max(self.last_stamp);
+            self.last_stamp = t;
+            if new_frame {
+                self.delays.push(s.t_us.saturating_sub(t));
+            }
+            s.t_us = t;
             samples[keep] = s;
             keep += 1;
         }
         samples.truncate(keep);
+    }
+
+    /// The delays of the frames kept from the last [`SerialStamper::stamp`], from their stamp
+    /// to their receipt, µs.
+    pub(crate) fn delays(&self) -> &[u64] {
+        &self.delays
+    }
+
+    /// Frames dropped because their stamp fell in a window already cut.
+    pub(crate) fn late_frames(&self) -> u64 {
+        self.late_frames
     }
 
     /// Times the device clock's estimate started again (a device reset, a reopened link).
@@ -212,7 +263,7 @@ impl SerialStamper {
         self.clock.restarts()
     }
 
-    /// Samples dropped because their device time fell in a window already cut.
+    /// Samples dropped because their stamp fell in a window already cut.
     pub(crate) fn late(&self) -> u64 {
         self.late
     }
@@ -415,6 +466,29 @@ mod tests {
         assert!(dropped > 0 && dropped < n as u64, "{dropped} dropped");
         assert_eq!(st.restarts(), 0);
         assert!(st.drift().is_some_and(|d| d.abs() < 1e-5));
+    }
+
+    /// The link's latency comes off every stamp (format A's receipt time as format B's device
+    /// time), a stamp before the cut once shifted is late (counted per sample and per frame),
+    /// and each frame kept reports its delay from its stamp to its receipt.
+    #[test]
+    fn the_latency_comes_off_the_stamps_and_the_delays_are_reported() {
+        let mut st = SerialStamper::new(500);
+        // Two format A frames' samples (the gyro and an accelerometer of each).
+        let mut s = vec![sample(10_000, None), sample(10_000, None)];
+        st.stamp(&mut s, 0, 9_000);
+        assert_eq!((s[0].t_us, s[1].t_us), (9_500, 9_500));
+        assert_eq!(st.delays(), [500]);
+        let mut s = vec![sample(10_100, None), sample(10_100, None)];
+        st.stamp(&mut s, 0, 9_601);
+        assert!(s.is_empty(), "9600 is before the cut");
+        assert_eq!((st.late(), st.late_frames()), (2, 1));
+        assert!(st.delays().is_empty());
+        // Format B, before the clock's first fit: the receipt time, less the latency.
+        let mut s = vec![sample(20_000, Some(7)), sample(20_000, Some(7))];
+        st.stamp(&mut s, 0, 9_601);
+        assert_eq!((s[0].t_us, s[1].t_us), (19_500, 19_500));
+        assert_eq!(st.delays(), [500]);
     }
 
     /// Ten blocks (1 s) in which every frame is held up by 2 ms more (a busy device or host):

@@ -20,6 +20,7 @@
 //! [service.estimator]
 //! method = "ml"                 # ml, ml-paper, mean, switching, ivw or kalman
 //! rate_hz = 100.0               # estimates per second, Hz, 1..=1000
+//! window_lag_s = 0.05           # windows end this long before they are cut, s, 0..=1 (see docs/config.md)
 //!
 //! [service.channel_timeout_s]   # s, > 0, per channel: no sample this long => stale (default 0.05)
 //! gyro = 0.05
@@ -73,6 +74,7 @@
 //! sample_rate_hz = 1000.0       # the IMU's data rate, Hz (for delta-angle), > 0
 //! channels = { gyro = "gyro_z", tangential = "accel_x", centripetal = "accel_y" }
 //! verify = true                 # check BIT, data rate and format at each open (configuration mode)
+//! latency_s = 0.0               # sampling instant to stamp (transport, filter delay), subtracted, s, 0..=0.1
 //!
 //! [service.can]                 # the CAN bus of the encoder, accelerometer and drive nodes
 //! name = "can0"                 # link label in metrics and logs
@@ -82,6 +84,7 @@
 //! stamp = "sync"                # CAN samples stamped by their SYNC ("sync") or on receipt
 //! sync_counter = 0              # SYNC counter overflow value (0x1019): 0 = none, 2..=240
 //! # tpdo_sync = [ { cob_id = 0x185, every = 2, start = 1 } ]  # TPDOs the counter tells
+//! latency_s = 0.0               # sampling instant to stamp, subtracted from the samples' stamps, s, 0..=0.1
 //! encoder = { node = 5, units_per_revolution = 131072 }          # CiA 406 encoder (optional)
 //! accelerometer = { node = 32, tangential = { byte_offset = 0, type = "f32", scale = 1.0 },
 //!                   centripetal = { byte_offset = 4, type = "f32", scale = 1.0 } } # (optional)
@@ -188,6 +191,10 @@ pub struct EstimationConfig {
     pub method: Method,
     /// Estimates per second, Hz.
     pub rate_hz: f64,
+    /// How long before the time it is cut at a window ends, s: a sample stamped at its
+    /// source's time (KVH format B, a CAN SYNC) reaches the service after that time, and one
+    /// that arrives after its window was cut is dropped (see `docs/config.md`, "Time stamps").
+    pub window_lag_s: f64,
 }
 
 impl Default for EstimationConfig {
@@ -195,9 +202,18 @@ impl Default for EstimationConfig {
         EstimationConfig {
             method: Method::Ml,
             rate_hz: 100.0,
+            window_lag_s: DEFAULT_WINDOW_LAG_S,
         }
     }
 }
+
+/// The default `[service.estimator] window_lag_s`, s: 50 ms, above the 99.9th percentile of
+/// how late source-stamped samples reached the service on the virtual bench on a loaded
+/// 2-core host (see `docs/config.md`, "Time stamps").
+pub const DEFAULT_WINDOW_LAG_S: f64 = 0.05;
+
+/// The largest `latency_s` of a link, s.
+pub const MAX_LATENCY_S: f64 = 0.1;
 
 /// `[service.channel_timeout_s]`: per channel, s.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
@@ -457,6 +473,10 @@ pub struct SerialConfig {
     /// Check the IMU at each open: BIT, data rate and format (`verify = false` skips it).
     #[serde(default = "default_verify")]
     pub verify: bool,
+    /// The link's constant delay from the IMU's sampling instant to its samples' stamps
+    /// (the IMU's filter group delay, the transport's least delay), s: subtracted from them.
+    #[serde(default)]
+    pub latency_s: f64,
 }
 
 fn default_verify() -> bool {
@@ -507,6 +527,10 @@ pub struct CanConfig {
     /// transmission type `every` and SYNC start value `start`); needs `sync_counter`.
     #[serde(default)]
     pub tpdo_sync: Vec<crate::samples::TpdoSync>,
+    /// The constant delay from the nodes' sampling instant to their samples' stamps (the
+    /// SYNC's hand-over to the bus, or the receipt), s: subtracted from them.
+    #[serde(default)]
+    pub latency_s: f64,
     /// The CiA 406 encoder node.
     #[serde(default)]
     pub encoder: Option<EncoderConfig>,
@@ -658,6 +682,13 @@ fn check_estimation(f: &str, service: &ServiceConfig) -> Result<(), ConfigError>
         r,
         "1 to 1000 Hz (the estimator runs on tokio's 1 ms timer)",
     )?;
+    let lag = service.estimator.window_lag_s;
+    Checker::new(f, "service.estimator").check(
+        lag.is_finite() && (0.0..=1.0).contains(&lag),
+        "window_lag_s",
+        lag,
+        "0 to 1 s",
+    )?;
     let t = Checker::new(f, "service.channel_timeout_s");
     for ch in Channel::ALL {
         t.positive(ch.name(), service.channel_timeout_s.get(ch))?;
@@ -721,6 +752,7 @@ fn check_serial(
     sc.check(!s.path.is_empty(), "path", "\"\"", "a device path")?;
     sc.check(s.baud >= 300, "baud", s.baud, "at least 300 bit/s")?;
     sc.positive("sample_rate_hz", s.sample_rate_hz)?;
+    check_latency(&sc, s.latency_s)?;
     sc.check(
         is_label(&s.name),
         "name",
@@ -744,6 +776,16 @@ fn check_serial(
     Ok(())
 }
 
+/// A link's `latency_s`: 0 to [`MAX_LATENCY_S`].
+fn check_latency(c: &Checker, latency_s: f64) -> Result<(), ConfigError> {
+    c.check(
+        latency_s.is_finite() && (0.0..=MAX_LATENCY_S).contains(&latency_s),
+        "latency_s",
+        latency_s,
+        &format!("0 to {MAX_LATENCY_S} s"),
+    )
+}
+
 /// `[service.can]`: the SYNC rate, the label, nodes that the bench configures, and distinct
 /// node-IDs.
 fn check_can(
@@ -760,6 +802,7 @@ fn check_can(
         s,
         "1 Hz to the control rate",
     )?;
+    check_latency(&cc, can.latency_s)?;
     let n = can.sync_counter;
     cc.check(
         n == 0 || (2..=240).contains(&n),
@@ -859,6 +902,11 @@ impl Settings {
     /// The estimation window, µs (`bench.window_s`).
     pub fn window_us(&self) -> u64 {
         (self.bench.window_s * 1e6).round() as u64
+    }
+
+    /// `[service.estimator] window_lag_s`, µs.
+    pub fn window_lag_us(&self) -> u64 {
+        (self.service.estimator.window_lag_s * 1e6).round() as u64
     }
 
     /// Each channel's timeout, µs, in [`Channel::ALL`]'s order.

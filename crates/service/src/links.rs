@@ -314,6 +314,7 @@ impl CanDispatch {
                 counter_overflow: c.sync_counter,
                 tpdos: c.tpdo_sync.clone(),
                 period_us: (1e6 / c.sync_rate_hz).round() as u64,
+                latency_us: (c.latency_s * 1e6).round() as u64,
             };
         }
         Ok(d)

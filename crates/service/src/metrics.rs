@@ -5,7 +5,8 @@
 //! `tangential`, `centripetal`, `encoder`; `link` is a link's configured name.
 
 use prometheus::{
-    Gauge, GaugeVec, Histogram, HistogramOpts, IntCounter, IntCounterVec, Opts, Registry,
+    Gauge, GaugeVec, Histogram, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, Opts,
+    Registry,
 };
 use ratebench_core::Channel;
 
@@ -55,6 +56,11 @@ pub struct Metrics {
     pub link_sequence_gaps: IntCounterVec,
     /// `ratebench_link_reconnects_total{link}`.
     pub link_reconnects: IntCounterVec,
+    /// `ratebench_link_late_frames_total{link}`: frames whose samples were stamped before the
+    /// end of a window already cut, dropped.
+    pub link_late_frames: IntCounterVec,
+    /// `ratebench_link_stamp_delay_seconds{link}`: from a kept frame's stamp to its arrival.
+    pub link_stamp_delay: HistogramVec,
     /// `ratebench_can_error_frames_total{link}`.
     pub can_error_frames: IntCounterVec,
     /// `ratebench_can_rejected_frames_total{link}`: input that did not decode.
@@ -213,6 +219,16 @@ const LINK_SEQUENCE_GAPS: Def = Def {
 const LINK_RECONNECTS: Def = Def {
     name: "ratebench_link_reconnects_total",
     help: "Times a link was reopened after it vanished.",
+};
+/// `ratebench_link_late_frames_total`.
+const LINK_LATE_FRAMES: Def = Def {
+    name: "ratebench_link_late_frames_total",
+    help: "Frames whose samples were stamped (at their source's time, less the link's latency_s) before the end of an estimation window already cut: dropped. service.estimator.window_lag_s gives them time to arrive.",
+};
+/// `ratebench_link_stamp_delay_seconds`.
+const LINK_STAMP_DELAY: Def = Def {
+    name: "ratebench_link_stamp_delay_seconds",
+    help: "From the stamp of a frame's samples (its source's time, less the link's latency_s) to the frame's arrival at the sample store, for the frames kept: what service.estimator.window_lag_s must cover.",
 };
 /// `ratebench_can_error_frames_total`.
 const CAN_ERROR_FRAMES: Def = Def {
@@ -375,6 +391,14 @@ impl Metrics {
             link_bytes_skipped: counter_vec(r, LINK_BYTES_SKIPPED, link)?,
             link_sequence_gaps: counter_vec(r, LINK_SEQUENCE_GAPS, link)?,
             link_reconnects: counter_vec(r, LINK_RECONNECTS, link)?,
+            link_late_frames: counter_vec(r, LINK_LATE_FRAMES, link)?,
+            link_stamp_delay: {
+                let opts = HistogramOpts::new(LINK_STAMP_DELAY.name, LINK_STAMP_DELAY.help)
+                    .buckets(time_buckets());
+                let h = HistogramVec::new(opts, link)?;
+                r.register(Box::new(h.clone()))?;
+                h
+            },
             can_error_frames: counter_vec(r, CAN_ERROR_FRAMES, link)?,
             can_rejected_frames: counter_vec(r, CAN_REJECTED_FRAMES, link)?,
             can_frames_lost: counter_vec(r, CAN_FRAMES_LOST, link)?,
@@ -420,6 +444,7 @@ impl Metrics {
         let serial_series = [
             &m.link_frames,
             &m.link_reconnects,
+            &m.link_late_frames,
             &m.link_crc_errors,
             &m.link_bytes_skipped,
             &m.link_sequence_gaps,
@@ -427,6 +452,7 @@ impl Metrics {
         let can_series = [
             &m.link_frames,
             &m.link_reconnects,
+            &m.link_late_frames,
             &m.can_error_frames,
             &m.can_rejected_frames,
             &m.can_frames_lost,
@@ -436,6 +462,7 @@ impl Metrics {
                 for v in series {
                     v.with_label_values(&[*l]);
                 }
+                m.link_stamp_delay.with_label_values(&[*l]);
             }
         }
         m.set_drive_state("unknown");

@@ -38,6 +38,11 @@ pub struct SampleStore {
     keep_us: u64,
     /// The end of the latest window taken.
     cut_us: u64,
+    /// How far behind the time it was cut at a window ends (`[service.estimator]
+    /// window_lag_s`), µs.
+    lag_us: u64,
+    /// When the latest window was cut: its end plus the lag (0 before the first).
+    cut_made_us: u64,
     /// The SYNCs sent, that the CAN samples are stamped with (under the store's lock).
     pub sync: SyncClock,
 }
@@ -50,16 +55,33 @@ impl SampleStore {
             timeouts_us,
             keep_us,
             cut_us: 0,
+            lag_us: 0,
+            cut_made_us: 0,
             sync: SyncClock::default(),
         }
     }
 
-    /// A receipt time as the store takes it: `t_us`, but never before the end of a window
-    /// already taken. A frame stamped when its bytes were read may reach the store after a
-    /// window that its time falls in was cut; it then belongs to the next window, so that what a
-    /// window held is final when it is cut (a recording of the stamped times replays exactly).
-    pub fn stamp(&self, t_us: u64) -> u64 {
-        t_us.max(self.cut_us)
+    /// The same store, with windows that end `lag_us` before the time they are cut at (see
+    /// [`SampleStore::receipt`]).
+    pub fn with_lag(mut self, lag_us: u64) -> Self {
+        self.lag_us = lag_us;
+        self
+    }
+
+    /// The end of the latest window taken (0 before the first): a sample stamped before it
+    /// came too late for its window, and is dropped (see [`crate::clock::SerialStamper`] and
+    /// [`SyncClock::stamp`]), so that what a window held is final when it is cut.
+    pub fn cut_end(&self) -> u64 {
+        self.cut_us
+    }
+
+    /// A read's receipt time as the readers take it, under the store's lock: `now_us`, but
+    /// strictly after the time the latest window was cut at (its end plus the lag). With the
+    /// service's clock monotonic and every cut made under the same lock, the windows cut
+    /// before a read are then exactly those cut at a time before its receipt time, which
+    /// replay finds from the recorded window ends alone ([`cut_before`]).
+    pub fn receipt(&self, now_us: u64) -> u64 {
+        now_us.max(self.cut_made_us + 1)
     }
 
     /// Adds a sample (times of one channel are non-decreasing; an older one is dropped).
@@ -105,8 +127,13 @@ impl SampleStore {
 
     /// The rows of the window `[t_start_us, t_end_us)` from the fresh channels, and the newest
     /// receipt time in it.
+    /// The window is cut at `t_end_us` plus the store's lag: live, the estimator takes
+    /// `t_end_us` = now − lag.
     pub fn window(&mut self, t_start_us: u64, t_end_us: u64) -> (Vec<SampleRow>, Option<u64>) {
         self.cut_us = self.cut_us.max(t_end_us);
+        self.cut_made_us = self
+            .cut_made_us
+            .max(self.cut_us.saturating_add(self.lag_us));
         let mut all: Vec<Sample> = Vec::new();
         for c in Channel::ALL {
             if !self.fresh(c, t_end_us) {
@@ -197,6 +224,8 @@ pub struct SyncStamping {
     pub tpdos: Vec<TpdoSync>,
     /// The SYNC period, µs.
     pub period_us: u64,
+    /// The link's `latency_s`, µs: subtracted from every stamp.
+    pub latency_us: u64,
 }
 
 /// A SYNC the service sent.
@@ -322,9 +351,23 @@ impl SyncClock {
     }
 
     /// The stamp of a TPDO with COB-ID `cob_id` received at `t_rx_us` (its receipt time as the
-    /// store took it), with `cut_us` the end of the latest window cut before it; a late one is
-    /// counted.
+    /// store took it), with `cut_us` the end of the latest window cut before it, less the
+    /// link's latency; a late one (its stamp before `cut_us`) is counted.
     pub fn stamp(&mut self, cob_id: u16, t_rx_us: u64, cut_us: u64) -> Stamp {
+        let latency = self.config.latency_us;
+        match self.stamp_unshifted(cob_id, t_rx_us, cut_us.saturating_add(latency)) {
+            Stamp::Late => Stamp::Late,
+            Stamp::Sync(t) => Stamp::Sync(t - latency),
+            Stamp::Receipt(t) if t.saturating_sub(latency) < cut_us => {
+                self.late += 1;
+                Stamp::Late
+            }
+            Stamp::Receipt(t) => Stamp::Receipt(t.saturating_sub(latency)),
+        }
+    }
+
+    /// [`SyncClock::stamp`] without the latency (`cut_us` shifted by it instead).
+    fn stamp_unshifted(&mut self, cob_id: u16, t_rx_us: u64, cut_us: u64) -> Stamp {
         if self.config.mode != CanStamp::Sync {
             return Stamp::Receipt(t_rx_us);
         }
@@ -360,12 +403,13 @@ impl SyncClock {
     }
 }
 
-/// The end of the latest window cut before a frame received at `t_us`, from the window ends in
-/// the order they were cut (`ends`, non-decreasing, as `estimates.csv` lists them): the latest
-/// end strictly before `t_us` (a receipt is stamped strictly after the latest cut, and at most
-/// at the time of the next one), 0 when none.
-pub fn cut_before(ends: &[u64], t_us: u64) -> u64 {
-    let n = ends.partition_point(|e| *e < t_us);
+/// The end of the latest window cut before a read received at `t_us`, from the window ends
+/// in the order they were cut (`ends`, non-decreasing, as `estimates.csv` lists them) and the
+/// lag `lag_us` they were cut with (each was cut at its end plus the lag): the latest end cut
+/// strictly before `t_us` (a receipt is taken strictly after the latest cut, and at most at
+/// the time of the next one: [`SampleStore::receipt`]), 0 when none.
+pub fn cut_before(ends: &[u64], lag_us: u64, t_us: u64) -> u64 {
+    let n = ends.partition_point(|e| e.saturating_add(lag_us) < t_us);
     n.checked_sub(1).map_or(0, |i| ends[i])
 }
 
@@ -412,21 +456,24 @@ mod tests {
     }
 
     #[test]
-    fn a_frame_stamped_before_a_window_already_cut_goes_to_the_next() {
-        let mut st = SampleStore::new([50_000; 4], 1_000_000);
-        assert_eq!(st.stamp(700), 700);
+    fn a_receipt_is_taken_strictly_after_the_latest_cut() {
+        let mut st = SampleStore::new([50_000; 4], 1_000_000).with_lag(300);
+        assert_eq!((st.receipt(700), st.cut_end()), (700, 0));
         st.push(s(Channel::Encoder, 500, 1.0));
+        // Cut at 1300 µs (now), ending at 1000 µs (now − lag).
         let (rows, _) = st.window(0, 1000);
         assert_eq!(rows.len(), 1);
-        // Read at 900 µs, but reaching the store after the window [0, 1000) was cut: at 1000.
-        let t = st.stamp(900);
-        assert_eq!(t, 1000);
-        st.push(s(Channel::Encoder, t, 2.0));
+        assert_eq!(st.cut_end(), 1000);
+        // A read whose clock says 1250 µs but that takes the lock after the cut: after it.
+        assert_eq!(st.receipt(1250), 1301);
+        assert_eq!(st.receipt(1400), 1400);
+        // A sample stamped at 1100 µs (before its read, within the lag) is in the next window.
+        st.push(s(Channel::Encoder, 1100, 2.0));
         let (rows, _) = st.window(0, 1000);
         assert_eq!(rows.len(), 1, "the cut window is unchanged");
         let (rows, _) = st.window(1000, 2000);
         assert_eq!((rows.len(), rows[0].encoder), (1, Some(2.0)));
-        assert_eq!(st.stamp(2500), 2500);
+        assert_eq!(st.receipt(2100), 2301);
     }
 }
 
@@ -443,7 +490,37 @@ mod sync_tests {
             counter_overflow,
             tpdos,
             period_us: 4000,
+            latency_us: 0,
         })
+    }
+
+    /// The link's latency is subtracted from SYNC and receipt stamps alike, and a stamp that
+    /// falls before the cut once shifted is late.
+    #[test]
+    fn the_latency_is_subtracted_and_judged_against_the_cut() {
+        let mut c = SyncClock::new(SyncStamping {
+            mode: CanStamp::Sync,
+            period_us: 4000,
+            latency_us: 300,
+            ..SyncStamping::default()
+        });
+        assert_eq!(c.stamp(ENC, 500, 0), Stamp::Receipt(200), "no SYNC yet");
+        c.sent(1000);
+        assert_eq!(c.stamp(ENC, 1400, 0), Stamp::Sync(700));
+        assert_eq!(
+            c.stamp(ENC, 1400, 700),
+            Stamp::Sync(700),
+            "at the cut: kept"
+        );
+        assert_eq!(c.stamp(ENC, 1400, 701), Stamp::Late);
+        assert_eq!(
+            c.stamp(ENC, 60_000, 59_800),
+            Stamp::Late,
+            "receipt, shifted"
+        );
+        assert_eq!(c.stamp(ENC, 60_000, 59_701), Stamp::Late);
+        assert_eq!(c.stamp(ENC, 60_000, 59_700), Stamp::Receipt(59_700));
+        assert_eq!(c.late(), 3);
     }
 
     #[test]
@@ -551,11 +628,61 @@ mod sync_tests {
     #[test]
     fn the_cut_before_a_receipt_is_the_latest_window_end_before_it() {
         let ends = [10_000, 20_000, 30_001];
-        assert_eq!(cut_before(&ends, 5), 0);
-        assert_eq!(cut_before(&ends, 10_000), 0, "at that µs: before that cut");
-        assert_eq!(cut_before(&ends, 10_001), 10_000);
-        assert_eq!(cut_before(&ends, 30_001), 20_000);
-        assert_eq!(cut_before(&ends, 99_999), 30_001);
+        assert_eq!(cut_before(&ends, 0, 5), 0);
+        assert_eq!(
+            cut_before(&ends, 0, 10_000),
+            0,
+            "at that µs: before that cut"
+        );
+        assert_eq!(cut_before(&ends, 0, 10_001), 10_000);
+        assert_eq!(cut_before(&ends, 0, 30_001), 20_000);
+        assert_eq!(cut_before(&ends, 0, 99_999), 30_001);
+        // With a lag of 5 ms each window was cut 5 ms after its end.
+        assert_eq!(cut_before(&ends, 5000, 15_000), 0);
+        assert_eq!(cut_before(&ends, 5000, 15_001), 10_000);
+        assert_eq!(cut_before(&ends, 5000, 30_001), 20_000);
+        assert_eq!(cut_before(&ends, 5000, 35_002), 30_001);
+    }
+
+    /// The invariant replay rests on: whatever the lag, and however the reads and the cuts
+    /// of a live run interleave, the cut a read saw under the lock is the one [`cut_before`]
+    /// finds from its receipt time and the window ends.
+    #[test]
+    fn replay_finds_the_cut_each_read_saw_live() {
+        for lag in [0u64, 1, 700, 50_000] {
+            let mut st = SampleStore::new([u64::MAX; 4], u64::MAX).with_lag(lag);
+            let (mut ends, mut seen) = (Vec::new(), Vec::new());
+            // A pseudo-random interleaving of reads and cuts on a monotonic clock that often
+            // repeats a µs; windows back to back, 10 ms long, cut at now − lag.
+            let (mut now, mut x, mut last_end) = (0u64, 12_345u64, None::<u64>);
+            for _ in 0..20_000 {
+                x = x.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+                now += (x >> 60) * 300;
+                if (x >> 32) % 3 == 0 {
+                    let Some(end) = now.checked_sub(lag) else {
+                        continue;
+                    };
+                    let start = crate::runtime::next_window_start(last_end, end, 10_000);
+                    if end < 10_000 || end <= start {
+                        continue;
+                    }
+                    st.window(start, end);
+                    ends.push(end);
+                    last_end = Some(end);
+                } else {
+                    let t = st.receipt(now);
+                    seen.push((t, st.cut_end()));
+                }
+            }
+            assert!(ends.len() > 100 && seen.len() > 1000);
+            for (t, cut) in seen {
+                assert_eq!(
+                    cut_before(&ends, lag, t),
+                    cut,
+                    "lag {lag} µs, read at {t} µs"
+                );
+            }
+        }
     }
 
     /// Replay registers the recorded SYNCs with their recorded counters, and stamps as live.

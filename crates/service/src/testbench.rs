@@ -49,6 +49,9 @@ heartbeat_timeout_s = 0.2
 [service.estimator]
 method = "mean"
 rate_hz = 1000
+# The quick-stop timing tests time a lost estimate from the last fused one: no lag, so that
+# the last window's end is when it was cut.
+window_lag_s = 0.0
 
 [service.control]
 rate_hz = 1000

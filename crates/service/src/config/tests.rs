@@ -106,6 +106,24 @@ fn bad_values_name_their_key() {
             "service.can.sync_counter",
         ),
         (
+            "[service.estimator]\nwindow_lag_s = -0.001",
+            "service.estimator.window_lag_s",
+        ),
+        (
+            "[service.estimator]\nwindow_lag_s = 1.5",
+            "service.estimator.window_lag_s",
+        ),
+        (
+            "[service.estimator]\nwindow_lag_s = nan",
+            "service.estimator.window_lag_s",
+        ),
+        ("[service.can]\nlatency_s = 0.2", "service.can.latency_s"),
+        ("[service.can]\nlatency_s = -1e-4", "service.can.latency_s"),
+        (
+            "[[service.serial]]\npath = \"/dev/x\"\nlatency_s = inf",
+            "service.serial[0].latency_s",
+        ),
+        (
             "[service.can]\nsync_counter = 241",
             "service.can.sync_counter",
         ),
@@ -255,4 +273,23 @@ fn can_stamping_keys_reach_the_dispatcher() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("later") && e.contains("sync"), "{e}");
+}
+
+#[test]
+fn lag_and_latency_keys_reach_the_stampers() {
+    let s = settings("").unwrap();
+    assert_eq!(
+        s.window_lag_us(),
+        (DEFAULT_WINDOW_LAG_S * 1e6).round() as u64,
+        "the default lag"
+    );
+    let s = settings(
+        "[service.estimator]\nwindow_lag_s = 0.02\n[service.can]\nlatency_s = 0.00025\n\
+         [[service.serial]]\npath = \"/dev/x\"\nlatency_s = 0.0005",
+    )
+    .unwrap();
+    assert_eq!(s.window_lag_us(), 20_000);
+    assert_eq!(s.service.serial[0].latency_s, 0.0005);
+    let d = crate::links::CanDispatch::from_settings(&s).unwrap();
+    assert_eq!(d.stamping.latency_us, 250);
 }

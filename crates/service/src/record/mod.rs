@@ -20,7 +20,10 @@
 //!   millisecond of its monotonic epoch; the CAN log's time stamps less it are the service's
 //!   times exactly) and `epoch_utc` (the same, readable), `can_stamps` (with a CAN link: how
 //!   its samples were stamped, `"sync"` or `"receipt"`; a recording without it was stamped on
-//!   receipt), and `finished = false`; at a clean end `finished = true` and how many entries
+//!   receipt), `window_lag_us` (how long before it was cut each window of `estimates.csv`
+//!   ended, `[service.estimator] window_lag_s`; a recording without it had no lag: replay
+//!   finds the window cut before each input from the window ends and this lag), and
+//!   `finished = false`; at a clean end `finished = true` and how many entries
 //!   the recorder `dropped`.
 //!
 //! Other files (the virtual bench may add its `truth.csv` through [`extra_file`]) are left
@@ -258,7 +261,12 @@ fn write_atomic(path: &Path, text: &str) -> Result<(), ServiceError> {
 
 /// The text of a new recording's `meta.toml`; `can_stamps` is how its CAN samples were
 /// stamped (`[service.can] stamp`), when it has a CAN link.
-fn meta_text(source: &Path, epoch_unix_us: u64, can_stamps: Option<CanStamp>) -> String {
+fn meta_text(
+    source: &Path,
+    epoch_unix_us: u64,
+    can_stamps: Option<CanStamp>,
+    window_lag_us: u64,
+) -> String {
     let stamps = can_stamps.map_or(String::new(), |s| {
         format!(
             "# CAN samples stamped by the SYNC they answer (\"sync\") or on receipt.\n\
@@ -270,7 +278,10 @@ fn meta_text(source: &Path, epoch_unix_us: u64, can_stamps: Option<CanStamp>) ->
         "source = {:?}\nself_contained = true\n\
          # t = 0 of serial-*.cap and estimates.csv in Unix time; the can-*.log time stamps are\n\
          # epoch_unix_us + t.\n\
-         epoch_unix_us = {epoch_unix_us}\nepoch_utc = {}\n{stamps}finished = false\n",
+         epoch_unix_us = {epoch_unix_us}\nepoch_utc = {}\n{stamps}\
+         # The windows of estimates.csv ended this long (µs) before they were cut\n\
+         # ([service.estimator] window_lag_s): replay finds the cut before each input by it.\n\
+         window_lag_us = {window_lag_us}\nfinished = false\n",
         source.display().to_string(),
         utc(epoch_unix_us)
     )
@@ -325,7 +336,7 @@ impl Recorder {
         let stamps = settings.service.can.as_ref().map(|c| c.stamp);
         write_atomic(
             &dir.join(META_TOML),
-            &meta_text(&source, epoch_unix_us, stamps),
+            &meta_text(&source, epoch_unix_us, stamps, settings.window_lag_us()),
         )?;
         let (tx, rx) = sync_channel(queue);
         let files = Files {

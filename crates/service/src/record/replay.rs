@@ -59,6 +59,9 @@ struct Meta {
     /// How the CAN samples were stamped (`can_stamps`; absent: on receipt, as before SYNC
     /// stamps).
     can_stamps: CanStamp,
+    /// How long before they were cut the windows ended (`window_lag_us`; absent: 0, as
+    /// before the window lag).
+    window_lag_us: u64,
 }
 
 fn read_meta(dir: &Path, notes: &mut Vec<String>) -> Result<Meta, ServiceError> {
@@ -75,6 +78,7 @@ fn read_meta(dir: &Path, notes: &mut Vec<String>) -> Result<Meta, ServiceError> 
                 dropped: None,
                 epoch_unix_us: 0,
                 can_stamps: CanStamp::Receipt,
+                window_lag_us: 0,
             });
         }
         Err(e) => return Err(rec_err(&path, e)),
@@ -101,6 +105,7 @@ fn read_meta(dir: &Path, notes: &mut Vec<String>) -> Result<Meta, ServiceError> 
         // Recordings from before the CAN log carried Unix time have none: their stamps are
         // the service's times.
         epoch_unix_us: uint("epoch_unix_us")?.unwrap_or(0),
+        window_lag_us: uint("window_lag_us")?.unwrap_or(0),
         can_stamps: match t.get("can_stamps") {
             None => CanStamp::Receipt,
             Some(v) => match v.as_str() {
@@ -132,6 +137,10 @@ fn to_us(s: &str) -> Option<u64> {
     (v.is_finite() && v >= 0.0).then(|| (v * 1e6).round() as u64)
 }
 
+/// The recorded window ends in the order they were cut, and the lag they were cut with, µs:
+/// what [`cut_before`] needs.
+type Cuts<'a> = (&'a [u64], u64);
+
 /// One input file read: where it ends (its last input's time, 0 when it has none).
 struct InputEnd {
     file: String,
@@ -140,19 +149,20 @@ struct InputEnd {
 
 /// Decodes a serial capture into `samples`, stamped as the live reader did (format B: device
 /// time mapped to host time, a sample before the window cut before its read dropped, the
-/// cut found from the recorded window ends `cuts`: [`crate::clock::SerialStamper`]).
+/// cut found from the recorded window ends and the lag they were cut with, `cuts`:
+/// [`crate::clock::SerialStamper`]).
 fn read_serial(
     dir: &Path,
     settings: &Settings,
     link: &crate::config::SerialConfig,
-    (samples, cuts): (&mut Vec<Sample>, &[u64]),
+    (samples, cuts): (&mut Vec<Sample>, Cuts<'_>),
     notes: &mut Vec<String>,
 ) -> Result<InputEnd, ServiceError> {
     let name = serial_file(&link.name);
     let path = dir.join(&name);
     let complete = open_complete(&path)?;
     let mut kvh = KvhSamples::new(link, settings.gyro_unit());
-    let mut stamper = crate::clock::SerialStamper::default();
+    let mut stamper = crate::clock::SerialStamper::new((link.latency_s * 1e6).round() as u64);
     let mut last = 0;
     let mut n = 0u64;
     for (i, line) in complete.reader.lines().enumerate() {
@@ -171,7 +181,7 @@ fn read_serial(
         } else {
             let from = samples.len();
             kvh.feed(&parse_hex(rest).ok_or_else(bad)?, t, samples);
-            let cut = cut_before(cuts, t);
+            let cut = cut_before(cuts.0, cuts.1, t);
             stamper.stamp(samples, from, cut);
         }
         last = t;
@@ -187,12 +197,12 @@ fn read_serial(
 
 /// Decodes the received frames of a CAN log into `samples`, stamped by the SYNCs sent before
 /// them in the log and the windows cut before them, found from the recorded window ends
-/// `window_ends` (as live: see [`crate::samples::SyncClock`]); its end is its last received
+/// and lag `cuts` (as live: see [`crate::samples::SyncClock`]); its end is its last received
 /// frame's (frames sent are not inputs, and come from other tasks).
 fn read_can(
     dir: &Path,
     settings: &Settings,
-    (link, epoch_unix_us, mode, window_ends): (&str, u64, CanStamp, &[u64]),
+    (link, epoch_unix_us, mode, cuts): (&str, u64, CanStamp, Cuts<'_>),
     samples: &mut Vec<Sample>,
     notes: &mut Vec<String>,
 ) -> Result<InputEnd, ServiceError> {
@@ -235,7 +245,7 @@ fn read_can(
                     && !f.is_remote_frame()
                 {
                     let mut msg = dispatch.dispatch(&f, t);
-                    let cut = cut_before(window_ends, t);
+                    let cut = cut_before(cuts.0, cuts.1, t);
                     stamp_samples(&mut clock, &f, (t, cut), &mut msg);
                     if let CanMessage::Samples(s) = msg {
                         samples.extend(s);
@@ -259,26 +269,20 @@ fn read_can(
 fn read_inputs(
     dir: &Path,
     settings: &Settings,
-    (epoch_unix_us, can_stamps, window_ends): (u64, CanStamp, &[u64]),
+    (epoch_unix_us, can_stamps, cuts): (u64, CanStamp, Cuts<'_>),
     notes: &mut Vec<String>,
 ) -> Result<(SampleStore, Vec<InputEnd>), ServiceError> {
     let mut store = SampleStore::new(settings.timeouts_us(), u64::MAX);
     let mut samples: Vec<Sample> = Vec::new();
     let mut ends: Vec<InputEnd> = Vec::new();
     for s in &settings.service.serial {
-        ends.push(read_serial(
-            dir,
-            settings,
-            s,
-            (&mut samples, window_ends),
-            notes,
-        )?);
+        ends.push(read_serial(dir, settings, s, (&mut samples, cuts), notes)?);
     }
     if let Some(can) = &settings.service.can {
         ends.push(read_can(
             dir,
             settings,
-            (&can.name, epoch_unix_us, can_stamps, window_ends),
+            (&can.name, epoch_unix_us, can_stamps, cuts),
             &mut samples,
             notes,
         )?);
@@ -322,7 +326,11 @@ pub fn replay(
     let (mut store, ends) = read_inputs(
         dir,
         settings,
-        (meta.epoch_unix_us, meta.can_stamps, &window_ends),
+        (
+            meta.epoch_unix_us,
+            meta.can_stamps,
+            (&window_ends, meta.window_lag_us),
+        ),
         &mut notes,
     )?;
     let cut = if meta.finished {

@@ -514,3 +514,40 @@ async fn sync_stamps_replay_bit_for_bit() {
     let e = replay(dir.path(), &s, bench.estimator(), Vec::new()).unwrap_err();
     assert!(e.to_string().contains("can_stamps"), "{e}");
 }
+
+/// With a window lag, the windows end `window_lag_s` before they are cut, `meta.toml` says by
+/// how much, and the recording replays bit for bit: replay finds the window cut before each
+/// read from the window ends and the lag. Replayed as if cut without a lag, the reads would
+/// see later cuts (and drop the samples stamped before them): other estimates.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_window_lag_replays_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = crate::testbench::BENCH
+        .replace("window_lag_s = 0.0\n", "window_lag_s = 0.003\n")
+        .replace("[service.can]\n", "[service.can]\nsync_rate_hz = 500\n");
+    assert!(text.contains("window_lag_s = 0.003"));
+    let (s, bench) = record_real(dir.path(), &text, 1500).await;
+    assert_eq!(s.window_lag_us(), 3000);
+    assert_eq!(
+        meta_value(dir.path(), "window_lag_us").and_then(|v| v.as_integer()),
+        Some(3000)
+    );
+    let mut out = Vec::new();
+    let r = replay(dir.path(), &s, bench.estimator(), &mut out).unwrap();
+    assert!(r.windows > 200, "{r:?}");
+    assert_eq!(r.differing, 0, "{r:?}");
+    assert_eq!(
+        out,
+        std::fs::read(dir.path().join(ESTIMATES_CSV)).unwrap(),
+        "byte for byte"
+    );
+    let meta = dir.path().join(META_TOML);
+    let m = std::fs::read_to_string(&meta).unwrap();
+    std::fs::write(
+        &meta,
+        m.replace("window_lag_us = 3000", "window_lag_us = 0"),
+    )
+    .unwrap();
+    let r = replay(dir.path(), &s, bench.estimator(), Vec::new()).unwrap();
+    assert!(r.differing > 0, "the lag changes nothing: {r:?}");
+}

@@ -17,7 +17,9 @@
 //! n−1. A frame's receipt time is the link's (the kernel's stamp on SocketCAN, the send instant
 //! on the memory bus), taken strictly after the end of the latest window cut; a TPDO whose
 //! SYNC falls before that end came too late for its window and is dropped, counted in
-//! `ratebench_can_rejected_frames_total`. The writer records the SYNC (with its time and
+//! `ratebench_link_late_frames_total` (the window lag, `[service.estimator] window_lag_s`,
+//! gives the frames time to arrive; `ratebench_link_stamp_delay_seconds` is how late they
+//! arrive). The link's `latency_s` is subtracted from every stamp. The writer records the SYNC (with its time and
 //! counter) and the reader each frame it read while they hold the lock, so the recording keeps
 //! the order the stamps were decided in, and replay decides them again in that order, the cuts
 //! found from the recorded window ends.
@@ -38,7 +40,7 @@ use ratebench_canopen::sync::{SYNC_COB_ID, Sync};
 
 use super::shared::{Shared, lock};
 use crate::links::{CanDispatch, CanMessage, CanOpener, stamp_samples};
-use crate::samples::{Stamp, SyncClock};
+use crate::samples::{Stamp, SyncClock, seconds};
 
 /// How long the writer may take, at shutdown, to send what the control loop queued last.
 const DRAIN_TIMEOUT: Duration = Duration::from_secs(1);
@@ -210,12 +212,15 @@ impl Reader<'_> {
         let shared = self.shared;
         let m = &shared.metrics;
         let l = [self.name];
-        let (t_us, msg, stamp) = {
+        let (t_us, msg, stamp, arrived) = {
             let mut store = lock(&shared.store);
             // Strictly after the latest cut, so that replay tells the windows cut before this
             // frame from the recorded window ends (`crate::samples::cut_before`).
-            let cut = store.stamp(0);
-            let t_us = shared.us_since_epoch(at).max(cut + 1);
+            // The link's receipt time is never after now (a clock mapped wrong would put it
+            // there, and then a window cut later could count as cut before it in replay).
+            let cut = store.cut_end();
+            let arrived = shared.now_us();
+            let t_us = store.receipt(shared.us_since_epoch(at).min(arrived));
             let mut msg = self.dispatch.dispatch(frame, t_us);
             let stamp = stamp_samples(&mut store.sync, frame, (t_us, cut), &mut msg);
             if let CanMessage::Samples(s) = &msg {
@@ -226,16 +231,22 @@ impl Reader<'_> {
             if let Some(r) = &shared.recorder {
                 r.can(t_us, frame, false);
             }
-            (t_us, msg, stamp)
+            (t_us, msg, stamp, arrived)
         };
+        if let Some(Stamp::Sync(t) | Stamp::Receipt(t)) = stamp {
+            m.link_stamp_delay
+                .with_label_values(&l)
+                .observe(seconds(arrived.saturating_sub(t)));
+        }
         if stamp == Some(Stamp::Late) {
-            m.can_rejected_frames.with_label_values(&l).inc();
+            m.link_late_frames.with_label_values(&l).inc();
             if !self.late_logged {
                 self.late_logged = true;
                 tracing::warn!(
                     link = %self.name,
                     "a TPDO came after the window of the SYNC it answers was cut: its samples \
-                     are dropped (counted in ratebench_can_rejected_frames_total; logged once)"
+                     are dropped (counted in ratebench_link_late_frames_total; logged once; \
+                     see service.estimator.window_lag_s)"
                 );
             }
         }

@@ -317,7 +317,7 @@ impl ControlCore {
                 .update(&self.state.supervisor, newest, passed_over_total)
             {
                 s.fused = p.fused;
-                s.estimate_age_s = seconds(now_us.saturating_sub(p.t_end_us));
+                s.estimate_age_s = seconds(now_us.saturating_sub(p.cut_us));
                 s.newest_frame_us = p.newest_frame_us;
                 s.seq = p.seq;
                 s.window = Some((seconds(p.t_start_us), seconds(p.t_end_us)));

@@ -1,5 +1,26 @@
 //! The estimator task: at its rate, the window of fresh samples to the estimator, and its
 //! result to the metrics, `/status`, the recording and the control loop.
+//!
+//! # The window lag
+//! A window is cut at `now` but ends at `now − lag` (`[service.estimator] window_lag_s`):
+//! the samples are stamped at their source's time (a KVH format B frame's device time, the
+//! CAN SYNC a TPDO answers), and reach the service later (the UART, the pty, the bus, the
+//! reader's scheduling: on the virtual bench on a loaded 2-core host, up to tens of ms). A
+//! sample whose stamp falls before the end of a window already cut is dropped and counted
+//! (`ratebench_link_late_samples_total`): what a window held is final when it is cut, so a
+//! recording replays bit for bit. The lag gives every sample that long to arrive; the
+//! delay each link's samples arrive with is `ratebench_link_stamp_delay_seconds`.
+//!
+//! The trade-off: the certified (window) rate is `lag` older when it is published, so the
+//! control loop's fallback to it, and the agreement check of the fresh rate with it (which
+//! allows the acceleration limit times the certified window's age), see an older rate. The
+//! control loop acts on its own per-sample fresh rate (`runtime::fresh`), which the lag does
+//! not delay. The safety checks do not get slower: the estimate's age
+//! (`estimate_timeout_s`) counts from the time a window was cut (`Published::cut_us`), not
+//! from its end, so a stalled estimator stops the table as fast as without a lag, and a
+//! channel's staleness is judged at the control loop's now. A sample later than the lag is
+//! still dropped (counted): a smaller lag loses more samples on a loaded host, a larger one
+//! only ages the certified rate.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -78,6 +99,7 @@ pub(super) async fn estimator_task(
 ) {
     let m = &shared.metrics;
     let window_us = settings.window_us();
+    let lag_us = settings.window_lag_us();
     let configured = Channel::ALL.map(|c| settings.bench.channels.has(c));
     let mut iv = tokio::time::interval(Duration::from_secs_f64(
         1.0 / settings.service.estimator.rate_hz,
@@ -100,9 +122,13 @@ pub(super) async fn estimator_task(
                 return;
             }
         }
-        let (t_start, t_end, rows, newest, fresh, seen) = {
+        let (t_start, t_end, cut_at, rows, newest, fresh, seen) = {
             let mut store = lock(&shared.store);
-            let t_end = shared.now_us();
+            let cut_at = shared.now_us();
+            // The window ends `lag_us` before now (see the module docs).
+            let Some(t_end) = cut_at.checked_sub(lag_us) else {
+                continue;
+            };
             let t_start = next_window_start(last_end, t_end, window_us);
             // A window not estimated is not cut either: every cut is a recorded window end,
             // which replay needs to stamp as live did (`crate::samples::cut_before`).
@@ -112,7 +138,7 @@ pub(super) async fn estimator_task(
             let (rows, newest) = store.window(t_start, t_end);
             let fresh = Channel::ALL.map(|c| store.fresh(c, t_end));
             let seen = Channel::ALL.map(|c| store.last_before(c, t_end).is_some());
-            (t_start, t_end, rows, newest, fresh, seen)
+            (t_start, t_end, cut_at, rows, newest, fresh, seen)
         };
         last_end = Some(t_end);
         let job = tokio::task::spawn_blocking(move || {
@@ -170,6 +196,7 @@ pub(super) async fn estimator_task(
             live.estimate = Some(Published {
                 t_start_us: t_start,
                 t_end_us: t_end,
+                cut_us: cut_at,
                 newest_frame_us: newest,
                 fused: Some(f),
                 seq,

@@ -39,14 +39,17 @@
 //! (`tokio::time::Instant`, so the tests' paused clock drives it): a serial read when it
 //! returns, a CAN frame when the link read the bytes that completed it (a burst of frames read
 //! at once shares that time, rather than each taking the time the reader got round to it). The
-//! stamp is taken or bounded while holding the sample store's lock, never before the end of a
-//! window already taken ([`crate::samples::SampleStore::stamp`]), so that a window's end
-//! splits the samples exactly into those before it and those after it; this is what lets a
-//! recording replay bit for bit.
+//! receipt is taken while holding the sample store's lock, strictly after the time the latest
+//! window was cut at ([`crate::samples::SampleStore::receipt`]); the samples are stamped at
+//! their source's time (see `serial` and `can`), and one stamped before the end of a window
+//! already cut is dropped and counted, so that a window's end splits the samples exactly into
+//! those before it and those after it; this is what lets a recording replay bit for bit. The
+//! windows end `[service.estimator] window_lag_s` before they are cut, to give the samples
+//! time to arrive (the trade-off: the estimator's module docs).
 //!
 //! A window without a fused rate (every channel missing or rejected) leaves the last fused rate
-//! in force; when that is older than `estimate_timeout_s`, the supervisor's "no estimate"
-//! trigger commands the quick stop.
+//! in force; when that was cut longer than `estimate_timeout_s` ago, the supervisor's "no
+//! estimate" trigger commands the quick stop.
 //!
 //! Start-up: the drive is kept disabled until every safety trigger is clear (a fused estimate
 //! within the bounds, the drive's heartbeat, no fault); then the drive writer brings it to
@@ -215,7 +218,8 @@ pub async fn run_with(
     let (recorder, record_writer) = open_recorder(&settings, options.record.as_ref(), &metrics)?;
     let (req_tx, req_rx) = std_mpsc::channel();
     let shared = Arc::new(Shared::new(
-        SampleStore::new(settings.timeouts_us(), keep_us(&settings)),
+        SampleStore::new(settings.timeouts_us(), keep_us(&settings))
+            .with_lag(settings.window_lag_us()),
         shared::Live::new(heartbeat(&settings), settings.profile.clone()),
         metrics,
         registry,
@@ -419,7 +423,10 @@ pub(crate) fn token_off_loopback(
 /// How long the sample store keeps samples, µs: a window, the longest channel timeout and 1 s.
 fn keep_us(settings: &Settings) -> u64 {
     let timeouts = settings.timeouts_us();
-    settings.window_us() + timeouts.iter().copied().max().unwrap_or(0) + 1_000_000
+    settings.window_us()
+        + settings.window_lag_us()
+        + timeouts.iter().copied().max().unwrap_or(0)
+        + 1_000_000
 }
 
 /// The heartbeat consumer, watching the drive when there is one.

@@ -46,8 +46,8 @@ pub(super) async fn serial_task(
         buf: vec![0u8; 4096],
         samples: Vec::with_capacity(64),
         last: Default::default(),
-        stamper: SerialStamper::default(),
-        logged: (0, 0),
+        stamper: SerialStamper::new((link.config.latency_s * 1e6).round() as u64),
+        logged: (0, 0, 0),
     };
     reader.last = *reader.kvh.stats();
     let opener = &link.opener;
@@ -127,8 +127,8 @@ struct Reader<'a> {
     /// The format B stamps (kept across reopenings: a reopened link whose device clock jumped
     /// restarts the estimate itself).
     stamper: SerialStamper,
-    /// The stamper's restarts and late samples when last logged.
-    logged: (u64, u64),
+    /// The stamper's restarts, late samples and late frames when last logged and counted.
+    logged: (u64, u64, u64),
 }
 
 impl Reader<'_> {
@@ -161,11 +161,11 @@ impl Reader<'_> {
         let last = self.last;
         let t_us = {
             let mut store = lock(&shared.store);
-            // The end of the latest window cut (a time is never stamped before it).
-            let cut = store.stamp(0);
-            // Strictly after that cut, so that replay tells the windows cut before this read
-            // by their ends alone (see `SerialStamper`).
-            let t_us = shared.now_us().max(cut + 1);
+            // The end of the latest window cut (a sample is never stamped before it).
+            let cut = store.cut_end();
+            // Strictly after that cut was made, so that replay tells the windows cut before
+            // this read by their ends alone (see `SerialStamper`).
+            let t_us = store.receipt(shared.now_us());
             self.samples.clear();
             self.kvh.feed(&self.buf[..n], t_us, &mut self.samples);
             self.stamper.stamp(&mut self.samples, 0, cut);
@@ -174,6 +174,14 @@ impl Reader<'_> {
             }
             t_us
         };
+        let delay = self
+            .shared
+            .metrics
+            .link_stamp_delay
+            .with_label_values(&[self.name]);
+        for d in self.stamper.delays() {
+            delay.observe(*d as f64 * 1e-6);
+        }
         self.log_stamps();
         if let Some(r) = &shared.recorder {
             r.serial(self.index, t_us, &self.buf[..n]);
@@ -205,6 +213,12 @@ impl Reader<'_> {
     /// [`LATE_LOG_EVERY`].
     fn log_stamps(&mut self) {
         let (restarts, late) = (self.stamper.restarts(), self.stamper.late());
+        let late_frames = self.stamper.late_frames();
+        self.shared
+            .metrics
+            .link_late_frames
+            .with_label_values(&[self.name])
+            .inc_by(late_frames - self.logged.2);
         if restarts > self.logged.0 {
             tracing::warn!(
                 link = %self.name,
@@ -218,10 +232,11 @@ impl Reader<'_> {
                 link = %self.name,
                 late,
                 drift = self.stamper.drift().unwrap_or(0.0),
-                "samples dropped: their device time fell in a window already cut"
+                "samples dropped: their stamp fell in a window already cut (see \
+                 service.estimator.window_lag_s)"
             );
         }
-        self.logged = (restarts, late);
+        self.logged = (restarts, late, late_frames);
     }
 }
 

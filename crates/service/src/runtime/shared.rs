@@ -402,6 +402,9 @@ impl Status {
 pub(crate) struct Published {
     pub(crate) t_start_us: u64,
     pub(crate) t_end_us: u64,
+    /// When the window was cut, µs: its end plus `[service.estimator] window_lag_s` (the
+    /// estimate's age for the safety checks counts from here).
+    pub(crate) cut_us: u64,
     /// The newest receipt in the window, µs (for the frame-to-command latency).
     pub(crate) newest_frame_us: Option<u64>,
     pub(crate) fused: Option<Fused>,
