@@ -118,7 +118,13 @@ fn can_table(
         c.insert("accelerometer".into(), pick(a, &keys).into());
     }
     if let Some(given) = given_can {
-        let keys = ["master", "node", "boot_timeout_s", "sdo_timeout_ms"];
+        let keys = [
+            "master",
+            "node",
+            "boot_timeout_s",
+            "sdo_timeout_ms",
+            "latency_s",
+        ];
         c.extend(pick(given, &keys));
     }
     if let Some(master) = c.get("master").and_then(Value::as_table)
@@ -376,7 +382,11 @@ fn compose(
     let imu = config.imu.clone();
     let nodes = config.can.clone();
 
-    svc.remove("serial");
+    // A `[serial]` table (not an array) gives the virtual IMU's link its `latency_s`; the
+    // rest of the link comes from the bench.
+    let serial_latency = svc
+        .remove("serial")
+        .and_then(|v| v.as_table().and_then(|t| t.get("latency_s")).cloned());
     // The master's heartbeat and the boot-up settings of the given `[service.can]` are kept;
     // its links and nodes come from the bench.
     let given_can = svc.remove("can").and_then(|v| v.as_table().cloned());
@@ -401,6 +411,9 @@ fn compose(
         };
         s.insert("gyro_angle_unit".into(), unit.into());
         s.insert("sample_rate_hz".into(), imu.rate_hz.into());
+        if let Some(l) = serial_latency {
+            s.insert("latency_s".into(), l);
+        }
         let mut ch = Table::new();
         ch.insert("gyro".into(), "gyro_z".into());
         if imu.accel_at_radius {
