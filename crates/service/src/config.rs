@@ -83,7 +83,7 @@
 //! sync_rate_hz = 1000.0         # SYNC (and RPDO) rate, Hz, 1..=control rate
 //! stamp = "sync"                # CAN samples stamped by their SYNC ("sync") or on receipt
 //! sync_counter = 0              # SYNC counter overflow value (0x1019): 0 = none, 2..=240
-//! # tpdo_sync = [ { cob_id = 0x185, every = 2, start = 1 } ]  # TPDOs the counter tells
+//! # tpdo_sync = [ { cob_id = 0x185, every = 2, start = 1 } ]  # TPDOs the counter tells; every = 1: on every SYNC
 //! latency_s = 0.0               # sampling instant to stamp, subtracted from the samples' stamps, s, 0..=0.1
 //! encoder = { node = 5, units_per_revolution = 131072 }          # CiA 406 encoder (optional)
 //! accelerometer = { node = 32, tangential = { byte_offset = 0, type = "f32", scale = 1.0 },
@@ -524,7 +524,8 @@ pub struct CanConfig {
     #[serde(default)]
     pub sync_counter: u8,
     /// `[[service.can.tpdo_sync]]`: TPDOs whose SYNC the counter tells (their COB-ID,
-    /// transmission type `every` and SYNC start value `start`); needs `sync_counter`.
+    /// transmission type `every` and SYNC start value `start`; needs `sync_counter`), or that
+    /// are sent on every SYNC (`every = 1`, with or without the counter).
     #[serde(default)]
     pub tpdo_sync: Vec<crate::samples::TpdoSync>,
     /// The constant delay from the nodes' sampling instant to their samples' stamps (the
@@ -813,10 +814,11 @@ fn check_can(
     for (i, t) in can.tpdo_sync.iter().enumerate() {
         let key = |k: &str| format!("tpdo_sync[{i}].{k}");
         cc.check(
-            n >= 2,
+            n >= 2 || t.every == 1,
             &key("cob_id"),
             format!("{:#05x}", t.cob_id),
-            "a TPDO told by the SYNC counter: set sync_counter (2..=240) first",
+            "a TPDO on every SYNC (every = 1), or one told by the SYNC counter: set \
+             sync_counter (2..=240) first",
         )?;
         cc.check(
             (0x001..=0x7FF).contains(&t.cob_id) && t.cob_id != 0x080,
@@ -825,13 +827,13 @@ fn check_can(
             "an 11-bit COB-ID other than SYNC's (0x080)",
         )?;
         cc.check(
-            (1..=240).contains(&t.every) && n.is_multiple_of(t.every.max(1)),
+            (1..=240).contains(&t.every) && (n == 0 || n.is_multiple_of(t.every.max(1))),
             &key("every"),
             t.every,
             &format!("a transmission type 1..=240 that divides sync_counter ({n})"),
         )?;
         cc.check(
-            (1..=n).contains(&t.start),
+            (1..=n.max(1)).contains(&t.start),
             &key("start"),
             t.start,
             &format!("a SYNC start value 1..=sync_counter ({n})"),

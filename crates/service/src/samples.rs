@@ -270,6 +270,10 @@ pub enum Stamp {
 ///   type known) answers the latest SYNC whose counter it answers: one read after the next
 ///   SYNC went out still gets its own SYNC's time, as long as the next SYNC is not one it
 ///   answers (a TPDO sent on every SYNC gains nothing from the counter);
+/// - a TPDO listed with `every = 1` (sent on every SYNC, with or without the counter) answers
+///   each SYNC once: read after SYNC n went out while its answer to SYNC n−1 is missing, it is
+///   that answer (never twice in a row: a frame the node did not send moves one frame, not
+///   the rest; `SyncClock::answer_every_sync`);
 /// - any other answers the last SYNC sent before its receipt time (the link's: the kernel's
 ///   stamp on SocketCAN, the bus instant on the memory bus), so a frame the reader gets late,
 ///   after the next SYNC went out, still takes its own SYNC; one the node sent a period late
@@ -278,8 +282,9 @@ pub enum Stamp {
 ///
 /// A TPDO whose SYNC falls before the end of the latest window cut came too late for its
 /// window: it is [`Stamp::Late`], dropped and counted, so what a window held is final when it
-/// is cut. Its receipt time is taken strictly after that cut (see `runtime::can`), so the
-/// windows cut before it are those whose end is before its receipt time ([`cut_before`]): the
+/// is cut. Its receipt time is taken strictly after the time that cut was made (its end plus
+/// the window lag: [`SampleStore::receipt`]), so the windows cut before it are those whose end
+/// plus the lag is before its receipt time ([`cut_before`]): the
 /// decision depends on the recorded SYNCs, receipt times and window ends only, and replay makes
 /// it again exactly as live did.
 #[derive(Debug, Clone, Default)]
@@ -289,6 +294,9 @@ pub struct SyncClock {
     seq: u64,
     counter: u8,
     late: u64,
+    /// Per TPDO answering every SYNC (`tpdo_sync` with `every = 1`): the number of the SYNC
+    /// its last frame was taken to answer, and how many SYNCs before the last one that was.
+    answers: Vec<(u16, u64, u64)>,
 }
 
 /// How many SYNCs the clock keeps: enough for a TPDO that answers every 240th SYNC.
@@ -374,6 +382,11 @@ impl SyncClock {
         if self.sent.is_empty() {
             return Stamp::Receipt(t_rx_us);
         }
+        let every_sync = self
+            .config
+            .tpdos
+            .iter()
+            .any(|t| t.cob_id == cob_id && t.every == 1);
         let told = if self.config.counter_overflow >= 2 {
             self.config.tpdos.iter().find(|t| t.cob_id == cob_id)
         } else {
@@ -383,6 +396,7 @@ impl SyncClock {
         // registered, was still received before it (its receipt time is the link's).
         let mut before = self.sent.iter().rev().filter(|s| s.t_us <= t_rx_us);
         let answered = match told {
+            _ if every_sync => self.answer_every_sync(cob_id, t_rx_us),
             Some(t) => before
                 .find(|s| s.counter.is_some_and(|c| t.answers(c)))
                 .copied(),
@@ -402,6 +416,41 @@ impl SyncClock {
         Stamp::Sync(s.t_us)
     }
 }
+
+impl SyncClock {
+    /// The SYNC a TPDO that answers every SYNC (`every = 1` in `tpdo_sync`) answers, received
+    /// at `t_rx_us`: the oldest SYNC it has not answered yet (the one after the SYNC its last
+    /// frame answered), when that is at most [`MAX_BEHIND`] SYNCs before the last one sent
+    /// before its receipt, and nearer to it than the previous frame's (a burst of answers read
+    /// together after a stalled reader: each its own SYNC); else that last SYNC. So a frame
+    /// the node did not send puts one frame on the SYNC before its own, and the next is on
+    /// its own again (its SYNC is as far behind as the one before's, not nearer).
+    fn answer_every_sync(&mut self, cob_id: u16, t_rx_us: u64) -> Option<SentSync> {
+        let latest = *self.sent.iter().rev().find(|s| s.t_us <= t_rx_us)?;
+        let Some(i) = self.answers.iter().position(|a| a.0 == cob_id) else {
+            // Its first frame: the last SYNC.
+            self.answers.push((cob_id, latest.seq, 0));
+            return Some(latest);
+        };
+        let (_, last_seq, last_behind) = self.answers[i];
+        let behind = latest.seq.saturating_sub(last_seq + 1);
+        let oldest = (latest.seq > last_seq
+            && (1..=MAX_BEHIND).contains(&behind)
+            && (last_behind == 0 || behind < last_behind))
+            .then(|| self.sent.iter().find(|s| s.seq == last_seq + 1))
+            .flatten()
+            .copied();
+        let (s, behind) = match oldest {
+            Some(s) => (s, behind),
+            None => (latest, 0),
+        };
+        self.answers[i] = (cob_id, s.seq, behind);
+        Some(s)
+    }
+}
+
+/// The most SYNCs before the last one that a TPDO on every SYNC is taken to answer, read late.
+const MAX_BEHIND: u64 = 8;
 
 /// The end of the latest window cut before a read received at `t_us`, from the window ends
 /// in the order they were cut (`ends`, non-decreasing, as `estimates.csv` lists them) and the
@@ -683,6 +732,55 @@ mod sync_tests {
                 );
             }
         }
+    }
+
+    /// A TPDO on every SYNC (`every = 1`, no counter needed) whose answer to SYNC n−1 is read
+    /// after SYNC n went out keeps SYNC n−1's time, and its next frame takes SYNC n's; after a
+    /// lost frame only one frame takes the SYNC before its own.
+    #[test]
+    fn a_tpdo_on_every_sync_read_after_the_next_sync_keeps_its_own() {
+        let every1 = TpdoSync {
+            cob_id: ENC,
+            every: 1,
+            start: 1,
+        };
+        let mut c = clock(0, vec![every1]);
+        c.sent(1000);
+        assert_eq!(c.stamp(ENC, 1500, 0), Stamp::Sync(1000));
+        c.sent(5000);
+        assert_eq!(c.stamp(ENC, 5500, 0), Stamp::Sync(5000));
+        c.sent(9000);
+        // The answer to SYNC 3 (9000) is read after SYNC 4 (13_000) went out.
+        c.sent(13_000);
+        assert_eq!(c.stamp(ENC, 13_100, 0), Stamp::Sync(9000), "its own SYNC");
+        assert_eq!(c.stamp(ENC, 13_600, 0), Stamp::Sync(13_000));
+        // The answer to SYNC 5 is lost: SYNC 6's answer takes SYNC 5's time (nothing tells them
+        // apart), but SYNC 7's is on its own.
+        c.sent(17_000);
+        c.sent(21_000);
+        assert_eq!(c.stamp(ENC, 21_500, 0), Stamp::Sync(17_000));
+        c.sent(25_000);
+        assert_eq!(c.stamp(ENC, 25_500, 0), Stamp::Sync(25_000));
+        // A TPDO not listed takes the last SYNC, as before.
+        c.sent(29_000);
+        c.sent(33_000);
+        assert_eq!(c.stamp(ACC, 33_100, 0), Stamp::Sync(33_000));
+        assert_eq!(c.stamp(ENC, 33_200, 0), Stamp::Sync(29_000));
+        assert_eq!(c.stamp(ENC, 33_300, 0), Stamp::Sync(33_000));
+        // A stalled reader: the answers to SYNCs 11, 12 and 13 read together after SYNC 13.
+        c.sent(37_000);
+        c.sent(41_000);
+        c.sent(45_000);
+        assert_eq!(c.stamp(ENC, 45_100, 0), Stamp::Sync(37_000));
+        assert_eq!(c.stamp(ENC, 45_100, 0), Stamp::Sync(41_000));
+        assert_eq!(c.stamp(ENC, 45_100, 0), Stamp::Sync(45_000));
+        // A node that answers more than a period late, every time: nothing tells it from lost
+        // frames; every other frame takes the SYNC before the last.
+        c.sent(49_000);
+        c.sent(53_000);
+        assert_eq!(c.stamp(ENC, 53_100, 0), Stamp::Sync(49_000));
+        c.sent(57_000);
+        assert_eq!(c.stamp(ENC, 57_100, 0), Stamp::Sync(57_000));
     }
 
     /// Replay registers the recorded SYNCs with their recorded counters, and stamps as live.

@@ -117,6 +117,32 @@ fn can_table(
         let keys = ["node", "tpdo", "tangential", "centripetal"];
         c.insert("accelerometer".into(), pick(a, &keys).into());
     }
+    // The nodes' TPDOs sent on every SYNC: the service then takes one read after the next
+    // SYNC went out as its own SYNC's answer (ratebench_service::samples::SyncClock).
+    let mut on_every_sync = Vec::new();
+    if let Some(e) = &nodes.encoder
+        && e.encoder.transmission.code() == 1
+    {
+        on_every_sync.push(0x180 + u16::from(e.encoder.node.get()));
+    }
+    if let Some(a) = &nodes.accelerometer
+        && a.transmission.code() == 1
+    {
+        on_every_sync.push(a.layout.cob_id());
+    }
+    let tpdo_sync: Vec<Value> = on_every_sync
+        .into_iter()
+        .map(|cob| {
+            let mut t = Table::new();
+            t.insert("cob_id".into(), i64::from(cob).into());
+            t.insert("every".into(), 1.into());
+            t.insert("start".into(), 1.into());
+            Value::Table(t)
+        })
+        .collect();
+    if !tpdo_sync.is_empty() {
+        c.insert("tpdo_sync".into(), Value::Array(tpdo_sync));
+    }
     if let Some(given) = given_can {
         let keys = [
             "master",

@@ -128,7 +128,7 @@ fn bad_values_name_their_key() {
             "service.can.sync_counter",
         ),
         (
-            "[service.can]\ntpdo_sync = [{ cob_id = 0x185, every = 1, start = 1 }]",
+            "[service.can]\ntpdo_sync = [{ cob_id = 0x185, every = 2, start = 1 }]",
             "service.can.tpdo_sync[0].cob_id",
         ),
         (
