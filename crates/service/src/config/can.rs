@@ -1,0 +1,118 @@
+//! `[service.can]`'s checks (and a link's `latency_s`, which serial links share).
+
+use ratebench_core::config::{Checker, ConfigError};
+use ratebench_core::{BenchConfig, Channel};
+
+use super::{CanConfig, MAX_LATENCY_S, ServiceConfig, boot, is_label};
+
+/// A link's `latency_s`: 0 to [`MAX_LATENCY_S`].
+pub(super) fn check_latency(c: &Checker, latency_s: f64) -> Result<(), ConfigError> {
+    c.check(
+        latency_s.is_finite() && (0.0..=MAX_LATENCY_S).contains(&latency_s),
+        "latency_s",
+        latency_s,
+        &format!("0 to {MAX_LATENCY_S} s"),
+    )
+}
+
+/// `[service.can]`: the SYNC rate, the label, nodes that the bench configures, and distinct
+/// node-IDs.
+pub(super) fn check_can(
+    f: &str,
+    can: &CanConfig,
+    service: &ServiceConfig,
+    bench: &BenchConfig,
+) -> Result<(), ConfigError> {
+    let cc = Checker::new(f, "service.can");
+    let s = can.sync_rate_hz;
+    cc.check(
+        s.is_finite() && s >= 1.0 && s <= service.control.rate_hz,
+        "sync_rate_hz",
+        s,
+        "1 Hz to the control rate",
+    )?;
+    check_latency(&cc, can.latency_s)?;
+    let n = can.sync_counter;
+    cc.check(
+        n == 0 || (2..=240).contains(&n),
+        "sync_counter",
+        n,
+        "0 (no SYNC counter) or 2..=240 (the counter's overflow value, 0x1019)",
+    )?;
+    for (i, t) in can.tpdo_sync.iter().enumerate() {
+        let key = |k: &str| format!("tpdo_sync[{i}].{k}");
+        cc.check(
+            n >= 2 || t.every == 1,
+            &key("cob_id"),
+            format!("{:#05x}", t.cob_id),
+            "a TPDO on every SYNC (every = 1), or one told by the SYNC counter: set \
+             sync_counter (2..=240) first",
+        )?;
+        cc.check(
+            (0x001..=0x7FF).contains(&t.cob_id) && t.cob_id != 0x080,
+            &key("cob_id"),
+            format!("{:#05x}", t.cob_id),
+            "an 11-bit COB-ID other than SYNC's (0x080)",
+        )?;
+        cc.check(
+            (1..=240).contains(&t.every) && (n == 0 || n.is_multiple_of(t.every.max(1))),
+            &key("every"),
+            t.every,
+            &format!("a transmission type 1..=240 that divides sync_counter ({n})"),
+        )?;
+        cc.check(
+            (1..=n.max(1)).contains(&t.start),
+            &key("start"),
+            t.start,
+            &format!("a SYNC start value 1..=sync_counter ({n})"),
+        )?;
+    }
+    cc.check(
+        is_label(&can.name),
+        "name",
+        format!("{:?}", can.name),
+        "a label of letters, digits, '_' or '-'",
+    )?;
+    if let Some(enc) = &can.encoder {
+        enc.validate().map_err(|err| ConfigError::Invalid {
+            file: f.to_string(),
+            key: "service.can.encoder".into(),
+            value: format!("node {}", enc.node),
+            allowed: err.to_string(),
+        })?;
+        cc.check(
+            bench.channels.has(Channel::Encoder),
+            "encoder",
+            "(set)",
+            "an encoder that [channels.encoder] configures",
+        )?;
+    }
+    if can.accelerometer.is_some() {
+        cc.check(
+            bench.channels.has(Channel::Tangential) || bench.channels.has(Channel::Centripetal),
+            "accelerometer",
+            "(set)",
+            "an accelerometer whose channels [channels] configures",
+        )?;
+    }
+    boot::check_boot(f, can, &cc)?;
+    let mut nodes = vec![(service.drive.node, "drive.node")];
+    if let Some(e) = &can.encoder {
+        nodes.push((e.node.get(), "can.encoder.node"));
+    }
+    if let Some(a) = &can.accelerometer {
+        nodes.push((a.node().get(), "can.accelerometer.node"));
+    }
+    let c = Checker::new(f, "service");
+    for i in 0..nodes.len() {
+        for j in 0..i {
+            c.check(
+                nodes[i].0 != nodes[j].0,
+                nodes[i].1,
+                nodes[i].0,
+                &format!("a node-ID different from {}", nodes[j].1),
+            )?;
+        }
+    }
+    Ok(())
+}
