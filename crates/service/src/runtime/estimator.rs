@@ -20,7 +20,9 @@
 //! from its end, so a stalled estimator stops the table as fast as without a lag, and a
 //! channel's staleness is judged at the control loop's now. A sample later than the lag is
 //! still dropped (counted): a smaller lag loses more samples on a loaded host, a larger one
-//! only ages the certified rate.
+//! ages the certified rate, and with it the control where the loop has no fresh rate (no
+//! gyro): on the virtual bench without the gyro a 0.05 s lag made the table track 10 °/s 2 to
+//! 8 times worse, which is why the default lag is 0.
 
 use std::sync::Arc;
 use std::time::Duration;
