@@ -20,6 +20,7 @@
 //! [service.estimator]
 //! method = "ml"                 # ml, ml-paper, mean, switching, ivw or kalman
 //! rate_hz = 100.0               # estimates per second, Hz, 1..=1000
+//! window_lag_s = 0.0            # windows end this long before they are cut, s, 0..=1 (see docs/config.md)
 //!
 //! [service.channel_timeout_s]   # s, > 0, per channel: no sample this long => stale (default 0.05)
 //! gyro = 0.05
@@ -73,12 +74,17 @@
 //! sample_rate_hz = 1000.0       # the IMU's data rate, Hz (for delta-angle), > 0
 //! channels = { gyro = "gyro_z", tangential = "accel_x", centripetal = "accel_y" }
 //! verify = true                 # check BIT, data rate and format at each open (configuration mode)
+//! latency_s = 0.0               # sampling instant to stamp (transport, filter delay), subtracted, s, 0..=0.1
 //!
 //! [service.can]                 # the CAN bus of the encoder, accelerometer and drive nodes
 //! name = "can0"                 # link label in metrics and logs
 //! link = { transport = "socketcan", interface = "can0" }
 //! # or: link = { transport = "slcan", path = "/dev/ttyACM0", bitrate = 500000, baud = 115200 }
 //! sync_rate_hz = 1000.0         # SYNC (and RPDO) rate, Hz, 1..=control rate
+//! stamp = "sync"                # CAN samples stamped by their SYNC ("sync") or on receipt
+//! sync_counter = 0              # SYNC counter overflow value (0x1019): 0 = none, 2..=240
+//! # tpdo_sync = [ { cob_id = 0x185, every = 2, start = 1 } ]  # TPDOs the counter tells; every = 1: on every SYNC
+//! latency_s = 0.0               # sampling instant to stamp, subtracted from the samples' stamps, s, 0..=0.1
 //! encoder = { node = 5, units_per_revolution = 131072 }          # CiA 406 encoder (optional)
 //! accelerometer = { node = 32, tangential = { byte_offset = 0, type = "f32", scale = 1.0 },
 //!                   centripetal = { byte_offset = 4, type = "f32", scale = 1.0 } } # (optional)
@@ -92,6 +98,7 @@ use std::path::{Path, PathBuf};
 
 mod api;
 mod boot;
+mod can;
 
 pub use api::ScpiConfig;
 
@@ -185,6 +192,10 @@ pub struct EstimationConfig {
     pub method: Method,
     /// Estimates per second, Hz.
     pub rate_hz: f64,
+    /// How long before the time it is cut at a window ends, s: a sample stamped at its
+    /// source's time (KVH format B, a CAN SYNC) reaches the service after that time, and one
+    /// that arrives after its window was cut is dropped (see `docs/config.md`, "Time stamps").
+    pub window_lag_s: f64,
 }
 
 impl Default for EstimationConfig {
@@ -192,9 +203,19 @@ impl Default for EstimationConfig {
         EstimationConfig {
             method: Method::Ml,
             rate_hz: 100.0,
+            window_lag_s: DEFAULT_WINDOW_LAG_S,
         }
     }
 }
+
+/// The default `[service.estimator] window_lag_s`, s: none. 0.05 s is above the 99.9th
+/// percentile of how late source-stamped samples reached the service on the virtual bench on
+/// a loaded 2-core host, but it delays the window estimate the control loop falls back to
+/// without a gyro (see `docs/config.md`, "Time stamps").
+pub const DEFAULT_WINDOW_LAG_S: f64 = 0.0;
+
+/// The largest `latency_s` of a link, s.
+pub const MAX_LATENCY_S: f64 = 0.1;
 
 /// `[service.channel_timeout_s]`: per channel, s.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
@@ -454,6 +475,10 @@ pub struct SerialConfig {
     /// Check the IMU at each open: BIT, data rate and format (`verify = false` skips it).
     #[serde(default = "default_verify")]
     pub verify: bool,
+    /// The link's constant delay from the IMU's sampling instant to its samples' stamps
+    /// (the IMU's filter group delay, the transport's least delay), s: subtracted from them.
+    #[serde(default)]
+    pub latency_s: f64,
 }
 
 fn default_verify() -> bool {
@@ -492,6 +517,23 @@ pub struct CanConfig {
     /// SYNC (and RPDO) rate, Hz.
     #[serde(default = "default_sync_rate")]
     pub sync_rate_hz: f64,
+    /// How the CAN samples are stamped: `"sync"` (the time of the SYNC the TPDO answers, see
+    /// `docs/config.md`, "CAN time stamps") or `"receipt"` (the frame's receipt time).
+    #[serde(default)]
+    pub stamp: crate::samples::CanStamp,
+    /// The SYNC counter's overflow value (CiA 301 object 0x1019): 0, SYNC without a counter;
+    /// 2..=240, the SYNC carries a counter 1..=this (the nodes' 0x1019 must say the same).
+    #[serde(default)]
+    pub sync_counter: u8,
+    /// `[[service.can.tpdo_sync]]`: TPDOs whose SYNC the counter tells (their COB-ID,
+    /// transmission type `every` and SYNC start value `start`; needs `sync_counter`), or that
+    /// are sent on every SYNC (`every = 1`, with or without the counter).
+    #[serde(default)]
+    pub tpdo_sync: Vec<crate::samples::TpdoSync>,
+    /// The constant delay from the nodes' sampling instant to their samples' stamps (the
+    /// SYNC's hand-over to the bus, or the receipt), s: subtracted from them.
+    #[serde(default)]
+    pub latency_s: f64,
     /// The CiA 406 encoder node.
     #[serde(default)]
     pub encoder: Option<EncoderConfig>,
@@ -581,7 +623,7 @@ impl Settings {
             check_serial(f, i, s, &bench)?;
         }
         if let Some(can) = &service.can {
-            check_can(f, can, &service, &bench)?;
+            can::check_can(f, can, &service, &bench)?;
         }
         let base = Path::new(f)
             .parent()
@@ -642,6 +684,13 @@ fn check_estimation(f: &str, service: &ServiceConfig) -> Result<(), ConfigError>
         "rate_hz",
         r,
         "1 to 1000 Hz (the estimator runs on tokio's 1 ms timer)",
+    )?;
+    let lag = service.estimator.window_lag_s;
+    Checker::new(f, "service.estimator").check(
+        lag.is_finite() && (0.0..=1.0).contains(&lag),
+        "window_lag_s",
+        lag,
+        "0 to 1 s",
     )?;
     let t = Checker::new(f, "service.channel_timeout_s");
     for ch in Channel::ALL {
@@ -706,6 +755,7 @@ fn check_serial(
     sc.check(!s.path.is_empty(), "path", "\"\"", "a device path")?;
     sc.check(s.baud >= 300, "baud", s.baud, "at least 300 bit/s")?;
     sc.positive("sample_rate_hz", s.sample_rate_hz)?;
+    can::check_latency(&sc, s.latency_s)?;
     sc.check(
         is_label(&s.name),
         "name",
@@ -729,72 +779,6 @@ fn check_serial(
     Ok(())
 }
 
-/// `[service.can]`: the SYNC rate, the label, nodes that the bench configures, and distinct
-/// node-IDs.
-fn check_can(
-    f: &str,
-    can: &CanConfig,
-    service: &ServiceConfig,
-    bench: &BenchConfig,
-) -> Result<(), ConfigError> {
-    let cc = Checker::new(f, "service.can");
-    let s = can.sync_rate_hz;
-    cc.check(
-        s.is_finite() && s >= 1.0 && s <= service.control.rate_hz,
-        "sync_rate_hz",
-        s,
-        "1 Hz to the control rate",
-    )?;
-    cc.check(
-        is_label(&can.name),
-        "name",
-        format!("{:?}", can.name),
-        "a label of letters, digits, '_' or '-'",
-    )?;
-    if let Some(enc) = &can.encoder {
-        enc.validate().map_err(|err| ConfigError::Invalid {
-            file: f.to_string(),
-            key: "service.can.encoder".into(),
-            value: format!("node {}", enc.node),
-            allowed: err.to_string(),
-        })?;
-        cc.check(
-            bench.channels.has(Channel::Encoder),
-            "encoder",
-            "(set)",
-            "an encoder that [channels.encoder] configures",
-        )?;
-    }
-    if can.accelerometer.is_some() {
-        cc.check(
-            bench.channels.has(Channel::Tangential) || bench.channels.has(Channel::Centripetal),
-            "accelerometer",
-            "(set)",
-            "an accelerometer whose channels [channels] configures",
-        )?;
-    }
-    boot::check_boot(f, can, &cc)?;
-    let mut nodes = vec![(service.drive.node, "drive.node")];
-    if let Some(e) = &can.encoder {
-        nodes.push((e.node.get(), "can.encoder.node"));
-    }
-    if let Some(a) = &can.accelerometer {
-        nodes.push((a.node().get(), "can.accelerometer.node"));
-    }
-    let c = Checker::new(f, "service");
-    for i in 0..nodes.len() {
-        for j in 0..i {
-            c.check(
-                nodes[i].0 != nodes[j].0,
-                nodes[i].1,
-                nodes[i].0,
-                &format!("a node-ID different from {}", nodes[j].1),
-            )?;
-        }
-    }
-    Ok(())
-}
-
 impl Settings {
     /// The unit the gyro reports in (its `[channels.gyro] unit`; the default without a gyro),
     /// which the KVH decoder converts from, live and in replay.
@@ -810,6 +794,11 @@ impl Settings {
     /// The estimation window, µs (`bench.window_s`).
     pub fn window_us(&self) -> u64 {
         (self.bench.window_s * 1e6).round() as u64
+    }
+
+    /// `[service.estimator] window_lag_s`, µs.
+    pub fn window_lag_us(&self) -> u64 {
+        (self.service.estimator.window_lag_s * 1e6).round() as u64
     }
 
     /// Each channel's timeout, µs, in [`Channel::ALL`]'s order.

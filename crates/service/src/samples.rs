@@ -10,6 +10,7 @@
 use std::collections::VecDeque;
 
 use ratebench_core::{Channel, SampleRow};
+use serde::Deserialize;
 
 /// One channel's sample.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -37,6 +38,13 @@ pub struct SampleStore {
     keep_us: u64,
     /// The end of the latest window taken.
     cut_us: u64,
+    /// How far behind the time it was cut at a window ends (`[service.estimator]
+    /// window_lag_s`), µs.
+    lag_us: u64,
+    /// When the latest window was cut: its end plus the lag (0 before the first).
+    cut_made_us: u64,
+    /// The SYNCs sent, that the CAN samples are stamped with (under the store's lock).
+    pub sync: SyncClock,
 }
 
 impl SampleStore {
@@ -47,15 +55,33 @@ impl SampleStore {
             timeouts_us,
             keep_us,
             cut_us: 0,
+            lag_us: 0,
+            cut_made_us: 0,
+            sync: SyncClock::default(),
         }
     }
 
-    /// A receipt time as the store takes it: `t_us`, but never before the end of a window
-    /// already taken. A frame stamped when its bytes were read may reach the store after a
-    /// window that its time falls in was cut; it then belongs to the next window, so that what a
-    /// window held is final when it is cut (a recording of the stamped times replays exactly).
-    pub fn stamp(&self, t_us: u64) -> u64 {
-        t_us.max(self.cut_us)
+    /// The same store, with windows that end `lag_us` before the time they are cut at (see
+    /// [`SampleStore::receipt`]).
+    pub fn with_lag(mut self, lag_us: u64) -> Self {
+        self.lag_us = lag_us;
+        self
+    }
+
+    /// The end of the latest window taken (0 before the first): a sample stamped before it
+    /// came too late for its window, and is dropped (see [`crate::clock::SerialStamper`] and
+    /// [`SyncClock::stamp`]), so that what a window held is final when it is cut.
+    pub fn cut_end(&self) -> u64 {
+        self.cut_us
+    }
+
+    /// A read's receipt time as the readers take it, under the store's lock: `now_us`, but
+    /// strictly after the time the latest window was cut at (its end plus the lag). With the
+    /// service's clock monotonic and every cut made under the same lock, the windows cut
+    /// before a read are then exactly those cut at a time before its receipt time, which
+    /// replay finds from the recorded window ends alone ([`cut_before`]).
+    pub fn receipt(&self, now_us: u64) -> u64 {
+        now_us.max(self.cut_made_us + 1)
     }
 
     /// Adds a sample (times of one channel are non-decreasing; an older one is dropped).
@@ -101,8 +127,13 @@ impl SampleStore {
 
     /// The rows of the window `[t_start_us, t_end_us)` from the fresh channels, and the newest
     /// receipt time in it.
+    /// The window is cut at `t_end_us` plus the store's lag: live, the estimator takes
+    /// `t_end_us` = now − lag.
     pub fn window(&mut self, t_start_us: u64, t_end_us: u64) -> (Vec<SampleRow>, Option<u64>) {
         self.cut_us = self.cut_us.max(t_end_us);
+        self.cut_made_us = self
+            .cut_made_us
+            .max(self.cut_us.saturating_add(self.lag_us));
         let mut all: Vec<Sample> = Vec::new();
         for c in Channel::ALL {
             if !self.fresh(c, t_end_us) {
@@ -133,6 +164,302 @@ impl SampleStore {
         }
         (rows, newest)
     }
+}
+
+/// How CAN samples are stamped (`[service.can] stamp`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CanStamp {
+    /// With the time of the SYNC the TPDO answers (see [`SyncClock`]).
+    #[default]
+    Sync,
+    /// With the host's receipt time of the frame (recordings made before SYNC stamping).
+    Receipt,
+}
+
+impl CanStamp {
+    /// The name in `[service.can] stamp` and in a recording's `meta.toml` (`can_stamps`).
+    pub fn name(self) -> &'static str {
+        match self {
+            CanStamp::Sync => "sync",
+            CanStamp::Receipt => "receipt",
+        }
+    }
+}
+
+/// A TPDO sent on every `every`-th SYNC from the SYNC whose counter is `start` on (its
+/// transmission type and SYNC start value, sub-index 6, with the SYNC counter on): the SYNC it
+/// answers is known from the counter, even when it comes after the next SYNC
+/// (`[[service.can.tpdo_sync]]`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TpdoSync {
+    /// The TPDO's COB-ID.
+    pub cob_id: u16,
+    /// Its transmission type: it answers every `every`-th SYNC, 1..=240.
+    pub every: u8,
+    /// Its SYNC start value: the counter of the first SYNC it answers, 1..=the overflow value.
+    pub start: u8,
+}
+
+impl TpdoSync {
+    /// Whether the TPDO answers the SYNC with `counter` (1..=overflow; `overflow` is a
+    /// multiple of `every`, so the counters it answers are the same in every cycle).
+    fn answers(&self, counter: u8) -> bool {
+        let every = self.every.max(1);
+        counter >= 1 && (counter % every) == (self.start % every)
+    }
+}
+
+/// What the CAN samples' stamping needs to know: the mode, the SYNC counter, the TPDOs whose
+/// SYNC the counter tells, and the SYNC period.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct SyncStamping {
+    /// How CAN samples are stamped.
+    pub mode: CanStamp,
+    /// The SYNC counter's overflow value (0x1019): 0, no counter; 2..=240, the SYNC carries a
+    /// counter 1..=overflow.
+    pub counter_overflow: u8,
+    /// The TPDOs whose SYNC the counter tells.
+    pub tpdos: Vec<TpdoSync>,
+    /// The SYNC period, µs.
+    pub period_us: u64,
+    /// The link's `latency_s`, µs: subtracted from every stamp.
+    pub latency_us: u64,
+}
+
+/// A SYNC the service sent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct SentSync {
+    /// Its number since the start (every SYNC sent counts).
+    seq: u64,
+    /// Its counter, if it carries one.
+    counter: Option<u8>,
+    /// When it was handed to the bus, µs since the epoch.
+    t_us: u64,
+}
+
+/// The time a received TPDO's samples take.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stamp {
+    /// The time of the SYNC it answers.
+    Sync(u64),
+    /// Its receipt time: CAN samples are stamped on receipt, no SYNC it could answer was sent
+    /// before it, or the last one is older than [`SyncClock::max_age_us`] (a TPDO that is not
+    /// synchronous, or SYNCs that stopped).
+    Receipt(u64),
+    /// It answers a SYNC before the end of the latest window cut (it came after the window
+    /// its SYNC falls in was estimated), or one no longer kept: it is dropped (and counted),
+    /// never stamped into the past nor moved to another time.
+    Late,
+}
+
+/// The SYNCs the service sent and the stamps of the TPDOs that answer them.
+///
+/// The writer registers each SYNC ([`SyncClock::sent`]) under the store's lock just before it
+/// hands the frame to the bus, and the reader stamps each TPDO ([`SyncClock::stamp`]) under the
+/// same lock: a TPDO answering SYNC n can only be read after SYNC n was registered, so it is
+/// never stamped with SYNC n−1. The SYNC's time is when the writer hands it to the bus, not
+/// when the control loop queued it: the nodes latch their readings when they receive the SYNC,
+/// which is the hand-over plus the frame's time on the wire (on a real bus about 50 µs at
+/// 1 Mbit/s, the same for every SYNC; on the memory bus nothing), while the queue and the
+/// writer's wake-up are host jitter that the nodes never see.
+///
+/// Which SYNC a TPDO answers: a TPDO carries no SYNC counter (CiA 301), so
+/// - a TPDO of [`SyncStamping::tpdos`] (SYNC counter on, its SYNC start value and transmission
+///   type known) answers the latest SYNC whose counter it answers: one read after the next
+///   SYNC went out still gets its own SYNC's time, as long as the next SYNC is not one it
+///   answers (a TPDO sent on every SYNC gains nothing from the counter);
+/// - a TPDO listed with `every = 1` (sent on every SYNC, with or without the counter) answers
+///   each SYNC once: read after SYNC n went out while its answer to SYNC n−1 is missing, it is
+///   that answer (never twice in a row: a frame the node did not send moves one frame, not
+///   the rest; `SyncClock::answer_every_sync`);
+/// - any other answers the last SYNC sent before its receipt time (the link's: the kernel's
+///   stamp on SocketCAN, the bus instant on the memory bus), so a frame the reader gets late,
+///   after the next SYNC went out, still takes its own SYNC; one the node sent a period late
+///   takes the next SYNC's time. Nothing on the bus tells the two apart; a node that answers a
+///   period late is out of its synchronous window (0x1007).
+///
+/// A TPDO whose SYNC falls before the end of the latest window cut came too late for its
+/// window: it is [`Stamp::Late`], dropped and counted, so what a window held is final when it
+/// is cut. Its receipt time is taken strictly after the time that cut was made (its end plus
+/// the window lag: [`SampleStore::receipt`]), so the windows cut before it are those whose end
+/// plus the lag is before its receipt time ([`cut_before`]): the
+/// decision depends on the recorded SYNCs, receipt times and window ends only, and replay makes
+/// it again exactly as live did.
+#[derive(Debug, Clone, Default)]
+pub struct SyncClock {
+    config: SyncStamping,
+    sent: VecDeque<SentSync>,
+    seq: u64,
+    counter: u8,
+    late: u64,
+    /// Per TPDO answering every SYNC (`tpdo_sync` with `every = 1`): the number of the SYNC
+    /// its last frame was taken to answer, and how many SYNCs before the last one that was.
+    answers: Vec<(u16, u64, u64)>,
+}
+
+/// How many SYNCs the clock keeps: enough for a TPDO that answers every 240th SYNC.
+const KEEP_SYNCS: usize = 256;
+
+impl SyncClock {
+    /// A clock for `config`.
+    pub fn new(config: SyncStamping) -> Self {
+        SyncClock {
+            config,
+            ..SyncClock::default()
+        }
+    }
+
+    /// TPDOs dropped as [`Stamp::Late`].
+    #[cfg(test)]
+    fn late(&self) -> u64 {
+        self.late
+    }
+
+    /// The oldest a SYNC may be at a TPDO's receipt for the TPDO to take its time: four SYNC
+    /// periods, and at least 50 ms (a slow adapter's latency).
+    pub fn max_age_us(&self) -> u64 {
+        (4 * self.config.period_us).max(50_000)
+    }
+
+    /// A SYNC handed to the bus at `t_us`; returns its counter (1..=overflow), when the
+    /// SYNC carries one.
+    pub fn sent(&mut self, t_us: u64) -> Option<u8> {
+        let counter = (self.config.counter_overflow >= 2).then(|| {
+            self.counter = if self.counter >= self.config.counter_overflow {
+                1
+            } else {
+                self.counter + 1
+            };
+            self.counter
+        });
+        self.seq += 1;
+        self.sent.push_back(SentSync {
+            seq: self.seq,
+            counter,
+            t_us,
+        });
+        if self.sent.len() > KEEP_SYNCS {
+            self.sent.pop_front();
+        }
+        counter
+    }
+
+    /// A SYNC seen in a recording: sent at `t_us` with `counter`. Replay registers the
+    /// recorded SYNCs with it, so the counter is the recorded one.
+    pub fn replayed(&mut self, t_us: u64, counter: Option<u8>) {
+        self.sent(t_us);
+        if let Some(s) = self.sent.back_mut() {
+            s.counter = counter;
+        }
+        if let Some(c) = counter {
+            self.counter = c;
+        }
+    }
+
+    /// The stamp of a TPDO with COB-ID `cob_id` received at `t_rx_us` (its receipt time as the
+    /// store took it), with `cut_us` the end of the latest window cut before it, less the
+    /// link's latency; a late one (its stamp before `cut_us`) is counted.
+    pub fn stamp(&mut self, cob_id: u16, t_rx_us: u64, cut_us: u64) -> Stamp {
+        let latency = self.config.latency_us;
+        match self.stamp_unshifted(cob_id, t_rx_us, cut_us.saturating_add(latency)) {
+            Stamp::Late => Stamp::Late,
+            Stamp::Sync(t) => Stamp::Sync(t - latency),
+            Stamp::Receipt(t) if t.saturating_sub(latency) < cut_us => {
+                self.late += 1;
+                Stamp::Late
+            }
+            Stamp::Receipt(t) => Stamp::Receipt(t.saturating_sub(latency)),
+        }
+    }
+
+    /// [`SyncClock::stamp`] without the latency (`cut_us` shifted by it instead).
+    fn stamp_unshifted(&mut self, cob_id: u16, t_rx_us: u64, cut_us: u64) -> Stamp {
+        if self.config.mode != CanStamp::Sync {
+            return Stamp::Receipt(t_rx_us);
+        }
+        if self.sent.is_empty() {
+            return Stamp::Receipt(t_rx_us);
+        }
+        let every_sync = self
+            .config
+            .tpdos
+            .iter()
+            .any(|t| t.cob_id == cob_id && t.every == 1);
+        let told = if self.config.counter_overflow >= 2 {
+            self.config.tpdos.iter().find(|t| t.cob_id == cob_id)
+        } else {
+            None
+        };
+        // By time, not by the order of the reads: a frame read late, after the next SYNC was
+        // registered, was still received before it (its receipt time is the link's).
+        let mut before = self.sent.iter().rev().filter(|s| s.t_us <= t_rx_us);
+        let answered = match told {
+            _ if every_sync => self.answer_every_sync(cob_id, t_rx_us),
+            Some(t) => before
+                .find(|s| s.counter.is_some_and(|c| t.answers(c)))
+                .copied(),
+            None => before.next().copied(),
+        };
+        let Some(s) = answered else {
+            // Received before every SYNC kept that it could answer: not an answer to one.
+            return Stamp::Receipt(t_rx_us);
+        };
+        if t_rx_us.saturating_sub(s.t_us) > self.max_age_us() {
+            return Stamp::Receipt(t_rx_us);
+        }
+        if s.t_us < cut_us {
+            self.late += 1;
+            return Stamp::Late;
+        }
+        Stamp::Sync(s.t_us)
+    }
+}
+
+impl SyncClock {
+    /// The SYNC a TPDO that answers every SYNC (`every = 1` in `tpdo_sync`) answers, received
+    /// at `t_rx_us`: the oldest SYNC it has not answered yet (the one after the SYNC its last
+    /// frame answered), when that is at most [`MAX_BEHIND`] SYNCs before the last one sent
+    /// before its receipt, and nearer to it than the previous frame's (a burst of answers read
+    /// together after a stalled reader: each its own SYNC); else that last SYNC. So a frame
+    /// the node did not send puts one frame on the SYNC before its own, and the next is on
+    /// its own again (its SYNC is as far behind as the one before's, not nearer).
+    fn answer_every_sync(&mut self, cob_id: u16, t_rx_us: u64) -> Option<SentSync> {
+        let latest = *self.sent.iter().rev().find(|s| s.t_us <= t_rx_us)?;
+        let Some(i) = self.answers.iter().position(|a| a.0 == cob_id) else {
+            // Its first frame: the last SYNC.
+            self.answers.push((cob_id, latest.seq, 0));
+            return Some(latest);
+        };
+        let (_, last_seq, last_behind) = self.answers[i];
+        let behind = latest.seq.saturating_sub(last_seq + 1);
+        let oldest = (latest.seq > last_seq
+            && (1..=MAX_BEHIND).contains(&behind)
+            && (last_behind == 0 || behind < last_behind))
+            .then(|| self.sent.iter().find(|s| s.seq == last_seq + 1))
+            .flatten()
+            .copied();
+        let (s, behind) = match oldest {
+            Some(s) => (s, behind),
+            None => (latest, 0),
+        };
+        self.answers[i] = (cob_id, s.seq, behind);
+        Some(s)
+    }
+}
+
+/// The most SYNCs before the last one that a TPDO on every SYNC is taken to answer, read late.
+const MAX_BEHIND: u64 = 8;
+
+/// The end of the latest window cut before a read received at `t_us`, from the window ends
+/// in the order they were cut (`ends`, non-decreasing, as `estimates.csv` lists them) and the
+/// lag `lag_us` they were cut with (each was cut at its end plus the lag): the latest end cut
+/// strictly before `t_us` (a receipt is taken strictly after the latest cut, and at most at
+/// the time of the next one: [`SampleStore::receipt`]), 0 when none.
+pub fn cut_before(ends: &[u64], lag_us: u64, t_us: u64) -> u64 {
+    let n = ends.partition_point(|e| e.saturating_add(lag_us) < t_us);
+    n.checked_sub(1).map_or(0, |i| ends[i])
 }
 
 #[cfg(test)]
@@ -178,20 +505,298 @@ mod tests {
     }
 
     #[test]
-    fn a_frame_stamped_before_a_window_already_cut_goes_to_the_next() {
-        let mut st = SampleStore::new([50_000; 4], 1_000_000);
-        assert_eq!(st.stamp(700), 700);
+    fn a_receipt_is_taken_strictly_after_the_latest_cut() {
+        let mut st = SampleStore::new([50_000; 4], 1_000_000).with_lag(300);
+        assert_eq!((st.receipt(700), st.cut_end()), (700, 0));
         st.push(s(Channel::Encoder, 500, 1.0));
+        // Cut at 1300 µs (now), ending at 1000 µs (now − lag).
         let (rows, _) = st.window(0, 1000);
         assert_eq!(rows.len(), 1);
-        // Read at 900 µs, but reaching the store after the window [0, 1000) was cut: at 1000.
-        let t = st.stamp(900);
-        assert_eq!(t, 1000);
-        st.push(s(Channel::Encoder, t, 2.0));
+        assert_eq!(st.cut_end(), 1000);
+        // A read whose clock says 1250 µs but that takes the lock after the cut: after it.
+        assert_eq!(st.receipt(1250), 1301);
+        assert_eq!(st.receipt(1400), 1400);
+        // A sample stamped at 1100 µs (before its read, within the lag) is in the next window.
+        st.push(s(Channel::Encoder, 1100, 2.0));
         let (rows, _) = st.window(0, 1000);
         assert_eq!(rows.len(), 1, "the cut window is unchanged");
         let (rows, _) = st.window(1000, 2000);
         assert_eq!((rows.len(), rows[0].encoder), (1, Some(2.0)));
-        assert_eq!(st.stamp(2500), 2500);
+        assert_eq!(st.receipt(2100), 2301);
+    }
+}
+
+#[cfg(test)]
+mod sync_tests {
+    use super::*;
+
+    const ENC: u16 = 0x185;
+    const ACC: u16 = 0x1A0;
+
+    fn clock(counter_overflow: u8, tpdos: Vec<TpdoSync>) -> SyncClock {
+        SyncClock::new(SyncStamping {
+            mode: CanStamp::Sync,
+            counter_overflow,
+            tpdos,
+            period_us: 4000,
+            latency_us: 0,
+        })
+    }
+
+    /// The link's latency is subtracted from SYNC and receipt stamps alike, and a stamp that
+    /// falls before the cut once shifted is late.
+    #[test]
+    fn the_latency_is_subtracted_and_judged_against_the_cut() {
+        let mut c = SyncClock::new(SyncStamping {
+            mode: CanStamp::Sync,
+            period_us: 4000,
+            latency_us: 300,
+            ..SyncStamping::default()
+        });
+        assert_eq!(c.stamp(ENC, 500, 0), Stamp::Receipt(200), "no SYNC yet");
+        c.sent(1000);
+        assert_eq!(c.stamp(ENC, 1400, 0), Stamp::Sync(700));
+        assert_eq!(
+            c.stamp(ENC, 1400, 700),
+            Stamp::Sync(700),
+            "at the cut: kept"
+        );
+        assert_eq!(c.stamp(ENC, 1400, 701), Stamp::Late);
+        assert_eq!(
+            c.stamp(ENC, 60_000, 59_800),
+            Stamp::Late,
+            "receipt, shifted"
+        );
+        assert_eq!(c.stamp(ENC, 60_000, 59_701), Stamp::Late);
+        assert_eq!(c.stamp(ENC, 60_000, 59_700), Stamp::Receipt(59_700));
+        assert_eq!(c.late(), 3);
+    }
+
+    #[test]
+    fn a_tpdo_takes_the_time_of_the_sync_it_answers_not_its_receipt() {
+        let mut c = clock(0, Vec::new());
+        assert_eq!(
+            c.stamp(ENC, 500, 0),
+            Stamp::Receipt(500),
+            "no SYNC sent yet"
+        );
+        assert_eq!(c.sent(1000), None, "no counter without sync_counter");
+        // Read 340 µs and 410 µs after the SYNC: both take its time.
+        assert_eq!(c.stamp(ENC, 1340, 0), Stamp::Sync(1000));
+        assert_eq!(c.stamp(ACC, 1410, 0), Stamp::Sync(1000));
+        c.sent(5000);
+        assert_eq!(c.stamp(ENC, 5200, 0), Stamp::Sync(5000));
+    }
+
+    /// Without a counter, a TPDO that answers SYNC n but is received after SYNC n+1 went out
+    /// cannot be told from an answer to SYNC n+1: it takes SYNC n+1's time, one period late.
+    /// One received before SYNC n+1 but read after it takes SYNC n's.
+    #[test]
+    fn without_a_counter_a_late_tpdo_takes_the_next_syncs_time() {
+        let mut c = clock(0, Vec::new());
+        c.sent(1000);
+        c.sent(5000);
+        assert_eq!(c.stamp(ENC, 5100, 0), Stamp::Sync(5000));
+        assert_eq!(
+            c.stamp(ENC, 4900, 0),
+            Stamp::Sync(1000),
+            "received before SYNC 2"
+        );
+        assert_eq!(c.stamp(ENC, 900, 0), Stamp::Receipt(900), "before any SYNC");
+        assert_eq!(c.late(), 0);
+    }
+
+    #[test]
+    fn the_counter_counts_from_1_to_the_overflow_value() {
+        let mut c = clock(3, Vec::new());
+        let counters: Vec<_> = (0..7).map(|k| c.sent(1000 * k)).collect();
+        let want = [1, 2, 3, 1, 2, 3, 1].map(Some);
+        assert_eq!(counters, want);
+        // Every counter is one a SYNC frame can carry.
+        for n in counters.into_iter().flatten() {
+            ratebench_canopen::sync::Sync { counter: Some(n) }
+                .encode::<socketcan::CanFrame>()
+                .unwrap();
+        }
+    }
+
+    /// With the counter, a TPDO sent on every 2nd SYNC from counter 1 answers the SYNCs
+    /// counted 1 and 3: read after SYNC n+1 (counter 2) went out, it still takes SYNC n's
+    /// time.
+    #[test]
+    fn with_the_counter_a_late_tpdo_keeps_its_own_syncs_time() {
+        let every2 = TpdoSync {
+            cob_id: ENC,
+            every: 2,
+            start: 1,
+        };
+        let mut c = clock(4, vec![every2]);
+        assert_eq!(c.sent(1000), Some(1));
+        assert_eq!(c.stamp(ENC, 1200, 0), Stamp::Sync(1000));
+        assert_eq!(c.sent(5000), Some(2));
+        // The answer to SYNC 1, read after SYNC 2 went out.
+        assert_eq!(c.stamp(ENC, 5100, 0), Stamp::Sync(1000));
+        // Another TPDO (every SYNC, not told by the counter) takes the last SYNC.
+        assert_eq!(c.stamp(ACC, 5100, 0), Stamp::Sync(5000));
+        assert_eq!(c.sent(9000), Some(3));
+        assert_eq!(c.stamp(ENC, 9100, 0), Stamp::Sync(9000));
+        assert_eq!(c.late(), 0);
+    }
+
+    /// An answer to a SYNC before the latest window cut came after its window was estimated:
+    /// dropped and counted, never stamped into the past.
+    #[test]
+    fn an_answer_to_a_sync_before_the_cut_is_late() {
+        let mut c = clock(0, Vec::new());
+        c.sent(1000);
+        // The window [.., 1200) was cut before the answer was read (at 1201, after the cut).
+        assert_eq!(c.stamp(ENC, 1201, 1200), Stamp::Late);
+        // A SYNC exactly at the cut is in the next window: fine.
+        c.sent(2000);
+        assert_eq!(c.stamp(ENC, 2300, 2000), Stamp::Sync(2000));
+        assert_eq!(c.late(), 1);
+    }
+
+    #[test]
+    fn a_sync_too_old_or_receipt_mode_gives_the_receipt_time() {
+        let mut c = clock(0, Vec::new());
+        c.sent(1000);
+        assert_eq!(c.max_age_us(), 50_000);
+        // SYNCs stopped (the link was down): the TPDO is not an answer to the last one.
+        assert_eq!(c.stamp(ENC, 51_001, 0), Stamp::Receipt(51_001));
+        assert_eq!(c.stamp(ENC, 51_000, 0), Stamp::Sync(1000));
+        let mut r = SyncClock::new(SyncStamping {
+            mode: CanStamp::Receipt,
+            period_us: 4000,
+            ..SyncStamping::default()
+        });
+        r.sent(1000);
+        assert_eq!(r.stamp(ENC, 1200, 0), Stamp::Receipt(1200));
+    }
+
+    #[test]
+    fn the_cut_before_a_receipt_is_the_latest_window_end_before_it() {
+        let ends = [10_000, 20_000, 30_001];
+        assert_eq!(cut_before(&ends, 0, 5), 0);
+        assert_eq!(
+            cut_before(&ends, 0, 10_000),
+            0,
+            "at that µs: before that cut"
+        );
+        assert_eq!(cut_before(&ends, 0, 10_001), 10_000);
+        assert_eq!(cut_before(&ends, 0, 30_001), 20_000);
+        assert_eq!(cut_before(&ends, 0, 99_999), 30_001);
+        // With a lag of 5 ms each window was cut 5 ms after its end.
+        assert_eq!(cut_before(&ends, 5000, 15_000), 0);
+        assert_eq!(cut_before(&ends, 5000, 15_001), 10_000);
+        assert_eq!(cut_before(&ends, 5000, 30_001), 20_000);
+        assert_eq!(cut_before(&ends, 5000, 35_002), 30_001);
+    }
+
+    /// The invariant replay rests on: whatever the lag, and however the reads and the cuts
+    /// of a live run interleave, the cut a read saw under the lock is the one [`cut_before`]
+    /// finds from its receipt time and the window ends.
+    #[test]
+    fn replay_finds_the_cut_each_read_saw_live() {
+        for lag in [0u64, 1, 700, 50_000] {
+            let mut st = SampleStore::new([u64::MAX; 4], u64::MAX).with_lag(lag);
+            let (mut ends, mut seen) = (Vec::new(), Vec::new());
+            // A pseudo-random interleaving of reads and cuts on a monotonic clock that often
+            // repeats a µs; windows back to back, 10 ms long, cut at now − lag.
+            let (mut now, mut x, mut last_end) = (0u64, 12_345u64, None::<u64>);
+            for _ in 0..20_000 {
+                x = x.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+                now += (x >> 60) * 300;
+                if (x >> 32) % 3 == 0 {
+                    let Some(end) = now.checked_sub(lag) else {
+                        continue;
+                    };
+                    let start = crate::runtime::next_window_start(last_end, end, 10_000);
+                    if end < 10_000 || end <= start {
+                        continue;
+                    }
+                    st.window(start, end);
+                    ends.push(end);
+                    last_end = Some(end);
+                } else {
+                    let t = st.receipt(now);
+                    seen.push((t, st.cut_end()));
+                }
+            }
+            assert!(ends.len() > 100 && seen.len() > 1000);
+            for (t, cut) in seen {
+                assert_eq!(
+                    cut_before(&ends, lag, t),
+                    cut,
+                    "lag {lag} µs, read at {t} µs"
+                );
+            }
+        }
+    }
+
+    /// A TPDO on every SYNC (`every = 1`, no counter needed) whose answer to SYNC n−1 is read
+    /// after SYNC n went out keeps SYNC n−1's time, and its next frame takes SYNC n's; after a
+    /// lost frame only one frame takes the SYNC before its own.
+    #[test]
+    fn a_tpdo_on_every_sync_read_after_the_next_sync_keeps_its_own() {
+        let every1 = TpdoSync {
+            cob_id: ENC,
+            every: 1,
+            start: 1,
+        };
+        let mut c = clock(0, vec![every1]);
+        c.sent(1000);
+        assert_eq!(c.stamp(ENC, 1500, 0), Stamp::Sync(1000));
+        c.sent(5000);
+        assert_eq!(c.stamp(ENC, 5500, 0), Stamp::Sync(5000));
+        c.sent(9000);
+        // The answer to SYNC 3 (9000) is read after SYNC 4 (13_000) went out.
+        c.sent(13_000);
+        assert_eq!(c.stamp(ENC, 13_100, 0), Stamp::Sync(9000), "its own SYNC");
+        assert_eq!(c.stamp(ENC, 13_600, 0), Stamp::Sync(13_000));
+        // The answer to SYNC 5 is lost: SYNC 6's answer takes SYNC 5's time (nothing tells them
+        // apart), but SYNC 7's is on its own.
+        c.sent(17_000);
+        c.sent(21_000);
+        assert_eq!(c.stamp(ENC, 21_500, 0), Stamp::Sync(17_000));
+        c.sent(25_000);
+        assert_eq!(c.stamp(ENC, 25_500, 0), Stamp::Sync(25_000));
+        // A TPDO not listed takes the last SYNC, as before.
+        c.sent(29_000);
+        c.sent(33_000);
+        assert_eq!(c.stamp(ACC, 33_100, 0), Stamp::Sync(33_000));
+        assert_eq!(c.stamp(ENC, 33_200, 0), Stamp::Sync(29_000));
+        assert_eq!(c.stamp(ENC, 33_300, 0), Stamp::Sync(33_000));
+        // A stalled reader: the answers to SYNCs 11, 12 and 13 read together after SYNC 13.
+        c.sent(37_000);
+        c.sent(41_000);
+        c.sent(45_000);
+        assert_eq!(c.stamp(ENC, 45_100, 0), Stamp::Sync(37_000));
+        assert_eq!(c.stamp(ENC, 45_100, 0), Stamp::Sync(41_000));
+        assert_eq!(c.stamp(ENC, 45_100, 0), Stamp::Sync(45_000));
+        // A node that answers more than a period late, every time: nothing tells it from lost
+        // frames; every other frame takes the SYNC before the last.
+        c.sent(49_000);
+        c.sent(53_000);
+        assert_eq!(c.stamp(ENC, 53_100, 0), Stamp::Sync(49_000));
+        c.sent(57_000);
+        assert_eq!(c.stamp(ENC, 57_100, 0), Stamp::Sync(57_000));
+    }
+
+    /// Replay registers the recorded SYNCs with their recorded counters, and stamps as live.
+    #[test]
+    fn replayed_syncs_stamp_as_live() {
+        let every2 = TpdoSync {
+            cob_id: ENC,
+            every: 2,
+            start: 1,
+        };
+        let mut live = clock(4, vec![every2]);
+        let mut replay = clock(4, vec![every2]);
+        for (k, t_rx) in [(0u64, 200u64), (1, 4900), (2, 8100), (3, 16_300)] {
+            let c = live.sent(4000 * k);
+            replay.replayed(4000 * k, c);
+            assert_eq!(live.stamp(ENC, t_rx, 0), replay.stamp(ENC, t_rx, 0));
+        }
     }
 }

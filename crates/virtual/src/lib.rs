@@ -117,8 +117,40 @@ fn can_table(
         let keys = ["node", "tpdo", "tangential", "centripetal"];
         c.insert("accelerometer".into(), pick(a, &keys).into());
     }
+    // The nodes' TPDOs sent on every SYNC: the service then takes one read after the next
+    // SYNC went out as its own SYNC's answer (ratebench_service::samples::SyncClock).
+    let mut on_every_sync = Vec::new();
+    if let Some(e) = &nodes.encoder
+        && e.encoder.transmission.code() == 1
+    {
+        on_every_sync.push(0x180 + u16::from(e.encoder.node.get()));
+    }
+    if let Some(a) = &nodes.accelerometer
+        && a.transmission.code() == 1
+    {
+        on_every_sync.push(a.layout.cob_id());
+    }
+    let tpdo_sync: Vec<Value> = on_every_sync
+        .into_iter()
+        .map(|cob| {
+            let mut t = Table::new();
+            t.insert("cob_id".into(), i64::from(cob).into());
+            t.insert("every".into(), 1.into());
+            t.insert("start".into(), 1.into());
+            Value::Table(t)
+        })
+        .collect();
+    if !tpdo_sync.is_empty() {
+        c.insert("tpdo_sync".into(), Value::Array(tpdo_sync));
+    }
     if let Some(given) = given_can {
-        let keys = ["master", "node", "boot_timeout_s", "sdo_timeout_ms"];
+        let keys = [
+            "master",
+            "node",
+            "boot_timeout_s",
+            "sdo_timeout_ms",
+            "latency_s",
+        ];
         c.extend(pick(given, &keys));
     }
     if let Some(master) = c.get("master").and_then(Value::as_table)
@@ -376,7 +408,11 @@ fn compose(
     let imu = config.imu.clone();
     let nodes = config.can.clone();
 
-    svc.remove("serial");
+    // A `[serial]` table (not an array) gives the virtual IMU's link its `latency_s`; the
+    // rest of the link comes from the bench.
+    let serial_latency = svc
+        .remove("serial")
+        .and_then(|v| v.as_table().and_then(|t| t.get("latency_s")).cloned());
     // The master's heartbeat and the boot-up settings of the given `[service.can]` are kept;
     // its links and nodes come from the bench.
     let given_can = svc.remove("can").and_then(|v| v.as_table().cloned());
@@ -401,6 +437,9 @@ fn compose(
         };
         s.insert("gyro_angle_unit".into(), unit.into());
         s.insert("sample_rate_hz".into(), imu.rate_hz.into());
+        if let Some(l) = serial_latency {
+            s.insert("latency_s".into(), l);
+        }
         let mut ch = Table::new();
         ch.insert("gyro".into(), "gyro_z".into());
         if imu.accel_at_radius {

@@ -101,6 +101,48 @@ fn bad_values_name_their_key() {
             "[service.can]\nencoder = { node = 1 }",
             "service.can.encoder.node",
         ),
+        (
+            "[service.can]\nsync_counter = 1",
+            "service.can.sync_counter",
+        ),
+        (
+            "[service.estimator]\nwindow_lag_s = -0.001",
+            "service.estimator.window_lag_s",
+        ),
+        (
+            "[service.estimator]\nwindow_lag_s = 1.5",
+            "service.estimator.window_lag_s",
+        ),
+        (
+            "[service.estimator]\nwindow_lag_s = nan",
+            "service.estimator.window_lag_s",
+        ),
+        ("[service.can]\nlatency_s = 0.2", "service.can.latency_s"),
+        ("[service.can]\nlatency_s = -1e-4", "service.can.latency_s"),
+        (
+            "[[service.serial]]\npath = \"/dev/x\"\nlatency_s = inf",
+            "service.serial[0].latency_s",
+        ),
+        (
+            "[service.can]\nsync_counter = 241",
+            "service.can.sync_counter",
+        ),
+        (
+            "[service.can]\ntpdo_sync = [{ cob_id = 0x185, every = 2, start = 1 }]",
+            "service.can.tpdo_sync[0].cob_id",
+        ),
+        (
+            "[service.can]\nsync_counter = 4\ntpdo_sync = [{ cob_id = 0x080, every = 1, start = 1 }]",
+            "service.can.tpdo_sync[0].cob_id",
+        ),
+        (
+            "[service.can]\nsync_counter = 4\ntpdo_sync = [{ cob_id = 0x185, every = 3, start = 1 }]",
+            "service.can.tpdo_sync[0].every",
+        ),
+        (
+            "[service.can]\nsync_counter = 4\ntpdo_sync = [{ cob_id = 0x185, every = 2, start = 5 }]",
+            "service.can.tpdo_sync[0].start",
+        ),
     ];
     for (text, key) in cases {
         assert_eq!(bad_key(text).0, key, "{text}");
@@ -202,4 +244,52 @@ fn boot_up_settings_name_their_key() {
     let can = s.service.can.unwrap();
     assert_eq!(can.node[0].identity.vendor_id, Some(0x1234));
     assert_eq!(can.boot_options().sdo_timeout.as_millis(), 500);
+}
+
+#[test]
+fn can_stamping_keys_reach_the_dispatcher() {
+    let s = settings(
+        "[service.can]\nsync_rate_hz = 500\nstamp = \"receipt\"\nsync_counter = 4\n\
+         tpdo_sync = [{ cob_id = 0x185, every = 2, start = 1 }]",
+    )
+    .unwrap();
+    let d = crate::links::CanDispatch::from_settings(&s).unwrap();
+    assert_eq!(d.stamping.mode, crate::samples::CanStamp::Receipt);
+    assert_eq!(d.stamping.counter_overflow, 4);
+    assert_eq!(d.stamping.period_us, 2000);
+    assert_eq!(
+        d.stamping.tpdos,
+        vec![crate::samples::TpdoSync {
+            cob_id: 0x185,
+            every: 2,
+            start: 1
+        }]
+    );
+    // By default: SYNC stamps, no counter.
+    let d = crate::links::CanDispatch::from_settings(&settings("[service.can]").unwrap()).unwrap();
+    assert_eq!(d.stamping.mode, crate::samples::CanStamp::Sync);
+    assert_eq!(d.stamping.counter_overflow, 0);
+    let e = settings("[service.can]\nstamp = \"later\"")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("later") && e.contains("sync"), "{e}");
+}
+
+#[test]
+fn lag_and_latency_keys_reach_the_stampers() {
+    let s = settings("").unwrap();
+    assert_eq!(
+        s.window_lag_us(),
+        (DEFAULT_WINDOW_LAG_S * 1e6).round() as u64,
+        "the default lag"
+    );
+    let s = settings(
+        "[service.estimator]\nwindow_lag_s = 0.02\n[service.can]\nlatency_s = 0.00025\n\
+         [[service.serial]]\npath = \"/dev/x\"\nlatency_s = 0.0005",
+    )
+    .unwrap();
+    assert_eq!(s.window_lag_us(), 20_000);
+    assert_eq!(s.service.serial[0].latency_s, 0.0005);
+    let d = crate::links::CanDispatch::from_settings(&s).unwrap();
+    assert_eq!(d.stamping.latency_us, 250);
 }

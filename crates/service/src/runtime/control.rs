@@ -317,7 +317,7 @@ impl ControlCore {
                 .update(&self.state.supervisor, newest, passed_over_total)
             {
                 s.fused = p.fused;
-                s.estimate_age_s = seconds(now_us.saturating_sub(p.t_end_us));
+                s.estimate_age_s = seconds(now_us.saturating_sub(p.cut_us));
                 s.newest_frame_us = p.newest_frame_us;
                 s.seq = p.seq;
                 s.window = Some((seconds(p.t_start_us), seconds(p.t_end_us)));
@@ -454,7 +454,13 @@ impl ControlCore {
             Err(e) => tracing::error!("drive command not encodable: {e}"),
         }
         for f in &self.frames {
-            if let Some(r) = &self.shared.recorder {
+            // A SYNC is recorded by the CAN writer, with the time it goes out (the samples
+            // that answer it take that time).
+            let sync = ratebench_canopen::standard_data_id(f)
+                == Some(ratebench_canopen::sync::SYNC_COB_ID);
+            if let Some(r) = &self.shared.recorder
+                && !sync
+            {
                 r.can(s.now_us, f, true);
             }
             if self.out.try_send(*f).is_err() && !self.out_full_logged {
