@@ -392,6 +392,7 @@ mod tests {
             BusNodes {
                 nodes: settings.bus_nodes(),
                 boot: None,
+                tap: None,
             },
             cancel.clone(),
         ));
@@ -509,6 +510,7 @@ mod tests {
             BusNodes {
                 nodes: settings.bus_nodes(),
                 boot: None,
+                tap: None,
             },
             cancel.clone(),
         ));

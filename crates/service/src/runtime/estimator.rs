@@ -179,8 +179,6 @@ pub(super) async fn estimator_task(
         });
         if let Some(f) = &est.fused {
             lock(&shared.history).push(t_start, t_end, f, views.each_ref().map(|v| v.state));
-        }
-        if let Some(f) = est.fused {
             m.rate.set(f.omega);
             m.rate_uncertainty.set(f.u);
         }
