@@ -22,7 +22,7 @@
 use std::time::Duration;
 
 use ratebench_canopen::NodeId;
-use ratebench_canopen::accel::{FieldLayout, FieldType};
+use ratebench_canopen::accel::FieldLayout;
 use ratebench_canopen::heartbeat::Heartbeat;
 use ratebench_canopen::nmt::{NMT_COB_ID, NmtCommand, NmtMessage, NmtNode, NmtOutcome, NmtTarget};
 use ratebench_canopen::sync::SYNC_COB_ID;
@@ -162,17 +162,6 @@ struct Node {
     tx: CanTx,
 }
 
-/// The range of output a field carries: `raw · scale + offset` over the raw type's range.
-fn field_range(f: &FieldLayout) -> (f64, f64) {
-    let (lo, hi) = match f.kind {
-        FieldType::I16 => (f64::from(i16::MIN), f64::from(i16::MAX)),
-        FieldType::I32 => (f64::from(i32::MIN), f64::from(i32::MAX)),
-        FieldType::F32 => (f64::from(-f32::MAX), f64::from(f32::MAX)),
-    };
-    let (a, b) = (lo * f.scale + f.offset, hi * f.scale + f.offset);
-    (a.min(b), a.max(b))
-}
-
 impl Node {
     async fn send(&self, f: Option<CanFrame>) {
         if let Some(f) = f
@@ -249,7 +238,7 @@ impl Node {
         let omega = (self.rate)(at).unwrap_or(0.0);
         let rate = omega * self.config.unit.per_rad_s();
         let n = self.noise.next_after(dt);
-        let (lo, hi) = field_range(&self.link.layout);
+        let (lo, hi) = self.link.layout.range();
         let y = with_noise(&self.config, rate, n).clamp(lo, hi);
         let mut buf = [0u8; 8];
         if let Err(e) = self.link.layout.encode_value(y, &mut buf) {
@@ -264,7 +253,7 @@ impl Node {
 mod tests {
     use super::*;
     use embedded_can::Frame as _;
-    use ratebench_canopen::accel::ByteOrder;
+    use ratebench_canopen::accel::{ByteOrder, FieldType};
 
     fn layout() -> FieldLayout {
         FieldLayout {

@@ -36,17 +36,6 @@ fn field_type_bits(f: &FieldLayout) -> u8 {
     (f.kind.size() * 8) as u8
 }
 
-/// The range of g a field can carry: `raw · scale + offset` over the raw type's range.
-fn field_range(f: &FieldLayout) -> (f64, f64) {
-    let (lo, hi) = match f.kind {
-        FieldType::I16 => (f64::from(i16::MIN), f64::from(i16::MAX)),
-        FieldType::I32 => (f64::from(i32::MIN), f64::from(i32::MAX)),
-        FieldType::F32 => (f64::from(-f32::MAX), f64::from(f32::MAX)),
-    };
-    let (a, b) = (lo * f.scale + f.offset, hi * f.scale + f.offset);
-    (a.min(b), a.max(b))
-}
-
 impl AccelRole {
     pub(crate) fn new(cfg: &AccelNodeConfig, sampler: NodeSampler) -> Self {
         AccelRole {
@@ -76,7 +65,7 @@ impl AccelRole {
     fn reading(&self) -> AccelReading {
         // An ADC saturates: a reading outside what a field can carry is sent at its limit.
         let sat = |v: Option<f64>, f: &FieldLayout| {
-            let (lo, hi) = field_range(f);
+            let (lo, hi) = f.range();
             v.unwrap_or(0.0).clamp(lo, hi)
         };
         AccelReading {
@@ -267,7 +256,7 @@ mod tests {
             scale: -0.001,
             offset: 0.5,
         };
-        let (lo, hi) = field_range(&f);
+        let (lo, hi) = f.range();
         assert!((lo - (0.5 - 32.767)).abs() < 1e-9 && (hi - (0.5 + 32.768)).abs() < 1e-9);
     }
 }

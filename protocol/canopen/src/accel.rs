@@ -86,6 +86,18 @@ impl FieldLayout {
         self.end()
     }
 
+    /// The range of values the field can carry, `raw · scale + offset` over its raw type's
+    /// range, lowest first (a negative scale swaps the ends).
+    pub fn range(&self) -> (f64, f64) {
+        let (lo, hi) = match self.kind {
+            FieldType::I16 => (f64::from(i16::MIN), f64::from(i16::MAX)),
+            FieldType::I32 => (f64::from(i32::MIN), f64::from(i32::MAX)),
+            FieldType::F32 => (f64::from(-f32::MAX), f64::from(f32::MAX)),
+        };
+        let (a, b) = (lo * self.scale + self.offset, hi * self.scale + self.offset);
+        (a.min(b), a.max(b))
+    }
+
     /// The value (`raw * scale + offset`) of this field in the data bytes `data` of the PDO
     /// `id` (for errors); `Err` if `data` ends before the field, or the value is not finite.
     pub fn decode_value(&self, id: u16, data: &[u8]) -> Result<f64> {
