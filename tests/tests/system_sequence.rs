@@ -390,6 +390,10 @@ struct Honesty {
     /// The steps the analysis flagged as short of the table's windows (coverage below 95 %:
     /// windows without a fused rate, or dropped before they were read; see the test's doc).
     starved: Vec<u64>,
+    /// Per step, in order: the DUT mean less the noise-free DUT at the measured input rate, in
+    /// the combined u of the two (`√(u_y² + SF²·u_x²)`): what a reader needs to find which
+    /// step, if any, carries an error that neither u holds.
+    step_z: Vec<f64>,
 }
 
 fn judge_honesty(out: &Path, seed: u64, dut_toml: &str) -> Honesty {
@@ -408,6 +412,12 @@ fn judge_honesty(out: &Path, seed: u64, dut_toml: &str) -> Honesty {
             y: truth.output(f(s, "input_rate")),
             uy: f(s, "dut_mean_u"),
         })
+        .collect();
+    let step_z = points
+        .iter()
+        .map(|p| (p.uy.hypot(issue_dut::SF * p.ux), p.y))
+        .zip(steps)
+        .map(|((u, truth_y), s)| (f(s, "dut_mean") - truth_y) / u)
         .collect();
     let ideal = fit_summary(&points, issue_dut::FS).unwrap();
     let ideal_asym = ideal.asymmetry.unwrap().asymmetry_ppm;
@@ -436,12 +446,14 @@ fn judge_honesty(out: &Path, seed: u64, dut_toml: &str) -> Honesty {
         estimand_sf_z: (ideal.fit.slope - issue_dut::SF) / sf_u,
         estimand_asym_ppm: ideal_asym,
         estimand_nl_ppm: ideal.nonlinearity_ppm,
+        step_z,
     };
     println!(
         "seed {seed}: SF {sf:.7} ± {sf_u:.2e} (u with the table exact {:.2e}), asymmetry \
          {asym:.1} ± {asym_u:.1} ppm (estimand {ideal_asym:.1}), nonlinearity {nl:.1} ± {nl_u:.1} \
          ppm FS (estimand {:.1}, noise floor {:.1}); z: SF {:+.2}, bias {:+.2}, asymmetry \
-         {:+.2}, nonlinearity {:+.2}; steps with a starved recording {:?}",
+         {:+.2}, nonlinearity {:+.2}; steps with a starved recording {:?}; the steps' z \
+         against the noise-free DUT {:.2?}",
         f(&r, "scale_factor_u_without_table"),
         ideal.nonlinearity_ppm,
         h.nl_noise_ppm,
@@ -449,7 +461,8 @@ fn judge_honesty(out: &Path, seed: u64, dut_toml: &str) -> Honesty {
         h.bias_z,
         h.asym_z,
         h.nl_z,
-        h.starved
+        h.starved,
+        h.step_z
     );
     if [h.sf_z, h.bias_z, h.asym_z, h.nl_z]
         .iter()
@@ -577,6 +590,20 @@ async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry(
         .map(|j| j.seed)
         .collect();
     println!("seeds with a |z| > 2: {outliers:?}");
+    // Each step's z over the seeds: an error neither u holds shows as an RMS above 1 at the
+    // steps it touches (about 1 ± 0.16 over 20 seeds when the u are honest).
+    let per_step: Vec<String> = (0..judged.first().map_or(0, |j| j.step_z.len()))
+        .map(|k| {
+            let z: Vec<f64> = judged
+                .iter()
+                .filter_map(|j| j.step_z.get(k).copied())
+                .collect();
+            let m = z.iter().sum::<f64>() / z.len() as f64;
+            let r = (z.iter().map(|z| z * z).sum::<f64>() / z.len() as f64).sqrt();
+            format!("step {}: mean {m:+.2}, RMS {r:.2}", k + 1)
+        })
+        .collect();
+    println!("the steps' z against the noise-free DUT, over the seeds: {per_step:?}");
     assert!(
         n >= seeds,
         "{n} of {seeds} seeds judged: unfinished {unfinished:?}"
