@@ -25,7 +25,7 @@ use ratebench_service::links::Links;
 use ratebench_service::prometheus::Registry;
 use ratebench_service::{RecordOptions, RunOptions, SequenceJobs};
 
-use super::sequence::job::{Jobs, ServiceTarget, VirtualDutLink};
+use super::sequence::job::{CanDutSide, Jobs, ServiceTarget, VirtualDutLink};
 
 /// Flags of `ratebench run`.
 #[derive(clap::Args, Debug)]
@@ -256,11 +256,12 @@ async fn start_bench(args: &Args, overrides: Overrides) -> anyhow::Result<Bench>
 
 /// The runner of the sequences started over SCPI, reaching the service through the API's
 /// `listener` (its loopback address when it listens on all of them), and reading the virtual
-/// DUT `dut` in place of their link if there is one.
+/// DUT `dut` in place of their serial link if there is one, and a CAN DUT through `can`.
 fn sequence_jobs(
     listener: &tokio::net::TcpListener,
     settings: &Settings,
     dut: Option<&(VirtualDut, DutConfig)>,
+    can: Option<CanDutSide>,
 ) -> anyhow::Result<Arc<Jobs>> {
     let mut addr = listener.local_addr().context("the API's address")?;
     if addr.ip().is_unspecified() {
@@ -283,6 +284,7 @@ fn sequence_jobs(
         tokio::runtime::Handle::current(),
         target,
         link,
+        can,
     )))
 }
 
@@ -310,13 +312,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let Bench {
             embedded,
             settings,
-            links,
+            mut links,
             bench,
             config_text,
             config_path,
         } = start_bench(&args, overrides).await?;
-        // The virtual DUT beside the virtual bench.
-        let dut = match (&bench, dut_config) {
+        // The virtual DUT beside the virtual bench (a `canopen` one only joins the bus, for
+        // the CAN DUT sequences started over SCPI).
+        let dut = match (&bench, dut_config.clone()) {
+            (Some(_), Some(cfg)) if cfg.format == ratebench_devices::DutFormat::Canopen => None,
             (Some(b), Some(cfg)) => {
                 let d = VirtualDut::start(cfg.clone(), b.subscribe(), &b.link_dir().join("dut"))
                     .context("starting the virtual DUT")?;
@@ -337,7 +341,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             None => None,
         };
         let jobs = match &listener {
-            Some(listener) => Some(sequence_jobs(listener, &settings, dut.as_ref())?),
+            Some(listener) => {
+                // A CAN DUT is read through a tap on the service's CAN link, put there
+                // before the service starts.
+                let can = settings.service.can.is_some().then(|| {
+                    let tap = links
+                        .can_tap
+                        .get_or_insert_with(ratebench_service::dut_tap::CanTap::new)
+                        .clone();
+                    CanDutSide::new(tap, settings.clone(), bench.as_ref(), dut_config)
+                });
+                Some(sequence_jobs(listener, &settings, dut.as_ref(), can)?)
+            }
             None => None,
         };
         let record = args.record.clone().map(|dir| RecordOptions {

@@ -115,7 +115,7 @@ impl VirtualDevice {
 
 impl DutPort {
     /// The port of the sequence file `_file`'s `dut.link` (every kind is read by `sequence
-    /// run`; [`DutPort::require_serial`] refuses a CAN DUT where it is not).
+    /// run` and `SEQuence:RUN`).
     pub fn from_link(link: &DutLink, _file: &str) -> Result<Self, JobError> {
         Ok(match link {
             DutLink::Ascii {
@@ -166,22 +166,6 @@ impl DutPort {
         match self {
             DutPort::Ascii { baud, .. } | DutPort::Kvh { baud, .. } => *baud,
             DutPort::Can { .. } => 0,
-        }
-    }
-
-    /// Refuses a CAN DUT where only a serial one is read (`SEQuence:RUN` so far), naming the
-    /// key ([`JobErrorKind::BadSequence`]).
-    pub fn require_serial(&self, file: &str) -> Result<(), JobError> {
-        match self {
-            DutPort::Can { .. } => Err(JobError::new(
-                JobErrorKind::BadSequence,
-                format!(
-                    "{file}: dut.link.kind = \"canopen-tpdo\": SEQuence:RUN reads serial DUT \
-                     links (kind = \"ascii\" or \"kvh\") so far; run a CAN DUT with \
-                     `ratebench sequence run`"
-                ),
-            )),
-            _ => Ok(()),
         }
     }
 
@@ -443,11 +427,7 @@ pub(super) fn prepare_can(
 ) -> anyhow::Result<(Option<VirtualDevice>, DutInput)> {
     use anyhow::Context as _;
     let tap = links.can_tap.get_or_insert_with(CanTap::new).clone();
-    let bus = bench.and_then(|v| match v.can() {
-        Some(ratebench_devices::CanEndpoint::Memory(bus))
-        | Some(ratebench_devices::CanEndpoint::Slcan { bus, .. }) => Some(bus.clone()),
-        _ => None,
-    });
+    let bus = bench.and_then(bench_bus);
     let virtual_dut = match (dut_cfg, bench, &bus) {
         (Some(cfg), Some(v), Some(bus)) => Some((cfg, bus, v.truth())),
         (Some(_), Some(_), None) => anyhow::bail!(
@@ -460,6 +440,18 @@ pub(super) fn prepare_can(
         .context("starting the virtual CAN DUT")?
         .context("a CAN DUT link")?;
     Ok((dut.map(VirtualDevice::Can), DutInput::Can(rx)))
+}
+
+/// The virtual bench's CAN bus when it is in this process (memory, or behind the slcan pty):
+/// where a virtual CAN DUT node can join it.
+pub(super) fn bench_bus(
+    bench: &ratebench_devices::VirtualBench,
+) -> Option<ratebench_link::MemoryBus> {
+    match bench.can() {
+        Some(ratebench_devices::CanEndpoint::Memory(bus))
+        | Some(ratebench_devices::CanEndpoint::Slcan { bus, .. }) => Some(bus.clone()),
+        _ => None,
+    }
 }
 
 /// Subscribes to the CAN DUT's TPDO on the service's tap (put into the service's links
@@ -804,11 +796,8 @@ mod tests {
     }
 
     #[test]
-    fn a_can_dut_is_refused_over_scpi_and_needs_a_virtual_canopen_dut() {
+    fn a_can_dut_needs_a_virtual_canopen_dut() {
         let port = can_port(None);
-        let e = port.require_serial("s.toml").unwrap_err();
-        assert_eq!(e.kind, JobErrorKind::BadSequence);
-        assert!(e.message.contains("s.toml: dut.link.kind"), "{e}");
         let can = DutConfig {
             format: ratebench_devices::DutFormat::Canopen,
             ..DutConfig::default()
@@ -821,7 +810,6 @@ mod tests {
             columns: AsciiColumns::TimeRate,
         };
         assert!(ascii.check_virtual("s.toml", &can).is_err());
-        assert!(ascii.require_serial("s.toml").is_ok());
     }
 
     #[test]

@@ -13,19 +13,30 @@
 //! ends it as failed (and a quick stop stays latched, as always); `SEQuence:ABORt` ends it
 //! with `POST /stop` (the table ramps to rest and holds).
 //!
-//! With `ratebench run --virtual`, the sequence's DUT link is the virtual DUT's pty (as with
+//! With `ratebench run --virtual`, a serial DUT link is the virtual DUT's pty (as with
 //! `sequence run --virtual`), whatever `dut.link.path` says.
+//!
+//! A `canopen-tpdo` DUT is read through the tap on the service's CAN link ([`CanDutSide`],
+//! put into its links before it starts), as `sequence run` reads it and with its code: its
+//! node-ID and COB-ID checked against the bench's nodes (-224 naming the key), then the tap
+//! subscribed to its TPDO for the run (one sequence at a time: the next one subscribes
+//! afresh, the last one's subscription ended with its run). With `--virtual`, a virtual CAN
+//! DUT node joins the embedded bench's bus for the run, with the true parameters of the
+//! virtual DUT (`--virtual-dut` or the default one) in the `canopen` format; the serial
+//! virtual DUT on its pty stays as it is, unread by that sequence.
 
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 
 use ratebench_devices::DutConfig;
-use ratebench_service::config::ControlConfig;
+use ratebench_service::config::{ControlConfig, Settings};
+use ratebench_service::dut_tap::CanTap;
 use ratebench_service::{JobError, JobErrorKind, JobResults, JobState, JobStatus, SequenceJobs};
 use tokio::sync::oneshot;
 
 use super::client::Api;
+use super::dut::{DutInput, DutPort};
 use super::run::{
     Checked, Clock, Interrupt, Progress, analyse_records, check_limits, load_sequence,
     prepare_output, run_sequence, write_records,
@@ -38,6 +49,53 @@ pub struct VirtualDutLink {
     pub path: PathBuf,
     /// Its true parameters (written into `run.json`).
     pub config: DutConfig,
+}
+
+/// The service's CAN link as a `canopen-tpdo` DUT sees it.
+#[derive(Clone)]
+pub struct CanDutSide {
+    /// The tap in the service's links.
+    tap: CanTap,
+    /// The service's settings: the bench's nodes a DUT must not collide with.
+    settings: Settings,
+    /// With `--virtual`: the virtual bench's bus and truth, and the virtual DUT's parameters
+    /// (its format made `canopen`).
+    virtual_node: Option<(
+        ratebench_link::MemoryBus,
+        ratebench_devices::TruthHistory,
+        DutConfig,
+    )>,
+}
+
+impl CanDutSide {
+    /// The side of the service with `settings` whose links carry `tap`; with `bench` and
+    /// `config` (`--virtual`), a virtual CAN DUT node of `config`'s true parameters joins
+    /// `bench`'s bus for each CAN sequence (`None` when the bus is not in this process).
+    pub fn new(
+        tap: CanTap,
+        settings: Settings,
+        bench: Option<&ratebench_devices::VirtualBench>,
+        config: Option<DutConfig>,
+    ) -> Self {
+        let virtual_node = match (bench, config) {
+            (Some(b), Some(cfg)) => super::dut::bench_bus(b).map(|bus| {
+                (
+                    bus,
+                    b.truth(),
+                    DutConfig {
+                        format: ratebench_devices::DutFormat::Canopen,
+                        ..cfg
+                    },
+                )
+            }),
+            _ => None,
+        };
+        CanDutSide {
+            tap,
+            settings,
+            virtual_node,
+        }
+    }
 }
 
 /// What the runner needs to know of the service it drives.
@@ -58,6 +116,7 @@ pub struct Jobs {
     runtime: tokio::runtime::Handle,
     target: ServiceTarget,
     dut: Option<VirtualDutLink>,
+    can: Option<CanDutSide>,
     slot: Arc<Mutex<Slot>>,
 }
 
@@ -75,16 +134,20 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 }
 
 impl Jobs {
-    /// A runner for the service at `target`, its tasks on `runtime`.
+    /// A runner for the service at `target`, its tasks on `runtime`, reading the serial
+    /// virtual DUT `dut` in place of a serial link, and a CAN DUT through `can` (`None`: the
+    /// service has no CAN link, a CAN DUT is refused).
     pub fn new(
         runtime: tokio::runtime::Handle,
         target: ServiceTarget,
         dut: Option<VirtualDutLink>,
+        can: Option<CanDutSide>,
     ) -> Self {
         Jobs {
             runtime,
             target,
             dut,
+            can,
             slot: Arc::new(Mutex::new(Slot::default())),
         }
     }
@@ -101,6 +164,59 @@ impl Jobs {
                 "the sequence started over SCPI did not end within {within:?} of the shutdown"
             );
         }
+    }
+
+    /// The DUT's input, the virtual CAN DUT node started for it if any, and the virtual
+    /// DUT's parameters the records name.
+    fn open_input(&self, checked: &Checked) -> Result<Opened, JobError> {
+        if !matches!(checked.link, DutPort::Can { .. }) {
+            if let Some(d) = &self.dut {
+                checked.link.check_virtual(&checked.file, &d.config)?;
+            }
+            return Ok(Opened {
+                input: DutInput::Serial(self.open_dut(checked)?),
+                can: CanRun::default(),
+                config: self.dut.as_ref().map(|d| d.config.clone()),
+            });
+        }
+        let Some(can) = &self.can else {
+            return Err(JobError::new(
+                JobErrorKind::BadSequence,
+                format!(
+                    "{}: dut.link.kind = \"canopen-tpdo\": the bench has no CAN bus \
+                     ([service.can])",
+                    checked.file
+                ),
+            ));
+        };
+        checked.link.check_bus(&checked.file, &can.settings)?;
+        let virtual_node = can
+            .virtual_node
+            .as_ref()
+            .map(|(bus, truth, cfg)| (cfg.clone(), bus, truth.clone()));
+        let config = virtual_node.as_ref().map(|v| v.0.clone());
+        let _in_runtime = self.runtime.enter();
+        let opened =
+            super::dut::open_can_dut(&checked.link, &can.tap, virtual_node).map_err(|e| {
+                JobError::new(
+                    JobErrorKind::Other,
+                    format!("{}: starting the virtual CAN DUT: {e:#}", checked.file),
+                )
+            })?;
+        let Some((node, rx)) = opened else {
+            return Err(JobError::new(
+                JobErrorKind::Other,
+                format!("{}: dut.link is not a CAN link", checked.file),
+            ));
+        };
+        Ok(Opened {
+            input: DutInput::Can(rx),
+            can: CanRun {
+                node,
+                tap: Some(can.tap.clone()),
+            },
+            config,
+        })
     }
 
     fn open_dut(&self, checked: &Checked) -> Result<tokio_serial::SerialStream, JobError> {
@@ -137,11 +253,7 @@ impl SequenceJobs for Jobs {
             ));
         }
         let checked = load_sequence(sequence)?;
-        checked.link.require_serial(&checked.file)?;
         check_limits(&checked.seq, &self.target.control, &checked.file)?;
-        if let Some(d) = &self.dut {
-            checked.link.check_virtual(&checked.file, &d.config)?;
-        }
         let not_empty = std::fs::read_dir(output).is_ok_and(|mut d| d.next().is_some());
         if not_empty {
             return Err(JobError::new(
@@ -153,9 +265,11 @@ impl SequenceJobs for Jobs {
                 ),
             ));
         }
-        let port = self.open_dut(&checked)?;
-        prepare_output(output, false)
-            .map_err(|e| JobError::new(JobErrorKind::BadPath, format!("{e:#}")))?;
+        let opened = self.open_input(&checked)?;
+        if let Err(e) = prepare_output(output, false) {
+            opened.close();
+            return Err(JobError::new(JobErrorKind::BadPath, format!("{e:#}")));
+        }
         let (_, timings) = checked.seq.to_profile();
         let progress = Arc::new(Mutex::new(Progress {
             step: 0,
@@ -181,10 +295,9 @@ impl SequenceJobs for Jobs {
             target: self.target.clone(),
             checked,
             output: output.to_path_buf(),
-            dut: self.dut.as_ref().map(|d| d.config.clone()),
             slot: self.slot.clone(),
         };
-        slot.task = Some(self.runtime.spawn(run.go(port, progress, abort_rx)));
+        slot.task = Some(self.runtime.spawn(run.go(opened, progress, abort_rx)));
         Ok(())
     }
 
@@ -221,19 +334,54 @@ impl SequenceJobs for Jobs {
     }
 }
 
+/// A sequence's DUT input, opened.
+struct Opened {
+    input: DutInput,
+    /// What ends with the run.
+    can: CanRun,
+    /// The virtual DUT's true parameters (written into `run.json`).
+    config: Option<DutConfig>,
+}
+
+/// A CAN DUT's run: its virtual node and the tap's subscription.
+#[derive(Default)]
+struct CanRun {
+    /// The virtual CAN DUT node started for the run.
+    node: Option<ratebench_devices::dut::VirtualCanDut>,
+    /// The tap subscribed to (ended with the run).
+    tap: Option<CanTap>,
+}
+
+impl Opened {
+    fn close(self) {
+        self.can.close();
+    }
+}
+
+impl CanRun {
+    /// Stops the virtual CAN DUT node and ends the tap's subscription.
+    fn close(self) {
+        if let Some(n) = self.node {
+            n.shutdown();
+        }
+        if let Some(t) = self.tap {
+            t.unsubscribe();
+        }
+    }
+}
+
 /// One sequence's run, on its own task.
 struct Run {
     target: ServiceTarget,
     checked: Checked,
     output: PathBuf,
-    dut: Option<DutConfig>,
     slot: Arc<Mutex<Slot>>,
 }
 
 impl Run {
     async fn go(
         self,
-        port: tokio_serial::SerialStream,
+        opened: Opened,
         progress: Arc<Mutex<Progress>>,
         abort: oneshot::Receiver<()>,
     ) {
@@ -251,22 +399,28 @@ impl Run {
                 Err(_) => std::future::pending().await,
             }
         };
+        let Opened {
+            input,
+            can,
+            config: dut,
+        } = opened;
         let (outcome, log) = run_sequence(
             &api,
             self.target.window_s,
             &self.checked.seq,
-            (super::dut::DutInput::Serial(port), &self.checked.link),
+            (input, &self.checked.link),
             Clock::now(),
             false,
             &progress,
             interrupt,
         )
         .await;
+        can.close();
         let last = *lock(&progress);
         let aborted = outcome.aborted;
         let error = outcome.error.clone();
         // Writing the records and the analysis (plots) is file and CPU work.
-        let (checked, output, dut) = (self.checked, self.output, self.dut);
+        let (checked, output) = (self.checked, self.output);
         let finished = tokio::task::spawn_blocking(move || {
             write_records(
                 &output,
@@ -340,6 +494,7 @@ mod tests {
                 control,
                 window_s: 0.01,
             },
+            None,
             None,
         )
     }
