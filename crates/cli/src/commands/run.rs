@@ -11,7 +11,10 @@
 //!   `SEQuence:RUN` runs rate-test sequences in this process, as `ratebench sequence run`
 //!   does, against this service's HTTP API ([`super::sequence::job::Jobs`]). With
 //!   `--virtual`, a virtual DUT (`--virtual-dut`, or the default one) runs on its own pty
-//!   beside the bench, and those sequences read it in place of their `dut.link.path`.
+//!   beside the bench, and those sequences read it in place of their `dut.link.path`. A
+//!   `canopen-tpdo` DUT is read through a tap on the service's CAN link (put into its links
+//!   here, with `[service.can]`); with `--virtual`, a virtual CAN DUT node of the same true
+//!   parameters joins the bench's bus for each such sequence.
 
 use std::path::PathBuf;
 use std::sync::Arc;

@@ -170,9 +170,6 @@ impl Jobs {
     /// DUT's parameters the records name.
     fn open_input(&self, checked: &Checked) -> Result<Opened, JobError> {
         if !matches!(checked.link, DutPort::Can { .. }) {
-            if let Some(d) = &self.dut {
-                checked.link.check_virtual(&checked.file, &d.config)?;
-            }
             return Ok(Opened {
                 input: DutInput::Serial(self.open_dut(checked)?),
                 can: CanRun::default(),
@@ -254,6 +251,12 @@ impl SequenceJobs for Jobs {
         }
         let checked = load_sequence(sequence)?;
         check_limits(&checked.seq, &self.target.control, &checked.file)?;
+        // A CAN DUT's virtual node writes the `canopen` format whatever the pty DUT's is.
+        if let Some(d) = &self.dut
+            && !matches!(checked.link, DutPort::Can { .. })
+        {
+            checked.link.check_virtual(&checked.file, &d.config)?;
+        }
         let not_empty = std::fs::read_dir(output).is_ok_and(|mut d| d.next().is_some());
         if not_empty {
             return Err(JobError::new(
