@@ -1051,7 +1051,14 @@ async fn the_sync_counter_overflow_value_is_checked_and_counted_syncs_are_answer
 /// plus its random error (sigma 1.5e-6 rad, LSB 3.7e-7 rad).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn syncs_faster_than_the_physics_each_get_a_reading_of_their_own() {
-    let (_bench, mut m) = start().await;
+    let (bench, mut m) = start().await;
+    // SYNCs before the physics' first step find no truth, and a node then sends 0 g (twice
+    // in a row is a repeat this test is not about): start once the physics runs.
+    let first = std::time::Instant::now();
+    while bench.truth().newest().is_none() && first.elapsed() < Duration::from_secs(5) {
+        tokio::time::sleep(Duration::from_millis(1)).await;
+    }
+    assert!(bench.truth().newest().is_some(), "no physics step in 5 s");
     m.nmt_start_all().await;
     let n = 600;
     let frames = m
@@ -1076,8 +1083,17 @@ async fn syncs_faster_than_the_physics_each_get_a_reading_of_their_own() {
         })
         .collect();
     assert!(readings.len() >= n * 9 / 10, "{} readings", readings.len());
-    let repeats = readings.windows(2).filter(|w| w[0] == w[1]).count();
-    assert_eq!(repeats, 0, "repeated accelerometer readings");
+    let repeats: Vec<(usize, (f64, f64))> = readings
+        .windows(2)
+        .enumerate()
+        .filter(|(_, w)| w[0] == w[1])
+        .map(|(i, w)| (i, w[0]))
+        .collect();
+    assert!(
+        repeats.is_empty(),
+        "repeated accelerometer readings (index, value) of {}: {repeats:?}",
+        readings.len()
+    );
     let sd = |x: &[f64]| {
         let m = x.iter().sum::<f64>() / x.len() as f64;
         (x.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (x.len() - 1) as f64).sqrt()
