@@ -468,26 +468,42 @@ mod tests {
 
     /// In real time, on the memory bus: each TPDO's stamp is its SYNC's registration, taken
     /// just before the hand-over, so it is at or before the instant the SYNC was on the bus
-    /// (the node's `at`) and close to it. Prints the hand-over's delay.
+    /// (the node's `at`) and close to it. Prints the hand-over's delay. Without a counter, a
+    /// TPDO the reader takes only after the next SYNC went out has that SYNC's time (the
+    /// documented rule, `without_a_counter_a_late_tpdo_takes_the_next_sync`): on a loaded
+    /// host a few do, and each must then be stamped no later than the next SYNC's bus instant.
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn in_real_time_the_stamp_is_the_syncs_instant_on_the_bus() {
         let (samples, got) = syncs_answered("[service.can]\n", 200, 2000, |_| 0).await;
         assert!(samples.len() >= 150, "{} of 200 answered", samples.len());
+        let mut next = 0;
         let mut d: Vec<u64> = samples
             .iter()
-            .map(|(t, k)| {
+            .filter_map(|(t, k)| {
                 let on_bus = got[*k as usize - 1];
+                if *t <= on_bus {
+                    return Some(on_bus - t);
+                }
+                let following = got.get(*k as usize).copied();
                 assert!(
-                    *t <= on_bus,
-                    "SYNC {k}: stamped {t} after its bus instant {on_bus}"
+                    following.is_some_and(|f| *t <= f),
+                    "SYNC {k}: stamped {t} after its bus instant {on_bus} and after the next \
+                     SYNC's {following:?}"
                 );
-                on_bus - t
+                next += 1;
+                None
             })
             .collect();
+        assert!(
+            next * 20 <= samples.len(),
+            "{next} of {} TPDOs took the next SYNC's time (read late)",
+            samples.len()
+        );
         d.sort_unstable();
         let (med, max) = (d[d.len() / 2], d[d.len() - 1]);
         println!(
-            "SYNC stamp to bus instant: median {med} µs, max {max} µs over {} SYNCs",
+            "SYNC stamp to bus instant: median {med} µs, max {max} µs over {} SYNCs; {next} \
+             read after the next SYNC",
             d.len()
         );
         assert!(med <= 200, "median hand-over {med} µs");
