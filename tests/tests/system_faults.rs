@@ -49,6 +49,27 @@ fn recent_rates(sys: &System, span: Duration) -> Vec<f64> {
         .collect()
 }
 
+/// The median uncertainty of the newest `n` certified windows (`GET /estimates`).
+async fn median_recent_u(sys: &System, n: u64) -> f64 {
+    let head = sys.get("/estimates?max=1").await.expect("GET /estimates");
+    let newest = head.json().expect("json")["newest_seq"]
+        .as_u64()
+        .expect("newest_seq");
+    let r = sys
+        .get(&format!("/estimates?after={}", newest.saturating_sub(n)))
+        .await
+        .expect("GET /estimates");
+    let mut u: Vec<f64> = r.json().expect("json")["windows"]
+        .as_array()
+        .expect("windows")
+        .iter()
+        .filter_map(|w| w["uncertainty_rad_s"].as_f64())
+        .collect();
+    assert!(!u.is_empty(), "no certified window in the last {n}");
+    u.sort_by(f64::total_cmp);
+    u[u.len() / 2]
+}
+
 fn state_is(s: &Scrape, channel: &str, state: &str) -> bool {
     s.get(
         "ratebench_channel_state",
@@ -86,6 +107,7 @@ async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
         .imu
         .clone()
         .expect("the bench has an IMU");
+    let vanished_at = Instant::now();
     imu.vanish(Duration::from_millis(2500));
     // The timeout (1 s) and a margin for a loaded machine.
     tokio::time::sleep(Duration::from_millis(1500)).await;
@@ -143,11 +165,11 @@ async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
     // re-anchoring until the encoder's weight balances it): the service reports ~8.5e-4 rad/s.
     // The true rate must then stay within the loop's own tolerance at 10 °/s (1e-3 rad/s mean,
     // 2e-3 RMS, as `system_loop.rs` holds it with every sensor) plus three times that reported
-    // uncertainty; and the uncertainty itself must stay below 1.5e-3, so that a degraded fusion
+    // uncertainty (its median over those 300 ms); and the uncertainty itself must stay below 1.5e-3, so that a degraded fusion
     // cannot pass by claiming more.
-    let u = status["uncertainty_rad_s"]
-        .as_f64()
-        .expect("an uncertainty");
+    // The median over the windows of the span judged, not `/status`'s newest window alone: a
+    // window the estimator got few samples for (a starved machine) rightly reports more.
+    let u = median_recent_u(&sys, 30).await;
     println!(
         "without the gyro: mean error {:.3e}, rms {rms:.3e} rad/s, reported uncertainty {u:.3e}; channels {weights:?}",
         mean - target
@@ -173,7 +195,26 @@ async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
         .await
         .expect("status");
     let after = sys.scrape().await.expect("scrape");
+    // The loop settles within about 0.1 s of the gyro's return (at idle); the 300 ms judged
+    // start 0.5 s after the return was seen, so that they hold none of the outage's error
+    // (under load the degraded loop is off by several 1e-3 rad/s until the gyro is back).
+    tokio::time::sleep(Duration::from_millis(800)).await;
     let (mean, rms) = mean_rms(&recent_rates(&sys, Duration::from_millis(300)), target);
+    let trace: Vec<String> = sys
+        .truth
+        .between(vanished_at, Instant::now())
+        .chunks(100)
+        .map(|c| {
+            let rates: Vec<f64> = c.iter().map(|s| s.state.omega_rad_s).collect();
+            let (m, _) = mean_rms(&rates, target);
+            format!(
+                "{:.2} s {:+.1e}",
+                (c[0].at - vanished_at).as_secs_f64(),
+                m - target
+            )
+        })
+        .collect();
+    println!("true rate's error by 100 steps from the fault: {trace:?}");
     let stopped = sys.stop(Duration::from_secs(15)).await.expect("stop");
     assert!(
         back.is_some(),
