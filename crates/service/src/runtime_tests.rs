@@ -92,10 +92,72 @@ async fn start_on(profile: Profile, bench: &Bench, replace: &[(&str, &str)]) -> 
     start_with(s, bench, "127.0.0.1:0", None).await
 }
 
+/// The test bench's settings with `profile`.
+fn settings_with(profile: Profile) -> Settings {
+    let mut s = settings(&[]);
+    s.profile = profile;
+    s
+}
+
+/// The bench started, and the service on it holding `rate` rad/s.
+async fn running(rate: f64) -> (Bench, Running) {
+    let bench = Bench::new();
+    bench.start();
+    let svc = start(Profile::constant(rate), &bench).await;
+    (bench, svc)
+}
+
+/// As [`running`], with the controlwords and drive statuswords seen on the bus from before
+/// the service started.
+async fn watched(rate: f64) -> (Bench, Words, Running) {
+    let bench = Bench::new();
+    bench.start();
+    let words = bench.watch();
+    let svc = start(Profile::constant(rate), &bench).await;
+    (bench, words, svc)
+}
+
+/// Recording to `dir`, with the bench's configuration text.
+fn record_to(dir: &std::path::Path) -> RecordOptions {
+    RecordOptions {
+        dir: dir.to_path_buf(),
+        config_text: crate::testbench::BENCH.to_string(),
+        config_path: "test.toml".into(),
+    }
+}
+
+/// Replays the recording in `dir` with the bench's estimator: more than 1000 windows, none
+/// differing, and the replayed CSV the recorded one, byte for byte. The replay's report.
+fn assert_replays_bit_for_bit(
+    dir: &std::path::Path,
+    s: &Settings,
+    bench: &Bench,
+) -> crate::record::ReplayReport {
+    let mut out = Vec::new();
+    let r = crate::record::replay(dir, s, bench.estimator(), &mut out).unwrap();
+    assert!(r.windows > 1000, "{r:?}");
+    assert_eq!(r.differing, 0, "{r:?}");
+    let recorded = std::fs::read(dir.join("estimates.csv")).unwrap();
+    assert_eq!(
+        out, recorded,
+        "the replayed CSV is the recorded one, byte for byte"
+    );
+    r
+}
+
 impl Running {
     async fn shutdown(self) -> RunReport {
         let _ = self.stop.send(());
         self.join.await.unwrap().unwrap()
+    }
+
+    /// The drive is operation enabled, by the metrics.
+    #[track_caller]
+    fn assert_enabled(&self) {
+        assert_eq!(
+            self.metric("ratebench_drive_state{state=\"operation_enabled\"}"),
+            1.0
+        );
     }
 
     /// The value of one series, e.g. `ratebench_channel_state{channel="gyro",state="stale"}`.
@@ -111,17 +173,11 @@ impl Running {
 
 #[tokio::test(start_paused = true)]
 async fn closed_loop_holds_the_rate_then_stops_under_the_accel_limit() {
-    let bench = Bench::new();
-    bench.start();
-    let words = bench.watch();
-    let svc = start(Profile::constant(1.0), &bench).await;
+    let (bench, words, svc) = watched(1.0).await;
     sleep(Duration::from_secs(3)).await;
     let w = bench.plant.lock().unwrap().w;
     assert!((w - 1.0).abs() < 1e-3, "rate {w}");
-    assert_eq!(
-        svc.metric("ratebench_drive_state{state=\"operation_enabled\"}"),
-        1.0
-    );
+    svc.assert_enabled();
     assert!((svc.metric("ratebench_rate_radians_per_second") - 1.0).abs() < 1e-3);
     assert_eq!(
         svc.metric("ratebench_channel_state{channel=\"gyro\",state=\"ok\"}"),
@@ -160,14 +216,9 @@ async fn closed_loop_holds_the_rate_then_stops_under_the_accel_limit() {
 /// shutdown the drive cannot be confirmed disabled, and the report says so.
 #[tokio::test(start_paused = true)]
 async fn a_drive_gone_from_the_bus_is_lost_and_not_confirmed_disabled() {
-    let bench = Bench::new();
-    bench.start();
-    let svc = start(Profile::constant(0.5), &bench).await;
+    let (bench, svc) = running(0.5).await;
     sleep(Duration::from_millis(1500)).await;
-    assert_eq!(
-        svc.metric("ratebench_drive_state{state=\"operation_enabled\"}"),
-        1.0
-    );
+    svc.assert_enabled();
     assert_eq!(svc.metric("ratebench_drive_state{state=\"lost\"}"), 0.0);
     bench.faults.drive_gone.store(true, Ordering::SeqCst);
     sleep(Duration::from_millis(150)).await;
@@ -227,15 +278,9 @@ enum Trigger {
 }
 
 async fn quick_stop_case(trigger: Trigger) {
-    let bench = Bench::new();
-    bench.start();
-    let words = bench.watch();
-    let svc = start(Profile::constant(0.5), &bench).await;
+    let (bench, words, svc) = watched(0.5).await;
     sleep(Duration::from_millis(1500)).await;
-    assert_eq!(
-        svc.metric("ratebench_drive_state{state=\"operation_enabled\"}"),
-        1.0
-    );
+    svc.assert_enabled();
     let f = &bench.faults;
     let t0 = Instant::now();
     let (reason, since) = match trigger {
@@ -312,37 +357,28 @@ async fn quick_stop_case(trigger: Trigger) {
     assert_eq!(report.quick_stops, 1);
 }
 
-#[tokio::test(start_paused = true)]
-async fn quick_stop_within_two_cycles_on_emcy() {
-    quick_stop_case(Trigger::Emcy).await;
+/// One paused-clock test per trigger, each running [`quick_stop_case`].
+macro_rules! quick_stop_tests {
+    ($($name:ident => $trigger:ident,)*) => {$(
+        #[tokio::test(start_paused = true)]
+        async fn $name() {
+            quick_stop_case(Trigger::$trigger).await;
+        }
+    )*};
 }
 
-#[tokio::test(start_paused = true)]
-async fn quick_stop_within_two_cycles_on_drive_fault() {
-    quick_stop_case(Trigger::DriveFault).await;
-}
-
-#[tokio::test(start_paused = true)]
-async fn quick_stop_within_two_cycles_on_heartbeat_loss() {
-    quick_stop_case(Trigger::Heartbeat).await;
-}
-
-#[tokio::test(start_paused = true)]
-async fn quick_stop_within_two_cycles_when_every_link_dies() {
-    quick_stop_case(Trigger::AllLinks).await;
-}
-
-#[tokio::test(start_paused = true)]
-async fn quick_stop_within_two_cycles_on_uncertainty() {
-    quick_stop_case(Trigger::Uncertainty).await;
+quick_stop_tests! {
+    quick_stop_within_two_cycles_on_emcy => Emcy,
+    quick_stop_within_two_cycles_on_drive_fault => DriveFault,
+    quick_stop_within_two_cycles_on_heartbeat_loss => Heartbeat,
+    quick_stop_within_two_cycles_when_every_link_dies => AllLinks,
+    quick_stop_within_two_cycles_on_uncertainty => Uncertainty,
+    quick_stop_within_two_cycles_on_trip_rate => Trip,
 }
 
 #[tokio::test(start_paused = true)]
 async fn a_few_windows_too_uncertain_are_ridden_through() {
-    let bench = Bench::new();
-    bench.start();
-    let words = bench.watch();
-    let svc = start(Profile::constant(0.5), &bench).await;
+    let (bench, words, svc) = watched(0.5).await;
     sleep(Duration::from_millis(1500)).await;
     let t0 = Instant::now();
     // About 5 windows of 1 ms with u = 1 rad/s (bound 0.01), well inside estimate_timeout_s.
@@ -362,10 +398,7 @@ async fn a_few_windows_too_uncertain_are_ridden_through() {
             .all(|w| w.0 < t0 || w.1 != 0x201 || w.2 != 0x02),
         "a quick stop went out"
     );
-    assert_eq!(
-        svc.metric("ratebench_drive_state{state=\"operation_enabled\"}"),
-        1.0
-    );
+    svc.assert_enabled();
     // Each window passed over is counted: about 5 windows of 1 ms were too uncertain.
     let passed = svc.metric("ratebench_estimate_windows_passed_over_total");
     println!("windows passed over: {passed}");
@@ -379,14 +412,9 @@ async fn a_few_windows_too_uncertain_are_ridden_through() {
 /// not enabled again while it stays there.
 #[tokio::test(start_paused = true)]
 async fn a_drive_that_leaves_operational_is_a_quick_stop() {
-    let bench = Bench::new();
-    bench.start();
-    let svc = start(Profile::constant(0.5), &bench).await;
+    let (bench, svc) = running(0.5).await;
     sleep(Duration::from_millis(1500)).await;
-    assert_eq!(
-        svc.metric("ratebench_drive_state{state=\"operation_enabled\"}"),
-        1.0
-    );
+    svc.assert_enabled();
     bench.faults.pre_operational.store(true, Ordering::SeqCst);
     sleep(Duration::from_millis(300)).await;
     assert_eq!(
@@ -406,15 +434,8 @@ async fn a_drive_that_leaves_operational_is_a_quick_stop() {
 }
 
 #[tokio::test(start_paused = true)]
-async fn quick_stop_within_two_cycles_on_trip_rate() {
-    quick_stop_case(Trigger::Trip).await;
-}
-
-#[tokio::test(start_paused = true)]
 async fn a_stale_gyro_is_dropped_and_used_again() {
-    let bench = Bench::new();
-    bench.start();
-    let svc = start(Profile::constant(0.5), &bench).await;
+    let (bench, svc) = running(0.5).await;
     sleep(Duration::from_millis(1500)).await;
     let gyro = |s: &str| format!("ratebench_channel_state{{channel=\"gyro\",state=\"{s}\"}}");
     assert_eq!(svc.metric(&gyro("ok")), 1.0);
@@ -489,8 +510,7 @@ async fn the_estimators_rejections_are_counted_in_the_metrics() {
         inner: bench.estimator(),
         calls: calls.clone(),
     });
-    let mut s = settings(&[]);
-    s.profile = Profile::constant(0.5);
+    let s = settings_with(Profile::constant(0.5));
     let svc = start_with_estimator(s, &bench, "127.0.0.1:0", None, est).await;
     sleep(Duration::from_millis(500)).await;
     let spikes =
@@ -543,9 +563,7 @@ async fn a_move_to_ends_on_the_encoders_angle() {
 /// drive TPDO one byte long and a heartbeat without its state byte.
 #[tokio::test(start_paused = true)]
 async fn a_can_frame_that_does_not_decode_is_counted() {
-    let bench = Bench::new();
-    bench.start();
-    let svc = start(Profile::constant(0.5), &bench).await;
+    let (bench, svc) = running(0.5).await;
     sleep(Duration::from_millis(500)).await;
     let rejected = "ratebench_can_rejected_frames_total{link=\"can0\"}";
     assert_eq!(svc.metric(rejected), 0.0);
@@ -569,14 +587,14 @@ async fn a_recording_replays_bit_for_bit() {
     let dir = tempfile::tempdir().unwrap();
     let bench = Bench::new();
     bench.start();
-    let mut s = settings(&[]);
-    s.profile = Profile::constant(0.3);
-    let record = RecordOptions {
-        dir: dir.path().to_path_buf(),
-        config_text: crate::testbench::BENCH.to_string(),
-        config_path: "test.toml".into(),
-    };
-    let svc = start_with(s.clone(), &bench, "127.0.0.1:0", Some(record)).await;
+    let s = settings_with(Profile::constant(0.3));
+    let svc = start_with(
+        s.clone(),
+        &bench,
+        "127.0.0.1:0",
+        Some(record_to(dir.path())),
+    )
+    .await;
     sleep(Duration::from_millis(800)).await;
     bench.faults.gyro_stall.store(true, Ordering::SeqCst);
     sleep(Duration::from_millis(100)).await;
@@ -584,16 +602,8 @@ async fn a_recording_replays_bit_for_bit() {
     sleep(Duration::from_millis(300)).await;
     let report = svc.shutdown().await;
     assert_eq!(report.record_dropped, 0);
-    let mut out = Vec::new();
-    let r = crate::record::replay(dir.path(), &s, bench.estimator(), &mut out).unwrap();
-    assert!(r.windows > 1000, "{r:?}");
-    assert_eq!(r.differing, 0, "{r:?}");
+    let r = assert_replays_bit_for_bit(dir.path(), &s, &bench);
     assert_eq!(r.dropped, Some(0));
-    let recorded = std::fs::read(dir.path().join("estimates.csv")).unwrap();
-    assert_eq!(
-        out, recorded,
-        "the replayed CSV is the recorded one, byte for byte"
-    );
     // The CAN log is a candump log: frames both ways.
     let log = std::fs::read_to_string(dir.path().join("can-can0.log")).unwrap();
     assert!(
@@ -615,26 +625,21 @@ async fn a_recording_of_format_b_frames_replays_bit_for_bit() {
     let bench = Bench::new();
     bench.faults.gyro_device_time.store(true, Ordering::SeqCst);
     bench.start();
-    let mut s = settings(&[]);
-    s.profile = Profile::constant(0.3);
-    let record = RecordOptions {
-        dir: dir.path().to_path_buf(),
-        config_text: crate::testbench::BENCH.to_string(),
-        config_path: "test.toml".into(),
-    };
-    let svc = start_with(s.clone(), &bench, "127.0.0.1:0", Some(record)).await;
+    let s = settings_with(Profile::constant(0.3));
+    let svc = start_with(
+        s.clone(),
+        &bench,
+        "127.0.0.1:0",
+        Some(record_to(dir.path())),
+    )
+    .await;
     sleep(Duration::from_millis(1500)).await;
     let report = svc.shutdown().await;
     assert_eq!(report.record_dropped, 0);
     let cap = std::fs::read_to_string(dir.path().join("serial-kvh.cap")).unwrap();
     // Format B frames (header FE81FF56), three to a read.
     assert!(cap.lines().filter(|l| l.contains("fe81ff56")).count() > 300);
-    let mut out = Vec::new();
-    let r = crate::record::replay(dir.path(), &s, bench.estimator(), &mut out).unwrap();
-    assert!(r.windows > 1000, "{r:?}");
-    assert_eq!(r.differing, 0, "{r:?}");
-    let recorded = std::fs::read(dir.path().join("estimates.csv")).unwrap();
-    assert_eq!(out, recorded, "the replayed CSV is the recorded one");
+    assert_replays_bit_for_bit(dir.path(), &s, &bench);
 }
 
 async fn http(

@@ -487,32 +487,42 @@ async fn sync_stamps_replay_bit_for_bit() {
         assert_eq!(w[1], w[0] % 8 + 1, "counter sequence {w:?}");
     }
     // Encoder frames are read after the SYNC they answer: stamps differ from receipt times.
+    replays_bit_for_bit(dir.path(), &s, &bench);
+    let text = std::fs::read_to_string(dir.path().join(META_TOML)).unwrap();
+    let stamps = |to: &str| {
+        let with = text.replace("can_stamps = \"sync\"", &format!("can_stamps = \"{to}\""));
+        replay_with_meta(dir.path(), &with, &s, &bench)
+    };
+    let r = stamps("receipt").unwrap();
+    assert!(r.differing > 0, "receipt stamps replay the same: {r:?}");
+    // A bad value is an error naming the key.
+    let e = stamps("soon").unwrap_err();
+    assert!(e.to_string().contains("can_stamps"), "{e}");
+}
+
+/// A real-time recording in `dir` replays bit for bit: more than 200 windows, none
+/// differing, and the replayed CSV the recorded one, byte for byte.
+fn replays_bit_for_bit(dir: &Path, s: &Settings, bench: &crate::testbench::Bench) {
     let mut out = Vec::new();
-    let r = replay(dir.path(), &s, bench.estimator(), &mut out).unwrap();
+    let r = replay(dir, s, bench.estimator(), &mut out).unwrap();
     assert!(r.windows > 200, "{r:?}");
     assert_eq!(r.differing, 0, "{r:?}");
     assert_eq!(
         out,
-        std::fs::read(dir.path().join(ESTIMATES_CSV)).unwrap(),
+        std::fs::read(dir.join(ESTIMATES_CSV)).unwrap(),
         "byte for byte"
     );
-    let meta = dir.path().join(META_TOML);
-    let text = std::fs::read_to_string(&meta).unwrap();
-    std::fs::write(
-        &meta,
-        text.replace("can_stamps = \"sync\"", "can_stamps = \"receipt\""),
-    )
-    .unwrap();
-    let r = replay(dir.path(), &s, bench.estimator(), Vec::new()).unwrap();
-    assert!(r.differing > 0, "receipt stamps replay the same: {r:?}");
-    // A bad value is an error naming the key.
-    std::fs::write(
-        &meta,
-        text.replace("can_stamps = \"sync\"", "can_stamps = \"soon\""),
-    )
-    .unwrap();
-    let e = replay(dir.path(), &s, bench.estimator(), Vec::new()).unwrap_err();
-    assert!(e.to_string().contains("can_stamps"), "{e}");
+}
+
+/// The recording in `dir` replayed with `meta` as its `meta.toml`.
+fn replay_with_meta(
+    dir: &Path,
+    meta: &str,
+    s: &Settings,
+    bench: &crate::testbench::Bench,
+) -> Result<ReplayReport, ServiceError> {
+    std::fs::write(dir.join(META_TOML), meta).unwrap();
+    replay(dir, s, bench.estimator(), Vec::new())
 }
 
 /// With a window lag, the windows end `window_lag_s` before they are cut, `meta.toml` says by
@@ -532,22 +542,9 @@ async fn a_window_lag_replays_bit_for_bit() {
         meta_value(dir.path(), "window_lag_us").and_then(|v| v.as_integer()),
         Some(3000)
     );
-    let mut out = Vec::new();
-    let r = replay(dir.path(), &s, bench.estimator(), &mut out).unwrap();
-    assert!(r.windows > 200, "{r:?}");
-    assert_eq!(r.differing, 0, "{r:?}");
-    assert_eq!(
-        out,
-        std::fs::read(dir.path().join(ESTIMATES_CSV)).unwrap(),
-        "byte for byte"
-    );
-    let meta = dir.path().join(META_TOML);
-    let m = std::fs::read_to_string(&meta).unwrap();
-    std::fs::write(
-        &meta,
-        m.replace("window_lag_us = 3000", "window_lag_us = 0"),
-    )
-    .unwrap();
-    let r = replay(dir.path(), &s, bench.estimator(), Vec::new()).unwrap();
+    replays_bit_for_bit(dir.path(), &s, &bench);
+    let m = std::fs::read_to_string(dir.path().join(META_TOML)).unwrap();
+    let with = m.replace("window_lag_us = 3000", "window_lag_us = 0");
+    let r = replay_with_meta(dir.path(), &with, &s, &bench).unwrap();
     assert!(r.differing > 0, "the lag changes nothing: {r:?}");
 }
