@@ -43,6 +43,7 @@ mod http;
 mod observe;
 mod process;
 mod recording;
+pub mod scpi;
 mod scrape;
 mod stats;
 mod system;

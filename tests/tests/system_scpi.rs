@@ -23,14 +23,13 @@
 //!   a token: a 1 MB line, a client that never sends a newline, binary garbage, 100
 //!   connections at once, and the token's rule; the table keeps running throughout.
 
-use std::io::Write as _;
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
-use ratebench_system_tests::{
-    Scrape, SystemOptions, TEST_TIMEOUTS, exclusive, find_tool, free_port, http, ratebench_binary,
-    service_section, skip_or_fail, write_bench_files,
+use ratebench_system_tests::scpi::{
+    ScpiOptions, ScpiService, fitted_sf, json, python_with_pyvisa, value,
 };
+use ratebench_system_tests::{Scrape, SystemOptions, exclusive, free_port, http, ratebench_binary};
 use tokio::io::{AsyncReadExt, AsyncWriteExt, BufReader};
 use tokio::net::TcpStream;
 
@@ -293,14 +292,6 @@ async fn hostile_clients_leave_the_service_and_other_sessions_alone() {
 
 /// The pyvisa client's script: prints one `key=value` line per result, the Rust side checks.
 const PYVISA_SCRIPT: &str = r#"
-import sys, time
-import pyvisa
-port = int(sys.argv[1])
-rm = pyvisa.ResourceManager("@py")
-t = rm.open_resource(f"TCPIP::127.0.0.1::{port}::SOCKET",
-                     read_termination="\n", write_termination="\n", timeout=10000)
-def out(k, v):
-    print(f"{k}={v}", flush=True)
 out("idn", t.query("*IDN?"))
 # Ready when IDLE. A quick stop latched during start-up (a debug build on a loaded machine can
 # miss its deadlines) is cleared as an operator would, once the table is at rest.
@@ -363,175 +354,6 @@ out("state_after", t.query("STAT?"))
 t.close()
 "#;
 
-fn python_with_pyvisa(test: &str) -> Option<std::path::PathBuf> {
-    let python = find_tool(test, "python3", "apt-get install python3")?;
-    let ok = std::process::Command::new(&python)
-        .args(["-c", "import pyvisa, pyvisa_py"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !ok {
-        skip_or_fail(
-            test,
-            "pyvisa or pyvisa-py not installed (pip install pyvisa pyvisa-py)",
-        );
-        return None;
-    }
-    Some(python)
-}
-
-/// The last `key=` line's value (a retried step reports each attempt; the last one counts).
-fn value<'a>(out: &'a str, key: &str) -> &'a str {
-    out.lines()
-        .rev()
-        .find_map(|l| l.strip_prefix(&format!("{key}=")))
-        .unwrap_or_else(|| panic!("no {key}= in the pyvisa output:\n{out}"))
-}
-
-/// `ratebench run --virtual` as a process with SCPI on a free port, its log in `dir`.
-struct Service {
-    child: tokio::process::Child,
-    scpi_port: u16,
-    log_path: std::path::PathBuf,
-}
-
-impl Service {
-    /// Starts it (the bench of `seed`, `extra` arguments added) and waits for its SCPI port.
-    /// `lift_uncertainty`: the supervisor's uncertainty bound lifted (below).
-    async fn start(
-        dir: &std::path::Path,
-        seed: u64,
-        lift_uncertainty: bool,
-        extra: &[std::ffi::OsString],
-    ) -> Service {
-        let exe = ratebench_binary().expect("the ratebench executable");
-        let profile = write_bench_files(dir, seed).expect("bench files");
-        let scpi_port = free_port().expect("a free port");
-        let bench = std::fs::read_to_string(dir.join("bench.toml")).expect("bench.toml");
-        // SCPI from the command line (`--scpi-listen`), not from the config. The master's
-        // heartbeat every 500 ms (the drive's consumer time is 3 periods): a starved process
-        // on a loaded machine has been seen to miss 300 ms, which the drive answers with an
-        // EMCY and the service with a quick stop (as in system_sequence.rs).
-        let service = service_section(&format!(
-            "{TEST_TIMEOUTS}\n[can]\nmaster = {{ node_id = 127, period_ms = 500 }}\n"
-        ))
-        .expect("service section");
-        let mut service: toml::Table = service.parse().expect("the service section");
-        // The supervisor's uncertainty bound lifted (0.01 rad/s -> 1e9): on this 2-core machine
-        // at a load average of 10 to 13, the bench in its own debug-build process published
-        // windows with u = 1.4e4 to 2.3e6 rad/s (a channel set that cannot see the rate), which
-        // latched the "uncertainty" quick stop during the start or the ramp in 4 runs of 4.
-        // That test is about the SCPI path; the quick stop it checks is the operator's. (Not
-        // for a sequence: such windows would be its reference.)
-        if lift_uncertainty {
-            service["service"]["control"]
-                .as_table_mut()
-                .expect("[service.control]")
-                .insert("max_uncertainty_rad_s".into(), 1e9.into());
-        }
-        let config = dir.join("service.toml");
-        std::fs::write(&config, format!("{bench}\n{service}")).expect("service config");
-        let http_port = free_port().expect("a free port");
-        let log_path = dir.join("ratebench.log");
-        let log_file = std::fs::File::create(&log_path).expect("log file");
-        let child = tokio::process::Command::new(&exe)
-            .arg("run")
-            .arg("--virtual")
-            .arg("--virtual-config")
-            .arg(&profile)
-            .arg("--config")
-            .arg(&config)
-            .arg("--listen")
-            .arg(format!("127.0.0.1:{http_port}"))
-            .arg("--scpi-listen")
-            .arg(format!("127.0.0.1:{scpi_port}"))
-            .args(extra)
-            .stdout(std::process::Stdio::null())
-            .stderr(log_file)
-            .kill_on_drop(true)
-            .spawn()
-            .unwrap_or_else(|e| panic!("cannot start {}: {e}", exe.display()));
-        let s = Service {
-            child,
-            scpi_port,
-            log_path,
-        };
-        // The SCPI port answers once the service is up.
-        let t0 = Instant::now();
-        while TcpStream::connect(("127.0.0.1", scpi_port)).await.is_err() {
-            assert!(
-                t0.elapsed() < Duration::from_secs(60),
-                "no SCPI listener within 60 s; the log:\n{}",
-                s.log()
-            );
-            tokio::time::sleep(Duration::from_millis(200)).await;
-        }
-        s
-    }
-
-    fn log(&self) -> String {
-        std::fs::read_to_string(&self.log_path).unwrap_or_default()
-    }
-
-    /// Runs the pyvisa `script` (in `dir`) with `args` after the port; its stdout, checked
-    /// to have exited 0. The service's quick stops and refusals are printed, to read beside
-    /// a failure.
-    async fn client(
-        &self,
-        python: &std::path::Path,
-        dir: &std::path::Path,
-        script: &str,
-        args: &[&str],
-        within: Duration,
-    ) -> String {
-        let path = dir.join("client.py");
-        std::fs::File::create(&path)
-            .and_then(|mut f| f.write_all(script.as_bytes()))
-            .expect("the client script");
-        let client = tokio::process::Command::new(python)
-            .arg(&path)
-            .arg(self.scpi_port.to_string())
-            .args(args)
-            .output();
-        let client = tokio::time::timeout(within, client)
-            .await
-            .unwrap_or_else(|_| panic!("the pyvisa client within {within:?}"))
-            .expect("run the pyvisa client");
-        let out = String::from_utf8_lossy(&client.stdout).to_string();
-        assert!(
-            client.status.success(),
-            "the pyvisa client failed:\n{out}\n{}\nthe service's log:\n{}",
-            String::from_utf8_lossy(&client.stderr),
-            self.log()
-        );
-        println!("{out}");
-        for l in self.log().lines().filter(|l| {
-            l.contains("quick stop")
-                || l.contains("refused")
-                || l.contains("QUICK")
-                || l.contains("SCPI: sequence")
-        }) {
-            println!("service: {l}");
-        }
-        out
-    }
-
-    /// SIGTERM, and a clean exit within 30 s.
-    async fn stop(mut self) {
-        let pid = self.child.id().expect("the child's pid");
-        let kill = std::process::Command::new("kill")
-            .arg("-TERM")
-            .arg(pid.to_string())
-            .status()
-            .expect("run kill");
-        assert!(kill.success());
-        let status = tokio::time::timeout(Duration::from_secs(30), self.child.wait())
-            .await
-            .expect("ratebench exits within 30 s of SIGTERM")
-            .expect("wait for ratebench");
-        assert!(status.success(), "exit {status}; the log:\n{}", self.log());
-    }
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn pyvisa_drives_the_table_over_scpi() {
     let test = "pyvisa_drives_the_table_over_scpi";
@@ -540,7 +362,18 @@ async fn pyvisa_drives_the_table_over_scpi() {
     };
     let _x = exclusive().await;
     let dir = tempfile::tempdir().expect("temp dir");
-    let service = Service::start(dir.path(), 62, true, &[]).await;
+    // The supervisor's uncertainty bound lifted (0.01 rad/s -> 1e9): on this 2-core machine
+    // at a load average of 10 to 13, the bench in its own debug-build process published
+    // windows with u = 1.4e4 to 2.3e6 rad/s (a channel set that cannot see the rate), which
+    // latched the "uncertainty" quick stop during the start or the ramp in 4 runs of 4.
+    // This test is about the SCPI path; the quick stop it checks is the operator's. (Not
+    // for a sequence: such windows would be its reference.)
+    let options = ScpiOptions {
+        seed: 62,
+        lift_uncertainty: true,
+        ..ScpiOptions::default()
+    };
+    let service = ScpiService::start(dir.path(), &options).await;
     let out = service
         .client(
             &python,
@@ -680,32 +513,12 @@ fn seq_toml(first_rate: f64, extra: &str) -> String {
 
 /// The sequence client: argv = port, then the folder of the sequence files and outputs.
 const PYVISA_SEQUENCE_SCRIPT: &str = r#"
-import sys, time, os
-import pyvisa
-port = int(sys.argv[1])
 d = sys.argv[2]
-rm = pyvisa.ResourceManager("@py")
-t = rm.open_resource(f"TCPIP::127.0.0.1::{port}::SOCKET",
-                     read_termination="\n", write_termination="\n", timeout=10000)
-def out(k, v):
-    print(f"{k}={v}", flush=True)
 def q(s):
     return t.query(s)
 def err(cmd):
     t.write(cmd)
     return q("SYST:ERR?")
-def wait_idle():
-    end = time.time() + 60
-    state = ""
-    while time.time() < end:
-        state = q("STAT?")
-        if state == "IDLE":
-            break
-        if state == "QSTOP":
-            t.write("STOP:RESET")
-            q("SYST:ERR?")
-        time.sleep(0.2)
-    return state
 def poll(until_step=None, limit=120):
     """SEQ:STAT? every 0.2 s while RUNNING (or until the step reaches until_step)."""
     seen = []
@@ -806,6 +619,15 @@ fn num(s: &str) -> f64 {
         .unwrap_or_else(|e| panic!("{s:?} is not a number: {e}"))
 }
 
+/// The service on the bench of `seed` with the virtual DUT `dut` (`--virtual-dut`).
+fn with_dut(seed: u64, dut: &str) -> ScpiOptions {
+    ScpiOptions {
+        seed,
+        dut: Some(dut.into()),
+        ..ScpiOptions::default()
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn pyvisa_runs_a_sequence_and_polls_it() {
     let test = "pyvisa_runs_a_sequence_and_polls_it";
@@ -815,18 +637,16 @@ async fn pyvisa_runs_a_sequence_and_polls_it() {
     let _x = exclusive().await;
     let dir = tempfile::tempdir().expect("temp dir");
     let d = dir.path();
-    std::fs::write(d.join("dut.toml"), SEQ_DUT).expect("dut.toml");
     std::fs::write(d.join("seq.toml"), seq_toml(30.0, "")).expect("seq.toml");
     std::fs::write(d.join("bad.toml"), seq_toml(30.0, "setle_s = 2.0")).expect("bad.toml");
     std::fs::write(d.join("fast.toml"), seq_toml(5000.0, "")).expect("fast.toml");
-    let extra = ["--virtual-dut".into(), d.join("dut.toml").into_os_string()];
-    let service = Service::start(d, 63, false, &extra).await;
+    let service = ScpiService::start(d, &with_dut(63, SEQ_DUT)).await;
     let out = service
         .client(
             &python,
             d,
             PYVISA_SEQUENCE_SCRIPT,
-            &[d.to_str().expect("a UTF-8 temp dir")],
+            &[d.as_os_str()],
             Duration::from_secs(240),
         )
         .await;
@@ -909,22 +729,11 @@ async fn pyvisa_runs_a_sequence_and_polls_it() {
         out1.starts_with(d) && out1.display().to_string().contains("out1-"),
         "SEQ:OUTP? {output}"
     );
-    let results: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(out1.join("results.json")).expect("results.json"),
-    )
-    .expect("results.json is JSON");
-    let sf = results["scale_factor"].as_f64().expect("scale_factor");
-    let sf_u = results["scale_factor_u"].as_f64().expect("scale_factor_u");
-    println!("SF {sf} ± {sf_u}, true 1.0005");
     // The check that matters is the truth within 3 u; the bound on u only says the fit means
     // something (under 5 %). Measured u: 2.1e-5 to 8.2e-5 typically, 2.9e-3 to 1.3e-2 at a
     // load average of 11 when the table's fused reference had outlier windows in a dwell
     // (that step's input_rate_u 0.71 °/s); the analysis carries them into u, as it should.
-    assert!(sf_u > 0.0 && sf_u < 5e-2, "u(SF) = {sf_u}");
-    assert!(
-        (sf - 1.0005).abs() <= 3.0 * sf_u,
-        "SF {sf} ± {sf_u}: the true 1.0005 is outside 3 u"
-    );
+    let (sf, sf_u, results) = fitted_sf(&out1, "ASCII DUT", 1.0005);
     let f = fields(value(&out, "final"));
     assert_eq!(f[..4], ["DONE", "3", "3", nan], "{f:?}");
     assert!((num(f[4]) - sf).abs() <= 1e-9 * sf, "{f:?} vs {sf}");
@@ -951,9 +760,7 @@ async fn pyvisa_runs_a_sequence_and_polls_it() {
         );
     }
     assert_eq!(value(&out, "reason_done"), "\"\"");
-    let run: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out1.join("run.json")).expect("run.json"))
-            .expect("run.json is JSON");
+    let run = json(&out1.join("run.json"));
     assert_eq!(run["complete"], true);
     assert_eq!(run["virtual_dut"]["scale_factor"], 1.0005);
 
@@ -984,10 +791,7 @@ async fn pyvisa_runs_a_sequence_and_polls_it() {
         "rate after the abort: {rate_abort} °/s ({rates:?})"
     );
     let out3 = std::path::PathBuf::from(value(&out, "out3").trim_matches('"'));
-    let run3: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(out3.join("run.json")).expect("out3's run.json"),
-    )
-    .expect("run.json is JSON");
+    let run3 = json(&out3.join("run.json"));
     assert_eq!(run3["complete"], false);
     assert!(!out3.join("results.json").exists());
 
@@ -1021,26 +825,7 @@ const KVH_DUT: &str = "format = \"kvh\"\nscale_factor = 1.0005\nbias = 0.02\nwhi
 
 /// The sequence client for the KVH DUT: argv = port, the sequence file, the output prefix.
 const PYVISA_KVH_SCRIPT: &str = r#"
-import sys, time
-import pyvisa
-port, seq, prefix = int(sys.argv[1]), sys.argv[2], sys.argv[3]
-rm = pyvisa.ResourceManager("@py")
-t = rm.open_resource(f"TCPIP::127.0.0.1::{port}::SOCKET",
-                     read_termination="\n", write_termination="\n", timeout=10000)
-def out(k, v):
-    print(f"{k}={v}", flush=True)
-def wait_idle():
-    end = time.time() + 60
-    state = ""
-    while time.time() < end:
-        state = t.query("STAT?")
-        if state == "IDLE":
-            break
-        if state == "QSTOP":
-            t.write("STOP:RESET")
-            t.query("SYST:ERR?")
-        time.sleep(0.2)
-    return state
+seq, prefix = sys.argv[2], sys.argv[3]
 # A run that a quick stop of the machine's load ends is run again, at most 3 times.
 for attempt in range(3):
     out("ready", wait_idle())
@@ -1073,7 +858,6 @@ async fn pyvisa_runs_a_sequence_on_a_kvh_dut() {
     let _x = exclusive().await;
     let dir = tempfile::tempdir().expect("temp dir");
     let d = dir.path();
-    std::fs::write(d.join("dut.toml"), KVH_DUT).expect("dut.toml");
     let seq = seq_toml(30.0, "").replace(
         "link = { kind = \"ascii\", path = \"/dev/null\", columns = \"t,rate\" }",
         "link = { kind = \"kvh\", path = \"/dev/null\", field = \"gyro_z\", \
@@ -1081,8 +865,7 @@ async fn pyvisa_runs_a_sequence_on_a_kvh_dut() {
     );
     assert!(seq.contains("kvh"), "{seq}");
     std::fs::write(d.join("kvh-seq.toml"), &seq).expect("kvh-seq.toml");
-    let extra = ["--virtual-dut".into(), d.join("dut.toml").into_os_string()];
-    let service = Service::start(d, 64, false, &extra).await;
+    let service = ScpiService::start(d, &with_dut(64, KVH_DUT)).await;
     let seq_path = d.join("kvh-seq.toml");
     let prefix = d.join("kvh-out");
     let out = service
@@ -1090,10 +873,7 @@ async fn pyvisa_runs_a_sequence_on_a_kvh_dut() {
             &python,
             d,
             PYVISA_KVH_SCRIPT,
-            &[
-                seq_path.to_str().expect("UTF-8"),
-                prefix.to_str().expect("UTF-8"),
-            ],
+            &[seq_path.as_os_str(), prefix.as_os_str()],
             Duration::from_secs(400),
         )
         .await;
@@ -1101,24 +881,11 @@ async fn pyvisa_runs_a_sequence_on_a_kvh_dut() {
     let f = fields(value(&out, "final"));
     assert_eq!(f[..3], ["DONE", "3", "3"], "{f:?}");
     let output = std::path::PathBuf::from(value(&out, "output").trim_matches('"'));
-    let results: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(output.join("results.json")).expect("results.json"),
-    )
-    .expect("results.json is JSON");
-    let sf = results["scale_factor"].as_f64().expect("scale_factor");
-    let sf_u = results["scale_factor_u"].as_f64().expect("scale_factor_u");
-    println!("KVH DUT: SF {sf} ± {sf_u}, true 1.0005");
     // As in pyvisa_runs_a_sequence_and_polls_it: u under 5 % (2.1e-5 and 6.7e-5 measured at a
     // load average of 11 to 14; 2.9e-3 and 1.3e-2 in runs whose reference had outlier
     // windows).
-    assert!(sf_u > 0.0 && sf_u < 5e-2, "u(SF) = {sf_u}");
-    assert!(
-        (sf - 1.0005).abs() <= 3.0 * sf_u,
-        "SF {sf} ± {sf_u}: the true 1.0005 is outside 3 u"
-    );
-    let run: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(output.join("run.json")).expect("run.json"))
-            .expect("run.json is JSON");
+    fitted_sf(&output, "KVH DUT", 1.0005);
+    let run = json(&output.join("run.json"));
     // 200 frames/s over the whole run (about 20 s): thousands decoded, next to none lost to
     // a bad CRC (a frame cut when the port was opened mid-stream at most).
     let lines = run["dut_lines"].as_u64().expect("dut_lines");

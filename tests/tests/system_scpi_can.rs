@@ -11,15 +11,13 @@
 //!   Skipped (`SKIPPED:`) without python3 + pyvisa + pyvisa-py, a failure then with
 //!   `RATEBENCH_REQUIRE_TOOLS=1`.
 
-use std::io::Write as _;
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use ratebench_system_tests::{
-    TEST_TIMEOUTS, exclusive, find_tool, free_port, ratebench_binary, service_section,
-    skip_or_fail, write_bench_files,
+use ratebench_system_tests::exclusive;
+use ratebench_system_tests::scpi::{
+    ScpiOptions, ScpiService, fitted_sf, json, python_with_pyvisa, value,
 };
-use tokio::net::TcpStream;
 
 /// The virtual DUT's true parameters (ASCII on its pty; the CAN node takes the same ones).
 const DUT: &str = "scale_factor = 1.0005\nasymmetry = 0.0\nbias = 0.02\nwhite_noise = 0.02\n\
@@ -41,27 +39,7 @@ fn seq_toml(node: &str) -> String {
 /// argv = port, the folder of the sequence files and outputs. A run that a quick stop of
 /// the machine's load ends is run again, at most 3 times, for each of the two runs.
 const SCRIPT: &str = r#"
-import sys, time, os
-import pyvisa
-port = int(sys.argv[1])
 d = sys.argv[2]
-rm = pyvisa.ResourceManager("@py")
-t = rm.open_resource(f"TCPIP::127.0.0.1::{port}::SOCKET",
-                     read_termination="\n", write_termination="\n", timeout=10000)
-def out(k, v):
-    print(f"{k}={v}", flush=True)
-def wait_idle():
-    end = time.time() + 60
-    state = ""
-    while time.time() < end:
-        state = t.query("STAT?")
-        if state == "IDLE":
-            break
-        if state == "QSTOP":
-            t.write("STOP:RESET")
-            t.query("SYST:ERR?")
-        time.sleep(0.2)
-    return state
 path = lambda name: os.path.join(d, name)
 out("ready", wait_idle())
 t.write("*CLS")
@@ -88,145 +66,6 @@ for run in ("a", "b"):
 t.close()
 "#;
 
-fn python_with_pyvisa(test: &str) -> Option<PathBuf> {
-    let python = find_tool(test, "python3", "apt-get install python3")?;
-    let ok = std::process::Command::new(&python)
-        .args(["-c", "import pyvisa, pyvisa_py"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !ok {
-        skip_or_fail(
-            test,
-            "pyvisa or pyvisa-py not installed (pip install pyvisa pyvisa-py)",
-        );
-        return None;
-    }
-    Some(python)
-}
-
-/// The last `key=` line's value (a retried run reports each attempt; the last one counts).
-fn value<'a>(out: &'a str, key: &str) -> &'a str {
-    out.lines()
-        .rev()
-        .find_map(|l| l.strip_prefix(&format!("{key}=")))
-        .unwrap_or_else(|| panic!("no {key}= in the pyvisa output:\n{out}"))
-}
-
-/// `ratebench run --virtual --virtual-dut dir/dut.toml` with SCPI on a free port, its log in
-/// `dir`; killed when dropped.
-struct Service {
-    child: tokio::process::Child,
-    scpi_port: u16,
-    log_path: PathBuf,
-}
-
-impl Service {
-    async fn start(dir: &Path) -> Service {
-        let exe = ratebench_binary().expect("the ratebench executable");
-        let profile = write_bench_files(dir, 65).expect("bench files");
-        let bench = std::fs::read_to_string(dir.join("bench.toml")).expect("bench.toml");
-        // As in system_scpi.rs: the master's heartbeat every 500 ms (a loaded machine).
-        let service = service_section(&format!(
-            "{TEST_TIMEOUTS}\n[can]\nmaster = {{ node_id = 127, period_ms = 500 }}\n"
-        ))
-        .expect("service section");
-        let config = dir.join("service.toml");
-        std::fs::write(&config, format!("{bench}\n{service}")).expect("service config");
-        std::fs::write(dir.join("dut.toml"), DUT).expect("dut.toml");
-        let (scpi_port, http_port) = (free_port().expect("port"), free_port().expect("port"));
-        let log_path = dir.join("ratebench.log");
-        let log_file = std::fs::File::create(&log_path).expect("log file");
-        let child = tokio::process::Command::new(&exe)
-            .args(["run", "--virtual", "--virtual-config"])
-            .arg(&profile)
-            .arg("--virtual-dut")
-            .arg(dir.join("dut.toml"))
-            .arg("--config")
-            .arg(&config)
-            .arg("--listen")
-            .arg(format!("127.0.0.1:{http_port}"))
-            .arg("--scpi-listen")
-            .arg(format!("127.0.0.1:{scpi_port}"))
-            .stdout(std::process::Stdio::null())
-            .stderr(log_file)
-            .kill_on_drop(true)
-            .spawn()
-            .unwrap_or_else(|e| panic!("cannot start {}: {e}", exe.display()));
-        let s = Service {
-            child,
-            scpi_port,
-            log_path,
-        };
-        let t0 = Instant::now();
-        while TcpStream::connect(("127.0.0.1", scpi_port)).await.is_err() {
-            assert!(
-                t0.elapsed() < Duration::from_secs(60),
-                "no SCPI listener within 60 s; the log:\n{}",
-                s.log()
-            );
-            tokio::time::sleep(Duration::from_millis(200)).await;
-        }
-        s
-    }
-
-    fn log(&self) -> String {
-        std::fs::read_to_string(&self.log_path).unwrap_or_default()
-    }
-
-    /// Runs the client script; its stdout, checked to have exited 0.
-    async fn client(&self, python: &Path, dir: &Path) -> String {
-        let path = dir.join("client.py");
-        std::fs::File::create(&path)
-            .and_then(|mut f| f.write_all(SCRIPT.as_bytes()))
-            .expect("the client script");
-        let client = tokio::process::Command::new(python)
-            .arg(&path)
-            .arg(self.scpi_port.to_string())
-            .arg(dir)
-            .output();
-        let within = Duration::from_secs(600);
-        let client = tokio::time::timeout(within, client)
-            .await
-            .unwrap_or_else(|_| panic!("the pyvisa client within {within:?}"))
-            .expect("run the pyvisa client");
-        let out = String::from_utf8_lossy(&client.stdout).to_string();
-        assert!(
-            client.status.success(),
-            "the pyvisa client failed:\n{out}\n{}\nthe service's log:\n{}",
-            String::from_utf8_lossy(&client.stderr),
-            self.log()
-        );
-        println!("{out}");
-        for l in self.log().lines().filter(|l| {
-            l.contains("quick stop") || l.contains("refused") || l.contains("SCPI: sequence")
-        }) {
-            println!("service: {l}");
-        }
-        out
-    }
-
-    /// SIGTERM, and a clean exit within 30 s.
-    async fn stop(mut self) {
-        let pid = self.child.id().expect("the child's pid");
-        let kill = std::process::Command::new("kill")
-            .arg("-TERM")
-            .arg(pid.to_string())
-            .status()
-            .expect("run kill");
-        assert!(kill.success());
-        let status = tokio::time::timeout(Duration::from_secs(30), self.child.wait())
-            .await
-            .expect("ratebench exits within 30 s of SIGTERM")
-            .expect("wait for ratebench");
-        assert!(status.success(), "exit {status}; the log:\n{}", self.log());
-    }
-}
-
-fn json(p: &Path) -> serde_json::Value {
-    let text = std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
-}
-
 /// One run's checks: DONE 3 of 3, the true SF within 3 u, the DUT read from its TPDOs.
 fn check_run(out: &str, run: &str, d: &Path) {
     assert!(
@@ -237,17 +76,9 @@ fn check_run(out: &str, run: &str, d: &Path) {
     assert_eq!(f[..3], ["DONE", "3", "3"], "run {run}: {f:?}");
     let output = PathBuf::from(value(out, &format!("output_{run}")).trim_matches('"'));
     assert!(output.starts_with(d), "{}", output.display());
-    let results = json(&output.join("results.json"));
-    let sf = results["scale_factor"].as_f64().expect("scale_factor");
-    let sf_u = results["scale_factor_u"].as_f64().expect("scale_factor_u");
-    println!("CAN DUT over SCPI, run {run}: SF {sf} ± {sf_u}, true 1.0005");
     // As in system_scpi.rs: the truth within 3 u; u under 5 % only says the fit means
     // something.
-    assert!(sf_u > 0.0 && sf_u < 5e-2, "u(SF) = {sf_u}");
-    assert!(
-        (sf - 1.0005).abs() <= 3.0 * sf_u,
-        "SF {sf} ± {sf_u}: the true 1.0005 is outside 3 u"
-    );
+    fitted_sf(&output, &format!("CAN DUT over SCPI, run {run}"), 1.0005);
     let r = json(&output.join("run.json"));
     assert_eq!(r["complete"], true);
     assert_eq!(r["virtual_dut"]["scale_factor"], 1.0005);
@@ -273,8 +104,21 @@ async fn pyvisa_runs_a_sequence_on_a_can_dut() {
     std::fs::write(d.join("seq.toml"), seq_toml("0x30")).expect("seq.toml");
     // Node 5 is the bench's encoder.
     std::fs::write(d.join("clash.toml"), seq_toml("5")).expect("clash.toml");
-    let service = Service::start(d).await;
-    let out = service.client(&python, d).await;
+    let options = ScpiOptions {
+        seed: 65,
+        dut: Some(DUT.into()),
+        ..ScpiOptions::default()
+    };
+    let service = ScpiService::start(d, &options).await;
+    let out = service
+        .client(
+            &python,
+            d,
+            SCRIPT,
+            &[d.as_os_str()],
+            Duration::from_secs(600),
+        )
+        .await;
     assert_eq!(value(&out, "ready"), "IDLE");
     let e = value(&out, "err_clash");
     assert!(
