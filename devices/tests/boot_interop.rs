@@ -8,32 +8,10 @@ mod common;
 
 use std::time::Duration;
 
-use common::{Master, id_of};
+use common::{MEMORY_NODES, id_of, start_on_memory};
 use ratebench_canopen::boot::{BootOptions, BootSet, NodeSetup};
 use ratebench_canopen::emcy::Emcy;
 use ratebench_canopen::master::MasterHeartbeatSetup;
-use ratebench_devices::{CanBusChoice, MEMORY_BUS_CAPACITY, VirtualBench};
-use ratebench_link::MemoryBus;
-
-const NODES: &str = r#"
-[can]
-bus = "memory"
-
-[can.encoder]
-node = 5
-units_per_revolution = 16777216
-heartbeat_ms = 50
-
-[can.accelerometer]
-node = 6
-tangential = { byte_offset = 0, type = "f32", scale = 1.0 }
-centripetal = { byte_offset = 4, type = "f32", scale = 1.0 }
-heartbeat_ms = 50
-
-[can.drive]
-node = 1
-heartbeat_ms = 50
-"#;
 
 /// What a service would configure: identity checked, the drive's PDOs as the service uses
 /// them, the encoder's TPDO1 with the speed too, heartbeats both ways.
@@ -74,12 +52,7 @@ struct Setups {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_boot_up_master_configures_and_starts_every_virtual_node() {
-    let bus = MemoryBus::new("boot", MEMORY_BUS_CAPACITY);
-    let (tx, rx) = bus.open();
-    let bench = VirtualBench::start(common::profile(NODES), CanBusChoice::Memory(bus))
-        .await
-        .unwrap();
-    let mut m = Master::new(tx, rx);
+    let (bench, mut m) = start_on_memory("boot", common::profile(MEMORY_NODES)).await;
     let setups: Setups = toml::from_str(SETUPS).unwrap();
     let master = MasterHeartbeatSetup {
         node_id: ratebench_canopen::NodeId::new(127).unwrap(),

@@ -6,7 +6,7 @@ mod common;
 
 use std::time::Duration;
 
-use common::{Master, count, data_of, id_of};
+use common::{MEMORY_NODES, Master, count, data_of, id_of, start_on_memory};
 use embedded_can::Frame as _;
 use ratebench_canopen::NodeId;
 use ratebench_canopen::accel::AccelConfig;
@@ -17,45 +17,20 @@ use ratebench_canopen::heartbeat::{Heartbeat, HeartbeatConsumer, HeartbeatEvent}
 use ratebench_canopen::nmt::NmtState;
 use ratebench_canopen::pdo::PdoMapping;
 use ratebench_canopen::sdo::{ExpeditedData, SdoOutcome, SdoTransaction};
-use ratebench_devices::{CanBusChoice, MEMORY_BUS_CAPACITY, VirtualBench};
-use ratebench_link::{CanFrame, MemoryBus};
-
-const NODES: &str = r#"
-[can]
-bus = "memory"
-
-[can.encoder]
-node = 5
-units_per_revolution = 16777216
-heartbeat_ms = 50
-
-[can.accelerometer]
-node = 6
-tangential = { byte_offset = 0, type = "f32", scale = 1.0 }
-centripetal = { byte_offset = 4, type = "f32", scale = 1.0 }
-heartbeat_ms = 50
-
-[can.drive]
-node = 1
-heartbeat_ms = 50
-"#;
+use ratebench_devices::VirtualBench;
+use ratebench_link::CanFrame;
 
 fn node(n: u8) -> NodeId {
     NodeId::new(n).unwrap()
 }
 
 async fn start() -> (VirtualBench, Master) {
-    let bus = MemoryBus::new("test", MEMORY_BUS_CAPACITY);
-    let (tx, rx) = bus.open();
-    let bench = VirtualBench::start(common::profile(NODES), CanBusChoice::Memory(bus))
-        .await
-        .unwrap();
-    (bench, Master::new(tx, rx))
+    start_on_memory("test", common::profile(MEMORY_NODES)).await
 }
 
-/// Reads an object over SDO.
-async fn sdo_read(m: &mut Master, n: u8, index: u16, sub: u8) -> Result<u32, String> {
-    let t = SdoTransaction::upload(node(n), index, sub, m.now(), Duration::from_secs(2));
+/// Runs one SDO transaction to its outcome (3 s for each reply); an abort or a timeout as
+/// text.
+async fn sdo(m: &mut Master, t: SdoTransaction) -> Result<SdoOutcome, String> {
     m.tx.send(t.request_frame().unwrap()).await.unwrap();
     loop {
         let Some((f, _)) = m.recv(Duration::from_secs(3)).await.unwrap() else {
@@ -63,10 +38,18 @@ async fn sdo_read(m: &mut Master, n: u8, index: u16, sub: u8) -> Result<u32, Str
         };
         match t.on_frame(&f) {
             None => continue,
-            Some(Ok(SdoOutcome::Uploaded(d))) => return Ok(d.to_u32()),
-            Some(Ok(other)) => return Err(format!("{other:?}")),
+            Some(Ok(outcome)) => return Ok(outcome),
             Some(Err(e)) => return Err(e.to_string()),
         }
+    }
+}
+
+/// Reads an object over SDO.
+async fn sdo_read(m: &mut Master, n: u8, index: u16, sub: u8) -> Result<u32, String> {
+    let t = SdoTransaction::upload(node(n), index, sub, m.now(), Duration::from_secs(2));
+    match sdo(m, t).await? {
+        SdoOutcome::Uploaded(d) => Ok(d.to_u32()),
+        other => Err(format!("{other:?}")),
     }
 }
 
@@ -79,18 +62,73 @@ async fn sdo_write(m: &mut Master, n: u8, index: u16, sub: u8, data: &[u8]) -> R
         m.now(),
         Duration::from_secs(2),
     );
-    m.tx.send(t.request_frame().unwrap()).await.unwrap();
-    loop {
-        let Some((f, _)) = m.recv(Duration::from_secs(3)).await.unwrap() else {
-            return Err("no SDO reply".into());
-        };
-        match t.on_frame(&f) {
-            None => continue,
-            Some(Ok(SdoOutcome::Downloaded)) => return Ok(()),
-            Some(Ok(other)) => return Err(format!("{other:?}")),
-            Some(Err(e)) => return Err(e.to_string()),
-        }
+    match sdo(m, t).await? {
+        SdoOutcome::Downloaded => Ok(()),
+        other => Err(format!("{other:?}")),
     }
+}
+
+/// `n` SYNCs 5 ms apart, each followed by the frames `each`, and `settle_ms` after: every
+/// frame heard meanwhile.
+async fn syncs_5ms(m: &mut Master, n: usize, settle_ms: u64, each: &[CanFrame]) -> Vec<CanFrame> {
+    m.syncs(
+        n,
+        Duration::from_millis(5),
+        Duration::from_millis(settle_ms),
+        |_| each.to_vec(),
+    )
+    .await
+}
+
+/// The encoder's decoder: node 5, 2^24 units per revolution (as in `MEMORY_NODES`).
+fn encoder5() -> Encoder {
+    let mut ec = EncoderConfig::new(node(5));
+    ec.units_per_revolution = 1 << 24;
+    Encoder::new(ec).unwrap()
+}
+
+/// The accelerometer's decoder: node 6, two f32 in g (as in `MEMORY_NODES`).
+fn accel6() -> AccelConfig {
+    toml::from_str(
+        "node = 6\ntangential = { byte_offset = 0, type = \"f32\", scale = 1.0 }\n\
+         centripetal = { byte_offset = 4, type = \"f32\", scale = 1.0 }",
+    )
+    .unwrap()
+}
+
+/// The drive's EMCYs (COB-ID 0x081) among `frames`, decoded.
+fn drive_emcys(frames: &[CanFrame]) -> Vec<Emcy> {
+    frames
+        .iter()
+        .filter(|f| id_of(f) == 0x081)
+        .map(|f| Emcy::decode(f).unwrap())
+        .collect()
+}
+
+/// Heartbeat events from `hb` (frames heard and its own polls) for up to `within`, until
+/// `until` is among them; then that some were a timeout of `n` and that `until` came.
+async fn heartbeat_timeout_then(
+    m: &mut Master,
+    hb: &mut HeartbeatConsumer,
+    n: u8,
+    within: Duration,
+    until: HeartbeatEvent,
+) {
+    let mut events = Vec::new();
+    let deadline = m.now() + within;
+    while m.now() < deadline && !events.contains(&until) {
+        if let Ok(Some((f, at))) = m.recv(Duration::from_millis(20)).await {
+            events.extend(hb.on_frame(&f, at).unwrap());
+        }
+        events.extend(hb.poll(m.now()));
+    }
+    assert!(
+        events
+            .iter()
+            .any(|e| matches!(e, HeartbeatEvent::Timeout { node: t, .. } if *t == node(n))),
+        "{events:?}"
+    );
+    assert!(events.contains(&until), "{events:?}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -125,14 +163,7 @@ async fn nodes_boot_pre_operational_and_send_pdos_after_start_on_every_sync() {
     }
 
     m.nmt_start_all().await;
-    let frames = m
-        .syncs(
-            40,
-            Duration::from_millis(5),
-            Duration::from_millis(200),
-            |_| vec![],
-        )
-        .await;
+    let frames = syncs_5ms(&mut m, 40, 200, &[]).await;
     assert_eq!(m.lost, 0);
     for id in [0x185, 0x186, 0x181, 0x281] {
         assert_eq!(count(&frames, id), 40, "PDO {id:#x}: one per SYNC");
@@ -144,9 +175,7 @@ async fn nodes_boot_pre_operational_and_send_pdos_after_start_on_every_sync() {
         "operational heartbeat"
     );
     // The PDOs decode with the protocol crate, and carry the simulated sensors.
-    let mut ec = EncoderConfig::new(node(5));
-    ec.units_per_revolution = 1 << 24;
-    let enc = Encoder::new(ec).unwrap();
+    let enc = encoder5();
     let truth = bench.true_state();
     let f = frames.iter().rev().find(|f| id_of(f) == 0x185).unwrap();
     let r = enc.decode(f).unwrap().unwrap();
@@ -156,11 +185,7 @@ async fn nodes_boot_pre_operational_and_send_pdos_after_start_on_every_sync() {
     let err = (angle + 1.0).rem_euclid(std::f64::consts::TAU) - 1.0;
     assert!(err.abs() < 3e-5, "encoder reads {angle} rad at rest");
     assert!(truth.omega_rad_s.abs() < 1e-9);
-    let accel: AccelConfig = toml::from_str(
-        "node = 6\ntangential = { byte_offset = 0, type = \"f32\", scale = 1.0 }\n\
-         centripetal = { byte_offset = 4, type = \"f32\", scale = 1.0 }",
-    )
-    .unwrap();
+    let accel = accel6();
     let f = frames.iter().rev().find(|f| id_of(f) == 0x186).unwrap();
     let a = accel.decode(f).unwrap().unwrap();
     // At rest: the accelerometers' biases b0 ± d (2e-4 ± 5e-5 g, -1e-4 ± 5e-5 g) and noise.
@@ -189,9 +214,7 @@ async fn injected_can_faults_show_as_missing_pdos_bad_frames_and_missing_heartbe
     let (bench, mut m) = start().await;
     m.nmt_start_all().await;
     let enc = bench.faults().encoder.clone().unwrap();
-    let mut ec = EncoderConfig::new(node(5));
-    ec.units_per_revolution = 1 << 24;
-    let decoder = Encoder::new(ec).unwrap();
+    let decoder = encoder5();
     // Settle: every node operational.
     m.collect(Duration::from_millis(100)).await;
 
@@ -203,14 +226,7 @@ async fn injected_can_faults_show_as_missing_pdos_bad_frames_and_missing_heartbe
     m.collect(Duration::from_millis(100)).await;
     enc.drop_next(3);
     enc.corrupt_next(2);
-    let frames = m
-        .syncs(
-            30,
-            Duration::from_millis(5),
-            Duration::from_millis(200),
-            |_| vec![],
-        )
-        .await;
+    let frames = syncs_5ms(&mut m, 30, 200, &[]).await;
     let pdos = data_of(&frames, 0x185);
     assert_eq!(pdos.len(), 30 - 3, "3 dropped");
     let bad = frames
@@ -231,48 +247,16 @@ async fn injected_can_faults_show_as_missing_pdos_bad_frames_and_missing_heartbe
     let mut hb = HeartbeatConsumer::new();
     hb.watch(node(5), Duration::from_millis(200), m.now());
     enc.stall(Duration::from_millis(600));
-    let mut events = Vec::new();
-    let deadline = m.now() + Duration::from_secs(3);
-    while m.now() < deadline && !events.contains(&HeartbeatEvent::Recovered(node(5))) {
-        if let Ok(Some((f, at))) = m.recv(Duration::from_millis(20)).await {
-            events.extend(hb.on_frame(&f, at).unwrap());
-        }
-        events.extend(hb.poll(m.now()));
-    }
-    assert!(
-        events
-            .iter()
-            .any(|e| matches!(e, HeartbeatEvent::Timeout { node: n, .. } if *n == node(5))),
-        "{events:?}"
-    );
-    assert!(
-        events.contains(&HeartbeatEvent::Recovered(node(5))),
-        "{events:?}"
-    );
+    let recovered = HeartbeatEvent::Recovered(node(5));
+    heartbeat_timeout_then(&mut m, &mut hb, 5, Duration::from_secs(3), recovered).await;
 
     // Vanish: silent, then a boot-up message and pre-operational again.
     let drive = bench.faults().drive.clone().unwrap();
     drive.vanish(Duration::from_millis(400));
     let mut hb = HeartbeatConsumer::new();
     hb.watch(node(1), Duration::from_millis(200), m.now());
-    let mut events = Vec::new();
-    let deadline = m.now() + Duration::from_secs(4);
-    while m.now() < deadline && !events.contains(&HeartbeatEvent::BootUp(node(1))) {
-        if let Ok(Some((f, at))) = m.recv(Duration::from_millis(20)).await {
-            events.extend(hb.on_frame(&f, at).unwrap());
-        }
-        events.extend(hb.poll(m.now()));
-    }
-    assert!(
-        events
-            .iter()
-            .any(|e| matches!(e, HeartbeatEvent::Timeout { node: n, .. } if *n == node(1))),
-        "{events:?}"
-    );
-    assert!(
-        events.contains(&HeartbeatEvent::BootUp(node(1))),
-        "{events:?}"
-    );
+    let boot_up = HeartbeatEvent::BootUp(node(1));
+    heartbeat_timeout_then(&mut m, &mut hb, 1, Duration::from_secs(4), boot_up).await;
     let after = m.collect(Duration::from_millis(150)).await;
     let hb1 = after.iter().find(|(f, _)| id_of(f) == 0x701).unwrap();
     assert_eq!(
@@ -293,6 +277,11 @@ fn rpdo1(controlword: u16, torque_permille: i16) -> CanFrame {
         mode: cia402::Mode::CyclicSyncTorque.code(),
     };
     m.pack_frame(0x201, &cmd.raw_values(&m).unwrap()).unwrap()
+}
+
+/// The drive's state by its last TPDO1 among `frames`.
+fn drive_state(frames: &[CanFrame]) -> DriveState {
+    DriveState::from_statusword(statusword(frames).unwrap()).unwrap()
 }
 
 fn statusword(frames: &[CanFrame]) -> Option<u16> {
@@ -320,13 +309,7 @@ async fn start_and_enable_with_100_permille(bench: &VirtualBench, m: &mut Master
 /// returns once the plant sees 0.2 N·m (else fails with `what`).
 async fn enable_with_100_permille(bench: &VirtualBench, m: &mut Master, words: &[u16], what: &str) {
     for &word in words {
-        m.syncs(
-            4,
-            Duration::from_millis(5),
-            Duration::from_millis(20),
-            |_| vec![rpdo1(word, 100)],
-        )
-        .await;
+        syncs_5ms(m, 4, 20, &[rpdo1(word, 100)]).await;
     }
     bench
         .wait_until(Duration::from_secs(3), |s| s.commanded_torque_nm == 0.2)
@@ -343,14 +326,7 @@ async fn the_drive_applies_no_torque_before_operation_enabled_and_stops_on_quick
     // "shutdown" and "switch on": no torque reaches the plant.
     for word in [cw::DISABLE_VOLTAGE, cw::SHUTDOWN, cw::SWITCH_ON] {
         truth.borrow_and_update();
-        let frames = m
-            .syncs(
-                20,
-                Duration::from_millis(5),
-                Duration::from_millis(50),
-                |_| vec![rpdo1(word, 250)],
-            )
-            .await;
+        let frames = syncs_5ms(&mut m, 20, 50, &[rpdo1(word, 250)]).await;
         let s = *truth.borrow();
         assert_eq!(s.commanded_torque_nm, 0.0, "cw {word:#x}");
         assert_eq!(s.motor_torque_nm, 0.0, "cw {word:#x}");
@@ -365,14 +341,7 @@ async fn the_drive_applies_no_torque_before_operation_enabled_and_stops_on_quick
     let mut master = cia402::Master::new(Goal::OperationEnabled);
     let mut word = cw::SWITCH_ON;
     for _ in 0..20 {
-        let frames = m
-            .syncs(
-                2,
-                Duration::from_millis(5),
-                Duration::from_millis(20),
-                |_| vec![rpdo1(word, 250)],
-            )
-            .await;
+        let frames = syncs_5ms(&mut m, 2, 20, &[rpdo1(word, 250)]).await;
         let sw = statusword(&frames).unwrap();
         if DriveState::from_statusword(sw).unwrap() == DriveState::OperationEnabled {
             break;
@@ -387,13 +356,7 @@ async fn the_drive_applies_no_torque_before_operation_enabled_and_stops_on_quick
         .expect("torque applied in operation enabled");
     assert_eq!(s.commanded_torque_nm, 0.5);
     // Spin up for a while (0.5 N·m against ~0.06 N·m of friction, J = 0.5 kg·m²).
-    m.syncs(
-        60,
-        Duration::from_millis(5),
-        Duration::from_millis(0),
-        |_| vec![rpdo1(cw::ENABLE_OPERATION, 250)],
-    )
-    .await;
+    syncs_5ms(&mut m, 60, 0, &[rpdo1(cw::ENABLE_OPERATION, 250)]).await;
     let spinning = bench.true_state();
     assert!(spinning.omega_rad_s > 0.05, "{spinning:?}");
 
@@ -404,13 +367,7 @@ async fn the_drive_applies_no_torque_before_operation_enabled_and_stops_on_quick
     let deadline = tokio::time::Instant::now() + Duration::from_secs(5);
     let mut stopped = None;
     while tokio::time::Instant::now() < deadline {
-        m.syncs(
-            1,
-            Duration::from_millis(5),
-            Duration::from_millis(0),
-            |_| vec![rpdo1(cw::QUICK_STOP, 250)],
-        )
-        .await;
+        syncs_5ms(&mut m, 1, 0, &[rpdo1(cw::QUICK_STOP, 250)]).await;
         let s = *rx.borrow_and_update();
         if s.drive_state == Some(DriveState::QuickStopActive) {
             seen_quick_stop = true;
@@ -437,13 +394,7 @@ async fn the_drive_applies_no_torque_before_operation_enabled_and_stops_on_quick
     assert_eq!(s.commanded_torque_nm, 0.0);
     assert!(s.omega_rad_s.abs() < 0.05, "{s:?}");
     // The commanded 250 ‰ is still in the RPDOs, and still not applied.
-    m.syncs(
-        20,
-        Duration::from_millis(5),
-        Duration::from_millis(20),
-        |_| vec![rpdo1(cw::QUICK_STOP, 250)],
-    )
-    .await;
+    syncs_5ms(&mut m, 20, 20, &[rpdo1(cw::QUICK_STOP, 250)]).await;
     assert_eq!(bench.true_state().commanded_torque_nm, 0.0);
     bench.shutdown().await;
 }
@@ -461,43 +412,17 @@ async fn a_drive_fault_sends_emcy_cuts_the_torque_and_resets_only_once_cleared()
     let e = Emcy::decode(&f).unwrap();
     assert_eq!((e.node, e.error_code), (node(1), 0x2310));
     assert_ne!(e.error_register & 1, 0);
-    let frames = m
-        .syncs(
-            5,
-            Duration::from_millis(5),
-            Duration::from_millis(50),
-            |_| vec![rpdo1(cw::ENABLE_OPERATION, 100)],
-        )
-        .await;
-    assert_eq!(
-        DriveState::from_statusword(statusword(&frames).unwrap()).unwrap(),
-        DriveState::Fault
-    );
+    let frames = syncs_5ms(&mut m, 5, 50, &[rpdo1(cw::ENABLE_OPERATION, 100)]).await;
+    assert_eq!(drive_state(&frames), DriveState::Fault);
     let s = bench.true_state();
     assert_eq!(s.commanded_torque_nm, 0.0);
     assert_eq!(sdo_read(&mut m, 1, 0x1001, 0).await.unwrap() & 1, 1);
     // A fault reset while the fault is present is refused.
     for word in [0, cw::FAULT_RESET] {
-        m.syncs(
-            3,
-            Duration::from_millis(5),
-            Duration::from_millis(30),
-            |_| vec![rpdo1(word, 100)],
-        )
-        .await;
+        syncs_5ms(&mut m, 3, 30, &[rpdo1(word, 100)]).await;
     }
-    let frames = m
-        .syncs(
-            2,
-            Duration::from_millis(5),
-            Duration::from_millis(30),
-            |_| vec![],
-        )
-        .await;
-    assert_eq!(
-        DriveState::from_statusword(statusword(&frames).unwrap()).unwrap(),
-        DriveState::Fault
-    );
+    let frames = syncs_5ms(&mut m, 2, 30, &[]).await;
+    assert_eq!(drive_state(&frames), DriveState::Fault);
     assert_eq!(sdo_read(&mut m, 1, 0x603F, 0).await.unwrap(), 0x2310);
     // Cleared: the drive stays in fault (0x1001 and 0x603F keep the fault, no EMCY yet) until
     // the master resets it; then EMCY 0000 with the error register 0.
@@ -511,35 +436,13 @@ async fn a_drive_fault_sends_emcy_cuts_the_torque_and_resets_only_once_cleared()
     assert_eq!(sdo_read(&mut m, 1, 0x603F, 0).await.unwrap(), 0x2310);
     let mut reset_frames = Vec::new();
     for word in [0, cw::FAULT_RESET] {
-        reset_frames.extend(
-            m.syncs(
-                3,
-                Duration::from_millis(5),
-                Duration::from_millis(30),
-                |_| vec![rpdo1(word, 100)],
-            )
-            .await,
-        );
+        reset_frames.extend(syncs_5ms(&mut m, 3, 30, &[rpdo1(word, 100)]).await);
     }
-    let emcy: Vec<Emcy> = reset_frames
-        .iter()
-        .filter(|f| id_of(f) == 0x081)
-        .map(|f| Emcy::decode(f).unwrap())
-        .collect();
+    let emcy = drive_emcys(&reset_frames);
     assert_eq!(emcy.len(), 1, "{emcy:?}");
     assert_eq!((emcy[0].error_code, emcy[0].error_register), (0, 0));
-    let frames = m
-        .syncs(
-            2,
-            Duration::from_millis(5),
-            Duration::from_millis(30),
-            |_| vec![],
-        )
-        .await;
-    assert_eq!(
-        DriveState::from_statusword(statusword(&frames).unwrap()).unwrap(),
-        DriveState::SwitchOnDisabled
-    );
+    let frames = syncs_5ms(&mut m, 2, 30, &[]).await;
+    assert_eq!(drive_state(&frames), DriveState::SwitchOnDisabled);
     assert_eq!(sdo_read(&mut m, 1, 0x1001, 0).await.unwrap(), 0);
     assert_eq!(sdo_read(&mut m, 1, 0x603F, 0).await.unwrap(), 0);
     assert_eq!(drive.counts().emcy_sent, 2);
@@ -567,13 +470,7 @@ async fn in_csv_mode_the_drive_closes_its_velocity_loop_on_the_plant() {
     sdo_write(&mut m, 1, 0x6060, 0, &[9]).await.unwrap();
     assert_eq!(sdo_read(&mut m, 1, 0x6061, 0).await.unwrap(), 9);
     for word in [cw::SHUTDOWN, cw::ENABLE_OPERATION] {
-        m.syncs(
-            4,
-            Duration::from_millis(5),
-            Duration::from_millis(10),
-            |_| vec![rpdo2(word, 200)],
-        )
-        .await;
+        syncs_5ms(&mut m, 4, 10, &[rpdo2(word, 200)]).await;
     }
     bench
         .wait_until(Duration::from_secs(8), |s| {
@@ -592,14 +489,7 @@ async fn in_csv_mode_the_drive_closes_its_velocity_loop_on_the_plant() {
     assert!((s.omega_rad_s - 0.2).abs() < 0.01, "{s:?}");
     assert_eq!(s.drive_state, Some(DriveState::OperationEnabled));
     // TPDO2 reports the velocity in the drive's units (1000 per rad/s).
-    let frames = m
-        .syncs(
-            3,
-            Duration::from_millis(5),
-            Duration::from_millis(30),
-            |_| vec![rpdo2(cw::ENABLE_OPERATION, 200)],
-        )
-        .await;
+    let frames = syncs_5ms(&mut m, 3, 30, &[rpdo2(cw::ENABLE_OPERATION, 200)]).await;
     let t2 = PdoMapping::from_raw(&cia402::DEFAULT_TPDO2).unwrap();
     let f = frames.iter().rev().find(|f| id_of(f) == 0x281).unwrap();
     let mut fb = DriveFeedback::default();
@@ -614,22 +504,12 @@ async fn in_csv_mode_the_drive_closes_its_velocity_loop_on_the_plant() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_encoder_on_its_cyclic_timer_sends_without_sync_and_follows_0x6200() {
-    let bus = MemoryBus::new("test", MEMORY_BUS_CAPACITY);
-    let (tx, rx) = bus.open();
     let profile = common::profile(
         "[can]\nbus = \"memory\"\n[can.encoder]\nnode = 5\ntransmission = 255\ncyclic_timer_ms = 10\nheartbeat_ms = 0\n",
     );
-    let bench = VirtualBench::start(profile, CanBusChoice::Memory(bus))
-        .await
-        .unwrap();
-    let mut m = Master::new(tx, rx);
+    let (bench, mut m) = start_on_memory("test", profile).await;
     m.nmt_start_all().await;
-    let heard: Vec<CanFrame> = m
-        .collect(Duration::from_millis(500))
-        .await
-        .into_iter()
-        .map(|(f, _)| f)
-        .collect();
+    let heard: Vec<CanFrame> = m.frames(Duration::from_millis(500)).await;
     let n = count(&heard, 0x185);
     // 50 due in 500 ms; a loaded machine may skip some ticks, never add any.
     assert!((5..=52).contains(&n), "{n} timer PDOs in 500 ms");
@@ -638,12 +518,7 @@ async fn an_encoder_on_its_cyclic_timer_sends_without_sync_and_follows_0x6200() 
         .await
         .unwrap();
     m.collect(Duration::from_millis(30)).await;
-    let heard: Vec<CanFrame> = m
-        .collect(Duration::from_millis(300))
-        .await
-        .into_iter()
-        .map(|(f, _)| f)
-        .collect();
+    let heard: Vec<CanFrame> = m.frames(Duration::from_millis(300)).await;
     assert_eq!(count(&heard, 0x185), 0);
     bench.shutdown().await;
 }
@@ -656,25 +531,12 @@ async fn a_stalled_drive_goes_silent_but_obeys_and_a_vanished_one_applies_no_tor
     // Stalled: no heartbeat, no TPDO, yet the torque stays on (the dangerous case the service
     // must catch by its heartbeat timeout) and a quick stop in the RPDO still works.
     drive.stall(Duration::from_millis(800));
-    let frames = m
-        .syncs(
-            40,
-            Duration::from_millis(5),
-            Duration::from_millis(0),
-            |_| vec![rpdo1(cw::ENABLE_OPERATION, 100)],
-        )
-        .await;
+    let frames = syncs_5ms(&mut m, 40, 0, &[rpdo1(cw::ENABLE_OPERATION, 100)]).await;
     for id in [0x181, 0x281, 0x701] {
         assert_eq!(count(&frames, id), 0, "{id:#x} while stalled");
     }
     assert_eq!(bench.true_state().commanded_torque_nm, 0.2);
-    m.syncs(
-        4,
-        Duration::from_millis(5),
-        Duration::from_millis(0),
-        |_| vec![rpdo1(cw::QUICK_STOP, 100)],
-    )
-    .await;
+    syncs_5ms(&mut m, 4, 0, &[rpdo1(cw::QUICK_STOP, 100)]).await;
     let s = bench
         .wait_until(Duration::from_secs(5), |s| {
             s.drive_state == Some(DriveState::SwitchOnDisabled) && s.commanded_torque_nm == 0.0
@@ -803,17 +665,8 @@ async fn the_master_heartbeat_lost_the_drive_quick_stops_within_the_consumer_tim
         .expect("quick stop done: switch on disabled");
     assert_eq!(s2.commanded_torque_nm, 0.0);
     assert!(s.omega_rad_s.abs() <= 0.005);
-    let heard: Vec<CanFrame> = m
-        .collect(Duration::from_millis(50))
-        .await
-        .into_iter()
-        .map(|(f, _)| f)
-        .collect();
-    let emcy: Vec<Emcy> = heard
-        .iter()
-        .filter(|f| id_of(f) == 0x081)
-        .map(|f| Emcy::decode(f).unwrap())
-        .collect();
+    let heard: Vec<CanFrame> = m.frames(Duration::from_millis(50)).await;
+    let emcy = drive_emcys(&heard);
     assert_eq!(
         emcy.iter()
             .map(|e| (e.error_code, e.error_register))
@@ -870,22 +723,13 @@ async fn rpdos_that_stop_past_their_deadline_quick_stop_the_drive() {
         .await
         .unwrap();
     start_and_enable_with_100_permille(&bench, &mut m).await;
-    m.syncs(100, Duration::from_millis(5), Duration::ZERO, |_| {
-        vec![rpdo1(cw::ENABLE_OPERATION, 100)]
-    })
-    .await;
+    syncs_5ms(&mut m, 100, 0, &[rpdo1(cw::ENABLE_OPERATION, 100)]).await;
     let last = tokio::time::Instant::now();
     // SYNCs go on; the RPDOs stop.
-    let frames = m
-        .syncs(30, Duration::from_millis(5), Duration::ZERO, |_| vec![])
-        .await;
+    let frames = syncs_5ms(&mut m, 30, 0, &[]).await;
     let s = bench.true_state();
     assert_ne!(s.drive_state, Some(DriveState::OperationEnabled));
-    let emcy: Vec<Emcy> = frames
-        .iter()
-        .filter(|f| id_of(f) == 0x081)
-        .map(|f| Emcy::decode(f).unwrap())
-        .collect();
+    let emcy = drive_emcys(&frames);
     assert_eq!(emcy.len(), 1, "{emcy:?}");
     assert_eq!(emcy[0].error_code, 0x8250);
     // When it stopped: the first TPDO1 without operation enabled, 5 ms apart.
@@ -1022,19 +866,9 @@ async fn the_sync_counter_overflow_value_is_checked_and_counted_syncs_are_answer
     let mut heard = Vec::new();
     for k in 0..20u8 {
         m.send(0x080, &[k % 8 + 1]).await;
-        heard.extend(
-            m.collect(Duration::from_millis(5))
-                .await
-                .into_iter()
-                .map(|(f, _)| f),
-        );
+        heard.extend(m.frames(Duration::from_millis(5)).await);
     }
-    heard.extend(
-        m.collect(Duration::from_millis(100))
-            .await
-            .into_iter()
-            .map(|(f, _)| f),
-    );
+    heard.extend(m.frames(Duration::from_millis(100)).await);
     let n = count(&heard, 0x185);
     assert!(
         (18..=20).contains(&n),
@@ -1069,11 +903,7 @@ async fn syncs_faster_than_the_physics_each_get_a_reading_of_their_own() {
             |_| vec![],
         )
         .await;
-    let accel: AccelConfig = toml::from_str(
-        "node = 6\ntangential = { byte_offset = 0, type = \"f32\", scale = 1.0 }\n\
-         centripetal = { byte_offset = 4, type = \"f32\", scale = 1.0 }",
-    )
-    .unwrap();
+    let accel = accel6();
     let readings: Vec<(f64, f64)> = frames
         .iter()
         .filter(|f| id_of(f) == 0x186)
@@ -1104,9 +934,7 @@ async fn syncs_faster_than_the_physics_each_get_a_reading_of_their_own() {
         let s = sd(x);
         assert!((2.4e-5..3.6e-5).contains(&s), "{what}: sd {s} g, law 3e-5");
     }
-    let mut ec = EncoderConfig::new(node(5));
-    ec.units_per_revolution = 1 << 24;
-    let enc = Encoder::new(ec).unwrap();
+    let enc = encoder5();
     let angles: Vec<f64> = frames
         .iter()
         .filter(|f| id_of(f) == 0x185)

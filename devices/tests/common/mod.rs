@@ -7,8 +7,8 @@ use std::time::Duration;
 
 use embedded_can::Frame as _;
 use ratebench_canopen::standard_data_id;
-use ratebench_devices::VirtualBenchConfig;
-use ratebench_link::{CanEvent, CanFrame, CanRx, CanTx};
+use ratebench_devices::{CanBusChoice, MEMORY_BUS_CAPACITY, VirtualBench, VirtualBenchConfig};
+use ratebench_link::{CanEvent, CanFrame, CanRx, CanTx, MemoryBus};
 use tokio::time::Instant;
 
 /// A profile on the crate's own bench.toml, with `body` for the devices.
@@ -17,6 +17,40 @@ pub fn profile(body: &str) -> VirtualBenchConfig {
     let text = format!("bench = \"{bench}\"\nseed = 11\n{body}");
     VirtualBenchConfig::from_toml(&text, "test-profile.toml", Path::new("."))
         .unwrap_or_else(|e| panic!("test profile refused: {e}"))
+}
+
+/// The three CANopen nodes on an in-memory bus: the encoder (node 5, 2^24 units per
+/// revolution), the accelerometer (node 6, two f32 in g) and the drive (node 1), each with a
+/// 50 ms heartbeat.
+pub const MEMORY_NODES: &str = r#"
+[can]
+bus = "memory"
+
+[can.encoder]
+node = 5
+units_per_revolution = 16777216
+heartbeat_ms = 50
+
+[can.accelerometer]
+node = 6
+tangential = { byte_offset = 0, type = "f32", scale = 1.0 }
+centripetal = { byte_offset = 4, type = "f32", scale = 1.0 }
+heartbeat_ms = 50
+
+[can.drive]
+node = 1
+heartbeat_ms = 50
+"#;
+
+/// The virtual bench of `profile` on a fresh in-memory bus named `name`, and a test master
+/// on that bus.
+pub async fn start_on_memory(name: &str, profile: VirtualBenchConfig) -> (VirtualBench, Master) {
+    let bus = MemoryBus::new(name, MEMORY_BUS_CAPACITY);
+    let (tx, rx) = bus.open();
+    let bench = VirtualBench::start(profile, CanBusChoice::Memory(bus))
+        .await
+        .unwrap();
+    (bench, Master::new(tx, rx))
 }
 
 /// A frame with a standard id.
@@ -111,6 +145,11 @@ impl Master {
                 Ok(None) | Err(_) => return out,
             }
         }
+    }
+
+    /// The frames heard for `d`, without their times.
+    pub async fn frames(&mut self, d: Duration) -> Vec<CanFrame> {
+        self.collect(d).await.into_iter().map(|(f, _)| f).collect()
     }
 
     /// The burst most tests use: 20 SYNCs 10 ms apart and nothing else, then 300 ms to settle.
