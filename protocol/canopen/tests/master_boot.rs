@@ -172,36 +172,38 @@ fn client_errors_name_node_object_and_abort() {
 fn client_aborts_a_server_that_breaks_the_protocol() {
     let mut c = SdoClient::new(node(5), ms(100));
     let reply = |r: SdoResponse| -> CanFrame { r.encode(node(5)).unwrap() };
+    // The server's answer `r` at 2 ms: the client's step.
+    let answer = |c: &mut SdoClient, r: SdoResponse| c.on_frame(&reply(r), ms(2)).unwrap();
+    // An upload of 0x1008 started, the server initiating it with `size`: the client's step.
+    let initiated = |c: &mut SdoClient, size: u32| {
+        let _ = c.start_upload::<CanFrame>(0x1008, 0, ms(0)).unwrap();
+        c.on_frame(
+            &reply(SdoResponse::InitiateUpload {
+                index: 0x1008,
+                subindex: 0,
+                size: Some(size),
+            }),
+            ms(1),
+        )
+    };
     let abort_sent = |s: &Step<CanFrame>| match SdoRequest::decode(s.send.as_ref().unwrap()) {
         Ok((_, SdoRequest::Abort { code, .. })) => code,
         other => panic!("{other:?}"),
     };
     // toggle bit not alternated in an upload
-    let _ = c.start_upload::<CanFrame>(0x1008, 0, ms(0)).unwrap();
-    let s = c
-        .on_frame(
-            &reply(SdoResponse::InitiateUpload {
-                index: 0x1008,
-                subindex: 0,
-                size: Some(10),
-            }),
-            ms(1),
-        )
-        .unwrap();
+    let s = initiated(&mut c, 10).unwrap();
     assert_eq!(
         SdoRequest::decode(s.send.as_ref().unwrap()).unwrap().1,
         SdoRequest::UploadSegment { toggle: false }
     );
-    let s = c
-        .on_frame(
-            &reply(SdoResponse::UploadSegment {
-                toggle: true,
-                last: false,
-                data: SegmentData::new(&[1; 7]).unwrap(),
-            }),
-            ms(2),
-        )
-        .unwrap();
+    let s = answer(
+        &mut c,
+        SdoResponse::UploadSegment {
+            toggle: true,
+            last: false,
+            data: SegmentData::new(&[1; 7]).unwrap(),
+        },
+    );
     assert_eq!(abort_sent(&s), AbortCode::ToggleBit);
     assert!(matches!(
         s.done.unwrap().unwrap_err().kind,
@@ -211,45 +213,25 @@ fn client_aborts_a_server_that_breaks_the_protocol() {
         }
     ));
     // more bytes than the size the server indicated
-    let _ = c.start_upload::<CanFrame>(0x1008, 0, ms(0)).unwrap();
-    c.on_frame(
-        &reply(SdoResponse::InitiateUpload {
-            index: 0x1008,
-            subindex: 0,
-            size: Some(5),
-        }),
-        ms(1),
+    initiated(&mut c, 5);
+    let s = answer(
+        &mut c,
+        SdoResponse::UploadSegment {
+            toggle: false,
+            last: true,
+            data: SegmentData::new(&[1; 7]).unwrap(),
+        },
     );
-    let s = c
-        .on_frame(
-            &reply(SdoResponse::UploadSegment {
-                toggle: false,
-                last: true,
-                data: SegmentData::new(&[1; 7]).unwrap(),
-            }),
-            ms(2),
-        )
-        .unwrap();
     assert_eq!(abort_sent(&s), AbortCode::LengthTooHigh);
     // a reply of the wrong kind in the middle of a segmented upload
-    let _ = c.start_upload::<CanFrame>(0x1008, 0, ms(0)).unwrap();
-    c.on_frame(
-        &reply(SdoResponse::InitiateUpload {
+    initiated(&mut c, 10);
+    let s = answer(
+        &mut c,
+        SdoResponse::Download {
             index: 0x1008,
             subindex: 0,
-            size: Some(10),
-        }),
-        ms(1),
+        },
     );
-    let s = c
-        .on_frame(
-            &reply(SdoResponse::Download {
-                index: 0x1008,
-                subindex: 0,
-            }),
-            ms(2),
-        )
-        .unwrap();
     assert_eq!(abort_sent(&s), AbortCode::InvalidCommand);
     // a stale reply is ignored, the transfer goes on: one for another object, and, for the
     // same object, a download confirmation while an upload is initiated (the late reply to a
@@ -274,16 +256,14 @@ fn client_aborts_a_server_that_breaks_the_protocol() {
         assert!(c.on_frame(&reply(stale), ms(1)).is_none());
     }
     assert!(c.is_busy());
-    let s = c
-        .on_frame(
-            &reply(SdoResponse::Upload {
-                index: 0x1008,
-                subindex: 0,
-                data: ratebench_canopen::sdo::ExpeditedData::new(b"ok").unwrap(),
-            }),
-            ms(2),
-        )
-        .unwrap();
+    let s = answer(
+        &mut c,
+        SdoResponse::Upload {
+            index: 0x1008,
+            subindex: 0,
+            data: ratebench_canopen::sdo::ExpeditedData::new(b"ok").unwrap(),
+        },
+    );
     assert_eq!(s.done, Some(Ok(Transferred::Uploaded(b"ok".to_vec()))));
     // a malformed reply
     let _ = c.start_upload::<CanFrame>(0x1008, 0, ms(0)).unwrap();

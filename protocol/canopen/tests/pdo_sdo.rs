@@ -387,6 +387,22 @@ fn sdo_known_frames() {
     assert_eq!(ExpeditedData::new(&[]), Err(Error::SdoDataLength(0)));
 }
 
+/// A segment decoded from the command byte `cmd` and the frame data `d`: command specifier 0,
+/// the toggle and last bits as `cmd` has them, the data the bytes that bits 1..3 do not mark
+/// empty.
+fn segment_is_as_sent(cmd: u8, d: &[u8; 8], (toggle, last): (bool, bool), data: &[u8]) {
+    assert_eq!(cmd >> 5, 0, "{cmd:#04x}");
+    assert_eq!((toggle, last), (cmd & 0x10 != 0, cmd & 1 != 0));
+    let n = usize::from((cmd >> 1) & 7);
+    assert_eq!(data, &d[1..8 - n]);
+}
+
+/// An abort decoded from the command byte `cmd`: it is 0x80, with the code in bytes 4..8.
+fn abort_is_as_sent(cmd: u8, code: u32) {
+    assert_eq!(cmd, 0x80);
+    assert_eq!(code, 0x0403_0201);
+}
+
 #[test]
 fn every_sdo_command_byte_is_classified_as_cia_301_says() {
     for cmd in 0..=255u8 {
@@ -412,21 +428,13 @@ fn every_sdo_command_byte_is_classified_as_cia_301_says() {
                     last,
                     data,
                 },
-            )) => {
-                assert_eq!(cmd >> 5, 0, "{cmd:#04x}");
-                assert_eq!((t, last), (toggle, cmd & 1 != 0));
-                let n = usize::from((cmd >> 1) & 7);
-                assert_eq!(data.as_bytes(), &d[1..8 - n]);
-            }
+            )) => segment_is_as_sent(cmd, &d, (t, last), data.as_bytes()),
             Ok((_, SdoRequest::UploadSegment { toggle: t })) => {
                 assert_eq!(cmd & 0xEF, 0x60, "{cmd:#04x}");
                 assert_eq!(t, toggle);
             }
             Ok((_, SdoRequest::Upload { .. })) => assert_eq!(cmd, 0x40),
-            Ok((_, SdoRequest::Abort { code, .. })) => {
-                assert_eq!(cmd, 0x80);
-                assert_eq!(code.code(), 0x0403_0201);
-            }
+            Ok((_, SdoRequest::Abort { code, .. })) => abort_is_as_sent(cmd, code.code()),
             Err(Error::SdoCommand {
                 direction,
                 command,
@@ -463,21 +471,13 @@ fn every_sdo_command_byte_is_classified_as_cia_301_says() {
                     last,
                     data,
                 },
-            )) => {
-                assert_eq!(cmd >> 5, 0, "{cmd:#04x}");
-                assert_eq!((t, last), (toggle, cmd & 1 != 0));
-                let n = usize::from((cmd >> 1) & 7);
-                assert_eq!(data.as_bytes(), &d[1..8 - n]);
-            }
+            )) => segment_is_as_sent(cmd, &d, (t, last), data.as_bytes()),
             Ok((_, SdoResponse::DownloadSegment { toggle: t })) => {
                 assert_eq!(cmd & 0xEF, 0x20, "{cmd:#04x}");
                 assert_eq!(t, toggle);
             }
             Ok((_, SdoResponse::Download { .. })) => assert_eq!(cmd, 0x60),
-            Ok((_, SdoResponse::Abort { code, .. })) => {
-                assert_eq!(cmd, 0x80);
-                assert_eq!(code.code(), 0x0403_0201);
-            }
+            Ok((_, SdoResponse::Abort { code, .. })) => abort_is_as_sent(cmd, code.code()),
             Err(Error::SdoCommand {
                 direction, command, ..
             }) => {

@@ -8,11 +8,12 @@
 //! and passes, unless `RATEBENCH_REQUIRE_TOOLS=1`.
 
 use ratebench_canopen::NodeId;
-use ratebench_canopen::sdo::{Access, ObjectDictionary, Value};
+use ratebench_canopen::sdo::Value;
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+mod common;
 mod pty_bus;
 use pty_bus::{PtyBus, data, python};
 
@@ -21,27 +22,7 @@ fn python_canopen_sdo_client_against_the_server() {
     const TEST: &str = "python_canopen_sdo_client_against_the_server";
     let Some(py) = python(TEST) else { return };
     let me = NodeId::new(5).unwrap();
-    let mut od = ObjectDictionary::new();
-    od.insert(
-        0x1008,
-        0,
-        Value::VisibleString("ratebench virtual drive, long name".into()),
-        Access::Const,
-    )
-    .insert(0x1009, 0, Value::VisibleString("1.0".into()), Access::Const)
-    .insert(
-        0x100A,
-        0,
-        Value::VisibleString(String::new()),
-        Access::Const,
-    )
-    .insert(
-        0x2000,
-        0,
-        Value::VisibleString("x".into()),
-        Access::ReadWrite,
-    )
-    .insert(0x2003, 0, Value::U32(0), Access::ReadWrite);
+    let mut od = common::string_objects("ratebench virtual drive, long name", "x", 0);
     let mut bus = PtyBus::open();
     let mut child = Command::new(py)
         .arg(data("python_sdo_client.py"))

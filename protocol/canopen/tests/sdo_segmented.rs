@@ -19,40 +19,34 @@ fn arb_segment() -> impl Strategy<Value = SegmentData> {
     proptest::collection::vec(any::<u8>(), 0..=7).prop_map(|d| SegmentData::new(&d).unwrap())
 }
 
+/// The segmented messages of one direction of `$ty`: the initiation (index, subindex,
+/// size), a segment (toggle, last, data), a segment's acknowledgement (toggle).
+macro_rules! arb_segmented {
+    ($ty:ident, $initiate:ident, $segment:ident, $ack:ident) => {
+        prop_oneof![
+            (
+                any::<u16>(),
+                any::<u8>(),
+                proptest::option::of(any::<u32>())
+            )
+                .prop_map(|(index, subindex, size)| $ty::$initiate {
+                    index,
+                    subindex,
+                    size
+                }),
+            (any::<bool>(), any::<bool>(), arb_segment())
+                .prop_map(|(toggle, last, data)| $ty::$segment { toggle, last, data }),
+            any::<bool>().prop_map(|toggle| $ty::$ack { toggle }),
+        ]
+    };
+}
+
 fn arb_request() -> impl Strategy<Value = SdoRequest> {
-    prop_oneof![
-        (
-            any::<u16>(),
-            any::<u8>(),
-            proptest::option::of(any::<u32>())
-        )
-            .prop_map(|(index, subindex, size)| SdoRequest::InitiateDownload {
-                index,
-                subindex,
-                size
-            }),
-        (any::<bool>(), any::<bool>(), arb_segment())
-            .prop_map(|(toggle, last, data)| SdoRequest::DownloadSegment { toggle, last, data }),
-        any::<bool>().prop_map(|toggle| SdoRequest::UploadSegment { toggle }),
-    ]
+    arb_segmented!(SdoRequest, InitiateDownload, DownloadSegment, UploadSegment)
 }
 
 fn arb_response() -> impl Strategy<Value = SdoResponse> {
-    prop_oneof![
-        (
-            any::<u16>(),
-            any::<u8>(),
-            proptest::option::of(any::<u32>())
-        )
-            .prop_map(|(index, subindex, size)| SdoResponse::InitiateUpload {
-                index,
-                subindex,
-                size
-            }),
-        (any::<bool>(), any::<bool>(), arb_segment())
-            .prop_map(|(toggle, last, data)| SdoResponse::UploadSegment { toggle, last, data }),
-        any::<bool>().prop_map(|toggle| SdoResponse::DownloadSegment { toggle }),
-    ]
+    arb_segmented!(SdoResponse, InitiateUpload, UploadSegment, DownloadSegment)
 }
 
 proptest! {
@@ -200,30 +194,10 @@ fn download(
 }
 
 fn strings_od() -> ObjectDictionary {
-    let mut od = ObjectDictionary::new();
-    od.insert(
-        0x1008,
-        0,
-        Value::VisibleString("ratebench virtual drive".into()),
-        Access::Const,
-    )
-    .insert(0x1009, 0, Value::VisibleString("1.0".into()), Access::Const)
-    .insert(
-        0x100A,
-        0,
-        Value::VisibleString(String::new()),
-        Access::Const,
-    )
-    .insert(
-        0x2000,
-        0,
-        Value::VisibleString("name".into()),
-        Access::ReadWrite,
-    )
-    .insert(0x2001, 0, Value::OctetString(vec![0; 6]), Access::ReadWrite)
-    .insert(0x2002, 0, Value::Domain(vec![1, 2, 3]), Access::WriteOnly)
-    .insert(0x2003, 0, Value::U32(7), Access::ReadWrite)
-    .insert(0x2003, 1, Value::I16(0), Access::ReadWrite);
+    let mut od = common::string_objects("ratebench virtual drive", "name", 7);
+    od.insert(0x2001, 0, Value::OctetString(vec![0; 6]), Access::ReadWrite)
+        .insert(0x2002, 0, Value::Domain(vec![1, 2, 3]), Access::WriteOnly)
+        .insert(0x2003, 1, Value::I16(0), Access::ReadWrite);
     od.set_range(0x2003, 1, -100, 100).unwrap();
     od
 }
@@ -295,62 +269,56 @@ fn segmented_download_of_strings_and_numbers() {
 #[test]
 fn segmented_abort_paths() {
     let mut od = strings_od();
-    // initiate checks
-    assert_eq!(
-        download(&mut od, 0x1008, 0, b"12345", true),
-        Err(AbortCode::WriteReadOnly)
-    );
-    assert_eq!(
-        download(&mut od, 0x3000, 0, b"12345", true),
-        Err(AbortCode::ObjectDoesNotExist)
-    );
-    assert_eq!(
-        download(&mut od, 0x2003, 9, b"12345", true),
-        Err(AbortCode::SubindexDoesNotExist)
+    // downloads refused, each with its abort code, in turn
+    let too_long = vec![0; MAX_TRANSFER_LEN + 1];
+    let refused = |od: &mut ObjectDictionary, cases: &[(u16, u8, &[u8], bool, AbortCode)]| {
+        for &(index, sub, data, indicate, code) in cases {
+            assert_eq!(
+                download(od, index, sub, data, indicate),
+                Err(code),
+                "{index:#06x} sub {sub}: {data:?}, size indicated: {indicate}"
+            );
+        }
+    };
+    refused(
+        &mut od,
+        &[
+            // initiate checks
+            (0x1008, 0, b"12345", true, AbortCode::WriteReadOnly),
+            (0x3000, 0, b"12345", true, AbortCode::ObjectDoesNotExist),
+            (0x2003, 9, b"12345", true, AbortCode::SubindexDoesNotExist),
+        ],
     );
     assert_eq!(upload(&mut od, 0x2002, 0), Err(AbortCode::ReadWriteOnly));
-    assert_eq!(
-        download(&mut od, 0x2003, 0, &[1, 2, 3, 4, 5], true),
-        Err(AbortCode::LengthTooHigh)
-    );
-    assert_eq!(
-        download(&mut od, 0x2003, 0, &[1, 2, 3], true),
-        Err(AbortCode::LengthTooLow)
-    );
-    assert_eq!(
-        download(&mut od, 0x2001, 0, &[1; 7], true),
-        Err(AbortCode::LengthTooHigh)
-    );
-    // size not indicated: the length is checked at the end
-    assert_eq!(
-        download(&mut od, 0x2003, 0, &[1, 2, 3, 4, 5], false),
-        Err(AbortCode::LengthTooHigh)
-    );
-    assert_eq!(
-        download(&mut od, 0x2001, 0, &[1, 2], false),
-        Err(AbortCode::LengthTooLow)
-    );
-    assert_eq!(
-        download(&mut od, 0x2003, 1, &1000i16.to_le_bytes(), false),
-        Err(AbortCode::ValueTooHigh)
-    );
-    // not a visible string
-    assert_eq!(
-        download(&mut od, 0x2000, 0, b"tab\there", true),
-        Err(AbortCode::ValueRangeExceeded)
-    );
-    assert_eq!(
-        download(&mut od, 0x2000, 0, b"nul\0then text", true),
-        Err(AbortCode::ValueRangeExceeded)
-    );
-    // too long to hold
-    assert_eq!(
-        download(&mut od, 0x2002, 0, &vec![0; MAX_TRANSFER_LEN + 1], true),
-        Err(AbortCode::OutOfMemory)
-    );
-    assert_eq!(
-        download(&mut od, 0x2002, 0, &vec![0; MAX_TRANSFER_LEN + 1], false),
-        Err(AbortCode::OutOfMemory)
+    refused(
+        &mut od,
+        &[
+            (0x2003, 0, &[1, 2, 3, 4, 5], true, AbortCode::LengthTooHigh),
+            (0x2003, 0, &[1, 2, 3], true, AbortCode::LengthTooLow),
+            (0x2001, 0, &[1; 7], true, AbortCode::LengthTooHigh),
+            // size not indicated: the length is checked at the end
+            (0x2003, 0, &[1, 2, 3, 4, 5], false, AbortCode::LengthTooHigh),
+            (0x2001, 0, &[1, 2], false, AbortCode::LengthTooLow),
+            (
+                0x2003,
+                1,
+                &1000i16.to_le_bytes(),
+                false,
+                AbortCode::ValueTooHigh,
+            ),
+            // not a visible string
+            (0x2000, 0, b"tab\there", true, AbortCode::ValueRangeExceeded),
+            (
+                0x2000,
+                0,
+                b"nul\0then text",
+                true,
+                AbortCode::ValueRangeExceeded,
+            ),
+            // too long to hold
+            (0x2002, 0, &too_long, true, AbortCode::OutOfMemory),
+            (0x2002, 0, &too_long, false, AbortCode::OutOfMemory),
+        ],
     );
     // nothing failed was stored
     assert_eq!(od.get(0x2003, 0), Some(Value::U32(7)));

@@ -5,6 +5,7 @@
 use embedded_can::{Frame, StandardId};
 use proptest::prelude::ProptestConfig;
 use ratebench_canopen::NodeId;
+use ratebench_canopen::sdo::{Access, ObjectDictionary, Value};
 use socketcan::CanFrame;
 
 /// A standard data frame.
@@ -24,4 +25,32 @@ pub fn proptest_config(seed: u64) -> ProptestConfig {
         failure_persistence: None,
         ..ProptestConfig::default()
     }
+}
+
+/// The string objects an SDO server test reads and writes: the CiA 301 device name 0x1008
+/// (`device_name`), hardware version 0x1009 ("1.0") and an empty software version 0x100A,
+/// all constant; a read-write string 0x2000 (`name`) and a read-write U32 0x2003 (`number`).
+pub fn string_objects(device_name: &str, name: &str, number: u32) -> ObjectDictionary {
+    let mut od = ObjectDictionary::new();
+    od.insert(
+        0x1008,
+        0,
+        Value::VisibleString(device_name.into()),
+        Access::Const,
+    )
+    .insert(0x1009, 0, Value::VisibleString("1.0".into()), Access::Const)
+    .insert(
+        0x100A,
+        0,
+        Value::VisibleString(String::new()),
+        Access::Const,
+    )
+    .insert(
+        0x2000,
+        0,
+        Value::VisibleString(name.into()),
+        Access::ReadWrite,
+    )
+    .insert(0x2003, 0, Value::U32(number), Access::ReadWrite);
+    od
 }
