@@ -17,13 +17,15 @@ use std::time::{Duration, Instant};
 
 use tokio::net::TcpStream;
 
-use crate::{TEST_TIMEOUTS, find_tool, free_port, ratebench_binary, service_section};
+use crate::{TEST_TIMEOUTS, exclusive, find_tool, free_port, ratebench_binary, service_section};
 use crate::{skip_or_fail, write_bench_files};
 
 /// What every pyvisa script starts with: `port` (argv 1), the connection `t`
 /// (`TCPIP::127.0.0.1::<port>::SOCKET`, LF-terminated, 10 s timeout), `out(k, v)` printing one
 /// `key=value` line, and `wait_idle()`: `STAT?` until IDLE within 60 s, a latched quick stop
-/// (a debug build on a loaded machine can miss its deadlines) reset on the way; the last state.
+/// (a debug build on a loaded machine can miss its deadlines) cleared on the way as an operator
+/// would, once the table is at rest (`resets` counts the clears `SYST:ERR?` accepted); the last
+/// state.
 pub const PYVISA_PRELUDE: &str = r#"
 import sys, time, os
 import pyvisa
@@ -33,7 +35,9 @@ t = rm.open_resource(f"TCPIP::127.0.0.1::{port}::SOCKET",
                      read_termination="\n", write_termination="\n", timeout=10000)
 def out(k, v):
     print(f"{k}={v}", flush=True)
+resets = 0
 def wait_idle():
+    global resets
     end = time.time() + 60
     state = ""
     while time.time() < end:
@@ -42,10 +46,39 @@ def wait_idle():
             break
         if state == "QSTOP":
             t.write("STOP:RESET")
-            t.query("SYST:ERR?")
+            if t.query("SYST:ERR?").startswith("0,"):
+                resets += 1
         time.sleep(0.2)
     return state
 "#;
+
+/// What a pyvisa test holds while it runs: python3 with pyvisa, the bench to itself
+/// ([`exclusive`]) and a temporary folder.
+#[derive(Debug)]
+pub struct PyvisaTest {
+    /// python3, with pyvisa and pyvisa-py.
+    pub python: PathBuf,
+    /// The test's folder: the service's files and log, the client script, its outputs.
+    pub dir: tempfile::TempDir,
+    _exclusive: tokio::sync::MutexGuard<'static, ()>,
+}
+
+/// [`python_with_pyvisa`] (`None`: skipped, as it says), then [`exclusive`] and a temporary
+/// folder.
+///
+/// # Panics
+/// When the folder cannot be made (or, through [`skip_or_fail`], a tool is missing with
+/// `RATEBENCH_REQUIRE_TOOLS=1`).
+pub async fn pyvisa_test(test: &str) -> Option<PyvisaTest> {
+    let python = python_with_pyvisa(test)?;
+    let exclusive = exclusive().await;
+    let dir = tempfile::tempdir().expect("temp dir");
+    Some(PyvisaTest {
+        python,
+        dir,
+        _exclusive: exclusive,
+    })
+}
 
 /// python3 with pyvisa and pyvisa-py; `None` after [`skip_or_fail`] when any is missing.
 pub fn python_with_pyvisa(test: &str) -> Option<PathBuf> {

@@ -26,9 +26,7 @@
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
-use ratebench_system_tests::scpi::{
-    ScpiOptions, ScpiService, fitted_sf, json, python_with_pyvisa, value,
-};
+use ratebench_system_tests::scpi::{ScpiOptions, ScpiService, fitted_sf, json, pyvisa_test, value};
 use ratebench_system_tests::{Scrape, SystemOptions, exclusive, free_port, http, ratebench_binary};
 use tokio::io::{AsyncReadExt, AsyncWriteExt, BufReader};
 use tokio::net::TcpStream;
@@ -293,21 +291,8 @@ async fn hostile_clients_leave_the_service_and_other_sessions_alone() {
 /// The pyvisa client's script: prints one `key=value` line per result, the Rust side checks.
 const PYVISA_SCRIPT: &str = r#"
 out("idn", t.query("*IDN?"))
-# Ready when IDLE. A quick stop latched during start-up (a debug build on a loaded machine can
-# miss its deadlines) is cleared as an operator would, once the table is at rest.
-end = time.time() + 60
-state = ""
-resets = 0
-while time.time() < end:
-    state = t.query("STAT?")
-    if state == "IDLE":
-        break
-    if state == "QSTOP":
-        t.write("STOP:RESET")
-        if t.query("SYST:ERR?").startswith("0,"):
-            resets += 1
-    time.sleep(0.2)
-out("ready", state)
+# Ready when IDLE (a quick stop latched during start-up cleared on the way).
+out("ready", wait_idle())
 out("startup_resets", resets)
 out("rate0", t.query("MEAS:RATE?"))
 t.write("*CLS")
@@ -356,12 +341,11 @@ t.close()
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn pyvisa_drives_the_table_over_scpi() {
-    let test = "pyvisa_drives_the_table_over_scpi";
-    let Some(python) = python_with_pyvisa(test) else {
+    // Held to the end: the bench to this test alone, and the folder.
+    let Some(t) = pyvisa_test("pyvisa_drives_the_table_over_scpi").await else {
         return;
     };
-    let _x = exclusive().await;
-    let dir = tempfile::tempdir().expect("temp dir");
+    let (python, dir) = (&t.python, &t.dir);
     // The supervisor's uncertainty bound lifted (0.01 rad/s -> 1e9): on this 2-core machine
     // at a load average of 10 to 13, the bench in its own debug-build process published
     // windows with u = 1.4e4 to 2.3e6 rad/s (a channel set that cannot see the rate), which
@@ -376,7 +360,7 @@ async fn pyvisa_drives_the_table_over_scpi() {
     let service = ScpiService::start(dir.path(), &options).await;
     let out = service
         .client(
-            &python,
+            python,
             dir.path(),
             PYVISA_SCRIPT,
             &[],
@@ -630,12 +614,11 @@ fn with_dut(seed: u64, dut: &str) -> ScpiOptions {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn pyvisa_runs_a_sequence_and_polls_it() {
-    let test = "pyvisa_runs_a_sequence_and_polls_it";
-    let Some(python) = python_with_pyvisa(test) else {
+    // Held to the end: the bench to this test alone, and the folder.
+    let Some(t) = pyvisa_test("pyvisa_runs_a_sequence_and_polls_it").await else {
         return;
     };
-    let _x = exclusive().await;
-    let dir = tempfile::tempdir().expect("temp dir");
+    let (python, dir) = (&t.python, &t.dir);
     let d = dir.path();
     std::fs::write(d.join("seq.toml"), seq_toml(30.0, "")).expect("seq.toml");
     std::fs::write(d.join("bad.toml"), seq_toml(30.0, "setle_s = 2.0")).expect("bad.toml");
@@ -643,7 +626,7 @@ async fn pyvisa_runs_a_sequence_and_polls_it() {
     let service = ScpiService::start(d, &with_dut(63, SEQ_DUT)).await;
     let out = service
         .client(
-            &python,
+            python,
             d,
             PYVISA_SEQUENCE_SCRIPT,
             &[d.as_os_str()],
@@ -851,12 +834,11 @@ t.close()
 /// one within 3 u.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn pyvisa_runs_a_sequence_on_a_kvh_dut() {
-    let test = "pyvisa_runs_a_sequence_on_a_kvh_dut";
-    let Some(python) = python_with_pyvisa(test) else {
+    // Held to the end: the bench to this test alone, and the folder.
+    let Some(t) = pyvisa_test("pyvisa_runs_a_sequence_on_a_kvh_dut").await else {
         return;
     };
-    let _x = exclusive().await;
-    let dir = tempfile::tempdir().expect("temp dir");
+    let (python, dir) = (&t.python, &t.dir);
     let d = dir.path();
     let seq = seq_toml(30.0, "").replace(
         "link = { kind = \"ascii\", path = \"/dev/null\", columns = \"t,rate\" }",
@@ -870,7 +852,7 @@ async fn pyvisa_runs_a_sequence_on_a_kvh_dut() {
     let prefix = d.join("kvh-out");
     let out = service
         .client(
-            &python,
+            python,
             d,
             PYVISA_KVH_SCRIPT,
             &[seq_path.as_os_str(), prefix.as_os_str()],

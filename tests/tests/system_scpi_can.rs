@@ -14,10 +14,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use ratebench_system_tests::exclusive;
-use ratebench_system_tests::scpi::{
-    ScpiOptions, ScpiService, fitted_sf, json, python_with_pyvisa, value,
-};
+use ratebench_system_tests::scpi::{ScpiOptions, ScpiService, fitted_sf, json, pyvisa_test, value};
 
 /// The virtual DUT's true parameters (ASCII on its pty; the CAN node takes the same ones).
 const DUT: &str = "scale_factor = 1.0005\nasymmetry = 0.0\nbias = 0.02\nwhite_noise = 0.02\n\
@@ -94,12 +91,11 @@ fn check_run(out: &str, run: &str, d: &Path) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn pyvisa_runs_a_sequence_on_a_can_dut() {
-    let test = "pyvisa_runs_a_sequence_on_a_can_dut";
-    let Some(python) = python_with_pyvisa(test) else {
+    // Held to the end: the bench to this test alone, and the folder.
+    let Some(t) = pyvisa_test("pyvisa_runs_a_sequence_on_a_can_dut").await else {
         return;
     };
-    let _x = exclusive().await;
-    let dir = tempfile::tempdir().expect("temp dir");
+    let (python, dir) = (&t.python, &t.dir);
     let d = dir.path();
     std::fs::write(d.join("seq.toml"), seq_toml("0x30")).expect("seq.toml");
     // Node 5 is the bench's encoder.
@@ -112,7 +108,7 @@ async fn pyvisa_runs_a_sequence_on_a_can_dut() {
     let service = ScpiService::start(d, &options).await;
     let out = service
         .client(
-            &python,
+            python,
             d,
             SCRIPT,
             &[d.as_os_str()],
