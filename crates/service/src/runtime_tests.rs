@@ -117,13 +117,17 @@ async fn watched(rate: f64) -> (Bench, Words, Running) {
     (bench, words, svc)
 }
 
-/// Recording to `dir`, with the bench's configuration text.
-fn record_to(dir: &std::path::Path) -> RecordOptions {
-    RecordOptions {
+/// The service on `bench` holding 0.3 rad/s, recording to `dir` (with the bench's
+/// configuration text); its settings.
+async fn start_recording(bench: &Bench, dir: &std::path::Path) -> (Settings, Running) {
+    let s = settings_with(Profile::constant(0.3));
+    let record = RecordOptions {
         dir: dir.to_path_buf(),
         config_text: crate::testbench::BENCH.to_string(),
         config_path: "test.toml".into(),
-    }
+    };
+    let svc = start_with(s.clone(), bench, "127.0.0.1:0", Some(record)).await;
+    (s, svc)
 }
 
 /// Replays the recording in `dir` with the bench's estimator: more than 1000 windows, none
@@ -587,14 +591,7 @@ async fn a_recording_replays_bit_for_bit() {
     let dir = tempfile::tempdir().unwrap();
     let bench = Bench::new();
     bench.start();
-    let s = settings_with(Profile::constant(0.3));
-    let svc = start_with(
-        s.clone(),
-        &bench,
-        "127.0.0.1:0",
-        Some(record_to(dir.path())),
-    )
-    .await;
+    let (s, svc) = start_recording(&bench, dir.path()).await;
     sleep(Duration::from_millis(800)).await;
     bench.faults.gyro_stall.store(true, Ordering::SeqCst);
     sleep(Duration::from_millis(100)).await;
@@ -625,14 +622,7 @@ async fn a_recording_of_format_b_frames_replays_bit_for_bit() {
     let bench = Bench::new();
     bench.faults.gyro_device_time.store(true, Ordering::SeqCst);
     bench.start();
-    let s = settings_with(Profile::constant(0.3));
-    let svc = start_with(
-        s.clone(),
-        &bench,
-        "127.0.0.1:0",
-        Some(record_to(dir.path())),
-    )
-    .await;
+    let (s, svc) = start_recording(&bench, dir.path()).await;
     sleep(Duration::from_millis(1500)).await;
     let report = svc.shutdown().await;
     assert_eq!(report.record_dropped, 0);

@@ -197,23 +197,36 @@ fn utc_dates_are_the_civil_ones() {
 
 /// A finished recording of 1.2 s of the fake bench (paused clock), and its settings.
 async fn record(dir: &Path) -> (Settings, crate::testbench::Bench) {
+    let mut s = crate::testbench::settings(&[]);
+    s.profile = ratebench_core::profile::Profile::constant(0.3);
+    let bench = run_recording(dir, &s, crate::testbench::BENCH, 1200).await;
+    (s, bench)
+}
+
+/// The fake bench run with `s` for `ms`, recording to `dir` (the configuration `config_text`
+/// in it); the recording finished with nothing dropped. The bench, to replay with its
+/// estimator.
+async fn run_recording(
+    dir: &Path,
+    s: &Settings,
+    config_text: &str,
+    ms: u64,
+) -> crate::testbench::Bench {
     use crate::{RecordOptions, RunOptions};
     let bench = crate::testbench::Bench::new();
     bench.start();
-    let mut s = crate::testbench::settings(&[]);
-    s.profile = ratebench_core::profile::Profile::constant(0.3);
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let (stop, rx) = tokio::sync::oneshot::channel::<()>();
     let run = crate::run(
         s.clone(),
-        bench.links(&s),
+        bench.links(s),
         bench.estimator(),
         prometheus::Registry::new(),
         RunOptions {
             listener: Some(listener),
             record: Some(RecordOptions {
                 dir: dir.to_path_buf(),
-                config_text: crate::testbench::BENCH.to_string(),
+                config_text: config_text.to_string(),
                 config_path: "test.toml".into(),
             }),
         },
@@ -222,11 +235,11 @@ async fn record(dir: &Path) -> (Settings, crate::testbench::Bench) {
         },
     );
     let join = tokio::spawn(run);
-    tokio::time::sleep(Duration::from_millis(1200)).await;
+    tokio::time::sleep(Duration::from_millis(ms)).await;
     let _ = stop.send(());
     let report = join.await.unwrap().unwrap();
     assert_eq!(report.record_dropped, 0);
-    (s, bench)
+    bench
 }
 
 fn meta_value(dir: &Path, key: &str) -> Option<toml::Value> {
@@ -422,36 +435,10 @@ async fn a_bad_line_in_the_middle_is_an_error_naming_file_and_line() {
 /// A finished recording of `ms` of real time of the fake bench with the configuration `text`
 /// (the CAN samples' receipt times then differ from their SYNCs' by the host's scheduling).
 async fn record_real(dir: &Path, text: &str, ms: u64) -> (Settings, crate::testbench::Bench) {
-    use crate::{RecordOptions, RunOptions};
-    let bench = crate::testbench::Bench::new();
-    bench.start();
     let b = BenchConfig::from_toml(text, "test.toml", Path::new("/")).unwrap();
     let mut s = Settings::from_bench(b).unwrap();
     s.profile = ratebench_core::profile::Profile::constant(0.3);
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let (stop, rx) = tokio::sync::oneshot::channel::<()>();
-    let run = crate::run(
-        s.clone(),
-        bench.links(&s),
-        bench.estimator(),
-        prometheus::Registry::new(),
-        RunOptions {
-            listener: Some(listener),
-            record: Some(RecordOptions {
-                dir: dir.to_path_buf(),
-                config_text: text.to_string(),
-                config_path: "test.toml".into(),
-            }),
-        },
-        async move {
-            let _ = rx.await;
-        },
-    );
-    let join = tokio::spawn(run);
-    tokio::time::sleep(Duration::from_millis(ms)).await;
-    let _ = stop.send(());
-    let report = join.await.unwrap().unwrap();
-    assert_eq!(report.record_dropped, 0);
+    let bench = run_recording(dir, &s, text, ms).await;
     (s, bench)
 }
 
