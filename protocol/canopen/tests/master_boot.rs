@@ -186,6 +186,12 @@ fn client_aborts_a_server_that_breaks_the_protocol() {
             ms(1),
         )
     };
+    // An upload segment of seven bytes 1, with these toggle and last bits.
+    let seven_ones = |toggle, last| SdoResponse::UploadSegment {
+        toggle,
+        last,
+        data: SegmentData::new(&[1; 7]).unwrap(),
+    };
     let abort_sent = |s: &Step<CanFrame>| match SdoRequest::decode(s.send.as_ref().unwrap()) {
         Ok((_, SdoRequest::Abort { code, .. })) => code,
         other => panic!("{other:?}"),
@@ -196,14 +202,7 @@ fn client_aborts_a_server_that_breaks_the_protocol() {
         SdoRequest::decode(s.send.as_ref().unwrap()).unwrap().1,
         SdoRequest::UploadSegment { toggle: false }
     );
-    let s = answer(
-        &mut c,
-        SdoResponse::UploadSegment {
-            toggle: true,
-            last: false,
-            data: SegmentData::new(&[1; 7]).unwrap(),
-        },
-    );
+    let s = answer(&mut c, seven_ones(true, false));
     assert_eq!(abort_sent(&s), AbortCode::ToggleBit);
     assert!(matches!(
         s.done.unwrap().unwrap_err().kind,
@@ -214,14 +213,7 @@ fn client_aborts_a_server_that_breaks_the_protocol() {
     ));
     // more bytes than the size the server indicated
     initiated(&mut c, 5);
-    let s = answer(
-        &mut c,
-        SdoResponse::UploadSegment {
-            toggle: false,
-            last: true,
-            data: SegmentData::new(&[1; 7]).unwrap(),
-        },
-    );
+    let s = answer(&mut c, seven_ones(false, true));
     assert_eq!(abort_sent(&s), AbortCode::LengthTooHigh);
     // a reply of the wrong kind in the middle of a segmented upload
     initiated(&mut c, 10);

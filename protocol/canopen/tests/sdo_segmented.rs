@@ -330,6 +330,10 @@ fn segmented_abort_paths() {
         subindex: 0,
         size,
     };
+    let upload_1008 = SdoRequest::Upload {
+        index: 0x1008,
+        subindex: 0,
+    };
     let seg = |toggle, last, d: &[u8]| SdoRequest::DownloadSegment {
         toggle,
         last,
@@ -356,14 +360,7 @@ fn segmented_abort_paths() {
     let (r, _) = ask(&mut od, seg(true, true, b"x")).unwrap();
     assert_eq!(abort_of(r), (0x2000, 0, AbortCode::ToggleBit));
     // upload toggle not alternated
-    ask(
-        &mut od,
-        SdoRequest::Upload {
-            index: 0x1008,
-            subindex: 0,
-        },
-    )
-    .unwrap();
+    ask(&mut od, upload_1008).unwrap();
     let (r, _) = ask(&mut od, SdoRequest::UploadSegment { toggle: true }).unwrap();
     assert_eq!(abort_of(r), (0x1008, 0, AbortCode::ToggleBit));
     assert!(!od.transfer_in_progress());
@@ -376,14 +373,7 @@ fn segmented_abort_paths() {
     ask(&mut od, init_down(None)).unwrap();
     let (r, _) = ask(&mut od, SdoRequest::UploadSegment { toggle: false }).unwrap();
     assert_eq!(abort_of(r), (0x2000, 0, AbortCode::InvalidCommand));
-    ask(
-        &mut od,
-        SdoRequest::Upload {
-            index: 0x1008,
-            subindex: 0,
-        },
-    )
-    .unwrap();
+    ask(&mut od, upload_1008).unwrap();
     let (r, _) = ask(&mut od, seg(false, true, b"x")).unwrap();
     assert_eq!(abort_of(r), (0x1008, 0, AbortCode::InvalidCommand));
     // a client abort ends the transfer without a reply
