@@ -235,21 +235,20 @@ impl ScpiService {
         std::fs::read_to_string(&self.log_path).unwrap_or_default()
     }
 
-    /// Runs [`PYVISA_PRELUDE`] then `script` (written to `dir/client.py`) with `args` after the
-    /// port, within `within`; its stdout, checked to have exited 0. The service's quick stops
+    /// Runs [`PYVISA_PRELUDE`] then `script` (written to `client.py` in the test's folder) with
+    /// `t`'s python, `args` after the port, within `within`; its stdout, checked to have exited 0. The service's quick stops
     /// and refusals are printed, to read beside a failure.
     ///
     /// # Panics
     /// When the client cannot run, runs over `within`, or exits non-zero.
     pub async fn client(
         &self,
-        python: &Path,
-        dir: &Path,
+        t: &PyvisaTest,
         script: &str,
         args: &[&std::ffi::OsStr],
         within: Duration,
     ) -> String {
-        let path = dir.join("client.py");
+        let (python, path) = (&t.python, t.dir.path().join("client.py"));
         std::fs::File::create(&path)
             .and_then(|mut f| f.write_all(format!("{PYVISA_PRELUDE}{script}").as_bytes()))
             .expect("the client script");

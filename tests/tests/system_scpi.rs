@@ -345,7 +345,7 @@ async fn pyvisa_drives_the_table_over_scpi() {
     let Some(t) = pyvisa_test("pyvisa_drives_the_table_over_scpi").await else {
         return;
     };
-    let (python, dir) = (&t.python, &t.dir);
+    let d = t.dir.path();
     // The supervisor's uncertainty bound lifted (0.01 rad/s -> 1e9): on this 2-core machine
     // at a load average of 10 to 13, the bench in its own debug-build process published
     // windows with u = 1.4e4 to 2.3e6 rad/s (a channel set that cannot see the rate), which
@@ -357,15 +357,9 @@ async fn pyvisa_drives_the_table_over_scpi() {
         lift_uncertainty: true,
         ..ScpiOptions::default()
     };
-    let service = ScpiService::start(dir.path(), &options).await;
+    let service = ScpiService::start(d, &options).await;
     let out = service
-        .client(
-            python,
-            dir.path(),
-            PYVISA_SCRIPT,
-            &[],
-            Duration::from_secs(120),
-        )
+        .client(&t, PYVISA_SCRIPT, &[], Duration::from_secs(120))
         .await;
     check_pyvisa_results(&out);
     service.stop().await;
@@ -618,16 +612,14 @@ async fn pyvisa_runs_a_sequence_and_polls_it() {
     let Some(t) = pyvisa_test("pyvisa_runs_a_sequence_and_polls_it").await else {
         return;
     };
-    let (python, dir) = (&t.python, &t.dir);
-    let d = dir.path();
+    let d = t.dir.path();
     std::fs::write(d.join("seq.toml"), seq_toml(30.0, "")).expect("seq.toml");
     std::fs::write(d.join("bad.toml"), seq_toml(30.0, "setle_s = 2.0")).expect("bad.toml");
     std::fs::write(d.join("fast.toml"), seq_toml(5000.0, "")).expect("fast.toml");
     let service = ScpiService::start(d, &with_dut(63, SEQ_DUT)).await;
     let out = service
         .client(
-            python,
-            d,
+            &t,
             PYVISA_SEQUENCE_SCRIPT,
             &[d.as_os_str()],
             Duration::from_secs(240),
@@ -838,8 +830,7 @@ async fn pyvisa_runs_a_sequence_on_a_kvh_dut() {
     let Some(t) = pyvisa_test("pyvisa_runs_a_sequence_on_a_kvh_dut").await else {
         return;
     };
-    let (python, dir) = (&t.python, &t.dir);
-    let d = dir.path();
+    let d = t.dir.path();
     let seq = seq_toml(30.0, "").replace(
         "link = { kind = \"ascii\", path = \"/dev/null\", columns = \"t,rate\" }",
         "link = { kind = \"kvh\", path = \"/dev/null\", field = \"gyro_z\", \
@@ -852,8 +843,7 @@ async fn pyvisa_runs_a_sequence_on_a_kvh_dut() {
     let prefix = d.join("kvh-out");
     let out = service
         .client(
-            python,
-            d,
+            &t,
             PYVISA_KVH_SCRIPT,
             &[seq_path.as_os_str(), prefix.as_os_str()],
             Duration::from_secs(400),

@@ -95,8 +95,7 @@ async fn pyvisa_runs_a_sequence_on_a_can_dut() {
     let Some(t) = pyvisa_test("pyvisa_runs_a_sequence_on_a_can_dut").await else {
         return;
     };
-    let (python, dir) = (&t.python, &t.dir);
-    let d = dir.path();
+    let d = t.dir.path();
     std::fs::write(d.join("seq.toml"), seq_toml("0x30")).expect("seq.toml");
     // Node 5 is the bench's encoder.
     std::fs::write(d.join("clash.toml"), seq_toml("5")).expect("clash.toml");
@@ -107,13 +106,7 @@ async fn pyvisa_runs_a_sequence_on_a_can_dut() {
     };
     let service = ScpiService::start(d, &options).await;
     let out = service
-        .client(
-            python,
-            d,
-            SCRIPT,
-            &[d.as_os_str()],
-            Duration::from_secs(600),
-        )
+        .client(&t, SCRIPT, &[d.as_os_str()], Duration::from_secs(600))
         .await;
     assert_eq!(value(&out, "ready"), "IDLE");
     let e = value(&out, "err_clash");
