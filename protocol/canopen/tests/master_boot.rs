@@ -574,18 +574,25 @@ fn nmt_commands(sent: &[CanFrame]) -> Vec<NmtCommand> {
         .collect()
 }
 
-#[test]
-fn boot_up_configures_reads_back_and_starts() {
-    let mut set = BootSet::new(&[drive_setup()], &master(), opts(), ms(0)).unwrap();
-    assert!(!set.all_ready(), "not ready before the node is seen");
-    let mut nodes = [TestNode::new(5, 0x1234)];
+/// The drive [`drive_setup`] configures: node 5, product 0x1234, with the TPDO2 communication
+/// objects (0x1801 sub 1, 2, 5) its setup writes.
+fn drive_node() -> TestNode {
+    let mut n = TestNode::new(5, 0x1234);
     for (sub, v) in [
         (1, Value::U32(0x8000_0000)),
         (2, Value::U8(0)),
         (5, Value::U16(0)),
     ] {
-        nodes[0].od.insert(0x1801, sub, v, Access::ReadWrite);
+        n.od.insert(0x1801, sub, v, Access::ReadWrite);
     }
+    n
+}
+
+#[test]
+fn boot_up_configures_reads_back_and_starts() {
+    let mut set = BootSet::new(&[drive_setup()], &master(), opts(), ms(0)).unwrap();
+    assert!(!set.all_ready(), "not ready before the node is seen");
+    let mut nodes = [drive_node()];
     let boot = nodes[0].boot_up();
     let (_, sent) = run_boot(&mut set, &mut nodes, &[boot]);
     let b = set.node(node(5)).unwrap();
@@ -693,6 +700,11 @@ fn boot_up_of_a_node_that_lacks_a_pdo_fails_with_the_abort_named() {
     assert!(!set.all_ready());
 }
 
+/// A boot set of [`setup_without_tpdo2`] alone, with the test master and options.
+fn set_without_tpdo2() -> BootSet {
+    BootSet::new(&[setup_without_tpdo2()], &master(), opts(), ms(0)).unwrap()
+}
+
 fn setup_without_tpdo2() -> NodeSetup {
     let mut s = drive_setup();
     s.tpdo.truncate(1);
@@ -701,7 +713,7 @@ fn setup_without_tpdo2() -> NodeSetup {
 
 #[test]
 fn abort_mid_configuration_keeps_the_node_out() {
-    let mut set = BootSet::new(&[setup_without_tpdo2()], &master(), opts(), ms(0)).unwrap();
+    let mut set = set_without_tpdo2();
     let mut nodes = [TestNode::new(5, 0x1234)];
     nodes[0].refuse.push(((0x1600, 2), AbortCode::CannotMap));
     let boot = nodes[0].boot_up();
@@ -738,7 +750,7 @@ fn abort_mid_configuration_keeps_the_node_out() {
 
 #[test]
 fn identity_mismatch_keeps_the_node_out_before_any_write() {
-    let mut set = BootSet::new(&[setup_without_tpdo2()], &master(), opts(), ms(0)).unwrap();
+    let mut set = set_without_tpdo2();
     let mut nodes = [TestNode::new(5, 0x9999)];
     let boot = nodes[0].boot_up();
     let (_, sent) = run_boot(&mut set, &mut nodes, &[boot]);
@@ -770,7 +782,7 @@ fn identity_mismatch_keeps_the_node_out_before_any_write() {
 #[test]
 fn lost_reply_times_out_or_is_retried() {
     // request 4 (0x1000, 0x1018 x3, then the first write: 0x1017) loses its reply
-    let mut set = BootSet::new(&[setup_without_tpdo2()], &master(), opts(), ms(0)).unwrap();
+    let mut set = set_without_tpdo2();
     let mut nodes = [TestNode::new(5, 0x1234)];
     nodes[0].lose.push(4);
     let boot = nodes[0].boot_up();
@@ -826,7 +838,7 @@ fn lost_reply_times_out_or_is_retried() {
 
 #[test]
 fn read_back_reports_every_difference() {
-    let mut set = BootSet::new(&[setup_without_tpdo2()], &master(), opts(), ms(0)).unwrap();
+    let mut set = set_without_tpdo2();
     let mut nodes = [TestNode::new(5, 0x1234)];
     nodes[0].ignore.push((0x1017, 0));
     nodes[0].ignore.push((0x6060, 0));
@@ -855,7 +867,7 @@ fn read_back_reports_every_difference() {
 #[test]
 fn verify_only_reads_and_never_writes() {
     // a node configured by a first boot-up, then verified by a second one
-    let mut set = BootSet::new(&[setup_without_tpdo2()], &master(), opts(), ms(0)).unwrap();
+    let mut set = set_without_tpdo2();
     let mut nodes = [TestNode::new(5, 0x1234)];
     let boot = nodes[0].boot_up();
     run_boot(&mut set, &mut nodes, &[boot]);
@@ -890,7 +902,7 @@ fn verify_only_reads_and_never_writes() {
 #[test]
 fn waits_for_boot_up_or_heartbeat() {
     // nothing comes: the node stays out after the boot timeout
-    let mut set = BootSet::new(&[setup_without_tpdo2()], &master(), opts(), ms(0)).unwrap();
+    let mut set = set_without_tpdo2();
     let mut nodes = [TestNode::new(5, 0x1234)];
     let (t, sent) = run_boot(&mut set, &mut nodes, &[]);
     assert!(sent.is_empty());
@@ -900,7 +912,7 @@ fn waits_for_boot_up_or_heartbeat() {
         "node 5: no boot-up message or heartbeat within 1001 ms"
     );
     // a heartbeat of a node already operational: sent to pre-operational first
-    let mut set = BootSet::new(&[setup_without_tpdo2()], &master(), opts(), ms(0)).unwrap();
+    let mut set = set_without_tpdo2();
     nodes[0].nmt = NmtState::Operational;
     let hb = nodes[0].heartbeat();
     let (_, sent) = run_boot(&mut set, &mut nodes, &[hb]);
@@ -1051,7 +1063,7 @@ fn watch_start(set: &mut BootSet, n: &mut TestNode, limit: u64) -> (Vec<(bool, b
 fn not_ready_before_the_node_reports_operational() {
     // the node takes 400 ms after NMT start to reach operational; its heartbeat (50 ms, as
     // configured) says pre-operational until then
-    let mut set = BootSet::new(&[setup_without_tpdo2()], &master(), opts(), ms(0)).unwrap();
+    let mut set = set_without_tpdo2();
     let mut n = TestNode::new(5, 0x1234);
     n.start_delay_ms = 400;
     let (seen, start_at) = watch_start(&mut set, &mut n, 5_000);
@@ -1077,7 +1089,7 @@ fn not_ready_before_the_node_reports_operational() {
     );
 
     // a node that never gets there stays out, named, after the boot timeout (1 s)
-    let mut set = BootSet::new(&[setup_without_tpdo2()], &master(), opts(), ms(0)).unwrap();
+    let mut set = set_without_tpdo2();
     let mut n = TestNode::new(5, 0x1234);
     n.start_delay_ms = 60_000;
     let (seen, start_at) = watch_start(&mut set, &mut n, 5_000);
@@ -1089,7 +1101,7 @@ fn not_ready_before_the_node_reports_operational() {
     );
 
     // a lost NMT start is sent again after 500 ms while the heartbeat says pre-operational
-    let mut set = BootSet::new(&[setup_without_tpdo2()], &master(), opts(), ms(0)).unwrap();
+    let mut set = set_without_tpdo2();
     let mut n = TestNode::new(5, 0x1234);
     n.lose_starts = 1;
     let (seen, start_at) = watch_start(&mut set, &mut n, 5_000);
@@ -1223,7 +1235,7 @@ fn master_heartbeat_producer() {
 
 #[test]
 fn a_boot_up_message_after_the_end_boots_the_node_again() {
-    let mut set = BootSet::new(&[setup_without_tpdo2()], &master(), opts(), ms(0)).unwrap();
+    let mut set = set_without_tpdo2();
     let mut nodes = [TestNode::new(5, 0x1234)];
     let boot = nodes[0].boot_up();
     run_boot(&mut set, &mut nodes, &[boot]);
@@ -1240,7 +1252,7 @@ fn a_boot_up_message_after_the_end_boots_the_node_again() {
     assert!(set.all_ready());
     assert_eq!(nodes[0].od.get(0x1600, 0), Some(Value::U8(2)));
     // a failed node gets another chance at its next boot-up message
-    let mut set = BootSet::new(&[setup_without_tpdo2()], &master(), opts(), ms(0)).unwrap();
+    let mut set = set_without_tpdo2();
     let mut nodes = [TestNode::new(5, 0x9999)];
     run_boot(&mut set, &mut nodes, &[boot]);
     assert!(!set.all_ready());
@@ -1310,7 +1322,7 @@ mod client_properties {
 #[test]
 fn a_valid_pdo_is_disabled_before_its_cob_id_changes() {
     // the node ships with RPDO1 valid on 0x305 and TPDO1 valid on its predefined 0x185
-    let mut set = BootSet::new(&[setup_without_tpdo2()], &master(), opts(), ms(0)).unwrap();
+    let mut set = set_without_tpdo2();
     let mut nodes = [TestNode::new(5, 0x1234)];
     nodes[0].od.set(0x1400, 1, Value::U32(0x305)).unwrap();
     nodes[0].od.set(0x1800, 1, Value::U32(0x4000_0185)).unwrap();
@@ -1363,14 +1375,7 @@ fn a_valid_pdo_is_disabled_before_its_cob_id_changes() {
 #[test]
 fn a_booted_node_is_ready_only_while_its_heartbeat_says_operational() {
     let mut set = BootSet::new(&[drive_setup()], &master(), opts(), ms(0)).unwrap();
-    let mut nodes = [TestNode::new(5, 0x1234)];
-    for (sub, v) in [
-        (1, Value::U32(0x8000_0000)),
-        (2, Value::U8(0)),
-        (5, Value::U16(0)),
-    ] {
-        nodes[0].od.insert(0x1801, sub, v, Access::ReadWrite);
-    }
+    let mut nodes = [drive_node()];
     let boot = nodes[0].boot_up();
     let _ = run_boot(&mut set, &mut nodes, &[boot]);
     assert!(set.all_ready());
