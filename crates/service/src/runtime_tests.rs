@@ -670,6 +670,12 @@ async fn http_with_head(
     (code, head.to_string(), body.to_string())
 }
 
+/// `GET /status` on `addr`, its body as JSON.
+async fn status_of(addr: std::net::SocketAddr) -> serde_json::Value {
+    let (_, body) = http(addr, "GET", "/status", None, None).await;
+    serde_json::from_str(&body).unwrap()
+}
+
 /// The value of header `name` (case-insensitive) in a response's header block.
 fn header_value<'a>(head: &'a str, name: &str) -> Option<&'a str> {
     head.lines().find_map(|l| {
@@ -769,8 +775,7 @@ async fn requests_a_browser_sends_for_a_hostile_page_are_refused() {
         );
     }
     sleep(Duration::from_millis(50)).await;
-    let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
-    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    let v = status_of(svc.addr).await;
     assert_eq!(v["quick_stop"], "operator", "{v}");
     assert_eq!(v["profile"]["kind"], "constant", "{v}");
     let (_, body) = http(svc.addr, "GET", "/profile", None, None).await;
@@ -909,8 +914,7 @@ async fn http_api_metrics_status_profile_stop() {
     let etag = format!("\"{posted}\"");
     assert_eq!(header_value(&head, "etag"), Some(etag.as_str()), "{head}");
     sleep(Duration::from_millis(50)).await;
-    let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
-    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    let v = status_of(svc.addr).await;
     assert_eq!(v["profile"]["kind"], "ramp", "{v}");
     assert_eq!(v["profile"]["segment"], 0, "{v}");
     // A ramp without a duration runs until the next profile.
@@ -949,8 +953,7 @@ async fn http_api_metrics_status_profile_stop() {
     let (code, _) = http(svc.addr, "POST", "/stop", None, None).await;
     assert_eq!(code, 202);
     sleep(Duration::from_millis(50)).await;
-    let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
-    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    let v = status_of(svc.addr).await;
     assert_eq!(v["profile"]["kind"], "hold", "{v}");
     // The controlled stop brings the table to rest (the quick stop below then finds it there:
     // this bench's drive lets the table coast after a quick stop). At rest is the service's
@@ -963,8 +966,7 @@ async fn http_api_metrics_status_profile_stop() {
     let mut still = 0;
     let mut worst = (0.0f64, 0.0f64);
     for _ in 0..300 {
-        let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
-        let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+        let v = status_of(svc.addr).await;
         let truth = bench.plant.lock().unwrap().w;
         let rate = v["rate_rad_s"].as_f64();
         if truth.abs() < rest && rate.is_some_and(|r| r.abs() < rest) {
@@ -999,8 +1001,7 @@ async fn http_api_metrics_status_profile_stop() {
         svc.metric("ratebench_quick_stops_total{reason=\"operator\"}"),
         1.0
     );
-    let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
-    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    let v = status_of(svc.addr).await;
     assert_eq!(v["quick_stop"], "operator");
     // A new profile is refused while it is latched (409, naming it), the quick stop stays;
     // the operator's reset clears it (no trigger holds, the table at rest), then the profile
@@ -1009,8 +1010,7 @@ async fn http_api_metrics_status_profile_stop() {
     assert_eq!(code, 409, "{body}");
     assert!(body.contains("quick stop (operator) is latched"), "{body}");
     sleep(Duration::from_millis(50)).await;
-    let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
-    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    let v = status_of(svc.addr).await;
     assert_eq!(v["quick_stop"], "operator", "{v}");
     let mut last = String::new();
     for _ in 0..100 {
@@ -1027,8 +1027,7 @@ async fn http_api_metrics_status_profile_stop() {
     let (code, body) = http(svc.addr, "POST", "/profile", Some(profile), None).await;
     assert_eq!(code, 202, "{body}");
     sleep(Duration::from_millis(300)).await;
-    let (_, body) = http(svc.addr, "GET", "/status", None, None).await;
-    let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+    let v = status_of(svc.addr).await;
     assert!(v["quick_stop"].is_null(), "{v}");
     assert_eq!(v["drive_state"], "operation_enabled", "{v}");
     let report = svc.shutdown().await;
@@ -1048,29 +1047,25 @@ async fn a_fault_without_emcy_is_named_from_0x603f() {
         "encoder = { node = 5 }\nmaster = { node_id = 127, period_ms = 100 }",
     ));
     let svc = start_on(Profile::hold(), &bench, &replace).await;
-    let status = || async {
-        let (code, body) = http(svc.addr, "GET", "/status", None, None).await;
-        assert_eq!(code, 200, "{body}");
-        serde_json::from_str::<serde_json::Value>(&body).unwrap()
-    };
-    let mut v = serde_json::Value::Null;
-    for _ in 0..100 {
-        v = status().await;
-        if v["drive_state"] == "operation_enabled" {
-            break;
+    // `/status` (200 each time) every 20 ms, at most `n` times, until `done`: the last one.
+    let poll = async |n: usize, done: fn(&serde_json::Value) -> bool| {
+        let mut v = serde_json::Value::Null;
+        for _ in 0..n {
+            let (code, body) = http(svc.addr, "GET", "/status", None, None).await;
+            assert_eq!(code, 200, "{body}");
+            v = serde_json::from_str::<serde_json::Value>(&body).unwrap();
+            if done(&v) {
+                break;
+            }
+            sleep(Duration::from_millis(20)).await;
         }
-        sleep(Duration::from_millis(20)).await;
-    }
+        v
+    };
+    let v = poll(100, |v| v["drive_state"] == "operation_enabled").await;
     assert_eq!(v["drive_state"], "operation_enabled", "{v}");
     bench.faults.no_emcy.store(true, Ordering::SeqCst);
     bench.faults.drive_fault.store(true, Ordering::SeqCst);
-    for _ in 0..100 {
-        v = status().await;
-        if v["drive_error"].is_object() {
-            break;
-        }
-        sleep(Duration::from_millis(20)).await;
-    }
+    let v = poll(100, |v| v["drive_error"].is_object()).await;
     assert_eq!(v["drive_state"], "fault", "{v}");
     assert_eq!(v["drive_error"]["code"], "0x2310", "{v}");
     assert_eq!(v["drive_error"]["source"], "0x603F", "{v}");
@@ -1092,13 +1087,7 @@ async fn a_fault_without_emcy_is_named_from_0x603f() {
         sleep(Duration::from_millis(50)).await;
     }
     assert_eq!(answer.0, 202, "{}", answer.1);
-    for _ in 0..50 {
-        v = status().await;
-        if v["drive_error"].is_null() {
-            break;
-        }
-        sleep(Duration::from_millis(20)).await;
-    }
+    let v = poll(50, |v| v["drive_error"].is_null()).await;
     assert!(v["drive_error"].is_null(), "{v}");
     assert_ne!(v["drive_state"], "fault", "{v}");
     assert_eq!(
