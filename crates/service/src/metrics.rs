@@ -5,8 +5,8 @@
 //! `tangential`, `centripetal`, `encoder`; `link` is a link's configured name.
 
 use prometheus::{
-    Gauge, GaugeVec, Histogram, HistogramOpts, HistogramVec, IntCounter, IntCounterVec, Opts,
-    Registry,
+    Counter, Gauge, GaugeVec, Histogram, HistogramOpts, HistogramVec, IntCounter, IntCounterVec,
+    Opts, Registry,
 };
 use ratebench_core::Channel;
 
@@ -89,6 +89,8 @@ pub struct Metrics {
     pub quick_stops: IntCounterVec,
     /// `ratebench_estimate_windows_passed_over_total`.
     pub estimate_windows_passed_over: IntCounter,
+    /// `ratebench_estimate_given_up_seconds_total`.
+    pub estimate_given_up: Counter,
     /// `ratebench_http_requests_rejected_total{reason}`.
     pub http_rejected: IntCounterVec,
     /// `ratebench_record_dropped_total`.
@@ -301,6 +303,12 @@ const ESTIMATE_WINDOWS_PASSED_OVER: Def = Def {
     help: "Estimate windows the control loop passed over because their fused uncertainty was \
            above control.max_uncertainty_rad_s (the last window within it stayed in force).",
 };
+/// `ratebench_estimate_given_up_seconds_total`.
+const ESTIMATE_GIVEN_UP: Def = Def {
+    name: "ratebench_estimate_given_up_seconds_total",
+    help: "Time the estimator never estimated: after a stall longer than its catch-up bound, \
+           the span before the bound was given up (the next window starts at the bound).",
+};
 /// `ratebench_http_requests_rejected_total`.
 const HTTP_REJECTED: Def = Def {
     name: "ratebench_http_requests_rejected_total",
@@ -340,6 +348,12 @@ fn counter_vec(
 
 fn counter(r: &Registry, Def { name, help }: Def) -> Result<IntCounter, prometheus::Error> {
     let c = IntCounter::new(name, help)?;
+    r.register(Box::new(c.clone()))?;
+    Ok(c)
+}
+
+fn float_counter(r: &Registry, Def { name, help }: Def) -> Result<Counter, prometheus::Error> {
+    let c = Counter::new(name, help)?;
     r.register(Box::new(c.clone()))?;
     Ok(c)
 }
@@ -413,6 +427,7 @@ impl Metrics {
             deadline_misses: counter(r, DEADLINE_MISSES)?,
             quick_stops: counter_vec(r, QUICK_STOPS, &["reason"])?,
             estimate_windows_passed_over: counter(r, ESTIMATE_WINDOWS_PASSED_OVER)?,
+            estimate_given_up: float_counter(r, ESTIMATE_GIVEN_UP)?,
             http_rejected: counter_vec(r, HTTP_REJECTED, &["reason"])?,
             record_dropped: counter(r, RECORD_DROPPED)?,
         };

@@ -134,6 +134,13 @@ impl SampleStore {
         self.cut_made_us = self
             .cut_made_us
             .max(self.cut_us.saturating_add(self.lag_us));
+        self.rows(t_start_us, t_end_us)
+    }
+
+    /// The rows [`SampleStore::window`] gives, without cutting the window: a sample stamped
+    /// in it may still arrive, and is not late for it (the control-only window,
+    /// `runtime::control_window`).
+    pub fn rows(&self, t_start_us: u64, t_end_us: u64) -> (Vec<SampleRow>, Option<u64>) {
         let mut all: Vec<Sample> = Vec::new();
         for c in Channel::ALL {
             if !self.fresh(c, t_end_us) {

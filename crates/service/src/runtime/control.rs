@@ -85,6 +85,10 @@ pub(super) struct ControlCore {
     reasons: Vec<(f64, QuickStopReason)>,
     /// The window in force and the windows passed over since.
     in_force: InForce,
+    /// The control window acted on last, counted in `pending_frame_us` (its seq).
+    last_control_seq: u64,
+    /// Why the newest control window was refused, while they are (logged once a run).
+    control_refused: Option<super::control_window::Refused>,
 }
 
 /// The window the loop acts on, and the run of windows passed over since it.
@@ -175,6 +179,8 @@ impl ControlCore {
             max_accel_rad_s2: c.max_accel_rad_s2,
             reasons: Vec::new(),
             in_force: InForce::default(),
+            last_control_seq: 0,
+            control_refused: None,
             stats: LoopStats {
                 period_s: c.period_s(),
                 ..LoopStats::default()
@@ -308,6 +314,7 @@ impl ControlCore {
             shutting_down: self.stop.is_cancelled(),
             ..Snapshot::default()
         };
+        let control_latest;
         let (emcy, error_code) = {
             let mut live = lock(&self.shared.live);
             let passed_over_total = &self.shared.metrics.estimate_windows_passed_over;
@@ -333,6 +340,9 @@ impl ControlCore {
                 certified,
                 self.max_accel_rad_s2,
             );
+            // Without a fresh rate, the control window (not delayed by the window lag).
+            live.control_window.wanted = s.fresh.is_none();
+            control_latest = live.control_window.latest.filter(|_| s.fresh.is_none());
             let now_d = Duration::from_micros(now_us);
             for ev in live.heartbeat.poll(now_d) {
                 if let HeartbeatEvent::Timeout { node, silent_for } = ev {
@@ -359,6 +369,9 @@ impl ControlCore {
             s.boot_pending = !live.status.boot.ready;
             (std::mem::take(&mut live.emcy), live.error_code.take())
         };
+        if s.fresh.is_none() {
+            s.control = self.control_window(control_latest);
+        }
         // A lost drive's last state is stale: never acted on, never shown.
         s.drive_state = s
             .feedback
@@ -381,6 +394,32 @@ impl ControlCore {
             self.replies.push(env.reply);
         }
         s
+    }
+
+    /// The control window in force from the newest, `latest` (see
+    /// `super::control_window::in_force`); a run of refused ones is logged when it starts
+    /// and when it ends.
+    fn control_window(
+        &mut self,
+        latest: Option<Published>,
+    ) -> Option<super::control_window::ControlRate> {
+        let r = super::control_window::in_force(
+            latest,
+            self.in_force.acted,
+            &self.state.supervisor,
+            self.max_accel_rad_s2,
+        );
+        match (r, self.control_refused) {
+            (Err(why), None) => tracing::warn!(
+                ?why,
+                "control window refused: the controller acts on the certified window, \
+                 window_lag_s older"
+            ),
+            (Ok(Some(_)), Some(_)) => tracing::info!("control window in force again"),
+            _ => {}
+        }
+        self.control_refused = r.err();
+        r.ok().flatten()
     }
 
     /// Logs the EMCYs (an error at error level; the error reset, code 0x0000, at info) and
@@ -479,8 +518,17 @@ impl ControlCore {
         // With the fresh rate in force, the newest gyro sample it took is that receipt.
         if s.seq != self.last_seq {
             self.last_seq = s.seq;
-            if s.newest_frame_us.is_some() && s.fresh.is_none() {
+            if s.newest_frame_us.is_some() && s.fresh.is_none() && s.control.is_none() {
                 self.pending_frame_us = s.newest_frame_us;
+            }
+        }
+        // With the control window in force, its newest receipt.
+        if let Some(c) = s.control
+            && c.seq != self.last_control_seq
+        {
+            self.last_control_seq = c.seq;
+            if c.newest_frame_us.is_some() {
+                self.pending_frame_us = c.newest_frame_us;
             }
         }
         if let Some(f) = s.fresh

@@ -66,6 +66,9 @@ pub(crate) struct Snapshot {
     pub(crate) uncertain_newer: bool,
     /// The fresh rate in force (`super::fresh`): what the controller acts on when present.
     pub(crate) fresh: Option<super::fresh::FreshRate>,
+    /// Without a fresh rate, the control window in force (`super::control_window`): what the
+    /// controller acts on when present, instead of the certified window.
+    pub(crate) control: Option<super::control_window::ControlRate>,
     /// The drive's latest TPDO.
     pub(crate) feedback: Option<DriveFeedback>,
     /// The drive's state from its statusword.
@@ -501,10 +504,12 @@ pub(crate) fn decide(s: &Snapshot, st: &mut State) -> Decision {
     let rate = s.fused.map(|f| f.omega);
     // The controller acts on the fresh rate when one is in force, matched to the reference
     // at its newest sample's stamp (`fresh::matched_window`); the certified window estimate
-    // stays what the supervisor and the stop use.
-    let (control_rate, control_window) = match s.fresh {
-        Some(f) => (Some(f.omega), Some(super::fresh::matched_window(&f))),
-        None => (rate, s.window),
+    // stays what the supervisor and the stop use. Without it, the control window (cut at
+    // now, not `window_lag_s` before) when one is in force.
+    let (control_rate, control_window) = match (s.fresh, s.control) {
+        (Some(f), _) => (Some(f.omega), Some(super::fresh::matched_window(&f))),
+        (None, Some(c)) => (Some(c.omega), Some(c.window)),
+        (None, None) => (rate, s.window),
     };
     if let Some(e) = s.encoder {
         st.observe_angle(e, s.now_us, control_rate);

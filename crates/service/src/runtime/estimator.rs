@@ -38,15 +38,68 @@ use crate::safety::ChannelState;
 use crate::samples::seconds;
 use crate::truth::TruthTrack;
 
-/// Where the estimation window ending at `t_end` starts (µs). When the estimator runs once per
-/// window (`estimator.rate_hz` = 1 / `window_s`), windows follow each other: the next starts at
-/// the previous one's end (half a window to two windows back), so tick jitter neither skips nor
-/// repeats a sample. Otherwise (sliding windows at a faster rate, the first window, or after a
-/// stall) it is the last `window_us`.
+/// Where the estimation window ending at `t_end` starts (µs), on schedule. When the estimator
+/// runs once per window (`estimator.rate_hz` = 1 / `window_s`), windows follow each other: the
+/// next starts at the previous one's end (half a window to two windows back), so tick jitter
+/// neither skips nor repeats a sample. Otherwise (sliding windows at a faster rate, the first
+/// window, or after a stall) it is the last `window_us`; the estimator task catches up after
+/// a stall ([`next_window`]).
 pub(crate) fn next_window_start(last_end: Option<u64>, t_end: u64, window_us: u64) -> u64 {
     match last_end {
         Some(e) if e <= t_end && (window_us / 2..=2 * window_us).contains(&(t_end - e)) => e,
         _ => t_end.saturating_sub(window_us),
+    }
+}
+
+/// How many windows a stalled estimator catches up with in one window, at most (see
+/// [`next_window`]).
+pub(crate) const MAX_CATCH_UP_WINDOWS: u64 = 10;
+
+/// The window ending at `t_end` (µs): where it starts, and the span given up before it, if any.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct NextWindow {
+    /// Its start, µs.
+    pub(crate) start: u64,
+    /// `[from, to)`, µs: the span after the last window that no window will hold.
+    pub(crate) given_up: Option<(u64, u64)>,
+}
+
+/// Where the window ending at `t_end` starts, with the catch-up after a stall: when the
+/// estimator runs once per window or twice (its period `period_us` within half a window to
+/// two windows, so that windows follow each other, [`next_window_start`]), a tick that comes
+/// more than two windows after the last window's end (a starved estimator) does not skip the
+/// time between: the window starts where the last ended, and holds up to
+/// [`MAX_CATCH_UP_WINDOWS`] windows' time (one estimate, whose cost grows with its samples: a
+/// long stall leaves no backlog of windows behind it). What a longer stall leaves before that
+/// is given up ([`NextWindow::given_up`]: counted and logged by the estimator task). Every
+/// span is estimated at most once, and in order; a window ending at the same time as the last
+/// one, or before it, is not estimated.
+pub(crate) fn next_window(
+    last_end: Option<u64>,
+    t_end: u64,
+    window_us: u64,
+    period_us: u64,
+) -> NextWindow {
+    let back_to_back = (window_us / 2..=2 * window_us).contains(&period_us);
+    let bound = MAX_CATCH_UP_WINDOWS * window_us;
+    match last_end {
+        Some(e) if back_to_back && e <= t_end && t_end - e > 2 * window_us => {
+            if t_end - e <= bound {
+                NextWindow {
+                    start: e,
+                    given_up: None,
+                }
+            } else {
+                NextWindow {
+                    start: t_end - bound,
+                    given_up: Some((e, t_end - bound)),
+                }
+            }
+        }
+        _ => NextWindow {
+            start: next_window_start(last_end, t_end, window_us),
+            given_up: None,
+        },
     }
 }
 
@@ -102,6 +155,9 @@ pub(super) async fn estimator_task(
     let m = &shared.metrics;
     let window_us = settings.window_us();
     let lag_us = settings.window_lag_us();
+    let period_us = (1e6 / settings.service.estimator.rate_hz).round() as u64;
+    // The time given up after stalls, and whether that was logged.
+    let mut given_up_logged = false;
     let configured = Channel::ALL.map(|c| settings.bench.channels.has(c));
     let mut iv = tokio::time::interval(Duration::from_secs_f64(
         1.0 / settings.service.estimator.rate_hz,
@@ -114,6 +170,8 @@ pub(super) async fn estimator_task(
     let mut last_end: Option<u64> = None;
     // The estimator's refusal counters at the last window: the metrics take the increments.
     let mut rejected = estimator.rejections();
+    // The control windows (cut at now, for the controller alone: `super::control_window`).
+    let mut control = super::control_window::ControlWindows::new(&settings);
     loop {
         tokio::select! {
             _ = iv.tick() => {}
@@ -124,39 +182,79 @@ pub(super) async fn estimator_task(
                 return;
             }
         }
-        let (t_start, t_end, cut_at, rows, newest, fresh, seen) = {
+        let control_wanted = control.is_some() && lock(&shared.live).control_window.wanted;
+        let (t_start, t_end, cut_at, rows, newest, fresh, seen, control_job) = {
             let mut store = lock(&shared.store);
             let cut_at = shared.now_us();
             // The window ends `lag_us` before now (see the module docs).
             let Some(t_end) = cut_at.checked_sub(lag_us) else {
                 continue;
             };
-            let t_start = next_window_start(last_end, t_end, window_us);
+            let next = next_window(last_end, t_end, window_us, period_us);
+            let t_start = next.start;
             // A window not estimated is not cut either: every cut is a recorded window end,
-            // which replay needs to stamp as live did (`crate::samples::cut_before`).
+            // which replay needs to stamp as live did (`crate::samples::cut_before`). One
+            // window, however long the catch-up: it is cut when it was due to be, at its end
+            // plus the lag, as replay takes it.
             if t_end < window_us || t_end <= t_start {
                 continue;
+            }
+            if let Some((from, to)) = next.given_up {
+                m.estimate_given_up.inc_by(seconds(to - from));
+                if !given_up_logged {
+                    given_up_logged = true;
+                    tracing::warn!(
+                        from_s = seconds(from),
+                        to_s = seconds(to),
+                        "the estimator stalled for more than {MAX_CATCH_UP_WINDOWS} windows: the \
+                         time before the last {MAX_CATCH_UP_WINDOWS} is not estimated (counted \
+                         in ratebench_estimate_given_up_seconds_total; logged once)"
+                    );
+                }
+            } else if t_start == last_end.unwrap_or(u64::MAX) && t_end - t_start > 2 * window_us {
+                tracing::debug!(
+                    windows = (t_end - t_start) as f64 / window_us as f64,
+                    "the estimator catches up after a stall"
+                );
             }
             let (rows, newest) = store.window(t_start, t_end);
             let fresh = Channel::ALL.map(|c| store.fresh(c, t_end));
             let seen = Channel::ALL.map(|c| store.last_before(c, t_end).is_some());
-            (t_start, t_end, cut_at, rows, newest, fresh, seen)
+            // The control window ends at now, and does not cut the store.
+            let control_job = control
+                .as_mut()
+                .filter(|_| control_wanted)
+                .and_then(|c| c.cut(&store, cut_at));
+            (
+                t_start,
+                t_end,
+                cut_at,
+                rows,
+                newest,
+                fresh,
+                seen,
+                control_job,
+            )
         };
         last_end = Some(t_end);
         let job = tokio::task::spawn_blocking(move || {
+            // The control window first: the controller waits for it, the certified window's
+            // age for the safety checks counts from its cut either way.
+            let control_est = control_job.and_then(|j| Some(control.as_mut()?.estimate(j, cut_at)));
             let t0 = std::time::Instant::now();
             let est = estimator.estimate(seconds(t_start), seconds(t_end), &rows);
             let compute = t0.elapsed().as_secs_f64();
             let rejections = estimator.rejections();
-            (estimator, est, compute, rejections)
+            (estimator, control, control_est, est, compute, rejections)
         });
-        let est = match job.await {
-            Ok((back, est, compute, rejections)) => {
+        let (est, control_est) = match job.await {
+            Ok((back, control_back, control_est, est, compute, rejections)) => {
                 estimator = back;
+                control = control_back;
                 m.estimator_compute.observe(compute);
                 m.add_rejections(&rejections.since(&rejected));
                 rejected = rejections;
-                est
+                (est, control_est)
             }
             Err(e) => {
                 tracing::error!("the estimator failed: {e}; no more estimates");
@@ -190,6 +288,7 @@ pub(super) async fn estimator_task(
             t.window((t_start, t_end), at, seconds(t_end))
         });
         let mut live = lock(&shared.live);
+        live.control_window.latest = control_est;
         if virtual_truth.is_some() {
             live.status.virtual_truth = virtual_truth;
         }
@@ -264,5 +363,80 @@ fn channel_view(
         rate_rad_s: used.map(|r| r.omega),
         uncertainty_rad_s: used.map(|r| r.u),
         weight: used.map_or(0.0, |r| r.weight),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A starved estimator at 100 Hz with 10 ms windows: ticks on time with jitter, then stalls
+    /// of 25 ms, 95 ms (within the catch-up bound of 100 ms) and 420 ms (beyond it). Every span
+    /// is estimated once, in order, none twice; only the stall beyond the bound gives up time,
+    /// exactly what is before the bound.
+    #[test]
+    fn a_starved_estimator_estimates_every_window_once_in_order() {
+        let w = 10_000;
+        let mut ticks: Vec<u64> = (1..=20).map(|i| i * w + (i * 3_700) % 1_500).collect();
+        let mut t = *ticks.last().unwrap();
+        for stall in [25_000, 95_000, 420_000] {
+            t += stall;
+            ticks.push(t);
+            for _ in 0..5 {
+                t += w;
+                ticks.push(t);
+            }
+        }
+        let mut last_end: Option<u64> = None;
+        let (mut covered, mut given_up) = (Vec::new(), Vec::new());
+        for &t_end in &ticks {
+            let n = next_window(last_end, t_end, w, w);
+            if let Some(e) = last_end {
+                match n.given_up {
+                    None => assert_eq!(n.start, e, "a gap or an overlap before {t_end}"),
+                    Some((from, to)) => {
+                        assert_eq!((from, to), (e, n.start));
+                        assert_eq!(t_end - n.start, MAX_CATCH_UP_WINDOWS * w);
+                        given_up.push((from, to));
+                    }
+                }
+            }
+            assert!(n.start < t_end);
+            covered.push((n.start, t_end));
+            last_end = Some(t_end);
+        }
+        // In order, back to back (but for what was given up), none twice.
+        for p in covered.windows(2) {
+            assert!(p[0].1 <= p[1].0, "{p:?} overlap");
+        }
+        let span: u64 = covered.iter().map(|(a, b)| b - a).sum::<u64>()
+            + given_up.iter().map(|(a, b)| b - a).sum::<u64>();
+        assert_eq!(span, ticks.last().unwrap() - covered[0].0);
+        // Only the 420 ms stall gave up time: 420 ms less the 100 ms caught up, from the end of
+        // the window before it.
+        assert_eq!(given_up.len(), 1, "{given_up:?}");
+        assert_eq!(
+            given_up[0].1 - given_up[0].0,
+            420_000 - MAX_CATCH_UP_WINDOWS * w
+        );
+        // The 25 ms and 95 ms stalls were caught up in one window each.
+        assert!(covered.iter().any(|(a, b)| b - a == 25_000));
+        assert!(covered.iter().any(|(a, b)| b - a == 95_000));
+    }
+
+    /// Sliding windows (the estimator faster than twice a window), windows with gaps (slower
+    /// than half a window) and the first window keep the rule on schedule: nothing to catch up.
+    #[test]
+    fn no_catch_up_unless_windows_follow_each_other() {
+        let w = 10_000;
+        for period in [2_000, 30_000] {
+            let n = next_window(Some(40_000), 100_000, w, period);
+            assert_eq!((n.start, n.given_up), (90_000, None), "period {period}");
+        }
+        assert_eq!(next_window(None, 100_000, w, w).start, 90_000);
+        // On schedule, back to back, as before.
+        assert_eq!(next_window(Some(90_000), 100_400, w, w).start, 90_000);
+        // A tick that ends before the last window's end is not a catch-up.
+        assert_eq!(next_window(Some(90_000), 80_000, w, w).start, 70_000);
     }
 }

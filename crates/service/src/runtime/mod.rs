@@ -63,6 +63,7 @@
 pub(crate) mod boot;
 mod can;
 mod control;
+mod control_window;
 mod decide;
 mod drive_error;
 mod estimator;

@@ -429,6 +429,9 @@ pub(crate) struct Live {
     pub(crate) status: Status,
     /// The profile at the start (the control loop publishes the later ones in [`Shared`]).
     pub(crate) profile: Arc<ProfileDoc>,
+    /// The control window (`super::control_window`): wanted by the control loop, estimated
+    /// by the estimator task.
+    pub(crate) control_window: super::control_window::ControlWindow,
 }
 
 impl Live {
@@ -444,6 +447,7 @@ impl Live {
             error_code: None,
             status: Status::initial(&profile),
             profile,
+            control_window: Default::default(),
         }
     }
 }
