@@ -20,7 +20,7 @@
 //! [service.estimator]
 //! method = "ml"                 # ml, ml-paper, mean, switching, ivw or kalman
 //! rate_hz = 100.0               # estimates per second, Hz, 1..=1000
-//! window_lag_s = 0.0            # windows end this long before they are cut, s, 0..=1 (see docs/config.md)
+//! window_lag_s = 0.05           # windows end this long before they are cut, s, 0..=1 (see docs/config.md)
 //!
 //! [service.channel_timeout_s]   # s, > 0, per channel: no sample this long => stale (default 0.05)
 //! gyro = 0.05
@@ -208,11 +208,11 @@ impl Default for EstimationConfig {
     }
 }
 
-/// The default `[service.estimator] window_lag_s`, s: none. 0.05 s is above the 99.9th
-/// percentile of how late source-stamped samples reached the service on the virtual bench on
-/// a loaded 2-core host, but it delays the window estimate the control loop falls back to
-/// without a gyro (see `docs/config.md`, "Time stamps").
-pub const DEFAULT_WINDOW_LAG_S: f64 = 0.0;
+/// The default `[service.estimator] window_lag_s`, s: 0.05 s, above the 99.9th percentile of
+/// how late source-stamped samples reached the service on the virtual bench on a loaded 2-core
+/// host. It delays the certified window estimate only: the controller acts on the gyro's fresh
+/// rate, or without one on a control window cut at now (see `docs/config.md`, "Time stamps").
+pub const DEFAULT_WINDOW_LAG_S: f64 = 0.05;
 
 /// The largest `latency_s` of a link, s.
 pub const MAX_LATENCY_S: f64 = 0.1;

@@ -87,8 +87,8 @@ pub(super) struct ControlCore {
     in_force: InForce,
     /// The control window acted on last, counted in `pending_frame_us` (its seq).
     last_control_seq: u64,
-    /// Why the newest control window was refused, while they are (logged once a run).
-    control_refused: Option<super::control_window::Refused>,
+    /// The control window in force.
+    control_in_force: super::control_window::ControlInForce,
 }
 
 /// The window the loop acts on, and the run of windows passed over since it.
@@ -180,7 +180,7 @@ impl ControlCore {
             reasons: Vec::new(),
             in_force: InForce::default(),
             last_control_seq: 0,
-            control_refused: None,
+            control_in_force: Default::default(),
             stats: LoopStats {
                 period_s: c.period_s(),
                 ..LoopStats::default()
@@ -397,29 +397,17 @@ impl ControlCore {
     }
 
     /// The control window in force from the newest, `latest` (see
-    /// `super::control_window::in_force`); a run of refused ones is logged when it starts
-    /// and when it ends.
+    /// `super::control_window::ControlInForce`).
     fn control_window(
         &mut self,
         latest: Option<Published>,
     ) -> Option<super::control_window::ControlRate> {
-        let r = super::control_window::in_force(
+        self.control_in_force.update(
             latest,
             self.in_force.acted,
             &self.state.supervisor,
             self.max_accel_rad_s2,
-        );
-        match (r, self.control_refused) {
-            (Err(why), None) => tracing::warn!(
-                ?why,
-                "control window refused: the controller acts on the certified window, \
-                 window_lag_s older"
-            ),
-            (Ok(Some(_)), Some(_)) => tracing::info!("control window in force again"),
-            _ => {}
-        }
-        self.control_refused = r.err();
-        r.ok().flatten()
+        )
     }
 
     /// Logs the EMCYs (an error at error level; the error reset, code 0x0000, at info) and

@@ -192,6 +192,50 @@ pub(crate) fn in_force(
     }))
 }
 
+/// The control window the loop acts on: the newest one [`in_force`] accepts, held while its
+/// window ends no earlier than the certified window in force (so still the newer rate) when
+/// the newer ones are refused or missing: a refused control window (too few samples yet, under
+/// load) does not send the loop back to the `window_lag_s` older certified window while an
+/// accepted one is newer than that. A run of refused ones is logged when it starts and ends.
+#[derive(Debug, Default)]
+pub(crate) struct ControlInForce {
+    /// The newest accepted, with its window's end, µs.
+    held: Option<(ControlRate, u64)>,
+    /// Why the newest was refused, while they are.
+    refused: Option<Refused>,
+}
+
+impl ControlInForce {
+    /// The control rate in force given the newest control window `latest` and the certified
+    /// window in force `certified` (see [`in_force`] for the rest).
+    pub(crate) fn update(
+        &mut self,
+        latest: Option<Published>,
+        certified: Option<Published>,
+        supervisor: &Supervisor,
+        max_accel_rad_s2: f64,
+    ) -> Option<ControlRate> {
+        let r = in_force(latest, certified, supervisor, max_accel_rad_s2);
+        match (r, self.refused) {
+            (Err(why), None) => tracing::warn!(
+                ?why,
+                "control window refused: the controller holds the last one accepted while it \
+                 is newer than the certified window, then acts on the certified window"
+            ),
+            (Ok(Some(_)), Some(_)) => tracing::info!("control window in force again"),
+            _ => {}
+        }
+        self.refused = r.err();
+        if let (Ok(Some(c)), Some(p)) = (r, latest) {
+            self.held = Some((c, p.t_end_us));
+        }
+        let certified_end = certified?.t_end_us;
+        self.held
+            .filter(|(_, end)| *end >= certified_end)
+            .map(|(c, _)| c)
+    }
+}
+
 /// Whether the control window's `f` (ending at `t_end_us`) agrees with the certified `cf` of a
 /// window that started at `t_start_us`: within [`super::fresh::GATE`] combined standard
 /// uncertainties plus the change the acceleration limit allows between the two.
@@ -281,6 +325,52 @@ mod tests {
             .expect("the next control window");
         assert_eq!(next.t_start_us, now);
         assert_eq!(cw.estimate(next, now + 10_000).seq, p.seq + 1);
+    }
+
+    /// A refused control window leaves the last accepted one in force while that ends no
+    /// earlier than the certified window; then the certified window is acted on.
+    #[test]
+    fn a_refused_control_window_holds_the_last_one_while_it_is_newer() {
+        let sup = supervisor(1e-3);
+        let fused = |omega, u| Some(Fused { omega, u });
+        let mut cif = ControlInForce::default();
+        let cert = |end: u64| published(end - 10_000, end, end + 50_000, fused(0.1745, 4e-4));
+        let ctrl = |end: u64, u| published(end - 10_000, end, end, fused(0.1747, u));
+        let ok = cif.update(Some(ctrl(1_000_000, 5e-4)), Some(cert(950_000)), &sup, 0.5);
+        assert_eq!(ok.map(|c| c.window), Some((0.99, 1.0)));
+        // Refused as too uncertain: the last one holds while the certified ends before it...
+        let held = cif.update(Some(ctrl(1_010_000, 5e-3)), Some(cert(960_000)), &sup, 0.5);
+        assert_eq!(held, ok);
+        let held = cif.update(
+            Some(ctrl(1_050_000, 5e-3)),
+            Some(cert(1_000_000)),
+            &sup,
+            0.5,
+        );
+        assert_eq!(held, ok);
+        // ... and no longer once the certified window is newer.
+        let gone = cif.update(
+            Some(ctrl(1_060_000, 5e-3)),
+            Some(cert(1_010_000)),
+            &sup,
+            0.5,
+        );
+        assert_eq!(gone, None);
+        // Not computed (a fresh rate was in force meanwhile): an old one is not taken again.
+        assert_eq!(cif.update(None, Some(cert(1_010_000)), &sup, 0.5), None);
+        // Accepted again.
+        let back = cif.update(
+            Some(ctrl(1_070_000, 5e-4)),
+            Some(cert(1_020_000)),
+            &sup,
+            0.5,
+        );
+        assert_eq!(back.map(|c| c.window), Some((1.06, 1.07)));
+        assert_eq!(
+            cif.update(None, None, &sup, 0.5),
+            None,
+            "no certified window"
+        );
     }
 
     #[test]

@@ -172,6 +172,12 @@ pub(super) async fn estimator_task(
     let mut rejected = estimator.rejections();
     // The control windows (cut at now, for the controller alone: `super::control_window`).
     let mut control = super::control_window::ControlWindows::new(&settings);
+    tracing::info!(
+        window_lag_s = seconds(lag_us),
+        control_windows = control.is_some(),
+        "estimator: windows end window_lag_s before they are cut; without a fresh rate the \
+         controller acts on control windows cut at now when control_windows"
+    );
     loop {
         tokio::select! {
             _ = iv.tick() => {}
