@@ -12,17 +12,28 @@
 //! delay each link's samples arrive with is `ratebench_link_stamp_delay_seconds`.
 //!
 //! The trade-off: the certified (window) rate is `lag` older when it is published, so the
-//! control loop's fallback to it, and the agreement check of the fresh rate with it (which
-//! allows the acceleration limit times the certified window's age), see an older rate. The
-//! control loop acts on its own per-sample fresh rate (`runtime::fresh`), which the lag does
-//! not delay. The safety checks do not get slower: the estimate's age
+//! agreement check of the fresh rate with it (which allows the acceleration limit times the
+//! certified window's age) sees an older rate. The control loop acts on its own per-sample
+//! fresh rate (`runtime::fresh`), which the lag does not delay, and without one on a control
+//! window this task cuts at now, not `lag` before (`runtime::control_window`: never
+//! certified, recorded or seen by the safety checks; it does not cut the store). The safety
+//! checks do not get slower: the estimate's age
 //! (`estimate_timeout_s`) counts from the time a window was cut (`Published::cut_us`), not
 //! from its end, so a stalled estimator stops the table as fast as without a lag, and a
 //! channel's staleness is judged at the control loop's now. A sample later than the lag is
 //! still dropped (counted): a smaller lag loses more samples on a loaded host, a larger one
-//! ages the certified rate, and with it the control where the loop has no fresh rate (no
-//! gyro): on the virtual bench without the gyro a 0.05 s lag made the table track 10 °/s 2 to
-//! 8 times worse, which is why the default lag is 0.
+//! ages the certified rate. Before the control windows, the control without a gyro acted on
+//! the certified rate, and on the virtual bench a 0.05 s lag made the table track 10 °/s 2 to
+//! 8 times worse; with them the default lag is 0.05 s (`docs/config.md`, "Time stamps").
+//!
+//! # After a stall
+//! With windows back to back, a tick more than two windows late catches up: its window starts
+//! where the last one ended and holds up to [`MAX_CATCH_UP_WINDOWS`] windows' time; what a
+//! longer stall leaves before that is given up, counted and logged ([`next_window`]). The
+//! catch-up is one window, cut once at its end plus the lag, so replay finds the cut from the
+//! window's end as it does for every other (`crate::samples::cut_before`): several windows
+//! cut at once would each have been cut later than its end plus the lag, and a sample read in
+//! between would be late in replay and not live.
 
 use std::sync::Arc;
 use std::time::Duration;

@@ -39,7 +39,8 @@
 //!
 //! A gap of more than [`RESTART_AFTER_US`] between samples restarts the filter from the next
 //! sample. Without a gyro, or with a gyro whose `sigma` is `"estimate"` (no known noise for
-//! the filter), there is no fresh rate and the controller acts on the window estimate.
+//! the filter), there is no fresh rate and the controller acts on a control window cut at now
+//! (`super::control_window`, with a window lag), else on the certified window estimate.
 
 use ratebench_core::BenchConfig;
 use ratebench_core::config::Sigma;

@@ -6,9 +6,10 @@
 //!   exponential back-off (50 ms doubling to 2 s, [`reconnect`]), counted in
 //!   `ratebench_link_reconnects_total`.
 //! - the estimator ([`estimator`]), on `tokio::time::interval` at its rate
-//!   (`MissedTickBehavior::Skip`): each tick takes the window `[now − window_s, now)` of the
-//!   fresh channels and estimates it on tokio's blocking pool (so a slow window does not hold
-//!   up the link readers).
+//!   (`MissedTickBehavior::Skip`): each tick takes the window of the fresh channels that
+//!   follows the last one and ends `window_lag_s` before now (after a stall it catches up) and
+//!   estimates it on tokio's blocking pool (so a slow window does not hold up the link
+//!   readers).
 //! - the control loop ([`control`], [`decide`], [`timing`]), at its rate: the supervisor, the
 //!   controller and the drive writer, one cycle each period. With `timing = "thread"` (the
 //!   default) it runs on a dedicated OS thread that sleeps to absolute deadlines
@@ -25,7 +26,8 @@
 //! - which estimate feeds what: the controller acts on the *fresh rate* ([`fresh`]), a
 //!   per-sample Kalman filter on the gyro that the control loop runs on every gyro sample
 //!   received since its last cycle, when its newest sample is at most 5 ms old; otherwise (no
-//!   gyro with a fixed sigma, a silent gyro) on the window estimate. The *window ML estimate*
+//!   gyro with a fixed sigma, a silent gyro) on a control window cut at now
+//!   ([`control_window`], with a window lag), else on the window estimate. The *window ML estimate*
 //!   stays the certified rate: `/status`'s `rate_rad_s` and `uncertainty_rad_s`,
 //!   `ratebench_rate_radians_per_second`, the recording, the safety supervisor (no estimate,
 //!   uncertainty, trip rate) and the stop's "at rest". The fresh rate and its own u are
