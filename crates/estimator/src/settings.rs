@@ -14,6 +14,11 @@
 //!                             # spike is, is refused (>= 3; 0: no spike test)
 //! stuck_samples = 5           # that many identical consecutive values are a stuck output:
 //!                             # all but the first refused (>= 2; 0: no stuck test)
+//! reference = "rows"          # what a window's rate is the mean over: "rows", the rate at
+//!                             # the mean time of the window's rows (samples on a common
+//!                             # tick, as `ratebench simulate` writes them), or "window", the
+//!                             # mean over [t_start, t_end) (live samples with their own
+//!                             # stamps, at any phase to the window's bounds)
 //!
 //! [estimator.ml]
 //! max_iterations = 60         # solver iteration limit (>= 1)
@@ -72,6 +77,27 @@ impl Default for SwitchingSettings {
     }
 }
 
+/// What a window's rate is the mean of (`[estimator] reference`).
+///
+/// The channels sample at their own instants; each one's rate is carried along its fitted
+/// trend to the same reference, so that they estimate one quantity. Which one matters where
+/// the rate changes within the window: a value `δt` away from the reference differs from it by
+/// `ε·δt` (at 100 °/s on the virtual bench the torque ripple gives `ε` ≈ 3e-3 rad/s² rms, and
+/// gyro samples at a drifting phase to the window's bounds a `δt` of up to ±0.5 ms, 1e-6 rad/s,
+/// more than the gyro's u of 8e-7 rad/s).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Reference {
+    /// The rate at the mean time of the window's rows (for rows on a common tick, the mean
+    /// over the window shifted back by half a tick, which is the mean of the instantaneous
+    /// rates at the rows, the simulator's `omega_true`).
+    #[default]
+    Rows,
+    /// The mean rate over the window `[t_start, t_end)`, whatever the rows' times: what the
+    /// live service's windows and a recording's `truth.csv` mean.
+    Window,
+}
+
 /// The parsed, validated `[estimator]` section.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -89,6 +115,8 @@ pub struct EstimatorSettings {
     pub outlier_sigmas: f64,
     /// The shortest stuck run (0: off), see [`crate::screen`].
     pub stuck_samples: usize,
+    /// What a window's rate is the mean of.
+    pub reference: Reference,
     /// ML solver settings.
     pub ml: MlSettings,
     /// Switching method settings.
@@ -106,6 +134,7 @@ impl Default for EstimatorSettings {
             consistency_gate_chi2: 25.0,
             outlier_sigmas: 8.0,
             stuck_samples: 5,
+            reference: Reference::Rows,
             ml: MlSettings::default(),
             switching: SwitchingSettings::default(),
             kalman: None,

@@ -42,7 +42,7 @@ use ratebench_core::{BenchConfig, Channel, SampleRow};
 use crate::channels::RateEst;
 use crate::channels::{EncoderChannel, Flavour, SensorChannel};
 use crate::screen::{Screen, Screened};
-use crate::settings::EstimatorSettings;
+use crate::settings::{EstimatorSettings, Reference};
 use crate::{ChannelStatus, EstimatorError, Fused, RateEstimator, Rejections, WindowEstimate};
 
 mod gate;
@@ -232,6 +232,7 @@ impl FusionEstimator {
         };
         let bias_var = [bv(&gyro), bv(&tangential), bv(&centripetal)];
         let screens = screens(config, &settings, encoder.as_ref());
+        let window_reference = settings.reference == Reference::Window;
         let centripetal_full_scale = ch.centripetal.as_ref().and_then(|m| {
             let k = centripetal.map_or(0.0, |c| c.1);
             m.range.map(|r| (k.abs() * (r + m.bias.abs())).sqrt())
@@ -251,7 +252,13 @@ impl FusionEstimator {
             prev_delta: None,
             prev_tangential_weight: 0.0,
             encoder_carry: None,
-            half_period: 0.5 * config.sample_period_s(),
+            // With the window's mean as the reference, a sample's weight is read at its own
+            // time: the window's bounds are not shifted to the rows' tick.
+            half_period: if window_reference {
+                0.0
+            } else {
+                0.5 * config.sample_period_s()
+            },
             span_t: Vec::new(),
             span_y: Vec::new(),
             scratch: Vec::new(),
@@ -480,7 +487,8 @@ impl RateEstimator for FusionEstimator {
         let anchor = self
             .anchor
             .filter(|a| (t_start - a.t_end).abs() <= 1e-6 * width && mid > a.mid);
-        let t_ref = if rows.is_empty() {
+        let window_mean = self.settings.reference == Reference::Window;
+        let t_ref = if rows.is_empty() || window_mean {
             mid
         } else {
             rows.iter().map(|r| r.t).sum::<f64>() / rows.len() as f64
@@ -493,6 +501,7 @@ impl RateEstimator for FusionEstimator {
             anchor,
             t_ref,
             n_rows: rows.len(),
+            window_mean,
         };
         let mut ch = Channels::default();
         let (gyro, gyro_slope) = self.gyro_rate(rows, &span);
@@ -582,6 +591,67 @@ mod tests {
             e.channel(Channel::Gyro).unwrap().status,
             ChannelStatus::Used
         );
+    }
+
+    /// `reference = "window"`: the gyro's rate is the mean over `[t_start, t_end)` whatever
+    /// the phase of its samples to the window's bounds; with the default `"rows"` it is the
+    /// rate at the rows' mean time. The truth is known: a rate `ω0 + ε·t`, noise-free samples,
+    /// whose mean over the window is the rate at the window's middle.
+    #[test]
+    fn the_window_reference_is_the_mean_over_the_window_at_any_sample_phase() {
+        let text = |reference: &str| {
+            format!(
+                "[bench]\nradius_m = 0.15\nsample_rate_hz = 1000\nwindow_s = 0.01\n\
+                 [channels.gyro]\nunit = \"rad/s\"\nsigma = 1e-6\n\
+                 [estimator]\nreference = \"{reference}\"\n"
+            )
+        };
+        let (w0, eps) = (1.7, 3e-2);
+        let rate = |t: f64| w0 + eps * t;
+        for reference in ["rows", "window"] {
+            let cfg =
+                BenchConfig::from_toml(&text(reference), "test.toml", std::path::Path::new("."))
+                    .unwrap();
+            let mut est = FusionEstimator::new(Method::Ml, &cfg).unwrap();
+            for (k, phase) in [0.0, 0.2e-3, 0.5e-3, 0.9e-3].into_iter().enumerate() {
+                let t_start = 0.01 * k as f64;
+                let rows: Vec<SampleRow> = (0..10)
+                    .map(|i| {
+                        let t = t_start + phase + 1e-3 * f64::from(i);
+                        SampleRow {
+                            t,
+                            gyro: Some(rate(t)),
+                            ..SampleRow::default()
+                        }
+                    })
+                    .collect();
+                let e = est.estimate(t_start, t_start + 0.01, &rows);
+                let f = e.fused.expect("a fused rate");
+                let mean_t = rows.iter().map(|r| r.t).sum::<f64>() / rows.len() as f64;
+                let want = if reference == "window" {
+                    rate(t_start + 0.005)
+                } else {
+                    rate(mean_t)
+                };
+                assert!(
+                    (f.omega - want).abs() < 1e-3 * f.u,
+                    "{reference}, phase {phase}: {} against {want} (u {})",
+                    f.omega,
+                    f.u
+                );
+                // The carry costs the variance of the slope times the shift²: at most
+                // (0.5 ms)²/mean(τ²) = 3 % of the mean's variance here (1.5 % on u).
+                let u0 = 1e-6 / 10f64.sqrt();
+                assert!(
+                    f.u >= u0 * (1.0 - 1e-9) && f.u < u0 * 1.016,
+                    "{reference}: u {}",
+                    f.u
+                );
+            }
+        }
+        // The shift the two references differ by is real: at phase 0 the rows' mean time is
+        // 0.5 ms before the middle, ε·0.5 ms = 1.5e-5 rad/s, 50 times the u of 3.2e-7.
+        assert!(eps * 0.5e-3 > 40.0 * 1e-6 / 10f64.sqrt());
     }
 
     /// A row with an encoder reading `a` (rad) at `t` (s) and nothing else.

@@ -117,6 +117,30 @@ pub(super) struct WindowSpan {
     pub(super) t_ref: f64,
     /// The window's rows.
     pub(super) n_rows: usize,
+    /// Whether `t_ref` is the window's middle (`[estimator] reference = "window"`): then every
+    /// channel is carried there, all rows or not, and the encoder's derivative is averaged over
+    /// `[t_start, t_end)`.
+    pub(super) window_mean: bool,
+}
+
+impl WindowSpan {
+    /// Whether a channel with `n` of the window's samples is carried from its samples' mean
+    /// time to `t_ref`.
+    fn carries(&self, n: usize) -> bool {
+        self.window_mean || n != self.n_rows
+    }
+
+    /// The times the encoder's derivative is averaged over: with the window's mean as the
+    /// reference, the two Gauss–Legendre nodes of `[t_start, t_end]` (exact for the cubic's
+    /// quadratic derivative); else the rows' times when the encoder misses some.
+    fn encoder_over(&self, rows: &[SampleRow], own: usize) -> Option<Vec<f64>> {
+        if self.window_mean {
+            let h = 0.5 * self.width / 3f64.sqrt();
+            Some(vec![self.mid - h, self.mid + h])
+        } else {
+            (own != self.n_rows).then(|| rows.iter().map(|r| r.t).collect())
+        }
+    }
 }
 
 /// The sign of the inverse-variance fusion of `ests`, else of the previous fused rate.
@@ -219,7 +243,7 @@ impl FusionEstimator {
         sens[BIAS_GYRO] = k;
         let (mut omega, mut v_noise) = (f.location * k, f.variance * k * k);
         let dt = span.t_ref - tf.tbar;
-        let carried = self.buf_y.len() != span.n_rows && dt != 0.0;
+        let carried = span.carries(self.buf_y.len()) && dt != 0.0;
         if carried && dt * dt > MAX_CARRY_SPREADS.powi(2) * tf.mean_tau2 {
             // Samples bunched in time (frames that one read delivered together, after a stall)
             // far from the window's mean time: their slope cannot carry the value there. Left
@@ -307,8 +331,7 @@ impl FusionEstimator {
             let ml = self.settings.ml;
             enc.correct(&mut self.buf_y);
             let suspect = self.encoder_outliers(&enc);
-            let over: Option<Vec<f64>> =
-                (own != span.n_rows).then(|| rows.iter().map(|r| r.t).collect());
+            let over = span.encoder_over(rows, own);
             let prior = self.jerk_prior(rows);
             let e = enc.rate_over(
                 &self.buf_t,
@@ -532,7 +555,7 @@ impl FusionEstimator {
         );
         let n = self.buf_y.len();
         let dt = span.t_ref - tf.tbar;
-        if n != span.n_rows && dt != 0.0 && tf.mean_tau2 > 0.0 {
+        if span.carries(n) && dt != 0.0 && tf.mean_tau2 > 0.0 {
             // ω² at the rows' mean time, along the fitted slope.
             tf.fit.location += tf.slope * dt;
             tf.fit.variance += tf.fit.variance / tf.mean_tau2 * dt * dt;
