@@ -317,3 +317,172 @@ async fn live_estimates_are_honest_against_the_truth() {
     );
     assert!(failures.is_empty(), "not honest: {failures:#?}");
 }
+
+/// The rows of a samples CSV thinned to the live layout: the CAN channels (encoder,
+/// accelerometers) kept on every `every`-th row only (the virtual bench's 250 Hz SYNC against
+/// the gyro's 1 kHz), their fields left empty elsewhere.
+fn thin_can_channels(text: &str, every: usize) -> String {
+    let mut lines = text.lines();
+    let header = lines.next().expect("a header");
+    let names: Vec<&str> = header.split(',').collect();
+    let can: Vec<usize> = names
+        .iter()
+        .enumerate()
+        .filter(|(_, n)| ["accel_tangential", "accel_centripetal", "encoder"].contains(n))
+        .map(|(i, _)| i)
+        .collect();
+    let mut out = format!("{header}\n");
+    for (k, l) in lines.enumerate() {
+        let f: Vec<&str> = l
+            .split(',')
+            .enumerate()
+            .map(|(i, v)| {
+                if k % every != 0 && can.contains(&i) {
+                    ""
+                } else {
+                    v
+                }
+            })
+            .collect();
+        out.push_str(&f.join(","));
+        out.push('\n');
+    }
+    out
+}
+
+/// Step 1 of issue 14's live-honesty work, offline and deterministic: the estimator's channel
+/// models against the simulator's truth, on the virtual bench's own config (its 10 ms window,
+/// the CAN channels thinned to its 250 Hz SYNC), at 0.01, 1, 10 and 100 °/s, 25 s each with
+/// the simulator's own loop, the first 3 s left out. The truth of a window is the mean of
+/// `omega_true` over its rows (the simulator's samples are instantaneous, on a common tick:
+/// `[estimator] reference = "rows"`). Prints the table; fails if the fused rate misses the
+/// target. A channel dominated by its per-run bias (the accelerometers) is judged on one run's
+/// draw: its RMS(z) is that draw's `|b|/(d/√3)` mixed with its noise share, not 1 (see the
+/// report of issue 14), so it is printed, not judged.
+///
+/// Ignored: ~1 min of simulation and estimation; run it with `--ignored --nocapture`.
+#[ignore = "a study (~1 min): run with --ignored --nocapture"]
+#[test]
+fn offline_estimates_are_honest_against_the_simulators_truth() {
+    let bin = ratebench_system_tests::ratebench_binary().expect("the ratebench binary");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../devices");
+    let dir = tempfile::tempdir().expect("temp dir");
+    let bench = std::fs::read_to_string(root.join("bench.toml")).expect("devices/bench.toml");
+    let mut t: toml::Table = bench.parse().expect("devices/bench.toml parses");
+    let mut set = |table: &str, key: &str, v: toml::Value| {
+        t.get_mut(table)
+            .and_then(toml::Value::as_table_mut)
+            .unwrap_or_else(|| panic!("devices/bench.toml has no [{table}]"))
+            .insert(key.into(), v);
+    };
+    set("bench", "window_s", 0.01.into());
+    set("estimator", "reference", "rows".into());
+    let config = dir.path().join("bench.toml");
+    std::fs::write(&config, toml::to_string(&t).unwrap()).unwrap();
+    std::fs::copy(
+        root.join("encoder_sys.csv"),
+        dir.path().join("encoder_sys.csv"),
+    )
+    .unwrap();
+    let run = |args: &[&str]| {
+        let out = std::process::Command::new(&bin)
+            .args(args)
+            .output()
+            .expect("run ratebench");
+        assert!(
+            out.status.success(),
+            "ratebench {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    let mut failures = Vec::new();
+    println!("rate °/s  channel      windows  RMS(z)  coverage  (offline, seed 63)");
+    for level in LEVELS_DEG_S {
+        let p = dir.path().join(format!("p{level}.toml"));
+        std::fs::write(
+            &p,
+            format!(
+                "unit = \"deg\"\n[[segment]]\nkind = \"ramp\"\nrate = {level}\naccel = {}\n",
+                level.max(1.0)
+            ),
+        )
+        .unwrap();
+        let (s, th, e) = (
+            dir.path().join(format!("s{level}.csv")),
+            dir.path().join(format!("t{level}.csv")),
+            dir.path().join(format!("e{level}.csv")),
+        );
+        let d = HOLD_S.to_string();
+        run(&[
+            "simulate",
+            "--config",
+            config.to_str().unwrap(),
+            "--profile",
+            p.to_str().unwrap(),
+            "--duration",
+            &d,
+            "--seed",
+            "63",
+            "--output",
+            s.to_str().unwrap(),
+        ]);
+        let text = std::fs::read_to_string(&s).unwrap();
+        std::fs::write(&th, thin_can_channels(&text, 4)).unwrap();
+        run(&[
+            "estimate",
+            "--config",
+            config.to_str().unwrap(),
+            "--input",
+            th.to_str().unwrap(),
+            "--output",
+            e.to_str().unwrap(),
+        ]);
+        let samples = read_csv(&s);
+        let est = read_csv(&e);
+        let mut rows = samples.iter().map(|(_, r)| r).peekable();
+        // The truth of each window: the mean of omega_true over the samples in it.
+        let mut joined: Vec<(&Row, f64)> = Vec::new();
+        for (_, er) in &est {
+            let (a, b) = (er["t_start"], er["t_end"]);
+            let (mut sum, mut n) = (0.0, 0usize);
+            while let Some(r) = rows.peek() {
+                let t = r["t"];
+                if t >= b - 1e-9 {
+                    break;
+                }
+                if t >= a - 1e-9 {
+                    sum += r["omega_true"];
+                    n += 1;
+                }
+                rows.next();
+            }
+            if n > 0 && er["t_start"] > SETTLE_S {
+                joined.push((er, sum / n as f64));
+            }
+        }
+        for c in ["", "_gyro", "_tangential", "_centripetal", "_encoder"] {
+            let (k, ku) = if c.is_empty() {
+                ("omega".to_string(), "u_omega".to_string())
+            } else {
+                (format!("omega{c}"), format!("u{c}"))
+            };
+            let z: Vec<f64> = joined
+                .iter()
+                .filter_map(|(e, w)| Some((e.get(&k)? - w) / e.get(&ku)?))
+                .collect();
+            let name = if c.is_empty() { "fused" } else { &c[1..] };
+            if z.len() < 100 {
+                println!("{level:>8}  {name:<12} {:>7}  (too few)", z.len());
+                continue;
+            }
+            let (rms, covered, n) = honesty(&z);
+            println!("{level:>8}  {name:<12} {n:>7}  {rms:>6.2}  {covered:>8.3}");
+            if c.is_empty() && (!(0.8..=1.2).contains(&rms) || !(0.90..=0.99).contains(&covered)) {
+                failures.push(format!(
+                    "{level} °/s, {name}: RMS(z) {rms:.2}, coverage {covered:.3} over {n} windows"
+                ));
+            }
+        }
+    }
+    assert!(failures.is_empty(), "not honest offline: {failures:#?}");
+}
