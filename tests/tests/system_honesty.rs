@@ -212,23 +212,33 @@ fn honesty(z: &[f64]) -> (f64, f64, usize) {
 /// 25 s each: RMS(z) in [0.8, 1.2] and the 95 % interval covering 90–99 % of the windows, for
 /// the fused rate and for every channel that has estimates at that rate.
 ///
-/// Ignored: it fails, for reasons measured and not all fixed (issue 14). Before source time
-/// stamps the gyro's RMS(z) was 2.0, 2.0, 4.8 and 4.5 at 0.01, 1, 10 and 100 °/s (load 1–8 on
-/// this 2-core machine): its samples were stamped at receipt, 1–3 ms after they were taken,
-/// and the virtual IMU sent the latest physics step (sample and hold). Now the virtual devices
-/// sample the truth at their own instants (the IMU at its frame's, the CANopen nodes at the
-/// SYNC's), and the gyro's format B samples are stamped at their device time mapped to host
-/// time; at load 6–8 the gyro's RMS(z) was 1.44, 1.29 and 1.42 at 0.01, 1 and 10 °/s (robust
-/// standard deviation of z 1.16–1.32, 0.5–1.4 % of windows beyond 4σ), lowest with the truth
-/// unshifted (±0.5 ms raises it), and the tangential 0.79–0.81, the encoder 1.03, 1.67, 1.18.
-/// At load 3–4 (a whole run): gyro 1.26, 1.20, 1.51, 2.63 at 0.01, 1, 10, 100 °/s, and 1.23,
-/// 1.16, 1.15, 1.88 with the truth 0.5 ms earlier (the least IMU-to-service latency, which the
-/// device clock's envelope cannot tell from its offset); tangential 0.76–0.78, centripetal
-/// 0.70–0.72, encoder 0.97–1.17. Left: the CAN channels are stamped at receipt (their SYNC stamping is the other half of the
-/// issue), the host's load (the physics thread falls tens of ms behind at load 12), and a
-/// quick stop by EMCY that ended 4 of the 7 runs at 10 °/s or before (not yet explained).
+/// Ignored: it fails, for reasons measured and not all fixed (issue 14). History: before source
+/// time stamps the gyro's RMS(z) was 2.0–4.8; with the IMU's format B device time and the CAN
+/// samples stamped by their SYNC it was (load ~1, RMS(z)/coverage) fused 1.16/0.905,
+/// 1.09/0.930, 1.12/0.918, 1.42/0.847 at 0.01, 1, 10, 100 °/s. The 100 °/s excess was the
+/// estimator's reference instant: it estimated the rate at the mean time of the window's rows,
+/// 0–1 ms off the window's middle as the IMU's phase to the host-time window bounds drifts,
+/// while `truth.csv` is the mean over `[t_start, t_end)`; with the torque ripple at 100 °/s
+/// that was up to 1.5e-6 rad/s against a u of 8e-7. The virtual bench now sets
+/// `[estimator] reference = "window"`; replayed on the same recording the fused rate is
+/// 1.15/0.914, 1.06/0.933, 1.08/0.934, 1.17/0.899. What is left, measured:
+/// - the gyro's z is wider than 1 by a load-dependent amount (1.15 at load ~1, 1.38 at 0.01 °/s
+///   at load 9) with a negative lag-1 autocorrelation (−0.12, −0.22): an error of its stamps
+///   (device time mapped to host time, ~0.2–0.4 ms rms per window) times the rate's change
+///   within the window (the 50 Hz disturbance); a replay with `[service.serial] latency_s`
+///   0.25, 0.5, 1 ms raises it to 1.49, 1.81, 2.78 (optimum at 0), so it is a jitter, not an
+///   offset;
+/// - the encoder at 1 and 10 °/s (1.65): its core is honest (robust sd of z 1.08, 0.92) but
+///   5–6 % of its windows lie beyond 4σ: its readings are latched when the virtual node
+///   receives the SYNC through the slcan pty, stamped when the service sent it; offline (the
+///   ignored test below) it is honest at 0.01 °/s and over-cautious above, so the systematic
+///   table and its interpolation are right;
+/// - the accelerometers (0.75–0.78 both live and offline): their u is mostly the per-run
+///   bias's `d/√3`, and one run judges one draw, here b = −0.39 d and +0.30 d (seed 63);
+/// - on a loaded host (load 9) a quick stop by EMCY ended the run at 1 °/s.
+///
 /// Run it with `--ignored`.
-#[ignore = "fails until the CAN samples carry SYNC stamps and on a loaded host: see the doc"]
+#[ignore = "fails on the gyro's stamp jitter, the encoder's SYNC latch, one run's bias draw and a loaded host: see the doc"]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn live_estimates_are_honest_against_the_truth() {
     let _x = exclusive().await;
@@ -262,7 +272,7 @@ async fn live_estimates_are_honest_against_the_truth() {
 
     let channels = ["", "_gyro", "_tangential", "_centripetal", "_encoder"];
     let mut failures = Vec::new();
-    println!("rate °/s  channel      windows  RMS(z)  coverage");
+    println!("rate °/s  channel      windows  RMS(z)  coverage  mean(z)");
     for level in LEVELS_DEG_S {
         let want = level * DEG_PER_S;
         let near = |w: f64| (w - want).abs() < (0.05 * want).max(2e-5);
@@ -302,7 +312,10 @@ async fn live_estimates_are_honest_against_the_truth() {
                 continue;
             }
             let (rms, covered, n) = honesty(&z);
-            println!("{level:>8}  {name:<12} {n:>7}  {rms:>6.2}  {covered:>8.3}");
+            // The mean of z: a channel whose u is mostly its per-run bias shows that bias's one
+            // draw here.
+            let mean = z.iter().sum::<f64>() / n as f64;
+            println!("{level:>8}  {name:<12} {n:>7}  {rms:>6.2}  {covered:>8.3}  {mean:>+7.2}");
             if !(0.8..=1.2).contains(&rms) || !(0.90..=0.99).contains(&covered) {
                 failures.push(format!(
                     "{level} °/s, {name}: RMS(z) {rms:.2}, coverage {covered:.3} over {n} windows"
