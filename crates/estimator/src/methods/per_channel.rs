@@ -117,9 +117,8 @@ pub(super) struct WindowSpan {
     pub(super) t_ref: f64,
     /// The window's rows.
     pub(super) n_rows: usize,
-    /// Whether `t_ref` is the window's middle (`[estimator] reference = "window"`): then every
-    /// channel is carried there, all rows or not, and the encoder's derivative is averaged over
-    /// `[t_start, t_end)`.
+    /// Whether `t_ref` is the window's middle (`[estimator] reference = "window"`): then the
+    /// gyro and the centripetal channel are carried there, all rows or not.
     pub(super) window_mean: bool,
 }
 
@@ -130,16 +129,14 @@ impl WindowSpan {
         self.window_mean || n != self.n_rows
     }
 
-    /// The times the encoder's derivative is averaged over: with the window's mean as the
-    /// reference, the two Gauss–Legendre nodes of `[t_start, t_end]` (exact for the cubic's
-    /// quadratic derivative); else the rows' times when the encoder misses some.
+    /// The times the encoder's derivative is averaged over: the rows' times when the encoder
+    /// misses some, with either reference. Not the window's bounds with `"window"`: the few
+    /// readings of a 10 ms window at a 250 Hz SYNC (2 or 3) fit a line or a quadratic whose
+    /// derivative, carried out to the bounds, took the gyro-less fusion's u from ~1e-3 to
+    /// 2–3e-3 rad/s (tests/tests/system_faults.rs), while the shift it corrects is far below the
+    /// encoder's u.
     fn encoder_over(&self, rows: &[SampleRow], own: usize) -> Option<Vec<f64>> {
-        if self.window_mean {
-            let h = 0.5 * self.width / 3f64.sqrt();
-            Some(vec![self.mid - h, self.mid + h])
-        } else {
-            (own != self.n_rows).then(|| rows.iter().map(|r| r.t).collect())
-        }
+        (own != self.n_rows).then(|| rows.iter().map(|r| r.t).collect())
     }
 }
 
