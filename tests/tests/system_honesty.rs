@@ -212,23 +212,33 @@ fn honesty(z: &[f64]) -> (f64, f64, usize) {
 /// 25 s each: RMS(z) in [0.8, 1.2] and the 95 % interval covering 90–99 % of the windows, for
 /// the fused rate and for every channel that has estimates at that rate.
 ///
-/// Ignored: it fails, for reasons measured and not all fixed (issue 14). Before source time
-/// stamps the gyro's RMS(z) was 2.0, 2.0, 4.8 and 4.5 at 0.01, 1, 10 and 100 °/s (load 1–8 on
-/// this 2-core machine): its samples were stamped at receipt, 1–3 ms after they were taken,
-/// and the virtual IMU sent the latest physics step (sample and hold). Now the virtual devices
-/// sample the truth at their own instants (the IMU at its frame's, the CANopen nodes at the
-/// SYNC's), and the gyro's format B samples are stamped at their device time mapped to host
-/// time; at load 6–8 the gyro's RMS(z) was 1.44, 1.29 and 1.42 at 0.01, 1 and 10 °/s (robust
-/// standard deviation of z 1.16–1.32, 0.5–1.4 % of windows beyond 4σ), lowest with the truth
-/// unshifted (±0.5 ms raises it), and the tangential 0.79–0.81, the encoder 1.03, 1.67, 1.18.
-/// At load 3–4 (a whole run): gyro 1.26, 1.20, 1.51, 2.63 at 0.01, 1, 10, 100 °/s, and 1.23,
-/// 1.16, 1.15, 1.88 with the truth 0.5 ms earlier (the least IMU-to-service latency, which the
-/// device clock's envelope cannot tell from its offset); tangential 0.76–0.78, centripetal
-/// 0.70–0.72, encoder 0.97–1.17. Left: the CAN channels are stamped at receipt (their SYNC stamping is the other half of the
-/// issue), the host's load (the physics thread falls tens of ms behind at load 12), and a
-/// quick stop by EMCY that ended 4 of the 7 runs at 10 °/s or before (not yet explained).
+/// Ignored: it fails, for reasons measured and not all fixed (issue 14). History: before source
+/// time stamps the gyro's RMS(z) was 2.0–4.8; with the IMU's format B device time and the CAN
+/// samples stamped by their SYNC it was (load ~1, RMS(z)/coverage) fused 1.16/0.905,
+/// 1.09/0.930, 1.12/0.918, 1.42/0.847 at 0.01, 1, 10, 100 °/s. The 100 °/s excess was the
+/// estimator's reference instant: it estimated the rate at the mean time of the window's rows,
+/// 0–1 ms off the window's middle as the IMU's phase to the host-time window bounds drifts,
+/// while `truth.csv` is the mean over `[t_start, t_end)`; with the torque ripple at 100 °/s
+/// that was up to 1.5e-6 rad/s against a u of 8e-7. The virtual bench now sets
+/// `[estimator] reference = "window"`; replayed on the same recording the fused rate is
+/// 1.15/0.914, 1.06/0.933, 1.08/0.934, 1.17/0.899. What is left, measured:
+/// - the gyro's z is wider than 1 by a load-dependent amount (1.15 at load ~1, 1.38 at 0.01 °/s
+///   at load 9) with a negative lag-1 autocorrelation (−0.12, −0.22): an error of its stamps
+///   (device time mapped to host time, ~0.2–0.4 ms rms per window) times the rate's change
+///   within the window (the 50 Hz disturbance); a replay with `[service.serial] latency_s`
+///   0.25, 0.5, 1 ms raises it to 1.49, 1.81, 2.78 (optimum at 0), so it is a jitter, not an
+///   offset;
+/// - the encoder at 1 and 10 °/s (1.65): its core is honest (robust sd of z 1.08, 0.92) but
+///   5–6 % of its windows lie beyond 4σ: its readings are latched when the virtual node
+///   receives the SYNC through the slcan pty, stamped when the service sent it; offline (the
+///   ignored test below) it is honest at 0.01 °/s and over-cautious above, so the systematic
+///   table and its interpolation are right;
+/// - the accelerometers (0.75–0.78 both live and offline): their u is mostly the per-run
+///   bias's `d/√3`, and one run judges one draw, here b = −0.39 d and +0.30 d (seed 63);
+/// - on a loaded host (load 9) a quick stop by EMCY ended the run at 1 °/s.
+///
 /// Run it with `--ignored`.
-#[ignore = "fails until the CAN samples carry SYNC stamps and on a loaded host: see the doc"]
+#[ignore = "fails on the gyro's stamp jitter, the encoder's SYNC latch, one run's bias draw and a loaded host: see the doc"]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn live_estimates_are_honest_against_the_truth() {
     let _x = exclusive().await;
@@ -262,7 +272,7 @@ async fn live_estimates_are_honest_against_the_truth() {
 
     let channels = ["", "_gyro", "_tangential", "_centripetal", "_encoder"];
     let mut failures = Vec::new();
-    println!("rate °/s  channel      windows  RMS(z)  coverage");
+    println!("rate °/s  channel      windows  RMS(z)  coverage  mean(z)");
     for level in LEVELS_DEG_S {
         let want = level * DEG_PER_S;
         let near = |w: f64| (w - want).abs() < (0.05 * want).max(2e-5);
@@ -302,7 +312,10 @@ async fn live_estimates_are_honest_against_the_truth() {
                 continue;
             }
             let (rms, covered, n) = honesty(&z);
-            println!("{level:>8}  {name:<12} {n:>7}  {rms:>6.2}  {covered:>8.3}");
+            // The mean of z: a channel whose u is mostly its per-run bias shows that bias's one
+            // draw here.
+            let mean = z.iter().sum::<f64>() / n as f64;
+            println!("{level:>8}  {name:<12} {n:>7}  {rms:>6.2}  {covered:>8.3}  {mean:>+7.2}");
             if !(0.8..=1.2).contains(&rms) || !(0.90..=0.99).contains(&covered) {
                 failures.push(format!(
                     "{level} °/s, {name}: RMS(z) {rms:.2}, coverage {covered:.3} over {n} windows"
@@ -316,4 +329,173 @@ async fn live_estimates_are_honest_against_the_truth() {
         end["quick_stop"]
     );
     assert!(failures.is_empty(), "not honest: {failures:#?}");
+}
+
+/// The rows of a samples CSV thinned to the live layout: the CAN channels (encoder,
+/// accelerometers) kept on every `every`-th row only (the virtual bench's 250 Hz SYNC against
+/// the gyro's 1 kHz), their fields left empty elsewhere.
+fn thin_can_channels(text: &str, every: usize) -> String {
+    let mut lines = text.lines();
+    let header = lines.next().expect("a header");
+    let names: Vec<&str> = header.split(',').collect();
+    let can: Vec<usize> = names
+        .iter()
+        .enumerate()
+        .filter(|(_, n)| ["accel_tangential", "accel_centripetal", "encoder"].contains(n))
+        .map(|(i, _)| i)
+        .collect();
+    let mut out = format!("{header}\n");
+    for (k, l) in lines.enumerate() {
+        let f: Vec<&str> = l
+            .split(',')
+            .enumerate()
+            .map(|(i, v)| {
+                if k % every != 0 && can.contains(&i) {
+                    ""
+                } else {
+                    v
+                }
+            })
+            .collect();
+        out.push_str(&f.join(","));
+        out.push('\n');
+    }
+    out
+}
+
+/// Step 1 of issue 14's live-honesty work, offline and deterministic: the estimator's channel
+/// models against the simulator's truth, on the virtual bench's own config (its 10 ms window,
+/// the CAN channels thinned to its 250 Hz SYNC), at 0.01, 1, 10 and 100 °/s, 25 s each with
+/// the simulator's own loop, the first 3 s left out. The truth of a window is the mean of
+/// `omega_true` over its rows (the simulator's samples are instantaneous, on a common tick:
+/// `[estimator] reference = "rows"`). Prints the table; fails if the fused rate misses the
+/// target. A channel dominated by its per-run bias (the accelerometers) is judged on one run's
+/// draw: its RMS(z) is that draw's `|b|/(d/√3)` mixed with its noise share, not 1 (see the
+/// report of issue 14), so it is printed, not judged.
+///
+/// Ignored: ~1 min of simulation and estimation; run it with `--ignored --nocapture`.
+#[ignore = "a study (~1 min): run with --ignored --nocapture"]
+#[test]
+fn offline_estimates_are_honest_against_the_simulators_truth() {
+    let bin = ratebench_system_tests::ratebench_binary().expect("the ratebench binary");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../devices");
+    let dir = tempfile::tempdir().expect("temp dir");
+    let bench = std::fs::read_to_string(root.join("bench.toml")).expect("devices/bench.toml");
+    let mut t: toml::Table = bench.parse().expect("devices/bench.toml parses");
+    let mut set = |table: &str, key: &str, v: toml::Value| {
+        t.get_mut(table)
+            .and_then(toml::Value::as_table_mut)
+            .unwrap_or_else(|| panic!("devices/bench.toml has no [{table}]"))
+            .insert(key.into(), v);
+    };
+    set("bench", "window_s", 0.01.into());
+    set("estimator", "reference", "rows".into());
+    let config = dir.path().join("bench.toml");
+    std::fs::write(&config, toml::to_string(&t).unwrap()).unwrap();
+    std::fs::copy(
+        root.join("encoder_sys.csv"),
+        dir.path().join("encoder_sys.csv"),
+    )
+    .unwrap();
+    let run = |args: &[&str]| {
+        let out = std::process::Command::new(&bin)
+            .args(args)
+            .output()
+            .expect("run ratebench");
+        assert!(
+            out.status.success(),
+            "ratebench {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    let mut failures = Vec::new();
+    println!("rate °/s  channel      windows  RMS(z)  coverage  (offline, seed 63)");
+    for level in LEVELS_DEG_S {
+        let p = dir.path().join(format!("p{level}.toml"));
+        std::fs::write(
+            &p,
+            format!(
+                "unit = \"deg\"\n[[segment]]\nkind = \"ramp\"\nrate = {level}\naccel = {}\n",
+                level.max(1.0)
+            ),
+        )
+        .unwrap();
+        let (s, th, e) = (
+            dir.path().join(format!("s{level}.csv")),
+            dir.path().join(format!("t{level}.csv")),
+            dir.path().join(format!("e{level}.csv")),
+        );
+        let d = HOLD_S.to_string();
+        run(&[
+            "simulate",
+            "--config",
+            config.to_str().unwrap(),
+            "--profile",
+            p.to_str().unwrap(),
+            "--duration",
+            &d,
+            "--seed",
+            "63",
+            "--output",
+            s.to_str().unwrap(),
+        ]);
+        let text = std::fs::read_to_string(&s).unwrap();
+        std::fs::write(&th, thin_can_channels(&text, 4)).unwrap();
+        run(&[
+            "estimate",
+            "--config",
+            config.to_str().unwrap(),
+            "--input",
+            th.to_str().unwrap(),
+            "--output",
+            e.to_str().unwrap(),
+        ]);
+        let samples = read_csv(&s);
+        let est = read_csv(&e);
+        let mut rows = samples.iter().map(|(_, r)| r).peekable();
+        // The truth of each window: the mean of omega_true over the samples in it.
+        let mut joined: Vec<(&Row, f64)> = Vec::new();
+        for (_, er) in &est {
+            let (a, b) = (er["t_start"], er["t_end"]);
+            let (mut sum, mut n) = (0.0, 0usize);
+            while let Some(r) = rows.peek() {
+                let t = r["t"];
+                if t >= b - 1e-9 {
+                    break;
+                }
+                if t >= a - 1e-9 {
+                    sum += r["omega_true"];
+                    n += 1;
+                }
+                rows.next();
+            }
+            if n > 0 && er["t_start"] > SETTLE_S {
+                joined.push((er, sum / n as f64));
+            }
+        }
+        for c in ["", "_gyro", "_tangential", "_centripetal", "_encoder"] {
+            let (k, ku) = if c.is_empty() {
+                ("omega".to_string(), "u_omega".to_string())
+            } else {
+                (format!("omega{c}"), format!("u{c}"))
+            };
+            let z: Vec<f64> = joined
+                .iter()
+                .filter_map(|(e, w)| Some((e.get(&k)? - w) / e.get(&ku)?))
+                .collect();
+            let name = if c.is_empty() { "fused" } else { &c[1..] };
+            if z.len() < 100 {
+                println!("{level:>8}  {name:<12} {:>7}  (too few)", z.len());
+                continue;
+            }
+            let (rms, covered, n) = honesty(&z);
+            println!("{level:>8}  {name:<12} {n:>7}  {rms:>6.2}  {covered:>8.3}");
+            if c.is_empty() && (!(0.8..=1.2).contains(&rms) || !(0.90..=0.99).contains(&covered)) {
+                failures.push(format!(
+                    "{level} °/s, {name}: RMS(z) {rms:.2}, coverage {covered:.3} over {n} windows"
+                ));
+            }
+        }
+    }
+    assert!(failures.is_empty(), "not honest offline: {failures:#?}");
 }
