@@ -9,6 +9,11 @@
 //! subscriber that falls [`TAP_CAPACITY`] frames behind loses the newest, counted in
 //! [`TapReceiver::dropped`]. A tap with no subscriber costs one uncontended lock per frame.
 //!
+//! A subscriber that names the DUT's node ([`CanTap::subscribe_node`]) also gets the node's
+//! EMCYs, and while its receiver lives the service takes that node's EMCYs as the DUT's: not a
+//! fault of the table, so no quick stop; counted in `ratebench_dut_emcy_total{class}`, logged,
+//! and shown in `/status` (`dut_emcy`). See the CAN reader (`runtime::can`) for the rules.
+//!
 //! ```no_run
 //! # async fn f(mut links: ratebench_service::links::Links) {
 //! use ratebench_service::dut_tap::CanTap;
@@ -48,6 +53,8 @@ pub struct TappedFrame {
 
 struct Subscriber {
     ids: BTreeSet<u16>,
+    /// The DUT's node-ID, when the subscriber declared it ([`CanTap::subscribe_node`]).
+    node: Option<u8>,
     tx: mpsc::Sender<TappedFrame>,
     dropped: Arc<AtomicU64>,
 }
@@ -107,14 +114,38 @@ impl CanTap {
     /// Subscribes to the frames of the standard COB-IDs `ids` (replacing any earlier
     /// subscription, whose receiver then ends).
     pub fn subscribe(&self, ids: impl IntoIterator<Item = u16>) -> TapReceiver {
+        self.subscribe_with(None, ids.into_iter().collect())
+    }
+
+    /// Subscribes, as [`CanTap::subscribe`], to `ids` and to the EMCY of the DUT's `node`
+    /// (COB-ID 0x080 + node), and declares `node` the DUT's while the receiver lives: the
+    /// service's CAN reader then takes that node's EMCYs as the DUT's (counted, logged and
+    /// passed on, no quick stop; see [`CanTap::is_dut_node`]).
+    pub fn subscribe_node(&self, node: u8, ids: impl IntoIterator<Item = u16>) -> TapReceiver {
+        let mut ids: BTreeSet<u16> = ids.into_iter().collect();
+        ids.insert(ratebench_canopen::emcy::EMCY_BASE + u16::from(node));
+        self.subscribe_with(Some(node), ids)
+    }
+
+    fn subscribe_with(&self, node: Option<u8>, ids: BTreeSet<u16>) -> TapReceiver {
         let (tx, rx) = mpsc::channel(TAP_CAPACITY);
         let dropped = Arc::new(AtomicU64::new(0));
         *self.lock() = Some(Subscriber {
-            ids: ids.into_iter().collect(),
+            ids,
+            node,
             tx,
             dropped: dropped.clone(),
         });
         TapReceiver { rx, dropped }
+    }
+
+    /// Whether `node` is the DUT's: declared by a subscription ([`CanTap::subscribe_node`])
+    /// whose receiver is still alive. Once the receiver is dropped (the sequence run is
+    /// over) or the subscription replaced, the node is nobody's again.
+    pub fn is_dut_node(&self, node: u8) -> bool {
+        self.lock()
+            .as_ref()
+            .is_some_and(|s| s.node == Some(node) && !s.tx.is_closed())
     }
 
     /// Ends the subscription, if any.
@@ -188,5 +219,28 @@ mod tests {
         drop(rx2);
         tap.offer(&frame(0x1B0, 0), 1, at);
         assert!(tap.lock().is_none());
+    }
+
+    #[test]
+    fn a_node_subscription_passes_its_emcy_and_names_the_dut_while_it_lives() {
+        let tap = CanTap::new();
+        let at = std::time::Instant::now();
+        assert!(!tap.is_dut_node(0x30));
+        let mut rx = tap.subscribe_node(0x30, [0x1B0]);
+        assert!(tap.is_dut_node(0x30));
+        assert!(!tap.is_dut_node(0x31));
+        tap.offer(&frame(0x0B0, 7), 5, at);
+        tap.offer(&frame(0x0B1, 8), 6, at);
+        let e = rx.try_recv().unwrap();
+        assert_eq!((e.frame.data(), e.t_us), (&[7u8][..], 5));
+        assert!(rx.try_recv().is_none(), "0x0B1 is another node's EMCY");
+        // A plain subscription names no DUT; a dropped receiver ends the DUT's exemption.
+        let rx2 = tap.subscribe([0x1B0]);
+        assert!(!tap.is_dut_node(0x30));
+        drop(rx2);
+        let rx3 = tap.subscribe_node(0x30, []);
+        assert!(tap.is_dut_node(0x30));
+        drop(rx3);
+        assert!(!tap.is_dut_node(0x30));
     }
 }

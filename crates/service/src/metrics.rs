@@ -63,6 +63,12 @@ pub struct Metrics {
     pub link_stamp_delay: HistogramVec,
     /// `ratebench_can_error_frames_total{link}`.
     pub can_error_frames: IntCounterVec,
+    /// `ratebench_dut_emcy_total{class}`: EMCYs from the device under test (no quick stop),
+    /// by the class of their error code ([`EMCY_CLASSES`]).
+    pub dut_emcy: IntCounterVec,
+    /// `ratebench_unknown_node_emcy_total`: EMCYs from a node that is neither one of the
+    /// bench's nor the DUT's (each is a quick stop, as a bench node's).
+    pub unknown_node_emcy: IntCounter,
     /// `ratebench_can_rejected_frames_total{link}`: input that did not decode.
     pub can_rejected_frames: IntCounterVec,
     /// `ratebench_can_frames_lost_total{link}`: frames the receiver fell behind on.
@@ -240,6 +246,42 @@ const CAN_REJECTED_FRAMES: Def = Def {
     name: "ratebench_can_rejected_frames_total",
     help: "CAN input that did not decode: a frame of a node in use that does not unpack (a TPDO of the wrong length, a bad heartbeat or EMCY), an slcan line that does not parse.",
 };
+/// `ratebench_dut_emcy_total`.
+const DUT_EMCY: Def = Def {
+    name: "ratebench_dut_emcy_total",
+    help: "EMCYs from the device under test, by the class of their error code (CiA 301; error_reset is code 0x0000): recorded, no quick stop.",
+};
+/// `ratebench_unknown_node_emcy_total`.
+const UNKNOWN_NODE_EMCY: Def = Def {
+    name: "ratebench_unknown_node_emcy_total",
+    help: "EMCYs from a node that is none of the bench's (drive, encoder, accelerometer) nor the DUT's: each is a quick stop, as a bench node's.",
+};
+/// The `class` label values of `ratebench_dut_emcy_total`, by the error code's high byte
+/// (CiA 301, table 21): `(mask, value, label)`, the first that matches.
+pub const EMCY_CLASSES: [(u16, u16, &str); 12] = [
+    (0xFFFF, 0x0000, "error_reset"),
+    (0xFF00, 0xFF00, "device_specific"),
+    (0xF000, 0x1000, "generic"),
+    (0xF000, 0x2000, "current"),
+    (0xF000, 0x3000, "voltage"),
+    (0xF000, 0x4000, "temperature"),
+    (0xF000, 0x5000, "device_hardware"),
+    (0xF000, 0x6000, "device_software"),
+    (0xF000, 0x7000, "additional_modules"),
+    (0xF000, 0x8000, "monitoring"),
+    (0xF000, 0x9000, "external"),
+    (0xF000, 0xF000, "additional_functions"),
+];
+
+/// The `class` label of an EMCY error code: its [`EMCY_CLASSES`] entry, else `reserved`
+/// (0x0001..=0x0FFF and 0xA000..=0xEFFF, which CiA 301 leaves unassigned).
+pub fn emcy_class(code: u16) -> &'static str {
+    EMCY_CLASSES
+        .iter()
+        .find(|(mask, value, _)| code & mask == *value)
+        .map_or("reserved", |(_, _, l)| l)
+}
+
 /// `ratebench_can_frames_lost_total`.
 const CAN_FRAMES_LOST: Def = Def {
     name: "ratebench_can_frames_lost_total",
@@ -402,6 +444,8 @@ impl Metrics {
             can_error_frames: counter_vec(r, CAN_ERROR_FRAMES, link)?,
             can_rejected_frames: counter_vec(r, CAN_REJECTED_FRAMES, link)?,
             can_frames_lost: counter_vec(r, CAN_FRAMES_LOST, link)?,
+            dut_emcy: counter_vec(r, DUT_EMCY, &["class"])?,
+            unknown_node_emcy: counter(r, UNKNOWN_NODE_EMCY)?,
             drive_state: gauge_vec(r, DRIVE_STATE, &["state"])?,
             drive_heartbeat_age: gauge(r, DRIVE_HEARTBEAT_AGE)?,
             torque_commanded: gauge(r, TORQUE_COMMANDED)?,
@@ -466,6 +510,10 @@ impl Metrics {
             }
         }
         m.set_drive_state("unknown");
+        for (_, _, class) in EMCY_CLASSES {
+            m.dut_emcy.with_label_values(&[class]);
+        }
+        m.dut_emcy.with_label_values(&["reserved"]);
         for r in QuickStopReason::ALL {
             m.quick_stops.with_label_values(&[r.label()]);
         }
@@ -595,6 +643,9 @@ mod tests {
             "ratebench_quick_stops_total{reason=\"no_estimate\"} 0",
             "ratebench_http_requests_rejected_total{reason=\"unauthorized\"} 0",
             "ratebench_record_dropped_total 0",
+            "ratebench_dut_emcy_total{class=\"device_hardware\"} 0",
+            "ratebench_dut_emcy_total{class=\"reserved\"} 0",
+            "ratebench_unknown_node_emcy_total 0",
         ] {
             assert!(text.contains(name), "{name} missing from\n{text}");
         }
@@ -630,6 +681,30 @@ mod tests {
         }
         // Registering twice in one registry is refused, not silently merged.
         assert!(Metrics::new(&r, &[], &[]).is_err());
+    }
+
+    /// The classes follow CiA 301's table of error codes, the specific byte before the
+    /// generic nibble.
+    #[test]
+    fn emcy_codes_fall_in_their_cia301_class() {
+        for (code, class) in [
+            (0x0000, "error_reset"),
+            (0x0001, "reserved"),
+            (0x1000, "generic"),
+            (0x2310, "current"),
+            (0x3210, "voltage"),
+            (0x4210, "temperature"),
+            (0x5000, "device_hardware"),
+            (0x6010, "device_software"),
+            (0x7305, "additional_modules"),
+            (0x8130, "monitoring"),
+            (0x9000, "external"),
+            (0xA000, "reserved"),
+            (0xF001, "additional_functions"),
+            (0xFF42, "device_specific"),
+        ] {
+            assert_eq!(emcy_class(code), class, "{code:#06x}");
+        }
     }
 
     /// Parses the value of the series `name{labels}` out of `text`.

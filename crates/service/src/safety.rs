@@ -5,10 +5,11 @@
 //! controlword 0x02: a condition that appears between two cycles is acted on at the next one,
 //! so the quick stop goes out within 2 control cycles of it. The triggers, in the order they
 //! are reported when several hold at once:
-//! EMCY (it says more than the statusword), drive fault, drive lost (heartbeat and TPDOs),
-//! drive heartbeat lost, no fused
-//! estimate (none yet, the last one older than `estimate_timeout_s`, or no channel fresh),
-//! uncertainty above the bound, rate above the trip limit.
+//! EMCY (it says more than the statusword; from a bench node, or from a node nobody configured:
+//! a device under test's EMCY is recorded, not a trigger, see `runtime::can`), drive fault,
+//! drive lost (heartbeat and TPDOs), drive heartbeat lost, no fused estimate (none yet, the
+//! last one older than `estimate_timeout_s`, or no channel fresh), uncertainty above the
+//! bound, rate above the trip limit.
 //!
 //! A window whose fused uncertainty is above the bound is not acted on: the control loop keeps
 //! the last window within it ([`Supervisor::certain`]), whose age then grows. One starved
@@ -33,7 +34,9 @@ use crate::config::ControlConfig;
 pub enum QuickStopReason {
     /// The drive reports a fault (statusword).
     DriveFault,
-    /// The drive sent an emergency message.
+    /// A bench node (the drive, the encoder, the accelerometer), or a node that is neither
+    /// the bench's nor the device under test's, sent an emergency message with a non-zero
+    /// code (the DUT's EMCYs are recorded, never a quick stop).
     Emcy,
     /// Nothing came from the drive: its heartbeat timed out and no TPDO came for half the
     /// heartbeat timeout; the drive or its bus is gone.
@@ -99,7 +102,8 @@ pub struct SafetyInputs {
     pub uncertain_newer: bool,
     /// The drive's statusword says fault or fault reaction.
     pub drive_fault: bool,
-    /// An EMCY with a non-zero error code arrived since the last cycle.
+    /// An EMCY with a non-zero error code arrived since the last cycle from a bench node or
+    /// an unknown node (the CAN reader keeps the DUT's out: `runtime::can`).
     pub emcy: bool,
     /// The drive's heartbeat is lost.
     pub heartbeat_lost: bool,

@@ -23,6 +23,29 @@
 //! counter) and the reader each frame it read while they hold the lock, so the recording keeps
 //! the order the stamps were decided in, and replay decides them again in that order, the cuts
 //! found from the recorded window ends.
+//!
+//! # EMCYs, by the node that sent them
+//! The reader sorts each EMCY by its node ([`emcy_source`]):
+//! - a bench node's (the drive, the encoder, the accelerometer: `Settings::bus_nodes`) goes to
+//!   the control loop, and one with a non-zero code is a quick stop (`emcy`);
+//! - the device under test's (a node a sequence run declared through the tap,
+//!   [`crate::dut_tap::CanTap::subscribe_node`], while that run's receiver lives) is not a fault
+//!   of the table, and the table goes on: it is counted in `ratebench_dut_emcy_total{class}`,
+//!   logged (warn), shown in `/status` (`dut_emcy`: how many, the last with its time) and passed
+//!   on by the tap to the run, which records it against its time and step (`run.json`,
+//!   `dut_emcy`);
+//! - a node's that is neither (nobody configured it) is taken as a bench node's: a quick stop.
+//!   An unknown node on the drive's bus is most likely a bench node with a wrong node-ID in the
+//!   configuration (an encoder replaced, a drive re-addressed), whose fault is then the table's;
+//!   or a DUT a run has not declared, or no longer declares (before `sequence run` subscribed,
+//!   after it ended), or any other device that shares the drive's bus. None of these can be
+//!   told from a harmless node, and stopping for a harmless one costs a `POST /reset`, while
+//!   running through a bench node's fault can cost the table. It is counted in
+//!   `ratebench_unknown_node_emcy_total`, logged (error, naming the node and the bench's
+//!   nodes) and shown in `/status` (`unknown_node_emcy`).
+//!
+//! A bench node's ID wins over a DUT's declaration (a sequence's DUT node is checked against
+//! the bench's before it runs, so the two do not meet in practice).
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -35,6 +58,7 @@ use tokio_util::sync::CancellationToken;
 use super::boot::{BootFrame, wanted};
 use super::reconnect::{Session, reconnecting};
 use embedded_can::Frame as _;
+use ratebench_canopen::emcy::Emcy;
 use ratebench_canopen::standard_data_id;
 use ratebench_canopen::sync::{SYNC_COB_ID, Sync};
 
@@ -282,13 +306,124 @@ impl Reader<'_> {
                     tracing::info!(link = %self.name, "heartbeat: {e:?}");
                 }
             }
-            CanMessage::Emcy(e) => lock(&shared.live).emcy.push(e),
+            CanMessage::Emcy(e) => self.emcy(e, t_us),
             CanMessage::Bad(why) => {
                 m.can_rejected_frames.with_label_values(&l).inc();
                 tracing::warn!(link = %self.name, "bad frame: {why}");
             }
             CanMessage::Samples(_) | CanMessage::Other => {}
         }
+    }
+}
+
+impl Reader<'_> {
+    /// An EMCY read at `t_us`, sorted by its node (see the module docs): a bench node's or an
+    /// unknown node's to the control loop (a quick stop), the DUT's counted, logged and shown.
+    fn emcy(&self, e: Emcy, t_us: u64) {
+        let shared = self.shared;
+        let node = e.node.get();
+        let dut = self.tap.as_ref().is_some_and(|t| t.is_dut_node(node));
+        let code = format!("{:#06x}", e.error_code);
+        match emcy_source(node, &self.nodes, dut) {
+            EmcySource::Bench => lock(&shared.live).emcy.push(e),
+            EmcySource::Dut => {
+                let class = crate::metrics::emcy_class(e.error_code);
+                shared.metrics.dut_emcy.with_label_values(&[class]).inc();
+                tracing::warn!(
+                    link = %self.name,
+                    node,
+                    code,
+                    class,
+                    what = e.description(),
+                    register = e.error_register,
+                    "EMCY from the device under test: recorded (ratebench_dut_emcy_total), \
+                     not a fault of the table: no quick stop"
+                );
+                lock(&shared.live).status.dut_emcy.note(&e, t_us);
+            }
+            EmcySource::Unknown => {
+                shared.metrics.unknown_node_emcy.inc();
+                tracing::error!(
+                    link = %self.name,
+                    node,
+                    code,
+                    what = e.description(),
+                    bench_nodes = ?self.nodes,
+                    "EMCY from a node that is none of the bench's nor the DUT's: taken as a \
+                     bench node's (a quick stop when its code is not 0); check the nodes' IDs"
+                );
+                let mut live = lock(&shared.live);
+                live.status.unknown_node_emcy.note(&e, t_us);
+                live.emcy.push(e);
+            }
+        }
+    }
+}
+
+/// Where an EMCY came from, for the safety rules (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum EmcySource {
+    /// One of the bench's nodes: a quick stop.
+    Bench,
+    /// The device under test: recorded, no quick stop.
+    Dut,
+    /// Nobody's: taken as a bench node's.
+    Unknown,
+}
+
+/// The source of an EMCY from `node`, with the bench's nodes `bench` and whether a run
+/// declared `node` the DUT's (`dut`). A bench node stays a bench node whatever is declared.
+pub(super) fn emcy_source(node: u8, bench: &[u8], dut: bool) -> EmcySource {
+    if bench.contains(&node) {
+        EmcySource::Bench
+    } else if dut {
+        EmcySource::Dut
+    } else {
+        EmcySource::Unknown
+    }
+}
+
+/// The EMCYs of one kind of source, for `/status`.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+pub struct EmcyTally {
+    /// How many came since the service started.
+    pub count: u64,
+    /// The last one.
+    pub last: Option<EmcyView>,
+}
+
+/// One EMCY, as `/status` shows it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct EmcyView {
+    /// The node that sent it.
+    pub node: u8,
+    /// Its error code, `0x....`.
+    pub code: String,
+    /// The code's class (the `class` label of `ratebench_dut_emcy_total`).
+    pub class: &'static str,
+    /// What the code means (CiA 301 / CiA 402).
+    pub description: &'static str,
+    /// The error register (0x1001), `0x..`.
+    pub register: String,
+    /// The manufacturer-specific bytes, hex.
+    pub vendor: String,
+    /// When it was read, s since the service started (the time base of `/estimates`).
+    pub t_s: f64,
+}
+
+impl EmcyTally {
+    /// Counts `e`, read at `t_us`, as the last.
+    pub(super) fn note(&mut self, e: &Emcy, t_us: u64) {
+        self.count += 1;
+        self.last = Some(EmcyView {
+            node: e.node.get(),
+            code: format!("{:#06x}", e.error_code),
+            class: crate::metrics::emcy_class(e.error_code),
+            description: e.description(),
+            register: format!("{:#04x}", e.error_register),
+            vendor: e.vendor.iter().map(|b| format!("{b:02x}")).collect(),
+            t_s: seconds(t_us),
+        });
     }
 }
 
@@ -324,6 +459,36 @@ mod tests {
             requests,
         ));
         (shared, settings)
+    }
+
+    /// The CAN task for `shared` on `bus`, with the dispatch and the bench's nodes of
+    /// `settings` and the DUT's tap `tap`: the control loop's queue, the cancel, the task.
+    fn start(
+        shared: &Arc<Shared>,
+        settings: &crate::config::Settings,
+        bus: &MemoryBus,
+        tap: Option<crate::dut_tap::CanTap>,
+    ) -> (
+        mpsc::Sender<CanFrame>,
+        CancellationToken,
+        tokio::task::JoinHandle<()>,
+    ) {
+        let (out, queued) = mpsc::channel(16);
+        let cancel = CancellationToken::new();
+        let task = tokio::spawn(can_task(
+            shared.clone(),
+            Box::new(CanMemory(bus.clone())),
+            "can0".into(),
+            CanDispatch::from_settings(settings).unwrap(),
+            queued,
+            BusNodes {
+                nodes: settings.bus_nodes(),
+                boot: None,
+                tap,
+            },
+            cancel.clone(),
+        ));
+        (out, cancel, task)
     }
 
     /// An encoder node on the bus that answers SYNC k (k = 1, 2, ...) `delay_us(k)` after it
@@ -381,21 +546,7 @@ mod tests {
         let (shared, settings) = shared(can_text);
         let bus = MemoryBus::new("test", 256);
         let got = answering_node(&bus, shared.clone(), delay_us);
-        let (out, queued) = mpsc::channel(16);
-        let cancel = CancellationToken::new();
-        let task = tokio::spawn(can_task(
-            shared.clone(),
-            Box::new(CanMemory(bus.clone())),
-            "can0".into(),
-            CanDispatch::from_settings(&settings).unwrap(),
-            queued,
-            BusNodes {
-                nodes: settings.bus_nodes(),
-                boot: None,
-                tap: None,
-            },
-            cancel.clone(),
-        ));
+        let (out, cancel, task) = start(&shared, &settings, &bus, None);
         tokio::time::sleep(Duration::from_millis(1)).await;
         for _ in 0..n {
             // Queued by the control loop some time before the writer sends it.
@@ -424,6 +575,170 @@ mod tests {
             .collect();
         let got = got.lock().unwrap().clone();
         (samples, got)
+    }
+
+    fn emcy_frame(node: u8, code: u16) -> CanFrame {
+        Emcy {
+            node: ratebench_canopen::NodeId::new(node).unwrap(),
+            error_code: code,
+            error_register: 0x01,
+            vendor: [1, 2, 3, 4, 5],
+        }
+        .encode()
+        .unwrap()
+    }
+
+    /// The value of one series in `registry`'s text.
+    fn metric(registry: &Registry, series: &str) -> f64 {
+        let text = crate::metrics::encode(registry);
+        text.lines()
+            .find_map(|l| l.strip_prefix(series)?.strip_prefix(' '))
+            .unwrap_or_else(|| panic!("{series} not in\n{text}"))
+            .parse()
+            .unwrap()
+    }
+
+    /// The DUT's EMCY (node 0x30, declared through the tap) is counted, shown and passed to
+    /// the run, not to the control loop; the drive's and an unknown node's go to the control
+    /// loop (a quick stop); once the run's receiver is gone, node 0x30 is nobody's.
+    #[tokio::test(start_paused = true)]
+    async fn emcys_are_sorted_by_their_node() {
+        let (shared, settings) = shared("[service.can]\n");
+        assert_eq!(settings.bus_nodes(), [1, 5], "drive and encoder");
+        let bus = MemoryBus::new("test", 64);
+        let tap = crate::dut_tap::CanTap::new();
+        let mut run = tap.subscribe_node(0x30, [0x1B0]);
+        let (out, cancel, task) = start(&shared, &settings, &bus, Some(tap));
+        let (tx, _rx) = bus.open();
+        tokio::time::sleep(Duration::from_millis(1)).await;
+        for (node, code) in [(0x30, 0x5000), (1, 0x2310), (0x31, 0x1000), (5, 0x7305)] {
+            tx.send(emcy_frame(node, code)).await.unwrap();
+            tokio::time::sleep(Duration::from_millis(1)).await;
+        }
+        let to_loop: Vec<(u8, u16)> = std::mem::take(&mut lock(&shared.live).emcy)
+            .iter()
+            .map(|e| (e.node.get(), e.error_code))
+            .collect();
+        assert_eq!(to_loop, [(1, 0x2310), (0x31, 0x1000), (5, 0x7305)]);
+        let r = &shared.registry;
+        assert_eq!(
+            metric(r, "ratebench_dut_emcy_total{class=\"device_hardware\"}"),
+            1.0
+        );
+        assert_eq!(
+            metric(r, "ratebench_dut_emcy_total{class=\"current\"}"),
+            0.0
+        );
+        assert_eq!(metric(r, "ratebench_unknown_node_emcy_total"), 1.0);
+        let (dut, unknown) = {
+            let live = lock(&shared.live);
+            (
+                live.status.dut_emcy.clone(),
+                live.status.unknown_node_emcy.clone(),
+            )
+        };
+        assert_eq!(dut.count, 1);
+        let last = dut.last.unwrap();
+        assert_eq!(
+            (
+                last.node,
+                last.code.as_str(),
+                last.class,
+                last.register.as_str()
+            ),
+            (0x30, "0x5000", "device_hardware", "0x01")
+        );
+        assert_eq!(last.vendor, "0102030405");
+        assert_eq!(unknown.count, 1);
+        assert_eq!(unknown.last.unwrap().node, 0x31);
+        // The run gets the DUT's EMCY with the stamp `/status` shows.
+        let f = run.try_recv().expect("the DUT's EMCY on the tap");
+        assert_eq!(standard_data_id(&f.frame), Some(0x0B0));
+        assert_eq!(Emcy::decode(&f.frame).unwrap().error_code, 0x5000);
+        assert!((seconds(f.t_us) - last.t_s).abs() < 1e-9);
+        assert!(run.try_recv().is_none(), "only the DUT's frames");
+        // The run is over: the same node's EMCY is now an unknown node's, a quick stop.
+        drop(run);
+        tx.send(emcy_frame(0x30, 0x5000)).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(1)).await;
+        assert_eq!(lock(&shared.live).emcy.len(), 1);
+        assert_eq!(metric(r, "ratebench_unknown_node_emcy_total"), 2.0);
+        cancel.cancel();
+        drop(out);
+        task.await.unwrap();
+    }
+
+    /// The whole service on the test bench, running 1 rad/s: the DUT's EMCY leaves the table
+    /// running (no quick stop, counted), the drive's then quick-stops it.
+    #[tokio::test(start_paused = true)]
+    async fn a_dut_emcy_does_not_stop_the_table_a_drive_emcy_does() {
+        let bench = crate::testbench::Bench::new();
+        bench.start();
+        let mut settings = crate::testbench::settings(&[]);
+        settings.profile = Profile::constant(1.0);
+        let mut links = bench.links(&settings);
+        let tap = crate::dut_tap::CanTap::new();
+        links.can_tap = Some(tap.clone());
+        let mut run = tap.subscribe_node(0x30, [0x1B0]);
+        let registry = Registry::new();
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let r = registry.clone();
+        let est = bench.estimator();
+        let svc = tokio::spawn(async move {
+            crate::run(
+                settings,
+                links,
+                est,
+                r,
+                crate::RunOptions {
+                    listener: Some(tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap()),
+                    record: None,
+                },
+                async move {
+                    let _ = stopped.await;
+                },
+            )
+            .await
+        });
+        let quick = |r: &Registry| metric(r, "ratebench_quick_stops_total{reason=\"emcy\"}");
+        tokio::time::sleep(Duration::from_secs(2)).await;
+        let w = bench.plant.lock().unwrap().w;
+        assert!((w - 1.0).abs() < 1e-2, "running at 1 rad/s: {w}");
+        let (tx, _rx) = bench.bus.open();
+        tx.send(emcy_frame(0x30, 0x5000)).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        assert_eq!(quick(&registry), 0.0, "the DUT's EMCY stops nothing");
+        assert_eq!(
+            metric(
+                &registry,
+                "ratebench_dut_emcy_total{class=\"device_hardware\"}"
+            ),
+            1.0
+        );
+        assert_eq!(
+            metric(
+                &registry,
+                "ratebench_drive_state{state=\"operation_enabled\"}"
+            ),
+            1.0
+        );
+        let w = bench.plant.lock().unwrap().w;
+        assert!((w - 1.0).abs() < 1e-2, "still at 1 rad/s: {w}");
+        assert!(run.try_recv().is_some(), "the run got the DUT's EMCY");
+        // The drive's EMCY (node 1) is a quick stop within two cycles.
+        tx.send(emcy_frame(1, 0x2310)).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(3)).await;
+        assert_eq!(quick(&registry), 1.0, "the drive's EMCY is a quick stop");
+        assert_eq!(
+            metric(
+                &registry,
+                "ratebench_quick_stops_total{reason=\"no_estimate\"}"
+            ),
+            0.0
+        );
+        let _ = stop.send(());
+        let report = svc.await.unwrap().unwrap();
+        assert_eq!(report.quick_stops, 1);
     }
 
     /// The TPDO answering SYNC k, sent 1 ms after it, takes the time SYNC k went out (the
@@ -515,21 +830,7 @@ mod tests {
         let (shared, settings) = shared("[service.can]\nsync_counter = 3\n");
         let bus = MemoryBus::new("test", 64);
         let mut monitor = bus.monitor();
-        let (out, queued) = mpsc::channel(16);
-        let cancel = CancellationToken::new();
-        let task = tokio::spawn(can_task(
-            shared,
-            Box::new(CanMemory(bus.clone())),
-            "can0".into(),
-            CanDispatch::from_settings(&settings).unwrap(),
-            queued,
-            BusNodes {
-                nodes: settings.bus_nodes(),
-                boot: None,
-                tap: None,
-            },
-            cancel.clone(),
-        ));
+        let (out, cancel, task) = start(&shared, &settings, &bus, None);
         for _ in 0..5 {
             out.send(Sync { counter: None }.encode().unwrap())
                 .await
@@ -553,35 +854,10 @@ mod tests {
 
     #[tokio::test(start_paused = true)]
     async fn at_cancel_the_writer_sends_what_the_ended_control_loop_queued() {
-        let settings = crate::testbench::settings(&[]);
-        let registry = Registry::new();
-        let metrics = Metrics::new(&registry, &[], &["can0"]).unwrap();
-        let (requests, _keep) = std::sync::mpsc::channel();
-        let shared = Arc::new(Shared::new(
-            SampleStore::new([50_000; 4], 1_000_000),
-            Live::new(HeartbeatConsumer::new(), Profile::hold()),
-            metrics,
-            registry,
-            None,
-            requests,
-        ));
+        let (shared, settings) = shared("[service.can]\n");
         let bus = MemoryBus::new("test", 64);
         let mut monitor = bus.monitor();
-        let (out, queued) = mpsc::channel(16);
-        let cancel = CancellationToken::new();
-        let task = tokio::spawn(can_task(
-            shared,
-            Box::new(CanMemory(bus.clone())),
-            "can0".into(),
-            CanDispatch::from_settings(&settings).unwrap(),
-            queued,
-            BusNodes {
-                nodes: settings.bus_nodes(),
-                boot: None,
-                tap: None,
-            },
-            cancel.clone(),
-        ));
+        let (out, cancel, task) = start(&shared, &settings, &bus, None);
         tokio::time::sleep(Duration::from_millis(10)).await;
         // The control loop's last frames are still queued (the writer has not run since) when
         // the task sees the cancel: they go out all the same, and the task ends once the queue,

@@ -83,7 +83,8 @@ pub(crate) struct Snapshot {
     pub(crate) drive_lost: bool,
     /// The time since the drive's last heartbeat, s.
     pub(crate) heartbeat_age_s: Option<f64>,
-    /// An EMCY with a non-zero error code arrived since the last cycle.
+    /// An EMCY with a non-zero error code arrived since the last cycle from a bench node or
+    /// an unknown node (not the DUT's: `super::can`).
     pub(crate) emcy: bool,
     /// The drive's last error (its last EMCY with a non-zero code).
     pub(crate) drive_error: Option<DriveError>,

@@ -340,6 +340,10 @@ pub struct Status {
     /// The drive's last error (its last EMCY with a non-zero code), until the drive is out of
     /// fault and has sent the error reset (EMCY 0x0000).
     pub drive_error: Option<DriveErrorView>,
+    /// The EMCYs of the device under test (no quick stop; see `runtime::can`).
+    pub dut_emcy: super::can::EmcyTally,
+    /// The EMCYs of nodes that are none of the bench's nor the DUT's (each a quick stop).
+    pub unknown_node_emcy: super::can::EmcyTally,
     /// A fault reset is being sent (`POST /reset` with the drive in fault).
     pub fault_reset: bool,
     /// Waiting for every trigger to clear before enabling the drive.
@@ -387,6 +391,8 @@ impl Status {
             profile: ProfileSummary::of(profile),
             quick_stop: None,
             drive_error: None,
+            dut_emcy: Default::default(),
+            unknown_node_emcy: Default::default(),
             fault_reset: false,
             armed: false,
             stopping: false,

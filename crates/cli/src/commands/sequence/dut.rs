@@ -15,7 +15,10 @@
 //! What the master does with the DUT's node: nothing of its own. It does not boot it (no SDO:
 //! the DUT's TPDO is set up by the lab), does not watch its heartbeat (the heartbeat consumer
 //! and the bus's NMT state take the bench's nodes only), and its NMT "start all nodes"
-//! broadcast starts the DUT too. An EMCY from the DUT is, like any node's, a quick stop.
+//! broadcast starts the DUT too. An EMCY from the DUT is not a fault of the table: the tap
+//! declares the DUT's node to the service for the run ([`CanTap::subscribe_node`]), which then
+//! counts and logs the DUT's EMCYs and does not stop; the run records each with its time
+//! ([`DutLog::emcy`], `run.json`'s `dut_emcy`, with the step it fell in).
 
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -47,6 +50,21 @@ pub(super) struct DutLog {
     pub(super) rejections: Vec<String>,
     /// The first 32 errors of the link.
     pub(super) errors: Vec<String>,
+    /// The DUT's EMCYs (a CAN DUT), the first 1000, in the order read.
+    pub(super) emcy: Vec<DutEmcy>,
+}
+
+/// One EMCY of a CAN DUT.
+#[derive(Debug, Clone, PartialEq)]
+pub(super) struct DutEmcy {
+    /// Its time on the run's time base, s.
+    pub(super) t: f64,
+    /// The error code.
+    pub(super) code: u16,
+    /// The error register (0x1001).
+    pub(super) register: u8,
+    /// The manufacturer-specific bytes.
+    pub(super) vendor: [u8; 5],
 }
 
 /// A DUT link this runner opens: a serial port and how its bytes decode.
@@ -475,7 +493,7 @@ pub(super) fn open_can_dut(
     else {
         return Ok(None);
     };
-    let rx = tap.subscribe([*cob_id]);
+    let rx = tap.subscribe_node(*node, [*cob_id]);
     let dut = match virtual_dut {
         Some((cfg, bus, truth)) => Some(VirtualCanDut::start(
             cfg,
@@ -569,6 +587,10 @@ async fn read_can(mut rx: TapReceiver, mut dec: CanDecoder, clock: Clock, log: A
     let mut last_us: Option<u64> = None;
     let mut bunched = 0u64;
     while let Some(f) = rx.recv().await {
+        if ratebench_canopen::standard_data_id(&f.frame) != Some(dec.cob_id) {
+            note_emcy(&log, &f.frame, clock.us_at(f.at));
+            continue;
+        }
         let y = dec.push(f.frame.data());
         let mut l = log.lock().unwrap_or_else(|e| e.into_inner());
         if let Some(y) = y {
@@ -606,6 +628,25 @@ async fn read_can(mut rx: TapReceiver, mut dec: CanDecoder, clock: Clock, log: A
         }
     }
     note_error(&log, "the service's CAN tap closed".into());
+}
+
+/// The DUT's EMCY `frame` (the tap passes the DUT's TPDO and its EMCY only), read at `t_us`
+/// on the run's time base, into `log`; a frame that does not decode is a link error.
+fn note_emcy(log: &Mutex<DutLog>, frame: &ratebench_link::CanFrame, t_us: u64) {
+    match ratebench_canopen::emcy::Emcy::decode(frame) {
+        Ok(e) => {
+            let mut l = log.lock().unwrap_or_else(|e| e.into_inner());
+            if l.emcy.len() < 1000 {
+                l.emcy.push(DutEmcy {
+                    t: t_us as f64 * 1e-6,
+                    code: e.error_code,
+                    register: e.error_register,
+                    vendor: e.vendor,
+                });
+            }
+        }
+        Err(e) => note_error(log, format!("the DUT's EMCY did not decode: {e}")),
+    }
 }
 
 /// Drops the bytes `port` holds unread (logged when the port refuses).

@@ -838,6 +838,7 @@ pub(super) fn write_records(
         "dut_lines_rejected": log.rejected,
         "dut_rejections": log.rejections,
         "dut_link_errors": log.errors,
+        "dut_emcy": dut_emcy_json(&log.emcy, &timings, o.start.map(|s| s.0)),
         "reference_windows": o.windows.len(),
         "reference_windows_missed": o.reference.missed,
         "reference_clock_round_trip_s": o.reference.round_trip_s,
@@ -848,6 +849,36 @@ pub(super) fn write_records(
         "virtual_dut": dut.map(virtual_dut_json),
     });
     write("run.json", serde_json::to_string_pretty(&run)? + "\n")
+}
+
+/// The DUT's EMCYs, each with the step it fell in (`run`, `step` as in `steps.csv`, and
+/// whether in the dwell), placed with the profile's start `start_s`; `null` steps before the
+/// first step or after the last (or with no profile start).
+fn dut_emcy_json(
+    emcy: &[super::dut::DutEmcy],
+    timings: &[StepTiming],
+    start_s: Option<f64>,
+) -> serde_json::Value {
+    let rows = emcy.iter().map(|e| {
+        let step = start_s.and_then(|s0| {
+            timings
+                .iter()
+                .rev()
+                .find(|t| s0 + t.start_s <= e.t)
+                .filter(|t| e.t <= s0 + t.dwell_end_s)
+        });
+        serde_json::json!({
+            "t": e.t,
+            "code": format!("{:#06x}", e.code),
+            "description": ratebench_canopen::emcy::describe_error_code(e.code),
+            "register": format!("{:#04x}", e.register),
+            "vendor": e.vendor.iter().map(|b| format!("{b:02x}")).collect::<String>(),
+            "run": step.map(|t| t.run),
+            "step": step.map(|t| t.step),
+            "in_dwell": step.map(|t| start_s.is_some_and(|s0| e.t >= s0 + t.dwell_start_s)),
+        })
+    });
+    serde_json::Value::Array(rows.collect())
 }
 
 fn virtual_dut_json(c: &DutConfig) -> serde_json::Value {
@@ -923,6 +954,19 @@ mod tests {
                 u: 1e-5,
             });
         }
+        // The DUT's EMCYs: one before the profile, one in step 2's settle, one in its dwell.
+        for t in [
+            start - 0.5,
+            start + timings[1].start_s + 0.01,
+            start + timings[1].dwell_start_s + 0.1,
+        ] {
+            log.emcy.push(super::super::dut::DutEmcy {
+                t,
+                code: 0x5000,
+                register: 0x01,
+                vendor: [0, 0, 0, 0, 0x2a],
+            });
+        }
         let dir = tempfile::tempdir().unwrap();
         write_records(dir.path(), SEQ, &seq, &o, &log, None).unwrap();
         let (read, records) = super::super::load_records(dir.path()).unwrap();
@@ -942,6 +986,20 @@ mod tests {
                 .unwrap();
         assert_eq!(run["complete"], true);
         assert_eq!(run["steps_recorded"], 2);
+        let e = run["dut_emcy"].as_array().unwrap();
+        assert_eq!(e.len(), 3);
+        assert_eq!(
+            (&e[0]["step"], &e[1]["step"], &e[2]["step"]),
+            (&serde_json::Value::Null, &1.into(), &1.into())
+        );
+        assert_eq!(
+            (&e[1]["in_dwell"], &e[2]["in_dwell"]),
+            (&false.into(), &true.into())
+        );
+        assert_eq!(e[2]["code"], "0x5000");
+        assert_eq!(e[2]["register"], "0x01");
+        assert_eq!(e[2]["vendor"], "000000002a");
+        assert_eq!(e[2]["description"], "device hardware");
 
         // Stopped during the second dwell: only the first step, flagged.
         o.end_s = start + timings[1].dwell_start_s + 0.5;
