@@ -147,6 +147,11 @@ impl Supervisor {
         }
     }
 
+    /// `estimate_timeout_s`: how old the estimate in force may be, s.
+    pub fn estimate_timeout_s(&self) -> f64 {
+        self.estimate_timeout
+    }
+
     /// Whether `fused`'s uncertainty is within the bound, so the loop may act on it.
     pub fn certain(&self, fused: &Fused) -> bool {
         fused.u <= self.max_uncertainty

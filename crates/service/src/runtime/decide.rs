@@ -5,9 +5,21 @@
 //! emits the decision (frames, metrics, status).
 //!
 //! The rules:
-//! - the drive is kept disabled until it has been heard from (heartbeat and TPDO) and no
-//!   safety trigger holds; then the loop is armed, the profile starts from where the table is
-//!   and the drive is enabled. After that, any trigger latches a quick stop.
+//! - the drive is kept disabled until it has been heard from (heartbeat and TPDO), its
+//!   boot-up has ended, no safety trigger holds, and the certified estimates are steady:
+//!   [`ARM_WINDOWS`] new windows came in a run of cycles that each saw every check clear and
+//!   an estimate at most half `estimate_timeout_s` old. Then the loop is
+//!   armed, the profile starts from where the table is and the drive is enabled. After that,
+//!   any trigger latches a quick stop. One good cycle is not enough: a host that starts under
+//!   load, or an estimator still starting, delivers its first windows late, and arming on an
+//!   estimate that is already aging enabled the drive only for the `no_estimate` quick stop to
+//!   follow within the timeout (`decide_tests`, `arming_waits_for_steady_estimates`). The
+//!   timeout is never loosened: the hold-off only delays the start.
+//! - the wait is bounded: the loop logs what it waits for at its first cycle, and when it is
+//!   not armed [`START_TIMEOUT_US`] after it, it logs an error naming what holds and replaces
+//!   the profile with the hold profile, so that the table never starts a profile by itself
+//!   long after it was launched (when a link comes back, say); the drive is then enabled to
+//!   hold at rest once every check is clear, and a new `POST /profile` moves it.
 //! - an operator's quick stop latches at once; a latched quick stop stays until the operator's
 //!   reset, taken only when no trigger holds and the table is at rest (the refusal names what
 //!   holds), after which the hold profile runs; a profile posted while one is latched is
@@ -42,6 +54,14 @@ const DISABLE_GRACE_US: u64 = 1_000_000;
 /// How long `POST /reset` sends the fault reset for a drive in fault to leave it, µs (a
 /// drive leaves fault within a few SYNC periods once its cause is gone).
 pub(crate) const FAULT_RESET_TIMEOUT_US: u64 = 1_000_000;
+
+/// How many new certified windows, in a run of cycles with every check clear and the estimate
+/// at most half `estimate_timeout_s` old, the loop waits for before it arms.
+pub(crate) const ARM_WINDOWS: u32 = 5;
+
+/// How long the loop waits, from its first cycle, to be armed before it withdraws the profile
+/// it was to start (see the module's rules), µs.
+pub(crate) const START_TIMEOUT_US: u64 = 30_000_000;
 
 /// What one cycle saw.
 #[derive(Debug, Clone, Default)]
@@ -119,6 +139,18 @@ pub(crate) struct State {
     hold: Arc<ProfileDoc>,
     /// Since when the fault reset of `POST /reset` is sent, µs.
     pub(crate) fault_reset_since: Option<u64>,
+    /// How many new windows the estimates must be steady for before the loop arms
+    /// ([`ARM_WINDOWS`]).
+    pub(crate) arm_windows: u32,
+    /// The windows seen in the current run of cycles, before arming, in which every check was
+    /// clear and the estimate at most half `estimate_timeout_s` old, and the last one's `seq`.
+    steady: (u32, Option<u64>),
+    /// The first cycle's time, µs (the start of the bounded wait to arm).
+    first_cycle_us: Option<u64>,
+    /// The wait to arm was logged.
+    wait_logged: bool,
+    /// The wait to arm passed [`START_TIMEOUT_US`]: the profile was withdrawn.
+    start_timed_out: bool,
 }
 
 /// What one cycle does.
@@ -171,6 +203,11 @@ impl State {
             angle_seen: false,
             hold: Arc::new(ProfileDoc::new(Profile::hold())),
             fault_reset_since: None,
+            arm_windows: ARM_WINDOWS,
+            steady: (0, None),
+            first_cycle_us: None,
+            wait_logged: false,
+            start_timed_out: false,
         }
     }
 
@@ -335,27 +372,35 @@ impl State {
         d.profile = Some(self.hold.clone());
     }
 
-    /// Arms the loop once the drive has been heard from and no trigger holds, then asks the
-    /// supervisor; `(quick stop in force, newly latched)`.
+    /// Arms the loop once the drive has been heard from, no trigger holds and the estimates
+    /// are steady (see the module's rules), then asks the supervisor; `(quick stop in force,
+    /// newly latched)`.
     fn supervise(&mut self, s: &Snapshot, inputs: &SafetyInputs, d: &mut Seen) -> (bool, bool) {
         let drive_heard =
             !self.has_drive || (s.heartbeat_age_s.is_some() && s.drive_state.is_some());
+        let first = *self.first_cycle_us.get_or_insert(s.now_us);
         let verdict = if self.armed {
             self.supervisor.check(inputs)
-        } else if drive_heard
-            && !s.boot_pending
-            && !s.shutting_down
-            && self.shutdown_since.is_none()
-            && self.supervisor.trigger(inputs).is_none()
-        {
+        } else if self.steady(
+            s,
+            drive_heard
+                && !s.boot_pending
+                && !s.shutting_down
+                && self.shutdown_since.is_none()
+                && self.supervisor.trigger(inputs).is_none(),
+        ) {
             self.armed = true;
-            tracing::info!("every safety check clear: enabling the drive");
+            tracing::info!(
+                waited_s = seconds(s.now_us.saturating_sub(first)),
+                "every safety check clear and the estimates steady: enabling the drive"
+            );
             // The profile starts now, from where the table is (its angle for a move-to), not
             // from the service's start: bring-up took time, and the angle was not known then.
             let profile = self.controller.runner().profile().clone();
             self.controller.set_profile(profile, seconds(s.now_us));
             Verdict::Run
         } else {
+            self.wait_to_arm(s, inputs, drive_heard, first, d);
             Verdict::Run
         };
         match verdict {
@@ -368,6 +413,83 @@ impl State {
             }
             Verdict::Run => (false, false),
         }
+    }
+
+    /// Whether the loop may arm now: `arm_windows` windows seen in a run of cycles with every
+    /// check `clear` and the estimate at most half `estimate_timeout_s` old.
+    fn steady(&mut self, s: &Snapshot, clear: bool) -> bool {
+        let half = self.supervisor.estimate_timeout_s() / 2.0;
+        // A NaN age is not fresh.
+        let fresh = s.estimate_age_s <= half;
+        if !clear || !fresh {
+            self.steady = (0, None);
+            return false;
+        }
+        if self.steady.1 != Some(s.seq) {
+            self.steady = (self.steady.0 + 1, Some(s.seq));
+        }
+        self.steady.0 >= self.arm_windows
+    }
+
+    /// Not armed yet: logs the wait at the first cycle, and once it has lasted
+    /// [`START_TIMEOUT_US`] from `first`, logs what holds and withdraws the profile.
+    fn wait_to_arm(
+        &mut self,
+        s: &Snapshot,
+        inputs: &SafetyInputs,
+        drive_heard: bool,
+        first: u64,
+        d: &mut Seen,
+    ) {
+        if s.shutting_down || self.shutdown_since.is_some() {
+            return;
+        }
+        if !self.wait_logged {
+            self.wait_logged = true;
+            tracing::info!(
+                steady_windows = self.arm_windows,
+                timeout_s = seconds(START_TIMEOUT_US),
+                "the drive stays disabled until it is heard from, its boot-up has ended, every \
+                 safety check is clear and the certified estimates are steady"
+            );
+        }
+        if self.start_timed_out || s.now_us.saturating_sub(first) < START_TIMEOUT_US {
+            return;
+        }
+        self.start_timed_out = true;
+        tracing::error!(
+            waited_s = seconds(s.now_us.saturating_sub(first)),
+            holding = self.not_ready(s, inputs, drive_heard),
+            "NOT STARTED: the drive was not enabled in time; the profile is withdrawn (hold): \
+             the table will only hold at rest once the checks clear, POST /profile to move it"
+        );
+        self.hold(seconds(s.now_us), d);
+    }
+
+    /// What keeps the loop from arming, for the log.
+    fn not_ready(&self, s: &Snapshot, inputs: &SafetyInputs, drive_heard: bool) -> String {
+        let mut why: Vec<String> = self
+            .supervisor
+            .triggers(inputs)
+            .iter()
+            .map(|r| r.label().to_string())
+            .collect();
+        if !drive_heard {
+            why.push("the drive not heard from (heartbeat and TPDO)".into());
+        }
+        if s.boot_pending {
+            why.push("a node's boot-up has not ended ready".into());
+        }
+        if why.is_empty() {
+            why.push(format!(
+                "the certified estimates not steady (the last {:.3} s old; {} windows at most \
+                 {:.3} s old needed)",
+                s.estimate_age_s,
+                self.arm_windows,
+                self.supervisor.estimate_timeout_s() / 2.0,
+            ));
+        }
+        why.join(", ")
     }
 
     /// Sets the controller's angle from the encoder's newest reading `e` (systematic error

@@ -9,7 +9,7 @@ use ratebench_canopen::nmt::NmtState;
 use ratebench_core::profile::Profile;
 use ratebench_estimator::Fused;
 
-use super::decide::{Snapshot, State, bus_nmt, decide};
+use super::decide::{ARM_WINDOWS, START_TIMEOUT_US, Snapshot, State, bus_nmt, decide};
 use super::shared::{ControlRequest, ProfileDoc, Refusal};
 use crate::config::{ControlConfig, DriveMode};
 use crate::controller::Controller;
@@ -25,7 +25,8 @@ fn now(d: &super::decide::Decision) -> Vec<super::shared::Answer> {
         .collect()
 }
 
-fn state(profile: Profile, has_drive: bool) -> State {
+/// The state as the control loop builds it, with the default configuration.
+fn state_as_built(profile: Profile, has_drive: bool) -> State {
     let cfg = ControlConfig::default();
     State::new(
         Controller::new(cfg, DriveMode::Cst, profile, 0.0, 0.0),
@@ -34,6 +35,15 @@ fn state(profile: Profile, has_drive: bool) -> State {
         cfg.stop_timeout_s,
         None,
     )
+}
+
+/// [`state_as_built`] arming at the first cycle whose checks are clear (no wait for steady
+/// estimates): for the tests of what comes after arming. The wait has its own tests
+/// (`arming_waits_for_steady_estimates`, ...).
+fn state(profile: Profile, has_drive: bool) -> State {
+    let mut st = state_as_built(profile, has_drive);
+    st.arm_windows = 0;
+    st
 }
 
 /// A cycle at `now_us` that sees everything well: a fresh, precise estimate of `rate`, the
@@ -90,6 +100,138 @@ fn the_drive_stays_disabled_until_heard_from_and_every_trigger_is_clear() {
     assert!(d.torque_nm > 0.0, "{d:?}");
     assert_eq!(d.torque_nm, d.command.torque_nm);
     assert_eq!(d.done, None);
+}
+
+/// The start-up race: the first estimate came, then the estimator stalls (a host starting
+/// under load) while the drive's boot-up ends. Arming on the first clear cycle (the estimate
+/// 40 ms old, within the 50 ms timeout) enabled the drive for a `no_estimate` quick stop 11 ms
+/// later. The loop now waits for the estimates to be steady ([`ARM_WINDOWS`] new windows, each
+/// cycle's estimate at most half the timeout old), never quick-stops before it has armed, and
+/// arms once they are.
+#[test]
+fn arming_waits_for_steady_estimates() {
+    let mut st = state_as_built(Profile::constant(1.0), true);
+    assert_eq!(st.arm_windows, ARM_WINDOWS);
+    // Cut at t = 0, nothing newer until 60 ms; the drive heard from 40 ms on.
+    for t in (0..60_000).step_by(PERIOD_US as usize) {
+        let mut s = good(t, 0.0);
+        s.estimate_age_s = t as f64 * 1e-6;
+        if t < 40_000 {
+            s.heartbeat_age_s = None;
+        }
+        let d = decide(&s, &mut st);
+        assert!(
+            !st.armed,
+            "armed at {t} µs on an estimate {} s old",
+            s.estimate_age_s
+        );
+        assert!(
+            d.new_quick_stops.is_empty(),
+            "{t} µs: {:?}",
+            d.new_quick_stops
+        );
+        assert_eq!(d.goal, Goal::Disabled);
+        assert_eq!((d.torque_nm, d.velocity_rad_s), (0.0, 0.0));
+    }
+    // A window every 10 ms from 60 ms on: armed at the fifth, not before.
+    let mut armed_at = None;
+    for t in (60_000..200_000).step_by(PERIOD_US as usize) {
+        let mut s = good(t, 0.0);
+        s.seq = t / 10_000;
+        let d = decide(&s, &mut st);
+        assert!(
+            d.new_quick_stops.is_empty(),
+            "{t} µs: {:?}",
+            d.new_quick_stops
+        );
+        if st.armed && armed_at.is_none() {
+            armed_at = Some(t);
+            assert_eq!(d.goal, Goal::OperationEnabled);
+        }
+    }
+    assert_eq!(armed_at, Some(60_000 + u64::from(ARM_WINDOWS - 1) * 10_000));
+    // A stall after arming is still a quick stop at the timeout, as before.
+    let mut s = good(200_000, 0.0);
+    s.estimate_age_s = 0.051;
+    assert_eq!(
+        decide(&s, &mut st).new_quick_stops,
+        vec![QuickStopReason::NoEstimate]
+    );
+}
+
+/// Steady means every cycle of the run: one estimate aging past half the timeout, or one
+/// trigger, starts the count of windows again.
+#[test]
+fn the_wait_starts_again_on_an_aging_estimate_or_a_trigger() {
+    /// One cycle with window `*seq` (the next), its estimate `age` s old.
+    fn step(st: &mut State, seq: &mut u64, age: f64, emcy: bool) {
+        *seq += 1;
+        let mut s = good(*seq * PERIOD_US, 0.0);
+        s.seq = *seq;
+        s.estimate_age_s = age;
+        s.emcy = emcy;
+        assert!(decide(&s, st).new_quick_stops.is_empty());
+    }
+    let mut st = state_as_built(Profile::hold(), true);
+    let mut seq = 0;
+    for _ in 1..ARM_WINDOWS {
+        step(&mut st, &mut seq, 0.001, false);
+    }
+    assert!(!st.armed, "one window short");
+    // 26 ms old: more than half the 50 ms timeout (not a trigger yet): the count restarts.
+    step(&mut st, &mut seq, 0.026, false);
+    for _ in 1..ARM_WINDOWS {
+        step(&mut st, &mut seq, 0.001, false);
+    }
+    assert!(!st.armed);
+    // So does a trigger.
+    step(&mut st, &mut seq, 0.001, true);
+    assert!(!st.armed, "an EMCY before arming");
+    for _ in 1..ARM_WINDOWS {
+        step(&mut st, &mut seq, 0.001, false);
+    }
+    assert!(!st.armed);
+    step(&mut st, &mut seq, 0.001, false);
+    assert!(st.armed, "{ARM_WINDOWS} windows steady");
+}
+
+/// No certified estimate for [`START_TIMEOUT_US`]: the profile the loop was to start is
+/// withdrawn (the hold profile replaces it), so the table does not start it by itself when
+/// the estimates come at last; it then only holds at rest.
+#[test]
+fn a_start_that_never_arms_withdraws_the_profile_after_the_bound() {
+    let mut st = state_as_built(Profile::constant(1.0), true);
+    let mut t = 0;
+    while t < START_TIMEOUT_US {
+        let mut s = good(t, 0.0);
+        s.fused = None;
+        s.estimate_age_s = f64::INFINITY;
+        let d = decide(&s, &mut st);
+        assert!(d.profile.is_none(), "{t} µs");
+        assert!(!st.armed && d.new_quick_stops.is_empty());
+        t += 10 * PERIOD_US;
+    }
+    let mut s = good(t, 0.0);
+    s.fused = None;
+    let d = decide(&s, &mut st);
+    let withdrawn = d
+        .profile
+        .expect("the hold profile replaces the start-up profile");
+    assert_eq!(withdrawn.profile, Profile::hold());
+    assert!(!st.armed);
+    // Only once.
+    s.now_us += PERIOD_US;
+    assert!(decide(&s, &mut st).profile.is_none());
+    // The estimates come: armed once they are steady, holding at rest (reference 0).
+    let from = s.now_us + PERIOD_US;
+    for k in 0..200 {
+        let mut s = good(from + k * PERIOD_US, 0.0);
+        s.seq = k;
+        let d = decide(&s, &mut st);
+        assert_eq!(d.command.reference_rate, 0.0, "{d:?}");
+        assert!(d.new_quick_stops.is_empty());
+    }
+    assert!(st.armed);
 }
 
 #[test]
