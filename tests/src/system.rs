@@ -30,6 +30,8 @@ pub struct SystemOptions {
     pub record: Option<PathBuf>,
     /// The address to bind the API to (port 0: any free port).
     pub bind: SocketAddr,
+    /// A tap on the service's CAN link for a device under test (`ratebench_service::dut_tap`).
+    pub can_tap: Option<ratebench_service::dut_tap::CanTap>,
 }
 
 impl SystemOptions {
@@ -52,6 +54,7 @@ impl SystemOptions {
             service: vec![TEST_TIMEOUTS.to_string()],
             record: None,
             bind: SocketAddr::from(([127, 0, 0, 1], 0)),
+            can_tap: None,
         }
     }
 
@@ -167,7 +170,8 @@ impl System {
         let registry = Registry::new();
         let (stop, stop_rx) = oneshot::channel::<()>();
         let r = registry.clone();
-        let links = v.links;
+        let mut links = v.links;
+        links.can_tap = options.can_tap;
         let started = Instant::now();
         let join = tokio::spawn(async move {
             ratebench_service::run(
