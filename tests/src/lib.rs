@@ -44,6 +44,7 @@ mod observe;
 mod process;
 mod recording;
 mod scrape;
+pub mod sequence;
 mod stats;
 mod system;
 mod tools;

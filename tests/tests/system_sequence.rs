@@ -22,9 +22,8 @@ use std::process::Output;
 use ratebench_devices::DutConfig;
 use ratebench_sequence::FitPoint;
 use ratebench_sequence::analysis::{asymmetry_fit, fit_summary, york_fit};
-use ratebench_system_tests::{
-    TEST_TIMEOUTS, exclusive, ratebench_binary, service_section, write_bench_files,
-};
+use ratebench_system_tests::sequence::{f, json, run_virtual_sequence};
+use ratebench_system_tests::{exclusive, ratebench_binary, write_bench_files};
 
 /// Six steps, both signs, 4 s dwells: about 41 s on the table. No step at rest: at rest, on a
 /// loaded machine, the service has latched "uncertainty" quick stops (a window with no gyro
@@ -109,59 +108,13 @@ async fn run_sequence_with(
     sequence: &str,
     dut_toml: &str,
 ) -> (Output, PathBuf) {
-    let exe = tokio::task::spawn_blocking(ratebench_binary)
-        .await
-        .expect("join")
-        .expect("the ratebench binary");
     let profile = write_bench_files(dir, seed).expect("bench files");
     if coarse {
         remove_gyro(dir, &profile);
     }
     std::fs::write(dir.join("seq.toml"), sequence).unwrap();
     std::fs::write(dir.join("dut.toml"), dut_toml).unwrap();
-    // `--config` with `--virtual`: a bench file whose `[service]` (the test timeouts) is used.
-    let bench = std::fs::read_to_string(dir.join("bench.toml")).unwrap();
-    // The master's heartbeat every 500 ms (the drive's consumer time is 3 periods): a starved
-    // process on a loaded machine has been seen to miss 300 ms, which the drive answers with
-    // an EMCY and the service with a quick stop.
-    let service = service_section(&format!(
-        "{TEST_TIMEOUTS}\n[can]\nmaster = {{ node_id = 127, period_ms = 500 }}\n"
-    ))
-    .unwrap();
-    std::fs::write(dir.join("service.toml"), format!("{bench}\n{service}")).unwrap();
-    let out = dir.join("out");
-    let mut cmd = tokio::process::Command::new(exe);
-    cmd.arg("sequence")
-        .arg("run")
-        .arg("--virtual")
-        .arg("--virtual-config")
-        .arg(&profile)
-        .arg("--virtual-dut")
-        .arg(dir.join("dut.toml"))
-        .arg("--config")
-        .arg(dir.join("service.toml"))
-        .arg("--sequence")
-        .arg(dir.join("seq.toml"))
-        .arg("--output")
-        .arg(&out)
-        // The service's start on a loaded machine can latch an uncertainty quick stop at rest
-        // (the estimator's first windows); the sequence itself is never resumed after one.
-        .arg("--reset-start-quick-stops")
-        .env("RUST_LOG", "warn");
-    let output = tokio::time::timeout(std::time::Duration::from_secs(240), cmd.output())
-        .await
-        .expect("sequence run within 240 s")
-        .expect("running ratebench");
-    (output, out)
-}
-
-fn json(p: &Path) -> serde_json::Value {
-    let text = std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-    serde_json::from_str(&text).unwrap()
-}
-
-fn f(v: &serde_json::Value, k: &str) -> f64 {
-    v[k].as_f64().unwrap_or_else(|| panic!("{k} in {v}"))
+    run_virtual_sequence(dir, &profile).await
 }
 
 /// Checks the records and judges the results against the DUT's truth.
@@ -539,6 +492,14 @@ async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry(
         let dut_toml = issue_dut::toml(&rates, seed);
         let (output, out) =
             run_sequence_with(dir.path(), seed, false, HONESTY_SEQUENCE, &dut_toml).await;
+        if let Ok(keep) = std::env::var("RATEBENCH_SEQUENCE_KEEP") {
+            // the records of every seed, to look at (`dut.csv`, `reference.csv`, ...)
+            let to = Path::new(&keep).join(format!("seed-{seed}"));
+            std::fs::create_dir_all(&to).unwrap();
+            for e in std::fs::read_dir(&out).into_iter().flatten().flatten() {
+                let _ = std::fs::copy(e.path(), to.join(e.file_name()));
+            }
+        }
         if output.status.success() {
             let h = judge_honesty(&out, seed, &dut_toml);
             if !h.starved.is_empty() {

@@ -14,9 +14,8 @@ use std::path::{Path, PathBuf};
 use std::process::Output;
 
 use ratebench_devices::DutConfig;
-use ratebench_system_tests::{
-    TEST_TIMEOUTS, exclusive, ratebench_binary, service_section, write_bench_files,
-};
+use ratebench_system_tests::sequence::{f, json, run_virtual_sequence};
+use ratebench_system_tests::{exclusive, ratebench_binary, write_bench_files};
 
 /// Four steps, both signs, 3 s dwells: about 20 s on the table. The DUT's output in an i32,
 /// big-endian at byte 2 of an 8-byte TPDO 2 (COB-ID 0x2B0), 1e-6 deg/s per LSB.
@@ -66,48 +65,10 @@ fn with_link(link: &str) -> String {
 }
 
 async fn run(dir: &Path, sequence: &str) -> (Output, PathBuf) {
-    let exe = tokio::task::spawn_blocking(ratebench_binary)
-        .await
-        .expect("join")
-        .expect("the ratebench binary");
     let profile = write_bench_files(dir, 7).expect("bench files");
     std::fs::write(dir.join("seq.toml"), sequence).unwrap();
     std::fs::write(dir.join("dut.toml"), dut()).unwrap();
-    let bench = std::fs::read_to_string(dir.join("bench.toml")).unwrap();
-    // As in system_sequence.rs: the master's heartbeat every 500 ms (a loaded machine).
-    let service = service_section(&format!(
-        "{TEST_TIMEOUTS}\n[can]\nmaster = {{ node_id = 127, period_ms = 500 }}\n"
-    ))
-    .unwrap();
-    std::fs::write(dir.join("service.toml"), format!("{bench}\n{service}")).unwrap();
-    let out = dir.join("out");
-    let mut cmd = tokio::process::Command::new(exe);
-    cmd.args(["sequence", "run", "--virtual", "--virtual-config"])
-        .arg(&profile)
-        .arg("--virtual-dut")
-        .arg(dir.join("dut.toml"))
-        .arg("--config")
-        .arg(dir.join("service.toml"))
-        .arg("--sequence")
-        .arg(dir.join("seq.toml"))
-        .arg("--output")
-        .arg(&out)
-        .arg("--reset-start-quick-stops")
-        .env("RUST_LOG", "warn");
-    let output = tokio::time::timeout(std::time::Duration::from_secs(240), cmd.output())
-        .await
-        .expect("sequence run within 240 s")
-        .expect("running ratebench");
-    (output, out)
-}
-
-fn json(p: &Path) -> serde_json::Value {
-    let text = std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-    serde_json::from_str(&text).unwrap()
-}
-
-fn f(v: &serde_json::Value, k: &str) -> f64 {
-    v[k].as_f64().unwrap_or_else(|| panic!("{k} in {v}"))
+    run_virtual_sequence(dir, &profile).await
 }
 
 fn tail(output: &Output) -> String {

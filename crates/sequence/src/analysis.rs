@@ -9,15 +9,17 @@
 //!   `u`) weighs nothing. Its `u` is derived for an equicorrelated model of the window errors
 //!   (correlation `ρ`, [`Sequence::reference_correlation`]; `ρ = 1`, the default, claims no
 //!   averaging down): see [`input_rate`].
-//! - **DUT mean** `y` of its samples in the dwell, and its `u` from the DUT's own noise: the
-//!   overlapping Allan deviation (the estimator crate's) at the longest octave `τ_k <= T/4`
-//!   (at least half the record in its sum), carried to `τ = T` along the curve's own slope over
-//!   its last three points, bounded below by white noise's `−1/2`:
-//!   `u_y = σ(τ_k)·(T/τ_k)^max(s, −1/2)`. For white noise that is `σ/√n`; for correlated
-//!   samples it is larger than the sample standard deviation over `√n` would say. By default
-//!   (`dut_noise = "pooled"`) the steps' `u` are pooled ([`pooled_u`]): a single step's curve
-//!   has few degrees of freedom at `τ_k`, and noisy weights would move the fitted SF of a
-//!   nonlinear DUT by more than its `u` says. A dwell whose noise stands out is flagged, and
+//! - **DUT mean** `y` of its samples in the dwell, and its `u` from the DUT's own noise, on its
+//!   residual against the table's reference: the overlapping Allan variance at every octave
+//!   `τ <= T/4` with its degrees of freedom, a white + Gauss-Markov + rate-random-walk model
+//!   fitted to it by maximum likelihood, and the variance of a `T`-second mean from the model
+//!   ([`fit_noise`], [`NoiseModel::mean_variance`]): for white noise `σ/√n`; for correlated
+//!   samples larger than the sample standard deviation over `√n` would say. By default
+//!   (`dut_noise = "pooled"`) the steps' Allan variances are pooled at each `τ`, weighted by
+//!   their degrees of freedom, and one model serves every step ([`pooled_u`]): a single short
+//!   dwell has few degrees of freedom, and noisy weights would move the fitted SF of a
+//!   nonlinear DUT by more than its `u` says. The `u` is widened by Student's t for the fit's
+//!   degrees of freedom ([`coverage_factor`]). A dwell whose noise stands out is flagged, and
 //!   stays in the pool ([`pooled_u`]).
 //!
 //! The fit of `y = SF·x + bias` is York's errors-in-variables line (York et al. 2004, the
@@ -42,10 +44,13 @@ use serde::Serialize;
 use crate::config::{DutNoise, Sequence};
 
 mod dwell;
+mod noise;
 
 pub use dwell::{
-    DUT_NOISE_OUTLIER, DutMean, InputRate, dut_mean, input_rate, pooled_u, reference_residuals,
+    DUT_NOISE_OUTLIER, DutMean, InputRate, PooledU, dut_mean, input_rate, pooled_u,
+    reference_residuals,
 };
+pub use noise::{AvarPoint, NoiseModel, avar_points, coverage_factor, edf_white, fit_noise, pool};
 
 /// One of the table's fused estimates: the mean rate over a window ending at `t`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -514,12 +519,20 @@ pub struct StepResult {
     pub reference_incomplete: bool,
     /// DUT mean, output unit.
     pub dut_mean: f64,
-    /// Its standard uncertainty (Allan-based; pooled over the steps unless `dut_noise =
-    /// "per-step"`).
+    /// Its standard uncertainty: from the DUT's noise model fitted to the Allan variance
+    /// (pooled over the steps unless `dut_noise = "per-step"`), less the table's noise the
+    /// residual holds, times `dut_mean_u_coverage_factor`.
     pub dut_mean_u: f64,
-    /// The `u` from this step's own Allan curve (of the residual against the reference).
+    /// The degrees of freedom of `dut_mean_u` before widening (Satterthwaite, from the noise
+    /// model fit's covariance; infinite for a noise-free record).
+    pub dut_mean_u_dof: f64,
+    /// The Student-t factor `t_ν(0.97725)/2` already in `dut_mean_u` (1 for many degrees of
+    /// freedom), so that ±2 `dut_mean_u` covers 95.45 % as for a normal error.
+    pub dut_mean_u_coverage_factor: f64,
+    /// The `u` from the noise model fitted to this step's own Allan variance alone (of the
+    /// residual against the reference; not widened).
     pub dut_mean_u_own: f64,
-    /// The `u` the raw DUT samples' own Allan curve would give: with the table's rate
+    /// The `u` the raw DUT samples' own noise model would give: with the table's rate
     /// fluctuation (its ripple) counted as DUT noise. For comparison only.
     pub dut_mean_u_raw: f64,
     /// The step's own noise was an outlier among the steps' (a disturbed dwell, worth
@@ -597,8 +610,44 @@ pub struct Results {
     pub run_scale_factors: Vec<f64>,
     /// Standard deviation of the per-run SF, ppm of their mean (runs > 1).
     pub repeatability_ppm: Option<f64>,
+    /// The DUT's noise model fitted to the steps' pooled Allan variances (`dut_noise =
+    /// "pooled"`; absent per step, or for a noise-free DUT), in physical units.
+    pub dut_noise_model: Option<DutNoiseModel>,
     /// Per step and run.
     pub steps: Vec<StepResult>,
+}
+
+/// The DUT's noise model in the output unit and seconds ([`NoiseModel`] in samples).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct DutNoiseModel {
+    /// The sample interval the model is in, s (mean over the steps).
+    pub sample_interval_s: f64,
+    /// White noise per sample, output unit (the angle random walk `N = this·√τ0`).
+    pub white_per_sample: f64,
+    /// Angle random walk `N`, output unit·√s.
+    pub angle_random_walk: f64,
+    /// The Gauss-Markov term's standard deviation, output unit.
+    pub gauss_markov: f64,
+    /// Its correlation time, s.
+    pub gauss_markov_correlation_s: f64,
+    /// Rate random walk `K`, output unit/√s.
+    pub rate_random_walk: f64,
+    /// Allan points (octaves) fitted.
+    pub points: usize,
+}
+
+impl DutNoiseModel {
+    fn new(m: &NoiseModel, tau0: f64) -> Self {
+        DutNoiseModel {
+            sample_interval_s: tau0,
+            white_per_sample: m.white.sqrt(),
+            angle_random_walk: (m.white * tau0).sqrt(),
+            gauss_markov: m.gauss_markov.sqrt(),
+            gauss_markov_correlation_s: m.correlation_samples * tau0,
+            rate_random_walk: (m.random_walk / tau0).sqrt(),
+            points: m.points,
+        }
+    }
 }
 
 /// One record's input rate, DUT mean and their u (before pooling and the fit).
@@ -665,6 +714,8 @@ fn reduce_step(
         reference_incomplete: ir.coverage < MIN_COVERAGE,
         dut_mean: y,
         dut_mean_u: uy,
+        dut_mean_u_dof: dm.dof,
+        dut_mean_u_coverage_factor: 1.0,
         dut_mean_u_own: uy,
         dut_mean_u_raw: raw.u,
         dut_noise_outlier: false,
@@ -690,11 +741,16 @@ pub fn analyse(seq: &Sequence, records: &[StepRecord]) -> Result<Results, Analys
         steps.push(st);
         means.push(dm);
     }
+    let mut dut_noise_model = None;
     if seq.dut_noise == DutNoise::Pooled {
-        for (i, (u, outlier)) in pooled_u(&means).into_iter().enumerate() {
-            points[i].uy = u;
-            steps[i].dut_mean_u = u;
-            steps[i].dut_noise_outlier = outlier;
+        let (pooled, model) = pooled_u(&means);
+        let tau0 = means.iter().map(|m| m.tau0).sum::<f64>() / means.len().max(1) as f64;
+        dut_noise_model = model.map(|m| DutNoiseModel::new(&m, tau0));
+        for (i, p) in pooled.into_iter().enumerate() {
+            points[i].uy = p.u;
+            steps[i].dut_mean_u = p.u;
+            steps[i].dut_mean_u_dof = p.dof;
+            steps[i].dut_noise_outlier = p.outlier;
         }
         // The sampling error of missing windows, pooled likewise: a step short of windows
         // would otherwise weigh less, and for a nonlinear DUT the weighted line then leaves
@@ -713,12 +769,25 @@ pub fn analyse(seq: &Sequence, records: &[StepRecord]) -> Result<Results, Analys
         }
     }
     // The residual's noise holds the table's noise independent between windows, which
-    // `u_x` holds already: out of `u_y`, once (docs/sequence.md).
+    // `u_x` holds already: out of `u_y`, once (docs/sequence.md). The degrees of freedom of
+    // what is left: `ν·((V − c)/V)²` (the subtracted part is not estimated). Then widened by
+    // Student's t for those degrees of freedom, so that ±2u covers what it says.
     let sf = seq.dut.scale_factor;
     for (p, st) in points.iter_mut().zip(steps.iter_mut()) {
         let table = sf * st.input_rate_independent_u;
-        p.uy = (p.uy * p.uy - table * table).max(0.0).sqrt();
+        let v = p.uy * p.uy;
+        let rest = (v - table * table).max(0.0);
+        if v > 0.0 && st.dut_mean_u_dof.is_finite() {
+            st.dut_mean_u_dof *= (rest / v).powi(2);
+        }
+        let k = if rest > 0.0 {
+            coverage_factor(st.dut_mean_u_dof)
+        } else {
+            1.0
+        };
+        p.uy = k * rest.sqrt();
         st.dut_mean_u = p.uy;
+        st.dut_mean_u_coverage_factor = k;
     }
     let full_scale = seq.dut.full_scale;
     let summary = fit_summary(&points, full_scale)?;
@@ -779,6 +848,7 @@ pub fn analyse(seq: &Sequence, records: &[StepRecord]) -> Result<Results, Analys
         scale_factor_negative: summary.asymmetry.map(|a| a.scale_factor_negative),
         run_scale_factors,
         repeatability_ppm,
+        dut_noise_model,
         steps,
     })
 }

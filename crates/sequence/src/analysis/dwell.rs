@@ -7,7 +7,7 @@
 //! The parent module, [`crate::analysis`], re-exports every public item here; its docs give
 //! the method, and it fits the line through the points these statistics make.
 
-use ratebench_estimator::allan::{octave_factors, overlapping_adev_rate};
+use super::noise::{AvarPoint, NoiseModel, avar_points, fit_noise, pool};
 use serde::Serialize;
 
 use super::WindowRate;
@@ -279,29 +279,38 @@ pub fn reference_residuals(
     Some(dut.iter().map(|&(t, y)| (t, y - scale * at(t))).collect())
 }
 
-/// The DUT's mean over a dwell, its Allan-based `u` and the curve it came from.
+/// The DUT's mean over a dwell, its `u` from the noise model fitted to its own Allan
+/// variance, and the curve it came from.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DutMean {
     /// Mean output.
     pub mean: f64,
-    /// Its standard uncertainty: `σ(τ_k)·(T/τ_k)^s`.
+    /// Its standard uncertainty from this dwell's own noise model (not widened):
+    /// `sqrt(V_model(n))`.
     pub u: f64,
-    /// The overlapping Allan deviation `(τ s, σ)` at octave `τ`.
+    /// The degrees of freedom of `u²` (Satterthwaite, [`NoiseModel::mean_variance`]).
+    pub dof: f64,
+    /// The overlapping Allan deviation `(τ s, σ)` at octave `τ`, `4m <= n`.
     pub allan: Vec<(f64, f64)>,
-    /// `τ_k`, s: the longest octave with at least half the record in its sum.
-    pub tau_k: f64,
-    /// `s`: the slope used from `τ_k` to `T` (the curve's, within `[−1/2, 1/2]`).
-    pub slope: f64,
+    /// The same as Allan variances in samples, with their degrees of freedom (what is pooled).
+    pub avar: Vec<AvarPoint>,
+    /// The noise model fitted to this dwell alone (`None` for a noise-free record).
+    pub model: Option<NoiseModel>,
+    /// Samples.
+    pub samples: usize,
+    /// The sample interval, s (`span/(n − 1)`).
+    pub tau0: f64,
     /// `T = n·τ0`, s.
     pub span_s: f64,
+    /// `τ_k`, s: the longest octave with at least half the record in its sum.
+    pub tau_k: f64,
     /// `σ(τ_k)`.
     pub adev_k: f64,
-    /// The curve's slope over its last three points, before the bounds.
-    pub raw_slope: f64,
 }
 
-/// The DUT's mean over a dwell and its Allan-based `u` (see the docs of [`crate::analysis`]);
-/// the error names what is wrong with the samples.
+/// The DUT's mean over a dwell and its `u` from the white + Gauss-Markov + random-walk
+/// model fitted to the dwell's own Allan variance ([`fit_noise`]; the docs of
+/// [`crate::analysis`]); the error names what is wrong with the samples.
 pub fn dut_mean(samples: &[(f64, f64)]) -> Result<DutMean, String> {
     let n = samples.len();
     if n < 8 {
@@ -322,54 +331,28 @@ pub fn dut_mean(samples: &[(f64, f64)]) -> Result<DutMean, String> {
     let tau0 = span / (n - 1) as f64;
     let y: Vec<f64> = samples.iter().map(|s| s.1).collect();
     let mean = y.iter().sum::<f64>() / n as f64;
-    let pts = overlapping_adev_rate(&y, tau0, &octave_factors(n + 1));
-    let curve: Vec<(f64, f64)> = pts.iter().map(|p| (p.tau, p.adev)).collect();
-    let usable: Vec<_> = pts.iter().filter(|p| 4 * p.m <= n).collect();
-    let Some(last) = usable.last() else {
+    let avar = avar_points(&y);
+    let Some(last) = avar.last() else {
         return Err(format!("{n} DUT samples: too few for an Allan deviation"));
     };
-    let t_total = n as f64 * tau0;
-    if last.adev == 0.0 {
-        return Ok(DutMean {
-            mean,
-            u: 0.0,
-            allan: curve,
-            tau_k: last.tau,
-            slope: -0.5,
-            span_s: t_total,
-            adev_k: 0.0,
-            raw_slope: -0.5,
-        });
-    }
-    let tail: Vec<_> = usable
+    let allan: Vec<(f64, f64)> = avar
         .iter()
-        .rev()
-        .take(3)
-        .filter(|p| p.adev > 0.0)
+        .map(|p| (p.m as f64 * tau0, p.avar.sqrt()))
         .collect();
-    let slope = if tail.len() >= 2 {
-        let lx: Vec<f64> = tail.iter().map(|p| p.tau.ln()).collect();
-        let ly: Vec<f64> = tail.iter().map(|p| p.adev.ln()).collect();
-        let (mx, my) = (
-            lx.iter().sum::<f64>() / lx.len() as f64,
-            ly.iter().sum::<f64>() / ly.len() as f64,
-        );
-        let sxx: f64 = lx.iter().map(|x| (x - mx).powi(2)).sum();
-        let sxy: f64 = lx.iter().zip(&ly).map(|(x, y)| (x - mx) * (y - my)).sum();
-        sxy / sxx
-    } else {
-        -0.5
-    };
-    let s = slope.clamp(-0.5, 0.5);
+    let model = fit_noise(&avar);
+    let (v, dof) = model.map_or((0.0, f64::INFINITY), |m| m.mean_variance(n));
     Ok(DutMean {
         mean,
-        u: last.adev * (t_total / last.tau).powf(s),
-        allan: curve,
-        tau_k: last.tau,
-        slope: s,
-        span_s: t_total,
-        adev_k: last.adev,
-        raw_slope: slope,
+        u: v.max(0.0).sqrt(),
+        dof,
+        tau_k: last.m as f64 * tau0,
+        adev_k: last.avar.sqrt(),
+        allan,
+        avar,
+        model,
+        samples: n,
+        tau0,
+        span_s: n as f64 * tau0,
     })
 }
 
@@ -378,39 +361,52 @@ pub fn dut_mean(samples: &[(f64, f64)]) -> Result<DutMean, String> {
 /// ([`pooled_u`]).
 pub const DUT_NOISE_OUTLIER: f64 = 3.0;
 
-/// The DUT-mean `u` of each step from all steps' curves, and whether the step is an outlier
-/// dwell: one whose Allan deviation at `τ_k` (scaled to a common `τ`, `σ_j(τ_kj)·√τ_kj`) is
-/// more than [`DUT_NOISE_OUTLIER`] times the steps' median (a transient of the table's rate, a
-/// starved link: noise that is not the DUT's usual). The flag is for the reader, who may
-/// repeat the run; the outlier stays in the pool. Pooled, its noise raises every step's `u`
-/// (conservative), and the steps keep equal weights; giving it its own, larger `u` would make
-/// the weights unequal, and for a nonlinear DUT the weighted line then leaves the designed
-/// one by more than its `u` (`docs/sequence.md`).
+/// A step's DUT-mean `u` from the pooled noise model.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PooledU {
+    /// `sqrt(V_model(n_i))`, the step's own sample count (not widened).
+    pub u: f64,
+    /// The degrees of freedom of `u²`.
+    pub dof: f64,
+    /// The step's own noise stands out among the steps' (see [`pooled_u`]).
+    pub outlier: bool,
+}
+
+/// The DUT-mean `u` of each step from one noise model fitted to all steps' Allan variances,
+/// pooled at each `m` weighted by their degrees of freedom ([`pool`], [`fit_noise`]): the
+/// DUT's noise is the same process at every rate, and six short dwells together pin it far
+/// better than one. Each step's `u² = V_model(n_i)`, the variance of a mean of its own `n_i`
+/// samples, with the fit's degrees of freedom. Returned with the pooled model (`None` for
+/// noise-free records).
 ///
-/// The slope is pooled first, `s̄ = clamp(mean_j s_j, −1/2, 1/2)` over the steps' unbounded
-/// slopes (bounding each noisy slope before averaging would bias `u` up), then each step's
-/// `σ_j(τ_k)` is carried to step `i`'s span and the variances averaged:
-/// `u_i² = mean_j σ_j(τ_kj)²·(T_i/τ_kj)^(2s̄)`.
-pub fn pooled_u(means: &[DutMean]) -> Vec<(f64, bool)> {
+/// A step is flagged as an outlier dwell when its Allan deviation at `τ_k` (scaled to a
+/// common `τ`, `σ_j(τ_kj)·√τ_kj`) is more than [`DUT_NOISE_OUTLIER`] times the steps' median
+/// (a transient of the table's rate, a starved link: noise that is not the DUT's usual). The
+/// flag is for the reader, who may repeat the run; the outlier stays in the pool. Pooled, its
+/// noise raises every step's `u` (conservative), and the steps keep equal weights; giving it
+/// its own, larger `u` would make the weights unequal, and for a nonlinear DUT the weighted
+/// line then leaves the designed one by more than its `u` (`docs/sequence.md`).
+pub fn pooled_u(means: &[DutMean]) -> (Vec<PooledU>, Option<NoiseModel>) {
     if means.is_empty() {
-        return Vec::new();
+        return (Vec::new(), None);
     }
     let density: Vec<f64> = means.iter().map(|m| m.adev_k * m.tau_k.sqrt()).collect();
     let typical = median(&mut density.clone());
-    let n = means.len() as f64;
-    let s = (means.iter().map(|m| m.raw_slope).sum::<f64>() / n).clamp(-0.5, 0.5);
-    means
+    let curves: Vec<&[AvarPoint]> = means.iter().map(|m| m.avar.as_slice()).collect();
+    let model = fit_noise(&pool(&curves));
+    let out = means
         .iter()
         .zip(&density)
         .map(|(mi, d)| {
-            let v = means
-                .iter()
-                .map(|mj| mj.adev_k * mj.adev_k * (mi.span_s / mj.tau_k).powf(2.0 * s))
-                .sum::<f64>()
-                / n;
-            (v.sqrt(), typical > 0.0 && *d > DUT_NOISE_OUTLIER * typical)
+            let (v, dof) = model.map_or((0.0, f64::INFINITY), |m| m.mean_variance(mi.samples));
+            PooledU {
+                u: v.max(0.0).sqrt(),
+                dof,
+                outlier: typical > 0.0 && *d > DUT_NOISE_OUTLIER * typical,
+            }
         })
-        .collect()
+        .collect();
+    (out, model)
 }
 
 #[cfg(test)]
@@ -681,13 +677,17 @@ mod tests {
         let mut flagged = 0;
         for _ in 0..300 {
             let clean: Vec<DutMean> = (0..6).map(|_| dwell(0.005)).collect();
-            flagged += pooled_u(&clean).iter().filter(|(_, o)| *o).count();
+            flagged += pooled_u(&clean).0.iter().filter(|p| p.outlier).count();
         }
         println!("{flagged} of 1800 clean dwells flagged");
         assert!(flagged <= 2, "{flagged} clean dwells of 1800 flagged");
         let mut means: Vec<DutMean> = (0..5).map(|_| dwell(0.005)).collect();
         means.insert(2, dwell(0.05));
-        let pooled = pooled_u(&means);
+        let pooled: Vec<(f64, bool)> = pooled_u(&means)
+            .0
+            .iter()
+            .map(|p| (p.u, p.outlier))
+            .collect();
         let flags: Vec<bool> = pooled.iter().map(|p| p.1).collect();
         assert_eq!(flags, [false, false, true, false, false, false]);
         // equal dwells: one u for all, about sqrt((5 + 100)/6) = 4.2 times the clean one
@@ -720,7 +720,18 @@ mod tests {
                 (i as f64 * 0.01, v)
             })
             .collect();
-        let u = dut_mean(&ar).unwrap().u;
+        let dm = dut_mean(&ar).unwrap();
+        println!("{:?}", dm.model);
+        for p in &dm.avar {
+            println!(
+                "m {} avar {:.4e} model {:.4e} edf {:.1}",
+                p.m,
+                p.avar,
+                dm.model.unwrap().avar(p.m as f64),
+                p.edf
+            );
+        }
+        let u = dm.u;
         let truth = ((1.0 + phi) / (1.0 - phi)).sqrt() / (n as f64).sqrt();
         assert!(u > 0.6 * truth && u < 1.8 * truth, "{u} vs {truth}");
         assert!(dut_mean(&white[..5]).unwrap_err().contains("at least 8"));
