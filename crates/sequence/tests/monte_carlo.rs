@@ -12,10 +12,11 @@
 
 use std::f64::consts::TAU;
 
+mod common;
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
-use ratebench_sequence::analysis::{FitPoint, fit_summary};
 use ratebench_sequence::{Results, Sequence, StepRecord, WindowRate, analyse};
 
 const SF: f64 = 1.0005;
@@ -247,18 +248,7 @@ fn run_design(seed: u64, d: Design) -> Run {
         });
     }
     let results = analyse(&seq, &records).unwrap();
-    let exact_points: Vec<FitPoint> = results
-        .steps
-        .iter()
-        .zip(&exact)
-        .map(|(s, &(x, y))| FitPoint {
-            x,
-            ux: s.input_rate_u,
-            y,
-            uy: s.dut_mean_u,
-        })
-        .collect();
-    let truth = fit_summary(&exact_points, FS).unwrap();
+    let truth = common::estimand(&results, &exact, FS);
     // the docs' prediction: u_SF² = 1 / Σ W_i (x_i − x̄_W)², W_i = 1/(u_yi² + SF² u_xi²)
     let w: Vec<f64> = results
         .steps

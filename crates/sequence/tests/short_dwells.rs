@@ -15,10 +15,11 @@
 //!
 //! `RATEBENCH_SHORT_MC_SEEDS` seeds (default 2000).
 
+mod common;
+
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
-use ratebench_sequence::analysis::{FitPoint, fit_summary};
 use ratebench_sequence::{Results, Sequence, StepRecord, WindowRate, analyse};
 
 const SF: f64 = 1.0005;
@@ -164,18 +165,7 @@ fn run(seed: u64, d: Noise) -> Run {
         });
     }
     let results = analyse(&seq, &records).unwrap();
-    let pts: Vec<FitPoint> = results
-        .steps
-        .iter()
-        .zip(&exact)
-        .map(|(s, &(x, y))| FitPoint {
-            x,
-            ux: s.input_rate_u,
-            y,
-            uy: s.dut_mean_u,
-        })
-        .collect();
-    let truth = fit_summary(&pts, FS).unwrap();
+    let truth = common::estimand(&results, &exact, FS);
     Run {
         truth_sf: truth.fit.slope,
         truth_bias: truth.fit.intercept,
