@@ -576,10 +576,12 @@ fn intervals_cover_their_truth_over_thousands_of_seeds() {
     assert!(m > 0.0 && m < 1.0, "nonlinearity: mean z {m}");
 }
 
-/// The same with the DUT's correlated noise (AR(1), 0.19 s correlation time) in 4 s dwells:
-/// the Allan curve at `T/4` has not reached its white-noise slope, so the DUT mean's u,
-/// carried along the curve's own slope, is conservative. The intervals hold their truth at
-/// least as often as an honest u would; the RMS z says by how much the u is too large.
+/// The same with the DUT's correlated noise (AR(1), 0.19 s correlation time) in 4 s dwells.
+/// With the Allan tail carried along its own slope the u was conservative here (RMS z 0.79);
+/// with the noise model fitted to the whole pooled curve it is honest (500 seeds: SF inside
+/// ±2u in 96.0 %, RMS z 1.02). The intervals hold their truth at least as often as an honest
+/// u would (within the binomial scatter of 500 seeds: 95.45 % ± 0.93 %), and the RMS z is not
+/// above 1.1. (The test's name is from the conservative days.)
 #[test]
 fn with_correlated_dut_noise_in_short_dwells_the_intervals_are_conservative() {
     let correlated = Design {
