@@ -13,7 +13,7 @@
 //! The test prints and asserts the RMS and the spread of (stated DUT-mean u / that truth), and
 //! the coverage of the SF, bias, asymmetry and nonlinearity intervals.
 //!
-//! `RATEBENCH_SHORT_MC_SEEDS` seeds (default 2000).
+//! `RATEBENCH_SHORT_MC_SEEDS` seeds (default 2000 in a release build, 400 in a debug one).
 
 mod common;
 
@@ -252,7 +252,8 @@ fn seeds() -> u64 {
     std::env::var("RATEBENCH_SHORT_MC_SEEDS")
         .ok()
         .and_then(|s| s.parse().ok())
-        .unwrap_or(2000)
+        // a debug build is about ten times slower: fewer seeds, wider bounds (`check`)
+        .unwrap_or(if cfg!(debug_assertions) { 400 } else { 2000 })
 }
 
 /// The DUT in 1.5 s dwells, pooled: the DUT-mean u is the truth to within a few per

@@ -422,7 +422,10 @@ pub fn fit_noise(points: &[AvarPoint]) -> Option<NoiseModel> {
     };
     let top = (0.5 * d.m.iter().copied().fold(1.0, f64::max)).max(0.5);
     let penalty = [1.0, 2.0, 0.5 * d.edf.iter().sum::<f64>().max(1.0).ln()];
-    (1u8..8)
+    // the masks with the Gauss-Markov term and without the white one (or the walk) are faces
+    // the non-negative fits of 0b011 and 0b111 already try
+    [0b001u8, 0b011, 0b101, 0b111]
+        .into_iter()
         .map(|mask| {
             let (l, m) = fit_terms(&d, top, mask);
             // a term fitted at zero costs nothing
