@@ -45,6 +45,7 @@ mod process;
 mod recording;
 pub mod scpi;
 mod scrape;
+pub mod sequence;
 mod stats;
 mod system;
 mod tools;
