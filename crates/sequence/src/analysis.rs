@@ -798,30 +798,7 @@ pub fn analyse(seq: &Sequence, records: &[StepRecord]) -> Result<Results, Analys
         s.residual_ppm = s.residual / fs_out * 1e6;
         s.residual_u_ppm = s.residual_u / fs_out * 1e6;
     }
-    let mut run_scale_factors = Vec::new();
-    if seq.runs > 1 {
-        for run in 0..seq.runs {
-            let pts: Vec<FitPoint> = records
-                .iter()
-                .zip(&points)
-                .filter(|(r, _)| r.run == run)
-                .map(|(_, p)| *p)
-                .collect();
-            if pts.len() >= 2 {
-                run_scale_factors.push(york_fit(&pts)?.slope);
-            }
-        }
-    }
-    let repeatability_ppm = (run_scale_factors.len() >= 2).then(|| {
-        let n = run_scale_factors.len() as f64;
-        let m = run_scale_factors.iter().sum::<f64>() / n;
-        let var = run_scale_factors
-            .iter()
-            .map(|v| (v - m).powi(2))
-            .sum::<f64>()
-            / (n - 1.0);
-        var.sqrt() / m.abs() * 1e6
-    });
+    let (run_scale_factors, repeatability_ppm) = repeatability(seq.runs, records, &points)?;
     let fit = summary.fit;
     let nominal = seq.dut.scale_factor;
     Ok(Results {
@@ -851,6 +828,41 @@ pub fn analyse(seq: &Sequence, records: &[StepRecord]) -> Result<Results, Analys
         dut_noise_model,
         steps,
     })
+}
+
+/// Each run's own scale factor (a York fit of its points, for runs of two points or more)
+/// and the repeatability: their sample standard deviation in ppm of their mean, with two runs
+/// or more (`runs` > 1).
+fn repeatability(
+    runs: u32,
+    records: &[StepRecord],
+    points: &[FitPoint],
+) -> Result<(Vec<f64>, Option<f64>), AnalysisError> {
+    let mut run_scale_factors = Vec::new();
+    if runs > 1 {
+        for run in 0..runs {
+            let pts: Vec<FitPoint> = records
+                .iter()
+                .zip(points)
+                .filter(|(r, _)| r.run == run)
+                .map(|(_, p)| *p)
+                .collect();
+            if pts.len() >= 2 {
+                run_scale_factors.push(york_fit(&pts)?.slope);
+            }
+        }
+    }
+    let repeatability_ppm = (run_scale_factors.len() >= 2).then(|| {
+        let n = run_scale_factors.len() as f64;
+        let m = run_scale_factors.iter().sum::<f64>() / n;
+        let var = run_scale_factors
+            .iter()
+            .map(|v| (v - m).powi(2))
+            .sum::<f64>()
+            / (n - 1.0);
+        var.sqrt() / m.abs() * 1e6
+    });
+    Ok((run_scale_factors, repeatability_ppm))
 }
 
 #[cfg(test)]

@@ -152,6 +152,92 @@ pub(crate) fn channel_state(
     }
 }
 
+/// The estimator's fixed timing, µs: its window, the lag, its period.
+#[derive(Clone, Copy)]
+struct Timing {
+    window_us: u64,
+    lag_us: u64,
+    period_us: u64,
+}
+
+/// One window taken from the store under its lock: its bounds, the instant it was cut, its
+/// rows, the newest frame it holds, each channel's freshness and whether it was ever seen, and
+/// the control window cut with it (if one was wanted).
+struct Cut {
+    t_start: u64,
+    t_end: u64,
+    cut_at: u64,
+    rows: Vec<ratebench_core::SampleRow>,
+    newest: Option<u64>,
+    fresh: [bool; 4],
+    seen: [bool; 4],
+    control_job: Option<super::control_window::ControlJob>,
+}
+
+/// Cuts the next window (after `last_end`, ending `lag_us` before now), counting and logging
+/// (once) what a stall longer than the catch-up gives up; `None` when no window is due. The
+/// control window, when `control` is given, is cut at now under the same lock, without cutting
+/// the store.
+fn cut(
+    shared: &Shared,
+    timing: &Timing,
+    last_end: Option<u64>,
+    control: Option<&mut super::control_window::ControlWindows>,
+    given_up_logged: &mut bool,
+) -> Option<Cut> {
+    let Timing {
+        window_us,
+        lag_us,
+        period_us,
+    } = *timing;
+    let mut store = lock(&shared.store);
+    let cut_at = shared.now_us();
+    // The window ends `lag_us` before now (see the module docs).
+    let t_end = cut_at.checked_sub(lag_us)?;
+    let next = next_window(last_end, t_end, window_us, period_us);
+    let t_start = next.start;
+    // A window not estimated is not cut either: every cut is a recorded window end, which
+    // replay needs to stamp as live did (`crate::samples::cut_before`). One window, however
+    // long the catch-up: it is cut when it was due to be, at its end plus the lag, as replay
+    // takes it.
+    if t_end < window_us || t_end <= t_start {
+        return None;
+    }
+    if let Some((from, to)) = next.given_up {
+        shared.metrics.estimate_given_up.inc_by(seconds(to - from));
+        if !*given_up_logged {
+            *given_up_logged = true;
+            tracing::warn!(
+                from_s = seconds(from),
+                to_s = seconds(to),
+                "the estimator stalled for more than {MAX_CATCH_UP_WINDOWS} windows: the time \
+                 before the last {MAX_CATCH_UP_WINDOWS} is not estimated (counted in \
+                 ratebench_estimate_given_up_seconds_total; logged once)"
+            );
+        }
+    } else if t_start == last_end.unwrap_or(u64::MAX) && t_end - t_start > 2 * window_us {
+        tracing::debug!(
+            windows = (t_end - t_start) as f64 / window_us as f64,
+            "the estimator catches up after a stall"
+        );
+    }
+    let (rows, newest) = store.window(t_start, t_end);
+    let fresh = Channel::ALL.map(|c| store.fresh(c, t_end));
+    let seen = Channel::ALL.map(|c| store.last_before(c, t_end).is_some());
+    // The control window ends at now, and does not cut the store.
+    let control_job = control.and_then(|c| c.cut(&store, cut_at));
+    Some(Cut {
+        t_start,
+        t_end,
+        cut_at,
+        rows,
+        newest,
+        fresh,
+        seen,
+        control_job,
+    })
+}
+
 /// Estimates, on `tokio::time::interval` at `service.estimator.rate_hz` (missed ticks
 /// skipped), the window `[start, now)` of the fresh channels (see [`next_window_start`]), on
 /// tokio's blocking pool so that a slow window never holds up the link readers. Ends at
@@ -164,16 +250,15 @@ pub(super) async fn estimator_task(
     cancel: CancellationToken,
 ) {
     let m = &shared.metrics;
-    let window_us = settings.window_us();
-    let lag_us = settings.window_lag_us();
-    let period_us = (1e6 / settings.service.estimator.rate_hz).round() as u64;
+    let timing = Timing {
+        window_us: settings.window_us(),
+        lag_us: settings.window_lag_us(),
+        period_us: (1e6 / settings.service.estimator.rate_hz).round() as u64,
+    };
     // The time given up after stalls, and whether that was logged.
     let mut given_up_logged = false;
     let configured = Channel::ALL.map(|c| settings.bench.channels.has(c));
-    let mut iv = tokio::time::interval(Duration::from_secs_f64(
-        1.0 / settings.service.estimator.rate_hz,
-    ));
-    iv.set_missed_tick_behavior(MissedTickBehavior::Skip);
+    let mut iv = ticker(settings.service.estimator.rate_hz);
     let mut prev = [ChannelState::Missing; 4];
     let mut seq = 0u64;
     // Back-to-back windows start where the last ended (see `next_window_start`): the tangential
@@ -184,7 +269,7 @@ pub(super) async fn estimator_task(
     // The control windows (cut at now, for the controller alone: `super::control_window`).
     let mut control = super::control_window::ControlWindows::new(&settings);
     tracing::info!(
-        window_lag_s = seconds(lag_us),
+        window_lag_s = seconds(timing.lag_us),
         control_windows = control.is_some(),
         "estimator: windows end window_lag_s before they are cut; without a fresh rate the \
          controller acts on control windows cut at now when control_windows"
@@ -200,58 +285,24 @@ pub(super) async fn estimator_task(
             }
         }
         let control_wanted = control.is_some() && lock(&shared.live).control_window.wanted;
-        let (t_start, t_end, cut_at, rows, newest, fresh, seen, control_job) = {
-            let mut store = lock(&shared.store);
-            let cut_at = shared.now_us();
-            // The window ends `lag_us` before now (see the module docs).
-            let Some(t_end) = cut_at.checked_sub(lag_us) else {
-                continue;
-            };
-            let next = next_window(last_end, t_end, window_us, period_us);
-            let t_start = next.start;
-            // A window not estimated is not cut either: every cut is a recorded window end,
-            // which replay needs to stamp as live did (`crate::samples::cut_before`). One
-            // window, however long the catch-up: it is cut when it was due to be, at its end
-            // plus the lag, as replay takes it.
-            if t_end < window_us || t_end <= t_start {
-                continue;
-            }
-            if let Some((from, to)) = next.given_up {
-                m.estimate_given_up.inc_by(seconds(to - from));
-                if !given_up_logged {
-                    given_up_logged = true;
-                    tracing::warn!(
-                        from_s = seconds(from),
-                        to_s = seconds(to),
-                        "the estimator stalled for more than {MAX_CATCH_UP_WINDOWS} windows: the \
-                         time before the last {MAX_CATCH_UP_WINDOWS} is not estimated (counted \
-                         in ratebench_estimate_given_up_seconds_total; logged once)"
-                    );
-                }
-            } else if t_start == last_end.unwrap_or(u64::MAX) && t_end - t_start > 2 * window_us {
-                tracing::debug!(
-                    windows = (t_end - t_start) as f64 / window_us as f64,
-                    "the estimator catches up after a stall"
-                );
-            }
-            let (rows, newest) = store.window(t_start, t_end);
-            let fresh = Channel::ALL.map(|c| store.fresh(c, t_end));
-            let seen = Channel::ALL.map(|c| store.last_before(c, t_end).is_some());
-            // The control window ends at now, and does not cut the store.
-            let control_job = control
-                .as_mut()
-                .filter(|_| control_wanted)
-                .and_then(|c| c.cut(&store, cut_at));
-            (
-                t_start,
-                t_end,
-                cut_at,
-                rows,
-                newest,
-                fresh,
-                seen,
-                control_job,
-            )
+        let Some(Cut {
+            t_start,
+            t_end,
+            cut_at,
+            rows,
+            newest,
+            fresh,
+            seen,
+            control_job,
+        }) = cut(
+            &shared,
+            &timing,
+            last_end,
+            control.as_mut().filter(|_| control_wanted),
+            &mut given_up_logged,
+        )
+        else {
+            continue;
         };
         last_end = Some(t_end);
         let job = tokio::task::spawn_blocking(move || {
@@ -292,40 +343,73 @@ pub(super) async fn estimator_task(
                 &mut prev[i],
             )
         });
-        if let Some(f) = &est.fused {
-            lock(&shared.history).push(t_start, t_end, f, views.each_ref().map(|v| v.state));
-            m.rate.set(f.omega);
-            m.rate_uncertainty.set(f.u);
-        }
-        if let Some(r) = &shared.recorder {
-            r.estimate(&est);
-        }
+        record(&shared, (t_start, t_end), &est, &views);
         let virtual_truth = truth.as_mut().and_then(|t| {
             let at = (shared.instant_at(t_start), shared.instant_at(t_end));
             t.window((t_start, t_end), at, seconds(t_end))
         });
-        let mut live = lock(&shared.live);
-        live.control_window.latest = control_est;
-        if virtual_truth.is_some() {
-            live.status.virtual_truth = virtual_truth;
-        }
-        // A window without a fused rate leaves the last good one in force until it is older
-        // than `estimate_timeout_s`: then the supervisor stops the drive.
-        if let Some(f) = est.fused {
-            live.estimate = Some(Published {
-                t_start_us: t_start,
-                t_end_us: t_end,
-                cut_us: cut_at,
-                newest_frame_us: newest,
-                fused: Some(f),
-                seq,
-            });
-            live.status.rate_rad_s = Some(f.omega);
-            live.status.uncertainty_rad_s = Some(f.u);
-        }
-        for (c, v) in Channel::ALL.into_iter().zip(views) {
-            live.status.channels.insert(c.name(), v);
-        }
+        let window = Published {
+            t_start_us: t_start,
+            t_end_us: t_end,
+            cut_us: cut_at,
+            newest_frame_us: newest,
+            fused: est.fused,
+            seq,
+        };
+        publish(&shared, window, views, control_est, virtual_truth);
+    }
+}
+
+/// The estimator's clock: a tick at `rate_hz`, missed ticks skipped (a late window is caught
+/// up by [`next_window`], not by a burst of ticks).
+fn ticker(rate_hz: f64) -> tokio::time::Interval {
+    let mut iv = tokio::time::interval(Duration::from_secs_f64(1.0 / rate_hz));
+    iv.set_missed_tick_behavior(MissedTickBehavior::Skip);
+    iv
+}
+
+/// A window's fused rate into the ring of `GET /estimates` and the metrics, and the window
+/// into the recording (when recording).
+fn record(
+    shared: &Shared,
+    (t_start, t_end): (u64, u64),
+    est: &WindowEstimate,
+    views: &[ChannelStatusView; 4],
+) {
+    if let Some(f) = &est.fused {
+        lock(&shared.history).push(t_start, t_end, f, views.each_ref().map(|v| v.state));
+        shared.metrics.rate.set(f.omega);
+        shared.metrics.rate_uncertainty.set(f.u);
+    }
+    if let Some(r) = &shared.recorder {
+        r.estimate(est);
+    }
+}
+
+/// Puts a window's results where the control loop and `/status` read them: the control window
+/// (if any), the virtual truth, the certified window when it has a fused rate, and the
+/// channels' views.
+fn publish(
+    shared: &Shared,
+    window: Published,
+    views: [ChannelStatusView; 4],
+    control_est: Option<Published>,
+    virtual_truth: Option<crate::truth::VirtualTruth>,
+) {
+    let mut live = lock(&shared.live);
+    live.control_window.latest = control_est;
+    if virtual_truth.is_some() {
+        live.status.virtual_truth = virtual_truth;
+    }
+    // A window without a fused rate leaves the last good one in force until it is older than
+    // `estimate_timeout_s`: then the supervisor stops the drive.
+    if let Some(f) = window.fused {
+        live.estimate = Some(window);
+        live.status.rate_rad_s = Some(f.omega);
+        live.status.uncertainty_rad_s = Some(f.u);
+    }
+    for (c, v) in Channel::ALL.into_iter().zip(views) {
+        live.status.channels.insert(c.name(), v);
     }
 }
 
