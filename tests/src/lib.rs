@@ -64,5 +64,5 @@ pub use recording::{EstimateRow, LoggedFrame, read_can_log, read_estimates, reco
 pub use scrape::{MetricSample, Scrape};
 pub use stats::{DEG_PER_S, fit_sinusoid, mean_rms};
 pub use system::{Stopped, System, SystemOptions, exclusive, init_logs};
-pub use tools::{find_tool, skip_or_fail, tools_required};
+pub use tools::{find_tool, python_with, skip_or_fail, tools_required};
 pub use wire::{DRIVE_NODE, controlword, is_quick_stop, std_id};

@@ -2,7 +2,7 @@
 //! with the pyvisa-py backend): the set-up `system_scpi.rs` and `system_scpi_can.rs` share.
 //!
 //! - [`python_with_pyvisa`]: python3 with pyvisa and pyvisa-py, or `None` after
-//!   [`skip_or_fail`] (`SKIPPED:`, a failure with `RATEBENCH_REQUIRE_TOOLS=1`);
+//!   [`skip_or_fail`](crate::skip_or_fail) (`SKIPPED:`, a failure with `RATEBENCH_REQUIRE_TOOLS=1`);
 //! - [`ScpiService`]: the service with SCPI on a free port, its log in the test's folder;
 //!   [`ScpiService::client`] runs a pyvisa script after [`PYVISA_PRELUDE`];
 //! - [`value`]: a `key=value` line of the script's output; [`json`], [`fitted_sf`]: the
@@ -17,8 +17,8 @@ use std::time::{Duration, Instant};
 
 use tokio::net::TcpStream;
 
-use crate::{TEST_TIMEOUTS, exclusive, find_tool, free_port, ratebench_binary, service_section};
-use crate::{skip_or_fail, write_bench_files};
+use crate::write_bench_files;
+use crate::{TEST_TIMEOUTS, exclusive, free_port, ratebench_binary, service_section};
 
 /// What every pyvisa script starts with: `port` (argv 1), the connection `t`
 /// (`TCPIP::127.0.0.1::<port>::SOCKET`, LF-terminated, 10 s timeout), `out(k, v)` printing one
@@ -67,7 +67,7 @@ pub struct PyvisaTest {
 /// folder.
 ///
 /// # Panics
-/// When the folder cannot be made (or, through [`skip_or_fail`], a tool is missing with
+/// When the folder cannot be made (or, through [`skip_or_fail`](crate::skip_or_fail), a tool is missing with
 /// `RATEBENCH_REQUIRE_TOOLS=1`).
 pub async fn pyvisa_test(test: &str) -> Option<PyvisaTest> {
     let python = python_with_pyvisa(test)?;
@@ -80,21 +80,9 @@ pub async fn pyvisa_test(test: &str) -> Option<PyvisaTest> {
     })
 }
 
-/// python3 with pyvisa and pyvisa-py; `None` after [`skip_or_fail`] when any is missing.
+/// python3 with pyvisa and pyvisa-py; `None` after [`skip_or_fail`](crate::skip_or_fail) when any is missing.
 pub fn python_with_pyvisa(test: &str) -> Option<PathBuf> {
-    let python = find_tool(test, "python3", "apt-get install python3")?;
-    let ok = std::process::Command::new(&python)
-        .args(["-c", "import pyvisa, pyvisa_py"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !ok {
-        skip_or_fail(
-            test,
-            "pyvisa or pyvisa-py not installed (pip install pyvisa pyvisa-py)",
-        );
-        return None;
-    }
-    Some(python)
+    crate::python_with(test, "pyvisa, pyvisa_py", "pip install pyvisa pyvisa-py")
 }
 
 /// The last `key=` line's value (a retried step reports each attempt; the last one counts).

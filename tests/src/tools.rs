@@ -29,3 +29,22 @@ pub fn find_tool(test: &str, name: &str, install: &str) -> Option<PathBuf> {
     }
     found
 }
+
+/// python3 that can import `modules` (a comma-separated list, as in `import a, b`); `None`
+/// (after [`skip_or_fail`], naming `install`) when python3 or a module is missing.
+pub fn python_with(test: &str, modules: &str, install: &str) -> Option<PathBuf> {
+    let python = find_tool(test, "python3", "apt-get install python3")?;
+    let ok = std::process::Command::new(&python)
+        .args(["-c", &format!("import {modules}")])
+        .stderr(std::process::Stdio::null())
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !ok {
+        skip_or_fail(
+            test,
+            &format!("python3 cannot import {modules} ({install})"),
+        );
+        return None;
+    }
+    Some(python)
+}

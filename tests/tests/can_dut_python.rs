@@ -16,7 +16,7 @@ use ratebench_canopen::accel::{ByteOrder, FieldLayout, FieldType};
 use ratebench_devices::dut::{CanDutLink, VirtualCanDut};
 use ratebench_devices::{DutConfig, DutFormat};
 use ratebench_link::{CanEvent, CanFrame, MemoryBus};
-use ratebench_system_tests::{find_tool, skip_or_fail};
+use ratebench_system_tests::python_with;
 
 const SCRIPT: &str = r#"
 import json, sys
@@ -41,20 +41,6 @@ print(json.dumps({
 }))
 "#;
 
-/// python3 with `canopen`, or `None` after [`skip_or_fail`].
-fn python(test: &str) -> Option<std::path::PathBuf> {
-    let py = find_tool(test, "python3", "apt-get install python3")?;
-    let ok = Command::new(&py)
-        .args(["-c", "import canopen"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !ok {
-        skip_or_fail(test, "python3 has no `canopen` (pip install canopen)");
-        return None;
-    }
-    Some(py)
-}
-
 /// The first frame of `id` on `rx`.
 async fn frame_of(rx: &mut ratebench_link::CanRx, id: u16) -> CanFrame {
     loop {
@@ -73,7 +59,9 @@ async fn frame_of(rx: &mut ratebench_link::CanRx, id: u16) -> CanFrame {
 #[tokio::test]
 async fn python_canopen_decodes_the_virtual_duts_tpdo_from_its_eds() {
     const TEST: &str = "python_canopen_decodes_the_virtual_duts_tpdo_from_its_eds";
-    let Some(py) = python(TEST) else { return };
+    let Some(py) = python_with(TEST, "canopen", "pip install canopen") else {
+        return;
+    };
     let omega: f64 = 0.5; // rad/s
     let config = DutConfig {
         white_noise: 0.0,

@@ -22,7 +22,7 @@ use ratebench_canopen::emcy::Emcy;
 use ratebench_devices::CanEndpoint;
 use ratebench_link::CanFrame;
 use ratebench_service::dut_tap::CanTap;
-use ratebench_system_tests::{System, SystemOptions, exclusive, find_tool, skip_or_fail};
+use ratebench_system_tests::{System, SystemOptions, exclusive, python_with};
 
 const DUT: u8 = 0x30;
 const STRANGER: u8 = 0x31;
@@ -37,20 +37,6 @@ c.on_emcy(cob_id, bytearray(data), 0.0)
 e = c.log[-1]
 print(json.dumps({"code": e.code, "register": e.register, "data": bytes(e.data).hex()}))
 "#;
-
-/// python3 with `canopen`, or `None` after [`skip_or_fail`].
-fn python(test: &str) -> Option<std::path::PathBuf> {
-    let py = find_tool(test, "python3", "apt-get install python3")?;
-    let ok = Command::new(&py)
-        .args(["-c", "import canopen.emcy"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !ok {
-        skip_or_fail(test, "python3 has no `canopen` (pip install canopen)");
-        return None;
-    }
-    Some(py)
-}
 
 fn emcy(node: u8, code: u16, register: u8, vendor: [u8; 5]) -> CanFrame {
     Emcy {
@@ -157,7 +143,7 @@ async fn a_dut_emcy_is_recorded_and_the_table_goes_on_an_unknown_nodes_stops_it(
     assert!((f.t_us as f64 * 1e-6 - last["t_s"].as_f64().unwrap()).abs() < 1e-5);
 
     // An independent decoder reads the same fields from the frame.
-    if let Some(py) = python(TEST) {
+    if let Some(py) = python_with(TEST, "canopen.emcy", "pip install canopen") {
         let hex: String = sent.data().iter().map(|b| format!("{b:02x}")).collect();
         let out = Command::new(&py)
             .args(["-c", SCRIPT, &(0x080 + u32::from(DUT)).to_string(), &hex])

@@ -19,14 +19,14 @@
 //! `SKIPPED:` and pass, unless `RATEBENCH_REQUIRE_TOOLS=1`.
 
 use std::io::{BufRead, BufReader, Write};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use ratebench_system_tests::{
-    Kill, LogLines, exclusive, find_tool, free_port, http, ratebench_binary, skip_or_fail,
-    spawn_logged, wait_for, write_bench_files,
+    Kill, LogLines, exclusive, free_port, http, python_with, ratebench_binary, spawn_logged,
+    wait_for, write_bench_files,
 };
 
 const EDS: &str = include_str!("../../protocol/canopen/tests/data/test_drive.eds");
@@ -35,24 +35,6 @@ const SCRIPT: &str = include_str!("../../protocol/canopen/tests/data/python_node
 const NODE: u32 = 9;
 /// The master's node-ID and period, as the virtual bench's service config sets them.
 const MASTER: u32 = 127;
-
-/// python3 with canopen, python-can and pyserial, or `None` after [`skip_or_fail`].
-fn python(test: &str) -> Option<PathBuf> {
-    let py = find_tool(test, "python3", "apt-get install python3")?;
-    let ok = Command::new(&py)
-        .args(["-c", "import canopen, can, serial"])
-        .stderr(Stdio::null())
-        .status()
-        .is_ok_and(|s| s.success());
-    if !ok {
-        skip_or_fail(
-            test,
-            "python canopen/python-can/pyserial not installed (pip install canopen python-can pyserial)",
-        );
-        return None;
-    }
-    Some(py)
-}
 
 /// Node 9's `[[service.can.node]]` table, expecting `vendor_id`.
 fn node_table(vendor_id: u32) -> toml::Table {
@@ -287,7 +269,13 @@ fn node9(s: &serde_json::Value) -> serde_json::Value {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_service_boots_a_python_canopen_node() {
     const TEST: &str = "the_service_boots_a_python_canopen_node";
-    let Some(py) = python(TEST) else { return };
+    let Some(py) = python_with(
+        TEST,
+        "canopen, can, serial",
+        "pip install canopen python-can pyserial",
+    ) else {
+        return;
+    };
     let _g = exclusive().await;
     let run = Run::start(0x0A1B);
     // The service waits for node 9 before python sends its boot-up message.
@@ -337,7 +325,13 @@ async fn the_service_boots_a_python_canopen_node() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_python_node_with_another_vendor_id_stays_out_and_the_drive_disabled() {
     const TEST: &str = "a_python_node_with_another_vendor_id_stays_out_and_the_drive_disabled";
-    let Some(py) = python(TEST) else { return };
+    let Some(py) = python_with(
+        TEST,
+        "canopen, can, serial",
+        "pip install canopen python-can pyserial",
+    ) else {
+        return;
+    };
     let _g = exclusive().await;
     let run = Run::start(0x0B2C);
     run.wait(Duration::from_secs(30), "node 9 waiting", |s| {

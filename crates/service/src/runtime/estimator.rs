@@ -239,7 +239,7 @@ fn cut(
 }
 
 /// Estimates, on `tokio::time::interval` at `service.estimator.rate_hz` (missed ticks
-/// skipped), the window `[start, now)` of the fresh channels (see [`next_window_start`]), on
+/// skipped), the window `[start, now)` of the fresh channels (see [`next_window`]), on
 /// tokio's blocking pool so that a slow window never holds up the link readers. Ends at
 /// `cancel`, or when the estimator panics (then the estimates age, and the supervisor stops
 /// the drive).
@@ -261,7 +261,7 @@ pub(super) async fn estimator_task(
     let mut iv = ticker(settings.service.estimator.rate_hz);
     let mut prev = [ChannelState::Missing; 4];
     let mut seq = 0u64;
-    // Back-to-back windows start where the last ended (see `next_window_start`): the tangential
+    // Back-to-back windows start where the last ended (see `next_window`): the tangential
     // channel re-anchors its integral to the previous fused rate only across contiguous windows.
     let mut last_end: Option<u64> = None;
     // The estimator's refusal counters at the last window: the metrics take the increments.
@@ -285,32 +285,24 @@ pub(super) async fn estimator_task(
             }
         }
         let control_wanted = control.is_some() && lock(&shared.live).control_window.wanted;
-        let Some(Cut {
-            t_start,
-            t_end,
-            cut_at,
-            rows,
-            newest,
-            fresh,
-            seen,
-            control_job,
-        }) = cut(
+        let Some(cut) = cut(
             &shared,
             &timing,
             last_end,
             control.as_mut().filter(|_| control_wanted),
             &mut given_up_logged,
-        )
-        else {
+        ) else {
             continue;
         };
-        last_end = Some(t_end);
+        last_end = Some(cut.t_end);
         let job = tokio::task::spawn_blocking(move || {
             // The control window first: the controller waits for it, the certified window's
             // age for the safety checks counts from its cut either way.
-            let control_est = control_job.and_then(|j| Some(control.as_mut()?.estimate(j, cut_at)));
+            let control_est = cut
+                .control_job
+                .and_then(|j| Some(control.as_mut()?.estimate(j, cut.cut_at)));
             let t0 = std::time::Instant::now();
-            let est = estimator.estimate(seconds(t_start), seconds(t_end), &rows);
+            let est = estimator.estimate(seconds(cut.t_start), seconds(cut.t_end), &cut.rows);
             let compute = t0.elapsed().as_secs_f64();
             let rejections = estimator.rejections();
             (estimator, control, control_est, est, compute, rejections)
@@ -339,10 +331,11 @@ pub(super) async fn estimator_task(
                 &shared,
                 c,
                 &est,
-                (configured[i], seen[i], fresh[i]),
+                (configured[i], cut.seen[i], cut.fresh[i]),
                 &mut prev[i],
             )
         });
+        let (t_start, t_end) = (cut.t_start, cut.t_end);
         record(&shared, (t_start, t_end), &est, &views);
         let virtual_truth = truth.as_mut().and_then(|t| {
             let at = (shared.instant_at(t_start), shared.instant_at(t_end));
@@ -351,8 +344,8 @@ pub(super) async fn estimator_task(
         let window = Published {
             t_start_us: t_start,
             t_end_us: t_end,
-            cut_us: cut_at,
-            newest_frame_us: newest,
+            cut_us: cut.cut_at,
+            newest_frame_us: cut.newest,
             fused: est.fused,
             seq,
         };
