@@ -121,6 +121,25 @@ async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
     assert_eq!(status["channels"]["gyro"]["state"], "stale", "{status}");
     assert!(status["quick_stop"].is_null(), "quick stop: {status}");
     assert!(status["rate_rad_s"].is_number(), "no fused rate: {status}");
+    // Without the gyro there is no fresh rate: the loop acts on the control windows (or, when
+    // they are refused, on the certified windows), and says so.
+    assert_ne!(status["rate_source"], "fresh", "{status}");
+    let by_source = |s: &ratebench_system_tests::Scrape, source: &str| {
+        s.get(
+            "ratebench_control_cycles_by_source_total",
+            &[("source", source)],
+        )
+        .unwrap_or(f64::NAN)
+    };
+    assert!(
+        by_source(&before, "fresh") > 0.0,
+        "no cycle on the fresh rate before the fault"
+    );
+    assert!(
+        by_source(&during, "control_window") > by_source(&before, "control_window"),
+        "no cycle on a control window while the gyro is gone:\n{}",
+        during.text
+    );
     assert_eq!(
         during.get("ratebench_channel_weight_ratio", &[("channel", "gyro")]),
         Some(0.0),
@@ -195,6 +214,10 @@ async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
         .await
         .expect("status");
     let after = sys.scrape().await.expect("scrape");
+    let fresh_again = sys
+        .wait_status(Duration::from_secs(2), |s| s["rate_source"] == "fresh")
+        .await
+        .expect("status");
     // The loop settles within about 0.1 s of the gyro's return (at idle); the 300 ms judged
     // start 0.5 s after the return was seen, so that they hold none of the outage's error
     // (under load the degraded loop is off by several 1e-3 rad/s until the gyro is back).
@@ -221,6 +244,10 @@ async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
         "the gyro was not fused again within 5 s of the IMU's return"
     );
     assert!(state_is(&after, "gyro", "ok"), "{}", after.text);
+    assert!(
+        fresh_again.is_some(),
+        "the loop did not act on the fresh rate again within 2 s of the gyro's return"
+    );
     assert!(
         after.get("ratebench_link_reconnects_total", &[("link", "kvh")])
             >= Some(reconnects_before + 1.0),

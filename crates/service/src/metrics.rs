@@ -97,11 +97,19 @@ pub struct Metrics {
     pub estimate_windows_passed_over: IntCounter,
     /// `ratebench_estimate_given_up_seconds_total`.
     pub estimate_given_up: Counter,
+    /// `ratebench_control_cycles_by_source_total{source}` (sources: [`RATE_SOURCES`]).
+    pub control_cycles_by_source: IntCounterVec,
+    /// `ratebench_control_windows_refused_total{reason}` (`uncertain`, `disagrees`).
+    pub control_windows_refused: IntCounterVec,
     /// `ratebench_http_requests_rejected_total{reason}`.
     pub http_rejected: IntCounterVec,
     /// `ratebench_record_dropped_total`.
     pub record_dropped: IntCounter,
 }
+
+/// The label values of `ratebench_control_cycles_by_source_total{source}`, and `/status`'s
+/// `rate_source`: what the controller acted on.
+pub const RATE_SOURCES: [&str; 4] = ["fresh", "control_window", "certified", "none"];
 
 /// The label values of `ratebench_drive_state{state}`.
 pub const DRIVE_STATES: [&str; 10] = [
@@ -351,6 +359,19 @@ const ESTIMATE_GIVEN_UP: Def = Def {
     help: "Time the estimator never estimated: after a stall longer than its catch-up bound, \
            the span before the bound was given up (the next window starts at the bound).",
 };
+/// `ratebench_control_cycles_by_source_total`.
+const CONTROL_CYCLES_BY_SOURCE: Def = Def {
+    name: "ratebench_control_cycles_by_source_total",
+    help: "Control cycles by the rate the controller acted on: fresh (the gyro's per-sample \
+           filter), control_window (cut at now, without a fresh rate), certified (the window \
+           estimate), none (no rate: the loop holds no torque).",
+};
+/// `ratebench_control_windows_refused_total`.
+const CONTROL_WINDOWS_REFUSED: Def = Def {
+    name: "ratebench_control_windows_refused_total",
+    help: "Control windows not acted on, by reason: uncertain (fused u above \
+           control.max_uncertainty_rad_s) or disagrees (with the certified window in force).",
+};
 /// `ratebench_http_requests_rejected_total`.
 const HTTP_REJECTED: Def = Def {
     name: "ratebench_http_requests_rejected_total",
@@ -472,6 +493,8 @@ impl Metrics {
             quick_stops: counter_vec(r, QUICK_STOPS, &["reason"])?,
             estimate_windows_passed_over: counter(r, ESTIMATE_WINDOWS_PASSED_OVER)?,
             estimate_given_up: float_counter(r, ESTIMATE_GIVEN_UP)?,
+            control_cycles_by_source: counter_vec(r, CONTROL_CYCLES_BY_SOURCE, &["source"])?,
+            control_windows_refused: counter_vec(r, CONTROL_WINDOWS_REFUSED, &["reason"])?,
             http_rejected: counter_vec(r, HTTP_REJECTED, &["reason"])?,
             record_dropped: counter(r, RECORD_DROPPED)?,
         };
@@ -483,6 +506,12 @@ impl Metrics {
     /// reason, and the per-link series of each link that has them.
     fn preset(&self, serial: &[&str], can: &[&str]) {
         let m = self;
+        for source in RATE_SOURCES {
+            m.control_cycles_by_source.with_label_values(&[source]);
+        }
+        for reason in ["uncertain", "disagrees"] {
+            m.control_windows_refused.with_label_values(&[reason]);
+        }
         for c in Channel::ALL {
             let n = c.name();
             // No estimate yet: NaN, not a false 0 rad/s (see [`Metrics::set_channel_estimate`]).

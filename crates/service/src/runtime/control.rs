@@ -89,6 +89,8 @@ pub(super) struct ControlCore {
     last_control_seq: u64,
     /// The control window in force.
     control_in_force: super::control_window::ControlInForce,
+    /// `ratebench_control_cycles_by_source_total`, one per [`crate::metrics::RATE_SOURCES`].
+    source_cycles: [prometheus::IntCounter; 4],
 }
 
 /// The window the loop acts on, and the run of windows passed over since it.
@@ -126,6 +128,12 @@ impl ControlCore {
             0.0,
             0.0,
         );
+        let source_cycles = crate::metrics::RATE_SOURCES.map(|source| {
+            shared
+                .metrics
+                .control_cycles_by_source
+                .with_label_values(&[source])
+        });
         let writer = DriveWriter::new(
             settings.drive_node,
             settings.service.drive.mode,
@@ -181,6 +189,7 @@ impl ControlCore {
             in_force: InForce::default(),
             last_control_seq: 0,
             control_in_force: Default::default(),
+            source_cycles,
             stats: LoopStats {
                 period_s: c.period_s(),
                 ..LoopStats::default()
@@ -402,12 +411,20 @@ impl ControlCore {
         &mut self,
         latest: Option<Published>,
     ) -> Option<super::control_window::ControlRate> {
-        self.control_in_force.update(
+        let rate = self.control_in_force.update(
             latest,
             self.in_force.acted,
             &self.state.supervisor,
             self.max_accel_rad_s2,
-        )
+        );
+        if let Some(why) = self.control_in_force.take_new_refusal() {
+            self.shared
+                .metrics
+                .control_windows_refused
+                .with_label_values(&[why.label()])
+                .inc();
+        }
+        rate
     }
 
     /// Logs the EMCYs (an error at error level; the error reset, code 0x0000, at info) and
@@ -526,6 +543,8 @@ impl ControlCore {
             self.pending_frame_us = Some(f.t_us);
         }
         m.fresh_rate.set(s.fresh.map_or(f64::NAN, |f| f.omega));
+        let source = rate_source(s);
+        self.source_cycles[source].inc();
         if let Some(f) = &self.fresh
             && f.refused() > self.fresh_refused
         {
@@ -581,6 +600,8 @@ impl ControlCore {
             status.estimate_age_s = s.estimate_age_s.is_finite().then_some(s.estimate_age_s);
             status.fresh_rate_rad_s = s.fresh.map(|f| f.omega);
             status.fresh_uncertainty_rad_s = s.fresh.map(|f| f.u);
+            status.control_rate_rad_s = s.control.map(|c| c.omega);
+            status.rate_source = crate::metrics::RATE_SOURCES[source];
             status.drive_state = label;
             status.torque_commanded_nm = d.torque_nm;
             status.quick_stop = st.supervisor.latched();
@@ -617,4 +638,19 @@ fn fresh_filter(settings: &Settings) -> Option<super::fresh::FreshFilter> {
         );
     }
     f
+}
+
+/// What the controller acts on this cycle, as an index into [`crate::metrics::RATE_SOURCES`]:
+/// the fresh rate, else the control window, else the certified window estimate (as
+/// `decide::decide` chooses), else none.
+fn rate_source(s: &Snapshot) -> usize {
+    if s.fresh.is_some() {
+        0
+    } else if s.control.is_some() {
+        1
+    } else if s.fused.is_some() {
+        2
+    } else {
+        3
+    }
 }

@@ -159,6 +159,16 @@ pub(crate) enum Refused {
     Disagrees,
 }
 
+impl Refused {
+    /// The label of `ratebench_control_windows_refused_total{reason}`.
+    pub(crate) fn label(self) -> &'static str {
+        match self {
+            Refused::Uncertain => "uncertain",
+            Refused::Disagrees => "disagrees",
+        }
+    }
+}
+
 /// The control rate from `control` (the newest control window), given the certified window in
 /// force `certified`: `Ok(None)` when there is none to act on (none, no fused rate, older than
 /// the certified, or no certified window at all), `Err` when one is refused (see the module's
@@ -203,6 +213,11 @@ pub(crate) struct ControlInForce {
     held: Option<(ControlRate, u64)>,
     /// Why the newest was refused, while they are.
     refused: Option<Refused>,
+    /// The newest control window judged (its seq and end): each is counted once, not once a
+    /// cycle.
+    judged: Option<(u64, u64)>,
+    /// A refusal of a newly judged window, not yet taken by [`ControlInForce::take_new_refusal`].
+    new_refusal: Option<Refused>,
 }
 
 impl ControlInForce {
@@ -226,6 +241,12 @@ impl ControlInForce {
             _ => {}
         }
         self.refused = r.err();
+        if let Some(p) = latest
+            && self.judged != Some((p.seq, p.t_end_us))
+        {
+            self.judged = Some((p.seq, p.t_end_us));
+            self.new_refusal = r.err().or(self.new_refusal);
+        }
         if let (Ok(Some(c)), Some(p)) = (r, latest) {
             self.held = Some((c, p.t_end_us));
         }
@@ -233,6 +254,13 @@ impl ControlInForce {
         self.held
             .filter(|(_, end)| *end >= certified_end)
             .map(|(c, _)| c)
+    }
+}
+
+impl ControlInForce {
+    /// The refusal of the newest control window, once per window (for the metric).
+    pub(crate) fn take_new_refusal(&mut self) -> Option<Refused> {
+        self.new_refusal.take()
     }
 }
 
@@ -371,6 +399,32 @@ mod tests {
             None,
             "no certified window"
         );
+    }
+
+    #[test]
+    fn each_refused_control_window_is_counted_once() {
+        let sup = supervisor(1e-3);
+        let fused = |omega, u| Some(Fused { omega, u });
+        let mut cif = ControlInForce::default();
+        let cert = published(940_000, 950_000, 1_000_000, fused(0.1745, 4e-4));
+        let vague = published(990_000, 1_000_000, 1_000_000, fused(0.1747, 2e-3));
+        let far = published(1_000_000, 1_010_000, 1_010_000, fused(0.30, 5e-4));
+        // The control loop sees the same window on many cycles: one refusal.
+        for _ in 0..5 {
+            cif.update(Some(vague), Some(cert), &sup, 0.5);
+        }
+        assert_eq!(cif.take_new_refusal(), Some(Refused::Uncertain));
+        assert_eq!(cif.take_new_refusal(), None);
+        cif.update(Some(vague), Some(cert), &sup, 0.5);
+        assert_eq!(cif.take_new_refusal(), None, "the same window again");
+        // The next window, refused for another reason.
+        cif.update(Some(far), Some(cert), &sup, 0.5);
+        assert_eq!(cif.take_new_refusal(), Some(Refused::Disagrees));
+        assert_eq!(Refused::Disagrees.label(), "disagrees");
+        // An accepted window is no refusal.
+        let good = published(1_010_000, 1_020_000, 1_020_000, fused(0.1747, 5e-4));
+        assert!(cif.update(Some(good), Some(cert), &sup, 0.5).is_some());
+        assert_eq!(cif.take_new_refusal(), None);
     }
 
     #[test]

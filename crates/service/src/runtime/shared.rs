@@ -322,6 +322,12 @@ pub struct Status {
     pub fresh_rate_rad_s: Option<f64>,
     /// Its standard uncertainty, rad/s.
     pub fresh_uncertainty_rad_s: Option<f64>,
+    /// The control window's rate the controller acts on when no fresh rate is in force (cut at
+    /// now, not certified; see `runtime::control_window`), rad/s; `None` otherwise.
+    pub control_rate_rad_s: Option<f64>,
+    /// What the controller acted on in the last cycle: `fresh`, `control_window`, `certified`
+    /// (`rate_rad_s`) or `none` (the labels of `ratebench_control_cycles_by_source_total`).
+    pub rate_source: &'static str,
     /// The controller's reference rate, rad/s.
     pub reference_rad_s: f64,
     /// The table's angle, rad: the encoder's reading unwrapped over turns (the frame of a
@@ -369,6 +375,8 @@ impl Status {
             estimate_age_s: None,
             fresh_rate_rad_s: None,
             fresh_uncertainty_rad_s: None,
+            control_rate_rad_s: None,
+            rate_source: "none",
             reference_rad_s: 0.0,
             angle_rad: None,
             channels: Channel::ALL
