@@ -43,6 +43,46 @@ pub struct Fused {
     pub u: f64,
 }
 
+/// One uncertainty split in its two parts (GUM: what a run's repeated windows show, and what
+/// they cannot), rad/s: `u² = random² + systematic²` exactly.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Split {
+    /// The part that scatters from window to window: the window's noise (and, for the
+    /// tangential channel, the previous fused rate's noise it re-anchors to). A run's windows
+    /// show it (type A).
+    pub random: f64,
+    /// The part that is constant over a run: the per-run biases' `d_res/√3` times the rate's
+    /// sensitivity to them (the scale factors and mounts are taken as known, see the method
+    /// docs). One run shows one draw of it; only many runs (or a calibration) show its spread
+    /// (type B).
+    pub systematic: f64,
+}
+
+impl Split {
+    /// `√(random² + systematic²)`, the standard uncertainty.
+    pub fn total(&self) -> f64 {
+        self.random.hypot(self.systematic)
+    }
+}
+
+/// The splits of a window's uncertainties: `None` where the channel is not used, the window
+/// has no fused rate, or the method does not split its uncertainty (`kalman`, whose bias
+/// states are estimated with the rate).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Splits {
+    /// Of the fused rate's `u`.
+    pub fused: Option<Split>,
+    /// Of each used channel's `u` (indexed by [`Channel::index`]).
+    pub channels: [Option<Split>; 4],
+}
+
+impl Splits {
+    /// The split of `channel`'s `u`, if there is one.
+    pub fn channel(&self, channel: Channel) -> Option<Split> {
+        self.channels[channel.index()]
+    }
+}
+
 /// A method's result for one window `[t_start, t_end)`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct WindowEstimate {
@@ -54,6 +94,8 @@ pub struct WindowEstimate {
     pub fused: Option<Fused>,
     /// Per channel (indexed by [`Channel::index`]): `None` when the channel is not configured.
     pub channels: [Option<ChannelResult>; 4],
+    /// The uncertainties' random and systematic parts (empty where not split).
+    pub split: Splits,
 }
 
 impl WindowEstimate {

@@ -885,6 +885,9 @@ impl RateEstimator for KalmanEstimator {
             t_end,
             fused,
             channels,
+            // Not split: the filter estimates the bias states with the rate, and its
+            // covariance mixes the two parts.
+            split: Default::default(),
         }
     }
 }

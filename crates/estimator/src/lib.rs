@@ -25,6 +25,11 @@
 //! - The consistency gate ([`methods`]) may leave out any one channel that the others agree
 //!   against, the most precise included; the fusion is inverse-variance with the per-run
 //!   biases' sensitivities tracked.
+//! - Every used channel's `u` and the fused rate's are split ([`Splits`]) into the part that
+//!   scatters from window to window (the noise) and the part that is constant over a run
+//!   (the per-run biases through the rate's sensitivity to them), `u² = random² + systematic²`:
+//!   one run judges the first by its windows' scatter about the run's mean error, and the
+//!   second only by that mean error, one draw of the bias law.
 
 pub mod allan;
 pub mod calibration;
@@ -42,7 +47,7 @@ pub mod window;
 
 pub use error::EstimatorError;
 pub use estimate::{
-    ChannelResult, ChannelStatus, Fused, RateEstimator, Rejections, WindowEstimate,
+    ChannelResult, ChannelStatus, Fused, RateEstimator, Rejections, Split, Splits, WindowEstimate,
 };
 pub use laws::ErrorLaw;
 pub use methods::{Method, build};

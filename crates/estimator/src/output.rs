@@ -10,6 +10,15 @@
 //! every channel in use: the samples of the window the estimator refused in that channel
 //! (out of range, stuck, spikes; see [`crate::screen`]) plus 1 when the channel was left out
 //! of the window for a suspect edge sample or by the consistency gate.
+//!
+//! Every row ends (after the `rejected_<ch>` columns, when written) with the uncertainties'
+//! split ([`crate::Splits`]): `ur_omega,us_omega`, then `ur_<ch>,us_<ch>` for every channel in
+//! use. `ur` is the random part (what scatters from window to window: the noise), `us` the
+//! systematic part (constant over a run: the per-run biases, `d_res/√3` each, through the
+//! rate's sensitivity to them), with `u² = ur² + us²` (to rounding). Empty where the fused
+//! rate or the channel is empty, and for a method that does not split its `u` (`kalman`).
+//! These columns come last so that a reader of the older layout, which stopped before them,
+//! reads the same columns as before.
 
 use std::io::Write;
 
@@ -51,6 +60,11 @@ impl<W: Write> EstimatesWriter<W> {
             for c in &channels {
                 header.push_str(&format!(",rejected_{}", c.name()));
             }
+        }
+        header.push_str(",ur_omega,us_omega");
+        for c in &channels {
+            let n = c.name();
+            header.push_str(&format!(",ur_{n},us_{n}"));
         }
         writeln!(out, "{header}")?;
         Ok(EstimatesWriter {
@@ -94,6 +108,19 @@ impl<W: Write> EstimatesWriter<W> {
             for c in &self.channels {
                 let _ = write!(self.line, ",{}", rej.total(*c));
             }
+        }
+        let mut split = |s: Option<crate::Split>| match s {
+            Some(s) => {
+                let _ = write!(self.line, ",{:?},{:?}", s.random, s.systematic);
+            }
+            None => self.line.push_str(",,"),
+        };
+        split(e.fused.and(e.split.fused));
+        for c in &self.channels {
+            let used = e
+                .channel(*c)
+                .is_some_and(|r| r.status == ChannelStatus::Used);
+            split(e.split.channel(*c).filter(|_| used));
         }
         self.line.push('\n');
         self.out.write_all(self.line.as_bytes())

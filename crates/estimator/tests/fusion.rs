@@ -614,21 +614,39 @@ fn estimates_csv_has_the_fixed_format() {
     let lines: Vec<&str> = text.lines().collect();
     assert_eq!(
         lines[0],
-        "t_start,t_end,omega,u_omega,omega_gyro,u_gyro,weight_gyro,omega_encoder,u_encoder,weight_encoder"
+        "t_start,t_end,omega,u_omega,omega_gyro,u_gyro,weight_gyro,omega_encoder,u_encoder,weight_encoder,ur_omega,us_omega,ur_gyro,us_gyro,ur_encoder,us_encoder"
     );
     assert_eq!(lines.len(), 7);
     let fields = |l: &str| l.split(',').map(str::to_string).collect::<Vec<_>>();
     let row0 = fields(lines[1]);
-    assert_eq!(row0.len(), 10);
+    assert_eq!(row0.len(), 16);
     let num = |s: &str| s.parse::<f64>().unwrap();
     assert!((num(&row0[6]) + num(&row0[9]) - 1.0).abs() < 1e-12);
     assert_eq!(num(&row0[2]), out[0].fused.unwrap().omega);
+    // The split: u² = ur² + us² for the fused rate and each channel; the gyro's systematic
+    // part is its per-run bias's d/√3 (unit rad/s, scale 1), the encoder has none, and the
+    // fused rate's is the gyro's times its weight.
+    for (u, ur, us) in [(3, 10, 11), (5, 12, 13), (8, 14, 15)] {
+        let rel = (num(&row0[ur]).hypot(num(&row0[us])) - num(&row0[u])).abs() / num(&row0[u]);
+        assert!(rel < 1e-12, "{row0:?}: column {u}");
+    }
+    assert!(
+        (num(&row0[13]) / (1e-4 / 3f64.sqrt()) - 1.0).abs() < 1e-12,
+        "{row0:?}"
+    );
+    assert_eq!(num(&row0[15]), 0.0);
+    assert!((num(&row0[11]) / (num(&row0[6]) * num(&row0[13])) - 1.0).abs() < 1e-12);
     let row1 = fields(lines[2]);
     assert_eq!(&row1[4..7], ["", "", ""]);
     assert_eq!(num(&row1[9]), 1.0);
+    // Without the gyro, nothing systematic is left; the gyro's split is empty with it.
+    assert_eq!(&row1[12..14], ["", ""]);
+    assert_eq!(num(&row1[11]), 0.0);
+    assert_eq!(num(&row1[10]), num(&row1[3]));
     let row2 = fields(lines[3]);
     assert_eq!(row2[0], "0.2");
     assert!(row2[2..].iter().all(String::is_empty), "{row2:?}");
+    assert_eq!(row2.len(), 16);
 }
 
 #[test]
@@ -646,6 +664,7 @@ fn windows_partition_the_rows_and_gaps_give_no_estimate() {
                 t_end,
                 fused: None,
                 channels: Default::default(),
+                split: Default::default(),
             }
         }
     }

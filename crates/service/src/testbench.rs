@@ -543,6 +543,7 @@ impl RateEstimator for MeanEstimator {
             t_end,
             fused,
             channels,
+            split: Default::default(),
         }
     }
 }

@@ -394,6 +394,7 @@ mod tests {
             t_end: 1.0,
             fused: omega.map(|omega| ratebench_estimator::Fused { omega, u: 0.5 }),
             channels: Default::default(),
+            split: Default::default(),
         };
         let out = [w(Some(1.5)), w(Some(0.0)), w(None), w(Some(9.0))];
         let truth = [Some(1.0), Some(1.0), Some(1.0), None];

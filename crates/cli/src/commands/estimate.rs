@@ -305,13 +305,20 @@ sigma = 1e-4
         let lines: Vec<&str> = text.lines().collect();
         assert_eq!(
             lines[0],
-            "t_start,t_end,omega,u_omega,omega_gyro,u_gyro,weight_gyro,omega_encoder,u_encoder,weight_encoder,rejected_gyro,rejected_encoder"
+            "t_start,t_end,omega,u_omega,omega_gyro,u_gyro,weight_gyro,omega_encoder,u_encoder,weight_encoder,rejected_gyro,rejected_encoder,ur_omega,us_omega,ur_gyro,us_gyro,ur_encoder,us_encoder"
         );
         assert_eq!(lines.len(), 5);
         for l in &lines[1..] {
             let f: Vec<f64> = l.split(',').map(|x| x.parse().unwrap()).collect();
             assert!((f[2] - 0.5).abs() < 4.0 * f[3], "{l}");
             assert!((f[6] + f[9] - 1.0).abs() < 1e-12);
+            // u² = ur² + us², for the fused rate, the gyro and the encoder; the encoder has
+            // no per-run bias.
+            for (u, ur, us) in [(3, 12, 13), (5, 14, 15), (8, 16, 17)] {
+                let rel = (f[ur].hypot(f[us]) - f[u]).abs() / f[u];
+                assert!(rel < 1e-12, "{l}: column {u}");
+            }
+            assert_eq!(f[17], 0.0, "{l}");
         }
     }
 
@@ -383,13 +390,16 @@ sigma = 1e-4
         run(args).unwrap();
         let text = std::fs::read_to_string(out).unwrap();
         let last = text.lines().nth(2).unwrap();
-        // The rates and uncertainties are empty; the rejection counts (the last two) are 0.
+        // The rates and uncertainties are empty, the rejection counts (the next two) 0, and
+        // the uncertainties' split (the last six) empty.
         let f: Vec<&str> = last.split(',').collect();
+        assert_eq!(f.len(), 18, "{last}");
         assert_eq!(
             f[2..10].iter().filter(|f| !f.is_empty()).count(),
             0,
             "{last}"
         );
-        assert_eq!(&f[10..], ["0", "0"], "{last}");
+        assert_eq!(&f[10..12], ["0", "0"], "{last}");
+        assert!(f[12..].iter().all(|f| f.is_empty()), "{last}");
     }
 }

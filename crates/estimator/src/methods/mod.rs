@@ -43,7 +43,9 @@ use crate::channels::RateEst;
 use crate::channels::{EncoderChannel, Flavour, SensorChannel};
 use crate::screen::{Screen, Screened};
 use crate::settings::{EstimatorSettings, Reference};
-use crate::{ChannelStatus, EstimatorError, Fused, RateEstimator, Rejections, WindowEstimate};
+use crate::{
+    ChannelStatus, EstimatorError, Fused, RateEstimator, Rejections, Split, Splits, WindowEstimate,
+};
 
 mod gate;
 mod per_channel;
@@ -429,9 +431,15 @@ impl FusionEstimator {
     }
 
     /// The fused rate of the channels left in `ch` with weights `w`, its uncertainty that of
-    /// the linear combination formed; it becomes the next window's anchor.
-    fn fuse(&mut self, ch: &mut Channels, w: &[f64; 4], span: &WindowSpan) -> Option<Fused> {
-        let mut fused = None;
+    /// the linear combination formed, split in its noise and its per-run biases' parts; it
+    /// becomes the next window's anchor.
+    fn fuse(
+        &mut self,
+        ch: &mut Channels,
+        w: &[f64; 4],
+        span: &WindowSpan,
+    ) -> (Option<Fused>, Option<Split>) {
+        let (mut fused, mut split) = (None, None);
         if ch.ests.iter().any(Option::is_some) {
             let (mut omega, mut v, mut beta) = (0.0, 0.0, [0.0; 3]);
             for c in Channel::ALL {
@@ -447,11 +455,12 @@ impl FusionEstimator {
                     }
                 }
             }
-            let u2 = v + beta
+            let v_sys = beta
                 .iter()
                 .zip(self.bias_var)
                 .map(|(b, bv)| b * b * bv)
                 .sum::<f64>();
+            let u2 = v + v_sys;
             if ch.ests[Channel::Tangential.index()].is_some() {
                 self.prev_tangential_weight = w[Channel::Tangential.index()];
             }
@@ -459,6 +468,10 @@ impl FusionEstimator {
                 fused = Some(Fused {
                     omega,
                     u: u2.sqrt(),
+                });
+                split = Some(Split {
+                    random: v.sqrt(),
+                    systematic: v_sys.sqrt(),
                 });
                 self.anchor = Some(Anchor {
                     t_end: span.t_end,
@@ -472,7 +485,7 @@ impl FusionEstimator {
         if fused.is_none() {
             self.anchor = None;
         }
-        fused
+        (fused, split)
     }
 }
 
@@ -513,12 +526,30 @@ impl RateEstimator for FusionEstimator {
         self.reject_unusable(&mut ch);
         self.reject_inconsistent(&mut ch);
         let w = self.weights(&mut ch, anchor);
-        let fused = self.fuse(&mut ch, &w, &span);
+        let (fused, fused_split) = self.fuse(&mut ch, &w, &span);
+        let mut split = Splits {
+            fused: fused_split,
+            ..Splits::default()
+        };
+        for c in Channel::ALL {
+            let used = ch.out[c.index()]
+                .as_ref()
+                .is_some_and(|r| r.status == ChannelStatus::Used);
+            if let (true, Some(e)) = (used, ch.ests[c.index()]) {
+                split.channels[c.index()] = Some(Split {
+                    random: e.v_noise.sqrt(),
+                    systematic: (e.total_variance(&self.bias_var) - e.v_noise)
+                        .max(0.0)
+                        .sqrt(),
+                });
+            }
+        }
         WindowEstimate {
             t_start,
             t_end,
             fused,
             channels: ch.out,
+            split,
         }
     }
 

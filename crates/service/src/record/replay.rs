@@ -398,17 +398,32 @@ pub fn replay(
     let replayed_text = String::from_utf8_lossy(&replayed).into_owned();
     let mut rl = replayed_text.lines();
     let replayed_header = rl.next();
+    // A recording of an older layout (before columns appended at the end, such as the
+    // uncertainties' split) is compared on its own columns: the replayed lines are cut to
+    // as many fields as its header has.
+    let older = header.zip(replayed_header).and_then(|(h, r)| {
+        r.strip_prefix(h)
+            .is_some_and(|rest| rest.starts_with(','))
+            .then(|| h.split(',').count())
+    });
+    let cut_to = |line: &'_ str| -> String {
+        match older {
+            Some(n) => line.split(',').take(n).collect::<Vec<_>>().join(","),
+            None => line.to_string(),
+        }
+    };
     if let Some(h) = header
-        && replayed_header != Some(h)
+        && replayed_header.map(cut_to).as_deref() != Some(h)
     {
         report.differing += 1;
         report.first_difference = Some((h.to_string(), replayed_header.unwrap_or("").into()));
     }
     for (rec, rep) in recorded_lines.iter().zip(rl) {
+        let rep = cut_to(rep);
         if *rec != rep {
             report.differing += 1;
             if report.first_difference.is_none() {
-                report.first_difference = Some((rec.to_string(), rep.to_string()));
+                report.first_difference = Some((rec.to_string(), rep));
             }
         }
     }

@@ -494,11 +494,26 @@ fn replays_bit_for_bit(dir: &Path, s: &Settings, bench: &crate::testbench::Bench
     let r = replay(dir, s, bench.estimator(), &mut out).unwrap();
     assert!(r.windows > 200, "{r:?}");
     assert_eq!(r.differing, 0, "{r:?}");
-    assert_eq!(
-        out,
-        std::fs::read(dir.join(ESTIMATES_CSV)).unwrap(),
-        "byte for byte"
-    );
+    let recorded = std::fs::read_to_string(dir.join(ESTIMATES_CSV)).unwrap();
+    assert_eq!(String::from_utf8(out).unwrap(), recorded, "byte for byte");
+    // The same recording in the layout before the uncertainties' split (its columns, from
+    // `ur_omega` on, appended at the end) replays on the columns it has.
+    let n = recorded
+        .lines()
+        .next()
+        .unwrap()
+        .split(',')
+        .position(|h| h == "ur_omega")
+        .expect("the split's columns");
+    let older: String = recorded
+        .lines()
+        .map(|l| l.split(',').take(n).collect::<Vec<_>>().join(",") + "\n")
+        .collect();
+    std::fs::write(dir.join(ESTIMATES_CSV), &older).unwrap();
+    let r = replay(dir, s, bench.estimator(), Vec::new()).unwrap();
+    std::fs::write(dir.join(ESTIMATES_CSV), &recorded).unwrap();
+    assert!(r.windows > 200, "{r:?}");
+    assert_eq!(r.differing, 0, "the older layout: {r:?}");
 }
 
 /// The recording in `dir` replayed with `meta` as its `meta.toml`.
