@@ -208,9 +208,211 @@ fn honesty(z: &[f64]) -> (f64, f64, usize) {
     (rms, covered, n)
 }
 
+/// The live test's checks: the accelerometers, whose `u` is mostly their per-run bias, by
+/// the split; the fused rate, the gyro and the encoder (no per-run bias) by the whole `u`.
+fn live_check(name: &str) -> Check {
+    match name {
+        "tangential" | "centripetal" => Check::Split,
+        _ => Check::Whole,
+    }
+}
+
+/// The offline study's checks: the fused rate by the whole `u`, the accelerometers by the
+/// split; the gyro and the encoder printed (offline the encoder is over-cautious above
+/// 0.01 °/s: its model's `time_jitter_s` is the live stamps', which the simulator has not).
+fn offline_check(name: &str) -> Check {
+    match name {
+        "fused" => Check::Whole,
+        "tangential" | "centripetal" => Check::Split,
+        _ => Check::Print,
+    }
+}
+
+/// How a channel is judged on one run's windows at one rate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Check {
+    /// `z = e/u` against the whole `u`: RMS in [0.8, 1.2], 90–99 % within 1.96.
+    Whole,
+    /// The uncertainty's two parts apart (GUM type A and B), for a channel whose `u` is
+    /// mostly a per-run bias (the accelerometers), which one run shows one draw of: the
+    /// windows' errors less the run's mean error `m` against `ur` (RMS in [0.8, 1.2], 90–99 %
+    /// within 1.96), and `|m|` within 3 of `√(us² + se²)`, `se` the standard error of `m`
+    /// from the windows' own scatter (lag-1 autocorrelation allowed for).
+    Split,
+    /// Printed, not judged.
+    Print,
+}
+
+/// The header of [`judge`]'s table.
+const TABLE_HEADER: &str = "rate °/s  channel      windows  RMS(z)  coverage  mean(z) | RMS(zr)  cov_r  m/us  |m|/3√(us²+se²)";
+
+/// Judges each channel of one run at `level` °/s on the windows `steady` (an estimate row and
+/// its true rate): prints a line of the table per channel ([`TABLE_HEADER`]), the split's
+/// columns for every channel that has a systematic part, and pushes to `failures` what misses
+/// its [`Check`], which `check` gives by name (`fused`, `gyro`, ...). A channel with fewer
+/// than 100 windows (the centripetal one at low rates) is listed as too few, not judged.
+fn judge(
+    level: f64,
+    steady: &[(&Row, f64)],
+    check: impl Fn(&str) -> Check,
+    failures: &mut Vec<String>,
+) {
+    for c in ["", "_gyro", "_tangential", "_centripetal", "_encoder"] {
+        let name = if c.is_empty() { "fused" } else { &c[1..] };
+        let col = |p: &str| {
+            if c.is_empty() {
+                format!("{p}_omega")
+            } else {
+                format!("{p}{c}")
+            }
+        };
+        let (k, ku, kr, ks) = (format!("omega{c}"), col("u"), col("ur"), col("us"));
+        // (error, u, ur, us) of each window with an estimate of the channel.
+        let w: Vec<(f64, f64, Option<f64>, Option<f64>)> = steady
+            .iter()
+            .filter_map(|(e, truth)| {
+                Some((
+                    e.get(&k)? - truth,
+                    *e.get(&ku)?,
+                    e.get(&kr).copied(),
+                    e.get(&ks).copied(),
+                ))
+            })
+            .collect();
+        if w.len() < 100 {
+            println!("{level:>8}  {name:<12} {:>7}  (too few)", w.len());
+            continue;
+        }
+        let z: Vec<f64> = w.iter().map(|x| x.0 / x.1).collect();
+        let (rms, covered, n) = honesty(&z);
+        let mean_z = z.iter().sum::<f64>() / n as f64;
+        let mut line =
+            format!("{level:>8}  {name:<12} {n:>7}  {rms:>6.2}  {covered:>8.3}  {mean_z:>+7.2}");
+        let check = check(name);
+        let mut bad = Vec::new();
+        if check == Check::Whole
+            && (!(0.8..=1.2).contains(&rms) || !(0.90..=0.99).contains(&covered))
+        {
+            bad.push(format!("RMS(z) {rms:.2}, coverage {covered:.3}"));
+        }
+        // The split, where the rows carry it and there is a systematic part.
+        let split: Option<Vec<(f64, f64, f64)>> =
+            w.iter().map(|x| Some((x.0, x.2?, x.3?))).collect();
+        match split.filter(|s| s.iter().any(|x| x.2 > 0.0)) {
+            Some(s) => {
+                let nf = s.len() as f64;
+                let m = s.iter().map(|x| x.0).sum::<f64>() / nf;
+                let us = s.iter().map(|x| x.2).sum::<f64>() / nf;
+                let zr: Vec<f64> = s.iter().map(|x| (x.0 - m) / x.1).collect();
+                let (rms_r, cov_r, _) = honesty(&zr);
+                // The standard error of m: the residuals' spread over √n, widened for their
+                // lag-1 autocorrelation ρ as an AR(1)'s, √((1 + ρ)/(1 − ρ)).
+                let r: Vec<f64> = s.iter().map(|x| x.0 - m).collect();
+                let var = r.iter().map(|x| x * x).sum::<f64>() / nf;
+                let rho =
+                    (r.windows(2).map(|p| p[0] * p[1]).sum::<f64>() / nf / var).clamp(0.0, 0.9);
+                let se = (var / nf * (1.0 + rho) / (1.0 - rho)).sqrt();
+                let ratio = m.abs() / (3.0 * us.hypot(se));
+                line.push_str(&format!(
+                    " | {rms_r:>7.2}  {cov_r:>5.3}  {:>+5.2}  {ratio:>6.2}",
+                    m / us
+                ));
+                if check == Check::Split
+                    && (!(0.8..=1.2).contains(&rms_r) || !(0.90..=0.99).contains(&cov_r))
+                {
+                    bad.push(format!(
+                        "its random part: RMS {rms_r:.2}, coverage {cov_r:.3}"
+                    ));
+                }
+                if check == Check::Split && ratio > 1.0 {
+                    bad.push(format!(
+                        "the run's mean error {m:.3e} rad/s is {:.1} times √(us² + se²) = {:.3e}",
+                        3.0 * ratio,
+                        us.hypot(se)
+                    ));
+                }
+            }
+            None if check == Check::Split => {
+                bad.push("no systematic part to judge the run's mean error by".into());
+            }
+            None => {}
+        }
+        println!("{line}");
+        if !bad.is_empty() {
+            failures.push(format!(
+                "{level} °/s, {name} over {n} windows: {}",
+                bad.join("; ")
+            ));
+        }
+    }
+}
+
+/// [`judge`] itself, on synthetic windows of a channel `tangential` with `ur = 1`, `us = 2`:
+/// errors of a mean `m` plus Gaussian noise of sd `sd` (a fixed pseudo-random sequence). An
+/// honest channel (`sd` 1, `m` one draw within its `us`) passes the split and fails the whole
+/// `u` (its RMS(z) is not 1: the point of the split); noise twice its `ur`, or a mean error 4
+/// times its `us`, fails the split.
+#[test]
+fn the_split_check_passes_an_honest_run_and_fails_a_dishonest_one() {
+    // Box–Muller on a 64-bit LCG: Gaussian draws without a dependency.
+    let mut state = 0x9e37_79b9_7f4a_7c15_u64;
+    let mut uniform = move || {
+        state = state
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        ((state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+    };
+    let noise: Vec<f64> = (0..2000)
+        .map(|_| (-2.0 * uniform().ln()).sqrt() * (std::f64::consts::TAU * uniform()).cos())
+        .collect();
+    let run = |m: f64, sd: f64, check: Check| {
+        let rows: Vec<Row> = noise
+            .iter()
+            .map(|n| {
+                [
+                    ("omega_tangential", 10.0 + m + sd * n),
+                    ("u_tangential", 5f64.sqrt()),
+                    ("ur_tangential", 1.0),
+                    ("us_tangential", 2.0),
+                ]
+                .into_iter()
+                .map(|(k, v)| (k.to_string(), v))
+                .collect()
+            })
+            .collect();
+        let steady: Vec<(&Row, f64)> = rows.iter().map(|r| (r, 10.0)).collect();
+        let mut failures = Vec::new();
+        judge(1.0, &steady, |_| check, &mut failures);
+        failures
+    };
+    // One draw of 0.6 us: honest by the split, not by the whole u (RMS(z) ≈ 0.73).
+    assert_eq!(run(1.2, 1.0, Check::Split), Vec::<String>::new());
+    let whole = run(1.2, 1.0, Check::Whole);
+    assert!(
+        whole.len() == 1 && whole[0].contains("RMS(z) 0.7"),
+        "{whole:?}"
+    );
+    let wide = run(1.2, 2.0, Check::Split);
+    assert!(
+        wide.len() == 1 && wide[0].contains("random part"),
+        "{wide:?}"
+    );
+    let biased = run(8.0, 1.0, Check::Split);
+    assert!(
+        biased.len() == 1 && biased[0].contains("mean error"),
+        "{biased:?}"
+    );
+    // Printed only: never a failure.
+    assert!(run(8.0, 2.0, Check::Print).is_empty());
+}
+
 /// The live fused rate and each channel's against the truth, at 0.01, 1, 10 and 100 °/s for
-/// 25 s each: RMS(z) in [0.8, 1.2] and the 95 % interval covering 90–99 % of the windows, for
-/// the fused rate and for every channel that has estimates at that rate.
+/// 25 s each, one table for all ([`judge`]): the fused rate, the gyro and the encoder by
+/// RMS(z) in [0.8, 1.2] and the 95 % interval covering 90–99 % of the windows; the
+/// accelerometers, whose `u` is mostly their per-run bias and whose one run shows one draw of
+/// it, by the split of their `u` (`ur_*`, `us_*` of the estimates): the windows' errors less
+/// the run's mean error against `ur` (the same targets), and the run's mean error within 3 of
+/// `√(us² + se²)`.
 ///
 /// Ignored: it fails, for reasons measured and not all fixed (issue 14). History: before source
 /// time stamps the gyro's RMS(z) was 2.0–4.8; with the IMU's format B device time and the CAN
@@ -233,12 +435,25 @@ fn honesty(z: &[f64]) -> (f64, f64, usize) {
 ///   receives the SYNC through the slcan pty, stamped when the service sent it; offline (the
 ///   ignored test below) it is honest at 0.01 °/s and over-cautious above, so the systematic
 ///   table and its interpolation are right;
-/// - the accelerometers (0.75–0.78 both live and offline): their u is mostly the per-run
-///   bias's `d/√3`, and one run judges one draw, here b = −0.39 d and +0.30 d (seed 63);
+/// - the accelerometers (RMS(z) against the whole u 0.75–0.78 both live and offline): their u
+///   is mostly the per-run bias's `d/√3`, and one run judges one draw, here b = −0.39 d and
+///   +0.30 d (seed 63). Over the bias law they are honest (`crates/estimator/tests/bias_law.rs`,
+///   50 seeds: pooled RMS(z) 0.94–0.95 and 0.91–0.92, the 50 draws' own RMS `b/(d/√3)` 0.93 and
+///   0.88, each run's mean error its draw through `us` to 0.04), so they are judged by the
+///   split. With it (load ~4–5, seed 63): the run's mean error over `us` is −0.66 to −0.68
+///   (tangential) and +0.49 to +0.51 (centripetal), the draws' −0.675 and +0.52; the random
+///   part's RMS/coverage 1.09/0.924, 1.08/0.933, 1.05/0.941 (tangential at 0.01, 1, 10 °/s),
+///   1.00/0.948, 1.01/0.946 (centripetal at 10, 100 °/s), all within target;
+/// - the tangential channel's random part at 100 °/s, 1.89/0.888: live only (offline, same
+///   thinning, 1.02), not its split (its mean error is its draw, −0.66). Its integral's error
+///   is 1.9e-5 rad/s rms against 1.0e-5 claimed (the anchor's is 1.0e-6). At 100 °/s the live
+///   rate changes 4.8e-5 rad/s rms from window to window (1e-5 at the lower rates; 2.3e-5
+///   offline under the simulator's own loop), and the excess is a matter of the CAN samples'
+///   times: replayed with `[service.can] latency_s` 0.5, 1, 2 ms it is 1.76, 1.65, 1.53;
 /// - on a loaded host (load 9) a quick stop by EMCY ended the run at 1 °/s.
 ///
 /// Run it with `--ignored`.
-#[ignore = "fails on the gyro's stamp jitter, the encoder's SYNC latch, one run's bias draw and a loaded host: see the doc"]
+#[ignore = "fails on the gyro's stamp jitter, the CAN samples' SYNC latch (the encoder, the tangential channel at 100 °/s) and a loaded host: see the doc"]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn live_estimates_are_honest_against_the_truth() {
     let _x = exclusive().await;
@@ -270,9 +485,8 @@ async fn live_estimates_are_honest_against_the_truth() {
         println!("the recording: {}", dir.keep().join("rec").display());
     }
 
-    let channels = ["", "_gyro", "_tangential", "_centripetal", "_encoder"];
     let mut failures = Vec::new();
-    println!("rate °/s  channel      windows  RMS(z)  coverage  mean(z)");
+    println!("{TABLE_HEADER}");
     for level in LEVELS_DEG_S {
         let want = level * DEG_PER_S;
         let near = |w: f64| (w - want).abs() < (0.05 * want).max(2e-5);
@@ -284,44 +498,15 @@ async fn live_estimates_are_honest_against_the_truth() {
             failures.push(format!("{level} °/s was never reached"));
             continue;
         };
-        let steady: Vec<&(Row, f64)> = rows
+        let steady: Vec<(&Row, f64)> = rows
             .iter()
             .filter(|(e, w)| {
                 let t = e["t_start"];
                 near(*w) && t > first + SETTLE_S && t < first + HOLD_S - 1.0
             })
+            .map(|(e, w)| (e, *w))
             .collect();
-        for c in channels {
-            let (k, ku) = (
-                format!("omega{c}"),
-                if c.is_empty() {
-                    "u_omega".to_string()
-                } else {
-                    format!("u{c}")
-                },
-            );
-            let z: Vec<f64> = steady
-                .iter()
-                .filter_map(|(e, w)| Some((e.get(&k)? - w) / e.get(&ku)?))
-                .collect();
-            let name = if c.is_empty() { "fused" } else { &c[1..] };
-            // A channel without estimates at this rate (the centripetal one at low rates) is
-            // left out of the table.
-            if z.len() < 100 {
-                println!("{level:>8}  {name:<12} {:>7}  (too few)", z.len());
-                continue;
-            }
-            let (rms, covered, n) = honesty(&z);
-            // The mean of z: a channel whose u is mostly its per-run bias shows that bias's one
-            // draw here.
-            let mean = z.iter().sum::<f64>() / n as f64;
-            println!("{level:>8}  {name:<12} {n:>7}  {rms:>6.2}  {covered:>8.3}  {mean:>+7.2}");
-            if !(0.8..=1.2).contains(&rms) || !(0.90..=0.99).contains(&covered) {
-                failures.push(format!(
-                    "{level} °/s, {name}: RMS(z) {rms:.2}, coverage {covered:.3} over {n} windows"
-                ));
-            }
-        }
+        judge(level, &steady, live_check, &mut failures);
     }
     assert_eq!(
         stopped.report.quick_stops, 0,
@@ -368,10 +553,10 @@ fn thin_can_channels(text: &str, every: usize) -> String {
 /// the CAN channels thinned to its 250 Hz SYNC), at 0.01, 1, 10 and 100 °/s, 25 s each with
 /// the simulator's own loop, the first 3 s left out. The truth of a window is the mean of
 /// `omega_true` over its rows (the simulator's samples are instantaneous, on a common tick:
-/// `[estimator] reference = "rows"`). Prints the table; fails if the fused rate misses the
-/// target. A channel dominated by its per-run bias (the accelerometers) is judged on one run's
-/// draw: its RMS(z) is that draw's `|b|/(d/√3)` mixed with its noise share, not 1 (see the
-/// report of issue 14), so it is printed, not judged.
+/// `[estimator] reference = "rows"`). Prints the table ([`judge`]); fails if the fused rate
+/// misses the target, or an accelerometer its split's ([`Check::Split`]: one run shows one
+/// draw of its per-run bias, so its RMS(z) against the whole `u` is that draw's `|b|/(d/√3)`
+/// mixed with its noise share, not 1).
 ///
 /// Ignored: ~1 min of simulation and estimation; run it with `--ignored --nocapture`.
 #[ignore = "a study (~1 min): run with --ignored --nocapture"]
@@ -409,7 +594,7 @@ fn offline_estimates_are_honest_against_the_simulators_truth() {
         );
     };
     let mut failures = Vec::new();
-    println!("rate °/s  channel      windows  RMS(z)  coverage  (offline, seed 63)");
+    println!("offline, seed 63\n{TABLE_HEADER}");
     for level in LEVELS_DEG_S {
         let p = dir.path().join(format!("p{level}.toml"));
         std::fs::write(
@@ -473,29 +658,8 @@ fn offline_estimates_are_honest_against_the_simulators_truth() {
                 joined.push((er, sum / n as f64));
             }
         }
-        for c in ["", "_gyro", "_tangential", "_centripetal", "_encoder"] {
-            let (k, ku) = if c.is_empty() {
-                ("omega".to_string(), "u_omega".to_string())
-            } else {
-                (format!("omega{c}"), format!("u{c}"))
-            };
-            let z: Vec<f64> = joined
-                .iter()
-                .filter_map(|(e, w)| Some((e.get(&k)? - w) / e.get(&ku)?))
-                .collect();
-            let name = if c.is_empty() { "fused" } else { &c[1..] };
-            if z.len() < 100 {
-                println!("{level:>8}  {name:<12} {:>7}  (too few)", z.len());
-                continue;
-            }
-            let (rms, covered, n) = honesty(&z);
-            println!("{level:>8}  {name:<12} {n:>7}  {rms:>6.2}  {covered:>8.3}");
-            if c.is_empty() && (!(0.8..=1.2).contains(&rms) || !(0.90..=0.99).contains(&covered)) {
-                failures.push(format!(
-                    "{level} °/s, {name}: RMS(z) {rms:.2}, coverage {covered:.3} over {n} windows"
-                ));
-            }
-        }
+        let steady: Vec<(&Row, f64)> = joined.iter().map(|(e, w)| (*e, *w)).collect();
+        judge(level, &steady, offline_check, &mut failures);
     }
     assert!(failures.is_empty(), "not honest offline: {failures:#?}");
 }
