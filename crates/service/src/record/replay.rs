@@ -395,12 +395,27 @@ pub fn replay(
         report.windows += 1;
     }
     w.finish().map_err(|e| rec_err(dir, e))?;
-    let replayed_text = String::from_utf8_lossy(&replayed).into_owned();
+    compare(header, &replayed, &recorded_lines, &mut report);
+    let mut out = out;
+    out.write_all(&replayed).map_err(|e| rec_err(dir, e))?;
+    out.flush().map_err(|e| rec_err(dir, e))?;
+    report.notes = notes;
+    Ok(report)
+}
+
+/// Compares the replayed estimates CSV `replayed` with the recorded `header` and lines,
+/// counting the differing ones in `report`. A recording of an older layout (before columns
+/// appended at the end, such as the uncertainties' split) is compared on its own columns:
+/// the replayed lines are cut to as many fields as its header has.
+fn compare(
+    header: Option<&str>,
+    replayed: &[u8],
+    recorded_lines: &[&str],
+    report: &mut ReplayReport,
+) {
+    let replayed_text = String::from_utf8_lossy(replayed);
     let mut rl = replayed_text.lines();
     let replayed_header = rl.next();
-    // A recording of an older layout (before columns appended at the end, such as the
-    // uncertainties' split) is compared on its own columns: the replayed lines are cut to
-    // as many fields as its header has.
     let older = header.zip(replayed_header).and_then(|(h, r)| {
         r.strip_prefix(h)
             .is_some_and(|rest| rest.starts_with(','))
@@ -427,9 +442,4 @@ pub fn replay(
             }
         }
     }
-    let mut out = out;
-    out.write_all(&replayed).map_err(|e| rec_err(dir, e))?;
-    out.flush().map_err(|e| rec_err(dir, e))?;
-    report.notes = notes;
-    Ok(report)
 }
