@@ -395,26 +395,51 @@ pub fn replay(
         report.windows += 1;
     }
     w.finish().map_err(|e| rec_err(dir, e))?;
-    let replayed_text = String::from_utf8_lossy(&replayed).into_owned();
-    let mut rl = replayed_text.lines();
-    let replayed_header = rl.next();
-    if let Some(h) = header
-        && replayed_header != Some(h)
-    {
-        report.differing += 1;
-        report.first_difference = Some((h.to_string(), replayed_header.unwrap_or("").into()));
-    }
-    for (rec, rep) in recorded_lines.iter().zip(rl) {
-        if *rec != rep {
-            report.differing += 1;
-            if report.first_difference.is_none() {
-                report.first_difference = Some((rec.to_string(), rep.to_string()));
-            }
-        }
-    }
+    compare(header, &replayed, &recorded_lines, &mut report);
     let mut out = out;
     out.write_all(&replayed).map_err(|e| rec_err(dir, e))?;
     out.flush().map_err(|e| rec_err(dir, e))?;
     report.notes = notes;
     Ok(report)
+}
+
+/// Compares the replayed estimates CSV `replayed` with the recorded `header` and lines,
+/// counting the differing ones in `report`. A recording of an older layout (before columns
+/// appended at the end, such as the uncertainties' split) is compared on its own columns:
+/// the replayed lines are cut to as many fields as its header has.
+fn compare(
+    header: Option<&str>,
+    replayed: &[u8],
+    recorded_lines: &[&str],
+    report: &mut ReplayReport,
+) {
+    let replayed_text = String::from_utf8_lossy(replayed);
+    let mut rl = replayed_text.lines();
+    let replayed_header = rl.next();
+    let older = header.zip(replayed_header).and_then(|(h, r)| {
+        r.strip_prefix(h)
+            .is_some_and(|rest| rest.starts_with(','))
+            .then(|| h.split(',').count())
+    });
+    let cut_to = |line: &'_ str| -> String {
+        match older {
+            Some(n) => line.split(',').take(n).collect::<Vec<_>>().join(","),
+            None => line.to_string(),
+        }
+    };
+    if let Some(h) = header
+        && replayed_header.map(cut_to).as_deref() != Some(h)
+    {
+        report.differing += 1;
+        report.first_difference = Some((h.to_string(), replayed_header.unwrap_or("").into()));
+    }
+    for (rec, rep) in recorded_lines.iter().zip(rl) {
+        let rep = cut_to(rep);
+        if *rec != rep {
+            report.differing += 1;
+            if report.first_difference.is_none() {
+                report.first_difference = Some((rec.to_string(), rep));
+            }
+        }
+    }
 }
