@@ -8,9 +8,14 @@
 //! acknowledgements carry no bus traffic): dropped, damaged (a hex digit replaced, so the line
 //! does not parse) or preceded by a garbage line (`!` and random bytes, one line).
 //!
-//! The adapter polls the host's side of the pty every millisecond (a USB full-speed adapter
-//! moves data once per 1 ms USB frame, so the timing is a real adapter's); frames from the bus
-//! are written to the host as they come. When no host holds the pty open, the adapter closes its channel (as if the USB host had let
+//! The adapter reads the host's side of the pty as soon as it is readable (a thread of its own
+//! waits in `poll(2)` on a duplicate of the master and wakes the adapter's task), so a SYNC
+//! goes on the bus, and the nodes latch their readings, right after the host wrote it; frames
+//! from the bus are written to the host as they come. (It used to poll every millisecond, as
+//! a USB full-speed frame would: that put every SYNC 0 to 1 ms, plus a scheduling tail, behind
+//! the instant the host stamps it with, a delay the host cannot see, issue 14.) It also
+//! checks every millisecond, which is what finds a host while none holds the pty (the master
+//! then reads as hung up, which the watcher leaves to that check). When no host holds the pty open, the adapter closes its channel (as if the USB host had let
 //! go) and waits for one. A host that does not read lets the pty fill: its contents are then
 //! discarded (counted as overruns, and the adapter's data-overrun status flag is set).
 
@@ -23,7 +28,10 @@ use rand_chacha::ChaCha8Rng;
 use ratebench_link::{CanEvent, MemoryBus};
 use ratebench_slcan::{Adapter, AdapterDecoder, Decoded, Message, StatusFlags};
 use socketcan::CanFrame;
-use tokio::sync::watch;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use tokio::sync::{Notify, watch};
 use tokio::time::Instant;
 
 use crate::DeviceError;
@@ -55,6 +63,117 @@ fn read_host(fd: &Master, buf: &mut [u8]) -> HostRead {
         Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => HostRead::Nothing,
         Err(e) if e.kind() == std::io::ErrorKind::Interrupted => HostRead::Nothing,
         Err(_) => HostRead::Gone,
+    }
+}
+
+/// Reads what the host wrote until nothing is left (true) or no host holds the pty (false):
+/// commands into `b`, frames for the bus into `to_bus`.
+fn drain_host(
+    f: &Master,
+    b: &mut Bridge,
+    buf: &mut [u8],
+    to_bus: &mut Vec<CanFrame>,
+    host_present: &mut bool,
+) -> bool {
+    loop {
+        match read_host(f, buf) {
+            HostRead::Bytes(n) => {
+                *host_present = true;
+                b.on_host_bytes(&buf[..n], to_bus);
+            }
+            HostRead::Nothing => return true,
+            HostRead::Gone => {
+                // No host holds the pty: the channel closes, as when a USB host lets go of
+                // the adapter.
+                if *host_present {
+                    tracing::debug!(device = "slcan", "host gone; channel closed");
+                    *host_present = false;
+                }
+                if b.adapter.open_mode().is_some() {
+                    b.reset();
+                }
+                return false;
+            }
+        }
+    }
+}
+
+/// A thread that wakes the adapter's task when the host has written to the pty: it waits in
+/// `poll(2)` on a duplicate of the master; once woken, the task reads what is there and says
+/// so ([`Watcher::drained`]) before the thread waits again (the master stays readable until
+/// it is read). Hung up (no host), it leaves the pty to the task's millisecond check. It ends
+/// when dropped.
+struct Watcher {
+    wake: Arc<Notify>,
+    drained: std::sync::mpsc::SyncSender<()>,
+    stop: Arc<AtomicBool>,
+}
+
+/// How long the watcher waits in one `poll(2)`, and for the task to have read, ms.
+const WATCH_MS: u16 = 20;
+
+impl Watcher {
+    fn start(master: &Master) -> std::io::Result<Watcher> {
+        use std::os::fd::AsFd;
+        let fd = master.as_fd().try_clone_to_owned()?;
+        let wake = Arc::new(Notify::new());
+        let stop = Arc::new(AtomicBool::new(false));
+        let (drained, read) = std::sync::mpsc::sync_channel(1);
+        let (w, st) = (wake.clone(), stop.clone());
+        std::thread::Builder::new()
+            .name("slcan-watch".into())
+            .spawn(move || watch_pty(&fd, &w, &st, &read))?;
+        Ok(Watcher {
+            wake,
+            drained,
+            stop,
+        })
+    }
+
+    /// The task read the pty to the end.
+    fn drained(&self) {
+        let _ = self.drained.try_send(());
+    }
+}
+
+impl Drop for Watcher {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+    }
+}
+
+/// When the watcher (if any) wakes the task.
+async fn woken(w: Option<&Watcher>) {
+    match w {
+        Some(w) => w.wake.notified().await,
+        None => std::future::pending().await,
+    }
+}
+
+fn watch_pty(
+    fd: &std::os::fd::OwnedFd,
+    wake: &Notify,
+    stop: &AtomicBool,
+    read: &std::sync::mpsc::Receiver<()>,
+) {
+    use nix::poll::{PollFd, PollFlags, poll};
+    use std::os::fd::AsFd;
+    while !stop.load(Ordering::Relaxed) {
+        let mut fds = [PollFd::new(fd.as_fd(), PollFlags::POLLIN)];
+        let ready = poll(&mut fds, WATCH_MS).unwrap_or(0) > 0;
+        let ev = fds[0].revents().unwrap_or(PollFlags::empty());
+        if !ready {
+            continue;
+        }
+        if ev.intersects(PollFlags::POLLHUP | PollFlags::POLLERR | PollFlags::POLLNVAL) {
+            // No host: the task's millisecond check finds one when it comes.
+            std::thread::sleep(Duration::from_millis(u64::from(WATCH_MS)));
+            continue;
+        }
+        if ev.contains(PollFlags::POLLIN) {
+            wake.notify_one();
+            let _ = read.recv_timeout(Duration::from_millis(u64::from(WATCH_MS)));
+        }
     }
 }
 
@@ -247,6 +366,12 @@ async fn run(
     mut shutdown: watch::Receiver<bool>,
 ) {
     let (bus_tx, mut bus_rx) = bus.open();
+    let watcher = |f: &Master| {
+        Watcher::start(f)
+            .map_err(|e| tracing::warn!(device = "slcan", "cannot watch the pty: {e}"))
+            .ok()
+    };
+    let mut watch = watcher(&fd);
     let mut fd = Some(fd);
     let mut buf = vec![0u8; 4096];
     let mut to_bus = Vec::new();
@@ -259,32 +384,21 @@ async fn run(
         tokio::select! {
             _ = shutdown.changed() => break,
             _ = faults.commanded() => {}
+            () = woken(watch.as_ref()) => {
+                if let Some(f) = fd.as_ref() {
+                    drain_host(f, &mut b, &mut buf, &mut to_bus, &mut host_present);
+                }
+                if let Some(w) = &watch {
+                    w.drained();
+                }
+            }
             _ = poll.tick() => {
                 if let Some(f) = fd.as_ref() {
-                    loop {
-                        match read_host(f, &mut buf) {
-                            HostRead::Bytes(n) => {
-                                host_present = true;
-                                b.on_host_bytes(&buf[..n], &mut to_bus);
-                            }
-                            HostRead::Nothing => break,
-                            HostRead::Gone => {
-                                // No host holds the pty: the channel closes, as when a USB
-                                // host lets go of the adapter.
-                                if host_present {
-                                    tracing::debug!(device = "slcan", "host gone; channel closed");
-                                    host_present = false;
-                                }
-                                if b.adapter.open_mode().is_some() {
-                                    b.reset();
-                                }
-                                break;
-                            }
-                        }
-                    }
+                    drain_host(f, &mut b, &mut buf, &mut to_bus, &mut host_present);
                 } else if back_at.is_some_and(|t| Instant::now() >= t) {
                     match new_master(&link) {
                         Ok(f) => {
+                            watch = watcher(&f);
                             fd = Some(f);
                             back_at = None;
                             b.reset();
@@ -312,6 +426,7 @@ async fn run(
         }
         if let Some(d) = faults.take_vanish() {
             fd = None;
+            watch = None;
             host_present = false;
             link.remove();
             b.out.clear();
@@ -329,4 +444,58 @@ async fn run(
         }
     }
     link.remove();
+}
+
+#[cfg(test)]
+mod tests {
+    use std::io::Write as _;
+    use std::time::Duration;
+
+    use ratebench_link::{CanEvent, MemoryBus};
+
+    use super::SlcanTap;
+
+    /// A SYNC the host writes to the pty reaches the bus (where the nodes latch on it) within
+    /// a scheduling delay, not at the next millisecond poll: the forward delay the service's
+    /// SYNC stamps cannot see (issue 14). Prints the delays' percentiles.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_sync_written_to_the_pty_is_on_the_bus_at_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let bus = MemoryBus::new("test", 256);
+        let mut monitor = bus.monitor();
+        let tap = SlcanTap::open(&bus, dir.path().join("slcan")).unwrap();
+        let mut host = serialport::new(tap.path().to_string_lossy(), 115_200)
+            .timeout(Duration::from_millis(100))
+            .open_native()
+            .unwrap();
+        host.write_all(b"C\rS6\rO\r").unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        let mut delays = Vec::new();
+        for k in 0..200u32 {
+            // Spread the writes over the millisecond, as the service's are.
+            tokio::time::sleep(Duration::from_micros(2000 + u64::from(k % 7) * 137)).await;
+            let sent = tokio::time::Instant::now();
+            host.write_all(b"t0800\r").unwrap();
+            let on_bus = loop {
+                match tokio::time::timeout(Duration::from_secs(1), monitor.recv()).await {
+                    Ok(Ok(CanEvent::Frame { at, .. })) => break at,
+                    Ok(Ok(_)) => {}
+                    other => panic!("SYNC {k} never reached the bus: {other:?}"),
+                }
+            };
+            delays.push(on_bus.saturating_duration_since(sent).as_micros() as u64);
+        }
+        delays.sort_unstable();
+        let p = |q: usize| delays[(delays.len() - 1) * q / 100];
+        println!(
+            "pty write to bus: median {} µs, p90 {} µs, p99 {} µs, max {} µs over {} SYNCs",
+            p(50),
+            p(90),
+            p(99),
+            p(100),
+            delays.len()
+        );
+        // With the 1 ms poll the median was about 500 µs (the mean wait for the next poll).
+        assert!(p(50) < 300, "median {} µs", p(50));
+    }
 }

@@ -237,8 +237,9 @@ pub(crate) enum CanMessage {
 
 /// Stamps the samples `msg` of a frame received at `t_rx_us` (its receipt time as the store
 /// took it, strictly after `cut_us`, the end of the latest window cut) by the SYNC it answers
-/// ([`SyncClock::stamp`]). Returns the stamp; on [`Stamp::Late`] the samples are removed. The
-/// same function stamps live and in replay.
+/// ([`SyncClock::stamp`]). Returns the stamp; on [`Stamp::Late`] and
+/// [`Stamp::SlowRoundTrip`] the samples are removed. The same function stamps live and in
+/// replay.
 pub(crate) fn stamp_samples(
     clock: &mut SyncClock,
     frame: &CanFrame,
@@ -252,7 +253,7 @@ pub(crate) fn stamp_samples(
     let stamp = clock.stamp(cob, t_rx_us, cut_us);
     let t = match stamp {
         Stamp::Sync(t) | Stamp::Receipt(t) => t,
-        Stamp::Late => {
+        Stamp::Late | Stamp::SlowRoundTrip { .. } => {
             samples.clear();
             return Some(stamp);
         }
@@ -318,6 +319,7 @@ impl CanDispatch {
                 tpdos: c.tpdo_sync.clone(),
                 period_us: (1e6 / c.sync_rate_hz).round() as u64,
                 latency_us: (c.latency_s * 1e6).round() as u64,
+                round_trip_margin_us: c.round_trip_margin_us(),
             };
         }
         Ok(d)
@@ -326,6 +328,13 @@ impl CanDispatch {
     /// The same, stamping in `mode` (a recording's `can_stamps`).
     pub fn with_mode(mut self, mode: CanStamp) -> Self {
         self.stamping.mode = mode;
+        self
+    }
+
+    /// The same, with the round-trip margin `margin_us` (a recording's
+    /// `round_trip_margin_us`; `None`, no round-trip check).
+    pub fn with_round_trip_margin(mut self, margin_us: Option<u64>) -> Self {
+        self.stamping.round_trip_margin_us = margin_us;
         self
     }
 

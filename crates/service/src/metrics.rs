@@ -59,6 +59,10 @@ pub struct Metrics {
     /// `ratebench_link_late_frames_total{link}`: frames whose samples were stamped before the
     /// end of a window already cut, dropped.
     pub link_late_frames: IntCounterVec,
+    /// `ratebench_link_slow_round_trip_frames_total{link}`: TPDOs whose round trip from their
+    /// SYNC exceeded the least seen by more than `[service.can] round_trip_margin_s`, their
+    /// samples rejected.
+    pub link_slow_round_trip_frames: IntCounterVec,
     /// `ratebench_link_stamp_delay_seconds{link}`: from a kept frame's stamp to its arrival.
     pub link_stamp_delay: HistogramVec,
     /// `ratebench_can_error_frames_total{link}`.
@@ -232,6 +236,11 @@ const LINK_RECONNECTS: Def = Def {
 const LINK_LATE_FRAMES: Def = Def {
     name: "ratebench_link_late_frames_total",
     help: "Frames whose samples were stamped (at their source's time, less the link's latency_s) before the end of an estimation window already cut: dropped. service.estimator.window_lag_s gives them time to arrive.",
+};
+/// `ratebench_link_slow_round_trip_frames_total`.
+const LINK_SLOW_ROUND_TRIP_FRAMES: Def = Def {
+    name: "ratebench_link_slow_round_trip_frames_total",
+    help: "TPDOs whose round trip from the SYNC they answer to their receipt exceeded the least seen by more than service.can.round_trip_margin_s: the node latched them at an instant the service does not know, so their samples are rejected.",
 };
 /// `ratebench_link_stamp_delay_seconds`.
 const LINK_STAMP_DELAY: Def = Def {
@@ -448,6 +457,7 @@ impl Metrics {
             link_sequence_gaps: counter_vec(r, LINK_SEQUENCE_GAPS, link)?,
             link_reconnects: counter_vec(r, LINK_RECONNECTS, link)?,
             link_late_frames: counter_vec(r, LINK_LATE_FRAMES, link)?,
+            link_slow_round_trip_frames: counter_vec(r, LINK_SLOW_ROUND_TRIP_FRAMES, link)?,
             link_stamp_delay: {
                 let opts = HistogramOpts::new(LINK_STAMP_DELAY.name, LINK_STAMP_DELAY.help)
                     .buckets(time_buckets());
@@ -523,6 +533,9 @@ impl Metrics {
                 }
                 m.link_stamp_delay.with_label_values(&[*l]);
             }
+        }
+        for l in can {
+            m.link_slow_round_trip_frames.with_label_values(&[*l]);
         }
         m.set_drive_state("unknown");
         for (_, _, class) in EMCY_CLASSES {

@@ -34,6 +34,9 @@ pub fn seconds(t_us: u64) -> f64 {
 #[derive(Debug, Clone)]
 pub struct SampleStore {
     per_channel: [VecDeque<Sample>; 4],
+    /// Per channel, the stamps (their SYNC's time) of the samples rejected for their TPDO's
+    /// round trip ([`Stamp::SlowRoundTrip`]), oldest first.
+    rejected: [VecDeque<u64>; 4],
     timeouts_us: [u64; 4],
     keep_us: u64,
     /// The end of the latest window taken.
@@ -52,6 +55,7 @@ impl SampleStore {
     pub fn new(timeouts_us: [u64; 4], keep_us: u64) -> Self {
         SampleStore {
             per_channel: Default::default(),
+            rejected: Default::default(),
             timeouts_us,
             keep_us,
             cut_us: 0,
@@ -98,6 +102,31 @@ impl SampleStore {
             q.pop_front();
         }
         true
+    }
+
+    /// A sample of `channel` rejected for its TPDO's round trip ([`Stamp::SlowRoundTrip`]),
+    /// which would have taken the time `t_us` (its SYNC's): counted for the window that holds
+    /// `t_us` ([`SampleStore::rejected_in`]), kept as long as the samples.
+    pub fn reject(&mut self, channel: Channel, t_us: u64) {
+        let q = &mut self.rejected[channel.index()];
+        let at = q.partition_point(|t| *t <= t_us);
+        q.insert(at, t_us);
+        while q
+            .front()
+            .is_some_and(|f| t_us.saturating_sub(*f) > self.keep_us)
+        {
+            q.pop_front();
+        }
+    }
+
+    /// How many samples of `channel` stamped in `[t_start_us, t_end_us)` were rejected for
+    /// their TPDO's round trip ([`SampleStore::reject`]): for the window's count of what was
+    /// refused in it (the estimates' `rejected_<channel>`; the estimator task adds it).
+    #[cfg_attr(not(test), allow(dead_code))]
+    pub fn rejected_in(&self, channel: Channel, t_start_us: u64, t_end_us: u64) -> usize {
+        let q = &self.rejected[channel.index()];
+        q.partition_point(|t| *t < t_end_us)
+            .saturating_sub(q.partition_point(|t| *t < t_start_us))
     }
 
     /// `channel`'s newest sample.
@@ -233,6 +262,11 @@ pub struct SyncStamping {
     pub period_us: u64,
     /// The link's `latency_s`, µs: subtracted from every stamp.
     pub latency_us: u64,
+    /// `[service.can] round_trip_margin_s`, µs: a TPDO whose round trip from the SYNC it
+    /// answers exceeds the least seen (for its COB-ID) by more than this is
+    /// [`Stamp::SlowRoundTrip`]; `None`, no such check (as before it, and in recordings
+    /// made before it).
+    pub round_trip_margin_us: Option<u64>,
 }
 
 /// A SYNC the service sent.
@@ -259,6 +293,18 @@ pub enum Stamp {
     /// its SYNC falls in was estimated), or one no longer kept: it is dropped (and counted),
     /// never stamped into the past nor moved to another time.
     Late,
+    /// Its round trip from the SYNC it answers (sent at `sync_us`) to its receipt exceeds the
+    /// least seen by more than the margin (`[service.can] round_trip_margin_s`): the node
+    /// latched its reading somewhere in that round trip, at an instant the service does not
+    /// know, so its samples are rejected (and counted), not stamped with the SYNC.
+    SlowRoundTrip {
+        /// The SYNC's time, µs (less the link's latency).
+        sync_us: u64,
+        /// The round trip, µs.
+        rtt_us: u64,
+        /// The least round trip seen for the TPDO's COB-ID, µs.
+        least_us: u64,
+    },
 }
 
 /// The SYNCs the service sent and the stamps of the TPDOs that answer them.
@@ -301,6 +347,10 @@ pub struct SyncClock {
     seq: u64,
     counter: u8,
     late: u64,
+    /// TPDOs rejected as [`Stamp::SlowRoundTrip`].
+    slow: u64,
+    /// Per COB-ID, the least round trip from a SYNC to a TPDO taking its time, µs.
+    least_rtt: Vec<(u16, u64)>,
     /// Per TPDO answering every SYNC (`tpdo_sync` with `every = 1`): the number of the SYNC
     /// its last frame was taken to answer, and how many SYNCs before the last one that was.
     answers: Vec<(u16, u64, u64)>,
@@ -322,6 +372,43 @@ impl SyncClock {
     #[cfg(test)]
     fn late(&self) -> u64 {
         self.late
+    }
+
+    /// TPDOs rejected as [`Stamp::SlowRoundTrip`].
+    #[cfg(test)]
+    fn slow_round_trips(&self) -> u64 {
+        self.slow
+    }
+
+    /// The least round trip seen from a SYNC to a TPDO with COB-ID `cob_id` that took the
+    /// SYNC's time (or was rejected for its round trip), µs.
+    #[cfg(test)]
+    fn least_round_trip_us(&self, cob_id: u16) -> Option<u64> {
+        self.least_rtt
+            .iter()
+            .find(|(c, _)| *c == cob_id)
+            .map(|(_, l)| *l)
+    }
+
+    /// The round trip `rtt_us` of a TPDO with `cob_id` taking a SYNC's time: the least seen
+    /// updated with it, and whether it exceeds that by more than the margin (then it is
+    /// counted as slow), with the least.
+    fn slow_round_trip(&mut self, cob_id: u16, rtt_us: u64) -> Option<u64> {
+        let least = match self.least_rtt.iter_mut().find(|(c, _)| *c == cob_id) {
+            Some((_, l)) => {
+                *l = (*l).min(rtt_us);
+                *l
+            }
+            None => {
+                self.least_rtt.push((cob_id, rtt_us));
+                rtt_us
+            }
+        };
+        let margin = self.config.round_trip_margin_us?;
+        (rtt_us > least.saturating_add(margin)).then(|| {
+            self.slow += 1;
+            least
+        })
     }
 
     /// The oldest a SYNC may be at a TPDO's receipt for the TPDO to take its time: four SYNC
@@ -372,6 +459,15 @@ impl SyncClock {
         let latency = self.config.latency_us;
         match self.stamp_unshifted(cob_id, t_rx_us, cut_us.saturating_add(latency)) {
             Stamp::Late => Stamp::Late,
+            Stamp::SlowRoundTrip {
+                sync_us,
+                rtt_us,
+                least_us,
+            } => Stamp::SlowRoundTrip {
+                sync_us: sync_us - latency,
+                rtt_us,
+                least_us,
+            },
             Stamp::Sync(t) => Stamp::Sync(t - latency),
             Stamp::Receipt(t) if t.saturating_sub(latency) < cut_us => {
                 self.late += 1;
@@ -419,6 +515,14 @@ impl SyncClock {
         if s.t_us < cut_us {
             self.late += 1;
             return Stamp::Late;
+        }
+        let rtt_us = t_rx_us.saturating_sub(s.t_us);
+        if let Some(least_us) = self.slow_round_trip(cob_id, rtt_us) {
+            return Stamp::SlowRoundTrip {
+                sync_us: s.t_us,
+                rtt_us,
+                least_us,
+            };
         }
         Stamp::Sync(s.t_us)
     }
@@ -547,6 +651,7 @@ mod sync_tests {
             tpdos,
             period_us: 4000,
             latency_us: 0,
+            round_trip_margin_us: None,
         })
     }
 
@@ -788,6 +893,159 @@ mod sync_tests {
         assert_eq!(c.stamp(ENC, 53_100, 0), Stamp::Sync(49_000));
         c.sent(57_000);
         assert_eq!(c.stamp(ENC, 57_100, 0), Stamp::Sync(57_000));
+    }
+
+    fn margin_clock(margin_us: Option<u64>, tpdos: Vec<TpdoSync>) -> SyncClock {
+        SyncClock::new(SyncStamping {
+            mode: CanStamp::Sync,
+            period_us: 4000,
+            tpdos,
+            round_trip_margin_us: margin_us,
+            ..SyncStamping::default()
+        })
+    }
+
+    /// A TPDO whose round trip from its SYNC exceeds the least seen (for its COB-ID) by more
+    /// than the margin is rejected and counted, with its SYNC, round trip and the least; one
+    /// within it is stamped with its SYNC as before; the least is kept per COB-ID.
+    #[test]
+    fn a_tpdo_with_a_long_round_trip_is_rejected_and_counted() {
+        let mut c = margin_clock(Some(1000), Vec::new());
+        c.sent(10_000);
+        // The first round trip (600 µs) is the least so far: kept.
+        assert_eq!(c.stamp(ENC, 10_600, 0), Stamp::Sync(10_000));
+        assert_eq!(c.least_round_trip_us(ENC), Some(600));
+        c.sent(14_000);
+        // 400 µs: a new least, kept; 1400 µs = least + margin: kept (not beyond).
+        assert_eq!(c.stamp(ENC, 14_400, 0), Stamp::Sync(14_000));
+        assert_eq!(
+            c.stamp(ACC, 15_400, 0),
+            Stamp::Sync(14_000),
+            "ACC's own least"
+        );
+        c.sent(18_000);
+        assert_eq!(c.stamp(ENC, 19_400, 0), Stamp::Sync(18_000));
+        c.sent(22_000);
+        // 1401 µs: beyond the least (400) by more than the margin.
+        assert_eq!(
+            c.stamp(ENC, 23_401, 0),
+            Stamp::SlowRoundTrip {
+                sync_us: 22_000,
+                rtt_us: 1401,
+                least_us: 400
+            }
+        );
+        // The accelerometer's least is its own (1400 µs): 2300 µs is within its margin.
+        assert_eq!(c.stamp(ACC, 24_300, 0), Stamp::Sync(22_000));
+        assert_eq!(c.least_round_trip_us(ACC), Some(1400));
+        assert_eq!((c.slow_round_trips(), c.late()), (1, 0));
+        // A late one is late (dropped for its window), not judged for its round trip.
+        c.sent(26_000);
+        assert_eq!(c.stamp(ENC, 30_000, 27_000), Stamp::Late);
+        assert_eq!((c.slow_round_trips(), c.late()), (1, 1));
+    }
+
+    /// Without a margin nothing is rejected for its round trip (the check off, and recordings
+    /// made before it), and a receipt stamp is never judged.
+    #[test]
+    fn without_a_margin_no_round_trip_is_rejected() {
+        let mut c = margin_clock(None, Vec::new());
+        c.sent(1000);
+        assert_eq!(c.stamp(ENC, 1100, 0), Stamp::Sync(1000));
+        c.sent(5000);
+        assert_eq!(c.stamp(ENC, 8900, 0), Stamp::Sync(5000));
+        assert_eq!(c.slow_round_trips(), 0);
+        let mut r = SyncClock::new(SyncStamping {
+            mode: CanStamp::Receipt,
+            period_us: 4000,
+            round_trip_margin_us: Some(100),
+            ..SyncStamping::default()
+        });
+        r.sent(1000);
+        assert_eq!(r.stamp(ENC, 1050, 0), Stamp::Receipt(1050));
+        assert_eq!(r.stamp(ENC, 3000, 0), Stamp::Receipt(3000));
+    }
+
+    /// The link's latency shifts the rejected TPDO's SYNC time as it shifts a kept one's.
+    #[test]
+    fn a_rejected_tpdo_names_its_shifted_sync() {
+        let mut c = SyncClock::new(SyncStamping {
+            mode: CanStamp::Sync,
+            period_us: 4000,
+            latency_us: 300,
+            round_trip_margin_us: Some(500),
+            ..SyncStamping::default()
+        });
+        c.sent(1000);
+        assert_eq!(c.stamp(ENC, 1200, 0), Stamp::Sync(700));
+        c.sent(5000);
+        assert_eq!(
+            c.stamp(ENC, 5701, 0),
+            Stamp::SlowRoundTrip {
+                sync_us: 4700,
+                rtt_us: 701,
+                least_us: 200
+            }
+        );
+    }
+
+    /// Replay, registering the recorded SYNCs and stamping the recorded receipts in their
+    /// order, makes the same decisions (the least round trip included) as live did.
+    #[test]
+    fn replay_rejects_the_same_round_trips_as_live() {
+        let every1 = TpdoSync {
+            cob_id: ENC,
+            every: 1,
+            start: 1,
+        };
+        let mut live = margin_clock(Some(1500), vec![every1]);
+        let mut replay = margin_clock(Some(1500), vec![every1]);
+        let mut x = 99u64;
+        let mut decisions = Vec::new();
+        for k in 0..2000u64 {
+            let t = 4000 * k;
+            let c = live.sent(t);
+            replay.replayed(t, c);
+            // A heavy-tailed round trip: mostly 0.3–1.3 ms, now and then up to 9 ms.
+            x = x.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+            let tail = if (x >> 59) == 0 { (x >> 40) % 8000 } else { 0 };
+            let rtt = 300 + (x >> 33) % 1000 + tail;
+            for cob in [ENC, ACC] {
+                let a = live.stamp(cob, t + rtt, 0);
+                assert_eq!(a, replay.stamp(cob, t + rtt, 0), "SYNC {k}");
+                decisions.push(a);
+            }
+        }
+        let slow = decisions
+            .iter()
+            .filter(|d| matches!(d, Stamp::SlowRoundTrip { .. }))
+            .count();
+        assert!(slow > 50 && slow < 400, "{slow} rejected");
+        assert_eq!(live.slow_round_trips(), slow as u64);
+        assert_eq!(replay.slow_round_trips(), slow as u64);
+    }
+
+    /// The store counts the rejected samples by the window their SYNC falls in.
+    #[test]
+    fn the_store_counts_rejected_samples_by_their_window() {
+        let mut st = SampleStore::new([50_000; 4], 1_000_000);
+        st.reject(Channel::Encoder, 12_000);
+        st.reject(Channel::Encoder, 4_000);
+        st.reject(Channel::Tangential, 4_000);
+        assert_eq!(st.rejected_in(Channel::Encoder, 0, 10_000), 1);
+        assert_eq!(st.rejected_in(Channel::Encoder, 4_000, 12_000), 1);
+        assert_eq!(st.rejected_in(Channel::Encoder, 4_001, 12_001), 1);
+        assert_eq!(st.rejected_in(Channel::Encoder, 0, 20_000), 2);
+        assert_eq!(st.rejected_in(Channel::Tangential, 0, 20_000), 1);
+        assert_eq!(st.rejected_in(Channel::Gyro, 0, 20_000), 0);
+        assert_eq!(
+            st.rejected_in(Channel::Encoder, 20_000, 0),
+            0,
+            "an empty span"
+        );
+        // Kept as long as the samples.
+        st.reject(Channel::Encoder, 2_000_000);
+        assert_eq!(st.rejected_in(Channel::Encoder, 0, 2_000_001), 1);
     }
 
     /// Replay registers the recorded SYNCs with their recorded counters, and stamps as live.

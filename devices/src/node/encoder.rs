@@ -82,7 +82,17 @@ impl EncoderRole {
 
     /// Latches the reading of the instant `at`: the encoder read at the true angle there (no
     /// reading, sent as 0, when the bench has no truth there).
+    ///
+    /// Traced (target `ratebench_devices::latch`, level trace) with the instant and the true
+    /// angle, so a run's latch instants can be set against the service's stamps (issue 14).
     pub(super) fn latch(&mut self, at: Instant) {
+        tracing::trace!(
+            target: "ratebench_devices::latch",
+            at = ?at,
+            now = ?Instant::now(),
+            theta = self.sampler.truth(at).map(|t| t.theta_rad),
+            "encoder latch"
+        );
         self.latched = match self.sampler.truth(at) {
             Some(t) => Latched {
                 angle_rad: self.sampler.bank.encoder_unwrapped(t.theta_rad),

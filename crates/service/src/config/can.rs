@@ -3,7 +3,10 @@
 use ratebench_core::config::{Checker, ConfigError};
 use ratebench_core::{BenchConfig, Channel};
 
-use super::{CanConfig, MAX_LATENCY_S, ServiceConfig, boot, is_label};
+use super::{
+    CanConfig, MAX_LATENCY_S, MAX_ROUND_TRIP_MARGIN_S, MIN_ROUND_TRIP_MARGIN_S, ServiceConfig,
+    boot, is_label,
+};
 
 /// A link's `latency_s`: 0 to [`MAX_LATENCY_S`].
 pub(super) fn check_latency(c: &Checker, latency_s: f64) -> Result<(), ConfigError> {
@@ -32,6 +35,15 @@ pub(super) fn check_can(
         "1 Hz to the control rate",
     )?;
     check_latency(&cc, can.latency_s)?;
+    let m = can.round_trip_margin_s;
+    cc.check(
+        m == 0.0 || (MIN_ROUND_TRIP_MARGIN_S..=MAX_ROUND_TRIP_MARGIN_S).contains(&m),
+        "round_trip_margin_s",
+        m,
+        &format!(
+            "0 (no round-trip check) or {MIN_ROUND_TRIP_MARGIN_S} to {MAX_ROUND_TRIP_MARGIN_S} s"
+        ),
+    )?;
     let n = can.sync_counter;
     cc.check(
         n == 0 || (2..=240).contains(&n),

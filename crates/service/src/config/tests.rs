@@ -118,6 +118,22 @@ fn bad_values_name_their_key() {
             "service.estimator.window_lag_s",
         ),
         ("[service.can]\nlatency_s = 0.2", "service.can.latency_s"),
+        (
+            "[service.can]\nround_trip_margin_s = 5e-5",
+            "service.can.round_trip_margin_s",
+        ),
+        (
+            "[service.can]\nround_trip_margin_s = -0.001",
+            "service.can.round_trip_margin_s",
+        ),
+        (
+            "[service.can]\nround_trip_margin_s = 2.0",
+            "service.can.round_trip_margin_s",
+        ),
+        (
+            "[service.can]\nround_trip_margin_s = nan",
+            "service.can.round_trip_margin_s",
+        ),
         ("[service.can]\nlatency_s = -1e-4", "service.can.latency_s"),
         (
             "[[service.serial]]\npath = \"/dev/x\"\nlatency_s = inf",
@@ -269,6 +285,14 @@ fn can_stamping_keys_reach_the_dispatcher() {
     let d = crate::links::CanDispatch::from_settings(&settings("[service.can]").unwrap()).unwrap();
     assert_eq!(d.stamping.mode, crate::samples::CanStamp::Sync);
     assert_eq!(d.stamping.counter_overflow, 0);
+    // The round-trip margin: 2 ms by default, in µs; 0 turns the check off.
+    assert_eq!(d.stamping.round_trip_margin_us, Some(2000));
+    let off = settings("[service.can]\nround_trip_margin_s = 0").unwrap();
+    let d = crate::links::CanDispatch::from_settings(&off).unwrap();
+    assert_eq!(d.stamping.round_trip_margin_us, None);
+    let m = settings("[service.can]\nround_trip_margin_s = 0.0035").unwrap();
+    let d = crate::links::CanDispatch::from_settings(&m).unwrap();
+    assert_eq!(d.stamping.round_trip_margin_us, Some(3500));
     let e = settings("[service.can]\nstamp = \"later\"")
         .unwrap_err()
         .to_string();

@@ -20,7 +20,9 @@
 //!   millisecond of its monotonic epoch; the CAN log's time stamps less it are the service's
 //!   times exactly) and `epoch_utc` (the same, readable), `can_stamps` (with a CAN link: how
 //!   its samples were stamped, `"sync"` or `"receipt"`; a recording without it was stamped on
-//!   receipt), `window_lag_us` (how long before it was cut each window of `estimates.csv`
+//!   receipt), `round_trip_margin_us` (with a CAN link whose `round_trip_margin_s` is not 0:
+//!   the margin over the least round trip beyond which a TPDO was rejected; a recording
+//!   without it rejected none for its round trip), `window_lag_us` (how long before it was cut each window of `estimates.csv`
 //!   ended, `[service.estimator] window_lag_s`; a recording without it had no lag: replay
 //!   finds the window cut before each input from the window ends and this lag), and
 //!   `finished = false`; at a clean end `finished = true` and how many entries
@@ -260,17 +262,25 @@ fn write_atomic(path: &Path, text: &str) -> Result<(), ServiceError> {
 }
 
 /// The text of a new recording's `meta.toml`; `can_stamps` is how its CAN samples were
-/// stamped (`[service.can] stamp`), when it has a CAN link.
+/// stamped (`[service.can] stamp`) and the round-trip margin they were judged by
+/// (`round_trip_margin_s`, µs; `None`, off), when it has a CAN link.
 fn meta_text(
     source: &Path,
     epoch_unix_us: u64,
-    can_stamps: Option<CanStamp>,
+    can_stamps: Option<(CanStamp, Option<u64>)>,
     window_lag_us: u64,
 ) -> String {
-    let stamps = can_stamps.map_or(String::new(), |s| {
+    let stamps = can_stamps.map_or(String::new(), |(s, margin)| {
+        let margin = margin.map_or(String::new(), |m| {
+            format!(
+                "# TPDOs whose round trip from their SYNC exceeded the least seen by more than\n\
+                 # this (µs, [service.can] round_trip_margin_s) were rejected.\n\
+                 round_trip_margin_us = {m}\n"
+            )
+        });
         format!(
             "# CAN samples stamped by the SYNC they answer (\"sync\") or on receipt.\n\
-             can_stamps = \"{}\"\n",
+             can_stamps = \"{}\"\n{margin}",
             s.name()
         )
     });
@@ -333,7 +343,11 @@ impl Recorder {
             .duration_since(UNIX_EPOCH)
             .map(|d| d.as_micros() as u64)
             .map_err(|e| rec_err(dir, format!("the system clock is before 1970: {e}")))?;
-        let stamps = settings.service.can.as_ref().map(|c| c.stamp);
+        let stamps = settings
+            .service
+            .can
+            .as_ref()
+            .map(|c| (c.stamp, c.round_trip_margin_us()));
         write_atomic(
             &dir.join(META_TOML),
             &meta_text(&source, epoch_unix_us, stamps, settings.window_lag_us()),

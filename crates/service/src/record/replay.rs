@@ -62,6 +62,9 @@ struct Meta {
     /// How long before they were cut the windows ended (`window_lag_us`; absent: 0, as
     /// before the window lag).
     window_lag_us: u64,
+    /// The margin over the least round trip beyond which a TPDO was rejected
+    /// (`round_trip_margin_us`; absent: none was, as before the check).
+    round_trip_margin_us: Option<u64>,
 }
 
 fn read_meta(dir: &Path, notes: &mut Vec<String>) -> Result<Meta, ServiceError> {
@@ -79,6 +82,7 @@ fn read_meta(dir: &Path, notes: &mut Vec<String>) -> Result<Meta, ServiceError> 
                 epoch_unix_us: 0,
                 can_stamps: CanStamp::Receipt,
                 window_lag_us: 0,
+                round_trip_margin_us: None,
             });
         }
         Err(e) => return Err(rec_err(&path, e)),
@@ -106,6 +110,7 @@ fn read_meta(dir: &Path, notes: &mut Vec<String>) -> Result<Meta, ServiceError> 
         // the service's times.
         epoch_unix_us: uint("epoch_unix_us")?.unwrap_or(0),
         window_lag_us: uint("window_lag_us")?.unwrap_or(0),
+        round_trip_margin_us: uint("round_trip_margin_us")?,
         can_stamps: match t.get("can_stamps") {
             None => CanStamp::Receipt,
             Some(v) => match v.as_str() {
@@ -136,6 +141,10 @@ fn to_us(s: &str) -> Option<u64> {
     let v: f64 = s.parse().ok()?;
     (v.is_finite() && v >= 0.0).then(|| (v * 1e6).round() as u64)
 }
+
+/// How a recording's CAN samples were stamped, and the round-trip margin they were judged by
+/// (µs; `None`, none).
+type Stamping = (CanStamp, Option<u64>);
 
 /// The recorded window ends in the order they were cut, and the lag they were cut with, µs:
 /// what [`cut_before`] needs.
@@ -202,14 +211,16 @@ fn read_serial(
 fn read_can(
     dir: &Path,
     settings: &Settings,
-    (link, epoch_unix_us, mode, cuts): (&str, u64, CanStamp, Cuts<'_>),
+    (link, epoch_unix_us, (mode, margin), cuts): (&str, u64, Stamping, Cuts<'_>),
     samples: &mut Vec<Sample>,
     notes: &mut Vec<String>,
 ) -> Result<InputEnd, ServiceError> {
     let name = can_file(link);
     let path = dir.join(&name);
     let complete = open_complete(&path)?;
-    let mut dispatch = CanDispatch::from_settings(settings)?.with_mode(mode);
+    let mut dispatch = CanDispatch::from_settings(settings)?
+        .with_mode(mode)
+        .with_round_trip_margin(margin);
     let mut clock = SyncClock::new(dispatch.stamping.clone());
     let mut reader = ratebench_candump::Reader::<_, CanFrame>::new(complete.reader);
     let mut last = 0;
@@ -269,7 +280,7 @@ fn read_can(
 fn read_inputs(
     dir: &Path,
     settings: &Settings,
-    (epoch_unix_us, can_stamps, cuts): (u64, CanStamp, Cuts<'_>),
+    (epoch_unix_us, can_stamps, cuts): (u64, Stamping, Cuts<'_>),
     notes: &mut Vec<String>,
 ) -> Result<(SampleStore, Vec<InputEnd>), ServiceError> {
     let mut store = SampleStore::new(settings.timeouts_us(), u64::MAX);
@@ -328,7 +339,7 @@ pub fn replay(
         settings,
         (
             meta.epoch_unix_us,
-            meta.can_stamps,
+            (meta.can_stamps, meta.round_trip_margin_us),
             (&window_ends, meta.window_lag_us),
         ),
         &mut notes,

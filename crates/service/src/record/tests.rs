@@ -535,3 +535,60 @@ async fn a_window_lag_replays_bit_for_bit() {
     let r = replay_with_meta(dir.path(), &with, &s, &bench).unwrap();
     assert!(r.differing > 0, "the lag changes nothing: {r:?}");
 }
+
+/// The round-trip check (issue 14) replays bit for bit: `meta.toml` keeps the margin, and
+/// replay rejects the same TPDOs from the recorded SYNC and receipt times. With a margin of
+/// 100 µs over the least round trip the real-time test bench's host jitter trips it; the
+/// recording counted as if without the check then gives other estimates. Prints how many
+/// encoder TPDOs were beyond the margin (found from the log: its SYNCs and receipts).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn round_trip_rejections_replay_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = crate::testbench::BENCH.replace(
+        "[service.can]\n",
+        "[service.can]\nsync_rate_hz = 500\nround_trip_margin_s = 1e-4\n",
+    );
+    let (s, bench) = record_real(dir.path(), &text, 1500).await;
+    assert_eq!(
+        meta_value(dir.path(), "round_trip_margin_us").and_then(|v| v.as_integer()),
+        Some(100)
+    );
+    replays_bit_for_bit(dir.path(), &s, &bench);
+    // The encoder's round trips, from the log: receipt less the last SYNC sent before it.
+    let epoch = meta_value(dir.path(), "epoch_unix_us")
+        .and_then(|v| v.as_integer())
+        .unwrap() as u64;
+    let log = std::fs::read_to_string(dir.path().join("can-can0.log")).unwrap();
+    let (mut last_sync, mut least, mut slow, mut answered) = (None, u64::MAX, 0, 0);
+    for l in log.lines() {
+        let t = l[1..l.find(')').unwrap()]
+            .replace('.', "")
+            .parse::<u64>()
+            .unwrap()
+            - epoch;
+        if l.contains(" can0 080#") && l.ends_with(" T") {
+            last_sync = Some(t);
+        } else if l.contains(" can0 185#") && l.ends_with(" R") {
+            let Some(s) = last_sync.filter(|s| *s <= t) else {
+                continue;
+            };
+            answered += 1;
+            least = least.min(t - s);
+            slow += u64::from(t - s > least + 100);
+        }
+    }
+    println!(
+        "{slow} of {answered} encoder TPDOs beyond the least round trip ({least} µs) + 100 µs"
+    );
+    assert!(answered > 300, "{answered} encoder TPDOs");
+    if slow > 0 {
+        let m = std::fs::read_to_string(dir.path().join(META_TOML)).unwrap();
+        let without: String = m
+            .lines()
+            .filter(|l| !l.starts_with("round_trip_margin_us"))
+            .map(|l| format!("{l}\n"))
+            .collect();
+        let r = replay_with_meta(dir.path(), &without, &s, &bench).unwrap();
+        assert!(r.differing > 0, "the rejections change nothing: {r:?}");
+    }
+}

@@ -95,6 +95,7 @@ pub(super) async fn can_task(
     let mut reader = Reader {
         owner: shared.clone(),
         late_logged: false,
+        slow_logged: false,
         shared: &shared,
         name: &name,
         dispatch,
@@ -185,12 +186,25 @@ fn sync_sent(shared: &Shared, f: CanFrame) -> CanFrame {
     f
 }
 
+/// The channels of the samples in `msg` (at most the accelerometer's two and the encoder).
+fn sample_channels(msg: &CanMessage) -> [Option<ratebench_core::Channel>; 3] {
+    let mut out = [None; 3];
+    if let CanMessage::Samples(s) = msg {
+        for (o, s) in out.iter_mut().zip(s) {
+            *o = Some(s.channel);
+        }
+    }
+    out
+}
+
 /// The receiving side of the CAN link, kept across reopenings.
 struct Reader<'a> {
     /// The shared state, for the writer task.
     owner: Arc<Shared>,
     /// Whether a late TPDO was logged (once per run; each is counted).
     late_logged: bool,
+    /// Whether a TPDO with a slow round trip was logged (once per run; each is counted).
+    slow_logged: bool,
     shared: &'a Shared,
     name: &'a str,
     dispatch: CanDispatch,
@@ -250,10 +264,16 @@ impl Reader<'_> {
             let arrived = shared.now_us();
             let t_us = store.receipt(shared.us_since_epoch(at).min(arrived));
             let mut msg = self.dispatch.dispatch(frame, t_us);
+            let channels = sample_channels(&msg);
             let stamp = stamp_samples(&mut store.sync, frame, (t_us, cut), &mut msg);
             if let CanMessage::Samples(s) = &msg {
                 for s in s {
                     store.push(*s);
+                }
+            }
+            if let Some(Stamp::SlowRoundTrip { sync_us, .. }) = stamp {
+                for c in channels.into_iter().flatten() {
+                    store.reject(c, sync_us);
                 }
             }
             if let Some(r) = &shared.recorder {
@@ -275,6 +295,25 @@ impl Reader<'_> {
                     "a TPDO came after the window of the SYNC it answers was cut: its samples \
                      are dropped (counted in ratebench_link_late_frames_total; logged once; \
                      see service.estimator.window_lag_s)"
+                );
+            }
+        }
+        if let Some(Stamp::SlowRoundTrip {
+            rtt_us, least_us, ..
+        }) = stamp
+        {
+            m.link_slow_round_trip_frames.with_label_values(&l).inc();
+            if !self.slow_logged {
+                self.slow_logged = true;
+                tracing::warn!(
+                    link = %self.name,
+                    cob_id = format!("{:#05x}", standard_data_id(frame).unwrap_or(0)),
+                    rtt_us,
+                    least_us,
+                    "a TPDO came back from its SYNC more than service.can.round_trip_margin_s \
+                     after the least round trip seen: its node latched it at an instant not \
+                     known, so its samples are rejected (counted in \
+                     ratebench_link_slow_round_trip_frames_total; logged once)"
                 );
             }
         }
