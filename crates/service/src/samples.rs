@@ -340,6 +340,17 @@ pub enum Stamp {
 /// plus the lag is before its receipt time ([`cut_before`]): the
 /// decision depends on the recorded SYNCs, receipt times and window ends only, and replay makes
 /// it again exactly as live did.
+///
+/// The round trip (issue 14): the node latched its reading when the SYNC reached it, somewhere
+/// between the SYNC's hand-over (the stamp) and the TPDO's receipt, on any bus. The clock keeps
+/// per COB-ID the least round trip from the SYNC a TPDO takes the time of to its receipt; one
+/// more than [`SyncStamping::round_trip_margin_us`] above it is [`Stamp::SlowRoundTrip`],
+/// rejected: its latch instant is not known, up to its round trip after the stamp. Measured on
+/// the virtual bench (its latch instants traced against the recording), the latch of a TPDO
+/// stamped with the SYNC it answered came after the stamp, and its delay correlated with the
+/// round trip (0.66 to 0.72); the round trip does not tell a TPDO the node sent on the next
+/// SYNC's time (see above). The least and the decision depend on the recorded SYNC and
+/// receipt times only, in their recorded order, so replay decides the same.
 #[derive(Debug, Clone, Default)]
 pub struct SyncClock {
     config: SyncStamping,

@@ -19,7 +19,11 @@
 //! SYNC falls before that end came too late for its window and is dropped, counted in
 //! `ratebench_link_late_frames_total` (the window lag, `[service.estimator] window_lag_s`,
 //! gives the frames time to arrive; `ratebench_link_stamp_delay_seconds` is how late they
-//! arrive). The link's `latency_s` is subtracted from every stamp. The writer records the SYNC (with its time and
+//! arrive). A TPDO whose round trip from its SYNC exceeds the least seen by more than
+//! `round_trip_margin_s` was latched at an instant the service does not know: its samples are
+//! rejected, counted in `ratebench_link_slow_round_trip_frames_total` (logged once), and kept by
+//! their SYNC's time in the store ([`crate::samples::SampleStore::rejected_in`]). The link's
+//! `latency_s` is subtracted from every stamp. The writer records the SYNC (with its time and
 //! counter) and the reader each frame it read while they hold the lock, so the recording keeps
 //! the order the stamps were decided in, and replay decides them again in that order, the cuts
 //! found from the recorded window ends.
