@@ -537,7 +537,7 @@ pub struct CanConfig {
     /// A TPDO whose round trip from the SYNC it answers to its receipt exceeds the least
     /// seen by more than this, s, is rejected (its latch instant is not known): 0 turns the
     /// check off (`docs/config.md`, "CAN time stamps").
-    #[serde(default = "default_round_trip_margin")]
+    #[serde(default = "can::default_round_trip_margin")]
     pub round_trip_margin_s: f64,
     /// The CiA 406 encoder node.
     #[serde(default)]
@@ -563,17 +563,6 @@ pub struct CanConfig {
     pub sdo_timeout_ms: u32,
 }
 
-/// `[service.can] round_trip_margin_s`'s default, s.
-pub const DEFAULT_ROUND_TRIP_MARGIN_S: f64 = 2e-3;
-/// The largest `[service.can] round_trip_margin_s`, s.
-pub const MAX_ROUND_TRIP_MARGIN_S: f64 = 1.0;
-/// The smallest non-zero `[service.can] round_trip_margin_s`, s.
-pub const MIN_ROUND_TRIP_MARGIN_S: f64 = 1e-4;
-
-fn default_round_trip_margin() -> f64 {
-    DEFAULT_ROUND_TRIP_MARGIN_S
-}
-
 fn default_boot_timeout() -> f64 {
     10.0
 }
@@ -582,11 +571,6 @@ fn default_sdo_timeout() -> u32 {
 }
 
 impl CanConfig {
-    /// `round_trip_margin_s` in µs, `None` when it is 0 (the check off).
-    pub fn round_trip_margin_us(&self) -> Option<u64> {
-        (self.round_trip_margin_s > 0.0).then(|| (self.round_trip_margin_s * 1e6).round() as u64)
-    }
-
     /// The boot-up timing of this configuration.
     pub fn boot_options(&self) -> BootOptions {
         BootOptions {

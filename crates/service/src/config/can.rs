@@ -3,10 +3,25 @@
 use ratebench_core::config::{Checker, ConfigError};
 use ratebench_core::{BenchConfig, Channel};
 
-use super::{
-    CanConfig, MAX_LATENCY_S, MAX_ROUND_TRIP_MARGIN_S, MIN_ROUND_TRIP_MARGIN_S, ServiceConfig,
-    boot, is_label,
-};
+use super::{CanConfig, MAX_LATENCY_S, ServiceConfig, boot, is_label};
+
+/// `[service.can] round_trip_margin_s`'s default, s.
+pub const DEFAULT_ROUND_TRIP_MARGIN_S: f64 = 2e-3;
+/// The largest `[service.can] round_trip_margin_s`, s.
+pub const MAX_ROUND_TRIP_MARGIN_S: f64 = 1.0;
+/// The smallest non-zero `[service.can] round_trip_margin_s`, s.
+pub const MIN_ROUND_TRIP_MARGIN_S: f64 = 1e-4;
+
+pub(super) fn default_round_trip_margin() -> f64 {
+    DEFAULT_ROUND_TRIP_MARGIN_S
+}
+
+impl CanConfig {
+    /// `round_trip_margin_s` in µs, `None` when it is 0 (the check off).
+    pub fn round_trip_margin_us(&self) -> Option<u64> {
+        (self.round_trip_margin_s > 0.0).then(|| (self.round_trip_margin_s * 1e6).round() as u64)
+    }
+}
 
 /// A link's `latency_s`: 0 to [`MAX_LATENCY_S`].
 pub(super) fn check_latency(c: &Checker, latency_s: f64) -> Result<(), ConfigError> {
