@@ -213,6 +213,10 @@ const CHANNEL_REJECTED_WINDOWS: Def = Def {
 };
 /// The `reason` label values of `ratebench_channel_rejected_samples_total`.
 pub const SAMPLE_REJECTION_REASONS: [&str; 3] = ["out_of_range", "stuck", "spike"];
+/// The `reason` label of `ratebench_channel_rejected_samples_total` for the samples of CAN
+/// frames whose SYNC round trip exceeded the least by `round_trip_margin_s` (refused by the
+/// service's stamping, not by the estimator).
+pub const SLOW_ROUND_TRIP: &str = "slow_round_trip";
 /// The `reason` label values of `ratebench_channel_rejected_windows_total`.
 pub const WINDOW_REJECTION_REASONS: [&str; 2] = ["edge_suspect", "inconsistent"];
 /// `ratebench_link_frames_total`.
@@ -532,7 +536,10 @@ impl Metrics {
             for reason in ["stale", "estimator", "too_few_samples"] {
                 m.channel_rejections.with_label_values(&[n, reason]);
             }
-            for reason in SAMPLE_REJECTION_REASONS {
+            for reason in SAMPLE_REJECTION_REASONS
+                .into_iter()
+                .chain([SLOW_ROUND_TRIP])
+            {
                 m.channel_rejected_samples.with_label_values(&[n, reason]);
             }
             for reason in WINDOW_REJECTION_REASONS {
@@ -633,6 +640,19 @@ impl Metrics {
                 self.channel_rejected_windows
                     .with_label_values(&[n, reason])
                     .inc_by(v);
+            }
+        }
+    }
+
+    /// Adds a window's samples refused for a slow SYNC round trip, per channel (indexed by
+    /// [`Channel::index`]), to `ratebench_channel_rejected_samples_total{reason="slow_round_trip"}`.
+    pub fn add_slow_round_trip(&self, counts: &[usize; 4]) {
+        for c in Channel::ALL {
+            let k = counts[c.index()];
+            if k > 0 {
+                self.channel_rejected_samples
+                    .with_label_values(&[c.name(), SLOW_ROUND_TRIP])
+                    .inc_by(k as u64);
             }
         }
     }
@@ -786,6 +806,8 @@ mod tests {
         b.spikes[Channel::Gyro.index()] = 7;
         b.edge_suspect[Channel::Tangential.index()] = 1;
         m.add_rejections(&b.since(&a));
+        m.add_slow_round_trip(&[0, 0, 0, 4]);
+        m.add_slow_round_trip(&[0, 0, 0, 2]);
         let text = encode(&r);
         let s = |c: &str, reason: &str| {
             value(
@@ -807,6 +829,8 @@ mod tests {
         assert_eq!(s("gyro", "spike"), 7.0);
         assert_eq!(s("gyro", "out_of_range"), 0.0);
         assert_eq!(s("centripetal", "spike"), 0.0);
+        assert_eq!(s("encoder", "slow_round_trip"), 6.0);
+        assert_eq!(s("tangential", "slow_round_trip"), 0.0, "preset at 0");
         assert_eq!(w("encoder", "inconsistent"), 5.0);
         assert_eq!(w("tangential", "edge_suspect"), 1.0);
         assert_eq!(w("gyro", "inconsistent"), 0.0);

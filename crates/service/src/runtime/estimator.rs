@@ -171,6 +171,8 @@ struct Cut {
     newest: Option<u64>,
     fresh: [bool; 4],
     seen: [bool; 4],
+    /// Per channel, the samples in the window refused for a slow SYNC round trip.
+    slow_round_trip: [usize; 4],
     control_job: Option<super::control_window::ControlJob>,
 }
 
@@ -224,6 +226,7 @@ fn cut(
     let (rows, newest) = store.window(t_start, t_end);
     let fresh = Channel::ALL.map(|c| store.fresh(c, t_end));
     let seen = Channel::ALL.map(|c| store.last_before(c, t_end).is_some());
+    let slow_round_trip = Channel::ALL.map(|c| store.rejected_in(c, t_start, t_end));
     // The control window ends at now, and does not cut the store.
     let control_job = control.and_then(|c| c.cut(&store, cut_at));
     Some(Cut {
@@ -234,6 +237,7 @@ fn cut(
         newest,
         fresh,
         seen,
+        slow_round_trip,
         control_job,
     })
 }
@@ -295,6 +299,7 @@ pub(super) async fn estimator_task(
             continue;
         };
         last_end = Some(cut.t_end);
+        m.add_slow_round_trip(&cut.slow_round_trip);
         let job = tokio::task::spawn_blocking(move || {
             // The control window first: the controller waits for it, the certified window's
             // age for the safety checks counts from its cut either way.
