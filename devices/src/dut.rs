@@ -1,9 +1,9 @@
 //! A virtual gyro under test (DUT) on its own pty: the second gyro a rate test calibrates
 //! against the table (`ratebench sequence run --virtual`).
 //!
-//! It reads the simulated table's true rate ([`TrueState::omega_rad_s`]) at its own data rate,
-//! on its own thread, and writes one plain ASCII line per sample, `t,rate` (its own time stamp,
-//! s, and its output) or `rate`, in the unit of [`DutConfig::unit`]; or, with
+//! It samples the simulated table's true rate at its own data rate, on its own thread, and
+//! writes one plain ASCII line per sample, `t,rate` (its own time stamp, s, and its output) or
+//! `rate`, in the unit of [`DutConfig::unit`]; or, with
 //! `format = "kvh"`, one KVH 1775 format B frame per sample (its time stamp in µs, its output
 //! as the gyro Z field's rate, in the unit's angle: rad or deg; the other fields 0, every
 //! status bit valid). Its output, for an input
@@ -20,6 +20,19 @@
 //! noise-free part, for a test that knows the DUT's true parameters. The noise is drawn from
 //! `seed` (ChaCha8), so a run is reproducible up to the table's own motion.
 //!
+//! # Its clock and its samples
+//! The DUT has a clock of its own, counted from its start, which runs `clock_error_ppm` fast
+//! against the host's monotonic clock (a crystal's error; default 0). Sample `k` (1-based)
+//! stands for the instant its clock reads `k / rate_hz`, and carries the table's true rate at
+//! that instant (the bench's [`TruthHistory`], interpolated between the physics steps, or
+//! carried forward from the newest step when the physics is a little behind), whatever the
+//! thread's lateness; its line's `t` (or its KVH frame's time stamp) is that reading. So the
+//! stamp tells a receiver exactly when the sample was taken on the DUT's clock, and a receiver
+//! that maps the DUT's clock to its own (offset and drift, as `sequence run` does) places the
+//! sample where the truth was. Sampling the latest physics state when the thread wakes, with
+//! the scheduled stamp (as it did before), put a sample up to a sleep's overshoot plus a
+//! physics step away from its stamp, varying from line to line.
+//!
 //! A client that does not read loses lines (the pty is flushed, as a UART overruns); the DUT
 //! never blocks.
 //!
@@ -34,15 +47,13 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use crate::DeviceError;
+use crate::pty::{StableLink, discard_pending, open_pty};
+use crate::truth::TruthHistory;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use ratebench_core::ConfigError;
 use serde::Deserialize;
-use tokio::sync::watch;
-
-use crate::DeviceError;
-use crate::pty::{StableLink, discard_pending, open_pty};
-use crate::runner::TrueState;
 
 mod can;
 mod eds;
@@ -115,6 +126,8 @@ pub enum DutFormat {
 /// columns = "t,rate"        # or "rate" (ASCII lines)
 /// format = "ascii"          # or "kvh": KVH 1775 format B frames, gyro Z the output;
 ///                           # or "canopen": a node on the CAN bus ([`VirtualCanDut`])
+/// clock_error_ppm = 0.0     # how fast the DUT's clock runs against the host's, ppm
+///                           # (|e| <= 1000; default 0; not for canopen, which has no clock)
 /// seed = 1                  # of the noise (default 1)
 /// ```
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -159,6 +172,9 @@ pub struct DutConfig {
     /// ASCII lines or KVH frames.
     #[serde(default)]
     pub format: DutFormat,
+    /// How fast the DUT's clock (its stamps) runs against the host's, ppm (a crystal's error).
+    #[serde(default)]
+    pub clock_error_ppm: f64,
     /// Seed of the noise.
     #[serde(default = "seed_one")]
     pub seed: u64,
@@ -196,6 +212,7 @@ impl Default for DutConfig {
             rate_hz: 100.0,
             columns: DutColumns::TimeRate,
             format: DutFormat::Ascii,
+            clock_error_ppm: 0.0,
             seed: 1,
         }
     }
@@ -256,6 +273,13 @@ impl DutConfig {
         }
         if !(self.rate_hz.is_finite() && (1.0..=2000.0).contains(&self.rate_hz)) {
             return bad("rate_hz", self.rate_hz, "1..=2000");
+        }
+        if !(self.clock_error_ppm.is_finite() && self.clock_error_ppm.abs() <= 1000.0) {
+            return bad(
+                "clock_error_ppm",
+                self.clock_error_ppm,
+                "a finite number in -1000..=1000",
+            );
         }
         Ok(())
     }
@@ -378,12 +402,44 @@ pub struct VirtualDut {
     thread: Option<JoinHandle<()>>,
 }
 
+/// The table's true rate (rad/s) at a host instant, for the DUT's thread (`None`: no truth
+/// there, taken as 0).
+pub type TrueRate = Box<dyn FnMut(Instant) -> Option<f64> + Send>;
+
+/// The true rate at an instant from the bench's history, as the virtual IMU samples it: waited
+/// for while the physics is less than a step or two behind the instant (at most 20 ms, once
+/// per stall of the physics, not per sample, as the IMU does), then
+/// interpolated between the physics steps or carried forward from the newest.
+pub fn rate_from_history(truth: TruthHistory) -> TrueRate {
+    let mut behind = false;
+    Box::new(move |at| {
+        if behind {
+            behind = truth
+                .newest()
+                .is_none_or(|n| n + crate::imu::STEP_AHEAD < at);
+        } else if !truth.wait_near(at, crate::imu::STEP_AHEAD, crate::imu::MAX_STEP_WAIT) {
+            behind = true;
+        }
+        truth.at_or_carried(at).map(|a| a.omega_rad_s)
+    })
+}
+
 impl VirtualDut {
     /// Starts the DUT of `config` (checked) on a new pty, named by the stable link `link`,
-    /// reading the truth from `truth` (e.g. [`crate::VirtualBench::subscribe`]).
+    /// sampling the truth in `truth` (e.g. [`crate::VirtualBench::truth`]) at each sample's
+    /// instant ([`rate_from_history`]).
     pub fn start(
         config: DutConfig,
-        truth: watch::Receiver<TrueState>,
+        truth: TruthHistory,
+        link: &Path,
+    ) -> Result<VirtualDut, DeviceError> {
+        Self::start_with(config, rate_from_history(truth), link)
+    }
+
+    /// [`VirtualDut::start`] with the true rate at an instant from `rate`.
+    pub fn start_with(
+        config: DutConfig,
+        rate: TrueRate,
         link: &Path,
     ) -> Result<VirtualDut, DeviceError> {
         config.validate("(virtual DUT)")?;
@@ -404,9 +460,11 @@ impl VirtualDut {
         })?;
         let stop = Arc::new(AtomicBool::new(false));
         let stop2 = stop.clone();
+        // The DUT's clock starts now, not when its thread first runs.
+        let clock = DutClock::new(&config, Instant::now());
         let thread = std::thread::Builder::new()
             .name("virtual-dut".into())
-            .spawn(move || run(config, pty, stable, truth, stop2))
+            .spawn(move || run(config, clock, pty, stable, rate, stop2))
             .map_err(|e| DeviceError::io("starting the DUT's thread", e))?;
         Ok(VirtualDut {
             path: link.to_path_buf(),
@@ -435,35 +493,62 @@ impl Drop for VirtualDut {
     }
 }
 
+/// The DUT's clock: sample `k` stands for the reading `k / rate_hz` of a clock started at
+/// `start` and running `clock_error_ppm` fast, i.e. the host instant
+/// `start + (k / rate_hz) / (1 + clock_error_ppm·1e-6)`.
+#[derive(Debug, Clone, Copy)]
+struct DutClock {
+    start: Instant,
+    /// Host seconds per sample.
+    host_period_s: f64,
+}
+
+impl DutClock {
+    fn new(c: &DutConfig, start: Instant) -> Self {
+        DutClock {
+            start,
+            host_period_s: 1.0 / (c.rate_hz * (1.0 + c.clock_error_ppm * 1e-6)),
+        }
+    }
+
+    /// The host instant sample `k` stands for.
+    fn at(&self, k: u64) -> Instant {
+        self.start + Duration::from_secs_f64(k as f64 * self.host_period_s)
+    }
+
+    /// The samples due by `now` (the last one's number).
+    fn due(&self, now: Instant) -> u64 {
+        (now.saturating_duration_since(self.start).as_secs_f64() / self.host_period_s) as u64
+    }
+}
+
 fn run(
     config: DutConfig,
+    clock: DutClock,
     pty: crate::pty::Pty,
     link: StableLink,
-    truth: watch::Receiver<TrueState>,
+    mut rate: TrueRate,
     stop: Arc<AtomicBool>,
 ) {
-    let period = Duration::from_secs_f64(1.0 / config.rate_hz);
     let to_unit = config.unit.per_rad_s();
     let mut noise = Noise::new(&config);
     let mut k: u64 = 0;
-    let mut next = Instant::now() + period;
     let mut logged = false;
     while !stop.load(Ordering::Relaxed) {
         let now = Instant::now();
+        let next = clock.at(k + 1);
         if now < next {
             std::thread::sleep((next - now).min(Duration::from_millis(5)));
             continue;
         }
         if now > next + crate::MAX_LAG {
             // Starved: skip to the present (the DUT's clock keeps counting the lost lines).
-            let behind = ((now - next).as_secs_f64() * config.rate_hz) as u64;
-            k += behind;
-            next += period * behind as u32;
+            k = clock.due(now).max(k + 1) - 1;
         }
         k += 1;
-        next += period;
-        let rate = truth.borrow().omega_rad_s * to_unit;
-        let text = bytes(&config, &mut noise, k, rate);
+        // The truth at the instant the sample stands for, not when the thread woke.
+        let omega = rate(clock.at(k)).unwrap_or(0.0) * to_unit;
+        let text = bytes(&config, &mut noise, k, omega);
         match (&pty.master).write(&text) {
             Ok(n) if n == text.len() => {}
             Ok(_) => discard_pending(&pty.master),
@@ -483,6 +568,18 @@ fn run(
 mod tests {
     use super::*;
     use std::io::{BufRead, BufReader};
+
+    /// A table turning at `omega` rad/s from a second ago to 3.9 s on (the history keeps 5 s),
+    /// a step every 100 ms.
+    fn constant_truth(omega: f64) -> TruthHistory {
+        let h = TruthHistory::default();
+        let from = Instant::now() - Duration::from_secs(1);
+        for i in 0..50u32 {
+            let s = f64::from(i) * 0.1;
+            h.push(from + Duration::from_secs_f64(s), omega * s, omega, 0.0);
+        }
+        h
+    }
 
     #[test]
     fn the_output_has_the_configured_scale_factors_bias_and_terms() {
@@ -555,11 +652,7 @@ mod tests {
     #[test]
     fn lines_on_the_pty_carry_the_true_rate_through_the_model() {
         let dir = tempfile::tempdir().unwrap();
-        let state = TrueState {
-            omega_rad_s: 0.5,
-            ..TrueState::default()
-        };
-        let (_tx, rx) = watch::channel(state);
+        let rx = constant_truth(0.5);
         let c = DutConfig {
             white_noise: 0.0,
             bias_instability: 0.0,
@@ -585,15 +678,89 @@ mod tests {
         assert!(!dir.path().join("dut").exists());
     }
 
+    /// On a ramp (1 rad/s² from a known instant), with the DUT's clock 300 ppm fast: every
+    /// line's output is the truth at the host instant its stamp stands for, `start + t/(1 +
+    /// 300e-6)`, for one `start` common to all lines (the DUT thread's start, between the two
+    /// instants taken around `VirtualDut::start`), whatever the thread's lateness when it woke.
+    /// The output is linear in the stamp with the slope `a/(1 + e)` and no scatter about that
+    /// line: sampling the newest state when the thread wakes (the old DUT) scattered it by the
+    /// wake-up's lateness, 1 ms of which is 1e-3 rad/s here.
+    #[test]
+    fn each_sample_is_the_truth_at_the_instant_of_its_stamp_on_the_duts_clock() {
+        let dir = tempfile::tempdir().unwrap();
+        let h = TruthHistory::default();
+        let t0 = Instant::now();
+        let a = 1.0;
+        // Steps every ms from 0.1 s before now to 4 s on: θ = a·s²/2, ω = a·s (s from t0).
+        for i in -100i64..4000 {
+            let s = i as f64 * 1e-3;
+            let at = if i < 0 {
+                t0 - Duration::from_secs_f64(-s)
+            } else {
+                t0 + Duration::from_secs_f64(s)
+            };
+            h.push(at, 0.5 * a * s * s, a * s, a);
+        }
+        let c = DutConfig {
+            unit: DutUnit::RadPerS,
+            scale_factor: 1.0,
+            asymmetry: 0.0,
+            bias: 0.0,
+            white_noise: 0.0,
+            bias_instability: 0.0,
+            rate_hz: 200.0,
+            clock_error_ppm: 300.0,
+            ..DutConfig::default()
+        };
+        let before = Instant::now();
+        let dut = VirtualDut::start(c, h, &dir.path().join("dut")).unwrap();
+        let after = Instant::now();
+        let mut r = BufReader::new(std::fs::File::open(dut.path()).unwrap());
+        let mut pts = Vec::new();
+        while pts.len() < 300 {
+            let mut l = String::new();
+            r.read_line(&mut l).unwrap();
+            let (t, y) = l.trim().split_once(',').unwrap();
+            pts.push((t.parse::<f64>().unwrap(), y.parse::<f64>().unwrap()));
+        }
+        dut.shutdown();
+        let scale = 1.0 + 300e-6;
+        // y = a·(start − t0 + t/scale): each line gives start − t0; all the same, to the
+        // lines' printed resolution (1 µs in t, 10 digits in y).
+        let offs: Vec<f64> = pts.iter().map(|(t, y)| y / a - t / scale).collect();
+        let (lo, hi) = offs
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), o| {
+                (l.min(*o), h.max(*o))
+            });
+        assert!(
+            hi - lo < 3e-6,
+            "spread of start − t0 over the lines: {:.2e} s",
+            hi - lo
+        );
+        let start_min = before.duration_since(t0).as_secs_f64();
+        let start_max = after.duration_since(t0).as_secs_f64();
+        assert!(
+            lo > start_min - 2e-6 && hi < start_max + 2e-6,
+            "start − t0 in [{lo}, {hi}], the DUT started in [{start_min}, {start_max}]"
+        );
+        // The clock error is in the stamps: over 1.5 s, 300 ppm is 450 µs of the DUT's time,
+        // 450e-6 rad/s here; a DUT whose stamps ran at the host's rate would show it.
+        let (t_a, y_a) = pts[0];
+        let (t_b, y_b) = pts[pts.len() - 1];
+        let slope = (y_b - y_a) / (t_b - t_a);
+        assert!(
+            (slope * scale - a).abs() < 2e-5,
+            "slope {slope}, want {}",
+            a / scale
+        );
+    }
+
     #[test]
     fn kvh_frames_on_the_pty_carry_the_output_and_the_dut_clock() {
         use std::io::Read;
         let dir = tempfile::tempdir().unwrap();
-        let state = TrueState {
-            omega_rad_s: -0.25,
-            ..TrueState::default()
-        };
-        let (_tx, rx) = watch::channel(state);
+        let rx = constant_truth(-0.25);
         let c = DutConfig {
             white_noise: 0.0,
             bias_instability: 0.0,

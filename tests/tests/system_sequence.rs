@@ -452,6 +452,18 @@ fn judge_honesty(out: &Path, seed: u64, dut_toml: &str) -> Honesty {
     h
 }
 
+/// With `RATEBENCH_SEQUENCE_KEEP=DIR`, copies the run's records (`dut.csv`, `reference.csv`,
+/// `results.json`, `run.json`, ...) from `out` into `DIR/name`, to look at.
+fn keep_records(out: &Path, name: &str) {
+    if let Ok(keep) = std::env::var("RATEBENCH_SEQUENCE_KEEP") {
+        let to = Path::new(&keep).join(name);
+        std::fs::create_dir_all(&to).unwrap();
+        for e in std::fs::read_dir(out).into_iter().flatten().flatten() {
+            let _ = std::fs::copy(e.path(), to.join(e.file_name()));
+        }
+    }
+}
+
 /// The issue's "honesty of the results" on the virtual bench: a DUT 500 ppm off, with
 /// 100 ppm of full-scale nonlinearity and 50 ppm asymmetry, over `RATEBENCH_SEQUENCE_SEEDS`
 /// finished seeds (default 20; up to a quarter more are tried when the service stops a run):
@@ -492,14 +504,7 @@ async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry(
         let dut_toml = issue_dut::toml(&rates, seed);
         let (output, out) =
             run_sequence_with(dir.path(), seed, false, HONESTY_SEQUENCE, &dut_toml).await;
-        if let Ok(keep) = std::env::var("RATEBENCH_SEQUENCE_KEEP") {
-            // the records of every seed, to look at (`dut.csv`, `reference.csv`, ...)
-            let to = Path::new(&keep).join(format!("seed-{seed}"));
-            std::fs::create_dir_all(&to).unwrap();
-            for e in std::fs::read_dir(&out).into_iter().flatten().flatten() {
-                let _ = std::fs::copy(e.path(), to.join(e.file_name()));
-            }
-        }
+        keep_records(&out, &format!("seed-{seed}"));
         if output.status.success() {
             let h = judge_honesty(&out, seed, &dut_toml);
             if !h.starved.is_empty() {
@@ -720,6 +725,7 @@ async fn a_noise_free_dut_agrees_with_the_reference_within_its_u() {
         let dut = format!("scale_factor = 1.0\nrate_hz = 100.0\nseed = {seed}\n");
         let (output, out) =
             run_sequence_with(dir.path(), 200 + seed, false, HONESTY_SEQUENCE, &dut).await;
+        keep_records(&out, &format!("noise-free-{seed}"));
         assert!(output.status.success(), "{}", show(&output));
         let run = json(&out.join("run.json"));
         assert_eq!(run["reference_windows_missed"], 0, "{run}");

@@ -325,7 +325,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let dut = match (&bench, dut_config.clone()) {
             (Some(_), Some(cfg)) if cfg.format == ratebench_devices::DutFormat::Canopen => None,
             (Some(b), Some(cfg)) => {
-                let d = VirtualDut::start(cfg.clone(), b.subscribe(), &b.link_dir().join("dut"))
+                let d = VirtualDut::start(cfg.clone(), b.truth(), &b.link_dir().join("dut"))
                     .context("starting the virtual DUT")?;
                 tracing::info!(path = %d.path().display(), "virtual DUT");
                 Some((d, cfg))

@@ -529,7 +529,7 @@ async fn prepare(
     }
     let (dut, path) = match (dut_cfg, &b.bench) {
         (Some(cfg), Some(bench)) => {
-            let d = VirtualDut::start(cfg, bench.subscribe(), &bench.link_dir().join("dut"))
+            let d = VirtualDut::start(cfg, bench.truth(), &bench.link_dir().join("dut"))
                 .context("starting the virtual DUT")?;
             let p = d.path().display().to_string();
             (Some(VirtualDevice::Pty(d)), p)
@@ -893,6 +893,7 @@ fn virtual_dut_json(c: &DutConfig) -> serde_json::Value {
         "bias_correlation_s": c.bias_correlation_s,
         "quantization": c.quantization,
         "rate_hz": c.rate_hz,
+        "clock_error_ppm": c.clock_error_ppm,
         "seed": c.seed,
     })
 }
