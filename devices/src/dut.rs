@@ -340,6 +340,30 @@ impl Noise {
     }
 }
 
+/// The virtual DUT's noise, draw by draw, as the DUT draws it from its seed: the `k`-th draw
+/// is the noise of sample `k` (a DUT that skips samples when starved draws theirs too), so a
+/// test that knows the DUT's parameters can take from each line the noise the DUT added to it,
+/// and judge what is left: what the rest of the system (the table, the time bases, the dwell
+/// cut) contributed.
+#[derive(Debug, Clone)]
+pub struct DutNoise(Noise);
+
+impl DutNoise {
+    /// The noise of the DUT `c` (its seed, white noise, bias instability, data rate).
+    pub fn new(c: &DutConfig) -> Self {
+        DutNoise(Noise::new(c))
+    }
+
+    /// The next sample's noise, output unit (before quantisation).
+    pub fn next_draw(&mut self) -> f64 {
+        self.0.next()
+    }
+}
+
+/// The most skipped samples whose noise a starved DUT draws (their draws keep the noise of
+/// sample `k` the `k`-th draw; past this a stop of hours is not replayed).
+const MAX_SKIPPED_DRAWS: u64 = 1_000_000;
+
 /// A standard normal deviate (Box-Muller).
 fn normal(rng: &mut ChaCha8Rng) -> f64 {
     let u1: f64 = 1.0 - rng.random::<f64>();
@@ -542,8 +566,13 @@ fn run(
             continue;
         }
         if now > next + crate::MAX_LAG {
-            // Starved: skip to the present (the DUT's clock keeps counting the lost lines).
-            k = clock.due(now).max(k + 1) - 1;
+            // Starved: skip to the present (the DUT's clock keeps counting the lost lines, and
+            // their noise is drawn, so that sample k's noise stays the k-th draw).
+            let skip_to = clock.due(now).max(k + 1) - 1;
+            for _ in 0..(skip_to - k).min(MAX_SKIPPED_DRAWS) {
+                noise.next();
+            }
+            k = skip_to;
         }
         k += 1;
         // The truth at the instant the sample stands for, not when the thread woke.
@@ -754,6 +783,50 @@ mod tests {
             "slope {slope}, want {}",
             a / scale
         );
+    }
+
+    /// A noisy DUT's line `k` (its stamp `k/rate_hz`) carries the noise-free output plus the
+    /// `k`-th draw of [`DutNoise`] from the same parameters: what a test takes off to see the
+    /// rest of the system.
+    #[test]
+    fn the_noise_of_line_k_is_the_kth_draw_of_the_duts_noise() {
+        let dir = tempfile::tempdir().unwrap();
+        let c = DutConfig {
+            white_noise: 0.01,
+            bias_instability: 0.002,
+            bias_correlation_s: 0.05,
+            rate_hz: 200.0,
+            seed: 7,
+            ..DutConfig::default()
+        };
+        let dut =
+            VirtualDut::start(c.clone(), constant_truth(0.5), &dir.path().join("dut")).unwrap();
+        let mut r = BufReader::new(std::fs::File::open(dut.path()).unwrap());
+        let mut lines = Vec::new();
+        while lines.len() < 40 {
+            let mut l = String::new();
+            r.read_line(&mut l).unwrap();
+            let (t, y) = l.trim().split_once(',').unwrap();
+            let k = (t.parse::<f64>().unwrap() * c.rate_hz).round() as usize;
+            lines.push((k, y.parse::<f64>().unwrap()));
+        }
+        dut.shutdown();
+        let mut noise = DutNoise::new(&c);
+        let draws: Vec<f64> = (0..lines.last().unwrap().0)
+            .map(|_| noise.next_draw())
+            .collect();
+        let clean = c.output(0.5 * 180.0 / PI);
+        for (k, y) in &lines {
+            // to the line's 10 significant digits
+            let n = y - clean;
+            assert!(
+                (n - draws[k - 1]).abs() < 1e-9 * clean.abs(),
+                "line {k}: {n} vs {}",
+                draws[k - 1]
+            );
+        }
+        // Not a constant: the draws differ line to line.
+        assert!((lines[0].1 - lines[1].1).abs() > 1e-6);
     }
 
     #[test]

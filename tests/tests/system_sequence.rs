@@ -20,6 +20,7 @@ use std::path::{Path, PathBuf};
 use std::process::Output;
 
 use ratebench_devices::DutConfig;
+use ratebench_devices::dut::DutNoise;
 use ratebench_sequence::FitPoint;
 use ratebench_sequence::analysis::{asymmetry_fit, fit_summary, york_fit};
 use ratebench_system_tests::sequence::{f, json, run_virtual_sequence};
@@ -347,6 +348,101 @@ struct Honesty {
     /// the combined u of the two (`√(u_y² + SF²·u_x²)`): what a reader needs to find which
     /// step, if any, carries an error that neither u holds.
     step_z: Vec<f64>,
+    /// `step_z` split ([`split_dwell_errors`]): the DUT's own noise (its draws, rebuilt from
+    /// its seed, averaged over the dwell's lines) and the rest (what the table, the time bases
+    /// and the dwell cut add), both in the same combined u.
+    noise_z: Vec<f64>,
+    system_z: Vec<f64>,
+    /// The SF's z had the DUT's mean at each step been the noise-free DUT at the measured rate
+    /// plus its own noise only (the same fit, the stated u): what the seed's noise realisation
+    /// alone gives.
+    noise_sf_z: f64,
+}
+
+/// The error of each dwell's DUT mean against the noise-free DUT at the measured input rate,
+/// split into the DUT's own noise and the rest, in output units: `(noise, rest)` per step.
+///
+/// The virtual DUT's line `k` carries the `k`-th draw of its noise ([`DutNoise`]). The lines
+/// in `dut.csv` are on the run's time base, 1/rate_hz apart on the DUT's clock (mapped
+/// through its offset and drift), so their draw numbers are known up to one offset (the
+/// lines written before the reader opened the port): the offset that best matches the dwells'
+/// residuals `y − output(x)` to the draws, checked to match far better than any other (a
+/// starved DUT skips lines and draws their noise, so a gap keeps the numbering). The
+/// rest, `mean(y − draw) − output(x)`, is the table's rate over the DUT's samples against its
+/// fused mean, plus any time base or dwell cut error: what the whole system adds.
+fn split_dwell_errors(out: &Path, truth: &DutConfig) -> Result<Vec<(f64, f64)>, String> {
+    let csv = |name: &str| -> Vec<Vec<f64>> {
+        std::fs::read_to_string(out.join(name))
+            .unwrap_or_else(|e| panic!("{name}: {e}"))
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').map(|x| x.parse().unwrap()).collect())
+            .collect()
+    };
+    let lines = csv("dut.csv");
+    let dwells: Vec<(f64, f64)> = csv("steps.csv").iter().map(|r| (r[2], r[3])).collect();
+    let r = json(&out.join("results.json"));
+    let xs: Vec<f64> = r["steps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| f(s, "input_rate"))
+        .collect();
+    let t0 = lines.first().ok_or("no DUT lines")?[0];
+    // (step, the line's draw number less the offset, y − output(x))
+    let mut pts: Vec<(usize, usize, f64)> = Vec::new();
+    for l in &lines {
+        let k = ((l[0] - t0) * truth.rate_hz).round() as usize;
+        if let Some(s) = dwells.iter().position(|&(a, b)| l[0] >= a && l[0] <= b) {
+            pts.push((s, k, l[1] - truth.output(xs[s])));
+        }
+    }
+    const SEARCH: usize = 30_000;
+    let kmax = pts
+        .iter()
+        .map(|p| p.1)
+        .max()
+        .ok_or("no DUT line in a dwell")?;
+    let mut noise = DutNoise::new(truth);
+    let draws: Vec<f64> = (0..kmax + SEARCH).map(|_| noise.next_draw()).collect();
+    let cost = |off: usize| -> f64 {
+        pts.iter()
+            .map(|p| (p.2 - draws[off + p.1]).powi(2))
+            .sum::<f64>()
+            / pts.len() as f64
+    };
+    let costs: Vec<f64> = (0..SEARCH).map(cost).collect();
+    let (best, c) = costs
+        .iter()
+        .copied()
+        .enumerate()
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .unwrap();
+    let next = costs
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| i.abs_diff(best) > 2)
+        .map(|(_, c)| *c)
+        .fold(f64::INFINITY, f64::min);
+    // The right offset leaves the table's ripple over the dwell (1e-3 to 3e-3 °/s here, which
+    // the DUT sees), a wrong one twice the DUT's noise on top (about 7e-3 °/s).
+    if c.sqrt() > 0.5 * next.sqrt() {
+        return Err(format!(
+            "the DUT's lines do not match its draws: RMS {:.2e} at offset {best}, {:.2e} at the \
+             next best",
+            c.sqrt(),
+            next.sqrt()
+        ));
+    }
+    Ok((0..dwells.len())
+        .map(|s| {
+            let mine: Vec<&(usize, usize, f64)> = pts.iter().filter(|p| p.0 == s).collect();
+            let n = mine.len().max(1) as f64;
+            let noise = mine.iter().map(|p| draws[best + p.1]).sum::<f64>() / n;
+            let rest = mine.iter().map(|p| p.2 - draws[best + p.1]).sum::<f64>() / n;
+            (noise, rest)
+        })
+        .collect())
 }
 
 fn judge_honesty(out: &Path, seed: u64, dut_toml: &str) -> Honesty {
@@ -372,6 +468,22 @@ fn judge_honesty(out: &Path, seed: u64, dut_toml: &str) -> Honesty {
         .zip(steps)
         .map(|((u, truth_y), s)| (f(s, "dut_mean") - truth_y) / u)
         .collect();
+    let step_u: Vec<f64> = points
+        .iter()
+        .map(|p| p.uy.hypot(issue_dut::SF * p.ux))
+        .collect();
+    let split = split_dwell_errors(out, &truth).unwrap_or_else(|e| panic!("seed {seed}: {e}"));
+    let noise_z: Vec<f64> = split.iter().zip(&step_u).map(|(p, u)| p.0 / u).collect();
+    let system_z: Vec<f64> = split.iter().zip(&step_u).map(|(p, u)| p.1 / u).collect();
+    let noise_only: Vec<FitPoint> = points
+        .iter()
+        .zip(&split)
+        .map(|(p, sp)| FitPoint {
+            y: p.y + sp.0,
+            ..*p
+        })
+        .collect();
+    let noise_fit = fit_summary(&noise_only, issue_dut::FS).unwrap();
     let ideal = fit_summary(&points, issue_dut::FS).unwrap();
     let ideal_asym = ideal.asymmetry.unwrap().asymmetry_ppm;
     let (sf, sf_u) = (f(&r, "scale_factor"), f(&r, "scale_factor_u"));
@@ -400,13 +512,17 @@ fn judge_honesty(out: &Path, seed: u64, dut_toml: &str) -> Honesty {
         estimand_asym_ppm: ideal_asym,
         estimand_nl_ppm: ideal.nonlinearity_ppm,
         step_z,
+        noise_z,
+        system_z,
+        noise_sf_z: (noise_fit.fit.slope - issue_dut::SF) / sf_u,
     };
     println!(
         "seed {seed}: SF {sf:.7} ± {sf_u:.2e} (u with the table exact {:.2e}), asymmetry \
          {asym:.1} ± {asym_u:.1} ppm (estimand {ideal_asym:.1}), nonlinearity {nl:.1} ± {nl_u:.1} \
          ppm FS (estimand {:.1}, noise floor {:.1}); z: SF {:+.2}, bias {:+.2}, asymmetry \
          {:+.2}, nonlinearity {:+.2}; steps with a starved recording {:?}; the steps' z \
-         against the noise-free DUT {:.2?}",
+         against the noise-free DUT {:.2?}: the DUT's own noise {:.2?}, the rest {:.2?}; SF z \
+         from the DUT's noise alone {:+.2}",
         f(&r, "scale_factor_u_without_table"),
         ideal.nonlinearity_ppm,
         h.nl_noise_ppm,
@@ -415,7 +531,10 @@ fn judge_honesty(out: &Path, seed: u64, dut_toml: &str) -> Honesty {
         h.asym_z,
         h.nl_z,
         h.starved,
-        h.step_z
+        h.step_z,
+        h.noise_z,
+        h.system_z,
+        h.noise_sf_z,
     );
     if [h.sf_z, h.bias_z, h.asym_z, h.nl_z]
         .iter()
@@ -570,6 +689,34 @@ async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry(
         })
         .collect();
     println!("the steps' z against the noise-free DUT, over the seeds: {per_step:?}");
+    let over_seeds = |g: &dyn Fn(&Honesty) -> &Vec<f64>, k: usize| {
+        let z: Vec<f64> = judged.iter().filter_map(|j| g(j).get(k).copied()).collect();
+        let m = z.iter().sum::<f64>() / z.len() as f64;
+        let r = (z.iter().map(|z| z * z).sum::<f64>() / z.len() as f64).sqrt();
+        (m, r)
+    };
+    let steps = judged.first().map_or(0, |j| j.step_z.len());
+    let split: Vec<String> = (0..steps)
+        .map(|k| {
+            let (mn, rn) = over_seeds(&|j| &j.noise_z, k);
+            let (ms, rs) = over_seeds(&|j| &j.system_z, k);
+            format!(
+                "step {}: the DUT's noise mean {mn:+.2}, RMS {rn:.2}; the rest mean {ms:+.2}, \
+                 RMS {rs:.2}",
+                k + 1
+            )
+        })
+        .collect();
+    println!("the steps' z split, over the seeds: {split:?}");
+    let all_rest: Vec<f64> = judged.iter().flat_map(|j| j.system_z.clone()).collect();
+    let rest_rms = (all_rest.iter().map(|z| z * z).sum::<f64>() / all_rest.len() as f64).sqrt();
+    println!(
+        "the rest (the system's part of the dwells' errors) over {} dwells: RMS z {rest_rms:.3}; \
+         SF z from the DUT's noise alone: {:.2?} (inside ±2: {}/{n})",
+        all_rest.len(),
+        judged.iter().map(|j| j.noise_sf_z).collect::<Vec<_>>(),
+        judged.iter().filter(|j| j.noise_sf_z.abs() <= 2.0).count()
+    );
     assert!(
         n >= seeds,
         "{n} of {seeds} seeds judged: unfinished {unfinished:?}"
@@ -586,6 +733,23 @@ async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry(
         assert!(
             (j.estimand_nl_ppm - 100.0).abs() < 0.5 * j.nl_u_ppm,
             "{j:?}"
+        );
+    }
+    // What the whole system feeds the analysis: every dwell's error is the DUT's own noise
+    // (which the analysis's u is for, its coverage checked by the Monte Carlo of
+    // `crates/sequence/tests/short_dwells.rs`) and a rest well inside the u, with no step
+    // carrying a systematic part (a quarter of a u on one step moves the SF by about a tenth
+    // of its u).
+    assert!(
+        rest_rms < 0.25,
+        "the system's part of the dwells' errors: RMS z {rest_rms}"
+    );
+    for k in 0..steps {
+        let (m, _) = over_seeds(&|j| &j.system_z, k);
+        assert!(
+            m.abs() < 0.25,
+            "step {}: the system's part has a mean z {m}",
+            k + 1
         );
     }
     let need = (0.9 * n as f64).ceil() as usize;
@@ -606,6 +770,39 @@ async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry(
         ("nonlinearity", inside(&|j| j.nl_z)),
     ] {
         assert!(k >= need, "{name} inside ±2u in {k}/{n}, need {need}");
+    }
+}
+
+/// Judges again the records the honesty test kept (`RATEBENCH_SEQUENCE_KEEP=DIR`, every
+/// `DIR/seed-N`), without running anything: for looking at a run's seeds after the fact.
+#[test]
+#[ignore = "reads the records of RATEBENCH_SEQUENCE_KEEP; run with --ignored"]
+fn kept_honesty_records_judged_again() {
+    let Ok(keep) = std::env::var("RATEBENCH_SEQUENCE_KEEP") else {
+        println!("SKIPPED: RATEBENCH_SEQUENCE_KEEP is not set");
+        return;
+    };
+    let rates = [90.0, 50.0, 20.0, -20.0, -50.0, -90.0];
+    let mut dirs: Vec<(u64, PathBuf)> = std::fs::read_dir(&keep)
+        .unwrap()
+        .flatten()
+        .filter_map(|e| {
+            let seed = e
+                .file_name()
+                .to_str()?
+                .strip_prefix("seed-")?
+                .parse()
+                .ok()?;
+            e.path()
+                .join("results.json")
+                .exists()
+                .then(|| (seed, e.path()))
+        })
+        .collect();
+    dirs.sort();
+    assert!(!dirs.is_empty(), "no seed-N records in {keep}");
+    for (seed, dir) in dirs {
+        judge_honesty(&dir, seed, &issue_dut::toml(&rates, seed));
     }
 }
 
