@@ -22,7 +22,8 @@ use std::process::Output;
 use ratebench_devices::DutConfig;
 use ratebench_devices::dut::DutNoise;
 use ratebench_sequence::FitPoint;
-use ratebench_sequence::analysis::{asymmetry_fit, fit_summary, york_fit};
+use ratebench_sequence::WindowRate;
+use ratebench_sequence::analysis::{asymmetry_fit, fit_summary, reference_gaps, york_fit};
 use ratebench_system_tests::sequence::{f, json, run_virtual_sequence};
 use ratebench_system_tests::{exclusive, ratebench_binary, write_bench_files};
 
@@ -365,8 +366,9 @@ struct Honesty {
 /// The virtual DUT's line `k` carries the `k`-th draw of its noise ([`DutNoise`]). The lines
 /// in `dut.csv` are on the run's time base, 1/rate_hz apart on the DUT's clock (mapped
 /// through its offset and drift), so their draw numbers are known up to one offset (the
-/// lines written before the reader opened the port): the offset that best matches the dwells'
-/// residuals `y − output(x)` to the draws, checked to match far better than any other (a
+/// lines written before the reader opened the port): the offset that best matches the
+/// residuals `y − output(x)` of the dwells' samples (those the analysis averages: not those in
+/// the reference's long gaps) to the draws, checked to match far better than any other (a
 /// starved DUT skips lines and draws their noise, so a gap keeps the numbering). The
 /// rest, `mean(y − draw) − output(x)`, is the table's rate over the DUT's samples against its
 /// fused mean, plus any time base or dwell cut error: what the whole system adds.
@@ -381,6 +383,20 @@ fn split_dwell_errors(out: &Path, truth: &DutConfig) -> Result<Vec<(f64, f64)>, 
     };
     let lines = csv("dut.csv");
     let dwells: Vec<(f64, f64)> = csv("steps.csv").iter().map(|r| (r[2], r[3])).collect();
+    let reference: Vec<WindowRate> = csv("reference.csv")
+        .iter()
+        .map(|r| WindowRate {
+            t: r[0],
+            window_s: r[1],
+            rate: r[2],
+            u: r[3],
+        })
+        .collect();
+    // the samples the analysis averages: the dwell's, less those in the reference's long gaps
+    let holes: Vec<Vec<(f64, f64)>> = dwells
+        .iter()
+        .map(|&(a, b)| reference_gaps(&reference, a, b))
+        .collect();
     let r = json(&out.join("results.json"));
     let xs: Vec<f64> = r["steps"]
         .as_array()
@@ -393,7 +409,9 @@ fn split_dwell_errors(out: &Path, truth: &DutConfig) -> Result<Vec<(f64, f64)>, 
     let mut pts: Vec<(usize, usize, f64)> = Vec::new();
     for l in &lines {
         let k = ((l[0] - t0) * truth.rate_hz).round() as usize;
-        if let Some(s) = dwells.iter().position(|&(a, b)| l[0] >= a && l[0] <= b) {
+        if let Some(s) = dwells.iter().position(|&(a, b)| l[0] >= a && l[0] <= b)
+            && !holes[s].iter().any(|&(a, b)| l[0] > a && l[0] < b)
+        {
             pts.push((s, k, l[1] - truth.output(xs[s])));
         }
     }

@@ -47,8 +47,8 @@ mod dwell;
 mod noise;
 
 pub use dwell::{
-    DUT_NOISE_OUTLIER, DutMean, InputRate, PooledU, dut_mean, input_rate, pooled_u,
-    reference_residuals,
+    DUT_NOISE_OUTLIER, DutMean, InputRate, PooledU, dut_mean, input_rate, input_rate_over,
+    pooled_u, reference_gaps, reference_residuals,
 };
 pub use noise::{AvarPoint, NoiseModel, avar_points, coverage_factor, edf_white, fit_noise, pool};
 
@@ -540,6 +540,9 @@ pub struct StepResult {
     pub dut_noise_outlier: bool,
     /// DUT samples averaged.
     pub dut_samples: usize,
+    /// The dwell's DUT samples left out of its mean: those in the long gaps of the table's
+    /// reference ([`reference_gaps`]), which have no reference to be compared with.
+    pub dut_samples_in_reference_gaps: usize,
     /// Dwell, s.
     pub dwell_s: f64,
     /// Residual from the fit, output unit.
@@ -667,17 +670,27 @@ fn reduce_step(
             seq.steps.len()
         ))
     })?;
+    // The DUT's samples of the dwell, less those in the reference's long gaps: compared with
+    // the table over the same stretches ([`input_rate_over`]).
+    let holes = reference_gaps(&r.reference, r.dwell_start_s, r.dwell_end_s);
+    let in_hole = |t: f64| holes.iter().any(|&(a, b)| t > a && t < b);
+    let all = r
+        .dut
+        .iter()
+        .filter(|(t, _)| *t >= r.dwell_start_s && *t <= r.dwell_end_s)
+        .count();
     let dwell: Vec<(f64, f64)> = r
         .dut
         .iter()
         .copied()
-        .filter(|(t, _)| *t >= r.dwell_start_s && *t <= r.dwell_end_s)
+        .filter(|(t, _)| *t >= r.dwell_start_s && *t <= r.dwell_end_s && !in_hole(*t))
         .collect();
-    let ir = input_rate(
+    let ir = input_rate_over(
         &r.reference,
         r.dwell_start_s,
         r.dwell_end_s,
         seq.reference_correlation,
+        !holes.is_empty(),
     )
     .ok_or_else(|| err("no table window lies inside the dwell".into()))?;
     let (x, ux) = (ir.rate, ir.u);
@@ -720,6 +733,7 @@ fn reduce_step(
         dut_mean_u_raw: raw.u,
         dut_noise_outlier: false,
         dut_samples: dwell.len(),
+        dut_samples_in_reference_gaps: all - dwell.len(),
         dwell_s: r.dwell_end_s - r.dwell_start_s,
         residual: 0.0,
         residual_u: 0.0,
@@ -981,32 +995,109 @@ mod tests {
         let flags: Vec<bool> = r.steps.iter().map(|s| s.reference_incomplete).collect();
         assert_eq!(flags, [false, false, true, false]);
         assert!((r.steps[2].reference_coverage - 0.795).abs() < 0.01);
-        assert!(r.steps[2].input_rate_gap_u > 10.0 * r.steps[0].input_rate_gap_u);
+        // The DUT's 80 samples in the 0.8 s gap are left out: DUT and table compared over the
+        // same 3.2 s, so the gap's ripple is in neither mean.
+        let kept: Vec<(usize, usize)> = r
+            .steps
+            .iter()
+            .map(|s| (s.dut_samples, s.dut_samples_in_reference_gaps))
+            .collect();
+        assert_eq!(kept, [(400, 0), (400, 0), (320, 80), (400, 0)]);
+        let s2 = &r.steps[2];
+        let u = s2.dut_mean_u.hypot(s2.input_rate_u);
+        assert!((s2.dut_mean - s2.input_rate).abs() < 2.0 * u, "{s2:?}");
         let ux: Vec<f64> = r.steps.iter().map(|s| s.input_rate_u).collect();
         for u in &ux {
             assert!((u / ux[0] - 1.0).abs() < 1e-3, "{ux:?}");
         }
-        // pooled: the mean of the steps' gap variances is in every step's u
-        let gap2 = r
-            .steps
-            .iter()
-            .map(|s| s.input_rate_gap_u.powi(2))
-            .sum::<f64>()
-            / 4.0;
-        assert!(
-            ux[0] >= gap2.sqrt() && gap2.sqrt() > 0.5 * ux[0],
-            "{ux:?} {gap2}"
-        );
-        // the DUT's own u in the complete dwells: its white noise (0.01 over 400 samples:
-        // 5e-4), not the ripple's; across the gap the residual keeps the ripple, which the
-        // pooled u carries (conservative)
-        for s in r.steps.iter().filter(|s| !s.reference_incomplete) {
+        // the DUT's own u in every dwell: its white noise (0.01 over 400 samples: 5e-4; over
+        // 320, 5.6e-4), not the ripple's (the residual has no stretch across the gap)
+        for s in &r.steps {
             let own = s.dut_mean_u_own;
             assert!(own > 2.5e-4 && own < 1e-3, "{own}");
             assert!(s.dut_mean_u_raw > 2.0 * own, "{} {own}", s.dut_mean_u_raw);
-            assert!(s.dut_mean_u >= own);
         }
-        assert!(r.steps[2].dut_mean_u_own > 2.0 * r.steps[0].dut_mean_u_own);
+    }
+
+    /// The table disturbed while its reference has a gap (a stall on a starved machine: the
+    /// estimator skips windows and the control loop is late): +0.01 °/s for 80 ms in a 1.5 s
+    /// dwell, as seen on the virtual bench, the rate's fluctuation elsewhere 1e-3 °/s. A
+    /// noise-free DUT sees the disturbance, the table's windows do not: the dwell's point
+    /// compares the two over the stretches the windows cover, so it is the truth there to
+    /// rounding; the whole dwell's DUT mean would be 0.01·0.08/1.5 = 5.3e-4 °/s off, ten
+    /// times the gap term a `σ_ω`-sized gap would have been given.
+    #[test]
+    fn a_disturbance_in_a_reference_gap_is_left_out_of_both_means() {
+        let text = "unit = \"deg/s\"\naccel = 200.0\nsettle_s = 0.5\n[dut]\nscale_factor = 1.0\n\
+            full_scale = 100.0\nlink = { kind = \"ascii\", path = \"/dev/null\", columns = \"rate\" }\n\
+            [[step]]\nrate = 20.0\ndwell_s = 1.5\n[[step]]\nrate = -20.0\ndwell_s = 1.5\n";
+        let seq = Sequence::from_toml(text, "seq.toml").unwrap();
+        let d2r = std::f64::consts::PI / 180.0;
+        let records: Vec<StepRecord> = seq
+            .steps
+            .iter()
+            .enumerate()
+            .map(|(k, st)| {
+                let t0 = 10.0 * k as f64;
+                let bump = |t: f64| {
+                    if k == 1 && (0.17..0.25).contains(&(t - t0)) {
+                        0.01
+                    } else {
+                        0.0
+                    }
+                };
+                let ripple = |t: f64| 1e-3 * (std::f64::consts::TAU * 3.0 * t).sin() + bump(t);
+                let reference = (0..150)
+                    .filter(|i| k != 1 || !(17..25).contains(i))
+                    .map(|i| {
+                        let b = t0 + (i + 1) as f64 * 0.01;
+                        // the window's mean of the ripple, to 1e-6 (the bump is window-aligned)
+                        let m = (0..100)
+                            .map(|j| ripple(b - 0.01 + (j as f64 + 0.5) * 1e-4))
+                            .sum::<f64>()
+                            / 100.0;
+                        WindowRate {
+                            t: b,
+                            window_s: 0.01,
+                            rate: (st.rate + m) * d2r,
+                            u: 1e-5 * d2r,
+                        }
+                    })
+                    .collect();
+                let dut = (0..150)
+                    .map(|i| {
+                        let t = t0 + 0.005 + i as f64 * 0.01;
+                        (t, st.rate + ripple(t))
+                    })
+                    .collect();
+                StepRecord {
+                    run: 0,
+                    step: k,
+                    dwell_start_s: t0,
+                    dwell_end_s: t0 + 1.5,
+                    dut,
+                    reference,
+                }
+            })
+            .collect();
+        let gaps = reference_gaps(&records[1].reference, 10.0, 11.5);
+        assert_eq!(gaps.len(), 1, "{gaps:?}");
+        assert!((gaps[0].0 - 10.17).abs() < 1e-9 && (gaps[0].1 - 10.25).abs() < 1e-9);
+        assert!(reference_gaps(&records[0].reference, 0.0, 1.5).is_empty());
+        let r = analyse(&seq, &records).unwrap();
+        let s = &r.steps[1];
+        assert_eq!((s.dut_samples, s.dut_samples_in_reference_gaps), (142, 8));
+        assert!(
+            (s.dut_mean - s.input_rate).abs() < 5e-5,
+            "y − x = {:e}",
+            s.dut_mean - s.input_rate
+        );
+        let all_mean = records[1].dut.iter().map(|p| p.1).sum::<f64>() / 150.0;
+        assert!(
+            (all_mean - s.input_rate - 0.01 * 8.0 / 150.0).abs() < 5e-5,
+            "{all_mean} {}",
+            s.input_rate
+        );
     }
 
     #[test]

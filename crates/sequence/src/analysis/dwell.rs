@@ -94,6 +94,26 @@ pub fn input_rate(
     dwell_end_s: f64,
     rho: f64,
 ) -> Option<InputRate> {
+    input_rate_over(reference, dwell_start_s, dwell_end_s, rho, false)
+}
+
+/// [`input_rate`], for a DUT mean taken over the dwell less its long reference gaps
+/// ([`reference_gaps`]) when `gaps_cut` is set: then the DUT and the table are compared over
+/// the same stretches, and the long gaps' term of `u_gap` (the gap's mean off by `σ_ω`) is
+/// not there; the term of the windows missing here and there stays.
+///
+/// Why: on a starved machine the stall that leaves the table without windows also disturbs
+/// the table (its control loop is late too). Seen on the virtual bench at load 4-5: an 80 ms
+/// gap 0.17 s into a −20 °/s dwell, with the rate 0.01 °/s off around it, against a `σ_ω` of
+/// 1.3e-3 °/s: the DUT's mean over the whole dwell held the disturbance, the windows' mean did
+/// not, and the gap term (6.5e-5 °/s) covered a third of the 2.2e-4 °/s between them.
+pub fn input_rate_over(
+    reference: &[WindowRate],
+    dwell_start_s: f64,
+    dwell_end_s: f64,
+    rho: f64,
+    gaps_cut: bool,
+) -> Option<InputRate> {
     let inside: Vec<&WindowRate> = reference
         .iter()
         .filter(|w| lies_inside(w, dwell_start_s, dwell_end_s))
@@ -158,21 +178,15 @@ pub fn input_rate(
     };
     // the long gaps: more than twice the windows' usual spacing (all of them when there are
     // too few windows to tell a spacing)
-    let spacing = if by_time.len() >= 2 {
-        median(
-            &mut by_time
-                .windows(2)
-                .map(|p| p[1].0 - p[0].0)
-                .collect::<Vec<_>>(),
-        )
-    } else {
+    let spacing = window_spacing(&inside);
+    let block: f64 = if gaps_cut {
         0.0
+    } else {
+        gaps.iter()
+            .filter(|g| **g > 2.0 * spacing)
+            .map(|g| (g / span).powi(2))
+            .sum()
     };
-    let block: f64 = gaps
-        .iter()
-        .filter(|g| **g > 2.0 * spacing)
-        .map(|g| (g / span).powi(2))
-        .sum();
     let gap2 = (local2 * (1.0 - coverage) / nf).max(fluct2 * block);
     let var = rho * common * common + independent + gap2;
     Some(InputRate {
@@ -187,6 +201,37 @@ pub fn input_rate(
         gap_u: gap2.sqrt(),
         independent_u: independent.sqrt(),
     })
+}
+
+/// The usual spacing of the windows' ends (their median difference; 0 with fewer than two
+/// windows, when every gap counts as long).
+fn window_spacing(inside: &[&WindowRate]) -> f64 {
+    let mut ends: Vec<f64> = inside.iter().map(|w| w.t).collect();
+    if ends.len() < 2 {
+        return 0.0;
+    }
+    ends.sort_by(f64::total_cmp);
+    median(&mut ends.windows(2).map(|p| p[1] - p[0]).collect::<Vec<_>>())
+}
+
+/// The long gaps of the table's reference in the dwell `[start, end]`: the stretches no usable
+/// window lying inside the dwell covers, longer than twice the windows' usual spacing (at the
+/// dwell's ends too), as `(from, to)`. The DUT's samples in them have no reference to be
+/// compared with: the analysis leaves them out of the DUT's mean ([`input_rate_over`]).
+/// Empty when no window lies inside the dwell.
+pub fn reference_gaps(reference: &[WindowRate], start: f64, end: f64) -> Vec<(f64, f64)> {
+    let inside: Vec<&WindowRate> = reference
+        .iter()
+        .filter(|w| lies_inside(w, start, end))
+        .collect();
+    if inside.is_empty() {
+        return Vec::new();
+    }
+    let spacing = window_spacing(&inside);
+    holes(&inside, start, end)
+        .into_iter()
+        .filter(|(a, b)| b - a > 2.0 * spacing)
+        .collect()
 }
 
 /// Whether window `w` is usable and lies wholly inside the dwell `[start, end]` (to rounding).
@@ -207,6 +252,20 @@ fn coverage(windows: &[&WindowRate], start: f64, end: f64) -> (f64, Vec<f64>) {
     if span <= 0.0 {
         return (1.0, Vec::new());
     }
+    let gaps: Vec<f64> = holes(windows, start, end)
+        .iter()
+        .map(|(a, b)| b - a)
+        .collect();
+    let covered = span - gaps.iter().sum::<f64>();
+    ((covered / span).clamp(0.0, 1.0), gaps)
+}
+
+/// The stretches of `[start, end]` the windows leave uncovered, `(from, to)`, in order.
+fn holes(windows: &[&WindowRate], start: f64, end: f64) -> Vec<(f64, f64)> {
+    let span = end - start;
+    if span <= 0.0 {
+        return Vec::new();
+    }
     let mut iv: Vec<(f64, f64)> = windows
         .iter()
         .map(|w| ((w.t - w.window_s).max(start), w.t.min(end)))
@@ -218,15 +277,14 @@ fn coverage(windows: &[&WindowRate], start: f64, end: f64) -> (f64, Vec<f64>) {
     let (mut gaps, mut reach) = (Vec::new(), start);
     for (a, b) in iv {
         if a - reach > tol {
-            gaps.push(a - reach);
+            gaps.push((reach, a));
         }
         reach = reach.max(b);
     }
     if end - reach > tol {
-        gaps.push(end - reach);
+        gaps.push((reach, end));
     }
-    let covered = span - gaps.iter().sum::<f64>();
-    ((covered / span).clamp(0.0, 1.0), gaps)
+    gaps
 }
 
 /// The DUT's samples less the table's reference times `scale` (the nominal SF, output unit
