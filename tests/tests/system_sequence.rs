@@ -23,7 +23,9 @@ use ratebench_devices::DutConfig;
 use ratebench_devices::dut::DutNoise;
 use ratebench_sequence::FitPoint;
 use ratebench_sequence::WindowRate;
-use ratebench_sequence::analysis::{asymmetry_fit, fit_summary, reference_gaps, york_fit};
+use ratebench_sequence::analysis::{
+    asymmetry_fit, fit_summary, reference_gaps, reference_residuals, york_fit,
+};
 use ratebench_system_tests::sequence::{f, json, run_virtual_sequence};
 use ratebench_system_tests::{exclusive, ratebench_binary, write_bench_files};
 
@@ -405,14 +407,28 @@ fn split_dwell_errors(out: &Path, truth: &DutConfig) -> Result<Vec<(f64, f64)>, 
         .map(|s| f(s, "input_rate"))
         .collect();
     let t0 = lines.first().ok_or("no DUT lines")?[0];
-    // (step, the line's draw number less the offset, y − output(x))
-    let mut pts: Vec<(usize, usize, f64)> = Vec::new();
-    for l in &lines {
-        let k = ((l[0] - t0) * truth.rate_hz).round() as usize;
-        if let Some(s) = dwells.iter().position(|&(a, b)| l[0] >= a && l[0] <= b)
-            && !holes[s].iter().any(|&(a, b)| l[0] > a && l[0] < b)
-        {
-            pts.push((s, k, l[1] - truth.output(xs[s])));
+    // (step, the line's draw number less the offset, y − output(x), the line less the table's
+    // windows interpolated at its time, less that over the dwell: what is matched)
+    let mut pts: Vec<(usize, usize, f64, f64)> = Vec::new();
+    // output per rad/s (the nominal SF in °/s: close enough to take the table's motion off)
+    let scale = issue_dut::SF * 180.0 / std::f64::consts::PI;
+    for (s, &(a, b)) in dwells.iter().enumerate() {
+        let mine: Vec<(f64, f64)> = lines
+            .iter()
+            .filter(|l| l[0] >= a && l[0] <= b)
+            .filter(|l| !holes[s].iter().any(|&(p, q)| l[0] > p && l[0] < q))
+            .map(|l| (l[0], l[1]))
+            .collect();
+        let Some(against) = reference_residuals(&mine, &reference, (a, b), scale) else {
+            return Err(format!(
+                "step {}: no window to take the table's motion off",
+                s + 1
+            ));
+        };
+        let m = against.iter().map(|p| p.1).sum::<f64>() / against.len().max(1) as f64;
+        for ((t, y), (_, r)) in mine.iter().zip(&against) {
+            let k = ((t - t0) * truth.rate_hz).round() as usize;
+            pts.push((s, k, y - truth.output(xs[s]), r - m));
         }
     }
     const SEARCH: usize = 30_000;
@@ -423,11 +439,33 @@ fn split_dwell_errors(out: &Path, truth: &DutConfig) -> Result<Vec<(f64, f64)>, 
         .ok_or("no DUT line in a dwell")?;
     let mut noise = DutNoise::new(truth);
     let draws: Vec<f64> = (0..kmax + SEARCH).map(|_| noise.next_draw()).collect();
+    // Matched on the quiet dwells: one whose table was disturbed beyond what its windows follow
+    // (seed 110's step 5: 3e-2 °/s RMS against the reference) is not used to find the offset.
+    let spread: Vec<f64> = (0..dwells.len())
+        .map(|s| {
+            let v: Vec<f64> = pts.iter().filter(|p| p.0 == s).map(|p| p.3 * p.3).collect();
+            (v.iter().sum::<f64>() / v.len().max(1) as f64).sqrt()
+        })
+        .collect();
+    let mut sorted = spread.clone();
+    sorted.sort_by(f64::total_cmp);
+    let typical = sorted[sorted.len() / 2];
+    let matched: Vec<&(usize, usize, f64, f64)> = pts
+        .iter()
+        .filter(|p| spread[p.0] <= 1.5 * typical)
+        .collect();
+    // the draws less their mean over each dwell's lines at an offset, as the lines are
     let cost = |off: usize| -> f64 {
-        pts.iter()
-            .map(|p| (p.2 - draws[off + p.1]).powi(2))
+        let mut mean = vec![(0.0, 0.0); dwells.len()];
+        for p in &matched {
+            mean[p.0].0 += draws[off + p.1];
+            mean[p.0].1 += 1.0;
+        }
+        matched
+            .iter()
+            .map(|p| (p.3 - (draws[off + p.1] - mean[p.0].0 / mean[p.0].1)).powi(2))
             .sum::<f64>()
-            / pts.len() as f64
+            / matched.len() as f64
     };
     let costs: Vec<f64> = (0..SEARCH).map(cost).collect();
     let (best, c) = costs
@@ -442,8 +480,10 @@ fn split_dwell_errors(out: &Path, truth: &DutConfig) -> Result<Vec<(f64, f64)>, 
         .filter(|(i, _)| i.abs_diff(best) > 2)
         .map(|(_, c)| *c)
         .fold(f64::INFINITY, f64::min);
-    // The right offset leaves the table's ripple over the dwell (1e-3 to 3e-3 °/s here, which
-    // the DUT sees), a wrong one twice the DUT's noise on top (about 7e-3 °/s).
+    // The right offset leaves what of the table's motion its windows do not follow, and the
+    // windows' own noise (about 1e-3 °/s here), a wrong one twice the DUT's noise on top
+    // (about 7e-3 °/s). (Matched on y − output(x) instead, a dwell whose table was disturbed,
+    // 3e-2 °/s RMS over seed 110's step 5, hid the match.)
     if c.sqrt() > 0.5 * next.sqrt() {
         return Err(format!(
             "the DUT's lines do not match its draws: RMS {:.2e} at offset {best}, {:.2e} at the \
@@ -454,7 +494,7 @@ fn split_dwell_errors(out: &Path, truth: &DutConfig) -> Result<Vec<(f64, f64)>, 
     }
     Ok((0..dwells.len())
         .map(|s| {
-            let mine: Vec<&(usize, usize, f64)> = pts.iter().filter(|p| p.0 == s).collect();
+            let mine: Vec<&(usize, usize, f64, f64)> = pts.iter().filter(|p| p.0 == s).collect();
             let n = mine.len().max(1) as f64;
             let noise = mine.iter().map(|p| draws[best + p.1]).sum::<f64>() / n;
             let rest = mine.iter().map(|p| p.2 - draws[best + p.1]).sum::<f64>() / n;
@@ -789,6 +829,58 @@ async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry(
     ] {
         assert!(k >= need, "{name} inside ±2u in {k}/{n}, need {need}");
     }
+}
+
+/// The short form of the honesty test, for CI: `RATEBENCH_SEQUENCE_SPLIT_SEEDS` seeds of the
+/// issue's DUT (default 3, from 100, as the long test; about 17 s each with the release
+/// binary), each dwell's error against the noise-free DUT split into the DUT's own noise and
+/// the rest ([`split_dwell_errors`]). The 90 % rule over 20 seeds is a statistical test of the
+/// analysis (its coverage over thousands of seeds is the Monte Carlo's,
+/// `crates/sequence/tests/short_dwells.rs`); what the whole system adds to the dwells is
+/// measured here directly, seed by seed: its RMS over the dwells, in the dwells' combined u,
+/// must stay below 0.25, and no dwell's above 0.75 (measured: RMS 0.05 to 0.10, the largest
+/// 0.12 over 18 dwells, load 4 to 5).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "about 17 s a seed with the release binary; run with --ignored"]
+async fn what_the_system_adds_to_the_dwells_is_well_inside_their_u() {
+    let _x = exclusive().await;
+    let seeds: u64 = std::env::var("RATEBENCH_SEQUENCE_SPLIT_SEEDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(3);
+    let rates = [90.0, 50.0, 20.0, -20.0, -50.0, -90.0];
+    let mut rest: Vec<f64> = Vec::new();
+    let mut tried = 0;
+    let mut seed = 100;
+    while (rest.len() as u64) < 6 * seeds && tried < 2 * seeds {
+        tried += 1;
+        let dir = tempfile::tempdir().unwrap();
+        let dut_toml = issue_dut::toml(&rates, seed);
+        let (output, out) =
+            run_sequence_with(dir.path(), seed, false, HONESTY_SEQUENCE, &dut_toml).await;
+        keep_records(&out, &format!("seed-{seed}"));
+        if output.status.success() {
+            rest.extend(judge_honesty(&out, seed, &dut_toml).system_z);
+        } else {
+            // a run the service stopped (a quick stop on a starved machine) is repeated
+            println!("seed {seed}: did not finish: {}", show(&output));
+        }
+        seed += 1;
+    }
+    assert!(
+        rest.len() as u64 >= 6 * seeds,
+        "{} dwells judged of {}",
+        rest.len(),
+        6 * seeds
+    );
+    let rms = (rest.iter().map(|z| z * z).sum::<f64>() / rest.len() as f64).sqrt();
+    let worst = rest.iter().fold(0.0f64, |m, z| m.max(z.abs()));
+    println!(
+        "the system's part of {} dwells' errors: RMS z {rms:.3}, largest |z| {worst:.2}",
+        rest.len()
+    );
+    assert!(rms < 0.25, "RMS z of the system's part {rms}");
+    assert!(worst < 0.75, "a dwell's system part at {worst} of its u");
 }
 
 /// Judges again the records the honesty test kept (`RATEBENCH_SEQUENCE_KEEP=DIR`, every
