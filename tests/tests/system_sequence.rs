@@ -24,7 +24,7 @@ use ratebench_devices::dut::DutNoise;
 use ratebench_sequence::FitPoint;
 use ratebench_sequence::WindowRate;
 use ratebench_sequence::analysis::{
-    asymmetry_fit, fit_summary, reference_gaps, reference_residuals, york_fit,
+    asymmetry_fit, fit_summary, reference_gaps, reference_residuals, steady_windows, york_fit,
 };
 use ratebench_system_tests::sequence::{f, json, run_virtual_sequence};
 use ratebench_system_tests::{exclusive, ratebench_binary, write_bench_files};
@@ -360,6 +360,8 @@ struct Honesty {
     /// plus its own noise only (the same fit, the stated u): what the seed's noise realisation
     /// alone gives.
     noise_sf_z: f64,
+    /// The bias's z likewise (against the noise-free DUT's fit at the measured rates).
+    noise_bias_z: f64,
 }
 
 /// The error of each dwell's DUT mean against the noise-free DUT at the measured input rate,
@@ -394,10 +396,11 @@ fn split_dwell_errors(out: &Path, truth: &DutConfig) -> Result<Vec<(f64, f64)>, 
             u: r[3],
         })
         .collect();
-    // the samples the analysis averages: the dwell's, less those in the reference's long gaps
+    // the samples the analysis averages: the dwell's, less those in the long gaps of the
+    // windows where the table is at its steady rate
     let holes: Vec<Vec<(f64, f64)>> = dwells
         .iter()
-        .map(|&(a, b)| reference_gaps(&reference, a, b))
+        .map(|&(a, b)| reference_gaps(&steady_windows(&reference, a, b).0, a, b))
         .collect();
     let r = json(&out.join("results.json"));
     let xs: Vec<f64> = r["steps"]
@@ -573,6 +576,7 @@ fn judge_honesty(out: &Path, seed: u64, dut_toml: &str) -> Honesty {
         noise_z,
         system_z,
         noise_sf_z: (noise_fit.fit.slope - issue_dut::SF) / sf_u,
+        noise_bias_z: (noise_fit.fit.intercept - ideal.fit.intercept) / f(&r, "bias_u"),
     };
     println!(
         "seed {seed}: SF {sf:.7} ± {sf_u:.2e} (u with the table exact {:.2e}), asymmetry \
@@ -694,6 +698,24 @@ async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry(
         }
         seed += 1;
     }
+    judge_seeds(
+        &judged,
+        seeds,
+        &unfinished,
+        &starved,
+        started.elapsed().as_secs_f64(),
+    );
+}
+
+/// The summary of the honesty test's judged seeds (`seeds` wanted; `unfinished` and `starved`
+/// listed), and its assertions.
+fn judge_seeds(
+    judged: &[Honesty],
+    seeds: usize,
+    unfinished: &[u64],
+    starved: &[u64],
+    elapsed_s: f64,
+) {
     let n = judged.len();
     let rms = |g: &dyn Fn(&Honesty) -> f64| {
         (judged.iter().map(|j| g(j).powi(2)).sum::<f64>() / n as f64).sqrt()
@@ -707,7 +729,7 @@ async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry(
          asymmetry {:.2}, nonlinearity {:.2}; mean z of the nonlinearity {:+.2}; mean \
          asymmetry {:.1} ± {:.1} ppm, nonlinearity {:.1} ± {:.1} ppm FS (noise floor {:.1})",
         n + unfinished.len(),
-        started.elapsed().as_secs_f64(),
+        elapsed_s,
         inside(&|j| j.sf_z),
         inside(&|j| j.bias_z),
         inside(&|j| j.asym_z),
@@ -770,16 +792,22 @@ async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry(
     let rest_rms = (all_rest.iter().map(|z| z * z).sum::<f64>() / all_rest.len() as f64).sqrt();
     println!(
         "the rest (the system's part of the dwells' errors) over {} dwells: RMS z {rest_rms:.3}; \
-         SF z from the DUT's noise alone: {:.2?} (inside ±2: {}/{n})",
+         SF z from the DUT's noise alone: {:.2?} (inside ±2: {}/{n}); bias z likewise {:.2?} \
+         (inside ±2: {}/{n})",
         all_rest.len(),
         judged.iter().map(|j| j.noise_sf_z).collect::<Vec<_>>(),
-        judged.iter().filter(|j| j.noise_sf_z.abs() <= 2.0).count()
+        judged.iter().filter(|j| j.noise_sf_z.abs() <= 2.0).count(),
+        judged.iter().map(|j| j.noise_bias_z).collect::<Vec<_>>(),
+        judged
+            .iter()
+            .filter(|j| j.noise_bias_z.abs() <= 2.0)
+            .count()
     );
     assert!(
         n >= seeds,
         "{n} of {seeds} seeds judged: unfinished {unfinished:?}"
     );
-    for j in &judged {
+    for j in judged {
         // the estimand is the issue's DUT (the weights are near equal, so the nonlinearity
         // stays nearly orthogonal to the line and to |x|; the steps' u_x differ by up to a
         // few per cent of their weight, which moves the largest residual by about 1 ppm)
@@ -911,9 +939,16 @@ fn kept_honesty_records_judged_again() {
         .collect();
     dirs.sort();
     assert!(!dirs.is_empty(), "no seed-N records in {keep}");
-    for (seed, dir) in dirs {
-        judge_honesty(&dir, seed, &issue_dut::toml(&rates, seed));
-    }
+    let judged: Vec<Honesty> = dirs
+        .iter()
+        .map(|(seed, dir)| judge_honesty(dir, *seed, &issue_dut::toml(&rates, *seed)))
+        .collect();
+    let starved: Vec<u64> = judged
+        .iter()
+        .filter(|h| !h.starved.is_empty())
+        .map(|h| h.seed)
+        .collect();
+    judge_seeds(&judged, judged.len(), &[], &starved, 0.0);
 }
 
 /// The table's u matters: without the gyro the table's fused u per window is larger, and the

@@ -47,8 +47,8 @@ mod dwell;
 mod noise;
 
 pub use dwell::{
-    DUT_NOISE_OUTLIER, DutMean, InputRate, PooledU, dut_mean, input_rate, input_rate_over,
-    pooled_u, reference_gaps, reference_residuals,
+    DISTURBED_K, DISTURBED_PAD, DUT_NOISE_OUTLIER, DutMean, InputRate, PooledU, dut_mean,
+    input_rate, input_rate_over, pooled_u, reference_gaps, reference_residuals, steady_windows,
 };
 pub use noise::{AvarPoint, NoiseModel, avar_points, coverage_factor, edf_white, fit_noise, pool};
 
@@ -543,6 +543,10 @@ pub struct StepResult {
     /// The dwell's DUT samples left out of its mean: those in the long gaps of the table's
     /// reference ([`reference_gaps`]), which have no reference to be compared with.
     pub dut_samples_in_reference_gaps: usize,
+    /// The dwell's windows left out because the table was off its steady rate there, and
+    /// those next to them ([`steady_windows`]); the DUT's samples over them are left out too
+    /// (in `dut_samples_in_reference_gaps`).
+    pub reference_disturbed_windows: usize,
     /// Dwell, s.
     pub dwell_s: f64,
     /// Residual from the fit, output unit.
@@ -670,9 +674,11 @@ fn reduce_step(
             seq.steps.len()
         ))
     })?;
-    // The DUT's samples of the dwell, less those in the reference's long gaps: compared with
-    // the table over the same stretches ([`input_rate_over`]).
-    let holes = reference_gaps(&r.reference, r.dwell_start_s, r.dwell_end_s);
+    // The table's windows where it is at its steady rate ([`steady_windows`]), and the DUT's
+    // samples of the dwell less those in the long gaps they leave: compared with the table
+    // over the same stretches ([`input_rate_over`]).
+    let (reference, disturbed) = steady_windows(&r.reference, r.dwell_start_s, r.dwell_end_s);
+    let holes = reference_gaps(&reference, r.dwell_start_s, r.dwell_end_s);
     let in_hole = |t: f64| holes.iter().any(|&(a, b)| t > a && t < b);
     let all = r
         .dut
@@ -686,7 +692,7 @@ fn reduce_step(
         .filter(|(t, _)| *t >= r.dwell_start_s && *t <= r.dwell_end_s && !in_hole(*t))
         .collect();
     let ir = input_rate_over(
-        &r.reference,
+        &reference,
         r.dwell_start_s,
         r.dwell_end_s,
         seq.reference_correlation,
@@ -697,7 +703,7 @@ fn reduce_step(
     // The DUT's noise on its residual against the reference; its mean on the raw samples.
     let residual = reference_residuals(
         &dwell,
-        &r.reference,
+        &reference,
         (r.dwell_start_s, r.dwell_end_s),
         seq.dut.scale_factor / k,
     )
@@ -734,6 +740,7 @@ fn reduce_step(
         dut_noise_outlier: false,
         dut_samples: dwell.len(),
         dut_samples_in_reference_gaps: all - dwell.len(),
+        reference_disturbed_windows: disturbed,
         dwell_s: r.dwell_end_s - r.dwell_start_s,
         residual: 0.0,
         residual_u: 0.0,
@@ -765,6 +772,21 @@ pub fn analyse(seq: &Sequence, records: &[StepRecord]) -> Result<Results, Analys
             steps[i].dut_mean_u = p.u;
             steps[i].dut_mean_u_dof = p.dof;
             steps[i].dut_noise_outlier = p.outlier;
+        }
+        // A step whose DUT samples in the reference's long gaps were left out has a mean of
+        // fewer samples, and a larger u: its variance is spread over the steps, as the gap
+        // variance is below, so that the steps keep their weights (a nonlinear DUT's weighted
+        // line otherwise leaves the designed one: seed 101 of the honesty test, one step of
+        // 111 samples against 150, weighed 0.74 of the others, moved the noise-free DUT's SF
+        // by 2.3 of its u). The step is flagged (`reference_incomplete`) when the gaps are
+        // more than 5 % of it.
+        if steps.iter().any(|s| s.dut_samples_in_reference_gaps > 0) {
+            let n = points.len().max(1) as f64;
+            let mean2 = points.iter().map(|p| p.uy * p.uy).sum::<f64>() / n;
+            for (p, st) in points.iter_mut().zip(steps.iter_mut()) {
+                p.uy = mean2.sqrt();
+                st.dut_mean_u = p.uy;
+            }
         }
         // The sampling error of missing windows, pooled likewise: a step short of windows
         // would otherwise weigh less, and for a nonlinear DUT the weighted line then leaves
@@ -1010,6 +1032,12 @@ mod tests {
         for u in &ux {
             assert!((u / ux[0] - 1.0).abs() < 1e-3, "{ux:?}");
         }
+        // the short step's larger DUT variance spread over the steps: the weights stay equal
+        // (to the coverage factors of the steps' degrees of freedom)
+        let uy: Vec<f64> = r.steps.iter().map(|s| s.dut_mean_u).collect();
+        for u in &uy {
+            assert!((u / uy[0] - 1.0).abs() < 2e-3, "{uy:?}");
+        }
         // the DUT's own u in every dwell: its white noise (0.01 over 400 samples: 5e-4; over
         // 320, 5.6e-4), not the ripple's (the residual has no stretch across the gap)
         for s in &r.steps {
@@ -1098,6 +1126,102 @@ mod tests {
             "{all_mean} {}",
             s.input_rate
         );
+    }
+
+    /// A transient in a dwell (a stall of the control loop: the table 12 °/s off for 0.15 s
+    /// of a 1.5 s dwell at −90 °/s, a fast half-sine): the windows over it and next to it are
+    /// left out, and the DUT's samples over them; the point is the table at its steady rate,
+    /// and a noise-free DUT's mean agrees with it. Averaged whole, the DUT's point samples and
+    /// the table's 10 ms windows see the transient differently (the windows' mean of the
+    /// half-sine against its samples at 100 Hz), and the steady rate is off by 0.76 °/s in
+    /// both.
+    #[test]
+    fn a_transient_in_a_dwell_is_left_out_of_both_means() {
+        let text = "unit = \"deg/s\"\naccel = 200.0\nsettle_s = 0.5\n[dut]\nscale_factor = 1.0\n\
+            full_scale = 100.0\nlink = { kind = \"ascii\", path = \"/dev/null\", columns = \"rate\" }\n\
+            [[step]]\nrate = 90.0\ndwell_s = 1.5\n[[step]]\nrate = -90.0\ndwell_s = 1.5\n";
+        let seq = Sequence::from_toml(text, "seq.toml").unwrap();
+        let d2r = std::f64::consts::PI / 180.0;
+        let records: Vec<StepRecord> = seq
+            .steps
+            .iter()
+            .enumerate()
+            .map(|(k, st)| {
+                let t0 = 10.0 * k as f64;
+                let rate = |t: f64| {
+                    let s = t - t0 - 0.4;
+                    let kick = if k == 1 && (0.0..0.15).contains(&s) {
+                        -12.0 * (std::f64::consts::PI * s / 0.15).sin()
+                    } else {
+                        0.0
+                    };
+                    st.rate + 1e-3 * (std::f64::consts::TAU * 3.0 * t).sin() + kick
+                };
+                let reference = (0..150)
+                    .map(|i| {
+                        let b = t0 + (i + 1) as f64 * 0.01;
+                        let m = (0..100)
+                            .map(|j| rate(b - 0.01 + (j as f64 + 0.5) * 1e-4))
+                            .sum::<f64>()
+                            / 100.0;
+                        WindowRate {
+                            t: b,
+                            window_s: 0.01,
+                            rate: m * d2r,
+                            u: 1e-5 * d2r,
+                        }
+                    })
+                    .collect();
+                let dut = (0..150)
+                    .map(|i| {
+                        let t = t0 + 0.0037 + i as f64 * 0.01;
+                        (t, rate(t))
+                    })
+                    .collect();
+                StepRecord {
+                    run: 0,
+                    step: k,
+                    dwell_start_s: t0,
+                    dwell_end_s: t0 + 1.5,
+                    dut,
+                    reference,
+                }
+            })
+            .collect();
+        let (kept, removed) = steady_windows(&records[0].reference, 0.0, 1.5);
+        assert_eq!(
+            (kept.len(), removed),
+            (150, 0),
+            "a quiet dwell keeps every window"
+        );
+        let r = analyse(&seq, &records).unwrap();
+        let s = &r.steps[1];
+        // the half-sine's windows (15, bar its first and last, which stay under 8 scatters:
+        // the ripple's 1e-3) and five windows either side
+        assert!((23..=27).contains(&s.reference_disturbed_windows), "{s:?}");
+        assert_eq!(s.dut_samples + s.dut_samples_in_reference_gaps, 150);
+        assert!(
+            (23..=27).contains(&s.dut_samples_in_reference_gaps),
+            "{s:?}"
+        );
+        assert!((s.input_rate + 90.0).abs() < 2e-4, "{s:?}");
+        assert!(
+            (s.dut_mean - s.input_rate).abs() < 2e-4,
+            "y − x = {:e}",
+            s.dut_mean - s.input_rate
+        );
+        // whole, the two means are off the steady rate by the transient's mean over the dwell,
+        // 12·(2/π)·0.15/1.5 = 0.76 °/s, and off each other by far more than the u
+        let whole_y = records[1].dut.iter().map(|p| p.1).sum::<f64>() / 150.0;
+        let whole_x = records[1]
+            .reference
+            .iter()
+            .map(|w| w.rate / d2r)
+            .sum::<f64>()
+            / 150.0;
+        let kick = 12.0 * std::f64::consts::FRAC_2_PI * 0.1;
+        assert!((whole_x + 90.0 + kick).abs() < 0.01, "{whole_x}");
+        assert!((whole_y - whole_x).abs() > 1e-3, "{whole_y} {whole_x}");
     }
 
     #[test]

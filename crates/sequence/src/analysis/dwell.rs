@@ -234,6 +234,62 @@ pub fn reference_gaps(reference: &[WindowRate], start: f64, end: f64) -> Vec<(f6
         .collect()
 }
 
+/// How far from the dwell's median rate a window must be, in the dwell's robust scatter of
+/// the window rates (or the median window `u`, if larger) combined with the window's own `u`
+/// (a window with a large stated `u`, one without a gyro sample, is not a disturbance), for
+/// the table to count as off its steady rate there ([`steady_windows`]). A ripple of amplitude `A` has a robust scatter of
+/// about `A`: 8 of it is never reached by a ripple or by the windows' noise.
+pub const DISTURBED_K: f64 = 8.0;
+
+/// How many window lengths either side of a window off the steady rate are left out with it
+/// (the tails of the transient, below [`DISTURBED_K`], while the control loop recovers): with
+/// 2, the 12 °/s transient below still left its dwell's point 2.9 of its `u` off.
+pub const DISTURBED_PAD: f64 = 5.0;
+
+/// The windows of `reference` less those where, inside the dwell `[start, end]`, the table is
+/// off its steady rate: a window whose rate is more than [`DISTURBED_K`] times the dwell's
+/// robust scatter from the dwell's median rate, and the windows within [`DISTURBED_PAD`]
+/// window lengths of it (the transient's tails); with the number left out. The stretch they leave is a long
+/// gap of the reference ([`reference_gaps`]), so the DUT's samples in it are left out too: the
+/// dwell's point is the table at its steady rate, and the DUT over the same time.
+///
+/// Why: a stall of the control loop on a starved machine can throw the table far off its rate
+/// for a fraction of a second (seen on the virtual bench at load 3 to 4: 12 °/s for about
+/// 0.15 s in a 1.5 s dwell at −90 °/s). The 10 ms windows and the DUT's point samples at
+/// 100 Hz do not average such a transient alike: that dwell's DUT mean was 30 times its `u`
+/// off the table's. With fewer than 5 windows inside the dwell nothing is left out.
+pub fn steady_windows(reference: &[WindowRate], start: f64, end: f64) -> (Vec<WindowRate>, usize) {
+    let inside: Vec<&WindowRate> = reference
+        .iter()
+        .filter(|w| lies_inside(w, start, end))
+        .collect();
+    if inside.len() < 5 {
+        return (reference.to_vec(), 0);
+    }
+    let mid = median(&mut inside.iter().map(|w| w.rate).collect::<Vec<_>>());
+    let mad = median(
+        &mut inside
+            .iter()
+            .map(|w| (w.rate - mid).abs())
+            .collect::<Vec<_>>(),
+    );
+    let m = median(&mut inside.iter().map(|w| w.u).collect::<Vec<_>>());
+    let scale = (1.4826 * mad).max(m);
+    let pad = DISTURBED_PAD * median(&mut inside.iter().map(|w| w.window_s).collect::<Vec<_>>());
+    let off: Vec<(f64, f64)> = inside
+        .iter()
+        .filter(|w| (w.rate - mid).abs() > DISTURBED_K * scale.hypot(w.u))
+        .map(|w| (w.t - w.window_s - pad, w.t + pad))
+        .collect();
+    if off.is_empty() {
+        return (reference.to_vec(), 0);
+    }
+    let near = |w: &WindowRate| off.iter().any(|&(a, b)| w.t > a && w.t - w.window_s < b);
+    let kept: Vec<WindowRate> = reference.iter().copied().filter(|w| !near(w)).collect();
+    let removed = reference.len() - kept.len();
+    (kept, removed)
+}
+
 /// Whether window `w` is usable and lies wholly inside the dwell `[start, end]` (to rounding).
 fn lies_inside(w: &WindowRate, start: f64, end: f64) -> bool {
     let eps = 1e-9 * end.abs().max(1.0);
