@@ -866,8 +866,8 @@ fn judge_seeds(
 /// analysis (its coverage over thousands of seeds is the Monte Carlo's,
 /// `crates/sequence/tests/short_dwells.rs`); what the whole system adds to the dwells is
 /// measured here directly, seed by seed: its RMS over the dwells, in the dwells' combined u,
-/// must stay below 0.25, and no dwell's above 0.75 (measured: RMS 0.05 to 0.10, the largest
-/// 0.12 over 18 dwells, load 4 to 5).
+/// must stay below 0.25, and no dwell's above 0.75 (measured: RMS 0.041, the largest 0.10
+/// over 18 dwells, 54 s, load below 1; over the 120 dwells of a 20-seed run RMS 0.047).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 #[ignore = "about 17 s a seed with the release binary; run with --ignored"]
 async fn what_the_system_adds_to_the_dwells_is_well_inside_their_u() {
