@@ -20,8 +20,12 @@ use std::path::{Path, PathBuf};
 use std::process::Output;
 
 use ratebench_devices::DutConfig;
+use ratebench_devices::dut::DutNoise;
 use ratebench_sequence::FitPoint;
-use ratebench_sequence::analysis::{asymmetry_fit, fit_summary, york_fit};
+use ratebench_sequence::WindowRate;
+use ratebench_sequence::analysis::{
+    asymmetry_fit, fit_summary, reference_gaps, reference_residuals, steady_windows, york_fit,
+};
 use ratebench_system_tests::sequence::{f, json, run_virtual_sequence};
 use ratebench_system_tests::{exclusive, ratebench_binary, write_bench_files};
 
@@ -347,6 +351,159 @@ struct Honesty {
     /// the combined u of the two (`√(u_y² + SF²·u_x²)`): what a reader needs to find which
     /// step, if any, carries an error that neither u holds.
     step_z: Vec<f64>,
+    /// `step_z` split ([`split_dwell_errors`]): the DUT's own noise (its draws, rebuilt from
+    /// its seed, averaged over the dwell's lines) and the rest (what the table, the time bases
+    /// and the dwell cut add), both in the same combined u.
+    noise_z: Vec<f64>,
+    system_z: Vec<f64>,
+    /// The SF's z had the DUT's mean at each step been the noise-free DUT at the measured rate
+    /// plus its own noise only (the same fit, the stated u): what the seed's noise realisation
+    /// alone gives.
+    noise_sf_z: f64,
+    /// The bias's z likewise (against the noise-free DUT's fit at the measured rates).
+    noise_bias_z: f64,
+}
+
+/// The error of each dwell's DUT mean against the noise-free DUT at the measured input rate,
+/// split into the DUT's own noise and the rest, in output units: `(noise, rest)` per step.
+///
+/// The virtual DUT's line `k` carries the `k`-th draw of its noise ([`DutNoise`]). The lines
+/// in `dut.csv` are on the run's time base, 1/rate_hz apart on the DUT's clock (mapped
+/// through its offset and drift), so their draw numbers are known up to one offset (the
+/// lines written before the reader opened the port): the offset that best matches the
+/// residuals `y − output(x)` of the dwells' samples (those the analysis averages: not those in
+/// the reference's long gaps) to the draws, checked to match far better than any other (a
+/// starved DUT skips lines and draws their noise, so a gap keeps the numbering). The
+/// rest, `mean(y − draw) − output(x)`, is the table's rate over the DUT's samples against its
+/// fused mean, plus any time base or dwell cut error: what the whole system adds.
+fn split_dwell_errors(out: &Path, truth: &DutConfig) -> Result<Vec<(f64, f64)>, String> {
+    let csv = |name: &str| -> Vec<Vec<f64>> {
+        std::fs::read_to_string(out.join(name))
+            .unwrap_or_else(|e| panic!("{name}: {e}"))
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').map(|x| x.parse().unwrap()).collect())
+            .collect()
+    };
+    let lines = csv("dut.csv");
+    let dwells: Vec<(f64, f64)> = csv("steps.csv").iter().map(|r| (r[2], r[3])).collect();
+    let reference: Vec<WindowRate> = csv("reference.csv")
+        .iter()
+        .map(|r| WindowRate {
+            t: r[0],
+            window_s: r[1],
+            rate: r[2],
+            u: r[3],
+        })
+        .collect();
+    // the samples the analysis averages: the dwell's, less those in the long gaps of the
+    // windows where the table is at its steady rate
+    let holes: Vec<Vec<(f64, f64)>> = dwells
+        .iter()
+        .map(|&(a, b)| reference_gaps(&steady_windows(&reference, a, b).0, a, b))
+        .collect();
+    let r = json(&out.join("results.json"));
+    let xs: Vec<f64> = r["steps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| f(s, "input_rate"))
+        .collect();
+    let t0 = lines.first().ok_or("no DUT lines")?[0];
+    // (step, the line's draw number less the offset, y − output(x), the line less the table's
+    // windows interpolated at its time, less that over the dwell: what is matched)
+    let mut pts: Vec<(usize, usize, f64, f64)> = Vec::new();
+    // output per rad/s (the nominal SF in °/s: close enough to take the table's motion off)
+    let scale = issue_dut::SF * 180.0 / std::f64::consts::PI;
+    for (s, &(a, b)) in dwells.iter().enumerate() {
+        let mine: Vec<(f64, f64)> = lines
+            .iter()
+            .filter(|l| l[0] >= a && l[0] <= b)
+            .filter(|l| !holes[s].iter().any(|&(p, q)| l[0] > p && l[0] < q))
+            .map(|l| (l[0], l[1]))
+            .collect();
+        let Some(against) = reference_residuals(&mine, &reference, (a, b), scale) else {
+            return Err(format!(
+                "step {}: no window to take the table's motion off",
+                s + 1
+            ));
+        };
+        let m = against.iter().map(|p| p.1).sum::<f64>() / against.len().max(1) as f64;
+        for ((t, y), (_, r)) in mine.iter().zip(&against) {
+            let k = ((t - t0) * truth.rate_hz).round() as usize;
+            pts.push((s, k, y - truth.output(xs[s]), r - m));
+        }
+    }
+    const SEARCH: usize = 30_000;
+    let kmax = pts
+        .iter()
+        .map(|p| p.1)
+        .max()
+        .ok_or("no DUT line in a dwell")?;
+    let mut noise = DutNoise::new(truth);
+    let draws: Vec<f64> = (0..kmax + SEARCH).map(|_| noise.next_draw()).collect();
+    // Matched on the quiet dwells: one whose table was disturbed beyond what its windows follow
+    // (seed 110's step 5: 3e-2 °/s RMS against the reference) is not used to find the offset.
+    let spread: Vec<f64> = (0..dwells.len())
+        .map(|s| {
+            let v: Vec<f64> = pts.iter().filter(|p| p.0 == s).map(|p| p.3 * p.3).collect();
+            (v.iter().sum::<f64>() / v.len().max(1) as f64).sqrt()
+        })
+        .collect();
+    let mut sorted = spread.clone();
+    sorted.sort_by(f64::total_cmp);
+    let typical = sorted[sorted.len() / 2];
+    let matched: Vec<&(usize, usize, f64, f64)> = pts
+        .iter()
+        .filter(|p| spread[p.0] <= 1.5 * typical)
+        .collect();
+    // the draws less their mean over each dwell's lines at an offset, as the lines are
+    let cost = |off: usize| -> f64 {
+        let mut mean = vec![(0.0, 0.0); dwells.len()];
+        for p in &matched {
+            mean[p.0].0 += draws[off + p.1];
+            mean[p.0].1 += 1.0;
+        }
+        matched
+            .iter()
+            .map(|p| (p.3 - (draws[off + p.1] - mean[p.0].0 / mean[p.0].1)).powi(2))
+            .sum::<f64>()
+            / matched.len() as f64
+    };
+    let costs: Vec<f64> = (0..SEARCH).map(cost).collect();
+    let (best, c) = costs
+        .iter()
+        .copied()
+        .enumerate()
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .unwrap();
+    let next = costs
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| i.abs_diff(best) > 2)
+        .map(|(_, c)| *c)
+        .fold(f64::INFINITY, f64::min);
+    // The right offset leaves what of the table's motion its windows do not follow, and the
+    // windows' own noise (about 1e-3 °/s here), a wrong one twice the DUT's noise on top
+    // (about 7e-3 °/s). (Matched on y − output(x) instead, a dwell whose table was disturbed,
+    // 3e-2 °/s RMS over seed 110's step 5, hid the match.)
+    if c.sqrt() > 0.5 * next.sqrt() {
+        return Err(format!(
+            "the DUT's lines do not match its draws: RMS {:.2e} at offset {best}, {:.2e} at the \
+             next best",
+            c.sqrt(),
+            next.sqrt()
+        ));
+    }
+    Ok((0..dwells.len())
+        .map(|s| {
+            let mine: Vec<&(usize, usize, f64, f64)> = pts.iter().filter(|p| p.0 == s).collect();
+            let n = mine.len().max(1) as f64;
+            let noise = mine.iter().map(|p| draws[best + p.1]).sum::<f64>() / n;
+            let rest = mine.iter().map(|p| p.2 - draws[best + p.1]).sum::<f64>() / n;
+            (noise, rest)
+        })
+        .collect())
 }
 
 fn judge_honesty(out: &Path, seed: u64, dut_toml: &str) -> Honesty {
@@ -372,6 +529,22 @@ fn judge_honesty(out: &Path, seed: u64, dut_toml: &str) -> Honesty {
         .zip(steps)
         .map(|((u, truth_y), s)| (f(s, "dut_mean") - truth_y) / u)
         .collect();
+    let step_u: Vec<f64> = points
+        .iter()
+        .map(|p| p.uy.hypot(issue_dut::SF * p.ux))
+        .collect();
+    let split = split_dwell_errors(out, &truth).unwrap_or_else(|e| panic!("seed {seed}: {e}"));
+    let noise_z: Vec<f64> = split.iter().zip(&step_u).map(|(p, u)| p.0 / u).collect();
+    let system_z: Vec<f64> = split.iter().zip(&step_u).map(|(p, u)| p.1 / u).collect();
+    let noise_only: Vec<FitPoint> = points
+        .iter()
+        .zip(&split)
+        .map(|(p, sp)| FitPoint {
+            y: p.y + sp.0,
+            ..*p
+        })
+        .collect();
+    let noise_fit = fit_summary(&noise_only, issue_dut::FS).unwrap();
     let ideal = fit_summary(&points, issue_dut::FS).unwrap();
     let ideal_asym = ideal.asymmetry.unwrap().asymmetry_ppm;
     let (sf, sf_u) = (f(&r, "scale_factor"), f(&r, "scale_factor_u"));
@@ -400,13 +573,18 @@ fn judge_honesty(out: &Path, seed: u64, dut_toml: &str) -> Honesty {
         estimand_asym_ppm: ideal_asym,
         estimand_nl_ppm: ideal.nonlinearity_ppm,
         step_z,
+        noise_z,
+        system_z,
+        noise_sf_z: (noise_fit.fit.slope - issue_dut::SF) / sf_u,
+        noise_bias_z: (noise_fit.fit.intercept - ideal.fit.intercept) / f(&r, "bias_u"),
     };
     println!(
         "seed {seed}: SF {sf:.7} ± {sf_u:.2e} (u with the table exact {:.2e}), asymmetry \
          {asym:.1} ± {asym_u:.1} ppm (estimand {ideal_asym:.1}), nonlinearity {nl:.1} ± {nl_u:.1} \
          ppm FS (estimand {:.1}, noise floor {:.1}); z: SF {:+.2}, bias {:+.2}, asymmetry \
          {:+.2}, nonlinearity {:+.2}; steps with a starved recording {:?}; the steps' z \
-         against the noise-free DUT {:.2?}",
+         against the noise-free DUT {:.2?}: the DUT's own noise {:.2?}, the rest {:.2?}; SF z \
+         from the DUT's noise alone {:+.2}",
         f(&r, "scale_factor_u_without_table"),
         ideal.nonlinearity_ppm,
         h.nl_noise_ppm,
@@ -415,7 +593,10 @@ fn judge_honesty(out: &Path, seed: u64, dut_toml: &str) -> Honesty {
         h.asym_z,
         h.nl_z,
         h.starved,
-        h.step_z
+        h.step_z,
+        h.noise_z,
+        h.system_z,
+        h.noise_sf_z,
     );
     if [h.sf_z, h.bias_z, h.asym_z, h.nl_z]
         .iter()
@@ -450,6 +631,18 @@ fn judge_honesty(out: &Path, seed: u64, dut_toml: &str) -> Honesty {
         }
     }
     h
+}
+
+/// With `RATEBENCH_SEQUENCE_KEEP=DIR`, copies the run's records (`dut.csv`, `reference.csv`,
+/// `results.json`, `run.json`, ...) from `out` into `DIR/name`, to look at.
+fn keep_records(out: &Path, name: &str) {
+    if let Ok(keep) = std::env::var("RATEBENCH_SEQUENCE_KEEP") {
+        let to = Path::new(&keep).join(name);
+        std::fs::create_dir_all(&to).unwrap();
+        for e in std::fs::read_dir(out).into_iter().flatten().flatten() {
+            let _ = std::fs::copy(e.path(), to.join(e.file_name()));
+        }
+    }
 }
 
 /// The issue's "honesty of the results" on the virtual bench: a DUT 500 ppm off, with
@@ -492,14 +685,7 @@ async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry(
         let dut_toml = issue_dut::toml(&rates, seed);
         let (output, out) =
             run_sequence_with(dir.path(), seed, false, HONESTY_SEQUENCE, &dut_toml).await;
-        if let Ok(keep) = std::env::var("RATEBENCH_SEQUENCE_KEEP") {
-            // the records of every seed, to look at (`dut.csv`, `reference.csv`, ...)
-            let to = Path::new(&keep).join(format!("seed-{seed}"));
-            std::fs::create_dir_all(&to).unwrap();
-            for e in std::fs::read_dir(&out).into_iter().flatten().flatten() {
-                let _ = std::fs::copy(e.path(), to.join(e.file_name()));
-            }
-        }
+        keep_records(&out, &format!("seed-{seed}"));
         if output.status.success() {
             let h = judge_honesty(&out, seed, &dut_toml);
             if !h.starved.is_empty() {
@@ -512,6 +698,24 @@ async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry(
         }
         seed += 1;
     }
+    judge_seeds(
+        &judged,
+        seeds,
+        &unfinished,
+        &starved,
+        started.elapsed().as_secs_f64(),
+    );
+}
+
+/// The summary of the honesty test's judged seeds (`seeds` wanted; `unfinished` and `starved`
+/// listed), and its assertions.
+fn judge_seeds(
+    judged: &[Honesty],
+    seeds: usize,
+    unfinished: &[u64],
+    starved: &[u64],
+    elapsed_s: f64,
+) {
     let n = judged.len();
     let rms = |g: &dyn Fn(&Honesty) -> f64| {
         (judged.iter().map(|j| g(j).powi(2)).sum::<f64>() / n as f64).sqrt()
@@ -525,7 +729,7 @@ async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry(
          asymmetry {:.2}, nonlinearity {:.2}; mean z of the nonlinearity {:+.2}; mean \
          asymmetry {:.1} ± {:.1} ppm, nonlinearity {:.1} ± {:.1} ppm FS (noise floor {:.1})",
         n + unfinished.len(),
-        started.elapsed().as_secs_f64(),
+        elapsed_s,
         inside(&|j| j.sf_z),
         inside(&|j| j.bias_z),
         inside(&|j| j.asym_z),
@@ -565,11 +769,45 @@ async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry(
         })
         .collect();
     println!("the steps' z against the noise-free DUT, over the seeds: {per_step:?}");
+    let over_seeds = |g: &dyn Fn(&Honesty) -> &Vec<f64>, k: usize| {
+        let z: Vec<f64> = judged.iter().filter_map(|j| g(j).get(k).copied()).collect();
+        let m = z.iter().sum::<f64>() / z.len() as f64;
+        let r = (z.iter().map(|z| z * z).sum::<f64>() / z.len() as f64).sqrt();
+        (m, r)
+    };
+    let steps = judged.first().map_or(0, |j| j.step_z.len());
+    let split: Vec<String> = (0..steps)
+        .map(|k| {
+            let (mn, rn) = over_seeds(&|j| &j.noise_z, k);
+            let (ms, rs) = over_seeds(&|j| &j.system_z, k);
+            format!(
+                "step {}: the DUT's noise mean {mn:+.2}, RMS {rn:.2}; the rest mean {ms:+.2}, \
+                 RMS {rs:.2}",
+                k + 1
+            )
+        })
+        .collect();
+    println!("the steps' z split, over the seeds: {split:?}");
+    let all_rest: Vec<f64> = judged.iter().flat_map(|j| j.system_z.clone()).collect();
+    let rest_rms = (all_rest.iter().map(|z| z * z).sum::<f64>() / all_rest.len() as f64).sqrt();
+    println!(
+        "the rest (the system's part of the dwells' errors) over {} dwells: RMS z {rest_rms:.3}; \
+         SF z from the DUT's noise alone: {:.2?} (inside ±2: {}/{n}); bias z likewise {:.2?} \
+         (inside ±2: {}/{n})",
+        all_rest.len(),
+        judged.iter().map(|j| j.noise_sf_z).collect::<Vec<_>>(),
+        judged.iter().filter(|j| j.noise_sf_z.abs() <= 2.0).count(),
+        judged.iter().map(|j| j.noise_bias_z).collect::<Vec<_>>(),
+        judged
+            .iter()
+            .filter(|j| j.noise_bias_z.abs() <= 2.0)
+            .count()
+    );
     assert!(
         n >= seeds,
         "{n} of {seeds} seeds judged: unfinished {unfinished:?}"
     );
-    for j in &judged {
+    for j in judged {
         // the estimand is the issue's DUT (the weights are near equal, so the nonlinearity
         // stays nearly orthogonal to the line and to |x|; the steps' u_x differ by up to a
         // few per cent of their weight, which moves the largest residual by about 1 ppm)
@@ -581,6 +819,23 @@ async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry(
         assert!(
             (j.estimand_nl_ppm - 100.0).abs() < 0.5 * j.nl_u_ppm,
             "{j:?}"
+        );
+    }
+    // What the whole system feeds the analysis: every dwell's error is the DUT's own noise
+    // (which the analysis's u is for, its coverage checked by the Monte Carlo of
+    // `crates/sequence/tests/short_dwells.rs`) and a rest well inside the u, with no step
+    // carrying a systematic part (a quarter of a u on one step moves the SF by about a tenth
+    // of its u).
+    assert!(
+        rest_rms < 0.25,
+        "the system's part of the dwells' errors: RMS z {rest_rms}"
+    );
+    for k in 0..steps {
+        let (m, _) = over_seeds(&|j| &j.system_z, k);
+        assert!(
+            m.abs() < 0.25,
+            "step {}: the system's part has a mean z {m}",
+            k + 1
         );
     }
     let need = (0.9 * n as f64).ceil() as usize;
@@ -602,6 +857,98 @@ async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry(
     ] {
         assert!(k >= need, "{name} inside ±2u in {k}/{n}, need {need}");
     }
+}
+
+/// The short form of the honesty test, for CI: `RATEBENCH_SEQUENCE_SPLIT_SEEDS` seeds of the
+/// issue's DUT (default 3, from 100, as the long test; about 17 s each with the release
+/// binary), each dwell's error against the noise-free DUT split into the DUT's own noise and
+/// the rest ([`split_dwell_errors`]). The 90 % rule over 20 seeds is a statistical test of the
+/// analysis (its coverage over thousands of seeds is the Monte Carlo's,
+/// `crates/sequence/tests/short_dwells.rs`); what the whole system adds to the dwells is
+/// measured here directly, seed by seed: its RMS over the dwells, in the dwells' combined u,
+/// must stay below 0.25, and no dwell's above 0.75 (measured: RMS 0.041, the largest 0.10
+/// over 18 dwells, 54 s, load below 1; over the 120 dwells of a 20-seed run RMS 0.047).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "about 17 s a seed with the release binary; run with --ignored"]
+async fn what_the_system_adds_to_the_dwells_is_well_inside_their_u() {
+    let _x = exclusive().await;
+    let seeds: u64 = std::env::var("RATEBENCH_SEQUENCE_SPLIT_SEEDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(3);
+    let rates = [90.0, 50.0, 20.0, -20.0, -50.0, -90.0];
+    let mut rest: Vec<f64> = Vec::new();
+    let mut tried = 0;
+    let mut seed = 100;
+    while (rest.len() as u64) < 6 * seeds && tried < 2 * seeds {
+        tried += 1;
+        let dir = tempfile::tempdir().unwrap();
+        let dut_toml = issue_dut::toml(&rates, seed);
+        let (output, out) =
+            run_sequence_with(dir.path(), seed, false, HONESTY_SEQUENCE, &dut_toml).await;
+        keep_records(&out, &format!("seed-{seed}"));
+        if output.status.success() {
+            rest.extend(judge_honesty(&out, seed, &dut_toml).system_z);
+        } else {
+            // a run the service stopped (a quick stop on a starved machine) is repeated
+            println!("seed {seed}: did not finish: {}", show(&output));
+        }
+        seed += 1;
+    }
+    assert!(
+        rest.len() as u64 >= 6 * seeds,
+        "{} dwells judged of {}",
+        rest.len(),
+        6 * seeds
+    );
+    let rms = (rest.iter().map(|z| z * z).sum::<f64>() / rest.len() as f64).sqrt();
+    let worst = rest.iter().fold(0.0f64, |m, z| m.max(z.abs()));
+    println!(
+        "the system's part of {} dwells' errors: RMS z {rms:.3}, largest |z| {worst:.2}",
+        rest.len()
+    );
+    assert!(rms < 0.25, "RMS z of the system's part {rms}");
+    assert!(worst < 0.75, "a dwell's system part at {worst} of its u");
+}
+
+/// Judges again the records the honesty test kept (`RATEBENCH_SEQUENCE_KEEP=DIR`, every
+/// `DIR/seed-N`), without running anything: for looking at a run's seeds after the fact.
+#[test]
+#[ignore = "reads the records of RATEBENCH_SEQUENCE_KEEP; run with --ignored"]
+fn kept_honesty_records_judged_again() {
+    let Ok(keep) = std::env::var("RATEBENCH_SEQUENCE_KEEP") else {
+        println!("SKIPPED: RATEBENCH_SEQUENCE_KEEP is not set");
+        return;
+    };
+    let rates = [90.0, 50.0, 20.0, -20.0, -50.0, -90.0];
+    let mut dirs: Vec<(u64, PathBuf)> = std::fs::read_dir(&keep)
+        .unwrap()
+        .flatten()
+        .filter_map(|e| {
+            let seed = e
+                .file_name()
+                .to_str()?
+                .strip_prefix("seed-")?
+                .parse()
+                .ok()?;
+            e.path()
+                .join("results.json")
+                .exists()
+                .then(|| (seed, e.path()))
+        })
+        .collect();
+    dirs.sort();
+    assert!(!dirs.is_empty(), "no seed-N records in {keep}");
+    let judged: Vec<Honesty> = dirs
+        .iter()
+        .map(|(seed, dir)| judge_honesty(dir, *seed, &issue_dut::toml(&rates, *seed)))
+        .collect();
+    let starved: Vec<u64> = judged
+        .iter()
+        .filter(|h| !h.starved.is_empty())
+        .map(|h| h.seed)
+        .collect();
+    judge_seeds(&judged, judged.len(), &[], &starved, 0.0);
 }
 
 /// The table's u matters: without the gyro the table's fused u per window is larger, and the
@@ -720,6 +1067,7 @@ async fn a_noise_free_dut_agrees_with_the_reference_within_its_u() {
         let dut = format!("scale_factor = 1.0\nrate_hz = 100.0\nseed = {seed}\n");
         let (output, out) =
             run_sequence_with(dir.path(), 200 + seed, false, HONESTY_SEQUENCE, &dut).await;
+        keep_records(&out, &format!("noise-free-{seed}"));
         assert!(output.status.success(), "{}", show(&output));
         let run = json(&out.join("run.json"));
         assert_eq!(run["reference_windows_missed"], 0, "{run}");

@@ -47,8 +47,8 @@ mod dwell;
 mod noise;
 
 pub use dwell::{
-    DUT_NOISE_OUTLIER, DutMean, InputRate, PooledU, dut_mean, input_rate, pooled_u,
-    reference_residuals,
+    DISTURBED_K, DISTURBED_PAD, DUT_NOISE_OUTLIER, DutMean, InputRate, PooledU, dut_mean,
+    input_rate, input_rate_over, pooled_u, reference_gaps, reference_residuals, steady_windows,
 };
 pub use noise::{AvarPoint, NoiseModel, avar_points, coverage_factor, edf_white, fit_noise, pool};
 
@@ -540,6 +540,13 @@ pub struct StepResult {
     pub dut_noise_outlier: bool,
     /// DUT samples averaged.
     pub dut_samples: usize,
+    /// The dwell's DUT samples left out of its mean: those in the long gaps of the table's
+    /// reference ([`reference_gaps`]), which have no reference to be compared with.
+    pub dut_samples_in_reference_gaps: usize,
+    /// The dwell's windows left out because the table was off its steady rate there, and
+    /// those next to them ([`steady_windows`]); the DUT's samples over them are left out too
+    /// (in `dut_samples_in_reference_gaps`).
+    pub reference_disturbed_windows: usize,
     /// Dwell, s.
     pub dwell_s: f64,
     /// Residual from the fit, output unit.
@@ -667,24 +674,36 @@ fn reduce_step(
             seq.steps.len()
         ))
     })?;
+    // The table's windows where it is at its steady rate ([`steady_windows`]), and the DUT's
+    // samples of the dwell less those in the long gaps they leave: compared with the table
+    // over the same stretches ([`input_rate_over`]).
+    let (reference, disturbed) = steady_windows(&r.reference, r.dwell_start_s, r.dwell_end_s);
+    let holes = reference_gaps(&reference, r.dwell_start_s, r.dwell_end_s);
+    let in_hole = |t: f64| holes.iter().any(|&(a, b)| t > a && t < b);
+    let all = r
+        .dut
+        .iter()
+        .filter(|(t, _)| *t >= r.dwell_start_s && *t <= r.dwell_end_s)
+        .count();
     let dwell: Vec<(f64, f64)> = r
         .dut
         .iter()
         .copied()
-        .filter(|(t, _)| *t >= r.dwell_start_s && *t <= r.dwell_end_s)
+        .filter(|(t, _)| *t >= r.dwell_start_s && *t <= r.dwell_end_s && !in_hole(*t))
         .collect();
-    let ir = input_rate(
-        &r.reference,
+    let ir = input_rate_over(
+        &reference,
         r.dwell_start_s,
         r.dwell_end_s,
         seq.reference_correlation,
+        !holes.is_empty(),
     )
     .ok_or_else(|| err("no table window lies inside the dwell".into()))?;
     let (x, ux) = (ir.rate, ir.u);
     // The DUT's noise on its residual against the reference; its mean on the raw samples.
     let residual = reference_residuals(
         &dwell,
-        &r.reference,
+        &reference,
         (r.dwell_start_s, r.dwell_end_s),
         seq.dut.scale_factor / k,
     )
@@ -720,6 +739,8 @@ fn reduce_step(
         dut_mean_u_raw: raw.u,
         dut_noise_outlier: false,
         dut_samples: dwell.len(),
+        dut_samples_in_reference_gaps: all - dwell.len(),
+        reference_disturbed_windows: disturbed,
         dwell_s: r.dwell_end_s - r.dwell_start_s,
         residual: 0.0,
         residual_u: 0.0,
@@ -751,6 +772,21 @@ pub fn analyse(seq: &Sequence, records: &[StepRecord]) -> Result<Results, Analys
             steps[i].dut_mean_u = p.u;
             steps[i].dut_mean_u_dof = p.dof;
             steps[i].dut_noise_outlier = p.outlier;
+        }
+        // A step whose DUT samples in the reference's long gaps were left out has a mean of
+        // fewer samples, and a larger u: its variance is spread over the steps, as the gap
+        // variance is below, so that the steps keep their weights (a nonlinear DUT's weighted
+        // line otherwise leaves the designed one: seed 101 of the honesty test, one step of
+        // 111 samples against 150, weighed 0.74 of the others, moved the noise-free DUT's SF
+        // by 2.3 of its u). The step is flagged (`reference_incomplete`) when the gaps are
+        // more than 5 % of it.
+        if steps.iter().any(|s| s.dut_samples_in_reference_gaps > 0) {
+            let n = points.len().max(1) as f64;
+            let mean2 = points.iter().map(|p| p.uy * p.uy).sum::<f64>() / n;
+            for (p, st) in points.iter_mut().zip(steps.iter_mut()) {
+                p.uy = mean2.sqrt();
+                st.dut_mean_u = p.uy;
+            }
         }
         // The sampling error of missing windows, pooled likewise: a step short of windows
         // would otherwise weigh less, and for a nonlinear DUT the weighted line then leaves
@@ -981,32 +1017,211 @@ mod tests {
         let flags: Vec<bool> = r.steps.iter().map(|s| s.reference_incomplete).collect();
         assert_eq!(flags, [false, false, true, false]);
         assert!((r.steps[2].reference_coverage - 0.795).abs() < 0.01);
-        assert!(r.steps[2].input_rate_gap_u > 10.0 * r.steps[0].input_rate_gap_u);
+        // The DUT's 80 samples in the 0.8 s gap are left out: DUT and table compared over the
+        // same 3.2 s, so the gap's ripple is in neither mean.
+        let kept: Vec<(usize, usize)> = r
+            .steps
+            .iter()
+            .map(|s| (s.dut_samples, s.dut_samples_in_reference_gaps))
+            .collect();
+        assert_eq!(kept, [(400, 0), (400, 0), (320, 80), (400, 0)]);
+        let s2 = &r.steps[2];
+        let u = s2.dut_mean_u.hypot(s2.input_rate_u);
+        assert!((s2.dut_mean - s2.input_rate).abs() < 2.0 * u, "{s2:?}");
         let ux: Vec<f64> = r.steps.iter().map(|s| s.input_rate_u).collect();
         for u in &ux {
             assert!((u / ux[0] - 1.0).abs() < 1e-3, "{ux:?}");
         }
-        // pooled: the mean of the steps' gap variances is in every step's u
-        let gap2 = r
-            .steps
-            .iter()
-            .map(|s| s.input_rate_gap_u.powi(2))
-            .sum::<f64>()
-            / 4.0;
-        assert!(
-            ux[0] >= gap2.sqrt() && gap2.sqrt() > 0.5 * ux[0],
-            "{ux:?} {gap2}"
-        );
-        // the DUT's own u in the complete dwells: its white noise (0.01 over 400 samples:
-        // 5e-4), not the ripple's; across the gap the residual keeps the ripple, which the
-        // pooled u carries (conservative)
-        for s in r.steps.iter().filter(|s| !s.reference_incomplete) {
+        // the short step's larger DUT variance spread over the steps: the weights stay equal
+        // (to the coverage factors of the steps' degrees of freedom)
+        let uy: Vec<f64> = r.steps.iter().map(|s| s.dut_mean_u).collect();
+        for u in &uy {
+            assert!((u / uy[0] - 1.0).abs() < 2e-3, "{uy:?}");
+        }
+        // the DUT's own u in every dwell: its white noise (0.01 over 400 samples: 5e-4; over
+        // 320, 5.6e-4), not the ripple's (the residual has no stretch across the gap)
+        for s in &r.steps {
             let own = s.dut_mean_u_own;
             assert!(own > 2.5e-4 && own < 1e-3, "{own}");
             assert!(s.dut_mean_u_raw > 2.0 * own, "{} {own}", s.dut_mean_u_raw);
-            assert!(s.dut_mean_u >= own);
         }
-        assert!(r.steps[2].dut_mean_u_own > 2.0 * r.steps[0].dut_mean_u_own);
+    }
+
+    /// The table disturbed while its reference has a gap (a stall on a starved machine: the
+    /// estimator skips windows and the control loop is late): +0.01 °/s for 80 ms in a 1.5 s
+    /// dwell, as seen on the virtual bench, the rate's fluctuation elsewhere 1e-3 °/s. A
+    /// noise-free DUT sees the disturbance, the table's windows do not: the dwell's point
+    /// compares the two over the stretches the windows cover, so it is the truth there to
+    /// rounding; the whole dwell's DUT mean would be 0.01·0.08/1.5 = 5.3e-4 °/s off, ten
+    /// times the gap term a `σ_ω`-sized gap would have been given.
+    #[test]
+    fn a_disturbance_in_a_reference_gap_is_left_out_of_both_means() {
+        let text = "unit = \"deg/s\"\naccel = 200.0\nsettle_s = 0.5\n[dut]\nscale_factor = 1.0\n\
+            full_scale = 100.0\nlink = { kind = \"ascii\", path = \"/dev/null\", columns = \"rate\" }\n\
+            [[step]]\nrate = 20.0\ndwell_s = 1.5\n[[step]]\nrate = -20.0\ndwell_s = 1.5\n";
+        let seq = Sequence::from_toml(text, "seq.toml").unwrap();
+        let d2r = std::f64::consts::PI / 180.0;
+        let records: Vec<StepRecord> = seq
+            .steps
+            .iter()
+            .enumerate()
+            .map(|(k, st)| {
+                let t0 = 10.0 * k as f64;
+                let bump = |t: f64| {
+                    if k == 1 && (0.17..0.25).contains(&(t - t0)) {
+                        0.01
+                    } else {
+                        0.0
+                    }
+                };
+                let ripple = |t: f64| 1e-3 * (std::f64::consts::TAU * 3.0 * t).sin() + bump(t);
+                let reference = (0..150)
+                    .filter(|i| k != 1 || !(17..25).contains(i))
+                    .map(|i| {
+                        let b = t0 + (i + 1) as f64 * 0.01;
+                        // the window's mean of the ripple, to 1e-6 (the bump is window-aligned)
+                        let m = (0..100)
+                            .map(|j| ripple(b - 0.01 + (j as f64 + 0.5) * 1e-4))
+                            .sum::<f64>()
+                            / 100.0;
+                        WindowRate {
+                            t: b,
+                            window_s: 0.01,
+                            rate: (st.rate + m) * d2r,
+                            u: 1e-5 * d2r,
+                        }
+                    })
+                    .collect();
+                let dut = (0..150)
+                    .map(|i| {
+                        let t = t0 + 0.005 + i as f64 * 0.01;
+                        (t, st.rate + ripple(t))
+                    })
+                    .collect();
+                StepRecord {
+                    run: 0,
+                    step: k,
+                    dwell_start_s: t0,
+                    dwell_end_s: t0 + 1.5,
+                    dut,
+                    reference,
+                }
+            })
+            .collect();
+        let gaps = reference_gaps(&records[1].reference, 10.0, 11.5);
+        assert_eq!(gaps.len(), 1, "{gaps:?}");
+        assert!((gaps[0].0 - 10.17).abs() < 1e-9 && (gaps[0].1 - 10.25).abs() < 1e-9);
+        assert!(reference_gaps(&records[0].reference, 0.0, 1.5).is_empty());
+        let r = analyse(&seq, &records).unwrap();
+        let s = &r.steps[1];
+        assert_eq!((s.dut_samples, s.dut_samples_in_reference_gaps), (142, 8));
+        assert!(
+            (s.dut_mean - s.input_rate).abs() < 5e-5,
+            "y − x = {:e}",
+            s.dut_mean - s.input_rate
+        );
+        let all_mean = records[1].dut.iter().map(|p| p.1).sum::<f64>() / 150.0;
+        assert!(
+            (all_mean - s.input_rate - 0.01 * 8.0 / 150.0).abs() < 5e-5,
+            "{all_mean} {}",
+            s.input_rate
+        );
+    }
+
+    /// A transient in a dwell (a stall of the control loop: the table 12 °/s off for 0.15 s
+    /// of a 1.5 s dwell at −90 °/s, a fast half-sine): the windows over it and next to it are
+    /// left out, and the DUT's samples over them; the point is the table at its steady rate,
+    /// and a noise-free DUT's mean agrees with it. Averaged whole, the DUT's point samples and
+    /// the table's 10 ms windows see the transient differently (the windows' mean of the
+    /// half-sine against its samples at 100 Hz), and the steady rate is off by 0.76 °/s in
+    /// both.
+    #[test]
+    fn a_transient_in_a_dwell_is_left_out_of_both_means() {
+        let text = "unit = \"deg/s\"\naccel = 200.0\nsettle_s = 0.5\n[dut]\nscale_factor = 1.0\n\
+            full_scale = 100.0\nlink = { kind = \"ascii\", path = \"/dev/null\", columns = \"rate\" }\n\
+            [[step]]\nrate = 90.0\ndwell_s = 1.5\n[[step]]\nrate = -90.0\ndwell_s = 1.5\n";
+        let seq = Sequence::from_toml(text, "seq.toml").unwrap();
+        let d2r = std::f64::consts::PI / 180.0;
+        let records: Vec<StepRecord> = seq
+            .steps
+            .iter()
+            .enumerate()
+            .map(|(k, st)| {
+                let t0 = 10.0 * k as f64;
+                let rate = |t: f64| {
+                    let s = t - t0 - 0.4;
+                    let kick = if k == 1 && (0.0..0.15).contains(&s) {
+                        -12.0 * (std::f64::consts::PI * s / 0.15).sin()
+                    } else {
+                        0.0
+                    };
+                    st.rate + 1e-3 * (std::f64::consts::TAU * 3.0 * t).sin() + kick
+                };
+                let reference = (0..150)
+                    .map(|i| {
+                        let b = t0 + (i + 1) as f64 * 0.01;
+                        let m = (0..100)
+                            .map(|j| rate(b - 0.01 + (j as f64 + 0.5) * 1e-4))
+                            .sum::<f64>()
+                            / 100.0;
+                        WindowRate {
+                            t: b,
+                            window_s: 0.01,
+                            rate: m * d2r,
+                            u: 1e-5 * d2r,
+                        }
+                    })
+                    .collect();
+                let dut = (0..150)
+                    .map(|i| {
+                        let t = t0 + 0.0037 + i as f64 * 0.01;
+                        (t, rate(t))
+                    })
+                    .collect();
+                StepRecord {
+                    run: 0,
+                    step: k,
+                    dwell_start_s: t0,
+                    dwell_end_s: t0 + 1.5,
+                    dut,
+                    reference,
+                }
+            })
+            .collect();
+        let (kept, removed) = steady_windows(&records[0].reference, 0.0, 1.5);
+        assert_eq!(
+            (kept.len(), removed),
+            (150, 0),
+            "a quiet dwell keeps every window"
+        );
+        let r = analyse(&seq, &records).unwrap();
+        let s = &r.steps[1];
+        // the half-sine's windows (15, bar its first and last, which stay under 8 scatters:
+        // the ripple's 1e-3) and five windows either side
+        assert!((23..=27).contains(&s.reference_disturbed_windows), "{s:?}");
+        assert_eq!(s.dut_samples + s.dut_samples_in_reference_gaps, 150);
+        assert!(
+            (23..=27).contains(&s.dut_samples_in_reference_gaps),
+            "{s:?}"
+        );
+        assert!((s.input_rate + 90.0).abs() < 2e-4, "{s:?}");
+        assert!(
+            (s.dut_mean - s.input_rate).abs() < 2e-4,
+            "y − x = {:e}",
+            s.dut_mean - s.input_rate
+        );
+        // whole, the two means are off the steady rate by the transient's mean over the dwell,
+        // 12·(2/π)·0.15/1.5 = 0.76 °/s, and off each other by far more than the u
+        let whole_y = records[1].dut.iter().map(|p| p.1).sum::<f64>() / 150.0;
+        let whole_x = records[1]
+            .reference
+            .iter()
+            .map(|w| w.rate / d2r)
+            .sum::<f64>()
+            / 150.0;
+        let kick = 12.0 * std::f64::consts::FRAC_2_PI * 0.1;
+        assert!((whole_x + 90.0 + kick).abs() < 0.01, "{whole_x}");
+        assert!((whole_y - whole_x).abs() > 1e-3, "{whole_y} {whole_x}");
     }
 
     #[test]
