@@ -651,7 +651,8 @@ fn keep_records(out: &Path, name: &str) {
 ///
 /// - the true SF (1.0005) inside `scale_factor ± 2·scale_factor_u` in at least 90 % of seeds;
 /// - the asymmetry and the nonlinearity "recovered within their u": `|estimate − truth| <=
-///   2u` in at least 90 % of seeds, the truth being the same fits of the noise-free DUT at the
+///   2u` in at least as many seeds as an honest u gives with 99.5 % probability (16 of 20;
+///   see the test's last lines for why not 90 % for these too), the truth being the same fits of the noise-free DUT at the
 ///   measured rates with the stated u (which the test checks is the injected 50 ppm and
 ///   100 ppm). The nonlinearity is a largest residual, biased up by noise by less than its u
 ///   here (it is far above its noise floor, `nonlinearity_noise_ppm`, also checked);
@@ -849,14 +850,52 @@ fn judge_seeds(
         clear >= need,
         "nonlinearity above 5 times its noise floor in {clear}/{n}"
     );
+    // The SF by the rule (at least 90 % inside ±2u). An honest ±2u interval covers
+    // 95.45 %, so over 20 seeds three or more fall outside 6 % of the time: judging four
+    // figures each by that rule would fail an honest analysis about one run in five. The
+    // other three are judged by what an honest u could give: fewer inside than the 0.5 %
+    // tail of the binomial count is a failure (16 of 20).
+    let inside_sf = inside(&|j| j.sf_z);
+    assert!(
+        inside_sf >= need,
+        "SF inside ±2u in {inside_sf}/{n}, need {need}"
+    );
+    let least = least_honest_count(n, 0.9545, 0.005);
     for (name, k) in [
-        ("SF", inside(&|j| j.sf_z)),
         ("bias", inside(&|j| j.bias_z)),
         ("asymmetry", inside(&|j| j.asym_z)),
         ("nonlinearity", inside(&|j| j.nl_z)),
     ] {
-        assert!(k >= need, "{name} inside ±2u in {k}/{n}, need {need}");
+        assert!(
+            k >= least,
+            "{name} inside ±2u in {k}/{n}: an honest u gives at least {least} with 99.5 % probability"
+        );
     }
+}
+
+/// The smallest count `k` of `n` trials, each a success with probability `p`, such that
+/// fewer than `k` successes happen with probability at most `tail`.
+fn least_honest_count(n: usize, p: f64, tail: f64) -> usize {
+    let pmf = |k: usize| {
+        let ln_choose: f64 = (1..=k).map(|i| ((n - k + i) as f64 / i as f64).ln()).sum();
+        (ln_choose + k as f64 * p.ln() + (n - k) as f64 * (1.0 - p).ln()).exp()
+    };
+    let mut below = 0.0;
+    for k in 0..=n {
+        if below + pmf(k) > tail {
+            return k;
+        }
+        below += pmf(k);
+    }
+    n
+}
+
+#[test]
+fn the_least_honest_count_is_the_binomial_tail() {
+    // Binomial(20, 0.9545): P(X <= 15) = 0.17 %, P(X <= 16) = 1.16 %.
+    assert_eq!(least_honest_count(20, 0.9545, 0.005), 16);
+    assert_eq!(least_honest_count(20, 0.9545, 0.02), 17);
+    assert_eq!(least_honest_count(20, 0.5, 0.5), 10);
 }
 
 /// The short form of the honesty test, for CI: `RATEBENCH_SEQUENCE_SPLIT_SEEDS` seeds of the
