@@ -279,6 +279,25 @@ rate = -90.0
 dwell_s = 1.5
 "#;
 
+/// The rates of [`HONESTY_SEQUENCE`]'s steps, °/s, in order.
+const HONESTY_RATES: [f64; 6] = [90.0, 50.0, 20.0, -20.0, -50.0, -90.0];
+
+/// One seed of the issue's DUT through [`HONESTY_SEQUENCE`], its records kept
+/// (`keep_records`, as `seed-<seed>`) and judged; `Err` with the run's output when the service
+/// did not finish it.
+async fn honesty_run(seed: u64) -> Result<Honesty, String> {
+    let dir = tempfile::tempdir().unwrap();
+    let dut_toml = issue_dut::toml(&HONESTY_RATES, seed);
+    let (output, out) =
+        run_sequence_with(dir.path(), seed, false, HONESTY_SEQUENCE, &dut_toml).await;
+    keep_records(&out, &format!("seed-{seed}"));
+    if output.status.success() {
+        Ok(judge_honesty(&out, seed, &dut_toml))
+    } else {
+        Err(show(&output))
+    }
+}
+
 /// The issue's DUT: its best line over the steps has SF = 1 + 500 ppm; it has 100 ppm of
 /// full-scale output of nonlinearity (the largest residual of that line over the steps) from
 /// a quadratic and a cubic term, and 50 ppm asymmetry (the joint fit's `(SF₊ − SF₋)/SF`).
@@ -652,8 +671,8 @@ fn keep_records(out: &Path, name: &str) {
 /// - the true SF (1.0005) inside `scale_factor ± 2·scale_factor_u` in at least 90 % of seeds;
 /// - the asymmetry and the nonlinearity "recovered within their u": `|estimate − truth| <=
 ///   2u` in at least as many seeds as an honest u gives with 99.5 % probability (16 of 20;
-///   see the test's last lines for why not 90 % for these too), the truth being the same fits of the noise-free DUT at the
-///   measured rates with the stated u (which the test checks is the injected 50 ppm and
+///   see the test's last lines for why not 90 % for these too), the truth being the same
+///   fits of the noise-free DUT at the measured rates with the stated u (which the test checks is the injected 50 ppm and
 ///   100 ppm). The nonlinearity is a largest residual, biased up by noise by less than its u
 ///   here (it is far above its noise floor, `nonlinearity_noise_ppm`, also checked);
 /// - the bias likewise.
@@ -674,7 +693,6 @@ async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry(
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(20);
-    let rates = [90.0, 50.0, 20.0, -20.0, -50.0, -90.0];
     let started = std::time::Instant::now();
     let mut judged: Vec<Honesty> = Vec::new();
     // Seeds with a dwell short of windows: judged too (the sampling error is in u_x), listed.
@@ -682,20 +700,17 @@ async fn repeated_sequences_give_honest_scale_factor_nonlinearity_and_asymmetry(
     let mut unfinished = Vec::new();
     let mut seed = 100;
     while judged.len() < seeds && seed < 100 + (seeds + seeds / 2) as u64 {
-        let dir = tempfile::tempdir().unwrap();
-        let dut_toml = issue_dut::toml(&rates, seed);
-        let (output, out) =
-            run_sequence_with(dir.path(), seed, false, HONESTY_SEQUENCE, &dut_toml).await;
-        keep_records(&out, &format!("seed-{seed}"));
-        if output.status.success() {
-            let h = judge_honesty(&out, seed, &dut_toml);
-            if !h.starved.is_empty() {
-                starved.push(h.seed);
+        match honesty_run(seed).await {
+            Ok(h) => {
+                if !h.starved.is_empty() {
+                    starved.push(h.seed);
+                }
+                judged.push(h);
             }
-            judged.push(h);
-        } else {
-            println!("seed {seed}: did not finish: {}", show(&output));
-            unfinished.push(seed);
+            Err(why) => {
+                println!("seed {seed}: did not finish: {why}");
+                unfinished.push(seed);
+            }
         }
         seed += 1;
     }
@@ -915,22 +930,15 @@ async fn what_the_system_adds_to_the_dwells_is_well_inside_their_u() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(3);
-    let rates = [90.0, 50.0, 20.0, -20.0, -50.0, -90.0];
     let mut rest: Vec<f64> = Vec::new();
     let mut tried = 0;
     let mut seed = 100;
     while (rest.len() as u64) < 6 * seeds && tried < 2 * seeds {
         tried += 1;
-        let dir = tempfile::tempdir().unwrap();
-        let dut_toml = issue_dut::toml(&rates, seed);
-        let (output, out) =
-            run_sequence_with(dir.path(), seed, false, HONESTY_SEQUENCE, &dut_toml).await;
-        keep_records(&out, &format!("seed-{seed}"));
-        if output.status.success() {
-            rest.extend(judge_honesty(&out, seed, &dut_toml).system_z);
-        } else {
+        match honesty_run(seed).await {
+            Ok(h) => rest.extend(h.system_z),
             // a run the service stopped (a quick stop on a starved machine) is repeated
-            println!("seed {seed}: did not finish: {}", show(&output));
+            Err(why) => println!("seed {seed}: did not finish: {why}"),
         }
         seed += 1;
     }
@@ -959,7 +967,6 @@ fn kept_honesty_records_judged_again() {
         println!("SKIPPED: RATEBENCH_SEQUENCE_KEEP is not set");
         return;
     };
-    let rates = [90.0, 50.0, 20.0, -20.0, -50.0, -90.0];
     let mut dirs: Vec<(u64, PathBuf)> = std::fs::read_dir(&keep)
         .unwrap()
         .flatten()
@@ -980,7 +987,7 @@ fn kept_honesty_records_judged_again() {
     assert!(!dirs.is_empty(), "no seed-N records in {keep}");
     let judged: Vec<Honesty> = dirs
         .iter()
-        .map(|(seed, dir)| judge_honesty(dir, *seed, &issue_dut::toml(&rates, *seed)))
+        .map(|(seed, dir)| judge_honesty(dir, *seed, &issue_dut::toml(&HONESTY_RATES, *seed)))
         .collect();
     let starved: Vec<u64> = judged
         .iter()

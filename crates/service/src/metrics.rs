@@ -676,6 +676,22 @@ pub fn encode(registry: &Registry) -> String {
     String::from_utf8_lossy(&buf).into_owned()
 }
 
+/// For the crate's tests: reading one series out of the exposition text.
+#[cfg(test)]
+pub(crate) mod test_support {
+    /// The value of one series in `text` (the exposition format), e.g.
+    /// `ratebench_channel_state{channel="gyro",state="stale"}`; panics, showing `text`, when it
+    /// is not there.
+    pub(crate) fn value(text: &str, series: &str) -> f64 {
+        text.lines()
+            .find_map(|l| l.strip_prefix(series)?.strip_prefix(' '))
+            .unwrap_or_else(|| panic!("{series} not in\n{text}"))
+            .trim()
+            .parse()
+            .unwrap()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -785,13 +801,7 @@ mod tests {
     }
 
     /// Parses the value of the series `name{labels}` out of `text`.
-    fn value(text: &str, series: &str) -> f64 {
-        let line = text
-            .lines()
-            .find(|l| l.starts_with(series) && l[series.len()..].starts_with(' '))
-            .unwrap_or_else(|| panic!("{series} missing"));
-        line[series.len()..].trim().parse().unwrap()
-    }
+    use super::test_support::value;
 
     #[test]
     fn rejections_add_per_channel_and_reason_and_unused_channels_show_nan() {

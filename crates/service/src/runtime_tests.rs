@@ -166,12 +166,7 @@ impl Running {
 
     /// The value of one series, e.g. `ratebench_channel_state{channel="gyro",state="stale"}`.
     fn metric(&self, series: &str) -> f64 {
-        let text = crate::metrics::encode(&self.registry);
-        text.lines()
-            .find_map(|l| l.strip_prefix(series)?.strip_prefix(' '))
-            .unwrap_or_else(|| panic!("{series} not in\n{text}"))
-            .parse()
-            .unwrap()
+        crate::metrics::test_support::value(&crate::metrics::encode(&self.registry), series)
     }
 }
 

@@ -120,9 +120,8 @@ impl SampleStore {
     }
 
     /// How many samples of `channel` stamped in `[t_start_us, t_end_us)` were rejected for
-    /// their TPDO's round trip ([`SampleStore::reject`]): for the window's count of what was
-    /// refused in it (the estimates' `rejected_<channel>`; the estimator task adds it).
-    #[cfg_attr(not(test), allow(dead_code))]
+    /// their TPDO's round trip ([`SampleStore::reject`]): the estimator task adds each
+    /// window's count to `ratebench_channel_rejected_samples_total{reason="slow_round_trip"}`.
     pub fn rejected_in(&self, channel: Channel, t_start_us: u64, t_end_us: u64) -> usize {
         let q = &self.rejected[channel.index()];
         q.partition_point(|t| *t < t_end_us)

@@ -124,13 +124,7 @@ pub fn input_rate_over(
     }
     let nf = n as f64;
     let m = median(&mut inside.iter().map(|w| w.u).collect::<Vec<_>>());
-    let mid = median(&mut inside.iter().map(|w| w.rate).collect::<Vec<_>>());
-    let mad = median(
-        &mut inside
-            .iter()
-            .map(|w| (w.rate - mid).abs())
-            .collect::<Vec<_>>(),
-    );
+    let (_, mad) = rate_median_mad(&inside);
     let fluct2 = ((1.4826 * mad).powi(2) - m * m).max(0.0);
     // never a zero variance: a floor far below the typical one keeps the weights finite
     let floor = 1e-12 * (fluct2 + m * m);
@@ -246,6 +240,18 @@ pub const DISTURBED_K: f64 = 8.0;
 /// 2, the 12 °/s transient below still left its dwell's point 2.9 of its `u` off.
 pub const DISTURBED_PAD: f64 = 5.0;
 
+/// The median of `windows`' rates and their median absolute deviation from it.
+fn rate_median_mad(windows: &[&WindowRate]) -> (f64, f64) {
+    let mid = median(&mut windows.iter().map(|w| w.rate).collect::<Vec<_>>());
+    let mad = median(
+        &mut windows
+            .iter()
+            .map(|w| (w.rate - mid).abs())
+            .collect::<Vec<_>>(),
+    );
+    (mid, mad)
+}
+
 /// The windows of `reference` less those where, inside the dwell `[start, end]`, the table is
 /// off its steady rate: a window whose rate is more than [`DISTURBED_K`] times the dwell's
 /// robust scatter from the dwell's median rate, and the windows within [`DISTURBED_PAD`]
@@ -266,13 +272,7 @@ pub fn steady_windows(reference: &[WindowRate], start: f64, end: f64) -> (Vec<Wi
     if inside.len() < 5 {
         return (reference.to_vec(), 0);
     }
-    let mid = median(&mut inside.iter().map(|w| w.rate).collect::<Vec<_>>());
-    let mad = median(
-        &mut inside
-            .iter()
-            .map(|w| (w.rate - mid).abs())
-            .collect::<Vec<_>>(),
-    );
+    let (mid, mad) = rate_median_mad(&inside);
     let m = median(&mut inside.iter().map(|w| w.u).collect::<Vec<_>>());
     let scale = (1.4826 * mad).max(m);
     let pad = DISTURBED_PAD * median(&mut inside.iter().map(|w| w.window_s).collect::<Vec<_>>());

@@ -633,12 +633,7 @@ mod tests {
 
     /// The value of one series in `registry`'s text.
     fn metric(registry: &Registry, series: &str) -> f64 {
-        let text = crate::metrics::encode(registry);
-        text.lines()
-            .find_map(|l| l.strip_prefix(series)?.strip_prefix(' '))
-            .unwrap_or_else(|| panic!("{series} not in\n{text}"))
-            .parse()
-            .unwrap()
+        crate::metrics::test_support::value(&crate::metrics::encode(registry), series)
     }
 
     /// The DUT's EMCY (node 0x30, declared through the tap) is counted, shown and passed to
