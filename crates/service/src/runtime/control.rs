@@ -543,8 +543,7 @@ impl ControlCore {
             self.pending_frame_us = Some(f.t_us);
         }
         m.fresh_rate.set(s.fresh.map_or(f64::NAN, |f| f.omega));
-        let source = rate_source(s);
-        self.source_cycles[source].inc();
+        self.source_cycles[d.rate_source].inc();
         if let Some(f) = &self.fresh
             && f.refused() > self.fresh_refused
         {
@@ -601,7 +600,7 @@ impl ControlCore {
             status.fresh_rate_rad_s = s.fresh.map(|f| f.omega);
             status.fresh_uncertainty_rad_s = s.fresh.map(|f| f.u);
             status.control_rate_rad_s = s.control.map(|c| c.omega);
-            status.rate_source = crate::metrics::RATE_SOURCES[source];
+            status.rate_source = crate::metrics::RATE_SOURCES[d.rate_source];
             status.drive_state = label;
             status.torque_commanded_nm = d.torque_nm;
             status.quick_stop = st.supervisor.latched();
@@ -638,19 +637,4 @@ fn fresh_filter(settings: &Settings) -> Option<super::fresh::FreshFilter> {
         );
     }
     f
-}
-
-/// What the controller acts on this cycle, as an index into [`crate::metrics::RATE_SOURCES`]:
-/// the fresh rate, else the control window, else the certified window estimate (as
-/// `decide::decide` chooses), else none.
-fn rate_source(s: &Snapshot) -> usize {
-    if s.fresh.is_some() {
-        0
-    } else if s.control.is_some() {
-        1
-    } else if s.fused.is_some() {
-        2
-    } else {
-        3
-    }
 }

@@ -171,6 +171,9 @@ pub(crate) struct Decision {
     pub(crate) new_quick_stops: Vec<QuickStopReason>,
     /// The controller's output.
     pub(crate) command: Command,
+    /// What the controller acted on: an index into [`crate::metrics::RATE_SOURCES`] (the
+    /// fresh rate, the control window, the certified window estimate, none).
+    pub(crate) rate_source: usize,
     /// The profile now run, when a request changed it.
     pub(crate) profile: Option<Arc<ProfileDoc>>,
     /// The answer to each of the snapshot's requests, in order; `None` for a `Reset` that
@@ -629,10 +632,10 @@ pub(crate) fn decide(s: &Snapshot, st: &mut State) -> Decision {
     // at its newest sample's stamp (`fresh::matched_window`); the certified window estimate
     // stays what the supervisor and the stop use. Without it, the control window (cut at
     // now, not `window_lag_s` before) when one is in force.
-    let (control_rate, control_window) = match (s.fresh, s.control) {
-        (Some(f), _) => (Some(f.omega), Some(super::fresh::matched_window(&f))),
-        (None, Some(c)) => (Some(c.omega), Some(c.window)),
-        (None, None) => (rate, s.window),
+    let (control_rate, control_window, rate_source) = match (s.fresh, s.control) {
+        (Some(f), _) => (Some(f.omega), Some(super::fresh::matched_window(&f)), 0),
+        (None, Some(c)) => (Some(c.omega), Some(c.window), 1),
+        (None, None) => (rate, s.window, if rate.is_some() { 2 } else { 3 }),
     };
     if let Some(e) = s.encoder {
         st.observe_angle(e, s.now_us, control_rate);
@@ -656,6 +659,7 @@ pub(crate) fn decide(s: &Snapshot, st: &mut State) -> Decision {
         urgent: urgent_request || urgent_verdict,
         new_quick_stops: seen.new_quick_stops,
         command,
+        rate_source,
         profile: seen.profile,
         answers: seen.answers,
         reset_done: seen.reset_done,
