@@ -9,7 +9,9 @@
 //! Written with [`EstimatesWriter::with_rejections`], each row ends with `rejected_<ch>` for
 //! every channel in use: the samples of the window the estimator refused in that channel
 //! (out of range, stuck, spikes; see [`crate::screen`]) plus 1 when the channel was left out
-//! of the window for a suspect edge sample or by the consistency gate.
+//! of the window for a suspect edge sample or by the consistency gate. A caller that refuses
+//! samples before the estimator sees them adds its own count ([`EstimatesWriter::write_totals`]:
+//! the service adds the TPDOs it rejected for a slow SYNC round trip).
 //!
 //! Every row ends (after the `rejected_<ch>` columns, when written) with the uncertainties'
 //! split ([`crate::Splits`]): `ur_omega,us_omega`, then `ur_<ch>,us_<ch>` for every channel in
@@ -88,6 +90,16 @@ impl<W: Write> EstimatesWriter<W> {
     /// Writes one window with what was refused in it (the estimator's
     /// [`rejections`](crate::RateEstimator::rejections) after the window less before it).
     pub fn write_counted(&mut self, e: &WindowEstimate, rej: &Rejections) -> std::io::Result<()> {
+        self.write_totals(e, &Channel::ALL.map(|c| rej.total(c)))
+    }
+
+    /// Writes one window with, per channel (indexed by [`Channel::index`]), how many of its
+    /// samples and channel-windows were refused: [`Rejections::total`] of the estimator's
+    /// refusals, plus whatever its caller refused before the estimator saw the samples (the
+    /// service's store: TPDOs with a slow SYNC round trip). The same row as
+    /// [`write_counted`](Self::write_counted) otherwise; without the `rejected_<ch>` columns
+    /// ([`new`](Self::new)) the counts are not written.
+    pub fn write_totals(&mut self, e: &WindowEstimate, rejected: &[u64; 4]) -> std::io::Result<()> {
         use std::fmt::Write as _;
         self.line.clear();
         let _ = write!(self.line, "{:?},{:?},", e.t_start, e.t_end);
@@ -106,7 +118,7 @@ impl<W: Write> EstimatesWriter<W> {
         }
         if self.rejections {
             for c in &self.channels {
-                let _ = write!(self.line, ",{}", rej.total(*c));
+                let _ = write!(self.line, ",{}", rejected[c.index()]);
             }
         }
         let mut split = |s: Option<crate::Split>| match s {

@@ -14,7 +14,13 @@
 //!   (`candump -L` format) whose time stamps are wall-clock Unix time, as `candump -l` writes
 //!   them: `epoch_unix_us + t_us`, so can-utils (`log2asc`, `canplayer`) and python-can date
 //!   it right;
-//! - `estimates.csv`: the estimates, in the estimates CSV format (times in s since the epoch);
+//! - `estimates.csv`: the estimates, in the estimates CSV format (times in s since the epoch),
+//!   with the `rejected_<ch>` columns: per window and channel, the samples the estimator
+//!   refused in it and the channel-windows it left out (`ratebench_estimator::Rejections::total`,
+//!   as `ratebench estimate` writes them), plus the channel's TPDOs the service rejected for a
+//!   slow SYNC round trip whose SYNC falls in the window (`SampleStore::rejected_in`): what
+//!   `ratebench_channel_rejected_samples_total` and `ratebench_channel_rejected_windows_total`
+//!   count over the run, window by window;
 //! - `meta.toml`: `source`, `self_contained = true`, `epoch_unix_us` (the Unix time of the
 //!   run's epoch, µs: t = 0 of the other files, taken as the service starts, within a
 //!   millisecond of its monotonic epoch; the CAN log's time stamps less it are the service's
@@ -106,6 +112,21 @@ pub const ESTIMATES_CSV: &str = "estimates.csv";
 /// Where `ratebench replay` writes its estimates by default.
 pub const REPLAYED_CSV: &str = "replayed.csv";
 
+/// What was refused in a window, per channel (indexed by [`Channel::index`]): what the
+/// estimator refused in it (`refused`, its counters' increments over the window: samples out
+/// of range, stuck or spikes, and 1 when it left the channel out for a suspect edge sample or
+/// by the consistency gate) plus the channel's samples the service's store rejected for their
+/// TPDO's slow SYNC round trip (`slow_round_trip`, those whose SYNC falls in the window,
+/// `SampleStore::rejected_in`). The `rejected_<ch>` columns of `estimates.csv`, live and in
+/// replay; the same counts go to `ratebench_channel_rejected_samples_total` and
+/// `ratebench_channel_rejected_windows_total`.
+pub(crate) fn window_rejections(
+    refused: &ratebench_estimator::Rejections,
+    slow_round_trip: &[usize; 4],
+) -> [u64; 4] {
+    Channel::ALL.map(|c| refused.total(c) + slow_round_trip[c.index()] as u64)
+}
+
 /// The capture of serial link `link`.
 pub fn serial_file(link: &str) -> String {
     format!("serial-{link}.cap")
@@ -133,7 +154,8 @@ enum Entry {
         frame: CanFrame,
         sent: bool,
     },
-    Estimate(Box<WindowEstimate>),
+    /// A window's estimate, and what was refused in it per channel ([`Channel::index`]).
+    Estimate(Box<WindowEstimate>, [u64; 4]),
 }
 
 /// The live side: cheap to clone, never blocks.
@@ -410,9 +432,10 @@ impl Recorder {
         });
     }
 
-    /// An estimate.
-    pub fn estimate(&self, e: &WindowEstimate) {
-        self.send(Entry::Estimate(Box::new(e.clone())));
+    /// A window's estimate, with what was refused in it per channel (indexed by
+    /// [`Channel::index`]): the `rejected_<ch>` columns of `estimates.csv`.
+    pub fn estimate(&self, e: &WindowEstimate, rejected: [u64; 4]) {
+        self.send(Entry::Estimate(Box::new(e.clone()), rejected));
     }
 }
 
@@ -497,7 +520,8 @@ fn write_loop(rx: Receiver<Entry>, files: Files) -> Result<(), BoxError> {
         paths,
     } = files;
     let est_file = Rc::new(RefCell::new(estimates));
-    let mut estimates = EstimatesWriter::new(SharedFile(Rc::clone(&est_file)), &channels)?;
+    let mut estimates =
+        EstimatesWriter::with_rejections(SharedFile(Rc::clone(&est_file)), &channels)?;
     let mut line = String::new();
     let mut flushed = Instant::now();
     loop {
@@ -535,7 +559,7 @@ fn write_loop(rx: Receiver<Entry>, files: Files) -> Result<(), BoxError> {
                     w.write_all(line.as_bytes())?;
                 }
             }
-            Some(Entry::Estimate(e)) => estimates.write(&e)?,
+            Some(Entry::Estimate(e, rejected)) => estimates.write_totals(&e, &rejected)?,
         }
         if flushed.elapsed() >= FLUSH_EVERY {
             for w in &mut serial {

@@ -16,7 +16,7 @@ use super::{ESTIMATES_CSV, META_TOML, can_file, rec_err, serial_file};
 use crate::config::Settings;
 use crate::error::ServiceError;
 use crate::links::{CanDispatch, CanMessage, KvhSamples, stamp_samples};
-use crate::samples::{CanStamp, Sample, SampleStore, SyncClock, cut_before};
+use crate::samples::{CanStamp, Sample, SampleStore, Stamp, SyncClock, cut_before};
 
 /// Where a recording that was not finished is cut.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -206,13 +206,15 @@ fn read_serial(
 
 /// Decodes the received frames of a CAN log into `samples`, stamped by the SYNCs sent before
 /// them in the log and the windows cut before them, found from the recorded window ends
-/// and lag `cuts` (as live: see [`crate::samples::SyncClock`]); its end is its last received
-/// frame's (frames sent are not inputs, and come from other tasks).
+/// and lag `cuts` (as live: see [`crate::samples::SyncClock`]); the samples of a TPDO
+/// rejected for its slow round trip go to `rejected` instead (their channel and their SYNC's
+/// time, as live stores them: [`SampleStore::reject`]). Its end is its last received frame's
+/// (frames sent are not inputs, and come from other tasks).
 fn read_can(
     dir: &Path,
     settings: &Settings,
     (link, epoch_unix_us, (mode, margin), cuts): (&str, u64, Stamping, Cuts<'_>),
-    samples: &mut Vec<Sample>,
+    (samples, rejected): (&mut Vec<Sample>, &mut Vec<(Channel, u64)>),
     notes: &mut Vec<String>,
 ) -> Result<InputEnd, ServiceError> {
     let name = can_file(link);
@@ -256,10 +258,17 @@ fn read_can(
                     && !f.is_remote_frame()
                 {
                     let mut msg = dispatch.dispatch(&f, t);
+                    let channels: Vec<Channel> = match &msg {
+                        CanMessage::Samples(s) => s.iter().map(|s| s.channel).collect(),
+                        _ => Vec::new(),
+                    };
                     let cut = cut_before(cuts.0, cuts.1, t);
-                    stamp_samples(&mut clock, &f, (t, cut), &mut msg);
+                    let stamp = stamp_samples(&mut clock, &f, (t, cut), &mut msg);
                     if let CanMessage::Samples(s) = msg {
                         samples.extend(s);
+                    }
+                    if let Some(Stamp::SlowRoundTrip { sync_us, .. }) = stamp {
+                        rejected.extend(channels.into_iter().map(|c| (c, sync_us)));
                     }
                 }
                 last = t;
@@ -285,6 +294,7 @@ fn read_inputs(
 ) -> Result<(SampleStore, Vec<InputEnd>), ServiceError> {
     let mut store = SampleStore::new(settings.timeouts_us(), u64::MAX);
     let mut samples: Vec<Sample> = Vec::new();
+    let mut rejected: Vec<(Channel, u64)> = Vec::new();
     let mut ends: Vec<InputEnd> = Vec::new();
     for s in &settings.service.serial {
         ends.push(read_serial(dir, settings, s, (&mut samples, cuts), notes)?);
@@ -294,9 +304,12 @@ fn read_inputs(
             dir,
             settings,
             (&can.name, epoch_unix_us, can_stamps, cuts),
-            &mut samples,
+            (&mut samples, &mut rejected),
             notes,
         )?);
+    }
+    for (c, t) in rejected {
+        store.reject(c, t);
     }
     // The live store took samples in receipt order; per channel that is time order.
     samples.sort_by_key(|s| s.t_us);
@@ -369,7 +382,8 @@ pub fn replay(
         .filter(|c| settings.bench.channels.has(*c))
         .collect();
     let mut replayed: Vec<u8> = Vec::new();
-    let mut w = EstimatesWriter::new(&mut replayed, &channels).map_err(|e| rec_err(dir, e))?;
+    let mut w =
+        EstimatesWriter::with_rejections(&mut replayed, &channels).map_err(|e| rec_err(dir, e))?;
     let mut report = ReplayReport {
         windows: 0,
         differing: 0,
@@ -396,12 +410,17 @@ pub fn replay(
             continue;
         }
         let (rows, _) = store.window(a, b);
+        let slow_round_trip = Channel::ALL.map(|c| store.rejected_in(c, a, b));
+        let before = estimator.rejections();
         let est = estimator.estimate(
             crate::samples::seconds(a),
             crate::samples::seconds(b),
             &rows,
         );
-        w.write(&est).map_err(|e| rec_err(dir, e))?;
+        let refused = estimator.rejections().since(&before);
+        let rejected = super::window_rejections(&refused, &slow_round_trip);
+        w.write_totals(&est, &rejected)
+            .map_err(|e| rec_err(dir, e))?;
         recorded_lines.push(line);
         report.windows += 1;
     }
@@ -414,10 +433,42 @@ pub fn replay(
     Ok(report)
 }
 
+/// The columns a recording's estimates CSV may lack: those added to the layout after
+/// recordings were made with it (the `rejected_<ch>` counts, the uncertainties' split
+/// `ur_*,us_*`).
+fn added_later(column: &str) -> bool {
+    ["rejected_", "ur_", "us_"]
+        .iter()
+        .any(|p| column.starts_with(p))
+}
+
+/// Where the columns of a recorded header `recorded` are in the replayed header `replayed`,
+/// when it is an older layout of it: its columns are the replayed ones, in the same order,
+/// less some that were added later ([`added_later`]). `None` when it is the same header, or
+/// not such a layout.
+fn older_layout(recorded: &str, replayed: &str) -> Option<Vec<usize>> {
+    if recorded == replayed {
+        return None;
+    }
+    let names: Vec<&str> = replayed.split(',').collect();
+    let mut at = Vec::new();
+    let mut next = 0;
+    for c in recorded.split(',') {
+        let i = next + names.get(next..)?.iter().position(|n| *n == c)?;
+        if names[next..i].iter().any(|n| !added_later(n)) {
+            return None;
+        }
+        at.push(i);
+        next = i + 1;
+    }
+    names[next..].iter().all(|n| added_later(n)).then_some(at)
+}
+
 /// Compares the replayed estimates CSV `replayed` with the recorded `header` and lines,
-/// counting the differing ones in `report`. A recording of an older layout (before columns
-/// appended at the end, such as the uncertainties' split) is compared on its own columns:
-/// the replayed lines are cut to as many fields as its header has.
+/// counting the differing ones in `report`. A recording of an older layout (made before
+/// columns were added: the `rejected_<ch>` counts, the uncertainties' split) is compared on
+/// its own columns: each replayed line is cut to the recorded header's columns, picked by
+/// name ([`older_layout`]).
 fn compare(
     header: Option<&str>,
     replayed: &[u8],
@@ -427,14 +478,18 @@ fn compare(
     let replayed_text = String::from_utf8_lossy(replayed);
     let mut rl = replayed_text.lines();
     let replayed_header = rl.next();
-    let older = header.zip(replayed_header).and_then(|(h, r)| {
-        r.strip_prefix(h)
-            .is_some_and(|rest| rest.starts_with(','))
-            .then(|| h.split(',').count())
-    });
+    let older = header
+        .zip(replayed_header)
+        .and_then(|(h, r)| older_layout(h, r));
     let cut_to = |line: &'_ str| -> String {
-        match older {
-            Some(n) => line.split(',').take(n).collect::<Vec<_>>().join(","),
+        match &older {
+            Some(at) => {
+                let f: Vec<&str> = line.split(',').collect();
+                at.iter()
+                    .map(|&i| f.get(i).copied().unwrap_or(""))
+                    .collect::<Vec<_>>()
+                    .join(",")
+            }
             None => line.to_string(),
         }
     };

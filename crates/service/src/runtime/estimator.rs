@@ -312,14 +312,15 @@ pub(super) async fn estimator_task(
             let rejections = estimator.rejections();
             (estimator, control, control_est, est, compute, rejections)
         });
-        let (est, control_est) = match job.await {
+        let (est, control_est, refused) = match job.await {
             Ok((back, control_back, control_est, est, compute, rejections)) => {
                 estimator = back;
                 control = control_back;
                 m.estimator_compute.observe(compute);
-                m.add_rejections(&rejections.since(&rejected));
+                let refused = rejections.since(&rejected);
+                m.add_rejections(&refused);
                 rejected = rejections;
-                (est, control_est)
+                (est, control_est, refused)
             }
             Err(e) => {
                 tracing::error!("the estimator failed: {e}; no more estimates");
@@ -341,7 +342,8 @@ pub(super) async fn estimator_task(
             )
         });
         let (t_start, t_end) = (cut.t_start, cut.t_end);
-        record(&shared, (t_start, t_end), &est, &views);
+        let refused = crate::record::window_rejections(&refused, &cut.slow_round_trip);
+        record(&shared, (t_start, t_end), (&est, refused), &views);
         let virtual_truth = truth.as_mut().and_then(|t| {
             let at = (shared.instant_at(t_start), shared.instant_at(t_end));
             t.window((t_start, t_end), at, seconds(t_end))
@@ -367,11 +369,12 @@ fn ticker(rate_hz: f64) -> tokio::time::Interval {
 }
 
 /// A window's fused rate into the ring of `GET /estimates` and the metrics, and the window
-/// into the recording (when recording).
+/// with what was refused in it (per channel, [`crate::record::window_rejections`]) into the
+/// recording (when recording).
 fn record(
     shared: &Shared,
     (t_start, t_end): (u64, u64),
-    est: &WindowEstimate,
+    (est, refused): (&WindowEstimate, [u64; 4]),
     views: &[ChannelStatusView; 4],
 ) {
     if let Some(f) = &est.fused {
@@ -380,7 +383,7 @@ fn record(
         shared.metrics.rate_uncertainty.set(f.u);
     }
     if let Some(r) = &shared.recorder {
-        r.estimate(est);
+        r.estimate(est, refused);
     }
 }
 
