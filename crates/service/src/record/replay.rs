@@ -509,3 +509,37 @@ fn compare(
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::older_layout;
+
+    const NOW: &str = "t_start,t_end,omega,u_omega,omega_gyro,u_gyro,weight_gyro,rejected_gyro,\
+                       ur_omega,us_omega,ur_gyro,us_gyro";
+
+    /// The layouts recordings were made in are picked by name from today's; the same header
+    /// is not an older one, nor one that lacks, renames or reorders a column that was always
+    /// there, nor one with a column of its own.
+    #[test]
+    fn an_older_layout_lacks_only_columns_added_later() {
+        let pick = |h: &str| older_layout(h, NOW);
+        assert_eq!(pick(NOW), None);
+        // Before the counts: the split moves back by one column.
+        let before_counts = NOW.replace(",rejected_gyro", "");
+        assert_eq!(
+            pick(&before_counts),
+            Some((0..7).chain(8..12).collect::<Vec<_>>())
+        );
+        // Before the split as well: the first seven.
+        let first = "t_start,t_end,omega,u_omega,omega_gyro,u_gyro,weight_gyro";
+        assert_eq!(pick(first), Some((0..7).collect::<Vec<_>>()));
+        for bad in [
+            "t_start,t_end,omega,u_omega,omega_gyro,u_gyro",
+            "t_start,t_end,omega,u_omega,omega_gyro,weight_gyro,u_gyro",
+            "t_start,t_end,omega,u_omega,omega_gyro,u_gyro,weight_gyro,refused_gyro",
+            "t_start,t_end,omega,u_omega,omega_gyro,u_gyro,weight_gyro,ur_gyro,ur_omega",
+        ] {
+            assert_eq!(pick(bad), None, "{bad}");
+        }
+    }
+}

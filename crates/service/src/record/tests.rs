@@ -199,47 +199,24 @@ fn utc_dates_are_the_civil_ones() {
 async fn record(dir: &Path) -> (Settings, crate::testbench::Bench) {
     let mut s = crate::testbench::settings(&[]);
     s.profile = ratebench_core::profile::Profile::constant(0.3);
-    let bench = run_recording(dir, &s, crate::testbench::BENCH, 1200).await;
+    let (bench, _) = run_recording(dir, &s, crate::testbench::BENCH, 1200).await;
     (s, bench)
 }
 
 /// The fake bench run with `s` for `ms`, recording to `dir` (the configuration `config_text`
 /// in it); the recording finished with nothing dropped. The bench, to replay with its
-/// estimator.
+/// estimator, and the run's metrics.
 async fn run_recording(
     dir: &Path,
     s: &Settings,
     config_text: &str,
     ms: u64,
-) -> crate::testbench::Bench {
-    use crate::{RecordOptions, RunOptions};
+) -> (crate::testbench::Bench, prometheus::Registry) {
     let bench = crate::testbench::Bench::new();
     bench.start();
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let (stop, rx) = tokio::sync::oneshot::channel::<()>();
-    let run = crate::run(
-        s.clone(),
-        bench.links(s),
-        bench.estimator(),
-        prometheus::Registry::new(),
-        RunOptions {
-            listener: Some(listener),
-            record: Some(RecordOptions {
-                dir: dir.to_path_buf(),
-                config_text: config_text.to_string(),
-                config_path: "test.toml".into(),
-            }),
-        },
-        async move {
-            let _ = rx.await;
-        },
-    );
-    let join = tokio::spawn(run);
-    tokio::time::sleep(Duration::from_millis(ms)).await;
-    let _ = stop.send(());
-    let report = join.await.unwrap().unwrap();
-    assert_eq!(report.record_dropped, 0);
-    bench
+    let links = (bench.links(s), bench.estimator());
+    let registry = run_recording_with(dir, s, links, config_text, ms).await;
+    (bench, registry)
 }
 
 fn meta_value(dir: &Path, key: &str) -> Option<toml::Value> {
@@ -433,13 +410,18 @@ async fn a_bad_line_in_the_middle_is_an_error_naming_file_and_line() {
 }
 
 /// A finished recording of `ms` of real time of the fake bench with the configuration `text`
-/// (the CAN samples' receipt times then differ from their SYNCs' by the host's scheduling).
-async fn record_real(dir: &Path, text: &str, ms: u64) -> (Settings, crate::testbench::Bench) {
+/// (the CAN samples' receipt times then differ from their SYNCs' by the host's scheduling),
+/// and the run's metrics.
+async fn record_real(
+    dir: &Path,
+    text: &str,
+    ms: u64,
+) -> (Settings, crate::testbench::Bench, prometheus::Registry) {
     let b = BenchConfig::from_toml(text, "test.toml", Path::new("/")).unwrap();
     let mut s = Settings::from_bench(b).unwrap();
     s.profile = ratebench_core::profile::Profile::constant(0.3);
-    let bench = run_recording(dir, &s, text, ms).await;
-    (s, bench)
+    let (bench, registry) = run_recording(dir, &s, text, ms).await;
+    (s, bench, registry)
 }
 
 /// The SYNC stamps of issue 14 replay bit for bit: the writer records each SYNC (with its
@@ -453,7 +435,7 @@ async fn sync_stamps_replay_bit_for_bit() {
         "[service.can]\n",
         "[service.can]\nsync_counter = 8\nsync_rate_hz = 500\n",
     );
-    let (s, bench) = record_real(dir.path(), &text, 1500).await;
+    let (s, bench, _) = record_real(dir.path(), &text, 1500).await;
     assert_eq!(
         meta_value(dir.path(), "can_stamps").and_then(|v| v.as_str().map(String::from)),
         Some("sync".into())
@@ -496,24 +478,20 @@ fn replays_bit_for_bit(dir: &Path, s: &Settings, bench: &crate::testbench::Bench
     assert_eq!(r.differing, 0, "{r:?}");
     let recorded = std::fs::read_to_string(dir.join(ESTIMATES_CSV)).unwrap();
     assert_eq!(String::from_utf8(out).unwrap(), recorded, "byte for byte");
-    // The same recording in the layout before the uncertainties' split (its columns, from
-    // `ur_omega` on, appended at the end) replays on the columns it has.
-    let n = recorded
-        .lines()
-        .next()
-        .unwrap()
-        .split(',')
-        .position(|h| h == "ur_omega")
-        .expect("the split's columns");
-    let older: String = recorded
-        .lines()
-        .map(|l| l.split(',').take(n).collect::<Vec<_>>().join(",") + "\n")
-        .collect();
-    std::fs::write(dir.join(ESTIMATES_CSV), &older).unwrap();
-    let r = replay(dir, s, bench.estimator(), Vec::new()).unwrap();
-    std::fs::write(dir.join(ESTIMATES_CSV), &recorded).unwrap();
-    assert!(r.windows > 200, "{r:?}");
-    assert_eq!(r.differing, 0, "the older layout: {r:?}");
+    // The same recording in the layouts before the `rejected_<ch>` counts, and before the
+    // uncertainties' split as well, replays on the columns it has.
+    for older in [
+        without_columns(&recorded, |h| h.starts_with("rejected_")),
+        without_columns(&recorded, |h| {
+            ["rejected_", "ur_", "us_"].iter().any(|p| h.starts_with(p))
+        }),
+    ] {
+        std::fs::write(dir.join(ESTIMATES_CSV), &older).unwrap();
+        let r = replay(dir, s, bench.estimator(), Vec::new()).unwrap();
+        std::fs::write(dir.join(ESTIMATES_CSV), &recorded).unwrap();
+        assert!(r.windows > 200, "{r:?}");
+        assert_eq!(r.differing, 0, "an older layout: {r:?}");
+    }
 }
 
 /// The recording in `dir` replayed with `meta` as its `meta.toml`.
@@ -538,7 +516,7 @@ async fn a_window_lag_replays_bit_for_bit() {
         .replace("window_lag_s = 0.0\n", "window_lag_s = 0.003\n")
         .replace("[service.can]\n", "[service.can]\nsync_rate_hz = 500\n");
     assert!(text.contains("window_lag_s = 0.003"));
-    let (s, bench) = record_real(dir.path(), &text, 1500).await;
+    let (s, bench, _) = record_real(dir.path(), &text, 1500).await;
     assert_eq!(s.window_lag_us(), 3000);
     assert_eq!(
         meta_value(dir.path(), "window_lag_us").and_then(|v| v.as_integer()),
@@ -563,7 +541,7 @@ async fn round_trip_rejections_replay_bit_for_bit() {
         "[service.can]\n",
         "[service.can]\nsync_rate_hz = 500\nround_trip_margin_s = 1e-4\n",
     );
-    let (s, bench) = record_real(dir.path(), &text, 1500).await;
+    let (s, bench, registry) = record_real(dir.path(), &text, 1500).await;
     assert_eq!(
         meta_value(dir.path(), "round_trip_margin_us").and_then(|v| v.as_integer()),
         Some(100)
@@ -596,6 +574,26 @@ async fn round_trip_rejections_replay_bit_for_bit() {
         "{slow} of {answered} encoder TPDOs beyond the least round trip ({least} µs) + 100 µs"
     );
     assert!(answered > 300, "{answered} encoder TPDOs");
+    // The store's rejections are in the encoder's `rejected_encoder` column, window by window,
+    // as in the metrics (the test bench's estimator refuses nothing of its own; with sliding
+    // windows a sample is counted in every window that holds it, in both).
+    let recorded = std::fs::read_to_string(dir.path().join(ESTIMATES_CSV)).unwrap();
+    let in_file: u64 = named_rows(&recorded)
+        .iter()
+        .map(|r| r["rejected_encoder"].parse::<u64>().unwrap())
+        .sum();
+    let metrics = crate::metrics::encode(&registry);
+    let in_metrics = crate::metrics::test_support::value(
+        &metrics,
+        "ratebench_channel_rejected_samples_total{channel=\"encoder\",reason=\"slow_round_trip\"}",
+    );
+    println!("rejected_encoder: {in_file} over the windows, {in_metrics} in the metrics");
+    assert_eq!(in_file as f64, in_metrics);
+    assert_eq!(in_metrics, rejected_in_metrics(&metrics, "encoder"));
+    assert!(
+        slow == 0 || in_file > 0,
+        "{slow} slow TPDOs in the log, none in the file"
+    );
     if slow > 0 {
         let m = std::fs::read_to_string(dir.path().join(META_TOML)).unwrap();
         let without: String = m
@@ -606,4 +604,288 @@ async fn round_trip_rejections_replay_bit_for_bit() {
         let r = replay_with_meta(dir.path(), &without, &s, &bench).unwrap();
         assert!(r.differing > 0, "the rejections change nothing: {r:?}");
     }
+}
+
+/// A KVH gyro on a memory pipe for [`a_bad_gyro_sample_is_counted_in_its_window_and_replays`]:
+/// a format A frame every ms with the fake bench's rate, but `bad` in its frame number `at`
+/// (counted from the first frame sent on each opening).
+struct BadGyro {
+    plant: std::sync::Arc<std::sync::Mutex<crate::testbench::Plant>>,
+    at: u64,
+    bad: f32,
+}
+
+impl crate::links::SerialOpener for BadGyro {
+    fn open(
+        &self,
+    ) -> crate::links::BoxFuture<'_, Result<crate::links::SerialStream, ratebench_link::LinkError>>
+    {
+        use tokio::io::AsyncWriteExt as _;
+        let (plant, at, bad) = (self.plant.clone(), self.at, self.bad);
+        Box::pin(async move {
+            let (service, mut device) = tokio::io::duplex(1 << 16);
+            tokio::spawn(async move {
+                let mut iv = tokio::time::interval(Duration::from_millis(1));
+                let mut buf = Vec::new();
+                for seq in 0u64.. {
+                    iv.tick().await;
+                    let w = plant.lock().unwrap().w as f32;
+                    let f = ratebench_kvh::Frame {
+                        gyro: [0.0, 0.0, if seq == at { bad } else { w }],
+                        accel: [0.0, 0.0, 1.0],
+                        status: ratebench_kvh::Status::NORMAL,
+                        sequence: ratebench_kvh::Sequence::wrapping(seq),
+                        temperature: 20,
+                        timestamp_us: None,
+                    };
+                    buf.clear();
+                    f.encode(&mut buf);
+                    if device.write_all(&buf).await.is_err() {
+                        return;
+                    }
+                }
+            });
+            Ok(Box::new(service) as crate::links::SerialStream)
+        })
+    }
+
+    fn describe(&self) -> String {
+        "memory pipe with a bad frame".into()
+    }
+}
+
+/// The fake bench run with `s` and `links` for `ms`, recording to `dir` with `estimator`; the
+/// recording finished with nothing dropped. The run's metrics registry (what `/metrics`
+/// serves).
+async fn run_recording_with(
+    dir: &Path,
+    s: &Settings,
+    (links, estimator): (
+        crate::links::Links,
+        Box<dyn ratebench_estimator::RateEstimator>,
+    ),
+    config_text: &str,
+    ms: u64,
+) -> prometheus::Registry {
+    use crate::{RecordOptions, RunOptions};
+    let registry = prometheus::Registry::new();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let (stop, rx) = tokio::sync::oneshot::channel::<()>();
+    let run = crate::run(
+        s.clone(),
+        links,
+        estimator,
+        registry.clone(),
+        RunOptions {
+            listener: Some(listener),
+            record: Some(RecordOptions {
+                dir: dir.to_path_buf(),
+                config_text: config_text.to_string(),
+                config_path: "test.toml".into(),
+            }),
+        },
+        async move {
+            let _ = rx.await;
+        },
+    );
+    let join = tokio::spawn(run);
+    tokio::time::sleep(Duration::from_millis(ms)).await;
+    let _ = stop.send(());
+    let report = join.await.unwrap().unwrap();
+    assert_eq!(report.record_dropped, 0);
+    registry
+}
+
+/// A CSV with a header as rows of named fields.
+fn named_rows(text: &str) -> Vec<std::collections::HashMap<String, String>> {
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().expect("a header").split(',').collect();
+    lines
+        .map(|l| {
+            header
+                .iter()
+                .zip(l.split(','))
+                .map(|(h, v)| (h.to_string(), v.to_string()))
+                .collect()
+        })
+        .collect()
+}
+
+/// The sum of `channel`'s series of `ratebench_channel_rejected_samples_total` and
+/// `ratebench_channel_rejected_windows_total` (every reason) in the metrics `text`.
+fn rejected_in_metrics(text: &str, channel: &str) -> f64 {
+    let mut sum = 0.0;
+    for family in [
+        "ratebench_channel_rejected_samples_total",
+        "ratebench_channel_rejected_windows_total",
+    ] {
+        let prefix = format!("{family}{{channel=\"{channel}\",");
+        for l in text.lines().filter(|l| l.starts_with(&prefix)) {
+            sum += l.rsplit(' ').next().unwrap().parse::<f64>().unwrap();
+        }
+    }
+    sum
+}
+
+/// `estimates.csv` with the columns whose names `drop` accepts left out: the layout of a
+/// recording made before they were added.
+fn without_columns(text: &str, drop: impl Fn(&str) -> bool) -> String {
+    let keep: Vec<bool> = text
+        .lines()
+        .next()
+        .unwrap()
+        .split(',')
+        .map(|h| !drop(h))
+        .collect();
+    text.lines()
+        .map(|l| {
+            l.split(',')
+                .zip(&keep)
+                .filter(|(_, k)| **k)
+                .map(|(f, _)| f)
+                .collect::<Vec<_>>()
+                .join(",")
+                + "\n"
+        })
+        .collect()
+}
+
+/// Issue 14, "every rejection is counted in the estimates output and in the metrics": the
+/// gyro sends one frame holding the f32 maximum, beyond its `range` (10 rad/s). The estimator
+/// (`mean`, the crate's, with its screen) refuses it: `rejected_gyro` is 1 in the window that
+/// holds its stamp and 0 in every other, and `/metrics` counts it, once, as out of range.
+/// Replay gives the same columns bit for bit; a count changed in the file is a difference;
+/// the recording cut to the layouts before the counts (and before the uncertainties' split)
+/// replays on its own columns.
+#[tokio::test(start_paused = true)]
+async fn a_bad_gyro_sample_is_counted_in_its_window_and_replays() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = crate::testbench::BENCH
+        .replace("[channels.gyro]\n", "[channels.gyro]\nrange = 10.0\n")
+        // The fake gyro reads the plant's rate without noise: identical values are not a
+        // stuck output here.
+        .replace(
+            "[service]\n",
+            "[estimator]\nstuck_samples = 0\n\n[service]\n",
+        )
+        // Windows back to back (sliding ones would each count the sample they hold).
+        .replace(
+            "method = \"mean\"\nrate_hz = 1000\n",
+            "method = \"mean\"\nrate_hz = 100\n",
+        );
+    assert!(text.contains("rate_hz = 100\n"));
+    let b = BenchConfig::from_toml(&text, "test.toml", Path::new("/")).unwrap();
+    let mut s = Settings::from_bench(b).unwrap();
+    s.profile = ratebench_core::profile::Profile::constant(0.3);
+    let estimator = || ratebench_estimator::build(ratebench_estimator::Method::Mean, &s.bench);
+    let bench = crate::testbench::Bench::new();
+    bench.start();
+    let mut links = bench.links(&s);
+    links.serial[0].opener = Box::new(BadGyro {
+        plant: bench.plant.clone(),
+        at: 700,
+        bad: f32::MAX,
+    });
+    let registry =
+        run_recording_with(dir.path(), &s, (links, estimator().unwrap()), &text, 1200).await;
+    let metrics = crate::metrics::encode(&registry);
+
+    // The bad frame's read, by its gyro field (f32::MAX, big-endian), and its stamp.
+    let cap = std::fs::read_to_string(dir.path().join("serial-kvh.cap")).unwrap();
+    let reads: Vec<&str> = cap.lines().filter(|l| l.contains("7f7fffff")).collect();
+    assert_eq!(reads.len(), 1, "{reads:?}");
+    let latency_us = (s.service.serial[0].latency_s * 1e6).round() as u64;
+    let stamp = t_of_serial(reads[0]) - latency_us;
+
+    let recorded = std::fs::read_to_string(dir.path().join(ESTIMATES_CSV)).unwrap();
+    let rows = named_rows(&recorded);
+    assert!(rows.len() > 100, "{} windows", rows.len());
+    let us = |r: &std::collections::HashMap<String, String>, k: &str| -> u64 {
+        (r[k].parse::<f64>().unwrap() * 1e6).round() as u64
+    };
+    let count = |r: &std::collections::HashMap<String, String>, c: &str| -> u64 {
+        r[&format!("rejected_{c}")].parse().unwrap()
+    };
+    let holding: Vec<usize> = (0..rows.len())
+        .filter(|&i| us(&rows[i], "t_start") <= stamp && stamp < us(&rows[i], "t_end"))
+        .collect();
+    assert_eq!(holding.len(), 1, "windows holding {stamp} µs: {holding:?}");
+    let k = holding[0];
+    for (i, r) in rows.iter().enumerate() {
+        let expected = u64::from(i == k);
+        assert_eq!(count(r, "gyro"), expected, "window {i}: {r:?}");
+    }
+    // The metrics count it once, as out of range, and every count of the file is in them.
+    let out_of_range = crate::metrics::test_support::value(
+        &metrics,
+        "ratebench_channel_rejected_samples_total{channel=\"gyro\",reason=\"out_of_range\"}",
+    );
+    assert_eq!(out_of_range, 1.0);
+    for c in ["gyro", "encoder"] {
+        let in_file: u64 = rows.iter().map(|r| count(r, c)).sum();
+        assert_eq!(in_file as f64, rejected_in_metrics(&metrics, c), "{c}");
+    }
+
+    println!(
+        "the f32 maximum stamped at {stamp} µs: rejected_gyro = 1 in window {k} [{}, {}) of {}, \
+         0 in the others; gyro out_of_range in the metrics {out_of_range}",
+        rows[k]["t_start"],
+        rows[k]["t_end"],
+        rows.len()
+    );
+    // Replay: the same counts, bit for bit.
+    let mut out = Vec::new();
+    let r = replay(dir.path(), &s, estimator().unwrap(), &mut out).unwrap();
+    assert_eq!((r.windows, r.differing), (rows.len(), 0), "{r:?}");
+    assert!(String::from_utf8(out).unwrap() == recorded, "byte for byte");
+
+    // A count changed in the file is a difference replay finds.
+    let lines: Vec<&str> = recorded.lines().collect();
+    let mut fields: Vec<&str> = lines[k + 1].split(',').collect();
+    let col = lines[0]
+        .split(',')
+        .position(|h| h == "rejected_gyro")
+        .unwrap();
+    assert_eq!(fields[col], "1");
+    fields[col] = "0";
+    let changed = fields.join(",");
+    let tampered: String = lines
+        .iter()
+        .enumerate()
+        .map(|(i, l)| {
+            if i == k + 1 {
+                format!("{changed}\n")
+            } else {
+                format!("{l}\n")
+            }
+        })
+        .collect();
+    let est = dir.path().join(ESTIMATES_CSV);
+    std::fs::write(&est, &tampered).unwrap();
+    let r = replay(dir.path(), &s, estimator().unwrap(), Vec::new()).unwrap();
+    assert_eq!(r.differing, 1, "{r:?}");
+    assert_eq!(
+        r.first_difference.as_ref().map(|d| d.0.as_str()),
+        Some(changed.as_str())
+    );
+
+    // The layouts before the counts, and before the uncertainties' split as well, replay on
+    // their own columns.
+    let older = [
+        without_columns(&recorded, |h| h.starts_with("rejected_")),
+        without_columns(&recorded, |h| {
+            ["rejected_", "ur_", "us_"].iter().any(|p| h.starts_with(p))
+        }),
+    ];
+    for layout in &older {
+        assert!(!layout.lines().next().unwrap().contains("rejected_"));
+        std::fs::write(&est, layout).unwrap();
+        let r = replay(dir.path(), &s, estimator().unwrap(), Vec::new()).unwrap();
+        assert_eq!((r.windows, r.differing), (rows.len(), 0), "{r:?}");
+    }
+    // A layout that is not an older one (a column renamed) is a difference.
+    std::fs::write(&est, recorded.replacen("rejected_gyro", "refused_gyro", 1)).unwrap();
+    let r = replay(dir.path(), &s, estimator().unwrap(), Vec::new()).unwrap();
+    assert!(r.differing > 0, "{r:?}");
+    std::fs::write(&est, &recorded).unwrap();
 }
