@@ -7,7 +7,7 @@
 //! CAN SYNC a TPDO answers), and reach the service later (the UART, the pty, the bus, the
 //! reader's scheduling: on the virtual bench on a loaded 2-core host, up to tens of ms). A
 //! sample whose stamp falls before the end of a window already cut is dropped and counted
-//! (`ratebench_link_late_samples_total`): what a window held is final when it is cut, so a
+//! (`ratebench_link_late_frames_total`): what a window held is final when it is cut, so a
 //! recording replays bit for bit. The lag gives every sample that long to arrive; the
 //! delay each link's samples arrive with is `ratebench_link_stamp_delay_seconds`.
 //!
