@@ -27,6 +27,7 @@ async fn recorded_run_replays_to_the_same_estimates_bit_for_bit() {
         .await
         .expect("POST /profile");
     tokio::time::sleep(Duration::from_secs(3)).await;
+    let registry = sys.registry.clone();
     let stopped = sys.stop(Duration::from_secs(15)).await.expect("stop");
     assert_eq!(
         stopped.report.record_dropped, 0,
@@ -51,6 +52,14 @@ async fn recorded_run_replays_to_the_same_estimates_bit_for_bit() {
         "{} windows, {fused} with a fused rate",
         rows.len()
     );
+
+    // Every rejection counted in the metrics is in a window's `rejected_<ch>`, and no other
+    // (docs/recording.md, "What was rejected").
+    let counted = rejected_columns(&live);
+    for (c, in_file) in &counted {
+        assert_eq!(*in_file, rejected_in_metrics(&registry, c), "{c}");
+    }
+    println!("rejected over the windows, as in /metrics: {counted:?}");
 
     // The library path of `ratebench replay`.
     let (report, replayed) = replay_lib(&rec);
@@ -104,6 +113,48 @@ async fn recorded_run_replays_to_the_same_estimates_bit_for_bit() {
     );
     // The bench's files (the source of the recording's relative paths) lived until here.
     drop(stopped.config_dir);
+}
+
+/// Each `rejected_<ch>` column of an estimates CSV and its sum over the windows.
+fn rejected_columns(csv: &str) -> Vec<(String, u64)> {
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().expect("a header").split(',').collect();
+    let mut sums: Vec<(usize, String, u64)> = header
+        .iter()
+        .enumerate()
+        .filter_map(|(i, h)| Some((i, h.strip_prefix("rejected_")?.to_string(), 0)))
+        .collect();
+    assert!(!sums.is_empty(), "no rejected_<ch> column: {header:?}");
+    for l in lines {
+        let f: Vec<&str> = l.split(',').collect();
+        for (i, _, sum) in &mut sums {
+            *sum += f[*i].parse::<u64>().expect("a count");
+        }
+    }
+    sums.into_iter().map(|(_, c, s)| (c, s)).collect()
+}
+
+/// The sum of `channel`'s series of `ratebench_channel_rejected_samples_total` and
+/// `ratebench_channel_rejected_windows_total`, every reason.
+fn rejected_in_metrics(registry: &prometheus::Registry, channel: &str) -> u64 {
+    registry
+        .gather()
+        .iter()
+        .filter(|f| {
+            [
+                "ratebench_channel_rejected_samples_total",
+                "ratebench_channel_rejected_windows_total",
+            ]
+            .contains(&f.name())
+        })
+        .flat_map(|f| f.get_metric())
+        .filter(|m| {
+            m.get_label()
+                .iter()
+                .any(|l| l.name() == "channel" && l.value() == channel)
+        })
+        .map(|m| m.get_counter().get_value() as u64)
+        .sum()
 }
 
 /// Replays `rec` as `ratebench replay` does (crates/cli/src/commands/replay.rs).
