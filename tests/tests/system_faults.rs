@@ -86,7 +86,10 @@ fn state_is(s: &Scrape, channel: &str, state: &str) -> bool {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
     let _x = exclusive().await;
-    let sys = running_at_10_deg_per_s(SystemOptions::new(31)).await;
+    let rec = tempfile::tempdir().expect("temp dir");
+    let mut options = SystemOptions::new(31);
+    options.record = Some(rec.path().to_path_buf());
+    let sys = running_at_10_deg_per_s(options).await;
     let before = sys.scrape().await.expect("scrape");
     assert!(
         state_is(&before, "gyro", "ok"),
@@ -111,15 +114,40 @@ async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
     imu.vanish(Duration::from_millis(2500));
     // The timeout (1 s) and a margin for a loaded machine.
     tokio::time::sleep(Duration::from_millis(1500)).await;
-    let during = sys.scrape().await.expect("scrape");
-    let status = sys.status().await.expect("status");
+    // One scrape shows the newest window only, which on a loaded machine may have been left
+    // without a fused rate (a starved estimator with one sample a channel, or two channels at
+    // odds); the next few windows are given the chance (30 ms apart), and the recording's
+    // check below counts every window of the outage.
+    let others_sum = |s: &Scrape| -> f64 {
+        ["encoder", "tangential", "centripetal"]
+            .iter()
+            .map(|c| {
+                s.get("ratebench_channel_weight_ratio", &[("channel", c)])
+                    .unwrap_or(0.0)
+            })
+            .sum()
+    };
+    let mut during = sys.scrape().await.expect("scrape");
+    let mut status = sys.status().await.expect("status");
+    for _ in 0..10 {
+        if (others_sum(&during) - 1.0).abs() < 1e-9 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(30)).await;
+        during = sys.scrape().await.expect("scrape");
+        status = sys.status().await.expect("status");
+    }
     assert!(
         state_is(&during, "gyro", "stale"),
         "ratebench_channel_state{{channel=\"gyro\",state=\"stale\"}} is not 1 while the IMU is gone:\n{}",
         during.text
     );
     assert_eq!(status["channels"]["gyro"]["state"], "stale", "{status}");
-    assert!(status["quick_stop"].is_null(), "quick stop: {status}");
+    assert!(
+        status["quick_stop"].is_null(),
+        "quick stop {} while the IMU is gone: {status}",
+        status["quick_stop"]
+    );
     assert!(status["rate_rad_s"].is_number(), "no fused rate: {status}");
     // Without the gyro there is no fresh rate: the loop acts on the control windows (or, when
     // they are refused, on the certified windows), and says so.
@@ -145,17 +173,20 @@ async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
         Some(0.0),
         "a stale gyro keeps a weight"
     );
-    let others: f64 = ["encoder", "tangential", "centripetal"]
-        .iter()
-        .map(|c| {
-            during
-                .get("ratebench_channel_weight_ratio", &[("channel", c)])
-                .unwrap_or(0.0)
-        })
-        .sum();
+    let others = others_sum(&during);
     assert!(
         (others - 1.0).abs() < 1e-9,
-        "the other channels' weights sum to {others}, not 1"
+        "the other channels' weights sum to {others}, not 1: {}",
+        ["gyro", "tangential", "centripetal", "encoder"]
+            .iter()
+            .map(|c| format!(
+                "{c} {} {:?} w {:?}",
+                status["channels"][c]["state"],
+                status["channels"][c]["reason"],
+                during.get("ratebench_channel_weight_ratio", &[("channel", c)])
+            ))
+            .collect::<Vec<_>>()
+            .join("; ")
     );
     assert!(
         during.get(
@@ -178,24 +209,34 @@ async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
             )
         })
         .collect();
-    // Without the FOG the fused rate is only as good as the encoder over a 10 ms window
-    // (~2e-3 rad/s with the slcan stamps' jitter) and the tangential accelerometer's integral
-    // (its residual per-run bias, up to 3.3e-5 rad/s per window, accumulates through the
-    // re-anchoring until the encoder's weight balances it): the service reports ~8.5e-4 rad/s.
-    // The true rate must then stay within the loop's own tolerance at 10 °/s (1e-3 rad/s mean,
-    // 2e-3 RMS, as `system_loop.rs` holds it with every sensor) plus three times that reported
-    // uncertainty (its median over those 300 ms); and the uncertainty itself must stay below 1.5e-3, so that a degraded fusion
-    // cannot pass by claiming more.
+    // Without the FOG the fused rate rests on the encoder over a 10 ms window, of a u the
+    // bench's own config predicts (its angle error, quantisation and the time stamps' jitter
+    // read as angle, `encoder_alone_u`), and on the tangential accelerometer's integral
+    // re-anchored on the previous fused rate (its residual per-run bias accumulates until the
+    // encoder's weight balances it). The true rate must then stay within the loop's own
+    // tolerance at 10 °/s (1e-3 rad/s mean, 2e-3 RMS, as `system_loop.rs` holds it with every
+    // sensor) plus three times the reported uncertainty (its median over the newest windows).
+    // So that a degraded fusion cannot pass by claiming a larger u, that u is bounded by the
+    // model, not by a number tied to one `time_jitter_s`: here by the encoder alone's predicted
+    // u (a fusion that adds nothing to its one independent channel is no fusion), and window by
+    // window from the recording (after the stop, below) by the weighted mean of the u of the
+    // channels it used, whose encoder u must itself match the config's prediction.
     // The median over the windows of the span judged, not `/status`'s newest window alone: a
     // window the estimator got few samples for (a starved machine) rightly reports more.
     let u = median_recent_u(&sys, 30).await;
+    let enc = encoder_alone_u(target);
     println!(
-        "without the gyro: mean error {:.3e}, rms {rms:.3e} rad/s, reported uncertainty {u:.3e}; channels {weights:?}",
-        mean - target
+        "without the gyro: mean error {:.3e}, rms {rms:.3e} rad/s, reported uncertainty {u:.3e} \
+         (encoder alone, from the config: {:.3e} to {:.3e}); channels {weights:?}",
+        mean - target,
+        enc.most_samples,
+        enc.fewest_samples
     );
     assert!(
-        u < 1.5e-3,
-        "without the gyro the service reports u = {u:.3e} rad/s"
+        u <= enc.fewest_samples,
+        "without the gyro the service reports u = {u:.3e} rad/s, more than the encoder alone \
+         would give ({:.3e} with its fewest samples a window, {enc:?})",
+        enc.fewest_samples
     );
     assert!(
         (mean - target).abs() < 1e-3 + 3.0 * u && rms < 2e-3 + 3.0 * u,
@@ -260,6 +301,210 @@ async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
         mean - target
     );
     assert_eq!(stopped.report.quick_stops, 0);
+
+    // Window by window, from the recording: the windows fused without the gyro.
+    let rows = estimate_columns(&rec.path().join("estimates.csv"));
+    let used = |r: &Row, c: &str| {
+        r.get(&format!("weight_{c}")).is_some_and(|w| *w > 0.0)
+            && r.get(&format!("u_{c}")).is_some_and(|u| u.is_finite())
+    };
+    // The outage: from the first window after the gyro was fused to the next one with it.
+    let first = rows
+        .iter()
+        .position(|r| used(r, "gyro"))
+        .expect("a window with the gyro");
+    let span: Vec<&Row> = rows[first..]
+        .iter()
+        .skip_while(|r| used(r, "gyro"))
+        .take_while(|r| !used(r, "gyro"))
+        .collect();
+    let outage: Vec<&Row> = span
+        .iter()
+        .copied()
+        .filter(|r| r.contains_key("u_omega") && used(r, "encoder"))
+        .collect();
+    let unfused = span.iter().filter(|r| !r.contains_key("u_omega")).count();
+    let odd_weights: Vec<f64> = span
+        .iter()
+        .filter(|r| r.contains_key("u_omega"))
+        .map(|r| {
+            ["tangential", "centripetal", "encoder"]
+                .iter()
+                .filter(|c| used(r, c))
+                .map(|c| r[&format!("weight_{c}")])
+                .sum::<f64>()
+        })
+        .filter(|w| (w - 1.0).abs() > 1e-9)
+        .collect();
+    println!(
+        "the outage's {} windows: {unfused} without a fused rate, {} fused with the encoder",
+        span.len(),
+        outage.len()
+    );
+    assert!(
+        odd_weights.is_empty(),
+        "fused windows of the outage whose channels' weights do not sum to 1: {odd_weights:?}"
+    );
+    assert!(
+        unfused * 10 <= span.len(),
+        "{unfused} of the outage's {} windows without a fused rate",
+        span.len()
+    );
+    let mut enc_u: Vec<f64> = outage.iter().map(|r| r["u_encoder"]).collect();
+    let mut fused_u: Vec<f64> = outage.iter().map(|r| r["u_omega"]).collect();
+    assert!(
+        enc_u.len() >= 100,
+        "{} windows fused without the gyro in a 2.5 s outage",
+        enc_u.len()
+    );
+    // The fusion weighs the channels by their own variances and reports the u of the
+    // combination it formed, correlations counted (the tangential channel carries the previous
+    // fused rate's errors and bias sensitivities, `crates/estimator/src/methods/mod.rs`). With
+    // correlated channels those weights are not the best combination, so its u may exceed the
+    // best channel's; but never the weighted mean of the channels' u (|C_ij| <= u_i·u_j, so
+    // Σ w_i w_j C_ij <= (Σ w_i u_i)²), whatever the correlations: the bound for an honest u.
+    let (mut worse, mut above_best, mut most_above) = (Vec::new(), 0usize, 1.0f64);
+    let mut margins = Vec::new();
+    for r in &outage {
+        let (mut mean_u, mut best) = (0.0, f64::INFINITY);
+        for c in ["tangential", "centripetal", "encoder"] {
+            if used(r, c) {
+                mean_u += r[&format!("weight_{c}")] * r[&format!("u_{c}")];
+                best = best.min(r[&format!("u_{c}")]);
+            }
+        }
+        let u = r["u_omega"];
+        if mean_u / u > 1.0 + 1e-9 {
+            margins.push(mean_u / u);
+        }
+        if u > best {
+            above_best += 1;
+            most_above = most_above.max(u / best);
+        }
+        if u > mean_u * (1.0 + 1e-9) {
+            worse.push(format!(
+                "t_end {:.3}: fused u {u:.3e} > the channels' weighted mean u {mean_u:.3e}",
+                r["t_end"]
+            ));
+        }
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (enc_median, fused_median) = (median(&mut enc_u), median(&mut fused_u));
+    let margin = if margins.is_empty() {
+        f64::NAN
+    } else {
+        median(&mut margins)
+    };
+    println!(
+        "recorded, {} windows without the gyro: median encoder u {enc_median:.3e} (predicted \
+         {:.3e} to {:.3e} for {:.0} ms windows, angle error {:.3e} rad), median fused u \
+         {fused_median:.3e}; fused u above its weighted mean channel u in {}, above its best \
+         channel's in {above_best} (by up to {:.1} %); the weighted mean over the fused u, median \
+         over the windows of several channels: {margin:.3}",
+        outage.len(),
+        enc.most_samples,
+        enc.fewest_samples,
+        enc.window_s * 1e3,
+        enc.sigma_angle,
+        worse.len(),
+        (most_above - 1.0) * 100.0
+    );
+    assert!(
+        worse.is_empty(),
+        "the fused u is above the weighted mean of its channels' u: {worse:?}"
+    );
+    // The independent check of the prediction: the encoder's own u, as the service reports it,
+    // between the config's figures for its most and fewest samples a window (a fifth either
+    // side: the ML fit's law is the mixture, not a Gaussian, and the last sample carried over).
+    assert!(
+        enc_median >= 0.8 * enc.most_samples && enc_median <= 1.2 * enc.fewest_samples,
+        "the encoder's median u {enc_median:.3e} rad/s is not what the bench's config predicts \
+         ({enc:?})"
+    );
+}
+
+/// One row of a recording's `estimates.csv`, by column name (empty fields left out).
+type Row = std::collections::HashMap<String, f64>;
+
+/// A recording's `estimates.csv`, every row by column name.
+fn estimate_columns(path: &Path) -> Vec<Row> {
+    let text =
+        std::fs::read_to_string(path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().expect("a header").split(',').collect();
+    lines
+        .filter(|l| l.split(',').count() == header.len())
+        .map(|l| {
+            header
+                .iter()
+                .zip(l.split(','))
+                .filter_map(|(h, v)| Some((h.to_string(), v.parse::<f64>().ok()?)))
+                .collect()
+        })
+        .collect()
+}
+
+/// The encoder alone's u over one of the service's windows at `omega` (rad/s), as the bench's
+/// own config predicts it (`devices/bench.toml`, `[channels.encoder]`; the window from
+/// `DEFAULT_SERVICE`'s `[estimator] rate_hz`; a TPDO every SYNC, [`SYNC_US`]).
+#[derive(Debug, Clone, Copy)]
+struct EncoderAlone {
+    /// One angle's error, rad: `sqrt(σ_mix² + q²/12 + (ω·σ_t)²)`.
+    sigma_angle: f64,
+    /// The window, s.
+    window_s: f64,
+    /// The slope's u with the most samples a fit has: those of the window and the previous
+    /// window's last (the estimator starts each fit there).
+    most_samples: f64,
+    /// ... with the fewest.
+    fewest_samples: f64,
+}
+
+/// See [`EncoderAlone`]. The fit's slope on `k` samples `T` apart has variance
+/// `σ²/Σ(t − t̄)²` (the quadratic's mean derivative on three samples is that slope; on more,
+/// the tangential channel's ε constrains its curvature).
+fn encoder_alone_u(omega: f64) -> EncoderAlone {
+    let bench: toml::Table = ratebench_system_tests::BENCH_FILES
+        .iter()
+        .find(|(n, _)| *n == "bench.toml")
+        .map(|(_, t)| t.parse().expect("bench.toml"))
+        .expect("bench.toml among the bench files");
+    let e = &bench["channels"]["encoder"];
+    let num = |v: &toml::Value| {
+        v.as_float()
+            .or_else(|| v.as_integer().map(|i| i as f64))
+            .expect("a number")
+    };
+    let q = std::f64::consts::TAU / num(&e["counts_per_turn"]);
+    let (mut m1, mut m2) = (0.0, 0.0);
+    for c in e["mixture"].as_array().expect("the encoder's mixture") {
+        let (w, mu, s) = (num(&c["weight"]), num(&c["mean"]), num(&c["sigma"]));
+        m1 += w * mu;
+        m2 += w * (s * s + mu * mu);
+    }
+    let jitter = e.get("time_jitter_s").map_or(0.0, num);
+    let sigma_angle = (m2 - m1 * m1 + q * q / 12.0 + (omega * jitter).powi(2)).sqrt();
+    let service: toml::Table = ratebench_virtual::DEFAULT_SERVICE
+        .parse()
+        .expect("DEFAULT_SERVICE");
+    let window_s = 1.0 / num(&service["estimator"]["rate_hz"]);
+    let period = SYNC_US as f64 * 1e-6;
+    // samples inside a window: floor or ceil of W/T; one more carried over
+    let inside = window_s / period;
+    let slope_u = |k: usize| {
+        let mid = (k as f64 - 1.0) / 2.0;
+        let sxx: f64 = (0..k).map(|i| ((i as f64 - mid) * period).powi(2)).sum();
+        sigma_angle / sxx.sqrt()
+    };
+    EncoderAlone {
+        sigma_angle,
+        window_s,
+        most_samples: slope_u(inside.ceil() as usize + 1),
+        fewest_samples: slope_u((inside.floor() as usize).max(1) + 1),
+    }
 }
 
 /// The control thread's lateness around `[from, to]`: the longest gap between the SYNCs it
