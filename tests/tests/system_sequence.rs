@@ -1000,6 +1000,16 @@ fn kept_honesty_records_judged_again() {
 /// The table's u matters: without the gyro the table's fused u per window is larger, and the
 /// SF's u grows over the table-exact fit's by `sqrt(1 + SF²·u_x²/u_y²)` (`docs/sequence.md`,
 /// "How much the table's u adds to the SF's u"), with the steps' mean `u_x²` and `u_y²`.
+///
+/// The ratio is checked against the formula with each step's own `input_rate_u` and
+/// `dut_mean_u` from `results.json`: the fit uses exactly those (a fit built on other `u` fails
+/// it). The coarseness itself depends on `u_y`, which is the DUT's noise measured on its
+/// residual against the table: it must be at least the DUT's own (the virtual DUT's configured
+/// white and Gauss-Markov noise over the step's samples), and at most that plus the table's
+/// whole `u_x` (the table's noise can put into the residual no more than `u_x` claims). A
+/// residual taken against coarse windows at full value once made `u_y` 0.93 °/s here (the
+/// ratio then 1.0013, "not coarse"); `docs/sequence.md`, "The DUT's noise against the table's
+/// reference", says what of the table's noise is still in `u_y` without the gyro.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn without_the_gyro_the_tables_u_grows_the_scale_factors_u_as_predicted() {
     let _x = exclusive().await;
@@ -1010,6 +1020,7 @@ async fn without_the_gyro_the_tables_u_grows_the_scale_factors_u_as_predicted() 
         .replace("rate = 90.0", "rate = 35.0")
         .replace("rate = -90.0", "rate = -35.0");
     let (output, out) = run_sequence(dir.path(), 4, true, &sequence).await;
+    keep_records(&out, "no-gyro");
     assert!(output.status.success(), "{}", show(&output));
     let r = json(&out.join("results.json"));
     let steps = r["steps"].as_array().unwrap();
@@ -1043,13 +1054,51 @@ async fn without_the_gyro_the_tables_u_grows_the_scale_factors_u_as_predicted() 
         ux2.sqrt(),
         uy2.sqrt()
     );
+    // The DUT's own noise over each step: white `σ²/n`, and the Gauss-Markov bias's
+    // (an AR(1) of `φ = e^(−τ0/τ)` sampled at the DUT's rate) `V_n`.
+    let truth = DutConfig::from_toml(&dut(4), "dut.toml").unwrap();
+    let own_u = |n: f64| {
+        let phi = (-1.0 / (truth.rate_hz * truth.bias_correlation_s)).exp();
+        let gm = truth.bias_instability.powi(2) / n
+            * ((1.0 + phi) / (1.0 - phi)
+                - 2.0 * phi * (1.0 - phi.powf(n)) / (n * (1.0 - phi).powi(2)));
+        (truth.white_noise.powi(2) / n + gm).sqrt()
+    };
+    let mut worst = (f64::INFINITY, 0.0f64);
+    for st in steps {
+        let (uy, ux, own) = (
+            f(st, "dut_mean_u"),
+            f(st, "input_rate_u"),
+            own_u(f(st, "dut_samples")),
+        );
+        let most = own.hypot(sf * ux);
+        println!(
+            "step {}: u_y {uy:.3e} deg/s = {:.2} of the DUT's own {own:.3e} (at most {most:.3e} \
+             with the table's u_x {ux:.3e}); input_rate_gap_u {:.2e}, {} windows, {} disturbed",
+            st["step"],
+            uy / own,
+            f(st, "input_rate_gap_u"),
+            st["windows"],
+            st["reference_disturbed_windows"]
+        );
+        worst = (worst.0.min(uy / own), worst.1.max(uy / most));
+        assert!(
+            uy >= 0.8 * own && uy <= 1.1 * most,
+            "step {}: the DUT's u {uy:.3e} deg/s is not between its own noise's {own:.3e} and \
+             that with all the table's u_x {most:.3e}: {st}",
+            st["step"]
+        );
+    }
+    println!(
+        "u_y over the DUT's own: at least {:.2}; over own ⊕ SF·u_x: at most {:.3}",
+        worst.0, worst.1
+    );
     // The coarser table matters here (it would not with the gyro: u_x << u_y).
     assert!(predicted > 1.05, "the table's u is not coarse: {predicted}");
     assert!(
         (ratio / predicted - 1.0).abs() < 0.05,
         "ratio {ratio} against {predicted}"
     );
-    let truth = DutConfig::from_toml(&dut(4), "dut.toml").unwrap();
     let z = (sf - truth.scale_factor) / with;
     assert!(z.abs() < 4.0, "SF {sf} ± {with}: z = {z}");
 }

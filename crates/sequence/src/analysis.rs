@@ -48,8 +48,9 @@ mod linearity;
 mod noise;
 
 pub use dwell::{
-    DISTURBED_K, DISTURBED_PAD, DUT_NOISE_OUTLIER, DutMean, InputRate, PooledU, dut_mean,
-    input_rate, input_rate_over, pooled_u, reference_gaps, reference_residuals, steady_windows,
+    DISTURBED_K, DISTURBED_PAD, DUT_NOISE_OUTLIER, DutMean, InputRate, PooledU, RESIDUAL_MAX_U,
+    dut_mean, input_rate, input_rate_over, pooled_u, reference_gaps, reference_residuals,
+    steady_windows,
 };
 pub use linearity::linear_nonlinearity;
 pub use noise::{AvarPoint, NoiseModel, avar_points, coverage_factor, edf_white, fit_noise, pool};
@@ -429,9 +430,11 @@ pub struct StepResult {
     pub reference_coverage: f64,
     /// The longest stretch of the dwell without a table window, s.
     pub reference_longest_gap_s: f64,
-    /// The sampling `u` of the uncovered part ([`InputRate::gap_u`]): in `input_rate_u` as
-    /// such with `dut_noise = "per-step"`; pooled over the steps (the mean of their squares)
-    /// by default, as the DUT's noise is.
+    /// The step's own sampling `u` of the uncovered part ([`InputRate::gap_u`]): in
+    /// `input_rate_u` as such with `dut_noise = "per-step"`; by default `input_rate_u` holds
+    /// instead the steps' pooled gap term (the mean of their squares), as the DUT's noise is
+    /// pooled, so a step short of more windows than the others can show this above its
+    /// `input_rate_u` (`docs/sequence.md`, "Outputs").
     pub input_rate_gap_u: f64,
     /// The part of `input_rate_u` independent between windows ([`InputRate::independent_u`]),
     /// taken out of the DUT's `u` (it is in the residual the DUT's noise is measured on).

@@ -343,11 +343,27 @@ fn holes(windows: &[&WindowRate], start: f64, end: f64) -> Vec<(f64, f64)> {
     gaps
 }
 
+/// A window whose stated `u` is more than this many times the dwell's typical
+/// `sqrt(σ_ω² + m²)` (the fluctuation between windows and the median window `u`, as in
+/// [`input_rate`]) is left out of the reference the DUT's residual is taken against
+/// ([`reference_residuals`]): it weighs less than a ninth of a typical window in the input
+/// rate, and at full value in the residual it would put its error into the DUT's `u`.
+pub const RESIDUAL_MAX_U: f64 = 3.0;
+
 /// The DUT's samples less the table's reference times `scale` (the nominal SF, output unit
 /// per rad/s): `r_j = y_j − scale·ω̂(t_j)`, `ω̂` the rates of the windows lying inside the
-/// dwell `[dwell_start_s, dwell_end_s]` (those [`input_rate`] averages) interpolated linearly
-/// between their midpoints (beyond the first and the last, extrapolated by up to half a
-/// window, then held).
+/// dwell `[dwell_start_s, dwell_end_s]` (those [`input_rate`] averages), less those whose `u`
+/// is above [`RESIDUAL_MAX_U`] times the dwell's typical one, interpolated linearly between
+/// their midpoints (beyond the first and the last, extrapolated by up to half a window, then
+/// held).
+///
+/// Why the coarse windows go: the input rate weighs a window by `1/(σ_ω² + u_i²)`, so one
+/// whose `u` is far above the others' (a window the estimator got few samples for, the
+/// loop's transient on a starved machine) counts for almost nothing in `x`; interpolated at
+/// full value, its error went into the residual, and through the pooled Allan curve into
+/// every step's DUT `u`. Seen on the virtual bench without the gyro (load 4-5,
+/// `time_jitter_s` 2e-4): window `u` up to 31 °/s against a median 0.07-0.15 °/s, rates
+/// up to 465 °/s off, and the DUT's `u` 4.2e-2 °/s against 3e-3 to 6e-3 in the other runs.
 /// The table's true rate fluctuation (its ripple) is common to the DUT and the reference, so
 /// the residual's noise is the DUT's own (and the part of the table's noise that is
 /// independent between windows, [`InputRate::independent_u`]): the DUT's `u` is computed on
@@ -359,14 +375,21 @@ pub fn reference_residuals(
     (dwell_start_s, dwell_end_s): (f64, f64),
     scale: f64,
 ) -> Option<Vec<(f64, f64)>> {
-    let mut mid: Vec<(f64, f64)> = reference
+    let inside: Vec<&WindowRate> = reference
         .iter()
         .filter(|w| lies_inside(w, dwell_start_s, dwell_end_s))
-        .map(|w| (w.t - 0.5 * w.window_s, w.rate))
         .collect();
-    if mid.is_empty() {
+    if inside.is_empty() {
         return None;
     }
+    let m = median(&mut inside.iter().map(|w| w.u).collect::<Vec<_>>());
+    let (_, mad) = rate_median_mad(&inside);
+    let typical = (1.4826 * mad).max(m);
+    let mut mid: Vec<(f64, f64)> = inside
+        .iter()
+        .filter(|w| w.u <= RESIDUAL_MAX_U * typical)
+        .map(|w| (w.t - 0.5 * w.window_s, w.rate))
+        .collect();
     mid.sort_by(|a, b| a.0.total_cmp(&b.0));
     if mid.len() == 1 {
         return Some(
@@ -771,6 +794,62 @@ mod tests {
         // the raw output swings by ±0.1; the residual by the interpolation's error only
         assert!(worst < 1e-4, "{worst}");
         assert!(reference_residuals(&dut, &reference, (10.0, 11.0), 2.0).is_none());
+    }
+
+    /// A dwell whose reference holds a few coarse windows off by about their own `u` (5 % of
+    /// them, `u` 50 times the others', as a starved estimator gives): the input rate weighs
+    /// them as nothing, and the DUT's `u` from the residual stays its own white noise's
+    /// (`σ/√n`), not the coarse windows' error. Before they were left out of the residual's
+    /// reference, that `u` came out 6 times the DUT's own here (`all`).
+    #[test]
+    fn coarse_windows_are_left_out_of_the_duts_residual() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(14);
+        let unit = Normal::new(0.0, 1.0).unwrap();
+        let (u_fine, u_coarse, sigma) = (0.01, 0.5, 0.02);
+        let mut coarse = 0;
+        let reference: Vec<WindowRate> = (1..=400)
+            .map(|i| {
+                let u = if i % 20 == 7 { u_coarse } else { u_fine };
+                coarse += usize::from(u == u_coarse);
+                WindowRate {
+                    t: i as f64 * 0.01,
+                    window_s: 0.01,
+                    rate: 1.0 + u * unit.sample(&mut rng),
+                    u,
+                }
+            })
+            .collect();
+        let dut: Vec<(f64, f64)> = (0..400)
+            .map(|i| (0.005 + i as f64 * 0.01, 1.0 + sigma * unit.sample(&mut rng)))
+            .collect();
+        let own = sigma / 400f64.sqrt();
+        let x = input_rate(&reference, 0.0, 4.0, 1.0).unwrap();
+        let r = reference_residuals(&dut, &reference, (0.0, 4.0), 1.0).unwrap();
+        let u = dut_mean(&r).unwrap().u;
+        // what the residual against every window gives (the coarse ones' errors in it)
+        let every: Vec<WindowRate> = reference
+            .iter()
+            .map(|w| WindowRate { u: u_fine, ..*w })
+            .collect();
+        let all = dut_mean(&reference_residuals(&dut, &every, (0.0, 4.0), 1.0).unwrap())
+            .unwrap()
+            .u;
+        println!(
+            "{coarse} coarse windows of 400: DUT u {u:.3e} (own {own:.3e}; against every \
+             window {all:.3e}); x {:.5} ± {:.2e}",
+            x.rate, x.u
+        );
+        assert!(
+            (u / own - 1.0).abs() < 0.25,
+            "DUT u {u} against its own {own}"
+        );
+        assert!(all > 4.0 * own, "the coarse windows do not show: {all}");
+        assert!(
+            (x.rate - 1.0).abs() < 3.0 * u_fine / 400f64.sqrt() + 1e-3,
+            "{x:?}"
+        );
     }
 
     /// Six dwells of white noise, one of them with ten times the noise (a transient): that
