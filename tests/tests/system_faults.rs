@@ -308,16 +308,17 @@ async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
         r.get(&format!("weight_{c}")).is_some_and(|w| *w > 0.0)
             && r.get(&format!("u_{c}")).is_some_and(|u| u.is_finite())
     };
-    // The outage: from the first window after the gyro was fused to the next one with it.
+    // The outage: the longest run of windows without the gyro after it was first fused (a
+    // window may miss the gyro now and then on a loaded machine: a run of one or two).
     let first = rows
         .iter()
         .position(|r| used(r, "gyro"))
         .expect("a window with the gyro");
     let span: Vec<&Row> = rows[first..]
-        .iter()
-        .skip_while(|r| used(r, "gyro"))
-        .take_while(|r| !used(r, "gyro"))
-        .collect();
+        .split(|r| used(r, "gyro"))
+        .max_by_key(|run| run.len())
+        .map(|run| run.iter().collect())
+        .unwrap_or_default();
     let outage: Vec<&Row> = span
         .iter()
         .copied()
