@@ -57,7 +57,7 @@ pub(crate) mod metrics;
 pub mod record;
 mod runtime;
 pub(crate) mod safety;
-pub(crate) mod samples;
+pub mod samples;
 mod scpi;
 pub(crate) mod stats;
 pub mod truth;

@@ -348,8 +348,14 @@ pub enum Stamp {
 /// the virtual bench (its latch instants traced against the recording), the latch of a TPDO
 /// stamped with the SYNC it answered came after the stamp, and its delay correlated with the
 /// round trip (0.66 to 0.72); the round trip does not tell a TPDO the node sent on the next
-/// SYNC's time (see above). The least and the decision depend on the recorded SYNC and
-/// receipt times only, in their recorded order, so replay decides the same.
+/// SYNC's time (see above). With the check on, a TPDO on every SYNC that skips a SYNC (the one
+/// after its previous frame's got no answer) is rejected too, its round trip taken from the
+/// skipped SYNC: it may be that SYNC's late answer, read after an earlier late one, and would
+/// then take the next SYNC's time, a period off with a round trip that looks short (measured
+/// live, `tests/tests/system_encoder_time.rs`: at 100 °/s on a loaded host 0.6–5 % of the
+/// encoder's TPDOs were latched on the SYNC before the one they took; with this rule, none
+/// within a 1 ms margin to 0.1 %). The least and the decisions depend on the recorded SYNC
+/// and receipt times only, in their recorded order, so replay decides the same.
 #[derive(Debug, Clone, Default)]
 pub struct SyncClock {
     config: SyncStamping,
@@ -394,6 +400,11 @@ impl SyncClock {
     /// SYNC's time (or was rejected for its round trip), µs.
     #[cfg(test)]
     fn least_round_trip_us(&self, cob_id: u16) -> Option<u64> {
+        self.least(cob_id)
+    }
+
+    /// The least round trip seen for `cob_id`, µs.
+    fn least(&self, cob_id: u16) -> Option<u64> {
         self.least_rtt
             .iter()
             .find(|(c, _)| *c == cob_id)
@@ -508,12 +519,18 @@ impl SyncClock {
         // By time, not by the order of the reads: a frame read late, after the next SYNC was
         // registered, was still received before it (its receipt time is the link's).
         let mut before = self.sent.iter().rev().filter(|s| s.t_us <= t_rx_us);
-        let answered = match told {
-            _ if every_sync => self.answer_every_sync(cob_id, t_rx_us),
-            Some(t) => before
-                .find(|s| s.counter.is_some_and(|c| t.answers(c)))
-                .copied(),
-            None => before.next().copied(),
+        let (answered, skipped_us) = match told {
+            _ if every_sync => match self.answer_every_sync(cob_id, t_rx_us) {
+                Some((s, skipped)) => (Some(s), skipped),
+                None => (None, None),
+            },
+            Some(t) => (
+                before
+                    .find(|s| s.counter.is_some_and(|c| t.answers(c)))
+                    .copied(),
+                None,
+            ),
+            None => (before.next().copied(), None),
         };
         let Some(s) = answered else {
             // Received before every SYNC kept that it could answer: not an answer to one.
@@ -525,6 +542,17 @@ impl SyncClock {
         if s.t_us < cut_us {
             self.late += 1;
             return Stamp::Late;
+        }
+        if let (Some(skipped_us), Some(_)) = (skipped_us, self.config.round_trip_margin_us) {
+            // It may answer the SYNC that got no answer, a period or more before: its round
+            // trip is then the one from that SYNC (and the least is not judged by it).
+            let rtt_us = t_rx_us.saturating_sub(skipped_us);
+            self.slow += 1;
+            return Stamp::SlowRoundTrip {
+                sync_us: s.t_us,
+                rtt_us,
+                least_us: self.least(cob_id).unwrap_or(rtt_us),
+            };
         }
         let rtt_us = t_rx_us.saturating_sub(s.t_us);
         if let Some(least_us) = self.slow_round_trip(cob_id, rtt_us) {
@@ -546,12 +574,22 @@ impl SyncClock {
     /// together after a stalled reader: each its own SYNC); else that last SYNC. So a frame
     /// the node did not send puts one frame on the SYNC before its own, and the next is on
     /// its own again (its SYNC is as far behind as the one before's, not nearer).
-    fn answer_every_sync(&mut self, cob_id: u16, t_rx_us: u64) -> Option<SentSync> {
+    ///
+    /// With the SYNC taken, the time of the oldest SYNC it skipped, if any (at most
+    /// [`MAX_BEHIND`] SYNCs between the previous frame's and this one's got no answer): the
+    /// frame is then either the next answer after one the node did not send or the bus lost,
+    /// or the late answer to the skipped SYNC, read after a previous answer that was late
+    /// too. Nothing tells the two apart, and the second is a period or more off (measured
+    /// live on the virtual bench, issue 14, `tests/tests/system_encoder_time.rs`: 0.6–5 % of
+    /// the encoder's TPDOs at 100 °/s on a loaded host, latched up to 3.4 ms before the SYNC
+    /// they took), so with the round-trip check on, such a frame is rejected
+    /// ([`SyncClock::stamp`]).
+    fn answer_every_sync(&mut self, cob_id: u16, t_rx_us: u64) -> Option<(SentSync, Option<u64>)> {
         let latest = *self.sent.iter().rev().find(|s| s.t_us <= t_rx_us)?;
         let Some(i) = self.answers.iter().position(|a| a.0 == cob_id) else {
             // Its first frame: the last SYNC.
             self.answers.push((cob_id, latest.seq, 0));
-            return Some(latest);
+            return Some((latest, None));
         };
         let (_, last_seq, last_behind) = self.answers[i];
         let behind = latest.seq.saturating_sub(last_seq + 1);
@@ -566,7 +604,11 @@ impl SyncClock {
             None => (latest, 0),
         };
         self.answers[i] = (cob_id, s.seq, behind);
-        Some(s)
+        let skipped = (s.seq > last_seq + 1 && s.seq - last_seq - 1 <= MAX_BEHIND)
+            .then(|| self.sent.iter().find(|x| x.seq == last_seq + 1))
+            .flatten()
+            .map(|x| x.t_us);
+        Some((s, skipped))
     }
 }
 
@@ -974,6 +1016,79 @@ mod sync_tests {
         r.sent(1000);
         assert_eq!(r.stamp(ENC, 1050, 0), Stamp::Receipt(1050));
         assert_eq!(r.stamp(ENC, 3000, 0), Stamp::Receipt(3000));
+    }
+
+    /// With the round-trip check on, a TPDO on every SYNC that skips a SYNC (the one after
+    /// its previous frame's got no answer) may be that SYNC's late answer, a period off: it is
+    /// rejected, with the round trip from the skipped SYNC, and the least is not judged by
+    /// it; the next frame, on its own SYNC, is kept. Without the check it takes the SYNC as
+    /// before. Frames read together after a stalled reader each keep their own SYNC.
+    #[test]
+    fn a_tpdo_on_every_sync_that_skips_a_sync_is_rejected() {
+        let every1 = TpdoSync {
+            cob_id: ENC,
+            every: 1,
+            start: 1,
+        };
+        for margin in [Some(1000), None] {
+            let mut c = margin_clock(margin, vec![every1]);
+            c.sent(1000);
+            assert_eq!(c.stamp(ENC, 1300, 0), Stamp::Sync(1000));
+            c.sent(5000);
+            // The answer to SYNC 2 (5000) read late, after SYNC 3 (9000): its own SYNC, and
+            // too slow.
+            c.sent(9000);
+            let slow = c.stamp(ENC, 9200, 0);
+            // The answer to SYNC 3, read after SYNC 4 (13_000): taken as SYNC 4's (the
+            // previous frame was behind too), skipping SYNC 3; 300 µs after SYNC 4, 4300 µs
+            // after SYNC 3.
+            c.sent(13_000);
+            let skipping = c.stamp(ENC, 13_300, 0);
+            // The answer to SYNC 5, on time: kept.
+            c.sent(17_000);
+            let next = c.stamp(ENC, 17_250, 0);
+            match margin {
+                Some(_) => {
+                    assert_eq!(
+                        slow,
+                        Stamp::SlowRoundTrip {
+                            sync_us: 5000,
+                            rtt_us: 4200,
+                            least_us: 300
+                        }
+                    );
+                    assert_eq!(
+                        skipping,
+                        Stamp::SlowRoundTrip {
+                            sync_us: 13_000,
+                            rtt_us: 4300,
+                            least_us: 300
+                        }
+                    );
+                    assert_eq!(c.least_round_trip_us(ENC), Some(250));
+                    assert_eq!(c.slow_round_trips(), 2);
+                }
+                None => {
+                    assert_eq!(slow, Stamp::Sync(5000));
+                    assert_eq!(skipping, Stamp::Sync(13_000));
+                    assert_eq!(c.slow_round_trips(), 0);
+                }
+            }
+            assert_eq!(next, Stamp::Sync(17_000), "{margin:?}");
+            // A burst read together after a stall: each its own SYNC, none skipped.
+            c.sent(21_000);
+            c.sent(25_000);
+            c.sent(29_000);
+            for (rx, want) in [(29_100, 21_000), (29_150, 25_000), (29_200, 29_000)] {
+                let got = c.stamp(ENC, rx, 0);
+                match (margin, got) {
+                    (Some(_), Stamp::SlowRoundTrip { sync_us, .. }) => {
+                        assert_eq!(sync_us, want, "rejected for its round trip only")
+                    }
+                    (_, got) => assert_eq!(got, Stamp::Sync(want), "{margin:?}"),
+                }
+            }
+        }
     }
 
     /// The link's latency shifts the rejected TPDO's SYNC time as it shifts a kept one's.

@@ -83,23 +83,33 @@ impl EncoderRole {
     /// Latches the reading of the instant `at`: the encoder read at the true angle there (no
     /// reading, sent as 0, when the bench has no truth there).
     ///
-    /// Traced (target `ratebench_devices::latch`, level trace) with the instant and the true
-    /// angle, so a run's latch instants can be set against the service's stamps (issue 14).
+    /// Traced (target `ratebench_devices::latch`, level trace; issue 14), so a run's latch
+    /// instants can be set against the service's stamps: `behind_ns`, how long before the
+    /// event `at` was (a subscriber takes the instant of the event, less that, for `at`);
+    /// `theta` and `omega`, the true angle and rate there; `angle`, the reading latched (rad, unwrapped, before
+    /// the counter's rounding); `position`, the position value the TPDO carries (the
+    /// counter's bit pattern as unsigned 32 bits), which tells the frame of this latch.
     pub(super) fn latch(&mut self, at: Instant) {
-        tracing::trace!(
-            target: "ratebench_devices::latch",
-            at = ?at,
-            now = ?Instant::now(),
-            theta = self.sampler.truth(at).map(|t| t.theta_rad),
-            "encoder latch"
-        );
-        self.latched = match self.sampler.truth(at) {
+        let truth = self.sampler.truth(at);
+        self.latched = match truth {
             Some(t) => Latched {
                 angle_rad: self.sampler.bank.encoder_unwrapped(t.theta_rad),
                 omega_rad_s: t.omega_rad_s,
             },
             None => Latched::default(),
         };
+        if tracing::enabled!(target: "ratebench_devices::latch", tracing::Level::TRACE) {
+            let position = self.current().position as u32;
+            tracing::trace!(
+                target: "ratebench_devices::latch",
+                behind_ns = Instant::now().saturating_duration_since(at).as_nanos() as u64,
+                theta = truth.map(|t| t.theta_rad),
+                omega = truth.map(|t| t.omega_rad_s),
+                angle = self.latched.angle_rad,
+                position,
+                "encoder latch"
+            );
+        }
     }
 
     pub(super) fn reset(&mut self) {

@@ -1,0 +1,465 @@
+//! Issue 14's measurement of the encoder's time stamps, live on the virtual bench: each
+//! encoder TPDO's SYNC stamp against the instant the node latched its angle.
+//!
+//! The service runs on the virtual bench (slcan over a pty, as `ratebench run --virtual`),
+//! recording, at 1, 10 and 100 °/s. Two things are captured beside the recording:
+//! - the node's latch instants, from the devices' trace (`ratebench_devices::latch`: the
+//!   instant, the true angle, the reading latched and the position value its TPDO carries);
+//! - the service's epoch, exactly: the virtual truth is asked at `epoch + t` for the bounds
+//!   `t` of every window in `truth.csv`, so the instant asked less the bound is the epoch.
+//!
+//! The recorded CAN log is then stamped again by the service's own [`SyncClock`] (the SYNCs
+//! sent and the encoder's TPDOs received, in their recorded order, the windows cut before
+//! each from `estimates.csv`, as replay does) for several round-trip margins, and for each
+//! the test prints, per rate: the fraction rejected, the fraction on a wrong SYNC (the latch
+//! came after another SYNC's hand-over than the one stamped; in a burst of SYNCs closer
+//! together than the latch's delay, which a stalled control loop sends, a right one counts as
+//! wrong too), the latch − stamp delay's percentiles, its
+//! per-sample jitter (standard deviation, and robust, of successive differences over √2),
+//! the round trip's excess over the least, and the angle error at the stamp over the rate.
+//!
+//! Ignored: ~1 min in real time; run it with
+//! `cargo test -p ratebench-system-tests --test system_encoder_time -- --ignored --nocapture`.
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use ratebench_devices::CanBusChoice;
+use ratebench_service::samples::{CanStamp, Stamp, SyncClock, SyncStamping, cut_before};
+use ratebench_system_tests::{
+    DEG_PER_S, TEST_TIMEOUTS, exclusive, http, merge, read_can_log, write_bench_files,
+};
+use tracing_subscriber::Layer;
+use tracing_subscriber::layer::SubscriberExt as _;
+use tracing_subscriber::util::SubscriberInitExt as _;
+
+/// The devices' latch trace target.
+const LATCH_TARGET: &str = "ratebench_devices::latch";
+
+/// One latch of the encoder, as traced.
+#[derive(Debug, Clone, Copy)]
+struct Latch {
+    at: Instant,
+    theta: Option<f64>,
+    omega: Option<f64>,
+    angle: Option<f64>,
+    position: u32,
+}
+
+/// Collects the encoder's latches from the trace: the instant of the event less its
+/// `behind_ns` is the latch instant.
+struct LatchLayer(Arc<Mutex<Vec<Latch>>>);
+
+#[derive(Default)]
+struct LatchFields {
+    behind_ns: Option<u64>,
+    theta: Option<f64>,
+    omega: Option<f64>,
+    angle: Option<f64>,
+    position: Option<u64>,
+}
+
+impl tracing_subscriber::field::Visit for LatchFields {
+    fn record_u64(&mut self, field: &tracing::field::Field, value: u64) {
+        match field.name() {
+            "behind_ns" => self.behind_ns = Some(value),
+            "position" => self.position = Some(value),
+            _ => {}
+        }
+    }
+    fn record_i64(&mut self, field: &tracing::field::Field, value: i64) {
+        self.record_u64(field, value as u64);
+    }
+    fn record_f64(&mut self, field: &tracing::field::Field, value: f64) {
+        match field.name() {
+            "theta" => self.theta = Some(value),
+            "omega" => self.omega = Some(value),
+            "angle" => self.angle = Some(value),
+            _ => {}
+        }
+    }
+    fn record_debug(&mut self, _: &tracing::field::Field, _: &dyn std::fmt::Debug) {}
+}
+
+impl<S: tracing::Subscriber> Layer<S> for LatchLayer {
+    fn enabled(
+        &self,
+        metadata: &tracing::Metadata<'_>,
+        _: tracing_subscriber::layer::Context<'_, S>,
+    ) -> bool {
+        metadata.target() == LATCH_TARGET
+    }
+
+    fn on_event(&self, event: &tracing::Event<'_>, _: tracing_subscriber::layer::Context<'_, S>) {
+        let now = Instant::now();
+        let mut f = LatchFields::default();
+        event.record(&mut f);
+        if let (Some(b), Some(p)) = (f.behind_ns, f.position) {
+            let at = now - Duration::from_nanos(b);
+            let mut v = self.0.lock().unwrap_or_else(|e| e.into_inner());
+            v.push(Latch {
+                at,
+                theta: f.theta,
+                omega: f.omega,
+                angle: f.angle,
+                position: p as u32,
+            });
+        }
+    }
+}
+
+/// A percentile of sorted values (nearest rank).
+fn pct(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((p / 100.0) * (sorted.len() - 1) as f64).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
+/// Standard deviation and robust standard deviation (1.4826 × MAD) of `x`.
+fn spread(x: &[f64]) -> (f64, f64) {
+    let n = x.len() as f64;
+    if x.len() < 2 {
+        return (f64::NAN, f64::NAN);
+    }
+    let m = x.iter().sum::<f64>() / n;
+    let sd = (x.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
+    let mut s = x.to_vec();
+    s.sort_by(f64::total_cmp);
+    let med = pct(&s, 50.0);
+    let mut dev: Vec<f64> = s.iter().map(|v| (v - med).abs()).collect();
+    dev.sort_by(f64::total_cmp);
+    (sd, 1.4826 * pct(&dev, 50.0))
+}
+
+/// Pearson correlation.
+fn correlation(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len() as f64;
+    let (ma, mb) = (a.iter().sum::<f64>() / n, b.iter().sum::<f64>() / n);
+    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+    for (x, y) in a.iter().zip(b) {
+        sab += (x - ma) * (y - mb);
+        saa += (x - ma).powi(2);
+        sbb += (y - mb).powi(2);
+    }
+    sab / (saa * sbb).sqrt()
+}
+
+/// Reads a CSV's two first columns (seconds) as µs.
+fn bounds_us(path: &Path) -> Vec<(u64, u64)> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    text.lines()
+        .skip(1)
+        .filter_map(|l| {
+            let mut f = l.split(',');
+            let a: f64 = f.next()?.parse().ok()?;
+            let b: f64 = f.next()?.parse().ok()?;
+            Some(((a * 1e6).round() as u64, (b * 1e6).round() as u64))
+        })
+        .collect()
+}
+
+/// The service's epoch: the instant most often found as an instant the truth was asked for
+/// less a window bound of `truth.csv`.
+fn epoch_from(asked: &[Instant], bounds: &[(u64, u64)]) -> Instant {
+    let mut count: HashMap<Instant, usize> = HashMap::new();
+    let b: Vec<u64> = bounds
+        .iter()
+        .take(300)
+        .flat_map(|(a, b)| [*a, *b])
+        .collect();
+    for a in asked.iter().take(300) {
+        for t in &b {
+            if let Some(e) = a.checked_sub(Duration::from_micros(*t)) {
+                *count.entry(e).or_default() += 1;
+            }
+        }
+    }
+    let (epoch, n) = count
+        .into_iter()
+        .max_by_key(|(_, n)| *n)
+        .expect("the truth was asked for");
+    assert!(n >= 100, "the epoch found only {n} times");
+    epoch
+}
+
+/// One encoder TPDO of the recording, with its latch.
+#[derive(Debug, Clone, Copy)]
+struct Tpdo {
+    /// Receipt, µs since the epoch.
+    rx_us: u64,
+    /// The position value it carries.
+    position: u32,
+    /// Its latch (by the position value, the latest before the receipt).
+    latch: Option<Latch>,
+}
+
+#[ignore = "a measurement (~1 min in real time): run with --ignored --nocapture"]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn encoder_stamps_against_the_latch_instants() {
+    let latches = Arc::new(Mutex::new(Vec::<Latch>::new()));
+    let _ = tracing_subscriber::registry()
+        .with(LatchLayer(latches.clone()))
+        .try_init();
+    let _x = exclusive().await;
+    let files = tempfile::tempdir().expect("temp dir");
+    let path = write_bench_files(files.path(), 63).expect("bench files");
+    let mut service: toml::Table = ratebench_virtual::DEFAULT_SERVICE.parse().unwrap();
+    merge(&mut service, &TEST_TIMEOUTS.parse().unwrap());
+    if let Ok(m) = std::env::var("RATEBENCH_ROUND_TRIP_MARGIN_S") {
+        let over = format!("[can]\nround_trip_margin_s = {m}\n");
+        merge(&mut service, &over.parse().unwrap());
+    }
+    let v = ratebench_virtual::start_virtual(&path, Some(service), CanBusChoice::FromConfig)
+        .await
+        .expect("the virtual bench");
+    let settings = v.settings;
+    let can = settings.service.can.clone().expect("a CAN link");
+    let enc_cob = 0x180 + u16::from(can.encoder.as_ref().expect("an encoder").node.get());
+    let estimator =
+        ratebench_estimator::build(settings.service.estimator.method, &settings.bench).unwrap();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let rec_dir = tempfile::tempdir().expect("temp dir");
+    let rec = rec_dir.path().join("rec");
+    let record = Some(ratebench_service::RecordOptions {
+        dir: rec.clone(),
+        config_text: v.config_text.clone(),
+        config_path: v.config_path.clone(),
+    });
+    let mut links = v.links;
+    let truth = links.truth.clone().expect("the virtual truth");
+    let asked = Arc::new(Mutex::new(Vec::<Instant>::new()));
+    let a = asked.clone();
+    links.truth = Some(Arc::new(move |at| {
+        a.lock().unwrap_or_else(|e| e.into_inner()).push(at);
+        truth(at)
+    }));
+    let lag_us = settings.window_lag_us();
+    let (stop, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let join = tokio::spawn(async move {
+        ratebench_service::run(
+            settings,
+            links,
+            estimator,
+            prometheus::Registry::new(),
+            ratebench_service::RunOptions {
+                listener: Some(listener),
+                record,
+            },
+            async move {
+                let _ = stop_rx.await;
+            },
+        )
+        .await
+    });
+    // Running: armed, the drive enabled.
+    let t0 = Instant::now();
+    loop {
+        let r = http(addr, "GET", "/status", None, None).await.expect("GET");
+        let s: serde_json::Value = r.json().expect("JSON");
+        if s["armed"] == true && s["drive_state"] == "operation_enabled" {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(15), "not running: {s}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    const LEVELS: [f64; 3] = [1.0, 10.0, 100.0];
+    const HOLD_S: f64 = 15.0;
+    let segments: Vec<String> = LEVELS
+        .iter()
+        .map(|r| format!(r#"{{"kind":"ramp","rate":{r},"accel":{r},"duration":{HOLD_S}}}"#))
+        .collect();
+    let profile = format!(
+        r#"{{"unit":"deg","segment":[{},{{"kind":"ramp","rate":0,"accel":100}}]}}"#,
+        segments.join(",")
+    );
+    let r = http(addr, "POST", "/profile", None, Some(&profile))
+        .await
+        .expect("POST /profile");
+    assert_eq!(r.status, 202, "{}", r.body);
+    tokio::time::sleep(Duration::from_secs_f64(HOLD_S * LEVELS.len() as f64 + 3.0)).await;
+    let _ = stop.send(());
+    let report = tokio::time::timeout(Duration::from_secs(30), join)
+        .await
+        .expect("the service stops")
+        .unwrap()
+        .expect("the service's run");
+    v.bench.shutdown().await;
+    assert_eq!(report.quick_stops, 0, "a quick stop");
+    if std::env::var_os("RATEBENCH_ENCODER_TIME_KEEP").is_some() {
+        println!("the recording: {}", rec_dir.keep().join("rec").display());
+    }
+
+    // The epoch, the latches, the recorded frames.
+    let windows = bounds_us(&rec.join("truth.csv"));
+    let epoch = epoch_from(&asked.lock().unwrap(), &windows);
+    let ends: Vec<u64> = bounds_us(&rec.join("estimates.csv"))
+        .iter()
+        .map(|w| w.1)
+        .collect();
+    let us = |at: Instant| at.saturating_duration_since(epoch).as_micros() as i64;
+    let latches = latches.lock().unwrap().clone();
+    println!(
+        "{} latches traced, {} windows; load {}",
+        latches.len(),
+        windows.len(),
+        std::fs::read_to_string("/proc/loadavg")
+            .unwrap_or_default()
+            .trim()
+    );
+    let log = read_can_log(&rec.join(format!("can-{}.log", can.name))).expect("CAN log");
+    // Latches by position value, to find each TPDO's.
+    let mut by_position: HashMap<u32, Vec<Latch>> = HashMap::new();
+    for l in &latches {
+        by_position.entry(l.position).or_default().push(*l);
+    }
+    // Margins, µs (None: no check).
+    let margins: [Option<u64>; 6] = [
+        None,
+        Some(2000),
+        Some(1000),
+        Some(500),
+        Some(300),
+        Some(200),
+    ];
+    println!(
+        "margin_us rate  n_tpdo  rejected  wrong_sync  delay_us p1/p50/p99/p99.9  sd(delay)  jitter sd/robust_us  corr(delay,rtt)  excess_us p50/p99  angle_err/ω sd/robust_us"
+    );
+    for margin in margins {
+        let mut clock = SyncClock::new(SyncStamping {
+            mode: CanStamp::Sync,
+            counter_overflow: can.sync_counter,
+            tpdos: can.tpdo_sync.clone(),
+            period_us: (1e6 / can.sync_rate_hz).round() as u64,
+            latency_us: (can.latency_s * 1e6).round() as u64,
+            round_trip_margin_us: margin,
+        });
+        let mut sent: Vec<u64> = Vec::new();
+        // Per rate: (stamp, tpdo, stamp decision).
+        let mut decided: Vec<(Stamp, Tpdo)> = Vec::new();
+        for f in &log {
+            let id = ratebench_canopen::standard_data_id(&f.frame);
+            if f.sent {
+                if id == Some(ratebench_canopen::sync::SYNC_COB_ID) {
+                    clock.replayed(f.t_us, embedded_can::Frame::data(&f.frame).first().copied());
+                    sent.push(f.t_us);
+                }
+                continue;
+            }
+            if id != Some(enc_cob) {
+                continue;
+            }
+            let data = embedded_can::Frame::data(&f.frame);
+            if data.len() < 4 {
+                continue;
+            }
+            let position = u32::from_le_bytes([data[0], data[1], data[2], data[3]]);
+            let cut = cut_before(&ends, lag_us, f.t_us);
+            let stamp = clock.stamp(enc_cob, f.t_us, cut);
+            let latch = by_position.get(&position).and_then(|ls| {
+                ls.iter()
+                    .filter(|l| us(l.at) <= f.t_us as i64 + 50)
+                    .max_by_key(|l| l.at)
+                    .copied()
+            });
+            decided.push((
+                stamp,
+                Tpdo {
+                    rx_us: f.t_us,
+                    position,
+                    latch,
+                },
+            ));
+        }
+        if margin.is_none() {
+            let matched = decided.iter().filter(|(_, t)| t.latch.is_some()).count();
+            println!(
+                "{} encoder TPDOs, {matched} matched to a latch",
+                decided.len()
+            );
+        }
+        for level in LEVELS {
+            let want = level * DEG_PER_S;
+            let at_level: Vec<&(Stamp, Tpdo)> = decided
+                .iter()
+                .filter(|(_, t)| {
+                    t.latch
+                        .and_then(|l| l.omega)
+                        .is_some_and(|w| (w - want).abs() < 0.1 * want)
+                })
+                .collect();
+            let n = at_level.len();
+            if n < 100 {
+                println!("{margin:?} {level}: {n} TPDOs (too few)");
+                continue;
+            }
+            let rejected = at_level
+                .iter()
+                .filter(|(s, _)| matches!(s, Stamp::SlowRoundTrip { .. }))
+                .count();
+            let (mut delay, mut rtt, mut err, mut wrong) = (Vec::new(), Vec::new(), Vec::new(), 0);
+            let mut least = u64::MAX;
+            for (s, t) in &at_level {
+                let Stamp::Sync(st) = s else { continue };
+                let l = t.latch.unwrap();
+                let l_us = us(l.at);
+                // The SYNC the node latched on: the last one sent before its latch.
+                let k = sent.partition_point(|s| (*s as i64) <= l_us);
+                let latched_on = k.checked_sub(1).map(|i| sent[i]);
+                if latched_on != Some(*st) {
+                    wrong += 1;
+                    if margin.is_none() && wrong <= 12 {
+                        let around: Vec<i64> = sent[k.saturating_sub(3)..(k + 3).min(sent.len())]
+                            .iter()
+                            .map(|s| *s as i64 - *st as i64)
+                            .collect();
+                        println!(
+                            "  wrong SYNC: stamp {st}, latch {:+}, rx {:+}, SYNCs around {around:?}",
+                            l_us - *st as i64,
+                            t.rx_us as i64 - *st as i64
+                        );
+                    }
+                }
+                delay.push((l_us - *st as i64) as f64);
+                let r = t.rx_us - st;
+                least = least.min(r);
+                rtt.push(r as f64);
+                // The reading's error at the stamp, as time: its error at the latch over the
+                // rate, plus the latch's delay after the stamp.
+                if let (Some(a), Some(th), Some(w)) = (l.angle, l.theta, l.omega) {
+                    err.push((a - th) / w * 1e6 + (l_us - *st as i64) as f64);
+                }
+                let _ = t.position;
+            }
+            let kept = delay.len().max(1);
+            let mut sorted = delay.clone();
+            sorted.sort_by(f64::total_cmp);
+            let diffs: Vec<f64> = delay
+                .windows(2)
+                .map(|w| (w[1] - w[0]) / std::f64::consts::SQRT_2)
+                .collect();
+            let (jsd, jrob) = spread(&diffs);
+            let (dsd, _) = spread(&delay);
+            let mut excess: Vec<f64> = rtt.iter().map(|r| r - least as f64).collect();
+            excess.sort_by(f64::total_cmp);
+            let (esd, erob) = spread(&err);
+            println!(
+                "{:>9} {level:>5} {n:>7}  {:>8.4}  {:>10.4}  {:.0}/{:.0}/{:.0}/{:.0}  {dsd:>9.0}  {jsd:.0}/{jrob:.0}  {:>15.2}  {:.0}/{:.0}  {esd:.0}/{erob:.0}",
+                margin.map_or("off".to_string(), |m| m.to_string()),
+                rejected as f64 / n as f64,
+                wrong as f64 / kept as f64,
+                pct(&sorted, 1.0),
+                pct(&sorted, 50.0),
+                pct(&sorted, 99.0),
+                pct(&sorted, 99.9),
+                correlation(&delay, &rtt),
+                pct(&excess, 50.0),
+                pct(&excess, 99.0),
+            );
+        }
+    }
+}
