@@ -337,6 +337,7 @@ async fn encoder_stamps_against_the_latch_instants() {
             period_us: (1e6 / can.sync_rate_hz).round() as u64,
             latency_us: (can.latency_s * 1e6).round() as u64,
             round_trip_margin_us: margin,
+            tpdo_margins_us: Vec::new(),
         });
         let mut sent: Vec<u64> = Vec::new();
         // Per rate: (stamp, tpdo, stamp decision).

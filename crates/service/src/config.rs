@@ -539,6 +539,12 @@ pub struct CanConfig {
     /// check off (`docs/config.md`, "CAN time stamps").
     #[serde(default = "can::default_round_trip_margin")]
     pub round_trip_margin_s: f64,
+    /// The encoder's TPDO's own round-trip margin, s (absent: `round_trip_margin_s`): its
+    /// reading is the one whose error grows with its latch's delay times the rate, so it may
+    /// be held to a tighter margin than the other TPDOs, whose samples the estimator misses
+    /// more than it suffers from their latch's delay (`docs/config.md`, "Round trips").
+    #[serde(default)]
+    pub encoder_round_trip_margin_s: Option<f64>,
     /// The CiA 406 encoder node.
     #[serde(default)]
     pub encoder: Option<EncoderConfig>,

@@ -320,6 +320,7 @@ impl CanDispatch {
                 period_us: (1e6 / c.sync_rate_hz).round() as u64,
                 latency_us: (c.latency_s * 1e6).round() as u64,
                 round_trip_margin_us: c.round_trip_margin_us(),
+                tpdo_margins_us: c.tpdo_round_trip_margins_us(),
             };
         }
         Ok(d)
@@ -332,9 +333,13 @@ impl CanDispatch {
     }
 
     /// The same, with the round-trip margin `margin_us` (a recording's
-    /// `round_trip_margin_us`; `None`, no round-trip check).
+    /// `round_trip_margin_us`; `None`, no round-trip check, the per-TPDO margins of the
+    /// configuration dropped too: recordings made before the check).
     pub fn with_round_trip_margin(mut self, margin_us: Option<u64>) -> Self {
         self.stamping.round_trip_margin_us = margin_us;
+        if margin_us.is_none() {
+            self.stamping.tpdo_margins_us.clear();
+        }
         self
     }
 

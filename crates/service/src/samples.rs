@@ -266,6 +266,9 @@ pub struct SyncStamping {
     /// [`Stamp::SlowRoundTrip`]; `None`, no such check (as before it, and in recordings
     /// made before it).
     pub round_trip_margin_us: Option<u64>,
+    /// Per COB-ID, a margin of its own, µs, in place of `round_trip_margin_us` when that is
+    /// set (`[service.can] encoder_round_trip_margin_s`).
+    pub tpdo_margins_us: Vec<(u16, u64)>,
 }
 
 /// A SYNC the service sent.
@@ -403,6 +406,18 @@ impl SyncClock {
         self.least(cob_id)
     }
 
+    /// The round-trip margin of `cob_id`, µs (`None`: the check is off).
+    fn margin_us(&self, cob_id: u16) -> Option<u64> {
+        let global = self.config.round_trip_margin_us?;
+        Some(
+            self.config
+                .tpdo_margins_us
+                .iter()
+                .find(|(c, _)| *c == cob_id)
+                .map_or(global, |(_, m)| *m),
+        )
+    }
+
     /// The least round trip seen for `cob_id`, µs.
     fn least(&self, cob_id: u16) -> Option<u64> {
         self.least_rtt
@@ -425,7 +440,7 @@ impl SyncClock {
                 rtt_us
             }
         };
-        let margin = self.config.round_trip_margin_us?;
+        let margin = self.margin_us(cob_id)?;
         (rtt_us > least.saturating_add(margin)).then(|| {
             self.slow += 1;
             least
@@ -704,6 +719,7 @@ mod sync_tests {
             period_us: 4000,
             latency_us: 0,
             round_trip_margin_us: None,
+            tpdo_margins_us: Vec::new(),
         })
     }
 
@@ -1089,6 +1105,46 @@ mod sync_tests {
                 }
             }
         }
+    }
+
+    /// A COB-ID with a margin of its own (the encoder's) is judged by it, the others by the
+    /// global one; with the check off, neither applies.
+    #[test]
+    fn a_tpdo_margin_of_its_own_replaces_the_global_one() {
+        let mut c = SyncClock::new(SyncStamping {
+            mode: CanStamp::Sync,
+            period_us: 4000,
+            round_trip_margin_us: Some(2000),
+            tpdo_margins_us: vec![(ENC, 500)],
+            ..SyncStamping::default()
+        });
+        c.sent(1000);
+        assert_eq!(c.stamp(ENC, 1100, 0), Stamp::Sync(1000));
+        assert_eq!(c.stamp(ACC, 1100, 0), Stamp::Sync(1000));
+        c.sent(5000);
+        // 700 µs above the least: beyond the encoder's 500 µs, within the global 2 ms.
+        assert_eq!(
+            c.stamp(ENC, 5800, 0),
+            Stamp::SlowRoundTrip {
+                sync_us: 5000,
+                rtt_us: 800,
+                least_us: 100
+            }
+        );
+        assert_eq!(c.stamp(ACC, 5800, 0), Stamp::Sync(5000));
+        c.sent(9000);
+        assert_eq!(c.stamp(ENC, 9600, 0), Stamp::Sync(9000), "500 µs: within");
+        let mut off = SyncClock::new(SyncStamping {
+            mode: CanStamp::Sync,
+            period_us: 4000,
+            round_trip_margin_us: None,
+            tpdo_margins_us: vec![(ENC, 500)],
+            ..SyncStamping::default()
+        });
+        off.sent(1000);
+        assert_eq!(off.stamp(ENC, 1100, 0), Stamp::Sync(1000));
+        off.sent(5000);
+        assert_eq!(off.stamp(ENC, 8000, 0), Stamp::Sync(5000));
     }
 
     /// The link's latency shifts the rejected TPDO's SYNC time as it shifts a kept one's.

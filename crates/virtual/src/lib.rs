@@ -150,6 +150,8 @@ fn can_table(
             "boot_timeout_s",
             "sdo_timeout_ms",
             "latency_s",
+            "round_trip_margin_s",
+            "encoder_round_trip_margin_s",
         ];
         c.extend(pick(given, &keys));
     }

@@ -21,6 +21,15 @@ impl CanConfig {
     pub fn round_trip_margin_us(&self) -> Option<u64> {
         (self.round_trip_margin_s > 0.0).then(|| (self.round_trip_margin_s * 1e6).round() as u64)
     }
+
+    /// The per-COB-ID round-trip margins, µs: the encoder's TPDO1 with
+    /// `encoder_round_trip_margin_s`, when both are set.
+    pub fn tpdo_round_trip_margins_us(&self) -> Vec<(u16, u64)> {
+        match (&self.encoder, self.encoder_round_trip_margin_s) {
+            (Some(e), Some(m)) => vec![(0x180 + u16::from(e.node.get()), (m * 1e6).round() as u64)],
+            _ => Vec::new(),
+        }
+    }
 }
 
 /// A link's `latency_s`: 0 to [`MAX_LATENCY_S`].
@@ -59,6 +68,14 @@ pub(super) fn check_can(
             "0 (no round-trip check) or {MIN_ROUND_TRIP_MARGIN_S} to {MAX_ROUND_TRIP_MARGIN_S} s"
         ),
     )?;
+    if let Some(m) = can.encoder_round_trip_margin_s {
+        cc.check(
+            (MIN_ROUND_TRIP_MARGIN_S..=MAX_ROUND_TRIP_MARGIN_S).contains(&m),
+            "encoder_round_trip_margin_s",
+            m,
+            &format!("{MIN_ROUND_TRIP_MARGIN_S} to {MAX_ROUND_TRIP_MARGIN_S} s (absent: round_trip_margin_s)"),
+        )?;
+    }
     let n = can.sync_counter;
     cc.check(
         n == 0 || (2..=240).contains(&n),

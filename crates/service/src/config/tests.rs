@@ -134,6 +134,14 @@ fn bad_values_name_their_key() {
             "[service.can]\nround_trip_margin_s = nan",
             "service.can.round_trip_margin_s",
         ),
+        (
+            "[service.can]\nencoder_round_trip_margin_s = 0.0",
+            "service.can.encoder_round_trip_margin_s",
+        ),
+        (
+            "[service.can]\nencoder_round_trip_margin_s = nan",
+            "service.can.encoder_round_trip_margin_s",
+        ),
         ("[service.can]\nlatency_s = -1e-4", "service.can.latency_s"),
         (
             "[[service.serial]]\npath = \"/dev/x\"\nlatency_s = inf",
@@ -290,6 +298,16 @@ fn can_stamping_keys_reach_the_dispatcher() {
     let off = settings("[service.can]\nround_trip_margin_s = 0").unwrap();
     let d = crate::links::CanDispatch::from_settings(&off).unwrap();
     assert_eq!(d.stamping.round_trip_margin_us, None);
+    assert!(d.stamping.tpdo_margins_us.is_empty());
+    // The encoder's own margin, by its TPDO1's COB-ID (its node 5: 0x185).
+    let e = settings("[service.can]\nencoder = { node = 5 }\nencoder_round_trip_margin_s = 0.001")
+        .unwrap();
+    let d = crate::links::CanDispatch::from_settings(&e).unwrap();
+    assert_eq!(d.stamping.tpdo_margins_us, [(0x185, 1000)]);
+    assert_eq!(d.stamping.round_trip_margin_us, Some(2000));
+    // A recording made before the check: no margin at all.
+    let d = d.with_round_trip_margin(None);
+    assert!(d.stamping.tpdo_margins_us.is_empty());
     let m = settings("[service.can]\nround_trip_margin_s = 0.0035").unwrap();
     let d = crate::links::CanDispatch::from_settings(&m).unwrap();
     assert_eq!(d.stamping.round_trip_margin_us, Some(3500));
