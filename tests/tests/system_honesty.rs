@@ -414,46 +414,27 @@ fn the_split_check_passes_an_honest_run_and_fails_a_dishonest_one() {
 /// the run's mean error against `ur` (the same targets), and the run's mean error within 3 of
 /// `√(us² + se²)`.
 ///
-/// Ignored: it fails, for reasons measured and not all fixed (issue 14). History: before source
-/// time stamps the gyro's RMS(z) was 2.0–4.8; with the IMU's format B device time and the CAN
-/// samples stamped by their SYNC it was (load ~1, RMS(z)/coverage) fused 1.16/0.905,
-/// 1.09/0.930, 1.12/0.918, 1.42/0.847 at 0.01, 1, 10, 100 °/s. The 100 °/s excess was the
-/// estimator's reference instant: it estimated the rate at the mean time of the window's rows,
-/// 0–1 ms off the window's middle as the IMU's phase to the host-time window bounds drifts,
-/// while `truth.csv` is the mean over `[t_start, t_end)`; with the torque ripple at 100 °/s
-/// that was up to 1.5e-6 rad/s against a u of 8e-7. The virtual bench now sets
-/// `[estimator] reference = "window"`; replayed on the same recording the fused rate is
-/// 1.15/0.914, 1.06/0.933, 1.08/0.934, 1.17/0.899. What is left, measured:
-/// - the gyro's z is wider than 1 by a load-dependent amount (1.15 at load ~1, 1.38 at 0.01 °/s
-///   at load 9) with a negative lag-1 autocorrelation (−0.12, −0.22): an error of its stamps
-///   (device time mapped to host time, ~0.2–0.4 ms rms per window) times the rate's change
-///   within the window (the 50 Hz disturbance); a replay with `[service.serial] latency_s`
-///   0.25, 0.5, 1 ms raises it to 1.49, 1.81, 2.78 (optimum at 0), so it is a jitter, not an
-///   offset;
-/// - the encoder at 1 and 10 °/s (1.65): its core is honest (robust sd of z 1.08, 0.92) but
-///   5–6 % of its windows lie beyond 4σ: its readings are latched when the virtual node
-///   receives the SYNC through the slcan pty, stamped when the service sent it; offline (the
-///   ignored test below) it is honest at 0.01 °/s and over-cautious above, so the systematic
-///   table and its interpolation are right;
-/// - the accelerometers (RMS(z) against the whole u 0.75–0.78 both live and offline): their u
-///   is mostly the per-run bias's `d/√3`, and one run judges one draw, here b = −0.39 d and
-///   +0.30 d (seed 63). Over the bias law they are honest (`crates/estimator/tests/bias_law.rs`,
-///   50 seeds: pooled RMS(z) 0.94–0.95 and 0.91–0.92, the 50 draws' own RMS `b/(d/√3)` 0.93 and
-///   0.88, each run's mean error its draw through `us` to 0.04), so they are judged by the
-///   split. With it (load ~4–5, seed 63): the run's mean error over `us` is −0.66 to −0.68
-///   (tangential) and +0.49 to +0.51 (centripetal), the draws' −0.675 and +0.52; the random
-///   part's RMS/coverage 1.09/0.924, 1.08/0.933, 1.05/0.941 (tangential at 0.01, 1, 10 °/s),
-///   1.00/0.948, 1.01/0.946 (centripetal at 10, 100 °/s), all within target;
-/// - the tangential channel's random part at 100 °/s, 1.89/0.888: live only (offline, same
-///   thinning, 1.02), not its split (its mean error is its draw, −0.66). Its integral's error
-///   is 1.9e-5 rad/s rms against 1.0e-5 claimed (the anchor's is 1.0e-6). At 100 °/s the live
-///   rate changes 4.8e-5 rad/s rms from window to window (1e-5 at the lower rates; 2.3e-5
-///   offline under the simulator's own loop), and the excess is a matter of the CAN samples'
-///   times: replayed with `[service.can] latency_s` 0.5, 1, 2 ms it is 1.76, 1.65, 1.53;
-/// - on a loaded host (load 9) a quick stop by EMCY ended the run at 1 °/s.
-///
-/// Run it with `--ignored`.
-#[ignore = "fails on the gyro's stamp jitter, the CAN samples' SYNC latch (the encoder, the tangential channel at 100 °/s) and a loaded host: see the doc"]
+/// Ignored: ~105 s in real time, and load-sensitive (the virtual bench's time stamps jitter
+/// more on a loaded host); run it with `--ignored --test-threads=1`. It passes (issue 14, load
+/// ~4, twice): encoder RMS(z)/coverage 1.01/0.943, 0.95/0.951, 0.88/0.953, 0.99/0.939 and
+/// 0.99/0.949, 0.88/0.968, 0.92/0.954, 1.00/0.933 at 0.01, 1, 10, 100 °/s, fused 1.02-1.12,
+/// the accelerometers' random parts 1.01-1.18. History:
+/// - before source time stamps the gyro's RMS(z) was 2.0–4.8; with the IMU's format B device
+///   time and the CAN samples stamped by their SYNC the fused rate was 1.16/0.905, 1.09/0.930,
+///   1.12/0.918, 1.42/0.847; the 100 °/s excess was the estimator's reference instant (the mean
+///   time of the window's rows against `truth.csv`'s mean over `[t_start, t_end)`), fixed by
+///   `[estimator] reference = "window"`;
+/// - the accelerometers' `u` is mostly the per-run bias's `d/√3`, and one run judges one
+///   draw (seed 63: b = −0.39 d and +0.30 d), so they are judged by the split; over the bias
+///   law they are honest (`crates/estimator/tests/bias_law.rs`, 50 seeds);
+/// - the encoder at 10 and 100 °/s (1.39/0.858 and 1.30/0.880 with 2 ms round-trip margin and
+///   `time_jitter_s` 1e-4) was its stamps: measured against the node's latch instants
+///   (`tests/tests/system_encoder_time.rs`), 0.6–5.9 % of its TPDOs at 100 °/s took the SYNC
+///   after their own, and the latch's jitter was 109–238 µs. The service now rejects an
+///   every-SYNC TPDO that skips a SYNC, the virtual bench holds the encoder to a 1 ms margin
+///   (jitter 81–128 µs), and `time_jitter_s` is 1.2e-4 (`devices/bench.toml`);
+/// - on a loaded host (load 9) a quick stop by EMCY once ended the run at 1 °/s.
+#[ignore = "~105 s in real time and load-sensitive: run with --ignored --test-threads=1"]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn live_estimates_are_honest_against_the_truth() {
     let _x = exclusive().await;
