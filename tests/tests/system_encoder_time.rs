@@ -322,9 +322,9 @@ async fn encoder_stamps_against_the_latch_instants() {
         None,
         Some(2000),
         Some(1000),
+        Some(700),
         Some(500),
         Some(300),
-        Some(200),
     ];
     println!(
         "margin_us rate  n_tpdo  rejected  wrong_sync  delay_us p1/p50/p99/p99.9  sd(delay)  jitter sd/robust_us  corr(delay,rtt)  excess_us p50/p99  angle_err/ω sd/robust_us"
@@ -404,6 +404,8 @@ async fn encoder_stamps_against_the_latch_instants() {
                 .count();
             let (mut delay, mut rtt, mut err, mut wrong) = (Vec::new(), Vec::new(), Vec::new(), 0);
             let mut least = u64::MAX;
+            // The least round trip of the TPDOs on their own SYNC, and of those on a wrong one.
+            let (mut least_right, mut least_wrong) = (u64::MAX, u64::MAX);
             for (s, t) in &at_level {
                 let Stamp::Sync(st) = s else { continue };
                 let l = t.latch.unwrap();
@@ -411,9 +413,15 @@ async fn encoder_stamps_against_the_latch_instants() {
                 // The SYNC the node latched on: the last one sent before its latch.
                 let k = sent.partition_point(|s| (*s as i64) <= l_us);
                 let latched_on = k.checked_sub(1).map(|i| sent[i]);
+                let r = t.rx_us - st;
+                if latched_on == Some(*st) {
+                    least_right = least_right.min(r);
+                } else {
+                    least_wrong = least_wrong.min(r);
+                }
                 if latched_on != Some(*st) {
                     wrong += 1;
-                    if margin.is_none() && wrong <= 12 {
+                    if margin == Some(1000) && wrong <= 12 {
                         let around: Vec<i64> = sent[k.saturating_sub(3)..(k + 3).min(sent.len())]
                             .iter()
                             .map(|s| *s as i64 - *st as i64)
@@ -426,7 +434,6 @@ async fn encoder_stamps_against_the_latch_instants() {
                     }
                 }
                 delay.push((l_us - *st as i64) as f64);
-                let r = t.rx_us - st;
                 least = least.min(r);
                 rtt.push(r as f64);
                 // The reading's error at the stamp, as time: its error at the latch over the
@@ -460,6 +467,16 @@ async fn encoder_stamps_against_the_latch_instants() {
                 correlation(&delay, &rtt),
                 pct(&excess, 50.0),
                 pct(&excess, 99.0),
+            );
+            println!(
+                "{:>9} {level:>5} least round trip {least} µs: on their own SYNC {least_right} µs, \
+                 on a wrong one {}",
+                "",
+                if least_wrong == u64::MAX {
+                    "none".to_string()
+                } else {
+                    format!("{least_wrong} µs")
+                }
             );
         }
     }

@@ -73,7 +73,7 @@ impl SampleStore {
     }
 
     /// The end of the latest window taken (0 before the first): a sample stamped before it
-    /// came too late for its window, and is dropped (see [`crate::clock::SerialStamper`] and
+    /// came too late for its window, and is dropped (see `crate::clock::SerialStamper` and
     /// [`SyncClock::stamp`]), so that what a window held is final when it is cut.
     pub fn cut_end(&self) -> u64 {
         self.cut_us
@@ -304,7 +304,7 @@ pub enum Stamp {
         sync_us: u64,
         /// The round trip, µs.
         rtt_us: u64,
-        /// The least round trip seen for the TPDO's COB-ID, µs.
+        /// The floor of the round trips of the TPDO's COB-ID ([`FLOOR_QUANTILE`]), µs.
         least_us: u64,
     },
 }
@@ -357,8 +357,10 @@ pub enum Stamp {
 /// then take the next SYNC's time, a period off with a round trip that looks short (measured
 /// live, `tests/tests/system_encoder_time.rs`: at 100 °/s on a loaded host 0.6–5 % of the
 /// encoder's TPDOs were latched on the SYNC before the one they took; with this rule, none
-/// within a 1 ms margin to 0.1 %). The least and the decisions depend on the recorded SYNC
-/// and receipt times only, in their recorded order, so replay decides the same.
+/// within a 1 ms margin to 0.1 %). The "least" is a floor: a low quantile of the latest round
+/// trips ([`FLOOR_QUANTILE`]), not the least ever seen. The floor and the decisions depend on
+/// the recorded SYNC and receipt times only, in their recorded order, so replay decides the
+/// same.
 #[derive(Debug, Clone, Default)]
 pub struct SyncClock {
     config: SyncStamping,
@@ -368,8 +370,9 @@ pub struct SyncClock {
     late: u64,
     /// TPDOs rejected as [`Stamp::SlowRoundTrip`].
     slow: u64,
-    /// Per COB-ID, the least round trip from a SYNC to a TPDO taking its time, µs.
-    least_rtt: Vec<(u16, u64)>,
+    /// Per COB-ID, the latest [`FLOOR_KEEP`] round trips from a SYNC to a TPDO taking its
+    /// time, µs, oldest first: their [`FLOOR_QUANTILE`] is the floor the margin is over.
+    recent_rtt: Vec<(u16, VecDeque<u64>)>,
     /// Per TPDO answering every SYNC (`tpdo_sync` with `every = 1`): the number of the SYNC
     /// its last frame was taken to answer, and how many SYNCs before the last one that was.
     answers: Vec<(u16, u64, u64)>,
@@ -377,6 +380,18 @@ pub struct SyncClock {
 
 /// How many SYNCs the clock keeps: enough for a TPDO that answers every 240th SYNC.
 const KEEP_SYNCS: usize = 256;
+
+/// How many of a COB-ID's latest round trips its floor is taken over (about 1 s at 250 Hz).
+pub const FLOOR_KEEP: usize = 256;
+
+/// The floor of a COB-ID's round trips: this quantile of its latest [`FLOOR_KEEP`] (the least,
+/// below 20 of them). Not the least ever seen: a TPDO the node latched on the SYNC before the
+/// one it took the time of has a round trip a period too short, and one such frame would pull
+/// a least down for good (measured live, issue 14, at 100 °/s: 189 µs against 305 µs for the
+/// TPDOs on their own SYNC); nor does one quiet moment of the host set the floor for a run
+/// whose round trips grew with its load (a 1 ms margin over the least rejected 14–30 % of the
+/// encoder's TPDOs in one run, 44–62 % in the next).
+pub const FLOOR_QUANTILE: f64 = 0.05;
 
 impl SyncClock {
     /// A clock for `config`.
@@ -399,7 +414,7 @@ impl SyncClock {
         self.slow
     }
 
-    /// The least round trip seen from a SYNC to a TPDO with COB-ID `cob_id` that took the
+    /// The floor of the round trips from a SYNC to a TPDO with COB-ID `cob_id` that took the
     /// SYNC's time (or was rejected for its round trip), µs.
     #[cfg(test)]
     fn least_round_trip_us(&self, cob_id: u16) -> Option<u64> {
@@ -418,28 +433,36 @@ impl SyncClock {
         )
     }
 
-    /// The least round trip seen for `cob_id`, µs.
+    /// The floor of `cob_id`'s round trips, µs: the [`FLOOR_QUANTILE`] of its latest
+    /// [`FLOOR_KEEP`] (`None` before the first).
     fn least(&self, cob_id: u16) -> Option<u64> {
-        self.least_rtt
-            .iter()
-            .find(|(c, _)| *c == cob_id)
-            .map(|(_, l)| *l)
+        let (_, q) = self.recent_rtt.iter().find(|(c, _)| *c == cob_id)?;
+        let mut v: Vec<u64> = q.iter().copied().collect();
+        if v.is_empty() {
+            return None;
+        }
+        let k = (v.len() as f64 * FLOOR_QUANTILE) as usize;
+        let k = k.min(v.len() - 1);
+        Some(*v.select_nth_unstable(k).1)
     }
 
-    /// The round trip `rtt_us` of a TPDO with `cob_id` taking a SYNC's time: the least seen
-    /// updated with it, and whether it exceeds that by more than the margin (then it is
-    /// counted as slow), with the least.
+    /// The round trip `rtt_us` of a TPDO with `cob_id` taking a SYNC's time: added to the
+    /// latest round trips, and whether it exceeds their floor by more than the margin (then
+    /// it is counted as slow), with the floor.
     fn slow_round_trip(&mut self, cob_id: u16, rtt_us: u64) -> Option<u64> {
-        let least = match self.least_rtt.iter_mut().find(|(c, _)| *c == cob_id) {
-            Some((_, l)) => {
-                *l = (*l).min(rtt_us);
-                *l
-            }
+        let i = match self.recent_rtt.iter().position(|(c, _)| *c == cob_id) {
+            Some(i) => i,
             None => {
-                self.least_rtt.push((cob_id, rtt_us));
-                rtt_us
+                self.recent_rtt.push((cob_id, VecDeque::new()));
+                self.recent_rtt.len() - 1
             }
         };
+        let q = &mut self.recent_rtt[i].1;
+        q.push_back(rtt_us);
+        if q.len() > FLOOR_KEEP {
+            q.pop_front();
+        }
+        let least = self.least(cob_id).unwrap_or(rtt_us);
         let margin = self.margin_us(cob_id)?;
         (rtt_us > least.saturating_add(margin)).then(|| {
             self.slow += 1;
@@ -1105,6 +1128,41 @@ mod sync_tests {
                 }
             }
         }
+    }
+
+    /// The floor is a low quantile of the latest round trips, not the least ever: one round
+    /// trip a period too short (a TPDO on the SYNC after its own) does not pull it down, and
+    /// when the round trips grow (a loaded host) the floor follows within [`FLOOR_KEEP`] of
+    /// them.
+    #[test]
+    fn the_floor_is_a_low_quantile_of_the_latest_round_trips() {
+        let mut c = margin_clock(Some(1000), Vec::new());
+        let mut t = 0;
+        let mut answer = |c: &mut SyncClock, rtt: u64| {
+            t += 4000;
+            c.sent(t);
+            c.stamp(ENC, t + rtt, 0)
+        };
+        // 300–700 µs, and one of 50 µs among them.
+        for k in 0..200u64 {
+            let rtt = if k == 100 { 50 } else { 300 + (k * 37) % 400 };
+            assert!(matches!(answer(&mut c, rtt), Stamp::Sync(_)), "{k}: {rtt}");
+        }
+        let floor = c.least_round_trip_us(ENC).unwrap();
+        assert!((300..=330).contains(&floor), "floor {floor} µs");
+        // 1400 µs: beyond the floor by more than the margin.
+        assert!(matches!(
+            answer(&mut c, 1400),
+            Stamp::SlowRoundTrip { least_us, .. } if least_us == floor
+        ));
+        // The round trips grow by 1 ms: after FLOOR_KEEP of them the floor is theirs, and
+        // they are kept.
+        for k in 0..FLOOR_KEEP as u64 {
+            answer(&mut c, 1300 + (k * 37) % 400);
+        }
+        let floor = c.least_round_trip_us(ENC).unwrap();
+        assert!((1300..=1330).contains(&floor), "floor {floor} µs");
+        assert!(matches!(answer(&mut c, 1700), Stamp::Sync(_)));
     }
 
     /// A COB-ID with a margin of its own (the encoder's) is judged by it, the others by the
