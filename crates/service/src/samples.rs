@@ -73,7 +73,7 @@ impl SampleStore {
     }
 
     /// The end of the latest window taken (0 before the first): a sample stamped before it
-    /// came too late for its window, and is dropped (see [`crate::clock::SerialStamper`] and
+    /// came too late for its window, and is dropped (see `crate::clock::SerialStamper` and
     /// [`SyncClock::stamp`]), so that what a window held is final when it is cut.
     pub fn cut_end(&self) -> u64 {
         self.cut_us
@@ -266,6 +266,9 @@ pub struct SyncStamping {
     /// [`Stamp::SlowRoundTrip`]; `None`, no such check (as before it, and in recordings
     /// made before it).
     pub round_trip_margin_us: Option<u64>,
+    /// Per COB-ID, a margin of its own, µs, in place of `round_trip_margin_us` when that is
+    /// set (`[service.can] encoder_round_trip_margin_s`).
+    pub tpdo_margins_us: Vec<(u16, u64)>,
 }
 
 /// A SYNC the service sent.
@@ -301,7 +304,7 @@ pub enum Stamp {
         sync_us: u64,
         /// The round trip, µs.
         rtt_us: u64,
-        /// The least round trip seen for the TPDO's COB-ID, µs.
+        /// The floor of the round trips of the TPDO's COB-ID ([`FLOOR_QUANTILE`]), µs.
         least_us: u64,
     },
 }
@@ -348,8 +351,16 @@ pub enum Stamp {
 /// the virtual bench (its latch instants traced against the recording), the latch of a TPDO
 /// stamped with the SYNC it answered came after the stamp, and its delay correlated with the
 /// round trip (0.66 to 0.72); the round trip does not tell a TPDO the node sent on the next
-/// SYNC's time (see above). The least and the decision depend on the recorded SYNC and
-/// receipt times only, in their recorded order, so replay decides the same.
+/// SYNC's time (see above). With the check on, a TPDO on every SYNC that skips a SYNC (the one
+/// after its previous frame's got no answer) is rejected too, its round trip taken from the
+/// skipped SYNC: it may be that SYNC's late answer, read after an earlier late one, and would
+/// then take the next SYNC's time, a period off with a round trip that looks short (measured
+/// live, `tests/tests/system_encoder_time.rs`: at 100 °/s on a loaded host 0.6–5 % of the
+/// encoder's TPDOs were latched on the SYNC before the one they took; with this rule, none
+/// within a 1 ms margin to 0.1 %). The "least" is a floor: a low quantile of the latest round
+/// trips ([`FLOOR_QUANTILE`]), not the least ever seen. The floor and the decisions depend on
+/// the recorded SYNC and receipt times only, in their recorded order, so replay decides the
+/// same.
 #[derive(Debug, Clone, Default)]
 pub struct SyncClock {
     config: SyncStamping,
@@ -359,8 +370,9 @@ pub struct SyncClock {
     late: u64,
     /// TPDOs rejected as [`Stamp::SlowRoundTrip`].
     slow: u64,
-    /// Per COB-ID, the least round trip from a SYNC to a TPDO taking its time, µs.
-    least_rtt: Vec<(u16, u64)>,
+    /// Per COB-ID, the latest [`FLOOR_KEEP`] round trips from a SYNC to a TPDO taking its
+    /// time, µs, oldest first: their [`FLOOR_QUANTILE`] is the floor the margin is over.
+    recent_rtt: Vec<(u16, VecDeque<u64>)>,
     /// Per TPDO answering every SYNC (`tpdo_sync` with `every = 1`): the number of the SYNC
     /// its last frame was taken to answer, and how many SYNCs before the last one that was.
     answers: Vec<(u16, u64, u64)>,
@@ -368,6 +380,18 @@ pub struct SyncClock {
 
 /// How many SYNCs the clock keeps: enough for a TPDO that answers every 240th SYNC.
 const KEEP_SYNCS: usize = 256;
+
+/// How many of a COB-ID's latest round trips its floor is taken over (about 1 s at 250 Hz).
+pub const FLOOR_KEEP: usize = 256;
+
+/// The floor of a COB-ID's round trips: this quantile of its latest [`FLOOR_KEEP`] (the least,
+/// below 20 of them). Not the least ever seen: a TPDO the node latched on the SYNC before the
+/// one it took the time of has a round trip a period too short, and one such frame would pull
+/// a least down for good (measured live, issue 14, at 100 °/s: 189 µs against 305 µs for the
+/// TPDOs on their own SYNC); nor does one quiet moment of the host set the floor for a run
+/// whose round trips grew with its load (a 1 ms margin over the least rejected 14–30 % of the
+/// encoder's TPDOs in one run, 44–62 % in the next).
+pub const FLOOR_QUANTILE: f64 = 0.05;
 
 impl SyncClock {
     /// A clock for `config`.
@@ -390,31 +414,56 @@ impl SyncClock {
         self.slow
     }
 
-    /// The least round trip seen from a SYNC to a TPDO with COB-ID `cob_id` that took the
+    /// The floor of the round trips from a SYNC to a TPDO with COB-ID `cob_id` that took the
     /// SYNC's time (or was rejected for its round trip), µs.
     #[cfg(test)]
     fn least_round_trip_us(&self, cob_id: u16) -> Option<u64> {
-        self.least_rtt
-            .iter()
-            .find(|(c, _)| *c == cob_id)
-            .map(|(_, l)| *l)
+        self.least(cob_id)
     }
 
-    /// The round trip `rtt_us` of a TPDO with `cob_id` taking a SYNC's time: the least seen
-    /// updated with it, and whether it exceeds that by more than the margin (then it is
-    /// counted as slow), with the least.
+    /// The round-trip margin of `cob_id`, µs (`None`: the check is off).
+    fn margin_us(&self, cob_id: u16) -> Option<u64> {
+        let global = self.config.round_trip_margin_us?;
+        Some(
+            self.config
+                .tpdo_margins_us
+                .iter()
+                .find(|(c, _)| *c == cob_id)
+                .map_or(global, |(_, m)| *m),
+        )
+    }
+
+    /// The floor of `cob_id`'s round trips, µs: the [`FLOOR_QUANTILE`] of its latest
+    /// [`FLOOR_KEEP`] (`None` before the first).
+    fn least(&self, cob_id: u16) -> Option<u64> {
+        let (_, q) = self.recent_rtt.iter().find(|(c, _)| *c == cob_id)?;
+        let mut v: Vec<u64> = q.iter().copied().collect();
+        if v.is_empty() {
+            return None;
+        }
+        let k = (v.len() as f64 * FLOOR_QUANTILE) as usize;
+        let k = k.min(v.len() - 1);
+        Some(*v.select_nth_unstable(k).1)
+    }
+
+    /// The round trip `rtt_us` of a TPDO with `cob_id` taking a SYNC's time: added to the
+    /// latest round trips, and whether it exceeds their floor by more than the margin (then
+    /// it is counted as slow), with the floor.
     fn slow_round_trip(&mut self, cob_id: u16, rtt_us: u64) -> Option<u64> {
-        let least = match self.least_rtt.iter_mut().find(|(c, _)| *c == cob_id) {
-            Some((_, l)) => {
-                *l = (*l).min(rtt_us);
-                *l
-            }
+        let i = match self.recent_rtt.iter().position(|(c, _)| *c == cob_id) {
+            Some(i) => i,
             None => {
-                self.least_rtt.push((cob_id, rtt_us));
-                rtt_us
+                self.recent_rtt.push((cob_id, VecDeque::new()));
+                self.recent_rtt.len() - 1
             }
         };
-        let margin = self.config.round_trip_margin_us?;
+        let q = &mut self.recent_rtt[i].1;
+        q.push_back(rtt_us);
+        if q.len() > FLOOR_KEEP {
+            q.pop_front();
+        }
+        let least = self.least(cob_id).unwrap_or(rtt_us);
+        let margin = self.margin_us(cob_id)?;
         (rtt_us > least.saturating_add(margin)).then(|| {
             self.slow += 1;
             least
@@ -508,12 +557,18 @@ impl SyncClock {
         // By time, not by the order of the reads: a frame read late, after the next SYNC was
         // registered, was still received before it (its receipt time is the link's).
         let mut before = self.sent.iter().rev().filter(|s| s.t_us <= t_rx_us);
-        let answered = match told {
-            _ if every_sync => self.answer_every_sync(cob_id, t_rx_us),
-            Some(t) => before
-                .find(|s| s.counter.is_some_and(|c| t.answers(c)))
-                .copied(),
-            None => before.next().copied(),
+        let (answered, skipped_us) = match told {
+            _ if every_sync => match self.answer_every_sync(cob_id, t_rx_us) {
+                Some((s, skipped)) => (Some(s), skipped),
+                None => (None, None),
+            },
+            Some(t) => (
+                before
+                    .find(|s| s.counter.is_some_and(|c| t.answers(c)))
+                    .copied(),
+                None,
+            ),
+            None => (before.next().copied(), None),
         };
         let Some(s) = answered else {
             // Received before every SYNC kept that it could answer: not an answer to one.
@@ -525,6 +580,17 @@ impl SyncClock {
         if s.t_us < cut_us {
             self.late += 1;
             return Stamp::Late;
+        }
+        if let (Some(skipped_us), Some(_)) = (skipped_us, self.config.round_trip_margin_us) {
+            // It may answer the SYNC that got no answer, a period or more before: its round
+            // trip is then the one from that SYNC (and the least is not judged by it).
+            let rtt_us = t_rx_us.saturating_sub(skipped_us);
+            self.slow += 1;
+            return Stamp::SlowRoundTrip {
+                sync_us: s.t_us,
+                rtt_us,
+                least_us: self.least(cob_id).unwrap_or(rtt_us),
+            };
         }
         let rtt_us = t_rx_us.saturating_sub(s.t_us);
         if let Some(least_us) = self.slow_round_trip(cob_id, rtt_us) {
@@ -546,12 +612,22 @@ impl SyncClock {
     /// together after a stalled reader: each its own SYNC); else that last SYNC. So a frame
     /// the node did not send puts one frame on the SYNC before its own, and the next is on
     /// its own again (its SYNC is as far behind as the one before's, not nearer).
-    fn answer_every_sync(&mut self, cob_id: u16, t_rx_us: u64) -> Option<SentSync> {
+    ///
+    /// With the SYNC taken, the time of the oldest SYNC it skipped, if any (at most
+    /// [`MAX_BEHIND`] SYNCs between the previous frame's and this one's got no answer): the
+    /// frame is then either the next answer after one the node did not send or the bus lost,
+    /// or the late answer to the skipped SYNC, read after a previous answer that was late
+    /// too. Nothing tells the two apart, and the second is a period or more off (measured
+    /// live on the virtual bench, issue 14, `tests/tests/system_encoder_time.rs`: 0.6–5 % of
+    /// the encoder's TPDOs at 100 °/s on a loaded host, latched up to 3.4 ms before the SYNC
+    /// they took), so with the round-trip check on, such a frame is rejected
+    /// ([`SyncClock::stamp`]).
+    fn answer_every_sync(&mut self, cob_id: u16, t_rx_us: u64) -> Option<(SentSync, Option<u64>)> {
         let latest = *self.sent.iter().rev().find(|s| s.t_us <= t_rx_us)?;
         let Some(i) = self.answers.iter().position(|a| a.0 == cob_id) else {
             // Its first frame: the last SYNC.
             self.answers.push((cob_id, latest.seq, 0));
-            return Some(latest);
+            return Some((latest, None));
         };
         let (_, last_seq, last_behind) = self.answers[i];
         let behind = latest.seq.saturating_sub(last_seq + 1);
@@ -566,7 +642,11 @@ impl SyncClock {
             None => (latest, 0),
         };
         self.answers[i] = (cob_id, s.seq, behind);
-        Some(s)
+        let skipped = (s.seq > last_seq + 1 && s.seq - last_seq - 1 <= MAX_BEHIND)
+            .then(|| self.sent.iter().find(|x| x.seq == last_seq + 1))
+            .flatten()
+            .map(|x| x.t_us);
+        Some((s, skipped))
     }
 }
 
@@ -662,6 +742,7 @@ mod sync_tests {
             period_us: 4000,
             latency_us: 0,
             round_trip_margin_us: None,
+            tpdo_margins_us: Vec::new(),
         })
     }
 
@@ -974,6 +1055,154 @@ mod sync_tests {
         r.sent(1000);
         assert_eq!(r.stamp(ENC, 1050, 0), Stamp::Receipt(1050));
         assert_eq!(r.stamp(ENC, 3000, 0), Stamp::Receipt(3000));
+    }
+
+    /// With the round-trip check on, a TPDO on every SYNC that skips a SYNC (the one after
+    /// its previous frame's got no answer) may be that SYNC's late answer, a period off: it is
+    /// rejected, with the round trip from the skipped SYNC, and the least is not judged by
+    /// it; the next frame, on its own SYNC, is kept. Without the check it takes the SYNC as
+    /// before. Frames read together after a stalled reader each keep their own SYNC.
+    #[test]
+    fn a_tpdo_on_every_sync_that_skips_a_sync_is_rejected() {
+        let every1 = TpdoSync {
+            cob_id: ENC,
+            every: 1,
+            start: 1,
+        };
+        for margin in [Some(1000), None] {
+            let mut c = margin_clock(margin, vec![every1]);
+            c.sent(1000);
+            assert_eq!(c.stamp(ENC, 1300, 0), Stamp::Sync(1000));
+            c.sent(5000);
+            // The answer to SYNC 2 (5000) read late, after SYNC 3 (9000): its own SYNC, and
+            // too slow.
+            c.sent(9000);
+            let slow = c.stamp(ENC, 9200, 0);
+            // The answer to SYNC 3, read after SYNC 4 (13_000): taken as SYNC 4's (the
+            // previous frame was behind too), skipping SYNC 3; 300 µs after SYNC 4, 4300 µs
+            // after SYNC 3.
+            c.sent(13_000);
+            let skipping = c.stamp(ENC, 13_300, 0);
+            // The answer to SYNC 5, on time: kept.
+            c.sent(17_000);
+            let next = c.stamp(ENC, 17_250, 0);
+            match margin {
+                Some(_) => {
+                    assert_eq!(
+                        slow,
+                        Stamp::SlowRoundTrip {
+                            sync_us: 5000,
+                            rtt_us: 4200,
+                            least_us: 300
+                        }
+                    );
+                    assert_eq!(
+                        skipping,
+                        Stamp::SlowRoundTrip {
+                            sync_us: 13_000,
+                            rtt_us: 4300,
+                            least_us: 300
+                        }
+                    );
+                    assert_eq!(c.least_round_trip_us(ENC), Some(250));
+                    assert_eq!(c.slow_round_trips(), 2);
+                }
+                None => {
+                    assert_eq!(slow, Stamp::Sync(5000));
+                    assert_eq!(skipping, Stamp::Sync(13_000));
+                    assert_eq!(c.slow_round_trips(), 0);
+                }
+            }
+            assert_eq!(next, Stamp::Sync(17_000), "{margin:?}");
+            // A burst read together after a stall: each its own SYNC, none skipped.
+            c.sent(21_000);
+            c.sent(25_000);
+            c.sent(29_000);
+            for (rx, want) in [(29_100, 21_000), (29_150, 25_000), (29_200, 29_000)] {
+                let got = c.stamp(ENC, rx, 0);
+                match (margin, got) {
+                    (Some(_), Stamp::SlowRoundTrip { sync_us, .. }) => {
+                        assert_eq!(sync_us, want, "rejected for its round trip only")
+                    }
+                    (_, got) => assert_eq!(got, Stamp::Sync(want), "{margin:?}"),
+                }
+            }
+        }
+    }
+
+    /// The floor is a low quantile of the latest round trips, not the least ever: one round
+    /// trip a period too short (a TPDO on the SYNC after its own) does not pull it down, and
+    /// when the round trips grow (a loaded host) the floor follows within [`FLOOR_KEEP`] of
+    /// them.
+    #[test]
+    fn the_floor_is_a_low_quantile_of_the_latest_round_trips() {
+        let mut c = margin_clock(Some(1000), Vec::new());
+        let mut t = 0;
+        let mut answer = |c: &mut SyncClock, rtt: u64| {
+            t += 4000;
+            c.sent(t);
+            c.stamp(ENC, t + rtt, 0)
+        };
+        // 300–700 µs, and one of 50 µs among them.
+        for k in 0..200u64 {
+            let rtt = if k == 100 { 50 } else { 300 + (k * 37) % 400 };
+            assert!(matches!(answer(&mut c, rtt), Stamp::Sync(_)), "{k}: {rtt}");
+        }
+        let floor = c.least_round_trip_us(ENC).unwrap();
+        assert!((300..=330).contains(&floor), "floor {floor} µs");
+        // 1400 µs: beyond the floor by more than the margin.
+        assert!(matches!(
+            answer(&mut c, 1400),
+            Stamp::SlowRoundTrip { least_us, .. } if least_us == floor
+        ));
+        // The round trips grow by 1 ms: after FLOOR_KEEP of them the floor is theirs, and
+        // they are kept.
+        for k in 0..FLOOR_KEEP as u64 {
+            answer(&mut c, 1300 + (k * 37) % 400);
+        }
+        let floor = c.least_round_trip_us(ENC).unwrap();
+        assert!((1300..=1330).contains(&floor), "floor {floor} µs");
+        assert!(matches!(answer(&mut c, 1700), Stamp::Sync(_)));
+    }
+
+    /// A COB-ID with a margin of its own (the encoder's) is judged by it, the others by the
+    /// global one; with the check off, neither applies.
+    #[test]
+    fn a_tpdo_margin_of_its_own_replaces_the_global_one() {
+        let mut c = SyncClock::new(SyncStamping {
+            mode: CanStamp::Sync,
+            period_us: 4000,
+            round_trip_margin_us: Some(2000),
+            tpdo_margins_us: vec![(ENC, 500)],
+            ..SyncStamping::default()
+        });
+        c.sent(1000);
+        assert_eq!(c.stamp(ENC, 1100, 0), Stamp::Sync(1000));
+        assert_eq!(c.stamp(ACC, 1100, 0), Stamp::Sync(1000));
+        c.sent(5000);
+        // 700 µs above the least: beyond the encoder's 500 µs, within the global 2 ms.
+        assert_eq!(
+            c.stamp(ENC, 5800, 0),
+            Stamp::SlowRoundTrip {
+                sync_us: 5000,
+                rtt_us: 800,
+                least_us: 100
+            }
+        );
+        assert_eq!(c.stamp(ACC, 5800, 0), Stamp::Sync(5000));
+        c.sent(9000);
+        assert_eq!(c.stamp(ENC, 9600, 0), Stamp::Sync(9000), "500 µs: within");
+        let mut off = SyncClock::new(SyncStamping {
+            mode: CanStamp::Sync,
+            period_us: 4000,
+            round_trip_margin_us: None,
+            tpdo_margins_us: vec![(ENC, 500)],
+            ..SyncStamping::default()
+        });
+        off.sent(1000);
+        assert_eq!(off.stamp(ENC, 1100, 0), Stamp::Sync(1000));
+        off.sent(5000);
+        assert_eq!(off.stamp(ENC, 8000, 0), Stamp::Sync(5000));
     }
 
     /// The link's latency shifts the rejected TPDO's SYNC time as it shifts a kept one's.
