@@ -414,11 +414,14 @@ fn the_split_check_passes_an_honest_run_and_fails_a_dishonest_one() {
 /// the run's mean error against `ur` (the same targets), and the run's mean error within 3 of
 /// `√(us² + se²)`.
 ///
-/// Ignored: ~105 s in real time, and load-sensitive (the virtual bench's time stamps jitter
-/// more on a loaded host); run it with `--ignored --test-threads=1`. It passes (issue 14, load
-/// ~4, twice): encoder RMS(z)/coverage 1.01/0.943, 0.95/0.951, 0.88/0.953, 0.99/0.939 and
-/// 0.99/0.949, 0.88/0.968, 0.92/0.954, 1.00/0.933 at 0.01, 1, 10, 100 °/s, fused 1.02-1.12,
-/// the accelerometers' random parts 1.01-1.18. History:
+/// Ignored: ~105 s in real time, and load-sensitive (the virtual bench's CAN time stamps
+/// jitter more on a loaded host); run it with `--ignored --test-threads=1`. Not yet a gate
+/// (issue 14 open): it passed every row twice at load ~4 (encoder RMS(z)/coverage 0.88-1.01/
+/// 0.939-0.968 at 0.01, 1, 10, 100 °/s; fused 1.02-1.12; the accelerometers' random parts
+/// 1.01-1.18), passed once and missed once (tangential at 100 °/s, coverage 0.898) at load
+/// 1.5, and at main's head on 2026-12-17 (load 2.5) missed the encoder at 10 °/s only,
+/// 1.26/0.878: the stamps' jitter grows with the load while `time_jitter_s` is one number
+/// (`devices/bench.toml`). History:
 /// - before source time stamps the gyro's RMS(z) was 2.0–4.8; with the IMU's format B device
 ///   time and the CAN samples stamped by their SYNC the fused rate was 1.16/0.905, 1.09/0.930,
 ///   1.12/0.918, 1.42/0.847; the 100 °/s excess was the estimator's reference instant (the mean
@@ -434,7 +437,7 @@ fn the_split_check_passes_an_honest_run_and_fails_a_dishonest_one() {
 ///   every-SYNC TPDO that skips a SYNC, the virtual bench holds the encoder to a 1 ms margin
 ///   (jitter 81–128 µs), and `time_jitter_s` is 1.2e-4 (`devices/bench.toml`);
 /// - on a loaded host (load 9) a quick stop by EMCY once ended the run at 1 °/s.
-#[ignore = "~105 s in real time and load-sensitive: run with --ignored --test-threads=1"]
+#[ignore = "~105 s, load-sensitive, and not yet passing at every load (issue 14): see the doc"]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn live_estimates_are_honest_against_the_truth() {
     let _x = exclusive().await;
