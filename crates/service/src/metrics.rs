@@ -41,7 +41,8 @@ pub struct Metrics {
     pub channel_state: GaugeVec,
     /// `ratebench_channel_rejections_total{channel,reason}`.
     pub channel_rejections: IntCounterVec,
-    /// `ratebench_channel_rejected_samples_total{channel,reason}`: samples the estimator refused.
+    /// `ratebench_channel_rejected_samples_total{channel,reason}`: samples the estimator refused,
+    /// and the TPDOs' samples the service refused for a slow round trip.
     pub channel_rejected_samples: IntCounterVec,
     /// `ratebench_channel_rejected_windows_total{channel,reason}`: channel-windows the estimator
     /// left out.
@@ -204,7 +205,7 @@ const CHANNEL_REJECTIONS: Def = Def {
 /// `ratebench_channel_rejected_samples_total`.
 const CHANNEL_REJECTED_SAMPLES: Def = Def {
     name: "ratebench_channel_rejected_samples_total",
-    help: "Samples the estimator refused, by channel and reason: out_of_range (not finite or beyond the channel's range), stuck (a run of identical values, after its first), spike (an isolated outlier).",
+    help: "Samples refused, by channel and reason, once per window that holds them: by the estimator, out_of_range (not finite or beyond the channel's range), stuck (a run of identical values, after its first), spike (an isolated outlier); by the service, slow_round_trip (a CAN TPDO whose SYNC round trip exceeded its floor by more than the margin: its latch instant is not known).",
 };
 /// `ratebench_channel_rejected_windows_total`.
 const CHANNEL_REJECTED_WINDOWS: Def = Def {
