@@ -1,0 +1,552 @@
+//! Windows with missing samples (issue 14), offline: does a channel whose samples the service
+//! refused become over-confident? Live, the service refuses some TPDOs (a slow SYNC round
+//! trip), 7–10 % of the encoder's and with a 1 ms margin ~10 % of the accelerometers'.
+//!
+//! The simulator on the virtual bench's config (`devices/bench.toml`, its torque ripple and
+//! cogging included), the live service's 10 ms window (`devices/virtual-service.toml`:
+//! `rate_hz = 100`) and the CAN channels thinned to its 250 Hz SYNC (`crates/virtual`:
+//! `sync_rate_hz`), every 4th row: 2 or 3 samples of each CAN channel a window. At 10 and
+//! 100 °/s, `ml`; then 0 %, 10 % or 30 % of the tangential (or, separately, the encoder)
+//! samples removed, at random one by one, or in bursts of 3 consecutive samples (a stall).
+//! Per channel: RMS(z) and coverage (|z| < 1.96) of `z = e/u` against the truth (the true mean
+//! rate over the window's rows, `reference = "rows"`), pooled over the seeds, and of the random
+//! part `(e − m)/u_random` within each run (`m` the run's mean error: one run shows one draw of
+//! each per-run bias, `bias_law.rs`), pooled.
+//!
+//! Found: on the virtual bench's own plant no case is over-confident (the encoder is
+//! untouched by gaps; the tangential channel's random part rises by at most 0.09 with 30 %
+//! removed in bursts). But the tangential integral does assume contiguous samples: its `u`
+//! leaves out the acceleration a gap hides, which with a more varying acceleration makes it
+//! over-confident (the ignored test below, and its docs for where and why).
+
+use std::path::Path;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use ratebench_core::profile::Profile;
+use ratebench_core::samples::read_samples;
+use ratebench_core::{BenchConfig, Channel, SampleRow};
+use ratebench_estimator::{ChannelStatus, Method, build, windows};
+use ratebench_sim::{SimConfig, run_profile};
+
+const LEVELS_DEG_S: [f64; 2] = [10.0, 100.0];
+/// Each rate is held this long, s (the ramp up to it included).
+const HOLD_S: f64 = 5.0;
+/// Left out after a rate is first reached, s.
+const SETTLE_S: f64 = 1.5;
+const DEG: f64 = std::f64::consts::PI / 180.0;
+/// Runs (seeds) pooled per case: `RATEBENCH_GAP_SEEDS`, default 3.
+fn seeds() -> u64 {
+    std::env::var("RATEBENCH_GAP_SEEDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(3)
+}
+
+/// The plant's variation of the acceleration: the virtual bench's (`ripple` its torque ripple
+/// and cogging, `mains` times its 50 Hz disturbance), or less, or more (a diagnostic).
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Plant {
+    ripple: bool,
+    mains: f64,
+}
+
+/// The virtual bench's own plant.
+const VIRTUAL: Plant = Plant {
+    ripple: true,
+    mains: 1.0,
+};
+
+/// The virtual bench with the live service's 10 ms window, `reference = "rows"`, and `plant`.
+fn bench(plant: Plant) -> BenchConfig {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../devices");
+    let text = std::fs::read_to_string(dir.join("bench.toml")).expect("devices/bench.toml");
+    let mut t: toml::Table = text.parse().expect("devices/bench.toml parses");
+    let mut set = |table: &str, key: &str, v: toml::Value| {
+        t.get_mut(table)
+            .and_then(toml::Value::as_table_mut)
+            .unwrap_or_else(|| panic!("devices/bench.toml has no [{table}]"))
+            .insert(key.into(), v);
+    };
+    set("bench", "window_s", 0.01.into());
+    set("estimator", "reference", "rows".into());
+    let sim = t
+        .get_mut("simulation")
+        .and_then(toml::Value::as_table_mut)
+        .expect("devices/bench.toml has a [simulation]");
+    fn sub<'a>(sim: &'a mut toml::Table, table: &str) -> &'a mut toml::Table {
+        sim.get_mut(table)
+            .and_then(toml::Value::as_table_mut)
+            .unwrap_or_else(|| panic!("devices/bench.toml has no [simulation.{table}]"))
+    }
+    if !plant.ripple {
+        sub(sim, "plant").insert("ripple".into(), toml::Value::Array(Vec::new()));
+    }
+    let sines = sub(sim, "disturbance")
+        .get_mut("sinusoids")
+        .and_then(toml::Value::as_array_mut)
+        .expect("[simulation.disturbance] has sinusoids");
+    for s in sines.iter_mut().filter_map(toml::Value::as_table_mut) {
+        let a = s["amplitude_nm"]
+            .as_float()
+            .expect("a sinusoid's amplitude_nm");
+        s.insert("amplitude_nm".into(), (a * plant.mains).into());
+    }
+    BenchConfig::from_toml(&toml::to_string(&t).unwrap(), "bench.toml", &dir)
+        .expect("the virtual bench")
+}
+
+fn profile() -> Profile {
+    let mut text = String::from("unit = \"deg\"\n");
+    for r in LEVELS_DEG_S {
+        text.push_str(&format!(
+            "[[segment]]\nkind = \"ramp\"\nrate = {r}\naccel = {}\nduration = {HOLD_S}\n",
+            r.max(1.0)
+        ));
+    }
+    Profile::from_toml(&text, "levels.toml").unwrap()
+}
+
+/// One seed's samples, the CAN channels kept on every 4th row only (the 250 Hz SYNC), the
+/// encoder's read at its stamp plus a Gaussian jitter of the bench's `time_jitter_s` (the
+/// simulator's stamps are exact; live, the node latches its angle off its SYNC's stamp, and
+/// the estimator's `u` counts that spread: without it the encoder's RMS(z) is ~0.07).
+fn simulated(bench: &BenchConfig, seed: u64) -> Vec<SampleRow> {
+    let sim = SimConfig::from_section(&bench.file, bench.simulation.as_ref()).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("samples.csv");
+    let file = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
+    let duration = LEVELS_DEG_S.len() as f64 * HOLD_S;
+    run_profile(bench, &sim, profile(), duration, seed, file, "samples.csv").unwrap();
+    let mut rows = read_samples(&path).unwrap();
+    let jitter = bench
+        .channels
+        .encoder
+        .as_ref()
+        .expect("the virtual bench's encoder")
+        .time_jitter_s;
+    let mut rng = ChaCha8Rng::seed_from_u64(9000 + seed);
+    for (k, r) in rows.iter_mut().enumerate() {
+        if k % 4 != 0 {
+            r.accel_tangential = None;
+            r.accel_centripetal = None;
+            r.encoder = None;
+        } else if let (Some(a), Some(w)) = (r.encoder, r.omega_true) {
+            let dt: f64 = jitter * rng.sample::<f64, _>(StandardNormal);
+            r.encoder = Some((a + w * dt).rem_euclid(std::f64::consts::TAU));
+        }
+    }
+    rows
+}
+
+/// How samples are removed.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Gaps {
+    /// None removed.
+    None,
+    /// Each sample of the channel removed with probability `p`.
+    Random(Channel, f64),
+    /// Bursts of 3 consecutive samples of the channel, a fraction `p` of them in all.
+    Bursts(Channel, f64),
+    /// Every CAN channel's sample at the same SYNC removed together, with probability `p` (a
+    /// slow round trip refuses each of that SYNC's TPDOs with a margin on every TPDO).
+    Syncs(f64),
+    /// The same in bursts of 3 SYNCs.
+    SyncBursts(f64),
+}
+
+impl Gaps {
+    fn label(self) -> String {
+        match self {
+            Gaps::None => "none".into(),
+            Gaps::Random(c, p) => format!("{} {:.0} % random", c.name(), p * 100.0),
+            Gaps::Bursts(c, p) => format!("{} {:.0} % bursts of 3", c.name(), p * 100.0),
+            Gaps::Syncs(p) => format!("all CAN channels {:.0} % of the SYNCs", p * 100.0),
+            Gaps::SyncBursts(p) => {
+                format!(
+                    "all CAN channels {:.0} % of the SYNCs, bursts of 3",
+                    p * 100.0
+                )
+            }
+        }
+    }
+}
+
+fn field(r: &mut SampleRow, c: Channel) -> &mut Option<f64> {
+    match c {
+        Channel::Gyro => &mut r.gyro,
+        Channel::Tangential => &mut r.accel_tangential,
+        Channel::Centripetal => &mut r.accel_centripetal,
+        Channel::Encoder => &mut r.encoder,
+    }
+}
+
+/// Removes samples as `gaps` says; returns the fraction removed.
+fn remove(rows: &mut [SampleRow], gaps: Gaps, seed: u64) -> f64 {
+    let (c, p, burst, all) = match gaps {
+        Gaps::None => return 0.0,
+        Gaps::Random(c, p) => (c, p, 1usize, false),
+        Gaps::Bursts(c, p) => (c, p, 3, false),
+        // The encoder stands for the SYNC: every CAN channel has a sample at each.
+        Gaps::Syncs(p) => (Channel::Encoder, p, 1, true),
+        Gaps::SyncBursts(p) => (Channel::Encoder, p, 3, true),
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(7000 + seed);
+    let have: Vec<usize> = (0..rows.len())
+        .filter(|&i| field(&mut rows[i], c).is_some())
+        .collect();
+    // A burst starts at a sample with probability q, which takes that sample and the next
+    // two: the fraction removed is 1 − (1 − q)^3 (overlapping bursts), so q = 1 − (1 − p)^(1/3).
+    let q = 1.0 - (1.0 - p).powf(1.0 / burst as f64);
+    let mut gone = vec![false; have.len()];
+    for k in 0..have.len() {
+        if rng.random::<f64>() < q {
+            for g in gone.iter_mut().skip(k).take(burst) {
+                *g = true;
+            }
+        }
+    }
+    for (&i, &g) in have.iter().zip(&gone) {
+        if g {
+            *field(&mut rows[i], c) = None;
+            if all {
+                rows[i].accel_tangential = None;
+                rows[i].accel_centripetal = None;
+            }
+        }
+    }
+    gone.iter().filter(|g| **g).count() as f64 / have.len().max(1) as f64
+}
+
+/// The channels judged: the fused rate (`None`) and the CAN channels.
+const JUDGED: [Option<Channel>; 4] = [
+    None,
+    Some(Channel::Tangential),
+    Some(Channel::Centripetal),
+    Some(Channel::Encoder),
+];
+
+fn name(c: Option<Channel>) -> &'static str {
+    c.map_or("fused", Channel::name)
+}
+
+/// One window's `(e, u, u_random)`, rad/s.
+type Err3 = (f64, f64, f64);
+
+/// The errors of each judged channel at each level in one run with `gaps`, and the fraction
+/// of samples removed.
+fn run(
+    bench: &BenchConfig,
+    rows: &[SampleRow],
+    gaps: Gaps,
+    seed: u64,
+) -> (Vec<[Vec<Err3>; 4]>, f64) {
+    let mut rows = rows.to_vec();
+    let removed = remove(&mut rows, gaps, seed);
+    let mut est = build(Method::Ml, bench).unwrap();
+    let mut out: Vec<[Vec<Err3>; 4]> = (0..LEVELS_DEG_S.len())
+        .map(|_| Default::default())
+        .collect();
+    let mut first: [Option<f64>; 2] = [None; 2];
+    for w in windows(&rows, bench.window_s) {
+        let rows = &rows[w.rows];
+        let e = est.estimate(w.t_start, w.t_end, rows);
+        if rows.is_empty() {
+            continue;
+        }
+        let truth = rows.iter().map(|r| r.omega_true.unwrap()).sum::<f64>() / rows.len() as f64;
+        let Some(k) = LEVELS_DEG_S
+            .iter()
+            .position(|l| (truth - l * DEG).abs() < 0.05 * l * DEG)
+        else {
+            continue;
+        };
+        let t0 = *first[k].get_or_insert(w.t_start);
+        let seg_end = (k + 1) as f64 * HOLD_S;
+        if w.t_start < t0 + SETTLE_S || w.t_end > seg_end - 0.2 {
+            continue;
+        }
+        for (j, c) in JUDGED.into_iter().enumerate() {
+            let got = match c {
+                None => e.fused.zip(e.split.fused).map(|(f, s)| (f.omega, f.u, s)),
+                Some(c) => e
+                    .channel(c)
+                    .filter(|r| r.status == ChannelStatus::Used)
+                    .zip(e.split.channel(c))
+                    .map(|(r, s)| (r.omega, r.u, s)),
+            };
+            if let Some((omega, u, s)) = got {
+                out[k][j].push((omega - truth, u, s.random));
+            }
+        }
+    }
+    (out, removed)
+}
+
+/// RMS and the fraction within 1.96.
+fn rms_cov(z: &[f64]) -> (f64, f64) {
+    let n = z.len().max(1) as f64;
+    (
+        (z.iter().map(|z| z * z).sum::<f64>() / n).sqrt(),
+        z.iter().filter(|z| z.abs() < 1.96).count() as f64 / n,
+    )
+}
+
+/// One case's figures for a level and channel.
+#[derive(Clone, Copy, Debug, Default)]
+struct Row {
+    /// Windows pooled.
+    n: usize,
+    /// RMS and coverage of `e/u`, pooled over the runs.
+    rms: f64,
+    cov: f64,
+    /// RMS and coverage of `(e − m)/u_random`, pooled.
+    rms_r: f64,
+    cov_r: f64,
+}
+
+/// A case's table: a row per level and judged channel, and the mean fraction removed.
+type Table = (Vec<[Option<Row>; 4]>, f64);
+
+/// The study of each case in `cases` over `seeds` runs (the same simulated runs for each).
+fn study(cases: &[Gaps], seeds: u64, plant: Plant) -> Vec<Table> {
+    let bench = bench(plant);
+    let sims: Vec<Vec<SampleRow>> = (0..seeds).map(|s| simulated(&bench, 100 + s)).collect();
+    cases
+        .iter()
+        .map(|&gaps| {
+            let runs: Vec<_> = sims
+                .iter()
+                .zip(0..)
+                .map(|(rows, s)| run(&bench, rows, gaps, s))
+                .collect();
+            let removed = runs.iter().map(|r| r.1).sum::<f64>() / runs.len() as f64;
+            let table = (0..LEVELS_DEG_S.len())
+                .map(|k| {
+                    [0, 1, 2, 3].map(|j| {
+                        let (mut z, mut zr) = (Vec::new(), Vec::new());
+                        for (r, _) in &runs {
+                            let w = &r[k][j];
+                            if w.len() < 50 {
+                                continue;
+                            }
+                            let m = w.iter().map(|x| x.0).sum::<f64>() / w.len() as f64;
+                            z.extend(w.iter().map(|x| x.0 / x.1));
+                            zr.extend(w.iter().map(|x| (x.0 - m) / x.2));
+                        }
+                        if z.is_empty() {
+                            return None;
+                        }
+                        let (rms, cov) = rms_cov(&z);
+                        let (rms_r, cov_r) = rms_cov(&zr);
+                        Some(Row {
+                            n: z.len(),
+                            rms,
+                            cov,
+                            rms_r,
+                            cov_r,
+                        })
+                    })
+                })
+                .collect();
+            (table, removed)
+        })
+        .collect()
+}
+
+fn print(cases: &[Gaps], tables: &[Table], seeds: u64) {
+    println!("{seeds} seeds, 10 ms windows, CAN at 250 Hz; RMS(z) cover pooled | random part");
+    for (gaps, (table, removed)) in cases.iter().zip(tables) {
+        println!(
+            "-- removed: {} (removed {:.1} %)",
+            gaps.label(),
+            removed * 100.0
+        );
+        for (k, level) in LEVELS_DEG_S.into_iter().enumerate() {
+            for (j, c) in JUDGED.into_iter().enumerate() {
+                match &table[k][j] {
+                    None => println!("{level:>6} °/s {:<12} (too few)", name(c)),
+                    Some(r) => println!(
+                        "{level:>6} °/s {:<12} {:>6}  {:>6.3} {:>5.3} | {:>6.3} {:>5.3}",
+                        name(c),
+                        r.n,
+                        r.rms,
+                        r.cov,
+                        r.rms_r,
+                        r.cov_r
+                    ),
+                }
+            }
+        }
+    }
+}
+
+const ALL: [Gaps; 12] = [
+    Gaps::None,
+    Gaps::Random(Channel::Tangential, 0.1),
+    Gaps::Random(Channel::Tangential, 0.3),
+    Gaps::Bursts(Channel::Tangential, 0.1),
+    Gaps::Bursts(Channel::Tangential, 0.3),
+    Gaps::Random(Channel::Encoder, 0.1),
+    Gaps::Random(Channel::Encoder, 0.3),
+    Gaps::Bursts(Channel::Encoder, 0.1),
+    Gaps::Bursts(Channel::Encoder, 0.3),
+    Gaps::Syncs(0.1),
+    Gaps::Syncs(0.3),
+    Gaps::SyncBursts(0.3),
+];
+
+/// Where a case's figures miss: every judged channel's random part within [0.8, 1.2] with
+/// 90–99 % inside 1.96, and its RMS(z) pooled over the runs at most 1.2 (an over-confident `u`);
+/// pooled over only a few runs, an accelerometer's RMS(z) is mostly its few bias draws' luck
+/// (`bias_law.rs`), so its floor is left to that study.
+fn dishonest(cases: &[Gaps], tables: &[Table]) -> Vec<String> {
+    let mut failures = Vec::new();
+    for (gaps, (table, _)) in cases.iter().zip(tables) {
+        for (k, level) in LEVELS_DEG_S.into_iter().enumerate() {
+            for (j, c) in JUDGED.into_iter().enumerate() {
+                let what = format!("{} removed, {level} °/s, {}", gaps.label(), name(c));
+                match &table[k][j] {
+                    None => failures.push(format!("{what}: too few windows")),
+                    Some(r)
+                        if !(0.8..=1.2).contains(&r.rms_r)
+                            || !(0.90..=0.99).contains(&r.cov_r)
+                            || r.rms > 1.2 =>
+                    {
+                        failures.push(format!("{what}: {r:?}"));
+                    }
+                    Some(_) => {}
+                }
+            }
+        }
+    }
+    failures
+}
+
+/// On the virtual bench's own plant, 0, 10 or 30 % of the tangential or of the encoder's
+/// samples removed at random or in bursts of 3, or every CAN channel's at the same SYNCs:
+/// every channel stays honest, and the encoder's random part moves by less than 0.06 from
+/// its figure without gaps (its line fit takes the samples at their own times, not as a
+/// contiguous run).
+///
+/// Measured (`RATEBENCH_GAP_SEEDS=10 cargo test -p ratebench-estimator --test gaps --
+/// --nocapture gaps_on_the_virtual_bench`, 2340 and 2440 windows at 10 and 100 °/s), the
+/// random part's RMS(z) without gaps / 10 % random / 30 % random / 30 % in bursts:
+/// tangential 1.007/1.017/1.026/1.058 at 10 °/s and 1.003/1.021/1.041/1.091 at 100 °/s;
+/// encoder 1.010/1.014/1.009/1.014 and 1.002/1.010/0.994/1.010; fused 0.945 and 0.963
+/// throughout. The tangential channel's small rise is the plant's 50 Hz disturbance and
+/// ripple seen through the gaps (see
+/// `a_gap_in_the_tangential_samples_hides_acceleration_that_u_does_not_count`).
+#[test]
+fn gaps_on_the_virtual_bench_leave_every_channel_honest() {
+    let seeds = seeds();
+    let tables = study(&ALL, seeds, VIRTUAL);
+    print(&ALL, &tables, seeds);
+    let mut failures = dishonest(&ALL, &tables);
+    let enc = JUDGED
+        .iter()
+        .position(|c| *c == Some(Channel::Encoder))
+        .unwrap();
+    let none = ALL.iter().position(|g| *g == Gaps::None).unwrap();
+    for (gaps, (table, _)) in ALL.iter().zip(&tables) {
+        for k in 0..LEVELS_DEG_S.len() {
+            if let (Some(r), Some(r0)) = (&table[k][enc], &tables[none].0[k][enc])
+                && (r.rms_r - r0.rms_r).abs() >= 0.06
+            {
+                failures.push(format!(
+                    "{} removed, {} °/s: the encoder's random part {:.3} against {:.3} \
+                         without gaps",
+                    gaps.label(),
+                    LEVELS_DEG_S[k],
+                    r.rms_r,
+                    r0.rms_r
+                ));
+            }
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
+}
+
+/// Ten times the virtual bench's 50 Hz disturbance (5 mN·m: ±10 mrad/s² of tangential
+/// acceleration), no samples removed: the tangential channel's integral over complete windows
+/// stays honest (random part 1.008 and 1.003 at 10 and 100 °/s, 10 seeds): the K-weighted mean
+/// of the samples is the integral when the samples are contiguous, whatever the acceleration
+/// does between them.
+#[test]
+fn complete_windows_stay_honest_under_a_strong_50_hz_acceleration() {
+    let cases = [Gaps::None];
+    let tables = study(
+        &cases,
+        seeds(),
+        Plant {
+            ripple: true,
+            mains: 10.0,
+        },
+    );
+    print(&cases, &tables, seeds());
+    let failures = dishonest(&cases, &tables);
+    assert!(failures.is_empty(), "{failures:#?}");
+}
+
+/// What fails today: with a varying acceleration (ten times the virtual bench's 50 Hz
+/// disturbance) and 10 % of the tangential samples removed at random, the tangential channel
+/// is over-confident: the random part's RMS(z) 1.668 and 1.609 at 10 and 100 °/s (coverage
+/// 0.786, 0.807; 10 seeds), 2.52 with 30 % removed, against 1.008 without gaps.
+///
+/// The cause: `tangential_rate` (`crates/estimator/src/methods/per_channel.rs`) takes the
+/// integral of ε over the two-window triangle K as `delta = cd·(Σ K·y / Σ K − b)`, the
+/// K-weighted MEAN of the samples there times the span. With contiguous samples that is the
+/// quadrature of ∫K·ε dt; with a sample missing, the mean of the others stands in for ε
+/// over the missing sample's interval, so whatever ε did there that the others do not show
+/// (a 50 Hz disturbance whose period the 20 ms triangle spans, the ripple, a control loop's
+/// torque steps) becomes an error of the integral. Its variance `v_delta = cd²·v1·Σ K²/(Σ K)²`
+/// counts only the samples' own noise: `u` is not widened for the gap's missing information.
+/// The error grows with the removed fraction and with ε's variation at the sample spacing,
+/// which is how "the more refused, the worse" shows live. Fixing it needs the unseen
+/// variation in `u` (e.g. from the samples' second differences beyond their noise) and a
+/// local quadrature over the gap; not a small change.
+#[ignore = "fails today: the tangential integral's u does not count the acceleration a gap hides"]
+#[test]
+fn a_gap_in_the_tangential_samples_hides_acceleration_that_u_does_not_count() {
+    let cases = [Gaps::Random(Channel::Tangential, 0.1)];
+    let tables = study(
+        &cases,
+        seeds(),
+        Plant {
+            ripple: true,
+            mains: 10.0,
+        },
+    );
+    print(&cases, &tables, seeds());
+    let failures = dishonest(&cases, &tables);
+    assert!(failures.is_empty(), "{failures:#?}");
+}
+
+/// The study over the plant's variation (`RATEBENCH_GAP_SEEDS` seeds): without the ripple and
+/// the 50 Hz disturbance the tangential channel's rise with gaps is gone (30 % in bursts:
+/// 1.015 and 1.023, 10 seeds); with three and ten times the disturbance it grows (30 % in
+/// bursts 1.33, 2.99).
+#[ignore = "a study (~10 s a seed): run with --ignored --nocapture"]
+#[test]
+fn study_the_gaps_over_the_plant() {
+    let seeds = seeds();
+    let cases = [
+        Gaps::None,
+        Gaps::Random(Channel::Tangential, 0.1),
+        Gaps::Random(Channel::Tangential, 0.3),
+        Gaps::Bursts(Channel::Tangential, 0.3),
+    ];
+    for (ripple, mains) in [
+        (false, 0.0),
+        (true, 0.0),
+        (false, 1.0),
+        (true, 3.0),
+        (true, 10.0),
+    ] {
+        let plant = Plant { ripple, mains };
+        println!("==== {plant:?}");
+        let tables = study(&cases, seeds, plant);
+        print(&cases, &tables, seeds);
+    }
+}
