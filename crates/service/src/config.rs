@@ -534,8 +534,8 @@ pub struct CanConfig {
     /// SYNC's hand-over to the bus, or the receipt), s: subtracted from them.
     #[serde(default)]
     pub latency_s: f64,
-    /// A TPDO whose round trip from the SYNC it answers to its receipt exceeds the least
-    /// seen by more than this, s, is rejected (its latch instant is not known): 0 turns the
+    /// A TPDO whose round trip from the SYNC it answers to its receipt exceeds its COB-ID's
+    /// floor (a low quantile of its latest round trips) by more than this, s, is rejected (its latch instant is not known): 0 turns the
     /// check off (`docs/config.md`, "CAN time stamps").
     #[serde(default = "can::default_round_trip_margin")]
     pub round_trip_margin_s: f64,

@@ -313,11 +313,12 @@ impl Reader<'_> {
                     link = %self.name,
                     cob_id = format!("{:#05x}", standard_data_id(frame).unwrap_or(0)),
                     rtt_us,
-                    least_us,
-                    "a TPDO came back from its SYNC more than service.can.round_trip_margin_s \
-                     after the least round trip seen: its node latched it at an instant not \
-                     known, so its samples are rejected (counted in \
-                     ratebench_link_slow_round_trip_frames_total; logged once)"
+                    floor_us = least_us,
+                    "a TPDO came back from its SYNC more than its round-trip margin \
+                     (service.can.round_trip_margin_s, or encoder_round_trip_margin_s for the \
+                     encoder's) after its round trips' floor, or skipped a SYNC: its node \
+                     latched it at an instant not known, so its samples are rejected (counted \
+                     in ratebench_link_slow_round_trip_frames_total; logged once)"
                 );
             }
         }
