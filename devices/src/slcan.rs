@@ -495,7 +495,11 @@ mod tests {
             p(100),
             delays.len()
         );
-        // With the 1 ms poll the median was about 500 µs (the mean wait for the next poll).
-        assert!(p(50) < 300, "median {} µs", p(50));
+        // A 1 ms poll cannot give a median below 500 µs (the mean wait for the next poll, with
+        // the writes spread over the millisecond), plus its own scheduling delay: measured about
+        // 500 µs here before the watcher thread. Woken by the pty, the median was 203 µs near
+        // idle and 304 µs in CI among the crate's other tests; 450 µs tells the two apart with
+        // room on both sides (a bound of 300 µs failed in CI by 4 µs).
+        assert!(p(50) < 450, "median {} µs: as slow as a 1 ms poll", p(50));
     }
 }
