@@ -14,13 +14,12 @@
 //!   against the bias the simulator drew, `b/(d/√3)`: for an accelerometer (whose
 //!   systematic part is its own bias's) `m/u_systematic` is that draw, to `m`'s noise.
 
-use std::path::Path;
+mod common;
 
-use ratebench_core::profile::Profile;
-use ratebench_core::samples::read_samples;
-use ratebench_core::{BenchConfig, Channel, SampleRow};
+use common::{name, rms_cov};
+use ratebench_core::{BenchConfig, Channel};
 use ratebench_estimator::{Method, build, windows};
-use ratebench_sim::{SimConfig, Simulator, run_profile};
+use ratebench_sim::{SimConfig, Simulator};
 
 const LEVELS_DEG_S: [f64; 4] = [0.01, 1.0, 10.0, 100.0];
 /// Each rate is held this long, s (the ramps up to it included).
@@ -29,52 +28,10 @@ const HOLD_S: f64 = 5.0;
 const SETTLE_S: f64 = 1.5;
 const DEG: f64 = std::f64::consts::PI / 180.0;
 
-/// The virtual bench with the live service's window, `reference = "rows"` (the simulator's
-/// samples are instantaneous, on a common tick: the truth is the mean over the rows).
+/// The virtual bench with the live service's window, `reference = "rows"`.
 fn bench() -> BenchConfig {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../devices");
-    let text = std::fs::read_to_string(dir.join("bench.toml")).expect("devices/bench.toml");
-    let mut t: toml::Table = text.parse().expect("devices/bench.toml parses");
-    let mut set = |table: &str, key: &str, v: toml::Value| {
-        t.get_mut(table)
-            .and_then(toml::Value::as_table_mut)
-            .unwrap_or_else(|| panic!("devices/bench.toml has no [{table}]"))
-            .insert(key.into(), v);
-    };
-    set("bench", "window_s", 0.01.into());
-    set("estimator", "reference", "rows".into());
-    BenchConfig::from_toml(&toml::to_string(&t).unwrap(), "bench.toml", &dir)
-        .expect("the virtual bench")
-}
-
-fn profile() -> Profile {
-    let mut text = String::from("unit = \"deg\"\n");
-    for r in LEVELS_DEG_S {
-        text.push_str(&format!(
-            "[[segment]]\nkind = \"ramp\"\nrate = {r}\naccel = {}\nduration = {HOLD_S}\n",
-            r.max(1.0)
-        ));
-    }
-    Profile::from_toml(&text, "levels.toml").unwrap()
-}
-
-/// One seed's samples, the CAN channels kept on every 4th row only.
-fn simulated(bench: &BenchConfig, seed: u64) -> Vec<SampleRow> {
-    let sim = SimConfig::from_section(&bench.file, bench.simulation.as_ref()).unwrap();
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("samples.csv");
-    let file = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
-    let duration = LEVELS_DEG_S.len() as f64 * HOLD_S;
-    run_profile(bench, &sim, profile(), duration, seed, file, "samples.csv").unwrap();
-    let mut rows = read_samples(&path).unwrap();
-    for (k, r) in rows.iter_mut().enumerate() {
-        if k % 4 != 0 {
-            r.accel_tangential = None;
-            r.accel_centripetal = None;
-            r.encoder = None;
-        }
-    }
-    rows
+    let (t, dir) = common::virtual_bench_table();
+    common::bench_from(&t, &dir)
 }
 
 /// The channels judged: the fused rate (`None`) and each channel.
@@ -86,16 +43,12 @@ const JUDGED: [Option<Channel>; 5] = [
     Some(Channel::Encoder),
 ];
 
-fn name(c: Option<Channel>) -> &'static str {
-    c.map_or("fused", Channel::name)
-}
-
 /// One window's error and uncertainties: `(e, u, u_random, u_systematic)`, rad/s.
 type Err4 = (f64, f64, f64, f64);
 
 /// The errors of each judged channel at each level in one run.
 fn run(bench: &BenchConfig, seed: u64) -> Vec<[Vec<Err4>; 5]> {
-    let rows = simulated(bench, seed);
+    let rows = common::simulated(bench, &LEVELS_DEG_S, HOLD_S, seed);
     let mut est = build(Method::Ml, bench).unwrap();
     let mut out: Vec<[Vec<Err4>; 5]> = (0..LEVELS_DEG_S.len())
         .map(|_| Default::default())
@@ -138,14 +91,6 @@ fn run(bench: &BenchConfig, seed: u64) -> Vec<[Vec<Err4>; 5]> {
 }
 
 /// RMS and the fraction within 1.96.
-fn rms_cov(z: &[f64]) -> (f64, f64) {
-    let n = z.len().max(1) as f64;
-    (
-        (z.iter().map(|z| z * z).sum::<f64>() / n).sqrt(),
-        z.iter().filter(|z| z.abs() < 1.96).count() as f64 / n,
-    )
-}
-
 /// One level's and channel's figures over the runs.
 #[derive(Debug, Default)]
 struct Row {

@@ -19,16 +19,14 @@
 //! leaves out the acceleration a gap hides, which with a more varying acceleration makes it
 //! over-confident (the ignored test below, and its docs for where and why).
 
-use std::path::Path;
+mod common;
 
+use common::{name, rms_cov};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
-use ratebench_core::profile::Profile;
-use ratebench_core::samples::read_samples;
 use ratebench_core::{BenchConfig, Channel, SampleRow};
 use ratebench_estimator::{ChannelStatus, Method, build, windows};
-use ratebench_sim::{SimConfig, run_profile};
 
 const LEVELS_DEG_S: [f64; 2] = [10.0, 100.0];
 /// Each rate is held this long, s (the ramp up to it included).
@@ -60,17 +58,7 @@ const VIRTUAL: Plant = Plant {
 
 /// The virtual bench with the live service's 10 ms window, `reference = "rows"`, and `plant`.
 fn bench(plant: Plant) -> BenchConfig {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../devices");
-    let text = std::fs::read_to_string(dir.join("bench.toml")).expect("devices/bench.toml");
-    let mut t: toml::Table = text.parse().expect("devices/bench.toml parses");
-    let mut set = |table: &str, key: &str, v: toml::Value| {
-        t.get_mut(table)
-            .and_then(toml::Value::as_table_mut)
-            .unwrap_or_else(|| panic!("devices/bench.toml has no [{table}]"))
-            .insert(key.into(), v);
-    };
-    set("bench", "window_s", 0.01.into());
-    set("estimator", "reference", "rows".into());
+    let (mut t, dir) = common::virtual_bench_table();
     let sim = t
         .get_mut("simulation")
         .and_then(toml::Value::as_table_mut)
@@ -93,19 +81,7 @@ fn bench(plant: Plant) -> BenchConfig {
             .expect("a sinusoid's amplitude_nm");
         s.insert("amplitude_nm".into(), (a * plant.mains).into());
     }
-    BenchConfig::from_toml(&toml::to_string(&t).unwrap(), "bench.toml", &dir)
-        .expect("the virtual bench")
-}
-
-fn profile() -> Profile {
-    let mut text = String::from("unit = \"deg\"\n");
-    for r in LEVELS_DEG_S {
-        text.push_str(&format!(
-            "[[segment]]\nkind = \"ramp\"\nrate = {r}\naccel = {}\nduration = {HOLD_S}\n",
-            r.max(1.0)
-        ));
-    }
-    Profile::from_toml(&text, "levels.toml").unwrap()
+    common::bench_from(&t, &dir)
 }
 
 /// One seed's samples, the CAN channels kept on every 4th row only (the 250 Hz SYNC), the
@@ -113,13 +89,7 @@ fn profile() -> Profile {
 /// simulator's stamps are exact; live, the node latches its angle off its SYNC's stamp, and
 /// the estimator's `u` counts that spread: without it the encoder's RMS(z) is ~0.07).
 fn simulated(bench: &BenchConfig, seed: u64) -> Vec<SampleRow> {
-    let sim = SimConfig::from_section(&bench.file, bench.simulation.as_ref()).unwrap();
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("samples.csv");
-    let file = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
-    let duration = LEVELS_DEG_S.len() as f64 * HOLD_S;
-    run_profile(bench, &sim, profile(), duration, seed, file, "samples.csv").unwrap();
-    let mut rows = read_samples(&path).unwrap();
+    let mut rows = common::simulated(bench, &LEVELS_DEG_S, HOLD_S, seed);
     let jitter = bench
         .channels
         .encoder
@@ -127,12 +97,8 @@ fn simulated(bench: &BenchConfig, seed: u64) -> Vec<SampleRow> {
         .expect("the virtual bench's encoder")
         .time_jitter_s;
     let mut rng = ChaCha8Rng::seed_from_u64(9000 + seed);
-    for (k, r) in rows.iter_mut().enumerate() {
-        if k % 4 != 0 {
-            r.accel_tangential = None;
-            r.accel_centripetal = None;
-            r.encoder = None;
-        } else if let (Some(a), Some(w)) = (r.encoder, r.omega_true) {
+    for r in rows.iter_mut() {
+        if let (Some(a), Some(w)) = (r.encoder, r.omega_true) {
             let dt: f64 = jitter * rng.sample::<f64, _>(StandardNormal);
             r.encoder = Some((a + w * dt).rem_euclid(std::f64::consts::TAU));
         }
@@ -227,10 +193,6 @@ const JUDGED: [Option<Channel>; 4] = [
     Some(Channel::Encoder),
 ];
 
-fn name(c: Option<Channel>) -> &'static str {
-    c.map_or("fused", Channel::name)
-}
-
 /// One window's `(e, u, u_random)`, rad/s.
 type Err3 = (f64, f64, f64);
 
@@ -285,14 +247,6 @@ fn run(
 }
 
 /// RMS and the fraction within 1.96.
-fn rms_cov(z: &[f64]) -> (f64, f64) {
-    let n = z.len().max(1) as f64;
-    (
-        (z.iter().map(|z| z * z).sum::<f64>() / n).sqrt(),
-        z.iter().filter(|z| z.abs() < 1.96).count() as f64 / n,
-    )
-}
-
 /// One case's figures for a level and channel.
 #[derive(Clone, Copy, Debug, Default)]
 struct Row {
@@ -468,6 +422,19 @@ fn gaps_on_the_virtual_bench_leave_every_channel_honest() {
     assert!(failures.is_empty(), "{failures:#?}");
 }
 
+/// Studies `cases` with ten times the virtual bench's 50 Hz disturbance, prints them, and
+/// asserts every channel honest in each.
+fn assert_honest_with_ten_times_the_50_hz(cases: &[Gaps]) {
+    let plant = Plant {
+        ripple: true,
+        mains: 10.0,
+    };
+    let tables = study(cases, seeds(), plant);
+    print(cases, &tables, seeds());
+    let failures = dishonest(cases, &tables);
+    assert!(failures.is_empty(), "{failures:#?}");
+}
+
 /// Ten times the virtual bench's 50 Hz disturbance (5 mN·m: ±10 mrad/s² of tangential
 /// acceleration), no samples removed: the tangential channel's integral over complete windows
 /// stays honest (random part 1.008 and 1.003 at 10 and 100 °/s, 10 seeds): the K-weighted mean
@@ -475,18 +442,7 @@ fn gaps_on_the_virtual_bench_leave_every_channel_honest() {
 /// does between them.
 #[test]
 fn complete_windows_stay_honest_under_a_strong_50_hz_acceleration() {
-    let cases = [Gaps::None];
-    let tables = study(
-        &cases,
-        seeds(),
-        Plant {
-            ripple: true,
-            mains: 10.0,
-        },
-    );
-    print(&cases, &tables, seeds());
-    let failures = dishonest(&cases, &tables);
-    assert!(failures.is_empty(), "{failures:#?}");
+    assert_honest_with_ten_times_the_50_hz(&[Gaps::None]);
 }
 
 /// What fails today: with a varying acceleration (ten times the virtual bench's 50 Hz
@@ -509,18 +465,7 @@ fn complete_windows_stay_honest_under_a_strong_50_hz_acceleration() {
 #[ignore = "fails today: the tangential integral's u does not count the acceleration a gap hides"]
 #[test]
 fn a_gap_in_the_tangential_samples_hides_acceleration_that_u_does_not_count() {
-    let cases = [Gaps::Random(Channel::Tangential, 0.1)];
-    let tables = study(
-        &cases,
-        seeds(),
-        Plant {
-            ripple: true,
-            mains: 10.0,
-        },
-    );
-    print(&cases, &tables, seeds());
-    let failures = dishonest(&cases, &tables);
-    assert!(failures.is_empty(), "{failures:#?}");
+    assert_honest_with_ten_times_the_50_hz(&[Gaps::Random(Channel::Tangential, 0.1)]);
 }
 
 /// The study over the plant's variation (`RATEBENCH_GAP_SEEDS` seeds): without the ripple and

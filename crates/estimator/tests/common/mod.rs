@@ -1,0 +1,89 @@
+//! What the studies on the virtual bench's simulated samples share (`bias_law.rs`, `gaps.rs`):
+//! the bench, its level profile, the simulated rows with the CAN channels at the SYNC's rate,
+//! and the figures of a set of z values.
+
+use std::path::{Path, PathBuf};
+
+use ratebench_core::profile::Profile;
+use ratebench_core::samples::read_samples;
+use ratebench_core::{BenchConfig, Channel, SampleRow};
+use ratebench_sim::{SimConfig, run_profile};
+
+/// `devices/bench.toml` as a table, with the live service's 10 ms window and
+/// `reference = "rows"` (the simulator's samples are instantaneous, on a common tick: the truth
+/// is the mean over the rows), and the folder its relative paths are read from.
+pub fn virtual_bench_table() -> (toml::Table, PathBuf) {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../devices");
+    let text = std::fs::read_to_string(dir.join("bench.toml")).expect("devices/bench.toml");
+    let mut t: toml::Table = text.parse().expect("devices/bench.toml parses");
+    let mut set = |table: &str, key: &str, v: toml::Value| {
+        t.get_mut(table)
+            .and_then(toml::Value::as_table_mut)
+            .unwrap_or_else(|| panic!("devices/bench.toml has no [{table}]"))
+            .insert(key.into(), v);
+    };
+    set("bench", "window_s", 0.01.into());
+    set("estimator", "reference", "rows".into());
+    (t, dir)
+}
+
+/// The bench of a table from [`virtual_bench_table`].
+pub fn bench_from(t: &toml::Table, dir: &Path) -> BenchConfig {
+    BenchConfig::from_toml(&toml::to_string(t).unwrap(), "bench.toml", dir)
+        .expect("the virtual bench")
+}
+
+/// Each of `levels` (°/s) reached by a ramp and held for `hold_s` (the ramp included).
+fn profile(levels: &[f64], hold_s: f64) -> Profile {
+    let mut text = String::from("unit = \"deg\"\n");
+    for r in levels {
+        text.push_str(&format!(
+            "[[segment]]\nkind = \"ramp\"\nrate = {r}\naccel = {}\nduration = {hold_s}\n",
+            r.max(1.0)
+        ));
+    }
+    Profile::from_toml(&text, "levels.toml").unwrap()
+}
+
+/// One seed's samples over the levels' profile, the CAN channels kept on every 4th row only
+/// (the virtual bench's 250 Hz SYNC).
+pub fn simulated(bench: &BenchConfig, levels: &[f64], hold_s: f64, seed: u64) -> Vec<SampleRow> {
+    let sim = SimConfig::from_section(&bench.file, bench.simulation.as_ref()).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("samples.csv");
+    let file = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
+    let duration = levels.len() as f64 * hold_s;
+    run_profile(
+        bench,
+        &sim,
+        profile(levels, hold_s),
+        duration,
+        seed,
+        file,
+        "samples.csv",
+    )
+    .unwrap();
+    let mut rows = read_samples(&path).unwrap();
+    for (k, r) in rows.iter_mut().enumerate() {
+        if k % 4 != 0 {
+            r.accel_tangential = None;
+            r.accel_centripetal = None;
+            r.encoder = None;
+        }
+    }
+    rows
+}
+
+/// The fused rate's name (`None`) or a channel's.
+pub fn name(c: Option<Channel>) -> &'static str {
+    c.map_or("fused", Channel::name)
+}
+
+/// RMS of `z` and the fraction inside ±1.96 (the 95 % interval's coverage).
+pub fn rms_cov(z: &[f64]) -> (f64, f64) {
+    let n = z.len().max(1) as f64;
+    (
+        (z.iter().map(|z| z * z).sum::<f64>() / n).sqrt(),
+        z.iter().filter(|z| z.abs() < 1.96).count() as f64 / n,
+    )
+}
