@@ -37,6 +37,11 @@ pub struct SampleRow {
     pub encoder: Option<f64>,
     /// True rate, rad/s (simulated data only).
     pub omega_true: Option<f64>,
+    /// The encoder sample's own time uncertainty, s: a standard uncertainty of its time stamp
+    /// that its source measured for this sample (e.g. from its TPDO's round trip), added in
+    /// quadrature to the channel's `time_jitter_s`. `None`: the channel's `time_jitter_s`
+    /// alone.
+    pub encoder_time_u: Option<f64>,
 }
 
 impl SampleRow {
@@ -341,6 +346,7 @@ impl SampleColumns {
             accel_centripetal: get(2),
             encoder: get(3),
             omega_true: get(4),
+            encoder_time_u: None,
         }
     }
 

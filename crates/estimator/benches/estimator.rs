@@ -85,6 +85,7 @@ fn rows(cfg: &BenchConfig, n: usize) -> Vec<SampleRow> {
             accel_centripetal: Some(w * w * cfg.radius_m / cfg.g_m_s2 + 5e-5 * z()),
             encoder: Some((alpha + 2e-5 * z()).rem_euclid(std::f64::consts::TAU)),
             omega_true: None,
+            encoder_time_u: None,
         });
     }
     let _ = rng.random::<u8>();

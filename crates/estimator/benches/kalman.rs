@@ -59,6 +59,7 @@ fn rows() -> Vec<SampleRow> {
                     (omega * t + 2e-5 * n.sample(&mut rng)).rem_euclid(std::f64::consts::TAU),
                 ),
                 omega_true: None,
+                encoder_time_u: None,
             }
         })
         .collect()

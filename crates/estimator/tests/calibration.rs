@@ -86,6 +86,7 @@ fn record(profile: &[(f64, f64)], truth: &Truth, rng: &mut ChaCha8Rng) -> Vec<Sa
                 ),
                 encoder: Some(enc.rem_euclid(TAU)),
                 omega_true: Some(omega),
+                encoder_time_u: None,
             });
             alpha += omega * dt + 0.5 * eps * dt * dt;
             omega += eps * dt;

@@ -404,6 +404,7 @@ impl Simulator {
                 .map(|s| s.measure(omega * omega, dt)),
             encoder: self.encoder.as_mut().map(|e| e.measure(theta)),
             omega_true: Some(omega),
+            encoder_time_u: None,
         };
         self.last_row = Some(row);
         row

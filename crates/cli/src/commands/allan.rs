@@ -176,6 +176,7 @@ pub fn gyro_residual(
         accel_centripetal: None,
         encoder: None,
         omega_true: None,
+        encoder_time_u: None,
     };
     if rows.iter().any(|r| r.omega_true.is_some()) {
         let out: Vec<SampleRow> = rows
@@ -474,6 +475,7 @@ mod tests {
             accel_centripetal: None,
             encoder: enc,
             omega_true: w,
+            encoder_time_u: None,
         };
         // 10 s at 100 Hz. A rate of 2e-4 rad/s from t = 5 s is motion (2 × the threshold); a
         // constant 1 rad/s with wrapping angles is not; 1e-5 rad/s of steps is not.

@@ -435,6 +435,7 @@ mod tests {
                 accel_centripetal: value(2),
                 encoder: value(3),
                 omega_true: value(4),
+                encoder_time_u: None,
             });
         }
         let mut w = SamplesWriter::new(Vec::new(), &ALL_VALUES).unwrap();
