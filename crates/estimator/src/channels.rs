@@ -49,7 +49,8 @@ use ratebench_core::config::{BiasModel, EncoderModel, SensorModel, Sigma, System
 
 use crate::laws::ErrorLaw;
 use crate::ml::{
-    CubicPrior, LineFit, LocationFit, MlSettings, fit_location, fit_poly_with_prior, ls_trend,
+    CubicPrior, LineFit, LocationFit, MlSettings, PolyFit, fit_location, fit_poly_per_sample,
+    fit_poly_with_prior, ls_trend,
 };
 
 /// Which flavour of per-channel estimate a method uses.
@@ -282,6 +283,11 @@ pub struct RateContext<'a> {
     pub over: Option<&'a [f64]>,
     /// The joint model's prior on the cubic's third derivative (the tangential channel's).
     pub prior: Option<CubicPrior>,
+    /// Each reading's own standard time uncertainty, s (`SampleRow::encoder_time_u`, 0 where
+    /// the row has none), aligned with the readings; every value finite and `>= 0` (the caller
+    /// refuses the others). `None`: `time_jitter_s` alone for every reading, the fit exactly
+    /// as without per-sample uncertainties. See [`EncoderChannel::rate_over`].
+    pub time_u: Option<&'a [f64]>,
 }
 
 /// Fewest encoder samples (sigma known) for which the rate comes from a cubic, see
@@ -407,6 +413,29 @@ impl EncoderChannel {
         self.law.widened(extra)
     }
 
+    /// The angle-error variance a reading whose own time uncertainty is `u` (s) adds at the
+    /// rate `omega` (rad/s): `ω²·(time_jitter_s² + u²)`, each term formed as `(ω·σ)²` so that
+    /// at rest an unbounded `u` adds nothing (not `0·∞`). Infinite when it overflows.
+    pub fn time_variance(&self, omega: f64, u: f64) -> f64 {
+        (omega * self.time_jitter_s).powi(2) + (omega * u).powi(2)
+    }
+
+    /// The law of the errors of one reading with its own time uncertainty `u` (s) in a window
+    /// turning at `omega`: every component of the random error's law widened by
+    /// [`time_variance`](Self::time_variance), the exact law of the sum of the angle's random
+    /// error and an independent Gaussian time-stamp error read as angle. `None` when that
+    /// variance is not finite (the reading carries no information about the rate).
+    pub fn law_with_time_u(&self, omega: f64, u: f64) -> Option<ErrorLaw> {
+        let extra = self.time_variance(omega, u);
+        if extra.is_nan() || extra.is_infinite() {
+            return None;
+        }
+        if extra <= 0.0 {
+            return Some(self.law.clone());
+        }
+        self.law.widened(extra)
+    }
+
     /// Removes the systematic error and unwraps `angles` (rad, as read) in place.
     pub fn correct(&self, angles: &mut [f64]) {
         let mut prev: Option<(f64, f64)> = None; // (raw, unwrapped)
@@ -452,14 +481,24 @@ impl EncoderChannel {
         osc: f64,
         context: RateContext<'_>,
     ) -> RateEst {
-        let RateContext { over, prior } = context;
+        let RateContext {
+            over,
+            prior,
+            time_u,
+        } = context;
         // The rate the jitter is scaled by: the end-to-end slope (its own error, of order the
         // jitter over the window, changes the widening by that fraction only).
         let n = t.len().min(alpha.len());
-        let jittered = (n >= 2)
+        let end_to_end = (n >= 2)
             .then(|| (alpha[n - 1] - alpha[0]) / (t[n - 1] - t[0]))
-            .filter(|w| w.is_finite())
-            .and_then(|w| self.law_at(w));
+            .filter(|w| w.is_finite());
+        if let (Some(u), Some(w), false) = (time_u, end_to_end, self.estimate_sigma)
+            && w != 0.0
+            && u.len() >= n
+        {
+            return self.rate_each(&t[..n], &alpha[..n], flavour, ml, osc, over, prior, w, u);
+        }
+        let jittered = end_to_end.and_then(|w| self.law_at(w));
         let base = jittered.as_ref().unwrap_or(&self.law);
         let g;
         let law = match flavour {
@@ -535,6 +574,95 @@ impl EncoderChannel {
             n: t.len(),
             iterations: f.iterations,
             converged: f.converged,
+            gate_scale,
+        }
+    }
+
+    /// [`rate_over`](Self::rate_over) with each reading's own time uncertainty `u[i]`: the
+    /// fit's likelihood is `Σ ln p_i(α_i − P(t_i))` with `p_i` the reading's own law,
+    /// [`law_with_time_u`](Self::law_with_time_u) at the end-to-end slope `w`. Why widen each
+    /// component rather than scale the reading's law: the time error is independent of the
+    /// angle's, so the reading's error is their sum and its density the convolution, which
+    /// for a Gaussian time error and a mixture angle error is the mixture with each
+    /// component's variance raised by `(ω·σ_t,i)²`; scaling the whole law by a factor would
+    /// stretch the mixture's narrow core and wide tail alike, and be wrong for the reading
+    /// whose time error dominates (it is then Gaussian, not a scaled mixture). The flavours
+    /// and the few-reading fits that use a Gaussian of the law's variance use each reading's
+    /// own variance (weighted least squares). A reading whose added variance is not finite
+    /// carries no information and is left out of the fit (the limit of its weight, 0); the
+    /// derivative is still averaged over every reading's time.
+    #[allow(clippy::too_many_arguments)]
+    fn rate_each(
+        &self,
+        t: &[f64],
+        alpha: &[f64],
+        flavour: Flavour,
+        ml: &MlSettings,
+        osc: f64,
+        over: Option<&[f64]>,
+        prior: Option<CubicPrior>,
+        w: f64,
+        u: &[f64],
+    ) -> RateEst {
+        let n = t.len();
+        let (mut ts, mut al, mut laws) = (
+            Vec::with_capacity(n),
+            Vec::with_capacity(n),
+            Vec::with_capacity(n),
+        );
+        for i in 0..n {
+            if let Some(l) = self.law_with_time_u(w, u[i]) {
+                ts.push(t[i]);
+                al.push(alpha[i]);
+                laws.push(l);
+            }
+        }
+        let over = over.or((ts.len() < n).then_some(t));
+        let failed = |iterations| RateEst {
+            omega: 0.0,
+            v_noise: f64::INFINITY,
+            sens: [0.0; 3],
+            n,
+            iterations,
+            converged: false,
+            gate_scale: 1.0,
+        };
+        let m = ts.len();
+        let distinct = if m == 0 {
+            0
+        } else {
+            1 + ts.windows(2).filter(|w| w[1] != w[0]).count()
+        };
+        let Some(degree) = self.degree(distinct.min(m)) else {
+            return failed(0);
+        };
+        let few = degree < 3;
+        let fit_laws: Vec<ErrorLaw> = if few || flavour == Flavour::LeastSquares {
+            laws.iter()
+                .map(|l| ErrorLaw::gaussian(l.variance().sqrt()).unwrap_or(PLACEHOLDER))
+                .collect()
+        } else {
+            laws.clone()
+        };
+        let f = fit_poly_per_sample(&fit_laws, &ts, &al, degree, ml, prior);
+        let (rate, var) = match over {
+            Some(o) => f.mean_derivative_over(o),
+            None => f.mean_derivative(),
+        };
+        let widen = misfit_factor_each(&f, &fit_laws, &ts, &al);
+        let gate_scale = if few && self.gate_chi2 > 0.0 {
+            slope_coefficients(&ts, over.unwrap_or(&ts), degree)
+                .map_or(1.0, |c| tail_scale_each(&laws, &c, self.gate_chi2))
+        } else {
+            1.0
+        };
+        RateEst {
+            omega: rate * osc,
+            v_noise: var * widen * osc * osc,
+            sens: [0.0; 3],
+            n,
+            iterations: f.iterations,
+            converged: f.converged && var.is_finite(),
             gate_scale,
         }
     }
@@ -699,7 +827,7 @@ pub fn tail_scale(law: &ErrorLaw, c: &[f64], gate: f64) -> f64 {
 /// residuals' `χ²/dof` against the law (the Birge ratio), when it exceeds what noise gives
 /// (`1 + 3·√(2/dof)`, three standard deviations of the ratio); else 1. Needs 3 degrees of
 /// freedom.
-fn misfit_factor(f: &crate::ml::PolyFit, law: &ErrorLaw, t: &[f64], alpha: &[f64]) -> f64 {
+fn misfit_factor(f: &PolyFit, law: &ErrorLaw, t: &[f64], alpha: &[f64]) -> f64 {
     let n = t.len().min(alpha.len());
     let dof = n.saturating_sub(f.p);
     if dof < 3 || !f.converged {
@@ -715,6 +843,115 @@ fn misfit_factor(f: &crate::ml::PolyFit, law: &ErrorLaw, t: &[f64], alpha: &[f64
             r * r / var
         })
         .sum();
+    let ratio = chi2 / dof as f64;
+    let limit = 1.0 + 3.0 * (2.0 / dof as f64).sqrt();
+    if ratio.is_finite() && ratio > limit {
+        ratio
+    } else {
+        1.0
+    }
+}
+
+/// [`tail_scale`] for readings whose errors follow their own laws, `laws[i]` that of the
+/// reading `c[i]` weighs (each reading's law widened by its own time uncertainty): the rate's
+/// error is then a mixture with one component per choice of component for each reading, of
+/// weight `Π w` and variance `Σ c_i² σ²_{i,j}`, and its variance `Σ c_i²·Var(e_i)`. 1 unless
+/// every law is a mixture, as [`tail_scale`].
+pub fn tail_scale_each(laws: &[ErrorLaw], c: &[f64], gate: f64) -> f64 {
+    let n = c.len();
+    if n == 0 || n > TAIL_MAX_READINGS || laws.len() < n || !(gate > 0.0 && gate.is_finite()) {
+        return 1.0;
+    }
+    let mut comps: Vec<Vec<(f64, f64)>> = Vec::with_capacity(n);
+    for law in &laws[..n] {
+        let ErrorLaw::Mixture(m) = law else {
+            return 1.0;
+        };
+        comps.push(m.components().iter().map(|&(w, _, s)| (w, s * s)).collect());
+    }
+    if comps.iter().all(|k| k.len() < 2) {
+        return 1.0;
+    }
+    let mut terms = Vec::new();
+    let mut idx = vec![0usize; n];
+    loop {
+        let (mut w, mut v) = (1.0, 0.0);
+        for (i, &j) in idx.iter().enumerate() {
+            w *= comps[i][j].0;
+            v += c[i] * c[i] * comps[i][j].1;
+        }
+        if w > 0.0 && v > 0.0 {
+            terms.push((w, v));
+        }
+        let mut i = 0;
+        while i < n {
+            idx[i] += 1;
+            if idx[i] < comps[i].len() {
+                break;
+            }
+            idx[i] = 0;
+            i += 1;
+        }
+        if i == n {
+            break;
+        }
+    }
+    let var: f64 = (0..n).map(|i| c[i] * c[i] * laws[i].variance()).sum();
+    gaussian_equivalent_scale(&terms, var, gate)
+}
+
+/// The scale of [`tail_scale`] from the rate error's mixture `terms` `(weight, variance)` and
+/// its variance `var`: `T²/(gate·var)` with `T` where the mixture's two-sided tail equals the
+/// Gaussian's at `gate` (1 where it cannot be bracketed).
+fn gaussian_equivalent_scale(terms: &[(f64, f64)], var: f64, gate: f64) -> f64 {
+    let p = statrs::function::erf::erfc((gate / 2.0).sqrt());
+    let tail = |t: f64| -> f64 {
+        terms
+            .iter()
+            .map(|&(w, v)| w * statrs::function::erf::erfc(t / (2.0 * v).sqrt()))
+            .sum()
+    };
+    if !(var > 0.0 && var.is_finite() && p > 0.0) {
+        return 1.0;
+    }
+    let t0 = (gate * var).sqrt();
+    let (mut lo, mut hi) = (t0 / 4.0, t0 * 16.0);
+    if tail(hi) > p || tail(lo) < p {
+        return 1.0;
+    }
+    for _ in 0..60 {
+        let mid = (lo * hi).sqrt();
+        if tail(mid) > p {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    let t = (lo * hi).sqrt();
+    t * t / (gate * var)
+}
+
+/// [`misfit_factor`] with each reading's own law: the residuals' `χ² = Σ (r_i − μ_i)²/σ_i²`.
+fn misfit_factor_each(f: &PolyFit, laws: &[ErrorLaw], t: &[f64], alpha: &[f64]) -> f64 {
+    let n = t.len().min(alpha.len()).min(laws.len());
+    let dof = n.saturating_sub(f.p);
+    if dof < 3 || !f.converged {
+        return 1.0;
+    }
+    let chi2: f64 = (0..n)
+        .map(|i| {
+            let s = (t[i] - f.tbar) / f.h;
+            let x = [1.0, s, s * s, s * s * s];
+            let p: f64 = (0..f.p).map(|j| x[j] * f.coef[j]).sum();
+            let r = alpha[i] - p - laws[i].mean();
+            r * r / laws[i].variance()
+        })
+        .sum();
+    birge_widening(chi2, dof)
+}
+
+/// The Birge ratio `χ²/dof` when it exceeds `1 + 3·√(2/dof)`, else 1.
+fn birge_widening(chi2: f64, dof: usize) -> f64 {
     let ratio = chi2 / dof as f64;
     let limit = 1.0 + 3.0 * (2.0 / dof as f64).sqrt();
     if ratio.is_finite() && ratio > limit {

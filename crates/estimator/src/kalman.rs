@@ -31,8 +31,11 @@
 //! - encoder: the reading with the systematic table removed (`α ≈ α̂ − Δα0(α̂ − Δα0(α̂))`) and the
 //!   mixture's mean subtracted, compared with the predicted angle modulo 2π (the innovation is
 //!   wrapped to `(−π, π]`, which unwraps the angle). Its variance is the mixture's (or `σ²`) plus
-//!   the quantisation `q²/12`, plus the time stamps' jitter read as angle, `(ω̂·σ_t)²` at the
-//!   predicted rate (`time_jitter_s`). The first encoder sample sets the angle (the prior is diffuse).
+//!   the quantisation `q²/12`, plus the time stamps' jitter read as angle, `ω̂²·(σ_t² + u²)` at
+//!   the predicted rate (`σ_t` = `time_jitter_s`, `u` the sample's own time uncertainty,
+//!   `SampleRow::encoder_time_u`, 0 when it has none): each sample's own `r`. A sample whose `u`
+//!   is not finite or is negative is refused and counted like a non-finite reading. The first
+//!   encoder sample sets the angle (the prior is diffuse).
 //!
 //! # Bias, honestly
 //! With `bias_model = "per-run"` each bias state starts at 0 with variance `d_res²/3` (the
@@ -649,7 +652,25 @@ impl KalmanEstimator {
         if let (Some(raw), Some(enc)) = (row.encoder, self.encoder.as_ref()) {
             stats[3].seen += 1;
             let z = enc.correct(raw);
-            let r = enc.r + enc.jitter_var * self.x[W] * self.x[W];
+            let w = self.x[W];
+            let mut r = enc.r + enc.jitter_var * w * w;
+            if let Some(u) = row.encoder_time_u {
+                // The reading's own time uncertainty, in quadrature with `time_jitter_s`;
+                // formed as (ω̂·u)² so that at rest an unbounded u adds nothing.
+                r += if u.is_finite() && u >= 0.0 {
+                    (w * u).powi(2)
+                } else {
+                    f64::NAN
+                };
+            }
+            if !r.is_finite() {
+                // A time uncertainty that is not finite or is negative (or one that makes the
+                // variance overflow): the reading cannot be weighed, and is refused like a
+                // non-finite reading (counted with the gated ones).
+                stats[3].gated += 1;
+                self.rejected[3] += 1;
+                return;
+            }
             if !self.encoder_started {
                 // Diffuse angle prior: the first reading sets the angle.
                 self.x[A] = z;

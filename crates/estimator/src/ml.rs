@@ -520,6 +520,23 @@ pub struct CubicPrior {
     pub variance: f64,
 }
 
+/// The error laws of a polynomial fit's samples: one for all, or one each.
+#[derive(Clone, Copy)]
+enum Laws<'a> {
+    One(&'a ErrorLaw),
+    Each(&'a [ErrorLaw]),
+}
+
+impl Laws<'_> {
+    /// Sample `i`'s law.
+    fn at(&self, i: usize) -> &ErrorLaw {
+        match self {
+            Laws::One(l) => l,
+            Laws::Each(ls) => &ls[i],
+        }
+    }
+}
+
 /// The samples of a polynomial fit in scaled time `τs = (t − t̄)/h`, `p` coefficients.
 struct PolyDesign<'a> {
     t: &'a [f64],
@@ -530,6 +547,8 @@ struct PolyDesign<'a> {
     h: f64,
     /// The prior on the cubic coefficient `β_3`: `(mean, 1/variance)`.
     prior: Option<(f64, f64)>,
+    /// The samples' error laws.
+    laws: Laws<'a>,
 }
 
 impl PolyDesign<'_> {
@@ -545,14 +564,14 @@ impl PolyDesign<'_> {
         self.y[i] - (0..self.p).map(|j| x[j] * beta[j]).sum::<f64>()
     }
 
-    /// Log-likelihood, gradient and observed information at `beta` under `law`.
-    fn terms(&self, law: &ErrorLaw, beta: &[f64; 4]) -> (f64, [f64; 4], [[f64; 4]; 4]) {
+    /// Log-likelihood, gradient and observed information at `beta` under the samples' laws.
+    fn terms(&self, beta: &[f64; 4]) -> (f64, [f64; 4], [[f64; 4]; 4]) {
         let p = self.p;
         let (mut l, mut g, mut info) = (0.0, [0.0; 4], [[0.0; 4]; 4]);
         for i in 0..self.n {
             let x = self.row(i);
             let r = self.residual(i, beta);
-            let (lp, s, c) = law.eval(r);
+            let (lp, s, c) = self.laws.at(i).eval(r);
             l += lp;
             for a in 0..p {
                 g[a] -= s * x[a];
@@ -643,6 +662,7 @@ pub fn fit_poly_with_prior(
         tbar,
         h,
         prior,
+        laws: Laws::One(law),
     };
     fit.mean_tau2 = (0..n).map(|i| d.row(i)[2]).sum::<f64>() / nf;
     // X'X and the least-squares start.
@@ -691,22 +711,120 @@ pub fn fit_poly_with_prior(
         fit.iterations = 1;
         return fit;
     }
-    newton_poly(&d, law, &xtx, beta, settings, fit)
+    let scale = law.variance().sqrt();
+    newton_poly(&d, &xtx, 1.0 / law.variance(), scale, beta, settings, fit)
 }
 
-/// The ML iterations of [`fit_poly`] for a non-Gaussian law, from the start `beta`.
+/// [`fit_poly_with_prior`] with each sample's own error law, `laws[i]` that of `y[i]` (sigma
+/// known; at least `degree + 1` points and as many laws): the ML fit with the likelihood
+/// `Σ ln p_i(y_i − P(t_i))`. Where every law is Gaussian this is weighted least squares
+/// (weights `1/σ_i²`, one step); otherwise Newton from the weighted least-squares start (the
+/// weights the laws' `1/variance`), Fisher scoring with those weights where the observed
+/// information is not positive definite. A law whose variance is not finite and positive
+/// makes the fit fail (not converged).
+pub fn fit_poly_per_sample(
+    laws: &[ErrorLaw],
+    t: &[f64],
+    y: &[f64],
+    degree: usize,
+    settings: &MlSettings,
+    prior: Option<CubicPrior>,
+) -> PolyFit {
+    let n = t.len().min(y.len()).min(laws.len());
+    let p = degree.clamp(1, 3) + 1;
+    let mut fit = PolyFit {
+        coef: [0.0; 4],
+        cov: [[f64::INFINITY; 4]; 4],
+        p,
+        tbar: 0.0,
+        h: 1.0,
+        mean_tau2: 0.0,
+        iterations: 0,
+        converged: false,
+    };
+    let weights_ok = laws[..n].iter().all(|l| {
+        let v = l.variance();
+        v.is_finite() && v > 0.0
+    });
+    if n < p || !weights_ok {
+        return fit;
+    }
+    let nf = n as f64;
+    let tbar = t[..n].iter().sum::<f64>() / nf;
+    let h = (0..n).map(|i| (t[i] - tbar).abs()).fold(0.0, f64::max);
+    if h.is_nan() || h <= 0.0 {
+        return fit;
+    }
+    fit.tbar = tbar;
+    fit.h = h;
+    let c3 = h * h * h / 6.0;
+    let prior = prior
+        .filter(|q| p == 4 && q.variance > 0.0)
+        .map(|q| (q.third_derivative * c3, 1.0 / (q.variance * c3 * c3)))
+        .filter(|(m, w)| m.is_finite() && w.is_finite());
+    let d = PolyDesign {
+        t,
+        y,
+        n,
+        p,
+        tbar,
+        h,
+        prior,
+        laws: Laws::Each(&laws[..n]),
+    };
+    fit.mean_tau2 = (0..n).map(|i| d.row(i)[2]).sum::<f64>() / nf;
+    // X'WX and the weighted least-squares start, each sample less its law's mean.
+    let (mut xtx, mut xty) = ([[0.0; 4]; 4], [0.0; 4]);
+    for i in 0..n {
+        let x = d.row(i);
+        let law = &laws[i];
+        let w = 1.0 / law.variance();
+        let yi = y[i] - law.mean();
+        for a in 0..p {
+            xty[a] += w * x[a] * yi;
+            for b in 0..p {
+                xtx[a][b] += w * x[a] * x[b];
+            }
+        }
+    }
+    if let Some((mean, precision)) = prior {
+        xtx[3][3] += precision;
+        xty[3] += precision * mean;
+    }
+    let Some(beta) = chol_solve(&xtx, p, &xty) else {
+        return fit;
+    };
+    if laws[..n].iter().all(|l| matches!(l, ErrorLaw::Gaussian(_))) {
+        if let Some(inv) = chol_inverse(&xtx, p) {
+            fit.cov = inv;
+            fit.converged = true;
+        }
+        fit.coef = beta;
+        fit.iterations = 1;
+        return fit;
+    }
+    // The tolerance is relative to the most precise sample's spread.
+    let scale = laws[..n]
+        .iter()
+        .map(|l| l.variance().sqrt())
+        .fold(f64::INFINITY, f64::min);
+    newton_poly(&d, &xtx, 1.0, scale, beta, settings, fit)
+}
+
+/// The ML iterations of [`fit_poly`] for a non-Gaussian law, from the start `beta`: `xtx·fisher`
+/// is the expected information Fisher scoring falls back on, `scale` the spread the
+/// tolerance is relative to.
 fn newton_poly(
     d: &PolyDesign<'_>,
-    law: &ErrorLaw,
     xtx: &[[f64; 4]; 4],
+    fisher: f64,
+    scale: f64,
     mut beta: [f64; 4],
     settings: &MlSettings,
     mut fit: PolyFit,
 ) -> PolyFit {
     let p = d.p;
-    let scale = law.variance().sqrt();
-    let fisher = 1.0 / law.variance();
-    let (mut l, mut g, mut info) = d.terms(law, &beta);
+    let (mut l, mut g, mut info) = d.terms(&beta);
     let mut converged = false;
     let mut iterations = 0;
     while iterations < settings.max_iterations {
@@ -726,7 +844,7 @@ fn newton_poly(
             for j in 0..p {
                 next[j] += k * step[j];
             }
-            let (nl, ng, ni) = d.terms(law, &next);
+            let (nl, ng, ni) = d.terms(&next);
             (nl, (next, ng, ni))
         }) {
             Some((k, nl, (next, ng, ni))) => {

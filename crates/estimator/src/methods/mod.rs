@@ -166,9 +166,10 @@ pub struct FusionEstimator {
     prev_delta: Option<(f64, f64)>,
     /// The tangential channel's weight in the previous fused rate.
     prev_tangential_weight: f64,
-    /// The previous window's end and its last encoder sample `(t, angle as read)`: the start
-    /// point of the next window's encoder fit when the windows are contiguous.
-    encoder_carry: Option<(f64, f64, f64)>,
+    /// The previous window's end and its last encoder sample `(t, angle as read, its own
+    /// time uncertainty)`: the start point of the next window's encoder fit when the windows
+    /// are contiguous.
+    encoder_carry: Option<(f64, f64, f64, Option<f64>)>,
     /// Half the nominal sample period, s.
     half_period: f64,
     span_t: Vec<f64>,

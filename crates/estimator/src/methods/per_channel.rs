@@ -306,28 +306,54 @@ impl FusionEstimator {
         span: &WindowSpan,
     ) -> Option<Outcome> {
         let enc = self.encoder.take()?;
-        self.collect(rows, Channel::Encoder, false);
+        // Each reading's own time uncertainty, aligned with `buf_t`/`buf_y`, when any row of
+        // the window (or the carried reading) has one; else the path without them, unchanged.
+        let mut time_u = if rows
+            .iter()
+            .any(|r| r.encoder.is_some() && r.encoder_time_u.is_some())
+        {
+            Some(self.collect_encoder_with_time_u(rows))
+        } else {
+            self.collect(rows, Channel::Encoder, false);
+            None
+        };
         let own = self.buf_y.len();
         let carry = self.encoder_carry.take();
         if let (Some(&t_last), Some(&y_last)) = (self.buf_t.last(), self.buf_y.last()) {
-            self.encoder_carry = Some((span.t_end, t_last, y_last));
-        } else if let Some((_, t, y)) = carry {
+            let u_last = time_u.as_ref().and_then(|u| u.last().copied().flatten());
+            self.encoder_carry = Some((span.t_end, t_last, y_last, u_last));
+        } else if let Some((_, t, y, u)) = carry {
             // No sample here: the older one still starts the next window's fit.
-            self.encoder_carry = Some((span.t_end, t, y));
+            self.encoder_carry = Some((span.t_end, t, y, u));
         }
-        if let Some((prev_end, t, y)) = carry
+        if let Some((prev_end, t, y, u)) = carry
             && enc.degree(self.buf_t.len()) != Some(3)
             && (span.t_start - prev_end).abs() <= 1e-6 * span.width
             && self.buf_t.first().is_none_or(|&t0| t < t0)
         {
             self.buf_t.insert(0, t);
             self.buf_y.insert(0, y);
+            match (time_u.as_mut(), u) {
+                (Some(v), _) => v.insert(0, u),
+                (None, Some(_)) => {
+                    let mut v = vec![None; self.buf_t.len()];
+                    v[0] = u;
+                    time_u = Some(v);
+                }
+                (None, None) => {}
+            }
         }
         let need = self.min_n(enc.min_samples());
         let o = if self.buf_y.len() >= need {
             let ml = self.settings.ml;
             enc.correct(&mut self.buf_y);
-            let suspect = self.encoder_outliers(&enc);
+            let (suspect, u) = match time_u {
+                None => (self.encoder_outliers(&enc), None),
+                Some(u) => {
+                    let (s, u) = self.encoder_outliers_with_time_u(&enc, u);
+                    (s, Some(u))
+                }
+            };
             let over = span.encoder_over(rows, own);
             let prior = self.jerk_prior(rows);
             let e = enc.rate_over(
@@ -339,6 +365,7 @@ impl FusionEstimator {
                 RateContext {
                     over: over.as_deref(),
                     prior,
+                    time_u: u.as_deref(),
                 },
             );
             let st = if e.converged {
@@ -364,6 +391,89 @@ impl FusionEstimator {
         };
         self.encoder = Some(enc);
         Some(o)
+    }
+
+    /// The window's encoder readings into `buf_t`, `buf_y` as [`collect`](Self::collect)
+    /// does (those out of range refused and counted), and each one's own time uncertainty,
+    /// aligned. A reading whose `encoder_time_u` is not finite or is negative is refused and
+    /// counted as out of range: its time stamp's spread is unknown, so its angle cannot be
+    /// weighed (treating it as `None` would take it for as good as the channel's
+    /// `time_jitter_s` alone, which a source that failed to measure it does not say).
+    fn collect_encoder_with_time_u(&mut self, rows: &[SampleRow]) -> Vec<Option<f64>> {
+        let c = Channel::Encoder;
+        // The screen's range test on the readings, with each one's row index in place of its
+        // time, so that its time and time uncertainty can be found again.
+        let mut index = Vec::new();
+        self.buf_y.clear();
+        let mut bad_u = 0u64;
+        for (k, r) in rows.iter().enumerate() {
+            let Some(v) = r.encoder else { continue };
+            if r.encoder_time_u
+                .is_some_and(|u| !(u.is_finite() && u >= 0.0))
+            {
+                bad_u += 1;
+                continue;
+            }
+            index.push(k as f64);
+            self.buf_y.push(v);
+        }
+        let mut out = Screened::default();
+        if let Some(screen) = self.screens[c.index()] {
+            screen.range(&mut index, &mut self.buf_y, &mut out);
+        }
+        out.out_of_range += bad_u;
+        self.count(c, &out);
+        self.buf_t.clear();
+        self.buf_t.extend(index.iter().map(|&k| rows[k as usize].t));
+        index
+            .iter()
+            .map(|&k| rows[k as usize].encoder_time_u)
+            .collect()
+    }
+
+    /// [`encoder_outliers`](Self::encoder_outliers) for readings with their own time
+    /// uncertainties `u` (aligned with `buf_t`): the screen's one sigma is the random error
+    /// widened by the largest time uncertainty in the window, `√(σ² + ω²·(σ_t² + max u²))`,
+    /// so that no sound reading is refused for its own time error (the spike test loses
+    /// power in a window that holds a reading of large `u`; the ML fit weighs that reading
+    /// down and the consistency gate remains). Returns the edge suspect and the uncertainties
+    /// of the readings kept (0 for none), aligned with the screened `buf_t`.
+    fn encoder_outliers_with_time_u(
+        &mut self,
+        enc: &EncoderChannel,
+        u: Vec<Option<f64>>,
+    ) -> (Option<f64>, Vec<f64>) {
+        let u: Vec<f64> = u.into_iter().map(|u| u.unwrap_or(0.0)).collect();
+        let Some(mut screen) = self.screens[Channel::Encoder.index()] else {
+            return (None, u);
+        };
+        let n = self.buf_y.len();
+        if n >= 2 {
+            let span = self.buf_t[n - 1] - self.buf_t[0];
+            let w = (self.buf_y[n - 1] - self.buf_y[0]) / span;
+            let u_max = u.iter().copied().fold(0.0, f64::max);
+            if let (Some(s), true) = (screen.sigma, w.is_finite()) {
+                screen.sigma = Some((s * s + enc.time_variance(w, u_max)).sqrt());
+            }
+        }
+        let (t0, y0) = (self.buf_t.clone(), self.buf_y.clone());
+        let mut out = Screened::default();
+        screen.outliers(&mut self.buf_t, &mut self.buf_y, &mut out);
+        self.count(Channel::Encoder, &out);
+        if self.buf_t.len() == n {
+            return (out.edge_suspect, u);
+        }
+        // The kept readings are a subsequence of the screened ones: find each in turn.
+        let mut kept = Vec::with_capacity(self.buf_t.len());
+        let mut j = 0;
+        for (&t, &y) in self.buf_t.iter().zip(&self.buf_y) {
+            while j < n && !(t0[j].to_bits() == t.to_bits() && y0[j].to_bits() == y.to_bits()) {
+                j += 1;
+            }
+            kept.push(u.get(j).copied().unwrap_or(0.0));
+            j += 1;
+        }
+        (out.edge_suspect, kept)
     }
 
     /// The joint window model's prior on the encoder cubic's third derivative (device time):
