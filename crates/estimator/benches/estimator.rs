@@ -1,5 +1,6 @@
 //! Estimator cost: one channel's ML over a window of N = 100 and N = 1000 samples, and all four
-//! channels fused per window (`ml` and `ivw`).
+//! channels fused per window (`ml` and `ivw`; and both with each encoder reading's own time
+//! uncertainty, `encoder_time_u`).
 //!
 //! `cargo bench -p ratebench-estimator --bench estimator`
 #![allow(missing_docs)]
@@ -108,6 +109,39 @@ fn fused(c: &mut Criterion) {
                 k += 1;
                 let ts = w as f64 * 0.1;
                 est.estimate(ts, ts + 0.1, black_box(&data[w * per..(w + 1) * per]))
+            })
+        });
+    }
+    // The same windows with each encoder reading's own time uncertainty (80 % 50 µs, 15 %
+    // 200 µs, 5 % 1 ms, as the live round trips): the per-sample laws' ML.
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let with_u: Vec<SampleRow> = data
+        .iter()
+        .map(|r| {
+            let p: f64 = rng.random();
+            let u = if p < 0.8 {
+                50e-6
+            } else if p < 0.95 {
+                200e-6
+            } else {
+                1e-3
+            };
+            SampleRow {
+                encoder_time_u: Some(u),
+                ..*r
+            }
+        })
+        .collect();
+    for method in [Method::Ml, Method::Ivw] {
+        let mut est = build(method, &cfg).unwrap();
+        let mut k = 0usize;
+        let id = format!("{}_encoder_time_u", method.name());
+        g.bench_function(BenchmarkId::new(id, per), |b| {
+            b.iter(|| {
+                let w = k % windows;
+                k += 1;
+                let ts = w as f64 * 0.1;
+                est.estimate(ts, ts + 0.1, black_box(&with_u[w * per..(w + 1) * per]))
             })
         });
     }

@@ -605,16 +605,18 @@ impl EncoderChannel {
         u: &[f64],
     ) -> RateEst {
         let n = t.len();
-        let (mut ts, mut al, mut laws) = (
+        let base_var = self.law.variance();
+        let (mut ts, mut al, mut extra) = (
             Vec::with_capacity(n),
             Vec::with_capacity(n),
             Vec::with_capacity(n),
         );
         for i in 0..n {
-            if let Some(l) = self.law_with_time_u(w, u[i]) {
+            let x = self.time_variance(w, u[i]);
+            if (base_var + x).is_finite() {
                 ts.push(t[i]);
                 al.push(alpha[i]);
-                laws.push(l);
+                extra.push(x.max(0.0));
             }
         }
         let over = over.or((ts.len() < n).then_some(t));
@@ -637,12 +639,21 @@ impl EncoderChannel {
             return failed(0);
         };
         let few = degree < 3;
+        // A Gaussian of each reading's variance (the law's plus its time variance: widening
+        // every component of a mixture by `x` raises its variance by `x`), without building
+        // the widened mixtures; else each reading's widened law.
+        let gaussian = |x: f64| ErrorLaw::gaussian((base_var + x).sqrt()).unwrap_or(PLACEHOLDER);
+        let widened = |x: f64| {
+            if x > 0.0 {
+                self.law.widened(x).unwrap_or_else(|| gaussian(x))
+            } else {
+                self.law.clone()
+            }
+        };
         let fit_laws: Vec<ErrorLaw> = if few || flavour == Flavour::LeastSquares {
-            laws.iter()
-                .map(|l| ErrorLaw::gaussian(l.variance().sqrt()).unwrap_or(PLACEHOLDER))
-                .collect()
+            extra.iter().map(|&x| gaussian(x)).collect()
         } else {
-            laws.clone()
+            extra.iter().map(|&x| widened(x)).collect()
         };
         let f = fit_poly_per_sample(&fit_laws, &ts, &al, degree, ml, prior);
         let (rate, var) = match over {
@@ -651,8 +662,10 @@ impl EncoderChannel {
         };
         let widen = misfit_factor_each(&f, &fit_laws, &ts, &al);
         let gate_scale = if few && self.gate_chi2 > 0.0 {
-            slope_coefficients(&ts, over.unwrap_or(&ts), degree)
-                .map_or(1.0, |c| tail_scale_each(&laws, &c, self.gate_chi2))
+            slope_coefficients(&ts, over.unwrap_or(&ts), degree).map_or(1.0, |c| {
+                let laws: Vec<ErrorLaw> = extra.iter().map(|&x| widened(x)).collect();
+                tail_scale_each(&laws, &c, self.gate_chi2)
+            })
         } else {
             1.0
         };
