@@ -24,7 +24,9 @@
 //!   ML straight-line fit of angle against time with the random error's law (the mixture, each
 //!   component widened by the quantisation variance `q²/12`, `q = 2π/counts_per_turn`, and by
 //!   the time stamps' jitter read as angle, `(ω·σ_t)²`, `σ_t` = `time_jitter_s` and `ω` the
-//!   window's end-to-end slope). Angle
+//!   window's end-to-end slope; where the rows carry each reading's own time uncertainty `u_i`
+//!   (`encoder_time_u`), each reading's law is widened by its own `ω²·(σ_t² + u_i²)`, see
+//!   [`RateContext::time_u`]). Angle
 //!   errors are i.i.d., so fitting the angles (rather than differencing them, which makes the
 //!   differences MA(1)-correlated) is efficient: Gaussian errors give `var = σ²/Σ(t−t̄)² ≈
 //!   12σ²/(N·W²)`, against `2σ²/W²` for the end-to-end difference `(α_N − α_1)/W`. The slope of a
