@@ -14,10 +14,11 @@
 //! each per-run bias, `bias_law.rs`), pooled.
 //!
 //! Found: on the virtual bench's own plant no case is over-confident (the encoder is
-//! untouched by gaps; the tangential channel's random part rises by at most 0.09 with 30 %
-//! removed in bursts). But the tangential integral does assume contiguous samples: its `u`
-//! leaves out the acceleration a gap hides, which with a more varying acceleration makes it
-//! over-confident (the ignored test below, and its docs for where and why).
+//! untouched by gaps; the tangential channel's random part rose by at most 0.09 with 30 %
+//! removed in bursts). But the tangential integral assumed contiguous samples: its `u` left
+//! out the acceleration a gap hides, which with a more varying acceleration made it
+//! over-confident (1.6–3.0). It now bridges a gap and counts what the gap can hide
+//! (`a_gap_in_the_tangential_samples_hides_acceleration_that_u_does_not_count`).
 
 mod common;
 
@@ -258,6 +259,8 @@ struct Row {
     /// RMS and coverage of `(e − m)/u_random`, pooled.
     rms_r: f64,
     cov_r: f64,
+    /// The RMS of `u`, rad/s (the channel's efficiency, before and after a change).
+    u: f64,
 }
 
 /// A case's table: a row per level and judged channel, and the mean fraction removed.
@@ -294,7 +297,13 @@ fn study(cases: &[Gaps], seeds: u64, plant: Plant) -> Vec<Table> {
                         }
                         let (rms, cov) = rms_cov(&z);
                         let (rms_r, cov_r) = rms_cov(&zr);
+                        let u2 = runs
+                            .iter()
+                            .flat_map(|(r, _)| r[k][j].iter().map(|x| x.1 * x.1))
+                            .collect::<Vec<_>>();
+                        let u = (u2.iter().sum::<f64>() / u2.len() as f64).sqrt();
                         Some(Row {
+                            u,
                             n: z.len(),
                             rms,
                             cov,
@@ -310,7 +319,9 @@ fn study(cases: &[Gaps], seeds: u64, plant: Plant) -> Vec<Table> {
 }
 
 fn print(cases: &[Gaps], tables: &[Table], seeds: u64) {
-    println!("{seeds} seeds, 10 ms windows, CAN at 250 Hz; RMS(z) cover pooled | random part");
+    println!(
+        "{seeds} seeds, 10 ms windows, CAN at 250 Hz; RMS(z) cover pooled | random part | RMS u"
+    );
     for (gaps, (table, removed)) in cases.iter().zip(tables) {
         println!(
             "-- removed: {} (removed {:.1} %)",
@@ -322,13 +333,14 @@ fn print(cases: &[Gaps], tables: &[Table], seeds: u64) {
                 match &table[k][j] {
                     None => println!("{level:>6} °/s {:<12} (too few)", name(c)),
                     Some(r) => println!(
-                        "{level:>6} °/s {:<12} {:>6}  {:>6.3} {:>5.3} | {:>6.3} {:>5.3}",
+                        "{level:>6} °/s {:<12} {:>6}  {:>6.3} {:>5.3} | {:>6.3} {:>5.3} | {:.3e}",
                         name(c),
                         r.n,
                         r.rms,
                         r.cov,
                         r.rms_r,
-                        r.cov_r
+                        r.cov_r,
+                        r.u
                     ),
                 }
             }
@@ -437,35 +449,34 @@ fn assert_honest_with_ten_times_the_50_hz(cases: &[Gaps]) {
 
 /// Ten times the virtual bench's 50 Hz disturbance (5 mN·m: ±10 mrad/s² of tangential
 /// acceleration), no samples removed: the tangential channel's integral over complete windows
-/// stays honest (random part 1.008 and 1.003 at 10 and 100 °/s, 10 seeds): the K-weighted mean
-/// of the samples is the integral when the samples are contiguous, whatever the acceleration
-/// does between them.
+/// stays honest (random part 1.008 and 1.003 at 10 and 100 °/s, 10 seeds, before the gap
+/// model; its weights then differ from the K-weighted mean's by the triangle's kinks only):
+/// with contiguous samples the quadrature is the integral whatever the acceleration does
+/// between them.
 #[test]
 fn complete_windows_stay_honest_under_a_strong_50_hz_acceleration() {
     assert_honest_with_ten_times_the_50_hz(&[Gaps::None]);
 }
 
-/// What fails today: with a varying acceleration (ten times the virtual bench's 50 Hz
-/// disturbance) and 10 % of the tangential samples removed at random, the tangential channel
-/// is over-confident: the random part's RMS(z) 1.668 and 1.609 at 10 and 100 °/s (coverage
-/// 0.786, 0.807; 10 seeds), 2.52 with 30 % removed, against 1.008 without gaps.
+/// With a varying acceleration (ten times the virtual bench's 50 Hz disturbance) and 10 % of
+/// the tangential samples removed at random, or 30 % in bursts of 3 (a stalled host), the
+/// tangential channel stays honest.
 ///
-/// The cause: `tangential_rate` (`crates/estimator/src/methods/per_channel.rs`) takes the
-/// integral of ε over the two-window triangle K as `delta = cd·(Σ K·y / Σ K − b)`, the
-/// K-weighted MEAN of the samples there times the span. With contiguous samples that is the
-/// quadrature of ∫K·ε dt; with a sample missing, the mean of the others stands in for ε
-/// over the missing sample's interval, so whatever ε did there that the others do not show
-/// (a 50 Hz disturbance whose period the 20 ms triangle spans, the ripple, a control loop's
-/// torque steps) becomes an error of the integral. Its variance `v_delta = cd²·v1·Σ K²/(Σ K)²`
-/// counts only the samples' own noise: `u` is not widened for the gap's missing information.
-/// The error grows with the removed fraction and with ε's variation at the sample spacing,
-/// which is how "the more refused, the worse" shows live. Fixing it needs the unseen
-/// variation in `u` (e.g. from the samples' second differences beyond their noise) and a
-/// local quadrature over the gap; not a small change.
-#[ignore = "fails today: the tangential integral's u does not count the acceleration a gap hides"]
+/// It was not (random part's RMS(z) 1.668 and 1.609 at 10 and 100 °/s, coverage 0.786 and
+/// 0.807, 10 seeds): `tangential_rate` took the integral of ε over the two-window triangle as
+/// the triangle-weighted MEAN of the samples times the span, so the mean of the others stood
+/// in for ε over a missing sample's interval, and its variance counted only the samples' own
+/// noise. Now (`crates/estimator/src/methods/tangential.rs`) the gap is bridged by the line
+/// through its neighbours (or the weighted mean, whichever the channel's own runs of samples
+/// say hides less), and `u` counts what the gap can hide, measured on the channel's own runs of
+/// samples at the nominal spacing (the median of each gap length's squared sums beyond the
+/// noise). Figures in `docs/method.md` and the session note.
 #[test]
 fn a_gap_in_the_tangential_samples_hides_acceleration_that_u_does_not_count() {
-    assert_honest_with_ten_times_the_50_hz(&[Gaps::Random(Channel::Tangential, 0.1)]);
+    assert_honest_with_ten_times_the_50_hz(&[
+        Gaps::Random(Channel::Tangential, 0.1),
+        Gaps::Bursts(Channel::Tangential, 0.3),
+    ]);
 }
 
 /// The study over the plant's variation (`RATEBENCH_GAP_SEEDS` seeds): without the ripple and

@@ -49,6 +49,7 @@ use crate::{
 
 mod gate;
 mod per_channel;
+mod tangential;
 
 #[cfg(test)]
 use gate::inconsistent;
@@ -160,10 +161,8 @@ pub struct FusionEstimator {
     osc: f64,
     bias_var: [f64; 3],
     anchor: Option<Anchor>,
-    /// Tangential samples `(t, a, falling weight)` of the previous window.
-    carry: Vec<(f64, f64, f64)>,
-    /// The previous integral's `c·D` and weight sum, while its samples are reused.
-    prev_delta: Option<(f64, f64)>,
+    /// The tangential integral's state across windows (`per_channel::TangentialState`).
+    tan: per_channel::TangentialState,
     /// The tangential channel's weight in the previous fused rate.
     prev_tangential_weight: f64,
     /// The previous window's end and its last encoder sample `(t, angle as read)`: the start
@@ -250,8 +249,7 @@ impl FusionEstimator {
             osc,
             bias_var,
             anchor: None,
-            carry: Vec::new(),
-            prev_delta: None,
+            tan: Default::default(),
             prev_tangential_weight: 0.0,
             encoder_carry: None,
             // With the window's mean as the reference, a sample's weight is read at its own

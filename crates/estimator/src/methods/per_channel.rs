@@ -3,7 +3,9 @@
 
 use ratebench_core::{Channel, SampleRow};
 
+use super::tangential::{Gap, GapStats, Triangle, weights};
 use super::{Anchor, FusionEstimator};
+use crate::channels::SensorChannel;
 use crate::channels::{BIAS_CENTRIPETAL, BIAS_GYRO, BIAS_TANGENTIAL, RateEst};
 use crate::channels::{
     ESTIMATE_MIN_DOF, EncoderChannel, RateContext, SENSOR_ESTIMATE_MIN_SAMPLES,
@@ -423,11 +425,13 @@ impl FusionEstimator {
     ///
     /// The change of the window-average rate since the previous window is the integral of ε
     /// against a triangle over both windows (rising over the previous one, falling over this
-    /// one, unit height, area W): ∫ â·K dt, as the K-weighted mean of the samples times the
-    /// midpoint spacing D. A window's average is over its sample ticks, so its span is
-    /// [t_start, t_end) shifted back by half a sample period, and so is K (each sample stands
-    /// for the interval around it); without the shift the integral lags by T0/2, an error
-    /// ε'·W·T0/2.
+    /// one, unit height, area W): `∫ â·Λ dt`, with `â` the line through the samples at their
+    /// own times (module `tangential`: each sample's weight the integral of its hat function
+    /// against `Λ`), its variance the samples' noise through those weights plus what each gap
+    /// can hide, from the channel's own runs of samples. A window's average is over its sample
+    /// ticks, so its span is [t_start, t_end) shifted back by half a sample period, and so is
+    /// `Λ` (each sample stands for the interval around it); without the shift the integral
+    /// lags by T0/2, an error ε'·W·T0/2.
     pub(super) fn tangential_rate(
         &mut self,
         rows: &[SampleRow],
@@ -435,33 +439,37 @@ impl FusionEstimator {
     ) -> Option<Outcome> {
         let (ch, k) = self.tangential?;
         let suspect = self.collect(rows, Channel::Tangential, true);
+        let mut tan = std::mem::take(&mut self.tan);
+        let o = self.tangential_integral(&mut tan, ch, k, suspect, span);
+        self.tan = tan;
+        Some(o)
+    }
+
+    /// [`Self::tangential_rate`] on the samples in `buf_t`, `buf_y`, with its state `tan`.
+    fn tangential_integral(
+        &mut self,
+        tan: &mut TangentialState,
+        ch: SensorChannel,
+        k: f64,
+        suspect: Option<f64>,
+        span: &WindowSpan,
+    ) -> Outcome {
+        tan.stats.add(&self.buf_t, &self.buf_y);
         self.span_t.clear();
         self.span_y.clear();
-        let (mut sw, mut sw2, mut swy, mut s_cross) = (0.0, 0.0, 0.0, 0.0);
-        if let Some(a) = span.anchor {
-            let a_start = 2.0 * a.mid - a.t_end;
-            let wp = (a.t_end - a_start).max(f64::MIN_POSITIVE);
-            for &(t, y, fall) in &self.carry {
-                let rise = ((t + self.half_period - a_start) / wp).clamp(0.0, 1.0);
-                self.span_t.push(t);
-                self.span_y.push(y);
-                sw += rise;
-                sw2 += rise * rise;
-                swy += rise * y;
-                s_cross += rise * fall;
-            }
-        }
-        self.carry.clear();
-        for (&t, &y) in self.buf_t.iter().zip(&self.buf_y) {
-            let fall = ((span.t_end - t - self.half_period) / span.width).clamp(0.0, 1.0);
+        let carried = if span.anchor.is_some() {
+            tan.carry.len()
+        } else {
+            0
+        };
+        for &(t, y, _) in &tan.carry[..carried] {
             self.span_t.push(t);
             self.span_y.push(y);
-            sw += fall;
-            sw2 += fall * fall;
-            swy += fall * y;
-            self.carry.push((t, y, fall));
         }
-        let prev_delta = self.prev_delta.take();
+        self.span_t.extend_from_slice(&self.buf_t);
+        self.span_y.extend_from_slice(&self.buf_y);
+        let own = self.buf_y.len();
+        let prev_gaps = tan.prev.take();
         let prev_weight = std::mem::take(&mut self.prev_tangential_weight);
         let span_n = self.span_y.len();
         let need = self.min_n(if ch.sigma.is_none() {
@@ -470,12 +478,19 @@ impl FusionEstimator {
             1
         });
         let v1 = ch.sample_variance(&self.span_t, &self.span_y, self.flavour);
+        let unweighted = |tan: &mut TangentialState, buf_t: &[f64], buf_y: &[f64]| {
+            tan.carry.clear();
+            tan.carry
+                .extend(buf_t.iter().zip(buf_y).map(|(&t, &y)| (t, y, 0.0)));
+        };
         let a = match span.anchor {
-            _ if span_n < need || sw <= 0.0 => {
-                let estimated = ch.sigma.is_none() && sw > 0.0;
-                return Some(too_few(Channel::Tangential, span_n, need, estimated));
+            _ if span_n < need || own == 0 => {
+                unweighted(tan, &self.buf_t, &self.buf_y);
+                let estimated = ch.sigma.is_none() && own > 0;
+                return too_few(Channel::Tangential, span_n, need, estimated);
             }
             None => {
+                unweighted(tan, &self.buf_t, &self.buf_y);
                 let mut r = result(
                     Channel::Tangential,
                     ChannelStatus::Rejected(
@@ -483,18 +498,96 @@ impl FusionEstimator {
                     ),
                 );
                 r.n = span_n;
-                return Some(Outcome::rejected(r));
+                return Outcome::rejected(r);
             }
             Some(a) => a,
         };
-        let cd = k * (span.mid - a.mid);
-        let delta = cd * (swy / sw - ch.bias);
-        let v_delta = cd * cd * v1 * sw2 / (sw * sw);
+        let hp = self.half_period;
+        let tri = Triangle {
+            s0: 2.0 * a.mid - a.t_end,
+            s1: span.t_start,
+            s2: span.t_end,
+        };
+        tan.ts.clear();
+        tan.ts.extend(self.span_t.iter().map(|t| t + hp));
+        let t_nom = tan.stats.nominal();
+        tan.stats.add_span(&tan.ts, &self.span_y);
+        weights(&tri, &tan.ts, t_nom, &mut tan.w, &mut tan.gaps);
+        // Without a length measured yet: the span's own spread beyond its noise, per sample.
+        let fallback = {
+            let n = span_n as f64;
+            let mean = self.span_y.iter().sum::<f64>() / n;
+            let var =
+                self.span_y.iter().map(|y| (y - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+            2.0 * (var - v1).max(0.0)
+        };
+        // Two ways across a gap: the line through its neighbours (`tan.w`), or the Λ-weighted
+        // mean of the span's samples (`tan.w_mean`, which averages out what varies from
+        // sample to sample). Each with its noise and what its gaps hide, as measured on the
+        // channel's runs; the one with the smaller variance is taken (with no gap, the more
+        // efficient weights).
+        let area: f64 = tan.w.iter().sum();
+        let sk: f64 = tan.ts.iter().map(|&t| tri.at(t)).sum();
+        tan.w_mean.clear();
+        if sk > 0.0 {
+            tan.w_mean
+                .extend(tan.ts.iter().map(|&t| area * tri.at(t) / sk));
+        }
+        let line_h: f64 = tan
+            .gaps
+            .iter()
+            .map(|g| g.scale * g.scale * tan.stats.hidden(g.g, g.inside, v1, fallback))
+            .sum();
+        let mean_h: f64 = tan
+            .gaps
+            .iter()
+            .map(|g| g.scale * g.scale * tan.stats.spread(g.g, v1, fallback))
+            .sum();
+        let sq = |w: &[f64]| w.iter().map(|w| w * w).sum::<f64>();
+        let line_v = v1 * sq(&tan.w) + line_h;
+        let mean_v = v1 * sq(&tan.w_mean) + mean_h;
+        let by_mean = !tan.w_mean.is_empty() && mean_v < line_v;
+        if by_mean {
+            std::mem::swap(&mut tan.w, &mut tan.w_mean);
+        }
+        let per_gap = |g: &Gap| {
+            if by_mean {
+                tan.stats.spread(g.g, v1, fallback)
+            } else {
+                tan.stats.hidden(g.g, g.inside, v1, fallback)
+            }
+        };
+        let hidden = if by_mean { mean_h } else { line_h };
+        let (mut swy, mut sw2) = (0.0, 0.0);
+        for (&w, &y) in tan.w.iter().zip(&self.span_y) {
+            swy += w * y;
+            sw2 += w * w;
+        }
         // The previous window's samples were also in the previous integral (with falling
-        // weights), which went into the anchor with the tangential weight.
-        let cov = prev_delta.map_or(0.0, |(cd_prev, s_prev)| {
-            cd_prev * cd * v1 * s_cross / (s_prev * sw)
+        // weights), which went into the anchor with the tangential weight; so were the gaps
+        // between them.
+        let cross = prev_gaps.map_or(0.0, |pg| {
+            let noise: f64 = tan.carry[..carried]
+                .iter()
+                .zip(&tan.w)
+                .map(|(c, w)| c.2 * w)
+                .sum();
+            let gaps: f64 = tan
+                .gaps
+                .iter()
+                .filter(|g| g.inside)
+                .filter_map(|g| {
+                    pg.iter()
+                        .find(|p| p.0 == g.from)
+                        .map(|p| p.1 * g.scale * (p.2 * per_gap(g)).sqrt())
+                })
+                .sum();
+            v1 * noise + gaps
         });
+        let cd = k * area;
+        let delta = k * (swy - area * ch.bias);
+        let v_delta = k * k * (v1 * sw2 + hidden);
+        let cov = k * k * cross;
         let mut sens = a.beta;
         sens[BIAS_TANGENTIAL] += cd;
         let e = RateEst {
@@ -503,18 +596,35 @@ impl FusionEstimator {
             sens,
             n: span_n,
             iterations: 0,
-            converged: v1.is_finite(),
+            converged: v1.is_finite() && hidden.is_finite(),
             gate_scale: 1.0,
         };
+        tan.carry.clear();
+        tan.carry.extend(
+            self.buf_t
+                .iter()
+                .zip(&self.buf_y)
+                .zip(&tan.w[carried..])
+                .map(|((&t, &y), &w)| (t, y, w)),
+        );
         let st = if let Some(z) = suspect {
             edge_spike(z)
         } else if e.converged {
-            self.prev_delta = Some((cd, sw));
+            let t_own = span.t_start;
+            tan.prev = Some(
+                tan.gaps
+                    .iter()
+                    .filter(|g| g.inside && g.from >= t_own)
+                    .map(|g| (g.from, g.scale, per_gap(g)))
+                    .collect(),
+            );
             ChannelStatus::Used
         } else {
-            ChannelStatus::Rejected(format!("noise variance {v1} is not usable"))
+            ChannelStatus::Rejected(format!(
+                "noise variance {v1} or gap variance {hidden} is not usable"
+            ))
         };
-        Some(Outcome::of(Channel::Tangential, e, st, &self.bias_var))
+        Outcome::of(Channel::Tangential, e, st, &self.bias_var)
     }
 
     /// The centripetal channel's rate: |ω| from ω², the sign from the channels already in
@@ -635,4 +745,21 @@ impl FusionEstimator {
         };
         Some(o)
     }
+}
+
+/// The tangential integral's state across windows.
+#[derive(Debug, Clone, Default)]
+pub(super) struct TangentialState {
+    /// The previous window's samples `(t, a, weight in the previous integral, s)`.
+    carry: Vec<(f64, f64, f64)>,
+    /// The previous integral's gaps between two samples of its own window `(from, Λ̄·T)`, when
+    /// it was used, with what each hid: their errors are shared with this integral's.
+    prev: Option<Vec<(f64, f64, f64)>>,
+    /// What gaps hide, from the channel's samples as they come.
+    stats: GapStats,
+    /// The span's sample times shifted by half a row period, their weights, and the gaps.
+    ts: Vec<f64>,
+    w: Vec<f64>,
+    w_mean: Vec<f64>,
+    gaps: Vec<Gap>,
 }
