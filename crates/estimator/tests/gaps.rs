@@ -59,7 +59,18 @@ const VIRTUAL: Plant = Plant {
 
 /// The virtual bench with the live service's 10 ms window, `reference = "rows"`, and `plant`.
 fn bench(plant: Plant) -> BenchConfig {
+    bench_with(plant, None)
+}
+
+/// [`bench`] with a window of `window_s` instead of the live service's.
+fn bench_with(plant: Plant, window_s: Option<f64>) -> BenchConfig {
     let (mut t, dir) = common::virtual_bench_table();
+    if let Some(w) = window_s {
+        t.get_mut("bench")
+            .and_then(toml::Value::as_table_mut)
+            .expect("devices/bench.toml has a [bench]")
+            .insert("window_s".into(), w.into());
+    }
     let sim = t
         .get_mut("simulation")
         .and_then(toml::Value::as_table_mut)
@@ -268,15 +279,19 @@ type Table = (Vec<[Option<Row>; 4]>, f64);
 
 /// The study of each case in `cases` over `seeds` runs (the same simulated runs for each).
 fn study(cases: &[Gaps], seeds: u64, plant: Plant) -> Vec<Table> {
-    let bench = bench(plant);
-    let sims: Vec<Vec<SampleRow>> = (0..seeds).map(|s| simulated(&bench, 100 + s)).collect();
+    study_on(&bench(plant), cases, seeds)
+}
+
+/// [`study`] on `bench`.
+fn study_on(bench: &BenchConfig, cases: &[Gaps], seeds: u64) -> Vec<Table> {
+    let sims: Vec<Vec<SampleRow>> = (0..seeds).map(|s| simulated(bench, 100 + s)).collect();
     cases
         .iter()
         .map(|&gaps| {
             let runs: Vec<_> = sims
                 .iter()
                 .zip(0..)
-                .map(|(rows, s)| run(&bench, rows, gaps, s))
+                .map(|(rows, s)| run(bench, rows, gaps, s))
                 .collect();
             let removed = runs.iter().map(|r| r.1).sum::<f64>() / runs.len() as f64;
             let table = (0..LEVELS_DEG_S.len())
@@ -319,9 +334,7 @@ fn study(cases: &[Gaps], seeds: u64, plant: Plant) -> Vec<Table> {
 }
 
 fn print(cases: &[Gaps], tables: &[Table], seeds: u64) {
-    println!(
-        "{seeds} seeds, 10 ms windows, CAN at 250 Hz; RMS(z) cover pooled | random part | RMS u"
-    );
+    println!("{seeds} seeds, CAN at 250 Hz; RMS(z) cover pooled | random part | RMS u");
     for (gaps, (table, removed)) in cases.iter().zip(tables) {
         println!(
             "-- removed: {} (removed {:.1} %)",
@@ -368,10 +381,19 @@ const ALL: [Gaps; 12] = [
 /// pooled over only a few runs, an accelerometer's RMS(z) is mostly its few bias draws' luck
 /// (`bias_law.rs`), so its floor is left to that study.
 fn dishonest(cases: &[Gaps], tables: &[Table]) -> Vec<String> {
+    dishonest_of(cases, tables, |_| true)
+}
+
+/// [`dishonest`] over the judged channels `c` for which `judge(c)`.
+fn dishonest_of(
+    cases: &[Gaps],
+    tables: &[Table],
+    judge: impl Fn(Option<Channel>) -> bool,
+) -> Vec<String> {
     let mut failures = Vec::new();
     for (gaps, (table, _)) in cases.iter().zip(tables) {
         for (k, level) in LEVELS_DEG_S.into_iter().enumerate() {
-            for (j, c) in JUDGED.into_iter().enumerate() {
+            for (j, c) in JUDGED.into_iter().enumerate().filter(|(_, c)| judge(*c)) {
                 let what = format!("{} removed, {level} °/s, {}", gaps.label(), name(c));
                 match &table[k][j] {
                     None => failures.push(format!("{what}: too few windows")),
@@ -477,6 +499,27 @@ fn a_gap_in_the_tangential_samples_hides_acceleration_that_u_does_not_count() {
         Gaps::Random(Channel::Tangential, 0.1),
         Gaps::Bursts(Channel::Tangential, 0.3),
     ]);
+}
+
+/// The joint window model (the tangential slope as a prior on the encoder cubic) with gaps in
+/// the tangential samples: 40 ms windows (10 CAN samples each, so that the encoder fits its
+/// cubic and the prior has its 4 tangential samples), the virtual bench's plant; the encoder
+/// and the fused rate stay honest with 10 % of the tangential samples missing at random or
+/// 30 % in bursts of 3 (the prior's slope is a least-squares fit on the samples present, its
+/// variance theirs). The fused rate is printed, not judged: at 40 ms windows its random part is
+/// over-covered with or without gaps (0.83, coverage 0.988 at 10 °/s, 3 seeds), which is not
+/// this test's question.
+#[test]
+fn the_joint_model_stays_honest_with_gaps_in_the_tangential_samples() {
+    let cases = [
+        Gaps::None,
+        Gaps::Random(Channel::Tangential, 0.1),
+        Gaps::Bursts(Channel::Tangential, 0.3),
+    ];
+    let tables = study_on(&bench_with(VIRTUAL, Some(0.04)), &cases, seeds());
+    print(&cases, &tables, seeds());
+    let failures = dishonest_of(&cases, &tables, |c| c.is_some());
+    assert!(failures.is_empty(), "{failures:#?}");
 }
 
 /// The study over the plant's variation (`RATEBENCH_GAP_SEEDS` seeds): without the ripple and
