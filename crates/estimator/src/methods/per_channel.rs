@@ -468,7 +468,6 @@ impl FusionEstimator {
         }
         self.span_t.extend_from_slice(&self.buf_t);
         self.span_y.extend_from_slice(&self.buf_y);
-        let own = self.buf_y.len();
         let prev_gaps = tan.prev.take();
         let prev_weight = std::mem::take(&mut self.prev_tangential_weight);
         let span_n = self.span_y.len();
@@ -484,9 +483,11 @@ impl FusionEstimator {
                 .extend(buf_t.iter().zip(buf_y).map(|(&t, &y)| (t, y, 0.0)));
         };
         let a = match span.anchor {
-            _ if span_n < need || own == 0 => {
+            // A window without samples of its own is bridged from the previous one's, held
+            // (a gap whose cost its statistics give), as the weighted mean did.
+            _ if span_n < need || span_n == 0 => {
                 unweighted(tan, &self.buf_t, &self.buf_y);
-                let estimated = ch.sigma.is_none() && own > 0;
+                let estimated = ch.sigma.is_none() && span_n > 0;
                 return too_few(Channel::Tangential, span_n, need, estimated);
             }
             None => {
