@@ -161,8 +161,9 @@ pub struct FusionEstimator {
     osc: f64,
     bias_var: [f64; 3],
     anchor: Option<Anchor>,
-    /// The tangential integral's state across windows (`per_channel::TangentialState`).
-    tan: per_channel::TangentialState,
+    /// The tangential integral's state across windows (`per_channel::TangentialState`; boxed,
+    /// its statistics being some 18 kB, and taken out while a window uses it).
+    tan: Option<Box<per_channel::TangentialState>>,
     /// The tangential channel's weight in the previous fused rate.
     prev_tangential_weight: f64,
     /// The previous window's end and its last encoder sample `(t, angle as read)`: the start
@@ -249,7 +250,7 @@ impl FusionEstimator {
             osc,
             bias_var,
             anchor: None,
-            tan: Default::default(),
+            tan: Some(Box::default()),
             prev_tangential_weight: 0.0,
             encoder_carry: None,
             // With the window's mean as the reference, a sample's weight is read at its own

@@ -439,9 +439,9 @@ impl FusionEstimator {
     ) -> Option<Outcome> {
         let (ch, k) = self.tangential?;
         let suspect = self.collect(rows, Channel::Tangential, true);
-        let mut tan = std::mem::take(&mut self.tan);
+        let mut tan = self.tan.take().unwrap_or_default();
         let o = self.tangential_integral(&mut tan, ch, k, suspect, span);
-        self.tan = tan;
+        self.tan = Some(tan);
         Some(o)
     }
 

@@ -31,6 +31,9 @@ const MEMORY: usize = 128;
 const MIN_RUNS: usize = 16;
 /// Spacings kept for the nominal spacing.
 const SPACINGS: usize = 32;
+/// The samples of a window (its newest) whose runs enter the statistics: a window of a
+/// fast channel holds hundreds, and [`MEMORY`] runs of the latest are all the figure keeps.
+const RUNS_PER_WINDOW: usize = 16;
 /// The median of `x²` for a Gaussian `x` of unit variance.
 const MEDIAN_CHI2_1: f64 = 0.454_936_423_119_572_8;
 
@@ -106,7 +109,8 @@ impl GapStats {
     /// Takes in a window's samples (sorted by time; those not newer than the last one seen
     /// are skipped).
     pub(super) fn add(&mut self, t: &[f64], a: &[f64]) {
-        for (&t, &a) in t.iter().zip(a) {
+        let first_run = t.len().saturating_sub(RUNS_PER_WINDOW);
+        for (i, (&t, &a)) in t.iter().zip(a).enumerate() {
             if let Some(&(t_last, _)) = self.recent.last() {
                 let d = t - t_last;
                 if d.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
@@ -129,16 +133,20 @@ impl GapStats {
                 self.recent.remove(0);
             }
             self.recent.push((t, a));
-            self.runs();
+            if i >= first_run {
+                self.runs();
+            }
         }
         self.update_nominal();
     }
 
     fn update_nominal(&mut self) {
-        if self.spacings.len() >= 4 {
-            let mut s = self.spacings.clone();
-            s.sort_by(f64::total_cmp);
-            self.nominal = s[s.len() / 4];
+        let n = self.spacings.len();
+        if n >= 4 {
+            let mut s = [0.0; SPACINGS];
+            s[..n].copy_from_slice(&self.spacings);
+            let (_, q, _) = s[..n].select_nth_unstable_by(n / 4, f64::total_cmp);
+            self.nominal = *q;
         }
     }
 
@@ -186,7 +194,8 @@ impl GapStats {
     }
 
     /// Takes in one span's samples (both windows): each run of `g` consecutive samples at the
-    /// nominal spacing against the mean of the span's other samples.
+    /// nominal spacing (among the newest [`RUNS_PER_WINDOW`]) against the mean of the span's
+    /// other samples.
     pub(super) fn add_span(&mut self, t: &[f64], a: &[f64]) {
         let t_nom = self.nominal;
         let n = a.len();
@@ -195,7 +204,7 @@ impl GapStats {
         }
         let total: f64 = a.iter().sum();
         for g in 1..=GAP_MAX.min(n - 1) {
-            for i in 0..=n - g {
+            for i in (n - g).saturating_sub(RUNS_PER_WINDOW)..=n - g {
                 let run = i..i + g;
                 if t[run.clone()]
                     .windows(2)
@@ -338,15 +347,16 @@ pub(super) fn weights(k: &Triangle, t: &[f64], t_nom: f64, w: &mut Vec<f64>, gap
     }
     for j in 0..n - 1 {
         let (u, v) = (t[j], t[j + 1]);
-        w[j] += k.integral(u, v, 1.0, 0.0);
-        w[j + 1] += k.integral(u, v, 0.0, 1.0);
+        let (left, right) = (k.integral(u, v, 1.0, 0.0), k.integral(u, v, 0.0, 1.0));
+        w[j] += left;
+        w[j + 1] += right;
         let len = v - u;
         let g = if t_nom > 0.0 {
             ((len / t_nom).round() as usize).saturating_sub(1)
         } else {
             0
         };
-        gap(u, len, k.mass(u, v), g, true);
+        gap(u, len, left + right, g, true);
     }
     if t[n - 1] < k.s2 {
         let mass = k.mass(t[n - 1], k.s2);
