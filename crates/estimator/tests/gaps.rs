@@ -14,10 +14,11 @@
 //! each per-run bias, `bias_law.rs`), pooled.
 //!
 //! Found: on the virtual bench's own plant no case is over-confident (the encoder is
-//! untouched by gaps; the tangential channel's random part rises by at most 0.09 with 30 %
-//! removed in bursts). But the tangential integral does assume contiguous samples: its `u`
-//! leaves out the acceleration a gap hides, which with a more varying acceleration makes it
-//! over-confident (the ignored test below, and its docs for where and why).
+//! untouched by gaps; the tangential channel's random part rose by at most 0.09 with 30 %
+//! removed in bursts). But the tangential integral assumed contiguous samples: its `u` left
+//! out the acceleration a gap hides, which with a more varying acceleration made it
+//! over-confident (1.6–3.0). It now bridges a gap and counts what the gap can hide
+//! (`a_gap_in_the_tangential_samples_hides_acceleration_that_u_does_not_count`).
 
 mod common;
 
@@ -58,7 +59,18 @@ const VIRTUAL: Plant = Plant {
 
 /// The virtual bench with the live service's 10 ms window, `reference = "rows"`, and `plant`.
 fn bench(plant: Plant) -> BenchConfig {
+    bench_with(plant, None)
+}
+
+/// [`bench`] with a window of `window_s` instead of the live service's.
+fn bench_with(plant: Plant, window_s: Option<f64>) -> BenchConfig {
     let (mut t, dir) = common::virtual_bench_table();
+    if let Some(w) = window_s {
+        t.get_mut("bench")
+            .and_then(toml::Value::as_table_mut)
+            .expect("devices/bench.toml has a [bench]")
+            .insert("window_s".into(), w.into());
+    }
     let sim = t
         .get_mut("simulation")
         .and_then(toml::Value::as_table_mut)
@@ -258,6 +270,8 @@ struct Row {
     /// RMS and coverage of `(e − m)/u_random`, pooled.
     rms_r: f64,
     cov_r: f64,
+    /// The RMS of `u`, rad/s (the channel's efficiency, before and after a change).
+    u: f64,
 }
 
 /// A case's table: a row per level and judged channel, and the mean fraction removed.
@@ -265,15 +279,19 @@ type Table = (Vec<[Option<Row>; 4]>, f64);
 
 /// The study of each case in `cases` over `seeds` runs (the same simulated runs for each).
 fn study(cases: &[Gaps], seeds: u64, plant: Plant) -> Vec<Table> {
-    let bench = bench(plant);
-    let sims: Vec<Vec<SampleRow>> = (0..seeds).map(|s| simulated(&bench, 100 + s)).collect();
+    study_on(&bench(plant), cases, seeds)
+}
+
+/// [`study`] on `bench`.
+fn study_on(bench: &BenchConfig, cases: &[Gaps], seeds: u64) -> Vec<Table> {
+    let sims: Vec<Vec<SampleRow>> = (0..seeds).map(|s| simulated(bench, 100 + s)).collect();
     cases
         .iter()
         .map(|&gaps| {
             let runs: Vec<_> = sims
                 .iter()
                 .zip(0..)
-                .map(|(rows, s)| run(&bench, rows, gaps, s))
+                .map(|(rows, s)| run(bench, rows, gaps, s))
                 .collect();
             let removed = runs.iter().map(|r| r.1).sum::<f64>() / runs.len() as f64;
             let table = (0..LEVELS_DEG_S.len())
@@ -294,7 +312,13 @@ fn study(cases: &[Gaps], seeds: u64, plant: Plant) -> Vec<Table> {
                         }
                         let (rms, cov) = rms_cov(&z);
                         let (rms_r, cov_r) = rms_cov(&zr);
+                        let u2 = runs
+                            .iter()
+                            .flat_map(|(r, _)| r[k][j].iter().map(|x| x.1 * x.1))
+                            .collect::<Vec<_>>();
+                        let u = (u2.iter().sum::<f64>() / u2.len() as f64).sqrt();
                         Some(Row {
+                            u,
                             n: z.len(),
                             rms,
                             cov,
@@ -310,7 +334,7 @@ fn study(cases: &[Gaps], seeds: u64, plant: Plant) -> Vec<Table> {
 }
 
 fn print(cases: &[Gaps], tables: &[Table], seeds: u64) {
-    println!("{seeds} seeds, 10 ms windows, CAN at 250 Hz; RMS(z) cover pooled | random part");
+    println!("{seeds} seeds, CAN at 250 Hz; RMS(z) cover pooled | random part | RMS u");
     for (gaps, (table, removed)) in cases.iter().zip(tables) {
         println!(
             "-- removed: {} (removed {:.1} %)",
@@ -322,13 +346,14 @@ fn print(cases: &[Gaps], tables: &[Table], seeds: u64) {
                 match &table[k][j] {
                     None => println!("{level:>6} °/s {:<12} (too few)", name(c)),
                     Some(r) => println!(
-                        "{level:>6} °/s {:<12} {:>6}  {:>6.3} {:>5.3} | {:>6.3} {:>5.3}",
+                        "{level:>6} °/s {:<12} {:>6}  {:>6.3} {:>5.3} | {:>6.3} {:>5.3} | {:.3e}",
                         name(c),
                         r.n,
                         r.rms,
                         r.cov,
                         r.rms_r,
-                        r.cov_r
+                        r.cov_r,
+                        r.u
                     ),
                 }
             }
@@ -356,10 +381,19 @@ const ALL: [Gaps; 12] = [
 /// pooled over only a few runs, an accelerometer's RMS(z) is mostly its few bias draws' luck
 /// (`bias_law.rs`), so its floor is left to that study.
 fn dishonest(cases: &[Gaps], tables: &[Table]) -> Vec<String> {
+    dishonest_of(cases, tables, |_| true)
+}
+
+/// [`dishonest`] over the judged channels `c` for which `judge(c)`.
+fn dishonest_of(
+    cases: &[Gaps],
+    tables: &[Table],
+    judge: impl Fn(Option<Channel>) -> bool,
+) -> Vec<String> {
     let mut failures = Vec::new();
     for (gaps, (table, _)) in cases.iter().zip(tables) {
         for (k, level) in LEVELS_DEG_S.into_iter().enumerate() {
-            for (j, c) in JUDGED.into_iter().enumerate() {
+            for (j, c) in JUDGED.into_iter().enumerate().filter(|(_, c)| judge(*c)) {
                 let what = format!("{} removed, {level} °/s, {}", gaps.label(), name(c));
                 match &table[k][j] {
                     None => failures.push(format!("{what}: too few windows")),
@@ -437,35 +471,55 @@ fn assert_honest_with_ten_times_the_50_hz(cases: &[Gaps]) {
 
 /// Ten times the virtual bench's 50 Hz disturbance (5 mN·m: ±10 mrad/s² of tangential
 /// acceleration), no samples removed: the tangential channel's integral over complete windows
-/// stays honest (random part 1.008 and 1.003 at 10 and 100 °/s, 10 seeds): the K-weighted mean
-/// of the samples is the integral when the samples are contiguous, whatever the acceleration
-/// does between them.
+/// stays honest (random part 1.008 and 1.003 at 10 and 100 °/s, 10 seeds, before the gap
+/// model; its weights then differ from the K-weighted mean's by the triangle's kinks only):
+/// with contiguous samples the quadrature is the integral whatever the acceleration does
+/// between them.
 #[test]
 fn complete_windows_stay_honest_under_a_strong_50_hz_acceleration() {
     assert_honest_with_ten_times_the_50_hz(&[Gaps::None]);
 }
 
-/// What fails today: with a varying acceleration (ten times the virtual bench's 50 Hz
-/// disturbance) and 10 % of the tangential samples removed at random, the tangential channel
-/// is over-confident: the random part's RMS(z) 1.668 and 1.609 at 10 and 100 °/s (coverage
-/// 0.786, 0.807; 10 seeds), 2.52 with 30 % removed, against 1.008 without gaps.
+/// With a varying acceleration (ten times the virtual bench's 50 Hz disturbance) and 10 % of
+/// the tangential samples removed at random, or 30 % in bursts of 3 (a stalled host), the
+/// tangential channel stays honest.
 ///
-/// The cause: `tangential_rate` (`crates/estimator/src/methods/per_channel.rs`) takes the
-/// integral of ε over the two-window triangle K as `delta = cd·(Σ K·y / Σ K − b)`, the
-/// K-weighted MEAN of the samples there times the span. With contiguous samples that is the
-/// quadrature of ∫K·ε dt; with a sample missing, the mean of the others stands in for ε
-/// over the missing sample's interval, so whatever ε did there that the others do not show
-/// (a 50 Hz disturbance whose period the 20 ms triangle spans, the ripple, a control loop's
-/// torque steps) becomes an error of the integral. Its variance `v_delta = cd²·v1·Σ K²/(Σ K)²`
-/// counts only the samples' own noise: `u` is not widened for the gap's missing information.
-/// The error grows with the removed fraction and with ε's variation at the sample spacing,
-/// which is how "the more refused, the worse" shows live. Fixing it needs the unseen
-/// variation in `u` (e.g. from the samples' second differences beyond their noise) and a
-/// local quadrature over the gap; not a small change.
-#[ignore = "fails today: the tangential integral's u does not count the acceleration a gap hides"]
+/// It was not (random part's RMS(z) 1.668 and 1.609 at 10 and 100 °/s, coverage 0.786 and
+/// 0.807, 10 seeds): `tangential_rate` took the integral of ε over the two-window triangle as
+/// the triangle-weighted MEAN of the samples times the span, so the mean of the others stood
+/// in for ε over a missing sample's interval, and its variance counted only the samples' own
+/// noise. Now (`crates/estimator/src/methods/tangential.rs`) the gap is bridged by the line
+/// through its neighbours (or the weighted mean, whichever the channel's own runs of samples
+/// say hides less), and `u` counts what the gap can hide, measured on the channel's own runs of
+/// samples at the nominal spacing (the median of each gap length's squared sums beyond the
+/// noise). Figures in `docs/method.md` and the session note.
 #[test]
 fn a_gap_in_the_tangential_samples_hides_acceleration_that_u_does_not_count() {
-    assert_honest_with_ten_times_the_50_hz(&[Gaps::Random(Channel::Tangential, 0.1)]);
+    assert_honest_with_ten_times_the_50_hz(&[
+        Gaps::Random(Channel::Tangential, 0.1),
+        Gaps::Bursts(Channel::Tangential, 0.3),
+    ]);
+}
+
+/// The joint window model (the tangential slope as a prior on the encoder cubic) with gaps in
+/// the tangential samples: 40 ms windows (10 CAN samples each, so that the encoder fits its
+/// cubic and the prior has its 4 tangential samples), the virtual bench's plant; the encoder
+/// and the fused rate stay honest with 10 % of the tangential samples missing at random or
+/// 30 % in bursts of 3 (the prior's slope is a least-squares fit on the samples present, its
+/// variance theirs). The fused rate is printed, not judged: at 40 ms windows its random part is
+/// over-covered with or without gaps (0.83, coverage 0.988 at 10 °/s, 3 seeds), which is not
+/// this test's question.
+#[test]
+fn the_joint_model_stays_honest_with_gaps_in_the_tangential_samples() {
+    let cases = [
+        Gaps::None,
+        Gaps::Random(Channel::Tangential, 0.1),
+        Gaps::Bursts(Channel::Tangential, 0.3),
+    ];
+    let tables = study_on(&bench_with(VIRTUAL, Some(0.04)), &cases, seeds());
+    print(&cases, &tables, seeds());
+    let failures = dishonest_of(&cases, &tables, |c| c.is_some());
+    assert!(failures.is_empty(), "{failures:#?}");
 }
 
 /// The study over the plant's variation (`RATEBENCH_GAP_SEEDS` seeds): without the ripple and
