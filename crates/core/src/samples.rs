@@ -5,7 +5,9 @@
 //! - `gyro`: the gyro's output, in the unit the bench config gives;
 //! - `accel_tangential`, `accel_centripetal`: accelerometer outputs in g;
 //! - `encoder`: the encoder's angle in rad as the encoder reports it (may wrap at 2π);
-//! - `omega_true`: the true rate in rad/s (simulations only).
+//! - `omega_true`: the true rate in rad/s (simulations only);
+//! - `encoder_time_u`: the encoder sample's own standard uncertainty of its time stamp, s
+//!   ([`SampleRow::encoder_time_u`]; a finite number >= 0, empty where the row has none).
 //!
 //! A channel's column may be absent; an empty field means that channel gave no sample at that
 //! tick. Every value must be a finite number: NaN, infinity, a malformed number, time that does
@@ -75,17 +77,20 @@ pub enum Column {
     Channel(Channel),
     /// `omega_true`
     OmegaTrue,
+    /// `encoder_time_u`: the encoder sample's own time uncertainty, s (>= 0).
+    EncoderTimeU,
 }
 
 impl Column {
     /// Every column, in the order the writer puts them.
-    pub const ALL: [Column; 6] = [
+    pub const ALL: [Column; 7] = [
         Column::Time,
         Column::Channel(Channel::Gyro),
         Column::Channel(Channel::Tangential),
         Column::Channel(Channel::Centripetal),
         Column::Channel(Channel::Encoder),
         Column::OmegaTrue,
+        Column::EncoderTimeU,
     ];
 
     /// The column's header name.
@@ -94,6 +99,7 @@ impl Column {
             Column::Time => "t",
             Column::Channel(c) => c.sample_column(),
             Column::OmegaTrue => "omega_true",
+            Column::EncoderTimeU => "encoder_time_u",
         }
     }
 
@@ -114,7 +120,7 @@ pub enum SamplesErrorKind {
     Csv(String),
     /// A header names a column that is not part of the format.
     #[error(
-        "unknown column `{0}`: expected t, gyro, accel_tangential, accel_centripetal, encoder, omega_true"
+        "unknown column `{0}`: expected t, gyro, accel_tangential, accel_centripetal, encoder, omega_true, encoder_time_u"
     )]
     UnknownColumn(String),
     /// A column appears twice in the header.
@@ -135,6 +141,12 @@ pub enum SamplesErrorKind {
     /// A field is NaN or infinite.
     #[error("`{value}` is not finite: expected a finite number")]
     NotFinite {
+        /// The field as written.
+        value: String,
+    },
+    /// A time uncertainty (`encoder_time_u`) is negative.
+    #[error("`{value}` is negative: expected a time uncertainty >= 0 s")]
+    NegativeUncertainty {
         /// The field as written.
         value: String,
     },
@@ -240,13 +252,29 @@ fn digit_run(f: &[u8]) -> usize {
 }
 
 /// The value columns of [`SampleColumns`], by index.
-const VALUE_COLUMNS: [Column; 5] = [
+const VALUE_COLUMNS: [Column; 6] = [
     Column::Channel(Channel::Gyro),
     Column::Channel(Channel::Tangential),
     Column::Channel(Channel::Centripetal),
     Column::Channel(Channel::Encoder),
     Column::OmegaTrue,
+    Column::EncoderTimeU,
 ];
+
+/// The index of `encoder_time_u` in [`VALUE_COLUMNS`]: its values must not be negative.
+const TIME_U_INDEX: usize = 5;
+
+/// A field of `encoder_time_u` (already parsed to `v`, written as `raw`): refused when
+/// negative (−0 is 0).
+#[inline]
+fn check_time_u(raw: &[u8], v: Option<f64>) -> Result<Option<f64>, SamplesErrorKind> {
+    match v {
+        Some(x) if x < 0.0 => Err(SamplesErrorKind::NegativeUncertainty {
+            value: String::from_utf8_lossy(raw.trim_ascii()).into_owned(),
+        }),
+        v => Ok(v),
+    }
+}
 
 fn value_index(column: Column) -> Option<usize> {
     VALUE_COLUMNS.iter().position(|c| *c == column)
@@ -260,9 +288,9 @@ fn value_index(column: Column) -> Option<usize> {
 pub struct SampleColumns {
     /// Time of each row, s, strictly increasing.
     pub t: Vec<f64>,
-    values: [Option<Vec<f64>>; 5],
+    values: [Option<Vec<f64>>; 6],
     /// Of the value columns in the file but not read, those with a value in some row.
-    unkept_values: [bool; 5],
+    unkept_values: [bool; 6],
 }
 
 impl SampleColumns {
@@ -346,7 +374,7 @@ impl SampleColumns {
             accel_centripetal: get(2),
             encoder: get(3),
             omega_true: get(4),
-            encoder_time_u: None,
+            encoder_time_u: get(5),
         }
     }
 
@@ -360,11 +388,12 @@ impl SampleColumns {
         let mut out = SampleColumns {
             t: rows.iter().map(|r| r.t).collect(),
             values: Default::default(),
-            unkept_values: [false; 5],
+            unkept_values: [false; 6],
         };
         for (k, c) in VALUE_COLUMNS.into_iter().enumerate() {
             let get = |r: &SampleRow| match c {
                 Column::Channel(ch) => r.get(ch),
+                Column::EncoderTimeU => r.encoder_time_u,
                 _ => r.omega_true,
             };
             if rows.iter().any(|r| get(r).is_some()) {
@@ -509,6 +538,16 @@ impl<R: Read> SamplesReader<R> {
         })
     }
 
+    /// Field `i` of the current record, `value` as parsed, as a time uncertainty: refused
+    /// when negative.
+    #[inline]
+    fn time_u(&self, i: usize, value: Option<f64>) -> Result<Option<f64>, SamplesError> {
+        check_time_u(&self.record[i], value).map_err(|kind| {
+            let line = self.record.position().map(|p| p.line());
+            self.error(line, Some(i), kind)
+        })
+    }
+
     /// Checks the current record's time `t` (field `i`) against the previous row's.
     fn check_time(&mut self, t: Option<f64>, i: usize) -> Result<f64, SamplesError> {
         let line = || self.record.position().map(|p| p.line());
@@ -543,6 +582,7 @@ impl<R: Read> SamplesReader<R> {
                 }
                 Column::Channel(c) => row.set(c, value),
                 Column::OmegaTrue => row.omega_true = value,
+                Column::EncoderTimeU => row.encoder_time_u = self.time_u(i, value)?,
             }
         }
         row.t = self.check_time(t, time_at)?;
@@ -614,10 +654,18 @@ impl<R: Read> SamplesReader<R> {
                             let line = self.record.position().map(|p| p.line());
                             return Err(self.error(line, Some(i), SamplesErrorKind::EmptyTime));
                         }
-                    } else if slot.is_some() {
-                        let value = self.field(i)?;
+                    } else if let Some(k) = *slot {
+                        let mut value = self.field(i)?;
+                        if k == TIME_U_INDEX {
+                            value = self.time_u(i, value)?;
+                        }
                         kept[next_kept].1.push(value.unwrap_or(f64::NAN));
                         next_kept += 1;
+                    } else if unkept[i] == Some(TIME_U_INDEX) {
+                        let value = self.field(i)?;
+                        if self.time_u(i, value)?.is_some() {
+                            out.unkept_values[TIME_U_INDEX] = true;
+                        }
                     } else if self.check(i)?
                         && let Some(k) = unkept[i]
                     {
@@ -897,6 +945,146 @@ mod tests {
         let text = String::from_utf8(w.finish().unwrap()).unwrap();
         assert_eq!(text, "t,gyro\n0.1,1.0\n");
         assert_eq!(read(&text).unwrap().len(), 1);
+    }
+
+    /// `encoder_time_u` is written and read back bit for bit, by the row reader, the column
+    /// reader (kept or only checked) and the fast path; an older file without it reads as
+    /// before (no u); the writer refuses a negative or non-finite one.
+    #[test]
+    fn encoder_time_u_round_trips_and_older_files_read_as_before() {
+        let rows = vec![
+            SampleRow {
+                t: 0.1,
+                encoder: Some(1.25),
+                encoder_time_u: Some(1.0 / 3.0 * 1e-4),
+                ..Default::default()
+            },
+            SampleRow {
+                t: 0.2,
+                gyro: Some(0.5),
+                ..Default::default()
+            },
+            SampleRow {
+                t: 0.3,
+                encoder: Some(1.5),
+                encoder_time_u: Some(0.0),
+                ..Default::default()
+            },
+        ];
+        let mut w = SamplesWriter::new(
+            Vec::new(),
+            &[
+                Column::EncoderTimeU,
+                Column::Channel(Channel::Gyro),
+                Column::Channel(Channel::Encoder),
+            ],
+        )
+        .unwrap();
+        for r in &rows {
+            w.write(r).unwrap();
+        }
+        for bad in [-1e-6, f64::NAN, f64::INFINITY] {
+            let e = w
+                .write(&SampleRow {
+                    t: 0.4,
+                    encoder: Some(1.0),
+                    encoder_time_u: Some(bad),
+                    ..Default::default()
+                })
+                .unwrap_err();
+            assert_eq!(e.kind(), std::io::ErrorKind::InvalidInput);
+            assert!(e.to_string().contains("`encoder_time_u`"), "{e}");
+            assert!(e.to_string().contains(">= 0"), "{e}");
+        }
+        let text = String::from_utf8(w.finish().unwrap()).unwrap();
+        assert!(
+            text.starts_with("t,gyro,encoder,encoder_time_u\n"),
+            "{text}"
+        );
+        assert_eq!(read(&text).unwrap(), rows);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("u.csv");
+        std::fs::write(&path, &text).unwrap();
+        let cols = read_columns(
+            &path,
+            &[Column::Channel(Channel::Encoder), Column::EncoderTimeU],
+        )
+        .unwrap();
+        let u = cols.column(Column::EncoderTimeU).unwrap();
+        assert_eq!(u[0].to_bits(), (1.0f64 / 3.0 * 1e-4).to_bits());
+        assert!(u[1].is_nan());
+        assert_eq!(cols.row(2).encoder_time_u, Some(0.0));
+        let cols = read_columns(&path, &[Column::Channel(Channel::Gyro)]).unwrap();
+        assert!(cols.column(Column::EncoderTimeU).is_none());
+        assert!(cols.has_values(Column::EncoderTimeU), "checked, not kept");
+        assert_eq!(cols.row(0).encoder_time_u, None);
+        // An older file, without the column: no u in any row.
+        let old = "t,gyro,encoder\n0.1,,1.25\n0.2,0.5,\n";
+        assert!(
+            read(old)
+                .unwrap()
+                .iter()
+                .all(|r| r.encoder_time_u.is_none())
+        );
+        std::fs::write(&path, old).unwrap();
+        let cols = read_columns(&path, &[Column::EncoderTimeU]).unwrap();
+        assert!(cols.column(Column::EncoderTimeU).is_none());
+        assert!(!cols.has_values(Column::EncoderTimeU));
+    }
+
+    /// A negative or NaN `encoder_time_u` is refused with its line and column, by every
+    /// reader, kept or only checked; −0 is 0.
+    #[test]
+    fn a_bad_encoder_time_u_is_refused_with_where_it_is() {
+        let (line, col, k) = kind("t,encoder,encoder_time_u\n0.1,1,1e-4\n0.2,1,-2e-5\n");
+        assert_eq!(
+            (line, col.as_deref()),
+            (Some(3), Some("3 (`encoder_time_u`)"))
+        );
+        assert_eq!(
+            k,
+            SamplesErrorKind::NegativeUncertainty {
+                value: "-2e-5".into()
+            }
+        );
+        assert!(
+            k.to_string().contains("expected a time uncertainty >= 0 s"),
+            "{k}"
+        );
+        let (_, col, k) = kind("t,encoder_time_u\n0.1,NaN\n");
+        assert_eq!(col.as_deref(), Some("2 (`encoder_time_u`)"));
+        assert!(matches!(k, SamplesErrorKind::NotFinite { .. }), "{k:?}");
+        assert_eq!(
+            read("t,encoder_time_u\n0.1,-0\n").unwrap()[0].encoder_time_u,
+            Some(0.0)
+        );
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("bad.csv");
+        for (text, negative) in [
+            ("t,encoder,encoder_time_u\n0.1,1,1e-4\n0.2,1,-2e-5\n", true),
+            ("t,encoder_time_u,encoder\n0.1,nan,1\n", false),
+        ] {
+            std::fs::write(&path, text).unwrap();
+            for wanted in [
+                vec![Column::EncoderTimeU],
+                vec![Column::Channel(Channel::Encoder)],
+                vec![],
+            ] {
+                for min_bytes in [0, SPLIT_MIN_BYTES] {
+                    let e = read_columns_split(&path, &wanted, min_bytes).unwrap_err();
+                    assert!(e.to_string().contains("`encoder_time_u`"), "{e}");
+                    assert_eq!(
+                        matches!(e.kind, SamplesErrorKind::NegativeUncertainty { .. }),
+                        negative,
+                        "{e}"
+                    );
+                }
+            }
+        }
+        let ok = "t,encoder_time_u\n0.1,-0\n0.2,5e-5\n";
+        std::fs::write(&path, ok).unwrap();
+        let cols = read_columns_split(&path, &[Column::EncoderTimeU], 0).unwrap();
+        assert_eq!(cols.column(Column::EncoderTimeU).unwrap(), &[0.0, 5e-5]);
     }
 
     fn kind(text: &str) -> (Option<u64>, Option<String>, SamplesErrorKind) {
@@ -1335,7 +1523,8 @@ mod tests {
             assert_eq!(col_bits(&via), col_bits(&seq), "{name}");
             assert!(via.channel(Channel::Tangential).is_none());
             for c in Column::ALL {
-                let expect = c != Column::Channel(Channel::Centripetal);
+                let expect =
+                    ![Column::Channel(Channel::Centripetal), Column::EncoderTimeU].contains(&c);
                 assert_eq!(via.has_values(c), expect, "{c:?}");
                 assert_eq!(seq.has_values(c), expect, "{c:?}");
             }

@@ -15,7 +15,8 @@
 //!   there, or the path gives up); a NaN or infinite value gives up;
 //! - a number checked but not kept is a plain decimal ([`plain_len`], the rule of
 //!   `super::check_field`) or else a finite `parse_partial`;
-//! - `t` must be present and increase strictly, else the path gives up.
+//! - `t` must be present and increase strictly, else the path gives up;
+//! - an `encoder_time_u` field (kept or checked) is parsed, and a negative one gives up.
 //!
 //! Giving up is never an error: the `csv` path reads the file and gives the result, or the
 //! error with its line and column.
@@ -24,7 +25,7 @@ use std::fs::File;
 use std::io::{Read, Seek, SeekFrom};
 use std::path::Path;
 
-use super::{Column, SampleColumns, digit_run, value_index};
+use super::{Column, SampleColumns, TIME_U_INDEX, digit_run, value_index};
 
 /// The read buffer of one region, bytes; a line longer than this gives up.
 const BUFFER_BYTES: usize = 1 << 18;
@@ -72,7 +73,7 @@ impl Plan {
 struct Part {
     t: Vec<f64>,
     kept: Vec<Vec<f64>>,
-    unkept_values: [bool; 5],
+    unkept_values: [bool; 6],
 }
 
 /// Whether `b` ends a field: a comma or a record terminator.
@@ -174,10 +175,23 @@ fn read_rows(
                         f64::NAN
                     } else {
                         let (v, n) = number(&buf[p..])?;
+                        if v < 0.0 && plan.kept[k] == TIME_U_INDEX {
+                            return None;
+                        }
                         p += n;
                         v
                     };
                     part.kept[k].push(v);
+                }
+                Field::Check(Some(TIME_U_INDEX)) => {
+                    if !empty {
+                        let (v, n) = number(&buf[p..])?;
+                        if v < 0.0 {
+                            return None;
+                        }
+                        p += n;
+                        part.unkept_values[TIME_U_INDEX] = true;
+                    }
                 }
                 Field::Check(k) => {
                     if !empty {
@@ -306,12 +320,13 @@ mod tests {
     use super::*;
     use crate::{Channel, SampleRow};
 
-    const ALL_VALUES: [Column; 5] = [
+    const ALL_VALUES: [Column; 6] = [
         Column::Channel(Channel::Gyro),
         Column::Channel(Channel::Tangential),
         Column::Channel(Channel::Centripetal),
         Column::Channel(Channel::Encoder),
         Column::OmegaTrue,
+        Column::EncoderTimeU,
     ];
 
     /// The `csv` path: the file read in one pass by the `csv` crate.
@@ -435,7 +450,7 @@ mod tests {
                 accel_centripetal: value(2),
                 encoder: value(3),
                 omega_true: value(4),
-                encoder_time_u: None,
+                encoder_time_u: value(3).map(f64::abs),
             });
         }
         let mut w = SamplesWriter::new(Vec::new(), &ALL_VALUES).unwrap();

@@ -32,8 +32,9 @@ impl<W: Write> SamplesWriter<W> {
 
     /// Writes one row; values of columns not in the header are ignored.
     ///
-    /// A NaN or infinite value is refused (`InvalidInput`, naming the column and the row's
-    /// time) and nothing of the row is written: the reader would refuse the file.
+    /// A NaN or infinite value, or a negative `encoder_time_u`, is refused (`InvalidInput`,
+    /// naming the column and the row's time) and nothing of the row is written: the reader
+    /// would refuse the file.
     pub fn write(&mut self, row: &SampleRow) -> std::io::Result<()> {
         use std::fmt::Write as _;
         self.line.clear();
@@ -45,15 +46,22 @@ impl<W: Write> SamplesWriter<W> {
                 Column::Time => Some(row.t),
                 Column::Channel(ch) => row.get(*ch),
                 Column::OmegaTrue => row.omega_true,
+                Column::EncoderTimeU => row.encoder_time_u,
             };
             if let Some(v) = v {
-                if !v.is_finite() {
+                if !v.is_finite() || (*c == Column::EncoderTimeU && v < 0.0) {
                     return Err(std::io::Error::new(
                         std::io::ErrorKind::InvalidInput,
                         format!(
-                            "samples row at t = {} s: column `{}` is {v}, expected a finite number",
+                            "samples row at t = {} s: column `{}` is {v}, expected a finite \
+                             number{}",
                             row.t,
-                            c.name()
+                            c.name(),
+                            if *c == Column::EncoderTimeU {
+                                " >= 0"
+                            } else {
+                                ""
+                            }
                         ),
                     ));
                 }
