@@ -186,6 +186,186 @@ fn epoch_from(asked: &[Instant], bounds: &[(u64, u64)]) -> Instant {
     epoch
 }
 
+/// The excess's bins, µs: `[lower, upper)`.
+const EXCESS_BINS: [(f64, f64); 5] = [
+    (0.0, 50.0),
+    (50.0, 150.0),
+    (150.0, 400.0),
+    (400.0, 1000.0),
+    (1000.0, f64::INFINITY),
+];
+
+/// RMS and the fraction within ±1.96 of `z`.
+fn rms_cov(z: &[f64]) -> (f64, f64) {
+    let n = z.len().max(1) as f64;
+    let rms = (z.iter().map(|v| v * v).sum::<f64>() / n).sqrt();
+    let cov = z.iter().filter(|v| v.abs() <= 1.96).count() as f64 / n;
+    (rms, cov)
+}
+
+/// One SYNC-stamped encoder TPDO, µs: its latch − stamp, its round trip's excess over the
+/// floor, and the service's shift of its stamp and u ([`SyncClock::round_trip_time`]).
+#[derive(Debug, Clone, Copy)]
+struct Row {
+    delay: f64,
+    excess: f64,
+    shift: f64,
+    u: f64,
+    /// Whether the node latched it after the SYNC it was stamped with (not a period off).
+    own_sync: bool,
+}
+
+/// The time jitter of the bench's encoder (`time_jitter_s`), µs.
+const TJ: f64 = 120.0;
+/// The least `time_jitter_s` tried with the service's round-trip model, µs (the part of the
+/// latch's delay the excess does not explain, fitted at load 2.7: 35-50 µs).
+const TJ_ROUND_TRIP: f64 = 45.0;
+
+/// The stamps' normalised errors under candidate models of their uncertainty, all the TPDOs
+/// and binned by excess: `z = (delay − shift − mean)/sqrt(tj² + u²)` with
+/// - `fixed`: no shift, tj = 120 µs (the bench's `time_jitter_s`), u = 0, as before;
+/// - `service`, `service80`, `service120`: the service's shift and u
+///   ([`SyncClock::round_trip_time`]), tj = 45, 80 and 120 µs;
+/// - `uniform`: no shift, u = excess/√3 (uniform over `[0, excess]`, about the stamp),
+///   tj = 120 µs;
+/// - `k·e`: no shift, tj = 120 µs, u = k × excess for k = 0.3, 1;
+/// - `half`: the stamp moved by excess/2, u = excess/√12, tj = 120 µs;
+/// - `fit`, `fit+shift`: tj and k (and the shift, on a grid of 0.1) fitted by maximum
+///   likelihood (normal);
+///
+/// and the least-squares line delay = a + b · excess.
+fn honesty_by_excess(margin: &str, level: f64, rows: &[Row]) {
+    if rows.len() < 20 {
+        return;
+    }
+    let n = rows.len() as f64;
+    let mean_of = |f: &dyn Fn(&Row) -> f64| rows.iter().map(f).sum::<f64>() / n;
+    let mean = mean_of(&|r| r.delay);
+    let mean_half = mean_of(&|r| r.delay - r.excess / 2.0);
+    let mean_service = mean_of(&|r| r.delay - r.shift);
+    let me = mean_of(&|r| r.excess);
+    let (mut sxy, mut sxx) = (0.0, 0.0);
+    for r in rows {
+        sxy += (r.excess - me) * (r.delay - mean);
+        sxx += (r.excess - me).powi(2);
+    }
+    let b = if sxx > 0.0 { sxy / sxx } else { f64::NAN };
+    let a = mean - b * me;
+    let quiet: Vec<f64> = rows
+        .iter()
+        .filter(|r| r.excess < 50.0)
+        .map(|r| r.delay)
+        .collect();
+    let (tj_quiet, tj_quiet_robust) = spread(&quiet);
+    let (sd_all, robust_all) = spread(&rows.iter().map(|r| r.delay).collect::<Vec<_>>());
+    println!(
+        "  honesty {margin:>4} {level:>5}: n {} delay = {a:.0} + {b:.3}·excess µs; sd {sd_all:.0} (robust {robust_all:.0}); excess<50 µs: n {} sd {tj_quiet:.0} (robust {tj_quiet_robust:.0}) µs",
+        rows.len(),
+        quiet.len()
+    );
+    // The model fitted by maximum likelihood (normal), on a grid: the stamp moved by
+    // `shift` × excess, the error's mean m, u² = tj² + (k·excess)².
+    let fit = |shifts: &[f64]| {
+        let mut best = (f64::INFINITY, 0.0, 0.0, 0.0, 0.0);
+        for &sh in shifts {
+            let m = mean_of(&|r| r.delay - sh * r.excess);
+            for tj in (1..=40).map(|i| 5.0 * i as f64) {
+                for k in (0..=50).map(|i| 0.02 * i as f64) {
+                    let nll: f64 = rows
+                        .iter()
+                        .map(|r| {
+                            let v = tj * tj + (k * r.excess).powi(2);
+                            v.ln() + (r.delay - sh * r.excess - m).powi(2) / v
+                        })
+                        .sum();
+                    if nll < best.0 {
+                        best = (nll, sh, m, tj, k);
+                    }
+                }
+            }
+        }
+        best
+    };
+    let (_, _, m_fit, tj_fit, k_fit) = fit(&[0.0]);
+    let (_, sh_fit2, m_fit2, tj_fit2, k_fit2) = fit(&[0.0, 0.1, 0.2, 0.3, 0.4, 0.5]);
+    println!(
+        "  fitted: tj {tj_fit:.0} µs, k {k_fit:.2}; with a shift: shift {sh_fit2:.1}·excess, tj {tj_fit2:.0} µs, k {k_fit2:.2}"
+    );
+    type Model<'a> = (&'a str, Box<dyn Fn(&Row) -> f64 + 'a>);
+    let z = |r: &Row, shift: f64, m: f64, tj: f64, u: f64| {
+        (r.delay - shift - m) / (tj * tj + u * u).sqrt()
+    };
+    let models: Vec<Model> = vec![
+        ("fixed", Box::new(move |r| z(r, 0.0, mean, TJ, 0.0))),
+        (
+            "service",
+            Box::new(move |r| z(r, r.shift, mean_service, TJ_ROUND_TRIP, r.u)),
+        ),
+        (
+            "service80",
+            Box::new(move |r| z(r, r.shift, mean_service, 80.0, r.u)),
+        ),
+        (
+            "service120",
+            Box::new(move |r| z(r, r.shift, mean_service, TJ, r.u)),
+        ),
+        (
+            "uniform",
+            Box::new(move |r| z(r, 0.0, mean, TJ, r.excess / 3f64.sqrt())),
+        ),
+        (
+            "0.3·e",
+            Box::new(move |r| z(r, 0.0, mean, TJ, 0.3 * r.excess)),
+        ),
+        ("1.0·e", Box::new(move |r| z(r, 0.0, mean, TJ, r.excess))),
+        (
+            "half",
+            Box::new(move |r| z(r, r.excess / 2.0, mean_half, TJ, r.excess / 12f64.sqrt())),
+        ),
+        (
+            "fit",
+            Box::new(move |r| z(r, 0.0, m_fit, tj_fit, k_fit * r.excess)),
+        ),
+        (
+            "fit+shift",
+            Box::new(move |r| z(r, sh_fit2 * r.excess, m_fit2, tj_fit2, k_fit2 * r.excess)),
+        ),
+    ];
+    let mut line = format!("  {:>22}", "RMS(z)/cov: all");
+    for (lo, hi) in EXCESS_BINS {
+        line.push_str(&format!(" | e {lo:.0}-{hi:.0}"));
+    }
+    println!("{line}");
+    let counts: Vec<usize> = EXCESS_BINS
+        .iter()
+        .map(|(lo, hi)| {
+            rows.iter()
+                .filter(|r| r.excess >= *lo && r.excess < *hi)
+                .count()
+        })
+        .collect();
+    println!("  {:>22} {counts:?}", "n per bin");
+    for (name, z) in &models {
+        let all: Vec<f64> = rows.iter().map(z).collect();
+        let (r, c) = rms_cov(&all);
+        let mut line = format!("  {name:>10} {r:>5.2}/{c:.3}");
+        for (lo, hi) in EXCESS_BINS {
+            let zs: Vec<f64> = rows
+                .iter()
+                .filter(|r| r.excess >= lo && r.excess < hi)
+                .map(z)
+                .collect();
+            if zs.len() < 10 {
+                line.push_str(" |     -    ");
+            } else {
+                let (r, c) = rms_cov(&zs);
+                line.push_str(&format!(" | {r:>5.2}/{c:.3}"));
+            }
+        }
+        println!("{line}");
+    }
+}
+
 /// One encoder TPDO of the recording, with its latch.
 #[derive(Debug, Clone, Copy)]
 struct Tpdo {
@@ -219,6 +399,11 @@ async fn encoder_stamps_against_the_latch_instants() {
     let settings = v.settings;
     let can = settings.service.can.clone().expect("a CAN link");
     let enc_cob = 0x180 + u16::from(can.encoder.as_ref().expect("an encoder").node.get());
+    // The virtual bench passes its encoder's time uncertainty through to the service.
+    assert_eq!(
+        can.encoder_time_u,
+        ratebench_service::config::EncoderTimeU::RoundTrip
+    );
     let estimator =
         ratebench_estimator::build(settings.service.estimator.method, &settings.bench).unwrap();
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
@@ -294,6 +479,11 @@ async fn encoder_stamps_against_the_latch_instants() {
         println!("the recording: {}", rec_dir.keep().join("rec").display());
     }
 
+    let meta = std::fs::read_to_string(rec.join("meta.toml")).expect("meta.toml");
+    assert!(
+        meta.contains("encoder_time_u = \"round_trip\""),
+        "the recording says the u was on: {meta}"
+    );
     // The epoch, the latches, the recorded frames.
     let windows = bounds_us(&rec.join("truth.csv"));
     let epoch = epoch_from(&asked.lock().unwrap(), &windows);
@@ -318,14 +508,7 @@ async fn encoder_stamps_against_the_latch_instants() {
         by_position.entry(l.position).or_default().push(*l);
     }
     // Margins, µs (None: no check).
-    let margins: [Option<u64>; 6] = [
-        None,
-        Some(2000),
-        Some(1000),
-        Some(700),
-        Some(500),
-        Some(300),
-    ];
+    let margins: [Option<u64>; 4] = [None, Some(2000), Some(1000), Some(500)];
     println!(
         "margin_us rate  n_tpdo  rejected  wrong_sync  delay_us p1/p50/p99/p99.9  sd(delay)  jitter sd/robust_us  corr(delay,rtt)  excess_us p50/p99  angle_err/ω sd/robust_us"
     );
@@ -338,6 +521,7 @@ async fn encoder_stamps_against_the_latch_instants() {
             latency_us: (can.latency_s * 1e6).round() as u64,
             round_trip_margin_us: margin,
             tpdo_margins_us: Vec::new(),
+            time_u_cob_id: Some(enc_cob),
         });
         let mut sent: Vec<u64> = Vec::new();
         // Per rate: (stamp, tpdo, stamp decision).
@@ -404,10 +588,17 @@ async fn encoder_stamps_against_the_latch_instants() {
                 .count();
             let (mut delay, mut rtt, mut err, mut wrong) = (Vec::new(), Vec::new(), Vec::new(), 0);
             let mut least = u64::MAX;
+            let mut by_excess: Vec<Row> = Vec::new();
             // The least round trip of the TPDOs on their own SYNC, and of those on a wrong one.
             let (mut least_right, mut least_wrong) = (u64::MAX, u64::MAX);
             for (s, t) in &at_level {
-                let Stamp::Sync(st) = s else { continue };
+                let Stamp::Sync {
+                    t_us: st,
+                    excess_us,
+                } = s
+                else {
+                    continue;
+                };
                 let l = t.latch.unwrap();
                 let l_us = us(l.at);
                 // The SYNC the node latched on: the last one sent before its latch.
@@ -434,6 +625,16 @@ async fn encoder_stamps_against_the_latch_instants() {
                     }
                 }
                 delay.push((l_us - *st as i64) as f64);
+                let (shift_us, u_s) = clock
+                    .round_trip_time(enc_cob, *excess_us)
+                    .expect("the encoder's round-trip time");
+                by_excess.push(Row {
+                    delay: (l_us - *st as i64) as f64,
+                    excess: *excess_us as f64,
+                    shift: shift_us as f64,
+                    u: u_s * 1e6,
+                    own_sync: latched_on == Some(*st),
+                });
                 least = least.min(r);
                 rtt.push(r as f64);
                 // The reading's error at the stamp, as time: its error at the latch over the
@@ -468,6 +669,14 @@ async fn encoder_stamps_against_the_latch_instants() {
                 pct(&excess, 50.0),
                 pct(&excess, 99.0),
             );
+            let name = margin.map_or("off".to_string(), |m| m.to_string());
+            honesty_by_excess(&name, level, &by_excess);
+            if by_excess.iter().any(|r| !r.own_sync) {
+                // The TPDOs on a wrong SYNC are a period or more off whatever their excess: the
+                // same without them, to tell the two apart.
+                let own: Vec<Row> = by_excess.iter().filter(|r| r.own_sync).copied().collect();
+                honesty_by_excess(&format!("{name}, own SYNC only"), level, &own);
+            }
             println!(
                 "{:>9} {level:>5} least round trip {least} µs: on their own SYNC {least_right} µs, \
                  on a wrong one {}",

@@ -403,6 +403,7 @@ mod tests {
             t_us,
             device_us,
             value: 0.0,
+            time_u_s: None,
         }
     }
 

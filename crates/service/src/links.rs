@@ -197,6 +197,7 @@ impl KvhSamples {
                         t_us,
                         device_us,
                         value: f64::from(v) * scale,
+                        time_u_s: None,
                     });
                 }
             };
@@ -251,15 +252,20 @@ pub(crate) fn stamp_samples(
     };
     let cob = standard_data_id(frame)?;
     let stamp = clock.stamp(cob, t_rx_us, cut_us);
-    let t = match stamp {
-        Stamp::Sync(t) | Stamp::Receipt(t) => t,
-        Stamp::Late | Stamp::SlowRoundTrip { .. } => {
-            samples.clear();
-            return Some(stamp);
-        }
+    let Some(t) = stamp.time_us() else {
+        samples.clear();
+        return Some(stamp);
+    };
+    let (t, time_u_s) = match stamp {
+        Stamp::Sync { excess_us, .. } => match clock.round_trip_time(cob, excess_us) {
+            Some((shift_us, u_s)) => (t + shift_us, Some(u_s)),
+            None => (t, None),
+        },
+        _ => (t, None),
     };
     for s in samples.iter_mut() {
         s.t_us = t;
+        s.time_u_s = time_u_s;
     }
     Some(stamp)
 }
@@ -321,6 +327,7 @@ impl CanDispatch {
                 latency_us: (c.latency_s * 1e6).round() as u64,
                 round_trip_margin_us: c.round_trip_margin_us(),
                 tpdo_margins_us: c.tpdo_round_trip_margins_us(),
+                time_u_cob_id: c.time_u_cob_id(),
             };
         }
         Ok(d)
@@ -343,6 +350,17 @@ impl CanDispatch {
         self
     }
 
+    /// The same, with the encoder's samples given a time uncertainty from their round trip
+    /// or not (a recording's `encoder_time_u`; `false` for recordings made before it).
+    pub fn with_time_u(mut self, on: bool) -> Self {
+        if !on {
+            self.stamping.time_u_cob_id = None;
+        } else if let Some((enc, _)) = &self.encoder {
+            self.stamping.time_u_cob_id = Some(enc.cob_id());
+        }
+        self
+    }
+
     /// Decodes `frame` received at `t_us`.
     pub fn dispatch(&mut self, frame: &CanFrame, t_us: u64) -> CanMessage {
         let Some(id) = standard_data_id(frame) else {
@@ -357,6 +375,7 @@ impl CanDispatch {
                     t_us,
                     device_us: None,
                     value: position_to_angle(r.position, cfg.units_per_revolution),
+                    time_u_s: None,
                 }]),
                 Ok(None) => CanMessage::Other,
                 Err(e) => CanMessage::Bad(format!("encoder TPDO {id:#05x}: {e}")),
@@ -372,12 +391,14 @@ impl CanDispatch {
                         t_us,
                         device_us: None,
                         value: r.tangential,
+                        time_u_s: None,
                     },
                     Sample {
                         channel: Channel::Centripetal,
                         t_us,
                         device_us: None,
                         value: r.centripetal,
+                        time_u_s: None,
                     },
                 ]),
                 Ok(None) => CanMessage::Other,

@@ -23,6 +23,11 @@ pub struct Sample {
     pub device_us: Option<u64>,
     /// The raw value in the bench config's unit of the channel (gyro unit, g, rad).
     pub value: f64,
+    /// The standard uncertainty of its time stamp that its source measured for this sample,
+    /// s, to be added in quadrature to the channel's `time_jitter_s`: a CAN sample's from its
+    /// TPDO's round trip ([`SyncClock::round_trip_time`]). `None`: the channel's `time_jitter_s`
+    /// alone. Only the encoder's reaches the windows' rows ([`SampleRow::encoder_time_u`]).
+    pub time_u_s: Option<f64>,
 }
 
 /// A µs time as seconds.
@@ -194,6 +199,9 @@ impl SampleStore {
             }
             if let Some(r) = rows.last_mut() {
                 r.set(s.channel, Some(s.value));
+                if s.channel == Channel::Encoder {
+                    r.encoder_time_u = s.time_u_s;
+                }
             }
             last_t = Some(s.t_us);
         }
@@ -269,6 +277,11 @@ pub struct SyncStamping {
     /// Per COB-ID, a margin of its own, µs, in place of `round_trip_margin_us` when that is
     /// set (`[service.can] encoder_round_trip_margin_s`).
     pub tpdo_margins_us: Vec<(u16, u64)>,
+    /// The COB-ID whose SYNC-stamped samples carry a time uncertainty from their round trip's
+    /// excess ([`SyncClock::round_trip_time`]): the encoder's TPDO1 with `[service.can]
+    /// encoder_time_u = "round_trip"`; `None`, no sample does (`"off"`, and recordings made
+    /// before it).
+    pub time_u_cob_id: Option<u16>,
 }
 
 /// A SYNC the service sent.
@@ -286,7 +299,15 @@ struct SentSync {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Stamp {
     /// The time of the SYNC it answers.
-    Sync(u64),
+    Sync {
+        /// The SYNC's time, µs (less the link's latency).
+        t_us: u64,
+        /// Its round trip's excess over the floor of its COB-ID's round trips
+        /// ([`FLOOR_QUANTILE`] of the latest [`FLOOR_KEEP`], this one included), µs: how much
+        /// longer than the quick ones it took, which bounds how much later than theirs its
+        /// node may have latched (`docs/config.md`, "Round trips").
+        excess_us: u64,
+    },
     /// Its receipt time: CAN samples are stamped on receipt, no SYNC it could answer was sent
     /// before it, or the last one is older than [`SyncClock::max_age_us`] (a TPDO that is not
     /// synchronous, or SYNCs that stopped).
@@ -393,6 +414,46 @@ pub const FLOOR_KEEP: usize = 256;
 /// encoder's TPDOs in one run, 44–62 % in the next).
 pub const FLOOR_QUANTILE: f64 = 0.05;
 
+impl Stamp {
+    /// The SYNC's time, for a [`Stamp::Sync`].
+    pub fn sync_us(&self) -> Option<u64> {
+        match self {
+            Stamp::Sync { t_us, .. } => Some(*t_us),
+            _ => None,
+        }
+    }
+
+    /// The time the samples take: the SYNC's, or the receipt's (`None`: dropped or rejected).
+    pub fn time_us(&self) -> Option<u64> {
+        match self {
+            Stamp::Sync { t_us, .. } | Stamp::Receipt(t_us) => Some(*t_us),
+            Stamp::Late | Stamp::SlowRoundTrip { .. } => None,
+        }
+    }
+}
+
+/// How far a sample's stamp moves later per µs of its TPDO's round-trip excess over the floor,
+/// as a fraction (numerator, denominator): 0.35 ([`SyncClock::round_trip_time`]).
+///
+/// Its node latched somewhere in the excess: the SYNC reached it late, or its answer came back
+/// late. Measured on the virtual bench (`tests/tests/system_encoder_time.rs`, the node's latch
+/// instants against the service's stamps, 1, 10 and 100 °/s, margins off to 0.5 ms, four runs
+/// at load 2.7-4.5; `docs/config.md`, "The encoder's own time uncertainty"): the latch − stamp
+/// delay grows by 0.15-0.46 µs per µs of excess (least squares, 0.3-0.45 in most cases), and
+/// the normal model fitted by maximum likelihood put the shift at 0.3-0.4 in most cases: not
+/// the uniform law over `[0, excess]` (0.5), which would put the stamp past the latch.
+pub const ROUND_TRIP_SHIFT: (u64, u64) = (7, 20);
+
+/// The standard uncertainty of a sample's stamp, moved by [`ROUND_TRIP_SHIFT`], per µs of its
+/// TPDO's round-trip excess ([`SyncClock::round_trip_time`]): 0.27, added in quadrature to
+/// the channel's `time_jitter_s`, which then holds the part the excess does not explain.
+/// Measured as [`ROUND_TRIP_SHIFT`] says: the fitted spread was 0.24-0.32 µs per µs in most
+/// cases, and 35-90 µs besides. With both and `time_jitter_s = 1.2e-4` the normalised stamp
+/// errors had an RMS of 0.57-0.83 over all and 0.39-1.32 in every bin of excess (0-50,
+/// 50-150, 150-400, 400-1000, over 1000 µs), against 0.79-3.43 and up to 9 with the fixed
+/// 1.2e-4 alone (load 3.1 and 4.5).
+pub const ROUND_TRIP_U: f64 = 0.27;
+
 impl SyncClock {
     /// A clock for `config`.
     pub fn new(config: SyncStamping) -> Self {
@@ -447,9 +508,8 @@ impl SyncClock {
     }
 
     /// The round trip `rtt_us` of a TPDO with `cob_id` taking a SYNC's time: added to the
-    /// latest round trips, and whether it exceeds their floor by more than the margin (then
-    /// it is counted as slow), with the floor.
-    fn slow_round_trip(&mut self, cob_id: u16, rtt_us: u64) -> Option<u64> {
+    /// latest round trips; returns their floor (this one included).
+    fn note_round_trip(&mut self, cob_id: u16, rtt_us: u64) -> u64 {
         let i = match self.recent_rtt.iter().position(|(c, _)| *c == cob_id) {
             Some(i) => i,
             None => {
@@ -462,11 +522,20 @@ impl SyncClock {
         if q.len() > FLOOR_KEEP {
             q.pop_front();
         }
-        let least = self.least(cob_id).unwrap_or(rtt_us);
-        let margin = self.margin_us(cob_id)?;
-        (rtt_us > least.saturating_add(margin)).then(|| {
-            self.slow += 1;
-            least
+        self.least(cob_id).unwrap_or(rtt_us)
+    }
+
+    /// For a sample of a TPDO with `cob_id` that took its SYNC's time with a round trip
+    /// `excess_us` over the floor: how far its stamp moves later, µs, and the standard
+    /// uncertainty of the stamp moved, s ([`ROUND_TRIP_SHIFT`], [`ROUND_TRIP_U`]); `None` for
+    /// a COB-ID other than [`SyncStamping::time_u_cob_id`] (its stamp stays the SYNC's).
+    /// Integer µs and one product: replay, from the recorded times, gives the same bits.
+    pub fn round_trip_time(&self, cob_id: u16, excess_us: u64) -> Option<(u64, f64)> {
+        (self.config.time_u_cob_id == Some(cob_id)).then(|| {
+            (
+                excess_us * ROUND_TRIP_SHIFT.0 / ROUND_TRIP_SHIFT.1,
+                ROUND_TRIP_U * excess_us as f64 * 1e-6,
+            )
         })
     }
 
@@ -527,7 +596,10 @@ impl SyncClock {
                 rtt_us,
                 least_us,
             },
-            Stamp::Sync(t) => Stamp::Sync(t - latency),
+            Stamp::Sync { t_us, excess_us } => Stamp::Sync {
+                t_us: t_us - latency,
+                excess_us,
+            },
             Stamp::Receipt(t) if t.saturating_sub(latency) < cut_us => {
                 self.late += 1;
                 Stamp::Late
@@ -593,14 +665,21 @@ impl SyncClock {
             };
         }
         let rtt_us = t_rx_us.saturating_sub(s.t_us);
-        if let Some(least_us) = self.slow_round_trip(cob_id, rtt_us) {
+        let floor = self.note_round_trip(cob_id, rtt_us);
+        if let Some(margin) = self.margin_us(cob_id)
+            && rtt_us > floor.saturating_add(margin)
+        {
+            self.slow += 1;
             return Stamp::SlowRoundTrip {
                 sync_us: s.t_us,
                 rtt_us,
-                least_us,
+                least_us: floor,
             };
         }
-        Stamp::Sync(s.t_us)
+        Stamp::Sync {
+            t_us: s.t_us,
+            excess_us: rtt_us.saturating_sub(floor),
+        }
     }
 }
 
@@ -673,6 +752,7 @@ mod tests {
             t_us,
             device_us: None,
             value,
+            time_u_s: None,
         }
     }
 
@@ -743,6 +823,7 @@ mod sync_tests {
             latency_us: 0,
             round_trip_margin_us: None,
             tpdo_margins_us: Vec::new(),
+            time_u_cob_id: None,
         })
     }
 
@@ -758,10 +839,10 @@ mod sync_tests {
         });
         assert_eq!(c.stamp(ENC, 500, 0), Stamp::Receipt(200), "no SYNC yet");
         c.sent(1000);
-        assert_eq!(c.stamp(ENC, 1400, 0), Stamp::Sync(700));
+        assert_eq!(c.stamp(ENC, 1400, 0).sync_us(), Some(700));
         assert_eq!(
-            c.stamp(ENC, 1400, 700),
-            Stamp::Sync(700),
+            c.stamp(ENC, 1400, 700).sync_us(),
+            Some(700),
             "at the cut: kept"
         );
         assert_eq!(c.stamp(ENC, 1400, 701), Stamp::Late);
@@ -785,10 +866,10 @@ mod sync_tests {
         );
         assert_eq!(c.sent(1000), None, "no counter without sync_counter");
         // Read 340 µs and 410 µs after the SYNC: both take its time.
-        assert_eq!(c.stamp(ENC, 1340, 0), Stamp::Sync(1000));
-        assert_eq!(c.stamp(ACC, 1410, 0), Stamp::Sync(1000));
+        assert_eq!(c.stamp(ENC, 1340, 0).sync_us(), Some(1000));
+        assert_eq!(c.stamp(ACC, 1410, 0).sync_us(), Some(1000));
         c.sent(5000);
-        assert_eq!(c.stamp(ENC, 5200, 0), Stamp::Sync(5000));
+        assert_eq!(c.stamp(ENC, 5200, 0).sync_us(), Some(5000));
     }
 
     /// Without a counter, a TPDO that answers SYNC n but is received after SYNC n+1 went out
@@ -799,10 +880,10 @@ mod sync_tests {
         let mut c = clock(0, Vec::new());
         c.sent(1000);
         c.sent(5000);
-        assert_eq!(c.stamp(ENC, 5100, 0), Stamp::Sync(5000));
+        assert_eq!(c.stamp(ENC, 5100, 0).sync_us(), Some(5000));
         assert_eq!(
-            c.stamp(ENC, 4900, 0),
-            Stamp::Sync(1000),
+            c.stamp(ENC, 4900, 0).sync_us(),
+            Some(1000),
             "received before SYNC 2"
         );
         assert_eq!(c.stamp(ENC, 900, 0), Stamp::Receipt(900), "before any SYNC");
@@ -835,14 +916,14 @@ mod sync_tests {
         };
         let mut c = clock(4, vec![every2]);
         assert_eq!(c.sent(1000), Some(1));
-        assert_eq!(c.stamp(ENC, 1200, 0), Stamp::Sync(1000));
+        assert_eq!(c.stamp(ENC, 1200, 0).sync_us(), Some(1000));
         assert_eq!(c.sent(5000), Some(2));
         // The answer to SYNC 1, read after SYNC 2 went out.
-        assert_eq!(c.stamp(ENC, 5100, 0), Stamp::Sync(1000));
+        assert_eq!(c.stamp(ENC, 5100, 0).sync_us(), Some(1000));
         // Another TPDO (every SYNC, not told by the counter) takes the last SYNC.
-        assert_eq!(c.stamp(ACC, 5100, 0), Stamp::Sync(5000));
+        assert_eq!(c.stamp(ACC, 5100, 0).sync_us(), Some(5000));
         assert_eq!(c.sent(9000), Some(3));
-        assert_eq!(c.stamp(ENC, 9100, 0), Stamp::Sync(9000));
+        assert_eq!(c.stamp(ENC, 9100, 0).sync_us(), Some(9000));
         assert_eq!(c.late(), 0);
     }
 
@@ -856,7 +937,7 @@ mod sync_tests {
         assert_eq!(c.stamp(ENC, 1201, 1200), Stamp::Late);
         // A SYNC exactly at the cut is in the next window: fine.
         c.sent(2000);
-        assert_eq!(c.stamp(ENC, 2300, 2000), Stamp::Sync(2000));
+        assert_eq!(c.stamp(ENC, 2300, 2000).sync_us(), Some(2000));
         assert_eq!(c.late(), 1);
     }
 
@@ -867,7 +948,7 @@ mod sync_tests {
         assert_eq!(c.max_age_us(), 50_000);
         // SYNCs stopped (the link was down): the TPDO is not an answer to the last one.
         assert_eq!(c.stamp(ENC, 51_001, 0), Stamp::Receipt(51_001));
-        assert_eq!(c.stamp(ENC, 51_000, 0), Stamp::Sync(1000));
+        assert_eq!(c.stamp(ENC, 51_000, 0).sync_us(), Some(1000));
         let mut r = SyncClock::new(SyncStamping {
             mode: CanStamp::Receipt,
             period_us: 4000,
@@ -949,41 +1030,45 @@ mod sync_tests {
         };
         let mut c = clock(0, vec![every1]);
         c.sent(1000);
-        assert_eq!(c.stamp(ENC, 1500, 0), Stamp::Sync(1000));
+        assert_eq!(c.stamp(ENC, 1500, 0).sync_us(), Some(1000));
         c.sent(5000);
-        assert_eq!(c.stamp(ENC, 5500, 0), Stamp::Sync(5000));
+        assert_eq!(c.stamp(ENC, 5500, 0).sync_us(), Some(5000));
         c.sent(9000);
         // The answer to SYNC 3 (9000) is read after SYNC 4 (13_000) went out.
         c.sent(13_000);
-        assert_eq!(c.stamp(ENC, 13_100, 0), Stamp::Sync(9000), "its own SYNC");
-        assert_eq!(c.stamp(ENC, 13_600, 0), Stamp::Sync(13_000));
+        assert_eq!(
+            c.stamp(ENC, 13_100, 0).sync_us(),
+            Some(9000),
+            "its own SYNC"
+        );
+        assert_eq!(c.stamp(ENC, 13_600, 0).sync_us(), Some(13_000));
         // The answer to SYNC 5 is lost: SYNC 6's answer takes SYNC 5's time (nothing tells them
         // apart), but SYNC 7's is on its own.
         c.sent(17_000);
         c.sent(21_000);
-        assert_eq!(c.stamp(ENC, 21_500, 0), Stamp::Sync(17_000));
+        assert_eq!(c.stamp(ENC, 21_500, 0).sync_us(), Some(17_000));
         c.sent(25_000);
-        assert_eq!(c.stamp(ENC, 25_500, 0), Stamp::Sync(25_000));
+        assert_eq!(c.stamp(ENC, 25_500, 0).sync_us(), Some(25_000));
         // A TPDO not listed takes the last SYNC, as before.
         c.sent(29_000);
         c.sent(33_000);
-        assert_eq!(c.stamp(ACC, 33_100, 0), Stamp::Sync(33_000));
-        assert_eq!(c.stamp(ENC, 33_200, 0), Stamp::Sync(29_000));
-        assert_eq!(c.stamp(ENC, 33_300, 0), Stamp::Sync(33_000));
+        assert_eq!(c.stamp(ACC, 33_100, 0).sync_us(), Some(33_000));
+        assert_eq!(c.stamp(ENC, 33_200, 0).sync_us(), Some(29_000));
+        assert_eq!(c.stamp(ENC, 33_300, 0).sync_us(), Some(33_000));
         // A stalled reader: the answers to SYNCs 11, 12 and 13 read together after SYNC 13.
         c.sent(37_000);
         c.sent(41_000);
         c.sent(45_000);
-        assert_eq!(c.stamp(ENC, 45_100, 0), Stamp::Sync(37_000));
-        assert_eq!(c.stamp(ENC, 45_100, 0), Stamp::Sync(41_000));
-        assert_eq!(c.stamp(ENC, 45_100, 0), Stamp::Sync(45_000));
+        assert_eq!(c.stamp(ENC, 45_100, 0).sync_us(), Some(37_000));
+        assert_eq!(c.stamp(ENC, 45_100, 0).sync_us(), Some(41_000));
+        assert_eq!(c.stamp(ENC, 45_100, 0).sync_us(), Some(45_000));
         // A node that answers more than a period late, every time: nothing tells it from lost
         // frames; every other frame takes the SYNC before the last.
         c.sent(49_000);
         c.sent(53_000);
-        assert_eq!(c.stamp(ENC, 53_100, 0), Stamp::Sync(49_000));
+        assert_eq!(c.stamp(ENC, 53_100, 0).sync_us(), Some(49_000));
         c.sent(57_000);
-        assert_eq!(c.stamp(ENC, 57_100, 0), Stamp::Sync(57_000));
+        assert_eq!(c.stamp(ENC, 57_100, 0).sync_us(), Some(57_000));
     }
 
     fn margin_clock(margin_us: Option<u64>, tpdos: Vec<TpdoSync>) -> SyncClock {
@@ -1004,18 +1089,18 @@ mod sync_tests {
         let mut c = margin_clock(Some(1000), Vec::new());
         c.sent(10_000);
         // The first round trip (600 µs) is the least so far: kept.
-        assert_eq!(c.stamp(ENC, 10_600, 0), Stamp::Sync(10_000));
+        assert_eq!(c.stamp(ENC, 10_600, 0).sync_us(), Some(10_000));
         assert_eq!(c.least_round_trip_us(ENC), Some(600));
         c.sent(14_000);
         // 400 µs: a new least, kept; 1400 µs = least + margin: kept (not beyond).
-        assert_eq!(c.stamp(ENC, 14_400, 0), Stamp::Sync(14_000));
+        assert_eq!(c.stamp(ENC, 14_400, 0).sync_us(), Some(14_000));
         assert_eq!(
-            c.stamp(ACC, 15_400, 0),
-            Stamp::Sync(14_000),
+            c.stamp(ACC, 15_400, 0).sync_us(),
+            Some(14_000),
             "ACC's own least"
         );
         c.sent(18_000);
-        assert_eq!(c.stamp(ENC, 19_400, 0), Stamp::Sync(18_000));
+        assert_eq!(c.stamp(ENC, 19_400, 0).sync_us(), Some(18_000));
         c.sent(22_000);
         // 1401 µs: beyond the least (400) by more than the margin.
         assert_eq!(
@@ -1027,7 +1112,7 @@ mod sync_tests {
             }
         );
         // The accelerometer's least is its own (1400 µs): 2300 µs is within its margin.
-        assert_eq!(c.stamp(ACC, 24_300, 0), Stamp::Sync(22_000));
+        assert_eq!(c.stamp(ACC, 24_300, 0).sync_us(), Some(22_000));
         assert_eq!(c.least_round_trip_us(ACC), Some(1400));
         assert_eq!((c.slow_round_trips(), c.late()), (1, 0));
         // A late one is late (dropped for its window), not judged for its round trip.
@@ -1042,9 +1127,9 @@ mod sync_tests {
     fn without_a_margin_no_round_trip_is_rejected() {
         let mut c = margin_clock(None, Vec::new());
         c.sent(1000);
-        assert_eq!(c.stamp(ENC, 1100, 0), Stamp::Sync(1000));
+        assert_eq!(c.stamp(ENC, 1100, 0).sync_us(), Some(1000));
         c.sent(5000);
-        assert_eq!(c.stamp(ENC, 8900, 0), Stamp::Sync(5000));
+        assert_eq!(c.stamp(ENC, 8900, 0).sync_us(), Some(5000));
         assert_eq!(c.slow_round_trips(), 0);
         let mut r = SyncClock::new(SyncStamping {
             mode: CanStamp::Receipt,
@@ -1072,7 +1157,7 @@ mod sync_tests {
         for margin in [Some(1000), None] {
             let mut c = margin_clock(margin, vec![every1]);
             c.sent(1000);
-            assert_eq!(c.stamp(ENC, 1300, 0), Stamp::Sync(1000));
+            assert_eq!(c.stamp(ENC, 1300, 0).sync_us(), Some(1000));
             c.sent(5000);
             // The answer to SYNC 2 (5000) read late, after SYNC 3 (9000): its own SYNC, and
             // too slow.
@@ -1108,12 +1193,12 @@ mod sync_tests {
                     assert_eq!(c.slow_round_trips(), 2);
                 }
                 None => {
-                    assert_eq!(slow, Stamp::Sync(5000));
-                    assert_eq!(skipping, Stamp::Sync(13_000));
+                    assert_eq!(slow.sync_us(), Some(5000));
+                    assert_eq!(skipping.sync_us(), Some(13_000));
                     assert_eq!(c.slow_round_trips(), 0);
                 }
             }
-            assert_eq!(next, Stamp::Sync(17_000), "{margin:?}");
+            assert_eq!(next.sync_us(), Some(17_000), "{margin:?}");
             // A burst read together after a stall: each its own SYNC, none skipped.
             c.sent(21_000);
             c.sent(25_000);
@@ -1124,7 +1209,7 @@ mod sync_tests {
                     (Some(_), Stamp::SlowRoundTrip { sync_us, .. }) => {
                         assert_eq!(sync_us, want, "rejected for its round trip only")
                     }
-                    (_, got) => assert_eq!(got, Stamp::Sync(want), "{margin:?}"),
+                    (_, got) => assert_eq!(got.sync_us(), Some(want), "{margin:?}"),
                 }
             }
         }
@@ -1146,7 +1231,10 @@ mod sync_tests {
         // 300–700 µs, and one of 50 µs among them.
         for k in 0..200u64 {
             let rtt = if k == 100 { 50 } else { 300 + (k * 37) % 400 };
-            assert!(matches!(answer(&mut c, rtt), Stamp::Sync(_)), "{k}: {rtt}");
+            assert!(
+                matches!(answer(&mut c, rtt), Stamp::Sync { .. }),
+                "{k}: {rtt}"
+            );
         }
         let floor = c.least_round_trip_us(ENC).unwrap();
         assert!((300..=330).contains(&floor), "floor {floor} µs");
@@ -1162,7 +1250,98 @@ mod sync_tests {
         }
         let floor = c.least_round_trip_us(ENC).unwrap();
         assert!((1300..=1330).contains(&floor), "floor {floor} µs");
-        assert!(matches!(answer(&mut c, 1700), Stamp::Sync(_)));
+        assert!(matches!(answer(&mut c, 1700), Stamp::Sync { .. }));
+    }
+
+    /// A TPDO that takes its SYNC's time carries its round trip's excess over the floor of
+    /// its COB-ID's latest round trips (this one included), with or without the check; the
+    /// encoder's (and only its) excess gives its samples a shift and a u.
+    #[test]
+    fn a_sync_stamp_carries_its_round_trips_excess_over_the_floor() {
+        for margin in [None, Some(2000)] {
+            let mut c = SyncClock::new(SyncStamping {
+                mode: CanStamp::Sync,
+                period_us: 4000,
+                latency_us: 50,
+                round_trip_margin_us: margin,
+                time_u_cob_id: Some(ENC),
+                ..SyncStamping::default()
+            });
+            let mut t = 0;
+            // 300 µs round trips, then one of 700 µs and one of 1900 µs.
+            for k in 0..40u64 {
+                t += 4000;
+                c.sent(t);
+                let want = t - 50;
+                let rtt = 300 + (k % 4) * 10;
+                let excess = rtt - 300;
+                assert_eq!(
+                    c.stamp(ENC, t + rtt, 0),
+                    Stamp::Sync {
+                        t_us: want,
+                        excess_us: excess
+                    },
+                    "{k}"
+                );
+            }
+            for rtt in [700, 1900] {
+                t += 4000;
+                c.sent(t);
+                assert_eq!(
+                    c.stamp(ENC, t + rtt, 0),
+                    Stamp::Sync {
+                        t_us: t - 50,
+                        excess_us: rtt - 300
+                    }
+                );
+            }
+            // The first frame of another COB-ID is its own floor.
+            assert_eq!(
+                c.stamp(ACC, t + 2500, 0),
+                Stamp::Sync {
+                    t_us: t - 50,
+                    excess_us: 0
+                }
+            );
+        }
+        let c = SyncClock::new(SyncStamping {
+            time_u_cob_id: Some(ENC),
+            ..SyncStamping::default()
+        });
+        let (shift, u) = c.round_trip_time(ENC, 1000).unwrap();
+        assert_eq!(shift, 350);
+        assert!((u - 2.7e-4).abs() < 1e-12, "{u}");
+        assert_eq!(c.round_trip_time(ENC, 0), Some((0, 0.0)));
+        assert_eq!(c.round_trip_time(ACC, 1000), None);
+        let off = SyncClock::new(SyncStamping::default());
+        assert_eq!(off.round_trip_time(ENC, 1000), None);
+    }
+
+    /// The encoder's sample's time uncertainty reaches its window's row, and no other
+    /// channel's does (only the encoder has the field).
+    #[test]
+    fn the_encoders_time_u_reaches_its_row() {
+        let mut st = SampleStore::new([50_000; 4], 1_000_000);
+        let sample = |channel, t_us, time_u_s| Sample {
+            channel,
+            t_us,
+            device_us: None,
+            value: 1.0,
+            time_u_s,
+        };
+        assert!(st.push(sample(Channel::Encoder, 1000, Some(2e-5))));
+        assert!(st.push(sample(Channel::Tangential, 1000, Some(9e-5))));
+        assert!(st.push(sample(Channel::Encoder, 2000, None)));
+        assert!(st.push(sample(Channel::Centripetal, 3000, Some(9e-5))));
+        let (rows, _) = st.rows(0, 5000);
+        assert_eq!(rows.len(), 3);
+        assert_eq!(
+            (rows[0].encoder, rows[0].encoder_time_u),
+            (Some(1.0), Some(2e-5))
+        );
+        assert_eq!(rows[0].accel_tangential, Some(1.0));
+        assert_eq!(rows[1].encoder_time_u, None);
+        assert_eq!(rows[2].encoder_time_u, None);
     }
 
     /// A COB-ID with a margin of its own (the encoder's) is judged by it, the others by the
@@ -1177,8 +1356,8 @@ mod sync_tests {
             ..SyncStamping::default()
         });
         c.sent(1000);
-        assert_eq!(c.stamp(ENC, 1100, 0), Stamp::Sync(1000));
-        assert_eq!(c.stamp(ACC, 1100, 0), Stamp::Sync(1000));
+        assert_eq!(c.stamp(ENC, 1100, 0).sync_us(), Some(1000));
+        assert_eq!(c.stamp(ACC, 1100, 0).sync_us(), Some(1000));
         c.sent(5000);
         // 700 µs above the least: beyond the encoder's 500 µs, within the global 2 ms.
         assert_eq!(
@@ -1189,9 +1368,13 @@ mod sync_tests {
                 least_us: 100
             }
         );
-        assert_eq!(c.stamp(ACC, 5800, 0), Stamp::Sync(5000));
+        assert_eq!(c.stamp(ACC, 5800, 0).sync_us(), Some(5000));
         c.sent(9000);
-        assert_eq!(c.stamp(ENC, 9600, 0), Stamp::Sync(9000), "500 µs: within");
+        assert_eq!(
+            c.stamp(ENC, 9600, 0).sync_us(),
+            Some(9000),
+            "500 µs: within"
+        );
         let mut off = SyncClock::new(SyncStamping {
             mode: CanStamp::Sync,
             period_us: 4000,
@@ -1200,9 +1383,9 @@ mod sync_tests {
             ..SyncStamping::default()
         });
         off.sent(1000);
-        assert_eq!(off.stamp(ENC, 1100, 0), Stamp::Sync(1000));
+        assert_eq!(off.stamp(ENC, 1100, 0).sync_us(), Some(1000));
         off.sent(5000);
-        assert_eq!(off.stamp(ENC, 8000, 0), Stamp::Sync(5000));
+        assert_eq!(off.stamp(ENC, 8000, 0).sync_us(), Some(5000));
     }
 
     /// The link's latency shifts the rejected TPDO's SYNC time as it shifts a kept one's.
@@ -1216,7 +1399,7 @@ mod sync_tests {
             ..SyncStamping::default()
         });
         c.sent(1000);
-        assert_eq!(c.stamp(ENC, 1200, 0), Stamp::Sync(700));
+        assert_eq!(c.stamp(ENC, 1200, 0).sync_us(), Some(700));
         c.sent(5000);
         assert_eq!(
             c.stamp(ENC, 5701, 0),

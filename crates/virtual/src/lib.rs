@@ -152,6 +152,7 @@ fn can_table(
             "latency_s",
             "round_trip_margin_s",
             "encoder_round_trip_margin_s",
+            "encoder_time_u",
         ];
         c.extend(pick(given, &keys));
     }

@@ -53,14 +53,19 @@ pub(crate) fn load(config: &Path, input: &Path) -> anyhow::Result<(BenchConfig, 
     Ok((config, rows))
 }
 
-/// [`load`] as columns: `t` and the configured channels' columns only (every field still
-/// checked), for `estimate`, which cuts its windows' rows from them.
+/// [`load`] as columns: `t`, the configured channels' columns and, with an encoder,
+/// `encoder_time_u` only (every field still checked), for `estimate`, which cuts its windows'
+/// rows from them.
 fn load_columns(config: &Path, input: &Path) -> anyhow::Result<(BenchConfig, SampleColumns)> {
     let config = ratebench_estimator::load_config(config)?;
-    let wanted: Vec<Column> = channels_in_use(&config)
+    let mut wanted: Vec<Column> = channels_in_use(&config)
         .into_iter()
         .map(Column::Channel)
         .collect();
+    // The encoder samples' own time uncertainty, where the file has it.
+    if config.channels.has(Channel::Encoder) {
+        wanted.push(Column::EncoderTimeU);
+    }
     let cols = read_columns(input, &wanted)?;
     if let (Some(first), Some(last)) = (cols.t.first(), cols.t.last()) {
         check_span(input, &config, *first, *last, cols.len())?;

@@ -3,7 +3,7 @@
 use ratebench_core::config::{Checker, ConfigError};
 use ratebench_core::{BenchConfig, Channel};
 
-use super::{CanConfig, MAX_LATENCY_S, ServiceConfig, boot, is_label};
+use super::{CanConfig, EncoderTimeU, MAX_LATENCY_S, ServiceConfig, boot, is_label};
 
 /// `[service.can] round_trip_margin_s`'s default, s.
 pub const DEFAULT_ROUND_TRIP_MARGIN_S: f64 = 2e-3;
@@ -20,6 +20,15 @@ impl CanConfig {
     /// `round_trip_margin_s` in µs, `None` when it is 0 (the check off).
     pub fn round_trip_margin_us(&self) -> Option<u64> {
         (self.round_trip_margin_s > 0.0).then(|| (self.round_trip_margin_s * 1e6).round() as u64)
+    }
+
+    /// The COB-ID whose samples carry a time uncertainty from their round trip: the encoder's
+    /// TPDO1 with `encoder_time_u = "round_trip"`.
+    pub fn time_u_cob_id(&self) -> Option<u16> {
+        match (&self.encoder, self.encoder_time_u) {
+            (Some(e), EncoderTimeU::RoundTrip) => Some(0x180 + u16::from(e.node.get())),
+            _ => None,
+        }
     }
 
     /// The per-COB-ID round-trip margins, µs: the encoder's TPDO1 with
@@ -74,6 +83,15 @@ pub(super) fn check_can(
             "encoder_round_trip_margin_s",
             m,
             &format!("{MIN_ROUND_TRIP_MARGIN_S} to {MAX_ROUND_TRIP_MARGIN_S} s (absent: round_trip_margin_s)"),
+        )?;
+    }
+    if can.encoder_time_u == EncoderTimeU::RoundTrip {
+        cc.check(
+            can.encoder.is_some() && can.stamp == crate::samples::CanStamp::Sync,
+            "encoder_time_u",
+            "\"round_trip\"",
+            "\"off\", or \"round_trip\" with an encoder ([service.can] encoder) stamped by \
+             its SYNC (stamp = \"sync\")",
         )?;
     }
     let n = can.sync_counter;

@@ -142,6 +142,10 @@ fn bad_values_name_their_key() {
             "[service.can]\nencoder_round_trip_margin_s = nan",
             "service.can.encoder_round_trip_margin_s",
         ),
+        (
+            "[service.can]\nencoder_time_u = \"round_trip\"\nstamp = \"receipt\"\nencoder = { node = 5 }",
+            "service.can.encoder_time_u",
+        ),
         ("[service.can]\nlatency_s = -1e-4", "service.can.latency_s"),
         (
             "[[service.serial]]\npath = \"/dev/x\"\nlatency_s = inf",
@@ -311,6 +315,25 @@ fn can_stamping_keys_reach_the_dispatcher() {
     let m = settings("[service.can]\nround_trip_margin_s = 0.0035").unwrap();
     let d = crate::links::CanDispatch::from_settings(&m).unwrap();
     assert_eq!(d.stamping.round_trip_margin_us, Some(3500));
+    // The encoder's own time uncertainty: off by default; "round_trip" for its TPDO1.
+    assert_eq!(d.stamping.time_u_cob_id, None);
+    let u =
+        settings("[service.can]\nencoder = { node = 5 }\nencoder_time_u = \"round_trip\"").unwrap();
+    let d = crate::links::CanDispatch::from_settings(&u).unwrap();
+    assert_eq!(d.stamping.time_u_cob_id, Some(0x185));
+    // A recording made before it: none.
+    assert_eq!(d.with_time_u(false).stamping.time_u_cob_id, None);
+    let e = settings("[service.can]\nencoder_time_u = \"always\"")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("always") && e.contains("round_trip"), "{e}");
+    let e = settings("[service.can]\nencoder_time_u = \"round_trip\"")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("encoder_time_u") && e.contains("an encoder"),
+        "{e}"
+    );
     let e = settings("[service.can]\nstamp = \"later\"")
         .unwrap_err()
         .to_string();

@@ -28,7 +28,9 @@
 //!   its samples were stamped, `"sync"` or `"receipt"`; a recording without it was stamped on
 //!   receipt), `round_trip_margin_us` (with a CAN link whose `round_trip_margin_s` is not 0:
 //!   the margin over the least round trip beyond which a TPDO was rejected; a recording
-//!   without it rejected none for its round trip), `window_lag_us` (how long before it was cut each window of `estimates.csv`
+//!   without it rejected none for its round trip), `encoder_time_u` (`"round_trip"` where
+//!   the encoder's samples carried a time uncertainty from their TPDO's round trip,
+//!   `[service.can] encoder_time_u`; absent: they carried none), `window_lag_us` (how long before it was cut each window of `estimates.csv`
 //!   ended, `[service.estimator] window_lag_s`; a recording without it had no lag: replay
 //!   finds the window cut before each input from the window ends and this lag), and
 //!   `finished = false`; at a clean end `finished = true` and how many entries
@@ -87,7 +89,7 @@ use ratebench_core::utc::format_utc_us as utc;
 use ratebench_estimator::{EstimatesWriter, WindowEstimate};
 use socketcan::CanFrame;
 
-use crate::config::Settings;
+use crate::config::{EncoderTimeU, Settings};
 use crate::error::ServiceError;
 use crate::samples::CanStamp;
 
@@ -289,10 +291,10 @@ fn write_atomic(path: &Path, text: &str) -> Result<(), ServiceError> {
 fn meta_text(
     source: &Path,
     epoch_unix_us: u64,
-    can_stamps: Option<(CanStamp, Option<u64>)>,
+    can_stamps: Option<(CanStamp, Option<u64>, EncoderTimeU)>,
     window_lag_us: u64,
 ) -> String {
-    let stamps = can_stamps.map_or(String::new(), |(s, margin)| {
+    let stamps = can_stamps.map_or(String::new(), |(s, margin, time_u)| {
         let margin = margin.map_or(String::new(), |m| {
             format!(
                 "# TPDOs whose round trip from their SYNC exceeded the least seen by more than\n\
@@ -300,9 +302,18 @@ fn meta_text(
                  round_trip_margin_us = {m}\n"
             )
         });
+        let time_u = match time_u {
+            EncoderTimeU::Off => String::new(),
+            u => format!(
+                "# The encoder's samples carried a time uncertainty from their TPDO's round trip\n\
+                 # ([service.can] encoder_time_u).\n\
+                 encoder_time_u = \"{}\"\n",
+                u.name()
+            ),
+        };
         format!(
             "# CAN samples stamped by the SYNC they answer (\"sync\") or on receipt.\n\
-             can_stamps = \"{}\"\n{margin}",
+             can_stamps = \"{}\"\n{margin}{time_u}",
             s.name()
         )
     });
@@ -369,7 +380,7 @@ impl Recorder {
             .service
             .can
             .as_ref()
-            .map(|c| (c.stamp, c.round_trip_margin_us()));
+            .map(|c| (c.stamp, c.round_trip_margin_us(), c.encoder_time_u));
         write_atomic(
             &dir.join(META_TOML),
             &meta_text(&source, epoch_unix_us, stamps, settings.window_lag_us()),

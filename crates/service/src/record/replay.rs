@@ -65,6 +65,9 @@ struct Meta {
     /// The margin over the least round trip beyond which a TPDO was rejected
     /// (`round_trip_margin_us`; absent: none was, as before the check).
     round_trip_margin_us: Option<u64>,
+    /// Whether the encoder's samples carried a time uncertainty from their round trip
+    /// (`encoder_time_u = "round_trip"`; absent: `"off"`, as before it).
+    encoder_time_u: bool,
 }
 
 fn read_meta(dir: &Path, notes: &mut Vec<String>) -> Result<Meta, ServiceError> {
@@ -83,6 +86,7 @@ fn read_meta(dir: &Path, notes: &mut Vec<String>) -> Result<Meta, ServiceError> 
                 can_stamps: CanStamp::Receipt,
                 window_lag_us: 0,
                 round_trip_margin_us: None,
+                encoder_time_u: false,
             });
         }
         Err(e) => return Err(rec_err(&path, e)),
@@ -111,6 +115,19 @@ fn read_meta(dir: &Path, notes: &mut Vec<String>) -> Result<Meta, ServiceError> 
         epoch_unix_us: uint("epoch_unix_us")?.unwrap_or(0),
         window_lag_us: uint("window_lag_us")?.unwrap_or(0),
         round_trip_margin_us: uint("round_trip_margin_us")?,
+        encoder_time_u: match t.get("encoder_time_u") {
+            None => false,
+            Some(v) => match v.as_str() {
+                Some("round_trip") => true,
+                Some("off") => false,
+                _ => {
+                    return Err(rec_err(
+                        &path,
+                        format!("`encoder_time_u` = {v}: expected \"round_trip\" or \"off\""),
+                    ));
+                }
+            },
+        },
         can_stamps: match t.get("can_stamps") {
             None => CanStamp::Receipt,
             Some(v) => match v.as_str() {
@@ -144,7 +161,7 @@ fn to_us(s: &str) -> Option<u64> {
 
 /// How a recording's CAN samples were stamped, and the round-trip margin they were judged by
 /// (µs; `None`, none).
-type Stamping = (CanStamp, Option<u64>);
+type Stamping = (CanStamp, Option<u64>, bool);
 
 /// The recorded window ends in the order they were cut, and the lag they were cut with, µs:
 /// what [`cut_before`] needs.
@@ -213,7 +230,7 @@ fn read_serial(
 fn read_can(
     dir: &Path,
     settings: &Settings,
-    (link, epoch_unix_us, (mode, margin), cuts): (&str, u64, Stamping, Cuts<'_>),
+    (link, epoch_unix_us, (mode, margin, time_u), cuts): (&str, u64, Stamping, Cuts<'_>),
     (samples, rejected): (&mut Vec<Sample>, &mut Vec<(Channel, u64)>),
     notes: &mut Vec<String>,
 ) -> Result<InputEnd, ServiceError> {
@@ -222,7 +239,8 @@ fn read_can(
     let complete = open_complete(&path)?;
     let mut dispatch = CanDispatch::from_settings(settings)?
         .with_mode(mode)
-        .with_round_trip_margin(margin);
+        .with_round_trip_margin(margin)
+        .with_time_u(time_u);
     let mut clock = SyncClock::new(dispatch.stamping.clone());
     let mut reader = ratebench_candump::Reader::<_, CanFrame>::new(complete.reader);
     let mut last = 0;
@@ -352,7 +370,11 @@ pub fn replay(
         settings,
         (
             meta.epoch_unix_us,
-            (meta.can_stamps, meta.round_trip_margin_us),
+            (
+                meta.can_stamps,
+                meta.round_trip_margin_us,
+                meta.encoder_time_u,
+            ),
             (&window_ends, meta.window_lag_us),
         ),
         &mut notes,

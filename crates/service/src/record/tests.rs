@@ -889,3 +889,169 @@ async fn a_bad_gyro_sample_is_counted_in_its_window_and_replays() {
     assert!(r.differing > 0, "{r:?}");
     std::fs::write(&est, &recorded).unwrap();
 }
+
+/// The windows an estimator was given: their bounds and rows, in order.
+type SeenWindows =
+    std::sync::Arc<std::sync::Mutex<Vec<(f64, f64, Vec<ratebench_core::SampleRow>)>>>;
+
+/// An estimator that notes the windows it is given, then asks `inner`.
+struct Spy {
+    inner: Box<dyn ratebench_estimator::RateEstimator>,
+    seen: SeenWindows,
+}
+
+impl ratebench_estimator::RateEstimator for Spy {
+    fn name(&self) -> &'static str {
+        self.inner.name()
+    }
+
+    fn estimate(
+        &mut self,
+        t_start: f64,
+        t_end: f64,
+        rows: &[ratebench_core::SampleRow],
+    ) -> ratebench_estimator::WindowEstimate {
+        self.seen
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .push((t_start, t_end, rows.to_vec()));
+        self.inner.estimate(t_start, t_end, rows)
+    }
+
+    fn rejections(&self) -> ratebench_estimator::Rejections {
+        self.inner.rejections()
+    }
+}
+
+/// The encoder's own time uncertainty from each TPDO's round trip (issue 14) replays bit for
+/// bit: on the real-time test bench the round trips vary with the host's scheduling, and the
+/// rows replay gives the estimator (their stamps, moved by part of the excess, and their
+/// `encoder_time_u`) are the very rows the live run gave it, bit for bit; `meta.toml` says
+/// the u was on, and the recording replayed as if it was off gives other rows and estimates.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn round_trip_time_uncertainties_replay_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = crate::testbench::BENCH.replace(
+        "[service.can]\n",
+        "[service.can]\nsync_rate_hz = 500\nencoder_time_u = \"round_trip\"\n",
+    );
+    let b = BenchConfig::from_toml(&text, "test.toml", Path::new("/")).unwrap();
+    let mut s = Settings::from_bench(b).unwrap();
+    s.profile = ratebench_core::profile::Profile::constant(0.3);
+    let bench = crate::testbench::Bench::new();
+    bench.start();
+    let live: SeenWindows = Default::default();
+    let spy = Spy {
+        inner: bench.estimator(),
+        seen: live.clone(),
+    };
+    run_recording_with(
+        dir.path(),
+        &s,
+        (bench.links(&s), Box::new(spy)),
+        &text,
+        1500,
+    )
+    .await;
+    assert_eq!(
+        meta_value(dir.path(), "encoder_time_u").and_then(|v| v.as_str().map(String::from)),
+        Some("round_trip".into())
+    );
+    replays_bit_for_bit(dir.path(), &s, &bench);
+    let replay_rows = |meta: Option<&str>| {
+        let seen: SeenWindows = Default::default();
+        let spy = Spy {
+            inner: bench.estimator(),
+            seen: seen.clone(),
+        };
+        let kept = std::fs::read_to_string(dir.path().join(META_TOML)).unwrap();
+        if let Some(m) = meta {
+            std::fs::write(dir.path().join(META_TOML), m).unwrap();
+        }
+        let r = replay(dir.path(), &s, Box::new(spy), Vec::new()).unwrap();
+        std::fs::write(dir.path().join(META_TOML), kept).unwrap();
+        let seen = seen.lock().unwrap().clone();
+        (r, seen)
+    };
+    let (r, replayed) = replay_rows(None);
+    assert_eq!(r.differing, 0, "{r:?}");
+    let live = live.lock().unwrap().clone();
+    // The live run gave the estimator the certified windows (and no other); replay gives
+    // the same ones, with the same rows, bit for bit.
+    let bits = |w: &[(f64, f64, Vec<ratebench_core::SampleRow>)]| -> Vec<Vec<u64>> {
+        w.iter()
+            .map(|(a, b, rows)| {
+                let mut v = vec![a.to_bits(), b.to_bits()];
+                for r in rows {
+                    v.push(r.t.to_bits());
+                    v.extend(
+                        [
+                            r.gyro,
+                            r.accel_tangential,
+                            r.accel_centripetal,
+                            r.encoder,
+                            r.encoder_time_u,
+                        ]
+                        .map(|x| x.map_or(u64::MAX, f64::to_bits)),
+                    );
+                }
+                v
+            })
+            .collect()
+    };
+    assert!(live.len() > 200, "{} windows", live.len());
+    assert_eq!(live.len(), replayed.len());
+    assert!(bits(&live) == bits(&replayed), "the rows differ");
+    // Every encoder row carries a u, the u varies with the round trip, and no other row has one.
+    let enc: Vec<f64> = live
+        .iter()
+        .flat_map(|w| w.2.iter())
+        .filter(|r| r.encoder.is_some())
+        .map(|r| r.encoder_time_u.expect("an encoder row's u"))
+        .collect();
+    assert!(
+        live.iter()
+            .flat_map(|w| w.2.iter())
+            .all(|r| r.encoder.is_some() || r.encoder_time_u.is_none())
+    );
+    let mut distinct: Vec<u64> = enc.iter().map(|u| u.to_bits()).collect();
+    distinct.sort_unstable();
+    distinct.dedup();
+    let max = enc.iter().copied().fold(0.0, f64::max);
+    println!(
+        "{} encoder rows, {} distinct u, up to {max:e} s",
+        enc.len(),
+        distinct.len()
+    );
+    assert!(enc.len() > 300, "{} encoder rows", enc.len());
+    assert!(
+        distinct.len() >= 5,
+        "the round trips did not vary: {distinct:?}"
+    );
+    assert!(enc.iter().all(|u| u.is_finite() && *u >= 0.0));
+    // Replayed as if the u was off: no u, the stamps the SYNCs', other estimates.
+    let m = std::fs::read_to_string(dir.path().join(META_TOML)).unwrap();
+    let off: String = m
+        .lines()
+        .filter(|l| !l.starts_with("encoder_time_u"))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    assert_ne!(off, m);
+    let (r, rows_off) = replay_rows(Some(&off));
+    assert!(
+        rows_off
+            .iter()
+            .flat_map(|w| w.2.iter())
+            .all(|r| r.encoder_time_u.is_none())
+    );
+    assert!(bits(&rows_off) != bits(&live), "the shift changed no stamp");
+    assert!(r.differing > 0, "the u and shift change no estimate: {r:?}");
+    // A bad value in meta.toml is an error naming the key.
+    let bad = m.replace(
+        "encoder_time_u = \"round_trip\"",
+        "encoder_time_u = \"maybe\"",
+    );
+    let e = replay_with_meta(dir.path(), &bad, &s, &bench).unwrap_err();
+    std::fs::write(dir.path().join(META_TOML), &m).unwrap();
+    assert!(e.to_string().contains("encoder_time_u"), "{e}");
+}

@@ -285,7 +285,7 @@ impl Reader<'_> {
             }
             (t_us, msg, stamp, arrived)
         };
-        if let Some(Stamp::Sync(t) | Stamp::Receipt(t)) = stamp {
+        if let Some(t) = stamp.and_then(|s| s.time_us()) {
             m.link_stamp_delay
                 .with_label_values(&l)
                 .observe(seconds(arrived.saturating_sub(t)));

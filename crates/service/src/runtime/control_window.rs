@@ -320,6 +320,7 @@ mod tests {
                     t_us,
                     device_us: None,
                     value,
+                    time_u_s: None,
                 };
                 assert!(store.push(s));
             }
