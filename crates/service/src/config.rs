@@ -101,6 +101,7 @@ mod boot;
 mod can;
 
 pub use api::ScpiConfig;
+pub use can::EncoderTimeU;
 
 use ratebench_canopen::NodeId;
 use ratebench_canopen::accel::AccelConfig;
@@ -504,29 +505,6 @@ fn default_kvh_rate() -> f64 {
     1000.0
 }
 
-/// `[service.can] encoder_time_u`: where the encoder's samples' own time uncertainty comes
-/// from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum EncoderTimeU {
-    /// None of their own: the channel's `time_jitter_s` alone.
-    #[default]
-    Off,
-    /// Each TPDO's round trip's excess over the floor
-    /// (`ratebench_service::samples::SyncClock::round_trip_time`).
-    RoundTrip,
-}
-
-impl EncoderTimeU {
-    /// The name in `[service.can] encoder_time_u` and in a recording's `meta.toml`.
-    pub fn name(self) -> &'static str {
-        match self {
-            EncoderTimeU::Off => "off",
-            EncoderTimeU::RoundTrip => "round_trip",
-        }
-    }
-}
-
 /// `[service.can]`: the CAN bus.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -568,9 +546,8 @@ pub struct CanConfig {
     /// more than it suffers from their latch's delay (`docs/config.md`, "Round trips").
     #[serde(default)]
     pub encoder_round_trip_margin_s: Option<f64>,
-    /// Whether the encoder's samples carry a time uncertainty of their own, from their TPDO's
-    /// round trip (`"round_trip"`) or not (`"off"`, the default: `time_jitter_s` alone;
-    /// `docs/config.md`, "Round trips").
+    /// The encoder's samples' own time uncertainty: from their TPDO's round trip
+    /// (`"round_trip"`), or none (`"off"`, the default; `docs/config.md`).
     #[serde(default)]
     pub encoder_time_u: EncoderTimeU,
     /// The CiA 406 encoder node.

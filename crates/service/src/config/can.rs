@@ -3,7 +3,32 @@
 use ratebench_core::config::{Checker, ConfigError};
 use ratebench_core::{BenchConfig, Channel};
 
-use super::{CanConfig, EncoderTimeU, MAX_LATENCY_S, ServiceConfig, boot, is_label};
+use serde::Deserialize;
+
+use super::{CanConfig, MAX_LATENCY_S, ServiceConfig, boot, is_label};
+
+/// `[service.can] encoder_time_u`: where the encoder's samples' own time uncertainty comes
+/// from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EncoderTimeU {
+    /// None of their own: the channel's `time_jitter_s` alone.
+    #[default]
+    Off,
+    /// Each TPDO's round trip's excess over the floor
+    /// (`ratebench_service::samples::SyncClock::round_trip_time`).
+    RoundTrip,
+}
+
+impl EncoderTimeU {
+    /// The name in `[service.can] encoder_time_u` and in a recording's `meta.toml`.
+    pub fn name(self) -> &'static str {
+        match self {
+            EncoderTimeU::Off => "off",
+            EncoderTimeU::RoundTrip => "round_trip",
+        }
+    }
+}
 
 /// `[service.can] round_trip_margin_s`'s default, s.
 pub const DEFAULT_ROUND_TRIP_MARGIN_S: f64 = 2e-3;
@@ -51,23 +76,9 @@ pub(super) fn check_latency(c: &Checker, latency_s: f64) -> Result<(), ConfigErr
     )
 }
 
-/// `[service.can]`: the SYNC rate, the label, nodes that the bench configures, and distinct
-/// node-IDs.
-pub(super) fn check_can(
-    f: &str,
-    can: &CanConfig,
-    service: &ServiceConfig,
-    bench: &BenchConfig,
-) -> Result<(), ConfigError> {
-    let cc = Checker::new(f, "service.can");
-    let s = can.sync_rate_hz;
-    cc.check(
-        s.is_finite() && s >= 1.0 && s <= service.control.rate_hz,
-        "sync_rate_hz",
-        s,
-        "1 Hz to the control rate",
-    )?;
-    check_latency(&cc, can.latency_s)?;
+/// `[service.can]`'s round-trip keys: the margins, and the encoder's time uncertainty (which
+/// needs an encoder stamped by its SYNC).
+fn check_round_trips(cc: &Checker, can: &CanConfig) -> Result<(), ConfigError> {
     let m = can.round_trip_margin_s;
     cc.check(
         m == 0.0 || (MIN_ROUND_TRIP_MARGIN_S..=MAX_ROUND_TRIP_MARGIN_S).contains(&m),
@@ -94,6 +105,27 @@ pub(super) fn check_can(
              its SYNC (stamp = \"sync\")",
         )?;
     }
+    Ok(())
+}
+
+/// `[service.can]`: the SYNC rate, the label, nodes that the bench configures, and distinct
+/// node-IDs.
+pub(super) fn check_can(
+    f: &str,
+    can: &CanConfig,
+    service: &ServiceConfig,
+    bench: &BenchConfig,
+) -> Result<(), ConfigError> {
+    let cc = Checker::new(f, "service.can");
+    let s = can.sync_rate_hz;
+    cc.check(
+        s.is_finite() && s >= 1.0 && s <= service.control.rate_hz,
+        "sync_rate_hz",
+        s,
+        "1 Hz to the control rate",
+    )?;
+    check_latency(&cc, can.latency_s)?;
+    check_round_trips(&cc, can)?;
     let n = can.sync_counter;
     cc.check(
         n == 0 || (2..=240).contains(&n),
