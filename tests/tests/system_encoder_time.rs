@@ -389,6 +389,12 @@ async fn encoder_stamps_against_the_latch_instants() {
     let path = write_bench_files(files.path(), 63).expect("bench files");
     let mut service: toml::Table = ratebench_virtual::DEFAULT_SERVICE.parse().unwrap();
     merge(&mut service, &TEST_TIMEOUTS.parse().unwrap());
+    // The encoder's own time uncertainty, through the virtual bench's pass-through (checked
+    // below), so that the recording says it was on.
+    merge(
+        &mut service,
+        &"[can]\nencoder_time_u = \"round_trip\"\n".parse().unwrap(),
+    );
     if let Ok(m) = std::env::var("RATEBENCH_ROUND_TRIP_MARGIN_S") {
         let over = format!("[can]\nround_trip_margin_s = {m}\n");
         merge(&mut service, &over.parse().unwrap());

@@ -529,13 +529,23 @@ impl SyncClock {
     /// `excess_us` over the floor: how far its stamp moves later, µs, and the standard
     /// uncertainty of the stamp moved, s ([`ROUND_TRIP_SHIFT`], [`ROUND_TRIP_U`]); `None` for
     /// a COB-ID other than [`SyncStamping::time_u_cob_id`] (its stamp stays the SYNC's).
-    /// Integer µs and one product: replay, from the recorded times, gives the same bits.
+    /// The shift is at most half a SYNC period, so that the stamps of TPDOs answering
+    /// successive SYNCs stay in their order (live, the store drops a sample older than its
+    /// channel's newest; replay sorts them); what it falls short by is added to the u in
+    /// quadrature. Integer µs and a few products: replay, from the recorded times, gives the
+    /// same bits.
     pub fn round_trip_time(&self, cob_id: u16, excess_us: u64) -> Option<(u64, f64)> {
         (self.config.time_u_cob_id == Some(cob_id)).then(|| {
-            (
-                excess_us * ROUND_TRIP_SHIFT.0 / ROUND_TRIP_SHIFT.1,
-                ROUND_TRIP_U * excess_us as f64 * 1e-6,
-            )
+            let want = excess_us.saturating_mul(ROUND_TRIP_SHIFT.0) / ROUND_TRIP_SHIFT.1;
+            let shift = want.min(self.config.period_us / 2);
+            let short = (want - shift) as f64;
+            let spread = ROUND_TRIP_U * excess_us as f64;
+            let u = if short > 0.0 {
+                (spread * spread + short * short).sqrt()
+            } else {
+                spread
+            };
+            (shift, u * 1e-6)
         })
     }
 
@@ -1306,12 +1316,21 @@ mod sync_tests {
         }
         let c = SyncClock::new(SyncStamping {
             time_u_cob_id: Some(ENC),
+            period_us: 4000,
             ..SyncStamping::default()
         });
         let (shift, u) = c.round_trip_time(ENC, 1000).unwrap();
         assert_eq!(shift, 350);
         assert!((u - 2.7e-4).abs() < 1e-12, "{u}");
         assert_eq!(c.round_trip_time(ENC, 0), Some((0, 0.0)));
+        // At most half a period (2 ms): 0.35 × 10 ms = 3.5 ms falls 1.5 ms short, added to the
+        // u (2.7 ms) in quadrature.
+        let (shift, u) = c.round_trip_time(ENC, 10_000).unwrap();
+        assert_eq!(shift, 2000);
+        assert!(
+            (u - (2.7e-3f64.powi(2) + 1.5e-3f64.powi(2)).sqrt()).abs() < 1e-12,
+            "{u}"
+        );
         assert_eq!(c.round_trip_time(ACC, 1000), None);
         let off = SyncClock::new(SyncStamping::default());
         assert_eq!(off.round_trip_time(ENC, 1000), None);
