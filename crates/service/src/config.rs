@@ -101,6 +101,7 @@ mod boot;
 mod can;
 
 pub use api::ScpiConfig;
+pub use can::EncoderTimeU;
 
 use ratebench_canopen::NodeId;
 use ratebench_canopen::accel::AccelConfig;
@@ -545,6 +546,10 @@ pub struct CanConfig {
     /// more than it suffers from their latch's delay (`docs/config.md`, "Round trips").
     #[serde(default)]
     pub encoder_round_trip_margin_s: Option<f64>,
+    /// The encoder's samples' own time uncertainty: from their TPDO's round trip
+    /// (`"round_trip"`), or none (`"off"`, the default; `docs/config.md`).
+    #[serde(default)]
+    pub encoder_time_u: EncoderTimeU,
     /// The CiA 406 encoder node.
     #[serde(default)]
     pub encoder: Option<EncoderConfig>,
