@@ -70,7 +70,6 @@
 
 use std::f64::consts::TAU;
 
-use ratebench_core::angle::wrap_pi;
 use ratebench_core::config::{
     BiasModel, Checker, EncoderModel, SensorModel, Sigma, SystematicTable,
 };
@@ -78,6 +77,8 @@ use ratebench_core::{BenchConfig, Channel, ConfigError, SampleRow};
 use serde::Deserialize;
 
 use crate::{ChannelResult, ChannelStatus, EstimatorError, Fused, RateEstimator, WindowEstimate};
+
+mod update;
 
 const N: usize = 7;
 const A: usize = 0;
@@ -572,137 +573,6 @@ impl KalmanEstimator {
             self.encoder_started = false;
             self.all_gated = [0; 4];
             self.resets += 1;
-        }
-    }
-
-    fn update_row(&mut self, row: &SampleRow, dt: f64, stats: &mut [WindowStats; 4]) {
-        let gate_count = |st: &mut WindowStats, rej: &mut u64, res: Option<f64>| match res {
-            Some(g) => {
-                st.used += 1;
-                st.info += g;
-                true
-            }
-            None => {
-                st.gated += 1;
-                *rej += 1;
-                false
-            }
-        };
-        // Gyro.
-        if let (Some(y), Some(s)) = (row.gyro, self.sensors[0]) {
-            let st = &mut stats[Channel::Gyro.index()];
-            st.seen += 1;
-            let mut h = [0.0; N];
-            h[W] = s.gain;
-            h[BG] = 1.0;
-            let nu = y - (s.gain * self.x[W] + s.bias0 + self.x[BG]);
-            let res = self.update(&h, nu, s.r);
-            let st = &mut stats[Channel::Gyro.index()];
-            if gate_count(st, &mut self.rejected[0], res) {
-                st.sum += y;
-            }
-        }
-        // Tangential.
-        if let (Some(a), Some(s)) = (row.accel_tangential, self.sensors[1]) {
-            stats[1].seen += 1;
-            let mut h = [0.0; N];
-            h[E] = s.gain;
-            h[BT] = 1.0;
-            let nu = a - (s.gain * self.x[E] + s.bias0 + self.x[BT]);
-            let res = self.update(&h, nu, s.r);
-            let st = &mut stats[1];
-            if gate_count(st, &mut self.rejected[1], res) {
-                // Trapezoid from the previous accepted sample (rectangle for the first).
-                let (step, incr) = match self.tangential_prev {
-                    Some((t0, a0)) => {
-                        let h = (row.t - t0) / self.osc;
-                        (h, 0.5 * (a0 + a) * h)
-                    }
-                    None => (dt, a * dt),
-                };
-                self.tangential_prev = Some((row.t, a));
-                st.sum += incr;
-                st.sum_dt2 += step * step;
-                st.span += step;
-                st.run_sum += st.sum;
-                st.run_span += st.span;
-            }
-        }
-        // Centripetal (EKF).
-        if let (Some(a), Some(s)) = (row.accel_centripetal, self.sensors[2]) {
-            stats[2].seen += 1;
-            let pww = self.p[W][W];
-            if s.gain.abs() * pww > 0.1 * s.sigma {
-                stats[2].skipped += 1;
-            } else {
-                let w = self.x[W];
-                let mut h = [0.0; N];
-                h[W] = 2.0 * s.gain * w;
-                h[BC] = 1.0;
-                let nu = a - (s.gain * (w * w + pww) + s.bias0 + self.x[BC]);
-                let r = s.r + 2.0 * s.gain * s.gain * pww * pww;
-                let res = self.update(&h, nu, r);
-                let st = &mut stats[2];
-                if gate_count(st, &mut self.rejected[2], res) {
-                    st.sum += a;
-                }
-            }
-        }
-        // Encoder.
-        if let (Some(raw), Some(enc)) = (row.encoder, self.encoder.as_ref()) {
-            stats[3].seen += 1;
-            let z = enc.correct(raw);
-            let w = self.x[W];
-            let mut r = enc.r + enc.jitter_var * w * w;
-            if let Some(u) = row.encoder_time_u {
-                // The reading's own time uncertainty, in quadrature with `time_jitter_s`;
-                // formed as (ω̂·u)² so that at rest an unbounded u adds nothing.
-                r += if u.is_finite() && u >= 0.0 {
-                    (w * u).powi(2)
-                } else {
-                    f64::NAN
-                };
-            }
-            if !r.is_finite() {
-                // A time uncertainty that is not finite or is negative (or one that makes the
-                // variance overflow): the reading cannot be weighed, and is refused like a
-                // non-finite reading (counted with the gated ones).
-                stats[3].gated += 1;
-                self.rejected[3] += 1;
-                return;
-            }
-            if !self.encoder_started {
-                // Diffuse angle prior: the first reading sets the angle.
-                self.x[A] = z;
-                for i in 0..N {
-                    self.p[A][i] = 0.0;
-                    self.p[i][A] = 0.0;
-                }
-                self.p[A][A] = r;
-                self.encoder_started = true;
-                let unwrapped = match self.encoder_last {
-                    Some((_, prev)) => prev + wrap_pi(z - prev),
-                    None => z,
-                };
-                self.encoder_last = Some((row.t, unwrapped));
-                if self.encoder_first.is_none() {
-                    self.encoder_first = Some((row.t, z));
-                }
-                stats[3].used += 1;
-            } else {
-                let mut h = [0.0; N];
-                h[A] = 1.0;
-                let nu = wrap_pi(z - self.x[A]);
-                let res = self.update(&h, nu, r);
-                if gate_count(&mut stats[3], &mut self.rejected[3], res) {
-                    // Unwrap against the previous accepted reading.
-                    let unwrapped = match self.encoder_last {
-                        Some((_, prev)) => prev + wrap_pi(z - prev),
-                        None => z,
-                    };
-                    self.encoder_last = Some((row.t, unwrapped));
-                }
-            }
         }
     }
 }

@@ -161,9 +161,9 @@ pub struct FusionEstimator {
     osc: f64,
     bias_var: [f64; 3],
     anchor: Option<Anchor>,
-    /// The tangential integral's state across windows (`per_channel::TangentialState`; boxed,
+    /// The tangential integral's state across windows (`tangential::TangentialState`; boxed,
     /// its statistics being some 18 kB, and taken out while a window uses it).
-    tan: Option<Box<per_channel::TangentialState>>,
+    tan: Option<Box<tangential::TangentialState>>,
     /// The tangential channel's weight in the previous fused rate.
     prev_tangential_weight: f64,
     /// The previous window's end and its last encoder sample `(t, angle as read, its own

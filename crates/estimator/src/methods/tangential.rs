@@ -375,6 +375,160 @@ fn whole(len: f64, t_nom: f64) -> usize {
     }
 }
 
+/// The tangential integral's state across windows.
+#[derive(Debug, Clone, Default)]
+pub(super) struct TangentialState {
+    /// The previous window's samples `(t, a, weight in the previous integral, s)`.
+    pub(super) carry: Vec<(f64, f64, f64)>,
+    /// The previous integral's gaps between two samples of its own window `(from, Λ̄·T)`, when
+    /// it was used, with what each hid: their errors are shared with this integral's.
+    pub(super) prev: Option<Vec<(f64, f64, f64)>>,
+    /// What gaps hide, from the channel's samples as they come.
+    pub(super) stats: GapStats,
+    /// The span's sample times shifted by half a row period, their weights, and the gaps.
+    pub(super) ts: Vec<f64>,
+    pub(super) w: Vec<f64>,
+    pub(super) w_mean: Vec<f64>,
+    pub(super) gaps: Vec<Gap>,
+    /// The last integral's way across its gaps, noise variance and fallback.
+    pub(super) by_mean: bool,
+    pub(super) v1: f64,
+    pub(super) fallback: f64,
+}
+
+/// The quadrature of one tangential integral: `Σ w`, `Σ w·a`, `Σ w²`, what its gaps hide and
+/// its covariance with the previous integral (the last two channel unit²·s²).
+pub(super) struct Quadrature {
+    pub(super) area: f64,
+    pub(super) swy: f64,
+    pub(super) sw2: f64,
+    pub(super) hidden: f64,
+    pub(super) cross: f64,
+}
+
+impl TangentialState {
+    /// The weights of the span's samples (`span_t`, `span_y`, the first `carried` the previous
+    /// window's) against `tri` (times shifted by `hp`), by the line or by the weighted mean
+    /// (whichever has the smaller variance with its gaps' terms), noise variance `v1`, and
+    /// `prev_gaps` the previous integral's gaps.
+    #[allow(clippy::too_many_arguments)]
+    pub(super) fn quadrature(
+        &mut self,
+        tri: &Triangle,
+        hp: f64,
+        span_t: &[f64],
+        span_y: &[f64],
+        v1: f64,
+        carried: usize,
+        prev_gaps: Option<Vec<(f64, f64, f64)>>,
+    ) -> Quadrature {
+        self.ts.clear();
+        self.ts.extend(span_t.iter().map(|t| t + hp));
+        let t_nom = self.stats.nominal();
+        self.stats.add_span(&self.ts, span_y);
+        weights(tri, &self.ts, t_nom, &mut self.w, &mut self.gaps);
+        // Without a length measured yet: the span's own spread beyond its noise, per sample.
+        let fallback = {
+            let n = span_y.len() as f64;
+            let mean = span_y.iter().sum::<f64>() / n;
+            let var = span_y.iter().map(|y| (y - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+            2.0 * (var - v1).max(0.0)
+        };
+        // Two ways across a gap: the line through its neighbours (`self.w`), or the Λ-weighted
+        // mean of the span's samples (`self.w_mean`, which averages out what varies from
+        // sample to sample). Each with its noise and what its gaps hide, as measured on the
+        // channel's runs; the one with the smaller variance is taken (with no gap, the more
+        // efficient weights).
+        let area: f64 = self.w.iter().sum();
+        let sk: f64 = self.ts.iter().map(|&t| tri.at(t)).sum();
+        self.w_mean.clear();
+        if sk > 0.0 {
+            self.w_mean
+                .extend(self.ts.iter().map(|&t| area * tri.at(t) / sk));
+        }
+        let line_h: f64 = self
+            .gaps
+            .iter()
+            .map(|g| g.scale * g.scale * self.stats.hidden(g.g, g.inside, v1, fallback))
+            .sum();
+        let mean_h: f64 = self
+            .gaps
+            .iter()
+            .map(|g| g.scale * g.scale * self.stats.spread(g.g, v1, fallback))
+            .sum();
+        let sq = |w: &[f64]| w.iter().map(|w| w * w).sum::<f64>();
+        let line_v = v1 * sq(&self.w) + line_h;
+        let mean_v = v1 * sq(&self.w_mean) + mean_h;
+        let by_mean = !self.w_mean.is_empty() && mean_v < line_v;
+        if by_mean {
+            std::mem::swap(&mut self.w, &mut self.w_mean);
+        }
+        let per_gap = |g: &Gap| {
+            if by_mean {
+                self.stats.spread(g.g, v1, fallback)
+            } else {
+                self.stats.hidden(g.g, g.inside, v1, fallback)
+            }
+        };
+        let hidden = if by_mean { mean_h } else { line_h };
+        let (mut swy, mut sw2) = (0.0, 0.0);
+        for (&w, &y) in self.w.iter().zip(span_y) {
+            swy += w * y;
+            sw2 += w * w;
+        }
+        // The previous window's samples were also in the previous integral (with falling
+        // weights), which went into the anchor with the tangential weight; so were the gaps
+        // between them.
+        let cross = prev_gaps.map_or(0.0, |pg| {
+            let noise: f64 = self.carry[..carried]
+                .iter()
+                .zip(&self.w)
+                .map(|(c, w)| c.2 * w)
+                .sum();
+            let gaps: f64 = self
+                .gaps
+                .iter()
+                .filter(|g| g.inside)
+                .filter_map(|g| {
+                    pg.iter()
+                        .find(|p| p.0 == g.from)
+                        .map(|p| p.1 * g.scale * (p.2 * per_gap(g)).sqrt())
+                })
+                .sum();
+            v1 * noise + gaps
+        });
+        self.by_mean = by_mean;
+        self.v1 = v1;
+        self.fallback = fallback;
+        Quadrature {
+            area,
+            swy,
+            sw2,
+            hidden,
+            cross,
+        }
+    }
+
+    /// What a gap hides with the way this integral took.
+    fn per_gap(&self, g: &Gap) -> f64 {
+        if self.by_mean {
+            self.stats.spread(g.g, self.v1, self.fallback)
+        } else {
+            self.stats.hidden(g.g, g.inside, self.v1, self.fallback)
+        }
+    }
+
+    /// This integral's gaps between two samples of its own window (from `t_own` on), with
+    /// what each hid: the next integral shares them.
+    pub(super) fn own_gaps(&self, t_own: f64) -> Vec<(f64, f64, f64)> {
+        self.gaps
+            .iter()
+            .filter(|g| g.inside && g.from >= t_own)
+            .map(|g| (g.from, g.scale, self.per_gap(g)))
+            .collect()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
