@@ -89,6 +89,13 @@ async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
     let rec = tempfile::tempdir().expect("temp dir");
     let mut options = SystemOptions::new(31);
     options.record = Some(rec.path().to_path_buf());
+    // The bounds below are predicted from the bench's config, `time_jitter_s` included; the
+    // encoder's own time uncertainty from each TPDO's round trip (on for the virtual bench)
+    // follows the host's load, which no config predicts, so it is off here. Whether it is
+    // honest against the truth is `system_honesty`'s live test.
+    options
+        .service
+        .push("[can]\nencoder_time_u = \"off\"\n".into());
     let sys = running_at_10_deg_per_s(options).await;
     let before = sys.scrape().await.expect("scrape");
     assert!(

@@ -415,13 +415,12 @@ fn the_split_check_passes_an_honest_run_and_fails_a_dishonest_one() {
 /// `√(us² + se²)`.
 ///
 /// Ignored: ~105 s in real time, and load-sensitive (the virtual bench's CAN time stamps
-/// jitter more on a loaded host); run it with `--ignored --test-threads=1`. Not yet a gate
-/// (issue 14 open): it passed every row twice at load ~4 (encoder RMS(z)/coverage 0.88-1.01/
-/// 0.939-0.968 at 0.01, 1, 10, 100 °/s; fused 1.02-1.12; the accelerometers' random parts
-/// 1.01-1.18), passed once and missed once (tangential at 100 °/s, coverage 0.898) at load
-/// 1.5, and at main's head on 2026-12-17 (load 2.5) missed the encoder at 10 °/s only,
-/// 1.26/0.878: the stamps' jitter grows with the load while `time_jitter_s` is one number
-/// (`devices/bench.toml`). History:
+/// jitter more on a loaded host); run it with `--ignored --test-threads=1`. With a fixed
+/// `time_jitter_s` it missed the encoder at 10 °/s at load 2.5 (1.26/0.878): the stamps' jitter
+/// grows with the load. With each encoder TPDO's own time uncertainty from its round trip
+/// (`[service.can] encoder_time_u = "round_trip"`, `time_jitter_s` 8e-5) it passed every row
+/// at load 2.5-3.7: encoder 1.02/0.947, 0.88/0.970, 0.98/0.953, 0.81/0.974; fused 1.03-1.12;
+/// the accelerometers' random parts 1.00-1.09. History:
 /// - before source time stamps the gyro's RMS(z) was 2.0–4.8; with the IMU's format B device
 ///   time and the CAN samples stamped by their SYNC the fused rate was 1.16/0.905, 1.09/0.930,
 ///   1.12/0.918, 1.42/0.847; the 100 °/s excess was the estimator's reference instant (the mean
