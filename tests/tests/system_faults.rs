@@ -646,14 +646,32 @@ async fn every_sensor_link_gone_quick_stop_within_2_control_cycles() {
         .expect("a fused estimate before the quick stop")
         + ESTIMATE_TIMEOUT_US;
     let t_trigger = t_stale.min(t_old);
+    // The service times a CAN sample by the SYNC it answers (moved later by part of its round
+    // trip), not by its receipt: its channel can go stale up to a round trip before the
+    // receipt-timed trigger. So the earliest trigger takes each TPDO's last SYNC sent before it.
+    let sync_before = |t: u64| {
+        log.iter()
+            .filter(|f| f.sent && std_id(&f.frame) == Some(0x080) && f.t_us <= t)
+            .map(|f| f.t_us)
+            .max()
+            .unwrap_or(t)
+    };
+    let earliest_sample = [
+        last_gyro,
+        sync_before(last_sample[1]),
+        sync_before(last_sample[2]),
+    ];
+    let t_earliest =
+        (earliest_sample.iter().max().copied().unwrap_or(0) + CHANNEL_TIMEOUT_US).min(t_old);
     let late = lateness_us(&log, t_trigger, t_q);
     println!(
-        "last samples {last_sample:?} µs, no channel fresh from {t_stale}, newest estimate too old from {t_old}, quick stop sent {t_q}: {} µs after the trigger (control thread up to {late} µs late)",
+        "last samples {last_sample:?} µs (their SYNCs {earliest_sample:?}), no channel fresh from {t_stale} (at the earliest {t_earliest}), newest estimate too old from {t_old}, quick stop sent {t_q}: {} µs after the trigger (control thread up to {late} µs late)",
         t_q as i64 - t_trigger as i64
     );
     assert!(
-        t_q + PERIOD_US >= t_trigger,
-        "the quick stop went out at {t_q} µs, before its trigger at {t_trigger} µs"
+        t_q + PERIOD_US >= t_earliest,
+        "the quick stop went out at {t_q} µs, before its earliest trigger at {t_earliest} µs \
+         (the CAN samples timed by their SYNC)"
     );
     assert!(
         t_q <= t_trigger + 2 * PERIOD_US + late,
