@@ -52,7 +52,7 @@ use ratebench_core::config::{BiasModel, EncoderModel, SensorModel, Sigma, System
 use crate::laws::ErrorLaw;
 use crate::ml::{
     CubicPrior, LineFit, LocationFit, MlSettings, PolyFit, fit_location, fit_poly_per_sample,
-    fit_poly_with_prior, ls_trend,
+    fit_poly_widened, fit_poly_with_prior, ls_trend,
 };
 
 /// Which flavour of per-channel estimate a method uses.
@@ -652,17 +652,25 @@ impl EncoderChannel {
                 self.law.clone()
             }
         };
-        let fit_laws: Vec<ErrorLaw> = if few || flavour == Flavour::LeastSquares {
-            extra.iter().map(|&x| gaussian(x)).collect()
+        // The ML fit takes the widened laws without building them (`fit_poly_widened`); each
+        // reading's law then has the base law's mean and its variance plus the time variance.
+        let (f, widen) = if few || flavour == Flavour::LeastSquares {
+            let fit_laws: Vec<ErrorLaw> = extra.iter().map(|&x| gaussian(x)).collect();
+            let f = fit_poly_per_sample(&fit_laws, &ts, &al, degree, ml, prior);
+            let widen = misfit_factor_each(&f, &ts, &al, |i| {
+                (fit_laws[i].mean(), fit_laws[i].variance())
+            });
+            (f, widen)
         } else {
-            extra.iter().map(|&x| widened(x)).collect()
+            let f = fit_poly_widened(&self.law, &extra, &ts, &al, degree, ml, prior);
+            let mean = self.law.mean();
+            let widen = misfit_factor_each(&f, &ts, &al, |i| (mean, base_var + extra[i]));
+            (f, widen)
         };
-        let f = fit_poly_per_sample(&fit_laws, &ts, &al, degree, ml, prior);
         let (rate, var) = match over {
             Some(o) => f.mean_derivative_over(o),
             None => f.mean_derivative(),
         };
-        let widen = misfit_factor_each(&f, &fit_laws, &ts, &al);
         let gate_scale = if few && self.gate_chi2 > 0.0 {
             slope_coefficients(&ts, over.unwrap_or(&ts), degree).map_or(1.0, |c| {
                 let laws: Vec<ErrorLaw> = extra.iter().map(|&x| widened(x)).collect();
@@ -946,9 +954,15 @@ fn gaussian_equivalent_scale(terms: &[(f64, f64)], var: f64, gate: f64) -> f64 {
     t * t / (gate * var)
 }
 
-/// [`misfit_factor`] with each reading's own law: the residuals' `χ² = Σ (r_i − μ_i)²/σ_i²`.
-fn misfit_factor_each(f: &PolyFit, laws: &[ErrorLaw], t: &[f64], alpha: &[f64]) -> f64 {
-    let n = t.len().min(alpha.len()).min(laws.len());
+/// [`misfit_factor`] with each reading's own law, `moments(i)` the `(mean, variance)` of reading
+/// `i`'s: the residuals' `χ² = Σ (r_i − μ_i)²/σ_i²`.
+fn misfit_factor_each(
+    f: &PolyFit,
+    t: &[f64],
+    alpha: &[f64],
+    moments: impl Fn(usize) -> (f64, f64),
+) -> f64 {
+    let n = t.len().min(alpha.len());
     let dof = n.saturating_sub(f.p);
     if dof < 3 || !f.converged {
         return 1.0;
@@ -958,8 +972,9 @@ fn misfit_factor_each(f: &PolyFit, laws: &[ErrorLaw], t: &[f64], alpha: &[f64]) 
             let s = (t[i] - f.tbar) / f.h;
             let x = [1.0, s, s * s, s * s * s];
             let p: f64 = (0..f.p).map(|j| x[j] * f.coef[j]).sum();
-            let r = alpha[i] - p - laws[i].mean();
-            r * r / laws[i].variance()
+            let (mean, var) = moments(i);
+            let r = alpha[i] - p - mean;
+            r * r / var
         })
         .sum();
     birge_widening(chi2, dof)

@@ -262,24 +262,60 @@ impl Mixture {
     }
 
     fn eval(&self, e: f64) -> (f64, f64, f64) {
-        // Log-sum-exp over components, with responsibilities r_j.
-        let mut max = f64::NEG_INFINITY;
-        for &(c, m, p) in &self.parts {
-            let z = e - m;
-            max = max.max(c - 0.5 * z * z * p);
-        }
-        let (mut sum, mut s1, mut s2) = (0.0, 0.0, 0.0);
-        for &(c, m, p) in &self.parts {
-            let z = e - m;
-            let w = (c - 0.5 * z * z * p - max).exp();
-            let a = -z * p;
-            sum += w;
-            s1 += w * a;
-            s2 += w * (a * a - p);
-        }
-        let score = s1 / sum;
-        (max + sum.ln(), score, s2 / sum - score * score)
+        mixture_eval(&self.parts, e)
     }
+
+    /// Appends the components of this mixture with every component's variance raised by
+    /// `extra` (> 0 and finite; 0 appends them unchanged) to `out`, in the form
+    /// [`mixture_eval`] reads, and returns that widened law's `(mean, variance)`: the same
+    /// numbers, to the bit, as `ErrorLaw::Mixture(self).widened(extra)` gives, without
+    /// building it.
+    pub(crate) fn push_widened(&self, extra: f64, out: &mut Vec<(f64, f64, f64)>) -> (f64, f64) {
+        if extra == 0.0 {
+            out.extend_from_slice(&self.parts);
+            return mean_variance(self.weights.iter().copied());
+        }
+        // As `Mixture::new` on the widened components (it normalises the weights again).
+        let w = |s: f64| (s * s + extra).sqrt();
+        let total: f64 = self.weights.iter().map(|c| c.0).sum();
+        let widened = self.weights.iter().map(|&(wt, m, s)| (wt / total, m, w(s)));
+        for (wt, m, s) in widened.clone() {
+            out.push((wt.ln() - s.ln() - LN_SQRT_2PI, m, 1.0 / (s * s)));
+        }
+        mean_variance(widened)
+    }
+}
+
+/// `(mean, variance)` of normalised `(weight, mean, sigma)` components, as
+/// [`ErrorLaw::mean`] and [`ErrorLaw::variance`] compute them.
+fn mean_variance(c: impl Iterator<Item = (f64, f64, f64)> + Clone) -> (f64, f64) {
+    let mean: f64 = c.clone().map(|(w, mu, _)| w * mu).sum();
+    let var = c
+        .map(|(w, mu, s)| w * (s * s + (mu - mean) * (mu - mean)))
+        .sum();
+    (mean, var)
+}
+
+/// `(ln p, d ln p/de, d² ln p/de²)` at `e` of the mixture whose components are `parts`, each
+/// `(ln w_j − ln σ_j − ln √(2π), μ_j, 1/σ_j²)`.
+pub(crate) fn mixture_eval(parts: &[(f64, f64, f64)], e: f64) -> (f64, f64, f64) {
+    // Log-sum-exp over components, with responsibilities r_j.
+    let mut max = f64::NEG_INFINITY;
+    for &(c, m, p) in parts {
+        let z = e - m;
+        max = max.max(c - 0.5 * z * z * p);
+    }
+    let (mut sum, mut s1, mut s2) = (0.0, 0.0, 0.0);
+    for &(c, m, p) in parts {
+        let z = e - m;
+        let w = (c - 0.5 * z * z * p - max).exp();
+        let a = -z * p;
+        sum += w;
+        s1 += w * a;
+        s2 += w * (a * a - p);
+    }
+    let score = s1 / sum;
+    (max + sum.ln(), score, s2 / sum - score * score)
 }
 
 /// One of the error laws.

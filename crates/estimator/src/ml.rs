@@ -20,7 +20,9 @@
 // Small dense matrices (at most 4×4) read better indexed than iterated.
 #![allow(clippy::needless_range_loop)]
 
-use crate::laws::ErrorLaw;
+use std::cell::RefCell;
+
+use crate::laws::{ErrorLaw, mixture_eval};
 
 mod joint;
 
@@ -520,19 +522,25 @@ pub struct CubicPrior {
     pub variance: f64,
 }
 
-/// The error laws of a polynomial fit's samples: one for all, or one each.
+/// The error laws of a polynomial fit's samples: one for all, one each, or one mixture each
+/// as a flat table of `k` components a sample (see [`fit_poly_widened`]).
 #[derive(Clone, Copy)]
 enum Laws<'a> {
     One(&'a ErrorLaw),
     Each(&'a [ErrorLaw]),
+    Flat {
+        parts: &'a [(f64, f64, f64)],
+        k: usize,
+    },
 }
 
 impl Laws<'_> {
-    /// Sample `i`'s law.
-    fn at(&self, i: usize) -> &ErrorLaw {
+    /// `(ln p, d ln p/de, d² ln p/de²)` of sample `i`'s law at `e`.
+    fn eval(&self, i: usize, e: f64) -> (f64, f64, f64) {
         match self {
-            Laws::One(l) => l,
-            Laws::Each(ls) => &ls[i],
+            Laws::One(l) => l.eval(e),
+            Laws::Each(ls) => ls[i].eval(e),
+            Laws::Flat { parts, k } => mixture_eval(&parts[i * k..(i + 1) * k], e),
         }
     }
 }
@@ -571,7 +579,7 @@ impl PolyDesign<'_> {
         for i in 0..self.n {
             let x = self.row(i);
             let r = self.residual(i, beta);
-            let (lp, s, c) = self.laws.at(i).eval(r);
+            let (lp, s, c) = self.laws.eval(i, r);
             l += lp;
             for a in 0..p {
                 g[a] -= s * x[a];
@@ -731,6 +739,85 @@ pub fn fit_poly_per_sample(
     prior: Option<CubicPrior>,
 ) -> PolyFit {
     let n = t.len().min(y.len()).min(laws.len());
+    let moments: Vec<(f64, f64)> = laws[..n].iter().map(|l| (l.mean(), l.variance())).collect();
+    let gaussian = laws[..n].iter().all(|l| matches!(l, ErrorLaw::Gaussian(_)));
+    let laws = Laws::Each(&laws[..n]);
+    fit_poly_each(laws, &moments, gaussian, t, y, degree, settings, prior)
+}
+
+/// A flat table of mixture components, `(ln w − ln σ − ln √(2π), μ, 1/σ²)` each, and the
+/// samples' `(mean, variance)`.
+type WidenedTable = (Vec<(f64, f64, f64)>, Vec<(f64, f64)>);
+
+thread_local! {
+    /// The flat component table and the moments of [`fit_poly_widened`], kept across calls
+    /// (windows) so that a fit allocates nothing once they have grown.
+    static WIDENED: RefCell<WidenedTable> =
+        const { RefCell::new((Vec::new(), Vec::new())) };
+}
+
+/// [`fit_poly_per_sample`] with sample `i`'s law `law` widened by `extra[i]`
+/// ([`ErrorLaw::widened`]; 0 leaves it as it is): the same fit, without building a law per
+/// sample. A mixture's widened components go into one flat table reused across calls; other
+/// laws are widened one by one. An `extra` that is negative or not finite makes the fit
+/// fail (not converged), as a law of no finite variance does in [`fit_poly_per_sample`].
+pub fn fit_poly_widened(
+    law: &ErrorLaw,
+    extra: &[f64],
+    t: &[f64],
+    y: &[f64],
+    degree: usize,
+    settings: &MlSettings,
+    prior: Option<CubicPrior>,
+) -> PolyFit {
+    let n = t.len().min(y.len()).min(extra.len());
+    let bad = extra[..n].iter().any(|&x| !(x.is_finite() && x >= 0.0));
+    let ErrorLaw::Mixture(m) = law else {
+        let laws: Option<Vec<ErrorLaw>> = extra[..n]
+            .iter()
+            .map(|&x| {
+                if x == 0.0 {
+                    Some(law.clone())
+                } else {
+                    law.widened(x)
+                }
+            })
+            .collect();
+        return match laws {
+            Some(laws) => fit_poly_per_sample(&laws, t, y, degree, settings, prior),
+            None => fit_poly_per_sample(&[], t, y, degree, settings, prior),
+        };
+    };
+    if bad {
+        return fit_poly_per_sample(&[], t, y, degree, settings, prior);
+    }
+    let k = m.components().len();
+    WIDENED.with_borrow_mut(|(parts, moments)| {
+        parts.clear();
+        moments.clear();
+        for &x in &extra[..n] {
+            moments.push(m.push_widened(x, parts));
+        }
+        let laws = Laws::Flat { parts, k };
+        fit_poly_each(laws, moments, false, t, y, degree, settings, prior)
+    })
+}
+
+/// The fit of [`fit_poly_per_sample`] with the samples' laws `laws` (as many as `moments`),
+/// `moments[i]` the `(mean, variance)` of sample `i`'s law, `gaussian` whether every law is
+/// Gaussian.
+#[allow(clippy::too_many_arguments)]
+fn fit_poly_each(
+    laws: Laws<'_>,
+    moments: &[(f64, f64)],
+    gaussian: bool,
+    t: &[f64],
+    y: &[f64],
+    degree: usize,
+    settings: &MlSettings,
+    prior: Option<CubicPrior>,
+) -> PolyFit {
+    let n = t.len().min(y.len()).min(moments.len());
     let p = degree.clamp(1, 3) + 1;
     let mut fit = PolyFit {
         coef: [0.0; 4],
@@ -742,10 +829,7 @@ pub fn fit_poly_per_sample(
         iterations: 0,
         converged: false,
     };
-    let weights_ok = laws[..n].iter().all(|l| {
-        let v = l.variance();
-        v.is_finite() && v > 0.0
-    });
+    let weights_ok = moments[..n].iter().all(|&(_, v)| v.is_finite() && v > 0.0);
     if n < p || !weights_ok {
         return fit;
     }
@@ -770,16 +854,16 @@ pub fn fit_poly_per_sample(
         tbar,
         h,
         prior,
-        laws: Laws::Each(&laws[..n]),
+        laws,
     };
     fit.mean_tau2 = (0..n).map(|i| d.row(i)[2]).sum::<f64>() / nf;
     // X'WX and the weighted least-squares start, each sample less its law's mean.
     let (mut xtx, mut xty) = ([[0.0; 4]; 4], [0.0; 4]);
     for i in 0..n {
         let x = d.row(i);
-        let law = &laws[i];
-        let w = 1.0 / law.variance();
-        let yi = y[i] - law.mean();
+        let (mean, var) = moments[i];
+        let w = 1.0 / var;
+        let yi = y[i] - mean;
         for a in 0..p {
             xty[a] += w * x[a] * yi;
             for b in 0..p {
@@ -794,7 +878,7 @@ pub fn fit_poly_per_sample(
     let Some(beta) = chol_solve(&xtx, p, &xty) else {
         return fit;
     };
-    if laws[..n].iter().all(|l| matches!(l, ErrorLaw::Gaussian(_))) {
+    if gaussian {
         if let Some(inv) = chol_inverse(&xtx, p) {
             fit.cov = inv;
             fit.converged = true;
@@ -804,9 +888,9 @@ pub fn fit_poly_per_sample(
         return fit;
     }
     // The tolerance is relative to the most precise sample's spread.
-    let scale = laws[..n]
+    let scale = moments[..n]
         .iter()
-        .map(|l| l.variance().sqrt())
+        .map(|&(_, v)| v.sqrt())
         .fold(f64::INFINITY, f64::min);
     newton_poly(&d, &xtx, 1.0, scale, beta, settings, fit)
 }
@@ -839,14 +923,26 @@ fn newton_poly(
             chol_solve(&f, p, &g)
         });
         let Some(step) = step else { break };
-        match backtrack(l, |k| {
+        // The quadratic model's gain, ½·gᵀ·step: where it is below the log-likelihood's
+        // rounding, the ascent test cannot judge the step (it would halve it on noise, up
+        // to 40 evaluations), so the Newton step is taken as it is.
+        let gain = 0.5 * (0..p).map(|j| g[j] * step[j]).sum::<f64>();
+        let noise = 64.0 * f64::EPSILON * (l.abs() + d.n as f64);
+        let search = |k: f64| {
             let mut next = beta;
             for j in 0..p {
                 next[j] += k * step[j];
             }
             let (nl, ng, ni) = d.terms(&next);
             (nl, (next, ng, ni))
-        }) {
+        };
+        let taken = if gain.abs() <= noise {
+            let (nl, rest) = search(1.0);
+            nl.is_finite().then_some((1.0, nl, rest))
+        } else {
+            backtrack(l, search)
+        };
+        match taken {
             Some((k, nl, (next, ng, ni))) => {
                 converged = (0..p).all(|j| (k * step[j]).abs() <= settings.tolerance * scale);
                 (beta, l, g, info) = (next, nl, ng, ni);
