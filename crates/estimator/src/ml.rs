@@ -967,6 +967,7 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
+    use rand_distr::Distribution;
 
     /// Newton on (θ, ln σ) against the golden-section profile search it replaces, on many
     /// seeded windows of N = 100 (and some of 10 and 1000) at d/σ from 0.2 to 10: the same θ
@@ -1110,6 +1111,134 @@ mod tests {
             fit.converged && fit.sigma > 0.0 && fit.variance.is_finite(),
             "{fit:?}"
         );
+    }
+
+    /// A window of 100 encoder-like readings of a cubic with the bench's mixture errors, and
+    /// each reading's time variance at 1 rad/s (80 % 50 µs, 15 % 200 µs, 5 % 1 ms, some 0).
+    fn widened_window(seed: u64) -> (ErrorLaw, Vec<f64>, Vec<f64>, Vec<f64>) {
+        use rand::Rng;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let law = ErrorLaw::mixture(&[(0.8, 0.0, 2e-5), (0.2, 1e-6, 8e-5)]).unwrap();
+        let t: Vec<f64> = (0..100).map(|i| 3.0 + i as f64 * 1e-3).collect();
+        let extra: Vec<f64> = (0..100)
+            .map(|i| {
+                let p: f64 = rng.random();
+                let u: f64 = if i % 17 == 0 {
+                    0.0
+                } else if p < 0.8 {
+                    50e-6
+                } else if p < 0.95 {
+                    200e-6
+                } else {
+                    1e-3
+                };
+                u * u
+            })
+            .collect();
+        let y: Vec<f64> = t
+            .iter()
+            .zip(&extra)
+            .map(|(&t, &x)| {
+                let z: f64 = rand_distr::StandardNormal.sample(&mut rng);
+                let tt = t - 3.05;
+                0.2 + tt + 0.3 * tt * tt + 0.1 * tt * tt * tt + law.sample(&mut rng) + x.sqrt() * z
+            })
+            .collect();
+        (law, t, y, extra)
+    }
+
+    /// The flat table gives the fit of the laws it stands for, to the bit: a mixture widened
+    /// per reading (with and without a cubic prior), and the other laws through the same
+    /// per-reading path; a negative or non-finite variance fails the fit.
+    #[test]
+    fn fit_poly_widened_is_the_fit_of_the_widened_laws() {
+        let settings = MlSettings::default();
+        let prior = Some(CubicPrior {
+            third_derivative: 0.5,
+            variance: 4.0,
+        });
+        for seed in 0..20 {
+            let (law, t, y, extra) = widened_window(seed);
+            let built = |law: &ErrorLaw| -> Vec<ErrorLaw> {
+                extra
+                    .iter()
+                    .map(|&x| {
+                        if x == 0.0 {
+                            law.clone()
+                        } else {
+                            law.widened(x).unwrap()
+                        }
+                    })
+                    .collect()
+            };
+            let gauss = ErrorLaw::gaussian(3e-5).unwrap();
+            let erf = ErrorLaw::erf(2e-5, 1e-5).unwrap();
+            for base in [&law, &gauss, &erf] {
+                for q in [None, prior] {
+                    let flat = fit_poly_widened(base, &extra, &t, &y, 3, &settings, q);
+                    let each = fit_poly_per_sample(&built(base), &t, &y, 3, &settings, q);
+                    assert_eq!(flat, each, "seed {seed} {base:?} {q:?}");
+                    assert!(flat.converged && flat.iterations >= 1, "{flat:?}");
+                }
+            }
+        }
+        let (law, t, y, mut extra) = widened_window(99);
+        for bad in [-1e-12, f64::NAN, f64::INFINITY] {
+            extra[40] = bad;
+            let f = fit_poly_widened(&law, &extra, &t, &y, 3, &settings, None);
+            assert!(!f.converged && f.cov[1][1].is_infinite(), "{bad}: {f:?}");
+        }
+    }
+
+    /// What the solver returns is the maximum to its tolerance: the full Newton step from it
+    /// is within the tolerance, for the shared law and for each reading's own. (The line
+    /// search used to halve steps on the log-likelihood's rounding and take a halved step
+    /// below the tolerance for convergence, its full step up to hundreds of tolerances.)
+    #[test]
+    fn the_poly_fit_ends_within_its_tolerance_of_the_maximum() {
+        let settings = MlSettings::default();
+        let mut worst = 0.0f64;
+        for seed in 0..200 {
+            let (law, t, y, extra) = widened_window(1000 + seed);
+            let laws: Vec<ErrorLaw> = extra.iter().map(|&x| law.widened(x).unwrap()).collect();
+            let shared = law.widened(extra.iter().sum::<f64>() / 100.0).unwrap();
+            for own in [true, false] {
+                let f = if own {
+                    fit_poly_per_sample(&laws, &t, &y, 3, &settings, None)
+                } else {
+                    fit_poly(&shared, &t, &y, 3, false, &settings)
+                };
+                assert!(f.converged, "seed {seed} {own}: {f:?}");
+                let d = PolyDesign {
+                    t: &t,
+                    y: &y,
+                    n: t.len(),
+                    p: 4,
+                    tbar: f.tbar,
+                    h: f.h,
+                    prior: None,
+                    laws: if own {
+                        Laws::Each(&laws)
+                    } else {
+                        Laws::One(&shared)
+                    },
+                };
+                let scale = if own {
+                    laws.iter()
+                        .map(|l| l.variance().sqrt())
+                        .fold(f64::INFINITY, f64::min)
+                } else {
+                    shared.variance().sqrt()
+                };
+                let (_, g, info) = d.terms(&f.coef);
+                let step = chol_solve(&info, 4, &g).unwrap();
+                let r =
+                    step.iter().map(|s| s.abs()).fold(0.0, f64::max) / (settings.tolerance * scale);
+                worst = worst.max(r);
+                assert!(r <= 1.0, "seed {seed} own {own}: full step {r} tolerances");
+            }
+        }
+        println!("largest full Newton step at the result: {worst:.2e} tolerances");
     }
 
     #[test]
