@@ -20,9 +20,12 @@
 // Small dense matrices (at most 4×4) read better indexed than iterated.
 #![allow(clippy::needless_range_loop)]
 
-use crate::laws::ErrorLaw;
+use crate::laws::{ErrorLaw, mixture_eval};
 
+mod each;
 mod joint;
+
+pub use each::{fit_poly_per_sample, fit_poly_widened};
 
 use joint::fit_erf_joint;
 #[cfg(test)]
@@ -520,19 +523,25 @@ pub struct CubicPrior {
     pub variance: f64,
 }
 
-/// The error laws of a polynomial fit's samples: one for all, or one each.
+/// The error laws of a polynomial fit's samples: one for all, one each, or one mixture each
+/// as a flat table of `k` components a sample (see [`fit_poly_widened`]).
 #[derive(Clone, Copy)]
 enum Laws<'a> {
     One(&'a ErrorLaw),
     Each(&'a [ErrorLaw]),
+    Flat {
+        parts: &'a [(f64, f64, f64)],
+        k: usize,
+    },
 }
 
 impl Laws<'_> {
-    /// Sample `i`'s law.
-    fn at(&self, i: usize) -> &ErrorLaw {
+    /// `(ln p, d ln p/de, d² ln p/de²)` of sample `i`'s law at `e`.
+    fn eval(&self, i: usize, e: f64) -> (f64, f64, f64) {
         match self {
-            Laws::One(l) => l,
-            Laws::Each(ls) => &ls[i],
+            Laws::One(l) => l.eval(e),
+            Laws::Each(ls) => ls[i].eval(e),
+            Laws::Flat { parts, k } => mixture_eval(&parts[i * k..(i + 1) * k], e),
         }
     }
 }
@@ -571,7 +580,7 @@ impl PolyDesign<'_> {
         for i in 0..self.n {
             let x = self.row(i);
             let r = self.residual(i, beta);
-            let (lp, s, c) = self.laws.at(i).eval(r);
+            let (lp, s, c) = self.laws.eval(i, r);
             l += lp;
             for a in 0..p {
                 g[a] -= s * x[a];
@@ -715,102 +724,6 @@ pub fn fit_poly_with_prior(
     newton_poly(&d, &xtx, 1.0 / law.variance(), scale, beta, settings, fit)
 }
 
-/// [`fit_poly_with_prior`] with each sample's own error law, `laws[i]` that of `y[i]` (sigma
-/// known; at least `degree + 1` points and as many laws): the ML fit with the likelihood
-/// `Σ ln p_i(y_i − P(t_i))`. Where every law is Gaussian this is weighted least squares
-/// (weights `1/σ_i²`, one step); otherwise Newton from the weighted least-squares start (the
-/// weights the laws' `1/variance`), Fisher scoring with those weights where the observed
-/// information is not positive definite. A law whose variance is not finite and positive
-/// makes the fit fail (not converged).
-pub fn fit_poly_per_sample(
-    laws: &[ErrorLaw],
-    t: &[f64],
-    y: &[f64],
-    degree: usize,
-    settings: &MlSettings,
-    prior: Option<CubicPrior>,
-) -> PolyFit {
-    let n = t.len().min(y.len()).min(laws.len());
-    let p = degree.clamp(1, 3) + 1;
-    let mut fit = PolyFit {
-        coef: [0.0; 4],
-        cov: [[f64::INFINITY; 4]; 4],
-        p,
-        tbar: 0.0,
-        h: 1.0,
-        mean_tau2: 0.0,
-        iterations: 0,
-        converged: false,
-    };
-    let weights_ok = laws[..n].iter().all(|l| {
-        let v = l.variance();
-        v.is_finite() && v > 0.0
-    });
-    if n < p || !weights_ok {
-        return fit;
-    }
-    let nf = n as f64;
-    let tbar = t[..n].iter().sum::<f64>() / nf;
-    let h = (0..n).map(|i| (t[i] - tbar).abs()).fold(0.0, f64::max);
-    if h.is_nan() || h <= 0.0 {
-        return fit;
-    }
-    fit.tbar = tbar;
-    fit.h = h;
-    let c3 = h * h * h / 6.0;
-    let prior = prior
-        .filter(|q| p == 4 && q.variance > 0.0)
-        .map(|q| (q.third_derivative * c3, 1.0 / (q.variance * c3 * c3)))
-        .filter(|(m, w)| m.is_finite() && w.is_finite());
-    let d = PolyDesign {
-        t,
-        y,
-        n,
-        p,
-        tbar,
-        h,
-        prior,
-        laws: Laws::Each(&laws[..n]),
-    };
-    fit.mean_tau2 = (0..n).map(|i| d.row(i)[2]).sum::<f64>() / nf;
-    // X'WX and the weighted least-squares start, each sample less its law's mean.
-    let (mut xtx, mut xty) = ([[0.0; 4]; 4], [0.0; 4]);
-    for i in 0..n {
-        let x = d.row(i);
-        let law = &laws[i];
-        let w = 1.0 / law.variance();
-        let yi = y[i] - law.mean();
-        for a in 0..p {
-            xty[a] += w * x[a] * yi;
-            for b in 0..p {
-                xtx[a][b] += w * x[a] * x[b];
-            }
-        }
-    }
-    if let Some((mean, precision)) = prior {
-        xtx[3][3] += precision;
-        xty[3] += precision * mean;
-    }
-    let Some(beta) = chol_solve(&xtx, p, &xty) else {
-        return fit;
-    };
-    if laws[..n].iter().all(|l| matches!(l, ErrorLaw::Gaussian(_))) {
-        if let Some(inv) = chol_inverse(&xtx, p) {
-            fit.cov = inv;
-            fit.converged = true;
-        }
-        fit.coef = beta;
-        fit.iterations = 1;
-        return fit;
-    }
-    // The tolerance is relative to the most precise sample's spread.
-    let scale = laws[..n]
-        .iter()
-        .map(|l| l.variance().sqrt())
-        .fold(f64::INFINITY, f64::min);
-    newton_poly(&d, &xtx, 1.0, scale, beta, settings, fit)
-}
-
 /// The ML iterations of [`fit_poly`] for a non-Gaussian law, from the start `beta`: `xtx·fisher`
 /// is the expected information Fisher scoring falls back on, `scale` the spread the
 /// tolerance is relative to.
@@ -839,14 +752,26 @@ fn newton_poly(
             chol_solve(&f, p, &g)
         });
         let Some(step) = step else { break };
-        match backtrack(l, |k| {
+        // The quadratic model's gain, ½·gᵀ·step: where it is below the log-likelihood's
+        // rounding, the ascent test cannot judge the step (it would halve it on noise, up
+        // to 40 evaluations), so the Newton step is taken as it is.
+        let gain = 0.5 * (0..p).map(|j| g[j] * step[j]).sum::<f64>();
+        let noise = 64.0 * f64::EPSILON * (l.abs() + d.n as f64);
+        let search = |k: f64| {
             let mut next = beta;
             for j in 0..p {
                 next[j] += k * step[j];
             }
             let (nl, ng, ni) = d.terms(&next);
             (nl, (next, ng, ni))
-        }) {
+        };
+        let taken = if gain.abs() <= noise {
+            let (nl, rest) = search(1.0);
+            nl.is_finite().then_some((1.0, nl, rest))
+        } else {
+            backtrack(l, search)
+        };
+        match taken {
             Some((k, nl, (next, ng, ni))) => {
                 converged = (0..p).all(|j| (k * step[j]).abs() <= settings.tolerance * scale);
                 (beta, l, g, info) = (next, nl, ng, ni);
@@ -871,6 +796,7 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
+    use rand_distr::Distribution;
 
     /// Newton on (θ, ln σ) against the golden-section profile search it replaces, on many
     /// seeded windows of N = 100 (and some of 10 and 1000) at d/σ from 0.2 to 10: the same θ
@@ -1014,6 +940,134 @@ mod tests {
             fit.converged && fit.sigma > 0.0 && fit.variance.is_finite(),
             "{fit:?}"
         );
+    }
+
+    /// A window of 100 encoder-like readings of a cubic with the bench's mixture errors, and
+    /// each reading's time variance at 1 rad/s (80 % 50 µs, 15 % 200 µs, 5 % 1 ms, some 0).
+    fn widened_window(seed: u64) -> (ErrorLaw, Vec<f64>, Vec<f64>, Vec<f64>) {
+        use rand::Rng;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let law = ErrorLaw::mixture(&[(0.8, 0.0, 2e-5), (0.2, 1e-6, 8e-5)]).unwrap();
+        let t: Vec<f64> = (0..100).map(|i| 3.0 + i as f64 * 1e-3).collect();
+        let extra: Vec<f64> = (0..100)
+            .map(|i| {
+                let p: f64 = rng.random();
+                let u: f64 = if i % 17 == 0 {
+                    0.0
+                } else if p < 0.8 {
+                    50e-6
+                } else if p < 0.95 {
+                    200e-6
+                } else {
+                    1e-3
+                };
+                u * u
+            })
+            .collect();
+        let y: Vec<f64> = t
+            .iter()
+            .zip(&extra)
+            .map(|(&t, &x)| {
+                let z: f64 = rand_distr::StandardNormal.sample(&mut rng);
+                let tt = t - 3.05;
+                0.2 + tt + 0.3 * tt * tt + 0.1 * tt * tt * tt + law.sample(&mut rng) + x.sqrt() * z
+            })
+            .collect();
+        (law, t, y, extra)
+    }
+
+    /// The flat table gives the fit of the laws it stands for, to the bit: a mixture widened
+    /// per reading (with and without a cubic prior), and the other laws through the same
+    /// per-reading path; a negative or non-finite variance fails the fit.
+    #[test]
+    fn fit_poly_widened_is_the_fit_of_the_widened_laws() {
+        let settings = MlSettings::default();
+        let prior = Some(CubicPrior {
+            third_derivative: 0.5,
+            variance: 4.0,
+        });
+        for seed in 0..20 {
+            let (law, t, y, extra) = widened_window(seed);
+            let built = |law: &ErrorLaw| -> Vec<ErrorLaw> {
+                extra
+                    .iter()
+                    .map(|&x| {
+                        if x == 0.0 {
+                            law.clone()
+                        } else {
+                            law.widened(x).unwrap()
+                        }
+                    })
+                    .collect()
+            };
+            let gauss = ErrorLaw::gaussian(3e-5).unwrap();
+            let erf = ErrorLaw::erf(2e-5, 1e-5).unwrap();
+            for base in [&law, &gauss, &erf] {
+                for q in [None, prior] {
+                    let flat = fit_poly_widened(base, &extra, &t, &y, 3, &settings, q);
+                    let each = fit_poly_per_sample(&built(base), &t, &y, 3, &settings, q);
+                    assert_eq!(flat, each, "seed {seed} {base:?} {q:?}");
+                    assert!(flat.converged && flat.iterations >= 1, "{flat:?}");
+                }
+            }
+        }
+        let (law, t, y, mut extra) = widened_window(99);
+        for bad in [-1e-12, f64::NAN, f64::INFINITY] {
+            extra[40] = bad;
+            let f = fit_poly_widened(&law, &extra, &t, &y, 3, &settings, None);
+            assert!(!f.converged && f.cov[1][1].is_infinite(), "{bad}: {f:?}");
+        }
+    }
+
+    /// What the solver returns is the maximum to its tolerance: the full Newton step from it
+    /// is within the tolerance, for the shared law and for each reading's own. (The line
+    /// search used to halve steps on the log-likelihood's rounding and take a halved step
+    /// below the tolerance for convergence, its full step up to hundreds of tolerances.)
+    #[test]
+    fn the_poly_fit_ends_within_its_tolerance_of_the_maximum() {
+        let settings = MlSettings::default();
+        let mut worst = 0.0f64;
+        for seed in 0..200 {
+            let (law, t, y, extra) = widened_window(1000 + seed);
+            let laws: Vec<ErrorLaw> = extra.iter().map(|&x| law.widened(x).unwrap()).collect();
+            let shared = law.widened(extra.iter().sum::<f64>() / 100.0).unwrap();
+            for own in [true, false] {
+                let f = if own {
+                    fit_poly_per_sample(&laws, &t, &y, 3, &settings, None)
+                } else {
+                    fit_poly(&shared, &t, &y, 3, false, &settings)
+                };
+                assert!(f.converged, "seed {seed} {own}: {f:?}");
+                let d = PolyDesign {
+                    t: &t,
+                    y: &y,
+                    n: t.len(),
+                    p: 4,
+                    tbar: f.tbar,
+                    h: f.h,
+                    prior: None,
+                    laws: if own {
+                        Laws::Each(&laws)
+                    } else {
+                        Laws::One(&shared)
+                    },
+                };
+                let scale = if own {
+                    laws.iter()
+                        .map(|l| l.variance().sqrt())
+                        .fold(f64::INFINITY, f64::min)
+                } else {
+                    shared.variance().sqrt()
+                };
+                let (_, g, info) = d.terms(&f.coef);
+                let step = chol_solve(&info, 4, &g).unwrap();
+                let r =
+                    step.iter().map(|s| s.abs()).fold(0.0, f64::max) / (settings.tolerance * scale);
+                worst = worst.max(r);
+                assert!(r <= 1.0, "seed {seed} own {own}: full step {r} tolerances");
+            }
+        }
+        println!("largest full Newton step at the result: {worst:.2e} tolerances");
     }
 
     #[test]
