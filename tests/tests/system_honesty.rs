@@ -420,7 +420,10 @@ fn the_split_check_passes_an_honest_run_and_fails_a_dishonest_one() {
 /// grows with the load. With each encoder TPDO's own time uncertainty from its round trip
 /// (`[service.can] encoder_time_u = "round_trip"`, `time_jitter_s` 8e-5) it passed every row
 /// at load 2.5-3.7: encoder 1.02/0.947, 0.88/0.970, 0.98/0.953, 0.81/0.974; fused 1.03-1.12;
-/// the accelerometers' random parts 1.00-1.09. History:
+/// the accelerometers' random parts 1.00-1.09. At a lower load (1.5-2.6) the encoder was
+/// over-cautious at speed, 0.99, 0.81, 0.58, 0.60 (coverage 0.999 at 10 and 100 °/s), and with
+/// `time_jitter_s` 6e-5 still 0.70 (load 2.2-3.3): the round trip's model, fitted at load
+/// 3.1-4.5, over-states a quiet host's delays. So it stays ignored. History:
 /// - before source time stamps the gyro's RMS(z) was 2.0–4.8; with the IMU's format B device
 ///   time and the CAN samples stamped by their SYNC the fused rate was 1.16/0.905, 1.09/0.930,
 ///   1.12/0.918, 1.42/0.847; the 100 °/s excess was the estimator's reference instant (the mean
