@@ -650,19 +650,12 @@ pub fn fit_poly_with_prior(
         return fit;
     }
     let nf = n as f64;
-    let tbar = t[..n].iter().sum::<f64>() / nf;
-    let h = (0..n).map(|i| (t[i] - tbar).abs()).fold(0.0, f64::max);
-    if h.is_nan() || h <= 0.0 {
+    let Some((tbar, h)) = poly_time_scale(t, n) else {
         return fit;
-    }
+    };
     fit.tbar = tbar;
     fit.h = h;
-    // The cubic coefficient in scaled time is the third derivative times h³/6.
-    let c3 = h * h * h / 6.0;
-    let prior = prior
-        .filter(|q| p == 4 && !estimate_sigma && q.variance > 0.0)
-        .map(|q| (q.third_derivative * c3, 1.0 / (q.variance * c3 * c3)))
-        .filter(|(m, w)| m.is_finite() && w.is_finite());
+    let prior = scaled_cubic_prior(prior.filter(|_| p == 4 && !estimate_sigma), h);
     let d = PolyDesign {
         t,
         y,
@@ -789,6 +782,25 @@ fn newton_poly(
         fit.converged = converged;
     }
     fit
+}
+
+/// The centre `t̄` and half-width `h` (the largest `|t − t̄|`) of the first `n` times, that a
+/// polynomial fit works in (scaled time `(t − t̄)/h`); `None` when they span no time.
+pub(crate) fn poly_time_scale(t: &[f64], n: usize) -> Option<(f64, f64)> {
+    let tbar = t[..n].iter().sum::<f64>() / n as f64;
+    let h = (0..n).map(|i| (t[i] - tbar).abs()).fold(0.0, f64::max);
+    (h > 0.0).then_some((tbar, h))
+}
+
+/// A prior on the cubic's third derivative in scaled time of half-width `h`: the prior mean
+/// of the cubic coefficient and its weight (the coefficient is the third derivative times
+/// `h³/6`); `None` without a prior of positive variance, or where they are not finite.
+pub(crate) fn scaled_cubic_prior(prior: Option<CubicPrior>, h: f64) -> Option<(f64, f64)> {
+    let c3 = h * h * h / 6.0;
+    prior
+        .filter(|q| q.variance > 0.0)
+        .map(|q| (q.third_derivative * c3, 1.0 / (q.variance * c3 * c3)))
+        .filter(|(m, w)| m.is_finite() && w.is_finite())
 }
 
 #[cfg(test)]

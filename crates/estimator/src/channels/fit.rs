@@ -129,33 +129,7 @@ pub fn tail_scale(law: &ErrorLaw, c: &[f64], gate: f64) -> f64 {
         .map(|&(w, _, s)| w * s * s)
         .sum::<f64>()
         * c.iter().map(|x| x * x).sum::<f64>();
-    let p = statrs::function::erf::erfc((gate / 2.0).sqrt());
-    let tail = |t: f64| -> f64 {
-        terms
-            .iter()
-            .map(|&(w, v)| w * statrs::function::erf::erfc(t / (2.0 * v).sqrt()))
-            .sum()
-    };
-    if !(var > 0.0 && var.is_finite() && p > 0.0) {
-        return 1.0;
-    }
-    // The tail falls with t: bisect for tail(t) = p between the Gaussian's threshold scaled
-    // down and up (in log t).
-    let t0 = (gate * var).sqrt();
-    let (mut lo, mut hi) = (t0 / 4.0, t0 * 16.0);
-    if tail(hi) > p || tail(lo) < p {
-        return 1.0;
-    }
-    for _ in 0..60 {
-        let mid = (lo * hi).sqrt();
-        if tail(mid) > p {
-            lo = mid;
-        } else {
-            hi = mid;
-        }
-    }
-    let t = (lo * hi).sqrt();
-    t * t / (gate * var)
+    gaussian_equivalent_scale(&terms, var, gate)
 }
 
 /// The factor the encoder's rate variance is widened by when the polynomial does not fit the

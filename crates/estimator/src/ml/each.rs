@@ -8,6 +8,7 @@ use std::cell::RefCell;
 
 use super::{
     CubicPrior, Laws, MlSettings, PolyDesign, PolyFit, chol_inverse, chol_solve, newton_poly,
+    poly_time_scale, scaled_cubic_prior,
 };
 use crate::laws::ErrorLaw;
 
@@ -122,18 +123,12 @@ fn fit_poly_each(
         return fit;
     }
     let nf = n as f64;
-    let tbar = t[..n].iter().sum::<f64>() / nf;
-    let h = (0..n).map(|i| (t[i] - tbar).abs()).fold(0.0, f64::max);
-    if h.is_nan() || h <= 0.0 {
+    let Some((tbar, h)) = poly_time_scale(t, n) else {
         return fit;
-    }
+    };
     fit.tbar = tbar;
     fit.h = h;
-    let c3 = h * h * h / 6.0;
-    let prior = prior
-        .filter(|q| p == 4 && q.variance > 0.0)
-        .map(|q| (q.third_derivative * c3, 1.0 / (q.variance * c3 * c3)))
-        .filter(|(m, w)| m.is_finite() && w.is_finite());
+    let prior = scaled_cubic_prior(prior.filter(|_| p == 4), h);
     let d = PolyDesign {
         t,
         y,
