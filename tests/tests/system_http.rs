@@ -459,8 +459,8 @@ async fn poll_for(addr: std::net::SocketAddr, clients: u64, phase: Duration) -> 
 /// Readers never stall the loop: with a profile at the size limit (65 536 segments, 2.7 MB of
 /// JSON), 30 s without pollers, then 30 s with 200 concurrent clients polling `/status` (the
 /// summary the loop publishes) and `/metrics` back to back: no quick stop in either, and the
-/// deadline misses with the pollers within 1.5 times those without (plus 30, for a 2-core
-/// machine shared with other work). `GET /profile` gives the profile's bytes, whose length
+/// deadline misses with the pollers within 1.5 times those without (plus 100, for a 2-core
+/// machine shared with other work: the defect this guards against gave thousands, below). `GET /profile` gives the profile's bytes, whose length
 /// and SHA-256 are the summary's.
 ///
 /// Before `/status` carried a summary (each serialised the whole profile), measured (two runs)
@@ -472,7 +472,10 @@ async fn poll_for(addr: std::net::SocketAddr, clients: u64, phase: Duration) -> 
 /// not from the loop. Without it, on a 2-core machine already loaded (load 8 to 12), the
 /// pollers take the cores from a loop of ordinary priority, and the bound is 4 times plus 100
 /// (measured: 673 misses quiet, 2 015 with the pollers, 18 764 responses; with `SCHED_FIFO`:
-/// 31 and 66).
+/// 31 and 66). The margin was 30 with `SCHED_FIFO` until a fresh-clone CI run on 2026-12-17
+/// (load 1.6-1.9, the CI's own build and tests) gave 52 with the pollers against 4 without,
+/// with no quick stop; idle on the same machine it gave 10/2 and 6/2, and 37/34 the session
+/// before; with a release build running beside it (load 3), 275/12, which fails either way.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn pollers_do_not_stall_the_loop_with_a_profile_at_the_size_limit() {
     let _x = exclusive().await;
@@ -535,7 +538,7 @@ async fn pollers_do_not_stall_the_loop_with_a_profile_at_the_size_limit() {
     println!("quick stops: {:?}", stopped.report.quick_stop_reasons);
     assert_eq!(quick(&s2), 0.0, "quick stops during the run");
     assert!(served > 200, "the pollers were served only {served} times");
-    let (factor, plus) = if realtime { (1.5, 30.0) } else { (4.0, 100.0) };
+    let (factor, plus) = if realtime { (1.5, 100.0) } else { (4.0, 100.0) };
     assert!(
         busy <= factor * quiet + plus,
         "deadline misses {busy} with pollers, {quiet} without (bound {factor} × + {plus}, \
