@@ -392,6 +392,21 @@ pub struct PolyFit {
 }
 
 impl PolyFit {
+    /// A fit of `p` coefficients not made (yet): zero coefficients, infinite covariance, not
+    /// converged.
+    pub(crate) fn unfitted(p: usize) -> Self {
+        PolyFit {
+            coef: [0.0; 4],
+            cov: [[f64::INFINITY; 4]; 4],
+            p,
+            tbar: 0.0,
+            h: 1.0,
+            mean_tau2: 0.0,
+            iterations: 0,
+            converged: false,
+        }
+    }
+
     /// The mean over the samples' times of `dy/dt`, with its variance: the window-average rate
     /// when `y` is an angle.
     pub fn mean_derivative(&self) -> (f64, f64) {
@@ -635,16 +650,7 @@ pub fn fit_poly_with_prior(
 ) -> PolyFit {
     let n = t.len().min(y.len());
     let p = degree.clamp(1, 3) + 1;
-    let mut fit = PolyFit {
-        coef: [0.0; 4],
-        cov: [[f64::INFINITY; 4]; 4],
-        p,
-        tbar: 0.0,
-        h: 1.0,
-        mean_tau2: 0.0,
-        iterations: 0,
-        converged: false,
-    };
+    let mut fit = PolyFit::unfitted(p);
     let gaussian_est = estimate_sigma && matches!(law, ErrorLaw::Gaussian(_));
     if n < p + usize::from(gaussian_est) {
         return fit;

@@ -153,13 +153,7 @@ pub(super) fn misfit_factor(f: &PolyFit, law: &ErrorLaw, t: &[f64], alpha: &[f64
             r * r / var
         })
         .sum();
-    let ratio = chi2 / dof as f64;
-    let limit = 1.0 + 3.0 * (2.0 / dof as f64).sqrt();
-    if ratio.is_finite() && ratio > limit {
-        ratio
-    } else {
-        1.0
-    }
+    birge_widening(chi2, dof)
 }
 
 /// [`tail_scale`] for readings whose errors follow their own laws, `laws[i]` that of the

@@ -108,16 +108,7 @@ fn fit_poly_each(
 ) -> PolyFit {
     let n = t.len().min(y.len()).min(moments.len());
     let p = degree.clamp(1, 3) + 1;
-    let mut fit = PolyFit {
-        coef: [0.0; 4],
-        cov: [[f64::INFINITY; 4]; 4],
-        p,
-        tbar: 0.0,
-        h: 1.0,
-        mean_tau2: 0.0,
-        iterations: 0,
-        converged: false,
-    };
+    let mut fit = PolyFit::unfitted(p);
     let weights_ok = moments[..n].iter().all(|&(_, v)| v.is_finite() && v > 0.0);
     if n < p || !weights_ok {
         return fit;
