@@ -26,7 +26,6 @@ const LEVELS_DEG_S: [f64; 4] = [0.01, 1.0, 10.0, 100.0];
 const HOLD_S: f64 = 5.0;
 /// Left out after a rate is first reached, s.
 const SETTLE_S: f64 = 1.5;
-const DEG: f64 = std::f64::consts::PI / 180.0;
 
 /// The virtual bench with the live service's window, `reference = "rows"`.
 fn bench() -> BenchConfig {
@@ -57,22 +56,15 @@ fn run(bench: &BenchConfig, seed: u64) -> Vec<[Vec<Err4>; 5]> {
     for w in windows(&rows, bench.window_s) {
         let rows = &rows[w.rows];
         let e = est.estimate(w.t_start, w.t_end, rows);
-        if rows.is_empty() {
-            continue;
-        }
-        let truth = rows.iter().map(|r| r.omega_true.unwrap()).sum::<f64>() / rows.len() as f64;
-        let Some(k) = LEVELS_DEG_S.iter().position(|l| {
-            let want = l * DEG;
-            (truth - want).abs() < (0.05 * want).max(2e-5)
-        }) else {
+        let Some((k, truth)) = common::steady_level(
+            rows,
+            (w.t_start, w.t_end),
+            &LEVELS_DEG_S,
+            (HOLD_S, SETTLE_S),
+            &mut first,
+        ) else {
             continue;
         };
-        let t0 = *first[k].get_or_insert(w.t_start);
-        // Each level is reached within its own segment (0.9 s from 10 to 100 °/s).
-        let seg_end = (k + 1) as f64 * HOLD_S;
-        if w.t_start < t0 + SETTLE_S || w.t_end > seg_end - 0.2 {
-            continue;
-        }
         for (j, c) in JUDGED.into_iter().enumerate() {
             let got = match c {
                 None => e.fused.zip(e.split.fused).map(|(f, s)| (f.omega, f.u, s)),

@@ -34,7 +34,6 @@ const LEVELS_DEG_S: [f64; 2] = [10.0, 100.0];
 const HOLD_S: f64 = 5.0;
 /// Left out after a rate is first reached, s.
 const SETTLE_S: f64 = 1.5;
-const DEG: f64 = std::f64::consts::PI / 180.0;
 /// Runs (seeds) pooled per case: `RATEBENCH_GAP_SEEDS`, default 3.
 fn seeds() -> u64 {
     std::env::var("RATEBENCH_GAP_SEEDS")
@@ -226,21 +225,15 @@ fn run(
     for w in windows(&rows, bench.window_s) {
         let rows = &rows[w.rows];
         let e = est.estimate(w.t_start, w.t_end, rows);
-        if rows.is_empty() {
-            continue;
-        }
-        let truth = rows.iter().map(|r| r.omega_true.unwrap()).sum::<f64>() / rows.len() as f64;
-        let Some(k) = LEVELS_DEG_S
-            .iter()
-            .position(|l| (truth - l * DEG).abs() < 0.05 * l * DEG)
-        else {
+        let Some((k, truth)) = common::steady_level(
+            rows,
+            (w.t_start, w.t_end),
+            &LEVELS_DEG_S,
+            (HOLD_S, SETTLE_S),
+            &mut first,
+        ) else {
             continue;
         };
-        let t0 = *first[k].get_or_insert(w.t_start);
-        let seg_end = (k + 1) as f64 * HOLD_S;
-        if w.t_start < t0 + SETTLE_S || w.t_end > seg_end - 0.2 {
-            continue;
-        }
         for (j, c) in JUDGED.into_iter().enumerate() {
             let got = match c {
                 None => e.fused.zip(e.split.fused).map(|(f, s)| (f.omega, f.u, s)),

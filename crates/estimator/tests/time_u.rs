@@ -32,7 +32,6 @@ use ratebench_estimator::{Method, WindowEstimate, build, windows};
 const LEVELS_DEG_S: [f64; 2] = [10.0, 100.0];
 const HOLD_S: f64 = 6.0;
 const SETTLE_S: f64 = 1.5;
-const DEG: f64 = std::f64::consts::PI / 180.0;
 
 fn seeds() -> u64 {
     std::env::var("RATEBENCH_TIME_U_SEEDS")
@@ -121,21 +120,15 @@ fn run(
         let sd_max = sds[w.rows.clone()].iter().copied().fold(0.0, f64::max);
         let rows = &rows[w.rows];
         let e = est.estimate(w.t_start, w.t_end, rows);
-        if rows.is_empty() {
-            continue;
-        }
-        let truth = rows.iter().map(|r| r.omega_true.unwrap()).sum::<f64>() / rows.len() as f64;
-        let Some(k) = LEVELS_DEG_S
-            .iter()
-            .position(|l| (truth - l * DEG).abs() < 0.05 * l * DEG)
-        else {
+        let Some((k, truth)) = common::steady_level(
+            rows,
+            (w.t_start, w.t_end),
+            &LEVELS_DEG_S,
+            (HOLD_S, SETTLE_S),
+            &mut first,
+        ) else {
             continue;
         };
-        let t0 = *first[k].get_or_insert(w.t_start);
-        let seg_end = (k + 1) as f64 * HOLD_S;
-        if w.t_start < t0 + SETTLE_S || w.t_end > seg_end - 0.2 {
-            continue;
-        }
         let got = match judged {
             None => e.fused.map(|f| (f.omega, f.u)),
             // Every window with an estimate, used or not: the consistency gate leaves out the

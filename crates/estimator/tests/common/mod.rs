@@ -1,4 +1,5 @@
-//! What the studies on the virtual bench's simulated samples share (`bias_law.rs`, `gaps.rs`):
+//! What the studies on the virtual bench's simulated samples share (`bias_law.rs`, `gaps.rs`,
+//! `time_u.rs`):
 //! the bench, its level profile, the simulated rows with the CAN channels at the SYNC's rate,
 //! and the figures of a set of z values.
 
@@ -86,4 +87,31 @@ pub fn rms_cov(z: &[f64]) -> (f64, f64) {
         (z.iter().map(|z| z * z).sum::<f64>() / n).sqrt(),
         z.iter().filter(|z| z.abs() < 1.96).count() as f64 / n,
     )
+}
+
+/// The level of `levels_deg_s` whose steady part holds the window `[t_start, t_end)` of `rows`
+/// (each level held `hold_s` in turn, [`simulated`]): the level its rows' mean true rate is
+/// within 5 % of (at least 2e-5 rad/s), once `settle_s` has passed since that level's first
+/// window (`first`, per level, set here), and ending 0.2 s before the level's segment does
+/// (each level is reached within its own segment). `None` for an empty window or one on no
+/// steady level; with it, the rows' mean true rate (rad/s).
+pub fn steady_level(
+    rows: &[SampleRow],
+    (t_start, t_end): (f64, f64),
+    levels_deg_s: &[f64],
+    (hold_s, settle_s): (f64, f64),
+    first: &mut [Option<f64>],
+) -> Option<(usize, f64)> {
+    if rows.is_empty() {
+        return None;
+    }
+    let deg = std::f64::consts::PI / 180.0;
+    let truth = rows.iter().map(|r| r.omega_true.unwrap()).sum::<f64>() / rows.len() as f64;
+    let k = levels_deg_s.iter().position(|l| {
+        let want = l * deg;
+        (truth - want).abs() < (0.05 * want).max(2e-5)
+    })?;
+    let t0 = *first[k].get_or_insert(t_start);
+    let seg_end = (k + 1) as f64 * hold_s;
+    (t_start >= t0 + settle_s && t_end <= seg_end - 0.2).then_some((k, truth))
 }
