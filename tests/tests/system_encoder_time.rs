@@ -204,13 +204,17 @@ fn rms_cov(z: &[f64]) -> (f64, f64) {
 }
 
 /// One SYNC-stamped encoder TPDO, µs: its latch − stamp, its round trip's excess over the
-/// floor, and the service's shift of its stamp and u ([`SyncClock::round_trip_time`]).
+/// floor, the fixed model's shift of its stamp and u without `time_jitter_s`
+/// ([`SyncClock::round_trip_time`]), and the learned law's shift and whole u
+/// ([`SyncClock::encoder_time`], `encoder_time_u = "learned"`).
 #[derive(Debug, Clone, Copy)]
 struct Row {
     delay: f64,
     excess: f64,
     shift: f64,
     u: f64,
+    shift_learned: f64,
+    u_learned: f64,
     /// Whether the node latched it after the SYNC it was stamped with (not a period off).
     own_sync: bool,
 }
@@ -224,8 +228,9 @@ const TJ_ROUND_TRIP: f64 = 45.0;
 /// The stamps' normalised errors under candidate models of their uncertainty, all the TPDOs
 /// and binned by excess: `z = (delay − shift − mean)/sqrt(tj² + u²)` with
 /// - `fixed`: no shift, tj = 120 µs (the bench's `time_jitter_s`), u = 0, as before;
-/// - `service`, `service80`, `service120`: the service's shift and u
+/// - `service`, `service80`, `service120`: the fixed round-trip model's shift and u
 ///   ([`SyncClock::round_trip_time`]), tj = 45, 80 and 120 µs;
+/// - `learned`: the learned law's shift and whole u (tj in it);
 /// - `uniform`: no shift, u = excess/√3 (uniform over `[0, excess]`, about the stamp),
 ///   tj = 120 µs;
 /// - `k·e`: no shift, tj = 120 µs, u = k × excess for k = 0.3, 1;
@@ -243,6 +248,7 @@ fn honesty_by_excess(margin: &str, level: f64, rows: &[Row]) {
     let mean = mean_of(&|r| r.delay);
     let mean_half = mean_of(&|r| r.delay - r.excess / 2.0);
     let mean_service = mean_of(&|r| r.delay - r.shift);
+    let mean_learned = mean_of(&|r| r.delay - r.shift_learned);
     let me = mean_of(&|r| r.excess);
     let (mut sxy, mut sxx) = (0.0, 0.0);
     for r in rows {
@@ -308,6 +314,10 @@ fn honesty_by_excess(margin: &str, level: f64, rows: &[Row]) {
         (
             "service120",
             Box::new(move |r| z(r, r.shift, mean_service, TJ, r.u)),
+        ),
+        (
+            "learned",
+            Box::new(move |r| z(r, r.shift_learned, mean_learned, 0.0, r.u_learned)),
         ),
         (
             "uniform",
@@ -377,6 +387,9 @@ struct Tpdo {
     latch: Option<Latch>,
 }
 
+/// A TPDO's stamp, the TPDO, and the learned law's shift (µs) and u (s) for it.
+type Decided = (Stamp, Tpdo, Option<(u64, f64)>);
+
 #[ignore = "a measurement (~1 min in real time): run with --ignored --nocapture"]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn encoder_stamps_against_the_latch_instants() {
@@ -389,11 +402,14 @@ async fn encoder_stamps_against_the_latch_instants() {
     let path = write_bench_files(files.path(), 63).expect("bench files");
     let mut service: toml::Table = ratebench_virtual::DEFAULT_SERVICE.parse().unwrap();
     merge(&mut service, &TEST_TIMEOUTS.parse().unwrap());
-    // The encoder's own time uncertainty, through the virtual bench's pass-through (checked
-    // below), so that the recording says it was on.
+    // The encoder's own time uncertainty: the virtual bench's ("learned"), or the one
+    // RATEBENCH_ENCODER_TIME_U names, through the virtual bench's pass-through (checked below).
+    let mode = std::env::var("RATEBENCH_ENCODER_TIME_U").unwrap_or_else(|_| "learned".into());
     merge(
         &mut service,
-        &"[can]\nencoder_time_u = \"round_trip\"\n".parse().unwrap(),
+        &format!("[can]\nencoder_time_u = \"{mode}\"\n")
+            .parse()
+            .unwrap(),
     );
     if let Ok(m) = std::env::var("RATEBENCH_ROUND_TRIP_MARGIN_S") {
         let over = format!("[can]\nround_trip_margin_s = {m}\n");
@@ -406,10 +422,13 @@ async fn encoder_stamps_against_the_latch_instants() {
     let can = settings.service.can.clone().expect("a CAN link");
     let enc_cob = 0x180 + u16::from(can.encoder.as_ref().expect("an encoder").node.get());
     // The virtual bench passes its encoder's time uncertainty through to the service.
-    assert_eq!(
-        can.encoder_time_u,
-        ratebench_service::config::EncoderTimeU::RoundTrip
-    );
+    assert_eq!(can.encoder_time_u.name(), mode);
+    let prior = ratebench_service::links::latch_prior(&settings).expect("the learned law's prior");
+    let upr = can
+        .encoder
+        .as_ref()
+        .expect("an encoder")
+        .units_per_revolution;
     let estimator =
         ratebench_estimator::build(settings.service.estimator.method, &settings.bench).unwrap();
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
@@ -487,7 +506,7 @@ async fn encoder_stamps_against_the_latch_instants() {
 
     let meta = std::fs::read_to_string(rec.join("meta.toml")).expect("meta.toml");
     assert!(
-        meta.contains("encoder_time_u = \"round_trip\""),
+        meta.contains(&format!("encoder_time_u = \"{mode}\"")),
         "the recording says the u was on: {meta}"
     );
     // The epoch, the latches, the recorded frames.
@@ -528,10 +547,14 @@ async fn encoder_stamps_against_the_latch_instants() {
             round_trip_margin_us: margin,
             tpdo_margins_us: Vec::new(),
             time_u_cob_id: Some(enc_cob),
+            // The fixed model without `time_jitter_s` (the models below add their own), and the
+            // learned law fed from the recorded angles in stamp order, as replay does.
+            time_jitter_s: 0.0,
+            learn: Some(prior),
         });
         let mut sent: Vec<u64> = Vec::new();
-        // Per rate: (stamp, tpdo, stamp decision).
-        let mut decided: Vec<(Stamp, Tpdo)> = Vec::new();
+        // Per rate: (stamp, tpdo, the learned law's shift and u).
+        let mut decided: Vec<Decided> = Vec::new();
         for f in &log {
             let id = ratebench_canopen::standard_data_id(&f.frame);
             if f.sent {
@@ -551,6 +574,18 @@ async fn encoder_stamps_against_the_latch_instants() {
             let position = u32::from_le_bytes([data[0], data[1], data[2], data[3]]);
             let cut = cut_before(&ends, lag_us, f.t_us);
             let stamp = clock.stamp(enc_cob, f.t_us, cut);
+            let learned = match stamp {
+                Stamp::Sync { t_us, excess_us } => clock.encoder_time(
+                    enc_cob,
+                    t_us,
+                    excess_us,
+                    Some(ratebench_canopen::cia406::position_to_angle(
+                        i64::from(position),
+                        upr,
+                    )),
+                ),
+                _ => None,
+            };
             let latch = by_position.get(&position).and_then(|ls| {
                 ls.iter()
                     .filter(|l| us(l.at) <= f.t_us as i64 + 50)
@@ -564,10 +599,20 @@ async fn encoder_stamps_against_the_latch_instants() {
                     position,
                     latch,
                 },
+                learned,
             ));
         }
+        if let Some((law, counts)) = clock.time_law() {
+            println!(
+                "{margin:?}: learned a {:.3} ± {:.3}, s {:.1} µs, k {:.3}; blocks {counts:?}",
+                law.a,
+                law.a_var.sqrt(),
+                law.s_us,
+                law.k
+            );
+        }
         if margin.is_none() {
-            let matched = decided.iter().filter(|(_, t)| t.latch.is_some()).count();
+            let matched = decided.iter().filter(|(_, t, _)| t.latch.is_some()).count();
             println!(
                 "{} encoder TPDOs, {matched} matched to a latch",
                 decided.len()
@@ -575,9 +620,9 @@ async fn encoder_stamps_against_the_latch_instants() {
         }
         for level in LEVELS {
             let want = level * DEG_PER_S;
-            let at_level: Vec<&(Stamp, Tpdo)> = decided
+            let at_level: Vec<&Decided> = decided
                 .iter()
-                .filter(|(_, t)| {
+                .filter(|(_, t, _)| {
                     t.latch
                         .and_then(|l| l.omega)
                         .is_some_and(|w| (w - want).abs() < 0.1 * want)
@@ -590,14 +635,14 @@ async fn encoder_stamps_against_the_latch_instants() {
             }
             let rejected = at_level
                 .iter()
-                .filter(|(s, _)| matches!(s, Stamp::SlowRoundTrip { .. }))
+                .filter(|(s, _, _)| matches!(s, Stamp::SlowRoundTrip { .. }))
                 .count();
             let (mut delay, mut rtt, mut err, mut wrong) = (Vec::new(), Vec::new(), Vec::new(), 0);
             let mut least = u64::MAX;
             let mut by_excess: Vec<Row> = Vec::new();
             // The least round trip of the TPDOs on their own SYNC, and of those on a wrong one.
             let (mut least_right, mut least_wrong) = (u64::MAX, u64::MAX);
-            for (s, t) in &at_level {
+            for (s, t, learned) in &at_level {
                 let Stamp::Sync {
                     t_us: st,
                     excess_us,
@@ -634,11 +679,14 @@ async fn encoder_stamps_against_the_latch_instants() {
                 let (shift_us, u_s) = clock
                     .round_trip_time(enc_cob, *excess_us)
                     .expect("the encoder's round-trip time");
+                let (shift_l, u_l) = learned.expect("the learned law's time");
                 by_excess.push(Row {
                     delay: (l_us - *st as i64) as f64,
                     excess: *excess_us as f64,
                     shift: shift_us as f64,
                     u: u_s * 1e6,
+                    shift_learned: shift_l as f64,
+                    u_learned: u_l * 1e6,
                     own_sync: latched_on == Some(*st),
                 });
                 least = least.min(r);

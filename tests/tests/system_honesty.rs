@@ -446,8 +446,14 @@ async fn live_estimates_are_honest_against_the_truth() {
     let dir = tempfile::tempdir().expect("temp dir");
     let rec = dir.path().join("rec");
     let mut options = SystemOptions::new(63);
+    // The encoder's time uncertainty: the virtual bench's ("learned"), or the mode
+    // RATEBENCH_ENCODER_TIME_U names ("round_trip", "off"), to compare.
+    if let Ok(mode) = std::env::var("RATEBENCH_ENCODER_TIME_U") {
+        options = options.service(&format!("[can]\nencoder_time_u = \"{mode}\"\n"));
+    }
     options.record = Some(rec.clone());
     let sys = System::start_running(options).await;
+    println!("load at start: {}", load_average());
     let segments: Vec<String> = LEVELS_DEG_S
         .iter()
         .map(|r| {
@@ -472,6 +478,11 @@ async fn live_estimates_are_honest_against_the_truth() {
     }
 
     let mut failures = Vec::new();
+    println!(
+        "load at end: {}; encoder_time_u {:?}",
+        load_average(),
+        std::env::var("RATEBENCH_ENCODER_TIME_U").unwrap_or_else(|_| "learned".into())
+    );
     println!("{TABLE_HEADER}");
     for level in LEVELS_DEG_S {
         let want = level * DEG_PER_S;
@@ -648,4 +659,11 @@ fn offline_estimates_are_honest_against_the_simulators_truth() {
         judge(level, &steady, offline_check, &mut failures);
     }
     assert!(failures.is_empty(), "not honest offline: {failures:#?}");
+}
+
+/// `/proc/loadavg`'s three load averages.
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|l| l.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_default()
 }

@@ -6,8 +6,9 @@
 //! - `accel_tangential`, `accel_centripetal`: accelerometer outputs in g;
 //! - `encoder`: the encoder's angle in rad as the encoder reports it (may wrap at 2π);
 //! - `omega_true`: the true rate in rad/s (simulations only);
-//! - `encoder_time_u`: the encoder sample's own standard uncertainty of its time stamp, s
-//!   ([`SampleRow::encoder_time_u`]; a finite number >= 0, empty where the row has none).
+//! - `encoder_time_u`: the encoder sample's own standard uncertainty of its time stamp, s, in
+//!   place of the channel's `time_jitter_s` ([`SampleRow::encoder_time_u`]; a finite number
+//!   >= 0, empty where the row has none).
 //!
 //! A channel's column may be absent; an empty field means that channel gave no sample at that
 //! tick. Every value must be a finite number: NaN, infinity, a malformed number, time that does
@@ -39,10 +40,9 @@ pub struct SampleRow {
     pub encoder: Option<f64>,
     /// True rate, rad/s (simulated data only).
     pub omega_true: Option<f64>,
-    /// The encoder sample's own time uncertainty, s: a standard uncertainty of its time stamp
-    /// that its source measured for this sample (e.g. from its TPDO's round trip), added in
-    /// quadrature to the channel's `time_jitter_s`. `None`: the channel's `time_jitter_s`
-    /// alone.
+    /// The encoder sample's own time uncertainty, s: the whole standard uncertainty of its
+    /// time stamp, that its source gave this sample (e.g. from its TPDO's round trip), in
+    /// place of the channel's `time_jitter_s`. `None`: the channel's `time_jitter_s`.
     pub encoder_time_u: Option<f64>,
 }
 

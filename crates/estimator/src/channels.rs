@@ -25,8 +25,8 @@
 //!   component widened by the quantisation variance `q²/12`, `q = 2π/counts_per_turn`, and by
 //!   the time stamps' jitter read as angle, `(ω·σ_t)²`, `σ_t` = `time_jitter_s` and `ω` the
 //!   window's end-to-end slope; where the rows carry each reading's own time uncertainty `u_i`
-//!   (`encoder_time_u`), each reading's law is widened by its own `ω²·(σ_t² + u_i²)`, see
-//!   [`RateContext::time_u`]). Angle
+//!   (`encoder_time_u`, the reading's whole time uncertainty, in place of `σ_t`), each reading's
+//!   law is widened by its own `(ω·u_i)²`, see [`RateContext::time_u`]). Angle
 //!   errors are i.i.d., so fitting the angles (rather than differencing them, which makes the
 //!   differences MA(1)-correlated) is efficient: Gaussian errors give `var = σ²/Σ(t−t̄)² ≈
 //!   12σ²/(N·W²)`, against `2σ²/W²` for the end-to-end difference `(α_N − α_1)/W`. The slope of a
@@ -290,10 +290,11 @@ pub struct RateContext<'a> {
     pub over: Option<&'a [f64]>,
     /// The joint model's prior on the cubic's third derivative (the tangential channel's).
     pub prior: Option<CubicPrior>,
-    /// Each reading's own standard time uncertainty, s (`SampleRow::encoder_time_u`, 0 where
-    /// the row has none), aligned with the readings; every value finite and `>= 0` (the caller
-    /// refuses the others). `None`: `time_jitter_s` alone for every reading, the fit exactly
-    /// as without per-sample uncertainties. See [`EncoderChannel::rate_over`].
+    /// Each reading's whole standard time uncertainty, s (`SampleRow::encoder_time_u`, in place
+    /// of `time_jitter_s`; `time_jitter_s` where the row has none), aligned with the readings;
+    /// every value finite and `>= 0` (the caller refuses the others). `None`: `time_jitter_s`
+    /// for every reading, the fit exactly as without per-sample uncertainties. See
+    /// [`EncoderChannel::rate_over`].
     pub time_u: Option<&'a [f64]>,
 }
 
@@ -420,11 +421,12 @@ impl EncoderChannel {
         self.law.widened(extra)
     }
 
-    /// The angle-error variance a reading whose own time uncertainty is `u` (s) adds at the
-    /// rate `omega` (rad/s): `ω²·(time_jitter_s² + u²)`, each term formed as `(ω·σ)²` so that
-    /// at rest an unbounded `u` adds nothing (not `0·∞`). Infinite when it overflows.
+    /// The angle-error variance a reading whose whole time uncertainty is `u` (s; it stands in
+    /// place of `time_jitter_s`, which its source folded in where it applies) adds at the rate
+    /// `omega` (rad/s): `(ω·u)²`, formed so that at rest an unbounded `u` adds nothing (not
+    /// `0·∞`). Infinite when it overflows.
     pub fn time_variance(&self, omega: f64, u: f64) -> f64 {
-        (omega * self.time_jitter_s).powi(2) + (omega * u).powi(2)
+        (omega * u).powi(2)
     }
 
     /// The law of the errors of one reading with its own time uncertainty `u` (s) in a window

@@ -31,9 +31,9 @@
 //! - encoder: the reading with the systematic table removed (`α ≈ α̂ − Δα0(α̂ − Δα0(α̂))`) and the
 //!   mixture's mean subtracted, compared with the predicted angle modulo 2π (the innovation is
 //!   wrapped to `(−π, π]`, which unwraps the angle). Its variance is the mixture's (or `σ²`) plus
-//!   the quantisation `q²/12`, plus the time stamps' jitter read as angle, `ω̂²·(σ_t² + u²)` at
-//!   the predicted rate (`σ_t` = `time_jitter_s`, `u` the sample's own time uncertainty,
-//!   `SampleRow::encoder_time_u`, 0 when it has none): each sample's own `r`. A sample whose `u`
+//!   the quantisation `q²/12`, plus the time stamps' jitter read as angle, `(ω̂·u)²` at the
+//!   predicted rate (`u` the sample's whole time uncertainty, `SampleRow::encoder_time_u`, or
+//!   `σ_t` = `time_jitter_s` when it has none): each sample's own `r`. A sample whose `u`
 //!   is not finite or is negative is refused and counted like a non-finite reading. The first
 //!   encoder sample sets the angle (the prior is diffuse).
 //!

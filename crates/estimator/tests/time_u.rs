@@ -460,8 +460,9 @@ fn an_absurd_time_uncertainty_cannot_move_the_fused_rate() {
     }
 }
 
-/// The same time uncertainty given two ways, each reading's `encoder_time_u = σ` with
-/// `time_jitter_s = 0`, or `time_jitter_s = σ` with none, is the same model: every window's
+/// The same time uncertainty given two ways, each reading's `encoder_time_u = σ` (its whole
+/// time uncertainty, in place of the channel's `time_jitter_s`, here 5σ, which it then does
+/// not add to), or `time_jitter_s = σ` with none, is the same model: every window's
 /// encoder rate and u, and the fused rate, agree to rounding, for `ml` (the few-reading
 /// weighted least squares of 10 ms windows, and the mixture's ML cubic of 100 ms windows,
 /// 25 readings), `ivw` (least squares) and `kalman` (its per-sample `r`).
@@ -483,7 +484,7 @@ fn a_uniform_time_uncertainty_per_reading_is_the_fixed_jitter() {
             b.window_s = window_s;
             b
         };
-        let (per_sample, fixed) = (with_window(0.0), with_window(sigma));
+        let (per_sample, fixed) = (with_window(5.0 * sigma), with_window(sigma));
         for method in [Method::Ml, Method::Ivw, Method::Kalman] {
             let mut a = build(method, &per_sample).unwrap();
             let mut b = build(method, &fixed).unwrap();

@@ -22,8 +22,12 @@ use ratebench_link::{CanLinkConfig, CanRx, CanTx, LinkError, MemoryBus};
 use socketcan::CanFrame;
 use tokio::io::{AsyncRead, AsyncWrite};
 
+use crate::config::EncoderTimeU;
 use crate::config::{AngleUnit, GyroOutput, KvhFormat, SerialConfig, Settings};
-use crate::samples::{CanStamp, Sample, Stamp, SyncClock, SyncStamping};
+use crate::samples::latch::LatchPrior;
+use crate::samples::{
+    CanStamp, ROUND_TRIP_SHIFT, ROUND_TRIP_U, Sample, Stamp, SyncClock, SyncStamping,
+};
 
 /// A boxed future, for the object-safe opener traits.
 pub type BoxFuture<'a, T> = Pin<Box<dyn Future<Output = T> + Send + 'a>>;
@@ -256,8 +260,12 @@ pub(crate) fn stamp_samples(
         samples.clear();
         return Some(stamp);
     };
+    let angle = samples
+        .iter()
+        .find(|s| s.channel == Channel::Encoder)
+        .map(|s| s.value);
     let (t, time_u_s) = match stamp {
-        Stamp::Sync { excess_us, .. } => match clock.round_trip_time(cob, excess_us) {
+        Stamp::Sync { excess_us, .. } => match clock.encoder_time(cob, t, excess_us, angle) {
             Some((shift_us, u_s)) => (t + shift_us, Some(u_s)),
             None => (t, None),
         },
@@ -268,6 +276,32 @@ pub(crate) fn stamp_samples(
         s.time_u_s = time_u_s;
     }
     Some(stamp)
+}
+
+/// The bench's encoder channel's `time_jitter_s`, s (0 without one).
+fn encoder_jitter_s(settings: &Settings) -> f64 {
+    settings
+        .bench
+        .channels
+        .encoder
+        .as_ref()
+        .map_or(0.0, |m| m.time_jitter_s)
+}
+
+/// The learned latch-time law's prior: the round-trip model's constants ([`ROUND_TRIP_SHIFT`],
+/// [`ROUND_TRIP_U`]) and the encoder channel's `time_jitter_s`, with its angles' random error
+/// (quantisation included); `None` without an encoder channel whose sigma is known (the
+/// configuration's check refuses `"learned"` then).
+pub fn latch_prior(settings: &Settings) -> Option<LatchPrior> {
+    let m = settings.bench.channels.encoder.as_ref()?;
+    let sigma_rad =
+        ratebench_estimator::channels::EncoderChannel::from_model(m, None)?.random_sigma()?;
+    Some(LatchPrior {
+        shift: ROUND_TRIP_SHIFT.0 as f64 / ROUND_TRIP_SHIFT.1 as f64,
+        jitter_us: m.time_jitter_s * 1e6,
+        spread: ROUND_TRIP_U,
+        sigma_rad,
+    })
 }
 
 /// Sorts CAN frames by COB-ID and decodes them.
@@ -328,6 +362,10 @@ impl CanDispatch {
                 round_trip_margin_us: c.round_trip_margin_us(),
                 tpdo_margins_us: c.tpdo_round_trip_margins_us(),
                 time_u_cob_id: c.time_u_cob_id(),
+                time_jitter_s: encoder_jitter_s(settings),
+                learn: (c.encoder_time_u == EncoderTimeU::Learned)
+                    .then(|| latch_prior(settings))
+                    .flatten(),
             };
         }
         Ok(d)
@@ -350,14 +388,18 @@ impl CanDispatch {
         self
     }
 
-    /// The same, with the encoder's samples given a time uncertainty from their round trip
-    /// or not (a recording's `encoder_time_u`; `false` for recordings made before it).
-    pub fn with_time_u(mut self, on: bool) -> Self {
-        if !on {
-            self.stamping.time_u_cob_id = None;
-        } else if let Some((enc, _)) = &self.encoder {
-            self.stamping.time_u_cob_id = Some(enc.cob_id());
-        }
+    /// The same, with the encoder's samples given a time uncertainty as `time_u` says (a
+    /// recording's `encoder_time_u`; `"off"` for recordings made before it), the learned
+    /// law's prior from `settings`.
+    pub fn with_time_u(mut self, time_u: EncoderTimeU, settings: &Settings) -> Self {
+        self.stamping.time_u_cob_id = match (time_u, &self.encoder) {
+            (EncoderTimeU::Off, _) | (_, None) => None,
+            (_, Some((enc, _))) => Some(enc.cob_id()),
+        };
+        self.stamping.learn = match time_u {
+            EncoderTimeU::Learned => latch_prior(settings),
+            _ => None,
+        };
         self
     }
 

@@ -66,6 +66,11 @@ pub struct Metrics {
     pub link_slow_round_trip_frames: IntCounterVec,
     /// `ratebench_link_stamp_delay_seconds{link}`: from a kept frame's stamp to its arrival.
     pub link_stamp_delay: HistogramVec,
+    /// `ratebench_encoder_time_law{param}`: the encoder's learned latch-time law
+    /// (`[service.can] encoder_time_u = "learned"`), see [`Metrics::set_time_law`].
+    pub encoder_time_law: GaugeVec,
+    /// `ratebench_encoder_time_law_blocks{outcome}`: what became of the learner's blocks.
+    pub encoder_time_law_blocks: GaugeVec,
     /// `ratebench_can_error_frames_total{link}`.
     pub can_error_frames: IntCounterVec,
     /// `ratebench_dut_emcy_total{class}`: EMCYs from the device under test (no quick stop),
@@ -254,6 +259,16 @@ const LINK_LATE_FRAMES: Def = Def {
 const LINK_SLOW_ROUND_TRIP_FRAMES: Def = Def {
     name: "ratebench_link_slow_round_trip_frames_total",
     help: "TPDOs whose round trip from the SYNC they answer to their receipt exceeded the least seen by more than service.can.round_trip_margin_s: the node latched them at an instant the service does not know, so their samples are rejected.",
+};
+/// `ratebench_encoder_time_law`.
+const ENCODER_TIME_LAW: Def = Def {
+    name: "ratebench_encoder_time_law",
+    help: "The encoder's latch-time law learned from its angles (service.can.encoder_time_u = \"learned\"): param=\"a\", the stamp's shift per second of round-trip excess; \"a_sd\", its standard uncertainty; \"s_seconds\", the latch spread the excess does not explain; \"k\", the spread per second of excess.",
+};
+/// `ratebench_encoder_time_law_blocks`.
+const ENCODER_TIME_LAW_BLOCKS: Def = Def {
+    name: "ratebench_encoder_time_law_blocks",
+    help: "Blocks of encoder samples the latch-time learner saw, by outcome: used, quiet (too little rate to carry time signal), misfit (dropped: far beyond the current law), broken (a gap or a stamp out of order).",
 };
 /// `ratebench_link_stamp_delay_seconds`.
 const LINK_STAMP_DELAY: Def = Def {
@@ -484,6 +499,8 @@ impl Metrics {
             link_reconnects: counter_vec(r, LINK_RECONNECTS, link)?,
             link_late_frames: counter_vec(r, LINK_LATE_FRAMES, link)?,
             link_slow_round_trip_frames: counter_vec(r, LINK_SLOW_ROUND_TRIP_FRAMES, link)?,
+            encoder_time_law: gauge_vec(r, ENCODER_TIME_LAW, &["param"])?,
+            encoder_time_law_blocks: gauge_vec(r, ENCODER_TIME_LAW_BLOCKS, &["outcome"])?,
             link_stamp_delay: {
                 let opts = HistogramOpts::new(LINK_STAMP_DELAY.name, LINK_STAMP_DELAY.help)
                     .buckets(time_buckets());
@@ -596,6 +613,27 @@ impl Metrics {
         ] {
             m.http_rejected.with_label_values(&[r]);
         }
+    }
+
+    /// Sets `ratebench_encoder_time_law` and `ratebench_encoder_time_law_blocks` from the
+    /// learner's law and counts.
+    pub fn set_time_law(
+        &self,
+        (law, counts): (
+            crate::samples::latch::TimeLaw,
+            crate::samples::latch::LatchCounts,
+        ),
+    ) {
+        let g = &self.encoder_time_law;
+        g.with_label_values(&["a"]).set(law.a);
+        g.with_label_values(&["a_sd"]).set(law.a_var.sqrt());
+        g.with_label_values(&["s_seconds"]).set(law.s_us * 1e-6);
+        g.with_label_values(&["k"]).set(law.k);
+        let b = &self.encoder_time_law_blocks;
+        b.with_label_values(&["used"]).set(counts.used as f64);
+        b.with_label_values(&["quiet"]).set(counts.quiet as f64);
+        b.with_label_values(&["misfit"]).set(counts.misfit as f64);
+        b.with_label_values(&["broken"]).set(counts.broken as f64);
     }
 
     /// Sets `ratebench_channel_state` of `channel` to `state`.
@@ -740,6 +778,32 @@ mod tests {
             "ratebench_dut_emcy_total{class=\"device_hardware\"} 0",
             "ratebench_dut_emcy_total{class=\"reserved\"} 0",
             "ratebench_unknown_node_emcy_total 0",
+        ] {
+            assert!(text.contains(name), "{name} missing from\n{text}");
+        }
+        // The learned time law, once set.
+        m.set_time_law((
+            crate::samples::latch::TimeLaw {
+                a: 0.25,
+                a_var: 0.0004,
+                s_us: 62.5,
+                k: 0.125,
+            },
+            crate::samples::latch::LatchCounts {
+                used: 7,
+                misfit: 2,
+                ..Default::default()
+            },
+        ));
+        let text = encode(&r);
+        for name in [
+            "ratebench_encoder_time_law{param=\"a\"} 0.25",
+            "ratebench_encoder_time_law{param=\"a_sd\"} 0.02",
+            "ratebench_encoder_time_law{param=\"s_seconds\"} 0.0000625",
+            "ratebench_encoder_time_law{param=\"k\"} 0.125",
+            "ratebench_encoder_time_law_blocks{outcome=\"used\"} 7",
+            "ratebench_encoder_time_law_blocks{outcome=\"misfit\"} 2",
+            "ratebench_encoder_time_law_blocks{outcome=\"quiet\"} 0",
         ] {
             assert!(text.contains(name), "{name} missing from\n{text}");
         }

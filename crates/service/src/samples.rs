@@ -12,6 +12,10 @@ use std::collections::VecDeque;
 use ratebench_core::{Channel, SampleRow};
 use serde::Deserialize;
 
+pub mod latch;
+
+use latch::{LatchCounts, LatchLearner, LatchPrior, TimeLaw};
+
 /// One channel's sample.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Sample {
@@ -23,10 +27,10 @@ pub struct Sample {
     pub device_us: Option<u64>,
     /// The raw value in the bench config's unit of the channel (gyro unit, g, rad).
     pub value: f64,
-    /// The standard uncertainty of its time stamp that its source measured for this sample,
-    /// s, to be added in quadrature to the channel's `time_jitter_s`: a CAN sample's from its
-    /// TPDO's round trip ([`SyncClock::round_trip_time`]). `None`: the channel's `time_jitter_s`
-    /// alone. Only the encoder's reaches the windows' rows ([`SampleRow::encoder_time_u`]).
+    /// The whole standard uncertainty of its time stamp, s, in place of the channel's
+    /// `time_jitter_s`: an encoder sample's from its TPDO's round trip
+    /// ([`SyncClock::encoder_time`]). `None`: the channel's `time_jitter_s`. Only the
+    /// encoder's reaches the windows' rows ([`SampleRow::encoder_time_u`]).
     pub time_u_s: Option<f64>,
 }
 
@@ -278,10 +282,16 @@ pub struct SyncStamping {
     /// set (`[service.can] encoder_round_trip_margin_s`).
     pub tpdo_margins_us: Vec<(u16, u64)>,
     /// The COB-ID whose SYNC-stamped samples carry a time uncertainty from their round trip's
-    /// excess ([`SyncClock::round_trip_time`]): the encoder's TPDO1 with `[service.can]
-    /// encoder_time_u = "round_trip"`; `None`, no sample does (`"off"`, and recordings made
-    /// before it).
+    /// excess ([`SyncClock::encoder_time`]): the encoder's TPDO1 with `[service.can]
+    /// encoder_time_u = "round_trip"` or `"learned"`; `None`, no sample does (`"off"`, and
+    /// recordings made before it).
     pub time_u_cob_id: Option<u16>,
+    /// The encoder channel's `time_jitter_s`, s: the part of the round-trip model's u that the
+    /// excess does not explain (a sample's u is its whole time uncertainty).
+    pub time_jitter_s: f64,
+    /// The learned law's prior and the encoder's angle noise (`encoder_time_u = "learned"`);
+    /// `None`, the fixed round-trip model ([`SyncClock::round_trip_time`]).
+    pub learn: Option<LatchPrior>,
 }
 
 /// A SYNC the service sent.
@@ -397,6 +407,8 @@ pub struct SyncClock {
     /// Per TPDO answering every SYNC (`tpdo_sync` with `every = 1`): the number of the SYNC
     /// its last frame was taken to answer, and how many SYNCs before the last one that was.
     answers: Vec<(u16, u64, u64)>,
+    /// The encoder's latch-time law, learned (`encoder_time_u = "learned"`).
+    learner: Option<LatchLearner>,
 }
 
 /// How many SYNCs the clock keeps: enough for a TPDO that answers every 240th SYNC.
@@ -445,8 +457,8 @@ impl Stamp {
 pub const ROUND_TRIP_SHIFT: (u64, u64) = (7, 20);
 
 /// The standard uncertainty of a sample's stamp, moved by [`ROUND_TRIP_SHIFT`], per µs of its
-/// TPDO's round-trip excess ([`SyncClock::round_trip_time`]): 0.27, added in quadrature to
-/// the channel's `time_jitter_s`, which then holds the part the excess does not explain.
+/// TPDO's round-trip excess ([`SyncClock::round_trip_time`]): 0.27, in quadrature with the
+/// channel's `time_jitter_s`, which holds the part the excess does not explain.
 /// Measured as [`ROUND_TRIP_SHIFT`] says: the fitted spread was 0.24-0.32 µs per µs in most
 /// cases, and 35-90 µs besides. With both and `time_jitter_s = 1.2e-4` the normalised stamp
 /// errors had an RMS of 0.57-0.83 over all and 0.39-1.32 in every bin of excess (0-50,
@@ -458,8 +470,44 @@ impl SyncClock {
     /// A clock for `config`.
     pub fn new(config: SyncStamping) -> Self {
         SyncClock {
+            learner: config.learn.map(LatchLearner::new),
             config,
             ..SyncClock::default()
+        }
+    }
+
+    /// The learned latch-time law and what became of its blocks (`None` unless
+    /// `encoder_time_u = "learned"`).
+    pub fn time_law(&self) -> Option<(TimeLaw, LatchCounts)> {
+        self.learner.as_ref().map(|l| (l.law(), l.counts()))
+    }
+
+    /// For a sample of a TPDO with `cob_id` that took the time `sync_us` of its SYNC with a
+    /// round trip `excess_us` over the floor, reading `angle` (the encoder's, rad): how far its
+    /// stamp moves later, µs, and the whole standard uncertainty of the stamp moved, s; `None`
+    /// for a COB-ID other than [`SyncStamping::time_u_cob_id`]. With a learned law, from the
+    /// law as the samples before it left it, and the sample then taught to it (in stamp order,
+    /// live and in replay alike: the same bits); else [`SyncClock::round_trip_time`].
+    pub fn encoder_time(
+        &mut self,
+        cob_id: u16,
+        sync_us: u64,
+        excess_us: u64,
+        angle: Option<f64>,
+    ) -> Option<(u64, f64)> {
+        if self.config.time_u_cob_id != Some(cob_id) {
+            return None;
+        }
+        let cap = self.config.period_us / 2;
+        match self.learner.as_mut() {
+            Some(l) => {
+                let r = l.law().time(excess_us, cap);
+                if let Some(a) = angle {
+                    l.push(sync_us, excess_us, a);
+                }
+                Some(r)
+            }
+            None => self.round_trip_time(cob_id, excess_us),
         }
     }
 
@@ -526,9 +574,10 @@ impl SyncClock {
     }
 
     /// For a sample of a TPDO with `cob_id` that took its SYNC's time with a round trip
-    /// `excess_us` over the floor: how far its stamp moves later, µs, and the standard
-    /// uncertainty of the stamp moved, s ([`ROUND_TRIP_SHIFT`], [`ROUND_TRIP_U`]); `None` for
-    /// a COB-ID other than [`SyncStamping::time_u_cob_id`] (its stamp stays the SYNC's).
+    /// `excess_us` over the floor: how far its stamp moves later, µs, and the whole standard
+    /// uncertainty of the stamp moved, s ([`ROUND_TRIP_SHIFT`], [`ROUND_TRIP_U`], in quadrature
+    /// with [`SyncStamping::time_jitter_s`]); `None` for a COB-ID other than
+    /// [`SyncStamping::time_u_cob_id`] (its stamp stays the SYNC's).
     /// The shift is at most half a SYNC period, so that the stamps of TPDOs answering
     /// successive SYNCs stay in their order (live, the store drops a sample older than its
     /// channel's newest; replay sorts them); what it falls short by is added to the u in
@@ -540,11 +589,8 @@ impl SyncClock {
             let shift = want.min(self.config.period_us / 2);
             let short = (want - shift) as f64;
             let spread = ROUND_TRIP_U * excess_us as f64;
-            let u = if short > 0.0 {
-                (spread * spread + short * short).sqrt()
-            } else {
-                spread
-            };
+            let jitter = self.config.time_jitter_s * 1e6;
+            let u = (jitter * jitter + spread * spread + short * short).sqrt();
             (shift, u * 1e-6)
         })
     }
@@ -834,6 +880,7 @@ mod sync_tests {
             round_trip_margin_us: None,
             tpdo_margins_us: Vec::new(),
             time_u_cob_id: None,
+            ..SyncStamping::default()
         })
     }
 

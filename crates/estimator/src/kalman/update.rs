@@ -104,22 +104,21 @@ impl KalmanEstimator {
     }
 
     /// The encoder's update: the corrected angle, its variance widened by the time stamp's
-    /// jitter (`time_jitter_s` and the reading's own `encoder_time_u`) read as angle.
+    /// jitter read as angle: the reading's own `encoder_time_u` (its whole time uncertainty),
+    /// else `time_jitter_s`.
     fn update_encoder(&mut self, row: &SampleRow, stats: &mut [WindowStats; 4]) {
         if let (Some(raw), Some(enc)) = (row.encoder, self.encoder.as_ref()) {
             stats[3].seen += 1;
             let z = enc.correct(raw);
             let w = self.x[W];
-            let mut r = enc.r + enc.jitter_var * w * w;
-            if let Some(u) = row.encoder_time_u {
-                // The reading's own time uncertainty, in quadrature with `time_jitter_s`;
-                // formed as (ω̂·u)² so that at rest an unbounded u adds nothing.
-                r += if u.is_finite() && u >= 0.0 {
-                    (w * u).powi(2)
-                } else {
-                    f64::NAN
+            let r = enc.r
+                + match row.encoder_time_u {
+                    // The reading's whole time uncertainty, in place of `time_jitter_s`;
+                    // formed as (ω̂·u)² so that at rest an unbounded u adds nothing.
+                    Some(u) if u.is_finite() && u >= 0.0 => (w * u).powi(2),
+                    Some(_) => f64::NAN,
+                    None => enc.jitter_var * w * w,
                 };
-            }
             if !r.is_finite() {
                 // A time uncertainty that is not finite or is negative (or one that makes the
                 // variance overflow): the reading cannot be weighed, and is refused like a

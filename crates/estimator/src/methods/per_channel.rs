@@ -314,7 +314,9 @@ impl FusionEstimator {
             .iter()
             .any(|r| r.encoder.is_some() && r.encoder_time_u.is_some())
         {
-            Some(self.collect_encoder_with_time_u(rows))
+            let mut u = Vec::new();
+            self.collect_with(rows, Channel::Encoder, false, Some(&mut u));
+            Some(u)
         } else {
             self.collect(rows, Channel::Encoder, false);
             None
@@ -395,57 +397,21 @@ impl FusionEstimator {
         Some(o)
     }
 
-    /// The window's encoder readings into `buf_t`, `buf_y` as [`collect`](Self::collect)
-    /// does (those out of range refused and counted), and each one's own time uncertainty,
-    /// aligned. A reading whose `encoder_time_u` is not finite or is negative is refused and
-    /// counted as out of range: its time stamp's spread is unknown, so its angle cannot be
-    /// weighed (treating it as `None` would take it for as good as the channel's
-    /// `time_jitter_s` alone, which a source that failed to measure it does not say).
-    fn collect_encoder_with_time_u(&mut self, rows: &[SampleRow]) -> Vec<Option<f64>> {
-        let c = Channel::Encoder;
-        // The screen's range test on the readings, with each one's row index in place of its
-        // time, so that its time and time uncertainty can be found again.
-        let mut index = Vec::new();
-        self.buf_y.clear();
-        let mut bad_u = 0u64;
-        for (k, r) in rows.iter().enumerate() {
-            let Some(v) = r.encoder else { continue };
-            if r.encoder_time_u
-                .is_some_and(|u| !(u.is_finite() && u >= 0.0))
-            {
-                bad_u += 1;
-                continue;
-            }
-            index.push(k as f64);
-            self.buf_y.push(v);
-        }
-        let mut out = Screened::default();
-        if let Some(screen) = self.screens[c.index()] {
-            screen.range(&mut index, &mut self.buf_y, &mut out);
-        }
-        out.out_of_range += bad_u;
-        self.count(c, &out);
-        self.buf_t.clear();
-        self.buf_t.extend(index.iter().map(|&k| rows[k as usize].t));
-        index
-            .iter()
-            .map(|&k| rows[k as usize].encoder_time_u)
-            .collect()
-    }
-
     /// [`encoder_outliers`](Self::encoder_outliers) for readings with their own time
-    /// uncertainties `u` (aligned with `buf_t`): the screen's one sigma is the random error
-    /// widened by the largest time uncertainty in the window, `√(σ² + ω²·(σ_t² + max u²))`,
-    /// so that no sound reading is refused for its own time error (the spike test loses
-    /// power in a window that holds a reading of large `u`; the ML fit weighs that reading
-    /// down and the consistency gate remains). Returns the edge suspect and the uncertainties
-    /// of the readings kept (0 for none), aligned with the screened `buf_t`.
+    /// uncertainties `u` (aligned with `buf_t`; `None`, the channel's `time_jitter_s`): the
+    /// screen's one sigma is the random error widened by the largest time uncertainty in the
+    /// window, `√(σ² + (ω·max u)²)`, so that no sound reading is refused for its own time
+    /// error (the spike test loses power in a window that holds a reading of large `u`; the
+    /// ML fit weighs that reading down and the consistency gate remains). Returns the edge
+    /// suspect and the whole time uncertainties of the readings kept, aligned with the
+    /// screened `buf_t`.
     fn encoder_outliers_with_time_u(
         &mut self,
         enc: &EncoderChannel,
         u: Vec<Option<f64>>,
     ) -> (Option<f64>, Vec<f64>) {
-        let u: Vec<f64> = u.into_iter().map(|u| u.unwrap_or(0.0)).collect();
+        let jitter = enc.time_jitter_s();
+        let u: Vec<f64> = u.into_iter().map(|u| u.unwrap_or(jitter)).collect();
         let Some(mut screen) = self.screens[Channel::Encoder.index()] else {
             return (None, u);
         };
@@ -472,7 +438,7 @@ impl FusionEstimator {
             while j < n && !(t0[j].to_bits() == t.to_bits() && y0[j].to_bits() == y.to_bits()) {
                 j += 1;
             }
-            kept.push(u.get(j).copied().unwrap_or(0.0));
+            kept.push(u.get(j).copied().unwrap_or(jitter));
             j += 1;
         }
         (out.edge_suspect, kept)

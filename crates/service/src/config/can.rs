@@ -15,9 +15,12 @@ pub enum EncoderTimeU {
     /// None of their own: the channel's `time_jitter_s` alone.
     #[default]
     Off,
-    /// Each TPDO's round trip's excess over the floor
+    /// Each TPDO's round trip's excess over the floor, through the fixed round-trip model
     /// (`ratebench_service::samples::SyncClock::round_trip_time`).
     RoundTrip,
+    /// Each TPDO's round trip's excess over the floor, through the law learned from the
+    /// encoder's own angles (`ratebench_service::samples::latch`).
+    Learned,
 }
 
 impl EncoderTimeU {
@@ -26,6 +29,7 @@ impl EncoderTimeU {
         match self {
             EncoderTimeU::Off => "off",
             EncoderTimeU::RoundTrip => "round_trip",
+            EncoderTimeU::Learned => "learned",
         }
     }
 }
@@ -48,10 +52,12 @@ impl CanConfig {
     }
 
     /// The COB-ID whose samples carry a time uncertainty from their round trip: the encoder's
-    /// TPDO1 with `encoder_time_u = "round_trip"`.
+    /// TPDO1 with `encoder_time_u = "round_trip"` or `"learned"`.
     pub fn time_u_cob_id(&self) -> Option<u16> {
         match (&self.encoder, self.encoder_time_u) {
-            (Some(e), EncoderTimeU::RoundTrip) => Some(0x180 + u16::from(e.node.get())),
+            (Some(e), EncoderTimeU::RoundTrip | EncoderTimeU::Learned) => {
+                Some(0x180 + u16::from(e.node.get()))
+            }
             _ => None,
         }
     }
@@ -78,7 +84,11 @@ pub(super) fn check_latency(c: &Checker, latency_s: f64) -> Result<(), ConfigErr
 
 /// `[service.can]`'s round-trip keys: the margins, and the encoder's time uncertainty (which
 /// needs an encoder stamped by its SYNC).
-fn check_round_trips(cc: &Checker, can: &CanConfig) -> Result<(), ConfigError> {
+fn check_round_trips(
+    cc: &Checker,
+    can: &CanConfig,
+    bench: &BenchConfig,
+) -> Result<(), ConfigError> {
     let m = can.round_trip_margin_s;
     cc.check(
         m == 0.0 || (MIN_ROUND_TRIP_MARGIN_S..=MAX_ROUND_TRIP_MARGIN_S).contains(&m),
@@ -96,13 +106,29 @@ fn check_round_trips(cc: &Checker, can: &CanConfig) -> Result<(), ConfigError> {
             &format!("{MIN_ROUND_TRIP_MARGIN_S} to {MAX_ROUND_TRIP_MARGIN_S} s (absent: round_trip_margin_s)"),
         )?;
     }
-    if can.encoder_time_u == EncoderTimeU::RoundTrip {
+    if can.encoder_time_u != EncoderTimeU::Off {
+        let name = format!("\"{}\"", can.encoder_time_u.name());
         cc.check(
             can.encoder.is_some() && can.stamp == crate::samples::CanStamp::Sync,
             "encoder_time_u",
-            "\"round_trip\"",
-            "\"off\", or \"round_trip\" with an encoder ([service.can] encoder) stamped by \
-             its SYNC (stamp = \"sync\")",
+            &name,
+            "\"off\", or \"round_trip\" or \"learned\" with an encoder ([service.can] \
+             encoder) stamped by its SYNC (stamp = \"sync\")",
+        )?;
+    }
+    if can.encoder_time_u == EncoderTimeU::Learned {
+        // The learner takes the angles' random error off their residuals: it must be known.
+        let known = bench.channels.encoder.as_ref().is_some_and(|m| {
+            ratebench_estimator::channels::EncoderChannel::from_model(m, None)
+                .and_then(|c| c.random_sigma())
+                .is_some()
+        });
+        cc.check(
+            known,
+            "encoder_time_u",
+            "\"learned\"",
+            "\"learned\" with an encoder channel whose random error is given ([channels.encoder] \
+             sigma or mixture, not \"estimate\")",
         )?;
     }
     Ok(())
@@ -125,7 +151,7 @@ pub(super) fn check_can(
         "1 Hz to the control rate",
     )?;
     check_latency(&cc, can.latency_s)?;
-    check_round_trips(&cc, can)?;
+    check_round_trips(&cc, can, bench)?;
     let n = can.sync_counter;
     cc.check(
         n == 0 || (2..=240).contains(&n),

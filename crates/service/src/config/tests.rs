@@ -321,8 +321,34 @@ fn can_stamping_keys_reach_the_dispatcher() {
         settings("[service.can]\nencoder = { node = 5 }\nencoder_time_u = \"round_trip\"").unwrap();
     let d = crate::links::CanDispatch::from_settings(&u).unwrap();
     assert_eq!(d.stamping.time_u_cob_id, Some(0x185));
+    assert_eq!(d.stamping.learn, None);
     // A recording made before it: none.
-    assert_eq!(d.with_time_u(false).stamping.time_u_cob_id, None);
+    assert_eq!(
+        d.with_time_u(EncoderTimeU::Off, &u).stamping.time_u_cob_id,
+        None
+    );
+    // "learned": its TPDO1 too, with the prior from the channel (time_jitter_s 0 here, sigma
+    // 1e-5 rad) and the round-trip model's constants.
+    let l =
+        settings("[service.can]\nencoder = { node = 5 }\nencoder_time_u = \"learned\"").unwrap();
+    let d = crate::links::CanDispatch::from_settings(&l).unwrap();
+    assert_eq!(d.stamping.time_u_cob_id, Some(0x185));
+    let p = d.stamping.learn.expect("a prior");
+    assert_eq!((p.shift, p.spread, p.jitter_us), (0.35, 0.27, 0.0));
+    assert!((p.sigma_rad - 1e-5).abs() < 1e-18, "{p:?}");
+    assert_eq!(
+        d.with_time_u(EncoderTimeU::RoundTrip, &l).stamping.learn,
+        None
+    );
+    let e = settings(
+        "[service.can]\nencoder = { node = 5 }\nencoder_time_u = \"learned\"\nstamp = \"receipt\"",
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("learned") && e.contains("stamped by its SYNC"),
+        "{e}"
+    );
     let e = settings("[service.can]\nencoder_time_u = \"always\"")
         .unwrap_err()
         .to_string();

@@ -13,7 +13,7 @@ use socketcan::CanFrame;
 
 use super::tail::{open_complete, torn_note};
 use super::{ESTIMATES_CSV, META_TOML, can_file, rec_err, serial_file};
-use crate::config::Settings;
+use crate::config::{EncoderTimeU, Settings};
 use crate::error::ServiceError;
 use crate::links::{CanDispatch, CanMessage, KvhSamples, stamp_samples};
 use crate::samples::{CanStamp, Sample, SampleStore, Stamp, SyncClock, cut_before};
@@ -65,9 +65,9 @@ struct Meta {
     /// The margin over the least round trip beyond which a TPDO was rejected
     /// (`round_trip_margin_us`; absent: none was, as before the check).
     round_trip_margin_us: Option<u64>,
-    /// Whether the encoder's samples carried a time uncertainty from their round trip
-    /// (`encoder_time_u = "round_trip"`; absent: `"off"`, as before it).
-    encoder_time_u: bool,
+    /// Where the encoder's samples' time uncertainty came from (`encoder_time_u`, `"round_trip"`
+    /// or `"learned"`; absent: `"off"`, as before it).
+    encoder_time_u: EncoderTimeU,
 }
 
 fn read_meta(dir: &Path, notes: &mut Vec<String>) -> Result<Meta, ServiceError> {
@@ -86,7 +86,7 @@ fn read_meta(dir: &Path, notes: &mut Vec<String>) -> Result<Meta, ServiceError> 
                 can_stamps: CanStamp::Receipt,
                 window_lag_us: 0,
                 round_trip_margin_us: None,
-                encoder_time_u: false,
+                encoder_time_u: EncoderTimeU::Off,
             });
         }
         Err(e) => return Err(rec_err(&path, e)),
@@ -116,14 +116,17 @@ fn read_meta(dir: &Path, notes: &mut Vec<String>) -> Result<Meta, ServiceError> 
         window_lag_us: uint("window_lag_us")?.unwrap_or(0),
         round_trip_margin_us: uint("round_trip_margin_us")?,
         encoder_time_u: match t.get("encoder_time_u") {
-            None => false,
+            None => EncoderTimeU::Off,
             Some(v) => match v.as_str() {
-                Some("round_trip") => true,
-                Some("off") => false,
+                Some("round_trip") => EncoderTimeU::RoundTrip,
+                Some("learned") => EncoderTimeU::Learned,
+                Some("off") => EncoderTimeU::Off,
                 _ => {
                     return Err(rec_err(
                         &path,
-                        format!("`encoder_time_u` = {v}: expected \"round_trip\" or \"off\""),
+                        format!(
+                            "`encoder_time_u` = {v}: expected \"round_trip\", \"learned\" or \"off\""
+                        ),
                     ));
                 }
             },
@@ -161,7 +164,7 @@ fn to_us(s: &str) -> Option<u64> {
 
 /// How a recording's CAN samples were stamped, and the round-trip margin they were judged by
 /// (µs; `None`, none).
-type Stamping = (CanStamp, Option<u64>, bool);
+type Stamping = (CanStamp, Option<u64>, EncoderTimeU);
 
 /// The recorded window ends in the order they were cut, and the lag they were cut with, µs:
 /// what [`cut_before`] needs.
@@ -240,7 +243,7 @@ fn read_can(
     let mut dispatch = CanDispatch::from_settings(settings)?
         .with_mode(mode)
         .with_round_trip_margin(margin)
-        .with_time_u(time_u);
+        .with_time_u(time_u, settings);
     let mut clock = SyncClock::new(dispatch.stamping.clone());
     let mut reader = ratebench_candump::Reader::<_, CanFrame>::new(complete.reader);
     let mut last = 0;

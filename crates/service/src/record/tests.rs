@@ -930,10 +930,22 @@ impl ratebench_estimator::RateEstimator for Spy {
 /// the u was on, and the recording replayed as if it was off gives other rows and estimates.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn round_trip_time_uncertainties_replay_bit_for_bit() {
+    time_uncertainties_replay_bit_for_bit("round_trip").await;
+}
+
+/// The same with the law learned from the encoder's angles: the learner, fed in stamp order
+/// from the recorded frames, gives the same stamps and u bit for bit; replayed as the fixed
+/// round-trip model, the rows differ.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn learned_time_uncertainties_replay_bit_for_bit() {
+    time_uncertainties_replay_bit_for_bit("learned").await;
+}
+
+async fn time_uncertainties_replay_bit_for_bit(mode: &str) {
     let dir = tempfile::tempdir().unwrap();
     let text = crate::testbench::BENCH.replace(
         "[service.can]\n",
-        "[service.can]\nsync_rate_hz = 500\nencoder_time_u = \"round_trip\"\n",
+        &format!("[service.can]\nsync_rate_hz = 500\nencoder_time_u = \"{mode}\"\n"),
     );
     let b = BenchConfig::from_toml(&text, "test.toml", Path::new("/")).unwrap();
     let mut s = Settings::from_bench(b).unwrap();
@@ -955,7 +967,7 @@ async fn round_trip_time_uncertainties_replay_bit_for_bit() {
     .await;
     assert_eq!(
         meta_value(dir.path(), "encoder_time_u").and_then(|v| v.as_str().map(String::from)),
-        Some("round_trip".into())
+        Some(mode.into())
     );
     replays_bit_for_bit(dir.path(), &s, &bench);
     let replay_rows = |meta: Option<&str>| {
@@ -1046,9 +1058,20 @@ async fn round_trip_time_uncertainties_replay_bit_for_bit() {
     );
     assert!(bits(&rows_off) != bits(&live), "the shift changed no stamp");
     assert!(r.differing > 0, "the u and shift change no estimate: {r:?}");
+    if mode == "learned" {
+        let fixed = m.replace(
+            "encoder_time_u = \"learned\"",
+            "encoder_time_u = \"round_trip\"",
+        );
+        let (_, rows_fixed) = replay_rows(Some(&fixed));
+        assert!(
+            bits(&rows_fixed) != bits(&live),
+            "the learned law gave the fixed model's rows"
+        );
+    }
     // A bad value in meta.toml is an error naming the key.
     let bad = m.replace(
-        "encoder_time_u = \"round_trip\"",
+        &format!("encoder_time_u = \"{mode}\""),
         "encoder_time_u = \"maybe\"",
     );
     let e = replay_with_meta(dir.path(), &bad, &s, &bench).unwrap_err();

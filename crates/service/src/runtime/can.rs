@@ -258,7 +258,7 @@ impl Reader<'_> {
         let shared = self.shared;
         let m = &shared.metrics;
         let l = [self.name];
-        let (t_us, msg, stamp, arrived) = {
+        let (t_us, msg, stamp, arrived, law) = {
             let mut store = lock(&shared.store);
             // Strictly after the latest cut, so that replay tells the windows cut before this
             // frame from the recorded window ends (`crate::samples::cut_before`).
@@ -283,8 +283,14 @@ impl Reader<'_> {
             if let Some(r) = &shared.recorder {
                 r.can(t_us, frame, false);
             }
-            (t_us, msg, stamp, arrived)
+            let law = matches!(msg, CanMessage::Samples(_))
+                .then(|| store.sync.time_law())
+                .flatten();
+            (t_us, msg, stamp, arrived, law)
         };
+        if let Some(law) = law {
+            m.set_time_law(law);
+        }
         if let Some(t) = stamp.and_then(|s| s.time_us()) {
             m.link_stamp_delay
                 .with_label_values(&l)

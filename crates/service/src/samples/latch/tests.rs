@@ -1,0 +1,303 @@
+use super::*;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// The round-trip model's constants and the bench's `time_jitter_s` (8e-5 s) and encoder
+/// noise, as the virtual bench's prior.
+const PRIOR: LatchPrior = LatchPrior {
+    shift: 0.35,
+    jitter_us: 80.0,
+    spread: 0.27,
+    sigma_rad: 1.5e-6,
+};
+
+/// A synthetic encoder: its latch − SYNC time is `c + a·e + N(0, s² + k²e²)` µs.
+#[derive(Clone, Copy)]
+struct Truth {
+    a: f64,
+    c: f64,
+    s_us: f64,
+    k: f64,
+    sigma_rad: f64,
+}
+
+const TRUTH: Truth = Truth {
+    a: 0.4,
+    c: 30.0,
+    s_us: 50.0,
+    k: 0.15,
+    sigma_rad: 1.5e-6,
+};
+
+const PERIOD_US: u64 = 4000;
+
+fn normal(rng: &mut ChaCha8Rng) -> f64 {
+    let (u1, u2): (f64, f64) = (rng.random::<f64>().max(1e-300), rng.random());
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+/// `n` samples at a 250 Hz SYNC of a table at the angle `angle(t)` (t in s), read as the node
+/// would (wrapped to [0, 2π)): (SYNC time µs, excess µs, angle rad). The excess: 80 % within
+/// 0–100 µs, 20 % within 100–1000 µs.
+fn stream(
+    n: usize,
+    seed: u64,
+    truth: impl Fn(usize) -> Truth,
+    angle: impl Fn(f64) -> f64,
+) -> Vec<(u64, u64, f64)> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..n)
+        .map(|i| {
+            let tr = truth(i);
+            let t = 1_000_000 + i as u64 * PERIOD_US;
+            let e: u64 = if rng.random::<f64>() < 0.8 {
+                rng.random_range(0..100)
+            } else {
+                rng.random_range(100..1000)
+            };
+            let ef = e as f64;
+            let sd = (tr.s_us * tr.s_us + tr.k * tr.k * ef * ef).sqrt();
+            let latch = t as f64 + tr.c + tr.a * ef + sd * normal(&mut rng);
+            let read = angle(latch * 1e-6) + tr.sigma_rad * normal(&mut rng);
+            (t, e, read.rem_euclid(std::f64::consts::TAU))
+        })
+        .collect()
+}
+
+/// At rest until `t0` s, a ramp at `accel` rad/s² to `omega` rad/s, then steady.
+fn ramp_to(omega: f64, accel: f64, t0: f64) -> impl Fn(f64) -> f64 {
+    move |t| {
+        let t_ramp = omega / accel;
+        if t < t0 {
+            1.0
+        } else if t < t0 + t_ramp {
+            1.0 + 0.5 * accel * (t - t0).powi(2)
+        } else {
+            1.0 + 0.5 * accel * t_ramp * t_ramp + omega * (t - t0 - t_ramp)
+        }
+    }
+}
+
+fn learn(samples: &[(u64, u64, f64)]) -> LatchLearner {
+    let mut l = LatchLearner::new(PRIOR);
+    for &(t, e, a) in samples {
+        l.push(t, e, a);
+    }
+    l
+}
+
+/// At 100 °/s after a rest and a ramp (its steps in acceleration), through the angle's wraps
+/// and one absurd reading, the learner finds the law it was given: `a` within 0.03, `s` within
+/// 10 %, `k` within 0.04 (their spreads over the memory's 4096 samples are about 0.007, 3 %
+/// and 0.01).
+#[test]
+fn the_learner_recovers_a_known_law() {
+    let omega = 100f64.to_radians();
+    let mut s = stream(32_000, 7, |_| TRUTH, ramp_to(omega, 5.0, 8.0));
+    // An absurd reading in the steady part.
+    s[20_000].2 += 0.3;
+    let l = learn(&s);
+    let law = l.law();
+    let c = l.counts();
+    eprintln!("learned {law:?} {c:?}");
+    assert!((law.a - TRUTH.a).abs() < 0.03, "{law:?} {c:?}");
+    assert!((law.s_us / TRUTH.s_us - 1.0).abs() < 0.10, "{law:?} {c:?}");
+    assert!((law.k - TRUTH.k).abs() < 0.04, "{law:?} {c:?}");
+    assert!(law.a_var.sqrt() < 0.02, "{law:?}");
+    // The rest gave nothing (7 s: 1750 samples, 54 blocks), the absurd reading's block was
+    // dropped.
+    assert!(c.quiet >= 54, "{c:?}");
+    assert!(c.misfit >= 1, "{c:?}");
+    assert!(c.used > 800, "{c:?}");
+}
+
+/// At rest and at 0.01 °/s the angles carry no time signal: the law stays at its prior.
+#[test]
+fn the_learner_keeps_its_prior_without_time_signal() {
+    let prior = LatchLearner::new(PRIOR).law();
+    for omega_deg in [0.0, 0.01] {
+        let w = f64::to_radians(omega_deg);
+        let l = learn(&stream(8000, 3, |_| TRUTH, move |t| 2.0 + w * t));
+        assert_eq!(l.law(), prior, "{omega_deg} °/s");
+        assert_eq!(l.counts().used, 0, "{omega_deg} °/s");
+        assert_eq!(l.counts().quiet, 8000 / BLOCK as u64, "{omega_deg} °/s");
+    }
+    // The prior: the round-trip model's constants and the channel's jitter.
+    assert_eq!((prior.a, prior.s_us), (0.35, 80.0));
+    assert!((prior.k - 0.27).abs() < 1e-12, "{prior:?}");
+}
+
+/// One absurd reading drops its block (counted), and the law is as without it.
+#[test]
+fn an_absurd_block_is_dropped_and_counted() {
+    let w = 10f64.to_radians();
+    let clean = stream(12_000, 11, |_| TRUTH, move |t| w * t);
+    let mut bad = clean.clone();
+    bad[6001].2 += 0.01;
+    let (lc, lb) = (learn(&clean), learn(&bad));
+    assert_eq!(lb.counts().misfit, lc.counts().misfit + 1);
+    assert_eq!(lb.counts().used + 1, lc.counts().used);
+    let (a, b) = (lc.law(), lb.law());
+    assert!((a.a - b.a).abs() < 0.005, "{a:?} {b:?}");
+    assert!((a.s_us / b.s_us - 1.0).abs() < 0.01, "{a:?} {b:?}");
+    assert!((a.k - b.k).abs() < 0.005, "{a:?} {b:?}");
+    // A gap ends the block unfitted; a stamp out of order too.
+    let mut l = LatchLearner::new(PRIOR);
+    for &(t, e, x) in &clean[..10] {
+        l.push(t, e, x);
+    }
+    l.push(clean[10].0 + MAX_GAP_US + 1, 10, clean[10].2);
+    l.push(clean[10].0, 10, clean[10].2);
+    assert_eq!(l.counts().broken, 2);
+}
+
+/// A host whose jitter grows fivefold: every block misfits the old law, and the law follows
+/// all the same (every [`FORCE_AFTER`]-th is taken).
+#[test]
+fn the_law_follows_a_host_whose_load_jumps() {
+    let w = 10f64.to_radians();
+    let loud = Truth {
+        s_us: 250.0,
+        ..TRUTH
+    };
+    let s = stream(
+        40_000,
+        5,
+        |i| if i < 10_000 { TRUTH } else { loud },
+        move |t| w * t,
+    );
+    let l = learn(&s);
+    let law = l.law();
+    eprintln!("learned {law:?} {:?}", l.counts());
+    assert!(
+        (law.s_us / 250.0 - 1.0).abs() < 0.15,
+        "{law:?} {:?}",
+        l.counts()
+    );
+    assert!(l.counts().misfit > 0, "{:?}", l.counts());
+}
+
+/// The u: `√(s² + k²e² + var(a)·e² + short²)`, the shift at most the cap.
+#[test]
+fn the_laws_shift_and_u() {
+    let law = TimeLaw {
+        a: 0.35,
+        a_var: 0.01,
+        s_us: 80.0,
+        k: 0.27,
+    };
+    let (shift, u) = law.time(1000, 2000);
+    assert_eq!(shift, 350);
+    let want = (80f64.powi(2) + 270f64.powi(2) + 0.01 * 1e6).sqrt() * 1e-6;
+    assert!((u - want).abs() < 1e-15, "{u} {want}");
+    let (shift, u) = law.time(10_000, 2000);
+    assert_eq!(shift, 2000);
+    let want = (80f64.powi(2) + 2700f64.powi(2) + 0.01 * 1e8 + 1500f64.powi(2)).sqrt() * 1e-6;
+    assert!((u - want).abs() < 1e-15, "{u} {want}");
+    let (shift, u) = law.time(0, 2000);
+    assert_eq!(shift, 0);
+    assert!((u - 80e-6).abs() < 1e-15, "{u}");
+}
+
+fn require_tools() -> bool {
+    std::env::var("RATEBENCH_REQUIRE_TOOLS").is_ok_and(|v| v == "1")
+}
+
+/// The Python oracle: maximum likelihood of the same model on the same samples.
+const ORACLE: &str = r#"
+import sys, numpy as np
+from scipy.optimize import minimize
+d = np.loadtxt(sys.argv[1], delimiter=",")
+memory, block, sigma = float(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
+nb = len(d) // block
+d = d[: nb * block].reshape(nb, block, 3)
+t, e = d[:, :, 0], d[:, :, 1]
+th = np.unwrap(d[:, :, 2], axis=1)
+th = th - th[:, :1]
+# Each block's rate at each sample from its own cubic (numpy's polyfit), in rad/us.
+tc = t - t.mean(axis=1, keepdims=True)
+om = np.empty_like(th)
+for b in range(nb):
+    p = np.polyfit(tc[b] * 1e-3, th[b], 3)
+    om[b] = np.polyval(np.polyder(p), tc[b] * 1e-3) * 1e-3
+X = np.stack([np.ones_like(tc), tc * 1e-3, (tc * 1e-3) ** 2, (tc * 1e-3) ** 3], axis=2)
+# The learner fades each block by (1 - 1/memory) per sample after it.
+wb = (1.0 - 1.0 / memory) ** (block * np.arange(nb - 1, -1, -1))
+def nll(p):
+    a, s, k = p[0], np.exp(p[1]), np.exp(p[2])
+    v = om**2 * (s**2 + k**2 * e**2) + sigma**2
+    y = th - om * a * e
+    W = 1.0 / v
+    A = np.einsum("bi,bij,bik->bjk", W, X, X)
+    r = np.einsum("bi,bij,bi->bj", W, X, y)
+    beta = np.linalg.solve(A, r[:, :, None])[:, :, 0]
+    res = y - np.einsum("bij,bj->bi", X, beta)
+    # Restricted likelihood: the cubic's coefficients integrated out.
+    per = 0.5 * (np.log(v).sum(1) + (res**2 * W).sum(1) + np.linalg.slogdet(A)[1])
+    return float((wb * per).sum())
+best = minimize(nll, [0.35, np.log(80.0), np.log(0.27)], method="Nelder-Mead",
+                options={"xatol": 1e-6, "fatol": 1e-6, "maxiter": 4000})
+a, s, k = best.x[0], np.exp(best.x[1]), np.exp(best.x[2])
+print(f"{a} {s} {k}")
+"#;
+
+/// The learner against scipy's maximum likelihood of the same model (the cubic per block
+/// integrated out, the blocks weighted by the learner's forgetting) on the same samples at
+/// 10 °/s: `a` within 0.02, `s` within 6 %, `k` within 0.03 (two estimators of one law on one
+/// data set: their difference is about one standard deviation of either, 0.007, 3 %, 0.01).
+#[test]
+fn the_learner_agrees_with_scipys_maximum_likelihood() {
+    let ok = std::process::Command::new("python3")
+        .args(["-c", "import numpy, scipy"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !ok {
+        if require_tools() {
+            panic!(
+                "numpy/scipy not installed (apt-get install python3-numpy python3-scipy) and RATEBENCH_REQUIRE_TOOLS=1"
+            );
+        }
+        eprintln!(
+            "SKIPPED: the_learner_agrees_with_scipys_maximum_likelihood: numpy/scipy not installed (apt-get install python3-numpy python3-scipy)"
+        );
+        return;
+    }
+    let w = 10f64.to_radians();
+    let s = stream(16_384, 21, |_| TRUTH, move |t| 0.5 + w * t);
+    let l = learn(&s);
+    assert_eq!(l.counts().used, 16_384 / BLOCK as u64, "{:?}", l.counts());
+    let dir = tempfile::tempdir().unwrap();
+    let csv = dir.path().join("stream.csv");
+    let text: String = s
+        .iter()
+        .map(|(t, e, x)| format!("{t},{e},{x:.17e}\n"))
+        .collect();
+    std::fs::write(&csv, text).unwrap();
+    let out = std::process::Command::new("python3")
+        .arg("-c")
+        .arg(ORACLE)
+        .arg(&csv)
+        .arg(MEMORY.to_string())
+        .arg(BLOCK.to_string())
+        .arg(PRIOR.sigma_rad.to_string())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: Vec<f64> = String::from_utf8_lossy(&out.stdout)
+        .split_whitespace()
+        .map(|x| x.parse().unwrap())
+        .collect();
+    let law = l.law();
+    eprintln!(
+        "learner a {:.4} s {:.2} µs k {:.4}; scipy a {:.4} s {:.2} µs k {:.4}",
+        law.a, law.s_us, law.k, v[0], v[1], v[2]
+    );
+    assert!((law.a - v[0]).abs() < 0.02, "{law:?} {v:?}");
+    assert!((law.s_us / v[1] - 1.0).abs() < 0.06, "{law:?} {v:?}");
+    assert!((law.k - v[2]).abs() < 0.03, "{law:?} {v:?}");
+}
