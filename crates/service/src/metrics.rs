@@ -268,7 +268,7 @@ const ENCODER_TIME_LAW: Def = Def {
 /// `ratebench_encoder_time_law_blocks`.
 const ENCODER_TIME_LAW_BLOCKS: Def = Def {
     name: "ratebench_encoder_time_law_blocks",
-    help: "Blocks of encoder samples the latch-time learner saw, by outcome: used, quiet (too little rate to carry time signal), misfit (dropped: far beyond the current law), broken (a gap or a stamp out of order).",
+    help: "Blocks of encoder samples the latch-time learner saw, by outcome: used, quiet (too little rate to carry time signal), misfit (dropped: far beyond the current law), broken (a gap); skipped_samples: samples left out for a stamp not after the one before.",
 };
 /// `ratebench_link_stamp_delay_seconds`.
 const LINK_STAMP_DELAY: Def = Def {
@@ -634,6 +634,8 @@ impl Metrics {
         b.with_label_values(&["quiet"]).set(counts.quiet as f64);
         b.with_label_values(&["misfit"]).set(counts.misfit as f64);
         b.with_label_values(&["broken"]).set(counts.broken as f64);
+        b.with_label_values(&["skipped_samples"])
+            .set(counts.skipped as f64);
     }
 
     /// Sets `ratebench_channel_state` of `channel` to `state`.

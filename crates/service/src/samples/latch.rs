@@ -32,7 +32,8 @@
 //! Robust: a block whose misfit under the current law (`χ²/dof` of the second fit) exceeds
 //! [`MISFIT`] — a step in the rate, an absurd angle — is dropped and counted, unless it is the
 //! [`FORCE_AFTER`]-th in a row (the law, not the blocks, is then wrong, as when the host's load
-//! jumps); a gap of more than [`MAX_GAP_US`] or a stamp out of order ends the block unfitted;
+//! jumps); a gap of more than [`MAX_GAP_US`] ends the block unfitted, a sample whose stamp is
+//! not after the block's last is left out;
 //! the angles are unwrapped within a block; each `z` is clipped at [`CLIP`] times its expected
 //! variance; `a`, `s` and `k` are bounded ([`A_RANGE`], [`S_RANGE_US`], [`K_MAX`]).
 //!
@@ -144,8 +145,11 @@ pub struct LatchCounts {
     pub quiet: u64,
     /// Dropped for their misfit ([`MISFIT`]).
     pub misfit: u64,
-    /// Ended by a gap, a stamp out of order or an angle that is not finite.
+    /// Ended by a gap or an angle that is not finite.
     pub broken: u64,
+    /// Samples left out for a stamp not after the block's last (a TPDO that took the same
+    /// SYNC as the one before it, most likely latched on another).
+    pub skipped: u64,
 }
 
 /// One sample of a block.
@@ -236,10 +240,14 @@ impl LatchLearner {
     /// `excess_us` and its angle `angle` (rad, as read: the learner unwraps).
     pub fn push(&mut self, t_us: u64, excess_us: u64, angle: f64) {
         self.pending = self.pending.saturating_add(1);
+        if self.block.last().is_some_and(|p| t_us <= p.t_us) {
+            self.counts.skipped += 1;
+            return;
+        }
         let breaks = self
             .block
             .last()
-            .is_some_and(|p| t_us <= p.t_us || t_us - p.t_us > MAX_GAP_US);
+            .is_some_and(|p| t_us - p.t_us > MAX_GAP_US);
         if breaks || !angle.is_finite() {
             if !self.block.is_empty() {
                 self.counts.broken += 1;

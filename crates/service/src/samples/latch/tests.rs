@@ -142,14 +142,15 @@ fn an_absurd_block_is_dropped_and_counted() {
     assert!((a.a - b.a).abs() < 0.005, "{a:?} {b:?}");
     assert!((a.s_us / b.s_us - 1.0).abs() < 0.01, "{a:?} {b:?}");
     assert!((a.k - b.k).abs() < 0.005, "{a:?} {b:?}");
-    // A gap ends the block unfitted; a stamp out of order too.
+    // A gap ends the block unfitted; a stamp not after the last is left out.
     let mut l = LatchLearner::new(PRIOR);
     for &(t, e, x) in &clean[..10] {
         l.push(t, e, x);
     }
+    l.push(clean[9].0, 10, clean[9].2);
+    assert_eq!((l.counts().broken, l.counts().skipped), (0, 1));
     l.push(clean[10].0 + MAX_GAP_US + 1, 10, clean[10].2);
-    l.push(clean[10].0, 10, clean[10].2);
-    assert_eq!(l.counts().broken, 2);
+    assert_eq!((l.counts().broken, l.counts().skipped), (1, 1));
 }
 
 /// A host whose jitter grows fivefold: every block misfits the old law, and the law follows
