@@ -423,7 +423,19 @@ fn the_split_check_passes_an_honest_run_and_fails_a_dishonest_one() {
 /// the accelerometers' random parts 1.00-1.09. At a lower load (1.5-2.6) the encoder was
 /// over-cautious at speed, 0.99, 0.81, 0.58, 0.60 (coverage 0.999 at 10 and 100 °/s), and with
 /// `time_jitter_s` 6e-5 still 0.70 (load 2.2-3.3): the round trip's model, fitted at load
-/// 3.1-4.5, over-states a quiet host's delays. So it stays ignored. History:
+/// 3.1-4.5, over-states a quiet host's delays. With the law learned from the encoder's angles
+/// (`encoder_time_u = "learned"`, the virtual bench's; `RATEBENCH_ENCODER_TIME_U=round_trip`
+/// runs the fixed model) the encoder passed every rate at load 5.6-6.1: 1.01/0.942,
+/// 0.90/0.966, 1.02/0.942, 1.04/0.945, where the fixed model, in a run just after (load
+/// 3.9-5.3), gave 1.01/0.944, 0.86/0.979, 0.68/0.993, 0.63/0.998. In that run the gyro (and
+/// the fused rate) missed at 0.01 and 10 °/s (1.27, 4.1: a few windows far off, coverage
+/// 0.93); in the next (load 5.8-6.8) every row passed: encoder 0.99/0.949, 0.99/0.952,
+/// 0.96/0.958, 0.98/0.960, fused 1.05/0.935, 0.99/0.956, 1.02/0.943, 1.12/0.920; in a third
+/// (load 3.7-6.7) the encoder 1.02/0.942, 0.91/0.966, 0.99/0.950, 1.05/0.932 and the gyro
+/// 4.38 at 10 °/s again; the fixed model in a second run (load 3.2-5.0) 0.70 and 0.64 at 10
+/// and 100 °/s again. At load 7-8
+/// (one `yes` added) the virtual drive's EMCY quick-stopped the run at 1 °/s, twice. So it
+/// stays ignored. History:
 /// - before source time stamps the gyro's RMS(z) was 2.0–4.8; with the IMU's format B device
 ///   time and the CAN samples stamped by their SYNC the fused rate was 1.16/0.905, 1.09/0.930,
 ///   1.12/0.918, 1.42/0.847; the 100 °/s excess was the estimator's reference instant (the mean
