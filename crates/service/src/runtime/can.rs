@@ -107,6 +107,7 @@ pub(super) async fn can_task(
         boot,
         tap,
         out: Arc::new(tokio::sync::Mutex::new(out)),
+        law_counts: None,
     };
     reconnecting(
         &name,
@@ -218,6 +219,8 @@ struct Reader<'a> {
     tap: Option<crate::dut_tap::CanTap>,
     /// The frames the control loop queues, shared with each connection's writer.
     out: Arc<tokio::sync::Mutex<mpsc::Receiver<CanFrame>>>,
+    /// The learned time law's counts the gauges were last set at (they change per block).
+    law_counts: Option<crate::samples::latch::LatchCounts>,
 }
 
 impl Reader<'_> {
@@ -288,7 +291,10 @@ impl Reader<'_> {
                 .flatten();
             (t_us, msg, stamp, arrived, law)
         };
-        if let Some(law) = law {
+        if let Some(law) = law
+            && self.law_counts != Some(law.1)
+        {
+            self.law_counts = Some(law.1);
             m.set_time_law(law);
         }
         if let Some(t) = stamp.and_then(|s| s.time_us()) {
