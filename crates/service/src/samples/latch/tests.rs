@@ -256,11 +256,11 @@ fn the_learner_agrees_with_scipys_maximum_likelihood() {
     if !ok {
         if require_tools() {
             panic!(
-                "numpy/scipy not installed (apt-get install python3-numpy python3-scipy) and RATEBENCH_REQUIRE_TOOLS=1"
+                "numpy/scipy not installed (python3 -m pip install \"scipy<1.19\") and RATEBENCH_REQUIRE_TOOLS=1"
             );
         }
         eprintln!(
-            "SKIPPED: the_learner_agrees_with_scipys_maximum_likelihood: numpy/scipy not installed (apt-get install python3-numpy python3-scipy)"
+            "SKIPPED: the_learner_agrees_with_scipys_maximum_likelihood: numpy/scipy not installed (python3 -m pip install \"scipy<1.19\")"
         );
         return;
     }
