@@ -107,6 +107,7 @@ pub(super) async fn can_task(
         boot,
         tap,
         out: Arc::new(tokio::sync::Mutex::new(out)),
+        law_counts: None,
     };
     reconnecting(
         &name,
@@ -218,6 +219,8 @@ struct Reader<'a> {
     tap: Option<crate::dut_tap::CanTap>,
     /// The frames the control loop queues, shared with each connection's writer.
     out: Arc<tokio::sync::Mutex<mpsc::Receiver<CanFrame>>>,
+    /// The learned time law's counts the gauges were last set at (they change per block).
+    law_counts: Option<crate::samples::latch::LatchCounts>,
 }
 
 impl Reader<'_> {
@@ -258,7 +261,7 @@ impl Reader<'_> {
         let shared = self.shared;
         let m = &shared.metrics;
         let l = [self.name];
-        let (t_us, msg, stamp, arrived) = {
+        let (t_us, msg, stamp, arrived, law) = {
             let mut store = lock(&shared.store);
             // Strictly after the latest cut, so that replay tells the windows cut before this
             // frame from the recorded window ends (`crate::samples::cut_before`).
@@ -283,8 +286,17 @@ impl Reader<'_> {
             if let Some(r) = &shared.recorder {
                 r.can(t_us, frame, false);
             }
-            (t_us, msg, stamp, arrived)
+            let law = matches!(msg, CanMessage::Samples(_))
+                .then(|| store.sync.time_law())
+                .flatten();
+            (t_us, msg, stamp, arrived, law)
         };
+        if let Some(law) = law
+            && self.law_counts != Some(law.1)
+        {
+            self.law_counts = Some(law.1);
+            m.set_time_law(law);
+        }
         if let Some(t) = stamp.and_then(|s| s.time_us()) {
             m.link_stamp_delay
                 .with_label_values(&l)
