@@ -18,6 +18,11 @@
 //! Constant acceleration driven by white jerk of power spectral density `jerk_psd` (rad²/s⁵): the
 //! usual discrete `Q = q·[Δt⁵/20, Δt⁴/8, Δt³/6; Δt⁴/8, Δt³/3, Δt²/2; Δt³/6, Δt²/2, Δt]`. The biases
 //! are constant within a run (their random walk, `*_bias_walk` in unit/√s, defaults to 0).
+//! With `learn_jerk` (the default) and a tangential channel, `q` is learned from the
+//! tangential readings' increments at each window's start, at most `jerk_psd` (module
+//! `kalman/jerk.rs`); a reading gated out under the learned `q` is tried again with the
+//! kinematic covariance raised by what `jerk_psd` adds since the last tangential reading (a
+//! step in the acceleration that the learned model cannot follow).
 //!
 //! # Measurements (one scalar update per channel sample, in the order gyro, tangential,
 //! centripetal, encoder)
@@ -78,7 +83,10 @@ use serde::Deserialize;
 
 use crate::{ChannelResult, ChannelStatus, EstimatorError, Fused, RateEstimator, WindowEstimate};
 
+mod jerk;
 mod update;
+
+use jerk::JerkLearner;
 
 const N: usize = 7;
 const A: usize = 0;
@@ -101,6 +109,8 @@ pub struct KalmanSettings {
     /// Gate on the normalised innovation squared (chi-square, 1 degree of freedom); default 25.
     pub gate_chi2: f64,
     /// Power spectral density of the white jerk driving the motion model, rad²/s⁵; default 100.
+    /// With `learn_jerk` (the default) it is the ceiling of the figure learned from the
+    /// tangential samples, and the level a maneuver is tried under.
     ///
     /// Generous on purpose: a servo-controlled table's acceleration moves with its rate loop,
     /// torque noise and ripple. Too small a value makes the filter trust its motion model over
@@ -127,6 +137,10 @@ pub struct KalmanSettings {
     /// and acceleration variances are raised again by their priors and the next encoder sample
     /// sets the angle (counted in [`KalmanEstimator::resets`]); default 50, 0 turns it off.
     pub reset_after: u32,
+    /// Whether to learn the jerk's spectral density from the tangential accelerometer's
+    /// increments (at most `jerk_psd`; module `kalman/jerk.rs`); default true. Without a
+    /// tangential channel `jerk_psd` is used as it is.
+    pub learn_jerk: bool,
 }
 
 /// What a window's fused rate is.
@@ -155,6 +169,7 @@ impl Default for KalmanSettings {
             use_centripetal: true,
             report: Report::Mean,
             reset_after: 50,
+            learn_jerk: true,
         }
     }
 }
@@ -261,6 +276,11 @@ pub struct KalmanEstimator {
     /// Per channel, samples gated out in a row.
     all_gated: [u32; 4],
     resets: u64,
+    /// The jerk's spectral density in force (learned, or `jerk_psd`), rad²/s⁵.
+    q: f64,
+    jerk: JerkLearner,
+    /// Real time since the last tangential reading, s: the span a maneuver may have started in.
+    since_tangential: f64,
 }
 
 fn fixed_sigma(config: &BenchConfig, name: &str, sigma: Option<Sigma>) -> Result<f64, ConfigError> {
@@ -352,6 +372,21 @@ impl EncoderConst {
     }
 }
 
+/// Adds white jerk of spectral density `q` over `dt` to the kinematic block of `p`.
+fn add_jerk(p: &mut Mat, q: f64, dt: f64) {
+    let (d2, d3, d4, d5) = (dt * dt, dt.powi(3), dt.powi(4), dt.powi(5));
+    let qk = [
+        [d5 / 20.0, d4 / 8.0, d3 / 6.0],
+        [d4 / 8.0, d3 / 3.0, d2 / 2.0],
+        [d3 / 6.0, d2 / 2.0, dt],
+    ];
+    for (a, &i) in KIN.iter().enumerate() {
+        for (b, &j) in KIN.iter().enumerate() {
+            p[i][j] += q * qk[a][b];
+        }
+    }
+}
+
 impl KalmanEstimator {
     /// Builds the filter from a bench config: its channel models and `[estimator.kalman]`.
     pub fn new(config: &BenchConfig) -> Result<Self, EstimatorError> {
@@ -405,7 +440,6 @@ impl KalmanEstimator {
             }
         }
         Ok(KalmanEstimator {
-            settings,
             osc: config.oscillator_scale,
             sensors,
             encoder,
@@ -420,6 +454,10 @@ impl KalmanEstimator {
             all_gated: [0; 4],
             resets: 0,
             tangential_prev: None,
+            q: settings.jerk_psd,
+            jerk: JerkLearner::new(),
+            since_tangential: 0.0,
+            settings,
         })
     }
 
@@ -469,28 +507,40 @@ impl KalmanEstimator {
                 o[j] = (0..3).map(|k| r[KIN[k]] * f[b][k]).sum();
             }
         }
-        let q = self.settings.jerk_psd;
-        let (d2, d3, d4, d5) = (dt * dt, dt.powi(3), dt.powi(4), dt.powi(5));
-        let qk = [
-            [d5 / 20.0, d4 / 8.0, d3 / 6.0],
-            [d4 / 8.0, d3 / 3.0, d2 / 2.0],
-            [d3 / 6.0, d2 / 2.0, dt],
-        ];
-        for (a, &i) in KIN.iter().enumerate() {
-            for (b, &j) in KIN.iter().enumerate() {
-                out[i][j] += q * qk[a][b];
-            }
-        }
+        add_jerk(&mut out, self.q, dt);
         for (i, s) in self.sensors.iter().enumerate() {
             if let Some(s) = s {
                 out[BG + i][BG + i] += s.bias_walk * dt;
             }
         }
         *p = out;
+        self.since_tangential += dt;
+    }
+
+    /// One scalar update ([`Self::update_once`]); a reading gated out while the learned jerk
+    /// is below `jerk_psd` is tried again with the kinematic covariance raised by the process
+    /// noise that `jerk_psd` adds over the span since the last tangential reading, the span in
+    /// which a step in the acceleration (a ramp's start or end) has gone unseen. Gated out
+    /// again, it is refused with the covariance as it was.
+    fn update(&mut self, h: &[f64; N], innovation: f64, r: f64) -> Option<f64> {
+        if let Some(g) = self.update_once(h, innovation, r) {
+            return Some(g);
+        }
+        let extra = self.settings.jerk_psd - self.q;
+        if !(innovation.is_finite() && extra > 0.0 && self.since_tangential > 0.0) {
+            return None;
+        }
+        let before = self.p;
+        add_jerk(&mut self.p, extra, self.since_tangential);
+        let res = self.update_once(h, innovation, r);
+        if res.is_none() {
+            self.p = before;
+        }
+        res
     }
 
     /// One scalar update. Returns the rate information gain, or `None` when gated out.
-    fn update(&mut self, h: &[f64; N], innovation: f64, r: f64) -> Option<f64> {
+    fn update_once(&mut self, h: &[f64; N], innovation: f64, r: f64) -> Option<f64> {
         let p = &self.p;
         let mut ph = [0.0; N];
         for i in 0..N {
@@ -716,6 +766,9 @@ impl RateEstimator for KalmanEstimator {
 
     fn estimate(&mut self, t_start: f64, t_end: f64, rows: &[SampleRow]) -> WindowEstimate {
         let mut stats = [WindowStats::default(); 4];
+        if self.settings.learn_jerk && self.sensors[1].is_some() {
+            self.q = self.jerk.q(self.settings.jerk_psd);
+        }
         let enc_before = self.encoder_last;
         let anchor = self.anchor.unwrap_or((self.x[W], self.p[W][W]));
         self.run_rows(rows, &mut stats);

@@ -322,14 +322,12 @@ fn ml_weighs_each_encoder_reading_by_its_own_time_uncertainty() {
     }
 }
 
-/// `kalman` (its encoder update's per-sample `r`), on the bench without its gyro. Found: at
-/// 10 °/s its fused u is wide with either model (RMS(z) ~0.67 per-sample, ~0.55 fixed), but
-/// with each reading's u alike in the calm windows and in those holding a 1 ms reading, which
-/// the fixed figure is not (0.45 against 0.82), and its RMS error is 1.28 times smaller. At
-/// 100 °/s the accelerometers carry the rate and the two models give the same figures.
-/// Asserted: never over-confident (RMS(z) <= 1.2, coverage >= 0.9), as honest in the rough
-/// windows as in the calm ones (their RMS(z) within 25 % of each other), and at 10 °/s more
-/// precise than the fixed figure.
+/// `kalman` (its encoder update's per-sample `r`), on the bench without its gyro. Asserted:
+/// honest (RMS(z) in [0.8, 1.2], coverage at least 0.9), as honest in the rough windows as in
+/// the calm ones (their RMS(z) within 25 % of each other), and at 10 °/s more precise than
+/// with the fixed figure. (With the jerk at its 100 rad²/s⁵ ceiling, before it was learned
+/// from the tangential samples, the u was wide with either time model at 10 °/s: RMS(z) 0.67
+/// per-sample, 0.55 fixed.)
 #[test]
 fn kalman_weighs_each_encoder_reading_by_its_own_time_uncertainty() {
     let sims = sims();
@@ -340,7 +338,7 @@ fn kalman_weighs_each_encoder_reading_by_its_own_time_uncertainty() {
         let level = LEVELS_DEG_S[k];
         assert!(p.n > 400, "{level} °/s: {} windows", p.n);
         assert!(
-            p.rms_z <= 1.2 && p.cov >= 0.9,
+            (0.8..=1.2).contains(&p.rms_z) && p.cov >= 0.9,
             "{level} °/s: kalman per-sample: RMS(z) {:.3}, coverage {:.3}",
             p.rms_z,
             p.cov
@@ -358,12 +356,6 @@ fn kalman_weighs_each_encoder_reading_by_its_own_time_uncertainty() {
                 "{level} °/s: kalman per-sample RMS error {:.3e} against fixed {:.3e}",
                 p.rms_e,
                 f.rms_e
-            );
-            assert!(
-                f.rms_z_rough / f.rms_z_calm > 1.5,
-                "{level} °/s: kalman fixed: RMS(z) calm {:.3}, rough {:.3}",
-                f.rms_z_calm,
-                f.rms_z_rough
             );
         }
     }

@@ -54,11 +54,13 @@ impl KalmanEstimator {
     fn update_tangential(&mut self, row: &SampleRow, dt: f64, stats: &mut [WindowStats; 4]) {
         if let (Some(a), Some(s)) = (row.accel_tangential, self.sensors[1]) {
             stats[1].seen += 1;
+            self.jerk.push(row.t, a, s.gain, s.r, self.osc);
             let mut h = [0.0; N];
             h[E] = s.gain;
             h[BT] = 1.0;
             let nu = a - (s.gain * self.x[E] + s.bias0 + self.x[BT]);
             let res = self.update(&h, nu, s.r);
+            self.since_tangential = 0.0;
             let st = &mut stats[1];
             if gate_count(st, &mut self.rejected[1], res) {
                 // Trapezoid from the previous accepted sample (rectangle for the first).
