@@ -542,3 +542,96 @@ fn study_the_gaps_over_the_plant() {
         print(&cases, &tables, seeds);
     }
 }
+
+/// `kalman`'s fused rate on `bench` less its gyro (with it the gyro carries the rate and the
+/// tangential samples hardly show), for each of `cases`: per level, `(windows, RMS(z),
+/// coverage, RMS u)` pooled over the seeds (the filter does not split its u, so the pooled
+/// figures are judged; its bias states are estimated with the rate).
+fn kalman_study(
+    bench: &BenchConfig,
+    cases: &[Gaps],
+    seeds: u64,
+) -> Vec<[(usize, f64, f64, f64); 2]> {
+    let mut no_gyro = bench.clone();
+    no_gyro.channels.gyro = None;
+    let sims: Vec<Vec<SampleRow>> = (0..seeds).map(|s| simulated(bench, 100 + s)).collect();
+    cases
+        .iter()
+        .map(|&gaps| {
+            let mut errs: [Vec<(f64, f64)>; 2] = Default::default();
+            for (rows, s) in sims.iter().zip(0..) {
+                let mut rows = rows.clone();
+                remove(&mut rows, gaps, s);
+                let mut est = build(Method::Kalman, &no_gyro).unwrap();
+                let mut first: [Option<f64>; 2] = [None; 2];
+                for w in windows(&rows, no_gyro.window_s) {
+                    let rows = &rows[w.rows];
+                    let e = est.estimate(w.t_start, w.t_end, rows);
+                    let Some((k, truth)) = common::steady_level(
+                        rows,
+                        (w.t_start, w.t_end),
+                        &LEVELS_DEG_S,
+                        (HOLD_S, SETTLE_S),
+                        &mut first,
+                    ) else {
+                        continue;
+                    };
+                    if let Some(f) = e.fused {
+                        errs[k].push((f.omega - truth, f.u));
+                    }
+                }
+            }
+            errs.map(|e| {
+                let z: Vec<f64> = e.iter().map(|(e, u)| e / u).collect();
+                let (rms, cov) = rms_cov(&z);
+                let u = (e.iter().map(|x| x.1 * x.1).sum::<f64>() / e.len().max(1) as f64).sqrt();
+                (e.len(), rms, cov, u)
+            })
+        })
+        .collect()
+}
+
+/// `kalman` without the gyro across gaps in the tangential samples (10 % at random, 30 % in
+/// bursts of 3, and every CAN channel's at 30 % of the SYNCs), on the virtual bench's plant and
+/// with ten times its 50 Hz disturbance: its fused rate is never over-confident (RMS(z) at
+/// most 1.2, coverage at least 0.9), and on the virtual bench's plant it is honest (RMS(z) at
+/// least 0.8 too). The filter needs no gap term of its own: between two tangential readings
+/// its acceleration's variance grows by the jerk's process noise, so a gap of `g` readings
+/// costs the rate what `g + 1` spacings of that noise give, and the jerk, learned from the
+/// readings' increments, takes the plant's variation in. With the strong 50 Hz disturbance
+/// and no gaps it is over-cautious (RMS(z) 0.65 at 10 °/s, 3 seeds): a sinusoid's increments
+/// read as a random walk's, which wanders further over many samples than the sinusoid does.
+#[test]
+fn kalman_stays_honest_across_gaps_in_the_tangential_samples() {
+    let cases = [
+        Gaps::None,
+        Gaps::Random(Channel::Tangential, 0.1),
+        Gaps::Bursts(Channel::Tangential, 0.3),
+        Gaps::SyncBursts(0.3),
+    ];
+    let mut failures = Vec::new();
+    for mains in [1.0, 10.0] {
+        let plant = Plant {
+            ripple: true,
+            mains,
+        };
+        let tables = kalman_study(&bench(plant), &cases, seeds());
+        for (gaps, table) in cases.iter().zip(&tables) {
+            for (k, &(n, rms, cov, u)) in table.iter().enumerate() {
+                let what = format!(
+                    "kalman (no gyro), 50 Hz x{mains}, {} removed, {} °/s",
+                    gaps.label(),
+                    LEVELS_DEG_S[k]
+                );
+                println!("{what}: {n} windows, RMS(z) {rms:.3} cover {cov:.3} RMS u {u:.3e}");
+                let floor = if mains == 1.0 { 0.8 } else { 0.0 };
+                if n < 100 || !(floor..=1.2).contains(&rms) || cov < 0.9 {
+                    failures.push(format!(
+                        "{what}: {n} windows, RMS(z) {rms:.3}, cover {cov:.3}"
+                    ));
+                }
+            }
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
+}
