@@ -1,4 +1,5 @@
-//! Estimator cost: one channel's ML over a window of N = 100 and N = 1000 samples, and all four
+//! Estimator cost: one channel's ML over a window of N = 100 and N = 1000 samples (a location,
+//! the encoder's cubic and line), and all four
 //! channels fused per window (`ml` and `ivw`; and both with each encoder reading's own time
 //! uncertainty, `encoder_time_u`).
 //!
@@ -13,7 +14,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use ratebench_core::{BenchConfig, SampleRow};
-use ratebench_estimator::ml::{MlSettings, fit_location, fit_poly};
+use ratebench_estimator::ml::{MlSettings, fit_line, fit_location, fit_poly};
 use ratebench_estimator::{ErrorLaw, Method, build};
 
 const BENCH: &str = r#"
@@ -65,6 +66,23 @@ fn one_channel(c: &mut Criterion) {
         let mix_s = ErrorLaw::mixture(&[(0.8, 0.0, 1e-5), (0.2, 0.0, 4e-5)]).unwrap();
         g.bench_with_input(BenchmarkId::new("encoder_mixture_cubic", n), &a, |b, a| {
             b.iter(|| fit_poly(&mix_s, &t, black_box(a), 3, false, &settings))
+        });
+        // The line fit over 32 windows of readings in turn: whether a window's last steps
+        // fall below the log-likelihood's rounding (and how often the line search would
+        // halve them on noise) differs from draw to draw.
+        let lines: Vec<Vec<f64>> = (0..32)
+            .map(|_| {
+                t.iter()
+                    .map(|t| 0.2 + 1.3 * t + mix_s.sample(&mut rng))
+                    .collect()
+            })
+            .collect();
+        let mut k = 0usize;
+        g.bench_function(BenchmarkId::new("encoder_mixture_line", n), |b| {
+            b.iter(|| {
+                k = (k + 1) % lines.len();
+                fit_line(&mix_s, &t, black_box(&lines[k]), false, &settings)
+            })
         });
     }
     g.finish();

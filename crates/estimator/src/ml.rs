@@ -263,6 +263,20 @@ pub fn fit_line(
             converged: s2.is_finite(),
         };
     }
+    newton_line(law, &t[..n], &y[..n], (tbar, ybar, stt, b_ls), settings)
+}
+
+/// The ML iterations of [`fit_line`] for a non-Gaussian law: Newton on `(a, b)` from the
+/// least-squares start, `(t̄, ȳ, Σττ, b_ls)` the centred design's figures (`n = t.len()`).
+fn newton_line(
+    law: &ErrorLaw,
+    t: &[f64],
+    y: &[f64],
+    (tbar, ybar, stt, b_ls): (f64, f64, f64, f64),
+    settings: &MlSettings,
+) -> LineFit {
+    let n = t.len();
+    let nf = n as f64;
     // (L, gradient, −Hessian) at (a, b).
     let terms = |a: f64, b: f64| {
         let (mut l, mut ga, mut gb, mut haa, mut hab, mut hbb) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
@@ -298,11 +312,24 @@ pub fn fit_line(
             // Fisher scoring: expected information J·[[n, 0], [0, Σττ]] (τ is centred).
             (g[0] / (fisher * nf), g[1] / (fisher * stt))
         };
-        match backtrack(l, |k| {
+        // As in `newton_poly`: where the quadratic model's gain ½·gᵀ·step is below the
+        // log-likelihood's rounding, the ascent test cannot judge the step (it would halve it
+        // on noise and take a halved step below the tolerance for convergence), so the
+        // Newton step is taken as it is.
+        let gain = 0.5 * (g[0] * da + g[1] * db);
+        let noise = 64.0 * f64::EPSILON * (l.abs() + nf);
+        let search = |k: f64| {
             let (na, nb) = (a + k * da, b + k * db);
             let (nl, ng, ni) = terms(na, nb);
             (nl, (na, nb, ng, ni))
-        }) {
+        };
+        let taken = if gain.abs() <= noise {
+            let (nl, rest) = search(1.0);
+            nl.is_finite().then_some((1.0, nl, rest))
+        } else {
+            backtrack(l, search)
+        };
+        match taken {
             Some((k, nl, (na, nb, ng, ni))) => {
                 converged = (k * da).abs() <= settings.tolerance * scale
                     && (k * db).abs() * tmax <= settings.tolerance * scale;

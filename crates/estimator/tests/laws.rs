@@ -259,3 +259,54 @@ fn line_fit_with_mixture_errors_is_unbiased_and_honest() {
     // ML beats least squares on heavy-tailed errors.
     assert!(s_err < 0.8 * s_ls, "ML {s_err} vs LS {s_ls}");
 }
+
+/// What the line fit returns is the maximum to its tolerance: the full Newton step from it,
+/// computed here from the law's own derivatives, is within `tolerance·σ` in the intercept and
+/// in the slope times the largest `|t − t̄|`. Encoder-like windows (a mixture of 2e-5 and
+/// 8e-5 rad, 100 and 1000 readings): near the maximum a Newton step changes the
+/// log-likelihood by less than its rounding, and a line search that halves such a step on
+/// noise, then takes the halved step below the tolerance for convergence, stops up to hundreds
+/// of tolerances short.
+#[test]
+fn the_line_fit_ends_within_its_tolerance_of_the_maximum() {
+    use rand::Rng;
+    let law = ErrorLaw::mixture(&[(0.8, 0.0, 2e-5), (0.2, 1e-6, 8e-5)]).unwrap();
+    let settings = MlSettings::default();
+    let scale = law.variance().sqrt();
+    let (mut worst, mut fits) = (0.0f64, 0usize);
+    for n in [100usize, 1000] {
+        let mut rng = ChaCha8Rng::seed_from_u64(n as u64);
+        let t: Vec<f64> = (0..n).map(|i| 3.0 + i as f64 * 1e-3).collect();
+        for _ in 0..100 {
+            let rate: f64 = rng.random_range(0.1..2.0);
+            let y: Vec<f64> = t
+                .iter()
+                .map(|t| 0.2 + rate * (t - 3.0) + law.sample(&mut rng))
+                .collect();
+            let f = fit_line(&law, &t, &y, false, &settings);
+            assert!(f.converged, "n {n}: {f:?}");
+            // The gradient and −Hessian at the result, and the full Newton step from it.
+            let tbar = t.iter().sum::<f64>() / n as f64;
+            let (mut ga, mut gb, mut haa, mut hab, mut hbb) = (0.0, 0.0, 0.0, 0.0, 0.0);
+            for (&ti, &yi) in t.iter().zip(&y) {
+                let tau = ti - tbar;
+                let (_, s, c) = law.eval(yi - f.intercept - f.slope * tau);
+                ga -= s;
+                gb -= s * tau;
+                haa -= c;
+                hab -= c * tau;
+                hbb -= c * tau * tau;
+            }
+            let det = haa * hbb - hab * hab;
+            assert!(haa > 0.0 && det > 0.0, "n {n}: not at a maximum: {f:?}");
+            let da = (hbb * ga - hab * gb) / det;
+            let db = (haa * gb - hab * ga) / det;
+            let tmax = t.iter().map(|&ti| (ti - tbar).abs()).fold(0.0, f64::max);
+            let r = da.abs().max(db.abs() * tmax) / (settings.tolerance * scale);
+            worst = worst.max(r);
+            fits += 1;
+            assert!(r <= 1.0, "n {n}: full Newton step {r:.1} tolerances: {f:?}");
+        }
+    }
+    println!("{fits} line fits: largest full Newton step at the result {worst:.2e} tolerances");
+}
