@@ -2,11 +2,11 @@
 //!
 //! | method      | per-channel estimate                       | channel variance                 | fusion |
 //! |-------------|--------------------------------------------|----------------------------------|--------|
-//! | `ml`        | ML with the law the bias model implies     | `1/I_obs` + `d_res²/3` (per-run) | inverse variance (eq. 42) |
+//! | `ml`        | ML with the law the bias model implies     | `1/I_obs` + `d_res²/3` (per-run) | least variance, biases shared (module `weights`) |
 //! | `ml-paper`  | erf-law ML, bias drawn per sample (eq. 29) | `σ̂²/N` (the noise's)            | inverse variance |
 //! | `mean`      | Gaussian least squares                     | plain + `d_res²/3` (per-run)     | arithmetic mean (Fig. 7) |
 //! | `switching` | Gaussian least squares                     | plain + `d_res²/3` (per-run)     | one channel by rate range (Fig. 8) |
-//! | `ivw`       | Gaussian least squares                     | plain + `d_res²/3` (per-run)     | inverse variance |
+//! | `ivw`       | Gaussian least squares                     | plain + `d_res²/3` (per-run)     | as `ml` |
 //! | `kalman`    | state-space filter (its own module)        | its covariance                   | — |
 //!
 //! Consistency (`ml`, `ivw`): with three or more channels in a window, a channel whose rate
@@ -50,6 +50,7 @@ use crate::{
 mod gate;
 mod per_channel;
 mod tangential;
+mod weights;
 
 #[cfg(test)]
 use gate::inconsistent;
@@ -58,7 +59,7 @@ use per_channel::{Channels, WindowSpan};
 /// An estimation method.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Method {
-    /// Per-channel ML, inverse-variance fusion, honest channel variances.
+    /// Per-channel ML, least-variance fusion under the shared biases, honest channel variances.
     Ml,
     /// The paper read literally (over-confident with a per-run bias).
     MlPaper,
@@ -413,23 +414,39 @@ impl FusionEstimator {
                     }
                 }
             }
-            _ => {
-                let mut sp = 0.0;
-                for c in Channel::ALL {
-                    if let Some(e) = ch.ests[c.index()] {
-                        let p = 1.0 / e.total_variance(&bias_var);
-                        w[c.index()] = p;
-                        sp += p;
-                    }
+            Method::Ml | Method::Ivw => {
+                // The least-variance non-negative weights under the channels' covariance,
+                // biases shared (module `weights`); inverse variance when no set of channels
+                // has a usable covariance.
+                if let Some(gls) = weights::least_variance(&ch.ests, &bias_var) {
+                    return gls;
                 }
-                for x in w.iter_mut() {
-                    *x /= sp;
-                }
+                w = inverse_variance(ch, &bias_var);
             }
+            _ => w = inverse_variance(ch, &bias_var),
         }
         w
     }
+}
 
+/// Weights `∝ 1/(v_k + Σ_b s_kb²·V_b)` of the channels in `ch` (eq. 42).
+fn inverse_variance(ch: &Channels, bias_var: &[f64; 3]) -> [f64; 4] {
+    let mut w = [0.0; 4];
+    let mut sp = 0.0;
+    for c in Channel::ALL {
+        if let Some(e) = ch.ests[c.index()] {
+            let p = 1.0 / e.total_variance(bias_var);
+            w[c.index()] = p;
+            sp += p;
+        }
+    }
+    for x in w.iter_mut() {
+        *x /= sp;
+    }
+    w
+}
+
+impl FusionEstimator {
     /// The fused rate of the channels left in `ch` with weights `w`, its uncertainty that of
     /// the linear combination formed, split in its noise and its per-run biases' parts; it
     /// becomes the next window's anchor.
