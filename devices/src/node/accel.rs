@@ -48,14 +48,38 @@ impl AccelRole {
 
     /// Latches the readings of the instant `at`: the truth there through the error laws (no
     /// reading when the bench has no truth there: sent as 0 g).
+    ///
+    /// Traced (target `ratebench_devices::latch`, level trace, as the encoder's latch), so a
+    /// run's readings can be set against the truth at their instants: `behind_ns`, how long
+    /// before the event `at` was; `epsilon` and `omega`, the truth the readings were made from;
+    /// `tangential` and `centripetal`, the readings (g); `ahead_ns`, how far `at` was past the
+    /// physics' newest step (0 when the physics had stepped past it), i.e. how far that truth
+    /// was carried forward rather than interpolated.
     pub(super) fn latch(&mut self, at: Instant) {
-        self.latched = match self.sampler.truth(at) {
+        let truth = self.sampler.truth(at);
+        self.latched = match truth {
             Some(t) => (
                 self.sampler.bank.tangential(t.epsilon_rad_s2, 1.0),
                 self.sampler.bank.centripetal(t.omega_rad_s, 1.0),
             ),
             None => (None, None),
         };
+        if tracing::enabled!(target: "ratebench_devices::latch", tracing::Level::TRACE) {
+            let ahead_ns = self
+                .sampler
+                .newest()
+                .map_or(0, |n| at.saturating_duration_since(n).as_nanos() as u64);
+            tracing::trace!(
+                target: "ratebench_devices::latch",
+                behind_ns = Instant::now().saturating_duration_since(at).as_nanos() as u64,
+                epsilon = truth.map(|t| t.epsilon_rad_s2),
+                omega = truth.map(|t| t.omega_rad_s),
+                tangential = self.latched.0,
+                centripetal = self.latched.1,
+                ahead_ns,
+                "accelerometer latch"
+            );
+        }
     }
 
     pub(super) fn tpdo_number(&self) -> u8 {

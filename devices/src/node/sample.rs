@@ -31,4 +31,9 @@ impl NodeSampler {
     pub(super) fn truth(&self, at: Instant) -> Option<TruthAt> {
         self.truth.at_or_carried(at)
     }
+
+    /// The host instant of the physics' newest step (`None` before the first).
+    pub(super) fn newest(&self) -> Option<Instant> {
+        self.truth.newest()
+    }
 }
