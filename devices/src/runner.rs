@@ -1,11 +1,20 @@
 //! The bench runner: the simulator stepped in real time on a dedicated thread, with the drive's
 //! torque applied in closed loop, and the latest true state published to the devices.
 //!
-//! Step `n` is due `n · T` after start, `T` the simulator's true sample period (`T0 / M_osc`):
-//! absolute deadlines, so the run keeps real time on average however late one step is. A late
-//! thread catches up by stepping without sleeping; more than [`MAX_LAG`] behind (a stopped or
-//! starved process), it counts a resync and continues from the present, so the physics never
-//! runs faster than real time for long.
+//! Step `n` is true `n · T` after start, `T` the simulator's true sample period (`T0 / M_osc`),
+//! and is computed at the start of its period, `(n − 1) · T` after start, with the drive's
+//! torque of that instant held over the period: a cyclic drive's zero-order hold (a command
+//! received during a period acts from the next step on, not back to the start of the period it
+//! came in). So the truth at the present is between two recorded steps, interpolated, when a
+//! sensor node latches it (a SYNC's instant, a KVH frame's): computed at its end, each step came
+//! after the instants of its period had been latched, and every latch got the step before
+//! carried forward, its acceleration that of the period before, up to a period stale (on the
+//! virtual bench, where the loop's torque changes every millisecond, that error was as large as
+//! the acceleration's own sample-to-sample change, issue 14). Absolute deadlines, so the run
+//! keeps real time on average however late one step is. A late thread catches up by stepping
+//! without sleeping; more than [`MAX_LAG`] behind (a stopped or starved process), it counts a
+//! resync and continues from the present, so the physics never runs faster than real time for
+//! long.
 
 use std::f64::consts::TAU;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -52,7 +61,8 @@ pub struct TrueState {
     /// Times the runner fell more than [`MAX_LAG`] behind and resynced.
     pub resyncs: u64,
     /// The host instant this state is true at: the step's place in the runner's schedule, not
-    /// when the (possibly late) thread computed it. `None` for a state not from the runner.
+    /// when the (possibly late) thread computed it (on time, a period before it). `None` for a
+    /// state not from the runner.
     pub at: Option<Instant>,
 }
 
@@ -123,12 +133,15 @@ pub(crate) fn spawn(
         .name("virtual-bench-physics".into())
         .spawn(move || {
             let period = Duration::from_secs_f64(period_s);
+            // `next`: the instant the next step is true at; it is computed at the start of its
+            // period, `next - period`.
             let mut next = Instant::now() + period;
             let mut resyncs = 0;
             while !stop.load(Ordering::Relaxed) {
                 let now = Instant::now();
-                if now < next {
-                    std::thread::sleep((next - now).min(Duration::from_millis(20)));
+                let due = next - period;
+                if now < due {
+                    std::thread::sleep((due - now).min(Duration::from_millis(20)));
                     continue;
                 }
                 let omega = sim.omega();
@@ -145,7 +158,7 @@ pub(crate) fn spawn(
                 let at = next;
                 next += period;
                 let late = Instant::now();
-                if late > next + MAX_LAG {
+                if late > next - period + MAX_LAG {
                     resyncs += 1;
                     next = late + period;
                 }
@@ -173,6 +186,95 @@ pub(crate) fn spawn(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::truth::TruthHistory;
+    use ratebench_sim::config::{DisturbanceConfig, PlantConfig, TimeSinusoid};
+
+    /// A frictionless table driven by an external torque of `0.5 + cos(2π·50·t)` N·m (no drive):
+    /// its acceleration is `1 + 2·cos(2π·50·t)` rad/s², `t` the true time, exactly.
+    fn sinusoid_bench() -> Simulator {
+        let dir = env!("CARGO_MANIFEST_DIR");
+        let config = crate::config::VirtualBenchConfig::from_toml(
+            "bench = \"bench.toml\"\nseed = 5\n",
+            "test.toml",
+            std::path::Path::new(dir),
+        )
+        .unwrap();
+        let mut sim = config.sim.clone();
+        sim.plant = PlantConfig {
+            inertia_kg_m2: 0.5,
+            viscous_nm_s_per_rad: 0.0,
+            coulomb_nm: 0.0,
+            stiction_nm: 0.0,
+            stiction_band_rad_s: 0.0,
+            ripple: Vec::new(),
+        };
+        sim.disturbance = DisturbanceConfig {
+            constant_nm: 0.5,
+            noise_nm: 0.0,
+            sinusoids: vec![TimeSinusoid {
+                amplitude_nm: 1.0,
+                frequency_hz: 50.0,
+                phase_rad: std::f64::consts::FRAC_PI_2,
+            }],
+        };
+        Simulator::new(&config.bench, &sim, 5).unwrap()
+    }
+
+    /// What a sensor node reads at the instant it latches (the present, on the host's clock) is
+    /// the truth at that instant, not the newest step's carried forward: the acceleration the
+    /// history gives at `now` against the plant's own, `1 + 2·cos(2π·50·t)` rad/s² at the true
+    /// time `t` of `now`. With the steps computed at their end, every instant a node asks for
+    /// is past the newest step, whose acceleration is that of the period before it: up to a
+    /// period stale (0.63 rad/s² a millisecond at the peak slope here), a median error of
+    /// 0.2-0.3 rad/s². With each step computed at its start (the drive's torque held over the
+    /// period from there, as a cyclic drive holds it), the present lies between two steps and
+    /// is interpolated: the median error is the interpolant's, ~0.01 rad/s². The median, so a
+    /// few instants at which the physics thread was late do not decide it.
+    #[test]
+    fn a_node_latching_now_gets_the_acceleration_of_now() {
+        let sim = sinusoid_bench();
+        let history = TruthHistory::default();
+        let (tx, rx) = watch::channel(TrueState::default());
+        let stop = Arc::new(AtomicBool::new(false));
+        let thread = spawn(sim, None, None, tx, history.clone(), stop.clone()).unwrap();
+        let mut asked = Vec::new();
+        let until = Instant::now() + Duration::from_millis(400);
+        while Instant::now() < until {
+            std::thread::sleep(Duration::from_micros(337));
+            let now = Instant::now();
+            let interpolated = history.newest().is_some_and(|n| n >= now);
+            if let Some(t) = history.at_or_carried(now) {
+                asked.push((now, t.epsilon_rad_s2, interpolated));
+            }
+        }
+        stop.store(true, Ordering::Relaxed);
+        thread.join().unwrap();
+        let last = *rx.borrow();
+        // Step n is true at `start + n·T` on the host's clock and at `n·T` of true time.
+        let start = last.at.unwrap() - Duration::from_secs_f64(last.true_time_s);
+        let mut err: Vec<f64> = asked
+            .iter()
+            .map(|(at, e, _)| {
+                let t = at.duration_since(start).as_secs_f64();
+                let want = 1.0 + 2.0 * (std::f64::consts::TAU * 50.0 * t).cos();
+                (e - want).abs()
+            })
+            .collect();
+        err.sort_by(f64::total_cmp);
+        let median = err[err.len() / 2];
+        let inside = asked.iter().filter(|a| a.2).count();
+        println!(
+            "median |ε error| {median:.4} rad/s², 90th percentile {:.4}, over {} instants ({inside} between two steps)",
+            err[err.len() * 9 / 10],
+            err.len()
+        );
+        assert!(err.len() > 300, "{} instants asked", err.len());
+        assert!(
+            median < 0.05,
+            "median |ε error| {median:.4} rad/s² over {} instants ({inside} between two steps)",
+            err.len()
+        );
+    }
 
     #[test]
     fn the_encoder_is_latched_at_the_instant_asked_not_at_the_step() {
