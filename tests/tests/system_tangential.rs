@@ -16,7 +16,8 @@
 //! of a quadratic over blocks of 10 samples, 40 ms) beside that of the true ε at the same
 //! instants (in g, through the channel's gain `M_τ·K_τ·r/g`), of the readings less the truth,
 //! and of ε's parts (the motor's torque, the ripple, the rest), the gain and bias the readings
-//! show against the truth, and whether the TPDOs carry the readings unchanged.
+//! show against the truth, and whether the TPDOs carry the readings unchanged; then checks
+//! that the readings follow the true ε within their noise ([`judge`]).
 //!
 //! Ignored: ~75 s in real time; run it with
 //! `cargo test -p ratebench-system-tests --test system_tangential -- --ignored --nocapture`.
@@ -336,9 +337,19 @@ impl Ripple {
     }
 }
 
-/// Prints one level's figures and returns (scatter of the readings less the latched truth,
-/// over its white-noise value σ·√6).
-fn report(level: f64, ls: &[Latch], states: &[TruthSample], b: &Bench, ripple: &Ripple) -> f64 {
+/// What a level's readings say against the truth.
+#[derive(Debug, Clone, Copy)]
+struct Verdict {
+    /// The readings less the ε they were made from: d2 scatter over σ·√6 (the noise law).
+    noise: f64,
+    /// The readings less the true ε at their instants: d2 scatter over σ·√6.
+    against_truth: f64,
+    /// The readings' gain against g·(true ε), and its standard error (`NaN` at rest).
+    gain: (f64, f64),
+}
+
+/// Prints one level's figures and returns what they say.
+fn report(level: f64, ls: &[Latch], states: &[TruthSample], b: &Bench, ripple: &Ripple) -> Verdict {
     let g = b.gain_t;
     let n = ls.len();
     let carried = ls.iter().filter(|l| l.ahead_ns > 0).count();
@@ -369,7 +380,7 @@ fn report(level: f64, ls: &[Latch], states: &[TruthSample], b: &Bench, ripple: &
     row("true ε at the latch (g)", &truth);
     row("ε the reading was made from (g)", &latched);
     let own = row("readings − that ε (the noise)", &noise);
-    row("readings − true ε", &err);
+    let against_truth = row("readings − true ε", &err);
     row("latched ε − true ε (carried)", &stale);
     let [m, r, rest] = parts(ls, states, b, ripple);
     println!("  ε's parts, d2 sd: motor torque/J {m:.3e} g, ripple/J {r:.3e} g, rest {rest:.3e} g");
@@ -389,7 +400,11 @@ fn report(level: f64, ls: &[Latch], states: &[TruthSample], b: &Bench, ripple: &
         sd(&cen),
         b.sigma_c
     );
-    own / white
+    Verdict {
+        noise: own / white,
+        against_truth: against_truth / white,
+        gain: (slope, u),
+    }
 }
 
 /// A latch's readings as a TPDO's f32 fields carry them: both, as one reading alone (1e-7 g
@@ -511,6 +526,7 @@ async fn tangential_readings_against_the_true_acceleration() {
     let mut states = stopped.truth.clone();
     states.sort_by_key(|s| s.state.at);
     let settle = Duration::from_secs_f64(SETTLE_S);
+    let mut verdicts = Vec::new();
     for (k, level) in LEVELS.iter().enumerate() {
         let from = t0 + Duration::from_secs_f64(k as f64 * HOLD_S + SETTLE_S);
         let to = t0 + Duration::from_secs_f64((k + 1) as f64 * HOLD_S - 0.5);
@@ -524,7 +540,8 @@ async fn tangential_readings_against_the_true_acceleration() {
             println!("{level} °/s: {} latches (too few)", ls.len());
             continue;
         }
-        report(*level, &ls, &states, &b, &ripple);
+        let v = report(*level, &ls, &states, &b, &ripple);
+        verdicts.push((*level, v));
         let hold: Vec<Latch> = all
             .iter()
             .filter(|l| l.at.is_some_and(|a| a >= from - settle && a < to))
@@ -543,6 +560,42 @@ async fn tangential_readings_against_the_true_acceleration() {
             "  as the service received them: {n} TPDOs, d2 sd {d:.3e} g over those 2-6 ms apart"
         );
     }
+    judge(&verdicts);
+}
+
+/// The accelerometer follows the true ε within its noise at every level: the readings less
+/// the ε they were made from scatter as the noise law (d2 within 0.9-1.1 × σ·√6), the
+/// readings less the true ε at their instants hardly more (at most 1.15 × σ·√6: a few latches
+/// carried past a late physics; 1.23-1.38 when every latch was, before the physics stepped
+/// ahead), and their gain against the truth is 1 within 3 standard errors (or 0.03).
+fn judge(verdicts: &[(f64, Verdict)]) {
+    assert_eq!(
+        verdicts.len(),
+        LEVELS.len(),
+        "a level without enough latches"
+    );
+    let mut bad = Vec::new();
+    for (level, v) in verdicts {
+        if !(0.9..=1.1).contains(&v.noise) {
+            bad.push(format!(
+                "{level} °/s: the noise's d2 is {:.2} × σ√6",
+                v.noise
+            ));
+        }
+        if v.against_truth > 1.15 {
+            bad.push(format!(
+                "{level} °/s: the readings less the true ε scatter {:.2} × σ√6",
+                v.against_truth
+            ));
+        }
+        let (g, u) = v.gain;
+        if *level > 0.0 && (g - 1.0).abs() > (3.0 * u).max(0.03) {
+            bad.push(format!(
+                "{level} °/s: gain {g:.4} ± {u:.4} against the truth"
+            ));
+        }
+    }
+    assert!(bad.is_empty(), "{}", bad.join("\n"));
 }
 
 /// The service's accelerometer layout, as the virtual bench configured it (`dir`: the folder
