@@ -2,8 +2,10 @@
 //! links and frames a real bench uses.
 //!
 //! - **The runner**: the simulator stepped in real time on a dedicated thread (absolute
-//!   deadlines at the bench's sample rate), the drive's torque applied to it in closed loop, the
-//!   latest [`TrueState`] shared with the devices.
+//!   deadlines at the bench's sample rate, each step computed at the start of its period with
+//!   the drive's torque of that instant held over it, so the truth at the present is always
+//!   between two steps), the drive's torque applied to it in closed loop, the latest
+//!   [`TrueState`] shared with the devices.
 //! - **A KVH 1775 IMU** on a pty ([`config::ImuConfig`]): format A or B, 1–5000 Hz, paced by its
 //!   own clock on its own thread, sequence numbers and status bits; gyro Z from the simulated
 //!   gyro in rad/s or °/s, as a rate or a delta angle; accel X/Y the tangential and centripetal
