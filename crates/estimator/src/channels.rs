@@ -57,6 +57,7 @@ use crate::ml::{
 
 mod fit;
 
+pub(crate) use fit::birge_widening;
 pub use fit::{TAIL_MAX_READINGS, slope_coefficients, tail_scale, tail_scale_each};
 use fit::{misfit_factor, misfit_factor_each};
 

@@ -61,6 +61,9 @@
 //!   reports `s/n` with `u = sqrt(P_ss)/n`: the quantity the other methods estimate and
 //!   `compare` scores against the mean of `omega_true`. With `report = "end"` it is the
 //!   filter's `ω` after the last row, `u = sqrt(P_ωω)`;
+//! - that `u` widened on the encoder's share by the Birge-like ratio `B ≥ 1` of the encoder's
+//!   normalised innovations squared, pooled over the filter's memory (module `kalman/nis.rs`):
+//!   `u² ← u²·(1 + w_enc·(B − 1))`, `w_enc` the encoder's weight below;
 //! - weights are information shares: each scalar update raises the rate information `1/P_ωω` by
 //!   `1/P⁺_ωω − 1/P⁻_ωω ≥ 0`; a channel's weight is the sum of its raises in the window over the
 //!   sum for the used channels (so they sum to 1);
@@ -84,9 +87,11 @@ use serde::Deserialize;
 use crate::{ChannelResult, ChannelStatus, EstimatorError, Fused, RateEstimator, WindowEstimate};
 
 mod jerk;
+mod nis;
 mod update;
 
 use jerk::JerkLearner;
+use nis::NisPool;
 
 const N: usize = 7;
 const A: usize = 0;
@@ -281,6 +286,10 @@ pub struct KalmanEstimator {
     jerk: JerkLearner,
     /// Real time since the last tangential reading, s: the span a maneuver may have started in.
     since_tangential: f64,
+    /// The encoder's normalised innovations squared, pooled over the filter's memory.
+    enc_nis: NisPool,
+    /// The last update's `(ν²/S, hᵀP⁻h, S)`.
+    last_nis: (f64, f64, f64),
 }
 
 fn fixed_sigma(config: &BenchConfig, name: &str, sigma: Option<Sigma>) -> Result<f64, ConfigError> {
@@ -457,6 +466,8 @@ impl KalmanEstimator {
             q: settings.jerk_psd,
             jerk: JerkLearner::new(),
             since_tangential: 0.0,
+            enc_nis: NisPool::default(),
+            last_nis: (f64::NAN, 0.0, 0.0),
             settings,
         })
     }
@@ -551,9 +562,11 @@ impl KalmanEstimator {
             return None;
         }
         // A non-finite reading (rows built in code can hold NaN) is rejected like a gated one.
-        if !innovation.is_finite() || innovation * innovation / s > self.settings.gate_chi2 {
+        let nis = innovation * innovation / s;
+        if !innovation.is_finite() || nis > self.settings.gate_chi2 {
             return None;
         }
+        self.last_nis = (nis, s - r, s);
         let prior_ww = p[W][W];
         let k: [f64; N] = std::array::from_fn(|i| ph[i] / s);
         for (xi, ki) in self.x.iter_mut().zip(k) {
@@ -823,6 +836,16 @@ impl RateEstimator for KalmanEstimator {
             },
             Report::End => self.rate(),
         });
+        // The encoder innovations' Birge-like ratio widens the encoder's share of the fused
+        // variance (module `kalman/nis.rs`); never below the model.
+        let birge = self.enc_nis.widening();
+        let fused = fused.map(|f| Fused {
+            u: f.u * (1.0 + weight_of(3) * (birge - 1.0)).sqrt(),
+            ..f
+        });
+        if let Some(c) = channels[3].as_mut() {
+            c.u *= birge.sqrt();
+        }
         self.anchor = Some((self.x[W], self.p[W][W]));
         WindowEstimate {
             t_start,

@@ -23,15 +23,11 @@ const RUNS: u64 = 40;
 
 /// The example bench's encoder has a random error whose sigma varies over the turn
 /// (`f(α) = 1 + 0.3·cos(4α)`, the paper's Fig. 6), which the estimators' encoder model (one
-/// sigma for the whole turn) does not have; `uniform_encoder` removes it.
+/// sigma for the whole turn) does not have: both methods are judged with it in.
 const SIGMA_HARMONICS: &str =
     "sigma_harmonics = [ { amplitude = 0.3, harmonic = 4, phase_rad = 0.0 } ]";
 
 fn bench() -> BenchConfig {
-    bench_with(false)
-}
-
-fn bench_with(uniform_encoder: bool) -> BenchConfig {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../simulator/examples");
     let text = std::fs::read_to_string(dir.join("bench.toml")).unwrap();
     // A MEMS-grade gyro (so that the encoder carries the fused rate at the high rates), its
@@ -54,11 +50,6 @@ fn bench_with(uniform_encoder: bool) -> BenchConfig {
         text.contains(SIGMA_HARMONICS),
         "the example bench's sigma_harmonics"
     );
-    let text = if uniform_encoder {
-        text.replace(SIGMA_HARMONICS, "sigma_harmonics = []")
-    } else {
-        text
-    };
     BenchConfig::from_toml(&text, "sweep.toml", &dir).unwrap()
 }
 
@@ -167,14 +158,10 @@ fn ml_is_honest_in_steady_and_ramp_windows_of_the_sweep() {
     check(Method::Ml, &bench());
 }
 
-/// `kalman` on the bench whose encoder error has one sigma over the turn, as its model says.
-/// With the example bench's angle-dependent sigma its low-rate windows are over-confident
-/// (RMS(z) 1.21–1.27 at 0.001–0.1 °/s, 40 runs): at those rates the angle stays where the
-/// encoder's error is 1.3 times its model, and the filter, whose motion model's jerk is
-/// learned from the tangential samples, leans on the encoder over many windows. `ml` widens
-/// the encoder's u by its fit's Birge ratio; the filter has no such check of its encoder's
-/// innovations.
+/// `kalman` on the example bench itself, its encoder's sigma varying over the turn: at the low
+/// rates the angle stays where that sigma is 1.3 times the model's, and only the filter's
+/// check of its encoder innovations (pooled over its memory) keeps its u honest there.
 #[test]
 fn kalman_is_honest_in_steady_and_ramp_windows_of_the_sweep() {
-    check(Method::Kalman, &bench_with(true));
+    check(Method::Kalman, &bench());
 }

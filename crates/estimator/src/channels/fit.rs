@@ -262,7 +262,7 @@ pub(super) fn misfit_factor_each(
 }
 
 /// The Birge ratio `χ²/dof` when it exceeds `1 + 3·√(2/dof)`, else 1.
-pub(super) fn birge_widening(chi2: f64, dof: usize) -> f64 {
+pub(crate) fn birge_widening(chi2: f64, dof: usize) -> f64 {
     let ratio = chi2 / dof as f64;
     let limit = 1.0 + 3.0 * (2.0 / dof as f64).sqrt();
     if ratio.is_finite() && ratio > limit {

@@ -153,6 +153,8 @@ impl KalmanEstimator {
                 let nu = wrap_pi(z - self.x[A]);
                 let res = self.update(&h, nu, r);
                 if gate_count(&mut stats[3], &mut self.rejected[3], res) {
+                    let (nis, hph, s) = self.last_nis;
+                    self.enc_nis.push(nis, hph, s);
                     // Unwrap against the previous accepted reading.
                     let unwrapped = match self.encoder_last {
                         Some((_, prev)) => prev + wrap_pi(z - prev),
