@@ -43,6 +43,7 @@
 // Small dense linear algebra over fixed arrays: indices read as the formulas do.
 #![allow(clippy::needless_range_loop)]
 
+use nalgebra::{Cholesky, DMatrix, DVector, Dyn};
 use ratebench_core::angle::wrap_pi;
 
 /// Samples in a block: 128 ms at a 250 Hz SYNC. Short, so that a cubic follows the table's
@@ -488,60 +489,27 @@ fn accumulate(nm: &mut [[f64; P]; P], r: &mut [f64; P], d: &[f64; P], w: f64, y:
     }
 }
 
-/// The Cholesky factor `L` (lower) of the leading `cols × cols` block of `a`; `None` when it
-/// is not positive definite.
-fn cholesky(a: &[[f64; P]; P], cols: usize) -> Option<[[f64; P]; P]> {
-    let mut l = [[0.0; P]; P];
-    for i in 0..cols {
-        for j in 0..=i {
-            let mut s = a[i][j];
-            for k in 0..j {
-                s -= l[i][k] * l[j][k];
-            }
-            if i == j {
-                if s.is_nan() || s <= 0.0 {
-                    return None;
-                }
-                l[i][i] = s.sqrt();
-            } else {
-                l[i][j] = s / l[j][j];
-            }
-        }
-    }
-    Some(l)
+/// The leading `cols × cols` block of `a`, Cholesky-factored (nalgebra); `None` when it is not
+/// positive definite (a NaN included).
+fn cholesky(a: &[[f64; P]; P], cols: usize) -> Option<Cholesky<f64, Dyn>> {
+    DMatrix::from_fn(cols, cols, |i, j| a[i][j]).cholesky()
 }
 
 /// Solves `a·x = b` over the leading `cols` coefficients (`a` symmetric positive definite).
 fn solve_spd(a: &[[f64; P]; P], b: &[f64; P], cols: usize) -> Option<[f64; P]> {
-    let l = cholesky(a, cols)?;
-    let mut y = [0.0; P];
-    for i in 0..cols {
-        let mut s = b[i];
-        for k in 0..i {
-            s -= l[i][k] * y[k];
-        }
-        y[i] = s / l[i][i];
-    }
-    let mut x = [0.0; P];
-    for i in (0..cols).rev() {
-        let mut s = y[i];
-        for k in i + 1..cols {
-            s -= l[k][i] * x[k];
-        }
-        x[i] = s / l[i][i];
-    }
-    Some(x)
+    let x = cholesky(a, cols)?.solve(&DVector::from_column_slice(&b[..cols]));
+    let mut out = [0.0; P];
+    out[..cols].copy_from_slice(x.as_slice());
+    Some(out)
 }
 
 /// The inverse of the leading `cols × cols` block of `a` (symmetric positive definite).
 fn invert_spd(a: &[[f64; P]; P], cols: usize) -> Option<[[f64; P]; P]> {
+    let m = cholesky(a, cols)?.inverse();
     let mut inv = [[0.0; P]; P];
-    for j in 0..cols {
-        let mut e = [0.0; P];
-        e[j] = 1.0;
-        let x = solve_spd(a, &e, cols)?;
-        for i in 0..cols {
-            inv[i][j] = x[i];
+    for (i, row) in inv.iter_mut().enumerate().take(cols) {
+        for (j, v) in row.iter_mut().enumerate().take(cols) {
+            *v = m[(i, j)];
         }
     }
     Some(inv)
