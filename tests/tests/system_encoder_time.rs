@@ -29,14 +29,11 @@ use std::time::{Duration, Instant};
 use ratebench_devices::CanBusChoice;
 use ratebench_service::samples::{CanStamp, Stamp, SyncClock, SyncStamping, cut_before};
 use ratebench_system_tests::{
-    DEG_PER_S, TEST_TIMEOUTS, exclusive, http, merge, read_can_log, write_bench_files,
+    DEG_PER_S, LatchEvent, LatchLayer, TEST_TIMEOUTS, exclusive, http, merge, read_can_log,
+    write_bench_files,
 };
-use tracing_subscriber::Layer;
 use tracing_subscriber::layer::SubscriberExt as _;
 use tracing_subscriber::util::SubscriberInitExt as _;
-
-/// The devices' latch trace target.
-const LATCH_TARGET: &str = "ratebench_devices::latch";
 
 /// One latch of the encoder, as traced.
 #[derive(Debug, Clone, Copy)]
@@ -48,65 +45,16 @@ struct Latch {
     position: u32,
 }
 
-/// Collects the encoder's latches from the trace: the instant of the event less its
-/// `behind_ns` is the latch instant.
-struct LatchLayer(Arc<Mutex<Vec<Latch>>>);
-
-#[derive(Default)]
-struct LatchFields {
-    behind_ns: Option<u64>,
-    theta: Option<f64>,
-    omega: Option<f64>,
-    angle: Option<f64>,
-    position: Option<u64>,
-}
-
-impl tracing_subscriber::field::Visit for LatchFields {
-    fn record_u64(&mut self, field: &tracing::field::Field, value: u64) {
-        match field.name() {
-            "behind_ns" => self.behind_ns = Some(value),
-            "position" => self.position = Some(value),
-            _ => {}
-        }
-    }
-    fn record_i64(&mut self, field: &tracing::field::Field, value: i64) {
-        self.record_u64(field, value as u64);
-    }
-    fn record_f64(&mut self, field: &tracing::field::Field, value: f64) {
-        match field.name() {
-            "theta" => self.theta = Some(value),
-            "omega" => self.omega = Some(value),
-            "angle" => self.angle = Some(value),
-            _ => {}
-        }
-    }
-    fn record_debug(&mut self, _: &tracing::field::Field, _: &dyn std::fmt::Debug) {}
-}
-
-impl<S: tracing::Subscriber> Layer<S> for LatchLayer {
-    fn enabled(
-        &self,
-        metadata: &tracing::Metadata<'_>,
-        _: tracing_subscriber::layer::Context<'_, S>,
-    ) -> bool {
-        metadata.target() == LATCH_TARGET
-    }
-
-    fn on_event(&self, event: &tracing::Event<'_>, _: tracing_subscriber::layer::Context<'_, S>) {
-        let now = Instant::now();
-        let mut f = LatchFields::default();
-        event.record(&mut f);
-        if let (Some(b), Some(p)) = (f.behind_ns, f.position) {
-            let at = now - Duration::from_nanos(b);
-            let mut v = self.0.lock().unwrap_or_else(|e| e.into_inner());
-            v.push(Latch {
-                at,
-                theta: f.theta,
-                omega: f.omega,
-                angle: f.angle,
-                position: p as u32,
-            });
-        }
+impl Latch {
+    /// The encoder's latch of a traced event (`None` for another node's: it has no position).
+    fn of(e: &LatchEvent) -> Option<Latch> {
+        Some(Latch {
+            at: e.at?,
+            theta: e.float("theta"),
+            omega: e.float("omega"),
+            angle: e.float("angle"),
+            position: e.int("position")? as u32,
+        })
     }
 }
 
@@ -394,8 +342,13 @@ type Decided = (Stamp, Tpdo, Option<(u64, f64)>);
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn encoder_stamps_against_the_latch_instants() {
     let latches = Arc::new(Mutex::new(Vec::<Latch>::new()));
+    let sink = latches.clone();
     let _ = tracing_subscriber::registry()
-        .with(LatchLayer(latches.clone()))
+        .with(LatchLayer(move |e: LatchEvent| {
+            if let Some(l) = Latch::of(&e) {
+                sink.lock().unwrap_or_else(|e| e.into_inner()).push(l);
+            }
+        }))
         .try_init();
     let _x = exclusive().await;
     let files = tempfile::tempdir().expect("temp dir");

@@ -22,18 +22,15 @@
 //! Ignored: ~75 s in real time; run it with
 //! `cargo test -p ratebench-system-tests --test system_tangential -- --ignored --nocapture`.
 
-use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use ratebench_devices::TruthHistory;
-use ratebench_system_tests::{DEG_PER_S, System, SystemOptions, TruthSample, exclusive};
-use tracing_subscriber::Layer;
+use ratebench_system_tests::{
+    DEG_PER_S, LatchEvent, LatchLayer, System, SystemOptions, TruthSample, exclusive,
+};
 use tracing_subscriber::layer::SubscriberExt as _;
 use tracing_subscriber::util::SubscriberInitExt as _;
-
-/// The devices' latch trace target.
-const LATCH_TARGET: &str = "ratebench_devices::latch";
 
 /// One latch of the accelerometer node, as traced, with the truth resolved afterwards.
 #[derive(Debug, Clone, Copy, Default)]
@@ -52,68 +49,21 @@ struct Latch {
     true_omega: Option<f64>,
 }
 
-/// Collects the accelerometer's latches from the trace.
-struct LatchLayer(Arc<Mutex<Vec<Latch>>>);
-
-#[derive(Default)]
-struct Fields {
-    behind_ns: Option<u64>,
-    ahead_ns: Option<u64>,
-    f: HashMap<&'static str, f64>,
-}
-
-impl tracing_subscriber::field::Visit for Fields {
-    fn record_u64(&mut self, field: &tracing::field::Field, value: u64) {
-        match field.name() {
-            "behind_ns" => self.behind_ns = Some(value),
-            "ahead_ns" => self.ahead_ns = Some(value),
-            _ => {}
-        }
-    }
-    fn record_i64(&mut self, field: &tracing::field::Field, value: i64) {
-        self.record_u64(field, value as u64);
-    }
-    fn record_f64(&mut self, field: &tracing::field::Field, value: f64) {
-        self.f.insert(field.name(), value);
-    }
-    fn record_debug(&mut self, _: &tracing::field::Field, _: &dyn std::fmt::Debug) {}
-}
-
-impl<S: tracing::Subscriber> Layer<S> for LatchLayer {
-    fn enabled(
-        &self,
-        metadata: &tracing::Metadata<'_>,
-        _: tracing_subscriber::layer::Context<'_, S>,
-    ) -> bool {
-        metadata.target() == LATCH_TARGET
-    }
-
-    fn on_event(&self, event: &tracing::Event<'_>, _: tracing_subscriber::layer::Context<'_, S>) {
-        let now = Instant::now();
-        let mut f = Fields::default();
-        event.record(&mut f);
-        let get = |k: &str| f.f.get(k).copied();
-        let (Some(b), Some(a), Some(e), Some(w), Some(t), Some(c)) = (
-            f.behind_ns,
-            f.ahead_ns,
-            get("epsilon"),
-            get("omega"),
-            get("tangential"),
-            get("centripetal"),
-        ) else {
-            return; // the encoder's latches, or one without a truth
-        };
-        let l = Latch {
-            at: now.checked_sub(Duration::from_nanos(b)),
-            epsilon: e,
-            omega: w,
-            tangential: t,
-            centripetal: c,
-            ahead_ns: a,
+impl Latch {
+    /// The accelerometer's latch of a traced event (`None` for the encoder's, or one without
+    /// a truth).
+    fn of(e: &LatchEvent) -> Option<Latch> {
+        e.int("behind_ns")?;
+        Some(Latch {
+            at: e.at,
+            epsilon: e.float("epsilon")?,
+            omega: e.float("omega")?,
+            tangential: e.float("tangential")?,
+            centripetal: e.float("centripetal")?,
+            ahead_ns: e.int("ahead_ns")?,
             true_epsilon: None,
             true_omega: None,
-        };
-        self.0.lock().unwrap_or_else(|e| e.into_inner()).push(l);
+        })
     }
 }
 
@@ -478,8 +428,13 @@ const SETTLE_S: f64 = 4.0;
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tangential_readings_against_the_true_acceleration() {
     let pending = Arc::new(Mutex::new(Vec::<Latch>::new()));
+    let sink = pending.clone();
     let _ = tracing_subscriber::registry()
-        .with(LatchLayer(pending.clone()))
+        .with(LatchLayer(move |e: LatchEvent| {
+            if let Some(l) = Latch::of(&e) {
+                sink.lock().unwrap_or_else(|e| e.into_inner()).push(l);
+            }
+        }))
         .try_init();
     let _x = exclusive().await;
     let dir = tempfile::tempdir().expect("temp dir");
