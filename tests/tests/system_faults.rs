@@ -365,12 +365,12 @@ async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
         "{} windows fused without the gyro in a 2.5 s outage",
         enc_u.len()
     );
-    // The fusion weighs the channels by their own variances and reports the u of the
-    // combination it formed, correlations counted (the tangential channel carries the previous
-    // fused rate's errors and bias sensitivities, `crates/estimator/src/methods/mod.rs`). With
-    // correlated channels those weights are not the best combination, so its u may exceed the
-    // best channel's; but never the weighted mean of the channels' u (|C_ij| <= u_i·u_j, so
-    // Σ w_i w_j C_ij <= (Σ w_i u_i)²), whatever the correlations: the bound for an honest u.
+    // The fusion weighs the channels by the least-variance, non-negative weights under their
+    // full covariance (the tangential channel carries the previous fused rate's errors and bias
+    // sensitivities; `crates/estimator/src/methods/weights.rs`), and reports the u of that
+    // combination. The best channel alone is one such combination, so the fused u cannot
+    // exceed the best channel's; nor the weighted mean of the channels' u (|C_ij| <= u_i·u_j,
+    // so Σ w_i w_j C_ij <= (Σ w_i u_i)²), whatever the correlations.
     let (mut worse, mut above_best, mut most_above) = (Vec::new(), 0usize, 1.0f64);
     let mut margins = Vec::new();
     for r in &outage {
@@ -385,7 +385,7 @@ async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
         if mean_u / u > 1.0 + 1e-9 {
             margins.push(mean_u / u);
         }
-        if u > best {
+        if u > best * (1.0 + 1e-9) {
             above_best += 1;
             most_above = most_above.max(u / best);
         }
@@ -423,6 +423,12 @@ async fn gyro_link_vanishes_fusion_goes_on_then_the_gyro_is_used_again() {
     assert!(
         worse.is_empty(),
         "the fused u is above the weighted mean of its channels' u: {worse:?}"
+    );
+    assert_eq!(
+        above_best,
+        0,
+        "the fused u is above its best channel's in {above_best} windows (by up to {:.2} %)",
+        (most_above - 1.0) * 100.0
     );
     // The independent check of the prediction: the encoder's own u, as the service reports it,
     // between the config's figures for its most and fewest samples a window (a fifth either
