@@ -5,9 +5,12 @@
 //! build their own latch records from it.
 
 use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use tracing_subscriber::Layer;
+use tracing_subscriber::layer::SubscriberExt as _;
+use tracing_subscriber::util::SubscriberInitExt as _;
 
 /// The devices' latch trace target.
 pub const LATCH_TARGET: &str = "ratebench_devices::latch";
@@ -72,4 +75,21 @@ where
             .and_then(|b| now.checked_sub(Duration::from_nanos(b)));
         (self.0)(e);
     }
+}
+
+/// Installs a global subscriber with a [`LatchLayer`] that keeps, in trace order, the records
+/// `of` makes of the latch events (`None`: another node's, left out); returns where they
+/// gather. When a global subscriber is already set (another test of the process), none is
+/// added and the list stays empty.
+pub fn collect_latches<T: Send + 'static>(of: fn(&LatchEvent) -> Option<T>) -> Arc<Mutex<Vec<T>>> {
+    let latches = Arc::new(Mutex::new(Vec::new()));
+    let sink = latches.clone();
+    let _ = tracing_subscriber::registry()
+        .with(LatchLayer(move |e: LatchEvent| {
+            if let Some(l) = of(&e) {
+                sink.lock().unwrap_or_else(|e| e.into_inner()).push(l);
+            }
+        }))
+        .try_init();
+    latches
 }

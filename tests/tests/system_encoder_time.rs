@@ -29,11 +29,9 @@ use std::time::{Duration, Instant};
 use ratebench_devices::CanBusChoice;
 use ratebench_service::samples::{CanStamp, Stamp, SyncClock, SyncStamping, cut_before};
 use ratebench_system_tests::{
-    DEG_PER_S, LatchEvent, LatchLayer, TEST_TIMEOUTS, exclusive, http, merge, read_can_log,
+    DEG_PER_S, LatchEvent, TEST_TIMEOUTS, collect_latches, exclusive, http, merge, read_can_log,
     write_bench_files,
 };
-use tracing_subscriber::layer::SubscriberExt as _;
-use tracing_subscriber::util::SubscriberInitExt as _;
 
 /// One latch of the encoder, as traced.
 #[derive(Debug, Clone, Copy)]
@@ -341,15 +339,7 @@ type Decided = (Stamp, Tpdo, Option<(u64, f64)>);
 #[ignore = "a measurement (~1 min in real time): run with --ignored --nocapture"]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn encoder_stamps_against_the_latch_instants() {
-    let latches = Arc::new(Mutex::new(Vec::<Latch>::new()));
-    let sink = latches.clone();
-    let _ = tracing_subscriber::registry()
-        .with(LatchLayer(move |e: LatchEvent| {
-            if let Some(l) = Latch::of(&e) {
-                sink.lock().unwrap_or_else(|e| e.into_inner()).push(l);
-            }
-        }))
-        .try_init();
+    let latches = collect_latches(Latch::of);
     let _x = exclusive().await;
     let files = tempfile::tempdir().expect("temp dir");
     let path = write_bench_files(files.path(), 63).expect("bench files");

@@ -27,10 +27,8 @@ use std::time::{Duration, Instant};
 
 use ratebench_devices::TruthHistory;
 use ratebench_system_tests::{
-    DEG_PER_S, LatchEvent, LatchLayer, System, SystemOptions, TruthSample, exclusive,
+    DEG_PER_S, LatchEvent, System, SystemOptions, TruthSample, collect_latches, exclusive,
 };
-use tracing_subscriber::layer::SubscriberExt as _;
-use tracing_subscriber::util::SubscriberInitExt as _;
 
 /// One latch of the accelerometer node, as traced, with the truth resolved afterwards.
 #[derive(Debug, Clone, Copy, Default)]
@@ -427,15 +425,7 @@ const SETTLE_S: f64 = 4.0;
 #[ignore = "a measurement (~75 s in real time): run with --ignored --nocapture"]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tangential_readings_against_the_true_acceleration() {
-    let pending = Arc::new(Mutex::new(Vec::<Latch>::new()));
-    let sink = pending.clone();
-    let _ = tracing_subscriber::registry()
-        .with(LatchLayer(move |e: LatchEvent| {
-            if let Some(l) = Latch::of(&e) {
-                sink.lock().unwrap_or_else(|e| e.into_inner()).push(l);
-            }
-        }))
-        .try_init();
+    let pending = collect_latches(Latch::of);
     let _x = exclusive().await;
     let dir = tempfile::tempdir().expect("temp dir");
     let rec = dir.path().join("rec");
