@@ -18,7 +18,7 @@ mod common;
 
 use common::{name, rms_cov};
 use ratebench_core::{BenchConfig, Channel};
-use ratebench_estimator::{Method, build, windows};
+use ratebench_estimator::{Method, build};
 use ratebench_sim::{SimConfig, Simulator};
 
 const LEVELS_DEG_S: [f64; 4] = [0.01, 1.0, 10.0, 100.0];
@@ -52,19 +52,15 @@ fn run(bench: &BenchConfig, seed: u64) -> Vec<[Vec<Err4>; 5]> {
     let mut out: Vec<[Vec<Err4>; 5]> = (0..LEVELS_DEG_S.len())
         .map(|_| Default::default())
         .collect();
-    let mut first: [Option<f64>; 4] = [None; 4];
-    for w in windows(&rows, bench.window_s) {
-        let rows = &rows[w.rows];
-        let e = est.estimate(w.t_start, w.t_end, rows);
-        let Some((k, truth)) = common::steady_level(
-            rows,
-            (w.t_start, w.t_end),
-            &LEVELS_DEG_S,
-            (HOLD_S, SETTLE_S),
-            &mut first,
-        ) else {
-            continue;
-        };
+    let steady = common::steady_estimates(
+        est.as_mut(),
+        &rows,
+        bench.window_s,
+        &LEVELS_DEG_S,
+        (HOLD_S, SETTLE_S),
+    );
+    for st in steady {
+        let (e, k, truth) = (st.estimate, st.level, st.truth);
         for (j, c) in JUDGED.into_iter().enumerate() {
             let got = match c {
                 None => e.fused.zip(e.split.fused).map(|(f, s)| (f.omega, f.u, s)),

@@ -19,7 +19,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use ratebench_core::SampleRow;
-use ratebench_estimator::{ChannelStatus, Method, build, windows};
+use ratebench_estimator::{ChannelStatus, Method, build};
 
 const LEVELS_DEG_S: [f64; 2] = [10.0, 100.0];
 const HOLD_S: f64 = 5.0;
@@ -59,19 +59,15 @@ fn study(method: Method) -> Vec<Figures> {
             }
         }
         let mut est = build(method, &bench).unwrap();
-        let mut first: [Option<f64>; 2] = [None; 2];
-        for w in windows(&rows, bench.window_s) {
-            let rows = &rows[w.rows];
-            let e = est.estimate(w.t_start, w.t_end, rows);
-            let Some((k, truth)) = common::steady_level(
-                rows,
-                (w.t_start, w.t_end),
-                &LEVELS_DEG_S,
-                (HOLD_S, SETTLE_S),
-                &mut first,
-            ) else {
-                continue;
-            };
+        let steady = common::steady_estimates(
+            est.as_mut(),
+            &rows,
+            bench.window_s,
+            &LEVELS_DEG_S,
+            (HOLD_S, SETTLE_S),
+        );
+        for st in steady {
+            let (e, k, truth) = (st.estimate, st.level, st.truth);
             let Some(f) = e.fused else { continue };
             let best = e
                 .channels

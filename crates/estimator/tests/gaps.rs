@@ -27,7 +27,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use ratebench_core::{BenchConfig, Channel, SampleRow};
-use ratebench_estimator::{ChannelStatus, Method, build, windows};
+use ratebench_estimator::{ChannelStatus, Method, build};
 
 const LEVELS_DEG_S: [f64; 2] = [10.0, 100.0];
 /// Each rate is held this long, s (the ramp up to it included).
@@ -221,19 +221,15 @@ fn run(
     let mut out: Vec<[Vec<Err3>; 4]> = (0..LEVELS_DEG_S.len())
         .map(|_| Default::default())
         .collect();
-    let mut first: [Option<f64>; 2] = [None; 2];
-    for w in windows(&rows, bench.window_s) {
-        let rows = &rows[w.rows];
-        let e = est.estimate(w.t_start, w.t_end, rows);
-        let Some((k, truth)) = common::steady_level(
-            rows,
-            (w.t_start, w.t_end),
-            &LEVELS_DEG_S,
-            (HOLD_S, SETTLE_S),
-            &mut first,
-        ) else {
-            continue;
-        };
+    let steady = common::steady_estimates(
+        est.as_mut(),
+        &rows,
+        bench.window_s,
+        &LEVELS_DEG_S,
+        (HOLD_S, SETTLE_S),
+    );
+    for st in steady {
+        let (e, k, truth) = (st.estimate, st.level, st.truth);
         for (j, c) in JUDGED.into_iter().enumerate() {
             let got = match c {
                 None => e.fused.zip(e.split.fused).map(|(f, s)| (f.omega, f.u, s)),
@@ -563,19 +559,15 @@ fn kalman_study(
                 let mut rows = rows.clone();
                 remove(&mut rows, gaps, s);
                 let mut est = build(Method::Kalman, &no_gyro).unwrap();
-                let mut first: [Option<f64>; 2] = [None; 2];
-                for w in windows(&rows, no_gyro.window_s) {
-                    let rows = &rows[w.rows];
-                    let e = est.estimate(w.t_start, w.t_end, rows);
-                    let Some((k, truth)) = common::steady_level(
-                        rows,
-                        (w.t_start, w.t_end),
-                        &LEVELS_DEG_S,
-                        (HOLD_S, SETTLE_S),
-                        &mut first,
-                    ) else {
-                        continue;
-                    };
+                let steady = common::steady_estimates(
+                    est.as_mut(),
+                    &rows,
+                    no_gyro.window_s,
+                    &LEVELS_DEG_S,
+                    (HOLD_S, SETTLE_S),
+                );
+                for st in steady {
+                    let (e, k, truth) = (st.estimate, st.level, st.truth);
                     if let Some(f) = e.fused {
                         errs[k].push((f.omega - truth, f.u));
                     }

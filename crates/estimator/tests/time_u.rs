@@ -115,20 +115,16 @@ fn run(
 ) -> Vec<Vec<Err>> {
     let mut est = build(method, bench).unwrap();
     let mut out = vec![Vec::new(); LEVELS_DEG_S.len()];
-    let mut first: [Option<f64>; 2] = [None; 2];
-    for w in windows(rows, bench.window_s) {
-        let sd_max = sds[w.rows.clone()].iter().copied().fold(0.0, f64::max);
-        let rows = &rows[w.rows];
-        let e = est.estimate(w.t_start, w.t_end, rows);
-        let Some((k, truth)) = common::steady_level(
-            rows,
-            (w.t_start, w.t_end),
-            &LEVELS_DEG_S,
-            (HOLD_S, SETTLE_S),
-            &mut first,
-        ) else {
-            continue;
-        };
+    let steady = common::steady_estimates(
+        est.as_mut(),
+        rows,
+        bench.window_s,
+        &LEVELS_DEG_S,
+        (HOLD_S, SETTLE_S),
+    );
+    for st in steady {
+        let sd_max = sds[st.rows.clone()].iter().copied().fold(0.0, f64::max);
+        let (e, k, truth) = (st.estimate, st.level, st.truth);
         let got = match judged {
             None => e.fused.map(|f| (f.omega, f.u)),
             // Every window with an estimate, used or not: the consistency gate leaves out the

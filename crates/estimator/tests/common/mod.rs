@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use ratebench_core::profile::Profile;
 use ratebench_core::samples::read_samples;
 use ratebench_core::{BenchConfig, Channel, SampleRow};
+use ratebench_estimator::{RateEstimator, WindowEstimate, windows};
 use ratebench_sim::{SimConfig, run_profile};
 
 /// `devices/bench.toml` as a table, with the live service's 10 ms window and
@@ -114,4 +115,49 @@ pub fn steady_level(
     let t0 = *first[k].get_or_insert(t_start);
     let seg_end = (k + 1) as f64 * hold_s;
     (t_start >= t0 + settle_s && t_end <= seg_end - 0.2).then_some((k, truth))
+}
+
+/// A window on a steady level ([`steady_level`]) and what the estimator made of it.
+pub struct Steady {
+    /// The window's rows, as indices into the run's (read by `time_u.rs` only).
+    #[allow(dead_code)]
+    pub rows: std::ops::Range<usize>,
+    /// The estimator's result for the window.
+    pub estimate: WindowEstimate,
+    /// The level's index.
+    pub level: usize,
+    /// The rows' mean true rate, rad/s.
+    pub truth: f64,
+}
+
+/// Runs `est` over every `window_s` window of `rows` in order (a filter carries its state
+/// across all of them), and keeps those on a steady level ([`steady_level`]).
+pub fn steady_estimates(
+    est: &mut dyn RateEstimator,
+    rows: &[SampleRow],
+    window_s: f64,
+    levels_deg_s: &[f64],
+    hold_settle_s: (f64, f64),
+) -> Vec<Steady> {
+    let mut first = vec![None; levels_deg_s.len()];
+    let mut out = Vec::new();
+    for w in windows(rows, window_s) {
+        let in_w = &rows[w.rows.clone()];
+        let estimate = est.estimate(w.t_start, w.t_end, in_w);
+        if let Some((level, truth)) = steady_level(
+            in_w,
+            (w.t_start, w.t_end),
+            levels_deg_s,
+            hold_settle_s,
+            &mut first,
+        ) {
+            out.push(Steady {
+                rows: w.rows,
+                estimate,
+                level,
+                truth,
+            });
+        }
+    }
+    out
 }
