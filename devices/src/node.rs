@@ -36,6 +36,7 @@
 //! and EMCY 0x0000 when one is gone. The drive's fault stays (and with it its code in 0x603F
 //! and the register) until the master resets it.
 
+use std::future::Future as _;
 use std::time::{Duration, Instant};
 
 use embedded_can::Frame as _;
@@ -63,6 +64,8 @@ mod encoder;
 mod pdo;
 mod sample;
 mod sdo;
+#[cfg(test)]
+mod tests;
 
 pub(crate) use accel::AccelRole;
 pub(crate) use encoder::EncoderRole;
@@ -480,11 +483,25 @@ impl Node {
         self.send_emcy(0x0000);
     }
 
+    /// The node's time (since it booted) of the host instant `at`; 0 before the boot.
+    fn since_boot(&self, at: Instant) -> Duration {
+        at.saturating_duration_since(self.epoch.into_std())
+    }
+
     /// A frame received at `at` (the link's receipt instant).
+    ///
+    /// The master's watchdogs (consumer heartbeat, RPDO deadlines) are judged at the frame's
+    /// receipt time, before the frame counts: a real drive watches the bus as the frames
+    /// arrive, so a gap longer than the consumer time between two heartbeats is a lapse even
+    /// when this task, held up, reads both at once (the later one then recovers the consumer;
+    /// the drive's stop stays), and heartbeats that arrived in time are never late because
+    /// the task read them late.
     fn handle_frame(&mut self, frame: &CanFrame, at: Instant) {
         let Some(id) = standard_data_id(frame) else {
             return;
         };
+        let received = self.since_boot(at);
+        self.judge_master(received);
         let node = u16::from(self.id.get());
         if id == ratebench_canopen::nmt::NMT_COB_ID {
             if let Ok(msg) = NmtMessage::decode(frame) {
@@ -511,8 +528,7 @@ impl Node {
                 self.serve_sdo(frame);
             }
         } else if (0x701..=0x77F).contains(&id) {
-            let now = self.now();
-            if let Ok(events) = self.consumer.on_frame(frame, now) {
+            if let Ok(events) = self.consumer.on_frame(frame, received) {
                 for ev in events {
                     if let HeartbeatEvent::Recovered(_) = ev {
                         self.master_back();
@@ -523,9 +539,8 @@ impl Node {
             && self.nmt.pdo_allowed()
             && let Some(k) = d.on_frame(&self.pdos, id, frame)
         {
-            let now = self.epoch.elapsed();
             let was_lost = self.comm_error == Some(EMCY_RPDO_TIMEOUT);
-            self.last_rpdo[usize::from(k - 1)] = Some(now);
+            self.last_rpdo[usize::from(k - 1)] = Some(received);
             if was_lost {
                 self.master_back();
             }
@@ -577,17 +592,12 @@ impl Node {
         }
     }
 
-    /// Heartbeat, consumer heartbeat, RPDO deadlines and cyclic timers.
-    fn poll(&mut self) {
-        let now = self.now();
-        if self.heartbeat.poll(now) {
-            let hb = Heartbeat {
-                node: self.id,
-                state: self.nmt.state(),
-            };
-            self.emit_frame(hb.encode());
-        }
-        for ev in self.consumer.poll(now) {
+    /// The master's watchdogs at `t` (the node's time): a watched heartbeat silent for longer
+    /// than its consumer time (0x1016), or an RPDO for longer than its deadline (sub-index
+    /// 5), is a lost master. Called at each frame's receipt time and, once every frame
+    /// received is handled, at the present.
+    fn judge_master(&mut self, t: Duration) {
+        for ev in self.consumer.poll(t) {
             if let HeartbeatEvent::Timeout { node, .. } = ev
                 && self
                     .consumer
@@ -606,12 +616,32 @@ impl Node {
                 let deadline = Duration::from_millis(p.event_timer_ms.into());
                 if p.is_valid()
                     && !deadline.is_zero()
-                    && self.last_rpdo[k].is_some_and(|t| now.saturating_sub(t) > deadline)
+                    && self.last_rpdo[k].is_some_and(|r| t.saturating_sub(r) > deadline)
                 {
                     self.last_rpdo[k] = None;
                     self.master_lost(EMCY_RPDO_TIMEOUT);
                 }
             }
+        }
+    }
+
+    /// Heartbeat, cyclic timers and, if `caught_up` (every frame received so far is handled),
+    /// the master's watchdogs at the present: with frames still waiting, the present says
+    /// nothing about the master (those frames are judged at their receipt when handled).
+    fn poll(&mut self, caught_up: bool) {
+        let now = self.now();
+        if self.heartbeat.poll(now) {
+            let hb = Heartbeat {
+                node: self.id,
+                state: self.nmt.state(),
+            };
+            self.emit_frame(hb.encode());
+        }
+        if caught_up {
+            self.judge_master(now);
+        }
+        if !self.nmt.pdo_allowed() {
+            return;
         }
         let state = *self.state.borrow();
         for k in 0..4 {
@@ -689,6 +719,60 @@ impl Node {
     }
 }
 
+/// At most this many frames are handled in one go before the node's own timers run (a
+/// backlog of a few hundred milliseconds of a busy bus).
+const DRAIN_MAX: usize = 2048;
+
+impl Node {
+    /// One event of the link; `false` when the link is gone.
+    fn take_event(&mut self, ev: Result<CanEvent, ratebench_link::LinkError>) -> bool {
+        match ev {
+            Ok(CanEvent::Frame { frame, at }) => self.handle_frame(&frame, at.into_std()),
+            Ok(CanEvent::Lost(n)) => {
+                tracing::warn!(device = self.name, "{n} frames lost: the node fell behind");
+            }
+            Ok(_) => {}
+            Err(e) => {
+                tracing::warn!(device = self.name, "bus link ended: {e}");
+                return false;
+            }
+        }
+        true
+    }
+}
+
+/// Handles the frames already received, without waiting for more (at most [`DRAIN_MAX`]):
+/// `Some(true)` if none is left, `Some(false)` if the cap left some, `None` if the link is gone.
+/// A task held up finds its frames queued; each is judged at its receipt, and only once none is
+/// left may the present judge the master (a real drive hears them as they come).
+async fn drain(node: &mut Node, rx: &mut CanRx) -> Option<bool> {
+    // Unconstrained: the runtime's cooperative budget would make a ready frame look absent.
+    tokio::task::unconstrained(async {
+        for _ in 0..DRAIN_MAX {
+            let ready = {
+                let mut next = std::pin::pin!(rx.recv());
+                std::future::poll_fn(|cx| {
+                    std::task::Poll::Ready(match next.as_mut().poll(cx) {
+                        std::task::Poll::Ready(ev) => Some(ev),
+                        std::task::Poll::Pending => None,
+                    })
+                })
+                .await
+            };
+            match ready {
+                Some(ev) => {
+                    if !node.take_event(ev) {
+                        return None;
+                    }
+                }
+                None => return Some(true),
+            }
+        }
+        Some(false)
+    })
+    .await
+}
+
 /// Runs a node until `shutdown` turns true or its link closes.
 pub(crate) async fn run(mut node: Node, mut rx: CanRx, mut shutdown: watch::Receiver<bool>) {
     node.power(true);
@@ -703,15 +787,13 @@ pub(crate) async fn run(mut node: Node, mut rx: CanRx, mut shutdown: watch::Rece
         tokio::select! {
             _ = shutdown.changed() => break,
             _ = faults.commanded() => {}
-            ev = rx.recv() => match ev {
-                Ok(CanEvent::Frame { frame, at }) => node.handle_frame(&frame, at.into_std()),
-                Ok(_) => {}
-                Err(e) => {
-                    tracing::warn!(device = node.name, "bus link ended: {e}");
-                    break;
-                }
+            ev = rx.recv() => if !node.take_event(ev) {
+                break;
             },
-            _ = tick.tick() => node.poll(),
+            _ = tick.tick() => match drain(&mut node, &mut rx).await {
+                Some(caught_up) => node.poll(caught_up),
+                None => break,
+            },
         }
         if let Some(d) = faults.take_vanish() {
             node.out.clear();
