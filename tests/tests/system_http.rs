@@ -9,7 +9,8 @@ use sha2::Digest as _;
 
 use ratebench_service::ServiceError;
 use ratebench_system_tests::{
-    DEG_PER_S, HarnessError, System, SystemOptions, exclusive, find_tool, http,
+    BusFrame, DEG_PER_S, DRIVE_NODE, HarnessError, System, SystemOptions, exclusive, find_tool,
+    http, std_id,
 };
 
 const PROMTOOL_INSTALL: &str = "apt-get install -y --no-install-recommends prometheus";
@@ -456,6 +457,94 @@ async fn poll_for(addr: std::net::SocketAddr, clients: u64, phase: Duration) -> 
     served
 }
 
+/// What the drive's watch on the master saw, from the bench's bus (each frame at the instant
+/// it went on the bus): the drive's EMCYs (code, s from the first frame) and, for each error
+/// EMCY, the master's last heartbeat gap before it; the longest gaps of the master's
+/// heartbeat, of the SYNC (the control loop's own sending) and of the drive's own heartbeat
+/// (its task's timer: a gap there is the bench's runtime held up, not the service). A heartbeat gap on the
+/// bus above the consumer time (300 ms) means the master (or the adapter) lapsed; none, with an
+/// EMCY 0x8130, means the drive misjudged.
+fn master_watch(bus: &[BusFrame]) -> String {
+    let Some(t0) = bus.first().map(|f| f.at) else {
+        return "bus: no frame".into();
+    };
+    let secs = |at: std::time::Instant| (at - t0).as_secs_f64();
+    let mut heartbeats = Vec::new();
+    let mut syncs = Vec::new();
+    let mut own = Vec::new();
+    let mut emcys = Vec::new();
+    for f in bus {
+        match std_id(&f.frame) {
+            Some(0x77F) => heartbeats.push(f.at),
+            Some(0x080) => syncs.push(f.at),
+            Some(id) if u32::from(id) == 0x700 + DRIVE_NODE => own.push(f.at),
+            Some(id) if u32::from(id) == 0x80 + DRIVE_NODE => {
+                let d = embedded_can::Frame::data(&f.frame);
+                if d.len() >= 2 {
+                    emcys.push((u16::from_le_bytes([d[0], d[1]]), f.at));
+                }
+            }
+            _ => {}
+        }
+    }
+    let longest = |ts: &[std::time::Instant]| {
+        ts.windows(2)
+            .map(|w| (w[1] - w[0], secs(w[0])))
+            .max_by(|a, b| a.0.cmp(&b.0))
+            .map_or("none".to_string(), |(g, at)| {
+                format!("{:.1} ms at {at:.3} s", g.as_secs_f64() * 1e3)
+            })
+    };
+    let mut out = format!(
+        "bus: master heartbeats {}, longest gap {}; SYNCs {}, longest gap {}; the drive's \
+         heartbeats {}, longest gap {}; drive EMCYs:",
+        heartbeats.len(),
+        longest(&heartbeats),
+        syncs.len(),
+        longest(&syncs),
+        own.len(),
+        longest(&own)
+    );
+    // The master's lapses (heartbeat gaps above the consumer time), and how many of them the
+    // drive's own heartbeat shares (a gap of it above 200 ms overlapping): those are the
+    // whole runtime held up; the rest are the service's sending alone.
+    let lapses: Vec<_> = heartbeats
+        .windows(2)
+        .filter(|w| w[1] - w[0] > Duration::from_millis(300))
+        .collect();
+    let shared = lapses
+        .iter()
+        .filter(|m| {
+            own.windows(2)
+                .any(|o| o[1] - o[0] > Duration::from_millis(200) && o[0] < m[1] && m[0] < o[1])
+        })
+        .count();
+    out.push_str(&format!(
+        " master lapses {} (the drive's heartbeat lapsed too in {shared});",
+        lapses.len()
+    ));
+    for (code, at) in &emcys {
+        out.push_str(&format!(" {code:#06x} at {:.3} s", secs(*at)));
+        if *code != 0 {
+            let before: Vec<_> = heartbeats.iter().filter(|h| *h <= at).collect();
+            if let Some(last) = before.last() {
+                let gap = before
+                    .len()
+                    .checked_sub(2)
+                    .map(|i| (**last - *before[i]).as_secs_f64() * 1e3);
+                out.push_str(&format!(
+                    " (last heartbeat {:.1} ms before, after a gap of {gap:.1?} ms)",
+                    (*at - **last).as_secs_f64() * 1e3
+                ));
+            }
+        }
+    }
+    if emcys.is_empty() {
+        out.push_str(" none");
+    }
+    out
+}
+
 /// Readers never stall the loop: with a profile at the size limit (65 536 segments, 2.7 MB of
 /// JSON), 30 s without pollers, then 30 s with 200 concurrent clients polling `/status` (the
 /// summary the loop publishes) and `/metrics` back to back: no quick stop in either, and the
@@ -493,7 +582,8 @@ async fn pollers_do_not_stall_the_loop_with_a_profile_at_the_size_limit() {
     let seg = r#"{"kind":"constant","rate":0.1,"duration":1}"#;
     let profile = format!(r#"{{"segment":[{}]}}"#, vec![seg; 65_536].join(","));
     let r = sys.post("/profile", &profile).await.expect("POST /profile");
-    assert_eq!(r.status, 202, "{}", r.body);
+    let watch = || master_watch(&sys.bus.as_ref().map(|b| b.all()).unwrap_or_default());
+    assert_eq!(r.status, 202, "{}; {}", r.body, watch());
     let summary = sys.status().await.expect("status")["profile"].clone();
     let served_profile = sys.get("/profile").await.expect("GET /profile");
     assert_eq!(summary["segments"], 65_536, "{summary}");
@@ -536,7 +626,9 @@ async fn pollers_do_not_stall_the_loop_with_a_profile_at_the_size_limit() {
     );
     let stopped = sys.stop(Duration::from_secs(15)).await.expect("stop");
     println!("quick stops: {:?}", stopped.report.quick_stop_reasons);
-    assert_eq!(quick(&s2), 0.0, "quick stops during the run");
+    let bus = master_watch(&stopped.bus);
+    println!("{bus}");
+    assert_eq!(quick(&s2), 0.0, "quick stops during the run; {bus}");
     assert!(served > 200, "the pollers were served only {served} times");
     let (factor, plus) = if realtime { (1.5, 100.0) } else { (4.0, 100.0) };
     assert!(
