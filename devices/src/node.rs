@@ -6,7 +6,8 @@
 //! pre-operational), sends its heartbeat every `0x1017` ms in every NMT state, serves SDO in
 //! pre-operational and operational, and exchanges PDOs only when operational. Time (heartbeat,
 //! cyclic timers, consumer heartbeat, RPDO deadline) is the task's monotonic clock since the
-//! node booted.
+//! node booted; the consumer heartbeat and the RPDO deadline take each frame at its receipt
+//! instant on the bus, not when the task got to it (see [`Node::handle_frame`]).
 //!
 //! Objects every node has (CiA 301): 0x1000 device type, 0x1001 error register, 0x1008 device
 //! name, 0x1009 hardware version, 0x100A software version (VISIBLE_STRING, uploaded segmented

@@ -221,13 +221,13 @@ fn rpdos_are_judged_at_their_receipt_against_the_deadline() {
 /// sending a heartbeat every 100 ms except in `silent` (ms since it started), for `run_ms`:
 /// the test blocks the node's thread in each of `stalls` (start, length, ms since the
 /// master started). Returns the drive's state at the end, the EMCY codes on the bus, and
-/// the master's longest gap between heartbeats on the bus.
+/// the master's gaps between heartbeats on the bus.
 fn live(
     abort: i16,
     silent: Option<(u64, u64)>,
     stalls: &[(u64, u64)],
     run_ms: u64,
-) -> (Option<DriveState>, Vec<u16>, Duration) {
+) -> (Option<DriveState>, Vec<u16>, Vec<Duration>) {
     let bus = MemoryBus::new("node-live-test", 8192);
     let (node, rx, core) = drive_node(&bus, abort, 0);
     let mut monitor = bus.monitor();
@@ -286,12 +286,38 @@ fn live(
             }
         }
     });
-    let gap = heartbeats
-        .windows(2)
-        .map(|w| w[1] - w[0])
-        .max()
-        .unwrap_or_default();
-    (end, emcy_codes(&frames), gap)
+    let gaps = heartbeats.windows(2).map(|w| w[1] - w[0]).collect();
+    (end, emcy_codes(&frames), gaps)
+}
+
+/// The live tests one at a time: each wants the host's time for its master and its node.
+static LIVE: Mutex<()> = Mutex::new(());
+
+/// Runs `attempt` until the master's heartbeat gaps on the bus are as planned (`planned`: the
+/// number of gaps over 250 ms the test makes), at most 3 times: a host that holds up the
+/// master's own thread makes a lapse the test did not ask for, and that attempt says nothing
+/// of the node.
+fn planned_attempt(
+    planned: usize,
+    attempt: impl Fn() -> (Option<DriveState>, Vec<u16>, Vec<Duration>),
+) -> (Option<DriveState>, Vec<u16>, Vec<Duration>) {
+    let _one = LIVE.lock().unwrap_or_else(|e| e.into_inner());
+    let mut last = attempt();
+    for _ in 1..3 {
+        let long = last.2.iter().filter(|g| **g > ms(250)).count();
+        if long == planned {
+            break;
+        }
+        println!("the master's own gaps {:?}: attempt again", last.2);
+        last = attempt();
+    }
+    let long: Vec<_> = last.2.iter().filter(|g| **g > ms(250)).collect();
+    assert_eq!(
+        long.len(),
+        planned,
+        "the host held up the master in 3 attempts: gaps {long:?}"
+    );
+    last
 }
 
 #[test]
@@ -305,9 +331,9 @@ fn a_node_task_held_up_longer_than_the_consumer_time_keeps_the_drive_enabled() {
         (2400, 450),
         (3100, 450),
     ];
-    let (end, emcy, gap) = live(3, None, &stalls, 3800);
-    println!("held-up node: {end:?}, EMCY {emcy:04x?}, master's longest gap {gap:?}");
-    assert!(gap < ms(200), "the master itself lapsed: {gap:?}");
+    let (end, emcy, gaps) = planned_attempt(0, || live(3, None, &stalls, 3800));
+    let longest = gaps.iter().max();
+    println!("held-up node: {end:?}, EMCY {emcy:04x?}, master's longest gap {longest:?}");
     assert_eq!(emcy, Vec::<u16>::new());
     assert_eq!(end, Some(DriveState::OperationEnabled));
 }
@@ -317,9 +343,13 @@ fn a_master_silent_for_longer_than_the_consumer_time_stops_the_drive() {
     // Silent 500 ms on the bus, the node running; then a silence of 500 ms inside a stall of
     // 900 ms of the node (the heartbeats after it arrive in the node's backlog).
     for stalls in [&[][..], &[(900, 900)][..]] {
-        let (end, emcy, gap) = live(3, Some((1000, 500)), stalls, 2200);
-        println!("silent master, stalls {stalls:?}: {end:?}, EMCY {emcy:04x?}, gap {gap:?}");
-        assert!(gap > CONSUMER_TIME, "the master did not lapse: {gap:?}");
+        let (end, emcy, gaps) = planned_attempt(1, || live(3, Some((1000, 500)), stalls, 2200));
+        let longest = gaps.iter().max();
+        println!("silent master, stalls {stalls:?}: {end:?}, EMCY {emcy:04x?}, gap {longest:?}");
+        assert!(
+            longest.is_some_and(|g| *g > CONSUMER_TIME),
+            "the master did not lapse: {longest:?}"
+        );
         assert_eq!(emcy, [0x8130, 0x0000], "stalls {stalls:?}");
         assert!(
             end != Some(DriveState::OperationEnabled),
