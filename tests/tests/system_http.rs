@@ -520,9 +520,26 @@ fn master_watch(bus: &[BusFrame]) -> String {
         })
         .count();
     out.push_str(&format!(
-        " master lapses {} (the drive's heartbeat lapsed too in {shared});",
+        " master lapses {} (the drive's heartbeat lapsed too in {shared}):",
         lapses.len()
     ));
+    // Each lapse: its length, and the longest gap of the drive's heartbeat and of the SYNC
+    // that overlaps it, ms.
+    let overlapping = |ts: &[std::time::Instant], m: &[std::time::Instant]| {
+        ts.windows(2)
+            .filter(|o| o[0] < m[1] && m[0] < o[1])
+            .map(|o| (o[1] - o[0]).as_secs_f64() * 1e3)
+            .fold(0.0, f64::max)
+    };
+    for m in &lapses {
+        out.push_str(&format!(
+            " {:.0}/{:.0}/{:.0}",
+            (m[1] - m[0]).as_secs_f64() * 1e3,
+            overlapping(&own, m),
+            overlapping(&syncs, m)
+        ));
+    }
+    out.push(';');
     for (code, at) in &emcys {
         out.push_str(&format!(" {code:#06x} at {:.3} s", secs(*at)));
         if *code != 0 {
