@@ -892,53 +892,93 @@ mod tests {
         );
     }
 
-    /// Four steps, the table's rate rippling; one dwell lacks a fifth of its windows: it is
-    /// flagged, its sampling error is pooled over the steps (every step's `u_x` alike, the
-    /// weights equal), and the DUT's u is that of its own noise, not of the ripple.
-    #[test]
-    fn a_dwell_short_of_windows_is_flagged_and_its_sampling_error_pooled() {
-        let text = "unit = \"deg/s\"\naccel = 20.0\nsettle_s = 1.0\n[dut]\nscale_factor = 1.0\n\
-            full_scale = 100.0\nlink = { kind = \"ascii\", path = \"/dev/null\", columns = \"rate\" }\n\
-            [[step]]\nrate = 10.0\ndwell_s = 4.0\n[[step]]\nrate = -10.0\ndwell_s = 4.0\n\
-            [[step]]\nrate = 50.0\ndwell_s = 4.0\n[[step]]\nrate = -50.0\ndwell_s = 4.0\n";
-        let seq = Sequence::from_toml(text, "seq.toml").unwrap();
-        let mut g = linearity::Gauss::new(7);
+    /// A sequence of steps at `rates` (°/s), each held `dwell_s`, reached at `accel` °/s² and
+    /// settled `settle_s`, with a unit-SF DUT.
+    fn sequence(accel: f64, settle_s: f64, rates: &[f64], dwell_s: f64) -> Sequence {
+        let mut text = format!(
+            "unit = \"deg/s\"\naccel = {accel:?}\nsettle_s = {settle_s:?}\n[dut]\n\
+             scale_factor = 1.0\nfull_scale = 100.0\n\
+             link = {{ kind = \"ascii\", path = \"/dev/null\", columns = \"rate\" }}\n"
+        );
+        for r in rates {
+            text.push_str(&format!("[[step]]\nrate = {r:?}\ndwell_s = {dwell_s:?}\n"));
+        }
+        Sequence::from_toml(&text, "seq.toml").unwrap()
+    }
+
+    /// The records of `seq`'s steps, step `k` from `t0 = 10·k` s, its dwell `n` × 10 ms: `n`
+    /// table windows of 10 ms ending at `t0 + (i + 1)·0.01` (u 1e-5 °/s), bar those for which
+    /// `gap(k, i)`, each at `window(k, rate, b)` °/s (`rate` the step's, `b` the window's end);
+    /// and `n` DUT samples 10 ms apart from `t0 + dut_offset_s`, each `dut(k, rate, t)`.
+    fn records(
+        seq: &Sequence,
+        n: usize,
+        gap: impl Fn(usize, usize) -> bool,
+        window: impl Fn(usize, f64, f64) -> f64,
+        dut_offset_s: f64,
+        mut dut: impl FnMut(usize, f64, f64) -> f64,
+    ) -> Vec<StepRecord> {
         let d2r = std::f64::consts::PI / 180.0;
-        let records: Vec<StepRecord> = seq
-            .steps
+        seq.steps
             .iter()
             .enumerate()
             .map(|(k, st)| {
                 let t0 = 10.0 * k as f64;
-                let ripple = |t: f64| 0.02 * (std::f64::consts::TAU * 1.3 * t).sin();
-                let reference = (0..400)
-                    .filter(|i| k != 2 || !(100..180).contains(i))
+                let reference = (0..n)
+                    .filter(|&i| !gap(k, i))
                     .map(|i| {
                         let b = t0 + (i + 1) as f64 * 0.01;
                         WindowRate {
                             t: b,
                             window_s: 0.01,
-                            rate: (st.rate + ripple(b - 0.005)) * d2r,
+                            rate: window(k, st.rate, b) * d2r,
                             u: 1e-5 * d2r,
                         }
                     })
                     .collect();
-                let dut = (0..400)
+                let dut = (0..n)
                     .map(|i| {
-                        let t = t0 + 0.005 + i as f64 * 0.01;
-                        (t, st.rate + ripple(t) + 0.01 * g.next())
+                        let t = t0 + dut_offset_s + i as f64 * 0.01;
+                        (t, dut(k, st.rate, t))
                     })
                     .collect();
                 StepRecord {
                     run: 0,
                     step: k,
                     dwell_start_s: t0,
-                    dwell_end_s: t0 + 4.0,
+                    dwell_end_s: t0 + n as f64 * 0.01,
                     dut,
                     reference,
                 }
             })
-            .collect();
+            .collect()
+    }
+
+    /// The mean of `f` over the 10 ms window ending at `b`, from its value at the middles of
+    /// 100 equal parts.
+    fn window_mean(f: impl Fn(f64) -> f64, b: f64) -> f64 {
+        (0..100)
+            .map(|j| f(b - 0.01 + (j as f64 + 0.5) * 1e-4))
+            .sum::<f64>()
+            / 100.0
+    }
+
+    /// Four steps, the table's rate rippling; one dwell lacks a fifth of its windows: it is
+    /// flagged, its sampling error is pooled over the steps (every step's `u_x` alike, the
+    /// weights equal), and the DUT's u is that of its own noise, not of the ripple.
+    #[test]
+    fn a_dwell_short_of_windows_is_flagged_and_its_sampling_error_pooled() {
+        let seq = sequence(20.0, 1.0, &[10.0, -10.0, 50.0, -50.0], 4.0);
+        let mut g = linearity::Gauss::new(7);
+        let ripple = |t: f64| 0.02 * (std::f64::consts::TAU * 1.3 * t).sin();
+        let records = records(
+            &seq,
+            400,
+            |k, i| k == 2 && (100..180).contains(&i),
+            |_, rate, b| rate + ripple(b - 0.005),
+            0.005,
+            |_, rate, t| rate + ripple(t) + 0.01 * g.next(),
+        );
         let r = analyse(&seq, &records).unwrap();
         let flags: Vec<bool> = r.steps.iter().map(|s| s.reference_incomplete).collect();
         assert_eq!(flags, [false, false, true, false]);
@@ -982,58 +1022,24 @@ mod tests {
     /// times the gap term a `σ_ω`-sized gap would have been given.
     #[test]
     fn a_disturbance_in_a_reference_gap_is_left_out_of_both_means() {
-        let text = "unit = \"deg/s\"\naccel = 200.0\nsettle_s = 0.5\n[dut]\nscale_factor = 1.0\n\
-            full_scale = 100.0\nlink = { kind = \"ascii\", path = \"/dev/null\", columns = \"rate\" }\n\
-            [[step]]\nrate = 20.0\ndwell_s = 1.5\n[[step]]\nrate = -20.0\ndwell_s = 1.5\n";
-        let seq = Sequence::from_toml(text, "seq.toml").unwrap();
-        let d2r = std::f64::consts::PI / 180.0;
-        let records: Vec<StepRecord> = seq
-            .steps
-            .iter()
-            .enumerate()
-            .map(|(k, st)| {
-                let t0 = 10.0 * k as f64;
-                let bump = |t: f64| {
-                    if k == 1 && (0.17..0.25).contains(&(t - t0)) {
-                        0.01
-                    } else {
-                        0.0
-                    }
-                };
-                let ripple = |t: f64| 1e-3 * (std::f64::consts::TAU * 3.0 * t).sin() + bump(t);
-                let reference = (0..150)
-                    .filter(|i| k != 1 || !(17..25).contains(i))
-                    .map(|i| {
-                        let b = t0 + (i + 1) as f64 * 0.01;
-                        // the window's mean of the ripple, to 1e-6 (the bump is window-aligned)
-                        let m = (0..100)
-                            .map(|j| ripple(b - 0.01 + (j as f64 + 0.5) * 1e-4))
-                            .sum::<f64>()
-                            / 100.0;
-                        WindowRate {
-                            t: b,
-                            window_s: 0.01,
-                            rate: (st.rate + m) * d2r,
-                            u: 1e-5 * d2r,
-                        }
-                    })
-                    .collect();
-                let dut = (0..150)
-                    .map(|i| {
-                        let t = t0 + 0.005 + i as f64 * 0.01;
-                        (t, st.rate + ripple(t))
-                    })
-                    .collect();
-                StepRecord {
-                    run: 0,
-                    step: k,
-                    dwell_start_s: t0,
-                    dwell_end_s: t0 + 1.5,
-                    dut,
-                    reference,
-                }
-            })
-            .collect();
+        let seq = sequence(200.0, 0.5, &[20.0, -20.0], 1.5);
+        let bump = |k: usize, t: f64| {
+            if k == 1 && (0.17..0.25).contains(&(t - 10.0 * k as f64)) {
+                0.01
+            } else {
+                0.0
+            }
+        };
+        let ripple = |k: usize, t: f64| 1e-3 * (std::f64::consts::TAU * 3.0 * t).sin() + bump(k, t);
+        // each window's rate its mean of the ripple, to 1e-6 (the bump is window-aligned)
+        let records = records(
+            &seq,
+            150,
+            |k, i| k == 1 && (17..25).contains(&i),
+            |k, rate, b| rate + window_mean(|t| ripple(k, t), b),
+            0.005,
+            |k, rate, t| rate + ripple(k, t),
+        );
         let gaps = reference_gaps(&records[1].reference, 10.0, 11.5);
         assert_eq!(gaps.len(), 1, "{gaps:?}");
         assert!((gaps[0].0 - 10.17).abs() < 1e-9 && (gaps[0].1 - 10.25).abs() < 1e-9);
@@ -1063,57 +1069,25 @@ mod tests {
     /// both.
     #[test]
     fn a_transient_in_a_dwell_is_left_out_of_both_means() {
-        let text = "unit = \"deg/s\"\naccel = 200.0\nsettle_s = 0.5\n[dut]\nscale_factor = 1.0\n\
-            full_scale = 100.0\nlink = { kind = \"ascii\", path = \"/dev/null\", columns = \"rate\" }\n\
-            [[step]]\nrate = 90.0\ndwell_s = 1.5\n[[step]]\nrate = -90.0\ndwell_s = 1.5\n";
-        let seq = Sequence::from_toml(text, "seq.toml").unwrap();
+        let seq = sequence(200.0, 0.5, &[90.0, -90.0], 1.5);
         let d2r = std::f64::consts::PI / 180.0;
-        let records: Vec<StepRecord> = seq
-            .steps
-            .iter()
-            .enumerate()
-            .map(|(k, st)| {
-                let t0 = 10.0 * k as f64;
-                let rate = |t: f64| {
-                    let s = t - t0 - 0.4;
-                    let kick = if k == 1 && (0.0..0.15).contains(&s) {
-                        -12.0 * (std::f64::consts::PI * s / 0.15).sin()
-                    } else {
-                        0.0
-                    };
-                    st.rate + 1e-3 * (std::f64::consts::TAU * 3.0 * t).sin() + kick
-                };
-                let reference = (0..150)
-                    .map(|i| {
-                        let b = t0 + (i + 1) as f64 * 0.01;
-                        let m = (0..100)
-                            .map(|j| rate(b - 0.01 + (j as f64 + 0.5) * 1e-4))
-                            .sum::<f64>()
-                            / 100.0;
-                        WindowRate {
-                            t: b,
-                            window_s: 0.01,
-                            rate: m * d2r,
-                            u: 1e-5 * d2r,
-                        }
-                    })
-                    .collect();
-                let dut = (0..150)
-                    .map(|i| {
-                        let t = t0 + 0.0037 + i as f64 * 0.01;
-                        (t, rate(t))
-                    })
-                    .collect();
-                StepRecord {
-                    run: 0,
-                    step: k,
-                    dwell_start_s: t0,
-                    dwell_end_s: t0 + 1.5,
-                    dut,
-                    reference,
-                }
-            })
-            .collect();
+        let rate = |k: usize, x: f64, t: f64| {
+            let s = t - 10.0 * k as f64 - 0.4;
+            let kick = if k == 1 && (0.0..0.15).contains(&s) {
+                -12.0 * (std::f64::consts::PI * s / 0.15).sin()
+            } else {
+                0.0
+            };
+            x + 1e-3 * (std::f64::consts::TAU * 3.0 * t).sin() + kick
+        };
+        let records = records(
+            &seq,
+            150,
+            |_, _| false,
+            |k, x, b| window_mean(|t| rate(k, x, t), b),
+            0.0037,
+            rate,
+        );
         let (kept, removed) = steady_windows(&records[0].reference, 0.0, 1.5);
         assert_eq!(
             (kept.len(), removed),
