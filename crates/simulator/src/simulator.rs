@@ -290,56 +290,59 @@ impl Simulator {
             tangential_bias: draw(ch.tangential.as_ref()),
             centripetal_bias: draw(ch.centripetal.as_ref()),
         };
+        let gyro = ch
+            .gyro
+            .as_ref()
+            .map(|m| {
+                Sensor::new(
+                    file,
+                    "gyro",
+                    m,
+                    m.scale / m.unit().to_rad_per_s(),
+                    draws.gyro_bias,
+                    sim.gyro.bias_random_walk,
+                    sim.gyro.quantisation,
+                    rng(seed, stream::GYRO),
+                )
+            })
+            .transpose()?;
+        // An accelerometer's gain is `M·K·r/g` (its reading in g of ε or ω², as above); its
+        // bias does not walk.
         let r_over_g = bench.radius_m / bench.g_m_s2;
-        let gyro = match &ch.gyro {
-            Some(m) => Some(Sensor::new(
-                file,
-                "gyro",
-                m,
-                m.scale / m.unit().to_rad_per_s(),
-                draws.gyro_bias,
-                sim.gyro.bias_random_walk,
-                sim.gyro.quantisation,
-                rng(seed, stream::GYRO),
-            )?),
-            None => None,
+        let accel = |name: &str, m: Option<&SensorModel>, bias: f64, lsb: f64, stream: u64| {
+            m.map(|m| {
+                let gain = m.scale * m.mount_factor() * r_over_g;
+                Sensor::new(file, name, m, gain, bias, 0.0, lsb, rng(seed, stream))
+            })
+            .transpose()
         };
-        let tangential = match &ch.tangential {
-            Some(m) => Some(Sensor::new(
-                file,
-                "tangential",
-                m,
-                m.scale * m.mount_factor() * r_over_g,
-                draws.tangential_bias,
-                0.0,
-                sim.tangential.quantisation,
-                rng(seed, stream::TANGENTIAL),
-            )?),
-            None => None,
-        };
-        let centripetal = match &ch.centripetal {
-            Some(m) => Some(Sensor::new(
-                file,
-                "centripetal",
-                m,
-                m.scale * m.mount_factor() * r_over_g,
-                draws.centripetal_bias,
-                0.0,
-                sim.centripetal.quantisation,
-                rng(seed, stream::CENTRIPETAL),
-            )?),
-            None => None,
-        };
-        let encoder = match &ch.encoder {
-            Some(m) => Some(Encoder::new(
-                file,
-                m,
-                bench.encoder_systematic.clone(),
-                &sim.encoder,
-                rng(seed, stream::ENCODER),
-            )?),
-            None => None,
-        };
+        let tangential = accel(
+            "tangential",
+            ch.tangential.as_ref(),
+            draws.tangential_bias,
+            sim.tangential.quantisation,
+            stream::TANGENTIAL,
+        )?;
+        let centripetal = accel(
+            "centripetal",
+            ch.centripetal.as_ref(),
+            draws.centripetal_bias,
+            sim.centripetal.quantisation,
+            stream::CENTRIPETAL,
+        )?;
+        let encoder = ch
+            .encoder
+            .as_ref()
+            .map(|m| {
+                Encoder::new(
+                    file,
+                    m,
+                    bench.encoder_systematic.clone(),
+                    &sim.encoder,
+                    rng(seed, stream::ENCODER),
+                )
+            })
+            .transpose()?;
         Checker::new(file, "bench").positive("sample_rate_hz", bench.sample_rate_hz)?;
         let plant = Plant::new(
             sim.plant.clone(),
