@@ -152,6 +152,31 @@ mod tests {
         }
     }
 
+    /// A bench of a gyro and an encoder, the gyro's bias range stated.
+    const BENCH: &str = "[bench]\nradius_m = 0.1\nsample_rate_hz = 100\nwindow_s = 0.5\n\
+        [channels.gyro]\nbias_range = 0.01\nsigma = 5.8e-5\n\
+        [channels.encoder]\nsigma = 1.2e-6\n";
+
+    /// The command's arguments for these files, the rest at the command line's defaults.
+    fn args(
+        config: std::path::PathBuf,
+        still: std::path::PathBuf,
+        turns: std::path::PathBuf,
+        output: std::path::PathBuf,
+    ) -> Args {
+        Args {
+            config,
+            still,
+            turns,
+            output,
+            tolerance: 1e-10,
+            max_iterations: 50,
+            min_rate: 1e-3,
+            block: None,
+            rate_tolerance: 1e-3,
+        }
+    }
+
     fn write(path: &std::path::Path, rows: &[SampleRow]) {
         let f = std::fs::File::create(path).unwrap();
         let cols = [
@@ -196,13 +221,7 @@ mod tests {
     fn writes_a_calibration_file_that_recovers_the_gyro() {
         let dir = tempfile::tempdir().unwrap();
         let config = dir.path().join("bench.toml");
-        std::fs::write(
-            &config,
-            "[bench]\nradius_m = 0.1\nsample_rate_hz = 100\nwindow_s = 0.5\n\
-             [channels.gyro]\nbias_range = 0.01\nsigma = 5.8e-5\n\
-             [channels.encoder]\nsigma = 1.2e-6\n",
-        )
-        .unwrap();
+        std::fs::write(&config, BENCH).unwrap();
         let mut rng = Lcg(3);
         let still = dir.path().join("still.csv");
         write(&still, &record(&[(0.0, 5.0)], &mut rng, 0.0));
@@ -217,18 +236,7 @@ mod tests {
             ),
         );
         let output = dir.path().join("cal.toml");
-        run(Args {
-            config,
-            still,
-            turns,
-            output: output.clone(),
-            tolerance: 1e-10,
-            max_iterations: 50,
-            min_rate: 1e-3,
-            block: None,
-            rate_tolerance: 1e-3,
-        })
-        .unwrap();
+        run(args(config, still, turns, output.clone())).unwrap();
         let cal = Calibration::load(&output).unwrap();
         assert_eq!(cal.turns.len(), 2);
         let g = cal.channels.gyro.as_ref().unwrap();
@@ -243,13 +251,7 @@ mod tests {
     fn a_still_file_that_moves_is_refused_with_the_figure() {
         let dir = tempfile::tempdir().unwrap();
         let config = dir.path().join("bench.toml");
-        std::fs::write(
-            &config,
-            "[bench]\nradius_m = 0.1\nsample_rate_hz = 100\nwindow_s = 0.5\n\
-             [channels.gyro]\nbias_range = 0.01\nsigma = 5.8e-5\n\
-             [channels.encoder]\nsigma = 1.2e-6\n",
-        )
-        .unwrap();
+        std::fs::write(&config, BENCH).unwrap();
         let mut rng = Lcg(4);
         let tau = std::f64::consts::TAU;
         let turning = record(&[(0.2, 3.0)], &mut rng, 0.0);
@@ -258,18 +260,7 @@ mod tests {
         let turns = dir.path().join("turns.csv");
         write(&turns, &record(&[(1.0, 2.5 * tau + 2.0)], &mut rng, 0.0));
         let output = dir.path().join("cal.toml");
-        let e = run(Args {
-            config,
-            still,
-            turns,
-            output: output.clone(),
-            tolerance: 1e-10,
-            max_iterations: 50,
-            min_rate: 1e-3,
-            block: None,
-            rate_tolerance: 1e-3,
-        })
-        .unwrap_err();
+        let e = run(args(config, still, turns, output.clone())).unwrap_err();
         let e = format!("{e:#}");
         for want in ["still.csv", "moves", "χ²/dof = ", "was expected"] {
             assert!(e.contains(want), "`{want}` missing from {e}");
@@ -289,17 +280,12 @@ mod tests {
         .unwrap();
         let still = dir.path().join("still.csv");
         std::fs::write(&still, "t,gyro\n0.0,1\n0.01,x\n").unwrap();
-        let e = run(Args {
+        let e = run(args(
             config,
-            still: still.clone(),
-            turns: still,
-            output: dir.path().join("cal.toml"),
-            tolerance: 1e-10,
-            max_iterations: 50,
-            min_rate: 1e-3,
-            block: None,
-            rate_tolerance: 1e-3,
-        })
+            still.clone(),
+            still,
+            dir.path().join("cal.toml"),
+        ))
         .unwrap_err();
         let msg = format!("{e:#}");
         assert!(msg.contains("still.csv:3") && msg.contains("`x`"), "{msg}");
