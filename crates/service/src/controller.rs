@@ -781,27 +781,35 @@ mod tests {
         c
     }
 
+    /// The virtual bench's plant (`devices/bench.toml`: its inertia, friction, torque ripple
+    /// and motor) under `disturbance`, at rest at angle 0.
+    fn bench_plant(
+        disturbance: ratebench_sim::config::DisturbanceConfig,
+    ) -> ratebench_sim::plant::Plant {
+        use ratebench_sim::config::{MotorConfig, PlantConfig, TorqueHarmonic};
+        let h = |a: f64, n: u32, p: f64| TorqueHarmonic {
+            amplitude_nm: a,
+            harmonic: n,
+            phase_rad: p,
+        };
+        let plant = PlantConfig {
+            inertia_kg_m2: 0.5,
+            viscous_nm_s_per_rad: 0.02,
+            coulomb_nm: 0.04,
+            stiction_nm: 0.06,
+            stiction_band_rad_s: 1e-6,
+            ripple: vec![h(0.002, 1, 0.0), h(0.003, 32, 0.7), h(0.001, 64, 1.9)],
+        };
+        let motor = MotorConfig {
+            torque_limit_nm: 8.0,
+            bandwidth_hz: Some(300.0),
+        };
+        ratebench_sim::plant::Plant::new(plant, disturbance, motor, 0.0)
+    }
+
     impl BenchLoop {
         fn new(matched: bool, rate: f64) -> Self {
-            use ratebench_sim::config::{MotorConfig, PlantConfig, TorqueHarmonic};
-            let h = |a: f64, n: u32, p: f64| TorqueHarmonic {
-                amplitude_nm: a,
-                harmonic: n,
-                phase_rad: p,
-            };
-            let plant = PlantConfig {
-                inertia_kg_m2: 0.5,
-                viscous_nm_s_per_rad: 0.02,
-                coulomb_nm: 0.04,
-                stiction_nm: 0.06,
-                stiction_band_rad_s: 1e-6,
-                ripple: vec![h(0.002, 1, 0.0), h(0.003, 32, 0.7), h(0.001, 64, 1.9)],
-            };
-            let motor = MotorConfig {
-                torque_limit_nm: 8.0,
-                bandwidth_hz: Some(300.0),
-            };
-            let plant = ratebench_sim::plant::Plant::new(plant, Default::default(), motor, 0.0);
+            let plant = bench_plant(Default::default());
             let ctl = Controller::new(
                 bench_control(),
                 DriveMode::Cst,
@@ -913,23 +921,8 @@ mod tests {
 
         fn run(&self, profile: Profile, secs: f64) -> Vec<FreshStep> {
             use rand::{Rng, SeedableRng};
-            use ratebench_sim::config::{
-                DisturbanceConfig, MotorConfig, PlantConfig, TimeSinusoid, TorqueHarmonic,
-            };
+            use ratebench_sim::config::{DisturbanceConfig, TimeSinusoid};
             const DT: f64 = 1e-3;
-            let h = |a: f64, n: u32, p: f64| TorqueHarmonic {
-                amplitude_nm: a,
-                harmonic: n,
-                phase_rad: p,
-            };
-            let plant = PlantConfig {
-                inertia_kg_m2: 0.5,
-                viscous_nm_s_per_rad: 0.02,
-                coulomb_nm: 0.04,
-                stiction_nm: 0.06,
-                stiction_band_rad_s: 1e-6,
-                ripple: vec![h(0.002, 1, 0.0), h(0.003, 32, 0.7), h(0.001, 64, 1.9)],
-            };
             let disturbance = DisturbanceConfig {
                 constant_nm: 0.0,
                 noise_nm: 2e-4,
@@ -939,11 +932,7 @@ mod tests {
                     phase_rad: 0.0,
                 }],
             };
-            let motor = MotorConfig {
-                torque_limit_nm: 8.0,
-                bandwidth_hz: Some(300.0),
-            };
-            let mut plant = ratebench_sim::plant::Plant::new(plant, disturbance, motor, 0.0);
+            let mut plant = bench_plant(disturbance);
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
             let mut gauss = move || {
                 let (u1, u2): (f64, f64) = (rng.random::<f64>().max(1e-300), rng.random());
@@ -1240,21 +1229,10 @@ mod tests {
         assert!(rms < 2e-5, "RMS error {rms:.3e} rad/s");
     }
 
-    /// The controlled stop from 2 rad/s on the fresh rate with the fresh gains: the table's own
-    /// deceleration over every 50 ms and every 1 ms stays under the 5 rad/s² limit, and it ends
-    /// at rest.
-    #[test]
-    fn on_the_fresh_rate_the_bench_stops_under_the_acceleration_limit() {
-        let mut l = FreshLoop::new(bench_control());
-        l.stop_at = Some(2.0);
-        let run = l.run(Profile::constant(2.0), 3.5);
-        let before = run.iter().rfind(|s| s.t < 2.0).map(|s| s.omega);
-        assert!(before.is_some_and(|w| (w - 2.0).abs() < 1e-3), "{before:?}");
-        let w: Vec<f64> = run
-            .iter()
-            .filter(|s| s.t >= 1.999)
-            .map(|s| s.omega)
-            .collect();
+    /// Asserts that the rate `w` (rad/s, a sample every 1 ms from the stop's start) falls no
+    /// steeper than the 5 rad/s² limit over every 50 ms, nor than 2 % over it over every 1 ms,
+    /// and ends at rest (within 2e-3 rad/s); prints the figures, returns the last rate.
+    fn assert_stops_under_the_limit(w: &[f64]) -> f64 {
         let steepest_50 = w
             .windows(51)
             .map(|p| (p[0] - p[50]) / 0.05)
@@ -1270,6 +1248,25 @@ mod tests {
         assert!(steepest_50 <= 5.0, "{steepest_50:.3} rad/s² over 50 ms");
         assert!(steepest_1 <= 5.0 * 1.02, "{steepest_1:.3} rad/s² over 1 ms");
         assert!(end.abs() < 2e-3, "still at {end} rad/s");
+        end
+    }
+
+    /// The controlled stop from 2 rad/s on the fresh rate with the fresh gains: the table's own
+    /// deceleration over every 50 ms and every 1 ms stays under the 5 rad/s² limit, and it ends
+    /// at rest.
+    #[test]
+    fn on_the_fresh_rate_the_bench_stops_under_the_acceleration_limit() {
+        let mut l = FreshLoop::new(bench_control());
+        l.stop_at = Some(2.0);
+        let run = l.run(Profile::constant(2.0), 3.5);
+        let before = run.iter().rfind(|s| s.t < 2.0).map(|s| s.omega);
+        assert!(before.is_some_and(|w| (w - 2.0).abs() < 1e-3), "{before:?}");
+        let w: Vec<f64> = run
+            .iter()
+            .filter(|s| s.t >= 1.999)
+            .map(|s| s.omega)
+            .collect();
+        assert_stops_under_the_limit(&w);
     }
 
     /// After a late cycle on a sinusoid (20 ms without a step, at 10 kHz: `dt` capped at 1 ms,
@@ -1422,21 +1419,7 @@ mod tests {
         let w: Vec<f64> = std::iter::once(run[run.len() - 1].0)
             .chain(stop.iter().map(|p| p.0))
             .collect();
-        let steepest_50 = w
-            .windows(51)
-            .map(|p| (p[0] - p[50]) / 0.05)
-            .fold(0.0, f64::max);
-        let steepest_1 = w
-            .windows(2)
-            .map(|p| (p[0] - p[1]) / 1e-3)
-            .fold(0.0, f64::max);
-        let end = w[w.len() - 1];
-        println!(
-            "stop: steepest {steepest_50:.3} rad/s² over 50 ms, {steepest_1:.3} over 1 ms, end {end:.2e}"
-        );
-        assert!(steepest_50 <= 5.0, "{steepest_50:.3} rad/s² over 50 ms");
-        assert!(steepest_1 <= 5.0 * 1.02, "{steepest_1:.3} rad/s² over 1 ms");
-        assert!(end.abs() < 2e-3, "still at {end} rad/s");
+        let end = assert_stops_under_the_limit(&w);
         assert!(b.ctl.stop_complete(Some(end)));
     }
 
