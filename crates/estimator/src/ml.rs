@@ -602,7 +602,45 @@ struct PolyDesign<'a> {
     laws: Laws<'a>,
 }
 
-impl PolyDesign<'_> {
+impl<'a> PolyDesign<'a> {
+    /// The start of a polynomial fit of `degree` (clamped to 1..=3) to the first `n` samples
+    /// under `laws`: the design in their scaled time, the prior on the cubic (degree 3 only)
+    /// scaled to it; and the fit not made yet, with that time scale and the samples' mean
+    /// `τs²`. No design (the fit as it is, not made) where `enough(p)` says `n` samples of
+    /// these laws cannot give `p` coefficients, or where the samples span no time.
+    fn start(
+        t: &'a [f64],
+        y: &'a [f64],
+        n: usize,
+        degree: usize,
+        enough: impl FnOnce(usize) -> bool,
+        prior: Option<CubicPrior>,
+        laws: Laws<'a>,
+    ) -> (PolyFit, Option<Self>) {
+        let p = degree.clamp(1, 3) + 1;
+        let mut fit = PolyFit::unfitted(p);
+        if !enough(p) {
+            return (fit, None);
+        }
+        let Some((tbar, h)) = poly_time_scale(t, n) else {
+            return (fit, None);
+        };
+        fit.tbar = tbar;
+        fit.h = h;
+        let d = PolyDesign {
+            t,
+            y,
+            n,
+            p,
+            tbar,
+            h,
+            prior: scaled_cubic_prior(prior.filter(|_| p == 4), h),
+            laws,
+        };
+        fit.mean_tau2 = (0..n).map(|i| d.row(i)[2]).sum::<f64>() / n as f64;
+        (fit, Some(d))
+    }
+
     /// The powers of sample `i`'s scaled time.
     fn row(&self, i: usize) -> [f64; 4] {
         let s = (self.t[i] - self.tbar) / self.h;
@@ -676,30 +714,14 @@ pub fn fit_poly_with_prior(
     prior: Option<CubicPrior>,
 ) -> PolyFit {
     let n = t.len().min(y.len());
-    let p = degree.clamp(1, 3) + 1;
-    let mut fit = PolyFit::unfitted(p);
     let gaussian_est = estimate_sigma && matches!(law, ErrorLaw::Gaussian(_));
-    if n < p + usize::from(gaussian_est) {
-        return fit;
-    }
-    let nf = n as f64;
-    let Some((tbar, h)) = poly_time_scale(t, n) else {
+    let enough = |p: usize| n >= p + usize::from(gaussian_est);
+    let prior = prior.filter(|_| !estimate_sigma);
+    let (mut fit, d) = PolyDesign::start(t, y, n, degree, enough, prior, Laws::One(law));
+    let Some(d) = d else {
         return fit;
     };
-    fit.tbar = tbar;
-    fit.h = h;
-    let prior = scaled_cubic_prior(prior.filter(|_| p == 4 && !estimate_sigma), h);
-    let d = PolyDesign {
-        t,
-        y,
-        n,
-        p,
-        tbar,
-        h,
-        prior,
-        laws: Laws::One(law),
-    };
-    fit.mean_tau2 = (0..n).map(|i| d.row(i)[2]).sum::<f64>() / nf;
+    let (p, nf, prior) = (d.p, n as f64, d.prior);
     // X'X and the least-squares start.
     let (mut xtx, mut xty) = ([[0.0; 4]; 4], [0.0; 4]);
     for i in 0..n {

@@ -8,7 +8,6 @@ use std::cell::RefCell;
 
 use super::{
     CubicPrior, Laws, MlSettings, PolyDesign, PolyFit, chol_inverse, chol_solve, newton_poly,
-    poly_time_scale, scaled_cubic_prior,
 };
 use crate::laws::ErrorLaw;
 
@@ -107,30 +106,13 @@ fn fit_poly_each(
     prior: Option<CubicPrior>,
 ) -> PolyFit {
     let n = t.len().min(y.len()).min(moments.len());
-    let p = degree.clamp(1, 3) + 1;
-    let mut fit = PolyFit::unfitted(p);
     let weights_ok = moments[..n].iter().all(|&(_, v)| v.is_finite() && v > 0.0);
-    if n < p || !weights_ok {
-        return fit;
-    }
-    let nf = n as f64;
-    let Some((tbar, h)) = poly_time_scale(t, n) else {
+    let enough = |p: usize| n >= p && weights_ok;
+    let (mut fit, d) = PolyDesign::start(t, y, n, degree, enough, prior, laws);
+    let Some(d) = d else {
         return fit;
     };
-    fit.tbar = tbar;
-    fit.h = h;
-    let prior = scaled_cubic_prior(prior.filter(|_| p == 4), h);
-    let d = PolyDesign {
-        t,
-        y,
-        n,
-        p,
-        tbar,
-        h,
-        prior,
-        laws,
-    };
-    fit.mean_tau2 = (0..n).map(|i| d.row(i)[2]).sum::<f64>() / nf;
+    let (p, prior) = (d.p, d.prior);
     // X'WX and the weighted least-squares start, each sample less its law's mean.
     let (mut xtx, mut xty) = ([[0.0; 4]; 4], [0.0; 4]);
     for i in 0..n {
