@@ -16,7 +16,7 @@
 
 mod common;
 
-use common::{name, rms_cov};
+use common::{Err4, name, rms_cov};
 use ratebench_core::{BenchConfig, Channel};
 use ratebench_estimator::{Method, build};
 use ratebench_sim::{SimConfig, Simulator};
@@ -42,16 +42,10 @@ const JUDGED: [Option<Channel>; 5] = [
     Some(Channel::Encoder),
 ];
 
-/// One window's error and uncertainties: `(e, u, u_random, u_systematic)`, rad/s.
-type Err4 = (f64, f64, f64, f64);
-
 /// The errors of each judged channel at each level in one run.
 fn run(bench: &BenchConfig, seed: u64) -> Vec<[Vec<Err4>; 5]> {
     let rows = common::simulated(bench, &LEVELS_DEG_S, HOLD_S, seed);
     let mut est = build(Method::Ml, bench).unwrap();
-    let mut out: Vec<[Vec<Err4>; 5]> = (0..LEVELS_DEG_S.len())
-        .map(|_| Default::default())
-        .collect();
     let steady = common::steady_estimates(
         est.as_mut(),
         &rows,
@@ -59,23 +53,7 @@ fn run(bench: &BenchConfig, seed: u64) -> Vec<[Vec<Err4>; 5]> {
         &LEVELS_DEG_S,
         (HOLD_S, SETTLE_S),
     );
-    for st in steady {
-        let (e, k, truth) = (st.estimate, st.level, st.truth);
-        for (j, c) in JUDGED.into_iter().enumerate() {
-            let got = match c {
-                None => e.fused.zip(e.split.fused).map(|(f, s)| (f.omega, f.u, s)),
-                Some(c) => e
-                    .channel(c)
-                    .filter(|r| r.status == ratebench_estimator::ChannelStatus::Used)
-                    .zip(e.split.channel(c))
-                    .map(|(r, s)| (r.omega, r.u, s)),
-            };
-            if let Some((omega, u, s)) = got {
-                out[k][j].push((omega - truth, u, s.random, s.systematic));
-            }
-        }
-    }
-    out
+    common::judged_errors(steady, LEVELS_DEG_S.len(), JUDGED)
 }
 
 /// RMS and the fraction within 1.96.

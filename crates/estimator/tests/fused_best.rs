@@ -15,9 +15,6 @@
 mod common;
 
 use common::{name, rms_cov};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
-use rand_distr::StandardNormal;
 use ratebench_core::SampleRow;
 use ratebench_estimator::{ChannelStatus, Method, build};
 
@@ -51,13 +48,7 @@ fn study(method: Method) -> Vec<Figures> {
     let mut out: Vec<Tally> = vec![(0, 0, 0.0, Vec::new()); LEVELS_DEG_S.len()];
     for seed in 0..seeds() {
         let mut rows: Vec<SampleRow> = common::simulated(&full, &LEVELS_DEG_S, HOLD_S, 50 + seed);
-        let mut rng = ChaCha8Rng::seed_from_u64(60 + seed);
-        for r in rows.iter_mut() {
-            if let (Some(a), Some(w)) = (r.encoder, r.omega_true) {
-                let dt = jitter * rng.sample::<f64, _>(StandardNormal);
-                r.encoder = Some((a + w * dt).rem_euclid(std::f64::consts::TAU));
-            }
-        }
+        common::jitter_encoder(&mut rows, jitter, 60 + seed);
         let mut est = build(method, &bench).unwrap();
         let steady = common::steady_estimates(
             est.as_mut(),

@@ -22,12 +22,11 @@
 
 mod common;
 
-use common::{name, rms_cov};
+use common::{Err4, name, rms_cov};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rand_distr::StandardNormal;
 use ratebench_core::{BenchConfig, Channel, SampleRow};
-use ratebench_estimator::{ChannelStatus, Method, build};
+use ratebench_estimator::{Method, build};
 
 const LEVELS_DEG_S: [f64; 2] = [10.0, 100.0];
 /// Each rate is held this long, s (the ramp up to it included).
@@ -107,13 +106,7 @@ fn simulated(bench: &BenchConfig, seed: u64) -> Vec<SampleRow> {
         .as_ref()
         .expect("the virtual bench's encoder")
         .time_jitter_s;
-    let mut rng = ChaCha8Rng::seed_from_u64(9000 + seed);
-    for r in rows.iter_mut() {
-        if let (Some(a), Some(w)) = (r.encoder, r.omega_true) {
-            let dt: f64 = jitter * rng.sample::<f64, _>(StandardNormal);
-            r.encoder = Some((a + w * dt).rem_euclid(std::f64::consts::TAU));
-        }
-    }
+    common::jitter_encoder(&mut rows, jitter, 9000 + seed);
     rows
 }
 
@@ -204,9 +197,6 @@ const JUDGED: [Option<Channel>; 4] = [
     Some(Channel::Encoder),
 ];
 
-/// One window's `(e, u, u_random)`, rad/s.
-type Err3 = (f64, f64, f64);
-
 /// The errors of each judged channel at each level in one run with `gaps`, and the fraction
 /// of samples removed.
 fn run(
@@ -214,13 +204,10 @@ fn run(
     rows: &[SampleRow],
     gaps: Gaps,
     seed: u64,
-) -> (Vec<[Vec<Err3>; 4]>, f64) {
+) -> (Vec<[Vec<Err4>; 4]>, f64) {
     let mut rows = rows.to_vec();
     let removed = remove(&mut rows, gaps, seed);
     let mut est = build(Method::Ml, bench).unwrap();
-    let mut out: Vec<[Vec<Err3>; 4]> = (0..LEVELS_DEG_S.len())
-        .map(|_| Default::default())
-        .collect();
     let steady = common::steady_estimates(
         est.as_mut(),
         &rows,
@@ -228,23 +215,10 @@ fn run(
         &LEVELS_DEG_S,
         (HOLD_S, SETTLE_S),
     );
-    for st in steady {
-        let (e, k, truth) = (st.estimate, st.level, st.truth);
-        for (j, c) in JUDGED.into_iter().enumerate() {
-            let got = match c {
-                None => e.fused.zip(e.split.fused).map(|(f, s)| (f.omega, f.u, s)),
-                Some(c) => e
-                    .channel(c)
-                    .filter(|r| r.status == ChannelStatus::Used)
-                    .zip(e.split.channel(c))
-                    .map(|(r, s)| (r.omega, r.u, s)),
-            };
-            if let Some((omega, u, s)) = got {
-                out[k][j].push((omega - truth, u, s.random));
-            }
-        }
-    }
-    (out, removed)
+    (
+        common::judged_errors(steady, LEVELS_DEG_S.len(), JUDGED),
+        removed,
+    )
 }
 
 /// RMS and the fraction within 1.96.

@@ -1,14 +1,14 @@
 //! What the studies on the virtual bench's simulated samples share (`bias_law.rs`, `gaps.rs`,
-//! `time_u.rs`):
+//! `time_u.rs`, `fused_best.rs`):
 //! the bench, its level profile, the simulated rows with the CAN channels at the SYNC's rate,
-//! and the figures of a set of z values.
+//! the encoder's time jitter, the judged channels' errors, and the figures of a set of z values.
 
 use std::path::{Path, PathBuf};
 
 use ratebench_core::profile::Profile;
 use ratebench_core::samples::read_samples;
 use ratebench_core::{BenchConfig, Channel, SampleRow};
-use ratebench_estimator::{RateEstimator, WindowEstimate, windows};
+use ratebench_estimator::{ChannelStatus, RateEstimator, WindowEstimate, windows};
 use ratebench_sim::{SimConfig, run_profile};
 
 /// `devices/bench.toml` as a table, with the live service's 10 ms window and
@@ -74,6 +74,21 @@ pub fn simulated(bench: &BenchConfig, levels: &[f64], hold_s: f64, seed: u64) ->
         }
     }
     rows
+}
+
+/// Reads each row's encoder at its stamp plus a Gaussian jitter of `jitter_s` (drawn from
+/// ChaCha8 seeded with `seed`): the simulator's stamps are exact; live, the node latches its
+/// angle off its SYNC's stamp, and the estimator's `u` counts that spread.
+#[allow(dead_code)]
+pub fn jitter_encoder(rows: &mut [SampleRow], jitter_s: f64, seed: u64) {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    for r in rows.iter_mut() {
+        if let (Some(a), Some(w)) = (r.encoder, r.omega_true) {
+            let dt: f64 = jitter_s * rng.sample::<f64, _>(rand_distr::StandardNormal);
+            r.encoder = Some((a + w * dt).rem_euclid(std::f64::consts::TAU));
+        }
+    }
 }
 
 /// The fused rate's name (`None`) or a channel's.
@@ -157,6 +172,41 @@ pub fn steady_estimates(
                 level,
                 truth,
             });
+        }
+    }
+    out
+}
+
+/// One window's error and uncertainties: `(e, u, u_random, u_systematic)`, rad/s.
+#[allow(dead_code)]
+pub type Err4 = (f64, f64, f64, f64);
+
+/// The errors of the fused rate (`None`) and of each channel of `judged` the estimator used,
+/// with their split `u`, in the windows `steady`: per level (of `levels`) and judged channel,
+/// in the windows' order (read by `bias_law.rs` and `gaps.rs`).
+#[allow(dead_code)]
+pub fn judged_errors<const J: usize>(
+    steady: Vec<Steady>,
+    levels: usize,
+    judged: [Option<Channel>; J],
+) -> Vec<[Vec<Err4>; J]> {
+    let mut out: Vec<[Vec<Err4>; J]> = (0..levels)
+        .map(|_| std::array::from_fn(|_| Vec::new()))
+        .collect();
+    for st in steady {
+        let (e, k, truth) = (st.estimate, st.level, st.truth);
+        for (j, c) in judged.into_iter().enumerate() {
+            let got = match c {
+                None => e.fused.zip(e.split.fused).map(|(f, s)| (f.omega, f.u, s)),
+                Some(c) => e
+                    .channel(c)
+                    .filter(|r| r.status == ChannelStatus::Used)
+                    .zip(e.split.channel(c))
+                    .map(|(r, s)| (r.omega, r.u, s)),
+            };
+            if let Some((omega, u, s)) = got {
+                out[k][j].push((omega - truth, u, s.random, s.systematic));
+            }
         }
     }
     out
