@@ -29,40 +29,28 @@ use ratebench_sequence::analysis::{
 use ratebench_system_tests::sequence::{f, json, run_virtual_sequence};
 use ratebench_system_tests::{exclusive, ratebench_binary, write_bench_files};
 
+/// A sequence's file: steps at `rates` (°/s, in order), each held `dwell_s`, reached at
+/// `accel` °/s² and settled `settle_s`; the DUT `name` (nominal SF 1, full scale 100 °/s) read
+/// as `t,rate` lines.
+fn sequence_toml(name: &str, accel: f64, settle_s: f64, rates: &[f64], dwell_s: f64) -> String {
+    let mut text = format!(
+        "\nunit = \"deg/s\"\naccel = {accel:?}\nsettle_s = {settle_s:?}\n\n[dut]\n\
+         name = \"{name}\"\nscale_factor = 1.0\nfull_scale = 100.0\noutput_unit = \"deg/s\"\n\
+         link = {{ kind = \"ascii\", path = \"/dev/null\", columns = \"t,rate\" }}\n\n"
+    );
+    for r in rates {
+        text.push_str(&format!("[[step]]\nrate = {r:?}\ndwell_s = {dwell_s:?}\n"));
+    }
+    text
+}
+
 /// Six steps, both signs, 4 s dwells: about 41 s on the table. No step at rest: at rest, on a
 /// loaded machine, the service has latched "uncertainty" quick stops (a window with no gyro
 /// sample and one encoder sample leaves the centripetal channel, whose u at rest is huge).
-const SEQUENCE: &str = r#"
-unit = "deg/s"
-accel = 60.0
-settle_s = 1.0
-
-[dut]
-name = "virtual-dut"
-scale_factor = 1.0
-full_scale = 100.0
-output_unit = "deg/s"
-link = { kind = "ascii", path = "/dev/null", columns = "t,rate" }
-
-[[step]]
-rate = 20.0
-dwell_s = 4.0
-[[step]]
-rate = -20.0
-dwell_s = 4.0
-[[step]]
-rate = 50.0
-dwell_s = 4.0
-[[step]]
-rate = -50.0
-dwell_s = 4.0
-[[step]]
-rate = 90.0
-dwell_s = 4.0
-[[step]]
-rate = -90.0
-dwell_s = 4.0
-"#;
+fn sequence() -> String {
+    let rates = [20.0, -20.0, 50.0, -50.0, 90.0, -90.0];
+    sequence_toml("virtual-dut", 60.0, 1.0, &rates, 4.0)
+}
 
 /// A DUT 500 ppm off its nominal SF, with 2000 ppm asymmetry (large enough to be seen in 4 s
 /// dwells), a bias, white noise and a bias instability with a correlation time inside a dwell.
@@ -121,15 +109,36 @@ async fn run_sequence_with(
     run_virtual_sequence(dir, &profile).await
 }
 
-/// Checks the records and judges the results against the DUT's truth.
-fn judge(out: &Path, seed: u64) -> Judged {
+/// The `run.json` and `results.json` of the run in `out`, checked complete with its six
+/// steps recorded and analysed.
+fn complete_run(out: &Path) -> (serde_json::Value, serde_json::Value) {
     let run = json(&out.join("run.json"));
     assert_eq!(run["complete"], true, "{run}");
     assert_eq!(run["steps_recorded"], 6, "{run}");
     let r = json(&out.join("results.json"));
+    assert_eq!(r["steps"].as_array().map(Vec::len), Some(6), "{r}");
+    (run, r)
+}
+
+/// The noise-free DUT `truth` at each step's measured input rate, with the stated u: the
+/// points the fits would be given without the DUT's noise.
+fn noise_free_points(steps: &[serde_json::Value], truth: &DutConfig) -> Vec<FitPoint> {
+    steps
+        .iter()
+        .map(|s| FitPoint {
+            x: f(s, "input_rate"),
+            ux: f(s, "input_rate_u"),
+            y: truth.output(f(s, "input_rate")),
+            uy: f(s, "dut_mean_u"),
+        })
+        .collect()
+}
+
+/// Checks the records and judges the results against the DUT's truth.
+fn judge(out: &Path, seed: u64) -> Judged {
+    let (_, r) = complete_run(out);
     let truth = DutConfig::from_toml(&dut(seed), "dut.toml").unwrap();
     let steps = r["steps"].as_array().unwrap();
-    assert_eq!(steps.len(), 6);
     for s in steps {
         // 4 s of DUT lines at 100 Hz (a starved DUT thread skips lines rather than bursting),
         // and the table's windows through the whole dwell.
@@ -149,15 +158,7 @@ fn judge(out: &Path, seed: u64) -> Judged {
     }
     // The noise-free DUT at the measured input rates, with the stated u: the line and the
     // asymmetry the fit would give without noise.
-    let points: Vec<FitPoint> = steps
-        .iter()
-        .map(|s| FitPoint {
-            x: f(s, "input_rate"),
-            ux: f(s, "input_rate_u"),
-            y: truth.output(f(s, "input_rate")),
-            uy: f(s, "dut_mean_u"),
-        })
-        .collect();
+    let points = noise_free_points(steps, &truth);
     let ideal = york_fit(&points).unwrap();
     let ideal_asym = asymmetry_fit(&points).unwrap();
     let (sf, sf_u) = (f(&r, "scale_factor"), f(&r, "scale_factor_u"));
@@ -216,7 +217,7 @@ fn show(output: &Output) -> String {
 async fn a_short_sequence_recovers_the_virtual_duts_scale_factor_bias_and_asymmetry() {
     let _x = exclusive().await;
     let dir = tempfile::tempdir().unwrap();
-    let (output, out) = run_sequence(dir.path(), 3, false, SEQUENCE).await;
+    let (output, out) = run_sequence(dir.path(), 3, false, &sequence()).await;
     assert!(output.status.success(), "{}", show(&output));
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(
@@ -244,52 +245,24 @@ async fn a_short_sequence_recovers_the_virtual_duts_scale_factor_bias_and_asymme
     assert!(f(&r, "asymmetry_ppm") > 0.0, "the asymmetry's sign: {r}");
 }
 
+/// The rates of [`honesty_sequence`]'s steps, °/s, in order.
+const HONESTY_RATES: [f64; 6] = [90.0, 50.0, 20.0, -20.0, -50.0, -90.0];
+
 /// The issue's honesty test, reduced: six steps of 1.5 s (±20, ±50, ±90 °/s, ordered to keep
 /// the ramps short, 200 °/s² (the service's limit is 286), 0.5 s settle), about 14 s of
 /// profile.
-const HONESTY_SEQUENCE: &str = r#"
-unit = "deg/s"
-accel = 200.0
-settle_s = 0.5
+fn honesty_sequence() -> String {
+    sequence_toml("honesty-dut", 200.0, 0.5, &HONESTY_RATES, 1.5)
+}
 
-[dut]
-name = "honesty-dut"
-scale_factor = 1.0
-full_scale = 100.0
-output_unit = "deg/s"
-link = { kind = "ascii", path = "/dev/null", columns = "t,rate" }
-
-[[step]]
-rate = 90.0
-dwell_s = 1.5
-[[step]]
-rate = 50.0
-dwell_s = 1.5
-[[step]]
-rate = 20.0
-dwell_s = 1.5
-[[step]]
-rate = -20.0
-dwell_s = 1.5
-[[step]]
-rate = -50.0
-dwell_s = 1.5
-[[step]]
-rate = -90.0
-dwell_s = 1.5
-"#;
-
-/// The rates of [`HONESTY_SEQUENCE`]'s steps, °/s, in order.
-const HONESTY_RATES: [f64; 6] = [90.0, 50.0, 20.0, -20.0, -50.0, -90.0];
-
-/// One seed of the issue's DUT through [`HONESTY_SEQUENCE`], its records kept
+/// One seed of the issue's DUT through [`honesty_sequence`], its records kept
 /// (`keep_records`, as `seed-<seed>`) and judged; `Err` with the run's output when the service
 /// did not finish it.
 async fn honesty_run(seed: u64) -> Result<Honesty, String> {
     let dir = tempfile::tempdir().unwrap();
     let dut_toml = issue_dut::toml(&HONESTY_RATES, seed);
     let (output, out) =
-        run_sequence_with(dir.path(), seed, false, HONESTY_SEQUENCE, &dut_toml).await;
+        run_sequence_with(dir.path(), seed, false, &honesty_sequence(), &dut_toml).await;
     keep_records(&out, &format!("seed-{seed}"));
     if output.status.success() {
         Ok(judge_honesty(&out, seed, &dut_toml))
@@ -526,22 +499,10 @@ fn split_dwell_errors(out: &Path, truth: &DutConfig) -> Result<Vec<(f64, f64)>, 
 }
 
 fn judge_honesty(out: &Path, seed: u64, dut_toml: &str) -> Honesty {
-    let run = json(&out.join("run.json"));
-    assert_eq!(run["complete"], true, "{run}");
-    assert_eq!(run["steps_recorded"], 6, "{run}");
-    let r = json(&out.join("results.json"));
+    let (run, r) = complete_run(out);
     let truth = DutConfig::from_toml(dut_toml, "dut.toml").unwrap();
     let steps = r["steps"].as_array().unwrap();
-    assert_eq!(steps.len(), 6);
-    let points: Vec<FitPoint> = steps
-        .iter()
-        .map(|s| FitPoint {
-            x: f(s, "input_rate"),
-            ux: f(s, "input_rate_u"),
-            y: truth.output(f(s, "input_rate")),
-            uy: f(s, "dut_mean_u"),
-        })
-        .collect();
+    let points = noise_free_points(steps, &truth);
     let step_z = points
         .iter()
         .map(|p| (p.uy.hypot(issue_dut::SF * p.ux), p.y))
@@ -1016,7 +977,7 @@ async fn without_the_gyro_the_tables_u_grows_the_scale_factors_u_as_predicted() 
     let dir = tempfile::tempdir().unwrap();
     // Up to ±50 °/s: at -90 °/s without the gyro the fused rate has been seen to jump to
     // -11 rad/s (u 0.3 rad/s), which the service stopped as an "uncertainty" quick stop.
-    let sequence = SEQUENCE
+    let sequence = sequence()
         .replace("rate = 90.0", "rate = 35.0")
         .replace("rate = -90.0", "rate = -35.0");
     let (output, out) = run_sequence(dir.path(), 4, true, &sequence).await;
@@ -1114,7 +1075,7 @@ async fn a_step_beyond_the_services_rate_limit_is_refused_before_anything_moves(
         .expect("the ratebench binary");
     let dir = tempfile::tempdir().unwrap();
     // 600 °/s = 10.47 rad/s, within the DUT's full scale, beyond max_rate_rad_s = 10.
-    let seq = SEQUENCE
+    let seq = sequence()
         .replace("full_scale = 100.0", "full_scale = 1000.0")
         .replace("rate = -90.0", "rate = -600.0");
     std::fs::write(dir.path().join("seq.toml"), seq).unwrap();
@@ -1161,7 +1122,7 @@ async fn a_noise_free_dut_agrees_with_the_reference_within_its_u() {
         let dir = tempfile::tempdir().unwrap();
         let dut = format!("scale_factor = 1.0\nrate_hz = 100.0\nseed = {seed}\n");
         let (output, out) =
-            run_sequence_with(dir.path(), 200 + seed, false, HONESTY_SEQUENCE, &dut).await;
+            run_sequence_with(dir.path(), 200 + seed, false, &honesty_sequence(), &dut).await;
         keep_records(&out, &format!("noise-free-{seed}"));
         assert!(output.status.success(), "{}", show(&output));
         let run = json(&out.join("run.json"));
