@@ -312,23 +312,13 @@ fn newton_line(
             // Fisher scoring: expected information J·[[n, 0], [0, Σττ]] (τ is centred).
             (g[0] / (fisher * nf), g[1] / (fisher * stt))
         };
-        // As in `newton_poly`: where the quadratic model's gain ½·gᵀ·step is below the
-        // log-likelihood's rounding, the ascent test cannot judge the step (it would halve it
-        // on noise and take a halved step below the tolerance for convergence), so the
-        // Newton step is taken as it is.
         let gain = 0.5 * (g[0] * da + g[1] * db);
-        let noise = 64.0 * f64::EPSILON * (l.abs() + nf);
         let search = |k: f64| {
             let (na, nb) = (a + k * da, b + k * db);
             let (nl, ng, ni) = terms(na, nb);
             (nl, (na, nb, ng, ni))
         };
-        let taken = if gain.abs() <= noise {
-            let (nl, rest) = search(1.0);
-            nl.is_finite().then_some((1.0, nl, rest))
-        } else {
-            backtrack(l, search)
-        };
+        let taken = ascend(l, gain, nf, search);
         match taken {
             Some((k, nl, (na, nb, ng, ni))) => {
                 converged = (k * da).abs() <= settings.tolerance * scale
@@ -485,6 +475,27 @@ impl PolyFit {
             }
         }
         (value, var)
+    }
+}
+
+/// The step of both solvers from the log-likelihood `l` over `n` samples, `gain` the quadratic
+/// model's (½·gᵀ·step), `eval(k)` the log-likelihood at `k` times the step: where the gain is
+/// below the log-likelihood's rounding (64 ε·(|l| + n)), the ascent test cannot judge the
+/// step (it would halve it on noise, up to 40 evaluations, and take a halved step below the
+/// tolerance for convergence), so the whole step is taken where its log-likelihood is finite;
+/// otherwise [`backtrack`].
+fn ascend<T>(
+    l: f64,
+    gain: f64,
+    n: f64,
+    mut eval: impl FnMut(f64) -> (f64, T),
+) -> Option<(f64, f64, T)> {
+    let noise = 64.0 * f64::EPSILON * (l.abs() + n);
+    if gain.abs() <= noise {
+        let (nl, rest) = eval(1.0);
+        nl.is_finite().then_some((1.0, nl, rest))
+    } else {
+        backtrack(l, eval)
     }
 }
 
@@ -800,11 +811,7 @@ fn newton_poly(
             chol_solve(&f, p, &g)
         });
         let Some(step) = step else { break };
-        // The quadratic model's gain, ½·gᵀ·step: where it is below the log-likelihood's
-        // rounding, the ascent test cannot judge the step (it would halve it on noise, up
-        // to 40 evaluations), so the Newton step is taken as it is.
         let gain = 0.5 * (0..p).map(|j| g[j] * step[j]).sum::<f64>();
-        let noise = 64.0 * f64::EPSILON * (l.abs() + d.n as f64);
         let search = |k: f64| {
             let mut next = beta;
             for j in 0..p {
@@ -813,12 +820,7 @@ fn newton_poly(
             let (nl, ng, ni) = d.terms(&next);
             (nl, (next, ng, ni))
         };
-        let taken = if gain.abs() <= noise {
-            let (nl, rest) = search(1.0);
-            nl.is_finite().then_some((1.0, nl, rest))
-        } else {
-            backtrack(l, search)
-        };
+        let taken = ascend(l, gain, d.n as f64, search);
         match taken {
             Some((k, nl, (next, ng, ni))) => {
                 converged = (0..p).all(|j| (k * step[j]).abs() <= settings.tolerance * scale);
