@@ -56,7 +56,6 @@ fn run(bench: &BenchConfig, seed: u64) -> Vec<[Vec<Err4>; 5]> {
     common::judged_errors(steady, LEVELS_DEG_S.len(), JUDGED)
 }
 
-/// RMS and the fraction within 1.96.
 /// One level's and channel's figures over the runs.
 #[derive(Debug, Default)]
 struct Row {

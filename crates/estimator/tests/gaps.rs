@@ -221,7 +221,6 @@ fn run(
     )
 }
 
-/// RMS and the fraction within 1.96.
 /// One case's figures for a level and channel.
 #[derive(Clone, Copy, Debug, Default)]
 struct Row {
