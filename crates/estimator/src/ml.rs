@@ -312,23 +312,13 @@ fn newton_line(
             // Fisher scoring: expected information J·[[n, 0], [0, Σττ]] (τ is centred).
             (g[0] / (fisher * nf), g[1] / (fisher * stt))
         };
-        // As in `newton_poly`: where the quadratic model's gain ½·gᵀ·step is below the
-        // log-likelihood's rounding, the ascent test cannot judge the step (it would halve it
-        // on noise and take a halved step below the tolerance for convergence), so the
-        // Newton step is taken as it is.
         let gain = 0.5 * (g[0] * da + g[1] * db);
-        let noise = 64.0 * f64::EPSILON * (l.abs() + nf);
         let search = |k: f64| {
             let (na, nb) = (a + k * da, b + k * db);
             let (nl, ng, ni) = terms(na, nb);
             (nl, (na, nb, ng, ni))
         };
-        let taken = if gain.abs() <= noise {
-            let (nl, rest) = search(1.0);
-            nl.is_finite().then_some((1.0, nl, rest))
-        } else {
-            backtrack(l, search)
-        };
+        let taken = ascend(l, gain, nf, search);
         match taken {
             Some((k, nl, (na, nb, ng, ni))) => {
                 converged = (k * da).abs() <= settings.tolerance * scale
@@ -488,6 +478,27 @@ impl PolyFit {
     }
 }
 
+/// The step of both solvers from the log-likelihood `l` over `n` samples, `gain` the quadratic
+/// model's (½·gᵀ·step), `eval(k)` the log-likelihood at `k` times the step: where the gain is
+/// below the log-likelihood's rounding (64 ε·(|l| + n)), the ascent test cannot judge the
+/// step (it would halve it on noise, up to 40 evaluations, and take a halved step below the
+/// tolerance for convergence), so the whole step is taken where its log-likelihood is finite;
+/// otherwise [`backtrack`].
+fn ascend<T>(
+    l: f64,
+    gain: f64,
+    n: f64,
+    mut eval: impl FnMut(f64) -> (f64, T),
+) -> Option<(f64, f64, T)> {
+    let noise = 64.0 * f64::EPSILON * (l.abs() + n);
+    if gain.abs() <= noise {
+        let (nl, rest) = eval(1.0);
+        nl.is_finite().then_some((1.0, nl, rest))
+    } else {
+        backtrack(l, eval)
+    }
+}
+
 /// The backtracking line search of both solvers: tries the step fractions `k = 1, 1/2, 1/4, …`
 /// (40 of them) until `eval(k)` gives a log-likelihood no lower than `l`; returns that `k`, its
 /// log-likelihood and the rest of its evaluation, or `None` when no fraction ascends (the
@@ -602,7 +613,45 @@ struct PolyDesign<'a> {
     laws: Laws<'a>,
 }
 
-impl PolyDesign<'_> {
+impl<'a> PolyDesign<'a> {
+    /// The start of a polynomial fit of `degree` (clamped to 1..=3) to the first `n` samples
+    /// under `laws`: the design in their scaled time, the prior on the cubic (degree 3 only)
+    /// scaled to it; and the fit not made yet, with that time scale and the samples' mean
+    /// `τs²`. No design (the fit as it is, not made) where `enough(p)` says `n` samples of
+    /// these laws cannot give `p` coefficients, or where the samples span no time.
+    fn start(
+        t: &'a [f64],
+        y: &'a [f64],
+        n: usize,
+        degree: usize,
+        enough: impl FnOnce(usize) -> bool,
+        prior: Option<CubicPrior>,
+        laws: Laws<'a>,
+    ) -> (PolyFit, Option<Self>) {
+        let p = degree.clamp(1, 3) + 1;
+        let mut fit = PolyFit::unfitted(p);
+        if !enough(p) {
+            return (fit, None);
+        }
+        let Some((tbar, h)) = poly_time_scale(t, n) else {
+            return (fit, None);
+        };
+        fit.tbar = tbar;
+        fit.h = h;
+        let d = PolyDesign {
+            t,
+            y,
+            n,
+            p,
+            tbar,
+            h,
+            prior: scaled_cubic_prior(prior.filter(|_| p == 4), h),
+            laws,
+        };
+        fit.mean_tau2 = (0..n).map(|i| d.row(i)[2]).sum::<f64>() / n as f64;
+        (fit, Some(d))
+    }
+
     /// The powers of sample `i`'s scaled time.
     fn row(&self, i: usize) -> [f64; 4] {
         let s = (self.t[i] - self.tbar) / self.h;
@@ -676,30 +725,14 @@ pub fn fit_poly_with_prior(
     prior: Option<CubicPrior>,
 ) -> PolyFit {
     let n = t.len().min(y.len());
-    let p = degree.clamp(1, 3) + 1;
-    let mut fit = PolyFit::unfitted(p);
     let gaussian_est = estimate_sigma && matches!(law, ErrorLaw::Gaussian(_));
-    if n < p + usize::from(gaussian_est) {
-        return fit;
-    }
-    let nf = n as f64;
-    let Some((tbar, h)) = poly_time_scale(t, n) else {
+    let enough = |p: usize| n >= p + usize::from(gaussian_est);
+    let prior = prior.filter(|_| !estimate_sigma);
+    let (mut fit, d) = PolyDesign::start(t, y, n, degree, enough, prior, Laws::One(law));
+    let Some(d) = d else {
         return fit;
     };
-    fit.tbar = tbar;
-    fit.h = h;
-    let prior = scaled_cubic_prior(prior.filter(|_| p == 4 && !estimate_sigma), h);
-    let d = PolyDesign {
-        t,
-        y,
-        n,
-        p,
-        tbar,
-        h,
-        prior,
-        laws: Laws::One(law),
-    };
-    fit.mean_tau2 = (0..n).map(|i| d.row(i)[2]).sum::<f64>() / nf;
+    let (p, nf, prior) = (d.p, n as f64, d.prior);
     // X'X and the least-squares start.
     let (mut xtx, mut xty) = ([[0.0; 4]; 4], [0.0; 4]);
     for i in 0..n {
@@ -778,11 +811,7 @@ fn newton_poly(
             chol_solve(&f, p, &g)
         });
         let Some(step) = step else { break };
-        // The quadratic model's gain, ½·gᵀ·step: where it is below the log-likelihood's
-        // rounding, the ascent test cannot judge the step (it would halve it on noise, up
-        // to 40 evaluations), so the Newton step is taken as it is.
         let gain = 0.5 * (0..p).map(|j| g[j] * step[j]).sum::<f64>();
-        let noise = 64.0 * f64::EPSILON * (l.abs() + d.n as f64);
         let search = |k: f64| {
             let mut next = beta;
             for j in 0..p {
@@ -791,12 +820,7 @@ fn newton_poly(
             let (nl, ng, ni) = d.terms(&next);
             (nl, (next, ng, ni))
         };
-        let taken = if gain.abs() <= noise {
-            let (nl, rest) = search(1.0);
-            nl.is_finite().then_some((1.0, nl, rest))
-        } else {
-            backtrack(l, search)
-        };
+        let taken = ascend(l, gain, d.n as f64, search);
         match taken {
             Some((k, nl, (next, ng, ni))) => {
                 converged = (0..p).all(|j| (k * step[j]).abs() <= settings.tolerance * scale);
