@@ -7,23 +7,33 @@
 //! device's stamps do not. The estimator follows the lower envelope of `h − d`: per block of
 //! [`DeviceClock::BLOCK`] frames it keeps the frame of least `h − d` (the one least delayed),
 //! and fits a line in `d` under the last [`DeviceClock::BLOCKS`] such minima (their lower
-//! envelope: the slope between the least delayed of the older and of the newer half, through
-//! the lowest). [`DeviceClock::map`] gives `d` in host time through that line: the device's
-//! time base with the host's offset and rate, plus the least delay seen (a constant latency,
-//! which no receiver can tell from the offset).
+//! envelope: the edge of their lower convex hull over their mean, [`DeviceClock::stamp`]). A
+//! frame's stamp is `d` in host time through that line: the device's time base with the host's
+//! offset and rate, plus the least delay seen (a constant latency, which no receiver can tell
+//! from the offset); before the first fit, `d` plus the least delay seen so far. A stamp is
+//! never after the frame's receipt.
 //!
-//! The 32-bit device counter is unwrapped (it wraps every 71.6 min at 1 µs); a jump of the
-//! device's time against the host's by more than [`DeviceClock::MAX_STEP_US`] (a device
-//! reset, a reopened link) starts the estimate again. Pure: no IO, no clock of its own.
+//! A frame read late (a stalled reader, the burst of frames it then reads at once) is late:
+//! its delay lies above the envelope and moves neither the line nor the other stamps. A frame
+//! whose device time cannot be right is rejected, counted, and leaves the estimate as it was:
+//! one stamped before the last frame taken (the device's counter does not go back), or ahead of
+//! its own receipt through the line by more than [`DeviceClock::EARLY_US`]. One such frame is an
+//! absurd device time; [`DeviceClock::RESTART_AFTER`] in a row are a step of the device's
+//! clock (a reset, a reopened link), and the estimate starts again from the latest. The 32-bit
+//! device counter is unwrapped (it wraps every 71.6 min at 1 µs). Pure: no IO, no clock of its
+//! own.
 //!
-//! `SerialStamper` (crate-private) applies it to a KVH link's samples (format B frames; format A frames,
-//! which have no device time, keep their receipt time), the same way live and in replay.
+//! [`SerialStamper`] applies it to a KVH link's samples (format B frames; format A frames, which
+//! have no device time, keep their receipt time), the same way live, in replay and in the
+//! measurement tests that stamp a recording again.
 
 /// The offset-and-drift estimator of one device's clock (see the module docs).
 #[derive(Debug, Clone, Default)]
 pub struct DeviceClock {
-    /// The last raw device stamp and the number of wraps counted.
+    /// The last accepted raw device stamp, and its unwrapped value with the host time it was
+    /// read at.
     last_raw: Option<u32>,
+    last: Option<(u64, u64)>,
     wraps: u64,
     /// The current block's least `h − d` and its `(d, h)`.
     block_min: Option<(i128, u64, u64)>,
@@ -32,6 +42,13 @@ pub struct DeviceClock {
     minima: std::collections::VecDeque<(u64, u64)>,
     /// The fitted line: `h = h0 + (d − d0)·rate` (rate = 1 + drift).
     fit: Option<Line>,
+    /// Until the first fit: rate 1 through the least delayed frame since the (re)start.
+    provisional: Option<Line>,
+    /// The last frame taken was below the mature line by more than [`DeviceClock::BELOW_US`].
+    below: bool,
+    /// Frames rejected in a row, and in all.
+    suspects: usize,
+    rejected: u64,
     /// Times the estimate started again after a jump.
     restarts: u64,
 }
@@ -43,13 +60,34 @@ struct Line {
     rate: f64,
 }
 
+/// Whether a frame's device time agrees with the clock.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Verdict {
+    /// It does (a frame read late is late, not a step of the clock).
+    Agrees,
+    /// It does not: its device time went back, or it is ahead of its own receipt.
+    Disagrees,
+}
+
 impl DeviceClock {
     /// Frames per block: the least delayed of each block is kept.
     pub const BLOCK: usize = 100;
     /// Blocks the line is fitted through.
     pub const BLOCKS: usize = 32;
-    /// A jump of `h − d` beyond this (µs) against the fit restarts the estimate.
-    pub const MAX_STEP_US: f64 = 1e6;
+    /// How far (µs) a frame may seem read before its device time, through the fitted line, and
+    /// still be taken (the line's own error, and a fit that was too late); a frame earlier
+    /// than that is rejected: the device time is ahead of its receipt.
+    pub const EARLY_US: f64 = 300.0;
+    /// How far (µs) below a mature line a frame must be read to count as below it: such a frame
+    /// alone, its predecessor not below, does not enter the envelope (see
+    /// [`DeviceClock::stamp`]).
+    pub const BELOW_US: f64 = 50.0;
+    /// [`DeviceClock::EARLY_US`] before the fit is mature (spans half its blocks).
+    pub const EARLY_PROVISIONAL_US: f64 = 5e6;
+    /// Frames in a row whose device time disagrees with the clock after which the estimate
+    /// starts again from the latest (a device reset, a step of its clock, a reopened link):
+    /// fewer are rejected one by one (an absurd device time), and the estimate kept.
+    pub const RESTART_AFTER: usize = 10;
 
     /// A clock with no frame seen yet.
     pub fn new() -> DeviceClock {
@@ -57,21 +95,107 @@ impl DeviceClock {
     }
 
     /// Takes the frame stamped `device_us` by the device and read at `host_us`, and returns
-    /// its time in host time: through the fitted line once there is one, else `host_us`.
+    /// its time in host time ([`DeviceClock::stamp`]), or `host_us` for a frame rejected.
     pub fn observe(&mut self, device_us: u32, host_us: u64) -> u64 {
-        let d = self.unwrap(device_us);
-        if let Some(line) = self.fit {
-            let predicted = line.at(d);
-            // The frame cannot have been read before it was stamped (by more than the fit's
-            // error): a large step either way is a reset of the device or of the link.
-            if (host_us as f64 - predicted).abs() > Self::MAX_STEP_US {
-                self.restart(device_us);
-                return self.observe(device_us, host_us);
+        self.stamp(device_us, host_us).unwrap_or(host_us)
+    }
+
+    /// Takes the frame stamped `device_us` by the device and read at `host_us`, and returns
+    /// its time in host time: through the fitted line once there is one, else through the
+    /// least delay seen since the (re)start; never after `host_us` (a frame is read after it
+    /// was stamped). `None` for a frame whose device time disagrees with the clock: earlier
+    /// than the last one taken, or more than [`DeviceClock::EARLY_US`] ahead of its receipt
+    /// through the line; it is counted ([`DeviceClock::rejected`]) and not used. After
+    /// [`DeviceClock::RESTART_AFTER`] such frames in a row the estimate starts again from the
+    /// latest ([`DeviceClock::restarts`]). A frame read late (a stalled reader, a burst
+    /// after it) agrees: it is late, its delay above the envelope, which it does not move. A
+    /// frame read below a mature line by more than [`DeviceClock::BELOW_US`] is stamped but
+    /// enters the envelope only if the frame before it was below too.
+    pub fn stamp(&mut self, device_us: u32, host_us: u64) -> Option<u64> {
+        let d = self.unwrapped(device_us);
+        if self.verdict(d, host_us) == Verdict::Disagrees {
+            self.suspects += 1;
+            if self.suspects < Self::RESTART_AFTER {
+                self.rejected += 1;
+                return None;
             }
+            self.restart();
+            return self.stamp(device_us, host_us);
         }
-        let lag = i128::from(host_us) - i128::from(d);
-        if self.block_min.is_none_or(|(m, _, _)| lag < m) {
-            self.block_min = Some((lag, d, host_us));
+        self.suspects = 0;
+        self.accept(device_us, d, host_us);
+        self.map_unwrapped(d).map(|t| t.min(host_us))
+    }
+
+    /// Whether the fit spans enough blocks ([`DeviceClock::BLOCKS`] / 2) to be followed alone
+    /// and to judge a frame by [`DeviceClock::EARLY_US`].
+    fn mature(&self) -> bool {
+        self.fit.is_some() && self.minima.len() >= Self::BLOCKS / 2
+    }
+
+    /// The host time of the unwrapped device time `d`: the fit's once mature; before, the lower
+    /// of the fit's and the provisional line's (each lies above the true mapping plus the least
+    /// delay: the fit of a few blocks of a burst read at once may have rate 1 through its
+    /// first block's least delayed frame, which later frames undercut).
+    fn mapped(&self, d: u64) -> Option<f64> {
+        let fit = self.fit.map(|l| l.at(d));
+        if self.mature() {
+            return fit;
+        }
+        let provisional = self.provisional.map(|l| l.at(d));
+        match (fit, provisional) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        }
+    }
+
+    /// Whether the unwrapped device time `d`, read at `h`, agrees with the clock.
+    fn verdict(&self, d: u64, h: u64) -> Verdict {
+        if self.last.is_some_and(|(last, _)| d < last) {
+            return Verdict::Disagrees;
+        }
+        let Some(mapped) = self.mapped(d) else {
+            return Verdict::Agrees;
+        };
+        // Before the fit is mature the least delay seen may still fall by as much as the
+        // first reads were late (frames queued before the link was read, a burst).
+        let early = if self.mature() {
+            mapped - Self::EARLY_US
+        } else {
+            mapped - Self::EARLY_PROVISIONAL_US
+        };
+        if (h as f64) < early {
+            Verdict::Disagrees
+        } else {
+            Verdict::Agrees
+        }
+    }
+
+    /// Takes an agreeing frame into the block minima and the fit.
+    fn accept(&mut self, raw: u32, d: u64, h: u64) {
+        self.wraps = d >> 32;
+        self.last_raw = Some(raw);
+        self.last = Some((d, h));
+        let lag = i128::from(h) - i128::from(d);
+        if !self.mature() && self.provisional.is_none_or(|p| (h as f64) < p.at(d)) {
+            self.provisional = Some(Line {
+                d0: d,
+                h0: h as f64,
+                rate: 1.0,
+            });
+        }
+        // A frame below a mature line (by more than its jitter) is taken into the envelope
+        // only when the frame before it was below too: the line came out too late and the
+        // least delay fell, which shows in frame after frame; one alone may be a device time
+        // off by less than the allowance, which would move every stamp of the next blocks.
+        let below = self.mature()
+            && self
+                .mapped(d)
+                .is_some_and(|m| (h as f64) < m - Self::BELOW_US);
+        let lone = below && !self.below;
+        self.below = below;
+        if !lone && self.block_min.is_none_or(|(m, _, _)| lag < m) {
+            self.block_min = Some((lag, d, h));
         }
         self.in_block += 1;
         if self.in_block >= Self::BLOCK {
@@ -84,24 +208,13 @@ impl DeviceClock {
             }
             self.in_block = 0;
         }
-        self.map_unwrapped(d).unwrap_or(host_us)
     }
 
     /// The time in host time of the device stamp `device_us` (of a frame already observed or
-    /// close to one), once the line is fitted.
+    /// close to one), once a frame was taken.
     pub fn map(&self, device_us: u32) -> Option<u64> {
-        let raw = u64::from(device_us);
-        let last = self.last_raw.map(u64::from)?;
-        // The unwrapped stamp nearest the last one.
-        let base = self.wraps << 32;
-        let d = if raw + (1 << 31) < last {
-            base + (1 << 32) + raw
-        } else if raw > last + (1 << 31) && base > 0 {
-            base - (1 << 32) + raw
-        } else {
-            base + raw
-        };
-        self.map_unwrapped(d)
+        self.last_raw?;
+        self.map_unwrapped(self.unwrapped(device_us))
     }
 
     /// The fitted drift of the device's clock against the host's (e.g. 5e-5: the host counts
@@ -115,32 +228,42 @@ impl DeviceClock {
         self.restarts
     }
 
+    /// Frames rejected because their device time disagreed with the clock.
+    pub fn rejected(&self) -> u64 {
+        self.rejected
+    }
+
     fn map_unwrapped(&self, d: u64) -> Option<u64> {
-        let h = self.fit?.at(d);
+        let h = self.mapped(d)?;
         (h.is_finite() && h >= 0.0).then(|| h.round() as u64)
     }
 
-    fn unwrap(&mut self, raw: u32) -> u64 {
-        if let Some(last) = self.last_raw
-            && raw < last
-            && last - raw > 1 << 31
-        {
-            self.wraps += 1;
+    /// The unwrapped stamp of `raw` nearest the last one taken (a stamp before the last by
+    /// less than half the counter's range is before it, not a wrap).
+    fn unwrapped(&self, raw: u32) -> u64 {
+        let raw = u64::from(raw);
+        let Some(last) = self.last_raw.map(u64::from) else {
+            return raw;
+        };
+        let base = self.wraps << 32;
+        if raw + (1 << 31) < last {
+            base + (1 << 32) + raw
+        } else if raw > last + (1 << 31) && base > 0 {
+            base - (1 << 32) + raw
+        } else {
+            base + raw
         }
-        self.last_raw = Some(raw);
-        (self.wraps << 32) + u64::from(raw)
     }
 
-    fn restart(&mut self, raw: u32) {
-        let restarts = self.restarts + 1;
+    fn restart(&mut self) {
+        let (restarts, rejected) = (self.restarts + 1, self.rejected);
         *self = DeviceClock::new();
         self.restarts = restarts;
-        // The new epoch starts at this stamp: no wrap counted against the old one.
-        self.last_raw = Some(raw);
+        self.rejected = rejected;
     }
 }
 
-/// The time stamps of one KVH link's samples, live ([`crate::runtime`]'s serial reader) and in
+/// The time stamps of one KVH link's samples, live (the runtime's serial reader) and in
 /// `replay`, from the same inputs: each read's bytes, its receipt time and the end of the
 /// latest estimation window cut before it.
 ///
@@ -149,8 +272,10 @@ impl DeviceClock {
 /// instant the IMU took the sample, plus the least delay seen, instead of the receipt time
 /// with its jitter (the IMU's frames wait in the UART, the pty or the reader's scheduling for
 /// 0.1 to several ms). Until the clock has its first fit (the first [`DeviceClock::BLOCK`]
-/// frames) and after a restart, the receipt time. A format A frame has no device time: its
-/// samples keep the receipt time.
+/// frames) and after a restart, the device time plus the least delay seen since. A frame whose
+/// device time the clock rejects (an absurd one, or the first of a step of the device's clock)
+/// is dropped, its samples counted ([`SerialStamper::rejected`]). A format A frame has no
+/// device time: its samples keep the receipt time.
 ///
 /// The link's `latency_s` (a constant delay from the IMU's sampling instant to the stamp: its
 /// filter's group delay, the least transport delay that the envelope cannot tell from the
@@ -171,12 +296,15 @@ impl DeviceClock {
 /// before a read are exactly those cut (at their end plus the lag) before its receipt time
 /// ([`crate::samples::cut_before`]).
 #[derive(Debug, Clone, Default)]
-pub(crate) struct SerialStamper {
+pub struct SerialStamper {
     clock: DeviceClock,
     /// The link's `latency_s`, µs: subtracted from every stamp.
     latency_us: u64,
-    /// The device time of the last frame observed.
+    /// The device time of the last frame observed, and its stamp (`None`: rejected).
     last_device: Option<u64>,
+    device_stamp: Option<u64>,
+    /// Samples dropped because their frame's device time disagreed with the clock.
+    rejected: u64,
     /// The link's last stamp.
     last_stamp: u64,
     /// Samples and frames dropped as late.
@@ -189,7 +317,7 @@ pub(crate) struct SerialStamper {
 impl SerialStamper {
     /// A stamper whose stamps are the sampling instants: `latency_us` before the device time
     /// mapped to host time (or the receipt time), the link's `latency_s`.
-    pub(crate) fn new(latency_us: u64) -> Self {
+    pub fn new(latency_us: u64) -> Self {
         SerialStamper {
             latency_us,
             ..SerialStamper::default()
@@ -200,12 +328,7 @@ impl SerialStamper {
     /// with `cut_us` the end of the latest window cut before the read, and drops the late ones:
     /// those whose stamp (the device time mapped to host time, or the receipt time for format
     /// A, less the latency) falls before `cut_us`.
-    pub(crate) fn stamp(
-        &mut self,
-        samples: &mut Vec<crate::samples::Sample>,
-        from: usize,
-        cut_us: u64,
-    ) {
+    pub fn stamp(&mut self, samples: &mut Vec<crate::samples::Sample>, from: usize, cut_us: u64) {
         let mut keep = from;
         self.delays.clear();
         // The frame of the previous sample (its device time, or its receipt time for format
@@ -221,9 +344,15 @@ impl SerialStamper {
                     if self.last_device != Some(d) {
                         self.last_device = Some(d);
                         // Format B's stamp is 32 bits: `device_us` holds it as read.
-                        self.clock.observe(d as u32, s.t_us);
+                        self.device_stamp = self.clock.stamp(d as u32, s.t_us);
                     }
-                    self.clock.map(d as u32).unwrap_or(s.t_us)
+                    match self.device_stamp {
+                        Some(t) => t,
+                        None => {
+                            self.rejected += 1;
+                            continue;
+                        }
+                    }
                 }
                 None => s.t_us,
             };
@@ -249,27 +378,33 @@ impl SerialStamper {
 
     /// The delays of the frames kept from the last [`SerialStamper::stamp`], from their stamp
     /// to their receipt, µs.
-    pub(crate) fn delays(&self) -> &[u64] {
+    pub fn delays(&self) -> &[u64] {
         &self.delays
     }
 
     /// Frames dropped because their stamp fell in a window already cut.
-    pub(crate) fn late_frames(&self) -> u64 {
+    pub fn late_frames(&self) -> u64 {
         self.late_frames
     }
 
     /// Times the device clock's estimate started again (a device reset, a reopened link).
-    pub(crate) fn restarts(&self) -> u64 {
+    pub fn restarts(&self) -> u64 {
         self.clock.restarts()
     }
 
+    /// Frames dropped because their device time disagreed with the clock
+    /// ([`DeviceClock::stamp`]), and their samples.
+    pub fn rejected(&self) -> (u64, u64) {
+        (self.clock.rejected(), self.rejected)
+    }
+
     /// Samples dropped because their stamp fell in a window already cut.
-    pub(crate) fn late(&self) -> u64 {
+    pub fn late(&self) -> u64 {
         self.late
     }
 
     /// The fitted drift of the device's clock, once fitted.
-    pub(crate) fn drift(&self) -> Option<f64> {
+    pub fn drift(&self) -> Option<f64> {
         self.clock.drift()
     }
 }
@@ -279,13 +414,17 @@ impl Line {
         self.h0 + (d as f64 - self.d0 as f64) * self.rate
     }
 
-    /// The lower envelope of `points` `(d, h)`: the slope through the least delayed point of
-    /// the older half and that of the newer half, and the line through the lowest point with it
-    /// (every point on or above it); with one point, rate 1 through it. Least squares through
-    /// the minima would follow a stretch of blocks whose every frame was held up (a device or a
-    /// host busy for a second): their raised minima tilt its slope and lift its mean, and that
-    /// delay went into every stamp (on a loaded host the virtual IMU's stamps came out 2 ms and
-    /// more late against the truth).
+    /// The lower envelope of `points` `(d, h)`: the line under every point that is highest at
+    /// their mean `d` (it minimises the points' summed height above it), i.e. the edge of their
+    /// lower convex hull over the mean; with one point, rate 1 through it. A line under the
+    /// points follows the least delayed frames, not a stretch of blocks whose every frame was
+    /// held up (a device or a host busy for a second), which would tilt and lift a least-squares
+    /// line through the minima (on a loaded host the virtual IMU's stamps came out 2 ms and
+    /// more late against the truth). The edge over the mean spans the points on both sides of
+    /// their middle, so its slope is taken over a long baseline; the slope between the least
+    /// delayed point of the older and of the newer half, taken before, came from two
+    /// neighbouring blocks when those minima fell at the halves' common end, and its error
+    /// moved the stamps by ±150 µs.
     fn fit(points: &std::collections::VecDeque<(u64, u64)>) -> Option<Line> {
         let &(d0, h0) = points.back()?;
         // Centred on the newest point, in f64 (spans of hours in µs keep full precision).
@@ -293,16 +432,25 @@ impl Line {
             .iter()
             .map(|&(d, h)| (d as f64 - d0 as f64, h as f64 - h0 as f64))
             .collect();
-        let lowest_of = |part: &[(f64, f64)]| {
-            part.iter()
-                .copied()
-                .min_by(|a, b| (a.1 - a.0).total_cmp(&(b.1 - b.0)))
-        };
-        let half = xs.len() / 2;
-        let rate = match (lowest_of(&xs[..half]), lowest_of(&xs[half..])) {
-            (Some(a), Some(b)) if b.0 > a.0 => (b.1 - a.1) / (b.0 - a.0),
-            _ => 1.0,
-        };
+        // The lower hull (monotone chain; the points are in order of d).
+        let mut hull: Vec<(f64, f64)> = Vec::with_capacity(xs.len());
+        for &p in &xs {
+            while hull.len() >= 2 {
+                let (a, b) = (hull[hull.len() - 2], hull[hull.len() - 1]);
+                // b is not below the chord from a to p: not on the lower hull.
+                if (b.0 - a.0) * (p.1 - a.1) - (b.1 - a.1) * (p.0 - a.0) <= 0.0 {
+                    hull.pop();
+                } else {
+                    break;
+                }
+            }
+            hull.push(p);
+        }
+        let mean = xs.iter().map(|p| p.0).sum::<f64>() / xs.len() as f64;
+        let rate = hull
+            .windows(2)
+            .find(|e| e[1].0 >= mean && e[1].0 > e[0].0)
+            .map_or(1.0, |e| (e[1].1 - e[0].1) / (e[1].0 - e[0].0));
         // A device clock off by more than 1 % is not a clock to follow.
         if !(0.99..=1.01).contains(&rate) {
             return None;
@@ -514,17 +662,152 @@ mod tests {
         assert!(worst < 20.0, "stamps moved by {worst} µs");
     }
 
+    /// A device 1 ms a frame, read 300 µs plus up to 200 µs later: `(d, h)` of frame `i`.
+    fn frame(i: u64) -> (u32, u64) {
+        (
+            (i * 1000) as u32,
+            5_000_000 + i * 1000 + 300 + (i * 7919 % 200),
+        )
+    }
+
+    /// The error (µs) of `c`'s stamp of frame `i` read at `h` against its true instant plus the
+    /// least delay (300 µs).
+    fn error(c: &mut DeviceClock, i: u64, h: u64) -> Option<f64> {
+        let t = c.stamp((i * 1000) as u32, h)?;
+        Some(t as f64 - (5_000_000 + i * 1000 + 300) as f64)
+    }
+
+    /// The device restarts its counter at 0 (1 s after its last frame, read 2 s after it): the
+    /// first [`DeviceClock::RESTART_AFTER`] − 1 frames are rejected and the estimate kept, then
+    /// it starts again, its stamps the device time plus the least delay seen since (not the
+    /// receipt times) until the first fit, and the new device time's thereafter.
     #[test]
-    fn a_device_reset_restarts_the_estimate_and_receipt_time_is_used_until_refitted() {
+    fn a_clock_step_is_rejected_then_restarts_the_estimate() {
         let mut c = DeviceClock::new();
-        for i in 0..1_000u32 {
-            c.observe(i * 1000, 5_000_000 + u64::from(i) * 1000 + 300);
+        for i in 0..1_000 {
+            let (d, h) = frame(i);
+            c.stamp(d, h);
         }
         assert!(c.drift().is_some());
-        // The device restarts its counter at 0, 1 s later.
-        let host = 7_000_000;
-        assert_eq!(c.observe(0, host), host);
+        let host0 = 7_000_000;
+        assert_eq!(
+            c.observe(0, host0 + 300),
+            host0 + 300,
+            "receipt if rejected"
+        );
+        for k in 1..DeviceClock::RESTART_AFTER as u64 - 1 {
+            assert_eq!(c.stamp((k * 1000) as u32, host0 + k * 1000 + 300), None);
+        }
+        assert_eq!(c.restarts(), 0);
+        assert!(c.drift().is_some(), "the estimate kept");
+        // The next frame in a row restarts it: the new time base from there.
+        let mut worst: f64 = 0.0;
+        for k in DeviceClock::RESTART_AFTER as u64 - 1..3_000 {
+            // Read in bursts of 5 (at the last one's receipt): a delay of 0 to 4 ms.
+            let last = k - k % 5 + 4;
+            let h = host0 + last * 1000 + 300;
+            if let Some(t) = c.stamp((k * 1000) as u32, h)
+                && k > DeviceClock::RESTART_AFTER as u64 + 5
+            {
+                worst = worst.max((t as f64 - (host0 + k * 1000 + 300) as f64).abs());
+            }
+        }
         assert_eq!(c.restarts(), 1);
-        assert_eq!(c.drift(), None);
+        assert!(worst < 5.0, "after the step, stamps {worst} µs off");
+        assert_eq!(c.rejected(), DeviceClock::RESTART_AFTER as u64 - 1);
+    }
+
+    /// One absurd device time of each kind among good frames (1.5 s ahead of its receipt, 3 s
+    /// back, half the counter's range ahead, 0, and 250 µs ahead): each rejected alone (the
+    /// last, within the line's allowance, taken but kept out of the envelope), no restart, the
+    /// other frames' stamps unmoved.
+    #[test]
+    fn one_absurd_device_time_is_rejected_and_moves_nothing() {
+        let mut c = DeviceClock::new();
+        let mut worst: f64 = 0.0;
+        let absurd: [(u64, i64); 5] = [
+            (2_000, 1_500_000),
+            (2_500, -3_000_000),
+            (3_000, (1 << 31) + 12_345),
+            (3_500, -(3_500 * 1000)),
+            (4_000, 250),
+        ];
+        for i in 0..6_000u64 {
+            let (d, h) = frame(i);
+            if let Some(&(_, off)) = absurd.iter().find(|a| a.0 == i) {
+                let bad = (i64::from(d) + off).rem_euclid(1 << 32) as u32;
+                let t = c.stamp(bad, h);
+                if off == 250 {
+                    assert!(t.is_some_and(|t| t <= h), "within the allowance: {t:?}");
+                } else {
+                    assert_eq!(t, None, "frame {i}, {off:+} µs");
+                }
+                continue;
+            }
+            let e = error(&mut c, i, h).expect("a good frame is taken");
+            if i >= 1_000 {
+                worst = worst.max(e.abs());
+            }
+        }
+        assert_eq!(c.restarts(), 0);
+        assert_eq!(c.rejected(), 4);
+        assert!(worst < 20.0, "stamps moved by {worst} µs");
+        // Extremes of both clocks: no panic, a stamp never after its receipt.
+        for (d, h) in [(0, 0), (u32::MAX, 0), (0, u64::MAX), (u32::MAX, u64::MAX)] {
+            let mut c = DeviceClock::new();
+            assert!(c.stamp(d, h).is_none_or(|t| t <= h));
+            let _ = c.stamp(d.wrapping_add(1000), h);
+            let _ = c.map(d);
+        }
+    }
+
+    /// The reader stalls for 1.8 s (the host busy) and then reads the 1800 frames it missed in
+    /// bursts of 100, then catches up: no restart, no frame rejected, and every stamp stays at
+    /// its device time plus the least delay (the delayed frames' lags lie above the envelope);
+    /// the stamps never come after their receipt.
+    #[test]
+    fn a_stall_and_the_burst_after_it_do_not_move_the_stamps() {
+        let mut c = DeviceClock::new();
+        let mut worst: f64 = 0.0;
+        let mut i = 0u64;
+        while i < 8_000 {
+            let (_, h) = frame(i);
+            let burst: Vec<u64> = if (3_000..4_800).contains(&i) {
+                // Read at 4.8 s + 10 ms per burst of 100.
+                let read = 5_000_000 + 4_800_000 + (i - 3_000) / 100 * 10_000 + 300;
+                let b: Vec<u64> = (i..i + 100).collect();
+                for k in &b {
+                    let e = error(&mut c, *k, read).expect("a late frame is taken");
+                    worst = worst.max(e.abs());
+                }
+                b
+            } else {
+                let e = error(&mut c, i, h).expect("taken");
+                if i >= 1_000 {
+                    worst = worst.max(e.abs());
+                }
+                vec![i]
+            };
+            i += burst.len() as u64;
+        }
+        assert_eq!((c.restarts(), c.rejected()), (0, 0));
+        assert!(worst < 50.0, "stamps moved by {worst} µs");
+        assert!(c.drift().is_some_and(|d| d.abs() < 5e-6), "{:?}", c.drift());
+    }
+
+    /// The first reads are a burst of frames queued before the link was read (up to 1 s old):
+    /// before the first fit the stamps are the device time plus the least delay seen so far,
+    /// so from the burst's last frame on they are within the jitter of the least delay, not at
+    /// the burst's receipt time.
+    #[test]
+    fn before_the_first_fit_the_stamps_follow_the_least_delay() {
+        let mut c = DeviceClock::new();
+        let read = 5_000_000 + 999_000 + 300;
+        for i in 0..1_000 {
+            let t = c.stamp((i * 1000) as u32, read).unwrap();
+            assert!(t <= read);
+        }
+        let e = error(&mut c, 1_000, frame(1_000).1).unwrap();
+        assert!(e.abs() < 200.0, "{e}");
     }
 }

@@ -8,7 +8,7 @@
 //! the read's time. The recording stores each read's bytes and receipt time, from which replay
 //! recomputes the same mapping. Restarts of the device clock's estimate (a device reset, a
 //! reopened link) are counted and logged, as are the samples dropped because their device
-//! time fell in a window already cut.
+//! time fell in a window already cut, and the frames whose device time the clock rejected.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -47,7 +47,7 @@ pub(super) async fn serial_task(
         samples: Vec::with_capacity(64),
         last: Default::default(),
         stamper: SerialStamper::new((link.config.latency_s * 1e6).round() as u64),
-        logged: (0, 0, 0),
+        logged: (0, 0, 0, 0),
     };
     reader.last = *reader.kvh.stats();
     let opener = &link.opener;
@@ -127,8 +127,9 @@ struct Reader<'a> {
     /// The format B stamps (kept across reopenings: a reopened link whose device clock jumped
     /// restarts the estimate itself).
     stamper: SerialStamper,
-    /// The stamper's restarts, late samples and late frames when last logged and counted.
-    logged: (u64, u64, u64),
+    /// The stamper's restarts, late samples, late frames and frames rejected for their device
+    /// time when last logged and counted.
+    logged: (u64, u64, u64, u64),
 }
 
 impl Reader<'_> {
@@ -236,12 +237,27 @@ impl Reader<'_> {
                  service.estimator.window_lag_s)"
             );
         }
-        self.logged = (restarts, late, late_frames);
+        let (rejected, rejected_samples) = self.stamper.rejected();
+        if rejected > self.logged.3
+            && (self.logged.3 == 0
+                || rejected / REJECTED_LOG_EVERY > self.logged.3 / REJECTED_LOG_EVERY)
+        {
+            tracing::warn!(
+                link = %self.name,
+                frames = rejected,
+                samples = rejected_samples,
+                "frames dropped: their device time disagreed with the IMU's clock (before the \
+                 last frame's, or ahead of their receipt)"
+            );
+        }
+        self.logged = (restarts, late, late_frames, rejected);
     }
 }
 
 /// The late samples between two log lines.
 const LATE_LOG_EVERY: u64 = 1000;
+/// The frames rejected for their device time between two log lines (after the first).
+const REJECTED_LOG_EVERY: u64 = 100;
 
 /// How long a link whose check failed waits before it is reopened and checked again.
 const RECHECK_AFTER: Duration = Duration::from_secs(2);
