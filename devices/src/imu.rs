@@ -243,6 +243,9 @@ pub(crate) struct Sampler {
     physics_behind: bool,
     /// Frames that waited [`MAX_STEP_WAIT`] in vain.
     pub(crate) waits_timed_out: u64,
+    /// How far the last sample's instant was past the newest physics step (zero: between two
+    /// steps, interpolated), for the frame trace.
+    ahead: Duration,
 }
 
 impl Sampler {
@@ -253,6 +256,7 @@ impl Sampler {
             accels,
             physics_behind: false,
             waits_timed_out: 0,
+            ahead: Duration::ZERO,
         }
     }
 
@@ -266,6 +270,10 @@ impl Sampler {
             self.physics_behind = true;
             self.waits_timed_out += 1;
         }
+        self.ahead = self
+            .truth
+            .newest()
+            .map_or(Duration::ZERO, |n| at.saturating_duration_since(n));
         self.truth.at_or_carried(at)
     }
 
@@ -519,6 +527,26 @@ fn frame_with_faults(
     true
 }
 
+/// Traces a frame about to go out (target `ratebench_devices::latch`, level trace, as the CAN
+/// nodes' latches; issue 14), so that a run's frames can be set against the service's stamps
+/// and the truth: `behind_ns`, how long before the event the frame's instant `due` was (a
+/// subscriber takes the instant of the event, less that); `imu_device_us`, its time stamp before
+/// the 32-bit wrap (µs since power-on); `omega`, the true rate it sampled (absent before the
+/// physics' first step); `ahead_ns`, how far `due` was past the newest physics step (zero:
+/// interpolated between two steps; else carried forward from the newest).
+fn trace_frame(due: Instant, t_us: u64, sample: &SampleRow, ahead: Duration) {
+    if tracing::enabled!(target: "ratebench_devices::latch", tracing::Level::TRACE) {
+        tracing::trace!(
+            target: "ratebench_devices::latch",
+            behind_ns = Instant::now().saturating_duration_since(due).as_nanos() as u64,
+            imu_device_us = t_us,
+            omega = sample.omega_true,
+            ahead_ns = ahead.as_nanos() as u64,
+            "imu frame"
+        );
+    }
+}
+
 // Private: the thread's state, moved in once.
 #[allow(clippy::too_many_arguments)]
 fn run(
@@ -602,6 +630,7 @@ fn run(
         let sample = sampler.sample(due, maker.period_s, maker.sigma_scale());
         let t_us = due.saturating_duration_since(start).as_micros() as u64;
         let frame = maker.frame_at(k, t_us, &sample, Some(&mut noise_rng));
+        trace_frame(due, t_us, &sample, sampler.ahead);
         buf.clear();
         if !frame_with_faults(&frame, &faults, &mut rng, &mut buf) {
             continue;

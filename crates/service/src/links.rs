@@ -156,9 +156,10 @@ impl Links {
     }
 }
 
-/// Turns a KVH link's bytes into samples.
+/// Turns a KVH link's bytes into samples (live, in replay, and in the measurement tests that
+/// stamp a recording again).
 #[derive(Debug, Clone)]
-pub(crate) struct KvhSamples {
+pub struct KvhSamples {
     decoder: StreamDecoder,
     map: ChannelMap,
     gyro_to_bench: f64,
