@@ -72,8 +72,11 @@ enum Verdict {
 impl DeviceClock {
     /// Frames per block: the least delayed of each block is kept.
     pub const BLOCK: usize = 100;
-    /// Blocks the line is fitted through.
-    pub const BLOCKS: usize = 32;
+    /// Blocks the line is fitted through (12.8 s at 1 kHz): longer than a loaded host holds
+    /// every frame up (then the envelope would rise with the delays, and every stamp with it).
+    pub const BLOCKS: usize = 128;
+    /// Blocks the line must span to be followed alone (1.6 s at 1 kHz).
+    pub const MATURE: usize = 16;
     /// How far (µs) a frame may seem read before its device time, through the fitted line, and
     /// still be taken (the line's own error, and a fit that was too late); a frame earlier
     /// than that is rejected: the device time is ahead of its receipt.
@@ -82,7 +85,7 @@ impl DeviceClock {
     /// alone, its predecessor not below, does not enter the envelope (see
     /// [`DeviceClock::stamp`]).
     pub const BELOW_US: f64 = 50.0;
-    /// [`DeviceClock::EARLY_US`] before the fit is mature (spans half its blocks).
+    /// [`DeviceClock::EARLY_US`] before the fit is mature ([`DeviceClock::MATURE`]).
     pub const EARLY_PROVISIONAL_US: f64 = 5e6;
     /// Frames in a row whose device time disagrees with the clock after which the estimate
     /// starts again from the latest (a device reset, a step of its clock, a reopened link):
@@ -127,10 +130,10 @@ impl DeviceClock {
         self.map_unwrapped(d).map(|t| t.min(host_us))
     }
 
-    /// Whether the fit spans enough blocks ([`DeviceClock::BLOCKS`] / 2) to be followed alone
+    /// Whether the fit spans enough blocks ([`DeviceClock::MATURE`]) to be followed alone
     /// and to judge a frame by [`DeviceClock::EARLY_US`].
     fn mature(&self) -> bool {
-        self.fit.is_some() && self.minima.len() >= Self::BLOCKS / 2
+        self.fit.is_some() && self.minima.len() >= Self::MATURE
     }
 
     /// The host time of the unwrapped device time `d`: the fit's once mature; before, the lower
@@ -640,26 +643,32 @@ mod tests {
         assert_eq!(st.delays(), [500]);
     }
 
-    /// Ten blocks (1 s) in which every frame is held up by 2 ms more (a busy device or host):
-    /// the stamps stay at the least delay (300 µs), not 2 ms later, during and after it.
+    /// Ten blocks (1 s) in which every frame is held up by 2 ms more (a busy device or host), and
+    /// later 50 blocks (5 s) by 3 ms: the stamps stay at the least delay (300 µs), not 2 or 3 ms
+    /// later, during and after it, and no frame is rejected when the delays end.
     #[test]
     fn a_stretch_of_held_up_frames_does_not_move_the_stamps() {
-        let mut c = DeviceClock::new();
-        let mut worst: f64 = 0.0;
-        for i in 0..6_000u64 {
-            let d = i * 1000;
-            let held = if (3_000..4_000).contains(&i) {
-                2_000
-            } else {
-                0
-            };
-            let h = 5_000_000 + d + 300 + (i * 7919 % 200) + held;
-            let mapped = c.observe(d as u32, h) as f64;
-            if i >= 2_000 {
-                worst = worst.max((mapped - (5_000_000 + d + 300) as f64).abs());
+        // The 5 s one once the line spans its whole history (12.8 s): the hull's edge over the
+        // minima's mean is then among the frames before it.
+        for (from, stretch, by) in [(3_000, 1_000u64, 2_000u64), (15_000, 5_000, 3_000)] {
+            let mut c = DeviceClock::new();
+            let mut worst: f64 = 0.0;
+            for i in 0..24_000u64 {
+                let d = i * 1000;
+                let held = if (from..from + stretch).contains(&i) {
+                    by
+                } else {
+                    0
+                };
+                let h = 5_000_000 + d + 300 + (i * 7919 % 200) + held;
+                let mapped = c.observe(d as u32, h) as f64;
+                if i >= 2_000 {
+                    worst = worst.max((mapped - (5_000_000 + d + 300) as f64).abs());
+                }
             }
+            assert!(worst < 20.0, "{stretch} frames: stamps moved by {worst} µs");
+            assert_eq!((c.rejected(), c.restarts()), (0, 0));
         }
-        assert!(worst < 20.0, "stamps moved by {worst} µs");
     }
 
     /// A device 1 ms a frame, read 300 µs plus up to 200 µs later: `(d, h)` of frame `i`.
