@@ -427,8 +427,15 @@ async fn gyro_stamps_against_the_imus_sampling_instants() {
     // The last frames' truth resolved.
     tokio::time::sleep(Duration::from_millis(500)).await;
     resolver.abort();
+    // The physics' resyncs: each skips time (it fell more than its lag bound behind), and
+    // the truth across the skip is an interpolation no sensor saw.
+    let resyncs = v.bench.subscribe().borrow().resyncs;
     v.bench.shutdown().await;
-    println!("load at end {}; quick stops {}", load(), report.quick_stops);
+    println!(
+        "load at end {}; quick stops {}; physics resyncs {resyncs}",
+        load(),
+        report.quick_stops
+    );
     drop(_hogs);
 
     let windows = {
