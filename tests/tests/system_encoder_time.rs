@@ -161,6 +161,8 @@ struct Row {
     u: f64,
     shift_learned: f64,
     u_learned: f64,
+    /// Its receipt less its latch: the TPDO's way back.
+    back: f64,
     /// Whether the node latched it after the SYNC it was stamped with (not a period off).
     own_sync: bool,
 }
@@ -287,6 +289,7 @@ fn honesty_by_excess(margin: &str, level: f64, rows: &[Row]) {
             Box::new(move |r| z(r, sh_fit2 * r.excess, m_fit2, tj_fit2, k_fit2 * r.excess)),
         ),
     ];
+    split_by_excess(rows);
     let mut line = format!("  {:>22}", "RMS(z)/cov: all");
     for (lo, hi) in EXCESS_BINS {
         line.push_str(&format!(" | e {lo:.0}-{hi:.0}"));
@@ -319,6 +322,62 @@ fn honesty_by_excess(margin: &str, level: f64, rows: &[Row]) {
             }
         }
         println!("{line}");
+    }
+}
+
+/// Where each bin's excess went, µs: the round trip is the SYNC's way out (stamp to latch: the
+/// node latches at the SYNC's bus instant, so this is the service's stamp against when the
+/// SYNC really reached the bus) and the TPDO's way back (latch to receipt). Per bin of excess:
+/// the mean and sd of each way over its least-excess bin's median, the share of the excess
+/// on the way out (least squares over the bin), the fraction whose way out holds more than
+/// half the excess, and the learned law's RMS(z) about the shifted stamp (the mean over all).
+fn split_by_excess(rows: &[Row]) {
+    let med = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        pct(v, 50.0)
+    };
+    let base: Vec<&Row> = rows.iter().filter(|r| r.excess < 50.0).collect();
+    if base.len() < 10 {
+        return;
+    }
+    let out0 = med(&mut base.iter().map(|r| r.delay).collect());
+    let back0 = med(&mut base.iter().map(|r| r.back).collect());
+    let n = rows.len() as f64;
+    let mean_l = rows.iter().map(|r| r.delay - r.shift_learned).sum::<f64>() / n;
+    println!(
+        "  split   bin_us     n   excess  out mean/sd  back mean/sd  out_share  out>e/2  learned z rms/cov  u_learned"
+    );
+    for (lo, hi) in EXCESS_BINS {
+        let b: Vec<&Row> = rows
+            .iter()
+            .filter(|r| r.excess >= lo && r.excess < hi)
+            .collect();
+        if b.len() < 10 {
+            continue;
+        }
+        let out: Vec<f64> = b.iter().map(|r| r.delay - out0).collect();
+        let back: Vec<f64> = b.iter().map(|r| r.back - back0).collect();
+        let ex: Vec<f64> = b.iter().map(|r| r.excess).collect();
+        let m = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        let (so, _) = spread(&out);
+        let (sb, _) = spread(&back);
+        let share = out.iter().zip(&ex).map(|(o, e)| o * e).sum::<f64>()
+            / ex.iter().map(|e| e * e).sum::<f64>();
+        let half =
+            out.iter().zip(&ex).filter(|(o, e)| **o > **e / 2.0).count() as f64 / b.len() as f64;
+        let z: Vec<f64> = b
+            .iter()
+            .map(|r| (r.delay - r.shift_learned - mean_l) / r.u_learned)
+            .collect();
+        let (zr, zc) = rms_cov(&z);
+        let u = m(&b.iter().map(|r| r.u_learned).collect::<Vec<_>>());
+        println!(
+            "  split {lo:>4.0}-{hi:<5.0} {:>5} {:>7.0}  {:>5.0}/{so:<5.0}  {:>6.0}/{sb:<5.0}  {share:>9.2}  {half:>7.3}  {zr:>9.2}/{zc:.3}  {u:>9.0}",
+            b.len(),
+            m(&ex),
+            m(&out),
+            m(&back),
+        );
     }
 }
 
@@ -553,6 +612,16 @@ async fn encoder_stamps_against_the_latch_instants() {
                 law.s_us,
                 law.k
             );
+            let bins = ratebench_service::samples::latch::bin_names();
+            let per_bin: Vec<String> = (0..bins.len())
+                .map(|i| {
+                    format!(
+                        "{} {:.2} ({:.0})",
+                        bins[i], law.scale[i], law.bin_samples[i]
+                    )
+                })
+                .collect();
+            println!("  scales (samples): {}", per_bin.join(", "));
         }
         if margin.is_none() {
             let matched = decided.iter().filter(|(_, t, _)| t.latch.is_some()).count();
@@ -630,6 +699,7 @@ async fn encoder_stamps_against_the_latch_instants() {
                     u: u_s * 1e6,
                     shift_learned: shift_l as f64,
                     u_learned: u_l * 1e6,
+                    back: (t.rx_us as i64 - l_us) as f64,
                     own_sync: latched_on == Some(*st),
                 });
                 least = least.min(r);

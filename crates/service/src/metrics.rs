@@ -71,6 +71,8 @@ pub struct Metrics {
     pub encoder_time_law: GaugeVec,
     /// `ratebench_encoder_time_law_blocks{outcome}`: what became of the learner's blocks.
     pub encoder_time_law_blocks: GaugeVec,
+    /// `ratebench_encoder_time_law_bin{excess_us, stat}`: the learned law per bin of excess.
+    pub encoder_time_law_bin: GaugeVec,
     /// `ratebench_can_error_frames_total{link}`.
     pub can_error_frames: IntCounterVec,
     /// `ratebench_dut_emcy_total{class}`: EMCYs from the device under test (no quick stop),
@@ -269,6 +271,11 @@ const ENCODER_TIME_LAW: Def = Def {
 const ENCODER_TIME_LAW_BLOCKS: Def = Def {
     name: "ratebench_encoder_time_law_blocks",
     help: "Blocks of encoder samples the latch-time learner saw, by outcome: used, quiet (too little rate to carry time signal), misfit (dropped: far beyond the current law), broken (a gap); skipped_samples: samples left out for a stamp not after the one before.",
+};
+/// `ratebench_encoder_time_law_bin`.
+const ENCODER_TIME_LAW_BIN: Def = Def {
+    name: "ratebench_encoder_time_law_bin",
+    help: "The encoder's learned latch-time law per bin of round-trip excess (excess_us=\"lo-hi\", µs): stat=\"scale\", the factor on the parametric variance s² + k²e² there; \"samples\", the samples (without angle noise) it rests on, with the forgetting (the parametric law counts as 32 more).",
 };
 /// `ratebench_link_stamp_delay_seconds`.
 const LINK_STAMP_DELAY: Def = Def {
@@ -501,6 +508,7 @@ impl Metrics {
             link_slow_round_trip_frames: counter_vec(r, LINK_SLOW_ROUND_TRIP_FRAMES, link)?,
             encoder_time_law: gauge_vec(r, ENCODER_TIME_LAW, &["param"])?,
             encoder_time_law_blocks: gauge_vec(r, ENCODER_TIME_LAW_BLOCKS, &["outcome"])?,
+            encoder_time_law_bin: gauge_vec(r, ENCODER_TIME_LAW_BIN, &["excess_us", "stat"])?,
             link_stamp_delay: {
                 let opts = HistogramOpts::new(LINK_STAMP_DELAY.name, LINK_STAMP_DELAY.help)
                     .buckets(time_buckets());
@@ -636,6 +644,12 @@ impl Metrics {
         b.with_label_values(&["broken"]).set(counts.broken as f64);
         b.with_label_values(&["skipped_samples"])
             .set(counts.skipped as f64);
+        for (i, name) in crate::samples::latch::bin_names().iter().enumerate() {
+            let g = &self.encoder_time_law_bin;
+            g.with_label_values(&[name, "scale"]).set(law.scale[i]);
+            g.with_label_values(&[name, "samples"])
+                .set(law.bin_samples[i]);
+        }
     }
 
     /// Sets `ratebench_channel_state` of `channel` to `state`.
@@ -790,6 +804,8 @@ mod tests {
                 a_var: 0.0004,
                 s_us: 62.5,
                 k: 0.125,
+                scale: [2.5, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.5],
+                bin_samples: [10.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 3.0],
             },
             crate::samples::latch::LatchCounts {
                 used: 7,
@@ -806,6 +822,11 @@ mod tests {
             "ratebench_encoder_time_law_blocks{outcome=\"used\"} 7",
             "ratebench_encoder_time_law_blocks{outcome=\"misfit\"} 2",
             "ratebench_encoder_time_law_blocks{outcome=\"quiet\"} 0",
+            "ratebench_encoder_time_law_bin{excess_us=\"0-16\",stat=\"scale\"} 2.5",
+            "ratebench_encoder_time_law_bin{excess_us=\"0-16\",stat=\"samples\"} 10",
+            "ratebench_encoder_time_law_bin{excess_us=\"1024-2048\",stat=\"scale\"} 1",
+            "ratebench_encoder_time_law_bin{excess_us=\"2048-\",stat=\"scale\"} 0.5",
+            "ratebench_encoder_time_law_bin{excess_us=\"2048-\",stat=\"samples\"} 3",
         ] {
             assert!(text.contains(name), "{name} missing from\n{text}");
         }

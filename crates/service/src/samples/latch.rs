@@ -3,9 +3,13 @@
 //!
 //! The model: a TPDO stamped with the SYNC it answers at `t_i` (µs), with a round trip `e_i` µs
 //! over its COB-ID's floor (`Stamp::Sync`'s excess), carries an angle its node latched at
-//! `t_i + c + a·e_i + ε_i`, `ε_i ~ N(0, s² + k²·e_i²)`. `c` is a constant that no rate sees; `a`
-//! (µs of latch delay per µs of excess), `s` (µs) and `k` are learned. Each sample's stamp moves
-//! by `a·e_i` and carries `u_i = √(s² + k²·e_i² + var(a)·e_i²)` ([`TimeLaw::time`]).
+//! `t_i + c + a·e_i + ε_i`, `ε_i ~ N(0, r_b·(s² + k²·e_i²))`. `c` is a constant that no rate
+//! sees; `a` (µs of latch delay per µs of excess), `s` (µs) and `k` are learned, and so is
+//! `r_b`, a scale per bin `b` of excess ([`BIN_EDGES_US`], a factor 2 apart): the excess is the
+//! sum of the SYNC's way out (before the latch) and the TPDO's way back (after it), and where
+//! one or the other alone is late the latch delay is far from `a·e` on either side, a spread
+//! that `k` alone does not follow. Each sample's stamp moves by `a·e_i` and carries
+//! `u_i = √(r_b·(s² + k²·e_i²) + var(a)·e_i²)` ([`TimeLaw::time`]).
 //!
 //! How: the samples go, in stamp order, into blocks of [`BLOCK`] consecutive ones. Read at its
 //! SYNC's time, sample `i`'s angle is off the table's motion by `ω_i·(c + a·e_i + ε_i)` plus its
@@ -21,10 +25,14 @@
 //! regressed on `[1, e²]`, each sample weighted by `1/(2·v_i²)` with `v_i = s² + k²e_i² +
 //! σ_θ²/ω_i²` (its variance, Gaussian), under `s², k² ≥ 0`. So a block's weight is the time
 //! signal it carries: at rest and at 0.01 °/s (`ω·s` far below σ_θ) it has none and the law
-//! stays where it was, at the start the prior.
+//! stays where it was, at the start the prior. Per bin, the same `z` are averaged, each weighted
+//! by `(τ_i/v_i)²` (`τ_i` its time variance under the law: 1 without angle noise), with their
+//! `e²`: the bin's scale is its mean `z` over the parametric law's `s² + k²·ē²` at its mean `e²`,
+//! the parametric law (scale 1) worth [`BIN_PRIOR_SAMPLES`] samples, so a bin with few samples
+//! keeps about the parametric spread, and one with many its own.
 //!
 //! Pooled: the blocks' statistics (the `a` precisions and precision-weighted estimates, the
-//! variance regression's normal equations) are summed with an exponential forgetting of
+//! variance regression's normal equations, the bins' sums) are summed with an exponential forgetting of
 //! `1 − 1/`[`MEMORY`] per sample, in stamp order, plus a prior that does not fade: the round-trip
 //! model's constants and the channel's `time_jitter_s`, worth [`PRIOR_SAMPLES`] noise-free
 //! samples ([`LatchPrior`]).
@@ -35,7 +43,8 @@
 //! jumps); a gap of more than [`MAX_GAP_US`] ends the block unfitted, a sample whose stamp is
 //! not after the block's last is left out;
 //! the angles are unwrapped within a block; each `z` is clipped at [`CLIP`] times its expected
-//! variance; `a`, `s` and `k` are bounded ([`A_RANGE`], [`S_RANGE_US`], [`K_MAX`]).
+//! variance; `a`, `s`, `k` and the scales are bounded ([`A_RANGE`], [`S_RANGE_US`], [`K_MAX`],
+//! [`SCALE_RANGE`]).
 //!
 //! Deterministic: integer-µs times and excesses, f64 arithmetic in a fixed order, updated per
 //! sample in stamp order: replay, from the recorded frames, derives the same law bit for bit.
@@ -96,6 +105,36 @@ pub const K_MAX: f64 = 1.0;
 /// Coefficients of the second fit: the cubic and the shift column.
 const P: usize = 5;
 
+/// The upper edges of the bins of excess, µs, a factor 2 apart (the last bin is open): each
+/// bin learns how far the spread of its samples' latch times is off the parametric law's.
+pub const BIN_EDGES_US: [u64; 8] = [16, 32, 64, 128, 256, 512, 1024, 2048];
+
+/// The number of bins of excess.
+pub const BINS: usize = BIN_EDGES_US.len() + 1;
+
+/// The parametric law's weight in each bin's scale: that of this many samples with no angle
+/// noise.
+pub const BIN_PRIOR_SAMPLES: f64 = 32.0;
+
+/// The range of a bin's scale (of the variance).
+pub const SCALE_RANGE: (f64, f64) = (0.25, 25.0);
+
+/// The bin of an excess, µs.
+pub fn bin_of(excess_us: u64) -> usize {
+    BIN_EDGES_US.partition_point(|&e| e <= excess_us)
+}
+
+/// The bins' names, `lo-hi` in µs (`2048-` the open one), as the metrics label them.
+pub fn bin_names() -> [String; BINS] {
+    std::array::from_fn(|i| {
+        let lo = if i == 0 { 0 } else { BIN_EDGES_US[i - 1] };
+        match BIN_EDGES_US.get(i) {
+            Some(hi) => format!("{lo}-{hi}"),
+            None => format!("{lo}-"),
+        }
+    })
+}
+
 /// The prior law, and the angle noise the learner takes off.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LatchPrior {
@@ -120,19 +159,32 @@ pub struct TimeLaw {
     pub s_us: f64,
     /// µs of spread per µs of excess.
     pub k: f64,
+    /// Per bin of excess ([`bin_of`]), the factor on the parametric variance `s² + k²e²`.
+    pub scale: [f64; BINS],
+    /// Per bin, the samples its scale rests on (without angle noise, with the forgetting;
+    /// the parametric law counts as [`BIN_PRIOR_SAMPLES`] more).
+    pub bin_samples: [f64; BINS],
 }
 
 impl TimeLaw {
+    /// The variance of the latch time about the shifted stamp for an excess `e` µs, µs²:
+    /// `r_b·(s² + k²e²)`, `r_b` the scale of `e`'s bin (without `a`'s own uncertainty).
+    pub fn spread_us2(&self, excess_us: u64) -> f64 {
+        let e = excess_us as f64;
+        self.scale[bin_of(excess_us)] * (self.s_us * self.s_us + (self.k * e).powi(2))
+    }
+
     /// For a sample whose TPDO's round trip was `excess_us` over the floor: how far its stamp
     /// moves later (`a·e`, rounded, at most `cap_us`), µs, and the standard uncertainty of the
-    /// stamp moved, s: `√(s² + k²e² + var(a)·e² + short²)`, `short` what the cap left out.
+    /// stamp moved, s: `√(r_b·(s² + k²e²) + var(a)·e² + short²)`, `r_b` the scale of `e`'s
+    /// bin and `short` what the cap left out.
     pub fn time(&self, excess_us: u64, cap_us: u64) -> (u64, f64) {
         let e = excess_us as f64;
         let want = (self.a * e).round();
         let want = if want > 0.0 { want as u64 } else { 0 };
         let shift = want.min(cap_us);
         let short = (want - shift) as f64;
-        let var = self.s_us * self.s_us + (self.k * e).powi(2) + self.a_var * e * e + short * short;
+        let var = self.spread_us2(excess_us) + self.a_var * e * e + short * short;
         (shift, var.sqrt() * 1e-6)
     }
 }
@@ -170,6 +222,11 @@ struct BlockStats {
     /// The variance regression's normal equations: `Σq`, `Σq·e²`, `Σq·e⁴`; `Σq·z`, `Σq·z·e²`.
     m: [f64; 3],
     b: [f64; 2],
+    /// Per bin of excess: `Σw`, `Σw·z` and `Σw·e²`, `w` a sample's weight in its bin's mean
+    /// `z` (1 without angle noise).
+    bin_w: [f64; BINS],
+    bin_z: [f64; BINS],
+    bin_e2: [f64; BINS],
     /// `χ²/dof` of the second fit.
     chi2: f64,
 }
@@ -192,6 +249,9 @@ pub struct LatchLearner {
     sxy: f64,
     m: [f64; 3],
     b: [f64; 2],
+    bin_w: [f64; BINS],
+    bin_z: [f64; BINS],
+    bin_e2: [f64; BINS],
     misfits_in_row: u32,
     counts: LatchCounts,
 }
@@ -213,6 +273,8 @@ impl LatchLearner {
                 a_var: 0.0,
                 s_us: prior.jitter_us,
                 k: prior.spread,
+                scale: [1.0; BINS],
+                bin_samples: [0.0; BINS],
             },
             block: Vec::with_capacity(BLOCK),
             pending: 0,
@@ -220,6 +282,9 @@ impl LatchLearner {
             sxy: 0.0,
             m: [0.0; 3],
             b: [0.0; 2],
+            bin_w: [0.0; BINS],
+            bin_z: [0.0; BINS],
+            bin_e2: [0.0; BINS],
             misfits_in_row: 0,
             counts: LatchCounts::default(),
         };
@@ -279,7 +344,12 @@ impl LatchLearner {
         for m in &mut self.m {
             *m *= fade;
         }
-        for b in &mut self.b {
+        let bins = self
+            .bin_w
+            .iter_mut()
+            .chain(&mut self.bin_z)
+            .chain(&mut self.bin_e2);
+        for b in self.b.iter_mut().chain(bins) {
             *b *= fade;
         }
         let st = match fit {
@@ -309,6 +379,11 @@ impl LatchLearner {
         }
         for i in 0..2 {
             self.b[i] += st.b[i];
+        }
+        for i in 0..BINS {
+            self.bin_w[i] += st.bin_w[i];
+            self.bin_z[i] += st.bin_z[i];
+            self.bin_e2[i] += st.bin_e2[i];
         }
         self.law = self.solve();
     }
@@ -357,11 +432,31 @@ impl LatchLearner {
         } else {
             self.prior.spread * self.prior.spread
         };
+        let s_us = s2.sqrt().clamp(S_RANGE_US.0, S_RANGE_US.1);
+        let k = k2.sqrt().min(K_MAX);
+        // A bin's scale: its samples' mean `z` over the parametric law's mean there (at their
+        // mean `e²`), with the parametric law worth BIN_PRIOR_SAMPLES samples: a bin with few
+        // samples keeps about the parametric spread. Both from the current law's `s` and `k`,
+        // so that the product follows the host when `s` and `k` do.
+        let mut scale = [1.0; BINS];
+        for (i, r) in scale.iter_mut().enumerate() {
+            let w = self.bin_w[i];
+            if w <= 0.0 {
+                continue;
+            }
+            let p = s_us * s_us + k * k * (self.bin_e2[i] / w);
+            let x = (self.bin_z[i] + BIN_PRIOR_SAMPLES * p) / ((w + BIN_PRIOR_SAMPLES) * p);
+            if x.is_finite() {
+                *r = x.clamp(SCALE_RANGE.0, SCALE_RANGE.1);
+            }
+        }
         TimeLaw {
             a,
             a_var: 1.0 / prec,
-            s_us: s2.sqrt().clamp(S_RANGE_US.0, S_RANGE_US.1),
-            k: k2.sqrt().min(K_MAX),
+            s_us,
+            k,
+            scale,
+            bin_samples: self.bin_w,
         }
     }
 
@@ -398,14 +493,14 @@ impl LatchLearner {
             }
         }
         let law = self.law;
-        let (s2, k2) = (law.s_us * law.s_us, law.k * law.k);
+        let s2 = law.s_us * law.s_us;
         let sig2 = self.prior.sigma_rad * self.prior.sigma_rad;
         let min_w2 = omega[..n].iter().fold(f64::INFINITY, |m, w| m.min(w * w));
         let signal = min_w2 * s2;
         if signal.is_nan() || signal < SIGNAL_MIN * sig2 {
             return Err(Skip::Quiet);
         }
-        self.second_fit(&tau[..n], &th[..n], &omega[..n], (s2, k2, sig2))
+        self.second_fit(&tau[..n], &th[..n], &omega[..n], sig2)
     }
 
     /// The joint fit of the cubic and the shift column, and the block's statistics from it.
@@ -414,16 +509,20 @@ impl LatchLearner {
         tau: &[f64],
         th: &[f64],
         omega: &[f64],
-        (s2, k2, sig2): (f64, f64, f64),
+        sig2: f64,
     ) -> Result<BlockStats, Skip> {
         let pts = &self.block;
         let n = tau.len();
+        let law = self.law;
+        let (s2, k2) = (law.s_us * law.s_us, law.k * law.k);
         let e = |i: usize| pts[i].excess_us as f64;
+        // Each sample's latch-time variance under the current law, its bin's scale in.
+        let tv = |i: usize| law.spread_us2(pts[i].excess_us);
         // The shift column scaled to at most 1, the weights relative to 1/σ_θ² (at most 1): the
         // normal matrix stays well conditioned at every rate.
         let xs = (0..n).fold(0.0f64, |m, i| m.max((omega[i] * e(i)).abs()));
         let cols = if xs > 0.0 { P } else { P - 1 };
-        let wn = |i: usize| sig2 / (omega[i] * omega[i] * (s2 + k2 * e(i) * e(i)) + sig2);
+        let wn = |i: usize| sig2 / (omega[i] * omega[i] * tv(i) + sig2);
         let row = |i: usize| basis(tau[i], if xs > 0.0 { omega[i] * e(i) / xs } else { 0.0 });
         let mut nm = [[0.0; P]; P];
         let mut r = [0.0; P];
@@ -459,15 +558,25 @@ impl LatchLearner {
                 continue;
             }
             let w2 = omega[i] * omega[i];
+            // `v` under the parametric law for the regression on `[1, e²]` (that law is what it
+            // fits) and for the clip: a bin whose scale is below 1 does not clip its own
+            // samples harder, which would narrow it further.
             let e2 = e(i) * e(i);
             let v = s2 + k2 * e2 + sig2 / w2;
-            let z = ((rho * rho / (1.0 - h) - sig2) / w2).min(CLIP * v);
+            let z = ((rho * rho / (1.0 - h) - sig2) / w2).min(CLIP * v.max(tv(i) + sig2 / w2));
             let q = 1.0 / (2.0 * v * v);
             st.m[0] += q;
             st.m[1] += q * e2;
             st.m[2] += q * e2 * e2;
             st.b[0] += q * z;
             st.b[1] += q * z * e2;
+            // The bin's weight: the time signal's share of the sample's variance, squared (as
+            // `q`, but 1 without angle noise whatever the law, as the prior's samples).
+            let b = bin_of(pts[i].excess_us);
+            let wb = (tv(i) / (tv(i) + sig2 / w2)).powi(2);
+            st.bin_w[b] += wb;
+            st.bin_z[b] += wb * z;
+            st.bin_e2[b] += wb * e2;
         }
         st.chi2 = chi2 / (n - cols) as f64;
         Ok(st)

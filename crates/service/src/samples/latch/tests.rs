@@ -46,6 +46,22 @@ fn stream(
     truth: impl Fn(usize) -> Truth,
     angle: impl Fn(f64) -> f64,
 ) -> Vec<(u64, u64, f64)> {
+    latched(n, seed, truth, angle, false)
+        .into_iter()
+        .map(|(s, _)| s)
+        .collect()
+}
+
+/// [`stream`]'s samples with their latch − SYNC delays, µs; with `tail`, a sample whose excess
+/// is within 128–512 µs (two of the learner's bins) is latched with its SYNC late by the whole excess or not at all (its
+/// TPDO late instead), half each: a delay of `c + e` or `c`, not the law's.
+fn latched(
+    n: usize,
+    seed: u64,
+    truth: impl Fn(usize) -> Truth,
+    angle: impl Fn(f64) -> f64,
+    tail: bool,
+) -> Vec<((u64, u64, f64), f64)> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     (0..n)
         .map(|i| {
@@ -58,9 +74,13 @@ fn stream(
             };
             let ef = e as f64;
             let sd = (tr.s_us * tr.s_us + tr.k * tr.k * ef * ef).sqrt();
-            let latch = t as f64 + tr.c + tr.a * ef + sd * normal(&mut rng);
+            let mut delay = tr.c + tr.a * ef + sd * normal(&mut rng);
+            if tail && (128..512).contains(&e) {
+                delay = tr.c + if rng.random::<bool>() { ef } else { 0.0 };
+            }
+            let latch = t as f64 + delay;
             let read = angle(latch * 1e-6) + tr.sigma_rad * normal(&mut rng);
-            (t, e, read.rem_euclid(std::f64::consts::TAU))
+            ((t, e, read.rem_euclid(std::f64::consts::TAU)), delay)
         })
         .collect()
 }
@@ -105,6 +125,12 @@ fn the_learner_recovers_a_known_law() {
     assert!((law.s_us / TRUTH.s_us - 1.0).abs() < 0.10, "{law:?} {c:?}");
     assert!((law.k - TRUTH.k).abs() < 0.04, "{law:?} {c:?}");
     assert!(law.a_var.sqrt() < 0.02, "{law:?}");
+    // Where the law is the truth, every bin with samples keeps about the parametric spread
+    // (the open bins above 1 ms have none, and stay at it exactly).
+    for (b, r) in law.scale.iter().enumerate() {
+        assert!((0.8..1.25).contains(r), "bin {b}: {law:?}");
+    }
+    assert_eq!(law.scale[BINS - 2..], [1.0, 1.0]);
     // The rest gave nothing (7 s: 1750 samples, 54 blocks), the absurd reading's block was
     // dropped.
     assert!(c.quiet >= 54, "{c:?}");
@@ -179,18 +205,87 @@ fn the_law_follows_a_host_whose_load_jumps() {
     assert!(l.counts().misfit > 0, "{:?}", l.counts());
 }
 
-/// The u: `√(s² + k²e² + var(a)·e² + short²)`, the shift at most the cap.
+/// Normalised time errors of the samples of `s` after the first `skip`, under the law as the
+/// samples before each left it, as the service takes it: per bin of excess of the learner's
+/// below 1024 µs, the RMS of `z = (delay − shift − mean)/u`, with the bins' scales and
+/// without (the parametric law alone).
+fn rms_z_by_excess(s: &[((u64, u64, f64), f64)], skip: usize) -> [(f64, f64); 7] {
+    let mut l = LatchLearner::new(PRIOR);
+    let mut rows = Vec::new();
+    for (i, &((t, e, a), delay)) in s.iter().enumerate() {
+        let law = l.law();
+        if i >= skip {
+            let (shift, u) = law.time(e, 2000);
+            let flat = TimeLaw {
+                scale: [1.0; BINS],
+                ..law
+            };
+            let (_, u0) = flat.time(e, 2000);
+            rows.push((e, delay - shift as f64, u * 1e6, u0 * 1e6));
+        }
+        l.push(t, e, a);
+    }
+    eprintln!("{:?} {:?}", l.law(), l.counts());
+    let mean = rows.iter().map(|r| r.1).sum::<f64>() / rows.len() as f64;
+    std::array::from_fn(|i| {
+        let b: Vec<_> = rows.iter().filter(|r| bin_of(r.0) == i).collect();
+        let rms = |u: fn(&(u64, f64, f64, f64)) -> f64| {
+            let sum: f64 = b.iter().map(|r| ((r.1 - mean) / u(r)).powi(2)).sum();
+            (sum / b.len() as f64).sqrt()
+        };
+        (rms(|r| r.2), rms(|r| r.3))
+    })
+}
+
+/// A tail the parametric law does not describe (within 128–512 µs of excess the SYNC came late
+/// by the whole excess or not at all, half each: a spread of about e/2 against the law's 0.15e):
+/// at 100 °/s the bins learn it, and the u covers the true latch times in every bin of excess
+/// below 1 ms (RMS(z) within [0.85, 1.15]), where the parametric law alone, its `k` pulled up
+/// by the tail, under-covers the tail's upper bin (RMS(z) above 1.5) and over-covers the bin
+/// above (below 0.7); on the law's own stream the bins change no bin's RMS(z) by more than
+/// 10 %.
+#[test]
+fn the_bins_cover_a_tail_the_law_does_not_describe() {
+    let w = 100f64.to_radians();
+    let tail = rms_z_by_excess(&latched(24_000, 9, |_| TRUTH, move |t| w * t, true), 8192);
+    let plain = rms_z_by_excess(&latched(24_000, 9, |_| TRUTH, move |t| w * t, false), 8192);
+    eprintln!("tail (bins, parametric) {tail:?}\nplain {plain:?}");
+    for (b, (z, _)) in tail.iter().enumerate() {
+        assert!((0.85..1.15).contains(z), "bin {b}: {tail:?}");
+    }
+    assert!(tail[5].1 > 1.5 && tail[6].1 < 0.7, "{tail:?}");
+    for (b, (z, z0)) in plain.iter().enumerate() {
+        assert!((0.85..1.15).contains(z), "bin {b}: {plain:?}");
+        assert!((z / z0 - 1.0).abs() < 0.1, "bin {b}: {plain:?}");
+    }
+}
+
+/// The u: `√(r_b·(s² + k²e²) + var(a)·e² + short²)`, the shift at most the cap.
 #[test]
 fn the_laws_shift_and_u() {
+    let mut scale = [1.0; BINS];
+    scale[bin_of(1000)] = 4.0;
     let law = TimeLaw {
         a: 0.35,
         a_var: 0.01,
         s_us: 80.0,
         k: 0.27,
+        scale,
+        bin_samples: [0.0; BINS],
     };
+    assert_eq!(
+        (
+            bin_of(0),
+            bin_of(15),
+            bin_of(16),
+            bin_of(1000),
+            bin_of(u64::MAX)
+        ),
+        (0, 0, 1, 6, BINS - 1)
+    );
     let (shift, u) = law.time(1000, 2000);
     assert_eq!(shift, 350);
-    let want = (80f64.powi(2) + 270f64.powi(2) + 0.01 * 1e6).sqrt() * 1e-6;
+    let want = (4.0 * (80f64.powi(2) + 270f64.powi(2)) + 0.01 * 1e6).sqrt() * 1e-6;
     assert!((u - want).abs() < 1e-15, "{u} {want}");
     let (shift, u) = law.time(10_000, 2000);
     assert_eq!(shift, 2000);
@@ -205,12 +300,14 @@ fn require_tools() -> bool {
     std::env::var("RATEBENCH_REQUIRE_TOOLS").is_ok_and(|v| v == "1")
 }
 
-/// The Python oracle: maximum likelihood of the same model on the same samples.
+/// The Python oracle: maximum likelihood of the same model on the same samples: `a`, `s`, `k`
+/// under the parametric law, then each bin's scale with those held (the bins' edges given).
 const ORACLE: &str = r#"
 import sys, numpy as np
 from scipy.optimize import minimize
 d = np.loadtxt(sys.argv[1], delimiter=",")
 memory, block, sigma = float(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
+edges = np.array([float(x) for x in sys.argv[5].split(",")])
 nb = len(d) // block
 d = d[: nb * block].reshape(nb, block, 3)
 t, e = d[:, :, 0], d[:, :, 1]
@@ -225,9 +322,12 @@ for b in range(nb):
 X = np.stack([np.ones_like(tc), tc * 1e-3, (tc * 1e-3) ** 2, (tc * 1e-3) ** 3], axis=2)
 # The learner fades each block by (1 - 1/memory) per sample after it.
 wb = (1.0 - 1.0 / memory) ** (block * np.arange(nb - 1, -1, -1))
-def nll(p):
+bins = np.searchsorted(edges, e, side="right")
+nbins = len(edges) + 1
+def nll(p, scale=None):
     a, s, k = p[0], np.exp(p[1]), np.exp(p[2])
-    v = om**2 * (s**2 + k**2 * e**2) + sigma**2
+    r = np.ones_like(e) if scale is None else scale[bins]
+    v = om**2 * r * (s**2 + k**2 * e**2) + sigma**2
     y = th - om * a * e
     W = 1.0 / v
     A = np.einsum("bi,bij,bik->bjk", W, X, X)
@@ -240,13 +340,89 @@ def nll(p):
 best = minimize(nll, [0.35, np.log(80.0), np.log(0.27)], method="Nelder-Mead",
                 options={"xatol": 1e-6, "fatol": 1e-6, "maxiter": 4000})
 a, s, k = best.x[0], np.exp(best.x[1]), np.exp(best.x[2])
-print(f"{a} {s} {k}")
+# The bins' scales with a, s, k held: the bins with samples free, the others at 1.
+has = np.array([(bins == b).any() for b in range(nbins)])
+def nll_r(lr):
+    r = np.ones(nbins)
+    r[has] = np.exp(lr)
+    return nll(best.x, r)
+fit = minimize(nll_r, np.zeros(has.sum()), method="L-BFGS-B")
+r = np.ones(nbins)
+r[has] = np.exp(fit.x)
+# Each bin's variance at its samples' mean e^2 (nan where it has none).
+var = [r[b] * (s**2 + k**2 * (e[bins == b] ** 2).mean()) if has[b] else float("nan")
+       for b in range(nbins)]
+print(" ".join(str(x) for x in [a, s, k] + var))
 "#;
+
+/// scipy's figures (`ORACLE`) for `s`: `a`, `s`, `k` and each bin's variance, µs² (NaN for a
+/// bin without samples).
+fn oracle(s: &[(u64, u64, f64)]) -> Vec<f64> {
+    let dir = tempfile::tempdir().unwrap();
+    let csv = dir.path().join("stream.csv");
+    let text: String = s
+        .iter()
+        .map(|(t, e, x)| format!("{t},{e},{x:.17e}\n"))
+        .collect();
+    std::fs::write(&csv, text).unwrap();
+    let edges: Vec<String> = BIN_EDGES_US.iter().map(|e| e.to_string()).collect();
+    let out = std::process::Command::new("python3")
+        .arg("-c")
+        .arg(ORACLE)
+        .arg(&csv)
+        .arg(MEMORY.to_string())
+        .arg(BLOCK.to_string())
+        .arg(PRIOR.sigma_rad.to_string())
+        .arg(edges.join(","))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout)
+        .split_whitespace()
+        .map(|x| x.parse().unwrap())
+        .collect()
+}
+
+/// The learner's variance of each bin at its samples' mean `e²` against scipy's (`v[3..]`):
+/// within `tol` (relative) in every bin with samples.
+fn bins_agree(law: &TimeLaw, s: &[(u64, u64, f64)], v: &[f64], tol: f64) {
+    for b in 0..BINS {
+        let e2: Vec<f64> = s
+            .iter()
+            .filter(|x| bin_of(x.1) == b)
+            .map(|x| (x.1 as f64).powi(2))
+            .collect();
+        if e2.is_empty() {
+            assert!(v[3 + b].is_nan(), "bin {b}: {v:?}");
+            continue;
+        }
+        let m = e2.iter().sum::<f64>() / e2.len() as f64;
+        let ours = law.scale[b] * (law.s_us.powi(2) + law.k.powi(2) * m);
+        eprintln!(
+            "bin {b}: learner {:.0} µs, scipy {:.0} µs",
+            ours.sqrt(),
+            v[3 + b].sqrt()
+        );
+        assert!(
+            (ours / v[3 + b] - 1.0).abs() < tol,
+            "bin {b}: {law:?} {v:?}"
+        );
+    }
+}
 
 /// The learner against scipy's maximum likelihood of the same model (the cubic per block
 /// integrated out, the blocks weighted by the learner's forgetting) on the same samples at
 /// 10 °/s: `a` within 0.02, `s` within 6 %, `k` within 0.03 (two estimators of one law on one
-/// data set: their difference is about one standard deviation of either, 0.007, 3 %, 0.01).
+/// data set: their difference is about one standard deviation of either, 0.007, 3 %, 0.01),
+/// and each bin's variance within 12 % (about two standard deviations of the bin with the
+/// fewest samples, about 300 over the memory); on a stream with a tail the law does not
+/// describe ([`latched`]), each bin's variance within 20 % (the learner's prior of 32 samples
+/// at the parametric law, against about 400 in the bin above the tail where that law is 3
+/// times too wide, moves it by about 16 %; scipy's has no prior).
 #[test]
 fn the_learner_agrees_with_scipys_maximum_likelihood() {
     let ok = std::process::Command::new("python3")
@@ -268,31 +444,7 @@ fn the_learner_agrees_with_scipys_maximum_likelihood() {
     let s = stream(16_384, 21, |_| TRUTH, move |t| 0.5 + w * t);
     let l = learn(&s);
     assert_eq!(l.counts().used, 16_384 / BLOCK as u64, "{:?}", l.counts());
-    let dir = tempfile::tempdir().unwrap();
-    let csv = dir.path().join("stream.csv");
-    let text: String = s
-        .iter()
-        .map(|(t, e, x)| format!("{t},{e},{x:.17e}\n"))
-        .collect();
-    std::fs::write(&csv, text).unwrap();
-    let out = std::process::Command::new("python3")
-        .arg("-c")
-        .arg(ORACLE)
-        .arg(&csv)
-        .arg(MEMORY.to_string())
-        .arg(BLOCK.to_string())
-        .arg(PRIOR.sigma_rad.to_string())
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: Vec<f64> = String::from_utf8_lossy(&out.stdout)
-        .split_whitespace()
-        .map(|x| x.parse().unwrap())
-        .collect();
+    let v = oracle(&s);
     let law = l.law();
     eprintln!(
         "learner a {:.4} s {:.2} µs k {:.4}; scipy a {:.4} s {:.2} µs k {:.4}",
@@ -301,4 +453,11 @@ fn the_learner_agrees_with_scipys_maximum_likelihood() {
     assert!((law.a - v[0]).abs() < 0.02, "{law:?} {v:?}");
     assert!((law.s_us / v[1] - 1.0).abs() < 0.06, "{law:?} {v:?}");
     assert!((law.k - v[2]).abs() < 0.03, "{law:?} {v:?}");
+    bins_agree(&law, &s, &v, 0.12);
+    let tail: Vec<(u64, u64, f64)> = latched(16_384, 22, |_| TRUTH, move |t| 0.5 + w * t, true)
+        .into_iter()
+        .map(|(x, _)| x)
+        .collect();
+    let l = learn(&tail);
+    bins_agree(&l.law(), &tail, &oracle(&tail), 0.2);
 }
