@@ -116,8 +116,12 @@ pub const BINS: usize = BIN_EDGES_US.len() + 1;
 /// noise.
 pub const BIN_PRIOR_SAMPLES: f64 = 32.0;
 
-/// The range of a bin's scale (of the variance).
-pub const SCALE_RANGE: (f64, f64) = (0.25, 25.0);
+/// The range of a bin's scale (of the variance). At least 1: a bin widens the parametric law
+/// where that under-states its samples, never narrows it. The residuals of a block's fit see
+/// each sample's own spread, not how successive samples' errors go together, which a rate over
+/// a few samples does see: live, bins narrowed to 0.4 where the law's few-µs excesses are left
+/// the encoder's rates over-confident (RMS(z) 1.24 at 100 °/s).
+pub const SCALE_RANGE: (f64, f64) = (1.0, 25.0);
 
 /// The bin of an excess, µs.
 pub fn bin_of(excess_us: u64) -> usize {
