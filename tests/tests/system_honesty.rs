@@ -414,43 +414,17 @@ fn the_split_check_passes_an_honest_run_and_fails_a_dishonest_one() {
 /// the run's mean error against `ur` (the same targets), and the run's mean error within 3 of
 /// `√(us² + se²)`.
 ///
-/// Ignored: ~105 s in real time, and load-sensitive (the virtual bench's CAN time stamps
-/// jitter more on a loaded host); run it with `--ignored --test-threads=1`. With a fixed
-/// `time_jitter_s` it missed the encoder at 10 °/s at load 2.5 (1.26/0.878): the stamps' jitter
-/// grows with the load. With each encoder TPDO's own time uncertainty from its round trip
-/// (`[service.can] encoder_time_u = "round_trip"`, `time_jitter_s` 8e-5) it passed every row
-/// at load 2.5-3.7: encoder 1.02/0.947, 0.88/0.970, 0.98/0.953, 0.81/0.974; fused 1.03-1.12;
-/// the accelerometers' random parts 1.00-1.09. At a lower load (1.5-2.6) the encoder was
-/// over-cautious at speed, 0.99, 0.81, 0.58, 0.60 (coverage 0.999 at 10 and 100 °/s), and with
-/// `time_jitter_s` 6e-5 still 0.70 (load 2.2-3.3): the round trip's model, fitted at load
-/// 3.1-4.5, over-states a quiet host's delays. With the law learned from the encoder's angles
-/// (`encoder_time_u = "learned"`, the virtual bench's; `RATEBENCH_ENCODER_TIME_U=round_trip`
-/// runs the fixed model) the encoder passed every rate at load 5.6-6.1: 1.01/0.942,
-/// 0.90/0.966, 1.02/0.942, 1.04/0.945, where the fixed model, in a run just after (load
-/// 3.9-5.3), gave 1.01/0.944, 0.86/0.979, 0.68/0.993, 0.63/0.998. In that run the gyro (and
-/// the fused rate) missed at 0.01 and 10 °/s (1.27, 4.1: a few windows far off, coverage
-/// 0.93); in the next (load 5.8-6.8) every row passed: encoder 0.99/0.949, 0.99/0.952,
-/// 0.96/0.958, 0.98/0.960, fused 1.05/0.935, 0.99/0.956, 1.02/0.943, 1.12/0.920; in a third
-/// (load 3.7-6.7) the encoder 1.02/0.942, 0.91/0.966, 0.99/0.950, 1.05/0.932 and the gyro
-/// 4.38 at 10 °/s again; the fixed model in a second run (load 3.2-5.0) 0.70 and 0.64 at 10
-/// and 100 °/s again. At load 7-8
-/// (one `yes` added) the virtual drive's EMCY quick-stopped the run at 1 °/s, twice. So it
-/// stays ignored. History:
-/// - before source time stamps the gyro's RMS(z) was 2.0–4.8; with the IMU's format B device
-///   time and the CAN samples stamped by their SYNC the fused rate was 1.16/0.905, 1.09/0.930,
-///   1.12/0.918, 1.42/0.847; the 100 °/s excess was the estimator's reference instant (the mean
-///   time of the window's rows against `truth.csv`'s mean over `[t_start, t_end)`), fixed by
-///   `[estimator] reference = "window"`;
-/// - the accelerometers' `u` is mostly the per-run bias's `d/√3`, and one run judges one
-///   draw (seed 63: b = −0.39 d and +0.30 d), so they are judged by the split; over the bias
-///   law they are honest (`crates/estimator/tests/bias_law.rs`, 50 seeds);
-/// - the encoder at 10 and 100 °/s (1.39/0.858 and 1.30/0.880 with 2 ms round-trip margin and
-///   `time_jitter_s` 1e-4) was its stamps: measured against the node's latch instants
-///   (`tests/tests/system_encoder_time.rs`), 0.6–5.9 % of its TPDOs at 100 °/s took the SYNC
-///   after their own, and the latch's jitter was 109–238 µs. The service now rejects an
-///   every-SYNC TPDO that skips a SYNC, the virtual bench holds the encoder to a 1 ms margin
-///   (jitter 81–128 µs), and `time_jitter_s` is 1.2e-4 (`devices/bench.toml`);
-/// - on a loaded host (load 9) a quick stop by EMCY once ended the run at 1 °/s.
+/// Run it with `cargo test -p ratebench-system-tests --test system_honesty live -- --ignored
+/// --test-threads=1 --nocapture` (~105 s in real time); `RATEBENCH_ENCODER_TIME_U` picks the
+/// encoder's time uncertainty (`learned`, the virtual bench's; `round_trip`, `off`).
+///
+/// Current figures (the learned law with its bins of excess), encoder RMS(z)/coverage at 0.01,
+/// 1, 10 and 100 °/s: with one `yes > /dev/null` running (load 1.3-3.1), every row passed,
+/// encoder 1.01/0.942, 0.99/0.950, 1.00/0.940, 0.99/0.945, fused 1.05-1.15; quiet (load
+/// 2.3-1.5) 0.99/0.947, 1.02/0.946, 0.75/0.986 (over-cautious: a miss), 0.99/0.955. Ignored:
+/// it misses at some loads (that 10 °/s row), and at load 5-9 the virtual drive's EMCY often
+/// quick-stops the run; the gyro row, which does not use the CAN stamps, has missed at 1 or
+/// 100 °/s in some busy runs (RMS(z) 2.3-2.7: a few windows far off).
 #[ignore = "~105 s, load-sensitive, and not yet passing at every load (issue 14): see the doc"]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn live_estimates_are_honest_against_the_truth() {
