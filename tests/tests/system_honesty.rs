@@ -419,12 +419,12 @@ fn the_split_check_passes_an_honest_run_and_fails_a_dishonest_one() {
 /// encoder's time uncertainty (`learned`, the virtual bench's; `round_trip`, `off`).
 ///
 /// Current figures (the learned law with its bins of excess), encoder RMS(z)/coverage at 0.01,
-/// 1, 10 and 100 °/s: with one `yes > /dev/null` running (load 1.3-3.1), every row passed,
-/// encoder 1.01/0.942, 0.99/0.950, 1.00/0.940, 0.99/0.945, fused 1.05-1.15; quiet (load
-/// 2.3-1.5) 0.99/0.947, 1.02/0.946, 0.75/0.986 (over-cautious: a miss), 0.99/0.955. Ignored:
-/// it misses at some loads (that 10 °/s row), and at load 5-9 the virtual drive's EMCY often
-/// quick-stops the run; the gyro row, which does not use the CAN stamps, has missed at 1 or
-/// 100 °/s in some busy runs (RMS(z) 2.3-2.7: a few windows far off).
+/// 1, 10 and 100 °/s: with one `yes > /dev/null` running (load 1.6-2.9) 1.01/0.946,
+/// 0.95/0.952, 1.04/0.935, 0.90/0.961 (every encoder row passed; the gyro, and so the fused
+/// rate, missed at 100 °/s, 1.20/0.905); quiet (load 0.6-1.6) 1.00/0.947, 0.86/0.967,
+/// 0.78/0.992, 0.89/0.979: over-cautious at 10 °/s, a miss. Ignored: it misses at some loads
+/// (that 10 °/s row), at load 5-9 the virtual drive's EMCY often quick-stops the run, and the
+/// gyro row, which does not use the CAN stamps, misses in some runs.
 #[ignore = "~105 s, load-sensitive, and not yet passing at every load (issue 14): see the doc"]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn live_estimates_are_honest_against_the_truth() {
