@@ -60,6 +60,13 @@ pub struct Metrics {
     /// `ratebench_link_late_frames_total{link}`: frames whose samples were stamped before the
     /// end of a window already cut, dropped.
     pub link_late_frames: IntCounterVec,
+    /// `ratebench_link_clock_rejected_frames_total{link}`: serial frames whose device time
+    /// disagreed with the IMU's clock (before the last frame's, or ahead of their receipt),
+    /// dropped.
+    pub link_clock_rejected_frames: IntCounterVec,
+    /// `ratebench_link_clock_restarts_total{link}`: times the mapping of a serial link's
+    /// device clock to host time started again (a device reset, a step of its clock).
+    pub link_clock_restarts: IntCounterVec,
     /// `ratebench_link_slow_round_trip_frames_total{link}`: TPDOs whose round trip from their
     /// SYNC exceeded the least seen by more than `[service.can] round_trip_margin_s`, their
     /// samples rejected.
@@ -256,6 +263,16 @@ const LINK_RECONNECTS: Def = Def {
 const LINK_LATE_FRAMES: Def = Def {
     name: "ratebench_link_late_frames_total",
     help: "Frames whose samples were stamped (at their source's time, less the link's latency_s) before the end of an estimation window already cut: dropped. service.estimator.window_lag_s gives them time to arrive.",
+};
+/// `ratebench_link_clock_rejected_frames_total`.
+const LINK_CLOCK_REJECTED_FRAMES: Def = Def {
+    name: "ratebench_link_clock_rejected_frames_total",
+    help: "Serial frames whose device time disagreed with the IMU's clock as the service maps it to host time (before the previous frame's, or ahead of the frame's own receipt): dropped. Ten in a row are a step of the device clock and restart the mapping.",
+};
+/// `ratebench_link_clock_restarts_total`.
+const LINK_CLOCK_RESTARTS: Def = Def {
+    name: "ratebench_link_clock_restarts_total",
+    help: "Times the mapping of a serial link's device clock to host time started again (a device reset, a reopened link whose clock jumped, a step of the device clock): until it is fitted again the stamps are the device time plus the least delay seen.",
 };
 /// `ratebench_link_slow_round_trip_frames_total`.
 const LINK_SLOW_ROUND_TRIP_FRAMES: Def = Def {
@@ -505,6 +522,8 @@ impl Metrics {
             link_sequence_gaps: counter_vec(r, LINK_SEQUENCE_GAPS, link)?,
             link_reconnects: counter_vec(r, LINK_RECONNECTS, link)?,
             link_late_frames: counter_vec(r, LINK_LATE_FRAMES, link)?,
+            link_clock_rejected_frames: counter_vec(r, LINK_CLOCK_REJECTED_FRAMES, link)?,
+            link_clock_restarts: counter_vec(r, LINK_CLOCK_RESTARTS, link)?,
             link_slow_round_trip_frames: counter_vec(r, LINK_SLOW_ROUND_TRIP_FRAMES, link)?,
             encoder_time_law: gauge_vec(r, ENCODER_TIME_LAW, &["param"])?,
             encoder_time_law_blocks: gauge_vec(r, ENCODER_TIME_LAW_BLOCKS, &["outcome"])?,
@@ -576,6 +595,8 @@ impl Metrics {
             &m.link_frames,
             &m.link_reconnects,
             &m.link_late_frames,
+            &m.link_clock_rejected_frames,
+            &m.link_clock_restarts,
             &m.link_crc_errors,
             &m.link_bytes_skipped,
             &m.link_sequence_gaps,
@@ -588,7 +609,7 @@ impl Metrics {
             &m.can_rejected_frames,
             &m.can_frames_lost,
         ];
-        for (links, series) in [(serial, serial_series), (can, can_series)] {
+        for (links, series) in [(serial, &serial_series[..]), (can, &can_series[..])] {
             for l in links {
                 for v in series {
                     v.with_label_values(&[*l]);
@@ -774,6 +795,8 @@ mod tests {
             "ratebench_link_crc_errors_total{link=\"kvh\"}",
             "ratebench_link_bytes_skipped_total{link=\"kvh\"}",
             "ratebench_link_sequence_gaps_total{link=\"kvh\"}",
+            "ratebench_link_clock_rejected_frames_total{link=\"kvh\"} 0",
+            "ratebench_link_clock_restarts_total{link=\"kvh\"} 0",
             "ratebench_link_reconnects_total{link=\"can0\"}",
             "ratebench_can_error_frames_total{link=\"can0\"}",
             "ratebench_can_rejected_frames_total{link=\"can0\"} 0",

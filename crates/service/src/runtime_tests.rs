@@ -627,6 +627,47 @@ async fn a_recording_of_format_b_frames_replays_bit_for_bit() {
     assert_replays_bit_for_bit(dir.path(), &s, &bench);
 }
 
+/// Once the clock's mapping spans [`crate::clock::DeviceClock::MATURE`] blocks (1.6 s at
+/// 1 kHz), one format B frame whose device time is absurd is dropped and counted, and the
+/// mapping is kept; a step of the device clock is a restart, counted. The gyro stays in use.
+#[tokio::test(start_paused = true)]
+async fn the_imus_clock_rejections_and_restarts_are_counted() {
+    let bench = Bench::new();
+    bench.faults.gyro_device_time.store(true, Ordering::SeqCst);
+    bench.start();
+    let svc = start(Profile::constant(0.5), &bench).await;
+    sleep(Duration::from_millis(2500)).await;
+    let rejected = "ratebench_link_clock_rejected_frames_total{link=\"kvh\"}";
+    let restarts = "ratebench_link_clock_restarts_total{link=\"kvh\"}";
+    let gyro_ok = "ratebench_channel_state{channel=\"gyro\",state=\"ok\"}";
+    assert_eq!(svc.metric(rejected), 0.0);
+    assert_eq!(svc.metric(restarts), 0.0);
+    bench.faults.gyro_time_glitch.store(true, Ordering::SeqCst);
+    sleep(Duration::from_millis(500)).await;
+    assert_eq!(
+        svc.metric(rejected),
+        1.0,
+        "one frame 0.5 s ahead of its receipt"
+    );
+    assert_eq!(
+        svc.metric(restarts),
+        0.0,
+        "one absurd time is no step of the clock"
+    );
+    assert_eq!(svc.metric(gyro_ok), 1.0);
+    bench.faults.gyro_time_step.store(true, Ordering::SeqCst);
+    sleep(Duration::from_millis(1500)).await;
+    assert_eq!(svc.metric(restarts), 1.0, "a step of the device clock");
+    let after_glitch = svc.metric(rejected) - 1.0;
+    assert!(
+        (1.0..=10.0).contains(&after_glitch),
+        "frames rejected before the step was taken as one: {after_glitch}"
+    );
+    assert_eq!(svc.metric(gyro_ok), 1.0);
+    let report = svc.shutdown().await;
+    assert_eq!(report.quick_stops, 0);
+}
+
 async fn http(
     addr: std::net::SocketAddr,
     method: &str,

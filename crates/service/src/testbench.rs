@@ -96,6 +96,11 @@ pub struct Faults {
     /// The gyro sends format B frames stamped with its device time (1 ms per frame), three
     /// at a time (so their receipt lags their device time by 0 to 2 ms).
     pub gyro_device_time: AtomicBool,
+    /// With `gyro_device_time`: the next frame's device time is 0.5 s ahead (one frame, once).
+    pub gyro_time_glitch: AtomicBool,
+    /// With `gyro_device_time`: from the next frame on, the device clock is 0.5 s ahead (a
+    /// step of the device's clock).
+    pub gyro_time_step: AtomicBool,
     /// The gyro's pipe closes (the link vanishes; it comes back when cleared).
     pub gyro_vanish: AtomicBool,
     /// The encoder sends nothing.
@@ -270,7 +275,12 @@ impl Bench {
                     status: Status::NORMAL,
                     sequence: Sequence::wrapping(seq),
                     temperature: 20,
-                    timestamp_us: device_time.then_some((seq * 1000) as u32),
+                    timestamp_us: device_time.then(|| {
+                        let glitch = faults.gyro_time_glitch.swap(false, Ordering::SeqCst);
+                        let step = faults.gyro_time_step.load(Ordering::SeqCst);
+                        let ahead = if glitch || step { 500_000 } else { 0 };
+                        (seq * 1000 + ahead) as u32
+                    }),
                 };
                 seq += 1;
                 f.encode(&mut buf);

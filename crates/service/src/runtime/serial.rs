@@ -210,8 +210,9 @@ impl Reader<'_> {
 }
 
 impl Reader<'_> {
-    /// Logs a restart of the device clock's estimate, and the late samples every
-    /// [`LATE_LOG_EVERY`].
+    /// Counts the late frames, the clock's restarts and the frames it rejected in the metrics;
+    /// logs a restart, the late samples every [`LATE_LOG_EVERY`] and the rejected frames
+    /// every [`REJECTED_LOG_EVERY`] (and the first).
     fn log_stamps(&mut self) {
         let (restarts, late) = (self.stamper.restarts(), self.stamper.late());
         let late_frames = self.stamper.late_frames();
@@ -220,12 +221,20 @@ impl Reader<'_> {
             .link_late_frames
             .with_label_values(&[self.name])
             .inc_by(late_frames - self.logged.2);
+        let (rejected, rejected_samples) = self.stamper.rejected();
+        let m = &self.shared.metrics;
+        m.link_clock_rejected_frames
+            .with_label_values(&[self.name])
+            .inc_by(rejected - self.logged.3);
+        m.link_clock_restarts
+            .with_label_values(&[self.name])
+            .inc_by(restarts - self.logged.0);
         if restarts > self.logged.0 {
             tracing::warn!(
                 link = %self.name,
                 restarts,
                 "the IMU's device clock jumped (a reset or a reopened link): its mapping to \
-                 host time starts again; receipt times until it is fitted"
+                 host time starts again; stamps from the least delay seen until it is fitted"
             );
         }
         if late / LATE_LOG_EVERY > self.logged.1 / LATE_LOG_EVERY {
@@ -237,7 +246,6 @@ impl Reader<'_> {
                  service.estimator.window_lag_s)"
             );
         }
-        let (rejected, rejected_samples) = self.stamper.rejected();
         if rejected > self.logged.3
             && (self.logged.3 == 0
                 || rejected / REJECTED_LOG_EVERY > self.logged.3 / REJECTED_LOG_EVERY)
