@@ -149,6 +149,28 @@ fn rms_cov(z: &[f64]) -> (f64, f64) {
     (rms, cov)
 }
 
+/// What a rate over two or three successive angles sees of the learned law (the service's
+/// windows are 10 ms, 2-3 encoder TPDOs at 250 Hz): the lag-1 correlation of the stamps'
+/// normalised errors `z` under it, and the RMS and coverage of each successive difference
+/// of errors against its own `√(u_i² + u_{i−1}²)`. With errors independent from one TPDO to
+/// the next both are what `z` alone gives; correlated errors (a delay that drifts) make the
+/// differences smaller than the law says, and a rate over them over-cautious.
+fn successive_honesty(rows: &[Row], mean: f64) {
+    let err = |r: &Row| r.delay - r.shift_learned - mean;
+    let z: Vec<f64> = rows.iter().map(|r| err(r) / r.u_learned).collect();
+    let (a, b) = (&z[..z.len() - 1], &z[1..]);
+    let d: Vec<f64> = rows
+        .windows(2)
+        .map(|w| (err(&w[1]) - err(&w[0])) / w[0].u_learned.hypot(w[1].u_learned))
+        .collect();
+    let (rms_d, cov_d) = rms_cov(&d);
+    let (rms_z, cov_z) = rms_cov(&z);
+    println!(
+        "  learned, successive: corr(z_i, z_i-1) {:.2}; RMS/cov of z {rms_z:.2}/{cov_z:.3}, of the differences {rms_d:.2}/{cov_d:.3}",
+        correlation(a, b)
+    );
+}
+
 /// One SYNC-stamped encoder TPDO, µs: its latch − stamp, its round trip's excess over the
 /// floor, the fixed model's shift of its stamp and u without `time_jitter_s`
 /// ([`SyncClock::round_trip_time`]), and the learned law's shift and whole u
@@ -290,6 +312,7 @@ fn honesty_by_excess(margin: &str, level: f64, rows: &[Row]) {
         ),
     ];
     split_by_excess(rows);
+    successive_honesty(rows, mean_learned);
     let mut line = format!("  {:>22}", "RMS(z)/cov: all");
     for (lo, hi) in EXCESS_BINS {
         line.push_str(&format!(" | e {lo:.0}-{hi:.0}"));

@@ -422,7 +422,15 @@ fn the_split_check_passes_an_honest_run_and_fails_a_dishonest_one() {
 /// 1, 10 and 100 °/s: with one `yes > /dev/null` running (load 1.6-2.9) 1.01/0.946,
 /// 0.95/0.952, 1.04/0.935, 0.90/0.961 (every encoder row passed; the gyro, and so the fused
 /// rate, missed at 100 °/s, 1.20/0.905); quiet (load 0.6-1.6) 1.00/0.947, 0.86/0.967,
-/// 0.78/0.992, 0.89/0.979: over-cautious at 10 °/s, a miss. Ignored: it misses at some loads
+/// 0.78/0.992, 0.89/0.979: over-cautious at 10 °/s, a miss. Merged with the IMU clock's
+/// rework (2026-12-18): quiet (load 0.6-1.2) 1.00/0.946, 0.91/0.959, 0.81/0.987, 0.71/0.989
+/// (a miss at 100 °/s, over-cautious), fused 1.00, 0.98, 0.97, 1.01; one `yes` (load 0.4-1.6)
+/// 0.99/0.949, 1.02/0.941, 0.96/0.947, 0.93/0.960, fused 1.01, 1.00, 0.98, 1.03 (every row
+/// passed). `system_encoder_time` shows why quiet is over-cautious: there the learned law
+/// is wider than the stamps' errors (RMS(z) per TPDO 0.58-0.72 at 10 and 100 °/s, and of
+/// successive differences 0.52-0.63), where with one `yes` the errors drift (lag-1
+/// correlation 0.5: per TPDO 1.13-1.32, successive differences 0.79-0.92), and a rate over
+/// the 2-3 TPDOs of a 10 ms window sees the differences. Ignored: it misses at some loads
 /// (that 10 °/s row), at load 5-9 the virtual drive's EMCY often quick-stops the run, and the
 /// gyro row, which does not use the CAN stamps, misses in some runs.
 #[ignore = "~105 s, load-sensitive, and not yet passing at every load (issue 14): see the doc"]
