@@ -1,8 +1,9 @@
 //! The virtual devices' latch trace: each node traces, under [`LATCH_TARGET`], the instant it
 //! latched its readings (as `behind_ns` before the event) with the truth they were made from.
 //! [`LatchLayer`] is a tracing layer that hands each such event, as a [`LatchEvent`], to a
-//! closure of the test's; the measurement tests (`system_encoder_time`, `system_tangential`)
-//! build their own latch records from it.
+//! closure of the test's; the measurement tests (`system_encoder_time`, `system_tangential`,
+//! `system_gyro_time`) build their own latch records from it. [`TracedRun`] runs the service
+//! for them with its questions to the truth traced.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -92,4 +93,98 @@ pub fn collect_latches<T: Send + 'static>(of: fn(&LatchEvent) -> Option<T>) -> A
         }))
         .try_init();
     latches
+}
+
+/// A service run on the virtual bench for a latch measurement: every instant the service asks
+/// the truth of is traced ([`TracedRun::asked`]; the measurements take the run's clock origin
+/// from them), and it records. Started by [`TracedRun::start`], which returns once the
+/// service is armed and its drive enabled.
+pub struct TracedRun {
+    /// The service's HTTP address.
+    pub addr: std::net::SocketAddr,
+    /// The instants the service asked the truth of, in order.
+    pub asked: Arc<Mutex<Vec<Instant>>>,
+    stop: tokio::sync::oneshot::Sender<()>,
+    join: tokio::task::JoinHandle<
+        Result<ratebench_service::RunReport, ratebench_service::ServiceError>,
+    >,
+}
+
+impl TracedRun {
+    /// Runs the service with `settings` on `links` (the virtual bench's; its truth traced),
+    /// its configured estimator and `record`, on a free port.
+    pub async fn start(
+        settings: ratebench_service::config::Settings,
+        mut links: ratebench_service::links::Links,
+        record: ratebench_service::RecordOptions,
+    ) -> TracedRun {
+        let truth = links.truth.clone().expect("the virtual truth");
+        let asked = Arc::new(Mutex::new(Vec::<Instant>::new()));
+        let a = asked.clone();
+        links.truth = Some(Arc::new(move |at| {
+            a.lock().unwrap_or_else(|e| e.into_inner()).push(at);
+            truth(at)
+        }));
+        let estimator =
+            ratebench_estimator::build(settings.service.estimator.method, &settings.bench)
+                .expect("the estimator");
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("a local port");
+        let addr = listener.local_addr().expect("its address");
+        let (stop, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let join = tokio::spawn(async move {
+            ratebench_service::run(
+                settings,
+                links,
+                estimator,
+                prometheus::Registry::new(),
+                ratebench_service::RunOptions {
+                    listener: Some(listener),
+                    record: Some(record),
+                },
+                async move {
+                    let _ = stop_rx.await;
+                },
+            )
+            .await
+        });
+        // Running: armed, the drive enabled.
+        let t0 = Instant::now();
+        loop {
+            let r = crate::http(addr, "GET", "/status", None, None)
+                .await
+                .expect("GET /status");
+            let s: serde_json::Value = r.json().expect("JSON");
+            if s["armed"] == true && s["drive_state"] == "operation_enabled" {
+                break;
+            }
+            assert!(t0.elapsed() < Duration::from_secs(15), "not running: {s}");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        TracedRun {
+            addr,
+            asked,
+            stop,
+            join,
+        }
+    }
+
+    /// POSTs `profile` (JSON) and checks it was taken.
+    pub async fn post_profile(&self, profile: &str) {
+        let r = crate::http(self.addr, "POST", "/profile", None, Some(profile))
+            .await
+            .expect("POST /profile");
+        assert_eq!(r.status, 202, "{}", r.body);
+    }
+
+    /// Stops the service (30 s at most) and returns its report.
+    pub async fn stop(self) -> ratebench_service::RunReport {
+        let _ = self.stop.send(());
+        tokio::time::timeout(Duration::from_secs(30), self.join)
+            .await
+            .expect("the service stops")
+            .expect("the service's task")
+            .expect("the service's run")
+    }
 }

@@ -56,7 +56,7 @@ pub use bench::{BENCH_FILES, TEST_TIMEOUTS, merge, service_section, write_bench_
 pub use command::{free_port, ratebench_binary};
 pub use error::HarnessError;
 pub use http::{HttpResponse, http};
-pub use latch::{LATCH_TARGET, LatchEvent, LatchLayer, collect_latches};
+pub use latch::{LATCH_TARGET, LatchEvent, LatchLayer, TracedRun, collect_latches};
 pub use observe::{BusFrame, BusLog, TruthLog, TruthSample};
 pub use process::{
     Kill, LogLines, drain_for, field, log_lines, next_line_with, ramp_profile, spawn_logged,

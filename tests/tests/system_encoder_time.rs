@@ -23,14 +23,13 @@
 
 use std::collections::HashMap;
 use std::path::Path;
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use ratebench_devices::CanBusChoice;
 use ratebench_service::samples::{CanStamp, Stamp, SyncClock, SyncStamping, cut_before};
 use ratebench_system_tests::{
-    DEG_PER_S, LatchEvent, TEST_TIMEOUTS, collect_latches, exclusive, http, merge, read_can_log,
-    write_bench_files,
+    DEG_PER_S, LatchEvent, TEST_TIMEOUTS, TracedRun, collect_latches, exclusive, merge,
+    read_can_log, write_bench_files,
 };
 
 /// One latch of the encoder, as traced.
@@ -454,54 +453,15 @@ async fn encoder_stamps_against_the_latch_instants() {
         .as_ref()
         .expect("an encoder")
         .units_per_revolution;
-    let estimator =
-        ratebench_estimator::build(settings.service.estimator.method, &settings.bench).unwrap();
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
     let rec_dir = tempfile::tempdir().expect("temp dir");
     let rec = rec_dir.path().join("rec");
-    let record = Some(ratebench_service::RecordOptions {
+    let record = ratebench_service::RecordOptions {
         dir: rec.clone(),
         config_text: v.config_text.clone(),
         config_path: v.config_path.clone(),
-    });
-    let mut links = v.links;
-    let truth = links.truth.clone().expect("the virtual truth");
-    let asked = Arc::new(Mutex::new(Vec::<Instant>::new()));
-    let a = asked.clone();
-    links.truth = Some(Arc::new(move |at| {
-        a.lock().unwrap_or_else(|e| e.into_inner()).push(at);
-        truth(at)
-    }));
+    };
     let lag_us = settings.window_lag_us();
-    let (stop, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let join = tokio::spawn(async move {
-        ratebench_service::run(
-            settings,
-            links,
-            estimator,
-            prometheus::Registry::new(),
-            ratebench_service::RunOptions {
-                listener: Some(listener),
-                record,
-            },
-            async move {
-                let _ = stop_rx.await;
-            },
-        )
-        .await
-    });
-    // Running: armed, the drive enabled.
-    let t0 = Instant::now();
-    loop {
-        let r = http(addr, "GET", "/status", None, None).await.expect("GET");
-        let s: serde_json::Value = r.json().expect("JSON");
-        if s["armed"] == true && s["drive_state"] == "operation_enabled" {
-            break;
-        }
-        assert!(t0.elapsed() < Duration::from_secs(15), "not running: {s}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    let run = TracedRun::start(settings, v.links, record).await;
     const LEVELS: [f64; 3] = [1.0, 10.0, 100.0];
     const HOLD_S: f64 = 15.0;
     let segments: Vec<String> = LEVELS
@@ -512,17 +472,10 @@ async fn encoder_stamps_against_the_latch_instants() {
         r#"{{"unit":"deg","segment":[{},{{"kind":"ramp","rate":0,"accel":100}}]}}"#,
         segments.join(",")
     );
-    let r = http(addr, "POST", "/profile", None, Some(&profile))
-        .await
-        .expect("POST /profile");
-    assert_eq!(r.status, 202, "{}", r.body);
+    run.post_profile(&profile).await;
     tokio::time::sleep(Duration::from_secs_f64(HOLD_S * LEVELS.len() as f64 + 3.0)).await;
-    let _ = stop.send(());
-    let report = tokio::time::timeout(Duration::from_secs(30), join)
-        .await
-        .expect("the service stops")
-        .unwrap()
-        .expect("the service's run");
+    let asked = run.asked.clone();
+    let report = run.stop().await;
     v.bench.shutdown().await;
     assert_eq!(report.quick_stops, 0, "a quick stop");
     if std::env::var_os("RATEBENCH_ENCODER_TIME_KEEP").is_some() {

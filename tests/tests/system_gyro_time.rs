@@ -39,7 +39,7 @@ use ratebench_service::clock::SerialStamper;
 use ratebench_service::links::KvhSamples;
 use ratebench_service::samples::{Sample, cut_before};
 use ratebench_system_tests::{
-    DEG_PER_S, Kill, LatchEvent, TEST_TIMEOUTS, collect_latches, exclusive, http, merge,
+    DEG_PER_S, Kill, LatchEvent, TEST_TIMEOUTS, TracedRun, collect_latches, exclusive, merge,
     write_bench_files,
 };
 
@@ -359,71 +359,27 @@ async fn gyro_stamps_against_the_imus_sampling_instants() {
         .await
         .expect("the virtual bench");
     let settings = v.settings;
-    let estimator =
-        ratebench_estimator::build(settings.service.estimator.method, &settings.bench).unwrap();
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
     let rec_dir = tempfile::tempdir().expect("temp dir");
     let rec = rec_dir.path().join("rec");
-    let record = Some(ratebench_service::RecordOptions {
+    let record = ratebench_service::RecordOptions {
         dir: rec.clone(),
         config_text: v.config_text.clone(),
         config_path: v.config_path.clone(),
-    });
-    let mut links = v.links;
-    let truth = links.truth.clone().expect("the virtual truth");
-    let (real, resolver) = resolve_truth(frames.clone(), truth.clone());
-    let asked = Arc::new(Mutex::new(Vec::<Instant>::new()));
-    let a = asked.clone();
-    links.truth = Some(Arc::new(move |at| {
-        a.lock().unwrap_or_else(|e| e.into_inner()).push(at);
-        truth(at)
-    }));
+    };
+    let truth = v.links.truth.clone().expect("the virtual truth");
+    let (real, resolver) = resolve_truth(frames.clone(), truth);
     let run_settings = settings.clone();
-    let (stop, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let join = tokio::spawn(async move {
-        ratebench_service::run(
-            run_settings,
-            links,
-            estimator,
-            prometheus::Registry::new(),
-            ratebench_service::RunOptions {
-                listener: Some(listener),
-                record,
-            },
-            async move {
-                let _ = stop_rx.await;
-            },
-        )
-        .await
-    });
-    let t0 = Instant::now();
-    loop {
-        let r = http(addr, "GET", "/status", None, None).await.expect("GET");
-        let s: serde_json::Value = r.json().expect("JSON");
-        if s["armed"] == true && s["drive_state"] == "operation_enabled" {
-            break;
-        }
-        assert!(t0.elapsed() < Duration::from_secs(15), "not running: {s}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    let run = TracedRun::start(run_settings, v.links, record).await;
     println!("hogs {n_hogs}; load at start {}", load());
     const REST_S: f64 = 12.0;
     const RATE_S: f64 = 16.0;
     let profile = format!(
         r#"{{"unit":"deg","segment":[{{"kind":"hold","duration":{REST_S}}},{{"kind":"ramp","rate":10,"accel":10,"duration":{RATE_S}}},{{"kind":"ramp","rate":0,"accel":100}}]}}"#
     );
-    let r = http(addr, "POST", "/profile", None, Some(&profile))
-        .await
-        .expect("POST /profile");
-    assert_eq!(r.status, 202, "{}", r.body);
+    run.post_profile(&profile).await;
     tokio::time::sleep(Duration::from_secs_f64(REST_S + RATE_S + 2.0)).await;
-    let _ = stop.send(());
-    let report = tokio::time::timeout(Duration::from_secs(30), join)
-        .await
-        .expect("the service stops")
-        .unwrap()
-        .expect("the service's run");
+    let asked = run.asked.clone();
+    let report = run.stop().await;
     // The last frames' truth resolved.
     tokio::time::sleep(Duration::from_millis(500)).await;
     resolver.abort();
