@@ -188,3 +188,28 @@ impl TracedRun {
             .expect("the service's run")
     }
 }
+
+/// The service's epoch in a [`TracedRun`]: the instant most often found as an instant the
+/// truth was asked for ([`TracedRun::asked`]) less a window bound of `truth.csv` (µs since
+/// the epoch; the first 300 of each are enough).
+pub fn epoch_from(asked: &[Instant], bounds_us: &[(u64, u64)]) -> Instant {
+    let mut count: HashMap<Instant, usize> = HashMap::new();
+    let b: Vec<u64> = bounds_us
+        .iter()
+        .take(300)
+        .flat_map(|(a, b)| [*a, *b])
+        .collect();
+    for a in asked.iter().take(300) {
+        for t in &b {
+            if let Some(e) = a.checked_sub(Duration::from_micros(*t)) {
+                *count.entry(e).or_default() += 1;
+            }
+        }
+    }
+    let (epoch, n) = count
+        .into_iter()
+        .max_by_key(|(_, n)| *n)
+        .expect("the truth was asked for");
+    assert!(n >= 100, "the epoch found only {n} times");
+    epoch
+}

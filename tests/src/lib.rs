@@ -56,7 +56,7 @@ pub use bench::{BENCH_FILES, TEST_TIMEOUTS, merge, service_section, write_bench_
 pub use command::{free_port, ratebench_binary};
 pub use error::HarnessError;
 pub use http::{HttpResponse, http};
-pub use latch::{LATCH_TARGET, LatchEvent, LatchLayer, TracedRun, collect_latches};
+pub use latch::{LATCH_TARGET, LatchEvent, LatchLayer, TracedRun, collect_latches, epoch_from};
 pub use observe::{BusFrame, BusLog, TruthLog, TruthSample};
 pub use process::{
     Kill, LogLines, drain_for, field, log_lines, next_line_with, ramp_profile, spawn_logged,
@@ -64,7 +64,7 @@ pub use process::{
 };
 pub use recording::{EstimateRow, LoggedFrame, read_can_log, read_estimates, recording_epoch_us};
 pub use scrape::{MetricSample, Scrape};
-pub use stats::{DEG_PER_S, fit_sinusoid, mean_rms};
-pub use system::{Stopped, System, SystemOptions, exclusive, init_logs};
+pub use stats::{DEG_PER_S, fit_sinusoid, mean_rms, percentile, spread};
+pub use system::{Stopped, System, SystemOptions, exclusive, init_logs, load_average};
 pub use tools::{find_tool, python_with, skip_or_fail, tools_required};
 pub use wire::{DRIVE_NODE, controlword, is_quick_stop, std_id};

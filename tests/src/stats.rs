@@ -1,4 +1,4 @@
-//! Numeric helpers: mean and RMS, a sinusoid fit, unit conversion.
+//! Numeric helpers: mean and RMS, percentiles and spreads, a sinusoid fit, unit conversion.
 
 /// Mean and root-mean-square deviation of `e` from `target`.
 pub fn mean_rms(values: &[f64], target: f64) -> (f64, f64) {
@@ -64,9 +64,51 @@ fn solve3(mut m: [[f64; 3]; 3], mut v: [f64; 3]) -> [f64; 3] {
 /// Degrees per second in rad/s.
 pub const DEG_PER_S: f64 = std::f64::consts::PI / 180.0;
 
+/// A percentile `p` (0-100) of sorted values, by nearest rank; NaN for none.
+pub fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((p / 100.0) * (sorted.len() - 1) as f64).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
+/// Standard deviation and robust standard deviation (1.4826 × the median absolute deviation
+/// from the median, medians by [`percentile`]) of `x`; NaN for fewer than two values.
+pub fn spread(x: &[f64]) -> (f64, f64) {
+    if x.len() < 2 {
+        return (f64::NAN, f64::NAN);
+    }
+    let n = x.len() as f64;
+    let m = x.iter().sum::<f64>() / n;
+    let sd = (x.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
+    let mut s = x.to_vec();
+    s.sort_by(f64::total_cmp);
+    let med = percentile(&s, 50.0);
+    let mut dev: Vec<f64> = s.iter().map(|v| (v - med).abs()).collect();
+    dev.sort_by(f64::total_cmp);
+    (sd, 1.4826 * percentile(&dev, 50.0))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn percentile_and_spread_of_known_values() {
+        let x = [4.0, 1.0, 5.0, 2.0, 3.0];
+        let mut s = x.to_vec();
+        s.sort_by(f64::total_cmp);
+        assert_eq!(percentile(&s, 50.0), 3.0);
+        assert_eq!(percentile(&s, 0.0), 1.0);
+        assert_eq!(percentile(&s, 100.0), 5.0);
+        assert!(percentile(&[], 50.0).is_nan());
+        let (sd, robust) = spread(&x);
+        // sd = √(10/4); the absolute deviations from 3 are 0, 1, 1, 2, 2: median 1.
+        assert!((sd - 2.5f64.sqrt()).abs() < 1e-12, "{sd}");
+        assert!((robust - 1.4826).abs() < 1e-12, "{robust}");
+        assert!(spread(&[1.0]).0.is_nan());
+    }
 
     #[test]
     fn fit_sinusoid_recovers_amplitude_phase_and_offset() {

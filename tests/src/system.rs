@@ -341,3 +341,11 @@ impl System {
         sys
     }
 }
+
+/// `/proc/loadavg`'s three load averages (empty where there is none), for the measurements'
+/// reports.
+pub fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|l| l.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_default()
+}

@@ -28,8 +28,8 @@ use std::time::{Duration, Instant};
 use ratebench_devices::CanBusChoice;
 use ratebench_service::samples::{CanStamp, Stamp, SyncClock, SyncStamping, cut_before};
 use ratebench_system_tests::{
-    DEG_PER_S, LatchEvent, TEST_TIMEOUTS, TracedRun, collect_latches, exclusive, merge,
-    read_can_log, write_bench_files,
+    DEG_PER_S, LatchEvent, TEST_TIMEOUTS, TracedRun, collect_latches, epoch_from, exclusive,
+    load_average, merge, percentile, read_can_log, spread, write_bench_files,
 };
 
 /// One latch of the encoder, as traced.
@@ -53,31 +53,6 @@ impl Latch {
             position: e.int("position")? as u32,
         })
     }
-}
-
-/// A percentile of sorted values (nearest rank).
-fn pct(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let i = ((p / 100.0) * (sorted.len() - 1) as f64).round() as usize;
-    sorted[i.min(sorted.len() - 1)]
-}
-
-/// Standard deviation and robust standard deviation (1.4826 × MAD) of `x`.
-fn spread(x: &[f64]) -> (f64, f64) {
-    let n = x.len() as f64;
-    if x.len() < 2 {
-        return (f64::NAN, f64::NAN);
-    }
-    let m = x.iter().sum::<f64>() / n;
-    let sd = (x.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
-    let mut s = x.to_vec();
-    s.sort_by(f64::total_cmp);
-    let med = pct(&s, 50.0);
-    let mut dev: Vec<f64> = s.iter().map(|v| (v - med).abs()).collect();
-    dev.sort_by(f64::total_cmp);
-    (sd, 1.4826 * pct(&dev, 50.0))
 }
 
 /// Pearson correlation.
@@ -105,30 +80,6 @@ fn bounds_us(path: &Path) -> Vec<(u64, u64)> {
             Some(((a * 1e6).round() as u64, (b * 1e6).round() as u64))
         })
         .collect()
-}
-
-/// The service's epoch: the instant most often found as an instant the truth was asked for
-/// less a window bound of `truth.csv`.
-fn epoch_from(asked: &[Instant], bounds: &[(u64, u64)]) -> Instant {
-    let mut count: HashMap<Instant, usize> = HashMap::new();
-    let b: Vec<u64> = bounds
-        .iter()
-        .take(300)
-        .flat_map(|(a, b)| [*a, *b])
-        .collect();
-    for a in asked.iter().take(300) {
-        for t in &b {
-            if let Some(e) = a.checked_sub(Duration::from_micros(*t)) {
-                *count.entry(e).or_default() += 1;
-            }
-        }
-    }
-    let (epoch, n) = count
-        .into_iter()
-        .max_by_key(|(_, n)| *n)
-        .expect("the truth was asked for");
-    assert!(n >= 100, "the epoch found only {n} times");
-    epoch
 }
 
 /// The excess's bins, µs: `[lower, upper)`.
@@ -356,7 +307,7 @@ fn honesty_by_excess(margin: &str, level: f64, rows: &[Row]) {
 fn split_by_excess(rows: &[Row]) {
     let med = |v: &mut Vec<f64>| {
         v.sort_by(f64::total_cmp);
-        pct(v, 50.0)
+        percentile(v, 50.0)
     };
     let base: Vec<&Row> = rows.iter().filter(|r| r.excess < 50.0).collect();
     if base.len() < 10 {
@@ -500,9 +451,7 @@ async fn encoder_stamps_against_the_latch_instants() {
         "{} latches traced, {} windows; load {}",
         latches.len(),
         windows.len(),
-        std::fs::read_to_string("/proc/loadavg")
-            .unwrap_or_default()
-            .trim()
+        load_average()
     );
     let log = read_can_log(&rec.join(format!("can-{}.log", can.name))).expect("CAN log");
     // Latches by position value, to find each TPDO's.
@@ -704,13 +653,13 @@ async fn encoder_stamps_against_the_latch_instants() {
                 margin.map_or("off".to_string(), |m| m.to_string()),
                 rejected as f64 / n as f64,
                 wrong as f64 / kept as f64,
-                pct(&sorted, 1.0),
-                pct(&sorted, 50.0),
-                pct(&sorted, 99.0),
-                pct(&sorted, 99.9),
+                percentile(&sorted, 1.0),
+                percentile(&sorted, 50.0),
+                percentile(&sorted, 99.0),
+                percentile(&sorted, 99.9),
                 correlation(&delay, &rtt),
-                pct(&excess, 50.0),
-                pct(&excess, 99.0),
+                percentile(&excess, 50.0),
+                percentile(&excess, 99.0),
             );
             let name = margin.map_or("off".to_string(), |m| m.to_string());
             honesty_by_excess(&name, level, &by_excess);

@@ -39,8 +39,8 @@ use ratebench_service::clock::SerialStamper;
 use ratebench_service::links::KvhSamples;
 use ratebench_service::samples::{Sample, cut_before};
 use ratebench_system_tests::{
-    DEG_PER_S, Kill, LatchEvent, TEST_TIMEOUTS, TracedRun, collect_latches, exclusive, merge,
-    write_bench_files,
+    DEG_PER_S, Kill, LatchEvent, TEST_TIMEOUTS, TracedRun, collect_latches, epoch_from, exclusive,
+    load_average, merge, percentile, spread, write_bench_files,
 };
 
 /// One IMU frame, as traced.
@@ -69,46 +69,21 @@ impl Frame {
     }
 }
 
-/// A percentile of sorted values (nearest rank).
-fn pct(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let i = ((p / 100.0) * (sorted.len() - 1) as f64).round() as usize;
-    sorted[i.min(sorted.len() - 1)]
-}
-
-/// Standard deviation and robust standard deviation (1.4826 × MAD) of `x`.
-fn spread(x: &[f64]) -> (f64, f64) {
-    if x.len() < 2 {
-        return (f64::NAN, f64::NAN);
-    }
-    let n = x.len() as f64;
-    let m = x.iter().sum::<f64>() / n;
-    let sd = (x.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (n - 1.0)).sqrt();
-    let mut s = x.to_vec();
-    s.sort_by(f64::total_cmp);
-    let med = pct(&s, 50.0);
-    let mut dev: Vec<f64> = s.iter().map(|v| (v - med).abs()).collect();
-    dev.sort_by(f64::total_cmp);
-    (sd, 1.4826 * pct(&dev, 50.0))
-}
-
 /// A distribution's line: n, median, sd/robust, p0.1/p1/p99/p99.9, max, and the shares
 /// beyond 100 µs and 1 ms of the median.
 fn describe(name: &str, x: &[f64]) {
     let mut s = x.to_vec();
     s.sort_by(f64::total_cmp);
-    let med = pct(&s, 50.0);
+    let med = percentile(&s, 50.0);
     let (sd, rob) = spread(x);
     let beyond = |d: f64| x.iter().filter(|v| (*v - med).abs() > d).count() as f64 / x.len() as f64;
     println!(
         "  {name:<18} n {:>6}  median {med:>8.1}  sd {sd:>7.1} (robust {rob:>6.1})  p0.1/p1/p99/p99.9 {:.0}/{:.0}/{:.0}/{:.0}  max {:.0}  >100µs {:.4}  >1ms {:.4}",
         x.len(),
-        pct(&s, 0.1),
-        pct(&s, 1.0),
-        pct(&s, 99.0),
-        pct(&s, 99.9),
+        percentile(&s, 0.1),
+        percentile(&s, 1.0),
+        percentile(&s, 99.0),
+        percentile(&s, 99.9),
         s.last().copied().unwrap_or(f64::NAN),
         beyond(100.0),
         beyond(1000.0),
@@ -134,31 +109,6 @@ fn read_csv(path: &Path) -> Vec<HashMap<String, f64>> {
                 .collect()
         })
         .collect()
-}
-
-/// The service's epoch: the instant most often found as an instant the truth was asked for
-/// less a window bound of `truth.csv`.
-fn epoch_from(asked: &[Instant], windows: &[HashMap<String, f64>]) -> Instant {
-    let mut count: HashMap<Instant, usize> = HashMap::new();
-    let bounds: Vec<u64> = windows
-        .iter()
-        .take(300)
-        .flat_map(|w| [w["t_start"], w["t_end"]])
-        .map(|t| (t * 1e6).round() as u64)
-        .collect();
-    for a in asked.iter().take(300) {
-        for t in &bounds {
-            if let Some(e) = a.checked_sub(Duration::from_micros(*t)) {
-                *count.entry(e).or_default() += 1;
-            }
-        }
-    }
-    let (epoch, n) = count
-        .into_iter()
-        .max_by_key(|(_, n)| *n)
-        .expect("the truth was asked for");
-    assert!(n >= 100, "the epoch found only {n} times");
-    epoch
 }
 
 /// One gyro sample of the recording, stamped again: its stamp and receipt (µs since the
@@ -226,14 +176,6 @@ fn hogs(n: usize) -> Vec<Kill> {
             )
         })
         .collect()
-}
-
-/// The load average.
-fn load() -> String {
-    std::fs::read_to_string("/proc/loadavg")
-        .unwrap_or_default()
-        .trim()
-        .to_string()
 }
 
 /// Per window of one phase (its rows of `estimates.csv` joined with `truth.csv`), the gyro's
@@ -370,7 +312,7 @@ async fn gyro_stamps_against_the_imus_sampling_instants() {
     let (real, resolver) = resolve_truth(frames.clone(), truth);
     let run_settings = settings.clone();
     let run = TracedRun::start(run_settings, v.links, record).await;
-    println!("hogs {n_hogs}; load at start {}", load());
+    println!("hogs {n_hogs}; load at start {}", load_average());
     const REST_S: f64 = 12.0;
     const RATE_S: f64 = 16.0;
     let profile = format!(
@@ -389,7 +331,7 @@ async fn gyro_stamps_against_the_imus_sampling_instants() {
     v.bench.shutdown().await;
     println!(
         "load at end {}; quick stops {}; physics resyncs {resyncs}",
-        load(),
+        load_average(),
         report.quick_stops
     );
     drop(_hogs);
@@ -408,7 +350,14 @@ async fn gyro_stamps_against_the_imus_sampling_instants() {
             })
             .collect::<Vec<_>>()
     };
-    let epoch = epoch_from(&asked.lock().unwrap(), &windows);
+    let bounds: Vec<(u64, u64)> = windows
+        .iter()
+        .map(|w| {
+            let us = |k: &str| (w[k] * 1e6).round() as u64;
+            (us("t_start"), us("t_end"))
+        })
+        .collect();
+    let epoch = epoch_from(&asked.lock().unwrap(), &bounds);
     let us = |at: Instant| at.saturating_duration_since(epoch).as_secs_f64() * 1e6;
     let ends: Vec<u64> = windows
         .iter()

@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Duration;
 
-use ratebench_system_tests::{DEG_PER_S, System, SystemOptions, exclusive};
+use ratebench_system_tests::{DEG_PER_S, System, SystemOptions, exclusive, load_average};
 
 /// One row of `estimates.csv`, by column name (empty fields left out).
 type Row = BTreeMap<String, f64>;
@@ -653,11 +653,4 @@ fn offline_estimates_are_honest_against_the_simulators_truth() {
         judge(level, &steady, offline_check, &mut failures);
     }
     assert!(failures.is_empty(), "not honest offline: {failures:#?}");
-}
-
-/// `/proc/loadavg`'s three load averages.
-fn load_average() -> String {
-    std::fs::read_to_string("/proc/loadavg")
-        .map(|l| l.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
-        .unwrap_or_default()
 }
