@@ -47,7 +47,7 @@ pub(super) async fn serial_task(
         samples: Vec::with_capacity(64),
         last: Default::default(),
         stamper: SerialStamper::new((link.config.latency_s * 1e6).round() as u64),
-        logged: (0, 0, 0, 0),
+        logged: StampCounts::default(),
     };
     reader.last = *reader.kvh.stats();
     let opener = &link.opener;
@@ -127,9 +127,21 @@ struct Reader<'a> {
     /// The format B stamps (kept across reopenings: a reopened link whose device clock jumped
     /// restarts the estimate itself).
     stamper: SerialStamper,
-    /// The stamper's restarts, late samples, late frames and frames rejected for their device
-    /// time when last logged and counted.
-    logged: (u64, u64, u64, u64),
+    /// The stamper's counters when last logged and counted.
+    logged: StampCounts,
+}
+
+/// A [`SerialStamper`]'s counters, as last logged and counted into the metrics.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct StampCounts {
+    /// Times the device clock's estimate started again.
+    restarts: u64,
+    /// Samples dropped as late.
+    late: u64,
+    /// Frames dropped as late.
+    late_frames: u64,
+    /// Frames rejected for their device time.
+    rejected: u64,
 }
 
 impl Reader<'_> {
@@ -220,16 +232,16 @@ impl Reader<'_> {
             .metrics
             .link_late_frames
             .with_label_values(&[self.name])
-            .inc_by(late_frames - self.logged.2);
+            .inc_by(late_frames - self.logged.late_frames);
         let (rejected, rejected_samples) = self.stamper.rejected();
         let m = &self.shared.metrics;
         m.link_clock_rejected_frames
             .with_label_values(&[self.name])
-            .inc_by(rejected - self.logged.3);
+            .inc_by(rejected - self.logged.rejected);
         m.link_clock_restarts
             .with_label_values(&[self.name])
-            .inc_by(restarts - self.logged.0);
-        if restarts > self.logged.0 {
+            .inc_by(restarts - self.logged.restarts);
+        if restarts > self.logged.restarts {
             tracing::warn!(
                 link = %self.name,
                 restarts,
@@ -237,7 +249,7 @@ impl Reader<'_> {
                  host time starts again; stamps from the least delay seen until it is fitted"
             );
         }
-        if late / LATE_LOG_EVERY > self.logged.1 / LATE_LOG_EVERY {
+        if late / LATE_LOG_EVERY > self.logged.late / LATE_LOG_EVERY {
             tracing::info!(
                 link = %self.name,
                 late,
@@ -246,9 +258,9 @@ impl Reader<'_> {
                  service.estimator.window_lag_s)"
             );
         }
-        if rejected > self.logged.3
-            && (self.logged.3 == 0
-                || rejected / REJECTED_LOG_EVERY > self.logged.3 / REJECTED_LOG_EVERY)
+        if rejected > self.logged.rejected
+            && (self.logged.rejected == 0
+                || rejected / REJECTED_LOG_EVERY > self.logged.rejected / REJECTED_LOG_EVERY)
         {
             tracing::warn!(
                 link = %self.name,
@@ -258,7 +270,12 @@ impl Reader<'_> {
                  last frame's, or ahead of their receipt)"
             );
         }
-        self.logged = (restarts, late, late_frames, rejected);
+        self.logged = StampCounts {
+            restarts,
+            late,
+            late_frames,
+            rejected,
+        };
     }
 }
 
