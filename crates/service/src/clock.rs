@@ -16,8 +16,10 @@
 //! A frame read late (a stalled reader, the burst of frames it then reads at once) is late:
 //! its delay lies above the envelope and moves neither the line nor the other stamps. A frame
 //! whose device time cannot be right is rejected, counted, and leaves the estimate as it was:
-//! one stamped before the last frame taken (the device's counter does not go back), or ahead of
-//! its own receipt through the line by more than [`DeviceClock::EARLY_US`]. One such frame is an
+//! one stamped before the last frame taken (the device's counter does not go back), ahead of
+//! its own receipt through the line by more than [`DeviceClock::EARLY_US`], or, before the line
+//! is mature, read too early for the last frames taken (its lag `h − d` below theirs by more
+//! than a frame's lag can fall in their span, [`DeviceClock::stamp`]). One such frame is an
 //! absurd device time; [`DeviceClock::RESTART_AFTER`] in a row are a step of the device's
 //! clock (a reset, a reopened link), and the estimate starts again from the latest. The 32-bit
 //! device counter is unwrapped (it wraps every 71.6 min at 1 µs). Pure: no IO, no clock of its
@@ -46,6 +48,9 @@ pub struct DeviceClock {
     provisional: Option<Line>,
     /// The last frame taken was below the mature line by more than [`DeviceClock::BELOW_US`].
     below: bool,
+    /// The last [`DeviceClock::RECENT`] frames taken since the (re)start, `(d, h)`, oldest
+    /// first: what a frame is judged by before the fit is mature.
+    recent: std::collections::VecDeque<(u64, u64)>,
     /// Frames rejected in a row, and in all.
     suspects: usize,
     rejected: u64,
@@ -87,6 +92,9 @@ impl DeviceClock {
     pub const BELOW_US: f64 = 50.0;
     /// [`DeviceClock::EARLY_US`] before the fit is mature ([`DeviceClock::MATURE`]).
     pub const EARLY_PROVISIONAL_US: f64 = 5e6;
+    /// Frames taken whose lags `h − d` judge a frame before the fit is mature (see
+    /// [`DeviceClock::stamp`]).
+    pub const RECENT: usize = 16;
     /// Frames in a row whose device time disagrees with the clock after which the estimate
     /// starts again from the latest (a device reset, a step of its clock, a reopened link):
     /// fewer are rejected one by one (an absurd device time), and the estimate kept.
@@ -113,7 +121,11 @@ impl DeviceClock {
     /// latest ([`DeviceClock::restarts`]). A frame read late (a stalled reader, a burst
     /// after it) agrees: it is late, its delay above the envelope, which it does not move. A
     /// frame read below a mature line by more than [`DeviceClock::BELOW_US`] is stamped but
-    /// enters the envelope only if the frame before it was below too.
+    /// enters the envelope only if the frame before it was below too. Before the fit is
+    /// mature a frame is judged against the last [`DeviceClock::RECENT`] frames taken: one
+    /// whose lag `h − d` is below their median by more than [`DeviceClock::EARLY_US`] plus
+    /// [`DeviceClock::RECENT`] of their median device step is ahead, and disagrees (see
+    /// `ahead_of_recent`).
     pub fn stamp(&mut self, device_us: u32, host_us: u64) -> Option<u64> {
         let d = self.unwrapped(device_us);
         if self.verdict(d, host_us) == Verdict::Disagrees {
@@ -161,17 +173,53 @@ impl DeviceClock {
             return Verdict::Agrees;
         };
         // Before the fit is mature the least delay seen may still fall by as much as the
-        // first reads were late (frames queued before the link was read, a burst).
+        // first reads were late (frames queued before the link was read, a burst); the
+        // recent frames' lags bound it more closely.
         let early = if self.mature() {
             mapped - Self::EARLY_US
         } else {
             mapped - Self::EARLY_PROVISIONAL_US
         };
-        if (h as f64) < early {
+        if (h as f64) < early || self.ahead_of_recent(d, h) {
             Verdict::Disagrees
         } else {
             Verdict::Agrees
         }
+    }
+
+    /// Before the fit is mature: whether the frame `(d, h)` is read too early for the recent
+    /// frames taken, its lag `h − d` below their median lag by more than
+    /// [`DeviceClock::EARLY_US`] plus [`DeviceClock::RECENT`] of their median device step.
+    ///
+    /// The frames are read in the order they were stamped (`h` never goes back) and a frame's
+    /// delay is never negative, so a lag falls by at most the device's step from one frame to
+    /// the next, and at most by `k` steps from the frame `k` before: the median lag of the
+    /// last `n` frames lies at most about `n/2` steps above a sound frame's lag, in a burst of
+    /// frames queued before the link was read as in a stall. A device time ahead by more than
+    /// that (a frame 0.5 s ahead is 500 steps at 1 kHz) is an absurd device time: rejected,
+    /// it leaves the estimate and the frames after it as they were. Taken, as the 5 s bound
+    /// alone did, it became the last frame, and the sound frames after it went back from it
+    /// until the estimate restarted. A real step of the device's clock is rejected frame
+    /// after frame and restarts the estimate after [`DeviceClock::RESTART_AFTER`]. Judged
+    /// from the third frame taken (two steps to take a median of).
+    fn ahead_of_recent(&self, d: u64, h: u64) -> bool {
+        if self.mature() || self.recent.len() < 3 {
+            return false;
+        }
+        let median = |mut v: Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        };
+        let lag = |(d, h): (u64, u64)| h as f64 - d as f64;
+        let lags = median(self.recent.iter().map(|&p| lag(p)).collect());
+        let step = median(
+            self.recent
+                .iter()
+                .zip(self.recent.iter().skip(1))
+                .map(|(a, b)| b.0.saturating_sub(a.0) as f64)
+                .collect(),
+        );
+        lag((d, h)) < lags - Self::EARLY_US - Self::RECENT as f64 * step
     }
 
     /// Takes an agreeing frame into the block minima and the fit.
@@ -179,6 +227,12 @@ impl DeviceClock {
         self.wraps = d >> 32;
         self.last_raw = Some(raw);
         self.last = Some((d, h));
+        if !self.mature() {
+            if self.recent.len() >= Self::RECENT {
+                self.recent.pop_front();
+            }
+            self.recent.push_back((d, h));
+        }
         let lag = i128::from(h) - i128::from(d);
         if !self.mature() && self.provisional.is_none_or(|p| (h as f64) < p.at(d)) {
             self.provisional = Some(Line {
@@ -802,6 +856,78 @@ mod tests {
         assert_eq!((c.restarts(), c.rejected()), (0, 0));
         assert!(worst < 50.0, "stamps moved by {worst} µs");
         assert!(c.drift().is_some_and(|d| d.abs() < 5e-6), "{:?}", c.drift());
+    }
+
+    /// Before the fit is mature (the first 1.6 s), one frame whose device time is 0.5 s ahead,
+    /// 0.5, 1.0 or 1.5 s after the start: it alone is rejected, nothing restarts, and every
+    /// good frame is taken and stamped exactly as by a clock that never saw the bad one. The
+    /// first frames are a burst queued for 0.3 s before the link was read, so the lags fall
+    /// frame by frame as they are read.
+    #[test]
+    fn one_frame_ahead_before_maturity_costs_only_itself() {
+        for bad_at in [500u64, 1_000, 1_500] {
+            let (mut clean, mut c) = (DeviceClock::new(), DeviceClock::new());
+            for i in 0..3_000u64 {
+                let (d, h) = frame(i);
+                // The first 300 frames read at once, at the 300th's receipt.
+                let h = if i < 300 { frame(299).1 } else { h };
+                if i == bad_at {
+                    assert_eq!(c.stamp(d + 500_000, h), None, "the frame 0.5 s ahead");
+                    continue;
+                }
+                let kept = c.stamp(d, h).expect("a good frame is taken");
+                // The same frames without the bad one, which a clock never shown it stamps.
+                let alone = clean.stamp(d, h).expect("a good frame is taken");
+                assert_eq!(kept, alone, "bad frame at {bad_at}: frame {i}");
+                if i >= 1_000 {
+                    let e = kept as f64 - (5_000_000 + i * 1000 + 300) as f64;
+                    assert!(
+                        e.abs() < 50.0,
+                        "bad frame at {bad_at}: frame {i} off by {e} µs"
+                    );
+                }
+            }
+            assert_eq!(
+                (c.rejected(), c.restarts()),
+                (1, 0),
+                "bad frame at {bad_at}"
+            );
+        }
+    }
+
+    /// A real step of the device's clock before the fit is mature, forward by 0.5 s or back to
+    /// 0, 1 s after the start: the frames after it are rejected until the estimate restarts,
+    /// within [`DeviceClock::RESTART_AFTER`] frames, and stamped on the new time base after.
+    #[test]
+    fn a_clock_step_before_maturity_restarts_within_ten_frames() {
+        for step in [500_000i64, -1_000_000] {
+            let mut c = DeviceClock::new();
+            let mut lost = 0;
+            let mut worst: f64 = 0.0;
+            for i in 0..3_000u64 {
+                let (d, h) = frame(i);
+                let d = if i >= 1_000 {
+                    (i64::from(d) + step) as u32
+                } else {
+                    d
+                };
+                match c.stamp(d, h) {
+                    None => lost += 1,
+                    Some(t) if i >= 1_100 => {
+                        // The new time base: the device time less the step, plus 300 µs.
+                        let want = 5_000_000 + i * 1000 + 300;
+                        worst = worst.max((t as f64 - want as f64).abs());
+                    }
+                    Some(_) => {}
+                }
+            }
+            assert_eq!(c.restarts(), 1, "step {step}");
+            assert!(
+                lost < DeviceClock::RESTART_AFTER,
+                "step {step}: {lost} frames lost"
+            );
+            assert!(worst < 50.0, "step {step}: stamps {worst} µs off after it");
+        }
     }
 
     /// The first reads are a burst of frames queued before the link was read (up to 1 s old):
