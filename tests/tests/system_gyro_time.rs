@@ -17,10 +17,22 @@
 //! and at 10 °/s: the stamp error's distribution (stamp − sampling instant: median, spread,
 //! tail), the receipt time's for comparison, the frames dropped as late; the share of frames
 //! whose truth was carried forward and that truth's error against the physics'; and, per
-//! estimation window, in units of the gyro's own `u` (`u_gyro` of `estimates.csv`): the part
-//! of the gyro's window rate the stamps account for (the true rate at the instants of the
-//! samples the window holds, by stamp, less the true window mean), the part the carried truth
-//! accounts for, and the gyro's whole error, with the windows beyond 3 u.
+//! estimation window, in units of the gyro's own `u` (`u_gyro` of `estimates.csv`), the
+//! gyro's error split into parts that add up to it ([`window_parts`]): the stamps' (the
+//! samples the window holds, by stamp, fitted at their stamps less at their true instants),
+//! the sampling's (the latter less the true window mean), the carried truth's, and the rest,
+//! the gyro's noise and per-run bias, which `u` is made for. Each as RMS and windows beyond 3,
+//! over all the phase's windows and over its settled ones (as `system_honesty` takes them: from
+//! 3 s after the phase's first window to 1 s before its last), and each window beyond 3 in
+//! detail: its time in the phase, its parts, the physics' rate course over it and its
+//! acceleration.
+//!
+//! What it showed (2026-12-18, load 3-7): at 10 °/s the settled windows' gyro error is its
+//! noise (RMS 1.07, noise 1.06; stamps 0.13, sampling 0.15), as the live honesty test finds;
+//! the whole phase's RMS is made by its first two windows, at the end of the ramp up: one holds
+//! the step of the acceleration (0.17 rad/s², stamps 60 µs early: the stamps' part 23 u), the
+//! next the approach's curvature, which a line through the samples misses (the sampling's part
+//! 8 u). Those are the windows where the rate changes, which `system_honesty` leaves out.
 //!
 //! `RATEBENCH_HOGS=n` runs `n` CPU hogs (`yes > /dev/null`) beside it. Ignored: ~35 s in real
 //! time; run it with
@@ -178,16 +190,65 @@ fn hogs(n: usize) -> Vec<Kill> {
         .collect()
 }
 
+/// One window's parts of the gyro's error, each over the window's `u_gyro` (see
+/// [`windows_report`]), and what shows where they come from.
+#[derive(Debug, Clone, Copy)]
+struct WindowParts {
+    /// The window's bounds, µs since the epoch.
+    t0: f64,
+    t1: f64,
+    u: f64,
+    stamps: f64,
+    sampling: f64,
+    carried: f64,
+    gyro: f64,
+    /// The sampling part as taken before: the line through the samples whose true instant
+    /// lies in the window (not those the window holds by stamp) less the true mean.
+    sampling_by_instant: f64,
+    /// The physics' rate at the samples' instants less the window's true mean, over `u`:
+    /// the first and last sample's, the least and the greatest.
+    course: [f64; 4],
+    /// The physics' acceleration over the window (its rate's least-squares slope in the
+    /// samples' instants), rad/s².
+    accel: f64,
+    /// The samples the window holds by stamp, and by instant.
+    n_stamp: usize,
+    n_instant: usize,
+}
+
+impl WindowParts {
+    /// The gyro's error less the parts: its noise and per-run bias, over `u`.
+    fn noise(&self) -> f64 {
+        self.gyro - self.stamps - self.sampling - self.carried
+    }
+}
+
+/// The least-squares line through `p` `(t µs, v)` at `at`, and its slope per s (`None`: fewer
+/// than 3 points).
+fn line_at(p: &[(f64, f64)], at: f64) -> Option<(f64, f64)> {
+    if p.len() < 3 {
+        return None;
+    }
+    let n = p.len() as f64;
+    let (mx, my) = (
+        p.iter().map(|q| q.0).sum::<f64>() / n,
+        p.iter().map(|q| q.1).sum::<f64>() / n,
+    );
+    let sxx: f64 = p.iter().map(|q| (q.0 - mx).powi(2)).sum();
+    let sxy: f64 = p.iter().map(|q| (q.0 - mx) * (q.1 - my)).sum();
+    Some((my + sxy / sxx * (at - mx), sxy / sxx * 1e6))
+}
+
 /// Per window of one phase (its rows of `estimates.csv` joined with `truth.csv`), the gyro's
-/// window rate without its noise, as the estimator takes it (the samples' least-squares line
-/// in time at the window's centre) from the physics' rate at the samples' instants: the
-/// stamps' part (the line through the samples the window holds by stamp, at their stamps,
-/// less the same by their true instants), the sampling's (the latter less the true window
-/// mean: what a line through point samples misses of the rate's course), the carried truth's
-/// (the same line through the IMU's sampled truth less the physics'), and the gyro's whole
-/// error, each over the window's `u_gyro`: RMS and the windows beyond 3.
-fn windows_report(name: &str, windows: &[HashMap<String, f64>], samples: &[Stamped]) {
-    let (mut zs, mut zc, mut zg, mut zi) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+/// window rate without its noise, as the estimator takes it (with `reference = "window"`, the
+/// virtual bench's: the samples' least-squares line in time at the window's middle) from the
+/// physics' rate at the samples' instants: the stamps' part (the line through the samples the
+/// window holds by stamp, at their stamps, less the same samples at their true instants), the
+/// sampling's (the latter less the true window mean: what a line through point samples misses
+/// of the rate's course), the carried truth's (the same line through the IMU's sampled truth
+/// less the physics'), and the gyro's whole error, each over the window's `u_gyro`.
+fn window_parts(windows: &[HashMap<String, f64>], samples: &[Stamped]) -> Vec<WindowParts> {
+    let mut out = Vec::new();
     let mut from = 0;
     for w in windows {
         let (Some(&t0), Some(&t1), Some(&truth), Some(&g), Some(&u)) = (
@@ -206,54 +267,140 @@ fn windows_report(name: &str, windows: &[HashMap<String, f64>], samples: &[Stamp
         }
         let near = &samples[from..];
         let near = &near[..near.partition_point(|s| s.stamp < t1 + 20_000.0)];
-        // The gyro's window rate without its noise, as the estimator takes it: the samples'
-        // least-squares line in time at the window's centre.
         let centre = 0.5 * (t0 + t1);
-        let at_centre = |t: &dyn Fn(&Stamped) -> f64, v: &dyn Fn(&Stamped) -> Option<f64>| {
-            let p: Vec<(f64, f64)> = near
-                .iter()
-                .filter(|s| (t0..t1).contains(&t(s)))
+        // Both lines through the samples the window holds by stamp, as the estimator has them:
+        // at their stamps, and at their true instants.
+        let held: Vec<&Stamped> = near
+            .iter()
+            .filter(|s| (t0..t1).contains(&s.stamp))
+            .collect();
+        let points = |t: &dyn Fn(&Stamped) -> f64, v: &dyn Fn(&Stamped) -> Option<f64>| {
+            held.iter()
                 .filter_map(|s| Some((t(s), v(s)?)))
-                .collect();
-            if p.len() < 3 {
-                return None;
-            }
-            let n = p.len() as f64;
-            let (mx, my) = (
-                p.iter().map(|q| q.0).sum::<f64>() / n,
-                p.iter().map(|q| q.1).sum::<f64>() / n,
-            );
-            let sxx: f64 = p.iter().map(|q| (q.0 - mx).powi(2)).sum();
-            let sxy: f64 = p.iter().map(|q| (q.0 - mx) * (q.1 - my)).sum();
-            Some(my + sxy / sxx * (centre - mx))
+                .collect::<Vec<_>>()
         };
-        let (Some(st), Some(it)) = (
-            at_centre(&|s| s.stamp, &|s| s.real),
-            at_centre(&|s| s.instant, &|s| s.real),
+        let real = points(&|s| s.instant, &|s| s.real);
+        let (Some((st, _)), Some((it, accel))) = (
+            line_at(&points(&|s| s.stamp, &|s| s.real), centre),
+            line_at(&real, centre),
         ) else {
             continue;
         };
-        let carried = at_centre(&|s| s.stamp, &|s| Some(s.frame.omega? - s.real?)).unwrap_or(0.0);
-        zs.push((st - it) / u);
-        zi.push((it - truth) / u);
-        zc.push(carried / u);
-        zg.push((g - truth) / u);
+        let carried = line_at(
+            &points(&|s| s.stamp, &|s| Some(s.frame.omega? - s.real?)),
+            centre,
+        )
+        .map_or(0.0, |c| c.0);
+        let by_instant: Vec<(f64, f64)> = near
+            .iter()
+            .filter(|s| (t0..t1).contains(&s.instant))
+            .filter_map(|s| Some((s.instant, s.real?)))
+            .collect();
+        let sampling_by_instant = line_at(&by_instant, centre).map_or(f64::NAN, |l| l.0);
+        let c: Vec<f64> = real.iter().map(|p| (p.1 - truth) / u).collect();
+        out.push(WindowParts {
+            t0,
+            t1,
+            u,
+            stamps: (st - it) / u,
+            sampling: (it - truth) / u,
+            carried: carried / u,
+            gyro: (g - truth) / u,
+            sampling_by_instant: (sampling_by_instant - truth) / u,
+            course: [
+                c[0],
+                c[c.len() - 1],
+                c.iter().copied().fold(f64::INFINITY, f64::min),
+                c.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+            ],
+            accel,
+            n_stamp: held.len(),
+            n_instant: by_instant.len(),
+        });
     }
-    let rms = |z: &[f64]| (z.iter().map(|v| v * v).sum::<f64>() / z.len().max(1) as f64).sqrt();
-    let over = |z: &[f64]| z.iter().filter(|v| v.abs() > 3.0).count();
+    out
+}
+
+/// Prints the RMS and the count beyond 3 of each part over `parts`, as one line.
+fn summary(name: &str, parts: &[&WindowParts]) {
+    // Over the windows where the part is known (the sampling by instant needs 3 samples).
+    let rms = |f: &dyn Fn(&WindowParts) -> f64| {
+        let z: Vec<f64> = parts
+            .iter()
+            .map(|p| f(p))
+            .filter(|z| z.is_finite())
+            .collect();
+        (z.iter().map(|z| z * z).sum::<f64>() / z.len().max(1) as f64).sqrt()
+    };
+    let over = |f: &dyn Fn(&WindowParts) -> f64| parts.iter().filter(|p| f(p).abs() > 3.0).count();
     println!(
-        "  windows {name}: n {}; over u_gyro, RMS / windows beyond 3: stamps {:.2}/{}  sampling {:.2}/{}  carried truth {:.2}/{}  gyro error {:.2}/{}",
-        zg.len(),
-        rms(&zs),
-        over(&zs),
-        rms(&zi),
-        over(&zi),
-        rms(&zc),
-        over(&zc),
-        rms(&zg),
-        over(&zg)
+        "  windows {name}: n {}; over u_gyro, RMS / windows beyond 3: stamps {:.2}/{}  sampling {:.2}/{} (by instant {:.2}/{})  carried truth {:.2}/{}  gyro error {:.2}/{}  its noise (the rest) {:.2}/{}, mean {:+.2}",
+        parts.len(),
+        rms(&|p| p.stamps),
+        over(&|p| p.stamps),
+        rms(&|p| p.sampling),
+        over(&|p| p.sampling),
+        rms(&|p| p.sampling_by_instant),
+        over(&|p| p.sampling_by_instant),
+        rms(&|p| p.carried),
+        over(&|p| p.carried),
+        rms(&|p| p.gyro),
+        over(&|p| p.gyro),
+        rms(&|p| p.noise()),
+        over(&|p| p.noise()),
+        parts.iter().map(|p| p.noise()).sum::<f64>() / parts.len().max(1) as f64,
     );
 }
+
+/// The windows of one phase ([`window_parts`]): the parts' RMS and the windows beyond 3 over
+/// all of the phase's windows and over its settled ones (as `system_honesty` takes them:
+/// from [`SETTLE_S`] after the phase's first window to 1 s before its last), and each window
+/// whose gyro error or sampling part is beyond 3, in detail: its time in the phase, its
+/// parts, the physics' rate course over it and its acceleration.
+fn windows_report(name: &str, windows: &[HashMap<String, f64>], samples: &[Stamped]) {
+    let parts = window_parts(windows, samples);
+    let (Some(first), Some(last)) = (parts.first(), parts.last()) else {
+        println!("  windows {name}: none");
+        return;
+    };
+    let (first, last) = (first.t0, last.t1);
+    let all: Vec<&WindowParts> = parts.iter().collect();
+    summary(&format!("{name}, all"), &all);
+    let settled: Vec<&WindowParts> = parts
+        .iter()
+        .filter(|p| p.t0 > first + SETTLE_S * 1e6 && p.t1 < last - 1e6)
+        .collect();
+    summary(&format!("{name}, settled"), &settled);
+    println!(
+        "    beyond 3 (gyro error or sampling): s after the phase's first window / before its last; u rad/s; parts over u: stamps, sampling, carried, gyro, noise; the rate at the samples' instants less the window mean, over u: first, last, least, greatest; the acceleration, rad/s²; samples by stamp/by instant"
+    );
+    for p in parts
+        .iter()
+        .filter(|p| p.gyro.abs() > 3.0 || p.sampling.abs() > 3.0)
+    {
+        println!(
+            "    {:>7.3} / {:>7.3}  u {:.2e}  {:+6.2} {:+6.2} {:+6.2} {:+6.2} {:+6.2}  course {:+.1} {:+.1} {:+.1} {:+.1}  accel {:+.2e}  n {}/{}",
+            (p.t0 - first) * 1e-6,
+            (last - p.t1) * 1e-6,
+            p.u,
+            p.stamps,
+            p.sampling,
+            p.carried,
+            p.gyro,
+            p.noise(),
+            p.course[0],
+            p.course[1],
+            p.course[2],
+            p.course[3],
+            p.accel,
+            p.n_stamp,
+            p.n_instant,
+        );
+    }
+}
+
+/// What `system_honesty` leaves out after a rate is reached, s.
+const SETTLE_S: f64 = 3.0;
 
 /// The physics' true rate at each traced frame's instant (`None`: not known there).
 type RealTruth = Arc<Mutex<Vec<Option<f64>>>>;
