@@ -68,8 +68,8 @@ pub enum CanEvent {
         frame: CanFrame,
         /// Receipt time: on SocketCAN the kernel's receive time stamp (SO_TIMESTAMPNS) where
         /// the kernel gives one, else the time it was read; on the memory bus the instant it was
-        /// sent (a wire delivers a frame to every node at once); on slcan the time its line was
-        /// read.
+        /// sent (a wire delivers a frame to every node at once); on slcan the time the read
+        /// that completed its line returned, on the port's thread.
         at: Instant,
     },
     /// A bus error: a SocketCAN error frame, or an slcan adapter's error or state report.

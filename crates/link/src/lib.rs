@@ -3,10 +3,12 @@
 //!
 //! - CAN, carrying [`socketcan::CanFrame`] (an [`embedded_can::Frame`]), over three
 //!   interchangeable transports: SocketCAN (`vcan0`, `can0`) through socketcan's tokio socket,
-//!   slcan (Lawicel) on a serial port or pty through tokio-serial, and an in-memory bus
+//!   slcan (Lawicel) on a serial port or pty (served by a thread of its own), and an in-memory bus
 //!   ([`MemoryBus`]) for tests and the in-process virtual bench. [`open_can`] gives a sending
 //!   half ([`CanTx`], cheap to clone) and a receiving half ([`CanRx`]).
-//! - Serial ports ([`open_serial`]).
+//! - Serial ports ([`open_serial`]), and ports served by a thread of their own
+//!   ([`open_serial_thread`]: a tty can hold the thread that reads or polls it in the kernel, so
+//!   that thread must not be a runtime's).
 //! - [`Backoff`]: the delays between attempts to reopen a link that vanished.
 //!
 //! Received frames carry the host's monotonic time of receipt.
@@ -15,11 +17,13 @@ mod backoff;
 mod can;
 mod memory;
 mod slcan;
+mod tty;
 
 pub use backoff::Backoff;
 pub use can::{CanEvent, CanLinkConfig, CanRx, CanTx, open_can};
 pub use memory::MemoryBus;
 pub use socketcan::CanFrame;
+pub use tty::{TtyPort, open_serial_thread};
 
 use std::time::Duration;
 

@@ -1,32 +1,32 @@
-//! slcan (Lawicel) on a serial port or pty: the host side of the protocol over tokio-serial.
+//! slcan (Lawicel) on a serial port or pty: the host side of the protocol, the port served by
+//! a thread of its own ([`crate::tty`]).
 
 use std::sync::Arc;
 
 use ratebench_slcan::{Bitrate, Command, Decoded, HostDecoder, Message};
 use socketcan::CanFrame;
-use tokio::io::{AsyncReadExt, AsyncWriteExt, ReadHalf, WriteHalf};
-use tokio::sync::Mutex;
 use tokio::time::Instant;
-use tokio_serial::SerialStream;
 
+use crate::tty::{Chunk, TtyReader, TtyWriter};
 use crate::{CanEvent, LinkError};
 
 /// Sending half: encodes frames as slcan transmit commands.
 #[derive(Debug, Clone)]
 pub(crate) struct SlcanTx {
-    port: Arc<Mutex<WriteHalf<SerialStream>>>,
+    port: TtyWriter,
     name: Arc<str>,
 }
 
 /// Receiving half: decodes the adapter's lines.
 pub(crate) struct SlcanRx {
-    port: ReadHalf<SerialStream>,
+    port: TtyReader,
     decoder: HostDecoder<CanFrame>,
-    buf: Box<[u8; 4096]>,
+    /// The bytes of the last read, decoded up to `start`.
+    buf: Vec<u8>,
     start: usize,
-    end: usize,
-    /// When the read that filled `buf` returned: the receipt time of every message that read
-    /// completed (not the time the caller asks for it, which lags when frames come in bursts).
+    /// When the read that gave `buf` returned (on the port's thread): the receipt time of
+    /// every message that read completed (not the time the caller asks for it, which lags
+    /// when frames come in bursts).
     read_at: Instant,
     name: Arc<str>,
     /// The set-up commands sent at open, in order (`C`, `Sn`, `O`), as text. A Lawicel
@@ -46,8 +46,7 @@ pub(crate) async fn open(
             "slcan {path}: bit rate {bitrate} bit/s is not an slcan rate: expected one of 10000, 20000, 50000, 100000, 125000, 250000, 500000, 800000, 1000000"
         ))
     })?;
-    let stream = crate::open_serial(path, baud)?;
-    let (r, mut w) = tokio::io::split(stream);
+    let (r, w) = crate::tty::open(path, baud).await?;
     let name: Arc<str> = format!("slcan:{path}").into();
     // Close (in case it was left open), set the bit rate, open. The replies (CR or BEL) reach
     // the receiver, which passes over acknowledgements and a refused `C` (the channel was
@@ -64,21 +63,20 @@ pub(crate) async fn open(
             .map_err(|e| LinkError::Config(format!("{name}: {e}")))?;
         init_text.push(String::from_utf8_lossy(&init[start..init.len() - 1]).into_owned());
     }
-    w.write_all(&init).await.map_err(|source| LinkError::Io {
+    w.write(init).map_err(|source| LinkError::Io {
         what: name.to_string(),
         source,
     })?;
     Ok((
         SlcanTx {
-            port: Arc::new(Mutex::new(w)),
+            port: w,
             name: name.clone(),
         },
         SlcanRx {
             port: r,
             decoder: HostDecoder::new(),
-            buf: Box::new([0; 4096]),
+            buf: Vec::new(),
             start: 0,
-            end: 0,
             read_at: Instant::now(),
             name,
             init: init_text,
@@ -100,8 +98,7 @@ impl SlcanTx {
                 what: self.name.to_string(),
                 message: e.to_string(),
             })?;
-        let mut port = self.port.lock().await;
-        port.write_all(&line).await.map_err(|source| LinkError::Io {
+        self.port.write(line).map_err(|source| LinkError::Io {
             what: self.name.to_string(),
             source,
         })
@@ -113,84 +110,98 @@ impl SlcanRx {
         &self.name
     }
 
+    /// Waits for the next event.
     pub(crate) async fn recv(&mut self) -> Result<CanEvent, LinkError> {
         loop {
-            while self.start < self.end {
-                let (used, out) = self.decoder.decode(&self.buf[self.start..self.end]);
-                self.start += used;
-                let at = self.read_at;
-                match out {
-                    Decoded::NeedMore => break,
-                    Decoded::Error(e) => {
-                        return Ok(CanEvent::Rejected(format!("{}: {e}", self.name)));
+            if let Some(ev) = self.decode_buffered() {
+                return Ok(ev);
+            }
+            let chunk = self.port.recv().await;
+            self.take(chunk)?;
+        }
+    }
+
+    /// A chunk of the port's thread into the buffer (`None`: the thread has ended).
+    fn take(&mut self, chunk: Option<std::io::Result<Chunk>>) -> Result<(), LinkError> {
+        match chunk {
+            Some(Ok(Chunk { bytes, at })) if !bytes.is_empty() => {
+                self.buf = bytes;
+                self.start = 0;
+                self.read_at = at;
+                Ok(())
+            }
+            Some(Err(source)) => Err(LinkError::Io {
+                what: self.name.to_string(),
+                source,
+            }),
+            _ => Err(LinkError::Closed(self.name.to_string())),
+        }
+    }
+
+    /// Decodes the buffered bytes up to the next event (the decoder keeps a partial line).
+    fn decode_buffered(&mut self) -> Option<CanEvent> {
+        while self.start < self.buf.len() {
+            let (used, out) = self.decoder.decode(&self.buf[self.start..]);
+            self.start += used;
+            let at = self.read_at;
+            match out {
+                Decoded::NeedMore => break,
+                Decoded::Error(e) => {
+                    return Some(CanEvent::Rejected(format!("{}: {e}", self.name)));
+                }
+                Decoded::Item(m) => {
+                    if let Some(ev) = self.message(m, at) {
+                        return Some(ev);
                     }
-                    Decoded::Item(m) => match m {
-                        Message::Frame { frame, .. } => return Ok(CanEvent::Frame { frame, at }),
-                        Message::Ack if self.init_replies < self.init.len() => {
-                            self.init_replies += 1
-                        }
-                        Message::Nack if self.init_replies < self.init.len() => {
-                            let cmd = &self.init[self.init_replies];
-                            self.init_replies += 1;
-                            // `C` on a channel that is already closed is refused by a Lawicel
-                            // adapter; that is the normal case, not a bus error.
-                            if cmd != "C" {
-                                return Ok(CanEvent::BusError {
-                                    frame: None,
-                                    description: format!(
-                                        "adapter refused the set-up command {cmd} (BEL)"
-                                    ),
-                                    at,
-                                });
-                            }
-                        }
-                        Message::Nack => {
-                            return Ok(CanEvent::BusError {
-                                frame: None,
-                                description: "adapter refused a command (BEL)".into(),
-                                at,
-                            });
-                        }
-                        Message::State {
-                            state,
-                            rx_errors,
-                            tx_errors,
-                        } => {
-                            return Ok(CanEvent::BusError {
-                                frame: None,
-                                description: format!(
-                                    "bus state {state:?}, rx errors {rx_errors}, tx errors {tx_errors}"
-                                ),
-                                at,
-                            });
-                        }
-                        Message::BusErrors(kinds) => {
-                            return Ok(CanEvent::BusError {
-                                frame: None,
-                                description: format!("bus errors {kinds:?}"),
-                                at,
-                            });
-                        }
-                        // Acknowledgements and replies to queries carry no bus traffic.
-                        _ => {}
-                    },
                 }
             }
-            self.start = 0;
-            self.end = 0;
-            let n = self
-                .port
-                .read(&mut self.buf[..])
-                .await
-                .map_err(|source| LinkError::Io {
-                    what: self.name.to_string(),
-                    source,
-                })?;
-            self.read_at = Instant::now();
-            if n == 0 {
-                return Err(LinkError::Closed(self.name.to_string()));
+        }
+        self.start = self.buf.len();
+        None
+    }
+
+    /// The event of one adapter message, if it is one.
+    fn message(&mut self, m: Message<CanFrame>, at: Instant) -> Option<CanEvent> {
+        match m {
+            Message::Frame { frame, .. } => Some(CanEvent::Frame { frame, at }),
+            Message::Ack if self.init_replies < self.init.len() => {
+                self.init_replies += 1;
+                None
             }
-            self.end = n;
+            Message::Nack if self.init_replies < self.init.len() => {
+                let cmd = &self.init[self.init_replies];
+                self.init_replies += 1;
+                // `C` on a channel that is already closed is refused by a Lawicel adapter;
+                // that is the normal case, not a bus error.
+                (cmd != "C").then(|| CanEvent::BusError {
+                    frame: None,
+                    description: format!("adapter refused the set-up command {cmd} (BEL)"),
+                    at,
+                })
+            }
+            Message::Nack => Some(CanEvent::BusError {
+                frame: None,
+                description: "adapter refused a command (BEL)".into(),
+                at,
+            }),
+            Message::State {
+                state,
+                rx_errors,
+                tx_errors,
+            } => Some(CanEvent::BusError {
+                frame: None,
+                description: format!(
+                    "bus state {state:?}, rx errors {rx_errors}, tx errors {tx_errors}"
+                ),
+                at,
+            }),
+            Message::BusErrors(kinds) => Some(CanEvent::BusError {
+                frame: None,
+                description: format!("bus errors {kinds:?}"),
+                at,
+            }),
+            // Acknowledgements and replies to queries carry no bus traffic.
+            _ => None,
         }
     }
 }

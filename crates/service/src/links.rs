@@ -55,7 +55,7 @@ pub trait CanOpener: Send + Sync + 'static {
     fn describe(&self) -> String;
 }
 
-/// A serial port by path and baud rate, through tokio-serial.
+/// A serial port by path and baud rate, through tokio-serial on a thread of its own.
 #[derive(Debug, Clone)]
 pub(crate) struct SerialPort {
     /// Device path.
@@ -67,7 +67,9 @@ pub(crate) struct SerialPort {
 impl SerialOpener for SerialPort {
     fn open(&self) -> BoxFuture<'_, Result<SerialStream, LinkError>> {
         Box::pin(async move {
-            let s = ratebench_link::open_serial(&self.path, self.baud)?;
+            // Read and written on a thread of its own: a tty can hold the thread that reads
+            // or polls it in the kernel, and the runtime's other tasks must go on meanwhile.
+            let s = ratebench_link::open_serial_thread(&self.path, self.baud).await?;
             Ok(Box::new(s) as SerialStream)
         })
     }
