@@ -37,7 +37,6 @@
 //! and EMCY 0x0000 when one is gone. The drive's fault stays (and with it its code in 0x603F
 //! and the register) until the master resets it.
 
-use std::future::Future as _;
 use std::time::{Duration, Instant};
 
 use embedded_can::Frame as _;
@@ -746,32 +745,22 @@ impl Node {
 /// `Some(true)` if none is left, `Some(false)` if the cap left some, `None` if the link is gone.
 /// A task held up finds its frames queued; each is judged at its receipt, and only once none is
 /// left may the present judge the master (a real drive hears them as they come).
-async fn drain(node: &mut Node, rx: &mut CanRx) -> Option<bool> {
-    // Unconstrained: the runtime's cooperative budget would make a ready frame look absent.
-    tokio::task::unconstrained(async {
-        for _ in 0..DRAIN_MAX {
-            let ready = {
-                let mut next = std::pin::pin!(rx.recv());
-                std::future::poll_fn(|cx| {
-                    std::task::Poll::Ready(match next.as_mut().poll(cx) {
-                        std::task::Poll::Ready(ev) => Some(ev),
-                        std::task::Poll::Pending => None,
-                    })
-                })
-                .await
-            };
-            match ready {
-                Some(ev) => {
-                    if !node.take_event(ev) {
-                        return None;
-                    }
+fn drain(node: &mut Node, rx: &mut CanRx) -> Option<bool> {
+    for _ in 0..DRAIN_MAX {
+        match rx.try_recv() {
+            Ok(Some(ev)) => {
+                if !node.take_event(Ok(ev)) {
+                    return None;
                 }
-                None => return Some(true),
+            }
+            Ok(None) => return Some(true),
+            Err(e) => {
+                node.take_event(Err(e));
+                return None;
             }
         }
-        Some(false)
-    })
-    .await
+    }
+    Some(false)
 }
 
 /// Runs a node until `shutdown` turns true or its link closes.
@@ -791,7 +780,7 @@ pub(crate) async fn run(mut node: Node, mut rx: CanRx, mut shutdown: watch::Rece
             ev = rx.recv() => if !node.take_event(ev) {
                 break;
             },
-            _ = tick.tick() => match drain(&mut node, &mut rx).await {
+            _ = tick.tick() => match drain(&mut node, &mut rx) {
                 Some(caught_up) => node.poll(caught_up),
                 None => break,
             },

@@ -225,6 +225,53 @@ impl CanRx {
     }
 }
 
+impl CanRx {
+    /// The next event if one is already there, without waiting: `Ok(None)` when there is none.
+    /// An error means the link is gone, as for [`CanRx::recv`].
+    ///
+    /// On the memory bus, a frame is there once it was sent; on slcan, once the port's thread
+    /// has read its line (both are queues read directly). On SocketCAN, once the socket is
+    /// readable as the runtime's reactor last saw it (the reactor runs the timers in the same
+    /// turn, so a task woken by a timer sees every frame that came before the timer fired);
+    /// the frame keeps its kernel time stamp, and the read does not wait. Never held back by
+    /// the runtime's cooperative budget: a task that drains its queue must not take a frame
+    /// that is there for one that is not.
+    pub fn try_recv(&mut self) -> Result<Option<CanEvent>, LinkError> {
+        match &mut self.0 {
+            RxInner::Memory { id, rx, name } => loop {
+                match rx.try_recv() {
+                    Ok(f) if f.from == *id => continue,
+                    Ok(f) => {
+                        return Ok(Some(CanEvent::Frame {
+                            frame: f.frame,
+                            at: f.at,
+                        }));
+                    }
+                    Err(broadcast::error::TryRecvError::Empty) => return Ok(None),
+                    Err(broadcast::error::TryRecvError::Lagged(n)) => {
+                        return Ok(Some(CanEvent::Lost(n)));
+                    }
+                    Err(broadcast::error::TryRecvError::Closed) => {
+                        return Err(LinkError::Closed(name.to_string()));
+                    }
+                }
+            },
+            RxInner::Slcan(s) => s.try_recv(),
+            RxInner::Socket(..) => {
+                // One poll of `recv`, which is cancel safe (a read that is not ready takes
+                // nothing). The waker does nothing: the future is dropped at once, and its
+                // registration with the reactor with it.
+                let mut next = std::pin::pin!(tokio::task::coop::unconstrained(self.recv()));
+                let mut cx = std::task::Context::from_waker(std::task::Waker::noop());
+                match std::future::Future::poll(next.as_mut(), &mut cx) {
+                    std::task::Poll::Ready(ev) => ev.map(Some),
+                    std::task::Poll::Pending => Ok(None),
+                }
+            }
+        }
+    }
+}
+
 /// The host instant of a kernel receive time stamp `stamp` (wall clock), given the wall clock
 /// `now_wall` and the monotonic clock `now` read together: `now` less the stamp's age. `None`
 /// for a stamp in the future or more than 10 s old (the wall clock was stepped): the frame then
@@ -380,5 +427,49 @@ mod tests {
             CanEvent::Frame { frame: f, .. } => assert_eq!(f.data(), &[6]),
             other => panic!("{other:?}"),
         }
+    }
+
+    /// `try_recv` on the memory bus: nothing before a frame is sent, the frame once it is (with
+    /// its instant of sending), never the port's own frames, the loss of a receiver that fell
+    /// behind, and an error once every port and the bus are gone.
+    #[tokio::test]
+    async fn memory_try_recv_takes_what_is_there_and_never_waits() {
+        let bus = MemoryBus::new("t", 4);
+        let (a_tx, mut a_rx) = bus.open();
+        let (b_tx, mut b_rx) = bus.open();
+        assert_eq!(b_rx.try_recv().unwrap(), None);
+        let before = Instant::now();
+        a_tx.send(frame(0x181, &[7, 8])).await.unwrap();
+        match b_rx.try_recv().unwrap() {
+            Some(CanEvent::Frame { frame: f, at }) => {
+                assert_eq!(f, frame(0x181, &[7, 8]));
+                assert!(at >= before && at <= Instant::now());
+            }
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(b_rx.try_recv().unwrap(), None);
+        // `a` hears none of its own frame, then b's.
+        assert_eq!(a_rx.try_recv().unwrap(), None);
+        b_tx.send(frame(0x701, &[5])).await.unwrap();
+        match a_rx.try_recv().unwrap() {
+            Some(CanEvent::Frame { frame: f, .. }) => assert_eq!(f, frame(0x701, &[5])),
+            other => panic!("{other:?}"),
+        }
+        // Ten frames into a queue of four: six lost, then the last four in order.
+        let mut mon = bus.monitor();
+        for i in 0..10u8 {
+            a_tx.send(frame(0x100, &[i])).await.unwrap();
+        }
+        assert_eq!(mon.try_recv().unwrap(), Some(CanEvent::Lost(6)));
+        for i in 6..10u8 {
+            match mon.try_recv().unwrap() {
+                Some(CanEvent::Frame { frame: f, .. }) => assert_eq!(f.data(), &[i]),
+                other => panic!("{other:?}"),
+            }
+        }
+        assert_eq!(mon.try_recv().unwrap(), None);
+        drop((a_tx, b_tx, bus));
+        let err = mon.try_recv().unwrap_err().to_string();
+        assert!(err.contains("mem:t#3") && err.contains("closed"), "{err}");
     }
 }

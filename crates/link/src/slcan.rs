@@ -121,6 +121,20 @@ impl SlcanRx {
         }
     }
 
+    /// The next event if the bytes already read complete one, without waiting.
+    pub(crate) fn try_recv(&mut self) -> Result<Option<CanEvent>, LinkError> {
+        loop {
+            if let Some(ev) = self.decode_buffered() {
+                return Ok(Some(ev));
+            }
+            match self.port.try_recv() {
+                Ok(None) => return Ok(None),
+                Ok(Some(chunk)) => self.take(Some(chunk))?,
+                Err(()) => self.take(None)?,
+            }
+        }
+    }
+
     /// A chunk of the port's thread into the buffer (`None`: the thread has ended).
     fn take(&mut self, chunk: Option<std::io::Result<Chunk>>) -> Result<(), LinkError> {
         match chunk {
@@ -299,6 +313,52 @@ mod tests {
         match rx.recv().await.unwrap() {
             CanEvent::BusError { description, .. } => {
                 assert!(description.contains("set-up command O "), "{description}")
+            }
+            other => panic!("{other:?}"),
+        }
+        drop(host_end);
+    }
+
+    /// `try_recv` over a pty: nothing before the adapter sends, then its frames once the port's
+    /// thread has read them, and nothing after them; `recv` goes on as before.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn slcan_try_recv_takes_what_the_adapter_sent_and_never_waits() {
+        let (mut adapter, host_end) = serialport::TTYPort::pair().unwrap();
+        let config = CanLinkConfig::Slcan {
+            path: host_end.name().unwrap(),
+            bitrate: 500_000,
+            baud: 115_200,
+        };
+        let (_tx, mut rx) = open_can(&config).await.unwrap();
+        let started = std::time::Instant::now();
+        assert_eq!(rx.try_recv().unwrap(), None);
+        assert!(started.elapsed() < Duration::from_millis(50));
+        // Acknowledgements of `C`, `S6`, `O`, then two frames in one write.
+        adapter
+            .write_all(b"\r\r\rt18131122331234\rt2820\r")
+            .unwrap();
+        let mut got = Vec::new();
+        let deadline = std::time::Instant::now() + Duration::from_secs(2);
+        while got.len() < 2 && std::time::Instant::now() < deadline {
+            match rx.try_recv().unwrap() {
+                Some(CanEvent::Frame { frame, .. }) => got.push(frame),
+                Some(other) => panic!("{other:?}"),
+                None => tokio::time::sleep(Duration::from_millis(1)).await,
+            }
+        }
+        assert_eq!(got.len(), 2, "{got:?}");
+        assert_eq!(got[0].id(), StandardId::new(0x181).unwrap().into());
+        assert_eq!(got[0].data(), &[0x11, 0x22, 0x33]);
+        assert_eq!(got[1].id(), StandardId::new(0x282).unwrap().into());
+        assert!(got[1].data().is_empty());
+        assert_eq!(rx.try_recv().unwrap(), None);
+        // A later line comes through `recv` as before: `try_recv` left the port's waker alone.
+        adapter.write_all(b"t701110\r").unwrap();
+        let next = tokio::time::timeout(Duration::from_secs(2), rx.recv()).await;
+        match next {
+            Ok(Ok(CanEvent::Frame { frame, .. })) => {
+                assert_eq!(frame.id(), StandardId::new(0x701).unwrap().into());
+                assert_eq!(frame.data(), &[0x10]);
             }
             other => panic!("{other:?}"),
         }

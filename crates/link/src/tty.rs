@@ -189,6 +189,16 @@ impl TtyReader {
     pub(crate) async fn recv(&mut self) -> Option<io::Result<Chunk>> {
         self.chunks.recv().await
     }
+
+    /// The next chunk if one is there, without waiting: `Ok(None)` when there is none,
+    /// `Err(())` when the thread has ended.
+    pub(crate) fn try_recv(&mut self) -> Result<Option<io::Result<Chunk>>, ()> {
+        match self.chunks.try_recv() {
+            Ok(c) => Ok(Some(c)),
+            Err(mpsc::error::TryRecvError::Empty) => Ok(None),
+            Err(mpsc::error::TryRecvError::Disconnected) => Err(()),
+        }
+    }
 }
 
 impl AsyncRead for TtyReader {
