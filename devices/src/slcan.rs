@@ -8,6 +8,9 @@
 //! acknowledgements carry no bus traffic): dropped, damaged (a hex digit replaced, so the line
 //! does not parse) or preceded by a garbage line (`!` and random bytes, one line).
 //!
+//! The adapters' tasks run on a runtime of their own (`virtual-slcan`): a read of a pty can
+//! hold its thread in the kernel (see [`adapter_runtime`]).
+//!
 //! The adapter reads the host's side of the pty as soon as it is readable (a thread of its own
 //! waits in `poll(2)` on a duplicate of the master and wakes the adapter's task), so a SYNC
 //! goes on the bus, and the nodes latch their readings, right after the host wrote it; frames
@@ -305,8 +308,37 @@ pub(crate) fn spawn(
         epoch: Instant::now(),
         out: Vec::with_capacity(256),
     };
-    let task = tokio::spawn(run(bridge, fd, link, bus, shutdown));
+    let task = match adapter_runtime() {
+        Some(rt) => rt.spawn(run(bridge, fd, link, bus, shutdown)),
+        None => tokio::spawn(run(bridge, fd, link, bus, shutdown)),
+    };
     Ok(SlcanTask { task, link: path })
+}
+
+/// The runtime the adapters' tasks run on: a thread of its own (`virtual-slcan`), not the
+/// caller's. A read of the pty that finds no input can hold its thread in the kernel for as
+/// long as the tty's flip-buffer work waits for a CPU (seconds, on a loaded host): on the
+/// caller's runtime that held up every task on it, the service's and the nodes'. `None` (the
+/// caller's runtime then) if the thread cannot be started.
+fn adapter_runtime() -> Option<&'static tokio::runtime::Handle> {
+    static RUNTIME: std::sync::OnceLock<Option<tokio::runtime::Handle>> =
+        std::sync::OnceLock::new();
+    RUNTIME
+        .get_or_init(|| {
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .map_err(|e| tracing::warn!(device = "slcan", "no runtime of its own: {e}"))
+                .ok()?;
+            let handle = rt.handle().clone();
+            std::thread::Builder::new()
+                .name("virtual-slcan".into())
+                .spawn(move || rt.block_on(std::future::pending::<()>()))
+                .map_err(|e| tracing::warn!(device = "slcan", "no thread of its own: {e}"))
+                .ok()?;
+            Some(handle)
+        })
+        .as_ref()
 }
 
 /// A second slcan adapter on the bench's bus, for a third-party host (python-can's `slcan`
