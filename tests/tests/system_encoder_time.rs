@@ -368,6 +368,43 @@ struct Tpdo {
 /// A TPDO's stamp, the TPDO, and the learned law's shift (µs) and u (s) for it.
 type Decided = (Stamp, Tpdo, Option<(u64, f64)>);
 
+/// Writes, for the analysis of the learned law off line, one CSV row per SYNC-stamped encoder
+/// TPDO matched to its latch (µs, rad, rad/s): its SYNC stamp, excess, receipt, the angle its
+/// TPDO carries, its latch − stamp delay, the true angle and rate at the latch, whether it was
+/// latched on the SYNC it was stamped with, and the learned law's shift and u (µs).
+fn dump_tpdos(
+    path: &Path,
+    decided: &[Decided],
+    sent: &[u64],
+    us: &dyn Fn(Instant) -> i64,
+    upr: u32,
+) {
+    let mut out = String::from(
+        "sync_us,excess_us,rx_us,angle_rad,delay_us,theta_rad,omega_rad_s,own_sync,shift_us,u_us\n",
+    );
+    for (s, t, learned) in decided {
+        let (Stamp::Sync { t_us, excess_us }, Some(l), Some((shift, u))) = (s, t.latch, learned)
+        else {
+            continue;
+        };
+        let l_us = us(l.at);
+        let k = sent.partition_point(|s| (*s as i64) <= l_us);
+        let own = k.checked_sub(1).map(|i| sent[i]) == Some(*t_us);
+        let angle = ratebench_canopen::cia406::position_to_angle(i64::from(t.position), upr);
+        out.push_str(&format!(
+            "{t_us},{excess_us},{},{angle:.12e},{},{:.12e},{:.12e},{},{shift},{:.3}\n",
+            t.rx_us,
+            l_us - *t_us as i64,
+            l.theta.unwrap_or(f64::NAN),
+            l.omega.unwrap_or(f64::NAN),
+            u8::from(own),
+            u * 1e6,
+        ));
+    }
+    std::fs::write(path, out).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    println!("dumped the TPDOs to {}", path.display());
+}
+
 #[ignore = "a measurement (~1 min in real time): run with --ignored --nocapture"]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn encoder_stamps_against_the_latch_instants() {
@@ -528,6 +565,11 @@ async fn encoder_stamps_against_the_latch_instants() {
                 },
                 learned,
             ));
+        }
+        if margin == Some(1000)
+            && let Some(path) = std::env::var_os("RATEBENCH_ENCODER_TIME_DUMP")
+        {
+            dump_tpdos(Path::new(&path), &decided, &sent, &us, upr);
         }
         if let Some((law, counts)) = clock.time_law() {
             println!(
