@@ -32,10 +32,12 @@
 //! keeps about the parametric spread, and one with many its own.
 //!
 //! Pooled: the blocks' statistics (the `a` precisions and precision-weighted estimates, the
-//! variance regression's normal equations, the bins' sums) are summed with an exponential forgetting of
-//! `1 − 1/`[`MEMORY`] per sample, in stamp order, plus a prior that does not fade: the round-trip
-//! model's constants and the channel's `time_jitter_s`, worth [`PRIOR_SAMPLES`] noise-free
-//! samples ([`LatchPrior`]).
+//! variance regression's normal equations, the bins' sums) are summed with an exponential
+//! forgetting of `1 − 1/`[`MEMORY`] per sample, in stamp order, plus a prior that does not
+//! fade: the round-trip model's constants and the channel's `time_jitter_s` ([`LatchPrior`]),
+//! worth [`PRIOR_SAMPLES`] noise-free samples for `a` and [`VAR_PRIOR_SAMPLES`] for the
+//! variance, which it holds as a prior on the variance's log (a scale: it pulls by the ratio of
+//! its variance to the law's, not by their difference).
 //!
 //! Robust: a block whose misfit under the current law (`χ²/dof` of the second fit) exceeds
 //! [`MISFIT`] — a step in the rate, an absurd angle — is dropped and counted, unless it is the
@@ -68,6 +70,12 @@ pub const MEMORY: f64 = 4096.0;
 /// The prior's weight: that of this many samples with no angle noise (about two blocks at
 /// 100 °/s for `a`).
 pub const PRIOR_SAMPLES: f64 = 64.0;
+
+/// The variance prior's weight: that of this many samples with no angle noise, at each of its
+/// two excesses (`s²` at 0, `s² + k²e²` at 400 µs). Few: the prior sets the law
+/// before the first blocks and keeps the regression defined where the samples' excesses do not
+/// tell `s` from `k`; more would hold a host far from the prior off its own spread.
+pub const VAR_PRIOR_SAMPLES: f64 = 16.0;
 
 /// The excess at which the prior's pseudo-samples for `a` sit, µs (a typical one).
 const PRIOR_EXCESS_A_US: f64 = 100.0;
@@ -393,12 +401,15 @@ impl LatchLearner {
     }
 
     /// The prior's statistics: `a`'s precision, and the variance regression's normal
-    /// equations, from [`PRIOR_SAMPLES`] noise-free pseudo-samples at excess
-    /// `PRIOR_EXCESS_A_US` for `a`, and at excess 0 and `PRIOR_EXCESS_K_US` each for `s`,
-    /// `k`. Their values are the prior's, their weights those of samples under the current
-    /// law: so the prior counts as that many samples whatever the host's jitter (weighed by
-    /// the prior's own variance, a prior of 80 µs would count 95 times more than a sample of
-    /// a host at 250 µs).
+    /// equations. For `a`, [`PRIOR_SAMPLES`] noise-free pseudo-samples at excess
+    /// `PRIOR_EXCESS_A_US`. For `s`, `k`, [`VAR_PRIOR_SAMPLES`] each at excess 0 and
+    /// `PRIOR_EXCESS_K_US`, a prior on the log of the variance there (a scale), linearised at
+    /// the current law `v`: a pseudo-sample of value `v·(1 + ln(z_p/v))` (`z_p` the prior's
+    /// variance) and weight `1/(2v²)`, a sample's under the law (`ln z` of one sample has a
+    /// variance of about 2). So the prior counts as that many samples whatever the host's
+    /// jitter, and pulls by the log of the ratio of its variance to the law's, not by their
+    /// difference: taken as values of `z`, a prior 20 times a quiet host's variance and worth
+    /// 64 of its 2500 samples would move `s²` by half.
     fn prior_stats(&self) -> (f64, [f64; 3], [f64; 2]) {
         let p = self.prior;
         let law = self.law;
@@ -407,14 +418,15 @@ impl LatchLearner {
         let ea2 = PRIOR_EXCESS_A_US * PRIOR_EXCESS_A_US;
         let pa = PRIOR_SAMPLES * ea2 / (ls2 + lk2 * ea2);
         let ek2 = PRIOR_EXCESS_K_US * PRIOR_EXCESS_K_US;
-        let zk = s2 + k2 * ek2;
         let vk = ls2 + lk2 * ek2;
-        let q0 = PRIOR_SAMPLES / (2.0 * ls2 * ls2);
-        let qk = PRIOR_SAMPLES / (2.0 * vk * vk);
+        let toward = |zp: f64, v: f64| v * (1.0 + (zp / v).ln());
+        let (z0, zk) = (toward(s2, ls2), toward(s2 + k2 * ek2, vk));
+        let q0 = VAR_PRIOR_SAMPLES / (2.0 * ls2 * ls2);
+        let qk = VAR_PRIOR_SAMPLES / (2.0 * vk * vk);
         (
             pa,
             [q0 + qk, qk * ek2, qk * ek2 * ek2],
-            [q0 * s2 + qk * zk, qk * zk * ek2],
+            [q0 * z0 + qk * zk, qk * zk * ek2],
         )
     }
 

@@ -301,6 +301,28 @@ fn require_tools() -> bool {
     std::env::var("RATEBENCH_REQUIRE_TOOLS").is_ok_and(|v| v == "1")
 }
 
+/// Whether numpy and scipy are there for the oracle: else the notice (`SKIPPED: ...`, which
+/// the calling test's name leads in the thread's name), or a panic with
+/// `RATEBENCH_REQUIRE_TOOLS=1`.
+fn scipy() -> bool {
+    let ok = std::process::Command::new("python3")
+        .args(["-c", "import numpy, scipy"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !ok {
+        let test = std::thread::current().name().unwrap_or("latch").to_string();
+        if require_tools() {
+            panic!(
+                "{test}: numpy/scipy not installed (python3 -m pip install \"scipy<1.19\") and RATEBENCH_REQUIRE_TOOLS=1"
+            );
+        }
+        eprintln!(
+            "SKIPPED: {test}: numpy/scipy not installed (python3 -m pip install \"scipy<1.19\")"
+        );
+    }
+    ok
+}
+
 /// The Python oracle: maximum likelihood of the same model on the same samples: `a`, `s`, `k`
 /// under the parametric law, then each bin's scale with those held (the bins' edges given).
 const ORACLE: &str = r#"
@@ -428,19 +450,7 @@ fn bins_agree(law: &TimeLaw, s: &[(u64, u64, f64)], v: &[f64], tol: f64) {
 /// times too wide, moves it by about 16 %; scipy's has no prior).
 #[test]
 fn the_learner_agrees_with_scipys_maximum_likelihood() {
-    let ok = std::process::Command::new("python3")
-        .args(["-c", "import numpy, scipy"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !ok {
-        if require_tools() {
-            panic!(
-                "numpy/scipy not installed (python3 -m pip install \"scipy<1.19\") and RATEBENCH_REQUIRE_TOOLS=1"
-            );
-        }
-        eprintln!(
-            "SKIPPED: the_learner_agrees_with_scipys_maximum_likelihood: numpy/scipy not installed (python3 -m pip install \"scipy<1.19\")"
-        );
+    if !scipy() {
         return;
     }
     let w = 10f64.to_radians();
@@ -463,4 +473,87 @@ fn the_learner_agrees_with_scipys_maximum_likelihood() {
         .collect();
     let l = learn(&tail);
     bins_agree(&l.law(), &tail, &oracle(&tail), 0.2);
+}
+
+/// A quiet host, far below the prior (`s` 15 µs, `k` 0.05, against 80 µs and 0.27: 28 and,
+/// at 400 µs of excess, 17 times the variance): the learner finds its law, `s` within 10 %
+/// and `k` within 0.03, and agrees with scipy's maximum likelihood (no prior) on `s` within
+/// 6 %. A prior taken as 64 samples of its variances held `s` at 19 µs and `k` at 0.11 here.
+#[test]
+fn the_prior_does_not_hold_a_quiet_host_off_its_spread() {
+    let quiet = Truth {
+        s_us: 15.0,
+        k: 0.05,
+        ..TRUTH
+    };
+    let w = 100f64.to_radians();
+    let s = stream(12_288, 31, |_| quiet, move |t| 0.5 + w * t);
+    let law = learn(&s).law();
+    eprintln!("learned {law:?}");
+    assert!((law.s_us / quiet.s_us - 1.0).abs() < 0.10, "{law:?}");
+    assert!((law.k - quiet.k).abs() < 0.03, "{law:?}");
+    if !scipy() {
+        return;
+    }
+    let v = oracle(&s);
+    eprintln!("scipy a {:.4} s {:.2} µs k {:.4}", v[0], v[1], v[2]);
+    assert!((law.s_us / v[1] - 1.0).abs() < 0.06, "{law:?} {v:?}");
+}
+
+/// Replays a dump of live encoder TPDOs (`system_encoder_time` with
+/// `RATEBENCH_ENCODER_TIME_DUMP`: SYNC stamp, excess, angle, the true latch delay) through the
+/// learner, in their order, and prints per rate what the u it gives each TPDO (before the TPDO
+/// teaches it) makes of the true delays: RMS(z) and coverage per TPDO and of successive
+/// differences. A measurement, not a check: run with `RATEBENCH_LATCH_DUMP=<csv> cargo test
+/// -p ratebench-service latch::tests::replay_a_dump -- --ignored --nocapture`.
+#[ignore = "a measurement on a dump named by RATEBENCH_LATCH_DUMP"]
+#[test]
+fn replay_a_dump() {
+    let Some(path) = std::env::var_os("RATEBENCH_LATCH_DUMP") else {
+        return;
+    };
+    let text = std::fs::read_to_string(&path).unwrap();
+    let mut l = LatchLearner::new(LatchPrior {
+        shift: 0.35,
+        jitter_us: 80.0,
+        spread: 0.27,
+        sigma_rad: 1.5e-6,
+    });
+    // (rate, delay − shift, u) per TPDO.
+    let mut rows: Vec<(f64, f64, f64, bool)> = Vec::new();
+    for line in text.lines().skip(1) {
+        let f: Vec<f64> = line.split(',').map(|x| x.parse().unwrap()).collect();
+        let (t, e, angle, delay, omega, own) = (f[0] as u64, f[1] as u64, f[3], f[4], f[6], f[7]);
+        let (shift, u) = l.law().time(e, 2000);
+        l.push(t, e, angle);
+        rows.push((omega, delay - shift as f64, u * 1e6, own == 1.0));
+    }
+    eprintln!("law {:?} {:?}", l.law(), l.counts());
+    for level in [1.0f64, 10.0, 100.0] {
+        let w = level.to_radians();
+        let r: Vec<&(f64, f64, f64, bool)> = rows
+            .iter()
+            .filter(|r| (r.0 - w).abs() < 0.1 * w && r.3)
+            .collect();
+        let m = r.iter().map(|r| r.1).sum::<f64>() / r.len() as f64;
+        let z: Vec<f64> = r.iter().map(|r| (r.1 - m) / r.2).collect();
+        let d: Vec<f64> = r
+            .windows(2)
+            .map(|p| (p[1].1 - p[0].1) / p[0].2.hypot(p[1].2))
+            .collect();
+        let rc = |z: &[f64]| {
+            let n = z.len() as f64;
+            (
+                (z.iter().map(|v| v * v).sum::<f64>() / n).sqrt(),
+                z.iter().filter(|v| v.abs() <= 1.96).count() as f64 / n,
+            )
+        };
+        eprintln!(
+            "{level} °/s: n {} z {:.2?} differences {:.2?} mean u {:.1}",
+            r.len(),
+            rc(&z),
+            rc(&d),
+            r.iter().map(|r| r.2).sum::<f64>() / r.len() as f64
+        );
+    }
 }
