@@ -430,7 +430,12 @@ fn the_split_check_passes_an_honest_run_and_fails_a_dishonest_one() {
 /// is wider than the stamps' errors (RMS(z) per TPDO 0.58-0.72 at 10 and 100 °/s, and of
 /// successive differences 0.52-0.63), where with one `yes` the errors drift (lag-1
 /// correlation 0.5: per TPDO 1.13-1.32, successive differences 0.79-0.92), and a rate over
-/// the 2-3 TPDOs of a 10 ms window sees the differences. Ignored: it misses at some loads
+/// the 2-3 TPDOs of a 10 ms window sees the differences. The law's prior, then 64 samples of
+/// its variances, held it wide; with a prior on the variance's log (`docs/config.md`) the
+/// encoder rows were 1.03/0.944, 0.95/0.956, 0.97/0.958, 0.92/0.954 (load 4.2-6.7, every row
+/// passed) and 1.03/0.940, 0.94/0.955, 0.98/0.945, 0.99/0.936 (load 4.9-6.3, the gyro missed
+/// at 10 °/s), with one `yes` (load 8.3-8.5) 1.02/0.938, 0.93/0.967, 0.92/0.966,
+/// 0.93/0.940 (the gyro missed, and an EMCY quick-stopped the run). Ignored: it misses at some loads
 /// (that 10 °/s row), at load 5-9 the virtual drive's EMCY often quick-stops the run, and the
 /// gyro row, which does not use the CAN stamps, misses in some runs.
 #[ignore = "~105 s, load-sensitive, and not yet passing at every load (issue 14): see the doc"]
