@@ -129,37 +129,60 @@ impl Screen {
         if self.outlier_sigmas.is_nan() || self.outlier_sigmas <= 0.0 || n < SPIKE_MIN_SAMPLES {
             return;
         }
-        // ê of the interior samples, with its standard deviation in units of σ.
-        let mut e = vec![0.0; n];
-        let mut g = vec![1.0; n];
-        for i in 1..n - 1 {
+        // ê of interior sample i, and its standard deviation in units of σ (both from the
+        // samples alone, so recomputed where needed rather than stored: most samples need ê
+        // once and none of the rest).
+        let e = |i: usize| {
             let (h, w) = interpolation(t[i - 1], t[i], t[i + 1]);
-            e[i] = y[i] - (h * y[i - 1] + w * y[i + 1]);
-            g[i] = (1.0 + h * h + w * w).sqrt();
-        }
+            y[i] - (h * y[i - 1] + w * y[i + 1])
+        };
+        let g = |i: usize| {
+            let (h, w) = interpolation(t[i - 1], t[i], t[i + 1]);
+            (1.0 + h * h + w * w).sqrt()
+        };
         let sigma = match self.sigma {
             Some(s) => s,
             None => {
                 if n < 8 {
                     return;
                 }
-                let mut a: Vec<f64> = (1..n - 1).map(|i| (e[i] / g[i]).abs()).collect();
+                let mut a: Vec<f64> = (1..n - 1).map(|i| (e(i) / g(i)).abs()).collect();
                 let mid = a.len() / 2;
                 let (_, m, _) = a.select_nth_unstable_by(mid, f64::total_cmp);
                 // Median |N(0, 1)| is 0.6745.
                 *m / 0.6745
             }
         };
-        let limit = |i: usize| self.outlier_sigmas * sigma * g[i] + 2.0 * self.extra;
-        let opposite = |i: usize, j: usize| e[j] * e[i].signum() < -0.25 * e[i].abs();
-        let drop: Vec<usize> = (1..n - 1)
+        let ks = self.outlier_sigmas * sigma;
+        let limit = |i: usize| ks * g(i) + 2.0 * self.extra;
+        // The bound at g = 1, which no g (≥ 1) lowers when `ks ≥ 0`: a sample within it is
+        // within its own bound, and its g is not needed.
+        let floor = ks + 2.0 * self.extra;
+        let opposite = |ei: f64, j: usize| e(j) * ei.signum() < -0.25 * ei.abs();
+        let mut drop: Vec<usize> = Vec::new();
+        for i in 1..n - 1 {
+            // With the times in order, the line's weights lie in [0, 1], and `|ê|` is at most
+            // the larger distance to a neighbour (plus the rounding of ê, far below the
+            // margin): a sample within the bound so is not a spike, told without ê's division.
+            let (a, b, c) = (y[i - 1], y[i], y[i + 1]);
+            if ks >= 0.0 && t[i - 1] <= t[i] && t[i] <= t[i + 1] {
+                let m = (b - a).abs().max((b - c).abs());
+                if m + 1e-12 * (m + a.abs() + b.abs() + c.abs()) < floor {
+                    continue;
+                }
+            }
+            let ei = e(i);
             // The bound first: most samples are within it, and the flank test is then skipped.
-            .filter(|&i| {
-                e[i].abs() > limit(i)
-                    && (i == 1 || opposite(i, i - 1))
-                    && (i == n - 2 || opposite(i, i + 1))
-            })
-            .collect();
+            if ks >= 0.0 && ei.abs().partial_cmp(&floor) != Some(std::cmp::Ordering::Greater) {
+                continue;
+            }
+            if ei.abs() > limit(i)
+                && (i == 1 || opposite(ei, i - 1))
+                && (i == n - 2 || opposite(ei, i + 1))
+            {
+                drop.push(i);
+            }
+        }
         // The edges: ê against the line through the two samples inside.
         let edges: &[(usize, usize, usize)] = if self.edges {
             &[(0, 1, 2), (n - 1, n - 2, n - 3)]
@@ -174,7 +197,7 @@ impl Screen {
             let ei = y[i] - (h * y[j] + w * y[k]);
             let gi = (1.0 + h * h + w * w).sqrt();
             let lim = self.outlier_sigmas * sigma * gi + 2.0 * self.extra;
-            if ei.abs() > lim && e[j] * ei.signum() < -0.25 * ei.abs() {
+            if ei.abs() > lim && e(j) * ei.signum() < -0.25 * ei.abs() {
                 let z = ei / (sigma * gi);
                 let worse = out.edge_suspect.is_none_or(|p| z.abs() > p.abs());
                 if worse {
@@ -290,6 +313,64 @@ mod tests {
         assert_eq!((out.spikes, out.stuck, out.edge_suspect), (1, 0, None));
         assert_eq!(y.len(), n - 1);
         assert!(!t.contains(&0.020));
+    }
+
+    /// The spike rule stated plainly (every interior ê and its bound, the flanks), against the
+    /// screen's, which skips samples close to both neighbours: the same samples refused, on
+    /// noise with spikes of 6 to 10 σ (either side of the 8 σ bound), uneven times included.
+    #[test]
+    fn the_screen_refuses_the_spikes_the_plain_rule_does() {
+        let plain = |t: &[f64], y: &[f64], s: f64| -> Vec<f64> {
+            let n = y.len();
+            let e: Vec<f64> = (0..n)
+                .map(|i| {
+                    if i == 0 || i == n - 1 {
+                        return 0.0;
+                    }
+                    let w = (t[i] - t[i - 1]) / (t[i + 1] - t[i - 1]);
+                    y[i] - ((1.0 - w) * y[i - 1] + w * y[i + 1])
+                })
+                .collect();
+            let opposite = |i: usize, j: usize| e[j] * e[i].signum() < -0.25 * e[i].abs();
+            (1..n - 1)
+                .filter(|&i| {
+                    let w = (t[i] - t[i - 1]) / (t[i + 1] - t[i - 1]);
+                    let g = (1.0 + (1.0 - w) * (1.0 - w) + w * w).sqrt();
+                    e[i].abs() > 8.0 * s * g
+                        && (i == 1 || opposite(i, i - 1))
+                        && (i == n - 2 || opposite(i, i + 1))
+                })
+                .map(|i| t[i])
+                .collect()
+        };
+        let s = 1e-3;
+        let mut refused = 0;
+        for k in 0..200usize {
+            let n = 100;
+            let t: Vec<f64> = (0..n)
+                .map(|i| i as f64 * 1e-3 + if k % 2 == 1 { wiggle(i + k, 3e-4) } else { 0.0 })
+                .collect();
+            let mut y: Vec<f64> = (0..n)
+                .map(|i| 5.0 + 0.3 * t[i] + wiggle(i * 31 + k, s))
+                .collect();
+            for j in 0..3 {
+                let i = 5 + (k * 37 + j * 29) % 90;
+                y[i] +=
+                    (6.0 + 4.0 * ((k + j) % 9) as f64 / 8.0) * s * if j == 1 { -1.0 } else { 1.0 };
+            }
+            let want = plain(&t, &y, s);
+            let (mut tt, mut yy) = (t.clone(), y.clone());
+            let mut out = Screened::default();
+            let mut sc = screen(Some(s));
+            sc.edges = false;
+            sc.stuck_samples = 0;
+            sc.outliers(&mut tt, &mut yy, &mut out);
+            let gone: Vec<f64> = t.iter().copied().filter(|x| !tt.contains(x)).collect();
+            assert_eq!(gone, want, "draw {k}");
+            refused += gone.len();
+        }
+        // Some spikes over the bound, some under it.
+        assert!((100..500).contains(&refused), "{refused} refused");
     }
 
     #[test]

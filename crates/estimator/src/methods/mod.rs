@@ -287,30 +287,40 @@ impl FusionEstimator {
     /// and spikes too. Returns the normalised residual of an edge sample that looks like a
     /// spike, if one does.
     fn collect(&mut self, rows: &[SampleRow], c: Channel, outliers: bool) -> Option<f64> {
-        self.collect_with(rows, c, outliers, None)
+        self.buf_t.clear();
+        self.buf_y.clear();
+        for r in rows {
+            if let Some(v) = r.get(c) {
+                self.buf_t.push(r.t);
+                self.buf_y.push(v);
+            }
+        }
+        let mut out = Screened::default();
+        if let Some(s) = self.screens[c.index()] {
+            s.range(&mut self.buf_t, &mut self.buf_y, &mut out);
+            if outliers {
+                s.outliers(&mut self.buf_t, &mut self.buf_y, &mut out);
+            }
+        }
+        self.count(c, &out);
+        out.edge_suspect
     }
 
-    /// [`collect`](Self::collect), and with `time_u` each kept reading's own
-    /// `encoder_time_u`, aligned with `buf_t`. With `time_u`, a reading whose `encoder_time_u`
+    /// [`collect`](Self::collect) of the encoder's readings, with each kept reading's own
+    /// `encoder_time_u` into `time_u`, aligned with `buf_t`. A reading whose `encoder_time_u`
     /// is not finite or is negative is refused and counted as out of range: its time stamp's
     /// spread is unknown, so its angle cannot be weighed (taking it as `None` would take it
     /// for as good as the channel's `time_jitter_s`, which a source that failed to measure it
-    /// does not say).
-    fn collect_with(
-        &mut self,
-        rows: &[SampleRow],
-        c: Channel,
-        outliers: bool,
-        mut time_u: Option<&mut Vec<Option<f64>>>,
-    ) -> Option<f64> {
+    /// does not say). The outliers are left to the caller (screened once corrected).
+    fn collect_with_time_u(&mut self, rows: &[SampleRow], time_u: &mut Vec<Option<f64>>) {
+        let c = Channel::Encoder;
         self.buf_t.clear();
         self.buf_y.clear();
         let mut out = Screened::default();
         for (k, r) in rows.iter().enumerate() {
             let Some(v) = r.get(c) else { continue };
-            if time_u.is_some()
-                && r.encoder_time_u
-                    .is_some_and(|u| !(u.is_finite() && u >= 0.0))
+            if r.encoder_time_u
+                .is_some_and(|u| !(u.is_finite() && u >= 0.0))
             {
                 out.out_of_range += 1;
                 continue;
@@ -320,22 +330,15 @@ impl FusionEstimator {
             self.buf_t.push(k as f64);
             self.buf_y.push(v);
         }
-        let screen = self.screens[c.index()];
-        if let Some(s) = screen {
+        if let Some(s) = self.screens[c.index()] {
             s.range(&mut self.buf_t, &mut self.buf_y, &mut out);
         }
-        if let Some(u) = time_u.as_mut() {
-            u.clear();
-            u.extend(self.buf_t.iter().map(|&k| rows[k as usize].encoder_time_u));
-        }
+        time_u.clear();
+        time_u.extend(self.buf_t.iter().map(|&k| rows[k as usize].encoder_time_u));
         for t in &mut self.buf_t {
             *t = rows[*t as usize].t;
         }
-        if let (Some(s), true) = (screen, outliers) {
-            s.outliers(&mut self.buf_t, &mut self.buf_y, &mut out);
-        }
         self.count(c, &out);
-        out.edge_suspect
     }
 
     /// Adds a screening's refusals of `c` to the counts.

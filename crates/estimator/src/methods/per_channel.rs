@@ -315,7 +315,7 @@ impl FusionEstimator {
             .any(|r| r.encoder.is_some() && r.encoder_time_u.is_some())
         {
             let mut u = Vec::new();
-            self.collect_with(rows, Channel::Encoder, false, Some(&mut u));
+            self.collect_with_time_u(rows, &mut u);
             Some(u)
         } else {
             self.collect(rows, Channel::Encoder, false);

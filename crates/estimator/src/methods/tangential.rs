@@ -27,6 +27,8 @@
 const GAP_MAX: usize = 6;
 /// Runs a gap length's figure is the median over (the latest).
 const MEMORY: usize = 128;
+// `Mean::add` multiplies by its reciprocal, exact for a power of two only.
+const _: () = assert!(MEMORY.is_power_of_two());
 /// Runs a gap length needs before its own figure is used.
 const MIN_RUNS: usize = 16;
 /// Spacings kept for the nominal spacing.
@@ -65,7 +67,14 @@ impl Mean {
         self.x2[self.next] = x2;
         self.next = (self.next + 1) % MEMORY;
         self.len = (self.len + 1).min(MEMORY);
-        self.noise += (noise - self.noise) / self.len as f64;
+        // Once full, over MEMORY (a power of two: its reciprocal's product is the quotient
+        // exactly), without a division per run.
+        let d = noise - self.noise;
+        self.noise += if self.len == MEMORY {
+            d * (1.0 / MEMORY as f64)
+        } else {
+            d / self.len as f64
+        };
     }
 
     /// The mean square beyond the noise of variance `v1` (the median over the Gaussian's
@@ -204,6 +213,10 @@ impl GapStats {
         }
         let total: f64 = a.iter().sum();
         for g in 1..=GAP_MAX.min(n - 1) {
+            let noise = {
+                let g = g as f64;
+                g + g * g / (n as f64 - g)
+            };
             for i in (n - g).saturating_sub(RUNS_PER_WINDOW)..=n - g {
                 let run = i..i + g;
                 if t[run.clone()]
@@ -215,8 +228,7 @@ impl GapStats {
                 let inner: f64 = a[run].iter().sum();
                 let rest = (total - inner) / (n - g) as f64;
                 let x = inner - g as f64 * rest;
-                let g = g as f64;
-                self.spread[g as usize - 1].add(x * x, g + g * g / (n as f64 - g));
+                self.spread[g - 1].add(x * x, noise);
             }
         }
     }
@@ -303,6 +315,61 @@ impl Triangle {
     pub(super) fn mass(&self, u: f64, v: f64) -> f64 {
         self.integral(u, v, 1.0, 1.0)
     }
+
+    /// The two halves of a hat over `[u, v]`: `(∫ Λ·(1 − r), ∫ Λ·r)`, `r = (t − u)/(v − u)`,
+    /// bit for bit [`integral`](Self::integral)`(u, v, 1, 0)` and `(u, v, 0, 1)`, the two
+    /// sharing each point's `Λ` and `r`. `at_u`, `at_v` are `Λ(u)`, `Λ(v)` (each sample's is
+    /// needed by both hats it ends).
+    fn halves(&self, u: f64, v: f64, at_u: f64, at_v: f64) -> (f64, f64) {
+        let (lo, hi) = (u.max(self.s0), v.min(self.s2));
+        if hi <= lo {
+            return (0.0, 0.0);
+        }
+        // `1 + (0 − 1)·(t − u)/(v − u)` and `0 + (1 − 0)·(t − u)/(v − u)`, as `integral`
+        // forms them (`r` is never −0 here, `t ≥ u`); at `u` itself `r` is 0, and at `v` 1
+        // (`d/d`, for a finite `d > 0`), without the division.
+        let d = v - u;
+        let f = |t: f64| {
+            if v > u {
+                let r = if t.to_bits() == u.to_bits() {
+                    0.0
+                } else if t.to_bits() == v.to_bits() && d.is_finite() {
+                    1.0
+                } else {
+                    (t - u) / d
+                };
+                (1.0 - r, r)
+            } else {
+                (1.0, 0.0)
+            }
+        };
+        let lam = |t: f64, at_end: f64, end: f64| {
+            if t.to_bits() == end.to_bits() {
+                at_end
+            } else {
+                self.at(t)
+            }
+        };
+        let piece = |a: f64, b: f64, at_a: f64, at_b: f64| {
+            let m = 0.5 * (a + b);
+            let at_m = self.at(m);
+            let ((la, ra), (lm, rm), (lb, rb)) = (f(a), f(m), f(b));
+            let h = (b - a) / 6.0;
+            (
+                h * (at_a * la + 4.0 * at_m * lm + at_b * lb),
+                h * (at_a * ra + 4.0 * at_m * rm + at_b * rb),
+            )
+        };
+        let (at_lo, at_hi) = (lam(lo, at_u, u), lam(hi, at_v, v));
+        if lo < self.s1 && self.s1 < hi {
+            let at_s1 = self.at(self.s1);
+            let (l0, r0) = piece(lo, self.s1, at_lo, at_s1);
+            let (l1, r1) = piece(self.s1, hi, at_s1, at_hi);
+            (l0 + l1, r0 + r1)
+        } else {
+            piece(lo, hi, at_lo, at_hi)
+        }
+    }
 }
 
 /// A stretch of the triangle that the samples leave open: `g` samples missing there, between
@@ -319,10 +386,19 @@ pub(super) struct Gap {
 
 /// The weights `w` (s) of samples at times `t` (sorted) in `∫ L·Λ dt`, `L` the line through
 /// them held at the ends: `Σ w = ∫ Λ`. The gaps (stretches longer than the nominal spacing
-/// `t_nom`, when known) into `gaps`.
-pub(super) fn weights(k: &Triangle, t: &[f64], t_nom: f64, w: &mut Vec<f64>, gaps: &mut Vec<Gap>) {
+/// `t_nom`, when known) into `gaps`, and each sample's `Λ(t)` into `lam`.
+pub(super) fn weights(
+    k: &Triangle,
+    t: &[f64],
+    t_nom: f64,
+    w: &mut Vec<f64>,
+    gaps: &mut Vec<Gap>,
+    lam: &mut Vec<f64>,
+) {
     w.clear();
     gaps.clear();
+    lam.clear();
+    lam.extend(t.iter().map(|&t| k.at(t)));
     let n = t.len();
     if n == 0 {
         return;
@@ -347,11 +423,14 @@ pub(super) fn weights(k: &Triangle, t: &[f64], t_nom: f64, w: &mut Vec<f64>, gap
     }
     for j in 0..n - 1 {
         let (u, v) = (t[j], t[j + 1]);
-        let (left, right) = (k.integral(u, v, 1.0, 0.0), k.integral(u, v, 0.0, 1.0));
+        let (left, right) = k.halves(u, v, lam[j], lam[j + 1]);
         w[j] += left;
         w[j + 1] += right;
         let len = v - u;
-        let g = if t_nom > 0.0 {
+        // Under 1.5 spacings rounds to at most one: no sample missing (told without the
+        // division below 1.4, where `len / t_nom`'s rounding cannot reach 1.5).
+        let g = if t_nom > 0.0 && len.partial_cmp(&(1.4 * t_nom)) != Some(std::cmp::Ordering::Less)
+        {
             ((len / t_nom).round() as usize).saturating_sub(1)
         } else {
             0
@@ -390,6 +469,8 @@ pub(super) struct TangentialState {
     pub(super) w: Vec<f64>,
     pub(super) w_mean: Vec<f64>,
     pub(super) gaps: Vec<Gap>,
+    /// `Λ` at each of `ts`.
+    pub(super) lam: Vec<f64>,
     /// The last integral's way across its gaps, noise variance and fallback.
     pub(super) by_mean: bool,
     pub(super) v1: f64,
@@ -426,7 +507,14 @@ impl TangentialState {
         self.ts.extend(span_t.iter().map(|t| t + hp));
         let t_nom = self.stats.nominal();
         self.stats.add_span(&self.ts, span_y);
-        weights(tri, &self.ts, t_nom, &mut self.w, &mut self.gaps);
+        weights(
+            tri,
+            &self.ts,
+            t_nom,
+            &mut self.w,
+            &mut self.gaps,
+            &mut self.lam,
+        );
         // Without a length measured yet: the span's own spread beyond its noise, per sample.
         let fallback = {
             let n = span_y.len() as f64;
@@ -440,11 +528,10 @@ impl TangentialState {
         // channel's runs; the one with the smaller variance is taken (with no gap, the more
         // efficient weights).
         let area: f64 = self.w.iter().sum();
-        let sk: f64 = self.ts.iter().map(|&t| tri.at(t)).sum();
+        let sk: f64 = self.lam.iter().sum();
         self.w_mean.clear();
         if sk > 0.0 {
-            self.w_mean
-                .extend(self.ts.iter().map(|&t| area * tri.at(t) / sk));
+            self.w_mean.extend(self.lam.iter().map(|&l| area * l / sk));
         }
         let line_h: f64 = self
             .gaps
@@ -543,7 +630,7 @@ mod tests {
     fn the_weights_integrate_a_line_against_the_triangle_exactly() {
         let t = [0.0013, 0.004, 0.0081, 0.0097, 0.0152, 0.0188];
         let (mut w, mut gaps) = (Vec::new(), Vec::new());
-        weights(&K, &t, 0.004, &mut w, &mut gaps);
+        weights(&K, &t, 0.004, &mut w, &mut gaps, &mut Vec::new());
         let area: f64 = w.iter().sum();
         assert!((area - 0.01).abs() < 1e-15, "{area}");
         // A line a(t) = 2 + 300 t is its own interpolant inside the samples; held at the ends.
@@ -562,18 +649,56 @@ mod tests {
         assert!((got - want).abs() < 1e-9 * want.abs(), "{got} {want}");
     }
 
+    /// The shared-corner halves are the two `integral`s bit for bit, for hats inside one side
+    /// of the triangle, across its peak, across either end and outside it; and the weights
+    /// they give sum to the triangle's mass over the samples' span.
+    #[test]
+    fn the_halves_of_a_hat_are_its_two_integrals_exactly() {
+        let mut x = 99u64;
+        let mut uniform = || {
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (x >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut straddled = [false; 3];
+        for _ in 0..20_000 {
+            let u = -0.004 + 0.028 * uniform();
+            let v = u + 0.006 * uniform();
+            for (i, &c) in [K.s0, K.s1, K.s2].iter().enumerate() {
+                straddled[i] |= u < c && c < v;
+            }
+            let (l, r) = K.halves(u, v, K.at(u), K.at(v));
+            let (l0, r0) = (K.integral(u, v, 1.0, 0.0), K.integral(u, v, 0.0, 1.0));
+            assert_eq!(
+                (l.to_bits(), r.to_bits()),
+                (l0.to_bits(), r0.to_bits()),
+                "{u} {v}"
+            );
+        }
+        assert_eq!(straddled, [true; 3]);
+        let t = [0.0013, 0.004, 0.0081, 0.0097, 0.0152, 0.0188];
+        let (mut w, mut gaps, mut lam) = (Vec::new(), Vec::new(), Vec::new());
+        weights(&K, &t, 0.004, &mut w, &mut gaps, &mut lam);
+        let inner: f64 = w.iter().sum::<f64>() - K.mass(K.s0, t[0]) - K.mass(t[5], K.s2);
+        assert!((inner - K.mass(t[0], t[5])).abs() < 1e-15, "{inner}");
+        for (l, &t) in lam.iter().zip(&t) {
+            assert_eq!(l.to_bits(), K.at(t).to_bits());
+        }
+    }
+
     #[test]
     fn contiguous_samples_have_no_gap_and_a_missing_one_makes_one() {
         let t: Vec<f64> = (0..5).map(|i| 0.002 + 0.004 * i as f64).collect();
         let (mut w, mut gaps) = (Vec::new(), Vec::new());
-        weights(&K, &t, 0.004, &mut w, &mut gaps);
+        weights(&K, &t, 0.004, &mut w, &mut gaps, &mut Vec::new());
         assert!(gaps.is_empty(), "{gaps:?}");
         // Close to Λ(t)·T each.
         for (w, &t) in w.iter().zip(&t) {
             assert!((w - K.at(t) * 0.004).abs() < 0.2 * 0.004, "{w} {t}");
         }
         let holed = [t[0], t[1], t[3], t[4]];
-        weights(&K, &holed, 0.004, &mut w, &mut gaps);
+        weights(&K, &holed, 0.004, &mut w, &mut gaps, &mut Vec::new());
         assert_eq!(gaps.len(), 1, "{gaps:?}");
         assert_eq!((gaps[0].g, gaps[0].inside, gaps[0].from), (1, true, t[1]));
         // The missing sample sat at the peak: Λ̄ over [0.006, 0.014] is 0.8.
@@ -581,7 +706,7 @@ mod tests {
         // Its neighbours take its weight between them.
         assert!((w[1] - w[2]).abs() < 1e-15 && w[1] > 1.4 * K.at(t[1]) * 0.004);
         let last_gone = [t[0], t[1], t[2]];
-        weights(&K, &last_gone, 0.004, &mut w, &mut gaps);
+        weights(&K, &last_gone, 0.004, &mut w, &mut gaps, &mut Vec::new());
         assert_eq!(gaps.len(), 1, "{gaps:?}");
         assert_eq!((gaps[0].g, gaps[0].inside), (2, false));
     }
