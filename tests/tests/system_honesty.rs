@@ -414,31 +414,26 @@ fn the_split_check_passes_an_honest_run_and_fails_a_dishonest_one() {
 /// the run's mean error against `ur` (the same targets), and the run's mean error within 3 of
 /// `√(us² + se²)`.
 ///
-/// Run it with `cargo test -p ratebench-system-tests --test system_honesty live -- --ignored
+/// Run it with `cargo test --release -p ratebench-system-tests --test system_honesty live -- --ignored
 /// --test-threads=1 --nocapture` (~105 s in real time); `RATEBENCH_ENCODER_TIME_U` picks the
 /// encoder's time uncertainty (`learned`, the virtual bench's; `round_trip`, `off`).
 ///
-/// Current figures (the learned law with its bins of excess), encoder RMS(z)/coverage at 0.01,
-/// 1, 10 and 100 °/s: with one `yes > /dev/null` running (load 1.6-2.9) 1.01/0.946,
-/// 0.95/0.952, 1.04/0.935, 0.90/0.961 (every encoder row passed; the gyro, and so the fused
-/// rate, missed at 100 °/s, 1.20/0.905); quiet (load 0.6-1.6) 1.00/0.947, 0.86/0.967,
-/// 0.78/0.992, 0.89/0.979: over-cautious at 10 °/s, a miss. Merged with the IMU clock's
-/// rework (2026-12-18): quiet (load 0.6-1.2) 1.00/0.946, 0.91/0.959, 0.81/0.987, 0.71/0.989
-/// (a miss at 100 °/s, over-cautious), fused 1.00, 0.98, 0.97, 1.01; one `yes` (load 0.4-1.6)
-/// 0.99/0.949, 1.02/0.941, 0.96/0.947, 0.93/0.960, fused 1.01, 1.00, 0.98, 1.03 (every row
-/// passed). `system_encoder_time` shows why quiet is over-cautious: there the learned law
-/// is wider than the stamps' errors (RMS(z) per TPDO 0.58-0.72 at 10 and 100 °/s, and of
-/// successive differences 0.52-0.63), where with one `yes` the errors drift (lag-1
-/// correlation 0.5: per TPDO 1.13-1.32, successive differences 0.79-0.92), and a rate over
-/// the 2-3 TPDOs of a 10 ms window sees the differences. The law's prior, then 64 samples of
-/// its variances, held it wide; with a prior on the variance's log (`docs/config.md`) the
-/// encoder rows were 1.03/0.944, 0.95/0.956, 0.97/0.958, 0.92/0.954 (load 4.2-6.7, every row
-/// passed) and 1.03/0.940, 0.94/0.955, 0.98/0.945, 0.99/0.936 (load 4.9-6.3, the gyro missed
-/// at 10 °/s), with one `yes` (load 8.3-8.5) 1.02/0.938, 0.93/0.967, 0.92/0.966,
-/// 0.93/0.940 (the gyro missed, and an EMCY quick-stopped the run). Ignored: it misses at some loads
-/// (that 10 °/s row), at load 5-9 the virtual drive's EMCY often quick-stops the run, and the
-/// gyro row, which does not use the CAN stamps, misses in some runs.
-#[ignore = "~105 s, load-sensitive, and not yet passing at every load (issue 14): see the doc"]
+/// CI runs it on the release build (`.ci/run`), alone on its machine. Figures on the merged
+/// tree of 2026-12-18 (the IMU's pty on its own thread, `latency_s` 6.5e-5, the latch law's
+/// prior on its log), RMS(z)/coverage at 0.01, 1, 10 and 100 °/s, every row of all four runs
+/// passing:
+/// - load 1.2-1.8: encoder 0.99/0.949, 0.95/0.950, 0.94/0.959, 0.99/0.952; fused 1.03, 0.99,
+///   0.99, 1.00;
+/// - load 0.5-1.4: encoder 1.00/0.951, 0.97/0.953, 1.03/0.955, 1.00/0.954; fused 1.02, 0.97,
+///   0.97, 1.00;
+/// - one `yes > /dev/null` beside it (load 0.5-2.6, two runs): encoder 1.01/0.941,
+///   0.93/0.966, 0.91/0.965, 0.91/0.965 and 1.00/0.949, 0.98/0.948, 0.97/0.959, 0.99/0.944;
+///   fused 0.97-1.05.
+///
+/// With three `yes` on two cores (load 7) the virtual drive's EMCY quick-stopped the one run
+/// tried, before the first rate: the test needs a host that is not starved. Ignored by `cargo test
+/// --workspace` because it needs the release build and about 105 s of real time.
+#[ignore = "~105 s of real time on the release build: .ci/run runs it (see the doc)"]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn live_estimates_are_honest_against_the_truth() {
     let _x = exclusive().await;
