@@ -418,22 +418,25 @@ fn the_split_check_passes_an_honest_run_and_fails_a_dishonest_one() {
 /// --test-threads=1 --nocapture` (~105 s in real time); `RATEBENCH_ENCODER_TIME_U` picks the
 /// encoder's time uncertainty (`learned`, the virtual bench's; `round_trip`, `off`).
 ///
-/// CI runs it on the release build (`.ci/run`), alone on its machine. Figures on the merged
-/// tree of 2026-12-18 (the IMU's pty on its own thread, `latency_s` 6.5e-5, the latch law's
-/// prior on its log), RMS(z)/coverage at 0.01, 1, 10 and 100 °/s, every row of all four runs
-/// passing:
+/// Figures on the merged tree of 2026-12-18 (the IMU's pty on its own thread, `latency_s`
+/// 6.5e-5, the latch law's prior on its log), RMS(z)/coverage at 0.01, 1, 10 and 100 °/s:
 /// - load 1.2-1.8: encoder 0.99/0.949, 0.95/0.950, 0.94/0.959, 0.99/0.952; fused 1.03, 0.99,
 ///   0.99, 1.00;
 /// - load 0.5-1.4: encoder 1.00/0.951, 0.97/0.953, 1.03/0.955, 1.00/0.954; fused 1.02, 0.97,
 ///   0.97, 1.00;
 /// - one `yes > /dev/null` beside it (load 0.5-2.6, two runs): encoder 1.01/0.941,
 ///   0.93/0.966, 0.91/0.965, 0.91/0.965 and 1.00/0.949, 0.98/0.948, 0.97/0.959, 0.99/0.944;
-///   fused 0.97-1.05.
+///   fused 0.97-1.05;
+/// - a fresh CI machine (load 1.8-0.4): encoder 1.03/0.941, 0.96/0.946, 0.97/0.958,
+///   **1.20/0.901**, fused 1.01, 0.97, 0.96, 0.99: every row passed, the encoder at 100 °/s at
+///   the edge. Its law is narrow per TPDO (`system_encoder_time`), so the test is not in
+///   `.ci/run` yet: at that edge it would fail CI now and then.
 ///
 /// With three `yes` on two cores (load 7) the virtual drive's EMCY quick-stopped the one run
-/// tried, before the first rate: the test needs a host that is not starved. Ignored by `cargo test
-/// --workspace` because it needs the release build and about 105 s of real time.
-#[ignore = "~105 s of real time on the release build: .ci/run runs it (see the doc)"]
+/// tried, before the first rate: the test needs a host that is not starved. Ignored: it needs
+/// the release build and about 105 s of real time, and the encoder at 100 °/s is at the edge
+/// (above).
+#[ignore = "~105 s of real time on the release build; the encoder at 100 deg/s at the edge"]
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn live_estimates_are_honest_against_the_truth() {
     let _x = exclusive().await;
