@@ -152,17 +152,18 @@ impl Serve {
             ..
         } = self;
         let reading = async move {
+            // One buffer for every read; a chunk holds only the bytes it was given.
+            let mut buf = vec![0u8; READ_SIZE];
             loop {
-                let mut buf = vec![0u8; READ_SIZE];
                 let n = tokio::select! {
                     n = r.read(&mut buf) => n,
                     () = chunks.closed() => return,
                 };
                 let at = Instant::now();
                 let last = !matches!(n, Ok(n) if n > 0);
-                let sent = chunks.send(n.map(|n| {
-                    buf.truncate(n);
-                    Chunk { bytes: buf, at }
+                let sent = chunks.send(n.map(|n| Chunk {
+                    bytes: buf[..n].to_vec(),
+                    at,
                 }));
                 if sent.await.is_err() || last {
                     return;
